@@ -1,0 +1,261 @@
+"""The paper's simulation experiment (section 4, Figure 3) as a pure function.
+
+For every seed and virtual user: a ground truth (a passive learner on 200 of the user's
+demonstrations), one set of demonstrations shared by all learners (common random
+numbers), and one session per learner in which a simulated teacher answers from the
+ground truth. After every demonstration: KL(truth || learner) and the questions asked.
+Learner T's tau is either given or calibrated as the paper did: half of the best
+(most negative) score learner A's chosen questions reached in the same experiment.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from .engine import PosteriorEngine
+from .exact_engine import ExactEngine
+from .learner import Learner, Strategy
+from .model import TaskModel
+from .montecarlo_engine import MonteCarloEngine
+from .selection import Criterion
+from .task import Task
+from .teachers import DeterministicTeacher, NoisyTeacher
+from .virtual_users import VirtualUser
+
+__all__ = [
+    "TeacherConfig",
+    "ExperimentConfig",
+    "SessionResult",
+    "ExperimentResult",
+    "ground_truth",
+    "run_session",
+    "run_experiment",
+    "calibrate_tau",
+    "make_engine",
+]
+
+
+@dataclass(frozen=True)
+class TeacherConfig:
+    """kind "expert" answers deterministically; "noisy" draws answers with probability M."""
+
+    kind: str = "expert"
+    slip_rate: float = 0.0
+    dont_know_rate: float = 0.0
+
+    def __post_init__(self):
+        if self.kind not in ("expert", "noisy"):
+            raise ValueError(f"teacher kind must be 'expert' or 'noisy', got {self.kind!r}")
+        if self.kind == "expert" and (self.slip_rate or self.dont_know_rate):
+            raise ValueError("slip and don't-know rates need the noisy teacher")
+
+
+@dataclass(frozen=True)
+class ExperimentConfig:
+    """Everything that defines a run; tau None means calibrate it from learner A."""
+
+    strategies: tuple[str, ...] = ("P", "A", "R", "T")
+    demonstrations: int = 20
+    seeds: tuple[int, ...] = (0, 1, 2, 3, 4)
+    engine: str = "exact"
+    n_samples: int = 100_000
+    criterion: str = "entropy"
+    tau: float | None = None
+    tau_fraction: float = 0.5
+    alternate_families: bool = False
+    teacher: TeacherConfig = field(default_factory=TeacherConfig)
+    truth_demonstrations: int = 200
+
+    def __post_init__(self):
+        for s in self.strategies:
+            Strategy(s)
+        Criterion(self.criterion)
+        if self.engine not in ("exact", "montecarlo"):
+            raise ValueError(f"engine must be 'exact' or 'montecarlo', got {self.engine!r}")
+        if self.demonstrations < 1 or self.truth_demonstrations < 1 or not self.seeds:
+            raise ValueError("need at least one demonstration, one truth demonstration, one seed")
+        if not 0.0 < self.tau_fraction <= 1.0:
+            raise ValueError(f"tau_fraction must be in (0, 1], got {self.tau_fraction}")
+
+
+@dataclass(frozen=True)
+class SessionResult:
+    """One learner's session with one user.
+
+    kl:         (D,) KL(truth || learner) after each demonstration.
+    questions:  (D,) questions asked during each demonstration.
+    best_scores: score of every question the learner asked (A's feed tau calibration).
+    """
+
+    user: str
+    seed: int
+    strategy: str
+    kl: np.ndarray
+    questions: np.ndarray
+    best_scores: tuple[float, ...] = ()
+
+
+@dataclass(frozen=True)
+class ExperimentResult:
+    config: ExperimentConfig
+    tau: float | None
+    sessions: list[SessionResult]
+
+    def of(self, strategy: str, user: str | None = None) -> list[SessionResult]:
+        return [
+            s for s in self.sessions
+            if s.strategy == strategy and (user is None or s.user == user)
+        ]
+
+    def curves(self, strategy: str, user: str | None = None) -> dict[str, np.ndarray]:
+        """Mean and sd over sessions of KL, and mean questions per demonstration: (D,) each."""
+        runs = self.of(strategy, user)
+        kl = np.stack([s.kl for s in runs])
+        q = np.stack([s.questions for s in runs])
+        return {"kl_mean": kl.mean(0), "kl_sd": kl.std(0), "questions_mean": q.mean(0)}
+
+
+def calibrate_tau(scores: Sequence[float], fraction: float = 0.5) -> float:
+    """tau = fraction x the best (lowest) score learner A's questions reached."""
+    if not scores:
+        raise ValueError("calibration needs learner A to have asked at least one question")
+    return fraction * float(np.min(scores))
+
+
+def make_engine(task: Task, config: ExperimentConfig, rng: np.random.Generator) -> PosteriorEngine:
+    if config.engine == "exact":
+        return ExactEngine(task.memberships)
+    return MonteCarloEngine(task.memberships, n_samples=config.n_samples, rng=rng)
+
+
+def ground_truth(task: Task, user: VirtualUser, n: int, rng: np.random.Generator) -> TaskModel:
+    """A passive learner with alpha = 1 trained on n demonstrations of the user."""
+    truth = TaskModel(np.ones(task.k), np.ones((task.k, task.k)))
+    for _ in range(n):
+        truth.observe_demonstration(user.demonstrate(task, rng))
+    return truth
+
+
+def run_session(
+    task: Task,
+    truth: TaskModel,
+    demonstrations: list[list[int]],
+    learner: Learner,
+    teacher,
+) -> tuple[np.ndarray, np.ndarray, tuple[float, ...]]:
+    """Play the demonstrations to the learner; returns (kl (D,), questions (D,), scores)."""
+    kl, asked, scores = [], [], []
+    for demo in demonstrations:
+        learner.begin_demonstration()
+        before = learner.questions_asked
+        for action in demo:
+            turn = learner.observe(action)
+            if turn.question is not None:
+                if turn.score is not None:
+                    scores.append(turn.score)
+                learner.answer(turn.question, teacher.answer(turn.question))
+        kl.append(learner.model.kl_from(truth))
+        asked.append(learner.questions_asked - before)
+    return np.array(kl), np.array(asked), tuple(scores)
+
+
+@dataclass(frozen=True)
+class _Job:
+    task: Task
+    user: VirtualUser
+    user_index: int
+    seed: int
+    strategy: str
+    tau: float | None
+    config: ExperimentConfig
+
+
+def _streams(seed: int, user_index: int) -> dict[str, np.random.SeedSequence]:
+    """Independent, named random streams per (seed, user); learners get their own below."""
+    root = np.random.SeedSequence(entropy=seed, spawn_key=(user_index,))
+    truth, demos, sessions = root.spawn(3)
+    return {"truth": truth, "demos": demos, "sessions": sessions}
+
+
+def _run_job(job: _Job) -> SessionResult:
+    task, user, cfg = job.task, job.user, job.config
+    streams = _streams(job.seed, job.user_index)
+    truth_rng = np.random.default_rng(streams["truth"])
+    truth = ground_truth(task, user, cfg.truth_demonstrations, truth_rng)
+    demo_rng = np.random.default_rng(streams["demos"])
+    demos = [user.demonstrate(task, demo_rng) for _ in range(cfg.demonstrations)]
+    # Each strategy gets the same child stream index, so P, A, R, T differ only by strategy.
+    learner_ss, teacher_ss, engine_ss = streams["sessions"].spawn(3)
+    engine = make_engine(task, cfg, np.random.default_rng(engine_ss))
+    learner = Learner(
+        task,
+        engine,
+        strategy=job.strategy,
+        criterion=cfg.criterion,
+        tau=job.tau if job.tau is not None else 0.0,
+        alternate_families=cfg.alternate_families,
+        rng=np.random.default_rng(learner_ss),
+    )
+    if cfg.teacher.kind == "expert":
+        teacher = DeterministicTeacher(truth, task.memberships)
+    else:
+        teacher = NoisyTeacher(
+            truth, task.memberships, np.random.default_rng(teacher_ss),
+            slip_rate=cfg.teacher.slip_rate, dont_know_rate=cfg.teacher.dont_know_rate,
+        )
+    kl, questions, scores = run_session(task, truth, demos, learner, teacher)
+    return SessionResult(user.name, job.seed, job.strategy, kl, questions, scores)
+
+
+def run_experiment(
+    task: Task,
+    users: Sequence[VirtualUser],
+    config: ExperimentConfig,
+    *,
+    jobs: int = 1,
+    progress: Callable[[SessionResult], None] | None = None,
+) -> ExperimentResult:
+    """Run every (seed, user, strategy) session; T runs last when its tau is calibrated."""
+    for u in users:
+        u.check(task)
+    strategies = list(config.strategies)
+    calibrating = "T" in strategies and config.tau is None
+    first = [s for s in strategies if not (calibrating and s == "T")]
+    if calibrating and "A" not in first:
+        first.append("A")  # calibration needs A even if A is not reported
+
+    def jobs_for(strats, tau):
+        return [
+            _Job(task, u, n, seed, s, tau, config)
+            for seed in config.seeds for n, u in enumerate(users) for s in strats
+        ]
+
+    sessions = _run_all(jobs_for(first, config.tau), jobs, progress)
+    tau = config.tau
+    if calibrating:
+        tau = calibrate_tau(
+            [x for s in sessions if s.strategy == "A" for x in s.best_scores], config.tau_fraction
+        )
+        sessions += _run_all(jobs_for(["T"], tau), jobs, progress)
+    sessions = [s for s in sessions if s.strategy in strategies]
+    return ExperimentResult(config=replace(config), tau=tau, sessions=sessions)
+
+
+def _run_all(job_list: list[_Job], jobs: int, progress) -> list[SessionResult]:
+    results: list[SessionResult] = []
+    if jobs <= 1:
+        for job in job_list:
+            results.append(_run_job(job))
+            if progress:
+                progress(results[-1])
+        return results
+    with ProcessPoolExecutor(max_workers=jobs) as pool:
+        for res in pool.map(_run_job, job_list):
+            results.append(res)
+            if progress:
+                progress(res)
+    return results

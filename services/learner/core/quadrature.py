@@ -1,0 +1,129 @@
+"""A fixed quadrature grid on [0, 1] and the Beta weights that integrate against it.
+
+The exact engine integrates memberships, which are fixed functions of p, against Beta
+densities that change with every answer. On a fixed grid the memberships are evaluated
+once, and a new Beta only costs its density at the nodes: E[g(x)] = sum_k m_k g(x_k).
+
+The grid is composite Gauss-Legendre: uniform panels in the middle, fine enough for the
+steepest default membership (width 0.015), and geometrically graded panels towards 0 and
+1, where a Beta density with alpha < 1 and the log terms are singular. The last sliver
+[0, eps] (and [1 - eps, 1]) is a pseudo-node at x = 0 (x = 1) whose mass is the exact
+Beta mass from the regularised incomplete beta and whose log-moment is that of the power
+law x^(a - 1) dominating there: E[log x | x < eps] = log eps - 1/a.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import special
+
+__all__ = ["Grid", "BetaWeights", "beta_weights", "default_grid"]
+
+
+@dataclass(frozen=True)
+class Grid:
+    """Nodes x (n,) including the pseudo-nodes x[0] = 0 and x[-1] = 1, and GL weights.
+
+    log_x, log_1mx: (n,) logs at the nodes (finite placeholders at the pseudo-nodes,
+    whose log-moments are computed analytically by beta_weights).
+    """
+
+    x: np.ndarray
+    gl_weight: np.ndarray
+    log_x: np.ndarray
+    log_1mx: np.ndarray
+    eps: float
+
+    @property
+    def n(self) -> int:
+        return self.x.size
+
+
+def _panels(edges: np.ndarray, order: int) -> tuple[np.ndarray, np.ndarray]:
+    t, w = np.polynomial.legendre.leggauss(order)
+    lo, hi = edges[:-1, None], edges[1:, None]
+    half = (hi - lo) / 2
+    return (lo + half * (t + 1)).ravel(), (half * w).ravel()
+
+
+def make_grid(
+    *, eps: float = 1e-10, graded_to: float = 0.04, ratio: float = 5.0, middle_panels: int = 23,
+    order: int = 8,
+) -> Grid:
+    """Build the grid; the defaults reach 1e-9 on the SPEC battery (tests/test_exact.py)."""
+    n_graded = int(np.ceil(np.log(graded_to / eps) / np.log(ratio)))
+    graded = np.geomspace(eps, graded_to, n_graded + 1)
+    middle = np.linspace(graded_to, 1.0 - graded_to, middle_panels + 1)
+    left_x, left_w = _panels(graded, order)
+    mid_x, mid_w = _panels(middle, order)
+    # The right end mirrors the left; computing 1 - x from the small side keeps precision.
+    right_small = left_x[::-1]
+    x = np.concatenate([[0.0], left_x, mid_x, 1.0 - right_small, [1.0]])
+    w = np.concatenate([[0.0], left_w, mid_w, left_w[::-1], [0.0]])
+    log_x = np.concatenate([[0.0], np.log(left_x), np.log(mid_x), np.log1p(-right_small), [0.0]])
+    log_1mx = np.concatenate(
+        [[0.0], np.log1p(-left_x), np.log1p(-mid_x), np.log(right_small), [0.0]]
+    )
+    for arr in (x, w, log_x, log_1mx):
+        arr.setflags(write=False)
+    return Grid(x=x, gl_weight=w, log_x=log_x, log_1mx=log_1mx, eps=eps)
+
+
+_DEFAULT: Grid | None = None
+
+
+def default_grid() -> Grid:
+    global _DEFAULT
+    if _DEFAULT is None:
+        _DEFAULT = make_grid()
+    return _DEFAULT
+
+
+@dataclass(frozen=True)
+class BetaWeights:
+    """Quadrature weights of B Beta distributions on a grid of n nodes.
+
+    mass:    (B, n) with sum_k mass[b, k] g(x_k) ~ E[g(x)].
+    log_x:   (B, n) with sum_k log_x[b, k] g(x_k) ~ E[g(x) log x].
+    log_1mx: (B, n) with sum_k log_1mx[b, k] g(x_k) ~ E[g(x) log(1 - x)].
+    total:   (B,) sum of mass, 1 up to the quadrature error (a health check).
+    """
+
+    mass: np.ndarray
+    log_x: np.ndarray
+    log_1mx: np.ndarray
+
+    @property
+    def total(self) -> np.ndarray:
+        return self.mass.sum(axis=1)
+
+    def stacked(self) -> np.ndarray:
+        """(B, 3, n): mass, log_x, log_1mx."""
+        return np.stack([self.mass, self.log_x, self.log_1mx], axis=1)
+
+
+def beta_weights(a: np.ndarray, b: np.ndarray, grid: Grid) -> BetaWeights:
+    """Weights of Beta(a, b) on the grid; a, b: (B,) -> BetaWeights of (B, n)."""
+    a = np.asarray(a, dtype=float)[:, None]
+    b = np.asarray(b, dtype=float)[:, None]
+    inner = slice(1, grid.n - 1)
+    log_pdf = (
+        (a - 1.0) * grid.log_x[inner] + (b - 1.0) * grid.log_1mx[inner] - special.betaln(a, b)
+    )
+    mass = np.empty((a.shape[0], grid.n))
+    mass[:, inner] = grid.gl_weight[inner] * np.exp(log_pdf)
+    eps = grid.eps
+    m0 = special.betainc(a[:, 0], b[:, 0], eps)
+    m1 = special.betainc(b[:, 0], a[:, 0], eps)
+    mass[:, 0] = m0
+    mass[:, -1] = m1
+    log_x = mass * grid.log_x
+    log_1mx = mass * grid.log_1mx
+    # Slivers: the density is a power law there; E[log(1 - x)] over [0, eps] is ~ -eps a/(a+1).
+    log_x[:, 0] = m0 * (np.log(eps) - 1.0 / a[:, 0])
+    log_1mx[:, 0] = -m0 * eps * a[:, 0] / (a[:, 0] + 1.0)
+    log_1mx[:, -1] = m1 * (np.log(eps) - 1.0 / b[:, 0])
+    log_x[:, -1] = -m1 * eps * b[:, 0] / (b[:, 0] + 1.0)
+    return BetaWeights(mass=mass, log_x=log_x, log_1mx=log_1mx)
