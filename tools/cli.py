@@ -1,0 +1,50 @@
+"""The `taskpref` command: one subcommand per tool.
+
+Each tool module exposes `add_arguments(parser)` and `run(args) -> int`; errors a user
+can fix (a bad file, a bad option) are reported here once, as one line, with exit code 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from taskpref.schemas.files import FileFormatError
+
+# subcommand -> (module, one-line help)
+COMMANDS = {
+    "simulate": ("taskpref.tools.simulate", "run the paper's simulation experiment"),
+    "bench": ("taskpref.tools.bench", "time one question selection per engine"),
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="taskpref",
+        description="Robots that learn how a person likes a task done, by watching and asking.",
+    )
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for name, (module, help_text) in COMMANDS.items():
+        tool = importlib.import_module(module)
+        p = sub.add_parser(name, help=help_text, description=tool.__doc__.split("\n\n")[0])
+        tool.add_arguments(p)
+        p.set_defaults(_run=tool.run)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args._run(args) or 0)
+    except (FileFormatError, ValueError) as exc:
+        print(f"taskpref {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"taskpref {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
