@@ -18,6 +18,7 @@ import numpy as np
 from scipy import special
 
 from . import dirichlet
+from .blas import single_blas_thread
 from .engine import (
     ChoiceQuery,
     FrequencyQuery,
@@ -34,7 +35,9 @@ from .quadrature import BetaWeights, Grid, beta_weights, default_grid
 __all__ = ["ExactEngine"]
 
 # Grid weights whose total mass is this far from 1 mean the Beta is too narrow for the grid.
-_MASS_TOLERANCE = 1e-7
+# The fit amplifies a relative error by about the row's total alpha, so the tolerance
+# shrinks with it; on the grid's working range the error is below 6e-9.
+_MASS_TOLERANCE = 1e-5
 # Below this, an answer is impossible under the prior; its posterior is left at the prior.
 _TINY = 1e-300
 
@@ -88,7 +91,10 @@ class ExactEngine:
 
         The information costs one more table lookup, so it is always computed.
         """
-        alpha = np.asarray(alpha, dtype=float)
+        with single_blas_thread():
+            return self._evaluate(np.asarray(alpha, dtype=float), queries, fit)
+
+    def _evaluate(self, alpha: np.ndarray, queries: list[RowQuery], fit: bool):
         freq = [n for n, q in enumerate(queries) if isinstance(q, FrequencyQuery)]
         choice = [n for n, q in enumerate(queries) if isinstance(q, ChoiceQuery)]
         groups = []
@@ -111,7 +117,7 @@ class ExactEngine:
         adv = np.array([self._adverbs[q.adverb] for q in queries])
         a0 = alpha.sum()
         weights = beta_weights(alpha[comp], a0 - alpha[comp], self.grid)
-        bad = np.abs(weights.total - 1.0) > _MASS_TOLERANCE
+        bad = _needs_local_rule(alpha[comp], a0 - alpha[comp], weights)
         s = weights.stacked()  # (Q, 3, n)
         moments = np.einsum("qcn,qrn->qrc", s, self._freq_w[adv])  # (Q, 2, 3)
         e_h = np.einsum("qn,qn->q", weights.mass, self._freq_h[adv])
@@ -149,8 +155,8 @@ class ExactEngine:
         e_v = np.einsum("qrn,qn->qr", w_y[:, 0], sv[:, 1])
         e_1mv = np.einsum("qrn,qn->qr", w_y[:, 0], sv[:, 2])
         e_h = np.einsum("qn,qn->q", y[:, 0, 4], sv[:, 0])
-        bad = (np.abs(u_w.total - 1.0) > _MASS_TOLERANCE)[first_idx] | (
-            np.abs(v_w.total - 1.0) > _MASS_TOLERANCE
+        bad = _needs_local_rule(alpha[firsts], a0 - alpha[firsts], u_w)[first_idx] | (
+            _needs_local_rule(alpha[second], a0 - alpha[first] - alpha[second], v_w)
         )
         for q in np.flatnonzero(bad):
             i, j = first[q], second[q]
@@ -232,9 +238,16 @@ def _fit_or_prior(targets: np.ndarray, alpha: np.ndarray) -> np.ndarray:
         return out
 
 
+def _needs_local_rule(a: np.ndarray, b: np.ndarray, weights: BetaWeights) -> np.ndarray:
+    """(B,) Betas the grid misses: too narrow for it. The local rule needs a, b > 1 (no
+    endpoint singularity); below that the grid stays the better of the two."""
+    tolerance = np.minimum(1e-6, _MASS_TOLERANCE / (a + b))
+    return (np.abs(weights.total - 1.0) > tolerance) & (a > 1.0) & (b > 1.0)
+
+
 def _fits_grid(a: float, b: float, grid: Grid) -> bool:
     w = beta_weights(np.array([a]), np.array([b]), grid)
-    return bool(abs(w.total[0] - 1.0) <= _MASS_TOLERANCE)
+    return not bool(_needs_local_rule(np.array([a]), np.array([b]), w)[0])
 
 
 def _grid_rule(a: float, b: float, grid: Grid) -> tuple[np.ndarray, BetaWeights]:

@@ -14,7 +14,7 @@ from enum import StrEnum
 
 import numpy as np
 
-from .engine import PosteriorEngine, QueryEvaluation
+from .engine import PosteriorEngine, PosteriorError, QueryEvaluation
 from .model import TaskModel
 from .questions import DONT_KNOW, Question, question_pool
 from .selection import Criterion, PoolScores, score_pool
@@ -54,12 +54,16 @@ class Turn:
 
 @dataclass(frozen=True)
 class Reply:
-    """The learner's reaction to an answer: whether it expected it, and what it says."""
+    """The learner's reaction to an answer: whether it expected it, and what it says.
+
+    error: why the model could not take the answer in (it is then unchanged), or None.
+    """
 
     answer: str
     expected: bool | None
     line: str
     updated: bool
+    error: str | None = None
 
 
 class Learner:
@@ -142,8 +146,13 @@ class Learner:
         if answer == DONT_KNOW:
             return Reply(answer, None, APOLOGY_LINE, updated=False)
         row = self.model.row(question.row).copy()
-        self.model.set_row(question.row, self.engine.update(row, question.row_query(), answer))
         expected = evaluation.answers[int(np.argmax(evaluation.probability))] == answer
+        try:
+            posterior = self.engine.update(row, question.row_query(), answer)
+        except PosteriorError as exc:
+            # The answer is kept out rather than folded in badly; the caller reports it.
+            return Reply(answer, expected, feedback_line(expected, self.rng), False, str(exc))
+        self.model.set_row(question.row, posterior)
         return Reply(answer, expected, feedback_line(expected, self.rng), updated=True)
 
     def predict_next(self) -> tuple[int, float]:

@@ -14,9 +14,9 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy import special
-from threadpoolctl import ThreadpoolController
 
 from . import dirichlet
+from .blas import single_blas_thread
 from .engine import (
     ChoiceQuery,
     FrequencyQuery,
@@ -32,17 +32,6 @@ __all__ = ["MonteCarloEngine"]
 
 # Samples per chunk: one chunk's weights for a whole pool stay in the CPU cache.
 _CHUNK = 2048
-
-_CONTROLLER: ThreadpoolController | None = None
-
-
-def _blas_threads(n: int):
-    """A context limiting BLAS to n threads (the controller is built once: it scans libraries)."""
-    global _CONTROLLER
-    if _CONTROLLER is None:
-        _CONTROLLER = ThreadpoolController()
-    return _CONTROLLER.limit(limits=n, user_api="blas")
-
 
 def _binary_entropy(m: np.ndarray) -> np.ndarray:
     return -(special.xlogy(m, m) + special.xlogy(1.0 - m, 1.0 - m))
@@ -100,16 +89,22 @@ class MonteCarloEngine:
         return self._results(alpha, layout, moments, fit, information)
 
     def update(self, alpha: np.ndarray, query: RowQuery, answer: str) -> np.ndarray:
-        """Posterior alpha' after `answer`; raises PosteriorError on too few effective samples."""
-        result = self.evaluate(alpha, [query], information=False)[0]
-        r = result.answer_index(answer)
-        if result.effective_samples[r] < self.min_effective_samples:
-            raise PosteriorError(
-                f"answer {answer!r} to {query} has {result.effective_samples[r]:.1f} effective"
-                f" samples of {self.n_samples} (minimum {self.min_effective_samples:g});"
-                " raise n_samples or use the exact engine"
-            )
-        return result.posterior[r]
+        """Posterior alpha' after `answer`.
+
+        An improbable answer leaves few effective samples; the draw is repeated once with
+        ten times N before giving up with PosteriorError (the model then stays as it was).
+        """
+        for n in (self.n_samples, 10 * self.n_samples):
+            engine = self if n == self.n_samples else _with_samples(self, n)
+            result = engine.evaluate(alpha, [query], information=False)[0]
+            r = result.answer_index(answer)
+            if result.effective_samples[r] >= self.min_effective_samples:
+                return result.posterior[r]
+        raise PosteriorError(
+            f"answer {answer!r} to {query} has {result.effective_samples[r]:.1f} effective"
+            f" samples even with {n} draws (N = {self.n_samples}, retried at 10 N; minimum"
+            f" {self.min_effective_samples:g}); raise n_samples or use the exact engine"
+        )
 
     # -- internals ----------------------------------------------------------------------
 
@@ -118,7 +113,7 @@ class MonteCarloEngine:
         if self.threads == 1:
             samples = dirichlet.sample(alpha, self.n_samples, self.rng)
             # The products here are small: BLAS threads cost more than they bring.
-            with _blas_threads(1):
+            with single_blas_thread():
                 return _accumulate(self.memberships, layout, *samples, fit, information)
         parts = np.full(self.threads, self.n_samples // self.threads)
         parts[: self.n_samples % self.threads] += 1
@@ -129,7 +124,7 @@ class MonteCarloEngine:
             return _accumulate(self.memberships, layout, *samples, fit, information)
 
         # Our threads share the cores; BLAS threads on top would only contend with them.
-        with _blas_threads(1), ThreadPoolExecutor(max_workers=self.threads) as pool:
+        with single_blas_thread(), ThreadPoolExecutor(max_workers=self.threads) as pool:
             partial = list(pool.map(work, parts, streams))
         return _Moments.combine(partial)
 
@@ -182,6 +177,14 @@ class MonteCarloEngine:
         layout = _Layout([q], self.memberships)
         return self._results(alpha, layout, self._moments(alpha, layout, fit, information),
                              fit, information)[0]
+
+
+def _with_samples(engine: MonteCarloEngine, n: int) -> MonteCarloEngine:
+    """The same engine (and random stream) with another sample count."""
+    return MonteCarloEngine(
+        engine.memberships, n_samples=n, rng=engine.rng,
+        min_effective_samples=engine.min_effective_samples, threads=engine.threads,
+    )
 
 
 def _fit_rows(targets: np.ndarray, alpha: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -374,6 +377,8 @@ class _RawSums:
                 # report no effective samples rather than noise.
                 lost = blocks[r][:, -1] < 1e-9 * scale
                 squares[base + r * nc : base + (r + 1) * nc] = np.where(lost, np.inf, sq[r])
+                # Rounding can leave such a sum a hair below zero; a weight sum is not.
+                rows[base + r * nc : base + (r + 1) * nc, -1] = np.maximum(blocks[r][:, -1], 0.0)
             # Given theta the answer is two independent "present?" judgements.
             answer_h[layout.choice] = self.hh[i] + self.hh[j]
         elif nc:

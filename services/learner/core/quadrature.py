@@ -49,10 +49,14 @@ def _panels(edges: np.ndarray, order: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 def make_grid(
-    *, eps: float = 1e-10, graded_to: float = 0.04, ratio: float = 5.0, middle_panels: int = 23,
+    *, eps: float = 1e-10, graded_to: float = 0.04, ratio: float = 3.5, middle_panels: int = 23,
     order: int = 8,
 ) -> Grid:
-    """Build the grid; the defaults reach 1e-9 on the SPEC battery (tests/test_exact.py)."""
+    """Build the grid (442 nodes by default).
+
+    With the defaults, Beta(a, b) for a, b in [0.05, 300] integrates to 1 within 6e-9 and
+    E[log x] is right within 8e-8 (tests/test_exact_engine.py checks both).
+    """
     n_graded = int(np.ceil(np.log(graded_to / eps) / np.log(ratio)))
     graded = np.geomspace(eps, graded_to, n_graded + 1)
     middle = np.linspace(graded_to, 1.0 - graded_to, middle_panels + 1)

@@ -18,7 +18,7 @@ from .engine import PosteriorEngine, QueryEvaluation
 from .model import TaskModel
 from .questions import Question
 
-__all__ = ["Criterion", "PoolScores", "score_pool", "score_evaluation"]
+__all__ = ["Criterion", "PoolScores", "score_pool"]
 
 
 class Criterion(StrEnum):
@@ -38,16 +38,6 @@ class PoolScores:
         """Index of the lowest score (first one on ties), among `allowed` (Q,) if given."""
         scores = self.scores if allowed is None else np.where(allowed, self.scores, np.inf)
         return int(np.argmin(scores))
-
-
-def score_evaluation(
-    prior_alpha: np.ndarray, evaluation: QueryEvaluation, criterion: Criterion
-) -> float:
-    """One question's score from its evaluation on its row."""
-    if criterion is Criterion.MUTUAL_INFORMATION:
-        return -evaluation.mutual_information
-    h_post = dirichlet.entropy(evaluation.posterior)
-    return float(evaluation.probability @ h_post - dirichlet.entropy(prior_alpha))
 
 
 def score_pool(

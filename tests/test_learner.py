@@ -1,0 +1,363 @@
+"""Learners P, A, R and T (SPEC 6): when they ask, what answers do to the model, feedback."""
+
+import math
+
+import numpy as np
+import pytest
+from taskpref.schemas.files import default_task_path, load_task
+from taskpref.services.learner.core.exact_engine import ExactEngine
+from taskpref.services.learner.core.learner import Learner
+from taskpref.services.learner.core.questions import DONT_KNOW, Kind, Question, question_pool
+from taskpref.services.learner.core.selection import Criterion, score_pool
+from taskpref.services.learner.core.wording import (
+    APOLOGY_LINE,
+    EXPECTED_LINES,
+    NO_QUESTION_LINES,
+    SURPRISED_LINES,
+)
+
+RECIPE = ("bread", "butter", "ham", "cheese", "serve")
+# SPEC 6, word for word (up to the final full stop).
+SPEC_NO_QUESTION = {
+    "I don't have questions on this step, please continue",
+    "This passage is clear, please continue",
+}
+SPEC_APOLOGY = "I'm sorry that my question was not clear"
+
+
+@pytest.fixture(scope="module")
+def task():
+    return load_task(default_task_path())
+
+
+@pytest.fixture(scope="module")
+def engine(task):
+    return ExactEngine(task.memberships)
+
+
+@pytest.fixture(scope="module")
+def recipe(task):
+    return [task.index(a) for a in RECIPE]
+
+
+def make(task, engine, strategy="A", seed=0, **kw):
+    return Learner(task, engine, strategy=strategy, rng=np.random.default_rng(seed), **kw)
+
+
+def play(learner, actions):
+    """Observe the actions; returns the turns (questions are left unanswered)."""
+    return [learner.observe(a) for a in actions]
+
+
+def test_passive_never_asks(task, engine, recipe):
+    learner = make(task, engine, "P")
+    for _ in range(3):
+        learner.begin_demonstration()
+        turns = play(learner, recipe)
+        assert all(t.question is None and t.line is None for t in turns)
+        assert learner.pending is None
+    assert learner.questions_asked == 0
+    assert learner.model.start[recipe[0]] == 1 + 3
+    for a, b in zip(recipe, recipe[1:], strict=False):
+        assert learner.model.transitions[a, b] == 1 + 3
+    assert learner.model.transitions.sum() == 81 + 3 * (len(recipe) - 1)
+
+
+def test_active_asks_once_after_every_non_end_action(task, engine, recipe):
+    learner = make(task, engine, "A")
+    previous = None
+    for turn_n, action in enumerate(recipe):
+        turn = learner.observe(action)
+        if task.is_end(action):
+            assert turn.question is None and learner.pending is None
+        else:
+            assert turn.question is not None
+            assert turn.question in question_pool(task, previous, action)
+            assert learner.pending == turn.question
+            assert turn.score == turn.best_score == pytest.approx(turn.scores.scores.min())
+        assert learner.questions_asked == min(turn_n + 1, len(recipe) - 1)
+        previous = action
+    assert learner.questions_asked == len(recipe) - 1
+
+
+def test_passive_update_happens_before_the_question(task, engine, recipe):
+    learner = make(task, engine, "A")
+    bread, butter = recipe[0], recipe[1]
+    turn = learner.observe(bread)
+    assert learner.model.start[bread] == 2.0
+    # The pool was scored on the model that already holds the count.
+    rescored = score_pool(learner.model, turn.scores.questions, engine, Criterion.ENTROPY)
+    np.testing.assert_allclose(turn.scores.scores, rescored.scores, rtol=0, atol=1e-12)
+
+    turn = learner.observe(butter)
+    assert learner.model.transitions[bread, butter] == 2.0
+    assert turn.scores.questions == question_pool(task, bread, butter)
+    rescored = score_pool(learner.model, turn.scores.questions, engine, Criterion.ENTROPY)
+    np.testing.assert_allclose(turn.scores.scores, rescored.scores, rtol=0, atol=1e-12)
+    without = learner.model.copy()
+    without.transitions[bread, butter] -= 1.0
+    stale = score_pool(without, turn.scores.questions, engine, Criterion.ENTROPY)
+    assert not np.allclose(turn.scores.scores, stale.scores)
+
+
+def test_threshold_with_infinite_tau_asks_like_active(task, engine, recipe):
+    active = make(task, engine, "A")
+    threshold = make(task, engine, "T", tau=math.inf)
+    for _ in range(2):
+        for learner in (active, threshold):
+            learner.begin_demonstration()
+        for action in recipe:
+            a, t = active.observe(action), threshold.observe(action)
+            assert a.question == t.question
+            assert t.line is None
+            if a.question is not None:
+                # The same answer keeps both models identical.
+                active.answer(a.question, a.question.answers[1])
+                threshold.answer(t.question, t.question.answers[1])
+    assert threshold.questions_asked == active.questions_asked == 2 * (len(recipe) - 1)
+    np.testing.assert_array_equal(active.model.transitions, threshold.model.transitions)
+
+
+def test_threshold_with_minus_infinite_tau_never_asks(task, engine, recipe):
+    learner = make(task, engine, "T", tau=-math.inf)
+    lines = set()
+    for action in recipe * 3:
+        turn = learner.observe(action)
+        assert turn.question is None and learner.pending is None
+        if not task.is_end(action):
+            assert turn.line in NO_QUESTION_LINES
+            assert turn.line.rstrip(".") in SPEC_NO_QUESTION
+            assert turn.best_score is not None and np.isfinite(turn.best_score)
+            lines.add(turn.line)
+    assert lines == set(NO_QUESTION_LINES), "both lines should be used"
+    assert learner.questions_asked == 0
+    passive = make(task, engine, "P")
+    play(passive, recipe * 3)
+    np.testing.assert_array_equal(learner.model.transitions, passive.model.transitions)
+
+
+def test_threshold_asks_iff_best_score_at_most_tau(task, engine, recipe):
+    active = make(task, engine, "A")
+    best = active.observe(recipe[0]).best_score
+    at = make(task, engine, "T", tau=best)
+    turn = at.observe(recipe[0])
+    assert turn.question is not None and turn.best_score == best
+    below = make(task, engine, "T", tau=np.nextafter(best, -np.inf))
+    turn = below.observe(recipe[0])
+    assert turn.question is None and turn.best_score == best
+    assert turn.line in NO_QUESTION_LINES
+
+
+def test_random_asks_from_the_pool_reproducibly(task, engine, recipe):
+    runs = []
+    for seed in (7, 7, 8):
+        learner = make(task, engine, "R", seed=seed)
+        previous, asked = None, []
+        for action in recipe:
+            turn = learner.observe(action)
+            if not task.is_end(action):
+                assert turn.question in question_pool(task, previous, action)
+            asked.append(turn.question)
+            previous = action
+        assert asked[-1] is None
+        runs.append(asked)
+    assert runs[0] == runs[1]
+    assert runs[0] != runs[2]
+    firsts = {make(task, engine, "R", seed=s).observe(recipe[0]).question for s in range(20)}
+    assert len(firsts) > 5, "R should not always pick the same question"
+
+
+def _random_learner_asking(task, engine, action, want):
+    """An R learner whose first question (after `action`) satisfies want(question)."""
+    for seed in range(200):
+        learner = make(task, engine, "R", seed=seed)
+        turn = learner.observe(action)
+        if want(turn.question):
+            return learner, turn.question
+    raise AssertionError("no seed found")
+
+
+def test_answer_to_start_question_updates_pi_only(task, engine, recipe):
+    for want in (lambda q: q.kind is Kind.SFQ, lambda q: q.kind is Kind.SDQ):
+        learner, q = _random_learner_asking(task, engine, recipe[0], want)
+        before = learner.model.copy()
+        answer = q.answers[0]
+        reply = learner.answer(q, answer)
+        assert reply.updated and reply.answer == answer
+        expected = engine.update(before.start.copy(), q.row_query(), answer)
+        np.testing.assert_allclose(learner.model.start, expected, rtol=1e-12)
+        assert not np.allclose(learner.model.start, before.start)
+        np.testing.assert_array_equal(learner.model.transitions, before.transitions)
+
+
+def test_answer_updates_only_the_touched_row(task, engine, recipe):
+    learner = make(task, engine, "A")
+    play(learner, recipe[:2])
+    q = learner.pending
+    assert q is not None and q.row is not None
+    before = learner.model.copy()
+    answer = "yes" if q.is_frequency else "first"
+    reply = learner.answer(q, answer)
+    assert reply.updated
+    expected = engine.update(before.row(q.row).copy(), q.row_query(), answer)
+    np.testing.assert_allclose(learner.model.transitions[q.row], expected, rtol=1e-12)
+    assert not np.allclose(learner.model.transitions[q.row], before.transitions[q.row])
+    others = [i for i in range(task.k) if i != q.row]
+    np.testing.assert_array_equal(learner.model.transitions[others], before.transitions[others])
+    np.testing.assert_array_equal(learner.model.start, before.start)
+
+
+def test_dont_know_changes_nothing(task, engine, recipe):
+    learner = make(task, engine, "A")
+    play(learner, recipe[:3])
+    q = learner.pending
+    before = learner.model.copy()
+    reply = learner.answer(q, DONT_KNOW)
+    assert reply.line == APOLOGY_LINE
+    assert reply.line.rstrip(".") == SPEC_APOLOGY
+    assert reply.updated is False and reply.expected is None and reply.answer == DONT_KNOW
+    np.testing.assert_array_equal(learner.model.start, before.start)
+    np.testing.assert_array_equal(learner.model.transitions, before.transitions)
+    assert learner.pending is None
+
+
+@pytest.mark.parametrize("family", ["DQ", "FQ"])
+def test_feedback_expected_iff_most_probable_answer(task, engine, recipe, family):
+    def fresh():
+        # alternate_families makes the second question an FQ (the first is a DQ here).
+        learner = make(task, engine, "A", alternate_families=True)
+        learner.observe(recipe[0])
+        if family == "FQ":
+            learner.answer(learner.pending, DONT_KNOW)
+            learner.observe(recipe[1])
+        return learner
+
+    learner = fresh()
+    q = learner.pending
+    assert q.family == family
+    evaluation = engine.evaluate(learner.model.row(q.row).copy(), [q.row_query()])[0]
+    most_likely = evaluation.answers[int(np.argmax(evaluation.probability))]
+    seen = set()
+    for answer in q.answers[:-1]:
+        learner = fresh()
+        assert learner.pending == q
+        reply = learner.answer(q, answer)
+        assert reply.expected is (answer == most_likely)
+        lines = EXPECTED_LINES if reply.expected else SURPRISED_LINES
+        assert reply.line in lines
+        seen.add(reply.expected)
+    assert seen == {True, False}
+
+
+def test_answering_a_question_that_is_not_pending_raises(task, engine, recipe):
+    learner = make(task, engine, "A")
+    never_asked = Question(Kind.FDQ, pre=recipe[0], choices=(7, 6))
+    with pytest.raises(ValueError, match="pending"):
+        learner.answer(never_asked, "either")
+    turn = learner.observe(recipe[0])
+    assert turn.question != never_asked
+    with pytest.raises(ValueError, match="pending"):
+        learner.answer(never_asked, "either")
+    learner.answer(turn.question, turn.question.answers[0])
+    with pytest.raises(ValueError, match="pending"):
+        learner.answer(turn.question, turn.question.answers[0])  # already answered
+    old = learner.observe(recipe[1]).question
+    new = learner.observe(recipe[2]).question
+    with pytest.raises(ValueError, match="pending"):
+        learner.answer(old, old.answers[0])  # expired by the newer observe
+    learner.answer(new, new.answers[0])
+    learner.observe(recipe[3])
+    learner.begin_demonstration()
+    assert learner.pending is None
+
+
+def test_answer_not_accepted_raises_naming_accepted_ones(task, engine, recipe):
+    learner = make(task, engine, "A")
+    q = learner.observe(recipe[0]).question
+    bad = "no" if not q.is_frequency else "either"
+    with pytest.raises(ValueError) as info:
+        learner.answer(q, bad)
+    message = str(info.value)
+    for accepted in q.answers:
+        assert accepted in message
+    assert learner.pending == q, "a rejected answer must not discard the question"
+    with pytest.raises(ValueError, match="maybe"):
+        learner.answer(q, "maybe")
+
+
+def test_alternate_families(task, engine, recipe):
+    def families(alternate):
+        learner = make(task, engine, "A", alternate_families=alternate)
+        asked = []
+        for _ in range(2):
+            learner.begin_demonstration()
+            for action in recipe:
+                turn = learner.observe(action)
+                if turn.question is not None:
+                    asked.append(turn.question.family)
+                    learner.answer(turn.question, turn.question.answers[0])
+        return asked
+
+    alternating = families(True)
+    assert len(alternating) == 2 * (len(recipe) - 1)
+    assert all(a != b for a, b in zip(alternating, alternating[1:], strict=False)), alternating
+    plain = families(False)
+    assert any(a == b for a, b in zip(plain, plain[1:], strict=False)), plain
+
+
+def test_predict_next(task, engine, recipe):
+    learner = make(task, engine, "P")
+    best, p = learner.predict_next()
+    np.testing.assert_allclose(p, 1 / task.k)
+    for _ in range(3):
+        learner.begin_demonstration()
+        play(learner, recipe)
+    best, p = learner.predict_next()  # after the end action: the first action
+    assert best == recipe[0]
+    assert p == pytest.approx(learner.model.start_mean.max())
+    assert p == pytest.approx(4 / 12)
+    for a, b in zip(recipe, recipe[1:], strict=False):
+        learner.observe(a)
+        best, p = learner.predict_next()
+        row = learner.model.transition_mean[a]
+        assert best == b == int(np.argmax(row))
+        assert p == pytest.approx(row[b])
+
+
+def test_mutual_information_criterion(task, engine, recipe):
+    learner = make(task, engine, "A", criterion="mutual_information")
+    entropy_learner = make(task, engine, "A")
+    previous = None
+    for action in recipe[:2]:
+        model = learner.model.copy()
+        model.observe(previous, action)
+        turn = learner.observe(action)
+        pool = question_pool(task, previous, action)
+        minus_info = np.empty(len(pool))
+        for row in {q.row for q in pool}:
+            idx = [n for n, q in enumerate(pool) if q.row == row]
+            evaluations = engine.evaluate(
+                model.row(row).copy(), [pool[n].row_query() for n in idx], fit=False
+            )
+            minus_info[idx] = [-e.mutual_information for e in evaluations]
+        np.testing.assert_allclose(turn.scores.scores, minus_info, rtol=1e-9, atol=1e-12)
+        assert turn.question == pool[int(np.argmin(minus_info))]
+        assert turn.score == pytest.approx(minus_info.min(), abs=1e-12)
+        assert np.all(minus_info <= 1e-12), "information is never negative"
+        other = entropy_learner.observe(action)
+        assert not np.allclose(turn.scores.scores, other.scores.scores)
+        previous = action
+
+
+def test_observe_rejects_unknown_action(task, engine):
+    learner = make(task, engine, "A")
+    for bad in (-1, task.k):
+        with pytest.raises(ValueError, match=str(bad)):
+            learner.observe(bad)
+
+
+def test_bad_strategy_or_criterion(task, engine):
+    with pytest.raises(ValueError):
+        make(task, engine, "X")
+    with pytest.raises(ValueError):
+        make(task, engine, "A", criterion="entropyy")

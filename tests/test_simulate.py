@@ -1,0 +1,73 @@
+"""`taskpref simulate` end to end on a tiny run: exit codes, results.json, the plot, bad input."""
+
+import json
+import math
+
+import pytest
+from taskpref.schemas.files import default_user_paths
+from taskpref.tools.cli import main
+
+TWO_USERS = [str(p) for p in default_user_paths()[:2]]
+TINY = ["--demos", "3", "--seeds", "1", "--quiet", "--jobs", "1"]
+
+
+def simulate(out, *extra, users=TWO_USERS) -> int:
+    return main(["simulate", *TINY, "--users", *users, "--out", str(out), *extra])
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("simulate")
+    code = simulate(out)
+    return code, out
+
+
+def test_tiny_run_exits_cleanly(tiny_run):
+    code, _ = tiny_run
+    assert code == 0
+
+
+def test_results_json_has_every_learner(tiny_run):
+    _, out = tiny_run
+    data = json.loads((out / "results.json").read_text())
+    assert set(data["learners"]) == {"P", "A", "R", "T"}
+    for learner, s in data["learners"].items():
+        for key in ("kl_mean", "kl_sd", "questions_mean"):
+            assert len(s[key]) == 3, (learner, key)
+        assert all(math.isfinite(x) and x > 0 for x in s["kl_mean"]), learner
+        assert set(s["per_user"]) == {"classic", "deli"}
+    assert data["learners"]["P"]["questions_mean"] == [0.0, 0.0, 0.0]
+    assert all(q > 0 for q in data["learners"]["A"]["questions_mean"])
+    assert isinstance(data["tau"], float)
+    assert data["config"]["demos"] == 3 and data["config"]["tau"] == "calibrate"
+    assert {"paper", "claims", "elapsed_s"} <= set(data)
+    assert all(c["holds"] in (True, False, None) for c in data["claims"].values())
+
+
+def test_plot_is_a_png(tiny_run):
+    _, out = tiny_run
+    png = out / "kl_curves.png"
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert png.stat().st_size > 10_000
+
+
+def test_criterion_both_adds_mutual_information_learners(tmp_path):
+    assert simulate(tmp_path, "--criterion", "both", "--learners", "A,T") == 0
+    data = json.loads((tmp_path / "results.json").read_text())
+    assert set(data["learners"]) == {"A", "T", "A-MI", "T-MI"}
+    assert all(len(s["kl_mean"]) == 3 for s in data["learners"].values())
+    assert isinstance(data["tau_mi"], float)
+
+
+def test_bad_learner_is_a_usage_error(tmp_path, capsys):
+    assert simulate(tmp_path, "--learners", "P,X") == 2
+    err = capsys.readouterr().err
+    assert "--learners" in err and "X" in err
+    assert not (tmp_path / "results.json").exists()
+
+
+def test_bad_user_file_is_named(tmp_path, capsys):
+    bad = tmp_path / "broken.toml"
+    bad.write_text(default_user_paths()[0].read_text().replace("p = 0.3", "p = 1.5"))
+    assert simulate(tmp_path / "out", users=[str(bad)]) == 2
+    assert str(bad) in capsys.readouterr().err
