@@ -42,11 +42,9 @@ from __future__ import annotations
 
 import argparse
 import gc
-import json
 import os
 import platform
 import sys
-import tempfile
 import time
 from collections import Counter
 from collections.abc import Callable, Iterator
@@ -68,6 +66,7 @@ from taskpref.services.learner.core import (
     question_pool,
     score_pool,
 )
+from taskpref.tools.output import write_atomically, write_json
 from threadpoolctl import threadpool_info, threadpool_limits
 
 __all__ = ["add_arguments", "run", "BenchConfig", "Measurement", "run_bench"]
@@ -494,29 +493,6 @@ def bench_record(
     return record
 
 
-def _replace_atomically(path: Path, write: Callable[[Path], None]) -> None:
-    """write(tmp) into a temporary file next to path, then move it over path."""
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
-        write(Path(tmp))
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
-def write_json(path: Path, record: dict) -> None:
-    def write(tmp: Path) -> None:
-        with open(tmp, "w", encoding="utf-8") as f:
-            json.dump(record, f, indent=2)
-            f.write("\n")
-            f.flush()
-            os.fsync(f.fileno())
-
-    _replace_atomically(path, write)
-
-
 def write_plot(path: Path, results: list[Measurement], config: BenchConfig) -> None:
     """Median selection time against K (log y): the exact engine's curve, others as markers."""
     import matplotlib
@@ -551,7 +527,7 @@ def write_plot(path: Path, results: list[Measurement], config: BenchConfig) -> N
         ax.grid(True, which="both", alpha=0.3)
         ax.legend(fontsize="small")
         fig.tight_layout()
-        _replace_atomically(path, lambda tmp: fig.savefig(tmp, format="png", dpi=120))
+        write_atomically(path, lambda f: fig.savefig(f, format="png", dpi=120))
     finally:
         plt.close(fig)
 

@@ -13,7 +13,6 @@ against the paper's claims, written to results.json and plotted as kl_curves.png
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
 import sys
@@ -45,6 +44,7 @@ from taskpref.services.learner.core import (
     VirtualUser,
     run_experiment,
 )
+from taskpref.tools.output import write_atomically, write_json
 from threadpoolctl import threadpool_limits
 
 __all__ = ["add_arguments", "run"]
@@ -546,27 +546,6 @@ def _stdout_console() -> Console:
 # -- files ----------------------------------------------------------------------------------
 
 
-def write_json(path: Path, data: dict[str, Any]) -> Path:
-    """Atomically: a reader never sees a half-written file."""
-    _atomic(path, lambda f: f.write(json.dumps(data, indent=2, allow_nan=False).encode()))
-    return path
-
-
-def _atomic(path: Path, write: Callable[[Any], None]) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    # Same directory, so os.replace is atomic; open() (unlike mkstemp) honours the umask.
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        with open(tmp, "wb") as f:
-            write(f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-
-
 def plot(path: Path, summary: dict[str, Any], opts: Options) -> Path:
     """Figure 3's style: KL curves with a 1-sd band, and questions per demonstration."""
     import matplotlib
@@ -606,7 +585,7 @@ def plot(path: Path, summary: dict[str, Any], opts: Options) -> Path:
                  f"{_n(len(cfg.seeds), 'seed')} x {_n(len(opts.users), 'user')} ({users})")
     fig.tight_layout()
     try:
-        _atomic(path, lambda f: fig.savefig(f, format="png", dpi=120))
+        write_atomically(path, lambda f: fig.savefig(f, format="png", dpi=120))
     finally:
         plt.close(fig)
     return path

@@ -89,19 +89,21 @@ class ExactEngine:
     ) -> list[QueryEvaluation]:
         """Evaluate queries on the row Dir(alpha); alpha: (K,), returns one result per query.
 
-        The information costs one more table lookup, so it is always computed.
+        Without `information` the mutual information is reported as 0 for choice queries.
         """
         with single_blas_thread():
-            return self._evaluate(np.asarray(alpha, dtype=float), queries, fit)
+            return self._evaluate(np.asarray(alpha, dtype=float), queries, fit, information)
 
-    def _evaluate(self, alpha: np.ndarray, queries: list[RowQuery], fit: bool):
+    def _evaluate(self, alpha: np.ndarray, queries: list[RowQuery], fit: bool, information: bool):
         freq = [n for n, q in enumerate(queries) if isinstance(q, FrequencyQuery)]
         choice = [n for n, q in enumerate(queries) if isinstance(q, ChoiceQuery)]
         groups = []
         if freq:
             groups.append((freq, *self._frequency(alpha, [queries[n] for n in freq])))
         if choice:
-            groups.append((choice, *self._choice(alpha, [queries[n] for n in choice])))
+            groups.append(
+                (choice, *self._choice(alpha, [queries[n] for n in choice], information))
+            )
         return _finish(alpha, queries, groups, fit)
 
     def update(self, alpha: np.ndarray, query: RowQuery, answer: str) -> np.ndarray:
@@ -135,7 +137,7 @@ class ExactEngine:
 
     # -- choice queries (2-D) -----------------------------------------------------------
 
-    def _choice(self, alpha: np.ndarray, queries: list[ChoiceQuery]):
+    def _choice(self, alpha: np.ndarray, queries: list[ChoiceQuery], information: bool = True):
         """Moments of choice queries: z (Q, 4), E[answer entropy] (Q,), targets(z)."""
         first = np.array([q.first for q in queries])
         second = np.array([q.second for q in queries])
@@ -145,7 +147,10 @@ class ExactEngine:
         u_w = beta_weights(alpha[firsts], a0 - alpha[firsts], self.grid)
         v_w = beta_weights(alpha[second], a0 - alpha[first] - alpha[second], self.grid)
         # (I*3, n) @ (n, 5n): every first choice's u-moments against every answer table.
-        y = (u_w.stacked().reshape(-1, n) @ self._choice_stack).reshape(firsts.size, 3, 5, n)
+        # Without the information, the entropy table's fifth of the product is skipped.
+        tables = 5 if information else 4
+        stack = self._choice_stack[:, : tables * n]
+        y = (u_w.stacked().reshape(-1, n) @ stack).reshape(firsts.size, 3, tables, n)
         y = y[first_idx]  # (Q, 3 u-moments, 5 tables, n)
         sv = v_w.stacked()  # (Q, 3 v-moments, n)
         w_y = y[:, :, :4]
@@ -154,7 +159,7 @@ class ExactEngine:
         e_1mu = np.einsum("qrn,qn->qr", w_y[:, 2], sv[:, 0])
         e_v = np.einsum("qrn,qn->qr", w_y[:, 0], sv[:, 1])
         e_1mv = np.einsum("qrn,qn->qr", w_y[:, 0], sv[:, 2])
-        e_h = np.einsum("qn,qn->q", y[:, 0, 4], sv[:, 0])
+        e_h = np.einsum("qn,qn->q", y[:, 0, 4], sv[:, 0]) if information else np.zeros(len(first))
         bad = _needs_local_rule(alpha[firsts], a0 - alpha[firsts], u_w)[first_idx] | (
             _needs_local_rule(alpha[second], a0 - alpha[first] - alpha[second], v_w)
         )
