@@ -1,0 +1,221 @@
+"""The wire contract: one msgspec Struct per message, JSON on the wire.
+
+Every message carries the session it belongs to, the publisher's sequence number (0, 1, 2,
+... per publishing service and key) and its own timestamp in nanoseconds since the Unix
+epoch. Each Struct is tagged (`"type": "action_observed"`, ...) so one key can carry a union
+of messages and a reader can tell them apart. Messages evolve append-only: new fields get
+defaults, no field is removed or retyped (msgspec's schema-evolution rules), so old readers
+keep decoding new messages and new readers old recordings.
+
+Which message travels on which key is in `taskpref.schemas.keys` (`MESSAGES_BY_CHANNEL`).
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Annotated, Literal
+
+import msgspec
+
+__all__ = [
+    "Message",
+    "DemoStarted",
+    "DemoEnded",
+    "ActionObserved",
+    "AnswerOption",
+    "QuestionScore",
+    "QuestionAsked",
+    "NoQuestion",
+    "QuestionExpired",
+    "AnswerGiven",
+    "Utterance",
+    "ModelUpdated",
+    "ErrorReported",
+    "ALL_MESSAGES",
+    "now_ns",
+    "encode",
+]
+
+Name = Annotated[str, msgspec.Meta(min_length=1, max_length=200)]
+Seq = Annotated[int, msgspec.Meta(ge=0)]
+Stamp = Annotated[int, msgspec.Meta(ge=0, description="nanoseconds since the Unix epoch")]
+Count = Annotated[int, msgspec.Meta(ge=0)]
+Positive = Annotated[float, msgspec.Meta(gt=0.0)]
+Probability = Annotated[float, msgspec.Meta(ge=0.0, le=1.0)]
+
+
+def now_ns() -> int:
+    return time.time_ns()
+
+
+class Message(msgspec.Struct, frozen=True, kw_only=True, tag_field="type"):
+    """Fields every message has; unknown fields (from newer writers) are ignored."""
+
+    session: Name
+    seq: Seq
+    stamp_ns: Stamp
+
+
+# -- capture ------------------------------------------------------------------------------
+
+
+class DemoStarted(Message, tag="demo_started"):
+    """A demonstration begins; `demo` counts demonstrations within the session from 0."""
+
+    demo: Count
+
+
+class DemoEnded(Message, tag="demo_ended"):
+    demo: Count
+    actions: Count = 0
+
+
+class ActionObserved(Message, tag="action_observed"):
+    """The person performed `action` (an action id of the task) as step `step` of `demo`."""
+
+    demo: Count
+    step: Count
+    action: Name
+
+
+# -- learner ------------------------------------------------------------------------------
+
+
+class AnswerOption(msgspec.Struct, frozen=True, kw_only=True):
+    """One answer a question accepts: its id on the wire and its button text."""
+
+    answer: Name
+    text: Name
+
+
+class QuestionScore(msgspec.Struct, frozen=True, kw_only=True):
+    """A pool question's score (Delta H or -I; lower is better), for dashboards."""
+
+    question_id: Name
+    kind: Name
+    score: float
+
+
+class QuestionAsked(Message, tag="question_asked"):
+    """The learner's question after an action.
+
+    question_id: unique within the session; an answer names it.
+    kind: PFQ | FFQ | PDQ | FDQ | SFQ | SDQ. pre/post/adverb/choices as in the SPEC.
+    expected: the answer the learner finds most likely (for "I knew it!" lines).
+    score: the question's score under `criterion`; tau: learner T's threshold (None otherwise).
+    pool: every pool question's score (empty when the learner did not score the pool).
+    """
+
+    question_id: Name
+    demo: Count
+    step: Count
+    kind: Literal["PFQ", "FFQ", "PDQ", "FDQ", "SFQ", "SDQ"]
+    text: Name
+    options: list[AnswerOption]
+    pre: Name | None = None
+    post: Name | None = None
+    adverb: Name | None = None
+    choices: list[Name] = []
+    expected: Name | None = None
+    probabilities: dict[str, Probability] = {}
+    score: float | None = None
+    tau: float | None = None
+    criterion: Name = "entropy"
+    pool: list[QuestionScore] = []
+
+
+class NoQuestion(Message, tag="no_question"):
+    """No question after this action: `reason` is passive, threshold, end or empty_pool."""
+
+    demo: Count
+    step: Count
+    reason: Literal["passive", "threshold", "end", "empty_pool"]
+    line: str | None = None
+    best_score: float | None = None
+    tau: float | None = None
+    pool: list[QuestionScore] = []
+
+
+class QuestionExpired(Message, tag="question_expired"):
+    """A pending question is withdrawn: a new action came, or nobody answered in time."""
+
+    question_id: Name
+    reason: Literal["new_action", "timeout", "demo_ended"]
+
+
+class ModelUpdated(Message, tag="model_updated"):
+    """The model after a change, in full: Dirichlet alphas, means and entropies.
+
+    actions: the K action ids, the order of every array.
+    start_alpha (K), transition_alpha (K x K): hyperparameters of pi and of the rows of T.
+    cause: "action" (a counted observation) or "answer" (an answer folded in).
+    """
+
+    cause: Literal["action", "answer", "restore"]
+    demo: Count
+    step: Count
+    actions: list[Name]
+    start_alpha: list[Positive]
+    transition_alpha: list[list[Positive]]
+    start_mean: list[Probability]
+    transition_mean: list[list[Probability]]
+    start_entropy: float
+    row_entropy: list[float]
+    total_entropy: float
+    questions_asked: Count
+    question_id: Name | None = None
+    answer: Name | None = None
+    predicted_next: Name | None = None
+    predicted_probability: Probability | None = None
+
+
+# -- dialogue -----------------------------------------------------------------------------
+
+
+class AnswerGiven(Message, tag="answer_given"):
+    """The person's answer to `question_id`: one of its options' ids, or "dont_know"."""
+
+    question_id: Name
+    answer: Name
+    source: Name = "person"
+
+
+class Utterance(Message, tag="utterance"):
+    """What the robot says: a question, a feedback line, or a remark."""
+
+    text: Name
+    role: Literal["question", "feedback", "no_question", "summary", "info"]
+    question_id: Name | None = None
+    spoken: bool = False
+
+
+# -- any service ---------------------------------------------------------------------------
+
+
+class ErrorReported(Message, tag="error_reported"):
+    """A service rejected an input: what it was (the key) and why. Nothing was changed."""
+
+    service: Name
+    key: str
+    reason: str
+
+
+ALL_MESSAGES: tuple[type[Message], ...] = (
+    DemoStarted,
+    DemoEnded,
+    ActionObserved,
+    QuestionAsked,
+    NoQuestion,
+    QuestionExpired,
+    AnswerGiven,
+    Utterance,
+    ModelUpdated,
+    ErrorReported,
+)
+
+_ENCODER = msgspec.json.Encoder()
+
+
+def encode(message: Message) -> bytes:
+    """The JSON bytes of a message, as published."""
+    return _ENCODER.encode(message)
