@@ -1,0 +1,1 @@
+"""The capture service: the action stream of the demonstrations."""

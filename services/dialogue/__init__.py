@@ -1,0 +1,1 @@
+"""The dialogue service: words and speaks questions, collects answers."""

@@ -1,0 +1,1 @@
+"""The Zenoh runtime: the one place that imports zenoh."""
