@@ -16,6 +16,7 @@ from taskpref.schemas.files import FileFormatError
 COMMANDS = {
     "simulate": ("taskpref.tools.simulate", "run the paper's simulation experiment"),
     "bench": ("taskpref.tools.bench", "time one question selection per engine"),
+    "schemas": ("taskpref.tools.export_schemas", "export the messages' JSON Schemas"),
 }
 
 
