@@ -1,0 +1,85 @@
+"""Child processes of `taskpref up`: started in order, stopped in reverse, none left behind.
+
+Each service is its own OS process running `python -m taskpref.tools.cli <service> ...`
+(a fresh interpreter: no process that holds a Zenoh session is ever forked). Stopping
+sends SIGTERM, waits, and kills what is still running after the grace period.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import signal
+import subprocess
+import sys
+from dataclasses import dataclass, field
+
+__all__ = ["Child", "Supervisor"]
+
+log = logging.getLogger("taskpref.up")
+
+
+@dataclass
+class Child:
+    name: str
+    argv: list[str]
+    process: subprocess.Popen = field(repr=False)
+
+    @property
+    def running(self) -> bool:
+        return self.process.poll() is None
+
+
+class Supervisor:
+    """Owns the child processes; `with Supervisor() as sup:` stops them all on exit."""
+
+    def __init__(self, *, grace_s: float = 5.0, env: dict[str, str] | None = None):
+        self.grace_s = grace_s
+        self.env = env
+        self.children: list[Child] = []
+
+    def __enter__(self) -> Supervisor:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop_all()
+
+    def start(self, name: str, args: list[str]) -> Child:
+        """Start `taskpref <args>` as a child process; its output goes to ours."""
+        argv = [sys.executable, "-m", "taskpref.tools.cli", *args]
+        env = dict(os.environ if self.env is None else self.env)
+        env.setdefault("PYTHONUNBUFFERED", "1")
+        # Own process group: a Ctrl-C in the terminal reaches `up`, which stops the
+        # children in order, instead of reaching every child at once.
+        process = subprocess.Popen(argv, env=env, stdin=subprocess.DEVNULL,
+                                   start_new_session=True)
+        child = Child(name, argv, process)
+        self.children.append(child)
+        log.info("started %s (pid %d): %s", name, process.pid, " ".join(args))
+        return child
+
+    def failed(self) -> list[Child]:
+        """Children that have exited on their own."""
+        return [c for c in self.children if not c.running]
+
+    def stop(self, child: Child) -> int:
+        """SIGTERM, then SIGKILL after the grace period; returns the exit code."""
+        if child.running:
+            child.process.send_signal(signal.SIGTERM)
+            try:
+                child.process.wait(timeout=self.grace_s)
+            except subprocess.TimeoutExpired:
+                log.error("%s did not stop within %.0f s: killed", child.name, self.grace_s)
+                child.process.kill()
+                child.process.wait()
+        code = child.process.returncode
+        log.info("%s exited with code %d", child.name, code)
+        return code
+
+    def stop_all(self) -> dict[str, int]:
+        """Stop every child, the last started first."""
+        codes = {}
+        while self.children:
+            child = self.children.pop()
+            codes[child.name] = self.stop(child)
+        return codes
