@@ -15,7 +15,8 @@ $(STAMP): pyproject.toml
 	$(BIN)/pip install --quiet -e '.[test]'
 	touch $(STAMP)
 
-demo: simulate
+demo: $(STAMP)
+	$(BIN)/taskpref demo
 
 simulate: $(STAMP)
 	$(BIN)/taskpref simulate

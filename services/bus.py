@@ -15,7 +15,7 @@ from collections import defaultdict
 from collections.abc import Callable
 from typing import Protocol
 
-from taskpref.schemas.messages import Message, encode, now_ns
+from taskpref.schemas.messages import ErrorReported, Message, encode, now_ns
 
 __all__ = ["Bus", "Handler", "QueryHandler", "MemoryBus", "MessageWriter", "key_matches"]
 
@@ -114,7 +114,8 @@ class MessageWriter:
     """Publishes messages of one service: stamps session, sequence number and time.
 
     Sequence numbers count 0, 1, 2, ... per key, so a reader of one key (a recorder, a
-    replay) sees gaps and duplicates from this publisher directly.
+    replay) sees gaps and duplicates from this publisher directly. A restarted service
+    carries its counters on with `resume`.
     """
 
     def __init__(self, bus: Bus, clock: Callable[[], int] = now_ns):
@@ -123,10 +124,24 @@ class MessageWriter:
         self._seq: dict[str, int] = defaultdict(int)
         self._lock = threading.Lock()
 
-    def send(self, key: str, message_type: type[Message], session: str, **fields) -> Message:
+    def send(self, key: str, message_type: type[Message], session: str, /, **fields) -> Message:
+        """Publish message_type(**fields) on key (positional-only: a field may be `key`)."""
         with self._lock:
             seq = self._seq[key]
             self._seq[key] = seq + 1
         message = message_type(session=session, seq=seq, stamp_ns=self.clock(), **fields)
         self.bus.publish(key, encode(message))
         return message
+
+    def error(self, key: str, session: str, service: str, about: str, reason: str) -> Message:
+        """Publish ErrorReported on the error key `key` about the input key `about`."""
+        return self.send(key, ErrorReported, session, service=service, key=about, reason=reason)
+
+    def next_seq(self, key: str) -> int:
+        with self._lock:
+            return self._seq.get(key, 0)
+
+    def resume(self, key: str, next_seq: int) -> None:
+        """Continue numbering `key` from next_seq (never backwards)."""
+        with self._lock:
+            self._seq[key] = max(self._seq.get(key, 0), next_seq)

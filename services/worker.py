@@ -11,7 +11,7 @@ from __future__ import annotations
 import queue
 import threading
 import time
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from typing import Protocol
 
 from .bus import Bus
@@ -62,13 +62,23 @@ def run_service(
     stop: threading.Event,
     *,
     tick_s: float = 0.05,
+    on_ready: Callable[[], None] | None = None,
+    until: Callable[[], bool] | None = None,
+    inbox: Inbox | None = None,
 ) -> None:
-    """Subscribe, then handle messages on this thread until `stop` is set."""
-    inbox = Inbox()
+    """Subscribe, call on_ready, then handle messages on this thread until `stop` is set
+    (or `until()` is true).
+
+    on_ready runs once every subscription is in place: the moment for queryables and the
+    liveliness token, so whoever waits for the token may publish at once.
+    """
+    inbox = inbox or Inbox()
     for key_expr in subscriptions:
         bus.subscribe(key_expr, inbox.put)
+    if on_ready is not None:
+        on_ready()
     next_tick = time.monotonic()
-    while not stop.is_set():
+    while not stop.is_set() and not (until is not None and until()):
         item = inbox.get(timeout_s=tick_s)
         if item is not None:
             service.on_message(*item)

@@ -14,9 +14,15 @@ from taskpref.schemas.files import FileFormatError
 
 # subcommand -> (module, one-line help)
 COMMANDS = {
+    "demo": ("taskpref.tools.demo", "the whole system with a virtual user, then what it learned"),
+    "up": ("taskpref.tools.up", "start the router and every service; Ctrl-C stops them"),
     "simulate": ("taskpref.tools.simulate", "run the paper's simulation experiment"),
     "bench": ("taskpref.tools.bench", "time one question selection per engine"),
     "schemas": ("taskpref.tools.export_schemas", "export the messages' JSON Schemas"),
+    "router": ("taskpref.services.runtime.router", "run a Zenoh router"),
+    "learner": ("taskpref.services.learner.main", "run the learner/selector service"),
+    "dialogue": ("taskpref.services.dialogue.main", "run the dialogue (robot speech) service"),
+    "capture": ("taskpref.services.capture.main", "run the capture (action stream) service"),
 }
 
 

@@ -1,1 +1,37 @@
 """The Zenoh runtime: the one place that imports zenoh."""
+
+from .config import (
+    DEFAULT_ROBOT,
+    DEFAULT_ROUTER_ENDPOINT,
+    ZenohOptions,
+    add_zenoh_arguments,
+    build_config,
+    check_endpoint,
+    zenoh_options,
+)
+from .signals import StopSignal
+from .zenoh_bus import (
+    QueryError,
+    SessionOpenError,
+    ZenohBus,
+    open_bus,
+    open_session,
+    wait_for_liveliness,
+)
+
+__all__ = [
+    "DEFAULT_ROBOT",
+    "DEFAULT_ROUTER_ENDPOINT",
+    "ZenohOptions",
+    "add_zenoh_arguments",
+    "build_config",
+    "check_endpoint",
+    "zenoh_options",
+    "StopSignal",
+    "QueryError",
+    "SessionOpenError",
+    "ZenohBus",
+    "open_bus",
+    "open_session",
+    "wait_for_liveliness",
+]

@@ -1,0 +1,163 @@
+"""Publish one session's demonstrations, action by action, at the pace of the learner's turns.
+
+    taskpref capture --robot r1 --session s1              # 3 demonstrations of user "classic"
+    taskpref capture --session s2 --user deploy/users/deli.toml --seed 4 --demos 10
+    taskpref capture --session s3 --source terminal       # a person types the actions
+
+Starts once the learner and the dialogue are up (--wait-for), and exits 0 when every
+demonstration is published, 1 if the learner stops taking its turns.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+from taskpref.schemas.files import default_task_path, default_user_paths, load_task, load_user
+from taskpref.schemas.keys import alive_key
+from taskpref.services.bus import Bus
+from taskpref.services.dialogue.answerers import LineReader
+from taskpref.services.worker import Inbox, run_service
+
+from .service import SERVICE, SOURCES, CaptureConfig, CaptureService, TerminalActions
+
+__all__ = ["add_arguments", "run", "config_from_args", "wait_for_peers", "drive"]
+
+log = logging.getLogger(__name__)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from taskpref.services.runtime import add_zenoh_arguments
+
+    add_zenoh_arguments(parser)
+    users = default_user_paths()
+    g = parser.add_argument_group("capture")
+    g.add_argument("--session", default="s1", help="session name (one key chunk)")
+    g.add_argument("--task", type=Path, default=default_task_path(), help="task file")
+    g.add_argument("--source", choices=SOURCES, default="virtual",
+                   help="who demonstrates: a virtual user or a person at this terminal")
+    g.add_argument("--user", type=Path, default=users[0] if users else None,
+                   help="virtual user file")
+    g.add_argument("--seed", type=int, default=0, help="seed of the virtual user's draws")
+    g.add_argument("--demos", type=int, default=3, help="demonstrations in the session")
+    g.add_argument("--no-wait", dest="wait_for_learner", action="store_false",
+                   help="publish actions without waiting for the learner's turns")
+    g.add_argument("--turn-timeout", type=float, default=30.0,
+                   help="seconds a learner's turn may take (default 30)")
+    g.add_argument("--wait-for", default="learner,dialogue",
+                   help="comma-separated services whose liveliness tokens must be up before"
+                   " the first action ('' for none)")
+    g.add_argument("--peer-timeout", type=float, default=30.0,
+                   help="seconds to wait for them (default 30)")
+
+
+def run(args: argparse.Namespace) -> int:
+    from taskpref.services.runtime import StopSignal, open_bus, wait_for_liveliness, zenoh_options
+
+    _configure_logging()
+    options = zenoh_options(args)
+    config = config_from_args(args, options.robot)
+    peers = [alive_key(config.robot, p.strip()) for p in args.wait_for.split(",") if p.strip()]
+    log.info("%s: %s", SERVICE, config.describe())
+    with StopSignal() as stop, open_bus(options) as bus:
+        service = CaptureService(config, bus, _actions(config))
+        inbox = Inbox()
+        for key_expr in service.subscriptions():
+            bus.subscribe(key_expr, inbox.put)
+        bus.alive(alive_key(config.robot, SERVICE))
+        not_up = wait_for_peers(
+            lambda keys, timeout_s: wait_for_liveliness(bus, keys, timeout_s),
+            peers, stop.event, args.peer_timeout,
+        )
+        if stop.event.is_set():
+            return 0
+        if not_up:
+            log.error("%s: not starting: %s", SERVICE, not_up)
+            return 1
+        service.start()
+        drive(bus, inbox, service, stop.event)
+    return _outcome(service)
+
+
+def config_from_args(args: argparse.Namespace, robot: str) -> CaptureConfig:
+    task = load_task(args.task)
+    virtual = args.source == "virtual"
+    if virtual and args.user is None:
+        raise ValueError("the virtual source needs --user")
+    return CaptureConfig(
+        robot=robot,
+        session=args.session,
+        task=task,
+        source=args.source,
+        user=load_user(args.user, task) if virtual else None,
+        seed=args.seed,
+        demonstrations=args.demos,
+        wait_for_learner=args.wait_for_learner,
+        turn_timeout_s=args.turn_timeout,
+    )
+
+
+def _actions(config: CaptureConfig) -> TerminalActions | None:
+    """The terminal's actions, or None: the service draws the virtual user's itself."""
+    if config.source == "terminal":
+        return TerminalActions(config.task, LineReader(sys.stdin).start(), sys.stdout)
+    return None
+
+
+def wait_for_peers(
+    wait: Callable[[list[str], float], None],
+    keys: list[str],
+    stop: threading.Event,
+    timeout_s: float,
+    *,
+    slice_s: float = 0.5,
+) -> str | None:
+    """Wait until every liveliness key is held; None, or why not (the keys missing).
+
+    wait(keys, timeout_s) is the runtime's wait_for_liveliness (TimeoutError naming the keys
+    missing); it is called in slices so that a stop signal is heard within `slice_s`.
+    """
+    if not keys:
+        return None
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            wait(keys, max(0.05, min(slice_s, deadline - time.monotonic())))
+            return None
+        except TimeoutError as exc:
+            if stop.is_set() or time.monotonic() >= deadline:
+                _, on, missing = str(exc).rpartition(" on: ")  # the runtime names the keys
+                return f"no liveliness token after {timeout_s:g} s on: {missing}" if on else (
+                    str(exc))
+
+
+def drive(
+    bus: Bus, inbox: Inbox, service: CaptureService, stop: threading.Event, *, tick_s=0.05
+) -> None:
+    """Feed the inbox (subscribed before the peers were awaited) to the service until it is
+    done or `stop` is set."""
+    run_service(bus, service, (), stop, tick_s=tick_s, inbox=inbox, until=lambda: service.done)
+
+
+def _outcome(service: CaptureService) -> int:
+    if service.failed:
+        log.error("%s: %s", SERVICE, service.failed)
+        return 1
+    c = service.config
+    if service.finished:
+        log.info("%s: session %r done: %d demonstrations", SERVICE, c.session, service.demo)
+    else:
+        log.info("%s: stopped after %d of %d demonstrations", SERVICE, service.demo,
+                 c.demonstrations)
+    return 0
+
+
+def _configure_logging() -> None:
+    logging.basicConfig(
+        level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s: %(message)s"
+    )

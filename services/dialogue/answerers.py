@@ -1,0 +1,285 @@
+"""Where the dialogue's answers come from: a virtual teacher, or a person at a terminal.
+
+An answerer is told about each question (`ask`), about questions withdrawn (`withdraw`),
+and is polled by the service's worker for the answers ready now (`poll`). Nothing here
+blocks the worker: the virtual teacher answers at once, and the terminal's lines are read
+by a `LineReader` thread and matched to the question on screen when the worker polls.
+
+Random streams (`seed_streams`): one seed gives the same named streams as
+`core.experiment.run_experiment` gives its first user, so a session of the services with
+seed s and user u reproduces the experiment's ground truth, demonstrations and teacher.
+"""
+
+from __future__ import annotations
+
+import queue
+import sys
+import threading
+from dataclasses import dataclass
+from typing import Protocol, TextIO
+
+import numpy as np
+from taskpref.services.learner.core.experiment import TeacherConfig, ground_truth
+from taskpref.services.learner.core.model import TaskModel
+from taskpref.services.learner.core.questions import Question
+from taskpref.services.learner.core.task import Task
+from taskpref.services.learner.core.teachers import DeterministicTeacher, NoisyTeacher
+from taskpref.services.learner.core.virtual_users import VirtualUser
+
+__all__ = [
+    "SeedStreams",
+    "seed_streams",
+    "Prompt",
+    "Answer",
+    "Answerer",
+    "VirtualTeacher",
+    "LineReader",
+    "TerminalAnswerer",
+    "parse_choice",
+]
+
+
+# -- random streams ----------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class SeedStreams:
+    """Independent named streams of one seed (fresh SeedSequences: use each once)."""
+
+    truth: np.random.SeedSequence
+    demos: np.random.SeedSequence
+    learner: np.random.SeedSequence
+    teacher: np.random.SeedSequence
+    engine: np.random.SeedSequence
+
+
+def seed_streams(seed: int) -> SeedStreams:
+    """The experiment's streams for (seed, user index 0): truth, demos, then per session."""
+    root = np.random.SeedSequence(entropy=seed, spawn_key=(0,))
+    truth, demos, sessions = root.spawn(3)
+    learner, teacher, engine = sessions.spawn(3)
+    return SeedStreams(truth, demos, learner, teacher, engine)
+
+
+# -- the answerer interface --------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Prompt:
+    """A question as the answerer sees it.
+
+    options:  (answer id, button text) in display order, as the learner sent them.
+    question: the core question (action indices), for teachers that compute their answer.
+    """
+
+    session: str
+    question_id: str
+    text: str
+    options: tuple[tuple[str, str], ...]
+    question: Question
+
+
+@dataclass(frozen=True)
+class Answer:
+    session: str
+    question_id: str
+    answer: str
+
+
+class Answerer(Protocol):
+    source: str  # AnswerGiven.source: "virtual" | "terminal"
+
+    def ask(self, prompt: Prompt) -> None: ...
+
+    def withdraw(self, session: str, question_id: str) -> None: ...
+
+    def poll(self) -> list[Answer]:
+        """Answers ready now, in order; never blocks."""
+        ...
+
+    def close(self) -> None: ...
+
+
+class _Closing:
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def close(self) -> None:
+        pass
+
+
+# -- the virtual teacher -----------------------------------------------------------------
+
+
+class VirtualTeacher(_Closing):
+    """Answers from a ground truth: a passive learner on `truth_demonstrations` of the user.
+
+    teacher: TeacherConfig ("expert" = DeterministicTeacher, "noisy" = NoisyTeacher with its
+    slip and don't-know rates); the truth and the noisy teacher draw from `seed_streams(seed)`.
+    """
+
+    source = "virtual"
+
+    def __init__(
+        self,
+        task: Task,
+        user: VirtualUser,
+        seed: int,
+        teacher: TeacherConfig | None = None,
+        *,
+        truth_demonstrations: int = 200,
+    ):
+        teacher = teacher or TeacherConfig()
+        streams = seed_streams(seed)
+        self.truth: TaskModel = ground_truth(
+            task, user, truth_demonstrations, np.random.default_rng(streams.truth)
+        )
+        if teacher.kind == "expert":
+            self.teacher = DeterministicTeacher(self.truth, task.memberships)
+        else:
+            self.teacher = NoisyTeacher(
+                self.truth, task.memberships, np.random.default_rng(streams.teacher),
+                slip_rate=teacher.slip_rate, dont_know_rate=teacher.dont_know_rate,
+            )
+        self._ready: list[Answer] = []
+
+    def answer(self, question: Question) -> str:
+        return self.teacher.answer(question)
+
+    def ask(self, prompt: Prompt) -> None:
+        self._ready.append(
+            Answer(prompt.session, prompt.question_id, self.answer(prompt.question))
+        )
+
+    def withdraw(self, session: str, question_id: str) -> None:
+        self._ready = [
+            a for a in self._ready if (a.session, a.question_id) != (session, question_id)
+        ]
+
+    def poll(self) -> list[Answer]:
+        ready, self._ready = self._ready, []
+        return ready
+
+
+# -- the terminal ------------------------------------------------------------------------
+
+
+class LineReader(_Closing):
+    """Reads lines of a stream on a daemon thread; `get` takes one without blocking.
+
+    A blocked read cannot be interrupted, so the thread is a daemon: it ends with the process.
+    """
+
+    def __init__(self, stream: TextIO | None = None):
+        self.stream = stream if stream is not None else sys.stdin
+        self._lines: queue.Queue[str] = queue.Queue()
+        self._eof = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="line-reader", daemon=True)
+
+    def start(self) -> LineReader:
+        self._thread.start()
+        return self
+
+    def get(self) -> str | None:
+        """The next line read (without its newline), or None if none is waiting."""
+        try:
+            return self._lines.get_nowait()
+        except queue.Empty:
+            return None
+
+    @property
+    def eof(self) -> bool:
+        """The stream ended and every line read was taken."""
+        return self._eof.is_set() and self._lines.empty()
+
+    def wait_eof(self, timeout_s: float) -> bool:
+        """Wait until the stream ended (tests with a StringIO)."""
+        return self._eof.wait(timeout_s)
+
+    def _run(self) -> None:
+        try:
+            for line in iter(self.stream.readline, ""):
+                self._lines.put(line.rstrip("\r\n"))
+        except (OSError, ValueError):  # closed stream
+            pass
+        finally:
+            self._eof.set()
+
+
+def parse_choice(line: str, options: tuple[tuple[str, str], ...]) -> str | None:
+    """An option number (1-based), answer id or button text -> the answer id; None if none."""
+    text = line.strip()
+    if text.isdigit():
+        n = int(text)
+        return options[n - 1][0] if 1 <= n <= len(options) else None
+    for answer, label in options:
+        if text.casefold() in (answer.casefold(), label.casefold()):
+            return answer
+    return None
+
+
+class TerminalAnswerer(_Closing):
+    """A person at a terminal: each question is printed with numbered options; a line answers.
+
+    A line answers the question on screen when the worker polls (the latest question asked
+    and not withdrawn). A line typed with no question on screen is dropped, with a notice,
+    so an answer meant for a withdrawn question is never sent.
+    """
+
+    source = "terminal"
+
+    def __init__(self, lines: LineReader, out: TextIO | None = None):
+        self.lines = lines
+        self.out = out if out is not None else sys.stdout
+        self._open: dict[tuple[str, str], Prompt] = {}  # in the order asked
+        self._eof_told = False
+
+    @property
+    def current(self) -> Prompt | None:
+        return next(reversed(self._open.values()), None)
+
+    def ask(self, prompt: Prompt) -> None:
+        self._open[(prompt.session, prompt.question_id)] = prompt
+        self._show(prompt)
+
+    def withdraw(self, session: str, question_id: str) -> None:
+        was_current = self.current
+        prompt = self._open.pop((session, question_id), None)
+        if prompt is None:
+            return
+        self._print(f"(question {question_id} was withdrawn)")
+        if prompt is was_current and self.current is not None:
+            self._show(self.current)
+
+    def poll(self) -> list[Answer]:
+        answers: list[Answer] = []
+        while (line := self.lines.get()) is not None:
+            if not line.strip():
+                continue
+            prompt = self.current
+            if prompt is None:
+                self._print("(no question is waiting for an answer; line ignored)")
+                continue
+            choice = parse_choice(line, prompt.options)
+            if choice is None:
+                self._print(f"please type a number from 1 to {len(prompt.options)}")
+                continue
+            del self._open[(prompt.session, prompt.question_id)]
+            answers.append(Answer(prompt.session, prompt.question_id, choice))
+            if self.current is not None:
+                self._show(self.current)
+        if self.lines.eof and not self._eof_told:
+            self._eof_told = True
+            self._print("(input closed: no more answers from this terminal)")
+        return answers
+
+    def _show(self, prompt: Prompt) -> None:
+        lines = [f"[{prompt.session} {prompt.question_id}] {prompt.text}"]
+        lines += [f"  {n}. {label}" for n, (_, label) in enumerate(prompt.options, 1)]
+        self._print("\n".join(lines) + "\n> ", end="")
+
+    def _print(self, text: str, end: str = "\n") -> None:
+        print(text, end=end, file=self.out, flush=True)

@@ -1,0 +1,116 @@
+"""Speak the learner's questions, collect the answers and say the robot's feedback lines.
+
+    taskpref dialogue --robot r1                          # virtual expert, user "classic", seed 0
+    taskpref dialogue --teacher noisy --slip-rate 0.1 --dont-know-rate 0.05 --seed 3
+    taskpref dialogue --answerer terminal --no-speech     # a person types the answers
+
+Answers every session of the robot. The virtual teacher's ground truth is the one the
+simulation builds for the same user and seed (give capture the same --user and --seed).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import threading
+from pathlib import Path
+
+from taskpref.schemas.files import default_task_path, default_user_paths, load_task, load_user
+from taskpref.schemas.keys import alive_key, rpc_key
+from taskpref.services.bus import Bus
+from taskpref.services.learner.core.experiment import TeacherConfig
+from taskpref.services.worker import run_service
+
+from .answerers import LineReader, TerminalAnswerer, VirtualTeacher
+from .service import ANSWERERS, SERVICE, DialogueConfig, DialogueService
+from .speech import make_speaker
+
+__all__ = ["add_arguments", "run", "config_from_args", "make_answerer", "serve"]
+
+log = logging.getLogger(__name__)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from taskpref.services.runtime import add_zenoh_arguments
+
+    add_zenoh_arguments(parser)
+    users = default_user_paths()
+    g = parser.add_argument_group("dialogue")
+    g.add_argument("--task", type=Path, default=default_task_path(), help="task file")
+    g.add_argument("--answerer", choices=ANSWERERS, default="virtual",
+                   help="who answers: a virtual teacher or a person at this terminal")
+    g.add_argument("--user", type=Path, default=users[0] if users else None,
+                   help="virtual user file behind the virtual teacher's ground truth")
+    g.add_argument("--seed", type=int, default=0, help="seed of the ground truth and teacher")
+    g.add_argument("--teacher", choices=("expert", "noisy"), default="expert",
+                   help="expert: the paper's deterministic answers; noisy: drawn with M")
+    g.add_argument("--slip-rate", type=float, default=0.0, help="noisy teacher's slip rate")
+    g.add_argument("--dont-know-rate", type=float, default=0.0,
+                   help="noisy teacher's \"I don't know\" rate")
+    g.add_argument("--truth-demos", type=int, default=200,
+                   help="demonstrations behind the ground truth (SPEC 7: 200)")
+    g.add_argument("--voice", default="en", help="espeak-ng voice")
+    g.add_argument("--no-speech", dest="speech", action="store_false",
+                   help="do not speak (utterances are still published)")
+
+
+def run(args: argparse.Namespace) -> int:
+    from taskpref.services.runtime import StopSignal, open_bus, zenoh_options
+
+    _configure_logging()
+    options = zenoh_options(args)
+    config = config_from_args(args, options.robot)
+    log.info("%s: %s", SERVICE, config.describe())
+    with (
+        StopSignal() as stop,
+        open_bus(options) as bus,
+        make_speaker(config.speech, config.voice) as speaker,
+        make_answerer(config) as answerer,
+    ):
+        service = DialogueService(config, bus, answerer, speaker)
+        bus.serve(rpc_key(config.robot, "status"), service.status)
+        serve(bus, service, alive_key(config.robot, SERVICE), stop.event)
+    log.info("%s: stopped", SERVICE)
+    return 0
+
+
+def config_from_args(args: argparse.Namespace, robot: str) -> DialogueConfig:
+    task = load_task(args.task)
+    virtual = args.answerer == "virtual"
+    if virtual and args.user is None:
+        raise ValueError("the virtual answerer needs --user")
+    return DialogueConfig(
+        robot=robot,
+        task=task,
+        answerer=args.answerer,
+        user=load_user(args.user, task) if virtual else None,
+        seed=args.seed,
+        teacher=TeacherConfig(args.teacher, args.slip_rate, args.dont_know_rate),
+        truth_demonstrations=args.truth_demos,
+        speech=args.speech,
+        voice=args.voice,
+    )
+
+
+def make_answerer(config: DialogueConfig) -> VirtualTeacher | TerminalAnswerer:
+    if config.answerer == "terminal":
+        return TerminalAnswerer(LineReader(sys.stdin).start(), sys.stdout)
+    return VirtualTeacher(
+        config.task, config.user, config.seed, config.teacher,
+        truth_demonstrations=config.truth_demonstrations,
+    )
+
+
+def serve(
+    bus: Bus, service: DialogueService, token: str, stop: threading.Event, *, tick_s: float = 0.05
+) -> None:
+    """Subscribe, then declare the liveliness token, then handle messages until `stop`."""
+    run_service(bus, service, service.subscriptions(), stop, tick_s=tick_s,
+                on_ready=lambda: bus.alive(token))
+
+
+def _configure_logging() -> None:
+    logging.basicConfig(
+        level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s: %(message)s"
+    )

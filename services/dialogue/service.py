@@ -1,0 +1,344 @@
+"""The dialogue service's logic: speak each question, collect its answer, say the feedback.
+
+Consumes, for every session of one robot:
+    taskpref/<robot>/*/question   QuestionAsked | NoQuestion | QuestionExpired   (learner)
+    taskpref/<robot>/*/model      ModelUpdated                                  (learner)
+Produces:
+    taskpref/<robot>/<session>/speech   Utterance      what the robot says
+    taskpref/<robot>/<session>/answer   AnswerGiven    the answer (source "virtual"/"terminal")
+    taskpref/<robot>/<session>/error    ErrorReported  an input it rejected
+
+Per question: Utterance(role="question") and the answerer is asked; its answer goes out as
+AnswerGiven while the question is still open. The learner then publishes
+ModelUpdated(cause="answer") for it, and the robot says SPEC 6's line: an "expected" line iff
+the answer is the QuestionAsked's `expected`. "I don't know" gets the apology at once (the
+learner publishes no model update for it). QuestionExpired closes a question: an answer that
+comes later is not sent. NoQuestion's line, if any, is said (role="no_question").
+
+Bad input (not JSON, not a message of the channel, a session that differs from the key's, a
+question that does not fit the task) is reported once, as ErrorReported and one log line,
+and changes nothing.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from collections import OrderedDict
+from dataclasses import dataclass, field
+
+import msgspec
+import numpy as np
+from taskpref.schemas.keys import channel_key, check_name, decoder_for, parse_channel_key
+from taskpref.schemas.messages import (
+    AnswerGiven,
+    ModelUpdated,
+    NoQuestion,
+    QuestionAsked,
+    QuestionExpired,
+    Utterance,
+)
+from taskpref.services.bus import Bus, MessageWriter
+from taskpref.services.learner.core.experiment import TeacherConfig
+from taskpref.services.learner.core.questions import (
+    CHOICE_KINDS,
+    DONT_KNOW,
+    FREQUENCY_KINDS,
+    Kind,
+    Question,
+)
+from taskpref.services.learner.core.task import Task
+from taskpref.services.learner.core.virtual_users import VirtualUser
+from taskpref.services.learner.core.wording import APOLOGY_LINE, feedback_line
+
+from .answerers import Answer, Answerer, Prompt
+from .speech import Speaker
+
+__all__ = [
+    "SERVICE",
+    "ANSWERERS",
+    "DialogueConfig",
+    "DialogueService",
+    "question_from_message",
+]
+
+log = logging.getLogger(__name__)
+
+SERVICE = "dialogue"
+ANSWERERS = ("virtual", "terminal")
+MAX_TEXT = 200  # Utterance.text is at most 200 characters on the wire
+SEEN_QUESTIONS = 4096  # question ids remembered, so a repeated QuestionAsked is not re-answered
+
+
+@dataclass(frozen=True)
+class DialogueConfig:
+    """Validated once, at construction.
+
+    answerer: "virtual" (a teacher on the ground truth of `user`, drawn from `seed`) or
+              "terminal" (a person types the answers).
+    teacher:  the virtual teacher: kind "expert" or "noisy", slip and don't-know rates.
+    truth_demonstrations: demonstrations of `user` behind the ground truth (SPEC 7: 200).
+    speech / voice: the robot's voice (espeak-ng when installed), or text only when off.
+    seed: also seeds the choice among the feedback lines.
+    """
+
+    robot: str
+    task: Task
+    answerer: str = "virtual"
+    user: VirtualUser | None = None
+    seed: int = 0
+    teacher: TeacherConfig = field(default_factory=TeacherConfig)
+    truth_demonstrations: int = 200
+    speech: bool = True
+    voice: str = "en"
+
+    def __post_init__(self):
+        check_name("robot", self.robot)
+        if self.answerer not in ANSWERERS:
+            raise ValueError(
+                f"answerer must be one of {', '.join(ANSWERERS)}, got {self.answerer!r}"
+            )
+        if self.answerer == "virtual":
+            if self.user is None:
+                raise ValueError("the virtual answerer needs a virtual user")
+            self.user.check(self.task)
+        for name in ("slip_rate", "dont_know_rate"):
+            value = getattr(self.teacher, name)
+            if not 0.0 <= value <= 1.0:
+                raise ValueError(f"{name} must be in [0, 1], got {value}")
+        if self.seed < 0:
+            raise ValueError(f"seed must be >= 0, got {self.seed}")
+        if self.truth_demonstrations < 1:
+            raise ValueError(
+                f"truth_demonstrations must be >= 1, got {self.truth_demonstrations}"
+            )
+        if not self.voice:
+            raise ValueError("voice must not be empty")
+
+    def describe(self) -> str:
+        """One line for the log."""
+        who = "a person at the terminal"
+        if self.answerer == "virtual":
+            t = self.teacher
+            who = f"virtual {t.kind} teacher of user {self.user.name!r}, seed {self.seed}"
+            if t.kind == "noisy":
+                who += f", slip {t.slip_rate}, don't know {t.dont_know_rate}"
+        voice = f"voice {self.voice!r}" if self.speech else "speech off"
+        return f"robot {self.robot!r}, task {self.task.name!r}, answers from {who}, {voice}"
+
+
+def question_from_message(task: Task, m: QuestionAsked) -> Question:
+    """The core question of a QuestionAsked; ValueError says what does not fit the task."""
+    kind = Kind(m.kind)
+
+    def index(action: str | None, name: str) -> int:
+        if action is None:
+            raise ValueError(f"{kind} needs {name}")
+        try:
+            return task.index(action)
+        except KeyError as exc:
+            raise ValueError(f"{name}: {exc.args[0]}") from None
+
+    def absent(**fields) -> None:
+        for name, value in fields.items():
+            if value:
+                raise ValueError(f"{kind} takes no {name}, got {value!r}")
+
+    pre = None if kind in (Kind.SFQ, Kind.SDQ) else index(m.pre, "pre")
+    if kind in (Kind.SFQ, Kind.SDQ):
+        absent(pre=m.pre)
+    if kind in FREQUENCY_KINDS:
+        absent(choices=m.choices)
+        if m.adverb not in task.adverbs:
+            raise ValueError(f"adverb {m.adverb!r} is not one of {', '.join(task.adverbs)}")
+        return Question(kind, pre=pre, post=index(m.post, "post"), adverb=m.adverb)
+    assert kind in CHOICE_KINDS
+    absent(post=m.post, adverb=m.adverb)
+    if len(m.choices) != 2:
+        raise ValueError(f"{kind} needs 2 choices, got {len(m.choices)}")
+    c1, c2 = (index(c, f"choices[{n}]") for n, c in enumerate(m.choices))
+    if c1 == c2:
+        raise ValueError(f"{kind} needs 2 different choices, got {m.choices[0]!r} twice")
+    return Question(kind, pre=pre, choices=(c1, c2))
+
+
+def _check_options(q: Question, m: QuestionAsked) -> tuple[tuple[str, str], ...]:
+    options = tuple((o.answer, o.text) for o in m.options)
+    ids = [a for a, _ in options]
+    if not ids:
+        raise ValueError("no answer options")
+    if len(set(ids)) != len(ids):
+        raise ValueError(f"answer options repeat: {', '.join(ids)}")
+    unknown = [a for a in ids if a not in q.answers]
+    if unknown:
+        raise ValueError(
+            f"{q.kind} accepts {', '.join(q.answers)}; options offer {', '.join(unknown)}"
+        )
+    return options
+
+
+@dataclass
+class _Open:
+    """A question between QuestionAsked and its feedback (or expiry)."""
+
+    prompt: Prompt
+    expected: str | None
+    answered: str | None = None
+
+
+class DialogueService:
+    """The dialogue's state, driven one message at a time by one worker thread.
+
+    bus:      where it publishes (subscriptions are the caller's: `subscriptions()`).
+    answerer: VirtualTeacher or TerminalAnswerer (or any `Answerer`).
+    speaker:  the voice (`speech.make_speaker`).
+    """
+
+    def __init__(self, config: DialogueConfig, bus: Bus, answerer: Answerer, speaker: Speaker):
+        self.config = config
+        self.task = config.task
+        self.answerer = answerer
+        self.speaker = speaker
+        self.writer = MessageWriter(bus)
+        self.errors = self.writer  # one numbering per key, errors included
+        self.rng = np.random.default_rng(config.seed)
+        self._open: dict[tuple[str, str], _Open] = {}
+        self._seen: OrderedDict[tuple[str, str], None] = OrderedDict()  # asked, newest last
+        self.counts = {"questions": 0, "answers": 0, "feedback": 0, "expired": 0, "errors": 0}
+
+    def subscriptions(self) -> list[str]:
+        robot = self.config.robot
+        return [channel_key(robot, "*", "question"), channel_key(robot, "*", "model")]
+
+    # -- the worker's entry points ----------------------------------------------------------
+
+    def on_message(self, key: str, payload: bytes) -> None:
+        try:
+            _, session, channel = parse_channel_key(key)
+        except ValueError as exc:
+            self._report(key, None, str(exc))
+            return
+        try:
+            message = decoder_for(channel).decode(payload)
+        except msgspec.DecodeError as exc:
+            self._report(key, session, f"not a {channel} message: {exc}")
+            return
+        if message.session != session:
+            self._report(key, session, f"message of session {message.session!r} on this key")
+            return
+        match message:
+            case QuestionAsked():
+                self._on_question(key, message)
+            case NoQuestion(line=line) if line:
+                self._say(session, line, "no_question")
+            case QuestionExpired(question_id=qid):
+                self._close(session, qid, "expired")
+            case ModelUpdated(cause="answer", question_id=qid, answer=answer) if qid:
+                self._on_answer_folded_in(session, qid, answer)
+        self._send_answers()
+
+    def tick(self, now_s: float) -> None:
+        self._send_answers()
+
+    def status(self, key: str, parameters: str, payload: bytes | None) -> bytes:
+        """rpc/status reply: who this is and what it has done (JSON object)."""
+        return json.dumps({
+            "service": SERVICE,
+            "robot": self.config.robot,
+            "answerer": self.answerer.source,
+            "open_questions": len(self._open),
+            **self.counts,
+        }).encode()
+
+    # -- handlers ----------------------------------------------------------------------------
+
+    def _on_question(self, key: str, m: QuestionAsked) -> None:
+        ref = (m.session, m.question_id)
+        if ref in self._seen:
+            log.debug("question %s/%s again: ignored", *ref)
+            return
+        try:
+            question = question_from_message(self.task, m)
+            options = _check_options(question, m)
+        except ValueError as exc:
+            self._report(key, m.session, f"question {m.question_id!r}: {exc}")
+            return
+        self._seen[ref] = None
+        while len(self._seen) > SEEN_QUESTIONS:
+            self._seen.popitem(last=False)
+        prompt = Prompt(m.session, m.question_id, m.text, options, question)
+        self._open[ref] = _Open(prompt, m.expected)
+        self.counts["questions"] += 1
+        self._say(m.session, m.text, "question", m.question_id)
+        self.answerer.ask(prompt)
+
+    def _send_answers(self) -> None:
+        for a in self.answerer.poll():
+            self._send_answer(a)
+
+    def _send_answer(self, a: Answer) -> None:
+        state = self._open.get((a.session, a.question_id))
+        if state is None or state.answered is not None:
+            log.info("answer %r to %s/%s not sent: the question is closed",
+                     a.answer, a.session, a.question_id)
+            return
+        offered = [o for o, _ in state.prompt.options]
+        if a.answer not in offered:
+            self._report(
+                channel_key(self.config.robot, a.session, "question"), a.session,
+                f"question {a.question_id!r} offers {', '.join(offered)}; the"
+                f" {self.answerer.source} answer {a.answer!r} is not among them, not sent",
+            )
+            self._close(a.session, a.question_id, "unanswerable")
+            return
+        state.answered = a.answer
+        self.writer.send(
+            channel_key(self.config.robot, a.session, "answer"), AnswerGiven, a.session,
+            question_id=a.question_id, answer=a.answer, source=self.answerer.source,
+        )
+        self.counts["answers"] += 1
+        if a.answer == DONT_KNOW:
+            self._say(a.session, APOLOGY_LINE, "feedback", a.question_id)
+            self._close(a.session, a.question_id, "answered dont_know")
+
+    def _on_answer_folded_in(self, session: str, qid: str, answer: str | None) -> None:
+        state = self._open.pop((session, qid), None)
+        if state is None:
+            if answer != DONT_KNOW:
+                log.debug("model updated by an answer to %s/%s, not asked here", session, qid)
+            return
+        self.answerer.withdraw(session, qid)  # answered elsewhere (a GUI) counts too
+        if answer == DONT_KNOW:
+            self._say(session, APOLOGY_LINE, "feedback", qid)
+            return
+        expected = state.expected is not None and answer == state.expected
+        self._say(session, feedback_line(expected, self.rng), "feedback", qid)
+        self.counts["feedback"] += 1
+
+    def _close(self, session: str, qid: str, why: str) -> None:
+        if self._open.pop((session, qid), None) is not None:
+            self.answerer.withdraw(session, qid)
+            if why == "expired":
+                self.counts["expired"] += 1
+            log.debug("question %s/%s closed: %s", session, qid, why)
+
+    # -- output ------------------------------------------------------------------------------
+
+    def _say(self, session: str, text: str, role: str, question_id: str | None = None) -> None:
+        text = text if len(text) <= MAX_TEXT else text[: MAX_TEXT - 3] + "..."
+        spoken = self.speaker.say(text)
+        self.writer.send(
+            channel_key(self.config.robot, session, "speech"), Utterance, session,
+            text=text, role=role, question_id=question_id, spoken=spoken,
+        )
+
+    def _report(self, key: str, session: str | None, reason: str) -> None:
+        """The one place an input error is handled: one ErrorReported, one log line."""
+        self.counts["errors"] += 1
+        log.warning("%s: rejected %s: %s", SERVICE, key, reason)
+        try:
+            session = check_name("session", session or "")
+        except ValueError:
+            session = "unknown"
+        self.errors.error(channel_key(self.config.robot, session, "error"), session, SERVICE, key,
+                         reason)

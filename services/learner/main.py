@@ -1,0 +1,140 @@
+"""The learner process: watches demonstrations, asks questions, keeps one model per session.
+
+Subscribes to taskpref/<robot>/*/{demo,action,answer}; publishes questions and models per
+session; answers taskpref/<robot>/rpc/{model,explain,status}; holds the liveliness token
+taskpref/<robot>/alive/learner once it listens. Sessions are snapshotted after every change
+and resumed after a restart.
+
+    taskpref learner                                   # learner T, exact engine, local router
+    taskpref learner --strategy A --question-timeout 0 --snapshot-dir out/study/snapshots
+    taskpref learner --engine montecarlo --samples 100000 --connect tcp/10.0.0.2:7447
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import threading
+from pathlib import Path
+
+from taskpref.schemas import keys
+from taskpref.schemas.files import default_task_path, load_task
+from taskpref.services.bus import Bus
+from taskpref.services.learner.core import PAPER_TAU, Task
+from taskpref.services.worker import run_service
+
+from .service import ENGINES, LearnerConfig, LearnerService
+
+__all__ = [
+    "add_arguments", "add_learner_arguments", "learner_config", "run", "run_on_bus",
+]
+
+log = logging.getLogger("taskpref.learner")
+
+DEFAULT_SNAPSHOT_DIR = Path("out/learner/snapshots")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The learner's options and the Zenoh options every service takes."""
+    from taskpref.services.runtime import add_zenoh_arguments
+
+    add_learner_arguments(parser)
+    add_zenoh_arguments(parser)
+
+
+def add_learner_arguments(parser: argparse.ArgumentParser) -> None:
+    defaults = LearnerConfig()
+    group = parser.add_argument_group("learner")
+    group.add_argument("--task", type=Path, default=default_task_path(),
+                       help="task file (default: the shipped sandwich task)")
+    group.add_argument("--strategy", choices=("P", "A", "R", "T"), default=defaults.strategy,
+                       help="P passive, A always asks, R random question, T asks when the best"
+                       f" score is <= tau (default {defaults.strategy})")
+    group.add_argument("--criterion", choices=("entropy", "mutual_information"),
+                       default=defaults.criterion,
+                       help=f"question score (default {defaults.criterion})")
+    group.add_argument("--tau", type=float, default=PAPER_TAU,
+                       help=f"learner T's threshold on the score (default the paper's {PAPER_TAU})")
+    group.add_argument("--alternate", action="store_true",
+                       help="alternate frequency and disambiguation questions (the user study)")
+    group.add_argument("--engine", choices=ENGINES, default=defaults.engine,
+                       help=f"posterior engine (default {defaults.engine})")
+    group.add_argument("--samples", type=int, default=defaults.samples,
+                       help=f"Monte-Carlo samples per row (default {defaults.samples})")
+    group.add_argument("--question-timeout", metavar="SECONDS", type=float,
+                       default=defaults.question_timeout_s,
+                       help="an unanswered question expires after this long; 0 = never"
+                       f" (default {defaults.question_timeout_s:g})")
+    group.add_argument("--snapshot-dir", type=Path, default=DEFAULT_SNAPSHOT_DIR,
+                       help=f"one snapshot per session, resumed on restart (default"
+                       f" {DEFAULT_SNAPSHOT_DIR})")
+    group.add_argument("--no-snapshots", action="store_true",
+                       help="keep sessions in memory only")
+    group.add_argument("--seed", type=int, default=defaults.seed,
+                       help=f"root of every session's random streams (default {defaults.seed})")
+
+
+def learner_config(args: argparse.Namespace, robot: str) -> LearnerConfig:
+    """The validated configuration of parsed arguments; ValueError names the bad option."""
+    try:
+        return LearnerConfig(
+            robot=robot,
+            strategy=args.strategy,
+            criterion=args.criterion,
+            tau=args.tau,
+            alternate_families=args.alternate,
+            engine=args.engine,
+            samples=args.samples,
+            question_timeout_s=args.question_timeout,
+            snapshot_dir=None if args.no_snapshots else args.snapshot_dir,
+            seed=args.seed,
+        )
+    except ValueError as exc:
+        raise ValueError(f"learner options: {exc}") from None
+
+
+def run(args: argparse.Namespace) -> int:
+    from taskpref.services.runtime import StopSignal, open_bus, zenoh_options
+
+    options = zenoh_options(args)
+    config = learner_config(args, options.robot)
+    task = load_task(args.task)
+    _ensure_logging()
+    log.info("learner: task %s (%s), %s; %s", task.name, args.task, options.describe(),
+             config.describe())
+    with StopSignal() as stop, open_bus(options) as bus:
+        run_on_bus(bus, task, config, stop.event)
+    log.info("learner: stopped (%s)", stop.received.name if stop.received else "stop event")
+    return 0
+
+
+def run_on_bus(
+    bus: Bus, task: Task, config: LearnerConfig, stop: threading.Event
+) -> LearnerService:
+    """The process on any Bus: build the service, subscribe, then declare the queryables and
+    the liveliness token, announce restored sessions, and handle messages until `stop`."""
+    service = LearnerService(bus, task, config)
+
+    def ready() -> None:
+        service.serve()
+        bus.alive(keys.alive_key(config.robot, config.service))
+        service.start()
+        log.info("learner: listening on %s", ", ".join(service.subscriptions))
+
+    run_service(bus, service, service.subscriptions, stop, on_ready=ready)
+    return service
+
+
+def _ensure_logging() -> None:
+    """INFO lines on stderr unless the program configured logging already."""
+    if not logging.getLogger().handlers:
+        logging.basicConfig(level=logging.INFO, stream=sys.stderr,
+                            format="%(asctime)s %(name)s %(levelname)s %(message)s")
+
+
+if __name__ == "__main__":  # pragma: no cover - the command is `taskpref learner`
+    parser = argparse.ArgumentParser(prog="taskpref learner", description=__doc__)
+    add_arguments(parser)
+    sys.exit(run(parser.parse_args()))
+

@@ -1,0 +1,266 @@
+"""Zenoh options of a service: command-line flags, validated once, and the zenoh.Config.
+
+Every service takes the same flags:
+
+    --zenoh-config FILE.json5   a Zenoh configuration file (deploy/zenoh/*.json5)
+    --mode client|peer|router   the session mode (a service: client; `taskpref router`: router)
+    --connect ENDPOINT          an endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)
+    --listen ENDPOINT           an endpoint to listen on (repeatable)
+    --robot NAME                the robot's name, the second chunk of every key
+    --connect-timeout SECONDS   keep trying to reach the router this long (default 0: fail
+                                at once), for services started together with their router
+
+`build_config` starts from the file (or zenoh's defaults), then applies the flags on top:
+a flag replaces what the file says. What is left unset gets the defaults that work in
+containers and CI: multicast scouting off (unless the file turns it on explicitly), a client
+or peer connects to the local router at tcp/127.0.0.1:7447, a router listens on
+tcp/127.0.0.1:7447 and a peer on tcp/127.0.0.1:<any port> (loopback only: give
+`--listen tcp/0.0.0.0:7447` to let other hosts in).
+
+Timestamping: `ZenohBus` publishes through AdvancedPublishers with sample-miss detection,
+which order samples by sequence number, so the session needs no timestamping (zenoh only
+requires it for a cache *without* miss detection). A file may still turn it on.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+from collections.abc import Iterable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal, get_args
+
+import zenoh
+from taskpref.schemas.keys import check_name
+
+__all__ = [
+    "DEFAULT_ROUTER_ENDPOINT",
+    "DEFAULT_ROBOT",
+    "MODES",
+    "Mode",
+    "ZenohOptions",
+    "add_zenoh_arguments",
+    "zenoh_options",
+    "build_config",
+    "check_endpoint",
+]
+
+Mode = Literal["client", "peer", "router"]
+MODES: tuple[str, ...] = get_args(Mode)
+DEFAULT_ROUTER_ENDPOINT = "tcp/127.0.0.1:7447"
+DEFAULT_PEER_LISTEN = "tcp/127.0.0.1:0"
+DEFAULT_ROBOT = "nemo"
+
+# Link protocols of zenoh 1.x; those in _HOST_PORT address a host and a port.
+PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws", "unixsock-stream", "unixpipe", "serial", "vsock")
+_HOST_PORT = ("tcp", "udp", "tls", "quic", "ws")
+_ENDPOINT = re.compile(r"^(?P<proto>[A-Za-z0-9+\-]+)/(?P<address>[^?#]+)(?:\?[^#]*)?(?:#.*)?$")
+_PORT = re.compile(r":(\d{1,5})$")
+# While --connect-timeout runs: retry after 50 ms, then 100, 200, ... at most 500 ms apart.
+_RETRY = {"period_init_ms": 50, "period_max_ms": 500, "period_increase_factor": 2}
+
+
+def check_endpoint(option: str, endpoint: str) -> str:
+    """`proto/address[?metadata][#config]`, e.g. tcp/127.0.0.1:7447; ValueError otherwise."""
+    m = _ENDPOINT.match(endpoint)
+    if m is None:
+        raise ValueError(
+            f"{option} {endpoint!r}: an endpoint is <protocol>/<address>,"
+            f" e.g. {DEFAULT_ROUTER_ENDPOINT}"
+        )
+    proto, address = m["proto"], m["address"]
+    if proto not in PROTOCOLS:
+        raise ValueError(
+            f"{option} {endpoint!r}: unknown protocol {proto!r}; known: {', '.join(PROTOCOLS)}"
+        )
+    if proto in _HOST_PORT:
+        port = _PORT.search(address)
+        if port is None or int(port[1]) > 65535 or not address[: port.start()]:
+            raise ValueError(
+                f"{option} {endpoint!r}: a {proto} endpoint is {proto}/<host>:<port>,"
+                f" e.g. {DEFAULT_ROUTER_ENDPOINT}"
+            )
+    return endpoint
+
+
+@dataclass(frozen=True)
+class ZenohOptions:
+    """How a process joins the Zenoh network; validated on construction.
+
+    mode None means: the config file's mode, else "client".
+    Empty connect / listen mean: the file's endpoints, else the defaults of the module doc.
+    """
+
+    config_path: Path | None = None
+    mode: Mode | None = None
+    connect: tuple[str, ...] = ()
+    listen: tuple[str, ...] = ()
+    robot: str = DEFAULT_ROBOT
+    connect_timeout_s: float = 0.0
+
+    def __post_init__(self):
+        if self.config_path is not None:
+            object.__setattr__(self, "config_path", Path(self.config_path))
+        if self.mode is not None and self.mode not in MODES:
+            raise ValueError(f"--mode {self.mode!r}: must be one of {', '.join(MODES)}")
+        object.__setattr__(self, "connect", _endpoints("--connect", self.connect))
+        object.__setattr__(self, "listen", _endpoints("--listen", self.listen))
+        try:
+            check_name("robot", self.robot)
+        except ValueError as exc:
+            raise ValueError(f"--robot: {exc}") from None
+        if not 0 <= self.connect_timeout_s < float("inf"):
+            raise ValueError(
+                f"--connect-timeout {self.connect_timeout_s!r}: must be a number of seconds >= 0"
+            )
+
+    def describe(self) -> str:
+        """One line for a service's start-up log."""
+        parts = [f"mode {self.mode or 'client'}", f"robot {self.robot}"]
+        if self.config_path is not None:
+            parts.append(f"config {self.config_path}")
+        if self.connect:
+            parts.append("connect " + ",".join(self.connect))
+        if self.listen:
+            parts.append("listen " + ",".join(self.listen))
+        return ", ".join(parts)
+
+
+def _endpoints(option: str, endpoints: Iterable[str]) -> tuple[str, ...]:
+    if isinstance(endpoints, str):
+        endpoints = (endpoints,)
+    return tuple(check_endpoint(option, e) for e in endpoints)
+
+
+def add_zenoh_arguments(
+    parser: argparse.ArgumentParser, *, default_mode: Mode = "client"
+) -> argparse.ArgumentParser:
+    """Add the Zenoh flags to `parser`; read them back with `zenoh_options(args)`."""
+    if default_mode not in MODES:
+        raise ValueError(f"default_mode {default_mode!r}: must be one of {', '.join(MODES)}")
+    group = parser.add_argument_group("zenoh")
+    group.add_argument(
+        "--zenoh-config", metavar="FILE.json5", type=Path, default=None,
+        help="a Zenoh configuration file (see deploy/zenoh/); the flags below override it",
+    )
+    group.add_argument(
+        "--mode", choices=MODES, default=None,
+        help=f"session mode (default: the config file's, else {default_mode})",
+    )
+    group.add_argument(
+        "--connect", metavar="ENDPOINT", action="append", default=[],
+        help=f"endpoint to connect to, repeatable (a client's default: {DEFAULT_ROUTER_ENDPOINT},"
+        " the local router)",
+    )
+    listen_default = (
+        f"default {DEFAULT_ROUTER_ENDPOINT}, loopback only" if default_mode == "router"
+        else f"a client listens on nothing; a router's default: {DEFAULT_ROUTER_ENDPOINT},"
+        " loopback only"
+    )
+    group.add_argument(
+        "--listen", metavar="ENDPOINT", action="append", default=[],
+        help=f"endpoint to listen on, repeatable ({listen_default};"
+        " --listen tcp/0.0.0.0:7447 opens it to other hosts)",
+    )
+    group.add_argument(
+        "--robot", metavar="NAME", default=DEFAULT_ROBOT,
+        help=f"the robot's name, a key chunk: taskpref/<robot>/... (default {DEFAULT_ROBOT})",
+    )
+    group.add_argument(
+        "--connect-timeout", metavar="SECONDS", type=float, default=0.0,
+        help="keep trying to reach the --connect endpoints for this long before failing"
+        " (default 0: fail at once)",
+    )
+    parser.set_defaults(_zenoh_default_mode=default_mode)
+    return parser
+
+
+def zenoh_options(args: argparse.Namespace) -> ZenohOptions:
+    """The validated options of parsed `args`; ValueError names the bad option and value.
+
+    The config file is read here too, so a missing or malformed file fails at start-up.
+    """
+    default_mode = getattr(args, "_zenoh_default_mode", "client")
+    path = args.zenoh_config
+    file_mode = _file_mode(_load(path)) if path is not None else None
+    mode = args.mode or file_mode or default_mode
+    return ZenohOptions(
+        config_path=path,
+        mode=mode,
+        connect=tuple(args.connect or ()),
+        listen=tuple(args.listen or ()),
+        robot=args.robot,
+        connect_timeout_s=args.connect_timeout,
+    )
+
+
+def build_config(options: ZenohOptions) -> zenoh.Config:
+    """The zenoh.Config of `options`: the file (or defaults), the flags on top, safe defaults."""
+    config = _load(options.config_path) if options.config_path is not None else zenoh.Config()
+    defaults = zenoh.Config()
+
+    def unset(key: str) -> bool:
+        return config.get_json(key) == defaults.get_json(key)
+
+    def insert(option: str, key: str, value) -> None:
+        try:
+            config.insert_json5(key, json.dumps(value))
+        except zenoh.ZError as exc:
+            raise ValueError(f"{option} {value!r}: zenoh refuses it: {_first_line(exc)}") from None
+
+    if options.mode is not None:
+        insert("--mode", "mode", options.mode)
+    elif unset("mode"):
+        insert("--mode", "mode", "client")
+    mode = json.loads(config.get_json("mode"))
+
+    if options.connect:
+        insert("--connect", "connect/endpoints", list(options.connect))
+    elif mode in ("client", "peer") and _no_endpoints(config.get_json("connect/endpoints")):
+        insert("--connect", "connect/endpoints", [DEFAULT_ROUTER_ENDPOINT])
+
+    if options.connect_timeout_s > 0:
+        insert("--connect-timeout", "connect/timeout_ms", round(options.connect_timeout_s * 1000))
+        insert("--connect-timeout", "connect/retry", _RETRY)
+
+    if options.listen:
+        insert("--listen", "listen/endpoints", list(options.listen))
+    elif unset("listen/endpoints"):
+        if mode == "router":
+            insert("--listen", "listen/endpoints", [DEFAULT_ROUTER_ENDPOINT])
+        elif mode == "peer":
+            insert("--listen", "listen/endpoints", [DEFAULT_PEER_LISTEN])
+
+    if unset("scouting/multicast/enabled"):
+        insert("scouting", "scouting/multicast/enabled", False)
+    return config
+
+
+def _load(path: Path) -> zenoh.Config:
+    try:
+        return zenoh.Config.from_file(str(path))
+    except zenoh.ZError as exc:
+        raise ValueError(f"--zenoh-config {path}: {_first_line(exc)}") from None
+
+
+def _file_mode(config: zenoh.Config) -> str | None:
+    return json.loads(config.get_json("mode"))
+
+
+def _no_endpoints(value: str) -> bool:
+    endpoints = json.loads(value)
+    if isinstance(endpoints, dict):  # per-mode form: {"router": [...], "peer": [...]}
+        return not any(endpoints.values())
+    return not endpoints
+
+
+def _first_line(exc: Exception) -> str:
+    """zenoh's message, on one line, without the Rust source location it appends."""
+    text = re.sub(r"\s+at /\S+\.rs:\d+\.?", "", str(exc)).strip()
+    where, what = re.search(r"-->\s*(\d+):(\d+)", text), re.search(r"^\s*=\s*(.+)$", text, re.M)
+    if where and what:  # a json5 parse error, drawn over several lines
+        return f"line {where[1]}, column {where[2]}: {what[1].strip()}"
+    lines = [line.strip() for line in text.splitlines() if line.strip()]
+    return lines[0] if lines else type(exc).__name__

@@ -1,0 +1,87 @@
+"""Run the host's Zenoh router: every service on this host connects to it as a client.
+
+A Python session in mode "router" (zenohd is not needed). It listens on tcp/127.0.0.1:7447
+unless told otherwise (--listen tcp/0.0.0.0:7447 opens it to other hosts; --connect
+tcp/<other-host>:7447 joins another host's router), holds the liveliness token
+taskpref/<robot>/alive/router, logs one line with its endpoints and zenoh id, and runs until
+SIGINT or SIGTERM, then closes its session and exits 0.
+
+    taskpref router
+    taskpref router --zenoh-config deploy/zenoh/router.json5
+    python -m taskpref.services.runtime.router --listen tcp/127.0.0.1:7448
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+
+from taskpref.schemas.keys import alive_key
+
+from .config import add_zenoh_arguments, build_config, zenoh_options
+from .signals import StopSignal
+from .zenoh_bus import open_bus
+
+__all__ = ["add_arguments", "run", "SERVICE"]
+
+SERVICE = "router"
+log = logging.getLogger("taskpref.router")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    add_zenoh_arguments(parser, default_mode="router")
+
+
+def run(args: argparse.Namespace) -> int:
+    options = zenoh_options(args)
+    if options.mode != "router":
+        raise ValueError(f"--mode {options.mode}: `taskpref router` runs a router (--mode router)")
+    _ensure_logging()
+    config = build_config(options)
+    listen = _endpoints(config.get_json("listen/endpoints"))
+    connect = _endpoints(config.get_json("connect/endpoints"))
+    token = alive_key(options.robot, SERVICE)
+    with StopSignal() as stop, open_bus(config) as bus:
+        bus.alive(token)
+        log.info(
+            "router %s listening on %s%s; robot %s, token %s",
+            bus.zid, ", ".join(listen) or "nothing",
+            f", connecting to {', '.join(connect)}" if connect else "",
+            options.robot, token,
+        )
+        stop.wait()
+        log.info("router %s: %s received, closing", bus.zid, stop.received.name)
+    return 0
+
+
+def _endpoints(value: str) -> list[str]:
+    endpoints = json.loads(value)
+    if isinstance(endpoints, dict):  # the per-mode form of a config file
+        endpoints = endpoints.get("router") or []
+    return list(endpoints)
+
+
+def _ensure_logging() -> None:
+    """INFO lines on stderr unless the program configured logging already."""
+    if not logging.getLogger().handlers:
+        logging.basicConfig(
+            level=logging.INFO, stream=sys.stderr,
+            format="%(asctime)s %(name)s %(levelname)s %(message)s",
+        )
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="taskpref router", description=__doc__.split("\n\n")[0])
+    add_arguments(parser)
+    args = parser.parse_args(argv)
+    try:
+        return run(args)
+    except ValueError as exc:
+        print(f"taskpref router: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,772 @@
+"""The learner service's logic on the in-memory bus: scripted sessions, no threads, no network.
+
+A `Rig` is a LearnerService on a MemoryBus with an Inbox in front of it (what run_service
+does, minus the thread), a capture writer and a dialogue writer. Every test publishes encoded
+messages, drains the inbox into the service and reads back what the learner published.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import threading
+
+import msgspec
+import numpy as np
+import pytest
+from taskpref.schemas import keys
+from taskpref.schemas.files import default_task_path, default_user_paths, load_task, load_users
+from taskpref.schemas.messages import (
+    ActionObserved,
+    AnswerGiven,
+    DemoEnded,
+    DemoStarted,
+    ErrorReported,
+    Message,
+    ModelUpdated,
+    NoQuestion,
+    QuestionAsked,
+    QuestionExpired,
+    encode,
+)
+from taskpref.services.bus import MemoryBus, MessageWriter
+from taskpref.services.learner import main as learner_main
+from taskpref.services.learner.core import (
+    DeterministicTeacher,
+    ExactEngine,
+    Falling,
+    Learner,
+    Memberships,
+    Remainder,
+    Rising,
+    Task,
+    TaskModel,
+    Window,
+    answer_options,
+    word_question,
+)
+from taskpref.services.learner.core.experiment import ground_truth, run_session
+from taskpref.services.learner.explain import explain, explain_lines
+from taskpref.services.learner.service import (
+    OUTPUT_CHANNELS,
+    LearnerConfig,
+    LearnerService,
+    question_from_message,
+    session_generators,
+)
+from taskpref.services.learner.snapshot import read_snapshot, snapshot_path
+from taskpref.services.worker import Inbox
+
+ROBOT = "nemo"
+TASK = load_task(default_task_path())
+USERS = {u.name: u for u in load_users(default_user_paths(), TASK)}
+LOGGER = "taskpref.learner"
+
+
+class FakeClock:
+    def __init__(self, now: float = 1000.0):
+        self.now = now
+
+    def __call__(self) -> float:
+        return self.now
+
+
+def decode(key: str, payload: bytes) -> Message:
+    return keys.decoder_for(key.rsplit("/", 1)[1]).decode(payload)
+
+
+class Rig:
+    """A learner service on a MemoryBus, fed through an Inbox; capture and dialogue writers."""
+
+    def __init__(self, *, bus: MemoryBus | None = None, task: Task = TASK, clock=None, **config):
+        self.bus = bus or MemoryBus()
+        self.clock = clock or FakeClock()
+        self.task = task
+        self.config = LearnerConfig(robot=ROBOT, **config)
+        self.capture = MessageWriter(self.bus)
+        self.dialogue = MessageWriter(self.bus)
+        self.teacher: DeterministicTeacher | None = None
+        self.start_service()
+
+    def start_service(self) -> LearnerService:
+        """A (re)started learner on the same bus; an old one is left deaf."""
+        self.service = LearnerService(self.bus, self.task, self.config, clock=self.clock)
+        self.inbox = Inbox()
+        for key_expr in self.service.subscriptions:
+            self.bus.subscribe(key_expr, self.inbox.put)
+        self.service.serve()
+        self._mark = len(self.bus.published)
+        return self.service
+
+    # -- inputs ---------------------------------------------------------------------------
+
+    def key(self, session: str, channel: str) -> str:
+        return keys.channel_key(ROBOT, session, channel)
+
+    def demo(self, session: str, demo: int, *, ends: bool = False) -> list[Message]:
+        message = DemoEnded if ends else DemoStarted
+        self.capture.send(self.key(session, "demo"), message, session, demo=demo)
+        return self.drain()
+
+    def act(self, session: str, demo: int, step: int, action: str) -> list[Message]:
+        self.capture.send(self.key(session, "action"), ActionObserved, session,
+                          demo=demo, step=step, action=action)
+        return self.drain()
+
+    def answer(self, session: str, question_id: str, answer: str) -> list[Message]:
+        self.dialogue.send(self.key(session, "answer"), AnswerGiven, session,
+                           question_id=question_id, answer=answer)
+        return self.drain()
+
+    def raw(self, key: str, payload: bytes) -> list[Message]:
+        self.inbox.put(key, payload)
+        return self.drain()
+
+    def drain(self) -> list[Message]:
+        """Handle everything queued; return what the learner published meanwhile."""
+        self.inbox.drain(self.service)
+        return self.new_outputs()
+
+    def new_outputs(self) -> list[Message]:
+        fresh = self.bus.published[self._mark:]
+        self._mark = len(self.bus.published)
+        return [decode(k, p) for k, p in fresh if k.rsplit("/", 1)[1] in OUTPUT_CHANNELS]
+
+    # -- a virtual teacher answering over the bus -----------------------------------------
+
+    def teach(self, session: str, teacher: DeterministicTeacher) -> None:
+        self.teacher = teacher
+
+        def on_question(key: str, payload: bytes) -> None:
+            m = decode(key, payload)
+            if isinstance(m, QuestionAsked) and self.teacher is not None:
+                self.reply(m)
+
+        self.bus.subscribe(self.key(session, "question"), on_question)
+
+    def reply(self, m: QuestionAsked) -> None:
+        answer = self.teacher.answer(question_from_message(self.task, m))
+        self.dialogue.send(self.key(m.session, "answer"), AnswerGiven, m.session,
+                           question_id=m.question_id, answer=answer, source="virtual")
+
+    def play(self, session: str, demos: list[list[int]], first_demo: int = 0) -> list[Message]:
+        out = []
+        for d, demo in enumerate(demos, first_demo):
+            out += self.demo(session, d)
+            for step, action in enumerate(demo):
+                out += self.act(session, d, step, self.task.ids[action])
+            out += self.demo(session, d, ends=True)
+        return out
+
+    def alphas(self, session: str) -> tuple[np.ndarray, np.ndarray]:
+        m = self.service.model(session)
+        return m.start, m.transitions
+
+
+def of(messages, *types):
+    return [m for m in messages if isinstance(m, types)]
+
+
+def warnings_of(caplog) -> list[logging.LogRecord]:
+    return [r for r in caplog.records if r.name == LOGGER and r.levelno == logging.WARNING]
+
+
+def truth_and_demos(user: str, n: int, seed: int = 3):
+    rng = np.random.default_rng(seed)
+    truth = ground_truth(TASK, USERS[user], 200, rng)
+    return truth, [USERS[user].demonstrate(TASK, rng) for _ in range(n)]
+
+
+# -- one question (or none) per action, after the model --------------------------------------
+
+
+@pytest.mark.parametrize("strategy", ["P", "A", "R", "T"])
+def test_each_action_gives_the_model_then_exactly_one_question_or_none(strategy):
+    rig = Rig(strategy=strategy, tau=-0.28)
+    _, (demo,) = truth_and_demos("classic", 1)
+    assert rig.demo("s1", 0) == []
+    asked_ids = []
+    for step, action in enumerate(demo):
+        pending = rig.service.pending_question("s1")
+        out = rig.act("s1", 0, step, TASK.ids[action])
+        if pending is not None:  # nobody answers here: the new action withdraws it first
+            assert isinstance(out[0], QuestionExpired)
+            assert (out[0].question_id, out[0].reason) == (pending, "new_action")
+            out = out[1:]
+        assert [type(m) for m in out[:1]] == [ModelUpdated]
+        assert out[0].cause == "action" and (out[0].demo, out[0].step) == (0, step)
+        assert len(out) == 2 and isinstance(out[1], QuestionAsked | NoQuestion)
+        q = out[1]
+        if TASK.is_end(action):
+            assert isinstance(q, NoQuestion) and q.reason == "end"
+        elif strategy == "P":
+            assert isinstance(q, NoQuestion) and q.reason == "passive" and q.pool == []
+        elif strategy in ("A", "R"):
+            assert isinstance(q, QuestionAsked)
+        if isinstance(q, NoQuestion) and q.reason == "threshold":
+            assert q.best_score > q.tau == -0.28 and q.line and len(q.pool) > 0
+        if isinstance(q, QuestionAsked):
+            asked_ids.append(q.question_id)
+            core_q = question_from_message(TASK, q)
+            assert q.text == word_question(TASK, core_q)
+            assert [(o.answer, o.text) for o in q.options] == answer_options(TASK, core_q)
+            assert q.expected == max(q.probabilities, key=q.probabilities.get)
+            assert abs(sum(q.probabilities.values()) - 1) < 1e-9
+            assert out[0].questions_asked == len(asked_ids)
+            assert (q.tau is not None) == (strategy == "T")
+            assert (len(q.pool) > 0) == (strategy != "R")
+            if q.pool:
+                assert q.score == min(s.score for s in q.pool)
+    assert asked_ids == [f"q{n}" for n in range(1, len(asked_ids) + 1)]
+    if strategy in ("A", "R"):
+        assert len(asked_ids) == len(demo) - 1  # everything but the end action
+
+
+# -- the bus session is the in-process session, bit for bit ----------------------------------
+
+
+@pytest.mark.parametrize(
+    ("strategy", "user", "alternate"),
+    [("A", "classic", False), ("R", "deli", False), ("T", "garden", True), ("A", "stacked", True)],
+)
+def test_a_session_over_the_bus_equals_run_session(strategy, user, alternate):
+    truth, demos = truth_and_demos(user, 3)
+    seed, session = 11, "equal-1"
+    learner_rng, _ = session_generators(seed, session)
+    reference = Learner(TASK, ExactEngine(TASK.memberships), strategy=strategy, tau=-0.28,
+                        alternate_families=alternate, rng=learner_rng)
+    run_session(TASK, truth, demos, reference, DeterministicTeacher(truth, TASK.memberships))
+
+    rig = Rig(strategy=strategy, tau=-0.28, alternate_families=alternate, seed=seed)
+    rig.teach(session, DeterministicTeacher(truth, TASK.memberships))
+    out = rig.play(session, demos)
+
+    assert of(out, ErrorReported) == [] and of(out, QuestionExpired) == []
+    answered = [m for m in of(out, ModelUpdated) if m.cause == "answer"]
+    assert len(of(out, QuestionAsked)) == reference.questions_asked
+    assert len(answered) == reference.questions_asked  # every answer moved the model
+    last = of(out, ModelUpdated)[-1]
+    assert np.array_equal(np.array(last.start_alpha), reference.model.start)
+    assert np.array_equal(np.array(last.transition_alpha), reference.model.transitions)
+    start, transitions = rig.alphas(session)
+    assert np.array_equal(start, reference.model.start)
+    assert np.array_equal(transitions, reference.model.transitions)
+    assert last.questions_asked == reference.questions_asked
+
+
+def test_session_streams_depend_only_on_the_seed_and_the_session_name():
+    a1, e1 = session_generators(5, "s1")
+    a2, e2 = session_generators(5, "s1")
+    assert a1.integers(1 << 60) == a2.integers(1 << 60)
+    assert e1.integers(1 << 60) == e2.integers(1 << 60)
+    draws = {(seed, name): session_generators(seed, name)[0].integers(1 << 60)
+             for seed in (5, 6) for name in ("s1", "s2", "s", "s10")}
+    assert len(set(draws.values())) == len(draws)
+    with pytest.raises(ValueError, match="session name"):
+        session_generators(5, "bad name")
+
+
+# -- expiry ------------------------------------------------------------------------------------
+
+
+def test_a_new_action_expires_the_pending_question_and_its_late_answer_is_refused(caplog):
+    rig = Rig(strategy="A")
+    rig.demo("s1", 0)
+    (q1,) = of(rig.act("s1", 0, 0, "bread"), QuestionAsked)
+    out = rig.act("s1", 0, 1, "butter")
+    assert [type(m) for m in out] == [QuestionExpired, ModelUpdated, QuestionAsked]
+    assert (out[0].question_id, out[0].reason) == (q1.question_id, "new_action")
+    assert out[2].question_id == "q2"
+    before = rig.alphas("s1")
+    (error,) = rig.answer("s1", "q1", q1.expected)
+    assert isinstance(error, ErrorReported) and "expired (new_action)" in error.reason
+    assert len(warnings_of(caplog)) == 1
+    assert all(np.array_equal(a, b) for a, b in zip(before, rig.alphas("s1"), strict=True))
+    assert rig.service.pending_question("s1") == "q2"
+
+
+def test_the_end_of_a_demonstration_expires_the_pending_question():
+    rig = Rig(strategy="A")
+    rig.demo("s1", 0)
+    rig.act("s1", 0, 0, "bread")
+    rig.act("s1", 0, 1, "butter")
+    out = rig.demo("s1", 0, ends=True)
+    assert [(type(m), m.question_id, m.reason) for m in out] == [
+        (QuestionExpired, "q2", "demo_ended")
+    ]
+    assert rig.service.pending_question("s1") is None
+    # The interrupted demonstration is not continued: the next action is a start again.
+    start_before = rig.alphas("s1")[0].copy()
+    rig.demo("s1", 1)
+    rig.act("s1", 1, 0, "mayo")
+    assert rig.alphas("s1")[0][TASK.index("mayo")] == start_before[TASK.index("mayo")] + 1
+    # A new demonstration while a question is pending also withdraws it.
+    out = rig.demo("s1", 2)
+    assert [(type(m), m.reason) for m in out] == [(QuestionExpired, "demo_ended")]
+
+
+def test_an_unanswered_question_expires_after_the_timeout():
+    clock = FakeClock(1000.0)
+    rig = Rig(strategy="A", question_timeout_s=60, clock=clock)
+    rig.demo("s1", 0)
+    rig.act("s1", 0, 0, "bread")
+    rig.service.tick(1059.9)
+    assert rig.new_outputs() == []
+    rig.service.tick(1060.0)
+    out = rig.new_outputs()
+    assert [(type(m), m.question_id, m.reason) for m in out] == [(QuestionExpired, "q1", "timeout")]
+    rig.service.tick(5000.0)
+    assert rig.new_outputs() == []
+    (error,) = rig.answer("s1", "q1", "either")
+    assert isinstance(error, ErrorReported) and "expired (timeout)" in error.reason
+
+
+def test_a_zero_timeout_never_expires():
+    rig = Rig(strategy="A", question_timeout_s=0)
+    rig.demo("s1", 0)
+    rig.act("s1", 0, 0, "bread")
+    rig.service.tick(1e12)
+    assert rig.new_outputs() == [] and rig.service.pending_question("s1") == "q1"
+
+
+# -- bad input: one ErrorReported, one warning, nothing changed, the session goes on ----------
+
+
+def _bad_inputs(rig: Rig, ham_action: tuple[str, bytes], q3: QuestionAsked):
+    """name -> (key, payload, error session, words in the reason)."""
+    k = rig.key
+    good = ActionObserved(session="s1", seq=99, stamp_ns=1, demo=0, step=3, action="cheese")
+    wrong_answer = next(a for a in ("yes", "either") if a not in {o.answer for o in q3.options})
+    return {
+        "garbage": (k("s1", "action"), b"\x00\xffgarbage", "s1", "malformed"),
+        "not json object": (k("s1", "answer"), b"[1, 2]", "s1", "AnswerGiven"),
+        "wrong type for the key": (
+            k("s1", "action"),
+            encode(AnswerGiven(session="s1", seq=99, stamp_ns=1, question_id="q3", answer="no")),
+            "s1", "$.type",
+        ),
+        "action on the demo key": (k("s1", "demo"), encode(good), "s1", "$.type"),
+        "out of range step": (
+            k("s1", "action"), encode(good).replace(b'"step":3', b'"step":-1'), "s1", "$.step",
+        ),
+        "out of range seq": (
+            k("s1", "action"), encode(good).replace(b'"seq":99', b'"seq":-5'), "s1", "$.seq",
+        ),
+        "empty action": (
+            k("s1", "action"), encode(good).replace(b'"cheese"', b'""'), "s1", "$.action",
+        ),
+        "unknown action": (
+            k("s1", "action"), encode(good).replace(b'"cheese"', b'"pickles"'), "s1", "pickles",
+        ),
+        "session differs from the key": (
+            k("s1", "action"), encode(good).replace(b'"s1"', b'"s2"'), "s1", "'s2'",
+        ),
+        "answer the question does not accept": (
+            k("s1", "answer"),
+            encode(AnswerGiven(session="s1", seq=99, stamp_ns=1, question_id="q3",
+                               answer=wrong_answer)),
+            "s1", f"got {wrong_answer!r}",
+        ),
+        "unknown question": (
+            k("s1", "answer"),
+            encode(AnswerGiven(session="s1", seq=99, stamp_ns=1, question_id="q77", answer="no")),
+            "s1", "unknown question 'q77'",
+        ),
+        "expired question": (
+            k("s1", "answer"),
+            encode(AnswerGiven(session="s1", seq=99, stamp_ns=1, question_id="q1",
+                               answer="either")),
+            "s1", "'q1' has expired",
+        ),
+        "already answered question": (
+            k("s1", "answer"),
+            encode(AnswerGiven(session="s1", seq=99, stamp_ns=1, question_id="q2",
+                               answer="either")),
+            "s1", "'q2' was already answered",
+        ),
+        "duplicate message": (*ham_action, "s1", "duplicate"),
+        "replayed older message": (
+            k("s1", "action"), encode(good).replace(b'"seq":99', b'"seq":0'), "s1", "duplicate",
+        ),
+        "a channel the learner does not take": (
+            k("s1", "speech"), b'{"type":"utterance"}', "s1", "not 'speech'",
+        ),
+        "not a channel key": ("taskpref/nemo/s1/extra/action", encode(good), "unknown",
+                              "not a taskpref channel key"),
+        "bad session chunk": ("taskpref/nemo/bad session/action", encode(good), "unknown",
+                              "session name"),
+        "another robot": ("taskpref/other/s1/action", encode(good), "unknown", "robot 'other'"),
+    }
+
+
+def _setup_for_bad_inputs(rig: Rig):
+    """q1 expired, q2 answered, q3 pending after "ham"."""
+    rig.demo("s1", 0)
+    rig.act("s1", 0, 0, "bread")
+    (q2,) = of(rig.act("s1", 0, 1, "butter"), QuestionAsked)
+    assert of(rig.answer("s1", "q2", q2.expected), ModelUpdated)
+    (q3,) = of(rig.act("s1", 0, 2, "ham"), QuestionAsked)
+    ham = next((k, p) for k, p in reversed(rig.bus.published) if k.endswith("/action"))
+    return ham, q3
+
+
+BAD_INPUTS = [
+    "garbage", "not json object", "wrong type for the key", "action on the demo key",
+    "out of range step", "out of range seq", "empty action", "unknown action",
+    "session differs from the key", "answer the question does not accept", "unknown question",
+    "expired question", "already answered question", "duplicate message",
+    "replayed older message", "a channel the learner does not take", "not a channel key",
+    "bad session chunk", "another robot",
+]
+
+
+@pytest.mark.parametrize("case", BAD_INPUTS)
+def test_bad_input_is_reported_once_changes_nothing_and_the_session_goes_on(case, caplog):
+    rig = Rig(strategy="A")
+    ham, q3 = _setup_for_bad_inputs(rig)
+    cases = _bad_inputs(rig, ham, q3)
+    assert sorted(cases) == sorted(BAD_INPUTS)
+    key, payload, error_session, words = cases[case]
+    before = rig.alphas("s1")
+    caplog.clear()
+    with caplog.at_level(logging.INFO, logger=LOGGER):
+        out = rig.raw(key, payload)
+
+    assert [type(m) for m in out] == [ErrorReported], out
+    (error,) = out
+    assert error.key == key and error.service == "learner" and words in error.reason
+    assert error.session == error_session
+    assert rig.bus.published[-1][0] == keys.channel_key(ROBOT, error_session, "error")
+    (warning,) = warnings_of(caplog)
+    assert key in warning.getMessage()
+    after = rig.alphas("s1")
+    assert np.array_equal(before[0], after[0]) and np.array_equal(before[1], after[1])
+    assert rig.service.pending_question("s1") == "q3"
+
+    # The session completes: q3 is still answerable, and the demonstration goes to its end.
+    caplog.clear()
+    out = rig.answer("s1", "q3", q3.expected)
+    out += rig.act("s1", 0, 3, "cheese")
+    out += rig.act("s1", 0, 4, "serve")
+    out += rig.demo("s1", 0, ends=True)
+    assert of(out, ErrorReported) == [] and warnings_of(caplog) == []
+    assert [m.cause for m in of(out, ModelUpdated)][:1] == ["answer"]
+    assert isinstance(out[-1], NoQuestion) and out[-1].reason == "end"
+
+
+def test_an_internal_failure_rolls_the_session_back_and_is_reported_once(monkeypatch, caplog):
+    rig = Rig(strategy="A")
+    rig.demo("s1", 0)
+    rig.act("s1", 0, 0, "bread")
+    before = rig.alphas("s1")
+    learner = rig.service._sessions["s1"].learner
+
+    def broken_selection(*args, **kwargs):
+        raise FloatingPointError("the engine broke")
+
+    monkeypatch.setattr("taskpref.services.learner.core.learner.score_pool", broken_selection)
+    out = rig.act("s1", 0, 1, "butter")
+    assert [type(m) for m in out] == [ErrorReported] and "the engine broke" in out[0].reason
+    assert out[0].session == "s1" and out[0].key == rig.key("s1", "action")
+    after = rig.alphas("s1")
+    assert np.array_equal(before[0], after[0]) and np.array_equal(before[1], after[1])
+    assert rig.service.pending_question("s1") == "q1"  # the failed action did not expire it
+    assert rig.service._sessions["s1"].learner is not learner  # rebuilt from the checkpoint
+    monkeypatch.undo()
+    out = rig.act("s1", 0, 1, "butter")
+    assert [type(m) for m in out] == [QuestionExpired, ModelUpdated, QuestionAsked]
+
+
+# -- snapshots and restarts --------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(("strategy", "engine"), [("A", "exact"), ("R", "exact"),
+                                                  ("R", "montecarlo")])
+def test_a_restarted_learner_resumes_its_sessions_bit_for_bit(tmp_path, strategy, engine):
+    truth, demos = truth_and_demos("deli", 3, seed=8)
+    options = dict(strategy=strategy, seed=4, engine=engine, samples=4000)
+    reference = Rig(**options)
+    reference.teach("s1", DeterministicTeacher(truth, TASK.memberships))
+    reference.play("s1", demos)
+
+    rig = Rig(**options, snapshot_dir=tmp_path)
+    rig.teach("s1", DeterministicTeacher(truth, TASK.memberships))
+    rig.play("s1", demos[:1])
+    # Crash in the middle of demonstration 1, while a question waits for its answer.
+    rig.demo("s1", 1)
+    for step, action in enumerate(demos[1][:2]):
+        rig.act("s1", 1, step, TASK.ids[action])
+    rig.teacher = None
+    (pending,) = of(rig.act("s1", 1, 2, TASK.ids[demos[1][2]]), QuestionAsked)
+    last_model = rig.service._sessions["s1"].last_model
+    before = rig.alphas("s1")
+
+    rig.start_service()
+    rig.service.start()
+    (restored,) = rig.new_outputs()
+    assert isinstance(restored, ModelUpdated) and restored.cause == "restore"
+    assert restored.seq == last_model.seq + 1  # the restarted learner carries on numbering
+    assert np.array_equal(np.array(restored.transition_alpha), before[1])
+    assert rig.service.pending_question("s1") == pending.question_id
+    rig.service.start()
+    assert rig.new_outputs() == []  # announced once
+
+    rig.teacher = DeterministicTeacher(truth, TASK.memberships)
+    rig.reply(pending)  # the person answers the question asked before the restart
+    assert [m.cause for m in of(rig.drain(), ModelUpdated)] == ["answer"]
+    for step, action in enumerate(demos[1][3:], 3):
+        rig.act("s1", 1, step, TASK.ids[action])
+    rig.demo("s1", 1, ends=True)
+    rig.play("s1", demos[2:], first_demo=2)
+
+    for a, b in zip(rig.alphas("s1"), reference.alphas("s1"), strict=True):
+        assert np.array_equal(a, b)
+    assert (rig.service._sessions["s1"].learner.questions_asked
+            == reference.service._sessions["s1"].learner.questions_asked)
+
+
+def test_duplicates_are_still_detected_after_a_restart(tmp_path, caplog):
+    rig = Rig(strategy="A", snapshot_dir=tmp_path)
+    rig.demo("s1", 0)
+    rig.act("s1", 0, 0, "bread")
+    bread = next((k, p) for k, p in reversed(rig.bus.published) if k.endswith("/action"))
+    before = rig.alphas("s1")
+    rig.start_service()
+    out = rig.raw(*bread)
+    assert [type(m) for m in out] == [ModelUpdated, ErrorReported]  # restore, then the refusal
+    assert "duplicate" in out[1].reason and out[1].key == bread[0]
+    assert np.array_equal(rig.alphas("s1")[0], before[0])
+
+
+def test_a_snapshot_holds_the_session_and_is_written_atomically(tmp_path):
+    rig = Rig(strategy="A", snapshot_dir=tmp_path, seed=9)
+    rig.demo("s1", 0)
+    rig.act("s1", 0, 0, "bread")
+    path = snapshot_path(tmp_path, "s1")
+    snap = read_snapshot(path, TASK)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["s1.json"]  # no temporary left
+    assert snap.session == "s1" and snap.task == "sandwich" and snap.previous == "bread"
+    assert snap.pending.question_id == "q1" and snap.questions_asked == 1
+    assert snap.seen == {"demo": 0, "action": 0} and snap.sent == {"question": 1, "model": 1,
+                                                                    "error": 0}
+    assert snap.start_alpha[TASK.index("bread")] == 2.0
+    assert snap.config["seed"] == 9 and snap.rng.spawn_key[-1] == 0
+
+
+def test_an_unusable_snapshot_is_reported_once_and_the_session_starts_fresh(tmp_path, caplog):
+    (tmp_path / "s1.json").write_bytes(b"{not json")
+    with caplog.at_level(logging.INFO, logger=LOGGER):
+        rig = Rig(strategy="A", snapshot_dir=tmp_path)
+    (record,) = [r for r in caplog.records if r.levelno >= logging.ERROR]
+    message = record.getMessage()
+    assert str(tmp_path / "s1.json") in message and "starts fresh" in message
+    assert rig.service.sessions == []
+    assert (tmp_path / "s1.json.unusable").read_bytes() == b"{not json"  # kept for a look
+    rig.demo("s1", 0)
+    out = rig.act("s1", 0, 0, "bread")
+    assert of(out, ModelUpdated)[0].start_alpha[TASK.index("bread")] == 2.0
+    assert read_snapshot(tmp_path / "s1.json", TASK).questions_asked == 1
+
+
+def test_a_snapshot_of_another_task_is_refused(tmp_path, caplog):
+    other = Rig(task=Task.synthetic(5), strategy="A", snapshot_dir=tmp_path)
+    other.demo("s1", 0)
+    other.act("s1", 0, 0, "a0")
+    with caplog.at_level(logging.INFO, logger=LOGGER):
+        rig = Rig(strategy="A", snapshot_dir=tmp_path)
+    (record,) = [r for r in caplog.records if r.levelno >= logging.ERROR]
+    assert "s1.json" in record.getMessage() and "synthetic-5" in record.getMessage()
+    assert rig.service.sessions == []
+
+
+def test_a_snapshot_with_a_bad_value_is_refused_naming_the_field(tmp_path, caplog):
+    rig = Rig(strategy="A", snapshot_dir=tmp_path)
+    rig.demo("s1", 0)
+    rig.act("s1", 0, 0, "bread")
+    data = json.loads((tmp_path / "s1.json").read_text())
+    data["start_alpha"][0] = -1.0
+    (tmp_path / "s1.json").write_text(json.dumps(data))
+    with caplog.at_level(logging.INFO, logger=LOGGER):
+        Rig(strategy="A", snapshot_dir=tmp_path)
+    (record,) = [r for r in caplog.records if r.levelno >= logging.ERROR]
+    assert "$.start_alpha[0]" in record.getMessage()
+
+
+# -- queryables ----------------------------------------------------------------------------------
+
+
+def _query(rig: Rig, selector: str) -> bytes:
+    (reply,) = rig.bus.query(selector)
+    return reply[1]
+
+
+def test_the_model_queryable_answers_the_latest_model_or_an_error():
+    rig = Rig(strategy="A")
+    rig.demo("s1", 0)
+    (q1,) = of(rig.act("s1", 0, 0, "bread"), QuestionAsked)
+    rig.answer("s1", q1.question_id, q1.expected)
+    latest = decode(*rig.bus.messages(rig.key("s1", "model"))[-1])
+    reply = msgspec.json.decode(_query(rig, "taskpref/nemo/rpc/model?session=s1"),
+                                type=ModelUpdated)
+    assert reply == latest and reply.cause == "answer"
+    unknown = json.loads(_query(rig, "taskpref/nemo/rpc/model?session=s9"))
+    assert "unknown session 's9'" in unknown["error"] and unknown["sessions"] == ["s1"]
+    missing = json.loads(_query(rig, "taskpref/nemo/rpc/model"))
+    assert "session=<name>" in missing["error"]
+    rig.demo("s2", 0)
+    assert "no model update yet" in json.loads(
+        _query(rig, "taskpref/nemo/rpc/model?session=s2"))["error"]
+
+
+def test_the_explain_and_status_queryables_answer():
+    clock = FakeClock(50.0)
+    rig = Rig(strategy="A", clock=clock)
+    truth, demos = truth_and_demos("classic", 4)
+    rig.teach("s1", DeterministicTeacher(truth, TASK.memberships))
+    rig.play("s1", demos)
+    rig.teacher = None
+    rig.demo("s1", 4)
+    (pending,) = of(rig.act("s1", 4, 0, "bread"), QuestionAsked)
+    asked = rig.service._sessions["s1"].learner.questions_asked
+    assert pending.question_id == f"q{asked}"
+    clock.now = 62.5
+    explained = json.loads(_query(rig, "taskpref/nemo/rpc/explain?session=s1"))
+    assert explained["session"] == "s1"
+    assert explained["text"].startswith("You sometimes start by taking the bread (")
+    assert explained["lines"] == explain_lines(TASK, rig.service.model("s1"))
+    assert "error" in json.loads(_query(rig, "taskpref/nemo/rpc/explain?session=nope"))
+
+    status = json.loads(_query(rig, "taskpref/nemo/rpc/status"))
+    assert status["service"] == "learner" and status["robot"] == ROBOT
+    assert status["uptime_s"] == 12.5
+    (s1,) = status["sessions"]
+    assert s1 == {"session": "s1", "demo": 4, "step": 0, "questions_asked": asked,
+                  "pending": pending.question_id}
+    assert status["questions_asked"] == asked
+    assert status["pending_questions"] == [{"session": "s1", "question_id": pending.question_id,
+                                            "age_s": 12.5}]
+    assert status["config"]["strategy"] == "A"
+
+
+# -- explain(): the model in words ---------------------------------------------------------------
+
+
+def _task_with_usually() -> Task:
+    never, always = Falling(0.07, 0.015), Rising(0.85, 0.025)
+    usually = Window(0.5, 0.85, 0.025, 0.025)
+    memberships = Memberships.from_shapes(
+        {"never": never, "sometimes": Remainder((never, usually, always)), "usually": usually,
+         "always": always},
+        present=Rising(0.15, 0.02),
+    )
+    return Task(name="sandwich-usually", actions=TASK.actions, end_action="serve",
+                memberships=memberships)
+
+
+def test_explain_words_a_hand_built_model():
+    task = _task_with_usually()
+    model = TaskModel.from_prior(task)
+    k, ids = task.k, task.ids
+    model.start[:] = 1.5
+    model.start[ids.index("bread")] = 388.0  # 388 / 400 = 97%
+    row = np.full(k, 9.0)
+    row[ids.index("cheese")], row[ids.index("serve")] = 497.0, 140.0  # of 700: 71%, 20%
+    model.transitions[ids.index("ham")] = row
+    assert explain_lines(task, model) == [
+        "You always start by taking the bread (97%).",
+        "After adding ham you usually add cheese (71%), sometimes serve the sandwich (20%).",
+        "I am not sure yet what comes after taking the bread, spreading butter, spreading mayo,"
+        " adding salami, adding cheese, adding lettuce or adding tomato.",
+    ]
+    assert explain(task, model).startswith("You always start by taking the bread (97%). After")
+
+
+def test_explain_follows_the_tasks_adverbs_and_its_doubts():
+    model = TaskModel.from_prior(TASK)
+    assert explain_lines(TASK, model) == ["I have not learned anything yet."]
+    ham = TASK.index("ham")
+    model.transitions[ham] = np.full(TASK.k, 9.0)
+    model.transitions[ham][TASK.index("cheese")] = 497.0
+    model.transitions[ham][TASK.index("serve")] = 140.0
+    lines = explain_lines(TASK, model)
+    # The default adverbs have no "usually": 71% is "sometimes" by their memberships.
+    assert lines[:2] == [
+        "I am not sure yet how you start.",
+        "After adding ham you sometimes add cheese (71%), sometimes serve the sandwich (20%).",
+    ]
+    # One observation is not enough evidence.
+    model = TaskModel.from_prior(TASK)
+    model.observe(None, TASK.index("bread"))
+    assert explain_lines(TASK, model) == ["I have not learned anything yet."]
+    model.start[TASK.index("bread")] = 1e6
+    assert explain_lines(TASK, model)[0] == "You always start by taking the bread (>99%)."
+
+
+# -- configuration and the process ---------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "words"),
+    [
+        ("strategy", "X", "strategy"),
+        ("criterion", "kl", "criterion"),
+        ("engine", "gpu", "engine"),
+        ("tau", float("nan"), "tau"),
+        ("samples", 1, "samples"),
+        ("question_timeout_s", -1.0, "question_timeout_s"),
+        ("seed", -3, "seed"),
+        ("robot", "two words", "robot name"),
+    ],
+)
+def test_the_configuration_is_validated_once(field, value, words):
+    with pytest.raises(ValueError, match=words):
+        LearnerConfig(**{field: value})
+
+
+def test_command_line_options_become_a_config(tmp_path):
+    parser = argparse.ArgumentParser()
+    learner_main.add_learner_arguments(parser)
+    args = parser.parse_args(["--strategy", "A", "--tau", "-0.5", "--alternate",
+                              "--question-timeout", "0", "--snapshot-dir", str(tmp_path),
+                              "--seed", "7", "--engine", "montecarlo", "--samples", "5000"])
+    config = learner_main.learner_config(args, "robo")
+    assert (config.robot, config.strategy, config.tau, config.alternate_families) == (
+        "robo", "A", -0.5, True)
+    assert (config.question_timeout_s, config.snapshot_dir, config.seed) == (0.0, tmp_path, 7)
+    assert (config.engine, config.samples) == ("montecarlo", 5000)
+    off = learner_main.learner_config(parser.parse_args(["--no-snapshots"]), "robo")
+    assert off.snapshot_dir is None and off.strategy == "T"
+    with pytest.raises(ValueError, match="learner options: samples"):
+        learner_main.learner_config(parser.parse_args(["--samples", "1"]), "robo")
+
+
+class _RecordingBus(MemoryBus):
+    def __init__(self):
+        super().__init__()
+        self.calls: list[tuple[str, str]] = []
+
+    def subscribe(self, key_expr, handler):
+        self.calls.append(("subscribe", key_expr))
+        super().subscribe(key_expr, handler)
+
+    def serve(self, key_expr, handler):
+        self.calls.append(("serve", key_expr))
+        super().serve(key_expr, handler)
+
+    def alive(self, key):
+        self.calls.append(("alive", key))
+        super().alive(key)
+
+
+def test_the_process_announces_itself_only_after_subscribing(tmp_path):
+    bus = _RecordingBus()
+    stop = threading.Event()
+    stop.set()  # run_service returns at once, after subscribing
+    config = LearnerConfig(robot=ROBOT, snapshot_dir=tmp_path)
+    learner_main.run_on_bus(bus, TASK, config, stop)
+    kinds = [kind for kind, _ in bus.calls]
+    assert kinds == ["subscribe"] * 3 + ["serve"] * 3 + ["alive"]
+    assert bus.tokens == {"taskpref/nemo/alive/learner"}
+    assert {k for kind, k in bus.calls if kind == "subscribe"} == {
+        "taskpref/nemo/*/demo", "taskpref/nemo/*/action", "taskpref/nemo/*/answer"}
