@@ -27,12 +27,12 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-import os
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import msgspec
 import numpy as np
+from taskpref.services.atomic import write_atomically
 from taskpref.services.learner.core import Question, Task
 from taskpref.services.learner.core.questions import Kind
 
@@ -123,35 +123,9 @@ def snapshot_path(directory: Path, session: str) -> Path:
 
 
 def write_snapshot(path: Path, snapshot: SessionSnapshot) -> Path:
-    """Write atomically: temporary file beside `path`, fsync, os.replace, fsync the directory."""
-    path.parent.mkdir(parents=True, exist_ok=True)
+    """Write atomically (services.atomic): a restarted learner never reads half a snapshot."""
     data = msgspec.json.format(msgspec.json.encode(snapshot), indent=1) + b"\n"
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        with open(tmp, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    _fsync_directory(path.parent)
-    return path
-
-
-def _fsync_directory(directory: Path) -> None:
-    """Make the rename itself durable; not every platform lets a directory be opened."""
-    try:
-        fd = os.open(directory, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
+    return write_atomically(path, lambda f: f.write(data))
 
 
 def read_snapshot(path: Path, task: Task) -> SessionSnapshot:
