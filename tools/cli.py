@@ -18,6 +18,9 @@ COMMANDS = {
     "up": ("taskpref.tools.up", "start the router and every service; Ctrl-C stops them"),
     "simulate": ("taskpref.tools.simulate", "run the paper's simulation experiment"),
     "bench": ("taskpref.tools.bench", "time one question selection per engine"),
+    "bench-latency": (
+        "taskpref.tools.bench_latency", "time an action to the learner's question, across processes"
+    ),
     "schemas": ("taskpref.tools.export_schemas", "export the messages' JSON Schemas"),
     "router": ("taskpref.services.runtime.router", "run a Zenoh router"),
     "learner": ("taskpref.services.learner.main", "run the learner/selector service"),
