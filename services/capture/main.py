@@ -79,6 +79,14 @@ def run(args: argparse.Namespace) -> int:
         if not_up:
             log.error("%s: not starting: %s", SERVICE, not_up)
             return 1
+        # The learner's token coming up again (a restart) reaches the worker as a message.
+        # Declared after the wait: in zenoh 1.10.2 a liveliness subscriber with history,
+        # declared and undeclared on the same key in the same session (wait_for_liveliness),
+        # leaves an earlier subscriber deaf to the token's next appearance.
+        bus.watch_liveliness(
+            service.learner_alive_key,
+            lambda key, alive: inbox.put(key, b"") if alive else None, history=False,
+        )
         service.start()
         drive(bus, inbox, service, stop.event)
     return _outcome(service)

@@ -17,12 +17,23 @@ action is published only when the turn is over (with `wait_for_learner`); a turn
 `turn_timeout_s` is reported and stops the capture. When every demonstration is done,
 `finished` is set.
 
+A turn survives a restart of the learner. The process feeds the learner's liveliness token
+coming up (taskpref/<robot>/alive/learner, an empty payload) to `on_message`; if a turn is in
+flight, the capture asks the learner's rpc/status which messages of the session it has
+accepted and publishes again, byte for byte, what it lacks of the turn: the demo messages and
+the action published since the last turn ended, and the answer the dialogue gave to the
+turn's question (relayed, as received; held back until the learner has asked that question
+again, so that it never arrives before the action it answers). Messages of one turn that
+arrive out of order over different keys (a model update before its question) end the turn
+all the same.
+
 Actions come from an `ActionSource`: `VirtualActions` (a virtual user's demonstrations, see
 `demonstrations`) or `TerminalActions` (a person types them, one per line).
 """
 
 from __future__ import annotations
 
+import json
 import logging
 import sys
 import time
@@ -33,17 +44,26 @@ from typing import Protocol, TextIO
 
 import msgspec
 import numpy as np
-from taskpref.schemas.keys import SessionKeys, check_name, decoder_for, parse_channel_key
+from taskpref.schemas.keys import (
+    SessionKeys,
+    alive_key,
+    check_name,
+    decoder_for,
+    parse_channel_key,
+    rpc_key,
+)
 from taskpref.schemas.messages import (
     ActionObserved,
     AnswerGiven,
     DemoEnded,
     DemoStarted,
     ErrorReported,
+    Message,
     ModelUpdated,
     NoQuestion,
     QuestionAsked,
     QuestionExpired,
+    encode,
 )
 from taskpref.services.bus import Bus, MessageWriter
 from taskpref.services.dialogue.answerers import LineReader, seed_streams
@@ -66,6 +86,7 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 SERVICE = "capture"
+LEARNER = "learner"  # the service whose turns the capture waits for
 SOURCES = ("virtual", "terminal")
 
 
@@ -291,6 +312,13 @@ class CaptureService:
         self._open = False  # a demonstration is started and not ended
         self._turn: _Turn | None = None
         self._prompted = False
+        self.learner_alive_key = alive_key(config.robot, LEARNER)
+        # What a restarted learner may lack of the turn in flight (see the module doc):
+        self._in_flight: list[tuple[str, str, int, bytes]] = []  # key, channel, seq, payload
+        self._answers: dict[str, tuple[str, int, bytes, str]] = {}  # qid -> key, seq, payload,
+        # answer
+        self._ended: set[str] = set()  # questions whose end came before their question
+        self._relay_answer = False  # relay the answer once the question is asked again
 
     @property
     def done(self) -> bool:
@@ -313,6 +341,9 @@ class CaptureService:
             self._advance()
 
     def on_message(self, key: str, payload: bytes) -> None:
+        if key == self.learner_alive_key:
+            self._learner_back()
+            return
         try:
             _, session, channel = parse_channel_key(key)
         except ValueError as exc:
@@ -328,8 +359,10 @@ class CaptureService:
         if message.session != session:
             self._report(key, f"message of session {message.session!r} on this key")
             return
+        if isinstance(message, AnswerGiven):
+            self._answers[message.question_id] = (key, message.seq, payload, message.answer)
         if self._turn is not None and self._ends_turn(message, self._turn):
-            self._turn = None
+            self._turn_over()
             self._advance()
 
     def tick(self, now_s: float) -> None:
@@ -349,7 +382,7 @@ class CaptureService:
                     " capture stopped",
                 )
                 self.failed = "the learner did not take its turn in time"
-                self._turn = None
+                self._turn_over()
             return
         self._advance()  # a person may have typed the next action
 
@@ -364,18 +397,91 @@ class CaptureService:
                 turn.demo, turn.step
             ):
                 turn.question_id = qid
-            case ModelUpdated(cause="answer", question_id=qid) if qid == turn.question_id:
-                return qid is not None
-            case QuestionExpired(question_id=qid) if qid == turn.question_id:
-                return True
+                if self._relay_answer and qid in self._answers:
+                    self._relay_answer = False
+                    key, _, payload, _ = self._answers[qid]
+                    log.info("%s: relaying the answer to %s to the restarted learner",
+                             SERVICE, qid)
+                    self.writer.bus.publish(key, payload)
+                if qid in self._answers:  # the answer overtook its question
+                    turn.answered = True
+                    if self._answers[qid][3] == DONT_KNOW:
+                        return True
+                return qid in self._ended  # its end overtook it
+            case ModelUpdated(cause="answer", question_id=qid) if qid is not None:
+                if qid == turn.question_id:
+                    return True
+                self._ended.add(qid)
+            case QuestionExpired(question_id=qid):
+                if qid == turn.question_id:
+                    return True
+                self._ended.add(qid)
             case AnswerGiven(question_id=qid, answer=answer) if qid == turn.question_id:
                 turn.answered = True
                 return answer == DONT_KNOW
-            case ErrorReported(service=service, key=key) if turn.answered and (
+            case ErrorReported(service=service, key=key, reason=reason) if turn.answered and (
                 service != SERVICE and key == self.keys.answer
             ):
+                if reason.startswith("duplicate"):
+                    return False  # an old answer again (a restarted learner's recovery)
+                if "unknown question" in reason:
+                    # A restarted learner got the answer before the action it answers: it
+                    # will ask the question again, and then the answer is relayed to it.
+                    self._relay_answer = True
+                    return False
                 return True  # the answer was rejected or not folded in: no update will come
         return False
+
+    def _turn_over(self) -> None:
+        self._turn = None
+        self._in_flight.clear()
+        self._answers.clear()
+        self._ended.clear()
+        self._relay_answer = False
+
+    def _sent(self, key: str, channel: str, message: Message) -> None:
+        self._in_flight.append((key, channel, message.seq, encode(message)))
+
+    def _learner_back(self) -> None:
+        """The learner's token came up: give it again what it lacks of the turn in flight."""
+        turn = self._turn
+        if turn is None or self.done:
+            return
+        seen = self._learner_seen()
+        lacks = [(key, payload) for key, channel, seq, payload in self._in_flight
+                 if seen is None or seq > seen.get(channel, -1)]
+        for key, payload in lacks:
+            self.writer.bus.publish(key, payload)
+        answer = self._answers.get(turn.question_id) if turn.question_id else None
+        relay = answer is not None and (seen is None or answer[1] > seen.get("answer", -1))
+        if relay and seen is not None and not lacks:
+            self.writer.bus.publish(answer[0], answer[2])  # its question is pending there
+        else:
+            self._relay_answer = relay  # after the learner has asked the question again
+        turn.deadline_s = self.clock() + self.config.turn_timeout_s
+        log.warning(
+            "%s: the learner is back during the turn after demonstration %d step %d;"
+            " published again %d message(s) it lacked%s", SERVICE, turn.demo, turn.step,
+            len(lacks) + (relay and not self._relay_answer),
+            " (its last accepted: unknown)" if seen is None else "",
+        )
+
+    def _learner_seen(self) -> dict[str, int] | None:
+        """The learner's last accepted sequence number per input channel of this session
+        (rpc/status "seen"; {} for a session it does not know), None if it does not say."""
+        try:
+            replies = self.writer.bus.query(rpc_key(self.config.robot, "status"), timeout_s=2.0)
+        except Exception as exc:  # no reply: every message in flight goes again
+            log.warning("%s: rpc/status: %s", SERVICE, exc)
+            return None
+        for _, payload in replies:
+            try:
+                seen = json.loads(payload).get("seen")
+            except (ValueError, AttributeError):
+                continue
+            if isinstance(seen, dict):
+                return {str(c): int(n) for c, n in seen.get(self.config.session, {}).items()}
+        return None
 
     def _advance(self) -> None:
         """Publish what the source has until a turn must be waited for, or nothing is left."""
@@ -401,11 +507,12 @@ class CaptureService:
         if not self._open:
             self._open = True
             self.step = 0
-            self.writer.send(self.keys.demo, DemoStarted, session, demo=self.demo)
-        self.writer.send(
+            self._sent(self.keys.demo, "demo",
+                       self.writer.send(self.keys.demo, DemoStarted, session, demo=self.demo))
+        self._sent(self.keys.action, "action", self.writer.send(
             self.keys.action, ActionObserved, session,
             demo=self.demo, step=self.step, action=self.task.ids[action],
-        )
+        ))
         if c.wait_for_learner:
             self._turn = _Turn(self.demo, self.step, self.clock() + c.turn_timeout_s)
         self.step += 1
@@ -413,9 +520,9 @@ class CaptureService:
     def _end_demo(self) -> None:
         if not self._open:
             return  # "end" with nothing demonstrated: nothing to end
-        self.writer.send(
+        self._sent(self.keys.demo, "demo", self.writer.send(
             self.keys.demo, DemoEnded, self.config.session, demo=self.demo, actions=self.step
-        )
+        ))
         log.info("demonstration %d of %d done: %d actions",
                  self.demo + 1, self.config.demonstrations, self.step)
         self._open = False

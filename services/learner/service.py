@@ -11,7 +11,22 @@ in this order:
     tick             ->  QuestionExpired(timeout)        after question_timeout_s unanswered
     bad input        ->  ErrorReported on taskpref/<robot>/<session>/error, one warning log line,
                          nothing changed
-    restart          ->  ModelUpdated(restore) once per session resumed from its snapshot
+    restart          ->  ModelUpdated(restore) once per session resumed from its snapshot,
+                         after its outbox (below) if that was not known to be published
+
+Order across keys: Zenoh keeps each publisher's order, not the order between two keys, so an
+action may overtake the demo message published just before it. An action of another
+demonstration than the session's therefore restarts the chain itself (as DemoStarted would),
+and a demo message of an earlier demonstration, or a DemoStarted of one whose actions have
+been counted, changes nothing: it arrived late.
+
+Crash safety: every message's outputs are numbered and written into the session's snapshot
+(its "outbox") before they are published, and the snapshot is written again without them
+once they are out. A learner killed at any point restarts in a state that includes whatever
+a peer may have seen; an outbox it finds was perhaps never published, and it publishes it
+again (the same bytes: a duplicate at worst). rpc/status tells what it has accepted
+("seen": the last sequence number per session and input channel), so a peer can re-send what
+a restarted learner lacks (the capture does: services/capture/service.py).
 
 Queryables (`serve`): taskpref/<robot>/rpc/model, rpc/explain (both `session=<name>`) and
 rpc/status, answering JSON; an unknown session is a JSON object with an "error" field.
@@ -77,6 +92,7 @@ from taskpref.services.learner.core import (
 
 from .explain import explain_lines
 from .snapshot import (
+    Outgoing,
     PendingState,
     SessionSnapshot,
     SnapshotError,
@@ -289,6 +305,7 @@ class _Session:
     pending: _Pending | None = None
     closed: dict[str, str] = field(default_factory=dict)  # question id -> how it ended
     seen: dict[str, int] = field(default_factory=dict)  # input channel -> last accepted seq
+    counted: int | None = None  # the demonstration of the last action counted
     last_model: ModelUpdated | None = None
 
 
@@ -336,6 +353,7 @@ class LearnerService:
         self._config_fingerprint = config.fingerprint()
         self._started_s = clock()
         self._restored: list[str] = []
+        self._outboxes: dict[str, list[tuple[str, bytes]]] = {}  # restored, maybe unpublished
         self._announced = False
         self._load_snapshots()
 
@@ -369,8 +387,13 @@ class LearnerService:
             self._announced = True
             for name in self._restored:
                 s = self._sessions[name]
+                outbox = self._outboxes.pop(name, [])
+                if outbox:
+                    log.info("learner: session %s: publishing again the %d message(s) that may"
+                             " not have gone out before the restart", name, len(outbox))
+                for key, payload in outbox:
+                    self.bus.publish(key, payload)
                 self._send(s, [("model", ModelUpdated, self._model_fields(s, "restore"))])
-                self._save(s)
             self._restored = []
 
     # -- the two entry points of run_service ----------------------------------------------
@@ -398,7 +421,6 @@ class LearnerService:
                 for s in list(self._sessions.values()):
                     if s.pending is not None and now_s - s.pending.asked_s >= timeout:
                         self._send(s, [self._expire(s, "timeout")])
-                        self._save(s)
             except Exception:
                 log.exception("learner: internal error in tick")
 
@@ -449,6 +471,7 @@ class LearnerService:
                 "uptime_s": round(now - self._started_s, 3),
                 "sessions": sessions,
                 "questions_asked": sum(s.learner.questions_asked for s in self._sessions.values()),
+                "seen": {s.name: dict(s.seen) for s in self._sessions.values()},
                 "pending_questions": pending,
                 "rejected_messages": self.rejected,
                 "snapshot_failures": self.snapshot_failures,
@@ -518,7 +541,6 @@ class LearnerService:
             self._rollback(s, before, before_asked_s)
             raise
         self._send(s, out)
-        self._save(s)
 
     def _on_action(self, s: _Session, msg: ActionObserved) -> list[_Out]:
         try:
@@ -526,10 +548,14 @@ class LearnerService:
         except KeyError as exc:
             raise _Rejected(s.name, str(exc.args[0])) from None
         out: list[_Out] = []
+        if msg.demo != s.demo:
+            # Another demonstration than the session's: its DemoStarted is late or lost.
+            out += self._on_demo(s, DemoStarted(session=s.name, seq=0, stamp_ns=msg.stamp_ns,
+                                                demo=msg.demo), begins=True)
         if s.pending is not None:
             out.append(self._expire(s, "new_action"))
         turn = s.learner.observe(action)  # counts the action; drops the core's pending question
-        s.demo, s.step = msg.demo, msg.step
+        s.demo, s.step, s.counted = msg.demo, msg.step, msg.demo
         out.append(("model", ModelUpdated, self._model_fields(s, "action")))
         out.append(self._question(s, msg, action, turn))
         return out
@@ -566,6 +592,13 @@ class LearnerService:
         return out
 
     def _on_demo(self, s: _Session, msg: DemoStarted | DemoEnded, *, begins: bool) -> list[_Out]:
+        if msg.demo < s.demo or (begins and s.counted == msg.demo):
+            # Overtaken by an action of a later demonstration (or of this one): the chain was
+            # restarted by that action, and cutting it now would cut it in the middle.
+            log.info("learner: session %s: %s of demonstration %d came after the actions of"
+                     " demonstration %d; nothing to do", s.name, type(msg).__name__, msg.demo,
+                     s.counted if s.counted is not None else s.demo)
+            return []
         out = [self._expire(s, "demo_ended")] if s.pending is not None else []
         # Both ends restart the chain: an interrupted demonstration must not be continued
         # by the next one's first action (which is a start, counted in pi).
@@ -663,11 +696,23 @@ class LearnerService:
         return dict(service=self.config.service, key=key, reason=reason)
 
     def _send(self, s: _Session, out: list[_Out]) -> None:
+        """Number and stamp the outputs, write the snapshot with them as its outbox, publish
+        them, then write the snapshot without them (see the module doc: crash safety)."""
+        outbox: list[tuple[str, bytes]] = []
         for channel, message_type, fields in out:
             key = keys.channel_key(self.config.robot, s.name, channel)
-            message = self._writer.send(key, message_type, s.name, **fields)
+            seq = self._writer.next_seq(key)
+            self._writer.resume(key, seq + 1)
+            message = message_type(session=s.name, seq=seq, stamp_ns=self._writer.clock(),
+                                   **fields)
             if isinstance(message, ModelUpdated):
                 s.last_model = message
+            outbox.append((key, encode(message)))
+        self._save(s, outbox)
+        for key, payload in outbox:
+            self.bus.publish(key, payload)
+        if outbox:
+            self._save(s)
 
     def _reject(self, key: str, session: str | None, reason: str) -> None:
         """Bad input: exactly one warning line and one ErrorReported."""
@@ -695,7 +740,7 @@ class LearnerService:
             log.info("learner: session %s started", name)
         return s
 
-    def _snapshot_of(self, s: _Session) -> SessionSnapshot:
+    def _snapshot_of(self, s: _Session, outbox: list[tuple[str, bytes]] = ()) -> SessionSnapshot:
         learner, ids = s.learner, self.task.ids
         pending = None
         if s.pending is not None:
@@ -732,6 +777,7 @@ class LearnerService:
                   for c in OUTPUT_CHANNELS},
             rng=rng_state(learner.rng),
             engine_rng=None if engine_rng is None else rng_state(engine_rng),
+            outbox=[Outgoing(key=k, payload=p.decode()) for k, p in outbox],
         )
 
     def _from_snapshot(self, snap: SessionSnapshot, asked_s: float | None = None) -> _Session:
@@ -747,7 +793,8 @@ class LearnerService:
         if snap.engine_rng is not None and hasattr(learner.engine, "rng"):
             learner.engine.rng = restore_rng(snap.engine_rng)
         s = _Session(snap.session, learner, snap.demo, snap.step,
-                     closed=dict(snap.closed), seen=dict(snap.seen))
+                     closed=dict(snap.closed), seen=dict(snap.seen),
+                     counted=snap.demo if snap.previous is not None or snap.step > 0 else None)
         if snap.pending is not None:
             ps = snap.pending
             q = question_of(task, ps)
@@ -769,12 +816,12 @@ class LearnerService:
         restored.last_model = s.last_model
         self._sessions[s.name] = restored
 
-    def _save(self, s: _Session) -> None:
+    def _save(self, s: _Session, outbox: list[tuple[str, bytes]] = ()) -> None:
         if self.config.snapshot_dir is None:
             return
         path = snapshot_path(self.config.snapshot_dir, s.name)
         try:
-            write_snapshot(path, self._snapshot_of(s))
+            write_snapshot(path, self._snapshot_of(s, outbox))
         except OSError as exc:
             self.snapshot_failures += 1
             log.error("learner: cannot write snapshot %s: %s", path, exc)
@@ -800,6 +847,7 @@ class LearnerService:
                             _config_change(snap.config, self.config.describe()))
             self._sessions[session] = s
             self._restored.append(session)
+            self._outboxes[session] = [(o.key, o.payload.encode()) for o in snap.outbox]
             log.info("learner: session %s resumed from %s", session, path)
 
     def _unusable(self, path: Path, session: str, exc: Exception) -> None:

@@ -14,6 +14,9 @@ needs to carry on exactly where it stopped:
     sent                            the next sequence number per output channel, so the
                                     restarted learner does not repeat its own numbers
     rng, engine_rng                 the random streams, state and spawn counter included
+    outbox                          messages numbered and about to be published (key, JSON);
+                                    empty once they are out, re-published after a restart
+                                    otherwise
     task_fingerprint, config_fingerprint, config   what the snapshot was made with
 
 A write goes to a temporary file in the same directory, is fsynced, then moved over the
@@ -41,6 +44,7 @@ __all__ = [
     "SnapshotError",
     "RngState",
     "PendingState",
+    "Outgoing",
     "SessionSnapshot",
     "snapshot_path",
     "write_snapshot",
@@ -95,6 +99,13 @@ class PendingState(msgspec.Struct, frozen=True, kw_only=True):
     asked_ns: Count
 
 
+class Outgoing(msgspec.Struct, frozen=True, kw_only=True):
+    """A message of the outbox: its key and its JSON, as it is (or was) published."""
+
+    key: str
+    payload: str
+
+
 class SessionSnapshot(msgspec.Struct, frozen=True, kw_only=True):
     format: str = FORMAT
     session: str
@@ -116,6 +127,7 @@ class SessionSnapshot(msgspec.Struct, frozen=True, kw_only=True):
     sent: dict[str, Count] = {}
     rng: RngState
     engine_rng: RngState | None = None
+    outbox: list[Outgoing] = []
 
 
 def snapshot_path(directory: Path, session: str) -> Path:

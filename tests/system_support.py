@@ -1,0 +1,321 @@
+"""Helpers of tests/test_system.py: real service processes on loopback, and the same session
+computed in-process.
+
+`System` owns every process it starts (each `python -m taskpref.tools.cli <service>` in its
+own process group, its output in a log file) and a client bus of the test's own; leaving the
+`with` block closes the bus and stops every process: SIGTERM, then SIGKILL of its group
+after a grace period, whatever the test did. Readiness is always a liveliness token.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterable
+from contextlib import ExitStack, suppress
+from pathlib import Path
+
+import numpy as np
+from taskpref.schemas.files import default_task_path, load_task, load_user
+from taskpref.schemas.keys import SessionKeys, alive_key, decoder_for, rpc_key
+from taskpref.schemas.messages import Message, ModelUpdated
+from taskpref.services.capture.service import demonstrations
+from taskpref.services.dialogue.answerers import VirtualTeacher
+from taskpref.services.learner.service import LearnerConfig, new_learner
+from taskpref.services.runtime import ZenohBus, ZenohOptions, open_bus, wait_for_liveliness
+
+ROOT = Path(__file__).resolve().parent.parent
+TASK_PATH = default_task_path()
+USER_PATH = ROOT / "deploy" / "users" / "deli.toml"
+STARTUP_S = 20.0
+
+
+def free_port() -> int:
+    """A TCP port nobody listens on now (bound to port 0, then released)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+# -- processes ---------------------------------------------------------------------------------
+
+
+class Proc:
+    """`python -m taskpref.tools.cli <args>` in its own session; stdout+stderr to `log`."""
+
+    def __init__(self, name: str, args: list[str], log: Path):
+        self.name = name
+        self.args = args
+        self.log = log
+        self._log_file = open(log, "wb")  # noqa: SIM115 (closed in stop())
+        self.popen = subprocess.Popen(
+            [sys.executable, "-m", "taskpref.tools.cli", *args],
+            stdin=subprocess.DEVNULL, stdout=self._log_file, stderr=subprocess.STDOUT,
+            env=dict(os.environ, PYTHONUNBUFFERED="1"), start_new_session=True,
+        )
+
+    @property
+    def pid(self) -> int:
+        return self.popen.pid
+
+    @property
+    def running(self) -> bool:
+        return self.popen.poll() is None
+
+    def output(self) -> str:
+        return self.log.read_text(errors="replace")
+
+    def wait(self, timeout_s: float) -> int:
+        """The exit code; AssertionError with the log if still running after timeout_s."""
+        try:
+            return self.popen.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            raise AssertionError(
+                f"{self.name} (pid {self.pid}) still running after {timeout_s:g} s:\n"
+                + self.tail()
+            ) from None
+
+    def signal(self, sig: signal.Signals) -> None:
+        if self.running:
+            self.popen.send_signal(sig)
+
+    def kill(self) -> None:
+        """SIGKILL the process and anything it started in its process group."""
+        if self.popen.returncode is None:
+            with suppress(ProcessLookupError):
+                os.killpg(self.pid, signal.SIGKILL)
+            self.popen.wait()
+
+    def stop(self, grace_s: float = 5.0) -> int | None:
+        """SIGTERM, SIGKILL after grace_s; the exit code. Always closes the log."""
+        try:
+            if self.running:
+                self.popen.send_signal(signal.SIGTERM)
+                with suppress(subprocess.TimeoutExpired):
+                    self.popen.wait(timeout=grace_s)
+            self.kill()
+            return self.popen.returncode
+        finally:
+            self._log_file.close()
+
+    def tail(self, n: int = 60) -> str:
+        return "\n".join(self.output().splitlines()[-n:])
+
+
+class System:
+    """Processes of one robot on one router endpoint, and the test's own client bus.
+
+    with System(endpoint, robot, tmp_path) as sys_:
+        sys_.start_router(); sys_.start_learner(...); ...
+    """
+
+    def __init__(self, endpoint: str, robot: str, directory: Path):
+        self.endpoint = endpoint
+        self.robot = robot
+        self.dir = directory
+        self.procs: list[Proc] = []
+        self._stack = ExitStack()
+        self._bus: ZenohBus | None = None
+
+    def __enter__(self) -> System:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def close(self) -> None:
+        try:
+            self._stack.close()  # the client bus first: it is a client of our router
+        finally:
+            for p in reversed(self.procs):
+                p.stop()
+
+    # -- starting services ---------------------------------------------------------------
+
+    def start(self, name: str, args: list[str]) -> Proc:
+        n = sum(p.name == name for p in self.procs)
+        proc = Proc(name, args, self.dir / f"{name}{n or ''}.log")
+        self.procs.append(proc)
+        return proc
+
+    def connect_args(self) -> list[str]:
+        return ["--connect", self.endpoint, "--robot", self.robot,
+                "--connect-timeout", str(STARTUP_S)]
+
+    def start_router(self) -> Proc:
+        proc = self.start("router", ["router", "--listen", self.endpoint, "--robot", self.robot])
+        self.wait_alive("router", proc)
+        return proc
+
+    def start_learner(self, snapshot_dir: Path, seed: int, *extra: str, wait: bool = True) -> Proc:
+        proc = self.start("learner", [
+            "learner", *self.connect_args(), "--task", str(TASK_PATH), "--strategy", "T",
+            "--engine", "exact", "--seed", str(seed), "--snapshot-dir", str(snapshot_dir),
+            *extra,
+        ])
+        if wait:
+            self.wait_alive("learner", proc)
+        return proc
+
+    def start_dialogue(self, seed: int) -> Proc:
+        proc = self.start("dialogue", [
+            "dialogue", *self.connect_args(), "--task", str(TASK_PATH), "--answerer", "virtual",
+            "--user", str(USER_PATH), "--seed", str(seed), "--no-speech",
+        ])
+        self.wait_alive("dialogue", proc)
+        return proc
+
+    def start_capture(self, session: str, seed: int, demos: int, *extra: str) -> Proc:
+        return self.start("capture", [
+            "capture", *self.connect_args(), "--session", session, "--task", str(TASK_PATH),
+            "--source", "virtual", "--user", str(USER_PATH), "--seed", str(seed),
+            "--demos", str(demos), *extra,
+        ])
+
+    # -- the test's own client ---------------------------------------------------------------
+
+    @property
+    def bus(self) -> ZenohBus:
+        if self._bus is None:
+            options = ZenohOptions(connect=(self.endpoint,), robot=self.robot,
+                                   connect_timeout_s=STARTUP_S)
+            self._bus = self._stack.enter_context(open_bus(options))
+        return self._bus
+
+    def wait_alive(self, service: str, proc: Proc | None = None,
+                   timeout_s: float = STARTUP_S) -> None:
+        try:
+            wait_for_liveliness(self.bus, alive_key(self.robot, service), timeout_s)
+        except TimeoutError as exc:
+            log = f"\n{proc.name} log:\n{proc.tail()}" if proc is not None else ""
+            raise AssertionError(f"{exc}{log}") from None
+
+    def keys(self, session: str) -> SessionKeys:
+        return SessionKeys(self.robot, session)
+
+    def collect(self, session: str, channel: str,
+                condition: threading.Condition | None = None) -> Collector:
+        """Every message on the session's channel from now on, decoded, in arrival order.
+
+        Collectors given one `condition` wake each other's `wait_until`."""
+        collector = Collector(channel, condition)
+        self.bus.subscribe(getattr(self.keys(session), channel), collector.put)
+        return collector
+
+    def model(self, session: str, timeout_s: float = 5.0) -> ModelUpdated:
+        """The learner's answer to rpc/model?session=<session>, decoded."""
+        replies = self.bus.query(f"{rpc_key(self.robot, 'model')}?session={session}",
+                                 timeout_s=timeout_s)
+        assert len(replies) == 1, f"rpc/model: {len(replies)} replies: {replies!r}"
+        return decoder_for("model").decode(replies[0][1])
+
+    def logs(self) -> str:
+        return "\n".join(f"--- {p.name} (pid {p.pid}, rc {p.popen.returncode}) ---\n{p.tail()}"
+                         for p in self.procs)
+
+
+class Collector:
+    """A subscriber's messages in arrival order: (key, decoded message or None, payload)."""
+
+    def __init__(self, channel: str, condition: threading.Condition | None = None):
+        self.channel = channel
+        self._lock = condition or threading.Condition()
+        self.items: list[tuple[str, Message | None, bytes]] = []
+
+    def put(self, key: str, payload: bytes) -> None:
+        try:
+            message: Message | None = decoder_for(self.channel).decode(payload)
+        except Exception:
+            message = None
+        with self._lock:
+            self.items.append((key, message, payload))
+            self._lock.notify_all()
+
+    @property
+    def messages(self) -> list[Message]:
+        with self._lock:
+            return [m for _, m, _ in self.items if m is not None]
+
+    def payload_of(self, message: Message) -> bytes:
+        """The bytes `message` arrived as."""
+        with self._lock:
+            return next(p for _, m, p in self.items if m == message)
+
+    def wait_until(self, predicate: Callable[[list[Message]], bool], timeout_s: float,
+                   what: str) -> list[Message]:
+        deadline = time.monotonic() + timeout_s
+        with self._lock:
+            while True:
+                messages = [m for _, m, _ in self.items if m is not None]
+                if predicate(messages):
+                    return messages
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    raise AssertionError(f"{what}: not seen within {timeout_s:g} s")
+                self._lock.wait(remaining)
+
+
+# -- the same session, in-process --------------------------------------------------------------
+
+
+def in_process_session(session: str, seed: int, demos: int) -> ModelUpdated | dict:
+    """What the learner service should end a session with: the same core learner
+    (`new_learner`, strategy T, exact engine, the seed), the same demonstrations and the
+    virtual teacher's answers, played as core.experiment.run_session plays them.
+
+    Returns {"start_alpha", "transition_alpha" (float64 arrays), "questions_asked"}.
+    """
+    task = load_task(TASK_PATH)
+    user = load_user(USER_PATH, task)
+    learner = new_learner(task, LearnerConfig(strategy="T", engine="exact", seed=seed), session)
+    teacher = VirtualTeacher(task, user, seed).teacher  # DeterministicTeacher on seed's truth
+    for demo in demonstrations(task, user, seed, demos):
+        learner.begin_demonstration()
+        for action in demo:
+            turn = learner.observe(action)
+            if turn.question is not None:
+                learner.answer(turn.question, teacher.answer(turn.question))
+    return {
+        "start_alpha": np.array(learner.model.start, dtype=np.float64),
+        "transition_alpha": np.array(learner.model.transitions, dtype=np.float64),
+        "questions_asked": learner.questions_asked,
+    }
+
+
+def assert_same_model(model: ModelUpdated, expected: dict) -> None:
+    start = np.array(model.start_alpha, dtype=np.float64)
+    trans = np.array(model.transition_alpha, dtype=np.float64)
+    assert np.array_equal(start, expected["start_alpha"]), (
+        f"start alphas differ:\n service    {start.tolist()}\n in-process"
+        f" {expected['start_alpha'].tolist()}"
+    )
+    diff = np.argwhere(trans != expected["transition_alpha"])
+    assert np.array_equal(trans, expected["transition_alpha"]), (
+        f"transition alphas differ at {diff.tolist()}: service"
+        f" {[trans[tuple(i)] for i in diff]}, in-process"
+        f" {[expected['transition_alpha'][tuple(i)] for i in diff]}"
+    )
+    assert model.questions_asked == expected["questions_asked"]
+
+
+def pids_mentioning(text: str, exclude: Iterable[int] = ()) -> list[tuple[int, str]]:
+    """Processes whose command line contains `text` (from /proc), but not those excluded."""
+    skip = {os.getpid(), *exclude}
+    found = []
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit() or int(entry.name) in skip:
+            continue
+        try:
+            cmdline = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode(
+                errors="replace")
+            state = (entry / "stat").read_text().rsplit(")", 1)[1].split()[0]
+        except OSError:
+            continue
+        if text in cmdline and state != "Z":
+            found.append((int(entry.name), cmdline.strip()))
+    return found

@@ -1,0 +1,396 @@
+"""The whole system with real processes on loopback: router, learner, dialogue and capture as
+separate `taskpref` processes, a client bus of the test's own, multicast off, explicit
+endpoints (one free port per module, another for `taskpref up`).
+
+Readiness is always a liveliness token, never a sleep. Every process is stopped (SIGTERM,
+then SIGKILL of its process group) when its test ends, whatever happened; each test uses its
+own robot name, so nothing of one test reaches another on the shared router.
+
+1. The services learn, bit for bit, what the core learns in-process from the same pieces.
+2. A learner killed with SIGKILL in the middle of a turn and started again finishes the
+   session with the same model as 1.
+3. Malformed input on every input key of the learner and the dialogue: one ErrorReported
+   each, the model unchanged, and the session completes with the model of 1.
+4. `taskpref up` stops on SIGINT with exit code 0 and leaves no child behind.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import signal
+import threading
+from contextlib import suppress
+
+import msgspec
+import numpy as np
+import pytest
+from system_support import (
+    TASK_PATH,
+    USER_PATH,
+    Proc,
+    System,
+    assert_same_model,
+    free_port,
+    in_process_session,
+    pids_mentioning,
+)
+from taskpref.schemas.files import load_task, load_user
+from taskpref.schemas.keys import alive_key, decoder_for
+from taskpref.schemas.messages import (
+    ActionObserved,
+    AnswerGiven,
+    DemoEnded,
+    DemoStarted,
+    ErrorReported,
+    Message,
+    ModelUpdated,
+    NoQuestion,
+    QuestionAsked,
+    QuestionExpired,
+    encode,
+)
+from taskpref.services.bus import MessageWriter
+from taskpref.services.capture.service import demonstrations
+from taskpref.services.learner.core.questions import DONT_KNOW
+from taskpref.services.runtime import ZenohOptions, open_bus, wait_for_liveliness
+
+SEED = 2
+DEMOS = 3
+KILL_AT_ACTION = 6  # the learner is killed once it has published its model for this action
+SESSION_TIMEOUT_S = 60.0
+
+
+@pytest.fixture(scope="module")
+def router_endpoint(tmp_path_factory):
+    """One router for the module, on a free loopback port."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with System(endpoint, "router", tmp_path_factory.mktemp("router")) as system:
+        system.start_router()
+        yield endpoint
+
+
+@pytest.fixture
+def system(router_endpoint, tmp_path, request):
+    """Services of the test's own robot on the module's router, all stopped at the end."""
+    robot = re.sub(r"[^A-Za-z0-9_.\-]", "-", request.node.name)[:60]
+    with System(router_endpoint, robot, tmp_path) as s:
+        yield s
+
+
+def _finished(s: System, capture: Proc, timeout_s: float = SESSION_TIMEOUT_S) -> None:
+    code = capture.wait(timeout_s)
+    assert code == 0, f"capture exited with {code}\n{s.logs()}"
+
+
+# -- 1. the same model as in-process ---------------------------------------------------------
+
+
+def test_the_services_learn_what_the_core_learns_in_process(system, tmp_path):
+    s = system
+    s.start_learner(tmp_path / "snapshots", SEED)
+    s.start_dialogue(SEED)
+    errors = s.collect("it1", "error")
+    questions = s.collect("it1", "question")
+
+    _finished(s, s.start_capture("it1", SEED, DEMOS))
+
+    expected = in_process_session("it1", SEED, DEMOS)
+    model = s.model("it1")
+    assert_same_model(model, expected)
+    assert expected["questions_asked"] > 0  # the dialogue had to answer for this to hold
+    assert sum(isinstance(m, QuestionAsked) for m in questions.messages) == model.questions_asked
+    assert errors.messages == [], errors.messages
+
+
+# -- 2. the learner killed in the middle of a turn, then started again ------------------------
+
+# When to SIGKILL the learner, once it has published its model for action KILL_AT_ACTION:
+# at once (it is then publishing that action's question or no-question), or when the
+# dialogue's next answer appears (the learner is receiving or folding it in), or when the
+# learner's next model update by an answer appears (it is writing its snapshot; the capture
+# has gone on to the next action).
+KILL_WHEN = {"model": "model", "answer": "answer", "update": "model"}
+
+
+@pytest.mark.parametrize("when", list(KILL_WHEN))
+def test_a_learner_killed_mid_session_and_restarted_ends_with_the_same_model(
+    system, tmp_path, when
+):
+    s = system
+    session = f"it2-{when}"
+    snapshots = tmp_path / "snapshots"
+    learner = s.start_learner(snapshots, SEED)
+    s.start_dialogue(SEED)
+    killed = threading.Event()
+    modelled = []  # the actions the learner published its model for
+
+    def trigger(key: str, payload: bytes) -> None:
+        channel = key.rsplit("/", 1)[1]
+        m = decoder_for(channel).decode(payload)
+        if isinstance(m, ModelUpdated) and m.cause == "action":
+            modelled.append(m)
+        if killed.is_set() or len(modelled) < KILL_AT_ACTION or channel != KILL_WHEN[when]:
+            return
+        if when == "model" or (when == "answer" and isinstance(m, AnswerGiven)) or (
+            when == "update" and isinstance(m, ModelUpdated) and m.cause == "answer"
+        ):
+            learner.popen.send_signal(signal.SIGKILL)  # at once, on the transport thread
+            killed.set()
+
+    s.bus.subscribe(s.keys(session).model, trigger)
+    s.bus.subscribe(s.keys(session).answer, trigger)
+    capture = s.start_capture(session, SEED, DEMOS, "--turn-timeout", "40")
+
+    assert killed.wait(SESSION_TIMEOUT_S), f"the learner was not killed ({when})\n{s.logs()}"
+    assert learner.wait(5.0) == -signal.SIGKILL
+    assert capture.running, f"capture did not wait for the learner\n{s.logs()}"
+    restarted = s.start_learner(snapshots, SEED)
+    _finished(s, capture)
+
+    assert f"session {session} resumed from" in restarted.output()
+    # The capture had a turn in flight when the learner died, and handed it over again.
+    assert "the learner is back during the turn" in capture.output(), capture.tail()
+    assert_same_model(s.model(session), in_process_session(session, SEED, DEMOS))
+
+
+# -- 3. malformed input on every input key ----------------------------------------------------
+
+
+class Player:
+    """Plays the virtual user's demonstrations from the test's own client, as the capture
+    does: after each action it waits until the learner's turn is over (NoQuestion, or the
+    question and then its answer folded in), whatever order the keys deliver them in."""
+
+    def __init__(self, s: System, session: str):
+        self.s = s
+        self.session = session
+        self.keys = s.keys(session)
+        self.writer = MessageWriter(s.bus)
+        changed = threading.Condition()  # any of the four wakes a wait for the turn
+        self.questions = s.collect(session, "question", changed)
+        self.models = s.collect(session, "model", changed)
+        self.answers = s.collect(session, "answer", changed)
+        self.speech = s.collect(session, "speech", changed)
+        self.last: dict[str, bytes] = {}  # channel -> the last good message published
+
+    def send(self, channel: str, message_type: type[Message], **fields) -> Message:
+        m = self.writer.send(getattr(self.keys, channel), message_type, self.session, **fields)
+        self.last[channel] = encode(m)
+        return m
+
+    def act(self, demo: int, step: int, action: str) -> None:
+        self.send("action", ActionObserved, demo=demo, step=step, action=action)
+        self.questions.wait_until(lambda _: self._turn_over(demo, step), 20.0,
+                                  f"the learner's turn after demo {demo} step {step}")
+
+    def play(self, demo: int, actions: list[str], first_step: int = 0) -> None:
+        for step, action in enumerate(actions, first_step):
+            self.act(demo, step, action)
+
+    def _turn_over(self, demo: int, step: int) -> bool:
+        questions = self.questions.messages
+        if any(isinstance(m, NoQuestion) and (m.demo, m.step) == (demo, step) for m in questions):
+            return True
+        asked = [m.question_id for m in questions
+                 if isinstance(m, QuestionAsked) and (m.demo, m.step) == (demo, step)]
+        if not asked:
+            return False
+        qid = asked[-1]
+        return (
+            any(isinstance(m, ModelUpdated) and m.cause == "answer" and m.question_id == qid
+                for m in self.models.messages)
+            or any(isinstance(m, QuestionExpired) and m.question_id == qid for m in questions)
+            or any(m.question_id == qid and m.answer == DONT_KNOW for m in self.answers.messages)
+        )
+
+    def counts(self) -> tuple[int, int, int]:
+        """(model updates, answers, feedback lines) so far."""
+        feedback = sum(u.role == "feedback" for u in self.speech.messages)
+        return len(self.models.messages), len(self.answers.messages), feedback
+
+
+def _seq(payload: bytes, seq: int) -> bytes:
+    """The same message with `seq` as its sequence number (out of range if negative)."""
+    out, n = re.subn(rb'"seq":\d+', f'"seq":{seq}'.encode(), payload, count=1)
+    assert n == 1
+    return out
+
+
+def test_malformed_input_is_one_error_each_and_changes_nothing(system, tmp_path):
+    s = system
+    session = "it3"
+    s.start_learner(tmp_path / "snapshots", SEED)
+    s.start_dialogue(SEED)
+    errors = s.collect(session, "error")
+    player = Player(s, session)
+    task = load_task(TASK_PATH)
+    demos = [[task.ids[a] for a in d]
+             for d in demonstrations(task, load_user(USER_PATH, task), SEED, DEMOS)]
+
+    # Demonstration 0 in full, then two actions of demonstration 1: no turn is in flight.
+    player.send("demo", DemoStarted, demo=0)
+    player.play(0, demos[0])
+    player.send("demo", DemoEnded, demo=0, actions=len(demos[0]))
+    player.send("demo", DemoStarted, demo=1)
+    player.play(1, demos[1][:2])
+
+    folded = [m for m in player.models.messages if m.cause == "answer"]
+    asked = [m for m in player.questions.messages if isinstance(m, QuestionAsked)]
+    assert folded and asked, "the session needs an answered question by now"
+    answered = folded[-1].question_id
+    qa = asked[-1]
+    if qa.kind in ("PFQ", "FFQ", "SFQ"):
+        unknown_question = msgspec.structs.replace(qa, question_id="q900", post="pickles")
+    else:
+        unknown_question = msgspec.structs.replace(qa, question_id="q900",
+                                                   choices=[qa.choices[0], "pickles"])
+    last_answer = player.answers.payload_of(player.answers.messages[-1])
+    last_model = player.models.payload_of(folded[-1])
+    k = player.keys
+    good_action = encode(ActionObserved(session=session, seq=1000, stamp_ns=1, demo=1, step=2,
+                                        action=demos[1][2]))
+
+    def answer(qid: str) -> bytes:
+        return encode(AnswerGiven(session=session, seq=1000, stamp_ns=1, question_id=qid,
+                                  answer="no"))
+
+    # (key, payload, the service that must report it or None, words of its reason)
+    bad = [
+        (k.demo, b"\x00\xff garbage", "learner", "not a valid"),
+        (k.demo, good_action, "learner", "$.type"),
+        (k.demo, _seq(player.last["demo"], -1), "learner", "$.seq"),
+        (k.demo, player.last["demo"], "learner", "duplicate"),
+        (k.action, b"{not json", "learner", "not a valid"),
+        (k.action, answer(answered), "learner", "$.type"),
+        (k.action, _seq(good_action, -1), "learner", "$.seq"),
+        (k.action, good_action.replace(demos[1][2].encode(), b"pickles"), "learner", "pickles"),
+        (k.action, player.last["action"], "learner", "duplicate"),
+        (k.answer, b"", "learner", "not a valid"),
+        (k.answer, player.last["demo"], "learner", "$.type"),
+        (k.answer, _seq(answer("q900"), -1), "learner", "$.seq"),
+        (k.answer, answer("q900"), "learner", "unknown question 'q900'"),
+        (k.answer, answer(answered), "learner", f"'{answered}' was already answered"),
+        (k.answer, last_answer, "learner", "duplicate"),
+        # The dialogue takes a repeated question or model update silently (a restarted
+        # learner may publish one again): no error, no second answer, no second feedback.
+        # Each comes before an erroring message on its key, which the dialogue then handles
+        # after it: when that error is in, the repeat has been handled.
+        (k.question, player.questions.payload_of(qa), None, ""),
+        (k.question, b"\xff\xfe", "dialogue", "not a question message"),
+        (k.question, good_action, "dialogue", "$.type"),
+        (k.question, _seq(player.questions.payload_of(qa), -1), "dialogue", "$.seq"),
+        (k.question, encode(unknown_question), "dialogue", "pickles"),
+        (k.model, last_model, None, ""),
+        (k.model, b"[]", "dialogue", "not a model message"),
+        (k.model, answer(answered), "dialogue", "$.type"),
+        (k.model, _seq(last_model, -1), "dialogue", "$.seq"),
+    ]
+    expected = [(key, service, words) for key, _, service, words in bad if service]
+    before, counts = s.model(session), player.counts()
+    # What the test itself publishes on the model and answer keys it also receives.
+    mine = {c: sum(_decodes(c, p) for key, p, _, _ in bad if key == getattr(k, c))
+            for c in ("model", "answer")}
+
+    for key, payload, _, _ in bad:
+        s.bus.publish(key, payload)
+    got = errors.wait_until(lambda m: len(m) >= len(expected), 10.0,
+                            f"{len(expected)} error reports")
+
+    _match_errors(got, expected)
+    after = s.model(session)
+    assert after == before  # the same ModelUpdated, seq and all: nothing was published
+    assert player.counts() == (counts[0] + mine["model"], counts[1] + mine["answer"], counts[2])
+
+    # The session goes on to its end, and ends where the core ends without the bad input.
+    player.play(1, demos[1][2:], first_step=2)
+    player.send("demo", DemoEnded, demo=1, actions=len(demos[1]))
+    player.send("demo", DemoStarted, demo=2)
+    player.play(2, demos[2])
+    player.send("demo", DemoEnded, demo=2, actions=len(demos[2]))
+    assert_same_model(s.model(session), in_process_session(session, SEED, DEMOS))
+    _match_errors(errors.messages, expected)  # and not one more
+
+
+def _decodes(channel: str, payload: bytes) -> bool:
+    try:
+        decoder_for(channel).decode(payload)
+    except msgspec.DecodeError:
+        return False
+    return True
+
+
+def _match_errors(got: list[ErrorReported], expected: list[tuple[str, str, str]]) -> None:
+    """Each expected (key, service, words) matched by exactly one report, none left over."""
+    left = list(got)
+    for key, service, words in expected:
+        match = next((e for e in left if e.key == key and e.service == service
+                      and words in e.reason), None)
+        assert match is not None, (
+            f"no report by the {service} about {key} with {words!r}; reports:\n"
+            + "\n".join(f"  {e.service} {e.key}: {e.reason}" for e in got)
+        )
+        left.remove(match)
+    assert left == [], "reports not asked for:\n" + "\n".join(
+        f"  {e.service} {e.key}: {e.reason}" for e in left)
+
+
+# -- 4. `taskpref up` stops on SIGINT --------------------------------------------------------
+
+
+def test_up_stops_cleanly_on_sigint_and_leaves_no_child(tmp_path):
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    robot = "up-test"
+    up = Proc("up", ["up", "--endpoint", endpoint, "--robot", robot, "--answerer", "virtual",
+                     "--snapshot-dir", str(tmp_path / "snapshots")], tmp_path / "up.log")
+    children: dict[str, int] = {}
+    try:
+        options = ZenohOptions(connect=(endpoint,), robot=robot, connect_timeout_s=20.0)
+        with open_bus(options) as bus:
+            wait_for_liveliness(
+                bus, [alive_key(robot, "learner"), alive_key(robot, "dialogue")], 30.0)
+        children = {name: int(pid) for name, pid in
+                    re.findall(r"started (\w+) \(pid (\d+)\)", up.output())}
+        assert set(children) == {"router", "learner", "dialogue"}, up.tail()
+        assert pids_mentioning(endpoint), "the children's command lines name the endpoint"
+
+        up.signal(signal.SIGINT)
+        code = up.wait(15.0)
+
+        assert code == 0, up.tail()
+        alive = [(n, pid) for n, pid in children.items() if _running(pid)]
+        assert alive == [], f"children still running: {alive}\n{up.tail()}"
+        assert pids_mentioning(endpoint) == []
+        for name in children:
+            assert f"{name} exited with code 0" in up.output(), up.tail()
+    finally:
+        up.stop()
+        for pid in children.values():  # only what this test's `up` started, by pid
+            if _running(pid):
+                with suppress(ProcessLookupError):
+                    os.kill(pid, signal.SIGKILL)
+
+
+def _running(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+def test_helpers_compare_models_strictly():
+    """assert_same_model fails on the smallest difference (so tests 1-3 can fail)."""
+    expected = in_process_session("it1", SEED, 1)
+    model = ModelUpdated(
+        session="it1", seq=0, stamp_ns=0, cause="action", demo=0, step=0,
+        actions=["a"], start_alpha=expected["start_alpha"].tolist(),
+        transition_alpha=expected["transition_alpha"].tolist(), start_mean=[1.0],
+        transition_mean=[[1.0]], start_entropy=0.0, row_entropy=[0.0], total_entropy=0.0,
+        questions_asked=expected["questions_asked"],
+    )
+    assert_same_model(model, expected)
+    nudged = dict(expected, start_alpha=np.nextafter(expected["start_alpha"], np.inf))
+    with pytest.raises(AssertionError, match="start alphas differ"):
+        assert_same_model(model, nudged)
