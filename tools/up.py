@@ -14,6 +14,7 @@ import json
 import logging
 import sys
 import threading
+import time
 from pathlib import Path
 
 from taskpref.schemas import keys
@@ -57,7 +58,9 @@ def add_arguments(parser: argparse.ArgumentParser, *, demo: bool = False) -> Non
     g.add_argument("--speech", action="store_true", help="speak through espeak-ng if present")
     if demo:
         g = parser.add_argument_group("demo")
-        g.add_argument("--session", default="demo", help="session name (default demo)")
+        g.add_argument("--session", default=None,
+                       help="session name (default: demo-<date>-<time>, a new session each"
+                            " run; a learner resumes a session it has a snapshot of)")
         g.add_argument("--demos", type=int, default=3, help="demonstrations (default 3)")
 
 
@@ -68,6 +71,10 @@ def _default_user() -> Path:
 
 def _validate(args: argparse.Namespace) -> None:
     keys.check_name("robot", args.robot)
+    if hasattr(args, "session"):
+        if args.session is None:
+            args.session = time.strftime("demo-%Y%m%d-%H%M%S")
+        keys.check_name("session", args.session)
     if "/" not in args.endpoint:
         raise ValueError(f"--endpoint {args.endpoint!r}: expected proto/address, e.g."
                          f" {DEFAULT_ENDPOINT}")
