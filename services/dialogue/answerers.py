@@ -26,6 +26,8 @@ from taskpref.services.learner.core.task import Task
 from taskpref.services.learner.core.teachers import DeterministicTeacher, NoisyTeacher
 from taskpref.services.learner.core.virtual_users import VirtualUser
 
+from .speech import Closing
+
 __all__ = [
     "SeedStreams",
     "seed_streams",
@@ -100,21 +102,10 @@ class Answerer(Protocol):
     def close(self) -> None: ...
 
 
-class _Closing:
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
-
-    def close(self) -> None:
-        pass
-
-
 # -- the virtual teacher -----------------------------------------------------------------
 
 
-class VirtualTeacher(_Closing):
+class VirtualTeacher(Closing):
     """Answers from a ground truth: a passive learner on `truth_demonstrations` of the user.
 
     teacher: TeacherConfig ("expert" = DeterministicTeacher, "noisy" = NoisyTeacher with its
@@ -167,7 +158,7 @@ class VirtualTeacher(_Closing):
 # -- the terminal ------------------------------------------------------------------------
 
 
-class LineReader(_Closing):
+class LineReader(Closing):
     """Reads lines of a stream on a daemon thread; `get` takes one without blocking.
 
     A blocked read cannot be interrupted, so the thread is a daemon: it ends with the process.
@@ -221,7 +212,7 @@ def parse_choice(line: str, options: tuple[tuple[str, str], ...]) -> str | None:
     return None
 
 
-class TerminalAnswerer(_Closing):
+class TerminalAnswerer(Closing):
     """A person at a terminal: each question is printed with numbered options; a line answers.
 
     A line answers the question on screen when the worker polls (the latest question asked

@@ -41,7 +41,9 @@ class Speaker(Protocol):
     def close(self) -> None: ...
 
 
-class _Closing:
+class Closing:
+    """A context manager that calls close() on exit (speakers and answerers own threads)."""
+
     def __enter__(self):
         return self
 
@@ -52,14 +54,14 @@ class _Closing:
         pass
 
 
-class SilentSpeaker(_Closing):
+class SilentSpeaker(Closing):
     """Speech off: says nothing, spawns nothing."""
 
     def say(self, text: str) -> bool:
         return False
 
 
-class TextSpeaker(_Closing):
+class TextSpeaker(Closing):
     """No TTS engine: the line is written to a stream (stdout by default)."""
 
     def __init__(self, out: TextIO | None = None):
@@ -70,7 +72,7 @@ class TextSpeaker(_Closing):
         return False
 
 
-class EspeakSpeaker(_Closing):
+class EspeakSpeaker(Closing):
     """espeak-ng in a subprocess, one line at a time, on a speech thread of its own.
 
     executable: path of espeak-ng.
