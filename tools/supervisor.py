@@ -7,6 +7,7 @@ sends SIGTERM, waits, and kills what is still running after the grace period.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import signal
@@ -24,6 +25,7 @@ class Child:
     name: str
     argv: list[str]
     process: subprocess.Popen = field(repr=False)
+    interactive: bool = False
 
     @property
     def running(self) -> bool:
@@ -44,16 +46,21 @@ class Supervisor:
     def __exit__(self, *exc) -> None:
         self.stop_all()
 
-    def start(self, name: str, args: list[str]) -> Child:
-        """Start `taskpref <args>` as a child process; its output goes to ours."""
+    def start(self, name: str, args: list[str], *, interactive: bool = False) -> Child:
+        """Start `taskpref <args>` as a child process; its output goes to ours.
+
+        interactive: the child reads this terminal (a person answering), so it shares our
+        stdin and stays in the foreground process group (elsewhere reading would stop it).
+        """
         argv = [sys.executable, "-m", "taskpref.tools.cli", *args]
         env = dict(os.environ if self.env is None else self.env)
         env.setdefault("PYTHONUNBUFFERED", "1")
-        # Own process group: a Ctrl-C in the terminal reaches `up`, which stops the
-        # children in order, instead of reaching every child at once.
-        process = subprocess.Popen(argv, env=env, stdin=subprocess.DEVNULL,
-                                   start_new_session=True)
-        child = Child(name, argv, process)
+        # Otherwise its own process group: a Ctrl-C in the terminal reaches `up`, which
+        # stops the children in order, instead of reaching every child at once.
+        process = subprocess.Popen(argv, env=env,
+                                   stdin=None if interactive else subprocess.DEVNULL,
+                                   start_new_session=not interactive)
+        child = Child(name, argv, process, interactive)
         self.children.append(child)
         log.info("started %s (pid %d): %s", name, process.pid, " ".join(args))
         return child
@@ -64,6 +71,11 @@ class Supervisor:
 
     def stop(self, child: Child) -> int:
         """SIGTERM, then SIGKILL after the grace period; returns the exit code."""
+        if child.running and child.interactive:
+            # It shares our terminal: a Ctrl-C reached it too and it is stopping already;
+            # a SIGTERM now would be its second signal, which forces an exit without cleanup.
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                child.process.wait(timeout=1.0)
         if child.running:
             child.process.send_signal(signal.SIGTERM)
             try:

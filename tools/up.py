@@ -152,7 +152,8 @@ def _start_services(sup: Supervisor, bus, args: argparse.Namespace) -> None:
                           "--seed", str(args.seed), "--snapshot-dir", str(args.snapshot_dir)])
     dialogue = ["dialogue", *connect, "--task", str(args.task), "--answerer", args.answerer,
                 "--user", str(args.user), "--seed", str(args.seed)]
-    sup.start("dialogue", dialogue + ([] if args.speech else ["--no-speech"]))
+    sup.start("dialogue", dialogue + ([] if args.speech else ["--no-speech"]),
+              interactive=args.answerer == "terminal")
     wait_for_liveliness(
         bus, [keys.alive_key(args.robot, s) for s in ("learner", "dialogue")],
         args.startup_timeout,
