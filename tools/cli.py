@@ -26,6 +26,7 @@ COMMANDS = {
     "learner": ("taskpref.services.learner.main", "run the learner/selector service"),
     "dialogue": ("taskpref.services.dialogue.main", "run the dialogue (robot speech) service"),
     "capture": ("taskpref.services.capture.main", "run the capture (action stream) service"),
+    "record": ("taskpref.services.recorder.main", "record every message of a robot into MCAP"),
 }
 
 

@@ -1,0 +1,1 @@
+"""The recorder: every channel message of one robot into an MCAP file (`taskpref record`)."""

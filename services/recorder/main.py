@@ -1,0 +1,96 @@
+"""Record every message of one robot into an MCAP file, until Ctrl-C or SIGTERM.
+
+    taskpref record                                  # out/recordings/<robot>-<date>-<time>.mcap
+    taskpref record --robot r1 --out study-1.mcap --connect tcp/10.0.0.2:7447
+
+Subscribes to taskpref/<robot>/** with the publishers' caches (what they still hold from
+before the recorder started is recorded too), then holds the liveliness token
+taskpref/<robot>/alive/recorder. One MCAP channel per key, JSON messages with their
+channel's JSON Schema, zstd chunks flushed every second; the file is finished (summary,
+footer) on SIGINT/SIGTERM, and the messages and bytes per channel are logged.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import threading
+import time
+from pathlib import Path
+
+from taskpref.schemas import keys
+from taskpref.schemas.files import default_task_path, load_task
+from taskpref.services.bus import Bus
+
+from .service import DEFAULT_FLUSH_S, SERVICE, RecorderService, RecordingMetadata
+
+__all__ = ["add_arguments", "run", "run_on_bus", "default_out"]
+
+log = logging.getLogger("taskpref.recorder")
+
+DEFAULT_DIR = Path("out/recordings")
+
+
+def default_out(robot: str, now: time.struct_time | None = None) -> Path:
+    """out/recordings/<robot>-<YYYYmmdd>-<HHMMSS>.mcap (local time)."""
+    stamp = time.strftime("%Y%m%d-%H%M%S", now or time.localtime())
+    return DEFAULT_DIR / f"{robot}-{stamp}.mcap"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from taskpref.services.runtime import add_zenoh_arguments
+
+    add_zenoh_arguments(parser)
+    g = parser.add_argument_group("recorder")
+    g.add_argument("--out", type=Path, default=None, metavar="FILE.mcap",
+                   help=f"the recording (default {DEFAULT_DIR}/<robot>-<date>-<time>.mcap);"
+                   " an existing file is replaced")
+    g.add_argument("--task", type=Path, default=default_task_path(),
+                   help="task file, for the recording's metadata (default: the sandwich task)")
+    g.add_argument("--flush", type=float, default=DEFAULT_FLUSH_S, metavar="SECONDS",
+                   help=f"end the current chunk and flush at least this often"
+                   f" (default {DEFAULT_FLUSH_S:g})")
+
+
+def run(args: argparse.Namespace) -> int:
+    from taskpref.services.runtime import StopSignal, open_bus, zenoh_options
+
+    options = zenoh_options(args)
+    if args.flush <= 0:
+        raise ValueError(f"--flush {args.flush}: must be positive")
+    task = load_task(args.task)
+    out = args.out if args.out is not None else default_out(options.robot)
+    _ensure_logging()
+    log.info("recorder: task %s, %s, to %s", task.name, options.describe(), out)
+    metadata = RecordingMetadata.collect(options.robot, task.name)
+    with StopSignal() as stop, open_bus(options) as bus:
+        run_on_bus(bus, out, metadata, stop.event, flush_s=args.flush)
+    log.info("recorder: stopped (%s)", stop.received.name if stop.received else "stop event")
+    return 0
+
+
+def run_on_bus(bus: Bus, out: Path, metadata: RecordingMetadata, stop: threading.Event,
+               *, flush_s: float = DEFAULT_FLUSH_S) -> RecorderService:
+    """Open the file, subscribe, hold the liveliness token, record until `stop`; the file
+    is finished when this returns (also on an exception)."""
+    with RecorderService(bus, out, metadata, flush_s=flush_s) as recorder:
+        recorder.subscribe()
+        bus.alive(keys.alive_key(metadata.robot, SERVICE))
+        log.info("recorder: listening on %s", recorder.key_expr)
+        while not stop.is_set():
+            recorder.step(timeout_s=0.05)
+    return recorder
+
+
+def _ensure_logging() -> None:
+    """INFO lines on stderr unless the program configured logging already."""
+    if not logging.getLogger().handlers:
+        logging.basicConfig(level=logging.INFO, stream=sys.stderr,
+                            format="%(asctime)s %(name)s %(levelname)s %(message)s")
+
+
+if __name__ == "__main__":  # the command is `taskpref record` once registered in tools/cli.py
+    parser = argparse.ArgumentParser(prog="taskpref record", description=__doc__)
+    add_arguments(parser)
+    sys.exit(run(parser.parse_args()))

@@ -1,0 +1,280 @@
+"""RecorderService: every message on taskpref/<robot>/** into one MCAP file.
+
+    with RecorderService(bus, "out/recordings/r1.mcap", RecordingMetadata.collect("r1",
+                         "sandwich")) as recorder:
+        recorder.subscribe()
+        while not stop.is_set():
+            recorder.step(timeout_s=0.05)
+
+The file:
+- one MCAP channel per concrete key (`taskpref/<robot>/<session>/<channel>`), created on its
+  first message: topic = the key, message encoding "json", schema = the channel's JSON
+  Schema (tools/export_schemas.channel_schema, encoding "jsonschema"), one schema per
+  channel type shared by every session's key;
+- each message as it arrived, bytes unchanged: log_time = when the recorder received it
+  (the transport callback's clock, ns since the epoch), publish_time = the message's own
+  stamp_ns, sequence = its seq;
+- zstd-compressed chunks, the current chunk ended and flushed to the OS at least every
+  `flush_s` (1 s), so a recorder killed with SIGKILL loses at most about that much (the
+  file then lacks its summary and footer; MCAP tools can recover the chunks written);
+- one metadata record "taskpref": task, robot and software versions.
+
+A payload that does not decode as its channel's messages is not recorded: it is counted
+and logged once per key. Keys that are not channel keys (rpc, alive) are ignored likewise.
+The transport callback only takes the receive time and enqueues; the file is written by
+the thread that calls `step`/`drain`.
+"""
+
+from __future__ import annotations
+
+import importlib.metadata
+import inspect
+import json
+import logging
+import platform
+import queue
+import threading
+import time
+from collections import Counter, defaultdict
+from collections.abc import Callable
+from contextlib import ExitStack
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+from mcap.writer import CompressionType, Writer
+from taskpref.schemas import keys
+from taskpref.services.bus import Bus
+from taskpref.tools.export_schemas import channel_schema
+
+__all__ = ["RecorderService", "RecordingMetadata", "ChannelStats", "METADATA_NAME",
+           "SERVICE", "software_versions"]
+
+log = logging.getLogger("taskpref.recorder")
+
+SERVICE = "recorder"
+METADATA_NAME = "taskpref"
+MESSAGE_ENCODING = "json"
+SCHEMA_ENCODING = "jsonschema"
+DEFAULT_FLUSH_S = 1.0
+# Chunks end at this size as well as every flush_s; a recording at our rates rarely fills one.
+CHUNK_SIZE = 1024 * 1024
+
+_DISTRIBUTIONS = {"taskpref": "taskpref", "numpy": "numpy", "zenoh": "eclipse-zenoh",
+                  "mcap": "mcap", "zstandard": "zstandard", "msgspec": "msgspec"}
+
+
+def software_versions() -> dict[str, str]:
+    """Versions of python and of the packages that shape a recording ("unknown" if absent)."""
+    versions = {"python": platform.python_version()}
+    for name, dist in _DISTRIBUTIONS.items():
+        try:
+            versions[name] = importlib.metadata.version(dist)
+        except importlib.metadata.PackageNotFoundError:
+            versions[name] = "unknown"
+    return versions
+
+
+@dataclass(frozen=True)
+class RecordingMetadata:
+    """What the "taskpref" metadata record says (every value a string in the file)."""
+
+    robot: str
+    task: str
+    versions: dict[str, str] = field(default_factory=dict)
+    started_ns: int = 0
+
+    def __post_init__(self):
+        keys.check_name("robot", self.robot)
+
+    @classmethod
+    def collect(cls, robot: str, task: str) -> RecordingMetadata:
+        return cls(robot=robot, task=task, versions=software_versions(),
+                   started_ns=time.time_ns())
+
+    def record(self) -> dict[str, str]:
+        out = {k: str(v) for k, v in asdict(self).items() if k != "versions"}
+        out.update({f"version.{k}": v for k, v in self.versions.items()})
+        return out
+
+
+@dataclass
+class ChannelStats:
+    messages: int = 0
+    bytes: int = 0
+
+
+class RecorderService:
+    """Records one robot's channels into `writer_path`; a context manager owning the file.
+
+    clock() gives the receive time (ns since the epoch); monotonic() paces the flushes.
+    """
+
+    def __init__(
+        self,
+        bus: Bus,
+        writer_path: str | Path,
+        metadata: RecordingMetadata,
+        clock: Callable[[], int] = time.time_ns,
+        *,
+        flush_s: float = DEFAULT_FLUSH_S,
+        monotonic: Callable[[], float] = time.monotonic,
+    ):
+        if flush_s <= 0:
+            raise ValueError(f"flush_s {flush_s}: must be positive")
+        self.bus = bus
+        self.path = Path(writer_path)
+        self.metadata = metadata
+        self.clock = clock
+        self.flush_s = flush_s
+        self.monotonic = monotonic
+        self.key_expr = f"{keys.ROOT}/{metadata.robot}/**"
+        self.stats: dict[str, ChannelStats] = defaultdict(ChannelStats)
+        self.skipped: Counter[str] = Counter()
+        self._queue: queue.SimpleQueue[tuple[int, str, bytes]] = queue.SimpleQueue()
+        self._schemas: dict[str, int] = {}
+        self._channels: dict[str, int] = {}
+        self._stack: ExitStack | None = None
+        self._writer: Writer | None = None
+        self._pending = 0  # messages written since the last flush
+        self._last_flush = 0.0
+        self._lock = threading.Lock()
+
+    # -- the file --------------------------------------------------------------------------
+
+    def __enter__(self) -> RecorderService:
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        with ExitStack() as stack:
+            stream = stack.enter_context(open(self.path, "wb"))  # noqa: SIM115 (in the stack)
+            writer = Writer(stream, chunk_size=CHUNK_SIZE, compression=CompressionType.ZSTD)
+            version = self.metadata.versions.get("taskpref", "unknown")
+            writer.start(profile="", library=f"taskpref {version} recorder")
+            writer.add_metadata(METADATA_NAME, self.metadata.record())
+            stack.callback(self._finish)
+            self._writer = writer
+            self._last_flush = self.monotonic()
+            self._stack = stack.pop_all()
+        log.info("recorder: writing %s", self.path)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        stack, self._stack = self._stack, None
+        if stack is not None:
+            stack.close()
+
+    def _finish(self) -> None:
+        """Write what is queued, then the summary and footer (the file is closed after)."""
+        with self._lock:
+            self.drain()
+            writer, self._writer = self._writer, None
+            if writer is not None:
+                writer.finish()
+        self.log_summary()
+
+    # -- input -----------------------------------------------------------------------------
+
+    def subscribe(self) -> None:
+        """Subscribe to taskpref/<robot>/**, with publishers' caches where the bus has them."""
+        subscribe: Any = self.bus.subscribe
+        if "history" in inspect.signature(subscribe).parameters:
+            subscribe(self.key_expr, self.receive, history=True)
+        else:  # a bus without history (MemoryBus)
+            subscribe(self.key_expr, self.receive)
+
+    def receive(self, key: str, payload: bytes) -> None:
+        """The transport callback: stamp the receive time and enqueue."""
+        self._queue.put((self.clock(), key, payload))
+
+    # -- the worker ------------------------------------------------------------------------
+
+    def step(self, timeout_s: float = 0.05) -> None:
+        """Write what arrives within timeout_s (at least one message if any), and flush when
+        flush_s has passed since the last flush."""
+        try:
+            item = self._queue.get(timeout=timeout_s)
+        except queue.Empty:
+            item = None
+        with self._lock:
+            if item is not None:
+                self.on_message(*item)
+                self.drain()
+            self.tick(self.monotonic())
+
+    def drain(self) -> int:
+        """Write everything queued now; returns how many items were taken."""
+        n = 0
+        while True:
+            try:
+                item = self._queue.get_nowait()
+            except queue.Empty:
+                return n
+            self.on_message(*item)
+            n += 1
+
+    def on_message(self, log_time: int, key: str, payload: bytes) -> None:
+        writer = self._writer
+        if writer is None:
+            raise RuntimeError("the recorder's file is not open (use it as a context manager)")
+        try:
+            _, _, channel = keys.parse_channel_key(key)
+        except ValueError:
+            self._skip(key, "not a channel key")
+            return
+        try:
+            message = keys.decoder_for(channel).decode(payload)
+        except Exception as exc:  # msgspec.DecodeError / ValidationError
+            self._skip(key, f"does not decode as a {channel} message: {exc}")
+            return
+        channel_id = self._channels.get(key)
+        if channel_id is None:
+            channel_id = self._channels[key] = writer.register_channel(
+                topic=key, message_encoding=MESSAGE_ENCODING,
+                schema_id=self._schema_id(writer, channel),
+            )
+        writer.add_message(channel_id, log_time=log_time, data=payload,
+                           publish_time=message.stamp_ns, sequence=message.seq)
+        stats = self.stats[key]
+        stats.messages += 1
+        stats.bytes += len(payload)
+        self._pending += 1
+
+    def tick(self, now_s: float) -> None:
+        """End the current chunk and flush it to the OS if flush_s has passed."""
+        if now_s - self._last_flush >= self.flush_s:
+            self.flush()
+            self._last_flush = now_s
+
+    def flush(self) -> None:
+        """Mcap's Writer.flush: the chunk in progress is compressed and written, then the
+        stream is flushed (no fsync: a killed process loses nothing the OS has)."""
+        if self._writer is not None and self._pending:
+            self._writer.flush()
+            self._pending = 0
+
+    def _schema_id(self, writer: Writer, channel: str) -> int:
+        if channel not in self._schemas:
+            data = json.dumps(channel_schema(channel), sort_keys=True).encode()
+            self._schemas[channel] = writer.register_schema(
+                name=f"taskpref.{channel}", encoding=SCHEMA_ENCODING, data=data)
+        return self._schemas[channel]
+
+    def _skip(self, key: str, reason: str) -> None:
+        if not self.skipped[key]:
+            log.warning("recorder: not recording %s: %s (logged once per key)", key, reason)
+        self.skipped[key] += 1
+
+    # -- reporting -------------------------------------------------------------------------
+
+    @property
+    def messages(self) -> int:
+        return sum(s.messages for s in self.stats.values())
+
+    def log_summary(self) -> None:
+        total_bytes = sum(s.bytes for s in self.stats.values())
+        log.info("recorder: %s: %d messages, %d bytes on %d channels", self.path,
+                 self.messages, total_bytes, len(self.stats))
+        for key in sorted(self.stats):
+            s = self.stats[key]
+            log.info("recorder:   %s: %d messages, %d bytes", key, s.messages, s.bytes)
+        for key in sorted(self.skipped):
+            log.info("recorder:   %s: %d skipped", key, self.skipped[key])
