@@ -343,7 +343,8 @@ def test_up_stops_cleanly_on_sigint_and_leaves_no_child(tmp_path):
     endpoint = f"tcp/127.0.0.1:{port}"
     robot = "up-test"
     up = Proc("up", ["up", "--endpoint", endpoint, "--robot", robot, "--answerer", "virtual",
-                     "--snapshot-dir", str(tmp_path / "snapshots")], tmp_path / "up.log")
+                     "--snapshot-dir", str(tmp_path / "snapshots"),
+                     "--record", str(tmp_path / "up.mcap")], tmp_path / "up.log")
     children: dict[str, int] = {}
     try:
         options = ZenohOptions(connect=(endpoint,), robot=robot, connect_timeout_s=20.0)
@@ -352,7 +353,7 @@ def test_up_stops_cleanly_on_sigint_and_leaves_no_child(tmp_path):
                 bus, [alive_key(robot, "learner"), alive_key(robot, "dialogue")], 30.0)
         children = {name: int(pid) for name, pid in
                     re.findall(r"started (\w+) \(pid (\d+)\)", up.output())}
-        assert set(children) == {"router", "learner", "dialogue"}, up.tail()
+        assert set(children) == {"router", "recorder", "learner", "dialogue"}, up.tail()
         assert pids_mentioning(endpoint), "the children's command lines name the endpoint"
 
         up.signal(signal.SIGINT)
@@ -364,6 +365,11 @@ def test_up_stops_cleanly_on_sigint_and_leaves_no_child(tmp_path):
         assert pids_mentioning(endpoint) == []
         for name in children:
             assert f"{name} exited with code 0" in up.output(), up.tail()
+        # The recorder was started first and finished its file on the way out.
+        from mcap.reader import make_reader
+
+        with open(tmp_path / "up.mcap", "rb") as f:
+            assert make_reader(f).get_summary() is not None
     finally:
         up.stop()
         for pid in children.values():  # only what this test's `up` started, by pid

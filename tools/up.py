@@ -37,6 +37,9 @@ def add_arguments(parser: argparse.ArgumentParser, *, demo: bool = False) -> Non
                         " to other hosts)")
     g.add_argument("--no-router", action="store_true",
                    help="use a router already running at --endpoint")
+    g.add_argument("--record", type=Path, default=None, metavar="FILE.mcap",
+                   help="the recording (default out/recordings/<robot>-<date>-<time>.mcap)")
+    g.add_argument("--no-record", action="store_true", help="start no recorder")
     g.add_argument("--startup-timeout", type=float, default=30.0,
                    help="seconds to wait for each service's liveliness token (default 30)")
     g = parser.add_argument_group("learner")
@@ -95,7 +98,7 @@ def run(args: argparse.Namespace) -> int:
         _start_router(sup, args)
         with _client(args) as bus:
             _start_services(sup, bus, args)
-            log.info("up: router, learner and dialogue running for robot %r at %s;"
+            log.info("up: router, recorder, learner and dialogue running for robot %r at %s;"
                      " Ctrl-C stops", args.robot, args.endpoint)
             return _supervise(sup, stop.event)
 
@@ -141,12 +144,17 @@ def _start_router(sup: Supervisor, args: argparse.Namespace) -> None:
 
 
 def _start_services(sup: Supervisor, bus, args: argparse.Namespace) -> None:
-    """Learner and dialogue, once the router's token is up; each waited for by its token."""
+    """The recorder first (so it misses nothing), then learner and dialogue, once the
+    router's token is up; each waited for by its token."""
     from taskpref.services.runtime import wait_for_liveliness
 
     wait_for_liveliness(bus, keys.alive_key(args.robot, "router"), args.startup_timeout)
     connect = ["--connect", args.endpoint, "--robot", args.robot,
                "--connect-timeout", str(args.startup_timeout)]
+    if not args.no_record:
+        record = ["record", *connect, "--task", str(args.task)]
+        sup.start("recorder", record + ([] if args.record is None else ["--out", str(args.record)]))
+        wait_for_liveliness(bus, keys.alive_key(args.robot, "recorder"), args.startup_timeout)
     sup.start("learner", ["learner", *connect, "--task", str(args.task),
                           "--strategy", args.strategy, "--engine", args.engine,
                           "--seed", str(args.seed), "--snapshot-dir", str(args.snapshot_dir)])
