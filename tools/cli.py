@@ -27,6 +27,7 @@ COMMANDS = {
     "dialogue": ("taskpref.services.dialogue.main", "run the dialogue (robot speech) service"),
     "capture": ("taskpref.services.capture.main", "run the capture (action stream) service"),
     "record": ("taskpref.services.recorder.main", "record every message of a robot into MCAP"),
+    "recover": ("taskpref.tools.recover", "recover an MCAP recording cut off before its footer"),
 }
 
 
