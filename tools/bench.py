@@ -67,6 +67,7 @@ from taskpref.services.learner.core import (
     score_pool,
 )
 from taskpref.tools.output import write_atomically, write_json
+from taskpref.tools.progress import TerminalBar
 from threadpoolctl import threadpool_info, threadpool_limits
 
 __all__ = ["add_arguments", "run", "BenchConfig", "Measurement", "run_bench"]
@@ -313,39 +314,11 @@ def measure(
     return Measurement(engine_name, k, len(pool), runs * 1e3, setup_ms)
 
 
-class _Progress:
+class _Progress(TerminalBar):
     """A rich progress bar on stderr when it is a terminal, plain lines otherwise, or nothing."""
 
     def __init__(self, total_calls: int, quiet: bool):
-        self.quiet = quiet
-        self.bar = None
-        if quiet or not sys.stderr.isatty():
-            return
-        from rich.console import Console
-        from rich.progress import (
-            BarColumn,
-            MofNCompleteColumn,
-            Progress,
-            TextColumn,
-            TimeElapsedColumn,
-            TimeRemainingColumn,
-        )
-
-        self.bar = Progress(
-            TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
-            TimeElapsedColumn(), TimeRemainingColumn(),
-            console=Console(stderr=True), transient=True,
-        )
-        self.task = self.bar.add_task("bench", total=total_calls)
-
-    def __enter__(self) -> _Progress:
-        if self.bar is not None:
-            self.bar.start()
-        return self
-
-    def __exit__(self, *exc) -> None:
-        if self.bar is not None:
-            self.bar.stop()
+        super().__init__("bench", total_calls, quiet)
 
     def start(self, engine: str, k: int, calls: int) -> Callable[[], None]:
         label = f"{engine} K={k}"

@@ -87,6 +87,7 @@ from taskpref.services.dialogue.answerers import seed_streams
 from taskpref.services.learner.core import Task, VirtualUser
 from taskpref.services.learner.core.questions import DONT_KNOW
 from taskpref.tools.output import write_atomically, write_json
+from taskpref.tools.progress import TerminalBar
 from taskpref.tools.supervisor import Supervisor
 
 __all__ = ["add_arguments", "run", "LatencyConfig", "TurnRecord", "config_from_args"]
@@ -466,35 +467,13 @@ class _Interrupts:
             raise KeyboardInterrupt
 
 
-class _Progress:
+class _Progress(TerminalBar):
     """A rich progress bar on stderr when it is a terminal, plain lines otherwise, or nothing."""
 
     def __init__(self, total: int, quiet: bool):
-        self.quiet, self.total, self.bar = quiet, total, None
+        super().__init__("starting", total, quiet, remaining=False)
+        self.total = total
         self.every = max(1, total // 10)
-        if quiet or not sys.stderr.isatty():
-            return
-        from rich.console import Console
-        from rich.progress import (
-            BarColumn,
-            MofNCompleteColumn,
-            Progress,
-            TextColumn,
-            TimeElapsedColumn,
-        )
-
-        self.bar = Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
-                            TimeElapsedColumn(), console=Console(stderr=True), transient=True)
-        self.task = self.bar.add_task("starting", total=total)
-
-    def __enter__(self) -> _Progress:
-        if self.bar is not None:
-            self.bar.start()
-        return self
-
-    def __exit__(self, *exc) -> None:
-        if self.bar is not None:
-            self.bar.stop()
 
     def note(self, text: str) -> None:
         if self.bar is not None:
