@@ -7,6 +7,8 @@
     taskpref/<robot>/<session>/speech     Utterance                            (dialogue)
     taskpref/<robot>/<session>/model      ModelUpdated                         (learner)
     taskpref/<robot>/<session>/error      ErrorReported                        (any service)
+    taskpref/<robot>/<session>/config     SessionConfigured                    (learner)
+    taskpref/<robot>/<session>/gap        RecordingGap          (in recordings only: recorder)
     taskpref/<robot>/rpc/model            query: the current model of a session (JSON)
     taskpref/<robot>/rpc/explain          query: "what have you learned?" in English
     taskpref/<robot>/rpc/status           query: a service's status
@@ -34,6 +36,8 @@ from .messages import (
     NoQuestion,
     QuestionAsked,
     QuestionExpired,
+    RecordingGap,
+    SessionConfigured,
     Utterance,
 )
 
@@ -60,6 +64,8 @@ MESSAGES_BY_CHANNEL: dict[str, tuple[type[Message], ...]] = {
     "speech": (Utterance,),
     "model": (ModelUpdated,),
     "error": (ErrorReported,),
+    "config": (SessionConfigured,),
+    "gap": (RecordingGap,),
 }
 CHANNELS = tuple(MESSAGES_BY_CHANNEL)
 RPCS = ("model", "explain", "status")

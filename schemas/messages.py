@@ -13,7 +13,7 @@ Which message travels on which key is in `taskpref.schemas.keys` (`MESSAGES_BY_C
 from __future__ import annotations
 
 import time
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 
 import msgspec
 
@@ -31,6 +31,8 @@ __all__ = [
     "Utterance",
     "ModelUpdated",
     "ErrorReported",
+    "SessionConfigured",
+    "RecordingGap",
     "ALL_MESSAGES",
     "now_ns",
     "encode",
@@ -200,6 +202,40 @@ class ErrorReported(Message, tag="error_reported"):
     reason: str
 
 
+# -- self-description of a recording --------------------------------------------------------
+
+
+class SessionConfigured(Message, tag="session_configured"):
+    """How a learner service learns this session, published before the session's first model.
+
+    config: the LearnerConfig as JSON values (strategy, criterion, tau, engine, seed, ...).
+    task_toml: the task file's text (None when the task was built in code); with `config`
+    and the session name it is everything needed to learn the session again offline.
+    versions: the learner's software versions (python, taskpref, numpy, ...).
+    """
+
+    service: Name
+    config: dict[str, Any]
+    config_fingerprint: Name
+    task: Name
+    task_fingerprint: Name
+    task_toml: str | None = None
+    versions: dict[str, str] = {}
+
+
+class RecordingGap(Message, tag="recording_gap"):
+    """Written by a recorder into its file (never published): `missed` messages of `key`
+    were lost in transport and could not be recovered from the publisher's cache.
+
+    key: the key whose messages are missing, or the subscription's key expression when the
+    publisher's key is not known. source: the publisher's Zenoh entity id.
+    """
+
+    key: str
+    missed: Count
+    source: str = ""
+
+
 ALL_MESSAGES: tuple[type[Message], ...] = (
     DemoStarted,
     DemoEnded,
@@ -211,6 +247,8 @@ ALL_MESSAGES: tuple[type[Message], ...] = (
     Utterance,
     ModelUpdated,
     ErrorReported,
+    SessionConfigured,
+    RecordingGap,
 )
 
 _ENCODER = msgspec.json.Encoder()
