@@ -16,7 +16,13 @@ import msgspec
 import numpy as np
 import pytest
 from taskpref.schemas import keys
-from taskpref.schemas.files import default_task_path, default_user_paths, load_task, load_users
+from taskpref.schemas.files import (
+    default_task_path,
+    default_user_paths,
+    load_task,
+    load_users,
+    parse_task,
+)
 from taskpref.schemas.messages import (
     ActionObserved,
     AnswerGiven,
@@ -28,6 +34,7 @@ from taskpref.schemas.messages import (
     NoQuestion,
     QuestionAsked,
     QuestionExpired,
+    SessionConfigured,
     encode,
 )
 from taskpref.services.bus import MemoryBus, MessageWriter
@@ -87,6 +94,7 @@ class Rig:
         self.capture = MessageWriter(self.bus)
         self.dialogue = MessageWriter(self.bus)
         self.teacher: DeterministicTeacher | None = None
+        self.configured: list[SessionConfigured] = []  # kept apart from the other outputs
         self.start_service()
 
     def start_service(self) -> LearnerService:
@@ -129,9 +137,12 @@ class Rig:
         return self.new_outputs()
 
     def new_outputs(self) -> list[Message]:
+        """What the learner published since the last call, SessionConfigured put aside."""
         fresh = self.bus.published[self._mark:]
         self._mark = len(self.bus.published)
-        return [decode(k, p) for k, p in fresh if k.rsplit("/", 1)[1] in OUTPUT_CHANNELS]
+        out = [decode(k, p) for k, p in fresh if k.rsplit("/", 1)[1] in OUTPUT_CHANNELS]
+        self.configured += [m for m in out if isinstance(m, SessionConfigured)]
+        return [m for m in out if not isinstance(m, SessionConfigured)]
 
     # -- a virtual teacher answering over the bus -----------------------------------------
 
@@ -511,6 +522,8 @@ def test_a_restarted_learner_resumes_its_sessions_bit_for_bit(tmp_path, strategy
     assert rig.service.pending_question("s1") == pending.question_id
     rig.service.start()
     assert rig.new_outputs() == []  # announced once
+    # The restarted process says how it learns, once, carrying on the config key's numbers.
+    assert [m.seq for m in rig.configured] == [0, 1]
 
     rig.teacher = DeterministicTeacher(truth, TASK.memberships)
     rig.reply(pending)  # the person answers the question asked before the restart
@@ -524,6 +537,27 @@ def test_a_restarted_learner_resumes_its_sessions_bit_for_bit(tmp_path, strategy
         assert np.array_equal(a, b)
     assert (rig.service._sessions["s1"].learner.questions_asked
             == reference.service._sessions["s1"].learner.questions_asked)
+
+
+def test_each_session_first_says_how_it_is_learned(tmp_path):
+    text = default_task_path().read_text()
+    rig = Rig(strategy="T", seed=5)
+    rig.service.task_toml = text
+    rig.act("s1", 0, 0, TASK.ids[0])
+    rig.act("s1", 0, 1, TASK.ids[1])
+    rig.act("s2", 0, 0, TASK.ids[0])
+    first_keys = [k for k, _ in rig.bus.published if k.endswith("/config")]
+    assert first_keys == [keys.channel_key(ROBOT, "s1", "config"),
+                          keys.channel_key(ROBOT, "s2", "config")]
+    s1 = [k for k, _ in rig.bus.published if "/s1/" in k and not k.endswith("/action")]
+    assert s1[0].endswith("/config")  # before the session's first model
+    (c1, c2) = rig.configured
+    assert (c1.session, c1.seq, c2.session, c2.seq) == ("s1", 0, "s2", 0)
+    assert c1.config == rig.config.describe() and c1.config["seed"] == 5
+    assert c1.config_fingerprint == rig.config.fingerprint()
+    assert c1.task == TASK.name and c1.task_toml == text
+    assert parse_task(c1.task_toml).ids == TASK.ids
+    assert c1.versions["python"] and c1.versions["numpy"] == np.__version__
 
 
 def test_duplicates_are_still_detected_after_a_restart(tmp_path, caplog):
@@ -548,8 +582,8 @@ def test_a_snapshot_holds_the_session_and_is_written_atomically(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["s1.json"]  # no temporary left
     assert snap.session == "s1" and snap.task == "sandwich" and snap.previous == "bread"
     assert snap.pending.question_id == "q1" and snap.questions_asked == 1
-    assert snap.seen == {"demo": 0, "action": 0} and snap.sent == {"question": 1, "model": 1,
-                                                                    "error": 0}
+    assert snap.seen == {"demo": 0, "action": 0} and snap.sent == {"config": 1, "question": 1,
+                                                                    "model": 1, "error": 0}
     assert snap.start_alpha[TASK.index("bread")] == 2.0
     assert snap.config["seed"] == 9 and snap.rng.spawn_key[-1] == 0
 

@@ -104,17 +104,20 @@ def run(args: argparse.Namespace) -> int:
     log.info("learner: task %s (%s), %s; %s", task.name, args.task, options.describe(),
              config.describe())
     with StopSignal() as stop, open_bus(options) as bus:
-        run_on_bus(bus, task, config, stop.event)
+        run_on_bus(bus, task, config, stop.event, task_toml=args.task.read_text())
     log.info("learner: stopped (%s)", stop.received.name if stop.received else "stop event")
     return 0
 
 
 def run_on_bus(
-    bus: Bus, task: Task, config: LearnerConfig, stop: threading.Event
+    bus: Bus, task: Task, config: LearnerConfig, stop: threading.Event,
+    *, task_toml: str | None = None,
 ) -> LearnerService:
     """The process on any Bus: build the service, subscribe, then declare the queryables and
-    the liveliness token, announce restored sessions, and handle messages until `stop`."""
-    service = LearnerService(bus, task, config)
+    the liveliness token, announce restored sessions, and handle messages until `stop`.
+
+    task_toml: the task file's text, published in each session's SessionConfigured."""
+    service = LearnerService(bus, task, config, task_toml=task_toml)
 
     def ready() -> None:
         service.serve()

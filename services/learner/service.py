@@ -69,6 +69,7 @@ from taskpref.schemas.messages import (
     QuestionAsked,
     QuestionExpired,
     QuestionScore,
+    SessionConfigured,
     encode,
     now_ns,
 )
@@ -89,6 +90,7 @@ from taskpref.services.learner.core import (
     answer_options,
     word_question,
 )
+from taskpref.services.versions import software_versions
 
 from .explain import explain_lines
 from .snapshot import (
@@ -120,7 +122,7 @@ __all__ = [
 log = logging.getLogger("taskpref.learner")
 
 INPUT_CHANNELS = ("demo", "action", "answer")
-OUTPUT_CHANNELS = ("question", "model", "error")
+OUTPUT_CHANNELS = ("config", "question", "model", "error")
 ENGINES = ("exact", "montecarlo")
 UNKNOWN_SESSION = "unknown"
 
@@ -307,6 +309,7 @@ class _Session:
     seen: dict[str, int] = field(default_factory=dict)  # input channel -> last accepted seq
     counted: int | None = None  # the demonstration of the last action counted
     last_model: ModelUpdated | None = None
+    configured: bool = False  # SessionConfigured published by this process
 
 
 class _Rejected(Exception):
@@ -338,11 +341,15 @@ class LearnerService:
         task: Task,
         config: LearnerConfig,
         clock: Callable[[], float] = time.monotonic,
+        *,
+        task_toml: str | None = None,
     ):
         self.bus = bus
         self.task = task
         self.config = config
         self.clock = clock
+        self.task_toml = task_toml
+        self._versions = software_versions()
         self.rejected = 0
         self.snapshot_failures = 0
         self._writer = MessageWriter(bus)
@@ -692,6 +699,12 @@ class LearnerService:
         s.closed[qid] = f"has expired ({reason})"
         return ("question", QuestionExpired, dict(question_id=qid, reason=reason))
 
+    def _configured_fields(self) -> dict[str, Any]:
+        return dict(service=self.config.service, config=self.config.describe(),
+                    config_fingerprint=self._config_fingerprint, task=self.task.name,
+                    task_fingerprint=self._task_fingerprint, task_toml=self.task_toml,
+                    versions=self._versions)
+
     def _error_fields(self, key: str, reason: str) -> dict[str, Any]:
         return dict(service=self.config.service, key=key, reason=reason)
 
@@ -699,6 +712,10 @@ class LearnerService:
         """Number and stamp the outputs, write the snapshot with them as its outbox, publish
         them, then write the snapshot without them (see the module doc: crash safety)."""
         outbox: list[tuple[str, bytes]] = []
+        if out and not s.configured:
+            # A recording of the session then says how to learn it again (replay --relearn).
+            out = [("config", SessionConfigured, self._configured_fields()), *out]
+            s.configured = True
         for channel, message_type, fields in out:
             key = keys.channel_key(self.config.robot, s.name, channel)
             seq = self._writer.next_seq(key)
@@ -814,6 +831,7 @@ class LearnerService:
         """Put a session back as it was before a message whose handling failed."""
         restored = self._from_snapshot(before, asked_s)
         restored.last_model = s.last_model
+        restored.configured = s.configured
         self._sessions[s.name] = restored
 
     def _save(self, s: _Session, outbox: list[tuple[str, bytes]] = ()) -> None:
