@@ -8,6 +8,10 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
 .PHONY: demo test simulate bench lint clean
+.PHONY: js-deps
+
+# The independent MCAP reader of tests/test_mcap_independent.py (Node.js packages, locked).
+JS_DEPS := tests/mcap_js/node_modules/.package-lock.json
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -27,7 +31,13 @@ bench: $(STAMP)
 lint: $(STAMP)
 	$(BIN)/ruff check .
 
-test: $(STAMP)
+$(JS_DEPS): tests/mcap_js/package-lock.json
+	npm ci --no-audit --no-fund --prefix tests/mcap_js
+	touch $(JS_DEPS)
+
+js-deps: $(JS_DEPS)
+
+test: $(STAMP) $(JS_DEPS)
 	$(BIN)/ruff check .
 	$(BIN)/pytest
 
