@@ -319,3 +319,54 @@ def pids_mentioning(text: str, exclude: Iterable[int] = ()) -> list[tuple[int, s
         if text in cmdline and state != "Z":
             found.append((int(entry.name), cmdline.strip()))
     return found
+
+
+# -- the independent MCAP reader (tests/mcap_js) -----------------------------------------------
+
+MCAP_JS = ROOT / "tests" / "mcap_js"
+MCAP_JS_INSTALL = "`make test`, or `npm ci --no-audit --no-fund --prefix tests/mcap_js`"
+
+
+class McapCheck:
+    """What tests/mcap_js/check_mcap.mjs said of a file: its exit code, its JSON report (None
+    when it printed none: an invalid file) and its stderr."""
+
+    def __init__(self, returncode: int, report: dict | None, stderr: str):
+        self.returncode = returncode
+        self.report = report
+        self.stderr = stderr
+
+
+def check_mcap(path: Path, timeout_s: float = 60.0) -> McapCheck:
+    """Read `path` with the TypeScript MCAP implementation (node + @mcap/core).
+
+    AssertionError, saying how to install them, if node or the locked packages are missing."""
+    import json
+    import shutil
+
+    node = shutil.which("node")
+    if node is None:
+        raise AssertionError("node is not on PATH: the MCAP check needs Node.js 20 or newer")
+    if not (MCAP_JS / "node_modules" / "@mcap" / "core").is_dir():
+        raise AssertionError(f"{MCAP_JS / 'node_modules'} is missing: run {MCAP_JS_INSTALL}")
+    done = subprocess.run([node, str(MCAP_JS / "check_mcap.mjs"), str(path)],
+                          stdin=subprocess.DEVNULL, capture_output=True, timeout=timeout_s)
+    report = json.loads(done.stdout) if done.stdout.strip() else None
+    return McapCheck(done.returncode, report, done.stderr.decode(errors="replace"))
+
+
+def wait_subscription_routed(endpoint: str, robot: str, probe_key: str,
+                             seen: threading.Event, timeout_s: float = STARTUP_S) -> None:
+    """Publish on `probe_key` from a client session of our own until `seen` is set (by a
+    subscriber, elsewhere, whose key expression covers the key): then the router routes
+    that subscriber's key expression, and nothing published from now on can miss it."""
+    options = ZenohOptions(connect=(endpoint,), robot=robot, connect_timeout_s=STARTUP_S)
+    deadline = time.monotonic() + timeout_s
+    with open_bus(options) as probe:
+        while True:
+            probe.publish(probe_key, b"probe")
+            if seen.wait(0.05):
+                return
+            if time.monotonic() > deadline:
+                raise AssertionError(f"{probe_key}: our subscriber did not see the probe"
+                                     f" within {timeout_s:g} s")

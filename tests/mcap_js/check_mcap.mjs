@@ -15,6 +15,7 @@
 // Every message's data must be UTF-8 JSON that validates (ajv, JSON Schema 2020-12) against
 // its channel's "jsonschema" schema.
 //
+// Each message is listed in file order with its data as text (null if not UTF-8) and sha256.
 // Exit codes: 0 a valid file whose messages all validate; 1 an invalid file (the reason on
 // stderr, no JSON); 2 usage; 3 a valid file with messages that fail their schema (listed in
 // "validationFailures").
@@ -74,6 +75,14 @@ async function indexedRead(path, decompressHandlers) {
 
 function sha256(data) {
   return createHash("sha256").update(data).digest("hex");
+}
+
+function utf8OrNull(data) {
+  try {
+    return new TextDecoder("utf-8", { fatal: true }).decode(data);
+  } catch {
+    return null;
+  }
 }
 
 function messageKey(m) {
@@ -220,6 +229,7 @@ async function check(path) {
       topic: reader.channelsById.get(m.channelId).topic, channelId: m.channelId,
       sequence: String(m.sequence), logTime: String(m.logTime),
       publishTime: String(m.publishTime), size: m.data.byteLength, sha256: sha256(m.data),
+      data: utf8OrNull(m.data),
     })),
     indexedMessages: indexed.messages.length,
     validationFailures: failures,
