@@ -26,6 +26,9 @@ COMMANDS = {
     "learner": ("taskpref.services.learner.main", "run the learner/selector service"),
     "dialogue": ("taskpref.services.dialogue.main", "run the dialogue (robot speech) service"),
     "capture": ("taskpref.services.capture.main", "run the capture (action stream) service"),
+    "dashboard": (
+        "taskpref.services.dashboard.main", "show a robot's sessions live in Rerun (or save .rrd)"
+    ),
     "record": ("taskpref.services.recorder.main", "record every message of a robot into MCAP"),
     "recover": ("taskpref.tools.recover", "recover an MCAP recording cut off before its footer"),
 }

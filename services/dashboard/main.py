@@ -1,0 +1,119 @@
+"""Show a robot's sessions live in Rerun: the model, its entropies, the questions, the dialogue.
+
+    taskpref dashboard                                  # out/dashboards/<session>.rrd
+    taskpref dashboard --viewer spawn                   # a native viewer on this desktop
+    taskpref dashboard --viewer serve-web               # http://127.0.0.1:9090 (--bind to open)
+    taskpref dashboard --viewer connect --url rerun+http://laptop:9876/proxy
+    taskpref dashboard --user deploy/users/classic.toml --seed 0   # plus KL to that user
+
+Each session is one Rerun recording, laid out by the dashboard's blueprint. A viewer that
+cannot be started or reached is reported in one line and the dashboard goes on without it
+(nothing else depends on it).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from pathlib import Path
+
+from taskpref.schemas.files import default_task_path, load_task, load_user
+from taskpref.schemas.keys import alive_key
+from taskpref.services.worker import run_service
+
+from .service import SERVICE, Dashboard, DashboardService, TruthSource
+from .viewers import (
+    DEFAULT_BIND,
+    DEFAULT_GRPC_PORT,
+    DEFAULT_WEB_PORT,
+    MODES,
+    Viewer,
+    ViewerOptions,
+    ViewerUnavailable,
+    open_viewer,
+)
+
+__all__ = ["add_arguments", "run", "viewer_options", "open_viewer_or_none"]
+
+log = logging.getLogger("taskpref.dashboard")
+
+DEFAULT_OUT = Path("out/dashboards")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from taskpref.services.runtime import add_zenoh_arguments
+
+    add_zenoh_arguments(parser)
+    g = parser.add_argument_group("dashboard")
+    g.add_argument("--viewer", choices=MODES, default="save",
+                   help="save: an .rrd per session (default); spawn: a native viewer;"
+                        " serve-web: a web viewer; connect: a viewer at --url; none")
+    g.add_argument("--out", type=Path, default=DEFAULT_OUT, metavar="DIR",
+                   help=f"where save writes <session>.rrd (default {DEFAULT_OUT})")
+    g.add_argument("--url", default=f"rerun+http://127.0.0.1:{DEFAULT_GRPC_PORT}/proxy",
+                   help="the viewer connect streams to (rerun+http://HOST:PORT/proxy)")
+    g.add_argument("--bind", default=DEFAULT_BIND,
+                   help=f"address serve-web listens on (default {DEFAULT_BIND};"
+                        " 0.0.0.0 opens it to other hosts)")
+    g.add_argument("--grpc-port", type=int, default=DEFAULT_GRPC_PORT,
+                   help=f"serve-web's and spawn's gRPC port (default {DEFAULT_GRPC_PORT})")
+    g.add_argument("--web-port", type=int, default=DEFAULT_WEB_PORT,
+                   help=f"serve-web's HTTP port (default {DEFAULT_WEB_PORT})")
+    g.add_argument("--user", type=Path, default=None,
+                   help="the virtual user behind the sessions: adds KL(truth || model)")
+    g.add_argument("--seed", type=int, default=0,
+                   help="seed of that user's ground truth (the dialogue's --seed)")
+    g.add_argument("--truth-demos", type=int, default=200,
+                   help="demonstrations behind the ground truth (the dialogue's, 200)")
+    g.add_argument("--task", type=Path, default=default_task_path(),
+                   help="task file, when a session does not publish its own")
+
+
+def viewer_options(args: argparse.Namespace) -> ViewerOptions:
+    return ViewerOptions(mode=args.viewer, out=args.out, url=args.url, bind=args.bind,
+                         grpc_port=args.grpc_port, web_port=args.web_port)
+
+
+def truth_source(args: argparse.Namespace) -> TruthSource | None:
+    """The KL's ground truth, its files checked now (a bad file is an error at start)."""
+    if args.user is None:
+        return None
+    load_user(args.user, load_task(args.task))
+    if args.truth_demos < 1:
+        raise ValueError(f"--truth-demos {args.truth_demos}: must be at least 1")
+    return TruthSource(args.user, args.seed, args.truth_demos, args.task)
+
+
+def open_viewer_or_none(options: ViewerOptions) -> Viewer:
+    """The chosen viewer, or (said in one line) none: the dashboard goes on without it."""
+    try:
+        return open_viewer(options)
+    except ViewerUnavailable as exc:
+        log.error("%s: %s; going on without a viewer", SERVICE, exc)
+        return Viewer(ViewerOptions(mode="none"))
+
+
+def run(args: argparse.Namespace) -> int:
+    from taskpref.services.runtime import StopSignal, open_bus, zenoh_options
+
+    _configure_logging()
+    options = zenoh_options(args)
+    viewer = viewer_options(args)
+    truth = truth_source(args)
+    log.info("%s: robot %r, viewer %s%s", SERVICE, options.robot, viewer.mode,
+             "" if truth is None else f", KL to user file {truth.user}")
+    with StopSignal() as stop, open_viewer_or_none(viewer) as view, open_bus(options) as bus:
+        service = DashboardService(options.robot, Dashboard(view.recording, truth))
+        token = alive_key(options.robot, SERVICE)
+        run_service(bus, service, service.subscriptions(), stop.event,
+                    on_ready=lambda: bus.alive(token))
+        log.info("%s: stopping after %d messages of %d sessions", SERVICE,
+                 service.dashboard.received, len(service.dashboard.sessions))
+    return 0
+
+
+def _configure_logging() -> None:
+    if not logging.getLogger().handlers:
+        logging.basicConfig(level=logging.INFO, stream=sys.stderr,
+                            format="%(asctime)s %(name)s %(levelname)s: %(message)s")

@@ -1,0 +1,147 @@
+"""The dashboard's logic: decode each message of a robot's sessions and log it to Rerun.
+
+Consumes, for every session of one robot (nothing is published):
+    taskpref/<robot>/*/model      ModelUpdated                                  (learner)
+    taskpref/<robot>/*/question   QuestionAsked | NoQuestion | QuestionExpired   (learner)
+    taskpref/<robot>/*/config     SessionConfigured                             (learner)
+    taskpref/<robot>/*/action     ActionObserved                                (capture)
+    taskpref/<robot>/*/demo       DemoStarted | DemoEnded                       (capture)
+    taskpref/<robot>/*/answer     AnswerGiven                                   (dialogue)
+    taskpref/<robot>/*/speech     Utterance                                     (dialogue)
+    taskpref/<robot>/*/error      ErrorReported                                 (any service)
+
+Each session gets its own Rerun recording (recording id = the session name), made by a
+`Viewer` on its first message; `Dashboard.handle` is shared by the live service and the
+offline writer. A message the dashboard cannot decode is logged once per key and skipped:
+the dashboard only watches, so it reports nothing on the bus.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import msgspec
+import numpy as np
+import rerun as rr
+from taskpref.schemas.files import default_task_path, load_task, load_user, parse_task
+from taskpref.schemas.keys import channel_key, check_name, decoder_for, parse_channel_key
+from taskpref.schemas.messages import ModelUpdated, SessionConfigured, now_ns
+from taskpref.services.learner.core.experiment import ground_truth
+from taskpref.services.learner.core.model import TaskModel
+
+from .panels import SessionPanels
+
+__all__ = ["SERVICE", "CHANNELS", "TruthSource", "Dashboard", "DashboardService"]
+
+log = logging.getLogger("taskpref.dashboard")
+
+SERVICE = "dashboard"
+CHANNELS = ("model", "question", "config", "action", "demo", "answer", "speech", "error")
+
+
+@dataclass(frozen=True)
+class TruthSource:
+    """A virtual user's ground truth, as the dialogue's virtual teacher builds it: a passive
+    learner on `demonstrations` of `user` drawn from `seed` (give the dashboard the same
+    --user and --seed as the dialogue). task: the task file, unless the session's
+    SessionConfigured carries the task's text."""
+
+    user: Path
+    seed: int = 0
+    demonstrations: int = 200
+    task: Path | None = None
+
+    def truth(self, task_toml: str | None) -> tuple[TaskModel, list[str]]:
+        from taskpref.services.dialogue.answerers import seed_streams
+
+        if task_toml is not None:
+            task = parse_task(task_toml, path="<the session's task>")
+        else:
+            task = load_task(self.task or default_task_path())
+        user = load_user(self.user, task)
+        rng = np.random.default_rng(seed_streams(self.seed).truth)
+        return ground_truth(task, user, self.demonstrations, rng), list(task.ids)
+
+
+RecordingFactory = Callable[[str], "rr.RecordingStream | None"]
+
+
+class Dashboard:
+    """Sessions by name, each with its panels on its own recording.
+
+    recordings(session): a new RecordingStream for a session (None: the session is counted
+    but not shown). truth: where KL's ground truth comes from, or None.
+    """
+
+    def __init__(self, recordings: RecordingFactory, truth: TruthSource | None = None):
+        self._new_recording = recordings
+        self.truth = truth
+        self.sessions: dict[str, SessionPanels | None] = {}
+        self._task_toml: dict[str, str | None] = {}
+        self._truth_built: set[str] = set()
+        self._bad_keys: set[str] = set()
+        self.received = 0
+
+    def handle(self, key: str, payload: bytes, log_time_ns: int) -> bool:
+        """Log one message of a channel key at `log_time_ns`; False if it is not shown
+        (another key, a channel the dashboard does not draw, or undecodable)."""
+        try:
+            _, session, channel = parse_channel_key(key)
+        except ValueError:
+            return False
+        if channel not in CHANNELS:
+            return False
+        try:
+            message = decoder_for(channel).decode(payload)
+        except msgspec.DecodeError as exc:
+            if key not in self._bad_keys:
+                self._bad_keys.add(key)
+                log.warning("%s: skipped a message on %s: %s", SERVICE, key, exc)
+            return False
+        self.received += 1
+        if isinstance(message, SessionConfigured):
+            self._task_toml.setdefault(session, message.task_toml)
+        panels = self._panels(session)
+        if panels is None:
+            return False
+        if isinstance(message, ModelUpdated) and session not in self._truth_built:
+            # at the first model: the learner's SessionConfigured (with the task) came first
+            self._truth_built.add(session)
+            panels.truth, panels.truth_actions = self._truth(session)
+        return panels.log(message, log_time_ns)
+
+    def _panels(self, session: str) -> SessionPanels | None:
+        if session not in self.sessions:
+            rec = self._new_recording(session)
+            self.sessions[session] = None if rec is None else SessionPanels(rec, session)
+        return self.sessions[session]
+
+    def _truth(self, session: str) -> tuple[TaskModel | None, list[str]]:
+        if self.truth is None:
+            return None, []
+        try:
+            return self.truth.truth(self._task_toml.get(session))
+        except ValueError as exc:  # FileFormatError included: a user of another task
+            log.warning("%s: session %s: no KL divergence: %s", SERVICE, session, exc)
+            return None, []
+
+
+class DashboardService:
+    """The live service: messages from the bus, received now, into the Dashboard."""
+
+    def __init__(self, robot: str, dashboard: Dashboard, clock: Callable[[], int] = now_ns):
+        self.robot = check_name("robot", robot)
+        self.dashboard = dashboard
+        self.clock = clock
+
+    def subscriptions(self) -> list[str]:
+        return [channel_key(self.robot, "*", channel) for channel in CHANNELS]
+
+    def on_message(self, key: str, payload: bytes) -> None:
+        self.dashboard.handle(key, payload, self.clock())
+
+    def tick(self, now_s: float) -> None:
+        pass

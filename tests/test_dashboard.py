@@ -1,0 +1,258 @@
+"""The dashboard: a real session into an .rrd, read back with Rerun's own reader; its modes.
+
+The session is the real learner, dialogue (virtual teacher) and capture (virtual user)
+services on the in-memory bus, with the dashboard service beside them saving to a file.
+"""
+
+from __future__ import annotations
+
+import logging
+import re
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import rerun as rr
+from rerun.chunk import RrdReader
+from taskpref.schemas.files import default_task_path, default_user_paths, load_task, load_user
+from taskpref.schemas.keys import channel_key, decoder_for
+from taskpref.schemas.messages import ModelUpdated, QuestionAsked, encode
+from taskpref.services.bus import MemoryBus
+from taskpref.services.capture.service import CaptureConfig, CaptureService
+from taskpref.services.dashboard import main as dashboard_main
+from taskpref.services.dashboard.offline import write_rrd
+from taskpref.services.dashboard.service import Dashboard, DashboardService, TruthSource
+from taskpref.services.dashboard.viewers import (
+    Viewer,
+    ViewerOptions,
+    ViewerUnavailable,
+    check_url,
+    open_viewer,
+)
+from taskpref.services.dialogue.answerers import VirtualTeacher
+from taskpref.services.dialogue.service import DialogueConfig, DialogueService
+from taskpref.services.learner.service import LearnerConfig, LearnerService
+from taskpref.services.worker import Inbox
+
+ROBOT = "r1"
+SESSION = "s1"
+TASK = load_task(default_task_path())
+USER_FILE = default_user_paths()[0]
+USER = load_user(USER_FILE, TASK)
+
+
+class Silent:
+    def say(self, text: str) -> bool:
+        return False
+
+
+def attach(bus: MemoryBus, service, subscriptions) -> tuple[Inbox, object]:
+    inbox = Inbox()
+    for key_expr in subscriptions:
+        bus.subscribe(key_expr, inbox.put)
+    return inbox, service
+
+
+def settle(*parts) -> None:
+    for _ in range(10_000):
+        if sum(inbox.drain(service) for inbox, service in parts) == 0:
+            return
+    raise AssertionError("the services never went quiet")
+
+
+@pytest.fixture(scope="module")
+def session(tmp_path_factory):
+    """Two demonstrations of learner A through every service; the dashboard saves them."""
+    out = tmp_path_factory.mktemp("dashboards")
+    bus = MemoryBus()
+    learner = LearnerService(bus, TASK, LearnerConfig(robot=ROBOT, strategy="A"))
+    capture = CaptureService(CaptureConfig(robot=ROBOT, session=SESSION, task=TASK, user=USER,
+                                           demonstrations=2, seed=0), bus, clock=lambda: 0.0)
+    dialogue_config = DialogueConfig(robot=ROBOT, task=TASK, user=USER, speech=False)
+    dialogue = DialogueService(dialogue_config, bus, VirtualTeacher(TASK, USER, 0), Silent())
+    with Viewer(ViewerOptions(mode="save", out=out)) as viewer:
+        dashboard = DashboardService(ROBOT, Dashboard(viewer.recording, TruthSource(USER_FILE)))
+        parts = [attach(bus, learner, learner.subscriptions),
+                 attach(bus, capture, capture.subscriptions()),
+                 attach(bus, dialogue, dialogue.subscriptions()),
+                 attach(bus, dashboard, dashboard.subscriptions())]
+        capture.start()
+        settle(*parts)
+        assert capture.finished
+    models = [decoder_for("model").decode(p)
+              for _, p in bus.messages(channel_key(ROBOT, SESSION, "model"))]
+    return {"rrd": out / f"{SESSION}.rrd", "bus": bus, "learner": learner, "models": models}
+
+
+def columns(rrd: Path, entity: str, component: str) -> list[tuple[int, object]]:
+    """(step, value) of every row of `component` logged on `entity`, in logged order."""
+    rows = []
+    for chunk in RrdReader(rrd).stream():
+        if chunk.entity_path != entity or chunk.is_static:
+            continue
+        batch = chunk.to_record_batch()
+        names = batch.schema.names
+        match = [n for n in names if n.endswith(component)]
+        if not match:
+            continue
+        steps = batch.column("step").to_pylist()
+        rows += list(zip(steps, batch.column(match[0]).to_pylist(), strict=True))
+    return rows
+
+
+def tensor_at_last_step(rrd: Path) -> np.ndarray:
+    rows = columns(rrd, "/model/transition/matrix", "Tensor:data")
+    last = max(step for step, _ in rows)
+    [*_, (_, cell)] = [r for r in rows if r[0] == last]
+    data = cell[0]
+    shape = [d for d in data["shape"]]
+    return np.asarray(data["buffer"], dtype=np.float64).reshape(shape)
+
+
+def test_the_recording_holds_every_panel(session):
+    entities = {chunk.entity_path for chunk in RrdReader(session["rrd"]).stream()}
+    actions = TASK.ids
+    expected = {
+        "/model/transition/matrix", "/model/transition/heatmap/cells",
+        "/model/transition/heatmap/values", "/model/transition/heatmap/rows",
+        "/model/transition/heatmap/columns", "/markov/chain", "/entropy/start",
+        "/entropy/total", "/questions/tau", "/questions/chosen", "/questions/asked",
+        "/session/log", "/session/demo", "/kl/truth",
+        *(f"/model/start/{a}" for a in actions), *(f"/entropy/rows/{a}" for a in actions),
+    }
+    assert expected <= entities, sorted(expected - entities)
+    assert any(e.startswith("/questions/pool/") for e in entities)
+    [recording] = RrdReader(session["rrd"]).recordings()
+    assert RrdReader(session["rrd"]).blueprints(), "the blueprint is in the file"
+
+
+def test_the_matrix_at_the_last_step_is_the_learners_final_posterior_mean(session):
+    final = session["learner"].model(SESSION).transition_mean
+    logged = tensor_at_last_step(session["rrd"])
+    assert logged.shape == (TASK.k, TASK.k)
+    np.testing.assert_array_equal(logged, np.asarray(session["models"][-1].transition_mean))
+    assert np.allclose(logged, final, rtol=0, atol=1e-12)
+
+
+def test_the_steps_count_the_sessions_actions_and_kl_falls(session):
+    rows = columns(session["rrd"], "/kl/truth", "Scalars:scalars")
+    steps = [s for s, _ in rows]
+    models = session["models"]
+    actions = [m for m in models if m.cause == "action"]
+    assert max(steps) == len(actions) - 1 and steps == sorted(steps)
+    kl = [v[0] for _, v in rows]
+    assert kl[-1] < kl[0]
+
+
+def test_offline_writes_the_same_matrix_from_recorded_messages(session, tmp_path):
+    records = [(k, p, 1_000 + n) for n, (k, p) in enumerate(session["bus"].published)]
+    records.append(("taskpref/r1/rpc/status", b"{}", 10**9))  # not a channel: skipped
+    out = tmp_path / "replay.rrd"
+    logged = write_rrd(iter(records), out, user=USER_FILE)
+    assert logged > len(session["models"])
+    np.testing.assert_array_equal(tensor_at_last_step(out), tensor_at_last_step(session["rrd"]))
+
+
+def test_a_bad_message_is_skipped_and_the_next_one_shown(tmp_path, caplog):
+    model = ModelUpdated(
+        session="x", seq=0, stamp_ns=1, cause="action", demo=0, step=0, actions=["a", "b"],
+        start_alpha=[1.0, 2.0], transition_alpha=[[1.0, 1.0], [1.0, 3.0]],
+        start_mean=[1 / 3, 2 / 3], transition_mean=[[0.5, 0.5], [0.25, 0.75]],
+        start_entropy=0.0, row_entropy=[0.0, 0.0], total_entropy=0.0, questions_asked=0)
+    key = channel_key(ROBOT, "x", "model")
+    out = tmp_path / "x.rrd"
+    with caplog.at_level(logging.WARNING, "taskpref.dashboard"):
+        n = write_rrd([(key, b"not json", 1), (key, b"{}", 2), (key, encode(model), 3)], out)
+    assert n == 1
+    assert len([r for r in caplog.records if key in r.getMessage()]) == 1
+    np.testing.assert_array_equal(tensor_at_last_step(out), [[0.5, 0.5], [0.25, 0.75]])
+
+
+# -- modes ----------------------------------------------------------------------------------
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.mark.parametrize("url", ["http://localhost:9876", "rerun+http://host:99999/proxy",
+                                 "rerun+http://host:9876/other", "nonsense"])
+def test_a_malformed_viewer_address_is_refused_naming_it(url):
+    with pytest.raises(ValueError, match=re.escape(f"viewer address {url!r}: ")):
+        check_url(url)
+
+
+def test_the_command_refuses_a_malformed_address_in_one_line():
+    done = subprocess.run([sys.executable, "-m", "taskpref.tools.cli", "dashboard",
+                           "--viewer", "connect", "--url", "localhost:9876"],
+                          capture_output=True, text=True, timeout=60)
+    assert done.returncode == 2
+    assert done.stderr.splitlines() == [
+        "taskpref dashboard: error: viewer address 'localhost:9876': expected"
+        " rerun+http://HOST:PORT/proxy (scheme rerun, rerun+http, rerun+https, path /proxy)"]
+
+
+def test_an_unreachable_viewer_is_one_clear_line_and_the_dashboard_goes_on(caplog):
+    url = f"rerun+http://127.0.0.1:{_free_port()}/proxy"
+    with pytest.raises(ViewerUnavailable, match=re.escape(f"no Rerun viewer at {url}: ")):
+        open_viewer(ViewerOptions(mode="connect", url=url))
+    with caplog.at_level(logging.ERROR, "taskpref.dashboard"):
+        viewer = dashboard_main.open_viewer_or_none(ViewerOptions(mode="connect", url=url))
+    [line] = [r.getMessage() for r in caplog.records]
+    assert line.startswith(f"dashboard: no Rerun viewer at {url}") and "going on" in line
+    with viewer:
+        assert viewer.recording(SESSION) is None  # messages are still taken, shown nowhere
+
+
+def test_spawn_without_a_display_says_so(monkeypatch):
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    if not sys.platform.startswith("linux"):
+        pytest.skip("the display check is Linux's")
+    with pytest.raises(ViewerUnavailable, match="no display"):
+        open_viewer(ViewerOptions(mode="spawn"))
+
+
+def test_serve_web_binds_loopback_by_default_and_takes_a_recording(tmp_path):
+    grpc_port, web_port = _free_port(), _free_port()
+    options = ViewerOptions(mode="serve-web", grpc_port=grpc_port, web_port=web_port)
+    assert options.bind == "127.0.0.1"
+    with open_viewer(options) as viewer:
+        listening = subprocess.run(["ss", "-Hltn"], capture_output=True, text=True).stdout
+        local = {line.split()[3] for line in listening.splitlines()}
+        assert f"127.0.0.1:{grpc_port}" in local and f"127.0.0.1:{web_port}" in local
+        assert not {f"0.0.0.0:{grpc_port}", f"0.0.0.0:{web_port}", f"*:{web_port}"} & local
+        assert viewer.url == f"rerun+http://127.0.0.1:{grpc_port}/proxy"
+        rec = viewer.recording(SESSION)
+        rec.log("probe", rr.TextLog("hello"))
+        process = viewer.process
+    assert process.poll() is not None, "closing the viewer stops the web server"
+
+
+def test_the_dashboard_command_line_becomes_options(tmp_path):
+    import argparse
+
+    parser = argparse.ArgumentParser()
+    dashboard_main.add_arguments(parser)
+    args = parser.parse_args(["--viewer", "serve-web", "--web-port", "9100", "--user",
+                              str(USER_FILE), "--seed", "3"])
+    options = dashboard_main.viewer_options(args)
+    assert (options.mode, options.bind, options.web_port) == ("serve-web", "127.0.0.1", 9100)
+    truth = dashboard_main.truth_source(args)
+    assert (truth.user, truth.seed) == (USER_FILE, 3)
+    bad = parser.parse_args(["--user", str(default_task_path())])
+    with pytest.raises(ValueError):
+        dashboard_main.truth_source(bad)
+
+
+def test_questions_carry_their_scores_into_the_recording(session):
+    asked = [decoder_for("question").decode(p)
+             for _, p in session["bus"].messages(channel_key(ROBOT, SESSION, "question"))]
+    asked = [m for m in asked if isinstance(m, QuestionAsked)]
+    rows = columns(session["rrd"], "/questions/chosen", "Scalars:scalars")
+    assert [v[0] for _, v in rows] == [m.score for m in asked]
