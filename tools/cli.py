@@ -31,6 +31,7 @@ COMMANDS = {
     ),
     "record": ("taskpref.services.recorder.main", "record every message of a robot into MCAP"),
     "recover": ("taskpref.tools.recover", "recover an MCAP recording cut off before its footer"),
+    "replay": ("taskpref.tools.replay", "replay a recording on Zenoh, or learn it again offline"),
 }
 
 

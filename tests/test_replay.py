@@ -1,0 +1,286 @@
+"""`taskpref replay`: reading recordings, renaming, pacing, relearning, republishing on Zenoh.
+
+One `taskpref demo` (real processes, recorder included) makes the recording the tests share.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+from pathlib import Path
+
+import msgspec
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+from mcap.writer import Writer
+from system_support import (
+    STARTUP_S,
+    USER_PATH,
+    Collector,
+    Proc,
+    System,
+    free_port,
+    in_process_session,
+)
+from taskpref.schemas import keys
+from taskpref.schemas.messages import ActionObserved, ModelUpdated, encode
+from taskpref.tools.cli import main as cli
+from taskpref.tools.recording import RecordedMessage, RecordingError, open_recording
+from taskpref.tools.relearn import group_sessions, relearn_session
+from taskpref.tools.replay import Renaming, replay
+
+ROBOT = "replayer"
+SESSION = "recorded"
+SEED = 6
+DEMOS = 3
+
+
+@pytest.fixture(scope="module")
+def recording(tmp_path_factory) -> Path:
+    """A `taskpref demo` recording: strategy T, exact engine, 3 demonstrations."""
+    d = tmp_path_factory.mktemp("demo")
+    out = d / "demo.mcap"
+    proc = Proc("demo", ["demo", "--endpoint", f"tcp/127.0.0.1:{free_port()}", "--robot", ROBOT,
+                         "--session", SESSION, "--demos", str(DEMOS), "--seed", str(SEED),
+                         "--record", str(out), "--snapshot-dir", str(d / "snapshots"),
+                         "--user", str(USER_PATH)],
+                d / "demo.log")
+    try:
+        assert proc.wait(120) == 0, proc.tail()
+    finally:
+        proc.stop()
+    return out
+
+
+def messages_of(path: Path) -> list[RecordedMessage]:
+    with open_recording(path) as rec:
+        return list(rec.messages())
+
+
+def copy_mcap(src: Path, dst: Path, edit) -> None:
+    """dst: src's schemas, channels and messages; edit(topic, data) -> data or None (drop)."""
+    with open(src, "rb") as f_in, open(dst, "wb") as f_out:
+        reader = make_reader(f_in)
+        writer = Writer(f_out)
+        writer.start()
+        schemas, channels = {}, {}
+        for schema, channel, message in reader.iter_messages(log_time_order=True):
+            data = edit(channel.topic, message.data)
+            if data is None:
+                continue
+            if schema.id not in schemas:
+                schemas[schema.id] = writer.register_schema(schema.name, schema.encoding,
+                                                            schema.data)
+            if channel.id not in channels:
+                channels[channel.id] = writer.register_channel(
+                    channel.topic, channel.message_encoding, schemas[schema.id])
+            writer.add_message(channels[channel.id], message.log_time, data,
+                               message.publish_time, message.sequence)
+        writer.finish()
+
+
+# -- reading -------------------------------------------------------------------------------
+
+
+def test_a_recording_is_read_with_its_sessions_and_in_log_time_order(recording):
+    with open_recording(recording) as rec:
+        assert set(rec.sessions) == {SESSION} and rec.robots == {ROBOT}
+        assert rec.metadata["taskpref"]["robot"] == ROBOT
+        messages = list(rec.messages())
+        assert len(messages) == rec.message_count > 0
+        assert {m.channel for m in messages} >= {"config", "demo", "action", "model", "question"}
+        times = [m.log_time_ns for m in messages]
+        assert times == sorted(times)
+        only = list(rec.messages({"action"}))
+        assert only and {m.channel for m in only} == {"action"}
+        assert [m.sequence for m in only] == list(range(len(only)))
+
+
+def test_files_that_are_no_usable_recording_are_refused_saying_why(tmp_path, recording):
+    text = tmp_path / "notes.mcap"
+    text.write_text("hello")
+    empty = tmp_path / "empty.mcap"
+    empty.write_bytes(b"")
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(recording.read_bytes()[: recording.stat().st_size // 2])
+    other = tmp_path / "other.mcap"
+    with open(other, "wb") as f:
+        w = Writer(f)
+        w.start()
+        ch = w.register_channel("/camera/image", "json", w.register_schema("x", "jsonschema",
+                                                                            b"{}"))
+        w.add_message(ch, 1, b"{}", 1)
+        w.finish()
+    cases = {text: "not an MCAP file", empty: "not an MCAP file (empty",
+             cut: "taskpref recover", other: "holds no taskpref channel"}
+    for path, words in cases.items():
+        with pytest.raises(RecordingError) as err, open_recording(path):
+            pass
+        assert str(path) in str(err.value) and words in str(err.value), err.value
+    with pytest.raises(RecordingError, match="cannot open"), open_recording(tmp_path / "none"):
+        pass
+
+
+def test_the_command_reports_a_bad_file_in_one_line(tmp_path, capsys):
+    bad = tmp_path / "bad.mcap"
+    bad.write_text("not mcap")
+    assert cli(["replay", str(bad), "--relearn"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "not an MCAP file" in err[0] and str(bad) in err[0]
+
+
+# -- relearning ------------------------------------------------------------------------------
+
+
+def test_relearn_reproduces_the_recorded_models_exactly(recording, tmp_path, capsys):
+    report = tmp_path / "relearn.json"
+    assert cli(["replay", str(recording), "--relearn", "--report", str(report)]) == 0
+    out = capsys.readouterr().out
+    assert f"session {SESSION}:" in out and "identical" in out
+    data = json.loads(report.read_text())
+    (session,) = data["sessions"]
+    assert data["identical"] and session["identical"] and session["final_max_abs_diff"] == 0
+    assert session["recorded"] == session["relearned"] > DEMOS
+    assert session["config"]["seed"] == SEED and session["config"]["engine"] == "exact"
+    # The recorded final model is also the in-process learner's for the same seed.
+    models = [msgspec.json.decode(m.payload, type=ModelUpdated)
+              for m in messages_of(recording) if m.channel == "model"]
+    expected = in_process_session(SESSION, SEED, DEMOS)
+    assert np.array_equal(np.array(models[-1].transition_alpha), expected["transition_alpha"])
+    assert np.array_equal(np.array(models[-1].start_alpha), expected["start_alpha"])
+
+
+def test_relearn_finds_a_model_that_differs(recording, tmp_path, capsys):
+    last_model_seq = max(m.sequence for m in messages_of(recording) if m.channel == "model")
+
+    def tamper(topic: str, data: bytes) -> bytes:
+        if topic.endswith("/model"):
+            m = msgspec.json.decode(data, type=ModelUpdated)
+            if m.seq == last_model_seq:
+                rows = [list(r) for r in m.transition_alpha]
+                rows[0][0] += 1.0
+                return encode(msgspec.structs.replace(m, transition_alpha=rows))
+        return data
+
+    tampered = tmp_path / "tampered.mcap"
+    copy_mcap(recording, tampered, tamper)
+    assert cli(["replay", str(tampered), "--relearn"]) == 1
+    out = capsys.readouterr().out
+    assert "DIFFERENT" in out and f"seq {last_model_seq}" in out and "alphas differ by up to 1" \
+        in out
+
+
+def test_relearn_needs_the_sessions_configuration(recording, tmp_path):
+    stripped = tmp_path / "stripped.mcap"
+    copy_mcap(recording, stripped, lambda t, d: None if t.endswith("/config") else d)
+    messages = messages_of(stripped)
+    with pytest.raises(RecordingError, match="no SessionConfigured"):
+        relearn_session(SESSION, group_sessions(messages)[SESSION])
+
+
+# -- renaming and pacing (logic) -------------------------------------------------------------
+
+
+def test_renaming_rewrites_key_and_session_field(recording):
+    messages = messages_of(recording)
+    with open_recording(recording) as rec:
+        renaming = Renaming.parse(rec, "r2", ["again"], [])
+        action_key = next(k for k in rec.topics.values() if k.endswith("/action"))
+        topic = Renaming.parse(rec, None, [], [f"{action_key}=lab/actions"])
+        for item, words in {("--session", "x=y"): "no session 'x'",
+                            ("--topic", "a/b"): "expected OLD=NEW",
+                            ("--topic", "nope=a"): "no topic 'nope'",
+                            ("--topic", f"{action_key}=a/*"): "not a concrete"}.items():
+            sessions = [item[1]] if item[0] == "--session" else []
+            topics = [item[1]] if item[0] == "--topic" else []
+            with pytest.raises(ValueError, match=words):
+                Renaming.parse(rec, None, sessions, topics)
+    m = next(m for m in messages if m.channel == "action")
+    key, payload = renaming.apply(m)
+    assert key == keys.channel_key("r2", "again", "action")
+    decoded = keys.decoder_for("action").decode(payload)
+    original = keys.decoder_for("action").decode(m.payload)
+    assert decoded.session == "again" and msgspec.structs.replace(
+        decoded, session=original.session) == original
+    assert Renaming().apply(m) == (m.key, m.payload)  # unchanged bytes without renaming
+    assert topic.apply(m)[0] == "lab/actions"
+    assert Renaming().apply(m, ".1")[0] == keys.channel_key(ROBOT, SESSION + ".1", "action")
+
+
+def fake_messages(log_times_s: list[float]) -> list[RecordedMessage]:
+    key = keys.channel_key(ROBOT, "s", "action")
+    return [RecordedMessage(key, ROBOT, "s", "action", encode(ActionObserved(
+                session="s", seq=i, stamp_ns=i, demo=0, step=i, action="bread")),
+                int(t * 1e9), i, i)
+            for i, t in enumerate(log_times_s)]
+
+
+class FakeTime:
+    def __init__(self):
+        self.now = 100.0
+        self.sleeps: list[float] = []
+
+    def sleep(self, s: float) -> None:
+        self.sleeps.append(round(s, 9))
+        self.now += s
+
+
+def test_replay_keeps_the_recorded_gaps_divided_by_the_speed():
+    t, sent = FakeTime(), []
+    n = replay(lambda: iter(fake_messages([5.0, 6.0, 6.0, 9.0])), lambda k, p: sent.append(
+        (k, t.now)), Renaming(), speed=2.0, stop=threading.Event(), sleep=t.sleep,
+        monotonic=lambda: t.now)
+    assert n == 4 and t.sleeps == [0.5, 1.5]
+    assert [at - 100.0 for _, at in sent] == [0.0, 0.5, 0.5, 2.0]
+    t2, sent2 = FakeTime(), []
+    replay(lambda: iter(fake_messages([0.0, 50.0])), lambda k, p: sent2.append(k), Renaming(),
+           speed=0.0, stop=threading.Event(), sleep=t2.sleep, monotonic=lambda: t2.now)
+    assert len(sent2) == 2 and t2.sleeps == []
+
+
+def test_a_looping_replay_renames_each_pass_and_stops_on_request():
+    stop, keys_sent = threading.Event(), []
+
+    def publish(key: str, payload: bytes) -> None:
+        keys_sent.append(key)
+        if len(keys_sent) == 7:
+            stop.set()
+
+    n = replay(lambda: iter(fake_messages([0.0, 0.0, 0.0])), publish, Renaming(), speed=0.0,
+               stop=stop, loop=True)
+    assert n == 7
+    sessions = [keys.parse_channel_key(k)[1] for k in keys_sent]
+    assert sessions == ["s"] * 3 + ["s.1"] * 3 + ["s.2"]
+
+
+# -- on Zenoh ----------------------------------------------------------------------------------
+
+
+def test_replay_republishes_every_message_on_zenoh_renamed(recording, tmp_path):
+    recorded = [m for m in messages_of(recording) if m.channel != "gap"]
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with System(endpoint, "lab", tmp_path) as system:
+        system.start_router()
+        cond = threading.Condition()
+        collector = Collector("action", cond)  # decodes actions; keeps every payload
+        system.bus.subscribe("taskpref/lab/**", collector.put)
+        system.bus.alive(keys.alive_key("lab", "listener"))
+        proc = system.start("replay", [
+            "replay", str(recording), "--connect", endpoint, "--connect-timeout",
+            str(STARTUP_S), "--robot", "lab", "--session", "again", "--speed", "0",
+            "--wait-for", "listener"])
+        assert proc.wait(60) == 0, proc.tail()
+        with cond:
+            cond.wait_for(lambda: len(collector.items) >= len(recorded), timeout=10)
+        got = [(k, p) for k, _, p in collector.items]
+        assert f"published {len(recorded)} messages" in proc.output()
+    assert len(got) == len(recorded)
+    expected = [Renaming("lab", {SESSION: "again"}).apply(m) for m in recorded]
+    by_key: dict[str, list[bytes]] = {}
+    for k, p in got:
+        by_key.setdefault(k, []).append(p)
+    want: dict[str, list[bytes]] = {}
+    for k, p in expected:
+        want.setdefault(k, []).append(p)
+    assert by_key == want  # every message, bytes as renamed, in order on each key

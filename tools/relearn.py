@@ -1,0 +1,134 @@
+"""Learn a recorded session again, offline, and compare with what the live learner published.
+
+Each session of a recording starts with the learner's SessionConfigured (its configuration
+and task file). A LearnerService with that configuration, on an in-memory bus, is fed the
+session's recorded demo, action and answer messages in the order the recorder received
+them, its clock following their log times (so question timeouts fall as they did live).
+Its ModelUpdated messages are compared with the recorded ones: the same number, causes,
+steps and Dirichlet alphas, exactly (with the exact engine the learner is deterministic for
+a seed and a session name; the Monte-Carlo engine is too, given its per-session stream).
+Updates announcing a restarted learner (cause "restore") are not compared: they change
+nothing.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+
+import msgspec
+import numpy as np
+from taskpref.schemas import keys
+from taskpref.schemas.files import parse_task
+from taskpref.schemas.messages import ModelUpdated, SessionConfigured
+from taskpref.services.bus import MemoryBus
+from taskpref.services.learner.service import INPUT_CHANNELS, LearnerConfig, LearnerService
+
+from .recording import RecordedMessage, RecordingError
+
+__all__ = ["SessionComparison", "relearn_session", "group_sessions"]
+
+_MODEL = msgspec.json.Decoder(ModelUpdated)
+_CONFIGURED = msgspec.json.Decoder(SessionConfigured)
+
+
+@dataclass
+class SessionComparison:
+    """How the relearned session compares with the recording."""
+
+    session: str
+    recorded: int  # recorded model updates (restore announcements left out)
+    relearned: int
+    inputs: int  # demo, action and answer messages fed in
+    rejected: int  # of those, how many the offline learner refused (duplicates, ...)
+    config: dict = field(default_factory=dict)
+    first_difference: str | None = None  # None: every update identical
+    final_max_abs_diff: float = 0.0  # of the last models' alphas
+
+    @property
+    def identical(self) -> bool:
+        return self.first_difference is None
+
+
+def group_sessions(messages: Iterable[RecordedMessage]) -> dict[str, list[RecordedMessage]]:
+    """Messages by session, each list in the order given (log-time order)."""
+    out: dict[str, list[RecordedMessage]] = {}
+    for m in messages:
+        out.setdefault(m.session, []).append(m)
+    return out
+
+
+def relearn_session(session: str, messages: list[RecordedMessage]) -> SessionComparison:
+    """Learn `session` again from its recorded inputs; compare the model updates."""
+    configured = [m for m in messages if m.channel == "config"]
+    if not configured:
+        raise RecordingError(
+            f"session {session}: no SessionConfigured message on"
+            f" {keys.ROOT}/<robot>/{session}/config, so the learner's configuration and task"
+            " are unknown (recorded before learners published them, or without a learner)")
+    conf = _CONFIGURED.decode(configured[0].payload)
+    if conf.task_toml is None:
+        raise RecordingError(f"session {session}: its SessionConfigured carries no task file"
+                             " (the learner was built in code), so it cannot be learned again")
+    task = parse_task(conf.task_toml, path=f"<task of session {session}>")
+    config = _config(conf)
+    bus = MemoryBus()
+    clock = _Clock()
+    service = LearnerService(bus, task, config, clock=clock, task_toml=conf.task_toml)
+    inputs = [m for m in messages if m.channel in INPUT_CHANNELS]
+    t0 = inputs[0].log_time_ns if inputs else 0
+    for m in inputs:
+        clock.now_s = (m.log_time_ns - t0) / 1e9
+        service.tick(clock.now_s)
+        service.on_message(m.key, m.payload)
+    recorded = [u for u in (_MODEL.decode(m.payload) for m in messages if m.channel == "model")
+                if u.cause != "restore"]
+    relearned = [_MODEL.decode(p) for k, p in bus.published if k.endswith("/model")]
+    comparison = SessionComparison(session, len(recorded), len(relearned), len(inputs),
+                                   service.rejected, config=config.describe())
+    comparison.first_difference = _first_difference(recorded, relearned)
+    if recorded and relearned:
+        comparison.final_max_abs_diff = _max_abs_diff(recorded[-1], relearned[-1])
+    return comparison
+
+
+class _Clock:
+    def __init__(self):
+        self.now_s = 0.0
+
+    def __call__(self) -> float:
+        return self.now_s
+
+
+def _config(conf: SessionConfigured) -> LearnerConfig:
+    """The recorded configuration, with no snapshots (offline, nothing to resume)."""
+    fields = {k: v for k, v in conf.config.items() if k in LearnerConfig.__dataclass_fields__}
+    fields["snapshot_dir"] = None
+    try:
+        return LearnerConfig(**fields)
+    except (TypeError, ValueError) as exc:
+        raise RecordingError(f"session {conf.session}: its recorded learner configuration is"
+                             f" not usable here: {exc}") from None
+
+
+def _first_difference(recorded: list[ModelUpdated], relearned: list[ModelUpdated]) -> str | None:
+    for i, (a, b) in enumerate(zip(recorded, relearned, strict=False)):
+        where = f"model update {i + 1} (recorded seq {a.seq}, {a.cause} at demo {a.demo}" \
+                f" step {a.step})"
+        if (a.cause, a.demo, a.step, a.question_id, a.answer) != \
+                (b.cause, b.demo, b.step, b.question_id, b.answer):
+            return (f"{where}: relearned {b.cause} at demo {b.demo} step {b.step}"
+                    f" (question {b.question_id}, answer {b.answer}) instead of question"
+                    f" {a.question_id}, answer {a.answer}")
+        if a.start_alpha != b.start_alpha or a.transition_alpha != b.transition_alpha:
+            return f"{where}: alphas differ by up to {_max_abs_diff(a, b):.3g}"
+    if len(recorded) != len(relearned):
+        return (f"{len(recorded)} model updates recorded but {len(relearned)} relearned"
+                f" (the first {min(len(recorded), len(relearned))} identical)")
+    return None
+
+
+def _max_abs_diff(a: ModelUpdated, b: ModelUpdated) -> float:
+    start = np.abs(np.subtract(a.start_alpha, b.start_alpha)).max()
+    trans = np.abs(np.subtract(a.transition_alpha, b.transition_alpha)).max()
+    return float(max(start, trans))
