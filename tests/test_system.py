@@ -344,16 +344,18 @@ def test_up_stops_cleanly_on_sigint_and_leaves_no_child(tmp_path):
     robot = "up-test"
     up = Proc("up", ["up", "--endpoint", endpoint, "--robot", robot, "--answerer", "virtual",
                      "--snapshot-dir", str(tmp_path / "snapshots"),
-                     "--record", str(tmp_path / "up.mcap")], tmp_path / "up.log")
+                     "--record", str(tmp_path / "up.mcap"),
+                     "--dashboard-out", str(tmp_path / "dashboards")], tmp_path / "up.log")
     children: dict[str, int] = {}
     try:
         options = ZenohOptions(connect=(endpoint,), robot=robot, connect_timeout_s=20.0)
         with open_bus(options) as bus:
-            wait_for_liveliness(
-                bus, [alive_key(robot, "learner"), alive_key(robot, "dialogue")], 30.0)
+            wait_for_liveliness(bus, [alive_key(robot, s) for s in
+                                      ("learner", "dialogue", "dashboard")], 30.0)
         children = {name: int(pid) for name, pid in
                     re.findall(r"started (\w+) \(pid (\d+)\)", up.output())}
-        assert set(children) == {"router", "recorder", "learner", "dialogue"}, up.tail()
+        assert set(children) == {"router", "recorder", "dashboard", "learner", "dialogue"}, (
+            up.tail())
         assert pids_mentioning(endpoint), "the children's command lines name the endpoint"
 
         up.signal(signal.SIGINT)
@@ -376,6 +378,29 @@ def test_up_stops_cleanly_on_sigint_and_leaves_no_child(tmp_path):
             if _running(pid):
                 with suppress(ProcessLookupError):
                     os.kill(pid, signal.SIGKILL)
+
+
+# -- 5. `taskpref demo` without its viewer --------------------------------------------------
+
+
+def test_demo_goes_on_without_an_unreachable_dashboard_viewer(tmp_path):
+    """The dashboard says once that its viewer is not there; the demo still ends well."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    viewer = f"rerun+http://127.0.0.1:{free_port()}/proxy"
+    demo = Proc("demo", ["demo", "--endpoint", endpoint, "--robot", "dash-test", "--demos", "1",
+                         "--no-record", "--snapshot-dir", str(tmp_path / "snapshots"),
+                         "--dashboard", "connect", "--dashboard-url", viewer],
+                tmp_path / "demo.log")
+    try:
+        assert demo.wait(SESSION_TIMEOUT_S) == 0, demo.tail()
+    finally:
+        demo.stop()
+    output = demo.output()
+    lines = [line for line in output.splitlines() if "no Rerun viewer" in line]
+    assert len(lines) == 1, demo.tail()
+    assert lines[0].endswith(f"dashboard: no Rerun viewer at {viewer}: Connection refused;"
+                             " going on without a viewer")
+    assert "What I have learned:" in output and "dashboard exited with code 0" in output
 
 
 def _running(pid: int) -> bool:

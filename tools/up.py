@@ -1,6 +1,7 @@
 """Start the router and the services as separate processes, and stop them cleanly.
 
-`taskpref up` starts a Zenoh router (unless --no-router), then the learner and the dialogue,
+`taskpref up` starts a Zenoh router (unless --no-router), the recorder, then the dashboard
+(--dashboard: an .rrd per session by default; nothing waits on it), the learner and the dialogue,
 each its own OS process connected to the router, waits for their liveliness tokens (no
 sleeps), and keeps them running until Ctrl-C or SIGTERM, when it stops them in reverse
 order. `taskpref demo` is `up` plus a capture service with a virtual user: a few
@@ -26,6 +27,7 @@ from .supervisor import Supervisor
 log = logging.getLogger("taskpref.up")
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+DASHBOARD_MODES = ("save", "spawn", "serve-web", "connect", "none")
 
 
 def add_arguments(parser: argparse.ArgumentParser, *, demo: bool = False) -> None:
@@ -59,6 +61,17 @@ def add_arguments(parser: argparse.ArgumentParser, *, demo: bool = False) -> Non
                    help="virtual user file (the virtual teacher's ground truth"
                         + (" and the demonstrations" if demo else "") + ")")
     g.add_argument("--speech", action="store_true", help="speak through espeak-ng if present")
+    g = parser.add_argument_group("dashboard")
+    g.add_argument("--dashboard", choices=DASHBOARD_MODES, default="save",
+                   help="the Rerun dashboard: save (default: out/dashboards/<session>.rrd),"
+                        " spawn (a native viewer), serve-web (a web viewer on"
+                        " --dashboard-bind), connect (a viewer at --dashboard-url) or none")
+    g.add_argument("--dashboard-out", type=Path, default=Path("out/dashboards"), metavar="DIR",
+                   help="where --dashboard save writes <session>.rrd (default out/dashboards)")
+    g.add_argument("--dashboard-url", default="rerun+http://127.0.0.1:9876/proxy",
+                   help="the viewer --dashboard connect streams to")
+    g.add_argument("--dashboard-bind", default="127.0.0.1",
+                   help="address --dashboard serve-web listens on (default 127.0.0.1)")
     if demo:
         g = parser.add_argument_group("demo")
         g.add_argument("--session", default=None,
@@ -98,8 +111,8 @@ def run(args: argparse.Namespace) -> int:
         _start_router(sup, args)
         with _client(args) as bus:
             _start_services(sup, bus, args)
-            log.info("up: router, recorder, learner and dialogue running for robot %r at %s;"
-                     " Ctrl-C stops", args.robot, args.endpoint)
+            log.info("up: router, recorder, dashboard, learner and dialogue running for robot"
+                     " %r at %s; Ctrl-C stops", args.robot, args.endpoint)
             return _supervise(sup, stop.event)
 
 
@@ -124,6 +137,9 @@ def run_demo(args: argparse.Namespace) -> int:
                 log.error("demo: capture exited with code %s", capture.process.returncode)
                 return 1
             print(_explain(bus, args.robot, args.session))
+            if args.dashboard == "save":
+                rrd = args.dashboard_out / f"{args.session}.rrd"
+                print(f"Dashboard: {rrd} (view it with: rerun {rrd})")
             return 0
 
 
@@ -155,6 +171,7 @@ def _start_services(sup: Supervisor, bus, args: argparse.Namespace) -> None:
         record = ["record", *connect, "--task", str(args.task)]
         sup.start("recorder", record + ([] if args.record is None else ["--out", str(args.record)]))
         wait_for_liveliness(bus, keys.alive_key(args.robot, "recorder"), args.startup_timeout)
+    dashboard = _start_dashboard(sup, args, connect)
     sup.start("learner", ["learner", *connect, "--task", str(args.task),
                           "--strategy", args.strategy, "--engine", args.engine,
                           "--seed", str(args.seed), "--snapshot-dir", str(args.snapshot_dir)])
@@ -166,6 +183,31 @@ def _start_services(sup: Supervisor, bus, args: argparse.Namespace) -> None:
         bus, [keys.alive_key(args.robot, s) for s in ("learner", "dialogue")],
         args.startup_timeout,
     )
+    if dashboard is not None:
+        _wait_for_dashboard(bus, dashboard, args)
+
+
+def _start_dashboard(sup: Supervisor, args: argparse.Namespace, connect: list[str]):
+    """The dashboard, started beside the learner and the dialogue (it watches only)."""
+    if args.dashboard == "none":
+        return None
+    dashboard = ["dashboard", *connect, "--task", str(args.task), "--viewer", args.dashboard,
+                 "--out", str(args.dashboard_out), "--url", args.dashboard_url,
+                 "--bind", args.dashboard_bind]
+    if args.answerer == "virtual":  # the teacher's ground truth: KL divergence to it
+        dashboard += ["--user", str(args.user), "--seed", str(args.seed)]
+    return sup.start("dashboard", dashboard)
+
+
+def _wait_for_dashboard(bus, child, args: argparse.Namespace) -> None:
+    """Nothing depends on the dashboard: if it does not come up, the system goes on."""
+    from taskpref.services.runtime import wait_for_liveliness
+
+    try:
+        wait_for_liveliness(bus, keys.alive_key(args.robot, "dashboard"), args.startup_timeout)
+    except TimeoutError:
+        log.error("up: the dashboard did not come up (exit code %s); going on without it",
+                  child.process.poll())
 
 
 def _capture_args(args: argparse.Namespace) -> list[str]:
@@ -184,7 +226,8 @@ def _supervise(sup: Supervisor, stop: threading.Event) -> int:
 
 
 def _died(sup: Supervisor, exclude: str | None = None) -> bool:
-    dead = [c for c in sup.failed() if c.name != exclude]
+    """A service exited on its own (the dashboard does not count: nothing needs it)."""
+    dead = [c for c in sup.failed() if c.name not in (exclude, "dashboard")]
     for c in dead:
         log.error("up: %s exited on its own with code %s", c.name, c.process.returncode)
     return bool(dead)

@@ -15,8 +15,10 @@
 from __future__ import annotations
 
 import rerun.blueprint as rrb
+from rerun.blueprint.archetypes import TextLogColumns
+from rerun.blueprint.encodings import TextLogColumn, TimelineColumn
 
-from .panels import STEP
+from .panels import STEP, TIME
 
 __all__ = ["blueprint"]
 
@@ -29,7 +31,13 @@ def blueprint() -> rrb.Blueprint:
         name="transition matrix",
     )
     graph = rrb.GraphView(name="Markov chain (transitions >= 0.2)", origin="markov/chain")
-    text = rrb.TextLogView(name="dialogue", origin="session/log")
+    text = rrb.TextLogView(
+        name="dialogue", origin="session/log",
+        columns=TextLogColumns(
+            timeline_columns=[TimelineColumn(STEP), TimelineColumn(TIME, visible=False)],
+            text_log_columns=[TextLogColumn("EntityPath", visible=False),
+                              TextLogColumn("LogLevel"), TextLogColumn("Body")]),
+    )
     start = rrb.TimeSeriesView(name="start probabilities pi", origin="model/start")
     entropy = rrb.Vertical(
         rrb.TimeSeriesView(name="entropy of each row of T and of pi", origin="entropy",
@@ -49,7 +57,7 @@ def blueprint() -> rrb.Blueprint:
                     grid_columns=3, row_shares=[3, 2, 1])
     return rrb.Blueprint(
         grid,
-        rrb.TimePanel(timeline=STEP, state="collapsed"),
+        rrb.TimePanel(timeline=STEP, play_state="following", state="collapsed"),
         rrb.BlueprintPanel(state="collapsed"),
         rrb.SelectionPanel(state="collapsed"),
         collapse_panels=False,

@@ -86,6 +86,11 @@ class StepClock:
         self.current = self._offsets[demo] + step
         return self.current
 
+    def end_of(self, demo: int, actions: int) -> int:
+        """The step after the last of `actions` actions of `demo`."""
+        offset = self.next_demo_start(demo)
+        return offset + max(actions, self._length.get(demo, 0))
+
     def next_demo_start(self, demo: int) -> int:
         """The step a DemoStarted of `demo` is shown at: after the previous demo's steps."""
         if demo in self._offsets:
@@ -138,7 +143,7 @@ class SessionPanels:
         rec.log("questions/chosen", rr.SeriesPoints(names="asked", colors=_CHOSEN_COLOR,
                                                     marker_sizes=6.0), static=True)
         rec.log("questions/asked", rr.SeriesLines(names="questions asked"), static=True)
-        rec.log("entropy/start", rr.SeriesLines(names="pi", colors=[0, 0, 0], widths=2.5),
+        rec.log("entropy/start", rr.SeriesLines(names="pi", colors=[255, 255, 255], widths=2.5),
                 static=True)
         rec.log("entropy/total", rr.SeriesLines(names="total"), static=True)
         rec.log("kl/truth", rr.SeriesLines(names="KL(truth || model)"), static=True)
@@ -155,7 +160,7 @@ class SessionPanels:
             return
         self.actions = actions
         k = len(actions)
-        rows = [(-0.15, i + 0.5) for i in range(k)]
+        rows = [(-0.55, i + 0.5) for i in range(k)]
         columns = [(j + 0.5, -0.2) for j in range(k)]
         self.rec.log("model/transition/heatmap/rows",
                      rr.Points2D(rows, radii=0.01, labels=actions, show_labels=True,
@@ -276,7 +281,9 @@ class SessionPanels:
         self._text(f"demonstration {m.demo} starts", "DEMO")
 
     def _demo_ended(self, m: DemoEnded) -> None:
-        self._at(self.clock.current)
+        # At the step after its last action (where the next demonstration starts), not at
+        # the latest step seen: the demo key's messages may overtake the model's.
+        self._at(self.clock.end_of(m.demo, m.actions))
         self.rec.log("session/demo", rr.StateChange(state=""))
         self._text(f"demonstration {m.demo} ends ({m.actions} actions)", "DEMO")
 

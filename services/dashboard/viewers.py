@@ -38,6 +38,7 @@ __all__ = [
     "Viewer",
     "check_url",
     "open_viewer",
+    "rerun_program",
 ]
 
 log = logging.getLogger("taskpref.dashboard")
@@ -169,7 +170,7 @@ def open_viewer(options: ViewerOptions) -> Viewer:
     return _serve_web(options)
 
 
-def _rerun_program() -> str:
+def rerun_program() -> str:
     """The `rerun` program of this Python's rerun-sdk (next to python), or on PATH."""
     beside = Path(sys.executable).with_name("rerun")
     found = str(beside) if beside.is_file() else shutil.which("rerun")
@@ -189,7 +190,7 @@ def _spawn(options: ViewerOptions) -> str:
         log.info("dashboard: a Rerun viewer is already listening at %s", url)
         return url
     try:
-        rr.spawn(port=options.grpc_port, connect=False, executable_path=_rerun_program())
+        rr.spawn(port=options.grpc_port, connect=False, executable_path=rerun_program())
     except Exception as exc:  # the binding raises plain RuntimeErrors with the reason
         raise ViewerUnavailable(f"cannot spawn a Rerun viewer: {exc}") from None
     return url
@@ -198,7 +199,7 @@ def _spawn(options: ViewerOptions) -> str:
 def _serve_web(options: ViewerOptions) -> Viewer:
     """`rerun --serve-web` as a child process bound to options.bind (the SDK's own web
     server listens on every interface, so it is not used)."""
-    argv = [_rerun_program(), "--serve-web", "--bind", options.bind,
+    argv = [rerun_program(), "--serve-web", "--bind", options.bind,
             "--port", str(options.grpc_port), "--web-viewer-port", str(options.web_port),
             "--hide-welcome-screen"]
     for port in (options.grpc_port, options.web_port):

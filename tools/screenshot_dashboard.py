@@ -1,0 +1,94 @@
+"""A screenshot of the Rerun dashboard after a demo, from Rerun's headless viewer.
+
+    python -m taskpref.tools.screenshot_dashboard                 # runs `taskpref demo` first
+    python -m taskpref.tools.screenshot_dashboard out/dashboards/demo-x.rrd --out shot.png
+
+Without an .rrd it runs `taskpref demo --session dashboard-screenshot` (seed 0, three
+demonstrations, the dashboard saving into a temporary directory), then opens the session's
+.rrd in `rerun --headless` and saves what the viewer paints (1920 x 1080, the dashboard's
+blueprint, the time cursor at the last step) as a PNG (default docs/dashboard.png).
+
+Needs a graphics adapter for the headless viewer: a GPU, or Mesa's software Vulkan driver
+(Debian/Ubuntu: `apt-get install mesa-vulkan-drivers`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+__all__ = ["main", "screenshot", "demo_rrd"]
+
+SESSION = "dashboard-screenshot"
+DEFAULT_OUT = Path("docs/dashboard.png")
+LOAD_TIMEOUT_S = 60.0
+
+
+def demo_rrd(directory: Path) -> Path:
+    """Run `taskpref demo` with the dashboard saving into `directory`; its session's .rrd."""
+    argv = [sys.executable, "-m", "taskpref.tools.cli", "demo", "--session", SESSION,
+            "--seed", "0", "--dashboard", "save", "--dashboard-out", str(directory),
+            "--no-record", "--snapshot-dir", str(directory / "snapshots")]
+    done = subprocess.run(argv, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL)
+    rrd = directory / f"{SESSION}.rrd"
+    if done.returncode != 0 or not rrd.is_file():
+        raise RuntimeError(f"taskpref demo exited with code {done.returncode} and no {rrd}")
+    return rrd
+
+
+def screenshot(rrd: Path, out: Path) -> None:
+    """Open `rrd` in a headless viewer and save its whole window as `out`."""
+    from rerun.experimental import ViewerClient
+    from taskpref.services.dashboard.panels import STEP
+    from taskpref.services.dashboard.viewers import rerun_program
+
+    if not rrd.is_file():
+        raise ValueError(f"{rrd}: no such file")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with ViewerClient.spawn(headless=True, port=_free_port(), hide_welcome_screen=True,
+                            executable_path=rerun_program()) as viewer:
+        viewer.open(str(rrd.resolve()))
+        deadline = time.monotonic() + LOAD_TIMEOUT_S
+        while viewer.get_state().loading:  # `open` waits ten seconds at most
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"the headless viewer did not load {rrd} in"
+                                   f" {LOAD_TIMEOUT_S:.0f} s")
+            time.sleep(0.2)  # polling the viewer's own "still loading" list
+        viewer.set_time(STEP, play_state="following")  # the cursor at the last step
+        viewer.take_screenshot()  # a first frame lays out the tables' columns
+        viewer.save_screenshot(str(out.resolve()))  # blocks until painted and written
+        viewer.quit()
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m taskpref.tools.screenshot_dashboard",
+                                     description=__doc__.split("\n\n")[0])
+    parser.add_argument("rrd", type=Path, nargs="?", default=None,
+                        help="a dashboard recording (default: run `taskpref demo` for one)")
+    parser.add_argument("--out", type=Path, default=DEFAULT_OUT,
+                        help=f"the PNG (default {DEFAULT_OUT})")
+    args = parser.parse_args(argv)
+    try:
+        with tempfile.TemporaryDirectory(prefix="taskpref-dashboard-") as tmp:
+            rrd = args.rrd if args.rrd is not None else demo_rrd(Path(tmp))
+            screenshot(rrd, args.out)
+    except (RuntimeError, ValueError) as exc:
+        print(f"screenshot_dashboard: error: {exc}", file=sys.stderr)
+        return 2
+    print(f"screenshot_dashboard: {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
