@@ -14,12 +14,13 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
 import pytest
 import rerun as rr
 from rerun.chunk import RrdReader
 from taskpref.schemas.files import default_task_path, default_user_paths, load_task, load_user
 from taskpref.schemas.keys import channel_key, decoder_for
-from taskpref.schemas.messages import ModelUpdated, QuestionAsked, encode
+from taskpref.schemas.messages import DemoEnded, ModelUpdated, QuestionAsked, encode
 from taskpref.services.bus import MemoryBus
 from taskpref.services.capture.service import CaptureConfig, CaptureService
 from taskpref.services.dashboard import main as dashboard_main
@@ -103,6 +104,16 @@ def columns(rrd: Path, entity: str, component: str) -> list[tuple[int, object]]:
     return rows
 
 
+def logged_times(rrd: Path, entity: str) -> list[int]:
+    """The "time" timeline (ns since the epoch) of every row logged on `entity`."""
+    times = []
+    for chunk in RrdReader(rrd).stream():
+        if chunk.entity_path == entity and not chunk.is_static:
+            column = chunk.to_record_batch().column("time")
+            times += column.cast(pa.int64()).to_pylist()
+    return sorted(times)
+
+
 def tensor_at_last_step(rrd: Path) -> np.ndarray:
     rows = columns(rrd, "/model/transition/matrix", "Tensor:data")
     last = max(step for step, _ in rows)
@@ -154,6 +165,9 @@ def test_offline_writes_the_same_matrix_from_recorded_messages(session, tmp_path
     logged = write_rrd(iter(records), out, user=USER_FILE)
     assert logged > len(session["models"])
     np.testing.assert_array_equal(tensor_at_last_step(out), tensor_at_last_step(session["rrd"]))
+    # the wall-clock timeline is the records' log times
+    model_times = [t for k, _, t in records if k.endswith("/model")]
+    assert logged_times(out, "/model/transition/matrix") == model_times
 
 
 def test_a_bad_message_is_skipped_and_the_next_one_shown(tmp_path, caplog):
@@ -256,3 +270,20 @@ def test_questions_carry_their_scores_into_the_recording(session):
     asked = [m for m in asked if isinstance(m, QuestionAsked)]
     rows = columns(session["rrd"], "/questions/chosen", "Scalars:scalars")
     assert [v[0] for _, v in rows] == [m.score for m in asked]
+
+
+def test_demonstration_boundaries_sit_between_their_steps(session):
+    rows = columns(session["rrd"], "/session/demo", "StateChange:state")
+    lengths = [m.actions for m in (decoder_for("demo").decode(p) for _, p in
+               session["bus"].messages(channel_key(ROBOT, SESSION, "demo")))
+               if isinstance(m, DemoEnded)]
+    n0, n1 = lengths
+    assert [(step, value[0]) for step, value in rows] == [
+        (0, "demo 0"), (n0, ""), (n0, "demo 1"), (n0 + n1, "")]
+
+
+def test_every_panel_is_on_both_timelines(session):
+    for chunk in RrdReader(session["rrd"]).stream():
+        if not chunk.is_static and chunk.entity_path.split("/")[1] in (
+                "model", "markov", "entropy", "questions", "session", "kl"):
+            assert {"step", "time"} <= set(chunk.timeline_names), chunk.entity_path
