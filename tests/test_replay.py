@@ -44,7 +44,7 @@ def recording(tmp_path_factory) -> Path:
     proc = Proc("demo", ["demo", "--endpoint", f"tcp/127.0.0.1:{free_port()}", "--robot", ROBOT,
                          "--session", SESSION, "--demos", str(DEMOS), "--seed", str(SEED),
                          "--record", str(out), "--snapshot-dir", str(d / "snapshots"),
-                         "--user", str(USER_PATH)],
+                         "--user", str(USER_PATH), "--dashboard", "none"],
                 d / "demo.log")
     try:
         assert proc.wait(120) == 0, proc.tail()
@@ -284,3 +284,13 @@ def test_replay_republishes_every_message_on_zenoh_renamed(recording, tmp_path):
     for k, p in expected:
         want.setdefault(k, []).append(p)
     assert by_key == want  # every message, bytes as renamed, in order on each key
+
+
+def test_the_recorder_benchmark_loses_nothing_at_full_speed(recording, tmp_path, capsys):
+    assert cli(["bench-record", "--recording", str(recording), "--messages", "400",
+                "--runs", "1", "--out", str(tmp_path), "--quiet"]) == 0
+    record = json.loads((tmp_path / "bench-record.json").read_text())
+    (run,) = record["runs"]
+    assert run["published"] == 400 and run["recorded"] == 400 and record["lost.total"] == 0
+    assert record["recorder_msgs_per_s.median"] > 0 and record["publish_msgs_per_s.median"] > 0
+    assert "lost        0 of 400" in capsys.readouterr().out

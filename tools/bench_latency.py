@@ -61,7 +61,6 @@ import threading
 import time
 from collections import Counter
 from collections.abc import Callable, Iterator
-from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 from datetime import UTC, datetime
 from pathlib import Path
@@ -88,7 +87,7 @@ from taskpref.services.learner.core import Task, VirtualUser
 from taskpref.services.learner.core.questions import DONT_KNOW
 from taskpref.tools.output import write_atomically, write_json
 from taskpref.tools.progress import TerminalBar
-from taskpref.tools.supervisor import Supervisor
+from taskpref.tools.supervisor import Supervisor, children_output_to
 
 __all__ = ["add_arguments", "run", "LatencyConfig", "TurnRecord", "config_from_args"]
 
@@ -416,25 +415,6 @@ def _log_tail(path: Path, lines: int = 15) -> str:
     return f"\n-- last lines of {path} --\n" + "\n".join(text) if text else ""
 
 
-@contextmanager
-def _output_to(path: Path) -> Iterator[None]:
-    """Children started inside inherit `path` as their stdout and stderr (this process keeps
-    its own: fds 1 and 2 are put back on exit)."""
-    sys.stdout.flush()
-    sys.stderr.flush()
-    with open(path, "ab") as log:
-        saved = os.dup(1), os.dup(2)
-        try:
-            os.dup2(log.fileno(), 1)
-            os.dup2(log.fileno(), 2)
-            yield
-        finally:
-            os.dup2(saved[0], 1)
-            os.dup2(saved[1], 2)
-            os.close(saved[0])
-            os.close(saved[1])
-
-
 class _Interrupts:
     """SIGTERM raises KeyboardInterrupt like Ctrl-C; after `shield()`, both are only noted,
     so that stopping the children is not cut short, and re-raised on exit."""
@@ -533,7 +513,7 @@ def run_latency(config: LatencyConfig, task: Task, users: list[VirtualUser], out
                 print(f"bench-latency: starting a router on {endpoint} and a learner"
                       f" (their output: {log})", file=sys.stderr, flush=True)
             launched = time.monotonic()
-            with _output_to(log):
+            with children_output_to(log):
                 sup.start("router", ["router", "--listen", endpoint, "--robot", config.robot])
                 sup.start("learner", learner_args)
             with _Progress(config.actions, quiet) as progress:

@@ -21,6 +21,9 @@ COMMANDS = {
     "bench-latency": (
         "taskpref.tools.bench_latency", "time an action to the learner's question, across processes"
     ),
+    "bench-record": (
+        "taskpref.tools.bench_record", "recorder throughput: a replay at full speed, anything lost?"
+    ),
     "schemas": ("taskpref.tools.export_schemas", "export the messages' JSON Schemas"),
     "router": ("taskpref.services.runtime.router", "run a Zenoh router"),
     "learner": ("taskpref.services.learner.main", "run the learner/selector service"),

@@ -56,6 +56,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help="publish key OLD (a recorded topic) on key NEW instead; repeatable")
     g.add_argument("--wait-for", default=None, metavar="SERVICE[,SERVICE]",
                    help="wait for these services' liveliness tokens before publishing")
+    g.add_argument("--linger", type=float, default=1.0, metavar="SECONDS",
+                   help="stay connected this long after the last message, so subscribers"
+                   " that missed some can still fetch them from this publisher's cache"
+                   " (default 1)")
     g.add_argument("--quiet", action="store_true", help="no progress output")
     g = parser.add_argument_group("offline (no Zenoh)")
     g.add_argument("--relearn", action="store_true",
@@ -74,6 +78,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     if args.speed < 0:
         raise ValueError(f"--speed {args.speed:g}: must be >= 0 (0 = as fast as possible)")
+    if args.linger < 0:
+        raise ValueError(f"--linger {args.linger:g}: must be >= 0")
     channels = _channels(args.channels)
     with open_recording(args.file) as recording:
         if args.relearn:
@@ -206,6 +212,7 @@ def _replay_on_zenoh(recording: Recording, args: argparse.Namespace, channels: s
         n = replay(lambda: recording.messages(channels), bus.publish, renaming,
                    speed=args.speed, stop=stop.event, loop=args.loop, on_message=progress)
         elapsed = time.monotonic() - started
+        stop.event.wait(args.linger)
     interrupted = stop.received is not None
     say(f"replay: published {n} messages in {elapsed:.2f} s"
         f" ({n / elapsed if elapsed > 0 else 0:.0f}/s){'; interrupted' if interrupted else ''}")

@@ -13,9 +13,12 @@ import os
 import signal
 import subprocess
 import sys
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
+from pathlib import Path
 
-__all__ = ["Child", "Supervisor"]
+__all__ = ["Child", "Supervisor", "children_output_to"]
 
 log = logging.getLogger("taskpref.up")
 
@@ -95,3 +98,22 @@ class Supervisor:
             child = self.children.pop()
             codes[child.name] = self.stop(child)
         return codes
+
+
+@contextmanager
+def children_output_to(path: Path) -> Iterator[None]:
+    """Children started inside inherit `path` as their stdout and stderr (this process keeps
+    its own: fds 1 and 2 are put back on exit)."""
+    sys.stdout.flush()
+    sys.stderr.flush()
+    with open(path, "ab") as log:
+        saved = os.dup(1), os.dup(2)
+        try:
+            os.dup2(log.fileno(), 1)
+            os.dup2(log.fileno(), 2)
+            yield
+        finally:
+            os.dup2(saved[0], 1)
+            os.dup2(saved[1], 2)
+            os.close(saved[0])
+            os.close(saved[1])
