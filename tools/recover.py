@@ -112,7 +112,8 @@ def recover(source: str | Path, out: str | Path | None = None) -> Recovery:
                              "nothing to recover")
 
         def write(f: BinaryIO) -> None:
-            writer = Writer(f, chunk_size=CHUNK_SIZE, compression=CompressionType.ZSTD)
+            writer = Writer(f, chunk_size=CHUNK_SIZE, compression=CompressionType.ZSTD,
+                            enable_data_crcs=True)
             writer.start(profile=header.profile, library=header.library)
             _copy(stream, writer, result)
             writer.finish()
