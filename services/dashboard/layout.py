@@ -30,7 +30,10 @@ def blueprint() -> rrb.Blueprint:
         rrb.TensorView(name="T as a tensor", origin="model/transition/matrix"),
         name="transition matrix",
     )
-    graph = rrb.GraphView(name="Markov chain (transitions >= 0.2)", origin="markov/chain")
+    graph = rrb.GraphView(  # the nodes sit on a circle of radius 200 (panels._circle)
+        name="Markov chain (transitions >= 0.2)", origin="markov/chain",
+        visual_bounds=rrb.VisualBounds2D(x_range=[-290, 290], y_range=[-250, 250]),
+    )
     text = rrb.TextLogView(
         name="dialogue", origin="session/log",
         columns=TextLogColumns(
