@@ -294,3 +294,14 @@ def test_the_recorder_benchmark_loses_nothing_at_full_speed(recording, tmp_path,
     assert run["published"] == 400 and run["recorded"] == 400 and record["lost.total"] == 0
     assert record["recorder_msgs_per_s.median"] > 0 and record["publish_msgs_per_s.median"] > 0
     assert "lost        0 of 400" in capsys.readouterr().out
+
+
+def test_replay_writes_the_dashboard_of_a_recording_offline(recording, tmp_path, capsys):
+    from test_dashboard import tensor_at_last_step
+
+    rrd = tmp_path / "offline.rrd"
+    assert cli(["replay", str(recording), "--rrd", str(rrd), "--user", str(USER_PATH)]) == 0
+    assert f"logged to {rrd}" in capsys.readouterr().out
+    models = [msgspec.json.decode(m.payload, type=ModelUpdated)
+              for m in messages_of(recording) if m.channel == "model"]
+    assert np.allclose(tensor_at_last_step(rrd), np.array(models[-1].transition_mean))

@@ -70,6 +70,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help="write the dashboard's Rerun recording of the file")
     g.add_argument("--user", type=Path, default=None,
                    help="with --rrd: the virtual user file, for the KL divergence to it")
+    g.add_argument("--seed", type=int, default=None,
+                   help="with --user: the virtual user's seed (default: the recorded"
+                   " learner's, as `taskpref demo` uses one seed for both)")
     # The robot option of the Zenoh group renames the robot (default: the recorded one).
     add_zenoh_arguments(parser)
     parser.set_defaults(robot=None)
@@ -85,7 +88,7 @@ def run(args: argparse.Namespace) -> int:
         if args.relearn:
             return _relearn(recording, args.report, args.quiet)
         if args.rrd is not None:
-            return _rrd(recording, args.rrd, args.user)
+            return _rrd(recording, args.rrd, args.user, args.seed)
         renaming = Renaming.parse(recording, args.robot, args.session, args.topic)
         return _replay_on_zenoh(recording, args, channels, renaming)
 
@@ -262,17 +265,28 @@ def _relearn(recording: Recording, report: Path | None, quiet: bool) -> int:
     return 0 if same else 1
 
 
-def _rrd(recording: Recording, out: Path, user: Path | None) -> int:
+def _rrd(recording: Recording, out: Path, user: Path | None, seed: int | None) -> int:
     from taskpref.services.dashboard.offline import write_rrd
 
+    if seed is None:
+        seed = _recorded_seed(recording)
     records = ((m.key, m.payload, m.log_time_ns) for m in recording.messages())
-    n = write_rrd(records, out, user=user)
+    n = write_rrd(records, out, user=user, seed=seed)
     print(f"replay: {n} messages of {recording.path} logged to {out}")
     return 0
 
 
 # Gap records are the recorder's notes in its own file, never published.
 REPLAYED_BY_DEFAULT = frozenset(keys.CHANNELS) - {"gap"}
+
+
+def _recorded_seed(recording: Recording) -> int:
+    """The seed in the first SessionConfigured of the recording (0 if there is none)."""
+    for m in recording.messages({"config"}):
+        config = keys.decoder_for("config").decode(m.payload).config
+        if isinstance(config.get("seed"), int):
+            return config["seed"]
+    return 0
 
 
 def _channels(value: str | None) -> set[str]:
