@@ -20,7 +20,16 @@ import rerun as rr
 from rerun.chunk import RrdReader
 from taskpref.schemas.files import default_task_path, default_user_paths, load_task, load_user
 from taskpref.schemas.keys import channel_key, decoder_for
-from taskpref.schemas.messages import DemoEnded, ModelUpdated, QuestionAsked, encode
+from taskpref.schemas.messages import (
+    ActionObserved,
+    AnswerGiven,
+    AnswerOption,
+    DemoEnded,
+    ModelUpdated,
+    QuestionAsked,
+    Utterance,
+    encode,
+)
 from taskpref.services.bus import MemoryBus
 from taskpref.services.capture.service import CaptureConfig, CaptureService
 from taskpref.services.dashboard import main as dashboard_main
@@ -246,6 +255,9 @@ def test_serve_web_binds_loopback_by_default_and_takes_a_recording(tmp_path):
         rec.log("probe", rr.TextLog("hello"))
         process = viewer.process
     assert process.poll() is not None, "closing the viewer stops the web server"
+    for port in (grpc_port, web_port):
+        with pytest.raises(ConnectionRefusedError):  # and nothing it started listens on
+            socket.create_connection(("127.0.0.1", port), timeout=2.0).close()
 
 
 def test_the_dashboard_command_line_becomes_options(tmp_path):
@@ -287,3 +299,28 @@ def test_every_panel_is_on_both_timelines(session):
         if not chunk.is_static and chunk.entity_path.split("/")[1] in (
                 "model", "markov", "entropy", "questions", "session", "kl"):
             assert {"step", "time"} <= set(chunk.timeline_names), chunk.entity_path
+
+
+def test_a_line_that_overtakes_its_question_is_shown_at_the_questions_step(tmp_path):
+    def msg(cls, **fields):
+        return cls(session="o", seq=0, stamp_ns=1, **fields)
+
+    key = lambda channel: channel_key(ROBOT, "o", channel)  # noqa: E731
+    question = msg(QuestionAsked, question_id="q1", demo=0, step=1, kind="PFQ",
+                   text="After taking the bread, do you always spread butter?",
+                   options=[AnswerOption(answer="yes", text="Yes")], pre="bread",
+                   post="butter", adverb="always")
+    records = [
+        (key("action"), encode(msg(ActionObserved, demo=0, step=0, action="bread")), 1),
+        (key("answer"), encode(msg(AnswerGiven, question_id="q1", answer="yes")), 2),
+        (key("speech"), encode(msg(Utterance, text="Never asked", role="feedback",
+                                   question_id="q9")), 3),
+        (key("question"), encode(question), 4),
+        (key("action"), encode(msg(ActionObserved, demo=0, step=1, action="butter")), 5),
+        (key("demo"), encode(msg(DemoEnded, demo=0, actions=2)), 6),
+    ]
+    out = tmp_path / "o.rrd"
+    assert write_rrd(records, out) == len(records)
+    lines = {text[0]: step for step, text in columns(out, "/session/log", "TextLog:text")}
+    assert lines["person answers 'yes' to q1"] == 1
+    assert lines["robot says: Never asked"] == 2  # shown when the demonstration ends

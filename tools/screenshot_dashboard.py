@@ -6,7 +6,7 @@
 Without an .rrd it runs `taskpref demo --session dashboard-screenshot` (seed 0, three
 demonstrations, the dashboard saving into a temporary directory), then opens the session's
 .rrd in `rerun --headless` and saves what the viewer paints (1920 x 1080, the dashboard's
-blueprint, the time cursor at the last step) as a PNG (default docs/dashboard.png).
+blueprint, the time cursor at the last step) as a 256-colour PNG (default docs/dashboard.png).
 
 Needs a graphics adapter for the headless viewer: a GPU, or Mesa's software Vulkan driver
 (Debian/Ubuntu: `apt-get install mesa-vulkan-drivers`).
@@ -61,8 +61,19 @@ def screenshot(rrd: Path, out: Path) -> None:
             time.sleep(0.2)  # polling the viewer's own "still loading" list
         viewer.set_time(STEP, play_state="following")  # the cursor at the last step
         viewer.take_screenshot()  # a first frame lays out the tables' columns
-        viewer.save_screenshot(str(out.resolve()))  # blocks until painted and written
-        viewer.quit()
+        with tempfile.TemporaryDirectory() as tmp:
+            painted = Path(tmp) / "painted.png"
+            viewer.save_screenshot(str(painted))  # blocks until painted and written
+            viewer.quit()
+            _compact(painted, out)
+
+
+def _compact(painted: Path, out: Path) -> None:
+    """A 256-colour PNG: a quarter of the size, the same picture (flat colours, text)."""
+    from PIL import Image
+
+    with Image.open(painted) as image:
+        image.convert("RGB").quantize(256).save(out, optimize=True)
 
 
 def _free_port() -> int:

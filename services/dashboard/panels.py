@@ -116,6 +116,11 @@ class SessionPanels:
         self.clock = StepClock()
         self.actions: list[str] | None = None
         self._styled: set[str] = set()
+        self._question_steps: dict[str, int] = {}
+        # Lines about a question that came before the question itself (other keys, other
+        # publishers: no order between them), shown at the question's step once it comes.
+        self._early: dict[str, list[tuple[int, str, str]]] = {}
+        self._time_ns = 0
         self.logged = 0
         self._static()
 
@@ -126,13 +131,17 @@ class SessionPanels:
         handler = _HANDLERS.get(type(message))
         if handler is None:
             return False
-        self.rec.set_time(TIME, timestamp=np.datetime64(int(log_time_ns), "ns"))
+        self._set_time(log_time_ns)
         handler(self, message)
         self.logged += 1
         return True
 
     def _at(self, step: int) -> None:
         self.rec.set_time(STEP, sequence=step)
+
+    def _set_time(self, log_time_ns: int) -> None:
+        self._time_ns = int(log_time_ns)
+        self.rec.set_time(TIME, timestamp=np.datetime64(self._time_ns, "ns"))
 
     # -- static styles ------------------------------------------------------------------------
 
@@ -233,7 +242,9 @@ class SessionPanels:
         return TaskModel(start, transitions).kl_from(self.truth)
 
     def _question(self, m: QuestionAsked) -> None:
-        self._at(self.clock.at(m.demo, m.step))
+        step = self.clock.at(m.demo, m.step)
+        self._question_steps[m.question_id] = step
+        self._at(step)
         self._pool(m.pool, m.tau)
         if m.score is not None:
             self.rec.log("questions/chosen", rr.Scalars(m.score))
@@ -241,6 +252,7 @@ class SessionPanels:
                  if v is not None]
         suffix = f" ({', '.join(parts)})" if parts else ""
         self._text(f"learner asks {m.question_id} [{m.kind}]: {m.text}{suffix}", "QUESTION")
+        self._flush_early(m.question_id)
 
     def _no_question(self, m: NoQuestion) -> None:
         self._at(self.clock.at(m.demo, m.step))
@@ -264,16 +276,35 @@ class SessionPanels:
         self._text(f"person: {m.action} (demo {m.demo}, step {m.step})", "ACTION")
 
     def _answer(self, m: AnswerGiven) -> None:
-        self._at(self.clock.current)
-        self._text(f"{m.source} answers {m.answer!r} to {m.question_id}", "ANSWER")
+        self._about(m.question_id, f"{m.source} answers {m.answer!r} to {m.question_id}",
+                    "ANSWER")
 
     def _utterance(self, m: Utterance) -> None:
-        self._at(self.clock.current)
-        self._text(f"robot says: {m.text}", m.role.upper())
+        self._about(m.question_id, f"robot says: {m.text}", m.role.upper())
 
     def _expired(self, m: QuestionExpired) -> None:
-        self._at(self.clock.current)
-        self._text(f"question {m.question_id} expired ({m.reason})", "EXPIRED")
+        self._about(m.question_id, f"question {m.question_id} expired ({m.reason})", "EXPIRED")
+
+    def _about(self, question_id: str | None, text: str, level: str) -> None:
+        """A line at its question's step; held back until the question if it is early."""
+        if question_id is None:
+            self._at(self.clock.current)
+        elif question_id in self._question_steps:
+            self._at(self._question_steps[question_id])
+        else:
+            self._early.setdefault(question_id, []).append((self._time_ns, text, level))
+            return
+        self._text(text, level)
+
+    def _flush_early(self, question_id: str | None = None) -> None:
+        """Show the held-back lines of one question (at the current step), or all of them."""
+        ids = list(self._early) if question_id is None else [question_id]
+        now = self._time_ns
+        for qid in ids:
+            for time_ns, text, level in self._early.pop(qid, []):
+                self._set_time(time_ns)
+                self._text(text, level)
+        self._set_time(now)
 
     def _demo_started(self, m: DemoStarted) -> None:
         self._at(self.clock.next_demo_start(m.demo))
@@ -286,6 +317,7 @@ class SessionPanels:
         self._at(self.clock.end_of(m.demo, m.actions))
         self.rec.log("session/demo", rr.StateChange(state=""))
         self._text(f"demonstration {m.demo} ends ({m.actions} actions)", "DEMO")
+        self._flush_early()  # lines about questions never seen (asked before we started)
 
     def _error(self, m: ErrorReported) -> None:
         self._at(self.clock.current)

@@ -17,13 +17,14 @@ import contextlib
 import logging
 import os
 import shutil
+import signal
 import socket
 import subprocess
 import sys
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
-from urllib.parse import urlsplit
+from urllib.parse import quote, urlsplit
 
 import rerun as rr
 
@@ -139,13 +140,8 @@ class Viewer:
                 rec.flush(timeout_sec=5.0)
             rec.disconnect()
         self._recordings.clear()
-        if self.process is not None and self.process.poll() is None:
-            self.process.terminate()
-            try:
-                self.process.wait(timeout=5.0)
-            except subprocess.TimeoutExpired:
-                self.process.kill()
-                self.process.wait()
+        if self.process is not None:
+            _stop_group(self.process)
 
     def __enter__(self) -> Viewer:
         return self
@@ -171,9 +167,18 @@ def open_viewer(options: ViewerOptions) -> Viewer:
 
 
 def rerun_program() -> str:
-    """The `rerun` program of this Python's rerun-sdk (next to python), or on PATH."""
-    beside = Path(sys.executable).with_name("rerun")
-    found = str(beside) if beside.is_file() else shutil.which("rerun")
+    """The `rerun` viewer binary of the installed rerun-sdk (its rerun_cli package), else the
+    `rerun` on PATH. The binary itself, not the `rerun` script that runs it as a child: a
+    process stopped by its pid must be the one that listens."""
+    try:
+        import rerun_cli
+
+        binary = Path(rerun_cli.__file__).with_name("rerun")
+        if binary.is_file():
+            return str(binary)
+    except ImportError:
+        pass
+    found = shutil.which("rerun")
     if found is None:
         raise ViewerUnavailable("the rerun program is not installed (pip install rerun-sdk)")
     return found
@@ -215,7 +220,8 @@ def _serve_web(options: ViewerOptions) -> Viewer:
             raise ViewerUnavailable(
                 f"the web viewer did not start: {_stop(process, errors) or 'no answer'}")
     url = f"rerun+http://{host}:{options.grpc_port}/proxy"
-    log.info("dashboard: web viewer at http://%s:%d/?url=%s", host, options.web_port, url)
+    log.info("dashboard: web viewer at http://%s:%d/?url=%s", host, options.web_port,
+             quote(url, safe=""))
     return Viewer(options, url, process)
 
 
@@ -238,11 +244,22 @@ def _wait_listening(process: subprocess.Popen, host: str, port: int) -> bool:
     return False
 
 
+def _stop_group(process: subprocess.Popen) -> None:
+    """SIGTERM to the child's own process group (it was started in a new session, so the
+    group is the child and whatever it started), SIGKILL after 5 s."""
+    for sig in (signal.SIGTERM, signal.SIGKILL):
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(process.pid, sig)
+        try:
+            process.wait(timeout=5.0)
+            return
+        except subprocess.TimeoutExpired:
+            continue
+
+
 def _stop(process: subprocess.Popen, errors) -> str:
     """Stop the child; the last line it wrote to `errors`."""
-    if process.poll() is None:
-        process.kill()
-    process.wait(timeout=5.0)
+    _stop_group(process)
     errors.seek(0)
     text = errors.read().decode(errors="replace")
     lines = [line for line in text.splitlines() if line.strip()]
