@@ -194,11 +194,23 @@ def _spawn(options: ViewerOptions) -> str:
     if _reachable("127.0.0.1", options.grpc_port) is None:
         log.info("dashboard: a Rerun viewer is already listening at %s", url)
         return url
+    # rr.spawn ignores the call without an enabled recording to go with it (there is no
+    # global one here): this one streams nothing (connect=False) and is dropped at once.
+    starter = rr.RecordingStream(options.application_id, send_properties=False)
     try:
-        rr.spawn(port=options.grpc_port, connect=False, executable_path=rerun_program())
+        rr.spawn(port=options.grpc_port, connect=False, executable_path=rerun_program(),
+                 recording=starter)
     except Exception as exc:  # the binding raises plain RuntimeErrors with the reason
-        raise ViewerUnavailable(f"cannot spawn a Rerun viewer: {exc}") from None
+        raise ViewerUnavailable(f"cannot spawn a Rerun viewer: {_first_line(exc)}") from None
+    why = _reachable("127.0.0.1", options.grpc_port)
+    if why is not None:
+        raise ViewerUnavailable(f"the spawned Rerun viewer is not listening at {url}: {why}")
     return url
+
+
+def _first_line(exc: Exception) -> str:
+    lines = [line.strip() for line in str(exc).splitlines() if line.strip()]
+    return lines[0] if lines else type(exc).__name__
 
 
 def _serve_web(options: ViewerOptions) -> Viewer:
