@@ -324,3 +324,10 @@ def test_a_line_that_overtakes_its_question_is_shown_at_the_questions_step(tmp_p
     lines = {text[0]: step for step, text in columns(out, "/session/log", "TextLog:text")}
     assert lines["person answers 'yes' to q1"] == 1
     assert lines["robot says: Never asked"] == 2  # shown when the demonstration ends
+
+
+def test_the_only_timelines_are_step_and_time(session):
+    timelines = set()
+    for chunk in RrdReader(session["rrd"]).stream():
+        timelines |= set(chunk.timeline_names)
+    assert timelines == {"step", "time"}

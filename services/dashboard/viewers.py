@@ -121,6 +121,10 @@ class Viewer:
         if o.mode == "none" and out is None:
             return None
         rec = rr.RecordingStream(o.application_id, recording_id=session)
+        # The wall clock is the panels' "time" (received, or recorded): not the SDK's own
+        # log_time, which offline would be the moment of the conversion.
+        rec.set_log_time_enabled(False)
+        rec.set_log_tick_enabled(False)
         rec.send_recording_name(session)
         if o.mode == "save" or out is not None:
             path = out if out is not None else o.out / f"{session}.rrd"
