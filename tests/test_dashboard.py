@@ -14,6 +14,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import psutil
 import pyarrow as pa
 import pytest
 import rerun as rr
@@ -246,10 +247,9 @@ def test_serve_web_binds_loopback_by_default_and_takes_a_recording(tmp_path):
     options = ViewerOptions(mode="serve-web", grpc_port=grpc_port, web_port=web_port)
     assert options.bind == "127.0.0.1"
     with open_viewer(options) as viewer:
-        listening = subprocess.run(["ss", "-Hltn"], capture_output=True, text=True).stdout
-        local = {line.split()[3] for line in listening.splitlines()}
-        assert f"127.0.0.1:{grpc_port}" in local and f"127.0.0.1:{web_port}" in local
-        assert not {f"0.0.0.0:{grpc_port}", f"0.0.0.0:{web_port}", f"*:{web_port}"} & local
+        listening = {(c.laddr.ip, c.laddr.port) for c in psutil.net_connections("tcp")
+                     if c.status == psutil.CONN_LISTEN and c.laddr.port in (grpc_port, web_port)}
+        assert listening == {("127.0.0.1", grpc_port), ("127.0.0.1", web_port)}
         assert viewer.url == f"rerun+http://127.0.0.1:{grpc_port}/proxy"
         rec = viewer.recording(SESSION)
         rec.log("probe", rr.TextLog("hello"))
