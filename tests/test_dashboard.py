@@ -13,6 +13,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import msgspec
 import numpy as np
 import psutil
 import pyarrow as pa
@@ -188,10 +189,15 @@ def test_a_bad_message_is_skipped_and_the_next_one_shown(tmp_path, caplog):
         start_entropy=0.0, row_entropy=[0.0, 0.0], total_entropy=0.0, questions_asked=0)
     key = channel_key(ROBOT, "x", "model")
     out = tmp_path / "x.rrd"
+    ragged = msgspec.structs.replace(model, transition_mean=[[0.5, 0.5], [1.0]])
+    other = channel_key(ROBOT, "y", "model")
     with caplog.at_level(logging.WARNING, "taskpref.dashboard"):
-        n = write_rrd([(key, b"not json", 1), (key, b"{}", 2), (key, encode(model), 3)], out)
+        n = write_rrd([(key, b"not json", 1), (key, b"{}", 2), (key, encode(model), 3),
+                       (other, encode(ragged), 4)], out)
     assert n == 1
     assert len([r for r in caplog.records if key in r.getMessage()]) == 1
+    [ragged_line] = [r.getMessage() for r in caplog.records if other in r.getMessage()]
+    assert "ModelUpdated does not fit its panels" in ragged_line
     np.testing.assert_array_equal(tensor_at_last_step(out), [[0.5, 0.5], [0.25, 0.75]])
 
 

@@ -236,6 +236,9 @@ class SessionPanels:
                      rr.GraphEdges(edges, graph_type="directed"))
 
     def _kl(self, m: ModelUpdated) -> float:
+        if sorted(m.actions) != sorted(self.truth_actions):
+            raise ValueError(f"the model's actions {m.actions} are not the virtual user's"
+                             f" task's {self.truth_actions}")
         order = [m.actions.index(a) for a in self.truth_actions]
         start = np.asarray(m.start_alpha)[order]
         transitions = np.asarray(m.transition_alpha)[np.ix_(order, order)]

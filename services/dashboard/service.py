@@ -97,9 +97,7 @@ class Dashboard:
         try:
             message = decoder_for(channel).decode(payload)
         except msgspec.DecodeError as exc:
-            if key not in self._bad_keys:
-                self._bad_keys.add(key)
-                log.warning("%s: skipped a message on %s: %s", SERVICE, key, exc)
+            self._skip(key, str(exc))
             return False
         self.received += 1
         if isinstance(message, SessionConfigured):
@@ -111,7 +109,17 @@ class Dashboard:
             # at the first model: the learner's SessionConfigured (with the task) came first
             self._truth_built.add(session)
             panels.truth, panels.truth_actions = self._truth(session)
-        return panels.log(message, log_time_ns)
+        try:
+            return panels.log(message, log_time_ns)
+        except (ValueError, TypeError, IndexError) as exc:  # e.g. arrays of unequal lengths
+            self._skip(key, f"{type(message).__name__} does not fit its panels: {exc}")
+            return False
+
+    def _skip(self, key: str, reason: str) -> None:
+        """One warning per key: the dashboard only watches, it reports nothing on the bus."""
+        if key not in self._bad_keys:
+            self._bad_keys.add(key)
+            log.warning("%s: skipped a message on %s: %s", SERVICE, key, reason)
 
     def _panels(self, session: str) -> SessionPanels | None:
         if session not in self.sessions:
