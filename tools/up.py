@@ -1,7 +1,7 @@
 """Start the router and the services as separate processes, and stop them cleanly.
 
 `taskpref up` starts a Zenoh router (unless --no-router), the recorder, then the dashboard
-(--dashboard: an .rrd per session by default; nothing waits on it), the learner and the dialogue,
+(--dashboard: an .rrd per session by default; not needed by anything), the learner and the dialogue,
 each its own OS process connected to the router, waits for their liveliness tokens (no
 sleeps), and keeps them running until Ctrl-C or SIGTERM, when it stops them in reverse
 order. `taskpref demo` is `up` plus a capture service with a virtual user: a few
