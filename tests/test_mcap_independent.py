@@ -68,6 +68,7 @@ def recording(tmp_path_factory) -> Recording:
             "demo", "--no-router", "--endpoint", endpoint, "--robot", ROBOT,
             "--record", str(out), "--session", SESSION, "--demos", str(DEMOS),
             "--seed", "3", "--snapshot-dir", str(directory / "snapshots"),
+            "--dashboard-out", str(directory / "dashboards"),
         ])
         assert demo.wait(DEMO_TIMEOUT_S) == 0, demo.tail()
         with lock:
