@@ -6,7 +6,9 @@ One `taskpref demo` (real processes, recorder included) makes the recording the 
 from __future__ import annotations
 
 import json
+import signal
 import threading
+import time
 from pathlib import Path
 
 import msgspec
@@ -305,3 +307,37 @@ def test_replay_writes_the_dashboard_of_a_recording_offline(recording, tmp_path,
     models = [msgspec.json.decode(m.payload, type=ModelUpdated)
               for m in messages_of(recording) if m.channel == "model"]
     assert np.allclose(tensor_at_last_step(rrd), np.array(models[-1].transition_mean))
+
+
+def test_a_live_dashboard_shows_a_replayed_session(recording, tmp_path):
+    from test_dashboard import tensor_at_last_step
+
+    models = [msgspec.json.decode(m.payload, type=ModelUpdated)
+              for m in messages_of(recording) if m.channel == "model"]
+    expected = np.array(models[-1].transition_mean)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    rrd = tmp_path / "dashboards" / "live.rrd"
+    with System(endpoint, "lab", tmp_path) as system:
+        system.start_router()
+        dashboard = system.start("dashboard", ["dashboard", *system.connect_args()[:2],
+                                               "--robot", "lab", "--viewer", "save",
+                                               "--out", str(rrd.parent)])
+        system.wait_alive("dashboard", dashboard)
+        proc = system.start("replay", [
+            "replay", str(recording), "--connect", endpoint, "--robot", "lab", "--session",
+            "live", "--speed", "0", "--wait-for", "dashboard"])
+        assert proc.wait(60) == 0, proc.tail()
+        # The file grows as the dashboard logs: read it until the last model is in.
+        deadline = time.monotonic() + 30
+        shown = None
+        while time.monotonic() < deadline:
+            try:
+                shown = tensor_at_last_step(rrd)
+                if shown.shape == expected.shape and np.allclose(shown, expected):
+                    break
+            except Exception:  # not written yet, or a chunk still being written
+                pass
+            time.sleep(0.2)
+        dashboard.signal(signal.SIGINT)
+        assert dashboard.wait(20) == 0, dashboard.tail()
+    assert np.allclose(tensor_at_last_step(rrd), expected), (shown, expected)

@@ -57,9 +57,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--wait-for", default=None, metavar="SERVICE[,SERVICE]",
                    help="wait for these services' liveliness tokens before publishing")
     g.add_argument("--linger", type=float, default=1.0, metavar="SECONDS",
-                   help="stay connected this long after the last message, so subscribers"
-                   " that missed some can still fetch them from this publisher's cache"
-                   " (default 1)")
+                   help="stay connected this long after the last message: closing a Zenoh"
+                   " session drops what it has not sent yet, and subscribers that missed"
+                   " some can still fetch them from this publisher's cache (default 1; with"
+                   " 0 a full-speed replay lost its last messages)")
     g.add_argument("--quiet", action="store_true", help="no progress output")
     g = parser.add_argument_group("offline (no Zenoh)")
     g.add_argument("--relearn", action="store_true",
