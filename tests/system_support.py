@@ -16,14 +16,25 @@ import subprocess
 import sys
 import threading
 import time
+from collections import Counter
 from collections.abc import Callable, Iterable
 from contextlib import ExitStack, suppress
 from pathlib import Path
 
 import numpy as np
+from mcap.exceptions import McapError
+from mcap.records import Channel as McapChannel
+from mcap.records import Message as McapMessage
+from mcap.stream_reader import StreamReader
 from taskpref.schemas.files import default_task_path, load_task, load_user
-from taskpref.schemas.keys import SessionKeys, alive_key, decoder_for, rpc_key
-from taskpref.schemas.messages import Message, ModelUpdated
+from taskpref.schemas.keys import (
+    SessionKeys,
+    alive_key,
+    decoder_for,
+    parse_channel_key,
+    rpc_key,
+)
+from taskpref.schemas.messages import DemoEnded, Message, ModelUpdated
 from taskpref.services.capture.service import demonstrations
 from taskpref.services.dialogue.answerers import VirtualTeacher
 from taskpref.services.learner.service import LearnerConfig, new_learner
@@ -370,3 +381,112 @@ def wait_subscription_routed(endpoint: str, robot: str, probe_key: str,
             if time.monotonic() > deadline:
                 raise AssertionError(f"{probe_key}: our subscriber did not see the probe"
                                      f" within {timeout_s:g} s")
+
+
+# -- the recorder and its files ----------------------------------------------------------------
+
+
+def start_recorder(system: System, out: Path, *extra: str) -> Proc:
+    """`taskpref record --out out` on the system's router, once its liveliness token is up."""
+    proc = system.start("recorder", ["record", *system.connect_args(), "--out", str(out),
+                                     *extra])
+    system.wait_alive("recorder", proc)
+    return proc
+
+
+class LivelinessWatch:
+    """The liveliness tokens on `key` as `bus` sees them, from now on.
+
+    Declare it while the token is there, wait_until(True), then cause the change: a
+    subscriber declared just as a token goes away may get the token from history but never
+    its removal (zenoh 1.10.2), so a watch declared after a SIGKILL can wait forever."""
+
+    def __init__(self, bus: ZenohBus, key: str):
+        self.key = key
+        self._changed = threading.Condition()
+        self._present: set[str] = set()
+        bus.watch_liveliness(key, self._on_change)  # with history: the tokens there now first
+
+    def _on_change(self, token: str, alive: bool) -> None:
+        with self._changed:
+            (self._present.add if alive else self._present.discard)(token)
+            self._changed.notify_all()
+
+    def wait_until(self, alive: bool, timeout_s: float = STARTUP_S) -> None:
+        with self._changed:
+            if not self._changed.wait_for(lambda: bool(self._present) == alive, timeout_s):
+                state = "no token" if alive else "the token still there"
+                raise AssertionError(f"{self.key}: {state} after {timeout_s:g} s")
+
+
+class ChannelLog:
+    """Every (key, payload) on a robot's channel keys from now on, in arrival order: the
+    test's own record of a session, to compare recordings with."""
+
+    def __init__(self, system: System):
+        self._changed = threading.Condition()
+        self.items: list[tuple[str, bytes]] = []
+        system.bus.subscribe(f"taskpref/{system.robot}/**", self._put)
+
+    def _put(self, key: str, payload: bytes) -> None:
+        try:
+            parse_channel_key(key)
+        except ValueError:
+            return
+        with self._changed:
+            self.items.append((key, payload))
+            self._changed.notify_all()
+
+    def snapshot(self) -> list[tuple[str, bytes]]:
+        with self._changed:
+            return list(self.items)
+
+    def wait_until(self, predicate: Callable[[list[tuple[str, bytes]]], bool], timeout_s: float,
+                   what: str) -> list[tuple[str, bytes]]:
+        with self._changed:
+            if not self._changed.wait_for(lambda: predicate(self.items), timeout_s):
+                raise AssertionError(f"{what}: not seen within {timeout_s:g} s")
+            return list(self.items)
+
+
+def mcap_messages(path: Path) -> list[tuple[str, int, bytes]]:
+    """(topic, sequence, data) of every message of an MCAP file in file order, also of a file
+    still being written or cut off by a SIGKILL: reading stops at the first incomplete
+    record."""
+    topics: dict[int, str] = {}
+    out: list[tuple[str, int, bytes]] = []
+    with open(path, "rb") as f, suppress(McapError, EOFError, ValueError):
+        for record in StreamReader(f).records:
+            if isinstance(record, McapChannel):
+                topics[record.id] = record.topic
+            elif isinstance(record, McapMessage):
+                out.append((topics[record.channel_id], record.sequence, record.data))
+    return out
+
+
+def wait_until_recorded(path: Path, expected: Iterable[tuple[str, bytes]], timeout_s: float,
+                        poll_s: float = 0.05) -> Counter:
+    """Read the file being recorded until it holds every (topic, data) of `expected` (as
+    often as there); returns what it holds. The recorder flushes every --flush seconds."""
+    wanted = Counter(expected)
+    deadline = time.monotonic() + timeout_s
+    while True:
+        held = Counter((topic, data) for topic, _, data in mcap_messages(path))
+        if not wanted - held:
+            return held
+        if time.monotonic() > deadline:
+            missing = wanted - held
+            raise AssertionError(f"{path}: {sum(missing.values())} message(s) not recorded"
+                                 f" within {timeout_s:g} s, e.g. {next(iter(missing))!r}")
+        time.sleep(poll_s)  # a file has no change notification; poll it
+
+
+def demo_ended(items: Iterable[tuple[str, bytes]], keys: SessionKeys, demo: int) -> bool:
+    """Whether `items` hold the session's DemoEnded of demonstration `demo` (the capture
+    publishes the last one when the learner's last turn is over; nothing answers it)."""
+    for key, payload in items:
+        if key == keys.demo:
+            message = decoder_for("demo").decode(payload)
+            if isinstance(message, DemoEnded) and message.demo == demo:
+                return True
+    return False

@@ -7,13 +7,20 @@
    chunks readable in an unfinished file.
 2. Real processes on loopback: a router, the recorder (`python -m
    taskpref.services.recorder.main`), the learner, the dialogue and the capture for one
-   demonstration; after SIGTERM the recorder exits 0 and its file holds exactly the
-   messages (key, payload) the test's own subscriber saw on the session's keys.
+   demonstration; once the session is over and the recorder's flushed file holds what the
+   test's own subscriber saw, SIGTERM: the recorder exits 0 and its file holds exactly the
+   messages (key, payload) that subscriber saw on the session's keys.
+3. Losses: a loss reported by the transport becomes exactly one RecordingGap in the file
+   (on the in-memory bus, by a direct call); and for real, a publisher with a cache of 3
+   sends 10 messages while the router is down (killed with SIGKILL, then started again) and
+   one more once it is back: the recorder gets the last 3 from the publisher's cache and
+   writes one gap record for the 8 before them.
 """
 
 from __future__ import annotations
 
 import json
+import logging
 import os
 import signal
 import subprocess
@@ -27,21 +34,31 @@ from mcap.exceptions import McapError
 from mcap.reader import make_reader
 from mcap.records import Message as McapMessage
 from mcap.stream_reader import StreamReader
-from system_support import System, free_port
-from taskpref.schemas.keys import SessionKeys
+from system_support import (
+    ChannelLog,
+    LivelinessWatch,
+    System,
+    demo_ended,
+    free_port,
+    wait_until_recorded,
+)
+from taskpref.schemas.keys import SessionKeys, alive_key, decoder_for
 from taskpref.schemas.messages import (
     ActionObserved,
     AnswerGiven,
     DemoStarted,
     NoQuestion,
     QuestionExpired,
+    RecordingGap,
 )
 from taskpref.services.bus import MemoryBus, MessageWriter
 from taskpref.services.recorder.service import (
     METADATA_NAME,
+    UNKNOWN_SESSION,
     RecorderService,
     RecordingMetadata,
 )
+from taskpref.services.runtime import ZenohOptions, open_bus
 
 ROBOT = "rec1"
 
@@ -171,16 +188,17 @@ def test_records_a_session_of_real_processes(tmp_path):
                 system.wait_alive("recorder")
             except AssertionError as exc:
                 raise AssertionError(f"{exc}\n{log_path.read_text()}") from None
-            seen: list[tuple[str, bytes]] = []
-            system.bus.subscribe(f"taskpref/{robot}/{session}/*",
-                                 lambda k, p: seen.append((k, p)))
+            seen = ChannelLog(system)
             system.start_learner(tmp_path / "snapshots", 2)
             system.start_dialogue(2)
             capture = system.start_capture(session, 2, 1)
             assert capture.wait(40.0) == 0, system.logs()
-            # the recorder's and our subscriptions are two paths through the router: let
-            # the last messages (published as the capture ends) reach both
-            time.sleep(1.0)
+            # The session is over once its DemoEnded is out; the recorder and this test hear
+            # it by two paths through the router: stop the recorder once its flushed file
+            # holds every message this test saw.
+            seen.wait_until(lambda items: demo_ended(items, system.keys(session), 0), 20.0,
+                            "the session's DemoEnded")
+            wait_until_recorded(out, seen.snapshot(), 20.0)
             recorder.send_signal(signal.SIGTERM)
             assert recorder.wait(timeout=15) == 0, log_path.read_text()
         finally:
@@ -188,11 +206,11 @@ def test_records_a_session_of_real_processes(tmp_path):
                 with suppress(ProcessLookupError):
                     os.killpg(recorder.pid, signal.SIGKILL)
                 recorder.wait()
-        expected = Counter(seen)
+        prefix = f"taskpref/{robot}/{session}/"
+        expected = Counter(item for item in seen.snapshot() if item[0].startswith(prefix))
 
     assert {k.rsplit("/", 1)[1] for k, _ in expected} >= {"demo", "action", "model"}
     summary, messages, metadata = _read(out)
-    prefix = f"taskpref/{robot}/{session}/"
     recorded = Counter((c.topic, m.data) for _, c, m in messages if c.topic.startswith(prefix))
     assert recorded == expected
     assert {c.compression for c in summary.chunk_indexes} == {"zstd"}
@@ -204,3 +222,107 @@ def test_records_a_session_of_real_processes(tmp_path):
 def test_flush_period_must_be_positive(tmp_path, flush_s):
     with pytest.raises(ValueError, match="flush_s"):
         RecorderService(MemoryBus(), tmp_path / "x.mcap", _metadata(), flush_s=flush_s)
+
+
+# -- losses ----------------------------------------------------------------------------------
+
+
+def test_a_reported_loss_becomes_one_gap_record_in_the_file(tmp_path, caplog):
+    bus = MemoryBus()
+    path = tmp_path / "gaps.mcap"
+    times = iter(range(5_000, 1_000_000, 10))
+    with caplog.at_level(logging.INFO, logger="taskpref.recorder"), RecorderService(
+        bus, path, _metadata(), clock=lambda: next(times)
+    ) as recorder:
+        recorder.subscribe()
+        _publish_session(bus, "s1")  # received at 5000 ... 5050
+        recorder.missed("taskpref/rec1/**", 4, "zid1:7", "taskpref/rec1/s1/action")  # at 5060
+        # a publisher none of whose messages arrived: its key is not known
+        recorder.missed("taskpref/rec1/**", 2, "zid2:3", None)  # at 5070
+        assert recorder.drain() == 8
+    assert recorder.lost == 6
+
+    summary, messages, _ = _read(path)
+    gaps = [(c.topic, m) for _, c, m in messages if c.topic.endswith("/gap")]
+    assert [topic for topic, _ in gaps] == ["taskpref/rec1/s1/gap", "taskpref/rec1/unknown/gap"]
+    decoded = [decoder_for("gap").decode(m.data) for _, m in gaps]
+    assert decoded == [
+        RecordingGap(session="s1", seq=0, stamp_ns=5060, key="taskpref/rec1/s1/action",
+                     missed=4, source="zid1:7"),
+        RecordingGap(session=UNKNOWN_SESSION, seq=1, stamp_ns=5070, key="taskpref/rec1/**",
+                     missed=2, source="zid2:3"),
+    ]
+    assert recorder.gaps == decoded
+    assert [(m.log_time, m.publish_time, m.sequence) for _, m in gaps] == [
+        (5060, 5060, 0), (5070, 5070, 1)]
+    gap_channels = [c for c in summary.channels.values() if c.topic.endswith("/gap")]
+    assert {summary.schemas[c.schema_id].name for c in gap_channels} == {"taskpref.gap"}
+    # the session's own messages are there as before
+    assert [m.data for _, c, m in messages if not c.topic.endswith("/gap")] == [
+        p for _, p in bus.messages("taskpref/rec1/**")]
+
+    errors = [r.getMessage() for r in caplog.records if r.levelno == logging.ERROR]
+    assert any("4 message(s) of taskpref/rec1/s1/action lost" in e for e in errors), errors
+    assert any("2 message(s) of taskpref/rec1/** lost" in e for e in errors), errors
+    assert any("2 gap record(s): 6 message(s) lost" in e for e in errors), errors
+
+
+def _record_until(recorder: RecorderService, done, what: str, timeout_s: float = 20.0) -> None:
+    """Run the recorder's worker (as its process does) until done() holds."""
+    deadline = time.monotonic() + timeout_s
+    while not done():
+        assert time.monotonic() < deadline, f"{what}: not within {timeout_s:g} s"
+        recorder.step(timeout_s=0.05)
+
+
+def test_a_loss_beyond_the_publishers_cache_is_recovered_in_part_and_recorded_as_a_gap(
+    tmp_path, caplog
+):
+    """The router is killed while a publisher with a cache of 3 sends 10 messages (steps
+    2-11), then started again, and the publisher sends one more (step 12): the recorder
+    gets 10 and 11 from the cache, 12 as it comes, and one gap record for the 8 others."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    robot, session = "recorder-gap", "g1"
+    key = SessionKeys(robot, session).action
+    token = alive_key(robot, "recorder")
+    path = tmp_path / "gap.mcap"
+    options = ZenohOptions(connect=(endpoint,), robot=robot, connect_timeout_s=20.0)
+    with System(endpoint, robot, tmp_path) as system, caplog.at_level(logging.ERROR):
+        router = system.start_router()
+        with open_bus(options) as recorder_bus, RecorderService(
+            recorder_bus, path, RecordingMetadata.collect(robot, "sandwich")
+        ) as recorder, open_bus(options, cache_samples=3, heartbeat_s=0.2) as publisher:
+            recorder.subscribe()
+            recorder_bus.alive(token)  # after the subscription, as `taskpref record` does
+            recorder_seen = LivelinessWatch(publisher, token)
+            router_seen = LivelinessWatch(system.bus, alive_key(robot, "router"))
+            recorder_seen.wait_until(alive=True)
+            router_seen.wait_until(alive=True)
+            writer = MessageWriter(publisher)
+
+            def send(step: int) -> None:
+                writer.send(key, ActionObserved, session, demo=0, step=step, action="bread")
+
+            send(0)
+            send(1)
+            _record_until(recorder, lambda: recorder.messages == 2, "steps 0 and 1")
+            router.kill()
+            recorder_seen.wait_until(alive=False)  # the publisher knows it is cut off
+            for step in range(2, 12):
+                send(step)
+            router_seen.wait_until(alive=False)
+            system.start_router()
+            recorder_seen.wait_until(alive=True)  # both are back, on the new router
+            send(12)
+            _record_until(recorder, lambda: recorder.gaps and recorder.messages == 6,
+                          "the cached tail and a gap record")
+        assert recorder_bus.missed == 8
+
+    _, messages, _ = _read(path)
+    actions = [decoder_for("action").decode(m.data) for _, c, m in messages if c.topic == key]
+    assert [a.step for a in actions] == [0, 1, 10, 11, 12]
+    [gap] = [decoder_for("gap").decode(m.data) for _, c, m in messages if c.topic.endswith("/gap")]
+    assert (gap.key, gap.session, gap.missed, gap.seq) == (key, session, 8, 0)
+    assert gap.source.startswith(f"{publisher.zid}:")
+    errors = [r.getMessage() for r in caplog.records if r.name == "taskpref.recorder"]
+    assert any(f"8 message(s) of {key} lost" in e for e in errors), errors

@@ -17,12 +17,17 @@ The file:
 - zstd-compressed chunks, the current chunk ended and flushed to the OS at least every
   `flush_s` (1 s), so a recorder killed with SIGKILL loses at most about that much (the
   file then lacks its summary and footer; MCAP tools can recover the chunks written);
-- one metadata record "taskpref": task, robot and software versions.
+- one metadata record "taskpref": task, robot and software versions;
+- a `RecordingGap` on `taskpref/<robot>/<session>/gap` for every loss the transport could not
+  recover from the publisher's cache (`missed`): the key whose messages are missing (the
+  subscription's key expression and session "unknown" if no message of that publisher had
+  arrived), how many, the publisher's id; seq counts the recording's gap records,
+  stamp_ns and log_time are when the loss was detected. Each is also logged as an error.
 
 A payload that does not decode as its channel's messages is not recorded: it is counted
 and logged once per key. Keys that are not channel keys (rpc, alive) are ignored likewise.
-The transport callback only takes the receive time and enqueues; the file is written by
-the thread that calls `step`/`drain`.
+The transport callbacks (`receive`, `missed`) only take the time and enqueue; the file is
+written by the thread that calls `step`/`drain`.
 """
 
 from __future__ import annotations
@@ -37,18 +42,19 @@ import threading
 import time
 from collections import Counter, defaultdict
 from collections.abc import Callable
-from contextlib import ExitStack
+from contextlib import ExitStack, suppress
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
 from mcap.writer import CompressionType, Writer
 from taskpref.schemas import keys
+from taskpref.schemas.messages import RecordingGap, encode
 from taskpref.services.bus import Bus
 from taskpref.tools.export_schemas import channel_schema
 
 __all__ = ["RecorderService", "RecordingMetadata", "ChannelStats", "METADATA_NAME",
-           "SERVICE", "software_versions"]
+           "UNKNOWN_SESSION", "SERVICE", "software_versions"]
 
 log = logging.getLogger("taskpref.recorder")
 
@@ -98,6 +104,20 @@ class RecordingMetadata:
         return out
 
 
+@dataclass(frozen=True)
+class _Loss:
+    """A loss the transport reported, as queued for the worker."""
+
+    detected_ns: int
+    key_expr: str  # of the subscription
+    missed: int
+    source: str
+    key: str | None  # the publisher's key, if known
+
+
+UNKNOWN_SESSION = "unknown"
+
+
 @dataclass
 class ChannelStats:
     messages: int = 0
@@ -131,7 +151,8 @@ class RecorderService:
         self.key_expr = f"{keys.ROOT}/{metadata.robot}/**"
         self.stats: dict[str, ChannelStats] = defaultdict(ChannelStats)
         self.skipped: Counter[str] = Counter()
-        self._queue: queue.SimpleQueue[tuple[int, str, bytes]] = queue.SimpleQueue()
+        self.gaps: list[RecordingGap] = []  # written into the file, in order
+        self._queue: queue.SimpleQueue[tuple[int, str, bytes] | _Loss] = queue.SimpleQueue()
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
         self._stack: ExitStack | None = None
@@ -174,16 +195,26 @@ class RecorderService:
     # -- input -----------------------------------------------------------------------------
 
     def subscribe(self) -> None:
-        """Subscribe to taskpref/<robot>/**, with publishers' caches where the bus has them."""
+        """Subscribe to taskpref/<robot>/**, with publishers' caches and loss reports where
+        the bus has them (a MemoryBus has neither: it loses nothing)."""
         subscribe: Any = self.bus.subscribe
-        if "history" in inspect.signature(subscribe).parameters:
-            subscribe(self.key_expr, self.receive, history=True)
-        else:  # a bus without history (MemoryBus)
-            subscribe(self.key_expr, self.receive)
+        parameters = inspect.signature(subscribe).parameters
+        options: dict[str, Any] = {}
+        if "history" in parameters:
+            options["history"] = True
+        if "on_miss" in parameters:
+            options["on_miss"] = self.missed
+        subscribe(self.key_expr, self.receive, **options)
 
     def receive(self, key: str, payload: bytes) -> None:
         """The transport callback: stamp the receive time and enqueue."""
         self._queue.put((self.clock(), key, payload))
+
+    def missed(self, key_expr: str, missed: int, source: str = "", key: str | None = None
+               ) -> None:
+        """The transport's loss callback: `missed` messages from publisher `source` (of
+        `key`, if known) are lost for good; stamp the time and enqueue a gap record."""
+        self._queue.put(_Loss(self.clock(), key_expr, missed, source, key))
 
     # -- the worker ------------------------------------------------------------------------
 
@@ -196,7 +227,7 @@ class RecorderService:
             item = None
         with self._lock:
             if item is not None:
-                self.on_message(*item)
+                self._write(item)
                 self.drain()
             self.tick(self.monotonic())
 
@@ -208,8 +239,14 @@ class RecorderService:
                 item = self._queue.get_nowait()
             except queue.Empty:
                 return n
-            self.on_message(*item)
+            self._write(item)
             n += 1
+
+    def _write(self, item: tuple[int, str, bytes] | _Loss) -> None:
+        if isinstance(item, _Loss):
+            self.on_loss(item)
+        else:
+            self.on_message(*item)
 
     def on_message(self, log_time: int, key: str, payload: bytes) -> None:
         writer = self._writer
@@ -237,6 +274,22 @@ class RecorderService:
         stats.messages += 1
         stats.bytes += len(payload)
         self._pending += 1
+
+    def on_loss(self, loss: _Loss) -> None:
+        """Write the loss as the next RecordingGap, on the gap key of the lost key's session."""
+        key, session = loss.key_expr, UNKNOWN_SESSION
+        if loss.key is not None:
+            key = loss.key
+            with suppress(ValueError):  # a publisher outside the channel keys
+                session = keys.parse_channel_key(loss.key)[1]
+        gap = RecordingGap(session=session, seq=len(self.gaps), stamp_ns=loss.detected_ns,
+                           key=key, missed=loss.missed, source=loss.source)
+        gap_key = keys.channel_key(self.metadata.robot, session, "gap")
+        self.on_message(loss.detected_ns, gap_key, encode(gap))
+        self.gaps.append(gap)
+        log.error("recorder: %d message(s) of %s lost, not recoverable from publisher %s:"
+                  " gap record %d on %s", gap.missed, key, gap.source or "unknown", gap.seq,
+                  gap_key)
 
     def tick(self, now_s: float) -> None:
         """End the current chunk and flush it to the OS if flush_s has passed."""
@@ -269,10 +322,20 @@ class RecorderService:
     def messages(self) -> int:
         return sum(s.messages for s in self.stats.values())
 
+    @property
+    def lost(self) -> int:
+        """Messages lost in transport, as the gap records count them."""
+        return sum(g.missed for g in self.gaps)
+
     def log_summary(self) -> None:
         total_bytes = sum(s.bytes for s in self.stats.values())
         log.info("recorder: %s: %d messages, %d bytes on %d channels", self.path,
                  self.messages, total_bytes, len(self.stats))
+        if self.gaps:
+            log.error("recorder: %s: %d gap record(s): %d message(s) lost in transport",
+                      self.path, len(self.gaps), self.lost)
+        else:
+            log.info("recorder: %s: no gaps", self.path)
         for key in sorted(self.stats):
             s = self.stats[key]
             log.info("recorder:   %s: %d messages, %d bytes", key, s.messages, s.bytes)

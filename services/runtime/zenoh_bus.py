@@ -12,8 +12,10 @@ What goes over the wire:
   congestion control BLOCK (a full queue slows the publisher down rather than drop).
 - subscribe: an AdvancedSubscriber with heartbeat recovery: a gap in a publisher's sequence
   numbers is filled from that publisher's cache, in order; what cannot be recovered is
-  reported (logged as an error, counted in `bus.missed`, passed to `on_miss`). Plain zenoh
-  publishers (other programs) are received as well. `history=True` also fetches what
+  reported (logged as an error, counted in `bus.missed`, passed to the bus's and the
+  subscription's `on_miss` with the publisher's id and, once one of its samples has arrived,
+  its key: each AdvancedPublisher publishes one key and stamps its id on every sample).
+  Plain zenoh publishers (other programs) are received as well. `history=True` also fetches what
   publishers still cache from before the subscription (a recorder wants that, a learner not).
 - serve / query: a queryable whose handler's exception becomes an error reply; query
   targets every matching queryable with no consolidation, so each replier is heard.
@@ -59,8 +61,9 @@ __all__ = [
 
 log = logging.getLogger("taskpref.runtime")
 
-# on_miss(key_expr of the subscription, number of samples lost)
-MissHandler = Callable[[str, int], None]
+# on_miss(key_expr of the subscription, number of samples lost, the publisher's id
+# "<zid>:<eid>", the publisher's key or None if none of its samples has arrived yet)
+MissHandler = Callable[[str, int, str, str | None], None]
 # on_change(token key, alive)
 LivelinessHandler = Callable[[str, bool], None]
 
@@ -117,20 +120,26 @@ class ZenohBus:
             publisher = self._publisher(key)
         publisher.put(payload)
 
-    def subscribe(self, key_expr: str, handler: Handler, *, history: bool = False) -> None:
-        """handler(key, payload) for every sample on key_expr, on a zenoh thread."""
+    def subscribe(self, key_expr: str, handler: Handler, *, history: bool = False,
+                  on_miss: MissHandler | None = None) -> None:
+        """handler(key, payload) for every sample on key_expr, on a zenoh thread; on_miss
+        (besides the bus's) for every loss that recovery could not fill."""
+        keys_of_sources: dict[str, str] = {}  # publisher id -> its key, to name a miss's key
 
         def on_sample(sample: zenoh.Sample) -> None:
             if sample.kind != zenoh.SampleKind.PUT:
                 return
             key = str(sample.key_expr)
+            if sample.source_info is not None:
+                keys_of_sources[_source_id(sample.source_info.source_id)] = key
             try:
                 handler(key, sample.payload.to_bytes())
             except Exception:
                 log.exception("subscriber %s: the handler failed on a sample of %s", key_expr, key)
 
-        def on_miss(miss) -> None:
-            self._missed(key_expr, miss.nb, miss.source)
+        def on_sample_miss(miss) -> None:
+            source = _source_id(miss.source)
+            self._missed(key_expr, miss.nb, source, keys_of_sources.get(source), on_miss)
 
         with self._lock:
             self._check_open()
@@ -140,14 +149,19 @@ class ZenohBus:
                 self.session,
                 key_expr,
                 on_sample,
+                # No late-publisher detection: in zenoh-ext 1.10.2 it queries each publisher's
+                # cache again, and a live sample arriving before that reply is delivered first,
+                # after which the older cached samples are dropped without a miss (seen as a
+                # restarted recorder losing a key's first 8-85 messages in 2 of 12 runs). The
+                # one history query at declaration holds live samples back until it is done.
                 history=(
-                    HistoryConfig(detect_late_publishers=True, max_samples=self.cache_samples)
+                    HistoryConfig(detect_late_publishers=False, max_samples=self.cache_samples)
                     if history else None
                 ),
                 recovery=RecoveryConfig(heartbeat=True),
             )
             self._declared.append(subscriber)
-            self._declared.append(subscriber.sample_miss_listener(on_miss))
+            self._declared.append(subscriber.sample_miss_listener(on_sample_miss))
 
     def serve(self, key_expr: str, handler: QueryHandler) -> None:
         """A queryable: replies handler(key, parameters, payload); an exception, an error reply.
@@ -304,13 +318,17 @@ class ZenohBus:
                 self._publishers[key] = publisher
             return publisher
 
-    def _missed(self, key_expr: str, n: int, source) -> None:
+    def _missed(self, key_expr: str, n: int, source: str, key: str | None,
+                on_miss: MissHandler | None) -> None:
         with self._lock:
             self.missed += n
-        log.error("subscriber %s: %d sample(s) from publisher %s were lost", key_expr, n, source)
-        if self.on_miss is not None:
+        log.error("subscriber %s: %d sample(s) of %s from publisher %s were lost", key_expr, n,
+                  key or "an unknown key", source)
+        for handler in (self.on_miss, on_miss):
+            if handler is None:
+                continue
             try:
-                self.on_miss(key_expr, n)
+                handler(key_expr, n, source, key)
             except Exception:
                 log.exception("subscriber %s: the on_miss handler failed", key_expr)
 
@@ -326,6 +344,11 @@ def _declare(what: str, declare: Callable[..., Any], *args, **kwargs) -> Any:
     except zenoh.ZError as exc:
         message = str(exc).split(" at /", 1)[0].strip()
         raise ValueError(f"{what}: {message}") from None
+
+
+def _source_id(entity: zenoh.EntityGlobalId) -> str:
+    """A publisher's id as "<zenoh id of its session>:<entity id>"."""
+    return f"{entity.zid}:{entity.eid}"
 
 
 def _is_concrete(key_expr: str) -> bool:
