@@ -15,8 +15,10 @@ What goes over the wire:
   reported (logged as an error, counted in `bus.missed`, passed to the bus's and the
   subscription's `on_miss` with the publisher's id and, once one of its samples has arrived,
   its key: each AdvancedPublisher publishes one key and stamps its id on every sample).
-  Plain zenoh publishers (other programs) are received as well. `history=True` also fetches what
-  publishers still cache from before the subscription (a recorder wants that, a learner not).
+  Plain zenoh publishers (other programs) are received as well. `history=True` also fetches
+  what the publishers there at subscription time still cache (a recorder wants that, a
+  learner not); a publisher that appears later is received from the first of its samples
+  that reaches the subscriber (what it cached before is not fetched).
 - serve / query: a queryable whose handler's exception becomes an error reply; query
   targets every matching queryable with no consolidation, so each replier is heard.
 - alive: a liveliness token, held until close.
