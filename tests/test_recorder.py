@@ -15,6 +15,7 @@
    sends 10 messages while the router is down (killed with SIGKILL, then started again) and
    one more once it is back: the recorder gets the last 3 from the publisher's cache and
    writes one gap record for the 8 before them.
+4. Signals arriving again and again while the worker waits never stall its step().
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from collections import Counter
 from contextlib import suppress
@@ -326,3 +328,37 @@ def test_a_loss_beyond_the_publishers_cache_is_recovered_in_part_and_recorded_as
     assert gap.source.startswith(f"{publisher.zid}:")
     errors = [r.getMessage() for r in caplog.records if r.name == "taskpref.recorder"]
     assert any(f"8 message(s) of {key} lost" in e for e in errors), errors
+
+
+# -- the worker's wait -------------------------------------------------------------------------
+
+_SEND_SIGNALS = """
+import os, signal, time
+for _ in range(10000):
+    os.kill({pid}, signal.SIGUSR1)
+    time.sleep(0.0002)
+"""
+
+
+def test_signals_arriving_while_the_worker_waits_do_not_stall_it(tmp_path):
+    """SIGTERM reaches `taskpref record` while its worker waits in step(); the wait must
+    still end at its timeout, so the loop sees the stop event (a queue.SimpleQueue's
+    get(timeout) interrupted by a signal could wait forever in CPython 3.11)."""
+    previous = signal.signal(signal.SIGUSR1, lambda *_: None)
+    sender = subprocess.Popen([sys.executable, "-c", _SEND_SIGNALS.format(pid=os.getpid())])
+    try:
+        with RecorderService(MemoryBus(), tmp_path / "waits.mcap", _metadata()) as recorder:
+            steps = 0
+            while sender.poll() is None and steps < 500:
+                # a step still waiting 2 s after its 0.5 ms timeout is stuck: this frees it
+                rescue = threading.Timer(2.0, recorder.receive, ("rescue", b""))
+                rescue.start()
+                recorder.step(timeout_s=0.0005)
+                rescue.cancel()
+                steps += 1
+        assert recorder.skipped == {}, f"a step waited for the rescue message ({steps} steps)"
+        assert steps > 100  # the signals came while it waited, again and again
+    finally:
+        sender.kill()
+        sender.wait()
+        signal.signal(signal.SIGUSR1, previous)

@@ -152,7 +152,10 @@ class RecorderService:
         self.stats: dict[str, ChannelStats] = defaultdict(ChannelStats)
         self.skipped: Counter[str] = Counter()
         self.gaps: list[RecordingGap] = []  # written into the file, in order
-        self._queue: queue.SimpleQueue[tuple[int, str, bytes] | _Loss] = queue.SimpleQueue()
+        # Not a SimpleQueue: in CPython 3.11 its get(timeout) interrupted by a signal near the
+        # end of the timeout waits forever, and a recorder then ignores SIGTERM once traffic
+        # stops (2 of 81 stops after a session). Queue.get rechecks the time left.
+        self._queue: queue.Queue[tuple[int, str, bytes] | _Loss] = queue.Queue()
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
         self._stack: ExitStack | None = None
