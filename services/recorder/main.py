@@ -7,7 +7,9 @@ Subscribes to taskpref/<robot>/** with the publishers' caches (what they still h
 before the recorder started is recorded too), then holds the liveliness token
 taskpref/<robot>/alive/recorder. One MCAP channel per key, JSON messages with their
 channel's JSON Schema, zstd chunks flushed every second; the file is finished (summary,
-footer) on SIGINT/SIGTERM, and the messages and bytes per channel are logged.
+footer) on SIGINT/SIGTERM, and the messages and bytes per channel are logged. A loss the
+publishers' caches cannot cover goes into the file as a RecordingGap on
+taskpref/<robot>/<session>/gap and into the log as an error.
 """
 
 from __future__ import annotations
