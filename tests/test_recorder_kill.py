@@ -4,7 +4,7 @@ recorder, and the two files together hold every message of the session.
 Real processes on loopback: a router, recorder #1 (`taskpref record --out a.mcap`), the
 learner, the dialogue (virtual teacher) and the capture (virtual user, several
 demonstrations), and the test's own subscriber on taskpref/<robot>/**, which sees every
-message of the session. Once that subscriber has seen a third of the session and a.mcap
+message of the session. Once that subscriber has seen a tenth of the session and a.mcap
 holds some of it on disk, recorder #1 is killed with SIGKILL and recorder #2 starts (`--out
 b.mcap`): it subscribes with history, so the publishers' caches give it what it missed. When
 the session is over and b.mcap holds every message the test saw, recorder #2 is stopped with
@@ -36,9 +36,10 @@ ROBOT = "recorder-kill"
 SESSION = "rk1"
 SEED = 3
 DEMOS = 30
-KILL_AFTER = 60  # messages seen by the test's subscriber (the session has about 500)
+KILL_AFTER = 60  # messages seen by the test's subscriber (the session has about 650)
 FLUSH_S = "0.2"  # recorders' --flush: a.mcap has something on disk early
 TIMEOUT_S = 40.0
+MCAP_MAGIC = b"\x89MCAP0\r\n"  # a finished MCAP file ends with it, after its footer
 
 
 def test_a_killed_recorder_recovered_and_a_restarted_one_hold_the_whole_session(tmp_path):
@@ -76,6 +77,7 @@ def test_a_killed_recorder_recovered_and_a_restarted_one_hold_the_whole_session(
         items = seen.snapshot()
         assert system.bus.missed == 0
 
+    assert not a.read_bytes().endswith(MCAP_MAGIC), "a.mcap was finished: it was not killed"
     in_a = mcap_messages(recovered)
     in_b = mcap_messages(b)
     both = {(topic, data) for topic, _, data in in_a + in_b}
