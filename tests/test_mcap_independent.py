@@ -100,9 +100,8 @@ def test_every_crc_is_there_and_valid(recording):
     assert crc["summary"] == {"present": True, "valid": True}
     assert crc["chunks"]["count"] >= 1
     assert crc["chunks"]["withCrc"] == crc["chunks"]["count"] and crc["chunks"]["valid"]
-    # The data-section CRC is optional in MCAP (zero: not computed); if present, it holds.
-    assert crc["dataSection"]["valid"] in ((None,) if not crc["dataSection"]["present"]
-                                           else (True,))
+    # Optional in MCAP (zero: not computed); the recorder computes it.
+    assert crc["dataSection"]["present"] and crc["dataSection"]["valid"] is True
     assert recording.report["chunkCompression"] == ["zstd"]
     assert recording.report["indexedMessages"] == len(recording.report["messages"])
 
@@ -166,6 +165,12 @@ def test_the_metadata_names_the_robot_and_task(recording):
     assert len(records) == 1, recording.report["metadata"]
     assert records[0]["metadata"]["robot"] == ROBOT
     assert records[0]["metadata"]["task"] == "sandwich"
+    # The session's own record: how its learner learned it, the task file included.
+    (session,) = [m["metadata"] for m in recording.report["metadata"]
+                  if m["name"] == f"taskpref.session.{SESSION}"]
+    assert json.loads(session["config"])["seed"] == 3
+    assert session["task"] == "sandwich" and "[[actions]]" in session["task_toml"]
+    assert json.loads(session["versions"])["python"]
     assert recording.report["header"]["library"].startswith("taskpref ")
 
 

@@ -17,7 +17,11 @@ The file:
 - zstd-compressed chunks, the current chunk ended and flushed to the OS at least every
   `flush_s` (1 s), so a recorder killed with SIGKILL loses at most about that much (the
   file then lacks its summary and footer; MCAP tools can recover the chunks written);
-- one metadata record "taskpref": task, robot and software versions;
+- one metadata record "taskpref": task, robot and software versions; and for each session a
+  metadata record "taskpref.session.<session>" from its learner's first SessionConfigured
+  (the learner configuration and fingerprint as JSON, the task name, fingerprint and file,
+  the learner's software versions as JSON), written when that message arrives;
+- CRCs of every chunk, of the data section and of the summary;
 - a `RecordingGap` on `taskpref/<robot>/<session>/gap` for every loss the transport could not
   recover from the publisher's cache (`missed`): the key whose messages are missing (the
   subscription's key expression and session "unknown" if no message of that publisher had
@@ -32,11 +36,9 @@ written by the thread that calls `step`/`drain`.
 
 from __future__ import annotations
 
-import importlib.metadata
 import inspect
 import json
 import logging
-import platform
 import queue
 import threading
 import time
@@ -49,12 +51,13 @@ from typing import Any
 
 from mcap.writer import CompressionType, Writer
 from taskpref.schemas import keys
-from taskpref.schemas.messages import RecordingGap, encode
+from taskpref.schemas.messages import RecordingGap, SessionConfigured, encode
 from taskpref.services.bus import Bus
+from taskpref.services.versions import software_versions
 from taskpref.tools.export_schemas import channel_schema
 
 __all__ = ["RecorderService", "RecordingMetadata", "ChannelStats", "METADATA_NAME",
-           "UNKNOWN_SESSION", "SERVICE", "software_versions"]
+           "UNKNOWN_SESSION", "SERVICE", "software_versions", "session_metadata"]
 
 log = logging.getLogger("taskpref.recorder")
 
@@ -65,21 +68,6 @@ SCHEMA_ENCODING = "jsonschema"
 DEFAULT_FLUSH_S = 1.0
 # Chunks end at this size as well as every flush_s; a recording at our rates rarely fills one.
 CHUNK_SIZE = 1024 * 1024
-
-_DISTRIBUTIONS = {"taskpref": "taskpref", "numpy": "numpy", "zenoh": "eclipse-zenoh",
-                  "mcap": "mcap", "zstandard": "zstandard", "msgspec": "msgspec"}
-
-
-def software_versions() -> dict[str, str]:
-    """Versions of python and of the packages that shape a recording ("unknown" if absent)."""
-    versions = {"python": platform.python_version()}
-    for name, dist in _DISTRIBUTIONS.items():
-        try:
-            versions[name] = importlib.metadata.version(dist)
-        except importlib.metadata.PackageNotFoundError:
-            versions[name] = "unknown"
-    return versions
-
 
 @dataclass(frozen=True)
 class RecordingMetadata:
@@ -116,6 +104,19 @@ class _Loss:
 
 
 UNKNOWN_SESSION = "unknown"
+
+
+def session_metadata(configured: SessionConfigured) -> dict[str, str]:
+    """A session's metadata record: its learner configuration and task (strings only)."""
+    return {
+        "service": configured.service,
+        "config": json.dumps(configured.config, sort_keys=True),
+        "config_fingerprint": configured.config_fingerprint,
+        "task": configured.task,
+        "task_fingerprint": configured.task_fingerprint,
+        "task_toml": configured.task_toml or "",
+        "versions": json.dumps(configured.versions, sort_keys=True),
+    }
 
 
 @dataclass
@@ -158,6 +159,7 @@ class RecorderService:
         self._queue: queue.Queue[tuple[int, str, bytes] | _Loss] = queue.Queue()
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
+        self._described: set[str] = set()  # sessions with their metadata record
         self._stack: ExitStack | None = None
         self._writer: Writer | None = None
         self._pending = 0  # messages written since the last flush
@@ -170,7 +172,8 @@ class RecorderService:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         with ExitStack() as stack:
             stream = stack.enter_context(open(self.path, "wb"))  # noqa: SIM115 (in the stack)
-            writer = Writer(stream, chunk_size=CHUNK_SIZE, compression=CompressionType.ZSTD)
+            writer = Writer(stream, chunk_size=CHUNK_SIZE, compression=CompressionType.ZSTD,
+                            enable_data_crcs=True)
             version = self.metadata.versions.get("taskpref", "unknown")
             writer.start(profile="", library=f"taskpref {version} recorder")
             writer.add_metadata(METADATA_NAME, self.metadata.record())
@@ -273,6 +276,10 @@ class RecorderService:
             )
         writer.add_message(channel_id, log_time=log_time, data=payload,
                            publish_time=message.stamp_ns, sequence=message.seq)
+        if isinstance(message, SessionConfigured) and message.session not in self._described:
+            self._described.add(message.session)
+            writer.add_metadata(f"{METADATA_NAME}.session.{message.session}",
+                                session_metadata(message))
         stats = self.stats[key]
         stats.messages += 1
         stats.bytes += len(payload)
