@@ -237,6 +237,8 @@ def _follow_session(bus: Bus, robot: str, session: str) -> None:
     """Print the session as it happens: actions, the robot's words, the answers."""
     from taskpref.schemas.messages import ActionObserved, AnswerGiven, Utterance
 
+    lock = threading.Lock()  # each channel's callback runs on its own thread: whole lines
+
     def show(key: str, payload: bytes) -> None:
         channel = key.rsplit("/", 1)[-1]
         try:
@@ -244,11 +246,15 @@ def _follow_session(bus: Bus, robot: str, session: str) -> None:
         except Exception:  # a bad message is the services' to report, not the transcript's
             return
         if isinstance(m, ActionObserved):
-            print(f"  person : ({m.action})", flush=True)
+            line = f"  person : ({m.action})"
         elif isinstance(m, Utterance):
-            print(f"  robot  : {m.text}", flush=True)
+            line = f"  robot  : {m.text}"
         elif isinstance(m, AnswerGiven):
-            print(f"  teacher: {m.answer}", flush=True)
+            line = f"  teacher: {m.answer}"
+        else:
+            return
+        with lock:
+            print(line, flush=True)
 
     for channel in ("action", "speech", "answer"):
         bus.subscribe(keys.channel_key(robot, session, channel), show)
