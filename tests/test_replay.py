@@ -173,6 +173,26 @@ def test_relearn_finds_a_model_that_differs(recording, tmp_path, capsys):
         in out
 
 
+def test_relearn_counts_a_republished_update_once(recording, tmp_path):
+    # A learner restarted mid-turn publishes its outbox again: the same messages, same seq.
+    doubled = tmp_path / "doubled.mcap"
+    models = [m for m in messages_of(recording) if m.channel == "model"]
+    again = models[len(models) // 2]
+    with open(doubled, "wb") as f:
+        w = Writer(f)
+        w.start()
+        schema = w.register_schema("m", "jsonschema", b"{}")
+        channels = {}
+        for m in messages_of(recording) + [again]:
+            if m.key not in channels:
+                channels[m.key] = w.register_channel(m.key, "json", schema)
+            w.add_message(channels[m.key], m.log_time_ns, m.payload, m.publish_time_ns,
+                          m.sequence)
+        w.finish()
+    comparison = relearn_session(SESSION, group_sessions(messages_of(doubled))[SESSION])
+    assert comparison.identical and comparison.recorded == len(models)
+
+
 def test_relearn_needs_the_sessions_configuration(recording, tmp_path):
     stripped = tmp_path / "stripped.mcap"
     copy_mcap(recording, stripped, lambda t, d: None if t.endswith("/config") else d)

@@ -8,7 +8,8 @@ own robot name, so nothing of one test reaches another on the shared router.
 
 1. The services learn, bit for bit, what the core learns in-process from the same pieces.
 2. A learner killed with SIGKILL in the middle of a turn and started again finishes the
-   session with the same model as 1.
+   session with the same model as 1; its recording, learned again offline
+   (`replay --relearn`'s code), gives every model update the two learners published.
 3. Malformed input on every input key of the learner and the dialogue: one ErrorReported
    each, the model unchanged, and the session completes with the model of 1.
 4. `taskpref up` stops on SIGINT with exit code 0 and leaves no child behind.
@@ -28,12 +29,15 @@ import pytest
 from system_support import (
     TASK_PATH,
     USER_PATH,
+    ChannelLog,
     Proc,
     System,
     assert_same_model,
     free_port,
     in_process_session,
     pids_mentioning,
+    start_recorder,
+    wait_until_recorded,
 )
 from taskpref.schemas.files import load_task, load_user
 from taskpref.schemas.keys import alive_key, decoder_for
@@ -54,6 +58,8 @@ from taskpref.services.bus import MessageWriter
 from taskpref.services.capture.service import demonstrations
 from taskpref.services.learner.core.questions import DONT_KNOW
 from taskpref.services.runtime import ZenohOptions, open_bus, wait_for_liveliness
+from taskpref.tools.recording import open_recording
+from taskpref.tools.relearn import group_sessions, relearn_session
 
 SEED = 2
 DEMOS = 3
@@ -120,6 +126,9 @@ def test_a_learner_killed_mid_session_and_restarted_ends_with_the_same_model(
     s = system
     session = f"it2-{when}"
     snapshots = tmp_path / "snapshots"
+    heard = ChannelLog(s)
+    recording = tmp_path / "session.mcap"
+    recorder = start_recorder(s, recording)
     learner = s.start_learner(snapshots, SEED)
     s.start_dialogue(SEED)
     killed = threading.Event()
@@ -152,6 +161,16 @@ def test_a_learner_killed_mid_session_and_restarted_ends_with_the_same_model(
     # The capture had a turn in flight when the learner died, and handed it over again.
     assert "the learner is back during the turn" in capture.output(), capture.tail()
     assert_same_model(s.model(session), in_process_session(session, SEED, DEMOS))
+
+    # The recording of the interrupted session, learned again offline in one go, gives every
+    # model update the two learner processes published.
+    wait_until_recorded(recording, list(heard.items), 20.0)
+    recorder.signal(signal.SIGINT)
+    assert recorder.wait(20.0) == 0, recorder.tail()
+    with open_recording(recording) as rec:
+        comparison = relearn_session(session, group_sessions(rec.messages())[session])
+    assert comparison.identical, comparison.first_difference
+    assert comparison.recorded > DEMOS and comparison.rejected > 0  # the capture re-sent some
 
 
 # -- 3. malformed input on every input key ----------------------------------------------------

@@ -8,7 +8,7 @@ Its ModelUpdated messages are compared with the recorded ones: the same number, 
 steps and Dirichlet alphas, exactly (with the exact engine the learner is deterministic for
 a seed and a session name; the Monte-Carlo engine is too, given its per-session stream).
 Updates announcing a restarted learner (cause "restore") are not compared: they change
-nothing.
+nothing; an update the restarted learner published again (the same seq) counts once.
 """
 
 from __future__ import annotations
@@ -81,8 +81,7 @@ def relearn_session(session: str, messages: list[RecordedMessage]) -> SessionCom
         clock.now_s = (m.log_time_ns - t0) / 1e9
         service.tick(clock.now_s)
         service.on_message(m.key, m.payload)
-    recorded = [u for u in (_MODEL.decode(m.payload) for m in messages if m.channel == "model")
-                if u.cause != "restore"]
+    recorded = _unique_updates(m for m in messages if m.channel == "model")
     relearned = [_MODEL.decode(p) for k, p in bus.published if k.endswith("/model")]
     comparison = SessionComparison(session, len(recorded), len(relearned), len(inputs),
                                    service.rejected, config=config.describe())
@@ -90,6 +89,21 @@ def relearn_session(session: str, messages: list[RecordedMessage]) -> SessionCom
     if recorded and relearned:
         comparison.final_max_abs_diff = _max_abs_diff(recorded[-1], relearned[-1])
     return comparison
+
+
+def _unique_updates(models: Iterable[RecordedMessage]) -> list[ModelUpdated]:
+    """The recorded model updates, each once: a restarted learner publishes again what it
+    may not have sent before it stopped (same seq), and its "restore" announcements change
+    nothing."""
+    seen: set[int] = set()
+    out = []
+    for m in models:
+        update = _MODEL.decode(m.payload)
+        if update.seq in seen or update.cause == "restore":
+            continue
+        seen.add(update.seq)
+        out.append(update)
+    return out
 
 
 class _Clock:
