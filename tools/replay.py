@@ -3,7 +3,7 @@
     taskpref replay out/recordings/nemo-20261212-101500.mcap          # original timing
     taskpref replay rec.mcap --speed 4 --loop                         # 4x, again and again
     taskpref replay rec.mcap --speed 0 --robot lab2 --session again   # at once, renamed
-    taskpref replay rec.mcap --channels demo,action --wait-for learner  # feed a live learner
+    taskpref replay rec.mcap --channels demo,action --session s2 --wait-for learner,dialogue
     taskpref replay rec.mcap --relearn       # the learner again, offline: same models?
     taskpref replay rec.mcap --rrd rec.rrd   # the dashboard's Rerun recording, offline
 
@@ -11,8 +11,8 @@ Republishing keeps each message's bytes, and the gaps between the recorder's rec
 (divided by --speed; 0 = as fast as possible). Renaming rewrites the key and the message's
 `session` field, so a live learner takes a renamed session as a new one; with --loop every
 pass after the first gets the session suffix ".<pass>" for the same reason. --channels
-picks channels: a live learner wants only demo, action and answer (it asks its own
-questions); a dashboard wants everything.
+picks channels: a live learner and dialogue want only demo and action (the learner asks its
+own questions and the dialogue answers them); a dashboard wants everything.
 
 --relearn runs the recorded learner configuration over the recorded inputs, offline, and
 exits 0 only if every model update equals the recorded one (see taskpref.tools.relearn).
