@@ -319,7 +319,12 @@ def test_malformed_input_is_one_error_each_and_changes_nothing(system, tmp_path)
     _match_errors(got, expected)
     after = s.model(session)
     assert after == before  # the same ModelUpdated, seq and all: nothing was published
-    assert player.counts() == (counts[0] + mine["model"], counts[1] + mine["answer"], counts[2])
+    # Our own messages come back to our subscribers through the router, maybe after the
+    # error reports: wait for them, then nothing more may have come.
+    want = (counts[0] + mine["model"], counts[1] + mine["answer"], counts[2])
+    player.models.wait_until(lambda _: player.counts()[:2] >= want[:2], 10.0,
+                             "our own model and answer messages back")
+    assert player.counts() == want
 
     # The session goes on to its end, and ends where the core ends without the bad input.
     player.play(1, demos[1][2:], first_step=2)
