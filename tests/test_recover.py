@@ -133,6 +133,10 @@ def test_truncated_file_keeps_the_complete_chunks(recording, tmp_path, where):
         assert schema.data == schema_data(topic)
     # every topic the kept chunks carry, with its schema
     assert set(channels) >= {m[0] for m in expected}
+    # survey counts the same without writing a file
+    counted = tool.survey(cut(recording, tmp_path, size))
+    assert counted.messages == result.messages and counted.kept_bytes == result.kept_bytes
+    assert (counted.chunks, counted.complete) == (result.chunks, result.complete)
 
 
 def test_complete_file_is_copied_whole(recording, tmp_path):

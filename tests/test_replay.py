@@ -61,24 +61,23 @@ def messages_of(path: Path) -> list[RecordedMessage]:
 
 
 def copy_mcap(src: Path, dst: Path, edit) -> None:
-    """dst: src's schemas, channels and messages; edit(topic, data) -> data or None (drop)."""
+    """dst: src's schemas, channels and messages; edit(topic, data) -> the payloads to write
+    in its place (none: dropped, two: repeated)."""
     with open(src, "rb") as f_in, open(dst, "wb") as f_out:
         reader = make_reader(f_in)
         writer = Writer(f_out)
         writer.start()
         schemas, channels = {}, {}
         for schema, channel, message in reader.iter_messages(log_time_order=True):
-            data = edit(channel.topic, message.data)
-            if data is None:
-                continue
             if schema.id not in schemas:
                 schemas[schema.id] = writer.register_schema(schema.name, schema.encoding,
                                                             schema.data)
             if channel.id not in channels:
                 channels[channel.id] = writer.register_channel(
                     channel.topic, channel.message_encoding, schemas[schema.id])
-            writer.add_message(channels[channel.id], message.log_time, data,
-                               message.publish_time, message.sequence)
+            for data in edit(channel.topic, message.data):
+                writer.add_message(channels[channel.id], message.log_time, data,
+                                   message.publish_time, message.sequence)
         writer.finish()
 
 
@@ -96,6 +95,7 @@ def test_a_recording_is_read_with_its_sessions_and_in_log_time_order(recording):
         assert times == sorted(times)
         only = list(rec.messages({"action"}))
         assert only and {m.channel for m in only} == {"action"}
+        assert rec.count() == len(messages) and rec.count({"action"}) == len(only)
         assert [m.sequence for m in only] == list(range(len(only)))
 
 
@@ -162,8 +162,8 @@ def test_relearn_finds_a_model_that_differs(recording, tmp_path, capsys):
             if m.seq == last_model_seq:
                 rows = [list(r) for r in m.transition_alpha]
                 rows[0][0] += 1.0
-                return encode(msgspec.structs.replace(m, transition_alpha=rows))
-        return data
+                return [encode(msgspec.structs.replace(m, transition_alpha=rows))]
+        return [data]
 
     tampered = tmp_path / "tampered.mcap"
     copy_mcap(recording, tampered, tamper)
@@ -177,25 +177,16 @@ def test_relearn_counts_a_republished_update_once(recording, tmp_path):
     # A learner restarted mid-turn publishes its outbox again: the same messages, same seq.
     doubled = tmp_path / "doubled.mcap"
     models = [m for m in messages_of(recording) if m.channel == "model"]
-    again = models[len(models) // 2]
-    with open(doubled, "wb") as f:
-        w = Writer(f)
-        w.start()
-        schema = w.register_schema("m", "jsonschema", b"{}")
-        channels = {}
-        for m in messages_of(recording) + [again]:
-            if m.key not in channels:
-                channels[m.key] = w.register_channel(m.key, "json", schema)
-            w.add_message(channels[m.key], m.log_time_ns, m.payload, m.publish_time_ns,
-                          m.sequence)
-        w.finish()
+    again = models[len(models) // 2].payload
+    copy_mcap(recording, doubled, lambda t, d: [d, d] if d == again else [d])
+    assert len([m for m in messages_of(doubled) if m.channel == "model"]) == len(models) + 1
     comparison = relearn_session(SESSION, group_sessions(messages_of(doubled))[SESSION])
     assert comparison.identical and comparison.recorded == len(models)
 
 
 def test_relearn_needs_the_sessions_configuration(recording, tmp_path):
     stripped = tmp_path / "stripped.mcap"
-    copy_mcap(recording, stripped, lambda t, d: None if t.endswith("/config") else d)
+    copy_mcap(recording, stripped, lambda t, d: [] if t.endswith("/config") else [d])
     messages = messages_of(stripped)
     with pytest.raises(RecordingError, match="no SessionConfigured"):
         relearn_session(SESSION, group_sessions(messages)[SESSION])

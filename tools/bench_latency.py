@@ -54,7 +54,6 @@ import os
 import platform
 import queue
 import signal
-import socket
 import sys
 import tempfile
 import threading
@@ -87,7 +86,7 @@ from taskpref.services.learner.core import Task, VirtualUser
 from taskpref.services.learner.core.questions import DONT_KNOW
 from taskpref.tools.output import write_atomically, write_json
 from taskpref.tools.progress import TerminalBar
-from taskpref.tools.supervisor import Supervisor, children_output_to
+from taskpref.tools.supervisor import Supervisor, children_output_to, free_endpoint
 
 __all__ = ["add_arguments", "run", "LatencyConfig", "TurnRecord", "config_from_args"]
 
@@ -189,13 +188,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 # -- the pieces of a run ------------------------------------------------------------------
-
-
-def free_endpoint() -> str:
-    """tcp/127.0.0.1:<port> on a port the kernel just handed out (bound to 0, then closed)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
 
 
 class _TimedBus:

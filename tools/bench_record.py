@@ -9,7 +9,7 @@ replays the source recording (default: a fresh `taskpref demo` recording with st
 `taskpref replay`'s code at speed 0, pass after pass (each pass under new session names,
 as `replay --loop` does) until --messages are published, from one Zenoh client session
 (AdvancedPublishers, as every service publishes). Once the publisher is done, the partial
-file is read back every 0.25 s (`recover`'s reader, the file is still being written) until
+file is read back every 0.25 s (`recover.survey`: the file is still being written) until
 the recorder holds every message; then it is stopped with SIGINT and its finished file is
 compared message by message with what was published.
 
@@ -40,7 +40,7 @@ from .output import write_json
 from .progress import TerminalBar
 from .recording import open_recording
 from .replay import Renaming, replay
-from .supervisor import Supervisor, children_output_to
+from .supervisor import Supervisor, children_output_to, free_endpoint
 
 __all__ = ["add_arguments", "run", "RunResult"]
 
@@ -98,10 +98,9 @@ def run(args: argparse.Namespace) -> int:
 def _demo_recording(work: Path, say) -> Path:
     out = work / "source.mcap"
     say("bench-record: recording a `taskpref demo` (strategy A) as the source")
-    port = _free_port()
     done = subprocess.run(
         [sys.executable, "-m", "taskpref.tools.cli", "demo", "--endpoint",
-         f"tcp/127.0.0.1:{port}", "--robot", ROBOT, "--strategy", "A", "--demos", "5",
+         free_endpoint(), "--robot", ROBOT, "--strategy", "A", "--demos", "5",
          "--record", str(out), "--snapshot-dir", str(work / "snapshots"),
          "--dashboard", "none"],
         stdin=subprocess.DEVNULL, capture_output=True, text=True, timeout=300)
@@ -114,7 +113,7 @@ def _one_run(messages, n: int, work: Path, quiet: bool) -> RunResult:
     from taskpref.services.runtime import ZenohOptions, open_bus, wait_for_liveliness
 
     work.mkdir(parents=True)
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    endpoint = free_endpoint()
     file = work / "recorded.mcap"
     published: list[tuple[str, bytes]] = []
     stop = threading.Event()
@@ -147,21 +146,21 @@ def _one_run(messages, n: int, work: Path, quiet: bool) -> RunResult:
                        loop=True, on_message=progress)
                 publish_s = time.perf_counter() - started
             drain_started = time.perf_counter()
-            _wait_until_recorded(file, len(published), work)
+            _wait_until_recorded(file, len(published))
             drain_s = time.perf_counter() - drain_started
         if sup.stop(recorder) != 0:  # SIGTERM: the recorder finishes its file
             raise RuntimeError(f"the recorder failed; its output is in {log}")
     return _compare(file, published, publish_s, drain_s)
 
 
-def _wait_until_recorded(file: Path, n: int, work: Path, patience_s: float = 10.0) -> None:
+def _wait_until_recorded(file: Path, n: int, patience_s: float = 10.0) -> None:
     """Until the file being written holds n messages, or no progress for patience_s."""
-    from .recover import recover
+    from .recover import survey
 
     last, last_change = -1, time.monotonic()
     while time.monotonic() - last_change < patience_s:
         try:
-            count = sum(recover(file, work / "peek.mcap").messages.values())
+            count = sum(survey(file).messages.values())
         except (OSError, ValueError):
             count = 0  # not written yet
         if count >= n:
@@ -212,11 +211,3 @@ def _table(record: dict) -> str:
              f"  drain       median {record['drain_s.median']:8.2f} s after the last publish",
              f"  lost        {record['lost.total']} of {sum(r['published'] for r in runs)}"]
     return "\n".join(lines)
-
-
-def _free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]

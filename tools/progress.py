@@ -15,7 +15,9 @@ class TerminalBar:
     """`bar` is a rich Progress with one task `task`, or None when quiet or not a terminal."""
 
     def __init__(self, description: str, total: int, quiet: bool, *, remaining: bool = True,
-                 transient: bool = True, extra_columns=()):
+                 transient: bool = True, extra_columns=(), fields: dict | None = None):
+        """extra_columns: rich columns after the standard ones; fields: the task's initial
+        fields, for columns such as TextColumn("{task.fields[last]}")."""
         self.quiet = quiet
         self.bar = None
         self.task = None
@@ -37,7 +39,7 @@ class TerminalBar:
             columns.append(TimeRemainingColumn())
         self.bar = Progress(*columns, *extra_columns, console=Console(stderr=True),
                             transient=transient)
-        self.task = self.bar.add_task(description, total=total)
+        self.task = self.bar.add_task(description, total=total, **(fields or {}))
 
     def __enter__(self):
         if self.bar is not None:

@@ -21,11 +21,12 @@ from typing import BinaryIO
 
 from mcap.exceptions import McapError
 from mcap.reader import SeekingReader
+from mcap.records import Statistics
 from taskpref.schemas import keys
 
-__all__ = ["RecordedMessage", "Recording", "RecordingError", "open_recording"]
+from .recover import MAGIC
 
-MAGIC = b"\x89MCAP0\r\n"
+__all__ = ["RecordedMessage", "Recording", "RecordingError", "open_recording"]
 
 
 class RecordingError(ValueError):
@@ -53,7 +54,7 @@ class Recording:
     path: Path
     reader: SeekingReader
     metadata: dict[str, dict[str, str]]
-    message_count: int
+    statistics: Statistics | None
     topics: dict[int, str]  # channel id -> taskpref channel key
     sessions: dict[str, list[str]] = field(default_factory=dict)
     robots: set[str] = field(default_factory=set)
@@ -77,8 +78,19 @@ class Recording:
                                  f"`taskpref recover {self.path}` keeps what can be read") from None
 
     @property
+    def message_count(self) -> int:
+        """Messages in the file (every channel), from its statistics."""
+        return self.statistics.message_count if self.statistics else 0
+
+    def count(self, channels: set[str] | None = None) -> int:
+        """Messages on taskpref channels (only `channels` if given), from the statistics."""
+        per_channel = self.statistics.channel_message_counts if self.statistics else {}
+        return sum(per_channel.get(i, 0) for i, key in self.topics.items()
+                   if channels is None or keys.parse_channel_key(key)[2] in channels)
+
+    @property
     def duration_s(self) -> float:
-        stats = self.reader.get_summary().statistics
+        stats = self.statistics
         if stats is None or not stats.message_count:
             return 0.0
         return (stats.message_end_time - stats.message_start_time) / 1e9
@@ -104,8 +116,7 @@ def open_recording(path: str | os.PathLike) -> Iterator[Recording]:
         if summary is None:
             raise RecordingError(f"{path}: the file has no summary (a recorder that was"
                                  f" stopped early?); `taskpref recover {path}` rebuilds it")
-        recording = Recording(path, reader, _metadata(path, reader),
-                              summary.statistics.message_count if summary.statistics else 0,
+        recording = Recording(path, reader, _metadata(path, reader), summary.statistics,
                               topics={})
         for channel_id, channel in summary.channels.items():
             try:

@@ -16,6 +16,7 @@ import argparse
 import struct
 import zlib
 from collections import Counter
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from io import BytesIO
 from pathlib import Path
@@ -39,7 +40,7 @@ from mcap.stream_reader import MAGIC_SIZE, breakup_chunk
 from mcap.writer import CompressionType, Writer
 from taskpref.services.atomic import write_atomically
 
-__all__ = ["Recovery", "recover", "default_out", "add_arguments", "run"]
+__all__ = ["Recovery", "recover", "survey", "default_out", "add_arguments", "run", "MAGIC"]
 
 MAGIC = b"\x89MCAP0\r\n"
 RECORD_PREFIX = 9  # opcode (1 byte) + record length (8 bytes)
@@ -122,6 +123,17 @@ def recover(source: str | Path, out: str | Path | None = None) -> Recovery:
     return result
 
 
+def survey(source: str | Path) -> Recovery:
+    """What `recover` would keep of `source`, counted without writing anything: also for a
+    file a recorder is still writing. `out` is `source` itself."""
+    source = Path(source)
+    result = Recovery(source=source, out=source, size=source.stat().st_size)
+    with open(source, "rb") as stream:
+        _read_header(stream, source)
+        _copy(stream, None, result)
+    return result
+
+
 def _read_header(stream: BinaryIO, source: Path) -> Header:
     magic = stream.read(MAGIC_SIZE)
     if not magic:
@@ -169,11 +181,9 @@ def _next_record(stream: BinaryIO) -> McapRecord | None:
     return record
 
 
-def _copy(stream: BinaryIO, writer: Writer, result: Recovery) -> None:
-    """Copy records from `stream` (just after the header) into `writer` until the data
-    section ends or a record is broken."""
-    schema_ids: dict[int, int] = {0: 0}  # source schema id -> written id (0: no schema)
-    channels: dict[int, tuple[int, str]] = {}  # source channel id -> (written id, topic)
+def _complete_records(stream: BinaryIO, result: Recovery) -> Iterator[McapRecord | None]:
+    """Every record of `stream` (just after the header), chunks opened into theirs, until
+    the data section ends or a record is broken; `result` says which, and how far it got."""
     result.kept_bytes = stream.tell()
     while True:
         try:
@@ -187,33 +197,43 @@ def _copy(stream: BinaryIO, writer: Writer, result: Recovery) -> None:
             return
         if isinstance(record, Chunk):
             result.chunks += 1
-        for r in records:
-            if isinstance(r, Schema):
-                if r.id not in schema_ids:
-                    schema_ids[r.id] = writer.register_schema(r.name, r.encoding, r.data)
-                    result.schemas += 1
-            elif isinstance(r, Channel):
-                if r.id not in channels:
-                    schema_id = schema_ids.get(r.schema_id, 0)
-                    new = writer.register_channel(r.topic, r.message_encoding, schema_id,
-                                                  dict(r.metadata))
-                    channels[r.id] = (new, r.topic)
-                    result.channels += 1
-            elif isinstance(r, Message):
-                if r.channel_id not in channels:
-                    result.orphans += 1
-                    continue
-                new, topic = channels[r.channel_id]
-                writer.add_message(new, log_time=r.log_time, data=r.data,
-                                   publish_time=r.publish_time, sequence=r.sequence)
-                result.messages[topic] += 1
-            elif isinstance(r, Metadata):
-                writer.add_metadata(r.name, dict(r.metadata))
-                result.metadata += 1
+        yield from records
         result.kept_bytes = stream.tell()
         if isinstance(record, _END):
             result.complete = True
             return
+
+
+def _copy(stream: BinaryIO, writer: Writer | None, result: Recovery) -> None:
+    """Copy the complete records of `stream` into `writer` (None: only count them)."""
+    schema_ids: dict[int, int] = {0: 0}  # source schema id -> written id (0: no schema)
+    channels: dict[int, tuple[int, str]] = {}  # source channel id -> (written id, topic)
+    for r in _complete_records(stream, result):
+        if isinstance(r, Schema):
+            if r.id not in schema_ids:
+                schema_ids[r.id] = (r.id if writer is None else
+                                    writer.register_schema(r.name, r.encoding, r.data))
+                result.schemas += 1
+        elif isinstance(r, Channel):
+            if r.id not in channels:
+                schema_id = schema_ids.get(r.schema_id, 0)
+                new = r.id if writer is None else writer.register_channel(
+                    r.topic, r.message_encoding, schema_id, dict(r.metadata))
+                channels[r.id] = (new, r.topic)
+                result.channels += 1
+        elif isinstance(r, Message):
+            if r.channel_id not in channels:
+                result.orphans += 1
+                continue
+            new, topic = channels[r.channel_id]
+            if writer is not None:
+                writer.add_message(new, log_time=r.log_time, data=r.data,
+                                   publish_time=r.publish_time, sequence=r.sequence)
+            result.messages[topic] += 1
+        elif isinstance(r, Metadata):
+            if writer is not None:
+                writer.add_metadata(r.name, dict(r.metadata))
+            result.metadata += 1
 
 
 def _chunk_records(chunk: Chunk) -> list[McapRecord]:

@@ -16,7 +16,6 @@ from __future__ import annotations
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 
-import msgspec
 import numpy as np
 from taskpref.schemas import keys
 from taskpref.schemas.files import parse_task
@@ -28,8 +27,8 @@ from .recording import RecordedMessage, RecordingError
 
 __all__ = ["SessionComparison", "relearn_session", "group_sessions"]
 
-_MODEL = msgspec.json.Decoder(ModelUpdated)
-_CONFIGURED = msgspec.json.Decoder(SessionConfigured)
+_MODEL = keys.decoder_for("model")
+_CONFIGURED = keys.decoder_for("config")
 
 
 @dataclass

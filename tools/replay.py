@@ -199,7 +199,7 @@ def _replay_on_zenoh(recording: Recording, args: argparse.Namespace, channels: s
     if args.robot is None:  # the Zenoh options want a robot name: the recorded one
         args.robot = sorted(recording.robots)[0]
     options = zenoh_options(args)
-    total = sum(1 for _ in recording.messages(channels)) if not args.loop else 0
+    total = recording.count(channels) if not args.loop else 0
     say = _say(args.quiet)
     say(f"replay: {recording.path}: {recording.message_count} messages,"
         f" {len(recording.sessions)} session(s), {recording.duration_s:.1f} s recorded;"

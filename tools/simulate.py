@@ -25,14 +25,7 @@ from typing import Any
 
 import numpy as np
 from rich.console import Console
-from rich.progress import (
-    BarColumn,
-    MofNCompleteColumn,
-    Progress,
-    TextColumn,
-    TimeElapsedColumn,
-    TimeRemainingColumn,
-)
+from rich.progress import TextColumn
 from rich.table import Table
 from taskpref.schemas.files import default_task_path, default_user_paths, load_task, load_users
 from taskpref.services.learner.core import (
@@ -45,6 +38,7 @@ from taskpref.services.learner.core import (
     run_experiment,
 )
 from taskpref.tools.output import write_atomically, write_json
+from taskpref.tools.progress import TerminalBar
 from threadpoolctl import threadpool_limits
 
 __all__ = ["add_arguments", "run"]
@@ -242,31 +236,24 @@ class SessionProgress:
     def __init__(self, total: int, quiet: bool):
         self.total, self.done, self.quiet = total, 0, quiet
         self.started = time.perf_counter()
-        self.console = Console(stderr=True)
-        self.bar: Progress | None = None
         self.step = max(1, math.ceil(total / 10))
+        self.terminal = TerminalBar("[bold]simulate", total, quiet, transient=False,
+                                    extra_columns=[TextColumn("{task.fields[last]}")],
+                                    fields={"last": ""})
 
     def __enter__(self) -> SessionProgress:
-        if not self.quiet and self.console.is_terminal:
-            self.bar = Progress(
-                TextColumn("[bold]simulate"), BarColumn(), MofNCompleteColumn(),
-                TimeElapsedColumn(), TextColumn("eta"), TimeRemainingColumn(),
-                TextColumn("{task.fields[last]}"), console=self.console,
-            )
-            self.bar.start()
-            self.task_id = self.bar.add_task("sessions", total=self.total, last="")
+        self.terminal.__enter__()
         return self
 
     def __exit__(self, *exc) -> None:
-        if self.bar is not None:
-            self.bar.stop()
+        self.terminal.__exit__(*exc)
 
     def callback(self, suffix: str = "") -> Callable[[SessionResult], None]:
         def report(s: SessionResult) -> None:
             self.done += 1
             last = f"{s.strategy}{suffix} {s.user} seed {s.seed}"
-            if self.bar is not None:
-                self.bar.update(self.task_id, advance=1, last=f"last: {last}")
+            if self.terminal.bar is not None:
+                self.terminal.bar.update(self.terminal.task, advance=1, last=f"last: {last}")
             elif not self.quiet and (self.done % self.step == 0 or self.done == self.total):
                 elapsed = time.perf_counter() - self.started
                 print(f"simulate: {self.done}/{self.total} sessions "

@@ -11,6 +11,7 @@ import contextlib
 import logging
 import os
 import signal
+import socket
 import subprocess
 import sys
 from collections.abc import Iterator
@@ -18,7 +19,7 @@ from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
-__all__ = ["Child", "Supervisor", "children_output_to"]
+__all__ = ["Child", "Supervisor", "children_output_to", "free_endpoint"]
 
 log = logging.getLogger("taskpref.up")
 
@@ -117,3 +118,10 @@ def children_output_to(path: Path) -> Iterator[None]:
             os.dup2(saved[1], 2)
             os.close(saved[0])
             os.close(saved[1])
+
+
+def free_endpoint() -> str:
+    """tcp/127.0.0.1:<port> on a port the kernel just handed out (bound to 0, then closed)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
