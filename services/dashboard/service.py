@@ -24,12 +24,10 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import msgspec
-import numpy as np
 import rerun as rr
 from taskpref.schemas.files import default_task_path, load_task, load_user, parse_task
 from taskpref.schemas.keys import channel_key, check_name, decoder_for, parse_channel_key
 from taskpref.schemas.messages import ModelUpdated, SessionConfigured, now_ns
-from taskpref.services.learner.core.experiment import ground_truth
 from taskpref.services.learner.core.model import TaskModel
 
 from .panels import SessionPanels
@@ -55,15 +53,14 @@ class TruthSource:
     task: Path | None = None
 
     def truth(self, task_toml: str | None) -> tuple[TaskModel, list[str]]:
-        from taskpref.services.dialogue.answerers import seed_streams
+        from taskpref.services.dialogue.answerers import virtual_truth
 
         if task_toml is not None:
             task = parse_task(task_toml, path="<the session's task>")
         else:
             task = load_task(self.task or default_task_path())
         user = load_user(self.user, task)
-        rng = np.random.default_rng(seed_streams(self.seed).truth)
-        return ground_truth(task, user, self.demonstrations, rng), list(task.ids)
+        return virtual_truth(task, user, self.seed, self.demonstrations), list(task.ids)
 
 
 RecordingFactory = Callable[[str], "rr.RecordingStream | None"]
@@ -82,6 +79,7 @@ class Dashboard:
         self.sessions: dict[str, SessionPanels | None] = {}
         self._task_toml: dict[str, str | None] = {}
         self._truth_built: set[str] = set()
+        self._truths: dict[str | None, tuple[TaskModel, list[str]]] = {}  # by task file text
         self._bad_keys: set[str] = set()
         self.received = 0
 
@@ -130,11 +128,14 @@ class Dashboard:
     def _truth(self, session: str) -> tuple[TaskModel | None, list[str]]:
         if self.truth is None:
             return None, []
-        try:
-            return self.truth.truth(self._task_toml.get(session))
-        except ValueError as exc:  # FileFormatError included: a user of another task
-            log.warning("%s: session %s: no KL divergence: %s", SERVICE, session, exc)
-            return None, []
+        task_toml = self._task_toml.get(session)
+        if task_toml not in self._truths:  # sessions of one task share it: built once
+            try:
+                self._truths[task_toml] = self.truth.truth(task_toml)
+            except ValueError as exc:  # FileFormatError included: a user of another task
+                log.warning("%s: session %s: no KL divergence: %s", SERVICE, session, exc)
+                return None, []
+        return self._truths[task_toml]
 
 
 class DashboardService:

@@ -105,6 +105,14 @@ class Answerer(Protocol):
 # -- the virtual teacher -----------------------------------------------------------------
 
 
+def virtual_truth(task: Task, user: VirtualUser, seed: int, demonstrations: int = 200
+                  ) -> TaskModel:
+    """The ground truth a virtual teacher answers from: a passive learner on `demonstrations`
+    of `user`, drawn from seed_streams(seed).truth (the dashboard's KL uses the same)."""
+    rng = np.random.default_rng(seed_streams(seed).truth)
+    return ground_truth(task, user, demonstrations, rng)
+
+
 class VirtualTeacher(Closing):
     """Answers from a ground truth: a passive learner on `truth_demonstrations` of the user.
 
@@ -125,9 +133,7 @@ class VirtualTeacher(Closing):
     ):
         teacher = teacher or TeacherConfig()
         streams = seed_streams(seed)
-        self.truth: TaskModel = ground_truth(
-            task, user, truth_demonstrations, np.random.default_rng(streams.truth)
-        )
+        self.truth: TaskModel = virtual_truth(task, user, seed, truth_demonstrations)
         if teacher.kind == "expert":
             self.teacher = DeterministicTeacher(self.truth, task.memberships)
         else:
