@@ -45,6 +45,7 @@ __all__ = [
     "ROOT",
     "CHANNELS",
     "MESSAGES_BY_CHANNEL",
+    "UNKNOWN_SESSION",
     "SessionKeys",
     "channel_key",
     "parse_channel_key",
@@ -68,6 +69,8 @@ MESSAGES_BY_CHANNEL: dict[str, tuple[type[Message], ...]] = {
     "gap": (RecordingGap,),
 }
 CHANNELS = tuple(MESSAGES_BY_CHANNEL)
+# The session chunk of what belongs to no known session (errors about unparsable keys, ...).
+UNKNOWN_SESSION = "unknown"
 RPCS = ("model", "explain", "status")
 
 _NAME = re.compile(r"^[A-Za-z0-9_.\-]{1,100}$")

@@ -29,7 +29,13 @@ from dataclasses import dataclass, field
 
 import msgspec
 import numpy as np
-from taskpref.schemas.keys import channel_key, check_name, decoder_for, parse_channel_key
+from taskpref.schemas.keys import (
+    UNKNOWN_SESSION,
+    channel_key,
+    check_name,
+    decoder_for,
+    parse_channel_key,
+)
 from taskpref.schemas.messages import (
     AnswerGiven,
     ModelUpdated,
@@ -339,6 +345,6 @@ class DialogueService:
         try:
             session = check_name("session", session or "")
         except ValueError:
-            session = "unknown"
+            session = UNKNOWN_SESSION
         self.errors.error(channel_key(self.config.robot, session, "error"), session, SERVICE, key,
                          reason)

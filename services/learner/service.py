@@ -124,7 +124,7 @@ log = logging.getLogger("taskpref.learner")
 INPUT_CHANNELS = ("demo", "action", "answer")
 OUTPUT_CHANNELS = ("config", "question", "model", "error")
 ENGINES = ("exact", "montecarlo")
-UNKNOWN_SESSION = "unknown"
+UNKNOWN_SESSION = keys.UNKNOWN_SESSION
 
 
 # -- configuration ------------------------------------------------------------------------

@@ -103,7 +103,7 @@ class _Loss:
     key: str | None  # the publisher's key, if known
 
 
-UNKNOWN_SESSION = "unknown"
+UNKNOWN_SESSION = keys.UNKNOWN_SESSION
 
 
 def session_metadata(configured: SessionConfigured) -> dict[str, str]:
