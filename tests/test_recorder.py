@@ -52,6 +52,7 @@ from taskpref.schemas.messages import (
     NoQuestion,
     QuestionExpired,
     RecordingGap,
+    encode,
 )
 from taskpref.services.bus import MemoryBus, MessageWriter
 from taskpref.services.recorder.service import (
@@ -362,3 +363,38 @@ def test_signals_arriving_while_the_worker_waits_do_not_stall_it(tmp_path):
         sender.kill()
         sender.wait()
         signal.signal(signal.SIGUSR1, previous)
+
+
+class HistoryBus(MemoryBus):
+    """A MemoryBus that takes history subscriptions, noting them (a cache it does not have)."""
+
+    def __init__(self):
+        super().__init__()
+        self.history_subscriptions: list[str] = []
+
+    def subscribe(self, key_expr, handler, *, history: bool = False):
+        if history:
+            self.history_subscriptions.append(key_expr)
+        super().subscribe(key_expr, handler)
+
+
+def test_a_key_that_starts_late_is_fetched_again_and_repeats_are_written_once(tmp_path):
+    bus = HistoryBus()
+    path = tmp_path / "rec.mcap"
+    k = SessionKeys(ROBOT, "s1")
+    writer = MessageWriter(bus)
+    with RecorderService(bus, path, _metadata()) as recorder:
+        recorder.subscribe()
+        assert bus.history_subscriptions == [f"taskpref/{ROBOT}/**"]
+        writer.send(k.demo, DemoStarted, "s1", demo=0)  # seq 0: nothing to fetch
+        writer.resume(k.action, 5)
+        late = writer.send(k.action, ActionObserved, "s1", demo=0, step=5, action="bread")
+        recorder.drain()
+        # the action key began at seq 5: one more history subscription, on that key only
+        assert bus.history_subscriptions == [f"taskpref/{ROBOT}/**", k.action]
+        bus.publish(k.action, encode(late))  # the same message again: both subscriptions
+        recorder.drain()  # deliver it, and neither copy is written
+        assert recorder.duplicates == 2 and recorder.messages == 2
+    _, messages, _ = _read(path)
+    assert sorted(m.sequence for _, _, m in messages) == [0, 5]
+

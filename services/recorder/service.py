@@ -11,7 +11,9 @@ The file:
   first message: topic = the key, message encoding "json", schema = the channel's JSON
   Schema (tools/export_schemas.channel_schema, encoding "jsonschema"), one schema per
   channel type shared by every session's key;
-- each message as it arrived, bytes unchanged: log_time = when the recorder received it
+- each message once (a copy with the same key, seq and bytes is not written again; a key
+  whose first message is not seq 0 has its publisher's cache fetched again, see
+  `_backfill`), as it arrived, bytes unchanged: log_time = when the recorder received it
   (the transport callback's clock, ns since the epoch), publish_time = the message's own
   stamp_ns, sequence = its seq;
 - zstd-compressed chunks, the current chunk ended and flushed to the OS at least every
@@ -160,6 +162,9 @@ class RecorderService:
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
         self._described: set[str] = set()  # sessions with their metadata record
+        self._written: set[tuple[str, int, int]] = set()  # (key, seq, hash of the bytes)
+        self.duplicates = 0  # messages received again (a backfill, a republished outbox)
+        self._history = False  # the bus gives publishers' caches (subscribe(history=True))
         self._stack: ExitStack | None = None
         self._writer: Writer | None = None
         self._pending = 0  # messages written since the last flush
@@ -207,7 +212,7 @@ class RecorderService:
         parameters = inspect.signature(subscribe).parameters
         options: dict[str, Any] = {}
         if "history" in parameters:
-            options["history"] = True
+            options["history"] = self._history = True
         if "on_miss" in parameters:
             options["on_miss"] = self.missed
         subscribe(self.key_expr, self.receive, **options)
@@ -268,8 +273,15 @@ class RecorderService:
         except Exception as exc:  # msgspec.DecodeError / ValidationError
             self._skip(key, f"does not decode as a {channel} message: {exc}")
             return
+        seen = (key, message.seq, hash(payload))
+        if seen in self._written:
+            self.duplicates += 1
+            return
+        self._written.add(seen)
         channel_id = self._channels.get(key)
         if channel_id is None:
+            if message.seq > 0:
+                self._backfill(key, message.seq)
             channel_id = self._channels[key] = writer.register_channel(
                 topic=key, message_encoding=MESSAGE_ENCODING,
                 schema_id=self._schema_id(writer, channel),
@@ -284,6 +296,20 @@ class RecorderService:
         stats.messages += 1
         stats.bytes += len(payload)
         self._pending += 1
+
+    def _backfill(self, key: str, first_seq: int) -> None:
+        """A key's first message is not its publisher's first: ask its cache once more.
+
+        The subscription's history query should have brought the earlier ones; in zenoh-ext
+        1.10.2 a live sample that overtakes the reply sometimes makes the subscriber drop
+        the cached samples without reporting a miss (a restarted recorder lacked a key's
+        first 70-380 messages in about 1 run in 6). A second history subscription on just
+        this key fetches the cache again; what arrives twice is written once."""
+        if not self._history:
+            return
+        log.info("recorder: %s starts at seq %d: fetching its publisher's cache again",
+                 key, first_seq)
+        self.bus.subscribe(key, self.receive, history=True)  # type: ignore[call-arg]
 
     def on_loss(self, loss: _Loss) -> None:
         """Write the loss as the next RecordingGap, on the gap key of the lost key's session."""
@@ -346,6 +372,9 @@ class RecorderService:
                       self.path, len(self.gaps), self.lost)
         else:
             log.info("recorder: %s: no gaps", self.path)
+        if self.duplicates:
+            log.info("recorder: %s: %d message(s) received twice, written once", self.path,
+                     self.duplicates)
         for key in sorted(self.stats):
             s = self.stats[key]
             log.info("recorder:   %s: %d messages, %d bytes", key, s.messages, s.bytes)
