@@ -164,13 +164,17 @@ def test_a_learner_killed_mid_session_and_restarted_ends_with_the_same_model(
 
     # The recording of the interrupted session, learned again offline in one go, gives every
     # model update the two learner processes published.
-    wait_until_recorded(recording, list(heard.items), 20.0)
+    # (each message once: what the restarted learner published again is the same message)
+    wait_until_recorded(recording, set(heard.items), 20.0)
     recorder.signal(signal.SIGINT)
     assert recorder.wait(20.0) == 0, recorder.tail()
     with open_recording(recording) as rec:
         comparison = relearn_session(session, group_sessions(rec.messages())[session])
     assert comparison.identical, comparison.first_difference
-    assert comparison.recorded > DEMOS and comparison.rejected > 0  # the capture re-sent some
+    assert comparison.recorded > DEMOS
+    # The capture re-sent what the new learner lacked, and the learner published its outbox
+    # again: the recorder got those twice and wrote them once.
+    assert "received twice, written once" in recorder.output(), recorder.tail()
 
 
 # -- 3. malformed input on every input key ----------------------------------------------------
