@@ -34,13 +34,18 @@ __all__ = [
     "SessionConfigured",
     "RecordingGap",
     "ALL_MESSAGES",
+    "MAX_SEQ",
     "now_ns",
     "encode",
 ]
 
 Name = Annotated[str, msgspec.Meta(min_length=1, max_length=200)]
-Seq = Annotated[int, msgspec.Meta(ge=0)]
-Stamp = Annotated[int, msgspec.Meta(ge=0, description="nanoseconds since the Unix epoch")]
+# 32 bits, as an MCAP message's sequence field: a recording holds every seq as it came.
+MAX_SEQ = 2**32 - 1
+Seq = Annotated[int, msgspec.Meta(ge=0, le=MAX_SEQ)]
+# 63 bits: an MCAP publish time (64 bits unsigned) and a numpy int64 hold every stamp.
+Stamp = Annotated[int, msgspec.Meta(ge=0, le=2**63 - 1,
+                                    description="nanoseconds since the Unix epoch")]
 Count = Annotated[int, msgspec.Meta(ge=0)]
 Positive = Annotated[float, msgspec.Meta(gt=0.0)]
 Probability = Annotated[float, msgspec.Meta(ge=0.0, le=1.0)]

@@ -15,7 +15,9 @@ from collections import defaultdict
 from collections.abc import Callable
 from typing import Protocol
 
-from taskpref.schemas.messages import ErrorReported, Message, encode, now_ns
+from taskpref.schemas.messages import MAX_SEQ, ErrorReported, Message, encode, now_ns
+
+from .boundary import PayloadLimit
 
 __all__ = ["Bus", "Handler", "QueryHandler", "MemoryBus", "MessageWriter", "key_matches"]
 
@@ -26,6 +28,8 @@ QueryHandler = Callable[[str, str, bytes | None], bytes]
 
 
 class Bus(Protocol):
+    payload_limit: PayloadLimit  # the largest payload its subscribers take (--max-payload)
+
     def publish(self, key: str, payload: bytes) -> None: ...
 
     def subscribe(self, key_expr: str, handler: Handler) -> None: ...
@@ -65,7 +69,8 @@ class MemoryBus:
     Several services may share one MemoryBus, as they share a router over Zenoh.
     """
 
-    def __init__(self):
+    def __init__(self, payload_limit: PayloadLimit | None = None):
+        self.payload_limit = payload_limit or PayloadLimit()
         self._lock = threading.RLock()
         self._subscribers: list[tuple[str, Handler]] = []
         self._queryables: list[tuple[str, QueryHandler]] = []
@@ -128,6 +133,8 @@ class MessageWriter:
         """Publish message_type(**fields) on key (positional-only: a field may be `key`)."""
         with self._lock:
             seq = self._seq[key]
+            if seq > MAX_SEQ:
+                raise OverflowError(f"{key}: sequence number {seq} is past {MAX_SEQ}")
             self._seq[key] = seq + 1
         message = message_type(session=session, seq=seq, stamp_ns=self.clock(), **fields)
         self.bus.publish(key, encode(message))

@@ -8,15 +8,19 @@ messages so that timeouts fire without a message arriving.
 
 from __future__ import annotations
 
+import logging
 import queue
 import threading
 import time
 from collections.abc import Callable, Iterable
 from typing import Protocol
 
+from .boundary import PayloadLimit, RefusalLog
 from .bus import Bus
 
-__all__ = ["Service", "Inbox", "run_service"]
+__all__ = ["Service", "Inbox", "run_service", "refuse"]
+
+log = logging.getLogger("taskpref.worker")
 
 
 class Service(Protocol):
@@ -30,17 +34,32 @@ class Service(Protocol):
         """Called at least every tick_s seconds with time.monotonic()."""
         ...
 
+    # Optional: `refuse(key, reason)` reports a refused input (one ErrorReported where the
+    # service reports, one line in its log) and `refusals`, its RefusalLog. A service
+    # without them has its refusals logged by run_service.
+
+
+class _Oversized:
+    """Queued in place of a payload over the limit: only its size is kept."""
+
+    __slots__ = ("reason",)
+
+    def __init__(self, reason: str):
+        self.reason = reason
+
 
 class Inbox:
     """The queue between transport threads and the worker."""
 
-    def __init__(self):
-        self._queue: queue.Queue[tuple[str, bytes]] = queue.Queue()
+    def __init__(self, limit: PayloadLimit | None = None):
+        self.limit = limit or PayloadLimit()
+        self._queue: queue.Queue[tuple[str, bytes | _Oversized]] = queue.Queue()
 
     def put(self, key: str, payload: bytes) -> None:
-        self._queue.put((key, payload))
+        reason = self.limit.exceeded_by(len(payload))
+        self._queue.put((key, payload if reason is None else _Oversized(reason)))
 
-    def get(self, timeout_s: float) -> tuple[str, bytes] | None:
+    def get(self, timeout_s: float) -> tuple[str, bytes | _Oversized] | None:
         try:
             return self._queue.get(timeout=timeout_s)
         except queue.Empty:
@@ -50,9 +69,42 @@ class Inbox:
         """Handle everything queued now (tests on the in-memory bus); returns the count."""
         n = 0
         while (item := self.get(0.0)) is not None:
-            service.on_message(*item)
+            _handle(service, *item)
             n += 1
         return n
+
+
+def refuse(service: Service, key: str, reason: str) -> None:
+    """Report a refused input through the service, or log it if it cannot report."""
+    report = getattr(service, "refuse", None)
+    try:
+        if report is not None:
+            report(key, reason)
+            return
+    except Exception:
+        log.exception("could not report a refused input on %s", key)
+    _refusals(service).refused(key, reason)
+
+
+def _handle(service: Service, key: str, payload: bytes | _Oversized) -> None:
+    if isinstance(payload, _Oversized):
+        refuse(service, key, payload.reason)
+        return
+    try:
+        service.on_message(key, payload)
+    except Exception as exc:  # RecursionError and MemoryError's kin included: never fatal
+        log.debug("handler failed on %s", key, exc_info=True)
+        refuse(service, key, f"message dropped: {type(exc).__name__}: {exc}"[:500])
+
+
+def _refusals(service: Service) -> RefusalLog:
+    refusals = getattr(service, "refusals", None)
+    if refusals is None:
+        refusals = _FALLBACK.setdefault(id(service), RefusalLog(log, type(service).__name__))
+    return refusals
+
+
+_FALLBACK: dict[int, RefusalLog] = {}  # RefusalLogs of services that have none
 
 
 def run_service(
@@ -72,17 +124,25 @@ def run_service(
     on_ready runs once every subscription is in place: the moment for queryables and the
     liveliness token, so whoever waits for the token may publish at once.
     """
-    inbox = inbox or Inbox()
+    inbox = inbox or Inbox(bus.payload_limit)
     for key_expr in subscriptions:
         bus.subscribe(key_expr, inbox.put)
     if on_ready is not None:
         on_ready()
+    refusals = _refusals(service)
     next_tick = time.monotonic()
-    while not stop.is_set() and not (until is not None and until()):
-        item = inbox.get(timeout_s=tick_s)
-        if item is not None:
-            service.on_message(*item)
-        now = time.monotonic()
-        if now >= next_tick:
-            service.tick(now)
-            next_tick = now + tick_s
+    try:
+        while not stop.is_set() and not (until is not None and until()):
+            item = inbox.get(timeout_s=tick_s)
+            if item is not None:
+                _handle(service, *item)
+            now = time.monotonic()
+            if now >= next_tick:
+                try:
+                    service.tick(now)
+                except Exception:
+                    log.exception("%s: tick failed", type(service).__name__)
+                refusals.tick(now)
+                next_tick = now + tick_s
+    finally:
+        refusals.flush()

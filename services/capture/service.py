@@ -42,13 +42,11 @@ from dataclasses import dataclass
 from enum import StrEnum
 from typing import Protocol, TextIO
 
-import msgspec
 import numpy as np
 from taskpref.schemas.keys import (
     SessionKeys,
     alive_key,
     check_name,
-    decoder_for,
     parse_channel_key,
     rpc_key,
 )
@@ -65,6 +63,7 @@ from taskpref.schemas.messages import (
     QuestionExpired,
     encode,
 )
+from taskpref.services.boundary import RefusalLog, Refused, decode
 from taskpref.services.bus import Bus, MessageWriter
 from taskpref.services.dialogue.answerers import LineReader, seed_streams
 from taskpref.services.learner.core.questions import DONT_KNOW
@@ -303,6 +302,7 @@ class CaptureService:
         self.actions = actions
         self.writer = MessageWriter(bus)
         self.errors = self.writer  # one numbering per key, errors included
+        self.refusals = RefusalLog(log, SERVICE)
         self.clock = clock
         self.started = False
         self.finished = False
@@ -352,8 +352,8 @@ class CaptureService:
         if session != self.config.session:
             return
         try:
-            message = decoder_for(channel).decode(payload)
-        except msgspec.DecodeError as exc:
+            message = decode(channel, payload)
+        except Refused as exc:
             self._report(key, f"not a {channel} message: {exc}")
             return
         if message.session != session:
@@ -531,7 +531,12 @@ class CaptureService:
         if self.demo >= self.config.demonstrations:
             self.finished = True
 
+    def refuse(self, key: str, reason: str) -> None:
+        """An input refused before it reached on_message (run_service: too large, ...)."""
+        self._report(key, reason)
+
     def _report(self, key: str, reason: str) -> None:
-        """The one place an error is handled: one ErrorReported, one log line."""
-        log.warning("%s: %s: %s", SERVICE, key, reason)
+        """The one place an error is handled: one ErrorReported, one log line (a summary
+        line under a flood)."""
+        self.refusals.refused(key, reason)
         self.errors.error(self.keys.error, self.config.session, SERVICE, key, reason)

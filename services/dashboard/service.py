@@ -23,11 +23,11 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-import msgspec
 import rerun as rr
 from taskpref.schemas.files import default_task_path, load_task, load_user, parse_task
-from taskpref.schemas.keys import channel_key, check_name, decoder_for, parse_channel_key
+from taskpref.schemas.keys import channel_key, check_name, parse_channel_key
 from taskpref.schemas.messages import ModelUpdated, SessionConfigured, now_ns
+from taskpref.services.boundary import Refused, decode
 from taskpref.services.learner.core.model import TaskModel
 
 from .panels import SessionPanels
@@ -93,8 +93,8 @@ class Dashboard:
         if channel not in CHANNELS:
             return False
         try:
-            message = decoder_for(channel).decode(payload)
-        except msgspec.DecodeError as exc:
+            message = decode(channel, payload)
+        except Refused as exc:
             self._skip(key, str(exc))
             return False
         self.received += 1
@@ -154,3 +154,7 @@ class DashboardService:
 
     def tick(self, now_s: float) -> None:
         pass
+
+    def refuse(self, key: str, reason: str) -> None:
+        """An input refused before it was handled (run_service: too large, a failure)."""
+        self.dashboard._skip(key, reason)

@@ -27,13 +27,11 @@ import logging
 from collections import OrderedDict
 from dataclasses import dataclass, field
 
-import msgspec
 import numpy as np
 from taskpref.schemas.keys import (
     UNKNOWN_SESSION,
     channel_key,
     check_name,
-    decoder_for,
     parse_channel_key,
 )
 from taskpref.schemas.messages import (
@@ -44,6 +42,7 @@ from taskpref.schemas.messages import (
     QuestionExpired,
     Utterance,
 )
+from taskpref.services.boundary import RefusalLog, Refused, decode
 from taskpref.services.bus import Bus, MessageWriter
 from taskpref.services.learner.core.experiment import TeacherConfig
 from taskpref.services.learner.core.questions import (
@@ -207,6 +206,7 @@ class DialogueService:
         self.speaker = speaker
         self.writer = MessageWriter(bus)
         self.errors = self.writer  # one numbering per key, errors included
+        self.refusals = RefusalLog(log, SERVICE)
         self.rng = np.random.default_rng(config.seed)
         self._open: dict[tuple[str, str], _Open] = {}
         self._seen: OrderedDict[tuple[str, str], None] = OrderedDict()  # asked, newest last
@@ -225,8 +225,8 @@ class DialogueService:
             self._report(key, None, str(exc))
             return
         try:
-            message = decoder_for(channel).decode(payload)
-        except msgspec.DecodeError as exc:
+            message = decode(channel, payload)
+        except Refused as exc:
             self._report(key, session, f"not a {channel} message: {exc}")
             return
         if message.session != session:
@@ -245,6 +245,14 @@ class DialogueService:
 
     def tick(self, now_s: float) -> None:
         self._send_answers()
+
+    def refuse(self, key: str, reason: str) -> None:
+        """An input refused before it reached on_message (run_service: too large, ...)."""
+        try:
+            session = parse_channel_key(key)[1]
+        except ValueError:
+            session = None
+        self._report(key, session, reason)
 
     def status(self, key: str, parameters: str, payload: bytes | None) -> bytes:
         """rpc/status reply: who this is and what it has done (JSON object)."""
@@ -341,7 +349,7 @@ class DialogueService:
     def _report(self, key: str, session: str | None, reason: str) -> None:
         """The one place an input error is handled: one ErrorReported, one log line."""
         self.counts["errors"] += 1
-        log.warning("%s: rejected %s: %s", SERVICE, key, reason)
+        self.refusals.refused(key, reason)
         try:
             session = check_name("session", session or "")
         except ValueError:

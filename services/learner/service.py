@@ -54,7 +54,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import msgspec
 import numpy as np
 from taskpref.schemas import keys
 from taskpref.schemas.messages import (
@@ -73,6 +72,7 @@ from taskpref.schemas.messages import (
     encode,
     now_ns,
 )
+from taskpref.services.boundary import RefusalLog, Refused, decode
 from taskpref.services.bus import Bus, MessageWriter
 from taskpref.services.learner.core import (
     PAPER_TAU,
@@ -351,6 +351,7 @@ class LearnerService:
         self.task_toml = task_toml
         self._versions = software_versions()
         self.rejected = 0
+        self.refusals = RefusalLog(log, "learner")
         self.snapshot_failures = 0
         self._writer = MessageWriter(bus)
         self._lock = threading.RLock()
@@ -516,8 +517,8 @@ class LearnerService:
                                      f" not {channel!r}")
         expected = " | ".join(t.__name__ for t in keys.MESSAGES_BY_CHANNEL[channel])
         try:
-            message = keys.decoder_for(channel).decode(payload)
-        except (msgspec.DecodeError, msgspec.ValidationError) as exc:
+            message = decode(channel, payload)
+        except Refused as exc:
             raise _Rejected(session, f"not a valid {expected} message: {exc}") from None
         if message.session != session:
             raise _Rejected(session, f"the message is for session {message.session!r} but its"
@@ -733,8 +734,13 @@ class LearnerService:
 
     def _reject(self, key: str, session: str | None, reason: str) -> None:
         """Bad input: exactly one warning line and one ErrorReported."""
-        log.warning("learner: rejected %s: %s", key, reason)
+        self.refusals.refused(key, reason)
         self._report(key, session, reason)
+
+    def refuse(self, key: str, reason: str) -> None:
+        """An input refused before it reached on_message (run_service: too large, ...)."""
+        with self._lock:
+            self._reject(key, _session_of(key), reason)
 
     def _report(self, key: str, session: str | None, reason: str) -> None:
         self.rejected += 1

@@ -30,8 +30,11 @@ The file:
   arrived), how many, the publisher's id; seq counts the recording's gap records,
   stamp_ns and log_time are when the loss was detected. Each is also logged as an error.
 
-A payload that does not decode as its channel's messages is not recorded: it is counted
-and logged once per key. Keys that are not channel keys (rpc, alive) are ignored likewise.
+A payload that does not decode as its channel's messages (or is over the bus's
+`--max-payload`) is not recorded: it is counted and logged once per key. Nothing that
+arrives can stop the recorder or leave its file without a summary: a message that fails
+to be written is counted as skipped and logged likewise. Keys that are not channel keys
+(rpc, alive) are ignored likewise.
 The transport callbacks (`receive`, `missed`) only take the time and enqueue; the file is
 written by the thread that calls `step`/`drain`.
 """
@@ -54,6 +57,7 @@ from typing import Any
 from mcap.writer import CompressionType, Writer
 from taskpref.schemas import keys
 from taskpref.schemas.messages import RecordingGap, SessionConfigured, encode
+from taskpref.services.boundary import PayloadLimit
 from taskpref.services.bus import Bus
 from taskpref.services.versions import software_versions
 from taskpref.tools.export_schemas import channel_schema
@@ -158,7 +162,7 @@ class RecorderService:
         # Not a SimpleQueue: in CPython 3.11 its get(timeout) interrupted by a signal near the
         # end of the timeout waits forever, and a recorder then ignores SIGTERM once traffic
         # stops (2 of 81 stops after a session). Queue.get rechecks the time left.
-        self._queue: queue.Queue[tuple[int, str, bytes] | _Loss] = queue.Queue()
+        self._queue: queue.Queue[tuple[int, str, bytes | str] | _Loss] = queue.Queue()
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
         self._described: set[str] = set()  # sessions with their metadata record
@@ -218,8 +222,11 @@ class RecorderService:
         subscribe(self.key_expr, self.receive, **options)
 
     def receive(self, key: str, payload: bytes) -> None:
-        """The transport callback: stamp the receive time and enqueue."""
-        self._queue.put((self.clock(), key, payload))
+        """The transport callback: stamp the receive time and enqueue (an oversized payload
+        as its size only)."""
+        limit = getattr(self.bus, "payload_limit", None) or PayloadLimit()
+        reason = limit.exceeded_by(len(payload))
+        self._queue.put((self.clock(), key, payload if reason is None else reason))
 
     def missed(self, key_expr: str, missed: int, source: str = "", key: str | None = None
                ) -> None:
@@ -253,11 +260,19 @@ class RecorderService:
             self._write(item)
             n += 1
 
-    def _write(self, item: tuple[int, str, bytes] | _Loss) -> None:
-        if isinstance(item, _Loss):
-            self.on_loss(item)
-        else:
-            self.on_message(*item)
+    def _write(self, item: tuple[int, str, bytes | str] | _Loss) -> None:
+        try:
+            if isinstance(item, _Loss):
+                self.on_loss(item)
+            elif isinstance(item[2], str):  # refused on arrival: the reason
+                self._skip(item[1], item[2])
+            else:
+                self.on_message(*item)
+        except Exception as exc:  # the file must stay valid whatever arrives
+            key = item.key_expr if isinstance(item, _Loss) else item[1]
+            if not self.skipped[key]:
+                log.exception("recorder: could not record an item of %s", key)
+            self._skip(key, f"could not be written: {type(exc).__name__}: {exc}")
 
     def on_message(self, log_time: int, key: str, payload: bytes) -> None:
         writer = self._writer

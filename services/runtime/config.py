@@ -34,6 +34,7 @@ from typing import Literal, get_args
 
 import zenoh
 from taskpref.schemas.keys import check_name
+from taskpref.services.boundary import DEFAULT_MAX_PAYLOAD, PayloadLimit
 
 __all__ = [
     "DEFAULT_ROUTER_ENDPOINT",
@@ -99,6 +100,7 @@ class ZenohOptions:
     listen: tuple[str, ...] = ()
     robot: str = DEFAULT_ROBOT
     connect_timeout_s: float = 0.0
+    max_payload: int = DEFAULT_MAX_PAYLOAD
 
     def __post_init__(self):
         if self.config_path is not None:
@@ -115,6 +117,11 @@ class ZenohOptions:
             raise ValueError(
                 f"--connect-timeout {self.connect_timeout_s!r}: must be a number of seconds >= 0"
             )
+        PayloadLimit(self.max_payload)  # ValueError names --max-payload
+
+    @property
+    def payload_limit(self) -> PayloadLimit:
+        return PayloadLimit(self.max_payload)
 
     def describe(self) -> str:
         """One line for a service's start-up log."""
@@ -173,6 +180,11 @@ def add_zenoh_arguments(
         help="keep trying to reach the --connect endpoints for this long before failing"
         " (default 0: fail at once)",
     )
+    group.add_argument(
+        "--max-payload", metavar="BYTES", type=int, default=DEFAULT_MAX_PAYLOAD,
+        help="refuse received messages larger than this, before decoding them"
+        f" (default {DEFAULT_MAX_PAYLOAD})",
+    )
     parser.set_defaults(_zenoh_default_mode=default_mode)
     return parser
 
@@ -193,6 +205,7 @@ def zenoh_options(args: argparse.Namespace) -> ZenohOptions:
         listen=tuple(args.listen or ()),
         robot=args.robot,
         connect_timeout_s=args.connect_timeout,
+        max_payload=getattr(args, "max_payload", DEFAULT_MAX_PAYLOAD),
     )
 
 

@@ -38,6 +38,7 @@ from contextlib import contextmanager
 from typing import Any
 
 import zenoh
+from taskpref.services.boundary import PayloadLimit
 from taskpref.services.bus import Handler, QueryHandler
 from zenoh.ext import (
     CacheConfig,
@@ -98,6 +99,7 @@ class ZenohBus:
         cache_samples: int = 1000,
         heartbeat_s: float = 1.0,
         on_miss: MissHandler | None = None,
+        payload_limit: PayloadLimit | None = None,
     ):
         if cache_samples < 1:
             raise ValueError(f"cache_samples {cache_samples}: must be at least 1")
@@ -107,6 +109,7 @@ class ZenohBus:
         self.cache_samples = cache_samples
         self.heartbeat_s = heartbeat_s
         self.on_miss = on_miss
+        self.payload_limit = payload_limit or PayloadLimit()
         self.missed = 0
         self._lock = threading.RLock()
         self._publishers: dict[str, Any] = {}
@@ -379,8 +382,11 @@ def open_session(options: ZenohOptions | zenoh.Config) -> Iterator[zenoh.Session
 def open_bus(options: ZenohOptions | zenoh.Config, **bus_options) -> Iterator[ZenohBus]:
     """`with open_bus(options) as bus:` a ZenohBus on a new session, all of it closed on exit.
 
-    bus_options go to ZenohBus (cache_samples, heartbeat_s, on_miss).
+    bus_options go to ZenohBus (cache_samples, heartbeat_s, on_miss, payload_limit; the
+    last from the options' --max-payload if not given).
     """
+    if isinstance(options, ZenohOptions):
+        bus_options.setdefault("payload_limit", options.payload_limit)
     with open_session(options) as session:
         bus = ZenohBus(session, **bus_options)
         try:
