@@ -1,0 +1,323 @@
+"""The services' boundary (services/boundary.py, services/worker.py), on the in-memory bus.
+
+1. decode: anything wrong with the bytes is one Refused, deep nesting and bad numbers
+   included; the size limit names itself; sequence numbers and stamps are bounded so that an
+   MCAP file holds them.
+2. RefusalLog: the first lines of a second in full, the rest as one summary line.
+3. run_service: a payload over the limit is refused before decoding, a handler that raises
+   (RecursionError included) costs one refusal, and the service takes the next message.
+4. The learner, dialogue and capture services: every hostile payload of tests/hostile.py on
+   each of their input keys is exactly one ErrorReported by that service, and a valid
+   message after them is still taken; the dashboard takes them without failing.
+5. The recorder: whatever arrives, its file is valid and holds the valid messages.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from collections import Counter
+
+import numpy as np
+import pytest
+from hostile import NESTED, hostile, valid_examples
+from mcap.reader import make_reader
+from taskpref.schemas.files import default_task_path, default_user_paths, load_task, load_user
+from taskpref.schemas.keys import SessionKeys, channel_key, decoder_for
+from taskpref.schemas.messages import (
+    MAX_SEQ,
+    ActionObserved,
+    DemoStarted,
+    ErrorReported,
+    ModelUpdated,
+    encode,
+)
+from taskpref.services.boundary import (
+    DEFAULT_MAX_PAYLOAD,
+    PayloadLimit,
+    RefusalLog,
+    Refused,
+    decode,
+)
+from taskpref.services.bus import MemoryBus, MessageWriter
+from taskpref.services.capture.service import CaptureConfig, CaptureService
+from taskpref.services.dashboard.service import Dashboard, DashboardService
+from taskpref.services.dialogue.answerers import VirtualTeacher
+from taskpref.services.dialogue.service import DialogueConfig, DialogueService
+from taskpref.services.learner.service import LearnerConfig, LearnerService
+from taskpref.services.recorder.service import RecorderService, RecordingMetadata
+from taskpref.services.worker import Inbox, run_service
+
+ROBOT = "b1"
+SESSION = "s1"
+PER_KEY = 300  # hostile payloads per key here; tests/test_fuzz.py sends 10,000 to processes
+
+
+@pytest.fixture(scope="module")
+def task():
+    return load_task(default_task_path())
+
+
+@pytest.fixture(scope="module")
+def user(task):
+    return load_user(default_user_paths()[0], task)
+
+
+# -- 1. decode and the bounds -------------------------------------------------------------
+
+
+@pytest.mark.parametrize("payload", NESTED, ids=["arrays", "objects", "in-a-field"])
+def test_deep_nesting_is_refused_not_raised(payload):
+    for channel in ("action", "question", "model", "error"):
+        with pytest.raises(Refused):
+            decode(channel, payload)
+
+
+def test_sequence_numbers_and_stamps_fit_an_mcap_file():
+    ok = encode(ActionObserved(session="s", seq=MAX_SEQ, stamp_ns=2**63 - 1, demo=0, step=0,
+                               action="bread"))
+    assert decode("action", ok).seq == 2**32 - 1
+    for field, value in (("seq", 2**32), ("seq", 10**18), ("seq", -1), ("stamp_ns", 2**63),
+                         ("stamp_ns", 2**64)):
+        bad = ok.replace(f'"{field}":{2**32 - 1 if field == "seq" else 2**63 - 1}'.encode(),
+                         f'"{field}":{value}'.encode())
+        assert bad != ok
+        with pytest.raises(Refused, match=rf"\$\.{field}"):
+            decode("action", bad)
+
+
+def test_a_writer_never_numbers_past_the_bound():
+    writer = MessageWriter(MemoryBus())
+    writer.resume("k", MAX_SEQ)
+    assert writer.send("k", DemoStarted, "s", demo=0).seq == MAX_SEQ
+    with pytest.raises(OverflowError, match="past 4294967295"):
+        writer.send("k", DemoStarted, "s", demo=0)
+
+
+def test_the_size_limit_names_itself_and_is_validated():
+    limit = PayloadLimit()
+    assert limit.max_bytes == DEFAULT_MAX_PAYLOAD
+    assert limit.exceeded_by(DEFAULT_MAX_PAYLOAD) is None
+    assert limit.exceeded_by(10_000_000) == (
+        f"payload of 10000000 bytes is over the limit of {DEFAULT_MAX_PAYLOAD} bytes"
+        " (--max-payload)")
+    for bad in (0, -5):
+        with pytest.raises(ValueError, match="--max-payload"):
+            PayloadLimit(bad)
+
+
+def test_max_payload_is_a_zenoh_option_of_every_service():
+    import argparse
+
+    from taskpref.services.runtime import ZenohOptions, add_zenoh_arguments, zenoh_options
+
+    parser = add_zenoh_arguments(argparse.ArgumentParser())
+    options = zenoh_options(parser.parse_args(["--max-payload", "5000"]))
+    assert options.payload_limit == PayloadLimit(5000)
+    with pytest.raises(ValueError, match="--max-payload 0"):
+        ZenohOptions(max_payload=0)
+
+
+# -- 2. the rate-limited log ---------------------------------------------------------------
+
+
+class FakeClock:
+    def __init__(self):
+        self.t = 0.0
+
+    def __call__(self) -> float:
+        return self.t
+
+
+def test_a_flood_of_refusals_is_summarised_once_a_second(caplog):
+    clock = FakeClock()
+    refusals = RefusalLog(logging.getLogger("test.refusals"), "svc", burst=5, clock=clock)
+    with caplog.at_level(logging.WARNING, logger="test.refusals"):
+        for i in range(1000):
+            clock.t = i * 0.0009  # 1000 in 0.9 s
+            refusals.refused(f"k{i}", "bad")
+        assert len(caplog.records) == 5
+        refusals.tick(0.95)
+        assert len(caplog.records) == 5  # the second is not over
+        refusals.tick(1.0)
+        lines = [r.getMessage() for r in caplog.records]
+    assert lines[:5] == [f"svc: refused k{i}: bad" for i in range(5)]
+    assert lines[5:] == ["svc: 995 more refused in 1 s (the last on k999: bad)"]
+    assert refusals.total == 1000
+    caplog.clear()
+    with caplog.at_level(logging.WARNING, logger="test.refusals"):
+        clock.t = 5.0
+        refusals.refused("k", "again")  # a new second: in full again
+        refusals.tick(7.0)
+    assert [r.getMessage() for r in caplog.records] == ["svc: refused k: again"]
+
+
+# -- 3. run_service ------------------------------------------------------------------------
+
+
+class Fragile:
+    """A service whose handler raises on some payloads, and which reports refusals."""
+
+    def __init__(self):
+        self.taken: list[bytes] = []
+        self.refused: list[tuple[str, str]] = []
+
+    def on_message(self, key: str, payload: bytes) -> None:
+        if payload == b"recurse":
+            raise RecursionError("maximum recursion depth exceeded")
+        if payload == b"bug":
+            raise KeyError("oops")
+        self.taken.append(payload)
+
+    def tick(self, now_s: float) -> None:
+        pass
+
+    def refuse(self, key: str, reason: str) -> None:
+        self.refused.append((key, reason))
+
+
+def test_run_service_survives_its_handler_and_refuses_oversized_payloads():
+    bus = MemoryBus(PayloadLimit(100))
+    service, stop = Fragile(), threading.Event()
+    ready = threading.Event()
+    worker = threading.Thread(target=run_service, args=(bus, service, ["t/**"], stop),
+                              kwargs={"on_ready": ready.set, "tick_s": 0.01})
+    worker.start()
+    try:
+        assert ready.wait(5.0)
+        for payload in (b"recurse", b"x" * 101, b"bug", b"x" * 100, b"last"):
+            bus.publish("t/a", payload)
+        deadline = threading.Event()
+        for _ in range(500):
+            if service.taken[-1:] == [b"last"]:
+                break
+            deadline.wait(0.01)
+    finally:
+        stop.set()
+        worker.join(5.0)
+    assert service.taken == [b"x" * 100, b"last"]
+    assert service.refused == [
+        ("t/a", "message dropped: RecursionError: maximum recursion depth exceeded"),
+        ("t/a", "payload of 101 bytes is over the limit of 100 bytes (--max-payload)"),
+        ("t/a", "message dropped: KeyError: 'oops'"),
+    ]
+
+
+# -- 4. the services ------------------------------------------------------------------------
+
+
+def _errors(bus: MemoryBus, service: str) -> list[ErrorReported]:
+    """The service's reports (the error keys also carry the hostile payloads sent there)."""
+    out = []
+    for _, payload in bus.messages(f"taskpref/{ROBOT}/*/error"):
+        try:
+            out.append(decode("error", payload))
+        except Refused:
+            continue
+    return [e for e in out if e.service == service]
+
+
+def _flood(bus: MemoryBus, inbox: Inbox, service, channels: tuple[str, ...],
+           session: str = SESSION) -> Counter:
+    """Every hostile payload of each channel into the service; how many per key."""
+    sent: Counter = Counter()
+    rng = np.random.default_rng(7)
+    for channel in channels:
+        key = channel_key(ROBOT, session, channel)
+        for _, payload in hostile(channel, session, PER_KEY, rng):
+            bus.publish(key, payload)
+            inbox.drain(service)
+            sent[key] += 1
+    return sent
+
+
+def _attach(bus: MemoryBus, service, subscriptions) -> Inbox:
+    inbox = Inbox(bus.payload_limit)
+    for key_expr in subscriptions:
+        bus.subscribe(key_expr, inbox.put)
+    return inbox
+
+
+def _per_key(errors: list[ErrorReported]) -> Counter:
+    return Counter(e.key for e in errors)
+
+
+def test_the_learner_reports_each_hostile_payload_once_and_goes_on(task):
+    bus = MemoryBus()
+    learner = LearnerService(bus, task, LearnerConfig(robot=ROBOT, strategy="P"))
+    inbox = _attach(bus, learner, learner.subscriptions)
+    learner.serve()
+    sent = _flood(bus, inbox, learner, ("demo", "action", "answer"))
+    assert _per_key(_errors(bus, "learner")) == sent
+    assert learner.sessions == []  # nothing of it made a session
+    writer = MessageWriter(bus)
+    writer.send(channel_key(ROBOT, SESSION, "action"), ActionObserved, SESSION, demo=0,
+                step=0, action="bread")
+    inbox.drain(learner)
+    models = [decoder_for("model").decode(p) for _, p in bus.messages(f"taskpref/{ROBOT}/*/model")]
+    assert [type(m) for m in models] == [ModelUpdated] and models[0].step == 0
+
+
+def test_the_dialogue_reports_each_hostile_payload_once_and_goes_on(task, user):
+    bus = MemoryBus()
+    config = DialogueConfig(robot=ROBOT, task=task, user=user, speech=False)
+    dialogue = DialogueService(config, bus, VirtualTeacher(task, user, 0), _Silent())
+    inbox = _attach(bus, dialogue, dialogue.subscriptions())
+    sent = _flood(bus, inbox, dialogue, ("question", "model"))
+    assert _per_key(_errors(bus, "dialogue")) == sent
+    assert dialogue.counts["errors"] == sum(sent.values())
+
+
+def test_the_capture_reports_each_hostile_payload_once_and_goes_on(task, user):
+    bus = MemoryBus()
+    config = CaptureConfig(robot=ROBOT, session=SESSION, task=task, user=user,
+                           demonstrations=1)
+    capture = CaptureService(config, bus)
+    inbox = _attach(bus, capture, capture.subscriptions())
+    capture.start()  # the first action is out: the capture waits for the learner's turn
+    sent = _flood(bus, inbox, capture, ("question", "model", "answer", "error"))
+    assert _per_key(_errors(bus, "capture")) == sent
+    assert not capture.done and capture.waiting
+
+
+def test_the_dashboard_takes_hostile_payloads_without_failing():
+    bus = MemoryBus()
+    dashboard = DashboardService(ROBOT, Dashboard(lambda session: None))
+    inbox = _attach(bus, dashboard, dashboard.subscriptions())
+    sent = _flood(bus, inbox, dashboard, tuple(valid_examples(SESSION)))
+    assert sum(sent.values()) == PER_KEY * len(valid_examples(SESSION))
+    assert dashboard.dashboard.received == 0  # not one of them was taken
+
+
+class _Silent:
+    def say(self, text: str) -> bool:
+        return False
+
+    def close(self) -> None:
+        pass
+
+
+# -- 5. the recorder -------------------------------------------------------------------------
+
+
+def test_the_recorder_writes_a_valid_file_whatever_arrives(tmp_path):
+    bus = MemoryBus()
+    path = tmp_path / "hostile.mcap"
+    keys = SessionKeys(ROBOT, SESSION)
+    good = encode(ActionObserved(session=SESSION, seq=MAX_SEQ, stamp_ns=2**63 - 1, demo=0,
+                                 step=0, action="bread"))
+    with RecorderService(bus, path, RecordingMetadata.collect(ROBOT, "sandwich")) as recorder:
+        recorder.subscribe()
+        rng = np.random.default_rng(3)
+        for channel in valid_examples(SESSION):
+            for _, payload in hostile(channel, SESSION, 100, rng):
+                bus.publish(channel_key(ROBOT, SESSION, channel), payload)
+        bus.publish(keys.action, good)
+        recorder.drain()
+    assert sum(recorder.skipped.values()) == 100 * len(valid_examples(SESSION))
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        assert reader.get_summary() is not None
+        messages = [(c.topic, m.sequence, m.publish_time, m.data)
+                    for _, c, m in reader.iter_messages()]
+    assert messages == [(keys.action, MAX_SEQ, 2**63 - 1, good)]
