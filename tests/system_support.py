@@ -59,14 +59,14 @@ def free_port() -> int:
 class Proc:
     """`python -m taskpref.tools.cli <args>` in its own session; stdout+stderr to `log`."""
 
-    def __init__(self, name: str, args: list[str], log: Path):
+    def __init__(self, name: str, args: list[str], log: Path, *, stdin=subprocess.DEVNULL):
         self.name = name
         self.args = args
         self.log = log
         self._log_file = open(log, "wb")  # noqa: SIM115 (closed in stop())
         self.popen = subprocess.Popen(
             [sys.executable, "-m", "taskpref.tools.cli", *args],
-            stdin=subprocess.DEVNULL, stdout=self._log_file, stderr=subprocess.STDOUT,
+            stdin=stdin, stdout=self._log_file, stderr=subprocess.STDOUT,
             env=dict(os.environ, PYTHONUNBUFFERED="1"), start_new_session=True,
         )
 
@@ -113,6 +113,8 @@ class Proc:
             return self.popen.returncode
         finally:
             self._log_file.close()
+            if self.popen.stdin is not None:
+                self.popen.stdin.close()
 
     def tail(self, n: int = 60) -> str:
         return "\n".join(self.output().splitlines()[-n:])
@@ -148,9 +150,9 @@ class System:
 
     # -- starting services ---------------------------------------------------------------
 
-    def start(self, name: str, args: list[str]) -> Proc:
+    def start(self, name: str, args: list[str], **popen) -> Proc:
         n = sum(p.name == name for p in self.procs)
-        proc = Proc(name, args, self.dir / f"{name}{n or ''}.log")
+        proc = Proc(name, args, self.dir / f"{name}{n or ''}.log", **popen)
         self.procs.append(proc)
         return proc
 

@@ -1,0 +1,185 @@
+"""Hostile input on every input key, to real processes: nothing dies, every refusal is
+reported once, and the next session learns what a clean one learns.
+
+A router, the recorder, the dashboard (saving .rrd files), the learner, the dialogue and a
+capture of session "fuzz" (a person's terminal that nobody types into: it waits, listening
+to its session's question, model, answer and error keys) run as `taskpref` processes.
+The test publishes PER_KEY payloads of tests/hostile.py on each channel key of session
+"fuzz" (demo, action, answer, question, model, speech, error, config: random bytes,
+truncations of valid messages, nesting 100,000 deep, 10 MB and just over the limit, fields
+of the wrong type, sequence numbers and stamps out of bounds, other channels' messages),
+all keys interleaved, and a stranger's messages with sequence numbers beyond 32 bits on the
+keys of the session that follows. Then:
+
+- every process still runs;
+- each service that reports on a key has reported each payload on it exactly once
+  (ErrorReported counted by service and key: the learner on demo, action and answer, the
+  dialogue on question and model, the capture on its session's question, model, answer and
+  error) and, after the flood, nothing more;
+- the log of each service holds summaries ("N more refused in 1 s"), not a line per
+  payload;
+- a session run after the flood ("after", a virtual user) ends with the model the core
+  learns in-process from the same pieces, bit for bit;
+- the recorder, stopped, leaves a valid MCAP file (summary and all) holding that session.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import subprocess
+import threading
+import time
+from collections import Counter
+
+import numpy as np
+import pytest
+from hostile import hostile, valid_examples
+from mcap.reader import make_reader
+from system_support import (
+    TASK_PATH,
+    System,
+    assert_same_model,
+    free_port,
+    in_process_session,
+    start_recorder,
+)
+from taskpref.schemas.keys import channel_key
+from taskpref.schemas.messages import ActionObserved, DemoStarted, encode
+from taskpref.services.boundary import Refused, decode
+
+pytestmark = pytest.mark.slow
+
+PER_KEY = int(os.environ.get("TASKPREF_FUZZ_PER_KEY", "10000"))
+SEED = 2
+DEMOS = 3
+FUZZ, AFTER = "fuzz", "after"
+# Who reports what it refuses on which channel of a session (the dashboard and the
+# recorder only log and count).
+REPORTERS = {
+    "learner": ("demo", "action", "answer"),
+    "dialogue": ("question", "model"),
+    "capture": ("question", "model", "answer", "error"),
+}
+FLOOD_TIMEOUT_S = 600.0
+
+
+class ErrorCount:
+    """ErrorReported on the robot's error keys from now on, by (service, key)."""
+
+    def __init__(self, system: System):
+        self._changed = threading.Condition()
+        self.counts: Counter = Counter()
+        system.bus.subscribe(f"taskpref/{system.robot}/*/error", self._put)
+
+    def _put(self, key: str, payload: bytes) -> None:
+        try:
+            e = decode("error", payload)
+        except Refused:  # our own hostile payloads on the error key
+            return
+        with self._changed:
+            self.counts[(e.service, e.key)] += 1
+            self._changed.notify_all()
+
+    def wait_for(self, expected: Counter, timeout_s: float, system: System) -> Counter:
+        """Until every expected count is reached, a process has exited, or timeout_s; then
+        what there is."""
+        deadline = time.monotonic() + timeout_s
+        with self._changed:
+            while not all(self.counts[k] >= n for k, n in expected.items()):
+                if time.monotonic() > deadline or not all(p.running for p in system.procs):
+                    break
+                self._changed.wait(0.5)
+            return Counter(self.counts)
+
+    def quiet_for(self, seconds: float) -> Counter:
+        """What there is once nothing has come for `seconds`."""
+        while True:
+            with self._changed:
+                before = sum(self.counts.values())
+                self._changed.wait(seconds)
+                if sum(self.counts.values()) == before:
+                    return Counter(self.counts)
+
+
+def _strangers(robot: str) -> list[tuple[str, bytes]]:
+    """A stranger's messages on the next session's keys, seq far beyond 32 bits."""
+    action = encode(ActionObserved(session=AFTER, seq=0, stamp_ns=1, demo=0, step=0,
+                                   action="bread"))
+    demo = encode(DemoStarted(session=AFTER, seq=0, stamp_ns=1, demo=0))
+    out = []
+    for seq in (2**32, 10**18, 2**63, 2**64 + 1):
+        out.append((channel_key(robot, AFTER, "action"),
+                    action.replace(b'"seq":0', f'"seq":{seq}'.encode())))
+        out.append((channel_key(robot, AFTER, "demo"),
+                    demo.replace(b'"seq":0', f'"seq":{seq}'.encode())))
+    return out
+
+
+def test_hostile_input_on_every_key_kills_nothing_and_changes_nothing(tmp_path):
+    robot = f"fuzz-{os.getpid()}"
+    with System(f"tcp/127.0.0.1:{free_port()}", robot, tmp_path) as s:
+        s.start_router()
+        recording = tmp_path / "fuzz.mcap"
+        recorder = start_recorder(s, recording)
+        dashboard = s.start("dashboard", ["dashboard", *s.connect_args(), "--viewer", "save",
+                                          "--out", str(tmp_path / "dashboards")])
+        s.wait_alive("dashboard", dashboard)
+        s.start_learner(tmp_path / "snapshots", SEED)
+        s.start_dialogue(SEED)
+        person = s.start("capture", [
+            "capture", *s.connect_args(), "--session", FUZZ, "--task", str(TASK_PATH),
+            "--source", "terminal", "--wait-for", "learner,dialogue",
+        ], stdin=subprocess.PIPE)
+        s.wait_alive("capture", person)
+        errors = ErrorCount(s)
+
+        rng = np.random.default_rng(20261215)
+        flood = [(channel_key(robot, FUZZ, channel), payload)
+                 for channel in valid_examples(FUZZ)
+                 for _, payload in hostile(channel, FUZZ, PER_KEY, rng)]
+        flood += _strangers(robot)
+        order = rng.permutation(len(flood))
+        sent = Counter(key for key, _ in flood)
+        expected = Counter({(service, channel_key(robot, FUZZ, c)): sent[channel_key(
+            robot, FUZZ, c)] for service, channels in REPORTERS.items() for c in channels})
+        expected.update({("learner", key): n for key, n in sent.items() if f"/{AFTER}/" in key})
+
+        started = time.monotonic()
+        for i in order:
+            s.bus.publish(*flood[i])
+        published_s = time.monotonic() - started
+        got = errors.wait_for(expected, FLOOD_TIMEOUT_S, s)
+        got = errors.quiet_for(2.0)
+        handled_s = time.monotonic() - started
+        print(f"\n{len(flood)} payloads published in {published_s:.1f} s, all reported"
+              f" after {handled_s:.1f} s (load average {os.getloadavg()[0]:.2f})")
+
+        dead = [f"{p.name} (rc {p.popen.returncode})" for p in s.procs if not p.running]
+        assert dead == [], f"exited: {dead}\n{s.logs()}"
+        missing = {k: (n, got[k]) for k, n in expected.items() if got[k] != n}
+        assert missing == {}, f"(service, key): (sent, reported) differ: {missing}"
+        assert set(got) == set(expected), f"reports nobody asked for: {set(got) - set(expected)}"
+        for proc in (s.procs[1:]):
+            lines = proc.output().count("refused ")
+            assert lines < len(flood) / 20, f"{proc.name}: {lines} log lines for the flood"
+        for name in REPORTERS:
+            proc = next(p for p in s.procs if p.name == name)
+            assert re.search(r"\d+ more refused in 1 s", proc.output()), proc.tail()
+
+        # The next session learns what a clean one learns.
+        capture = s.start_capture(AFTER, SEED, DEMOS)
+        code = capture.wait(120.0)
+        assert code == 0, f"capture exited with {code}\n{s.logs()}"
+        assert_same_model(s.model(AFTER), in_process_session(AFTER, SEED, DEMOS))
+
+        assert recorder.stop() == 0, recorder.tail()
+        assert person.running and dashboard.running
+    with open(recording, "rb") as f:
+        reader = make_reader(f)
+        assert reader.get_summary() is not None
+        topics = Counter(c.topic for _, c, _ in reader.iter_messages())
+    assert topics[channel_key(robot, AFTER, "model")] > 0
+    assert topics[channel_key(robot, FUZZ, "error")] == sum(
+        n for (_, key), n in expected.items() if f"/{FUZZ}/" in key)
+    assert (tmp_path / "dashboards" / f"{AFTER}.rrd").is_file()
