@@ -38,13 +38,19 @@ COMMANDS = {
 }
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    """The whole command line; with `only`, just that command's module is imported (the
+    others are listed by name), so that a command starts, or refuses a bad file, at once."""
     parser = argparse.ArgumentParser(
         prog="taskpref",
         description="Robots that learn how a person likes a task done, by watching and asking.",
     )
+    parser.add_argument("--version", action="version", version=f"taskpref {_version()}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name, (module, help_text) in COMMANDS.items():
+        if only is not None and name != only:
+            sub.add_parser(name, help=help_text)
+            continue
         tool = importlib.import_module(module)
         p = sub.add_parser(name, help=help_text, description=tool.__doc__.split("\n\n")[0])
         tool.add_arguments(p)
@@ -52,8 +58,19 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("taskpref")
+    except PackageNotFoundError:  # run from a source tree that is not installed
+        return "unknown"
+
+
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else argv
+    command = next((a for a in argv if not a.startswith("-")), None)
+    parser = build_parser(command if command in COMMANDS else None)
     args = parser.parse_args(argv)
     try:
         return int(args._run(args) or 0)

@@ -6,23 +6,34 @@ each its own OS process connected to the router, waits for their liveliness toke
 sleeps), and keeps them running until Ctrl-C or SIGTERM, when it stops them in reverse
 order. `taskpref demo` is `up` plus a capture service with a virtual user: a few
 demonstrations, answered by a virtual teacher, then what the robot learned, in English.
+
+Everything a child would refuse is checked before any child starts (the task and user
+files, the Zenoh configuration file, the learner's options, the endpoint and whether its
+port is free), and said in one line naming the file or option: `up` then starts nothing.
+A child that exits while `up` waits for it ends the start at once, naming it.
 """
 
 from __future__ import annotations
 
 import argparse
+import errno
+import fcntl
 import json
 import logging
+import os
+import socket
 import sys
 import threading
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 from taskpref.schemas import keys
-from taskpref.schemas.files import default_task_path, default_user_paths
+from taskpref.schemas.files import default_task_path, default_user_paths, load_task, load_user
 from taskpref.services.bus import Bus
 
-from .supervisor import Supervisor
+from .supervisor import Child, Supervisor, free_endpoint
 
 log = logging.getLogger("taskpref.up")
 
@@ -33,10 +44,15 @@ DASHBOARD_MODES = ("save", "spawn", "serve-web", "connect", "none")
 def add_arguments(parser: argparse.ArgumentParser, *, demo: bool = False) -> None:
     g = parser.add_argument_group("system")
     g.add_argument("--robot", default="nemo", help="robot name, a key chunk (default nemo)")
-    g.add_argument("--endpoint", default=DEFAULT_ENDPOINT,
+    g.add_argument("--endpoint", default=None,
                    help=f"the router's endpoint: it listens there and the services connect"
                         f" to it (default {DEFAULT_ENDPOINT}; tcp/0.0.0.0:7447 opens it"
-                        " to other hosts)")
+                        " to other hosts)"
+                        + ("; if the default's port is taken, a free port, said at start"
+                           if demo else "; a taken port is an error"))
+    g.add_argument("--zenoh-config", type=Path, default=None, metavar="FILE.json5",
+                   help="a Zenoh configuration file for the router and every service"
+                        " (deploy/zenoh/); --endpoint still applies on top")
     g.add_argument("--no-router", action="store_true",
                    help="use a router already running at --endpoint")
     g.add_argument("--record", type=Path, default=None, metavar="FILE.mcap",
@@ -51,6 +67,13 @@ def add_arguments(parser: argparse.ArgumentParser, *, demo: bool = False) -> Non
     g.add_argument("--engine", choices=("exact", "montecarlo"), default="exact")
     g.add_argument("--seed", type=int, default=0, help="seed of the learner (and the virtual"
                    " user and teacher in a demo)")
+    g.add_argument("--tau", type=float, default=None,
+                   help="learner T's threshold on the question score (default the learner's)")
+    g.add_argument("--alternate", action="store_true",
+                   help="alternate frequency and disambiguation questions (the user study)")
+    g.add_argument("--question-timeout", metavar="SECONDS", type=float, default=None,
+                   help="an unanswered question expires after this long; 0 = never"
+                        " (default the learner's)")
     g.add_argument("--snapshot-dir", type=Path, default=Path("out/learner/snapshots"),
                    help="where the learner keeps its model snapshots")
     g = parser.add_argument_group("dialogue")
@@ -61,6 +84,7 @@ def add_arguments(parser: argparse.ArgumentParser, *, demo: bool = False) -> Non
                    help="virtual user file (the virtual teacher's ground truth"
                         + (" and the demonstrations" if demo else "") + ")")
     g.add_argument("--speech", action="store_true", help="speak through espeak-ng if present")
+    g.add_argument("--voice", default=None, help="espeak-ng voice (default the dialogue's, en)")
     g = parser.add_argument_group("dashboard")
     g.add_argument("--dashboard", choices=DASHBOARD_MODES, default="save",
                    help="the Rerun dashboard: save (default: out/dashboards/<session>.rrd),"
@@ -75,9 +99,21 @@ def add_arguments(parser: argparse.ArgumentParser, *, demo: bool = False) -> Non
     if demo:
         g = parser.add_argument_group("demo")
         g.add_argument("--session", default=None,
-                       help="session name (default: demo-<date>-<time>, a new session each"
-                            " run; a learner resumes a session it has a snapshot of)")
+                       help="session name (default: demo-<date>-<time>-<process id>, a new"
+                            " session each run; a learner resumes a session it has a"
+                            " snapshot of)")
         g.add_argument("--demos", type=int, default=3, help="demonstrations (default 3)")
+    else:
+        g = parser.add_argument_group("session")
+        g.add_argument("--session", default=None,
+                       help="also start a capture of this session (demonstrations from"
+                            " --source); without it, start captures yourself"
+                            " (`taskpref capture`)")
+        g.add_argument("--source", choices=("terminal", "virtual"), default="terminal",
+                       help="who demonstrates in --session: a person typing the actions at"
+                            " this terminal (default) or the virtual --user")
+        g.add_argument("--demos", type=int, default=3,
+                       help="demonstrations in --session (default 3)")
 
 
 def _default_user() -> Path:
@@ -85,49 +121,145 @@ def _default_user() -> Path:
     return users[0] if users else Path("deploy/users/classic.toml")
 
 
-def _validate(args: argparse.Namespace) -> None:
+def _validate(args: argparse.Namespace, *, demo: bool = False) -> None:
+    """Everything a child would refuse, checked before any child starts; ValueError (a
+    FileFormatError for a file: `path: field: reason`) in one line."""
+    from taskpref.services.learner.service import LearnerConfig
+    from taskpref.services.runtime import ZenohOptions, check_endpoint
+
     keys.check_name("robot", args.robot)
-    if hasattr(args, "session"):
-        if args.session is None:
-            args.session = time.strftime("demo-%Y%m%d-%H%M%S")
+    if demo and args.session is None:
+        args.session = time.strftime("demo-%Y%m%d-%H%M%S") + f"-{os.getpid()}"
+    if args.session is not None:
         keys.check_name("session", args.session)
-    if "/" not in args.endpoint:
-        raise ValueError(f"--endpoint {args.endpoint!r}: expected proto/address, e.g."
-                         f" {DEFAULT_ENDPOINT}")
-    for option in ("task", "user"):
-        if not getattr(args, option).is_file():
-            raise ValueError(f"--{option} {getattr(args, option)}: no such file")
-    if getattr(args, "demos", 1) < 1:
-        raise ValueError("--demos must be at least 1")
+    if args.demos < 1:
+        raise ValueError(f"--demos {args.demos}: must be at least 1")
+    for option in ("task", "user", "zenoh_config"):
+        path = getattr(args, option)
+        if path is not None and not path.is_file():
+            raise ValueError(f"--{option.replace('_', '-')} {path}: no such file")
+    task = load_task(args.task)
+    if _uses_user(args, demo):
+        load_user(args.user, task)
+    if args.startup_timeout <= 0:
+        raise ValueError(f"--startup-timeout {args.startup_timeout}: must be positive")
+    if args.voice is not None and not args.voice.strip():
+        raise ValueError("--voice must not be empty")
+    if not demo and args.session is not None and args.source == "terminal" and (
+            args.answerer == "terminal"):
+        raise ValueError("--session with --source terminal and --answerer terminal: both"
+                         " would read this terminal; give --answerer virtual, or run"
+                         " `taskpref capture --source terminal` in another terminal")
+    learner = {"tau": args.tau, "question_timeout_s": args.question_timeout}
+    try:
+        LearnerConfig(robot=args.robot, strategy=args.strategy, engine=args.engine,
+                      seed=args.seed, alternate_families=args.alternate,
+                      **{k: v for k, v in learner.items() if v is not None})
+    except ValueError as exc:
+        raise ValueError(f"learner options: {exc}") from None
+    _choose_endpoint(args, demo)
+    check_endpoint("--endpoint", args.endpoint)
+    if args.zenoh_config is not None:  # read now: a malformed file names its line
+        from taskpref.services.runtime import build_config
+
+        build_config(ZenohOptions(config_path=args.zenoh_config, connect=(args.endpoint,)))
+
+
+def _uses_user(args: argparse.Namespace, demo: bool) -> bool:
+    """The user file is read by the virtual teacher and by a virtual capture."""
+    return demo or args.answerer == "virtual" or (args.session is not None
+                                                  and args.source == "virtual")
+
+
+def _choose_endpoint(args: argparse.Namespace, demo: bool) -> None:
+    """The router's endpoint: a taken port is an error, but a demo on the default endpoint
+    takes a free port instead (and says which), so two demos on one host stay apart."""
+    if args.no_router:
+        args.endpoint = args.endpoint or DEFAULT_ENDPOINT
+        return
+    chosen = args.endpoint or DEFAULT_ENDPOINT
+    taken = _port_taken(chosen)
+    if taken and demo and args.endpoint is None:
+        args.endpoint = free_endpoint()
+        print(f"demo: {chosen} is taken ({taken}); using {args.endpoint}", file=sys.stderr,
+              flush=True)
+        return
+    if taken:
+        raise ValueError(f"--endpoint {chosen}: the port is taken ({taken}): another"
+                         " router or `taskpref up` may run there; give another --endpoint,"
+                         " or --no-router to use the router that is there")
+    args.endpoint = chosen
+
+
+def _port_taken(endpoint: str) -> str | None:
+    """Why a router could not listen on a tcp endpoint's port now, or None (other
+    protocols are not checked)."""
+    proto, _, address = endpoint.partition("/")
+    host, _, port = address.split("?", 1)[0].split("#", 1)[0].rpartition(":")
+    if proto != "tcp" or not port.isdigit() or int(port) == 0:
+        return None
+    host = host.strip("[]")
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    with socket.socket(family, socket.SOCK_STREAM) as s:
+        # as a router binds: connections of an earlier run in TIME_WAIT do not count
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind((host, int(port)))
+        except OSError as exc:
+            if exc.errno == errno.EADDRINUSE:
+                return "address already in use"
+            return None  # not ours to judge: the router says it
+    return None
 
 
 def run(args: argparse.Namespace) -> int:
     """taskpref up: the system until Ctrl-C."""
-    from taskpref.services.runtime import StopSignal
-
     _validate(args)
     _configure_logging()
-    with StopSignal() as stop, Supervisor() as sup:
+    return _started(_up, args)
+
+
+def run_demo(args: argparse.Namespace) -> int:
+    """taskpref demo: the system plus a virtual user for a few demonstrations."""
+    _validate(args, demo=True)
+    _configure_logging()
+    return _started(_demo, args)
+
+
+def _started(body, args: argparse.Namespace) -> int:
+    """body(args), but a start that fails (a child exits, or never comes up) is one error
+    line and exit code 1, once every child has been stopped."""
+    try:
+        return body(args)
+    except (ChildExited, TimeoutError) as exc:
+        log.error("up: not started: %s", exc)
+        return 1
+
+
+def _up(args: argparse.Namespace) -> int:
+    from taskpref.services.runtime import StopSignal
+
+    with StopSignal() as stop, claim(args.snapshot_dir), Supervisor() as sup:
         _start_router(sup, args)
         with _client(args) as bus:
             _start_services(sup, bus, args)
+            if args.session is not None:
+                sup.start("capture", _capture_args(args, args.source),
+                          interactive=args.source == "terminal")
             log.info("up: router, recorder, dashboard, learner and dialogue running for robot"
                      " %r at %s; Ctrl-C stops", args.robot, args.endpoint)
             return _supervise(sup, stop.event)
 
 
-def run_demo(args: argparse.Namespace) -> int:
-    """taskpref demo: the system plus a virtual user for a few demonstrations."""
+def _demo(args: argparse.Namespace) -> int:
     from taskpref.services.runtime import StopSignal
 
-    _validate(args)
-    _configure_logging()
-    with StopSignal() as stop, Supervisor() as sup:
+    with StopSignal() as stop, claim(args.snapshot_dir), Supervisor() as sup:
         _start_router(sup, args)
         with _client(args) as bus:
             _follow_session(bus, args.robot, args.session)
             _start_services(sup, bus, args)
-            capture = sup.start("capture", _capture_args(args))
+            capture = sup.start("capture", _capture_args(args, "virtual"))
             while (capture.running and not stop.event.is_set()
                    and not _died(sup, exclude="capture")):
                 stop.event.wait(0.2)
@@ -146,6 +278,33 @@ def run_demo(args: argparse.Namespace) -> int:
 # -- the pieces ---------------------------------------------------------------------------
 
 
+@contextmanager
+def claim(snapshot_dir: Path) -> Iterator[None]:
+    """Hold the learner's snapshot directory for this run: a second `up` or `demo` on it
+    would start a learner that takes this one's sessions for its own. The lock is the
+    kernel's (flock): it goes with the process, however it ends."""
+    snapshot_dir.mkdir(parents=True, exist_ok=True)
+    path = snapshot_dir / ".taskpref-up.lock"
+    with open(path, "a+") as lock:
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            lock.seek(0)
+            holder = lock.read().strip() or "unknown"
+            raise ValueError(f"--snapshot-dir {snapshot_dir}: in use by another taskpref up"
+                             f" or demo (pid {holder}); give another --snapshot-dir") from None
+        lock.seek(0)
+        lock.truncate()
+        lock.write(str(os.getpid()))
+        lock.flush()
+        try:
+            yield
+        finally:
+            lock.truncate(0)
+
+
+
+
 def _client(args: argparse.Namespace):
     """This process's own Zenoh session, a client of the router (for waiting and queries)."""
     from taskpref.services.runtime import ZenohOptions, open_bus
@@ -154,37 +313,79 @@ def _client(args: argparse.Namespace):
                                  connect_timeout_s=args.startup_timeout))
 
 
+def _zenoh_config(args: argparse.Namespace) -> list[str]:
+    return [] if args.zenoh_config is None else ["--zenoh-config", str(args.zenoh_config)]
+
+
 def _start_router(sup: Supervisor, args: argparse.Namespace) -> None:
     if not args.no_router:
-        sup.start("router", ["router", "--listen", args.endpoint, "--robot", args.robot])
+        sup.start("router", ["router", "--listen", args.endpoint, "--robot", args.robot,
+                             *_zenoh_config(args)])
 
 
 def _start_services(sup: Supervisor, bus, args: argparse.Namespace) -> None:
     """The recorder first (so it misses nothing), then learner and dialogue, once the
     router's token is up; each waited for by its token."""
-    from taskpref.services.runtime import wait_for_liveliness
-
-    wait_for_liveliness(bus, keys.alive_key(args.robot, "router"), args.startup_timeout)
-    connect = ["--connect", args.endpoint, "--robot", args.robot,
-               "--connect-timeout", str(args.startup_timeout)]
+    router = next((c for c in sup.children if c.name == "router"), None)
+    _wait_alive(bus, args, ["router"], [router] if router else [])
+    connect = _connect_args(args)
     if not args.no_record:
         record = ["record", *connect, "--task", str(args.task)]
-        sup.start("recorder", record + ([] if args.record is None else ["--out", str(args.record)]))
-        wait_for_liveliness(bus, keys.alive_key(args.robot, "recorder"), args.startup_timeout)
+        recorder = sup.start("recorder", record + ([] if args.record is None
+                                                   else ["--out", str(args.record)]))
+        _wait_alive(bus, args, ["recorder"], [recorder])
     dashboard = _start_dashboard(sup, args, connect)
-    sup.start("learner", ["learner", *connect, "--task", str(args.task),
-                          "--strategy", args.strategy, "--engine", args.engine,
-                          "--seed", str(args.seed), "--snapshot-dir", str(args.snapshot_dir)])
+    learner = ["learner", *connect, "--task", str(args.task), "--strategy", args.strategy,
+               "--engine", args.engine, "--seed", str(args.seed),
+               "--snapshot-dir", str(args.snapshot_dir)]
+    if args.tau is not None:
+        learner += ["--tau", repr(args.tau)]
+    if args.alternate:
+        learner += ["--alternate"]
+    if args.question_timeout is not None:
+        learner += ["--question-timeout", repr(args.question_timeout)]
+    learner_child = sup.start("learner", learner)
     dialogue = ["dialogue", *connect, "--task", str(args.task), "--answerer", args.answerer,
                 "--user", str(args.user), "--seed", str(args.seed)]
-    sup.start("dialogue", dialogue + ([] if args.speech else ["--no-speech"]),
-              interactive=args.answerer == "terminal")
-    wait_for_liveliness(
-        bus, [keys.alive_key(args.robot, s) for s in ("learner", "dialogue")],
-        args.startup_timeout,
-    )
+    if args.voice is not None:
+        dialogue += ["--voice", args.voice]
+    dialogue_child = sup.start("dialogue", dialogue + ([] if args.speech else ["--no-speech"]),
+                               interactive=args.answerer == "terminal")
+    _wait_alive(bus, args, ["learner", "dialogue"], [learner_child, dialogue_child])
     if dashboard is not None:
         _wait_for_dashboard(bus, dashboard, args)
+
+
+def _connect_args(args: argparse.Namespace) -> list[str]:
+    return ["--connect", args.endpoint, "--robot", args.robot,
+            "--connect-timeout", str(args.startup_timeout), *_zenoh_config(args)]
+
+
+class ChildExited(RuntimeError):
+    """A child exited while `up` waited for its liveliness token."""
+
+
+def _wait_alive(bus, args: argparse.Namespace, services: list[str], children: list[Child],
+                *, slice_s: float = 0.2) -> None:
+    """Wait for the services' tokens; a child that exits meanwhile ends the wait at once."""
+    from taskpref.services.runtime import wait_for_liveliness
+
+    wanted = [keys.alive_key(args.robot, s) for s in services]
+    deadline = time.monotonic() + args.startup_timeout
+    while True:
+        dead = [c for c in children if not c.running]
+        if dead:
+            raise ChildExited(", ".join(f"{c.name} exited with code {c.process.returncode}"
+                                        " before it was up (its error is above)"
+                                        for c in dead))
+        try:
+            wait_for_liveliness(bus, wanted, max(0.01, min(slice_s,
+                                                           deadline - time.monotonic())))
+            return
+        except TimeoutError:
+            if time.monotonic() >= deadline:
+                raise TimeoutError(f"no liveliness token after {args.startup_timeout:g} s"
+                                   f" on: {', '.join(wanted)}") from None
 
 
 def _start_dashboard(sup: Supervisor, args: argparse.Namespace, connect: list[str]):
@@ -210,9 +411,9 @@ def _wait_for_dashboard(bus, child, args: argparse.Namespace) -> None:
                   child.process.poll())
 
 
-def _capture_args(args: argparse.Namespace) -> list[str]:
-    return ["capture", "--connect", args.endpoint, "--robot", args.robot,
-            "--session", args.session, "--task", str(args.task), "--source", "virtual",
+def _capture_args(args: argparse.Namespace, source: str) -> list[str]:
+    return ["capture", "--connect", args.endpoint, "--robot", args.robot, *_zenoh_config(args),
+            "--session", args.session, "--task", str(args.task), "--source", source,
             "--user", str(args.user), "--seed", str(args.seed), "--demos", str(args.demos)]
 
 
@@ -226,8 +427,10 @@ def _supervise(sup: Supervisor, stop: threading.Event) -> int:
 
 
 def _died(sup: Supervisor, exclude: str | None = None) -> bool:
-    """A service exited on its own (the dashboard does not count: nothing needs it)."""
-    dead = [c for c in sup.failed() if c.name not in (exclude, "dashboard")]
+    """A service exited on its own (the dashboard does not count: nothing needs it; nor
+    does a capture whose session is done)."""
+    dead = [c for c in sup.failed() if c.name not in (exclude, "dashboard")
+            and not (c.name == "capture" and c.process.returncode == 0)]
     for c in dead:
         log.error("up: %s exited on its own with code %s", c.name, c.process.returncode)
     return bool(dead)

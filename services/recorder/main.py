@@ -40,6 +40,20 @@ def default_out(robot: str, now: time.struct_time | None = None) -> Path:
     return DEFAULT_DIR / f"{robot}-{stamp}.mcap"
 
 
+def claim_new(path: Path) -> Path:
+    """`path`, or <stem>-2, -3, ... if taken: created empty here, exclusively, so that two
+    recorders started in the same second never write one file."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    for n in range(1, 1000):
+        candidate = path if n == 1 else path.with_name(f"{path.stem}-{n}{path.suffix}")
+        try:
+            with open(candidate, "xb"):
+                return candidate
+        except FileExistsError:
+            continue
+    raise ValueError(f"{path}: 999 recordings of that name already")
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from taskpref.services.runtime import add_zenoh_arguments
 
@@ -62,7 +76,7 @@ def run(args: argparse.Namespace) -> int:
     if args.flush <= 0:
         raise ValueError(f"--flush {args.flush}: must be positive")
     task = load_task(args.task)
-    out = args.out if args.out is not None else default_out(options.robot)
+    out = args.out if args.out is not None else claim_new(default_out(options.robot))
     _ensure_logging()
     log.info("recorder: task %s, %s, to %s", task.name, options.describe(), out)
     metadata = RecordingMetadata.collect(options.robot, task.name)

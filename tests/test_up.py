@@ -1,0 +1,273 @@
+"""`taskpref up` and `taskpref demo` as a user starts them: real processes, each test in its
+own directory (out/ goes there), free ports, its own robot names.
+
+1. `taskpref --version`.
+2. A bad task, user or Zenoh configuration file, or a bad learner option, is one line naming
+   the file and field (or option), exit code 2, and no child is started.
+3. A taken port: `up` (and `demo` given that --endpoint) says so and starts nothing; `demo`
+   on its default endpoint takes a free port and says which.
+4. `up` passes a study's options on: tau, FQ/DQ alternation, question timeout, voice, and a
+   session of its own (a capture).
+5. Two demos at once on one host stay apart: each completes, each recording holds its own
+   session only; a third on the first one's endpoint, or on its snapshot directory, is
+   refused.
+6. A second demo in the same directory leaves the first one's .rrd and MCAP byte-identical.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+import pytest
+from mcap.reader import make_reader
+from system_support import free_port
+from taskpref.schemas.keys import parse_channel_key, rpc_key
+from taskpref.services.runtime import ZenohOptions, open_bus, wait_for_liveliness
+from taskpref.tools import up
+
+DEMO_TIMEOUT_S = 90.0
+
+
+class Run:
+    """`python -m taskpref.tools.cli <args>` in `cwd`, its output (both streams) in a file."""
+
+    def __init__(self, cwd: Path, name: str, *args: str):
+        self.log = cwd / f"{name}.log"
+        self._out = open(self.log, "wb")  # noqa: SIM115 (closed in stop())
+        self.started = time.monotonic()
+        self.popen = subprocess.Popen([sys.executable, "-m", "taskpref.tools.cli", *args],
+                                      cwd=cwd, stdin=subprocess.DEVNULL, stdout=self._out,
+                                      stderr=subprocess.STDOUT, start_new_session=True,
+                                      env=dict(os.environ, PYTHONUNBUFFERED="1"))
+
+    def wait(self, timeout_s: float) -> int:
+        try:
+            return self.popen.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            raise AssertionError(f"still running after {timeout_s:g} s:\n{self.output()}"
+                                 ) from None
+
+    def output(self) -> str:
+        return self.log.read_text(errors="replace")
+
+    def stop(self) -> None:
+        if self.popen.poll() is None:
+            self.popen.send_signal(signal.SIGINT)
+            try:
+                self.popen.wait(timeout=15.0)
+            except subprocess.TimeoutExpired:
+                os.killpg(self.popen.pid, signal.SIGKILL)
+                self.popen.wait()
+        self._out.close()
+
+
+@contextmanager
+def running(cwd: Path, name: str, *args: str) -> Iterator[Run]:
+    run = Run(cwd, name, *args)
+    try:
+        yield run
+    finally:
+        run.stop()
+
+
+def _endpoint() -> str:
+    return f"tcp/127.0.0.1:{free_port()}"
+
+
+# -- 1. --version -------------------------------------------------------------------------
+
+
+def test_version(tmp_path):
+    done = subprocess.run([sys.executable, "-m", "taskpref.tools.cli", "--version"],
+                          capture_output=True, text=True, cwd=tmp_path)
+    from importlib.metadata import version
+
+    assert done.returncode == 0 and done.stdout == f"taskpref {version('taskpref')}\n"
+
+
+# -- 2. bad files before any child ----------------------------------------------------------
+
+BAD_TASK = 'name = "x"\n[[actions]]\nid = "bread"\n'
+BAD_JSON5 = '{\n  mode: "client",\n  connect: { endpoints: [ }\n}\n'
+
+
+@pytest.mark.parametrize("command, option, text, words", [
+    ("up", "--task", BAD_TASK, "bad.toml: $.actions: "),
+    ("demo", "--task", BAD_TASK, "bad.toml: $.actions: "),
+    ("demo", "--user", 'name = "u"\nsteps = 3\n', "bad.toml: $"),
+    ("up", "--zenoh-config", BAD_JSON5, "--zenoh-config bad.json5: line 3"),
+    ("up", "--tau", None, "learner options: tau must be a finite number, got nan"),
+    ("demo", "--question-timeout", None, "learner options: question_timeout_s must be"),
+])
+def test_a_bad_file_or_option_is_one_line_and_starts_nothing(tmp_path, command, option, text,
+                                                             words):
+    if text is None:
+        value = {"--tau": "nan", "--question-timeout": "-1"}[option]
+    else:
+        value = "bad.json5" if option == "--zenoh-config" else "bad.toml"
+        (tmp_path / value).write_text(text)
+    run = Run(tmp_path, command, command, option, value, "--endpoint", _endpoint(),
+              "--robot", "bad-file")
+    code = run.wait(30.0)
+    elapsed = time.monotonic() - run.started
+    run.stop()
+    lines = run.output().splitlines()
+    print(f"{command} {option}: exit {code} after {elapsed:.2f} s"
+          f" (load average {os.getloadavg()[0]:.2f})")
+    assert code == 2, run.output()
+    assert len(lines) == 1 and lines[0].startswith(f"taskpref {command}: error: "), lines
+    assert words in lines[0], lines
+    assert "started" not in run.output()
+
+
+# -- 3. a taken port -------------------------------------------------------------------------
+
+
+@contextmanager
+def listening() -> Iterator[str]:
+    """A port somebody listens on, as an endpoint."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        yield f"tcp/127.0.0.1:{s.getsockname()[1]}"
+
+
+@pytest.mark.parametrize("command", ["up", "demo"])
+def test_a_taken_port_is_a_clear_error(tmp_path, command):
+    with listening() as endpoint:
+        run = Run(tmp_path, command, command, "--endpoint", endpoint, "--robot", "taken")
+        code = run.wait(30.0)
+        run.stop()
+    assert code == 2, run.output()
+    assert run.output() == (
+        f"taskpref {command}: error: --endpoint {endpoint}: the port is taken (address already"
+        " in use): another router or `taskpref up` may run there; give another --endpoint,"
+        " or --no-router to use the router that is there\n")
+
+
+def test_demo_on_a_taken_default_endpoint_takes_a_free_port(monkeypatch, capsys):
+    import argparse
+
+    with listening() as endpoint:
+        monkeypatch.setattr(up, "DEFAULT_ENDPOINT", endpoint)
+        args = argparse.Namespace(endpoint=None, no_router=False)
+        up._choose_endpoint(args, demo=True)
+        assert args.endpoint != endpoint and up._port_taken(args.endpoint) is None
+        assert capsys.readouterr().err == (
+            f"demo: {endpoint} is taken (address already in use); using {args.endpoint}\n")
+        with pytest.raises(ValueError, match="the port is taken"):  # `up` does not
+            up._choose_endpoint(argparse.Namespace(endpoint=None, no_router=False), demo=False)
+
+
+# -- 4. a study's options ---------------------------------------------------------------------
+
+
+def test_up_passes_a_studys_options_on(tmp_path):
+    endpoint, robot = _endpoint(), "study"
+    with running(tmp_path, "up", "up", "--endpoint", endpoint, "--robot", robot,
+                 "--answerer", "virtual", "--no-record", "--dashboard", "none",
+                 "--tau", "-0.25", "--alternate", "--question-timeout", "0",
+                 "--voice", "en-us", "--session", "p01", "--source", "virtual",
+                 "--demos", "1") as run:
+        options = ZenohOptions(connect=(endpoint,), robot=robot, connect_timeout_s=30.0)
+        with open_bus(options) as bus:
+            wait_for_liveliness(bus, [f"taskpref/{robot}/alive/learner",
+                                      f"taskpref/{robot}/alive/dialogue"], 30.0)
+            status = json.loads(_learner_status(bus, robot))
+        config = status["config"]
+        assert (config["tau"], config["alternate_families"], config["question_timeout_s"]) == (
+            -0.25, True, 0.0)
+        deadline = time.monotonic() + DEMO_TIMEOUT_S
+        while "session 'p01' done: 1 demonstrations" not in run.output():
+            assert run.popen.poll() is None, run.output()
+            assert time.monotonic() < deadline, run.output()
+            time.sleep(0.2)
+        assert "--voice en-us" in next(line for line in run.output().splitlines()
+                                       if "started dialogue" in line)
+        run.popen.send_signal(signal.SIGINT)
+        assert run.wait(20.0) == 0, run.output()
+        assert "capture exited with code 0" in run.output()
+
+
+def _learner_status(bus, robot: str) -> bytes:
+    """The learner's rpc/status reply (the dialogue answers rpc/status too)."""
+    for _, payload in bus.query(rpc_key(robot, "status"), timeout_s=5.0):
+        if json.loads(payload).get("service") == "learner":
+            return payload
+    raise AssertionError("no status reply from the learner")
+
+
+# -- 5. two demos at once ----------------------------------------------------------------------
+
+
+def _sessions_in(path: Path) -> set[str]:
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        assert reader.get_summary() is not None, path
+        return {parse_channel_key(c.topic)[1] for c in reader.get_summary().channels.values()}
+
+
+def test_two_demos_at_once_on_one_host_stay_apart(tmp_path):
+    first, second = _endpoint(), _endpoint()
+    common = ("--demos", "2", "--dashboard", "none")
+    with running(tmp_path, "a", "demo", "--endpoint", first, "--session", "a",
+                 "--snapshot-dir", "snap-a", *common) as a, \
+            running(tmp_path, "b", "demo", "--endpoint", second, "--session", "b",
+                    "--snapshot-dir", "snap-b", *common) as b:
+        deadline = time.monotonic() + 30.0
+        while not ("started learner" in a.output() and "started learner" in b.output()):
+            assert time.monotonic() < deadline, a.output() + b.output()
+            time.sleep(0.1)
+        same_port = Run(tmp_path, "c", "demo", "--endpoint", first, "--session", "c",
+                        "--snapshot-dir", "snap-c", *common)
+        same_dir = Run(tmp_path, "d", "demo", "--endpoint", _endpoint(), "--session", "d",
+                       "--snapshot-dir", "snap-a", *common)
+        assert same_port.wait(30.0) == 2 and same_dir.wait(30.0) == 2
+        same_port.stop()
+        same_dir.stop()
+        assert a.wait(DEMO_TIMEOUT_S) == 0, a.output()
+        assert b.wait(DEMO_TIMEOUT_S) == 0, b.output()
+    assert "the port is taken" in same_port.output()
+    assert "--snapshot-dir snap-a: in use by another taskpref up or demo (pid" in (
+        same_dir.output())
+    for run in (a, b):
+        assert "What I have learned:" in run.output()
+    recordings = sorted((tmp_path / "out" / "recordings").glob("*.mcap"))
+    assert len(recordings) == 2, recordings  # both robots "nemo", started in the same second
+    assert sorted(frozenset(_sessions_in(p)) for p in recordings) == [{"a"}, {"b"}]
+
+
+# -- 6. a second run ---------------------------------------------------------------------------
+
+
+def _digests(directory: Path) -> dict[str, str]:
+    return {str(p.relative_to(directory)): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(directory.rglob("*")) if p.is_file() and p.suffix in (".rrd",
+                                                                                   ".mcap")}
+
+
+@pytest.mark.xfail(strict=True, reason="a restarted learner announces every saved session"
+                   " again and the dashboard replaces their .rrd with what it then receives")
+def test_a_second_demo_leaves_the_first_ones_files_byte_identical(tmp_path):
+    out = tmp_path / "out"
+    first = Run(tmp_path, "first", "demo", "--endpoint", _endpoint(), "--demos", "1")
+    assert first.wait(DEMO_TIMEOUT_S) == 0, first.output()
+    first.stop()
+    before = _digests(out)
+    assert len(before) == 2, before  # its .rrd and its MCAP
+    second = Run(tmp_path, "second", "demo", "--endpoint", _endpoint(), "--demos", "1")
+    assert second.wait(DEMO_TIMEOUT_S) == 0, second.output()
+    second.stop()
+    after = _digests(out)
+    assert len(after) == 4, after
+    assert {name: after[name] for name in before} == before
