@@ -19,6 +19,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -187,16 +188,25 @@ def test_up_passes_a_studys_options_on(tmp_path):
         config = status["config"]
         assert (config["tau"], config["alternate_families"], config["question_timeout_s"]) == (
             -0.25, True, 0.0)
+        capture = int(re.search(r"started capture \(pid (\d+)\)", run.output())[1])
         deadline = time.monotonic() + DEMO_TIMEOUT_S
-        while "session 'p01' done: 1 demonstrations" not in run.output():
-            assert run.popen.poll() is None, run.output()
+        while Path(f"/proc/{capture}").exists() and "Z" not in _state(capture):
+            assert run.popen.poll() is None, run.output()  # up goes on after its session
             assert time.monotonic() < deadline, run.output()
             time.sleep(0.2)
+        assert "session 'p01' done: 1 demonstrations" in run.output()
         assert "--voice en-us" in next(line for line in run.output().splitlines()
                                        if "started dialogue" in line)
         run.popen.send_signal(signal.SIGINT)
         assert run.wait(20.0) == 0, run.output()
         assert "capture exited with code 0" in run.output()
+
+
+def _state(pid: int) -> str:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return "gone"
 
 
 def _learner_status(bus, robot: str) -> bytes:
