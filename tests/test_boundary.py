@@ -321,3 +321,53 @@ def test_the_recorder_writes_a_valid_file_whatever_arrives(tmp_path):
         messages = [(c.topic, m.sequence, m.publish_time, m.data)
                     for _, c, m in reader.iter_messages()]
     assert messages == [(keys.action, MAX_SEQ, 2**63 - 1, good)]
+
+
+def test_the_recorder_goes_on_when_a_message_cannot_be_written(tmp_path, monkeypatch):
+    """A failure inside the MCAP writer (none known today: the schema bounds seq and stamp)
+    costs that message only; the file is finished and holds the others."""
+    bus = MemoryBus()
+    path = tmp_path / "failing.mcap"
+    keys = SessionKeys(ROBOT, SESSION)
+    writer = MessageWriter(bus)
+    with RecorderService(bus, path, RecordingMetadata.collect(ROBOT, "sandwich")) as recorder:
+        recorder.subscribe()
+        real_add = recorder._writer.add_message
+
+        def add_message(channel_id, log_time, data, publish_time, sequence=0):
+            if b'"step":1' in data:
+                raise OverflowError("sequence does not fit")
+            return real_add(channel_id, log_time, data, publish_time, sequence)
+
+        monkeypatch.setattr(recorder._writer, "add_message", add_message)
+        for step in range(3):
+            writer.send(keys.action, ActionObserved, SESSION, demo=0, step=step, action="bread")
+        recorder.drain()
+    assert recorder.skipped[keys.action] == 1
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        assert reader.get_summary() is not None
+        steps = [decode("action", m.data).step for _, _, m in reader.iter_messages()]
+    assert steps == [0, 2]
+
+
+@pytest.mark.xfail(strict=True, reason="the learner's sequence window: a message far outside"
+                   " a stream's window is refused without moving it")
+def test_a_strangers_far_window_seq_does_not_block_a_session(task):
+    bus = MemoryBus()
+    learner = LearnerService(bus, task, LearnerConfig(robot=ROBOT, strategy="P"))
+    inbox = _attach(bus, learner, learner.subscriptions)
+    learner.serve()
+    capture = MessageWriter(bus)
+    key = channel_key(ROBOT, SESSION, "action")
+    for step, action in enumerate(("bread", "butter")):
+        capture.send(key, ActionObserved, SESSION, demo=0, step=step, action=action)
+    bus.publish(key, encode(ActionObserved(session=SESSION, seq=MAX_SEQ, stamp_ns=1, demo=0,
+                                           step=2, action="ham")))
+    capture.send(key, ActionObserved, SESSION, demo=0, step=2, action="cheese")
+    inbox.drain(learner)
+    models = [decoder_for("model").decode(p) for _, p in bus.messages(key[:-6] + "model")]
+    assert [m.step for m in models] == [0, 1, 2]
+    errors = _errors(bus, "learner")
+    assert len(errors) == 1 and str(MAX_SEQ) in errors[0].reason, errors  # the stranger's
+    assert "seq 2 " not in errors[0].reason  # not the person's next action
