@@ -254,7 +254,7 @@ def test_two_demos_at_once_on_one_host_stay_apart(tmp_path):
         assert "What I have learned:" in run.output()
     recordings = sorted((tmp_path / "out" / "recordings").glob("*.mcap"))
     assert len(recordings) == 2, recordings  # both robots "nemo", started in the same second
-    assert sorted(frozenset(_sessions_in(p)) for p in recordings) == [{"a"}, {"b"}]
+    assert sorted(sorted(_sessions_in(p)) for p in recordings) == [["a"], ["b"]]
 
 
 # -- 6. a second run ---------------------------------------------------------------------------
@@ -266,8 +266,10 @@ def _digests(directory: Path) -> dict[str, str]:
                                                                                    ".mcap")}
 
 
-@pytest.mark.xfail(strict=True, reason="a restarted learner announces every saved session"
-                   " again and the dashboard replaces their .rrd with what it then receives")
+# Not strict: whether the second run's dashboard hears the re-announcement in time is a race
+# (seen failing in 2 of 3 runs).
+@pytest.mark.xfail(reason="a restarted learner announces every saved session again and the"
+                   " dashboard replaces their .rrd with what it then receives")
 def test_a_second_demo_leaves_the_first_ones_files_byte_identical(tmp_path):
     out = tmp_path / "out"
     first = Run(tmp_path, "first", "demo", "--endpoint", _endpoint(), "--demos", "1")
