@@ -1,8 +1,9 @@
 """Key expressions: the public contract between taskpref's services and everything else.
 
-    taskpref/<robot>/<session>/demo       DemoStarted | DemoEnded              (capture)
+    taskpref/<robot>/<session>/demo       DemoStarted | DemoEnded | SessionEnded (capture)
     taskpref/<robot>/<session>/action     ActionObserved                       (capture)
-    taskpref/<robot>/<session>/question   QuestionAsked | NoQuestion | QuestionExpired (learner)
+    taskpref/<robot>/<session>/question   QuestionAsked | NoQuestion | QuestionExpired
+                                          | TurnEnded                          (learner)
     taskpref/<robot>/<session>/answer     AnswerGiven                          (dialogue)
     taskpref/<robot>/<session>/speech     Utterance                            (dialogue)
     taskpref/<robot>/<session>/model      ModelUpdated                         (learner)
@@ -12,6 +13,7 @@
     taskpref/<robot>/rpc/model            query: the current model of a session (JSON)
     taskpref/<robot>/rpc/explain          query: "what have you learned?" in English
     taskpref/<robot>/rpc/status           query: a service's status
+    taskpref/<robot>/rpc/session          query: where a session is (its turn, what was taken)
     taskpref/<robot>/alive/<service>      liveliness tokens
 
 Robot and session names are single key chunks: letters, digits, "_", "-" and ".".
@@ -38,6 +40,8 @@ from .messages import (
     QuestionExpired,
     RecordingGap,
     SessionConfigured,
+    SessionEnded,
+    TurnEnded,
     Utterance,
 )
 
@@ -58,9 +62,9 @@ __all__ = [
 ROOT = "taskpref"
 
 MESSAGES_BY_CHANNEL: dict[str, tuple[type[Message], ...]] = {
-    "demo": (DemoStarted, DemoEnded),
+    "demo": (DemoStarted, DemoEnded, SessionEnded),
     "action": (ActionObserved,),
-    "question": (QuestionAsked, NoQuestion, QuestionExpired),
+    "question": (QuestionAsked, NoQuestion, QuestionExpired, TurnEnded),
     "answer": (AnswerGiven,),
     "speech": (Utterance,),
     "model": (ModelUpdated,),
@@ -71,7 +75,7 @@ MESSAGES_BY_CHANNEL: dict[str, tuple[type[Message], ...]] = {
 CHANNELS = tuple(MESSAGES_BY_CHANNEL)
 # The session chunk of what belongs to no known session (errors about unparsable keys, ...).
 UNKNOWN_SESSION = "unknown"
-RPCS = ("model", "explain", "status")
+RPCS = ("model", "explain", "status", "session")
 
 _NAME = re.compile(r"^[A-Za-z0-9_.\-]{1,100}$")
 

@@ -1,8 +1,12 @@
 """The wire contract: one msgspec Struct per message, JSON on the wire.
 
 Every message carries the session it belongs to, the publisher's sequence number (0, 1, 2,
-... per publishing service and key) and its own timestamp in nanoseconds since the Unix
-epoch. Each Struct is tagged (`"type": "action_observed"`, ...) so one key can carry a union
+... per publishing service and key), its own timestamp in nanoseconds since the Unix epoch,
+and its place in its publisher's stream: `source` (the publishing service), `epoch` (that
+service's start, so a restarted publisher is told from the one before it) and `order` (0, 1,
+2, ... over everything that publisher instance published for the session, across its keys).
+Zenoh keeps each key's order only; `order` lets a consumer restore the publisher's order
+across keys (services/ordering.py). Each Struct is tagged (`"type": "action_observed"`, ...) so one key can carry a union
 of messages and a reader can tell them apart. Messages evolve append-only: new fields get
 defaults, no field is removed or retyped (msgspec's schema-evolution rules), so old readers
 keep decoding new messages and new readers old recordings.
@@ -13,12 +17,15 @@ Which message travels on which key is in `taskpref.schemas.keys` (`MESSAGES_BY_C
 from __future__ import annotations
 
 import time
+from enum import StrEnum
 from typing import Annotated, Any, Literal
 
 import msgspec
 
 __all__ = [
     "Message",
+    "ErrorCode",
+    "TurnOutcome",
     "DemoStarted",
     "DemoEnded",
     "ActionObserved",
@@ -27,6 +34,8 @@ __all__ = [
     "QuestionAsked",
     "NoQuestion",
     "QuestionExpired",
+    "TurnEnded",
+    "SessionEnded",
     "AnswerGiven",
     "Utterance",
     "ModelUpdated",
@@ -44,6 +53,8 @@ Stamp = Annotated[int, msgspec.Meta(ge=0, description="nanoseconds since the Uni
 Count = Annotated[int, msgspec.Meta(ge=0)]
 Positive = Annotated[float, msgspec.Meta(gt=0.0)]
 Probability = Annotated[float, msgspec.Meta(ge=0.0, le=1.0)]
+Epoch = Annotated[int, msgspec.Meta(ge=0, lt=2**63, description="the publisher's start, ns")]
+Order = Annotated[int, msgspec.Meta(ge=0, lt=2**32)]
 
 
 def now_ns() -> int:
@@ -51,11 +62,19 @@ def now_ns() -> int:
 
 
 class Message(msgspec.Struct, frozen=True, kw_only=True, tag_field="type"):
-    """Fields every message has; unknown fields (from newer writers) are ignored."""
+    """Fields every message has; unknown fields (from newer writers) are ignored.
+
+    source, epoch, order: the publisher's stream (see the module doc). Messages written
+    before streams existed have source "", epoch 0 and order None: their consumers take
+    them in arrival order.
+    """
 
     session: Name
     seq: Seq
     stamp_ns: Stamp
+    source: str = ""
+    epoch: Epoch = 0
+    order: Order | None = None
 
 
 # -- capture ------------------------------------------------------------------------------
@@ -70,6 +89,13 @@ class DemoStarted(Message, tag="demo_started"):
 class DemoEnded(Message, tag="demo_ended"):
     demo: Count
     actions: Count = 0
+
+
+class SessionEnded(Message, tag="session_ended"):
+    """The capture has published every demonstration of the session (`demos` of them): the
+    learner archives it and does not announce it again when it restarts."""
+
+    demos: Count
 
 
 class ActionObserved(Message, tag="action_observed"):
@@ -145,6 +171,33 @@ class QuestionExpired(Message, tag="question_expired"):
     reason: Literal["new_action", "timeout", "demo_ended"]
 
 
+class TurnOutcome(StrEnum):
+    ANSWERED = "answered"  # asked, answered and folded into the model
+    DONT_KNOW = "dont_know"  # asked, answered "I don't know": nothing changed
+    NO_QUESTION = "no_question"  # nothing asked (passive, threshold, end action, empty pool)
+    EXPIRED = "expired"  # asked, then withdrawn (`reason`: new_action, timeout, demo_ended)
+    REFUSED = "refused"  # asked and answered, but the answer could not be folded in
+
+
+class TurnEnded(Message, tag="turn_ended"):
+    """The learner's turn after the action `step` of `demo` is over; the last message of
+    every turn. The capture waits for it before the next action; the dialogue says its
+    feedback line on it.
+
+    question_id, answer: the question of the turn and the answer taken (None if none).
+    expected: whether the answer was the one the learner found most likely.
+    reason: why the question expired or the answer was refused.
+    """
+
+    demo: Count
+    step: Count
+    outcome: Literal["answered", "dont_know", "no_question", "expired", "refused"]
+    question_id: Name | None = None
+    answer: Name | None = None
+    expected: bool | None = None
+    reason: str | None = None
+
+
 class ModelUpdated(Message, tag="model_updated"):
     """The model after a change, in full: Dirichlet alphas, means and entropies.
 
@@ -194,12 +247,35 @@ class Utterance(Message, tag="utterance"):
 # -- any service ---------------------------------------------------------------------------
 
 
+class ErrorCode(StrEnum):
+    """Why an input was rejected, for programs (ErrorReported.code); `reason` is for people."""
+
+    MALFORMED = "malformed"  # not JSON, not a message of the channel, a field out of range
+    TOO_LARGE = "too_large"  # the payload is over the service's size limit
+    BAD_KEY = "bad_key"  # not a taskpref channel key, another robot, a channel not taken here
+    SESSION_MISMATCH = "session_mismatch"  # the message's session is not its key's
+    DUPLICATE = "duplicate"  # a sequence number already taken from that publisher
+    OUT_OF_WINDOW = "out_of_window"  # a sequence number or epoch far from the stream's
+    SUPERSEDED = "superseded"  # from a publisher instance that a newer one replaced
+    UNKNOWN_ACTION = "unknown_action"
+    UNKNOWN_QUESTION = "unknown_question"  # an answer to a question never asked (yet)
+    QUESTION_CLOSED = "question_closed"  # an answer to a question answered or expired
+    INVALID_ANSWER = "invalid_answer"  # not one of the question's answers
+    NOT_FOLDED_IN = "not_folded_in"  # a valid answer the model could not take in
+    INVALID_QUESTION = "invalid_question"  # a question that does not fit the task
+    UNANSWERABLE = "unanswerable"  # the answerer gave an answer the question does not offer
+    FINISHED = "finished"  # input for a session that has ended
+    INTERNAL = "internal"  # a fault of the service itself; the message was dropped
+
+
 class ErrorReported(Message, tag="error_reported"):
-    """A service rejected an input: what it was (the key) and why. Nothing was changed."""
+    """A service rejected an input: what it was (the key), why in English (`reason`) and as
+    a code (`code`, an ErrorCode value). Nothing was changed."""
 
     service: Name
     key: str
     reason: str
+    code: str = ErrorCode.MALFORMED.value
 
 
 # -- self-description of a recording --------------------------------------------------------
@@ -243,6 +319,8 @@ ALL_MESSAGES: tuple[type[Message], ...] = (
     QuestionAsked,
     NoQuestion,
     QuestionExpired,
+    TurnEnded,
+    SessionEnded,
     AnswerGiven,
     Utterance,
     ModelUpdated,

@@ -15,7 +15,7 @@ from collections import defaultdict
 from collections.abc import Callable
 from typing import Protocol
 
-from taskpref.schemas.messages import ErrorReported, Message, encode, now_ns
+from taskpref.schemas.messages import ErrorCode, ErrorReported, Message, encode, now_ns
 
 __all__ = ["Bus", "Handler", "QueryHandler", "MemoryBus", "MessageWriter", "key_matches"]
 
@@ -111,31 +111,50 @@ class MemoryBus:
 
 
 class MessageWriter:
-    """Publishes messages of one service: stamps session, sequence number and time.
+    """Publishes messages of one service: stamps session, sequence number, time and stream.
 
     Sequence numbers count 0, 1, 2, ... per key, so a reader of one key (a recorder, a
     replay) sees gaps and duplicates from this publisher directly. A restarted service
     carries its counters on with `resume`.
+
+    The stream: `source` names the publisher (its service), `epoch` this instance of it (the
+    wall clock at its start, so a restarted publisher is a newer stream), and `order` counts
+    0, 1, 2, ... per session over every key, so that consumers can put a publisher's
+    messages of a session back in publish order across keys (services/ordering.py).
     """
 
-    def __init__(self, bus: Bus, clock: Callable[[], int] = now_ns):
+    def __init__(self, bus: Bus, clock: Callable[[], int] = now_ns, *, source: str = "",
+                 epoch: int | None = None):
         self.bus = bus
         self.clock = clock
+        self.source = source
+        self.epoch = now_ns() if epoch is None else epoch
         self._seq: dict[str, int] = defaultdict(int)
+        self._order: dict[str, int] = defaultdict(int)
         self._lock = threading.Lock()
 
-    def send(self, key: str, message_type: type[Message], session: str, /, **fields) -> Message:
-        """Publish message_type(**fields) on key (positional-only: a field may be `key`)."""
+    def stamp(self, key: str, message_type: type[Message], session: str, /, **fields) -> Message:
+        """message_type(**fields) numbered for `key` and `session`, not published (a caller
+        that must persist a message before it goes out publishes `encode(message)` itself)."""
         with self._lock:
             seq = self._seq[key]
             self._seq[key] = seq + 1
-        message = message_type(session=session, seq=seq, stamp_ns=self.clock(), **fields)
+            order = self._order[session]
+            self._order[session] = order + 1
+        return message_type(session=session, seq=seq, stamp_ns=self.clock(), source=self.source,
+                            epoch=self.epoch, order=order, **fields)
+
+    def send(self, key: str, message_type: type[Message], session: str, /, **fields) -> Message:
+        """Publish message_type(**fields) on key (positional-only: a field may be `key`)."""
+        message = self.stamp(key, message_type, session, **fields)
         self.bus.publish(key, encode(message))
         return message
 
-    def error(self, key: str, session: str, service: str, about: str, reason: str) -> Message:
+    def error(self, key: str, session: str, service: str, about: str, reason: str,
+              code: str = ErrorCode.MALFORMED) -> Message:
         """Publish ErrorReported on the error key `key` about the input key `about`."""
-        return self.send(key, ErrorReported, session, service=service, key=about, reason=reason)
+        return self.send(key, ErrorReported, session, service=service, key=about, reason=reason,
+                         code=str(code))
 
     def next_seq(self, key: str) -> int:
         with self._lock:

@@ -8,8 +8,12 @@
 What goes over the wire:
 - publish: one `zenoh.ext` AdvancedPublisher per key, declared on first use and kept: a cache
   of the last `cache_samples` samples, sample-miss detection (a sequence number on every
-  sample, a sporadic heartbeat every `heartbeat_s` while it changes), publisher detection,
+  sample, and a heartbeat every `heartbeat_s` saying the last one), publisher detection,
   congestion control BLOCK (a full queue slows the publisher down rather than drop).
+  The heartbeat is periodic, not sporadic: a sporadic one goes out only after a new sample,
+  so the last samples published while a link or the router was down were never recovered
+  (the heartbeat saying so was lost with them); a periodic one brings them within a period
+  of the link coming back.
 - subscribe: an AdvancedSubscriber with heartbeat recovery: a gap in a publisher's sequence
   numbers is filled from that publisher's cache, in order; what cannot be recovered is
   reported (logged as an error, counted in `bus.missed`, passed to the bus's and the
@@ -312,9 +316,7 @@ class ZenohBus:
                     key,
                     congestion_control=zenoh.CongestionControl.BLOCK,
                     cache=CacheConfig(max_samples=self.cache_samples),
-                    sample_miss_detection=MissDetectionConfig(
-                        sporadic_heartbeat=self.heartbeat_s
-                    ),
+                    sample_miss_detection=MissDetectionConfig(heartbeat=self.heartbeat_s),
                     publisher_detection=True,
                 )
                 self._publishers[key] = publisher

@@ -38,7 +38,7 @@ from .experiment import (
     ground_truth,
     run_experiment,
 )
-from .learner import PAPER_TAU, Learner, Reply, Strategy, Turn
+from .learner import PAPER_TAU, Learner, LearnerState, Reply, Strategy, Turn
 from .memberships import (
     Falling,
     Memberships,
@@ -72,6 +72,7 @@ __all__ = [
     "FrequencyQuery",
     "Kind",
     "Learner",
+    "LearnerState",
     "Maybe",
     "Memberships",
     "MonteCarloEngine",

@@ -21,7 +21,7 @@ from .selection import Criterion, PoolScores, score_pool
 from .task import Task
 from .wording import APOLOGY_LINE, feedback_line, no_question_line
 
-__all__ = ["Strategy", "Learner", "Turn", "Reply", "PAPER_TAU"]
+__all__ = ["Strategy", "Learner", "LearnerState", "Turn", "Reply", "PAPER_TAU"]
 
 # The paper's threshold, tied to its memberships and its 9-action task.
 PAPER_TAU = -0.29
@@ -50,6 +50,25 @@ class Turn:
     best_score: float | None = None
     scores: PoolScores | None = None
     line: str | None = None
+    evaluation: QueryEvaluation | None = None  # p(r|q) of the question asked
+
+
+@dataclass(frozen=True)
+class LearnerState:
+    """A learner's state beyond its task, engine and random streams: plain data, so that a
+    service can store it and a restarted one continue bit for bit (`Learner.restore`).
+
+    start_alpha (K,), transition_alpha (K, K): the model's Dirichlet parameters.
+    previous: the action just done (None at the start of a demonstration).
+    pending: the question waiting for its answer and p(r|q) over its answers, or None.
+    """
+
+    start_alpha: np.ndarray
+    transition_alpha: np.ndarray
+    previous: int | None
+    questions_asked: int
+    last_family: str | None
+    pending: tuple[Question, QueryEvaluation] | None
 
 
 @dataclass(frozen=True)
@@ -163,6 +182,33 @@ class Learner:
     def pending(self) -> Question | None:
         return None if self._pending is None else self._pending[0]
 
+    def state(self) -> LearnerState:
+        """Everything `restore` needs (the arrays are copies)."""
+        return LearnerState(
+            start_alpha=self.model.start.copy(),
+            transition_alpha=self.model.transitions.copy(),
+            previous=self.previous,
+            questions_asked=self.questions_asked,
+            last_family=self._last_family,
+            pending=self._pending,
+        )
+
+    def restore(self, state: LearnerState) -> None:
+        """Continue from `state` (its task must be this learner's)."""
+        k = self.task.k
+        start = np.array(state.start_alpha, dtype=float)
+        transitions = np.array(state.transition_alpha, dtype=float)
+        if start.shape != (k,) or transitions.shape != (k, k):
+            raise ValueError(f"alphas must have shapes ({k},) and ({k}, {k}); got"
+                             f" {start.shape} and {transitions.shape}")
+        if state.previous is not None and not 0 <= state.previous < k:
+            raise ValueError(f"previous action {state.previous} outside 0..{k - 1}")
+        self.model = TaskModel(start, transitions)
+        self.previous = state.previous
+        self.questions_asked = int(state.questions_asked)
+        self._last_family = state.last_family
+        self._pending = state.pending
+
     # -- internals --------------------------------------------------------------------------
 
     def _allowed(self, pool: list[Question]) -> np.ndarray | None:
@@ -175,4 +221,5 @@ class Learner:
         self._pending = (q, evaluation)
         self.questions_asked += 1
         self._last_family = q.family
-        return Turn(question=q, score=score, best_score=best_score, scores=scores)
+        return Turn(question=q, score=score, best_score=best_score, scores=scores,
+                    evaluation=evaluation)
