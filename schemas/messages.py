@@ -2,14 +2,15 @@
 
 Every message carries the session it belongs to, the publisher's sequence number (0, 1, 2,
 ... per publishing service and key), its own timestamp in nanoseconds since the Unix epoch,
-and its place in its publisher's stream: `source` (the publishing service), `epoch` (that
+and its place in its publisher's stream: `publisher` (the publishing service), `epoch` (that
 service's start, so a restarted publisher is told from the one before it) and `order` (0, 1,
 2, ... over everything that publisher instance published for the session, across its keys).
 Zenoh keeps each key's order only; `order` lets a consumer restore the publisher's order
-across keys (services/ordering.py). Each Struct is tagged (`"type": "action_observed"`, ...) so one key can carry a union
-of messages and a reader can tell them apart. Messages evolve append-only: new fields get
-defaults, no field is removed or retyped (msgspec's schema-evolution rules), so old readers
-keep decoding new messages and new readers old recordings.
+across keys (services/ordering.py). Each Struct is tagged (`"type": "action_observed"`,
+...) so one key can carry a union of messages and a reader can tell them apart. Messages
+evolve append-only: new fields get defaults, no field is removed or retyped (msgspec's
+schema-evolution rules), so old readers keep decoding new messages and new readers old
+recordings.
 
 Which message travels on which key is in `taskpref.schemas.keys` (`MESSAGES_BY_CHANNEL`).
 """
@@ -53,7 +54,7 @@ Stamp = Annotated[int, msgspec.Meta(ge=0, description="nanoseconds since the Uni
 Count = Annotated[int, msgspec.Meta(ge=0)]
 Positive = Annotated[float, msgspec.Meta(gt=0.0)]
 Probability = Annotated[float, msgspec.Meta(ge=0.0, le=1.0)]
-Epoch = Annotated[int, msgspec.Meta(ge=0, lt=2**63, description="the publisher's start, ns")]
+Epoch = Annotated[int, msgspec.Meta(ge=0, le=2**63 - 1, description="the publisher's start, ns")]
 Order = Annotated[int, msgspec.Meta(ge=0, lt=2**32)]
 
 
@@ -64,15 +65,15 @@ def now_ns() -> int:
 class Message(msgspec.Struct, frozen=True, kw_only=True, tag_field="type"):
     """Fields every message has; unknown fields (from newer writers) are ignored.
 
-    source, epoch, order: the publisher's stream (see the module doc). Messages written
-    before streams existed have source "", epoch 0 and order None: their consumers take
+    publisher, epoch, order: the publisher's stream (see the module doc). Messages written
+    before streams existed have publisher "", epoch 0 and order None: their consumers take
     them in arrival order.
     """
 
     session: Name
     seq: Seq
     stamp_ns: Stamp
-    source: str = ""
+    publisher: str = ""
     epoch: Epoch = 0
     order: Order | None = None
 

@@ -117,44 +117,52 @@ class MessageWriter:
     replay) sees gaps and duplicates from this publisher directly. A restarted service
     carries its counters on with `resume`.
 
-    The stream: `source` names the publisher (its service), `epoch` this instance of it (the
+    The stream: `publisher` names the publishing service, `epoch` this instance of it (the
     wall clock at its start, so a restarted publisher is a newer stream), and `order` counts
     0, 1, 2, ... per session over every key, so that consumers can put a publisher's
     messages of a session back in publish order across keys (services/ordering.py).
     """
 
-    def __init__(self, bus: Bus, clock: Callable[[], int] = now_ns, *, source: str = "",
+    def __init__(self, bus: Bus, clock: Callable[[], int] = now_ns, *, publisher: str = "",
                  epoch: int | None = None):
         self.bus = bus
         self.clock = clock
-        self.source = source
+        self.publisher = publisher
         self.epoch = now_ns() if epoch is None else epoch
         self._seq: dict[str, int] = defaultdict(int)
         self._order: dict[str, int] = defaultdict(int)
         self._lock = threading.Lock()
 
-    def stamp(self, key: str, message_type: type[Message], session: str, /, **fields) -> Message:
+    def stamp(self, key: str, message_type: type[Message], session: str, /, *,
+              ordered: bool = True, **fields) -> Message:
         """message_type(**fields) numbered for `key` and `session`, not published (a caller
-        that must persist a message before it goes out publishes `encode(message)` itself)."""
+        that must persist a message before it goes out publishes `encode(message)` itself).
+
+        ordered=False: outside the stream (order None), for side reports such as errors and
+        utterances that no consumer needs in order with the rest.
+        """
         with self._lock:
             seq = self._seq[key]
             self._seq[key] = seq + 1
-            order = self._order[session]
-            self._order[session] = order + 1
-        return message_type(session=session, seq=seq, stamp_ns=self.clock(), source=self.source,
-                            epoch=self.epoch, order=order, **fields)
+            order = None
+            if ordered:
+                order = self._order[session]
+                self._order[session] = order + 1
+        return message_type(session=session, seq=seq, stamp_ns=self.clock(),
+                            publisher=self.publisher, epoch=self.epoch, order=order, **fields)
 
-    def send(self, key: str, message_type: type[Message], session: str, /, **fields) -> Message:
+    def send(self, key: str, message_type: type[Message], session: str, /, *,
+             ordered: bool = True, **fields) -> Message:
         """Publish message_type(**fields) on key (positional-only: a field may be `key`)."""
-        message = self.stamp(key, message_type, session, **fields)
+        message = self.stamp(key, message_type, session, ordered=ordered, **fields)
         self.bus.publish(key, encode(message))
         return message
 
     def error(self, key: str, session: str, service: str, about: str, reason: str,
               code: str = ErrorCode.MALFORMED) -> Message:
         """Publish ErrorReported on the error key `key` about the input key `about`."""
-        return self.send(key, ErrorReported, session, service=service, key=about, reason=reason,
-                         code=str(code))
+        return self.send(key, ErrorReported, session, ordered=False, service=service,
+                         key=about, reason=reason, code=str(code))
 
     def next_seq(self, key: str) -> int:
         with self._lock:

@@ -3,7 +3,7 @@
 Zenoh delivers a publisher's samples of one key in order, and nothing more: a sample that
 was lost and recovered from the publisher's cache arrives after later samples of its other
 keys (a DemoStarted after the action that follows it). Every message states its stream
-(`source`, `epoch`, and `order` = 0, 1, 2, ... per session over the publisher's keys;
+(`publisher`, `epoch`, and `order` = 0, 1, 2, ... per session over the publisher's keys;
 schemas/messages.py), and `StreamOrder` releases a stream's messages in that order:
 
 - the next message of a stream is released at once, with any held ones that follow it;
@@ -39,7 +39,7 @@ class _Envelope(msgspec.Struct):
     """The fields of any message that place it in its stream (the rest is ignored)."""
 
     session: str = ""
-    source: str = ""
+    publisher: str = ""
     epoch: int = 0
     order: int | None = None
 
@@ -82,7 +82,7 @@ class StreamOrder:
         order = envelope.order
         if order is None or not isinstance(order, int) or order < 0:
             return [(key, payload)]
-        name = (envelope.session, envelope.source, envelope.epoch)
+        name = (envelope.session, envelope.publisher, envelope.epoch)
         stream = self._streams.get(name)
         if stream is None:
             self._remember(name, _Stream(next=order + 1))

@@ -1,8 +1,9 @@
 """Dialogue and capture services: their logic on the in-memory bus, with a small fake learner.
 
 The fake learner runs the real core Learner (strategy A, exact engine) and publishes what
-the learner service publishes: ModelUpdated then QuestionAsked or NoQuestion after each
-action, ModelUpdated(cause="answer") after each answer but "I don't know".
+the learner service publishes: ModelUpdated then QuestionAsked, or NoQuestion and TurnEnded,
+after each action; ModelUpdated(cause="answer") and TurnEnded after each answer but "I don't
+know", which gets TurnEnded only.
 """
 
 from __future__ import annotations
@@ -34,6 +35,8 @@ from taskpref.schemas.messages import (
     NoQuestion,
     QuestionAsked,
     QuestionExpired,
+    SessionEnded,
+    TurnEnded,
     encode,
     now_ns,
 )
@@ -172,9 +175,15 @@ class FakeLearner:
         self.questions: dict[str, Question] = {}
         self.replies = []
         self.actions: list[str] = []
+        self.turn = (0, 0)
 
     def subscriptions(self):
         return [KEYS.demo, KEYS.action, KEYS.answer]
+
+    def end_turn(self, outcome, **fields):
+        d, s = self.turn
+        self.writer.send(KEYS.question, TurnEnded, SESSION, demo=d, step=s, outcome=outcome,
+                         **fields)
 
     def tick(self, now_s):
         pass
@@ -187,6 +196,7 @@ class FakeLearner:
                 self.learner.begin_demonstration()
             case ActionObserved(demo=d, step=s, action=a):
                 self.actions.append(a)
+                self.turn = (d, s)
                 turn = self.learner.observe(self.task.index(a))
                 self.writer.send(KEYS.model, ModelUpdated, SESSION, cause="action", demo=d,
                                  step=s, **model_fields(self.task, self.learner))
@@ -196,6 +206,7 @@ class FakeLearner:
                     line = None if q is None else NO_QUESTION_LINES[0]
                     self.writer.send(KEYS.question, NoQuestion, SESSION, demo=d, step=s,
                                      reason=reason, line=line)
+                    self.end_turn("no_question")
                     return
                 qid = f"q{len(self.questions)}"
                 self.questions[qid] = q
@@ -205,14 +216,19 @@ class FakeLearner:
                 msg = asked_message(self.task, q, qid, expected=expected, demo=d, step=s)
                 self.writer.send(KEYS.question, QuestionAsked, SESSION,
                                  **{f: getattr(msg, f) for f in msg.__struct_fields__
-                                    if f not in ("session", "seq", "stamp_ns")})
+                                    if f not in ("session", "seq", "stamp_ns", "publisher",
+                                                 "epoch", "order")})
             case AnswerGiven(question_id=qid, answer=answer):
                 reply = self.learner.answer(self.questions[qid], answer)
                 self.replies.append((qid, reply))
-                if answer != DONT_KNOW:
-                    self.writer.send(KEYS.model, ModelUpdated, SESSION, cause="answer", demo=0,
-                                     step=0, question_id=qid, answer=answer,
-                                     **model_fields(self.task, self.learner))
+                if answer == DONT_KNOW:
+                    self.end_turn("dont_know", question_id=qid, answer=answer)
+                    return
+                self.writer.send(KEYS.model, ModelUpdated, SESSION, cause="answer", demo=0,
+                                 step=0, question_id=qid, answer=answer,
+                                 **model_fields(self.task, self.learner))
+                self.end_turn("answered", question_id=qid, answer=answer,
+                              expected=reply.expected)
 
 
 def dialogue_for(task, user, bus, *, answerer=None, speaker=None, **config):
@@ -277,11 +293,9 @@ def test_dialogue_speaks_the_question_answers_it_and_says_the_expected_line(task
     [given] = decoded(bus, "answer")
     assert (given.question_id, given.answer, given.source) == ("q1", truth_answer, "virtual")
 
-    publish(bus, KEYS.model, ModelUpdated(session=SESSION, seq=0, stamp_ns=1, cause="answer",
-                                          demo=0, step=1, question_id="q1", answer=truth_answer,
-                                          **model_fields(task, Learner(
-                                              task, ExactEngine(task.memberships),
-                                              rng=np.random.default_rng(0)))))
+    publish(bus, KEYS.question, TurnEnded(session=SESSION, seq=1, stamp_ns=1, demo=0, step=1,
+                                          outcome="answered", question_id="q1",
+                                          answer=truth_answer, expected=True))
     inbox.drain(dialogue)
     feedback = decoded(bus, "speech")[1]
     assert feedback.role == "feedback" and feedback.question_id == "q1"
@@ -297,10 +311,9 @@ def test_dialogue_says_a_surprised_line_when_the_answer_was_not_expected(task, u
     publish(bus, KEYS.question, asked_message(task, q, "q1", expected=other))
     inbox.drain(dialogue)
     [given] = decoded(bus, "answer")
-    learner = Learner(task, ExactEngine(task.memberships), rng=np.random.default_rng(0))
-    publish(bus, KEYS.model, ModelUpdated(session=SESSION, seq=0, stamp_ns=1, cause="answer",
-                                          demo=0, step=1, question_id="q1", answer=given.answer,
-                                          **model_fields(task, learner)))
+    publish(bus, KEYS.question, TurnEnded(session=SESSION, seq=1, stamp_ns=1, demo=0, step=1,
+                                          outcome="answered", question_id="q1",
+                                          answer=given.answer, expected=False))
     inbox.drain(dialogue)
     assert decoded(bus, "speech")[-1].text in SURPRISED_LINES
 
@@ -344,7 +357,7 @@ def _bad_inputs(task):
             good, options=[AnswerOption(answer="first", text="Butter")]))),
         "session differs from the key": (KEYS.question, encode(msgspec.structs.replace(
             good, session="s2"))),
-        "garbage model": (KEYS.model, b'{"type": "model_updated"}'),
+        "garbage turn end": (KEYS.question, b'{"type": "turn_ended"}'),
     }
 
 
@@ -542,7 +555,7 @@ def test_capture_waits_for_the_learners_turn_between_actions(task, user):
                                           question_id=asked.question_id, answer="yes"
                                           if asked.kind.endswith("FQ") else "either"))
     cap_inbox.drain(capture)
-    assert len(actions_of(bus)) == 1  # an answer is not the end of the turn: its update is
+    assert len(actions_of(bus)) == 1  # an answer is not the end of the turn: TurnEnded is
     learner_inbox.drain(learner)
     cap_inbox.drain(capture)
     assert [a.action for a in actions_of(bus)] == [task.ids[i] for i in expected[0][:2]]
@@ -563,8 +576,10 @@ def test_capture_dialogue_and_learner_play_the_demonstrations_in_order(task, use
     assert [(a.demo, a.step, a.action) for a in actions_of(bus)] == [
         (d, s, task.ids[a]) for d, demo in enumerate(demos) for s, a in enumerate(demo)]
     assert learner.actions == [task.ids[a] for demo in demos for a in demo]
-    assert [(type(m).__name__, m.demo) for m in decoded(bus, "demo")] == [
+    *demo_messages, end = decoded(bus, "demo")
+    assert [(type(m).__name__, m.demo) for m in demo_messages] == [
         (t, d) for d in range(3) for t in ("DemoStarted", "DemoEnded")]
+    assert isinstance(end, SessionEnded) and end.demos == 3
     assert [m.actions for m in decoded(bus, "demo") if isinstance(m, DemoEnded)] == [
         len(d) for d in demos]
     asked = [m for m in decoded(bus, "question") if isinstance(m, QuestionAsked)]
@@ -576,7 +591,7 @@ def test_capture_dialogue_and_learner_play_the_demonstrations_in_order(task, use
     assert decoded(bus, "error") == []
 
 
-def test_capture_turn_ends_on_no_question_expiry_or_dont_know(task, user):
+def test_capture_turn_ends_on_its_turn_end_and_nothing_else(task, user):
     bus = MemoryBus()
     capture, inbox = capture_for(task, user, bus)
     capture.start()
@@ -584,42 +599,36 @@ def test_capture_turn_ends_on_no_question_expiry_or_dont_know(task, user):
     def step_published():
         return len(actions_of(bus))
 
-    publish(bus, KEYS.question, NoQuestion(session=SESSION, seq=0, stamp_ns=1, demo=0, step=1,
+    def turn_end(seq, step, outcome, **fields):
+        return TurnEnded(session=SESSION, seq=seq, stamp_ns=1, demo=0, step=step,
+                         outcome=outcome, **fields)
+
+    publish(bus, KEYS.question, NoQuestion(session=SESSION, seq=0, stamp_ns=1, demo=0, step=0,
                                            reason="passive"))
+    publish(bus, KEYS.question, turn_end(1, 1, "no_question"))  # another step's turn
     inbox.drain(capture)
-    assert step_published() == 1  # another step's turn: not this one
-    publish(bus, KEYS.question, NoQuestion(session=SESSION, seq=1, stamp_ns=1, demo=0, step=0,
-                                           reason="passive"))
+    assert step_published() == 1
+    publish(bus, KEYS.question, turn_end(2, 0, "no_question"))
     inbox.drain(capture)
     assert step_published() == 2
     q = a_question(task)
     publish(bus, KEYS.question, asked_message(task, q, "q5", step=1))
-    publish(bus, KEYS.question, QuestionExpired(session=SESSION, seq=2, stamp_ns=1,
+    publish(bus, KEYS.question, QuestionExpired(session=SESSION, seq=3, stamp_ns=1,
                                                 question_id="q5", reason="timeout"))
+    inbox.drain(capture)
+    assert step_published() == 2  # only the turn's end ends it
+    publish(bus, KEYS.question, turn_end(4, 1, "expired", question_id="q5", reason="timeout"))
     inbox.drain(capture)
     assert step_published() == 3
     publish(bus, KEYS.question, asked_message(task, q, "q6", step=2))
-    publish(bus, KEYS.answer, AnswerGiven(session=SESSION, seq=0, stamp_ns=1, question_id="q6",
-                                          answer=DONT_KNOW))
+    publish(bus, KEYS.error, ErrorReported(session=SESSION, seq=0, stamp_ns=1, service="learner",
+                                           key=KEYS.answer, reason="not folded in",
+                                           code="not_folded_in"))  # errors end nothing
+    inbox.drain(capture)
+    assert step_published() == 3
+    publish(bus, KEYS.question, turn_end(5, 2, "refused", question_id="q6", answer="yes"))
     inbox.drain(capture)
     assert step_published() == 4
-
-
-def test_capture_turn_ends_when_the_learner_rejects_the_answer(task, user):
-    bus = MemoryBus()
-    capture, inbox = capture_for(task, user, bus)
-    capture.start()
-    publish(bus, KEYS.question, asked_message(task, a_question(task), "q1"))
-    error = ErrorReported(session=SESSION, seq=0, stamp_ns=1, service="learner",
-                          key=KEYS.answer, reason="not folded in")
-    publish(bus, KEYS.error, error)  # before any answer: not about this turn's answer
-    inbox.drain(capture)
-    assert len(actions_of(bus)) == 1
-    publish(bus, KEYS.answer, AnswerGiven(session=SESSION, seq=0, stamp_ns=1, question_id="q1",
-                                          answer="yes"))
-    publish(bus, KEYS.error, error)
-    inbox.drain(capture)
-    assert len(actions_of(bus)) == 2
 
 
 def test_with_the_real_learner_service(task, user):
@@ -676,10 +685,13 @@ def test_capture_bad_input_is_one_error(task, user):
     capture, inbox = capture_for(task, user, bus)
     capture.start()
     bus.publish(KEYS.question, b"not json")
-    bus.publish(KEYS.model, encode(NoQuestion(session=SESSION, seq=0, stamp_ns=1, demo=0,
-                                              step=0, reason="passive")))  # wrong key
+    bus.publish(KEYS.question, b"[" * 100_000 + b"]" * 100_000)
+    bus.publish(KEYS.question, encode(NoQuestion(session="s2", seq=0, stamp_ns=1, demo=0,
+                                                 step=0, reason="passive")))  # wrong session
     inbox.drain(capture)
-    assert [e.key for e in decoded(bus, "error")] == [KEYS.question, KEYS.model]
+    errors = decoded(bus, "error")
+    assert [e.key for e in errors] == [KEYS.question] * 3
+    assert [e.code for e in errors] == ["malformed", "malformed", "session_mismatch"]
     assert capture.waiting and len(actions_of(bus)) == 1
 
 
@@ -695,10 +707,10 @@ def test_terminal_capture_reads_actions_end_and_quit(task):
     assert capture.finished and capture.demo == 2
     assert [(a.demo, a.action) for a in actions_of(bus)] == [
         (0, "bread"), (0, "butter"), (0, "serve"), (1, "mayo")]
-    assert [(type(m).__name__, m.demo, getattr(m, "actions", None))
+    assert [(type(m).__name__, getattr(m, "demo", None), getattr(m, "actions", None))
             for m in decoded(bus, "demo")] == [
         ("DemoStarted", 0, None), ("DemoEnded", 0, 3), ("DemoStarted", 1, None),
-        ("DemoEnded", 1, 1)]
+        ("DemoEnded", 1, 1), ("SessionEnded", None, None)]
     shown = out.getvalue()
     assert "1. Bread (bread)" in shown and "'nonsense' is not an action" in shown
     assert "nothing demonstrated yet" in shown  # the second "end" of a row
@@ -792,6 +804,6 @@ def test_mains_build_their_configs_from_arguments(task, user):
     )
     config = capture_main.config_from_args(args, ROBOT)
     assert (config.session, config.demonstrations, config.turn_timeout_s) == ("s7", 2, 5.0)
-    args.turn_timeout = 0.0
+    args.turn_timeout = -1.0
     with pytest.raises(ValueError, match="turn_timeout_s"):
         capture_main.config_from_args(args, ROBOT)

@@ -35,6 +35,7 @@ from taskpref.schemas.messages import (
     QuestionAsked,
     QuestionExpired,
     SessionConfigured,
+    TurnEnded,
     encode,
 )
 from taskpref.services.bus import MemoryBus, MessageWriter
@@ -95,6 +96,8 @@ class Rig:
         self.dialogue = MessageWriter(self.bus)
         self.teacher: DeterministicTeacher | None = None
         self.configured: list[SessionConfigured] = []  # kept apart from the other outputs
+        self.turn_ends: list[TurnEnded] = []  # kept apart too (tested on their own)
+        self.all_outputs: list[Message] = []
         self.start_service()
 
     def start_service(self) -> LearnerService:
@@ -137,12 +140,15 @@ class Rig:
         return self.new_outputs()
 
     def new_outputs(self) -> list[Message]:
-        """What the learner published since the last call, SessionConfigured put aside."""
+        """What the learner published since the last call, SessionConfigured and TurnEnded
+        put aside (`all_outputs` keeps them)."""
         fresh = self.bus.published[self._mark:]
         self._mark = len(self.bus.published)
         out = [decode(k, p) for k, p in fresh if k.rsplit("/", 1)[1] in OUTPUT_CHANNELS]
+        self.all_outputs += out
         self.configured += [m for m in out if isinstance(m, SessionConfigured)]
-        return [m for m in out if not isinstance(m, SessionConfigured)]
+        self.turn_ends += [m for m in out if isinstance(m, TurnEnded)]
+        return [m for m in out if not isinstance(m, SessionConfigured | TurnEnded)]
 
     # -- a virtual teacher answering over the bus -----------------------------------------
 
@@ -347,14 +353,17 @@ def test_a_zero_timeout_never_expires():
 def _bad_inputs(rig: Rig, ham_action: tuple[str, bytes], q3: QuestionAsked):
     """name -> (key, payload, error session, words in the reason)."""
     k = rig.key
-    good = ActionObserved(session="s1", seq=99, stamp_ns=1, demo=0, step=3, action="cheese")
+    capture, dialogue = rig.capture.epoch, rig.dialogue.epoch
+    good = ActionObserved(session="s1", seq=99, stamp_ns=1, epoch=capture, demo=0, step=3,
+                          action="cheese")
     wrong_answer = next(a for a in ("yes", "either") if a not in {o.answer for o in q3.options})
     return {
         "garbage": (k("s1", "action"), b"\x00\xffgarbage", "s1", "malformed"),
         "not json object": (k("s1", "answer"), b"[1, 2]", "s1", "AnswerGiven"),
         "wrong type for the key": (
             k("s1", "action"),
-            encode(AnswerGiven(session="s1", seq=99, stamp_ns=1, question_id="q3", answer="no")),
+            encode(AnswerGiven(session="s1", seq=99, stamp_ns=1, epoch=dialogue,
+                               question_id="q3", answer="no")),
             "s1", "$.type",
         ),
         "action on the demo key": (k("s1", "demo"), encode(good), "s1", "$.type"),
@@ -375,24 +384,25 @@ def _bad_inputs(rig: Rig, ham_action: tuple[str, bytes], q3: QuestionAsked):
         ),
         "answer the question does not accept": (
             k("s1", "answer"),
-            encode(AnswerGiven(session="s1", seq=99, stamp_ns=1, question_id="q3",
+            encode(AnswerGiven(session="s1", seq=99, stamp_ns=1, epoch=dialogue, question_id="q3",
                                answer=wrong_answer)),
             "s1", f"got {wrong_answer!r}",
         ),
         "unknown question": (
             k("s1", "answer"),
-            encode(AnswerGiven(session="s1", seq=99, stamp_ns=1, question_id="q77", answer="no")),
+            encode(AnswerGiven(session="s1", seq=99, stamp_ns=1, epoch=dialogue,
+                               question_id="q77", answer="no")),
             "s1", "unknown question 'q77'",
         ),
         "expired question": (
             k("s1", "answer"),
-            encode(AnswerGiven(session="s1", seq=99, stamp_ns=1, question_id="q1",
+            encode(AnswerGiven(session="s1", seq=99, stamp_ns=1, epoch=dialogue, question_id="q1",
                                answer="either")),
             "s1", "'q1' has expired",
         ),
         "already answered question": (
             k("s1", "answer"),
-            encode(AnswerGiven(session="s1", seq=99, stamp_ns=1, question_id="q2",
+            encode(AnswerGiven(session="s1", seq=99, stamp_ns=1, epoch=dialogue, question_id="q2",
                                answer="either")),
             "s1", "'q2' was already answered",
         ),
@@ -582,8 +592,10 @@ def test_a_snapshot_holds_the_session_and_is_written_atomically(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["s1.json"]  # no temporary left
     assert snap.session == "s1" and snap.task == "sandwich" and snap.previous == "bread"
     assert snap.pending.question_id == "q1" and snap.questions_asked == 1
-    assert snap.seen == {"demo": 0, "action": 0} and snap.sent == {"config": 1, "question": 1,
-                                                                    "model": 1, "error": 0}
+    epoch = rig.capture.epoch
+    assert snap.windows == {"demo": {"": (epoch, 0)}, "action": {"": (epoch, 0)}}
+    assert snap.sent == {"config": 1, "question": 1, "model": 1, "error": 0}
+    assert snap.turn_open and snap.demo_open and snap.actions == 1  # q1 is pending
     assert snap.start_alpha[TASK.index("bread")] == 2.0
     assert snap.config["seed"] == 9 and snap.rng.spawn_key[-1] == 0
 
@@ -676,7 +688,7 @@ def test_the_explain_and_status_queryables_answer():
     assert status["uptime_s"] == 12.5
     (s1,) = status["sessions"]
     assert s1 == {"session": "s1", "demo": 4, "step": 0, "questions_asked": asked,
-                  "pending": pending.question_id}
+                  "pending": pending.question_id, "finished": False}
     assert status["questions_asked"] == asked
     assert status["pending_questions"] == [{"session": "s1", "question_id": pending.question_id,
                                             "age_s": 12.5}]
@@ -800,7 +812,7 @@ def test_the_process_announces_itself_only_after_subscribing(tmp_path):
     config = LearnerConfig(robot=ROBOT, snapshot_dir=tmp_path)
     learner_main.run_on_bus(bus, TASK, config, stop)
     kinds = [kind for kind, _ in bus.calls]
-    assert kinds == ["subscribe"] * 3 + ["serve"] * 3 + ["alive"]
+    assert kinds == ["subscribe"] * 3 + ["serve"] * 4 + ["alive"]
     assert bus.tokens == {"taskpref/nemo/alive/learner"}
     assert {k for kind, k in bus.calls if kind == "subscribe"} == {
         "taskpref/nemo/*/demo", "taskpref/nemo/*/action", "taskpref/nemo/*/answer"}

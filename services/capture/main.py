@@ -4,8 +4,9 @@
     taskpref capture --session s2 --user deploy/users/deli.toml --seed 4 --demos 10
     taskpref capture --session s3 --source terminal       # a person types the actions
 
-Starts once the learner and the dialogue are up (--wait-for), and exits 0 when every
-demonstration is published, 1 if the learner stops taking its turns.
+Starts once the learner and the dialogue are up (--wait-for), continues the session where
+the learner has it (run it again with the same options after a crash), and exits 0 when
+every demonstration is published, 1 if a turn outlasts --turn-timeout (no limit by default).
 """
 
 from __future__ import annotations
@@ -47,13 +48,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--demos", type=int, default=3, help="demonstrations in the session")
     g.add_argument("--no-wait", dest="wait_for_learner", action="store_false",
                    help="publish actions without waiting for the learner's turns")
-    g.add_argument("--turn-timeout", type=float, default=30.0,
-                   help="seconds a learner's turn may take (default 30)")
+    g.add_argument("--turn-timeout", type=float, default=0.0,
+                   help="seconds a learner's turn may take, answer included; 0 (default):"
+                   " as long as it takes")
     g.add_argument("--wait-for", default="learner,dialogue",
                    help="comma-separated services whose liveliness tokens must be up before"
                    " the first action ('' for none)")
-    g.add_argument("--peer-timeout", type=float, default=30.0,
-                   help="seconds to wait for them (default 30)")
+    g.add_argument("--peer-timeout", type=float, default=0.0,
+                   help="seconds to wait for them; 0 (default): until they come")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -129,15 +131,21 @@ def wait_for_peers(
 
     wait(keys, timeout_s) is the runtime's wait_for_liveliness (TimeoutError naming the keys
     missing); it is called in slices so that a stop signal is heard within `slice_s`.
+    timeout_s <= 0: no limit (a line in the log every 30 s says who is awaited).
     """
     if not keys:
         return None
-    deadline = time.monotonic() + timeout_s
+    start = time.monotonic()
+    deadline = start + timeout_s if timeout_s > 0 else float("inf")
+    said = start
     while True:
         try:
             wait(keys, max(0.05, min(slice_s, deadline - time.monotonic())))
             return None
         except TimeoutError as exc:
+            if time.monotonic() - said >= 30.0:
+                said = time.monotonic()
+                log.info("%s: still waiting for %s", SERVICE, str(exc).rpartition(" on: ")[2])
             if stop.is_set() or time.monotonic() >= deadline:
                 _, on, missing = str(exc).rpartition(" on: ")  # the runtime names the keys
                 return f"no liveliness token after {timeout_s:g} s on: {missing}" if on else (

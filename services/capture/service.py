@@ -1,31 +1,27 @@
 """The capture service's logic: the action stream of one session's demonstrations.
 
 Produces, for one robot and session:
-    taskpref/<robot>/<session>/demo     DemoStarted | DemoEnded
+    taskpref/<robot>/<session>/demo     DemoStarted | DemoEnded | SessionEnded
     taskpref/<robot>/<session>/action   ActionObserved
-    taskpref/<robot>/<session>/error    ErrorReported   (an input it rejected, a learner gone quiet)
-Consumes, to pace the actions by the learner's turn:
-    .../question  QuestionAsked | NoQuestion | QuestionExpired   (learner)
-    .../model     ModelUpdated                                  (learner)
-    .../answer    AnswerGiven: an "I don't know" ends the turn (the learner updates nothing)
-    .../error     ErrorReported by another service about that answer ends the turn too
+    taskpref/<robot>/<session>/error    ErrorReported   (an input it rejected)
+Consumes, to pace the actions by the learner's turns:
+    .../question  TurnEnded (and QuestionAsked, for the log)             (learner)
 
-After each action the learner takes its turn: NoQuestion for that step, or QuestionAsked for
-it followed by ModelUpdated(cause="answer") or QuestionExpired for that question (or, after
-its answer, "I don't know" or the learner's error report on the answer key). The next
-action is published only when the turn is over (with `wait_for_learner`); a turn longer than
-`turn_timeout_s` is reported and stops the capture. When every demonstration is done,
-`finished` is set.
+After each action the learner takes its turn, and ends it with TurnEnded for that demo and
+step; with `wait_for_learner` the next action goes out only then. Waiting has no time limit
+by default (a person may think as long as they like; `turn_timeout_s` sets one). When every
+demonstration is published the capture says SessionEnded and waits, a few seconds at most,
+for the learner to have taken it; then `finished` is set.
 
-A turn survives a restart of the learner. The process feeds the learner's liveliness token
-coming up (taskpref/<robot>/alive/learner, an empty payload) to `on_message`; if a turn is in
-flight, the capture asks the learner's rpc/status which messages of the session it has
-accepted and publishes again, byte for byte, what it lacks of the turn: the demo messages and
-the action published since the last turn ended, and the answer the dialogue gave to the
-turn's question (relayed, as received; held back until the learner has asked that question
-again, so that it never arrives before the action it answers). Messages of one turn that
-arrive out of order over different keys (a model update before its question) end the turn
-all the same.
+Restarts, on either side. A capture started for a session the learner knows continues it
+where it stands (rpc/session: the demonstration, the step, whether a turn is open): a
+virtual user's demonstrations are skipped up to there, so the session comes out as if the
+capture had never stopped, and a session that already has its demonstrations is done at
+once. While it waits, the capture asks the learner where the session stands when the
+learner's liveliness token comes up again (a restart) and every `poll_s` seconds (a lost
+message): it takes a TurnEnded it missed from the reply, and publishes again, byte for byte,
+what the learner lacks of what it sent since the last turn ended (the learner says the last
+sequence number it took from this capture per channel).
 
 Actions come from an `ActionSource`: `VirtualActions` (a virtual user's demonstrations, see
 `demonstrations`) or `TerminalActions` (a person types them, one per line).
@@ -54,20 +50,17 @@ from taskpref.schemas.keys import (
 )
 from taskpref.schemas.messages import (
     ActionObserved,
-    AnswerGiven,
     DemoEnded,
     DemoStarted,
-    ErrorReported,
+    ErrorCode,
     Message,
-    ModelUpdated,
-    NoQuestion,
     QuestionAsked,
-    QuestionExpired,
+    SessionEnded,
+    TurnEnded,
     encode,
 )
 from taskpref.services.bus import Bus, MessageWriter
 from taskpref.services.dialogue.answerers import LineReader, seed_streams
-from taskpref.services.learner.core.questions import DONT_KNOW
 from taskpref.services.learner.core.task import Task
 from taskpref.services.learner.core.virtual_users import VirtualUser
 
@@ -117,14 +110,27 @@ class ActionSource(Protocol):
         """The capture is ready for the action `step` of `demo` (a person may be told)."""
         ...
 
+    def skip_to(self, demo: int, step: int) -> None:
+        """The session resumes at action `step` of `demo`: what comes before is done."""
+        ...
+
 
 class VirtualActions:
     """Plays given demonstrations: their actions, END after each, then QUIT."""
 
     def __init__(self, demos: list[list[int]]):
+        self._demos = demos
         self._items: list[int | Signal] = [x for demo in demos for x in (*demo, Signal.END)]
         self._items.append(Signal.QUIT)
         self._next = 0
+
+    def skip_to(self, demo: int, step: int) -> None:
+        """Continue at action `step` of demonstration `demo` (a resumed session)."""
+        if demo >= len(self._demos):
+            self._next = len(self._items) - 1  # QUIT
+            return
+        before = sum(len(d) + 1 for d in self._demos[:demo])  # each with its END
+        self._next = before + min(step, len(self._demos[demo]))
 
     def next(self) -> int | Signal:
         item = self._items[min(self._next, len(self._items) - 1)]
@@ -193,6 +199,10 @@ class TerminalActions:
         self._print(f"{line.strip()!r} is not an action; type 1-{self.task.k}, 'end' or 'quit'")
         return None
 
+    def skip_to(self, demo: int, step: int) -> None:
+        """A resumed session: the person goes on from there (nothing to skip)."""
+        self._performed = step
+
     def prompt(self, demo: int, step: int) -> None:
         if not self._shown:
             self._shown = True
@@ -218,7 +228,10 @@ class CaptureConfig:
     source: "virtual" (`user`'s demonstrations drawn from `seed`) or "terminal".
     demonstrations: how many demonstrations the session has.
     wait_for_learner: publish the next action only after the learner's turn is over.
-    turn_timeout_s: longest a turn may take before the capture reports it and stops.
+    turn_timeout_s: longest a turn may take before the capture reports it and stops; 0 (the
+                    default) waits as long as it takes.
+    poll_s: while waiting, how often to ask the learner where the session stands.
+    end_wait_s: how long to wait at the end for the learner to have taken SessionEnded.
     """
 
     robot: str
@@ -229,7 +242,9 @@ class CaptureConfig:
     seed: int = 0
     demonstrations: int = 3
     wait_for_learner: bool = True
-    turn_timeout_s: float = 30.0
+    turn_timeout_s: float = 0.0
+    poll_s: float = 5.0
+    end_wait_s: float = 10.0
 
     def __post_init__(self):
         check_name("robot", self.robot)
@@ -244,18 +259,21 @@ class CaptureConfig:
             raise ValueError(f"seed must be >= 0, got {self.seed}")
         if self.demonstrations < 1:
             raise ValueError(f"demonstrations must be >= 1, got {self.demonstrations}")
-        if not self.turn_timeout_s > 0:
-            raise ValueError(f"turn_timeout_s must be > 0, got {self.turn_timeout_s}")
+        if not self.turn_timeout_s >= 0:
+            raise ValueError(f"turn_timeout_s must be >= 0 (0: no limit), got"
+                             f" {self.turn_timeout_s}")
+        for name in ("poll_s", "end_wait_s"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
 
     def describe(self) -> str:
         """One line for the log."""
         who = "typed at the terminal"
         if self.source == "virtual":
             who = f"of virtual user {self.user.name!r}, seed {self.seed}"
-        pace = (
-            f"waiting up to {self.turn_timeout_s:g} s for the learner's turn"
-            if self.wait_for_learner else "not waiting for the learner"
-        )
+        limit = f"up to {self.turn_timeout_s:g} s" if self.turn_timeout_s else "without a limit"
+        pace = (f"waiting {limit} for the learner's turns" if self.wait_for_learner
+                else "not waiting for the learner")
         return (
             f"robot {self.robot!r}, session {self.session!r}, task {self.task.name!r},"
             f" {self.demonstrations} demonstrations {who}, {pace}"
@@ -268,19 +286,19 @@ class _Turn:
 
     demo: int
     step: int
-    deadline_s: float
+    since_s: float
     question_id: str | None = None
-    answered: bool = False
 
 
 class CaptureService:
     """The capture's state, driven one message at a time by one worker thread.
 
-    `start()` publishes the first action; every incoming message (and `tick`) then decides
-    whether the next one goes out. `done` when `finished` (every demonstration published)
-    or `failed` (the reason it stopped early).
+    `start()` resumes the session where the learner has it and publishes the first action;
+    every incoming message (and `tick`) then decides whether the next one goes out. `done`
+    when `finished` (every demonstration published and the end taken) or `failed` (the
+    reason it stopped early).
     actions: defaults to the virtual user's `demonstrations(...)`.
-    clock:   monotonic seconds, for the turn deadline.
+    clock:   monotonic seconds, for the turn deadline and the polls.
     """
 
     def __init__(
@@ -301,8 +319,7 @@ class CaptureService:
                 demonstrations(config.task, config.user, config.seed, config.demonstrations)
             )
         self.actions = actions
-        self.writer = MessageWriter(bus)
-        self.errors = self.writer  # one numbering per key, errors included
+        self.writer = MessageWriter(bus, publisher=SERVICE)
         self.clock = clock
         self.started = False
         self.finished = False
@@ -312,13 +329,11 @@ class CaptureService:
         self._open = False  # a demonstration is started and not ended
         self._turn: _Turn | None = None
         self._prompted = False
+        self._ending_since: float | None = None  # SessionEnded published, not yet confirmed
+        self._polled_s = 0.0
         self.learner_alive_key = alive_key(config.robot, LEARNER)
-        # What a restarted learner may lack of the turn in flight (see the module doc):
+        # What the learner may lack: everything sent since its last TurnEnded.
         self._in_flight: list[tuple[str, str, int, bytes]] = []  # key, channel, seq, payload
-        self._answers: dict[str, tuple[str, int, bytes, str]] = {}  # qid -> key, seq, payload,
-        # answer
-        self._ended: set[str] = set()  # questions whose end came before their question
-        self._relay_answer = False  # relay the answer once the question is asked again
 
     @property
     def done(self) -> bool:
@@ -330,162 +345,177 @@ class CaptureService:
         return self._turn is not None
 
     def subscriptions(self) -> list[str]:
-        return [self.keys.question, self.keys.model, self.keys.answer, self.keys.error]
+        return [self.keys.question]
 
     # -- the worker's entry points ----------------------------------------------------------
 
     def start(self) -> None:
-        """Publish the first action (and with no waiting, every action available)."""
-        if not self.started:
-            self.started = True
-            self._advance()
+        """Resume the session where the learner has it; publish the first action (and with
+        no waiting, every action available)."""
+        if self.started:
+            return
+        self.started = True
+        if self.config.wait_for_learner:
+            self._resume(self._learner_state())
+        self._advance()
 
     def on_message(self, key: str, payload: bytes) -> None:
         if key == self.learner_alive_key:
-            self._learner_back()
+            self._check_learner("its liveliness token came up again")
             return
         try:
             _, session, channel = parse_channel_key(key)
         except ValueError as exc:
-            self._report(key, str(exc))
+            self._report(key, str(exc), ErrorCode.BAD_KEY)
             return
         if session != self.config.session:
             return
         try:
             message = decoder_for(channel).decode(payload)
-        except msgspec.DecodeError as exc:
-            self._report(key, f"not a {channel} message: {exc}")
+        except (msgspec.DecodeError, msgspec.ValidationError, RecursionError) as exc:
+            self._report(key, f"not a {channel} message: {exc}", ErrorCode.MALFORMED)
             return
         if message.session != session:
-            self._report(key, f"message of session {message.session!r} on this key")
+            self._report(key, f"message of session {message.session!r} on this key",
+                         ErrorCode.SESSION_MISMATCH)
             return
-        if isinstance(message, AnswerGiven):
-            self._answers[message.question_id] = (key, message.seq, payload, message.answer)
-        if self._turn is not None and self._ends_turn(message, self._turn):
-            self._turn_over()
-            self._advance()
+        self._on_learner(message)
 
     def tick(self, now_s: float) -> None:
         if not self.started or self.done:
             return
-        if self._turn is not None:
-            if now_s >= self._turn.deadline_s:
-                t = self._turn
-                waiting_for = (
-                    f"the answer to question {t.question_id!r}" if t.question_id
-                    else "a question or no-question"
-                )
-                self._report(
-                    self.keys.action,
-                    f"the learner's turn after demonstration {t.demo} step {t.step} took"
-                    f" over {self.config.turn_timeout_s:g} s (waiting for {waiting_for});"
-                    " capture stopped",
-                )
-                self.failed = "the learner did not take its turn in time"
-                self._turn_over()
+        if self._ending_since is not None:
+            if now_s - self._polled_s >= 1.0:
+                self._polled_s = now_s
+                self._check_learner(None)
+            if not self.finished and now_s - self._ending_since >= self.config.end_wait_s:
+                log.warning("%s: the learner has not confirmed the end of session %s after"
+                            " %g s; stopping all the same", SERVICE, self.config.session,
+                            self.config.end_wait_s)
+                self.finished = True
             return
-        self._advance()  # a person may have typed the next action
+        t = self._turn
+        if t is None:
+            self._advance()  # a person may have typed the next action
+            return
+        limit = self.config.turn_timeout_s
+        if limit and now_s - t.since_s >= limit:
+            waiting_for = (f"the answer to question {t.question_id!r}" if t.question_id
+                           else "a question or no-question")
+            self._report(self.keys.action,
+                         f"the learner's turn after demonstration {t.demo} step {t.step} took"
+                         f" over {limit:g} s (waiting for {waiting_for}); capture stopped",
+                         ErrorCode.INTERNAL)
+            self.failed = "the learner did not end its turn within --turn-timeout"
+            self._turn = None
+        elif now_s - self._polled_s >= self.config.poll_s:
+            self._polled_s = now_s
+            self._check_learner(None)
 
     # -- the turn ----------------------------------------------------------------------------
 
-    def _ends_turn(self, message, turn: _Turn) -> bool:
-        """Whether `message` ends the turn (and note the question it asks and its answer)."""
+    def _on_learner(self, message: Message) -> None:
+        t = self._turn
+        if t is None:
+            return
         match message:
-            case NoQuestion(demo=d, step=s) if (d, s) == (turn.demo, turn.step):
-                return True
-            case QuestionAsked(demo=d, step=s, question_id=qid) if (d, s) == (
-                turn.demo, turn.step
-            ):
-                turn.question_id = qid
-                if self._relay_answer and qid in self._answers:
-                    self._relay_answer = False
-                    key, _, payload, _ = self._answers[qid]
-                    log.info("%s: relaying the answer to %s to the restarted learner",
-                             SERVICE, qid)
-                    self.writer.bus.publish(key, payload)
-                if qid in self._answers:  # the answer overtook its question
-                    turn.answered = True
-                    if self._answers[qid][3] == DONT_KNOW:
-                        return True
-                return qid in self._ended  # its end overtook it
-            case ModelUpdated(cause="answer", question_id=qid) if qid is not None:
-                if qid == turn.question_id:
-                    return True
-                self._ended.add(qid)
-            case QuestionExpired(question_id=qid):
-                if qid == turn.question_id:
-                    return True
-                self._ended.add(qid)
-            case AnswerGiven(question_id=qid, answer=answer) if qid == turn.question_id:
-                turn.answered = True
-                return answer == DONT_KNOW
-            case ErrorReported(service=service, key=key, reason=reason) if turn.answered and (
-                service != SERVICE and key == self.keys.answer
-            ):
-                if reason.startswith("duplicate"):
-                    return False  # an old answer again (a restarted learner's recovery)
-                if "unknown question" in reason:
-                    # A restarted learner got the answer before the action it answers: it
-                    # will ask the question again, and then the answer is relayed to it.
-                    self._relay_answer = True
-                    return False
-                return True  # the answer was rejected or not folded in: no update will come
-        return False
+            case QuestionAsked(demo=d, step=s, question_id=qid) if (d, s) == (t.demo, t.step):
+                t.question_id = qid
+            case TurnEnded(demo=d, step=s) if (d, s) == (t.demo, t.step):
+                self._turn_over()
+                self._advance()
 
     def _turn_over(self) -> None:
         self._turn = None
         self._in_flight.clear()
-        self._answers.clear()
-        self._ended.clear()
-        self._relay_answer = False
 
-    def _sent(self, key: str, channel: str, message: Message) -> None:
-        self._in_flight.append((key, channel, message.seq, encode(message)))
+    def _sent(self, channel: str, message: Message) -> None:
+        self._in_flight.append((getattr(self.keys, channel), channel, message.seq,
+                                encode(message)))
 
-    def _learner_back(self) -> None:
-        """The learner's token came up: give it again what it lacks of the turn in flight."""
-        turn = self._turn
-        if turn is None or self.done:
-            return
-        seen = self._learner_seen()
-        lacks = [(key, payload) for key, channel, seq, payload in self._in_flight
-                 if seen is None or seq > seen.get(channel, -1)]
-        for key, payload in lacks:
-            self.writer.bus.publish(key, payload)
-        answer = self._answers.get(turn.question_id) if turn.question_id else None
-        relay = answer is not None and (seen is None or answer[1] > seen.get("answer", -1))
-        if relay and seen is not None and not lacks:
-            self.writer.bus.publish(answer[0], answer[2])  # its question is pending there
-        else:
-            self._relay_answer = relay  # after the learner has asked the question again
-        turn.deadline_s = self.clock() + self.config.turn_timeout_s
-        log.warning(
-            "%s: the learner is back during the turn after demonstration %d step %d;"
-            " published again %d message(s) it lacked%s", SERVICE, turn.demo, turn.step,
-            len(lacks) + (relay and not self._relay_answer),
-            " (its last accepted: unknown)" if seen is None else "",
-        )
-
-    def _learner_seen(self) -> dict[str, int] | None:
-        """The learner's last accepted sequence number per input channel of this session
-        (rpc/status "seen"; {} for a session it does not know), None if it does not say."""
+    def _learner_state(self) -> dict | None:
+        """The learner's rpc/session reply for this session ({} if it does not know it),
+        None if no learner answered."""
+        selector = f"{rpc_key(self.config.robot, 'session')}?session={self.config.session}"
         try:
-            replies = self.writer.bus.query(rpc_key(self.config.robot, "status"), timeout_s=2.0)
-        except Exception as exc:  # no reply: every message in flight goes again
-            log.warning("%s: rpc/status: %s", SERVICE, exc)
+            replies = self.writer.bus.query(selector, timeout_s=2.0)
+        except Exception as exc:  # no reply: the caller goes on as if it had none
+            log.warning("%s: rpc/session: %s", SERVICE, exc)
             return None
         for _, payload in replies:
             try:
-                seen = json.loads(payload).get("seen")
-            except (ValueError, AttributeError):
+                state = json.loads(payload)
+            except ValueError:
                 continue
-            if isinstance(seen, dict):
-                return {str(c): int(n) for c, n in seen.get(self.config.session, {}).items()}
+            if isinstance(state, dict):
+                return {} if "error" in state else state
         return None
+
+    def _resume(self, state: dict | None) -> None:
+        """Continue a session the learner already has (state: its rpc/session reply)."""
+        if not state:
+            return
+        c = self.config
+        if state.get("demo_open"):
+            demo, step = int(state["demo"]), int(state["actions"])
+        elif int(state.get("demos_ended", 0)) > 0:
+            demo, step = int(state["demo"]) + 1, 0
+        else:
+            return  # known, but nothing demonstrated yet
+        self.demo, self.step, self._open = demo, step, bool(state.get("demo_open"))
+        if demo >= c.demonstrations and not self._open:
+            log.info("%s: session %s already has its %d demonstrations; nothing to do",
+                     SERVICE, c.session, demo)
+            if state.get("finished"):
+                self.finished = True
+            else:
+                self._end_session()  # the end itself was not taken
+            return
+        self.actions.skip_to(demo, step)
+        if state.get("turn_open"):
+            self._turn = _Turn(demo, int(state["step"]), self.clock())
+            turn_end = state.get("turn_end") or {}
+            if (turn_end.get("demo"), turn_end.get("step")) == (demo, int(state["step"])):
+                self._turn = None
+        log.info("%s: session %s resumes at demonstration %d, action %d%s", SERVICE, c.session,
+                 demo + 1, step + 1, " (waiting for the learner's turn)" if self._turn else "")
+
+    def _check_learner(self, why: str | None) -> None:
+        """Ask the learner where the session stands: take a turn end it missed, give it again
+        what it lacks, notice the end of the session taken."""
+        if self.done or (self._turn is None and self._ending_since is None):
+            return
+        state = self._learner_state()
+        if state is None:
+            return
+        lacks = self._lacking(state.get("streams", {}))
+        for key, payload in lacks:
+            self.writer.bus.publish(key, payload)
+        if why is not None or lacks:
+            log.warning("%s: the learner %s; published again %d message(s) it lacked", SERVICE,
+                        why or "lacked messages", len(lacks))
+        if self._ending_since is not None:
+            if (state.get("finished") or not state) and not lacks:
+                self.finished = True  # taken (or the session is unknown: nothing to end)
+            return
+        t, end = self._turn, state.get("turn_end") or {}
+        if t is not None and not lacks and (end.get("demo"), end.get("step")) == (t.demo, t.step):
+            log.warning("%s: the end of the turn after demonstration %d step %d did not arrive;"
+                        " taken from the learner's state", SERVICE, t.demo, t.step)
+            self._turn_over()
+            self._advance()
+
+    def _lacking(self, streams: dict) -> list[tuple[str, bytes]]:
+        out = []
+        for key, channel, seq, payload in self._in_flight:
+            taken = streams.get(channel, {}).get(SERVICE) or {}
+            if taken.get("epoch") != self.writer.epoch or int(taken.get("seq", -1)) < seq:
+                out.append((key, payload))
+        return out
 
     def _advance(self) -> None:
         """Publish what the source has until a turn must be waited for, or nothing is left."""
-        while self._turn is None and not self.done:
+        while self._turn is None and not self.done and self._ending_since is None:
             if not self._prompted:
                 self._prompted = True
                 self.actions.prompt(self.demo, self.step)
@@ -498,7 +528,7 @@ class CaptureService:
             elif item is Signal.QUIT:
                 if self._open:
                     self._end_demo()
-                self.finished = True
+                self._end_session()
             else:
                 self._publish_action(item)
 
@@ -507,20 +537,21 @@ class CaptureService:
         if not self._open:
             self._open = True
             self.step = 0
-            self._sent(self.keys.demo, "demo",
-                       self.writer.send(self.keys.demo, DemoStarted, session, demo=self.demo))
-        self._sent(self.keys.action, "action", self.writer.send(
+            self._sent("demo", self.writer.send(self.keys.demo, DemoStarted, session,
+                                                demo=self.demo))
+        self._sent("action", self.writer.send(
             self.keys.action, ActionObserved, session,
             demo=self.demo, step=self.step, action=self.task.ids[action],
         ))
         if c.wait_for_learner:
-            self._turn = _Turn(self.demo, self.step, self.clock() + c.turn_timeout_s)
+            self._turn = _Turn(self.demo, self.step, self.clock())
+            self._polled_s = self.clock()
         self.step += 1
 
     def _end_demo(self) -> None:
         if not self._open:
             return  # "end" with nothing demonstrated: nothing to end
-        self._sent(self.keys.demo, "demo", self.writer.send(
+        self._sent("demo", self.writer.send(
             self.keys.demo, DemoEnded, self.config.session, demo=self.demo, actions=self.step
         ))
         log.info("demonstration %d of %d done: %d actions",
@@ -529,9 +560,24 @@ class CaptureService:
         self.demo += 1
         self.step = 0
         if self.demo >= self.config.demonstrations:
-            self.finished = True
+            self._end_session()
 
-    def _report(self, key: str, reason: str) -> None:
+    def _end_session(self) -> None:
+        if self._ending_since is not None or self.finished:
+            return
+        self._sent("demo", self.writer.send(self.keys.demo, SessionEnded, self.config.session,
+                                            demos=self.demo))
+        if not self.config.wait_for_learner:
+            self.finished = True
+            return
+        self._ending_since = self._polled_s = self.clock()
+        state = self._learner_state()
+        if state is None:  # no learner answers: nobody to confirm the end to
+            self.finished = True
+        else:
+            self._check_learner(None)
+
+    def _report(self, key: str, reason: str, code: ErrorCode) -> None:
         """The one place an error is handled: one ErrorReported, one log line."""
         log.warning("%s: %s: %s", SERVICE, key, reason)
-        self.errors.error(self.keys.error, self.config.session, SERVICE, key, reason)
+        self.writer.error(self.keys.error, self.config.session, SERVICE, key, reason, code)

@@ -107,7 +107,7 @@ def run(args: argparse.Namespace) -> int:
         service = DashboardService(options.robot, Dashboard(view.recording, truth))
         token = alive_key(options.robot, SERVICE)
         run_service(bus, service, service.subscriptions(), stop.event,
-                    on_ready=lambda: bus.alive(token))
+                    on_ready=lambda: bus.alive(token), ordered=True)
         log.info("%s: stopping after %d messages of %d sessions", SERVICE,
                  service.dashboard.received, len(service.dashboard.sessions))
     return 0

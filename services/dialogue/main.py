@@ -20,7 +20,7 @@ from taskpref.schemas.files import default_task_path, default_user_paths, load_t
 from taskpref.schemas.keys import alive_key, rpc_key
 from taskpref.services.bus import Bus
 from taskpref.services.learner.core.experiment import TeacherConfig
-from taskpref.services.worker import run_service
+from taskpref.services.worker import Inbox, run_service
 
 from .answerers import LineReader, TerminalAnswerer, VirtualTeacher
 from .service import ANSWERERS, SERVICE, DialogueConfig, DialogueService
@@ -105,9 +105,21 @@ def make_answerer(config: DialogueConfig) -> VirtualTeacher | TerminalAnswerer:
 def serve(
     bus: Bus, service: DialogueService, token: str, stop: threading.Event, *, tick_s: float = 0.05
 ) -> None:
-    """Subscribe, then declare the liveliness token, then handle messages until `stop`."""
-    run_service(bus, service, service.subscriptions(), stop, tick_s=tick_s,
-                on_ready=lambda: bus.alive(token))
+    """Subscribe, then declare the liveliness token, ask the questions pending now, then
+    handle messages until `stop`. The learner's token coming up again (a restart) reaches
+    the service as a message on its key."""
+    inbox = Inbox()
+
+    def ready() -> None:
+        watch = getattr(bus, "watch_liveliness", None)
+        if watch is not None:  # Zenoh; the in-memory bus of tests has no liveliness events
+            watch(service.learner_alive_key,
+                  lambda key, alive: inbox.put(key, b"") if alive else None, history=False)
+        bus.alive(token)
+        service.start()
+
+    run_service(bus, service, service.subscriptions(), stop, tick_s=tick_s, on_ready=ready,
+                inbox=inbox)
 
 
 def _configure_logging() -> None:

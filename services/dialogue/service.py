@@ -1,19 +1,25 @@
 """The dialogue service's logic: speak each question, collect its answer, say the feedback.
 
 Consumes, for every session of one robot:
-    taskpref/<robot>/*/question   QuestionAsked | NoQuestion | QuestionExpired   (learner)
-    taskpref/<robot>/*/model      ModelUpdated                                  (learner)
+    taskpref/<robot>/*/question   QuestionAsked | NoQuestion | QuestionExpired | TurnEnded
+                                  (learner)
 Produces:
     taskpref/<robot>/<session>/speech   Utterance      what the robot says
     taskpref/<robot>/<session>/answer   AnswerGiven    the answer (source "virtual"/"terminal")
     taskpref/<robot>/<session>/error    ErrorReported  an input it rejected
 
 Per question: Utterance(role="question") and the answerer is asked; its answer goes out as
-AnswerGiven while the question is still open. The learner then publishes
-ModelUpdated(cause="answer") for it, and the robot says SPEC 6's line: an "expected" line iff
-the answer is the QuestionAsked's `expected`. "I don't know" gets the apology at once (the
-learner publishes no model update for it). QuestionExpired closes a question: an answer that
-comes later is not sent. NoQuestion's line, if any, is said (role="no_question").
+AnswerGiven while the question is still open. The learner ends the turn with TurnEnded: on
+"answered" the robot says its feedback line (an "expected" line iff the answer was the one
+the learner found most likely); "I don't know" gets the apology at once. QuestionExpired or
+any other end closes a question: an answer that comes later is not sent. NoQuestion's line,
+if any, is said (role="no_question").
+
+Restarts, on either side. A dialogue that starts asks the learner for the questions pending
+now (rpc/status, rpc/session) and asks them, so a question survives a dialogue's restart.
+An answer stays unconfirmed until its TurnEnded; when the learner's token comes up again (a
+restart), or the same QuestionAsked comes again (a restarted learner asking again), an
+unconfirmed answer the learner has not taken is published again, byte for byte.
 
 Bad input (not JSON, not a message of the channel, a session that differs from the key's, a
 question that does not fit the task) is reported once, as ErrorReported and one log line,
@@ -31,18 +37,22 @@ import msgspec
 import numpy as np
 from taskpref.schemas.keys import (
     UNKNOWN_SESSION,
+    alive_key,
     channel_key,
     check_name,
     decoder_for,
     parse_channel_key,
+    rpc_key,
 )
 from taskpref.schemas.messages import (
     AnswerGiven,
-    ModelUpdated,
+    ErrorCode,
     NoQuestion,
     QuestionAsked,
     QuestionExpired,
+    TurnEnded,
     Utterance,
+    encode,
 )
 from taskpref.services.bus import Bus, MessageWriter
 from taskpref.services.learner.core.experiment import TeacherConfig
@@ -71,6 +81,7 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 SERVICE = "dialogue"
+LEARNER = "learner"  # the service whose questions it asks
 ANSWERERS = ("virtual", "terminal")
 MAX_TEXT = 200  # Utterance.text is at most 200 characters on the wire
 SEEN_QUESTIONS = 4096  # question ids remembered, so a repeated QuestionAsked is not re-answered
@@ -185,11 +196,12 @@ def _check_options(q: Question, m: QuestionAsked) -> tuple[tuple[str, str], ...]
 
 @dataclass
 class _Open:
-    """A question between QuestionAsked and its feedback (or expiry)."""
+    """A question between QuestionAsked and the end of its turn."""
 
     prompt: Prompt
     expected: str | None
     answered: str | None = None
+    sent: tuple[str, int, bytes] | None = None  # the AnswerGiven: key, seq, payload
 
 
 class DialogueService:
@@ -205,32 +217,44 @@ class DialogueService:
         self.task = config.task
         self.answerer = answerer
         self.speaker = speaker
-        self.writer = MessageWriter(bus)
-        self.errors = self.writer  # one numbering per key, errors included
+        self.writer = MessageWriter(bus, publisher=SERVICE)
         self.rng = np.random.default_rng(config.seed)
+        self.learner_alive_key = alive_key(config.robot, LEARNER)
         self._open: dict[tuple[str, str], _Open] = {}
         self._seen: OrderedDict[tuple[str, str], None] = OrderedDict()  # asked, newest last
-        self.counts = {"questions": 0, "answers": 0, "feedback": 0, "expired": 0, "errors": 0}
+        self.counts = {"questions": 0, "answers": 0, "feedback": 0, "expired": 0, "errors": 0,
+                       "resent": 0}
 
     def subscriptions(self) -> list[str]:
-        robot = self.config.robot
-        return [channel_key(robot, "*", "question"), channel_key(robot, "*", "model")]
+        return [channel_key(self.config.robot, "*", "question")]
 
     # -- the worker's entry points ----------------------------------------------------------
 
+    def start(self) -> None:
+        """Ask the questions the learner has pending now (a dialogue started mid-question)."""
+        for session, payload in self._pending_questions():
+            key = channel_key(self.config.robot, session, "question")
+            log.info("question pending in session %s before this dialogue started: asking it",
+                     session)
+            self.on_message(key, payload)
+
     def on_message(self, key: str, payload: bytes) -> None:
+        if key == self.learner_alive_key:
+            self._learner_back()
+            return
         try:
             _, session, channel = parse_channel_key(key)
         except ValueError as exc:
-            self._report(key, None, str(exc))
+            self._report(key, None, str(exc), ErrorCode.BAD_KEY)
             return
         try:
             message = decoder_for(channel).decode(payload)
-        except msgspec.DecodeError as exc:
-            self._report(key, session, f"not a {channel} message: {exc}")
+        except (msgspec.DecodeError, msgspec.ValidationError, RecursionError) as exc:
+            self._report(key, session, f"not a {channel} message: {exc}", ErrorCode.MALFORMED)
             return
         if message.session != session:
-            self._report(key, session, f"message of session {message.session!r} on this key")
+            self._report(key, session, f"message of session {message.session!r} on this key",
+                         ErrorCode.SESSION_MISMATCH)
             return
         match message:
             case QuestionAsked():
@@ -239,8 +263,8 @@ class DialogueService:
                 self._say(session, line, "no_question")
             case QuestionExpired(question_id=qid):
                 self._close(session, qid, "expired")
-            case ModelUpdated(cause="answer", question_id=qid, answer=answer) if qid:
-                self._on_answer_folded_in(session, qid, answer)
+            case TurnEnded(question_id=qid) if qid:
+                self._on_turn_end(message)
         self._send_answers()
 
     def tick(self, now_s: float) -> None:
@@ -261,13 +285,19 @@ class DialogueService:
     def _on_question(self, key: str, m: QuestionAsked) -> None:
         ref = (m.session, m.question_id)
         if ref in self._seen:
-            log.debug("question %s/%s again: ignored", *ref)
+            state = self._open.get(ref)
+            if state is not None and state.sent is not None:
+                # Asked again: a restarted learner, which may lack the answer.
+                self._give_again_if_lacking(state)
+            else:
+                log.debug("question %s/%s again: ignored", *ref)
             return
         try:
             question = question_from_message(self.task, m)
             options = _check_options(question, m)
         except ValueError as exc:
-            self._report(key, m.session, f"question {m.question_id!r}: {exc}")
+            self._report(key, m.session, f"question {m.question_id!r}: {exc}",
+                         ErrorCode.INVALID_QUESTION)
             return
         self._seen[ref] = None
         while len(self._seen) > SEEN_QUESTIONS:
@@ -294,32 +324,30 @@ class DialogueService:
                 channel_key(self.config.robot, a.session, "question"), a.session,
                 f"question {a.question_id!r} offers {', '.join(offered)}; the"
                 f" {self.answerer.source} answer {a.answer!r} is not among them, not sent",
+                ErrorCode.UNANSWERABLE,
             )
             self._close(a.session, a.question_id, "unanswerable")
             return
         state.answered = a.answer
-        self.writer.send(
-            channel_key(self.config.robot, a.session, "answer"), AnswerGiven, a.session,
-            question_id=a.question_id, answer=a.answer, source=self.answerer.source,
-        )
+        key = channel_key(self.config.robot, a.session, "answer")
+        message = self.writer.send(key, AnswerGiven, a.session, question_id=a.question_id,
+                                   answer=a.answer, source=self.answerer.source)
+        state.sent = (key, message.seq, encode(message))
         self.counts["answers"] += 1
         if a.answer == DONT_KNOW:
             self._say(a.session, APOLOGY_LINE, "feedback", a.question_id)
-            self._close(a.session, a.question_id, "answered dont_know")
 
-    def _on_answer_folded_in(self, session: str, qid: str, answer: str | None) -> None:
-        state = self._open.pop((session, qid), None)
+    def _on_turn_end(self, m: TurnEnded) -> None:
+        state = self._open.pop((m.session, m.question_id), None)
         if state is None:
-            if answer != DONT_KNOW:
-                log.debug("model updated by an answer to %s/%s, not asked here", session, qid)
             return
-        self.answerer.withdraw(session, qid)  # answered elsewhere (a GUI) counts too
-        if answer == DONT_KNOW:
-            self._say(session, APOLOGY_LINE, "feedback", qid)
-            return
-        expected = state.expected is not None and answer == state.expected
-        self._say(session, feedback_line(expected, self.rng), "feedback", qid)
-        self.counts["feedback"] += 1
+        self.answerer.withdraw(m.session, m.question_id)  # answered elsewhere (a GUI) counts
+        if m.outcome == "answered":
+            self._say(m.session, feedback_line(bool(m.expected), self.rng), "feedback",
+                      m.question_id)
+            self.counts["feedback"] += 1
+        elif m.outcome == "expired":
+            self.counts["expired"] += 1
 
     def _close(self, session: str, qid: str, why: str) -> None:
         if self._open.pop((session, qid), None) is not None:
@@ -328,6 +356,63 @@ class DialogueService:
                 self.counts["expired"] += 1
             log.debug("question %s/%s closed: %s", session, qid, why)
 
+    # -- the learner's restarts ----------------------------------------------------------
+
+    def _learner_back(self) -> None:
+        """The learner's token came up: give it again an answer it has not taken."""
+        for state in list(self._open.values()):
+            if state.sent is not None:
+                self._give_again_if_lacking(state)
+
+    def _give_again_if_lacking(self, state: _Open) -> None:
+        """Publish the answer again if the learner has its question pending and has not
+        taken the answer (rpc/session says both); if it lacks the question, it will ask it
+        again, and that brings the answer back here."""
+        session, qid = state.prompt.session, state.prompt.question_id
+        where = self._query_json(f"{rpc_key(self.config.robot, 'session')}?session={session}")
+        if where is None or where.get("pending") != qid:
+            return
+        taken = where.get("streams", {}).get("answer", {}).get(SERVICE) or {}
+        key, seq, payload = state.sent
+        if taken.get("epoch") == self.writer.epoch and int(taken.get("seq", -1)) >= seq:
+            return
+        log.warning("answer to %s/%s published again: the learner has not taken it", session,
+                    qid)
+        self.writer.bus.publish(key, payload)
+        self.counts["resent"] += 1
+
+    def _pending_questions(self) -> list[tuple[str, bytes]]:
+        """(session, QuestionAsked payload) of every question the learner has pending."""
+        status = self._query_json(rpc_key(self.config.robot, "status"))
+        if not isinstance(status, dict):
+            return []
+        out = []
+        for entry in status.get("pending_questions", []):
+            session = entry.get("session") if isinstance(entry, dict) else None
+            if not isinstance(session, str):
+                continue
+            where = self._query_json(f"{rpc_key(self.config.robot, 'session')}?session={session}")
+            if isinstance(where, dict) and isinstance(where.get("question"), dict):
+                out.append((session, json.dumps(where["question"]).encode()))
+        return out
+
+    def _query_json(self, selector: str) -> dict | None:
+        """The learner's reply to a query, decoded (None if it gave none). Other services
+        answer rpc/status too (this one among them): their replies name their service."""
+        try:
+            replies = self.writer.bus.query(selector, timeout_s=2.0)
+        except Exception as exc:
+            log.warning("%s: %s", selector, exc)
+            return None
+        for _, payload in replies:
+            try:
+                reply = json.loads(payload)
+            except ValueError:
+                continue
+            if isinstance(reply, dict) and reply.get("service", LEARNER) == LEARNER:
+                return reply
+        return None
+
     # -- output ------------------------------------------------------------------------------
 
     def _say(self, session: str, text: str, role: str, question_id: str | None = None) -> None:
@@ -335,10 +420,10 @@ class DialogueService:
         spoken = self.speaker.say(text)
         self.writer.send(
             channel_key(self.config.robot, session, "speech"), Utterance, session,
-            text=text, role=role, question_id=question_id, spoken=spoken,
+            ordered=False, text=text, role=role, question_id=question_id, spoken=spoken,
         )
 
-    def _report(self, key: str, session: str | None, reason: str) -> None:
+    def _report(self, key: str, session: str | None, reason: str, code: ErrorCode) -> None:
         """The one place an input error is handled: one ErrorReported, one log line."""
         self.counts["errors"] += 1
         log.warning("%s: rejected %s: %s", SERVICE, key, reason)
@@ -346,5 +431,5 @@ class DialogueService:
             session = check_name("session", session or "")
         except ValueError:
             session = UNKNOWN_SESSION
-        self.errors.error(channel_key(self.config.robot, session, "error"), session, SERVICE, key,
-                         reason)
+        self.writer.error(channel_key(self.config.robot, session, "error"), session, SERVICE,
+                          key, reason, code)

@@ -6,7 +6,7 @@ taskpref/<robot>/alive/learner once it listens. Sessions are snapshotted after e
 and resumed after a restart.
 
     taskpref learner                                   # learner T, exact engine, local router
-    taskpref learner --strategy A --question-timeout 0 --snapshot-dir out/study/snapshots
+    taskpref learner --strategy A --question-timeout 120 --snapshot-dir out/study/snapshots
     taskpref learner --engine montecarlo --samples 100000 --connect tcp/10.0.0.2:7447
 """
 
@@ -125,7 +125,7 @@ def run_on_bus(
         service.start()
         log.info("learner: listening on %s", ", ".join(service.subscriptions))
 
-    run_service(bus, service, service.subscriptions, stop, on_ready=ready)
+    run_service(bus, service, service.subscriptions, stop, on_ready=ready, ordered=True)
     return service
 
 

@@ -1,40 +1,35 @@
-"""The learner service: one core `Learner` per session, driven by messages on a Bus.
+"""The learner service: one `LearnerSession` per session, driven by messages on a Bus.
 
-Inputs (`subscriptions`): taskpref/<robot>/*/demo, .../action, .../answer. Outputs, per session,
-in this order:
+Inputs (`subscriptions`): taskpref/<robot>/*/demo, .../action, .../answer, handed over in
+each publisher's order (run_service(ordered=True)). What each input gives, and that every
+turn ends with one TurnEnded, is the session machine's (session.py); this module decodes and
+routes, numbers and publishes, persists, and answers queries:
 
-    action observed  ->  [QuestionExpired(new_action)]  ModelUpdated(action)
-                         then exactly one of QuestionAsked | NoQuestion
-    answer given     ->  ModelUpdated(answer)            (only when the model changed)
-    demo started     ->  [QuestionExpired(demo_ended)]   (the chain of actions restarts)
-    demo ended       ->  [QuestionExpired(demo_ended)]   (the chain of actions is cut)
-    tick             ->  QuestionExpired(timeout)        after question_timeout_s unanswered
-    bad input        ->  ErrorReported on taskpref/<robot>/<session>/error, one warning log line,
-                         nothing changed
-    restart          ->  ModelUpdated(restore) once per session resumed from its snapshot,
-                         after its outbox (below) if that was not known to be published
-
-Order across keys: Zenoh keeps each publisher's order, not the order between two keys, so an
-action may overtake the demo message published just before it. An action of another
-demonstration than the session's therefore restarts the chain itself (as DemoStarted would),
-and a demo message of an earlier demonstration, or a DemoStarted of one whose actions have
-been counted, changes nothing: it arrived late.
+    bad input        ->  ErrorReported (with its ErrorCode) on taskpref/<robot>/<session>/error,
+                         one warning log line, nothing changed
+    tick             ->  QuestionExpired(timeout), TurnEnded(expired) after question_timeout_s
+                         unanswered (0, the default: never; a person may think as long as
+                         they like); sessions idle for idle_archive_s are archived
+    restart          ->  ModelUpdated(restore) once per live session resumed from its
+                         snapshot, after its outbox (below) if that was not known to be
+                         published; finished sessions are not announced again
 
 Crash safety: every message's outputs are numbered and written into the session's snapshot
 (its "outbox") before they are published, and the snapshot is written again without them
 once they are out. A learner killed at any point restarts in a state that includes whatever
 a peer may have seen; an outbox it finds was perhaps never published, and it publishes it
-again (the same bytes: a duplicate at worst). rpc/status tells what it has accepted
-("seen": the last sequence number per session and input channel), so a peer can re-send what
-a restarted learner lacks (the capture does: services/capture/service.py).
+again (the same bytes: a duplicate at worst). Rejections change nothing, so they write no
+snapshot (a flood of them costs no disk).
 
-Queryables (`serve`): taskpref/<robot>/rpc/model, rpc/explain (both `session=<name>`) and
-rpc/status, answering JSON; an unknown session is a JSON object with an "error" field.
+Sessions: at most `max_live_sessions` are held in memory; beyond that, and after
+`idle_archive_s` without input, a session's snapshot moves to the archive (store.py) and
+comes back when a message or a query names it, so a session may be resumed another day.
 
-The robot's feedback line after an answer ("I knew it!" / "Oh really?") is not published here:
-QuestionAsked.expected is the answer the learner found most likely (the core's own test), so
-the dialogue, which says everything the robot says, picks the line from the answer it
-collected. The core's `Reply.line` is unused.
+Queryables (`serve`): taskpref/<robot>/rpc/model, rpc/explain, rpc/session (all
+`session=<name>`) and rpc/status, answering JSON; an unknown session is a JSON object with an
+"error" field. rpc/session says where a session stands (its demonstration and step, whether
+its turn is open, the pending QuestionAsked, the last TurnEnded, and the last sequence
+number taken from each publisher), so a restarted capture or dialogue continues the session.
 
 All state is owned by whoever calls `on_message` and `tick` (the worker thread of
 `run_service`); the query handlers, called on transport threads, take the same lock. No
@@ -50,7 +45,7 @@ import math
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -58,18 +53,13 @@ import msgspec
 import numpy as np
 from taskpref.schemas import keys
 from taskpref.schemas.messages import (
-    ActionObserved,
-    AnswerGiven,
-    AnswerOption,
-    DemoEnded,
-    DemoStarted,
+    ErrorCode,
     ErrorReported,
+    Message,
     ModelUpdated,
-    NoQuestion,
     QuestionAsked,
-    QuestionExpired,
-    QuestionScore,
     SessionConfigured,
+    TurnEnded,
     encode,
     now_ns,
 )
@@ -80,32 +70,17 @@ from taskpref.services.learner.core import (
     ExactEngine,
     Learner,
     MonteCarloEngine,
-    PoolScores,
-    QueryEvaluation,
     Question,
     Strategy,
     Task,
     TaskModel,
-    Turn,
-    answer_options,
-    word_question,
 )
 from taskpref.services.versions import software_versions
 
 from .explain import explain_lines
-from .snapshot import (
-    Outgoing,
-    PendingState,
-    SessionSnapshot,
-    SnapshotError,
-    question_of,
-    read_snapshot,
-    restore_rng,
-    rng_state,
-    snapshot_path,
-    task_fingerprint,
-    write_snapshot,
-)
+from .session import LearnerSession, Out, Refused, question_key
+from .snapshot import PendingState, SessionSnapshot, question_of, task_fingerprint
+from .store import SessionStore, from_snapshot, to_snapshot
 
 __all__ = [
     "LearnerConfig",
@@ -139,8 +114,11 @@ class LearnerConfig:
     tau:                T's threshold on the score (lower is better; paper -0.29).
     alternate_families: alternate FQ and DQ questions (the paper's user study).
     engine:             "exact" (quadrature) or "montecarlo" (`samples` draws per row).
-    question_timeout_s: a question unanswered this long expires; 0 means never.
+    question_timeout_s: a question unanswered this long expires; 0 (the default) means never.
     snapshot_dir:       one <session>.json per session, rewritten after every change; None: off.
+    max_live_sessions:  sessions held in memory; the least recently active goes to the archive.
+    idle_archive_s:     a session without input this long goes to the archive (with a snapshot
+                        directory); 0 means never.
     seed:               root of every session's random streams (see session_seed_sequence).
     robot, service:     key chunks: taskpref/<robot>/..., taskpref/<robot>/alive/<service>.
     """
@@ -152,8 +130,10 @@ class LearnerConfig:
     alternate_families: bool = False
     engine: str = "exact"
     samples: int = 100_000
-    question_timeout_s: float = 60.0
+    question_timeout_s: float = 0.0
     snapshot_dir: Path | None = None
+    max_live_sessions: int = 1000
+    idle_archive_s: float = 3600.0
     seed: int = 0
     service: str = "learner"
 
@@ -182,6 +162,13 @@ class LearnerConfig:
                 f"question_timeout_s must be a finite number of seconds >= 0 (0 = never),"
                 f" got {timeout!r}"
             )
+        limit = self.max_live_sessions
+        if isinstance(limit, bool) or not isinstance(limit, int) or limit < 1:
+            raise ValueError(f"max_live_sessions must be an integer >= 1, got {limit!r}")
+        idle = self.idle_archive_s
+        if not isinstance(idle, int | float) or not math.isfinite(idle) or idle < 0:
+            raise ValueError(f"idle_archive_s must be a finite number of seconds >= 0"
+                             f" (0 = never), got {idle!r}")
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
             raise ValueError(f"seed must be an integer >= 0, got {self.seed!r}")
         object.__setattr__(self, "strategy", strategy)
@@ -205,13 +192,16 @@ class LearnerConfig:
             "samples": self.samples,
             "question_timeout_s": self.question_timeout_s,
             "snapshot_dir": None if self.snapshot_dir is None else str(self.snapshot_dir),
+            "max_live_sessions": self.max_live_sessions,
+            "idle_archive_s": self.idle_archive_s,
             "seed": self.seed,
         }
 
     def fingerprint(self) -> str:
         """A short hash of what shapes the learner's behaviour (not where it runs)."""
         behaviour = {k: v for k, v in self.describe().items()
-                     if k not in ("robot", "service", "snapshot_dir", "question_timeout_s")}
+                     if k not in ("robot", "service", "snapshot_dir", "question_timeout_s",
+                                  "max_live_sessions", "idle_archive_s")}
         return hashlib.sha256(json.dumps(behaviour, sort_keys=True).encode()).hexdigest()[:16]
 
 
@@ -274,55 +264,6 @@ def question_from_message(task: Task, asked: QuestionAsked) -> Question:
     )
 
 
-def question_key(task: Task, q: Question) -> str:
-    """A pool question's stable name: "FFQ:ham>cheese:always", "SDQ:>bread|butter"."""
-    ids = task.ids
-    pre = "" if q.pre is None else ids[q.pre]
-    if q.is_frequency:
-        return f"{q.kind}:{pre}>{ids[q.post]}:{q.adverb}"
-    c1, c2 = q.choices
-    return f"{q.kind}:{pre}>{ids[c1]}|{ids[c2]}"
-
-
-# -- session state --------------------------------------------------------------------------
-
-
-@dataclass
-class _Pending:
-    question_id: str
-    question: Question
-    evaluation: QueryEvaluation
-    demo: int
-    step: int
-    asked_s: float  # the service clock
-    asked_ns: int  # wall clock, for the snapshot
-
-
-@dataclass
-class _Session:
-    name: str
-    learner: Learner
-    demo: int = 0
-    step: int = 0
-    pending: _Pending | None = None
-    closed: dict[str, str] = field(default_factory=dict)  # question id -> how it ended
-    seen: dict[str, int] = field(default_factory=dict)  # input channel -> last accepted seq
-    counted: int | None = None  # the demonstration of the last action counted
-    last_model: ModelUpdated | None = None
-    configured: bool = False  # SessionConfigured published by this process
-
-
-class _Rejected(Exception):
-    def __init__(self, session: str | None, reason: str):
-        super().__init__(reason)
-        self.session = session
-        self.reason = reason
-
-
-# (message type, fields) on a session's channel, sent once everything is computed.
-_Out = tuple[str, type, dict[str, Any]]
-
-
 # -- the service ----------------------------------------------------------------------------
 
 
@@ -351,18 +292,25 @@ class LearnerService:
         self.task_toml = task_toml
         self._versions = software_versions()
         self.rejected = 0
-        self.snapshot_failures = 0
-        self._writer = MessageWriter(bus)
+        self._writer = MessageWriter(bus, publisher=config.service)
+        self._store = SessionStore(config.snapshot_dir, task)
         self._lock = threading.RLock()
-        self._sessions: dict[str, _Session] = {}
+        self._sessions: dict[str, LearnerSession] = {}  # least recently active first
         self._exact = ExactEngine(task.memberships) if config.engine == "exact" else None
         self._task_fingerprint = task_fingerprint(task)
         self._config_fingerprint = config.fingerprint()
+        self._tau = config.tau if config.strategy == Strategy.THRESHOLD else None
         self._started_s = clock()
+        self._next_archive_check_s = self._started_s
         self._restored: list[str] = []
         self._outboxes: dict[str, list[tuple[str, bytes]]] = {}  # restored, maybe unpublished
         self._announced = False
-        self._load_snapshots()
+        for snap in self._store.live():
+            self._resume(snap)
+
+    @property
+    def snapshot_failures(self) -> int:
+        return self._store.failures
 
     # -- wiring -------------------------------------------------------------------------
 
@@ -372,9 +320,9 @@ class LearnerService:
         return [keys.channel_key(self.config.robot, "*", c) for c in INPUT_CHANNELS]
 
     def serve(self) -> list[str]:
-        """Declare the three queryables on the bus; returns their keys."""
+        """Declare the queryables on the bus; returns their keys."""
         handlers = {"model": self.query_model, "explain": self.query_explain,
-                    "status": self.query_status}
+                    "status": self.query_status, "session": self.query_session}
         served = []
         for name, handler in handlers.items():
             key = keys.rpc_key(self.config.robot, name)
@@ -383,7 +331,8 @@ class LearnerService:
         return served
 
     def start(self) -> None:
-        """Announce every session resumed from a snapshot, once (ModelUpdated cause=restore).
+        """Announce every live session resumed from a snapshot, once (ModelUpdated
+        cause=restore), after publishing again the outbox it may not have sent.
 
         Called by the process once its subscriptions are in place; the first message or tick
         calls it too, so a restored session is always announced before anything else of it.
@@ -393,14 +342,16 @@ class LearnerService:
                 return
             self._announced = True
             for name in self._restored:
-                s = self._sessions[name]
+                s = self._sessions.get(name)
+                if s is None:  # archived meanwhile
+                    continue
                 outbox = self._outboxes.pop(name, [])
                 if outbox:
                     log.info("learner: session %s: publishing again the %d message(s) that may"
                              " not have gone out before the restart", name, len(outbox))
                 for key, payload in outbox:
                     self.bus.publish(key, payload)
-                self._send(s, [("model", ModelUpdated, self._model_fields(s, "restore"))])
+                self._send(s, [("model", ModelUpdated, s.model_fields("restore"))])
             self._restored = []
 
     # -- the two entry points of run_service ----------------------------------------------
@@ -408,26 +359,33 @@ class LearnerService:
     def on_message(self, key: str, payload: bytes) -> None:
         """Handle one message; bad input is reported on the error key and never raised."""
         with self._lock:
+            self.start()
+            session = None
             try:
-                self.start()
-                self._handle(key, payload)
-            except _Rejected as rejected:
-                self._reject(key, rejected.session, rejected.reason)
+                channel, message = self._decode(key, payload)
+                session = message.session
+                self._take(channel, message)
+            except Refused as refused:
+                session = getattr(refused, "session", session)
+                self._reject(key, session, refused.code, refused.reason)
             except Exception as exc:  # a bug must not stop the service; state was rolled back
                 log.exception("learner: internal error on %s", key)
-                self._report(key, _session_of(key), f"internal error, message dropped: {exc!r}")
+                self._report(key, session, ErrorCode.INTERNAL,
+                             f"internal error, message dropped: {exc!r}")
 
     def tick(self, now_s: float) -> None:
-        """Expire questions pending longer than question_timeout_s (0: never)."""
+        """Expire questions pending longer than question_timeout_s; archive idle sessions."""
         with self._lock:
             try:
                 self.start()
                 timeout = self.config.question_timeout_s
-                if timeout <= 0:
-                    return
-                for s in list(self._sessions.values()):
-                    if s.pending is not None and now_s - s.pending.asked_s >= timeout:
-                        self._send(s, [self._expire(s, "timeout")])
+                if timeout > 0:
+                    for s in list(self._sessions.values()):
+                        if out := s.expire_if_due(now_s, timeout):
+                            self._send(s, out)
+                if now_s >= self._next_archive_check_s:
+                    self._next_archive_check_s = now_s + 1.0
+                    self._archive_idle(now_s)
             except Exception:
                 log.exception("learner: internal error in tick")
 
@@ -439,10 +397,13 @@ class LearnerService:
             s = self._query_session(parameters)
             if isinstance(s, bytes):
                 return s
-            if s.last_model is None:
+            if s.last_model is not None:
+                return encode(s.last_model)
+            if s.learner.questions_asked == 0 and s.actions == 0 and s.demos_ended == 0:
                 return self._error_json(f"session {s.name!r} has no model update yet"
                                         " (no action observed)", s.name)
-            return encode(s.last_model)
+            return _json({"type": "model_updated", "session": s.name,
+                          **_plain(s.model_fields("restore"))})
 
     def query_explain(self, key: str, parameters: str, payload: bytes | None = None) -> bytes:
         """{"session", "text", "lines"}: what the model says, in plain English."""
@@ -453,33 +414,45 @@ class LearnerService:
             lines = explain_lines(self.task, s.learner.model)
             return _json({"session": s.name, "text": " ".join(lines), "lines": lines})
 
+    def query_session(self, key: str, parameters: str, payload: bytes | None = None) -> bytes:
+        """Where the session stands (LearnerSession.describe), with its pending QuestionAsked
+        and its last TurnEnded as published (JSON objects, or null)."""
+        with self._lock:
+            s = self._query_session(parameters)
+            if isinstance(s, bytes):
+                return s
+            question = s.last_question
+            if s.pending is None or question is None or \
+                    question.question_id != s.pending.question_id:
+                question = None
+            return _json({
+                **s.describe(),
+                "question": None if question is None else json.loads(encode(question)),
+                "turn_end": None if s.last_turn_end is None
+                else json.loads(encode(s.last_turn_end)),
+            })
+
     def query_status(self, key: str, parameters: str, payload: bytes | None = None) -> bytes:
         with self._lock:
             now = self.clock()
-            sessions = [
-                {
-                    "session": s.name,
-                    "demo": s.demo,
-                    "step": s.step,
-                    "questions_asked": s.learner.questions_asked,
-                    "pending": None if s.pending is None else s.pending.question_id,
-                }
-                for s in self._sessions.values()
-            ]
-            pending = [
-                {"session": s.name, "question_id": s.pending.question_id,
-                 "age_s": round(now - s.pending.asked_s, 3)}
-                for s in self._sessions.values() if s.pending is not None
-            ]
+            live = list(self._sessions.values())
             return _json({
                 "service": self.config.service,
                 "robot": self.config.robot,
                 "task": self.task.name,
                 "uptime_s": round(now - self._started_s, 3),
-                "sessions": sessions,
-                "questions_asked": sum(s.learner.questions_asked for s in self._sessions.values()),
-                "seen": {s.name: dict(s.seen) for s in self._sessions.values()},
-                "pending_questions": pending,
+                "sessions": [
+                    {"session": s.name, "demo": s.demo, "step": s.step,
+                     "questions_asked": s.learner.questions_asked, "finished": s.finished,
+                     "pending": None if s.pending is None else s.pending.question_id}
+                    for s in live
+                ],
+                "questions_asked": sum(s.learner.questions_asked for s in live),
+                "pending_questions": [
+                    {"session": s.name, "question_id": s.pending.question_id,
+                     "age_s": round(now - s.pending.asked_s, 3)}
+                    for s in live if s.pending is not None
+                ],
                 "rejected_messages": self.rejected,
                 "snapshot_failures": self.snapshot_failures,
                 "config": self.config.describe(),
@@ -491,6 +464,11 @@ class LearnerService:
     def sessions(self) -> list[str]:
         with self._lock:
             return list(self._sessions)
+
+    def session(self, name: str) -> LearnerSession:
+        """A live session (KeyError if it is not in memory); read it, do not change it."""
+        with self._lock:
+            return self._sessions[name]
 
     def model(self, session: str) -> TaskModel:
         """A copy of a session's model; KeyError for an unknown session."""
@@ -504,200 +482,44 @@ class LearnerService:
 
     # -- handling -------------------------------------------------------------------------
 
-    def _handle(self, key: str, payload: bytes) -> None:
+    def _decode(self, key: str, payload: bytes) -> tuple[str, Message]:
         try:
             robot, session, channel = keys.parse_channel_key(key)
         except ValueError as exc:
-            raise _Rejected(None, str(exc)) from None
+            raise Refused(ErrorCode.BAD_KEY, str(exc)) from None
         if robot != self.config.robot:
-            raise _Rejected(None, f"robot {robot!r} is not this learner's ({self.config.robot!r})")
+            raise Refused(ErrorCode.BAD_KEY,
+                          f"robot {robot!r} is not this learner's ({self.config.robot!r})")
         if channel not in INPUT_CHANNELS:
-            raise _Rejected(session, f"the learner takes demo, action and answer messages,"
-                                     f" not {channel!r}")
+            raise _Misdirected(session, f"the learner takes demo, action and answer messages,"
+                                        f" not {channel!r}")
         expected = " | ".join(t.__name__ for t in keys.MESSAGES_BY_CHANNEL[channel])
         try:
             message = keys.decoder_for(channel).decode(payload)
-        except (msgspec.DecodeError, msgspec.ValidationError) as exc:
-            raise _Rejected(session, f"not a valid {expected} message: {exc}") from None
+        except (msgspec.DecodeError, msgspec.ValidationError, RecursionError) as exc:
+            raise _Misdirected(session, f"not a valid {expected} message: {exc}",
+                               ErrorCode.MALFORMED) from None
         if message.session != session:
-            raise _Rejected(session, f"the message is for session {message.session!r} but its"
-                                     f" key is session {session!r}")
-        s = self._session(session)
-        last = s.seen.get(channel)
-        if last is not None and message.seq <= last:
-            raise _Rejected(session, f"duplicate or replayed message: seq {message.seq} on this"
-                                     f" key was already seen (last accepted seq {last})")
+            raise _Misdirected(session, f"the message is for session {message.session!r} but"
+                                        f" its key is session {session!r}",
+                               ErrorCode.SESSION_MISMATCH)
+        return channel, message
+
+    def _take(self, channel: str, message: Message) -> None:
+        s = self._session(message.session)
+        now = self.clock()
         before = self._snapshot_of(s)
-        before_asked_s = None if s.pending is None else s.pending.asked_s
+        asked_s = None if s.pending is None else s.pending.asked_s
         try:
-            match message:
-                case ActionObserved():
-                    out = self._on_action(s, message)
-                case AnswerGiven():
-                    out = self._on_answer(s, message)
-                case DemoStarted():
-                    out = self._on_demo(s, message, begins=True)
-                case DemoEnded():
-                    out = self._on_demo(s, message, begins=False)
-                case _:  # pragma: no cover - the decoders give only the types above
-                    raise _Rejected(session, f"unexpected message {type(message).__name__}")
-            s.seen[channel] = message.seq
-        except _Rejected:
+            out = s.take(channel, message, now, tau=self._tau, criterion=self.config.criterion)
+        except Refused:
             raise  # raised before anything changed
         except Exception:
-            self._rollback(s, before, before_asked_s)
+            self._rollback(s, before, asked_s)
             raise
         self._send(s, out)
 
-    def _on_action(self, s: _Session, msg: ActionObserved) -> list[_Out]:
-        try:
-            action = self.task.index(msg.action)
-        except KeyError as exc:
-            raise _Rejected(s.name, str(exc.args[0])) from None
-        out: list[_Out] = []
-        if msg.demo != s.demo:
-            # Another demonstration than the session's: its DemoStarted is late or lost.
-            out += self._on_demo(s, DemoStarted(session=s.name, seq=0, stamp_ns=msg.stamp_ns,
-                                                demo=msg.demo), begins=True)
-        if s.pending is not None:
-            out.append(self._expire(s, "new_action"))
-        turn = s.learner.observe(action)  # counts the action; drops the core's pending question
-        s.demo, s.step, s.counted = msg.demo, msg.step, msg.demo
-        out.append(("model", ModelUpdated, self._model_fields(s, "action")))
-        out.append(self._question(s, msg, action, turn))
-        return out
-
-    def _on_answer(self, s: _Session, msg: AnswerGiven) -> list[_Out]:
-        pending = s.pending
-        qid = msg.question_id
-        if pending is None or pending.question_id != qid:
-            now = ("no question is pending" if pending is None
-                   else f"the pending question is {pending.question_id!r}")
-            how = s.closed.get(qid)
-            if how is None:
-                raise _Rejected(s.name, f"unknown question {qid!r}; {now}")
-            raise _Rejected(s.name, f"question {qid!r} {how}; {now}")
-        q = pending.question
-        if msg.answer not in q.answers:
-            raise _Rejected(s.name, f"question {qid!r} ({q.kind}) accepts"
-                                    f" {', '.join(q.answers)}; got {msg.answer!r}")
-        reply = s.learner.answer(q, msg.answer)
-        s.pending = None
-        s.closed[qid] = "was already answered"
-        out: list[_Out] = []
-        if reply.updated:
-            out.append(("model", ModelUpdated,
-                        self._model_fields(s, "answer", question_id=qid, answer=msg.answer)))
-        if reply.error is not None:
-            # A valid answer the engine could not fold in: the model is unchanged, and
-            # losing the answer is an error worth one report.
-            reason = f"answer {msg.answer!r} to {qid!r} was not folded in: {reply.error}"
-            log.warning("learner: %s: %s", keys.channel_key(self.config.robot, s.name, "answer"),
-                        reason)
-            out.append(("error", ErrorReported, self._error_fields(
-                keys.channel_key(self.config.robot, s.name, "answer"), reason)))
-        return out
-
-    def _on_demo(self, s: _Session, msg: DemoStarted | DemoEnded, *, begins: bool) -> list[_Out]:
-        if msg.demo < s.demo or (begins and s.counted == msg.demo):
-            # Overtaken by an action of a later demonstration (or of this one): the chain was
-            # restarted by that action, and cutting it now would cut it in the middle.
-            log.info("learner: session %s: %s of demonstration %d came after the actions of"
-                     " demonstration %d; nothing to do", s.name, type(msg).__name__, msg.demo,
-                     s.counted if s.counted is not None else s.demo)
-            return []
-        out = [self._expire(s, "demo_ended")] if s.pending is not None else []
-        # Both ends restart the chain: an interrupted demonstration must not be continued
-        # by the next one's first action (which is a start, counted in pi).
-        s.learner.begin_demonstration()
-        s.demo = msg.demo
-        if begins:
-            s.step = 0
-        return out
-
     # -- outgoing messages --------------------------------------------------------------
-
-    def _question(self, s: _Session, msg: ActionObserved, action: int, turn: Turn) -> _Out:
-        cfg, task = self.config, self.task
-        tau = cfg.tau if cfg.strategy == Strategy.THRESHOLD else None
-        pool = self._pool(turn.scores)
-        if turn.question is None:
-            if task.is_end(action):
-                reason = "end"
-            elif cfg.strategy == Strategy.PASSIVE:
-                reason = "passive"
-            elif turn.best_score is not None:
-                reason = "threshold"
-            else:
-                reason = "empty_pool"
-            return ("question", NoQuestion, dict(
-                demo=msg.demo, step=msg.step, reason=reason,
-                line=turn.line if reason == "threshold" else None,
-                best_score=_finite(turn.best_score), tau=tau, pool=pool,
-            ))
-        q = turn.question
-        evaluation = _pending_evaluation(s.learner, q)
-        qid = f"q{s.learner.questions_asked}"
-        s.pending = _Pending(qid, q, evaluation, msg.demo, msg.step, self.clock(), now_ns())
-        ids = task.ids
-        probabilities = {a: _probability(p) for a, p in
-                         zip(evaluation.answers, evaluation.probability, strict=True)}
-        return ("question", QuestionAsked, dict(
-            question_id=qid,
-            demo=msg.demo,
-            step=msg.step,
-            kind=str(q.kind),
-            text=word_question(task, q),
-            options=[AnswerOption(answer=a, text=t) for a, t in answer_options(task, q)],
-            pre=None if q.pre is None else ids[q.pre],
-            post=None if q.post is None else ids[q.post],
-            adverb=q.adverb,
-            choices=[] if q.choices is None else [ids[c] for c in q.choices],
-            expected=evaluation.answers[int(np.argmax(evaluation.probability))],
-            probabilities=probabilities,
-            score=_finite(turn.score),
-            tau=tau,
-            criterion=cfg.criterion,
-            pool=pool,
-        ))
-
-    def _pool(self, scores: PoolScores | None) -> list[QuestionScore]:
-        if scores is None:
-            return []
-        return [
-            QuestionScore(question_id=question_key(self.task, q), kind=str(q.kind),
-                          score=float(x))
-            for q, x in zip(scores.questions, scores.scores, strict=True) if math.isfinite(x)
-        ]
-
-    def _model_fields(self, s: _Session, cause: str, **extra) -> dict[str, Any]:
-        m = s.learner.model
-        h_start, h_rows = m.entropies()
-        nxt, p = s.learner.predict_next()
-        return dict(
-            cause=cause,
-            demo=s.demo,
-            step=s.step,
-            actions=list(self.task.ids),
-            start_alpha=m.start.tolist(),
-            transition_alpha=m.transitions.tolist(),
-            start_mean=np.clip(m.start_mean, 0.0, 1.0).tolist(),
-            transition_mean=np.clip(m.transition_mean, 0.0, 1.0).tolist(),
-            start_entropy=float(h_start),
-            row_entropy=h_rows.tolist(),
-            total_entropy=float(h_start + h_rows.sum()),
-            questions_asked=s.learner.questions_asked,
-            predicted_next=self.task.ids[nxt],
-            predicted_probability=_probability(p),
-            **extra,
-        )
-
-    def _expire(self, s: _Session, reason: str) -> _Out:
-        """Withdraw the pending question (the caller sends the message)."""
-        qid = s.pending.question_id
-        s.pending = None
-        s.closed[qid] = f"has expired ({reason})"
-        return ("question", QuestionExpired, dict(question_id=qid, reason=reason))
 
     def _configured_fields(self) -> dict[str, Any]:
         return dict(service=self.config.service, config=self.config.describe(),
@@ -705,186 +527,145 @@ class LearnerService:
                     task_fingerprint=self._task_fingerprint, task_toml=self.task_toml,
                     versions=self._versions)
 
-    def _error_fields(self, key: str, reason: str) -> dict[str, Any]:
-        return dict(service=self.config.service, key=key, reason=reason)
-
-    def _send(self, s: _Session, out: list[_Out]) -> None:
+    def _send(self, s: LearnerSession, out: list[Out]) -> None:
         """Number and stamp the outputs, write the snapshot with them as its outbox, publish
         them, then write the snapshot without them (see the module doc: crash safety)."""
-        outbox: list[tuple[str, bytes]] = []
-        if out and not s.configured:
+        if not out:
+            return
+        if not s.configured:
             # A recording of the session then says how to learn it again (replay --relearn).
             out = [("config", SessionConfigured, self._configured_fields()), *out]
             s.configured = True
+        outbox: list[tuple[str, bytes]] = []
         for channel, message_type, fields in out:
             key = keys.channel_key(self.config.robot, s.name, channel)
-            seq = self._writer.next_seq(key)
-            self._writer.resume(key, seq + 1)
-            message = message_type(session=s.name, seq=seq, stamp_ns=self._writer.clock(),
-                                   **fields)
-            if isinstance(message, ModelUpdated):
-                s.last_model = message
+            is_error = message_type is ErrorReported
+            if is_error:
+                about = keys.channel_key(self.config.robot, s.name, fields.pop("about"))
+                fields = dict(fields, service=self.config.service, key=about)
+                log.warning("learner: %s: %s", about, fields["reason"])
+            message = self._writer.stamp(key, message_type, s.name, ordered=not is_error,
+                                         **fields)
+            _remember(s, message)
             outbox.append((key, encode(message)))
         self._save(s, outbox)
         for key, payload in outbox:
             self.bus.publish(key, payload)
-        if outbox:
-            self._save(s)
+        self._save(s)
+        if s.finished:
+            log.info("learner: session %s finished (%d demonstrations)", s.name, s.demos_ended)
 
-    def _reject(self, key: str, session: str | None, reason: str) -> None:
+    def _reject(self, key: str, session: str | None, code: ErrorCode, reason: str) -> None:
         """Bad input: exactly one warning line and one ErrorReported."""
         log.warning("learner: rejected %s: %s", key, reason)
-        self._report(key, session, reason)
+        self._report(key, session, code, reason)
 
-    def _report(self, key: str, session: str | None, reason: str) -> None:
+    def _report(self, key: str, session: str | None, code: ErrorCode, reason: str) -> None:
         self.rejected += 1
         try:
             target = session if session is not None else UNKNOWN_SESSION
             self._writer.error(keys.channel_key(self.config.robot, target, "error"), target,
-                               self.config.service, key, reason)
-            if session in self._sessions:
-                self._save(self._sessions[session])  # the error key's sequence number moved
+                               self.config.service, key, reason, code)
         except Exception:
             log.exception("learner: could not report the error on %s", key)
 
     # -- sessions and snapshots ---------------------------------------------------------
 
-    def _session(self, name: str) -> _Session:
-        s = self._sessions.get(name)
+    def _session(self, name: str) -> LearnerSession:
+        s = self._sessions.pop(name, None)
         if s is None:
-            s = _Session(name, new_learner(self.task, self.config, name, engine=self._exact))
-            self._sessions[name] = s
-            log.info("learner: session %s started", name)
+            snap = self._store.archived(name, revive=True)
+            s = self._from_snapshot(snap) if snap is not None else None
+            if s is not None:
+                log.info("learner: session %s resumed from the archive", name)
+            else:
+                s = LearnerSession(name, self._new_learner(name))
+                log.info("learner: session %s started", name)
+            self._make_room()
+        self._sessions[name] = s  # the most recently active last
         return s
 
-    def _snapshot_of(self, s: _Session, outbox: list[tuple[str, bytes]] = ()) -> SessionSnapshot:
-        learner, ids = s.learner, self.task.ids
-        pending = None
-        if s.pending is not None:
-            p, q = s.pending, s.pending.question
-            pending = PendingState(
-                question_id=p.question_id, kind=str(q.kind),
-                pre=None if q.pre is None else ids[q.pre],
-                post=None if q.post is None else ids[q.post],
-                adverb=q.adverb,
-                choices=[] if q.choices is None else [ids[c] for c in q.choices],
-                answers=list(p.evaluation.answers),
-                probability=[_probability(x) for x in p.evaluation.probability],
-                demo=p.demo, step=p.step, asked_ns=p.asked_ns,
-            )
-        engine_rng = getattr(learner.engine, "rng", None)
-        return SessionSnapshot(
-            session=s.name,
-            task=self.task.name,
-            task_fingerprint=self._task_fingerprint,
-            config_fingerprint=self._config_fingerprint,
-            config=self.config.describe(),
-            saved_ns=now_ns(),
-            demo=s.demo,
-            step=s.step,
-            start_alpha=learner.model.start.tolist(),
-            transition_alpha=learner.model.transitions.tolist(),
-            previous=None if learner.previous is None else ids[learner.previous],
-            questions_asked=learner.questions_asked,
-            last_family=learner._last_family,  # no public accessor in the core
-            pending=pending,
-            closed=dict(s.closed),
-            seen=dict(s.seen),
-            sent={c: self._writer.next_seq(keys.channel_key(self.config.robot, s.name, c))
-                  for c in OUTPUT_CHANNELS},
-            rng=rng_state(learner.rng),
-            engine_rng=None if engine_rng is None else rng_state(engine_rng),
-            outbox=[Outgoing(key=k, payload=p.decode()) for k, p in outbox],
-        )
+    def _make_room(self) -> None:
+        while len(self._sessions) >= self.config.max_live_sessions:
+            oldest = next(iter(self._sessions.values()))
+            self._archive(oldest, "the learner holds its most live sessions")
 
-    def _from_snapshot(self, snap: SessionSnapshot, asked_s: float | None = None) -> _Session:
-        """A session exactly as the snapshot describes it (the learner's private state too)."""
-        task = self.task
-        learner = new_learner(task, self.config, snap.session, engine=self._exact)
-        learner.model = TaskModel(np.array(snap.start_alpha, float),
-                                  np.array(snap.transition_alpha, float))
-        learner.previous = None if snap.previous is None else task.index(snap.previous)
-        learner.questions_asked = snap.questions_asked
-        learner._last_family = snap.last_family
-        learner.rng = restore_rng(snap.rng)
-        if snap.engine_rng is not None and hasattr(learner.engine, "rng"):
-            learner.engine.rng = restore_rng(snap.engine_rng)
-        s = _Session(snap.session, learner, snap.demo, snap.step,
-                     closed=dict(snap.closed), seen=dict(snap.seen),
-                     counted=snap.demo if snap.previous is not None or snap.step > 0 else None)
-        if snap.pending is not None:
-            ps = snap.pending
-            q = question_of(task, ps)
-            evaluation = QueryEvaluation(tuple(ps.answers), np.array(ps.probability, float),
-                                         None, 0.0)
-            learner._pending = (q, evaluation)  # so that learner.answer() accepts it
-            # After a restart the question's timeout starts again: the service clock is
-            # monotonic and does not survive the process.
-            s.pending = _Pending(ps.question_id, q, evaluation, ps.demo, ps.step,
-                                 self.clock() if asked_s is None else asked_s, ps.asked_ns)
+    def _archive_idle(self, now_s: float) -> None:
+        idle = self.config.idle_archive_s
+        if idle <= 0 or not self._store.enabled:  # in memory only: kept while there is room
+            return
+        for s in list(self._sessions.values()):
+            if s.pending is None and now_s - s.active_s >= idle:
+                self._archive(s, f"idle for {idle:g} s")
+
+    def _archive(self, s: LearnerSession, why: str) -> None:
+        self._save(s)
+        self._store.archive(s.name)
+        del self._sessions[s.name]
+        where = "archived" if self._store.enabled else "forgotten (no snapshot directory)"
+        log.info("learner: session %s %s: %s", s.name, where, why)
+
+    def _new_learner(self, name: str) -> Learner:
+        return new_learner(self.task, self.config, name, engine=self._exact)
+
+    def _snapshot_of(self, s: LearnerSession,
+                     outbox: list[tuple[str, bytes]] = ()) -> SessionSnapshot:
+        sent = {c: self._writer.next_seq(keys.channel_key(self.config.robot, s.name, c))
+                for c in OUTPUT_CHANNELS}
+        return to_snapshot(s, task_fingerprint=self._task_fingerprint,
+                           config_fingerprint=self._config_fingerprint,
+                           config=self.config.describe(), sent=sent, saved_ns=now_ns(),
+                           outbox=outbox)
+
+    def _from_snapshot(self, snap: SessionSnapshot, asked_s: float | None = None
+                       ) -> LearnerSession | None:
+        """The session a snapshot describes (None, and one error line, if it does not fit).
+        After a restart a question's timeout starts again: the clock is monotonic."""
+        try:
+            s = from_snapshot(snap, self._new_learner(snap.session),
+                              self.clock() if asked_s is None else asked_s)
+        except (ValueError, TypeError, KeyError) as exc:
+            log.error("learner: the snapshot of session %s does not fit this learner: %s;"
+                      " the session starts fresh", snap.session, exc)
+            return None
+        s.active_s = self.clock()
         for channel, next_seq in snap.sent.items():
             if channel in OUTPUT_CHANNELS:
                 self._writer.resume(keys.channel_key(self.config.robot, s.name, channel), next_seq)
         return s
 
-    def _rollback(self, s: _Session, before: SessionSnapshot, asked_s: float | None) -> None:
+    def _rollback(self, s: LearnerSession, before: SessionSnapshot, asked_s: float | None) -> None:
         """Put a session back as it was before a message whose handling failed."""
         restored = self._from_snapshot(before, asked_s)
-        restored.last_model = s.last_model
-        restored.configured = s.configured
+        restored.last_model, restored.last_question = s.last_model, s.last_question
+        restored.last_turn_end, restored.configured = s.last_turn_end, s.configured
         self._sessions[s.name] = restored
 
-    def _save(self, s: _Session, outbox: list[tuple[str, bytes]] = ()) -> None:
-        if self.config.snapshot_dir is None:
+    def _save(self, s: LearnerSession, outbox: list[tuple[str, bytes]] = ()) -> None:
+        if self._store.enabled:
+            self._store.save(self._snapshot_of(s, outbox))
+
+    def _resume(self, snap: SessionSnapshot) -> None:
+        s = self._from_snapshot(snap)
+        if s is None:
             return
-        path = snapshot_path(self.config.snapshot_dir, s.name)
-        try:
-            write_snapshot(path, self._snapshot_of(s, outbox))
-        except OSError as exc:
-            self.snapshot_failures += 1
-            log.error("learner: cannot write snapshot %s: %s", path, exc)
+        if snap.config_fingerprint != self._config_fingerprint:
+            log.warning("learner: session %s resumes from a snapshot made with another"
+                        " configuration (%s); the model carries over", s.name,
+                        _config_change(snap.config, self.config.describe()))
+        self._sessions[s.name] = s
+        self._restored.append(s.name)
+        self._outboxes[s.name] = [(o.key, o.payload.encode()) for o in snap.outbox]
+        log.info("learner: session %s resumed", s.name)
 
-    def _load_snapshots(self) -> None:
-        directory = self.config.snapshot_dir
-        if directory is None or not directory.is_dir():
-            return
-        for path in sorted(directory.glob("*.json")):
-            session = path.stem
-            try:
-                keys.check_name("session", session)
-                snap = read_snapshot(path, self.task)
-                if snap.session != session:
-                    raise SnapshotError(path, f"holds session {snap.session!r}, not {session!r}")
-                s = self._from_snapshot(snap)
-            except (SnapshotError, ValueError, TypeError, KeyError) as exc:
-                self._unusable(path, session, exc)
-                continue
-            if snap.config_fingerprint != self._config_fingerprint:
-                log.warning("learner: session %s resumes from %s, which was made with another"
-                            " configuration (%s); the model carries over", session, path,
-                            _config_change(snap.config, self.config.describe()))
-            self._sessions[session] = s
-            self._restored.append(session)
-            self._outboxes[session] = [(o.key, o.payload.encode()) for o in snap.outbox]
-            log.info("learner: session %s resumed from %s", session, path)
-
-    def _unusable(self, path: Path, session: str, exc: Exception) -> None:
-        """One error line naming the file; the file is kept aside, the session starts fresh."""
-        reason = exc.reason if isinstance(exc, SnapshotError) else str(exc)
-        aside = path.with_name(path.name + ".unusable")
-        try:
-            path.replace(aside)
-            kept = f"moved to {aside}"
-        except OSError as move_error:
-            kept = f"could not be moved aside ({move_error})"
-        log.error("learner: snapshot %s is unusable: %s; session %s starts fresh (the file %s)",
-                  path, reason, session, kept)
-
-    def _query_session(self, parameters: str) -> _Session | bytes:
+    def _query_session(self, parameters: str) -> LearnerSession | bytes:
         name = _parameters(parameters).get("session")
         if not name:
             return self._error_json("give the session as a parameter: session=<name>", None)
         s = self._sessions.get(name)
+        if s is None:  # finished or idle: read from the archive, left there
+            snap = self._store.archived(name, revive=False)
+            s = None if snap is None else self._from_snapshot(snap)
         if s is None:
             return self._error_json(f"unknown session {name!r}", name)
         return s
@@ -894,31 +675,29 @@ class LearnerService:
                       "sessions": list(self._sessions)})
 
 
+class _Misdirected(Refused):
+    """Refused with a code, for a key that names a session (the report goes there)."""
+
+    def __init__(self, session: str, reason: str, code: ErrorCode = ErrorCode.BAD_KEY):
+        super().__init__(code, reason)
+        self.session = session
+
+
+def _remember(s: LearnerSession, message: Message) -> None:
+    """Keep what queries answer with: the last model, question and turn end, as published."""
+    if isinstance(message, ModelUpdated):
+        s.last_model = message
+    elif isinstance(message, QuestionAsked):
+        s.last_question = message
+    elif isinstance(message, TurnEnded):
+        s.last_turn_end = message
+
+
+def _plain(fields: dict[str, Any]) -> dict[str, Any]:
+    return json.loads(msgspec.json.encode(fields))
+
+
 # -- helpers ---------------------------------------------------------------------------------
-
-
-def _pending_evaluation(learner: Learner, q: Question) -> QueryEvaluation:
-    """p(r|q) of the question the core just asked. The core's Turn does not carry it (learner
-    R asks without scoring the pool), so it is read from the core's pending question."""
-    pending = learner._pending
-    if pending is None or pending[0] != q:
-        raise RuntimeError("the core learner holds no evaluation of the question it asked")
-    return pending[1]
-
-
-def _session_of(key: str) -> str | None:
-    try:
-        return keys.parse_channel_key(key)[1]
-    except ValueError:
-        return None
-
-
-def _probability(p: float) -> float:
-    return float(min(1.0, max(0.0, p)))
-
-
-def _finite(x: float | None) -> float | None:
-    return None if x is None or not math.isfinite(x) else float(x)
 
 
 def _parameters(parameters: str) -> dict[str, str]:

@@ -9,8 +9,13 @@ needs to carry on exactly where it stopped:
     previous, questions_asked, last_family   the core learner's own state
     pending                         the question waiting for an answer (it stays answerable)
     closed                          how earlier questions ended ("answered", "expired (timeout)")
-    seen                            the last sequence number accepted per input channel,
-                                    so a message re-delivered after the restart is a duplicate
+    windows                         per input channel and publisher: the epoch taken from
+                                    and the last sequence number accepted, so a message
+                                    re-delivered after the restart is a duplicate (files
+                                    written before publishers had streams hold `seen`
+                                    instead: the last sequence number per channel)
+    demo_open, actions, turn_open, demos_ended, finished
+                                    where the demonstrations and the turn stand
     sent                            the next sequence number per output channel, so the
                                     restarted learner does not repeat its own numbers
     rng, engine_rng                 the random streams, state and spawn counter included
@@ -124,6 +129,12 @@ class SessionSnapshot(msgspec.Struct, frozen=True, kw_only=True):
     pending: PendingState | None = None
     closed: dict[str, str] = {}
     seen: dict[str, int] = {}
+    windows: dict[str, dict[str, tuple[Count, int]]] = {}
+    demo_open: bool = False
+    actions: Count = 0
+    turn_open: bool = False
+    demos_ended: Count = 0
+    finished: bool = False
     sent: dict[str, Count] = {}
     rng: RngState
     engine_rng: RngState | None = None

@@ -1,0 +1,433 @@
+"""One session of the learner as a state machine: decoded messages in, messages out, no bus.
+
+`LearnerSession.take(channel, message)` checks the message against its publisher's stream,
+changes the session and returns what to publish, in order, as `Out` tuples (channel, message
+type, fields); the service numbers, persists and publishes them (service.py), and `replay
+--relearn` drives the same machine. A message that cannot be taken raises `Refused` (an
+ErrorCode and a reason) before anything changed.
+
+    action observed  ->  [QuestionExpired(new_action), TurnEnded(expired)]  ModelUpdated(action)
+                         QuestionAsked | NoQuestion, TurnEnded(no_question)
+    answer given     ->  ModelUpdated(answer), TurnEnded(answered)
+                         | TurnEnded(dont_know) | ErrorReported(not_folded_in), TurnEnded(refused)
+    demo started/ended, session ended
+                     ->  [QuestionExpired(demo_ended), TurnEnded(expired)]
+    expire(timeout)  ->  QuestionExpired(timeout), TurnEnded(expired)
+
+Every turn (the learner's part after one action) ends with exactly one TurnEnded: a peer
+never infers how a turn ended from other messages.
+
+Streams: each input channel keeps, per publisher (`publisher`), the epoch of the instance it
+takes messages from and the last sequence number taken. A message of a newer epoch is a
+restarted publisher and starts its window again; one of an older epoch is refused
+(superseded); within an epoch a sequence number at or below the last is a duplicate, and one
+more than `WINDOW` ahead is refused without moving the window (a stranger's 10^18 cannot
+lock the real publisher out).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from taskpref.schemas.messages import (
+    ActionObserved,
+    AnswerGiven,
+    AnswerOption,
+    DemoEnded,
+    DemoStarted,
+    ErrorCode,
+    ErrorReported,
+    Message,
+    ModelUpdated,
+    NoQuestion,
+    QuestionAsked,
+    QuestionExpired,
+    QuestionScore,
+    SessionEnded,
+    TurnEnded,
+    TurnOutcome,
+    now_ns,
+)
+from taskpref.services.learner.core import (
+    Learner,
+    PoolScores,
+    QueryEvaluation,
+    Question,
+    Strategy,
+    Task,
+    Turn,
+    answer_options,
+    word_question,
+)
+from taskpref.services.learner.core.questions import DONT_KNOW
+
+__all__ = [
+    "WINDOW",
+    "Out",
+    "Refused",
+    "Pending",
+    "Window",
+    "LearnerSession",
+    "question_key",
+]
+
+# How far ahead of a stream's last sequence number a message may be (a publisher's cache
+# holds 1000 messages per key, so nothing further ahead can be a real gap being filled).
+WINDOW = 1000
+# A publisher's epoch (its start, in ns) this far in the future is not believed.
+FUTURE_EPOCH_NS = 24 * 3600 * 10**9
+
+# (channel, message type, fields): a message to number and publish. An ErrorReported's
+# fields name the input channel it is about as "about"; the service makes it the key.
+Out = tuple[str, type[Message], dict[str, Any]]
+
+
+class Refused(Exception):
+    """An input the session does not take: `code` (an ErrorCode) and `reason` (English)."""
+
+    def __init__(self, code: ErrorCode, reason: str):
+        super().__init__(reason)
+        self.code = code
+        self.reason = reason
+
+
+@dataclass
+class Pending:
+    question_id: str
+    question: Question
+    evaluation: QueryEvaluation
+    demo: int
+    step: int
+    asked_s: float  # the service clock
+    asked_ns: int  # wall clock, for the snapshot
+
+
+@dataclass
+class Window:
+    """What one publisher's stream on one input channel has given: its epoch, last seq."""
+
+    epoch: int
+    last: int
+
+
+@dataclass
+class LearnerSession:
+    """A session: its core learner and where the demonstrations and turns stand.
+
+    demo, step:   the demonstration and step of the last action counted (or demo started).
+    demo_open:    a demonstration is going on (started or acted on, not ended).
+    actions:      actions counted in demonstration `demo`.
+    turn_open:    the turn after the last action has not ended yet.
+    demos_ended:  demonstrations ended so far.
+    finished:     the capture said the session is over (SessionEnded).
+    windows:      input channel -> publisher -> Window.
+    closed:       question id -> how it ended (for the error an answer to it gets).
+    """
+
+    name: str
+    learner: Learner
+    demo: int = 0
+    step: int = 0
+    demo_open: bool = False
+    actions: int = 0
+    turn_open: bool = False
+    demos_ended: int = 0
+    finished: bool = False
+    pending: Pending | None = None
+    closed: dict[str, str] = field(default_factory=dict)
+    windows: dict[str, dict[str, Window]] = field(default_factory=dict)
+    counted: int | None = None  # the demonstration of the last action counted
+    # Published messages kept for queries (set by the service once they are numbered):
+    last_model: ModelUpdated | None = None
+    last_question: QuestionAsked | None = None
+    last_turn_end: TurnEnded | None = None
+    configured: bool = False  # SessionConfigured published by this process
+    active_s: float = 0.0  # service clock of the last message taken
+
+    @property
+    def task(self) -> Task:
+        return self.learner.task
+
+    # -- input ------------------------------------------------------------------------------
+
+    def take(self, channel: str, message: Message, now_s: float, *, tau: float | None,
+             criterion: str) -> list[Out]:
+        """Take one input message; Refused (nothing changed) if it cannot be taken.
+
+        tau: learner T's threshold, stated in questions (None for other learners).
+        """
+        accept = self._check_stream(channel, message)
+        match message:
+            case ActionObserved():
+                out = self._on_action(message, now_s, tau, criterion)
+            case AnswerGiven():
+                out = self._on_answer(message)
+            case DemoStarted():
+                out = self._on_demo(message, begins=True)
+            case DemoEnded():
+                out = self._on_demo(message, begins=False)
+            case SessionEnded():
+                out = self._on_session_end()
+            case _:
+                raise Refused(ErrorCode.BAD_KEY, f"the learner does not take"
+                                                 f" {type(message).__name__}")
+        accept()
+        self.active_s = now_s
+        return out
+
+    def expire_if_due(self, now_s: float, timeout_s: float) -> list[Out]:
+        """The pending question withdrawn if unanswered for timeout_s (0: never)."""
+        if self.pending is None or timeout_s <= 0 or now_s - self.pending.asked_s < timeout_s:
+            return []
+        return self._expire("timeout")
+
+    # -- streams ------------------------------------------------------------------------------
+
+    def _check_stream(self, channel: str, m: Message):
+        """Refused if m is not the next of its publisher's stream; else how to accept it."""
+        streams = self.windows.setdefault(channel, {})
+        w = streams.get(m.publisher)
+        if w is not None and m.epoch < w.epoch:
+            raise Refused(ErrorCode.SUPERSEDED,
+                          f"from an earlier instance of {m.publisher or 'its publisher'} (epoch"
+                          f" {m.epoch}), which epoch {w.epoch} replaced")
+        if w is not None and m.epoch == w.epoch:
+            if m.seq <= w.last:
+                raise Refused(ErrorCode.DUPLICATE,
+                              f"duplicate or replayed message: seq {m.seq} on this key was"
+                              f" already seen (last accepted seq {w.last})")
+            if m.seq > w.last + WINDOW:
+                raise Refused(ErrorCode.OUT_OF_WINDOW,
+                              f"seq {m.seq} is more than {WINDOW} ahead of the last accepted"
+                              f" ({w.last})")
+        else:  # a publisher (or an instance of it) not seen before on this channel
+            if m.seq >= WINDOW:
+                raise Refused(ErrorCode.OUT_OF_WINDOW,
+                              f"seq {m.seq} cannot open a stream (a new publisher starts"
+                              f" below {WINDOW})")
+            if m.epoch > m.stamp_ns + FUTURE_EPOCH_NS:
+                raise Refused(ErrorCode.OUT_OF_WINDOW,
+                              f"epoch {m.epoch} lies after the message's own time")
+
+        def accept() -> None:
+            streams[m.publisher] = Window(m.epoch, m.seq)
+
+        return accept
+
+    # -- handlers -------------------------------------------------------------------------------
+
+    def _on_action(self, msg: ActionObserved, now_s: float, tau: float | None,
+                   criterion: str) -> list[Out]:
+        try:
+            action = self.task.index(msg.action)
+        except KeyError as exc:
+            raise Refused(ErrorCode.UNKNOWN_ACTION, str(exc.args[0])) from None
+        out: list[Out] = []
+        if msg.demo != self.demo or not self.demo_open:
+            # Another demonstration than the session's (its DemoStarted is late, lost, or
+            # came from a publisher that does not order its keys): it starts here.
+            out += self._begin(msg.demo)
+        if self.pending is not None:
+            out += self._expire("new_action")
+        turn = self.learner.observe(action)  # counts the action; drops the core's question
+        self.demo, self.step, self.counted = msg.demo, msg.step, msg.demo
+        self.actions += 1
+        self.demo_open = True
+        self.turn_open = True
+        out.append(("model", ModelUpdated, self.model_fields("action")))
+        out += self._question(msg, action, turn, now_s, tau, criterion)
+        return out
+
+    def _on_answer(self, msg: AnswerGiven) -> list[Out]:
+        pending, qid = self.pending, msg.question_id
+        if pending is None or pending.question_id != qid:
+            now = ("no question is pending" if pending is None
+                   else f"the pending question is {pending.question_id!r}")
+            how = self.closed.get(qid)
+            if how is None:
+                raise Refused(ErrorCode.UNKNOWN_QUESTION, f"unknown question {qid!r}; {now}")
+            raise Refused(ErrorCode.QUESTION_CLOSED, f"question {qid!r} {how}; {now}")
+        q = pending.question
+        if msg.answer not in q.answers:
+            raise Refused(ErrorCode.INVALID_ANSWER,
+                          f"question {qid!r} ({q.kind}) accepts {', '.join(q.answers)};"
+                          f" got {msg.answer!r}")
+        reply = self.learner.answer(q, msg.answer)
+        self.pending = None
+        self.closed[qid] = "was already answered"
+        ends = dict(question_id=qid, answer=msg.answer, expected=reply.expected)
+        if msg.answer == DONT_KNOW:
+            return [self._turn_end(TurnOutcome.DONT_KNOW, **ends)]
+        if reply.error is not None:
+            # A valid answer the engine could not fold in: the model is unchanged, and
+            # losing the answer is an error worth one report.
+            reason = f"answer {msg.answer!r} to {qid!r} was not folded in: {reply.error}"
+            return [("error", ErrorReported, dict(about="answer", reason=reason,
+                                                  code=ErrorCode.NOT_FOLDED_IN.value)),
+                    self._turn_end(TurnOutcome.REFUSED, reason=reason, **ends)]
+        return [("model", ModelUpdated, self.model_fields("answer", question_id=qid,
+                                                          answer=msg.answer)),
+                self._turn_end(TurnOutcome.ANSWERED, **ends)]
+
+    def _on_demo(self, msg: DemoStarted | DemoEnded, *, begins: bool) -> list[Out]:
+        if msg.demo < self.demo or (begins and self.counted == msg.demo):
+            # Overtaken by an action of a later demonstration (or of this one): the chain
+            # was restarted by that action, and cutting it now would cut it in the middle.
+            return []
+        if begins:
+            return self._begin(msg.demo)
+        out = self._expire("demo_ended") if self.pending is not None else []
+        # Both ends restart the chain: an interrupted demonstration must not be continued
+        # by the next one's first action (which is a start, counted in pi).
+        self.learner.begin_demonstration()
+        if self.demo_open or msg.demo > self.demo:
+            self.demos_ended += 1
+        self.demo, self.demo_open = msg.demo, False
+        return out
+
+    def _on_session_end(self) -> list[Out]:
+        out = self._expire("demo_ended") if self.pending is not None else []
+        self.learner.begin_demonstration()
+        self.demo_open = False
+        self.finished = True
+        return out
+
+    def _begin(self, demo: int) -> list[Out]:
+        out = self._expire("demo_ended") if self.pending is not None else []
+        self.learner.begin_demonstration()
+        self.demo, self.step, self.actions, self.demo_open = demo, 0, 0, True
+        self.finished = False  # a session resumed with more demonstrations
+        return out
+
+    # -- outgoing ---------------------------------------------------------------------------
+
+    def _question(self, msg: ActionObserved, action: int, turn: Turn, now_s: float,
+                  tau: float | None, criterion: str) -> list[Out]:
+        task = self.task
+        pool = self.pool(turn.scores)
+        if turn.question is None:
+            if task.is_end(action):
+                reason = "end"
+            elif self.learner.strategy is Strategy.PASSIVE:
+                reason = "passive"
+            elif turn.best_score is not None:
+                reason = "threshold"
+            else:
+                reason = "empty_pool"
+            return [("question", NoQuestion, dict(
+                demo=msg.demo, step=msg.step, reason=reason,
+                line=turn.line if reason == "threshold" else None,
+                best_score=_finite(turn.best_score), tau=tau, pool=pool,
+            )), self._turn_end(TurnOutcome.NO_QUESTION)]
+        q, evaluation = turn.question, turn.evaluation
+        qid = f"q{self.learner.questions_asked}"
+        self.pending = Pending(qid, q, evaluation, msg.demo, msg.step, now_s, now_ns())
+        ids = task.ids
+        probabilities = {a: _probability(p) for a, p in
+                         zip(evaluation.answers, evaluation.probability, strict=True)}
+        return [("question", QuestionAsked, dict(
+            question_id=qid,
+            demo=msg.demo,
+            step=msg.step,
+            kind=str(q.kind),
+            text=word_question(task, q),
+            options=[AnswerOption(answer=a, text=t) for a, t in answer_options(task, q)],
+            pre=None if q.pre is None else ids[q.pre],
+            post=None if q.post is None else ids[q.post],
+            adverb=q.adverb,
+            choices=[] if q.choices is None else [ids[c] for c in q.choices],
+            expected=evaluation.answers[int(np.argmax(evaluation.probability))],
+            probabilities=probabilities,
+            score=_finite(turn.score),
+            tau=tau,
+            criterion=criterion,
+            pool=pool,
+        ))]
+
+    def pool(self, scores: PoolScores | None) -> list[QuestionScore]:
+        if scores is None:
+            return []
+        return [
+            QuestionScore(question_id=question_key(self.task, q), kind=str(q.kind),
+                          score=float(x))
+            for q, x in zip(scores.questions, scores.scores, strict=True) if math.isfinite(x)
+        ]
+
+    def model_fields(self, cause: str, **extra) -> dict[str, Any]:
+        m, ids = self.learner.model, self.task.ids
+        h_start, h_rows = m.entropies()
+        nxt, p = self.learner.predict_next()
+        return dict(
+            cause=cause,
+            demo=self.demo,
+            step=self.step,
+            actions=list(ids),
+            start_alpha=m.start.tolist(),
+            transition_alpha=m.transitions.tolist(),
+            start_mean=np.clip(m.start_mean, 0.0, 1.0).tolist(),
+            transition_mean=np.clip(m.transition_mean, 0.0, 1.0).tolist(),
+            start_entropy=float(h_start),
+            row_entropy=h_rows.tolist(),
+            total_entropy=float(h_start + h_rows.sum()),
+            questions_asked=self.learner.questions_asked,
+            predicted_next=ids[nxt],
+            predicted_probability=_probability(p),
+            **extra,
+        )
+
+    def _expire(self, reason: str) -> list[Out]:
+        """Withdraw the pending question: QuestionExpired, then the end of its turn."""
+        p = self.pending
+        self.pending = None
+        self.closed[p.question_id] = f"has expired ({reason})"
+        return [("question", QuestionExpired, dict(question_id=p.question_id, reason=reason)),
+                self._turn_end(TurnOutcome.EXPIRED, question_id=p.question_id, reason=reason,
+                               demo=p.demo, step=p.step)]
+
+    def _turn_end(self, outcome: TurnOutcome, *, demo: int | None = None,
+                  step: int | None = None, **fields) -> Out:
+        self.turn_open = False
+        return ("question", TurnEnded, dict(
+            demo=self.demo if demo is None else demo, step=self.step if step is None else step,
+            outcome=outcome.value, **fields))
+
+    # -- where the session stands (rpc/session) ----------------------------------------------
+
+    def describe(self) -> dict[str, Any]:
+        """Where the session stands, as JSON values: what a restarted peer needs."""
+        return {
+            "session": self.name,
+            "demo": self.demo,
+            "step": self.step,
+            "demo_open": self.demo_open,
+            "actions": self.actions,
+            "demos_ended": self.demos_ended,
+            "finished": self.finished,
+            "turn_open": self.turn_open,
+            "pending": None if self.pending is None else self.pending.question_id,
+            "questions_asked": self.learner.questions_asked,
+            "streams": {channel: {publisher: {"epoch": w.epoch, "seq": w.last}
+                                  for publisher, w in streams.items()}
+                        for channel, streams in self.windows.items()},
+        }
+
+
+def question_key(task: Task, q: Question) -> str:
+    """A pool question's stable name: "FFQ:ham>cheese:always", "SDQ:>bread|butter"."""
+    ids = task.ids
+    pre = "" if q.pre is None else ids[q.pre]
+    if q.is_frequency:
+        return f"{q.kind}:{pre}>{ids[q.post]}:{q.adverb}"
+    c1, c2 = q.choices
+    return f"{q.kind}:{pre}>{ids[c1]}|{ids[c2]}"
+
+
+def _probability(p: float) -> float:
+    return float(min(1.0, max(0.0, p)))
+
+
+def _finite(x: float | None) -> float | None:
+    return None if x is None or not math.isfinite(x) else float(x)
