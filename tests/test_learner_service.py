@@ -35,6 +35,7 @@ from taskpref.schemas.messages import (
     QuestionAsked,
     QuestionExpired,
     SessionConfigured,
+    SessionEnded,
     TurnEnded,
     encode,
 )
@@ -816,3 +817,189 @@ def test_the_process_announces_itself_only_after_subscribing(tmp_path):
     assert bus.tokens == {"taskpref/nemo/alive/learner"}
     assert {k for kind, k in bus.calls if kind == "subscribe"} == {
         "taskpref/nemo/*/demo", "taskpref/nemo/*/action", "taskpref/nemo/*/answer"}
+
+
+# -- the contract: every turn ends with one TurnEnded; streams; sessions that end -------------
+
+
+def _turns(messages: list[Message], *, complete: bool = True) -> list[list[Message]]:
+    """The learner's outputs cut after each TurnEnded (complete: no turn left open)."""
+    turns, current = [], []
+    for m in messages:
+        current.append(m)
+        if isinstance(m, TurnEnded):
+            turns.append(current)
+            current = []
+    if complete:
+        assert all(isinstance(m, SessionConfigured) for m in current), current
+    return turns
+
+
+@pytest.mark.parametrize("strategy", ["P", "A", "T"])
+def test_every_turn_ends_with_one_turn_end_saying_how(strategy):
+    rig = Rig(strategy=strategy, tau=-0.28)
+    teacher_answers = {"n": 0}
+    _, demos = truth_and_demos("deli", 2)
+
+    def on_question(key, payload):
+        m = decode(key, payload)
+        if isinstance(m, QuestionAsked):  # answer "I don't know" to every third question
+            teacher_answers["n"] += 1
+            answer = "dont_know" if teacher_answers["n"] % 3 == 0 else m.expected
+            rig.dialogue.send(rig.key("s1", "answer"), AnswerGiven, "s1",
+                              question_id=m.question_id, answer=answer)
+
+    rig.bus.subscribe(rig.key("s1", "question"), on_question)
+    rig.play("s1", demos)
+    rig.drain()
+    turns = _turns(rig.all_outputs)
+    actions = [(d, s) for d, demo in enumerate(demos) for s in range(len(demo))]
+    assert [(t[-1].demo, t[-1].step) for t in turns] == actions  # one per action, in order
+    for turn in turns:
+        end = turn[-1]
+        asked = of(turn, QuestionAsked)
+        if not asked:
+            assert end.outcome == "no_question" and of(turn, NoQuestion)
+            continue
+        (q,) = asked
+        assert end.question_id == q.question_id
+        answers = [m for m in turn if isinstance(m, ModelUpdated) and m.cause == "answer"]
+        if end.outcome == "answered":
+            assert [m.question_id for m in answers] == [q.question_id]
+            assert end.expected == (end.answer == q.expected)
+        else:
+            assert end.outcome == "dont_know" and answers == []
+    if strategy == "P":
+        assert {t[-1].outcome for t in turns} == {"no_question"}
+    else:
+        assert {"answered", "dont_know"} <= {t[-1].outcome for t in turns}
+
+
+def test_an_expired_question_ends_its_turn_before_the_next_action():
+    rig = Rig(strategy="A")
+    rig.demo("s1", 0)
+    rig.act("s1", 0, 0, "bread")
+    rig.act("s1", 0, 1, "butter")
+    (first,) = _turns(rig.all_outputs, complete=False)
+    assert (first[-1].outcome, first[-1].question_id, first[-1].reason) == (
+        "expired", "q1", "new_action")
+    assert (first[-1].demo, first[-1].step) == (0, 0)
+    assert isinstance(first[-2], QuestionExpired)
+
+
+def test_rejections_carry_a_machine_readable_code():
+    rig = Rig(strategy="A")
+    ham, q3 = _setup_for_bad_inputs(rig)
+    cases = _bad_inputs(rig, ham, q3)
+    codes = {
+        "garbage": "malformed", "wrong type for the key": "malformed",
+        "session differs from the key": "session_mismatch", "unknown action": "unknown_action",
+        "answer the question does not accept": "invalid_answer",
+        "unknown question": "unknown_question", "expired question": "question_closed",
+        "already answered question": "question_closed", "duplicate message": "duplicate",
+        "a channel the learner does not take": "bad_key", "another robot": "bad_key",
+    }
+    for case, code in codes.items():
+        (error,) = rig.raw(*cases[case][:2])
+        assert error.code == code, case
+
+
+def test_a_far_ahead_or_superseded_message_is_refused_and_moves_nothing():
+    rig = Rig(strategy="P")
+    rig.demo("s1", 0)
+    rig.act("s1", 0, 0, "bread")
+    far = ActionObserved(session="s1", seq=10**18, stamp_ns=1, epoch=rig.capture.epoch, demo=0,
+                         step=1, action="butter")
+    (error,) = rig.raw(rig.key("s1", "action"), encode(far))
+    assert error.code == "out_of_window"
+    old = ActionObserved(session="s1", seq=5, stamp_ns=1, epoch=rig.capture.epoch - 1, demo=0,
+                         step=1, action="butter")
+    (error,) = rig.raw(rig.key("s1", "action"), encode(old))
+    assert error.code == "superseded"
+    stranger = ActionObserved(session="s1", seq=5000, stamp_ns=1, publisher="x", demo=0,
+                              step=1, action="butter")
+    (error,) = rig.raw(rig.key("s1", "action"), encode(stranger))
+    assert error.code == "out_of_window"
+    out = rig.act("s1", 0, 1, "butter")  # the real capture goes on: nothing moved
+    assert [type(m) for m in out] == [ModelUpdated, NoQuestion]
+
+
+def test_a_restarted_capture_is_a_new_stream_of_the_same_session():
+    rig = Rig(strategy="P")
+    rig.demo("s1", 0)
+    rig.act("s1", 0, 0, "bread")
+    rig.capture = MessageWriter(rig.bus, epoch=rig.capture.epoch + 1)  # counts from 0 again
+    out = rig.act("s1", 0, 1, "butter")
+    assert [type(m) for m in out] == [ModelUpdated, NoQuestion]
+    assert rig.service.session("s1").actions == 2
+
+
+def test_rpc_session_says_where_the_session_stands():
+    rig = Rig(strategy="A")
+    rig.demo("s1", 0)
+    (q1,) = of(rig.act("s1", 0, 0, "bread"), QuestionAsked)
+    where = json.loads(_query(rig, "taskpref/nemo/rpc/session?session=s1"))
+    assert (where["demo"], where["step"], where["actions"]) == (0, 0, 1)
+    assert where["demo_open"] and where["turn_open"] and where["pending"] == "q1"
+    assert where["question"]["question_id"] == "q1" and where["question"]["text"] == q1.text
+    assert where["streams"]["action"][""] == {"epoch": rig.capture.epoch, "seq": 0}
+    rig.answer("s1", "q1", q1.expected)
+    where = json.loads(_query(rig, "taskpref/nemo/rpc/session?session=s1"))
+    assert not where["turn_open"] and where["question"] is None
+    assert where["turn_end"]["outcome"] == "answered" and where["turn_end"]["step"] == 0
+    assert "error" in json.loads(_query(rig, "taskpref/nemo/rpc/session?session=nope"))
+
+
+def test_a_finished_session_is_archived_not_announced_again_and_can_go_on(tmp_path):
+    rig = Rig(strategy="P", snapshot_dir=tmp_path)
+    _, demos = truth_and_demos("classic", 1)
+    rig.play("s1", demos)
+    rig.capture.send(rig.key("s1", "demo"), SessionEnded, "s1", demos=1)
+    rig.drain()
+    final = rig.alphas("s1")
+    rig.start_service()  # a restart: the finished session goes to the archive, unannounced
+    rig.service.start()
+    assert rig.new_outputs() == [] and rig.service.sessions == []
+    assert (tmp_path / "archive" / "s1.json").is_file() and not (tmp_path / "s1.json").exists()
+    explained = json.loads(rig.service.query_explain("", "session=s1"))  # the new learner's
+    assert explained["lines"] == explain_lines(TASK, TaskModel(*final))  # read from the archive
+    out = rig.play("s1", demos, first_demo=1)  # resumed another day: more demonstrations
+    assert of(out, ModelUpdated) and rig.service.session("s1").demos_ended == 2
+    assert (tmp_path / "s1.json").is_file() and not (tmp_path / "archive" / "s1.json").exists()
+
+
+def test_live_sessions_are_bounded_and_the_oldest_comes_back_from_the_archive(tmp_path):
+    rig = Rig(strategy="P", snapshot_dir=tmp_path, max_live_sessions=2)
+    for name in ("a", "b", "c"):
+        rig.demo(name, 0)
+        rig.act(name, 0, 0, "bread")
+    assert rig.service.sessions == ["b", "c"]
+    assert (tmp_path / "archive" / "a.json").is_file()
+    rig.act("a", 0, 1, "butter")  # comes back where it was
+    assert rig.service.sessions == ["c", "a"]
+    assert rig.service.session("a").actions == 2
+
+
+def test_idle_sessions_are_archived(tmp_path):
+    clock = FakeClock(0.0)
+    rig = Rig(strategy="P", snapshot_dir=tmp_path, idle_archive_s=600, clock=clock)
+    rig.demo("s1", 0)
+    rig.act("s1", 0, 0, "bread")
+    clock.now = 599.0
+    rig.service.tick(clock.now)
+    assert rig.service.sessions == ["s1"]
+    clock.now = 700.0
+    rig.service.tick(clock.now)
+    assert rig.service.sessions == [] and (tmp_path / "archive" / "s1.json").is_file()
+
+
+def test_a_flood_of_rejections_writes_no_snapshot(tmp_path, monkeypatch):
+    rig = Rig(strategy="P", snapshot_dir=tmp_path)
+    rig.demo("s1", 0)
+    rig.act("s1", 0, 0, "bread")
+    writes = []
+    monkeypatch.setattr("taskpref.services.learner.store.write_snapshot",
+                        lambda path, snap: writes.append(path))
+    for _ in range(200):
+        rig.raw(rig.key("s1", "action"), b"garbage")
+    assert writes == [] and rig.service.rejected == 200

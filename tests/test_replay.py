@@ -153,6 +153,20 @@ def test_relearn_reproduces_the_recorded_models_exactly(recording, tmp_path, cap
     assert np.array_equal(np.array(models[-1].start_alpha), expected["start_alpha"])
 
 
+def test_a_recording_made_before_publisher_streams_still_relearns_exactly(tmp_path):
+    """tests/data/legacy-demo.mcap: `taskpref demo` of the release before messages carried
+    their publisher's stream (no publisher, epoch or order; no TurnEnded)."""
+    legacy = Path(__file__).parent / "data" / "legacy-demo.mcap"
+    messages = messages_of(legacy)
+    assert messages and all(b'"order"' not in m.payload for m in messages)
+    (session,) = group_sessions(messages)
+    comparison = relearn_session(session, group_sessions(messages)[session])
+    assert comparison.identical and comparison.recorded == comparison.relearned > 0
+    assert comparison.rejected == 0
+    out = tmp_path / "legacy.rrd"
+    assert cli(["replay", str(legacy), "--rrd", str(out)]) == 0 and out.stat().st_size > 0
+
+
 def test_relearn_finds_a_model_that_differs(recording, tmp_path, capsys):
     last_model_seq = max(m.sequence for m in messages_of(recording) if m.channel == "model")
 

@@ -49,14 +49,12 @@ from taskpref.schemas.messages import (
     ErrorReported,
     Message,
     ModelUpdated,
-    NoQuestion,
     QuestionAsked,
-    QuestionExpired,
+    TurnEnded,
     encode,
 )
 from taskpref.services.bus import MessageWriter
 from taskpref.services.capture.service import demonstrations
-from taskpref.services.learner.core.questions import DONT_KNOW
 from taskpref.services.runtime import ZenohOptions, open_bus, wait_for_liveliness
 from taskpref.tools.recording import open_recording
 from taskpref.tools.relearn import group_sessions, relearn_session
@@ -172,9 +170,11 @@ def test_a_learner_killed_mid_session_and_restarted_ends_with_the_same_model(
         comparison = relearn_session(session, group_sessions(rec.messages())[session])
     assert comparison.identical, comparison.first_difference
     assert comparison.recorded > DEMOS
-    # The capture re-sent what the new learner lacked, and the learner published its outbox
-    # again: the recorder got those twice and wrote them once.
-    assert "received twice, written once" in recorder.output(), recorder.tail()
+    # What the restarted learner published again (its outbox) or the capture re-sent came
+    # to the recorder twice: it is in the file once.
+    with open_recording(recording) as rec:
+        written = [(m.key, m.sequence, m.payload) for m in rec.messages()]
+    assert len(written) == len(set(written))
 
 
 # -- 3. malformed input on every input key ----------------------------------------------------
@@ -182,8 +182,7 @@ def test_a_learner_killed_mid_session_and_restarted_ends_with_the_same_model(
 
 class Player:
     """Plays the virtual user's demonstrations from the test's own client, as the capture
-    does: after each action it waits until the learner's turn is over (NoQuestion, or the
-    question and then its answer folded in), whatever order the keys deliver them in."""
+    does: after each action it waits until the learner's turn is over (its TurnEnded)."""
 
     def __init__(self, s: System, session: str):
         self.s = s
@@ -212,20 +211,8 @@ class Player:
             self.act(demo, step, action)
 
     def _turn_over(self, demo: int, step: int) -> bool:
-        questions = self.questions.messages
-        if any(isinstance(m, NoQuestion) and (m.demo, m.step) == (demo, step) for m in questions):
-            return True
-        asked = [m.question_id for m in questions
-                 if isinstance(m, QuestionAsked) and (m.demo, m.step) == (demo, step)]
-        if not asked:
-            return False
-        qid = asked[-1]
-        return (
-            any(isinstance(m, ModelUpdated) and m.cause == "answer" and m.question_id == qid
-                for m in self.models.messages)
-            or any(isinstance(m, QuestionExpired) and m.question_id == qid for m in questions)
-            or any(m.question_id == qid and m.answer == DONT_KNOW for m in self.answers.messages)
-        )
+        return any(isinstance(m, TurnEnded) and (m.demo, m.step) == (demo, step)
+                   for m in self.questions.messages)
 
     def counts(self) -> tuple[int, int, int]:
         """(model updates, answers, feedback lines) so far."""
@@ -269,14 +256,15 @@ def test_malformed_input_is_one_error_each_and_changes_nothing(system, tmp_path)
         unknown_question = msgspec.structs.replace(qa, question_id="q900",
                                                    choices=[qa.choices[0], "pickles"])
     last_answer = player.answers.payload_of(player.answers.messages[-1])
-    last_model = player.models.payload_of(folded[-1])
     k = player.keys
-    good_action = encode(ActionObserved(session=session, seq=1000, stamp_ns=1, demo=1, step=2,
+    # From the player's own stream (a message of another stream would be refused for that).
+    good_action = encode(ActionObserved(session=session, seq=900, stamp_ns=1,
+                                        epoch=player.writer.epoch, demo=1, step=2,
                                         action=demos[1][2]))
 
     def answer(qid: str) -> bytes:
-        return encode(AnswerGiven(session=session, seq=1000, stamp_ns=1, question_id=qid,
-                                  answer="no"))
+        return encode(AnswerGiven(session=session, seq=5, stamp_ns=1, epoch=player.writer.epoch,
+                                  question_id=qid, answer="no"))
 
     # (key, payload, the service that must report it or None, words of its reason)
     bad = [
@@ -295,25 +283,24 @@ def test_malformed_input_is_one_error_each_and_changes_nothing(system, tmp_path)
         (k.answer, answer("q900"), "learner", "unknown question 'q900'"),
         (k.answer, answer(answered), "learner", f"'{answered}' was already answered"),
         (k.answer, last_answer, "learner", "duplicate"),
-        # The dialogue takes a repeated question or model update silently (a restarted
-        # learner may publish one again): no error, no second answer, no second feedback.
-        # Each comes before an erroring message on its key, which the dialogue then handles
-        # after it: when that error is in, the repeat has been handled.
+        # The dialogue takes a repeated question silently (a restarted learner may publish
+        # one again): no error, no second answer, no second feedback. It comes before an
+        # erroring message on its key, which the dialogue then handles after it: when that
+        # error is in, the repeat has been handled.
         (k.question, player.questions.payload_of(qa), None, ""),
         (k.question, b"\xff\xfe", "dialogue", "not a question message"),
         (k.question, good_action, "dialogue", "$.type"),
         (k.question, _seq(player.questions.payload_of(qa), -1), "dialogue", "$.seq"),
         (k.question, encode(unknown_question), "dialogue", "pickles"),
-        (k.model, last_model, None, ""),
-        (k.model, b"[]", "dialogue", "not a model message"),
-        (k.model, answer(answered), "dialogue", "$.type"),
-        (k.model, _seq(last_model, -1), "dialogue", "$.seq"),
+        (k.question, b'{"type": "turn_ended"}', "dialogue", "not a question message"),
+        (k.question, b"[" * 100_000 + b"]" * 100_000, "dialogue", "not a question message"),
     ]
     expected = [(key, service, words) for key, _, service, words in bad if service]
     before, counts = s.model(session), player.counts()
     # What the test itself publishes on the model and answer keys it also receives.
     mine = {c: sum(_decodes(c, p) for key, p, _, _ in bad if key == getattr(k, c))
             for c in ("model", "answer")}
+
 
     for key, payload, _, _ in bad:
         s.bus.publish(key, payload)

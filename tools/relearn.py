@@ -1,12 +1,14 @@
 """Learn a recorded session again, offline, and compare with what the live learner published.
 
 Each session of a recording starts with the learner's SessionConfigured (its configuration
-and task file). A LearnerService with that configuration, on an in-memory bus, is fed the
-session's recorded demo, action and answer messages in the order the recorder received
-them, its clock following their log times (so question timeouts fall as they did live).
-Its ModelUpdated messages are compared with the recorded ones: the same number, causes,
-steps and Dirichlet alphas, exactly (with the exact engine the learner is deterministic for
-a seed and a session name; the Monte-Carlo engine is too, given its per-session stream).
+and task file). The learner's session machine (services/learner/session.py) with that
+configuration is fed the session's recorded demo, action and answer messages as the live
+learner took them: in the order the recorder received them, put back in each publisher's
+order as the live learner's inbox does (services/ordering.py), with the clock following
+their log times (so question timeouts fall as they did live). Its model updates are compared
+with the recorded ones: the same number, causes, steps and Dirichlet alphas, exactly (with
+the exact engine the learner is deterministic for a seed and a session name; the
+Monte-Carlo engine is too, given its per-session stream).
 Updates announcing a restarted learner (cause "restore") are not compared: they change
 nothing; an update the restarted learner published again (the same seq) counts once.
 """
@@ -16,12 +18,15 @@ from __future__ import annotations
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 
+import msgspec
 import numpy as np
 from taskpref.schemas import keys
 from taskpref.schemas.files import parse_task
 from taskpref.schemas.messages import ModelUpdated, SessionConfigured
-from taskpref.services.bus import MemoryBus
-from taskpref.services.learner.service import INPUT_CHANNELS, LearnerConfig, LearnerService
+from taskpref.services.learner.core import Strategy
+from taskpref.services.learner.service import INPUT_CHANNELS, LearnerConfig, new_learner
+from taskpref.services.learner.session import LearnerSession, Out, Refused
+from taskpref.services.ordering import StreamOrder
 
 from .recording import RecordedMessage, RecordingError
 
@@ -71,19 +76,36 @@ def relearn_session(session: str, messages: list[RecordedMessage]) -> SessionCom
                              " (the learner was built in code), so it cannot be learned again")
     task = parse_task(conf.task_toml, path=f"<task of session {session}>")
     config = _config(conf)
-    bus = MemoryBus()
-    clock = _Clock()
-    service = LearnerService(bus, task, config, clock=clock, task_toml=conf.task_toml)
+    machine = LearnerSession(session, new_learner(task, config, session))
+    tau = config.tau if config.strategy == Strategy.THRESHOLD else None
     inputs = [m for m in messages if m.channel in INPUT_CHANNELS]
     t0 = inputs[0].log_time_ns if inputs else 0
+    order = StreamOrder()
+    out: list[Out] = []
+    rejected = 0
+
+    def take(key: str, payload: bytes, now: float) -> None:
+        nonlocal rejected
+        out.extend(machine.expire_if_due(now, config.question_timeout_s))
+        try:
+            channel = keys.parse_channel_key(key)[2]
+            message = keys.decoder_for(channel).decode(payload)
+            out.extend(machine.take(channel, message, now, tau=tau, criterion=config.criterion))
+        except (Refused, ValueError, msgspec.DecodeError, msgspec.ValidationError):
+            rejected += 1  # as live: refused, the session unchanged
+
+    now = 0.0
     for m in inputs:
-        clock.now_s = (m.log_time_ns - t0) / 1e9
-        service.tick(clock.now_s)
-        service.on_message(m.key, m.payload)
+        now = (m.log_time_ns - t0) / 1e9
+        for item in [*order.due(now), *order.put(m.key, m.payload, now)]:
+            take(*item, now)
+    for item in order.due(float("inf")):
+        take(*item, now)
     recorded = _unique_updates(m for m in messages if m.channel == "model")
-    relearned = [_MODEL.decode(p) for k, p in bus.published if k.endswith("/model")]
+    relearned = [ModelUpdated(session=session, seq=n, stamp_ns=0, **fields)
+                 for n, (_, kind, fields) in enumerate(out) if kind is ModelUpdated]
     comparison = SessionComparison(session, len(recorded), len(relearned), len(inputs),
-                                   service.rejected, config=config.describe())
+                                   rejected, config=config.describe())
     comparison.first_difference = _first_difference(recorded, relearned)
     if recorded and relearned:
         comparison.final_max_abs_diff = _max_abs_diff(recorded[-1], relearned[-1])
@@ -103,14 +125,6 @@ def _unique_updates(models: Iterable[RecordedMessage]) -> list[ModelUpdated]:
         seen.add(update.seq)
         out.append(update)
     return out
-
-
-class _Clock:
-    def __init__(self):
-        self.now_s = 0.0
-
-    def __call__(self) -> float:
-        return self.now_s
 
 
 def _config(conf: SessionConfigured) -> LearnerConfig:

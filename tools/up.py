@@ -13,20 +13,20 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import sys
 import threading
 import time
 from pathlib import Path
 
 from taskpref.schemas import keys
 from taskpref.schemas.files import default_task_path, default_user_paths
+from taskpref.services.bootstrap import configure_logging
 from taskpref.services.bus import Bus
+from taskpref.services.defaults import DEFAULT_ENDPOINT
 
 from .supervisor import Supervisor
 
 log = logging.getLogger("taskpref.up")
 
-DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 DASHBOARD_MODES = ("save", "spawn", "serve-web", "connect", "none")
 
 
@@ -106,7 +106,7 @@ def run(args: argparse.Namespace) -> int:
     from taskpref.services.runtime import StopSignal
 
     _validate(args)
-    _configure_logging()
+    configure_logging()
     with StopSignal() as stop, Supervisor() as sup:
         _start_router(sup, args)
         with _client(args) as bus:
@@ -121,7 +121,7 @@ def run_demo(args: argparse.Namespace) -> int:
     from taskpref.services.runtime import StopSignal
 
     _validate(args)
-    _configure_logging()
+    configure_logging()
     with StopSignal() as stop, Supervisor() as sup:
         _start_router(sup, args)
         with _client(args) as bus:
@@ -269,8 +269,3 @@ def _explain(bus: Bus, robot: str, session: str) -> str:
         return f"demo: {data['error']}"
     return "What I have learned:\n" + "\n".join(f"  {line}" for line in data["lines"])
 
-
-def _configure_logging() -> None:
-    if not logging.getLogger().handlers:
-        logging.basicConfig(level=logging.INFO, stream=sys.stderr,
-                            format="%(asctime)s %(name)s %(levelname)s %(message)s")

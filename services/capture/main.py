@@ -21,8 +21,9 @@ from pathlib import Path
 
 from taskpref.schemas.files import default_task_path, default_user_paths, load_task, load_user
 from taskpref.schemas.keys import alive_key
+from taskpref.services.bootstrap import configure_logging
 from taskpref.services.bus import Bus
-from taskpref.services.dialogue.answerers import LineReader
+from taskpref.services.terminal import LineReader
 from taskpref.services.worker import Inbox, run_service
 
 from .service import SERVICE, SOURCES, CaptureConfig, CaptureService, TerminalActions
@@ -61,7 +62,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from taskpref.services.runtime import StopSignal, open_bus, wait_for_liveliness, zenoh_options
 
-    _configure_logging()
+    configure_logging()
     options = zenoh_options(args)
     config = config_from_args(args, options.robot)
     peers = [alive_key(config.robot, p.strip()) for p in args.wait_for.split(",") if p.strip()]
@@ -172,8 +173,3 @@ def _outcome(service: CaptureService) -> int:
                  c.demonstrations)
     return 0
 
-
-def _configure_logging() -> None:
-    logging.basicConfig(
-        level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s: %(message)s"
-    )

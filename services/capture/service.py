@@ -60,9 +60,10 @@ from taskpref.schemas.messages import (
     encode,
 )
 from taskpref.services.bus import Bus, MessageWriter
-from taskpref.services.dialogue.answerers import LineReader, seed_streams
+from taskpref.services.learner.core.experiment import seed_streams
 from taskpref.services.learner.core.task import Task
 from taskpref.services.learner.core.virtual_users import VirtualUser
+from taskpref.services.terminal import LineReader
 
 __all__ = [
     "SERVICE",
@@ -331,6 +332,7 @@ class CaptureService:
         self._prompted = False
         self._ending_since: float | None = None  # SessionEnded published, not yet confirmed
         self._polled_s = 0.0
+        self._missing: list[tuple[str, bytes]] = []  # what the last poll found the learner lacks
         self.learner_alive_key = alive_key(config.robot, LEARNER)
         # What the learner may lack: everything sent since its last TurnEnded.
         self._in_flight: list[tuple[str, str, int, bytes]] = []  # key, channel, seq, payload
@@ -361,7 +363,7 @@ class CaptureService:
 
     def on_message(self, key: str, payload: bytes) -> None:
         if key == self.learner_alive_key:
-            self._check_learner("its liveliness token came up again")
+            self._check_learner("is back")
             return
         try:
             _, session, channel = parse_channel_key(key)
@@ -428,6 +430,7 @@ class CaptureService:
     def _turn_over(self) -> None:
         self._turn = None
         self._in_flight.clear()
+        self._missing.clear()
 
     def _sent(self, channel: str, message: Message) -> None:
         self._in_flight.append((getattr(self.keys, channel), channel, message.seq,
@@ -489,11 +492,19 @@ class CaptureService:
         if state is None:
             return
         lacks = self._lacking(state.get("streams", {}))
-        for key, payload in lacks:
+        # A message may still be on its way (or in the learner's queue): what a poll finds
+        # missing goes again only if the poll before found it missing too. A learner that
+        # came back lost what it had not taken.
+        resend = lacks if why is not None else [m for m in lacks if m in self._missing]
+        self._missing = [m for m in lacks if m not in resend]
+        for key, payload in resend:
             self.writer.bus.publish(key, payload)
-        if why is not None or lacks:
-            log.warning("%s: the learner %s; published again %d message(s) it lacked", SERVICE,
-                        why or "lacked messages", len(lacks))
+        if why is not None or resend:
+            where = ("at the end of the session" if self._turn is None else
+                     f"during the turn after demonstration {self._turn.demo} step"
+                     f" {self._turn.step}")
+            log.warning("%s: the learner %s %s; published again %d message(s) it lacked",
+                        SERVICE, why or "lacked messages", where, len(resend))
         if self._ending_since is not None:
             if (state.get("finished") or not state) and not lacks:
                 self.finished = True  # taken (or the session is unknown: nothing to end)
@@ -571,11 +582,8 @@ class CaptureService:
             self.finished = True
             return
         self._ending_since = self._polled_s = self.clock()
-        state = self._learner_state()
-        if state is None:  # no learner answers: nobody to confirm the end to
+        if self._learner_state() is None:  # no learner answers: nobody to confirm the end to
             self.finished = True
-        else:
-            self._check_learner(None)
 
     def _report(self, key: str, reason: str, code: ErrorCode) -> None:
         """The one place an error is handled: one ErrorReported, one log line."""

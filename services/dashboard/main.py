@@ -15,11 +15,12 @@ from __future__ import annotations
 
 import argparse
 import logging
-import sys
 from pathlib import Path
 
 from taskpref.schemas.files import default_task_path, load_task, load_user
 from taskpref.schemas.keys import alive_key
+from taskpref.services.bootstrap import configure_logging
+from taskpref.services.defaults import DASHBOARDS_DIR
 from taskpref.services.worker import run_service
 
 from .service import SERVICE, Dashboard, DashboardService, TruthSource
@@ -38,7 +39,7 @@ __all__ = ["add_arguments", "run", "viewer_options", "open_viewer_or_none"]
 
 log = logging.getLogger("taskpref.dashboard")
 
-DEFAULT_OUT = Path("out/dashboards")
+DEFAULT_OUT = DASHBOARDS_DIR
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -97,7 +98,7 @@ def open_viewer_or_none(options: ViewerOptions) -> Viewer:
 def run(args: argparse.Namespace) -> int:
     from taskpref.services.runtime import StopSignal, open_bus, zenoh_options
 
-    _configure_logging()
+    configure_logging()
     options = zenoh_options(args)
     viewer = viewer_options(args)
     truth = truth_source(args)
@@ -112,8 +113,3 @@ def run(args: argparse.Namespace) -> int:
                  service.dashboard.received, len(service.dashboard.sessions))
     return 0
 
-
-def _configure_logging() -> None:
-    if not logging.getLogger().handlers:
-        logging.basicConfig(level=logging.INFO, stream=sys.stderr,
-                            format="%(asctime)s %(name)s %(levelname)s: %(message)s")

@@ -53,7 +53,7 @@ class TruthSource:
     task: Path | None = None
 
     def truth(self, task_toml: str | None) -> tuple[TaskModel, list[str]]:
-        from taskpref.services.dialogue.answerers import virtual_truth
+        from taskpref.services.learner.core.experiment import virtual_truth
 
         if task_toml is not None:
             task = parse_task(task_toml, path="<the session's task>")

@@ -27,6 +27,7 @@ from pathlib import Path
 from urllib.parse import quote, urlsplit
 
 import rerun as rr
+from taskpref.services.defaults import DASHBOARDS_DIR
 
 from .layout import blueprint
 
@@ -62,7 +63,7 @@ class ViewerOptions:
     bind/grpc_port/web_port: serve-web's (and spawn's port)."""
 
     mode: str = "save"
-    out: Path = Path("out/dashboards")
+    out: Path = DASHBOARDS_DIR
     url: str = f"rerun+http://127.0.0.1:{DEFAULT_GRPC_PORT}/proxy"
     bind: str = DEFAULT_BIND
     grpc_port: int = DEFAULT_GRPC_PORT

@@ -12,19 +12,23 @@ seed s and user u reproduces the experiment's ground truth, demonstrations and t
 
 from __future__ import annotations
 
-import queue
 import sys
-import threading
 from dataclasses import dataclass
 from typing import Protocol, TextIO
 
 import numpy as np
-from taskpref.services.learner.core.experiment import TeacherConfig, ground_truth
+from taskpref.services.learner.core.experiment import (
+    SeedStreams,
+    TeacherConfig,
+    seed_streams,
+    virtual_truth,
+)
 from taskpref.services.learner.core.model import TaskModel
 from taskpref.services.learner.core.questions import Question
 from taskpref.services.learner.core.task import Task
 from taskpref.services.learner.core.teachers import DeterministicTeacher, NoisyTeacher
 from taskpref.services.learner.core.virtual_users import VirtualUser
+from taskpref.services.terminal import LineReader
 
 from .speech import Closing
 
@@ -35,32 +39,11 @@ __all__ = [
     "Answer",
     "Answerer",
     "VirtualTeacher",
+    "virtual_truth",
     "LineReader",
     "TerminalAnswerer",
     "parse_choice",
 ]
-
-
-# -- random streams ----------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class SeedStreams:
-    """Independent named streams of one seed (fresh SeedSequences: use each once)."""
-
-    truth: np.random.SeedSequence
-    demos: np.random.SeedSequence
-    learner: np.random.SeedSequence
-    teacher: np.random.SeedSequence
-    engine: np.random.SeedSequence
-
-
-def seed_streams(seed: int) -> SeedStreams:
-    """The experiment's streams for (seed, user index 0): truth, demos, then per session."""
-    root = np.random.SeedSequence(entropy=seed, spawn_key=(0,))
-    truth, demos, sessions = root.spawn(3)
-    learner, teacher, engine = sessions.spawn(3)
-    return SeedStreams(truth, demos, learner, teacher, engine)
 
 
 # -- the answerer interface --------------------------------------------------------------
@@ -103,14 +86,6 @@ class Answerer(Protocol):
 
 
 # -- the virtual teacher -----------------------------------------------------------------
-
-
-def virtual_truth(task: Task, user: VirtualUser, seed: int, demonstrations: int = 200
-                  ) -> TaskModel:
-    """The ground truth a virtual teacher answers from: a passive learner on `demonstrations`
-    of `user`, drawn from seed_streams(seed).truth (the dashboard's KL uses the same)."""
-    rng = np.random.default_rng(seed_streams(seed).truth)
-    return ground_truth(task, user, demonstrations, rng)
 
 
 class VirtualTeacher(Closing):
@@ -162,48 +137,6 @@ class VirtualTeacher(Closing):
 
 
 # -- the terminal ------------------------------------------------------------------------
-
-
-class LineReader(Closing):
-    """Reads lines of a stream on a daemon thread; `get` takes one without blocking.
-
-    A blocked read cannot be interrupted, so the thread is a daemon: it ends with the process.
-    """
-
-    def __init__(self, stream: TextIO | None = None):
-        self.stream = stream if stream is not None else sys.stdin
-        self._lines: queue.Queue[str] = queue.Queue()
-        self._eof = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="line-reader", daemon=True)
-
-    def start(self) -> LineReader:
-        self._thread.start()
-        return self
-
-    def get(self) -> str | None:
-        """The next line read (without its newline), or None if none is waiting."""
-        try:
-            return self._lines.get_nowait()
-        except queue.Empty:
-            return None
-
-    @property
-    def eof(self) -> bool:
-        """The stream ended and every line read was taken."""
-        return self._eof.is_set() and self._lines.empty()
-
-    def wait_eof(self, timeout_s: float) -> bool:
-        """Wait until the stream ended (tests with a StringIO)."""
-        return self._eof.wait(timeout_s)
-
-    def _run(self) -> None:
-        try:
-            for line in iter(self.stream.readline, ""):
-                self._lines.put(line.rstrip("\r\n"))
-        except (OSError, ValueError):  # closed stream
-            pass
-        finally:
-            self._eof.set()
 
 
 def parse_choice(line: str, options: tuple[tuple[str, str], ...]) -> str | None:

@@ -18,6 +18,7 @@ from pathlib import Path
 
 from taskpref.schemas.files import default_task_path, default_user_paths, load_task, load_user
 from taskpref.schemas.keys import alive_key, rpc_key
+from taskpref.services.bootstrap import configure_logging
 from taskpref.services.bus import Bus
 from taskpref.services.learner.core.experiment import TeacherConfig
 from taskpref.services.worker import Inbox, run_service
@@ -58,7 +59,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from taskpref.services.runtime import StopSignal, open_bus, zenoh_options
 
-    _configure_logging()
+    configure_logging()
     options = zenoh_options(args)
     config = config_from_args(args, options.robot)
     log.info("%s: %s", SERVICE, config.describe())
@@ -121,8 +122,3 @@ def serve(
     run_service(bus, service, service.subscriptions(), stop, tick_s=tick_s, on_ready=ready,
                 inbox=inbox)
 
-
-def _configure_logging() -> None:
-    logging.basicConfig(
-        level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s: %(message)s"
-    )

@@ -20,7 +20,9 @@ from pathlib import Path
 
 from taskpref.schemas import keys
 from taskpref.schemas.files import default_task_path, load_task
+from taskpref.services.bootstrap import configure_logging
 from taskpref.services.bus import Bus
+from taskpref.services.defaults import SNAPSHOT_DIR
 from taskpref.services.learner.core import PAPER_TAU, Task
 from taskpref.services.worker import run_service
 
@@ -32,7 +34,7 @@ __all__ = [
 
 log = logging.getLogger("taskpref.learner")
 
-DEFAULT_SNAPSHOT_DIR = Path("out/learner/snapshots")
+DEFAULT_SNAPSHOT_DIR = SNAPSHOT_DIR
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -71,6 +73,13 @@ def add_learner_arguments(parser: argparse.ArgumentParser) -> None:
                        f" {DEFAULT_SNAPSHOT_DIR})")
     group.add_argument("--no-snapshots", action="store_true",
                        help="keep sessions in memory only")
+    group.add_argument("--max-live-sessions", type=int, default=defaults.max_live_sessions,
+                       help="sessions held in memory; beyond, the least recently active is"
+                       f" archived (default {defaults.max_live_sessions})")
+    group.add_argument("--idle-archive", metavar="SECONDS", type=float,
+                       default=defaults.idle_archive_s,
+                       help="archive a session without input for this long; 0 = never"
+                       f" (default {defaults.idle_archive_s:g})")
     group.add_argument("--seed", type=int, default=defaults.seed,
                        help=f"root of every session's random streams (default {defaults.seed})")
 
@@ -88,6 +97,8 @@ def learner_config(args: argparse.Namespace, robot: str) -> LearnerConfig:
             samples=args.samples,
             question_timeout_s=args.question_timeout,
             snapshot_dir=None if args.no_snapshots else args.snapshot_dir,
+            max_live_sessions=args.max_live_sessions,
+            idle_archive_s=args.idle_archive,
             seed=args.seed,
         )
     except ValueError as exc:
@@ -100,7 +111,7 @@ def run(args: argparse.Namespace) -> int:
     options = zenoh_options(args)
     config = learner_config(args, options.robot)
     task = load_task(args.task)
-    _ensure_logging()
+    configure_logging()
     log.info("learner: task %s (%s), %s; %s", task.name, args.task, options.describe(),
              config.describe())
     with StopSignal() as stop, open_bus(options) as bus:
@@ -128,12 +139,6 @@ def run_on_bus(
     run_service(bus, service, service.subscriptions, stop, on_ready=ready, ordered=True)
     return service
 
-
-def _ensure_logging() -> None:
-    """INFO lines on stderr unless the program configured logging already."""
-    if not logging.getLogger().handlers:
-        logging.basicConfig(level=logging.INFO, stream=sys.stderr,
-                            format="%(asctime)s %(name)s %(levelname)s %(message)s")
 
 
 if __name__ == "__main__":  # pragma: no cover - the command is `taskpref learner`

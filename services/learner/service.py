@@ -64,6 +64,7 @@ from taskpref.schemas.messages import (
     now_ns,
 )
 from taskpref.services.bus import Bus, MessageWriter
+from taskpref.services.defaults import DEFAULT_ROBOT
 from taskpref.services.learner.core import (
     PAPER_TAU,
     Criterion,
@@ -123,7 +124,7 @@ class LearnerConfig:
     robot, service:     key chunks: taskpref/<robot>/..., taskpref/<robot>/alive/<service>.
     """
 
-    robot: str = "nemo"  # the runtime's DEFAULT_ROBOT; the process passes --robot
+    robot: str = DEFAULT_ROBOT  # the process passes --robot
     strategy: str = "T"
     criterion: str = "entropy"
     tau: float = PAPER_TAU
@@ -531,6 +532,7 @@ class LearnerService:
         """Number and stamp the outputs, write the snapshot with them as its outbox, publish
         them, then write the snapshot without them (see the module doc: crash safety)."""
         if not out:
+            self._save(s)  # the session changed all the same (a demonstration ended, ...)
             return
         if not s.configured:
             # A recording of the session then says how to learn it again (replay --relearn).
@@ -656,7 +658,7 @@ class LearnerService:
         self._sessions[s.name] = s
         self._restored.append(s.name)
         self._outboxes[s.name] = [(o.key, o.payload.encode()) for o in snap.outbox]
-        log.info("learner: session %s resumed", s.name)
+        log.info("learner: session %s resumed from its snapshot", s.name)
 
     def _query_session(self, parameters: str) -> LearnerSession | bytes:
         name = _parameters(parameters).get("session")

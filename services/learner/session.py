@@ -208,9 +208,9 @@ class LearnerSession:
                 raise Refused(ErrorCode.OUT_OF_WINDOW,
                               f"seq {m.seq} cannot open a stream (a new publisher starts"
                               f" below {WINDOW})")
-            if m.epoch > m.stamp_ns + FUTURE_EPOCH_NS:
+            if m.epoch > now_ns() + FUTURE_EPOCH_NS:
                 raise Refused(ErrorCode.OUT_OF_WINDOW,
-                              f"epoch {m.epoch} lies after the message's own time")
+                              f"epoch {m.epoch} lies more than a day in the future")
 
         def accept() -> None:
             streams[m.publisher] = Window(m.epoch, m.seq)

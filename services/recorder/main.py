@@ -23,7 +23,9 @@ from pathlib import Path
 
 from taskpref.schemas import keys
 from taskpref.schemas.files import default_task_path, load_task
+from taskpref.services.bootstrap import configure_logging
 from taskpref.services.bus import Bus
+from taskpref.services.defaults import RECORDINGS_DIR
 
 from .service import DEFAULT_FLUSH_S, SERVICE, RecorderService, RecordingMetadata
 
@@ -31,7 +33,7 @@ __all__ = ["add_arguments", "run", "run_on_bus", "default_out"]
 
 log = logging.getLogger("taskpref.recorder")
 
-DEFAULT_DIR = Path("out/recordings")
+DEFAULT_DIR = RECORDINGS_DIR
 
 
 def default_out(robot: str, now: time.struct_time | None = None) -> Path:
@@ -63,7 +65,7 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--flush {args.flush}: must be positive")
     task = load_task(args.task)
     out = args.out if args.out is not None else default_out(options.robot)
-    _ensure_logging()
+    configure_logging()
     log.info("recorder: task %s, %s, to %s", task.name, options.describe(), out)
     metadata = RecordingMetadata.collect(options.robot, task.name)
     with StopSignal() as stop, open_bus(options) as bus:
@@ -84,12 +86,6 @@ def run_on_bus(bus: Bus, out: Path, metadata: RecordingMetadata, stop: threading
             recorder.step(timeout_s=0.05)
     return recorder
 
-
-def _ensure_logging() -> None:
-    """INFO lines on stderr unless the program configured logging already."""
-    if not logging.getLogger().handlers:
-        logging.basicConfig(level=logging.INFO, stream=sys.stderr,
-                            format="%(asctime)s %(name)s %(levelname)s %(message)s")
 
 
 if __name__ == "__main__":  # the command is `taskpref record` once registered in tools/cli.py

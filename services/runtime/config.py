@@ -34,6 +34,7 @@ from typing import Literal, get_args
 
 import zenoh
 from taskpref.schemas.keys import check_name
+from taskpref.services.defaults import DEFAULT_ROBOT
 
 __all__ = [
     "DEFAULT_ROUTER_ENDPOINT",
@@ -51,7 +52,6 @@ Mode = Literal["client", "peer", "router"]
 MODES: tuple[str, ...] = get_args(Mode)
 DEFAULT_ROUTER_ENDPOINT = "tcp/127.0.0.1:7447"
 DEFAULT_PEER_LISTEN = "tcp/127.0.0.1:0"
-DEFAULT_ROBOT = "nemo"
 
 # Link protocols of zenoh 1.x; those in _HOST_PORT address a host and a port.
 PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws", "unixsock-stream", "unixpipe", "serial", "vsock")

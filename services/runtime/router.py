@@ -19,6 +19,7 @@ import logging
 import sys
 
 from taskpref.schemas.keys import alive_key
+from taskpref.services.bootstrap import configure_logging
 
 from .config import add_zenoh_arguments, build_config, zenoh_options
 from .signals import StopSignal
@@ -38,7 +39,7 @@ def run(args: argparse.Namespace) -> int:
     options = zenoh_options(args)
     if options.mode != "router":
         raise ValueError(f"--mode {options.mode}: `taskpref router` runs a router (--mode router)")
-    _ensure_logging()
+    configure_logging()
     config = build_config(options)
     listen = _endpoints(config.get_json("listen/endpoints"))
     connect = _endpoints(config.get_json("connect/endpoints"))
@@ -62,14 +63,6 @@ def _endpoints(value: str) -> list[str]:
         endpoints = endpoints.get("router") or []
     return list(endpoints)
 
-
-def _ensure_logging() -> None:
-    """INFO lines on stderr unless the program configured logging already."""
-    if not logging.getLogger().handlers:
-        logging.basicConfig(
-            level=logging.INFO, stream=sys.stderr,
-            format="%(asctime)s %(name)s %(levelname)s %(message)s",
-        )
 
 
 def main(argv: list[str] | None = None) -> int:

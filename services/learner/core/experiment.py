@@ -27,6 +27,9 @@ from .teachers import DeterministicTeacher, NoisyTeacher
 from .virtual_users import VirtualUser
 
 __all__ = [
+    "SeedStreams",
+    "seed_streams",
+    "virtual_truth",
     "TeacherConfig",
     "ExperimentConfig",
     "SessionResult",
@@ -259,3 +262,32 @@ def _run_all(job_list: list[_Job], jobs: int, progress) -> list[SessionResult]:
             if progress:
                 progress(res)
     return results
+
+
+# -- the streams of one seed, for services that play a virtual user -----------------------
+
+
+@dataclass(frozen=True)
+class SeedStreams:
+    """Independent named streams of one seed (fresh SeedSequences: use each once)."""
+
+    truth: np.random.SeedSequence
+    demos: np.random.SeedSequence
+    learner: np.random.SeedSequence
+    teacher: np.random.SeedSequence
+    engine: np.random.SeedSequence
+
+
+def seed_streams(seed: int) -> SeedStreams:
+    """The experiment's streams for (seed, user index 0): truth, demos, then per session."""
+    streams = _streams(seed, 0)
+    learner, teacher, engine = streams["sessions"].spawn(3)
+    return SeedStreams(streams["truth"], streams["demos"], learner, teacher, engine)
+
+
+def virtual_truth(task: Task, user: VirtualUser, seed: int, demonstrations: int = 200
+                  ) -> TaskModel:
+    """The ground truth a virtual teacher answers from: a passive learner on `demonstrations`
+    of `user`, drawn from seed_streams(seed).truth (the dashboard's KL uses the same)."""
+    rng = np.random.default_rng(seed_streams(seed).truth)
+    return ground_truth(task, user, demonstrations, rng)
