@@ -282,8 +282,9 @@ def test_a_loss_beyond_the_publishers_cache_is_recovered_in_part_and_recorded_as
     tmp_path, caplog
 ):
     """The router is killed while a publisher with a cache of 3 sends 10 messages (steps
-    2-11), then started again, and the publisher sends one more (step 12): the recorder
-    gets 10 and 11 from the cache, 12 as it comes, and one gap record for the 8 others."""
+    2-11), then started again: with no new message, the publisher's next heartbeat tells the
+    recorder what it lacks, which gets 9, 10 and 11 from the cache and one gap record for
+    the 7 others; then step 12 comes as it is sent."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     robot, session = "recorder-gap", "g1"
     key = SessionKeys(robot, session).action
@@ -316,19 +317,20 @@ def test_a_loss_beyond_the_publishers_cache_is_recovered_in_part_and_recorded_as
             router_seen.wait_until(alive=False)
             system.start_router()
             recorder_seen.wait_until(alive=True)  # both are back, on the new router
-            send(12)
             _record_until(recorder, lambda: recorder.gaps and recorder.messages == 6,
-                          "the cached tail and a gap record")
-        assert recorder_bus.missed == 8
+                          "the cached tail and a gap record, before anything new is sent")
+            send(12)
+            _record_until(recorder, lambda: recorder.messages == 7, "step 12")
+        assert recorder_bus.missed == 7
 
     _, messages, _ = _read(path)
     actions = [decoder_for("action").decode(m.data) for _, c, m in messages if c.topic == key]
-    assert [a.step for a in actions] == [0, 1, 10, 11, 12]
+    assert [a.step for a in actions] == [0, 1, 9, 10, 11, 12]
     [gap] = [decoder_for("gap").decode(m.data) for _, c, m in messages if c.topic.endswith("/gap")]
-    assert (gap.key, gap.session, gap.missed, gap.seq) == (key, session, 8, 0)
+    assert (gap.key, gap.session, gap.missed, gap.seq) == (key, session, 7, 0)
     assert gap.source.startswith(f"{publisher.zid}:")
     errors = [r.getMessage() for r in caplog.records if r.name == "taskpref.recorder"]
-    assert any(f"8 message(s) of {key} lost" in e for e in errors), errors
+    assert any(f"7 message(s) of {key} lost" in e for e in errors), errors
 
 
 # -- the worker's wait -------------------------------------------------------------------------
