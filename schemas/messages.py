@@ -29,6 +29,7 @@ __all__ = [
     "QuestionExpired",
     "AnswerGiven",
     "Utterance",
+    "ActionPrediction",
     "ModelUpdated",
     "ErrorReported",
     "SessionConfigured",
@@ -145,12 +146,31 @@ class QuestionExpired(Message, tag="question_expired"):
     reason: Literal["new_action", "timeout", "demo_ended"]
 
 
+class ActionPrediction(msgspec.Struct, frozen=True, kw_only=True):
+    """How the model before an action foresaw it (the learning core's prediction module).
+
+    previous: the action before (None at a demonstration's start: pi); observed: the action.
+    predicted: the action it found most likely, with predicted_probability; observed_probability:
+    what it gave the observed action; hit: predicted is the observed action; log_loss:
+    -ln(observed_probability) in nats.
+    """
+
+    previous: Name | None
+    observed: Name
+    predicted: Name
+    predicted_probability: Probability
+    observed_probability: Probability
+    hit: bool
+    log_loss: Annotated[float, msgspec.Meta(ge=0.0)]
+
+
 class ModelUpdated(Message, tag="model_updated"):
     """The model after a change, in full: Dirichlet alphas, means and entropies.
 
     actions: the K action ids, the order of every array.
     start_alpha (K), transition_alpha (K x K): hyperparameters of pi and of the rows of T.
     cause: "action" (a counted observation) or "answer" (an answer folded in).
+    prediction: for cause "action", how the model before the action foresaw it.
     """
 
     cause: Literal["action", "answer", "restore"]
@@ -169,6 +189,7 @@ class ModelUpdated(Message, tag="model_updated"):
     answer: Name | None = None
     predicted_next: Name | None = None
     predicted_probability: Probability | None = None
+    prediction: ActionPrediction | None = None
 
 
 # -- dialogue -----------------------------------------------------------------------------

@@ -1,16 +1,20 @@
-""""What have you learned?": the model in plain English, as a pure function of (task, model).
+""""What have you learned?": the model in plain English, as a person would say it.
 
-    You always start by taking the bread (97%).
-    After adding ham you usually add cheese (71%), sometimes serve the sandwich (20%).
-    I am not sure yet what comes after adding salami or adding tomato.
+    You started by taking the bread every time so far (3 of 3).
+    After taking the bread, you spread butter 2 of 3 times and spread mayo once.
+    After adding ham, you add cheese every time so far (2 of 2), and I am fairly sure of it.
+    I have not seen yet what you do after adding salami or adding tomato.
+    I would still ask you how you start, and what you do after taking the bread.
 
-For the start distribution pi and for every row of T (the end action's row excepted: nothing
-follows it) the sentence names the most likely next actions, most likely first, with the
-posterior mean as a percentage and the adverb whose membership M_f(p) is largest among the
-task's adverbs — so the words follow the task file ("usually" exists only if the task
-defines it). A row whose evidence (its total alpha minus the prior's) is below
-`min_evidence`, or in which no action reaches `min_probability`, is a row the learner is
-not sure about yet.
+Each sentence says what was seen (the observed counts of pi and of each row of T, the end
+action's row excepted) and how sure the robot is: the posterior mean of the action seen most
+often, which includes the answers to questions. A row whose most likely action has a
+posterior mean below `sure` is one the robot would still ask about; "fairly sure" from
+`sure`, "sure" from `very_sure` (docs/dashboard.md, "What have you learned?").
+
+counts: the observed counts, a TaskModel with start (K,) and transitions (K, K) of whole
+numbers. Without them the counts are read off the model as its evidence beyond the prior
+(alpha minus prior, rounded): exact for a learner that asked nothing.
 """
 
 from __future__ import annotations
@@ -18,96 +22,132 @@ from __future__ import annotations
 import numpy as np
 from taskpref.services.learner.core import Task, TaskModel
 
-__all__ = ["explain", "explain_lines", "pick_adverb"]
+__all__ = ["explain", "explain_lines", "observed_counts", "NOTHING_YET"]
 
-NOTHING_YET = "I have not learned anything yet."
+NOTHING_YET = "I have not seen anything yet: show me how you do it."
 
 
-def pick_adverb(task: Task, p: float) -> str:
-    """The task's adverb with the largest membership at p (the first one on ties)."""
-    memberships = [float(task.memberships.frequency[f](np.array(p))) for f in task.adverbs]
-    return task.adverbs[int(np.argmax(memberships))]
+def observed_counts(task: Task, demonstrations: list[list[int]]) -> TaskModel:
+    """The counts of starts (K,) and transitions (K, K) in demonstrations of action indices."""
+    counts = TaskModel(np.zeros(task.k), np.zeros((task.k, task.k)))
+    for actions in demonstrations:
+        counts.observe_demonstration(list(actions))
+    return counts
 
 
 def explain_lines(
     task: Task,
     model: TaskModel,
+    counts: TaskModel | None = None,
     *,
-    min_evidence: float = 2.0,
-    min_probability: float = 0.1,
+    sure: float = 0.5,
+    very_sure: float = 0.75,
     max_items: int = 3,
+    max_asks: int = 3,
 ) -> list[str]:
-    """One sentence for pi, one per row the learner is sure of, one for the rows it is not.
+    """What was seen, row by row, and what the robot would still ask about.
 
-    min_evidence:    pseudo-counts beyond the prior a row needs (about two observations).
-    min_probability: actions below this posterior mean are left out of a sentence.
-    max_items:       at most this many next actions per sentence.
+    sure, very_sure: posterior means of the most-seen action for "fairly sure" and "sure".
+    max_items: at most this many next actions per sentence; max_asks: rows named as still
+    to ask about (the least sure first).
     """
+    if counts is None:
+        counts = _evidence(task, model)
     acts = task.actions
     lines: list[str] = []
-    unsure: list[str] = []
+    unseen: list[str] = []
+    start_unsure = False
+    asks: list[tuple[float, str]] = []  # (posterior mean of the most-seen action, after-words)
 
-    items = _likely(task, model.start, task.start_prior, min_evidence, min_probability, max_items)
-    if items:
-        first, *rest = items
-        text = f"You {first[0]} start by {acts[first[1]].after} ({first[2]})"
-        text += "".join(f", {adv} by {acts[j].after} ({pct})" for adv, j, pct in rest)
-        lines.append(text + ".")
-    start_unsure = not items
-
+    start = _seen(counts.start)
+    if start:
+        lines.append(f"You started {_tally(start, lambda j: 'by ' + acts[j].after, max_items)}"
+                     f"{_sureness(model.start_mean, start, sure, very_sure)}.")
+        p = float(model.start_mean[start[0][0]])
+        start_unsure = p < sure
     for i, action in enumerate(acts):
         if task.is_end(i):
             continue
-        items = _likely(
-            task, model.transitions[i], task.transition_prior[i],
-            min_evidence, min_probability, max_items,
-        )
-        if not items:
-            unsure.append(action.after)
+        seen = _seen(counts.transitions[i])
+        if not seen:
+            unseen.append(action.after)
             continue
-        said = ", ".join(f"{adv} {acts[j].imperative} ({pct})" for adv, j, pct in items)
-        lines.append(f"After {action.after} you {said}.")
-
+        mean = model.transition_mean[i]
+        lines.append(f"After {action.after}, you "
+                     f"{_tally(seen, lambda j: acts[j].imperative, max_items, present=True)}"
+                     f"{_sureness(mean, seen, sure, very_sure)}.")
+        p = float(mean[seen[0][0]])
+        if p < sure:
+            asks.append((p, action.after))
     if not lines:
         return [NOTHING_YET]
-    if start_unsure:
-        lines.insert(0, "I am not sure yet how you start.")
-    if unsure:
-        lines.append(f"I am not sure yet what comes after {_join(unsure)}.")
+    if unseen:
+        lines.append(f"I have not seen yet what you do after {_join(unseen, 'or')}.")
+    if start_unsure or asks:
+        asks.sort(key=lambda a: a[0])  # the least sure first (a stable sort: task order)
+        topics = ["how you start"] if start_unsure else []
+        if asks:
+            topics.append(f"what you do after {_join([a for _, a in asks[:max_asks]], 'or')}")
+        more = len(asks) - max_asks
+        lines.append(f"I would still ask you {_join(topics, 'and')}"
+                     f"{f' (and {more} more)' if more > 0 else ''}.")
     return lines
 
 
-def explain(task: Task, model: TaskModel, **options) -> str:
+def explain(task: Task, model: TaskModel, counts: TaskModel | None = None, **options) -> str:
     """explain_lines joined into one paragraph, as the robot would say it."""
-    return " ".join(explain_lines(task, model, **options))
+    return " ".join(explain_lines(task, model, counts, **options))
 
 
-def _likely(task, alpha, prior, min_evidence, min_probability, max_items):
-    """[(adverb, action index, percentage text)] for a row, or [] if it is still unsure."""
-    alpha = np.asarray(alpha, float)
-    if alpha.sum() - float(np.sum(prior)) < min_evidence:
-        return []
-    p = alpha / alpha.sum()
-    order = np.argsort(-p, kind="stable")[:max_items]
-    out = []
-    for j in order:
-        if p[j] < min_probability:
-            break
-        adverb = pick_adverb(task, float(p[j]))
-        if adverb == "never":
-            break
-        out.append((adverb, int(j), _percent(float(p[j]))))
-    return out
+def _evidence(task: Task, model: TaskModel) -> TaskModel:
+    start = np.maximum(np.rint(model.start - np.asarray(task.start_prior, float)), 0)
+    rows = np.maximum(np.rint(model.transitions - np.asarray(task.transition_prior, float)), 0)
+    return TaskModel(start, rows)
+
+
+def _seen(row: np.ndarray) -> list[tuple[int, int]]:
+    """[(action index, count)] of the actions seen, most often first (task order on ties)."""
+    row = np.asarray(row)
+    order = np.argsort(-row, kind="stable")
+    return [(int(j), int(row[j])) for j in order if row[j] >= 1]
+
+
+def _tally(seen: list[tuple[int, int]], words, max_items: int, present: bool = False) -> str:
+    """'<words> every time so far (3 of 3)' or '<a> 2 of 3 times and <b> once'."""
+    total = sum(c for _, c in seen)
+    (first, c), *rest = seen
+    if not rest:
+        if total == 1:
+            return f"{words(first)} the one time I saw (1 of 1)"
+        return f"{words(first)} every time so far ({c} of {total})"
+    parts = [f"{words(first)} {c} of {total} times" if c > 1 else f"{words(first)} once"]
+    parts += [f"{words(j)} {_times(n)}" for j, n in rest[:max_items - 1]]
+    others = sum(n for _, n in rest[max_items - 1:])
+    if others:
+        parts.append(f"something else {_times(others)}")
+    return _join(parts, "and")
+
+
+def _sureness(mean: np.ndarray, seen: list[tuple[int, int]], sure: float,
+              very_sure: float) -> str:
+    p = float(mean[seen[0][0]])
+    if p >= very_sure:
+        return f", and I am sure of it ({_percent(p)})"
+    if p >= sure:
+        return f", and I am fairly sure of it ({_percent(p)})"
+    return ""
+
+
+def _times(n: int) -> str:
+    return {1: "once", 2: "twice"}.get(n, f"{n} times")
 
 
 def _percent(p: float) -> str:
     n = round(100 * p)
-    if n >= 100 and p < 1.0:
-        return ">99%"
-    if n <= 0 < p:
-        return "<1%"
-    return f"{n}%"
+    return ">99%" if n >= 100 and p < 1.0 else f"{n}%"
 
 
-def _join(words: list[str]) -> str:
-    return words[0] if len(words) == 1 else f"{', '.join(words[:-1])} or {words[-1]}"
+def _join(words: list[str], conjunction: str) -> str:
+    if len(words) == 1:
+        return words[0]
+    return f"{', '.join(words[:-1])} {conjunction} {words[-1]}"

@@ -59,6 +59,7 @@ import numpy as np
 from taskpref.schemas import keys
 from taskpref.schemas.messages import (
     ActionObserved,
+    ActionPrediction,
     AnswerGiven,
     AnswerOption,
     DemoEnded,
@@ -90,6 +91,7 @@ from taskpref.services.learner.core import (
     answer_options,
     word_question,
 )
+from taskpref.services.learner.core.prediction import score_prediction
 from taskpref.services.versions import software_versions
 
 from .explain import explain_lines
@@ -561,9 +563,10 @@ class LearnerService:
                                                 demo=msg.demo), begins=True)
         if s.pending is not None:
             out.append(self._expire(s, "new_action"))
+        foreseen = self._prediction(s, action)  # by the model before the action
         turn = s.learner.observe(action)  # counts the action; drops the core's pending question
         s.demo, s.step, s.counted = msg.demo, msg.step, msg.demo
-        out.append(("model", ModelUpdated, self._model_fields(s, "action")))
+        out.append(("model", ModelUpdated, self._model_fields(s, "action", prediction=foreseen)))
         out.append(self._question(s, msg, action, turn))
         return out
 
@@ -691,6 +694,17 @@ class LearnerService:
             predicted_probability=_probability(p),
             **extra,
         )
+
+    def _prediction(self, s: _Session, action: int) -> ActionPrediction:
+        previous = s.learner.previous
+        p = score_prediction(s.learner.model, previous, action)
+        return ActionPrediction(
+            previous=None if previous is None else self.task.ids[previous],
+            observed=self.task.ids[action],
+            predicted=self.task.ids[p.predicted],
+            predicted_probability=_probability(p.predicted_probability),
+            observed_probability=_probability(p.observed_probability), hit=p.hit,
+            log_loss=max(p.log_loss, 0.0))
 
     def _expire(self, s: _Session, reason: str) -> _Out:
         """Withdraw the pending question (the caller sends the message)."""

@@ -1,0 +1,110 @@
+"""What the panels show, computed from the messages: pure functions, no Rerun.
+
+    bits = mean_entropy_bits(matrix)                  # (K,) uncertainty of each row, in bits
+    edges = chain_edges(start, matrix, ChainRule())   # [(row or None, next, p)] to draw
+    q = parse_question_key(task, "FFQ:ham>cheese:always")   # the core Question, to word it
+    top = top_questions(pool, asked_id, 5)            # the best few, the asked one kept
+
+docs/dashboard.md says what each reading means.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from taskpref.services.learner.core import Kind, Question, Task
+
+__all__ = ["ChainRule", "chain_edges", "mean_entropy_bits", "parse_question_key",
+           "top_questions", "label_colors"]
+
+
+def mean_entropy_bits(p: np.ndarray) -> np.ndarray:
+    """Shannon entropy in bits of each categorical distribution (..., K) -> (...):
+    0 when one next action is certain, log2(K) when all are equally likely."""
+    p = np.asarray(p, dtype=np.float64)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        terms = np.where(p > 0, -p * np.log2(np.where(p > 0, p, 1.0)), 0.0)
+    return terms.sum(axis=-1)
+
+
+@dataclass(frozen=True)
+class ChainRule:
+    """Which transitions the Markov-chain panel draws.
+
+    threshold None (adaptive): the `top` most likely next actions of each row (and of pi),
+    among those above the row's floor (the least likely value: what nobody has shown yet),
+    so a row draws nothing until something was seen or told. threshold p: every transition
+    of probability >= p, as a fixed rule.
+    """
+
+    top: int = 2
+    threshold: float | None = None
+
+    def __post_init__(self):
+        if self.top < 1:
+            raise ValueError(f"chain edges per row must be at least 1, got {self.top}")
+        if self.threshold is not None and not 0.0 < self.threshold <= 1.0:
+            raise ValueError(f"chain threshold must be in (0, 1], got {self.threshold}")
+
+    def describe(self) -> str:
+        if self.threshold is not None:
+            return f"transitions >= {self.threshold:g}"
+        return f"the {self.top} likeliest next actions of each row"
+
+
+def chain_edges(start: np.ndarray, matrix: np.ndarray, rule: ChainRule,
+                skip_rows: Sequence[int] = ()) -> list[tuple[int | None, int, float]]:
+    """[(row, next, probability)] of pi (row None) and each row of T (K, K) under `rule`.
+    skip_rows: rows never to draw (the end action's: nothing follows it)."""
+    edges: list[tuple[int | None, int, float]] = []
+    rows = [(None, np.asarray(start, float))]
+    rows += [(i, np.asarray(r, float)) for i, r in enumerate(matrix) if i not in skip_rows]
+    for row, p in rows:
+        if rule.threshold is not None:
+            picked = [j for j in range(p.size) if p[j] >= rule.threshold]
+        else:
+            floor = p.min()
+            order = np.argsort(-p, kind="stable")[:rule.top]
+            picked = [int(j) for j in order if p[j] > floor + 1e-12]
+        edges += [(row, int(j), float(p[j])) for j in picked]
+    return edges
+
+
+def parse_question_key(task: Task, key: str) -> Question:
+    """The Question of a pool question's key, "FFQ:ham>cheese:always" or "SDQ:>bread|butter"
+    (the learner service's names); ValueError names what does not fit the task."""
+    try:
+        kind_text, rest = key.split(":", 1)
+        kind = Kind(kind_text)
+        pre_text, rest = rest.split(">", 1)
+        pre = None if pre_text == "" else task.index(pre_text)
+        if kind in (Kind.PFQ, Kind.FFQ, Kind.SFQ):
+            post, adverb = rest.split(":", 1)
+            if adverb not in task.adverbs:
+                raise ValueError(f"unknown adverb {adverb!r}")
+            return Question(kind, pre=pre, post=task.index(post), adverb=adverb)
+        c1, c2 = rest.split("|", 1)
+        return Question(kind, pre=pre, choices=(task.index(c1), task.index(c2)))
+    except (ValueError, KeyError) as exc:
+        raise ValueError(f"question {key!r} does not fit task {task.name!r}: {exc}") from None
+
+
+def top_questions(pool: Sequence[tuple[str, float]], asked: str | None,
+                  n: int) -> list[tuple[int, str, float]]:
+    """[(rank from 1, question id, score)] of the n best (lowest) scores, and the asked
+    question at its own rank if it is not among them."""
+    ranked = sorted(pool, key=lambda s: s[1])
+    out = [(r + 1, qid, score) for r, (qid, score) in enumerate(ranked[:n])]
+    if asked is not None and all(qid != asked for _, qid, _ in out):
+        out += [(r + 1, qid, score) for r, (qid, score) in enumerate(ranked) if qid == asked]
+    return out
+
+
+def label_colors(values: np.ndarray, dark_below: float = 0.55) -> np.ndarray:
+    """(N, 3) uint8 text colours readable on viridis cells of `values` (N,) in [0, 1]:
+    white on the dark (low) end of the map, black on its bright end."""
+    values = np.asarray(values, dtype=np.float64)
+    white, black = np.array([255, 255, 255]), np.array([0, 0, 0])
+    return np.where((values < dark_below)[:, None], white, black).astype(np.uint8)
