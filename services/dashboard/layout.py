@@ -1,14 +1,15 @@
-"""The blueprint: every panel of a session on one screen, so a newcomer sees it all at once.
+"""The blueprint: every panel of a session on one screen, read at a glance.
 
     +-------------------------+----------------------+-------------------------+
     | transition matrix       | Markov chain         | dialogue log            |
-    | (heatmap | tensor)      | (likely transitions) | (actions, questions,    |
-    |                         |                      |  answers, robot lines)  |
+    | (heatmap | tensor)      | (likely transitions) | (actions, predictions,  |
+    |                         |                      |  questions, answers)    |
     +-------------------------+----------------------+-------------------------+
-    | start probabilities pi  | entropy of each row  | question scores, tau    |
-    |                         | and of pi; total     |                         |
+    | prediction: hit rate    | uncertainty of each  | question scores, tau    |
+    | log-loss                | row, in bits         | the best questions now  |
     +-------------------------+----------------------+-------------------------+
-    | demonstrations (state lanes) | questions asked | KL to the ground truth  |
+    | what have you learned?  | start probabilities  | demonstrations          |
+    |                         | pi                   | questions asked; KL     |
     +-------------------------+----------------------+-------------------------+
 """
 
@@ -23,15 +24,17 @@ from .panels import STEP, TIME
 __all__ = ["blueprint"]
 
 
-def blueprint() -> rrb.Blueprint:
+def blueprint(*, kl: bool = True, chain: str = "likely transitions") -> rrb.Blueprint:
+    """The dashboard's one screen. kl: show the KL panel (a virtual user is known);
+    chain: the Markov-chain panel's rule, in words (readings.ChainRule.describe)."""
     heatmap = rrb.Tabs(
-        rrb.Spatial2DView(name="transition matrix T (row: after, column: next)",
+        rrb.Spatial2DView(name="pi (start) and T (row: after, column: next)",
                           origin="model/transition/heatmap"),
         rrb.TensorView(name="T as a tensor", origin="model/transition/matrix"),
         name="transition matrix",
     )
     graph = rrb.GraphView(  # the nodes sit on a circle of radius 200 (panels._circle)
-        name="Markov chain (transitions >= 0.2)", origin="markov/chain",
+        name=f"Markov chain: {chain}", origin="markov/chain",
         visual_bounds=rrb.VisualBounds2D(x_range=[-290, 290], y_range=[-250, 250]),
     )
     text = rrb.TextLogView(
@@ -41,23 +44,54 @@ def blueprint() -> rrb.Blueprint:
             text_log_columns=[TextLogColumn("EntityPath", visible=False),
                               TextLogColumn("LogLevel"), TextLogColumn("Body")]),
     )
-    start = rrb.TimeSeriesView(name="start probabilities pi", origin="model/start")
-    entropy = rrb.Vertical(
-        rrb.TimeSeriesView(name="entropy of each row of T and of pi", origin="entropy",
-                           contents=["+ entropy/rows/**", "+ entropy/start"]),
-        rrb.TimeSeriesView(name="total entropy", origin="entropy/total"),
-        row_shares=[2, 1],
+    prediction = rrb.Vertical(
+        rrb.TimeSeriesView(
+            name="prediction of each action: hit 1, miss 0; hit rate per demonstration",
+            origin="prediction", contents=["+ prediction/hit_rate", "+ prediction/hits",
+                                           "+ prediction/misses"],
+            axis_y=rrb.ScalarAxis(range=(-0.1, 1.1), zoom_lock=True),
+            plot_legend=rrb.PlotLegend(visible=False)),
+        rrb.TimeSeriesView(
+            name="log-loss -ln p(observed action), nats (blue); a uniform guess's (grey)",
+            origin="prediction/log_loss",
+            plot_legend=rrb.PlotLegend(visible=False)),
+        name="prediction",
     )
-    scores = rrb.TimeSeriesView(
-        name="expected entropy change of each question, and tau", origin="questions",
-        contents=["+ questions/pool/**", "+ questions/tau", "+ questions/chosen"],
-        plot_legend=rrb.PlotLegend(visible=False),
+    uncertainty = rrb.TimeSeriesView(
+        name="uncertainty of each row: expected KL of its truth from its mean, bits (0: learned)",
+        origin="uncertainty",
+        axis_y=rrb.ScalarAxis(range=(0.0, 1.6)),
+        plot_legend=rrb.PlotLegend(corner=rrb.Corner2D.RightTop),
     )
+    scores = rrb.Vertical(
+        rrb.TimeSeriesView(
+            name="question scores (dots), the asked one (blue), tau (red): lower is better",
+            origin="questions", contents=["+ questions/pool/**", "+ questions/tau",
+                                          "+ questions/chosen"],
+            plot_legend=rrb.PlotLegend(visible=False)),
+        rrb.TextDocumentView(name="the best questions now", origin="questions/top"),
+        row_shares=[1, 1.2],
+        name="questions",
+    )
+    learned = rrb.Tabs(
+        rrb.TextDocumentView(name="what have you learned?", origin="session/learned"),
+        rrb.TimeSeriesView(name="start probabilities pi", origin="model/start",
+                           axis_y=rrb.ScalarAxis(range=(0.0, 1.0)),
+                           plot_legend=rrb.PlotLegend(corner=rrb.Corner2D.LeftTop)),
+        name="learned")
     demos = rrb.StateTimelineView(name="demonstrations", origin="session/demo")
-    asked = rrb.TimeSeriesView(name="questions asked", origin="questions/asked")
-    kl = rrb.TimeSeriesView(name="KL divergence to the virtual user", origin="kl")
-    grid = rrb.Grid(heatmap, graph, text, start, entropy, scores, demos, asked, kl,
-                    grid_columns=3, row_shares=[3, 2, 1])
+    asked = rrb.TimeSeriesView(name="questions asked", origin="questions/asked",
+                               plot_legend=rrb.PlotLegend(visible=False))
+    last = [demos, asked]
+    if kl:
+        last.append(rrb.TimeSeriesView(name="KL divergence to the virtual user", origin="kl",
+                                       plot_legend=rrb.PlotLegend(visible=False)))
+    grid = rrb.Vertical(
+        rrb.Horizontal(heatmap, graph, text),
+        rrb.Horizontal(prediction, uncertainty, scores),
+        rrb.Horizontal(learned, rrb.Vertical(*last), column_shares=[2, 1]),
+        row_shares=[3, 2.4, 2.2],
+    )
     return rrb.Blueprint(
         grid,
         rrb.TimePanel(timeline=STEP, play_state="following", state="collapsed"),

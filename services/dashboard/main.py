@@ -5,6 +5,7 @@
     taskpref dashboard --viewer serve-web               # http://127.0.0.1:9090 (--bind to open)
     taskpref dashboard --viewer connect --url rerun+http://laptop:9876/proxy
     taskpref dashboard --user deploy/users/classic.toml --seed 0   # plus KL to that user
+    taskpref dashboard --chain-threshold 0.2            # a fixed threshold for the chain
 
 Each session is one Rerun recording, laid out by the dashboard's blueprint. A viewer that
 cannot be started or reached is reported in one line and the dashboard goes on without it
@@ -22,6 +23,7 @@ from taskpref.schemas.files import default_task_path, load_task, load_user
 from taskpref.schemas.keys import alive_key
 from taskpref.services.worker import run_service
 
+from .readings import ChainRule
 from .service import SERVICE, Dashboard, DashboardService, TruthSource
 from .viewers import (
     DEFAULT_BIND,
@@ -34,7 +36,7 @@ from .viewers import (
     open_viewer,
 )
 
-__all__ = ["add_arguments", "run", "viewer_options", "open_viewer_or_none"]
+__all__ = ["add_arguments", "run", "viewer_options", "chain_rule", "open_viewer_or_none"]
 
 log = logging.getLogger("taskpref.dashboard")
 
@@ -68,6 +70,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help="demonstrations behind the ground truth (the dialogue's, 200)")
     g.add_argument("--task", type=Path, default=default_task_path(),
                    help="task file, when a session does not publish its own")
+    g.add_argument("--chain-edges", type=int, default=2, metavar="N",
+                   help="the Markov chain draws the N likeliest next actions of each row"
+                        " (default 2; only those above the row's floor)")
+    g.add_argument("--chain-threshold", type=float, default=None, metavar="P",
+                   help="draw every transition of probability >= P instead")
 
 
 def viewer_options(args: argparse.Namespace) -> ViewerOptions:
@@ -83,6 +90,10 @@ def truth_source(args: argparse.Namespace) -> TruthSource | None:
     if args.truth_demos < 1:
         raise ValueError(f"--truth-demos {args.truth_demos}: must be at least 1")
     return TruthSource(args.user, args.seed, args.truth_demos, args.task)
+
+
+def chain_rule(args: argparse.Namespace) -> ChainRule:
+    return ChainRule(top=args.chain_edges, threshold=args.chain_threshold)
 
 
 def open_viewer_or_none(options: ViewerOptions) -> Viewer:
@@ -101,10 +112,12 @@ def run(args: argparse.Namespace) -> int:
     options = zenoh_options(args)
     viewer = viewer_options(args)
     truth = truth_source(args)
+    chain = chain_rule(args)
     log.info("%s: robot %r, viewer %s%s", SERVICE, options.robot, viewer.mode,
              "" if truth is None else f", KL to user file {truth.user}")
     with StopSignal() as stop, open_viewer_or_none(viewer) as view, open_bus(options) as bus:
-        service = DashboardService(options.robot, Dashboard(view.recording, truth))
+        service = DashboardService(options.robot, Dashboard(view.recording, truth,
+                                                            task=args.task, chain=chain))
         token = alive_key(options.robot, SERVICE)
         run_service(bus, service, service.subscriptions(), stop.event,
                     on_ready=lambda: bus.alive(token))

@@ -12,6 +12,7 @@ from __future__ import annotations
 from collections.abc import Iterable
 from pathlib import Path
 
+from .readings import ChainRule
 from .service import Dashboard, TruthSource
 from .viewers import Viewer, ViewerOptions
 
@@ -27,6 +28,7 @@ def write_rrd(
     seed: int = 0,
     truth_demonstrations: int = 200,
     task: Path | None = None,
+    chain: ChainRule | None = None,
 ) -> int:
     """Log every dashboard message of `records` into `out`; returns how many were logged.
 
@@ -39,11 +41,11 @@ def write_rrd(
                               application_id=application_id)) as viewer:
         files: list[Path] = []
 
-        def recording(session: str):
+        def recording(session: str, *, partial: bool = False, layout=None):
             path = out if not files else out.with_name(f"{out.stem}.{session}{out.suffix}")
             files.append(path)
-            return viewer.recording(session, out=path)
+            return viewer.recording(session, out=path, layout=layout)
 
-        dashboard = Dashboard(recording, truth)
+        dashboard = Dashboard(recording, truth, task=task, chain=chain)
         return sum(dashboard.handle(key, payload, log_time_ns)
                    for key, payload, log_time_ns in records)

@@ -6,23 +6,36 @@ The one code path of the dashboard: the live service and the offline writer both
 Entities (every action-indexed array in the order of ModelUpdated.actions):
 
     model/transition/matrix       Tensor (K x K, dims "after" x "next"): the posterior mean of T
-    model/transition/heatmap      Image + Points2D: the same matrix as coloured cells with its
-                                  value in each cell and the action names along both axes
+    model/transition/heatmap      Image + Points2D: pi (top row, "start") and the same matrix
+                                  as coloured cells, the values that matter printed (black or
+                                  white, whichever reads), the action names along both axes,
+                                  a colour scale, rows without evidence greyed out and marked
+                                  "not seen yet"
     model/start/<action>          Scalars: the posterior mean of pi, one named series each
     markov/chain                  GraphNodes + GraphEdges: actions (and "start") as nodes, the
-                                  transitions of probability >= LIKELY as edges through a small
+                                  transitions the ChainRule picks as edges through a small
                                   node that carries the probability
-    entropy/rows/<action>, entropy/start, entropy/total        Scalars
-    questions/pool/<question id>  Scalars: each pool question's score (Delta H or -I)
+    uncertainty/rows/<action>, uncertainty/start
+                                  Scalars: each row's (and pi's) expected KL from its mean,
+                                  in bits (readings.expected_kl_bits)
+    prediction/hit_rate           Scalars: running share of actions the model foresaw, per
+                                  demonstration; prediction/hits, prediction/misses: 1 or 0
+    prediction/log_loss/observed  Scalars: -ln p(observed action) before it was counted;
+                                  prediction/log_loss/uniform: ln K, a uniform guess's
+    questions/pool/<question id>  Scalars (points): each pool question's score (Delta H or -I)
     questions/tau                 Scalars: learner T's threshold, drawn beside the scores
     questions/chosen              Scalars: the score of the question asked
+    questions/top                 TextDocument: the best few questions in English, the asked
+                                  one marked
     questions/asked               Scalars: questions asked so far
-    session/log                   TextLog: actions, questions, answers, the robot's lines
-    session/demo                  StateChange: "demo <n>" from DemoStarted to DemoEnded
+    session/log                   TextLog: actions, predictions, questions, answers, lines
+    session/learned               TextDocument: "What have you learned?" (the learner's words)
+    session/demo                  StateChange: "demo <n>" (from 1) from DemoStarted to DemoEnded
     kl/truth                      Scalars: KL(truth || model) when a virtual user is known
 
 Timelines: "step" counts the session's actions (demonstration after demonstration, from 0)
-and "time" is the wall clock at which the message was received (or recorded).
+and "time" is the wall clock at which the message was received (or recorded). Text numbers
+demonstrations and their actions from 1, as the capture and the transcript do.
 """
 
 from __future__ import annotations
@@ -47,18 +60,35 @@ from taskpref.schemas.messages import (
     SessionConfigured,
     Utterance,
 )
+from taskpref.services.learner.core import Task, word_question
 from taskpref.services.learner.core.model import TaskModel
+from taskpref.services.learner.core.prediction import running_hit_rate
+from taskpref.services.learner.explain import explain_lines
 
-__all__ = ["LIKELY", "STEP", "TIME", "StepClock", "SessionPanels", "heatmap_rgb"]
+from .readings import (
+    ChainRule,
+    chain_edges,
+    expected_kl_bits,
+    label_colors,
+    parse_question_key,
+    top_questions,
+)
+
+__all__ = ["STEP", "TIME", "TOP_QUESTIONS", "UNSEEN_MARK", "StepClock", "SessionPanels",
+           "heatmap_rgb"]
 
 STEP = "step"
 TIME = "time"
-LIKELY = 0.2  # a transition at least this likely is an edge of the Markov-chain graph
+TOP_QUESTIONS = 5  # questions named in English beside the scores
+UNSEEN_MARK = "not seen yet"
+LABELLED = 0.15  # heatmap cells at least this likely have their value printed
 
 _VIRIDIS = colormaps["viridis"]
 _TAU_COLOR = [220, 50, 47]
 _POOL_COLOR = [150, 150, 150]
 _CHOSEN_COLOR = [38, 139, 210]
+_HIT_COLOR = [133, 153, 0]
+_UNSEEN_COLOR = [70, 70, 70]
 _START_NODE = "start"
 
 
@@ -104,15 +134,20 @@ class StepClock:
 class SessionPanels:
     """One session's panels on one RecordingStream.
 
+    task: the session's task (for the questions' English and "What have you learned?").
     truth: the virtual user's ground truth (a TaskModel over `truth_actions`), or None.
+    chain: which transitions the Markov-chain panel draws.
     """
 
-    def __init__(self, rec: rr.RecordingStream, session: str, *,
-                 truth: TaskModel | None = None, truth_actions: Sequence[str] = ()):
+    def __init__(self, rec: rr.RecordingStream, session: str, *, task: Task | None = None,
+                 truth: TaskModel | None = None, truth_actions: Sequence[str] = (),
+                 chain: ChainRule | None = None):
         self.rec = rec
         self.session = session
+        self.task = task
         self.truth = truth
         self.truth_actions = list(truth_actions)
+        self.chain = chain or ChainRule()
         self.clock = StepClock()
         self.actions: list[str] | None = None
         self._styled: set[str] = set()
@@ -122,6 +157,10 @@ class SessionPanels:
         self._early: dict[str, list[tuple[int, str, str]]] = {}
         self._time_ns = 0
         self.logged = 0
+        # Observed starts and transitions, from the models' predictions: (K,) and (K, K).
+        self._counts: TaskModel | None = None
+        self._counted: set[tuple[int, int]] = set()  # (demo, step) already counted
+        self._hits: dict[int, list[bool]] = {}  # per demonstration
         self._static()
 
     # -- the entry point ----------------------------------------------------------------------
@@ -150,12 +189,26 @@ class SessionPanels:
         rec.log("questions/tau", rr.SeriesLines(names="tau", colors=_TAU_COLOR, widths=3.0),
                 static=True)
         rec.log("questions/chosen", rr.SeriesPoints(names="asked", colors=_CHOSEN_COLOR,
-                                                    marker_sizes=6.0), static=True)
+                                                    marker_sizes=7.0), static=True)
         rec.log("questions/asked", rr.SeriesLines(names="questions asked"), static=True)
-        rec.log("entropy/start", rr.SeriesLines(names="pi", colors=[255, 255, 255], widths=2.5),
-                static=True)
-        rec.log("entropy/total", rr.SeriesLines(names="total"), static=True)
+        rec.log("uncertainty/start", rr.SeriesLines(names="start (pi)", colors=[255, 255, 255],
+                                                    widths=2.5), static=True)
         rec.log("kl/truth", rr.SeriesLines(names="KL(truth || model)"), static=True)
+        rec.log("prediction/hit_rate", rr.SeriesLines(names="hit rate in this demonstration",
+                                                      colors=_CHOSEN_COLOR, widths=2.5),
+                static=True)
+        rec.log("prediction/hits", rr.SeriesPoints(names="hit", colors=_HIT_COLOR,
+                                                   markers="circle", marker_sizes=5.0),
+                static=True)
+        rec.log("prediction/misses", rr.SeriesPoints(names="miss", colors=_TAU_COLOR,
+                                                     markers="cross", marker_sizes=5.0),
+                static=True)
+        rec.log("prediction/log_loss/observed",
+                rr.SeriesLines(names="-ln p(observed action)", colors=_CHOSEN_COLOR,
+                               widths=2.0), static=True)
+        rec.log("prediction/log_loss/uniform",
+                rr.SeriesLines(names="a uniform guess", colors=_POOL_COLOR, widths=1.0),
+                static=True)
 
     def _style_once(self, path: list[str] | str, style) -> None:
         key = "/".join(path) if isinstance(path, list) else path
@@ -164,25 +217,41 @@ class SessionPanels:
             self.rec.log(path, style, static=True)
 
     def _on_actions(self, actions: list[str]) -> None:
-        """Names along the heatmap's axes and the graph's node positions, once per K."""
+        """Names along the heatmap's axes, its colour scale and the graph's node positions,
+        once per K."""
         if self.actions == actions:
             return
         self.actions = actions
         k = len(actions)
-        rows = [(-0.55, i + 0.5) for i in range(k)]
-        columns = [(j + 0.5, -0.2) for j in range(k)]
+        self._counts = TaskModel(np.zeros(k), np.zeros((k, k)))
+        # row 0 is pi ("start"), row i + 1 is T[i]
+        rows = [(-0.6, i + 0.5) for i in range(k + 1)]
+        columns = [(j + 0.5, -0.25 - 0.45 * (j % 2)) for j in range(k)]  # staggered: no overlap
         self.rec.log("model/transition/heatmap/rows",
-                     rr.Points2D(rows, radii=0.01, labels=actions, show_labels=True,
-                                 colors=[255, 255, 255]), static=True)
+                     rr.Points2D(rows, radii=0.01, labels=[_START_NODE, *actions],
+                                 show_labels=True, colors=[255, 255, 255]), static=True)
         self.rec.log("model/transition/heatmap/columns",
                      rr.Points2D(columns, radii=0.01, labels=actions, show_labels=True,
                                  colors=[255, 255, 255]), static=True)
+        self._colour_scale(k + 1, k)
         self._nodes = _circle(actions)
         for n, a in enumerate(actions):
             color = (np.array(_VIRIDIS(n / max(k - 1, 1))[:3]) * 255).astype(np.uint8)
             self._style_once(["model", "start", a], rr.SeriesLines(names=a, colors=color))
-            self._style_once(["entropy", "rows", a], rr.SeriesLines(names=f"row {a}",
-                                                                    colors=color))
+            self._style_once(["uncertainty", "rows", a], rr.SeriesLines(names=a, colors=color))
+
+    def _colour_scale(self, height: int, k: int) -> None:
+        """A vertical viridis bar right of the cells: 1 at the top, 0 at the bottom."""
+        n = 64
+        bar = heatmap_rgb(np.linspace(1.0, 0.0, n)[:, None])  # (n, 1, 3)
+        path = "model/transition/heatmap/scale"
+        self.rec.log(path, rr.Transform3D(translation=[k + 0.3, 0.0, 0.0],
+                                          scale=[0.35, height / n, 1.0]), static=True)
+        self.rec.log(f"{path}/bar", rr.Image(bar), static=True)
+        ticks = [(k + 1.0, height * (1 - v)) for v in (1.0, 0.5, 0.0)]
+        self.rec.log("model/transition/heatmap/ticks",
+                     rr.Points2D(ticks, radii=0.01, labels=["1.0", "0.5", "0.0"],
+                                 show_labels=True, colors=[255, 255, 255]), static=True)
 
     # -- handlers -----------------------------------------------------------------------------
 
@@ -190,24 +259,101 @@ class SessionPanels:
         self._at(self.clock.at(m.demo, m.step))
         self._on_actions(list(m.actions))
         rec = self.rec
+        if m.cause == "action" and m.prediction is not None:
+            self._prediction(m)
         matrix = np.asarray(m.transition_mean, dtype=np.float64)
+        start = np.asarray(m.start_mean, dtype=np.float64)
         rec.log("model/transition/matrix", rr.Tensor(matrix, dim_names=["after", "next"]))
-        k = len(m.actions)
-        rec.log("model/transition/heatmap/cells", rr.Image(heatmap_rgb(matrix)))
-        centers = [(j + 0.5, i + 0.5) for i in range(k) for j in range(k)]
-        rec.log("model/transition/heatmap/values",
-                rr.Points2D(centers, radii=0.01, labels=[f"{p:.2f}" for p in matrix.ravel()],
-                            show_labels=True, colors=[255, 255, 255]))
-        for a, p in zip(m.actions, m.start_mean, strict=True):
+        self._heatmap(start, matrix, np.asarray(m.transition_alpha, dtype=np.float64))
+        for a, p in zip(m.actions, start, strict=True):
             rec.log(["model", "start", a], rr.Scalars(p))
-        for a, h in zip(m.actions, m.row_entropy, strict=True):
-            rec.log(["entropy", "rows", a], rr.Scalars(h))
-        rec.log("entropy/start", rr.Scalars(m.start_entropy))
-        rec.log("entropy/total", rr.Scalars(m.total_entropy))
+        bits = expected_kl_bits(np.asarray(m.transition_alpha, dtype=np.float64))
+        for i in range(len(m.actions)):
+            if i not in self._end_rows(m.actions):
+                rec.log(["uncertainty", "rows", m.actions[i]], rr.Scalars(bits[i]))
+        rec.log("uncertainty/start", rr.Scalars(expected_kl_bits(np.asarray(m.start_alpha))))
         rec.log("questions/asked", rr.Scalars(m.questions_asked))
-        self._graph(list(m.actions), np.asarray(m.start_mean), matrix)
+        self._graph(list(m.actions), start, matrix)
         if self.truth is not None:
             rec.log("kl/truth", rr.Scalars(self._kl(m)))
+        self._learned(m)
+
+    def _end_rows(self, actions: Sequence[str]) -> list[int]:
+        """The end action's row (nothing follows it), if the task is known."""
+        if self.task is None or self.task.end_action is None:
+            return []
+        end = self.task.end_action
+        return [actions.index(end)] if end in actions else []
+
+    def visited_rows(self, alpha: np.ndarray) -> np.ndarray:
+        """(K,) bool: rows of T with evidence: an observed action came out of them, or an
+        answer changed them (their alphas (K, K) are not the task's prior)."""
+        seen = self._counts.transitions.sum(axis=1) > 0
+        if self.task is not None and self.task.transition_prior.shape == alpha.shape:
+            seen |= np.any(np.abs(alpha - self.task.transition_prior) > 1e-9, axis=1)
+        return seen
+
+    def _heatmap(self, start: np.ndarray, matrix: np.ndarray, alpha: np.ndarray) -> None:
+        """pi (the top row, "start") above the rows of T: the cells, the values that matter
+        in a colour readable on each, and rows without evidence greyed out and marked (a
+        uniform row there is the prior, not something learned)."""
+        k = matrix.shape[0]
+        visited = self.visited_rows(alpha)
+        end_rows = self._end_rows(self.actions)
+        cells = np.vstack([start[None, :], matrix])  # (K + 1, K)
+        shown_rows = [True, *visited]
+        rgb = heatmap_rgb(cells)
+        unseen = [i for i in range(k) if not visited[i]]
+        rgb[[i + 1 for i in unseen]] = _UNSEEN_COLOR
+        self.rec.log("model/transition/heatmap/cells", rr.Image(rgb))
+        shown = [(r, j) for r in range(k + 1) if shown_rows[r] for j in range(k)
+                 if _worth_a_label(cells[r], j)]
+        values = np.array([cells[r, j] for r, j in shown])
+        self.rec.log("model/transition/heatmap/values",
+                     rr.Points2D([(j + 0.5, r + 0.5) for r, j in shown], radii=0.01,
+                                 labels=[f"{p:.2f}" for p in values], show_labels=True,
+                                 colors=label_colors(values) if shown else None))
+        marks = [(k / 2, i + 1.5) for i in unseen]
+        words = ["end: nothing follows" if i in end_rows else UNSEEN_MARK for i in unseen]
+        self.rec.log("model/transition/heatmap/unseen",
+                     rr.Points2D(marks, radii=0.01, labels=words, show_labels=True,
+                                 colors=[230, 230, 230]))
+
+    def _prediction(self, m: ModelUpdated) -> None:
+        """The hit or miss, the log-loss and the running hit rate of this demonstration."""
+        p = m.prediction
+        if (m.demo, m.step) in self._counted:
+            return  # the same action again (a learner that restarted): counted once
+        self._counted.add((m.demo, m.step))
+        actions = list(m.actions)
+        observed = actions.index(p.observed)
+        previous = None if p.previous is None else actions.index(p.previous)
+        self._counts.observe(previous, observed)
+        hits = self._hits.setdefault(m.demo, [])
+        hits.append(p.hit)
+        rec = self.rec
+        rec.log("prediction/hit_rate", rr.Scalars(running_hit_rate(hits)[-1]))
+        rec.log("prediction/hits" if p.hit else "prediction/misses",
+                rr.Scalars(1.0 if p.hit else 0.0))
+        rec.log("prediction/log_loss/observed", rr.Scalars(p.log_loss))
+        rec.log("prediction/log_loss/uniform", rr.Scalars(math.log(len(actions))))
+        verdict = "hit" if p.hit else "miss"
+        self._text(f"learner expected {p.predicted} ({p.predicted_probability:.0%}), saw"
+                   f" {p.observed} ({p.observed_probability:.0%}): {verdict},"
+                   f" log-loss {p.log_loss:.2f}", "PREDICTION")
+
+    def _learned(self, m: ModelUpdated) -> None:
+        """"What have you learned?": the learner's own summary of this model and the counts."""
+        if self.task is None or list(m.actions) != list(self.task.ids):
+            lines, where = ["(the session's task is not known here)"], ""
+        else:
+            model = TaskModel(np.asarray(m.start_alpha, float),
+                              np.asarray(m.transition_alpha, float))
+            lines = explain_lines(self.task, model, self._counts)
+            where = (f"*after demonstration {m.demo + 1}, action {m.step + 1}"
+                     f"{', an answer' if m.cause == 'answer' else ''}*\n\n")
+        text = "### What have you learned?\n\n" + where + "\n".join(f"- {x}" for x in lines)
+        self.rec.log("session/learned", rr.TextDocument(text, media_type="text/markdown"))
 
     def _graph(self, actions: list[str], start: np.ndarray, matrix: np.ndarray) -> None:
         ids, labels, positions, radii, colors = [], [], [], [], []
@@ -218,11 +364,9 @@ class SessionPanels:
             radii.append(18.0)
             colors.append([38, 139, 210] if a != _START_NODE else [88, 110, 117])
         edges = []
-        likely = [(_START_NODE, actions[j], float(p)) for j, p in enumerate(start) if p >= LIKELY]
-        likely += [(actions[i], actions[j], float(matrix[i, j]))
-                   for i in range(len(actions)) for j in range(len(actions))
-                   if matrix[i, j] >= LIKELY]
-        for a, b, p in likely:
+        drawn = chain_edges(start, matrix, self.chain, skip_rows=self._end_rows(actions))
+        for row, j, p in drawn:
+            a, b = _START_NODE if row is None else actions[row], actions[j]
             via = f"{a}->{b}"
             ids.append(via)
             labels.append(f"{p:.2f}")
@@ -248,7 +392,7 @@ class SessionPanels:
         step = self.clock.at(m.demo, m.step)
         self._question_steps[m.question_id] = step
         self._at(step)
-        self._pool(m.pool, m.tau)
+        self._pool(m.pool, m.tau, m.demo, m.step, asked=_pool_id(m))
         if m.score is not None:
             self.rec.log("questions/chosen", rr.Scalars(m.score))
         parts = [f"{name} {v:.3f}" for name, v in (("score", m.score), ("tau", m.tau))
@@ -259,24 +403,51 @@ class SessionPanels:
 
     def _no_question(self, m: NoQuestion) -> None:
         self._at(self.clock.at(m.demo, m.step))
-        self._pool(m.pool, m.tau)
+        self._pool(m.pool, m.tau, m.demo, m.step, asked=None)
         best = "" if m.best_score is None else f", best score {m.best_score:.3f}"
         tau = "" if m.tau is None else f", tau {m.tau:.3f}"
         self._text(f"no question ({m.reason}{best}{tau})", "NO_QUESTION")
 
-    def _pool(self, pool, tau: float | None) -> None:
-        for s in pool:
-            path = ["questions", "pool", s.question_id]
-            self._style_once(path, rr.SeriesLines(names=s.question_id, colors=_POOL_COLOR,
-                                                  widths=1.0))
-            if math.isfinite(s.score):
-                self.rec.log(path, rr.Scalars(s.score))
+    def _pool(self, pool, tau: float | None, demo: int, step: int, asked: str | None) -> None:
+        """Every pool score as a point (a question scored once is still seen), tau as a line,
+        and the best few questions in English, the asked one marked."""
+        scored = [(s.question_id, float(s.score)) for s in pool if math.isfinite(s.score)]
+        for qid, score in scored:
+            path = ["questions", "pool", qid]
+            self._style_once(path, rr.SeriesPoints(names=qid, colors=_POOL_COLOR,
+                                                   marker_sizes=2.0))
+            self.rec.log(path, rr.Scalars(score))
         if tau is not None:
             self.rec.log("questions/tau", rr.Scalars(tau))
+        if scored:
+            self._top(scored, tau, demo, step, asked)
+
+    def _top(self, scored, tau, demo: int, step: int, asked: str | None) -> None:
+        lines = [f"*demonstration {demo + 1}, action {step + 1}: {len(scored)} questions"
+                 f" scored{'' if tau is None else f', tau {tau:.3f}'} (lower is better)*", ""]
+        for rank, qid, score in top_questions(scored, asked, TOP_QUESTIONS):
+            words = self._words(qid)
+            line = f"{rank}. `{score:+.3f}` {words}"
+            lines.append(f"{rank}. **`{score:+.3f}` {words} — asked**" if qid == asked
+                         else line)
+        if asked is None:
+            lines += ["", "*none asked*"]
+        self.rec.log("questions/top", rr.TextDocument(
+            "\n".join(lines), media_type="text/markdown"))
+
+    def _words(self, question_id: str) -> str:
+        """A pool question in the robot's English (its id if the task is not known)."""
+        if self.task is None:
+            return question_id
+        try:
+            return word_question(self.task, parse_question_key(self.task, question_id))
+        except ValueError:
+            return question_id
 
     def _action(self, m: ActionObserved) -> None:
         self._at(self.clock.at(m.demo, m.step))
-        self._text(f"person: {m.action} (demo {m.demo}, step {m.step})", "ACTION")
+        self._text(f"person: {m.action} (demonstration {m.demo + 1}, action {m.step + 1})",
+                   "ACTION")
 
     def _answer(self, m: AnswerGiven) -> None:
         self._about(m.question_id, f"{m.source} answers {m.answer!r} to {m.question_id}",
@@ -311,15 +482,15 @@ class SessionPanels:
 
     def _demo_started(self, m: DemoStarted) -> None:
         self._at(self.clock.next_demo_start(m.demo))
-        self.rec.log("session/demo", rr.StateChange(state=f"demo {m.demo}"))
-        self._text(f"demonstration {m.demo} starts", "DEMO")
+        self.rec.log("session/demo", rr.StateChange(state=f"demo {m.demo + 1}"))
+        self._text(f"demonstration {m.demo + 1} starts", "DEMO")
 
     def _demo_ended(self, m: DemoEnded) -> None:
         # At the step after its last action (where the next demonstration starts), not at
         # the latest step seen: the demo key's messages may overtake the model's.
         self._at(self.clock.end_of(m.demo, m.actions))
         self.rec.log("session/demo", rr.StateChange(state=""))
-        self._text(f"demonstration {m.demo} ends ({m.actions} actions)", "DEMO")
+        self._text(f"demonstration {m.demo + 1} ends ({m.actions} actions)", "DEMO")
         self._flush_early()  # lines about questions never seen (asked before we started)
 
     def _error(self, m: ErrorReported) -> None:
@@ -369,3 +540,22 @@ def _between(a: tuple[float, float], b: tuple[float, float]) -> tuple[float, flo
     length = math.hypot(dx, dy)
     side = 12.0 / length
     return (a[0] + dx * 0.45 - dy * side, a[1] + dy * 0.45 + dx * side)
+
+
+def _worth_a_label(row: np.ndarray, j: int) -> bool:
+    """A cell's value is printed if it is its row's largest (above the row's floor) or at
+    least LABELLED: the rest is near the prior and the colour says it."""
+    p = row[j]
+    return p > row.min() + 1e-9 and (p >= LABELLED or p == row.max())
+
+
+def _pool_id(m: QuestionAsked) -> str | None:
+    """The asked question's name in its pool (the learner's key of it)."""
+    if m.pre is None and m.kind not in ("SFQ", "SDQ"):
+        return None
+    pre = m.pre or ""
+    if m.adverb is not None and m.post is not None:
+        return f"{m.kind}:{pre}>{m.post}:{m.adverb}"
+    if len(m.choices) == 2:
+        return f"{m.kind}:{pre}>{m.choices[0]}|{m.choices[1]}"
+    return None

@@ -1,6 +1,6 @@
 """What the panels show, computed from the messages: pure functions, no Rerun.
 
-    bits = mean_entropy_bits(matrix)                  # (K,) uncertainty of each row, in bits
+    bits = expected_kl_bits(alpha)                    # (K,) uncertainty of each row, in bits
     edges = chain_edges(start, matrix, ChainRule())   # [(row or None, next, p)] to draw
     q = parse_question_key(task, "FFQ:ham>cheese:always")   # the core Question, to word it
     top = top_questions(pool, asked_id, 5)            # the best few, the asked one kept
@@ -14,19 +14,24 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.special import digamma
 from taskpref.services.learner.core import Kind, Question, Task
 
-__all__ = ["ChainRule", "chain_edges", "mean_entropy_bits", "parse_question_key",
+__all__ = ["ChainRule", "chain_edges", "expected_kl_bits", "parse_question_key",
            "top_questions", "label_colors"]
 
 
-def mean_entropy_bits(p: np.ndarray) -> np.ndarray:
-    """Shannon entropy in bits of each categorical distribution (..., K) -> (...):
-    0 when one next action is certain, log2(K) when all are equally likely."""
-    p = np.asarray(p, dtype=np.float64)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        terms = np.where(p > 0, -p * np.log2(np.where(p > 0, p, 1.0)), 0.0)
-    return terms.sum(axis=-1)
+def expected_kl_bits(alpha: np.ndarray) -> np.ndarray:
+    """E[KL(theta || mean)] under Dir(alpha), in bits, (..., K) -> (...): how far a row's
+    true distribution may still be from the learned mean; also what one more observed
+    action after it would teach (the mutual information of theta and that action). About
+    (K - 1) / (2 ln2 * sum(alpha)) for a concentrated row, so it halves as the evidence
+    doubles, whether the evidence is observed or told."""
+    alpha = np.asarray(alpha, dtype=np.float64)
+    total = alpha.sum(axis=-1, keepdims=True)
+    mean = alpha / total
+    nats = (mean * (digamma(alpha + 1.0) - digamma(total + 1.0) - np.log(mean))).sum(axis=-1)
+    return np.maximum(nats, 0.0) / np.log(2.0)
 
 
 @dataclass(frozen=True)
@@ -34,13 +39,14 @@ class ChainRule:
     """Which transitions the Markov-chain panel draws.
 
     threshold None (adaptive): the `top` most likely next actions of each row (and of pi),
-    among those above the row's floor (the least likely value: what nobody has shown yet),
-    so a row draws nothing until something was seen or told. threshold p: every transition
-    of probability >= p, as a fixed rule.
+    among those above the row's floor (the least likely value: what nobody has shown yet)
+    and at least `relative` times the row's best, so a row draws nothing until something
+    was seen or told. threshold p: every transition of probability >= p, a fixed rule.
     """
 
     top: int = 2
     threshold: float | None = None
+    relative: float = 0.5
 
     def __post_init__(self):
         if self.top < 1:
@@ -51,7 +57,8 @@ class ChainRule:
     def describe(self) -> str:
         if self.threshold is not None:
             return f"transitions >= {self.threshold:g}"
-        return f"the {self.top} likeliest next actions of each row"
+        return (f"each row's {self.top} likeliest next actions"
+                f" (at least {self.relative:g} x its best)")
 
 
 def chain_edges(start: np.ndarray, matrix: np.ndarray, rule: ChainRule,
@@ -67,7 +74,8 @@ def chain_edges(start: np.ndarray, matrix: np.ndarray, rule: ChainRule,
         else:
             floor = p.min()
             order = np.argsort(-p, kind="stable")[:rule.top]
-            picked = [int(j) for j in order if p[j] > floor + 1e-12]
+            picked = [int(j) for j in order
+                      if p[j] > floor + 1e-12 and p[j] >= rule.relative * p.max()]
         edges += [(row, int(j), float(p[j])) for j in picked]
     return edges
 

@@ -28,9 +28,12 @@ import rerun as rr
 from taskpref.schemas.files import default_task_path, load_task, load_user, parse_task
 from taskpref.schemas.keys import channel_key, check_name, decoder_for, parse_channel_key
 from taskpref.schemas.messages import ModelUpdated, SessionConfigured, now_ns
+from taskpref.services.learner.core import Task
 from taskpref.services.learner.core.model import TaskModel
 
+from .layout import blueprint
 from .panels import SessionPanels
+from .readings import ChainRule
 
 __all__ = ["SERVICE", "CHANNELS", "TruthSource", "Dashboard", "DashboardService"]
 
@@ -63,25 +66,34 @@ class TruthSource:
         return virtual_truth(task, user, self.seed, self.demonstrations), list(task.ids)
 
 
-RecordingFactory = Callable[[str], "rr.RecordingStream | None"]
+RecordingFactory = Callable[..., "rr.RecordingStream | None"]
 
 
 class Dashboard:
     """Sessions by name, each with its panels on its own recording.
 
-    recordings(session): a new RecordingStream for a session (None: the session is counted
-    but not shown). truth: where KL's ground truth comes from, or None.
+    recordings(session, partial=..., layout=...): a new RecordingStream for a session (None:
+    the session is counted but not shown); partial: its first message was not the first of
+    its publisher (the dashboard joined it midway, or its learner restarted), so it must not
+    replace a whole one; layout: the blueprint. truth: where KL's ground truth comes from,
+    or None. task: the task file of sessions that do not publish theirs. chain: the
+    Markov-chain panel's rule.
     """
 
-    def __init__(self, recordings: RecordingFactory, truth: TruthSource | None = None):
+    def __init__(self, recordings: RecordingFactory, truth: TruthSource | None = None, *,
+                 task: Path | None = None, chain: ChainRule | None = None):
         self._new_recording = recordings
         self.truth = truth
+        self.chain = chain or ChainRule()
+        self._default_task = task
         self.sessions: dict[str, SessionPanels | None] = {}
         self._task_toml: dict[str, str | None] = {}
         self._truth_built: set[str] = set()
         self._truths: dict[str | None, tuple[TaskModel, list[str]]] = {}  # by task file text
+        self._tasks: dict[str | None, Task | None] = {}  # by task file text
         self._bad_keys: set[str] = set()
         self.received = 0
+        self.layout = blueprint(kl=truth is not None, chain=self.chain.describe())
 
     def handle(self, key: str, payload: bytes, log_time_ns: int) -> bool:
         """Log one message of a channel key at `log_time_ns`; False if it is not shown
@@ -100,13 +112,14 @@ class Dashboard:
         self.received += 1
         if isinstance(message, SessionConfigured):
             self._task_toml.setdefault(session, message.task_toml)
-        panels = self._panels(session)
+        panels = self._panels(session, partial=message.seq != 0)
         if panels is None:
             return False
         if isinstance(message, ModelUpdated) and session not in self._truth_built:
             # at the first model: the learner's SessionConfigured (with the task) came first
             self._truth_built.add(session)
             panels.truth, panels.truth_actions = self._truth(session)
+            panels.task = self._task(session)
         try:
             return panels.log(message, log_time_ns)
         except (ValueError, TypeError, IndexError) as exc:  # e.g. arrays of unequal lengths
@@ -119,11 +132,29 @@ class Dashboard:
             self._bad_keys.add(key)
             log.warning("%s: skipped a message on %s: %s", SERVICE, key, reason)
 
-    def _panels(self, session: str) -> SessionPanels | None:
+    def _panels(self, session: str, partial: bool) -> SessionPanels | None:
         if session not in self.sessions:
-            rec = self._new_recording(session)
-            self.sessions[session] = None if rec is None else SessionPanels(rec, session)
+            if partial:
+                log.warning("%s: session %s joined midway (its first message here is not a"
+                            " first one): its panels start from here", SERVICE, session)
+            rec = self._new_recording(session, partial=partial, layout=self.layout)
+            self.sessions[session] = (None if rec is None else
+                                      SessionPanels(rec, session, chain=self.chain))
         return self.sessions[session]
+
+    def _task(self, session: str) -> Task | None:
+        """The session's task: its SessionConfigured's text, else the dashboard's task file."""
+        task_toml = self._task_toml.get(session)
+        if task_toml not in self._tasks:
+            try:
+                self._tasks[task_toml] = (
+                    load_task(self._default_task or default_task_path()) if task_toml is None
+                    else parse_task(task_toml, path="<the session's task>"))
+            except ValueError as exc:  # FileFormatError included
+                log.warning("%s: session %s: its questions and summary are not worded: %s",
+                            SERVICE, session, exc)
+                self._tasks[task_toml] = None
+        return self._tasks[task_toml]
 
     def _truth(self, session: str) -> tuple[TaskModel | None, list[str]]:
         if self.truth is None:

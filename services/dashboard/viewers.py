@@ -27,6 +27,7 @@ from pathlib import Path
 from urllib.parse import quote, urlsplit
 
 import rerun as rr
+import rerun.blueprint as rrb
 
 from .layout import blueprint
 
@@ -38,6 +39,7 @@ __all__ = [
     "ViewerOptions",
     "Viewer",
     "check_url",
+    "session_file",
     "open_viewer",
     "rerun_program",
 ]
@@ -114,12 +116,16 @@ class Viewer:
         self.process = process  # serve-web's `rerun` program
         self._recordings: list[rr.RecordingStream] = []
 
-    def recording(self, session: str, *, out: Path | None = None) -> rr.RecordingStream | None:
-        """A new recording of `session`, its blueprint sent, streaming to the viewer
-        (or into `out`, or the save directory's <session>.rrd); None in mode "none"."""
+    def recording(self, session: str, *, out: Path | None = None, partial: bool = False,
+                  layout: rrb.Blueprint | None = None) -> rr.RecordingStream | None:
+        """A new recording of `session`, its blueprint (`layout`, else the default one)
+        sent, streaming to the viewer (or into `out`, or the save directory's file of the
+        session); None in mode "none". partial: the session was not received from its
+        start, so its file is a new `<session>.partial[.n].rrd` that replaces nothing."""
         o = self.options
         if o.mode == "none" and out is None:
             return None
+        layout = layout if layout is not None else blueprint()
         rec = rr.RecordingStream(o.application_id, recording_id=session)
         # The wall clock is the panels' "time" (received, or recorded): not the SDK's own
         # log_time, which offline would be the moment of the conversion.
@@ -127,12 +133,13 @@ class Viewer:
         rec.set_log_tick_enabled(False)
         rec.send_recording_name(session)
         if o.mode == "save" or out is not None:
-            path = out if out is not None else o.out / f"{session}.rrd"
+            path = out if out is not None else session_file(o.out, session, partial)
             path.parent.mkdir(parents=True, exist_ok=True)
-            rec.save(path, default_blueprint=blueprint())
-            log.info("dashboard: session %s into %s", session, path)
+            rec.save(path, default_blueprint=layout)
+            log.info("dashboard: session %s into %s%s", session, path,
+                     " (joined midway)" if partial else "")
         else:
-            rec.connect_grpc(self.url, default_blueprint=blueprint())
+            rec.connect_grpc(self.url, default_blueprint=layout)
         self._recordings.append(rec)
         return rec
 
@@ -152,6 +159,20 @@ class Viewer:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def session_file(directory: Path, session: str, partial: bool) -> Path:
+    """Where a session's .rrd goes: `<session>.rrd` for a session received from its start
+    (an earlier file of that name is replaced); for one joined midway the first free
+    `<session>.partial.rrd`, `<session>.partial.2.rrd`, ..., so a stub never replaces a
+    whole recording."""
+    if not partial:
+        return directory / f"{session}.rrd"
+    path, n = directory / f"{session}.partial.rrd", 1
+    while path.exists():
+        n += 1
+        path = directory / f"{session}.partial.{n}.rrd"
+    return path
 
 
 def open_viewer(options: ViewerOptions) -> Viewer:

@@ -312,6 +312,7 @@ class _Session:
     counted: int | None = None  # the demonstration of the last action counted
     last_model: ModelUpdated | None = None
     configured: bool = False  # SessionConfigured published by this process
+    counts: TaskModel | None = None  # observed starts and transitions, for rpc/explain
 
 
 class _Rejected(Exception):
@@ -452,7 +453,7 @@ class LearnerService:
             s = self._query_session(parameters)
             if isinstance(s, bytes):
                 return s
-            lines = explain_lines(self.task, s.learner.model)
+            lines = explain_lines(self.task, s.learner.model, s.counts)
             return _json({"session": s.name, "text": " ".join(lines), "lines": lines})
 
     def query_status(self, key: str, parameters: str, payload: bytes | None = None) -> bytes:
@@ -564,6 +565,8 @@ class LearnerService:
         if s.pending is not None:
             out.append(self._expire(s, "new_action"))
         foreseen = self._prediction(s, action)  # by the model before the action
+        if s.counts is not None:
+            s.counts.observe(s.learner.previous, action)
         turn = s.learner.observe(action)  # counts the action; drops the core's pending question
         s.demo, s.step, s.counted = msg.demo, msg.step, msg.demo
         out.append(("model", ModelUpdated, self._model_fields(s, "action", prediction=foreseen)))
@@ -766,7 +769,8 @@ class LearnerService:
     def _session(self, name: str) -> _Session:
         s = self._sessions.get(name)
         if s is None:
-            s = _Session(name, new_learner(self.task, self.config, name, engine=self._exact))
+            s = _Session(name, new_learner(self.task, self.config, name, engine=self._exact),
+                         counts=TaskModel(np.zeros(self.task.k), np.zeros((self.task.k,) * 2)))
             self._sessions[name] = s
             log.info("learner: session %s started", name)
         return s
@@ -809,6 +813,8 @@ class LearnerService:
             rng=rng_state(learner.rng),
             engine_rng=None if engine_rng is None else rng_state(engine_rng),
             outbox=[Outgoing(key=k, payload=p.decode()) for k, p in outbox],
+            start_counts=None if s.counts is None else s.counts.start.tolist(),
+            transition_counts=None if s.counts is None else s.counts.transitions.tolist(),
         )
 
     def _from_snapshot(self, snap: SessionSnapshot, asked_s: float | None = None) -> _Session:
@@ -825,7 +831,10 @@ class LearnerService:
             learner.engine.rng = restore_rng(snap.engine_rng)
         s = _Session(snap.session, learner, snap.demo, snap.step,
                      closed=dict(snap.closed), seen=dict(snap.seen),
-                     counted=snap.demo if snap.previous is not None or snap.step > 0 else None)
+                     counted=snap.demo if snap.previous is not None or snap.step > 0 else None,
+                     counts=None if snap.start_counts is None else TaskModel(
+                         np.array(snap.start_counts, float),
+                         np.array(snap.transition_counts, float)))
         if snap.pending is not None:
             ps = snap.pending
             q = question_of(task, ps)

@@ -128,6 +128,9 @@ class SessionSnapshot(msgspec.Struct, frozen=True, kw_only=True):
     rng: RngState
     engine_rng: RngState | None = None
     outbox: list[Outgoing] = []
+    # observed starts (K) and transitions (K x K), for "what have you learned?"
+    start_counts: list[float] | None = None
+    transition_counts: list[list[float]] | None = None
 
 
 def snapshot_path(directory: Path, session: str) -> Path:

@@ -3,8 +3,9 @@
 A measure of learning that needs no ground truth (a real person teaches): before each
 observed action the model predicts the next action from the previous one (the posterior
 mean of pi at a demonstration's start, else of T[previous]); the prediction is a hit if it
-is the observed action, and the log-loss is -ln of the probability the model gave to the
-observed action (docs/method.md, "Prediction score").
+is the observed action and the model preferred it to every other one (a model that cannot
+choose, as under a uniform prior, does not hit by luck), and the log-loss is -ln of the
+probability the model gave to the observed action (docs/dashboard.md, "Prediction").
 
     p = score_prediction(model, previous, observed)   # model as it was before `observed`
     p.hit, p.log_loss                                  # True, 0.36 (nats)
@@ -27,7 +28,8 @@ __all__ = ["Prediction", "score_prediction", "running_hit_rate"]
 class Prediction:
     """predicted: the action index the model found most likely (the first one on ties).
     predicted_probability: its posterior-mean probability. observed_probability: the
-    posterior-mean probability of the observed action. hit: predicted == observed.
+    posterior-mean probability of the observed action. hit: predicted == observed and no
+    other action was as likely.
     log_loss: -ln(observed_probability), in nats (0 for a certain, correct prediction)."""
 
     predicted: int
@@ -47,8 +49,9 @@ def score_prediction(model: TaskModel, previous: int | None, observed: int) -> P
         raise ValueError(f"observed action {observed} is not one of the model's {p.size}")
     predicted = int(np.argmax(p))
     q = float(p[observed])
+    unique = int(np.count_nonzero(p == p[predicted])) == 1
     return Prediction(predicted=predicted, predicted_probability=float(p[predicted]),
-                      observed_probability=q, hit=predicted == observed,
+                      observed_probability=q, hit=unique and predicted == observed,
                       log_loss=-math.log(q))
 
 
