@@ -42,19 +42,13 @@ from taskpref.services.learner import main as learner_main
 from taskpref.services.learner.core import (
     DeterministicTeacher,
     ExactEngine,
-    Falling,
     Learner,
-    Memberships,
-    Remainder,
-    Rising,
     Task,
-    TaskModel,
-    Window,
     answer_options,
     word_question,
 )
 from taskpref.services.learner.core.experiment import ground_truth, run_session
-from taskpref.services.learner.explain import explain, explain_lines
+from taskpref.services.learner.explain import explain_lines, observed_counts
 from taskpref.services.learner.service import (
     OUTPUT_CHANNELS,
     LearnerConfig,
@@ -537,6 +531,11 @@ def test_a_restarted_learner_resumes_its_sessions_bit_for_bit(tmp_path, strategy
         assert np.array_equal(a, b)
     assert (rig.service._sessions["s1"].learner.questions_asked
             == reference.service._sessions["s1"].learner.questions_asked)
+    # what it says it saw survives the restart too (the snapshot keeps the counts)
+    key = f"taskpref/{ROBOT}/rpc/explain"
+    said, reference_said = (json.loads(r.service.query_explain(key, "session=s1"))
+                            for r in (rig, reference))
+    assert said == reference_said and said["text"].startswith("You started by")
 
 
 def test_each_session_first_says_how_it_is_learned(tmp_path):
@@ -667,8 +666,11 @@ def test_the_explain_and_status_queryables_answer():
     clock.now = 62.5
     explained = json.loads(_query(rig, "taskpref/nemo/rpc/explain?session=s1"))
     assert explained["session"] == "s1"
-    assert explained["text"].startswith("You sometimes start by taking the bread (")
-    assert explained["lines"] == explain_lines(TASK, rig.service.model("s1"))
+    # the observed counts, not the posterior mean: 4 demonstrations and this one's start
+    assert explained["text"].startswith(
+        "You started by taking the bread every time so far (5 of 5).")
+    counts = observed_counts(TASK, [*demos, [TASK.index("bread")]])
+    assert explained["lines"] == explain_lines(TASK, rig.service.model("s1"), counts)
     assert "error" in json.loads(_query(rig, "taskpref/nemo/rpc/explain?session=nope"))
 
     status = json.loads(_query(rig, "taskpref/nemo/rpc/status"))
@@ -681,60 +683,6 @@ def test_the_explain_and_status_queryables_answer():
     assert status["pending_questions"] == [{"session": "s1", "question_id": pending.question_id,
                                             "age_s": 12.5}]
     assert status["config"]["strategy"] == "A"
-
-
-# -- explain(): the model in words ---------------------------------------------------------------
-
-
-def _task_with_usually() -> Task:
-    never, always = Falling(0.07, 0.015), Rising(0.85, 0.025)
-    usually = Window(0.5, 0.85, 0.025, 0.025)
-    memberships = Memberships.from_shapes(
-        {"never": never, "sometimes": Remainder((never, usually, always)), "usually": usually,
-         "always": always},
-        present=Rising(0.15, 0.02),
-    )
-    return Task(name="sandwich-usually", actions=TASK.actions, end_action="serve",
-                memberships=memberships)
-
-
-def test_explain_words_a_hand_built_model():
-    task = _task_with_usually()
-    model = TaskModel.from_prior(task)
-    k, ids = task.k, task.ids
-    model.start[:] = 1.5
-    model.start[ids.index("bread")] = 388.0  # 388 / 400 = 97%
-    row = np.full(k, 9.0)
-    row[ids.index("cheese")], row[ids.index("serve")] = 497.0, 140.0  # of 700: 71%, 20%
-    model.transitions[ids.index("ham")] = row
-    assert explain_lines(task, model) == [
-        "You always start by taking the bread (97%).",
-        "After adding ham you usually add cheese (71%), sometimes serve the sandwich (20%).",
-        "I am not sure yet what comes after taking the bread, spreading butter, spreading mayo,"
-        " adding salami, adding cheese, adding lettuce or adding tomato.",
-    ]
-    assert explain(task, model).startswith("You always start by taking the bread (97%). After")
-
-
-def test_explain_follows_the_tasks_adverbs_and_its_doubts():
-    model = TaskModel.from_prior(TASK)
-    assert explain_lines(TASK, model) == ["I have not learned anything yet."]
-    ham = TASK.index("ham")
-    model.transitions[ham] = np.full(TASK.k, 9.0)
-    model.transitions[ham][TASK.index("cheese")] = 497.0
-    model.transitions[ham][TASK.index("serve")] = 140.0
-    lines = explain_lines(TASK, model)
-    # The default adverbs have no "usually": 71% is "sometimes" by their memberships.
-    assert lines[:2] == [
-        "I am not sure yet how you start.",
-        "After adding ham you sometimes add cheese (71%), sometimes serve the sandwich (20%).",
-    ]
-    # One observation is not enough evidence.
-    model = TaskModel.from_prior(TASK)
-    model.observe(None, TASK.index("bread"))
-    assert explain_lines(TASK, model) == ["I have not learned anything yet."]
-    model.start[TASK.index("bread")] = 1e6
-    assert explain_lines(TASK, model)[0] == "You always start by taking the bread (>99%)."
 
 
 # -- configuration and the process ---------------------------------------------------------------
