@@ -140,10 +140,14 @@ def test_the_recording_holds_every_panel(session):
     expected = {
         "/model/transition/matrix", "/model/transition/heatmap/cells",
         "/model/transition/heatmap/values", "/model/transition/heatmap/rows",
-        "/model/transition/heatmap/columns", "/markov/chain", "/entropy/start",
-        "/entropy/total", "/questions/tau", "/questions/chosen", "/questions/asked",
-        "/session/log", "/session/demo", "/kl/truth",
-        *(f"/model/start/{a}" for a in actions), *(f"/entropy/rows/{a}" for a in actions),
+        "/model/transition/heatmap/columns", "/model/transition/heatmap/unseen",
+        "/model/transition/heatmap/scale/bar", "/model/transition/heatmap/ticks",
+        "/markov/chain", "/uncertainty/start", "/questions/tau", "/questions/chosen",
+        "/questions/asked", "/questions/top", "/session/log", "/session/learned",
+        "/session/demo", "/kl/truth", "/prediction/hit_rate", "/prediction/hits",
+        "/prediction/log_loss/observed", "/prediction/log_loss/uniform",
+        *(f"/model/start/{a}" for a in actions),
+        *(f"/uncertainty/rows/{a}" for a in actions if a != TASK.end_action),
     }
     assert expected <= entities, sorted(expected - entities)
     assert any(e.startswith("/questions/pool/") for e in entities)
@@ -297,13 +301,13 @@ def test_demonstration_boundaries_sit_between_their_steps(session):
                if isinstance(m, DemoEnded)]
     n0, n1 = lengths
     assert [(step, value[0]) for step, value in rows] == [
-        (0, "demo 0"), (n0, ""), (n0, "demo 1"), (n0 + n1, "")]
+        (0, "demo 1"), (n0, ""), (n0, "demo 2"), (n0 + n1, "")]
 
 
 def test_every_panel_is_on_both_timelines(session):
     for chunk in RrdReader(session["rrd"]).stream():
         if not chunk.is_static and chunk.entity_path.split("/")[1] in (
-                "model", "markov", "entropy", "questions", "session", "kl"):
+                "model", "markov", "uncertainty", "questions", "session", "kl", "prediction"):
             assert {"step", "time"} <= set(chunk.timeline_names), chunk.entity_path
 
 
@@ -337,3 +341,152 @@ def test_the_only_timelines_are_step_and_time(session):
     for chunk in RrdReader(session["rrd"]).stream():
         timelines |= set(chunk.timeline_names)
     assert timelines == {"step", "time"}
+
+
+# -- what the panels say --------------------------------------------------------------------
+
+
+def _decoded(bus: MemoryBus, channel: str) -> list:
+    return [decoder_for(channel).decode(p)
+            for _, p in bus.messages(channel_key(ROBOT, SESSION, channel))]
+
+
+def _last_at_each_step(rows: list[tuple[int, object]]) -> dict[int, object]:
+    return {step: value for step, value in rows}  # logged order: the last one wins
+
+
+def test_the_prediction_panel_is_what_the_recorded_models_foresaw(session):
+    """Recomputed here from the recorded models and actions alone: the model published last
+    before each action's update foresees it from the previous action of its demonstration."""
+    actions = {(a.demo, a.step): TASK.index(a.action)
+               for a in _decoded(session["bus"], "action") if isinstance(a, ActionObserved)}
+    before = (np.asarray(TASK.start_prior, float), np.asarray(TASK.transition_prior, float))
+    losses, hits, rates, in_demo = [], [], [], {}
+    for m in session["models"]:
+        if m.cause == "action":
+            observed = actions[(m.demo, m.step)]
+            row = before[0] if m.step == 0 else before[1][actions[(m.demo, m.step - 1)]]
+            p = row / row.sum()
+            losses.append(-np.log(p[observed]))
+            hit = p[observed] == p.max() and np.count_nonzero(p == p.max()) == 1
+            hits.append(hit)
+            in_demo.setdefault(m.demo, []).append(hit)
+            rates.append(np.mean(in_demo[m.demo]))
+            assert (m.prediction.hit, m.prediction.observed) == (hit, TASK.ids[observed])
+        before = (np.asarray(m.start_alpha), np.asarray(m.transition_alpha))
+    rrd = session["rrd"]
+    logged = [v[0] for _, v in columns(rrd, "/prediction/log_loss/observed", "Scalars:scalars")]
+    np.testing.assert_allclose(logged, losses, rtol=0, atol=1e-12)
+    rate = [v[0] for _, v in columns(rrd, "/prediction/hit_rate", "Scalars:scalars")]
+    np.testing.assert_allclose(rate, rates, rtol=0, atol=1e-12)
+    marks = sorted([(s, True) for s, _ in columns(rrd, "/prediction/hits", "Scalars:scalars")]
+                   + [(s, False) for s, _ in columns(rrd, "/prediction/misses",
+                                                     "Scalars:scalars")])
+    assert [hit for _, hit in marks] == hits
+    assert [s for s, _ in marks] == list(range(len(hits)))
+    assert not hits[0], "a uniform prior foresees nothing: the first action is no hit"
+    assert any(hits), "the classic user's second demonstration is foreseen"
+
+
+def test_rows_without_evidence_are_greyed_and_marked(session):
+    rrd = session["rrd"]
+    final = session["models"][-1]
+    prior = np.asarray(TASK.transition_prior, float)
+    alpha = np.asarray(final.transition_alpha)
+    unseen = [i for i in range(TASK.k) if np.array_equal(alpha[i], prior[i])]
+    end = TASK.index(TASK.end_action)
+    assert end in unseen and len(unseen) >= 2  # the end's row and at least one more
+    positions = _last_at_each_step(columns(rrd, "/model/transition/heatmap/unseen",
+                                           "Points2D:positions"))
+    labels = _last_at_each_step(columns(rrd, "/model/transition/heatmap/unseen",
+                                        "Points2D:labels"))
+    last = max(positions)
+    marked = {round(y - 1.5): text for (_, y), text in zip(positions[last], labels[last],
+                                                           strict=True)}
+    assert marked == {i: "end: nothing follows" if i == end else "not seen yet"
+                      for i in unseen}
+    # their cells are grey, the others viridis; no value is printed in them
+    [*_, (_, image)] = columns(rrd, "/model/transition/heatmap/cells", "Image:buffer")
+    cells = np.asarray(image[0], dtype=np.uint8).reshape(TASK.k + 1, TASK.k, 3)
+    assert all((cells[i + 1] == 70).all() for i in unseen)
+    assert not any((cells[i + 1] == 70).all() for i in range(TASK.k) if i not in unseen)
+    values = _last_at_each_step(columns(rrd, "/model/transition/heatmap/values",
+                                        "Points2D:positions"))[last]
+    assert {round(y - 1.5) for _, y in values}.isdisjoint(unseen)
+
+
+_TOP_LINE = re.compile(r"^(\d+)\. (\*\*)?`([-+]\d+\.\d{3})` (.*?)( — asked\*\*)?$")
+
+
+def test_the_best_questions_are_named_in_english_with_their_recorded_scores(session):
+    tops = _last_at_each_step(columns(session["rrd"], "/questions/top", "TextDocument:text"))
+    asked = [m for m in _decoded(session["bus"], "question") if isinstance(m, QuestionAsked)]
+    assert asked
+    for m in asked:
+        text = tops[_step_of(session, m)][0]
+        ranked = [x for x in map(_TOP_LINE.match, text.splitlines()) if x is not None]
+        pool = sorted(s.score for s in m.pool)
+        top = [float(x.group(3)) for x in ranked][:5]
+        assert top == [round(v, 3) for v in pool[:5]], m.question_id
+        [mine] = [x for x in ranked if x.group(5) is not None]
+        assert mine.group(4) == m.text  # the learner's own English
+        assert float(mine.group(3)) == round(m.score, 3)
+        assert int(mine.group(1)) == 1 + sorted(pool).index(m.score)
+        others = [x.group(4) for x in ranked if x.group(5) is None]
+        assert all(w.endswith("?") and w[0].isupper() for w in others), others
+
+
+def _step_of(session, m) -> int:
+    """The session-wide step of (demo, step): the actions of earlier demonstrations first."""
+    ends = [d.actions for d in _decoded(session["bus"], "demo") if isinstance(d, DemoEnded)]
+    return sum(ends[:m.demo]) + m.step
+
+
+def test_demonstrations_and_actions_are_numbered_from_one(session):
+    text = [t[0] for _, t in columns(session["rrd"], "/session/log", "TextLog:text")]
+    assert "demonstration 1 starts" in text and "demonstration 2 starts" in text
+    assert not any("demonstration 0" in t for t in text)
+    assert any(t.endswith("(demonstration 1, action 1)") for t in text)
+    learned = columns(session["rrd"], "/session/learned", "TextDocument:text")
+    assert "*after demonstration 2, action " in learned[-1][1][0]
+
+
+def test_what_have_you_learned_speaks_as_the_learner_does(session):
+    """The panel's lines after the last turn are the learner's rpc/explain lines."""
+    rows = columns(session["rrd"], "/session/learned", "TextDocument:text")
+    assert len({step for step, _ in rows}) == len([m for m in session["models"]
+                                                   if m.cause == "action"])
+    bullets = [line[2:] for line in rows[-1][1][0].splitlines() if line.startswith("- ")]
+    learner = session["learner"]
+    said = msgspec.json.decode(learner.query_explain(
+        f"taskpref/{ROBOT}/rpc/explain", f"session={SESSION}"))
+    assert bullets == said["lines"]
+    assert bullets[0] == "You started by taking the bread every time so far (2 of 2)."
+
+
+# -- a recording it did not receive whole ---------------------------------------------------
+
+
+def test_a_session_joined_midway_never_replaces_a_whole_recording(session, tmp_path):
+    whole = tmp_path / f"{SESSION}.rrd"
+    whole.write_bytes(session["rrd"].read_bytes())
+    published = session["bus"].published
+    restore = msgspec.structs.replace(session["models"][-1], cause="restore",
+                                      seq=session["models"][-1].seq + 1)
+    joined = [(k, p) for k, p in published[len(published) // 2:]]
+    restored = [(channel_key(ROBOT, SESSION, "model"), encode(restore))]  # a restarted learner
+    for messages in (joined, restored):
+        with Viewer(ViewerOptions(mode="save", out=tmp_path)) as viewer:
+            dashboard = Dashboard(viewer.recording)
+            for t, (key, payload) in enumerate(messages):
+                dashboard.handle(key, payload, 1000 + t)
+        assert whole.read_bytes() == session["rrd"].read_bytes()
+    assert sorted(p.name for p in tmp_path.iterdir()) == [
+        f"{SESSION}.partial.2.rrd", f"{SESSION}.partial.rrd", f"{SESSION}.rrd"]
+    assert RrdReader(tmp_path / f"{SESSION}.partial.2.rrd").recordings()
+    # a session received from its first message is the session's own file
+    with Viewer(ViewerOptions(mode="save", out=tmp_path / "again")) as viewer:
+        dashboard = Dashboard(viewer.recording)
+        for t, (key, payload) in enumerate(published):
+            dashboard.handle(key, payload, 1000 + t)
+    assert [p.name for p in (tmp_path / "again").iterdir()] == [f"{SESSION}.rrd"]
