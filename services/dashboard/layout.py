@@ -24,12 +24,17 @@ from .panels import STEP, TIME
 __all__ = ["blueprint"]
 
 
-def blueprint(*, kl: bool = True, chain: str = "likely transitions") -> rrb.Blueprint:
+def blueprint(*, kl: bool = True, chain: str = "likely transitions",
+              k: int | None = None) -> rrb.Blueprint:
     """The dashboard's one screen. kl: show the KL panel (a virtual user is known);
-    chain: the Markov-chain panel's rule, in words (readings.ChainRule.describe)."""
+    chain: the Markov-chain panel's rule, in words (readings.ChainRule.describe); k: the
+    task's number of actions, to frame the heatmap (pi's row and K rows of T, the names
+    left and above, the colour scale right) and not the view's loose default."""
+    framed = None if k is None else rrb.VisualBounds2D(x_range=[-1.9, k + 1.6],
+                                                       y_range=[-1.5, k + 1.6])
     heatmap = rrb.Tabs(
         rrb.Spatial2DView(name="pi (start) and T (row: after, column: next)",
-                          origin="model/transition/heatmap"),
+                          origin="model/transition/heatmap", visual_bounds=framed),
         rrb.TensorView(name="T as a tensor", origin="model/transition/matrix"),
         name="transition matrix",
     )
@@ -60,7 +65,7 @@ def blueprint(*, kl: bool = True, chain: str = "likely transitions") -> rrb.Blue
     uncertainty = rrb.TimeSeriesView(
         name="uncertainty of each row: expected KL of its truth from its mean, bits (0: learned)",
         origin="uncertainty",
-        axis_y=rrb.ScalarAxis(range=(0.0, 1.6)),
+        axis_y=rrb.ScalarAxis(range=(0.0, 2.0)),
         plot_legend=rrb.PlotLegend(corner=rrb.Corner2D.RightTop),
     )
     scores = rrb.Vertical(

@@ -7,8 +7,8 @@ Entities (every action-indexed array in the order of ModelUpdated.actions):
 
     model/transition/matrix       Tensor (K x K, dims "after" x "next"): the posterior mean of T
     model/transition/heatmap      Image + Points2D: pi (top row, "start") and the same matrix
-                                  as coloured cells, the values that matter printed (black or
-                                  white, whichever reads), the action names along both axes,
+                                  as coloured cells, the values that matter printed (on dark
+                                  label boxes), the action names along both axes,
                                   a colour scale, rows without evidence greyed out and marked
                                   "not seen yet"
     model/start/<action>          Scalars: the posterior mean of pi, one named series each
@@ -69,7 +69,6 @@ from .readings import (
     ChainRule,
     chain_edges,
     expected_kl_bits,
-    label_colors,
     parse_question_key,
     top_questions,
 )
@@ -225,8 +224,8 @@ class SessionPanels:
         k = len(actions)
         self._counts = TaskModel(np.zeros(k), np.zeros((k, k)))
         # row 0 is pi ("start"), row i + 1 is T[i]
-        rows = [(-0.6, i + 0.5) for i in range(k + 1)]
-        columns = [(j + 0.5, -0.25 - 0.45 * (j % 2)) for j in range(k)]  # staggered: no overlap
+        rows = [(-0.9, i + 0.5) for i in range(k + 1)]  # clear of the first column's values
+        columns = [(j + 0.5, -0.45 - 0.5 * (j % 2)) for j in range(k)]  # staggered: no overlap
         self.rec.log("model/transition/heatmap/rows",
                      rr.Points2D(rows, radii=0.01, labels=[_START_NODE, *actions],
                                  show_labels=True, colors=[255, 255, 255]), static=True)
@@ -312,7 +311,7 @@ class SessionPanels:
         self.rec.log("model/transition/heatmap/values",
                      rr.Points2D([(j + 0.5, r + 0.5) for r, j in shown], radii=0.01,
                                  labels=[f"{p:.2f}" for p in values], show_labels=True,
-                                 colors=label_colors(values) if shown else None))
+                                 colors=[255, 255, 255]))  # on the label's dark box
         marks = [(k / 2, i + 1.5) for i in unseen]
         words = ["end: nothing follows" if i in end_rows else UNSEEN_MARK for i in unseen]
         self.rec.log("model/transition/heatmap/unseen",

@@ -18,7 +18,7 @@ from scipy.special import digamma
 from taskpref.services.learner.core import Kind, Question, Task
 
 __all__ = ["ChainRule", "chain_edges", "expected_kl_bits", "parse_question_key",
-           "top_questions", "label_colors"]
+           "top_questions"]
 
 
 def expected_kl_bits(alpha: np.ndarray) -> np.ndarray:
@@ -108,11 +108,3 @@ def top_questions(pool: Sequence[tuple[str, float]], asked: str | None,
     if asked is not None and all(qid != asked for _, qid, _ in out):
         out += [(r + 1, qid, score) for r, (qid, score) in enumerate(ranked) if qid == asked]
     return out
-
-
-def label_colors(values: np.ndarray, dark_below: float = 0.55) -> np.ndarray:
-    """(N, 3) uint8 text colours readable on viridis cells of `values` (N,) in [0, 1]:
-    white on the dark (low) end of the map, black on its bright end."""
-    values = np.asarray(values, dtype=np.float64)
-    white, black = np.array([255, 255, 255]), np.array([0, 0, 0])
-    return np.where((values < dark_below)[:, None], white, black).astype(np.uint8)

@@ -93,7 +93,8 @@ class Dashboard:
         self._tasks: dict[str | None, Task | None] = {}  # by task file text
         self._bad_keys: set[str] = set()
         self.received = 0
-        self.layout = blueprint(kl=truth is not None, chain=self.chain.describe())
+        framed = self._default_k()
+        self.layout = blueprint(kl=truth is not None, chain=self.chain.describe(), k=framed)
 
     def handle(self, key: str, payload: bytes, log_time_ns: int) -> bool:
         """Log one message of a channel key at `log_time_ns`; False if it is not shown
@@ -141,6 +142,13 @@ class Dashboard:
             self.sessions[session] = (None if rec is None else
                                       SessionPanels(rec, session, chain=self.chain))
         return self.sessions[session]
+
+    def _default_k(self) -> int | None:
+        """K of the dashboard's task file (the heatmap's frame); None if it cannot be read."""
+        try:
+            return load_task(self._default_task or default_task_path()).k
+        except (OSError, ValueError):
+            return None
 
     def _task(self, session: str) -> Task | None:
         """The session's task: its SessionConfigured's text, else the dashboard's task file."""
