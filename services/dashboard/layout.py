@@ -65,8 +65,8 @@ def blueprint(*, kl: bool = True, chain: str = "likely transitions",
     uncertainty = rrb.TimeSeriesView(
         name="uncertainty of each row: expected KL of its truth from its mean, bits (0: learned)",
         origin="uncertainty",
-        axis_y=rrb.ScalarAxis(range=(0.0, 2.0)),
-        plot_legend=rrb.PlotLegend(corner=rrb.Corner2D.RightTop),
+        # every row starts at its prior's value and falls: the lower left stays empty
+        plot_legend=rrb.PlotLegend(corner=rrb.Corner2D.LeftBottom),
     )
     scores = rrb.Vertical(
         rrb.TimeSeriesView(
