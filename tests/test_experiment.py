@@ -85,6 +85,22 @@ def test_run_session_counts_questions_per_demonstration(task, fixed_user):
         assert kl[1] < kl[0]
 
 
+def test_run_session_scores_each_actions_prediction(task, fixed_user):
+    """A fixed recipe: the passive learner foresees nothing in its first demonstration (every
+    row is still its prior) and all of it in the second (each row was seen once)."""
+    truth = ground_truth(task, fixed_user, 200, np.random.default_rng(0))
+    demos = [fixed_user.demonstrate(task, np.random.default_rng(0)) for _ in range(2)]
+    learner = Learner(task, ExactEngine(task.memberships), strategy="P",
+                      rng=np.random.default_rng(0))
+    scored: list[tuple[float, float]] = []
+    run_session(task, truth, demos, learner, DeterministicTeacher(truth, task.memberships),
+                scored)
+    (hit1, loss1), (hit2, loss2) = scored
+    assert (hit1, hit2) == (0.0, 1.0)
+    np.testing.assert_allclose(loss1, np.log(task.k))
+    assert loss2 == pytest.approx(-np.log(2 / (task.k + 1)))  # (1 + 1) / (K + 1) each
+
+
 def test_sessions_for_each_strategy_and_user(result, users):
     keys = sorted((s.strategy, s.user) for s in result.sessions)
     assert keys == sorted((s, u.name) for s in CONFIG.strategies for u in users)

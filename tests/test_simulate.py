@@ -37,6 +37,10 @@ def test_results_json_has_every_learner(tiny_run):
         assert all(math.isfinite(x) and x > 0 for x in s["kl_mean"]), learner
         assert set(s["per_user"]) == {"classic", "deli"}
     assert data["learners"]["P"]["questions_mean"] == [0.0, 0.0, 0.0]
+    for learner, s in data["learners"].items():  # the prediction score, without a truth
+        assert len(s["hit_rate_mean"]) == 3 and all(0 <= h <= 1 for h in s["hit_rate_mean"])
+        assert all(x > 0 for x in s["log_loss_mean"]), learner
+    assert data["learners"]["P"]["hit_rate_mean"][0] == 0.0  # the prior foresees nothing
     assert all(q > 0 for q in data["learners"]["A"]["questions_mean"])
     assert isinstance(data["tau"], float)
     assert data["config"]["demos"] == 3 and data["config"]["tau"] == "calibrate"

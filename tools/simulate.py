@@ -468,6 +468,22 @@ def _pct(x: float | None) -> str:
 # -- reporting ------------------------------------------------------------------------------
 
 
+def _print_predictions(summary, checkpoints: list[int], console: Console) -> None:
+    """The measure that needs no ground truth: how often each action was foreseen."""
+    if not all("hit_rate_mean" in s for s in summary.values()):
+        return
+    console.print("Prediction of each action before it is counted: hit rate in demonstration d"
+                  " (log-loss in nats), mean over the sessions", soft_wrap=True)
+    table = Table()
+    table.add_column("learner")
+    for d in checkpoints:
+        table.add_column(f"hit@{d}", justify="right")
+    for label, s in summary.items():
+        table.add_row(label, *(f"{s['hit_rate_mean'][d - 1]:.2f} ({s['log_loss_mean'][d - 1]:.2f})"
+                               for d in checkpoints))
+    console.print(table)
+
+
 def print_report(summary, claims, taus, opts: Options, console: Console) -> None:
     demos = opts.config.demonstrations
     checkpoints = [d for d in CHECKPOINTS if d <= demos]
@@ -492,6 +508,7 @@ def print_report(summary, claims, taus, opts: Options, console: Console) -> None
         if label in LEARNERS:
             table.add_row(*_paper_row(label, checkpoints, demos), style="dim")
     console.print(table)
+    _print_predictions(summary, checkpoints, console)
 
     for key in ("tau", "tau_mi"):
         if key in taus:

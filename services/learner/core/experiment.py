@@ -21,6 +21,7 @@ from .exact_engine import ExactEngine
 from .learner import Learner, Strategy
 from .model import TaskModel
 from .montecarlo_engine import MonteCarloEngine
+from .prediction import score_prediction
 from .selection import Criterion
 from .task import Task
 from .teachers import DeterministicTeacher, NoisyTeacher
@@ -89,6 +90,8 @@ class SessionResult:
     kl:         (D,) KL(truth || learner) after each demonstration.
     questions:  (D,) questions asked during each demonstration.
     best_scores: score of every question the learner asked (A's feed tau calibration).
+    hit_rate, log_loss: (D,) each demonstration's share of actions the model foresaw and
+                its mean log-loss of them (the prediction module), or None.
     """
 
     user: str
@@ -97,6 +100,8 @@ class SessionResult:
     kl: np.ndarray
     questions: np.ndarray
     best_scores: tuple[float, ...] = ()
+    hit_rate: np.ndarray | None = None
+    log_loss: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -112,11 +117,16 @@ class ExperimentResult:
         ]
 
     def curves(self, strategy: str, user: str | None = None) -> dict[str, np.ndarray]:
-        """Mean and sd over sessions of KL, and mean questions per demonstration: (D,) each."""
+        """Mean and sd over sessions of KL, mean questions per demonstration, and (when every
+        session scored its predictions) the mean hit rate and log-loss: (D,) each."""
         runs = self.of(strategy, user)
         kl = np.stack([s.kl for s in runs])
         q = np.stack([s.questions for s in runs])
-        return {"kl_mean": kl.mean(0), "kl_sd": kl.std(0), "questions_mean": q.mean(0)}
+        out = {"kl_mean": kl.mean(0), "kl_sd": kl.std(0), "questions_mean": q.mean(0)}
+        if all(s.hit_rate is not None for s in runs):
+            out["hit_rate_mean"] = np.stack([s.hit_rate for s in runs]).mean(0)
+            out["log_loss_mean"] = np.stack([s.log_loss for s in runs]).mean(0)
+        return out
 
 
 def calibrate_tau(scores: Sequence[float], fraction: float = 0.5) -> float:
@@ -146,13 +156,21 @@ def run_session(
     demonstrations: list[list[int]],
     learner: Learner,
     teacher,
+    predictions: list[tuple[float, float]] | None = None,
 ) -> tuple[np.ndarray, np.ndarray, tuple[float, ...]]:
-    """Play the demonstrations to the learner; returns (kl (D,), questions (D,), scores)."""
+    """Play the demonstrations to the learner; returns (kl (D,), questions (D,), scores).
+
+    predictions: if a list, each demonstration's (hit rate, mean log-loss) of the model's
+    prediction of every action before it is counted is appended to it.
+    """
     kl, asked, scores = [], [], []
     for demo in demonstrations:
         learner.begin_demonstration()
         before = learner.questions_asked
+        foreseen = []
         for action in demo:
+            if predictions is not None:
+                foreseen.append(score_prediction(learner.model, learner.previous, action))
             turn = learner.observe(action)
             if turn.question is not None:
                 if turn.score is not None:
@@ -160,6 +178,9 @@ def run_session(
                 learner.answer(turn.question, teacher.answer(turn.question))
         kl.append(learner.model.kl_from(truth))
         asked.append(learner.questions_asked - before)
+        if predictions is not None and foreseen:
+            predictions.append((float(np.mean([p.hit for p in foreseen])),
+                                float(np.mean([p.log_loss for p in foreseen]))))
     return np.array(kl), np.array(asked), tuple(scores)
 
 
@@ -207,8 +228,11 @@ def _run_job(job: _Job) -> SessionResult:
             truth, task.memberships, np.random.default_rng(teacher_ss),
             slip_rate=cfg.teacher.slip_rate, dont_know_rate=cfg.teacher.dont_know_rate,
         )
-    kl, questions, scores = run_session(task, truth, demos, learner, teacher)
-    return SessionResult(user.name, job.seed, job.strategy, kl, questions, scores)
+    scored: list[tuple[float, float]] = []
+    kl, questions, scores = run_session(task, truth, demos, learner, teacher, scored)
+    hit_rate, log_loss = np.array(scored).T
+    return SessionResult(user.name, job.seed, job.strategy, kl, questions, scores,
+                         hit_rate, log_loss)
 
 
 def run_experiment(
