@@ -152,8 +152,7 @@ class ActionPrediction(msgspec.Struct, frozen=True, kw_only=True):
     previous: the action before (None at a demonstration's start: pi); observed: the action.
     predicted: the action it found most likely, with predicted_probability; observed_probability:
     what it gave the observed action; hit: predicted is the observed action and no other
-    was as likely; log_loss:
-    -ln(observed_probability) in nats.
+    was as likely; log_loss: -ln(observed_probability) in nats.
     """
 
     previous: Name | None
