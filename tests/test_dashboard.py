@@ -464,6 +464,22 @@ def test_what_have_you_learned_speaks_as_the_learner_does(session):
     assert bullets[0] == "You started by taking the bread every time so far (2 of 2)."
 
 
+def test_a_recording_without_predictions_still_says_what_was_learned(session, tmp_path):
+    """Older recordings carry no ModelUpdated.prediction: the summary reads the model."""
+    model_key = channel_key(ROBOT, SESSION, "model")
+    records = []
+    for t, (key, payload) in enumerate(session["bus"].published):
+        if key == model_key:
+            old = msgspec.structs.replace(decoder_for("model").decode(payload), prediction=None)
+            payload = encode(old)
+        records.append((key, payload, 1000 + t))
+    out = tmp_path / "old.rrd"
+    write_rrd(records, out)
+    [*_, (_, last)] = columns(out, "/session/learned", "TextDocument:text")
+    assert "- You started by taking the bread" in last[0]
+    assert columns(out, "/prediction/hit_rate", "Scalars:scalars") == []
+
+
 # -- a recording it did not receive whole ---------------------------------------------------
 
 

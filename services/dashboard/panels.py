@@ -348,7 +348,9 @@ class SessionPanels:
         else:
             model = TaskModel(np.asarray(m.start_alpha, float),
                               np.asarray(m.transition_alpha, float))
-            lines = explain_lines(self.task, model, self._counts)
+            # a recording from before predictions were published: counts read off the model
+            counts = self._counts if self._counted else None
+            lines = explain_lines(self.task, model, counts)
             where = (f"*after demonstration {m.demo + 1}, action {m.step + 1}"
                      f"{', an answer' if m.cause == 'answer' else ''}*\n\n")
         text = "### What have you learned?\n\n" + where + "\n".join(f"- {x}" for x in lines)
