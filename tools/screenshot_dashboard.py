@@ -3,6 +3,10 @@
     python -m taskpref.tools.screenshot_dashboard                 # runs `taskpref demo` first
     python -m taskpref.tools.screenshot_dashboard out/dashboards/demo-x.rrd --out shot.png
 
+    # a recorded session (e.g. one taught at the terminal): its dashboard, then the shot
+    taskpref replay docs/terminal-session.mcap --rrd /tmp/terminal.rrd
+    python -m taskpref.tools.screenshot_dashboard /tmp/terminal.rrd --out terminal.png
+
 Without an .rrd it runs `taskpref demo --session dashboard-screenshot` (seed 0, three
 demonstrations, the dashboard saving into a temporary directory), then opens the session's
 .rrd in `rerun --headless` and saves what the viewer paints (1920 x 1080, the dashboard's
