@@ -500,6 +500,10 @@ def test_a_session_joined_midway_never_replaces_a_whole_recording(session, tmp_p
     assert sorted(p.name for p in tmp_path.iterdir()) == [
         f"{SESSION}.partial.2.rrd", f"{SESSION}.partial.rrd", f"{SESSION}.rrd"]
     assert RrdReader(tmp_path / f"{SESSION}.partial.2.rrd").recordings()
+    # what it learned, from the model: the actions before it joined were not seen here
+    [*_, (_, said)] = columns(tmp_path / f"{SESSION}.partial.rrd", "/session/learned",
+                              "TextDocument:text")
+    assert "- You started by taking the bread every time so far (" in said[0]
     # a session received from its first message is the session's own file
     with Viewer(ViewerOptions(mode="save", out=tmp_path / "again")) as viewer:
         dashboard = Dashboard(viewer.recording)

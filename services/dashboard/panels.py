@@ -136,17 +136,19 @@ class SessionPanels:
     task: the session's task (for the questions' English and "What have you learned?").
     truth: the virtual user's ground truth (a TaskModel over `truth_actions`), or None.
     chain: which transitions the Markov-chain panel draws.
+    partial: the session was joined midway, so the actions seen here are not all it had.
     """
 
     def __init__(self, rec: rr.RecordingStream, session: str, *, task: Task | None = None,
                  truth: TaskModel | None = None, truth_actions: Sequence[str] = (),
-                 chain: ChainRule | None = None):
+                 chain: ChainRule | None = None, partial: bool = False):
         self.rec = rec
         self.session = session
         self.task = task
         self.truth = truth
         self.truth_actions = list(truth_actions)
         self.chain = chain or ChainRule()
+        self.partial = partial
         self.clock = StepClock()
         self.actions: list[str] | None = None
         self._styled: set[str] = set()
@@ -348,8 +350,9 @@ class SessionPanels:
         else:
             model = TaskModel(np.asarray(m.start_alpha, float),
                               np.asarray(m.transition_alpha, float))
-            # a recording from before predictions were published: counts read off the model
-            counts = self._counts if self._counted else None
+            # counts read off the model for a session joined midway (not every action was
+            # seen here) or a recording from before predictions were published
+            counts = self._counts if self._counted and not self.partial else None
             lines = explain_lines(self.task, model, counts)
             where = (f"*after demonstration {m.demo + 1}, action {m.step + 1}"
                      f"{', an answer' if m.cause == 'answer' else ''}*\n\n")

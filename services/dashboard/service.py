@@ -140,7 +140,8 @@ class Dashboard:
                             " first one): its panels start from here", SERVICE, session)
             rec = self._new_recording(session, partial=partial, layout=self.layout)
             self.sessions[session] = (None if rec is None else
-                                      SessionPanels(rec, session, chain=self.chain))
+                                      SessionPanels(rec, session, chain=self.chain,
+                                                    partial=partial))
         return self.sessions[session]
 
     def _default_k(self) -> int | None:
