@@ -412,7 +412,7 @@ class LearnerService:
             s = self._query_session(parameters)
             if isinstance(s, bytes):
                 return s
-            lines = explain_lines(self.task, s.learner.model)
+            lines = explain_lines(self.task, s.learner.model, s.counts)
             return _json({"session": s.name, "text": " ".join(lines), "lines": lines})
 
     def query_session(self, key: str, parameters: str, payload: bytes | None = None) -> bytes:
@@ -581,7 +581,9 @@ class LearnerService:
             if s is not None:
                 log.info("learner: session %s resumed from the archive", name)
             else:
-                s = LearnerSession(name, self._new_learner(name))
+                k = self.task.k
+                s = LearnerSession(name, self._new_learner(name),
+                                   counts=TaskModel(np.zeros(k), np.zeros((k, k))))
                 log.info("learner: session %s started", name)
             self._make_room()
         self._sessions[name] = s  # the most recently active last

@@ -34,6 +34,7 @@ from typing import Any
 import numpy as np
 from taskpref.schemas.messages import (
     ActionObserved,
+    ActionPrediction,
     AnswerGiven,
     AnswerOption,
     DemoEnded,
@@ -58,10 +59,12 @@ from taskpref.services.learner.core import (
     Question,
     Strategy,
     Task,
+    TaskModel,
     Turn,
     answer_options,
     word_question,
 )
+from taskpref.services.learner.core.prediction import score_prediction
 from taskpref.services.learner.core.questions import DONT_KNOW
 
 __all__ = [
@@ -146,6 +149,7 @@ class LearnerSession:
     last_turn_end: TurnEnded | None = None
     configured: bool = False  # SessionConfigured published by this process
     active_s: float = 0.0  # service clock of the last message taken
+    counts: TaskModel | None = None  # observed starts and transitions, for rpc/explain
 
     @property
     def task(self) -> Task:
@@ -232,12 +236,15 @@ class LearnerSession:
             out += self._begin(msg.demo)
         if self.pending is not None:
             out += self._expire("new_action")
+        foreseen = self._prediction(action)  # by the model before the action
+        if self.counts is not None:
+            self.counts.observe(self.learner.previous, action)
         turn = self.learner.observe(action)  # counts the action; drops the core's question
         self.demo, self.step, self.counted = msg.demo, msg.step, msg.demo
         self.actions += 1
         self.demo_open = True
         self.turn_open = True
-        out.append(("model", ModelUpdated, self.model_fields("action")))
+        out.append(("model", ModelUpdated, self.model_fields("action", prediction=foreseen)))
         out += self._question(msg, action, turn, now_s, tau, criterion)
         return out
 
@@ -377,6 +384,18 @@ class LearnerSession:
             predicted_probability=_probability(p),
             **extra,
         )
+
+    def _prediction(self, action: int) -> ActionPrediction:
+        """How the model before `action` foresaw it."""
+        ids, previous = self.task.ids, self.learner.previous
+        p = score_prediction(self.learner.model, previous, action)
+        return ActionPrediction(
+            previous=None if previous is None else ids[previous],
+            observed=ids[action],
+            predicted=ids[p.predicted],
+            predicted_probability=_probability(p.predicted_probability),
+            observed_probability=_probability(p.observed_probability), hit=p.hit,
+            log_loss=max(p.log_loss, 0.0))
 
     def _expire(self, reason: str) -> list[Out]:
         """Withdraw the pending question: QuestionExpired, then the end of its turn."""
