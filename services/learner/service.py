@@ -393,18 +393,20 @@ class LearnerService:
     # -- queries ------------------------------------------------------------------------
 
     def query_model(self, key: str, parameters: str, payload: bytes | None = None) -> bytes:
-        """The session's latest ModelUpdated, as published (JSON)."""
+        """The session's latest ModelUpdated, as published (JSON); for a session read from
+        the archive, its model as a ModelUpdated(cause="restore") that was never published."""
         with self._lock:
             s = self._query_session(parameters)
             if isinstance(s, bytes):
                 return s
             if s.last_model is not None:
                 return encode(s.last_model)
-            if s.learner.questions_asked == 0 and s.actions == 0 and s.demos_ended == 0:
+            if s.actions == 0 and s.demos_ended == 0:
                 return self._error_json(f"session {s.name!r} has no model update yet"
                                         " (no action observed)", s.name)
-            return _json({"type": "model_updated", "session": s.name,
-                          **_plain(s.model_fields("restore"))})
+            return encode(ModelUpdated(session=s.name, seq=0, stamp_ns=now_ns(),
+                                       publisher=self.config.service,
+                                       **s.model_fields("restore")))
 
     def query_explain(self, key: str, parameters: str, payload: bytes | None = None) -> bytes:
         """{"session", "text", "lines"}: what the model says, in plain English."""
@@ -492,16 +494,16 @@ class LearnerService:
             raise Refused(ErrorCode.BAD_KEY,
                           f"robot {robot!r} is not this learner's ({self.config.robot!r})")
         if channel not in INPUT_CHANNELS:
-            raise _Misdirected(session, f"the learner takes demo, action and answer messages,"
+            raise _RefusedInSession(session, f"the learner takes demo, action and answer messages,"
                                         f" not {channel!r}")
         expected = " | ".join(t.__name__ for t in keys.MESSAGES_BY_CHANNEL[channel])
         try:
             message = keys.decoder_for(channel).decode(payload)
         except (msgspec.DecodeError, msgspec.ValidationError, RecursionError) as exc:
-            raise _Misdirected(session, f"not a valid {expected} message: {exc}",
+            raise _RefusedInSession(session, f"not a valid {expected} message: {exc}",
                                ErrorCode.MALFORMED) from None
         if message.session != session:
-            raise _Misdirected(session, f"the message is for session {message.session!r} but"
+            raise _RefusedInSession(session, f"the message is for session {message.session!r} but"
                                         f" its key is session {session!r}",
                                ErrorCode.SESSION_MISMATCH)
         return channel, message
@@ -679,7 +681,7 @@ class LearnerService:
                       "sessions": list(self._sessions)})
 
 
-class _Misdirected(Refused):
+class _RefusedInSession(Refused):
     """Refused with a code, for a key that names a session (the report goes there)."""
 
     def __init__(self, session: str, reason: str, code: ErrorCode = ErrorCode.BAD_KEY):
@@ -695,10 +697,6 @@ def _remember(s: LearnerSession, message: Message) -> None:
         s.last_question = message
     elif isinstance(message, TurnEnded):
         s.last_turn_end = message
-
-
-def _plain(fields: dict[str, Any]) -> dict[str, Any]:
-    return json.loads(msgspec.json.encode(fields))
 
 
 # -- helpers ---------------------------------------------------------------------------------
