@@ -2,7 +2,7 @@
 
 - `decode(channel, payload)`: a channel's typed decoding, where anything wrong with the
   bytes (not JSON, wrong types, out of range, nested too deeply for the decoder) is one
-  `Refused` naming it, never another exception.
+  `Malformed` naming it, never another exception.
 - `PayloadLimit`: the largest payload a service takes, checked before the payload is queued
   or decoded (`--max-payload`; a message of this system is a few kB).
 - `RefusalLog`: the log lines of refused inputs, rate-limited: the first few of each second
@@ -21,23 +21,23 @@ import msgspec
 from taskpref.schemas.keys import decoder_for
 from taskpref.schemas.messages import Message
 
-__all__ = ["DEFAULT_MAX_PAYLOAD", "Refused", "PayloadLimit", "RefusalLog", "decode"]
+__all__ = ["DEFAULT_MAX_PAYLOAD", "Malformed", "PayloadLimit", "RefusalLog", "decode"]
 
 DEFAULT_MAX_PAYLOAD = 1_000_000  # bytes; a ModelUpdated of K = 9 is about 3 kB
 
 
-class Refused(ValueError):
-    """An input a service does not take; the message says what was wrong with it."""
+class Malformed(ValueError):
+    """Bytes that are not a message of the channel; the text says what is wrong with them."""
 
 
 def decode(channel: str, payload: bytes) -> Message:
-    """The message `payload` holds as one of `channel`'s types; Refused otherwise."""
+    """The message `payload` holds as one of `channel`'s types; Malformed otherwise."""
     try:
         return decoder_for(channel).decode(payload)
     except msgspec.DecodeError as exc:  # ValidationError included
-        raise Refused(str(exc)) from None
+        raise Malformed(str(exc)) from None
     except RecursionError:  # msgspec decodes nested objects recursively
-        raise Refused("JSON is nested too deeply") from None
+        raise Malformed("JSON is nested too deeply") from None
 
 
 @dataclass(frozen=True)

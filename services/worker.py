@@ -2,8 +2,9 @@
 
 Zenoh calls subscribers on its own threads. A service therefore never handles a message
 in the callback: the callback puts (key, payload) on a queue, and `run_service` feeds the
-queue to the service one message at a time, in arrival order, and calls its `tick` between
-messages so that timeouts fire without a message arriving.
+queue to the service one message at a time, in arrival order (or, with `ordered`, in each
+publisher's order across keys: services/ordering.py), and calls its `tick` between messages
+so that timeouts fire without a message arriving.
 """
 
 from __future__ import annotations
@@ -15,8 +16,11 @@ import time
 from collections.abc import Callable, Iterable
 from typing import Protocol
 
+from taskpref.schemas.messages import ErrorCode
+
 from .boundary import PayloadLimit, RefusalLog
 from .bus import Bus
+from .ordering import StreamOrder
 
 __all__ = ["Service", "Inbox", "run_service", "refuse"]
 
@@ -34,7 +38,7 @@ class Service(Protocol):
         """Called at least every tick_s seconds with time.monotonic()."""
         ...
 
-    # Optional: `refuse(key, reason)` reports a refused input (one ErrorReported where the
+    # Optional: `refuse(key, reason, code)` reports a refused input (one ErrorReported where the
     # service reports, one line in its log) and `refusals`, its RefusalLog. A service
     # without them has its refusals logged by run_service.
 
@@ -49,17 +53,35 @@ class _Oversized:
 
 
 class Inbox:
-    """The queue between transport threads and the worker."""
+    """The queue between transport threads and the worker.
 
-    def __init__(self, limit: PayloadLimit | None = None):
+    order: put messages back in their publishers' order (held ones are released by `get`).
+    limit: a payload over it is queued as its refusal, before anything decodes it.
+    """
+
+    def __init__(self, order: StreamOrder | None = None, *, limit: PayloadLimit | None = None):
         self.limit = limit or PayloadLimit()
         self._queue: queue.Queue[tuple[str, bytes | _Oversized]] = queue.Queue()
+        self._order = order
+        self._order_lock = threading.Lock()
 
     def put(self, key: str, payload: bytes) -> None:
         reason = self.limit.exceeded_by(len(payload))
-        self._queue.put((key, payload if reason is None else _Oversized(reason)))
+        if reason is not None:  # not even its stream is decoded
+            self._queue.put((key, _Oversized(reason)))
+            return
+        if self._order is None:
+            self._queue.put((key, payload))
+            return
+        with self._order_lock:
+            for item in self._order.put(key, payload, time.monotonic()):
+                self._queue.put(item)
 
     def get(self, timeout_s: float) -> tuple[str, bytes | _Oversized] | None:
+        if self._order is not None:
+            with self._order_lock:
+                for item in self._order.due(time.monotonic()):
+                    self._queue.put(item)
         try:
             return self._queue.get(timeout=timeout_s)
         except queue.Empty:
@@ -74,12 +96,12 @@ class Inbox:
         return n
 
 
-def refuse(service: Service, key: str, reason: str) -> None:
+def refuse(service: Service, key: str, reason: str, code: ErrorCode) -> None:
     """Report a refused input through the service, or log it if it cannot report."""
     report = getattr(service, "refuse", None)
     try:
         if report is not None:
-            report(key, reason)
+            report(key, reason, code)
             return
     except Exception:
         log.exception("could not report a refused input on %s", key)
@@ -88,13 +110,14 @@ def refuse(service: Service, key: str, reason: str) -> None:
 
 def _handle(service: Service, key: str, payload: bytes | _Oversized) -> None:
     if isinstance(payload, _Oversized):
-        refuse(service, key, payload.reason)
+        refuse(service, key, payload.reason, ErrorCode.TOO_LARGE)
         return
     try:
         service.on_message(key, payload)
     except Exception as exc:  # RecursionError and MemoryError's kin included: never fatal
         log.debug("handler failed on %s", key, exc_info=True)
-        refuse(service, key, f"message dropped: {type(exc).__name__}: {exc}"[:500])
+        refuse(service, key, f"message dropped: {type(exc).__name__}: {exc}"[:500],
+               ErrorCode.INTERNAL)
 
 
 def _refusals(service: Service) -> RefusalLog:
@@ -117,14 +140,16 @@ def run_service(
     on_ready: Callable[[], None] | None = None,
     until: Callable[[], bool] | None = None,
     inbox: Inbox | None = None,
+    ordered: bool = False,
 ) -> None:
     """Subscribe, call on_ready, then handle messages on this thread until `stop` is set
     (or `until()` is true).
 
     on_ready runs once every subscription is in place: the moment for queryables and the
     liveliness token, so whoever waits for the token may publish at once.
+    ordered: hand messages over in each publisher's order across keys (services/ordering.py).
     """
-    inbox = inbox or Inbox(bus.payload_limit)
+    inbox = inbox or Inbox(StreamOrder() if ordered else None, limit=bus.payload_limit)
     for key_expr in subscriptions:
         bus.subscribe(key_expr, inbox.put)
     if on_ready is not None:

@@ -24,8 +24,12 @@ from taskpref.schemas.messages import (
     ErrorReported,
     Message,
     ModelUpdated,
+    NoQuestion,
     QuestionAsked,
+    QuestionExpired,
     SessionConfigured,
+    SessionEnded,
+    TurnEnded,
     Utterance,
     encode,
 )
@@ -46,17 +50,24 @@ BAD_STAMPS = (b"-1", str(2**63).encode(), str(2**64).encode(), b"1e30", b"NaN")
 
 
 def valid_examples(session: str) -> dict[str, list[Message]]:
-    """One valid message of each type per channel key (what the hostile ones start from)."""
+    """Valid messages of each channel a service takes (what the hostile ones start from;
+    the recorder's own gap records are not published)."""
     common = dict(session=session, seq=0, stamp_ns=1)
     options = [AnswerOption(answer="yes", text="Yes"), AnswerOption(answer="no", text="No")]
     k = 2
     return {
-        "demo": [DemoStarted(**common, demo=0), DemoEnded(**common, demo=0, actions=3)],
+        "demo": [DemoStarted(**common, demo=0), DemoEnded(**common, demo=0, actions=3),
+                 SessionEnded(**common, demos=1)],
         "action": [ActionObserved(**common, demo=0, step=0, action="bread")],
         "answer": [AnswerGiven(**common, question_id="q1", answer="yes")],
         "question": [QuestionAsked(**common, question_id="q1", demo=0, step=0, kind="PFQ",
                                    text="After bread, do you always add butter?",
-                                   options=options, pre="bread", post="butter")],
+                                   options=options, pre="bread", post="butter"),
+                     NoQuestion(**common, demo=0, step=1, reason="threshold", best_score=0.1,
+                                tau=-0.02),
+                     QuestionExpired(**common, question_id="q1", reason="timeout"),
+                     TurnEnded(**common, demo=0, step=0, outcome="answered", question_id="q1",
+                               answer="yes", expected=True)],
         "model": [ModelUpdated(**common, cause="action", demo=0, step=0,
                                actions=["bread", "butter"], start_alpha=[1.0] * k,
                                transition_alpha=[[1.0] * k] * k, start_mean=[0.5] * k,

@@ -1,6 +1,6 @@
 """The services' boundary (services/boundary.py, services/worker.py), on the in-memory bus.
 
-1. decode: anything wrong with the bytes is one Refused, deep nesting and bad numbers
+1. decode: anything wrong with the bytes is one Malformed, deep nesting and bad numbers
    included; the size limit names itself; sequence numbers and stamps are bounded so that an
    MCAP file holds them.
 2. RefusalLog: the first lines of a second in full, the rest as one summary line.
@@ -34,9 +34,9 @@ from taskpref.schemas.messages import (
 )
 from taskpref.services.boundary import (
     DEFAULT_MAX_PAYLOAD,
+    Malformed,
     PayloadLimit,
     RefusalLog,
-    Refused,
     decode,
 )
 from taskpref.services.bus import MemoryBus, MessageWriter
@@ -69,8 +69,19 @@ def user(task):
 @pytest.mark.parametrize("payload", NESTED, ids=["arrays", "objects", "in-a-field"])
 def test_deep_nesting_is_refused_not_raised(payload):
     for channel in ("action", "question", "model", "error"):
-        with pytest.raises(Refused):
+        with pytest.raises(Malformed):
             decode(channel, payload)
+
+
+def test_the_hostile_payloads_start_from_every_published_message_type():
+    from taskpref.schemas.keys import MESSAGES_BY_CHANNEL
+
+    examples = valid_examples(SESSION)
+    assert set(examples) == set(MESSAGES_BY_CHANNEL) - {"gap"}
+    for channel, messages in examples.items():
+        assert {type(m) for m in messages} == set(MESSAGES_BY_CHANNEL[channel]), channel
+        for m in messages:
+            assert decode(channel, encode(m)) == m
 
 
 def test_sequence_numbers_and_stamps_fit_an_mcap_file():
@@ -82,7 +93,7 @@ def test_sequence_numbers_and_stamps_fit_an_mcap_file():
         bad = ok.replace(f'"{field}":{2**32 - 1 if field == "seq" else 2**63 - 1}'.encode(),
                          f'"{field}":{value}'.encode())
         assert bad != ok
-        with pytest.raises(Refused, match=rf"\$\.{field}"):
+        with pytest.raises(Malformed, match=rf"\$\.{field}"):
             decode("action", bad)
 
 
@@ -172,8 +183,8 @@ class Fragile:
     def tick(self, now_s: float) -> None:
         pass
 
-    def refuse(self, key: str, reason: str) -> None:
-        self.refused.append((key, reason))
+    def refuse(self, key: str, reason: str, code: str) -> None:
+        self.refused.append((key, reason, code))
 
 
 def test_run_service_survives_its_handler_and_refuses_oversized_payloads():
@@ -197,9 +208,10 @@ def test_run_service_survives_its_handler_and_refuses_oversized_payloads():
         worker.join(5.0)
     assert service.taken == [b"x" * 100, b"last"]
     assert service.refused == [
-        ("t/a", "message dropped: RecursionError: maximum recursion depth exceeded"),
-        ("t/a", "payload of 101 bytes is over the limit of 100 bytes (--max-payload)"),
-        ("t/a", "message dropped: KeyError: 'oops'"),
+        ("t/a", "message dropped: RecursionError: maximum recursion depth exceeded", "internal"),
+        ("t/a", "payload of 101 bytes is over the limit of 100 bytes (--max-payload)",
+         "too_large"),
+        ("t/a", "message dropped: KeyError: 'oops'", "internal"),
     ]
 
 
@@ -212,9 +224,14 @@ def _errors(bus: MemoryBus, service: str) -> list[ErrorReported]:
     for _, payload in bus.messages(f"taskpref/{ROBOT}/*/error"):
         try:
             out.append(decode("error", payload))
-        except Refused:
+        except Malformed:
             continue
     return [e for e in out if e.service == service]
+
+
+def _channels(subscriptions: list[str]) -> tuple[str, ...]:
+    """The channels a service subscribes to (the last chunk of each key expression)."""
+    return tuple(expr.rsplit("/", 1)[1] for expr in subscriptions)
 
 
 def _flood(bus: MemoryBus, inbox: Inbox, service, channels: tuple[str, ...],
@@ -232,7 +249,7 @@ def _flood(bus: MemoryBus, inbox: Inbox, service, channels: tuple[str, ...],
 
 
 def _attach(bus: MemoryBus, service, subscriptions) -> Inbox:
-    inbox = Inbox(bus.payload_limit)
+    inbox = Inbox(limit=bus.payload_limit)
     for key_expr in subscriptions:
         bus.subscribe(key_expr, inbox.put)
     return inbox
@@ -247,7 +264,8 @@ def test_the_learner_reports_each_hostile_payload_once_and_goes_on(task):
     learner = LearnerService(bus, task, LearnerConfig(robot=ROBOT, strategy="P"))
     inbox = _attach(bus, learner, learner.subscriptions)
     learner.serve()
-    sent = _flood(bus, inbox, learner, ("demo", "action", "answer"))
+    assert _channels(learner.subscriptions) == ("demo", "action", "answer")
+    sent = _flood(bus, inbox, learner, _channels(learner.subscriptions))
     assert _per_key(_errors(bus, "learner")) == sent
     assert learner.sessions == []  # nothing of it made a session
     writer = MessageWriter(bus)
@@ -263,7 +281,7 @@ def test_the_dialogue_reports_each_hostile_payload_once_and_goes_on(task, user):
     config = DialogueConfig(robot=ROBOT, task=task, user=user, speech=False)
     dialogue = DialogueService(config, bus, VirtualTeacher(task, user, 0), _Silent())
     inbox = _attach(bus, dialogue, dialogue.subscriptions())
-    sent = _flood(bus, inbox, dialogue, ("question", "model"))
+    sent = _flood(bus, inbox, dialogue, _channels(dialogue.subscriptions()))
     assert _per_key(_errors(bus, "dialogue")) == sent
     assert dialogue.counts["errors"] == sum(sent.values())
 
@@ -275,7 +293,7 @@ def test_the_capture_reports_each_hostile_payload_once_and_goes_on(task, user):
     capture = CaptureService(config, bus)
     inbox = _attach(bus, capture, capture.subscriptions())
     capture.start()  # the first action is out: the capture waits for the learner's turn
-    sent = _flood(bus, inbox, capture, ("question", "model", "answer", "error"))
+    sent = _flood(bus, inbox, capture, _channels(capture.subscriptions()))
     assert _per_key(_errors(bus, "capture")) == sent
     assert not capture.done and capture.waiting
 
@@ -351,23 +369,28 @@ def test_the_recorder_goes_on_when_a_message_cannot_be_written(tmp_path, monkeyp
     assert steps == [0, 2]
 
 
-@pytest.mark.xfail(strict=True, reason="the learner's sequence window: a message far outside"
-                   " a stream's window is refused without moving it")
 def test_a_strangers_far_window_seq_does_not_block_a_session(task):
+    """A stranger's ActionObserved in bounds but far ahead of the session's stream (as the
+    person's capture, and as nobody known) is refused, and the person's next action is
+    taken."""
     bus = MemoryBus()
     learner = LearnerService(bus, task, LearnerConfig(robot=ROBOT, strategy="P"))
     inbox = _attach(bus, learner, learner.subscriptions)
     learner.serve()
-    capture = MessageWriter(bus)
+    capture = MessageWriter(bus, publisher="capture")
     key = channel_key(ROBOT, SESSION, "action")
     for step, action in enumerate(("bread", "butter")):
         capture.send(key, ActionObserved, SESSION, demo=0, step=step, action=action)
-    bus.publish(key, encode(ActionObserved(session=SESSION, seq=MAX_SEQ, stamp_ns=1, demo=0,
-                                           step=2, action="ham")))
+    for publisher, epoch in (("capture", capture.epoch), ("", 0)):
+        bus.publish(key, encode(ActionObserved(session=SESSION, seq=MAX_SEQ, stamp_ns=1,
+                                               publisher=publisher, epoch=epoch, demo=0,
+                                               step=2, action="ham")))
     capture.send(key, ActionObserved, SESSION, demo=0, step=2, action="cheese")
     inbox.drain(learner)
     models = [decoder_for("model").decode(p) for _, p in bus.messages(key[:-6] + "model")]
-    assert [m.step for m in models] == [0, 1, 2]
+    assert [m.step for m in models if m.cause == "action"] == [0, 1, 2]
+    last = models[-1]
+    butter, cheese, ham = (last.actions.index(a) for a in ("butter", "cheese", "ham"))
+    assert last.transition_alpha[butter][cheese] > last.transition_alpha[butter][ham]
     errors = _errors(bus, "learner")
-    assert len(errors) == 1 and str(MAX_SEQ) in errors[0].reason, errors  # the stranger's
-    assert "seq 2 " not in errors[0].reason  # not the person's next action
+    assert len(errors) == 2 and all(e.key == key for e in errors), errors

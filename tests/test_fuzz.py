@@ -3,7 +3,7 @@ reported once, and the next session learns what a clean one learns.
 
 A router, the recorder, the dashboard (saving .rrd files), the learner, the dialogue and a
 capture of session "fuzz" (a person's terminal that nobody types into: it waits, listening
-to its session's question, model, answer and error keys) run as `taskpref` processes.
+to its session's question key) run as `taskpref` processes.
 The test publishes PER_KEY payloads of tests/hostile.py on each channel key of session
 "fuzz" (demo, action, answer, question, model, speech, error, config: random bytes,
 truncations of valid messages, nesting 100,000 deep, 10 MB and just over the limit, fields
@@ -14,8 +14,8 @@ keys of the session that follows. Then:
 - every process still runs;
 - each service that reports on a key has reported each payload on it exactly once
   (ErrorReported counted by service and key: the learner on demo, action and answer, the
-  dialogue on question and model, the capture on its session's question, model, answer and
-  error) and, after the flood, nothing more;
+  dialogue on question, the capture on its session's question) and, after the flood,
+  nothing more;
 - the log of each service holds summaries ("N more refused in 1 s"), not a line per
   payload;
 - a session run after the flood ("after", a virtual user) ends with the model the core
@@ -46,7 +46,7 @@ from system_support import (
 )
 from taskpref.schemas.keys import channel_key
 from taskpref.schemas.messages import ActionObserved, DemoStarted, encode
-from taskpref.services.boundary import Refused, decode
+from taskpref.services.boundary import Malformed, decode
 
 pytestmark = pytest.mark.slow
 
@@ -58,8 +58,8 @@ FUZZ, AFTER = "fuzz", "after"
 # recorder only log and count).
 REPORTERS = {
     "learner": ("demo", "action", "answer"),
-    "dialogue": ("question", "model"),
-    "capture": ("question", "model", "answer", "error"),
+    "dialogue": ("question",),
+    "capture": ("question",),
 }
 FLOOD_TIMEOUT_S = 600.0
 
@@ -75,7 +75,7 @@ class ErrorCount:
     def _put(self, key: str, payload: bytes) -> None:
         try:
             e = decode("error", payload)
-        except Refused:  # our own hostile payloads on the error key
+        except Malformed:  # our own hostile payloads on the error key
             return
         with self._changed:
             self.counts[(e.service, e.key)] += 1

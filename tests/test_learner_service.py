@@ -35,6 +35,8 @@ from taskpref.schemas.messages import (
     QuestionAsked,
     QuestionExpired,
     SessionConfigured,
+    SessionEnded,
+    TurnEnded,
     encode,
 )
 from taskpref.services.bus import MemoryBus, MessageWriter
@@ -42,19 +44,13 @@ from taskpref.services.learner import main as learner_main
 from taskpref.services.learner.core import (
     DeterministicTeacher,
     ExactEngine,
-    Falling,
     Learner,
-    Memberships,
-    Remainder,
-    Rising,
     Task,
-    TaskModel,
-    Window,
     answer_options,
     word_question,
 )
 from taskpref.services.learner.core.experiment import ground_truth, run_session
-from taskpref.services.learner.explain import explain, explain_lines
+from taskpref.services.learner.explain import explain_lines, observed_counts
 from taskpref.services.learner.service import (
     OUTPUT_CHANNELS,
     LearnerConfig,
@@ -95,6 +91,8 @@ class Rig:
         self.dialogue = MessageWriter(self.bus)
         self.teacher: DeterministicTeacher | None = None
         self.configured: list[SessionConfigured] = []  # kept apart from the other outputs
+        self.turn_ends: list[TurnEnded] = []  # kept apart too (tested on their own)
+        self.all_outputs: list[Message] = []
         self.start_service()
 
     def start_service(self) -> LearnerService:
@@ -137,12 +135,15 @@ class Rig:
         return self.new_outputs()
 
     def new_outputs(self) -> list[Message]:
-        """What the learner published since the last call, SessionConfigured put aside."""
+        """What the learner published since the last call, SessionConfigured and TurnEnded
+        put aside (`all_outputs` keeps them)."""
         fresh = self.bus.published[self._mark:]
         self._mark = len(self.bus.published)
         out = [decode(k, p) for k, p in fresh if k.rsplit("/", 1)[1] in OUTPUT_CHANNELS]
+        self.all_outputs += out
         self.configured += [m for m in out if isinstance(m, SessionConfigured)]
-        return [m for m in out if not isinstance(m, SessionConfigured)]
+        self.turn_ends += [m for m in out if isinstance(m, TurnEnded)]
+        return [m for m in out if not isinstance(m, SessionConfigured | TurnEnded)]
 
     # -- a virtual teacher answering over the bus -----------------------------------------
 
@@ -347,14 +348,17 @@ def test_a_zero_timeout_never_expires():
 def _bad_inputs(rig: Rig, ham_action: tuple[str, bytes], q3: QuestionAsked):
     """name -> (key, payload, error session, words in the reason)."""
     k = rig.key
-    good = ActionObserved(session="s1", seq=99, stamp_ns=1, demo=0, step=3, action="cheese")
+    capture, dialogue = rig.capture.epoch, rig.dialogue.epoch
+    good = ActionObserved(session="s1", seq=99, stamp_ns=1, epoch=capture, demo=0, step=3,
+                          action="cheese")
     wrong_answer = next(a for a in ("yes", "either") if a not in {o.answer for o in q3.options})
     return {
         "garbage": (k("s1", "action"), b"\x00\xffgarbage", "s1", "malformed"),
         "not json object": (k("s1", "answer"), b"[1, 2]", "s1", "AnswerGiven"),
         "wrong type for the key": (
             k("s1", "action"),
-            encode(AnswerGiven(session="s1", seq=99, stamp_ns=1, question_id="q3", answer="no")),
+            encode(AnswerGiven(session="s1", seq=99, stamp_ns=1, epoch=dialogue,
+                               question_id="q3", answer="no")),
             "s1", "$.type",
         ),
         "action on the demo key": (k("s1", "demo"), encode(good), "s1", "$.type"),
@@ -375,24 +379,25 @@ def _bad_inputs(rig: Rig, ham_action: tuple[str, bytes], q3: QuestionAsked):
         ),
         "answer the question does not accept": (
             k("s1", "answer"),
-            encode(AnswerGiven(session="s1", seq=99, stamp_ns=1, question_id="q3",
+            encode(AnswerGiven(session="s1", seq=99, stamp_ns=1, epoch=dialogue, question_id="q3",
                                answer=wrong_answer)),
             "s1", f"got {wrong_answer!r}",
         ),
         "unknown question": (
             k("s1", "answer"),
-            encode(AnswerGiven(session="s1", seq=99, stamp_ns=1, question_id="q77", answer="no")),
+            encode(AnswerGiven(session="s1", seq=99, stamp_ns=1, epoch=dialogue,
+                               question_id="q77", answer="no")),
             "s1", "unknown question 'q77'",
         ),
         "expired question": (
             k("s1", "answer"),
-            encode(AnswerGiven(session="s1", seq=99, stamp_ns=1, question_id="q1",
+            encode(AnswerGiven(session="s1", seq=99, stamp_ns=1, epoch=dialogue, question_id="q1",
                                answer="either")),
             "s1", "'q1' has expired",
         ),
         "already answered question": (
             k("s1", "answer"),
-            encode(AnswerGiven(session="s1", seq=99, stamp_ns=1, question_id="q2",
+            encode(AnswerGiven(session="s1", seq=99, stamp_ns=1, epoch=dialogue, question_id="q2",
                                answer="either")),
             "s1", "'q2' was already answered",
         ),
@@ -537,6 +542,11 @@ def test_a_restarted_learner_resumes_its_sessions_bit_for_bit(tmp_path, strategy
         assert np.array_equal(a, b)
     assert (rig.service._sessions["s1"].learner.questions_asked
             == reference.service._sessions["s1"].learner.questions_asked)
+    # what it says it saw survives the restart too (the snapshot keeps the counts)
+    key = f"taskpref/{ROBOT}/rpc/explain"
+    said, reference_said = (json.loads(r.service.query_explain(key, "session=s1"))
+                            for r in (rig, reference))
+    assert said == reference_said and said["text"].startswith("You started by")
 
 
 def test_each_session_first_says_how_it_is_learned(tmp_path):
@@ -582,8 +592,10 @@ def test_a_snapshot_holds_the_session_and_is_written_atomically(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["s1.json"]  # no temporary left
     assert snap.session == "s1" and snap.task == "sandwich" and snap.previous == "bread"
     assert snap.pending.question_id == "q1" and snap.questions_asked == 1
-    assert snap.seen == {"demo": 0, "action": 0} and snap.sent == {"config": 1, "question": 1,
-                                                                    "model": 1, "error": 0}
+    epoch = rig.capture.epoch
+    assert snap.windows == {"demo": {"": (epoch, 0)}, "action": {"": (epoch, 0)}}
+    assert snap.sent == {"config": 1, "question": 1, "model": 1, "error": 0}
+    assert snap.turn_open and snap.demo_open and snap.actions == 1  # q1 is pending
     assert snap.start_alpha[TASK.index("bread")] == 2.0
     assert snap.config["seed"] == 9 and snap.rng.spawn_key[-1] == 0
 
@@ -667,8 +679,11 @@ def test_the_explain_and_status_queryables_answer():
     clock.now = 62.5
     explained = json.loads(_query(rig, "taskpref/nemo/rpc/explain?session=s1"))
     assert explained["session"] == "s1"
-    assert explained["text"].startswith("You sometimes start by taking the bread (")
-    assert explained["lines"] == explain_lines(TASK, rig.service.model("s1"))
+    # the observed counts, not the posterior mean: 4 demonstrations and this one's start
+    assert explained["text"].startswith(
+        "You started by taking the bread every time so far (5 of 5).")
+    counts = observed_counts(TASK, [*demos, [TASK.index("bread")]])
+    assert explained["lines"] == explain_lines(TASK, rig.service.model("s1"), counts)
     assert "error" in json.loads(_query(rig, "taskpref/nemo/rpc/explain?session=nope"))
 
     status = json.loads(_query(rig, "taskpref/nemo/rpc/status"))
@@ -676,65 +691,11 @@ def test_the_explain_and_status_queryables_answer():
     assert status["uptime_s"] == 12.5
     (s1,) = status["sessions"]
     assert s1 == {"session": "s1", "demo": 4, "step": 0, "questions_asked": asked,
-                  "pending": pending.question_id}
+                  "pending": pending.question_id, "finished": False}
     assert status["questions_asked"] == asked
     assert status["pending_questions"] == [{"session": "s1", "question_id": pending.question_id,
                                             "age_s": 12.5}]
     assert status["config"]["strategy"] == "A"
-
-
-# -- explain(): the model in words ---------------------------------------------------------------
-
-
-def _task_with_usually() -> Task:
-    never, always = Falling(0.07, 0.015), Rising(0.85, 0.025)
-    usually = Window(0.5, 0.85, 0.025, 0.025)
-    memberships = Memberships.from_shapes(
-        {"never": never, "sometimes": Remainder((never, usually, always)), "usually": usually,
-         "always": always},
-        present=Rising(0.15, 0.02),
-    )
-    return Task(name="sandwich-usually", actions=TASK.actions, end_action="serve",
-                memberships=memberships)
-
-
-def test_explain_words_a_hand_built_model():
-    task = _task_with_usually()
-    model = TaskModel.from_prior(task)
-    k, ids = task.k, task.ids
-    model.start[:] = 1.5
-    model.start[ids.index("bread")] = 388.0  # 388 / 400 = 97%
-    row = np.full(k, 9.0)
-    row[ids.index("cheese")], row[ids.index("serve")] = 497.0, 140.0  # of 700: 71%, 20%
-    model.transitions[ids.index("ham")] = row
-    assert explain_lines(task, model) == [
-        "You always start by taking the bread (97%).",
-        "After adding ham you usually add cheese (71%), sometimes serve the sandwich (20%).",
-        "I am not sure yet what comes after taking the bread, spreading butter, spreading mayo,"
-        " adding salami, adding cheese, adding lettuce or adding tomato.",
-    ]
-    assert explain(task, model).startswith("You always start by taking the bread (97%). After")
-
-
-def test_explain_follows_the_tasks_adverbs_and_its_doubts():
-    model = TaskModel.from_prior(TASK)
-    assert explain_lines(TASK, model) == ["I have not learned anything yet."]
-    ham = TASK.index("ham")
-    model.transitions[ham] = np.full(TASK.k, 9.0)
-    model.transitions[ham][TASK.index("cheese")] = 497.0
-    model.transitions[ham][TASK.index("serve")] = 140.0
-    lines = explain_lines(TASK, model)
-    # The default adverbs have no "usually": 71% is "sometimes" by their memberships.
-    assert lines[:2] == [
-        "I am not sure yet how you start.",
-        "After adding ham you sometimes add cheese (71%), sometimes serve the sandwich (20%).",
-    ]
-    # One observation is not enough evidence.
-    model = TaskModel.from_prior(TASK)
-    model.observe(None, TASK.index("bread"))
-    assert explain_lines(TASK, model) == ["I have not learned anything yet."]
-    model.start[TASK.index("bread")] = 1e6
-    assert explain_lines(TASK, model)[0] == "You always start by taking the bread (>99%)."
 
 
 # -- configuration and the process ---------------------------------------------------------------
@@ -800,7 +761,193 @@ def test_the_process_announces_itself_only_after_subscribing(tmp_path):
     config = LearnerConfig(robot=ROBOT, snapshot_dir=tmp_path)
     learner_main.run_on_bus(bus, TASK, config, stop)
     kinds = [kind for kind, _ in bus.calls]
-    assert kinds == ["subscribe"] * 3 + ["serve"] * 3 + ["alive"]
+    assert kinds == ["subscribe"] * 3 + ["serve"] * 4 + ["alive"]
     assert bus.tokens == {"taskpref/nemo/alive/learner"}
     assert {k for kind, k in bus.calls if kind == "subscribe"} == {
         "taskpref/nemo/*/demo", "taskpref/nemo/*/action", "taskpref/nemo/*/answer"}
+
+
+# -- the contract: every turn ends with one TurnEnded; streams; sessions that end -------------
+
+
+def _turns(messages: list[Message], *, complete: bool = True) -> list[list[Message]]:
+    """The learner's outputs cut after each TurnEnded (complete: no turn left open)."""
+    turns, current = [], []
+    for m in messages:
+        current.append(m)
+        if isinstance(m, TurnEnded):
+            turns.append(current)
+            current = []
+    if complete:
+        assert all(isinstance(m, SessionConfigured) for m in current), current
+    return turns
+
+
+@pytest.mark.parametrize("strategy", ["P", "A", "T"])
+def test_every_turn_ends_with_one_turn_end_saying_how(strategy):
+    rig = Rig(strategy=strategy, tau=-0.28)
+    teacher_answers = {"n": 0}
+    _, demos = truth_and_demos("deli", 2)
+
+    def on_question(key, payload):
+        m = decode(key, payload)
+        if isinstance(m, QuestionAsked):  # answer "I don't know" to every third question
+            teacher_answers["n"] += 1
+            answer = "dont_know" if teacher_answers["n"] % 3 == 0 else m.expected
+            rig.dialogue.send(rig.key("s1", "answer"), AnswerGiven, "s1",
+                              question_id=m.question_id, answer=answer)
+
+    rig.bus.subscribe(rig.key("s1", "question"), on_question)
+    rig.play("s1", demos)
+    rig.drain()
+    turns = _turns(rig.all_outputs)
+    actions = [(d, s) for d, demo in enumerate(demos) for s in range(len(demo))]
+    assert [(t[-1].demo, t[-1].step) for t in turns] == actions  # one per action, in order
+    for turn in turns:
+        end = turn[-1]
+        asked = of(turn, QuestionAsked)
+        if not asked:
+            assert end.outcome == "no_question" and of(turn, NoQuestion)
+            continue
+        (q,) = asked
+        assert end.question_id == q.question_id
+        answers = [m for m in turn if isinstance(m, ModelUpdated) and m.cause == "answer"]
+        if end.outcome == "answered":
+            assert [m.question_id for m in answers] == [q.question_id]
+            assert end.expected == (end.answer == q.expected)
+        else:
+            assert end.outcome == "dont_know" and answers == []
+    if strategy == "P":
+        assert {t[-1].outcome for t in turns} == {"no_question"}
+    else:
+        assert {"answered", "dont_know"} <= {t[-1].outcome for t in turns}
+
+
+def test_an_expired_question_ends_its_turn_before_the_next_action():
+    rig = Rig(strategy="A")
+    rig.demo("s1", 0)
+    rig.act("s1", 0, 0, "bread")
+    rig.act("s1", 0, 1, "butter")
+    (first,) = _turns(rig.all_outputs, complete=False)
+    assert (first[-1].outcome, first[-1].question_id, first[-1].reason) == (
+        "expired", "q1", "new_action")
+    assert (first[-1].demo, first[-1].step) == (0, 0)
+    assert isinstance(first[-2], QuestionExpired)
+
+
+def test_rejections_carry_a_machine_readable_code():
+    rig = Rig(strategy="A")
+    ham, q3 = _setup_for_bad_inputs(rig)
+    cases = _bad_inputs(rig, ham, q3)
+    codes = {
+        "garbage": "malformed", "wrong type for the key": "malformed",
+        "session differs from the key": "session_mismatch", "unknown action": "unknown_action",
+        "answer the question does not accept": "invalid_answer",
+        "unknown question": "unknown_question", "expired question": "question_closed",
+        "already answered question": "question_closed", "duplicate message": "duplicate",
+        "a channel the learner does not take": "bad_key", "another robot": "bad_key",
+    }
+    for case, code in codes.items():
+        (error,) = rig.raw(*cases[case][:2])
+        assert error.code == code, case
+
+
+def test_a_far_ahead_or_superseded_message_is_refused_and_moves_nothing():
+    rig = Rig(strategy="P")
+    rig.demo("s1", 0)
+    rig.act("s1", 0, 0, "bread")
+    far = ActionObserved(session="s1", seq=2**32 - 1, stamp_ns=1, epoch=rig.capture.epoch, demo=0,
+                         step=1, action="butter")
+    (error,) = rig.raw(rig.key("s1", "action"), encode(far))
+    assert error.code == "out_of_window"
+    old = ActionObserved(session="s1", seq=5, stamp_ns=1, epoch=rig.capture.epoch - 1, demo=0,
+                         step=1, action="butter")
+    (error,) = rig.raw(rig.key("s1", "action"), encode(old))
+    assert error.code == "superseded"
+    stranger = ActionObserved(session="s1", seq=5000, stamp_ns=1, publisher="x", demo=0,
+                              step=1, action="butter")
+    (error,) = rig.raw(rig.key("s1", "action"), encode(stranger))
+    assert error.code == "out_of_window"
+    out = rig.act("s1", 0, 1, "butter")  # the real capture goes on: nothing moved
+    assert [type(m) for m in out] == [ModelUpdated, NoQuestion]
+
+
+def test_a_restarted_capture_is_a_new_stream_of_the_same_session():
+    rig = Rig(strategy="P")
+    rig.demo("s1", 0)
+    rig.act("s1", 0, 0, "bread")
+    rig.capture = MessageWriter(rig.bus, epoch=rig.capture.epoch + 1)  # counts from 0 again
+    out = rig.act("s1", 0, 1, "butter")
+    assert [type(m) for m in out] == [ModelUpdated, NoQuestion]
+    assert rig.service.session("s1").actions == 2
+
+
+def test_rpc_session_says_where_the_session_stands():
+    rig = Rig(strategy="A")
+    rig.demo("s1", 0)
+    (q1,) = of(rig.act("s1", 0, 0, "bread"), QuestionAsked)
+    where = json.loads(_query(rig, "taskpref/nemo/rpc/session?session=s1"))
+    assert (where["demo"], where["step"], where["actions"]) == (0, 0, 1)
+    assert where["demo_open"] and where["turn_open"] and where["pending"] == "q1"
+    assert where["question"]["question_id"] == "q1" and where["question"]["text"] == q1.text
+    assert where["streams"]["action"][""] == {"epoch": rig.capture.epoch, "seq": 0}
+    rig.answer("s1", "q1", q1.expected)
+    where = json.loads(_query(rig, "taskpref/nemo/rpc/session?session=s1"))
+    assert not where["turn_open"] and where["question"] is None
+    assert where["turn_end"]["outcome"] == "answered" and where["turn_end"]["step"] == 0
+    assert "error" in json.loads(_query(rig, "taskpref/nemo/rpc/session?session=nope"))
+
+
+def test_a_finished_session_is_archived_not_announced_again_and_can_go_on(tmp_path):
+    rig = Rig(strategy="P", snapshot_dir=tmp_path)
+    _, demos = truth_and_demos("classic", 1)
+    rig.play("s1", demos)
+    rig.capture.send(rig.key("s1", "demo"), SessionEnded, "s1", demos=1)
+    rig.drain()
+    said = json.loads(rig.service.query_explain("", "session=s1"))["lines"]
+    rig.start_service()  # a restart: the finished session goes to the archive, unannounced
+    rig.service.start()
+    assert rig.new_outputs() == [] and rig.service.sessions == []
+    assert (tmp_path / "archive" / "s1.json").is_file() and not (tmp_path / "s1.json").exists()
+    explained = json.loads(rig.service.query_explain("", "session=s1"))  # the new learner's
+    assert explained["lines"] == said  # read from the archive
+    out = rig.play("s1", demos, first_demo=1)  # resumed another day: more demonstrations
+    assert of(out, ModelUpdated) and rig.service.session("s1").demos_ended == 2
+    assert (tmp_path / "s1.json").is_file() and not (tmp_path / "archive" / "s1.json").exists()
+
+
+def test_live_sessions_are_bounded_and_the_oldest_comes_back_from_the_archive(tmp_path):
+    rig = Rig(strategy="P", snapshot_dir=tmp_path, max_live_sessions=2)
+    for name in ("a", "b", "c"):
+        rig.demo(name, 0)
+        rig.act(name, 0, 0, "bread")
+    assert rig.service.sessions == ["b", "c"]
+    assert (tmp_path / "archive" / "a.json").is_file()
+    rig.act("a", 0, 1, "butter")  # comes back where it was
+    assert rig.service.sessions == ["c", "a"]
+    assert rig.service.session("a").actions == 2
+
+
+def test_idle_sessions_are_archived(tmp_path):
+    clock = FakeClock(0.0)
+    rig = Rig(strategy="P", snapshot_dir=tmp_path, idle_archive_s=600, clock=clock)
+    rig.demo("s1", 0)
+    rig.act("s1", 0, 0, "bread")
+    clock.now = 599.0
+    rig.service.tick(clock.now)
+    assert rig.service.sessions == ["s1"]
+    clock.now = 700.0
+    rig.service.tick(clock.now)
+    assert rig.service.sessions == [] and (tmp_path / "archive" / "s1.json").is_file()
+
+
+def test_a_flood_of_rejections_writes_no_snapshot(tmp_path, monkeypatch):
+    rig = Rig(strategy="P", snapshot_dir=tmp_path)
+    rig.demo("s1", 0)
+    rig.act("s1", 0, 0, "bread")
+    writes = []
+    monkeypatch.setattr("taskpref.services.learner.store.write_snapshot",
+                        lambda path, snap: writes.append(path))
+    for _ in range(200):
+        rig.raw(rig.key("s1", "action"), b"garbage")
+    assert writes == [] and rig.service.rejected == 200

@@ -31,13 +31,14 @@ from pathlib import Path
 
 from taskpref.schemas import keys
 from taskpref.schemas.files import default_task_path, default_user_paths, load_task, load_user
+from taskpref.services.bootstrap import configure_logging
 from taskpref.services.bus import Bus
+from taskpref.services.defaults import DEFAULT_ENDPOINT
 
 from .supervisor import Child, Supervisor, free_endpoint
 
 log = logging.getLogger("taskpref.up")
 
-DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 DASHBOARD_MODES = ("save", "spawn", "serve-web", "connect", "none")
 
 
@@ -215,14 +216,14 @@ def _port_taken(endpoint: str) -> str | None:
 def run(args: argparse.Namespace) -> int:
     """taskpref up: the system until Ctrl-C."""
     _validate(args)
-    _configure_logging()
+    configure_logging()
     return _started(_up, args)
 
 
 def run_demo(args: argparse.Namespace) -> int:
     """taskpref demo: the system plus a virtual user for a few demonstrations."""
     _validate(args, demo=True)
-    _configure_logging()
+    configure_logging()
     return _started(_demo, args)
 
 
@@ -471,9 +472,3 @@ def _explain(bus: Bus, robot: str, session: str) -> str:
     if "error" in data:
         return f"demo: {data['error']}"
     return "What I have learned:\n" + "\n".join(f"  {line}" for line in data["lines"])
-
-
-def _configure_logging() -> None:
-    if not logging.getLogger().handlers:
-        logging.basicConfig(level=logging.INFO, stream=sys.stderr,
-                            format="%(asctime)s %(name)s %(levelname)s %(message)s")
