@@ -266,10 +266,6 @@ def _digests(directory: Path) -> dict[str, str]:
                                                                                    ".mcap")}
 
 
-# Not strict: whether the second run's dashboard hears the re-announcement in time is a race
-# (it passed in 1 of 5 runs here).
-@pytest.mark.xfail(reason="a restarted learner announces every saved session again and the"
-                   " dashboard replaces their .rrd with what it then receives")
 def test_a_second_demo_leaves_the_first_ones_files_byte_identical(tmp_path):
     out = tmp_path / "out"
     first = Run(tmp_path, "first", "demo", "--endpoint", _endpoint(), "--demos", "1")
