@@ -8,8 +8,9 @@ The test publishes PER_KEY payloads of tests/hostile.py on each channel key of s
 "fuzz" (demo, action, answer, question, model, speech, error, config: random bytes,
 truncations of valid messages, nesting 100,000 deep, 10 MB and just over the limit, fields
 of the wrong type, sequence numbers and stamps out of bounds, other channels' messages),
-all keys interleaved, and a stranger's messages with sequence numbers beyond 32 bits on the
-keys of the session that follows. Then:
+all keys interleaved; as many on the learner's keys of session "known", which the learner
+has (a person's first action is in); and a stranger's messages with sequence numbers beyond
+32 bits on the keys of the session that follows. Then:
 
 - every process still runs;
 - each service that reports on a key has reported each payload on it exactly once
@@ -18,8 +19,10 @@ keys of the session that follows. Then:
   nothing more;
 - the log of each service holds summaries ("N more refused in 1 s"), not a line per
   payload;
+- the model of session "known" is what it was;
 - a session run after the flood ("after", a virtual user) ends with the model the core
-  learns in-process from the same pieces, bit for bit;
+  learns in-process from the same pieces, bit for bit, though a stranger publishes on its
+  keys while it runs, in bounds but far ahead of its stream (each refused once);
 - the recorder, stopped, leaves a valid MCAP file (summary and all) holding that session.
 """
 
@@ -45,15 +48,23 @@ from system_support import (
     start_recorder,
 )
 from taskpref.schemas.keys import channel_key
-from taskpref.schemas.messages import ActionObserved, DemoStarted, encode
+from taskpref.schemas.messages import (
+    MAX_SEQ,
+    ActionObserved,
+    DemoStarted,
+    ModelUpdated,
+    TurnEnded,
+    encode,
+)
 from taskpref.services.boundary import Malformed, decode
+from taskpref.services.bus import MessageWriter
 
 pytestmark = pytest.mark.slow
 
 PER_KEY = int(os.environ.get("TASKPREF_FUZZ_PER_KEY", "10000"))
 SEED = 2
 DEMOS = 3
-FUZZ, AFTER = "fuzz", "after"
+FUZZ, KNOWN, AFTER = "fuzz", "known", "after"
 # Who reports what it refuses on which channel of a session (the dashboard and the
 # recorder only log and count).
 REPORTERS = {
@@ -102,6 +113,19 @@ class ErrorCount:
                     return Counter(self.counts)
 
 
+def _far_ahead(robot: str, publisher: str, epoch: int) -> list[tuple[str, bytes]]:
+    """A stranger's messages on the next session's keys while it runs: in bounds, far ahead
+    of its stream (as its own capture, and as a publisher nobody knows)."""
+    out = []
+    for who, when in ((publisher, epoch), ("stranger", time.time_ns())):
+        common = dict(session=AFTER, seq=MAX_SEQ, stamp_ns=1, publisher=who, epoch=when,
+                      order=MAX_SEQ)
+        out.append((channel_key(robot, AFTER, "action"),
+                    encode(ActionObserved(**common, demo=0, step=50, action="ham"))))
+        out.append((channel_key(robot, AFTER, "demo"), encode(DemoStarted(**common, demo=7))))
+    return out
+
+
 def _strangers(robot: str) -> list[tuple[str, bytes]]:
     """A stranger's messages on the next session's keys, seq far beyond 32 bits."""
     action = encode(ActionObserved(session=AFTER, seq=0, stamp_ns=1, demo=0, step=0,
@@ -114,6 +138,18 @@ def _strangers(robot: str) -> list[tuple[str, bytes]]:
         out.append((channel_key(robot, AFTER, "demo"),
                     demo.replace(b'"seq":0', f'"seq":{seq}'.encode())))
     return out
+
+
+def _a_known_session(s: System) -> ModelUpdated:
+    """Session KNOWN, begun by a person's first action and its turn over: its model."""
+    turns = s.collect(KNOWN, "question")
+    person = MessageWriter(s.bus, publisher="person")
+    person.send(channel_key(s.robot, KNOWN, "demo"), DemoStarted, KNOWN, demo=0)
+    person.send(channel_key(s.robot, KNOWN, "action"), ActionObserved, KNOWN, demo=0, step=0,
+                action="bread")
+    turns.wait_until(lambda m: any(isinstance(t, TurnEnded) for t in m), 30.0,
+                     "the learner's first turn of session known")
+    return s.model(KNOWN)
 
 
 def test_hostile_input_on_every_key_kills_nothing_and_changes_nothing(tmp_path):
@@ -133,17 +169,22 @@ def test_hostile_input_on_every_key_kills_nothing_and_changes_nothing(tmp_path):
         ], stdin=subprocess.PIPE)
         s.wait_alive("capture", person)
         errors = ErrorCount(s)
+        known = _a_known_session(s)
 
         rng = np.random.default_rng(20261215)
         flood = [(channel_key(robot, FUZZ, channel), payload)
                  for channel in valid_examples(FUZZ)
                  for _, payload in hostile(channel, FUZZ, PER_KEY, rng)]
+        flood += [(channel_key(robot, KNOWN, channel), payload)  # a session the learner has
+                  for channel in REPORTERS["learner"]
+                  for _, payload in hostile(channel, KNOWN, PER_KEY, rng)]
         flood += _strangers(robot)
         order = rng.permutation(len(flood))
         sent = Counter(key for key, _ in flood)
         expected = Counter({(service, channel_key(robot, FUZZ, c)): sent[channel_key(
             robot, FUZZ, c)] for service, channels in REPORTERS.items() for c in channels})
-        expected.update({("learner", key): n for key, n in sent.items() if f"/{AFTER}/" in key})
+        expected.update({("learner", key): n for key, n in sent.items()
+                         if f"/{AFTER}/" in key or f"/{KNOWN}/" in key})
 
         started = time.monotonic()
         for i in order:
@@ -167,11 +208,22 @@ def test_hostile_input_on_every_key_kills_nothing_and_changes_nothing(tmp_path):
             proc = next(p for p in s.procs if p.name == name)
             assert re.search(r"\d+ more refused in 1 s", proc.output()), proc.tail()
 
-        # The next session learns what a clean one learns.
+        assert s.model(KNOWN) == known  # not one of them changed it
+
+        # The next session learns what a clean one learns, though a stranger's messages far
+        # ahead of its stream come while it runs.
+        actions = s.collect(AFTER, "action")
         capture = s.start_capture(AFTER, SEED, DEMOS)
+        first = actions.wait_until(lambda m: len(m) >= 2, 60.0, "two actions")[0]
+        for key, payload in _far_ahead(robot, first.publisher, first.epoch):
+            s.bus.publish(key, payload)
+            expected[("learner", key)] += 1
         code = capture.wait(120.0)
         assert code == 0, f"capture exited with {code}\n{s.logs()}"
         assert_same_model(s.model(AFTER), in_process_session(AFTER, SEED, DEMOS))
+        got = errors.quiet_for(1.0)
+        assert {k: got[k] for k in expected if f"/{AFTER}/" in k[1]} == {
+            k: n for k, n in expected.items() if f"/{AFTER}/" in k[1]}
 
         assert recorder.stop() == 0, recorder.tail()
         assert person.running and dashboard.running
