@@ -114,20 +114,21 @@ def _handle(service: Service, key: str, payload: bytes | _Oversized) -> None:
         return
     try:
         service.on_message(key, payload)
-    except Exception as exc:  # RecursionError and MemoryError's kin included: never fatal
-        log.debug("handler failed on %s", key, exc_info=True)
+    except Exception as exc:  # RecursionError and MemoryError included: never fatal
+        failure = (type(service).__name__, type(exc).__name__)
+        if failure not in _TRACED:  # a bug's traceback once, not once per message of a flood
+            _TRACED.add(failure)
+            log.exception("%s: the handler failed on %s", failure[0], key)
         refuse(service, key, f"message dropped: {type(exc).__name__}: {exc}"[:500],
                ErrorCode.INTERNAL)
 
 
 def _refusals(service: Service) -> RefusalLog:
-    refusals = getattr(service, "refusals", None)
-    if refusals is None:
-        refusals = _FALLBACK.setdefault(id(service), RefusalLog(log, type(service).__name__))
-    return refusals
+    return getattr(service, "refusals", None) or _UNNAMED
 
 
-_FALLBACK: dict[int, RefusalLog] = {}  # RefusalLogs of services that have none
+_TRACED: set[tuple[str, str]] = set()
+_UNNAMED = RefusalLog(log, "service")  # of services without a RefusalLog of their own
 
 
 def run_service(
