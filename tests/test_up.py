@@ -12,6 +12,7 @@ own directory (out/ goes there), free ports, its own robot names.
    session only; a third on the first one's endpoint, or on its snapshot directory, is
    refused.
 6. A second demo in the same directory leaves the first one's .rrd and MCAP byte-identical.
+7. A child that exits while `up` waits for it ends the start at once, naming it.
 """
 
 from __future__ import annotations
@@ -279,3 +280,19 @@ def test_a_second_demo_leaves_the_first_ones_files_byte_identical(tmp_path):
     after = _digests(out)
     assert len(after) == 4, after
     assert {name: after[name] for name in before} == before
+
+
+def test_a_child_that_exits_during_the_start_ends_it_at_once(tmp_path):
+    """The recorder cannot create its file: `up` says which child exited and stops the rest,
+    instead of waiting for a token that will never come."""
+    run = Run(tmp_path, "up", "up", "--endpoint", _endpoint(), "--robot", "child-exits",
+              "--answerer", "virtual", "--record", "/proc/taskpref.mcap",
+              "--snapshot-dir", "snapshots", "--startup-timeout", "60")
+    code = run.wait(45.0)
+    run.stop()
+    output = run.output()
+    assert code == 1, output
+    assert ("up: not started: recorder exited with code 1 before it was up (its error is"
+            " above)") in output, output
+    assert "started learner" not in output  # nothing after it was started
+    assert "router exited with code 0" in output  # and what was started is stopped
