@@ -169,6 +169,25 @@ def test_200_messages_arrive_intact_and_in_order(two_buses):
     assert a.missed == b.missed == 0
 
 
+def test_publishers_are_bounded_and_the_least_recently_used_is_closed(router):
+    """Keys come from input too (an error about a hostile key's session names it): a bus
+    keeps at most max_publishers, and a key whose publisher was closed still publishes."""
+    with open_bus(router.client(), max_publishers=3) as a, open_bus(router.client()) as b:
+        received: queue.Queue[tuple[str, bytes]] = queue.Queue()
+        b.subscribe("test/bounded/*", lambda key, payload: received.put((key, payload)))
+        b.alive("test/ready/bounded")
+        wait_for_liveliness(a, "test/ready/bounded", TIMEOUT_S)
+        for key in ("k0", "k1", "k2", "k0", "k3", "k4", "k1"):
+            a.publish(f"test/bounded/{key}", key.encode())
+        got = [received.get(timeout=TIMEOUT_S) for _ in range(7)]
+        assert sorted(p for _, p in got) == sorted(
+            k.encode() for k in ("k0", "k1", "k2", "k0", "k3", "k4", "k1"))
+        # k0 was used again before k3 came, so k1, k2 and k0 were closed in turn
+        assert list(a._publishers) == ["test/bounded/k3", "test/bounded/k4",
+                                       "test/bounded/k1"]
+        assert a.closed_publishers == 3
+
+
 def test_a_late_subscriber_with_history_gets_the_publishers_cache(two_buses):
     a, b = two_buses
     for i in range(50):

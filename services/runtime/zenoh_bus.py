@@ -37,6 +37,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections import OrderedDict
 from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
 from typing import Any
@@ -104,19 +105,27 @@ class ZenohBus:
         heartbeat_s: float = 1.0,
         on_miss: MissHandler | None = None,
         payload_limit: PayloadLimit | None = None,
+        max_publishers: int = 1000,
     ):
         if cache_samples < 1:
             raise ValueError(f"cache_samples {cache_samples}: must be at least 1")
         if heartbeat_s <= 0:
             raise ValueError(f"heartbeat_s {heartbeat_s}: must be positive")
+        if max_publishers < 1:
+            raise ValueError(f"max_publishers {max_publishers}: must be at least 1")
         self.session = session
         self.cache_samples = cache_samples
         self.heartbeat_s = heartbeat_s
         self.on_miss = on_miss
         self.payload_limit = payload_limit or PayloadLimit()
+        self.max_publishers = max_publishers
         self.missed = 0
+        self.closed_publishers = 0  # least recently used ones, closed for want of room
         self._lock = threading.RLock()
-        self._publishers: dict[str, Any] = {}
+        # By last use: every key published on has a publisher (with its cache and heartbeat),
+        # and keys come from input too (an error about a session names it), so at most
+        # max_publishers are kept and the least recently used is closed first.
+        self._publishers: OrderedDict[str, Any] = OrderedDict()
         self._tokens: dict[str, zenoh.LivelinessToken] = {}
         self._declared: list[Any] = []  # subscribers, miss listeners, queryables
         self._closed = False
@@ -124,7 +133,10 @@ class ZenohBus:
     # -- Bus ---------------------------------------------------------------------------
 
     def publish(self, key: str, payload: bytes) -> None:
-        publisher = self._publishers.get(key)
+        with self._lock:
+            publisher = self._publishers.get(key)
+            if publisher is not None:
+                self._publishers.move_to_end(key)
         if publisher is None:
             publisher = self._publisher(key)
         publisher.put(payload)
@@ -323,7 +335,20 @@ class ZenohBus:
                     publisher_detection=True,
                 )
                 self._publishers[key] = publisher
+                if len(self._publishers) > self.max_publishers:
+                    self._close_least_used()
             return publisher
+
+    def _close_least_used(self) -> None:
+        _, oldest = self._publishers.popitem(last=False)
+        if not self.closed_publishers:
+            log.warning("bus: more than %d keys published on; the least recently used"
+                        " publishers are closed (with their caches)", self.max_publishers)
+        self.closed_publishers += 1
+        try:
+            oldest.undeclare()
+        except Exception:
+            log.exception("bus: could not close a publisher")
 
     def _missed(self, key_expr: str, n: int, source: str, key: str | None,
                 on_miss: MissHandler | None) -> None:
