@@ -57,7 +57,7 @@ from typing import Any
 from mcap.writer import CompressionType, Writer
 from taskpref.schemas import keys
 from taskpref.schemas.messages import RecordingGap, SessionConfigured, encode
-from taskpref.services.boundary import PayloadLimit
+from taskpref.services.boundary import PayloadLimit, RefusalLog
 from taskpref.services.bus import Bus
 from taskpref.services.versions import software_versions
 from taskpref.tools.export_schemas import channel_schema
@@ -158,6 +158,7 @@ class RecorderService:
         self.key_expr = f"{keys.ROOT}/{metadata.robot}/**"
         self.stats: dict[str, ChannelStats] = defaultdict(ChannelStats)
         self.skipped: Counter[str] = Counter()
+        self._refusals = RefusalLog(log, SERVICE)
         self.gaps: list[RecordingGap] = []  # written into the file, in order
         # Not a SimpleQueue: in CPython 3.11 its get(timeout) interrupted by a signal near the
         # end of the timeout waits forever, and a recorder then ignores SIGTERM once traffic
@@ -248,6 +249,7 @@ class RecorderService:
                 self._write(item)
                 self.drain()
             self.tick(self.monotonic())
+            self._refusals.tick()
 
     def drain(self) -> int:
         """Write everything queued now; returns how many items were taken."""
@@ -363,8 +365,9 @@ class RecorderService:
         return self._schemas[channel]
 
     def _skip(self, key: str, reason: str) -> None:
+        """Count it; the first of each key is logged (a flood of keys: a line a second)."""
         if not self.skipped[key]:
-            log.warning("recorder: not recording %s: %s (logged once per key)", key, reason)
+            self._refusals.refused(key, f"not recorded: {reason} (logged once per key)")
         self.skipped[key] += 1
 
     # -- reporting -------------------------------------------------------------------------
@@ -379,6 +382,7 @@ class RecorderService:
         return sum(g.missed for g in self.gaps)
 
     def log_summary(self) -> None:
+        self._refusals.flush()
         total_bytes = sum(s.bytes for s in self.stats.values())
         log.info("recorder: %s: %d messages, %d bytes on %d channels", self.path,
                  self.messages, total_bytes, len(self.stats))
