@@ -20,6 +20,7 @@ from collections import Counter
 from collections.abc import Callable, Iterable
 from contextlib import ExitStack, suppress
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from mcap.exceptions import McapError
@@ -38,7 +39,7 @@ from taskpref.schemas.messages import DemoEnded, Message, ModelUpdated
 from taskpref.services.capture.service import demonstrations
 from taskpref.services.dialogue.answerers import VirtualTeacher
 from taskpref.services.learner.service import LearnerConfig, new_learner
-from taskpref.services.runtime import ZenohBus, ZenohOptions, open_bus, wait_for_liveliness
+from taskpref.services.runtime import ZenohBus, ZenohOptions, open_bus
 
 ROOT = Path(__file__).resolve().parent.parent
 TASK_PATH = default_task_path()
@@ -57,16 +58,23 @@ def free_port() -> int:
 
 
 class Proc:
-    """`python -m taskpref.tools.cli <args>` in its own session; stdout+stderr to `log`."""
+    """`python -m taskpref.tools.cli <args>` in its own session; stdout+stderr to `log`.
 
-    def __init__(self, name: str, args: list[str], log: Path):
+    prefix: put before the command line, e.g. a network namespace's `ip netns exec NAME`
+    (which execs the program: the pid stays the program's)."""
+
+    def __init__(self, name: str, args: list[str], log: Path, prefix: Iterable[str] = (),
+                 *, typed: bool = False):
         self.name = name
         self.args = args
         self.log = log
+        self.prefix = list(prefix)
+        self.typed = typed  # its stdin is ours to write (type_line), else /dev/null
         self._log_file = open(log, "wb")  # noqa: SIM115 (closed in stop())
         self.popen = subprocess.Popen(
-            [sys.executable, "-m", "taskpref.tools.cli", *args],
-            stdin=subprocess.DEVNULL, stdout=self._log_file, stderr=subprocess.STDOUT,
+            [*self.prefix, sys.executable, "-m", "taskpref.tools.cli", *args],
+            stdin=subprocess.PIPE if typed else subprocess.DEVNULL,
+            stdout=self._log_file, stderr=subprocess.STDOUT,
             env=dict(os.environ, PYTHONUNBUFFERED="1"), start_new_session=True,
         )
 
@@ -91,6 +99,15 @@ class Proc:
                 + self.tail()
             ) from None
 
+    def type_line(self, line: str) -> None:
+        """Write a line to its stdin, as a person at its terminal would (typed=True)."""
+        self.popen.stdin.write(f"{line}\n".encode())
+        self.popen.stdin.flush()
+
+    def end_input(self) -> None:
+        with suppress(OSError):
+            self.popen.stdin.close()
+
     def signal(self, sig: signal.Signals) -> None:
         if self.running:
             self.popen.send_signal(sig)
@@ -112,6 +129,8 @@ class Proc:
             self.kill()
             return self.popen.returncode
         finally:
+            if self.typed:
+                self.end_input()
             self._log_file.close()
 
     def tail(self, n: int = 60) -> str:
@@ -123,15 +142,25 @@ class System:
 
     with System(endpoint, robot, tmp_path) as sys_:
         sys_.start_router(); sys_.start_learner(...); ...
+
+    prefix: put before every command line (a host's `ip netns exec NAME`); bus: makes the
+    test's client (default: a ZenohBus of this process on `endpoint`; a host's RemoteBus for
+    processes in another network namespace). Log files are named <name><n>.log, with `tag`
+    before them if given (several Systems in one directory).
     """
 
-    def __init__(self, endpoint: str, robot: str, directory: Path):
+    def __init__(self, endpoint: str, robot: str, directory: Path, *,
+                 prefix: Iterable[str] = (), bus: Callable[[], Any] | None = None,
+                 tag: str = ""):
         self.endpoint = endpoint
         self.robot = robot
         self.dir = directory
+        self.prefix = list(prefix)
+        self.tag = tag
         self.procs: list[Proc] = []
         self._stack = ExitStack()
-        self._bus: ZenohBus | None = None
+        self._bus_factory = bus
+        self._bus: Any = None
 
     def __enter__(self) -> System:
         return self
@@ -148,19 +177,28 @@ class System:
 
     # -- starting services ---------------------------------------------------------------
 
-    def start(self, name: str, args: list[str]) -> Proc:
+    def start(self, name: str, args: list[str], *, typed: bool = False) -> Proc:
         n = sum(p.name == name for p in self.procs)
-        proc = Proc(name, args, self.dir / f"{name}{n or ''}.log")
+        proc = Proc(name, args, self.dir / f"{self.tag}{name}{n or ''}.log", self.prefix,
+                    typed=typed)
         self.procs.append(proc)
         return proc
+
+    def restart(self, proc: Proc) -> Proc:
+        """The same command again, as a new process (the old one must have exited)."""
+        assert not proc.running, f"{proc.name} (pid {proc.pid}) is still running"
+        return self.start(proc.name, proc.args, typed=proc.typed)
 
     def connect_args(self) -> list[str]:
         return ["--connect", self.endpoint, "--robot", self.robot,
                 "--connect-timeout", str(STARTUP_S)]
 
-    def start_router(self) -> Proc:
-        proc = self.start("router", ["router", "--listen", self.endpoint, "--robot", self.robot])
-        self.wait_alive("router", proc)
+    def start_router(self, *extra: str, listen: str | None = None, wait: bool = True) -> Proc:
+        """A router listening on `listen` (default: the system's endpoint)."""
+        proc = self.start("router", ["router", "--listen", listen or self.endpoint,
+                                     "--robot", self.robot, *extra])
+        if wait:
+            self.wait_alive("router", proc)
         return proc
 
     def start_learner(self, snapshot_dir: Path, seed: int, *extra: str, wait: bool = True) -> Proc:
@@ -173,12 +211,21 @@ class System:
             self.wait_alive("learner", proc)
         return proc
 
-    def start_dialogue(self, seed: int) -> Proc:
+    def start_dialogue(self, seed: int, *extra: str, wait: bool = True) -> Proc:
         proc = self.start("dialogue", [
             "dialogue", *self.connect_args(), "--task", str(TASK_PATH), "--answerer", "virtual",
-            "--user", str(USER_PATH), "--seed", str(seed), "--no-speech",
+            "--user", str(USER_PATH), "--seed", str(seed), "--no-speech", *extra,
         ])
-        self.wait_alive("dialogue", proc)
+        if wait:
+            self.wait_alive("dialogue", proc)
+        return proc
+
+    def start_dashboard(self, out: Path, *extra: str, wait: bool = True) -> Proc:
+        """`taskpref dashboard --viewer save --out out` (an .rrd per session)."""
+        proc = self.start("dashboard", ["dashboard", *self.connect_args(), "--viewer", "save",
+                                        "--out", str(out), *extra])
+        if wait:
+            self.wait_alive("dashboard", proc)
         return proc
 
     def start_capture(self, session: str, seed: int, demos: int, *extra: str) -> Proc:
@@ -188,20 +235,30 @@ class System:
             "--demos", str(demos), *extra,
         ])
 
+    def start_typed_capture(self, session: str, demos: int, *extra: str) -> Proc:
+        """A capture whose actions the test types (`--source terminal`): see typed_actions."""
+        return self.start("capture", [
+            "capture", *self.connect_args(), "--session", session, "--task", str(TASK_PATH),
+            "--source", "terminal", "--demos", str(demos), *extra,
+        ], typed=True)
+
     # -- the test's own client ---------------------------------------------------------------
 
     @property
     def bus(self) -> ZenohBus:
         if self._bus is None:
-            options = ZenohOptions(connect=(self.endpoint,), robot=self.robot,
-                                   connect_timeout_s=STARTUP_S)
-            self._bus = self._stack.enter_context(open_bus(options))
+            if self._bus_factory is not None:
+                self._bus = self._stack.enter_context(self._bus_factory())
+            else:
+                options = ZenohOptions(connect=(self.endpoint,), robot=self.robot,
+                                       connect_timeout_s=STARTUP_S)
+                self._bus = self._stack.enter_context(open_bus(options))
         return self._bus
 
     def wait_alive(self, service: str, proc: Proc | None = None,
                    timeout_s: float = STARTUP_S) -> None:
         try:
-            wait_for_liveliness(self.bus, alive_key(self.robot, service), timeout_s)
+            self.bus.wait_for_liveliness(alive_key(self.robot, service), timeout_s)
         except TimeoutError as exc:
             log = f"\n{proc.name} log:\n{proc.tail()}" if proc is not None else ""
             raise AssertionError(f"{exc}{log}") from None
@@ -226,8 +283,8 @@ class System:
         return decoder_for("model").decode(replies[0][1])
 
     def logs(self) -> str:
-        return "\n".join(f"--- {p.name} (pid {p.pid}, rc {p.popen.returncode}) ---\n{p.tail()}"
-                         for p in self.procs)
+        return "\n".join(f"--- {self.tag}{p.name} (pid {p.pid}, rc {p.popen.returncode}) ---\n"
+                         f"{p.tail()}" for p in self.procs)
 
 
 class Collector:
@@ -274,10 +331,12 @@ class Collector:
 # -- the same session, in-process --------------------------------------------------------------
 
 
-def in_process_session(session: str, seed: int, demos: int) -> ModelUpdated | dict:
+def in_process_session(session: str, seed: int, demos: int,
+                       demo_seed: int | None = None) -> ModelUpdated | dict:
     """What the learner service should end a session with: the same core learner
-    (`new_learner`, strategy T, exact engine, the seed), the same demonstrations and the
-    virtual teacher's answers, played as core.experiment.run_session plays them.
+    (`new_learner`, strategy T, exact engine, the learner's --seed), the same demonstrations
+    (the capture's --seed: `demo_seed`, if it is not `seed`) and the virtual teacher's
+    answers (the dialogue's --seed, `seed`), played as core.experiment.run_session plays them.
 
     Returns {"start_alpha", "transition_alpha" (float64 arrays), "questions_asked"}.
     """
@@ -285,7 +344,8 @@ def in_process_session(session: str, seed: int, demos: int) -> ModelUpdated | di
     user = load_user(USER_PATH, task)
     learner = new_learner(task, LearnerConfig(strategy="T", engine="exact", seed=seed), session)
     teacher = VirtualTeacher(task, user, seed).teacher  # DeterministicTeacher on seed's truth
-    for demo in demonstrations(task, user, seed, demos):
+    demo_seed = seed if demo_seed is None else demo_seed
+    for demo in demonstrations(task, user, demo_seed, demos):
         learner.begin_demonstration()
         for action in demo:
             turn = learner.observe(action)
@@ -296,6 +356,15 @@ def in_process_session(session: str, seed: int, demos: int) -> ModelUpdated | di
         "transition_alpha": np.array(learner.model.transitions, dtype=np.float64),
         "questions_asked": learner.questions_asked,
     }
+
+
+def typed_actions(seed: int, demos: int) -> list[str]:
+    """The virtual user's demonstrations for `seed` as a person types them into a terminal
+    capture (action ids, each demonstration ending with the task's end action): the session
+    `in_process_session(..., demo_seed=seed)` learns."""
+    task = load_task(TASK_PATH)
+    return [task.ids[a] for demo in demonstrations(task, load_user(USER_PATH, task), seed, demos)
+            for a in demo]
 
 
 def assert_same_model(model: ModelUpdated, expected: dict) -> None:

@@ -1,0 +1,117 @@
+"""The system on three hosts (tests/netns.py), as the several-machines section deploys it:
+
+    robot         router, capture, dialogue
+    server        router, learner
+    workstation   router, recorder, dashboard
+
+Each host's router listens on 0.0.0.0:<a free port of that host>; the server's router
+connects to the robot's and the workstation's over their links (robot <-> server <->
+workstation: taking a link down cuts the hosts apart, no other path). Services are clients
+of their host's router on loopback. The test has a client in every host (a RemoteBus) and,
+through each, an independent `ChannelLog` of taskpref/<robot>/**: what any publisher
+published reaches at least the log on its own host.
+
+    with Network(HOSTS, LINKS) as net, Deployment(net, robot, tmp_path) as d:
+        d.start_routers(); d.start_services(seed); capture = d.start_capture("s1", seed, 3)
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from contextlib import ExitStack
+from pathlib import Path
+
+from netns import Network, RemoteBus
+from system_support import STARTUP_S, ChannelLog, Proc, System, start_recorder
+from taskpref.schemas.keys import alive_key
+
+__all__ = ["HOSTS", "LINKS", "HOST_OF", "Deployment"]
+
+HOSTS = ("robot", "server", "workstation")
+LINKS = (("robot", "server"), ("server", "workstation"))
+HOST_OF = {"capture": "robot", "dialogue": "robot", "learner": "server",
+           "recorder": "workstation", "dashboard": "workstation"}
+
+
+class Deployment:
+    """A System per host of `net` (same robot, one directory), their routers joined."""
+
+    def __init__(self, net: Network, robot: str, directory: Path):
+        self.net = net
+        self.robot = robot
+        self.dir = directory
+        self.ports = {host: net[host].free_port() for host in HOSTS}
+        self.systems: dict[str, System] = {}
+        for host in HOSTS:
+            endpoint = f"tcp/127.0.0.1:{self.ports[host]}"
+            self.systems[host] = System(
+                endpoint, robot, directory, prefix=net[host].prefix, tag=f"{host}-",
+                bus=self._bus_factory(host, endpoint))
+        self.routers: dict[str, Proc] = {}
+        self.observers: dict[str, ChannelLog] = {}
+        self._stack = ExitStack()
+
+    def _bus_factory(self, host: str, endpoint: str):
+        log = self.dir / f"{host}-agent.log"
+        return lambda: RemoteBus(self.net[host], endpoint, self.robot, log, STARTUP_S)
+
+    def __enter__(self) -> Deployment:
+        for system in self.systems.values():
+            self._stack.push(system)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stack.close()
+
+    def __getitem__(self, host: str) -> System:
+        return self.systems[host]
+
+    def on(self, service: str) -> System:
+        """The System of the host that runs `service`."""
+        return self.systems[HOST_OF[service]]
+
+    # -- starting ------------------------------------------------------------------------------
+
+    def router_args(self, host: str) -> list[str]:
+        """`taskpref router` options of a host (after --listen and --robot)."""
+        if host != "server":
+            return []
+        peers = [h for h in HOSTS if h != "server"]
+        return [arg for peer in peers for arg in
+                ("--connect", f"tcp/{self.net[peer].address('server')}:{self.ports[peer]}")]
+
+    def start_router(self, host: str, *, wait: bool = True) -> Proc:
+        proc = self.systems[host].start_router(
+            *self.router_args(host), listen=f"tcp/0.0.0.0:{self.ports[host]}", wait=wait)
+        self.routers[host] = proc
+        return proc
+
+    def start_routers(self) -> None:
+        for host in ("robot", "workstation", "server"):  # the server's connects to the others
+            self.start_router(host)
+        self.wait_joined()
+
+    def wait_joined(self, timeout_s: float = STARTUP_S) -> None:
+        """Every host sees a token of the test's client in every host: the routers are
+        joined (their own tokens all say "router")."""
+        for host in HOSTS:
+            self.systems[host].bus.alive(alive_key(self.robot, f"test-{host}"))
+        for host in HOSTS:
+            self.systems[host].bus.wait_for_liveliness(
+                [alive_key(self.robot, f"test-{h}") for h in HOSTS], timeout_s)
+
+    def observe(self, hosts: Iterable[str] = HOSTS) -> dict[str, ChannelLog]:
+        """An independent log of every channel message, in each host, from now on."""
+        for host in hosts:
+            self.observers[host] = ChannelLog(self.systems[host])
+        return self.observers
+
+    def seen(self) -> set[tuple[str, bytes]]:
+        """Every (key, payload) any observer saw."""
+        return {item for log in self.observers.values() for item in log.snapshot()}
+
+    def logs(self) -> str:
+        return "\n".join(self.systems[h].logs() for h in HOSTS)
+
+    def start_recorder(self, out: Path, *extra: str) -> Proc:
+        return start_recorder(self.on("recorder"), out, *extra)
