@@ -87,8 +87,11 @@ class Deployment:
         return proc
 
     def start_routers(self) -> None:
-        for host in ("robot", "workstation", "server"):  # the server's connects to the others
-            self.start_router(host)
+        """The three routers at once, then until each is up and they are joined."""
+        for host in HOSTS:
+            self.start_router(host, wait=False)
+        for host in HOSTS:
+            self.systems[host].wait_alive("router", self.routers[host])
         self.wait_joined()
 
     def wait_joined(self, timeout_s: float = STARTUP_S) -> None:

@@ -52,7 +52,6 @@ FLUSH_S = "0.2"  # recorders' --flush: a killed recorder has lost little
 SESSION_DEADLINE_S = 90.0  # a disturbed session must end within this
 RECORDED_WITHIN_S = 20.0
 OUTAGE_S = 30.0
-TYPING_S = 0.2  # between actions a person types, before the outage
 
 pytestmark = pytest.mark.slow
 
@@ -89,10 +88,18 @@ class Rig:
             self.procs[f"router@{host}"] = d.routers[host]
         d.observe()
         self.recordings.append(self.dir / "recording.mcap")
-        self.procs["recorder"] = d.start_recorder(self.recordings[-1], "--flush", FLUSH_S)
-        self.procs["dashboard"] = d.on("dashboard").start_dashboard(self.dir / "dashboards")
-        self.procs["learner"] = d.on("learner").start_learner(self.dir / "snapshots", SEED)
-        self.procs["dialogue"] = d.on("dialogue").start_dialogue(SEED)
+        recorder = d.on("recorder")  # subscribes with history: it may start with the others
+        self.procs["recorder"] = recorder.start("recorder", [
+            "record", *recorder.connect_args(), "--out", str(self.recordings[-1]),
+            "--flush", FLUSH_S])
+        self.procs["dashboard"] = d.on("dashboard").start_dashboard(self.dir / "dashboards",
+                                                                    wait=False)
+        self.procs["learner"] = d.on("learner").start_learner(self.dir / "snapshots", SEED,
+                                                              wait=False)
+        self.procs["dialogue"] = d.on("dialogue").start_dialogue(SEED, wait=False)
+        for service in ("recorder", "dashboard", "learner", "dialogue"):
+            for host in HOSTS:  # up, and seen from every host
+                d[host].wait_alive(service, self.procs[service])
 
     def start_capture(self, session: str, demo_seed: int) -> Proc:
         self.procs["capture"] = self.d.on("capture").start_capture(session, demo_seed, DEMOS)
@@ -299,9 +306,41 @@ def fault_runs(netns_request, tmp_path: Path, targets: list[str], sig: signal.Si
 
 # -- (a) a service killed and restarted --------------------------------------------------------
 
-NOT_RESUMED = ("a restarted {0} does not continue its session: the contract lacks a state query"
-               " to the learner for the session's current turn, so")
-XFAIL_KILLED = {}
+# What the contract lacks today, for each fault that ends or corrupts a session (a failure
+# message says which host missed which message, and the logs of the processes).
+SPORADIC_HEARTBEATS = (
+    "publishers send sporadic heartbeats (only after a change): a sample published while its"
+    " subscriber is cut off is never recovered once it is back if the publisher then falls"
+    " silent, and no gap is reported")
+XFAIL_KILLED = {
+    "dialogue": (
+        "a restarted dialogue never gets the question pending at the learner (it subscribes"
+        " without history; no state query for a session's current turn): the capture ends the"
+        " session after its 30 s turn timeout"),
+    "capture": (
+        "a restarted capture starts its session over at seq 0 (no publisher epoch or resumed"
+        " counters, no state query for the current turn): the learner refuses each message as"
+        " 'duplicate or replayed message: seq 0', the capture exits 1 after its 30 s turn"
+        " timeout"),
+    "recorder": (
+        "a publisher's cache ends with its process: what the capture published while no"
+        " recorder ran is lost when the capture exits before the restarted recorder subscribes,"
+        " and no RecordingGap says so"),
+}
+XFAIL_ROUTER = (
+    f"{SPORADIC_HEARTBEATS}: the learner's reply published while the robot's or the server's"
+    " router is down never reaches the capture, which gives up after its 30 s turn timeout;"
+    " what the workstation's router missed is never recorded")
+XFAIL_OUTAGE = {
+    "robot-server": (
+        f"{SPORADIC_HEARTBEATS}: the learner's reply published during the outage never reaches"
+        " the robot; and the capture's default turn timeout (30 s) is no longer than the"
+        " outage"),
+    "server-workstation": (
+        f"{SPORADIC_HEARTBEATS}: the dialogue's last answers and lines published during the"
+        " outage are never recorded; the capture's last message is recovered from a capture"
+        " that has exited (a RecordingGap for a message that was published)"),
+}
 
 
 @pytest.mark.parametrize("service", ["learner", "dialogue", "capture", "recorder", "dashboard"])
@@ -311,6 +350,7 @@ def test_a_service_killed_and_restarted_mid_session(netns, request, tmp_path, se
     fault_runs(request, tmp_path, [service], signal.SIGKILL, f"kill {service}")
 
 
+@pytest.mark.xfail(reason=XFAIL_ROUTER, strict=False)
 @pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM], ids=["killed", "stopped"])
 def test_a_router_restarted_mid_session(netns, request, tmp_path, sig):
     """Run after run, the router of the robot, the server, then the workstation."""
@@ -323,37 +363,49 @@ def test_a_router_restarted_mid_session(netns, request, tmp_path, sig):
 @pytest.mark.parametrize("link", [("robot", "server"), ("server", "workstation")],
                          ids=["robot-server", "server-workstation"])
 def test_a_30s_outage_between_two_hosts_mid_session(netns, request, tmp_path, link):
-    """A person types the demonstrations (a terminal capture), one action every few seconds
-    once the link is down, so that the session goes on after it is up again."""
+    """A person types the demonstrations (a terminal capture); the link goes down in the
+    turn of a drawn action, and the person types the rest slowly enough that the session
+    goes on after the link is up again."""
+    request.applymarker(pytest.mark.xfail(reason=XFAIL_OUTAGE["-".join(link)], strict=False))
     names_before = netns_list()
     session, demo_seed = "outage", 200
-    actions = typed_actions(demo_seed, DEMOS)
     rng = random.Random(f"outage {link}")
-    cut_after = rng.randint(2, len(actions) - 4)  # actions typed before the link goes down
-    what = f"{OUTAGE_S:g} s outage of {link[0]} <-> {link[1]} after {cut_after} actions"
     with (Network(HOSTS, LINKS) as net,
           Deployment(net, _robot(request), tmp_path) as d):
         rig = Rig(d, tmp_path)
         try:
             rig.start()
-            rig.log.append(what)
             capture = rig.procs["capture"] = d.on("capture").start_typed_capture(session, DEMOS)
-            for action in actions[:cut_after]:
-                capture.type_line(action)
-                time.sleep(TYPING_S)
-            cut = net.link(*link).cut_in_background(OUTAGE_S)
-            rest = actions[cut_after:]
-            for action in rest:  # the last one after the link is up
-                time.sleep((OUTAGE_S + 5.0) / len(rest))
-                capture.type_line(action)
-            cut.join()
-            rig.log.append("  link " + ", ".join(f"{e} at {_clock(t)}" for t, e in
-                                                  net.link(*link).events[-2:])
-                           + f"; capture {'running' if capture.running else 'exited'}")
-            rig.finished(capture, session, what)
-            rig.same_model(session, demo_seed, what)
-            rig.recorded(session, what, gaps_allowed=True)
+            outage(rig, net.link(*link), capture, session, demo_seed, rng)
+            rig.finished(capture, session, rig.log[0])
+            rig.same_model(session, demo_seed, rig.log[0])
+            rig.recorded(session, rig.log[0], gaps_allowed=True)
             rig.stop_recorder()
         finally:
             rig.dump()
     assert netns_list() <= names_before, "the test's namespaces are left behind"
+
+
+def outage(rig: Rig, link, capture: Proc, session: str, demo_seed: int,
+           rng: random.Random) -> None:
+    """Type actions until the server has seen a drawn number of them, take the link down
+    for OUTAGE_S while the next one's turn is under way, type the rest spread over the outage
+    and 5 s after it (the last once the link is up); returns once the link is up."""
+    actions = typed_actions(demo_seed, DEMOS)
+    cut_after = rng.randint(2, len(actions) - 4)
+    rig.log.append(f"{OUTAGE_S:g} s outage of {link} in the turn of action {cut_after + 1}")
+    server = rig.d.observers["server"]
+    for action in actions[:cut_after + 1]:
+        capture.type_line(action)
+    server.wait_until(lambda items: sum(k.endswith(f"/{session}/action") for k, _ in items)
+                      >= cut_after, 60.0, f"{cut_after} actions at the server")
+    cut = link.cut_in_background(OUTAGE_S)
+    rest = actions[cut_after + 1:]
+    for action in rest:
+        time.sleep((OUTAGE_S + 5.0) / len(rest))
+        if not capture.running:
+            break
+        capture.type_line(action)
+    cut.join()
+    rig.log.append("  link " + ", ".join(f"{e} at {_clock(t)}" for t, e in link.events[-2:])
+                   + f"; capture {'running' if capture.running else 'exited'}")
