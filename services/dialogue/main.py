@@ -18,9 +18,10 @@ from pathlib import Path
 
 from taskpref.schemas.files import default_task_path, default_user_paths, load_task, load_user
 from taskpref.schemas.keys import alive_key, rpc_key
+from taskpref.services.bootstrap import configure_logging
 from taskpref.services.bus import Bus
 from taskpref.services.learner.core.experiment import TeacherConfig
-from taskpref.services.worker import run_service
+from taskpref.services.worker import Inbox, run_service
 
 from .answerers import LineReader, TerminalAnswerer, VirtualTeacher
 from .service import ANSWERERS, SERVICE, DialogueConfig, DialogueService
@@ -58,7 +59,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from taskpref.services.runtime import StopSignal, open_bus, zenoh_options
 
-    _configure_logging()
+    configure_logging()
     options = zenoh_options(args)
     config = config_from_args(args, options.robot)
     log.info("%s: %s", SERVICE, config.describe())
@@ -105,12 +106,19 @@ def make_answerer(config: DialogueConfig) -> VirtualTeacher | TerminalAnswerer:
 def serve(
     bus: Bus, service: DialogueService, token: str, stop: threading.Event, *, tick_s: float = 0.05
 ) -> None:
-    """Subscribe, then declare the liveliness token, then handle messages until `stop`."""
-    run_service(bus, service, service.subscriptions(), stop, tick_s=tick_s,
-                on_ready=lambda: bus.alive(token))
+    """Subscribe, then declare the liveliness token, ask the questions pending now, then
+    handle messages until `stop`. The learner's token coming up again (a restart) reaches
+    the service as a message on its key."""
+    inbox = Inbox()
 
+    def ready() -> None:
+        watch = getattr(bus, "watch_liveliness", None)
+        if watch is not None:  # Zenoh; the in-memory bus of tests has no liveliness events
+            watch(service.learner_alive_key,
+                  lambda key, alive: inbox.put(key, b"") if alive else None, history=False)
+        bus.alive(token)
+        service.start()
 
-def _configure_logging() -> None:
-    logging.basicConfig(
-        level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s: %(message)s"
-    )
+    run_service(bus, service, service.subscriptions(), stop, tick_s=tick_s, on_ready=ready,
+                inbox=inbox)
+
