@@ -49,7 +49,7 @@ SEED = 5  # the learner's and the dialogue's (the virtual teacher's truth)
 DEMOS = 3  # per session: about 80 messages
 RUNS = int(os.environ.get("TASKPREF_FAULT_RUNS", "3"))
 FLUSH_S = "0.2"  # recorders' --flush: a killed recorder has lost little
-SESSION_DEADLINE_S = 90.0  # a disturbed session must end within this
+SESSION_DEADLINE_S = 60.0  # a disturbed session must end within this (after the fault)
 RECORDED_WITHIN_S = 20.0
 OUTAGE_S = 30.0
 
@@ -134,33 +134,34 @@ class Rig:
         """Signal the target's process, wait for it to exit, start the same command again.
 
         A recorder's same command replaces its file: the killed file is copied aside first
-        (a copy is quick; the restart is not delayed by the recovery) and recovered after."""
+        (quick: the restart is not delayed) and recovered once the session is over."""
         proc = self.procs[target]
         if sig == signal.SIGKILL:
             proc.kill()
         else:
             proc.signal(sig)
             proc.wait(20.0)
-        killed_file = None
         if target == "recorder":
             path = self.recordings[-1]
-            killed_file = path.with_name(f"{path.stem}.killed{len(self.recordings)}.mcap")
-            shutil.copyfile(path, killed_file)
+            killed = path.with_name(f"{path.stem}.killed{len(self.recordings)}.mcap")
+            shutil.copyfile(path, killed)
+            self.recordings.insert(-1, killed)
         host, system = self._system_of(target)
         restarted = system.restart(proc)
         self.procs[target] = restarted
         if target.startswith("router@"):
             self.d.routers[host] = restarted
-        if killed_file is not None:
-            self.recordings.insert(-1, self.recover(killed_file))
         return restarted
 
-    def recover(self, path: Path) -> Path:
-        """`taskpref recover` of a killed recorder's file; the recovered file."""
-        out = path.with_suffix(".recovered.mcap")
-        proc = self.d["workstation"].start("recover", ["recover", str(path), "--out", str(out)])
-        assert proc.wait(30.0) == 0, proc.tail()
-        return out
+    def recover(self) -> None:
+        """`taskpref recover` each killed recorder's file not recovered yet."""
+        for n, path in enumerate(self.recordings):
+            if ".killed" in path.name and not path.name.endswith(".recovered.mcap"):
+                out = path.with_suffix(".recovered.mcap")
+                proc = self.d["workstation"].start(
+                    "recover", ["recover", str(path), "--out", str(out)])
+                assert proc.wait(30.0) == 0, proc.tail()
+                self.recordings[n] = out
 
     def _system_of(self, target: str):
         host = target.split("@", 1)[1] if "@" in target else HOST_OF[target]
@@ -188,6 +189,7 @@ class Rig:
     def recorded(self, session: str, what: str, *, gaps_allowed: bool = False) -> None:
         """Every message of the session any log saw is in some recording (or, if
         gaps_allowed, counted in a RecordingGap of its key)."""
+        self.recover()
         wanted = self.seen(session)
         deadline = time.monotonic() + RECORDED_WITHIN_S
         while True:
@@ -282,7 +284,7 @@ def disturbed_session(rig: Rig, run: int, target: str, sig: signal.Signals,
     rig.log.append(f"  restarted {target} (pid {restarted.pid}) {time.monotonic() - t0:.2f} s"
                    f" after the signal")
     rig.finished(rig.procs["capture"], session, what)
-    rig.log.append(f"  session complete {time.monotonic() - t0:.1f} s after the signal")
+    rig.log.append(f"  capture exited {time.monotonic() - t0:.1f} s after the signal")
     rig.same_model(session, demo_seed, what)
     rig.recorded(session, what)
 
@@ -306,41 +308,17 @@ def fault_runs(netns_request, tmp_path: Path, targets: list[str], sig: signal.Si
 
 # -- (a) a service killed and restarted --------------------------------------------------------
 
-# What the contract lacks today, for each fault that ends or corrupts a session (a failure
-# message says which host missed which message, and the logs of the processes).
-SPORADIC_HEARTBEATS = (
-    "publishers send sporadic heartbeats (only after a change): a sample published while its"
-    " subscriber is cut off is never recovered once it is back if the publisher then falls"
-    " silent, and no gap is reported")
+# What the system lacks today, for each fault that still loses messages (a failure message
+# says which host missed which message; the processes' logs are in the test's directory).
+EXITED_CACHE = (
+    "a publisher's cache ends with its process: what the capture published while the"
+    " workstation could not receive it is lost when the capture exits at the end of the"
+    " session before the workstation is back (sessions end within seconds of the fault), and"
+    " no RecordingGap says so")
 XFAIL_KILLED = {
-    "dialogue": (
-        "a restarted dialogue never gets the question pending at the learner (it subscribes"
-        " without history; no state query for a session's current turn): the capture ends the"
-        " session after its 30 s turn timeout"),
-    "capture": (
-        "a restarted capture starts its session over at seq 0 (no publisher epoch or resumed"
-        " counters, no state query for the current turn): the learner refuses each message as"
-        " 'duplicate or replayed message: seq 0', the capture exits 1 after its 30 s turn"
-        " timeout"),
-    "recorder": (
-        "a publisher's cache ends with its process: what the capture published while no"
-        " recorder ran is lost when the capture exits before the restarted recorder subscribes,"
-        " and no RecordingGap says so"),
+    "recorder": f"{EXITED_CACHE}; the restarted recorder subscribes 1.5-3 s after the kill",
 }
-XFAIL_ROUTER = (
-    f"{SPORADIC_HEARTBEATS}: the learner's reply published while the robot's or the server's"
-    " router is down never reaches the capture, which gives up after its 30 s turn timeout;"
-    " what the workstation's router missed is never recorded")
-XFAIL_OUTAGE = {
-    "robot-server": (
-        f"{SPORADIC_HEARTBEATS}: the learner's reply published during the outage never reaches"
-        " the robot; and the capture's default turn timeout (30 s) is no longer than the"
-        " outage"),
-    "server-workstation": (
-        f"{SPORADIC_HEARTBEATS}: the dialogue's last answers and lines published during the"
-        " outage are never recorded; the capture's last message is recovered from a capture"
-        " that has exited (a RecordingGap for a message that was published)"),
-}
+XFAIL_ROUTER = f"{EXITED_CACHE} (the workstation's router, in the third run)"
 
 
 @pytest.mark.parametrize("service", ["learner", "dialogue", "capture", "recorder", "dashboard"])
@@ -366,7 +344,6 @@ def test_a_30s_outage_between_two_hosts_mid_session(netns, request, tmp_path, li
     """A person types the demonstrations (a terminal capture); the link goes down in the
     turn of a drawn action, and the person types the rest slowly enough that the session
     goes on after the link is up again."""
-    request.applymarker(pytest.mark.xfail(reason=XFAIL_OUTAGE["-".join(link)], strict=False))
     names_before = netns_list()
     session, demo_seed = "outage", 200
     rng = random.Random(f"outage {link}")
