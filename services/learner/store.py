@@ -17,7 +17,13 @@ from pathlib import Path
 
 import numpy as np
 from taskpref.schemas import keys
-from taskpref.services.learner.core import Learner, LearnerState, QueryEvaluation, Task
+from taskpref.services.learner.core import (
+    Learner,
+    LearnerState,
+    QueryEvaluation,
+    Task,
+    TaskModel,
+)
 
 from .session import LearnerSession, Pending, Window
 from .snapshot import (
@@ -86,6 +92,8 @@ def to_snapshot(s: LearnerSession, *, task_fingerprint: str, config_fingerprint:
         rng=rng_state(learner.rng),
         engine_rng=None if engine_rng is None else rng_state(engine_rng),
         outbox=[Outgoing(key=k, payload=p.decode()) for k, p in outbox],
+        start_counts=None if s.counts is None else s.counts.start.tolist(),
+        transition_counts=None if s.counts is None else s.counts.transitions.tolist(),
     )
 
 
@@ -123,6 +131,8 @@ def from_snapshot(snap: SessionSnapshot, learner: Learner, asked_s: float) -> Le
         demos_ended=snap.demos_ended, finished=snap.finished, pending=pending,
         closed=dict(snap.closed), windows=windows,
         counted=snap.demo if started else None,
+        counts=None if snap.start_counts is None else TaskModel(
+            np.array(snap.start_counts, float), np.array(snap.transition_counts, float)),
     )
 
 
