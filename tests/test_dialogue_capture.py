@@ -807,3 +807,30 @@ def test_mains_build_their_configs_from_arguments(task, user):
     args.turn_timeout = -1.0
     with pytest.raises(ValueError, match="turn_timeout_s"):
         capture_main.config_from_args(args, ROBOT)
+
+
+def test_a_starting_dialogue_asks_what_is_pending_and_not_the_learners_history(task, user):
+    bus = MemoryBus()
+    q = a_question(task)
+    t0 = now_ns()
+    old = msgspec.structs.replace(asked_message(task, q, "q1"), stamp_ns=t0 - 2_000_000_000)
+    pending = msgspec.structs.replace(asked_message(task, q, "q2"), stamp_ns=t0 - 1_000_000_000)
+    status = {"service": "learner", "now_ns": t0,
+              "pending_questions": [{"session": SESSION, "question_id": "q2", "age_s": 1.0}]}
+    where = {"session": SESSION, "pending": "q2", "question": msgspec.to_builtins(pending)}
+    bus.serve(rpc_key(ROBOT, "status"), lambda *_: msgspec.json.encode(status))
+    bus.serve(rpc_key(ROBOT, "session"), lambda *_: msgspec.json.encode(where))
+    dialogue, inbox = dialogue_for(task, user, bus)
+    dialogue.start()
+    assert [a.question_id for a in decoded(bus, "answer")] == ["q2"]
+    where["streams"] = {"answer": {"dialogue": {"epoch": dialogue.writer.epoch, "seq": 0}}}
+    # What a new subscriber may be handed from the learner's cache: q1 (long over) and q2.
+    for m in (old, pending):
+        publish(bus, KEYS.question, m)
+    inbox.drain(dialogue)
+    assert [a.question_id for a in decoded(bus, "answer")] == ["q2"]
+    assert [u.question_id for u in decoded(bus, "speech")] == ["q2"]
+    fresh = msgspec.structs.replace(asked_message(task, q, "q3"), stamp_ns=t0 + 1)
+    publish(bus, KEYS.question, fresh)
+    inbox.drain(dialogue)
+    assert [a.question_id for a in decoded(bus, "answer")] == ["q2", "q3"]

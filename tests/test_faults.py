@@ -308,27 +308,11 @@ def fault_runs(netns_request, tmp_path: Path, targets: list[str], sig: signal.Si
 
 # -- (a) a service killed and restarted --------------------------------------------------------
 
-# What the system lacks today, for each fault that still loses messages (a failure message
-# says which host missed which message; the processes' logs are in the test's directory).
-EXITED_CACHE = (
-    "a publisher's cache ends with its process: what the capture published while the"
-    " workstation could not receive it is lost when the capture exits at the end of the"
-    " session before the workstation is back (sessions end within seconds of the fault), and"
-    " no RecordingGap says so")
-XFAIL_KILLED = {
-    "recorder": f"{EXITED_CACHE}; the restarted recorder subscribes 1.5-3 s after the kill",
-}
-XFAIL_ROUTER = f"{EXITED_CACHE} (the workstation's router, in the third run)"
-
-
 @pytest.mark.parametrize("service", ["learner", "dialogue", "capture", "recorder", "dashboard"])
 def test_a_service_killed_and_restarted_mid_session(netns, request, tmp_path, service):
-    if service in XFAIL_KILLED:
-        request.applymarker(pytest.mark.xfail(reason=XFAIL_KILLED[service], strict=False))
     fault_runs(request, tmp_path, [service], signal.SIGKILL, f"kill {service}")
 
 
-@pytest.mark.xfail(reason=XFAIL_ROUTER, strict=False)
 @pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM], ids=["killed", "stopped"])
 def test_a_router_restarted_mid_session(netns, request, tmp_path, sig):
     """Run after run, the router of the robot, the server, then the workstation."""

@@ -32,6 +32,8 @@ __all__ = ["add_arguments", "run", "config_from_args", "wait_for_peers", "drive"
 
 log = logging.getLogger(__name__)
 
+RECORDER = "recorder"  # whose liveliness token says a recorder listens
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from taskpref.services.runtime import add_zenoh_arguments
@@ -57,6 +59,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    " the first action ('' for none)")
     g.add_argument("--peer-timeout", type=float, default=0.0,
                    help="seconds to wait for them; 0 (default): until they come")
+    g.add_argument("--linger", type=float, default=30.0, metavar="SECONDS",
+                   help="at the end, how long to wait for a recorder that went away to come"
+                   " back for the session's last messages (default 30; 0: do not wait)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -90,9 +95,59 @@ def run(args: argparse.Namespace) -> int:
             service.learner_alive_key,
             lambda key, alive: inbox.put(key, b"") if alive else None, history=False,
         )
+        recorder = PresenceWatch()
+        bus.watch_liveliness(alive_key(config.robot, RECORDER), recorder.changed)
         service.start()
         drive(bus, inbox, service, stop.event)
+        linger_for_recorder(recorder, stop.event, args.linger)
     return _outcome(service)
+
+
+class PresenceWatch:
+    """Whether a liveliness token is up now, and whether it ever was (fed by the bus)."""
+
+    def __init__(self):
+        self.present = False
+        self.seen = False
+        self._changed = threading.Condition()
+
+    def changed(self, key: str, alive: bool) -> None:
+        with self._changed:
+            self.present = alive
+            self.seen = self.seen or alive
+            self._changed.notify_all()
+
+    def wait_present(self, timeout_s: float, stop: threading.Event) -> bool:
+        deadline = time.monotonic() + timeout_s
+        with self._changed:
+            while not self.present and not stop.is_set():
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    return False
+                self._changed.wait(min(remaining, 0.2))
+            return self.present
+
+
+def linger_for_recorder(recorder: PresenceWatch, stop: threading.Event, wait_s: float, *,
+                        settle_s: float = 2.0) -> None:
+    """Stay a little before exiting, so that the recorder holds this session's last
+    messages: they live in this process's publisher caches, which end with it. A recorder
+    that is up has them (what is in flight needs a moment); one that went away (killed, or
+    its router restarted) fetches them from the caches when it comes back, if within
+    wait_s."""
+    if recorder.present:
+        stop.wait(0.5)
+        return
+    if not recorder.seen or wait_s <= 0:
+        return
+    log.warning("%s: the recorder is gone; waiting up to %g s for it to come back and fetch"
+                " the session's last messages", SERVICE, wait_s)
+    if recorder.wait_present(wait_s, stop):
+        stop.wait(settle_s)  # its history query is under way once its token is up
+        log.info("%s: the recorder is back", SERVICE)
+    else:
+        log.warning("%s: no recorder came back within %g s; the session's last messages are"
+                    " in no recording", SERVICE, wait_s)
 
 
 def config_from_args(args: argparse.Namespace, robot: str) -> CaptureConfig:

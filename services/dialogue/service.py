@@ -17,6 +17,9 @@ if any, is said (role="no_question").
 
 Restarts, on either side. A dialogue that starts asks the learner for the questions pending
 now (rpc/status, rpc/session) and asks them, so a question survives a dialogue's restart.
+Questions the learner stamped before that moment (by its own clock) and that were not
+pending then are history, which a new subscriber may be given from the learner's cache:
+they are not asked again.
 An answer stays unconfirmed until its TurnEnded; when the learner's token comes up again (a
 restart), or the same QuestionAsked comes again (a restarted learner asking again), an
 unconfirmed answer the learner has not taken is published again, byte for byte.
@@ -222,6 +225,7 @@ class DialogueService:
         self.learner_alive_key = alive_key(config.robot, LEARNER)
         self._open: dict[tuple[str, str], _Open] = {}
         self._seen: OrderedDict[tuple[str, str], None] = OrderedDict()  # asked, newest last
+        self._history_before_ns: int | None = None  # the learner's clock when this started
         self.counts = {"questions": 0, "answers": 0, "feedback": 0, "expired": 0, "errors": 0,
                        "resent": 0}
 
@@ -232,11 +236,16 @@ class DialogueService:
 
     def start(self) -> None:
         """Ask the questions the learner has pending now (a dialogue started mid-question)."""
-        for session, payload in self._pending_questions():
+        status = self._query_json(rpc_key(self.config.robot, "status"))
+        if status is None:
+            return
+        for session, payload in self._pending_questions(status):
             key = channel_key(self.config.robot, session, "question")
             log.info("question pending in session %s before this dialogue started: asking it",
                      session)
             self.on_message(key, payload)
+        if isinstance(status.get("now_ns"), int):
+            self._history_before_ns = status["now_ns"]
 
     def on_message(self, key: str, payload: bytes) -> None:
         if key == self.learner_alive_key:
@@ -291,6 +300,9 @@ class DialogueService:
                 self._give_again_if_lacking(state)
             else:
                 log.debug("question %s/%s again: ignored", *ref)
+            return
+        if self._is_history(m):
+            log.debug("question %s/%s was asked before this dialogue started: not again", *ref)
             return
         try:
             question = question_from_message(self.task, m)
@@ -381,11 +393,9 @@ class DialogueService:
         self.writer.bus.publish(key, payload)
         self.counts["resent"] += 1
 
-    def _pending_questions(self) -> list[tuple[str, bytes]]:
-        """(session, QuestionAsked payload) of every question the learner has pending."""
-        status = self._query_json(rpc_key(self.config.robot, "status"))
-        if not isinstance(status, dict):
-            return []
+    def _pending_questions(self, status: dict) -> list[tuple[str, bytes]]:
+        """(session, QuestionAsked payload) of every question the learner has pending
+        (status: its rpc/status reply)."""
         out = []
         for entry in status.get("pending_questions", []):
             session = entry.get("session") if isinstance(entry, dict) else None
@@ -395,6 +405,11 @@ class DialogueService:
             if isinstance(where, dict) and isinstance(where.get("question"), dict):
                 out.append((session, json.dumps(where["question"]).encode()))
         return out
+
+    def _is_history(self, m: QuestionAsked) -> bool:
+        """Asked before this dialogue started, and not pending then."""
+        before = self._history_before_ns
+        return before is not None and m.stamp_ns < before
 
     def _query_json(self, selector: str) -> dict | None:
         """The learner's reply to a query, decoded (None if it gave none). Other services

@@ -443,6 +443,7 @@ class LearnerService:
                 "service": self.config.service,
                 "robot": self.config.robot,
                 "task": self.task.name,
+                "now_ns": now_ns(),  # this learner's clock, which stamps its messages
                 "uptime_s": round(now - self._started_s, 3),
                 "sessions": [
                     {"session": s.name, "demo": s.demo, "step": s.step,
