@@ -21,6 +21,7 @@ TASKPREF_FAULT_RUNS sets the runs per test (default 3).
 from __future__ import annotations
 
 import base64
+import collections
 import json
 import os
 import random
@@ -122,6 +123,20 @@ class Rig:
             if lost:
                 lines.append(f"  not seen in {host}: {len(lost)}: {', '.join(lost[:10])}")
         return "\n".join(lines) or "  every host's log saw every message of the session"
+
+    def asked_once(self, session: str, what: str, again: int) -> None:
+        """Every question spoken to the person once; a restarted dialogue asks once more
+        only the question pending when it started (`again` of them), never the history it
+        may be handed from the learner's cache."""
+        spoken = collections.Counter()
+        for key, payload in self.seen(session):
+            if key.endswith("/speech"):
+                u = decoder_for("speech").decode(payload)
+                if u.role == "question":
+                    spoken[u.question_id] += 1
+        twice = sorted(q for q, n in spoken.items() if n > 1)
+        assert spoken and len(twice) <= again and all(spoken[q] == 2 for q in twice), (
+            f"{what}: questions spoken more than once: {twice} ({dict(spoken)})")
 
     def count(self, session: str) -> int:
         """The most messages of the session any one host's log has seen."""
@@ -287,6 +302,7 @@ def disturbed_session(rig: Rig, run: int, target: str, sig: signal.Signals,
     rig.log.append(f"  capture exited {time.monotonic() - t0:.1f} s after the signal")
     rig.same_model(session, demo_seed, what)
     rig.recorded(session, what)
+    rig.asked_once(session, what, again=1 if target == "dialogue" else 0)
 
 
 def fault_runs(netns_request, tmp_path: Path, targets: list[str], sig: signal.Signals,
