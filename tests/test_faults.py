@@ -302,7 +302,6 @@ def disturbed_session(rig: Rig, run: int, target: str, sig: signal.Signals,
     rig.log.append(f"  capture exited {time.monotonic() - t0:.1f} s after the signal")
     rig.same_model(session, demo_seed, what)
     rig.recorded(session, what)
-    rig.asked_once(session, what, again=1 if target == "dialogue" else 0)
 
 
 def fault_runs(netns_request, tmp_path: Path, targets: list[str], sig: signal.Signals,
@@ -317,6 +316,11 @@ def fault_runs(netns_request, tmp_path: Path, targets: list[str], sig: signal.Si
             for run in range(RUNS):
                 disturbed_session(rig, run, targets[run % len(targets)], sig, rng)
             rig.stop_recorder()
+            # Checked at the end: a later restart must not ask an earlier session again.
+            for run in range(RUNS):
+                target = targets[run % len(targets)]
+                rig.asked_once(f"r{run}", f"after {RUNS} runs ({seed})",
+                               again=1 if target == "dialogue" else 0)
         finally:
             rig.dump()
     assert netns_list() <= names_before, "the test's namespaces are left behind"
