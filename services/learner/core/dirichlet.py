@@ -124,11 +124,27 @@ def initial_guess(target: np.ndarray) -> np.ndarray:
     Newton then converges in 5 to 7 steps where starting at the prior took up to 12.
     """
     target = np.asarray(target, dtype=float)
-    m = np.exp(target - target.max(axis=-1, keepdims=True))
-    m /= m.sum(axis=-1, keepdims=True)
-    gap = (m * (np.log(m) - target)).sum(axis=-1, keepdims=True)
-    s = (target.shape[-1] - 1) / (2.0 * np.maximum(gap, 1e-12))
-    return s * m
+    return _start_and_logsumexp(target)[0]
+
+
+def _start_and_logsumexp(target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """initial_guess(target) and logsumexp(target) (..., 1), from one exponential.
+
+    With m = exp(t - lse), sum_k m_k (log m_k - t_k) = -lse: the gap is the log-sum-exp.
+    """
+    top = target.max(axis=-1, keepdims=True)
+    m = np.exp(target - top)
+    total = m.sum(axis=-1, keepdims=True)
+    m /= total
+    lse = top + np.log(total)
+    s = (target.shape[-1] - 1) / (2.0 * np.maximum(-lse, 1e-12))
+    m *= s
+    return m, lse
+
+
+# Rows per block of the fit: a block's temporaries stay in the CPU cache, and a block stops
+# iterating when its own rows have converged.
+_FIT_BLOCK_ELEMENTS = 16384
 
 
 def fit_expected_log(
@@ -143,44 +159,85 @@ def fit_expected_log(
     Newton's method on the log-likelihood, whose Hessian diag(-psi'(a)) + psi'(a0) 11^T
     is inverted in O(K) by Sherman-Morrison; the fixed-point psi^-1 iteration is slow
     when alpha is large, Newton is not. Steps are halved until alpha stays positive.
+    A block of rows stops when its largest relative step is below tol, or when Newton is
+    plainly quadratic (the step is below 1e-5 and at most 10 times the square of the one
+    before) and the next step, estimated from the last two, would be below tol.
 
     target: (..., K) expected log-probabilities of a distribution on the simplex.
     init:   (..., K) starting point; default Minka's approximation (initial_guess).
     Returns (..., K).
     """
     target = np.asarray(target, dtype=float)
-    alpha = np.array(
-        np.broadcast_to(initial_guess(target) if init is None else init, target.shape), dtype=float
-    )
     if not np.all(np.isfinite(target)):
         raise FitError("expected log-probabilities must be finite")
+    k = target.shape[-1]
+    flat_t = target.reshape(-1, k)
+    start, lse = _start_and_logsumexp(flat_t)
     # A feasible target satisfies sum exp(t_k) < 1 (Jensen); at equality the fit is degenerate.
-    if np.any(special.logsumexp(target, axis=-1) >= 0.0):
+    if np.any(lse >= 0.0):
         raise FitError("expected log-probabilities are not those of a proper distribution")
-    flat_t = target.reshape(-1, target.shape[-1])
-    a = alpha.reshape(-1, target.shape[-1])
-    # The whole batch iterates together: a converged row sits at its fixed point, and
-    # skipping the bookkeeping of which rows are done is cheaper than what it saves.
+    if init is not None:
+        start = np.array(np.broadcast_to(init, target.shape), dtype=float).reshape(-1, k)
+    out = np.empty_like(flat_t)
+    rows = max(1, _FIT_BLOCK_ELEMENTS // k)
+    for lo in range(0, flat_t.shape[0], rows):
+        out[lo:lo + rows] = _newton(flat_t[lo:lo + rows], start[lo:lo + rows], tol, max_iter)
+    return out.reshape(target.shape)
+
+
+def _newton(t: np.ndarray, a: np.ndarray, tol: float, max_iter: int) -> np.ndarray:
+    """Newton iterations for one block: t, a (B, K) -> alpha' (B, K).
+
+    With w = 1 / psi'(a) the Sherman-Morrison step is a += (g - b) w, where g is the
+    gradient and b = sum(g w) / (sum(w) - 1 / psi'(a0)).
+    """
+    previous = np.inf
     for _ in range(max_iter):
         a0 = a.sum(axis=1, keepdims=True)
-        grad = special.digamma(a0) - special.digamma(a) + flat_t
-        q = -trigamma(a)
-        z = trigamma(a0)
-        b = (grad / q).sum(axis=1, keepdims=True) / (1.0 / z + (1.0 / q).sum(axis=1, keepdims=True))
-        step = (grad - b) / q
-        new = a - step
-        bad = np.any(new <= 0, axis=1)
-        if bad.any():
+        g = t - special.digamma(a)
+        g += special.digamma(a0)
+        w = _newton_weight(a)
+        b = np.einsum("bk,bk->b", g, w)[:, None] / (w.sum(axis=1, keepdims=True)
+                                                   - 1.0 / trigamma(a0))
+        g -= b
+        g *= w  # now the step
+        new = a + g
+        if np.any(new <= 0):
             # Halve the step where it would leave the positive orthant.
+            bad = np.any(new <= 0, axis=1)
             scale = np.ones((a.shape[0], 1))
             while bad.any():
                 scale[bad] *= 0.5
-                new = np.where(bad[:, None], a - scale * step, new)
+                new = np.where(bad[:, None], a + scale * g, new)
                 bad = np.any(new <= 0, axis=1)
-        done = np.max(np.abs(new - a) / new) < tol
+            g = new - a
+        np.abs(g, out=g)
+        g /= new
+        change = float(g.max())
         a = new
-        if done:
-            break
-    else:
-        raise FitError(f"Dirichlet fit did not converge in {max_iter} Newton steps")
-    return a.reshape(target.shape)
+        # Quadratic convergence: the next step would be about change^3 / previous^2.
+        quadratic = change < 1e-5 and change <= 10.0 * previous * previous
+        if change < tol or (quadratic and change**3 < tol * previous * previous):
+            return a
+        previous = change
+    raise FitError(f"Dirichlet fit did not converge in {max_iter} Newton steps")
+
+
+def _newton_weight(x: np.ndarray) -> np.ndarray:
+    """1 / psi'(x), to a relative 1e-8: the Hessian sets Newton's rate, not its fixed point.
+
+    Pairs of recurrence terms share a division, 1/x^2 + 1/(x+1)^2 = (2p + 1) / p^2 with
+    p = x (x + 1), and the asymptotic series at y = x + 4 stops at y^-7.
+    """
+    p = x * (x + 1.0)
+    acc = (2.0 * p + 1.0) / (p * p)
+    p += 4.0 * x + 6.0  # (x + 2)(x + 3)
+    acc += (2.0 * p + 1.0) / (p * p)
+    iy = 1.0 / (x + 4.0)
+    iy2 = iy * iy
+    series = iy2 * (1.0 / 6 - iy2 * (1.0 / 30 - iy2 * (1.0 / 42)))
+    series += 1.0
+    series += 0.5 * iy
+    series *= iy
+    acc += series
+    return np.reciprocal(acc, out=acc)

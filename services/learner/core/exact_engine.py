@@ -59,23 +59,10 @@ class ExactEngine:
     def __init__(self, memberships: Memberships, grid: Grid | None = None):
         self.memberships = memberships
         self.grid = grid or default_grid()
-        x = self.grid.x
-        # Frequency tables: (F, 2, n) weights of yes / no, and (F, n) answer entropies.
-        self._adverbs = {f: i for i, f in enumerate(memberships.adverbs)}
-        m_yes = np.stack([np.clip(memberships.frequency[f](x), 0, 1) for f in self._adverbs])
-        self._freq_w = np.stack([m_yes, 1.0 - m_yes], axis=1)
-        self._freq_h = _binary_entropy(m_yes)
-        # Choice tables on the (u, v) tensor grid: (4, n, n) weights, (n, n) answer entropy.
-        u, v = x[:, None], x[None, :]
-        m = memberships.choice_matrix(np.broadcast_to(u, (x.size, x.size)), (1.0 - u) * v)
-        self._choice_w = np.ascontiguousarray(np.moveaxis(m, -1, 0))
-        total = m.sum(axis=-1, keepdims=True)
-        self._choice_h = entropy_of_probabilities(m / np.where(total > 0, total, 1.0))
-        # One matrix holding [G_either | G_first | G_second | G_neither | G_entropy] side by side.
-        n = x.size
-        self._choice_stack = np.concatenate(
-            [self._choice_w.transpose(1, 0, 2).reshape(n, 4 * n), self._choice_h], axis=1
-        )
+        # Tabulating the memberships is most of an engine's set-up; engines of equal
+        # memberships on one grid share the tables (they are read-only).
+        self._tables = _Tables.of(memberships, self.grid)
+        self._adverbs = self._tables.adverbs
 
     # -- public API -------------------------------------------------------------------
 
@@ -91,20 +78,42 @@ class ExactEngine:
 
         Without `information` the mutual information is reported as 0 for choice queries.
         """
-        with single_blas_thread():
-            return self._evaluate(np.asarray(alpha, dtype=float), queries, fit, information)
+        return self.evaluate_rows([(alpha, queries)], fit=fit, information=information)[0]
 
-    def _evaluate(self, alpha: np.ndarray, queries: list[RowQuery], fit: bool, information: bool):
+    def evaluate_rows(
+        self,
+        rows: list[tuple[np.ndarray, list[RowQuery]]],
+        *,
+        fit: bool = True,
+        information: bool = True,
+    ) -> list[list[QueryEvaluation]]:
+        """evaluate() of several rows, [(alpha (K,), queries)], with one batched fit for all."""
+        with single_blas_thread():
+            moments = []
+            for alpha, queries in rows:
+                alpha = np.asarray(alpha, dtype=float)
+                moments.append((alpha, queries, self._moments(alpha, queries, information)))
+            return _finish(moments, fit)
+
+    def _moments(self, alpha: np.ndarray, queries: list[RowQuery], information: bool):
         freq = [n for n, q in enumerate(queries) if isinstance(q, FrequencyQuery)]
         choice = [n for n, q in enumerate(queries) if isinstance(q, ChoiceQuery)]
         groups = []
+        if not queries:
+            return groups
+        # theta_k ~ Beta(alpha_k, alpha_0 - alpha_k) of every component: the frequency
+        # queries and the first choice of choice queries integrate against the same K Betas.
+        a0 = alpha.sum()
+        marginals = beta_weights(alpha, a0 - alpha, self.grid)
+        narrow = _needs_local_rule(alpha, a0 - alpha, marginals)
         if freq:
-            groups.append((freq, *self._frequency(alpha, [queries[n] for n in freq])))
-        if choice:
             groups.append(
-                (choice, *self._choice(alpha, [queries[n] for n in choice], information))
+                (freq, *self._frequency(alpha, [queries[n] for n in freq], marginals, narrow))
             )
-        return _finish(alpha, queries, groups, fit)
+        if choice:
+            chosen = [queries[n] for n in choice]
+            groups.append((choice, *self._choice(alpha, chosen, marginals, narrow, information)))
+        return groups
 
     def update(self, alpha: np.ndarray, query: RowQuery, answer: str) -> np.ndarray:
         """Posterior alpha' (K,) after `answer` to `query` on the row Dir(alpha)."""
@@ -113,16 +122,20 @@ class ExactEngine:
 
     # -- frequency queries (1-D) --------------------------------------------------------
 
-    def _frequency(self, alpha: np.ndarray, queries: list[FrequencyQuery]):
-        """Moments of frequency queries: z (Q, 2), E[answer entropy] (Q,), targets(z)."""
+    def _frequency(self, alpha: np.ndarray, queries: list[FrequencyQuery],
+                   marginals: BetaWeights, narrow: np.ndarray):
+        """Moments of frequency queries: z (Q, 2), E[answer entropy] (Q,), targets(z).
+
+        marginals: the K components' Beta weights; narrow: (K,) those the grid misses.
+        """
         comp = np.array([q.component for q in queries])
         adv = np.array([self._adverbs[q.adverb] for q in queries])
         a0 = alpha.sum()
-        weights = beta_weights(alpha[comp], a0 - alpha[comp], self.grid)
-        bad = _needs_local_rule(alpha[comp], a0 - alpha[comp], weights)
+        weights = marginals.take(comp)
+        bad = narrow[comp]
         s = weights.stacked()  # (Q, 3, n)
-        moments = np.einsum("qcn,qrn->qrc", s, self._freq_w[adv])  # (Q, 2, 3)
-        e_h = np.einsum("qn,qn->q", weights.mass, self._freq_h[adv])
+        moments = np.einsum("qcn,qrn->qrc", s, self._tables.freq_w[adv])  # (Q, 2, 3)
+        e_h = np.einsum("qn,qn->q", weights.mass, self._tables.freq_h[adv])
         for q in np.flatnonzero(bad):
             x, w = _local_rule(alpha[comp[q]], a0 - alpha[comp[q]])
             fn = self.memberships.frequency[queries[q].adverb]
@@ -137,32 +150,25 @@ class ExactEngine:
 
     # -- choice queries (2-D) -----------------------------------------------------------
 
-    def _choice(self, alpha: np.ndarray, queries: list[ChoiceQuery], information: bool = True):
+    def _choice(self, alpha: np.ndarray, queries: list[ChoiceQuery], marginals: BetaWeights,
+                narrow: np.ndarray, information: bool):
         """Moments of choice queries: z (Q, 4), E[answer entropy] (Q,), targets(z)."""
         first = np.array([q.first for q in queries])
         second = np.array([q.second for q in queries])
         a0 = alpha.sum()
-        n = self.grid.n
         firsts, first_idx = np.unique(first, return_inverse=True)
-        u_w = beta_weights(alpha[firsts], a0 - alpha[firsts], self.grid)
+        u_w = marginals.take(firsts)
         v_w = beta_weights(alpha[second], a0 - alpha[first] - alpha[second], self.grid)
-        # (I*3, n) @ (n, 5n): every first choice's u-moments against every answer table.
-        # Without the information, the entropy table's fifth of the product is skipped.
-        tables = 5 if information else 4
-        stack = self._choice_stack[:, : tables * n]
-        y = (u_w.stacked().reshape(-1, n) @ stack).reshape(firsts.size, 3, tables, n)
-        y = y[first_idx]  # (Q, 3 u-moments, 5 tables, n)
-        sv = v_w.stacked()  # (Q, 3 v-moments, n)
-        w_y = y[:, :, :4]
-        z = np.einsum("qrn,qn->qr", w_y[:, 0], sv[:, 0])
-        e_u = np.einsum("qrn,qn->qr", w_y[:, 1], sv[:, 0])
-        e_1mu = np.einsum("qrn,qn->qr", w_y[:, 2], sv[:, 0])
-        e_v = np.einsum("qrn,qn->qr", w_y[:, 0], sv[:, 1])
-        e_1mv = np.einsum("qrn,qn->qr", w_y[:, 0], sv[:, 2])
-        e_h = np.einsum("qn,qn->q", y[:, 0, 4], sv[:, 0]) if information else np.zeros(len(first))
-        bad = _needs_local_rule(alpha[firsts], a0 - alpha[firsts], u_w)[first_idx] | (
+        # prod[q, v-moment, u-moment, table] = (u-moment of first)^T G_table (v-moment of q).
+        prod = self._tables.choice.contract(u_w.stacked(), first_idx, v_w.stacked(), information)
+        z, e_u, e_1mu = prod[:, 0, 0, :4], prod[:, 0, 1, :4], prod[:, 0, 2, :4]
+        e_v, e_1mv = prod[:, 1, 0, :4], prod[:, 2, 0, :4]
+        e_h = prod[:, 0, 0, 4] if information else np.zeros(len(first))
+        bad = narrow[first] | (
             _needs_local_rule(alpha[second], a0 - alpha[first] - alpha[second], v_w)
         )
+        if bad.any():
+            z, e_u, e_1mu, e_v, e_1mv, e_h = (np.array(m) for m in (z, e_u, e_1mu, e_v, e_1mv, e_h))
         for q in np.flatnonzero(bad):
             i, j = first[q], second[q]
             z[q], e_u[q], e_1mu[q], e_v[q], e_1mv[q], e_h[q] = self._choice_local(
@@ -191,36 +197,131 @@ class ExactEngine:
         )
 
 
-def _finish(alpha, queries, groups, fit) -> list[QueryEvaluation]:
+class _ChoiceTables:
+    """The choice tables G_t(u_k, v_l) (4 answers, then the answer entropy), side by side.
+
+    Every table and every moment vector has one sign (weights >= 0, log-weights <= 0), so
+    the products below never cancel: a tiny p(r|q) keeps its relative precision. (A
+    low-rank factorisation of the tables would be cheaper, but its factors have both signs
+    and lose exactly that.)
+    """
+
+    def __init__(self, tables: np.ndarray):
+        """tables: (T, n, n)."""
+        self.count, self.n = tables.shape[0], tables.shape[-1]
+        # (n, T n): one product gives every u-moment against every table.
+        self.stack = np.ascontiguousarray(tables.transpose(1, 0, 2).reshape(self.n, -1))
+        self.stack.setflags(write=False)
+
+    def contract(
+        self, su: np.ndarray, first_idx: np.ndarray, sv: np.ndarray, information: bool
+    ) -> np.ndarray:
+        """All moment pairs of every query: (Q, 3 v-moments, 3 u-moments, T).
+
+        su: (I, 3, n) u-moments of each distinct first choice; first_idx: (Q,) into them;
+        sv: (Q, 3, n) v-moments of each query. Without information the entropy table
+        (the last) is skipped and its slot is left at 0.
+        """
+        n_first, n = su.shape[0], self.n
+        n_tables = self.count if information else self.count - 1
+        # (3I, n) @ (n, T n): every first choice's u-moments against every table.
+        y = (su.reshape(-1, n) @ self.stack[:, : n_tables * n]).reshape(n_first, 3 * n_tables, n)
+        # Queries grouped by first choice: one (3 Q_i, n) @ (n, 3 T) product per group,
+        # instead of copying a first's products out to each of its queries.
+        order = np.argsort(first_idx, kind="stable")
+        bounds = np.searchsorted(first_idx[order], np.arange(n_first + 1))
+        sv_sorted = sv[order]
+        out = np.zeros((first_idx.size, 3, 3, self.count))
+        for g in range(n_first):
+            lo, hi = bounds[g], bounds[g + 1]
+            if lo < hi:
+                out[lo:hi, :, :, :n_tables] = (sv_sorted[lo:hi] @ y[g].T).reshape(
+                    hi - lo, 3, 3, n_tables)
+        result = np.empty_like(out)
+        result[order] = out
+        return result
+
+
+class _Tables:
+    """Memberships tabulated on a grid: what an ExactEngine computes once.
+
+    freq_w: (F, 2, n) weights of yes / no; freq_h: (F, n) answer entropies;
+    choice: the (4 answers + entropy) tables on the (u, v) tensor grid.
+    """
+
+    _cache: list[tuple[Memberships, Grid, _Tables]] = []
+    _CACHE_SIZE = 8
+
+    def __init__(self, memberships: Memberships, grid: Grid):
+        x = grid.x
+        self.adverbs = {f: i for i, f in enumerate(memberships.adverbs)}
+        m_yes = np.stack([np.clip(memberships.frequency[f](x), 0, 1) for f in self.adverbs])
+        self.freq_w = np.stack([m_yes, 1.0 - m_yes], axis=1)
+        self.freq_h = _binary_entropy(m_yes)
+        u, v = x[:, None], x[None, :]
+        m = memberships.choice_matrix(np.broadcast_to(u, (x.size, x.size)), (1.0 - u) * v)
+        total = m.sum(axis=-1, keepdims=True)
+        h = entropy_of_probabilities(m / np.where(total > 0, total, 1.0))
+        self.choice = _ChoiceTables(np.concatenate([np.moveaxis(m, -1, 0), h[None]]))
+        for arr in (self.freq_w, self.freq_h):
+            arr.setflags(write=False)
+
+    @classmethod
+    def of(cls, memberships: Memberships, grid: Grid) -> _Tables:
+        for mem, g, tables in cls._cache:
+            if g is grid and _same(mem, memberships):
+                return tables
+        tables = cls(memberships, grid)
+        cls._cache = [(memberships, grid, tables), *cls._cache[: cls._CACHE_SIZE - 1]]
+        return tables
+
+
+def _same(a: Memberships, b: Memberships) -> bool:
+    """Equal memberships (callables compare by value when they are dataclasses, else by
+    identity); anything whose comparison fails is taken as different."""
+    try:
+        return bool(a is b or a == b)
+    except Exception:
+        return False
+
+
+def _finish(rows, fit) -> list[list[QueryEvaluation]]:
     """Normalise p(r|q), take the information, and fit every (query, answer) in one batch.
 
-    groups: (indices into queries, z (Q, R), E[answer entropy] (Q,), targets(z) -> (Q, R, K)).
+    rows: [(alpha (K,), queries, groups)], groups: [(indices into queries, z (Q, R),
+    E[answer entropy] (Q,), targets(z) -> (Q, R, K))].
     """
-    results: list[QueryEvaluation | None] = [None] * len(queries)
-    packed = []
-    for idx, z, e_h, targets_of in groups:
-        z = np.maximum(z, 0.0)
-        total = z.sum(axis=1, keepdims=True)
-        prob = z / np.where(total > 0, total, 1.0)
-        mi = np.maximum(entropy_of_probabilities(prob) - e_h, 0.0)
-        possible = z > _TINY
-        t = targets_of(np.where(possible, z, 1.0)) if fit else None
-        packed.append((idx, prob, mi, possible, t))
-    posteriors = {}
-    if fit:
+    packed = []  # (row, group index list, prob, mi, possible, targets)
+    for r, (_, _, groups) in enumerate(rows):
+        for idx, z, e_h, targets_of in groups:
+            z = np.maximum(z, 0.0)
+            total = z.sum(axis=1, keepdims=True)
+            prob = z / np.where(total > 0, total, 1.0)
+            mi = np.maximum(entropy_of_probabilities(prob) - e_h, 0.0)
+            possible = z > _TINY
+            t = targets_of(np.where(possible, z, 1.0)) if fit else None
+            packed.append((r, idx, prob, mi, possible, t))
+    posteriors = []
+    if fit and packed:
         # Impossible answers (z ~ 0) keep the prior: nothing about them can be learned.
-        flat = [t[possible] for _, _, _, possible, t in packed]
-        fitted = _fit_or_prior(np.concatenate(flat), alpha) if flat else None
+        flat = np.concatenate([t[possible] for _, _, _, _, possible, t in packed])
+        priors = np.concatenate([
+            np.broadcast_to(rows[r][0], (int(possible.sum()), t.shape[-1]))
+            for r, _, _, _, possible, t in packed
+        ])
+        fitted = _fit_or_prior(flat, priors)
         start = 0
-        for g, (_, _, _, possible, t) in enumerate(packed):
-            post = np.broadcast_to(alpha, t.shape).copy()
+        for r, _, _, _, possible, t in packed:
+            post = np.broadcast_to(rows[r][0], t.shape).copy()
             count = int(possible.sum())
             post[possible] = fitted[start:start + count]
             start += count
-            posteriors[g] = post
-    for g, (idx, prob, mi, _, _) in enumerate(packed):
+            posteriors.append(post)
+    results: list[list[QueryEvaluation | None]] = [[None] * len(q) for _, q, _ in rows]
+    for g, (r, idx, prob, mi, _, _) in enumerate(packed):
+        queries = rows[r][1]
         for row, n in enumerate(idx):
-            results[n] = QueryEvaluation(
+            results[r][n] = QueryEvaluation(
                 answers=answers_of(queries[n]),
                 probability=prob[row],
                 posterior=posteriors[g][row] if fit else None,
@@ -229,8 +330,9 @@ def _finish(alpha, queries, groups, fit) -> list[QueryEvaluation]:
     return results  # type: ignore[return-value]
 
 
-def _fit_or_prior(targets: np.ndarray, alpha: np.ndarray) -> np.ndarray:
-    """Fit every target; one that no Dirichlet matches keeps the prior (reported by the caller)."""
+def _fit_or_prior(targets: np.ndarray, priors: np.ndarray) -> np.ndarray:
+    """Fit every target (B, K); one that no Dirichlet matches keeps its prior (B, K) (the
+    caller reports it)."""
     try:
         return dirichlet.fit_expected_log(targets)
     except dirichlet.FitError:
@@ -239,7 +341,7 @@ def _fit_or_prior(targets: np.ndarray, alpha: np.ndarray) -> np.ndarray:
             try:
                 out[n] = dirichlet.fit_expected_log(t)
             except dirichlet.FitError:
-                out[n] = alpha
+                out[n] = priors[n]
         return out
 
 
@@ -271,8 +373,5 @@ def _local_rule(a: float, b: float, panels: int = 12, order: int = 10):
     gl = (half * w).ravel()
     log_x, log_1mx = np.log(x), np.log1p(-x)
     mass = gl * np.exp((a - 1) * log_x + (b - 1) * log_1mx - special.betaln(a, b))
-    weights = BetaWeights(
-        mass=mass[None, :], log_x=(mass * log_x)[None, :], log_1mx=(mass * log_1mx)[None, :]
-    )
-    return x, weights
+    return x, BetaWeights(np.stack([mass, mass * log_x, mass * log_1mx])[None])
 

@@ -14,7 +14,7 @@ law x^(a - 1) dominating there: E[log x | x < eps] = log eps - 1/a.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy import special
@@ -35,6 +35,14 @@ class Grid:
     log_x: np.ndarray
     log_1mx: np.ndarray
     eps: float
+    # (n,) log of the GL weights (-inf at the pseudo-nodes, whose weight is 0).
+    log_gl_weight: np.ndarray = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self):
+        with np.errstate(divide="ignore"):
+            log_w = np.log(self.gl_weight)
+        log_w.setflags(write=False)
+        object.__setattr__(self, "log_gl_weight", log_w)
 
     @property
     def n(self) -> int:
@@ -89,15 +97,26 @@ def default_grid() -> Grid:
 class BetaWeights:
     """Quadrature weights of B Beta distributions on a grid of n nodes.
 
+    moments: (B, 3, n), the rows mass, log_x, log_1mx below, side by side.
     mass:    (B, n) with sum_k mass[b, k] g(x_k) ~ E[g(x)].
     log_x:   (B, n) with sum_k log_x[b, k] g(x_k) ~ E[g(x) log x].
     log_1mx: (B, n) with sum_k log_1mx[b, k] g(x_k) ~ E[g(x) log(1 - x)].
     total:   (B,) sum of mass, 1 up to the quadrature error (a health check).
     """
 
-    mass: np.ndarray
-    log_x: np.ndarray
-    log_1mx: np.ndarray
+    moments: np.ndarray
+
+    @property
+    def mass(self) -> np.ndarray:
+        return self.moments[:, 0]
+
+    @property
+    def log_x(self) -> np.ndarray:
+        return self.moments[:, 1]
+
+    @property
+    def log_1mx(self) -> np.ndarray:
+        return self.moments[:, 2]
 
     @property
     def total(self) -> np.ndarray:
@@ -105,29 +124,37 @@ class BetaWeights:
 
     def stacked(self) -> np.ndarray:
         """(B, 3, n): mass, log_x, log_1mx."""
-        return np.stack([self.mass, self.log_x, self.log_1mx], axis=1)
+        return self.moments
+
+    def take(self, index: np.ndarray) -> BetaWeights:
+        """The weights of the Betas at `index` (B',)."""
+        return BetaWeights(self.moments[index])
 
 
 def beta_weights(a: np.ndarray, b: np.ndarray, grid: Grid) -> BetaWeights:
     """Weights of Beta(a, b) on the grid; a, b: (B,) -> BetaWeights of (B, n)."""
-    a = np.asarray(a, dtype=float)[:, None]
-    b = np.asarray(b, dtype=float)[:, None]
-    inner = slice(1, grid.n - 1)
-    log_pdf = (
-        (a - 1.0) * grid.log_x[inner] + (b - 1.0) * grid.log_1mx[inner] - special.betaln(a, b)
-    )
-    mass = np.empty((a.shape[0], grid.n))
-    mass[:, inner] = grid.gl_weight[inner] * np.exp(log_pdf)
+    a = np.asarray(a, dtype=float)
+    b = np.asarray(b, dtype=float)
+    n = grid.n
+    moments = np.empty((a.size, 3, n))
+    mass = moments[:, 0]
+    inner = slice(1, n - 1)
+    # The node weights enter as logs, so one exp gives weight x density.
+    log_mass = np.multiply.outer(a - 1.0, grid.log_x[inner])
+    log_mass += np.multiply.outer(b - 1.0, grid.log_1mx[inner])
+    log_mass += grid.log_gl_weight[inner]
+    log_mass -= special.betaln(a, b)[:, None]
+    np.exp(log_mass, out=mass[:, inner])
     eps = grid.eps
-    m0 = special.betainc(a[:, 0], b[:, 0], eps)
-    m1 = special.betainc(b[:, 0], a[:, 0], eps)
+    m0 = special.betainc(a, b, eps)
+    m1 = special.betainc(b, a, eps)
     mass[:, 0] = m0
     mass[:, -1] = m1
-    log_x = mass * grid.log_x
-    log_1mx = mass * grid.log_1mx
+    np.multiply(mass, grid.log_x, out=moments[:, 1])
+    np.multiply(mass, grid.log_1mx, out=moments[:, 2])
     # Slivers: the density is a power law there; E[log(1 - x)] over [0, eps] is ~ -eps a/(a+1).
-    log_x[:, 0] = m0 * (np.log(eps) - 1.0 / a[:, 0])
-    log_1mx[:, 0] = -m0 * eps * a[:, 0] / (a[:, 0] + 1.0)
-    log_1mx[:, -1] = m1 * (np.log(eps) - 1.0 / b[:, 0])
-    log_x[:, -1] = -m1 * eps * b[:, 0] / (b[:, 0] + 1.0)
-    return BetaWeights(mass=mass, log_x=log_x, log_1mx=log_1mx)
+    moments[:, 1, 0] = m0 * (np.log(eps) - 1.0 / a)
+    moments[:, 2, 0] = -m0 * eps * a / (a + 1.0)
+    moments[:, 2, -1] = m1 * (np.log(eps) - 1.0 / b)
+    moments[:, 1, -1] = -m1 * eps * b / (b + 1.0)
+    return BetaWeights(moments)

@@ -18,7 +18,11 @@ from .engine import PosteriorEngine, QueryEvaluation
 from .model import TaskModel
 from .questions import Question
 
-__all__ = ["Criterion", "PoolScores", "score_pool"]
+__all__ = ["Criterion", "PoolScores", "score_pool", "TIE"]
+
+# Relative width of a tie between scores: far above rounding (~1e-14 here), far below the
+# exact engine's accuracy (~1e-8).
+TIE = 1e-12
 
 
 class Criterion(StrEnum):
@@ -35,38 +39,54 @@ class PoolScores:
     evaluations: list[QueryEvaluation]
 
     def best(self, allowed: np.ndarray | None = None) -> int:
-        """Index of the lowest score (first one on ties), among `allowed` (Q,) if given."""
+        """Index of the lowest score (first one on ties), among `allowed` (Q,) if given.
+
+        Scores within TIE of the lowest are ties: questions that are symmetric under the
+        model score the same up to rounding, and which one rounding favours should not
+        decide what is asked.
+        """
         scores = self.scores if allowed is None else np.where(allowed, self.scores, np.inf)
-        return int(np.argmin(scores))
+        low = float(np.min(scores))
+        if not np.isfinite(low):
+            return int(np.argmin(scores))
+        return int(np.argmax(scores <= low + TIE * max(1.0, abs(low))))
 
 
 def score_pool(
     model: TaskModel, pool: list[Question], engine: PosteriorEngine, criterion: Criterion
 ) -> PoolScores:
-    """Evaluate every question; questions on the same row share one engine call."""
+    """Evaluate every question; questions on the same row share one engine call.
+
+    An engine with `evaluate_rows` (the exact engine) takes all rows in one call and fits
+    every posterior of the pool in one batch.
+    """
     by_row: dict[int | None, list[int]] = defaultdict(list)
     for n, q in enumerate(pool):
         by_row[q.row].append(n)
-    evaluations: list[QueryEvaluation | None] = [None] * len(pool)
-    scores = np.empty(len(pool))
     fit = criterion is Criterion.ENTROPY
-    for row, idx in by_row.items():
-        alpha = model.row(row).copy()
-        results = engine.evaluate(
-            alpha, [pool[n].row_query() for n in idx], fit=fit, information=not fit
-        )
-        if fit:
-            h_prior = dirichlet.entropy(alpha)
-            post = np.concatenate([r.posterior for r in results])
-            h_post = dirichlet.entropy(post)
-            start = 0
-            for n, r in zip(idx, results, strict=True):
-                stop = start + r.probability.size
-                scores[n] = r.probability @ h_post[start:stop] - h_prior
-                start = stop
-        else:
-            for n, r in zip(idx, results, strict=True):
-                scores[n] = -r.mutual_information
+    rows = [(model.row(row).copy(), [pool[n].row_query() for n in idx])
+            for row, idx in by_row.items()]
+    evaluate_rows = getattr(engine, "evaluate_rows", None)
+    if evaluate_rows is not None:
+        per_row = evaluate_rows(rows, fit=fit, information=not fit)
+    else:
+        per_row = [engine.evaluate(alpha, queries, fit=fit, information=not fit)
+                   for alpha, queries in rows]
+    evaluations: list[QueryEvaluation | None] = [None] * len(pool)
+    for idx, results in zip(by_row.values(), per_row, strict=True):
         for n, r in zip(idx, results, strict=True):
             evaluations[n] = r
+    order = [n for idx in by_row.values() for n in idx]
+    if fit:
+        # One entropy call for every prior row and one for every posterior of the pool.
+        h_prior = dirichlet.entropy(np.stack([alpha for alpha, _ in rows]))
+        prior_of = np.concatenate([np.full(len(idx), r) for r, idx in enumerate(by_row.values())])
+        h_post = dirichlet.entropy(np.concatenate([evaluations[n].posterior for n in order]))
+        sizes = np.array([evaluations[n].probability.size for n in order])
+        prob = np.concatenate([evaluations[n].probability for n in order])
+        weighted = np.add.reduceat(prob * h_post, np.concatenate([[0], np.cumsum(sizes)[:-1]]))
+        scores = np.empty(len(pool))
+        scores[order] = weighted - h_prior[prior_of]
+    else:
+        scores = np.array([-evaluations[n].mutual_information for n in range(len(pool))])
     return PoolScores(questions=pool, scores=scores, evaluations=evaluations)  # type: ignore[arg-type]
