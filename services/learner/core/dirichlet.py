@@ -14,6 +14,7 @@ __all__ = [
     "expected_log",
     "fit_expected_log",
     "sample",
+    "sample_components",
     "sample_log",
     "kl_categorical",
     "trigamma",
@@ -73,27 +74,41 @@ def sample_log(alpha: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarra
 def sample(alpha: np.ndarray, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
     """n samples of theta ~ Dir(alpha) and of log theta; shape (K,) -> (n, K), (n, K).
 
+    The transposed views of sample_components (same draws).
+    """
+    theta, log_theta = sample_components(alpha, n, rng)
+    return theta.T, log_theta.T
+
+
+def sample_components(
+    alpha: np.ndarray, n: int, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
+    """n samples of theta ~ Dir(alpha) and of log theta, component-major: (K,) -> (K, n) x 2.
+
     Sampling in log space: numpy's Dirichlet returns exact zeros when alpha is small, and
     log 0 would poison every weighted mean. Gamma(a) for a < 1 is drawn as
-    Gamma(a + 1) * U^(1/a) (Marsaglia-Tsang boost), kept as logs.
+    Gamma(a + 1) * U^(1/a) (Marsaglia-Tsang boost), kept as logs. Each component's gammas
+    are drawn with a scalar shape, which numpy does faster than with a broadcast array.
     """
     alpha = np.asarray(alpha, dtype=float)
     if alpha.ndim != 1 or np.any(alpha <= 0) or not np.all(np.isfinite(alpha)):
         raise ValueError(f"alpha must be a finite positive vector, got {alpha!r}")
     boosted = alpha < 1.0
+    g = np.empty((alpha.size, n))
+    for k, a in enumerate(alpha):
+        rng.standard_gamma(a + 1.0 if boosted[k] else a, size=n, out=g[k])
     if not boosted.any():
         # Gamma(a >= 1) draws are far from underflow: normalise directly.
-        g = rng.standard_gamma(alpha, size=(n, alpha.size))
-        g /= g.sum(axis=1, keepdims=True)
+        g /= g.sum(axis=0)
         return g, np.log(g)
-    log_g = np.log(rng.standard_gamma(np.where(boosted, alpha + 1.0, alpha), size=(n, alpha.size)))
-    u = rng.random(size=(n, int(boosted.sum())))
+    log_g = np.log(g, out=g)
+    u = rng.random(size=(int(boosted.sum()), n))
     # log U / a; U == 0 has probability ~2^-53, the clip keeps it finite.
-    log_g[:, boosted] += np.log(np.maximum(u, np.finfo(float).tiny)) / alpha[boosted]
-    # Normalise in log space; the row maximum keeps exp() from underflowing.
-    log_g -= log_g.max(axis=1, keepdims=True)
+    log_g[boosted] += np.log(np.maximum(u, np.finfo(float).tiny)) / alpha[boosted, None]
+    # Normalise in log space; the column maximum keeps exp() from underflowing.
+    log_g -= log_g.max(axis=0)
     theta = np.exp(log_g)
-    total = theta.sum(axis=1, keepdims=True)
+    total = theta.sum(axis=0)
     theta /= total
     log_g -= np.log(total)
     return theta, log_g

@@ -36,9 +36,15 @@ DEFAULT_ADVERBS = ("never", "sometimes", "always")
 
 def _logistic(z: np.ndarray) -> np.ndarray:
     """1 / (1 + exp(-z)); twice as fast as scipy's expit, and exp overflow gives exactly 0."""
-    z = np.asarray(z, dtype=float)
+    return _logistic_affine(z, 1.0, 0.0)
+
+
+def _logistic_affine(p: np.ndarray, scale: float, offset: float) -> np.ndarray:
+    """1 / (1 + exp(-(scale p + offset))), in one buffer (no temporaries)."""
+    p = np.asarray(p, dtype=float)
+    e = np.multiply(p, -scale, out=np.empty_like(p))  # a real array even for 0-d input
+    e -= offset
     with np.errstate(over="ignore"):
-        e = np.negative(z, out=np.empty_like(z))  # a real array even for 0-d input
         np.exp(e, out=e)
     e += 1.0
     return np.reciprocal(e, out=e)
@@ -52,7 +58,7 @@ class Rising:
     width: float
 
     def __call__(self, p: np.ndarray) -> np.ndarray:
-        return _logistic((np.asarray(p, dtype=float) - self.center) / self.width)
+        return _logistic_affine(p, 1.0 / self.width, -self.center / self.width)
 
 
 @dataclass(frozen=True)
@@ -63,7 +69,7 @@ class Falling:
     width: float
 
     def __call__(self, p: np.ndarray) -> np.ndarray:
-        return _logistic((self.center - np.asarray(p, dtype=float)) / self.width)
+        return _logistic_affine(p, -1.0 / self.width, self.center / self.width)
 
 
 @dataclass(frozen=True)

@@ -26,12 +26,12 @@ from .engine import (
     answers_of,
     entropy_of_probabilities,
 )
-from .memberships import Memberships, Remainder
+from .memberships import Falling, Memberships, Remainder, Rising
 
 __all__ = ["MonteCarloEngine"]
 
 # Samples per chunk: one chunk's weights for a whole pool stay in the CPU cache.
-_CHUNK = 2048
+_CHUNK = 4096
 
 def _binary_entropy(m: np.ndarray) -> np.ndarray:
     return -(special.xlogy(m, m) + special.xlogy(1.0 - m, 1.0 - m))
@@ -111,7 +111,7 @@ class MonteCarloEngine:
     def _moments(self, alpha, layout: _Layout, fit: bool, information: bool) -> _Moments:
         """Draw the row's samples (split over threads) and accumulate the weighted moments."""
         if self.threads == 1:
-            samples = dirichlet.sample(alpha, self.n_samples, self.rng)
+            samples = dirichlet.sample_components(alpha, self.n_samples, self.rng)
             # The products here are small: BLAS threads cost more than they bring.
             with single_blas_thread():
                 return _accumulate(self.memberships, layout, *samples, fit, information)
@@ -120,7 +120,7 @@ class MonteCarloEngine:
         streams = self.rng.spawn(self.threads)
 
         def work(n: int, rng: np.random.Generator) -> _Moments:
-            samples = dirichlet.sample(alpha, int(n), rng)
+            samples = dirichlet.sample_components(alpha, int(n), rng)
             return _accumulate(self.memberships, layout, *samples, fit, information)
 
         # Our threads share the cores; BLAS threads on top would only contend with them.
@@ -259,19 +259,18 @@ def _accumulate(
     fit: bool,
     information: bool,
 ) -> _Moments:
-    """Moments of every answer over samples theta (N, K), a cache-sized chunk at a time."""
-    n, k = theta.shape
+    """Moments of every answer over samples theta (K, N), a cache-sized chunk at a time."""
+    k, n = theta.shape
     product = memberships.present is not None and len(layout.queries) > 1
     raw = _RawSums.zeros(layout, k, product)
-    lt1 = np.ones((min(n, _CHUNK), k + 1))
+    # log theta and a row of ones: one product gives weighted log-sums and sums.
+    lt1 = np.ones((k + 1, min(n, _CHUNK)))
     for start in range(0, n, _CHUNK):
         stop = min(start + _CHUNK, n)
         c = stop - start
-        # log theta and a column of ones: one product gives weighted log-sums and sums.
-        lt1[:c, :k] = log_theta[start:stop]
+        lt1[:k, :c] = log_theta[:, start:stop]
         # Components as rows, so gathering a query's component is a contiguous copy.
-        raw.add(memberships, layout, np.ascontiguousarray(theta[start:stop].T), lt1[:c],
-                product, information)
+        raw.add(memberships, layout, theta[:, start:stop], lt1[:, :c].T, product, information)
     raw.n = n
     return raw.assemble(layout, product)
 
@@ -314,13 +313,15 @@ class _RawSums:
     def add(self, memberships, layout, theta_t, lt1, product, information) -> None:
         self.total += lt1.sum(axis=0)
         if layout.freq:
-            # Only the components asked about: (F, C, chunk).
+            # Only the components asked about: (F, C, chunk), every (adverb, component)
+            # pair summed and the asked ones picked from the sums, not from the samples.
             m = _frequency_memberships(memberships, layout.adverbs, theta_t[layout.components])
-            y = m[layout.adverb, layout.component_slot]
-            self.fy += y @ lt1
-            self.y2 += np.einsum("qc,qc->q", y, y)
+            m = m.reshape(-1, m.shape[-1])
+            pick = layout.adverb * layout.components.size + layout.component_slot
+            self.fy += (m @ lt1)[pick]
+            self.y2 += np.einsum("qc,qc->q", m, m)[pick]
             if information:
-                self.hy += _binary_entropy(y).sum(axis=1)
+                self.hy += _binary_entropy(m).sum(axis=1)[pick]
         if not layout.choice:
             return
         if product:
@@ -390,17 +391,22 @@ class _RawSums:
 
 def _frequency_memberships(memberships: Memberships, adverbs: list[str], theta: np.ndarray):
     """(F, K, chunk) clipped M_f(theta) for the adverbs; a Remainder reuses the others."""
-    out: dict[str, np.ndarray] = {}
+    out = np.empty((len(adverbs), *theta.shape))
+    done: dict[str, np.ndarray] = {}
     names = {id(fn): f for f, fn in memberships.frequency.items()}
 
     def value(f: str) -> np.ndarray:
-        if f not in out:
+        if f not in done:
             fn = memberships.frequency[f]
             others = [names.get(id(o)) for o in fn.others] if isinstance(fn, Remainder) else None
             if others is not None and None not in others:
-                out[f] = np.clip(1.0 - sum(value(o) for o in others), 0.0, 1.0)
+                done[f] = np.clip(1.0 - sum(value(o) for o in others), 0.0, 1.0)
+            elif isinstance(fn, Rising | Falling):
+                done[f] = fn(theta)  # a logistic: in [0, 1] already
             else:
-                out[f] = np.clip(fn(theta), 0.0, 1.0)
-        return out[f]
+                done[f] = np.clip(fn(theta), 0.0, 1.0)
+        return done[f]
 
-    return np.stack([value(f) for f in adverbs])
+    for n, f in enumerate(adverbs):
+        out[n] = value(f)
+    return out
