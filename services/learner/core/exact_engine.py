@@ -198,7 +198,7 @@ class ExactEngine:
 
 
 class _ChoiceTables:
-    """The choice tables G_t(u_k, v_l) (4 answers, then the answer entropy), side by side.
+    """The choice tables G_t(u_k, v_l) (4 answers, then the answer entropy) and their products.
 
     Every table and every moment vector has one sign (weights >= 0, log-weights <= 0), so
     the products below never cancel: a tiny p(r|q) keeps its relative precision. (A
@@ -206,12 +206,14 @@ class _ChoiceTables:
     and lose exactly that.)
     """
 
-    def __init__(self, tables: np.ndarray):
-        """tables: (T, n, n)."""
-        self.count, self.n = tables.shape[0], tables.shape[-1]
-        # (n, T n): one product gives every u-moment against every table.
-        self.stack = np.ascontiguousarray(tables.transpose(1, 0, 2).reshape(self.n, -1))
-        self.stack.setflags(write=False)
+    count = 5  # either, first, second, neither, answer entropy
+
+    def u_products(self, su: np.ndarray, information: bool) -> np.ndarray:
+        """(I, 3, T, n): each first choice's u-moments su (I, 3, n) times each table.
+
+        Without information the entropy table's slot is 0.
+        """
+        raise NotImplementedError
 
     def contract(
         self, su: np.ndarray, first_idx: np.ndarray, sv: np.ndarray, information: bool
@@ -219,27 +221,81 @@ class _ChoiceTables:
         """All moment pairs of every query: (Q, 3 v-moments, 3 u-moments, T).
 
         su: (I, 3, n) u-moments of each distinct first choice; first_idx: (Q,) into them;
-        sv: (Q, 3, n) v-moments of each query. Without information the entropy table
-        (the last) is skipped and its slot is left at 0.
+        sv: (Q, 3, n) v-moments of each query.
         """
-        n_first, n = su.shape[0], self.n
-        n_tables = self.count if information else self.count - 1
-        # (3I, n) @ (n, T n): every first choice's u-moments against every table.
-        y = (su.reshape(-1, n) @ self.stack[:, : n_tables * n]).reshape(n_first, 3 * n_tables, n)
+        n_first, n = su.shape[0], su.shape[-1]
+        y = self.u_products(su, information).reshape(n_first, 3 * self.count, n)
         # Queries grouped by first choice: one (3 Q_i, n) @ (n, 3 T) product per group,
         # instead of copying a first's products out to each of its queries.
         order = np.argsort(first_idx, kind="stable")
         bounds = np.searchsorted(first_idx[order], np.arange(n_first + 1))
         sv_sorted = sv[order]
-        out = np.zeros((first_idx.size, 3, 3, self.count))
+        out = np.empty((first_idx.size, 3, 3 * self.count))
         for g in range(n_first):
             lo, hi = bounds[g], bounds[g + 1]
             if lo < hi:
-                out[lo:hi, :, :, :n_tables] = (sv_sorted[lo:hi] @ y[g].T).reshape(
-                    hi - lo, 3, 3, n_tables)
+                np.matmul(sv_sorted[lo:hi], y[g].T, out=out[lo:hi])
         result = np.empty_like(out)
         result[order] = out
-        return result
+        return result.reshape(first_idx.size, 3, 3, self.count)
+
+
+class _GeneralChoiceTables(_ChoiceTables):
+    """Any choice memberships: the five (n, n) tables side by side, (n, 5 n)."""
+
+    def __init__(self, memberships: Memberships, x: np.ndarray):
+        u, v = x[:, None], x[None, :]
+        m = memberships.choice_matrix(np.broadcast_to(u, (x.size, x.size)), (1.0 - u) * v)
+        total = m.sum(axis=-1, keepdims=True)
+        h = entropy_of_probabilities(m / np.where(total > 0, total, 1.0))
+        tables = np.concatenate([np.moveaxis(m, -1, 0), h[None]])  # (5, n, n)
+        self.n = x.size
+        self.stack = np.ascontiguousarray(tables.transpose(1, 0, 2).reshape(self.n, -1))
+        self.stack.setflags(write=False)
+
+    def u_products(self, su: np.ndarray, information: bool) -> np.ndarray:
+        n_first, n = su.shape[0], self.n
+        n_tables = self.count if information else self.count - 1
+        y = np.zeros((n_first, 3, self.count, n))
+        y[:, :, :n_tables] = (su.reshape(-1, n) @ self.stack[:, : n_tables * n]).reshape(
+            n_first, 3, n_tables, n)
+        return y
+
+
+class _ProductChoiceTables(_ChoiceTables):
+    """The product form M_r = A(theta_first) B(theta_second), A, B in {H, L = 1 - H}.
+
+    With theta_first = u and theta_second = (1 - u) v, the u-factor moves to the moments:
+    G_either = diag(H(u)) H2, first = diag(H(u)) L2, second = diag(L(u)) H2, neither =
+    diag(L(u)) L2, with H2 = H((1 - u) v). Two tables instead of four: half the memory
+    streamed per product, the same flops. Given theta the answer is two independent
+    "present?" judgements, so the answer entropy is hb(H(u)) + hb(H2).
+    """
+
+    def __init__(self, memberships: Memberships, x: np.ndarray):
+        present = memberships.present
+        self.n = x.size
+        self.h_u = np.clip(present(x), 0.0, 1.0)
+        self.l_u = 1.0 - self.h_u
+        h2 = np.clip(present((1.0 - x[:, None]) * x[None, :]), 0.0, 1.0)
+        self.stack = np.ascontiguousarray(np.concatenate([h2, 1.0 - h2], axis=1))  # (n, 2n)
+        self.hb_u = _binary_entropy(self.h_u)
+        self.hb2 = _binary_entropy(h2)
+        for arr in (self.h_u, self.l_u, self.stack, self.hb_u, self.hb2):
+            arr.setflags(write=False)
+
+    def u_products(self, su: np.ndarray, information: bool) -> np.ndarray:
+        n_first, n = su.shape[0], self.n
+        lhs = np.concatenate([su * self.h_u, su * self.l_u], axis=1)  # (I, 6, n)
+        p = (lhs.reshape(-1, n) @ self.stack).reshape(n_first, 2, 3, 2, n)
+        y = np.empty((n_first, 3, self.count, n))
+        y[:, :, :4] = p.transpose(0, 2, 1, 3, 4).reshape(n_first, 3, 4, n)
+        y[:, :, 4] = 0.0
+        if information:
+            mass = su[:, 0]
+            y[:, 0, 4] = mass @ self.hb2
+            y[:, 0, 4] += (mass @ self.hb_u)[:, None]
+        return y
 
 
 class _Tables:
@@ -258,11 +314,10 @@ class _Tables:
         m_yes = np.stack([np.clip(memberships.frequency[f](x), 0, 1) for f in self.adverbs])
         self.freq_w = np.stack([m_yes, 1.0 - m_yes], axis=1)
         self.freq_h = _binary_entropy(m_yes)
-        u, v = x[:, None], x[None, :]
-        m = memberships.choice_matrix(np.broadcast_to(u, (x.size, x.size)), (1.0 - u) * v)
-        total = m.sum(axis=-1, keepdims=True)
-        h = entropy_of_probabilities(m / np.where(total > 0, total, 1.0))
-        self.choice = _ChoiceTables(np.concatenate([np.moveaxis(m, -1, 0), h[None]]))
+        self.choice = (
+            _ProductChoiceTables(memberships, x) if memberships.present is not None
+            else _GeneralChoiceTables(memberships, x)
+        )
         for arr in (self.freq_w, self.freq_h):
             arr.setflags(write=False)
 
