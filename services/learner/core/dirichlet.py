@@ -213,7 +213,7 @@ def _newton(t: np.ndarray, a: np.ndarray, tol: float, max_iter: int) -> np.ndarr
         g += special.digamma(a0)
         w = _newton_weight(a)
         b = np.einsum("bk,bk->b", g, w)[:, None] / (w.sum(axis=1, keepdims=True)
-                                                   - 1.0 / trigamma(a0))
+                                                   - _newton_weight(a0))
         g -= b
         g *= w  # now the step
         new = a + g

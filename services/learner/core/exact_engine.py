@@ -117,7 +117,7 @@ class ExactEngine:
 
     def update(self, alpha: np.ndarray, query: RowQuery, answer: str) -> np.ndarray:
         """Posterior alpha' (K,) after `answer` to `query` on the row Dir(alpha)."""
-        result = self.evaluate(alpha, [query])[0]
+        result = self.evaluate(alpha, [query], information=False)[0]
         return result.posterior[result.answer_index(answer)]
 
     # -- frequency queries (1-D) --------------------------------------------------------
@@ -360,11 +360,9 @@ def _finish(rows, fit) -> list[list[QueryEvaluation]]:
     if fit and packed:
         # Impossible answers (z ~ 0) keep the prior: nothing about them can be learned.
         flat = np.concatenate([t[possible] for _, _, _, _, possible, t in packed])
-        priors = np.concatenate([
-            np.broadcast_to(rows[r][0], (int(possible.sum()), t.shape[-1]))
-            for r, _, _, _, possible, t in packed
-        ])
-        fitted = _fit_or_prior(flat, priors)
+        prior_row = np.concatenate(
+            [np.full(int(possible.sum()), r) for r, _, _, _, possible, _ in packed])
+        fitted = _fit_or_prior(flat, lambda n: rows[prior_row[n]][0])
         start = 0
         for r, _, _, _, possible, t in packed:
             post = np.broadcast_to(rows[r][0], t.shape).copy()
@@ -385,9 +383,9 @@ def _finish(rows, fit) -> list[list[QueryEvaluation]]:
     return results  # type: ignore[return-value]
 
 
-def _fit_or_prior(targets: np.ndarray, priors: np.ndarray) -> np.ndarray:
-    """Fit every target (B, K); one that no Dirichlet matches keeps its prior (B, K) (the
-    caller reports it)."""
+def _fit_or_prior(targets: np.ndarray, prior_of) -> np.ndarray:
+    """Fit every target (B, K); one that no Dirichlet matches keeps its prior, prior_of(n)
+    (K,) (the caller reports it)."""
     try:
         return dirichlet.fit_expected_log(targets)
     except dirichlet.FitError:
@@ -396,7 +394,7 @@ def _fit_or_prior(targets: np.ndarray, priors: np.ndarray) -> np.ndarray:
             try:
                 out[n] = dirichlet.fit_expected_log(t)
             except dirichlet.FitError:
-                out[n] = priors[n]
+                out[n] = prior_of(n)
         return out
 
 
