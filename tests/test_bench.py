@@ -35,6 +35,8 @@ def test_small_run_writes_json_and_plot(tmp_path, capsys):
     assert len(record["selection_ms.literal.9.runs"]) == 1
     e9 = [record[f"selection_ms.exact.9.{s}"] for s in ("min", "median", "p90")]
     assert e9 == sorted(e9)
+    cpu = record["selection_ms.exact.9.cpu_median"]
+    assert isinstance(cpu, float) and math.isfinite(cpu) and cpu > 0
     meta = record["meta"]
     assert meta["N"] == 2000 and meta["criterion"] == "entropy"
     assert meta["repeats"] == {"literal": 1, "montecarlo": 2, "exact": 2}

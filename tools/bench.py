@@ -24,13 +24,17 @@ Generator, seeded from (seed, 1).
 
 Each measurement: the engine is built first (the exact engine tabulates its memberships in its
 constructor; that set-up is not part of a selection and is not timed, but its duration is
-recorded in the metadata), then one warm-up call (not timed), then --repeats timed calls, each
-timed with time.perf_counter with the garbage collector paused (as timeit does). Reported: the
-median, the minimum and the 90th percentile (linear interpolation), in milliseconds.
+recorded in the metadata; engines of equal memberships share the tables, so after the first
+it is near 0), then one warm-up call (not timed), then --repeats timed calls, each timed with
+time.perf_counter with the garbage collector paused (as timeit does). Reported: the median,
+the minimum and the 90th percentile (linear interpolation), in milliseconds, and the median
+CPU time of the process over a call (time.process_time, all threads): on a shared machine it
+moves less with other processes' load than the wall time.
 
 Written to --out: bench.json, with flat keys `selection_ms.<engine>.<K>.median` / `.min` / `.p90`
-/ `.runs` (the list of every timed call, ms) and `pool_size.<K>`, plus a "meta" object (date,
-versions, CPUs, load average, N, criterion, repeats, seed); and selection_growth.png, the median
+/ `.cpu_median` / `.runs` (the list of every timed call, ms) and `pool_size.<K>`, plus a "meta"
+object (date, versions, CPUs, load average, N, criterion, repeats, seed); and
+selection_growth.png, the median
 selection time against K (log scale) for the exact engine, with the K = 9 medians of the other
 engines as markers. Both files are written atomically (a temporary file, then os.replace).
 
@@ -213,13 +217,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 @dataclass(frozen=True)
 class Measurement:
-    """Timed selections of one engine at one K; runs_ms (repeats,) in milliseconds."""
+    """Timed selections of one engine at one K; runs_ms, cpu_ms (repeats,) in milliseconds.
+
+    cpu_ms is the process's CPU time over each call (all its threads): on a shared machine
+    it moves less with other processes' load than the wall time does.
+    """
 
     engine: str
     k: int
     pool_size: int
     runs_ms: np.ndarray
     setup_ms: float
+    cpu_ms: np.ndarray
 
     @property
     def median(self) -> float:
@@ -232,6 +241,10 @@ class Measurement:
     @property
     def p90(self) -> float:
         return float(np.percentile(self.runs_ms, 90))
+
+    @property
+    def cpu_median(self) -> float:
+        return float(np.median(self.cpu_ms))
 
 
 def bench_model(k: int, seed: int) -> tuple[Task, TaskModel]:
@@ -304,14 +317,16 @@ def measure(
     score_pool(model, pool, engine, config.criterion)
     tick()
     runs = np.empty(config.repeats[engine_name])
+    cpu = np.empty_like(runs)
     gc.collect()
     for n in range(runs.size):
         with _gc_paused():
-            t0 = time.perf_counter()
+            c0, t0 = time.process_time(), time.perf_counter()
             score_pool(model, pool, engine, config.criterion)
             runs[n] = time.perf_counter() - t0
+            cpu[n] = time.process_time() - c0
         tick()
-    return Measurement(engine_name, k, len(pool), runs * 1e3, setup_ms)
+    return Measurement(engine_name, k, len(pool), runs * 1e3, setup_ms, cpu * 1e3)
 
 
 class _Progress(TerminalBar):
@@ -381,30 +396,31 @@ def render_table(results: list[Measurement], config: BenchConfig):
     table = Table(
         title=f"One question selection, milliseconds ({config.criterion.value};"
               f" N = {config.n_samples:,})",
-        caption="x lit / x mc: speed-up over the K = 9 median of literal / montecarlo.\n"
+        caption="cpu: median CPU time of the process (all threads) per selection.\n"
+                "x lit / x mc: speed-up over the K = 9 median of literal / montecarlo.\n"
                 f"paper: Racca & Kyrki's {PAPER_MS / 1e3:.1f} +- {PAPER_SD_MS / 1e3:.1f} s"
                 f" for {PAPER_QUERIES} queries (Matlab, i7 laptop), not measured here.",
         box=box.SIMPLE_HEAD,
     )
     table.add_column("engine")
-    for name in ("K", "pool", "median", "min", "p90", "per q", "x lit", "x mc"):
+    for name in ("K", "pool", "median", "min", "p90", "cpu", "per q", "x lit", "x mc"):
         table.add_column(name, justify="right")
     headline = [m for m in results if m.k == HEADLINE_K]
     growth = sorted((m for m in results if m.k != HEADLINE_K), key=lambda m: (m.engine, m.k))
     for m in headline:
         table.add_row(
             m.engine, str(m.k), str(m.pool_size), _ms(m.median), _ms(m.min), _ms(m.p90),
-            _ms(m.median / m.pool_size), _speedup(literal, m.median),
+            _ms(m.cpu_median), _ms(m.median / m.pool_size), _speedup(literal, m.median),
             _speedup(montecarlo, m.median),
         )
     table.add_row(
         "paper", str(HEADLINE_K), str(PAPER_QUERIES), f"{PAPER_MS:.0f}+-{PAPER_SD_MS:.0f}", "-",
-        "-", _ms(PAPER_MS / PAPER_QUERIES), _speedup(literal, PAPER_MS),
+        "-", "-", _ms(PAPER_MS / PAPER_QUERIES), _speedup(literal, PAPER_MS),
         _speedup(montecarlo, PAPER_MS), style="dim", end_section=bool(growth),
     )
     for m in growth:
         table.add_row(m.engine, str(m.k), str(m.pool_size), _ms(m.median), _ms(m.min),
-                      _ms(m.p90), _ms(m.median / m.pool_size), "-", "-")
+                      _ms(m.p90), _ms(m.cpu_median), _ms(m.median / m.pool_size), "-", "-")
     return table
 
 
@@ -428,6 +444,7 @@ def bench_record(
         record[f"{key}.min"] = m.min
         record[f"{key}.p90"] = m.p90
         record[f"{key}.runs"] = [float(x) for x in m.runs_ms]
+        record[f"{key}.cpu_median"] = m.cpu_median
         record[f"pool_size.{m.k}"] = m.pool_size
     try:
         usable_cpus = len(os.sched_getaffinity(0))
