@@ -89,30 +89,37 @@ class ExactEngine:
     ) -> list[list[QueryEvaluation]]:
         """evaluate() of several rows, [(alpha (K,), queries)], with one batched fit for all."""
         with single_blas_thread():
-            moments = []
-            for alpha, queries in rows:
-                alpha = np.asarray(alpha, dtype=float)
-                moments.append((alpha, queries, self._moments(alpha, queries, information)))
+            plans = [_RowPlan(np.asarray(alpha, dtype=float), queries) for alpha, queries in rows]
+            # Every Beta of every row in one call: each row's K marginals
+            # theta_k ~ Beta(alpha_k, alpha_0 - alpha_k), which the frequency queries and the
+            # first choices integrate against, then its choice queries' v-Betas.
+            a = np.concatenate([x for p in plans for x in p.beta_a])
+            b = np.concatenate([x for p in plans for x in p.beta_b])
+            weights = beta_weights(a, b, self.grid)
+            narrow = _needs_local_rule(a, b, weights)
+            moments, start = [], 0
+            for plan in plans:
+                k, n_choice = plan.alpha.size, plan.second.size
+                marginal = slice(start, start + k)
+                v = slice(start + k, start + k + n_choice)
+                start += k + n_choice
+                groups = self._moments(plan, BetaWeights(weights.moments[marginal]),
+                                       narrow[marginal], BetaWeights(weights.moments[v]),
+                                       narrow[v], information)
+                moments.append((plan.alpha, plan.queries, groups))
             return _finish(moments, fit)
 
-    def _moments(self, alpha: np.ndarray, queries: list[RowQuery], information: bool):
-        freq = [n for n, q in enumerate(queries) if isinstance(q, FrequencyQuery)]
-        choice = [n for n, q in enumerate(queries) if isinstance(q, ChoiceQuery)]
+    def _moments(self, plan: _RowPlan, marginals: BetaWeights, narrow: np.ndarray,
+                 v_w: BetaWeights, v_narrow: np.ndarray, information: bool):
         groups = []
-        if not queries:
-            return groups
-        # theta_k ~ Beta(alpha_k, alpha_0 - alpha_k) of every component: the frequency
-        # queries and the first choice of choice queries integrate against the same K Betas.
-        a0 = alpha.sum()
-        marginals = beta_weights(alpha, a0 - alpha, self.grid)
-        narrow = _needs_local_rule(alpha, a0 - alpha, marginals)
-        if freq:
-            groups.append(
-                (freq, *self._frequency(alpha, [queries[n] for n in freq], marginals, narrow))
-            )
-        if choice:
-            chosen = [queries[n] for n in choice]
-            groups.append((choice, *self._choice(alpha, chosen, marginals, narrow, information)))
+        queries = plan.queries
+        if plan.freq:
+            groups.append((plan.freq, *self._frequency(
+                plan.alpha, [queries[n] for n in plan.freq], marginals, narrow)))
+        if plan.choice:
+            groups.append((plan.choice, *self._choice(
+                plan.alpha, plan.first, plan.second, marginals, narrow, v_w, v_narrow,
+                information)))
         return groups
 
     def update(self, alpha: np.ndarray, query: RowQuery, answer: str) -> np.ndarray:
@@ -150,23 +157,20 @@ class ExactEngine:
 
     # -- choice queries (2-D) -----------------------------------------------------------
 
-    def _choice(self, alpha: np.ndarray, queries: list[ChoiceQuery], marginals: BetaWeights,
-                narrow: np.ndarray, information: bool):
-        """Moments of choice queries: z (Q, 4), E[answer entropy] (Q,), targets(z)."""
-        first = np.array([q.first for q in queries])
-        second = np.array([q.second for q in queries])
+    def _choice(self, alpha: np.ndarray, first: np.ndarray, second: np.ndarray,
+                marginals: BetaWeights, narrow: np.ndarray, v_w: BetaWeights,
+                v_narrow: np.ndarray, information: bool):
+        """Moments of choice queries (first, second: (Q,)): z (Q, 4), E[answer entropy] (Q,),
+        targets(z). v_w, v_narrow: the queries' v-Betas and those the grid misses."""
         a0 = alpha.sum()
         firsts, first_idx = np.unique(first, return_inverse=True)
         u_w = marginals.take(firsts)
-        v_w = beta_weights(alpha[second], a0 - alpha[first] - alpha[second], self.grid)
         # prod[q, v-moment, u-moment, table] = (u-moment of first)^T G_table (v-moment of q).
         prod = self._tables.choice.contract(u_w.stacked(), first_idx, v_w.stacked(), information)
         z, e_u, e_1mu = prod[:, 0, 0, :4], prod[:, 0, 1, :4], prod[:, 0, 2, :4]
         e_v, e_1mv = prod[:, 1, 0, :4], prod[:, 2, 0, :4]
         e_h = prod[:, 0, 0, 4] if information else np.zeros(len(first))
-        bad = narrow[first] | (
-            _needs_local_rule(alpha[second], a0 - alpha[first] - alpha[second], v_w)
-        )
+        bad = narrow[first] | v_narrow
         if bad.any():
             z, e_u, e_1mu, e_v, e_1mv, e_h = (np.array(m) for m in (z, e_u, e_1mu, e_v, e_1mv, e_h))
         for q in np.flatnonzero(bad):
@@ -195,6 +199,25 @@ class ExactEngine:
             y[0] @ sv[0], y[1] @ sv[0], y[2] @ sv[0], y[0] @ sv[1], y[0] @ sv[2],
             su[0] @ h @ sv[0],
         )
+
+
+class _RowPlan:
+    """One row's queries sorted into frequency and choice queries, and the Betas they need.
+
+    beta_a, beta_b: the row's K marginals, then one v-Beta per choice query,
+    v = theta_second / (1 - theta_first) ~ Beta(alpha_second, alpha_0 - alpha_first -
+    alpha_second).
+    """
+
+    def __init__(self, alpha: np.ndarray, queries: list[RowQuery]):
+        self.alpha, self.queries = alpha, queries
+        self.freq = [n for n, q in enumerate(queries) if isinstance(q, FrequencyQuery)]
+        self.choice = [n for n, q in enumerate(queries) if isinstance(q, ChoiceQuery)]
+        self.first = np.array([queries[n].first for n in self.choice], dtype=int)
+        self.second = np.array([queries[n].second for n in self.choice], dtype=int)
+        a0 = alpha.sum()
+        self.beta_a = (alpha, alpha[self.second])
+        self.beta_b = (a0 - alpha, a0 - alpha[self.first] - alpha[self.second])
 
 
 class _ChoiceTables:
