@@ -437,3 +437,35 @@ def test_expected_log_targets_are_those_of_the_prior_for_a_flat_membership():
         for post in res.posterior:
             np.testing.assert_allclose(post, alpha, rtol=1e-6)
         assert res.mutual_information == pytest.approx(0.0, abs=1e-6)
+
+
+# -- engines share their tables; several rows in one call ---------------------------------
+
+
+def test_engines_of_equal_memberships_share_tables_and_results():
+    a, b = ExactEngine(Memberships.default()), ExactEngine(Memberships.default())
+    assert a._tables is b._tables
+    other = ExactEngine(Memberships.default(present_center=0.2))
+    assert other._tables is not a._tables
+    alpha = np.array([0.5, 2.0, 4.0, 1.0])
+    queries = _all_queries(4)
+    for q, x, y, z in zip(queries, a.evaluate(alpha, queries), b.evaluate(alpha, queries),
+                          other.evaluate(alpha, queries), strict=True):
+        np.testing.assert_array_equal(x.posterior, y.posterior)
+        # Choice answers depend on "present" (H), frequency answers do not.
+        assert np.array_equal(x.probability, z.probability) != isinstance(q, ChoiceQuery)
+
+
+def test_several_rows_in_one_call_match_one_row_at_a_time(exact):
+    rows = [(np.array([1.0, 3.0, 2.0, 1.0, 5.0]), _all_queries(5)),
+            (np.array([0.3, 40.0, 1.0, 2.0, 0.8]), _all_queries(5)[::3]),
+            (np.array([2.0, 2.0, 2.0, 2.0, 2.0]), [ChoiceQuery(1, 4)])]
+    together = exact.evaluate_rows(rows)
+    assert [len(r) for r in together] == [len(q) for _, q in rows]
+    for (alpha, queries), results in zip(rows, together, strict=True):
+        for q, one, many in zip(queries, exact.evaluate(alpha, queries), results, strict=True):
+            np.testing.assert_array_equal(one.probability, many.probability, err_msg=str(q))
+            assert one.mutual_information == many.mutual_information
+            # The fit runs in batches, so only its tolerance is shared, not its last bits.
+            np.testing.assert_allclose(one.posterior, many.posterior, rtol=1e-10, err_msg=str(q))
+    assert exact.evaluate_rows([]) == []

@@ -88,6 +88,8 @@ class ExactEngine:
         information: bool = True,
     ) -> list[list[QueryEvaluation]]:
         """evaluate() of several rows, [(alpha (K,), queries)], with one batched fit for all."""
+        if not rows:
+            return []
         with single_blas_thread():
             plans = [_RowPlan(np.asarray(alpha, dtype=float), queries) for alpha, queries in rows]
             # Every Beta of every row in one call: each row's K marginals

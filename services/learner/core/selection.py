@@ -63,6 +63,8 @@ def score_pool(
     by_row: dict[int | None, list[int]] = defaultdict(list)
     for n, q in enumerate(pool):
         by_row[q.row].append(n)
+    if not pool:
+        return PoolScores(questions=pool, scores=np.empty(0), evaluations=[])
     fit = criterion is Criterion.ENTROPY
     rows = [(model.row(row).copy(), [pool[n].row_query() for n in idx])
             for row, idx in by_row.items()]
