@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import os
 import re
-import subprocess
 import threading
 import time
 from collections import Counter
@@ -166,7 +165,7 @@ def test_hostile_input_on_every_key_kills_nothing_and_changes_nothing(tmp_path):
         person = s.start("capture", [
             "capture", *s.connect_args(), "--session", FUZZ, "--task", str(TASK_PATH),
             "--source", "terminal", "--wait-for", "learner,dialogue",
-        ], stdin=subprocess.PIPE)
+        ], typed=True)
         s.wait_alive("capture", person)
         errors = ErrorCount(s)
         known = _a_known_session(s)
