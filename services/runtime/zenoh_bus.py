@@ -39,7 +39,7 @@ import threading
 import time
 from collections import OrderedDict
 from collections.abc import Callable, Iterable, Iterator
-from contextlib import contextmanager
+from contextlib import contextmanager, suppress
 from typing import Any
 
 import zenoh
@@ -133,12 +133,12 @@ class ZenohBus:
     # -- Bus ---------------------------------------------------------------------------
 
     def publish(self, key: str, payload: bytes) -> None:
-        with self._lock:
-            publisher = self._publishers.get(key)
-            if publisher is not None:
-                self._publishers.move_to_end(key)
+        publisher = self._publishers.get(key)
         if publisher is None:
             publisher = self._publisher(key)
+        else:  # no lock: a publisher declaring under it (a router down) must not hold this up
+            with suppress(KeyError):  # closed meanwhile: it publishes this one still
+                self._publishers.move_to_end(key)
         publisher.put(payload)
 
     def subscribe(self, key_expr: str, handler: Handler, *, history: bool = False,
