@@ -9,16 +9,22 @@ so that timeouts fire without a message arriving.
 
 from __future__ import annotations
 
+import logging
 import queue
 import threading
 import time
 from collections.abc import Callable, Iterable
 from typing import Protocol
 
+from taskpref.schemas.messages import ErrorCode
+
+from .boundary import PayloadLimit, RefusalLog
 from .bus import Bus
 from .ordering import StreamOrder
 
-__all__ = ["Service", "Inbox", "run_service"]
+__all__ = ["Service", "Inbox", "run_service", "refuse"]
+
+log = logging.getLogger("taskpref.worker")
 
 
 class Service(Protocol):
@@ -32,19 +38,38 @@ class Service(Protocol):
         """Called at least every tick_s seconds with time.monotonic()."""
         ...
 
+    # Optional: `refuse(key, reason, code)` reports a refused input (one ErrorReported where the
+    # service reports, one line in its log) and `refusals`, its RefusalLog. A service
+    # without them has its refusals logged by run_service.
+
+
+class _Oversized:
+    """Queued in place of a payload over the limit: only its size is kept."""
+
+    __slots__ = ("reason",)
+
+    def __init__(self, reason: str):
+        self.reason = reason
+
 
 class Inbox:
     """The queue between transport threads and the worker.
 
     order: put messages back in their publishers' order (held ones are released by `get`).
+    limit: a payload over it is queued as its refusal, before anything decodes it.
     """
 
-    def __init__(self, order: StreamOrder | None = None):
-        self._queue: queue.Queue[tuple[str, bytes]] = queue.Queue()
+    def __init__(self, order: StreamOrder | None = None, *, limit: PayloadLimit | None = None):
+        self.limit = limit or PayloadLimit()
+        self._queue: queue.Queue[tuple[str, bytes | _Oversized]] = queue.Queue()
         self._order = order
         self._order_lock = threading.Lock()
 
     def put(self, key: str, payload: bytes) -> None:
+        reason = self.limit.exceeded_by(len(payload))
+        if reason is not None:  # not even its stream is decoded
+            self._queue.put((key, _Oversized(reason)))
+            return
         if self._order is None:
             self._queue.put((key, payload))
             return
@@ -52,7 +77,7 @@ class Inbox:
             for item in self._order.put(key, payload, time.monotonic()):
                 self._queue.put(item)
 
-    def get(self, timeout_s: float) -> tuple[str, bytes] | None:
+    def get(self, timeout_s: float) -> tuple[str, bytes | _Oversized] | None:
         if self._order is not None:
             with self._order_lock:
                 for item in self._order.due(time.monotonic()):
@@ -66,9 +91,44 @@ class Inbox:
         """Handle everything queued now (tests on the in-memory bus); returns the count."""
         n = 0
         while (item := self.get(0.0)) is not None:
-            service.on_message(*item)
+            _handle(service, *item)
             n += 1
         return n
+
+
+def refuse(service: Service, key: str, reason: str, code: ErrorCode) -> None:
+    """Report a refused input through the service, or log it if it cannot report."""
+    report = getattr(service, "refuse", None)
+    try:
+        if report is not None:
+            report(key, reason, code)
+            return
+    except Exception:
+        log.exception("could not report a refused input on %s", key)
+    _refusals(service).refused(key, reason)
+
+
+def _handle(service: Service, key: str, payload: bytes | _Oversized) -> None:
+    if isinstance(payload, _Oversized):
+        refuse(service, key, payload.reason, ErrorCode.TOO_LARGE)
+        return
+    try:
+        service.on_message(key, payload)
+    except Exception as exc:  # RecursionError and MemoryError included: never fatal
+        failure = (type(service).__name__, type(exc).__name__)
+        if failure not in _TRACED:  # a bug's traceback once, not once per message of a flood
+            _TRACED.add(failure)
+            log.exception("%s: the handler failed on %s", failure[0], key)
+        refuse(service, key, f"message dropped: {type(exc).__name__}: {exc}"[:500],
+               ErrorCode.INTERNAL)
+
+
+def _refusals(service: Service) -> RefusalLog:
+    return getattr(service, "refusals", None) or _UNNAMED
+
+
+_TRACED: set[tuple[str, str]] = set()
+_UNNAMED = RefusalLog(log, "service")  # of services without a RefusalLog of their own
 
 
 def run_service(
@@ -90,17 +150,25 @@ def run_service(
     liveliness token, so whoever waits for the token may publish at once.
     ordered: hand messages over in each publisher's order across keys (services/ordering.py).
     """
-    inbox = inbox or Inbox(StreamOrder() if ordered else None)
+    inbox = inbox or Inbox(StreamOrder() if ordered else None, limit=bus.payload_limit)
     for key_expr in subscriptions:
         bus.subscribe(key_expr, inbox.put)
     if on_ready is not None:
         on_ready()
+    refusals = _refusals(service)
     next_tick = time.monotonic()
-    while not stop.is_set() and not (until is not None and until()):
-        item = inbox.get(timeout_s=tick_s)
-        if item is not None:
-            service.on_message(*item)
-        now = time.monotonic()
-        if now >= next_tick:
-            service.tick(now)
-            next_tick = now + tick_s
+    try:
+        while not stop.is_set() and not (until is not None and until()):
+            item = inbox.get(timeout_s=tick_s)
+            if item is not None:
+                _handle(service, *item)
+            now = time.monotonic()
+            if now >= next_tick:
+                try:
+                    service.tick(now)
+                except Exception:
+                    log.exception("%s: tick failed", type(service).__name__)
+                refusals.tick(now)
+                next_tick = now + tick_s
+    finally:
+        refusals.flush()

@@ -856,7 +856,7 @@ def test_a_far_ahead_or_superseded_message_is_refused_and_moves_nothing():
     rig = Rig(strategy="P")
     rig.demo("s1", 0)
     rig.act("s1", 0, 0, "bread")
-    far = ActionObserved(session="s1", seq=10**18, stamp_ns=1, epoch=rig.capture.epoch, demo=0,
+    far = ActionObserved(session="s1", seq=2**32 - 1, stamp_ns=1, epoch=rig.capture.epoch, demo=0,
                          step=1, action="butter")
     (error,) = rig.raw(rig.key("s1", "action"), encode(far))
     assert error.code == "out_of_window"

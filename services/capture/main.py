@@ -74,7 +74,7 @@ def run(args: argparse.Namespace) -> int:
     log.info("%s: %s", SERVICE, config.describe())
     with StopSignal() as stop, open_bus(options) as bus:
         service = CaptureService(config, bus, _actions(config))
-        inbox = Inbox()
+        inbox = Inbox(limit=bus.payload_limit)
         for key_expr in service.subscriptions():
             bus.subscribe(key_expr, inbox.put)
         bus.alive(alive_key(config.robot, SERVICE))

@@ -38,13 +38,11 @@ from dataclasses import dataclass
 from enum import StrEnum
 from typing import Protocol, TextIO
 
-import msgspec
 import numpy as np
 from taskpref.schemas.keys import (
     SessionKeys,
     alive_key,
     check_name,
-    decoder_for,
     parse_channel_key,
     rpc_key,
 )
@@ -59,6 +57,7 @@ from taskpref.schemas.messages import (
     TurnEnded,
     encode,
 )
+from taskpref.services.boundary import Malformed, RefusalLog, decode
 from taskpref.services.bus import Bus, MessageWriter
 from taskpref.services.learner.core.experiment import seed_streams
 from taskpref.services.learner.core.task import Task
@@ -321,6 +320,7 @@ class CaptureService:
             )
         self.actions = actions
         self.writer = MessageWriter(bus, publisher=SERVICE)
+        self.refusals = RefusalLog(log, SERVICE)
         self.clock = clock
         self.started = False
         self.finished = False
@@ -373,8 +373,8 @@ class CaptureService:
         if session != self.config.session:
             return
         try:
-            message = decoder_for(channel).decode(payload)
-        except (msgspec.DecodeError, msgspec.ValidationError, RecursionError) as exc:
+            message = decode(channel, payload)
+        except Malformed as exc:
             self._report(key, f"not a {channel} message: {exc}", ErrorCode.MALFORMED)
             return
         if message.session != session:
@@ -585,7 +585,12 @@ class CaptureService:
         if self._learner_state() is None:  # no learner answers: nobody to confirm the end to
             self.finished = True
 
+    def refuse(self, key: str, reason: str, code: ErrorCode = ErrorCode.MALFORMED) -> None:
+        """An input refused before it reached on_message (run_service: too large, ...)."""
+        self._report(key, reason, code)
+
     def _report(self, key: str, reason: str, code: ErrorCode) -> None:
-        """The one place an error is handled: one ErrorReported, one log line."""
-        log.warning("%s: %s: %s", SERVICE, key, reason)
+        """The one place an error is handled: one ErrorReported, one log line (a summary
+        line under a flood)."""
+        self.refusals.refused(key, reason)
         self.writer.error(self.keys.error, self.config.session, SERVICE, key, reason, code)

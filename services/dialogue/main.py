@@ -109,7 +109,7 @@ def serve(
     """Subscribe, then declare the liveliness token, ask the questions pending now, then
     handle messages until `stop`. The learner's token coming up again (a restart) reaches
     the service as a message on its key."""
-    inbox = Inbox()
+    inbox = Inbox(limit=bus.payload_limit)
 
     def ready() -> None:
         watch = getattr(bus, "watch_liveliness", None)

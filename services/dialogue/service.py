@@ -36,14 +36,12 @@ import logging
 from collections import OrderedDict
 from dataclasses import dataclass, field
 
-import msgspec
 import numpy as np
 from taskpref.schemas.keys import (
     UNKNOWN_SESSION,
     alive_key,
     channel_key,
     check_name,
-    decoder_for,
     parse_channel_key,
     rpc_key,
 )
@@ -57,6 +55,7 @@ from taskpref.schemas.messages import (
     Utterance,
     encode,
 )
+from taskpref.services.boundary import Malformed, RefusalLog, decode
 from taskpref.services.bus import Bus, MessageWriter
 from taskpref.services.learner.core.experiment import TeacherConfig
 from taskpref.services.learner.core.questions import (
@@ -221,6 +220,7 @@ class DialogueService:
         self.answerer = answerer
         self.speaker = speaker
         self.writer = MessageWriter(bus, publisher=SERVICE)
+        self.refusals = RefusalLog(log, SERVICE)
         self.rng = np.random.default_rng(config.seed)
         self.learner_alive_key = alive_key(config.robot, LEARNER)
         self._open: dict[tuple[str, str], _Open] = {}
@@ -257,8 +257,8 @@ class DialogueService:
             self._report(key, None, str(exc), ErrorCode.BAD_KEY)
             return
         try:
-            message = decoder_for(channel).decode(payload)
-        except (msgspec.DecodeError, msgspec.ValidationError, RecursionError) as exc:
+            message = decode(channel, payload)
+        except Malformed as exc:
             self._report(key, session, f"not a {channel} message: {exc}", ErrorCode.MALFORMED)
             return
         if message.session != session:
@@ -278,6 +278,14 @@ class DialogueService:
 
     def tick(self, now_s: float) -> None:
         self._send_answers()
+
+    def refuse(self, key: str, reason: str, code: ErrorCode = ErrorCode.MALFORMED) -> None:
+        """An input refused before it reached on_message (run_service: too large, ...)."""
+        try:
+            session = parse_channel_key(key)[1]
+        except ValueError:
+            session = None
+        self._report(key, session, reason, code)
 
     def status(self, key: str, parameters: str, payload: bytes | None) -> bytes:
         """rpc/status reply: who this is and what it has done (JSON object)."""
@@ -441,7 +449,7 @@ class DialogueService:
     def _report(self, key: str, session: str | None, reason: str, code: ErrorCode) -> None:
         """The one place an input error is handled: one ErrorReported, one log line."""
         self.counts["errors"] += 1
-        log.warning("%s: rejected %s: %s", SERVICE, key, reason)
+        self.refusals.refused(key, reason)
         try:
             session = check_name("session", session or "")
         except ValueError:

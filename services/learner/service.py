@@ -49,7 +49,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import msgspec
 import numpy as np
 from taskpref.schemas import keys
 from taskpref.schemas.messages import (
@@ -63,6 +62,7 @@ from taskpref.schemas.messages import (
     encode,
     now_ns,
 )
+from taskpref.services.boundary import Malformed, RefusalLog, decode
 from taskpref.services.bus import Bus, MessageWriter
 from taskpref.services.defaults import DEFAULT_ROBOT
 from taskpref.services.learner.core import (
@@ -293,6 +293,7 @@ class LearnerService:
         self.task_toml = task_toml
         self._versions = software_versions()
         self.rejected = 0
+        self.refusals = RefusalLog(log, "learner")
         self._writer = MessageWriter(bus, publisher=config.service)
         self._store = SessionStore(config.snapshot_dir, task)
         self._lock = threading.RLock()
@@ -499,10 +500,10 @@ class LearnerService:
                                         f" not {channel!r}")
         expected = " | ".join(t.__name__ for t in keys.MESSAGES_BY_CHANNEL[channel])
         try:
-            message = keys.decoder_for(channel).decode(payload)
-        except (msgspec.DecodeError, msgspec.ValidationError, RecursionError) as exc:
+            message = decode(channel, payload)
+        except Malformed as exc:
             raise _RefusedInSession(session, f"not a valid {expected} message: {exc}",
-                               ErrorCode.MALFORMED) from None
+                                    ErrorCode.MALFORMED) from None
         if message.session != session:
             raise _RefusedInSession(session, f"the message is for session {message.session!r} but"
                                         f" its key is session {session!r}",
@@ -562,8 +563,17 @@ class LearnerService:
 
     def _reject(self, key: str, session: str | None, code: ErrorCode, reason: str) -> None:
         """Bad input: exactly one warning line and one ErrorReported."""
-        log.warning("learner: rejected %s: %s", key, reason)
+        self.refusals.refused(key, reason)
         self._report(key, session, code, reason)
+
+    def refuse(self, key: str, reason: str, code: ErrorCode = ErrorCode.MALFORMED) -> None:
+        """An input refused before it reached on_message (run_service: too large, ...)."""
+        try:
+            session = keys.parse_channel_key(key)[1]
+        except ValueError:
+            session = None
+        with self._lock:
+            self._reject(key, session, code, reason)
 
     def _report(self, key: str, session: str | None, code: ErrorCode, reason: str) -> None:
         self.rejected += 1

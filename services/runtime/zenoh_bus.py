@@ -37,11 +37,13 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections import OrderedDict
 from collections.abc import Callable, Iterable, Iterator
-from contextlib import contextmanager
+from contextlib import contextmanager, suppress
 from typing import Any
 
 import zenoh
+from taskpref.services.boundary import PayloadLimit
 from taskpref.services.bus import Handler, QueryHandler
 from zenoh.ext import (
     CacheConfig,
@@ -102,18 +104,28 @@ class ZenohBus:
         cache_samples: int = 1000,
         heartbeat_s: float = 1.0,
         on_miss: MissHandler | None = None,
+        payload_limit: PayloadLimit | None = None,
+        max_publishers: int = 1000,
     ):
         if cache_samples < 1:
             raise ValueError(f"cache_samples {cache_samples}: must be at least 1")
         if heartbeat_s <= 0:
             raise ValueError(f"heartbeat_s {heartbeat_s}: must be positive")
+        if max_publishers < 1:
+            raise ValueError(f"max_publishers {max_publishers}: must be at least 1")
         self.session = session
         self.cache_samples = cache_samples
         self.heartbeat_s = heartbeat_s
         self.on_miss = on_miss
+        self.payload_limit = payload_limit or PayloadLimit()
+        self.max_publishers = max_publishers
         self.missed = 0
+        self.closed_publishers = 0  # least recently used ones, closed for want of room
         self._lock = threading.RLock()
-        self._publishers: dict[str, Any] = {}
+        # By last use: every key published on has a publisher (with its cache and heartbeat),
+        # and keys come from input too (an error about a session names it), so at most
+        # max_publishers are kept and the least recently used is closed first.
+        self._publishers: OrderedDict[str, Any] = OrderedDict()
         self._tokens: dict[str, zenoh.LivelinessToken] = {}
         self._declared: list[Any] = []  # subscribers, miss listeners, queryables
         self._closed = False
@@ -124,6 +136,9 @@ class ZenohBus:
         publisher = self._publishers.get(key)
         if publisher is None:
             publisher = self._publisher(key)
+        else:  # no lock: a publisher declaring under it (a router down) must not hold this up
+            with suppress(KeyError):  # closed meanwhile: it publishes this one still
+                self._publishers.move_to_end(key)
         publisher.put(payload)
 
     def subscribe(self, key_expr: str, handler: Handler, *, history: bool = False,
@@ -320,7 +335,20 @@ class ZenohBus:
                     publisher_detection=True,
                 )
                 self._publishers[key] = publisher
+                if len(self._publishers) > self.max_publishers:
+                    self._close_least_used()
             return publisher
+
+    def _close_least_used(self) -> None:
+        _, oldest = self._publishers.popitem(last=False)
+        if not self.closed_publishers:
+            log.warning("bus: more than %d keys published on; the least recently used"
+                        " publishers are closed (with their caches)", self.max_publishers)
+        self.closed_publishers += 1
+        try:
+            oldest.undeclare()
+        except Exception:
+            log.exception("bus: could not close a publisher")
 
     def _missed(self, key_expr: str, n: int, source: str, key: str | None,
                 on_miss: MissHandler | None) -> None:
@@ -381,8 +409,11 @@ def open_session(options: ZenohOptions | zenoh.Config) -> Iterator[zenoh.Session
 def open_bus(options: ZenohOptions | zenoh.Config, **bus_options) -> Iterator[ZenohBus]:
     """`with open_bus(options) as bus:` a ZenohBus on a new session, all of it closed on exit.
 
-    bus_options go to ZenohBus (cache_samples, heartbeat_s, on_miss).
+    bus_options go to ZenohBus (cache_samples, heartbeat_s, on_miss, payload_limit; the
+    last from the options' --max-payload if not given).
     """
+    if isinstance(options, ZenohOptions):
+        bus_options.setdefault("payload_limit", options.payload_limit)
     with open_session(options) as session:
         bus = ZenohBus(session, **bus_options)
         try:
