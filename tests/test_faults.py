@@ -26,7 +26,6 @@ import json
 import os
 import random
 import re
-import shutil
 import signal
 import time
 from collections import Counter
@@ -80,6 +79,7 @@ class Rig:
     dir: Path
     procs: dict[str, Proc] = field(default_factory=dict)
     recordings: list[Path] = field(default_factory=list)
+    killed: set[Path] = field(default_factory=set)  # recorder files cut off, not recovered
     log: list[str] = field(default_factory=list)  # what each run did, for the failure message
 
     def start(self) -> None:
@@ -148,20 +148,23 @@ class Rig:
     def disturb(self, target: str, sig: signal.Signals) -> Proc:
         """Signal the target's process, wait for it to exit, start the same command again.
 
-        A recorder's same command replaces its file: the killed file is copied aside first
-        (quick: the restart is not delayed) and recovered once the session is over."""
+        A recorder's same command keeps the killed file and records into the next free name
+        (recording-2.mcap, ...); the killed file is recovered once the session is over."""
         proc = self.procs[target]
         if sig == signal.SIGKILL:
             proc.kill()
         else:
             proc.signal(sig)
             proc.wait(20.0)
-        if target == "recorder":
-            path = self.recordings[-1]
-            killed = path.with_name(f"{path.stem}.killed{len(self.recordings)}.mcap")
-            shutil.copyfile(path, killed)
-            self.recordings.insert(-1, killed)
         host, system = self._system_of(target)
+        if target == "recorder":
+            self.killed.add(self.recordings[-1])
+            first = self.dir / "recording.mcap"
+            taken = {p for p in self.dir.glob("recording*.mcap")}
+            n = 2
+            while first.with_name(f"recording-{n}.mcap") in taken:
+                n += 1
+            self.recordings.append(first.with_name(f"recording-{n}.mcap"))  # what it claims
         restarted = system.restart(proc)
         self.procs[target] = restarted
         if target.startswith("router@"):
@@ -171,7 +174,8 @@ class Rig:
     def recover(self) -> None:
         """`taskpref recover` each killed recorder's file not recovered yet."""
         for n, path in enumerate(self.recordings):
-            if ".killed" in path.name and not path.name.endswith(".recovered.mcap"):
+            if path in self.killed:
+                self.killed.discard(path)
                 out = path.with_suffix(".recovered.mcap")
                 proc = self.d["workstation"].start(
                     "recover", ["recover", str(path), "--out", str(out)])

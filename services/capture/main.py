@@ -99,7 +99,7 @@ def run(args: argparse.Namespace) -> int:
         bus.watch_liveliness(alive_key(config.robot, RECORDER), recorder.changed)
         service.start()
         drive(bus, inbox, service, stop.event)
-        linger_for_recorder(recorder, stop.event, args.linger)
+        linger_for_recorder(service, recorder, stop.event, args.linger)
     return _outcome(service)
 
 
@@ -117,37 +117,33 @@ class PresenceWatch:
             self.seen = self.seen or alive
             self._changed.notify_all()
 
-    def wait_present(self, timeout_s: float, stop: threading.Event) -> bool:
-        deadline = time.monotonic() + timeout_s
-        with self._changed:
-            while not self.present and not stop.is_set():
-                remaining = deadline - time.monotonic()
-                if remaining <= 0:
-                    return False
-                self._changed.wait(min(remaining, 0.2))
-            return self.present
 
 
-def linger_for_recorder(recorder: PresenceWatch, stop: threading.Event, wait_s: float, *,
-                        settle_s: float = 2.0) -> None:
-    """Stay a little before exiting, so that the recorder holds this session's last
-    messages: they live in this process's publisher caches, which end with it. A recorder
-    that is up has them (what is in flight needs a moment); one that went away (killed, or
-    its router restarted) fetches them from the caches when it comes back, if within
-    wait_s."""
-    if recorder.present:
-        stop.wait(0.5)
-        return
+def linger_for_recorder(service: CaptureService, recorder: PresenceWatch,
+                        stop: threading.Event, wait_s: float, *, poll_s: float = 0.5) -> None:
+    """Stay before exiting until a recorder holds this session's last messages
+    (rpc/recorded): they live in this process's publisher caches, which end with it. A
+    recorder that is up has them within moments; one that went away (killed, or its router
+    restarted) fetches them from the caches when it is back, if that is within wait_s. With
+    no recorder ever seen, there is nothing to wait for."""
     if not recorder.seen or wait_s <= 0:
         return
-    log.warning("%s: the recorder is gone; waiting up to %g s for it to come back and fetch"
-                " the session's last messages", SERVICE, wait_s)
-    if recorder.wait_present(wait_s, stop):
-        stop.wait(settle_s)  # its history query is under way once its token is up
-        log.info("%s: the recorder is back", SERVICE)
-    else:
-        log.warning("%s: no recorder came back within %g s; the session's last messages are"
-                    " in no recording", SERVICE, wait_s)
+    deadline = time.monotonic() + wait_s
+    said = False
+    while not stop.is_set():
+        if service.recorded():
+            if said:
+                log.info("%s: the recorder holds the session's last messages", SERVICE)
+            return
+        if time.monotonic() >= deadline:
+            log.warning("%s: no recorder held the session's last messages within %g s; they"
+                        " are in no recording", SERVICE, wait_s)
+            return
+        if not said and not recorder.present:
+            said = True
+            log.warning("%s: the recorder is gone; waiting up to %g s for it to come back and"
+                        " fetch the session's last messages", SERVICE, wait_s)
+        stop.wait(poll_s)
 
 
 def config_from_args(args: argparse.Namespace, robot: str) -> CaptureConfig:

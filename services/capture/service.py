@@ -516,6 +516,30 @@ class CaptureService:
             self._turn_over()
             self._advance()
 
+    def recorded(self) -> bool | None:
+        """Whether a recorder holds the last message this capture published on each of its
+        keys (rpc/recorded); None if no recorder answers."""
+        mine = {key: self.writer.next_seq(key) - 1 for key in (self.keys.demo, self.keys.action)}
+        mine = {key: seq for key, seq in mine.items() if seq >= 0}
+        selector = f"{rpc_key(self.config.robot, 'recorded')}?session={self.config.session}"
+        try:
+            replies = self.writer.bus.query(selector, timeout_s=2.0)
+        except Exception as exc:
+            log.warning("%s: rpc/recorded: %s", SERVICE, exc)
+            return None
+        answered = False
+        for _, payload in replies:
+            try:
+                held = {(h["key"], h["publisher"], h["epoch"]): h["seq"]
+                        for h in json.loads(payload)["held"]}
+            except (ValueError, KeyError, TypeError):
+                continue
+            answered = True
+            if all(held.get((key, SERVICE, self.writer.epoch), -1) >= seq
+                   for key, seq in mine.items()):
+                return True
+        return False if answered else None
+
     def _lacking(self, streams: dict) -> list[tuple[str, bytes]]:
         out = []
         for key, channel, seq, payload in self._in_flight:

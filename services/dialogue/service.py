@@ -226,6 +226,7 @@ class DialogueService:
         self._open: dict[tuple[str, str], _Open] = {}
         self._seen: OrderedDict[tuple[str, str], None] = OrderedDict()  # asked, newest last
         self._history_before_ns: int | None = None  # the learner's clock when this started
+        self._sessions_seen: set[str] = set()  # sessions with a question asked here
         self.counts = {"questions": 0, "answers": 0, "feedback": 0, "expired": 0, "errors": 0,
                        "resent": 0}
 
@@ -320,6 +321,7 @@ class DialogueService:
                          ErrorCode.INVALID_QUESTION)
             return
         self._seen[ref] = None
+        self._sessions_seen.add(m.session)
         while len(self._seen) > SEEN_QUESTIONS:
             self._seen.popitem(last=False)
         prompt = Prompt(m.session, m.question_id, m.text, options, question)
@@ -450,9 +452,9 @@ class DialogueService:
         """The one place an input error is handled: one ErrorReported, one log line."""
         self.counts["errors"] += 1
         self.refusals.refused(key, reason)
-        try:
-            session = check_name("session", session or "")
-        except ValueError:
+        # On the session's error key only for a session asked about here: a flood of made-up
+        # session names must not make a publisher (a cache and a heartbeat) per name.
+        if session not in self._sessions_seen:
             session = UNKNOWN_SESSION
         self.writer.error(channel_key(self.config.robot, session, "error"), session, SERVICE,
                           key, reason, code)

@@ -576,9 +576,14 @@ class LearnerService:
             self._reject(key, session, code, reason)
 
     def _report(self, key: str, session: str | None, code: ErrorCode, reason: str) -> None:
+        """ErrorReported on the session's error key if the session exists here, else on the
+        `unknown` session's: a flood of made-up session names must not make a publisher (a
+        cache and a heartbeat) per name."""
         self.rejected += 1
         try:
-            target = session if session is not None else UNKNOWN_SESSION
+            known = session is not None and (session in self._sessions
+                                              or self._store.has_archived(session))
+            target = session if known else UNKNOWN_SESSION
             self._writer.error(keys.channel_key(self.config.robot, target, "error"), target,
                                self.config.service, key, reason, code)
         except Exception:

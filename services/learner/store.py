@@ -188,6 +188,15 @@ class SessionStore:
             self.failures += 1
             log.error("learner: cannot archive %s into %s: %s", path, target.parent, exc)
 
+    def has_archived(self, session: str) -> bool:
+        if self.directory is None:
+            return False
+        try:
+            keys.check_name("session", session)
+        except ValueError:
+            return False
+        return snapshot_path(self.directory / ARCHIVE, session).is_file()
+
     def archived(self, session: str, *, revive: bool) -> SessionSnapshot | None:
         """An archived session's snapshot (None if there is none); with revive, its file
         moves back to the live ones (the session goes on)."""

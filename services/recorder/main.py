@@ -63,7 +63,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     g = parser.add_argument_group("recorder")
     g.add_argument("--out", type=Path, default=None, metavar="FILE.mcap",
                    help=f"the recording (default {DEFAULT_DIR}/<robot>-<date>-<time>.mcap);"
-                   " an existing file is replaced")
+                   " an existing file is kept, and the recording goes to FILE-2.mcap, -3, ...")
     g.add_argument("--task", type=Path, default=default_task_path(),
                    help="task file, for the recording's metadata (default: the sandwich task)")
     g.add_argument("--flush", type=float, default=DEFAULT_FLUSH_S, metavar="SECONDS",
@@ -78,8 +78,11 @@ def run(args: argparse.Namespace) -> int:
     if args.flush <= 0:
         raise ValueError(f"--flush {args.flush}: must be positive")
     task = load_task(args.task)
-    out = args.out if args.out is not None else claim_new(default_out(options.robot))
+    out = claim_new(args.out if args.out is not None else default_out(options.robot))
     configure_logging()
+    if args.out is not None and out != args.out:
+        log.warning("recorder: %s exists (a recorder before this one?): kept; recording to %s",
+                    args.out, out)
     log.info("recorder: task %s, %s, to %s", task.name, options.describe(), out)
     metadata = RecordingMetadata.collect(options.robot, task.name)
     with StopSignal() as stop, open_bus(options) as bus:
@@ -94,6 +97,7 @@ def run_on_bus(bus: Bus, out: Path, metadata: RecordingMetadata, stop: threading
     is finished when this returns (also on an exception)."""
     with RecorderService(bus, out, metadata, flush_s=flush_s) as recorder:
         recorder.subscribe()
+        bus.serve(keys.rpc_key(metadata.robot, "recorded"), recorder.query_recorded)
         bus.alive(keys.alive_key(metadata.robot, SERVICE))
         log.info("recorder: listening on %s", recorder.key_expr)
         while not stop.is_set():

@@ -169,6 +169,8 @@ class RecorderService:
         self._described: set[str] = set()  # sessions with their metadata record
         self._written: set[tuple[str, int, int]] = set()  # (key, seq, hash of the bytes)
         self.duplicates = 0  # messages received again (a backfill, a republished outbox)
+        # (session, key, publisher, epoch) -> the highest seq written: rpc/recorded
+        self._latest: dict[tuple[str, str, str, int], int] = {}
         self._history = False  # the bus gives publishers' caches (subscribe(history=True))
         self._stack: ExitStack | None = None
         self._writer: Writer | None = None
@@ -305,6 +307,9 @@ class RecorderService:
             )
         writer.add_message(channel_id, log_time=log_time, data=payload,
                            publish_time=message.stamp_ns, sequence=message.seq)
+        latest = (message.session, key, message.publisher, message.epoch)
+        if message.seq > self._latest.get(latest, -1):
+            self._latest[latest] = message.seq
         if isinstance(message, SessionConfigured) and message.session not in self._described:
             self._described.add(message.session)
             writer.add_metadata(f"{METADATA_NAME}.session.{message.session}",
@@ -313,6 +318,17 @@ class RecorderService:
         stats.messages += 1
         stats.bytes += len(payload)
         self._pending += 1
+
+    def query_recorded(self, key: str, parameters: str, payload: bytes | None = None) -> bytes:
+        """rpc/recorded?session=<name>: for each key and publisher stream of the session, the
+        highest sequence number in the file (a publisher about to exit asks it whether its
+        last messages are held)."""
+        session = dict(p.partition("=")[::2] for p in parameters.replace("&", ";").split(";"))
+        name = session.get("session", "").strip()
+        held = [{"key": k, "publisher": p, "epoch": e, "seq": seq}
+                for (s, k, p, e), seq in list(self._latest.items()) if s == name]
+        return json.dumps({"service": SERVICE, "session": name, "file": str(self.path),
+                           "held": held}).encode()
 
     def _backfill(self, key: str, first_seq: int) -> None:
         """A key's first message is not its publisher's first: ask its cache once more.
