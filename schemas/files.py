@@ -23,6 +23,9 @@ Task file
     label = "Bread"                  # button label / noun
     imperative = "take the bread"    # "do you always take the bread?"
     after = "taking the bread"       # "After taking the bread, ..."
+    repeatable = true                # optional, default false: a person may do it more than
+                                     # once in a demonstration (the learner asks nothing about
+                                     # an action already done unless it is repeatable)
 
     [priors]                         # optional; Dirichlet hyperparameters, finite and > 0
     default = 1.0                    # every hyperparameter not given below
@@ -85,6 +88,27 @@ Virtual-user file
 
 The task's end action may appear only in the last step and never in an `any_order` step (a
 demonstration ends at the end action, which is appended when the recipe does not end with it).
+
+Recorded-user file
+------------------
+A population of real people instead of a recipe: a demonstration is one person's recorded
+order, drawn at random (deploy/datasets/, written by tools/derive_breakfast.py)::
+
+    name = "breakfast-tea"           # non-empty
+    task = "breakfast-tea"           # optional; when given must equal the task's name
+    description = "..."              # optional
+
+    [provenance]                     # optional; string values (lists are joined), kept as is
+    repository = "https://github.com/..."
+    commit = "0f24b90..."
+
+    [[people]]                       # at least one
+    person = "P03"                   # unique
+    order = ["take_cup", "add_teabag", "pour_water"]   # action ids, at least one; the end
+                                                       # action is appended, never recorded
+    sources = ["..."]                # optional: the files the order was read from
+
+A user file is a recorded-user file when it has `people`, else a recipe.
 """
 
 import math
@@ -116,7 +140,9 @@ from taskpref.services.learner.core.virtual_users import (
     Do,
     Maybe,
     OneOf,
+    RecordedUser,
     Step,
+    User,
     VirtualUser,
 )
 
@@ -132,6 +158,7 @@ __all__ = [
     "default_user_paths",
     "TaskFile",
     "UserFile",
+    "RecordedUserFile",
 ]
 
 DEPLOY_DIR = Path(__file__).resolve().parent.parent / "deploy"
@@ -206,6 +233,7 @@ class ActionSpec(_Spec):
     label: Text
     imperative: Text
     after: Text
+    repeatable: bool = False
 
 
 class PriorsSpec(_Spec):
@@ -301,6 +329,21 @@ class UserFile(_Spec):
     task: Text | None = None
 
 
+class PersonSpec(_Spec):
+    person: Text
+    order: Annotated[list[ActionId], Meta(min_length=1)]
+    sources: list[str] = []
+
+
+class RecordedUserFile(_Spec):
+    name: Text
+    people: Annotated[list[PersonSpec], Meta(min_length=1)]
+    description: str = ""
+    task: Text | None = None
+    # key -> string or list of strings; kept as provenance, not interpreted.
+    provenance: dict[str, str | list[str]] = {}
+
+
 # ---------------------------------------------------------------------------------------------
 # Public loaders
 
@@ -310,14 +353,14 @@ def load_task(path: StrPath) -> Task:
     return parse_task(Path(path).read_bytes(), path=path)
 
 
-def load_user(path: StrPath, task: Task) -> VirtualUser:
+def load_user(path: StrPath, task: Task) -> User:
     """Read, validate and convert a virtual-user file for `task`."""
     return parse_user(Path(path).read_bytes(), task, path=path)
 
 
-def load_users(paths: Iterable[StrPath], task: Task) -> list[VirtualUser]:
+def load_users(paths: Iterable[StrPath], task: Task) -> list[User]:
     """Load several users; their names must be distinct."""
-    users: list[VirtualUser] = []
+    users: list[User] = []
     seen: dict[str, str] = {}
     for path in paths:
         user = load_user(path, task)
@@ -354,8 +397,11 @@ def parse_task(data: bytes | str, *, path: StrPath = "<string>") -> Task:
         raise FileFormatError(path, "$", str(exc)) from exc
 
 
-def parse_user(data: bytes | str, task: Task, *, path: StrPath = "<string>") -> VirtualUser:
-    """A virtual user of `task` from TOML text; `path` is only used in error messages."""
+def parse_user(data: bytes | str, task: Task, *, path: StrPath = "<string>") -> User:
+    """A virtual or recorded user of `task` from TOML text; `path` only for error messages."""
+    raw = _decode(data, dict, path)
+    if "people" in raw:
+        return _recorded_user(_decode(data, RecordedUserFile, path), task, path)
     spec = _decode(data, UserFile, path)
     if spec.task is not None and spec.task != task.name:
         raise FileFormatError(
@@ -370,12 +416,39 @@ def parse_user(data: bytes | str, task: Task, *, path: StrPath = "<string>") -> 
     return user
 
 
+def _recorded_user(spec: RecordedUserFile, task: Task, path: StrPath) -> RecordedUser:
+    if spec.task is not None and spec.task != task.name:
+        raise FileFormatError(
+            path, "$.task", f"expected {task.name!r} (the name of the task), got {spec.task!r}"
+        )
+    seen: dict[str, int] = {}
+    for n, p in enumerate(spec.people):
+        if p.person in seen:
+            raise FileFormatError(path, f"$.people[{n}].person",
+                                  f"expected a unique person, {p.person!r} is also"
+                                  f" $.people[{seen[p.person]}]")
+        seen[p.person] = n
+        for i, a in enumerate(p.order):
+            where = f"$.people[{n}].order[{i}]"
+            if a not in task.ids:
+                raise FileFormatError(path, where, _unknown_action(a, task.ids))
+            if a == task.end_action:
+                raise FileFormatError(path, where, f"the end action {a!r} is appended to every"
+                                      " order; expected it not to be recorded")
+    provenance = tuple((k, v if isinstance(v, str) else ", ".join(v))
+                       for k, v in spec.provenance.items())
+    return RecordedUser(name=spec.name, people=tuple(p.person for p in spec.people),
+                        orders=tuple(tuple(p.order) for p in spec.people),
+                        description=spec.description, provenance=provenance)
+
+
 # ---------------------------------------------------------------------------------------------
 # Task: semantic checks and conversion
 
 
 def _action(a: ActionSpec) -> Action:
-    return Action(id=a.id, label=a.label, imperative=a.imperative, after=a.after)
+    return Action(id=a.id, label=a.label, imperative=a.imperative, after=a.after,
+                  repeatable=a.repeatable)
 
 
 def _check_actions(spec: TaskFile, path: StrPath) -> list[str]:

@@ -19,12 +19,15 @@ class Action:
     label:      button label or short noun ("Ham").
     imperative: verb phrase after "do you" ("add ham").
     after:      gerund after "After" ("adding ham").
+    repeatable: whether a person may do it more than once in a demonstration; the learner
+                asks nothing about an action already done unless it is repeatable.
     """
 
     id: str
     label: str
     imperative: str
     after: str
+    repeatable: bool = False
 
 
 @dataclass(frozen=True, eq=False)

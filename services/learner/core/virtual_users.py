@@ -6,6 +6,9 @@ A recipe is a list of steps, each step one of
 - OneOf(actions, weights, p):   with probability p, one of the alternatives;
 - AnyOrder(actions, p):         each action included with its probability, in random order.
 A demonstration ends with the task's end action, appended if the recipe does not end with it.
+
+A RecordedUser stands for a population of real people instead: each demonstration is one
+person's recorded order, drawn at random.
 """
 
 from __future__ import annotations
@@ -16,7 +19,7 @@ import numpy as np
 
 from .task import Task
 
-__all__ = ["Do", "Maybe", "OneOf", "AnyOrder", "Step", "VirtualUser"]
+__all__ = ["Do", "Maybe", "OneOf", "AnyOrder", "Step", "VirtualUser", "RecordedUser", "User"]
 
 
 @dataclass(frozen=True)
@@ -108,3 +111,57 @@ class VirtualUser:
         if task.end_action is not None and (not ids or ids[-1] != task.end_action):
             ids.append(task.end_action)
         return [task.index(a) for a in ids]
+
+
+@dataclass(frozen=True)
+class RecordedUser:
+    """Recorded orders of real people, one per person; a demonstration is one of them.
+
+    people:     (N,) person identifiers.
+    orders:     (N,) each person's actions in order, as action ids, without the end action.
+    provenance: where the orders come from (repository, commit, citation, ...), as given.
+    """
+
+    name: str
+    people: tuple[str, ...]
+    orders: tuple[tuple[str, ...], ...]
+    description: str = ""
+    provenance: tuple[tuple[str, str], ...] = ()
+
+    def __post_init__(self):
+        if len(self.people) != len(self.orders) or not self.orders:
+            raise ValueError(f"user {self.name!r}: need one order per person, at least one")
+
+    def check(self, task: Task) -> None:
+        """Raise ValueError naming the person whose order does not fit the task."""
+        for person, order in zip(self.people, self.orders, strict=True):
+            if not order:
+                raise ValueError(f"user {self.name!r}, person {person!r}: empty order")
+            for a in order:
+                if a not in task.ids:
+                    raise ValueError(f"user {self.name!r}, person {person!r}: unknown action"
+                                     f" {a!r}; known: {', '.join(task.ids)}")
+                if a == task.end_action:
+                    raise ValueError(f"user {self.name!r}, person {person!r}: the end action"
+                                     f" {a!r} is appended, it must not be recorded")
+
+    def recorded(self, task: Task, person: int) -> list[int]:
+        """One person's order as action indices, with the task's end action appended."""
+        ids = list(self.orders[person])
+        if task.end_action is not None:
+            ids.append(task.end_action)
+        return [task.index(a) for a in ids]
+
+    def demonstrate(self, task: Task, rng: np.random.Generator) -> list[int]:
+        """A randomly drawn person's recorded order."""
+        return self.recorded(task, int(rng.integers(len(self.orders))))
+
+    def subset(self, indices) -> RecordedUser:
+        """The same population restricted to the people at `indices`."""
+        idx = [int(i) for i in indices]
+        return RecordedUser(self.name, tuple(self.people[i] for i in idx),
+                            tuple(self.orders[i] for i in idx), self.description,
+                            self.provenance)
+
+
+User = VirtualUser | RecordedUser
