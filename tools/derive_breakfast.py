@@ -9,7 +9,7 @@ provenance (repository, commit, source paths, citation, licence note).
 
     git clone https://github.com/hildekuehne/HTK_actionRecognition /tmp/htk
     python -m taskpref.tools.derive_breakfast /tmp/htk            # a clone or a bare git dir
-    python -m taskpref.tools.derive_breakfast /tmp/htk --commit 0f24b90 --out deploy/datasets/breakfast
+    python -m taskpref.tools.derive_breakfast /tmp/htk --commit 0f24b90 --out /tmp/breakfast
 
 Only the derived orders are shipped, never the files themselves.
 """

@@ -6,8 +6,13 @@ demonstration, averaged over users and seeds, tabulated next to the paper's numb
 against the paper's claims, written to results.json and plotted as kl_curves.png.
 
     taskpref simulate                                  # exact engine, 5 seeds, 4 users, 20 demos
+    taskpref simulate --paper                          # the paper's learner and protocol
+    taskpref simulate --breakfast                      # real people: five Breakfast activities
     taskpref simulate --criterion both --seeds 10 --out out/mi
     taskpref simulate --engine montecarlo --samples 100000 --tau -0.29
+
+Besides KL to the truth, every learner's predictive log-loss of the next action on held-out
+demonstrations is reported (LL), and how soon each learner reaches P's last KL and LL.
 """
 
 from __future__ import annotations
@@ -27,14 +32,21 @@ import numpy as np
 from rich.console import Console
 from rich.progress import TextColumn
 from rich.table import Table
-from taskpref.schemas.files import default_task_path, default_user_paths, load_task, load_users
+from taskpref.schemas.files import (
+    DEPLOY_DIR,
+    default_task_path,
+    default_user_paths,
+    load_task,
+    load_users,
+)
 from taskpref.services.learner.core import (
     ExperimentConfig,
     ExperimentResult,
+    LearnerOptions,
     SessionResult,
     Task,
     TeacherConfig,
-    VirtualUser,
+    User,
     run_experiment,
 )
 from taskpref.tools.output import write_atomically, write_json
@@ -49,6 +61,8 @@ CHECKPOINTS = (1, 5, 10, 12, 20)  # demonstrations tabulated (those <= --demos)
 ENGINES = ("exact", "montecarlo")
 CRITERIA = ("entropy", "mutual_information", "both")
 TEACHERS = ("expert", "noisy")
+ANSWER_MODELS = ("factors", "project")
+BREAKFAST = ("sandwich", "coffee", "tea", "cereals", "milk")
 BLAS_ENV = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
 
 # SPEC 7, read off the paper's Figure 3 and text.
@@ -107,6 +121,27 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
       help="fraction of A's best score used when calibrating tau, in (0, 1] "
            "(default: %(default)s)")
     a("--alternate", action="store_true", help="alternate FQ and DQ questions (the user study)")
+    a("--paper", action="store_true",
+      help="the paper's learner: every answer projected once, every in-context question "
+           "(the learner options below then start from the paper's)")
+    a("--breakfast", action="store_true",
+      help="real people instead of --task/--users: the five Breakfast Actions activities "
+           f"({', '.join(BREAKFAST)}; {DEPLOY_DIR / 'datasets' / 'breakfast'})")
+    a("--answer-model", metavar="{factors,project}", default=None,
+      help="answers kept as refined likelihood factors, or projected once as in the paper "
+           "(default: factors; project with --paper)")
+    a("--ask-again", action="store_true",
+      help="allow asking a question already answered (the paper does)")
+    a("--ask-done", action="store_true",
+      help="allow questions about actions already done in this demonstration (the paper does)")
+    a("--plausibility-floor", metavar="P", type=float, default=0.0,
+      help="ask only about actions predicted with at least this probability "
+           "(default: %(default)s)")
+    a("--context-penalty", metavar="C", type=float, default=0.0,
+      help="score penalty of questions about the previous step (default: %(default)s)")
+    a("--population-prior", action="store_true",
+      help="start each session from a prior fitted to earlier people (recorded users) or "
+           "to the other users")
     a("--teacher", metavar="{expert,noisy}", default="expert",
       help="expert answers deterministically; noisy draws answers with probability M "
            "(default: %(default)s)")
@@ -123,9 +158,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 @dataclass(frozen=True)
-class Options:
+class World:
+    """A task and the users run on it."""
+
     task: Path
     users: tuple[Path, ...]
+
+
+@dataclass(frozen=True)
+class Options:
+    worlds: tuple[World, ...]
     learners: tuple[str, ...]
     config: ExperimentConfig        # the paper's run (entropy or MI criterion)
     mi_config: ExperimentConfig | None  # --criterion both: A and T again with MI
@@ -137,10 +179,20 @@ class Options:
 
 def parse_options(args: argparse.Namespace) -> Options:
     """Validate every option once, up front: ValueError naming the option."""
-    task = _existing("--task", args.task or default_task_path())
-    users = tuple(_existing("--users", p) for p in (args.users or default_user_paths()))
-    if not users:
-        raise ValueError("--users: no user files given (and none shipped)")
+    if args.breakfast:
+        if args.task or args.users:
+            raise ValueError("--breakfast brings its own tasks and users; drop --task/--users")
+        worlds = tuple(
+            World(_existing("--breakfast", DEPLOY_DIR / "tasks" / "breakfast" / f"{a}.toml"),
+                  (_existing("--breakfast", DEPLOY_DIR / "datasets" / "breakfast" / f"{a}.toml"),))
+            for a in BREAKFAST
+        )
+    else:
+        task = _existing("--task", args.task or default_task_path())
+        users = tuple(_existing("--users", p) for p in (args.users or default_user_paths()))
+        if not users:
+            raise ValueError("--users: no user files given (and none shipped)")
+        worlds = (World(task, users),)
     learners = _learners(args.learners)
     _choice("--engine", args.engine, ENGINES)
     _choice("--criterion", args.criterion, CRITERIA)
@@ -159,6 +211,7 @@ def parse_options(args: argparse.Namespace) -> Options:
             raise ValueError(f"{name} needs --teacher noisy")
     if args.slip_rate + args.dont_know_rate >= 1.0:
         raise ValueError("--slip-rate plus --dont-know-rate must be below 1")
+    options = _learner_options(args)
 
     config = ExperimentConfig(
         strategies=learners,
@@ -171,16 +224,38 @@ def parse_options(args: argparse.Namespace) -> Options:
         tau_fraction=args.tau_fraction,
         alternate_families=args.alternate,
         teacher=TeacherConfig(args.teacher, args.slip_rate, args.dont_know_rate),
+        options=options,
+        population_prior=args.population_prior,
     )
     mi_learners = tuple(s for s in ("A", "T") if s in learners)
     mi_config = None
     if args.criterion == "both" and mi_learners:
         mi_config = replace(config, strategies=mi_learners, criterion="mutual_information")
     raw = {k: v for k, v in vars(args).items() if not k.startswith("_") and k != "command"}
-    raw.update(task=str(task), users=[str(p) for p in users], learners=list(learners),
-               tau="calibrate" if tau is None else tau)
-    return Options(task, users, learners, config, mi_config, args.jobs, Path(args.out),
+    raw.update(task=[str(w.task) for w in worlds] if args.breakfast else str(worlds[0].task),
+               users=[str(p) for w in worlds for p in w.users], learners=list(learners),
+               tau="calibrate" if tau is None else tau,
+               learner_options={k: getattr(options, k) for k in options.__dataclass_fields__})
+    return Options(worlds, learners, config, mi_config, args.jobs, Path(args.out),
                    args.quiet, raw)
+
+
+def _learner_options(args: argparse.Namespace) -> LearnerOptions:
+    base = LearnerOptions.paper() if args.paper else LearnerOptions()
+    if args.answer_model is not None:
+        _choice("--answer-model", args.answer_model, ANSWER_MODELS)
+    if not 0.0 <= args.plausibility_floor < 1.0:
+        raise ValueError(f"--plausibility-floor must be in [0, 1), got {args.plausibility_floor}")
+    if not (math.isfinite(args.context_penalty) and args.context_penalty >= 0.0):
+        raise ValueError(f"--context-penalty must be >= 0, got {args.context_penalty}")
+    return replace(
+        base,
+        answer_model=args.answer_model or base.answer_model,
+        skip_answered=base.skip_answered and not args.ask_again,
+        skip_done=base.skip_done and not args.ask_done,
+        plausibility_floor=args.plausibility_floor,
+        context_penalty=args.context_penalty,
+    )
 
 
 def _existing(option: str, path: str | Path) -> Path:
@@ -270,16 +345,35 @@ def session_count(config: ExperimentConfig, n_users: int) -> int:
     return len(config.seeds) * n_users * len(strategies)
 
 
-def run_sessions(task: Task, users: list[VirtualUser], opts: Options) -> list[ExperimentResult]:
-    """The paper's run, and with --criterion both the MI run whose learners get the suffix."""
+Loaded = list[tuple[Task, list[User]]]
+
+
+def load_worlds(opts: Options) -> Loaded:
+    loaded = []
+    for w in opts.worlds:
+        task = load_task(w.task)
+        loaded.append((task, load_users(w.users, task)))
+    return loaded
+
+
+def run_sessions(worlds: Loaded, opts: Options) -> list[ExperimentResult]:
+    """The paper's run, and with --criterion both the MI run whose learners get the suffix.
+
+    With several tasks (--breakfast) each is run on its own (T's tau calibrated per task) and
+    their sessions are pooled; the pooled result's tau is then a {task: tau} mapping.
+    """
     configs = [c for c in (opts.config, opts.mi_config) if c is not None]
-    total = sum(session_count(c, len(users)) for c in configs)
+    total = sum(session_count(c, len(users)) for c in configs for _, users in worlds)
     results = []
     with _one_blas_thread(), SessionProgress(total, opts.quiet) as progress:
         for config in configs:
             suffix = MI_SUFFIX if config is opts.mi_config else ""
-            result = run_experiment(task, users, config, jobs=opts.jobs,
+            parts = [run_experiment(task, users, config, jobs=opts.jobs,
                                     progress=progress.callback(suffix))
+                     for task, users in worlds]
+            taus = {task.name: part.tau for (task, _), part in zip(worlds, parts, strict=True)}
+            result = replace(parts[0], sessions=[s for p in parts for s in p.sessions],
+                             tau=parts[0].tau if len(parts) == 1 else taus)
             if suffix:
                 result = replace(result, sessions=[
                     replace(s, strategy=s.strategy + suffix) for s in result.sessions
@@ -314,7 +408,7 @@ def _one_blas_thread() -> Iterator[None]:
 # -- summarising ----------------------------------------------------------------------------
 
 
-def summarise(results: list[ExperimentResult], users: list[VirtualUser]) -> dict[str, Any]:
+def summarise(results: list[ExperimentResult], users: list[User]) -> dict[str, Any]:
     """Per learner: curves over all user x seed sessions, and per user."""
     summary = {}
     for result in results:
@@ -351,6 +445,9 @@ def tau_report(results: list[ExperimentResult]) -> dict[str, Any]:
         elif cfg.tau is not None:
             out[key + "_source"] = ("fixed by --tau" if key == "tau"
                                     else "fixed by --tau, applied as is to the -I score")
+        elif isinstance(result.tau, dict):
+            out[key + "_source"] = (f"calibrated per task: {cfg.tau_fraction:g} x the best score"
+                                    f" of {a}'s questions on that task, as the paper did")
         else:
             best = result.tau / cfg.tau_fraction
             out[key + "_source"] = (f"calibrated: {cfg.tau_fraction:g} x the best score of "
@@ -471,8 +568,9 @@ def _pct(x: float | None) -> str:
 def print_report(summary, claims, taus, opts: Options, console: Console) -> None:
     demos = opts.config.demonstrations
     checkpoints = [d for d in CHECKPOINTS if d <= demos]
+    n_users = sum(len(w.users) for w in opts.worlds)
     console.print(f"KL(truth || learner) after demonstration d, mean ± sd over "
-                  f"{_n(len(opts.config.seeds), 'seed')} x {_n(len(opts.users), 'user')}; "
+                  f"{_n(len(opts.config.seeds), 'seed')} x {_n(n_users, 'user')}; "
                   "Q = questions asked per session in those demonstrations; dim rows: the paper",
                   soft_wrap=True)
     table = Table()
@@ -492,10 +590,11 @@ def print_report(summary, claims, taus, opts: Options, console: Console) -> None
         if label in LEARNERS:
             table.add_row(*_paper_row(label, checkpoints, demos), style="dim")
     console.print(table)
+    print_held_out(summary, demos, console)
 
     for key in ("tau", "tau_mi"):
         if key in taus:
-            value = "none" if taus[key] is None else f"{taus[key]:.4f}"
+            value = _tau_text(taus[key])
             console.print(f"{key} = {value}: {taus[key + '_source']}"
                           + (f" (paper: {PAPER['tau']})" if key == "tau" else ""), soft_wrap=True)
     console.print("The paper's claims against ours:")
@@ -504,6 +603,54 @@ def print_report(summary, claims, taus, opts: Options, console: Console) -> None
         colour = {True: "green", False: "red", None: "yellow"}[c["holds"]]
         console.print(f"  ({name}) {c['claim']}: {c['line']} -> [{colour}]{verdict}[/]",
                       soft_wrap=True)
+
+
+def _tau_text(tau) -> str:
+    if isinstance(tau, dict):
+        return ", ".join(f"{name} {_tau_text(t)}" for name, t in tau.items())
+    return "none" if tau is None else f"{tau:.4f}"
+
+
+def print_held_out(summary, demos: int, console: Console) -> None:
+    """Held-out log-loss, and how soon each learner reaches P's last KL and log-loss."""
+    checkpoints = [d for d in CHECKPOINTS if d <= demos]
+    console.print("LL = mean -log p(next action) in nats on held-out demonstrations (people "
+                  "left out of what the learners see and of the teacher's truth); 'reaches "
+                  f"P@{demos}': first demonstration at which the learner's mean is at most P's "
+                  f"at {demos}; 'worse than P': demonstrations with a higher mean than P's",
+                  soft_wrap=True)
+    table = Table()
+    table.add_column("learner")
+    for d in checkpoints:
+        table.add_column(f"LL@{d}", justify="right")
+    for name in ("KL", "LL"):
+        table.add_column(f"{name} reaches P@{demos}", justify="right")
+        table.add_column(f"{name} worse than P", justify="right")
+    for label, s in summary.items():
+        row = [label] + [f"{s['log_loss_mean'][d - 1]:.3f}" for d in checkpoints]
+        for key in ("kl_mean", "log_loss_mean"):
+            r = s.get("versus_passive", {}).get(key)
+            row += ["-", "-"] if r is None else [
+                "never" if r["reaches"] is None else str(r["reaches"]), str(len(r["worse"]))]
+        table.add_row(*row)
+    console.print(table)
+
+
+def versus_passive(summary: dict[str, Any]) -> None:
+    """Add to every learner where it reaches P's last value and where it is worse than P."""
+    if "P" not in summary:
+        return
+    for label, s in summary.items():
+        if label == "P":
+            continue
+        s["versus_passive"] = {}
+        for key in ("kl_mean", "log_loss_mean"):
+            mine, passive = np.asarray(s[key]), np.asarray(summary["P"][key])
+            reached = np.flatnonzero(mine <= passive[-1])
+            s["versus_passive"][key] = {
+                "reaches": int(reached[0]) + 1 if reached.size else None,
+                "worse": [int(d) + 1 for d in np.flatnonzero(mine > passive)],
+            }
 
 
 def _paper_row(learner: str, checkpoints: Sequence[int], demos: int) -> list[str]:
@@ -543,7 +690,7 @@ def plot(path: Path, summary: dict[str, Any], opts: Options) -> Path:
 
     cfg = opts.config
     x = np.arange(1, cfg.demonstrations + 1)
-    sessions = len(cfg.seeds) * len(opts.users)
+    sessions = len(cfg.seeds) * sum(len(w.users) for w in opts.worlds)
     fig, (ax_kl, ax_q) = plt.subplots(1, 2, figsize=(12, 4.8),
                                       gridspec_kw={"width_ratios": [3, 2]})
     for label, s in summary.items():
@@ -569,7 +716,8 @@ def plot(path: Path, summary: dict[str, Any], opts: Options) -> Path:
         ax.grid(alpha=0.3)
     users = ", ".join(sorted(summary[next(iter(summary))]["per_user"]))
     fig.suptitle(f"{cfg.engine} engine, criterion {opts.raw['criterion']}, "
-                 f"{_n(len(cfg.seeds), 'seed')} x {_n(len(opts.users), 'user')} ({users})")
+                 f"{_n(len(cfg.seeds), 'seed')} x "
+                 f"{_n(sum(len(w.users) for w in opts.worlds), 'user')} ({users})")
     fig.tight_layout()
     try:
         write_atomically(path, lambda f: fig.savefig(f, format="png", dpi=120))
@@ -593,11 +741,10 @@ def _learner_name(label: str) -> str:
 def run(args: argparse.Namespace) -> int:
     started = time.perf_counter()
     opts = parse_options(args)
-    task = load_task(opts.task)
-    users = load_users(opts.users, task)
-
-    results = run_sessions(task, users, opts)
-    summary = summarise(results, users)
+    worlds = load_worlds(opts)
+    results = run_sessions(worlds, opts)
+    summary = summarise(results, [u for _, users in worlds for u in users])
+    versus_passive(summary)
     taus = tau_report(results)
     claims = check_claims(summary, opts.config.demonstrations)
 

@@ -36,9 +36,19 @@ from .experiment import (
     TeacherConfig,
     calibrate_tau,
     ground_truth,
+    log_loss,
     run_experiment,
 )
-from .learner import PAPER_TAU, Learner, Reply, Strategy, Turn
+from .learner import (
+    PAPER_TAU,
+    AnswerFactor,
+    Learner,
+    LearnerOptions,
+    LearnerState,
+    Reply,
+    Strategy,
+    Turn,
+)
 from .memberships import (
     Falling,
     Memberships,
@@ -50,15 +60,24 @@ from .memberships import (
 )
 from .model import TaskModel
 from .montecarlo_engine import MonteCarloEngine
+from .population import PopulationPrior, fit_population_prior
 from .questions import DONT_KNOW, Kind, Question, question_pool
 from .selection import Criterion, PoolScores, score_pool
 from .task import Action, Task
 from .teachers import DeterministicTeacher, NoisyTeacher
-from .virtual_users import AnyOrder, Do, Maybe, OneOf, VirtualUser
+from .virtual_users import AnyOrder, Do, Maybe, OneOf, RecordedUser, User, VirtualUser
 from .wording import answer_options, word_answer, word_question
 
 __all__ = [
     "Action",
+    "AnswerFactor",
+    "LearnerOptions",
+    "LearnerState",
+    "PopulationPrior",
+    "RecordedUser",
+    "User",
+    "fit_population_prior",
+    "log_loss",
     "AnyOrder",
     "ChoiceQuery",
     "Criterion",

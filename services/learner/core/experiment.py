@@ -3,7 +3,15 @@
 For every seed and virtual user: a ground truth (a passive learner on 200 of the user's
 demonstrations), one set of demonstrations shared by all learners (common random
 numbers), and one session per learner in which a simulated teacher answers from the
-ground truth. After every demonstration: KL(truth || learner) and the questions asked.
+ground truth. After every demonstration: KL(truth || learner), the questions asked, and the
+predictive log-loss of the next action on held-out demonstrations (50 fresh ones of a
+virtual user).
+
+A recorded user (real people) is a population: for every seed its people are split at random
+into held-out people (the log-loss) and the others; the truth is alpha 1 plus every order of
+the others, and each demonstration is one of the others' orders, each person at most once.
+With a population prior the learner starts from a prior fitted to earlier people: the
+others not demonstrating in this session, or for a virtual user the other users.
 Learner T's tau is either given or calibrated as the paper did: half of the best
 (most negative) score learner A's chosen questions reached in the same experiment.
 """
@@ -18,13 +26,14 @@ import numpy as np
 
 from .engine import PosteriorEngine
 from .exact_engine import ExactEngine
-from .learner import Learner, Strategy
+from .learner import Learner, LearnerOptions, Strategy
 from .model import TaskModel
 from .montecarlo_engine import MonteCarloEngine
+from .population import fit_population_prior
 from .selection import Criterion
 from .task import Task
 from .teachers import DeterministicTeacher, NoisyTeacher
-from .virtual_users import VirtualUser
+from .virtual_users import RecordedUser, User
 
 __all__ = [
     "TeacherConfig",
@@ -36,6 +45,7 @@ __all__ = [
     "run_experiment",
     "calibrate_tau",
     "make_engine",
+    "log_loss",
 ]
 
 
@@ -69,6 +79,16 @@ class ExperimentConfig:
     alternate_families: bool = False
     teacher: TeacherConfig = field(default_factory=TeacherConfig)
     truth_demonstrations: int = 200
+    options: LearnerOptions = field(default_factory=LearnerOptions)
+    held_out_fraction: float = 0.2       # recorded users: people held out for the log-loss
+    held_out_demonstrations: int = 50    # virtual users: fresh demonstrations for it
+    population_prior: bool = False
+    earlier_demonstrations: int = 20     # virtual users: per other user, for the prior
+
+    @classmethod
+    def paper(cls, **changes) -> ExperimentConfig:
+        """The paper's protocol: its learner (LearnerOptions.paper()), uniform priors."""
+        return cls(options=LearnerOptions.paper(), **changes)
 
     def __post_init__(self):
         for s in self.strategies:
@@ -80,6 +100,8 @@ class ExperimentConfig:
             raise ValueError("need at least one demonstration, one truth demonstration, one seed")
         if not 0.0 < self.tau_fraction <= 1.0:
             raise ValueError(f"tau_fraction must be in (0, 1], got {self.tau_fraction}")
+        if not 0.0 < self.held_out_fraction < 1.0 or self.held_out_demonstrations < 1:
+            raise ValueError("held_out_fraction must be in (0, 1), held_out_demonstrations >= 1")
 
 
 @dataclass(frozen=True)
@@ -89,6 +111,7 @@ class SessionResult:
     kl:         (D,) KL(truth || learner) after each demonstration.
     questions:  (D,) questions asked during each demonstration.
     best_scores: score of every question the learner asked (A's feed tau calibration).
+    log_loss:   (D,) mean -log p(next action) on the held-out demonstrations, in nats.
     """
 
     user: str
@@ -97,12 +120,15 @@ class SessionResult:
     kl: np.ndarray
     questions: np.ndarray
     best_scores: tuple[float, ...] = ()
+    log_loss: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
 class ExperimentResult:
+    """tau: T's threshold; pooled results of several tasks map each task's name to its own."""
+
     config: ExperimentConfig
-    tau: float | None
+    tau: float | dict[str, float | None] | None
     sessions: list[SessionResult]
 
     def of(self, strategy: str, user: str | None = None) -> list[SessionResult]:
@@ -116,7 +142,9 @@ class ExperimentResult:
         runs = self.of(strategy, user)
         kl = np.stack([s.kl for s in runs])
         q = np.stack([s.questions for s in runs])
-        return {"kl_mean": kl.mean(0), "kl_sd": kl.std(0), "questions_mean": q.mean(0)}
+        ll = np.stack([s.log_loss for s in runs])
+        return {"kl_mean": kl.mean(0), "kl_sd": kl.std(0), "questions_mean": q.mean(0),
+                "log_loss_mean": ll.mean(0), "log_loss_sd": ll.std(0)}
 
 
 def calibrate_tau(scores: Sequence[float], fraction: float = 0.5) -> float:
@@ -132,7 +160,18 @@ def make_engine(task: Task, config: ExperimentConfig, rng: np.random.Generator) 
     return MonteCarloEngine(task.memberships, n_samples=config.n_samples, rng=rng)
 
 
-def ground_truth(task: Task, user: VirtualUser, n: int, rng: np.random.Generator) -> TaskModel:
+def log_loss(model: TaskModel, demonstrations: list[list[int]]) -> float:
+    """Mean -log p(a_t | a_{t-1}) over every action of the demonstrations (start included)."""
+    start, trans = model.start_mean, model.transition_mean
+    total, n = 0.0, 0
+    for demo in demonstrations:
+        total -= np.log(start[demo[0]])
+        total -= np.log(trans[demo[:-1], demo[1:]]).sum()
+        n += len(demo)
+    return total / n
+
+
+def ground_truth(task: Task, user, n: int, rng: np.random.Generator) -> TaskModel:
     """A passive learner with alpha = 1 trained on n demonstrations of the user."""
     truth = TaskModel(np.ones(task.k), np.ones((task.k, task.k)))
     for _ in range(n):
@@ -146,9 +185,14 @@ def run_session(
     demonstrations: list[list[int]],
     learner: Learner,
     teacher,
-) -> tuple[np.ndarray, np.ndarray, tuple[float, ...]]:
-    """Play the demonstrations to the learner; returns (kl (D,), questions (D,), scores)."""
-    kl, asked, scores = [], [], []
+    held_out: list[list[int]] | None = None,
+) -> tuple[np.ndarray, np.ndarray, tuple[float, ...], np.ndarray]:
+    """Play the demonstrations to the learner.
+
+    Returns kl (D,), questions (D,), the asked questions' scores, and the held-out log-loss
+    (D,) (NaN without held-out demonstrations).
+    """
+    kl, asked, scores, loss = [], [], [], []
     for demo in demonstrations:
         learner.begin_demonstration()
         before = learner.questions_asked
@@ -160,13 +204,15 @@ def run_session(
                 learner.answer(turn.question, teacher.answer(turn.question))
         kl.append(learner.model.kl_from(truth))
         asked.append(learner.questions_asked - before)
-    return np.array(kl), np.array(asked), tuple(scores)
+        loss.append(log_loss(learner.model, held_out) if held_out else np.nan)
+    return np.array(kl), np.array(asked), tuple(scores), np.array(loss)
 
 
 @dataclass(frozen=True)
 class _Job:
     task: Task
-    user: VirtualUser
+    user: User
+    others: tuple[User, ...]  # the other users, for a population prior
     user_index: int
     seed: int
     strategy: str
@@ -177,17 +223,48 @@ class _Job:
 def _streams(seed: int, user_index: int) -> dict[str, np.random.SeedSequence]:
     """Independent, named random streams per (seed, user); learners get their own below."""
     root = np.random.SeedSequence(entropy=seed, spawn_key=(user_index,))
-    truth, demos, sessions = root.spawn(3)
-    return {"truth": truth, "demos": demos, "sessions": sessions}
+    # Children are fixed by their index: adding streams leaves the first three unchanged.
+    truth, demos, sessions, held_out, earlier = root.spawn(5)
+    return {"truth": truth, "demos": demos, "sessions": sessions, "held_out": held_out,
+            "earlier": earlier}
+
+
+def _world(job: _Job, streams) -> tuple[TaskModel, list[list[int]], list[list[int]], list]:
+    """truth, demonstrations, held-out demonstrations, earlier people (each a demo list)."""
+    task, user, cfg = job.task, job.user, job.config
+    if isinstance(user, RecordedUser):
+        split = np.random.default_rng(streams["truth"]).permutation(len(user.people))
+        n_held = max(1, round(cfg.held_out_fraction * len(split)))
+        held, rest = split[:n_held], split[n_held:]
+        truth = TaskModel(np.ones(task.k), np.ones((task.k, task.k)))
+        for i in rest:
+            truth.observe_demonstration(user.recorded(task, i))
+        order = np.random.default_rng(streams["demos"]).permutation(rest)
+        if len(order) >= cfg.demonstrations:
+            shown = order[:cfg.demonstrations]
+        else:  # fewer people than demonstrations: they come round again
+            shown = np.resize(order, cfg.demonstrations)
+        demos = [user.recorded(task, i) for i in shown]
+        earlier = [[user.recorded(task, i)] for i in order[cfg.demonstrations:]]
+        return truth, demos, [user.recorded(task, i) for i in held], earlier
+    truth = ground_truth(task, user, cfg.truth_demonstrations,
+                         np.random.default_rng(streams["truth"]))
+    demo_rng = np.random.default_rng(streams["demos"])
+    demos = [user.demonstrate(task, demo_rng) for _ in range(cfg.demonstrations)]
+    held_rng = np.random.default_rng(streams["held_out"])
+    held = [user.demonstrate(task, held_rng) for _ in range(cfg.held_out_demonstrations)]
+    earlier_rng = np.random.default_rng(streams["earlier"])
+    earlier = [[o.demonstrate(task, earlier_rng) for _ in range(cfg.earlier_demonstrations)]
+               for o in job.others]
+    return truth, demos, held, earlier
 
 
 def _run_job(job: _Job) -> SessionResult:
     task, user, cfg = job.task, job.user, job.config
     streams = _streams(job.seed, job.user_index)
-    truth_rng = np.random.default_rng(streams["truth"])
-    truth = ground_truth(task, user, cfg.truth_demonstrations, truth_rng)
-    demo_rng = np.random.default_rng(streams["demos"])
-    demos = [user.demonstrate(task, demo_rng) for _ in range(cfg.demonstrations)]
+    truth, demos, held_out, earlier = _world(job, streams)
+    if cfg.population_prior:
+        task = fit_population_prior(task, earlier).task
     # Each strategy gets the same child stream index, so P, A, R, T differ only by strategy.
     learner_ss, teacher_ss, engine_ss = streams["sessions"].spawn(3)
     engine = make_engine(task, cfg, np.random.default_rng(engine_ss))
@@ -198,6 +275,7 @@ def _run_job(job: _Job) -> SessionResult:
         criterion=cfg.criterion,
         tau=job.tau if job.tau is not None else 0.0,
         alternate_families=cfg.alternate_families,
+        options=cfg.options,
         rng=np.random.default_rng(learner_ss),
     )
     if cfg.teacher.kind == "expert":
@@ -207,13 +285,13 @@ def _run_job(job: _Job) -> SessionResult:
             truth, task.memberships, np.random.default_rng(teacher_ss),
             slip_rate=cfg.teacher.slip_rate, dont_know_rate=cfg.teacher.dont_know_rate,
         )
-    kl, questions, scores = run_session(task, truth, demos, learner, teacher)
-    return SessionResult(user.name, job.seed, job.strategy, kl, questions, scores)
+    kl, questions, scores, loss = run_session(task, truth, demos, learner, teacher, held_out)
+    return SessionResult(user.name, job.seed, job.strategy, kl, questions, scores, loss)
 
 
 def run_experiment(
     task: Task,
-    users: Sequence[VirtualUser],
+    users: Sequence[User],
     config: ExperimentConfig,
     *,
     jobs: int = 1,
@@ -230,7 +308,7 @@ def run_experiment(
 
     def jobs_for(strats, tau):
         return [
-            _Job(task, u, n, seed, s, tau, config)
+            _Job(task, u, tuple(o for o in users if o is not u), n, seed, s, tau, config)
             for seed in config.seeds for n, u in enumerate(users) for s in strats
         ]
 

@@ -9,19 +9,22 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 from enum import StrEnum
 
 import numpy as np
 
 from .engine import PosteriorEngine, PosteriorError, QueryEvaluation
 from .model import TaskModel
-from .questions import DONT_KNOW, Question, question_pool
+from .questions import CHOICE_KINDS, DONT_KNOW, Kind, Question, question_pool
 from .selection import Criterion, PoolScores, score_pool
 from .task import Task
 from .wording import APOLOGY_LINE, feedback_line, no_question_line
 
-__all__ = ["Strategy", "Learner", "Turn", "Reply", "PAPER_TAU"]
+__all__ = [
+    "Strategy", "Learner", "LearnerOptions", "LearnerState", "AnswerFactor", "Turn", "Reply",
+    "PAPER_TAU",
+]
 
 # The paper's threshold, tied to its memberships and its 9-action task.
 PAPER_TAU = -0.29
@@ -32,6 +35,87 @@ class Strategy(StrEnum):
     ACTIVE = "A"
     RANDOM = "R"
     THRESHOLD = "T"
+
+
+@dataclass(frozen=True)
+class LearnerOptions:
+    """How a learner treats answers and which questions it considers (docs/learning.md).
+
+    answer_model:       "factors" keeps each answer as a likelihood factor whose Dirichlet
+                        approximation is refined, expectation-propagation style, against the
+                        counts of later demonstrations; "project" folds each answer in once
+                        by projection, as the paper does.
+    skip_answered:      never ask again a question already answered (its answer is already
+                        in the model; asked again it would be counted twice).
+    skip_done:          ask nothing about an action already done in this demonstration
+                        unless the task marks it repeatable.
+    plausibility_floor: ask only about actions whose predicted probability on the question's
+                        row (summed over the actions a question names) is at least this.
+    context_penalty:    added to the score of questions about the previous step rather than
+                        the current one (the teacher's cost of looking back).
+    """
+
+    answer_model: str = "factors"
+    skip_answered: bool = True
+    skip_done: bool = True
+    plausibility_floor: float = 0.0
+    context_penalty: float = 0.0
+
+    def __post_init__(self):
+        if self.answer_model not in ("factors", "project"):
+            raise ValueError(f"answer_model must be 'factors' or 'project', got "
+                             f"{self.answer_model!r}")
+        if not 0.0 <= self.plausibility_floor < 1.0:
+            raise ValueError(f"plausibility_floor must be in [0, 1), got "
+                             f"{self.plausibility_floor}")
+        if not self.context_penalty >= 0.0:
+            raise ValueError(f"context_penalty must be >= 0, got {self.context_penalty}")
+
+    @classmethod
+    def paper(cls) -> LearnerOptions:
+        """The paper's learner: every answer projected once, every in-context question."""
+        return cls(answer_model="project", skip_answered=False, skip_done=False)
+
+
+@dataclass(frozen=True)
+class AnswerFactor:
+    """One answer kept as a factor: the question, the answer, and its site.
+
+    site: (K,) what the factor adds to its row's alpha (answer_model "factors"; may be
+          negative), or None when the answer was projected once ("project").
+    """
+
+    question: Question
+    answer: str
+    site: np.ndarray | None = None
+
+
+@dataclass
+class LearnerState:
+    """Everything a learner holds beyond its task, engine and options: plain data.
+
+    model:           the Dirichlet hyperparameters (prior + counts + answer sites).
+    previous:        the action just observed in this demonstration, or None.
+    questions_asked: questions asked so far.
+    last_family:     "FQ" or "DQ" of the last question asked (alternate_families), or None.
+    done:            actions observed in this demonstration, in order.
+    answers:         every answer taken in, in order.
+    stale:           counts were added since the answer factors were last refined.
+    pending:         the question asked and not yet answered, with its evaluation, or None.
+    """
+
+    model: TaskModel
+    previous: int | None = None
+    questions_asked: int = 0
+    last_family: str | None = None
+    done: list[int] = field(default_factory=list)
+    answers: list[AnswerFactor] = field(default_factory=list)
+    stale: bool = False
+    pending: tuple[Question, QueryEvaluation] | None = None
+
+    def copy(self) -> LearnerState:
+        return replace(self, model=self.model.copy(), done=list(self.done),
+                       answers=list(self.answers))
 
 
 @dataclass(frozen=True)
@@ -75,6 +159,8 @@ class Learner:
     criterion: "entropy" (the paper's Delta H) or "mutual_information".
     tau:       T's threshold on the score (entropy: paper -0.29).
     alternate_families: alternate FQ and DQ between asked questions (the user study).
+    options:   how answers are treated and which questions are considered; the defaults are
+               the project's, LearnerOptions.paper() is the paper's learner.
     rng:       Generator for R's choices and the feedback lines.
     """
 
@@ -87,6 +173,7 @@ class Learner:
         criterion: Criterion | str = Criterion.ENTROPY,
         tau: float = PAPER_TAU,
         alternate_families: bool = False,
+        options: LearnerOptions | None = None,
         rng: np.random.Generator,
     ):
         self.task = task
@@ -95,29 +182,48 @@ class Learner:
         self.criterion = Criterion(criterion)
         self.tau = float(tau)
         self.alternate_families = alternate_families
+        self.options = options or LearnerOptions()
         self.rng = rng
-        self.model = TaskModel.from_prior(task)
-        self.previous: int | None = None
-        self.questions_asked = 0
-        self._last_family: str | None = None
-        self._pending: tuple[Question, QueryEvaluation] | None = None
+        self.state = LearnerState(TaskModel.from_prior(task))
+        self._repeatable = np.array([a.repeatable for a in task.actions])
+
+    # The state's parts, under the names callers have always used.
+    model = property(lambda self: self.state.model,
+                     lambda self, m: setattr(self.state, "model", m))
+    previous = property(lambda self: self.state.previous,
+                        lambda self, p: setattr(self.state, "previous", p))
+    questions_asked = property(lambda self: self.state.questions_asked,
+                               lambda self, n: setattr(self.state, "questions_asked", n))
+    _last_family = property(lambda self: self.state.last_family,
+                            lambda self, f: setattr(self.state, "last_family", f))
+    _pending = property(lambda self: self.state.pending,
+                        lambda self, p: setattr(self.state, "pending", p))
 
     # -- the demonstration stream ---------------------------------------------------------
 
     def begin_demonstration(self) -> None:
-        self.previous = None
-        self._pending = None
+        self.refine()
+        self.state.previous = None
+        self.state.pending = None
+        self.state.done = []
 
     def observe(self, action: int) -> Turn:
         """Count the action (before any question about it), then choose what to ask."""
         if not 0 <= action < self.task.k:
             raise ValueError(f"action index {action} outside 0..{self.task.k - 1}")
-        previous = self.previous
-        self.model.observe(previous, action)
+        st = self.state
+        previous = st.previous
+        if previous is None:
+            st.done = []
+        st.model.observe(previous, action)
+        st.stale = True
+        st.done.append(action)
         # After the end action the next action starts a new demonstration.
-        self.previous = None if self.task.is_end(action) else action
-        self._pending = None
-        pool = question_pool(self.task, previous, action)
+        st.previous = None if self.task.is_end(action) else action
+        st.pending = None
+        if self.task.is_end(action):
+            self.refine()
+        pool = self._sensible(question_pool(self.task, previous, action))
         if self.strategy is Strategy.PASSIVE or not pool:
             return Turn(question=None)
         if self.strategy is Strategy.RANDOM:
@@ -128,6 +234,9 @@ class Learner:
             )[0]
             return self._ask(q, evaluation, None, None, None)
         scores = score_pool(self.model, pool, self.engine, self.criterion)
+        if self.options.context_penalty:
+            back = np.array([q.kind in (Kind.PFQ, Kind.PDQ) for q in pool])
+            scores = replace(scores, scores=scores.scores + self.options.context_penalty * back)
         best = scores.best(self._allowed(pool))
         best_score = float(scores.scores[best])
         if self.strategy is Strategy.THRESHOLD and best_score > self.tau:
@@ -153,7 +262,36 @@ class Learner:
             # The answer is kept out rather than folded in badly; the caller reports it.
             return Reply(answer, expected, feedback_line(expected, self.rng), False, str(exc))
         self.model.set_row(question.row, posterior)
+        site = posterior - row if self.options.answer_model == "factors" else None
+        self.state.answers.append(AnswerFactor(question, answer, site))
         return Reply(answer, expected, feedback_line(expected, self.rng), updated=True)
+
+    def refine(self) -> None:
+        """Refine every answer factor against the counts seen since (one EP sweep).
+
+        Each factor's site is taken out of its row (the cavity), the answer's membership is
+        projected onto the cavity again, and the new site is what that projection adds. A
+        factor whose cavity is not a proper Dirichlet, or whose projection fails, keeps its
+        site. Nothing happens with answer_model "project" or when no counts came in.
+        """
+        st = self.state
+        if not st.stale or self.options.answer_model != "factors":
+            return
+        st.stale = False
+        for n, factor in enumerate(st.answers):
+            q = factor.question
+            row = st.model.row(q.row)
+            cavity = row - factor.site
+            if not np.all(cavity > 0):
+                continue
+            try:
+                posterior = self.engine.update(cavity.copy(), q.row_query(), factor.answer)
+            except PosteriorError:
+                continue
+            if not (np.all(np.isfinite(posterior)) and np.all(posterior > 0)):
+                continue
+            st.model.set_row(q.row, posterior)
+            st.answers[n] = AnswerFactor(q, factor.answer, posterior - cavity)
 
     def predict_next(self) -> tuple[int, float]:
         """Most likely next action given what was just done, and its probability."""
@@ -164,6 +302,30 @@ class Learner:
         return None if self._pending is None else self._pending[0]
 
     # -- internals --------------------------------------------------------------------------
+
+    def _sensible(self, pool: list[Question]) -> list[Question]:
+        """The pool without what a person would find odd or was already asked."""
+        opts, st = self.options, self.state
+        if not pool or not (opts.skip_answered or opts.skip_done or opts.plausibility_floor):
+            return pool
+        answered = {f.question for f in st.answers} if opts.skip_answered else set()
+        done = np.zeros(self.task.k, bool)
+        if opts.skip_done:
+            done[st.done[:-1]] = True  # the current action is what questions are about
+            done &= ~self._repeatable
+        kept = []
+        for q in pool:
+            if q in answered:
+                continue
+            named = _named_alternatives(q)
+            if done[named].any():
+                continue
+            if opts.plausibility_floor and named:
+                mean = self.model.row(q.row) / self.model.row(q.row).sum()
+                if mean[named].sum() < opts.plausibility_floor:
+                    continue
+            kept.append(q)
+        return kept
 
     def _allowed(self, pool: list[Question]) -> np.ndarray | None:
         if not self.alternate_families or self._last_family is None:
@@ -176,3 +338,11 @@ class Learner:
         self.questions_asked += 1
         self._last_family = q.family
         return Turn(question=q, score=score, best_score=best_score, scores=scores)
+
+
+def _named_alternatives(q: Question) -> list[int]:
+    """The actions a question asks about besides the one just done (or started with)."""
+    if q.kind in CHOICE_KINDS:
+        c1, c2 = q.choices
+        return [c2] if q.kind in (Kind.PDQ, Kind.SDQ) else [c1, c2]
+    return [] if q.kind in (Kind.PFQ, Kind.SFQ) else [q.post]
