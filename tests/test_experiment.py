@@ -10,14 +10,19 @@ from taskpref.services.learner.core.exact_engine import ExactEngine
 from taskpref.services.learner.core.experiment import (
     ExperimentConfig,
     TeacherConfig,
+    _Job,
+    _streams,
+    _world,
     calibrate_tau,
     ground_truth,
+    log_loss,
     run_experiment,
     run_session,
 )
 from taskpref.services.learner.core.learner import Learner
+from taskpref.services.learner.core.population import counts_of, fit_population_prior
 from taskpref.services.learner.core.teachers import DeterministicTeacher
-from taskpref.services.learner.core.virtual_users import Do, VirtualUser
+from taskpref.services.learner.core.virtual_users import Do, RecordedUser, VirtualUser
 
 RECIPE = ("bread", "butter", "ham", "cheese", "serve")
 CONFIG = ExperimentConfig(seeds=(0,), demonstrations=3, strategies=("P", "A", "T"))
@@ -76,8 +81,9 @@ def test_run_session_counts_questions_per_demonstration(task, fixed_user):
     engine = ExactEngine(task.memberships)
     for strategy, per_demo in (("P", 0), ("A", len(RECIPE) - 1)):
         learner = Learner(task, engine, strategy=strategy, rng=np.random.default_rng(0))
-        kl, questions, scores = run_session(task, truth, demos, learner, teacher)
-        assert kl.shape == questions.shape == (2,)
+        kl, questions, scores, loss = run_session(task, truth, demos, learner, teacher, demos)
+        assert kl.shape == questions.shape == loss.shape == (2,)
+        np.testing.assert_allclose(loss[-1], log_loss(learner.model, demos))
         np.testing.assert_array_equal(questions, [per_demo, per_demo])
         assert len(scores) == questions.sum()
         assert np.all(np.isfinite(kl)) and np.all(kl > 0)
@@ -191,3 +197,73 @@ def test_config_validation():
         TeacherConfig(kind="oracle")
     with pytest.raises(ValueError):
         TeacherConfig(kind="expert", slip_rate=0.1)
+
+
+# -- real people: recorded users, held-out log-loss, a population prior ----------------------
+
+
+def orders_of_people(task, n):
+    """n people with distinct recorded orders (so an order names its person)."""
+    middle = [a for a in task.ids if a not in ("bread", "serve")]
+    rng = np.random.default_rng(7)
+    orders = set()
+    while len(orders) < n:
+        orders.add(("bread", *(middle[i] for i in rng.permutation(len(middle))[:4])))
+    return RecordedUser("people", tuple(f"P{i:02d}" for i in range(n)), tuple(sorted(orders)))
+
+
+def test_held_out_people_are_left_out_of_demonstrations_and_truth(task):
+    user = orders_of_people(task, 30)
+    config = ExperimentConfig(seeds=(0,), demonstrations=10, strategies=("P",))
+    job = _Job(task, user, (), 0, 0, "P", None, config)
+    truth, demos, held, earlier = _world(job, _streams(0, 0))
+    assert len(held) == 6 and len(demos) == 10 and len(earlier) == 30 - 6 - 10
+    shown = {tuple(d) for d in demos}
+    assert len(shown) == 10  # each person at most once
+    assert not shown & {tuple(h) for h in held}
+    assert not {tuple(e[0]) for e in earlier} & ({tuple(h) for h in held} | shown)
+    start, trans = counts_of(task.k, [user.recorded(task, i) for i in range(30)])
+    held_start, held_trans = counts_of(task.k, held)
+    np.testing.assert_array_equal(truth.transitions, 1 + trans - held_trans)
+    np.testing.assert_array_equal(truth.start, 1 + start - held_start)
+
+
+def test_recorded_user_experiment_reports_log_loss(task):
+    config = ExperimentConfig(seeds=(0, 1), demonstrations=4, strategies=("P", "A"))
+    result = run_experiment(task, [orders_of_people(task, 20)], config)
+    for strategy in ("P", "A"):
+        curves = result.curves(strategy)
+        assert np.all(np.isfinite(curves["log_loss_mean"]))
+        assert curves["log_loss_mean"][-1] < curves["log_loss_mean"][0]
+
+
+def test_log_loss_of_a_sure_model_is_near_zero_and_uniform_is_log_k(task):
+    recipe = [task.index(a) for a in RECIPE]
+    uniform = ground_truth(task, VirtualUser("none", (Do("serve"),)), 0, np.random.default_rng(0))
+    assert log_loss(uniform, [recipe]) == pytest.approx(math.log(task.k))
+    sure = ground_truth(task, VirtualUser("fixed", tuple(Do(a) for a in RECIPE)), 10**6,
+                        np.random.default_rng(0))
+    assert 0 < log_loss(sure, [recipe]) < 1e-4
+
+
+def test_population_prior_strength_follows_agreement(task):
+    recipe = [task.index(a) for a in RECIPE]
+    alike = [[recipe]] * 6
+    fitted = fit_population_prior(task, alike)
+    assert fitted.strength == max(fitted.strengths)
+    assert fitted.task.transition_prior[recipe[0], recipe[1]] > 10
+    people = orders_of_people(task, 6)
+    differ = [[people.recorded(task, i)] for i in range(6)]
+    assert fit_population_prior(task, differ).strength < fitted.strength
+    assert fit_population_prior(task, alike[:1]).task is task
+
+
+def test_population_prior_starts_people_who_agree_close_to_the_truth(task, users):
+    alike = RecordedUser("alike", tuple(f"P{i}" for i in range(20)), (RECIPE[:-1],) * 20)
+    config = ExperimentConfig(seeds=(0,), demonstrations=2, strategies=("P",),
+                              population_prior=True)
+    plain = run_experiment(task, [alike], replace(config, population_prior=False))
+    fitted = run_experiment(task, [alike], config)
+    assert np.all(fitted.curves("P")["kl_mean"] < 0.5 * plain.curves("P")["kl_mean"])
+    # Virtual users take the other users as earlier people.
+    assert run_experiment(task, users, config).curves("P")["kl_mean"].shape == (2,)

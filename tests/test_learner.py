@@ -6,9 +6,11 @@ import numpy as np
 import pytest
 from taskpref.schemas.files import default_task_path, load_task
 from taskpref.services.learner.core.exact_engine import ExactEngine
-from taskpref.services.learner.core.learner import Learner
+from taskpref.services.learner.core.learner import Learner, LearnerOptions
+from taskpref.services.learner.core.model import TaskModel
 from taskpref.services.learner.core.questions import DONT_KNOW, Kind, Question, question_pool
 from taskpref.services.learner.core.selection import Criterion, score_pool
+from taskpref.services.learner.core.teachers import DeterministicTeacher
 from taskpref.services.learner.core.wording import (
     APOLOGY_LINE,
     EXPECTED_LINES,
@@ -361,3 +363,134 @@ def test_bad_strategy_or_criterion(task, engine):
         make(task, engine, "X")
     with pytest.raises(ValueError):
         make(task, engine, "A", criterion="entropyy")
+
+
+# -- what makes each answer worth more (docs/learning.md) -----------------------------------
+
+
+def answered_session(task, engine, recipe, options, demos=4, strategy="A", review=False):
+    """A learner taught by an expert whose truth is the fixed recipe; returns it and its turns."""
+    truth = TaskModel(np.ones(task.k), np.ones((task.k, task.k)))
+    for _ in range(50):
+        truth.observe_demonstration(recipe)
+    teacher = DeterministicTeacher(truth, task.memberships)
+    learner = make(task, engine, strategy, options=options)
+    asked = []
+    for _ in range(demos):
+        learner.begin_demonstration()
+        for action in recipe:
+            turn = learner.observe(action)
+            if turn.question is not None:
+                asked.append((turn.question, tuple(learner.state.done)))
+                learner.answer(turn.question, teacher.answer(turn.question))
+        while review and (turn := learner.review()).question is not None:
+            asked.append((turn.question, None))
+            learner.answer(turn.question, teacher.answer(turn.question))
+    return learner, asked
+
+
+def test_default_learner_never_asks_the_same_question_twice(task, engine, recipe):
+    _, asked = answered_session(task, engine, recipe, LearnerOptions(), review=True)
+    questions = [q for q, _ in asked]
+    assert len(questions) == len(set(questions)) > len(recipe)
+
+
+def test_paper_learner_asks_again_what_was_answered(task, engine, recipe):
+    _, asked = answered_session(task, engine, recipe, LearnerOptions.paper(), demos=12)
+    questions = [q for q, _ in asked]
+    assert len(set(questions)) < len(questions)
+
+
+def test_no_question_names_an_action_already_done(task, engine, recipe):
+    # The stacked recipe repeats bread, which the sandwich task marks repeatable.
+    stacked = [task.index(a) for a in ("bread", "butter", "ham", "cheese", "bread", "serve")]
+    for options, odd_allowed in ((LearnerOptions(), False), (LearnerOptions.paper(), True)):
+        _, asked = answered_session(task, engine, stacked, options, demos=3)
+        odd = 0
+        for q, done in asked:
+            earlier = {a for a in done[:-1] if not task.actions[a].repeatable}
+            named = set(q.choices or ()) | ({q.post} if q.kind is Kind.FFQ else set())
+            if q.kind is Kind.PDQ:
+                named = {q.choices[1]}
+            odd += bool(named & earlier)
+        assert (odd > 0) == odd_allowed, options
+
+
+def test_plausibility_floor_keeps_unlikely_actions_out(task, engine, recipe):
+    learner, _ = answered_session(task, engine, recipe, LearnerOptions(plausibility_floor=0.3),
+                                  demos=3)
+    learner.begin_demonstration()
+    turn = learner.observe(recipe[0])
+    mean = learner.model.row(turn.question.row) / learner.model.row(turn.question.row).sum()
+    q = turn.question
+    named = list(q.choices[1:] if q.kind is Kind.SDQ else q.choices or ()) or (
+        [q.post] if q.kind is Kind.FFQ else [])
+    assert not named or mean[named].sum() >= 0.3
+
+
+def test_answer_factors_are_refined_against_later_counts(task, engine, recipe):
+    factors, _ = answered_session(task, engine, recipe, LearnerOptions(), demos=3)
+    projected, _ = answered_session(task, engine, recipe,
+                                    LearnerOptions(answer_model="project"), demos=3)
+    assert all(f.site is not None for f in factors.state.answers)
+    assert all(f.site is None for f in projected.state.answers)
+    # The sites add up: prior + counts + every site is the model.
+    counts = TaskModel.from_prior(task)
+    for _ in range(3):
+        counts.observe_demonstration(recipe)
+    rebuilt = counts.transitions.copy()
+    for f in factors.state.answers:
+        if f.question.row is not None:
+            rebuilt[f.question.row] += f.site
+    np.testing.assert_allclose(rebuilt, factors.model.transitions, atol=1e-9)
+    assert not np.allclose(factors.model.transitions, projected.model.transitions)
+
+
+def test_refining_twice_without_counts_changes_nothing(task, engine, recipe):
+    learner, _ = answered_session(task, engine, recipe, LearnerOptions(), demos=2)
+    before = learner.model.copy()
+    learner.refine()
+    np.testing.assert_array_equal(before.transitions, learner.model.transitions)
+
+
+def test_review_asks_at_most_its_budget_after_a_demonstration(task, engine, recipe):
+    learner = make(task, engine, "A", options=LearnerOptions(review_questions=3))
+    for a in recipe:
+        turn = learner.observe(a)
+        if turn.question is not None:
+            learner.answer(turn.question, "dont_know")
+    asked = []
+    while (turn := learner.review()).question is not None:
+        asked.append(turn.question)
+        learner.answer(turn.question, turn.question.answers[0])
+    assert len(asked) == 3
+    in_context = {q for t, a in enumerate(recipe)
+                  for q in question_pool(task, recipe[t - 1] if t else None, a)}
+    assert set(asked) <= in_context
+    assert make(task, engine, "P", options=LearnerOptions(review_questions=3)).review().question \
+        is None
+
+
+def test_context_penalty_prefers_the_current_step(task, engine, recipe):
+    plain = make(task, engine, "A")
+    penalised = make(task, engine, "A", options=LearnerOptions(context_penalty=10.0))
+    for learner in (plain, penalised):
+        learner.observe(recipe[0])
+        learner.answer(learner.pending, "dont_know")
+    kinds = {learner.observe(recipe[1]).question.kind for learner in (penalised,)}
+    assert kinds <= {Kind.FFQ, Kind.FDQ}
+
+
+def test_learner_options_are_checked():
+    for bad in ({"answer_model": "twice"}, {"plausibility_floor": 1.0},
+                {"context_penalty": -1.0}, {"review_questions": -1}):
+        with pytest.raises(ValueError):
+            LearnerOptions(**bad)
+
+
+def test_state_copy_is_independent(task, engine, recipe):
+    learner, _ = answered_session(task, engine, recipe, LearnerOptions(), demos=1)
+    saved = learner.state.copy()
+    learner.observe(recipe[0])
+    assert saved.model.start[recipe[0]] == learner.model.start[recipe[0]] - 1
+    assert saved.done != learner.state.done

@@ -202,6 +202,10 @@ def run_session(
                 if turn.score is not None:
                     scores.append(turn.score)
                 learner.answer(turn.question, teacher.answer(turn.question))
+        while (turn := learner.review()).question is not None:
+            if turn.score is not None:
+                scores.append(turn.score)
+            learner.answer(turn.question, teacher.answer(turn.question))
         kl.append(learner.model.kl_from(truth))
         asked.append(learner.questions_asked - before)
         loss.append(log_loss(learner.model, held_out) if held_out else np.nan)

@@ -51,8 +51,11 @@ class LearnerOptions:
                         unless the task marks it repeatable.
     plausibility_floor: ask only about actions whose predicted probability on the question's
                         row (summed over the actions a question names) is at least this.
-    context_penalty:    added to the score of questions about the previous step rather than
-                        the current one (the teacher's cost of looking back).
+    context_penalty:    added to a question's score for every step its context lies behind
+                        the latest one (the teacher's cost of looking back): questions about
+                        the previous step while watching, earlier steps when reviewing.
+    review_questions:   questions the learner may ask after a demonstration about any of its
+                        steps (review()); 0 asks only while watching, as the paper does.
     """
 
     answer_model: str = "factors"
@@ -60,6 +63,7 @@ class LearnerOptions:
     skip_done: bool = True
     plausibility_floor: float = 0.0
     context_penalty: float = 0.0
+    review_questions: int = 0
 
     def __post_init__(self):
         if self.answer_model not in ("factors", "project"):
@@ -70,6 +74,8 @@ class LearnerOptions:
                              f"{self.plausibility_floor}")
         if not self.context_penalty >= 0.0:
             raise ValueError(f"context_penalty must be >= 0, got {self.context_penalty}")
+        if self.review_questions < 0:
+            raise ValueError(f"review_questions must be >= 0, got {self.review_questions}")
 
     @classmethod
     def paper(cls) -> LearnerOptions:
@@ -100,7 +106,8 @@ class LearnerState:
     last_family:     "FQ" or "DQ" of the last question asked (alternate_families), or None.
     done:            actions observed in this demonstration, in order.
     answers:         every answer taken in, in order.
-    stale:           counts were added since the answer factors were last refined.
+    stale:           rows (None for pi) that took counts since their factors were refined.
+    reviewed:        questions asked in review() since the last demonstration ended.
     pending:         the question asked and not yet answered, with its evaluation, or None.
     """
 
@@ -110,12 +117,13 @@ class LearnerState:
     last_family: str | None = None
     done: list[int] = field(default_factory=list)
     answers: list[AnswerFactor] = field(default_factory=list)
-    stale: bool = False
+    stale: list[int | None] = field(default_factory=list)
+    reviewed: int = 0
     pending: tuple[Question, QueryEvaluation] | None = None
 
     def copy(self) -> LearnerState:
         return replace(self, model=self.model.copy(), done=list(self.done),
-                       answers=list(self.answers))
+                       answers=list(self.answers), stale=list(self.stale))
 
 
 @dataclass(frozen=True)
@@ -206,6 +214,7 @@ class Learner:
         self.state.previous = None
         self.state.pending = None
         self.state.done = []
+        self.state.reviewed = 0
 
     def observe(self, action: int) -> Turn:
         """Count the action (before any question about it), then choose what to ask."""
@@ -215,8 +224,10 @@ class Learner:
         previous = st.previous
         if previous is None:
             st.done = []
+            st.reviewed = 0
         st.model.observe(previous, action)
-        st.stale = True
+        if previous not in st.stale:
+            st.stale.append(previous)
         st.done.append(action)
         # After the end action the next action starts a new demonstration.
         st.previous = None if self.task.is_end(action) else action
@@ -241,6 +252,45 @@ class Learner:
         best_score = float(scores.scores[best])
         if self.strategy is Strategy.THRESHOLD and best_score > self.tau:
             return Turn(None, None, best_score, scores, line=no_question_line(self.rng))
+        return self._ask(pool[best], scores.evaluations[best], best_score, best_score, scores)
+
+    def review(self) -> Turn:
+        """After a demonstration: the best question about any of its steps, or none.
+
+        The pool is every question that was in context at some step of the demonstration
+        just seen (less those already answered or below the plausibility floor), each
+        penalised by context_penalty per step back from the last. Up to review_questions
+        per demonstration; T asks only below tau, R picks at random, P never asks.
+        """
+        st, opts = self.state, self.options
+        st.pending = None
+        if self.strategy is Strategy.PASSIVE or st.reviewed >= opts.review_questions:
+            return Turn(question=None)
+        back: dict[Question, int] = {}
+        steps = len(st.done)
+        for t, action in enumerate(st.done):
+            previous = st.done[t - 1] if t else None
+            for q in question_pool(self.task, previous, action):
+                back[q] = steps - 1 - t  # later steps overwrite: the nearest context counts
+        pool = self._sensible(list(back), review=True)
+        if not pool:
+            return Turn(question=None)
+        if self.strategy is Strategy.RANDOM:
+            q = pool[int(self.rng.integers(len(pool)))]
+            evaluation = self.engine.evaluate(
+                self.model.row(q.row).copy(), [q.row_query()], fit=False, information=False
+            )[0]
+            st.reviewed += 1
+            return self._ask(q, evaluation, None, None, None)
+        scores = score_pool(self.model, pool, self.engine, self.criterion)
+        if opts.context_penalty:
+            steps_back = np.array([back[q] for q in pool], float)
+            scores = replace(scores, scores=scores.scores + opts.context_penalty * steps_back)
+        best = scores.best(self._allowed(pool))
+        best_score = float(scores.scores[best])
+        if self.strategy is Strategy.THRESHOLD and best_score > self.tau:
+            return Turn(None, None, best_score, scores, line=no_question_line(self.rng))
+        st.reviewed += 1
         return self._ask(pool[best], scores.evaluations[best], best_score, best_score, scores)
 
     def answer(self, question: Question, answer: str) -> Reply:
@@ -272,14 +322,18 @@ class Learner:
         Each factor's site is taken out of its row (the cavity), the answer's membership is
         projected onto the cavity again, and the new site is what that projection adds. A
         factor whose cavity is not a proper Dirichlet, or whose projection fails, keeps its
-        site. Nothing happens with answer_model "project" or when no counts came in.
+        site. Only rows that took counts since are refined; nothing happens with
+        answer_model "project".
         """
         st = self.state
         if not st.stale or self.options.answer_model != "factors":
+            st.stale = []
             return
-        st.stale = False
+        stale, st.stale = set(st.stale), []
         for n, factor in enumerate(st.answers):
             q = factor.question
+            if q.row not in stale:
+                continue
             row = st.model.row(q.row)
             cavity = row - factor.site
             if not np.all(cavity > 0):
@@ -303,14 +357,17 @@ class Learner:
 
     # -- internals --------------------------------------------------------------------------
 
-    def _sensible(self, pool: list[Question]) -> list[Question]:
-        """The pool without what a person would find odd or was already asked."""
+    def _sensible(self, pool: list[Question], review: bool = False) -> list[Question]:
+        """The pool without what a person would find odd or was already asked.
+
+        review: the demonstration is over, so its actions are what questions are about.
+        """
         opts, st = self.options, self.state
         if not pool or not (opts.skip_answered or opts.skip_done or opts.plausibility_floor):
             return pool
         answered = {f.question for f in st.answers} if opts.skip_answered else set()
         done = np.zeros(self.task.k, bool)
-        if opts.skip_done:
+        if opts.skip_done and not review:
             done[st.done[:-1]] = True  # the current action is what questions are about
             done &= ~self._repeatable
         kept = []

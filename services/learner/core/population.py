@@ -1,9 +1,10 @@
 """A population prior: a new person starts from what earlier people did (docs/learning.md).
 
-The prior of a row is the task's prior plus `strength` times the row's mean over the earlier
-people's counts. The strength is the one, from a fixed grid, under which each earlier person's
-demonstrations are most likely given the others (leave one person out, Dirichlet-multinomial
-marginal likelihood), so people who differ get a weak prior and people who agree a strong one.
+The prior of a row is the task's prior plus `strength` times the row's frequencies over the
+earlier people's counts (nothing for a row nobody took). The strength is the one, from a fixed
+grid, under which each earlier person's demonstrations are most likely given the others (leave
+one person out, Dirichlet-multinomial marginal likelihood), so people who differ get a weak
+prior and people who agree a strong one.
 """
 
 from __future__ import annotations
@@ -39,10 +40,10 @@ def _log_evidence(alpha: np.ndarray, counts: np.ndarray) -> float:
                  + np.sum(special.gammaln(alpha + counts) - special.gammaln(alpha)))
 
 
-def _means(start: np.ndarray, trans: np.ndarray, task: Task) -> tuple[np.ndarray, np.ndarray]:
-    s = start + task.start_prior
-    t = trans + task.transition_prior
-    return s / s.sum(), t / t.sum(1, keepdims=True)
+def _frequencies(counts: np.ndarray) -> np.ndarray:
+    """Rows of counts (..., K) as frequencies; a row nobody took stays 0 (adds nothing)."""
+    total = counts.sum(-1, keepdims=True)
+    return np.divide(counts, total, out=np.zeros_like(counts), where=total > 0)
 
 
 @dataclass(frozen=True)
@@ -69,12 +70,12 @@ def fit_population_prior(
     total_t = sum(c[1] for c in counts)
     scores = np.zeros(len(strengths))
     for s_start, s_trans in counts:
-        m_start, m_trans = _means(total_s - s_start, total_t - s_trans, task)
+        m_start, m_trans = _frequencies(total_s - s_start), _frequencies(total_t - s_trans)
         for n, strength in enumerate(strengths):
             scores[n] += _log_evidence(task.start_prior + strength * m_start, s_start)
             scores[n] += _log_evidence(task.transition_prior + strength * m_trans, s_trans)
     best = float(strengths[int(np.argmax(scores))])
-    m_start, m_trans = _means(total_s, total_t, task)
+    m_start, m_trans = _frequencies(total_s), _frequencies(total_t)
     fitted = replace(task, start_prior=task.start_prior + best * m_start,
                      transition_prior=task.transition_prior + best * m_trans)
     return PopulationPrior(fitted, best, tuple(float(s) for s in strengths), scores)
