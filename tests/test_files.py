@@ -461,3 +461,80 @@ def test_valid_base_files_load(toast, tmp_path):
     user = load_user(write(tmp_path, "jammy.toml", USER), toast)
     assert user.steps == (Do("bread"), Maybe("jam", 0.5), Do("eat"))
     assert load_task(write(tmp_path, "toast.toml", TASK)).ids == toast.ids
+
+
+# -- recorded users: the Breakfast Actions orders -------------------------------------------
+
+BREAKFAST = ("sandwich", "coffee", "tea", "cereals", "milk")
+RECORDED = '''name = "people"
+task = "toast"
+
+[provenance]
+repository = "https://example.org/repo"
+
+[[people]]
+person = "P01"
+order = ["bread", "jam"]
+
+[[people]]
+person = "P02"
+order = ["jam"]
+'''
+
+
+@pytest.mark.parametrize("activity", BREAKFAST)
+def test_shipped_breakfast_orders_load_with_provenance(activity):
+    task = load_task(DEPLOY_DIR / "tasks" / "breakfast" / f"{activity}.toml")
+    user = load_user(DEPLOY_DIR / "datasets" / "breakfast" / f"{activity}.toml", task)
+    assert task.name == user.name == f"breakfast-{activity}"
+    assert 45 <= len(user.people) <= 52 and len(set(user.people)) == len(user.people)
+    provenance = dict(user.provenance)
+    assert provenance["repository"] == "https://github.com/hildekuehne/HTK_actionRecognition"
+    assert len(provenance["commit"]) == 40
+    assert "CVPR 2014" in provenance["citation"] and "GPL" in provenance["licence"]
+    assert provenance["folder"] == f"demo_breakfast/segmentation/{activity}/"
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        demo = user.demonstrate(task, rng)
+        assert demo[-1] == task.end_index and task.end_index not in demo[:-1]
+    # Every action a person repeated is marked repeatable in the task.
+    for order in user.orders:
+        for a in {a for a in order if order.count(a) > 1}:
+            assert task.actions[task.index(a)].repeatable, (activity, a)
+
+
+def test_recorded_user_file(toast, tmp_path):
+    user = load_user(write(tmp_path, "people.toml", RECORDED), toast)
+    assert user.people == ("P01", "P02")
+    assert user.orders == (("bread", "jam"), ("jam",))
+    assert user.recorded(toast, 1) == [toast.index("jam"), toast.index("eat")]
+    assert dict(user.provenance) == {"repository": "https://example.org/repo"}
+
+
+BAD_RECORDED = [
+    ("unknown_action", RECORDED.replace('["jam"]', '["marmite"]'), "$.people[1].order[0]",
+     "marmite"),
+    ("end_recorded", RECORDED.replace('["jam"]', '["jam", "eat"]'), "$.people[1].order[1]",
+     "end action"),
+    ("same_person", RECORDED.replace('"P02"', '"P01"'), "$.people[1].person", "unique"),
+    ("empty_order", RECORDED.replace('["jam"]', "[]"), "$.people[1].order", "length"),
+    ("task_mismatch", RECORDED.replace('task = "toast"', 'task = "tea"'), "$.task", "toast"),
+    ("person_typo", RECORDED.replace('person = "P02"', 'persn = "P02"'), "$.people[1].persn",
+     "unknown field"),
+]
+
+
+@pytest.mark.parametrize(("name", "text", "field", "word"), BAD_RECORDED,
+                         ids=[c[0] for c in BAD_RECORDED])
+def test_bad_recorded_user_files(toast, tmp_path, name, text, field, word):
+    with pytest.raises(FileFormatError) as info:
+        load_user(write(tmp_path, f"{name}.toml", text), toast)
+    assert info.value.field == field, str(info.value)
+    assert word in info.value.reason, str(info.value)
+
+
+def test_repeatable_actions(tmp_path):
+    task = parse_task(TASK.replace('id = "jam"', 'id = "jam"\nrepeatable = true'))
+    assert [a.repeatable for a in task.actions] == [False, True, False]
+    sandwich = load_task(default_task_path())
+    assert [a.id for a in sandwich.actions if a.repeatable] == ["bread"]

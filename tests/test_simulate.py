@@ -71,3 +71,36 @@ def test_bad_user_file_is_named(tmp_path, capsys):
     bad.write_text(default_user_paths()[0].read_text().replace("p = 0.3", "p = 1.5"))
     assert simulate(tmp_path / "out", users=[str(bad)]) == 2
     assert str(bad) in capsys.readouterr().err
+
+
+def test_breakfast_runs_every_activity_with_held_out_log_loss(tmp_path, capsys):
+    assert main(["simulate", *TINY, "--breakfast", "--learners", "P,A,T", "--out",
+                 str(tmp_path)]) == 0
+    data = json.loads((tmp_path / "results.json").read_text())
+    per_user = data["learners"]["A"]["per_user"]
+    assert set(per_user) == {f"breakfast-{a}" for a in
+                             ("sandwich", "coffee", "tea", "cereals", "milk")}
+    for s in data["learners"].values():
+        assert len(s["log_loss_mean"]) == 3
+        assert all(math.isfinite(x) and x > 0 for x in s["log_loss_mean"])
+    assert set(data["tau"]) == set(per_user)
+    assert data["learners"]["A"]["versus_passive"]["log_loss_mean"]["worse"] is not None
+    out = capsys.readouterr().out
+    assert "LL@1" in out and "reaches P@3" in out
+
+
+def test_paper_and_learner_options_reach_the_learner(tmp_path):
+    assert simulate(tmp_path / "paper", "--paper", "--learners", "A") == 0
+    paper = json.loads((tmp_path / "paper" / "results.json").read_text())
+    assert paper["config"]["learner_options"] == {
+        "answer_model": "project", "skip_answered": False, "skip_done": False,
+        "plausibility_floor": 0.0, "context_penalty": 0.0, "review_questions": 0}
+    assert simulate(tmp_path / "ours", "--learners", "A") == 0
+    ours = json.loads((tmp_path / "ours" / "results.json").read_text())
+    assert ours["config"]["learner_options"]["answer_model"] == "factors"
+    assert paper["learners"]["A"]["kl_mean"] != ours["learners"]["A"]["kl_mean"]
+
+
+def test_breakfast_with_task_is_a_usage_error(tmp_path, capsys):
+    assert simulate(tmp_path, "--breakfast") == 2
+    assert "--breakfast" in capsys.readouterr().err

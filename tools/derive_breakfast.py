@@ -32,6 +32,7 @@ CITATION = (
     "H. Kuehne, A. Arslan and T. Serre. The Language of Actions: Recovering the Syntax and "
     "Semantics of Goal-Directed Human Activities. CVPR 2014."
 )
+DEFAULT_OUT = Path(__file__).resolve().parent.parent / "deploy" / "datasets" / "breakfast"
 LICENCE = (
     "The segmentation files are distributed in the repository above, whose README states it "
     "is free for personal or academic use under the GNU GPL (COPYING.txt: GPL v2); the "
@@ -134,9 +135,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("repository", type=Path, help="a clone (or bare git dir) of "
                         "hildekuehne/HTK_actionRecognition")
     parser.add_argument("--commit", default="HEAD", help="commit to read (default: HEAD)")
-    parser.add_argument("--out", type=Path,
-                        default=Path(__file__).resolve().parent.parent / "deploy" / "datasets"
-                        / "breakfast", help="output folder (default: %(default)s)")
+    parser.add_argument("--out", type=Path, default=DEFAULT_OUT,
+                        help="output folder (default: %(default)s)")
     args = parser.parse_args(argv)
     git_dir = find_git_dir(args.repository)
     try:

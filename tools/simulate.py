@@ -139,6 +139,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
            "(default: %(default)s)")
     a("--context-penalty", metavar="C", type=float, default=0.0,
       help="score penalty of questions about the previous step (default: %(default)s)")
+    a("--review-questions", metavar="N", type=int, default=None,
+      help="questions the learner may ask after each demonstration about any of its steps "
+           "(default: the learner's, 0 with --paper)")
     a("--population-prior", action="store_true",
       help="start each session from a prior fitted to earlier people (recorded users) or "
            "to the other users")
@@ -248,8 +251,12 @@ def _learner_options(args: argparse.Namespace) -> LearnerOptions:
         raise ValueError(f"--plausibility-floor must be in [0, 1), got {args.plausibility_floor}")
     if not (math.isfinite(args.context_penalty) and args.context_penalty >= 0.0):
         raise ValueError(f"--context-penalty must be >= 0, got {args.context_penalty}")
+    if args.review_questions is not None:
+        _at_least("--review-questions", args.review_questions, 0)
     return replace(
         base,
+        review_questions=(base.review_questions if args.review_questions is None
+                          else args.review_questions),
         answer_model=args.answer_model or base.answer_model,
         skip_answered=base.skip_answered and not args.ask_again,
         skip_done=base.skip_done and not args.ask_done,
