@@ -1,6 +1,7 @@
 """Learners P, A, R and T (SPEC 6): when they ask, what answers do to the model, feedback."""
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -381,7 +382,7 @@ def answered_session(task, engine, recipe, options, demos=4, strategy="A", revie
         for action in recipe:
             turn = learner.observe(action)
             if turn.question is not None:
-                asked.append((turn.question, tuple(learner.state.done)))
+                asked.append((turn.question, tuple(learner.state().done)))
                 learner.answer(turn.question, teacher.answer(turn.question))
         while review and (turn := learner.review()).question is not None:
             asked.append((turn.question, None))
@@ -432,14 +433,14 @@ def test_answer_factors_are_refined_against_later_counts(task, engine, recipe):
     factors, _ = answered_session(task, engine, recipe, LearnerOptions(), demos=3)
     projected, _ = answered_session(task, engine, recipe,
                                     LearnerOptions(answer_model="project"), demos=3)
-    assert all(f.site is not None for f in factors.state.answers)
-    assert all(f.site is None for f in projected.state.answers)
+    assert all(f.site is not None for f in factors.state().answers)
+    assert all(f.site is None for f in projected.state().answers)
     # The sites add up: prior + counts + every site is the model.
     counts = TaskModel.from_prior(task)
     for _ in range(3):
         counts.observe_demonstration(recipe)
     rebuilt = counts.transitions.copy()
-    for f in factors.state.answers:
+    for f in factors.state().answers:
         if f.question.row is not None:
             rebuilt[f.question.row] += f.site
     np.testing.assert_allclose(rebuilt, factors.model.transitions, atol=1e-9)
@@ -488,9 +489,28 @@ def test_learner_options_are_checked():
             LearnerOptions(**bad)
 
 
-def test_state_copy_is_independent(task, engine, recipe):
-    learner, _ = answered_session(task, engine, recipe, LearnerOptions(), demos=1)
-    saved = learner.state.copy()
-    learner.observe(recipe[0])
-    assert saved.model.start[recipe[0]] == learner.model.start[recipe[0]] - 1
-    assert saved.done != learner.state.done
+def test_restored_learner_continues_bit_for_bit(task, engine, recipe):
+    """Mid-demonstration, with answer factors, done actions and stale rows in the state."""
+    options = LearnerOptions(review_questions=2)
+    learner, _ = answered_session(task, engine, recipe, options, demos=2, review=True)
+    learner.begin_demonstration()
+    for a in recipe[:2]:
+        turn = learner.observe(a)
+        learner.answer(turn.question, turn.question.answers[1])
+    saved = learner.state()
+    assert saved.done == tuple(recipe[:2]) and saved.stale and saved.answers
+    twin = make(task, engine, "A", options=options)
+    twin.restore(saved)
+    twin.rng = np.random.default_rng(0)
+    learner.rng = np.random.default_rng(0)
+    for a in recipe[2:]:
+        turns = [x.observe(a) for x in (learner, twin)]
+        assert turns[0].question == turns[1].question
+        if turns[0].question is not None:
+            for x, t in zip((learner, twin), turns, strict=True):
+                x.answer(t.question, t.question.answers[0])
+    np.testing.assert_array_equal(learner.model.transitions, twin.model.transitions)
+    # The saved state is a copy: going on changed nothing in it.
+    assert saved.done == tuple(recipe[:2])
+    with pytest.raises(ValueError, match="done"):
+        twin.restore(replace(saved, done=(task.k,)))

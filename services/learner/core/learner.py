@@ -96,20 +96,38 @@ class AnswerFactor:
     site: np.ndarray | None = None
 
 
-@dataclass
+@dataclass(frozen=True)
 class LearnerState:
-    """Everything a learner holds beyond its task, engine and options: plain data.
+    """A learner's state beyond its task, engine and random streams: plain data, so that a
+    service can store it and a restarted one continue bit for bit (`Learner.restore`).
 
-    model:           the Dirichlet hyperparameters (prior + counts + answer sites).
-    previous:        the action just observed in this demonstration, or None.
+    start_alpha (K,), transition_alpha (K, K): the model's Dirichlet parameters (prior +
+                     counts + answer sites).
+    previous:        the action just done (None at the start of a demonstration).
     questions_asked: questions asked so far.
     last_family:     "FQ" or "DQ" of the last question asked (alternate_families), or None.
-    done:            actions observed in this demonstration, in order.
-    answers:         every answer taken in, in order.
+    pending:         the question waiting for its answer and p(r|q) over its answers, or None.
+    done:            actions observed in this demonstration, in order (the one just done last).
+    answers:         every answer taken in, in order, with its site.
     stale:           rows (None for pi) that took counts since their factors were refined.
     reviewed:        questions asked in review() since the last demonstration ended.
-    pending:         the question asked and not yet answered, with its evaluation, or None.
     """
+
+    start_alpha: np.ndarray
+    transition_alpha: np.ndarray
+    previous: int | None
+    questions_asked: int
+    last_family: str | None
+    pending: tuple[Question, QueryEvaluation] | None
+    done: tuple[int, ...] = ()
+    answers: tuple[AnswerFactor, ...] = ()
+    stale: tuple[int | None, ...] = ()
+    reviewed: int = 0
+
+
+@dataclass
+class _Working:
+    """The mutable form of LearnerState that a learner works on."""
 
     model: TaskModel
     previous: int | None = None
@@ -120,10 +138,6 @@ class LearnerState:
     stale: list[int | None] = field(default_factory=list)
     reviewed: int = 0
     pending: tuple[Question, QueryEvaluation] | None = None
-
-    def copy(self) -> LearnerState:
-        return replace(self, model=self.model.copy(), done=list(self.done),
-                       answers=list(self.answers), stale=list(self.stale))
 
 
 @dataclass(frozen=True)
@@ -192,35 +206,35 @@ class Learner:
         self.alternate_families = alternate_families
         self.options = options or LearnerOptions()
         self.rng = rng
-        self.state = LearnerState(TaskModel.from_prior(task))
+        self._s = _Working(TaskModel.from_prior(task))
         self._repeatable = np.array([a.repeatable for a in task.actions])
 
     # The state's parts, under the names callers have always used.
-    model = property(lambda self: self.state.model,
-                     lambda self, m: setattr(self.state, "model", m))
-    previous = property(lambda self: self.state.previous,
-                        lambda self, p: setattr(self.state, "previous", p))
-    questions_asked = property(lambda self: self.state.questions_asked,
-                               lambda self, n: setattr(self.state, "questions_asked", n))
-    _last_family = property(lambda self: self.state.last_family,
-                            lambda self, f: setattr(self.state, "last_family", f))
-    _pending = property(lambda self: self.state.pending,
-                        lambda self, p: setattr(self.state, "pending", p))
+    model = property(lambda self: self._s.model,
+                     lambda self, m: setattr(self._s, "model", m))
+    previous = property(lambda self: self._s.previous,
+                        lambda self, p: setattr(self._s, "previous", p))
+    questions_asked = property(lambda self: self._s.questions_asked,
+                               lambda self, n: setattr(self._s, "questions_asked", n))
+    _last_family = property(lambda self: self._s.last_family,
+                            lambda self, f: setattr(self._s, "last_family", f))
+    _pending = property(lambda self: self._s.pending,
+                        lambda self, p: setattr(self._s, "pending", p))
 
     # -- the demonstration stream ---------------------------------------------------------
 
     def begin_demonstration(self) -> None:
         self.refine()
-        self.state.previous = None
-        self.state.pending = None
-        self.state.done = []
-        self.state.reviewed = 0
+        self._s.previous = None
+        self._s.pending = None
+        self._s.done = []
+        self._s.reviewed = 0
 
     def observe(self, action: int) -> Turn:
         """Count the action (before any question about it), then choose what to ask."""
         if not 0 <= action < self.task.k:
             raise ValueError(f"action index {action} outside 0..{self.task.k - 1}")
-        st = self.state
+        st = self._s
         previous = st.previous
         if previous is None:
             st.done = []
@@ -262,7 +276,7 @@ class Learner:
         penalised by context_penalty per step back from the last. Up to review_questions
         per demonstration; T asks only below tau, R picks at random, P never asks.
         """
-        st, opts = self.state, self.options
+        st, opts = self._s, self.options
         st.pending = None
         if self.strategy is Strategy.PASSIVE or st.reviewed >= opts.review_questions:
             return Turn(question=None)
@@ -313,7 +327,7 @@ class Learner:
             return Reply(answer, expected, feedback_line(expected, self.rng), False, str(exc))
         self.model.set_row(question.row, posterior)
         site = posterior - row if self.options.answer_model == "factors" else None
-        self.state.answers.append(AnswerFactor(question, answer, site))
+        self._s.answers.append(AnswerFactor(question, answer, site))
         return Reply(answer, expected, feedback_line(expected, self.rng), updated=True)
 
     def refine(self) -> None:
@@ -325,7 +339,7 @@ class Learner:
         site. Only rows that took counts since are refined; nothing happens with
         answer_model "project".
         """
-        st = self.state
+        st = self._s
         if not st.stale or self.options.answer_model != "factors":
             st.stale = []
             return
@@ -355,6 +369,49 @@ class Learner:
     def pending(self) -> Question | None:
         return None if self._pending is None else self._pending[0]
 
+    def state(self) -> LearnerState:
+        """Everything `restore` needs (the arrays are copies)."""
+        st = self._s
+        return LearnerState(
+            start_alpha=st.model.start.copy(),
+            transition_alpha=st.model.transitions.copy(),
+            previous=st.previous,
+            questions_asked=st.questions_asked,
+            last_family=st.last_family,
+            pending=st.pending,
+            done=tuple(st.done),
+            answers=tuple(st.answers),
+            stale=tuple(st.stale),
+            reviewed=st.reviewed,
+        )
+
+    def restore(self, state: LearnerState) -> None:
+        """Continue from `state` (its task must be this learner's)."""
+        k = self.task.k
+        start = np.array(state.start_alpha, dtype=float)
+        transitions = np.array(state.transition_alpha, dtype=float)
+        if start.shape != (k,) or transitions.shape != (k, k):
+            raise ValueError(f"alphas must have shapes ({k},) and ({k}, {k}); got"
+                             f" {start.shape} and {transitions.shape}")
+        for name, actions in (("previous action", [state.previous]), ("done", state.done)):
+            bad = [a for a in actions if a is not None and not 0 <= a < k]
+            if bad:
+                raise ValueError(f"{name} {bad[0]} outside 0..{k - 1}")
+        for f in state.answers:
+            if f.site is not None and np.shape(f.site) != (k,):
+                raise ValueError(f"answer site must have shape ({k},), got {np.shape(f.site)}")
+        self._s = _Working(
+            model=TaskModel(start, transitions),
+            previous=state.previous,
+            questions_asked=int(state.questions_asked),
+            last_family=state.last_family,
+            done=list(state.done),
+            answers=list(state.answers),
+            stale=list(state.stale),
+            reviewed=int(state.reviewed),
+            pending=state.pending,
+        )
+
     # -- internals --------------------------------------------------------------------------
 
     def _sensible(self, pool: list[Question], review: bool = False) -> list[Question]:
@@ -362,7 +419,7 @@ class Learner:
 
         review: the demonstration is over, so its actions are what questions are about.
         """
-        opts, st = self.options, self.state
+        opts, st = self.options, self._s
         if not pool or not (opts.skip_answered or opts.skip_done or opts.plausibility_floor):
             return pool
         answered = {f.question for f in st.answers} if opts.skip_answered else set()
