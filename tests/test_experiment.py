@@ -222,10 +222,10 @@ def test_held_out_people_are_left_out_of_demonstrations_and_truth(task):
     assert len(shown) == 10  # each person at most once
     assert not shown & {tuple(h) for h in held}
     assert not {tuple(e[0]) for e in earlier} & ({tuple(h) for h in held} | shown)
-    start, trans = counts_of(task.k, [user.recorded(task, i) for i in range(30)])
-    held_start, held_trans = counts_of(task.k, held)
-    np.testing.assert_array_equal(truth.transitions, 1 + trans - held_trans)
-    np.testing.assert_array_equal(truth.start, 1 + start - held_start)
+    counts = counts_of(task.k, [user.recorded(task, i) for i in range(30)])
+    counts -= counts_of(task.k, held)
+    np.testing.assert_array_equal(truth.start, 1 + counts[0])
+    np.testing.assert_array_equal(truth.transitions, 1 + counts[1:])
 
 
 def test_recorded_user_experiment_reports_log_loss(task):
@@ -250,11 +250,14 @@ def test_population_prior_strength_follows_agreement(task):
     recipe = [task.index(a) for a in RECIPE]
     alike = [[recipe]] * 6
     fitted = fit_population_prior(task, alike)
-    assert fitted.strength == max(fitted.strengths)
+    taken = [0] + [1 + a for a in recipe[:-1]]  # pi and the rows the recipe leaves
+    assert np.all(fitted.strength[taken] == max(fitted.strengths))
     assert fitted.task.transition_prior[recipe[0], recipe[1]] > 10
-    people = orders_of_people(task, 6)
-    differ = [[people.recorded(task, i)] for i in range(6)]
-    assert fit_population_prior(task, differ).strength < fitted.strength
+    np.testing.assert_array_equal(fitted.task.transition_prior[recipe[-1]], np.ones(task.k))
+    people = orders_of_people(task, 6)  # all start with bread, then go their own ways
+    differ = fit_population_prior(task, [[people.recorded(task, i)] for i in range(6)])
+    assert differ.strength[0] == max(differ.strengths)
+    assert differ.strength[1 + recipe[0]] < max(differ.strengths)
     assert fit_population_prior(task, alike[:1]).task is task
 
 

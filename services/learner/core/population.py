@@ -1,10 +1,11 @@
 """A population prior: a new person starts from what earlier people did (docs/learning.md).
 
-The prior of a row is the task's prior plus `strength` times the row's frequencies over the
-earlier people's counts (nothing for a row nobody took). The strength is the one, from a fixed
-grid, under which each earlier person's demonstrations are most likely given the others (leave
-one person out, Dirichlet-multinomial marginal likelihood), so people who differ get a weak
-prior and people who agree a strong one.
+The prior of a row (pi or T[i]) is the task's prior plus a strength times the row's
+frequencies over the earlier people's counts (nothing for a row nobody took). Each row's
+strength is the one, from a fixed grid, under which each earlier person's counts on that row
+are most likely given the others' (leave one person out, Dirichlet-multinomial marginal
+likelihood): a row on which people agree gets a strong prior, one on which they differ a weak
+one.
 """
 
 from __future__ import annotations
@@ -22,22 +23,22 @@ __all__ = ["STRENGTHS", "PopulationPrior", "fit_population_prior", "counts_of"]
 STRENGTHS = (0.0, 0.5, 1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0)
 
 
-def counts_of(k: int, demonstrations: Sequence[Sequence[int]]) -> tuple[np.ndarray, np.ndarray]:
-    """Start (K,) and transition (K, K) counts of demonstrations (action indices)."""
-    start, trans = np.zeros(k), np.zeros((k, k))
+def counts_of(k: int, demonstrations: Sequence[Sequence[int]]) -> np.ndarray:
+    """(K + 1, K) counts of demonstrations (action indices): row 0 the starts, row 1 + i T[i]."""
+    counts = np.zeros((k + 1, k))
     for demo in demonstrations:
         if demo:
-            start[demo[0]] += 1
+            counts[0, demo[0]] += 1
         for a, b in zip(demo, demo[1:], strict=False):
-            trans[a, b] += 1
-    return start, trans
+            counts[1 + a, b] += 1
+    return counts
 
 
-def _log_evidence(alpha: np.ndarray, counts: np.ndarray) -> float:
-    """log Dirichlet-multinomial marginal likelihood of the counts, summed over rows (..., K)."""
+def _log_evidence(alpha: np.ndarray, counts: np.ndarray) -> np.ndarray:
+    """log Dirichlet-multinomial marginal likelihood per row: (..., R, K) -> (..., R)."""
     a0, n0 = alpha.sum(-1), counts.sum(-1)
-    return float(np.sum(special.gammaln(a0) - special.gammaln(a0 + n0))
-                 + np.sum(special.gammaln(alpha + counts) - special.gammaln(alpha)))
+    return (special.gammaln(a0) - special.gammaln(a0 + n0)
+            + np.sum(special.gammaln(alpha + counts) - special.gammaln(alpha), axis=-1))
 
 
 def _frequencies(counts: np.ndarray) -> np.ndarray:
@@ -48,10 +49,15 @@ def _frequencies(counts: np.ndarray) -> np.ndarray:
 
 @dataclass(frozen=True)
 class PopulationPrior:
-    """The fitted prior: strength, and each strength's held-out log likelihood (S,)."""
+    """The fitted prior.
+
+    task:           the task with the fitted prior.
+    strength:       (K + 1,) strength per row (row 0 pi, row 1 + i T[i]).
+    log_likelihood: (S, K + 1) held-out log likelihood of every grid strength on every row.
+    """
 
     task: Task
-    strength: float
+    strength: np.ndarray
     strengths: tuple[float, ...]
     log_likelihood: np.ndarray
 
@@ -63,19 +69,17 @@ def fit_population_prior(
 
     With fewer than two people there is nothing to hold out: the task's prior is kept.
     """
+    k = task.k
     if len(people) < 2:
-        return PopulationPrior(task, 0.0, (0.0,), np.zeros(1))
-    counts = [counts_of(task.k, p) for p in people]
-    total_s = sum(c[0] for c in counts)
-    total_t = sum(c[1] for c in counts)
-    scores = np.zeros(len(strengths))
-    for s_start, s_trans in counts:
-        m_start, m_trans = _frequencies(total_s - s_start), _frequencies(total_t - s_trans)
-        for n, strength in enumerate(strengths):
-            scores[n] += _log_evidence(task.start_prior + strength * m_start, s_start)
-            scores[n] += _log_evidence(task.transition_prior + strength * m_trans, s_trans)
-    best = float(strengths[int(np.argmax(scores))])
-    m_start, m_trans = _frequencies(total_s), _frequencies(total_t)
-    fitted = replace(task, start_prior=task.start_prior + best * m_start,
-                     transition_prior=task.transition_prior + best * m_trans)
+        return PopulationPrior(task, np.zeros(k + 1), (0.0,), np.zeros((1, k + 1)))
+    base = np.vstack([task.start_prior, task.transition_prior])  # (K + 1, K)
+    grid = np.asarray(strengths, float)[:, None, None]           # (S, 1, 1)
+    counts = [counts_of(k, p) for p in people]
+    total = sum(counts)
+    scores = np.zeros((grid.shape[0], k + 1))
+    for own in counts:
+        scores += _log_evidence(base + grid * _frequencies(total - own), own)
+    best = grid[np.argmax(scores, axis=0), 0, 0]                 # (K + 1,)
+    prior = base + best[:, None] * _frequencies(total)
+    fitted = replace(task, start_prior=prior[0], transition_prior=prior[1:])
     return PopulationPrior(fitted, best, tuple(float(s) for s in strengths), scores)
