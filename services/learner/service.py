@@ -88,6 +88,8 @@ from taskpref.services.learner.core import (
     TaskModel,
     Turn,
     answer_options,
+    factors_from_plain,
+    factors_to_plain,
     word_question,
 )
 from taskpref.services.versions import software_versions
@@ -788,6 +790,7 @@ class LearnerService:
             questions_asked=learner.questions_asked,
             last_family=learner._last_family,  # no public accessor in the core
             pending=pending,
+            factors=factors_to_plain(self.task, learner.state()),
             closed=dict(s.closed),
             seen=dict(s.seen),
             sent={c: self._writer.next_seq(keys.channel_key(self.config.robot, s.name, c))
@@ -806,6 +809,7 @@ class LearnerService:
         learner.previous = None if snap.previous is None else task.index(snap.previous)
         learner.questions_asked = snap.questions_asked
         learner._last_family = snap.last_family
+        learner.restore(factors_from_plain(task, learner.state(), snap.factors))
         learner.rng = restore_rng(snap.rng)
         if snap.engine_rng is not None and hasattr(learner.engine, "rng"):
             learner.engine.rng = restore_rng(snap.engine_rng)

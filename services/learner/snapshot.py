@@ -7,6 +7,8 @@ needs to carry on exactly where it stopped:
     start_alpha, transition_alpha   the model (K,), (K, K), in the task's action order
     demo, step                      where the session was
     previous, questions_asked, last_family   the core learner's own state
+    factors                         the rest of it: answer factors, actions done in this
+                                    demonstration, rows to refine (core.factors_to_plain)
     pending                         the question waiting for an answer (it stays answerable)
     closed                          how earlier questions ended ("answered", "expired (timeout)")
     seen                            the last sequence number accepted per input channel,
@@ -36,7 +38,7 @@ from typing import Annotated, Any, Literal
 import msgspec
 import numpy as np
 from taskpref.services.atomic import write_atomically
-from taskpref.services.learner.core import Question, Task
+from taskpref.services.learner.core import LearnerState, Question, Task, factors_from_plain
 from taskpref.services.learner.core.questions import Kind
 
 __all__ = [
@@ -122,6 +124,7 @@ class SessionSnapshot(msgspec.Struct, frozen=True, kw_only=True):
     questions_asked: Count = 0
     last_family: Literal["FQ", "DQ"] | None = None
     pending: PendingState | None = None
+    factors: dict[str, Any] = {}
     closed: dict[str, str] = {}
     seen: dict[str, int] = {}
     sent: dict[str, Count] = {}
@@ -174,6 +177,12 @@ def read_snapshot(path: Path, task: Task) -> SessionSnapshot:
             question_of(task, snap.pending)
         except ValueError as exc:
             raise SnapshotError(path, f"$.pending: {exc}") from None
+    if snap.factors:
+        empty = LearnerState(np.ones(k), np.ones((k, k)), None, 0, None, None)
+        try:
+            factors_from_plain(task, empty, snap.factors)
+        except ValueError as exc:
+            raise SnapshotError(path, f"$.factors: {exc}") from None
     for name, state in (("rng", snap.rng), ("engine_rng", snap.engine_rng)):
         if state is not None:
             try:

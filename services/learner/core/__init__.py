@@ -48,6 +48,8 @@ from .learner import (
     Reply,
     Strategy,
     Turn,
+    factors_from_plain,
+    factors_to_plain,
 )
 from .memberships import (
     Falling,
@@ -76,6 +78,8 @@ __all__ = [
     "PopulationPrior",
     "RecordedUser",
     "User",
+    "factors_from_plain",
+    "factors_to_plain",
     "fit_population_prior",
     "log_loss",
     "AnyOrder",
