@@ -698,8 +698,8 @@ def plot(path: Path, summary: dict[str, Any], opts: Options) -> Path:
     cfg = opts.config
     x = np.arange(1, cfg.demonstrations + 1)
     sessions = len(cfg.seeds) * sum(len(w.users) for w in opts.worlds)
-    fig, (ax_kl, ax_q) = plt.subplots(1, 2, figsize=(12, 4.8),
-                                      gridspec_kw={"width_ratios": [3, 2]})
+    fig, (ax_kl, ax_ll, ax_q) = plt.subplots(1, 3, figsize=(16, 4.8),
+                                             gridspec_kw={"width_ratios": [3, 2, 2]})
     for label, s in summary.items():
         colour, dash = STYLE.get(label, ("grey", "-"))
         mean, sd = np.asarray(s["kl_mean"]), np.asarray(s["kl_sd"])
@@ -707,8 +707,12 @@ def plot(path: Path, summary: dict[str, Any], opts: Options) -> Path:
         # KL is never negative, so the band stops at 0.
         ax_kl.fill_between(x, np.maximum(mean - sd, 0), mean + sd, color=colour, alpha=0.15,
                            lw=0)
+        ax_ll.plot(x, s["log_loss_mean"], dash, color=colour, lw=2, label=label)
         ax_q.plot(x, s["questions_mean"], dash, color=colour, lw=2, marker="o", ms=3,
                   label=label)
+    ax_ll.set_xlabel("Number of demonstrations")
+    ax_ll.set_ylabel("held-out log-loss of the next action (nats)\nmean over sessions")
+    ax_ll.legend(frameon=False)
     ax_kl.set_xlabel("Number of demonstrations")
     ax_kl.set_ylabel(r"KL($\theta_{\mathrm{ground\ truth}}\,\|\,\theta_{\mathrm{learner}}$)"
                      f"\nmean, band = 1 sd over {sessions} user x seed sessions")
@@ -718,7 +722,7 @@ def plot(path: Path, summary: dict[str, Any], opts: Options) -> Path:
     ax_q.set_ylabel("questions asked in the demonstration\n(mean over sessions)")
     ax_q.set_ylim(bottom=0)
     ax_q.legend(frameon=False, ncol=2, loc="center right")
-    for ax in (ax_kl, ax_q):
+    for ax in (ax_kl, ax_ll, ax_q):
         ax.xaxis.set_major_locator(MaxNLocator(integer=True))
         ax.grid(alpha=0.3)
     users = ", ".join(sorted(summary[next(iter(summary))]["per_user"]))
