@@ -26,6 +26,11 @@ __all__ = [
     "PAPER_TAU", "factors_to_plain", "factors_from_plain",
 ]
 
+# A factor is fitted again once its cavity holds this much more evidence (relative total
+# alpha) than when it was last fitted: smaller changes move a site by little, and each fit is
+# a full posterior evaluation.
+REFINE_GROWTH = 0.1
+
 # The paper's threshold, tied to its memberships and its 9-action task.
 PAPER_TAU = -0.29
 
@@ -89,11 +94,13 @@ class AnswerFactor:
 
     site: (K,) what the factor adds to its row's alpha (answer_model "factors"; may be
           negative), or None when the answer was projected once ("project").
+    mass: the total alpha of the cavity the site was last fitted on.
     """
 
     question: Question
     answer: str
     site: np.ndarray | None = None
+    mass: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -327,7 +334,7 @@ class Learner:
             return Reply(answer, expected, feedback_line(expected, self.rng), False, str(exc))
         self.model.set_row(question.row, posterior)
         site = posterior - row if self.options.answer_model == "factors" else None
-        self._s.answers.append(AnswerFactor(question, answer, site))
+        self._s.answers.append(AnswerFactor(question, answer, site, float(row.sum())))
         return Reply(answer, expected, feedback_line(expected, self.rng), updated=True)
 
     def refine(self) -> None:
@@ -336,8 +343,9 @@ class Learner:
         Each factor's site is taken out of its row (the cavity), the answer's membership is
         projected onto the cavity again, and the new site is what that projection adds. A
         factor whose cavity is not a proper Dirichlet, or whose projection fails, keeps its
-        site. Only rows that took counts since are refined; nothing happens with
-        answer_model "project".
+        site. Only rows that took counts since are refined, and only factors whose cavity
+        grew by REFINE_GROWTH since their last fit; nothing happens with answer_model
+        "project".
         """
         st = self._s
         if not st.stale or self.options.answer_model != "factors":
@@ -350,7 +358,7 @@ class Learner:
                 continue
             row = st.model.row(q.row)
             cavity = row - factor.site
-            if not np.all(cavity > 0):
+            if not np.all(cavity > 0) or cavity.sum() < factor.mass * (1 + REFINE_GROWTH):
                 continue
             try:
                 posterior = self.engine.update(cavity.copy(), q.row_query(), factor.answer)
@@ -359,7 +367,8 @@ class Learner:
             if not (np.all(np.isfinite(posterior)) and np.all(posterior > 0)):
                 continue
             st.model.set_row(q.row, posterior)
-            st.answers[n] = AnswerFactor(q, factor.answer, posterior - cavity)
+            st.answers[n] = AnswerFactor(q, factor.answer, posterior - cavity,
+                                         float(cavity.sum()))
 
     def predict_next(self) -> tuple[int, float]:
         """Most likely next action given what was just done, and its probability."""
@@ -482,7 +491,8 @@ def factors_to_plain(task: Task, state: LearnerState) -> dict:
              "post": name(f.question.post), "adverb": f.question.adverb,
              "choices": None if f.question.choices is None else [ids[c] for c in
                                                                  f.question.choices],
-             "answer": f.answer, "site": None if f.site is None else [float(x) for x in f.site]}
+             "answer": f.answer, "site": None if f.site is None else [float(x) for x in f.site],
+             "mass": f.mass}
             for f in state.answers
         ],
     }
@@ -508,7 +518,7 @@ def factors_from_plain(task: Task, state: LearnerState, plain: dict) -> LearnerS
             site = None if a["site"] is None else np.array(a["site"], float)
             if site is not None and (site.shape != (task.k,) or not np.all(np.isfinite(site))):
                 raise ValueError(f"answers[{n}]: site must be {task.k} finite numbers")
-            answers.append(AnswerFactor(q, a["answer"], site))
+            answers.append(AnswerFactor(q, a["answer"], site, float(a.get("mass", 0.0))))
         return replace(
             state,
             done=tuple(index(a) for a in plain.get("done", [])),
