@@ -232,9 +232,11 @@ def test_recorded_user_experiment_reports_log_loss(task):
     config = ExperimentConfig(seeds=(0, 1), demonstrations=4, strategies=("P", "A"))
     result = run_experiment(task, [orders_of_people(task, 20)], config)
     for strategy in ("P", "A"):
-        curves = result.curves(strategy)
-        assert np.all(np.isfinite(curves["log_loss_mean"]))
-        assert curves["log_loss_mean"][-1] < curves["log_loss_mean"][0]
+        loss = result.curves(strategy)["log_loss_mean"]
+        assert np.all(np.isfinite(loss)) and loss.shape == (4,)
+        # Everyone starts with the bread and ends with serve: better than uniform at once.
+        assert np.all(loss < math.log(task.k))
+    assert np.all(result.curves("P")["log_loss_mean"] > 0)
 
 
 def test_log_loss_of_a_sure_model_is_near_zero_and_uniform_is_log_k(task):
