@@ -15,7 +15,7 @@ from taskpref.services.learner.core.experiment import (
     _world,
     calibrate_tau,
     ground_truth,
-    log_loss,
+    held_out_log_loss,
     run_experiment,
     run_session,
 )
@@ -83,7 +83,7 @@ def test_run_session_counts_questions_per_demonstration(task, fixed_user):
         learner = Learner(task, engine, strategy=strategy, rng=np.random.default_rng(0))
         kl, questions, scores, loss = run_session(task, truth, demos, learner, teacher, demos)
         assert kl.shape == questions.shape == loss.shape == (2,)
-        np.testing.assert_allclose(loss[-1], log_loss(learner.model, demos))
+        np.testing.assert_allclose(loss[-1], held_out_log_loss(learner.model, demos))
         np.testing.assert_array_equal(questions, [per_demo, per_demo])
         assert len(scores) == questions.sum()
         assert np.all(np.isfinite(kl)) and np.all(kl > 0)
@@ -232,20 +232,20 @@ def test_recorded_user_experiment_reports_log_loss(task):
     config = ExperimentConfig(seeds=(0, 1), demonstrations=4, strategies=("P", "A"))
     result = run_experiment(task, [orders_of_people(task, 20)], config)
     for strategy in ("P", "A"):
-        loss = result.curves(strategy)["log_loss_mean"]
+        loss = result.curves(strategy)["held_out_log_loss_mean"]
         assert np.all(np.isfinite(loss)) and loss.shape == (4,)
         # Everyone starts with the bread and ends with serve: better than uniform at once.
         assert np.all(loss < math.log(task.k))
-    assert np.all(result.curves("P")["log_loss_mean"] > 0)
+    assert np.all(result.curves("P")["held_out_log_loss_mean"] > 0)
 
 
-def test_log_loss_of_a_sure_model_is_near_zero_and_uniform_is_log_k(task):
+def test_held_out_log_loss_of_a_sure_model_is_near_zero_and_uniform_is_log_k(task):
     recipe = [task.index(a) for a in RECIPE]
     uniform = ground_truth(task, VirtualUser("none", (Do("serve"),)), 0, np.random.default_rng(0))
-    assert log_loss(uniform, [recipe]) == pytest.approx(math.log(task.k))
+    assert held_out_log_loss(uniform, [recipe]) == pytest.approx(math.log(task.k))
     sure = ground_truth(task, VirtualUser("fixed", tuple(Do(a) for a in RECIPE)), 10**6,
                         np.random.default_rng(0))
-    assert 0 < log_loss(sure, [recipe]) < 1e-4
+    assert 0 < held_out_log_loss(sure, [recipe]) < 1e-4
 
 
 def test_population_prior_strength_follows_agreement(task):

@@ -81,10 +81,10 @@ def test_breakfast_runs_every_activity_with_held_out_log_loss(tmp_path, capsys):
     assert set(per_user) == {f"breakfast-{a}" for a in
                              ("sandwich", "coffee", "tea", "cereals", "milk")}
     for s in data["learners"].values():
-        assert len(s["log_loss_mean"]) == 3
-        assert all(math.isfinite(x) and x > 0 for x in s["log_loss_mean"])
+        assert len(s["held_out_log_loss_mean"]) == 3
+        assert all(math.isfinite(x) and x > 0 for x in s["held_out_log_loss_mean"])
     assert set(data["tau"]) == set(per_user)
-    assert data["learners"]["A"]["versus_passive"]["log_loss_mean"]["worse"] is not None
+    assert data["learners"]["A"]["versus_passive"]["held_out_log_loss_mean"]["worse"] is not None
     out = capsys.readouterr().out
     assert "LL@1" in out and "reaches P@3" in out
 

@@ -634,8 +634,8 @@ def print_held_out(summary, demos: int, console: Console) -> None:
         table.add_column(f"{name} reaches P@{demos}", justify="right")
         table.add_column(f"{name} worse than P", justify="right")
     for label, s in summary.items():
-        row = [label] + [f"{s['log_loss_mean'][d - 1]:.3f}" for d in checkpoints]
-        for key in ("kl_mean", "log_loss_mean"):
+        row = [label] + [f"{s['held_out_log_loss_mean'][d - 1]:.3f}" for d in checkpoints]
+        for key in ("kl_mean", "held_out_log_loss_mean"):
             r = s.get("versus_passive", {}).get(key)
             row += ["-", "-"] if r is None else [
                 "never" if r["reaches"] is None else str(r["reaches"]), str(len(r["worse"]))]
@@ -651,7 +651,7 @@ def versus_passive(summary: dict[str, Any]) -> None:
         if label == "P":
             continue
         s["versus_passive"] = {}
-        for key in ("kl_mean", "log_loss_mean"):
+        for key in ("kl_mean", "held_out_log_loss_mean"):
             mine, passive = np.asarray(s[key]), np.asarray(summary["P"][key])
             reached = np.flatnonzero(mine <= passive[-1])
             s["versus_passive"][key] = {
@@ -707,7 +707,7 @@ def plot(path: Path, summary: dict[str, Any], opts: Options) -> Path:
         # KL is never negative, so the band stops at 0.
         ax_kl.fill_between(x, np.maximum(mean - sd, 0), mean + sd, color=colour, alpha=0.15,
                            lw=0)
-        ax_ll.plot(x, s["log_loss_mean"], dash, color=colour, lw=2, label=label)
+        ax_ll.plot(x, s["held_out_log_loss_mean"], dash, color=colour, lw=2, label=label)
         ax_q.plot(x, s["questions_mean"], dash, color=colour, lw=2, marker="o", ms=3,
                   label=label)
     ax_ll.set_xlabel("Number of demonstrations")

@@ -36,7 +36,7 @@ from .experiment import (
     TeacherConfig,
     calibrate_tau,
     ground_truth,
-    log_loss,
+    held_out_log_loss,
     run_experiment,
 )
 from .learner import (
@@ -81,7 +81,7 @@ __all__ = [
     "factors_from_plain",
     "factors_to_plain",
     "fit_population_prior",
-    "log_loss",
+    "held_out_log_loss",
     "AnyOrder",
     "ChoiceQuery",
     "Criterion",

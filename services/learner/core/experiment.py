@@ -45,7 +45,7 @@ __all__ = [
     "run_experiment",
     "calibrate_tau",
     "make_engine",
-    "log_loss",
+    "held_out_log_loss",
 ]
 
 
@@ -111,7 +111,7 @@ class SessionResult:
     kl:         (D,) KL(truth || learner) after each demonstration.
     questions:  (D,) questions asked during each demonstration.
     best_scores: score of every question the learner asked (A's feed tau calibration).
-    log_loss:   (D,) mean -log p(next action) on the held-out demonstrations, in nats.
+    held_out_loss: (D,) mean -log p(next action) on the held-out demonstrations, in nats.
     """
 
     user: str
@@ -120,7 +120,7 @@ class SessionResult:
     kl: np.ndarray
     questions: np.ndarray
     best_scores: tuple[float, ...] = ()
-    log_loss: np.ndarray | None = None
+    held_out_loss: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -142,9 +142,9 @@ class ExperimentResult:
         runs = self.of(strategy, user)
         kl = np.stack([s.kl for s in runs])
         q = np.stack([s.questions for s in runs])
-        ll = np.stack([s.log_loss for s in runs])
+        ll = np.stack([s.held_out_loss for s in runs])
         return {"kl_mean": kl.mean(0), "kl_sd": kl.std(0), "questions_mean": q.mean(0),
-                "log_loss_mean": ll.mean(0), "log_loss_sd": ll.std(0)}
+                "held_out_log_loss_mean": ll.mean(0), "held_out_log_loss_sd": ll.std(0)}
 
 
 def calibrate_tau(scores: Sequence[float], fraction: float = 0.5) -> float:
@@ -160,7 +160,7 @@ def make_engine(task: Task, config: ExperimentConfig, rng: np.random.Generator) 
     return MonteCarloEngine(task.memberships, n_samples=config.n_samples, rng=rng)
 
 
-def log_loss(model: TaskModel, demonstrations: list[list[int]]) -> float:
+def held_out_log_loss(model: TaskModel, demonstrations: list[list[int]]) -> float:
     """Mean -log p(a_t | a_{t-1}) over every action of the demonstrations (start included)."""
     start, trans = model.start_mean, model.transition_mean
     total, n = 0.0, 0
@@ -208,7 +208,7 @@ def run_session(
             learner.answer(turn.question, teacher.answer(turn.question))
         kl.append(learner.model.kl_from(truth))
         asked.append(learner.questions_asked - before)
-        loss.append(log_loss(learner.model, held_out) if held_out else np.nan)
+        loss.append(held_out_log_loss(learner.model, held_out) if held_out else np.nan)
     return np.array(kl), np.array(asked), tuple(scores), np.array(loss)
 
 
@@ -290,7 +290,8 @@ def _run_job(job: _Job) -> SessionResult:
             slip_rate=cfg.teacher.slip_rate, dont_know_rate=cfg.teacher.dont_know_rate,
         )
     kl, questions, scores, loss = run_session(task, truth, demos, learner, teacher, held_out)
-    return SessionResult(user.name, job.seed, job.strategy, kl, questions, scores, loss)
+    return SessionResult(user.name, job.seed, job.strategy, kl, questions, scores,
+                         held_out_loss=loss)
 
 
 def run_experiment(
