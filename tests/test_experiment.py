@@ -81,14 +81,32 @@ def test_run_session_counts_questions_per_demonstration(task, fixed_user):
     engine = ExactEngine(task.memberships)
     for strategy, per_demo in (("P", 0), ("A", len(RECIPE) - 1)):
         learner = Learner(task, engine, strategy=strategy, rng=np.random.default_rng(0))
-        kl, questions, scores, loss = run_session(task, truth, demos, learner, teacher, demos)
-        assert kl.shape == questions.shape == loss.shape == (2,)
+        loss: list[float] = []
+        kl, questions, scores = run_session(task, truth, demos, learner, teacher,
+                                            held_out=demos, held_out_loss=loss)
+        assert kl.shape == questions.shape == (2,) and len(loss) == 2
         np.testing.assert_allclose(loss[-1], held_out_log_loss(learner.model, demos))
         np.testing.assert_array_equal(questions, [per_demo, per_demo])
         assert len(scores) == questions.sum()
         assert np.all(np.isfinite(kl)) and np.all(kl > 0)
         np.testing.assert_allclose(kl[-1], learner.model.kl_from(truth))
         assert kl[1] < kl[0]
+
+
+def test_run_session_scores_each_actions_prediction(task, fixed_user):
+    """A fixed recipe: the passive learner foresees nothing in its first demonstration (every
+    row is still its prior) and all of it in the second (each row was seen once)."""
+    truth = ground_truth(task, fixed_user, 200, np.random.default_rng(0))
+    demos = [fixed_user.demonstrate(task, np.random.default_rng(0)) for _ in range(2)]
+    learner = Learner(task, ExactEngine(task.memberships), strategy="P",
+                      rng=np.random.default_rng(0))
+    scored: list[tuple[float, float]] = []
+    run_session(task, truth, demos, learner, DeterministicTeacher(truth, task.memberships),
+                scored)
+    (hit1, loss1), (hit2, loss2) = scored
+    assert (hit1, hit2) == (0.0, 1.0)
+    np.testing.assert_allclose(loss1, np.log(task.k))
+    assert loss2 == pytest.approx(-np.log(2 / (task.k + 1)))  # (1 + 1) / (K + 1) each
 
 
 def test_sessions_for_each_strategy_and_user(result, users):

@@ -163,6 +163,7 @@ class Turn:
     best_score: float | None = None
     scores: PoolScores | None = None
     line: str | None = None
+    evaluation: QueryEvaluation | None = None  # p(r|q) of the question asked
 
 
 @dataclass(frozen=True)
@@ -460,7 +461,8 @@ class Learner:
         self._pending = (q, evaluation)
         self.questions_asked += 1
         self._last_family = q.family
-        return Turn(question=q, score=score, best_score=best_score, scores=scores)
+        return Turn(question=q, score=score, best_score=best_score, scores=scores,
+                    evaluation=evaluation)
 
 
 def _named_alternatives(q: Question) -> list[int]:
