@@ -131,6 +131,8 @@ def _config(conf: SessionConfigured) -> LearnerConfig:
     """The recorded configuration, with no snapshots (offline, nothing to resume)."""
     fields = {k: v for k, v in conf.config.items() if k in LearnerConfig.__dataclass_fields__}
     fields["snapshot_dir"] = None
+    # Recordings made before the learner had options were made by the paper's learner.
+    fields.setdefault("learner_options", "paper")
     try:
         return LearnerConfig(**fields)
     except (TypeError, ValueError) as exc:

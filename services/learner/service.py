@@ -70,6 +70,7 @@ from taskpref.services.learner.core import (
     Criterion,
     ExactEngine,
     Learner,
+    LearnerOptions,
     MonteCarloEngine,
     Question,
     Strategy,
@@ -105,6 +106,8 @@ UNKNOWN_SESSION = keys.UNKNOWN_SESSION
 
 # -- configuration ------------------------------------------------------------------------
 
+LEARNER_OPTIONS = {"default": LearnerOptions, "paper": LearnerOptions.paper}
+
 
 @dataclass(frozen=True)
 class LearnerConfig:
@@ -114,6 +117,8 @@ class LearnerConfig:
     criterion:          "entropy" (the paper's Delta H) or "mutual_information".
     tau:                T's threshold on the score (lower is better; paper -0.29).
     alternate_families: alternate FQ and DQ questions (the paper's user study).
+    learner_options:    "default" (core LearnerOptions()) or "paper" (LearnerOptions.paper(),
+                        the learner of recordings made before the options existed).
     engine:             "exact" (quadrature) or "montecarlo" (`samples` draws per row).
     question_timeout_s: a question unanswered this long expires; 0 (the default) means never.
     snapshot_dir:       one <session>.json per session, rewritten after every change; None: off.
@@ -129,6 +134,7 @@ class LearnerConfig:
     criterion: str = "entropy"
     tau: float = PAPER_TAU
     alternate_families: bool = False
+    learner_options: str = "default"
     engine: str = "exact"
     samples: int = 100_000
     question_timeout_s: float = 0.0
@@ -151,6 +157,9 @@ class LearnerConfig:
             raise ValueError(
                 f"criterion must be entropy or mutual_information, got {self.criterion!r}"
             ) from None
+        if self.learner_options not in LEARNER_OPTIONS:
+            raise ValueError(f"learner_options must be one of {', '.join(LEARNER_OPTIONS)},"
+                             f" got {self.learner_options!r}")
         if self.engine not in ENGINES:
             raise ValueError(f"engine must be exact or montecarlo, got {self.engine!r}")
         if not isinstance(self.tau, int | float) or not math.isfinite(self.tau):
@@ -189,6 +198,7 @@ class LearnerConfig:
             "criterion": self.criterion,
             "tau": self.tau,
             "alternate_families": self.alternate_families,
+            "learner_options": self.learner_options,
             "engine": self.engine,
             "samples": self.samples,
             "question_timeout_s": self.question_timeout_s,
@@ -246,6 +256,7 @@ def new_learner(
         criterion=config.criterion,
         tau=config.tau,
         alternate_families=config.alternate_families,
+        options=LEARNER_OPTIONS[config.learner_options](),
         rng=learner_rng,
     )
 
