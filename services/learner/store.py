@@ -23,6 +23,8 @@ from taskpref.services.learner.core import (
     QueryEvaluation,
     Task,
     TaskModel,
+    factors_from_plain,
+    factors_to_plain,
 )
 
 from .session import LearnerSession, Pending, Window
@@ -79,6 +81,7 @@ def to_snapshot(s: LearnerSession, *, task_fingerprint: str, config_fingerprint:
         previous=None if state.previous is None else ids[state.previous],
         questions_asked=state.questions_asked,
         last_family=state.last_family,
+        factors=factors_to_plain(s.task, state),
         pending=pending,
         closed=dict(s.closed),
         windows={channel: {source: (w.epoch, w.last) for source, w in streams.items()}
@@ -108,14 +111,14 @@ def from_snapshot(snap: SessionSnapshot, learner: Learner, asked_s: float) -> Le
         evaluation = QueryEvaluation(tuple(ps.answers), np.array(ps.probability, float), None,
                                      0.0)
         pending = Pending(ps.question_id, q, evaluation, ps.demo, ps.step, asked_s, ps.asked_ns)
-    learner.restore(LearnerState(
+    learner.restore(factors_from_plain(task, LearnerState(
         start_alpha=np.array(snap.start_alpha, float),
         transition_alpha=np.array(snap.transition_alpha, float),
         previous=None if snap.previous is None else task.index(snap.previous),
         questions_asked=snap.questions_asked,
         last_family=snap.last_family,
         pending=None if pending is None else (pending.question, pending.evaluation),
-    ))
+    ), snap.factors))
     learner.rng = restore_rng(snap.rng)
     if snap.engine_rng is not None and hasattr(learner.engine, "rng"):
         learner.engine.rng = restore_rng(snap.engine_rng)

@@ -36,9 +36,21 @@ from .experiment import (
     TeacherConfig,
     calibrate_tau,
     ground_truth,
+    held_out_log_loss,
     run_experiment,
 )
-from .learner import PAPER_TAU, Learner, LearnerState, Reply, Strategy, Turn
+from .learner import (
+    PAPER_TAU,
+    AnswerFactor,
+    Learner,
+    LearnerOptions,
+    LearnerState,
+    Reply,
+    Strategy,
+    Turn,
+    factors_from_plain,
+    factors_to_plain,
+)
 from .memberships import (
     Falling,
     Memberships,
@@ -50,15 +62,25 @@ from .memberships import (
 )
 from .model import TaskModel
 from .montecarlo_engine import MonteCarloEngine
+from .population import PopulationPrior, fit_population_prior
 from .questions import DONT_KNOW, Kind, Question, question_pool
 from .selection import Criterion, PoolScores, score_pool
 from .task import Action, Task
 from .teachers import DeterministicTeacher, NoisyTeacher
-from .virtual_users import AnyOrder, Do, Maybe, OneOf, VirtualUser
+from .virtual_users import AnyOrder, Do, Maybe, OneOf, RecordedUser, User, VirtualUser
 from .wording import answer_options, word_answer, word_question
 
 __all__ = [
     "Action",
+    "AnswerFactor",
+    "LearnerOptions",
+    "PopulationPrior",
+    "RecordedUser",
+    "User",
+    "factors_from_plain",
+    "factors_to_plain",
+    "fit_population_prior",
+    "held_out_log_loss",
     "AnyOrder",
     "ChoiceQuery",
     "Criterion",

@@ -9,19 +9,27 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 from enum import StrEnum
 
 import numpy as np
 
 from .engine import PosteriorEngine, PosteriorError, QueryEvaluation
 from .model import TaskModel
-from .questions import DONT_KNOW, Question, question_pool
+from .questions import CHOICE_KINDS, DONT_KNOW, Kind, Question, question_pool
 from .selection import Criterion, PoolScores, score_pool
 from .task import Task
 from .wording import APOLOGY_LINE, feedback_line, no_question_line
 
-__all__ = ["Strategy", "Learner", "LearnerState", "Turn", "Reply", "PAPER_TAU"]
+__all__ = [
+    "Strategy", "Learner", "LearnerOptions", "LearnerState", "AnswerFactor", "Turn", "Reply",
+    "PAPER_TAU", "factors_to_plain", "factors_from_plain",
+]
+
+# A factor is fitted again once its cavity holds this much more evidence (relative total
+# alpha) than when it was last fitted: smaller changes move a site by little, and each fit is
+# a full posterior evaluation.
+REFINE_GROWTH = 0.1
 
 # The paper's threshold, tied to its memberships and its 9-action task.
 PAPER_TAU = -0.29
@@ -32,6 +40,111 @@ class Strategy(StrEnum):
     ACTIVE = "A"
     RANDOM = "R"
     THRESHOLD = "T"
+
+
+@dataclass(frozen=True)
+class LearnerOptions:
+    """How a learner treats answers and which questions it considers (docs/learning.md).
+
+    answer_model:       "factors" keeps each answer as a likelihood factor whose Dirichlet
+                        approximation is refined, expectation-propagation style, against the
+                        counts of later demonstrations; "project" folds each answer in once
+                        by projection, as the paper does.
+    skip_answered:      never ask again a question already answered (its answer is already
+                        in the model; asked again it would be counted twice).
+    skip_done:          ask nothing about an action already done in this demonstration
+                        unless the task marks it repeatable.
+    plausibility_floor: ask only about actions whose predicted probability on the question's
+                        row (summed over the actions a question names) is at least this.
+    context_penalty:    added to a question's score for every step its context lies behind
+                        the latest one (the teacher's cost of looking back): questions about
+                        the previous step while watching, earlier steps when reviewing.
+    review_questions:   questions the learner may ask after a demonstration about any of its
+                        steps (review()); 0 asks only while watching, as the paper does.
+    """
+
+    answer_model: str = "factors"
+    skip_answered: bool = True
+    skip_done: bool = True
+    plausibility_floor: float = 0.0
+    context_penalty: float = 0.0
+    review_questions: int = 0
+
+    def __post_init__(self):
+        if self.answer_model not in ("factors", "project"):
+            raise ValueError(f"answer_model must be 'factors' or 'project', got "
+                             f"{self.answer_model!r}")
+        if not 0.0 <= self.plausibility_floor < 1.0:
+            raise ValueError(f"plausibility_floor must be in [0, 1), got "
+                             f"{self.plausibility_floor}")
+        if not self.context_penalty >= 0.0:
+            raise ValueError(f"context_penalty must be >= 0, got {self.context_penalty}")
+        if self.review_questions < 0:
+            raise ValueError(f"review_questions must be >= 0, got {self.review_questions}")
+
+    @classmethod
+    def paper(cls) -> LearnerOptions:
+        """The paper's learner: every answer projected once, every in-context question."""
+        return cls(answer_model="project", skip_answered=False, skip_done=False)
+
+
+@dataclass(frozen=True)
+class AnswerFactor:
+    """One answer kept as a factor: the question, the answer, and its site.
+
+    site: (K,) what the factor adds to its row's alpha (answer_model "factors"; may be
+          negative), or None when the answer was projected once ("project").
+    mass: the total alpha of the cavity the site was last fitted on.
+    """
+
+    question: Question
+    answer: str
+    site: np.ndarray | None = None
+    mass: float = 0.0
+
+
+@dataclass(frozen=True)
+class LearnerState:
+    """A learner's state beyond its task, engine and random streams: plain data, so that a
+    service can store it and a restarted one continue bit for bit (`Learner.restore`).
+
+    start_alpha (K,), transition_alpha (K, K): the model's Dirichlet parameters (prior +
+                     counts + answer sites).
+    previous:        the action just done (None at the start of a demonstration).
+    questions_asked: questions asked so far.
+    last_family:     "FQ" or "DQ" of the last question asked (alternate_families), or None.
+    pending:         the question waiting for its answer and p(r|q) over its answers, or None.
+    done:            actions observed in this demonstration, in order (the one just done last).
+    answers:         every answer taken in, in order, with its site.
+    stale:           rows (None for pi) that took counts since their factors were refined.
+    reviewed:        questions asked in review() since the last demonstration ended.
+    """
+
+    start_alpha: np.ndarray
+    transition_alpha: np.ndarray
+    previous: int | None
+    questions_asked: int
+    last_family: str | None
+    pending: tuple[Question, QueryEvaluation] | None
+    done: tuple[int, ...] = ()
+    answers: tuple[AnswerFactor, ...] = ()
+    stale: tuple[int | None, ...] = ()
+    reviewed: int = 0
+
+
+@dataclass
+class _Working:
+    """The mutable form of LearnerState that a learner works on."""
+
+    model: TaskModel
+    previous: int | None = None
+    questions_asked: int = 0
+    last_family: str | None = None
+    done: list[int] = field(default_factory=list)
+    answers: list[AnswerFactor] = field(default_factory=list)
+    stale: list[int | None] = field(default_factory=list)
+    reviewed: int = 0
+    pending: tuple[Question, QueryEvaluation] | None = None
 
 
 @dataclass(frozen=True)
@@ -51,24 +164,6 @@ class Turn:
     scores: PoolScores | None = None
     line: str | None = None
     evaluation: QueryEvaluation | None = None  # p(r|q) of the question asked
-
-
-@dataclass(frozen=True)
-class LearnerState:
-    """A learner's state beyond its task, engine and random streams: plain data, so that a
-    service can store it and a restarted one continue bit for bit (`Learner.restore`).
-
-    start_alpha (K,), transition_alpha (K, K): the model's Dirichlet parameters.
-    previous: the action just done (None at the start of a demonstration).
-    pending: the question waiting for its answer and p(r|q) over its answers, or None.
-    """
-
-    start_alpha: np.ndarray
-    transition_alpha: np.ndarray
-    previous: int | None
-    questions_asked: int
-    last_family: str | None
-    pending: tuple[Question, QueryEvaluation] | None
 
 
 @dataclass(frozen=True)
@@ -94,6 +189,8 @@ class Learner:
     criterion: "entropy" (the paper's Delta H) or "mutual_information".
     tau:       T's threshold on the score (entropy: paper -0.29).
     alternate_families: alternate FQ and DQ between asked questions (the user study).
+    options:   how answers are treated and which questions are considered; the defaults are
+               the project's, LearnerOptions.paper() is the paper's learner.
     rng:       Generator for R's choices and the feedback lines.
     """
 
@@ -106,6 +203,7 @@ class Learner:
         criterion: Criterion | str = Criterion.ENTROPY,
         tau: float = PAPER_TAU,
         alternate_families: bool = False,
+        options: LearnerOptions | None = None,
         rng: np.random.Generator,
     ):
         self.task = task
@@ -114,29 +212,51 @@ class Learner:
         self.criterion = Criterion(criterion)
         self.tau = float(tau)
         self.alternate_families = alternate_families
+        self.options = options or LearnerOptions()
         self.rng = rng
-        self.model = TaskModel.from_prior(task)
-        self.previous: int | None = None
-        self.questions_asked = 0
-        self._last_family: str | None = None
-        self._pending: tuple[Question, QueryEvaluation] | None = None
+        self._s = _Working(TaskModel.from_prior(task))
+        self._repeatable = np.array([a.repeatable for a in task.actions])
+
+    # The state's parts, under the names callers have always used.
+    model = property(lambda self: self._s.model,
+                     lambda self, m: setattr(self._s, "model", m))
+    previous = property(lambda self: self._s.previous,
+                        lambda self, p: setattr(self._s, "previous", p))
+    questions_asked = property(lambda self: self._s.questions_asked,
+                               lambda self, n: setattr(self._s, "questions_asked", n))
+    _last_family = property(lambda self: self._s.last_family,
+                            lambda self, f: setattr(self._s, "last_family", f))
+    _pending = property(lambda self: self._s.pending,
+                        lambda self, p: setattr(self._s, "pending", p))
 
     # -- the demonstration stream ---------------------------------------------------------
 
     def begin_demonstration(self) -> None:
-        self.previous = None
-        self._pending = None
+        self.refine()
+        self._s.previous = None
+        self._s.pending = None
+        self._s.done = []
+        self._s.reviewed = 0
 
     def observe(self, action: int) -> Turn:
         """Count the action (before any question about it), then choose what to ask."""
         if not 0 <= action < self.task.k:
             raise ValueError(f"action index {action} outside 0..{self.task.k - 1}")
-        previous = self.previous
-        self.model.observe(previous, action)
+        st = self._s
+        previous = st.previous
+        if previous is None:
+            st.done = []
+            st.reviewed = 0
+        st.model.observe(previous, action)
+        if previous not in st.stale:
+            st.stale.append(previous)
+        st.done.append(action)
         # After the end action the next action starts a new demonstration.
-        self.previous = None if self.task.is_end(action) else action
-        self._pending = None
-        pool = question_pool(self.task, previous, action)
+        st.previous = None if self.task.is_end(action) else action
+        st.pending = None
+        if self.task.is_end(action):
+            self.refine()
+        pool = self._sensible(question_pool(self.task, previous, action))
         if self.strategy is Strategy.PASSIVE or not pool:
             return Turn(question=None)
         if self.strategy is Strategy.RANDOM:
@@ -147,10 +267,52 @@ class Learner:
             )[0]
             return self._ask(q, evaluation, None, None, None)
         scores = score_pool(self.model, pool, self.engine, self.criterion)
+        if self.options.context_penalty:
+            back = np.array([q.kind in (Kind.PFQ, Kind.PDQ) for q in pool])
+            scores = replace(scores, scores=scores.scores + self.options.context_penalty * back)
         best = scores.best(self._allowed(pool))
         best_score = float(scores.scores[best])
         if self.strategy is Strategy.THRESHOLD and best_score > self.tau:
             return Turn(None, None, best_score, scores, line=no_question_line(self.rng))
+        return self._ask(pool[best], scores.evaluations[best], best_score, best_score, scores)
+
+    def review(self) -> Turn:
+        """After a demonstration: the best question about any of its steps, or none.
+
+        The pool is every question that was in context at some step of the demonstration
+        just seen (less those already answered or below the plausibility floor), each
+        penalised by context_penalty per step back from the last. Up to review_questions
+        per demonstration; T asks only below tau, R picks at random, P never asks.
+        """
+        st, opts = self._s, self.options
+        st.pending = None
+        if self.strategy is Strategy.PASSIVE or st.reviewed >= opts.review_questions:
+            return Turn(question=None)
+        back: dict[Question, int] = {}
+        steps = len(st.done)
+        for t, action in enumerate(st.done):
+            previous = st.done[t - 1] if t else None
+            for q in question_pool(self.task, previous, action):
+                back[q] = steps - 1 - t  # later steps overwrite: the nearest context counts
+        pool = self._sensible(list(back), review=True)
+        if not pool:
+            return Turn(question=None)
+        if self.strategy is Strategy.RANDOM:
+            q = pool[int(self.rng.integers(len(pool)))]
+            evaluation = self.engine.evaluate(
+                self.model.row(q.row).copy(), [q.row_query()], fit=False, information=False
+            )[0]
+            st.reviewed += 1
+            return self._ask(q, evaluation, None, None, None)
+        scores = score_pool(self.model, pool, self.engine, self.criterion)
+        if opts.context_penalty:
+            steps_back = np.array([back[q] for q in pool], float)
+            scores = replace(scores, scores=scores.scores + opts.context_penalty * steps_back)
+        best = scores.best(self._allowed(pool))
+        best_score = float(scores.scores[best])
+        if self.strategy is Strategy.THRESHOLD and best_score > self.tau:
+            return Turn(None, None, best_score, scores, line=no_question_line(self.rng))
+        st.reviewed += 1
         return self._ask(pool[best], scores.evaluations[best], best_score, best_score, scores)
 
     def answer(self, question: Question, answer: str) -> Reply:
@@ -172,7 +334,42 @@ class Learner:
             # The answer is kept out rather than folded in badly; the caller reports it.
             return Reply(answer, expected, feedback_line(expected, self.rng), False, str(exc))
         self.model.set_row(question.row, posterior)
+        site = posterior - row if self.options.answer_model == "factors" else None
+        self._s.answers.append(AnswerFactor(question, answer, site, float(row.sum())))
         return Reply(answer, expected, feedback_line(expected, self.rng), updated=True)
+
+    def refine(self) -> None:
+        """Refine every answer factor against the counts seen since (one EP sweep).
+
+        Each factor's site is taken out of its row (the cavity), the answer's membership is
+        projected onto the cavity again, and the new site is what that projection adds. A
+        factor whose cavity is not a proper Dirichlet, or whose projection fails, keeps its
+        site. Only rows that took counts since are refined, and only factors whose cavity
+        grew by REFINE_GROWTH since their last fit; nothing happens with answer_model
+        "project".
+        """
+        st = self._s
+        if not st.stale or self.options.answer_model != "factors":
+            st.stale = []
+            return
+        stale, st.stale = set(st.stale), []
+        for n, factor in enumerate(st.answers):
+            q = factor.question
+            if q.row not in stale:
+                continue
+            row = st.model.row(q.row)
+            cavity = row - factor.site
+            if not np.all(cavity > 0) or cavity.sum() < factor.mass * (1 + REFINE_GROWTH):
+                continue
+            try:
+                posterior = self.engine.update(cavity.copy(), q.row_query(), factor.answer)
+            except PosteriorError:
+                continue
+            if not (np.all(np.isfinite(posterior)) and np.all(posterior > 0)):
+                continue
+            st.model.set_row(q.row, posterior)
+            st.answers[n] = AnswerFactor(q, factor.answer, posterior - cavity,
+                                         float(cavity.sum()))
 
     def predict_next(self) -> tuple[int, float]:
         """Most likely next action given what was just done, and its probability."""
@@ -184,13 +381,18 @@ class Learner:
 
     def state(self) -> LearnerState:
         """Everything `restore` needs (the arrays are copies)."""
+        st = self._s
         return LearnerState(
-            start_alpha=self.model.start.copy(),
-            transition_alpha=self.model.transitions.copy(),
-            previous=self.previous,
-            questions_asked=self.questions_asked,
-            last_family=self._last_family,
-            pending=self._pending,
+            start_alpha=st.model.start.copy(),
+            transition_alpha=st.model.transitions.copy(),
+            previous=st.previous,
+            questions_asked=st.questions_asked,
+            last_family=st.last_family,
+            pending=st.pending,
+            done=tuple(st.done),
+            answers=tuple(st.answers),
+            stale=tuple(st.stale),
+            reviewed=st.reviewed,
         )
 
     def restore(self, state: LearnerState) -> None:
@@ -201,15 +403,53 @@ class Learner:
         if start.shape != (k,) or transitions.shape != (k, k):
             raise ValueError(f"alphas must have shapes ({k},) and ({k}, {k}); got"
                              f" {start.shape} and {transitions.shape}")
-        if state.previous is not None and not 0 <= state.previous < k:
-            raise ValueError(f"previous action {state.previous} outside 0..{k - 1}")
-        self.model = TaskModel(start, transitions)
-        self.previous = state.previous
-        self.questions_asked = int(state.questions_asked)
-        self._last_family = state.last_family
-        self._pending = state.pending
+        for name, actions in (("previous action", [state.previous]), ("done", state.done)):
+            bad = [a for a in actions if a is not None and not 0 <= a < k]
+            if bad:
+                raise ValueError(f"{name} {bad[0]} outside 0..{k - 1}")
+        for f in state.answers:
+            if f.site is not None and np.shape(f.site) != (k,):
+                raise ValueError(f"answer site must have shape ({k},), got {np.shape(f.site)}")
+        self._s = _Working(
+            model=TaskModel(start, transitions),
+            previous=state.previous,
+            questions_asked=int(state.questions_asked),
+            last_family=state.last_family,
+            done=list(state.done),
+            answers=list(state.answers),
+            stale=list(state.stale),
+            reviewed=int(state.reviewed),
+            pending=state.pending,
+        )
 
     # -- internals --------------------------------------------------------------------------
+
+    def _sensible(self, pool: list[Question], review: bool = False) -> list[Question]:
+        """The pool without what a person would find odd or was already asked.
+
+        review: the demonstration is over, so its actions are what questions are about.
+        """
+        opts, st = self.options, self._s
+        if not pool or not (opts.skip_answered or opts.skip_done or opts.plausibility_floor):
+            return pool
+        answered = {f.question for f in st.answers} if opts.skip_answered else set()
+        done = np.zeros(self.task.k, bool)
+        if opts.skip_done and not review:
+            done[st.done[:-1]] = True  # the current action is what questions are about
+            done &= ~self._repeatable
+        kept = []
+        for q in pool:
+            if q in answered:
+                continue
+            named = _named_alternatives(q)
+            if done[named].any():
+                continue
+            if opts.plausibility_floor and named:
+                mean = self.model.row(q.row) / self.model.row(q.row).sum()
+                if mean[named].sum() < opts.plausibility_floor:
+                    continue
+            kept.append(q)
+        return kept
 
     def _allowed(self, pool: list[Question]) -> np.ndarray | None:
         if not self.alternate_families or self._last_family is None:
@@ -223,3 +463,70 @@ class Learner:
         self._last_family = q.family
         return Turn(question=q, score=score, best_score=best_score, scores=scores,
                     evaluation=evaluation)
+
+
+def _named_alternatives(q: Question) -> list[int]:
+    """The actions a question asks about besides the one just done (or started with)."""
+    if q.kind in CHOICE_KINDS:
+        c1, c2 = q.choices
+        return [c2] if q.kind in (Kind.PDQ, Kind.SDQ) else [c1, c2]
+    return [] if q.kind in (Kind.PFQ, Kind.SFQ) else [q.post]
+
+
+def factors_to_plain(task: Task, state: LearnerState) -> dict:
+    """The state beyond the model and the pending question, as JSON-able data with action ids.
+
+    {"done": [id, ...], "stale": [id or None, ...], "reviewed": n, "answers": [{"kind",
+    "pre", "post", "adverb", "choices", "answer", "site": [K floats] or None}, ...]}
+    """
+    ids = task.ids
+
+    def name(i):
+        return None if i is None else ids[i]
+
+    return {
+        "done": [ids[a] for a in state.done],
+        "stale": [name(r) for r in state.stale],
+        "reviewed": state.reviewed,
+        "answers": [
+            {"kind": str(f.question.kind), "pre": name(f.question.pre),
+             "post": name(f.question.post), "adverb": f.question.adverb,
+             "choices": None if f.question.choices is None else [ids[c] for c in
+                                                                 f.question.choices],
+             "answer": f.answer, "site": None if f.site is None else [float(x) for x in f.site],
+             "mass": f.mass}
+            for f in state.answers
+        ],
+    }
+
+
+def factors_from_plain(task: Task, state: LearnerState, plain: dict) -> LearnerState:
+    """`state` with the parts `factors_to_plain` wrote; ValueError names what does not fit."""
+    index = task.index
+
+    def row(name):
+        return None if name is None else index(name)
+
+    try:
+        answers = []
+        for n, a in enumerate(plain.get("answers", [])):
+            choices = a["choices"]
+            q = Question(Kind(a["kind"]), pre=row(a["pre"]), post=row(a["post"]),
+                         adverb=a["adverb"],
+                         choices=None if choices is None else (index(choices[0]),
+                                                               index(choices[1])))
+            if a["answer"] not in q.answers:
+                raise ValueError(f"answers[{n}]: {q.kind} takes no answer {a['answer']!r}")
+            site = None if a["site"] is None else np.array(a["site"], float)
+            if site is not None and (site.shape != (task.k,) or not np.all(np.isfinite(site))):
+                raise ValueError(f"answers[{n}]: site must be {task.k} finite numbers")
+            answers.append(AnswerFactor(q, a["answer"], site, float(a.get("mass", 0.0))))
+        return replace(
+            state,
+            done=tuple(index(a) for a in plain.get("done", [])),
+            stale=tuple(row(r) for r in plain.get("stale", [])),
+            reviewed=int(plain.get("reviewed", 0)),
+            answers=tuple(answers),
+        )
+    except (KeyError, TypeError, IndexError) as exc:
+        raise ValueError(f"not a learner's factors: {exc!r}") from None

@@ -1,0 +1,158 @@
+"""Derive recorded action orders from the Breakfast Actions coarse segmentations.
+
+The segmentation files (one XML per person and camera) are in the public repository
+hildekuehne/HTK_actionRecognition, folder demo_breakfast/segmentation/<activity>/. For each
+activity this reads every file of a git clone at one commit, drops the "SIL" (background)
+segments, checks that the cameras of one person agree, and writes one recorded-user file per
+activity into deploy/datasets/breakfast/<activity>.toml: one order per person, with the
+provenance (repository, commit, source paths, citation, licence note).
+
+    git clone https://github.com/hildekuehne/HTK_actionRecognition /tmp/htk
+    python -m taskpref.tools.derive_breakfast /tmp/htk            # a clone or a bare git dir
+    python -m taskpref.tools.derive_breakfast /tmp/htk --commit 0f24b90 --out /tmp/breakfast
+
+Only the derived orders are shipped, never the files themselves.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import xml.etree.ElementTree as ET
+from collections import defaultdict
+from pathlib import Path
+
+ACTIVITIES = ("sandwich", "coffee", "tea", "cereals", "milk")
+FOLDER = "demo_breakfast/segmentation"
+REPOSITORY = "https://github.com/hildekuehne/HTK_actionRecognition"
+BACKGROUND = "SIL"
+CITATION = (
+    "H. Kuehne, A. Arslan and T. Serre. The Language of Actions: Recovering the Syntax and "
+    "Semantics of Goal-Directed Human Activities. CVPR 2014."
+)
+DEFAULT_OUT = Path(__file__).resolve().parent.parent / "deploy" / "datasets" / "breakfast"
+LICENCE = (
+    "The segmentation files are distributed in the repository above, whose README states it "
+    "is free for personal or academic use under the GNU GPL (COPYING.txt: GPL v2); the "
+    "Breakfast Actions dataset is offered by its authors for research use. Only derived facts "
+    "are kept here (which labelled actions each person performed, in which order), not the "
+    "files. Cite the paper above when using them."
+)
+
+
+def git(git_dir: Path, *args: str) -> str:
+    return subprocess.run(
+        ["git", f"--git-dir={git_dir}", *args], capture_output=True, text=True, check=True
+    ).stdout
+
+
+def find_git_dir(path: Path) -> Path:
+    """A clone's .git, or the path itself when it is a bare repository."""
+    return path / ".git" if (path / ".git").exists() else path
+
+
+def labelled_actions(xml_text: str, source: str) -> list[str]:
+    """The MotionLabel names of one file in order, without background segments."""
+    try:
+        root = ET.fromstring(xml_text.strip())
+    except ET.ParseError as exc:
+        raise ValueError(f"{source}: not a segmentation file: {exc}") from None
+    names = [m.get("name") for m in root.iter("MotionLabel")]
+    if not names or any(n is None for n in names):
+        raise ValueError(f"{source}: expected MotionLabel elements with a name")
+    return [n for n in names if n != BACKGROUND]
+
+
+def person_of(path: str) -> str:
+    """P03_cam01_P03_tea.xml -> P03."""
+    return Path(path).name.split("_", 1)[0]
+
+
+def derive(git_dir: Path, commit: str, activity: str) -> dict:
+    """{person: {"order": [...], "sources": [...]}} of one activity; views must agree."""
+    folder = f"{FOLDER}/{activity}/"
+    paths = [p for p in git(git_dir, "ls-tree", "-r", "--name-only", commit, folder).split()
+             if p.endswith(".xml")]
+    if not paths:
+        raise ValueError(f"{commit}:{folder}: no segmentation files")
+    views: dict[str, dict[str, list[str]]] = defaultdict(dict)
+    for path in paths:
+        views[person_of(path)][path] = labelled_actions(git(git_dir, "show", f"{commit}:{path}"),
+                                                        path)
+    people = {}
+    for person in sorted(views):
+        orders = {tuple(o) for o in views[person].values()}
+        if len(orders) != 1:
+            detail = "; ".join(f"{p}: {o}" for p, o in views[person].items())
+            raise ValueError(f"{activity} {person}: the cameras disagree: {detail}")
+        people[person] = {"order": list(orders.pop()), "sources": sorted(views[person])}
+    return people
+
+
+def toml_string(text: str) -> str:
+    return json.dumps(text, ensure_ascii=False)  # a JSON string is a valid TOML basic string
+
+
+def toml_list(items: list[str], indent: str = "") -> str:
+    if len(items) <= 3:
+        return "[" + ", ".join(toml_string(i) for i in items) + "]"
+    inner = "".join(f"{indent}    {toml_string(i)},\n" for i in items)
+    return "[\n" + inner + indent + "]"
+
+
+def render(activity: str, commit: str, people: dict) -> str:
+    actions = sorted({a for p in people.values() for a in p["order"]})
+    description = (f"{len(people)} people of the Breakfast Actions dataset making {activity}, "
+                   "one recorded order each.")
+    lines = [
+        f"# Breakfast Actions, activity {activity!r}: one recorded order per person (background",
+        "# segments removed). Generated by tools/derive_breakfast.py; do not edit by hand.",
+        "",
+        f'name = "breakfast-{activity}"',
+        f'task = "breakfast-{activity}"',
+        f"description = {toml_string(description)}",
+        "",
+        "[provenance]",
+        'dataset = "Breakfast Actions (coarse segmentation)"',
+        f"citation = {toml_string(CITATION)}",
+        f"repository = {toml_string(REPOSITORY)}",
+        f'commit = "{commit}"',
+        f'folder = "{FOLDER}/{activity}/"',
+        f"licence = {toml_string(LICENCE)}",
+        'derived_by = "tools/derive_breakfast.py"',
+        f"actions = {toml_list(actions)}",
+    ]
+    for person, p in people.items():
+        lines += ["", "[[people]]", f'person = "{person}"', f"order = {toml_list(p['order'])}",
+                  f"sources = {toml_list(p['sources'])}"]
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("repository", type=Path, help="a clone (or bare git dir) of "
+                        "hildekuehne/HTK_actionRecognition")
+    parser.add_argument("--commit", default="HEAD", help="commit to read (default: HEAD)")
+    parser.add_argument("--out", type=Path, default=DEFAULT_OUT,
+                        help="output folder (default: %(default)s)")
+    args = parser.parse_args(argv)
+    git_dir = find_git_dir(args.repository)
+    try:
+        commit = git(git_dir, "rev-parse", args.commit).strip()
+        args.out.mkdir(parents=True, exist_ok=True)
+        for activity in ACTIVITIES:
+            people = derive(git_dir, commit, activity)
+            path = args.out / f"{activity}.toml"
+            path.write_text(render(activity, commit, people), encoding="utf-8")
+            print(f"wrote {path}: {len(people)} people")
+    except (subprocess.CalledProcessError, ValueError) as exc:
+        detail = exc.stderr.strip() if isinstance(exc, subprocess.CalledProcessError) else exc
+        print(f"derive_breakfast: {detail}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
