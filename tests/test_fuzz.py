@@ -46,7 +46,7 @@ from system_support import (
     in_process_session,
     start_recorder,
 )
-from taskpref.schemas.keys import channel_key
+from taskpref.schemas.keys import UNKNOWN_SESSION, channel_key
 from taskpref.schemas.messages import (
     MAX_SEQ,
     ActionObserved,
@@ -229,8 +229,12 @@ def test_hostile_input_on_every_key_kills_nothing_and_changes_nothing(tmp_path):
     with open(recording, "rb") as f:
         reader = make_reader(f)
         assert reader.get_summary() is not None
-        topics = Counter(c.topic for _, c, _ in reader.iter_messages())
+        records = [(c.topic, m.data) for _, c, m in reader.iter_messages()]
+    topics = Counter(topic for topic, _ in records)
     assert topics[channel_key(robot, AFTER, "model")] > 0
-    assert topics[channel_key(robot, FUZZ, "error")] == sum(
-        n for (_, key), n in expected.items() if f"/{FUZZ}/" in key)
+    # A report about a session a service does not have goes to the unknown session's key.
+    about_fuzz = sum(f"/{FUZZ}/" in decode("error", data).key for topic, data in records
+                     if topic in (channel_key(robot, FUZZ, "error"),
+                                  channel_key(robot, UNKNOWN_SESSION, "error")))
+    assert about_fuzz == sum(n for (_, key), n in expected.items() if f"/{FUZZ}/" in key)
     assert (tmp_path / "dashboards" / f"{AFTER}.rrd").is_file()
