@@ -10,6 +10,8 @@ the time, and encodes them as JSON.
 
 from __future__ import annotations
 
+import json
+import logging
 import threading
 from collections import defaultdict
 from collections.abc import Callable
@@ -19,7 +21,11 @@ from taskpref.schemas.messages import MAX_SEQ, ErrorCode, ErrorReported, Message
 
 from .boundary import PayloadLimit
 
-__all__ = ["Bus", "Handler", "QueryHandler", "MemoryBus", "MessageWriter", "key_matches"]
+__all__ = [
+    "Bus", "Handler", "QueryHandler", "MemoryBus", "MessageWriter", "key_matches", "query_json",
+]
+
+log = logging.getLogger("taskpref.bus")
 
 # handler(key, payload): called on a transport thread; keep it to decode-and-enqueue.
 Handler = Callable[[str, bytes], None]
@@ -45,6 +51,26 @@ class Bus(Protocol):
         ...
 
     def close(self) -> None: ...
+
+
+def query_json(bus: Bus, selector: str, *, service: str, timeout_s: float = 2.0
+               ) -> dict | None:
+    """The first JSON object one `service` replied to a query with; None if none did (or
+    the query failed, which is logged). A reply that names another service is not its: other
+    services answer rpc/status too."""
+    try:
+        replies = bus.query(selector, timeout_s=timeout_s)
+    except Exception as exc:  # a failed query is a missing reply to the caller
+        log.warning("%s: %s", selector, exc)
+        return None
+    for _, payload in replies:
+        try:
+            reply = json.loads(payload)
+        except ValueError:
+            continue
+        if isinstance(reply, dict) and reply.get("service", service) == service:
+            return reply
+    return None
 
 
 def key_matches(key_expr: str, key: str) -> bool:

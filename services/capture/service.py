@@ -58,7 +58,7 @@ from taskpref.schemas.messages import (
     encode,
 )
 from taskpref.services.boundary import Malformed, RefusalLog, decode
-from taskpref.services.bus import Bus, MessageWriter
+from taskpref.services.bus import Bus, MessageWriter, query_json
 from taskpref.services.learner.core.experiment import seed_streams
 from taskpref.services.learner.core.task import Task
 from taskpref.services.learner.core.virtual_users import VirtualUser
@@ -440,19 +440,8 @@ class CaptureService:
         """The learner's rpc/session reply for this session ({} if it does not know it),
         None if no learner answered."""
         selector = f"{rpc_key(self.config.robot, 'session')}?session={self.config.session}"
-        try:
-            replies = self.writer.bus.query(selector, timeout_s=2.0)
-        except Exception as exc:  # no reply: the caller goes on as if it had none
-            log.warning("%s: rpc/session: %s", SERVICE, exc)
-            return None
-        for _, payload in replies:
-            try:
-                state = json.loads(payload)
-            except ValueError:
-                continue
-            if isinstance(state, dict):
-                return {} if "error" in state else state
-        return None
+        state = query_json(self.writer.bus, selector, service=LEARNER)
+        return state if state is None or "error" not in state else {}
 
     def _resume(self, state: dict | None) -> None:
         """Continue a session the learner already has (state: its rpc/session reply)."""

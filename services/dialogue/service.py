@@ -56,7 +56,7 @@ from taskpref.schemas.messages import (
     encode,
 )
 from taskpref.services.boundary import Malformed, RefusalLog, decode
-from taskpref.services.bus import Bus, MessageWriter
+from taskpref.services.bus import Bus, MessageWriter, query_json
 from taskpref.services.learner.core.experiment import TeacherConfig
 from taskpref.services.learner.core.questions import (
     CHOICE_KINDS,
@@ -422,21 +422,8 @@ class DialogueService:
         return before is not None and m.stamp_ns < before
 
     def _query_json(self, selector: str) -> dict | None:
-        """The learner's reply to a query, decoded (None if it gave none). Other services
-        answer rpc/status too (this one among them): their replies name their service."""
-        try:
-            replies = self.writer.bus.query(selector, timeout_s=2.0)
-        except Exception as exc:
-            log.warning("%s: %s", selector, exc)
-            return None
-        for _, payload in replies:
-            try:
-                reply = json.loads(payload)
-            except ValueError:
-                continue
-            if isinstance(reply, dict) and reply.get("service", LEARNER) == LEARNER:
-                return reply
-        return None
+        """The learner's reply to a query (None if it gave none)."""
+        return query_json(self.writer.bus, selector, service=LEARNER)
 
     # -- output ------------------------------------------------------------------------------
 
