@@ -260,12 +260,7 @@ class Learner:
         if self.strategy is Strategy.PASSIVE or not pool:
             return Turn(question=None)
         if self.strategy is Strategy.RANDOM:
-            q = pool[int(self.rng.integers(len(pool)))]
-            # Only p(r|q) is needed, to tell an expected answer from a surprising one.
-            evaluation = self.engine.evaluate(
-                self.model.row(q.row).copy(), [q.row_query()], fit=False, information=False
-            )[0]
-            return self._ask(q, evaluation, None, None, None)
+            return self._ask_at_random(pool)
         scores = score_pool(self.model, pool, self.engine, self.criterion)
         if self.options.context_penalty:
             back = np.array([q.kind in (Kind.PFQ, Kind.PDQ) for q in pool])
@@ -298,12 +293,8 @@ class Learner:
         if not pool:
             return Turn(question=None)
         if self.strategy is Strategy.RANDOM:
-            q = pool[int(self.rng.integers(len(pool)))]
-            evaluation = self.engine.evaluate(
-                self.model.row(q.row).copy(), [q.row_query()], fit=False, information=False
-            )[0]
             st.reviewed += 1
-            return self._ask(q, evaluation, None, None, None)
+            return self._ask_at_random(pool)
         scores = score_pool(self.model, pool, self.engine, self.criterion)
         if opts.context_penalty:
             steps_back = np.array([back[q] for q in pool], float)
@@ -456,6 +447,15 @@ class Learner:
             return None
         allowed = np.array([q.family != self._last_family for q in pool])
         return allowed if allowed.any() else None
+
+    def _ask_at_random(self, pool: list[Question]) -> Turn:
+        """Learner R: a question of the pool drawn at random."""
+        q = pool[int(self.rng.integers(len(pool)))]
+        # Only p(r|q) is needed, to tell an expected answer from a surprising one.
+        evaluation = self.engine.evaluate(
+            self.model.row(q.row).copy(), [q.row_query()], fit=False, information=False
+        )[0]
+        return self._ask(q, evaluation, None, None, None)
 
     def _ask(self, q, evaluation, score, best_score, scores) -> Turn:
         self._pending = (q, evaluation)
