@@ -23,14 +23,19 @@ from .boundary import PayloadLimit
 
 __all__ = [
     "Bus", "Handler", "QueryHandler", "MemoryBus", "MessageWriter", "key_matches", "query_json",
+    "query_json_all", "GONE",
 ]
 
 log = logging.getLogger("taskpref.bus")
 
+# The payload a liveliness event is queued with when its token went (b"" when it came).
+GONE = b"gone"
+
 # handler(key, payload): called on a transport thread; keep it to decode-and-enqueue.
 Handler = Callable[[str, bytes], None]
-# handler(key, parameters, payload) -> reply payload
-QueryHandler = Callable[[str, str, bytes | None], bytes]
+# handler(key, parameters, payload) -> reply payload, or None for no reply (not this
+# service's to answer: another learner's session)
+QueryHandler = Callable[[str, str, bytes | None], bytes | None]
 
 
 class Bus(Protocol):
@@ -55,22 +60,32 @@ class Bus(Protocol):
 
 def query_json(bus: Bus, selector: str, *, service: str, timeout_s: float = 2.0
                ) -> dict | None:
-    """The first JSON object one `service` replied to a query with; None if none did (or
-    the query failed, which is logged). A reply that names another service is not its: other
-    services answer rpc/status too."""
+    """The JSON object one `service` replied to a query with, a reply without an "error"
+    field first; None if none replied (or the query failed, which is logged). A reply that
+    names another service is not its: other services answer rpc/status too. Of several
+    learners only the session's own answers; should two answer (one that has the session and
+    one that does not know it), the one that has it is taken."""
+    replies = query_json_all(bus, selector, service=service, timeout_s=timeout_s)
+    return next((r for r in replies if "error" not in r), replies[0] if replies else None)
+
+
+def query_json_all(bus: Bus, selector: str, *, service: str, timeout_s: float = 2.0
+                   ) -> list[dict]:
+    """Every JSON object `service` replied with (each learner answers rpc/status)."""
     try:
         replies = bus.query(selector, timeout_s=timeout_s)
     except Exception as exc:  # a failed query is a missing reply to the caller
         log.warning("%s: %s", selector, exc)
-        return None
+        return []
+    out = []
     for _, payload in replies:
         try:
             reply = json.loads(payload)
         except ValueError:
             continue
         if isinstance(reply, dict) and reply.get("service", service) == service:
-            return reply
-    return None
+            out.append(reply)
+    return out
 
 
 def key_matches(key_expr: str, key: str) -> bool:
@@ -126,7 +141,8 @@ class MemoryBus:
         with self._lock:
             targets = [(expr, h) for expr, h in self._queryables if key_matches(expr, key)
                        or key_matches(key, expr)]
-        return [(expr, h(key, parameters, payload)) for expr, h in targets]
+        replies = [(expr, h(key, parameters, payload)) for expr, h in targets]
+        return [(expr, reply) for expr, reply in replies if reply is not None]
 
     def alive(self, key: str) -> None:
         with self._lock:

@@ -22,7 +22,7 @@ from pathlib import Path
 from taskpref.schemas.files import default_task_path, default_user_paths, load_task, load_user
 from taskpref.schemas.keys import alive_key
 from taskpref.services.bootstrap import configure_logging
-from taskpref.services.bus import Bus
+from taskpref.services.bus import GONE, Bus
 from taskpref.services.terminal import LineReader
 from taskpref.services.worker import Inbox, run_service
 
@@ -91,9 +91,11 @@ def run(args: argparse.Namespace) -> int:
         # Declared after the wait: in zenoh 1.10.2 a liveliness subscriber with history,
         # declared and undeclared on the same key in the same session (wait_for_liveliness),
         # leaves an earlier subscriber deaf to the token's next appearance.
+        # Learners' member tokens (alive/learner/<instance>) too: one going or coming may
+        # move a session to another learner.
         bus.watch_liveliness(
-            service.learner_alive_key,
-            lambda key, alive: inbox.put(key, b"") if alive else None, history=False,
+            f"{service.learner_alive_key}/**",
+            lambda key, alive: inbox.put(key, b"" if alive else GONE), history=False,
         )
         recorder = PresenceWatch()
         bus.watch_liveliness(alive_key(config.robot, RECORDER), recorder.changed)

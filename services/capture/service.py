@@ -58,7 +58,7 @@ from taskpref.schemas.messages import (
     encode,
 )
 from taskpref.services.boundary import Malformed, RefusalLog, decode
-from taskpref.services.bus import Bus, MessageWriter, query_json
+from taskpref.services.bus import GONE, Bus, MessageWriter, query_json
 from taskpref.services.learner.core.experiment import seed_streams
 from taskpref.services.learner.core.task import Task
 from taskpref.services.learner.core.virtual_users import VirtualUser
@@ -81,6 +81,8 @@ log = logging.getLogger(__name__)
 SERVICE = "capture"
 LEARNER = "learner"  # the service whose turns the capture waits for
 SOURCES = ("virtual", "terminal")
+RECHECK_S = 10.0  # after learners came or went, how long to ask until one answers ...
+RECHECK_EVERY_S = 0.25  # ... and how often
 
 
 def demonstrations(task: Task, user: VirtualUser, seed: int, n: int) -> list[list[int]]:
@@ -333,6 +335,8 @@ class CaptureService:
         self._ending_since: float | None = None  # SessionEnded published, not yet confirmed
         self._polled_s = 0.0
         self._missing: list[tuple[str, bytes]] = []  # what the last poll found the learner lacks
+        self._recheck_until = 0.0  # after learners came or went: ask again until one answers
+        self._rechecked_s = 0.0
         self.learner_alive_key = alive_key(config.robot, LEARNER)
         # What the learner may lack: everything sent since its last TurnEnded.
         self._in_flight: list[tuple[str, str, int, bytes]] = []  # key, channel, seq, payload
@@ -362,8 +366,8 @@ class CaptureService:
         self._advance()
 
     def on_message(self, key: str, payload: bytes) -> None:
-        if key == self.learner_alive_key:
-            self._check_learner("is back")
+        if key == self.learner_alive_key or key.startswith(self.learner_alive_key + "/"):
+            self._learner_changed(key, payload)
             return
         try:
             _, session, channel = parse_channel_key(key)
@@ -386,6 +390,10 @@ class CaptureService:
     def tick(self, now_s: float) -> None:
         if not self.started or self.done:
             return
+        if now_s < self._recheck_until and now_s - self._rechecked_s >= RECHECK_EVERY_S:
+            self._rechecked_s = now_s
+            if self._check_learner(None):
+                self._recheck_until = 0.0
         if self._ending_since is not None:
             if now_s - self._polled_s >= 1.0:
                 self._polled_s = now_s
@@ -472,14 +480,24 @@ class CaptureService:
         log.info("%s: session %s resumes at demonstration %d, action %d%s", SERVICE, c.session,
                  demo + 1, step + 1, " (waiting for the learner's turn)" if self._turn else "")
 
-    def _check_learner(self, why: str | None) -> None:
+    def _learner_changed(self, key: str, payload: bytes) -> None:
+        """A learner's token came (a restart: ask it now) or went: a learner gone may be this
+        session's, which another learner takes over in a moment (services/learner/shared.py),
+        so ask until a learner answers."""
+        if payload != GONE:
+            self._check_learner("is back")
+        else:
+            self._recheck_until = self.clock() + RECHECK_S
+
+    def _check_learner(self, why: str | None) -> bool:
         """Ask the learner where the session stands: take a turn end it missed, give it again
-        what it lacks, notice the end of the session taken."""
+        what it lacks, notice the end of the session taken. False if no learner answered
+        (True when there is nothing to ask)."""
         if self.done or (self._turn is None and self._ending_since is None):
-            return
+            return True
         state = self._learner_state()
         if state is None:
-            return
+            return False
         lacks = self._lacking(state.get("streams", {}))
         # A message may still be on its way (or in the learner's queue): what a poll finds
         # missing goes again only if the poll before found it missing too. A learner that
@@ -497,13 +515,14 @@ class CaptureService:
         if self._ending_since is not None:
             if (state.get("finished") or not state) and not lacks:
                 self.finished = True  # taken (or the session is unknown: nothing to end)
-            return
+            return True
         t, end = self._turn, state.get("turn_end") or {}
         if t is not None and not lacks and (end.get("demo"), end.get("step")) == (t.demo, t.step):
             log.warning("%s: the end of the turn after demonstration %d step %d did not arrive;"
                         " taken from the learner's state", SERVICE, t.demo, t.step)
             self._turn_over()
             self._advance()
+        return True
 
     def recorded(self) -> bool | None:
         """Whether a recorder holds the last message this capture published on each of its

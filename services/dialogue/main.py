@@ -19,7 +19,7 @@ from pathlib import Path
 from taskpref.schemas.files import default_task_path, default_user_paths, load_task, load_user
 from taskpref.schemas.keys import alive_key, rpc_key
 from taskpref.services.bootstrap import configure_logging
-from taskpref.services.bus import Bus
+from taskpref.services.bus import GONE, Bus
 from taskpref.services.learner.core.experiment import TeacherConfig
 from taskpref.services.worker import Inbox, run_service
 
@@ -114,8 +114,8 @@ def serve(
     def ready() -> None:
         watch = getattr(bus, "watch_liveliness", None)
         if watch is not None:  # Zenoh; the in-memory bus of tests has no liveliness events
-            watch(service.learner_alive_key,
-                  lambda key, alive: inbox.put(key, b"") if alive else None, history=False)
+            watch(f"{service.learner_alive_key}/**",  # and the learners' member tokens
+                  lambda key, alive: inbox.put(key, b"" if alive else GONE), history=False)
         bus.alive(token)
         service.start()
 

@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import json
 import logging
+import time
 from collections import OrderedDict
 from dataclasses import dataclass, field
 
@@ -56,7 +57,7 @@ from taskpref.schemas.messages import (
     encode,
 )
 from taskpref.services.boundary import Malformed, RefusalLog, decode
-from taskpref.services.bus import Bus, MessageWriter, query_json
+from taskpref.services.bus import GONE, Bus, MessageWriter, query_json, query_json_all
 from taskpref.services.learner.core.experiment import TeacherConfig
 from taskpref.services.learner.core.questions import (
     CHOICE_KINDS,
@@ -87,6 +88,9 @@ LEARNER = "learner"  # the service whose questions it asks
 ANSWERERS = ("virtual", "terminal")
 MAX_TEXT = 200  # Utterance.text is at most 200 characters on the wire
 SEEN_QUESTIONS = 4096  # question ids remembered, so a repeated QuestionAsked is not re-answered
+RECHECK_S = 10.0  # after a learner went, how long to ask until the sessions' learners answer ...
+RECHECK_EVERY_S = 0.25  # ... and how often
+RECHECK_AGE_S = 1.0  # an answer this young may still be on its way: not given again yet
 
 
 @dataclass(frozen=True)
@@ -204,6 +208,7 @@ class _Open:
     expected: str | None
     answered: str | None = None
     sent: tuple[str, int, bytes] | None = None  # the AnswerGiven: key, seq, payload
+    sent_s: float = 0.0  # when (monotonic)
 
 
 class DialogueService:
@@ -227,6 +232,8 @@ class DialogueService:
         self._seen: OrderedDict[tuple[str, str], None] = OrderedDict()  # asked, newest last
         self._history_before_ns: int | None = None  # the learner's clock when this started
         self._sessions_seen: set[str] = set()  # sessions with a question asked here
+        self._recheck_until = 0.0  # after a learner went: give answers again until then
+        self._rechecked_s = 0.0
         self.counts = {"questions": 0, "answers": 0, "feedback": 0, "expired": 0, "errors": 0,
                        "resent": 0}
 
@@ -236,21 +243,25 @@ class DialogueService:
     # -- the worker's entry points ----------------------------------------------------------
 
     def start(self) -> None:
-        """Ask the questions the learner has pending now (a dialogue started mid-question)."""
-        status = self._query_json(rpc_key(self.config.robot, "status"))
-        if status is None:
-            return
-        for session, payload in self._pending_questions(status):
-            key = channel_key(self.config.robot, session, "question")
-            log.info("question pending in session %s before this dialogue started: asking it",
-                     session)
-            self.on_message(key, payload)
-        if isinstance(status.get("now_ns"), int):
-            self._history_before_ns = status["now_ns"]
+        """Ask the questions the learners have pending now (a dialogue started mid-question)."""
+        statuses = query_json_all(self.writer.bus, rpc_key(self.config.robot, "status"),
+                                  service=LEARNER)
+        for status in statuses:
+            for session, payload in self._pending_questions(status):
+                key = channel_key(self.config.robot, session, "question")
+                log.info("question pending in session %s before this dialogue started: asking"
+                         " it", session)
+                self.on_message(key, payload)
+        clocks = [s["now_ns"] for s in statuses if isinstance(s.get("now_ns"), int)]
+        if clocks:  # of several learners, the earliest clock: nothing pending is history
+            self._history_before_ns = min(clocks)
 
     def on_message(self, key: str, payload: bytes) -> None:
-        if key == self.learner_alive_key:
-            self._learner_back()
+        if key == self.learner_alive_key or key.startswith(self.learner_alive_key + "/"):
+            if payload != GONE:
+                self._learner_back()
+            else:  # maybe a session's learner: another takes it over in a moment
+                self._recheck_until = time.monotonic() + RECHECK_S
             return
         try:
             _, session, channel = parse_channel_key(key)
@@ -278,6 +289,10 @@ class DialogueService:
         self._send_answers()
 
     def tick(self, now_s: float) -> None:
+        if now_s < self._recheck_until and now_s - self._rechecked_s >= RECHECK_EVERY_S:
+            self._rechecked_s = now_s
+            if self._learner_back(min_age_s=RECHECK_AGE_S):
+                self._recheck_until = 0.0
         self._send_answers()
 
     def refuse(self, key: str, reason: str, code: ErrorCode = ErrorCode.MALFORMED) -> None:
@@ -355,6 +370,7 @@ class DialogueService:
         message = self.writer.send(key, AnswerGiven, a.session, question_id=a.question_id,
                                    answer=a.answer, source=self.answerer.source)
         state.sent = (key, message.seq, encode(message))
+        state.sent_s = time.monotonic()
         self.counts["answers"] += 1
         if a.answer == DONT_KNOW:
             self._say(a.session, APOLOGY_LINE, "feedback", a.question_id)
@@ -380,28 +396,39 @@ class DialogueService:
 
     # -- the learner's restarts ----------------------------------------------------------
 
-    def _learner_back(self) -> None:
-        """The learner's token came up: give it again an answer it has not taken."""
+    def _learner_back(self, min_age_s: float = 0.0) -> bool:
+        """A learner's token came up: give it again an answer it has not taken (one sent at
+        least min_age_s ago). False if a session's learner did not answer, or an answer was
+        too young to judge."""
+        answered, now = True, time.monotonic()
         for state in list(self._open.values()):
-            if state.sent is not None:
-                self._give_again_if_lacking(state)
+            if state.sent is None:
+                continue
+            if now - state.sent_s < min_age_s:
+                answered = False
+                continue
+            answered = self._give_again_if_lacking(state) and answered
+        return answered
 
-    def _give_again_if_lacking(self, state: _Open) -> None:
+    def _give_again_if_lacking(self, state: _Open) -> bool:
         """Publish the answer again if the learner has its question pending and has not
         taken the answer (rpc/session says both); if it lacks the question, it will ask it
-        again, and that brings the answer back here."""
+        again, and that brings the answer back here. False if no learner answered."""
         session, qid = state.prompt.session, state.prompt.question_id
         where = self._query_json(f"{rpc_key(self.config.robot, 'session')}?session={session}")
-        if where is None or where.get("pending") != qid:
-            return
+        if where is None:
+            return False
+        if where.get("pending") != qid:
+            return True
         taken = where.get("streams", {}).get("answer", {}).get(SERVICE) or {}
         key, seq, payload = state.sent
         if taken.get("epoch") == self.writer.epoch and int(taken.get("seq", -1)) >= seq:
-            return
+            return True
         log.warning("answer to %s/%s published again: the learner has not taken it", session,
                     qid)
         self.writer.bus.publish(key, payload)
         self.counts["resent"] += 1
+        return True
 
     def _pending_questions(self, status: dict) -> list[tuple[str, bytes]]:
         """(session, QuestionAsked payload) of every question the learner has pending

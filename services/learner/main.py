@@ -8,6 +8,12 @@ and resumed after a restart.
     taskpref learner                                   # learner T, exact engine, local router
     taskpref learner --strategy A --question-timeout 120 --snapshot-dir out/study/snapshots
     taskpref learner --engine montecarlo --samples 100000 --connect tcp/10.0.0.2:7447
+    taskpref learner --instance b        # one more learner: it takes its share of new sessions
+
+Several learners of one robot share its sessions (services/learner/ring.py): each holds a
+member token taskpref/<robot>/alive/learner/<instance>, a new session goes to one of them by
+its name, and a dead learner's sessions go on at the others from its snapshots (a shared
+--snapshot-dir: services/learner/shared.py).
 """
 
 from __future__ import annotations
@@ -16,6 +22,7 @@ import argparse
 import logging
 import sys
 import threading
+from contextlib import nullcontext
 from pathlib import Path
 
 from taskpref.schemas import keys
@@ -26,7 +33,9 @@ from taskpref.services.defaults import SNAPSHOT_DIR
 from taskpref.services.learner.core import PAPER_TAU, Task
 from taskpref.services.worker import run_service
 
+from .ring import Membership, member_key, member_prefix
 from .service import ENGINES, LearnerConfig, LearnerService
+from .shared import SharedSnapshots, hold_instance, instance_dir
 
 __all__ = [
     "add_arguments", "add_learner_arguments", "learner_config", "run", "run_on_bus",
@@ -80,8 +89,16 @@ def add_learner_arguments(parser: argparse.ArgumentParser) -> None:
                        default=defaults.idle_archive_s,
                        help="archive a session without input for this long; 0 = never"
                        f" (default {defaults.idle_archive_s:g})")
+    group.add_argument("--finished-archive", metavar="SECONDS", type=float,
+                       default=defaults.finished_archive_s,
+                       help="archive a finished session (and close its publishers) this long"
+                       f" after its end (default {defaults.finished_archive_s:g})")
     group.add_argument("--seed", type=int, default=defaults.seed,
                        help=f"root of every session's random streams (default {defaults.seed})")
+    group.add_argument("--instance", default=defaults.instance,
+                       help="this learner's name among several learners of the robot (a key"
+                       " chunk); its snapshots go to <snapshot-dir>/learners/<instance>/"
+                       f" (default {defaults.instance}: <snapshot-dir> itself)")
 
 
 def learner_config(args: argparse.Namespace, robot: str) -> LearnerConfig:
@@ -96,10 +113,13 @@ def learner_config(args: argparse.Namespace, robot: str) -> LearnerConfig:
             engine=args.engine,
             samples=args.samples,
             question_timeout_s=args.question_timeout,
-            snapshot_dir=None if args.no_snapshots else args.snapshot_dir,
+            snapshot_dir=None if args.no_snapshots else instance_dir(args.snapshot_dir,
+                                                                     args.instance),
             max_live_sessions=args.max_live_sessions,
             idle_archive_s=args.idle_archive,
+            finished_archive_s=args.finished_archive,
             seed=args.seed,
+            instance=args.instance,
         )
     except ValueError as exc:
         raise ValueError(f"learner options: {exc}") from None
@@ -114,25 +134,58 @@ def run(args: argparse.Namespace) -> int:
     configure_logging()
     log.info("learner: task %s (%s), %s; %s", task.name, args.task, options.describe(),
              config.describe())
-    with StopSignal() as stop, open_bus(options) as bus:
-        run_on_bus(bus, task, config, stop.event, task_toml=args.task.read_text())
+    with StopSignal() as stop, _instance_folder(args), open_bus(options) as bus:
+        ring = join_ring(bus, config)
+        shared = None if args.no_snapshots else SharedSnapshots(args.snapshot_dir, config.instance)
+        run_on_bus(bus, task, config, stop.event, task_toml=args.task.read_text(), ring=ring,
+                   shared=shared)
     log.info("learner: stopped (%s)", stop.received.name if stop.received else "stop event")
     return 0
 
 
+def _instance_folder(args: argparse.Namespace):
+    """This instance's snapshot folder, held (its lock) for as long as the process runs."""
+    if args.no_snapshots:
+        return nullcontext()
+    return hold_instance(args.snapshot_dir, args.instance)
+
+
+def join_ring(bus, config: LearnerConfig) -> Membership:
+    """The live learners of the robot, kept up to date from their member tokens: the ones
+    there now (a liveliness get, answered before anything is handled, so that a new session
+    goes where every learner sends it), then every change. ValueError if this instance's
+    name is taken already."""
+    ring = Membership(config.robot, config.instance)
+    prefix = member_prefix(config.robot)
+    bus.watch_liveliness(f"{prefix}/*", ring.changed, history=False)
+    present = bus.liveliness_tokens(f"{prefix}/*")
+    mine = member_key(config.robot, config.instance)
+    if mine in present:
+        raise ValueError(f"--instance {config.instance}: a learner of robot {config.robot!r}"
+                         " by that name runs already; give this one another --instance")
+    for key in present:
+        ring.changed(key, True)
+    log.info("learner: instance %s among %s", config.instance, ", ".join(sorted(ring.live())))
+    return ring
+
+
 def run_on_bus(
     bus: Bus, task: Task, config: LearnerConfig, stop: threading.Event,
-    *, task_toml: str | None = None,
+    *, task_toml: str | None = None, ring: Membership | None = None,
+    shared: SharedSnapshots | None = None,
 ) -> LearnerService:
     """The process on any Bus: build the service, subscribe, then declare the queryables and
-    the liveliness token, announce restored sessions, and handle messages until `stop`.
+    the liveliness tokens, announce restored sessions, and handle messages until `stop`.
 
-    task_toml: the task file's text, published in each session's SessionConfigured."""
-    service = LearnerService(bus, task, config, task_toml=task_toml)
+    task_toml: the task file's text, published in each session's SessionConfigured.
+    ring, shared: the other learners (None: this one owns every session)."""
+    service = LearnerService(bus, task, config, task_toml=task_toml, ring=ring, shared=shared)
 
     def ready() -> None:
         service.serve()
         bus.alive(keys.alive_key(config.robot, config.service))
+        if ring is not None:
+            bus.alive(member_key(config.robot, config.instance))
         service.start()
         log.info("learner: listening on %s", ", ".join(service.subscriptions))
 

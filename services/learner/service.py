@@ -80,7 +80,10 @@ from taskpref.services.learner.core import (
 from taskpref.services.versions import software_versions
 
 from .explain import explain_lines
+from .ring import DEFAULT_INSTANCE, Membership
+from .ring import owner as ring_owner
 from .session import LearnerSession, Out, Refused, question_key
+from .shared import Located, SharedSnapshots
 from .snapshot import PendingState, SessionSnapshot, question_of, task_fingerprint
 from .store import SessionStore, from_snapshot, to_snapshot
 
@@ -125,8 +128,12 @@ class LearnerConfig:
     max_live_sessions:  sessions held in memory; the least recently active goes to the archive.
     idle_archive_s:     a session without input this long goes to the archive (with a snapshot
                         directory); 0 means never.
+    finished_archive_s: a finished session goes to the archive (and its publishers, with
+                        their caches, are closed) this long after its end; with a snapshot
+                        directory only.
     seed:               root of every session's random streams (see session_seed_sequence).
     robot, service:     key chunks: taskpref/<robot>/..., taskpref/<robot>/alive/<service>.
+    instance:           this learner among several (services/learner/ring.py), a key chunk.
     """
 
     robot: str = DEFAULT_ROBOT  # the process passes --robot
@@ -141,12 +148,15 @@ class LearnerConfig:
     snapshot_dir: Path | None = None
     max_live_sessions: int = 1000
     idle_archive_s: float = 3600.0
+    finished_archive_s: float = 10.0
     seed: int = 0
     service: str = "learner"
+    instance: str = DEFAULT_INSTANCE
 
     def __post_init__(self):
         keys.check_name("robot", self.robot)
         keys.check_name("service", self.service)
+        keys.check_name("instance", self.instance)
         try:
             strategy = Strategy(self.strategy).value
         except ValueError:
@@ -179,6 +189,10 @@ class LearnerConfig:
         if not isinstance(idle, int | float) or not math.isfinite(idle) or idle < 0:
             raise ValueError(f"idle_archive_s must be a finite number of seconds >= 0"
                              f" (0 = never), got {idle!r}")
+        done = self.finished_archive_s
+        if not isinstance(done, int | float) or not math.isfinite(done) or done < 0:
+            raise ValueError(f"finished_archive_s must be a finite number of seconds >= 0,"
+                             f" got {done!r}")
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
             raise ValueError(f"seed must be an integer >= 0, got {self.seed!r}")
         object.__setattr__(self, "strategy", strategy)
@@ -205,14 +219,17 @@ class LearnerConfig:
             "snapshot_dir": None if self.snapshot_dir is None else str(self.snapshot_dir),
             "max_live_sessions": self.max_live_sessions,
             "idle_archive_s": self.idle_archive_s,
+            "finished_archive_s": self.finished_archive_s,
             "seed": self.seed,
+            "instance": self.instance,
         }
 
     def fingerprint(self) -> str:
         """A short hash of what shapes the learner's behaviour (not where it runs)."""
         behaviour = {k: v for k, v in self.describe().items()
                      if k not in ("robot", "service", "snapshot_dir", "question_timeout_s",
-                                  "max_live_sessions", "idle_archive_s")}
+                                  "max_live_sessions", "idle_archive_s", "finished_archive_s",
+                                  "instance")}
         return hashlib.sha256(json.dumps(behaviour, sort_keys=True).encode()).hexdigest()[:16]
 
 
@@ -296,6 +313,8 @@ class LearnerService:
         clock: Callable[[], float] = time.monotonic,
         *,
         task_toml: str | None = None,
+        ring: Membership | None = None,
+        shared: SharedSnapshots | None = None,
     ):
         self.bus = bus
         self.task = task
@@ -318,6 +337,12 @@ class LearnerService:
         self._restored: list[str] = []
         self._outboxes: dict[str, list[tuple[str, bytes]]] = {}  # restored, maybe unpublished
         self._announced = False
+        # Several learners (ring.py, shared.py): None for a learner that owns every session.
+        self._ring = ring
+        self._shared = shared if config.snapshot_dir is not None else None
+        self._elsewhere: dict[str, int] = {}  # session -> ring version it was found another's
+        self._orphans_checked: tuple[int, float] | None = None  # (ring version, clock)
+        self._finishing: dict[str, float] = {}  # finished session -> when it is archived
         for snap in self._store.live():
             self._resume(snap)
 
@@ -355,17 +380,22 @@ class LearnerService:
                 return
             self._announced = True
             for name in self._restored:
-                s = self._sessions.get(name)
-                if s is None:  # archived meanwhile
-                    continue
-                outbox = self._outboxes.pop(name, [])
-                if outbox:
-                    log.info("learner: session %s: publishing again the %d message(s) that may"
-                             " not have gone out before the restart", name, len(outbox))
-                for key, payload in outbox:
-                    self.bus.publish(key, payload)
-                self._send(s, [("model", ModelUpdated, s.model_fields("restore"))])
+                self._announce(name)
             self._restored = []
+
+    def _announce(self, name: str) -> None:
+        """A session resumed from a snapshot: its outbox published again, then
+        ModelUpdated(restore)."""
+        s = self._sessions.get(name)
+        if s is None:  # archived meanwhile
+            return
+        outbox = self._outboxes.pop(name, [])
+        if outbox:
+            log.info("learner: session %s: publishing again the %d message(s) that may"
+                     " not have gone out before the restart", name, len(outbox))
+        for key, payload in outbox:
+            self.bus.publish(key, payload)
+        self._send(s, [("model", ModelUpdated, s.model_fields("restore"))])
 
     # -- the two entry points of run_service ----------------------------------------------
 
@@ -373,6 +403,8 @@ class LearnerService:
         """Handle one message; bad input is reported on the error key and never raised."""
         with self._lock:
             self.start()
+            if not self._mine(_session_of(key), adopt=True):
+                return  # another learner's session: it answers
             session = None
             try:
                 channel, message = self._decode(key, payload)
@@ -396,20 +428,23 @@ class LearnerService:
                     for s in list(self._sessions.values()):
                         if out := s.expire_if_due(now_s, timeout):
                             self._send(s, out)
+                self._adopt_orphans(now_s)
                 if now_s >= self._next_archive_check_s:
                     self._next_archive_check_s = now_s + 1.0
                     self._archive_idle(now_s)
+                    self._archive_finished(now_s)
             except Exception:
                 log.exception("learner: internal error in tick")
 
     # -- queries ------------------------------------------------------------------------
 
-    def query_model(self, key: str, parameters: str, payload: bytes | None = None) -> bytes:
+    def query_model(self, key: str, parameters: str, payload: bytes | None = None
+                    ) -> bytes | None:
         """The session's latest ModelUpdated, as published (JSON); for a session read from
         the archive, its model as a ModelUpdated(cause="restore") that was never published."""
         with self._lock:
             s = self._query_session(parameters)
-            if isinstance(s, bytes):
+            if s is None or isinstance(s, bytes):
                 return s
             if s.last_model is not None:
                 return encode(s.last_model)
@@ -420,21 +455,23 @@ class LearnerService:
                                        publisher=self.config.service,
                                        **s.model_fields("restore")))
 
-    def query_explain(self, key: str, parameters: str, payload: bytes | None = None) -> bytes:
+    def query_explain(self, key: str, parameters: str, payload: bytes | None = None
+                    ) -> bytes | None:
         """{"session", "text", "lines"}: what the model says, in plain English."""
         with self._lock:
             s = self._query_session(parameters)
-            if isinstance(s, bytes):
+            if s is None or isinstance(s, bytes):
                 return s
             lines = explain_lines(self.task, s.learner.model, s.counts)
             return _json({"session": s.name, "text": " ".join(lines), "lines": lines})
 
-    def query_session(self, key: str, parameters: str, payload: bytes | None = None) -> bytes:
+    def query_session(self, key: str, parameters: str, payload: bytes | None = None
+                    ) -> bytes | None:
         """Where the session stands (LearnerSession.describe), with its pending QuestionAsked
         and its last TurnEnded as published (JSON objects, or null)."""
         with self._lock:
             s = self._query_session(parameters)
-            if isinstance(s, bytes):
+            if s is None or isinstance(s, bytes):
                 return s
             question = s.last_question
             if s.pending is None or question is None or \
@@ -453,6 +490,7 @@ class LearnerService:
             live = list(self._sessions.values())
             return _json({
                 "service": self.config.service,
+                "instance": self.config.instance,
                 "robot": self.config.robot,
                 "task": self.task.name,
                 "now_ns": now_ns(),  # this learner's clock, which stamps its messages
@@ -569,8 +607,9 @@ class LearnerService:
         for key, payload in outbox:
             self.bus.publish(key, payload)
         self._save(s)
-        if s.finished:
+        if s.finished and s.name not in self._finishing:
             log.info("learner: session %s finished (%d demonstrations)", s.name, s.demos_ended)
+            self._finishing[s.name] = self.clock() + self.config.finished_archive_s
 
     def _reject(self, key: str, session: str | None, code: ErrorCode, reason: str) -> None:
         """Bad input: exactly one warning line and one ErrorReported."""
@@ -584,7 +623,8 @@ class LearnerService:
         except ValueError:
             session = None
         with self._lock:
-            self._reject(key, session, code, reason)
+            if self._mine(session, adopt=False):
+                self._reject(key, session, code, reason)
 
     def _report(self, key: str, session: str | None, code: ErrorCode, reason: str) -> None:
         """ErrorReported on the session's error key if the session exists here, else on the
@@ -599,6 +639,76 @@ class LearnerService:
                                self.config.service, key, reason, code)
         except Exception:
             log.exception("learner: could not report the error on %s", key)
+
+    # -- which learner a session belongs to (ring.py, shared.py) -----------------------------
+
+    def _mine(self, name: str | None, *, adopt: bool) -> bool:
+        """Whether this learner answers for the session: it holds it (in memory or in its
+        folder), or no live learner holds it and it goes here (rendezvous hashing: over the
+        live learners for a new session, over those sharing the snapshot root for a dead
+        one's). With `adopt`, a dead learner's session that goes here is taken now (its
+        snapshot moved here, resumed and announced); without, it is not this learner's yet.
+        A name that is no session (an unparsable key) goes where "unknown" goes."""
+        name = name or UNKNOWN_SESSION
+        if self._ring is None or name in self._sessions:
+            return True
+        version = self._ring.version
+        if self._elsewhere.get(name) == version:
+            return False
+        where = None if self._shared is None else self._shared.locate(name)
+        if where is None:
+            mine = self._ring.owner(name) == self._ring.me
+        elif where.instance == self._ring.me:
+            mine = True
+        elif self._shared.alive(where.instance):
+            mine = False  # sticky: it stays with the learner that has it
+        else:
+            mine = ring_owner(name, self._shared.sharers()) == self._ring.me
+            if mine:
+                mine = adopt and self._take_over(where, name)
+        if not mine:
+            if len(self._elsewhere) >= 100_000:
+                self._elsewhere.clear()
+            self._elsewhere[name] = version
+        return mine
+
+    def _adopt_orphans(self, now_s: float) -> None:
+        """After a change of the live learners (and every few seconds), take the live
+        sessions of dead learners that go here, so that they go on before a peer asks."""
+        if self._ring is None or self._shared is None:
+            return
+        checked = self._orphans_checked
+        if checked is not None and checked[0] == self._ring.version and now_s < checked[1] + 5:
+            return
+        self._orphans_checked = (self._ring.version, now_s)
+        orphans = self._shared.orphans()
+        if not orphans:
+            return
+        sharers = self._shared.sharers()
+        for instance, name in orphans:
+            if ring_owner(name, sharers) == self._ring.me:
+                self._take_over(Located(instance, False), name)
+
+    def _take_over(self, where: Located, name: str) -> bool:
+        """Move a dead learner's snapshot of the session here and go on with it."""
+        if not self._shared.adopt(where, name):
+            return False
+        self._elsewhere.pop(name, None)
+        log.warning("learner: session %s taken over from learner instance %s, which is gone",
+                    name, where.instance)
+        if where.archived:
+            return True  # revived from this learner's archive when a message names it
+        snap = self._store.read_live(name)
+        if snap is None:
+            return True  # unusable (logged): the session starts fresh here
+        if snap.finished:
+            self._store.archive(name)
+            return True
+        self._resume(snap)
+        if self._announced and name in self._restored:
+            self._restored.remove(name)
+            self._announce(name)
+        return True
 
     # -- sessions and snapshots ---------------------------------------------------------
 
@@ -631,10 +741,27 @@ class LearnerService:
             if s.pending is None and now_s - s.active_s >= idle:
                 self._archive(s, f"idle for {idle:g} s")
 
+    def _archive_finished(self, now_s: float) -> None:
+        """Finished sessions to the archive once their grace is over (a peer may still ask
+        for a message from the publishers' caches until then)."""
+        if not self._store.enabled:  # in memory only: kept while there is room
+            self._finishing.clear()
+            return
+        for name, due in list(self._finishing.items()):
+            s = self._sessions.get(name)
+            if s is None or not s.finished:
+                del self._finishing[name]
+            elif now_s >= due:
+                self._archive(s, "finished")
+
     def _archive(self, s: LearnerSession, why: str) -> None:
         self._save(s)
         self._store.archive(s.name)
         del self._sessions[s.name]
+        self._finishing.pop(s.name, None)
+        forget = getattr(self.bus, "forget", None)
+        if forget is not None:  # its publishers, caches and heartbeats go with it
+            forget([keys.channel_key(self.config.robot, s.name, c) for c in OUTPUT_CHANNELS])
         where = "archived" if self._store.enabled else "forgotten (no snapshot directory)"
         log.info("learner: session %s %s: %s", s.name, where, why)
 
@@ -691,10 +818,16 @@ class LearnerService:
         self._outboxes[s.name] = [(o.key, o.payload.encode()) for o in snap.outbox]
         log.info("learner: session %s resumed from its snapshot", s.name)
 
-    def _query_session(self, parameters: str) -> LearnerSession | bytes:
+    def _query_session(self, parameters: str) -> LearnerSession | bytes | None:
         name = _parameters(parameters).get("session")
         if not name:
             return self._error_json("give the session as a parameter: session=<name>", None)
+        try:
+            keys.check_name("session", name)
+        except ValueError as exc:
+            return self._error_json(str(exc), None)
+        if not self._mine(name, adopt=False):
+            return None  # another learner's session: it answers
         s = self._sessions.get(name)
         if s is None:  # finished or idle: read from the archive, left there
             snap = self._store.archived(name, revive=False)
@@ -706,6 +839,13 @@ class LearnerService:
     def _error_json(self, reason: str, session: str | None) -> bytes:
         return _json({"error": reason, "service": self.config.service, "session": session,
                       "sessions": list(self._sessions)})
+
+
+def _session_of(key: str) -> str | None:
+    try:
+        return keys.parse_channel_key(key)[1]
+    except ValueError:
+        return None
 
 
 class _RefusedInSession(Refused):

@@ -178,6 +178,13 @@ class SessionStore:
                 continue
             yield snap
 
+    def read_live(self, session: str) -> SessionSnapshot | None:
+        """The live snapshot of one session (taken over from another learner), if usable."""
+        if self.directory is None:
+            return None
+        path = snapshot_path(self.directory, session)
+        return self._read(path) if path.is_file() else None
+
     def archive(self, session: str) -> None:
         """Move a session's file into the archive (finished, or idle for long)."""
         if self.directory is None:

@@ -23,7 +23,8 @@ What goes over the wire:
   what the publishers there at subscription time still cache (a recorder wants that, a
   learner not); a publisher that appears later is received from the first of its samples
   that reaches the subscriber (what it cached before is not fetched).
-- serve / query: a queryable whose handler's exception becomes an error reply; query
+- serve / query: a queryable whose handler's exception becomes an error reply (and whose
+  None is no reply: the query is not its to answer); query
   targets every matching queryable with no consolidation, so each replier is heard.
 - alive: a liveliness token, held until close.
 
@@ -204,6 +205,8 @@ class ZenohBus:
                                   key_expr, query.selector)
                     query.reply_err(f"{type(exc).__name__}: {exc}".encode())
                     return
+                if reply is None:  # not this one's to answer
+                    return
                 try:
                     query.reply(key_expr if concrete else key, reply)
                 except Exception as exc:  # e.g. a reply that is not bytes, a wildcard key
@@ -248,6 +251,17 @@ class ZenohBus:
         if errors:
             raise QueryError(selector, errors, ok)
         return ok
+
+    def forget(self, keys: Iterable[str]) -> None:
+        """Close the publishers of keys no longer published on (with their caches and
+        heartbeats); publishing there again declares a new one."""
+        with self._lock:
+            closing = [p for p in (self._publishers.pop(k, None) for k in keys) if p is not None]
+        for publisher in closing:
+            try:
+                publisher.undeclare()
+            except Exception:
+                log.exception("bus: could not close a publisher")
 
     def alive(self, key: str) -> None:
         """Hold a liveliness token on `key` until the bus closes."""
@@ -297,6 +311,15 @@ class ZenohBus:
                          self.session.liveliness().declare_subscriber,
                          key_expr, on_sample, history=history)
             )
+
+    def liveliness_tokens(self, key_expr: str, timeout_s: float = 2.0) -> list[str]:
+        """The keys of the tokens on key_expr now (a liveliness get). Ask before declaring a
+        liveliness subscriber with history on an overlapping key in this session: zenoh
+        1.10.2 then answers the get with nothing (see wait_for_liveliness)."""
+        self._check_open()
+        replies = _declare(f"liveliness get {key_expr!r}", self.session.liveliness().get,
+                           key_expr, timeout=timeout_s)
+        return sorted(str(r.ok.key_expr) for r in replies if r.ok is not None)
 
     def wait_for_liveliness(self, keys: str | Iterable[str], timeout_s: float = 10.0) -> None:
         """See the module function `wait_for_liveliness`."""
