@@ -34,6 +34,7 @@ from taskpref.schemas.files import default_task_path, default_user_paths, load_t
 from taskpref.services.bootstrap import configure_logging
 from taskpref.services.bus import Bus
 from taskpref.services.defaults import DEFAULT_ENDPOINT
+from taskpref.services.learner.ring import member_key
 
 from .supervisor import Child, Supervisor, free_endpoint
 
@@ -77,6 +78,9 @@ def add_arguments(parser: argparse.ArgumentParser, *, demo: bool = False) -> Non
                         " (default the learner's)")
     g.add_argument("--snapshot-dir", type=Path, default=Path("out/learner/snapshots"),
                    help="where the learner keeps its model snapshots")
+    g.add_argument("--learners", type=int, default=1, metavar="N",
+                   help="learner processes sharing the sessions (default 1): instances main,"
+                        " l2, l3, ... with their snapshots in --snapshot-dir")
     g = parser.add_argument_group("dialogue")
     g.add_argument("--answerer", choices=("virtual", "terminal"),
                    default="virtual" if demo else "terminal",
@@ -135,6 +139,8 @@ def _validate(args: argparse.Namespace, *, demo: bool = False) -> None:
         keys.check_name("session", args.session)
     if args.demos < 1:
         raise ValueError(f"--demos {args.demos}: must be at least 1")
+    if args.learners < 1:
+        raise ValueError(f"--learners {args.learners}: must be at least 1")
     for option in ("task", "user", "zenoh_config"):
         path = getattr(args, option)
         if path is not None and not path.is_file():
@@ -346,6 +352,8 @@ def _start_services(sup: Supervisor, bus, args: argparse.Namespace) -> None:
     if args.question_timeout is not None:
         learner += ["--question-timeout", repr(args.question_timeout)]
     learner_child = sup.start("learner", learner)
+    more = [sup.start(f"learner-{name}", [*learner, "--instance", name])
+            for name in learner_instances(args.learners)[1:]]
     dialogue = ["dialogue", *connect, "--task", str(args.task), "--answerer", args.answerer,
                 "--user", str(args.user), "--seed", str(args.seed)]
     if args.voice is not None:
@@ -353,8 +361,15 @@ def _start_services(sup: Supervisor, bus, args: argparse.Namespace) -> None:
     dialogue_child = sup.start("dialogue", dialogue + ([] if args.speech else ["--no-speech"]),
                                interactive=args.answerer == "terminal")
     _wait_alive(bus, args, ["learner", "dialogue"], [learner_child, dialogue_child])
+    _wait_alive(bus, args, [], more, tokens=[member_key(args.robot, name)
+                                             for name in learner_instances(args.learners)[1:]])
     if dashboard is not None:
         _wait_for_dashboard(bus, dashboard, args)
+
+
+def learner_instances(n: int) -> list[str]:
+    """The instance names of `--learners n`: main (the single learner's), l2, l3, ..."""
+    return ["main", *(f"l{i}" for i in range(2, n + 1))]
 
 
 def _connect_args(args: argparse.Namespace) -> list[str]:
@@ -367,11 +382,12 @@ class ChildExited(RuntimeError):
 
 
 def _wait_alive(bus, args: argparse.Namespace, services: list[str], children: list[Child],
-                *, slice_s: float = 0.2) -> None:
-    """Wait for the services' tokens; a child that exits meanwhile ends the wait at once."""
+                *, slice_s: float = 0.2, tokens: list[str] = ()) -> None:
+    """Wait for the services' tokens (and `tokens`); a child that exits meanwhile ends the
+    wait at once."""
     from taskpref.services.runtime import wait_for_liveliness
 
-    wanted = [keys.alive_key(args.robot, s) for s in services]
+    wanted = [keys.alive_key(args.robot, s) for s in services] + list(tokens)
     deadline = time.monotonic() + args.startup_timeout
     while True:
         dead = [c for c in children if not c.running]

@@ -479,6 +479,7 @@ class LearnerService:
                 question = None
             return _json({
                 **s.describe(),
+                "instance": self.config.instance,
                 "question": None if question is None else json.loads(encode(question)),
                 "turn_end": None if s.last_turn_end is None
                 else json.loads(encode(s.last_turn_end)),
