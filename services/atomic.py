@@ -10,9 +10,14 @@ from typing import BinaryIO
 __all__ = ["write_atomically"]
 
 
-def write_atomically(path: Path, write: Callable[[BinaryIO], None]) -> Path:
+def write_atomically(path: Path, write: Callable[[BinaryIO], None], *, durable: bool = True
+                     ) -> Path:
     """write(f) into a temporary file beside `path`, fsync it, move it over `path`, and
-    fsync the directory so that the rename itself survives a crash."""
+    fsync the directory so that the rename itself survives a crash.
+
+    durable=False: no fsync. Still atomic for every reader and for a killed process (the
+    kernel has the file); after a power loss the earlier version may be what is found, for a
+    write whose earlier version is as good (the learner's snapshot once its outbox is out)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     # Same directory, so os.replace is atomic; open() (unlike mkstemp) honours the umask.
@@ -21,12 +26,14 @@ def write_atomically(path: Path, write: Callable[[BinaryIO], None]) -> Path:
         with open(tmp, "wb") as f:
             write(f)
             f.flush()
-            os.fsync(f.fileno())
+            if durable:
+                os.fsync(f.fileno())
         os.replace(tmp, path)
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
-    _fsync_directory(path.parent)
+    if durable:
+        _fsync_directory(path.parent)
     return path
 
 

@@ -21,6 +21,10 @@ COMMANDS = {
     "bench-latency": (
         "taskpref.tools.bench_latency", "time an action to the learner's question, across processes"
     ),
+    "bench-sessions": (
+        "taskpref.tools.bench_sessions",
+        "many concurrent sessions on 1 and 2 learner processes: latency, throughput, memory",
+    ),
     "bench-record": (
         "taskpref.tools.bench_record", "recorder throughput: a replay at full speed, anything lost?"
     ),

@@ -587,6 +587,7 @@ class LearnerService:
         them, then write the snapshot without them (see the module doc: crash safety)."""
         if not out:
             self._save(s)  # the session changed all the same (a demonstration ended, ...)
+            self._note_finished(s)
             return
         if not s.configured:
             # A recording of the session then says how to learn it again (replay --relearn).
@@ -607,7 +608,12 @@ class LearnerService:
         self._save(s, outbox)
         for key, payload in outbox:
             self.bus.publish(key, payload)
-        self._save(s)
+        # Without fsync: should a power loss keep the version before, its outbox goes out
+        # again after the restart (a duplicate at worst); half the cost of a turn was fsync.
+        self._save(s, durable=False)
+        self._note_finished(s)
+
+    def _note_finished(self, s: LearnerSession) -> None:
         if s.finished and s.name not in self._finishing:
             log.info("learner: session %s finished (%d demonstrations)", s.name, s.demos_ended)
             self._finishing[s.name] = self.clock() + self.config.finished_archive_s
@@ -802,9 +808,10 @@ class LearnerService:
         restored.last_turn_end, restored.configured = s.last_turn_end, s.configured
         self._sessions[s.name] = restored
 
-    def _save(self, s: LearnerSession, outbox: list[tuple[str, bytes]] = ()) -> None:
+    def _save(self, s: LearnerSession, outbox: list[tuple[str, bytes]] = (), *,
+              durable: bool = True) -> None:
         if self._store.enabled:
-            self._store.save(self._snapshot_of(s, outbox))
+            self._store.save(self._snapshot_of(s, outbox), durable=durable)
 
     def _resume(self, snap: SessionSnapshot) -> None:
         s = self._from_snapshot(snap)

@@ -151,10 +151,11 @@ def snapshot_path(directory: Path, session: str) -> Path:
     return Path(directory) / f"{session}.json"
 
 
-def write_snapshot(path: Path, snapshot: SessionSnapshot) -> Path:
-    """Write atomically (services.atomic): a restarted learner never reads half a snapshot."""
+def write_snapshot(path: Path, snapshot: SessionSnapshot, *, durable: bool = True) -> Path:
+    """Write atomically (services.atomic): a restarted learner never reads half a snapshot.
+    durable=False: without fsync (see write_atomically)."""
     data = msgspec.json.format(msgspec.json.encode(snapshot), indent=1) + b"\n"
-    return write_atomically(path, lambda f: f.write(data))
+    return write_atomically(path, lambda f: f.write(data), durable=durable)
 
 
 def read_snapshot(path: Path, task: Task) -> SessionSnapshot:

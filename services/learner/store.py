@@ -154,13 +154,14 @@ class SessionStore:
     def enabled(self) -> bool:
         return self.directory is not None
 
-    def save(self, snap: SessionSnapshot) -> None:
-        """Write the live file of a session; a failure is logged and counted, not raised."""
+    def save(self, snap: SessionSnapshot, *, durable: bool = True) -> None:
+        """Write the live file of a session; a failure is logged and counted, not raised.
+        durable=False: without fsync, for a write whose earlier version is as good."""
         if self.directory is None:
             return
         path = snapshot_path(self.directory, snap.session)
         try:
-            write_snapshot(path, snap)
+            write_snapshot(path, snap, durable=durable)
         except OSError as exc:
             self.failures += 1
             log.error("learner: cannot write snapshot %s: %s", path, exc)

@@ -1,0 +1,637 @@
+"""Many concurrent sessions against 1 and 2 learner processes: latency, throughput, memory.
+
+Set-up: a router and L learner processes (`taskpref learner --instance main|l2 ...`, one
+shared snapshot directory in a temporary folder, strategy T, exact engine) as children on a
+free loopback port; their output goes to <out>/children.log. This process holds one client
+session and plays N virtual users, each a capture and a dialogue at once: DemoStarted, the
+user's actions one at a time, DemoEnded, and after its demonstrations SessionEnded and a new
+session (a new name, so sessions come and go as they would in use); a QuestionAsked is
+answered at once with its first option. The next action goes out once the learner has
+ended the turn (TurnEnded), and
+
+- at people's pace: no sooner than --pace seconds (2) after the user's previous action (the
+  users start spread evenly over the first pace period);
+- at full speed: at once.
+
+Measured, after --warmup seconds of each run: action -> question, perf_counter_ns() right
+before the ActionObserved is published to the callback receiving the learner's QuestionAsked
+or NoQuestion for it (median, p99); turns and finished sessions per second; the learners'
+resident memory (VmRSS) before and after each run, after its sessions were archived
+(--finished-archive 2 on the learners), and what that makes per session started; the live
+sessions left in the learners (rpc/status) once the run is over. The load average before and
+after each run is recorded beside its figures: the machine may be shared.
+
+Written to --out: sessions.json (meta; "runs": one entry per run; "summary": people's pace
+p50/p99 per N and learners, full-speed throughput per learners and its ratio) and
+sessions.png, atomically.
+"""
+
+from __future__ import annotations
+
+import argparse
+import heapq
+import os
+import platform
+import queue
+import sys
+import tempfile
+import time
+from dataclasses import asdict, dataclass, field
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from taskpref.schemas import keys
+from taskpref.schemas.files import default_task_path, default_user_paths, load_task, load_user
+from taskpref.schemas.messages import (
+    ActionObserved,
+    AnswerGiven,
+    DemoEnded,
+    DemoStarted,
+    NoQuestion,
+    QuestionAsked,
+    SessionEnded,
+    TurnEnded,
+)
+from taskpref.services.bus import MessageWriter, query_json_all
+from taskpref.services.capture.service import demonstrations
+from taskpref.services.learner.ring import member_key, owner
+from taskpref.services.versions import software_versions
+from taskpref.tools.output import write_atomically, write_json
+from taskpref.tools.supervisor import Supervisor, children_output_to, free_endpoint
+from taskpref.tools.up import learner_instances
+
+__all__ = ["add_arguments", "run", "SessionsConfig", "run_bench"]
+
+JSON_NAME = "sessions.json"
+PLOT_NAME = "sessions.png"
+LOG_NAME = "children.log"
+AIM_P99_MS = 50.0  # 100 sessions at people's pace on the project's 2-core machine
+MODES = ("people", "full")
+
+
+class BenchError(RuntimeError):
+    """The run cannot go on (a child died, the learners stopped answering)."""
+
+
+@dataclass(frozen=True)
+class SessionsConfig:
+    sessions: tuple[int, ...] = (1, 10, 50, 100)  # at people's pace
+    full_speed_sessions: int = 100
+    learners: tuple[int, ...] = (1, 2)
+    pace_s: float = 2.0
+    duration_s: float = 20.0
+    warmup_s: float = 3.0
+    demos: int = 3
+    strategy: str = "T"
+    seed: int = 0
+    user: str = "classic"
+    finished_archive_s: float = 2.0
+    robot: str = "bench-sessions"
+    endpoint: str | None = None
+    startup_timeout_s: float = 30.0
+    stall_s: float = 30.0  # no turn ended for this long: the learners are stuck
+
+    def __post_init__(self):
+        keys.check_name("robot", self.robot)
+        if not self.sessions and self.full_speed_sessions < 1:
+            raise ValueError("nothing to run: give --sessions or --full-speed-sessions")
+        for name in ("pace_s", "duration_s", "startup_timeout_s", "stall_s"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+        if not 0 <= self.warmup_s < self.duration_s:
+            raise ValueError(f"warmup_s must be in [0, duration_s), got {self.warmup_s}")
+        if any(n < 1 for n in self.sessions) or self.full_speed_sessions < 0:
+            raise ValueError("session counts must be at least 1 (full speed: 0 skips it)")
+        if not self.learners or any(n < 1 for n in self.learners):
+            raise ValueError(f"learners must be counts >= 1, got {self.learners}")
+        if self.demos < 1:
+            raise ValueError(f"demos must be at least 1, got {self.demos}")
+
+
+def _counts(text: str, option: str) -> tuple[int, ...]:
+    try:
+        return tuple(int(x) for x in text.split(",") if x.strip())
+    except ValueError:
+        raise ValueError(f"{option} {text!r}: give comma-separated integers") from None
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    d = SessionsConfig()
+    parser.add_argument("--sessions", default=",".join(map(str, d.sessions)),
+                        help="concurrent sessions at people's pace, one run each (default"
+                        f" {','.join(map(str, d.sessions))}; empty: none)")
+    parser.add_argument("--full-speed-sessions", type=int, default=d.full_speed_sessions,
+                        help=f"concurrent sessions at full speed (default"
+                        f" {d.full_speed_sessions}; 0: no such run)")
+    parser.add_argument("--learners", default=",".join(map(str, d.learners)),
+                        help="learner processes, one set of runs each (default 1,2)")
+    parser.add_argument("--pace", type=float, default=d.pace_s, metavar="SECONDS",
+                        help=f"people's pace: an action every this long (default {d.pace_s:g})")
+    parser.add_argument("--duration", type=float, default=d.duration_s, metavar="SECONDS",
+                        help=f"length of each run (default {d.duration_s:g})")
+    parser.add_argument("--warmup", type=float, default=d.warmup_s, metavar="SECONDS",
+                        help=f"not counted at the start of each run (default {d.warmup_s:g})")
+    parser.add_argument("--demos", type=int, default=d.demos,
+                        help=f"demonstrations per session (default {d.demos})")
+    parser.add_argument("--user", default=d.user,
+                        help=f"virtual user of deploy/users (default {d.user})")
+    parser.add_argument("--seed", type=int, default=d.seed, help="learner and users' seed")
+    parser.add_argument("--endpoint", default=None,
+                        help="the router's endpoint (default: a free loopback port)")
+    parser.add_argument("--out", type=Path, default=Path("out/bench"),
+                        help="where sessions.json, sessions.png and children.log go")
+    parser.add_argument("--quiet", action="store_true", help="no progress, no table")
+
+
+def config_from_args(args: argparse.Namespace) -> SessionsConfig:
+    return SessionsConfig(
+        sessions=_counts(args.sessions, "--sessions"),
+        full_speed_sessions=args.full_speed_sessions,
+        learners=_counts(args.learners, "--learners"),
+        pace_s=args.pace, duration_s=args.duration, warmup_s=args.warmup, demos=args.demos,
+        user=args.user, seed=args.seed, endpoint=args.endpoint,
+    )
+
+
+# -- the virtual users ----------------------------------------------------------------------
+
+
+@dataclass
+class _User:
+    """One virtual user: its demonstrations, the session it is in, where it stands."""
+
+    index: int
+    demos: list[list[str]]
+    session: str = ""
+    sessions: int = 0  # sessions started
+    demo: int = 0
+    step: int = 0
+    sent_ns: int = 0  # the last action's publish time (perf_counter_ns)
+    answered: bool = False  # the last action's question or no-question arrived
+    next_s: float = 0.0  # when its next action is due (perf_counter)
+
+
+@dataclass
+class _Tally:
+    latencies_ms: list[float] = field(default_factory=list)
+    asked: int = 0
+    turns: int = 0  # ended in the measured window
+    finished: int = 0  # sessions finished in the measured window
+    started: int = 0  # sessions started in the whole run
+    sessions_seen: list[str] = field(default_factory=list)
+
+
+class _Driver:
+    """Plays the users over one client bus; every message handled on the calling thread."""
+
+    def __init__(self, bus, config: SessionsConfig, prefix: str, users: list[_User],
+                 full_speed: bool):
+        self.bus = bus
+        self.config = config
+        self.prefix = prefix
+        self.users = users
+        self.full_speed = full_speed
+        self.capture = MessageWriter(bus, publisher="capture")
+        self.dialogue = MessageWriter(bus, publisher="dialogue")
+        self.inbox: queue.SimpleQueue = queue.SimpleQueue()
+        self.by_session: dict[str, _User] = {}
+        self.decode = keys.decoder_for("question").decode
+        self.tally = _Tally()
+        self._due: list[tuple[float, int]] = []  # (when, user index)
+        bus.subscribe(keys.channel_key(config.robot, "*", "question"), self._receive)
+
+    def _receive(self, key: str, payload: bytes) -> None:
+        self.inbox.put((time.perf_counter_ns(), payload))
+
+    def run(self, progress) -> None:
+        c = self.config
+        start = time.perf_counter()
+        self.measure_from = start + c.warmup_s
+        end = start + c.duration_s
+        spread = 0.0 if self.full_speed else c.pace_s
+        for u in self.users:
+            self._new_session(u)
+            self._schedule(u, start + spread * u.index / len(self.users))
+        last_turn = time.perf_counter()
+        while (now := time.perf_counter()) < end:
+            while self._due and self._due[0][0] <= now:
+                _, i = heapq.heappop(self._due)
+                self._act(self.users[i])
+            wait = min(end, self._due[0][0] if self._due else end) - time.perf_counter()
+            try:
+                received_ns, payload = self.inbox.get(timeout=max(0.0, min(wait, 0.05)))
+            except queue.Empty:
+                if time.perf_counter() - last_turn > c.stall_s:
+                    raise BenchError(f"no turn ended for {c.stall_s:g} s") from None
+                continue
+            if self._handle(received_ns, payload):
+                last_turn = time.perf_counter()
+                progress(self.tally)
+        for u in self.users:  # the sessions going on are ended, so the learners archive them
+            self._end_session(u)
+
+    def _schedule(self, u: _User, when: float) -> None:
+        u.next_s = when
+        heapq.heappush(self._due, (when, u.index))
+
+    def _new_session(self, u: _User) -> None:
+        u.session = f"{self.prefix}-u{u.index}-{u.sessions}"
+        u.sessions += 1
+        u.demo = u.step = 0
+        self.by_session[u.session] = u
+        self.tally.started += 1
+        self.tally.sessions_seen.append(u.session)
+        self._send(u, "demo", DemoStarted, demo=0)
+
+    def _end_session(self, u: _User) -> None:
+        self._send(u, "demo", SessionEnded, demos=u.demo)
+        self.by_session.pop(u.session, None)
+
+    def _send(self, u: _User, channel: str, message_type, writer=None, **fields) -> None:
+        key = keys.channel_key(self.config.robot, u.session, channel)
+        (writer or self.capture).send(key, message_type, u.session, **fields)
+
+    def _act(self, u: _User) -> None:
+        u.answered = False
+        u.sent_ns = time.perf_counter_ns()
+        self._send(u, "action", ActionObserved, demo=u.demo, step=u.step,
+                   action=u.demos[u.demo][u.step])
+
+    def _handle(self, received_ns: int, payload: bytes) -> bool:
+        """Take one message of the learner; True if it ended a turn."""
+        m = self.decode(payload)
+        u = self.by_session.get(m.session)
+        if u is None or getattr(m, "demo", None) != u.demo or getattr(m, "step", None) != u.step:
+            return False
+        measured = u.sent_ns / 1e9 >= self.measure_from
+        if isinstance(m, QuestionAsked | NoQuestion) and not u.answered:
+            u.answered = True
+            if measured:
+                self.tally.latencies_ms.append((received_ns - u.sent_ns) / 1e6)
+            if isinstance(m, QuestionAsked):
+                self.tally.asked += measured
+                self._send(u, "answer", AnswerGiven, self.dialogue, question_id=m.question_id,
+                           answer=m.options[0].answer, source="virtual")
+            return False
+        if not isinstance(m, TurnEnded):
+            return False
+        self.tally.turns += measured
+        pace_due = u.sent_ns / 1e9 + (0.0 if self.full_speed else self.config.pace_s)
+        u.step += 1
+        if u.step == len(u.demos[u.demo]):
+            self._send(u, "demo", DemoEnded, demo=u.demo, actions=u.step)
+            u.demo, u.step = u.demo + 1, 0
+            if u.demo == len(u.demos):
+                self.tally.finished += measured
+                self._end_session(u)
+                self._new_session(u)
+            else:
+                self._send(u, "demo", DemoStarted, demo=u.demo)
+        self._schedule(u, max(time.perf_counter(), pace_due))
+        return True
+
+
+# -- runs ---------------------------------------------------------------------------------
+
+
+def _load() -> list[float] | None:
+    try:
+        return [round(x, 2) for x in os.getloadavg()]
+    except (AttributeError, OSError):
+        return None
+
+
+def _rss_mb(pid: int) -> float | None:
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024
+    except OSError:
+        return None
+    return None
+
+
+def _stats(values: list[float]) -> dict[str, Any]:
+    if not values:
+        return {"n": 0, "median": None, "p90": None, "p99": None, "max": None, "mean": None}
+    x = np.asarray(values, float)
+    return {"n": int(x.size), "median": float(np.median(x)), "p90": float(np.percentile(x, 90)),
+            "p99": float(np.percentile(x, 99)), "max": float(x.max()), "mean": float(x.mean())}
+
+
+class _Learners:
+    """L learner processes of one robot on one router, sharing a snapshot directory."""
+
+    def __init__(self, sup: Supervisor, bus, config: SessionsConfig, endpoint: str, n: int,
+                 snapshots: Path, log: Path):
+        self.sup, self.bus, self.config = sup, bus, config
+        self.instances = learner_instances(n)
+        self.children = []
+        common = ["learner", "--connect", endpoint, "--robot", config.robot,
+                  "--connect-timeout", f"{config.startup_timeout_s:g}",
+                  "--task", str(default_task_path()), "--strategy", config.strategy,
+                  "--seed", str(config.seed), "--snapshot-dir", str(snapshots),
+                  "--finished-archive", f"{config.finished_archive_s:g}"]
+        with children_output_to(log):
+            for name in self.instances:
+                self.children.append(sup.start(f"learner-{name}",
+                                               [*common, "--instance", name]))
+        self._wait([member_key(config.robot, name) for name in self.instances])
+
+    def _wait(self, tokens: list[str]) -> None:
+        from taskpref.services.runtime import wait_for_liveliness
+
+        deadline = time.monotonic() + self.config.startup_timeout_s
+        while True:
+            self.check()
+            try:
+                wait_for_liveliness(self.bus, tokens, 0.25)
+                return
+            except TimeoutError:
+                if time.monotonic() > deadline:
+                    raise BenchError(f"the learners did not come up within"
+                                     f" {self.config.startup_timeout_s:g} s") from None
+
+    def check(self) -> None:
+        dead = [c for c in self.children if not c.running]
+        if dead:
+            raise BenchError(", ".join(f"{c.name} exited with code {c.process.returncode}"
+                                       for c in dead))
+
+    def rss_mb(self) -> list[float | None]:
+        return [_rss_mb(c.process.pid) for c in self.children]
+
+    def live_sessions(self) -> int:
+        replies = query_json_all(self.bus, keys.rpc_key(self.config.robot, "status"),
+                                 service="learner", timeout_s=5.0)
+        return sum(len(r.get("sessions", [])) for r in replies)
+
+    def stop(self) -> None:
+        for c in reversed(self.children):
+            self.sup.stop(c)
+            self.sup.children.remove(c)
+
+
+def _users(config: SessionsConfig, n: int) -> list[_User]:
+    task = load_task(default_task_path())
+    paths = {p.stem: p for p in default_user_paths()}
+    if config.user not in paths:
+        raise ValueError(f"--user {config.user}: not one of {', '.join(sorted(paths))}")
+    user = load_user(paths[config.user], task)
+    return [_User(i, [[task.ids[a] for a in d] for d in
+                      demonstrations(task, user, config.seed + i, config.demos)])
+            for i in range(n)]
+
+
+def _one_run(bus, learners: _Learners, config: SessionsConfig, mode: str, n: int,
+             prefix: str, progress) -> dict[str, Any]:
+    load_before, rss_before = _load(), learners.rss_mb()
+    driver = _Driver(bus, config, prefix, _users(config, n), full_speed=mode == "full")
+    started = datetime.now(UTC)
+    driver.run(progress)
+    learners.check()
+    load_after = _load()
+    measured_s = config.duration_s - config.warmup_s
+    time.sleep(config.finished_archive_s + 2.0)  # every session archived, its publishers closed
+    rss_after, live = learners.rss_mb(), learners.live_sessions()
+    t = driver.tally
+    owners = [owner(s, learners.instances) for s in t.sessions_seen]
+    grown = [b - a for a, b in zip(rss_before, rss_after, strict=True)
+             if a is not None and b is not None]
+    return {
+        "mode": mode, "learners": len(learners.instances), "sessions": n,
+        "started": started.isoformat(timespec="seconds"),
+        "duration_s": config.duration_s, "warmup_s": config.warmup_s,
+        "action_to_question_ms": _stats(t.latencies_ms),
+        "questions_asked": t.asked, "turns": t.turns,
+        "turns_per_s": t.turns / measured_s, "sessions_finished": t.finished,
+        "sessions_per_s": t.finished / measured_s,
+        "sessions_started": t.started,
+        "sessions_per_learner": {i: owners.count(i) for i in learners.instances},
+        "rss_mb_before": rss_before, "rss_mb_after": rss_after,
+        "rss_kb_per_session": (1024 * sum(grown) / t.started) if grown and t.started else None,
+        "live_sessions_after": live,
+        "load_before": load_before, "load_after": load_after,
+    }
+
+
+def run_bench(config: SessionsConfig, out: Path, quiet: bool = False) -> list[dict[str, Any]]:
+    """Every run of the config; the children are stopped on the way out."""
+    from taskpref.services.runtime import ZenohOptions, open_bus
+
+    endpoint = config.endpoint or free_endpoint()
+    log = out / LOG_NAME
+    log.write_bytes(b"")
+    plan = [(learners, mode, n) for learners in config.learners
+            for mode, n in ([("people", n) for n in config.sessions]
+                            + ([("full", config.full_speed_sessions)]
+                               if config.full_speed_sessions else []))]
+    runs = []
+    with (tempfile.TemporaryDirectory(prefix="bench-sessions-") as tmp, Supervisor() as sup,
+          _Progress(plan, config, quiet) as progress):
+        with children_output_to(log):
+            sup.start("router", ["router", "--listen", endpoint, "--robot", config.robot])
+        options = ZenohOptions(mode="client", connect=(endpoint,), robot=config.robot,
+                               connect_timeout_s=config.startup_timeout_s)
+        with open_bus(options) as bus:
+            for n_learners in config.learners:
+                learners = _Learners(sup, bus, config, endpoint, n_learners,
+                                     Path(tmp) / f"learners-{n_learners}", log)
+                for k, (count, mode, n) in enumerate(plan):
+                    if count != n_learners:
+                        continue
+                    progress.begin(count, mode, n)
+                    runs.append(_one_run(bus, learners, config, mode, n,
+                                         f"r{k}", progress.update))
+                    progress.done(runs[-1])
+                learners.stop()
+    return runs
+
+
+class _Progress:
+    """A rich bar over the runs' seconds, with the current run's turns and latency."""
+
+    def __init__(self, plan, config: SessionsConfig, quiet: bool):
+        self.config = config
+        self.quiet = quiet
+        self.total = len(plan)
+        self.k = 0
+        self.bar = None
+        self._last = 0.0
+        if quiet:
+            return
+        from rich.console import Console
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
+
+        self.console = Console(stderr=True)
+        self.bar = Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+                            TextColumn("{task.fields[now]}"), console=self.console)
+        self.task = self.bar.add_task("bench-sessions", total=self.total, now="")
+
+    def __enter__(self) -> _Progress:
+        if self.bar is not None:
+            self.bar.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self.bar is not None:
+            self.bar.stop()
+
+    def begin(self, learners: int, mode: str, n: int) -> None:
+        self.k += 1
+        self._what = f"{learners} learner(s), {n} sessions at {_mode_name(mode)}"
+        if self.bar is not None:
+            self.bar.update(self.task, description=f"run {self.k}/{self.total}: {self._what}",
+                            now="")
+
+    def update(self, tally: _Tally) -> None:
+        now = time.monotonic()
+        if self.bar is None or now - self._last < 0.5:
+            return
+        self._last = now
+        x = tally.latencies_ms[-200:]
+        median = f", recent median {np.median(x):.0f} ms" if x else ""
+        self.bar.update(self.task, now=f"{tally.turns} turns{median}")
+
+    def done(self, run: dict[str, Any]) -> None:
+        s = run["action_to_question_ms"]
+        line = (f"{self._what}: {run['turns']} turns, {run['turns_per_s']:.1f}/s, p50"
+                f" {_ms(s['median'])}, p99 {_ms(s['p99'])}, load {run['load_after']}")
+        if self.bar is not None:
+            self.bar.advance(self.task)
+            self.console.print(line)
+
+
+def _mode_name(mode: str) -> str:
+    return "people's pace" if mode == "people" else "full speed"
+
+
+def _ms(x: float | None) -> str:
+    return "-" if x is None else f"{x:.1f} ms"
+
+
+# -- results --------------------------------------------------------------------------------
+
+
+def summarize(runs: list[dict[str, Any]]) -> dict[str, Any]:
+    people: dict[str, dict[str, Any]] = {}
+    full: dict[str, dict[str, Any]] = {}
+    for r in runs:
+        s = r["action_to_question_ms"]
+        entry = {"p50_ms": s["median"], "p99_ms": s["p99"], "turns_per_s": r["turns_per_s"],
+                 "sessions_per_s": r["sessions_per_s"], "load_after": r["load_after"]}
+        if r["mode"] == "people":
+            people.setdefault(str(r["sessions"]), {})[str(r["learners"])] = entry
+        else:
+            full[str(r["learners"])] = entry
+    ratio = None
+    if "1" in full and "2" in full and full["1"]["turns_per_s"] > 0:
+        ratio = full["2"]["turns_per_s"] / full["1"]["turns_per_s"]
+    return {"people_pace": people, "full_speed": full, "full_speed_ratio_2_to_1": ratio,
+            "aim_p99_ms": AIM_P99_MS}
+
+
+def record_of(runs: list[dict[str, Any]], config: SessionsConfig, started: datetime
+              ) -> dict[str, Any]:
+    return {
+        "meta": {"date": started.isoformat(timespec="seconds"), "host": platform.node(),
+                 "cpus": os.cpu_count(), "python": platform.python_version(),
+                 "versions": software_versions(),
+                 "config": {k: (list(v) if isinstance(v, tuple) else v)
+                            for k, v in asdict(config).items()}},
+        "runs": runs,
+        "summary": summarize(runs),
+    }
+
+
+def render_table(record: dict[str, Any]):
+    from rich.table import Table
+
+    table = Table(title="bench-sessions: action -> question, throughput, memory")
+    for col in ("learners", "sessions", "pace", "p50", "p99", "turns/s", "sessions/s",
+                "RSS after (MB)", "kB/session", "live after", "load after"):
+        table.add_column(col, justify="right")
+    for r in record["runs"]:
+        s = r["action_to_question_ms"]
+        rss = ", ".join("-" if x is None else f"{x:.0f}" for x in r["rss_mb_after"])
+        per = r["rss_kb_per_session"]
+        table.add_row(str(r["learners"]), str(r["sessions"]), _mode_name(r["mode"]),
+                      _ms(s["median"]), _ms(s["p99"]), f"{r['turns_per_s']:.1f}",
+                      f"{r['sessions_per_s']:.2f}", rss, "-" if per is None else f"{per:.0f}",
+                      str(r["live_sessions_after"]), str(r["load_after"]))
+    return table
+
+
+def write_plot(path: Path, record: dict[str, Any]) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    runs = record["runs"]
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(12, 4.5))
+    for learners in sorted({r["learners"] for r in runs}):
+        mine = sorted((r for r in runs if r["mode"] == "people" and r["learners"] == learners),
+                      key=lambda r: r["sessions"])
+        if not mine:
+            continue
+        n = [r["sessions"] for r in mine]
+        for stat, style in (("median", "-o"), ("p99", "--s")):
+            ax1.plot(n, [r["action_to_question_ms"][stat] or np.nan for r in mine], style,
+                     label=f"{learners} learner(s), {'p50' if stat == 'median' else 'p99'}")
+    ax1.axhline(AIM_P99_MS, color="red", lw=0.8, label=f"aim: p99 <= {AIM_P99_MS:g} ms")
+    ax1.set_xscale("log")
+    ax1.set_yscale("log")
+    ax1.set_xlabel("concurrent sessions (an action every 2 s each)")
+    ax1.set_ylabel("action -> question (ms)")
+    ax1.set_title("people's pace")
+    ax1.legend(fontsize=8)
+    full = [r for r in runs if r["mode"] == "full"]
+    if full:
+        x = np.arange(len(full))
+        ax2.bar(x, [r["turns_per_s"] for r in full], color="tab:blue")
+        for i, r in enumerate(full):
+            s = r["action_to_question_ms"]
+            ax2.text(i, r["turns_per_s"], f"{r['sessions_per_s']:.2f} sessions/s\np50"
+                     f" {_ms(s['median'])}\np99 {_ms(s['p99'])}\nload {r['load_after']}",
+                     ha="center", va="bottom", fontsize=8)
+        ax2.set_xticks(x, [f"{r['learners']} learner(s)" for r in full])
+        ax2.set_ylabel("turns per second")
+        ax2.set_title(f"full speed, {full[0]['sessions']} concurrent sessions")
+        ax2.margins(y=0.35)
+    fig.suptitle(f"bench-sessions on {record['meta']['cpus']} CPUs"
+                 f" ({record['meta']['date']})", fontsize=10)
+    fig.tight_layout()
+
+    def save(f) -> None:
+        fig.savefig(f, format="png", dpi=110)
+
+    write_atomically(path, save)
+    plt.close(fig)
+
+
+def run(args: argparse.Namespace) -> int:
+    config = config_from_args(args)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    started = datetime.now(UTC)
+    try:
+        runs = run_bench(config, out, quiet=args.quiet)
+    except BenchError as exc:
+        print(f"taskpref bench-sessions: {exc} (the children's output: {out / LOG_NAME})",
+              file=sys.stderr)
+        return 1
+    record = record_of(runs, config, started)
+    if not args.quiet:
+        from rich.console import Console
+
+        Console().print(render_table(record))
+    json_path, plot_path = out / JSON_NAME, out / PLOT_NAME
+    write_json(json_path, record)
+    write_plot(plot_path, record)
+    print(f"wrote {json_path}")
+    print(f"wrote {plot_path}")
+    return 0
+
