@@ -589,7 +589,8 @@ def test_a_snapshot_holds_the_session_and_is_written_atomically(tmp_path):
     rig.act("s1", 0, 0, "bread")
     path = snapshot_path(tmp_path, "s1")
     snap = read_snapshot(path, TASK)
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["s1.json"]  # no temporary left
+    # no temporary left (the mark beside it says its outbox is out)
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".s1.published", "s1.json"]
     assert snap.session == "s1" and snap.task == "sandwich" and snap.previous == "bread"
     assert snap.pending.question_id == "q1" and snap.questions_asked == 1
     epoch = rig.capture.epoch

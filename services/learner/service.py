@@ -15,8 +15,9 @@ routes, numbers and publishes, persists, and answers queries:
                          published; finished sessions are not announced again
 
 Crash safety: every message's outputs are numbered and written into the session's snapshot
-(its "outbox") before they are published, and the snapshot is written again without them
-once they are out. A learner killed at any point restarts in a state that includes whatever
+(its "outbox") before they are published, and once they are out a mark beside it says so
+(store.py: a few bytes, where rewriting the snapshot without them cost a second durable
+write). A learner killed at any point restarts in a state that includes whatever
 a peer may have seen; an outbox it finds was perhaps never published, and it publishes it
 again (the same bytes: a duplicate at worst). Rejections change nothing, so they write no
 snapshot (a flood of them costs no disk).
@@ -605,12 +606,11 @@ class LearnerService:
                                          **fields)
             _remember(s, message)
             outbox.append((key, encode(message)))
-        self._save(s, outbox)
+        saved_ns = self._save(s, outbox)
         for key, payload in outbox:
             self.bus.publish(key, payload)
-        # Without fsync: should a power loss keep the version before, its outbox goes out
-        # again after the restart (a duplicate at worst); half the cost of a turn was fsync.
-        self._save(s, durable=False)
+        if saved_ns is not None:
+            self._store.mark_published(s.name, saved_ns)
         self._note_finished(s)
 
     def _note_finished(self, s: LearnerSession) -> None:
@@ -808,10 +808,13 @@ class LearnerService:
         restored.last_turn_end, restored.configured = s.last_turn_end, s.configured
         self._sessions[s.name] = restored
 
-    def _save(self, s: LearnerSession, outbox: list[tuple[str, bytes]] = (), *,
-              durable: bool = True) -> None:
-        if self._store.enabled:
-            self._store.save(self._snapshot_of(s, outbox), durable=durable)
+    def _save(self, s: LearnerSession, outbox: list[tuple[str, bytes]] = ()) -> int | None:
+        """Write the session's snapshot; its saved_ns (None without a snapshot directory)."""
+        if not self._store.enabled:
+            return None
+        snap = self._snapshot_of(s, outbox)
+        self._store.save(snap)
+        return snap.saved_ns
 
     def _resume(self, snap: SessionSnapshot) -> None:
         s = self._from_snapshot(snap)

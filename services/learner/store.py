@@ -3,6 +3,8 @@
     <snapshot_dir>/<session>.json           a live session: resumed (and announced) on restart
     <snapshot_dir>/archive/<session>.json   a finished or idle one: loaded back only when a
                                             message or a query names it
+    <snapshot_dir>/.<session>.published     the `saved_ns` of the live snapshot whose outbox
+                                            is out (so a restart does not publish it again)
 
 `to_snapshot` and `from_snapshot` turn a `LearnerSession` into the file's form and back, bit
 for bit (the file format is services/learner/snapshot.py). A file that cannot be used is one
@@ -12,9 +14,11 @@ error line naming it; it is moved aside (`.unusable`) and the session starts fre
 from __future__ import annotations
 
 import logging
+import os
 from collections.abc import Iterator
 from pathlib import Path
 
+import msgspec
 import numpy as np
 from taskpref.schemas import keys
 from taskpref.services.learner.core import (
@@ -46,6 +50,18 @@ __all__ = ["SessionStore", "to_snapshot", "from_snapshot"]
 log = logging.getLogger("taskpref.learner")
 
 ARCHIVE = "archive"
+
+
+def _marker(directory: Path, session: str) -> Path:
+    return Path(directory) / f".{session}.published"
+
+
+def _published(directory: Path, session: str) -> int | None:
+    """The saved_ns a session's published mark names, or None (none, or not a number)."""
+    try:
+        return int(_marker(directory, session).read_text())
+    except (OSError, ValueError):
+        return None
 
 
 def to_snapshot(s: LearnerSession, *, task_fingerprint: str, config_fingerprint: str,
@@ -154,14 +170,13 @@ class SessionStore:
     def enabled(self) -> bool:
         return self.directory is not None
 
-    def save(self, snap: SessionSnapshot, *, durable: bool = True) -> None:
-        """Write the live file of a session; a failure is logged and counted, not raised.
-        durable=False: without fsync, for a write whose earlier version is as good."""
+    def save(self, snap: SessionSnapshot) -> None:
+        """Write the live file of a session; a failure is logged and counted, not raised."""
         if self.directory is None:
             return
         path = snapshot_path(self.directory, snap.session)
         try:
-            write_snapshot(path, snap, durable=durable)
+            write_snapshot(path, snap)
         except OSError as exc:
             self.failures += 1
             log.error("learner: cannot write snapshot %s: %s", path, exc)
@@ -179,6 +194,23 @@ class SessionStore:
                 continue
             yield snap
 
+    def mark_published(self, session: str, saved_ns: int) -> None:
+        """The outbox of the live snapshot saved at saved_ns is out. A few bytes written in
+        place, at a fixed width: no fsync, no rename, no truncation (on ext4 each of those
+        makes the data go to disk at once; rewriting the snapshot without its outbox cost as
+        much as the durable write before it). If the mark is lost, or torn, it does not
+        match, and a restart publishes the outbox again (a duplicate at worst)."""
+        if self.directory is None:
+            return
+        try:
+            fd = os.open(_marker(self.directory, session), os.O_WRONLY | os.O_CREAT, 0o644)
+            try:
+                os.pwrite(fd, f"{saved_ns:020d}".encode(), 0)
+            finally:
+                os.close(fd)
+        except OSError as exc:
+            log.warning("learner: cannot mark the outbox of %s published: %s", session, exc)
+
     def read_live(self, session: str) -> SessionSnapshot | None:
         """The live snapshot of one session (taken over from another learner), if usable."""
         if self.directory is None:
@@ -195,6 +227,7 @@ class SessionStore:
         try:
             target.parent.mkdir(parents=True, exist_ok=True)
             path.replace(target)
+            _marker(self.directory, session).unlink(missing_ok=True)
         except OSError as exc:
             self.failures += 1
             log.error("learner: cannot archive %s into %s: %s", path, target.parent, exc)
@@ -231,6 +264,8 @@ class SessionStore:
             snap = read_snapshot(path, self.task)
             if snap.session != session:
                 raise SnapshotError(path, f"holds session {snap.session!r}, not {session!r}")
+            if snap.outbox and _published(path.parent, session) == snap.saved_ns:
+                snap = msgspec.structs.replace(snap, outbox=[])
             return snap
         except (SnapshotError, ValueError, TypeError, KeyError) as exc:
             self._unusable(path, session, exc)
