@@ -146,6 +146,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def config_from_args(args: argparse.Namespace) -> SessionsConfig:
+    users = sorted(p.stem for p in default_user_paths())
+    if args.user not in users:
+        raise ValueError(f"--user {args.user}: not one of {', '.join(users)}")
     return SessionsConfig(
         sessions=_counts(args.sessions, "--sessions"),
         full_speed_sessions=args.full_speed_sessions,
@@ -394,8 +397,12 @@ def _one_run(bus, learners: _Learners, config: SessionsConfig, mode: str, n: int
     learners.check()
     load_after = _load()
     measured_s = config.duration_s - config.warmup_s
-    time.sleep(config.finished_archive_s + 2.0)  # every session archived, its publishers closed
-    rss_after, live = learners.rss_mb(), learners.live_sessions()
+    # every session archived (its publishers closed), or as many as within 30 s
+    deadline = time.monotonic() + config.finished_archive_s + 30.0
+    time.sleep(config.finished_archive_s + 1.0)
+    while (live := learners.live_sessions()) and time.monotonic() < deadline:
+        time.sleep(1.0)
+    rss_after = learners.rss_mb()
     t = driver.tally
     owners = [owner(s, learners.instances) for s in t.sessions_seen]
     grown = [b - a for a, b in zip(rss_before, rss_after, strict=True)
