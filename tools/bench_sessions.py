@@ -36,7 +36,7 @@ import queue
 import sys
 import tempfile
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -189,8 +189,8 @@ class _Tally:
 class _Driver:
     """Plays the users over one client bus; every message handled on the calling thread."""
 
-    def __init__(self, bus, config: SessionsConfig, prefix: str, users: list[_User],
-                 full_speed: bool):
+    def __init__(self, bus, inbox: queue.SimpleQueue, config: SessionsConfig, prefix: str,
+                 users: list[_User], full_speed: bool):
         self.bus = bus
         self.config = config
         self.prefix = prefix
@@ -198,15 +198,13 @@ class _Driver:
         self.full_speed = full_speed
         self.capture = MessageWriter(bus, publisher="capture")
         self.dialogue = MessageWriter(bus, publisher="dialogue")
-        self.inbox: queue.SimpleQueue = queue.SimpleQueue()
+        self.inbox = inbox  # (receive time, payload) of every question-key message
         self.by_session: dict[str, _User] = {}
         self.decode = keys.decoder_for("question").decode
         self.tally = _Tally()
+        self.keys: set[str] = set()  # published on, closed after the run
         self._due: list[tuple[float, int]] = []  # (when, user index)
-        bus.subscribe(keys.channel_key(config.robot, "*", "question"), self._receive)
 
-    def _receive(self, key: str, payload: bytes) -> None:
-        self.inbox.put((time.perf_counter_ns(), payload))
 
     def run(self, progress) -> None:
         c = self.config
@@ -254,6 +252,7 @@ class _Driver:
 
     def _send(self, u: _User, channel: str, message_type, writer=None, **fields) -> None:
         key = keys.channel_key(self.config.robot, u.session, channel)
+        self.keys.add(key)
         (writer or self.capture).send(key, message_type, u.session, **fields)
 
     def _act(self, u: _User) -> None:
@@ -342,6 +341,9 @@ class _Learners:
                 self.children.append(sup.start(f"learner-{name}",
                                                [*common, "--instance", name]))
         self._wait([member_key(config.robot, name) for name in self.instances])
+        self.inbox: queue.SimpleQueue = queue.SimpleQueue()
+        bus.subscribe(keys.channel_key(config.robot, "*", "question"),
+                      lambda key, payload: self.inbox.put((time.perf_counter_ns(), payload)))
 
     def _wait(self, tokens: list[str]) -> None:
         from taskpref.services.runtime import wait_for_liveliness
@@ -391,7 +393,8 @@ def _users(config: SessionsConfig, n: int) -> list[_User]:
 def _one_run(bus, learners: _Learners, config: SessionsConfig, mode: str, n: int,
              prefix: str, progress) -> dict[str, Any]:
     load_before, rss_before = _load(), learners.rss_mb()
-    driver = _Driver(bus, config, prefix, _users(config, n), full_speed=mode == "full")
+    driver = _Driver(bus, learners.inbox, config, prefix, _users(config, n),
+                     full_speed=mode == "full")
     started = datetime.now(UTC)
     driver.run(progress)
     learners.check()
@@ -403,6 +406,7 @@ def _one_run(bus, learners: _Learners, config: SessionsConfig, mode: str, n: int
     while (live := learners.live_sessions()) and time.monotonic() < deadline:
         time.sleep(1.0)
     rss_after = learners.rss_mb()
+    bus.forget(driver.keys)  # this process's publishers of the run: caches and heartbeats
     t = driver.tally
     owners = [owner(s, learners.instances) for s in t.sessions_seen]
     grown = [b - a for a, b in zip(rss_before, rss_after, strict=True)
@@ -444,13 +448,16 @@ def run_bench(config: SessionsConfig, out: Path, quiet: bool = False) -> list[di
                                connect_timeout_s=config.startup_timeout_s)
         with open_bus(options) as bus:
             for n_learners in config.learners:
-                learners = _Learners(sup, bus, config, endpoint, n_learners,
+                # A robot of its own: new learners must not be handed the sessions of the
+                # last ones (a subscriber recovers what publishers' caches still hold).
+                phase = replace(config, robot=f"{config.robot}-{n_learners}")
+                learners = _Learners(sup, bus, phase, endpoint, n_learners,
                                      Path(tmp) / f"learners-{n_learners}", log)
                 for k, (count, mode, n) in enumerate(plan):
                     if count != n_learners:
                         continue
                     progress.begin(count, mode, n)
-                    runs.append(_one_run(bus, learners, config, mode, n,
+                    runs.append(_one_run(bus, learners, phase, mode, n,
                                          f"r{k}", progress.update))
                     progress.done(runs[-1])
                 learners.stop()
