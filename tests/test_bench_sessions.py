@@ -41,7 +41,9 @@ def test_tiny_run_writes_json_and_plot(tmp_path, capsys):
         s = r["action_to_question_ms"]
         assert s["n"] > 0 and r["turns"] > 0, r
         assert 0 < s["median"] <= s["p90"] <= s["p99"] <= s["max"], s
-        assert positive(r["turns_per_s"])
+        assert positive(r["turns_per_s"]) and positive(r["sessions_per_s_from_turns"])
+        assert r["turns_per_session"] == pytest.approx(r["turns_per_s"]
+                                                       / r["sessions_per_s_from_turns"])
         assert r["sessions_started"] >= r["sessions"]
         # every session started is one learner's, by its name
         assert sum(r["sessions_per_learner"].values()) == r["sessions_started"]

@@ -15,11 +15,13 @@ ended the turn (TurnEnded), and
 
 Measured, after --warmup seconds of each run: action -> question, perf_counter_ns() right
 before the ActionObserved is published to the callback receiving the learner's QuestionAsked
-or NoQuestion for it (median, p99); turns and finished sessions per second; the learners'
-resident memory (VmRSS) before and after each run, after its sessions were archived
-(--finished-archive 2 on the learners), and what that makes per session started; the live
-sessions left in the learners (rpc/status) once the run is over. The load average before and
-after each run is recorded beside its figures: the machine may be shared.
+or NoQuestion for it (median, p99); turns per second, and the sessions per second they make
+(turns per second over the users' turns per session; the sessions that finished within the
+run are counted too); the learners' resident memory (VmRSS) before and after each run,
+after its sessions were archived (--finished-archive 2 on the learners), and what that
+makes per session started; the live sessions left in the learners (rpc/status) once the
+run is over. The load average before and after each run is recorded beside its figures:
+the machine may be shared.
 
 Written to --out: sessions.json (meta; "runs": one entry per run; "summary": people's pace
 p50/p99 per N and learners, full-speed throughput per learners and its ratio) and
@@ -393,8 +395,9 @@ def _users(config: SessionsConfig, n: int) -> list[_User]:
 def _one_run(bus, learners: _Learners, config: SessionsConfig, mode: str, n: int,
              prefix: str, progress) -> dict[str, Any]:
     load_before, rss_before = _load(), learners.rss_mb()
-    driver = _Driver(bus, learners.inbox, config, prefix, _users(config, n),
-                     full_speed=mode == "full")
+    users = _users(config, n)
+    turns_per_session = float(np.mean([sum(len(d) for d in u.demos) for u in users]))
+    driver = _Driver(bus, learners.inbox, config, prefix, users, full_speed=mode == "full")
     started = datetime.now(UTC)
     driver.run(progress)
     learners.check()
@@ -419,6 +422,9 @@ def _one_run(bus, learners: _Learners, config: SessionsConfig, mode: str, n: int
         "questions_asked": t.asked, "turns": t.turns,
         "turns_per_s": t.turns / measured_s, "sessions_finished": t.finished,
         "sessions_per_s": t.finished / measured_s,
+        # what the turn rate makes in whole sessions (runs too short for many to finish)
+        "turns_per_session": turns_per_session,
+        "sessions_per_s_from_turns": t.turns / measured_s / turns_per_session,
         "sessions_started": t.started,
         "sessions_per_learner": {i: owners.count(i) for i in learners.instances},
         "rss_mb_before": rss_before, "rss_mb_after": rss_after,
@@ -535,7 +541,9 @@ def summarize(runs: list[dict[str, Any]]) -> dict[str, Any]:
     for r in runs:
         s = r["action_to_question_ms"]
         entry = {"p50_ms": s["median"], "p99_ms": s["p99"], "turns_per_s": r["turns_per_s"],
-                 "sessions_per_s": r["sessions_per_s"], "load_after": r["load_after"]}
+                 "sessions_per_s": r["sessions_per_s"],
+                 "sessions_per_s_from_turns": r["sessions_per_s_from_turns"],
+                 "load_after": r["load_after"]}
         if r["mode"] == "people":
             people.setdefault(str(r["sessions"]), {})[str(r["learners"])] = entry
         else:
@@ -573,7 +581,8 @@ def render_table(record: dict[str, Any]):
         per = r["rss_kb_per_session"]
         table.add_row(str(r["learners"]), str(r["sessions"]), _mode_name(r["mode"]),
                       _ms(s["median"]), _ms(s["p99"]), f"{r['turns_per_s']:.1f}",
-                      f"{r['sessions_per_s']:.2f}", rss, "-" if per is None else f"{per:.0f}",
+                      f"{r['sessions_per_s_from_turns']:.2f}", rss,
+                      "-" if per is None else f"{per:.0f}",
                       str(r["live_sessions_after"]), str(r["load_after"]))
     return table
 
@@ -608,7 +617,7 @@ def write_plot(path: Path, record: dict[str, Any]) -> None:
         ax2.bar(x, [r["turns_per_s"] for r in full], color="tab:blue")
         for i, r in enumerate(full):
             s = r["action_to_question_ms"]
-            ax2.text(i, r["turns_per_s"], f"{r['sessions_per_s']:.2f} sessions/s\np50"
+            ax2.text(i, r["turns_per_s"], f"{r['sessions_per_s_from_turns']:.2f} sessions/s\np50"
                      f" {_ms(s['median'])}\np99 {_ms(s['p99'])}\nload {r['load_after']}",
                      ha="center", va="bottom", fontsize=8)
         ax2.set_xticks(x, [f"{r['learners']} learner(s)" for r in full])
