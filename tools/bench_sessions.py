@@ -609,7 +609,9 @@ def write_plot(path: Path, record: dict[str, Any]) -> None:
     ax1.set_yscale("log")
     ax1.set_xlabel("concurrent sessions (an action every 2 s each)")
     ax1.set_ylabel("action -> question (ms)")
-    ax1.set_title("people's pace")
+    loads = [r["load_after"][0] for r in runs if r["mode"] == "people" and r["load_after"]]
+    ax1.set_title("people's pace" + (f" (load average {min(loads):.1f}-{max(loads):.1f})"
+                                     if loads else ""))
     ax1.legend(fontsize=8)
     full = [r for r in runs if r["mode"] == "full"]
     if full:
