@@ -585,7 +585,7 @@ class LearnerService:
 
     def _send(self, s: LearnerSession, out: list[Out]) -> None:
         """Number and stamp the outputs, write the snapshot with them as its outbox, publish
-        them, then write the snapshot without them (see the module doc: crash safety)."""
+        them, then mark them published (see the module doc: crash safety)."""
         if not out:
             self._save(s)  # the session changed all the same (a demonstration ended, ...)
             self._note_finished(s)
@@ -669,10 +669,10 @@ class LearnerService:
             mine = True
         elif self._shared.alive(where.instance):
             mine = False  # sticky: it stays with the learner that has it
+        elif ring_owner(name, self._shared.sharers()) == self._ring.me:
+            return adopt and self._take_over(where, name)  # not yet, without adopt
         else:
-            mine = ring_owner(name, self._shared.sharers()) == self._ring.me
-            if mine:
-                mine = adopt and self._take_over(where, name)
+            mine = False
         if not mine:
             if len(self._elsewhere) >= 100_000:
                 self._elsewhere.clear()
