@@ -110,11 +110,12 @@ BAD_JSON5 = '{\n  mode: "client",\n  connect: { endpoints: [ }\n}\n'
     ("up", "--zenoh-config", BAD_JSON5, "--zenoh-config bad.json5: line 3"),
     ("up", "--tau", None, "learner options: tau must be a finite number, got nan"),
     ("demo", "--question-timeout", None, "learner options: question_timeout_s must be"),
+    ("up", "--learners", None, "--learners 0: must be at least 1"),
 ])
 def test_a_bad_file_or_option_is_one_line_and_starts_nothing(tmp_path, command, option, text,
                                                              words):
     if text is None:
-        value = {"--tau": "nan", "--question-timeout": "-1"}[option]
+        value = {"--tau": "nan", "--question-timeout": "-1", "--learners": "0"}[option]
     else:
         value = "bad.json5" if option == "--zenoh-config" else "bad.toml"
         (tmp_path / value).write_text(text)
