@@ -23,6 +23,7 @@ from __future__ import annotations
 import fcntl
 import logging
 import os
+import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -48,19 +49,22 @@ def instance_dir(root: Path, instance: str) -> Path:
 
 
 @contextmanager
-def hold_instance(root: Path, instance: str) -> Iterator[Path]:
+def hold_instance(root: Path, instance: str, *, patience_s: float = 2.0) -> Iterator[Path]:
     """Hold an instance's folder for this process (its lock, with the pid inside); ValueError
-    if another process holds it. Yields the folder."""
+    if another process holds it for longer than patience_s (a learner taking a session from
+    the folder holds the lock for a moment). Yields the folder."""
     folder = instance_dir(root, instance)
     folder.mkdir(parents=True, exist_ok=True)
     with open(folder / LOCK, "a+") as lock:
-        try:
-            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            lock.seek(0)
-            holder = lock.read().strip() or "unknown"
-            raise ValueError(f"--snapshot-dir {root}: learner instance {instance!r} runs there"
-                             f" already (pid {holder}); give this one another --instance") from None
+        deadline = time.monotonic() + patience_s
+        while not _try_lock(lock):
+            if time.monotonic() >= deadline:
+                lock.seek(0)
+                holder = lock.read().strip() or "unknown"
+                raise ValueError(f"--snapshot-dir {root}: learner instance {instance!r} runs"
+                                 f" there already (pid {holder}); give this one another"
+                                 " --instance")
+            time.sleep(0.05)
         lock.seek(0)
         lock.truncate()
         lock.write(str(os.getpid()))
@@ -169,6 +173,14 @@ class SharedSnapshots:
                       session, where.instance, source, exc)
             return False
         return True
+
+
+def _try_lock(f) -> bool:
+    try:
+        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        return False
+    return True
 
 
 def _valid(name: str) -> bool:
