@@ -26,6 +26,7 @@ COMMANDS = {
     ),
     "schemas": ("taskpref.tools.export_schemas", "export the messages' JSON Schemas"),
     "router": ("taskpref.services.runtime.router", "run a Zenoh router"),
+    "secure": ("taskpref.tools.secure", "make the certificates and configs of --secure"),
     "learner": ("taskpref.services.learner.main", "run the learner/selector service"),
     "dialogue": ("taskpref.services.dialogue.main", "run the dialogue (robot speech) service"),
     "capture": ("taskpref.services.capture.main", "run the capture (action stream) service"),

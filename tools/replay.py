@@ -75,7 +75,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help="with --user: the virtual user's seed (default: the recorded"
                    " learner's, as `taskpref demo` uses one seed for both)")
     # The robot option of the Zenoh group renames the robot (default: the recorded one).
-    add_zenoh_arguments(parser)
+    add_zenoh_arguments(parser, role="replay")
     parser.set_defaults(robot=None)
 
 

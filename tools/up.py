@@ -40,6 +40,11 @@ from .supervisor import Child, Supervisor, free_endpoint
 log = logging.getLogger("taskpref.up")
 
 DASHBOARD_MODES = ("save", "spawn", "serve-web", "connect", "none")
+SECURE_ENDPOINT = "tls/localhost:7447"  # the router's certificate names localhost
+# The roles of what `up` and `demo` start (`secure` checks each has its certificate), and
+# of `up`'s own client, which waits for the others and asks the learner.
+SECURE_ROLES = ("router", "recorder", "dashboard", "learner", "dialogue", "capture")
+SECURE_OWN_ROLE = "monitor"
 
 
 def add_arguments(parser: argparse.ArgumentParser, *, demo: bool = False) -> None:
@@ -54,6 +59,10 @@ def add_arguments(parser: argparse.ArgumentParser, *, demo: bool = False) -> Non
     g.add_argument("--zenoh-config", type=Path, default=None, metavar="FILE.json5",
                    help="a Zenoh configuration file for the router and every service"
                         " (deploy/zenoh/); --endpoint still applies on top")
+    g.add_argument("--secure", type=Path, default=None, metavar="DIR",
+                   help="the secure profile of `taskpref secure init DIR`: every process"
+                        " with its role's certificate over mutual TLS, the router's ACL by"
+                        f" role (default --endpoint {SECURE_ENDPOINT})")
     g.add_argument("--no-router", action="store_true",
                    help="use a router already running at --endpoint")
     g.add_argument("--record", type=Path, default=None, metavar="FILE.mcap",
@@ -160,10 +169,26 @@ def _validate(args: argparse.Namespace, *, demo: bool = False) -> None:
         raise ValueError(f"learner options: {exc}") from None
     _choose_endpoint(args, demo)
     check_endpoint("--endpoint", args.endpoint)
+    if args.secure is not None:
+        _check_secure(args)
     if args.zenoh_config is not None:  # read now: a malformed file names its line
         from taskpref.services.runtime import build_config
 
         build_config(ZenohOptions(config_path=args.zenoh_config, connect=(args.endpoint,)))
+
+
+def _check_secure(args: argparse.Namespace) -> None:
+    """Every process's certificate and config in --secure DIR, before anything starts."""
+    from taskpref.services.runtime import ZenohOptions
+
+    if args.zenoh_config is not None:
+        raise ValueError(f"--zenoh-config {args.zenoh_config} and --secure {args.secure}:"
+                         " give one (--secure makes every process's configuration)")
+    for role in (*SECURE_ROLES, SECURE_OWN_ROLE):
+        option = "--listen" if role == "router" else "--connect"
+        ZenohOptions(secure=args.secure, role=role, robot=args.robot,
+                     mode="router" if role == "router" else None,
+                     **{option.lstrip("-"): (args.endpoint,)})
 
 
 def _uses_user(args: argparse.Namespace, demo: bool) -> bool:
@@ -175,13 +200,16 @@ def _uses_user(args: argparse.Namespace, demo: bool) -> bool:
 def _choose_endpoint(args: argparse.Namespace, demo: bool) -> None:
     """The router's endpoint: a taken port is an error, but a demo on the default endpoint
     takes a free port instead (and says which), so two demos on one host stay apart."""
+    default = DEFAULT_ENDPOINT if args.secure is None else SECURE_ENDPOINT
     if args.no_router:
-        args.endpoint = args.endpoint or DEFAULT_ENDPOINT
+        args.endpoint = args.endpoint or default
         return
-    chosen = args.endpoint or DEFAULT_ENDPOINT
+    chosen = args.endpoint or default
     taken = _port_taken(chosen)
     if taken and demo and args.endpoint is None:
         args.endpoint = free_endpoint()
+        if args.secure is not None:
+            args.endpoint = "tls/localhost:" + args.endpoint.rsplit(":", 1)[1]
         print(f"demo: {chosen} is taken ({taken}); using {args.endpoint}", file=sys.stderr,
               flush=True)
         return
@@ -197,7 +225,7 @@ def _port_taken(endpoint: str) -> str | None:
     protocols are not checked)."""
     proto, _, address = endpoint.partition("/")
     host, _, port = address.split("?", 1)[0].split("#", 1)[0].rpartition(":")
-    if proto != "tcp" or not port.isdigit() or int(port) == 0:
+    if proto not in ("tcp", "tls") or not port.isdigit() or int(port) == 0:
         return None
     host = host.strip("[]")
     family = socket.AF_INET6 if ":" in host else socket.AF_INET
@@ -310,11 +338,14 @@ def _client(args: argparse.Namespace):
     """This process's own Zenoh session, a client of the router (for waiting and queries)."""
     from taskpref.services.runtime import ZenohOptions, open_bus
 
+    secure = {} if args.secure is None else {"secure": args.secure, "role": SECURE_OWN_ROLE}
     return open_bus(ZenohOptions(connect=(args.endpoint,), robot=args.robot,
-                                 connect_timeout_s=args.startup_timeout))
+                                 connect_timeout_s=args.startup_timeout, **secure))
 
 
 def _zenoh_config(args: argparse.Namespace) -> list[str]:
+    if args.secure is not None:  # each child shows its own role's certificate
+        return ["--secure", str(args.secure)]
     return [] if args.zenoh_config is None else ["--zenoh-config", str(args.zenoh_config)]
 
 

@@ -38,7 +38,7 @@ RECORDER = "recorder"  # whose liveliness token says a recorder listens
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from taskpref.services.runtime import add_zenoh_arguments
 
-    add_zenoh_arguments(parser)
+    add_zenoh_arguments(parser, role=SERVICE)
     users = default_user_paths()
     g = parser.add_argument_group("capture")
     g.add_argument("--session", default="s1", help="session name (one key chunk)")

@@ -47,7 +47,7 @@ DEFAULT_OUT = DASHBOARDS_DIR
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from taskpref.services.runtime import add_zenoh_arguments
 
-    add_zenoh_arguments(parser)
+    add_zenoh_arguments(parser, role=SERVICE)
     g = parser.add_argument_group("dashboard")
     g.add_argument("--viewer", choices=MODES, default="save",
                    help="save: an .rrd per session (default); spawn: a native viewer;"

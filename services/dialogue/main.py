@@ -35,7 +35,7 @@ log = logging.getLogger(__name__)
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from taskpref.services.runtime import add_zenoh_arguments
 
-    add_zenoh_arguments(parser)
+    add_zenoh_arguments(parser, role=SERVICE)
     users = default_user_paths()
     g = parser.add_argument_group("dialogue")
     g.add_argument("--task", type=Path, default=default_task_path(), help="task file")

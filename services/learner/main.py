@@ -42,7 +42,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     from taskpref.services.runtime import add_zenoh_arguments
 
     add_learner_arguments(parser)
-    add_zenoh_arguments(parser)
+    add_zenoh_arguments(parser, role="learner")
 
 
 def add_learner_arguments(parser: argparse.ArgumentParser) -> None:

@@ -59,7 +59,7 @@ def claim_new(path: Path) -> Path:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from taskpref.services.runtime import add_zenoh_arguments
 
-    add_zenoh_arguments(parser)
+    add_zenoh_arguments(parser, role=SERVICE)
     g = parser.add_argument_group("recorder")
     g.add_argument("--out", type=Path, default=None, metavar="FILE.mcap",
                    help=f"the recording (default {DEFAULT_DIR}/<robot>-<date>-<time>.mcap);"

@@ -9,8 +9,13 @@ Every service takes the same flags:
     --robot NAME                the robot's name, the second chunk of every key
     --connect-timeout SECONDS   keep trying to reach the router this long (default 0: fail
                                 at once), for services started together with their router
+    --secure DIR                the secure profile made by `taskpref secure init`: mutual TLS
+                                with the certificate of --role, tls/ endpoints only
+    --role NAME                 the role whose certificate to show (services/runtime/roles.py;
+                                default: the service's own)
 
-`build_config` starts from the file (or zenoh's defaults), then applies the flags on top:
+`build_config` starts from the file (or zenoh's defaults; under --secure, DIR/<role>.json5
+with its TLS files found in DIR), then applies the flags on top:
 a flag replaces what the file says. What is left unset gets the defaults that work in
 containers and CI: multicast scouting off (unless the file turns it on explicitly), a client
 or peer connects to the local router at tcp/127.0.0.1:7447, a router listens on
@@ -37,6 +42,8 @@ from taskpref.schemas.keys import check_name
 from taskpref.services.boundary import DEFAULT_MAX_PAYLOAD, PayloadLimit
 from taskpref.services.defaults import DEFAULT_ROBOT
 
+from .secure import DEFAULT_SECURE_PORT, SecureDir, tls_section
+
 __all__ = [
     "DEFAULT_ROUTER_ENDPOINT",
     "DEFAULT_ROBOT",
@@ -57,6 +64,7 @@ DEFAULT_PEER_LISTEN = "tcp/127.0.0.1:0"
 # Link protocols of zenoh 1.x; those in _HOST_PORT address a host and a port.
 PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws", "unixsock-stream", "unixpipe", "serial", "vsock")
 _HOST_PORT = ("tcp", "udp", "tls", "quic", "ws")
+_SECURE = ("tls", "quic")  # the protocols that carry a certificate, so a role
 _ENDPOINT = re.compile(r"^(?P<proto>[A-Za-z0-9+\-]+)/(?P<address>[^?#]+)(?:\?[^#]*)?(?:#.*)?$")
 _PORT = re.compile(r":(\d{1,5})$")
 # While --connect-timeout runs: retry after 50 ms, then 100, 200, ... at most 500 ms apart.
@@ -101,6 +109,8 @@ class ZenohOptions:
     robot: str = DEFAULT_ROBOT
     connect_timeout_s: float = 0.0
     max_payload: int = DEFAULT_MAX_PAYLOAD
+    secure: Path | None = None  # a `taskpref secure init` directory
+    role: str | None = None  # whose certificate under `secure`
 
     def __post_init__(self):
         if self.config_path is not None:
@@ -118,6 +128,22 @@ class ZenohOptions:
                 f"--connect-timeout {self.connect_timeout_s!r}: must be a number of seconds >= 0"
             )
         PayloadLimit(self.max_payload)  # ValueError names --max-payload
+        if self.secure is not None:
+            self._check_secure()
+
+    def _check_secure(self) -> None:
+        if self.config_path is not None:
+            raise ValueError(f"--zenoh-config {self.config_path} and --secure {self.secure}:"
+                             " give one (--secure makes the whole configuration)")
+        if self.role is None:
+            raise ValueError(f"--secure {self.secure}: give --role")
+        object.__setattr__(self, "secure", Path(self.secure))
+        for option, endpoints in (("--connect", self.connect), ("--listen", self.listen)):
+            for e in endpoints:
+                if e.split("/", 1)[0] not in _SECURE:
+                    raise ValueError(f"{option} {e}: --secure takes {' or '.join(_SECURE)}/"
+                                     f" endpoints only (e.g. tls/localhost:{DEFAULT_SECURE_PORT})")
+        SecureDir(self.secure).check_role(self.role, self.robot)
 
     @property
     def payload_limit(self) -> PayloadLimit:
@@ -128,6 +154,8 @@ class ZenohOptions:
         parts = [f"mode {self.mode or 'client'}", f"robot {self.robot}"]
         if self.config_path is not None:
             parts.append(f"config {self.config_path}")
+        if self.secure is not None:
+            parts.append(f"secure {self.secure} as {self.role}")
         if self.connect:
             parts.append("connect " + ",".join(self.connect))
         if self.listen:
@@ -142,9 +170,11 @@ def _endpoints(option: str, endpoints: Iterable[str]) -> tuple[str, ...]:
 
 
 def add_zenoh_arguments(
-    parser: argparse.ArgumentParser, *, default_mode: Mode = "client"
+    parser: argparse.ArgumentParser, *, default_mode: Mode = "client", role: str | None = None
 ) -> argparse.ArgumentParser:
-    """Add the Zenoh flags to `parser`; read them back with `zenoh_options(args)`."""
+    """Add the Zenoh flags to `parser`; read them back with `zenoh_options(args)`.
+
+    role: the process's role under --secure (services/runtime/roles.py), --role's default."""
     if default_mode not in MODES:
         raise ValueError(f"default_mode {default_mode!r}: must be one of {', '.join(MODES)}")
     group = parser.add_argument_group("zenoh")
@@ -185,6 +215,16 @@ def add_zenoh_arguments(
         help="refuse received messages larger than this, before decoding them"
         f" (default {DEFAULT_MAX_PAYLOAD})",
     )
+    group.add_argument(
+        "--secure", metavar="DIR", type=Path, default=None,
+        help="the secure profile of `taskpref secure init DIR`: mutual TLS with this role's"
+        " certificate, tls/ endpoints (the router's ACL says what the role may do)",
+    )
+    group.add_argument(
+        "--role", metavar="NAME", default=role,
+        help="under --secure, the role whose certificate to show"
+        + (f" (default {role})" if role else ""),
+    )
     parser.set_defaults(_zenoh_default_mode=default_mode)
     return parser
 
@@ -206,12 +246,19 @@ def zenoh_options(args: argparse.Namespace) -> ZenohOptions:
         robot=args.robot,
         connect_timeout_s=args.connect_timeout,
         max_payload=getattr(args, "max_payload", DEFAULT_MAX_PAYLOAD),
+        secure=getattr(args, "secure", None),
+        role=getattr(args, "role", None),
     )
 
 
 def build_config(options: ZenohOptions) -> zenoh.Config:
     """The zenoh.Config of `options`: the file (or defaults), the flags on top, safe defaults."""
-    config = _load(options.config_path) if options.config_path is not None else zenoh.Config()
+    if options.secure is not None:
+        config = _secure_config(SecureDir(options.secure), options.role)
+    elif options.config_path is not None:
+        config = _load(options.config_path)
+    else:
+        config = zenoh.Config()
     defaults = zenoh.Config()
 
     def unset(key: str) -> bool:
@@ -248,6 +295,13 @@ def build_config(options: ZenohOptions) -> zenoh.Config:
 
     if unset("scouting/multicast/enabled"):
         insert("scouting", "scouting/multicast/enabled", False)
+    return config
+
+
+def _secure_config(d: SecureDir, role: str) -> zenoh.Config:
+    """DIR/<role>.json5, its TLS files those in DIR now (the directory may have moved)."""
+    config = _load(d.config(role))
+    config.insert_json5("transport/link/tls", json.dumps(tls_section(d, role)))
     return config
 
 

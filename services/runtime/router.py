@@ -4,10 +4,12 @@ A Python session in mode "router" (zenohd is not needed). It listens on tcp/127.
 unless told otherwise (--listen tcp/0.0.0.0:7447 opens it to other hosts; --connect
 tcp/<other-host>:7447 joins another host's router), holds the liveliness token
 taskpref/<robot>/alive/router, logs one line with its endpoints and zenoh id, and runs until
-SIGINT or SIGTERM, then closes its session and exits 0.
+SIGINT or SIGTERM, then closes its session and exits 0. Under access control (--secure, or
+a config file's), what zenoh refuses (a link, a message) is in its log (zenoh_log.py).
 
     taskpref router
     taskpref router --zenoh-config deploy/zenoh/router.json5
+    taskpref router --secure DIR --listen tls/0.0.0.0:7447   # mutual TLS, the ACL by role
     python -m taskpref.services.runtime.router --listen tcp/127.0.0.1:7448
 """
 
@@ -17,6 +19,7 @@ import argparse
 import json
 import logging
 import sys
+from contextlib import nullcontext
 
 from taskpref.schemas.keys import alive_key
 from taskpref.services.bootstrap import configure_logging
@@ -24,6 +27,7 @@ from taskpref.services.bootstrap import configure_logging
 from .config import add_zenoh_arguments, build_config, zenoh_options
 from .signals import StopSignal
 from .zenoh_bus import open_bus
+from .zenoh_log import refusals_logged
 
 __all__ = ["add_arguments", "run", "SERVICE"]
 
@@ -32,7 +36,7 @@ log = logging.getLogger("taskpref.router")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    add_zenoh_arguments(parser, default_mode="router")
+    add_zenoh_arguments(parser, default_mode="router", role=SERVICE)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -44,7 +48,7 @@ def run(args: argparse.Namespace) -> int:
     listen = _endpoints(config.get_json("listen/endpoints"))
     connect = _endpoints(config.get_json("connect/endpoints"))
     token = alive_key(options.robot, SERVICE)
-    with StopSignal() as stop, open_bus(config) as bus:
+    with StopSignal() as stop, _zenoh_log(config), open_bus(config) as bus:
         bus.alive(token)
         log.info(
             "router %s listening on %s%s; robot %s, token %s",
@@ -55,6 +59,13 @@ def run(args: argparse.Namespace) -> int:
         stop.wait()
         log.info("router %s: %s received, closing", bus.zid, stop.received.name)
     return 0
+
+
+def _zenoh_log(config):
+    """Under access control (--secure, or a file's), zenoh's refusals in the router's log."""
+    if json.loads(config.get_json("access_control/enabled")):
+        return refusals_logged(log, SERVICE)
+    return nullcontext()
 
 
 def _endpoints(value: str) -> list[str]:
