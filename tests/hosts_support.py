@@ -13,6 +13,10 @@ published reaches at least the log on its own host.
 
     with Network(HOSTS, LINKS) as net, Deployment(net, robot, tmp_path) as d:
         d.start_routers(); d.start_services(seed); capture = d.start_capture("s1", seed, 3)
+
+`Deployment(..., secure=True)` is the same over mutual TLS with the ACL by role: a `taskpref
+secure init` directory for the robot, the routers' certificate naming every link address,
+every endpoint tls/, every process with `--secure` (the test's clients as monitors).
 """
 
 from __future__ import annotations
@@ -36,24 +40,33 @@ HOST_OF = {"capture": "robot", "dialogue": "robot", "learner": "server",
 class Deployment:
     """A System per host of `net` (same robot, one directory), their routers joined."""
 
-    def __init__(self, net: Network, robot: str, directory: Path):
+    def __init__(self, net: Network, robot: str, directory: Path, *, secure: bool = False):
         self.net = net
         self.robot = robot
         self.dir = directory
+        self.proto = "tls" if secure else "tcp"
+        self.secure = self._secure_dir() if secure else None
         self.ports = {host: net[host].free_port() for host in HOSTS}
         self.systems: dict[str, System] = {}
         for host in HOSTS:
-            endpoint = f"tcp/127.0.0.1:{self.ports[host]}"
+            endpoint = f"{self.proto}/127.0.0.1:{self.ports[host]}"
             self.systems[host] = System(
                 endpoint, robot, directory, prefix=net[host].prefix, tag=f"{host}-",
-                bus=self._bus_factory(host, endpoint))
+                bus=self._bus_factory(host, endpoint), secure=self.secure)
         self.routers: dict[str, Proc] = {}
         self.observers: dict[str, ChannelLog] = {}
         self._stack = ExitStack()
 
+    def _secure_dir(self) -> Path:
+        from taskpref.tools.secure import init
+
+        addresses = [a for link in self.net.links.values() for a in link.addresses.values()]
+        return init(self.dir / "secure", self.robot, addresses).path
+
     def _bus_factory(self, host: str, endpoint: str):
         log = self.dir / f"{host}-agent.log"
-        return lambda: RemoteBus(self.net[host], endpoint, self.robot, log, STARTUP_S)
+        return lambda: RemoteBus(self.net[host], endpoint, self.robot, log, STARTUP_S,
+                                 secure=self.secure)
 
     def __enter__(self) -> Deployment:
         for system in self.systems.values():
@@ -78,11 +91,13 @@ class Deployment:
             return []
         peers = [h for h in HOSTS if h != "server"]
         return [arg for peer in peers for arg in
-                ("--connect", f"tcp/{self.net[peer].address('server')}:{self.ports[peer]}")]
+                ("--connect",
+                 f"{self.proto}/{self.net[peer].address('server')}:{self.ports[peer]}")]
 
     def start_router(self, host: str, *, wait: bool = True) -> Proc:
         proc = self.systems[host].start_router(
-            *self.router_args(host), listen=f"tcp/0.0.0.0:{self.ports[host]}", wait=wait)
+            *self.router_args(host), listen=f"{self.proto}/0.0.0.0:{self.ports[host]}",
+            wait=wait)
         self.routers[host] = proc
         return proc
 
@@ -96,12 +111,15 @@ class Deployment:
 
     def wait_joined(self, timeout_s: float = STARTUP_S) -> None:
         """Every host sees a token of the test's client in every host: the routers are
-        joined (their own tokens all say "router")."""
+        joined (their own tokens all say "router"). The test's clients are monitors: their
+        tokens are under alive/monitor."""
+        def token(host: str) -> str:
+            return f"{alive_key(self.robot, 'monitor')}/{host}"
+
         for host in HOSTS:
-            self.systems[host].bus.alive(alive_key(self.robot, f"test-{host}"))
+            self.systems[host].bus.alive(token(host))
         for host in HOSTS:
-            self.systems[host].bus.wait_for_liveliness(
-                [alive_key(self.robot, f"test-{h}") for h in HOSTS], timeout_s)
+            self.systems[host].bus.wait_for_liveliness([token(h) for h in HOSTS], timeout_s)
 
     def observe(self, hosts: Iterable[str] = HOSTS) -> dict[str, ChannelLog]:
         """An independent log of every channel message, in each host, from now on."""

@@ -237,13 +237,14 @@ class RemoteBus:
     keep them short (record and notify)."""
 
     def __init__(self, host: Host, endpoint: str, robot: str, log: Path,
-                 connect_timeout_s: float = 20.0):
+                 connect_timeout_s: float = 20.0, secure: Path | None = None):
         self.host = host
         self.log = log
         self._log_file = open(log, "wb")  # noqa: SIM115 (closed in close())
         self.popen = subprocess.Popen(
             [*host.prefix, sys.executable, str(AGENT), "--connect", endpoint, "--robot", robot,
-             "--connect-timeout", str(connect_timeout_s)],
+             "--connect-timeout", str(connect_timeout_s),
+             *([] if secure is None else ["--secure", str(secure)])],
             stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=self._log_file,
             env=dict(os.environ, PYTHONUNBUFFERED="1"), start_new_session=True,
         )

@@ -90,9 +90,11 @@ def main() -> int:
     parser.add_argument("--connect", required=True)
     parser.add_argument("--robot", required=True)
     parser.add_argument("--connect-timeout", type=float, default=20.0)
+    parser.add_argument("--secure", default=None, help="as the services' --secure; a monitor")
     args = parser.parse_args()
+    secure = {} if args.secure is None else {"secure": args.secure, "role": "monitor"}
     options = ZenohOptions(connect=(args.connect,), robot=args.robot,
-                           connect_timeout_s=args.connect_timeout)
+                           connect_timeout_s=args.connect_timeout, **secure)
     try:
         bus_context = open_bus(options)
         bus = bus_context.__enter__()

@@ -146,13 +146,16 @@ class System:
     prefix: put before every command line (a host's `ip netns exec NAME`); bus: makes the
     test's client (default: a ZenohBus of this process on `endpoint`; a host's RemoteBus for
     processes in another network namespace). Log files are named <name><n>.log, with `tag`
-    before them if given (several Systems in one directory).
+    before them if given (several Systems in one directory). secure: a `taskpref secure
+    init` directory every process and the test's bus use (`--secure`; the test's bus is a
+    monitor).
     """
 
     def __init__(self, endpoint: str, robot: str, directory: Path, *,
                  prefix: Iterable[str] = (), bus: Callable[[], Any] | None = None,
-                 tag: str = ""):
+                 tag: str = "", secure: Path | None = None):
         self.endpoint = endpoint
+        self.secure = secure
         self.robot = robot
         self.dir = directory
         self.prefix = list(prefix)
@@ -191,12 +194,15 @@ class System:
 
     def connect_args(self) -> list[str]:
         return ["--connect", self.endpoint, "--robot", self.robot,
-                "--connect-timeout", str(STARTUP_S)]
+                "--connect-timeout", str(STARTUP_S), *self.secure_args()]
+
+    def secure_args(self) -> list[str]:
+        return [] if self.secure is None else ["--secure", str(self.secure)]
 
     def start_router(self, *extra: str, listen: str | None = None, wait: bool = True) -> Proc:
         """A router listening on `listen` (default: the system's endpoint)."""
         proc = self.start("router", ["router", "--listen", listen or self.endpoint,
-                                     "--robot", self.robot, *extra])
+                                     "--robot", self.robot, *self.secure_args(), *extra])
         if wait:
             self.wait_alive("router", proc)
         return proc
@@ -250,8 +256,10 @@ class System:
             if self._bus_factory is not None:
                 self._bus = self._stack.enter_context(self._bus_factory())
             else:
+                secure = {} if self.secure is None else {"secure": self.secure,
+                                                          "role": "monitor"}
                 options = ZenohOptions(connect=(self.endpoint,), robot=self.robot,
-                                       connect_timeout_s=STARTUP_S)
+                                       connect_timeout_s=STARTUP_S, **secure)
                 self._bus = self._stack.enter_context(open_bus(options))
         return self._bus
 

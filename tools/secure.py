@@ -94,7 +94,8 @@ def _make_ca(robot: str, days: int):
     from cryptography.x509.oid import NameOID
 
     key = ec.generate_private_key(ec.SECP256R1())
-    name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, f"taskpref {robot} CA")])
+    common_name = f"taskpref {robot}"[:61] + " CA"  # at most 64 characters
+    name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, common_name)])
     now = dt.datetime.now(dt.UTC)
     cert = (
         x509.CertificateBuilder().subject_name(name).issuer_name(name)

@@ -73,7 +73,7 @@ class SecureDir:
 
     def check_role(self, role: str, robot: str) -> None:
         """ValueError naming the file and what is wrong, unless DIR serves `role` of `robot`."""
-        from cryptography import x509
+        from cryptography.exceptions import InvalidSignature
         from cryptography.x509.oid import NameOID
 
         where = f"--secure {self.path}"
@@ -97,7 +97,7 @@ class SecureDir:
                              f" [{role!r}]: the routers take a process's role from it")
         try:
             cert.verify_directly_issued_by(ca)
-        except (ValueError, TypeError, x509.InvalidSignature) as exc:
+        except (ValueError, TypeError, InvalidSignature) as exc:
             raise ValueError(f"{where}: {self.cert(role).name} is not signed by"
                              f" {self.ca.name} ({exc or type(exc).__name__})") from None
         now = dt.datetime.now(dt.UTC)

@@ -1,12 +1,12 @@
 """What a router's zenoh refuses, as the router's own log lines.
 
 Zenoh decides about links and messages in Rust and says so only in its own log: a TLS link
-it would not accept (no certificate, a certificate of another CA) at DEBUG, a transport whose
-certificate names no role of the ACL at INFO, and each message the ACL denies at TRACE, among
-a line for every message it allows. `refusals_logged` turns zenoh's log on with just those
-targets (the `RUST_LOG` environment variable replaces them), reads it from a pipe in place of
-the process's stdout, and logs each refusal once, rate-limited (services/boundary.py's
-RefusalLog), e.g.
+it would not accept (no certificate, a certificate of another CA) at WARN or DEBUG, a
+transport whose certificate names no role of the ACL at INFO, and each message the ACL
+denies at TRACE, among a line for every message it allows. `refusals_logged` turns zenoh's
+log on with just those targets (the `RUST_LOG` environment variable replaces them), reads it
+from a pipe in place of the process's stdout, and logs each refusal once, rate-limited
+(services/boundary.py's RefusalLog), e.g.
 
     router: refused Put (ingress) on taskpref/nemo/s1/action: not allowed for role dialogue
         (zid 8a6a...)
@@ -35,6 +35,7 @@ DIRECTIVES = ",".join((
     "zenoh_link_quic=debug",
 ))
 
+BURST = 20  # refusals logged in full per second (a refused publisher's heartbeat is one)
 _ANSI = re.compile(r"\x1b\[[0-9;]*m")
 _LINE = re.compile(r"^\S+\s+(?P<level>[A-Z]+)\s+(?:\S+\s+)?(?:ThreadId\((?P<thread>\d+)\)\s+)?"
                    r"(?P<target>[\w:]+):\s(?P<text>.*)$")
@@ -46,6 +47,9 @@ _CACHED = re.compile(r"^Using cached result: (?P<zid>[0-9a-f]+) is unauthorized 
 _CN = re.compile(r"CertCommonName\((?P<cn>[^)]*)\)")
 _NO_SUBJECT = re.compile(r"^(?P<zid>[0-9a-f]+) did not match any configured ACL subject")
 _TLS = re.compile(r"^Can not accept (?P<proto>TLS|QUIC) connection: (?P<reason>.*)$")
+_LINK_TARGET = re.compile(r"^zenoh_link_(?P<proto>tls|quic)\b")
+# zenoh 1.10 words a failed TLS handshake as any failure to accept a connection
+_HINT = re.compile(r"\.? Hint: increase the system open file limit\.?$")
 
 
 class RefusalParser:
@@ -81,6 +85,8 @@ class RefusalParser:
                     "its certificate names no role of the access control")
         if (t := _TLS.match(text)) is not None:
             return f"a {t['proto']} link", t["reason"]
+        if m["level"] == "WARN" and (link := _LINK_TARGET.match(m["target"])) is not None:
+            return f"a {link['proto'].upper()} link", _HINT.sub("", text)
         return None
 
     def _refusal(self, zid: str, what: str, key: str) -> tuple[str, str] | None:
@@ -96,7 +102,7 @@ def refusals_logged(logger: logging.Logger, service: str = "router") -> Iterator
     `logger` while the block runs; stdout is restored on leaving it."""
     import zenoh
 
-    refusals = RefusalLog(logger, service)
+    refusals = RefusalLog(logger, service, burst=BURST)
     read_fd, write_fd = os.pipe()
     saved = os.dup(1)
     os.dup2(write_fd, 1)

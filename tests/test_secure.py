@@ -1,0 +1,331 @@
+"""The secure profile (`taskpref secure init`, `--secure DIR`, services/runtime/roles.py).
+
+On real processes (a router with `--secure`, the learner, the recorder, each with its
+role's certificate, on loopback): a process without a certificate, with one of another CA,
+or with a role that may not publish the key (the dialogue's certificate publishing
+actions, the dashboard's publishing answers) is refused every time: nothing of it reaches
+the learner (no session, no error about it), the recording or the test's own subscriber,
+and the router's log says so. The same publication with the right role gets through (so
+the checks could fail). And the parts: the certificates, the role table against every key
+the services use, the configs zenoh reads, and the refusals read from zenoh's log.
+"""
+
+from __future__ import annotations
+
+import base64
+import datetime as dt
+import json
+import re
+import signal
+import subprocess
+import sys
+import threading
+from pathlib import Path
+
+import pytest
+import zenoh
+from cryptography import x509
+from cryptography.x509.oid import NameOID
+from system_support import STARTUP_S, System, free_port, mcap_messages, start_recorder
+from taskpref.schemas.keys import CHANNELS, channel_key, rpc_key
+from taskpref.schemas.messages import ActionObserved, AnswerGiven, DemoStarted, encode
+from taskpref.services.runtime import ZenohOptions, build_config
+from taskpref.services.runtime.roles import ALL, ROLES, Role, access_control, role_names
+from taskpref.services.runtime.zenoh_log import RefusalParser
+from taskpref.tools.secure import init
+
+INTRUDER = Path(__file__).resolve().parent / "secure_intruder.py"
+TRIES = 3  # each refused attempt is a new process: refused every time
+
+
+def _robot(request) -> str:
+    return re.sub(r"[^A-Za-z0-9_.\-]", "-", f"secure-{request.node.name}")[:60]
+
+
+# -- the directory -----------------------------------------------------------------------
+
+
+def test_init_makes_a_ca_and_a_certificate_per_role(tmp_path):
+    d = init(tmp_path / "s", "nemo", ["robot.local", "10.0.0.5"], days=30)
+    ca = x509.load_pem_x509_certificate(d.ca.read_bytes())
+    for role in role_names():
+        cert = x509.load_pem_x509_certificate(d.cert(role).read_bytes())
+        assert cert.subject.get_attributes_for_oid(NameOID.COMMON_NAME)[0].value == role
+        cert.verify_directly_issued_by(ca)
+        assert cert.not_valid_after_utc - cert.not_valid_before_utc < dt.timedelta(days=31)
+        assert d.key(role).stat().st_mode & 0o077 == 0, f"{role}'s key is readable by others"
+        d.check_role(role, "nemo")
+        zenoh.Config.from_file(str(d.config(role)))  # zenoh reads what init wrote
+    names = x509.load_pem_x509_certificate(d.cert("router").read_bytes()).extensions \
+        .get_extension_for_class(x509.SubjectAlternativeName).value
+    assert {"localhost", "robot.local"} <= set(names.get_values_for_type(x509.DNSName))
+    assert {"127.0.0.1", "10.0.0.5"} <= {str(a) for a in names.get_values_for_type(
+        x509.IPAddress)}
+    assert d.ca_key.stat().st_mode & 0o077 == 0
+    with pytest.raises(ValueError, match="not an empty directory"):
+        init(d.path, "nemo", ["robot.local"])
+    with pytest.raises(ValueError, match="--hosts 'bad host'"):
+        init(tmp_path / "t", "nemo", ["bad host"])
+
+
+def test_check_role_names_what_is_wrong(tmp_path):
+    d = init(tmp_path / "s", "nemo", ["localhost"])
+    other = init(tmp_path / "o", "nemo", ["localhost"])
+    with pytest.raises(ValueError, match="made for robot 'nemo', not 'dory'"):
+        d.check_role("capture", "dory")
+    with pytest.raises(ValueError, match="--role 'intruder': no such role"):
+        d.check_role("intruder", "nemo")
+    d.cert("capture").write_bytes(other.cert("capture").read_bytes())
+    with pytest.raises(ValueError, match="capture.pem is not signed by ca.pem"):
+        d.check_role("capture", "nemo")
+    d.cert("capture").write_bytes(d.cert("learner").read_bytes())
+    with pytest.raises(ValueError, match=r"common name \['learner'\], not \['capture'\]"):
+        d.check_role("capture", "nemo")
+    d.key("dialogue").unlink()
+    with pytest.raises(ValueError, match="dialogue-key.pem is missing"):
+        d.check_role("dialogue", "nemo")
+    with pytest.raises(ValueError, match="--connect tcp/127.0.0.1:7447: --secure takes tls"):
+        ZenohOptions(secure=d.path, role="learner", robot="nemo",
+                     connect=("tcp/127.0.0.1:7447",))
+    with pytest.raises(ValueError, match="give one"):
+        ZenohOptions(secure=d.path, role="learner", robot="nemo",
+                     config_path=d.config("learner"))
+
+
+def test_a_moved_directory_still_works(tmp_path):
+    d = init(tmp_path / "s", "nemo", ["localhost"])
+    moved = d.path.rename(tmp_path / "moved")
+    config = build_config(ZenohOptions(secure=moved, role="capture", robot="nemo"))
+    tls = json.loads(config.get_json("transport/link/tls"))
+    assert tls["connect_certificate"] == str(moved / "capture.pem")
+    assert tls["root_ca_certificate"] == str(moved / "ca.pem") and tls["enable_mtls"]
+    assert json.loads(config.get_json("connect/endpoints")) == ["tls/localhost:7447"]
+
+
+# -- the role table --------------------------------------------------------------------------
+
+
+def _allowed(acl: dict, role: str, message: str, key: str) -> bool:
+    """Whether the ACL lets `role` send `message` on `key` (concrete, or a wildcard used as
+    the services use it), by zenoh's own inclusion of key expressions."""
+    policy = next(p for p in acl["policies"] if p["subjects"] == [role])
+    rules = {r["id"]: r for r in acl["rules"]}
+    return any(message in rules[r]["messages"] and "ingress" in rules[r]["flows"]
+               and any(zenoh.KeyExpr(k).includes(zenoh.KeyExpr(key))
+                       for k in rules[r]["key_exprs"])
+               for r in policy["rules"])
+
+
+# What each service does on the wire, read from services/*/ (schemas/keys.py's keys).
+USES = {
+    "capture": [("put", "s/demo"), ("put", "s/action"), ("put", "s/error"),
+                ("declare_subscriber", "s/question"), ("query", "rpc/session"),
+                ("query", "rpc/recorded"), ("liveliness_token", "alive/capture"),
+                ("declare_liveliness_subscriber", "alive/learner"),
+                ("declare_liveliness_subscriber", "alive/recorder")],
+    "dialogue": [("put", "s/answer"), ("put", "s/speech"), ("put", "unknown/error"),
+                 ("declare_subscriber", "*/question"), ("declare_queryable", "rpc/status"),
+                 ("reply", "rpc/status"), ("query", "rpc/status"), ("query", "rpc/session"),
+                 ("liveliness_token", "alive/dialogue")],
+    "learner": [("put", "s/question"), ("put", "s/model"), ("put", "s/config"),
+                ("put", "unknown/error"), ("declare_subscriber", "*/demo"),
+                ("declare_subscriber", "*/action"), ("declare_subscriber", "*/answer"),
+                *[(m, f"rpc/{q}") for q in ("model", "explain", "status", "session")
+                  for m in ("declare_queryable", "reply")],
+                ("liveliness_token", "alive/learner")],
+    "recorder": [("declare_subscriber", "**"), ("declare_subscriber", "s/action"),
+                 ("query", "**/@adv/**"), ("declare_queryable", "rpc/recorded"),
+                 ("reply", "rpc/recorded"), ("liveliness_token", "alive/recorder")],
+    "dashboard": [*[("declare_subscriber", f"*/{c}") for c in
+                    ("model", "question", "config", "action", "demo", "answer", "speech",
+                     "error")], ("liveliness_token", "alive/dashboard")],
+}
+# The AdvancedPublisher's and AdvancedSubscriber's own keys (zenoh-ext 1.10).
+ADV = "@adv/pub/0123456789abcdef/7/_"
+
+
+def test_every_key_a_service_uses_is_allowed_to_its_role():
+    acl = access_control("nemo")
+    for role, uses in USES.items():
+        for message, rest in uses:
+            key = f"taskpref/nemo/{rest}"
+            assert _allowed(acl, role, message, key), f"{role} may not {message} on {key}"
+            if message == "put":  # its publisher's heartbeat, cache and token
+                for m in ("put", "declare_queryable", "reply", "liveliness_token"):
+                    assert _allowed(acl, role, m, f"{key}/{ADV}"), (role, m, key)
+            if message == "declare_subscriber":  # its recovery and publisher watch
+                for m in ("declare_subscriber", "query", "declare_liveliness_subscriber"):
+                    assert _allowed(acl, role, m, f"{key}/@adv/pub/**"), (role, m, key)
+
+
+def test_roles_publish_only_their_keys():
+    acl = access_control("nemo")
+    publishers = {c: {r for r in ROLES if r != "replay"
+                      and _allowed(acl, r, "put", f"taskpref/nemo/s/{c}")} for c in CHANNELS}
+    assert publishers == {
+        "demo": {"capture"}, "action": {"capture"},
+        "question": {"learner"}, "model": {"learner"}, "config": {"learner"},
+        "answer": {"dialogue"}, "speech": {"dialogue"},
+        "error": {"capture", "dialogue", "learner"}, "gap": set(),
+    }
+    for role in ("recorder", "dashboard", "monitor"):
+        assert not any(_allowed(acl, role, m, f"taskpref/nemo/s/{c}")
+                       for c in CHANNELS for m in ("put", "delete", "declare_queryable"))
+    answering = {r for r in ROLES if _allowed(acl, r, "reply", "taskpref/nemo/rpc/session")}
+    assert answering == {"learner"}
+    assert {r for r in ROLES if _allowed(acl, r, "reply", "taskpref/nemo/rpc/recorded")} \
+        == {"recorder"}
+    assert not _allowed(acl, "dialogue", "liveliness_token", "taskpref/nemo/alive/learner")
+    assert not _allowed(acl, "capture", "put", "taskpref/dory/s/action")  # another robot
+    assert acl["default_permission"] == "deny"
+
+
+def test_a_role_is_one_line():
+    roles = {**ROLES, "ui": ROLES["capture"] | ROLES["dialogue"]}
+    acl = access_control("nemo", roles)
+    for c in ("demo", "action", "answer", "speech"):
+        assert _allowed(acl, "ui", "put", f"taskpref/nemo/s/{c}")
+    assert not _allowed(acl, "ui", "put", "taskpref/nemo/s/model")
+    assert _allowed(acl, "ui", "liveliness_token", "taskpref/nemo/alive/ui")
+    with pytest.raises(ValueError, match="role publishes"):
+        Role(publishes=("actions",))
+    assert Role(subscribes=(ALL,)).subscribes == (ALL,)
+
+
+# -- zenoh's log ---------------------------------------------------------------------------
+
+
+def test_refusals_are_read_from_zenohs_log():
+    """Lines as zenoh 1.10.2 writes them (ANSI colours, thread ids)."""
+    p = RefusalParser()
+    t = "2026-12-21T13:16:07.9Z \x1b[35mTRACE\x1b[0m  rx-0 ThreadId(09) " \
+        "\x1b[2mzenoh::net::routing::interceptor::access_control\x1b[0m\x1b[2m:\x1b[0m "
+    zid = "8a6a61fbc53957447f8e807a4cd3da6b"
+    subject = f"{zid} on Interface(lo)+CertCommonName(dialogue)+Transport(Tls)+{zid}"
+    assert p.feed(t + "ACL (ingress): caching permissions for `taskpref/r/s/action` ...") is None
+    assert p.feed(t + f"{subject} is unauthorized to Put (ingress) on taskpref/r/s/action") \
+        is None  # working out the cache, not a message
+    refusal = p.feed(t + f"Using cached result: {zid} is unauthorized to Put (ingress) on"
+                         " taskpref/r/s/action")
+    assert refusal == ("Put (ingress) on taskpref/r/s/action",
+                       f"not allowed for role dialogue (zid {zid})")
+    assert p.feed(t + f"Using cached result: {zid} is authorized to Put (ingress) on k") is None
+    assert p.feed(t + f"{subject} is unauthorized to Put (ingress) on taskpref/r/x/action") \
+        == ("Put (ingress) on taskpref/r/x/action", f"not allowed for role dialogue (zid {zid})")
+    tls = "2026-12-21T13:17:44Z  WARN acc-0 ThreadId(05) zenoh_link_tls::unicast: "
+    assert p.feed(tls + "peer sent no certificates. Hint: increase the system open file"
+                        " limit.") == ("a TLS link", "peer sent no certificates")
+
+
+# -- on real processes -----------------------------------------------------------------------
+
+
+class Secure:
+    """A router, the learner and the recorder on loopback with --secure; the test's bus is
+    a monitor subscribed to every key of the robot."""
+
+    def __init__(self, system: System, recording: Path):
+        self.s = system
+        self.recording = recording
+        self.seen: list[tuple[str, bytes]] = []
+        self.changed = threading.Condition()
+        self.router = system.start_router()
+        self.learner = system.start_learner(recording.parent / "snapshots", 0)
+        self.recorder = start_recorder(system, recording, "--flush", "0.2")
+        system.bus.subscribe(f"taskpref/{system.robot}/**", self._put)
+
+    def _put(self, key: str, payload: bytes) -> None:
+        with self.changed:
+            self.seen.append((key, payload))
+            self.changed.notify_all()
+
+    def intrude(self, role: str, key: str, payload: bytes, *extra: str) -> dict:
+        done = subprocess.run(
+            [sys.executable, str(INTRUDER), "--connect", self.s.endpoint, "--robot",
+             self.s.robot, "--secure", str(self.s.secure), "--role", role, "--key", key,
+             "--payload-b64", base64.b64encode(payload).decode(), *extra],
+            stdin=subprocess.DEVNULL, capture_output=True, text=True, timeout=60)
+        assert done.returncode == 0, done.stderr
+        return json.loads(done.stdout.strip().splitlines()[-1])
+
+    def wait_seen(self, key: str, timeout_s: float = STARTUP_S) -> None:
+        with self.changed:
+            assert self.changed.wait_for(lambda: any(k == key for k, _ in self.seen),
+                                         timeout_s), f"{key}: not seen"
+
+    def session_known(self, session: str) -> bool:
+        replies = self.s.bus.query(f"{rpc_key(self.s.robot, 'session')}?session={session}",
+                                   timeout_s=5.0)
+        assert len(replies) == 1, replies
+        return "error" not in json.loads(replies[0][1])
+
+    def recorded_keys(self) -> set[str]:
+        self.recorder.signal(signal.SIGINT)
+        assert self.recorder.wait(20.0) == 0, self.recorder.tail()
+        return {topic for topic, _, _ in mcap_messages(self.recording)}
+
+
+def test_intruders_are_refused_every_time_and_logged(request, tmp_path):
+    robot = _robot(request)
+    secure = init(tmp_path / "secure", robot, ["localhost"]).path
+    other = init(tmp_path / "other-ca", robot, ["localhost"]).path
+    endpoint = f"tls/127.0.0.1:{free_port()}"
+    with System(endpoint, robot, tmp_path, secure=secure) as system:
+        sec = Secure(system, tmp_path / "recording.mcap")
+        common = dict(seq=0, stamp_ns=1, publisher="capture", epoch=1, order=0)
+
+        def action(session: str) -> bytes:  # after its DemoStarted (order 0) in the stream
+            return encode(ActionObserved(session=session, **{**common, "order": 1}, demo=0,
+                                         step=0, action="bread"))
+
+        answer = encode(AnswerGiven(session="ans", **common, question_id="q0", answer="yes"))
+        attempts = {  # what, role, key, payload, extra intruder options
+            "no certificate": ("capture", channel_key(robot, "nocert", "action"),
+                               action("nocert"), ["--no-certificate"]),
+            "another CA's certificate": ("capture", channel_key(robot, "otherca", "action"),
+                                         action("otherca"), ["--trust", str(secure / "ca.pem")]),
+            "the dialogue publishing actions": ("dialogue", channel_key(robot, "dia", "action"),
+                                                action("dia"), []),
+            "the dashboard publishing answers": ("dashboard", channel_key(robot, "ans", "answer"),
+                                                 answer, []),
+        }
+        for what, (role, key, payload, extra) in attempts.items():
+            directory = other if what == "another CA's certificate" else secure
+            for _ in range(TRIES):
+                result = sec.intrude(role, key, payload, *extra, "--secure", str(directory))
+                if what in ("no certificate", "another CA's certificate"):
+                    assert not result["opened"], f"{what}: a session opened"
+                else:
+                    assert result["opened"], f"{what}: {result}"
+        # The control: the capture's certificate publishing the same action gets through.
+        demo = encode(DemoStarted(session="ok", **common, demo=0))
+        assert sec.intrude("capture", channel_key(robot, "ok", "demo"), demo, "--count", "1")[
+            "opened"]
+        sec.wait_seen(channel_key(robot, "ok", "demo"))
+        assert sec.intrude("capture", channel_key(robot, "ok", "action"), action("ok"),
+                           "--count", "1")["opened"]
+        sec.wait_seen(channel_key(robot, "ok", "model"))  # the learner took it
+        assert sec.session_known("ok")
+
+        for session in ("nocert", "otherca", "dia", "ans"):
+            assert not sec.session_known(session), f"the learner has session {session}"
+            assert not [k for k, _ in sec.seen if f"/{session}/" in k], (
+                f"{session}: reached the test's subscriber: "
+                f"{[k for k, _ in sec.seen if f'/{session}/' in k]}")
+        assert not [k for k, p in sec.seen if k.endswith("/error")], "an error was reported"
+        recorded = sec.recorded_keys()
+        assert channel_key(robot, "ok", "action") in recorded, sorted(recorded)
+        assert not [k for k in recorded if k.split("/")[2] in ("nocert", "otherca", "dia",
+                                                                 "ans")], sorted(recorded)
+        log = sec.router.output()
+        assert len(re.findall(r"router: refused a TLS link: peer sent no certificates", log)) \
+            >= TRIES, log[-3000:]
+        # (BadSignature: the other CA has the same name, as a second init for the robot)
+        assert len(re.findall(r"router: refused a TLS link: invalid peer certificate:"
+                              r" (BadSignature|UnknownIssuer)", log)) >= TRIES, log[-3000:]
+        for key, role in ((channel_key(robot, "dia", "action"), "dialogue"),
+                          (channel_key(robot, "ans", "answer"), "dashboard")):
+            assert re.search(rf"router: refused Put \(ingress\) on {key}: not allowed for"
+                             rf" role {role}", log), log[-3000:]
+        for service in (sec.learner, sec.recorder):  # nothing of it came to refuse
+            assert not re.search(r"(learner|recorder): refused ", service.output())
