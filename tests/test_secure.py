@@ -329,3 +329,49 @@ def test_intruders_are_refused_every_time_and_logged(request, tmp_path):
                              rf" role {role}", log), log[-3000:]
         for service in (sec.learner, sec.recorder):  # nothing of it came to refuse
             assert not re.search(r"(learner|recorder): refused ", service.output())
+
+
+# -- taskpref demo / up --secure -------------------------------------------------------------
+
+
+def _cli(cwd: Path, *args: str, timeout_s: float = 120.0) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "taskpref.tools.cli", *args], cwd=cwd,
+                          stdin=subprocess.DEVNULL, capture_output=True, text=True,
+                          timeout=timeout_s)
+
+
+def test_demo_runs_whole_over_mutual_tls_and_nothing_is_refused(request, tmp_path):
+    """Every process of `taskpref demo --secure` does all it needs within its role: the
+    session completes, the recording holds it, and the router refused nothing."""
+    robot = _robot(request)
+    secure = init(tmp_path / "secure", robot, ["localhost"]).path
+    done = _cli(tmp_path, "demo", "--secure", str(secure), "--robot", robot, "--demos", "2",
+                "--endpoint", f"tls/localhost:{free_port()}", "--session", "s")
+    out = done.stdout + done.stderr
+    assert done.returncode == 0, out[-4000:]
+    assert "What I have learned:" in out
+    assert "secure " in out and " as learner" in out  # each service said its role
+    assert not re.search(r"router: refused|zenoh: .*(WARN|ERROR)", out), out[-4000:]
+    (recording,) = (tmp_path / "out" / "recordings").glob("*.mcap")
+    topics = {topic for topic, _, _ in mcap_messages(recording)}
+    assert {channel_key(robot, "s", c) for c in ("demo", "action", "question", "answer",
+                                                  "model", "config", "speech")} <= topics
+    assert (tmp_path / "out" / "dashboards" / "s.rrd").stat().st_size > 0
+
+
+def test_up_secure_refuses_what_it_cannot_use(tmp_path):
+    secure = init(tmp_path / "secure", "nemo", ["localhost"]).path
+    for args, text in (
+        (["--zenoh-config", str(secure / "learner.json5")], "give one"),
+        (["--endpoint", f"tcp/127.0.0.1:{free_port()}"], "--secure takes tls"),
+        (["--robot", "dory"], "made for robot 'nemo', not 'dory'"),
+    ):
+        done = _cli(tmp_path, "up", "--secure", str(secure), "--answerer", "virtual", *args,
+                    timeout_s=60.0)
+        assert done.returncode == 2, done.stderr
+        lines = done.stderr.strip().splitlines()
+        assert len(lines) == 1 and text in lines[0], done.stderr
+    (secure / "recorder-key.pem").unlink()
+    done = _cli(tmp_path, "up", "--secure", str(secure), "--answerer", "virtual",
+                timeout_s=60.0)
+    assert done.returncode == 2 and "recorder-key.pem is missing" in done.stderr, done.stderr

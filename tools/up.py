@@ -200,7 +200,8 @@ def _uses_user(args: argparse.Namespace, demo: bool) -> bool:
 def _choose_endpoint(args: argparse.Namespace, demo: bool) -> None:
     """The router's endpoint: a taken port is an error, but a demo on the default endpoint
     takes a free port instead (and says which), so two demos on one host stay apart."""
-    default = DEFAULT_ENDPOINT if args.secure is None else SECURE_ENDPOINT
+    secure = getattr(args, "secure", None) is not None
+    default = SECURE_ENDPOINT if secure else DEFAULT_ENDPOINT
     if args.no_router:
         args.endpoint = args.endpoint or default
         return
@@ -208,7 +209,7 @@ def _choose_endpoint(args: argparse.Namespace, demo: bool) -> None:
     taken = _port_taken(chosen)
     if taken and demo and args.endpoint is None:
         args.endpoint = free_endpoint()
-        if args.secure is not None:
+        if secure:
             args.endpoint = "tls/localhost:" + args.endpoint.rsplit(":", 1)[1]
         print(f"demo: {chosen} is taken ({taken}); using {args.endpoint}", file=sys.stderr,
               flush=True)
