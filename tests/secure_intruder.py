@@ -7,9 +7,10 @@
 With --secure DIR --role NAME it shows that role's certificate of DIR, as a service would
 (the bus of services/runtime, AdvancedPublishers); --no-certificate shows none; --trust
 CA.pem checks the router against another CA than DIR's (DIR made by another CA: the
-router's certificate is then still trusted, its own is not). It publishes the payload
---count times, lets its heartbeats go out for a second, and prints one JSON line: whether
-a session opened, and the error if not. Exit 0 either way.
+router's certificate is then still trusted, its own is not); --cert/--key show another
+certificate than the role's. It publishes the payload --count times (--plain: with plain
+puts, no publisher declared), lets its heartbeats go out for a second, and prints one JSON
+line: whether a session opened, and the error if not. Exit 0 either way.
 """
 
 from __future__ import annotations
@@ -34,6 +35,9 @@ def main() -> int:
     p.add_argument("--count", type=int, default=3)
     p.add_argument("--no-certificate", action="store_true")
     p.add_argument("--trust", default=None)
+    p.add_argument("--cert", default=None)
+    p.add_argument("--key-file", default=None)
+    p.add_argument("--plain", action="store_true")
     args = p.parse_args()
     import zenoh
 
@@ -43,6 +47,11 @@ def main() -> int:
         tls = json.loads(config.get_json("transport/link/tls"))
         config.insert_json5("transport/link/tls", json.dumps(
             {"root_ca_certificate": tls["root_ca_certificate"]}))
+    if args.cert is not None:
+        for side in ("connect", "listen"):
+            config.insert_json5(f"transport/link/tls/{side}_certificate", json.dumps(args.cert))
+            config.insert_json5(f"transport/link/tls/{side}_private_key",
+                                json.dumps(args.key_file))
     if args.trust is not None:
         config.insert_json5("transport/link/tls/root_ca_certificate", json.dumps(args.trust))
     try:
@@ -53,7 +62,10 @@ def main() -> int:
     with ZenohBus(session) as bus:
         payload = base64.b64decode(args.payload_b64)
         for _ in range(args.count):
-            bus.publish(args.key, payload)
+            if args.plain:
+                session.put(args.key, payload)
+            else:
+                bus.publish(args.key, payload)
             time.sleep(0.2)
         time.sleep(1.0)
     print(json.dumps({"opened": True}))

@@ -27,7 +27,7 @@ import zenoh
 from cryptography import x509
 from cryptography.x509.oid import NameOID
 from system_support import STARTUP_S, System, free_port, mcap_messages, start_recorder
-from taskpref.schemas.keys import CHANNELS, channel_key, rpc_key
+from taskpref.schemas.keys import CHANNELS, RPCS, channel_key, rpc_key
 from taskpref.schemas.messages import ActionObserved, AnswerGiven, DemoStarted, encode
 from taskpref.services.runtime import ZenohOptions, build_config
 from taskpref.services.runtime.roles import ALL, ROLES, Role, access_control, role_names
@@ -287,8 +287,14 @@ def test_intruders_are_refused_every_time_and_logged(request, tmp_path):
             "the dialogue publishing actions": ("dialogue", channel_key(robot, "dia", "action"),
                                                 action("dia"), []),
             "the dashboard publishing answers": ("dashboard", channel_key(robot, "ans", "answer"),
-                                                 answer, []),
+                                                 answer, ["--plain"]),
+            "a certificate of the CA naming no role": (
+                "capture", channel_key(robot, "norole", "action"), action("norole"),
+                ["--cert", str(tmp_path / "intruder.pem"),
+                 "--key-file", str(tmp_path / "intruder-key.pem")]),
         }
+        _certificate_without_role(secure, tmp_path / "intruder.pem",
+                                  tmp_path / "intruder-key.pem")
         for what, (role, key, payload, extra) in attempts.items():
             directory = other if what == "another CA's certificate" else secure
             for _ in range(TRIES):
@@ -307,7 +313,7 @@ def test_intruders_are_refused_every_time_and_logged(request, tmp_path):
         sec.wait_seen(channel_key(robot, "ok", "model"))  # the learner took it
         assert sec.session_known("ok")
 
-        for session in ("nocert", "otherca", "dia", "ans"):
+        for session in ("nocert", "otherca", "dia", "ans", "norole"):
             assert not sec.session_known(session), f"the learner has session {session}"
             assert not [k for k, _ in sec.seen if f"/{session}/" in k], (
                 f"{session}: reached the test's subscriber: "
@@ -316,7 +322,7 @@ def test_intruders_are_refused_every_time_and_logged(request, tmp_path):
         recorded = sec.recorded_keys()
         assert channel_key(robot, "ok", "action") in recorded, sorted(recorded)
         assert not [k for k in recorded if k.split("/")[2] in ("nocert", "otherca", "dia",
-                                                                 "ans")], sorted(recorded)
+                                                                 "ans", "norole")], sorted(recorded)
         log = sec.router.output()
         assert len(re.findall(r"router: refused a TLS link: peer sent no certificates", log)) \
             >= TRIES, log[-3000:]
@@ -327,8 +333,22 @@ def test_intruders_are_refused_every_time_and_logged(request, tmp_path):
                           (channel_key(robot, "ans", "answer"), "dashboard")):
             assert re.search(rf"router: refused Put \(ingress\) on {key}: not allowed for"
                              rf" role {role}", log), log[-3000:]
+        assert len(re.findall(r"router: refused every message of [0-9a-f]+: its certificate"
+                              r" names no role", log)) >= TRIES, log[-3000:]
         for service in (sec.learner, sec.recorder):  # nothing of it came to refuse
             assert not re.search(r"(learner|recorder): refused ", service.output())
+
+
+def _certificate_without_role(secure: Path, cert: Path, key: Path) -> None:
+    """A certificate the directory's CA signs for the common name "intruder"."""
+    from cryptography.hazmat.primitives import serialization
+    from taskpref.tools import secure as tool
+
+    ca_key = serialization.load_pem_private_key((secure / "ca-key.pem").read_bytes(), None)
+    ca = x509.load_pem_x509_certificate((secure / "ca.pem").read_bytes())
+    private, certificate = tool._make_leaf("intruder", ca_key, ca, 1, [])
+    tool._write_key(key, private)
+    tool._write(cert, tool._pem(certificate))
 
 
 # -- taskpref demo / up --secure -------------------------------------------------------------
@@ -375,3 +395,25 @@ def test_up_secure_refuses_what_it_cannot_use(tmp_path):
     done = _cli(tmp_path, "up", "--secure", str(secure), "--answerer", "virtual",
                 timeout_s=60.0)
     assert done.returncode == 2 and "recorder-key.pem is missing" in done.stderr, done.stderr
+
+
+def test_the_readmes_role_table_is_the_role_table():
+    readme = (Path(__file__).resolve().parent.parent / "README.md").read_text()
+    table = readme.split("| role | publishes on", 1)[1].split("\n\n", 1)[0]
+    rows = {m[1].split()[0]: [c.strip() for c in m[2].split("|")]
+            for m in re.finditer(r"^\| (\w[^|]*) \|(.*)\|$", table, flags=re.M)}
+    for name, role in ROLES.items():
+        publishes, subscribes, answers, asks = rows[name]
+        if role.publishes == CHANNELS:
+            assert publishes == "every channel", (name, publishes)
+        else:
+            assert publishes.split(", ") == list(role.publishes) or role.publishes == (), name
+        if role.subscribes == (ALL,):
+            assert subscribes == "everything", (name, subscribes)
+        else:
+            assert subscribes.split(", ") == list(role.subscribes) or not role.subscribes, name
+        assert set(re.findall(r"\w+", answers.replace("rpc/", ""))) == set(role.serves), name
+        if set(role.queries) == set(RPCS):
+            assert asks == "every rpc", (name, asks)
+        else:
+            assert set(re.findall(r"\w+", asks.replace("rpc/", ""))) == set(role.queries), name
