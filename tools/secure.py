@@ -59,7 +59,10 @@ def run(args: argparse.Namespace) -> int:
 
 def init(directory: Path, robot: str, hosts: list[str], *, days: int = 365) -> SecureDir:
     """Make the directory; ValueError (naming the option) if anything is wrong."""
-    check_name("robot", robot)
+    try:
+        check_name("robot", robot)
+    except ValueError as exc:
+        raise ValueError(f"--robot: {exc}") from None
     if not hosts:
         raise ValueError("--hosts: give the routers' host names or addresses")
     if days < 1:

@@ -301,7 +301,8 @@ def build_config(options: ZenohOptions) -> zenoh.Config:
 def _secure_config(d: SecureDir, role: str) -> zenoh.Config:
     """DIR/<role>.json5, its TLS files those in DIR now (the directory may have moved)."""
     config = _load(d.config(role))
-    config.insert_json5("transport/link/tls", json.dumps(tls_section(d, role)))
+    for key, value in tls_section(d, role).items():  # the file's other TLS settings stay
+        config.insert_json5(f"transport/link/tls/{key}", json.dumps(value))
     return config
 
 
