@@ -209,6 +209,11 @@ class Network:
     def __exit__(self, *exc) -> None:
         self.close()
 
+    def left_behind(self) -> set[str]:
+        """This network's namespaces that still exist (none once the `with` block is left).
+        Only its own: tests of other runs on the machine make and delete theirs meanwhile."""
+        return {host.netns for host in self.hosts.values()} & netns_list()
+
     def close(self) -> None:
         """Kill what still runs in the hosts (by pid), delete the namespaces; RuntimeError if
         one is left."""

@@ -34,7 +34,7 @@ from pathlib import Path
 
 import pytest
 from hosts_support import HOST_OF, HOSTS, LINKS, Deployment
-from netns import Network, netns_list, require_netns
+from netns import Network, require_netns
 from system_support import (
     Proc,
     assert_same_model,
@@ -311,7 +311,6 @@ def disturbed_session(rig: Rig, run: int, target: str, sig: signal.Signals,
 def fault_runs(netns_request, tmp_path: Path, targets: list[str], sig: signal.Signals,
                seed: str) -> None:
     rng = random.Random(seed)
-    names_before = netns_list()
     with (Network(HOSTS, LINKS) as net,
           Deployment(net, _robot(netns_request), tmp_path) as d):
         rig = Rig(d, tmp_path)
@@ -327,7 +326,7 @@ def fault_runs(netns_request, tmp_path: Path, targets: list[str], sig: signal.Si
                                again=1 if target == "dialogue" else 0)
         finally:
             rig.dump()
-    assert netns_list() <= names_before, "the test's namespaces are left behind"
+    assert not net.left_behind(), "the test's namespaces are left behind"
 
 
 # -- (a) a service killed and restarted --------------------------------------------------------
@@ -352,7 +351,6 @@ def test_a_30s_outage_between_two_hosts_mid_session(netns, request, tmp_path, li
     """A person types the demonstrations (a terminal capture); the link goes down in the
     turn of a drawn action, and the person types the rest slowly enough that the session
     goes on after the link is up again."""
-    names_before = netns_list()
     session, demo_seed = "outage", 200
     rng = random.Random(f"outage {link}")
     with (Network(HOSTS, LINKS) as net,
@@ -368,7 +366,7 @@ def test_a_30s_outage_between_two_hosts_mid_session(netns, request, tmp_path, li
             rig.stop_recorder()
         finally:
             rig.dump()
-    assert netns_list() <= names_before, "the test's namespaces are left behind"
+    assert not net.left_behind(), "the test's namespaces are left behind"
 
 
 def outage(rig: Rig, link, capture: Proc, session: str, demo_seed: int,

@@ -12,7 +12,7 @@ import random
 
 import pytest
 from hosts_support import HOSTS, LINKS, Deployment
-from netns import Network, netns_list
+from netns import Network
 from test_faults import DEMOS, Rig, _robot, outage
 
 pytestmark = pytest.mark.slow
@@ -34,7 +34,6 @@ def _secure_routers(d: Deployment) -> None:
 
 
 def test_a_session_over_mutual_tls(netns, request, tmp_path):
-    names_before = netns_list()
     session, demo_seed = "tls", 300
     with (Network(HOSTS, LINKS) as net,
           Deployment(net, _robot(request), tmp_path, secure=True) as d):
@@ -52,12 +51,11 @@ def test_a_session_over_mutual_tls(netns, request, tmp_path):
             rig.asked_once(session, what, again=0)
         finally:
             rig.dump()
-    assert netns_list() <= names_before, "the test's namespaces are left behind"
+    assert not net.left_behind(), "the test's namespaces are left behind"
 
 
 def test_a_30s_outage_over_mutual_tls(netns, request, tmp_path):
     """As test_faults' outage, robot <-> server, every link and client over mutual TLS."""
-    names_before = netns_list()
     session, demo_seed = "outage", 200
     link = ("robot", "server")
     with (Network(HOSTS, LINKS) as net,
@@ -75,4 +73,4 @@ def test_a_30s_outage_over_mutual_tls(netns, request, tmp_path):
             rig.stop_recorder()
         finally:
             rig.dump()
-    assert netns_list() <= names_before, "the test's namespaces are left behind"
+    assert not net.left_behind(), "the test's namespaces are left behind"

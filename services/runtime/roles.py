@@ -24,7 +24,7 @@ can read is what it may subscribe to or query.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 from taskpref.schemas.keys import CHANNELS, ROOT, RPCS, check_name
 
@@ -49,7 +49,6 @@ class Role:
     serves: tuple[str, ...] = ()
     queries: tuple[str, ...] = ()
     tokens: tuple[str, ...] = ()  # liveliness token names besides the role's own
-    own_token: bool = field(default=True)
 
     def __post_init__(self):
         for what, names, known in (("publishes", self.publishes, CHANNELS),
@@ -69,7 +68,7 @@ class Role:
         return Role(union(self.publishes, other.publishes),
                     union(self.subscribes, other.subscribes),
                     union(self.serves, other.serves), union(self.queries, other.queries),
-                    union(self.tokens, other.tokens), self.own_token or other.own_token)
+                    union(self.tokens, other.tokens))
 
 
 # Read off the services: services/*/service.py and main.py (what each publishes, subscribes
@@ -130,7 +129,7 @@ def _grants(base: str, name: str, role: Role) -> list[dict]:
             keys += [key, f"{key}/@adv/**"]
         return keys
 
-    tokens = [*([name] if role.own_token else []), *role.tokens]
+    tokens = [name, *role.tokens]
     return [
         _rule("publish", "ingress", _PUBLISH, channel_keys(role.publishes)),
         _rule("subscribe", "ingress", _SUBSCRIBE, channel_keys(role.subscribes)),
