@@ -1,6 +1,6 @@
 # Two entry points on a fresh machine: `make demo` (the main job) and `make test`.
 # Both create ./.venv and install the project into it first (once; again when
-# pyproject.toml changes).
+# pyproject.toml or constraints.txt changes), at the versions of constraints.txt.
 
 PYTHON ?= python3
 VENV := .venv
@@ -13,10 +13,10 @@ STAMP := $(VENV)/.installed
 # The independent MCAP reader of tests/test_mcap_independent.py (Node.js packages, locked).
 JS_DEPS := tests/mcap_js/node_modules/.package-lock.json
 
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
-	$(BIN)/pip install --quiet -e '.[test]'
+	$(BIN)/pip install --quiet -c constraints.txt -e '.[test]'
 	touch $(STAMP)
 
 demo: $(STAMP)

@@ -50,6 +50,7 @@ from taskpref.services.learner.core import (
     word_question,
 )
 from taskpref.services.learner.core.experiment import ground_truth, run_session
+from taskpref.services.learner.core.selection import TIE
 from taskpref.services.learner.explain import explain_lines, observed_counts
 from taskpref.services.learner.service import (
     OUTPUT_CHANNELS,
@@ -228,8 +229,10 @@ def test_each_action_gives_the_model_then_exactly_one_question_or_none(strategy)
             assert out[0].questions_asked == len(asked_ids)
             assert (q.tau is not None) == (strategy == "T")
             assert (len(q.pool) > 0) == (strategy != "R")
-            if q.pool:
-                assert q.score == min(s.score for s in q.pool)
+            if q.pool:  # the lowest score, or one tied with it (symmetric questions)
+                low = min(s.score for s in q.pool)
+                assert q.score in {s.score for s in q.pool}
+                assert low <= q.score <= low + TIE * max(1.0, abs(low))
     assert asked_ids == [f"q{n}" for n in range(1, len(asked_ids) + 1)]
     if strategy in ("A", "R"):
         assert len(asked_ids) == len(demo) - 1  # everything but the end action
