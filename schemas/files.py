@@ -124,6 +124,7 @@ import msgspec
 import msgspec.toml
 import numpy as np
 from msgspec import Meta, Struct
+from taskpref.schemas.shipped import DEPLOY_DIR
 from taskpref.services.learner.core.memberships import (
     DEFAULT_ADVERBS,
     Falling,
@@ -160,8 +161,6 @@ __all__ = [
     "UserFile",
     "RecordedUserFile",
 ]
-
-DEPLOY_DIR = Path(__file__).resolve().parent.parent / "deploy"
 
 StrPath = str | PathLike[str]
 
@@ -349,13 +348,21 @@ class RecordedUserFile(_Spec):
 
 
 def load_task(path: StrPath) -> Task:
-    """Read, validate and convert a task file; FileFormatError on any problem in it."""
-    return parse_task(Path(path).read_bytes(), path=path)
+    """Read, validate and convert a task file; FileFormatError on any problem in it (a file
+    that cannot be read included)."""
+    return parse_task(_read(path), path=path)
 
 
 def load_user(path: StrPath, task: Task) -> User:
     """Read, validate and convert a virtual-user file for `task`."""
-    return parse_user(Path(path).read_bytes(), task, path=path)
+    return parse_user(_read(path), task, path=path)
+
+
+def _read(path: StrPath) -> bytes:
+    try:
+        return Path(path).read_bytes()
+    except OSError as exc:
+        raise FileFormatError(path, "$", f"cannot read: {exc.strerror or exc}") from None
 
 
 def load_users(paths: Iterable[StrPath], task: Task) -> list[User]:

@@ -1,4 +1,5 @@
-"""Packaging: every subpackage is listed in pyproject.toml, and the command runs."""
+"""Packaging: every subpackage is listed in pyproject.toml (deploy/ is the data package), and
+the command runs."""
 
 import importlib
 import subprocess
@@ -8,7 +9,7 @@ from importlib import metadata
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-TOP_LEVEL = ("services", "schemas", "tools")
+TOP_LEVEL = ("services", "schemas", "tools", "deploy")
 
 
 def pyproject():

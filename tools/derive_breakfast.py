@@ -24,6 +24,8 @@ import xml.etree.ElementTree as ET
 from collections import defaultdict
 from pathlib import Path
 
+from taskpref.schemas.shipped import DEPLOY_DIR
+
 ACTIVITIES = ("sandwich", "coffee", "tea", "cereals", "milk")
 FOLDER = "demo_breakfast/segmentation"
 REPOSITORY = "https://github.com/hildekuehne/HTK_actionRecognition"
@@ -32,7 +34,7 @@ CITATION = (
     "H. Kuehne, A. Arslan and T. Serre. The Language of Actions: Recovering the Syntax and "
     "Semantics of Goal-Directed Human Activities. CVPR 2014."
 )
-DEFAULT_OUT = Path(__file__).resolve().parent.parent / "deploy" / "datasets" / "breakfast"
+DEFAULT_OUT = DEPLOY_DIR / "datasets" / "breakfast"
 LICENCE = (
     "The segmentation files are distributed in the repository above, whose README states it "
     "is free for personal or academic use under the GNU GPL (COPYING.txt: GPL v2); the "

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from importlib.resources import files
 from pathlib import Path
 
 import msgspec
@@ -18,7 +19,7 @@ from taskpref.schemas.keys import MESSAGES_BY_CHANNEL
 from taskpref.schemas.messages import ALL_MESSAGES, Message
 from taskpref.tools.output import write_atomically
 
-SCHEMA_DIR = Path(__file__).resolve().parent.parent / "schemas" / "json"
+SCHEMA_DIR = Path(str(files("taskpref.schemas") / "json"))
 DRAFT = "https://json-schema.org/draft/2020-12/schema"
 
 

@@ -31,6 +31,7 @@ from pathlib import Path
 import msgspec
 from taskpref.schemas import keys
 from taskpref.schemas.messages import encode
+from taskpref.schemas.shipped import user_file
 
 from .output import write_json
 from .progress import TerminalBar
@@ -69,8 +70,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help="with --relearn: write the comparison as JSON")
     g.add_argument("--rrd", type=Path, default=None, metavar="OUT.rrd",
                    help="write the dashboard's Rerun recording of the file")
-    g.add_argument("--user", type=Path, default=None,
-                   help="with --rrd: the virtual user file, for the KL divergence to it")
+    g.add_argument("--user", type=user_file, default=None,
+                   help="with --rrd: the virtual user file (or shipped name), for the KL"
+                        " divergence to it")
     g.add_argument("--seed", type=int, default=None,
                    help="with --user: the virtual user's seed (default: the recorded"
                    " learner's, as `taskpref demo` uses one seed for both)")

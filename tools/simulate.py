@@ -39,6 +39,7 @@ from taskpref.schemas.files import (
     load_task,
     load_users,
 )
+from taskpref.schemas.shipped import task_file, user_file
 from taskpref.services.learner.core import (
     ExperimentConfig,
     ExperimentResult,
@@ -95,10 +96,10 @@ STYLE = {
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     a = parser.add_argument
-    a("--task", metavar="PATH", default=None,
-      help=f"task file (default: the shipped sandwich task, {default_task_path()})")
-    a("--users", metavar="PATH", nargs="+", default=None,
-      help="virtual-user files (default: the shipped users in "
+    a("--task", metavar="PATH", type=task_file, default=None,
+      help=f"task file or shipped task name (default: sandwich, {default_task_path()})")
+    a("--users", metavar="PATH", type=user_file, nargs="+", default=None,
+      help="virtual-user files or shipped user names (default: the shipped users in "
            f"{default_task_path().parent.parent / 'users'})")
     a("--learners", metavar="P,A,R,T", default=",".join(LEARNERS),
       help="comma-separated learners: P passive, A active, R random, T threshold "

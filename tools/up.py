@@ -31,6 +31,15 @@ from pathlib import Path
 
 from taskpref.schemas import keys
 from taskpref.schemas.files import default_task_path, default_user_paths, load_task, load_user
+from taskpref.schemas.shipped import (
+    TASKS,
+    USERS,
+    ZENOH_CONFIGS,
+    missing,
+    task_file,
+    user_file,
+    zenoh_config_file,
+)
 from taskpref.services.bootstrap import configure_logging
 from taskpref.services.bus import Bus
 from taskpref.services.defaults import DEFAULT_ENDPOINT
@@ -51,9 +60,9 @@ def add_arguments(parser: argparse.ArgumentParser, *, demo: bool = False) -> Non
                         " to other hosts)"
                         + ("; if the default's port is taken, a free port, said at start"
                            if demo else "; a taken port is an error"))
-    g.add_argument("--zenoh-config", type=Path, default=None, metavar="FILE.json5",
-                   help="a Zenoh configuration file for the router and every service"
-                        " (deploy/zenoh/); --endpoint still applies on top")
+    g.add_argument("--zenoh-config", type=zenoh_config_file, default=None, metavar="FILE.json5",
+                   help="a Zenoh configuration file (or a shipped one by name, deploy/zenoh/)"
+                        " for the router and every service; --endpoint still applies on top")
     g.add_argument("--no-router", action="store_true",
                    help="use a router already running at --endpoint")
     g.add_argument("--record", type=Path, default=None, metavar="FILE.mcap",
@@ -62,7 +71,8 @@ def add_arguments(parser: argparse.ArgumentParser, *, demo: bool = False) -> Non
     g.add_argument("--startup-timeout", type=float, default=30.0,
                    help="seconds to wait for each service's liveliness token (default 30)")
     g = parser.add_argument_group("learner")
-    g.add_argument("--task", type=Path, default=default_task_path(), help="task file")
+    g.add_argument("--task", type=task_file, default=default_task_path(),
+                   help="task file or shipped task name (default sandwich)")
     g.add_argument("--strategy", choices=("P", "A", "R", "T"), default="T",
                    help="learner strategy (default T)")
     g.add_argument("--engine", choices=("exact", "montecarlo"), default="exact")
@@ -81,8 +91,9 @@ def add_arguments(parser: argparse.ArgumentParser, *, demo: bool = False) -> Non
     g.add_argument("--answerer", choices=("virtual", "terminal"),
                    default="virtual" if demo else "terminal",
                    help="who answers the questions")
-    g.add_argument("--user", type=Path, default=_default_user(),
-                   help="virtual user file (the virtual teacher's ground truth"
+    g.add_argument("--user", type=user_file, default=_default_user(),
+                   help="virtual user file or shipped user name, default classic (the virtual"
+                        " teacher's ground truth"
                         + (" and the demonstrations" if demo else "") + ")")
     g.add_argument("--speech", action="store_true", help="speak through espeak-ng if present")
     g.add_argument("--voice", default=None, help="espeak-ng voice (default the dialogue's, en)")
@@ -118,8 +129,7 @@ def add_arguments(parser: argparse.ArgumentParser, *, demo: bool = False) -> Non
 
 
 def _default_user() -> Path:
-    users = default_user_paths()
-    return users[0] if users else Path("deploy/users/classic.toml")
+    return default_user_paths()[0]
 
 
 def _validate(args: argparse.Namespace, *, demo: bool = False) -> None:
@@ -138,7 +148,8 @@ def _validate(args: argparse.Namespace, *, demo: bool = False) -> None:
     for option in ("task", "user", "zenoh_config"):
         path = getattr(args, option)
         if path is not None and not path.is_file():
-            raise ValueError(f"--{option.replace('_', '-')} {path}: no such file")
+            kind = {"task": TASKS, "user": USERS, "zenoh_config": ZENOH_CONFIGS}[option]
+            raise ValueError(f"--{option.replace('_', '-')} {missing(kind, path)}")
     task = load_task(args.task)
     if _uses_user(args, demo):
         load_user(args.user, task)

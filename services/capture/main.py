@@ -1,7 +1,7 @@
 """Publish one session's demonstrations, action by action, at the pace of the learner's turns.
 
     taskpref capture --robot r1 --session s1              # 3 demonstrations of user "classic"
-    taskpref capture --session s2 --user deploy/users/deli.toml --seed 4 --demos 10
+    taskpref capture --session s2 --user deli --seed 4 --demos 10
     taskpref capture --session s3 --source terminal       # a person types the actions
 
 Starts once the learner and the dialogue are up (--wait-for), continues the session where
@@ -17,10 +17,10 @@ import sys
 import threading
 import time
 from collections.abc import Callable
-from pathlib import Path
 
 from taskpref.schemas.files import default_task_path, default_user_paths, load_task, load_user
 from taskpref.schemas.keys import alive_key
+from taskpref.schemas.shipped import task_file, user_file
 from taskpref.services.bootstrap import configure_logging
 from taskpref.services.bus import Bus
 from taskpref.services.terminal import LineReader
@@ -42,11 +42,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     users = default_user_paths()
     g = parser.add_argument_group("capture")
     g.add_argument("--session", default="s1", help="session name (one key chunk)")
-    g.add_argument("--task", type=Path, default=default_task_path(), help="task file")
+    g.add_argument("--task", type=task_file, default=default_task_path(),
+                   help="task file or shipped task name (default sandwich)")
     g.add_argument("--source", choices=SOURCES, default="virtual",
                    help="who demonstrates: a virtual user or a person at this terminal")
-    g.add_argument("--user", type=Path, default=users[0] if users else None,
-                   help="virtual user file")
+    g.add_argument("--user", type=user_file, default=users[0] if users else None,
+                   help="virtual user file or shipped user name (default classic)")
     g.add_argument("--seed", type=int, default=0, help="seed of the virtual user's draws")
     g.add_argument("--demos", type=int, default=3, help="demonstrations in the session")
     g.add_argument("--no-wait", dest="wait_for_learner", action="store_false",

@@ -4,7 +4,7 @@
     taskpref dashboard --viewer spawn                   # a native viewer on this desktop
     taskpref dashboard --viewer serve-web               # http://127.0.0.1:9090 (--bind to open)
     taskpref dashboard --viewer connect --url rerun+http://laptop:9876/proxy
-    taskpref dashboard --user deploy/users/classic.toml --seed 0   # plus KL to that user
+    taskpref dashboard --user classic --seed 0   # plus KL to that user
     taskpref dashboard --chain-threshold 0.2            # a fixed threshold for the chain
 
 Each session is one Rerun recording, laid out by the dashboard's blueprint. A viewer that
@@ -20,6 +20,7 @@ from pathlib import Path
 
 from taskpref.schemas.files import default_task_path, load_task, load_user
 from taskpref.schemas.keys import alive_key
+from taskpref.schemas.shipped import task_file, user_file
 from taskpref.services.bootstrap import configure_logging
 from taskpref.services.defaults import DASHBOARDS_DIR
 from taskpref.services.worker import run_service
@@ -63,14 +64,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help=f"serve-web's and spawn's gRPC port (default {DEFAULT_GRPC_PORT})")
     g.add_argument("--web-port", type=int, default=DEFAULT_WEB_PORT,
                    help=f"serve-web's HTTP port (default {DEFAULT_WEB_PORT})")
-    g.add_argument("--user", type=Path, default=None,
+    g.add_argument("--user", type=user_file, default=None,
                    help="the virtual user behind the sessions: adds KL(truth || model)")
     g.add_argument("--seed", type=int, default=0,
                    help="seed of that user's ground truth (the dialogue's --seed)")
     g.add_argument("--truth-demos", type=int, default=200,
                    help="demonstrations behind the ground truth (the dialogue's, 200)")
-    g.add_argument("--task", type=Path, default=default_task_path(),
-                   help="task file, when a session does not publish its own")
+    g.add_argument("--task", type=task_file, default=default_task_path(),
+                   help="task file or shipped name, when a session does not publish its own")
     g.add_argument("--chain-edges", type=int, default=2, metavar="N",
                    help="the Markov chain draws the N likeliest next actions of each row"
                         " (default 2; only those above the row's floor)")

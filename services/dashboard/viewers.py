@@ -23,6 +23,7 @@ import subprocess
 import sys
 import tempfile
 from dataclasses import dataclass
+from importlib.resources import files
 from pathlib import Path
 from urllib.parse import quote, urlsplit
 
@@ -197,12 +198,10 @@ def rerun_program() -> str:
     `rerun` on PATH. The binary itself, not the `rerun` script that runs it as a child: a
     process stopped by its pid must be the one that listens."""
     try:
-        import rerun_cli
-
-        binary = Path(rerun_cli.__file__).with_name("rerun")
-        if binary.is_file():
+        binary = files("rerun_cli") / "rerun"
+        if isinstance(binary, Path) and binary.is_file():
             return str(binary)
-    except ImportError:
+    except ModuleNotFoundError:
         pass
     found = shutil.which("rerun")
     if found is None:

@@ -14,10 +14,10 @@ import argparse
 import logging
 import sys
 import threading
-from pathlib import Path
 
 from taskpref.schemas.files import default_task_path, default_user_paths, load_task, load_user
 from taskpref.schemas.keys import alive_key, rpc_key
+from taskpref.schemas.shipped import task_file, user_file
 from taskpref.services.bootstrap import configure_logging
 from taskpref.services.bus import Bus
 from taskpref.services.learner.core.experiment import TeacherConfig
@@ -38,11 +38,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_zenoh_arguments(parser)
     users = default_user_paths()
     g = parser.add_argument_group("dialogue")
-    g.add_argument("--task", type=Path, default=default_task_path(), help="task file")
+    g.add_argument("--task", type=task_file, default=default_task_path(),
+                   help="task file or shipped task name (default sandwich)")
     g.add_argument("--answerer", choices=ANSWERERS, default="virtual",
                    help="who answers: a virtual teacher or a person at this terminal")
-    g.add_argument("--user", type=Path, default=users[0] if users else None,
-                   help="virtual user file behind the virtual teacher's ground truth")
+    g.add_argument("--user", type=user_file, default=users[0] if users else None,
+                   help="virtual user file or shipped name (default classic): the virtual"
+                        " teacher's ground truth")
     g.add_argument("--seed", type=int, default=0, help="seed of the ground truth and teacher")
     g.add_argument("--teacher", choices=("expert", "noisy"), default="expert",
                    help="expert: the paper's deterministic answers; noisy: drawn with M")

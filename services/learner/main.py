@@ -20,6 +20,7 @@ from pathlib import Path
 
 from taskpref.schemas import keys
 from taskpref.schemas.files import default_task_path, load_task
+from taskpref.schemas.shipped import task_file
 from taskpref.services.bootstrap import configure_logging
 from taskpref.services.bus import Bus
 from taskpref.services.defaults import SNAPSHOT_DIR
@@ -48,8 +49,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def add_learner_arguments(parser: argparse.ArgumentParser) -> None:
     defaults = LearnerConfig()
     group = parser.add_argument_group("learner")
-    group.add_argument("--task", type=Path, default=default_task_path(),
-                       help="task file (default: the shipped sandwich task)")
+    group.add_argument("--task", type=task_file, default=default_task_path(),
+                       help="task file or shipped task name (default: sandwich)")
     group.add_argument("--strategy", choices=("P", "A", "R", "T"), default=defaults.strategy,
                        help="P passive, A always asks, R random question, T asks when the best"
                        f" score is <= tau (default {defaults.strategy})")

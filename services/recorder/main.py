@@ -23,6 +23,7 @@ from pathlib import Path
 
 from taskpref.schemas import keys
 from taskpref.schemas.files import default_task_path, load_task
+from taskpref.schemas.shipped import task_file
 from taskpref.services.bootstrap import configure_logging
 from taskpref.services.bus import Bus
 from taskpref.services.defaults import RECORDINGS_DIR
@@ -64,8 +65,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--out", type=Path, default=None, metavar="FILE.mcap",
                    help=f"the recording (default {DEFAULT_DIR}/<robot>-<date>-<time>.mcap);"
                    " an existing file is kept, and the recording goes to FILE-2.mcap, -3, ...")
-    g.add_argument("--task", type=Path, default=default_task_path(),
-                   help="task file, for the recording's metadata (default: the sandwich task)")
+    g.add_argument("--task", type=task_file, default=default_task_path(),
+                   help="task file or shipped name, for the recording's metadata"
+                        " (default: sandwich)")
     g.add_argument("--flush", type=float, default=DEFAULT_FLUSH_S, metavar="SECONDS",
                    help=f"end the current chunk and flush at least this often"
                    f" (default {DEFAULT_FLUSH_S:g})")

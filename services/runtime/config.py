@@ -2,7 +2,8 @@
 
 Every service takes the same flags:
 
-    --zenoh-config FILE.json5   a Zenoh configuration file (deploy/zenoh/*.json5)
+    --zenoh-config FILE.json5   a Zenoh configuration file, or a shipped one by name
+                                (deploy/zenoh/<name>.json5)
     --mode client|peer|router   the session mode (a service: client; `taskpref router`: router)
     --connect ENDPOINT          an endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)
     --listen ENDPOINT           an endpoint to listen on (repeatable)
@@ -34,6 +35,7 @@ from typing import Literal, get_args
 
 import zenoh
 from taskpref.schemas.keys import check_name
+from taskpref.schemas.shipped import zenoh_config_file
 from taskpref.services.boundary import DEFAULT_MAX_PAYLOAD, PayloadLimit
 from taskpref.services.defaults import DEFAULT_ROBOT
 
@@ -149,8 +151,9 @@ def add_zenoh_arguments(
         raise ValueError(f"default_mode {default_mode!r}: must be one of {', '.join(MODES)}")
     group = parser.add_argument_group("zenoh")
     group.add_argument(
-        "--zenoh-config", metavar="FILE.json5", type=Path, default=None,
-        help="a Zenoh configuration file (see deploy/zenoh/); the flags below override it",
+        "--zenoh-config", metavar="FILE.json5", type=zenoh_config_file, default=None,
+        help="a Zenoh configuration file, or a shipped one by name (e.g. client, router:"
+             " deploy/zenoh/); the flags below override it",
     )
     group.add_argument(
         "--mode", choices=MODES, default=None,

@@ -7,7 +7,7 @@ taskpref/<robot>/alive/router, logs one line with its endpoints and zenoh id, an
 SIGINT or SIGTERM, then closes its session and exits 0.
 
     taskpref router
-    taskpref router --zenoh-config deploy/zenoh/router.json5
+    taskpref router --zenoh-config router   # deploy/zenoh/router.json5
     python -m taskpref.services.runtime.router --listen tcp/127.0.0.1:7448
 """
 
