@@ -44,6 +44,7 @@ from taskpref.services.capture.service import CaptureConfig, CaptureService
 from taskpref.services.dashboard.service import Dashboard, DashboardService
 from taskpref.services.dialogue.answerers import VirtualTeacher
 from taskpref.services.dialogue.service import DialogueConfig, DialogueService
+from taskpref.services.dialogue.speech import SpeechConfig
 from taskpref.services.learner.service import LearnerConfig, LearnerService
 from taskpref.services.recorder.service import RecorderService, RecordingMetadata
 from taskpref.services.worker import Inbox, run_service
@@ -278,7 +279,7 @@ def test_the_learner_reports_each_hostile_payload_once_and_goes_on(task):
 
 def test_the_dialogue_reports_each_hostile_payload_once_and_goes_on(task, user):
     bus = MemoryBus()
-    config = DialogueConfig(robot=ROBOT, task=task, user=user, speech=False)
+    config = DialogueConfig(robot=ROBOT, task=task, user=user, speech=SpeechConfig("none"))
     dialogue = DialogueService(config, bus, VirtualTeacher(task, user, 0), _Silent())
     inbox = _attach(bus, dialogue, dialogue.subscriptions())
     sent = _flood(bus, inbox, dialogue, _channels(dialogue.subscriptions()))
@@ -308,7 +309,7 @@ def test_the_dashboard_takes_hostile_payloads_without_failing():
 
 
 class _Silent:
-    def say(self, text: str) -> bool:
+    def say(self, text: str, name: str) -> bool:
         return False
 
     def close(self) -> None:

@@ -46,6 +46,7 @@ from taskpref.services.dashboard.viewers import (
 )
 from taskpref.services.dialogue.answerers import VirtualTeacher
 from taskpref.services.dialogue.service import DialogueConfig, DialogueService
+from taskpref.services.dialogue.speech import SpeechConfig
 from taskpref.services.learner.service import LearnerConfig, LearnerService
 from taskpref.services.worker import Inbox
 
@@ -57,7 +58,7 @@ USER = load_user(USER_FILE, TASK)
 
 
 class Silent:
-    def say(self, text: str) -> bool:
+    def say(self, text: str, name: str) -> bool:
         return False
 
 
@@ -83,7 +84,7 @@ def session(tmp_path_factory):
     learner = LearnerService(bus, TASK, LearnerConfig(robot=ROBOT, strategy="A"))
     capture = CaptureService(CaptureConfig(robot=ROBOT, session=SESSION, task=TASK, user=USER,
                                            demonstrations=2, seed=0), bus, clock=lambda: 0.0)
-    dialogue_config = DialogueConfig(robot=ROBOT, task=TASK, user=USER, speech=False)
+    dialogue_config = DialogueConfig(robot=ROBOT, task=TASK, user=USER, speech=SpeechConfig("none"))
     dialogue = DialogueService(dialogue_config, bus, VirtualTeacher(TASK, USER, 0), Silent())
     with Viewer(ViewerOptions(mode="save", out=out)) as viewer:
         dashboard = DashboardService(ROBOT, Dashboard(viewer.recording, TruthSource(USER_FILE)))

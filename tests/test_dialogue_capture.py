@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import io
 import threading
+from pathlib import Path
 
 import msgspec
 import numpy as np
@@ -107,9 +108,11 @@ def teacher(task, user):
 class RecordingSpeaker:
     def __init__(self):
         self.said: list[str] = []
+        self.names: list[str] = []
 
-    def say(self, text: str) -> bool:
+    def say(self, text: str, name: str) -> bool:
         self.said.append(text)
+        self.names.append(name)
         return False
 
     def close(self) -> None:
@@ -479,48 +482,55 @@ def _forbid_spawning(monkeypatch):
         raise AssertionError("spawned")
     monkeypatch.setattr(speech.subprocess, "run", boom)
     monkeypatch.setattr(speech.subprocess, "Popen", boom)
-    monkeypatch.setattr(speech.threading, "Thread", boom)
 
 
 def test_speech_off_spawns_nothing(task, user, monkeypatch):
     _forbid_spawning(monkeypatch)
-    monkeypatch.setattr(speech.shutil, "which", lambda name: "/usr/bin/espeak-ng")
-    with speech.make_speaker(enabled=False) as speaker:
+    with speech.make_speaker(speech.SpeechConfig("none")) as speaker:
         assert isinstance(speaker, speech.SilentSpeaker)
         bus = MemoryBus()
-        dialogue, inbox = dialogue_for(task, user, bus, speaker=speaker, speech=False)
+        dialogue, inbox = dialogue_for(task, user, bus, speaker=speaker,
+                                       speech=speech.SpeechConfig("none"))
         publish(bus, KEYS.question, asked_message(task, a_question(task), "q1"))
         inbox.drain(dialogue)
     assert [u.spoken for u in decoded(bus, "speech")] == [False]
 
 
-def test_speech_without_espeak_is_text(monkeypatch):
+def test_speech_as_text_prints_the_line(monkeypatch):
     _forbid_spawning(monkeypatch)
-    monkeypatch.setattr(speech.shutil, "which", lambda name: None)
     out = io.StringIO()
-    with speech.make_speaker(enabled=True, out=out) as speaker:
+    with speech.make_speaker(speech.SpeechConfig("text"), out=out) as speaker:
         assert isinstance(speaker, speech.TextSpeaker)
-        assert speaker.say("Okay!") is False
+        assert speaker.say("Okay!", "s-0001-info") is False
     assert out.getvalue() == "robot: Okay!\n"
 
 
-def test_speech_with_espeak_runs_it_off_the_caller_thread(monkeypatch):
-    calls, done = [], threading.Event()
+@pytest.mark.parametrize("options, words", [
+    ({"engine": "loud"}, "--speech loud: must be one of espeak, text, none"),
+    ({"voice": " "}, "--voice must not be empty"),
+    ({"rate": 79}, "--rate 79: must be 80..450 words per minute"),
+    ({"pitch": 100}, "--pitch 100: must be 0..99"),
+    ({"engine": "none", "out_dir": Path("wav")}, "--speech-out wav: needs --speech espeak"),
+])
+def test_speech_options_out_of_range_are_refused(options, words):
+    with pytest.raises(ValueError) as refused:
+        speech.SpeechConfig(**options)
+    assert str(refused.value) == words
 
-    def fake_run(command, **kwargs):
-        calls.append((command, threading.current_thread().name, kwargs["timeout"]))
-        done.set()
-        return speech.subprocess.CompletedProcess(command, 0, "", "")
 
-    monkeypatch.setattr(speech.shutil, "which", lambda name: "/opt/bin/espeak-ng")
-    monkeypatch.setattr(speech.subprocess, "run", fake_run)
-    with speech.make_speaker(enabled=True, voice="en-us") as speaker:
-        assert isinstance(speaker, speech.EspeakSpeaker)
-        assert speaker.say("I knew it!") is True
-        assert done.wait(2.0)
-    [(command, thread, timeout)] = calls
-    assert command == ["/opt/bin/espeak-ng", "-v", "en-us", "--", "I knew it!"]
-    assert thread != threading.current_thread().name and timeout > 0
+def test_without_espeak_speech_espeak_is_refused_at_start(monkeypatch):
+    monkeypatch.setattr(speech.shutil, "which", lambda name: None)
+    with pytest.raises(ValueError, match="--speech espeak: espeak-ng is not installed"):
+        speech.check_speech(speech.SpeechConfig("espeak"))
+
+
+def test_each_line_gets_a_name_of_its_session_and_role(task, user):
+    bus = MemoryBus()
+    speaker = RecordingSpeaker()
+    dialogue, inbox = dialogue_for(task, user, bus, speaker=speaker)
+    publish(bus, KEYS.question, asked_message(task, a_question(task), "q1"))
+    inbox.drain(dialogue)
+    assert speaker.names == [f"{SESSION}-0001-question"]
 
 
 # -- capture ----------------------------------------------------------------------------------
@@ -792,8 +802,8 @@ def test_mains_build_their_configs_from_arguments(task, user):
 
     args = argparse.Namespace(
         task=default_task_path(), answerer="virtual", user=default_user_paths()[0], seed=4,
-        teacher="noisy", slip_rate=0.1, dont_know_rate=0.0, truth_demos=50, speech=False,
-        voice="en",
+        teacher="noisy", slip_rate=0.1, dont_know_rate=0.0, truth_demos=50, speech="none",
+        voice="en", rate=175, pitch=50, speech_out=None, audio_player=None,
     )
     config = dialogue_main.config_from_args(args, ROBOT)
     assert (config.user.name, config.teacher.kind, config.truth_demonstrations) == (

@@ -43,6 +43,7 @@ from taskpref.schemas.shipped import (
 from taskpref.services.bootstrap import configure_logging
 from taskpref.services.bus import Bus
 from taskpref.services.defaults import DEFAULT_ENDPOINT
+from taskpref.services.dialogue.speech import add_speech_arguments, speech_from_args
 
 from .supervisor import Child, Supervisor, free_endpoint
 
@@ -95,8 +96,7 @@ def add_arguments(parser: argparse.ArgumentParser, *, demo: bool = False) -> Non
                    help="virtual user file or shipped user name, default classic (the virtual"
                         " teacher's ground truth"
                         + (" and the demonstrations" if demo else "") + ")")
-    g.add_argument("--speech", action="store_true", help="speak through espeak-ng if present")
-    g.add_argument("--voice", default=None, help="espeak-ng voice (default the dialogue's, en)")
+    add_speech_arguments(parser, default="none", bare="espeak")
     g = parser.add_argument_group("dashboard")
     g.add_argument("--dashboard", choices=DASHBOARD_MODES, default="save",
                    help="the Rerun dashboard: save (default: out/dashboards/<session>.rrd),"
@@ -155,8 +155,7 @@ def _validate(args: argparse.Namespace, *, demo: bool = False) -> None:
         load_user(args.user, task)
     if args.startup_timeout <= 0:
         raise ValueError(f"--startup-timeout {args.startup_timeout}: must be positive")
-    if args.voice is not None and not args.voice.strip():
-        raise ValueError("--voice must not be empty")
+    speech_from_args(args)  # espeak-ng, the voice, rate and pitch, the WAV folder
     if not demo and args.session is not None and args.source == "terminal" and (
             args.answerer == "terminal"):
         raise ValueError("--session with --source terminal and --answerer terminal: both"
@@ -359,10 +358,13 @@ def _start_services(sup: Supervisor, bus, args: argparse.Namespace) -> None:
     learner_child = sup.start("learner", learner)
     dialogue = ["dialogue", *connect, "--task", str(args.task), "--answerer", args.answerer,
                 "--user", str(args.user), "--seed", str(args.seed)]
-    if args.voice is not None:
-        dialogue += ["--voice", args.voice]
-    dialogue_child = sup.start("dialogue", dialogue + ([] if args.speech else ["--no-speech"]),
-                               interactive=args.answerer == "terminal")
+    dialogue += ["--speech", args.speech, "--voice", args.voice, "--rate", str(args.rate),
+                 "--pitch", str(args.pitch)]
+    if args.speech_out is not None:
+        dialogue += ["--speech-out", str(args.speech_out)]
+    if args.audio_player is not None:
+        dialogue += ["--audio-player", args.audio_player]
+    dialogue_child = sup.start("dialogue", dialogue, interactive=args.answerer == "terminal")
     _wait_alive(bus, args, ["learner", "dialogue"], [learner_child, dialogue_child])
     if dashboard is not None:
         _wait_for_dashboard(bus, dashboard, args)

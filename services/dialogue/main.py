@@ -2,7 +2,8 @@
 
     taskpref dialogue --robot r1                          # virtual expert, user "classic", seed 0
     taskpref dialogue --teacher noisy --slip-rate 0.1 --dont-know-rate 0.05 --seed 3
-    taskpref dialogue --answerer terminal --no-speech     # a person types the answers
+    taskpref dialogue --answerer terminal --speech none   # a person types the answers
+    taskpref dialogue --voice en-us --rate 150 --pitch 40 --speech-out wav/   # WAV files too
 
 Answers every session of the robot. The virtual teacher's ground truth is the one the
 simulation builds for the same user and seed (give capture the same --user and --seed).
@@ -25,7 +26,7 @@ from taskpref.services.worker import Inbox, run_service
 
 from .answerers import LineReader, TerminalAnswerer, VirtualTeacher
 from .service import ANSWERERS, SERVICE, DialogueConfig, DialogueService
-from .speech import make_speaker
+from .speech import add_speech_arguments, make_speaker, speech_from_args
 
 __all__ = ["add_arguments", "run", "config_from_args", "make_answerer", "serve"]
 
@@ -53,9 +54,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help="noisy teacher's \"I don't know\" rate")
     g.add_argument("--truth-demos", type=int, default=200,
                    help="demonstrations behind the ground truth (SPEC 7: 200)")
-    g.add_argument("--voice", default="en", help="espeak-ng voice")
-    g.add_argument("--no-speech", dest="speech", action="store_false",
-                   help="do not speak (utterances are still published)")
+    add_speech_arguments(parser)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -68,7 +67,7 @@ def run(args: argparse.Namespace) -> int:
     with (
         StopSignal() as stop,
         open_bus(options) as bus,
-        make_speaker(config.speech, config.voice) as speaker,
+        make_speaker(config.speech) as speaker,
         make_answerer(config) as answerer,
     ):
         service = DialogueService(config, bus, answerer, speaker)
@@ -91,8 +90,7 @@ def config_from_args(args: argparse.Namespace, robot: str) -> DialogueConfig:
         seed=args.seed,
         teacher=TeacherConfig(args.teacher, args.slip_rate, args.dont_know_rate),
         truth_demonstrations=args.truth_demos,
-        speech=args.speech,
-        voice=args.voice,
+        speech=speech_from_args(args),
     )
 
 

@@ -4,7 +4,8 @@ Consumes, for every session of one robot:
     taskpref/<robot>/*/question   QuestionAsked | NoQuestion | QuestionExpired | TurnEnded
                                   (learner)
 Produces:
-    taskpref/<robot>/<session>/speech   Utterance      what the robot says
+    taskpref/<robot>/<session>/speech   Utterance      what the robot says, once said;
+                                                       spoken: a sound was made (speech.py)
     taskpref/<robot>/<session>/answer   AnswerGiven    the answer (source "virtual"/"terminal")
     taskpref/<robot>/<session>/error    ErrorReported  an input it rejected
 
@@ -70,7 +71,7 @@ from taskpref.services.learner.core.virtual_users import VirtualUser
 from taskpref.services.learner.core.wording import APOLOGY_LINE, feedback_line
 
 from .answerers import Answer, Answerer, Prompt
-from .speech import Speaker
+from .speech import Speaker, SpeechConfig
 
 __all__ = [
     "SERVICE",
@@ -97,7 +98,7 @@ class DialogueConfig:
               "terminal" (a person types the answers).
     teacher:  the virtual teacher: kind "expert" or "noisy", slip and don't-know rates.
     truth_demonstrations: demonstrations of `user` behind the ground truth (SPEC 7: 200).
-    speech / voice: the robot's voice (espeak-ng when installed), or text only when off.
+    speech: the robot's voice (`speech.SpeechConfig`: espeak-ng, text or none).
     seed: also seeds the choice among the feedback lines.
     """
 
@@ -108,8 +109,7 @@ class DialogueConfig:
     seed: int = 0
     teacher: TeacherConfig = field(default_factory=TeacherConfig)
     truth_demonstrations: int = 200
-    speech: bool = True
-    voice: str = "en"
+    speech: SpeechConfig = field(default_factory=SpeechConfig)
 
     def __post_init__(self):
         check_name("robot", self.robot)
@@ -131,8 +131,6 @@ class DialogueConfig:
             raise ValueError(
                 f"truth_demonstrations must be >= 1, got {self.truth_demonstrations}"
             )
-        if not self.voice:
-            raise ValueError("voice must not be empty")
 
     def describe(self) -> str:
         """One line for the log."""
@@ -142,8 +140,8 @@ class DialogueConfig:
             who = f"virtual {t.kind} teacher of user {self.user.name!r}, seed {self.seed}"
             if t.kind == "noisy":
                 who += f", slip {t.slip_rate}, don't know {t.dont_know_rate}"
-        voice = f"voice {self.voice!r}" if self.speech else "speech off"
-        return f"robot {self.robot!r}, task {self.task.name!r}, answers from {who}, {voice}"
+        return (f"robot {self.robot!r}, task {self.task.name!r}, answers from {who},"
+                f" {self.speech.describe()}")
 
 
 def question_from_message(task: Task, m: QuestionAsked) -> Question:
@@ -227,6 +225,7 @@ class DialogueService:
         self._seen: OrderedDict[tuple[str, str], None] = OrderedDict()  # asked, newest last
         self._history_before_ns: int | None = None  # the learner's clock when this started
         self._sessions_seen: set[str] = set()  # sessions with a question asked here
+        self._lines = 0  # lines said, for their WAV files' names
         self.counts = {"questions": 0, "answers": 0, "feedback": 0, "expired": 0, "errors": 0,
                        "resent": 0}
 
@@ -429,7 +428,9 @@ class DialogueService:
 
     def _say(self, session: str, text: str, role: str, question_id: str | None = None) -> None:
         text = text if len(text) <= MAX_TEXT else text[: MAX_TEXT - 3] + "..."
-        spoken = self.speaker.say(text)
+        self._lines += 1
+        # published once said: `spoken` tells whether a sound was made (speech.py)
+        spoken = self.speaker.say(text, f"{session}-{self._lines:04d}-{role}")
         self.writer.send(
             channel_key(self.config.robot, session, "speech"), Utterance, session,
             ordered=False, text=text, role=role, question_id=question_id, spoken=spoken,

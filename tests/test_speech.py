@@ -1,0 +1,147 @@
+"""The robot's voice with espeak-ng itself (the Debian package) and sox.
+
+1. Each line is written as a WAV file whose duration sox reads (`soxi -D`): longer lines
+   and slower rates last longer.
+2. A line is reported spoken only when a player made a sound: with no audio device (an ALSA
+   device that does not exist) it is not, with ALSA's null device it is; the WAV file is
+   written either way.
+3. A bad voice, rate or pitch is one line, exit code 2, before anything starts.
+4. `taskpref demo --speech espeak --speech-out DIR` with no audio device: one WAV file per
+   Utterance of the recording, and no Utterance marked spoken.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from mcap.reader import make_reader
+from system_support import free_port
+from taskpref.schemas.keys import decoder_for, parse_channel_key
+from taskpref.schemas.messages import Utterance
+from taskpref.services.dialogue import speech
+
+LINE = "After taking the bread, do you always spread butter?"
+# sox's play through ALSA: a device that does not exist, and the one that discards the audio
+NO_DEVICE = {"AUDIODRIVER": "alsa", "AUDIODEV": "taskpref_no_such_device"}
+NULL_DEVICE = {"AUDIODRIVER": "alsa", "AUDIODEV": "null"}
+
+
+def soxi_seconds(path: Path) -> float:
+    done = subprocess.run(["soxi", "-D", str(path)], capture_output=True, text=True,
+                          check=True, timeout=30)
+    return float(done.stdout)
+
+
+def speaker(out_dir: Path, **options) -> speech.EspeakSpeaker:
+    config = speech.SpeechConfig("espeak", out_dir=out_dir, player="play -q", **options)
+    made = speech.make_speaker(config)
+    assert isinstance(made, speech.EspeakSpeaker)
+    return made
+
+
+def test_each_line_is_a_wav_file_as_long_as_its_words(tmp_path, monkeypatch):
+    monkeypatch.setenv("AUDIODRIVER", NO_DEVICE["AUDIODRIVER"])
+    monkeypatch.setenv("AUDIODEV", NO_DEVICE["AUDIODEV"])
+    with speaker(tmp_path / "normal", voice="en-us") as s:
+        s.say("Okay!", "s1-0001-feedback")
+        s.say(LINE, "s1-0002-question")
+        s.say(LINE, "s1-0002-question")  # the same name again: a new file, none replaced
+    with speaker(tmp_path / "slow", rate=80) as s:
+        s.say(LINE, "slow")
+    with speaker(tmp_path / "fast", rate=400, pitch=90) as s:
+        s.say(LINE, "fast")
+    normal = sorted(p.name for p in (tmp_path / "normal").iterdir())
+    assert normal == ["s1-0001-feedback.wav", "s1-0002-question.2.wav", "s1-0002-question.wav"]
+    short = soxi_seconds(tmp_path / "normal" / "s1-0001-feedback.wav")
+    long = soxi_seconds(tmp_path / "normal" / "s1-0002-question.wav")
+    slow, fast = soxi_seconds(tmp_path / "slow" / "slow.wav"), soxi_seconds(
+        tmp_path / "fast" / "fast.wav")
+    print(f"Okay! {short:.2f} s; the question {long:.2f} s; at 80 wpm {slow:.2f} s,"
+          f" at 400 wpm {fast:.2f} s")
+    assert 0.2 < short < long and fast < long < slow
+    assert speech.wav_seconds(tmp_path / "normal" / "s1-0002-question.wav") == pytest.approx(
+        long, abs=0.01)
+
+
+@pytest.mark.parametrize("device, spoken", [(NO_DEVICE, False), (NULL_DEVICE, True)])
+def test_a_line_is_spoken_only_when_a_device_took_the_audio(tmp_path, monkeypatch, device,
+                                                             spoken):
+    for name, value in device.items():
+        monkeypatch.setenv(name, value)
+    with speaker(tmp_path) as s:
+        assert s.say(LINE, "line") is spoken
+        assert s.failures == {"synthesis": 0, "playing": 0 if spoken else 1}
+    assert soxi_seconds(tmp_path / "line.wav") > 1.0  # written either way
+
+
+def test_espeak_ng_alone_exits_0_without_a_device(tmp_path):
+    """Why its exit code cannot say whether a sound was made (what the player's does)."""
+    env = dict(os.environ, **NO_DEVICE)
+    done = subprocess.run(["espeak-ng", "-v", "en", "Okay"], capture_output=True, env=env,
+                          timeout=30)
+    played = subprocess.run(["play", "-q", str(_wav(tmp_path))], capture_output=True, env=env,
+                            timeout=30)
+    assert done.returncode == 0 and played.returncode != 0
+
+
+def _wav(tmp_path: Path) -> Path:
+    with speaker(tmp_path, voice="en") as s:
+        s.say("Okay", "probe")
+    return tmp_path / "probe.wav"
+
+
+VOICE_REFUSED = ("--voice xx-nosuch: espeak-ng refuses it (exit code 1: Error: The specified"
+                 " espeak-ng voice does not exist.)")
+
+
+@pytest.mark.parametrize("command, option, value, words", [
+    ("dialogue", "--voice", "xx-nosuch", VOICE_REFUSED),
+    ("demo", "--voice", "xx-nosuch", VOICE_REFUSED),
+    ("dialogue", "--rate", "500", "--rate 500: must be 80..450 words per minute"),
+    ("demo", "--pitch", "-1", "--pitch -1: must be 0..99"),
+    ("dialogue", "--audio-player", "nosuch-player",
+     "--audio-player nosuch-player: nosuch-player is not installed"),
+])
+def test_a_bad_voice_rate_or_pitch_is_one_line_before_anything_starts(tmp_path, command,
+                                                                      option, value, words):
+    done = subprocess.run(
+        [sys.executable, "-m", "taskpref.tools.cli", command, "--speech", "espeak", option,
+         value, "--robot", "bad-voice", *(["--endpoint", f"tcp/127.0.0.1:{free_port()}"]
+                                          if command == "demo" else [])],
+        cwd=tmp_path, capture_output=True, text=True, timeout=60, stdin=subprocess.DEVNULL)
+    assert done.returncode == 2, done.stderr
+    assert done.stderr.startswith(f"taskpref {command}: error: {words}")
+    assert done.stderr.count("\n") == 1 and done.stdout == ""
+    assert list(tmp_path.iterdir()) == []  # nothing started, nothing written
+
+
+def test_the_demo_writes_each_line_and_none_is_spoken_without_a_device(tmp_path):
+    env = dict(os.environ, PYTHONUNBUFFERED="1", **NO_DEVICE)
+    done = subprocess.run(
+        [sys.executable, "-m", "taskpref.tools.cli", "demo", "--endpoint",
+         f"tcp/127.0.0.1:{free_port()}", "--robot", "speaks", "--session", "voice",
+         "--demos", "2", "--dashboard", "none", "--speech", "espeak", "--voice", "en-us",
+         "--rate", "190", "--pitch", "40", "--speech-out", "wav", "--audio-player", "play -q"],
+        cwd=tmp_path, capture_output=True, text=True, timeout=180, env=env,
+        stdin=subprocess.DEVNULL)
+    assert done.returncode == 0, done.stdout + done.stderr
+    (recording,) = (tmp_path / "out" / "recordings").glob("speaks-*.mcap")
+    utterances = []
+    with open(recording, "rb") as f:
+        for _, channel, message in make_reader(f).iter_messages():
+            if parse_channel_key(channel.topic)[2] == "speech":
+                utterances.append(decoder_for("speech").decode(message.data))
+    assert utterances and all(isinstance(u, Utterance) for u in utterances)
+    assert [u.spoken for u in utterances] == [False] * len(utterances)
+    wavs = sorted((tmp_path / "wav").glob("voice-*.wav"))
+    roles = sorted(p.stem.split("-")[-1] for p in wavs)
+    assert roles == sorted(u.role for u in utterances), (roles, utterances)
+    seconds = [soxi_seconds(p) for p in wavs]
+    print(f"{len(wavs)} lines, {sum(seconds):.1f} s of speech, the shortest {min(seconds):.2f} s")
+    assert min(seconds) > 0.2
+    assert "espeak-ng voice 'en-us', rate 190, pitch 40" in done.stdout + done.stderr
+    assert "playing failed" in done.stdout + done.stderr  # said once, in the dialogue's log
