@@ -268,7 +268,7 @@ class Utterance(Message, tag="utterance"):
     text: Name
     role: Literal["question", "feedback", "no_question", "summary", "info"]
     question_id: Name | None = None
-    spoken: bool = False
+    spoken: bool = False  # a player played it to an audio device (services/dialogue/speech.py)
 
 
 # -- any service ---------------------------------------------------------------------------
