@@ -13,6 +13,7 @@
 from __future__ import annotations
 
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -76,6 +77,20 @@ def test_a_line_is_spoken_only_when_a_device_took_the_audio(tmp_path, monkeypatc
         assert s.say(LINE, "line") is spoken
         assert s.failures == {"synthesis": 0, "playing": 0 if spoken else 1}
     assert soxi_seconds(tmp_path / "line.wav") > 1.0  # written either way
+
+
+def test_a_wav_folder_gone_is_a_line_not_spoken_and_the_speaker_goes_on(tmp_path,
+                                                                        monkeypatch):
+    monkeypatch.setenv("AUDIODRIVER", NULL_DEVICE["AUDIODRIVER"])
+    monkeypatch.setenv("AUDIODEV", NULL_DEVICE["AUDIODEV"])
+    with speaker(tmp_path / "wav") as s:
+        assert s.say("Okay!", "first") is True
+        shutil.rmtree(tmp_path / "wav")
+        assert s.say("Okay!", "second") is False
+        assert s.failures["synthesis"] == 1
+        (tmp_path / "wav").mkdir()
+        assert s.say("Okay!", "third") is True
+    assert sorted(p.name for p in (tmp_path / "wav").iterdir()) == ["third.wav"]
 
 
 def test_espeak_ng_alone_exits_0_without_a_device(tmp_path):

@@ -1,6 +1,6 @@
 """A recorded session into an .rrd file, through the live dashboard's own logging code.
 
-    n = write_rrd(records, Path("session.rrd"), user=Path("deploy/users/classic.toml"))
+    n = write_rrd(records, Path("session.rrd"), user=USERS.path("classic"))  # schemas/shipped.py
 
 records: (key, payload, log_time_ns) in log-time order, e.g. read from an MCAP recording;
 keys that are not dashboard channels are skipped. The first session goes into `out`; any

@@ -159,23 +159,26 @@ class EspeakSpeaker(Closing):
         self.failures = {"synthesis": 0, "playing": 0}
         self._scratch = tempfile.TemporaryDirectory(prefix="taskpref-speech-")
 
-    def command(self, text: str, wav: Path) -> list[str]:
-        c = self.config
-        return [self.executable, "-v", c.voice, "-s", str(c.rate), "-p", str(c.pitch),
-                "-w", str(wav), "--", text]
-
     def say(self, text: str, name: str) -> bool:
-        wav = self._synthesize(text, name)
-        if wav is None or self.player is None:
-            return False
+        scratch = None
         try:
-            reason = _failure(self._run([*self.player, str(wav)]))
+            # the WAV being made: in out_dir when kept (a link then names it, on one disk)
+            fd, made = tempfile.mkstemp(prefix=".taskpref-", suffix=".wav",
+                                        dir=self.config.out_dir or self._scratch.name)
+            os.close(fd)
+            scratch = Path(made)
+            if not self._synthesize(text, scratch):
+                return False
+            played = self.player is not None and self._play(scratch)
+            if self.config.out_dir is not None:
+                _link_new(scratch, self.config.out_dir, name)
+            return played
+        except OSError as exc:  # the WAV folder full, gone, ...: the service goes on
+            self._failed("synthesis", f"{self.config.out_dir}: {exc}")
+            return False
         finally:
-            if self.config.out_dir is None:
-                wav.unlink(missing_ok=True)
-        if reason is not None:
-            self._failed("playing", f"{self.player[0]} {reason}")
-        return reason is None
+            if scratch is not None:
+                scratch.unlink(missing_ok=True)
 
     def close(self) -> None:
         self._scratch.cleanup()
@@ -183,32 +186,39 @@ class EspeakSpeaker(Closing):
             if n > 1:
                 log.warning("%s failed for %d lines", what, n)
 
-    def _synthesize(self, text: str, name: str) -> Path | None:
-        """The line's WAV file (in out_dir, never over another file), or None."""
-        scratch = Path(self._scratch.name) / "line.wav"
-        reason = _failure(self._run(self.command(text, scratch)))
-        if reason is None and wav_seconds(scratch) <= 0.0:
+    def _synthesize(self, text: str, wav: Path) -> bool:
+        reason = _failure(_run(espeak_command(self.executable, self.config, text, wav),
+                               self.config.timeout_s))
+        if reason is None and wav_seconds(wav) <= 0.0:
             reason = "no audio in its output"
         if reason is not None:
             self._failed("synthesis", f"{ESPEAK} {reason}")
-            return None
-        if self.config.out_dir is None:
-            return scratch
-        return _move_to_new(scratch, self.config.out_dir, name)
+        return reason is None
 
-    def _run(self, command: list[str]) -> subprocess.CompletedProcess | Exception:
-        try:
-            return subprocess.run(command, timeout=self.config.timeout_s, check=False,
-                                  stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-                                  stderr=subprocess.PIPE, text=True)
-        except (OSError, subprocess.TimeoutExpired) as exc:
-            return exc
+    def _play(self, wav: Path) -> bool:
+        reason = _failure(_run([*self.player, str(wav)], self.config.timeout_s))
+        if reason is not None:
+            self._failed("playing", f"{self.player[0]} {reason}")
+        return reason is None
 
     def _failed(self, what: str, reason: str) -> None:
         self.failures[what] += 1
         if self.failures[what] == 1:  # once, not once per line
             log.warning("%s failed (%s): the line is not spoken; later failures are counted",
                         what, reason)
+
+
+def espeak_command(executable: str, config: SpeechConfig, text: str, wav: Path) -> list[str]:
+    return [executable, "-v", config.voice, "-s", str(config.rate), "-p", str(config.pitch),
+            "-w", str(wav), "--", text]
+
+
+def _run(command: list[str], timeout_s: float) -> subprocess.CompletedProcess | Exception:
+    try:
+        return subprocess.run(command, timeout=timeout_s, check=False, stdin=subprocess.DEVNULL,
+                              stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    except (OSError, subprocess.TimeoutExpired) as exc:
+        return exc
 
 
 def _failure(done: subprocess.CompletedProcess | Exception) -> str | None:
@@ -220,8 +230,8 @@ def _failure(done: subprocess.CompletedProcess | Exception) -> str | None:
     return None
 
 
-def _move_to_new(source: Path, directory: Path, name: str) -> Path:
-    """`source` moved to directory/<name>.wav, or <name>.2.wav, ... if taken (a link
+def _link_new(source: Path, directory: Path, name: str) -> Path:
+    """`source` also named directory/<name>.wav, or <name>.2.wav, ... if taken (a link
     refuses to replace a file: no line overwrites another, even of another process)."""
     for n in range(1, 10_000):
         target = directory / (f"{name}.wav" if n == 1 else f"{name}.{n}.wav")
@@ -229,7 +239,6 @@ def _move_to_new(source: Path, directory: Path, name: str) -> Path:
             os.link(source, target)
         except FileExistsError:
             continue
-        source.unlink()
         return target
     raise FileExistsError(f"{directory}: every name for {name}.wav is taken")
 
@@ -272,10 +281,7 @@ def check_speech(config: SpeechConfig) -> str | None:
                          f" {ESPEAK}); --speech none leaves speaking to the robot")
     with tempfile.TemporaryDirectory(prefix="taskpref-speech-") as scratch:
         wav = Path(scratch) / "check.wav"
-        probe = EspeakSpeaker(executable, config, None)
-        done = probe._run(probe.command("yes", wav))
-        probe.close()
-        reason = _failure(done)
+        reason = _failure(_run(espeak_command(executable, config, "yes", wav), config.timeout_s))
         if reason is None and wav_seconds(wav) <= 0.0:
             reason = "no audio in its output"
     if reason is not None:
