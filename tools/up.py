@@ -31,9 +31,19 @@ from pathlib import Path
 
 from taskpref.schemas import keys
 from taskpref.schemas.files import default_task_path, default_user_paths, load_task, load_user
+from taskpref.schemas.shipped import (
+    TASKS,
+    USERS,
+    ZENOH_CONFIGS,
+    missing,
+    task_file,
+    user_file,
+    zenoh_config_file,
+)
 from taskpref.services.bootstrap import configure_logging
 from taskpref.services.bus import Bus
 from taskpref.services.defaults import DEFAULT_ENDPOINT
+from taskpref.services.dialogue.speech import add_speech_arguments, speech_from_args
 
 from .supervisor import Child, Supervisor, free_endpoint
 
@@ -56,9 +66,9 @@ def add_arguments(parser: argparse.ArgumentParser, *, demo: bool = False) -> Non
                         " to other hosts)"
                         + ("; if the default's port is taken, a free port, said at start"
                            if demo else "; a taken port is an error"))
-    g.add_argument("--zenoh-config", type=Path, default=None, metavar="FILE.json5",
-                   help="a Zenoh configuration file for the router and every service"
-                        " (deploy/zenoh/); --endpoint still applies on top")
+    g.add_argument("--zenoh-config", type=zenoh_config_file, default=None, metavar="FILE.json5",
+                   help="a Zenoh configuration file (or a shipped one by name, deploy/zenoh/)"
+                        " for the router and every service; --endpoint still applies on top")
     g.add_argument("--secure", type=Path, default=None, metavar="DIR",
                    help="the secure profile of `taskpref secure init DIR`: every process"
                         " with its role's certificate over mutual TLS, the router's ACL by"
@@ -71,7 +81,8 @@ def add_arguments(parser: argparse.ArgumentParser, *, demo: bool = False) -> Non
     g.add_argument("--startup-timeout", type=float, default=30.0,
                    help="seconds to wait for each service's liveliness token (default 30)")
     g = parser.add_argument_group("learner")
-    g.add_argument("--task", type=Path, default=default_task_path(), help="task file")
+    g.add_argument("--task", type=task_file, default=default_task_path(),
+                   help="task file or shipped task name (default sandwich)")
     g.add_argument("--strategy", choices=("P", "A", "R", "T"), default="T",
                    help="learner strategy (default T)")
     g.add_argument("--engine", choices=("exact", "montecarlo"), default="exact")
@@ -90,11 +101,11 @@ def add_arguments(parser: argparse.ArgumentParser, *, demo: bool = False) -> Non
     g.add_argument("--answerer", choices=("virtual", "terminal"),
                    default="virtual" if demo else "terminal",
                    help="who answers the questions")
-    g.add_argument("--user", type=Path, default=_default_user(),
-                   help="virtual user file (the virtual teacher's ground truth"
+    g.add_argument("--user", type=user_file, default=_default_user(),
+                   help="virtual user file or shipped user name, default classic (the virtual"
+                        " teacher's ground truth"
                         + (" and the demonstrations" if demo else "") + ")")
-    g.add_argument("--speech", action="store_true", help="speak through espeak-ng if present")
-    g.add_argument("--voice", default=None, help="espeak-ng voice (default the dialogue's, en)")
+    add_speech_arguments(parser, default="none", bare="espeak")
     g = parser.add_argument_group("dashboard")
     g.add_argument("--dashboard", choices=DASHBOARD_MODES, default="save",
                    help="the Rerun dashboard: save (default: out/dashboards/<session>.rrd),"
@@ -127,8 +138,7 @@ def add_arguments(parser: argparse.ArgumentParser, *, demo: bool = False) -> Non
 
 
 def _default_user() -> Path:
-    users = default_user_paths()
-    return users[0] if users else Path("deploy/users/classic.toml")
+    return default_user_paths()[0]
 
 
 def _validate(args: argparse.Namespace, *, demo: bool = False) -> None:
@@ -147,14 +157,14 @@ def _validate(args: argparse.Namespace, *, demo: bool = False) -> None:
     for option in ("task", "user", "zenoh_config"):
         path = getattr(args, option)
         if path is not None and not path.is_file():
-            raise ValueError(f"--{option.replace('_', '-')} {path}: no such file")
+            kind = {"task": TASKS, "user": USERS, "zenoh_config": ZENOH_CONFIGS}[option]
+            raise ValueError(f"--{option.replace('_', '-')} {missing(kind, path)}")
     task = load_task(args.task)
     if _uses_user(args, demo):
         load_user(args.user, task)
     if args.startup_timeout <= 0:
         raise ValueError(f"--startup-timeout {args.startup_timeout}: must be positive")
-    if args.voice is not None and not args.voice.strip():
-        raise ValueError("--voice must not be empty")
+    speech_from_args(args)  # espeak-ng, the voice, rate and pitch, the WAV folder
     if not demo and args.session is not None and args.source == "terminal" and (
             args.answerer == "terminal"):
         raise ValueError("--session with --source terminal and --answerer terminal: both"
@@ -380,10 +390,13 @@ def _start_services(sup: Supervisor, bus, args: argparse.Namespace) -> None:
     learner_child = sup.start("learner", learner)
     dialogue = ["dialogue", *connect, "--task", str(args.task), "--answerer", args.answerer,
                 "--user", str(args.user), "--seed", str(args.seed)]
-    if args.voice is not None:
-        dialogue += ["--voice", args.voice]
-    dialogue_child = sup.start("dialogue", dialogue + ([] if args.speech else ["--no-speech"]),
-                               interactive=args.answerer == "terminal")
+    dialogue += ["--speech", args.speech, "--voice", args.voice, "--rate", str(args.rate),
+                 "--pitch", str(args.pitch)]
+    if args.speech_out is not None:
+        dialogue += ["--speech-out", str(args.speech_out)]
+    if args.audio_player is not None:
+        dialogue += ["--audio-player", args.audio_player]
+    dialogue_child = sup.start("dialogue", dialogue, interactive=args.answerer == "terminal")
     _wait_alive(bus, args, ["learner", "dialogue"], [learner_child, dialogue_child])
     if dashboard is not None:
         _wait_for_dashboard(bus, dashboard, args)
