@@ -29,6 +29,7 @@ COMMANDS = {
     "learner": ("taskpref.services.learner.main", "run the learner/selector service"),
     "dialogue": ("taskpref.services.dialogue.main", "run the dialogue (robot speech) service"),
     "capture": ("taskpref.services.capture.main", "run the capture (action stream) service"),
+    "ui": ("taskpref.services.ui.main", "serve the person's touchscreen page (teach there)"),
     "dashboard": (
         "taskpref.services.dashboard.main", "show a robot's sessions live in Rerun (or save .rrd)"
     ),

@@ -14,6 +14,7 @@ import signal
 import socket
 import subprocess
 import sys
+import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -30,6 +31,7 @@ class Child:
     argv: list[str]
     process: subprocess.Popen = field(repr=False)
     interactive: bool = False
+    started_s: float = field(default_factory=time.monotonic)
 
     @property
     def running(self) -> bool:
@@ -68,6 +70,11 @@ class Supervisor:
         self.children.append(child)
         log.info("started %s (pid %d): %s", name, process.pid, " ".join(args))
         return child
+
+    def restart(self, child: Child) -> Child:
+        """The same command again, in place of `child` (which has exited)."""
+        self.children.remove(child)
+        return self.start(child.name, child.argv[3:], interactive=child.interactive)
 
     def failed(self) -> list[Child]:
         """Children that have exited on their own."""

@@ -115,6 +115,33 @@ def add_arguments(parser: argparse.ArgumentParser, *, demo: bool = False) -> Non
                             " this terminal (default) or the virtual --user")
         g.add_argument("--demos", type=int, default=3,
                        help="demonstrations in --session (default 3)")
+        _add_ui_arguments(parser)
+
+
+def _add_ui_arguments(parser: argparse.ArgumentParser) -> None:
+    from taskpref.services.ui.main import add_page_arguments
+
+    g = parser.add_argument_group("page")
+    g.add_argument("--ui", action="store_true",
+                   help="the person's touchscreen page (`taskpref ui`) in place of the"
+                        " dialogue and of --session's capture: the person demonstrates and"
+                        " answers there (--session default ui-<date>-<time>)")
+    add_page_arguments(g)
+
+
+def _check_ui(args: argparse.Namespace) -> None:
+    """With --ui the page answers (no dialogue process) and its port must be free."""
+    from taskpref.services.ui.main import default_session
+
+    args.answerer = "web"
+    if args.session is None:
+        args.session = default_session()
+    if not 0 <= args.ui_port <= 65535:
+        raise ValueError(f"--ui-port {args.ui_port}: must be 0-65535")
+    taken = _port_taken(f"tcp/{args.ui_bind}:{args.ui_port}")
+    if taken:
+        raise ValueError(f"--ui-port {args.ui_port}: the port is taken on {args.ui_bind}"
+                         f" ({taken}); give another --ui-port")
 
 
 def _default_user() -> Path:
@@ -129,6 +156,8 @@ def _validate(args: argparse.Namespace, *, demo: bool = False) -> None:
     from taskpref.services.runtime import ZenohOptions, check_endpoint
 
     keys.check_name("robot", args.robot)
+    if getattr(args, "ui", False):
+        _check_ui(args)
     if demo and args.session is None:
         args.session = time.strftime("demo-%Y%m%d-%H%M%S") + f"-{os.getpid()}"
     if args.session is not None:
@@ -244,11 +273,14 @@ def _up(args: argparse.Namespace) -> int:
         _start_router(sup, args)
         with _client(args) as bus:
             _start_services(sup, bus, args)
-            if args.session is not None:
+            if args.session is not None and not args.ui:
                 sup.start("capture", _capture_args(args, args.source),
                           interactive=args.source == "terminal")
             log.info("up: router, recorder, dashboard, learner and dialogue running for robot"
                      " %r at %s; Ctrl-C stops", args.robot, args.endpoint)
+            if args.ui:
+                log.info("up: the page of session %s: http://%s:%d/", args.session,
+                         args.ui_bind, args.ui_port)
             return _supervise(sup, stop.event)
 
 
@@ -350,8 +382,12 @@ def _start_services(sup: Supervisor, bus, args: argparse.Namespace) -> None:
                 "--user", str(args.user), "--seed", str(args.seed)]
     if args.voice is not None:
         dialogue += ["--voice", args.voice]
-    dialogue_child = sup.start("dialogue", dialogue + ([] if args.speech else ["--no-speech"]),
-                               interactive=args.answerer == "terminal")
+    if getattr(args, "ui", False):  # the page's process is the dialogue
+        dialogue_child = sup.start("ui", _ui_args(args, connect))
+    else:
+        dialogue_child = sup.start("dialogue",
+                                   dialogue + ([] if args.speech else ["--no-speech"]),
+                                   interactive=args.answerer == "terminal")
     _wait_alive(bus, args, ["learner", "dialogue"], [learner_child, dialogue_child])
     if dashboard is not None:
         _wait_for_dashboard(bus, dashboard, args)
@@ -418,9 +454,32 @@ def _capture_args(args: argparse.Namespace, source: str) -> list[str]:
             "--user", str(args.user), "--seed", str(args.seed), "--demos", str(args.demos)]
 
 
+def _ui_args(args: argparse.Namespace, connect: list[str]) -> list[str]:
+    ui = ["ui", *connect, "--task", str(args.task), "--session", args.session,
+          "--demos", str(args.demos), "--ui-bind", args.ui_bind, "--ui-port", str(args.ui_port)]
+    if args.voice is not None:
+        ui += ["--voice", args.voice]
+    return ui + ([] if args.speech else ["--no-speech"])
+
+
+UI_RESTART_AFTER_S = 5.0  # a page's process that ran this long is started again if it dies
+
+
+def _restart_ui(sup: Supervisor) -> None:
+    """The page's process, killed or crashed after running a while, is started again with
+    the same command: it continues the session and the open page reconnects by itself."""
+    for child in sup.failed():
+        if child.name == "ui" and time.monotonic() - child.started_s >= UI_RESTART_AFTER_S:
+            log.error("up: ui exited with code %s; starting it again (the session goes on)",
+                      child.process.returncode)
+            sup.restart(child)
+
+
 def _supervise(sup: Supervisor, stop: threading.Event) -> int:
-    """Until a stop signal; a service that dies on its own ends the run with an error."""
+    """Until a stop signal; a service that dies on its own ends the run with an error (but
+    the page's process, which is started again)."""
     while not stop.is_set():
+        _restart_ui(sup)
         if _died(sup):
             return 1
         stop.wait(0.5)

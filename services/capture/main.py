@@ -43,8 +43,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     g = parser.add_argument_group("capture")
     g.add_argument("--session", default="s1", help="session name (one key chunk)")
     g.add_argument("--task", type=Path, default=default_task_path(), help="task file")
-    g.add_argument("--source", choices=SOURCES, default="virtual",
-                   help="who demonstrates: a virtual user or a person at this terminal")
+    g.add_argument("--source", choices=[s for s in SOURCES if s != "web"], default="virtual",
+                   help="who demonstrates: a virtual user or a person at this terminal (a"
+                   " person on a page: `taskpref ui`)")
     g.add_argument("--user", type=Path, default=users[0] if users else None,
                    help="virtual user file")
     g.add_argument("--seed", type=int, default=0, help="seed of the virtual user's draws")

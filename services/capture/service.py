@@ -24,7 +24,8 @@ what the learner lacks of what it sent since the last turn ended (the learner sa
 sequence number it took from this capture per channel).
 
 Actions come from an `ActionSource`: `VirtualActions` (a virtual user's demonstrations, see
-`demonstrations`) or `TerminalActions` (a person types them, one per line).
+`demonstrations`), `TerminalActions` (a person types them, one per line) or the page of
+`taskpref ui` (services/ui/sources.py); the last two are `PersonActions`.
 """
 
 from __future__ import annotations
@@ -72,6 +73,7 @@ __all__ = [
     "CaptureConfig",
     "CaptureService",
     "VirtualActions",
+    "PersonActions",
     "TerminalActions",
     "demonstrations",
 ]
@@ -80,7 +82,7 @@ log = logging.getLogger(__name__)
 
 SERVICE = "capture"
 LEARNER = "learner"  # the service whose turns the capture waits for
-SOURCES = ("virtual", "terminal")
+SOURCES = ("virtual", "terminal", "web")  # web: the page of `taskpref ui`
 
 
 def demonstrations(task: Task, user: VirtualUser, seed: int, n: int) -> list[list[int]]:
@@ -97,6 +99,7 @@ def demonstrations(task: Task, user: VirtualUser, seed: int, n: int) -> list[lis
 
 
 class Signal(StrEnum):
+    START = "start"  # a demonstration begins (DemoStarted before its first action)
     END = "end"  # the demonstration is over
     QUIT = "quit"  # no more demonstrations
 
@@ -141,34 +144,37 @@ class VirtualActions:
         pass
 
 
-class TerminalActions:
-    """A person types the actions, one per line: a number, an action id or its label.
+class PersonActions:
+    """A person's actions as they come (typed at a terminal, pressed on a page).
 
-    "end" (or the task's end action) finishes the demonstration; "end" performs the task's
-    end action first if it has one, so that every demonstration ends with it as a virtual
-    user's do. "quit" (or the end of input) stops. "?" shows the actions again.
+    Subclasses give `_take` (the next item given, None when none is there now) and may give
+    `_refuse` (tell the person why an item was not taken) and `_exhausted` (what `next`
+    says when nothing is there: None to wait, QUIT when the input has ended).
+
+    END finishes the demonstration: it performs the task's end action first if it has one,
+    so that every demonstration ends with it as a virtual user's do; the end action itself
+    is followed by END. END with nothing demonstrated is refused.
     """
 
-    def __init__(self, task: Task, lines: LineReader, out: TextIO | None = None):
+    nothing_yet = "nothing demonstrated yet: do an action first"
+
+    def __init__(self, task: Task):
         self.task = task
-        self.lines = lines
-        self.out = out if out is not None else sys.stdout
-        self._end_next = False  # the end action was typed: END comes next
-        self._performed = 0  # actions typed in this demonstration
-        self._shown = False
+        self._end_next = False  # the end action was performed: END comes next
+        self._performed = 0  # actions performed in this demonstration
 
     def next(self) -> int | Signal | None:
         if self._end_next:
             self._end_next = False
             self._performed = 0
             return Signal.END
-        while (line := self.lines.get()) is not None:
-            item = self.parse(line)
-            if item is None:
-                continue
+        while (item := self._take()) is not None:
+            if item is Signal.START:
+                self._performed = 0
+                return item
             if item is Signal.END:
                 if not self._performed:
-                    self._print("nothing demonstrated yet: type an action first")
+                    self._refuse(self.nothing_yet)
                     continue
                 if self.task.end_index is None:
                     self._performed = 0
@@ -178,6 +184,51 @@ class TerminalActions:
                 self._performed += 1
                 self._end_next = self.task.is_end(item)
             return item
+        return self._exhausted()
+
+    def skip_to(self, demo: int, step: int) -> None:
+        """A resumed session: the person goes on from there (nothing to skip)."""
+        self._performed = step
+
+    def prompt(self, demo: int, step: int) -> None:
+        pass
+
+    def _take(self) -> int | Signal | None:
+        raise NotImplementedError
+
+    def _refuse(self, why: str) -> None:
+        log.info("%s: %s", SERVICE, why)
+
+    def _exhausted(self) -> Signal | None:
+        return None
+
+
+class TerminalActions(PersonActions):
+    """A person types the actions, one per line: a number, an action id or its label.
+
+    "end" (or the task's end action) finishes the demonstration (see PersonActions).
+    "quit" (or the end of input) stops. "?" shows the actions again.
+    """
+
+    def __init__(self, task: Task, lines: LineReader, out: TextIO | None = None):
+        super().__init__(task)
+        self.lines = lines
+        self.out = out if out is not None else sys.stdout
+        self._shown = False
+
+    def _take(self) -> int | Signal | None:
+        while (line := self.lines.get()) is not None:
+            item = self.parse(line)
+            if item is not None:
+                return item
+        return None
+
+    nothing_yet = "nothing demonstrated yet: type an action first"
+
+    def _refuse(self, why: str) -> None:
+        self._print(why)
+
+    def _exhausted(self) -> Signal | None:
         return Signal.QUIT if self.lines.eof else None
 
     def parse(self, line: str) -> int | Signal | None:
@@ -198,10 +249,6 @@ class TerminalActions:
                 return n
         self._print(f"{line.strip()!r} is not an action; type 1-{self.task.k}, 'end' or 'quit'")
         return None
-
-    def skip_to(self, demo: int, step: int) -> None:
-        """A resumed session: the person goes on from there (nothing to skip)."""
-        self._performed = step
 
     def prompt(self, demo: int, step: int) -> None:
         if not self._shown:
@@ -268,7 +315,7 @@ class CaptureConfig:
 
     def describe(self) -> str:
         """One line for the log."""
-        who = "typed at the terminal"
+        who = "given on the page" if self.source == "web" else "typed at the terminal"
         if self.source == "virtual":
             who = f"of virtual user {self.user.name!r}, seed {self.seed}"
         limit = f"up to {self.turn_timeout_s:g} s" if self.turn_timeout_s else "without a limit"
@@ -340,6 +387,16 @@ class CaptureService:
     @property
     def done(self) -> bool:
         return self.finished or self.failed is not None
+
+    @property
+    def demo_open(self) -> bool:
+        """A demonstration is started and not ended."""
+        return self._open
+
+    @property
+    def ending(self) -> bool:
+        """SessionEnded is published and the learner has not yet confirmed it."""
+        return self._ending_since is not None and not self.finished
 
     @property
     def waiting(self) -> bool:
@@ -547,7 +604,9 @@ class CaptureService:
             if item is None:
                 return
             self._prompted = False
-            if item is Signal.END:
+            if item is Signal.START:
+                self._start_demo()
+            elif item is Signal.END:
                 self._end_demo()
             elif item is Signal.QUIT:
                 if self._open:
@@ -556,13 +615,17 @@ class CaptureService:
             else:
                 self._publish_action(item)
 
+    def _start_demo(self) -> None:
+        if self._open:
+            return  # started already (a second press)
+        self._open = True
+        self.step = 0
+        self._sent("demo", self.writer.send(self.keys.demo, DemoStarted, self.config.session,
+                                            demo=self.demo))
+
     def _publish_action(self, action: int) -> None:
         c, session = self.config, self.config.session
-        if not self._open:
-            self._open = True
-            self.step = 0
-            self._sent("demo", self.writer.send(self.keys.demo, DemoStarted, session,
-                                                demo=self.demo))
+        self._start_demo()
         self._sent("action", self.writer.send(
             self.keys.action, ActionObserved, session,
             demo=self.demo, step=self.step, action=self.task.ids[action],

@@ -39,8 +39,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     users = default_user_paths()
     g = parser.add_argument_group("dialogue")
     g.add_argument("--task", type=Path, default=default_task_path(), help="task file")
-    g.add_argument("--answerer", choices=ANSWERERS, default="virtual",
-                   help="who answers: a virtual teacher or a person at this terminal")
+    g.add_argument("--answerer", choices=[a for a in ANSWERERS if a != "web"], default="virtual",
+                   help="who answers: a virtual teacher or a person at this terminal (a person"
+                   " on a page: `taskpref ui`)")
     g.add_argument("--user", type=Path, default=users[0] if users else None,
                    help="virtual user file behind the virtual teacher's ground truth")
     g.add_argument("--seed", type=int, default=0, help="seed of the ground truth and teacher")

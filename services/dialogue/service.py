@@ -84,7 +84,7 @@ log = logging.getLogger(__name__)
 
 SERVICE = "dialogue"
 LEARNER = "learner"  # the service whose questions it asks
-ANSWERERS = ("virtual", "terminal")
+ANSWERERS = ("virtual", "terminal", "web")  # web: the page of `taskpref ui`
 MAX_TEXT = 200  # Utterance.text is at most 200 characters on the wire
 SEEN_QUESTIONS = 4096  # question ids remembered, so a repeated QuestionAsked is not re-answered
 
@@ -99,6 +99,8 @@ class DialogueConfig:
     truth_demonstrations: demonstrations of `user` behind the ground truth (SPEC 7: 200).
     speech / voice: the robot's voice (espeak-ng when installed), or text only when off.
     seed: also seeds the choice among the feedback lines.
+    session: answer this session only (the page of `taskpref ui` teaches one); None: every
+             session of the robot.
     """
 
     robot: str
@@ -110,9 +112,12 @@ class DialogueConfig:
     truth_demonstrations: int = 200
     speech: bool = True
     voice: str = "en"
+    session: str | None = None
 
     def __post_init__(self):
         check_name("robot", self.robot)
+        if self.session is not None:
+            check_name("session", self.session)
         if self.answerer not in ANSWERERS:
             raise ValueError(
                 f"answerer must be one of {', '.join(ANSWERERS)}, got {self.answerer!r}"
@@ -136,7 +141,7 @@ class DialogueConfig:
 
     def describe(self) -> str:
         """One line for the log."""
-        who = "a person at the terminal"
+        who = "a person on the page" if self.answerer == "web" else "a person at the terminal"
         if self.answerer == "virtual":
             t = self.teacher
             who = f"virtual {t.kind} teacher of user {self.user.name!r}, seed {self.seed}"
@@ -231,7 +236,7 @@ class DialogueService:
                        "resent": 0}
 
     def subscriptions(self) -> list[str]:
-        return [channel_key(self.config.robot, "*", "question")]
+        return [channel_key(self.config.robot, self.config.session or "*", "question")]
 
     # -- the worker's entry points ----------------------------------------------------------
 
@@ -409,7 +414,7 @@ class DialogueService:
         out = []
         for entry in status.get("pending_questions", []):
             session = entry.get("session") if isinstance(entry, dict) else None
-            if not isinstance(session, str):
+            if not isinstance(session, str) or self.config.session not in (None, session):
                 continue
             where = self._query_json(f"{rpc_key(self.config.robot, 'session')}?session={session}")
             if isinstance(where, dict) and isinstance(where.get("question"), dict):
@@ -426,6 +431,10 @@ class DialogueService:
         return query_json(self.writer.bus, selector, service=LEARNER)
 
     # -- output ------------------------------------------------------------------------------
+
+    def say(self, session: str, text: str, role: str) -> None:
+        """Say a line that is not about a question (a page's "what have you learned?")."""
+        self._say(session, text, role)
 
     def _say(self, session: str, text: str, role: str, question_id: str | None = None) -> None:
         text = text if len(text) <= MAX_TEXT else text[: MAX_TEXT - 3] + "..."

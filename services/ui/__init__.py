@@ -1,0 +1,1 @@
+"""The person's touchscreen page: teaching the robot by pressing buttons (`taskpref ui`)."""

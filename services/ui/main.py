@@ -1,0 +1,151 @@
+"""Serve the person's touchscreen page: demonstrate by pressing buttons, answer the robot.
+
+    taskpref ui --session study-1                 # http://127.0.0.1:8080/ on this host
+    taskpref ui --session study-1 --demos 5 --ui-bind 0.0.0.0 --ui-port 8000
+
+The page takes the place of `taskpref capture --source terminal` and `taskpref dialogue
+--answerer terminal`: this process runs the capture of the session and the dialogue (its
+voice included), fed by the page. Run no other dialogue for the robot. Started again with
+the same options after a crash, it continues the session where the learner has it, and an
+open page reconnects by itself. Runs until Ctrl-C (the page stays up after the session).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from taskpref.schemas.files import default_task_path, load_task
+from taskpref.schemas.keys import alive_key, check_name, rpc_key
+from taskpref.services.bootstrap import configure_logging
+from taskpref.services.capture.main import wait_for_peers
+from taskpref.services.capture.service import CaptureConfig, CaptureService
+from taskpref.services.dialogue.service import DialogueConfig, DialogueService
+from taskpref.services.dialogue.speech import make_speaker
+from taskpref.services.worker import Inbox, run_service
+
+from .server import PageServer
+from .sources import WebActions, WebAnswerer
+from .teaching import LEARNER, SERVICE, Teaching
+
+__all__ = ["add_arguments", "run", "UiConfig", "config_from_args", "default_session",
+           "DEFAULT_PORT"]
+
+log = logging.getLogger(__name__)
+
+DEFAULT_PORT = 8080
+DIALOGUE = "dialogue"  # the service this process is besides the capture
+
+
+def default_session() -> str:
+    return time.strftime("ui-%Y%m%d-%H%M%S")
+
+
+def add_page_arguments(g: argparse._ArgumentGroup) -> None:
+    """--ui-bind and --ui-port (shared with `taskpref up --ui`)."""
+    g.add_argument("--ui-bind", default="127.0.0.1",
+                   help="address the page is served on (default 127.0.0.1; 0.0.0.0 opens it"
+                        " to other hosts, e.g. a tablet)")
+    g.add_argument("--ui-port", type=int, default=DEFAULT_PORT,
+                   help=f"port of the page (default {DEFAULT_PORT}; 0: a free one, logged)")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from taskpref.services.runtime import add_zenoh_arguments
+
+    add_zenoh_arguments(parser)
+    g = parser.add_argument_group("page")
+    g.add_argument("--session", default=None,
+                   help="session name (default ui-<date>-<time>, logged at start; give it"
+                        " again to continue a session)")
+    g.add_argument("--task", type=Path, default=default_task_path(), help="task file")
+    g.add_argument("--demos", type=int, default=3, help="demonstrations in the session")
+    add_page_arguments(g)
+    g.add_argument("--voice", default="en", help="espeak-ng voice")
+    g.add_argument("--no-speech", dest="speech", action="store_false",
+                   help="do not speak (the lines are still published and shown)")
+    g.add_argument("--peer-timeout", type=float, default=0.0,
+                   help="seconds to wait for the learner; 0 (default): until it comes")
+
+
+@dataclass(frozen=True)
+class UiConfig:
+    """Validated once, at construction (the capture's and the dialogue's own checks too)."""
+
+    capture: CaptureConfig
+    dialogue: DialogueConfig
+    bind: str = "127.0.0.1"
+    port: int = DEFAULT_PORT
+
+    def __post_init__(self):
+        if not 0 <= self.port <= 65535:
+            raise ValueError(f"--ui-port {self.port}: must be 0-65535")
+        if not self.bind.strip():
+            raise ValueError("--ui-bind must not be empty")
+
+
+def config_from_args(args: argparse.Namespace, robot: str) -> UiConfig:
+    task = load_task(args.task)
+    session = args.session or default_session()
+    check_name("session", session)
+    return UiConfig(
+        capture=CaptureConfig(robot=robot, session=session, task=task, source="web",
+                              demonstrations=args.demos),
+        dialogue=DialogueConfig(robot=robot, task=task, answerer="web", speech=args.speech,
+                                voice=args.voice, session=session),
+        bind=args.ui_bind,
+        port=args.ui_port,
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    from taskpref.services.runtime import StopSignal, open_bus, wait_for_liveliness, zenoh_options
+
+    configure_logging()
+    options = zenoh_options(args)
+    config = config_from_args(args, options.robot)
+    c = config.capture
+    log.info("%s: %s; %s", SERVICE, c.describe(), config.dialogue.describe())
+    with (
+        StopSignal() as stop,
+        open_bus(options) as bus,
+        make_speaker(config.dialogue.speech, config.dialogue.voice) as speaker,
+        WebAnswerer() as answerer,
+    ):
+        actions = WebActions(c.task)
+        teaching = Teaching(
+            c.task, bus, CaptureService(c, bus, actions), actions,
+            DialogueService(config.dialogue, bus, answerer, speaker), answerer,
+        )
+        with PageServer(config.bind, config.port, teaching.commands.put,
+                        teaching.page) as server:
+            teaching.show = server.show
+            log.info("%s: session %s: the page is at %s (give --session %s to continue it"
+                     " after a restart)", SERVICE, c.session, server.url, c.session)
+            inbox = Inbox(limit=bus.payload_limit)
+            for key_expr in teaching.subscriptions():
+                bus.subscribe(key_expr, inbox.put)
+            bus.serve(rpc_key(c.robot, "status"), teaching.dialogue.status)
+            bus.alive(alive_key(c.robot, DIALOGUE))
+            bus.alive(alive_key(c.robot, SERVICE))
+            not_up = wait_for_peers(
+                lambda keys, timeout_s: wait_for_liveliness(bus, keys, timeout_s),
+                [alive_key(c.robot, LEARNER)], stop.event, args.peer_timeout,
+            )
+            if stop.event.is_set():
+                return 0
+            if not_up:
+                log.error("%s: not starting: %s", SERVICE, not_up)
+                return 1
+            # Declared after the wait, as the capture does (zenoh 1.10.2: see capture/main.py).
+            bus.watch_liveliness(
+                teaching.learner_alive_key,
+                lambda key, alive: inbox.put(key, b"") if alive else None, history=False,
+            )
+            teaching.start()
+            run_service(bus, teaching, (), stop.event, inbox=inbox)
+    log.info("%s: stopped", SERVICE)
+    return 0

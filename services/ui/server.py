@@ -1,0 +1,172 @@
+"""The page's web server: the assets, and one websocket per open page (aiohttp).
+
+    with PageServer("127.0.0.1", 8080, on_command, current_state) as server:
+        server.show(state)          # from any thread: every open page gets it
+
+It runs its own asyncio loop on a thread of its own, so the service's worker thread never
+waits for a browser. A page that connects is sent the whole state at once (that is how a
+page that lost its connection, or whose server was restarted, is put back where it was),
+then every new state. What a page sends is decoded here (`commands.py`): a command goes to
+`on_command`; anything else is answered with `{"type": "refused", "reason": ...}` and one
+log line, and the connection stays.
+
+The assets (index.html, page.js, page.css) are package data, read with importlib.resources:
+nothing is fetched from elsewhere.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import logging
+import threading
+from collections.abc import Callable
+from importlib import resources
+
+from aiohttp import WSMsgType, web
+
+from .commands import MAX_COMMAND_BYTES, Command, CommandError, decode_command
+
+__all__ = ["PageServer", "ASSETS"]
+
+log = logging.getLogger(__name__)
+
+ASSETS = {"index.html": "text/html", "page.js": "text/javascript", "page.css": "text/css"}
+
+
+def _asset(name: str) -> bytes:
+    return resources.files("taskpref.services.ui").joinpath("static", name).read_bytes()
+
+
+class PageServer:
+    """Serves the page on host:port (port 0: a free one, then `port` says which).
+
+    on_command(command): called on the server's thread; it must only enqueue.
+    current: the state to send a page that connects.
+    """
+
+    def __init__(self, host: str, port: int, on_command: Callable[[Command], None],
+                 current: Callable[[], dict], *, start_timeout_s: float = 10.0):
+        self.host = host
+        self.port = port
+        self.on_command = on_command
+        self.current = current
+        self.start_timeout_s = start_timeout_s
+        self._assets = {name: _asset(name) for name in ASSETS}
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._outboxes: dict[web.WebSocketResponse, asyncio.Queue[str]] = {}
+        self._ready = threading.Event()
+        self._failure: BaseException | None = None
+        self._stopped: asyncio.Event | None = None
+        self._thread = threading.Thread(target=self._run, name="ui-server", daemon=True)
+
+    @property
+    def url(self) -> str:
+        host = f"[{self.host}]" if ":" in self.host else self.host
+        return f"http://{host}:{self.port}/"
+
+    def __enter__(self) -> PageServer:
+        self._thread.start()
+        if not self._ready.wait(self.start_timeout_s):
+            raise TimeoutError(f"the page's server did not start within {self.start_timeout_s:g}"
+                               " s")
+        if self._failure is not None:
+            raise ValueError(f"--ui-bind {self.host} --ui-port {self.port}: cannot serve the"
+                             f" page there: {self._failure}") from None
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self._loop is not None and self._stopped is not None:
+            self._loop.call_soon_threadsafe(self._stopped.set)
+        self._thread.join(10.0)
+
+    def show(self, state: dict) -> None:
+        """Send `state` to every open page (any thread)."""
+        if self._loop is None:
+            return
+        text = json.dumps({"type": "state", "state": state})
+        with contextlib.suppress(RuntimeError):  # the loop is closed: the server is stopping
+            self._loop.call_soon_threadsafe(self._broadcast, text)
+
+    # -- the server's thread ---------------------------------------------------------------
+
+    def _run(self) -> None:
+        try:
+            asyncio.run(self._serve())
+        except BaseException as exc:  # told to the starting thread, which raises it
+            self._failure = exc
+            self._ready.set()
+
+    async def _serve(self) -> None:
+        self._loop = asyncio.get_running_loop()
+        self._stopped = asyncio.Event()
+        app = web.Application()
+        app.router.add_get("/", self._index)
+        app.router.add_get("/ws", self._websocket)
+        app.router.add_get("/{name}", self._static)
+        runner = web.AppRunner(app, access_log=None, handle_signals=False)
+        await runner.setup()
+        try:
+            await web.TCPSite(runner, self.host, self.port).start()
+            self.port = runner.addresses[0][1]
+            self._ready.set()
+            await self._stopped.wait()
+            for ws in list(self._outboxes):
+                await ws.close()
+        finally:
+            await runner.cleanup()
+
+    async def _index(self, request: web.Request) -> web.Response:
+        return self._response("index.html")
+
+    async def _static(self, request: web.Request) -> web.Response:
+        name = request.match_info["name"]
+        if name not in ASSETS:
+            raise web.HTTPNotFound()
+        return self._response(name)
+
+    def _response(self, name: str) -> web.Response:
+        return web.Response(body=self._assets[name], content_type=ASSETS[name],
+                            headers={"Cache-Control": "no-cache"})
+
+    async def _websocket(self, request: web.Request) -> web.WebSocketResponse:
+        ws = web.WebSocketResponse(heartbeat=10.0, max_msg_size=MAX_COMMAND_BYTES)
+        await ws.prepare(request)
+        outbox: asyncio.Queue[str] = asyncio.Queue()
+        self._outboxes[ws] = outbox  # before the state is read: no change falls in between
+        outbox.put_nowait(json.dumps({"type": "state", "state": self.current()}))
+        sender = asyncio.create_task(self._send(ws, outbox))
+        try:
+            async for message in ws:
+                if message.type == WSMsgType.TEXT:
+                    self._take(outbox, message.data)
+                elif message.type == WSMsgType.ERROR:
+                    log.info("ui: a page's connection failed: %s", ws.exception())
+        finally:
+            del self._outboxes[ws]
+            sender.cancel()
+        return ws
+
+    @staticmethod
+    async def _send(ws: web.WebSocketResponse, outbox: asyncio.Queue[str]) -> None:
+        """One sender per page: its messages go out in the order they were queued."""
+        while not ws.closed:
+            text = await outbox.get()
+            try:
+                await ws.send_str(text)
+            except ConnectionError:  # the page went away; its handler ends too
+                return
+
+    def _take(self, outbox: asyncio.Queue[str], data: str) -> None:
+        try:
+            command = decode_command(data)
+        except CommandError as exc:
+            log.warning("ui: refused a message from the page: %s", exc)
+            outbox.put_nowait(json.dumps({"type": "refused", "reason": str(exc)}))
+            return
+        self.on_command(command)
+
+    def _broadcast(self, text: str) -> None:
+        for outbox in self._outboxes.values():
+            outbox.put_nowait(text)
