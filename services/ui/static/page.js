@@ -52,6 +52,7 @@ function press(command) {
 function render(next) {
   const first = state === null;
   state = next;
+  window.taskprefState = state;
   document.body.dataset.busy = "false";
   if (document.body.dataset.phase !== state.phase || first) {
     window.taskprefPhases.push(state.phase);
@@ -123,7 +124,8 @@ function renderQuestion() {
 function renderLines() {
   const lines = state.lines;
   const last = lines[lines.length - 1];
-  $("said").textContent = last ? last.text : "\u00a0";
+  $("said").textContent = last ? last.text : "Show me how you do it, and I will ask you about it.";
+  $("said").classList.toggle("quiet", !last);
   $("said").dataset.role = last ? last.role : "";
   $("earlier").replaceChildren(...lines.slice(0, -1).reverse().slice(0, 3).map((line) => {
     const li = document.createElement("li");

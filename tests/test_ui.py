@@ -1,0 +1,275 @@
+"""The person's page, its logic on the in-memory bus with the real learner service.
+
+`Teaching` holds the real capture and dialogue services fed by the page's presses
+(`WebActions`, `WebAnswerer`); the learner is the real `LearnerService`. The page itself, in
+a real browser against real processes, is tests/test_ui_browser.py.
+"""
+
+from __future__ import annotations
+
+import pytest
+from taskpref.schemas.files import default_task_path, load_task
+from taskpref.schemas.keys import SessionKeys, channel_key, decoder_for
+from taskpref.schemas.messages import (
+    ActionObserved,
+    AnswerGiven,
+    DemoEnded,
+    DemoStarted,
+    Message,
+    SessionEnded,
+    Utterance,
+)
+from taskpref.services.bus import MemoryBus
+from taskpref.services.capture.service import CaptureConfig, CaptureService, Signal
+from taskpref.services.dialogue.service import DialogueConfig, DialogueService
+from taskpref.services.dialogue.speech import SilentSpeaker
+from taskpref.services.learner.explain import explain_lines
+from taskpref.services.learner.service import LearnerConfig, LearnerService
+from taskpref.services.ui.commands import (
+    Answer,
+    CommandError,
+    End,
+    Explain,
+    Perform,
+    Start,
+    decode_command,
+)
+from taskpref.services.ui.sources import Press, WebActions, WebAnswerer
+from taskpref.services.ui.teaching import Phase, Teaching
+from taskpref.services.worker import Inbox
+
+ROBOT = "r1"
+SESSION = "s1"
+KEYS = SessionKeys(ROBOT, SESSION)
+
+
+@pytest.fixture(scope="module")
+def task():
+    return load_task(default_task_path())
+
+
+class Rig:
+    """The learner service and a Teaching on one in-memory bus; `settle` does what the
+    workers would until nothing is left to do."""
+
+    def __init__(self, task, bus: MemoryBus | None = None, learner=None, demos: int = 2):
+        self.task = task
+        self.bus = bus or MemoryBus()
+        if learner is None:
+            learner = LearnerService(self.bus, task, LearnerConfig(robot=ROBOT, strategy="A"))
+            learner.serve()
+            learner_inbox = Inbox()
+            for key_expr in learner.subscriptions:
+                self.bus.subscribe(key_expr, learner_inbox.put)
+            learner = (learner, learner_inbox)
+        self.learner, self.learner_inbox = learner
+        self.actions = WebActions(task)
+        self.answerer = WebAnswerer()
+        capture = CaptureService(
+            CaptureConfig(robot=ROBOT, session=SESSION, task=task, source="web",
+                          demonstrations=demos), self.bus, self.actions,
+            clock=lambda: self.now)
+        dialogue = DialogueService(
+            DialogueConfig(robot=ROBOT, task=task, answerer="web", speech=False,
+                           session=SESSION), self.bus, self.answerer, SilentSpeaker())
+        self.shown: list[dict] = []
+        self.teaching = Teaching(task, self.bus, capture, self.actions, dialogue,
+                                 self.answerer, show=self.shown.append)
+        self.inbox = Inbox()
+        for key_expr in self.teaching.subscriptions():
+            self.bus.subscribe(key_expr, self.inbox.put)
+        self.now = 0.0
+
+    @property
+    def page(self) -> dict:
+        return self.teaching.page()
+
+    def settle(self, *, learner: bool = True, quiet_s: float = 2.0) -> dict:
+        """Tick and deliver until nothing happened for quiet_s of the capture's clock (its
+        polls of the learner are a second apart)."""
+        quiet = 0.0
+        for _ in range(10_000):
+            self.now += 0.05
+            self.teaching.tick(self.now)
+            n = self.inbox.drain(self.teaching)
+            if learner:
+                n += self.learner_inbox.drain(self.learner)
+            quiet = quiet + 0.05 if n == 0 else 0.0
+            if quiet >= quiet_s:
+                return self.page
+        raise AssertionError("never went quiet")
+
+    def press(self, command) -> dict:
+        self.teaching.commands.put(command)
+        return self.settle()
+
+    def act(self, action: str) -> dict:
+        p = self.page
+        return self.press(Perform(demo=p["demo"], step=p["step"], action=action))
+
+    def answer_all(self, choose) -> dict:
+        while (p := self.page)["phase"] == Phase.QUESTION:
+            self.press(Answer(question_id=p["question"]["id"], answer=choose(p["question"])))
+        return self.page
+
+
+def decoded(bus: MemoryBus, channel: str) -> list[Message]:
+    return [decoder_for(channel).decode(p) for _, p in bus.messages(channel_key(ROBOT, SESSION,
+                                                                                channel))]
+
+
+def first(question: dict) -> str:
+    return question["options"][0]["answer"]
+
+
+def test_a_session_taught_on_the_page_publishes_what_the_capture_and_dialogue_publish(task):
+    rig = Rig(task)
+    assert rig.page["phase"] == Phase.CONNECTING
+    rig.teaching.start()
+    assert rig.settle()["phase"] == Phase.READY
+
+    p = rig.press(Start(demo=0, step=0))
+    assert p["phase"] == Phase.DEMONSTRATING
+    assert [type(m) for m in decoded(rig.bus, "demo")] == [DemoStarted]  # at the press
+    given: list[tuple[str, str]] = []
+    dont_know_once = iter(["dont_know"])
+
+    def choose(q):
+        answer = next(dont_know_once, None) or first(q)
+        given.append((q["id"], answer))
+        return answer
+
+    for demo in (["bread", "butter", "ham"], ["bread", "mayo", "salami", "cheese"]):
+        if rig.page["phase"] == Phase.READY:
+            rig.press(Start(demo=rig.page["demo"], step=0))
+        for action in demo:
+            rig.act(action)
+            rig.answer_all(choose)
+        assert rig.page["performed"] == demo
+        p = rig.page
+        rig.press(End(demo=p["demo"], step=p["step"]))  # the end action, then the end
+        rig.answer_all(choose)
+
+    assert rig.page["phase"] == Phase.FINISHED
+    actions = [m for m in decoded(rig.bus, "action") if isinstance(m, ActionObserved)]
+    assert [(a.demo, a.step, a.action) for a in actions] == [
+        (0, 0, "bread"), (0, 1, "butter"), (0, 2, "ham"), (0, 3, "serve"),
+        (1, 0, "bread"), (1, 1, "mayo"), (1, 2, "salami"), (1, 3, "cheese"), (1, 4, "serve")]
+    assert {a.publisher for a in actions} == {"capture"}
+    demo = decoded(rig.bus, "demo")
+    assert [type(m) for m in demo] == [DemoStarted, DemoEnded, DemoStarted, DemoEnded,
+                                       SessionEnded]
+    # One stream of the capture over both keys: order 0, 1, 2, ... with no gap.
+    capture = sorted(demo + actions, key=lambda m: m.order)
+    assert [m.order for m in capture] == list(range(len(capture)))
+    answers = [m for m in decoded(rig.bus, "answer") if isinstance(m, AnswerGiven)]
+    assert len(given) >= 2 and given[0][1] == "dont_know"
+    assert [(a.question_id, a.answer, a.source, a.publisher) for a in answers] == [
+        (qid, answer, "web", "dialogue") for qid, answer in given]
+    assert rig.learner.session(SESSION).finished
+
+    lines = rig.press(Explain())["summary"]
+    s = rig.learner.session(SESSION)
+    assert lines == explain_lines(task, s.learner.model, s.counts) and lines
+    said = [u for u in decoded(rig.bus, "speech") if isinstance(u, Utterance)]
+    assert [u.text for u in said if u.role == "summary"] == lines
+    assert rig.page["lines"][-1] == {"text": lines[-1], "role": "summary"}
+
+
+def test_the_page_shows_thinking_while_the_learner_takes_its_turn(task):
+    rig = Rig(task)
+    rig.teaching.start()
+    rig.settle()
+    rig.press(Start(demo=0, step=0))
+    rig.teaching.commands.put(Perform(demo=0, step=0, action="bread"))
+    assert rig.settle(learner=False)["phase"] == Phase.THINKING  # the learner holds its turn
+    assert rig.settle()["phase"] in (Phase.QUESTION, Phase.DEMONSTRATING)
+    phases = [s["phase"] for s in rig.shown]
+    assert phases[phases.index(Phase.THINKING) - 1] == Phase.DEMONSTRATING
+
+
+def test_a_press_after_the_session_moved_on_is_refused_and_told(task):
+    rig = Rig(task)
+    rig.teaching.start()
+    rig.settle()
+    rig.press(Start(demo=0, step=0))
+    assert rig.press(End(demo=0, step=0))["notice"].startswith("nothing demonstrated yet")
+    rig.teaching.commands.put(Perform(demo=0, step=0, action="bread"))
+    rig.teaching.commands.put(Perform(demo=0, step=0, action="bread"))  # a second tap
+    p = rig.settle()
+    rig.answer_all(first)
+    p = rig.page
+    assert [a.action for a in decoded(rig.bus, "action")] == ["bread"]
+    assert "came after the robot had moved on" in p["notice"] and p["step"] == 1
+    notices = p["notices"]
+    assert rig.press(Answer(question_id="q-none", answer="yes"))["notices"] == notices + 1
+    assert "after its question was closed" in rig.page["notice"]
+    assert rig.press(Perform(demo=0, step=1, action="toast"))["notice"] == (
+        "'toast' is not an action of sandwich")
+    assert [a.action for a in decoded(rig.bus, "action")] == ["bread"]
+
+
+def test_a_restarted_page_process_continues_the_session_and_its_question(task):
+    """A new Teaching (the ui process started again) on the same learner: the capture
+    resumes where the learner has the session, the dialogue asks the pending question."""
+    rig = Rig(task)
+    rig.teaching.start()
+    rig.settle()
+    rig.press(Start(demo=0, step=0))
+    for action in ("bread", "butter", "ham", "cheese"):
+        if rig.act(action)["phase"] == Phase.QUESTION:
+            break
+    before = rig.page
+    assert before["phase"] == Phase.QUESTION
+
+    # The old process is gone: nothing drains its inbox any more.
+    again = Rig(task, rig.bus, (rig.learner, rig.learner_inbox))
+    again.teaching.start()
+    p = again.settle()
+    assert (p["phase"], p["demo"], p["step"]) == (Phase.QUESTION, 0, before["step"])
+    assert p["question"] == before["question"]
+    again.answer_all(first)
+    p = again.page
+    again.press(End(demo=p["demo"], step=p["step"]))
+    assert again.page["demo"] == 1 and again.page["phase"] == Phase.READY
+    orders = [m.order for m in decoded(rig.bus, "action") + decoded(rig.bus, "demo")
+              if m.epoch == again.teaching.capture.writer.epoch]
+    assert sorted(orders) == list(range(len(orders)))  # the new stream starts at 0
+
+
+def test_web_actions_take_a_press_only_where_the_capture_stands(task):
+    source = WebActions(task)
+    source.prompt(0, 0)
+    source.press(Press(Signal.START, 0, 0))
+    assert source.next() is Signal.START and source.ready_at is None
+    source.prompt(0, 0)
+    source.press(Press(task.index("ham"), 0, 1))  # ahead of the capture
+    assert source.next() is None and "moved on" in source.notices[-1]
+    source.press(Press(task.index("ham"), 0, 0))
+    assert source.next() == task.index("ham") and source.performed == ["ham"]
+    source.prompt(0, 1)
+    source.press(Press(Signal.END, 0, 1))
+    assert source.next() == task.end_index and source.next() is Signal.END
+    assert source.performed == []
+
+
+@pytest.mark.parametrize("data, names", [
+    ('{"type": "action", "demo": 0, "step": 1}', "action"),
+    ('{"type": "action", "demo": -1, "step": 0, "action": "ham"}', "demo"),
+    ('{"type": "answer", "question_id": "q1"}', "answer"),
+    ('{"type": "launch"}', "launch"),
+    ('{"type": "start", "demo": 0, "step": 0, "extra": 1}', "extra"),
+    ("not json", "JSON"),
+    ("[1, 2]", "object"),
+])
+def test_a_message_from_the_page_that_is_not_a_command_names_what_is_wrong(data, names):
+    with pytest.raises(CommandError, match=names):
+        decode_command(data)
+
+
+def test_commands_decode_to_their_structs():
+    assert decode_command('{"type": "explain"}') == Explain()
+    assert decode_command('{"type": "answer", "question_id": "q1", "answer": "yes"}') == (
+        Answer(question_id="q1", answer="yes"))
+    with pytest.raises(CommandError, match="at most"):
+        decode_command('{"type": "explain", "x": "' + "a" * 5000 + '"}')

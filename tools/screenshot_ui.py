@@ -1,0 +1,228 @@
+"""Screenshots of the person's page at tablet size, from a real browser on a running system.
+
+    python -m taskpref.tools.screenshot_ui                  # docs/ui-start.png, -question, -summary
+    python -m taskpref.tools.screenshot_ui --out-dir /tmp/shots --width 1280 --height 800
+
+Runs `taskpref up --ui` (its own free ports, a temporary snapshot directory, no recording,
+no dashboard), opens the page in headless Chromium (Debian's /usr/bin/chromium, driven by
+Playwright) at 1024 x 768, and saves the page before the first demonstration, at the
+robot's first question, and with "What have you learned?" open after one demonstration.
+Needs the `playwright` package (the test extras: `pip install -e '.[test]'`) and a
+Chromium; Playwright's own browser download is not used.
+
+`PageDriver` presses the page's buttons as a person would and waits for the page to show
+the result; tests/test_ui.py uses it too.
+"""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+__all__ = ["CHROMIUM", "CHROMIUM_ARGS", "browser", "PageDriver", "main"]
+
+CHROMIUM = "/usr/bin/chromium"
+# No network beyond loopback here: nothing in the background, no QUIC, no first-run calls.
+CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+                 "--disable-background-networking", "--disable-component-update",
+                 "--disable-sync"]
+TABLET = (1024, 768)
+WAIT_MS = 60_000  # a press to the page showing its result, on a loaded machine
+SESSION = "ui-screenshot"
+DEMO = ["bread", "butter", "ham", "cheese"]  # then the end action
+
+
+@contextmanager
+def browser(executable: str = CHROMIUM) -> Iterator:
+    """A headless Chromium (Playwright's Browser), closed on exit."""
+    try:
+        from playwright.sync_api import sync_playwright
+    except ImportError:
+        raise RuntimeError("the playwright package is missing: pip install -e '.[test]'"
+                           ) from None
+    if not Path(executable).is_file():
+        raise RuntimeError(f"{executable}: no Chromium there (Debian: apt-get install"
+                           " chromium)")
+    with sync_playwright() as p:
+        chromium = p.chromium.launch(executable_path=executable, args=CHROMIUM_ARGS)
+        try:
+            yield chromium
+        finally:
+            chromium.close()
+
+
+class PageDriver:
+    """A person at the page: presses a button, then waits until the page shows what the
+    press led to (never a sleep). `state()` is the state the page shows now."""
+
+    def __init__(self, page, timeout_ms: int = WAIT_MS):
+        self.page = page
+        self.timeout_ms = timeout_ms
+        self.questions: list[dict] = []  # every question shown: {"id", "text", "options"}
+        self.answers: list[tuple[str, str]] = []  # (question_id, answer) pressed
+
+    def open(self, url: str, timeout_s: float = 60.0) -> None:
+        """Load the page (retrying while the server is not up yet) and wait for its state."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            try:
+                self.page.goto(url)
+                break
+            except Exception:
+                if time.monotonic() > deadline:
+                    raise
+                time.sleep(0.2)  # the server is starting: nothing to be notified by
+        self.wait_for("window.taskprefState && document.body.dataset.connected === 'true'")
+
+    def state(self) -> dict:
+        return self.page.evaluate("window.taskprefState")
+
+    def phase(self) -> str:
+        return self.state()["phase"]
+
+    def wait_for(self, condition: str, arg=None) -> None:
+        self.page.wait_for_function(f"(arg) => {condition}", arg=arg, timeout=self.timeout_ms)
+
+    def wait_phase(self, *phases: str) -> dict:
+        self.wait_for("arg.includes(window.taskprefState.phase)", list(phases))
+        return self.state()
+
+    def start(self) -> None:
+        demo = self.wait_phase("ready")["demo"]
+        self.page.click("#start")
+        self.wait_for("window.taskprefState.phase === 'demonstrating'"
+                      " && window.taskprefState.demo === arg", demo)
+
+    def act(self, action: str) -> dict:
+        """Press the action's button (or, for the end action, the end button); the state
+        once the learner's turn is over or its question is shown."""
+        s = self.wait_phase("demonstrating")
+        end = s["end_action"]
+        selector = "#end" if end and end["id"] == action else f'#actions [data-action="{action}"]'
+        self.page.click(selector)
+        return self._moved_on(s)
+
+    def end(self) -> dict:
+        s = self.wait_phase("demonstrating")
+        self.page.click("#end")
+        return self._moved_on(s)
+
+    def answer(self, choose) -> dict:
+        """Answer the question on the page with choose(question) -> answer id."""
+        s = self.wait_phase("question")
+        q = s["question"]
+        answer = choose(q)
+        self.questions.append(q)
+        self.page.click(f'#answers [data-answer="{answer}"]')
+        self.answers.append((q["id"], answer))
+        self.wait_for("(window.taskprefState.question || {}).id !== arg"
+                      " && window.taskprefState.phase !== 'thinking'", q["id"])
+        return self.state()
+
+    def act_and_answer(self, action: str, choose) -> dict:
+        """An action, then its question answered if the robot asks one."""
+        s = self.act(action)
+        while s["phase"] == "question":
+            s = self.answer(choose)
+        return s
+
+    def explain(self) -> list[str]:
+        """Press "What have you learned?"; the lines the page shows."""
+        before = self.state()["summaries"]
+        self.page.click("#explain")
+        self.wait_for("window.taskprefState.summaries > arg"
+                      " && document.querySelector('#asking').hidden", before)
+        return self.page.locator("#learned li").all_inner_texts()
+
+    def close_summary(self) -> None:
+        self.page.click("#close")
+
+    def _moved_on(self, before: dict) -> dict:
+        self.wait_for("(t => t.phase !== 'thinking' && (t.demo !== arg.demo"
+                      " || t.step !== arg.step))(window.taskprefState)",
+                      {"demo": before["demo"], "step": before["step"]})
+        return self.state()
+
+
+def first_answer(question: dict) -> str:
+    """The first answer offered that is not "I don't know"."""
+    return next(o["answer"] for o in question["options"] if o["answer"] != "dont_know")
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _up(directory: Path, port: int) -> subprocess.Popen:
+    argv = [sys.executable, "-m", "taskpref.tools.cli", "up", "--ui", "--ui-port", str(port),
+            "--endpoint", f"tcp/127.0.0.1:{_free_port()}", "--robot", "screenshot",
+            "--session", SESSION, "--demos", "2", "--no-record", "--dashboard", "none",
+            "--snapshot-dir", str(directory / "snapshots"), "--seed", "0"]
+    return subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL, start_new_session=True)
+
+
+def screenshots(out_dir: Path, size: tuple[int, int] = TABLET) -> list[Path]:
+    out_dir.mkdir(parents=True, exist_ok=True)
+    shots = {name: out_dir / f"ui-{name}.png" for name in ("start", "question", "summary")}
+    port = _free_port()
+    with tempfile.TemporaryDirectory(prefix="taskpref-ui-") as tmp:
+        up = _up(Path(tmp), port)
+        try:
+            with browser() as chromium:
+                page = chromium.new_page(viewport={"width": size[0], "height": size[1]})
+                driver = PageDriver(page)
+                driver.open(f"http://127.0.0.1:{port}/")
+                driver.wait_phase("ready")
+                page.screenshot(path=shots["start"])
+                driver.start()
+                asked = False
+                for action in DEMO:
+                    s = driver.act(action)
+                    if s["phase"] == "question" and not asked:
+                        asked = True
+                        page.screenshot(path=shots["question"])
+                    while s["phase"] == "question":
+                        s = driver.answer(first_answer)
+                driver.end()
+                driver.explain()
+                page.screenshot(path=shots["summary"])
+                if not asked:
+                    raise RuntimeError(f"the robot asked nothing in {DEMO}: no question shot")
+        finally:
+            up.send_signal(signal.SIGINT)
+            try:
+                up.wait(30)
+            except subprocess.TimeoutExpired:
+                up.kill()
+                up.wait()
+    return list(shots.values())
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m taskpref.tools.screenshot_ui",
+                                     description=__doc__.split("\n\n")[0])
+    parser.add_argument("--out-dir", type=Path, default=Path("docs"))
+    parser.add_argument("--width", type=int, default=TABLET[0])
+    parser.add_argument("--height", type=int, default=TABLET[1])
+    args = parser.parse_args(argv)
+    started = time.monotonic()
+    for path in screenshots(args.out_dir, (args.width, args.height)):
+        print(path)
+    print(f"({time.monotonic() - started:.0f} s)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
