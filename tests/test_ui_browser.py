@@ -14,12 +14,15 @@ Chromium is Debian's /usr/bin/chromium, driven by Playwright (tools/screenshot_u
 
 from __future__ import annotations
 
+import contextlib
 import json
+import os
 import re
+import signal
 from pathlib import Path
 
 from mcap.reader import make_reader
-from system_support import TASK_PATH, System, free_port
+from system_support import TASK_PATH, Proc, System, free_port
 from taskpref.schemas.keys import decoder_for, parse_channel_key, rpc_key
 from taskpref.schemas.messages import (
     ActionObserved,
@@ -138,6 +141,39 @@ def test_two_demonstrations_taught_on_the_page_are_in_the_recording(tmp_path, re
     spoken = [(u.role, u.text) for u in of(Utterance)]
     assert all(("question", q["text"]) in spoken for q in driver.questions)
     assert [text for role, text in spoken if role == "summary"] == lines
+
+
+def test_up_with_the_page_runs_it_in_place_of_the_dialogue_and_restarts_it(tmp_path):
+    """`taskpref up --ui`: no dialogue or capture process, the page's process instead; killed,
+    it is started again, and the page goes on with the session; Ctrl-C stops everything."""
+    port = free_port()
+    up = Proc("up", ["up", "--ui", "--ui-port", str(port), "--endpoint",
+                     f"tcp/127.0.0.1:{free_port()}", "--robot", "up-page", "--session",
+                     "up-page", "--demos", "1", "--no-record", "--dashboard", "none",
+                     "--snapshot-dir", str(tmp_path / "snapshots")], tmp_path / "up.log")
+    try:
+        with browser() as chromium:
+            driver = PageDriver(chromium.new_page(viewport={"width": 1024, "height": 768}))
+            driver.open(f"http://127.0.0.1:{port}/")
+            driver.start()
+            driver.act_and_answer("bread", first_answer)
+            started = re.findall(r"started (\w+) \(pid (\d+)\)", up.output())
+            assert [name for name, _ in started] == ["router", "learner", "ui"], up.tail()
+            os.kill(int(started[-1][1]), signal.SIGKILL)
+            driver.wait_for("document.body.dataset.connected === 'false'")
+            driver.wait_for("document.body.dataset.connected === 'true'")
+            assert driver.wait_phase("demonstrating")["step"] == 1
+            driver.act_and_answer("butter", first_answer)
+            driver.end()
+            driver.wait_phase("finished")
+        assert "ui exited with code -9; starting it again (1 of at most 5" in up.output()
+        up.signal(signal.SIGINT)
+        assert up.wait(30) == 0, up.tail()
+    finally:
+        up.stop()
+        for _, pid in re.findall(r"started (\w+) \(pid (\d+)\)", up.output()):
+            with contextlib.suppress(ProcessLookupError):  # only what this `up` started
+                os.kill(int(pid), signal.SIGKILL)
 
 
 def test_the_page_refuses_to_start_on_a_taken_port(tmp_path):

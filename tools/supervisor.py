@@ -14,7 +14,6 @@ import signal
 import socket
 import subprocess
 import sys
-import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -31,7 +30,6 @@ class Child:
     argv: list[str]
     process: subprocess.Popen = field(repr=False)
     interactive: bool = False
-    started_s: float = field(default_factory=time.monotonic)
 
     @property
     def running(self) -> bool:

@@ -462,24 +462,27 @@ def _ui_args(args: argparse.Namespace, connect: list[str]) -> list[str]:
     return ui + ([] if args.speech else ["--no-speech"])
 
 
-UI_RESTART_AFTER_S = 5.0  # a page's process that ran this long is started again if it dies
+UI_RESTARTS = 5  # a page's process that dies is started again, this many times at most
 
 
-def _restart_ui(sup: Supervisor) -> None:
-    """The page's process, killed or crashed after running a while, is started again with
-    the same command: it continues the session and the open page reconnects by itself."""
+def _restart_ui(sup: Supervisor, restarts: list[int]) -> None:
+    """The page's process, killed or crashed, is started again with the same command: it
+    continues the session and the open page reconnects by itself."""
     for child in sup.failed():
-        if child.name == "ui" and time.monotonic() - child.started_s >= UI_RESTART_AFTER_S:
-            log.error("up: ui exited with code %s; starting it again (the session goes on)",
-                      child.process.returncode)
+        if child.name == "ui" and len(restarts) < UI_RESTARTS:
+            restarts.append(child.process.returncode)
+            log.error("up: ui exited with code %s; starting it again (%d of at most %d; the"
+                      " session goes on)", child.process.returncode, len(restarts),
+                      UI_RESTARTS)
             sup.restart(child)
 
 
 def _supervise(sup: Supervisor, stop: threading.Event) -> int:
     """Until a stop signal; a service that dies on its own ends the run with an error (but
     the page's process, which is started again)."""
+    restarts: list[int] = []
     while not stop.is_set():
-        _restart_ui(sup)
+        _restart_ui(sup, restarts)
         if _died(sup):
             return 1
         stop.wait(0.5)
