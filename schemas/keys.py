@@ -10,6 +10,7 @@
     taskpref/<robot>/<session>/error      ErrorReported                        (any service)
     taskpref/<robot>/<session>/config     SessionConfigured                    (learner)
     taskpref/<robot>/<session>/gap        RecordingGap          (in recordings only: recorder)
+    taskpref/<robot>/<session>/meta       SessionMeta                          (study)
     taskpref/<robot>/rpc/model            query: the current model of a session (JSON)
     taskpref/<robot>/rpc/explain          query: "what have you learned?" in English
     taskpref/<robot>/rpc/status           query: a service's status
@@ -42,6 +43,7 @@ from .messages import (
     RecordingGap,
     SessionConfigured,
     SessionEnded,
+    SessionMeta,
     TurnEnded,
     Utterance,
 )
@@ -72,6 +74,7 @@ MESSAGES_BY_CHANNEL: dict[str, tuple[type[Message], ...]] = {
     "error": (ErrorReported,),
     "config": (SessionConfigured,),
     "gap": (RecordingGap,),
+    "meta": (SessionMeta,),
 }
 CHANNELS = tuple(MESSAGES_BY_CHANNEL)
 # The session chunk of what belongs to no known session (errors about unparsable keys, ...).

@@ -44,6 +44,7 @@ __all__ = [
     "ErrorReported",
     "SessionConfigured",
     "RecordingGap",
+    "SessionMeta",
     "ALL_MESSAGES",
     "MAX_SEQ",
     "now_ns",
@@ -339,6 +340,37 @@ class RecordingGap(Message, tag="recording_gap"):
     source: str = ""
 
 
+class SessionMeta(Message, tag="session_meta"):
+    """Who and what a session of a study is, published by the study tool (`taskpref study`)
+    as the session starts, so a recording joins the session to its participant and
+    condition (`taskpref export`).
+
+    position: the condition's place in the participant's order (from 0); order: that order,
+    condition ids. strategy, tau, alternate, task: the condition as the study file says it
+    (the learner's own SessionConfigured says how it was learned). consent: "given" (the
+    experimenter confirmed it) or "virtual" (a virtual person stood in). user, user_toml,
+    seed: the virtual person (its file's text and the seed of its draws and answers), so
+    the ground truth and the KL divergence to it can be computed from the recording.
+    """
+
+    study: Name
+    participant: Name
+    condition: Name
+    position: Count
+    order: list[Name]
+    strategy: Literal["P", "A", "R", "T"]
+    task: Name
+    demos: Count
+    consent: Literal["given", "virtual"]
+    tau: float | None = None
+    alternate: bool = False
+    notes: str = ""
+    virtual: bool = False
+    user: Name | None = None
+    user_toml: str | None = None
+    seed: int | None = None
+
+
 ALL_MESSAGES: tuple[type[Message], ...] = (
     DemoStarted,
     DemoEnded,
@@ -354,6 +386,7 @@ ALL_MESSAGES: tuple[type[Message], ...] = (
     ErrorReported,
     SessionConfigured,
     RecordingGap,
+    SessionMeta,
 )
 
 _ENCODER = msgspec.json.Encoder()

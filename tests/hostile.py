@@ -29,6 +29,7 @@ from taskpref.schemas.messages import (
     QuestionExpired,
     SessionConfigured,
     SessionEnded,
+    SessionMeta,
     TurnEnded,
     Utterance,
     encode,
@@ -79,6 +80,10 @@ def valid_examples(session: str) -> dict[str, list[Message]]:
         "config": [SessionConfigured(**common, service="learner", config={},
                                      config_fingerprint="f", task="t",
                                      task_fingerprint="g")],
+        "meta": [SessionMeta(**common, study="st", participant="p01", condition="c1",
+                             position=0, order=["c1", "c2"], strategy="T", task="sandwich",
+                             demos=3, consent="virtual", tau=-0.29, virtual=True,
+                             user="classic", seed=1)],
     }
 
 

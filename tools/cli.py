@@ -35,6 +35,9 @@ COMMANDS = {
     "record": ("taskpref.services.recorder.main", "record every message of a robot into MCAP"),
     "recover": ("taskpref.tools.recover", "recover an MCAP recording cut off before its footer"),
     "replay": ("taskpref.tools.replay", "replay a recording on Zenoh, or learn it again offline"),
+    "export": ("taskpref.tools.export", "recordings as tables: a CSV row per turn and per session"),
+    "explain": ("taskpref.tools.explain", "ask a running learner what it has learned of a session"),
+    "study": ("taskpref.tools.study", "run a study: participants, conditions, their orders"),
 }
 
 

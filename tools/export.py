@@ -1,0 +1,357 @@
+"""Export recordings as two tables: one CSV row per turn, one per session.
+
+    taskpref export out/studies/paper/recordings/*.mcap --out out/studies/paper/tables
+    # -> turns.csv (one row per recorded action and the learner's turn after it)
+    #    sessions.csv (one row per session)
+
+Both are plain CSV with a header (`pandas.read_csv` reads them as they are): an empty cell
+is a value that does not apply (no question in that turn, no virtual person to measure the
+KL divergence against). A session of a study (`taskpref study`) carries its participant and
+condition in its `SessionMeta` (`taskpref/<robot>/<session>/meta`); other sessions have
+those columns empty. A session recorded in several files (a recorder restarted, a study
+condition taken up again) is one session: a message in two files counts once.
+
+Per turn: the action and how the model before it foresaw it (ModelUpdated.prediction:
+predicted, hit, log-loss); the question (text, kind, score, tau) or why there was none; the
+answer, its button text and whether the learner expected it; the response time (question
+to answer, on the recorder's clock); the model's total entropy after the action and after
+the turn; with a virtual person, KL(truth || model) after each (the truth is the one its
+virtual teacher answers from, rebuilt from the person and seed in the SessionMeta).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import io
+import math
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import msgspec
+import numpy as np
+from taskpref.schemas import keys
+from taskpref.schemas.files import parse_task, parse_user
+from taskpref.schemas.messages import (
+    ActionObserved,
+    AnswerGiven,
+    DemoEnded,
+    Message,
+    ModelUpdated,
+    NoQuestion,
+    QuestionAsked,
+    RecordingGap,
+    SessionConfigured,
+    SessionEnded,
+    SessionMeta,
+    TurnEnded,
+)
+
+from .output import write_atomically
+from .recording import open_recording
+
+__all__ = ["TURN_COLUMNS", "SESSION_COLUMNS", "SessionRecord", "collect", "tables",
+           "write_tables", "add_arguments", "run"]
+
+# The columns, in order; every row has every one of them.
+TURN_COLUMNS = (
+    "study", "participant", "condition", "position", "robot", "session", "demo", "step",
+    "action", "time_s", "previous", "predicted", "predicted_probability",
+    "observed_probability", "hit", "log_loss", "outcome", "question_id", "question_kind",
+    "question_text", "question_score", "tau", "no_question_reason", "answer", "answer_text",
+    "answer_expected", "response_time_s", "questions_asked", "entropy_after_action",
+    "entropy_after_turn", "kl_after_action", "kl_after_turn",
+)
+SESSION_COLUMNS = (
+    "study", "participant", "condition", "position", "order", "robot", "session", "consent",
+    "notes", "virtual", "user", "user_seed", "strategy", "tau", "alternate", "criterion",
+    "engine", "learner_seed", "task", "demos", "complete", "turns", "questions", "answers",
+    "answered", "dont_know", "expired", "refused", "no_question", "hit_rate",
+    "mean_log_loss", "final_entropy", "final_kl", "lost_messages", "started_ns",
+    "duration_s", "recordings",
+)
+
+
+@dataclass
+class SessionRecord:
+    """One session's recorded messages, decoded, each once, in the recorder's order."""
+
+    robot: str
+    session: str
+    messages: list[tuple[int, str, Message]] = field(default_factory=list)  # log time, channel
+    files: list[str] = field(default_factory=list)
+    undecodable: int = 0
+
+    def of(self, *types: type) -> list[tuple[int, Any]]:
+        return [(t, m) for t, _, m in self.messages if isinstance(m, types)]
+
+
+def collect(paths: Iterable[str | Path]) -> dict[tuple[str, str], SessionRecord]:
+    """Every session of the recordings, by (robot, session); RecordingError for a file that
+    is not a usable recording (the message names it)."""
+    sessions: dict[tuple[str, str], SessionRecord] = {}
+    seen: set[tuple[str, int, bytes]] = set()
+    for path in paths:
+        with open_recording(path) as recording:
+            for m in recording.messages():
+                record = sessions.setdefault((m.robot, m.session),
+                                             SessionRecord(m.robot, m.session))
+                if str(path) not in record.files:
+                    record.files.append(str(path))
+                if (m.key, m.sequence, m.payload) in seen:
+                    continue
+                seen.add((m.key, m.sequence, m.payload))
+                try:
+                    message = keys.decoder_for(m.channel).decode(m.payload)
+                except (msgspec.DecodeError, msgspec.ValidationError):
+                    record.undecodable += 1  # the recorder refuses these: an edited file
+                    continue
+                record.messages.append((m.log_time_ns, m.channel, message))
+    for record in sessions.values():
+        record.messages.sort(key=lambda item: item[0])  # files may come in any order
+    return sessions
+
+
+def tables(sessions: dict[tuple[str, str], SessionRecord]
+           ) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
+    """(turn rows, session rows), sessions sorted by study, participant, position, name."""
+    turns, rows = [], []
+    for record in sorted(sessions.values(), key=_session_order):
+        session_turns, row = _session_tables(record)
+        turns += session_turns
+        rows.append(row)
+    return turns, rows
+
+
+def _session_order(record: SessionRecord) -> tuple:
+    meta = _first(record, SessionMeta)
+    if meta is None:
+        return ("", "", 0, record.robot, record.session)
+    return (meta.study, meta.participant, meta.position, record.robot, record.session)
+
+
+def _first(record: SessionRecord, typ: type) -> Any:
+    found = record.of(typ)
+    return found[0][1] if found else None
+
+
+# -- one session ---------------------------------------------------------------------------
+
+
+def _session_tables(record: SessionRecord) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+    meta: SessionMeta | None = _first(record, SessionMeta)
+    configured: SessionConfigured | None = _first(record, SessionConfigured)
+    kl = _KL.of(meta, configured)
+    t0 = record.messages[0][0] if record.messages else 0
+    actions = _by_turn(record.of(ActionObserved))
+    models = [(t, m) for t, m in record.of(ModelUpdated) if m.cause != "restore"]
+    after_action = _by_turn([(t, m) for t, m in models if m.cause == "action"])
+    after_answer = {m.question_id: m for _, m in models if m.cause == "answer"}
+    questions = {m.question_id: (t, m) for t, m in reversed(record.of(QuestionAsked))}
+    asked_in = _by_turn(record.of(QuestionAsked), last=True)
+    none_in = _by_turn(record.of(NoQuestion))
+    ended = _by_turn(record.of(TurnEnded))
+    answers: dict[str, list[tuple[int, AnswerGiven]]] = {}
+    for t, a in record.of(AnswerGiven):
+        answers.setdefault(a.question_id, []).append((t, a))
+    common = _identity(meta, record)
+    turns = []
+    for turn in sorted(actions):
+        t_action, action = actions[turn]
+        end: TurnEnded | None = ended.get(turn, (0, None))[1]
+        qid = end.question_id if end is not None and end.question_id else None
+        if qid is None and turn in asked_in:
+            qid = asked_in[turn][1].question_id
+        t_question, question = questions.get(qid, (None, None)) if qid else (None, None)
+        answer, t_answer = _answer_taken(end, answers.get(qid, []) if qid else [])
+        model = after_action.get(turn, (0, None))[1]
+        final = after_answer.get(qid) if qid else None
+        final = final or model
+        prediction = model.prediction if model is not None else None
+        no_question = none_in.get(turn, (0, None))[1]
+        turns.append({
+            **common,
+            "demo": action.demo, "step": action.step, "action": action.action,
+            "time_s": (t_action - t0) / 1e9,
+            "previous": prediction.previous if prediction else None,
+            "predicted": prediction.predicted if prediction else None,
+            "predicted_probability": prediction.predicted_probability if prediction else None,
+            "observed_probability": prediction.observed_probability if prediction else None,
+            "hit": prediction.hit if prediction else None,
+            "log_loss": prediction.log_loss if prediction else None,
+            "outcome": end.outcome if end is not None else None,
+            "question_id": qid,
+            "question_kind": question.kind if question else None,
+            "question_text": question.text if question else None,
+            "question_score": question.score if question else (
+                no_question.best_score if no_question else None),
+            "tau": question.tau if question else (no_question.tau if no_question else None),
+            "no_question_reason": no_question.reason if no_question else None,
+            "answer": answer,
+            "answer_text": _option_text(question, answer),
+            "answer_expected": end.expected if end is not None else None,
+            "response_time_s": (t_answer - t_question) / 1e9
+            if t_answer is not None and t_question is not None else None,
+            "questions_asked": final.questions_asked if final else None,
+            "entropy_after_action": model.total_entropy if model else None,
+            "entropy_after_turn": final.total_entropy if final else None,
+            "kl_after_action": kl(model),
+            "kl_after_turn": kl(final),
+        })
+    outcomes = [e.outcome for _, e in record.of(TurnEnded)]
+    predictions = [r for r in turns if r["hit"] is not None]
+    last = models[-1][1] if models else None
+    config = configured.config if configured is not None else {}
+    row = {
+        **common,
+        "order": " ".join(meta.order) if meta else None,
+        "consent": meta.consent if meta else None,
+        "notes": meta.notes if meta else None,
+        "virtual": meta.virtual if meta else None,
+        "user": meta.user if meta else None,
+        "user_seed": meta.seed if meta else None,
+        "strategy": config.get("strategy", meta.strategy if meta else None),
+        "tau": config.get("tau", meta.tau if meta else None),
+        "alternate": config.get("alternate_families", meta.alternate if meta else None),
+        "criterion": config.get("criterion"),
+        "engine": config.get("engine"),
+        "learner_seed": config.get("seed"),
+        "task": configured.task if configured else (meta.task if meta else None),
+        "demos": len(record.of(DemoEnded)),
+        "complete": bool(record.of(SessionEnded)),
+        "turns": len(turns),
+        "questions": len(record.of(QuestionAsked)),
+        "answers": len(record.of(AnswerGiven)),
+        **{o: outcomes.count(o) for o in ("answered", "dont_know", "expired", "refused",
+                                          "no_question")},
+        "hit_rate": _mean([float(r["hit"]) for r in predictions]),
+        "mean_log_loss": _mean([r["log_loss"] for r in predictions]),
+        "final_entropy": last.total_entropy if last else None,
+        "final_kl": kl(last),
+        "lost_messages": sum(g.missed for _, g in record.of(RecordingGap)),
+        "started_ns": t0 if record.messages else None,
+        "duration_s": (record.messages[-1][0] - t0) / 1e9 if record.messages else None,
+        "recordings": " ".join(record.files),
+    }
+    return turns, row
+
+
+def _identity(meta: SessionMeta | None, record: SessionRecord) -> dict[str, Any]:
+    return {"study": meta.study if meta else None,
+            "participant": meta.participant if meta else None,
+            "condition": meta.condition if meta else None,
+            "position": meta.position if meta else None,
+            "robot": record.robot, "session": record.session}
+
+
+def _by_turn(items: list[tuple[int, Any]], *, last: bool = False) -> dict[tuple[int, int], Any]:
+    """(log time, message) by the message's (demo, step): the first one (or the last)."""
+    out: dict[tuple[int, int], Any] = {}
+    for t, m in items:
+        if last or (m.demo, m.step) not in out:
+            out[(m.demo, m.step)] = (t, m)
+    return out
+
+
+def _answer_taken(end: TurnEnded | None, given: list[tuple[int, AnswerGiven]]
+                  ) -> tuple[str | None, int | None]:
+    """The answer the learner took (its TurnEnded says which) and when it was recorded; a
+    turn without a TurnEnded (a recording made before turns ended explicitly) takes the
+    first answer given."""
+    if end is not None and end.answer is not None:
+        times = [t for t, a in given if a.answer == end.answer]
+        return end.answer, times[0] if times else None
+    if end is None and given:
+        return given[0][1].answer, given[0][0]
+    return None, None
+
+
+def _option_text(question: QuestionAsked | None, answer: str | None) -> str | None:
+    if question is None or answer is None:
+        return None
+    if answer == "dont_know":
+        return "I don't know"
+    return next((o.text for o in question.options if o.answer == answer), None)
+
+
+def _mean(values: list[float]) -> float | None:
+    return float(np.mean(values)) if values else None
+
+
+class _KL:
+    """KL(truth || model) on posterior means, the truth being the virtual person's (as its
+    virtual teacher and the dashboard build it); None without a virtual person."""
+
+    def __init__(self, truth=None, actions: list[str] | None = None):
+        self.truth = truth
+        self.actions = actions or []
+
+    @classmethod
+    def of(cls, meta: SessionMeta | None, configured: SessionConfigured | None) -> _KL:
+        if meta is None or meta.user_toml is None or configured is None or \
+                configured.task_toml is None:
+            return cls()
+        from taskpref.services.learner.core.experiment import virtual_truth
+
+        task = parse_task(configured.task_toml, path=f"<task of session {meta.session}>")
+        user = parse_user(meta.user_toml, task, path=f"<user of session {meta.session}>")
+        return cls(virtual_truth(task, user, meta.seed or 0), list(task.ids))
+
+    def __call__(self, m: ModelUpdated | None) -> float | None:
+        if self.truth is None or m is None or sorted(m.actions) != sorted(self.actions):
+            return None
+        from taskpref.services.learner.core import TaskModel
+
+        order = [m.actions.index(a) for a in self.actions]
+        start = np.asarray(m.start_alpha)[order]
+        transitions = np.asarray(m.transition_alpha)[np.ix_(order, order)]
+        return TaskModel(start, transitions).kl_from(self.truth)
+
+
+# -- files ---------------------------------------------------------------------------------
+
+
+def write_tables(out: Path, turns: list[dict[str, Any]], sessions: list[dict[str, Any]]
+                 ) -> tuple[Path, Path]:
+    """turns.csv and sessions.csv in `out`, each written atomically."""
+    return (_write_csv(out / "turns.csv", TURN_COLUMNS, turns),
+            _write_csv(out / "sessions.csv", SESSION_COLUMNS, sessions))
+
+
+def _write_csv(path: Path, columns: tuple[str, ...], rows: list[dict[str, Any]]) -> Path:
+    text = io.StringIO()
+    writer = csv.DictWriter(text, fieldnames=columns, lineterminator="\n")
+    writer.writeheader()
+    for row in rows:
+        writer.writerow({c: _cell(row.get(c)) for c in columns})
+    data = text.getvalue().encode()
+    return write_atomically(path, lambda f: f.write(data))
+
+
+def _cell(value: Any) -> Any:
+    if value is None or (isinstance(value, float) and not math.isfinite(value)):
+        return ""
+    if isinstance(value, float):
+        return repr(value)  # every digit: the tables say what the recording says
+    return value
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("recordings", nargs="+", type=Path, metavar="RECORDING.mcap",
+                        help="recordings of the recorder (taskpref record, up, demo, study)")
+    parser.add_argument("--out", type=Path, required=True, metavar="DIR",
+                        help="where turns.csv and sessions.csv go (created)")
+
+
+def run(args: argparse.Namespace) -> int:
+    sessions = collect(args.recordings)
+    turns, rows = tables(sessions)
+    turns_csv, sessions_csv = write_tables(args.out, turns, rows)
+    print(f"export: {len(rows)} sessions, {len(turns)} turns from {len(args.recordings)}"
+          f" recording(s): {turns_csv}, {sessions_csv}")
+    undecodable = sum(r.undecodable for r in sessions.values())
+    if undecodable:
+        print(f"export: {undecodable} recorded message(s) did not decode and are left out")
+    return 0
