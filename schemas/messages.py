@@ -345,7 +345,7 @@ class SessionMeta(Message, tag="session_meta"):
     as the session starts, so a recording joins the session to its participant and
     condition (`taskpref export`).
 
-    position: the condition's place in the participant's order (from 0); order: that order,
+    position: the condition's place in the participant's order (from 0); condition_order:
     condition ids. strategy, tau, alternate, task: the condition as the study file says it
     (the learner's own SessionConfigured says how it was learned). consent: "given" (the
     experimenter confirmed it) or "virtual" (a virtual person stood in). user, user_toml,
@@ -357,7 +357,7 @@ class SessionMeta(Message, tag="session_meta"):
     participant: Name
     condition: Name
     position: Count
-    order: list[Name]
+    condition_order: list[Name]
     strategy: Literal["P", "A", "R", "T"]
     task: Name
     demos: Count

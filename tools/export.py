@@ -204,16 +204,17 @@ def _session_tables(record: SessionRecord) -> tuple[list[dict[str, Any]], dict[s
     predictions = [r for r in turns if r["hit"] is not None]
     last = models[-1][1] if models else None
     config = configured.config if configured is not None else {}
+    strategy = config.get("strategy", meta.strategy if meta else None)
     row = {
         **common,
-        "order": " ".join(meta.order) if meta else None,
+        "order": " ".join(meta.condition_order) if meta else None,
         "consent": meta.consent if meta else None,
         "notes": meta.notes if meta else None,
         "virtual": meta.virtual if meta else None,
         "user": meta.user if meta else None,
         "user_seed": meta.seed if meta else None,
-        "strategy": config.get("strategy", meta.strategy if meta else None),
-        "tau": config.get("tau", meta.tau if meta else None),
+        "strategy": strategy,
+        "tau": config.get("tau", meta.tau if meta else None) if strategy == "T" else None,
         "alternate": config.get("alternate_families", meta.alternate if meta else None),
         "criterion": config.get("criterion"),
         "engine": config.get("engine"),

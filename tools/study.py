@@ -1,0 +1,379 @@
+"""Run a user study: each participant teaches the robot once per condition, in a
+counterbalanced order, each condition its own session of its own system.
+
+    taskpref study deploy/studies/paper.toml status     # the orders, what is done, what next
+    taskpref study deploy/studies/paper.toml next --consent --note "glasses, left-handed"
+    taskpref study deploy/studies/paper.toml next --participant p03
+    taskpref study deploy/studies/paper.toml run --virtual   # every condition, virtual people
+
+The study file (schemas/study.py) is checked once, at start. `next` takes the first
+participant (in the file's order) with a condition not done, and that participant's next
+condition: it starts `taskpref up` with the condition's learner (strategy, tau, alternation,
+task) and a recorder into <out>/recordings/<session>.mcap, publishes the session's
+SessionMeta (participant, condition, its place in the order, consent, notes, the virtual
+person) on taskpref/<robot>/<session>/meta, waits for the session to end and for the
+recorder to hold every message of it, prints what the learner learned, and stops the
+system. The session is named <study>-<participant>-<condition>. `run` does `next` until every
+condition is done. The progress file (tools/study_progress.py) says what is done; a
+condition stopped midway (Ctrl-C, a crash) is taken up again by the next `next`.
+
+A real participant answers at this terminal; their demonstrations come from a capture in
+another terminal (the command is printed) and consent is confirmed once with --consent.
+With --virtual, the participant's virtual person (the study file's `user`, seed) both
+demonstrates and answers, with its own progress file and output folder, so that a dry run
+never marks a real participant done; the services' output goes to <out>/logs/.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import logging
+import sys
+import threading
+import time
+from pathlib import Path
+
+from taskpref.schemas import keys
+from taskpref.schemas.messages import SessionEnded, SessionMeta
+from taskpref.schemas.study import Study, load_study
+from taskpref.services.defaults import DEFAULT_ENDPOINT
+
+from .study_progress import Progress, Step, default_progress_path, participant_orders
+from .supervisor import Child, Supervisor, children_output_to
+
+__all__ = ["add_arguments", "run", "status_lines", "meta_fields"]
+
+log = logging.getLogger("taskpref.study")
+
+ACTIONS = ("status", "next", "run")
+DASHBOARD_MODES = ("save", "spawn", "serve-web", "connect", "none")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("study_file", type=Path, metavar="STUDY.toml", help="the study file")
+    parser.add_argument("action", choices=ACTIONS,
+                        help="status: the orders and what is done; next: the next condition;"
+                             " run: every condition not done yet")
+    g = parser.add_argument_group("participants")
+    g.add_argument("--virtual", action="store_true",
+                   help="virtual people stand in for the participants (unattended)")
+    g.add_argument("--participant", default=None, metavar="ID",
+                   help="with next: this participant's next condition")
+    g.add_argument("--consent", action="store_true",
+                   help="the participant has given their consent (needed once, before"
+                        " their first condition)")
+    g.add_argument("--note", default="", metavar="TEXT",
+                   help="the experimenter's note on this session (recorded with it)")
+    g.add_argument("--progress", type=Path, default=None, metavar="FILE.json",
+                   help="the progress file (default <study>.progress.json beside the study"
+                        " file; <study>.virtual.progress.json with --virtual)")
+    g.add_argument("--out", type=Path, default=None, metavar="DIR",
+                   help="recordings, dashboards, learner snapshots and logs (default"
+                        " out/studies/<study>, or out/studies/<study>-virtual)")
+    g = parser.add_argument_group("system")
+    g.add_argument("--robot", default="nemo", help="robot name (default nemo)")
+    g.add_argument("--endpoint", default=DEFAULT_ENDPOINT,
+                   help=f"the router's endpoint (default {DEFAULT_ENDPOINT})")
+    g.add_argument("--no-router", action="store_true",
+                   help="use a router already running at --endpoint")
+    g.add_argument("--zenoh-config", type=Path, default=None, metavar="FILE.json5",
+                   help="a Zenoh configuration file for the router and every service")
+    g.add_argument("--dashboard", choices=DASHBOARD_MODES, default="save",
+                   help="the Rerun dashboard (default save: <out>/dashboards/<session>.rrd)")
+    g.add_argument("--startup-timeout", type=float, default=30.0, metavar="SECONDS",
+                   help="seconds to wait for the system to come up (default 30)")
+    g.add_argument("--hold-timeout", type=float, default=30.0, metavar="SECONDS",
+                   help="after a session, seconds to wait for the recorder to hold all of"
+                        " it (default 30)")
+
+
+def run(args: argparse.Namespace) -> int:
+    study = load_study(args.study_file)
+    _check_options(args, study)
+    progress = Progress.load(args.progress or default_progress_path(study,
+                                                                    virtual=args.virtual), study)
+    if args.action == "status":
+        print("\n".join(status_lines(study, progress)))
+        return 0
+    from taskpref.services.bootstrap import configure_logging
+    from taskpref.services.runtime import StopSignal
+
+    configure_logging()
+    out = args.out or Path("out/studies") / (study.name + ("-virtual" if args.virtual else ""))
+    with StopSignal() as stop:
+        while (step := progress.next_step(args.participant)) is not None:
+            if not args.virtual and progress.consent(step.participant) is None \
+                    and not args.consent:
+                raise ValueError(f"participant {step.participant} has not given consent yet:"
+                                 " give --consent once they have")
+            code = _run_step(study, progress, step, args, out, stop.event)
+            if code != 0 or args.action == "next":
+                return code
+            args.note = ""  # a note is about one session
+            args.consent = False  # and consent is one participant's
+    done, total = progress.counts()
+    who = f"participant {args.participant}" if args.participant else "the study"
+    print(f"study {study.name}: every condition of {who} is done ({done} of {total} sessions"
+          f" in {progress.path})")
+    return 0
+
+
+def _check_options(args: argparse.Namespace, study: Study) -> None:
+    from taskpref.services.runtime import check_endpoint
+
+    keys.check_name("robot", args.robot)
+    check_endpoint("--endpoint", args.endpoint)
+    if args.participant is not None:
+        if args.action != "next":
+            raise ValueError("--participant goes with next")
+        if args.participant not in {p.id for p in study.participants}:
+            raise ValueError(f"--participant {args.participant}: not in {study.path} (it has"
+                             f" {', '.join(p.id for p in study.participants)})")
+    if args.virtual and args.consent:
+        raise ValueError("--consent is for a real participant, not with --virtual")
+    if args.zenoh_config is not None and not args.zenoh_config.is_file():
+        raise ValueError(f"--zenoh-config {args.zenoh_config}: no such file")
+    for option in ("startup_timeout", "hold_timeout"):
+        if not getattr(args, option) > 0:
+            raise ValueError(f"--{option.replace('_', '-')} {getattr(args, option)}: must be"
+                             " positive")
+
+
+# -- status --------------------------------------------------------------------------------
+
+
+def status_lines(study: Study, progress: Progress) -> list[str]:
+    """The study, each participant's order with what is done, and what comes next."""
+    done, total = progress.counts()
+    rows = {tuple(o) for o in participant_orders(study).values()}
+    n_orders = _design_size(study)
+    lines = [f"study {study.name} ({study.path}): {len(study.conditions)} conditions,"
+             f" {len(study.participants)} participants, {study.counterbalance.replace('_', ' ')}"
+             f" of {n_orders} orders ({len(rows)} in use)",
+             f"progress {progress.path}: {done} of {total} sessions done"]
+    if len(study.participants) % n_orders:
+        lines.append(f"note: {len(study.participants)} participants do not take the"
+                     f" {n_orders} orders equally often (a multiple of {n_orders} would)")
+    marks = {"done": "done", "started": "started", None: ""}
+    for p in study.participants:
+        cells = []
+        for step in progress.steps(p.id):
+            mark = marks[progress.state(p.id, step.condition)]
+            cells.append(f"{step.position + 1}. {step.condition}" + (f" [{mark}]" if mark else ""))
+        consent = progress.consent(p.id)
+        lines.append(f"  {p.id:<10} " + "  ".join(cells)
+                     + (f"  (consent: {consent})" if consent else ""))
+    step = progress.next_step()
+    lines.append(f"next: {step.participant} {step.condition} (session {step.session})"
+                 if step else "next: nothing, every condition is done")
+    return lines
+
+
+def _design_size(study: Study) -> int:
+    from .counterbalance import orders
+
+    return len(orders(study.counterbalance, len(study.conditions)))
+
+
+# -- one condition -------------------------------------------------------------------------
+
+
+def meta_fields(study: Study, step: Step, *, virtual: bool, notes: list[str]) -> dict:
+    """The SessionMeta of a step (without the stamp fields)."""
+    condition = study.condition(step.condition)
+    participant = study.participant(step.participant)
+    return dict(study=study.name, participant=step.participant, condition=step.condition,
+                position=step.position, condition_order=list(step.order), strategy=condition.strategy,
+                task=condition.task_name, demos=study.demos,
+                consent="virtual" if virtual else "given", tau=condition.tau,
+                alternate=condition.alternate, notes="\n".join(notes), virtual=virtual,
+                user=participant.user_name if virtual else None,
+                user_toml=participant.user_path.read_text() if virtual else None,
+                seed=participant.seed if virtual else None)
+
+
+def _up_argv(study: Study, step: Step, args: argparse.Namespace, out: Path, recording: Path
+             ) -> list[str]:
+    condition = study.condition(step.condition)
+    participant = study.participant(step.participant)
+    argv = ["up", "--robot", args.robot, "--endpoint", args.endpoint, "--record",
+            str(recording), "--snapshot-dir", str(out / "learner"), "--task",
+            str(condition.task_path), "--strategy", condition.strategy, "--seed",
+            str(participant.seed), "--user", str(participant.user_path), "--dashboard",
+            args.dashboard, "--dashboard-out", str(out / "dashboards"), "--startup-timeout",
+            repr(args.startup_timeout)]
+    if args.no_router:
+        argv.append("--no-router")
+    if args.zenoh_config is not None:
+        argv += ["--zenoh-config", str(args.zenoh_config)]
+    if condition.tau is not None:
+        argv += ["--tau", repr(condition.tau)]
+    if condition.alternate:
+        argv.append("--alternate")
+    if args.virtual:
+        argv += ["--answerer", "virtual", "--session", step.session, "--source", "virtual",
+                 "--demos", str(study.demos)]
+    else:
+        argv += ["--answerer", "terminal"]
+    return argv
+
+
+def _capture_command(study: Study, step: Step, args: argparse.Namespace) -> str:
+    condition = study.condition(step.condition)
+    config = [] if args.zenoh_config is None else ["--zenoh-config", str(args.zenoh_config)]
+    return " ".join(["taskpref", "capture", "--connect", args.endpoint, "--robot", args.robot,
+                     *config, "--session", step.session, "--task", str(condition.task_path),
+                     "--source", "terminal", "--demos", str(study.demos)])
+
+
+def _run_step(study: Study, progress: Progress, step: Step, args: argparse.Namespace,
+              out: Path, stop: threading.Event) -> int:
+    """One condition of one participant, from the start of its system to its stop."""
+    recording = out / "recordings" / f"{step.session}.mcap"
+    progress.begin(step, consent="virtual" if args.virtual else "given", note=args.note,
+                   recording=recording)
+    print(f"study {study.name}: {step.participant}, condition {step.position + 1} of"
+          f" {len(step.order)}: {step.condition} (session {step.session})", flush=True)
+    started = time.monotonic()
+    logs = out / "logs" / f"{step.session}.log"
+    logs.parent.mkdir(parents=True, exist_ok=True)
+    with Supervisor() as sup:
+        output = children_output_to(logs) if args.virtual else contextlib.nullcontext()
+        with output:
+            up = sup.start("up", _up_argv(study, step, args, out, recording),
+                           interactive=not args.virtual)
+        code = _follow(study, progress, step, args, up, stop)
+    if code != 0:
+        where = f" (the system's output: {logs})" if args.virtual else ""
+        log.error("study: %s not finished; `taskpref study %s next` takes it up again%s",
+                  step.session, study.path, where)
+        return code
+    progress.finish(step)
+    print(f"study {study.name}: {step.session} done in {time.monotonic() - started:.0f} s;"
+          f" recorded in {recording}", flush=True)
+    return 0
+
+
+def _follow(study: Study, progress: Progress, step: Step, args: argparse.Namespace, up: Child,
+            stop: threading.Event) -> int:
+    """Publish the session's SessionMeta, wait for its end and for the recorder to hold it."""
+    from taskpref.services.bus import MessageWriter
+    from taskpref.services.runtime import ZenohOptions, open_bus
+
+    from .explain import ask
+
+    options = ZenohOptions(config_path=args.zenoh_config, connect=(args.endpoint,),
+                           robot=args.robot, connect_timeout_s=args.startup_timeout)
+    with open_bus(options) as bus:
+        watch = _SessionWatch(bus, args.robot, step.session)
+        if not _wait_alive(bus, args, "recorder", up, stop):
+            return _stopped(up, stop)
+        writer = MessageWriter(bus, publisher="study")
+        meta_key = keys.channel_key(args.robot, step.session, "meta")
+        meta = writer.send(meta_key, SessionMeta, step.session,
+                           **meta_fields(study, step, virtual=args.virtual,
+                                         notes=progress.notes(step)))
+        watch.published(meta_key, meta)
+        if not args.virtual:
+            print("study: the participant answers here; their demonstrations, in another"
+                  f" terminal:\n  {_capture_command(study, step, args)}", flush=True)
+        while not watch.ended.wait(0.2):
+            if stop.is_set() or not up.running:
+                return _stopped(up, stop)
+        if not _wait_recorded(bus, args.robot, watch, args.hold_timeout, stop):
+            return 1
+        ok, text = ask(bus, args.robot, step.session)
+        print(("What the robot learned:\n" if ok else "") + "\n".join(
+            f"  {line}" for line in text.splitlines()), flush=True)
+    return 0
+
+
+def _stopped(up: Child, stop: threading.Event) -> int:
+    if stop.is_set():
+        return 130
+    log.error("study: taskpref up exited with code %s before the session ended",
+              up.process.returncode)
+    return 1
+
+
+def _wait_alive(bus, args: argparse.Namespace, service: str, up: Child,
+                stop: threading.Event) -> bool:
+    """The service's liveliness token, unless `up` exits or a stop comes first."""
+    from taskpref.services.runtime import wait_for_liveliness
+
+    deadline = time.monotonic() + args.startup_timeout * 3  # up waits for each in turn
+    while up.running and not stop.is_set():
+        try:
+            wait_for_liveliness(bus, keys.alive_key(args.robot, service), 0.5)
+            return True
+        except TimeoutError:
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"study: no {service} came up") from None
+    return False
+
+
+class _SessionWatch:
+    """What the session's publishers have published (the highest seq per key and publisher
+    stream), and whether its SessionEnded has come."""
+
+    def __init__(self, bus, robot: str, session: str):
+        self.session = session
+        self.ended = threading.Event()
+        self._lock = threading.Lock()
+        self.latest: dict[tuple[str, str, int], int] = {}
+        subscribe = bus.subscribe
+        expr = f"{keys.ROOT}/{robot}/{session}/*"
+        try:  # with the publishers' caches: what came before this subscriber counts too
+            subscribe(expr, self._take, history=True)
+        except TypeError:
+            subscribe(expr, self._take)
+
+    def _take(self, key: str, payload: bytes) -> None:
+        try:
+            _, _, channel = keys.parse_channel_key(key)
+            message = keys.decoder_for(channel).decode(payload)
+        except Exception:  # not ours to judge: the services report what they refuse
+            return
+        self.published(key, message)
+
+    def published(self, key: str, message) -> None:
+        with self._lock:
+            stream = (key, message.publisher, message.epoch)
+            self.latest[stream] = max(self.latest.get(stream, -1), message.seq)
+        if isinstance(message, SessionEnded):
+            self.ended.set()
+
+    def missing(self, held: list[dict]) -> list[str]:
+        """The streams whose last message the recorder does not hold (its rpc/recorded)."""
+        have = {(h.get("key"), h.get("publisher"), h.get("epoch")): h.get("seq", -1)
+                for h in held}
+        with self._lock:
+            return [f"{k} ({p}) up to seq {s}" for (k, p, e), s in self.latest.items()
+                    if have.get((k, p, e), -1) < s]
+
+
+def _wait_recorded(bus, robot: str, watch: _SessionWatch, timeout_s: float,
+                   stop: threading.Event) -> bool:
+    """Until the recorder holds every message the watch has seen of the session."""
+    from taskpref.services.bus import query_json
+
+    selector = keys.rpc_key(robot, "recorded")
+    deadline = time.monotonic() + timeout_s
+    missing: list[str] = ["no reply from the recorder"]
+    while time.monotonic() < deadline and not stop.is_set():
+        reply = query_json(bus, f"{selector}?session={watch.session}", service="recorder")
+        if reply is not None:
+            missing = watch.missing(reply.get("held", []))
+            if not missing:
+                return True
+        time.sleep(0.2)  # the recorder flushes its queue continuously: ask again
+    log.error("study: after %g s the recorder does not hold all of %s: %s", timeout_s,
+              watch.session, "; ".join(missing[:5]))
+    return False
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(prog="taskpref study", description=__doc__)
+    add_arguments(parser)
+    sys.exit(run(parser.parse_args()))
