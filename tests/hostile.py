@@ -81,8 +81,8 @@ def valid_examples(session: str) -> dict[str, list[Message]]:
                                      config_fingerprint="f", task="t",
                                      task_fingerprint="g")],
         "meta": [SessionMeta(**common, study="st", participant="p01", condition="c1",
-                             position=0, condition_order=["c1", "c2"], strategy="T", task="sandwich",
-                             demos=3, consent="virtual", tau=-0.29, virtual=True,
+                             position=0, condition_order=["c1", "c2"], strategy="T",
+                             task="sandwich", demos=3, consent="virtual", tau=-0.29, virtual=True,
                              user="classic", seed=1)],
     }
 

@@ -184,8 +184,8 @@ def meta_fields(study: Study, step: Step, *, virtual: bool, notes: list[str]) ->
     condition = study.condition(step.condition)
     participant = study.participant(step.participant)
     return dict(study=study.name, participant=step.participant, condition=step.condition,
-                position=step.position, condition_order=list(step.order), strategy=condition.strategy,
-                task=condition.task_name, demos=study.demos,
+                position=step.position, condition_order=list(step.order),
+                strategy=condition.strategy, task=condition.task_name, demos=study.demos,
                 consent="virtual" if virtual else "given", tau=condition.tau,
                 alternate=condition.alternate, notes="\n".join(notes), virtual=virtual,
                 user=participant.user_name if virtual else None,
