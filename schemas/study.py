@@ -40,6 +40,7 @@ conditions.
 from __future__ import annotations
 
 import re
+import typing
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Literal
@@ -164,7 +165,8 @@ def parse_study(data: bytes | str, *, path: str | Path = "<string>") -> Study:
     try:
         spec = _decode(data, StudyFile, path)
     except FileFormatError as exc:
-        raise located.error(exc.field, exc.reason, line=exc.line, column=exc.column) from None
+        raise located.error(exc.field, _with_choices(exc.field, exc.reason), line=exc.line,
+                            column=exc.column) from None
     base = Path(path).parent
     _unique(located, "conditions", [c.id for c in spec.conditions])
     _unique(located, "participants", [p.id for p in spec.participants])
@@ -203,6 +205,18 @@ def parse_study(data: bytes | str, *, path: str | Path = "<string>") -> Study:
                                         n if p.seed is None else p.seed))
     return Study(Path(path), spec.name, spec.description, spec.demos, spec.counterbalance,
                  tuple(conditions), tuple(participants))
+
+
+def _with_choices(field: str, reason: str) -> str:
+    """msgspec's "Invalid enum value 'X'" with the values the field takes."""
+    m = re.fullmatch(r"Invalid enum value (.*?)(?:, got .*)?", reason)
+    name = field.rsplit(".", 1)[-1]
+    for spec in (StudyFile, ConditionSpec, ParticipantSpec):
+        hints = typing.get_type_hints(spec)
+        if m and typing.get_origin(hints.get(name)) is Literal:
+            choices = " | ".join(f'"{c}"' for c in typing.get_args(hints[name]))
+            return f"expected {name} = {choices}, got {m.group(1)}"
+    return reason
 
 
 def _unique(located: _Locator, table: str, ids: list[str]) -> None:

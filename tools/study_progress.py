@@ -64,8 +64,9 @@ class Progress:
 
     @classmethod
     def load(cls, path: Path, study: Study) -> Progress:
-        """The progress file (a fresh one if there is none), checked against the study: a
-        participant's recorded order must still be the study's (ValueError otherwise)."""
+        """The progress file (a fresh one if there is none), checked against the study: the
+        order of a participant who has begun must still be the study's (ValueError
+        otherwise); those who have not begun take the study's order as it is now."""
         design = participant_orders(study)
         data: dict[str, Any] = {"study": study.name, "participants": {}}
         if path.exists():
@@ -76,11 +77,14 @@ class Progress:
             except (OSError, ValueError, KeyError, TypeError, AssertionError):
                 raise ValueError(f"{path}: not the progress file of study {study.name!r}"
                                  " (give another --progress, or move it away)") from None
-            for pid, entry in recorded.items():
-                if pid not in design:
+            for pid, entry in list(recorded.items()):
+                begun = bool(entry.get("sessions"))
+                if not begun:  # nothing done yet: the study's order now is theirs
+                    del recorded[pid]
+                elif pid not in design:
                     raise ValueError(f"{path}: participant {pid!r} has progress but is no"
                                      f" longer in {study.path}")
-                if entry.get("order") != design[pid]:
+                elif entry.get("order") != design[pid]:
                     raise ValueError(f"{path}: participant {pid!r} began with the order"
                                      f" {entry.get('order')}, but {study.path} now gives"
                                      f" {design[pid]}: the design changed mid-study")
