@@ -7,7 +7,7 @@ The browser clicks through two demonstrations of the sandwich task, answers ever
 demonstration the ui process is killed with SIGKILL and started again with the same
 command, and the open page must reconnect by itself and show where the session stands.
 Then every action pressed and every answer given is looked up in the MCAP recording, read
-back with the mcap library.
+back with the mcap library, and in the tables `taskpref export` makes of it.
 
 Chromium is Debian's /usr/bin/chromium, driven by Playwright (tools/screenshot_ui.py).
 """
@@ -15,6 +15,7 @@ Chromium is Debian's /usr/bin/chromium, driven by Playwright (tools/screenshot_u
 from __future__ import annotations
 
 import contextlib
+import csv
 import json
 import os
 import re
@@ -141,6 +142,17 @@ def test_two_demonstrations_taught_on_the_page_are_in_the_recording(tmp_path, re
     spoken = [(u.role, u.text) for u in of(Utterance)]
     assert all(("question", q["text"]) in spoken for q in driver.questions)
     assert [text for role, text in spoken if role == "summary"] == lines
+
+    # And in the tables `taskpref export` makes of the recording: a row per turn.
+    tables = tmp_path / "tables"
+    export = Proc("export", ["export", str(recording), "--out", str(tables)],
+                  tmp_path / "export.log")
+    assert export.wait(120) == 0, export.tail()
+    with open(tables / "turns.csv", newline="") as f:
+        turns = [row for row in csv.DictReader(f) if row["session"] == SESSION]
+    assert [(int(r["demo"]), int(r["step"]), r["action"]) for r in turns] == pressed
+    assert [(r["question_id"], r["answer"]) for r in turns if r["question_id"]] == (
+        driver.answers)
 
 
 def test_up_with_the_page_runs_it_in_place_of_the_dialogue_and_restarts_it(tmp_path):
