@@ -76,6 +76,7 @@ def test_two_demonstrations_taught_on_the_page_are_in_the_recording(tmp_path, re
             dont_know_given = []
 
             def choose(question):
+                assert driver.too_small_to_touch() == []  # the answers, on a tablet
                 if not dont_know_given:
                     dont_know_given.append(question["id"])
                     return "dont_know"
@@ -94,6 +95,7 @@ def test_two_demonstrations_taught_on_the_page_are_in_the_recording(tmp_path, re
                         after = driver.wait_phase("demonstrating")
                         assert (after["demo"], after["step"]) == (before["demo"],
                                                                   before["step"])
+                    assert driver.too_small_to_touch() == []  # every action's button
                     state = driver.act_and_answer(action, choose)
                     pressed.append((demo, step, action))
                     if action != "serve":

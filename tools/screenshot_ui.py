@@ -141,6 +141,21 @@ class PageDriver:
                       " && document.querySelector('#asking').hidden", before)
         return self.page.locator("#learned li").all_inner_texts()
 
+    def too_small_to_touch(self, min_px: int = 64) -> list[str]:
+        """The visible buttons lower than min_px, or reaching out of the window, and the
+        page itself if it scrolls sideways: what a finger on a tablet would miss."""
+        return self.page.evaluate("""(min) => {
+            const bad = [];
+            for (const b of document.querySelectorAll("button")) {
+                const r = b.getBoundingClientRect();
+                if (r.width === 0 || r.height === 0) continue;  // not shown
+                if (r.height < min || r.left < 0 || r.right > window.innerWidth)
+                    bad.push(`${b.textContent.trim()}: ${r.width | 0} x ${r.height | 0}`);
+            }
+            if (document.documentElement.scrollWidth > window.innerWidth) bad.push("the page");
+            return bad;
+        }""", min_px)
+
     def close_summary(self) -> None:
         self.page.click("#close")
 
