@@ -203,3 +203,15 @@ def test_the_page_refuses_to_start_on_a_taken_port(tmp_path):
             ui = s.start("ui", ["ui", *s.connect_args(), "--ui-port", str(port)])
             assert ui.wait(60) == 2, ui.tail()
     assert f"--ui-bind 127.0.0.1 --ui-port {port}: cannot serve the page there" in ui.output()
+
+
+def test_the_page_does_not_start_beside_another_dialogue(tmp_path):
+    """Two dialogues would both ask every question: the page's process refuses to be the
+    second, in one line, once the other's token has stayed past the router's lease."""
+    with System(f"tcp/127.0.0.1:{free_port()}", "ui-beside-dialogue", tmp_path) as s:
+        s.start_router()
+        s.start_dialogue(0)
+        ui = s.start("ui", ["ui", *s.connect_args(), "--ui-port", str(free_port()),
+                            "--no-speech"])
+        assert ui.wait(60) == 1, ui.tail()
+    assert "ui: not starting: another dialogue runs for this robot" in ui.output()

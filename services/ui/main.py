@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -101,6 +102,49 @@ def config_from_args(args: argparse.Namespace, robot: str) -> UiConfig:
     )
 
 
+def another_dialogue(bus, key: str, stop: threading.Event, *, gone_within_s: float = 15.0
+                     ) -> str | None:
+    """Why this process must not be the robot's dialogue (another one holds its token), or
+    None. Two dialogues would both ask every question and answer it twice. A token left by
+    a process that was just killed (this one, restarted) goes within the router's lease, so
+    a token is waited for to go for `gone_within_s` before it counts."""
+    from taskpref.services.runtime import wait_for_liveliness
+
+    try:
+        wait_for_liveliness(bus, key, 1.0)
+    except TimeoutError:
+        return None
+    token = _Token()
+    bus.watch_liveliness(key, token.changed)  # with history: the token there now, then its end
+    if not token.wait(lambda: token.present is not None, 1.0):
+        return None  # gone between the two looks
+    deadline = time.monotonic() + gone_within_s
+    while not stop.is_set() and time.monotonic() < deadline:
+        if token.wait(lambda: token.present is False, 0.5):
+            return None
+    if stop.is_set():
+        return None
+    return (f"another dialogue runs for this robot ({key}): it would ask the page's questions"
+            " too; stop it (`taskpref up --ui` starts none)")
+
+
+class _Token:
+    """Whether a liveliness token is there (None: not heard of yet), fed by the bus."""
+
+    def __init__(self):
+        self.present: bool | None = None
+        self._changed = threading.Condition()
+
+    def changed(self, key: str, alive: bool) -> None:
+        with self._changed:
+            self.present = alive
+            self._changed.notify_all()
+
+    def wait(self, predicate, timeout_s: float) -> bool:
+        with self._changed:
+            return self._changed.wait_for(predicate, timeout_s)
+
+
 def run(args: argparse.Namespace) -> int:
     from taskpref.services.runtime import StopSignal, open_bus, wait_for_liveliness, zenoh_options
 
@@ -128,6 +172,10 @@ def run(args: argparse.Namespace) -> int:
             inbox = Inbox(limit=bus.payload_limit)
             for key_expr in teaching.subscriptions():
                 bus.subscribe(key_expr, inbox.put)
+            other = another_dialogue(bus, alive_key(c.robot, DIALOGUE), stop.event)
+            if other:
+                log.error("%s: not starting: %s", SERVICE, other)
+                return 1
             bus.serve(rpc_key(c.robot, "status"), teaching.dialogue.status)
             bus.alive(alive_key(c.robot, DIALOGUE))
             bus.alive(alive_key(c.robot, SERVICE))
