@@ -135,6 +135,7 @@ class Teaching:
             self._take(command)
         self.capture.tick(now_s)
         self.dialogue.tick(now_s)
+        self.dialogue.refusals.tick(now_s)  # run_service ticks the capture's (`refusals`)
         self._update()
 
     def refuse(self, key: str, reason: str, code: ErrorCode = ErrorCode.MALFORMED) -> None:

@@ -70,7 +70,10 @@ function render(next) {
   renderLines();
   renderSummary();
   $("why").textContent = state.notice || "";
-  if (noticesSeen !== null && state.notices > noticesSeen && state.notice) notify(state.notice);
+  if (noticesSeen !== null && state.notices > noticesSeen && state.notice) {
+    notify(state.notice);
+    if (!$("asking").hidden) $("asking").textContent = state.notice;  // no summary coming
+  }
   noticesSeen = state.notices;
 }
 
@@ -162,6 +165,7 @@ $("end").addEventListener("click", () => press(
   {type: "end", demo: state.demo, step: state.step}));
 $("explain").addEventListener("click", () => {
   $("learned").replaceChildren();
+  $("asking").textContent = "Asking the robot\u2026";
   $("asking").hidden = false;
   $("summary").hidden = false;
   if (!send({type: "explain"})) $("summary").hidden = true;
