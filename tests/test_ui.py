@@ -273,3 +273,20 @@ def test_commands_decode_to_their_structs():
         Answer(question_id="q1", answer="yes"))
     with pytest.raises(CommandError, match="at most"):
         decode_command('{"type": "explain", "x": "' + "a" * 5000 + '"}')
+
+
+def test_the_page_assets_are_package_data_and_fetch_nothing_from_elsewhere():
+    import fnmatch
+    import tomllib
+    from importlib import resources
+    from pathlib import Path
+
+    from taskpref.services.ui.server import ASSETS
+
+    pyproject = Path(__file__).resolve().parent.parent / "pyproject.toml"
+    with open(pyproject, "rb") as f:
+        patterns = tomllib.load(f)["tool"]["setuptools"]["package-data"]["taskpref.services.ui"]
+    for name in ASSETS:
+        assert any(fnmatch.fnmatch(f"static/{name}", p) for p in patterns), name
+        text = resources.files("taskpref.services.ui").joinpath("static", name).read_text()
+        assert "http://" not in text and "https://" not in text, name  # no CDN, no fonts
