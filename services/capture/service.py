@@ -210,6 +210,8 @@ class TerminalActions(PersonActions):
     "quit" (or the end of input) stops. "?" shows the actions again.
     """
 
+    nothing_yet = "nothing demonstrated yet: type an action first"
+
     def __init__(self, task: Task, lines: LineReader, out: TextIO | None = None):
         super().__init__(task)
         self.lines = lines
@@ -222,8 +224,6 @@ class TerminalActions(PersonActions):
             if item is not None:
                 return item
         return None
-
-    nothing_yet = "nothing demonstrated yet: type an action first"
 
     def _refuse(self, why: str) -> None:
         self._print(why)
