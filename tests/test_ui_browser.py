@@ -14,6 +14,7 @@ Chromium is Debian's /usr/bin/chromium, driven by Playwright (tools/screenshot_u
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
 import csv
 import json
@@ -22,6 +23,7 @@ import re
 import signal
 from pathlib import Path
 
+import numpy as np
 from mcap.reader import make_reader
 from system_support import TASK_PATH, Proc, System, free_port
 from taskpref.schemas.keys import decoder_for, parse_channel_key, rpc_key
@@ -215,3 +217,92 @@ def test_the_page_does_not_start_beside_another_dialogue(tmp_path):
                             "--no-speech"])
         assert ui.wait(60) == 1, ui.tail()
     assert "ui: not starting: another dialogue runs for this robot" in ui.output()
+
+
+def _hostile_commands(rng: np.random.Generator, n: int) -> list[str | bytes]:
+    """Messages the page's websocket must refuse, each with one reply: not JSON, cut off,
+    nested deep, over a command's size, fields of the wrong type or out of range, unknown
+    types and fields, binary frames."""
+    valid = ['{"type": "start", "demo": 0, "step": 0}',
+             '{"type": "action", "demo": 0, "step": 0, "action": "bread"}',
+             '{"type": "answer", "question_id": "q1", "answer": "yes"}']
+    wrong = ['{"type": "start", "demo": "0", "step": 0}',
+             '{"type": "start", "demo": -1, "step": 0}',
+             '{"type": "end", "demo": 0, "step": 4294967296}',
+             '{"type": "action", "demo": 0, "step": 0, "action": 5}',
+             '{"type": "action", "demo": 0, "step": 0, "action": ""}',
+             '{"type": "answer", "question_id": "q1", "answer": null}',
+             '{"type": "launch"}', '{"kind": "start"}', '{"type": "explain", "now": true}',
+             "[]", "null", "1e400", '"start"']
+    out: list[str | bytes] = []
+    for i in range(n):
+        kind = i % 6
+        if kind == 0:
+            out.append(bytes(rng.integers(0, 256, int(rng.integers(1, 200)), dtype=np.uint8)
+                             ).decode("latin-1"))
+        elif kind == 1:
+            v = valid[i % len(valid)]
+            out.append(v[: int(rng.integers(1, len(v)))])
+        elif kind == 2:
+            out.append("[" * int(rng.integers(100, 4000)))
+        elif kind == 3:
+            out.append('{"type": "explain", "pad": "' + "x" * int(rng.integers(4100, 60000))
+                       + '"}')
+        elif kind == 4:
+            out.append(wrong[i % len(wrong)])
+        else:
+            out.append(bytes(rng.integers(0, 256, 64, dtype=np.uint8)))
+    return out
+
+
+async def _flood(url: str, messages: list[str | bytes], timeout_s: float) -> dict[str, int]:
+    """Send every message on one websocket; count the replies by type until each message
+    has had its refusal (or timeout_s has passed)."""
+    import aiohttp
+
+    counts = {"refused": 0, "state": 0, "closed": 0}
+    async with aiohttp.ClientSession() as http, http.ws_connect(url) as ws:
+        for m in messages:
+            await (ws.send_bytes(m) if isinstance(m, bytes) else ws.send_str(m))
+        async with asyncio.timeout(timeout_s):
+            while counts["refused"] < len(messages):
+                reply = await ws.receive()
+                if reply.type != aiohttp.WSMsgType.TEXT:
+                    counts["closed"] = ws.close_code or -1
+                    break
+                counts[json.loads(reply.data)["type"]] += 1
+    return counts
+
+
+def test_hostile_messages_on_the_pages_websocket_are_refused_and_change_nothing(tmp_path):
+    """2000 hostile messages on the page's websocket: each refused with one reply, nothing
+    published, the ui goes on, a frame over 64 KiB closes only its own connection, and a
+    person's page works as before."""
+    port = free_port()
+    with System(f"tcp/127.0.0.1:{free_port()}", "ui-hostile", tmp_path) as s:
+        s.start_router()
+        s.start_learner(tmp_path / "snapshots", 0)
+        published = [s.collect("fuzz", channel) for channel in ("demo", "action", "answer")]
+        ui = s.start("ui", ["ui", *s.connect_args(), "--session", "fuzz", "--demos", "1",
+                            "--no-speech", "--ui-port", str(port)])
+        s.wait_alive("ui", ui)
+        url = f"http://127.0.0.1:{port}/ws"
+        messages = _hostile_commands(np.random.default_rng(7), 2000)
+        counts = asyncio.run(_flood(url, messages, 120.0))
+        assert counts["refused"] == len(messages), counts
+        oversized = asyncio.run(_flood(url, ["x" * 70_000, "{}"], 30.0))
+        assert oversized["closed"] == 1009 and oversized["refused"] == 0  # message too big
+        assert ui.running, ui.tail()
+        assert all(c.messages == [] for c in published)
+        refused_lines = [line for line in ui.output().splitlines()
+                         if "ui: refused" in line or "more refused in 1 s" in line]
+        assert any("more refused in 1 s" in line for line in refused_lines)
+        assert len(refused_lines) < 200  # a flood is a line a second, not a line a message
+
+        with browser() as chromium:
+            driver = PageDriver(chromium.new_page(viewport={"width": 1024, "height": 768}))
+            driver.open(f"http://127.0.0.1:{port}/")
+            driver.start()
+            driver.act_and_answer("bread", first_answer)
+        published[1].wait_until(lambda ms: len(ms) == 1, 20.0, "the action pressed")
+        assert [m.action for m in published[1].messages] == ["bread"]

@@ -25,13 +25,15 @@ from collections.abc import Callable
 from importlib import resources
 
 from aiohttp import WSMsgType, web
+from taskpref.services.boundary import RefusalLog
 
-from .commands import MAX_COMMAND_BYTES, Command, CommandError, decode_command
+from .commands import Command, CommandError, decode_command
 
 __all__ = ["PageServer", "ASSETS"]
 
 log = logging.getLogger(__name__)
 
+MAX_FRAME_BYTES = 65536
 ASSETS = {"index.html": "text/html", "page.js": "text/javascript", "page.css": "text/css"}
 
 
@@ -54,6 +56,7 @@ class PageServer:
         self.current = current
         self.start_timeout_s = start_timeout_s
         self._assets = {name: _asset(name) for name in ASSETS}
+        self.refusals = RefusalLog(log, "ui")
         self._loop: asyncio.AbstractEventLoop | None = None
         self._outboxes: dict[web.WebSocketResponse, asyncio.Queue[str]] = {}
         self._ready = threading.Event()
@@ -111,10 +114,14 @@ class PageServer:
             await web.TCPSite(runner, self.host, self.port).start()
             self.port = runner.addresses[0][1]
             self._ready.set()
-            await self._stopped.wait()
+            while not self._stopped.is_set():  # a flood's summary line, once it is over
+                with contextlib.suppress(TimeoutError):
+                    await asyncio.wait_for(self._stopped.wait(), 1.0)
+                self.refusals.tick()
             for ws in list(self._outboxes):
                 await ws.close()
         finally:
+            self.refusals.flush()
             await runner.cleanup()
 
     async def _index(self, request: web.Request) -> web.Response:
@@ -131,16 +138,22 @@ class PageServer:
                             headers={"Cache-Control": "no-cache"})
 
     async def _websocket(self, request: web.Request) -> web.WebSocketResponse:
-        ws = web.WebSocketResponse(heartbeat=10.0, max_msg_size=MAX_COMMAND_BYTES)
+        # A frame past max_msg_size closes the connection (aiohttp); one past a command's
+        # size but under it is refused with its reason, like any other non-command.
+        ws = web.WebSocketResponse(heartbeat=10.0, max_msg_size=MAX_FRAME_BYTES)
         await ws.prepare(request)
         outbox: asyncio.Queue[str] = asyncio.Queue()
         self._outboxes[ws] = outbox  # before the state is read: no change falls in between
         outbox.put_nowait(json.dumps({"type": "state", "state": self.current()}))
         sender = asyncio.create_task(self._send(ws, outbox))
+        who = f"the page of {request.remote}"
         try:
             async for message in ws:
                 if message.type == WSMsgType.TEXT:
-                    self._take(outbox, message.data)
+                    self._take(outbox, who, message.data)
+                elif message.type == WSMsgType.BINARY:
+                    self._refuse(outbox, who, f"a binary frame of {len(message.data)} bytes;"
+                                              " a command is a JSON text")
                 elif message.type == WSMsgType.ERROR:
                     log.info("ui: a page's connection failed: %s", ws.exception())
         finally:
@@ -158,14 +171,19 @@ class PageServer:
             except ConnectionError:  # the page went away; its handler ends too
                 return
 
-    def _take(self, outbox: asyncio.Queue[str], data: str) -> None:
+    def _take(self, outbox: asyncio.Queue[str], who: str, data: str) -> None:
         try:
             command = decode_command(data)
         except CommandError as exc:
-            log.warning("ui: refused a message from the page: %s", exc)
-            outbox.put_nowait(json.dumps({"type": "refused", "reason": str(exc)}))
+            self._refuse(outbox, who, str(exc))
             return
         self.on_command(command)
+
+    def _refuse(self, outbox: asyncio.Queue[str], who: str, reason: str) -> None:
+        """The one place a page's message is refused: told to that page, and logged (a
+        flood of them as one line a second)."""
+        self.refusals.refused(who, reason)
+        outbox.put_nowait(json.dumps({"type": "refused", "reason": reason}))
 
     def _broadcast(self, text: str) -> None:
         for outbox in self._outboxes.values():
