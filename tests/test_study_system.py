@@ -1,0 +1,224 @@
+"""A study end to end on a real system, and `taskpref explain` against a live learner.
+
+1. `taskpref study FILE next --virtual`, then `run --virtual`, as processes: three
+   participants, three conditions of a balanced Latin square, each condition a system of its
+   own (`taskpref up`: router, recorder, learner, dialogue, capture as processes on a free
+   port, a robot name of the test's own) with the participant's virtual person. The
+   participants take the square's first three rows, in that order (every condition once at
+   every position); the progress file says so; every session's recording carries its
+   SessionMeta and its learner's configuration is the condition's. `taskpref export` of the
+   recordings, read with pandas: every recorded action is a turn row, every recorded answer
+   is in its question's row, the per-session rows count what the recordings hold and end
+   with the last model's entropy and the KL to the virtual person's truth.
+2. `taskpref explain --session S` prints the learner's own rpc/explain lines; for a session
+   the learner does not have, it says so and exits 1.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from collections import Counter
+
+import numpy as np
+import pandas as pd
+import pytest
+from system_support import TASK_PATH, System, free_port
+from taskpref.schemas.files import DEPLOY_DIR, load_task, load_user
+from taskpref.schemas.keys import decoder_for, rpc_key
+from taskpref.schemas.messages import (
+    ActionObserved,
+    AnswerGiven,
+    ModelUpdated,
+    QuestionAsked,
+    SessionConfigured,
+    SessionMeta,
+)
+from taskpref.services.dialogue.answerers import VirtualTeacher
+from taskpref.services.learner.core import TaskModel
+from taskpref.tools.counterbalance import balanced_latin_square
+from taskpref.tools.recording import open_recording
+
+USERS = DEPLOY_DIR / "users"
+CONDITIONS = [("passive", "P", None, False), ("active", "A", None, True),
+              ("threshold", "T", -0.29, False)]
+PARTICIPANTS = [("p1", "classic", 3), ("p2", "deli", 4), ("p3", "garden", 5)]
+DEMOS = 2
+STUDY_TIMEOUT_S = 900.0
+
+
+def _study_text() -> str:
+    lines = ['name = "sys"', f'task = "{TASK_PATH}"', f"demos = {DEMOS}",
+             'counterbalance = "latin_square"']
+    for cid, strategy, tau, alternate in CONDITIONS:
+        lines += ["", "[[conditions]]", f'id = "{cid}"', f'strategy = "{strategy}"']
+        lines += [f"tau = {tau}"] if tau is not None else []
+        lines += ["alternate = true"] if alternate else []
+    for pid, user, seed in PARTICIPANTS:
+        lines += ["", "[[participants]]", f'id = "{pid}"', f'user = "{USERS / user}.toml"',
+                  f"seed = {seed}"]
+    return "\n".join(lines) + "\n"
+
+
+def _robot(request) -> str:
+    return re.sub(r"[^A-Za-z0-9_.\-]", "-", request.node.name)[:60]
+
+
+def _decoded(messages, channel: str):
+    """The channel's messages, each once (a message in two files of a session counts once)."""
+    unique = {(m.key, m.sequence, m.payload): m for m in messages if m.channel == channel}
+    return [decoder_for(channel).decode(m.payload) for m in unique.values()]
+
+
+def test_a_study_of_three_virtual_participants_runs_and_exports(tmp_path, request):
+    study = tmp_path / "sys.toml"
+    study.write_text(_study_text())
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    out = tmp_path / "out"
+    common = ["--virtual", "--robot", _robot(request), "--endpoint", endpoint,
+              "--dashboard", "none", "--out", str(out)]
+    progress_path = tmp_path / "sys.virtual.progress.json"
+    with System(endpoint, _robot(request), tmp_path) as system:
+        # one condition, then the experimenter stops; later, the rest
+        first = system.start("study-next", ["study", str(study), "next", *common])
+        assert first.wait(STUDY_TIMEOUT_S) == 0, first.tail()
+        progress = json.loads(progress_path.read_text())
+        assert [(p, c) for p, e in progress["participants"].items()
+                for c, s in e["sessions"].items() if s["state"] == "done"] == [("p1", "passive")]
+        rest = system.start("study-run", ["study", str(study), "run", *common])
+        assert rest.wait(STUDY_TIMEOUT_S) == 0, rest.tail()
+        assert "every condition of the study is done (9 of 9 sessions" in rest.output()
+        status = system.start("study-status", ["study", str(study), "status", "--virtual"])
+        assert status.wait(60) == 0
+        assert "9 of 9 sessions done" in status.output()
+        export = system.start("export", ["export", *sorted(map(str, (out / "recordings")
+                                                                .glob("*.mcap"))),
+                                         "--out", str(out / "tables")])
+        assert export.wait(120) == 0, export.tail()
+
+    # the orders: the Latin square's first rows, one per participant, run in that order
+    ids = [c[0] for c in CONDITIONS]
+    rows = balanced_latin_square(len(CONDITIONS))
+    expected = {pid: [ids[c] for c in rows[n]] for n, (pid, _, _) in enumerate(PARTICIPANTS)}
+    progress = json.loads(progress_path.read_text())["participants"]
+    assert {p: e["order"] for p, e in progress.items()} == expected
+    for position in range(len(CONDITIONS)):  # every condition once at every position
+        assert sorted(order[position] for order in expected.values()) == sorted(ids)
+    for pid, order in expected.items():
+        started = [progress[pid]["sessions"][c]["started_ns"] for c in order]
+        assert started == sorted(started), f"{pid} did not take its conditions in order"
+        assert all(progress[pid]["sessions"][c]["state"] == "done" for c in order)
+
+    turns = pd.read_csv(out / "tables" / "turns.csv")
+    sessions = pd.read_csv(out / "tables" / "sessions.csv").set_index("session")
+    assert len(sessions) == len(PARTICIPANTS) * len(CONDITIONS)
+    task = load_task(TASK_PATH)
+    for pid, user_name, seed in PARTICIPANTS:
+        truth = VirtualTeacher(task, load_user(USERS / f"{user_name}.toml", task), seed).truth
+        for position, cid in enumerate(expected[pid]):
+            name = f"sys-{pid}-{cid}"
+            recordings = sorted((out / "recordings").glob(f"{name}*.mcap"))
+            assert recordings, f"no recording of {name}"
+            messages = []
+            for path in recordings:
+                with open_recording(path) as rec:
+                    messages += [m for m in rec.messages() if m.session == name]
+            _check_session(name, pid, cid, position, expected[pid], seed, user_name, truth,
+                           messages, turns[turns["session"] == name], sessions.loc[name])
+
+
+def _check_session(name, pid, cid, position, order, seed, user_name, truth, messages,
+                   rows: pd.DataFrame, row: pd.Series) -> None:
+    (meta,) = _decoded(messages, "meta")
+    assert isinstance(meta, SessionMeta)
+    assert (meta.participant, meta.condition, meta.position, meta.condition_order) == (
+        pid, cid, position, order)
+    assert (meta.consent, meta.virtual, meta.user, meta.seed) == ("virtual", True, user_name,
+                                                                  seed)
+    (configured,) = _decoded(messages, "config")
+    assert isinstance(configured, SessionConfigured)
+    _, strategy, tau, alternate = next(c for c in CONDITIONS if c[0] == cid)
+    assert configured.config["strategy"] == strategy
+    assert configured.config["alternate_families"] == alternate
+    if tau is not None:
+        assert configured.config["tau"] == tau
+    actions = [m for m in _decoded(messages, "action") if isinstance(m, ActionObserved)]
+    answers = [m for m in _decoded(messages, "answer") if isinstance(m, AnswerGiven)]
+    questions = [m for m in _decoded(messages, "question") if isinstance(m, QuestionAsked)]
+    models = [m for m in _decoded(messages, "model") if isinstance(m, ModelUpdated)
+              and m.cause != "restore"]
+    assert len(actions) > DEMOS  # a demonstration is at least an action and the end
+    # every recorded action is a row, and every row a recorded action
+    assert Counter(zip(rows["demo"], rows["step"], rows["action"], strict=True)) == Counter(
+        (a.demo, a.step, a.action) for a in actions)
+    # every recorded answer is in its question's row
+    answered = rows.dropna(subset=["answer"])
+    assert Counter(zip(answered["question_id"], answered["answer"], strict=True)) == Counter(
+        (a.question_id, a.answer) for a in answers)
+    texts = {q.question_id: (q.text, q.kind) for q in questions}
+    for qid, text, kind in zip(rows["question_id"], rows["question_text"],
+                               rows["question_kind"], strict=True):
+        if isinstance(qid, str):
+            assert texts[qid] == (text, kind)
+    assert (strategy == "P") == (len(questions) == 0)
+    assert (rows[["participant", "condition", "position"]].drop_duplicates().values.tolist()
+            == [[pid, cid, position]])
+    # each row's prediction is the one its action's model update published
+    by_turn = {(m.demo, m.step): m for m in models if m.cause == "action"}
+    for demo, step, hit, loss in zip(rows["demo"], rows["step"], rows["hit"],
+                                     rows["log_loss"], strict=True):
+        prediction = by_turn[(demo, step)].prediction
+        assert (bool(hit), float(loss)) == (prediction.hit, prediction.log_loss)
+    # the session's row
+    assert (row["participant"], row["condition"], row["position"]) == (pid, cid, position)
+    assert row["order"] == " ".join(order)
+    assert (row["turns"], row["questions"], row["answers"]) == (
+        len(actions), len(questions), len(answers))
+    assert row["demos"] == DEMOS and bool(row["complete"])
+    assert row["strategy"] == strategy
+    assert row["final_entropy"] == models[-1].total_entropy
+    last = models[-1]
+    order_ix = [last.actions.index(a) for a in truth_actions()]
+    kl = TaskModel(np.asarray(last.start_alpha)[order_ix],
+                   np.asarray(last.transition_alpha)[np.ix_(order_ix, order_ix)]).kl_from(truth)
+    assert row["final_kl"] == pytest.approx(kl, rel=1e-12)
+    assert rows["kl_after_turn"].iloc[-1] == pytest.approx(kl, rel=1e-12)
+
+
+def truth_actions() -> list[str]:
+    return list(load_task(TASK_PATH).ids)
+
+
+def test_explain_prints_the_learners_summary(tmp_path, request):
+    robot = _robot(request)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    session = "explained"
+    with System(endpoint, robot, tmp_path) as system:
+        system.start_router()
+        system.start_learner(tmp_path / "snapshots", 1)
+        system.start_dialogue(1)
+        capture = system.start_capture(session, 1, 2)
+        assert capture.wait(120) == 0, capture.tail()
+        replies = system.bus.query(f"{rpc_key(robot, 'explain')}?session={session}",
+                                   timeout_s=5.0)
+        lines = json.loads(replies[0][1])["lines"]
+        assert len(lines) >= 2
+        explain = system.start("explain", ["explain", "--session", session,
+                                           *system.connect_args()])
+        assert explain.wait(60) == 0, explain.tail()
+        assert explain.output().strip().splitlines() == lines
+        unknown = system.start("explain", ["explain", "--session", "nobody",
+                                           *system.connect_args()])
+        assert unknown.wait(60) == 1
+        assert "nobody" in unknown.output() and "learner" in unknown.output()
+
+
+def test_explain_without_a_learner_says_so(tmp_path, request):
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with System(endpoint, _robot(request), tmp_path) as system:
+        system.start_router()
+        explain = system.start("explain", ["explain", "--session", "s1", "--timeout", "1",
+                                           *system.connect_args()])
+        assert explain.wait(60) == 1
+        assert "no learner of robot" in explain.output()
+
