@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import json
 import re
+import time
 from collections import Counter
 
 import numpy as np
@@ -222,3 +223,47 @@ def test_explain_without_a_learner_says_so(tmp_path, request):
         assert explain.wait(60) == 1
         assert "no learner of robot" in explain.output()
 
+
+
+def test_a_real_participants_consent_and_notes_are_recorded(tmp_path, request):
+    """Without --virtual: the participant answers at the study's terminal (no questions
+    here: a passive learner) and demonstrates through the capture command it prints, which
+    the test runs (a virtual capture standing in for the person's terminal)."""
+    study = tmp_path / "solo.toml"
+    study.write_text(f'name = "solo"\ntask = "{TASK_PATH}"\ndemos = 1\n\n[[conditions]]\n'
+                     'id = "passive"\nstrategy = "P"\n\n[[participants]]\nid = "p9"\n')
+    robot = _robot(request)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    out = tmp_path / "out"
+    with System(endpoint, robot, tmp_path) as system:
+        runner = system.start("study", [
+            "study", str(study), "next", "--consent", "--note", "wears glasses", "--robot",
+            robot, "--endpoint", endpoint, "--dashboard", "none", "--out", str(out)],
+            typed=True)  # its terminal: the dialogue reads the participant's answers there
+        printed = _wait_for_line(runner, "taskpref capture ")
+        command = printed.split()
+        assert command[command.index("--session") + 1] == "solo-p9-passive"
+        assert command[command.index("--source") + 1] == "terminal"
+        capture = system.start("capture", [*command[1:command.index("--source")],
+                                           "--source", "virtual", "--demos", "1"])
+        assert capture.wait(120) == 0, capture.tail()
+        assert runner.wait(120) == 0, runner.tail()
+    progress = json.loads((tmp_path / "solo.progress.json").read_text())["participants"]["p9"]
+    assert progress["consent"] == "given"
+    assert progress["sessions"]["passive"]["notes"] == ["wears glasses"]
+    with open_recording(out / "recordings" / "solo-p9-passive.mcap") as rec:
+        (meta,) = _decoded(list(rec.messages({"meta"})), "meta")
+    assert (meta.participant, meta.consent, meta.notes, meta.virtual, meta.user_toml) == (
+        "p9", "given", "wears glasses", False, None)
+
+
+def _wait_for_line(proc, text: str, timeout_s: float = 120.0) -> str:
+    """The first line of the process's output containing `text` (its log is a file)."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        found = [line for line in proc.output().splitlines() if text in line]
+        if found:
+            return found[0]
+        assert proc.running, proc.tail()
+        time.sleep(0.1)  # a log file has no change notification; poll it
+    raise AssertionError(f"{proc.name}: no line with {text!r} within {timeout_s:g} s")
