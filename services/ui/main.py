@@ -30,10 +30,10 @@ from taskpref.services.worker import Inbox, run_service
 
 from .server import PageServer
 from .sources import WebActions, WebAnswerer
-from .teaching import LEARNER, SERVICE, Teaching
+from .teaching import SERVICE, Teaching
 
-__all__ = ["add_arguments", "run", "UiConfig", "config_from_args", "default_session",
-           "DEFAULT_PORT"]
+__all__ = ["add_arguments", "add_page_arguments", "run", "UiConfig", "config_from_args",
+           "default_session", "build_teaching", "join", "another_dialogue", "DEFAULT_PORT"]
 
 log = logging.getLogger(__name__)
 
@@ -102,6 +102,40 @@ def config_from_args(args: argparse.Namespace, robot: str) -> UiConfig:
     )
 
 
+def build_teaching(config: UiConfig, bus, speaker, answerer: WebAnswerer) -> Teaching:
+    """The capture and the dialogue of the session, fed by the page."""
+    actions = WebActions(config.capture.task)
+    return Teaching(
+        config.capture.task, bus, CaptureService(config.capture, bus, actions), actions,
+        DialogueService(config.dialogue, bus, answerer, speaker), answerer,
+    )
+
+
+def join(bus, teaching: Teaching, inbox: Inbox, stop: threading.Event,
+         peer_timeout_s: float) -> str | None:
+    """Be the robot's dialogue (unless another one is: why not, returned), then wait for
+    the learner's token (or why it did not come); the learner's token coming up again (a
+    restart) reaches the worker as a message on its key."""
+    from taskpref.services.runtime import wait_for_liveliness
+
+    robot = teaching.robot
+    other = another_dialogue(bus, alive_key(robot, DIALOGUE), stop)
+    if other:
+        return other
+    bus.serve(rpc_key(robot, "status"), teaching.dialogue.status)
+    bus.alive(alive_key(robot, DIALOGUE))
+    bus.alive(alive_key(robot, SERVICE))
+    not_up = wait_for_peers(lambda keys, timeout_s: wait_for_liveliness(bus, keys, timeout_s),
+                            [teaching.learner_alive_key], stop, peer_timeout_s)
+    if not_up or stop.is_set():
+        return not_up
+    # Declared after the wait, as the capture does (zenoh 1.10.2: see capture/main.py).
+    bus.watch_liveliness(teaching.learner_alive_key,
+                         lambda key, alive: inbox.put(key, b"") if alive else None,
+                         history=False)
+    return None
+
+
 def another_dialogue(bus, key: str, stop: threading.Event, *, gone_within_s: float = 15.0
                      ) -> str | None:
     """Why this process must not be the robot's dialogue (another one holds its token), or
@@ -146,7 +180,7 @@ class _Token:
 
 
 def run(args: argparse.Namespace) -> int:
-    from taskpref.services.runtime import StopSignal, open_bus, wait_for_liveliness, zenoh_options
+    from taskpref.services.runtime import StopSignal, open_bus, zenoh_options
 
     configure_logging()
     options = zenoh_options(args)
@@ -159,11 +193,7 @@ def run(args: argparse.Namespace) -> int:
         make_speaker(config.dialogue.speech, config.dialogue.voice) as speaker,
         WebAnswerer() as answerer,
     ):
-        actions = WebActions(c.task)
-        teaching = Teaching(
-            c.task, bus, CaptureService(c, bus, actions), actions,
-            DialogueService(config.dialogue, bus, answerer, speaker), answerer,
-        )
+        teaching = build_teaching(config, bus, speaker, answerer)
         with PageServer(config.bind, config.port, teaching.commands.put,
                         teaching.page) as server:
             teaching.show = server.show
@@ -172,27 +202,12 @@ def run(args: argparse.Namespace) -> int:
             inbox = Inbox(limit=bus.payload_limit)
             for key_expr in teaching.subscriptions():
                 bus.subscribe(key_expr, inbox.put)
-            other = another_dialogue(bus, alive_key(c.robot, DIALOGUE), stop.event)
-            if other:
-                log.error("%s: not starting: %s", SERVICE, other)
+            refused = join(bus, teaching, inbox, stop.event, args.peer_timeout)
+            if refused:
+                log.error("%s: not starting: %s", SERVICE, refused)
                 return 1
-            bus.serve(rpc_key(c.robot, "status"), teaching.dialogue.status)
-            bus.alive(alive_key(c.robot, DIALOGUE))
-            bus.alive(alive_key(c.robot, SERVICE))
-            not_up = wait_for_peers(
-                lambda keys, timeout_s: wait_for_liveliness(bus, keys, timeout_s),
-                [alive_key(c.robot, LEARNER)], stop.event, args.peer_timeout,
-            )
             if stop.event.is_set():
                 return 0
-            if not_up:
-                log.error("%s: not starting: %s", SERVICE, not_up)
-                return 1
-            # Declared after the wait, as the capture does (zenoh 1.10.2: see capture/main.py).
-            bus.watch_liveliness(
-                teaching.learner_alive_key,
-                lambda key, alive: inbox.put(key, b"") if alive else None, history=False,
-            )
             teaching.start()
             run_service(bus, teaching, (), stop.event, inbox=inbox)
     log.info("%s: stopped", SERVICE)
