@@ -279,8 +279,9 @@ def _up(args: argparse.Namespace) -> int:
             log.info("up: router, recorder, dashboard, learner and dialogue running for robot"
                      " %r at %s; Ctrl-C stops", args.robot, args.endpoint)
             if args.ui:
-                log.info("up: the page of session %s: http://%s:%d/", args.session,
-                         args.ui_bind, args.ui_port)
+                log.info("up: the page of session %s: %s", args.session,
+                         f"http://{args.ui_bind}:{args.ui_port}/" if args.ui_port
+                         else "on the free port the ui's log line names")
             return _supervise(sup, stop.event)
 
 
