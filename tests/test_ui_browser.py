@@ -21,6 +21,7 @@ import json
 import os
 import re
 import signal
+import time
 from pathlib import Path
 
 import numpy as np
@@ -274,6 +275,20 @@ async def _flood(url: str, messages: list[str | bytes], timeout_s: float) -> dic
     return counts
 
 
+def _refusal_lines(ui: Proc, timeout_s: float = 30.0) -> list[str]:
+    """The ui's log lines about refused messages, once the flood's summary line is there
+    (written when its second is over)."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        lines = [line for line in ui.output().splitlines()
+                 if "ui: refused" in line or "more refused in 1 s" in line]
+        if any("more refused in 1 s" in line for line in lines):
+            return lines
+        if time.monotonic() > deadline:
+            raise AssertionError(f"no summary of the refusals in the ui's log:\n{ui.tail()}")
+        time.sleep(0.1)  # a log file has no change notification; poll it
+
+
 def test_hostile_messages_on_the_pages_websocket_are_refused_and_change_nothing(tmp_path):
     """2000 hostile messages on the page's websocket: each refused with one reply, nothing
     published, the ui goes on, a frame over 64 KiB closes only its own connection, and a
@@ -291,12 +306,12 @@ def test_hostile_messages_on_the_pages_websocket_are_refused_and_change_nothing(
         counts = asyncio.run(_flood(url, messages, 120.0))
         assert counts["refused"] == len(messages), counts
         oversized = asyncio.run(_flood(url, ["x" * 70_000, "{}"], 30.0))
-        assert oversized["closed"] == 1009 and oversized["refused"] == 0  # message too big
+        # Closed by the server: 1009 (message too big), or 1006 when the connection went
+        # before the client read the close frame.
+        assert oversized["closed"] in (1009, 1006) and oversized["refused"] == 0, oversized
         assert ui.running, ui.tail()
         assert all(c.messages == [] for c in published)
-        refused_lines = [line for line in ui.output().splitlines()
-                         if "ui: refused" in line or "more refused in 1 s" in line]
-        assert any("more refused in 1 s" in line for line in refused_lines)
+        refused_lines = _refusal_lines(ui)
         assert len(refused_lines) < 200  # a flood is a line a second, not a line a message
 
         with browser() as chromium:
