@@ -176,7 +176,7 @@ def parse_study(data: bytes | str, *, path: str | Path = "<string>") -> Study:
         where = f"$.conditions[{n}]"
         if c.tau is not None and c.strategy != "T":
             raise located.error(f"{where}.tau", "expected no tau: it is learner T's threshold,"
-                                f" and this condition's strategy is {c.strategy!r}")
+                                f" and this condition's strategy is \"{c.strategy}\"")
         task_path = _file(located, f"{where}.task", c.task, base) if c.task else default_task
         conditions.append(Condition(c.id, c.strategy, c.tau, c.alternate, task_path,
                                     load_task(task_path).name))

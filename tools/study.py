@@ -9,7 +9,8 @@ counterbalanced order, each condition its own session of its own system.
 The study file (schemas/study.py) is checked once, at start. `next` takes the first
 participant (in the file's order) with a condition not done, and that participant's next
 condition: it starts `taskpref up` with the condition's learner (strategy, tau, alternation,
-task) and a recorder into <out>/recordings/<session>.mcap, publishes the session's
+task) and a recorder into <out>/recordings/<session>.mcap (on a router of the study's own,
+kept for the whole run, unless --no-router), publishes the session's
 SessionMeta (participant, condition, its place in the order, consent, notes, the virtual
 person) on taskpref/<robot>/<session>/meta, waits for the session to end and for the
 recorder to hold every message of it, prints what the learner learned, and stops the
@@ -48,6 +49,7 @@ log = logging.getLogger("taskpref.study")
 
 ACTIONS = ("status", "next", "run")
 DASHBOARD_MODES = ("save", "spawn", "serve-web", "connect", "none")
+UP_GRACE_S = 60.0
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -101,17 +103,36 @@ def run(args: argparse.Namespace) -> int:
 
     configure_logging()
     out = args.out or Path("out/studies") / (study.name + ("-virtual" if args.virtual else ""))
-    with StopSignal() as stop:
-        while (step := progress.next_step(args.participant)) is not None:
-            if not args.virtual and progress.consent(step.participant) is None \
-                    and not args.consent:
-                raise ValueError(f"participant {step.participant} has not given consent yet:"
-                                 " give --consent once they have")
+    steps = _steps(progress, args)
+    if next(steps, None) is None:
+        return _all_done(study, progress, args)
+    with StopSignal() as stop, Supervisor() as sup:
+        try:
+            _start_router(sup, args, out)
+        except (ChildExited, TimeoutError) as exc:
+            log.error("study: not started: %s", exc)
+            return 1
+        for step in _steps(progress, args):
             code = _run_step(study, progress, step, args, out, stop.event)
             if code != 0 or args.action == "next":
                 return code
             args.note = ""  # a note is about one session
             args.consent = False  # and consent is one participant's
+    return _all_done(study, progress, args)
+
+
+def _steps(progress: Progress, args: argparse.Namespace):
+    """The conditions to run, one after another; a real participant's first one only with
+    their consent (ValueError before anything starts)."""
+    while (step := progress.next_step(args.participant)) is not None:
+        if not args.virtual and progress.consent(step.participant) is None \
+                and not args.consent:
+            raise ValueError(f"participant {step.participant} has not given consent yet:"
+                             " give --consent once they have")
+        yield step
+
+
+def _all_done(study: Study, progress: Progress, args: argparse.Namespace) -> int:
     done, total = progress.counts()
     who = f"participant {args.participant}" if args.participant else "the study"
     print(f"study {study.name}: every condition of {who} is done ({done} of {total} sessions"
@@ -138,6 +159,46 @@ def _check_options(args: argparse.Namespace, study: Study) -> None:
         if not getattr(args, option) > 0:
             raise ValueError(f"--{option.replace('_', '-')} {getattr(args, option)}: must be"
                              " positive")
+
+
+def _start_router(sup: Supervisor, args: argparse.Namespace, out: Path) -> None:
+    """The router of the whole run (unless --no-router: one is there), held across its
+    sessions so that nobody takes its port between two of them."""
+    from taskpref.services.runtime import ZenohOptions, open_bus, wait_for_liveliness
+
+    if args.no_router:
+        return
+    config = [] if args.zenoh_config is None else ["--zenoh-config", str(args.zenoh_config)]
+    with _children_output(args, out / "logs" / "router.log"):
+        router = sup.start("router", ["router", "--listen", args.endpoint, "--robot",
+                                      args.robot, *config])
+    options = ZenohOptions(config_path=args.zenoh_config, connect=(args.endpoint,),
+                           robot=args.robot, connect_timeout_s=args.startup_timeout)
+    deadline = time.monotonic() + args.startup_timeout
+    with open_bus(options) as bus:
+        while True:
+            if not router.running:
+                raise ChildExited(f"the router exited with code {router.process.returncode}"
+                                  f" (is {args.endpoint} taken?)")
+            try:
+                wait_for_liveliness(bus, keys.alive_key(args.robot, "router"), 0.5)
+                return
+            except TimeoutError:
+                if time.monotonic() > deadline:
+                    raise
+
+
+def _children_output(args: argparse.Namespace, path: Path):
+    """Children's output into `path` for virtual people (nobody reads it live); a real
+    participant's terminal keeps it (the dialogue asks there)."""
+    if not args.virtual:
+        return contextlib.nullcontext()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    return children_output_to(path)
+
+
+class ChildExited(RuntimeError):
+    """A child of the study exited before it was up."""
 
 
 # -- status --------------------------------------------------------------------------------
@@ -197,14 +258,12 @@ def _up_argv(study: Study, step: Step, args: argparse.Namespace, out: Path, reco
              ) -> list[str]:
     condition = study.condition(step.condition)
     participant = study.participant(step.participant)
-    argv = ["up", "--robot", args.robot, "--endpoint", args.endpoint, "--record",
+    argv = ["up", "--no-router", "--robot", args.robot, "--endpoint", args.endpoint, "--record",
             str(recording), "--snapshot-dir", str(out / "learner"), "--task",
             str(condition.task_path), "--strategy", condition.strategy, "--seed",
             str(participant.seed), "--user", str(participant.user_path), "--dashboard",
             args.dashboard, "--dashboard-out", str(out / "dashboards"), "--startup-timeout",
             repr(args.startup_timeout)]
-    if args.no_router:
-        argv.append("--no-router")
     if args.zenoh_config is not None:
         argv += ["--zenoh-config", str(args.zenoh_config)]
     if condition.tau is not None:
@@ -237,10 +296,9 @@ def _run_step(study: Study, progress: Progress, step: Step, args: argparse.Names
           f" {len(step.order)}: {step.condition} (session {step.session})", flush=True)
     started = time.monotonic()
     logs = out / "logs" / f"{step.session}.log"
-    logs.parent.mkdir(parents=True, exist_ok=True)
-    with Supervisor() as sup:
-        output = children_output_to(logs) if args.virtual else contextlib.nullcontext()
-        with output:
+    # up stops its children one after another, each with its own grace period
+    with Supervisor(grace_s=UP_GRACE_S) as sup:
+        with _children_output(args, logs):
             up = sup.start("up", _up_argv(study, step, args, out, recording),
                            interactive=not args.virtual)
         code = _follow(study, progress, step, args, up, stop)
@@ -255,14 +313,16 @@ def _run_step(study: Study, progress: Progress, step: Step, args: argparse.Names
     return 0
 
 
-def _follow(study: Study, progress: Progress, step: Step, args: argparse.Namespace, up: Child,
-            stop: threading.Event) -> int:
+def _follow(study: Study, progress: Progress, step: Step, args: argparse.Namespace,
+            up: Child, stop: threading.Event) -> int:
     """Publish the session's SessionMeta, wait for its end and for the recorder to hold it."""
     from taskpref.services.bus import MessageWriter
     from taskpref.services.runtime import ZenohOptions, open_bus
 
     from .explain import ask
 
+    # A bus of this session only: its publisher's cache goes with it, so the next session's
+    # recorder (which fetches the caches there are) does not record this SessionMeta again.
     options = ZenohOptions(config_path=args.zenoh_config, connect=(args.endpoint,),
                            robot=args.robot, connect_timeout_s=args.startup_timeout)
     with open_bus(options) as bus:
