@@ -344,6 +344,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="recordings of the recorder (taskpref record, up, demo, study)")
     parser.add_argument("--out", type=Path, required=True, metavar="DIR",
                         help="where turns.csv and sessions.csv go (created)")
+    parser.add_argument("--plot", action="store_true",
+                        help="also DIR/study.png: KL (or entropy) per demonstration, questions"
+                             " and log-loss per session, by condition")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -352,6 +355,10 @@ def run(args: argparse.Namespace) -> int:
     turns_csv, sessions_csv = write_tables(args.out, turns, rows)
     print(f"export: {len(rows)} sessions, {len(turns)} turns from {len(args.recordings)}"
           f" recording(s): {turns_csv}, {sessions_csv}")
+    if args.plot:
+        from .study_plot import plot_study
+
+        print(f"export: {plot_study(args.out / 'study.png', turns, rows)}")
     undecodable = sum(r.undecodable for r in sessions.values())
     if undecodable:
         print(f"export: {undecodable} recorded message(s) did not decode and are left out")
