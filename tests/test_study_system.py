@@ -156,6 +156,7 @@ def _check_session(name, pid, cid, position, order, seed, user_name, truth, mess
     answered = rows.dropna(subset=["answer"])
     assert Counter(zip(answered["question_id"], answered["answer"], strict=True)) == Counter(
         (a.question_id, a.answer) for a in answers)
+    assert rows["answers_given"].sum() == len(answers)
     texts = {q.question_id: (q.text, q.kind) for q in questions}
     for qid, text, kind in zip(rows["question_id"], rows["question_text"],
                                rows["question_kind"], strict=True):

@@ -13,8 +13,9 @@ condition taken up again) is one session: a message in two files counts once.
 
 Per turn: the action and how the model before it foresaw it (ModelUpdated.prediction:
 predicted, hit, log-loss); the question (text, kind, score, tau) or why there was none; the
-answer, its button text and whether the learner expected it; the response time (question
-to answer, on the recorder's clock); the model's total entropy after the action and after
+answer taken, its button text, whether the learner expected it, and how many answers were
+given (one that came too late is counted, not taken); the response time (question to
+answer, on the recorder's clock); the model's total entropy after the action and after
 the turn; with a virtual person, KL(truth || model) after each (the truth is the one its
 virtual teacher answers from, rebuilt from the person and seed in the SessionMeta).
 """
@@ -61,8 +62,8 @@ TURN_COLUMNS = (
     "action", "time_s", "previous", "predicted", "predicted_probability",
     "observed_probability", "hit", "log_loss", "outcome", "question_id", "question_kind",
     "question_text", "question_score", "tau", "no_question_reason", "answer", "answer_text",
-    "answer_expected", "response_time_s", "questions_asked", "entropy_after_action",
-    "entropy_after_turn", "kl_after_action", "kl_after_turn",
+    "answer_expected", "answers_given", "response_time_s", "questions_asked",
+    "entropy_after_action", "entropy_after_turn", "kl_after_action", "kl_after_turn",
 )
 SESSION_COLUMNS = (
     "study", "participant", "condition", "position", "order", "robot", "session", "consent",
@@ -192,6 +193,7 @@ def _session_tables(record: SessionRecord) -> tuple[list[dict[str, Any]], dict[s
             "answer": answer,
             "answer_text": _option_text(question, answer),
             "answer_expected": end.expected if end is not None else None,
+            "answers_given": len(answers.get(qid, [])) if qid else 0,
             "response_time_s": (t_answer - t_question) / 1e9
             if t_answer is not None and t_question is not None else None,
             "questions_asked": final.questions_asked if final else None,
