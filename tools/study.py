@@ -42,13 +42,13 @@ from taskpref.services.defaults import DEFAULT_ENDPOINT
 
 from .study_progress import Progress, Step, default_progress_path, participant_orders
 from .supervisor import Child, Supervisor, children_output_to
+from .up import DASHBOARD_MODES
 
 __all__ = ["add_arguments", "run", "status_lines", "meta_fields"]
 
 log = logging.getLogger("taskpref.study")
 
 ACTIONS = ("status", "next", "run")
-DASHBOARD_MODES = ("save", "spawn", "serve-web", "connect", "none")
 UP_GRACE_S = 60.0
 
 
@@ -301,7 +301,11 @@ def _run_step(study: Study, progress: Progress, step: Step, args: argparse.Names
         with _children_output(args, logs):
             up = sup.start("up", _up_argv(study, step, args, out, recording),
                            interactive=not args.virtual)
-        code = _follow(study, progress, step, args, up, stop)
+        try:
+            code = _follow(study, progress, step, args, up, stop)
+        except TimeoutError as exc:
+            log.error("%s", exc)
+            code = 1
     if code != 0:
         where = f" (the system's output: {logs})" if args.virtual else ""
         log.error("study: %s not finished; `taskpref study %s next` takes it up again%s",
@@ -369,7 +373,8 @@ def _wait_alive(bus, args: argparse.Namespace, service: str, up: Child,
             return True
         except TimeoutError:
             if time.monotonic() > deadline:
-                raise TimeoutError(f"study: no {service} came up") from None
+                raise TimeoutError(f"study: no {service} of robot {args.robot} came up within"
+                                   f" {args.startup_timeout * 3:g} s") from None
     return False
 
 
