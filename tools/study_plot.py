@@ -23,6 +23,7 @@ def plot_study(path: Path, turns: list[dict[str, Any]], sessions: list[dict[str,
 
     matplotlib.use("Agg")  # here, not at import: importing this module must not switch backends
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import MaxNLocator
 
     conditions = sorted({_condition(r) for r in sessions})
     colours = {c: plt.get_cmap("tab10")(n % 10) for n, c in enumerate(conditions)}
@@ -46,6 +47,7 @@ def plot_study(path: Path, turns: list[dict[str, Any]], sessions: list[dict[str,
         mean = np.mean([c[:n] for c in lines], axis=0)
         ax_curve.plot(range(1, n + 1), mean, color=colours[condition], lw=2.5,
                       label=f"{condition} ({len(lines)} sessions)")
+    ax_curve.xaxis.set_major_locator(MaxNLocator(integer=True))
     ax_curve.set_xlabel("demonstration")
     ax_curve.set_ylabel("KL(truth || model), nats" if with_kl else "total entropy, nats")
     ax_curve.set_title("the model at the end of each demonstration")
