@@ -282,3 +282,21 @@ def test_a_legacy_recording_exports_a_row_per_action(tmp_path):
     assert int(per_session["answers"].sum()) == len(answers)
     assert frame["participant"].isna().all()  # no study: no participant
     assert frame["answer"].notna().sum() == len(answers)
+
+
+def test_a_recording_given_twice_counts_once(tmp_path):
+    recording = DATA / "legacy-demo.mcap"
+    once, _ = tables(collect([recording]))
+    twice, rows = tables(collect([recording, recording]))
+    assert twice == once
+    assert rows[0]["recordings"] == str(recording)
+
+
+def test_export_refuses_a_file_that_is_not_a_recording_in_one_line(tmp_path, capsys):
+    bad = tmp_path / "notes.mcap"
+    bad.write_text("not a recording")
+    assert cli.main(["export", str(bad), "--out", str(tmp_path / "tables")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"taskpref export: error: {bad}: not an MCAP file (starts with"
+                   f" b'not a re'; an MCAP file starts with b'\\x89MCAP0\\r\\n')"]
+    assert not (tmp_path / "tables").exists()
