@@ -3,12 +3,12 @@
 Read and checked once, at start; every problem is a `StudyFileError` naming the file, the
 line (when the field is written in the file) and the field, e.g.
 
-    deploy/studies/paper.toml:14: $.conditions[1].tau: expected no tau: it is learner T's
+    study.toml:10: $.conditions[1].tau: expected no tau: it is learner T's
     threshold, and this condition's strategy is "A"
 
-Paths in the file are relative to the file. Study file
----------------------------------------------------------
-::
+Study file
+----------
+Paths in the file are relative to the file::
 
     name = "paper"                   # letters, digits, "_" and "-": the sessions are named
                                      # <name>-<participant>-<condition>
