@@ -300,3 +300,47 @@ def test_export_refuses_a_file_that_is_not_a_recording_in_one_line(tmp_path, cap
     assert err == [f"taskpref export: error: {bad}: not an MCAP file (starts with"
                    f" b'not a re'; an MCAP file starts with b'\\x89MCAP0\\r\\n')"]
     assert not (tmp_path / "tables").exists()
+
+
+def test_a_virtual_person_that_does_not_load_costs_the_kl_only(tmp_path, capsys):
+    """A hand-edited SessionMeta: the rows are there, the KL is empty, and the export says
+    why (a recording written by the real recorder, on the in-memory bus)."""
+    from taskpref.schemas.files import load_task
+    from taskpref.schemas.messages import (
+        ActionObserved,
+        ModelUpdated,
+        SessionConfigured,
+        SessionMeta,
+    )
+    from taskpref.services.bus import MemoryBus, MessageWriter
+    from taskpref.services.recorder.service import RecorderService, RecordingMetadata
+
+    task = load_task(TASK)
+    k = task.k
+    bus = MemoryBus()
+    path = tmp_path / "edited.mcap"
+    writer = MessageWriter(bus, publisher="test")
+    key = "taskpref/ed1/s1/{}".format
+    with RecorderService(bus, path, RecordingMetadata.collect("ed1", task.name)) as recorder:
+        recorder.subscribe()
+        writer.send(key("config"), SessionConfigured, "s1", service="learner",
+                    config={"strategy": "P"}, config_fingerprint="f", task=task.name,
+                    task_fingerprint="g", task_toml=TASK.read_text())
+        writer.send(key("meta"), SessionMeta, "s1", study="lab", participant="p1",
+                    condition="passive", position=0, condition_order=["passive"],
+                    strategy="P", task=task.name, demos=1, consent="virtual", virtual=True,
+                    user="odd", user_toml="name = 3", seed=0)
+        writer.send(key("action"), ActionObserved, "s1", demo=0, step=0, action="bread")
+        writer.send(key("model"), ModelUpdated, "s1", cause="action", demo=0, step=0,
+                    actions=list(task.ids), start_alpha=[1.0] * k,
+                    transition_alpha=[[1.0] * k] * k, start_mean=[1 / k] * k,
+                    transition_mean=[[1 / k] * k] * k, start_entropy=-1.0,
+                    row_entropy=[-1.0] * k, total_entropy=-10.0, questions_asked=0)
+        recorder.drain()
+    assert cli.main(["export", str(path), "--out", str(tmp_path / "tables")]) == 0
+    err = capsys.readouterr().err
+    assert "session s1: no KL: <user of session s1>: $.name: Expected `str`" in err
+    turns = pd.read_csv(tmp_path / "tables" / "turns.csv")
+    assert turns[["participant", "action", "entropy_after_turn"]].values.tolist() == [
+        ["p1", "bread", -10.0]]
+    assert turns["kl_after_turn"].isna().all()

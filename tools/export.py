@@ -26,6 +26,7 @@ import argparse
 import csv
 import io
 import math
+import sys
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -34,7 +35,7 @@ from typing import Any
 import msgspec
 import numpy as np
 from taskpref.schemas import keys
-from taskpref.schemas.files import parse_task, parse_user
+from taskpref.schemas.files import FileFormatError, parse_task, parse_user
 from taskpref.schemas.messages import (
     ActionObserved,
     AnswerGiven,
@@ -84,6 +85,7 @@ class SessionRecord:
     messages: list[tuple[int, str, Message]] = field(default_factory=list)  # log time, channel
     files: list[str] = field(default_factory=list)
     undecodable: int = 0
+    problems: list[str] = field(default_factory=list)  # what could not be computed, and why
 
     def of(self, *types: type) -> list[tuple[int, Any]]:
         return [(t, m) for t, _, m in self.messages if isinstance(m, types)]
@@ -144,7 +146,11 @@ def _first(record: SessionRecord, typ: type) -> Any:
 def _session_tables(record: SessionRecord) -> tuple[list[dict[str, Any]], dict[str, Any]]:
     meta: SessionMeta | None = _first(record, SessionMeta)
     configured: SessionConfigured | None = _first(record, SessionConfigured)
-    kl = _KL.of(meta, configured)
+    try:
+        kl = _KL.of(meta, configured)
+    except FileFormatError as exc:  # a recording edited by hand: the rest is still there
+        record.problems.append(f"session {record.session}: no KL: {exc}")
+        kl = _KL()
     t0 = record.messages[0][0] if record.messages else 0
     actions = _by_turn(record.of(ActionObserved))
     models = [(t, m) for t, m in record.of(ModelUpdated) if m.cause != "restore"]
@@ -361,6 +367,9 @@ def run(args: argparse.Namespace) -> int:
         from .study_plot import plot_study
 
         print(f"export: {plot_study(args.out / 'study.png', turns, rows)}")
+    for record in sessions.values():
+        for problem in record.problems:
+            print(f"export: {problem}", file=sys.stderr)
     undecodable = sum(r.undecodable for r in sessions.values())
     if undecodable:
         print(f"export: {undecodable} recorded message(s) did not decode and are left out")
