@@ -3,12 +3,12 @@
 Read and checked once, at start; every problem is a `StudyFileError` naming the file, the
 line (when the field is written in the file) and the field, e.g.
 
-    deploy/studies/paper.toml:14: $.conditions[1].tau: expected no tau: it is learner T's
+    study.toml:10: $.conditions[1].tau: expected no tau: it is learner T's
     threshold, and this condition's strategy is "A"
 
-Paths in the file are relative to the file. Study file
----------------------------------------------------------
-::
+Study file
+----------
+Paths in the file are relative to the file::
 
     name = "paper"                   # letters, digits, "_" and "-": the sessions are named
                                      # <name>-<participant>-<condition>
@@ -176,7 +176,7 @@ def parse_study(data: bytes | str, *, path: str | Path = "<string>") -> Study:
         where = f"$.conditions[{n}]"
         if c.tau is not None and c.strategy != "T":
             raise located.error(f"{where}.tau", "expected no tau: it is learner T's threshold,"
-                                f" and this condition's strategy is {c.strategy!r}")
+                                f" and this condition's strategy is \"{c.strategy}\"")
         task_path = _file(located, f"{where}.task", c.task, base) if c.task else default_task
         conditions.append(Condition(c.id, c.strategy, c.tau, c.alternate, task_path,
                                     load_task(task_path).name))

@@ -13,8 +13,9 @@ condition taken up again) is one session: a message in two files counts once.
 
 Per turn: the action and how the model before it foresaw it (ModelUpdated.prediction:
 predicted, hit, log-loss); the question (text, kind, score, tau) or why there was none; the
-answer, its button text and whether the learner expected it; the response time (question
-to answer, on the recorder's clock); the model's total entropy after the action and after
+answer taken, its button text, whether the learner expected it, and how many answers were
+given (one that came too late is counted, not taken); the response time (question to
+answer, on the recorder's clock); the model's total entropy after the action and after
 the turn; with a virtual person, KL(truth || model) after each (the truth is the one its
 virtual teacher answers from, rebuilt from the person and seed in the SessionMeta).
 """
@@ -25,6 +26,7 @@ import argparse
 import csv
 import io
 import math
+import sys
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -33,7 +35,7 @@ from typing import Any
 import msgspec
 import numpy as np
 from taskpref.schemas import keys
-from taskpref.schemas.files import parse_task, parse_user
+from taskpref.schemas.files import FileFormatError, parse_task, parse_user
 from taskpref.schemas.messages import (
     ActionObserved,
     AnswerGiven,
@@ -61,8 +63,8 @@ TURN_COLUMNS = (
     "action", "time_s", "previous", "predicted", "predicted_probability",
     "observed_probability", "hit", "log_loss", "outcome", "question_id", "question_kind",
     "question_text", "question_score", "tau", "no_question_reason", "answer", "answer_text",
-    "answer_expected", "response_time_s", "questions_asked", "entropy_after_action",
-    "entropy_after_turn", "kl_after_action", "kl_after_turn",
+    "answer_expected", "answers_given", "response_time_s", "questions_asked",
+    "entropy_after_action", "entropy_after_turn", "kl_after_action", "kl_after_turn",
 )
 SESSION_COLUMNS = (
     "study", "participant", "condition", "position", "order", "robot", "session", "consent",
@@ -83,6 +85,7 @@ class SessionRecord:
     messages: list[tuple[int, str, Message]] = field(default_factory=list)  # log time, channel
     files: list[str] = field(default_factory=list)
     undecodable: int = 0
+    problems: list[str] = field(default_factory=list)  # what could not be computed, and why
 
     def of(self, *types: type) -> list[tuple[int, Any]]:
         return [(t, m) for t, _, m in self.messages if isinstance(m, types)]
@@ -143,7 +146,11 @@ def _first(record: SessionRecord, typ: type) -> Any:
 def _session_tables(record: SessionRecord) -> tuple[list[dict[str, Any]], dict[str, Any]]:
     meta: SessionMeta | None = _first(record, SessionMeta)
     configured: SessionConfigured | None = _first(record, SessionConfigured)
-    kl = _KL.of(meta, configured)
+    try:
+        kl = _KL.of(meta, configured)
+    except FileFormatError as exc:  # a recording edited by hand: the rest is still there
+        record.problems.append(f"session {record.session}: no KL: {exc}")
+        kl = _KL()
     t0 = record.messages[0][0] if record.messages else 0
     actions = _by_turn(record.of(ActionObserved))
     models = [(t, m) for t, m in record.of(ModelUpdated) if m.cause != "restore"]
@@ -192,6 +199,7 @@ def _session_tables(record: SessionRecord) -> tuple[list[dict[str, Any]], dict[s
             "answer": answer,
             "answer_text": _option_text(question, answer),
             "answer_expected": end.expected if end is not None else None,
+            "answers_given": len(answers.get(qid, [])) if qid else 0,
             "response_time_s": (t_answer - t_question) / 1e9
             if t_answer is not None and t_question is not None else None,
             "questions_asked": final.questions_asked if final else None,
@@ -344,6 +352,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="recordings of the recorder (taskpref record, up, demo, study)")
     parser.add_argument("--out", type=Path, required=True, metavar="DIR",
                         help="where turns.csv and sessions.csv go (created)")
+    parser.add_argument("--plot", action="store_true",
+                        help="also DIR/study.png: KL (or entropy) per demonstration, questions"
+                             " and log-loss per session, by condition")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -352,6 +363,13 @@ def run(args: argparse.Namespace) -> int:
     turns_csv, sessions_csv = write_tables(args.out, turns, rows)
     print(f"export: {len(rows)} sessions, {len(turns)} turns from {len(args.recordings)}"
           f" recording(s): {turns_csv}, {sessions_csv}")
+    if args.plot:
+        from .study_plot import plot_study
+
+        print(f"export: {plot_study(args.out / 'study.png', turns, rows)}")
+    for record in sessions.values():
+        for problem in record.problems:
+            print(f"export: {problem}", file=sys.stderr)
     undecodable = sum(r.undecodable for r in sessions.values())
     if undecodable:
         print(f"export: {undecodable} recorded message(s) did not decode and are left out")
