@@ -321,3 +321,23 @@ def test_hostile_messages_on_the_pages_websocket_are_refused_and_change_nothing(
             driver.act_and_answer("bread", first_answer)
         published[1].wait_until(lambda ms: len(ms) == 1, 20.0, "the action pressed")
         assert [m.action for m in published[1].messages] == ["bread"]
+
+
+def test_up_with_the_page_refuses_a_taken_page_port_and_the_secure_profile(tmp_path):
+    """Checked before anything starts: one line naming the option, exit code 2."""
+    import socket
+
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        for extra, words in ((["--ui-port", str(port)], f"--ui-port {port}: the port is taken"),
+                             (["--secure", str(tmp_path)], "--ui with --secure")):
+            up = Proc("up", ["up", "--ui", "--endpoint", f"tcp/127.0.0.1:{free_port()}",
+                             "--snapshot-dir", str(tmp_path / "snapshots"), *extra],
+                      tmp_path / "up.log")
+            assert up.wait(60) == 2, up.tail()
+            up.stop()
+            lines = up.output().splitlines()
+            assert len(lines) == 1 and lines[0].startswith("taskpref up: error: "), lines
+            assert words in lines[0] and "started" not in up.output(), lines

@@ -142,6 +142,10 @@ def _check_ui(args: argparse.Namespace) -> None:
     """With --ui the page answers (no dialogue process) and its port must be free."""
     from taskpref.services.ui.main import default_session
 
+    if args.secure is not None:
+        raise ValueError(f"--ui with --secure {args.secure}: the page's process has no role"
+                         " in the secure profile's role table yet (services/runtime/roles.py);"
+                         " run the page on a trusted network")
     args.answerer = "web"
     if args.session is None:
         args.session = default_session()

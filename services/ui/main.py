@@ -57,7 +57,7 @@ def add_page_arguments(g: argparse._ArgumentGroup) -> None:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from taskpref.services.runtime import add_zenoh_arguments
 
-    add_zenoh_arguments(parser)
+    add_zenoh_arguments(parser, role=SERVICE)
     g = parser.add_argument_group("page")
     g.add_argument("--session", default=None,
                    help="session name (default ui-<date>-<time>, logged at start; give it"
