@@ -167,6 +167,7 @@ def test_roles_publish_only_their_keys():
         "question": {"learner"}, "model": {"learner"}, "config": {"learner"},
         "answer": {"dialogue"}, "speech": {"dialogue"},
         "error": {"capture", "dialogue", "learner"}, "gap": set(),
+        "meta": set(),  # a study's SessionMeta: no role publishes it under the secure profile
     }
     for role in ("recorder", "dashboard", "monitor"):
         assert not any(_allowed(acl, role, m, f"taskpref/nemo/s/{c}")
