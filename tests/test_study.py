@@ -226,11 +226,11 @@ def test_progress_goes_on_where_it_stopped_and_refuses_a_changed_design(tmp_path
     progress = Progress.load(tmp_path / "lab.progress.json", study)
     first = progress.next_step()
     assert (first.participant, first.position) == ("p1", 0)
-    progress.begin(first, consent="given", note="left-handed", recording=tmp_path / "r.mcap")
+    progress.begin(first, consent="given", note="left-handed")
     again = Progress.load(progress.path, study)
     assert again.next_step() == first  # started, not done: taken up again
     assert again.notes(first) == ["left-handed"]
-    again.finish(first)
+    again.finish(first, [tmp_path / "r.mcap"])
     later = Progress.load(progress.path, study)
     assert later.next_step().condition == later.steps("p1")[1].condition
     assert later.counts() == (1, 9)

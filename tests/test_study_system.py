@@ -20,6 +20,7 @@ import json
 import re
 import time
 from collections import Counter
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -46,6 +47,7 @@ CONDITIONS = [("passive", "P", None, False), ("active", "A", None, True),
 PARTICIPANTS = [("p1", "classic", 3), ("p2", "deli", 4), ("p3", "garden", 5)]
 DEMOS = 2
 STUDY_TIMEOUT_S = 900.0
+RETAKEN = "active"  # p3's last condition, taken up again after its end
 
 
 def _study_text() -> str:
@@ -89,6 +91,13 @@ def test_a_study_of_three_virtual_participants_runs_and_exports(tmp_path, reques
         rest = system.start("study-run", ["study", str(study), "run", *common])
         assert rest.wait(STUDY_TIMEOUT_S) == 0, rest.tail()
         assert "every condition of the study is done (9 of 9 sessions" in rest.output()
+        # stopped after its session's end but before it was marked done: taken up again,
+        # it is done at once (nothing is demonstrated twice), in a second recording
+        progress = json.loads(progress_path.read_text())
+        progress["participants"]["p3"]["sessions"][RETAKEN]["state"] = "started"
+        progress_path.write_text(json.dumps(progress))
+        again = system.start("study-again", ["study", str(study), "next", *common])
+        assert again.wait(STUDY_TIMEOUT_S) == 0, again.tail()
         status = system.start("study-status", ["study", str(study), "status", "--virtual"])
         assert status.wait(60) == 0
         assert "9 of 9 sessions done" in status.output()
@@ -109,6 +118,9 @@ def test_a_study_of_three_virtual_participants_runs_and_exports(tmp_path, reques
         started = [progress[pid]["sessions"][c]["started_ns"] for c in order]
         assert started == sorted(started), f"{pid} did not take its conditions in order"
         assert all(progress[pid]["sessions"][c]["state"] == "done" for c in order)
+    assert expected["p3"][-1] == RETAKEN
+    assert [Path(f).name for f in progress["p3"]["sessions"][RETAKEN]["recordings"]] == [
+        f"sys-p3-{RETAKEN}.mcap", f"sys-p3-{RETAKEN}-2.mcap"]
 
     turns = pd.read_csv(out / "tables" / "turns.csv")
     sessions = pd.read_csv(out / "tables" / "sessions.csv").set_index("session")
@@ -130,19 +142,21 @@ def test_a_study_of_three_virtual_participants_runs_and_exports(tmp_path, reques
 
 def _check_session(name, pid, cid, position, order, seed, user_name, truth, messages,
                    rows: pd.DataFrame, row: pd.Series) -> None:
-    (meta,) = _decoded(messages, "meta")
-    assert isinstance(meta, SessionMeta)
-    assert (meta.participant, meta.condition, meta.position, meta.condition_order) == (
-        pid, cid, position, order)
-    assert (meta.consent, meta.virtual, meta.user, meta.seed) == ("virtual", True, user_name,
-                                                                  seed)
-    (configured,) = _decoded(messages, "config")
-    assert isinstance(configured, SessionConfigured)
+    metas = _decoded(messages, "meta")  # one per attempt at the session
+    assert len(metas) == (2 if (pid, cid) == ("p3", RETAKEN) else 1)
+    for meta in metas:
+        assert isinstance(meta, SessionMeta)
+        assert (meta.participant, meta.condition, meta.position, meta.condition_order) == (
+            pid, cid, position, order)
+        assert (meta.consent, meta.virtual, meta.user, meta.seed) == (
+            "virtual", True, user_name, seed)
     _, strategy, tau, alternate = next(c for c in CONDITIONS if c[0] == cid)
-    assert configured.config["strategy"] == strategy
-    assert configured.config["alternate_families"] == alternate
-    if tau is not None:
-        assert configured.config["tau"] == tau
+    for configured in _decoded(messages, "config"):
+        assert isinstance(configured, SessionConfigured)
+        assert configured.config["strategy"] == strategy
+        assert configured.config["alternate_families"] == alternate
+        if tau is not None:
+            assert configured.config["tau"] == tau
     actions = [m for m in _decoded(messages, "action") if isinstance(m, ActionObserved)]
     answers = [m for m in _decoded(messages, "answer") if isinstance(m, AnswerGiven)]
     questions = [m for m in _decoded(messages, "question") if isinstance(m, QuestionAsked)]

@@ -30,6 +30,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import logging
+import re
 import sys
 import threading
 import time
@@ -50,6 +51,7 @@ log = logging.getLogger("taskpref.study")
 
 ACTIONS = ("status", "next", "run")
 UP_GRACE_S = 60.0
+FINISHED_POLL_S = 2.0
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -290,8 +292,7 @@ def _run_step(study: Study, progress: Progress, step: Step, args: argparse.Names
               out: Path, stop: threading.Event) -> int:
     """One condition of one participant, from the start of its system to its stop."""
     recording = out / "recordings" / f"{step.session}.mcap"
-    progress.begin(step, consent="virtual" if args.virtual else "given", note=args.note,
-                   recording=recording)
+    progress.begin(step, consent="virtual" if args.virtual else "given", note=args.note)
     print(f"study {study.name}: {step.participant}, condition {step.position + 1} of"
           f" {len(step.order)}: {step.condition} (session {step.session})", flush=True)
     started = time.monotonic()
@@ -311,10 +312,20 @@ def _run_step(study: Study, progress: Progress, step: Step, args: argparse.Names
         log.error("study: %s not finished; `taskpref study %s next` takes it up again%s",
                   step.session, study.path, where)
         return code
-    progress.finish(step)
+    files = _recordings(recording)
+    progress.finish(step, files)
     print(f"study {study.name}: {step.session} done in {time.monotonic() - started:.0f} s;"
-          f" recorded in {recording}", flush=True)
+          f" recorded in {', '.join(map(str, files))}", flush=True)
     return 0
+
+
+def _recordings(recording: Path) -> list[Path]:
+    """The files a session's recorders wrote: FILE.mcap, and FILE-2.mcap, ... when it was
+    taken up again (a recorder keeps the file it finds)."""
+    taken = re.compile(re.escape(recording.stem) + r"(-\d+)?" + re.escape(recording.suffix))
+    return sorted((p for p in recording.parent.glob(f"{recording.stem}*{recording.suffix}")
+                   if taken.fullmatch(p.name)),
+                  key=lambda p: (len(p.name), p.name))
 
 
 def _follow(study: Study, progress: Progress, step: Step, args: argparse.Namespace,
@@ -342,15 +353,30 @@ def _follow(study: Study, progress: Progress, step: Step, args: argparse.Namespa
         if not args.virtual:
             print("study: the participant answers here; their demonstrations, in another"
                   f" terminal:\n  {_capture_command(study, step, args)}", flush=True)
+        asked = time.monotonic()
         while not watch.ended.wait(0.2):
             if stop.is_set() or not up.running:
                 return _stopped(up, stop)
+            if time.monotonic() - asked > FINISHED_POLL_S:
+                # taken up again after its end: its capture has nothing to do and says nothing
+                if _finished(bus, args.robot, step.session):
+                    break
+                asked = time.monotonic()
         if not _wait_recorded(bus, args.robot, watch, args.hold_timeout, stop):
             return 1
         ok, text = ask(bus, args.robot, step.session)
         print(("What the robot learned:\n" if ok else "") + "\n".join(
             f"  {line}" for line in text.splitlines()), flush=True)
     return 0
+
+
+def _finished(bus, robot: str, session: str) -> bool:
+    """Whether the learner has the session as finished (its rpc/session)."""
+    from taskpref.services.bus import query_json
+
+    reply = query_json(bus, f"{keys.rpc_key(robot, 'session')}?session={session}",
+                       service="learner")
+    return bool(reply and reply.get("finished"))
 
 
 def _stopped(up: Child, stop: threading.Event) -> int:

@@ -127,7 +127,7 @@ class Progress:
     def consent(self, participant: str) -> str | None:
         return self.entry(participant)["consent"]
 
-    def begin(self, step: Step, *, consent: str, note: str, recording: Path) -> None:
+    def begin(self, step: Step, *, consent: str, note: str) -> None:
         entry = self.entry(step.participant)
         entry["consent"] = entry["consent"] or consent
         session = entry["sessions"].setdefault(step.condition, {
@@ -136,16 +136,16 @@ class Progress:
         session["state"] = "started"
         if note:
             session["notes"].append(note)
-        session["recordings"].append(str(recording))
         self.save()
 
     def notes(self, step: Step) -> list[str]:
         return list(self.entry(step.participant)["sessions"].get(step.condition, {})
                     .get("notes", []))
 
-    def finish(self, step: Step) -> None:
+    def finish(self, step: Step, recordings: list[Path]) -> None:
         session = self.entry(step.participant)["sessions"][step.condition]
         session["state"] = "done"
+        session["recordings"] = [str(p) for p in recordings]
         session["finished_ns"] = time.time_ns()
         self.save()
 
