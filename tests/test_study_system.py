@@ -282,3 +282,29 @@ def _wait_for_line(proc, text: str, timeout_s: float = 120.0) -> str:
         assert proc.running, proc.tail()
         time.sleep(0.1)  # a log file has no change notification; poll it
     raise AssertionError(f"{proc.name}: no line with {text!r} within {timeout_s:g} s")
+
+
+def test_a_study_runs_under_the_secure_profile(tmp_path, request):
+    """`--secure DIR`: every process with its role's certificate over mutual TLS and the
+    routers' access control by role; the study's own client is the role `study`, allowed to
+    publish the meta key and nothing else."""
+    robot = _robot(request)
+    secure = tmp_path / "tp"
+    study = tmp_path / "sec.toml"
+    study.write_text(f'name = "sec"\ntask = "{TASK_PATH}"\ndemos = 1\n\n[[conditions]]\n'
+                     'id = "threshold"\nstrategy = "T"\n\n[[participants]]\nid = "p1"\n')
+    endpoint = f"tls/localhost:{free_port()}"
+    out = tmp_path / "out"
+    with System(endpoint, robot, tmp_path) as system:
+        init = system.start("secure", ["secure", "init", str(secure), "--robot", robot,
+                                       "--hosts", "localhost"])
+        assert init.wait(120) == 0, init.tail()
+        runner = system.start("study", ["study", str(study), "run", "--virtual", "--secure",
+                                        str(secure), "--robot", robot, "--endpoint", endpoint,
+                                        "--dashboard", "none", "--out", str(out)])
+        assert runner.wait(STUDY_TIMEOUT_S) == 0, runner.tail()
+    with open_recording(out / "recordings" / "sec-p1-threshold.mcap") as rec:
+        messages = list(rec.messages())
+    (meta,) = _decoded(messages, "meta")
+    assert (meta.participant, meta.condition) == ("p1", "threshold")
+    assert _decoded(messages, "demo")  # the session itself went through the routers too

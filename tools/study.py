@@ -43,7 +43,7 @@ from taskpref.services.defaults import DEFAULT_ENDPOINT
 
 from .study_progress import Progress, Step, default_progress_path, participant_orders
 from .supervisor import Child, Supervisor, children_output_to
-from .up import DASHBOARD_MODES
+from .up import DASHBOARD_MODES, SECURE_ENDPOINT
 
 __all__ = ["add_arguments", "run", "status_lines", "meta_fields"]
 
@@ -52,6 +52,7 @@ log = logging.getLogger("taskpref.study")
 ACTIONS = ("status", "next", "run")
 UP_GRACE_S = 60.0
 FINISHED_POLL_S = 2.0
+STUDY_ROLE = "study"  # its certificate under --secure (services/runtime/roles.py)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -77,12 +78,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         " out/studies/<study>, or out/studies/<study>-virtual)")
     g = parser.add_argument_group("system")
     g.add_argument("--robot", default="nemo", help="robot name (default nemo)")
-    g.add_argument("--endpoint", default=DEFAULT_ENDPOINT,
-                   help=f"the router's endpoint (default {DEFAULT_ENDPOINT})")
+    g.add_argument("--endpoint", default=None,
+                   help=f"the router's endpoint (default {DEFAULT_ENDPOINT}; with --secure"
+                        f" {SECURE_ENDPOINT})")
     g.add_argument("--no-router", action="store_true",
                    help="use a router already running at --endpoint")
     g.add_argument("--zenoh-config", type=Path, default=None, metavar="FILE.json5",
                    help="a Zenoh configuration file for the router and every service")
+    g.add_argument("--secure", type=Path, default=None, metavar="DIR",
+                   help="the secure profile of `taskpref secure init DIR`: every process"
+                        " with its role's certificate (this one's: study)")
     g.add_argument("--dashboard", choices=DASHBOARD_MODES, default="save",
                    help="the Rerun dashboard (default save: <out>/dashboards/<session>.rrd)")
     g.add_argument("--startup-timeout", type=float, default=30.0, metavar="SECONDS",
@@ -146,6 +151,10 @@ def _check_options(args: argparse.Namespace, study: Study) -> None:
     from taskpref.services.runtime import check_endpoint
 
     keys.check_name("robot", args.robot)
+    if args.secure is not None and args.zenoh_config is not None:
+        raise ValueError(f"--zenoh-config {args.zenoh_config} and --secure {args.secure}: give"
+                         " one (--secure makes every process's configuration)")
+    args.endpoint = args.endpoint or (SECURE_ENDPOINT if args.secure else DEFAULT_ENDPOINT)
     check_endpoint("--endpoint", args.endpoint)
     if args.participant is not None:
         if args.action != "next":
@@ -157,6 +166,7 @@ def _check_options(args: argparse.Namespace, study: Study) -> None:
         raise ValueError("--consent is for a real participant, not with --virtual")
     if args.zenoh_config is not None and not args.zenoh_config.is_file():
         raise ValueError(f"--zenoh-config {args.zenoh_config}: no such file")
+    _zenoh_options(args)  # a secure profile without this role's certificate: said now
     for option in ("startup_timeout", "hold_timeout"):
         if not getattr(args, option) > 0:
             raise ValueError(f"--{option.replace('_', '-')} {getattr(args, option)}: must be"
@@ -166,16 +176,14 @@ def _check_options(args: argparse.Namespace, study: Study) -> None:
 def _start_router(sup: Supervisor, args: argparse.Namespace, out: Path) -> None:
     """The router of the whole run (unless --no-router: one is there), held across its
     sessions so that nobody takes its port between two of them."""
-    from taskpref.services.runtime import ZenohOptions, open_bus, wait_for_liveliness
+    from taskpref.services.runtime import open_bus, wait_for_liveliness
 
     if args.no_router:
         return
-    config = [] if args.zenoh_config is None else ["--zenoh-config", str(args.zenoh_config)]
     with _children_output(args, out / "logs" / "router.log"):
         router = sup.start("router", ["router", "--listen", args.endpoint, "--robot",
-                                      args.robot, *config])
-    options = ZenohOptions(config_path=args.zenoh_config, connect=(args.endpoint,),
-                           robot=args.robot, connect_timeout_s=args.startup_timeout)
+                                      args.robot, *_zenoh_flags(args)])
+    options = _zenoh_options(args)
     deadline = time.monotonic() + args.startup_timeout
     with open_bus(options) as bus:
         while True:
@@ -188,6 +196,22 @@ def _start_router(sup: Supervisor, args: argparse.Namespace, out: Path) -> None:
             except TimeoutError:
                 if time.monotonic() > deadline:
                     raise
+
+
+def _zenoh_flags(args: argparse.Namespace) -> list[str]:
+    """The Zenoh flags of the study's children (under --secure each shows its own role)."""
+    if args.secure is not None:
+        return ["--secure", str(args.secure)]
+    return [] if args.zenoh_config is None else ["--zenoh-config", str(args.zenoh_config)]
+
+
+def _zenoh_options(args: argparse.Namespace):
+    """This process's Zenoh options: a client of the study's router (role study)."""
+    from taskpref.services.runtime import ZenohOptions
+
+    secure = {} if args.secure is None else {"secure": args.secure, "role": STUDY_ROLE}
+    return ZenohOptions(config_path=args.zenoh_config, connect=(args.endpoint,),
+                        robot=args.robot, connect_timeout_s=args.startup_timeout, **secure)
 
 
 def _children_output(args: argparse.Namespace, path: Path):
@@ -266,8 +290,7 @@ def _up_argv(study: Study, step: Step, args: argparse.Namespace, out: Path, reco
             str(participant.seed), "--user", str(participant.user_path), "--dashboard",
             args.dashboard, "--dashboard-out", str(out / "dashboards"), "--startup-timeout",
             repr(args.startup_timeout)]
-    if args.zenoh_config is not None:
-        argv += ["--zenoh-config", str(args.zenoh_config)]
+    argv += _zenoh_flags(args)
     if condition.tau is not None:
         argv += ["--tau", repr(condition.tau)]
     if condition.alternate:
@@ -282,10 +305,10 @@ def _up_argv(study: Study, step: Step, args: argparse.Namespace, out: Path, reco
 
 def _capture_command(study: Study, step: Step, args: argparse.Namespace) -> str:
     condition = study.condition(step.condition)
-    config = [] if args.zenoh_config is None else ["--zenoh-config", str(args.zenoh_config)]
     return " ".join(["taskpref", "capture", "--connect", args.endpoint, "--robot", args.robot,
-                     *config, "--session", step.session, "--task", str(condition.task_path),
-                     "--source", "terminal", "--demos", str(study.demos)])
+                     *_zenoh_flags(args), "--session", step.session, "--task",
+                     str(condition.task_path), "--source", "terminal", "--demos",
+                     str(study.demos)])
 
 
 def _run_step(study: Study, progress: Progress, step: Step, args: argparse.Namespace,
@@ -332,15 +355,13 @@ def _follow(study: Study, progress: Progress, step: Step, args: argparse.Namespa
             up: Child, stop: threading.Event) -> int:
     """Publish the session's SessionMeta, wait for its end and for the recorder to hold it."""
     from taskpref.services.bus import MessageWriter
-    from taskpref.services.runtime import ZenohOptions, open_bus
+    from taskpref.services.runtime import open_bus
 
     from .explain import ask
 
     # A bus of this session only: its publisher's cache goes with it, so the next session's
     # recorder (which fetches the caches there are) does not record this SessionMeta again.
-    options = ZenohOptions(config_path=args.zenoh_config, connect=(args.endpoint,),
-                           robot=args.robot, connect_timeout_s=args.startup_timeout)
-    with open_bus(options) as bus:
+    with open_bus(_zenoh_options(args)) as bus:
         watch = _SessionWatch(bus, args.robot, step.session)
         if not _wait_alive(bus, args, "recorder", up, stop):
             return _stopped(up, stop)
