@@ -30,6 +30,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import logging
+import re
 import sys
 import threading
 import time
@@ -42,7 +43,7 @@ from taskpref.services.defaults import DEFAULT_ENDPOINT
 
 from .study_progress import Progress, Step, default_progress_path, participant_orders
 from .supervisor import Child, Supervisor, children_output_to
-from .up import DASHBOARD_MODES
+from .up import DASHBOARD_MODES, SECURE_ENDPOINT
 
 __all__ = ["add_arguments", "run", "status_lines", "meta_fields"]
 
@@ -50,6 +51,8 @@ log = logging.getLogger("taskpref.study")
 
 ACTIONS = ("status", "next", "run")
 UP_GRACE_S = 60.0
+FINISHED_POLL_S = 2.0
+STUDY_ROLE = "study"  # its certificate under --secure (services/runtime/roles.py)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -75,12 +78,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         " out/studies/<study>, or out/studies/<study>-virtual)")
     g = parser.add_argument_group("system")
     g.add_argument("--robot", default="nemo", help="robot name (default nemo)")
-    g.add_argument("--endpoint", default=DEFAULT_ENDPOINT,
-                   help=f"the router's endpoint (default {DEFAULT_ENDPOINT})")
+    g.add_argument("--endpoint", default=None,
+                   help=f"the router's endpoint (default {DEFAULT_ENDPOINT}; with --secure"
+                        f" {SECURE_ENDPOINT})")
     g.add_argument("--no-router", action="store_true",
                    help="use a router already running at --endpoint")
     g.add_argument("--zenoh-config", type=Path, default=None, metavar="FILE.json5",
                    help="a Zenoh configuration file for the router and every service")
+    g.add_argument("--secure", type=Path, default=None, metavar="DIR",
+                   help="the secure profile of `taskpref secure init DIR`: every process"
+                        " with its role's certificate (this one's: study)")
     g.add_argument("--dashboard", choices=DASHBOARD_MODES, default="save",
                    help="the Rerun dashboard (default save: <out>/dashboards/<session>.rrd)")
     g.add_argument("--startup-timeout", type=float, default=30.0, metavar="SECONDS",
@@ -144,6 +151,10 @@ def _check_options(args: argparse.Namespace, study: Study) -> None:
     from taskpref.services.runtime import check_endpoint
 
     keys.check_name("robot", args.robot)
+    if args.secure is not None and args.zenoh_config is not None:
+        raise ValueError(f"--zenoh-config {args.zenoh_config} and --secure {args.secure}: give"
+                         " one (--secure makes every process's configuration)")
+    args.endpoint = args.endpoint or (SECURE_ENDPOINT if args.secure else DEFAULT_ENDPOINT)
     check_endpoint("--endpoint", args.endpoint)
     if args.participant is not None:
         if args.action != "next":
@@ -155,6 +166,7 @@ def _check_options(args: argparse.Namespace, study: Study) -> None:
         raise ValueError("--consent is for a real participant, not with --virtual")
     if args.zenoh_config is not None and not args.zenoh_config.is_file():
         raise ValueError(f"--zenoh-config {args.zenoh_config}: no such file")
+    _zenoh_options(args)  # a secure profile without this role's certificate: said now
     for option in ("startup_timeout", "hold_timeout"):
         if not getattr(args, option) > 0:
             raise ValueError(f"--{option.replace('_', '-')} {getattr(args, option)}: must be"
@@ -164,16 +176,14 @@ def _check_options(args: argparse.Namespace, study: Study) -> None:
 def _start_router(sup: Supervisor, args: argparse.Namespace, out: Path) -> None:
     """The router of the whole run (unless --no-router: one is there), held across its
     sessions so that nobody takes its port between two of them."""
-    from taskpref.services.runtime import ZenohOptions, open_bus, wait_for_liveliness
+    from taskpref.services.runtime import open_bus, wait_for_liveliness
 
     if args.no_router:
         return
-    config = [] if args.zenoh_config is None else ["--zenoh-config", str(args.zenoh_config)]
     with _children_output(args, out / "logs" / "router.log"):
         router = sup.start("router", ["router", "--listen", args.endpoint, "--robot",
-                                      args.robot, *config])
-    options = ZenohOptions(config_path=args.zenoh_config, connect=(args.endpoint,),
-                           robot=args.robot, connect_timeout_s=args.startup_timeout)
+                                      args.robot, *_zenoh_flags(args)])
+    options = _zenoh_options(args)
     deadline = time.monotonic() + args.startup_timeout
     with open_bus(options) as bus:
         while True:
@@ -186,6 +196,22 @@ def _start_router(sup: Supervisor, args: argparse.Namespace, out: Path) -> None:
             except TimeoutError:
                 if time.monotonic() > deadline:
                     raise
+
+
+def _zenoh_flags(args: argparse.Namespace) -> list[str]:
+    """The Zenoh flags of the study's children (under --secure each shows its own role)."""
+    if args.secure is not None:
+        return ["--secure", str(args.secure)]
+    return [] if args.zenoh_config is None else ["--zenoh-config", str(args.zenoh_config)]
+
+
+def _zenoh_options(args: argparse.Namespace):
+    """This process's Zenoh options: a client of the study's router (role study)."""
+    from taskpref.services.runtime import ZenohOptions
+
+    secure = {} if args.secure is None else {"secure": args.secure, "role": STUDY_ROLE}
+    return ZenohOptions(config_path=args.zenoh_config, connect=(args.endpoint,),
+                        robot=args.robot, connect_timeout_s=args.startup_timeout, **secure)
 
 
 def _children_output(args: argparse.Namespace, path: Path):
@@ -264,8 +290,7 @@ def _up_argv(study: Study, step: Step, args: argparse.Namespace, out: Path, reco
             str(participant.seed), "--user", str(participant.user_path), "--dashboard",
             args.dashboard, "--dashboard-out", str(out / "dashboards"), "--startup-timeout",
             repr(args.startup_timeout)]
-    if args.zenoh_config is not None:
-        argv += ["--zenoh-config", str(args.zenoh_config)]
+    argv += _zenoh_flags(args)
     if condition.tau is not None:
         argv += ["--tau", repr(condition.tau)]
     if condition.alternate:
@@ -280,18 +305,17 @@ def _up_argv(study: Study, step: Step, args: argparse.Namespace, out: Path, reco
 
 def _capture_command(study: Study, step: Step, args: argparse.Namespace) -> str:
     condition = study.condition(step.condition)
-    config = [] if args.zenoh_config is None else ["--zenoh-config", str(args.zenoh_config)]
     return " ".join(["taskpref", "capture", "--connect", args.endpoint, "--robot", args.robot,
-                     *config, "--session", step.session, "--task", str(condition.task_path),
-                     "--source", "terminal", "--demos", str(study.demos)])
+                     *_zenoh_flags(args), "--session", step.session, "--task",
+                     str(condition.task_path), "--source", "terminal", "--demos",
+                     str(study.demos)])
 
 
 def _run_step(study: Study, progress: Progress, step: Step, args: argparse.Namespace,
               out: Path, stop: threading.Event) -> int:
     """One condition of one participant, from the start of its system to its stop."""
     recording = out / "recordings" / f"{step.session}.mcap"
-    progress.begin(step, consent="virtual" if args.virtual else "given", note=args.note,
-                   recording=recording)
+    progress.begin(step, consent="virtual" if args.virtual else "given", note=args.note)
     print(f"study {study.name}: {step.participant}, condition {step.position + 1} of"
           f" {len(step.order)}: {step.condition} (session {step.session})", flush=True)
     started = time.monotonic()
@@ -311,25 +335,33 @@ def _run_step(study: Study, progress: Progress, step: Step, args: argparse.Names
         log.error("study: %s not finished; `taskpref study %s next` takes it up again%s",
                   step.session, study.path, where)
         return code
-    progress.finish(step)
+    files = _recordings(recording)
+    progress.finish(step, files)
     print(f"study {study.name}: {step.session} done in {time.monotonic() - started:.0f} s;"
-          f" recorded in {recording}", flush=True)
+          f" recorded in {', '.join(map(str, files))}", flush=True)
     return 0
+
+
+def _recordings(recording: Path) -> list[Path]:
+    """The files a session's recorders wrote: FILE.mcap, and FILE-2.mcap, ... when it was
+    taken up again (a recorder keeps the file it finds)."""
+    taken = re.compile(re.escape(recording.stem) + r"(-\d+)?" + re.escape(recording.suffix))
+    return sorted((p for p in recording.parent.glob(f"{recording.stem}*{recording.suffix}")
+                   if taken.fullmatch(p.name)),
+                  key=lambda p: (len(p.name), p.name))
 
 
 def _follow(study: Study, progress: Progress, step: Step, args: argparse.Namespace,
             up: Child, stop: threading.Event) -> int:
     """Publish the session's SessionMeta, wait for its end and for the recorder to hold it."""
     from taskpref.services.bus import MessageWriter
-    from taskpref.services.runtime import ZenohOptions, open_bus
+    from taskpref.services.runtime import open_bus
 
     from .explain import ask
 
     # A bus of this session only: its publisher's cache goes with it, so the next session's
     # recorder (which fetches the caches there are) does not record this SessionMeta again.
-    options = ZenohOptions(config_path=args.zenoh_config, connect=(args.endpoint,),
-                           robot=args.robot, connect_timeout_s=args.startup_timeout)
-    with open_bus(options) as bus:
+    with open_bus(_zenoh_options(args)) as bus:
         watch = _SessionWatch(bus, args.robot, step.session)
         if not _wait_alive(bus, args, "recorder", up, stop):
             return _stopped(up, stop)
@@ -342,15 +374,30 @@ def _follow(study: Study, progress: Progress, step: Step, args: argparse.Namespa
         if not args.virtual:
             print("study: the participant answers here; their demonstrations, in another"
                   f" terminal:\n  {_capture_command(study, step, args)}", flush=True)
+        asked = time.monotonic()
         while not watch.ended.wait(0.2):
             if stop.is_set() or not up.running:
                 return _stopped(up, stop)
+            if time.monotonic() - asked > FINISHED_POLL_S:
+                # taken up again after its end: its capture has nothing to do and says nothing
+                if _finished(bus, args.robot, step.session):
+                    break
+                asked = time.monotonic()
         if not _wait_recorded(bus, args.robot, watch, args.hold_timeout, stop):
             return 1
         ok, text = ask(bus, args.robot, step.session)
         print(("What the robot learned:\n" if ok else "") + "\n".join(
             f"  {line}" for line in text.splitlines()), flush=True)
     return 0
+
+
+def _finished(bus, robot: str, session: str) -> bool:
+    """Whether the learner has the session as finished (its rpc/session)."""
+    from taskpref.services.bus import query_json
+
+    reply = query_json(bus, f"{keys.rpc_key(robot, 'session')}?session={session}",
+                       service="learner")
+    return bool(reply and reply.get("finished"))
 
 
 def _stopped(up: Child, stop: threading.Event) -> int:
