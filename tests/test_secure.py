@@ -163,10 +163,10 @@ def test_roles_publish_only_their_keys():
     publishers = {c: {r for r in ROLES if r != "replay"
                       and _allowed(acl, r, "put", f"taskpref/nemo/s/{c}")} for c in CHANNELS}
     assert publishers == {
-        "demo": {"capture"}, "action": {"capture"},
+        "demo": {"capture", "ui"}, "action": {"capture", "ui"},
         "question": {"learner"}, "model": {"learner"}, "config": {"learner"},
-        "answer": {"dialogue"}, "speech": {"dialogue"},
-        "error": {"capture", "dialogue", "learner"}, "gap": set(),
+        "answer": {"dialogue", "ui"}, "speech": {"dialogue", "ui"},
+        "error": {"capture", "dialogue", "learner", "ui"}, "gap": set(), "meta": {"study"},
     }
     for role in ("recorder", "dashboard", "monitor"):
         assert not any(_allowed(acl, role, m, f"taskpref/nemo/s/{c}")
@@ -181,12 +181,16 @@ def test_roles_publish_only_their_keys():
 
 
 def test_a_role_is_one_line():
-    roles = {**ROLES, "ui": ROLES["capture"] | ROLES["dialogue"]}
+    roles = {**ROLES, "kiosk": ROLES["capture"] | ROLES["dialogue"]}
     acl = access_control("nemo", roles)
     for c in ("demo", "action", "answer", "speech"):
-        assert _allowed(acl, "ui", "put", f"taskpref/nemo/s/{c}")
-    assert not _allowed(acl, "ui", "put", "taskpref/nemo/s/model")
-    assert _allowed(acl, "ui", "liveliness_token", "taskpref/nemo/alive/ui")
+        assert _allowed(acl, "kiosk", "put", f"taskpref/nemo/s/{c}")
+    assert not _allowed(acl, "kiosk", "put", "taskpref/nemo/s/model")
+    assert _allowed(acl, "kiosk", "liveliness_token", "taskpref/nemo/alive/kiosk")
+    acl = access_control("nemo")  # the page's process holds the dialogue's token too
+    assert _allowed(acl, "ui", "liveliness_token", "taskpref/nemo/alive/dialogue")
+    assert _allowed(acl, "ui", "query", "taskpref/nemo/rpc/explain")
+    assert not _allowed(acl, "dialogue", "liveliness_token", "taskpref/nemo/alive/ui")
     with pytest.raises(ValueError, match="role publishes"):
         Role(publishes=("actions",))
     assert Role(subscribes=(ALL,)).subscribes == (ALL,)

@@ -44,8 +44,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--session", default="s1", help="session name (one key chunk)")
     g.add_argument("--task", type=task_file, default=default_task_path(),
                    help="task file or shipped task name (default sandwich)")
-    g.add_argument("--source", choices=SOURCES, default="virtual",
-                   help="who demonstrates: a virtual user or a person at this terminal")
+    g.add_argument("--source", choices=[s for s in SOURCES if s != "web"], default="virtual",
+                   help="who demonstrates: a virtual user or a person at this terminal (a"
+                   " person on a page: `taskpref ui`)")
     g.add_argument("--user", type=user_file, default=users[0] if users else None,
                    help="virtual user file or shipped user name (default classic)")
     g.add_argument("--seed", type=int, default=0, help="seed of the virtual user's draws")
