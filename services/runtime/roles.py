@@ -86,9 +86,17 @@ ROLES: dict[str, Role] = {
                                   "speech", "error")),
     # `taskpref replay`: a recording's messages, of any channel, back on the bus.
     "replay": Role(publishes=CHANNELS, queries=RPCS),
+    # `taskpref study`: a session's SessionMeta; it follows the session and asks the
+    # recorder what it holds and the learner what it has learned.
+    "study": Role(publishes=("meta",), subscribes=(ALL,),
+                  queries=("session", "explain", "recorded")),
     # `taskpref up`'s own client and an operator's tools: they watch and ask, never publish.
     "monitor": Role(subscribes=(ALL,), queries=RPCS),
 }
+# The person's page (`taskpref ui`) runs a capture and a dialogue in one process, shows the
+# robot's lines and asks "what have you learned?"; it holds the dialogue's token too.
+ROLES["ui"] = ROLES["capture"] | ROLES["dialogue"] | Role(
+    subscribes=("speech",), queries=("explain",), tokens=("dialogue",))
 
 
 def role_names() -> tuple[str, ...]:

@@ -8,7 +8,7 @@ SIGINT or SIGTERM, then closes its session and exits 0. Under access control (--
 a config file's), what zenoh refuses (a link, a message) is in its log (zenoh_log.py).
 
     taskpref router
-    taskpref router --zenoh-config deploy/zenoh/router.json5
+    taskpref router --zenoh-config router   # deploy/zenoh/router.json5
     taskpref router --secure DIR --listen tls/0.0.0.0:7447   # mutual TLS, the ACL by role
     python -m taskpref.services.runtime.router --listen tcp/127.0.0.1:7448
 """
