@@ -9,9 +9,13 @@
    SessionMeta and its learner's configuration is the condition's. `taskpref export` of the
    recordings, read with pandas: every recorded action is a turn row, every recorded answer
    is in its question's row, the per-session rows count what the recordings hold and end
-   with the last model's entropy and the KL to the virtual person's truth.
+   with the last model's entropy and the KL to the virtual person's truth. A condition
+   taken up again after its session's end is done at once, in a second recording.
 2. `taskpref explain --session S` prints the learner's own rpc/explain lines; for a session
-   the learner does not have, it says so and exits 1.
+   the learner does not have, it says so and exits 1; without a learner, it says so.
+3. A real participant (no --virtual): consent and the note reach the recording, and the
+   capture command the study prints runs the session.
+4. Under the secure profile (`--secure DIR`), the study's client in the role `study`.
 """
 
 from __future__ import annotations
