@@ -41,8 +41,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     g = parser.add_argument_group("dialogue")
     g.add_argument("--task", type=task_file, default=default_task_path(),
                    help="task file or shipped task name (default sandwich)")
-    g.add_argument("--answerer", choices=ANSWERERS, default="virtual",
-                   help="who answers: a virtual teacher or a person at this terminal")
+    g.add_argument("--answerer", choices=[a for a in ANSWERERS if a != "web"], default="virtual",
+                   help="who answers: a virtual teacher or a person at this terminal (a person"
+                   " on a page: `taskpref ui`)")
     g.add_argument("--user", type=user_file, default=users[0] if users else None,
                    help="virtual user file or shipped name (default classic): the virtual"
                         " teacher's ground truth")

@@ -93,6 +93,10 @@ ROLES: dict[str, Role] = {
     # `taskpref up`'s own client and an operator's tools: they watch and ask, never publish.
     "monitor": Role(subscribes=(ALL,), queries=RPCS),
 }
+# The person's page (`taskpref ui`) runs a capture and a dialogue in one process, shows the
+# robot's lines and asks "what have you learned?"; it holds the dialogue's token too.
+ROLES["ui"] = ROLES["capture"] | ROLES["dialogue"] | Role(
+    subscribes=("speech",), queries=("explain",), tokens=("dialogue",))
 
 
 def role_names() -> tuple[str, ...]:
