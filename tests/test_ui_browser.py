@@ -340,3 +340,46 @@ def test_up_with_the_page_refuses_a_taken_page_port(tmp_path):
             lines = up.output().splitlines()
             assert len(lines) == 1 and lines[0].startswith("taskpref up: error: "), lines
             assert words in lines[0] and "started" not in up.output(), lines
+
+
+def test_a_study_condition_taught_on_the_page_over_mutual_tls(tmp_path, request):
+    """`taskpref study FILE next --ui --secure DIR`: the participant teaches on the page, whose
+    process shows the routers its own role's certificate (`ui`); the session is recorded
+    with the study's SessionMeta, and the routers refused nothing."""
+    from taskpref.tools.recording import open_recording
+
+    robot = re.sub(r"[^A-Za-z0-9_.\-]", "-", request.node.name)[:60]
+    study = tmp_path / "page.toml"
+    study.write_text(f'name = "page"\ntask = "{TASK_PATH}"\ndemos = 1\n\n[[conditions]]\n'
+                     'id = "active"\nstrategy = "A"\n\n[[participants]]\nid = "p1"\n')
+    endpoint, port, out = f"tls/localhost:{free_port()}", free_port(), tmp_path / "out"
+    with System(endpoint, robot, tmp_path) as s:
+        init = s.start("secure", ["secure", "init", str(tmp_path / "tp"), "--robot", robot,
+                                  "--hosts", "localhost"])
+        assert init.wait(120) == 0, init.tail()
+        runner = s.start("study", [
+            "study", str(study), "next", "--consent", "--ui", "--ui-port", str(port),
+            "--secure", str(tmp_path / "tp"), "--robot", robot, "--endpoint", endpoint,
+            "--dashboard", "none", "--out", str(out)])
+        with browser() as chromium:
+            driver = PageDriver(chromium.new_page(viewport={"width": 1024, "height": 768}))
+            driver.open(f"http://127.0.0.1:{port}/", timeout_s=120.0)
+            driver.start()
+            for action in DEMOS[0][:-1]:
+                driver.act_and_answer(action, first_answer)
+            driver.wait_phase("demonstrating")
+            driver.page.click("#end")  # the session's end: the study stops its system then
+            assert runner.wait(120) == 0, runner.tail()
+        output = runner.output()
+    assert "the participant teaches on the page" in output
+    assert not re.search(r"router: refused", output), output[-4000:]
+    assert driver.answers, "the active learner asked nothing"
+    with open_recording(out / "recordings" / "page-p1-active.mcap") as rec:
+        messages = list(rec.messages())
+    decoded = [decoder_for(m.channel).decode(m.payload) for m in messages
+               if m.channel in ("meta", "action", "answer")]
+    (meta,) = [m for m in decoded if m.__class__.__name__ == "SessionMeta"]
+    assert (meta.participant, meta.condition, meta.consent) == ("p1", "active", "given")
+    assert [a.action for a in decoded if isinstance(a, ActionObserved)] == DEMOS[0]
+    assert [(a.question_id, a.answer, a.source) for a in decoded
+            if isinstance(a, AnswerGiven)] == [(q, a, "web") for q, a in driver.answers]

@@ -19,7 +19,8 @@ condition is done. The progress file (tools/study_progress.py) says what is done
 condition stopped midway (Ctrl-C, a crash) is taken up again by the next `next`.
 
 A real participant answers at this terminal; their demonstrations come from a capture in
-another terminal (the command is printed) and consent is confirmed once with --consent.
+another terminal (the command is printed), or, with --ui, teaches on the page of
+`taskpref ui` (its address is printed); consent is confirmed once with --consent.
 With --virtual, the participant's virtual person (the study file's `user`, seed) both
 demonstrates and answers, with its own progress file and output folder, so that a dry run
 never marks a real participant done; the services' output goes to <out>/logs/.
@@ -70,6 +71,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         " their first condition)")
     g.add_argument("--note", default="", metavar="TEXT",
                    help="the experimenter's note on this session (recorded with it)")
+    g.add_argument("--ui", action="store_true",
+                   help="a real participant teaches on the page (`taskpref ui`) in place of"
+                        " this terminal and a capture's")
+    g.add_argument("--ui-bind", default="127.0.0.1", metavar="ADDRESS",
+                   help="with --ui: the page's address (default 127.0.0.1; 0.0.0.0 for a"
+                        " tablet on the network)")
+    g.add_argument("--ui-port", type=int, default=8080, metavar="PORT",
+                   help="with --ui: the page's port (default 8080)")
     g.add_argument("--progress", type=Path, default=None, metavar="FILE.json",
                    help="the progress file (default <study>.progress.json beside the study"
                         " file; <study>.virtual.progress.json with --virtual)")
@@ -164,6 +173,8 @@ def _check_options(args: argparse.Namespace, study: Study) -> None:
                              f" {', '.join(p.id for p in study.participants)})")
     if args.virtual and args.consent:
         raise ValueError("--consent is for a real participant, not with --virtual")
+    if args.virtual and args.ui:
+        raise ValueError("--ui is a real participant's page, not with --virtual")
     if args.zenoh_config is not None and not args.zenoh_config.is_file():
         raise ValueError(f"--zenoh-config {args.zenoh_config}: no such file")
     _zenoh_options(args)  # a secure profile without this role's certificate: said now
@@ -298,6 +309,9 @@ def _up_argv(study: Study, step: Step, args: argparse.Namespace, out: Path, reco
     if args.virtual:
         argv += ["--answerer", "virtual", "--session", step.session, "--source", "virtual",
                  "--demos", str(study.demos)]
+    elif args.ui:  # the page is the dialogue and the session's capture
+        argv += ["--ui", "--session", step.session, "--demos", str(study.demos), "--ui-bind",
+                 args.ui_bind, "--ui-port", str(args.ui_port)]
     else:
         argv += ["--answerer", "terminal"]
     return argv
@@ -324,7 +338,7 @@ def _run_step(study: Study, progress: Progress, step: Step, args: argparse.Names
     with Supervisor(grace_s=UP_GRACE_S) as sup:
         with _children_output(args, logs):
             up = sup.start("up", _up_argv(study, step, args, out, recording),
-                           interactive=not args.virtual)
+                           interactive=not (args.virtual or args.ui))
         try:
             code = _follow(study, progress, step, args, up, stop)
         except TimeoutError as exc:
@@ -371,7 +385,10 @@ def _follow(study: Study, progress: Progress, step: Step, args: argparse.Namespa
                            **meta_fields(study, step, virtual=args.virtual,
                                          notes=progress.notes(step)))
         watch.published(meta_key, meta)
-        if not args.virtual:
+        if args.ui:
+            print(f"study: the participant teaches on the page, http://{args.ui_bind}:"
+                  f"{args.ui_port}/", flush=True)
+        elif not args.virtual:
             print("study: the participant answers here; their demonstrations, in another"
                   f" terminal:\n  {_capture_command(study, step, args)}", flush=True)
         asked = time.monotonic()
