@@ -249,12 +249,19 @@ def test_exact_engine_is_deterministic(exact):
             assert x.mutual_information == other.mutual_information
 
 
-def test_update_is_the_evaluated_posterior(exact):
-    alpha = np.array([1.0, 2.0, 0.5, 4.0])
-    for q in [FrequencyQuery(2, "sometimes"), ChoiceQuery(3, 1)]:
+@pytest.mark.parametrize("alpha", [[1.0, 2.0, 0.5, 4.0], [0.2, 50.0, 50.0, 50.0],
+                                   [3000.0, 1000.0, 1000.0, 500.0, 500.0]])
+def test_update_is_the_evaluated_posterior(exact, alpha):
+    # update() integrates only the answer given, in another order of the same sums (and
+    # falls back to evaluate() for Betas too narrow for the grid): equal to rounding.
+    alpha = np.array(alpha)
+    queries = [FrequencyQuery(k, f) for k in range(alpha.size) for f in DEFAULT_ADVERBS]
+    queries += [ChoiceQuery(3, 1), ChoiceQuery(1, 3), ChoiceQuery(0, 2), ChoiceQuery(2, 0)]
+    for q in queries:
         res = exact.evaluate(alpha, [q])[0]
         for r, answer in enumerate(res.answers):
-            assert np.array_equal(exact.update(alpha, q, answer), res.posterior[r])
+            np.testing.assert_allclose(exact.update(alpha, q, answer), res.posterior[r],
+                                       rtol=1e-10, err_msg=f"{q} {answer}")
 
 
 def test_queries_evaluated_together_or_alone_agree(exact):

@@ -207,13 +207,20 @@ def _newton(t: np.ndarray, a: np.ndarray, tol: float, max_iter: int) -> np.ndarr
     gradient and b = sum(g w) / (sum(w) - 1 / psi'(a0)).
     """
     previous = np.inf
+    k = a.shape[1]
+    # [a, a0] side by side: one digamma and one weight call per step instead of two
+    # (elementwise, so the same bits; the calls' overhead dominates at small K).
+    both = np.empty((a.shape[0], k + 1))
     for _ in range(max_iter):
-        a0 = a.sum(axis=1, keepdims=True)
-        g = t - special.digamma(a)
-        g += special.digamma(a0)
-        w = _newton_weight(a)
+        both[:, :k] = a
+        a.sum(axis=1, keepdims=True, out=both[:, k:])
+        psi = special.digamma(both)
+        g = t - psi[:, :k]
+        g += psi[:, k:]
+        w_both = _newton_weight(both)
+        w = np.ascontiguousarray(w_both[:, :k])
         b = np.einsum("bk,bk->b", g, w)[:, None] / (w.sum(axis=1, keepdims=True)
-                                                   - _newton_weight(a0))
+                                                   - w_both[:, k:])
         g -= b
         g *= w  # now the step
         new = a + g
@@ -238,12 +245,22 @@ def _newton(t: np.ndarray, a: np.ndarray, tol: float, max_iter: int) -> np.ndarr
     raise FitError(f"Dirichlet fit did not converge in {max_iter} Newton steps")
 
 
+# Below this many elements 1 / psi' is one zeta call (about 0.3 us per element, against a
+# few us per call of each of the series' operations).
+_SMALL_WEIGHT = 64
+
+
 def _newton_weight(x: np.ndarray) -> np.ndarray:
     """1 / psi'(x), to a relative 1e-8: the Hessian sets Newton's rate, not its fixed point.
 
     Pairs of recurrence terms share a division, 1/x^2 + 1/(x+1)^2 = (2p + 1) / p^2 with
-    p = x (x + 1), and the asymptotic series at y = x + 4 stops at y^-7.
+    p = x (x + 1), and the asymptotic series at y = x + 4 stops at y^-7. Below
+    _SMALL_WEIGHT elements (one row: an answer's update) the call overhead of those twenty
+    operations outweighs their work, and scipy's Hurwitz zeta, psi'(x) = zeta(2, x), in one
+    call is faster.
     """
+    if x.size < _SMALL_WEIGHT:
+        return np.reciprocal(special.zeta(2.0, x))
     p = x * (x + 1.0)
     acc = (2.0 * p + 1.0) / (p * p)
     p += 4.0 * x + 6.0  # (x + 2)(x + 3)

@@ -99,20 +99,34 @@ class ExactEngine:
             b = np.concatenate([x for p in plans for x in p.beta_b])
             weights = beta_weights(a, b, self.grid)
             narrow = _needs_local_rule(a, b, weights)
-            moments, start = [], 0
-            for plan in plans:
+            starts = np.cumsum([0] + [p.alpha.size + p.second.size for p in plans])
+            y = self._u_products(plans, weights, starts, information)
+            moments = []
+            for plan, start, y_plan in zip(plans, starts, y, strict=False):
                 k, n_choice = plan.alpha.size, plan.second.size
                 marginal = slice(start, start + k)
                 v = slice(start + k, start + k + n_choice)
-                start += k + n_choice
                 groups = self._moments(plan, BetaWeights(weights.moments[marginal]),
                                        narrow[marginal], BetaWeights(weights.moments[v]),
-                                       narrow[v], information)
+                                       narrow[v], information, y_plan)
                 moments.append((plan.alpha, plan.queries, groups))
             return _finish(moments, fit)
 
+    def _u_products(self, plans: list[_RowPlan], weights: BetaWeights, starts: np.ndarray,
+                    information: bool) -> list[np.ndarray | None]:
+        """Every row's first choices times the tables in one product (I, 3, T, n) per row
+        (None without choice queries): one large product streams the tables once, where a
+        row with a single first choice (a PDQ row) would stream them for six vectors."""
+        with_choice = [(p, start) for p, start in zip(plans, starts, strict=False) if p.choice]
+        if not with_choice:
+            return [None] * len(plans)
+        y = iter(self._tables.choice.u_products_of_rows(
+            [weights.moments[start + p.firsts] for p, start in with_choice], information))
+        return [next(y) if p.choice else None for p in plans]
+
     def _moments(self, plan: _RowPlan, marginals: BetaWeights, narrow: np.ndarray,
-                 v_w: BetaWeights, v_narrow: np.ndarray, information: bool):
+                 v_w: BetaWeights, v_narrow: np.ndarray, information: bool,
+                 u_products: np.ndarray | None):
         groups = []
         queries = plan.queries
         if plan.freq:
@@ -120,14 +134,52 @@ class ExactEngine:
                 plan.alpha, [queries[n] for n in plan.freq], marginals, narrow)))
         if plan.choice:
             groups.append((plan.choice, *self._choice(
-                plan.alpha, plan.first, plan.second, marginals, narrow, v_w, v_narrow,
-                information)))
+                plan.alpha, plan.first_idx, plan.first, plan.second, marginals, narrow, v_w,
+                v_narrow, information, u_products)))
         return groups
 
     def update(self, alpha: np.ndarray, query: RowQuery, answer: str) -> np.ndarray:
-        """Posterior alpha' (K,) after `answer` to `query` on the row Dir(alpha)."""
-        result = self.evaluate(alpha, [query], information=False)[0]
-        return result.posterior[result.answer_index(answer)]
+        """Posterior alpha' (K,) after `answer` to `query` on the row Dir(alpha).
+
+        Only the answer given is integrated and fitted: one table instead of every
+        answer's, contracted with the query's v-moments first (3 vectors instead of a
+        first choice's 6 u-rows times every table). The same quadrature as evaluate(), so
+        the two agree to rounding.
+        """
+        alpha = np.asarray(alpha, dtype=float)
+        r = answers_of(query).index(answer)
+        a0 = alpha.sum()
+        if isinstance(query, FrequencyQuery):
+            a, b = alpha[[query.component]], a0 - alpha[[query.component]]
+        else:
+            i, j = query.first, query.second
+            a = np.array([alpha[i], alpha[j]])
+            b = np.array([a0 - alpha[i], a0 - alpha[i] - alpha[j]])
+        with single_blas_thread():
+            weights = beta_weights(a, b, self.grid)
+            if _needs_local_rule(a, b, weights).any():
+                result = self.evaluate(alpha, [query], information=False)[0]
+                return result.posterior[r]
+            s = weights.stacked()  # (1 or 2, 3, n)
+            if isinstance(query, FrequencyQuery):
+                m = self._tables.freq_w[self._adverbs[query.adverb], r]  # (n,)
+                z, e_log, e_log1m = s[0] @ m
+                if not z > _TINY:
+                    return alpha.copy()
+                comp = np.array([query.component])
+                target = targets_frequency(alpha, comp, np.array([[z]]), np.array([[e_log]]),
+                                           np.array([[e_log1m]]))
+            else:
+                mu, x = self._tables.choice.answer_factors(r)
+                su = s[0] * mu  # (3, n): u-moments weighed by the answer's u-factor
+                y = x @ s[1].T  # (n, 3): the answer's table contracted with the v-moments
+                z, e_v, e_1mv = su[0] @ y
+                e_u, e_1mu = su[1:] @ y[:, 0]
+                if not z > _TINY:
+                    return alpha.copy()
+                moments = (np.array([[m]]) for m in (z, e_u, e_1mu, e_v, e_1mv))
+                target = targets_choice(alpha, np.array([i]), np.array([j]), *moments)
+            return _fit_or_prior(target[0], lambda n: alpha)[0]
 
     # -- frequency queries (1-D) --------------------------------------------------------
 
@@ -159,16 +211,17 @@ class ExactEngine:
 
     # -- choice queries (2-D) -----------------------------------------------------------
 
-    def _choice(self, alpha: np.ndarray, first: np.ndarray, second: np.ndarray,
-                marginals: BetaWeights, narrow: np.ndarray, v_w: BetaWeights,
-                v_narrow: np.ndarray, information: bool):
+    def _choice(self, alpha: np.ndarray, first_idx: np.ndarray, first: np.ndarray,
+                second: np.ndarray, marginals: BetaWeights, narrow: np.ndarray,
+                v_w: BetaWeights, v_narrow: np.ndarray, information: bool,
+                u_products: np.ndarray):
         """Moments of choice queries (first, second: (Q,)): z (Q, 4), E[answer entropy] (Q,),
-        targets(z). v_w, v_narrow: the queries' v-Betas and those the grid misses."""
+        targets(z). v_w, v_narrow: the queries' v-Betas and those the grid misses;
+        u_products: (I, 3, T, n) the distinct first choices' products, first_idx (Q,) into
+        them."""
         a0 = alpha.sum()
-        firsts, first_idx = np.unique(first, return_inverse=True)
-        u_w = marginals.take(firsts)
         # prod[q, v-moment, u-moment, table] = (u-moment of first)^T G_table (v-moment of q).
-        prod = self._tables.choice.contract(u_w.stacked(), first_idx, v_w.stacked(), information)
+        prod = self._tables.choice.contract(u_products, first_idx, v_w.stacked())
         z, e_u, e_1mu = prod[:, 0, 0, :4], prod[:, 0, 1, :4], prod[:, 0, 2, :4]
         e_v, e_1mv = prod[:, 1, 0, :4], prod[:, 2, 0, :4]
         e_h = prod[:, 0, 0, 4] if information else np.zeros(len(first))
@@ -217,6 +270,7 @@ class _RowPlan:
         self.choice = [n for n, q in enumerate(queries) if isinstance(q, ChoiceQuery)]
         self.first = np.array([queries[n].first for n in self.choice], dtype=int)
         self.second = np.array([queries[n].second for n in self.choice], dtype=int)
+        self.firsts, self.first_idx = np.unique(self.first, return_inverse=True)
         a0 = alpha.sum()
         self.beta_a = (alpha, alpha[self.second])
         self.beta_b = (a0 - alpha, a0 - alpha[self.first] - alpha[self.second])
@@ -233,6 +287,10 @@ class _ChoiceTables:
 
     count = 5  # either, first, second, neither, answer entropy
 
+    def answer_factors(self, r: int) -> tuple[np.ndarray, np.ndarray]:
+        """Answer r's membership as a u-factor (n,) times a table (n, n) over (u, v)."""
+        raise NotImplementedError
+
     def u_products(self, su: np.ndarray, information: bool) -> np.ndarray:
         """(I, 3, T, n): each first choice's u-moments su (I, 3, n) times each table.
 
@@ -240,16 +298,19 @@ class _ChoiceTables:
         """
         raise NotImplementedError
 
-    def contract(
-        self, su: np.ndarray, first_idx: np.ndarray, sv: np.ndarray, information: bool
-    ) -> np.ndarray:
+    def u_products_of_rows(self, su: list[np.ndarray], information: bool) -> list[np.ndarray]:
+        """u_products() of several rows' first choices, [(I_r, 3, n)] -> [(I_r, 3, T, n)]."""
+        return [self.u_products(x, information) for x in su]
+
+    def contract(self, u_products: np.ndarray, first_idx: np.ndarray, sv: np.ndarray
+                 ) -> np.ndarray:
         """All moment pairs of every query: (Q, 3 v-moments, 3 u-moments, T).
 
-        su: (I, 3, n) u-moments of each distinct first choice; first_idx: (Q,) into them;
-        sv: (Q, 3, n) v-moments of each query.
+        u_products: (I, 3, T, n) u_products() of each distinct first choice; first_idx: (Q,)
+        into them; sv: (Q, 3, n) v-moments of each query.
         """
-        n_first, n = su.shape[0], su.shape[-1]
-        y = self.u_products(su, information).reshape(n_first, 3 * self.count, n)
+        n_first, n = u_products.shape[0], u_products.shape[-1]
+        y = u_products.reshape(n_first, 3 * self.count, n)
         # Queries grouped by first choice: one (3 Q_i, n) @ (n, 3 T) product per group,
         # instead of copying a first's products out to each of its queries.
         order = np.argsort(first_idx, kind="stable")
@@ -277,6 +338,11 @@ class _GeneralChoiceTables(_ChoiceTables):
         self.n = x.size
         self.stack = np.ascontiguousarray(tables.transpose(1, 0, 2).reshape(self.n, -1))
         self.stack.setflags(write=False)
+        self._ones = np.ones(self.n)
+        self._ones.setflags(write=False)
+
+    def answer_factors(self, r: int) -> tuple[np.ndarray, np.ndarray]:
+        return self._ones, self.stack[:, r * self.n:(r + 1) * self.n]
 
     def u_products(self, su: np.ndarray, information: bool) -> np.ndarray:
         n_first, n = su.shape[0], self.n
@@ -309,18 +375,36 @@ class _ProductChoiceTables(_ChoiceTables):
         for arr in (self.h_u, self.l_u, self.stack, self.hb_u, self.hb2):
             arr.setflags(write=False)
 
+    def answer_factors(self, r: int) -> tuple[np.ndarray, np.ndarray]:
+        # CHOICE_ANSWERS order: either = H H2, first = H L2, second = L H2, neither = L L2.
+        u_factor = self.h_u if r in (0, 1) else self.l_u
+        table = self.stack[:, :self.n] if r in (0, 2) else self.stack[:, self.n:]
+        return u_factor, table
+
     def u_products(self, su: np.ndarray, information: bool) -> np.ndarray:
-        n_first, n = su.shape[0], self.n
-        lhs = np.concatenate([su * self.h_u, su * self.l_u], axis=1)  # (I, 6, n)
+        return self.u_products_of_rows([su], information)[0]
+
+    def u_products_of_rows(self, su: list[np.ndarray], information: bool) -> list[np.ndarray]:
+        # The answer tables' products of every row in one: it streams the tables once for
+        # all rows. The entropy products stay per row: a single first choice's is a
+        # matrix-vector product, whose rounding differs from a matrix product's, and a row's
+        # result should not depend on the rows evaluated with it.
+        sizes = [x.shape[0] for x in su]
+        n_first, n = sum(sizes), self.n
+        every = np.concatenate(su)
+        lhs = np.concatenate([every * self.h_u, every * self.l_u], axis=1)  # (I, 6, n)
         p = (lhs.reshape(-1, n) @ self.stack).reshape(n_first, 2, 3, 2, n)
         y = np.empty((n_first, 3, self.count, n))
         y[:, :, :4] = p.transpose(0, 2, 1, 3, 4).reshape(n_first, 3, 4, n)
         y[:, :, 4] = 0.0
+        bounds = np.cumsum([0, *sizes])
+        rows = [y[lo:hi] for lo, hi in zip(bounds[:-1], bounds[1:], strict=True)]
         if information:
-            mass = su[:, 0]
-            y[:, 0, 4] = mass @ self.hb2
-            y[:, 0, 4] += (mass @ self.hb_u)[:, None]
-        return y
+            for x, y_row in zip(su, rows, strict=True):
+                mass = x[:, 0]
+                y_row[:, 0, 4] = mass @ self.hb2
+                y_row[:, 0, 4] += (mass @ self.hb_u)[:, None]
+        return rows
 
 
 class _Tables:
