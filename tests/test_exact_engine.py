@@ -17,7 +17,7 @@ from taskpref.services.learner.core.memberships import (
     Rising,
 )
 from taskpref.services.learner.core.montecarlo_engine import MonteCarloEngine
-from taskpref.services.learner.core.quadrature import beta_weights, default_grid
+from taskpref.services.learner.core.quadrature import beta_weights, default_grid, make_grid
 
 DEFAULT = Memberships.default()
 
@@ -476,3 +476,28 @@ def test_several_rows_in_one_call_match_one_row_at_a_time(exact):
             # The fit runs in batches, so only its tolerance is shared, not its last bits.
             np.testing.assert_allclose(one.posterior, many.posterior, rtol=1e-10, err_msg=str(q))
     assert exact.evaluate_rows([]) == []
+
+
+# -- accuracy against a much finer grid ------------------------------------------------------
+
+FINE_BATTERY = [[1.0, 3.0, 2.0, 1.0, 5.0], [0.3, 0.7, 4.0, 12.0, 1.0],
+                [25.0, 1.0, 1.0, 2.0, 40.0], [0.05, 2.0, 0.5, 8.0, 0.9]]
+
+
+def test_default_grid_is_within_its_tolerance_of_a_much_finer_grid(exact):
+    # The default grid's error budget: p(r|q) within 1e-9, posteriors within 5e-7 relative
+    # (measured here: 1.2e-7 at alpha_0 = 69, where the fit amplifies the quadrature's
+    # error by about alpha_0), for evaluate() and for update() alike.
+    fine = ExactEngine(DEFAULT, make_grid(eps=1e-13, ratio=2.0, middle_panels=70, order=12))
+    queries = _all_queries(5)
+    for alpha in map(np.array, FINE_BATTERY):
+        for q, got, ref in zip(queries, exact.evaluate(alpha, queries),
+                               fine.evaluate(alpha, queries), strict=True):
+            np.testing.assert_allclose(got.probability, ref.probability, rtol=0, atol=1e-9,
+                                       err_msg=f"{alpha} {q}")
+            np.testing.assert_allclose(got.posterior, ref.posterior, rtol=5e-7,
+                                       err_msg=f"{alpha} {q}")
+            answer = ref.answers[int(np.argmin(ref.probability))]
+            np.testing.assert_allclose(exact.update(alpha, q, answer),
+                                       ref.posterior[ref.answer_index(answer)], rtol=5e-7,
+                                       err_msg=f"{alpha} {q} {answer}")
