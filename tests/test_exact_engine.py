@@ -251,17 +251,20 @@ def test_exact_engine_is_deterministic(exact):
 
 @pytest.mark.parametrize("alpha", [[1.0, 2.0, 0.5, 4.0], [0.2, 50.0, 50.0, 50.0],
                                    [3000.0, 1000.0, 1000.0, 500.0, 500.0]])
-def test_update_is_the_evaluated_posterior(exact, alpha):
+def test_update_is_the_evaluated_posterior(exact, identity_engine, alpha):
     # update() integrates only the answer given, in another order of the same sums (and
-    # falls back to evaluate() for Betas too narrow for the grid): equal to rounding.
+    # falls back to evaluate() for Betas too narrow for the grid): equal to rounding. The
+    # identity memberships are not of the product form: the general tables.
     alpha = np.array(alpha)
-    queries = [FrequencyQuery(k, f) for k in range(alpha.size) for f in DEFAULT_ADVERBS]
-    queries += [ChoiceQuery(3, 1), ChoiceQuery(1, 3), ChoiceQuery(0, 2), ChoiceQuery(2, 0)]
-    for q in queries:
-        res = exact.evaluate(alpha, [q])[0]
-        for r, answer in enumerate(res.answers):
-            np.testing.assert_allclose(exact.update(alpha, q, answer), res.posterior[r],
-                                       rtol=1e-10, err_msg=f"{q} {answer}")
+    for engine in (exact, identity_engine):
+        adverbs = engine.memberships.adverbs
+        queries = [FrequencyQuery(k, f) for k in range(alpha.size) for f in adverbs]
+        queries += [ChoiceQuery(3, 1), ChoiceQuery(1, 3), ChoiceQuery(0, 2), ChoiceQuery(2, 0)]
+        for q in queries:
+            res = engine.evaluate(alpha, [q])[0]
+            for r, answer in enumerate(res.answers):
+                np.testing.assert_allclose(engine.update(alpha, q, answer), res.posterior[r],
+                                           rtol=1e-10, err_msg=f"{q} {answer}")
 
 
 def test_queries_evaluated_together_or_alone_agree(exact):
