@@ -69,6 +69,11 @@ class Supervisor:
         log.info("started %s (pid %d): %s", name, process.pid, " ".join(args))
         return child
 
+    def restart(self, child: Child) -> Child:
+        """The same command again, in place of `child` (which has exited)."""
+        self.children.remove(child)
+        return self.start(child.name, child.argv[3:], interactive=child.interactive)
+
     def failed(self) -> list[Child]:
         """Children that have exited on their own."""
         return [c for c in self.children if not c.running]

@@ -31,9 +31,19 @@ from pathlib import Path
 
 from taskpref.schemas import keys
 from taskpref.schemas.files import default_task_path, default_user_paths, load_task, load_user
+from taskpref.schemas.shipped import (
+    TASKS,
+    USERS,
+    ZENOH_CONFIGS,
+    missing,
+    task_file,
+    user_file,
+    zenoh_config_file,
+)
 from taskpref.services.bootstrap import configure_logging
 from taskpref.services.bus import Bus
 from taskpref.services.defaults import DEFAULT_ENDPOINT
+from taskpref.services.dialogue.speech import add_speech_arguments, speech_from_args
 
 from .supervisor import Child, Supervisor, free_endpoint
 
@@ -56,9 +66,9 @@ def add_arguments(parser: argparse.ArgumentParser, *, demo: bool = False) -> Non
                         " to other hosts)"
                         + ("; if the default's port is taken, a free port, said at start"
                            if demo else "; a taken port is an error"))
-    g.add_argument("--zenoh-config", type=Path, default=None, metavar="FILE.json5",
-                   help="a Zenoh configuration file for the router and every service"
-                        " (deploy/zenoh/); --endpoint still applies on top")
+    g.add_argument("--zenoh-config", type=zenoh_config_file, default=None, metavar="FILE.json5",
+                   help="a Zenoh configuration file (or a shipped one by name, deploy/zenoh/)"
+                        " for the router and every service; --endpoint still applies on top")
     g.add_argument("--secure", type=Path, default=None, metavar="DIR",
                    help="the secure profile of `taskpref secure init DIR`: every process"
                         " with its role's certificate over mutual TLS, the router's ACL by"
@@ -71,7 +81,8 @@ def add_arguments(parser: argparse.ArgumentParser, *, demo: bool = False) -> Non
     g.add_argument("--startup-timeout", type=float, default=30.0,
                    help="seconds to wait for each service's liveliness token (default 30)")
     g = parser.add_argument_group("learner")
-    g.add_argument("--task", type=Path, default=default_task_path(), help="task file")
+    g.add_argument("--task", type=task_file, default=default_task_path(),
+                   help="task file or shipped task name (default sandwich)")
     g.add_argument("--strategy", choices=("P", "A", "R", "T"), default="T",
                    help="learner strategy (default T)")
     g.add_argument("--engine", choices=("exact", "montecarlo"), default="exact")
@@ -90,11 +101,11 @@ def add_arguments(parser: argparse.ArgumentParser, *, demo: bool = False) -> Non
     g.add_argument("--answerer", choices=("virtual", "terminal"),
                    default="virtual" if demo else "terminal",
                    help="who answers the questions")
-    g.add_argument("--user", type=Path, default=_default_user(),
-                   help="virtual user file (the virtual teacher's ground truth"
+    g.add_argument("--user", type=user_file, default=_default_user(),
+                   help="virtual user file or shipped user name, default classic (the virtual"
+                        " teacher's ground truth"
                         + (" and the demonstrations" if demo else "") + ")")
-    g.add_argument("--speech", action="store_true", help="speak through espeak-ng if present")
-    g.add_argument("--voice", default=None, help="espeak-ng voice (default the dialogue's, en)")
+    add_speech_arguments(parser, default="none", bare="espeak")
     g = parser.add_argument_group("dashboard")
     g.add_argument("--dashboard", choices=DASHBOARD_MODES, default="save",
                    help="the Rerun dashboard: save (default: out/dashboards/<session>.rrd),"
@@ -124,11 +135,37 @@ def add_arguments(parser: argparse.ArgumentParser, *, demo: bool = False) -> Non
                             " this terminal (default) or the virtual --user")
         g.add_argument("--demos", type=int, default=3,
                        help="demonstrations in --session (default 3)")
+        _add_ui_arguments(parser)
+
+
+def _add_ui_arguments(parser: argparse.ArgumentParser) -> None:
+    from taskpref.services.ui.main import add_page_arguments
+
+    g = parser.add_argument_group("page")
+    g.add_argument("--ui", action="store_true",
+                   help="the person's touchscreen page (`taskpref ui`) in place of the"
+                        " dialogue and of --session's capture: the person demonstrates and"
+                        " answers there (--session default ui-<date>-<time>)")
+    add_page_arguments(g)
+
+
+def _check_ui(args: argparse.Namespace) -> None:
+    """With --ui the page answers (no dialogue process) and its port must be free."""
+    from taskpref.services.ui.main import default_session
+
+    args.answerer = "web"
+    if args.session is None:
+        args.session = default_session()
+    if not 0 <= args.ui_port <= 65535:
+        raise ValueError(f"--ui-port {args.ui_port}: must be 0-65535")
+    taken = _port_taken(f"tcp/{args.ui_bind}:{args.ui_port}")
+    if taken:
+        raise ValueError(f"--ui-port {args.ui_port}: the port is taken on {args.ui_bind}"
+                         f" ({taken}); give another --ui-port")
 
 
 def _default_user() -> Path:
-    users = default_user_paths()
-    return users[0] if users else Path("deploy/users/classic.toml")
+    return default_user_paths()[0]
 
 
 def _validate(args: argparse.Namespace, *, demo: bool = False) -> None:
@@ -138,6 +175,8 @@ def _validate(args: argparse.Namespace, *, demo: bool = False) -> None:
     from taskpref.services.runtime import ZenohOptions, check_endpoint
 
     keys.check_name("robot", args.robot)
+    if getattr(args, "ui", False):
+        _check_ui(args)
     if demo and args.session is None:
         args.session = time.strftime("demo-%Y%m%d-%H%M%S") + f"-{os.getpid()}"
     if args.session is not None:
@@ -147,14 +186,14 @@ def _validate(args: argparse.Namespace, *, demo: bool = False) -> None:
     for option in ("task", "user", "zenoh_config"):
         path = getattr(args, option)
         if path is not None and not path.is_file():
-            raise ValueError(f"--{option.replace('_', '-')} {path}: no such file")
+            kind = {"task": TASKS, "user": USERS, "zenoh_config": ZENOH_CONFIGS}[option]
+            raise ValueError(f"--{option.replace('_', '-')} {missing(kind, path)}")
     task = load_task(args.task)
     if _uses_user(args, demo):
         load_user(args.user, task)
     if args.startup_timeout <= 0:
         raise ValueError(f"--startup-timeout {args.startup_timeout}: must be positive")
-    if args.voice is not None and not args.voice.strip():
-        raise ValueError("--voice must not be empty")
+    speech_from_args(args)  # espeak-ng, the voice, rate and pitch, the WAV folder
     if not demo and args.session is not None and args.source == "terminal" and (
             args.answerer == "terminal"):
         raise ValueError("--session with --source terminal and --answerer terminal: both"
@@ -273,11 +312,15 @@ def _up(args: argparse.Namespace) -> int:
         _start_router(sup, args)
         with _client(args) as bus:
             _start_services(sup, bus, args)
-            if args.session is not None:
+            if args.session is not None and not args.ui:
                 sup.start("capture", _capture_args(args, args.source),
                           interactive=args.source == "terminal")
             log.info("up: router, recorder, dashboard, learner and dialogue running for robot"
                      " %r at %s; Ctrl-C stops", args.robot, args.endpoint)
+            if args.ui:
+                log.info("up: the page of session %s: %s", args.session,
+                         f"http://{args.ui_bind}:{args.ui_port}/" if args.ui_port
+                         else "on the free port the ui's log line names")
             return _supervise(sup, stop.event)
 
 
@@ -380,10 +423,12 @@ def _start_services(sup: Supervisor, bus, args: argparse.Namespace) -> None:
     learner_child = sup.start("learner", learner)
     dialogue = ["dialogue", *connect, "--task", str(args.task), "--answerer", args.answerer,
                 "--user", str(args.user), "--seed", str(args.seed)]
-    if args.voice is not None:
-        dialogue += ["--voice", args.voice]
-    dialogue_child = sup.start("dialogue", dialogue + ([] if args.speech else ["--no-speech"]),
-                               interactive=args.answerer == "terminal")
+    speech = _speech_args(args)
+    if getattr(args, "ui", False):  # the page's process is the dialogue
+        dialogue_child = sup.start("ui", _ui_args(args, connect))
+    else:
+        dialogue_child = sup.start("dialogue", dialogue + speech,
+                                   interactive=args.answerer == "terminal")
     _wait_alive(bus, args, ["learner", "dialogue"], [learner_child, dialogue_child])
     if dashboard is not None:
         _wait_for_dashboard(bus, dashboard, args)
@@ -450,9 +495,44 @@ def _capture_args(args: argparse.Namespace, source: str) -> list[str]:
             "--user", str(args.user), "--seed", str(args.seed), "--demos", str(args.demos)]
 
 
+def _ui_args(args: argparse.Namespace, connect: list[str]) -> list[str]:
+    ui = ["ui", *connect, "--task", str(args.task), "--session", args.session,
+          "--demos", str(args.demos), "--ui-bind", args.ui_bind, "--ui-port", str(args.ui_port)]
+    return ui + _speech_args(args)
+
+
+def _speech_args(args: argparse.Namespace) -> list[str]:
+    """The voice's options, for the dialogue or the page's process."""
+    speech = ["--speech", args.speech, "--voice", args.voice, "--rate", str(args.rate),
+              "--pitch", str(args.pitch)]
+    if args.speech_out is not None:
+        speech += ["--speech-out", str(args.speech_out)]
+    if args.audio_player is not None:
+        speech += ["--audio-player", args.audio_player]
+    return speech
+
+
+UI_RESTARTS = 5  # a page's process that dies is started again, this many times at most
+
+
+def _restart_ui(sup: Supervisor, restarts: list[int]) -> None:
+    """The page's process, killed or crashed, is started again with the same command: it
+    continues the session and the open page reconnects by itself."""
+    for child in sup.failed():
+        if child.name == "ui" and len(restarts) < UI_RESTARTS:
+            restarts.append(child.process.returncode)
+            log.error("up: ui exited with code %s; starting it again (%d of at most %d; the"
+                      " session goes on)", child.process.returncode, len(restarts),
+                      UI_RESTARTS)
+            sup.restart(child)
+
+
 def _supervise(sup: Supervisor, stop: threading.Event) -> int:
-    """Until a stop signal; a service that dies on its own ends the run with an error."""
+    """Until a stop signal; a service that dies on its own ends the run with an error (but
+    the page's process, which is started again)."""
+    restarts: list[int] = []
     while not stop.is_set():
+        _restart_ui(sup, restarts)
         if _died(sup):
             return 1
         stop.wait(0.5)

@@ -1,0 +1,217 @@
+"""Serve the person's touchscreen page: demonstrate by pressing buttons, answer the robot.
+
+    taskpref ui --session study-1                 # http://127.0.0.1:8080/ on this host
+    taskpref ui --session study-1 --demos 5 --ui-bind 0.0.0.0 --ui-port 8000
+
+The page takes the place of `taskpref capture --source terminal` and `taskpref dialogue
+--answerer terminal`: this process runs the capture of the session and the dialogue (its
+voice included), fed by the page. Run no other dialogue for the robot. Started again with
+the same options after a crash, it continues the session where the learner has it, and an
+open page reconnects by itself. Runs until Ctrl-C (the page stays up after the session).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import threading
+import time
+from dataclasses import dataclass
+
+from taskpref.schemas.files import default_task_path, load_task
+from taskpref.schemas.keys import alive_key, check_name, rpc_key
+from taskpref.schemas.shipped import task_file
+from taskpref.services.bootstrap import configure_logging
+from taskpref.services.capture.main import wait_for_peers
+from taskpref.services.capture.service import CaptureConfig, CaptureService
+from taskpref.services.dialogue.service import DialogueConfig, DialogueService
+from taskpref.services.dialogue.speech import (
+    add_speech_arguments,
+    make_speaker,
+    speech_from_args,
+)
+from taskpref.services.worker import Inbox, run_service
+
+from .server import PageServer
+from .sources import WebActions, WebAnswerer
+from .teaching import SERVICE, Teaching
+
+__all__ = ["add_arguments", "add_page_arguments", "run", "UiConfig", "config_from_args",
+           "default_session", "build_teaching", "join", "another_dialogue", "DEFAULT_PORT"]
+
+log = logging.getLogger(__name__)
+
+DEFAULT_PORT = 8080
+DIALOGUE = "dialogue"  # the service this process is besides the capture
+
+
+def default_session() -> str:
+    return time.strftime("ui-%Y%m%d-%H%M%S")
+
+
+def add_page_arguments(g: argparse._ArgumentGroup) -> None:
+    """--ui-bind and --ui-port (shared with `taskpref up --ui`)."""
+    g.add_argument("--ui-bind", default="127.0.0.1",
+                   help="address the page is served on (default 127.0.0.1; 0.0.0.0 opens it"
+                        " to other hosts, e.g. a tablet)")
+    g.add_argument("--ui-port", type=int, default=DEFAULT_PORT,
+                   help=f"port of the page (default {DEFAULT_PORT}; 0: a free one, logged)")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from taskpref.services.runtime import add_zenoh_arguments
+
+    add_zenoh_arguments(parser, role=SERVICE)
+    g = parser.add_argument_group("page")
+    g.add_argument("--session", default=None,
+                   help="session name (default ui-<date>-<time>, logged at start; give it"
+                        " again to continue a session)")
+    g.add_argument("--task", type=task_file, default=default_task_path(),
+                   help="task file or shipped task name (default sandwich)")
+    g.add_argument("--demos", type=int, default=3, help="demonstrations in the session")
+    add_page_arguments(g)
+    g.add_argument("--peer-timeout", type=float, default=0.0,
+                   help="seconds to wait for the learner; 0 (default): until it comes")
+    add_speech_arguments(parser)
+
+
+@dataclass(frozen=True)
+class UiConfig:
+    """Validated once, at construction (the capture's and the dialogue's own checks too)."""
+
+    capture: CaptureConfig
+    dialogue: DialogueConfig
+    bind: str = "127.0.0.1"
+    port: int = DEFAULT_PORT
+
+    def __post_init__(self):
+        if not 0 <= self.port <= 65535:
+            raise ValueError(f"--ui-port {self.port}: must be 0-65535")
+        if not self.bind.strip():
+            raise ValueError("--ui-bind must not be empty")
+
+
+def config_from_args(args: argparse.Namespace, robot: str) -> UiConfig:
+    task = load_task(args.task)
+    session = args.session or default_session()
+    check_name("session", session)
+    return UiConfig(
+        capture=CaptureConfig(robot=robot, session=session, task=task, source="web",
+                              demonstrations=args.demos),
+        dialogue=DialogueConfig(robot=robot, task=task, answerer="web",
+                                speech=speech_from_args(args), session=session),
+        bind=args.ui_bind,
+        port=args.ui_port,
+    )
+
+
+def build_teaching(config: UiConfig, bus, speaker, answerer: WebAnswerer) -> Teaching:
+    """The capture and the dialogue of the session, fed by the page."""
+    actions = WebActions(config.capture.task)
+    return Teaching(
+        config.capture.task, bus, CaptureService(config.capture, bus, actions), actions,
+        DialogueService(config.dialogue, bus, answerer, speaker), answerer,
+    )
+
+
+def join(bus, teaching: Teaching, inbox: Inbox, stop: threading.Event,
+         peer_timeout_s: float) -> str | None:
+    """Be the robot's dialogue (unless another one is: why not, returned), then wait for
+    the learner's token (or why it did not come); the learner's token coming up again (a
+    restart) reaches the worker as a message on its key."""
+    from taskpref.services.runtime import wait_for_liveliness
+
+    robot = teaching.robot
+    other = another_dialogue(bus, alive_key(robot, DIALOGUE), stop)
+    if other:
+        return other
+    bus.serve(rpc_key(robot, "status"), teaching.dialogue.status)
+    bus.alive(alive_key(robot, DIALOGUE))
+    bus.alive(alive_key(robot, SERVICE))
+    not_up = wait_for_peers(lambda keys, timeout_s: wait_for_liveliness(bus, keys, timeout_s),
+                            [teaching.learner_alive_key], stop, peer_timeout_s)
+    if not_up or stop.is_set():
+        return not_up
+    # Declared after the wait, as the capture does (zenoh 1.10.2: see capture/main.py).
+    bus.watch_liveliness(teaching.learner_alive_key,
+                         lambda key, alive: inbox.put(key, b"") if alive else None,
+                         history=False)
+    return None
+
+
+def another_dialogue(bus, key: str, stop: threading.Event, *, gone_within_s: float = 15.0
+                     ) -> str | None:
+    """Why this process must not be the robot's dialogue (another one holds its token), or
+    None. Two dialogues would both ask every question and answer it twice. A token left by
+    a process that was just killed (this one, restarted) goes within the router's lease, so
+    a token is waited for to go for `gone_within_s` before it counts."""
+    from taskpref.services.runtime import wait_for_liveliness
+
+    try:
+        wait_for_liveliness(bus, key, 1.0)
+    except TimeoutError:
+        return None
+    token = _Token()
+    bus.watch_liveliness(key, token.changed)  # with history: the token there now, then its end
+    if not token.wait(lambda: token.present is not None, 1.0):
+        return None  # gone between the two looks
+    deadline = time.monotonic() + gone_within_s
+    while not stop.is_set() and time.monotonic() < deadline:
+        if token.wait(lambda: token.present is False, 0.5):
+            return None
+    if stop.is_set():
+        return None
+    return (f"another dialogue runs for this robot ({key}): it would ask the page's questions"
+            " too; stop it (`taskpref up --ui` starts none)")
+
+
+class _Token:
+    """Whether a liveliness token is there (None: not heard of yet), fed by the bus."""
+
+    def __init__(self):
+        self.present: bool | None = None
+        self._changed = threading.Condition()
+
+    def changed(self, key: str, alive: bool) -> None:
+        with self._changed:
+            self.present = alive
+            self._changed.notify_all()
+
+    def wait(self, predicate, timeout_s: float) -> bool:
+        with self._changed:
+            return self._changed.wait_for(predicate, timeout_s)
+
+
+def run(args: argparse.Namespace) -> int:
+    from taskpref.services.runtime import StopSignal, open_bus, zenoh_options
+
+    configure_logging()
+    options = zenoh_options(args)
+    config = config_from_args(args, options.robot)
+    c = config.capture
+    log.info("%s: %s; %s", SERVICE, c.describe(), config.dialogue.describe())
+    with (
+        StopSignal() as stop,
+        open_bus(options) as bus,
+        make_speaker(config.dialogue.speech) as speaker,
+        WebAnswerer() as answerer,
+    ):
+        teaching = build_teaching(config, bus, speaker, answerer)
+        with PageServer(config.bind, config.port, teaching.commands.put,
+                        teaching.page) as server:
+            teaching.show = server.show
+            log.info("%s: session %s: the page is at %s (give --session %s to continue it"
+                     " after a restart)", SERVICE, c.session, server.url, c.session)
+            inbox = Inbox(limit=bus.payload_limit)
+            for key_expr in teaching.subscriptions():
+                bus.subscribe(key_expr, inbox.put)
+            refused = join(bus, teaching, inbox, stop.event, args.peer_timeout)
+            if refused:
+                log.error("%s: not starting: %s", SERVICE, refused)
+                return 1
+            if stop.event.is_set():
+                return 0
+            teaching.start()
+            run_service(bus, teaching, (), stop.event, inbox=inbox)
+    log.info("%s: stopped", SERVICE)
+    return 0
