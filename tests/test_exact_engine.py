@@ -17,7 +17,7 @@ from taskpref.services.learner.core.memberships import (
     Rising,
 )
 from taskpref.services.learner.core.montecarlo_engine import MonteCarloEngine
-from taskpref.services.learner.core.quadrature import beta_weights, default_grid
+from taskpref.services.learner.core.quadrature import beta_weights, default_grid, make_grid
 
 DEFAULT = Memberships.default()
 
@@ -249,12 +249,22 @@ def test_exact_engine_is_deterministic(exact):
             assert x.mutual_information == other.mutual_information
 
 
-def test_update_is_the_evaluated_posterior(exact):
-    alpha = np.array([1.0, 2.0, 0.5, 4.0])
-    for q in [FrequencyQuery(2, "sometimes"), ChoiceQuery(3, 1)]:
-        res = exact.evaluate(alpha, [q])[0]
-        for r, answer in enumerate(res.answers):
-            assert np.array_equal(exact.update(alpha, q, answer), res.posterior[r])
+@pytest.mark.parametrize("alpha", [[1.0, 2.0, 0.5, 4.0], [0.2, 50.0, 50.0, 50.0],
+                                   [3000.0, 1000.0, 1000.0, 500.0, 500.0]])
+def test_update_is_the_evaluated_posterior(exact, identity_engine, alpha):
+    # update() integrates only the answer given, in another order of the same sums (and
+    # falls back to evaluate() for Betas too narrow for the grid): equal to rounding. The
+    # identity memberships are not of the product form: the general tables.
+    alpha = np.array(alpha)
+    for engine in (exact, identity_engine):
+        adverbs = engine.memberships.adverbs
+        queries = [FrequencyQuery(k, f) for k in range(alpha.size) for f in adverbs]
+        queries += [ChoiceQuery(3, 1), ChoiceQuery(1, 3), ChoiceQuery(0, 2), ChoiceQuery(2, 0)]
+        for q in queries:
+            res = engine.evaluate(alpha, [q])[0]
+            for r, answer in enumerate(res.answers):
+                np.testing.assert_allclose(engine.update(alpha, q, answer), res.posterior[r],
+                                           rtol=1e-10, err_msg=f"{q} {answer}")
 
 
 def test_queries_evaluated_together_or_alone_agree(exact):
@@ -469,3 +479,28 @@ def test_several_rows_in_one_call_match_one_row_at_a_time(exact):
             # The fit runs in batches, so only its tolerance is shared, not its last bits.
             np.testing.assert_allclose(one.posterior, many.posterior, rtol=1e-10, err_msg=str(q))
     assert exact.evaluate_rows([]) == []
+
+
+# -- accuracy against a much finer grid ------------------------------------------------------
+
+FINE_BATTERY = [[1.0, 3.0, 2.0, 1.0, 5.0], [0.3, 0.7, 4.0, 12.0, 1.0],
+                [25.0, 1.0, 1.0, 2.0, 40.0], [0.05, 2.0, 0.5, 8.0, 0.9]]
+
+
+def test_default_grid_is_within_its_tolerance_of_a_much_finer_grid(exact):
+    # The default grid's error budget: p(r|q) within 1e-9, posteriors within 5e-7 relative
+    # (measured here: 1.2e-7 at alpha_0 = 69, where the fit amplifies the quadrature's
+    # error by about alpha_0), for evaluate() and for update() alike.
+    fine = ExactEngine(DEFAULT, make_grid(eps=1e-13, ratio=2.0, middle_panels=70, order=12))
+    queries = _all_queries(5)
+    for alpha in map(np.array, FINE_BATTERY):
+        for q, got, ref in zip(queries, exact.evaluate(alpha, queries),
+                               fine.evaluate(alpha, queries), strict=True):
+            np.testing.assert_allclose(got.probability, ref.probability, rtol=0, atol=1e-9,
+                                       err_msg=f"{alpha} {q}")
+            np.testing.assert_allclose(got.posterior, ref.posterior, rtol=5e-7,
+                                       err_msg=f"{alpha} {q}")
+            answer = ref.answers[int(np.argmin(ref.probability))]
+            np.testing.assert_allclose(exact.update(alpha, q, answer),
+                                       ref.posterior[ref.answer_index(answer)], rtol=5e-7,
+                                       err_msg=f"{alpha} {q} {answer}")
