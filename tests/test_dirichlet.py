@@ -34,6 +34,16 @@ def test_entropy_matches_scipy(alpha):
     )
 
 
+def test_mean_risk_is_the_expected_kl_from_the_mean():
+    alpha = np.array([2.0, 3.0, 5.0])
+    theta = np.random.default_rng(0).dirichlet(alpha, 400_000)
+    m = alpha / alpha.sum()
+    sampled = np.mean(np.sum(theta * np.log(theta / m), axis=1))
+    assert dirichlet.mean_risk(alpha) == pytest.approx(sampled, rel=1e-2)
+    np.testing.assert_allclose(dirichlet.mean_risk(np.stack([alpha, 2 * alpha])),
+                               [dirichlet.mean_risk(alpha), dirichlet.mean_risk(2 * alpha)])
+
+
 def test_entropy_of_the_uniform_nine_action_row():
     # SPEC 5: H(Dir(1, ..., 1)) for K = 9 is -10.605 nats.
     assert round(float(dirichlet.entropy(np.ones(9))), 3) == -10.605

@@ -19,7 +19,7 @@ from taskpref.services.learner.core.experiment import (
     run_experiment,
     run_session,
 )
-from taskpref.services.learner.core.learner import Learner
+from taskpref.services.learner.core.learner import Learner, LearnerOptions
 from taskpref.services.learner.core.population import counts_of, fit_population_prior
 from taskpref.services.learner.core.teachers import DeterministicTeacher
 from taskpref.services.learner.core.virtual_users import Do, RecordedUser, VirtualUser
@@ -79,8 +79,13 @@ def test_run_session_counts_questions_per_demonstration(task, fixed_user):
     demos = [fixed_user.demonstrate(task, np.random.default_rng(0)) for _ in range(2)]
     teacher = DeterministicTeacher(truth, task.memberships)
     engine = ExactEngine(task.memberships)
-    for strategy, per_demo in (("P", 0), ("A", len(RECIPE) - 1)):
-        learner = Learner(task, engine, strategy=strategy, rng=np.random.default_rng(0))
+    one = LearnerOptions(step_questions=1, review_questions=0)
+    defaults = LearnerOptions()
+    asked = defaults.step_questions * (len(RECIPE) - 1) + defaults.review_questions
+    for strategy, options, per_demo in (("P", defaults, 0), ("A", one, len(RECIPE) - 1),
+                                        ("A", defaults, asked)):
+        learner = Learner(task, engine, strategy=strategy, options=options,
+                          rng=np.random.default_rng(0))
         loss: list[float] = []
         kl, questions, scores = run_session(task, truth, demos, learner, teacher,
                                             held_out=demos, held_out_loss=loss)
@@ -182,6 +187,7 @@ def test_calibrate_tau():
         calibrate_tau([])
     assert calibrate_tau([-1.0, -3.0, -2.0]) == -1.5
     assert calibrate_tau([-1.0, -3.0], fraction=0.25) == -0.75
+    assert calibrate_tau([-1.0, -3.0, -2.0, -4.0, -5.0], quantile=0.25) == -4.0
 
 
 def test_given_tau_is_used_as_is(task, users):
@@ -208,6 +214,7 @@ def test_config_validation():
         {"seeds": ()},
         {"tau_fraction": 0.0},
         {"tau_fraction": 1.5},
+        {"tau_quantile": 1.0},
     ):
         with pytest.raises(ValueError):
             ExperimentConfig(**kw)

@@ -6,6 +6,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 from taskpref.schemas.files import default_task_path, load_task
+from taskpref.services.learner.core import dirichlet
 from taskpref.services.learner.core.exact_engine import ExactEngine
 from taskpref.services.learner.core.learner import Learner, LearnerOptions
 from taskpref.services.learner.core.model import TaskModel
@@ -180,6 +181,11 @@ def _random_learner_asking(task, engine, action, want):
     raise AssertionError("no seed found")
 
 
+def _kept(learner, before, projected):
+    """The row after an answer: the share answer_weight of the projection's shift."""
+    return before + learner.options.answer_weight * (projected - before)
+
+
 def test_answer_to_start_question_updates_pi_only(task, engine, recipe):
     for want in (lambda q: q.kind is Kind.SFQ, lambda q: q.kind is Kind.SDQ):
         learner, q = _random_learner_asking(task, engine, recipe[0], want)
@@ -187,7 +193,8 @@ def test_answer_to_start_question_updates_pi_only(task, engine, recipe):
         answer = q.answers[0]
         reply = learner.answer(q, answer)
         assert reply.updated and reply.answer == answer
-        expected = engine.update(before.start.copy(), q.row_query(), answer)
+        expected = _kept(learner, before.start, engine.update(before.start.copy(),
+                                                              q.row_query(), answer))
         np.testing.assert_allclose(learner.model.start, expected, rtol=1e-12)
         assert not np.allclose(learner.model.start, before.start)
         np.testing.assert_array_equal(learner.model.transitions, before.transitions)
@@ -202,7 +209,8 @@ def test_answer_updates_only_the_touched_row(task, engine, recipe):
     answer = "yes" if q.is_frequency else "first"
     reply = learner.answer(q, answer)
     assert reply.updated
-    expected = engine.update(before.row(q.row).copy(), q.row_query(), answer)
+    expected = _kept(learner, before.row(q.row), engine.update(before.row(q.row).copy(),
+                                                               q.row_query(), answer))
     np.testing.assert_allclose(learner.model.transitions[q.row], expected, rtol=1e-12)
     assert not np.allclose(learner.model.transitions[q.row], before.transitions[q.row])
     others = [i for i in range(task.k) if i != q.row]
@@ -482,9 +490,49 @@ def test_context_penalty_prefers_the_current_step(task, engine, recipe):
     assert kinds <= {Kind.FFQ, Kind.FDQ}
 
 
+def test_follow_up_asks_more_about_the_step_just_seen(task, engine, recipe):
+    learner = make(task, engine, "A")
+    first = learner.observe(recipe[1]).question
+    learner.answer(first, first.answers[0])
+    second = learner.follow_up().question
+    assert second is not None and second != first
+    assert second in question_pool(task, None, recipe[1])  # the step just seen: a start
+    learner.answer(second, second.answers[0])
+    assert learner.questions_asked == 2
+    assert make(task, engine, "P").follow_up().question is None
+    end = make(task, engine, "A")
+    end.observe(task.index(task.end_action))
+    assert end.follow_up().question is None  # nothing is asked after the end action
+
+
+def test_answer_weight_keeps_a_share_of_the_shift(task, engine, recipe):
+    full, half = (make(task, engine, "A", options=LearnerOptions(answer_weight=w))
+                  for w in (1.0, 0.5))
+    for learner in (full, half):
+        turn = learner.observe(recipe[0])
+        learner.answer(turn.question, turn.question.answers[0])
+    q = full.state().answers[0].question
+    before = TaskModel.from_prior(task)
+    before.observe(None, recipe[0])
+    np.testing.assert_allclose(half.model.row(q.row) - before.row(q.row),
+                               0.5 * (full.model.row(q.row) - before.row(q.row)), atol=1e-12)
+
+
+def test_risk_criterion_scores_the_expected_kl_to_the_mean(task, engine, recipe):
+    model = TaskModel.from_prior(task)
+    pool = question_pool(task, None, recipe[0])
+    scores = score_pool(model, pool, engine, Criterion.RISK)
+    n = int(np.argmin(scores.scores))
+    ev = scores.evaluations[n]
+    want = (ev.probability @ dirichlet.mean_risk(ev.posterior)
+            - dirichlet.mean_risk(model.row(pool[n].row)))
+    assert scores.scores[n] == pytest.approx(want) and want < 0
+
+
 def test_learner_options_are_checked():
     for bad in ({"answer_model": "twice"}, {"plausibility_floor": 1.0},
-                {"context_penalty": -1.0}, {"review_questions": -1}):
+                {"context_penalty": -1.0}, {"review_questions": -1}, {"step_questions": 0},
+                {"answer_weight": 0.0}, {"answer_weight": 1.5}):
         with pytest.raises(ValueError):
             LearnerOptions(**bad)
 

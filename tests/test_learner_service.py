@@ -45,11 +45,13 @@ from taskpref.services.learner.core import (
     DeterministicTeacher,
     ExactEngine,
     Learner,
+    LearnerOptions,
     Task,
     answer_options,
     word_question,
 )
 from taskpref.services.learner.core.experiment import ground_truth, run_session
+from taskpref.services.learner.core.selection import TIE
 from taskpref.services.learner.explain import explain_lines, observed_counts
 from taskpref.services.learner.service import (
     OUTPUT_CHANNELS,
@@ -229,7 +231,8 @@ def test_each_action_gives_the_model_then_exactly_one_question_or_none(strategy)
             assert (q.tau is not None) == (strategy == "T")
             assert (len(q.pool) > 0) == (strategy != "R")
             if q.pool:
-                assert q.score == min(s.score for s in q.pool)
+                low = min(s.score for s in q.pool)  # the first of the ties (selection.TIE)
+                assert low <= q.score <= low + TIE * max(1.0, abs(low))
     assert asked_ids == [f"q{n}" for n in range(1, len(asked_ids) + 1)]
     if strategy in ("A", "R"):
         assert len(asked_ids) == len(demo) - 1  # everything but the end action
@@ -247,7 +250,8 @@ def test_a_session_over_the_bus_equals_run_session(strategy, user, alternate):
     seed, session = 11, "equal-1"
     learner_rng, _ = session_generators(seed, session)
     reference = Learner(TASK, ExactEngine(TASK.memberships), strategy=strategy, tau=-0.28,
-                        alternate_families=alternate, rng=learner_rng)
+                        alternate_families=alternate, options=LearnerOptions.watching(),
+                        rng=learner_rng)
     run_session(TASK, truth, demos, reference, DeterministicTeacher(truth, TASK.memberships))
 
     rig = Rig(strategy=strategy, tau=-0.28, alternate_families=alternate, seed=seed)

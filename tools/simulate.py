@@ -59,7 +59,7 @@ LEARNERS = ("P", "A", "R", "T")
 MI_SUFFIX = "-MI"
 CHECKPOINTS = (1, 5, 10, 12, 20)  # demonstrations tabulated (those <= --demos)
 ENGINES = ("exact", "montecarlo")
-CRITERIA = ("entropy", "mutual_information", "both")
+CRITERIA = ("entropy", "mutual_information", "risk", "both")
 TEACHERS = ("expert", "noisy")
 ANSWER_MODELS = ("factors", "project")
 BREAKFAST = ("sandwich", "coffee", "tea", "cereals", "milk")
@@ -111,15 +111,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     a("--samples", metavar="N", type=int, default=100_000,
       help="Monte-Carlo samples per evaluation, montecarlo engine only "
            "(default: %(default)s)")
-    a("--criterion", metavar="{entropy,mutual_information,both}", default="entropy",
-      help="question-selection criterion; 'both' also runs A and T with mutual information "
-           "(reported as A-MI and T-MI; default: %(default)s)")
+    a("--criterion", metavar="{entropy,mutual_information,risk,both}", default="entropy",
+      help="question-selection criterion (risk: the expected KL of the row from its mean); "
+           "'both' also runs A and T with mutual information (reported as A-MI and T-MI; "
+           "default: %(default)s)")
     a("--tau", metavar="calibrate|FLOAT", default="calibrate",
       help="T's threshold: 'calibrate' = --tau-fraction x the best score of A's questions "
            "(as the paper did), or a fixed number (default: %(default)s)")
     a("--tau-fraction", metavar="F", type=float, default=0.5,
       help="fraction of A's best score used when calibrating tau, in (0, 1] "
            "(default: %(default)s)")
+    a("--tau-quantile", metavar="Q", type=float, default=None,
+      help="calibrate tau as the Q-quantile of A's question scores instead, in (0, 1): T "
+           "asks about as often as A's best Q of questions (default: the paper's fraction)")
     a("--alternate", action="store_true", help="alternate FQ and DQ questions (the user study)")
     a("--paper", action="store_true",
       help="the paper's learner: every answer projected once, every in-context question "
@@ -142,6 +146,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     a("--review-questions", metavar="N", type=int, default=None,
       help="questions the learner may ask after each demonstration about any of its steps "
            "(default: the learner's, 0 with --paper)")
+    a("--step-questions", metavar="N", type=int, default=None,
+      help="questions the learner may ask at one step while watching "
+           "(default: the learner's, 1 with --paper)")
+    a("--answer-weight", metavar="W", type=float, default=None,
+      help="share of an answer's shift of its row kept, in (0, 1] (default: the learner's)")
     a("--population-prior", action="store_true",
       help="start each session from a prior fitted to earlier people (recorded users) or "
            "to the other users")
@@ -207,6 +216,8 @@ def parse_options(args: argparse.Namespace) -> Options:
     tau = _tau(args.tau)
     if not 0.0 < args.tau_fraction <= 1.0:
         raise ValueError(f"--tau-fraction must be in (0, 1], got {args.tau_fraction}")
+    if args.tau_quantile is not None and not 0.0 < args.tau_quantile < 1.0:
+        raise ValueError(f"--tau-quantile must be in (0, 1), got {args.tau_quantile}")
     for name, rate in (("--slip-rate", args.slip_rate), ("--dont-know-rate", args.dont_know_rate)):
         if not 0.0 <= rate < 1.0:
             raise ValueError(f"{name} must be in [0, 1), got {rate}")
@@ -225,6 +236,7 @@ def parse_options(args: argparse.Namespace) -> Options:
         criterion="entropy" if args.criterion == "both" else args.criterion,
         tau=tau,
         tau_fraction=args.tau_fraction,
+        tau_quantile=args.tau_quantile,
         alternate_families=args.alternate,
         teacher=TeacherConfig(args.teacher, args.slip_rate, args.dont_know_rate),
         options=options,
@@ -253,10 +265,16 @@ def _learner_options(args: argparse.Namespace) -> LearnerOptions:
         raise ValueError(f"--context-penalty must be >= 0, got {args.context_penalty}")
     if args.review_questions is not None:
         _at_least("--review-questions", args.review_questions, 0)
+    if args.step_questions is not None:
+        _at_least("--step-questions", args.step_questions, 1)
+    if args.answer_weight is not None and not 0.0 < args.answer_weight <= 1.0:
+        raise ValueError(f"--answer-weight must be in (0, 1], got {args.answer_weight}")
     return replace(
         base,
         review_questions=(base.review_questions if args.review_questions is None
                           else args.review_questions),
+        step_questions=base.step_questions if args.step_questions is None else args.step_questions,
+        answer_weight=base.answer_weight if args.answer_weight is None else args.answer_weight,
         answer_model=args.answer_model or base.answer_model,
         skip_answered=base.skip_answered and not args.ask_again,
         skip_done=base.skip_done and not args.ask_done,
@@ -452,6 +470,10 @@ def tau_report(results: list[ExperimentResult]) -> dict[str, Any]:
         elif cfg.tau is not None:
             out[key + "_source"] = ("fixed by --tau" if key == "tau"
                                     else "fixed by --tau, applied as is to the -I score")
+        elif cfg.tau_quantile is not None:
+            per_task = " per task" if isinstance(result.tau, dict) else ""
+            out[key + "_source"] = (f"calibrated{per_task}: the {cfg.tau_quantile:g}-quantile of"
+                                    f" the scores of {a}'s questions")
         elif isinstance(result.tau, dict):
             out[key + "_source"] = (f"calibrated per task: {cfg.tau_fraction:g} x the best score"
                                     f" of {a}'s questions on that task, as the paper did")

@@ -106,7 +106,11 @@ UNKNOWN_SESSION = keys.UNKNOWN_SESSION
 
 # -- configuration ------------------------------------------------------------------------
 
-LEARNER_OPTIONS = {"default": LearnerOptions, "paper": LearnerOptions.paper}
+# The service asks at most one question per action and none after a demonstration (a turn
+# begins with an action), so its default learner is the core's without the question phases
+# (LearnerOptions.watching(), docs/learning.md); recordings made with "default" relearn as
+# they were made.
+LEARNER_OPTIONS = {"default": LearnerOptions.watching, "paper": LearnerOptions.paper}
 
 
 @dataclass(frozen=True)
@@ -117,8 +121,10 @@ class LearnerConfig:
     criterion:          "entropy" (the paper's Delta H) or "mutual_information".
     tau:                T's threshold on the score (lower is better; paper -0.29).
     alternate_families: alternate FQ and DQ questions (the paper's user study).
-    learner_options:    "default" (core LearnerOptions()) or "paper" (LearnerOptions.paper(),
-                        the learner of recordings made before the options existed).
+    learner_options:    "default" (core LearnerOptions.watching(): the defaults without the
+                        question phases, which the service does not run yet) or "paper"
+                        (LearnerOptions.paper(), the learner of recordings made before the
+                        options existed).
     engine:             "exact" (quadrature) or "montecarlo" (`samples` draws per row).
     question_timeout_s: a question unanswered this long expires; 0 (the default) means never.
     snapshot_dir:       one <session>.json per session, rewritten after every change; None: off.

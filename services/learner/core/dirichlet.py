@@ -10,6 +10,7 @@ from scipy import special
 
 __all__ = [
     "entropy",
+    "mean_risk",
     "mean",
     "expected_log",
     "fit_expected_log",
@@ -52,6 +53,18 @@ def entropy(alpha: np.ndarray) -> np.ndarray:
         + (a0 - k) * special.digamma(a0)
         - ((alpha - 1.0) * special.digamma(alpha)).sum(axis=-1)
     )
+
+
+def mean_risk(alpha: np.ndarray) -> np.ndarray:
+    """E[KL(theta || mean)] under Dir(alpha), in nats: how far, in the measure the learner is
+    judged by, the truth may lie from the point estimate. Shape (..., K) -> (...).
+
+    E[theta_k log theta_k] = m_k (psi(a_k + 1) - psi(a_0 + 1)), m = alpha / a_0.
+    """
+    alpha = np.asarray(alpha, dtype=float)
+    a0 = alpha.sum(axis=-1, keepdims=True)
+    m = alpha / a0
+    return (m * (special.digamma(alpha + 1.0) - special.digamma(a0 + 1.0) - np.log(m))).sum(-1)
 
 
 def kl_categorical(p: np.ndarray, q: np.ndarray) -> np.ndarray:

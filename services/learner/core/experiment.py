@@ -80,6 +80,7 @@ class ExperimentConfig:
     criterion: str = "entropy"
     tau: float | None = None
     tau_fraction: float = 0.5
+    tau_quantile: float | None = None    # calibrate on A's score quantile instead (see below)
     alternate_families: bool = False
     teacher: TeacherConfig = field(default_factory=TeacherConfig)
     truth_demonstrations: int = 200
@@ -104,6 +105,8 @@ class ExperimentConfig:
             raise ValueError("need at least one demonstration, one truth demonstration, one seed")
         if not 0.0 < self.tau_fraction <= 1.0:
             raise ValueError(f"tau_fraction must be in (0, 1], got {self.tau_fraction}")
+        if self.tau_quantile is not None and not 0.0 < self.tau_quantile < 1.0:
+            raise ValueError(f"tau_quantile must be in (0, 1), got {self.tau_quantile}")
         if not 0.0 < self.held_out_fraction < 1.0 or self.held_out_demonstrations < 1:
             raise ValueError("held_out_fraction must be in (0, 1), held_out_demonstrations >= 1")
 
@@ -163,10 +166,14 @@ class ExperimentResult:
         return out
 
 
-def calibrate_tau(scores: Sequence[float], fraction: float = 0.5) -> float:
-    """tau = fraction x the best (lowest) score learner A's questions reached."""
+def calibrate_tau(scores: Sequence[float], fraction: float = 0.5,
+                  quantile: float | None = None) -> float:
+    """tau = fraction x the best (lowest) score learner A's questions reached (the paper), or
+    with a quantile the score that this share of A's questions reached or bettered."""
     if not scores:
         raise ValueError("calibration needs learner A to have asked at least one question")
+    if quantile is not None:
+        return float(np.quantile(np.asarray(scores, float), quantile))
     return fraction * float(np.min(scores))
 
 
@@ -221,7 +228,11 @@ def run_session(
             if predictions is not None:
                 foreseen.append(score_prediction(learner.model, learner.previous, action))
             turn = learner.observe(action)
-            if turn.question is not None:
+            for more in range(learner.options.step_questions):
+                if more:
+                    turn = learner.follow_up()
+                if turn.question is None:
+                    break
                 if turn.score is not None:
                     scores.append(turn.score)
                 learner.answer(turn.question, teacher.answer(turn.question))
@@ -352,7 +363,8 @@ def run_experiment(
     tau = config.tau
     if calibrating:
         tau = calibrate_tau(
-            [x for s in sessions if s.strategy == "A" for x in s.best_scores], config.tau_fraction
+            [x for s in sessions if s.strategy == "A" for x in s.best_scores], config.tau_fraction,
+            config.tau_quantile,
         )
         sessions += _run_all(jobs_for(["T"], tau), jobs, progress)
     sessions = [s for s in sessions if s.strategy in strategies]

@@ -61,6 +61,10 @@ class LearnerOptions:
                         the previous step while watching, earlier steps when reviewing.
     review_questions:   questions the learner may ask after a demonstration about any of its
                         steps (review()); 0 asks only while watching, as the paper does.
+    step_questions:     questions the learner may ask at one step while watching (follow_up()
+                        asks the second and later ones); 1 as the paper does.
+    answer_weight:      how strongly an answer moves its row: the fraction of the projection's
+                        shift that is kept (answer_model "factors"; 1 keeps all of it).
     """
 
     answer_model: str = "factors"
@@ -68,7 +72,9 @@ class LearnerOptions:
     skip_done: bool = True
     plausibility_floor: float = 0.0
     context_penalty: float = 0.0
-    review_questions: int = 0
+    review_questions: int = 6
+    step_questions: int = 3
+    answer_weight: float = 0.5
 
     def __post_init__(self):
         if self.answer_model not in ("factors", "project"):
@@ -81,11 +87,24 @@ class LearnerOptions:
             raise ValueError(f"context_penalty must be >= 0, got {self.context_penalty}")
         if self.review_questions < 0:
             raise ValueError(f"review_questions must be >= 0, got {self.review_questions}")
+        if self.step_questions < 1:
+            raise ValueError(f"step_questions must be >= 1, got {self.step_questions}")
+        if not 0.0 < self.answer_weight <= 1.0:
+            raise ValueError(f"answer_weight must be in (0, 1], got {self.answer_weight}")
+
+    @classmethod
+    def watching(cls) -> LearnerOptions:
+        """The defaults without the question phases: one question per action while watching,
+        none after, answers kept whole (the defaults before the phases; what the learner
+        service runs, since it has no turn without an action yet)."""
+        return cls(review_questions=0, step_questions=1, answer_weight=1.0)
 
     @classmethod
     def paper(cls) -> LearnerOptions:
-        """The paper's learner: every answer projected once, every in-context question."""
-        return cls(answer_model="project", skip_answered=False, skip_done=False)
+        """The paper's learner: every answer projected once, every in-context question, one
+        question per step while watching and none after."""
+        return cls(answer_model="project", skip_answered=False, skip_done=False,
+                   review_questions=0, step_questions=1, answer_weight=1.0)
 
 
 @dataclass(frozen=True)
@@ -271,6 +290,32 @@ class Learner:
             return Turn(None, None, best_score, scores, line=no_question_line(self.rng))
         return self._ask(pool[best], scores.evaluations[best], best_score, best_score, scores)
 
+    def follow_up(self) -> Turn:
+        """Another question about the step just seen, after its first was answered.
+
+        The pool is the step's, less what was answered; the caller keeps the count
+        (step_questions per step). T asks only below tau, R at random, P never.
+        """
+        st = self._s
+        st.pending = None
+        if self.strategy is Strategy.PASSIVE or not st.done:
+            return Turn(question=None)
+        previous = st.done[-2] if len(st.done) > 1 else None
+        pool = self._sensible(question_pool(self.task, previous, st.done[-1]))
+        if not pool:
+            return Turn(question=None)
+        if self.strategy is Strategy.RANDOM:
+            return self._ask_at_random(pool)
+        scores = score_pool(self.model, pool, self.engine, self.criterion)
+        if self.options.context_penalty:
+            back = np.array([q.kind in (Kind.PFQ, Kind.PDQ) for q in pool])
+            scores = replace(scores, scores=scores.scores + self.options.context_penalty * back)
+        best = scores.best(self._allowed(pool))
+        best_score = float(scores.scores[best])
+        if self.strategy is Strategy.THRESHOLD and best_score > self.tau:
+            return Turn(None, None, best_score, scores, line=no_question_line(self.rng))
+        return self._ask(pool[best], scores.evaluations[best], best_score, best_score, scores)
+
     def review(self) -> Turn:
         """After a demonstration: the best question about any of its steps, or none.
 
@@ -320,7 +365,7 @@ class Learner:
         row = self.model.row(question.row).copy()
         expected = evaluation.answers[int(np.argmax(evaluation.probability))] == answer
         try:
-            posterior = self.engine.update(row, question.row_query(), answer)
+            posterior = self._weighted(row, self.engine.update(row, question.row_query(), answer))
         except PosteriorError as exc:
             # The answer is kept out rather than folded in badly; the caller reports it.
             return Reply(answer, expected, feedback_line(expected, self.rng), False, str(exc))
@@ -353,7 +398,8 @@ class Learner:
             if not np.all(cavity > 0) or cavity.sum() < factor.mass * (1 + REFINE_GROWTH):
                 continue
             try:
-                posterior = self.engine.update(cavity.copy(), q.row_query(), factor.answer)
+                posterior = self._weighted(
+                    cavity, self.engine.update(cavity.copy(), q.row_query(), factor.answer))
             except PosteriorError:
                 continue
             if not (np.all(np.isfinite(posterior)) and np.all(posterior > 0)):
@@ -414,6 +460,13 @@ class Learner:
         )
 
     # -- internals --------------------------------------------------------------------------
+
+    def _weighted(self, before: np.ndarray, projected: np.ndarray) -> np.ndarray:
+        """The projection's shift kept at answer_weight (a convex mix: stays positive)."""
+        w = self.options.answer_weight
+        if w == 1.0 or self.options.answer_model != "factors":
+            return projected
+        return before + w * (projected - before)
 
     def _sensible(self, pool: list[Question], review: bool = False) -> list[Question]:
         """The pool without what a person would find odd or was already asked.

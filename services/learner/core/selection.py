@@ -3,6 +3,8 @@
 Both criteria are "lower is better" scores, so the threshold learner compares one tau:
 - "entropy": Delta H_q = sum_r p(r|q) H(Dir(alpha'_r)) - H(Dir(alpha))   (the paper, eq. 3)
 - "mutual_information": -I(theta; r), which needs no posterior fit.
+- "risk": sum_r p(r|q) R(alpha'_r) - R(alpha), R the expected KL(theta || posterior mean)
+  (dirichlet.mean_risk): the answer's expected gain in the measure the learner is judged by.
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ TIE = 1e-12
 class Criterion(StrEnum):
     ENTROPY = "entropy"
     MUTUAL_INFORMATION = "mutual_information"
+    RISK = "risk"
 
 
 @dataclass(frozen=True)
@@ -65,7 +68,8 @@ def score_pool(
         by_row[q.row].append(n)
     if not pool:
         return PoolScores(questions=pool, scores=np.empty(0), evaluations=[])
-    fit = criterion is Criterion.ENTROPY
+    fit = criterion is not Criterion.MUTUAL_INFORMATION
+    measure = dirichlet.mean_risk if criterion is Criterion.RISK else dirichlet.entropy
     rows = [(model.row(row).copy(), [pool[n].row_query() for n in idx])
             for row, idx in by_row.items()]
     evaluate_rows = getattr(engine, "evaluate_rows", None)
@@ -81,9 +85,9 @@ def score_pool(
     order = [n for idx in by_row.values() for n in idx]
     if fit:
         # One entropy call for every prior row and one for every posterior of the pool.
-        h_prior = dirichlet.entropy(np.stack([alpha for alpha, _ in rows]))
+        h_prior = measure(np.stack([alpha for alpha, _ in rows]))
         prior_of = np.concatenate([np.full(len(idx), r) for r, idx in enumerate(by_row.values())])
-        h_post = dirichlet.entropy(np.concatenate([evaluations[n].posterior for n in order]))
+        h_post = measure(np.concatenate([evaluations[n].posterior for n in order]))
         sizes = np.array([evaluations[n].probability.size for n in order])
         prob = np.concatenate([evaluations[n].probability for n in order])
         weighted = np.add.reduceat(prob * h_post, np.concatenate([[0], np.cumsum(sizes)[:-1]]))
