@@ -30,12 +30,16 @@ COMMANDS = {
     "learner": ("taskpref.services.learner.main", "run the learner/selector service"),
     "dialogue": ("taskpref.services.dialogue.main", "run the dialogue (robot speech) service"),
     "capture": ("taskpref.services.capture.main", "run the capture (action stream) service"),
+    "ui": ("taskpref.services.ui.main", "serve the person's touchscreen page (teach there)"),
     "dashboard": (
         "taskpref.services.dashboard.main", "show a robot's sessions live in Rerun (or save .rrd)"
     ),
     "record": ("taskpref.services.recorder.main", "record every message of a robot into MCAP"),
     "recover": ("taskpref.tools.recover", "recover an MCAP recording cut off before its footer"),
     "replay": ("taskpref.tools.replay", "replay a recording on Zenoh, or learn it again offline"),
+    "export": ("taskpref.tools.export", "recordings as tables: a CSV row per turn and per session"),
+    "explain": ("taskpref.tools.explain", "ask a running learner what it has learned of a session"),
+    "study": ("taskpref.tools.study", "run a study: participants, conditions, their orders"),
 }
 
 

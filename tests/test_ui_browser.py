@@ -1,0 +1,342 @@
+"""The person's page in a real headless Chromium against a real system.
+
+A router, the learner, the recorder and `taskpref ui` (the capture and the dialogue, fed by
+the page) run as processes on free loopback ports, with a robot name of the test's own.
+The browser clicks through two demonstrations of the sandwich task, answers every question
+(the first with "I don't know"), opens "What have you learned?"; midway through the second
+demonstration the ui process is killed with SIGKILL and started again with the same
+command, and the open page must reconnect by itself and show where the session stands.
+Then every action pressed and every answer given is looked up in the MCAP recording, read
+back with the mcap library, and in the tables `taskpref export` makes of it.
+
+Chromium is Debian's /usr/bin/chromium, driven by Playwright (tools/screenshot_ui.py).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import csv
+import json
+import os
+import re
+import signal
+import time
+from pathlib import Path
+
+import numpy as np
+from mcap.reader import make_reader
+from system_support import TASK_PATH, Proc, System, free_port
+from taskpref.schemas.keys import decoder_for, parse_channel_key, rpc_key
+from taskpref.schemas.messages import (
+    ActionObserved,
+    AnswerGiven,
+    DemoEnded,
+    DemoStarted,
+    QuestionAsked,
+    SessionEnded,
+    Utterance,
+)
+from taskpref.tools.screenshot_ui import PageDriver, browser, first_answer
+
+SESSION = "page-1"
+DEMOS = [["bread", "butter", "ham", "cheese", "serve"],
+         ["bread", "mayo", "salami", "lettuce", "serve"]]
+KILL_AFTER = (1, 2)  # the ui process is killed once the page stands at demo 1, step 2
+
+
+def _recorded(path: Path) -> list[tuple[str, object]]:
+    """(topic, decoded message) of every message of a finished MCAP file, in log order."""
+    out = []
+    with open(path, "rb") as f:
+        for _, channel, message in make_reader(f).iter_messages(log_time_order=True):
+            try:
+                kind = parse_channel_key(channel.topic)[2]
+            except ValueError:
+                continue
+            out.append((channel.topic, decoder_for(kind).decode(message.data)))
+    return out
+
+
+def test_two_demonstrations_taught_on_the_page_are_in_the_recording(tmp_path, request):
+    robot = re.sub(r"[^A-Za-z0-9_.\-]", "-", request.node.name)[:60]
+    recording = tmp_path / "page.mcap"
+    port = free_port()
+    with System(f"tcp/127.0.0.1:{free_port()}", robot, tmp_path) as s:
+        s.start_router()
+        recorder = s.start("recorder", ["record", *s.connect_args(), "--out", str(recording)])
+        s.wait_alive("recorder", recorder)
+        s.start_learner(tmp_path / "snapshots", 0)
+        ui_args = ["ui", *s.connect_args(), "--task", str(TASK_PATH), "--session", SESSION,
+                   "--demos", str(len(DEMOS)), "--no-speech", "--ui-port", str(port)]
+        ui = s.start("ui", ui_args)
+        s.wait_alive("ui", ui)
+
+        with browser() as chromium:
+            page = chromium.new_page(viewport={"width": 1024, "height": 768})
+            driver = PageDriver(page)
+            driver.open(f"http://127.0.0.1:{port}/")
+            dont_know_given = []
+
+            def choose(question):
+                assert driver.too_small_to_touch() == []  # the answers, on a tablet
+                if not dont_know_given:
+                    dont_know_given.append(question["id"])
+                    return "dont_know"
+                return first_answer(question)
+
+            pressed: list[tuple[int, int, str]] = []
+            for demo, actions in enumerate(DEMOS):
+                driver.start()
+                for step, action in enumerate(actions):
+                    if (demo, step) == KILL_AFTER:
+                        before = driver.state()
+                        ui.kill()  # SIGKILL: no goodbye to the page or the bus
+                        driver.wait_for("document.body.dataset.connected === 'false'")
+                        ui = s.restart(ui)
+                        driver.wait_for("document.body.dataset.connected === 'true'")
+                        after = driver.wait_phase("demonstrating")
+                        assert (after["demo"], after["step"]) == (before["demo"],
+                                                                  before["step"])
+                    assert driver.too_small_to_touch() == []  # every action's button
+                    state = driver.act_and_answer(action, choose)
+                    pressed.append((demo, step, action))
+                    if action != "serve":
+                        assert state["phase"] == "demonstrating"
+                        assert state["performed"][-1] == action
+                assert driver.wait_phase("ready", "finished")["demo"] == demo + 1
+            assert driver.phase() == "finished"
+            lines = driver.explain()
+            phases = page.evaluate("window.taskprefPhases")
+            refused = page.evaluate("""() => new Promise((resolve) => {
+                const ws = new WebSocket(`ws://${location.host}/ws`);
+                ws.onopen = () => ws.send('{"type": "action", "demo": 0, "step": 0}');
+                ws.onmessage = (e) => { const m = JSON.parse(e.data);
+                                        if (m.type === "refused") resolve(m.reason); };
+            })""")
+
+        explained = json.loads(s.bus.query(f"{rpc_key(robot, 'explain')}?session={SESSION}",
+                                           timeout_s=5.0)[0][1])
+        assert lines == explained["lines"] and lines
+        assert "thinking" in phases and "question" in phases
+        assert "action" in refused  # the field it lacks
+        assert len(driver.answers) >= 2, "the robot asked too little to test the answers"
+        assert driver.answers[0] == (dont_know_given[0], "dont_know")
+        assert ui.running, ui.tail()
+        assert recorder.stop() == 0, recorder.tail()  # finishes the file
+        messages = _recorded(recording)
+
+    def of(kind):
+        return [m for _, m in messages if isinstance(m, kind) and m.session == SESSION]
+
+    assert [(a.demo, a.step, a.action) for a in of(ActionObserved)] == pressed
+    assert len({(a.publisher, a.epoch) for a in of(ActionObserved)}) == 2  # the restart
+    assert [(a.question_id, a.answer, a.source) for a in of(AnswerGiven)] == [
+        (qid, answer, "web") for qid, answer in driver.answers]
+    demo = [type(m) for m in of(DemoStarted) + of(DemoEnded) + of(SessionEnded)]
+    assert sorted(t.__name__ for t in demo) == sorted(
+        ["DemoStarted", "DemoEnded"] * len(DEMOS) + ["SessionEnded"])
+    # Each instance of the capture is one stream over its keys: order 0, 1, 2, ... no gap.
+    for epoch in {m.epoch for m in of(ActionObserved)}:
+        orders = sorted(m.order for m in of(ActionObserved) + of(DemoStarted) + of(DemoEnded)
+                        + of(SessionEnded) if m.epoch == epoch)
+        assert orders == list(range(len(orders)))
+    asked = {m.question_id: m.text for m in of(QuestionAsked)}
+    assert [(q["id"], q["text"]) for q in driver.questions] == [
+        (qid, asked[qid]) for qid, _ in driver.answers]
+    spoken = [(u.role, u.text) for u in of(Utterance)]
+    assert all(("question", q["text"]) in spoken for q in driver.questions)
+    assert [text for role, text in spoken if role == "summary"] == lines
+
+    # And in the tables `taskpref export` makes of the recording: a row per turn.
+    tables = tmp_path / "tables"
+    export = Proc("export", ["export", str(recording), "--out", str(tables)],
+                  tmp_path / "export.log")
+    assert export.wait(120) == 0, export.tail()
+    with open(tables / "turns.csv", newline="") as f:
+        turns = [row for row in csv.DictReader(f) if row["session"] == SESSION]
+    assert [(int(r["demo"]), int(r["step"]), r["action"]) for r in turns] == pressed
+    assert [(r["question_id"], r["answer"]) for r in turns if r["question_id"]] == (
+        driver.answers)
+
+
+def test_up_with_the_page_runs_it_in_place_of_the_dialogue_and_restarts_it(tmp_path):
+    """`taskpref up --ui`: no dialogue or capture process, the page's process instead; killed,
+    it is started again, and the page goes on with the session; Ctrl-C stops everything."""
+    port = free_port()
+    up = Proc("up", ["up", "--ui", "--ui-port", str(port), "--endpoint",
+                     f"tcp/127.0.0.1:{free_port()}", "--robot", "up-page", "--session",
+                     "up-page", "--demos", "1", "--no-record", "--dashboard", "none",
+                     "--snapshot-dir", str(tmp_path / "snapshots")], tmp_path / "up.log")
+    try:
+        with browser() as chromium:
+            driver = PageDriver(chromium.new_page(viewport={"width": 1024, "height": 768}))
+            driver.open(f"http://127.0.0.1:{port}/")
+            driver.start()
+            driver.act_and_answer("bread", first_answer)
+            started = re.findall(r"started (\w+) \(pid (\d+)\)", up.output())
+            assert [name for name, _ in started] == ["router", "learner", "ui"], up.tail()
+            os.kill(int(started[-1][1]), signal.SIGKILL)
+            driver.wait_for("document.body.dataset.connected === 'false'")
+            driver.wait_for("document.body.dataset.connected === 'true'")
+            assert driver.wait_phase("demonstrating")["step"] == 1
+            driver.act_and_answer("butter", first_answer)
+            driver.end()
+            driver.wait_phase("finished")
+        assert "ui exited with code -9; starting it again (1 of at most 5" in up.output()
+        up.signal(signal.SIGINT)
+        assert up.wait(30) == 0, up.tail()
+    finally:
+        up.stop()
+        for _, pid in re.findall(r"started (\w+) \(pid (\d+)\)", up.output()):
+            with contextlib.suppress(ProcessLookupError):  # only what this `up` started
+                os.kill(int(pid), signal.SIGKILL)
+
+
+def test_the_page_refuses_to_start_on_a_taken_port(tmp_path):
+    """A port the page cannot have is one line naming the option, and exit code 2."""
+    import socket
+
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        with System(f"tcp/127.0.0.1:{free_port()}", "ui-taken-port", tmp_path) as s:
+            s.start_router()
+            ui = s.start("ui", ["ui", *s.connect_args(), "--ui-port", str(port)])
+            assert ui.wait(60) == 2, ui.tail()
+    assert f"--ui-bind 127.0.0.1 --ui-port {port}: cannot serve the page there" in ui.output()
+
+
+def test_the_page_does_not_start_beside_another_dialogue(tmp_path):
+    """Two dialogues would both ask every question: the page's process refuses to be the
+    second, in one line, once the other's token has stayed past the router's lease."""
+    with System(f"tcp/127.0.0.1:{free_port()}", "ui-beside-dialogue", tmp_path) as s:
+        s.start_router()
+        s.start_dialogue(0)
+        ui = s.start("ui", ["ui", *s.connect_args(), "--ui-port", str(free_port()),
+                            "--no-speech"])
+        assert ui.wait(60) == 1, ui.tail()
+    assert "ui: not starting: another dialogue runs for this robot" in ui.output()
+
+
+def _hostile_commands(rng: np.random.Generator, n: int) -> list[str | bytes]:
+    """Messages the page's websocket must refuse, each with one reply: not JSON, cut off,
+    nested deep, over a command's size, fields of the wrong type or out of range, unknown
+    types and fields, binary frames."""
+    valid = ['{"type": "start", "demo": 0, "step": 0}',
+             '{"type": "action", "demo": 0, "step": 0, "action": "bread"}',
+             '{"type": "answer", "question_id": "q1", "answer": "yes"}']
+    wrong = ['{"type": "start", "demo": "0", "step": 0}',
+             '{"type": "start", "demo": -1, "step": 0}',
+             '{"type": "end", "demo": 0, "step": 4294967296}',
+             '{"type": "action", "demo": 0, "step": 0, "action": 5}',
+             '{"type": "action", "demo": 0, "step": 0, "action": ""}',
+             '{"type": "answer", "question_id": "q1", "answer": null}',
+             '{"type": "launch"}', '{"kind": "start"}', '{"type": "explain", "now": true}',
+             "[]", "null", "1e400", '"start"']
+    out: list[str | bytes] = []
+    for i in range(n):
+        kind = i % 6
+        if kind == 0:
+            out.append(bytes(rng.integers(0, 256, int(rng.integers(1, 200)), dtype=np.uint8)
+                             ).decode("latin-1"))
+        elif kind == 1:
+            v = valid[i % len(valid)]
+            out.append(v[: int(rng.integers(1, len(v)))])
+        elif kind == 2:
+            out.append("[" * int(rng.integers(100, 4000)))
+        elif kind == 3:
+            out.append('{"type": "explain", "pad": "' + "x" * int(rng.integers(4100, 60000))
+                       + '"}')
+        elif kind == 4:
+            out.append(wrong[i % len(wrong)])
+        else:
+            out.append(bytes(rng.integers(0, 256, 64, dtype=np.uint8)))
+    return out
+
+
+async def _flood(url: str, messages: list[str | bytes], timeout_s: float) -> dict[str, int]:
+    """Send every message on one websocket; count the replies by type until each message
+    has had its refusal (or timeout_s has passed)."""
+    import aiohttp
+
+    counts = {"refused": 0, "state": 0, "closed": 0}
+    async with aiohttp.ClientSession() as http, http.ws_connect(url) as ws:
+        for m in messages:
+            await (ws.send_bytes(m) if isinstance(m, bytes) else ws.send_str(m))
+        async with asyncio.timeout(timeout_s):
+            while counts["refused"] < len(messages):
+                reply = await ws.receive()
+                if reply.type != aiohttp.WSMsgType.TEXT:
+                    counts["closed"] = ws.close_code or -1
+                    break
+                counts[json.loads(reply.data)["type"]] += 1
+    return counts
+
+
+def _refusal_lines(ui: Proc, timeout_s: float = 30.0) -> list[str]:
+    """The ui's log lines about refused messages, once the flood's summary line is there
+    (written when its second is over)."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        lines = [line for line in ui.output().splitlines()
+                 if "ui: refused" in line or "more refused in 1 s" in line]
+        if any("more refused in 1 s" in line for line in lines):
+            return lines
+        if time.monotonic() > deadline:
+            raise AssertionError(f"no summary of the refusals in the ui's log:\n{ui.tail()}")
+        time.sleep(0.1)  # a log file has no change notification; poll it
+
+
+def test_hostile_messages_on_the_pages_websocket_are_refused_and_change_nothing(tmp_path):
+    """2000 hostile messages on the page's websocket: each refused with one reply, nothing
+    published, the ui goes on, a frame over 64 KiB closes only its own connection, and a
+    person's page works as before."""
+    port = free_port()
+    with System(f"tcp/127.0.0.1:{free_port()}", "ui-hostile", tmp_path) as s:
+        s.start_router()
+        s.start_learner(tmp_path / "snapshots", 0)
+        published = [s.collect("fuzz", channel) for channel in ("demo", "action", "answer")]
+        ui = s.start("ui", ["ui", *s.connect_args(), "--session", "fuzz", "--demos", "1",
+                            "--no-speech", "--ui-port", str(port)])
+        s.wait_alive("ui", ui)
+        url = f"http://127.0.0.1:{port}/ws"
+        messages = _hostile_commands(np.random.default_rng(7), 2000)
+        counts = asyncio.run(_flood(url, messages, 120.0))
+        assert counts["refused"] == len(messages), counts
+        oversized = asyncio.run(_flood(url, ["x" * 70_000, "{}"], 30.0))
+        # Closed by the server: 1009 (message too big), or 1006 when the connection went
+        # before the client read the close frame.
+        assert oversized["closed"] in (1009, 1006) and oversized["refused"] == 0, oversized
+        assert ui.running, ui.tail()
+        assert all(c.messages == [] for c in published)
+        refused_lines = _refusal_lines(ui)
+        assert len(refused_lines) < 200  # a flood is a line a second, not a line a message
+
+        with browser() as chromium:
+            driver = PageDriver(chromium.new_page(viewport={"width": 1024, "height": 768}))
+            driver.open(f"http://127.0.0.1:{port}/")
+            driver.start()
+            driver.act_and_answer("bread", first_answer)
+        published[1].wait_until(lambda ms: len(ms) == 1, 20.0, "the action pressed")
+        assert [m.action for m in published[1].messages] == ["bread"]
+
+
+def test_up_with_the_page_refuses_a_taken_page_port(tmp_path):
+    """Checked before anything starts: one line naming the option, exit code 2."""
+    import socket
+
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        for extra, words in ((["--ui-port", str(port)], f"--ui-port {port}: the port is taken"),):
+            up = Proc("up", ["up", "--ui", "--endpoint", f"tcp/127.0.0.1:{free_port()}",
+                             "--snapshot-dir", str(tmp_path / "snapshots"), *extra],
+                      tmp_path / "up.log")
+            assert up.wait(60) == 2, up.tail()
+            up.stop()
+            lines = up.output().splitlines()
+            assert len(lines) == 1 and lines[0].startswith("taskpref up: error: "), lines
+            assert words in lines[0] and "started" not in up.output(), lines
