@@ -17,10 +17,10 @@ import logging
 import threading
 import time
 from dataclasses import dataclass
-from pathlib import Path
 
 from taskpref.schemas.files import default_task_path, load_task
 from taskpref.schemas.keys import alive_key, check_name, rpc_key
+from taskpref.schemas.shipped import task_file
 from taskpref.services.bootstrap import configure_logging
 from taskpref.services.capture.main import wait_for_peers
 from taskpref.services.capture.service import CaptureConfig, CaptureService
