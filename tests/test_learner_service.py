@@ -45,6 +45,7 @@ from taskpref.services.learner.core import (
     DeterministicTeacher,
     ExactEngine,
     Learner,
+    LearnerOptions,
     Task,
     answer_options,
     word_question,
@@ -250,7 +251,8 @@ def test_a_session_over_the_bus_equals_run_session(strategy, user, alternate):
     seed, session = 11, "equal-1"
     learner_rng, _ = session_generators(seed, session)
     reference = Learner(TASK, ExactEngine(TASK.memberships), strategy=strategy, tau=-0.28,
-                        alternate_families=alternate, rng=learner_rng)
+                        alternate_families=alternate, options=LearnerOptions.watching(),
+                        rng=learner_rng)
     run_session(TASK, truth, demos, reference, DeterministicTeacher(truth, TASK.memberships))
 
     rig = Rig(strategy=strategy, tau=-0.28, alternate_families=alternate, seed=seed)
