@@ -278,17 +278,7 @@ class Learner:
         pool = self._sensible(question_pool(self.task, previous, action))
         if self.strategy is Strategy.PASSIVE or not pool:
             return Turn(question=None)
-        if self.strategy is Strategy.RANDOM:
-            return self._ask_at_random(pool)
-        scores = score_pool(self.model, pool, self.engine, self.criterion)
-        if self.options.context_penalty:
-            back = np.array([q.kind in (Kind.PFQ, Kind.PDQ) for q in pool])
-            scores = replace(scores, scores=scores.scores + self.options.context_penalty * back)
-        best = scores.best(self._allowed(pool))
-        best_score = float(scores.scores[best])
-        if self.strategy is Strategy.THRESHOLD and best_score > self.tau:
-            return Turn(None, None, best_score, scores, line=no_question_line(self.rng))
-        return self._ask(pool[best], scores.evaluations[best], best_score, best_score, scores)
+        return self._choose(pool)
 
     def follow_up(self) -> Turn:
         """Another question about the step just seen, after its first was answered.
@@ -304,6 +294,11 @@ class Learner:
         pool = self._sensible(question_pool(self.task, previous, st.done[-1]))
         if not pool:
             return Turn(question=None)
+        return self._choose(pool)
+
+    def _choose(self, pool: list[Question]) -> Turn:
+        """The turn on a step's pool (not empty): R at random, A the best score, T the best
+        only below tau; questions looking back a step carry the context penalty."""
         if self.strategy is Strategy.RANDOM:
             return self._ask_at_random(pool)
         scores = score_pool(self.model, pool, self.engine, self.criterion)
