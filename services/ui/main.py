@@ -22,6 +22,7 @@ from taskpref.schemas.files import default_task_path, load_task
 from taskpref.schemas.keys import alive_key, check_name, rpc_key
 from taskpref.schemas.shipped import task_file
 from taskpref.services.bootstrap import configure_logging
+from taskpref.services.bus import GONE
 from taskpref.services.capture.main import wait_for_peers
 from taskpref.services.capture.service import CaptureConfig, CaptureService
 from taskpref.services.dialogue.service import DialogueConfig, DialogueService
@@ -133,8 +134,9 @@ def join(bus, teaching: Teaching, inbox: Inbox, stop: threading.Event,
     if not_up or stop.is_set():
         return not_up
     # Declared after the wait, as the capture does (zenoh 1.10.2: see capture/main.py).
-    bus.watch_liveliness(teaching.learner_alive_key,
-                         lambda key, alive: inbox.put(key, b"") if alive else None,
+    # And the learners' member tokens: one going may move the session to another learner.
+    bus.watch_liveliness(f"{teaching.learner_alive_key}/**",
+                         lambda key, alive: inbox.put(key, b"" if alive else GONE),
                          history=False)
     return None
 
