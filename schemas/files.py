@@ -33,7 +33,7 @@ Task file
     [priors.transitions.bread]       # alpha of row T[bread], by action id
     butter = 2.0
 
-    [memberships]                    # optional; defaults are SPEC section 3
+    [memberships]                    # optional; defaults are method §3
     adverbs = ["never", "sometimes", "always"]   # the set F, in the order offered
     [memberships.present]            # H(p) of the disambiguation questions
     center = 0.15                    # in [0, 1]
@@ -54,9 +54,9 @@ Task file
     #                          in [0, 1], m in [0, 1]): linear interpolation.
 
 `adverbs` defaults to ["never", "sometimes", "always"]. "never", "sometimes" and "always" take
-the SPEC shapes above when `[memberships.frequency.<adverb>]` is absent; any other adverb needs
-its table. A "remainder" adverb is 1 minus all non-remainder adverbs. Without `[memberships]`
-the memberships are exactly `Memberships.default()`.
+the default shapes above (method §3) when `[memberships.frequency.<adverb>]` is absent; any
+other adverb needs its table. A "remainder" adverb is 1 minus all non-remainder adverbs.
+Without `[memberships]` the memberships are exactly `Memberships.default()`.
 
 Virtual-user file
 -----------------

@@ -136,7 +136,7 @@ class QuestionAsked(Message, tag="question_asked"):
     """The learner's question after an action.
 
     question_id: unique within the session; an answer names it.
-    kind: PFQ | FFQ | PDQ | FDQ | SFQ | SDQ. pre/post/adverb/choices as in the SPEC.
+    kind: PFQ | FFQ | PDQ | FDQ | SFQ | SDQ. pre/post/adverb/choices: method §2.
     expected: the answer the learner finds most likely (for "I knew it!" lines).
     score: the question's score under `criterion`; tau: learner T's threshold (None otherwise).
     pool: every pool question's score (empty when the learner did not score the pool).

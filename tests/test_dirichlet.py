@@ -45,7 +45,7 @@ def test_mean_risk_is_the_expected_kl_from_the_mean():
 
 
 def test_entropy_of_the_uniform_nine_action_row():
-    # SPEC 5: H(Dir(1, ..., 1)) for K = 9 is -10.605 nats.
+    # method §5: H(Dir(1, ..., 1)) for K = 9 is -10.605 nats.
     assert round(float(dirichlet.entropy(np.ones(9))), 3) == -10.605
 
 
@@ -208,7 +208,7 @@ def test_log_samples_are_finite_and_consistent_for_tiny_alpha(alpha):
 
 
 def test_numpy_would_have_given_zeros_here():
-    # The reason for log-space sampling (SPEC 4): make sure the case above is a real one.
+    # The reason for log-space sampling (method §4): make sure the case above is a real one.
     raw = np.random.default_rng(0).dirichlet([0.01, 0.01, 0.01], size=20_000)
     assert np.any(raw == 0.0)
     log_theta = dirichlet.sample_log(np.array([0.01, 0.01, 0.01]), 20_000,

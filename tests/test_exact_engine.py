@@ -1,4 +1,4 @@
-"""The exact (quadrature) posterior engine: SPEC 4's identity, agreement with Monte-Carlo at
+"""The exact (quadrature) posterior engine: method §4's identity, agreement with Monte-Carlo at
 N = 10^7, information, determinism, hard priors, custom memberships and the grid itself."""
 
 import numpy as np
@@ -44,7 +44,7 @@ def _all_queries(k, adverbs=DEFAULT_ADVERBS):
     return freq + choice
 
 
-# -- SPEC 4's exact check: weights theta_k give alpha + e_k ---------------------------------
+# -- method §4's exact check: weights theta_k give alpha + e_k ---------------------------------
 
 # "yes" to "identity" weighs theta_k; "first" weighs theta_first, "second" theta_second.
 IDENTITY = Memberships(
@@ -367,7 +367,7 @@ def test_piecewise_linear_adverbs_are_normalised_and_match_monte_carlo():
                                            err_msg=str(q))
     # The p(yes) of a piecewise-linear adverb is a plain 1-D integral: check one directly.
     # Kinks inside a Gauss-Legendre panel cost ~1e-5 here, ten times below the MC noise at
-    # N = 10^7 (the bar SPEC 4 sets).
+    # N = 10^7 (the bar method §4 sets).
     x = np.linspace(0.0, 1.0, 200_001)
     a, b = alpha[2], alpha.sum() - alpha[2]
     dens = np.exp((a - 1) * np.log(x[1:-1]) + (b - 1) * np.log1p(-x[1:-1]) - special.betaln(a, b))

@@ -1,4 +1,4 @@
-"""The simulation experiment (SPEC 7): ground truth, sessions, tau calibration, reproducibility."""
+"""The simulation experiment (method §7): ground truth, sessions, tau, reproducibility."""
 
 import math
 from dataclasses import replace

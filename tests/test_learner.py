@@ -1,4 +1,4 @@
-"""Learners P, A, R and T (SPEC 6): when they ask, what answers do to the model, feedback."""
+"""Learners P, A, R and T (method §6): when they ask, what answers do to the model, feedback."""
 
 import math
 from dataclasses import replace
@@ -21,12 +21,12 @@ from taskpref.services.learner.core.wording import (
 )
 
 RECIPE = ("bread", "butter", "ham", "cheese", "serve")
-# SPEC 6, word for word (up to the final full stop).
-SPEC_NO_QUESTION = {
+# method §6, word for word (up to the final full stop).
+PAPER_NO_QUESTION = {
     "I don't have questions on this step, please continue",
     "This passage is clear, please continue",
 }
-SPEC_APOLOGY = "I'm sorry that my question was not clear"
+PAPER_APOLOGY = "I'm sorry that my question was not clear"
 
 
 @pytest.fixture(scope="module")
@@ -130,7 +130,7 @@ def test_threshold_with_minus_infinite_tau_never_asks(task, engine, recipe):
         assert turn.question is None and learner.pending is None
         if not task.is_end(action):
             assert turn.line in NO_QUESTION_LINES
-            assert turn.line.rstrip(".") in SPEC_NO_QUESTION
+            assert turn.line.rstrip(".") in PAPER_NO_QUESTION
             assert turn.best_score is not None and np.isfinite(turn.best_score)
             lines.add(turn.line)
     assert lines == set(NO_QUESTION_LINES), "both lines should be used"
@@ -225,7 +225,7 @@ def test_dont_know_changes_nothing(task, engine, recipe):
     before = learner.model.copy()
     reply = learner.answer(q, DONT_KNOW)
     assert reply.line == APOLOGY_LINE
-    assert reply.line.rstrip(".") == SPEC_APOLOGY
+    assert reply.line.rstrip(".") == PAPER_APOLOGY
     assert reply.updated is False and reply.expected is None and reply.answer == DONT_KNOW
     np.testing.assert_array_equal(learner.model.start, before.start)
     np.testing.assert_array_equal(learner.model.transitions, before.transitions)

@@ -1,4 +1,4 @@
-"""The in-context query pool (SPEC 2) and the wording of questions and answers."""
+"""The in-context query pool (method §2) and the wording of questions and answers."""
 
 from collections import Counter
 

@@ -1,4 +1,4 @@
-"""Simulated teachers (SPEC 7) and virtual users (stochastic recipe generators)."""
+"""Simulated teachers (method §7) and virtual users (stochastic recipe generators)."""
 
 import itertools
 from collections import Counter
@@ -32,7 +32,7 @@ def users(task):
     return load_users(default_user_paths(), task)
 
 
-# -- the SPEC 3 memberships, written out independently of the code ------------------------
+# -- the method §3 memberships, written out independently of the code ------------------------
 
 
 def sigma(z):
@@ -47,7 +47,7 @@ def m_frequency(adverb, p):
 
 
 def m_choice(p1, p2):
-    """(either, first, second, neither) of SPEC 3."""
+    """(either, first, second, neither) of method §3."""
     h1, h2 = sigma((p1 - 0.15) / 0.02), sigma((p2 - 0.15) / 0.02)
     return np.array([h1 * h2, h1 * (1 - h2), (1 - h1) * h2, (1 - h1) * (1 - h2)])
 

@@ -258,7 +258,7 @@ def bench_model(k: int, seed: int) -> tuple[Task, TaskModel]:
 
 
 def expected_pool(k: int, n_adverbs: int) -> dict[Kind, int]:
-    """Question counts per kind at a step s > 1 away from the end action (SPEC 2)."""
+    """Question counts per kind at a step s > 1 away from the end action (method §2)."""
     return {
         Kind.PFQ: n_adverbs,
         Kind.FFQ: (k - 1) * n_adverbs,

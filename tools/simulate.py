@@ -66,7 +66,7 @@ ANSWER_MODELS = ("factors", "project")
 BREAKFAST = ("sandwich", "coffee", "tea", "cereals", "milk")
 BLAS_ENV = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
 
-# SPEC 7, read off the paper's Figure 3 and text.
+# method §7, read off the paper's Figure 3 and text.
 PAPER = {
     "kl_after_first": [6.0, 7.0],
     "kl": {

@@ -54,7 +54,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--dont-know-rate", type=float, default=0.0,
                    help="noisy teacher's \"I don't know\" rate")
     g.add_argument("--truth-demos", type=int, default=200,
-                   help="demonstrations behind the ground truth (SPEC 7: 200)")
+                   help="demonstrations behind the ground truth (method §7: 200)")
     add_speech_arguments(parser)
 
 

@@ -101,7 +101,7 @@ class DialogueConfig:
     answerer: "virtual" (a teacher on the ground truth of `user`, drawn from `seed`) or
               "terminal" (a person types the answers).
     teacher:  the virtual teacher: kind "expert" or "noisy", slip and don't-know rates.
-    truth_demonstrations: demonstrations of `user` behind the ground truth (SPEC 7: 200).
+    truth_demonstrations: demonstrations of `user` behind the ground truth (method §7: 200).
     speech: the robot's voice (`speech.SpeechConfig`: espeak-ng, text or none).
     seed: also seeds the choice among the feedback lines.
     session: answer this session only (the page of `taskpref ui` teaches one); None: every

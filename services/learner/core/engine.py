@@ -2,8 +2,8 @@
 
 A question touches one Dirichlet row (pi or T[a_pre]). On that row it is either a
 frequency query about one component or a choice query about two. For each answer r an
-engine gives p(r|q) and the projected posterior alpha'_r (SPEC section 4), and for the
-question the mutual information I(theta; r) (SPEC section 5).
+engine gives p(r|q) and the projected posterior alpha'_r (method §4), and for the
+question the mutual information I(theta; r) (method §5).
 """
 
 from __future__ import annotations
@@ -115,7 +115,7 @@ def entropy_of_probabilities(p: np.ndarray) -> np.ndarray:
 def targets_frequency(
     alpha: np.ndarray, component: np.ndarray, z: np.ndarray, e_log: np.ndarray, e_log1m: np.ndarray
 ) -> np.ndarray:
-    """E_post[log theta_k] for frequency queries from the 1-D moments (SPEC 4).
+    """E_post[log theta_k] for frequency queries from the 1-D moments (method §4).
 
     alpha: (K,); component: (Q,); z, e_log, e_log1m: (Q, R) moments E[w], E[w log x],
     E[w log(1 - x)] with x = theta_component. Returns (Q, R, K).
@@ -138,7 +138,7 @@ def targets_choice(
     e_log_v: np.ndarray,
     e_log_1mv: np.ndarray,
 ) -> np.ndarray:
-    """E_post[log theta_k] for choice queries from the 2-D moments (SPEC 4).
+    """E_post[log theta_k] for choice queries from the 2-D moments (method §4).
 
     theta_first = u, theta_second = (1 - u) v, the rest scaled by (1 - u)(1 - v).
     alpha: (K,); first, second: (Q,); moments: (Q, R). Returns (Q, R, K).

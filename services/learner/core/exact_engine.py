@@ -2,7 +2,7 @@
 
 A frequency query weighs theta_j only, and theta_j ~ Beta(alpha_j, alpha_0 - alpha_j);
 a choice query weighs (theta_i, theta_j) = (u, (1 - u) v) with u and v independent Betas
-(SPEC 4). Both integrals run on one fixed grid (quadrature.py), so the memberships are
+(method §4). Both integrals run on one fixed grid (quadrature.py), so the memberships are
 tabulated once per engine: M_f(x_k) for frequency queries and M_r(u_k, (1 - u_k) v_l) for
 choice queries. A row then costs its Beta weights plus, for choice queries, one matrix
 product per distinct first choice: E[w g(u) h(v)] = (m_u g)^T G_r (m_v h).
@@ -51,7 +51,7 @@ class ExactEngine:
     """Quadrature posteriors for one task's memberships.
 
     memberships: the task's membership functions (any vectorised callables).
-    grid:        the quadrature grid; the default reaches ~1e-8 on the SPEC battery.
+    grid:        the quadrature grid; the default reaches ~1e-8 on the accuracy tests' battery.
     """
 
     name = "exact"

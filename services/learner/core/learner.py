@@ -1,4 +1,4 @@
-"""Learners P, A, R and T (SPEC 6): watch each action, maybe ask, fold the answer in.
+"""Learners P, A, R and T (method §6): watch each action, maybe ask, fold the answer in.
 
     learner = Learner(task, ExactEngine(task.memberships), strategy="T", tau=-0.29,
                       rng=np.random.default_rng(0))

@@ -162,7 +162,7 @@ class Memberships:
         never: tuple[float, float] = (0.07, 0.015),
         always: tuple[float, float] = (0.85, 0.025),
     ) -> Memberships:
-        """Figure 2 of the paper, as read off in SPEC section 3."""
+        """Figure 2 of the paper, as read off in method §3."""
         m_never = Falling(*never)
         m_always = Rising(*always)
         present = Rising(present_center, present_width)

@@ -34,7 +34,7 @@ class TaskModel:
     def k(self) -> int:
         return self.start.size
 
-    # -- learning from demonstration (SPEC 1) ------------------------------------------
+    # -- learning from demonstration (method §1) ------------------------------------------
 
     def observe(self, previous: int | None, current: int) -> None:
         """Count one observed action: a start if `previous` is None, else a transition."""

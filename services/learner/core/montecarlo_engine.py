@@ -1,7 +1,7 @@
 """The paper's Monte-Carlo posterior engine (Algorithm 2), with samples shared per row.
 
 Draw N samples of the row's Dirichlet, weigh each by the membership of the answer, and
-match the weighted mean of log theta (SPEC 4); p(r|q) is the mean weight (eq. 4). One
+match the weighted mean of log theta (method §4); p(r|q) is the mean weight (eq. 4). One
 draw serves every question and answer on the row, which is what makes selection fast;
 with `fresh_samples=True` every question and answer draws its own N samples, exactly as
 the paper's Algorithm 3 reads (the benchmark's baseline).

@@ -1,4 +1,4 @@
-"""The in-context query pool (SPEC 2, Tables 1 and 2 of the paper).
+"""The in-context query pool (method §2, Tables 1 and 2 of the paper).
 
 At step s with current action a_s and previous action a_{s-1} (None at s = 1):
 

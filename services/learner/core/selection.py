@@ -1,4 +1,4 @@
-"""Scoring the pool and choosing the question (SPEC 5, Algorithm 3).
+"""Scoring the pool and choosing the question (method §5, Algorithm 3).
 
 Both criteria are "lower is better" scores, so the threshold learner compares one tau:
 - "entropy": Delta H_q = sum_r p(r|q) H(Dir(alpha'_r)) - H(Dir(alpha))   (the paper, eq. 3)

@@ -1,4 +1,4 @@
-"""Simulated teachers that answer from a ground-truth model (SPEC 7)."""
+"""Simulated teachers that answer from a ground-truth model (method §7)."""
 
 from __future__ import annotations
 

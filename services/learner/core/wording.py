@@ -1,4 +1,4 @@
-"""Plain-English wording of questions, answers and the robot's feedback (SPEC 2 and 6)."""
+"""Plain-English wording of questions, answers and the robot's feedback (method §2 and §6)."""
 
 from __future__ import annotations
 
