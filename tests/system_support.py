@@ -10,6 +10,7 @@ after a grace period, whatever the test did. Readiness is always a liveliness to
 from __future__ import annotations
 
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -45,6 +46,12 @@ ROOT = Path(__file__).resolve().parent.parent
 TASK_PATH = default_task_path()
 USER_PATH = ROOT / "deploy" / "users" / "deli.toml"
 STARTUP_S = 20.0
+
+
+def robot_name(request, prefix: str = "", suffix: str = "") -> str:
+    """A robot name of the test's own (a key chunk: at most 60 safe characters), so tests
+    running at the same time never share keys."""
+    return re.sub(r"[^A-Za-z0-9_.\-]", "-", f"{prefix}{request.node.name}{suffix}")[:60]
 
 
 def free_port() -> int:

@@ -25,7 +25,6 @@ import collections
 import json
 import os
 import random
-import re
 import signal
 import time
 from collections import Counter
@@ -40,6 +39,7 @@ from system_support import (
     assert_same_model,
     in_process_session,
     mcap_messages,
+    robot_name,
     typed_actions,
 )
 from taskpref.schemas.keys import decoder_for, parse_channel_key
@@ -63,7 +63,7 @@ def netns():
 
 
 def _robot(request, suffix: str = "") -> str:
-    return re.sub(r"[^A-Za-z0-9_.\-]", "-", f"faults-{request.node.name}{suffix}")[:60]
+    return robot_name(request, prefix="faults-", suffix=suffix)
 
 
 # -- the rig: the deployment, its current processes, its recordings ---------------------------

@@ -12,16 +12,13 @@
 from __future__ import annotations
 
 import json
-import re
 import signal
 import threading
 
-import pytest
 from system_support import (
     Proc,
     System,
     assert_same_model,
-    free_port,
     in_process_session,
 )
 from taskpref.schemas.keys import decoder_for, rpc_key
@@ -32,21 +29,6 @@ SEED = 2
 DEMOS = 3
 SESSION_TIMEOUT_S = 120.0
 KILL_AT_ACTION = 5
-
-
-@pytest.fixture(scope="module")
-def router_endpoint(tmp_path_factory):
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    with System(endpoint, "router", tmp_path_factory.mktemp("router")) as system:
-        system.start_router()
-        yield endpoint
-
-
-@pytest.fixture
-def system(router_endpoint, tmp_path, request):
-    robot = re.sub(r"[^A-Za-z0-9_.\-]", "-", request.node.name)[:60]
-    with System(router_endpoint, robot, tmp_path) as s:
-        yield s
 
 
 def names_for(owners: dict[str, int], among: set[str], prefix: str) -> list[str]:

@@ -26,7 +26,14 @@ import pytest
 import zenoh
 from cryptography import x509
 from cryptography.x509.oid import NameOID
-from system_support import STARTUP_S, System, free_port, mcap_messages, start_recorder
+from system_support import (
+    STARTUP_S,
+    System,
+    free_port,
+    mcap_messages,
+    robot_name,
+    start_recorder,
+)
 from taskpref.schemas.keys import CHANNELS, RPCS, channel_key, rpc_key
 from taskpref.schemas.messages import ActionObserved, AnswerGiven, DemoStarted, encode
 from taskpref.services.runtime import ZenohOptions, build_config
@@ -39,7 +46,7 @@ TRIES = 3  # each refused attempt is a new process: refused every time
 
 
 def _robot(request) -> str:
-    return re.sub(r"[^A-Za-z0-9_.\-]", "-", f"secure-{request.node.name}")[:60]
+    return robot_name(request, prefix="secure-")
 
 
 # -- the directory -----------------------------------------------------------------------

@@ -21,7 +21,6 @@
 from __future__ import annotations
 
 import json
-import re
 import time
 from collections import Counter
 from pathlib import Path
@@ -29,7 +28,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
-from system_support import TASK_PATH, System, free_port
+from system_support import TASK_PATH, System, free_port, robot_name
 from taskpref.schemas.files import DEPLOY_DIR, load_task, load_user
 from taskpref.schemas.keys import decoder_for, rpc_key
 from taskpref.schemas.messages import (
@@ -68,7 +67,7 @@ def _study_text() -> str:
 
 
 def _robot(request) -> str:
-    return re.sub(r"[^A-Za-z0-9_.\-]", "-", request.node.name)[:60]
+    return robot_name(request)
 
 
 def _decoded(messages, channel: str):

@@ -65,23 +65,6 @@ KILL_AT_ACTION = 6  # the learner is killed once it has published its model for 
 SESSION_TIMEOUT_S = 60.0
 
 
-@pytest.fixture(scope="module")
-def router_endpoint(tmp_path_factory):
-    """One router for the module, on a free loopback port."""
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    with System(endpoint, "router", tmp_path_factory.mktemp("router")) as system:
-        system.start_router()
-        yield endpoint
-
-
-@pytest.fixture
-def system(router_endpoint, tmp_path, request):
-    """Services of the test's own robot on the module's router, all stopped at the end."""
-    robot = re.sub(r"[^A-Za-z0-9_.\-]", "-", request.node.name)[:60]
-    with System(router_endpoint, robot, tmp_path) as s:
-        yield s
-
-
 def _finished(s: System, capture: Proc, timeout_s: float = SESSION_TIMEOUT_S) -> None:
     code = capture.wait(timeout_s)
     assert code == 0, f"capture exited with {code}\n{s.logs()}"

@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 from mcap.reader import make_reader
-from system_support import TASK_PATH, Proc, System, free_port
+from system_support import TASK_PATH, Proc, System, free_port, robot_name
 from taskpref.schemas.keys import decoder_for, parse_channel_key, rpc_key
 from taskpref.schemas.messages import (
     ActionObserved,
@@ -59,7 +59,7 @@ def _recorded(path: Path) -> list[tuple[str, object]]:
 
 
 def test_two_demonstrations_taught_on_the_page_are_in_the_recording(tmp_path, request):
-    robot = re.sub(r"[^A-Za-z0-9_.\-]", "-", request.node.name)[:60]
+    robot = robot_name(request)
     recording = tmp_path / "page.mcap"
     port = free_port()
     with System(f"tcp/127.0.0.1:{free_port()}", robot, tmp_path) as s:
@@ -348,7 +348,7 @@ def test_a_study_condition_taught_on_the_page_over_mutual_tls(tmp_path, request)
     with the study's SessionMeta, and the routers refused nothing."""
     from taskpref.tools.recording import open_recording
 
-    robot = re.sub(r"[^A-Za-z0-9_.\-]", "-", request.node.name)[:60]
+    robot = robot_name(request)
     study = tmp_path / "page.toml"
     study.write_text(f'name = "page"\ntask = "{TASK_PATH}"\ndemos = 1\n\n[[conditions]]\n'
                      'id = "active"\nstrategy = "A"\n\n[[participants]]\nid = "p1"\n')

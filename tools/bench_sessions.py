@@ -61,6 +61,7 @@ from taskpref.services.capture.service import demonstrations
 from taskpref.services.learner.ring import member_key, owner
 from taskpref.services.versions import software_versions
 from taskpref.tools.output import write_atomically, write_json
+from taskpref.tools.progress import TerminalBar
 from taskpref.tools.supervisor import Supervisor, children_output_to, free_endpoint
 from taskpref.tools.up import learner_instances
 
@@ -471,33 +472,28 @@ def run_bench(config: SessionsConfig, out: Path, quiet: bool = False) -> list[di
 
 
 class _Progress:
-    """A rich bar over the runs' seconds, with the current run's turns and latency."""
+    """The runs' progress: a bar (tools/progress.py) with the current run's turns and latency
+    on a terminal, a line per finished run otherwise."""
 
     def __init__(self, plan, config: SessionsConfig, quiet: bool):
+        from rich.progress import TextColumn
+
         self.config = config
         self.quiet = quiet
         self.total = len(plan)
         self.k = 0
-        self.bar = None
         self._last = 0.0
-        if quiet:
-            return
-        from rich.console import Console
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
-
-        self.console = Console(stderr=True)
-        self.bar = Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
-                            TextColumn("{task.fields[now]}"), console=self.console)
-        self.task = self.bar.add_task("bench-sessions", total=self.total, now="")
+        self._terminal = TerminalBar("bench-sessions", self.total, quiet, remaining=False,
+                                     transient=False, fields={"now": ""},
+                                     extra_columns=(TextColumn("{task.fields[now]}"),))
+        self.bar, self.task = self._terminal.bar, self._terminal.task
 
     def __enter__(self) -> _Progress:
-        if self.bar is not None:
-            self.bar.start()
+        self._terminal.__enter__()
         return self
 
     def __exit__(self, *exc) -> None:
-        if self.bar is not None:
-            self.bar.stop()
+        self._terminal.__exit__(*exc)
 
     def begin(self, learners: int, mode: str, n: int) -> None:
         self.k += 1
@@ -521,7 +517,9 @@ class _Progress:
                 f" {_ms(s['median'])}, p99 {_ms(s['p99'])}, load {run['load_after']}")
         if self.bar is not None:
             self.bar.advance(self.task)
-            self.console.print(line)
+            self.bar.console.print(line)
+        elif not self.quiet:
+            print(line, file=sys.stderr, flush=True)
 
 
 def _mode_name(mode: str) -> str:
