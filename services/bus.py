@@ -14,7 +14,7 @@ import json
 import logging
 import threading
 from collections import defaultdict
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from typing import Protocol
 
 from taskpref.schemas.messages import MAX_SEQ, ErrorCode, ErrorReported, Message, encode, now_ns
@@ -53,6 +53,11 @@ class Bus(Protocol):
 
     def alive(self, key: str) -> None:
         """Hold a liveliness token on `key` until the bus closes."""
+        ...
+
+    def forget(self, keys: Iterable[str]) -> None:
+        """Close the publishers of these keys (their caches and heartbeats): nothing more
+        goes out on them from this process (a finished session's keys)."""
         ...
 
     def close(self) -> None: ...
@@ -147,6 +152,9 @@ class MemoryBus:
     def alive(self, key: str) -> None:
         with self._lock:
             self.tokens.add(key)
+
+    def forget(self, keys: Iterable[str]) -> None:
+        pass  # no publishers, caches or heartbeats to release in memory
 
     def close(self) -> None:
         self.closed = True

@@ -772,9 +772,8 @@ class LearnerService:
         self._store.archive(s.name)
         del self._sessions[s.name]
         self._finishing.pop(s.name, None)
-        forget = getattr(self.bus, "forget", None)
-        if forget is not None:  # its publishers, caches and heartbeats go with it
-            forget([keys.channel_key(self.config.robot, s.name, c) for c in OUTPUT_CHANNELS])
+        # its publishers, caches and heartbeats go with it
+        self.bus.forget([keys.channel_key(self.config.robot, s.name, c) for c in OUTPUT_CHANNELS])
         where = "archived" if self._store.enabled else "forgotten (no snapshot directory)"
         log.info("learner: session %s %s: %s", s.name, where, why)
 
