@@ -59,10 +59,11 @@ from taskpref.schemas.messages import (
     encode,
 )
 from taskpref.services.boundary import Malformed, RefusalLog, decode
-from taskpref.services.bus import GONE, Bus, MessageWriter, query_json
+from taskpref.services.bus import Bus, MessageWriter, query_json
 from taskpref.services.learner.core.experiment import seed_streams
 from taskpref.services.learner.core.task import Task
 from taskpref.services.learner.core.virtual_users import VirtualUser
+from taskpref.services.learner_watch import LearnerWatch
 from taskpref.services.terminal import LineReader
 
 __all__ = [
@@ -83,8 +84,6 @@ log = logging.getLogger(__name__)
 SERVICE = "capture"
 LEARNER = "learner"  # the service whose turns the capture waits for
 SOURCES = ("virtual", "terminal", "web")  # web: the page of `taskpref ui`
-RECHECK_S = 10.0  # after learners came or went, how long to ask until one answers ...
-RECHECK_EVERY_S = 0.25  # ... and how often
 
 
 def demonstrations(task: Task, user: VirtualUser, seed: int, n: int) -> list[list[int]]:
@@ -382,8 +381,7 @@ class CaptureService:
         self._ending_since: float | None = None  # SessionEnded published, not yet confirmed
         self._polled_s = 0.0
         self._missing: list[tuple[str, bytes]] = []  # what the last poll found the learner lacks
-        self._recheck_until = 0.0  # after learners came or went: ask again until one answers
-        self._rechecked_s = 0.0
+        self._learners = LearnerWatch(config.robot)
         self.learner_alive_key = alive_key(config.robot, LEARNER)
         # What the learner may lack: everything sent since its last TurnEnded.
         self._in_flight: list[tuple[str, str, int, bytes]] = []  # key, channel, seq, payload
@@ -423,8 +421,9 @@ class CaptureService:
         self._advance()
 
     def on_message(self, key: str, payload: bytes) -> None:
-        if key == self.learner_alive_key or key.startswith(self.learner_alive_key + "/"):
-            self._learner_changed(key, payload)
+        if self._learners.is_token(key):
+            if self._learners.came(payload, self.clock()):
+                self._check_learner("is back")
             return
         try:
             _, session, channel = parse_channel_key(key)
@@ -447,10 +446,8 @@ class CaptureService:
     def tick(self, now_s: float) -> None:
         if not self.started or self.done:
             return
-        if now_s < self._recheck_until and now_s - self._rechecked_s >= RECHECK_EVERY_S:
-            self._rechecked_s = now_s
-            if self._check_learner(None):
-                self._recheck_until = 0.0
+        if self._learners.due(now_s) and self._check_learner(None):
+            self._learners.answered()
         if self._ending_since is not None:
             if now_s - self._polled_s >= 1.0:
                 self._polled_s = now_s
@@ -536,15 +533,6 @@ class CaptureService:
                 self._turn = None
         log.info("%s: session %s resumes at demonstration %d, action %d%s", SERVICE, c.session,
                  demo + 1, step + 1, " (waiting for the learner's turn)" if self._turn else "")
-
-    def _learner_changed(self, key: str, payload: bytes) -> None:
-        """A learner's token came (a restart: ask it now) or went: a learner gone may be this
-        session's, which another learner takes over in a moment (services/learner/shared.py),
-        so ask until a learner answers."""
-        if payload != GONE:
-            self._check_learner("is back")
-        else:
-            self._recheck_until = self.clock() + RECHECK_S
 
     def _check_learner(self, why: str | None) -> bool:
         """Ask the learner where the session stands: take a turn end it missed, give it again

@@ -58,7 +58,7 @@ from taskpref.schemas.messages import (
     encode,
 )
 from taskpref.services.boundary import Malformed, RefusalLog, decode
-from taskpref.services.bus import GONE, Bus, MessageWriter, query_json, query_json_all
+from taskpref.services.bus import Bus, MessageWriter, query_json, query_json_all
 from taskpref.services.learner.core.experiment import TeacherConfig
 from taskpref.services.learner.core.questions import (
     CHOICE_KINDS,
@@ -70,6 +70,7 @@ from taskpref.services.learner.core.questions import (
 from taskpref.services.learner.core.task import Task
 from taskpref.services.learner.core.virtual_users import VirtualUser
 from taskpref.services.learner.core.wording import APOLOGY_LINE, feedback_line
+from taskpref.services.learner_watch import LearnerWatch
 
 from .answerers import Answer, Answerer, Prompt
 from .speech import Speaker, SpeechConfig
@@ -89,8 +90,6 @@ LEARNER = "learner"  # the service whose questions it asks
 ANSWERERS = ("virtual", "terminal", "web")  # web: the page of `taskpref ui`
 MAX_TEXT = 200  # Utterance.text is at most 200 characters on the wire
 SEEN_QUESTIONS = 4096  # question ids remembered, so a repeated QuestionAsked is not re-answered
-RECHECK_S = 10.0  # after a learner went, how long to ask until the sessions' learners answer ...
-RECHECK_EVERY_S = 0.25  # ... and how often
 RECHECK_AGE_S = 1.0  # an answer this young may still be on its way: not given again yet
 
 
@@ -235,8 +234,7 @@ class DialogueService:
         self._seen: OrderedDict[tuple[str, str], None] = OrderedDict()  # asked, newest last
         self._history_before_ns: int | None = None  # the learner's clock when this started
         self._sessions_seen: set[str] = set()  # sessions with a question asked here
-        self._recheck_until = 0.0  # after a learner went: give answers again until then
-        self._rechecked_s = 0.0
+        self._learners = LearnerWatch(config.robot)
         self._lines = 0  # lines said, for their WAV files' names
         self.counts = {"questions": 0, "answers": 0, "feedback": 0, "expired": 0, "errors": 0,
                        "resent": 0}
@@ -261,11 +259,9 @@ class DialogueService:
             self._history_before_ns = min(clocks)
 
     def on_message(self, key: str, payload: bytes) -> None:
-        if key == self.learner_alive_key or key.startswith(self.learner_alive_key + "/"):
-            if payload != GONE:
+        if self._learners.is_token(key):
+            if self._learners.came(payload, time.monotonic()):
                 self._learner_back()
-            else:  # maybe a session's learner: another takes it over in a moment
-                self._recheck_until = time.monotonic() + RECHECK_S
             return
         try:
             _, session, channel = parse_channel_key(key)
@@ -293,10 +289,8 @@ class DialogueService:
         self._send_answers()
 
     def tick(self, now_s: float) -> None:
-        if now_s < self._recheck_until and now_s - self._rechecked_s >= RECHECK_EVERY_S:
-            self._rechecked_s = now_s
-            if self._learner_back(min_age_s=RECHECK_AGE_S):
-                self._recheck_until = 0.0
+        if self._learners.due(now_s) and self._learner_back(min_age_s=RECHECK_AGE_S):
+            self._learners.answered()
         self._send_answers()
 
     def refuse(self, key: str, reason: str, code: ErrorCode = ErrorCode.MALFORMED) -> None:
