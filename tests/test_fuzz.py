@@ -72,6 +72,8 @@ REPORTERS = {
     "capture": ("question",),
 }
 FLOOD_TIMEOUT_S = 600.0
+FLOOD_CHUNK = 5000  # payloads published before their reports are awaited
+CHUNK_TIMEOUT_S = 60.0
 
 
 class ErrorCount:
@@ -185,9 +187,20 @@ def test_hostile_input_on_every_key_kills_nothing_and_changes_nothing(tmp_path):
         expected.update({("learner", key): n for key, n in sent.items()
                          if f"/{AFTER}/" in key or f"/{KNOWN}/" in key})
 
+        # In chunks, each reported before the next goes out: a burst of 120 000 at once can
+        # outrun the router's queues on a busy host, and a payload dropped on the way is not
+        # the services' loss (the counts below would miss it all the same).
+        reporters: dict[str, list[str]] = {}
+        for svc, key in expected:
+            reporters.setdefault(key, []).append(svc)
+        so_far: Counter = Counter()
         started = time.monotonic()
-        for i in order:
-            s.bus.publish(*flood[i])
+        for chunk in np.array_split(order, max(1, len(order) // FLOOD_CHUNK)):
+            for i in chunk:
+                key = flood[i][0]
+                s.bus.publish(*flood[i])
+                so_far.update((svc, key) for svc in reporters.get(key, ()))
+            errors.wait_for(so_far, CHUNK_TIMEOUT_S, s)
         published_s = time.monotonic() - started
         got = errors.wait_for(expected, FLOOD_TIMEOUT_S, s)
         got = errors.quiet_for(2.0)
