@@ -16,6 +16,8 @@
     taskpref/<robot>/rpc/status           query: a service's status
     taskpref/<robot>/rpc/session          query: where a session is (its turn, what was taken)
     taskpref/<robot>/rpc/recorded         query: what a recorder holds of a session
+    taskpref/<robot>/rpc/replica          query: a learner's session state, told to the
+                                          other learners (services/learner/replicas.py)
     taskpref/<robot>/alive/<service>      liveliness tokens
 
 Robot and session names are single key chunks: letters, digits, "_", "-" and ".".
@@ -79,7 +81,7 @@ MESSAGES_BY_CHANNEL: dict[str, tuple[type[Message], ...]] = {
 CHANNELS = tuple(MESSAGES_BY_CHANNEL)
 # The session chunk of what belongs to no known session (errors about unparsable keys, ...).
 UNKNOWN_SESSION = "unknown"
-RPCS = ("model", "explain", "status", "session", "recorded")
+RPCS = ("model", "explain", "status", "session", "recorded", "replica")
 
 _NAME = re.compile(r"^[A-Za-z0-9_.\-]{1,100}$")
 

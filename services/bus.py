@@ -51,6 +51,11 @@ class Bus(Protocol):
         self, selector: str, payload: bytes | None = None, timeout_s: float = 2.0
     ) -> list[tuple[str, bytes]]: ...
 
+    def tell(self, selector: str, payload: bytes) -> None:
+        """A query whose replies nobody waits for: `payload` to every matching queryable,
+        returning at once (a learner's replica of a session to the other learners)."""
+        ...
+
     def alive(self, key: str) -> None:
         """Hold a liveliness token on `key` until the bus closes."""
         ...
@@ -148,6 +153,9 @@ class MemoryBus:
                        or key_matches(key, expr)]
         replies = [(expr, h(key, parameters, payload)) for expr, h in targets]
         return [(expr, reply) for expr, reply in replies if reply is not None]
+
+    def tell(self, selector: str, payload: bytes) -> None:
+        self.query(selector, payload)
 
     def alive(self, key: str) -> None:
         with self._lock:

@@ -34,10 +34,10 @@ from system_support import (
     robot_name,
     start_recorder,
 )
-from taskpref.schemas.keys import CHANNELS, RPCS, channel_key, rpc_key
+from taskpref.schemas.keys import CHANNELS, channel_key, rpc_key
 from taskpref.schemas.messages import ActionObserved, AnswerGiven, DemoStarted, encode
 from taskpref.services.runtime import ZenohOptions, build_config
-from taskpref.services.runtime.roles import ALL, ROLES, Role, access_control, role_names
+from taskpref.services.runtime.roles import ALL, ASKED, ROLES, Role, access_control, role_names
 from taskpref.services.runtime.zenoh_log import RefusalParser
 from taskpref.tools.secure import init
 
@@ -424,7 +424,7 @@ def test_the_readmes_role_table_is_the_role_table():
         else:
             assert subscribes.split(", ") == list(role.subscribes) or not role.subscribes, name
         assert set(re.findall(r"\w+", answers.replace("rpc/", ""))) == set(role.serves), name
-        if set(role.queries) == set(RPCS):
+        if set(role.queries) == set(ASKED):
             assert asks == "every rpc", (name, asks)
         else:
             assert set(re.findall(r"\w+", asks.replace("rpc/", ""))) == set(role.queries), name

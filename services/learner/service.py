@@ -50,6 +50,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import msgspec
 import numpy as np
 from taskpref.schemas import keys
 from taskpref.schemas.messages import (
@@ -81,11 +82,19 @@ from taskpref.services.learner.core import (
 from taskpref.services.versions import software_versions
 
 from .explain import explain_lines
+from .replicas import Replicas, parse_replica, replica_selector
 from .ring import DEFAULT_INSTANCE, Membership
 from .ring import owner as ring_owner
 from .session import LearnerSession, Out, Refused, question_key
 from .shared import Located, SharedSnapshots
-from .snapshot import PendingState, SessionSnapshot, question_of, task_fingerprint
+from .snapshot import (
+    PendingState,
+    SessionSnapshot,
+    SnapshotError,
+    decode_snapshot,
+    question_of,
+    task_fingerprint,
+)
 from .store import SessionStore, from_snapshot, to_snapshot
 
 __all__ = [
@@ -350,6 +359,13 @@ class LearnerService:
         self._elsewhere: dict[str, int] = {}  # session -> ring version it was found another's
         self._orphans_checked: tuple[int, float] | None = None  # (ring version, clock)
         self._finishing: dict[str, float] = {}  # finished session -> when it is archived
+        # The other learners' sessions as they last wrote them (replicas.py), and who was
+        # last told every session of this one.
+        self._replicas = (None if ring is None else
+                          Replicas(config.instance, limit=8 * config.max_live_sessions))
+        self._told_version: int | None = None  # the ring's when every session was last told
+        self._conflicts: set[str] = set()  # held here, and told by another learner too
+        self._conflicts_lock = threading.Lock()  # added to on transport threads
         for snap in self._store.live():
             self._resume(snap)
 
@@ -368,6 +384,8 @@ class LearnerService:
         """Declare the queryables on the bus; returns their keys."""
         handlers = {"model": self.query_model, "explain": self.query_explain,
                     "status": self.query_status, "session": self.query_session}
+        if self._replicas is not None:
+            handlers["replica"] = self.receive_replica
         served = []
         for name, handler in handlers.items():
             key = keys.rpc_key(self.config.robot, name)
@@ -436,6 +454,8 @@ class LearnerService:
                         if out := s.expire_if_due(now_s, timeout):
                             self._send(s, out)
                 self._adopt_orphans(now_s)
+                self._tell_newcomers()
+                self._settle_conflicts()
                 if now_s >= self._next_archive_check_s:
                     self._next_archive_check_s = now_s + 1.0
                     self._archive_idle(now_s)
@@ -516,6 +536,7 @@ class LearnerService:
                     for s in live if s.pending is not None
                 ],
                 "rejected_messages": self.rejected,
+                "replicas": 0 if self._replicas is None else len(self._replicas),
                 "snapshot_failures": self.snapshot_failures,
                 "config": self.config.describe(),
             })
@@ -669,7 +690,15 @@ class LearnerService:
         if self._elsewhere.get(name) == version:
             return False
         where = None if self._shared is None else self._shared.locate(name)
-        if where is None:
+        holder = None if self._replicas is None else self._replicas.holder(name)
+        if where is None and holder is not None:  # told by its learner (replicas.py)
+            if holder in self._ring.live():
+                mine = False  # sticky: it stays with the learner that has it
+            elif self._ring.owner(name) == self._ring.me:
+                return adopt and self._take_replica(name)  # not yet, without adopt
+            else:
+                mine = False
+        elif where is None:
             mine = self._ring.owner(name) == self._ring.me
         elif where.instance == self._ring.me:
             mine = True
@@ -687,20 +716,27 @@ class LearnerService:
 
     def _adopt_orphans(self, now_s: float) -> None:
         """After a change of the live learners (and every few seconds), take the live
-        sessions of dead learners that go here, so that they go on before a peer asks."""
-        if self._ring is None or self._shared is None:
+        sessions of dead learners that go here, so that they go on before a peer asks:
+        from the shared snapshot root, else from the replicas they told."""
+        if self._ring is None:
             return
         checked = self._orphans_checked
         if checked is not None and checked[0] == self._ring.version and now_s < checked[1] + 5:
             return
         self._orphans_checked = (self._ring.version, now_s)
-        orphans = self._shared.orphans()
-        if not orphans:
-            return
-        sharers = self._shared.sharers()
-        for instance, name in orphans:
-            if ring_owner(name, sharers) == self._ring.me:
-                self._take_over(Located(instance, False), name)
+        orphans = [] if self._shared is None else self._shared.orphans()
+        if orphans:
+            sharers = self._shared.sharers()
+            for instance, name in orphans:
+                if ring_owner(name, sharers) == self._ring.me:
+                    self._take_over(Located(instance, False), name)
+        if self._replicas is not None:
+            live = self._ring.live()
+            for replica in self._replicas.orphans(live):
+                name = replica.session
+                if name not in self._sessions and ring_owner(name, live) == self._ring.me \
+                        and (self._shared is None or self._shared.locate(name) is None):
+                    self._take_replica(name)
 
     def _take_over(self, where: Located, name: str) -> bool:
         """Move a dead learner's snapshot of the session here and go on with it."""
@@ -722,6 +758,112 @@ class LearnerService:
             self._restored.remove(name)
             self._announce(name)
         return True
+
+    def _take_replica(self, name: str) -> bool:
+        """Go on with a dead learner's session from the replica it told (replicas.py): as
+        after a restart, its outbox published again, then ModelUpdated(restore)."""
+        replica = self._replicas.take(name)
+        if replica is None:
+            return False
+        self._elsewhere.pop(name, None)
+        told = f"the replica of session {name} told by learner instance {replica.instance}"
+        try:
+            snap = decode_snapshot(replica.payload, self.task, told)
+            if snap.session != name:
+                raise SnapshotError(told, f"holds session {snap.session!r}")
+        except SnapshotError as exc:
+            log.error("learner: %s; the session starts fresh here", exc)
+            return True
+        log.warning("learner: session %s taken over from learner instance %s, which is gone"
+                    " (from the state it told: no shared snapshot)", name, replica.instance)
+        self._store.save(snap)  # this learner's now: a restart here goes on with it
+        if snap.finished:
+            if self._store.enabled:
+                self._store.archive(name)
+            elif (s := self._from_snapshot(snap)) is not None:
+                self._sessions[name] = s  # in memory only: kept while there is room
+            return True
+        self._resume(snap)
+        if self._announced and name in self._restored:
+            self._restored.remove(name)
+            self._announce(name)
+        return True
+
+    # -- replicas: the other learners told every session held here (replicas.py) -----------
+
+    def receive_replica(self, key: str, parameters: str, payload: bytes | None = None) -> None:
+        """rpc/replica: another learner's session as it last wrote it (no reply). Kept as
+        bytes; decoded only if this learner takes the session over."""
+        try:
+            if payload is not None and (why := self.bus.payload_limit.exceeded_by(len(payload))):
+                raise ValueError(why)
+            session, instance, data = parse_replica(parameters, payload)
+        except ValueError as exc:
+            log.warning("learner: %s?%s: replica refused: %s", key, parameters[:200], exc)
+            return None
+        if self._replicas.told(session, instance, data) and data is not None \
+                and session in self._sessions:
+            with self._conflicts_lock:
+                self._conflicts.add(session)
+        return None
+
+    def _tell(self, name: str, data: bytes | None) -> None:
+        """The session's snapshot (None: let go) to the other learners."""
+        selector = replica_selector(self.config.robot, name, self.config.instance,
+                                    gone=data is None)
+        try:
+            self.bus.tell(selector, data or b"")
+        except Exception as exc:  # a replica missed is a takeover from an older one
+            log.warning("learner: could not tell the other learners session %s: %s", name, exc)
+
+    def _replicating(self) -> bool:
+        return self._replicas is not None and len(self._ring.live()) > 1
+
+    def _tell_newcomers(self) -> None:
+        """When the live learners change, every one of them is told every session held here
+        (a learner that came, or came back, knows none of them yet)."""
+        if self._replicas is None or self._ring.version == self._told_version:
+            return
+        self._told_version = self._ring.version
+        if not self._replicating():
+            return
+        for s in list(self._sessions.values()):
+            self._tell(s.name, msgspec.json.encode(self._snapshot_of(s)))
+
+    def _settle_conflicts(self) -> None:
+        """A session held here of which another live learner told a replica (a learner back
+        before its sessions were taken, a network split): the one further on in it keeps it
+        (more question messages numbered), a tie goes where the ring gives it; the other
+        sets its snapshot aside and lets the session go."""
+        with self._conflicts_lock:
+            names, self._conflicts = self._conflicts, set()
+        for name in names:
+            s, holder = self._sessions.get(name), self._replicas.holder(name)
+            if s is None or holder is None or holder not in self._ring.live():
+                continue
+            try:
+                theirs = msgspec.json.decode(self._replicas.peek(name), type=_Progress).sent
+            except (msgspec.DecodeError, msgspec.ValidationError, TypeError):
+                continue
+            question = keys.channel_key(self.config.robot, name, "question")
+            mine_at, theirs_at = self._writer.next_seq(question), theirs.get("question", 0)
+            keeps = (self._ring.me if mine_at > theirs_at else holder if theirs_at > mine_at
+                     else ring_owner(name, {self._ring.me, holder}))
+            if keeps == self._ring.me:
+                self._replicas.forget(name)
+                self._tell(name, msgspec.json.encode(self._snapshot_of(s)))
+                continue
+            log.warning("learner: session %s is held by learner instance %s too, further on"
+                        " or where the ring gives it; it goes on there, and this learner's"
+                        " snapshot of it is set aside", name, holder)
+            self._sessions.pop(name)
+            self._finishing.pop(name, None)
+            self._outboxes.pop(name, None)
+            if name in self._restored:
+                self._restored.remove(name)
+            self._store.set_aside(name)
+            self.bus.forget([keys.channel_key(self.config.robot, name, c)
+                             for c in OUTPUT_CHANNELS])
 
     # -- sessions and snapshots ---------------------------------------------------------
 
@@ -770,6 +912,8 @@ class LearnerService:
     def _archive(self, s: LearnerSession, why: str) -> None:
         self._save(s)
         self._store.archive(s.name)
+        if self._replicating():
+            self._tell(s.name, None)
         del self._sessions[s.name]
         self._finishing.pop(s.name, None)
         # its publishers, caches and heartbeats go with it
@@ -814,12 +958,16 @@ class LearnerService:
         self._sessions[s.name] = restored
 
     def _save(self, s: LearnerSession, outbox: list[tuple[str, bytes]] = ()) -> int | None:
-        """Write the session's snapshot; its saved_ns (None without a snapshot directory)."""
-        if not self._store.enabled:
+        """Write the session's snapshot, and tell it to the other learners; its saved_ns
+        (None without a snapshot directory)."""
+        replicating = self._replicating()
+        if not self._store.enabled and not replicating:
             return None
         snap = self._snapshot_of(s, outbox)
         self._store.save(snap)
-        return snap.saved_ns
+        if replicating:
+            self._tell(s.name, msgspec.json.encode(snap))
+        return snap.saved_ns if self._store.enabled else None
 
     def _resume(self, snap: SessionSnapshot) -> None:
         s = self._from_snapshot(snap)
@@ -862,6 +1010,12 @@ def _session_of(key: str) -> str | None:
         return keys.parse_channel_key(key)[1]
     except ValueError:
         return None
+
+
+class _Progress(msgspec.Struct):
+    """How far a replica's session is: the next sequence number of each output channel."""
+
+    sent: dict[str, int] = {}
 
 
 class _RefusedInSession(Refused):

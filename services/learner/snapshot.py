@@ -56,6 +56,7 @@ __all__ = [
     "snapshot_path",
     "write_snapshot",
     "read_snapshot",
+    "decode_snapshot",
     "question_of",
     "task_fingerprint",
     "rng_state",
@@ -74,7 +75,7 @@ _BIT_GENERATORS = ("PCG64", "PCG64DXSM")
 class SnapshotError(ValueError):
     """A snapshot file that cannot be used: `path` and `reason`."""
 
-    def __init__(self, path: Path, reason: str):
+    def __init__(self, path: Path | str, reason: str):
         super().__init__(f"{path}: {reason}")
         self.path = path
         self.reason = reason
@@ -164,6 +165,13 @@ def read_snapshot(path: Path, task: Task) -> SessionSnapshot:
         data = path.read_bytes()
     except OSError as exc:
         raise SnapshotError(path, f"cannot be read ({exc.strerror or exc})") from None
+    return decode_snapshot(data, task, path)
+
+
+def decode_snapshot(data: bytes, task: Task, path: Path | str) -> SessionSnapshot:
+    """A snapshot's JSON (a file's, or a replica another learner told: services/learner/
+    replicas.py) decoded and checked against `task`; SnapshotError names `path`, what the
+    data is, and what is wrong."""
     try:
         snap = msgspec.json.decode(data, type=SessionSnapshot)
     except (msgspec.DecodeError, msgspec.ValidationError) as exc:

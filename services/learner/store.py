@@ -232,6 +232,21 @@ class SessionStore:
             self.failures += 1
             log.error("learner: cannot archive %s into %s: %s", path, target.parent, exc)
 
+    def set_aside(self, session: str) -> None:
+        """Keep a session's live file as <session>.json.superseded: another learner goes on
+        with the session (service.py, two learners holding one session)."""
+        if self.directory is None:
+            return
+        path = snapshot_path(self.directory, session)
+        try:
+            path.replace(path.with_name(path.name + ".superseded"))
+            _marker(self.directory, session).unlink(missing_ok=True)
+        except FileNotFoundError:
+            pass
+        except OSError as exc:
+            self.failures += 1
+            log.error("learner: cannot set %s aside: %s", path, exc)
+
     def has_archived(self, session: str) -> bool:
         if self.directory is None:
             return False

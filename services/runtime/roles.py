@@ -28,9 +28,12 @@ from dataclasses import dataclass
 
 from taskpref.schemas.keys import CHANNELS, ROOT, RPCS, check_name
 
-__all__ = ["ALL", "ROLES", "ROUTER", "Role", "access_control", "role_names"]
+__all__ = ["ALL", "ASKED", "ROLES", "ROUTER", "Role", "access_control", "role_names"]
 
 ALL = "**"  # subscribes: every key of the robot
+# The queries a tool may ask ("every rpc"): rpc/replica tells a learner a session's state,
+# which only learners do.
+ASKED = tuple(q for q in RPCS if q != "replica")
 ROUTER = "router"  # the routers' own role: each other's links carry everything of the robot
 
 _PUBLISH = ("put", "declare_queryable", "reply", "liveliness_token")
@@ -78,20 +81,22 @@ ROLES: dict[str, Role] = {
                     queries=("session", "recorded")),
     "dialogue": Role(publishes=("answer", "speech", "error"), subscribes=("question",),
                      serves=("status",), queries=("status", "session")),
+    # A learner tells the others its sessions' replicas (services/learner/replicas.py).
     "learner": Role(publishes=("question", "model", "config", "error"),
                     subscribes=("demo", "action", "answer"),
-                    serves=("model", "explain", "status", "session")),
+                    serves=("model", "explain", "status", "session", "replica"),
+                    queries=("replica",)),
     "recorder": Role(subscribes=(ALL,), serves=("recorded",)),
     "dashboard": Role(subscribes=("model", "question", "config", "action", "demo", "answer",
                                   "speech", "error")),
     # `taskpref replay`: a recording's messages, of any channel, back on the bus.
-    "replay": Role(publishes=CHANNELS, queries=RPCS),
+    "replay": Role(publishes=CHANNELS, queries=ASKED),
     # `taskpref study`: a session's SessionMeta; it follows the session and asks the
     # recorder what it holds and the learner what it has learned.
     "study": Role(publishes=("meta",), subscribes=(ALL,),
                   queries=("session", "explain", "recorded")),
     # `taskpref up`'s own client and an operator's tools: they watch and ask, never publish.
-    "monitor": Role(subscribes=(ALL,), queries=RPCS),
+    "monitor": Role(subscribes=(ALL,), queries=ASKED),
 }
 # The person's page (`taskpref ui`) runs a capture and a dialogue in one process, shows the
 # robot's lines and asks "what have you learned?"; it holds the dialogue's token too.

@@ -26,6 +26,8 @@ What goes over the wire:
 - serve / query: a queryable whose handler's exception becomes an error reply (and whose
   None is no reply: the query is not its to answer); query
   targets every matching queryable with no consolidation, so each replier is heard.
+- tell: a query (to every matching queryable) whose replies are dropped as they come; it
+  returns at once.
 - alive: a liveliness token, held until close.
 
 Callbacks (subscribe, serve, watch_liveliness) run on zenoh's threads: the handlers get raw
@@ -252,6 +254,14 @@ class ZenohBus:
             raise QueryError(selector, errors, ok)
         return ok
 
+    def tell(self, selector: str, payload: bytes, timeout_s: float = 10.0) -> None:
+        """`payload` to every queryable matching the selector; nobody waits for the replies
+        (a callback drops them), so this returns at once."""
+        self._check_open()
+        _declare(f"query {selector!r}", self.session.get, selector, _drop_reply,
+                 payload=payload, timeout=timeout_s, target=zenoh.QueryTarget.ALL,
+                 consolidation=zenoh.ConsolidationMode.NONE)
+
     def forget(self, keys: Iterable[str]) -> None:
         """Close the publishers of keys no longer published on (with their caches and
         heartbeats); publishing there again declares a new one."""
@@ -399,6 +409,12 @@ def _declare(what: str, declare: Callable[..., Any], *args, **kwargs) -> Any:
     except zenoh.ZError as exc:
         message = str(exc).split(" at /", 1)[0].strip()
         raise ValueError(f"{what}: {message}") from None
+
+
+def _drop_reply(reply: zenoh.Reply) -> None:
+    if reply.err is not None:
+        log.warning("a told queryable answered with an error: %s",
+                    reply.err.payload.to_bytes().decode("utf-8", "replace"))
 
 
 def _source_id(entity: zenoh.EntityGlobalId) -> str:
