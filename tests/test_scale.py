@@ -7,6 +7,10 @@
    the snapshots in the shared directory, and end bit-identical; no question is spoken twice.
 3. A learner added mid-session: running sessions stay where they are (ownership is sticky)
    and end bit-identical; a new session whose name goes to the new learner lands there.
+4. Learners sharing no storage (each its own snapshot folder, or none): the one killed with
+   SIGKILL mid-turn has told the other its session's state (services/learner/replicas.py),
+   and the other goes on with it: bit-identical, no question spoken twice, and the recording
+   holds every message and learns again to the same model updates.
 """
 
 from __future__ import annotations
@@ -15,15 +19,21 @@ import json
 import signal
 import threading
 
+import pytest
 from system_support import (
+    ChannelLog,
     Proc,
     System,
     assert_same_model,
     in_process_session,
+    start_recorder,
+    wait_until_recorded,
 )
 from taskpref.schemas.keys import decoder_for, rpc_key
 from taskpref.schemas.messages import ModelUpdated
 from taskpref.services.learner.ring import member_key, owner
+from taskpref.tools.recording import open_recording
+from taskpref.tools.relearn import group_sessions, relearn_session
 
 SEED = 2
 DEMOS = 3
@@ -160,3 +170,56 @@ def test_a_learner_added_mid_session_leaves_running_sessions_where_they_are(syst
     assert [holder(s, name) for name in [*running, late]] == ["main", "main", "c"]
     for name in [*running, late]:
         assert_same_model(only_model(s, name), in_process_session(name, SEED, DEMOS))
+
+
+@pytest.mark.parametrize("storage", ["own-folders", "no-snapshots"])
+def test_a_killed_learners_session_goes_on_at_one_that_shares_no_storage(system, tmp_path,
+                                                                         storage):
+    s = system
+    heard = ChannelLog(s)
+    recording = tmp_path / "session.mcap"
+    recorder = start_recorder(s, recording)
+    extra = ("--no-snapshots",) if storage == "no-snapshots" else ()
+    survivor = start_instance(s, tmp_path / "main-host", "main", *extra)
+    doomed = start_instance(s, tmp_path / "b-host", "b", *extra)
+    s.start_dialogue(SEED)
+    moved, stays = names_for({"b": 1, "main": 1}, {"main", "b"}, "alone-")
+    spoken = {name: questions_spoken(s, name) for name in (moved, stays)}
+    killed = threading.Event()
+    modelled = []
+
+    def trigger(key: str, payload: bytes) -> None:
+        m = decoder_for("model").decode(payload)
+        if m.cause == "action":
+            modelled.append(m)
+        if not killed.is_set() and len(modelled) >= KILL_AT_ACTION:
+            doomed.popen.send_signal(signal.SIGKILL)  # mid-turn: its question is on the way
+            killed.set()
+
+    s.bus.subscribe(s.keys(moved).model, trigger)
+    captures = [s.start_capture(name, SEED, DEMOS) for name in (moved, stays)]
+    assert killed.wait(SESSION_TIMEOUT_S), f"learner b was not killed\n{s.logs()}"
+    assert doomed.wait(5.0) == -signal.SIGKILL
+    finish(s, captures)
+
+    for name in (moved, stays):
+        assert_same_model(only_model(s, name), in_process_session(name, SEED, DEMOS))
+        asked = spoken[name]()
+        assert len(asked) == len(set(asked)), f"{name}: a question spoken twice: {asked}"
+    assert (f"session {moved} taken over from learner instance b, which is gone (from the"
+            " state it told" in survivor.output()), survivor.tail()
+    assert holder(s, moved) == holder(s, stays) == "main"
+    if storage == "own-folders":  # the survivor keeps it in its own folder from then on
+        assert list((tmp_path / "main-host").rglob(f"{moved}.json"))
+
+    # The recording holds every message of both sessions, and learns again (in one go,
+    # across the two learners) to every model update they published.
+    wait_until_recorded(recording, set(heard.snapshot()), 30.0)
+    recorder.signal(signal.SIGINT)
+    assert recorder.wait(30.0) == 0, recorder.tail()
+    with open_recording(recording) as rec:
+        sessions = group_sessions(rec.messages())
+    for name in (moved, stays):
+        comparison = relearn_session(name, sessions[name])
+        assert comparison.identical, (name, comparison.first_difference)
+        assert comparison.recorded > DEMOS
