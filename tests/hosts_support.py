@@ -17,6 +17,10 @@ published reaches at least the log on its own host.
 `Deployment(..., secure=True)` is the same over mutual TLS with the ACL by role: a `taskpref
 secure init` directory for the robot, the routers' certificate naming every link address,
 every endpoint tls/, every process with `--secure` (the test's clients as monitors).
+
+`Deployment(net, ..., hosts=...)` deploys other hosts (tests/test_takeover_hosts.py: two
+servers): the router of every host whose name starts with "server" connects to the routers
+of the hosts it has a link to.
 """
 
 from __future__ import annotations
@@ -40,15 +44,17 @@ HOST_OF = {"capture": "robot", "dialogue": "robot", "learner": "server",
 class Deployment:
     """A System per host of `net` (same robot, one directory), their routers joined."""
 
-    def __init__(self, net: Network, robot: str, directory: Path, *, secure: bool = False):
+    def __init__(self, net: Network, robot: str, directory: Path, *, secure: bool = False,
+                 hosts: Iterable[str] = HOSTS):
+        self.hosts = tuple(hosts)
         self.net = net
         self.robot = robot
         self.dir = directory
         self.proto = "tls" if secure else "tcp"
         self.secure = self._secure_dir() if secure else None
-        self.ports = {host: net[host].free_port() for host in HOSTS}
+        self.ports = {host: net[host].free_port() for host in self.hosts}
         self.systems: dict[str, System] = {}
-        for host in HOSTS:
+        for host in self.hosts:
             endpoint = f"{self.proto}/127.0.0.1:{self.ports[host]}"
             self.systems[host] = System(
                 endpoint, robot, directory, prefix=net[host].prefix, tag=f"{host}-",
@@ -87,12 +93,12 @@ class Deployment:
 
     def router_args(self, host: str) -> list[str]:
         """`taskpref router` options of a host (after --listen and --robot)."""
-        if host != "server":
+        if not host.startswith("server"):
             return []
-        peers = [h for h in HOSTS if h != "server"]
+        peers = list(self.net[host].addresses)  # the hosts it has a link to
         return [arg for peer in peers for arg in
                 ("--connect",
-                 f"{self.proto}/{self.net[peer].address('server')}:{self.ports[peer]}")]
+                 f"{self.proto}/{self.net[peer].address(host)}:{self.ports[peer]}")]
 
     def start_router(self, host: str, *, wait: bool = True) -> Proc:
         proc = self.systems[host].start_router(
@@ -103,9 +109,9 @@ class Deployment:
 
     def start_routers(self) -> None:
         """The three routers at once, then until each is up and they are joined."""
-        for host in HOSTS:
+        for host in self.hosts:
             self.start_router(host, wait=False)
-        for host in HOSTS:
+        for host in self.hosts:
             self.systems[host].wait_alive("router", self.routers[host])
         self.wait_joined()
 
@@ -116,14 +122,15 @@ class Deployment:
         def token(host: str) -> str:
             return f"{alive_key(self.robot, 'monitor')}/{host}"
 
-        for host in HOSTS:
+        for host in self.hosts:
             self.systems[host].bus.alive(token(host))
-        for host in HOSTS:
-            self.systems[host].bus.wait_for_liveliness([token(h) for h in HOSTS], timeout_s)
+        for host in self.hosts:
+            self.systems[host].bus.wait_for_liveliness([token(h) for h in self.hosts],
+                                                       timeout_s)
 
-    def observe(self, hosts: Iterable[str] = HOSTS) -> dict[str, ChannelLog]:
+    def observe(self, hosts: Iterable[str] | None = None) -> dict[str, ChannelLog]:
         """An independent log of every channel message, in each host, from now on."""
-        for host in hosts:
+        for host in self.hosts if hosts is None else hosts:
             self.observers[host] = ChannelLog(self.systems[host])
         return self.observers
 
@@ -132,7 +139,7 @@ class Deployment:
         return {item for log in self.observers.values() for item in log.snapshot()}
 
     def logs(self) -> str:
-        return "\n".join(self.systems[h].logs() for h in HOSTS)
+        return "\n".join(self.systems[h].logs() for h in self.hosts)
 
     def start_recorder(self, out: Path, *extra: str) -> Proc:
         return start_recorder(self.on("recorder"), out, *extra)
