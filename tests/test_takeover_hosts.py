@@ -3,7 +3,8 @@ tests/hosts_support.py): the one holding a session is killed with SIGKILL mid-tu
 the other goes on with the session from the state it was told (services/learner/
 replicas.py). The session ends bit-identical to the in-process learner's, no question is
 spoken twice, and the workstation's recording holds every message any host saw and learns
-again to every model update both learners published. Needs root (network namespaces),
+again to every model update both learners published; so over mutual TLS with the routers'
+ACL by role (`--secure`). Needs root (network namespaces),
 skipped without, saying why.
 
     robot         router, capture, dialogue
@@ -61,11 +62,13 @@ def _session_of(key: str) -> str | None:
         return None
 
 
-def test_a_learner_killed_on_one_server_goes_on_at_the_other(netns, request, tmp_path):
+@pytest.mark.parametrize("secure", [False, True], ids=["tcp", "mutual-tls"])
+def test_a_learner_killed_on_one_server_goes_on_at_the_other(netns, request, tmp_path, secure):
+    """Over mutual TLS too: the routers' ACL lets a learner tell another its replicas."""
     robot = robot_name(request, prefix="takeover-")
     moved = next(f"s{i}" for i in range(100) if owner(f"s{i}", {"a", "b"}) == "b")
     with (Network(HOSTS, LINKS) as net,
-          Deployment(net, robot, tmp_path, hosts=HOSTS) as d):
+          Deployment(net, robot, tmp_path, hosts=HOSTS, secure=secure) as d):
         d.start_routers()
         d.observe()
         recording = tmp_path / "recording.mcap"
