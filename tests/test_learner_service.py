@@ -521,11 +521,16 @@ def test_a_restarted_learner_resumes_its_sessions_bit_for_bit(tmp_path, strategy
     rig.teacher = None
     (pending,) = of(rig.act("s1", 1, 2, TASK.ids[demos[1][2]]), QuestionAsked)
     last_model = rig.service._sessions["s1"].last_model
+    last_out = rig.bus.published[-2:]  # that action's model and question
     before = rig.alphas("s1")
 
     rig.start_service()
     rig.service.start()
-    (restored,) = rig.new_outputs()
+    # The last outbox again, byte for byte (it may have died in the transport's queue), then
+    # the announcement.
+    assert rig.bus.published[rig._mark:rig._mark + 2] == last_out
+    again_model, again_question, restored = rig.new_outputs()
+    assert (again_model, again_question) == (last_model, pending)
     assert isinstance(restored, ModelUpdated) and restored.cause == "restore"
     assert restored.seq == last_model.seq + 1  # the restarted learner carries on numbering
     assert np.array_equal(np.array(restored.transition_alpha), before[1])
@@ -552,6 +557,31 @@ def test_a_restarted_learner_resumes_its_sessions_bit_for_bit(tmp_path, strategy
     said, reference_said = (json.loads(r.service.query_explain(key, "session=s1"))
                             for r in (rig, reference))
     assert said == reference_said and said["text"].startswith("You started by")
+
+
+def test_a_restarted_learner_says_where_the_turn_stands_though_nothing_reached_anyone(tmp_path):
+    """rpc/session after a restart gives the last turn end and the pending question as they
+    were published, from the snapshot: a capture waiting for a turn whose TurnEnded died
+    with the process (handed to the transport, never sent) learns from it that it ended."""
+    truth, demos = truth_and_demos("deli", 1, seed=8)
+    rig = Rig(strategy="A", seed=4, snapshot_dir=tmp_path)
+    rig.teach("s1", DeterministicTeacher(truth, TASK.memberships))
+    rig.demo("s1", 0)
+    rig.act("s1", 0, 0, TASK.ids[demos[0][0]])  # asked and answered: the turn is over
+    ended = rig.turn_ends[-1]
+    rig.teacher = None
+    (pending,) = of(rig.act("s1", 0, 1, TASK.ids[demos[0][1]]), QuestionAsked)
+    key = f"taskpref/{ROBOT}/rpc/session"
+
+    def state():
+        return json.loads(rig.service.query_session(key, "session=s1"))
+
+    before = state()
+    rig.start_service()  # nothing published by the old one is taken into account
+    after = state()
+    assert after["turn_end"] == before["turn_end"] == json.loads(encode(ended))
+    assert after["question"] == before["question"] == json.loads(encode(pending))
+    assert after["turn_open"] and (after["demo"], after["step"]) == (0, 1)
 
 
 def test_each_session_first_says_how_it_is_learned(tmp_path):
@@ -583,8 +613,10 @@ def test_duplicates_are_still_detected_after_a_restart(tmp_path, caplog):
     before = rig.alphas("s1")
     rig.start_service()
     out = rig.raw(*bread)
-    assert [type(m) for m in out] == [ModelUpdated, ErrorReported]  # restore, then the refusal
-    assert "duplicate" in out[1].reason and out[1].key == bread[0]
+    # the last outbox again (bread's model and question), restore, then the refusal
+    assert [type(m) for m in out] == [ModelUpdated, QuestionAsked, ModelUpdated, ErrorReported]
+    assert [m.cause for m in of(out, ModelUpdated)] == ["action", "restore"]
+    assert "duplicate" in out[3].reason and out[3].key == bread[0]
     assert np.array_equal(rig.alphas("s1")[0], before[0])
 
 
@@ -594,8 +626,7 @@ def test_a_snapshot_holds_the_session_and_is_written_atomically(tmp_path):
     rig.act("s1", 0, 0, "bread")
     path = snapshot_path(tmp_path, "s1")
     snap = read_snapshot(path, TASK)
-    # no temporary left (the mark beside it says its outbox is out)
-    assert sorted(p.name for p in tmp_path.iterdir()) == [".s1.published", "s1.json"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["s1.json"]  # no temporary left
     assert snap.session == "s1" and snap.task == "sandwich" and snap.previous == "bread"
     assert snap.pending.question_id == "q1" and snap.questions_asked == 1
     epoch = rig.capture.epoch

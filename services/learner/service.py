@@ -11,16 +11,15 @@ routes, numbers and publishes, persists, and answers queries:
                          unanswered (0, the default: never; a person may think as long as
                          they like); sessions idle for idle_archive_s are archived
     restart          ->  ModelUpdated(restore) once per live session resumed from its
-                         snapshot, after its outbox (below) if that was not known to be
-                         published; finished sessions are not announced again
+                         snapshot, after its last outbox (below); finished sessions are
+                         not announced again
 
 Crash safety: every message's outputs are numbered and written into the session's snapshot
-(its "outbox") before they are published, and once they are out a mark beside it says so
-(store.py: a few bytes, where rewriting the snapshot without them cost a second durable
-write). A learner killed at any point restarts in a state that includes whatever
-a peer may have seen; an outbox it finds was perhaps never published, and it publishes it
-again (the same bytes: a duplicate at worst). Rejections change nothing, so they write no
-snapshot (a flood of them costs no disk).
+(its "outbox") before they are published. A learner killed at any point restarts in a state
+that includes whatever a peer may have seen, and publishes its last outbox again (the same
+bytes: a duplicate at worst, which receivers drop by its sequence number): a publication
+handed to the transport is not yet on the wire, and a process killed then loses it.
+Rejections change nothing, so they write no snapshot (a flood of them costs no disk).
 
 Sessions: at most `max_live_sessions` are held in memory; beyond that, and after
 `idle_archive_s` without input, a session's snapshot moves to the archive (store.py) and
@@ -612,11 +611,9 @@ class LearnerService:
                                          **fields)
             _remember(s, message)
             outbox.append((key, encode(message)))
-        saved_ns = self._save(s, outbox)
+        self._save(s, outbox)
         for key, payload in outbox:
             self.bus.publish(key, payload)
-        if saved_ns is not None:
-            self._store.mark_published(s.name, saved_ns)
         self._note_finished(s)
 
     def _note_finished(self, s: LearnerSession) -> None:
@@ -813,13 +810,10 @@ class LearnerService:
         restored.last_turn_end, restored.configured = s.last_turn_end, s.configured
         self._sessions[s.name] = restored
 
-    def _save(self, s: LearnerSession, outbox: list[tuple[str, bytes]] = ()) -> int | None:
-        """Write the session's snapshot; its saved_ns (None without a snapshot directory)."""
-        if not self._store.enabled:
-            return None
-        snap = self._snapshot_of(s, outbox)
-        self._store.save(snap)
-        return snap.saved_ns
+    def _save(self, s: LearnerSession, outbox: list[tuple[str, bytes]] = ()) -> None:
+        """Write the session's snapshot (nothing without a snapshot directory)."""
+        if self._store.enabled:
+            self._store.save(self._snapshot_of(s, outbox))
 
     def _resume(self, snap: SessionSnapshot) -> None:
         s = self._from_snapshot(snap)

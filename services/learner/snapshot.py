@@ -21,9 +21,13 @@ needs to carry on exactly where it stopped:
     sent                            the next sequence number per output channel, so the
                                     restarted learner does not repeat its own numbers
     rng, engine_rng                 the random streams, state and spawn counter included
-    outbox                          messages numbered and about to be published (key, JSON);
-                                    empty once they are out, re-published after a restart
-                                    otherwise
+    outbox                          the messages of the last change, numbered before they
+                                    were published (key, JSON): published again after a
+                                    restart, since a process killed just after handing them
+                                    to the transport may have lost them unsent
+    last_question, last_turn_end    the last QuestionAsked and TurnEnded as published, which
+                                    rpc/session reports (a capture waiting for a turn that
+                                    ended learns it from there)
     task_fingerprint, config_fingerprint, config   what the snapshot was made with
 
 A write goes to a temporary file in the same directory, is fsynced, then moved over the
@@ -42,6 +46,7 @@ from typing import Annotated, Any, Literal
 
 import msgspec
 import numpy as np
+from taskpref.schemas.messages import QuestionAsked, TurnEnded
 from taskpref.services.atomic import write_atomically
 from taskpref.services.learner.core import LearnerState, Question, Task, factors_from_plain
 from taskpref.services.learner.core.questions import Kind
@@ -142,6 +147,8 @@ class SessionSnapshot(msgspec.Struct, frozen=True, kw_only=True):
     rng: RngState
     engine_rng: RngState | None = None
     outbox: list[Outgoing] = []
+    last_question: QuestionAsked | None = None
+    last_turn_end: TurnEnded | None = None
     # observed starts (K) and transitions (K x K), for "what have you learned?"
     start_counts: list[float] | None = None
     transition_counts: list[list[float]] | None = None

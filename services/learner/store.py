@@ -3,8 +3,6 @@
     <snapshot_dir>/<session>.json           a live session: resumed (and announced) on restart
     <snapshot_dir>/archive/<session>.json   a finished or idle one: loaded back only when a
                                             message or a query names it
-    <snapshot_dir>/.<session>.published     the `saved_ns` of the live snapshot whose outbox
-                                            is out (so a restart does not publish it again)
 
 `to_snapshot` and `from_snapshot` turn a `LearnerSession` into the file's form and back, bit
 for bit (the file format is services/learner/snapshot.py). A file that cannot be used is one
@@ -14,11 +12,9 @@ error line naming it; it is moved aside (`.unusable`) and the session starts fre
 from __future__ import annotations
 
 import logging
-import os
 from collections.abc import Iterator
 from pathlib import Path
 
-import msgspec
 import numpy as np
 from taskpref.schemas import keys
 from taskpref.services.learner.core import (
@@ -50,18 +46,6 @@ __all__ = ["SessionStore", "to_snapshot", "from_snapshot"]
 log = logging.getLogger("taskpref.learner")
 
 ARCHIVE = "archive"
-
-
-def _marker(directory: Path, session: str) -> Path:
-    return Path(directory) / f".{session}.published"
-
-
-def _published(directory: Path, session: str) -> int | None:
-    """The saved_ns a session's published mark names, or None (none, or not a number)."""
-    try:
-        return int(_marker(directory, session).read_text())
-    except (OSError, ValueError):
-        return None
 
 
 def to_snapshot(s: LearnerSession, *, task_fingerprint: str, config_fingerprint: str,
@@ -111,6 +95,8 @@ def to_snapshot(s: LearnerSession, *, task_fingerprint: str, config_fingerprint:
         rng=rng_state(learner.rng),
         engine_rng=None if engine_rng is None else rng_state(engine_rng),
         outbox=[Outgoing(key=k, payload=p.decode()) for k, p in outbox],
+        last_question=s.last_question,
+        last_turn_end=s.last_turn_end,
         start_counts=None if s.counts is None else s.counts.start.tolist(),
         transition_counts=None if s.counts is None else s.counts.transitions.tolist(),
     )
@@ -150,6 +136,7 @@ def from_snapshot(snap: SessionSnapshot, learner: Learner, asked_s: float) -> Le
         demos_ended=snap.demos_ended, finished=snap.finished, pending=pending,
         closed=dict(snap.closed), windows=windows,
         counted=snap.demo if started else None,
+        last_question=snap.last_question, last_turn_end=snap.last_turn_end,
         counts=None if snap.start_counts is None else TaskModel(
             np.array(snap.start_counts, float), np.array(snap.transition_counts, float)),
     )
@@ -194,23 +181,6 @@ class SessionStore:
                 continue
             yield snap
 
-    def mark_published(self, session: str, saved_ns: int) -> None:
-        """The outbox of the live snapshot saved at saved_ns is out. A few bytes written in
-        place, at a fixed width: no fsync, no rename, no truncation (on ext4 each of those
-        makes the data go to disk at once; rewriting the snapshot without its outbox cost as
-        much as the durable write before it). If the mark is lost, or torn, it does not
-        match, and a restart publishes the outbox again (a duplicate at worst)."""
-        if self.directory is None:
-            return
-        try:
-            fd = os.open(_marker(self.directory, session), os.O_WRONLY | os.O_CREAT, 0o644)
-            try:
-                os.pwrite(fd, f"{saved_ns:020d}".encode(), 0)
-            finally:
-                os.close(fd)
-        except OSError as exc:
-            log.warning("learner: cannot mark the outbox of %s published: %s", session, exc)
-
     def read_live(self, session: str) -> SessionSnapshot | None:
         """The live snapshot of one session (taken over from another learner), if usable."""
         if self.directory is None:
@@ -227,7 +197,6 @@ class SessionStore:
         try:
             target.parent.mkdir(parents=True, exist_ok=True)
             path.replace(target)
-            _marker(self.directory, session).unlink(missing_ok=True)
         except OSError as exc:
             self.failures += 1
             log.error("learner: cannot archive %s into %s: %s", path, target.parent, exc)
@@ -264,8 +233,6 @@ class SessionStore:
             snap = read_snapshot(path, self.task)
             if snap.session != session:
                 raise SnapshotError(path, f"holds session {snap.session!r}, not {session!r}")
-            if snap.outbox and _published(path.parent, session) == snap.saved_ns:
-                snap = msgspec.structs.replace(snap, outbox=[])
             return snap
         except (SnapshotError, ValueError, TypeError, KeyError) as exc:
             self._unusable(path, session, exc)
