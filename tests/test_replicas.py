@@ -65,8 +65,11 @@ class RingRig(Rig):
     """A learner instance among several on a shared MemoryBus (its capture and dialogue
     writers those of the whole robot: given)."""
 
-    def __init__(self, shared: MemoryBus, instance: str, **config):
+    def __init__(self, shared: MemoryBus, instance: str, peers: tuple[str, ...] = (),
+                 **config):
         self.ring = Membership(ROBOT, instance)
+        for peer in peers:  # the live learners it finds as it starts
+            self.ring.changed(member_key(ROBOT, peer), True)
         self.plug = Plug(shared)
         super().__init__(bus=self.plug, instance=instance, strategy="A", seed=4, **config)
 
@@ -76,6 +79,7 @@ class RingRig(Rig):
         self.inbox = Inbox()
         for key_expr in self.service.subscriptions:
             self.bus.subscribe(key_expr, self.inbox.put)
+        self.service.join()  # as the process does (main.run_on_bus)
         self.service.serve()
         self.service.start()
         self._mark = len(self.bus.published)
@@ -303,3 +307,74 @@ def _assert_same(rig: Rig, expected: Rig, name: str) -> None:
         assert np.array_equal(got, want)
     assert (rig.service.session(name).learner.questions_asked
             == expected.service.session(name).learner.questions_asked)
+
+
+def test_a_learner_that_comes_leaves_running_sessions_and_is_told_them():
+    """c comes mid-session and would win the session's name: it asks who holds what
+    (rpc/status) and leaves the session to b, which tells it the session's state; when b
+    dies, the session goes on where the ring now gives it, exactly."""
+    truth, demos = truth_and_demos("deli", 2, seed=8)
+    shared, a, b, capture, dialogue = two_learners()
+    dialogue.teacher = DeterministicTeacher(truth, TASK.memberships)
+    name = next(f"c{i}" for i in range(200) if owner(f"c{i}", {"main", "b"}) == "b"
+                and owner(f"c{i}", {"main", "b", "c"}) == "c")
+    _play((a, b), capture, name, demos[:1])
+    c = RingRig(shared, "c", peers=("main", "b"))
+    assert c.service._replicas.holder(name) == "b"  # from b's rpc/status, before any state
+    for rig in (a, b):
+        rig.ring.changed(member_key(ROBOT, "c"), True)
+    capture.send(key_of(name, "demo"), _msg("DemoStarted"), name, demo=1)
+    drain(a, b, c)  # before b told c anything: c leaves the session alone
+    assert c.service.sessions == [] and b.service.sessions == [name]
+    b.service.tick(1.0)  # b sees c come, and tells it every session it holds
+    assert json.loads(c.service.query_status("", ""))["replicas"] == 1
+    kill(b, a, c)
+    for rig in (a, c):
+        rig.service.tick(2.0)
+    taker = c if owner(name, {"main", "c"}) == "c" else a
+    assert taker.service.sessions == [name]
+    demo = demos[1]
+    for step, action in enumerate(demo):
+        capture.send(key_of(name, "action"), _msg("ActionObserved"), name, demo=1, step=step,
+                     action=TASK.ids[action])
+        drain(a, c)
+    capture.send(key_of(name, "demo"), _msg("DemoEnded"), name, demo=1, actions=len(demo))
+    drain(a, c)
+    expected = Rig(strategy="A", seed=4)
+    expected.teach(name, DeterministicTeacher(truth, TASK.memberships))
+    expected.play(name, demos)
+    _assert_same(taker, expected, name)
+
+
+def test_a_learner_back_learns_at_start_that_its_session_went_on_elsewhere(tmp_path, caplog):
+    """b restarted after main took its session over: asking who holds what before it
+    serves, b sets its own snapshot of the session aside and publishes nothing of it."""
+    truth, demos = truth_and_demos("deli", 2, seed=8)
+    shared, a, b, capture, dialogue = two_learners(tmp_path)
+    dialogue.teacher = DeterministicTeacher(truth, TASK.memberships)
+    name = SESSION_OF_B
+    _play((a, b), capture, name, demos[:1])
+    kill(b, a)
+    a.service.tick(1.0)
+    published = len(shared.published)
+    with caplog.at_level(logging.WARNING, "taskpref.learner"):
+        back = RingRig(shared, "b", peers=("main",), snapshot_dir=tmp_path / "b")
+    assert back.service.sessions == [] and a.service.sessions == [name]
+    assert f"session {name}, resumed from this learner's snapshot, went on at learner" \
+           " instance main meanwhile" in caplog.text
+    assert not [k for k, _ in shared.published[published:] if name in k]  # nothing of it
+    assert (tmp_path / "b" / f"{name}.json.superseded").is_file()
+
+
+def test_a_session_archived_is_let_go_by_the_others(tmp_path):
+    truth, demos = truth_and_demos("deli", 1, seed=8)
+    shared, a, b, capture, dialogue = two_learners(tmp_path)
+    dialogue.teacher = DeterministicTeacher(truth, TASK.memberships)
+    name = SESSION_OF_B
+    _play((a, b), capture, name, demos)
+    assert a.service._replicas.holder(name) == "b"
+    capture.send(key_of(name, "demo"), _msg("SessionEnded"), name, demos=1)
+    drain(a, b)
+    b.clock.now += 60.0
+    b.service.tick(b.clock.now)  # past --finished-archive: archived, and told so
+    assert b.service.sessions == [] and a.service._replicas.holder(name) is None

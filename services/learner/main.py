@@ -183,6 +183,7 @@ def run_on_bus(
     service = LearnerService(bus, task, config, task_toml=task_toml, ring=ring, shared=shared)
 
     def ready() -> None:
+        service.join()  # before its own queryables: it asks the other learners
         service.serve()
         bus.alive(keys.alive_key(config.robot, config.service))
         if ring is not None:

@@ -44,7 +44,8 @@ def replica_selector(robot: str, session: str, instance: str, *, gone: bool = Fa
 
 @dataclass(frozen=True)
 class Replica:
-    """A session's snapshot as its learner last told it (JSON bytes, not decoded yet)."""
+    """A session's snapshot as its learner last told it (JSON bytes, not decoded yet; empty:
+    the learner said it holds the session, and told nothing yet)."""
 
     session: str
     instance: str
@@ -103,6 +104,15 @@ class Replicas:
                                 " told least recently are dropped", self.limit)
                 self.dropped += 1
         return True
+
+    def claimed(self, session: str, instance: str) -> None:
+        """The instance holds the session (its rpc/status said so) and has not told its
+        state here yet: the session is not to be started here meanwhile."""
+        if instance == self.me:
+            return
+        with self._lock:
+            if session not in self._by_session:
+                self._by_session[session] = Replica(session, instance, b"")
 
     def holder(self, session: str) -> str | None:
         """The instance whose replica of the session is here, if any."""

@@ -64,7 +64,7 @@ from taskpref.schemas.messages import (
     now_ns,
 )
 from taskpref.services.boundary import Malformed, RefusalLog, decode
-from taskpref.services.bus import Bus, MessageWriter
+from taskpref.services.bus import Bus, MessageWriter, query_json_all
 from taskpref.services.defaults import DEFAULT_ROBOT
 from taskpref.services.learner.core import (
     PAPER_TAU,
@@ -391,6 +391,33 @@ class LearnerService:
             self.bus.serve(key, handler)
             served.append(key)
         return served
+
+    def join(self) -> None:
+        """Before serving: which sessions the other live learners hold now (their
+        rpc/status). None of them is started here while its replica is on the way; and one
+        resumed here from this learner's own snapshot that another learner went on with
+        meanwhile (it took it over while this one was down) stays there, this snapshot set
+        aside, before anything of it is published again."""
+        if not self._replicating():
+            return
+        statuses = query_json_all(self.bus, keys.rpc_key(self.config.robot, "status"),
+                                  service=self.config.service, timeout_s=5.0)
+        with self._lock:
+            for status in statuses:
+                instance = status.get("instance")
+                if not isinstance(instance, str) or instance == self._ring.me:
+                    continue
+                for entry in status.get("sessions", []):
+                    name = entry.get("session") if isinstance(entry, dict) else None
+                    if not _is_session_name(name):
+                        continue
+                    self._replicas.claimed(name, instance)
+                    if name in self._sessions:
+                        log.warning("learner: session %s, resumed from this learner's"
+                                    " snapshot, went on at learner instance %s meanwhile; it"
+                                    " stays there, and this snapshot is set aside", name,
+                                    instance)
+                        self._let_go(name)
 
     def start(self) -> None:
         """Announce every live session resumed from a snapshot, once (ModelUpdated
@@ -763,6 +790,11 @@ class LearnerService:
         if replica is None:
             return False
         self._elsewhere.pop(name, None)
+        if not replica.payload:
+            log.error("learner: learner instance %s held session %s and is gone without"
+                      " having told its state; the session starts fresh here",
+                      replica.instance, name)
+            return True
         told = f"the replica of session {name} told by learner instance {replica.instance}"
         try:
             snap = decode_snapshot(replica.payload, self.task, told)
@@ -853,14 +885,18 @@ class LearnerService:
             log.warning("learner: session %s is held by learner instance %s too, further on"
                         " or where the ring gives it; it goes on there, and this learner's"
                         " snapshot of it is set aside", name, holder)
-            self._sessions.pop(name)
-            self._finishing.pop(name, None)
-            self._outboxes.pop(name, None)
-            if name in self._restored:
-                self._restored.remove(name)
-            self._store.set_aside(name)
-            self.bus.forget([keys.channel_key(self.config.robot, name, c)
-                             for c in OUTPUT_CHANNELS])
+            self._let_go(name)
+
+    def _let_go(self, name: str) -> None:
+        """Another learner goes on with a session held here: out of memory, its snapshot
+        set aside (<session>.json.superseded), its publishers closed."""
+        self._sessions.pop(name, None)
+        self._finishing.pop(name, None)
+        self._outboxes.pop(name, None)
+        if name in self._restored:
+            self._restored.remove(name)
+        self._store.set_aside(name)
+        self.bus.forget([keys.channel_key(self.config.robot, name, c) for c in OUTPUT_CHANNELS])
 
     # -- sessions and snapshots ---------------------------------------------------------
 
@@ -1033,6 +1069,14 @@ def _remember(s: LearnerSession, message: Message) -> None:
 
 
 # -- helpers ---------------------------------------------------------------------------------
+
+
+def _is_session_name(name: Any) -> bool:
+    try:
+        keys.check_name("session", name)
+    except (ValueError, TypeError):
+        return False
+    return True
 
 
 def _parameters(parameters: str) -> dict[str, str]:
