@@ -3,7 +3,7 @@
 A learner holds `taskpref/<robot>/alive/learner` and, among several, its member token
 `.../alive/learner/<instance>` (services/learner/ring.py). A token that comes is a learner
 (re)started: ask it at once. A token that goes may be the session's learner, whose sessions
-another one takes over in a moment (services/learner/shared.py): ask again every
+another one takes over in a moment (services/learner/replicas.py, shared.py): ask again every
 `every_s` for up to `for_s`, until the learners answer.
 """
 

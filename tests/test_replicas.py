@@ -15,6 +15,7 @@ from taskpref.services.learner.core import DeterministicTeacher
 from taskpref.services.learner.replicas import Replicas, parse_replica, replica_selector
 from taskpref.services.learner.ring import Membership, member_key, owner
 from taskpref.services.learner.service import LearnerService, question_from_message
+from taskpref.services.learner.shared import SharedSnapshots, hold_instance, instance_dir
 from taskpref.services.worker import Inbox
 from test_learner_service import ROBOT, TASK, Rig, decode, of, truth_and_demos
 
@@ -66,7 +67,8 @@ class RingRig(Rig):
     writers those of the whole robot: given)."""
 
     def __init__(self, shared: MemoryBus, instance: str, peers: tuple[str, ...] = (),
-                 **config):
+                 root: SharedSnapshots | None = None, **config):
+        self.root = root  # a snapshot root shared with other learners
         self.ring = Membership(ROBOT, instance)
         for peer in peers:  # the live learners it finds as it starts
             self.ring.changed(member_key(ROBOT, peer), True)
@@ -75,7 +77,7 @@ class RingRig(Rig):
 
     def start_service(self) -> LearnerService:
         self.service = LearnerService(self.bus, self.task, self.config, clock=self.clock,
-                                      ring=self.ring)
+                                      ring=self.ring, shared=self.root)
         self.inbox = Inbox()
         for key_expr in self.service.subscriptions:
             self.bus.subscribe(key_expr, self.inbox.put)
@@ -378,3 +380,25 @@ def test_a_session_archived_is_let_go_by_the_others(tmp_path):
     b.clock.now += 60.0
     b.service.tick(b.clock.now)  # past --finished-archive: archived, and told so
     assert b.service.sessions == [] and a.service._replicas.holder(name) is None
+
+
+def test_learners_sharing_a_snapshot_root_tell_each_other_nothing(tmp_path):
+    """They take a dead one's sessions from its folder (shared.py): replicas would be
+    redundant work on every change."""
+    truth, demos = truth_and_demos("deli", 1, seed=8)
+    shared = MemoryBus()
+    told = []
+    shared.serve(f"taskpref/{ROBOT}/rpc/replica", lambda *a: told.append(a))
+    with hold_instance(tmp_path, "main"), hold_instance(tmp_path, "b"):
+        a, b = (RingRig(shared, i, peers=(other,), snapshot_dir=instance_dir(tmp_path, i),
+                        root=SharedSnapshots(tmp_path, i))
+                for i, other in (("main", "b"), ("b", "main")))
+        capture = MessageWriter(shared, publisher="capture")
+        Dialogue(shared, MessageWriter(shared, publisher="dialogue")).teacher = \
+            DeterministicTeacher(truth, TASK.memberships)
+        _play((a, b), capture, SESSION_OF_B, demos[:1])
+        assert b.service.sessions == [SESSION_OF_B] and told == []
+        for rig in (a, b):  # c comes, on a host of its own: b tells it its session
+            rig.ring.changed(member_key(ROBOT, "c"), True)
+            rig.service.tick(1.0)
+        assert [parse_replica(t[1], t[2])[:2] for t in told] == [(SESSION_OF_B, "b")]

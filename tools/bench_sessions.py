@@ -1,7 +1,9 @@
 """Many concurrent sessions against 1 and 2 learner processes: latency, throughput, memory.
 
 Set-up: a router and L learner processes (`taskpref learner --instance main|l2 ...`, one
-shared snapshot directory in a temporary folder, strategy T, exact engine) as children on a
+shared snapshot directory in a temporary folder, or with --own-folders one each, as on hosts
+that share no storage, where each learner tells the others every change of its sessions:
+services/learner/replicas.py; strategy T, exact engine) as children on a
 free loopback port; their output goes to <out>/children.log. This process holds one client
 session and plays N virtual users, each a capture and a dialogue at once: DemoStarted, the
 user's actions one at a time, DemoEnded, and after its demonstrations SessionEnded and a new
@@ -95,6 +97,7 @@ class SessionsConfig:
     endpoint: str | None = None
     startup_timeout_s: float = 30.0
     stall_s: float = 30.0  # no turn ended for this long: the learners are stuck
+    own_folders: bool = False  # each learner its own snapshot directory (no shared root)
 
     def __post_init__(self):
         keys.check_name("robot", self.robot)
@@ -145,6 +148,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="the router's endpoint (default: a free loopback port)")
     parser.add_argument("--out", type=Path, default=Path("out/bench"),
                         help="where sessions.json, sessions.png and children.log go")
+    parser.add_argument("--own-folders", action="store_true",
+                        help="each learner its own snapshot directory, as on hosts sharing no"
+                        " storage (the learners tell each other every change)")
     parser.add_argument("--quiet", action="store_true", help="no progress, no table")
 
 
@@ -157,7 +163,7 @@ def config_from_args(args: argparse.Namespace) -> SessionsConfig:
         full_speed_sessions=args.full_speed_sessions,
         learners=_counts(args.learners, "--learners"),
         pace_s=args.pace, duration_s=args.duration, warmup_s=args.warmup, demos=args.demos,
-        user=args.user, seed=args.seed, endpoint=args.endpoint,
+        user=args.user, seed=args.seed, endpoint=args.endpoint, own_folders=args.own_folders,
     )
 
 
@@ -327,7 +333,8 @@ def _stats(values: list[float]) -> dict[str, Any]:
 
 
 class _Learners:
-    """L learner processes of one robot on one router, sharing a snapshot directory."""
+    """L learner processes of one robot on one router, sharing a snapshot directory (or each
+    with its own: config.own_folders)."""
 
     def __init__(self, sup: Supervisor, bus, config: SessionsConfig, endpoint: str, n: int,
                  snapshots: Path, log: Path):
@@ -337,12 +344,13 @@ class _Learners:
         common = ["learner", "--connect", endpoint, "--robot", config.robot,
                   "--connect-timeout", f"{config.startup_timeout_s:g}",
                   "--task", str(default_task_path()), "--strategy", config.strategy,
-                  "--seed", str(config.seed), "--snapshot-dir", str(snapshots),
+                  "--seed", str(config.seed),
                   "--finished-archive", f"{config.finished_archive_s:g}"]
         with children_output_to(log):
             for name in self.instances:
-                self.children.append(sup.start(f"learner-{name}",
-                                               [*common, "--instance", name]))
+                folder = snapshots / name if config.own_folders else snapshots
+                self.children.append(sup.start(f"learner-{name}", [
+                    *common, "--snapshot-dir", str(folder), "--instance", name]))
         self._wait([member_key(config.robot, name) for name in self.instances])
         self.inbox: queue.SimpleQueue = queue.SimpleQueue()
         bus.subscribe(keys.channel_key(config.robot, "*", "question"),

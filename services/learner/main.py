@@ -12,8 +12,9 @@ and resumed after a restart.
 
 Several learners of one robot share its sessions (services/learner/ring.py): each holds a
 member token taskpref/<robot>/alive/learner/<instance>, a new session goes to one of them by
-its name, and a dead learner's sessions go on at the others from its snapshots (a shared
---snapshot-dir: services/learner/shared.py).
+its name, and a dead learner's sessions go on at the others from the state it told them
+(services/learner/replicas.py; from its snapshot files with a shared --snapshot-dir:
+services/learner/shared.py).
 """
 
 from __future__ import annotations

@@ -10,7 +10,7 @@ instance of highest weight hash(instance, session) (highest-random-weight, or re
 hashing): every learner computes the same owner from the same set, without talking to the
 others, and when an instance goes only its sessions change owner (each to the instance of
 next highest weight); when one comes, it takes only the new sessions it wins. What a learner
-already holds stays there (services/learner/shared.py: ownership is sticky).
+already holds stays there (ownership is sticky: shared.py, replicas.py).
 
 Pure logic and a thread-safe view; the liveliness events come from the process (main.py).
 """

@@ -31,6 +31,12 @@ Queryables (`serve`): taskpref/<robot>/rpc/model, rpc/explain, rpc/session (all
 its turn is open, the pending QuestionAsked, the last TurnEnded, and the last sequence
 number taken from each publisher), so a restarted capture or dialogue continues the session.
 
+Several learners (ring.py): each session is held by one of them; the others drop its input
+and do not answer its queries. Every change of a session is also told to the other live
+learners (rpc/replica, replicas.py), so that when its learner dies the one its name now goes
+to resumes it from that replica (or from the dead learner's folder of a shared snapshot
+root, shared.py) and carries on numbering its outputs.
+
 All state is owned by whoever calls `on_message` and `tick` (the worker thread of
 `run_service`); the query handlers, called on transport threads, take the same lock. No
 zenoh here: the service sees only the `Bus` protocol, so it is tested on `MemoryBus`.
@@ -363,6 +369,7 @@ class LearnerService:
         self._replicas = (None if ring is None else
                           Replicas(config.instance, limit=8 * config.max_live_sessions))
         self._told_version: int | None = None  # the ring's when every session was last told
+        self._replicate_at: tuple[int | None, bool] = (None, False)  # ring version, replicate?
         self._conflicts: set[str] = set()  # held here, and told by another learner too
         self._conflicts_lock = threading.Lock()  # added to on transport threads
         for snap in self._store.live():
@@ -846,7 +853,19 @@ class LearnerService:
             log.warning("learner: could not tell the other learners session %s: %s", name, exc)
 
     def _replicating(self) -> bool:
-        return self._replicas is not None and len(self._ring.live()) > 1
+        """Whether changes are told to the other learners: some live one does not share this
+        one's snapshot root (those that do take a dead one's sessions from its folder).
+        Asked of the locks once per change of the live learners (a learner takes its lock
+        before its member token comes, and loses both as it dies)."""
+        if self._replicas is None:
+            return False
+        version = self._ring.version
+        if self._replicate_at[0] != version:
+            others = self._ring.live() - {self._ring.me}
+            sharing = set() if self._shared is None or not others else set(
+                self._shared.sharers())
+            self._replicate_at = (version, bool(others - sharing))
+        return self._replicate_at[1]
 
     def _tell_newcomers(self) -> None:
         """When the live learners change, every one of them is told every session held here

@@ -13,9 +13,9 @@ file into the taker's folder while holding the dead one's lock (`os.replace`, at
 takers cannot both have it, and a restarted instance finds in its folder exactly what was
 not taken meanwhile.
 
-On several hosts the root must be shared storage with working `flock` (NFS v4, CephFS) for
-a session to move with its state; a learner whose folder no other learner sees keeps its
-sessions for itself, and they wait for it to come back.
+On several hosts the root would have to be shared storage with working `flock` (NFS v4,
+CephFS) for a session's file to move; learners that share no root take a dead one's
+sessions over from the replicas it told them instead (replicas.py).
 """
 
 from __future__ import annotations
