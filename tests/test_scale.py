@@ -172,9 +172,13 @@ def test_a_learner_added_mid_session_leaves_running_sessions_where_they_are(syst
         assert_same_model(only_model(s, name), in_process_session(name, SEED, DEMOS))
 
 
-@pytest.mark.parametrize("storage", ["own-folders", "no-snapshots"])
+@pytest.mark.parametrize(("storage", "when"), [("own-folders", "model"),
+                                             ("no-snapshots", "model"),
+                                             ("own-folders", "answer")])
 def test_a_killed_learners_session_goes_on_at_one_that_shares_no_storage(system, tmp_path,
-                                                                         storage):
+                                                                         storage, when):
+    """Killed as an action's model is out and its question on the way, or as an answer is
+    out (taken or not: the dialogue gives it again to the learner that lacks it)."""
     s = system
     heard = ChannelLog(s)
     recording = tmp_path / "session.mcap"
@@ -189,16 +193,17 @@ def test_a_killed_learners_session_goes_on_at_one_that_shares_no_storage(system,
     modelled = []
 
     def trigger(key: str, payload: bytes) -> None:
-        m = decoder_for("model").decode(payload)
-        if m.cause == "action":
-            modelled.append(m)
-        if not killed.is_set() and len(modelled) >= KILL_AT_ACTION:
-            doomed.popen.send_signal(signal.SIGKILL)  # mid-turn: its question is on the way
+        channel = key.rsplit("/", 1)[1]
+        if channel == "model" and decoder_for("model").decode(payload).cause == "action":
+            modelled.append(payload)
+        if not killed.is_set() and len(modelled) >= KILL_AT_ACTION and channel == when:
+            doomed.popen.send_signal(signal.SIGKILL)  # at once, on the transport thread
             killed.set()
 
     s.bus.subscribe(s.keys(moved).model, trigger)
+    s.bus.subscribe(s.keys(moved).answer, trigger)
     captures = [s.start_capture(name, SEED, DEMOS) for name in (moved, stays)]
-    assert killed.wait(SESSION_TIMEOUT_S), f"learner b was not killed\n{s.logs()}"
+    assert killed.wait(SESSION_TIMEOUT_S), f"learner b was not killed ({when})\n{s.logs()}"
     assert doomed.wait(5.0) == -signal.SIGKILL
     finish(s, captures)
 

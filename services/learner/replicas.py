@@ -18,6 +18,12 @@ hosts that share no storage (or run with --no-snapshots) take over each other's 
 A replica is told before the outputs of the change it records are published, and zenoh
 keeps one session's messages in order on a link: a peer that saw an output was told its
 state first. Pure bookkeeping here; the service decides (service.py).
+
+Why the state rather than the session's inputs, learned again: the inputs alone do not say
+how the capture's and the dialogue's streams interleaved at the learner, when a question
+timed out, or how far the outputs were numbered; a recorder may not run, and the capture and
+the dialogue keep only what they sent since the last turn ended (and lose that when they
+restart). The learner that holds the session has all of it.
 """
 
 from __future__ import annotations

@@ -26,8 +26,8 @@ What goes over the wire:
 - serve / query: a queryable whose handler's exception becomes an error reply (and whose
   None is no reply: the query is not its to answer); query
   targets every matching queryable with no consolidation, so each replier is heard.
-- tell: a query (to every matching queryable) whose replies are dropped as they come; it
-  returns at once.
+- tell: a query (to every matching queryable of other sessions) whose replies are dropped
+  as they come; it returns at once.
 - alive: a liveliness token, held until close.
 
 Callbacks (subscribe, serve, watch_liveliness) run on zenoh's threads: the handlers get raw
@@ -255,12 +255,18 @@ class ZenohBus:
         return ok
 
     def tell(self, selector: str, payload: bytes, timeout_s: float = 10.0) -> None:
-        """`payload` to every queryable matching the selector; nobody waits for the replies
-        (a callback drops them), so this returns at once."""
+        """`payload` to every queryable matching the selector in other zenoh sessions (this
+        one's own would only be told what it said); nobody waits for the replies (a
+        callback drops them), so this returns at once."""
         self._check_open()
-        _declare(f"query {selector!r}", self.session.get, selector, _drop_reply,
-                 payload=payload, timeout=timeout_s, target=zenoh.QueryTarget.ALL,
-                 consolidation=zenoh.ConsolidationMode.NONE)
+        # A plain callable would get a Python thread of its own for each query (zenoh's
+        # `indirect` callbacks): a thread started per replica told. The replies are only
+        # looked at for an error, on zenoh's own thread.
+        _declare(f"query {selector!r}", self.session.get, selector,
+                 zenoh.handlers.Callback(_drop_reply, indirect=False), payload=payload,
+                 timeout=timeout_s, target=zenoh.QueryTarget.ALL,
+                 consolidation=zenoh.ConsolidationMode.NONE,
+                 allowed_destination=zenoh.Locality.REMOTE)
 
     def forget(self, keys: Iterable[str]) -> None:
         """Close the publishers of keys no longer published on (with their caches and
