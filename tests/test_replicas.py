@@ -144,10 +144,8 @@ def test_a_replica_selector_says_the_session_and_the_instance():
     for n in range(3):
         assert replicas.told(f"s{n}", "b", b"x")
     assert len(replicas) == 2 and replicas.holder("s0") is None  # least recent dropped
-    replicas.told("s1", "c", None)  # not c's to let go
-    assert replicas.holder("s1") == "b"
-    replicas.told("s1", "b", None)
-    assert replicas.holder("s1") is None
+    replicas.told("s1", "b", None)  # archived by b: its name stays b's, with no state
+    assert replicas.holder("s1") == "b" and replicas.peek("s1") == b""
     assert [r.session for r in replicas.orphans(frozenset({"main"}))] == ["s2"]
 
 
@@ -368,18 +366,30 @@ def test_a_learner_back_learns_at_start_that_its_session_went_on_elsewhere(tmp_p
     assert (tmp_path / "b" / f"{name}.json.superseded").is_file()
 
 
-def test_a_session_archived_is_let_go_by_the_others(tmp_path):
+def test_a_session_archived_stays_its_learners(tmp_path):
+    """The others forget its state and keep its learner's name: a later run of the session
+    (`--session X` again) goes on at the learner that has it in its archive, also when the
+    ring would now give the name to another."""
     truth, demos = truth_and_demos("deli", 1, seed=8)
-    shared, a, b, capture, dialogue = two_learners(tmp_path)
-    dialogue.teacher = DeterministicTeacher(truth, TASK.memberships)
-    name = SESSION_OF_B
-    _play((a, b), capture, name, demos)
-    assert a.service._replicas.holder(name) == "b"
+    shared = MemoryBus()
+    capture = MessageWriter(shared, publisher="capture")
+    Dialogue(shared, MessageWriter(shared, publisher="dialogue")).teacher = \
+        DeterministicTeacher(truth, TASK.memberships)
+    name = next(f"m{i}" for i in range(100) if owner(f"m{i}", {"main", "b"}) == "main")
+    b = RingRig(shared, "b", snapshot_dir=tmp_path / "b")  # alone: every session is its
+    _play((b,), capture, name, demos)
+    a = RingRig(shared, "main", peers=("b",), snapshot_dir=tmp_path / "main")
+    b.ring.changed(member_key(ROBOT, "main"), True)
+    b.service.tick(1.0)  # main came: b tells it its session
+    assert a.service._replicas.holder(name) == "b" and a.service._replicas.peek(name)
     capture.send(key_of(name, "demo"), _msg("SessionEnded"), name, demos=1)
     drain(a, b)
     b.clock.now += 60.0
     b.service.tick(b.clock.now)  # past --finished-archive: archived, and told so
-    assert b.service.sessions == [] and a.service._replicas.holder(name) is None
+    assert b.service.sessions == [] and a.service._replicas.peek(name) == b""
+    _play((a, b), capture, name, demos, first=1)  # the session again, one more demo
+    assert b.service.sessions == [name] and a.service.sessions == []
+    assert b.service.session(name).demos_ended == 2
 
 
 def test_learners_sharing_a_snapshot_root_tell_each_other_nothing(tmp_path):

@@ -1,15 +1,16 @@
 """The other learners' sessions, as each of them last wrote them: replicas over the bus.
 
 A learner writes a session's snapshot (store.py, snapshot.py) after every change of it, and,
-with other learners live, tells them the same snapshot as a query with no reply awaited
-(Bus.tell):
+with other learners live that do not share its snapshot root, tells them the same snapshot
+as a query with no reply awaited (Bus.tell):
 
     taskpref/<robot>/rpc/replica?session=<session>;instance=<instance>      payload: its JSON
     taskpref/<robot>/rpc/replica?session=<session>;instance=<instance>;gone  (let go: archived)
 
 Every learner keeps the latest replica of each session another learner holds, as bytes (it
-decodes one only to take the session over), and lets it go when that learner archives the
-session. When the member token of a replica's learner goes (ring.py), the live learner the
+decodes one only to take the session over); when that learner archives the session, only
+its name and the learner are kept, so that a later run of the session goes back there.
+When the member token of a replica's learner goes (ring.py), the live learner the
 session's name goes to resumes the session from the replica exactly as after a restart: the
 model, the random streams, the pending question, the stream windows taken from the capture
 and the dialogue, the next sequence number of every output key, the outbox. So learners on
@@ -51,11 +52,13 @@ def replica_selector(robot: str, session: str, instance: str, *, gone: bool = Fa
 @dataclass(frozen=True)
 class Replica:
     """A session's snapshot as its learner last told it (JSON bytes, not decoded yet; empty:
-    the learner said it holds the session, and told nothing yet)."""
+    the learner said it holds the session, and told nothing yet). archived: the learner let
+    the session go into its archive (a later run of the session goes on there)."""
 
     session: str
     instance: str
     payload: bytes
+    archived: bool = False
 
 
 def parse_replica(parameters: str, payload: bytes | None) -> tuple[str, str, bytes | None]:
@@ -96,13 +99,10 @@ class Replicas:
         if instance == self.me:
             return False
         with self._lock:
-            if payload is None:
-                held = self._by_session.get(session)
-                if held is not None and held.instance == instance:
-                    del self._by_session[session]
-                return True
             self._by_session.pop(session, None)
-            self._by_session[session] = Replica(session, instance, payload)
+            # An archived session keeps its name's place: it stays that learner's.
+            self._by_session[session] = Replica(session, instance, payload or b"",
+                                                archived=payload is None)
             if len(self._by_session) > self.limit:
                 self._by_session.popitem(last=False)
                 if not self.dropped:
@@ -141,9 +141,10 @@ class Replicas:
             self._by_session.pop(session, None)
 
     def orphans(self, live: frozenset[str]) -> list[Replica]:
-        """The replicas whose learner is not live."""
+        """The replicas of live sessions whose learner is not live."""
         with self._lock:
-            return [r for r in self._by_session.values() if r.instance not in live]
+            return [r for r in self._by_session.values()
+                    if r.instance not in live and not r.archived]
 
     def __len__(self) -> int:
         with self._lock:

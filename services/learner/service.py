@@ -720,7 +720,7 @@ class LearnerService:
         version = self._ring.version
         if self._elsewhere.get(name) == version:
             return False
-        where = None if self._shared is None else self._shared.locate(name)
+        where = self._locate(name)
         holder = None if self._replicas is None else self._replicas.holder(name)
         if where is None and holder is not None:  # told by its learner (replicas.py)
             if holder in self._ring.live():
@@ -744,6 +744,13 @@ class LearnerService:
                 self._elsewhere.clear()
             self._elsewhere[name] = version
         return mine
+
+    def _locate(self, name: str) -> Located | None:
+        """Whose folder holds the session's snapshot: of the shared root, or this learner's
+        own archive (its live ones are in memory)."""
+        if self._shared is not None:
+            return self._shared.locate(name)
+        return Located(self._ring.me, True) if self._store.has_archived(name) else None
 
     def _adopt_orphans(self, now_s: float) -> None:
         """After a change of the live learners (and every few seconds), take the live
@@ -797,6 +804,11 @@ class LearnerService:
         if replica is None:
             return False
         self._elsewhere.pop(name, None)
+        if replica.archived:
+            log.warning("learner: session %s was archived by learner instance %s, which is"
+                        " gone; it starts fresh here (its state is in that learner's folder)",
+                        name, replica.instance)
+            return True
         if not replica.payload:
             log.error("learner: learner instance %s held session %s and is gone without"
                       " having told its state; the session starts fresh here",
