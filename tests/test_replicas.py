@@ -256,6 +256,36 @@ def test_a_dead_learners_session_goes_on_from_its_replica_bit_identical(caplog):
     assert all(len(p) == 1 for p in asked.values()), asked
 
 
+def test_a_learner_killed_before_it_told_a_change_is_given_it_again():
+    """b dies with an action queued, not yet taken (nor told, nor answered): main takes the
+    session one change behind, and the action the capture gives it again (as it does for a
+    learner that lacks what it sent since the last turn ended) brings it level."""
+    truth, demos = truth_and_demos("deli", 2, seed=8)
+    shared, a, b, capture, dialogue = two_learners()
+    dialogue.teacher = DeterministicTeacher(truth, TASK.memberships)
+    name = SESSION_OF_B
+    _play((a, b), capture, name, demos[:1])
+    capture.send(key_of(name, "demo"), _msg("DemoStarted"), name, demo=1)
+    drain(a, b)
+    sent = capture.send(key_of(name, "action"), _msg("ActionObserved"), name, demo=1, step=0,
+                        action=TASK.ids[demos[1][0]])
+    drain(a)  # main drops it (b's session); b dies before taking it
+    kill(b, a)
+    a.service.tick(1.0)
+    said = json.loads(a.service.query_session("", f"session={name}"))
+    assert said["instance"] == "main" and said["actions"] == 0  # one change behind
+    assert said["streams"]["action"]["capture"]["seq"] < sent.seq  # it lacks the action
+    shared.publish(key_of(name, "action"), encode(sent))  # the capture gives it again
+    drain(a)
+    for step, action in enumerate(demos[1][1:], 1):
+        capture.send(key_of(name, "action"), _msg("ActionObserved"), name, demo=1, step=step,
+                     action=TASK.ids[action])
+        drain(a)
+    capture.send(key_of(name, "demo"), _msg("DemoEnded"), name, demo=1, actions=len(demos[1]))
+    drain(a)
+    _assert_same(a, reference(demos, truth), name)
+
+
 def test_a_message_naming_a_dead_learners_session_is_taken_with_its_state(tmp_path):
     """Separate snapshot folders: main learns of b's death, and the next message comes
     before any tick; main takes the session from the replica, into its own folder."""
