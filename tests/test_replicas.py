@@ -442,3 +442,26 @@ def test_learners_sharing_a_snapshot_root_tell_each_other_nothing(tmp_path):
             rig.ring.changed(member_key(ROBOT, "c"), True)
             rig.service.tick(1.0)
         assert [parse_replica(t[1], t[2])[:2] for t in told] == [(SESSION_OF_B, "b")]
+
+
+def test_a_replica_that_cannot_be_taken_is_refused_in_one_line_naming_it(caplog):
+    shared, a, b, capture, dialogue = two_learners()
+    key = f"taskpref/{ROBOT}/rpc/replica"
+    with caplog.at_level(logging.WARNING, "taskpref.learner"):
+        a.service.receive_replica(key, "session=s1", b"{}")
+        a.service.receive_replica(key, "session=s1;instance=b", b"x" * 1_000_001)
+    lines = [r.getMessage() for r in caplog.records]
+    assert lines == [
+        f"learner: {key}?session=s1: replica refused: instance name '' must be 1-100"
+        " letters, digits, '_', '-' or '.' (it becomes one chunk of a key expression)",
+        f"learner: {key}?session=s1;instance=b: replica refused: payload of 1000001 bytes is"
+        " over the limit of 1000000 bytes (--max-payload)"], lines
+    assert len(a.service._replicas) == 0
+    # told, but not a snapshot of this task: refused when it would be taken, the session
+    # then starts fresh (one error line naming the replica)
+    a.service.receive_replica(key, f"session={SESSION_OF_B};instance=b", b'{"format": 1}')
+    kill(b, a)
+    with caplog.at_level(logging.ERROR, "taskpref.learner"):
+        a.service.tick(1.0)
+    assert (f"the replica of session {SESSION_OF_B} told by learner instance b: is not a"
+            " learner snapshot" in caplog.text), caplog.text
