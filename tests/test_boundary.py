@@ -45,6 +45,7 @@ from taskpref.services.dashboard.service import Dashboard, DashboardService
 from taskpref.services.dialogue.answerers import VirtualTeacher
 from taskpref.services.dialogue.service import DialogueConfig, DialogueService
 from taskpref.services.dialogue.speech import SpeechConfig
+from taskpref.services.dialogue.voice import AtOnce
 from taskpref.services.learner.service import LearnerConfig, LearnerService
 from taskpref.services.recorder.service import RecorderService, RecordingMetadata
 from taskpref.services.worker import Inbox, run_service
@@ -280,7 +281,7 @@ def test_the_learner_reports_each_hostile_payload_once_and_goes_on(task):
 def test_the_dialogue_reports_each_hostile_payload_once_and_goes_on(task, user):
     bus = MemoryBus()
     config = DialogueConfig(robot=ROBOT, task=task, user=user, speech=SpeechConfig("none"))
-    dialogue = DialogueService(config, bus, VirtualTeacher(task, user, 0), _Silent())
+    dialogue = DialogueService(config, bus, VirtualTeacher(task, user, 0), AtOnce(_Silent()))
     inbox = _attach(bus, dialogue, dialogue.subscriptions())
     sent = _flood(bus, inbox, dialogue, _channels(dialogue.subscriptions()))
     assert _per_key(_errors(bus, "dialogue")) == sent

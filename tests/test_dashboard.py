@@ -47,6 +47,7 @@ from taskpref.services.dashboard.viewers import (
 from taskpref.services.dialogue.answerers import VirtualTeacher
 from taskpref.services.dialogue.service import DialogueConfig, DialogueService
 from taskpref.services.dialogue.speech import SpeechConfig
+from taskpref.services.dialogue.voice import AtOnce
 from taskpref.services.learner.service import LearnerConfig, LearnerService
 from taskpref.services.worker import Inbox
 
@@ -60,6 +61,9 @@ USER = load_user(USER_FILE, TASK)
 class Silent:
     def say(self, text: str, name: str) -> bool:
         return False
+
+    def close(self) -> None:
+        pass
 
 
 def attach(bus: MemoryBus, service, subscriptions) -> tuple[Inbox, object]:
@@ -85,7 +89,8 @@ def session(tmp_path_factory):
     capture = CaptureService(CaptureConfig(robot=ROBOT, session=SESSION, task=TASK, user=USER,
                                            demonstrations=2, seed=0), bus, clock=lambda: 0.0)
     dialogue_config = DialogueConfig(robot=ROBOT, task=TASK, user=USER, speech=SpeechConfig("none"))
-    dialogue = DialogueService(dialogue_config, bus, VirtualTeacher(TASK, USER, 0), Silent())
+    dialogue = DialogueService(dialogue_config, bus, VirtualTeacher(TASK, USER, 0),
+                               AtOnce(Silent()))
     with Viewer(ViewerOptions(mode="save", out=out)) as viewer:
         dashboard = DashboardService(ROBOT, Dashboard(viewer.recording, TruthSource(USER_FILE)))
         parts = [attach(bus, learner, learner.subscriptions),

@@ -66,6 +66,7 @@ from taskpref.services.dialogue.service import (
     DialogueService,
     question_from_message,
 )
+from taskpref.services.dialogue.voice import AtOnce
 from taskpref.services.learner.core import experiment
 from taskpref.services.learner.core.exact_engine import ExactEngine
 from taskpref.services.learner.core.experiment import TeacherConfig, ground_truth
@@ -237,7 +238,7 @@ class FakeLearner:
 def dialogue_for(task, user, bus, *, answerer=None, speaker=None, **config):
     cfg = DialogueConfig(robot=ROBOT, task=task, user=user, **config)
     answerer = answerer or VirtualTeacher(task, user, cfg.seed, cfg.teacher)
-    service = DialogueService(cfg, bus, answerer, speaker or RecordingSpeaker())
+    service = DialogueService(cfg, bus, answerer, AtOnce(speaker or RecordingSpeaker()))
     return service, attach(bus, service)
 
 
@@ -434,7 +435,8 @@ def test_terminal_answer_to_an_expired_question_is_not_sent(task):
     bus = MemoryBus()
     lines, out = ScriptedLines(), io.StringIO()
     cfg = DialogueConfig(robot=ROBOT, task=task, answerer="terminal")
-    dialogue = DialogueService(cfg, bus, TerminalAnswerer(lines, out), RecordingSpeaker())
+    dialogue = DialogueService(cfg, bus, TerminalAnswerer(lines, out),
+                               AtOnce(RecordingSpeaker()))
     inbox = attach(bus, dialogue)
     q = a_question(task)
     publish(bus, KEYS.question, asked_message(task, q, "q1"))

@@ -8,22 +8,36 @@
 3. A bad voice, rate or pitch is one line, exit code 2, before anything starts.
 4. `taskpref demo --speech espeak --speech-out DIR` with no audio device: one WAV file per
    Utterance of the recording, and no Utterance marked spoken.
+5. Speech holds nothing up: with a player that waits for the test's word before playing
+   (then sox's play into ALSA's null device), the dialogue process answers the question
+   being said and the next one; the lines are played one at a time, in order, each
+   Utterance published once its player exited 0. Stopped while a line plays, the dialogue
+   finishes it, publishes the line left waiting unspoken, and exits 0. A full backlog is a
+   line published unspoken at once, counted.
 """
 
 from __future__ import annotations
 
 import os
 import shutil
+import signal
+import stat
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
 from mcap.reader import make_reader
-from system_support import free_port
+from system_support import TASK_PATH, free_port
+from taskpref.schemas.files import load_task
 from taskpref.schemas.keys import decoder_for, parse_channel_key
-from taskpref.schemas.messages import Utterance
+from taskpref.schemas.messages import AnswerGiven, AnswerOption, QuestionAsked, Utterance
+from taskpref.services.bus import MessageWriter
 from taskpref.services.dialogue import speech
+from taskpref.services.dialogue.voice import Line, SpeechThread
+from taskpref.services.learner.core.questions import question_pool
+from taskpref.services.learner.core.wording import answer_options, word_question
 
 LINE = "After taking the bread, do you always spread butter?"
 # sox's play through ALSA: a device that does not exist, and the one that discards the audio
@@ -160,3 +174,131 @@ def test_the_demo_writes_each_line_and_none_is_spoken_without_a_device(tmp_path)
     assert min(seconds) > 0.2
     assert "espeak-ng voice 'en-us', rate 190, pitch 40" in done.stdout + done.stderr
     assert "playing failed" in done.stdout + done.stderr  # said once, in the dialogue's log
+
+
+# -- 5. speech on a thread of its own ------------------------------------------------------
+
+
+class GatedPlayer:
+    """An audio player script that logs each line it is given (start n / end n) and plays
+    the n-th one, with sox's play, once the test opens its gate: `open` (every line) or
+    `open-<n>`. Two lines at once are logged as `overlap`."""
+
+    def __init__(self, directory: Path):
+        self.dir = directory
+        self.dir.mkdir()
+        self.log = directory / "log"
+        self.log.touch()
+        self.path = directory / "player"
+        self.path.write_text(f"""#!/bin/sh
+d='{directory}'
+mkdir "$d/busy" 2>/dev/null || echo overlap >> "$d/log"
+n=$(( $(grep -c '^start' "$d/log") + 1 ))
+echo "start $n" >> "$d/log"
+while [ ! -e "$d/open" ] && [ ! -e "$d/open-$n" ]; do sleep 0.05; done
+play -q "$1"
+rc=$?
+echo "end $n $rc" >> "$d/log"
+rmdir "$d/busy"
+exit $rc
+""")
+        self.path.chmod(self.path.stat().st_mode | stat.S_IXUSR)
+
+    def open(self, n: int | None = None) -> None:
+        (self.dir / ("open" if n is None else f"open-{n}")).touch()
+
+    def close(self) -> None:
+        (self.dir / "open").unlink(missing_ok=True)
+
+    def lines(self) -> list[str]:
+        return self.log.read_text().splitlines()
+
+    def wait_for(self, line: str, timeout_s: float = 60.0) -> None:
+        deadline = time.monotonic() + timeout_s
+        while line not in self.lines():
+            assert time.monotonic() < deadline, f"player: no {line!r} in {self.lines()}"
+            time.sleep(0.05)
+
+
+def test_a_full_backlog_is_a_line_published_unspoken_at_once(tmp_path, monkeypatch):
+    for name, value in NULL_DEVICE.items():
+        monkeypatch.setenv(name, value)
+    player = GatedPlayer(tmp_path / "player")
+    config = speech.SpeechConfig("espeak", player=str(player.path))
+    lines = [Line("s1", f"Line {n}.", "info", None, f"s1-{n:04d}-info") for n in range(1, 5)]
+    with SpeechThread(speech.make_speaker(config), backlog=2) as voice:
+        voice.say(lines[0])
+        player.wait_for("start 1")  # being said: two more wait, the fourth finds no room
+        for line in lines[1:]:
+            voice.say(line)
+        assert voice.said() == [(lines[3], False)] and voice.unsaid == 1
+        player.open()
+        said = []
+        while len(said) < 3:
+            said += voice.said()
+            time.sleep(0.05)
+    assert said == [(line, True) for line in lines[:3]]
+    assert player.lines() == ["start 1", "end 1 0", "start 2", "end 2 0", "start 3", "end 3 0"]
+
+
+def question_fields(task, n: int) -> dict:
+    q = question_pool(task, task.index("bread"), task.index("butter"))[n]
+    ids = task.ids
+    return dict(
+        question_id=f"q{n + 1}", demo=0, step=1, kind=q.kind.value, text=word_question(task, q),
+        options=[AnswerOption(answer=a, text=t) for a, t in answer_options(task, q)],
+        pre=None if q.pre is None else ids[q.pre], post=None if q.post is None else ids[q.post],
+        adverb=q.adverb, choices=[] if q.choices is None else [ids[c] for c in q.choices],
+    )
+
+
+def test_the_dialogue_answers_while_a_line_is_still_being_played(system, tmp_path,
+                                                                 monkeypatch):
+    for name, value in NULL_DEVICE.items():
+        monkeypatch.setenv(name, value)  # the dialogue's own environment: a player is heard
+    player = GatedPlayer(tmp_path / "player")
+    dialogue = system.start_dialogue(0, "--speech", "espeak", "--audio-player",
+                                     str(player.path), "--speech-out", str(tmp_path / "wav"))
+    keys = system.keys("s1")
+    answers = system.collect("s1", "answer")
+    utterances = system.collect("s1", "speech")
+    learner = MessageWriter(system.bus, publisher="learner")
+    task = load_task(TASK_PATH)
+
+    def ask(n: int) -> None:
+        learner.send(keys.question, QuestionAsked, "s1", **question_fields(task, n))
+
+    def answered(qid: str) -> None:
+        answers.wait_until(lambda ms: any(isinstance(m, AnswerGiven) and m.question_id == qid
+                                          for m in ms), 60, f"the answer to {qid}")
+
+    ask(0)
+    answered("q1")
+    player.wait_for("start 1")
+    ask(1)  # the next message, while the first question is still being played
+    answered("q2")
+    assert player.lines() == ["start 1"] and utterances.messages == []
+    player.open()
+    said = utterances.wait_until(lambda ms: len(ms) >= 2, 60, "both questions said")
+    assert [(u.question_id, u.role, u.spoken) for u in said] == [("q1", "question", True),
+                                                                ("q2", "question", True)]
+    assert player.lines() == ["start 1", "end 1 0", "start 2", "end 2 0"]
+
+    player.close()  # the third line waits to be played; the fourth waits behind it
+    ask(2)
+    player.wait_for("start 3")
+    ask(3)
+    answered("q4")
+    dialogue.signal(signal.SIGTERM)
+    deadline = time.monotonic() + 60
+    while "stopping once the line being said is finished" not in dialogue.output():
+        assert time.monotonic() < deadline and dialogue.running, dialogue.tail()
+        time.sleep(0.05)
+    player.open(3)
+    assert dialogue.wait(60) == 0, dialogue.tail()
+    said = utterances.wait_until(lambda ms: len(ms) >= 4, 60, "the last lines published")
+    assert [(u.question_id, u.spoken) for u in said[2:]] == [("q3", True), ("q4", False)]
+    assert player.lines()[-2:] == ["start 3", "end 3 0"]  # the fourth never begun
+    assert "waiting when the voice stopped: 1" in dialogue.output()
+    wavs = sorted(p.name for p in (tmp_path / "wav").iterdir())
+    assert wavs == ["s1-0001-question.wav", "s1-0002-question.wav", "s1-0003-question.wav"]

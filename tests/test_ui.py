@@ -23,6 +23,7 @@ from taskpref.services.bus import MemoryBus
 from taskpref.services.capture.service import CaptureConfig, CaptureService, Signal
 from taskpref.services.dialogue.service import DialogueConfig, DialogueService
 from taskpref.services.dialogue.speech import SilentSpeaker
+from taskpref.services.dialogue.voice import AtOnce
 from taskpref.services.learner.explain import explain_lines
 from taskpref.services.learner.service import LearnerConfig, LearnerService
 from taskpref.services.ui.commands import (
@@ -71,7 +72,7 @@ class Rig:
             clock=lambda: self.now)
         dialogue = DialogueService(
             DialogueConfig(robot=ROBOT, task=task, answerer="web", speech=False,
-                           session=SESSION), self.bus, self.answerer, SilentSpeaker())
+                           session=SESSION), self.bus, self.answerer, AtOnce(SilentSpeaker()))
         self.shown: list[dict] = []
         self.teaching = Teaching(task, self.bus, capture, self.actions, dialogue,
                                  self.answerer, show=self.shown.append)

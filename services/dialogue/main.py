@@ -26,7 +26,8 @@ from taskpref.services.worker import Inbox, run_service
 
 from .answerers import LineReader, TerminalAnswerer, VirtualTeacher
 from .service import ANSWERERS, SERVICE, DialogueConfig, DialogueService
-from .speech import add_speech_arguments, make_speaker, speech_from_args
+from .speech import add_speech_arguments, speech_from_args
+from .voice import make_voice
 
 __all__ = ["add_arguments", "run", "config_from_args", "make_answerer", "serve"]
 
@@ -68,10 +69,10 @@ def run(args: argparse.Namespace) -> int:
     with (
         StopSignal() as stop,
         open_bus(options) as bus,
-        make_speaker(config.speech) as speaker,
+        make_voice(config.speech) as voice,
         make_answerer(config) as answerer,
     ):
-        service = DialogueService(config, bus, answerer, speaker)
+        service = DialogueService(config, bus, answerer, voice)
         bus.serve(rpc_key(config.robot, "status"), service.status)
         serve(bus, service, alive_key(config.robot, SERVICE), stop.event)
     log.info("%s: stopped", SERVICE)
@@ -108,8 +109,8 @@ def serve(
     bus: Bus, service: DialogueService, token: str, stop: threading.Event, *, tick_s: float = 0.05
 ) -> None:
     """Subscribe, then declare the liveliness token, ask the questions pending now, then
-    handle messages until `stop`. The learner's token coming up again (a restart) reaches
-    the service as a message on its key."""
+    handle messages until `stop`, then finish the line being said. The learner's token
+    coming up again (a restart) reaches the service as a message on its key."""
     inbox = Inbox(limit=bus.payload_limit)
 
     def ready() -> None:
@@ -122,4 +123,5 @@ def serve(
 
     run_service(bus, service, service.subscriptions(), stop, tick_s=tick_s, on_ready=ready,
                 inbox=inbox)
+    service.finish()
 

@@ -9,12 +9,13 @@ Produces:
     taskpref/<robot>/<session>/answer   AnswerGiven    the answer (source "virtual"/"terminal")
     taskpref/<robot>/<session>/error    ErrorReported  an input it rejected
 
-Per question: Utterance(role="question") and the answerer is asked; its answer goes out as
-AnswerGiven while the question is still open. The learner ends the turn with TurnEnded: on
-"answered" the robot says its feedback line (an "expected" line iff the answer was the one
-the learner found most likely); "I don't know" gets the apology at once. QuestionExpired or
-any other end closes a question: an answer that comes later is not sent. NoQuestion's line,
-if any, is said (role="no_question").
+Per question: the line is said and the answerer is asked; its answer goes out as
+AnswerGiven while the question is still open. The voice (voice.py) says the lines one at a
+time while the worker goes on; each line's Utterance goes out once it has been said. The
+learner ends the turn with TurnEnded: on "answered" the robot says its feedback line (an
+"expected" line iff the answer was the one the learner found most likely); "I don't know"
+gets the apology at once. QuestionExpired or any other end closes a question: an answer that
+comes later is not sent. NoQuestion's line, if any, is said (role="no_question").
 
 Restarts, on either side. A dialogue that starts asks the learner for the questions pending
 now (rpc/status, rpc/session) and asks them, so a question survives a dialogue's restart.
@@ -73,7 +74,8 @@ from taskpref.services.learner.core.wording import APOLOGY_LINE, feedback_line
 from taskpref.services.learner_watch import LearnerWatch
 
 from .answerers import Answer, Answerer, Prompt
-from .speech import Speaker, SpeechConfig
+from .speech import SpeechConfig
+from .voice import Line, Voice
 
 __all__ = [
     "SERVICE",
@@ -218,14 +220,14 @@ class DialogueService:
 
     bus:      where it publishes (subscriptions are the caller's: `subscriptions()`).
     answerer: VirtualTeacher or TerminalAnswerer (or any `Answerer`).
-    speaker:  the voice (`speech.make_speaker`).
+    voice:    says the lines (`voice.make_voice`); `finish()` stops it.
     """
 
-    def __init__(self, config: DialogueConfig, bus: Bus, answerer: Answerer, speaker: Speaker):
+    def __init__(self, config: DialogueConfig, bus: Bus, answerer: Answerer, voice: Voice):
         self.config = config
         self.task = config.task
         self.answerer = answerer
-        self.speaker = speaker
+        self.voice = voice
         self.writer = MessageWriter(bus, publisher=SERVICE)
         self.refusals = RefusalLog(log, SERVICE)
         self.rng = np.random.default_rng(config.seed)
@@ -287,11 +289,18 @@ class DialogueService:
             case TurnEnded(question_id=qid) if qid:
                 self._on_turn_end(message)
         self._send_answers()
+        self._publish_said()
 
     def tick(self, now_s: float) -> None:
         if self._learners.due(now_s) and self._learner_back(min_age_s=RECHECK_AGE_S):
             self._learners.answered()
         self._send_answers()
+        self._publish_said()
+
+    def finish(self) -> None:
+        """The end (after the worker's last message): the line being said is finished and
+        published, and so is every line still waiting, unspoken."""
+        self._publish(self.voice.stop())
 
     def refuse(self, key: str, reason: str, code: ErrorCode = ErrorCode.MALFORMED) -> None:
         """An input refused before it reached on_message (run_service: too large, ...)."""
@@ -309,6 +318,7 @@ class DialogueService:
             "answerer": self.answerer.source,
             "open_questions": len(self._open),
             **self.counts,
+            "unsaid": self.voice.unsaid,
         }).encode()
 
     # -- handlers ----------------------------------------------------------------------------
@@ -459,12 +469,21 @@ class DialogueService:
     def _say(self, session: str, text: str, role: str, question_id: str | None = None) -> None:
         text = text if len(text) <= MAX_TEXT else text[: MAX_TEXT - 3] + "..."
         self._lines += 1
-        # published once said: `spoken` tells whether a sound was made (speech.py)
-        spoken = self.speaker.say(text, f"{session}-{self._lines:04d}-{role}")
-        self.writer.send(
-            channel_key(self.config.robot, session, "speech"), Utterance, session,
-            ordered=False, text=text, role=role, question_id=question_id, spoken=spoken,
-        )
+        self.voice.say(Line(session, text, role, question_id,
+                            f"{session}-{self._lines:04d}-{role}"))
+        self._publish_said()
+
+    def _publish_said(self) -> None:
+        self._publish(self.voice.said())
+
+    def _publish(self, said: list[tuple[Line, bool]]) -> None:
+        """Each line once said: `spoken` tells whether a sound was made (speech.py)."""
+        for line, spoken in said:
+            self.writer.send(
+                channel_key(self.config.robot, line.session, "speech"), Utterance,
+                line.session, ordered=False, text=line.text, role=line.role,
+                question_id=line.question_id, spoken=spoken,
+            )
 
     def _report(self, key: str, session: str | None, reason: str, code: ErrorCode) -> None:
         """The one place an input error is handled: one ErrorReported, one log line."""

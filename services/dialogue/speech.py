@@ -9,7 +9,8 @@ as <name>.wav when given) and then played by the first audio player found (pw-pl
 aplay, sox's play). `say` returns True only when the player played it: espeak-ng itself
 exits 0 when it has no audio device, so its exit code says nothing about a sound being made.
 A line said while no device takes the audio is published with spoken=False.
-`say` blocks for as long as the line plays: the robot says the question, then listens.
+`say` blocks for as long as the line plays; the dialogue has it said on a thread of its own
+(voice.py), so that it takes answers and questions meanwhile.
 
 `--speech text` prints each line; `--speech none` says nothing: the utterances are still
 published on taskpref/<robot>/<session>/speech (Utterance, spoken=False), for a robot that

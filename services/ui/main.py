@@ -26,11 +26,8 @@ from taskpref.services.bus import GONE
 from taskpref.services.capture.main import wait_for_peers
 from taskpref.services.capture.service import CaptureConfig, CaptureService
 from taskpref.services.dialogue.service import DialogueConfig, DialogueService
-from taskpref.services.dialogue.speech import (
-    add_speech_arguments,
-    make_speaker,
-    speech_from_args,
-)
+from taskpref.services.dialogue.speech import add_speech_arguments, speech_from_args
+from taskpref.services.dialogue.voice import make_voice
 from taskpref.services.worker import Inbox, run_service
 
 from .server import PageServer
@@ -106,12 +103,12 @@ def config_from_args(args: argparse.Namespace, robot: str) -> UiConfig:
     )
 
 
-def build_teaching(config: UiConfig, bus, speaker, answerer: WebAnswerer) -> Teaching:
+def build_teaching(config: UiConfig, bus, voice, answerer: WebAnswerer) -> Teaching:
     """The capture and the dialogue of the session, fed by the page."""
     actions = WebActions(config.capture.task)
     return Teaching(
         config.capture.task, bus, CaptureService(config.capture, bus, actions), actions,
-        DialogueService(config.dialogue, bus, answerer, speaker), answerer,
+        DialogueService(config.dialogue, bus, answerer, voice), answerer,
     )
 
 
@@ -195,10 +192,10 @@ def run(args: argparse.Namespace) -> int:
     with (
         StopSignal() as stop,
         open_bus(options) as bus,
-        make_speaker(config.dialogue.speech) as speaker,
+        make_voice(config.dialogue.speech) as voice,
         WebAnswerer() as answerer,
     ):
-        teaching = build_teaching(config, bus, speaker, answerer)
+        teaching = build_teaching(config, bus, voice, answerer)
         with PageServer(config.bind, config.port, teaching.commands.put,
                         teaching.page) as server:
             teaching.show = server.show
@@ -215,5 +212,6 @@ def run(args: argparse.Namespace) -> int:
                 return 0
             teaching.start()
             run_service(bus, teaching, (), stop.event, inbox=inbox)
+            teaching.dialogue.finish()
     log.info("%s: stopped", SERVICE)
     return 0
