@@ -175,6 +175,19 @@ def test_a_session_taught_on_the_page_publishes_what_the_capture_and_dialogue_pu
     said = [u for u in decoded(rig.bus, "speech") if isinstance(u, Utterance)]
     assert [u.text for u in said if u.role == "summary"] == lines
     assert rig.page["lines"][-1] == {"text": lines[-1], "role": "summary"}
+    last = rig.teaching.last_state()  # the system stops
+    assert last["phase"] == Phase.DONE and rig.teaching.page() == last
+
+
+def test_a_system_stopped_before_the_sessions_end_leaves_the_page_paused(task):
+    rig = Rig(task)
+    rig.teaching.start()
+    rig.settle()
+    rig.press(Start(demo=0, step=0))
+    rig.act("bread")
+    last = rig.teaching.last_state()
+    assert (last["phase"], last["question"], last["demo"]) == (Phase.PAUSED, None, 0)
+    assert rig.teaching.page() == last
 
 
 def test_the_page_shows_thinking_while_the_learner_takes_its_turn(task):

@@ -160,9 +160,19 @@ def test_two_demonstrations_taught_on_the_page_are_in_the_recording(tmp_path, re
         driver.answers)
 
 
+def assert_the_page_says_the_part_is_done(driver: PageDriver) -> None:
+    """The system has stopped: the page shows the last state it was sent before the stop
+    (and acknowledged), not a lost connection."""
+    driver.wait_for("document.body.dataset.connected === 'false'")
+    assert driver.phase() == "done"
+    assert driver.page.is_visible("text=Thank you, this part is done.")
+    assert not driver.page.is_visible("#offline")  # "Connecting to the robot..."
+
+
 def test_up_with_the_page_runs_it_in_place_of_the_dialogue_and_restarts_it(tmp_path):
     """`taskpref up --ui`: no dialogue or capture process, the page's process instead; killed,
-    it is started again, and the page goes on with the session; Ctrl-C stops everything."""
+    it is started again, and the page goes on with the session; Ctrl-C stops everything,
+    and the page then says the part is done."""
     port = free_port()
     up = Proc("up", ["up", "--ui", "--ui-port", str(port), "--endpoint",
                      f"tcp/127.0.0.1:{free_port()}", "--robot", "up-page", "--session",
@@ -183,9 +193,11 @@ def test_up_with_the_page_runs_it_in_place_of_the_dialogue_and_restarts_it(tmp_p
             driver.act_and_answer("butter", first_answer)
             driver.end()
             driver.wait_phase("finished")
-        assert "ui exited with code -9; starting it again (1 of at most 5" in up.output()
-        up.signal(signal.SIGINT)
-        assert up.wait(30) == 0, up.tail()
+            assert "ui exited with code -9; starting it again (1 of at most 5" in up.output()
+            up.signal(signal.SIGINT)
+            assert up.wait(30) == 0, up.tail()
+            assert_the_page_says_the_part_is_done(driver)
+        assert "ui: the done state shown on 1 open pages" in up.output()
     finally:
         up.stop()
         for _, pid in re.findall(r"started (\w+) \(pid (\d+)\)", up.output()):
@@ -370,7 +382,9 @@ def test_a_study_condition_taught_on_the_page_over_mutual_tls(tmp_path, request)
             driver.wait_phase("demonstrating")
             driver.page.click("#end")  # the session's end: the study stops its system then
             assert runner.wait(120) == 0, runner.tail()
+            assert_the_page_says_the_part_is_done(driver)
         output = runner.output()
+        assert "ui: the done state shown on 1 open pages" in output
     assert "the participant teaches on the page" in output
     assert not re.search(r"router: refused", output), output[-4000:]
     assert driver.answers, "the active learner asked nothing"

@@ -5,6 +5,7 @@
     {"type": "end",    "demo": 0, "step": 5}                      end the demonstration
     {"type": "answer", "question_id": "q3", "answer": "yes"}      an answer to question q3
     {"type": "explain"}                                           "What have you learned?"
+    {"type": "shown", "phase": "done"}        the page shows the last state (not a press)
 
 demo and step are where the page stood when the button was pressed (a press that comes
 after the session moved on is refused, not taken for the next action). Anything else is
@@ -17,7 +18,7 @@ from typing import Annotated
 
 import msgspec
 
-__all__ = ["Start", "End", "Perform", "Answer", "Explain", "Command", "CommandError",
+__all__ = ["Start", "End", "Perform", "Answer", "Explain", "Shown", "Command", "CommandError",
            "decode_command", "MAX_COMMAND_BYTES"]
 
 MAX_COMMAND_BYTES = 4096  # a press is a few dozen bytes
@@ -55,7 +56,14 @@ class Explain(_Command, tag="explain"):
     pass
 
 
-Command = Start | End | Perform | Answer | Explain
+class Shown(_Command, tag="shown"):
+    """The page shows the state of `phase` (sent for the last state, before the system
+    stops: services/ui/server.py's `farewell`)."""
+
+    phase: Text
+
+
+Command = Start | End | Perform | Answer | Explain | Shown
 
 _decoder = msgspec.json.Decoder(Command)
 

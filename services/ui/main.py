@@ -40,6 +40,7 @@ __all__ = ["add_arguments", "add_page_arguments", "run", "UiConfig", "config_fro
 log = logging.getLogger(__name__)
 
 DEFAULT_PORT = 8080
+FAREWELL_S = 3.0  # at the end, how long the open pages are given to show the last state
 DIALOGUE = "dialogue"  # the service this process is besides the capture
 
 
@@ -164,6 +165,17 @@ def another_dialogue(bus, key: str, stop: threading.Event, *, gone_within_s: flo
             " too; stop it (`taskpref up --ui` starts none)")
 
 
+def say_farewell(server: PageServer, state: dict) -> None:
+    """The open pages shown the last state (the session done, or paused) before the page's
+    server goes; logged when one of them did not say it shows it."""
+    shown, pages = server.farewell(state, FAREWELL_S)
+    if shown < pages:
+        log.warning("%s: %d of %d open pages did not show the end within %g s",
+                    SERVICE, pages - shown, pages, FAREWELL_S)
+    else:
+        log.info("%s: the %s state shown on %d open pages", SERVICE, state["phase"], pages)
+
+
 class _Token:
     """Whether a liveliness token is there (None: not heard of yet), fed by the bus."""
 
@@ -212,6 +224,7 @@ def run(args: argparse.Namespace) -> int:
                 return 0
             teaching.start()
             run_service(bus, teaching, (), stop.event, inbox=inbox)
+            say_farewell(server, teaching.last_state())
             teaching.dialogue.finish()
     log.info("%s: stopped", SERVICE)
     return 0

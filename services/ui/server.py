@@ -2,6 +2,7 @@
 
     with PageServer("127.0.0.1", 8080, on_command, current_state) as server:
         server.show(state)          # from any thread: every open page gets it
+        server.farewell(last, 3.0)  # at the end: the last state, until each page shows it
 
 It runs its own asyncio loop on a thread of its own, so the service's worker thread never
 waits for a browser. A page that connects is sent the whole state at once (that is how a
@@ -9,6 +10,11 @@ page that lost its connection, or whose server was restarted, is put back where 
 then every new state. What a page sends is decoded here (`commands.py`): a command goes to
 `on_command`; anything else is answered with `{"type": "refused", "reason": ...}` and one
 log line, and the connection stays.
+
+Before the system stops, `farewell` sends every open page the last state (the session done,
+or paused) and waits, a few seconds at most, until each page says it shows it
+(`{"type": "shown", ...}`): a page whose server then goes away keeps showing that state,
+not a lost connection.
 
 The assets (index.html, page.js, page.css) are package data, read with importlib.resources:
 nothing is fetched from elsewhere.
@@ -27,7 +33,7 @@ from importlib import resources
 from aiohttp import WSMsgType, web
 from taskpref.services.boundary import RefusalLog
 
-from .commands import Command, CommandError, decode_command
+from .commands import Command, CommandError, Shown, decode_command
 
 __all__ = ["PageServer", "ASSETS"]
 
@@ -59,6 +65,8 @@ class PageServer:
         self.refusals = RefusalLog(log, "ui")
         self._loop: asyncio.AbstractEventLoop | None = None
         self._outboxes: dict[web.WebSocketResponse, asyncio.Queue[str]] = {}
+        self._last_phase: str | None = None  # the phase of farewell's state
+        self._shown_last: set[asyncio.Queue[str]] = set()  # the pages that show it
         self._ready = threading.Event()
         self._failure: BaseException | None = None
         self._stopped: asyncio.Event | None = None
@@ -92,7 +100,28 @@ class PageServer:
         with contextlib.suppress(RuntimeError):  # the loop is closed: the server is stopping
             self._loop.call_soon_threadsafe(self._broadcast, text)
 
+    def farewell(self, state: dict, timeout_s: float) -> tuple[int, int]:
+        """Send every open page `state`, the last one, and wait until each says it shows it
+        (at most timeout_s); (the pages that did, the pages open). Any thread but the
+        server's."""
+        if self._loop is None:
+            return 0, 0
+        text = json.dumps({"type": "state", "state": state})
+        done = asyncio.run_coroutine_threadsafe(
+            self._farewell(text, state["phase"], timeout_s), self._loop)
+        return done.result()
+
     # -- the server's thread ---------------------------------------------------------------
+
+    async def _farewell(self, text: str, phase: str, timeout_s: float) -> tuple[int, int]:
+        self._last_phase, self._shown_last = phase, set()
+        self._broadcast(text)
+        deadline = self._loop.time() + timeout_s
+        while (self._loop.time() < deadline
+               and not set(self._outboxes.values()) <= self._shown_last):
+            await asyncio.sleep(0.02)
+        open_pages = set(self._outboxes.values())
+        return len(open_pages & self._shown_last), len(open_pages)
 
     def _run(self) -> None:
         try:
@@ -176,6 +205,10 @@ class PageServer:
             command = decode_command(data)
         except CommandError as exc:
             self._refuse(outbox, who, str(exc))
+            return
+        if isinstance(command, Shown):  # for the server itself: see farewell
+            if command.phase == self._last_phase:
+                self._shown_last.add(outbox)
             return
         self.on_command(command)
 

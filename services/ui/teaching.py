@@ -51,6 +51,9 @@ class Phase:
     QUESTION = "question"  # answer the robot's question
     FINISHED = "finished"  # every demonstration is done
     STOPPED = "stopped"  # the capture stopped early (its reason in `notice`)
+    # The last state, sent as the system stops (`Teaching.last_state`):
+    DONE = "done"  # the session finished: this part is over
+    PAUSED = "paused"  # stopped before the end: taken up again when the system comes back
 
 
 @dataclass
@@ -150,6 +153,15 @@ class Teaching:
     def page(self) -> dict:
         """The page's state now (what `show` was last given)."""
         return self._shown if self._shown is not None else asdict(self.state)
+
+    def last_state(self) -> dict:
+        """The system stops (the worker has): the page's state from now on, DONE once the
+        session's end is published, else PAUSED (handed to the page server's `farewell`)."""
+        ended = self.capture.finished or self.capture.ending
+        self.state.phase = Phase.DONE if ended else Phase.PAUSED
+        self.state.question = None
+        self._shown = asdict(self.state)
+        return self._shown
 
     # -- commands --------------------------------------------------------------------------
 

@@ -1,9 +1,13 @@
 // The person's page: renders the state the server sends, sends one command per press.
 // Nothing is kept here that the server does not have: a page that reconnects (or whose
 // server was restarted) is put back where it was by the first state it receives.
+// The last state before the system stops ("done", "paused") is acknowledged, and stays
+// shown once the connection is gone; the page goes on trying, so that the next part (a
+// study's next condition on the same address) shows up by itself.
 "use strict";
 
 const $ = (id) => document.getElementById(id);
+const LAST_PHASES = ["done", "paused"];
 let socket = null;
 let state = null;
 let retryMs = 250;
@@ -58,10 +62,11 @@ function render(next) {
     window.taskprefPhases.push(state.phase);
   }
   document.body.dataset.phase = state.phase;
+  if (LAST_PHASES.includes(state.phase)) send({type: "shown", phase: state.phase});
   $("task").textContent = `Teach the robot: ${state.task}`;
   $("session").textContent = state.session;
   const shown = Math.min(state.demo + 1, state.demos);
-  $("progress").textContent = state.phase === "finished"
+  $("progress").textContent = ["finished", "done"].includes(state.phase)
     ? `${state.demos} of ${state.demos} demonstrations done`
     : `Demonstration ${shown} of ${state.demos}` + (state.step ? ` · action ${state.step + 1}` : "");
   $("start").textContent = `Start demonstration ${shown}`;
