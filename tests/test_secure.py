@@ -28,6 +28,7 @@ from cryptography import x509
 from cryptography.x509.oid import NameOID
 from system_support import (
     STARTUP_S,
+    TASK_PATH,
     System,
     free_port,
     mcap_messages,
@@ -40,6 +41,7 @@ from taskpref.services.runtime import ZenohOptions, build_config
 from taskpref.services.runtime.roles import ALL, ROLES, Role, access_control, role_names
 from taskpref.services.runtime.zenoh_log import RefusalParser
 from taskpref.tools.secure import init
+from taskpref.tools.up import check_secure_roles
 
 INTRUDER = Path(__file__).resolve().parent / "secure_intruder.py"
 TRIES = 3  # each refused attempt is a new process: refused every time
@@ -406,6 +408,57 @@ def test_up_secure_refuses_what_it_cannot_use(tmp_path):
     done = _cli(tmp_path, "up", "--secure", str(secure), "--answerer", "virtual",
                 timeout_s=60.0)
     assert done.returncode == 2 and "recorder-key.pem is missing" in done.stderr, done.stderr
+
+
+def _expired_copy(d, role: str) -> bytes:
+    """`role`'s certificate signed again by the directory's CA, valid until yesterday."""
+    from cryptography.hazmat.primitives import hashes, serialization
+
+    cert = x509.load_pem_x509_certificate(d.cert(role).read_bytes())
+    ca_key = serialization.load_pem_private_key(d.ca_key.read_bytes(), password=None)
+    ca = x509.load_pem_x509_certificate(d.ca.read_bytes())
+    now = dt.datetime.now(dt.UTC)
+    builder = (x509.CertificateBuilder().subject_name(cert.subject).issuer_name(ca.subject)
+               .public_key(cert.public_key()).serial_number(x509.random_serial_number())
+               .not_valid_before(now - dt.timedelta(days=30))
+               .not_valid_after(now - dt.timedelta(days=1)))
+    for extension in cert.extensions:
+        builder = builder.add_extension(extension.value, extension.critical)
+    return builder.sign(ca_key, hashes.SHA256()).public_bytes(serialization.Encoding.PEM)
+
+
+@pytest.mark.parametrize("spoil, words", [
+    ("missing", "ui.pem is missing (role ui)"),
+    ("expired", "ui.pem is valid from"),
+    ("other CA", "ui.pem is not signed by ca.pem"),
+])
+def test_up_and_study_with_the_page_check_the_pages_certificate_first(tmp_path, spoil, words):
+    """`up --ui --secure` and `study ... --ui --secure`: the page's process has a role of its
+    own (ui), and its certificate is checked with the others, before anything starts."""
+    d = init(tmp_path / "secure", "nemo", ["localhost"])
+    if spoil == "missing":
+        d.cert("ui").unlink()
+    elif spoil == "expired":
+        d.cert("ui").write_bytes(_expired_copy(d, "ui"))
+    else:
+        d.cert("ui").write_bytes(init(tmp_path / "other", "nemo", ["localhost"]).cert("ui")
+                                 .read_bytes())
+    study = tmp_path / "page.toml"
+    study.write_text(f'name = "page"\ntask = "{TASK_PATH}"\ndemos = 1\n\n[[conditions]]\n'
+                     'id = "active"\nstrategy = "A"\n\n[[participants]]\nid = "p1"\n')
+    work = tmp_path / "work"
+    work.mkdir()
+    endpoint = f"tls/localhost:{free_port()}"
+    for command in (["up", "--ui", "--ui-port", str(free_port())],
+                    ["study", str(study), "next", "--consent", "--ui"]):
+        done = _cli(work, *command, "--secure", str(d.path), "--robot", "nemo", "--endpoint",
+                    endpoint, timeout_s=60.0)
+        lines = done.stderr.strip().splitlines()
+        assert done.returncode == 2 and len(lines) == 1, done.stderr
+        assert lines[0].startswith(f"taskpref {command[0]}: error: --secure {d.path}: {words}")
+        assert "started" not in done.stdout + done.stderr
+    assert list(work.iterdir()) == []  # nothing started, nothing written
+    check_secure_roles(d.path, "nemo", endpoint, ui=False)  # no process of that uses ui.pem
 
 
 def test_the_readmes_role_table_is_the_role_table():

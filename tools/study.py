@@ -44,7 +44,7 @@ from taskpref.services.defaults import DEFAULT_ENDPOINT
 
 from .study_progress import Progress, Step, default_progress_path, participant_orders
 from .supervisor import Child, Supervisor, children_output_to
-from .up import DASHBOARD_MODES, SECURE_ENDPOINT
+from .up import DASHBOARD_MODES, SECURE_ENDPOINT, check_secure_roles
 
 __all__ = ["add_arguments", "run", "status_lines", "meta_fields"]
 
@@ -178,6 +178,8 @@ def _check_options(args: argparse.Namespace, study: Study) -> None:
     if args.zenoh_config is not None and not args.zenoh_config.is_file():
         raise ValueError(f"--zenoh-config {args.zenoh_config}: no such file")
     _zenoh_options(args)  # a secure profile without this role's certificate: said now
+    if args.secure is not None:  # and those of the systems it starts, before its router
+        check_secure_roles(args.secure, args.robot, args.endpoint, ui=args.ui)
     for option in ("startup_timeout", "hold_timeout"):
         if not getattr(args, option) > 0:
             raise ValueError(f"--{option.replace('_', '-')} {getattr(args, option)}: must be"

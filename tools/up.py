@@ -53,8 +53,10 @@ log = logging.getLogger("taskpref.up")
 DASHBOARD_MODES = ("save", "spawn", "serve-web", "connect", "none")
 SECURE_ENDPOINT = "tls/localhost:7447"  # the router's certificate names localhost
 # The roles of what `up` and `demo` start (`secure` checks each has its certificate), and
-# of `up`'s own client, which waits for the others and asks the learner.
+# of `up`'s own client, which waits for the others and asks the learner; with --ui the
+# page's process (role ui) is the dialogue and the session's capture.
 SECURE_ROLES = ("router", "recorder", "dashboard", "learner", "dialogue", "capture")
+SECURE_UI_ROLES = ("router", "recorder", "dashboard", "learner", "ui")
 SECURE_OWN_ROLE = "monitor"
 
 
@@ -224,16 +226,22 @@ def _validate(args: argparse.Namespace, *, demo: bool = False) -> None:
 
 def _check_secure(args: argparse.Namespace) -> None:
     """Every process's certificate and config in --secure DIR, before anything starts."""
-    from taskpref.services.runtime import ZenohOptions
-
     if args.zenoh_config is not None:
         raise ValueError(f"--zenoh-config {args.zenoh_config} and --secure {args.secure}:"
                          " give one (--secure makes every process's configuration)")
-    for role in (*SECURE_ROLES, SECURE_OWN_ROLE):
-        option = "--listen" if role == "router" else "--connect"
-        ZenohOptions(secure=args.secure, role=role, robot=args.robot,
-                     mode="router" if role == "router" else None,
-                     **{option.lstrip("-"): (args.endpoint,)})
+    check_secure_roles(args.secure, args.robot, args.endpoint, ui=getattr(args, "ui", False))
+
+
+def check_secure_roles(secure: Path, robot: str, endpoint: str, *, ui: bool) -> None:
+    """The certificate, key and config in `secure` of each process `up` starts (with --ui
+    or not) and of its own client; ValueError naming the first that is missing, expired,
+    of another CA or robot (`taskpref study` checks them too, before its router starts)."""
+    from taskpref.services.runtime import ZenohOptions
+
+    for role in (*(SECURE_UI_ROLES if ui else SECURE_ROLES), SECURE_OWN_ROLE):
+        option = "listen" if role == "router" else "connect"
+        ZenohOptions(secure=secure, role=role, robot=robot,
+                     mode="router" if role == "router" else None, **{option: (endpoint,)})
 
 
 def _uses_user(args: argparse.Namespace, demo: bool) -> bool:
