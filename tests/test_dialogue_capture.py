@@ -846,3 +846,10 @@ def test_a_starting_dialogue_asks_what_is_pending_and_not_the_learners_history(t
     publish(bus, KEYS.question, fresh)
     inbox.drain(dialogue)
     assert [a.question_id for a in decoded(bus, "answer")] == ["q2", "q3"]
+    # And the lines of NoQuestions of then are not said again; one of now is.
+    for stamp, line in ((t0 - 500_000_000, "said before"), (t0 + 2, "said now")):
+        publish(bus, KEYS.question, NoQuestion(session=SESSION, seq=0, stamp_ns=stamp, demo=0,
+                                               step=3, reason="threshold", line=line))
+    inbox.drain(dialogue)
+    assert [u.text for u in decoded(bus, "speech") if u.role == "no_question"] == ["said now"]
+    assert dialogue.counts["history"] == 2  # q1 and the old line

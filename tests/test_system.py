@@ -13,6 +13,8 @@ own robot name, so nothing of one test reaches another on the shared router.
 3. Malformed input on every input key of the learner and the dialogue: one ErrorReported
    each, the model unchanged, and the session completes with the model of 1.
 4. `taskpref up` stops on SIGINT with exit code 0 and leaves no child behind.
+5. A dialogue started after a session is given the learner's cached messages of it (a late
+   subscriber's gap is filled from the publishers' caches) and says none of its lines again.
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ import os
 import re
 import signal
 import threading
+import time
 from contextlib import suppress
 
 import msgspec
@@ -40,7 +43,7 @@ from system_support import (
     wait_until_recorded,
 )
 from taskpref.schemas.files import load_task, load_user
-from taskpref.schemas.keys import alive_key, decoder_for
+from taskpref.schemas.keys import alive_key, decoder_for, rpc_key
 from taskpref.schemas.messages import (
     ActionObserved,
     AnswerGiven,
@@ -423,3 +426,35 @@ def test_helpers_compare_models_strictly():
     nudged = dict(expected, start_alpha=np.nextafter(expected["start_alpha"], np.inf))
     with pytest.raises(AssertionError, match="start alphas differ"):
         assert_same_model(model, nudged)
+
+
+# -- 5. a dialogue started late ----------------------------------------------------------------
+
+
+def test_a_dialogue_started_after_a_session_says_none_of_its_lines_again(system, tmp_path):
+    """The learner never asks (tau far below any score): each action gets NoQuestion with a
+    line, which the first dialogue says. A second dialogue, started after the session, is
+    handed those NoQuestions from the learner's cache; it counts them as history (its
+    rpc/status) and publishes no Utterance."""
+    s = system
+    task = load_task(TASK_PATH)
+    (demo,) = demonstrations(task, load_user(USER_PATH, task), SEED, 1)
+    lines = sum(not task.is_end(a) for a in demo)  # the end action gets no line
+    s.start_learner(tmp_path / "snapshots", SEED, "--tau", "-100")
+    first = s.start_dialogue(SEED)
+    speech = s.collect("s1", "speech")
+    _finished(s, s.start_capture("s1", SEED, 1))
+    said = speech.wait_until(lambda ms: len(ms) >= lines, SESSION_TIMEOUT_S,
+                             "the first dialogue's lines")
+    assert {u.role for u in said} == {"no_question"}
+    first.stop()
+    s.start_dialogue(SEED)
+    deadline = time.monotonic() + SESSION_TIMEOUT_S
+    status: dict = {}
+    while status.get("history", 0) < len(said):  # the cache comes within a heartbeat or so
+        assert time.monotonic() < deadline, f"the late dialogue: {status}\n{s.logs()}"
+        time.sleep(0.2)
+        replies = s.bus.query(rpc_key(s.robot, "status"), timeout_s=2.0)
+        status = next((r for r in map(msgspec.json.decode, (p for _, p in replies))
+                       if r.get("service") == "dialogue"), {})
+    assert speech.messages == said, "the late dialogue said a line of the session again"

@@ -20,8 +20,9 @@ comes later is not sent. NoQuestion's line, if any, is said (role="no_question")
 Restarts, on either side. A dialogue that starts asks the learner for the questions pending
 now (rpc/status, rpc/session) and asks them, so a question survives a dialogue's restart.
 Questions the learner stamped before that moment (by its own clock) and that were not
-pending then are history, which a new subscriber may be given from the learner's cache:
-they are not asked again.
+pending then are history, which a new subscriber is given from the learner's cache (the
+publishers' caches fill a late subscriber's gap, services/runtime/zenoh_bus.py): they are
+not asked again, and NoQuestion lines of then are not said again.
 An answer stays unconfirmed until its TurnEnded; when the learner's token comes up again (a
 restart), or the same QuestionAsked comes again (a restarted learner asking again), an
 unconfirmed answer the learner has not taken is published again, byte for byte.
@@ -238,8 +239,9 @@ class DialogueService:
         self._sessions_seen: set[str] = set()  # sessions with a question asked here
         self._learners = LearnerWatch(config.robot)
         self._lines = 0  # lines said, for their WAV files' names
+        # history: questions and lines from before this dialogue started, not asked or said
         self.counts = {"questions": 0, "answers": 0, "feedback": 0, "expired": 0, "errors": 0,
-                       "resent": 0}
+                       "resent": 0, "history": 0}
 
     def subscriptions(self) -> list[str]:
         return [channel_key(self.config.robot, self.config.session or "*", "question")]
@@ -283,7 +285,10 @@ class DialogueService:
             case QuestionAsked():
                 self._on_question(key, message)
             case NoQuestion(line=line) if line:
-                self._say(session, line, "no_question")
+                if self._is_history(message):
+                    self.counts["history"] += 1
+                else:
+                    self._say(session, line, "no_question")
             case QuestionExpired(question_id=qid):
                 self._close(session, qid, "expired")
             case TurnEnded(question_id=qid) if qid:
@@ -334,6 +339,7 @@ class DialogueService:
                 log.debug("question %s/%s again: ignored", *ref)
             return
         if self._is_history(m):
+            self.counts["history"] += 1
             log.debug("question %s/%s was asked before this dialogue started: not again", *ref)
             return
         try:
@@ -451,8 +457,8 @@ class DialogueService:
                 out.append((session, json.dumps(where["question"]).encode()))
         return out
 
-    def _is_history(self, m: QuestionAsked) -> bool:
-        """Asked before this dialogue started, and not pending then."""
+    def _is_history(self, m: QuestionAsked | NoQuestion) -> bool:
+        """Stamped before this dialogue started (and, a question, not pending then)."""
         before = self._history_before_ns
         return before is not None and m.stamp_ns < before
 

@@ -20,9 +20,14 @@ What goes over the wire:
   subscription's `on_miss` with the publisher's id and, once one of its samples has arrived,
   its key: each AdvancedPublisher publishes one key and stamps its id on every sample).
   Plain zenoh publishers (other programs) are received as well. `history=True` also fetches
-  what the publishers there at subscription time still cache (a recorder wants that, a
-  learner not); a publisher that appears later is received from the first of its samples
-  that reaches the subscriber (what it cached before is not fetched).
+  what the publishers there at subscription time still cache, at once (a recorder wants
+  that); a publisher that appears later is received from the first of its samples that
+  reaches the subscriber (what it cached before is not fetched). Without it, what those
+  publishers cache comes all the same, within a heartbeat: the heartbeat's sequence number
+  is a gap to the subscriber, and recovery fills it from the cache (measured with zenoh-ext
+  1.10.2: a subscriber declared after five puts was given all five). A subscriber that
+  comes late therefore takes old messages for what they are (the dialogue by the learner's
+  clock, services/dialogue/service.py; the learner by its streams' sequence numbers).
 - serve / query: a queryable whose handler's exception becomes an error reply (and whose
   None is no reply: the query is not its to answer); query
   targets every matching queryable with no consolidation, so each replier is heard.
