@@ -31,6 +31,7 @@ from taskpref.schemas.messages import (
     QuestionAsked,
     Utterance,
     encode,
+    now_ns,
 )
 from taskpref.services.bus import MemoryBus
 from taskpref.services.capture.service import CaptureConfig, CaptureService
@@ -516,3 +517,9 @@ def test_a_session_joined_midway_never_replaces_a_whole_recording(session, tmp_p
         for t, (key, payload) in enumerate(published):
             dashboard.handle(key, payload, 1000 + t)
     assert [p.name for p in (tmp_path / "again").iterdir()] == [f"{SESSION}.rrd"]
+    # unless it was stamped before the dashboard started: a publisher's cache handed it
+    with Viewer(ViewerOptions(mode="save", out=tmp_path / "cached")) as viewer:
+        dashboard = Dashboard(viewer.recording, since_ns=now_ns())
+        for t, (key, payload) in enumerate(published):
+            dashboard.handle(key, payload, 1000 + t)
+    assert [p.name for p in (tmp_path / "cached").iterdir()] == [f"{SESSION}.partial.rrd"]

@@ -15,6 +15,8 @@ own robot name, so nothing of one test reaches another on the shared router.
 4. `taskpref up` stops on SIGINT with exit code 0 and leaves no child behind.
 5. A dialogue started after a session is given the learner's cached messages of it (a late
    subscriber's gap is filled from the publishers' caches) and says none of its lines again.
+6. A dashboard started again after a session is given the dialogue's cached answers and
+   lines of it: its saved recording of the whole session is not replaced by them.
 """
 
 from __future__ import annotations
@@ -458,3 +460,36 @@ def test_a_dialogue_started_after_a_session_says_none_of_its_lines_again(system,
         status = next((r for r in map(msgspec.json.decode, (p for _, p in replies))
                        if r.get("service") == "dialogue"), {})
     assert speech.messages == said, "the late dialogue said a line of the session again"
+
+
+# -- 6. a dashboard started again ----------------------------------------------------------
+
+
+def test_a_dashboard_started_again_never_replaces_a_whole_session_with_cached_messages(
+        system, tmp_path):
+    """The learner closes the session's publishers after its end (--finished-archive 1);
+    the dialogue keeps its own, with their caches (its answers and lines). A dashboard
+    started again on the same folder is handed those: the session is joined midway, into
+    a .partial file, and the first dashboard's whole recording stays as it was."""
+    s, out = system, tmp_path / "dashboards"
+    learner = s.start_learner(tmp_path / "snapshots", SEED, "--finished-archive", "1")
+    s.start_dialogue(SEED)
+    first = s.start_dashboard(out)
+    answers = s.collect("s1", "answer")
+    _finished(s, s.start_capture("s1", SEED, 1))
+    assert answers.messages, "the learner asked nothing: no cached answers to test with"
+    deadline = time.monotonic() + SESSION_TIMEOUT_S
+    while "session s1 archived" not in learner.output():  # its publishers closed
+        assert time.monotonic() < deadline, s.logs()
+        time.sleep(0.2)
+    assert first.stop() == 0
+    whole = (out / "s1.rrd").read_bytes()
+    again = s.start_dashboard(out)
+    deadline = time.monotonic() + SESSION_TIMEOUT_S
+    while "session s1 into" not in again.output():  # the caches come within a heartbeat
+        assert time.monotonic() < deadline, again.tail()
+        time.sleep(0.2)
+    assert again.stop() == 0
+    assert "s1 joined midway" in again.output(), again.tail()
+    assert (out / "s1.rrd").read_bytes() == whole
+    assert sorted(p.name for p in out.iterdir()) == ["s1.partial.rrd", "s1.rrd"]

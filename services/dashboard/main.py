@@ -20,6 +20,7 @@ from pathlib import Path
 
 from taskpref.schemas.files import default_task_path, load_task, load_user
 from taskpref.schemas.keys import alive_key
+from taskpref.schemas.messages import now_ns
 from taskpref.schemas.shipped import task_file, user_file
 from taskpref.services.bootstrap import configure_logging
 from taskpref.services.defaults import DASHBOARDS_DIR
@@ -118,8 +119,9 @@ def run(args: argparse.Namespace) -> int:
     log.info("%s: robot %r, viewer %s%s", SERVICE, options.robot, viewer.mode,
              "" if truth is None else f", KL to user file {truth.user}")
     with StopSignal() as stop, open_viewer_or_none(viewer) as view, open_bus(options) as bus:
-        service = DashboardService(options.robot, Dashboard(view.recording, truth,
-                                                            task=args.task, chain=chain))
+        dashboard = Dashboard(view.recording, truth, task=args.task, chain=chain,
+                              since_ns=now_ns())  # older messages come from caches
+        service = DashboardService(options.robot, dashboard)
         token = alive_key(options.robot, SERVICE)
         run_service(bus, service, service.subscriptions(), stop.event,
                     on_ready=lambda: bus.alive(token), ordered=True)

@@ -74,15 +74,21 @@ class Dashboard:
 
     recordings(session, partial=..., layout=...): a new RecordingStream for a session (None:
     the session is counted but not shown); partial: its first message was not the first of
-    its publisher (the dashboard joined it midway, or its learner restarted), so it must not
-    replace a whole one; layout: the blueprint. truth: where KL's ground truth comes from,
-    or None. task: the task file of sessions that do not publish theirs. chain: the
-    Markov-chain panel's rule.
+    its publisher (the dashboard joined it midway, or its learner restarted), or was stamped
+    before `since_ns`, so it must not replace a whole one; layout: the blueprint. truth:
+    where KL's ground truth comes from, or None. task: the task file of sessions that do not
+    publish theirs. chain: the Markov-chain panel's rule.
+    since_ns: the live dashboard's start. What the publishers' caches hand a subscriber that
+    comes late (services/runtime/zenoh_bus.py) is stamped before it: a session first seen
+    that way (an old one, of which a long-lived dialogue may still cache only the answers
+    and lines) is joined midway, never a whole one. None: offline, every message counts.
     """
 
     def __init__(self, recordings: RecordingFactory, truth: TruthSource | None = None, *,
-                 task: Path | None = None, chain: ChainRule | None = None):
+                 task: Path | None = None, chain: ChainRule | None = None,
+                 since_ns: int | None = None):
         self._new_recording = recordings
+        self.since_ns = since_ns
         self.truth = truth
         self.chain = chain or ChainRule()
         self._default_task = task
@@ -113,7 +119,8 @@ class Dashboard:
         self.received += 1
         if isinstance(message, SessionConfigured):
             self._task_toml.setdefault(session, message.task_toml)
-        panels = self._panels(session, partial=message.seq != 0)
+        panels = self._panels(session, partial=message.seq != 0 or (
+            self.since_ns is not None and message.stamp_ns < self.since_ns))
         if panels is None:
             return False
         if isinstance(message, ModelUpdated) and session not in self._truth_built:
