@@ -19,14 +19,16 @@ window.taskprefPhases = [];  // every phase shown, in order (for tests and scree
 function connect() {
   const scheme = location.protocol === "https:" ? "wss" : "ws";
   socket = new WebSocket(`${scheme}://${location.host}/ws`);
-  socket.onopen = () => {
-    retryMs = 250;
-    document.body.dataset.connected = "true";
-  };
+  socket.onopen = () => { retryMs = 250; };
   socket.onmessage = (event) => {
     const message = JSON.parse(event.data);
-    if (message.type === "state") render(message.state);
-    else if (message.type === "refused") notify(`Not taken: ${message.reason}`);
+    if (message.type === "state") {
+      // connected once this connection's first state is shown, not the one from before
+      document.body.dataset.connected = "true";
+      render(message.state);
+    } else if (message.type === "refused") {
+      notify(`Not taken: ${message.reason}`);
+    }
   };
   socket.onclose = () => {
     document.body.dataset.connected = "false";
