@@ -9,18 +9,20 @@ Produces:
     taskpref/<robot>/<session>/answer   AnswerGiven    the answer (source "virtual"/"terminal")
     taskpref/<robot>/<session>/error    ErrorReported  an input it rejected
 
-Per question: Utterance(role="question") and the answerer is asked; its answer goes out as
-AnswerGiven while the question is still open. The learner ends the turn with TurnEnded: on
-"answered" the robot says its feedback line (an "expected" line iff the answer was the one
-the learner found most likely); "I don't know" gets the apology at once. QuestionExpired or
-any other end closes a question: an answer that comes later is not sent. NoQuestion's line,
-if any, is said (role="no_question").
+Per question: the line is said and the answerer is asked; its answer goes out as
+AnswerGiven while the question is still open. The voice (voice.py) says the lines one at a
+time while the worker goes on; each line's Utterance goes out once it has been said. The
+learner ends the turn with TurnEnded: on "answered" the robot says its feedback line (an
+"expected" line iff the answer was the one the learner found most likely); "I don't know"
+gets the apology at once. QuestionExpired or any other end closes a question: an answer that
+comes later is not sent. NoQuestion's line, if any, is said (role="no_question").
 
 Restarts, on either side. A dialogue that starts asks the learner for the questions pending
 now (rpc/status, rpc/session) and asks them, so a question survives a dialogue's restart.
 Questions the learner stamped before that moment (by its own clock) and that were not
-pending then are history, which a new subscriber may be given from the learner's cache:
-they are not asked again.
+pending then are history, which a new subscriber is given from the learner's cache (the
+publishers' caches fill a late subscriber's gap, services/runtime/zenoh_bus.py): they are
+not asked again, and NoQuestion lines of then are not said again.
 An answer stays unconfirmed until its TurnEnded; when the learner's token comes up again (a
 restart), or the same QuestionAsked comes again (a restarted learner asking again), an
 unconfirmed answer the learner has not taken is published again, byte for byte.
@@ -73,7 +75,8 @@ from taskpref.services.learner.core.wording import APOLOGY_LINE, feedback_line
 from taskpref.services.learner_watch import LearnerWatch
 
 from .answerers import Answer, Answerer, Prompt
-from .speech import Speaker, SpeechConfig
+from .speech import SpeechConfig
+from .voice import Line, Voice
 
 __all__ = [
     "SERVICE",
@@ -218,14 +221,14 @@ class DialogueService:
 
     bus:      where it publishes (subscriptions are the caller's: `subscriptions()`).
     answerer: VirtualTeacher or TerminalAnswerer (or any `Answerer`).
-    speaker:  the voice (`speech.make_speaker`).
+    voice:    says the lines (`voice.make_voice`); `finish()` stops it.
     """
 
-    def __init__(self, config: DialogueConfig, bus: Bus, answerer: Answerer, speaker: Speaker):
+    def __init__(self, config: DialogueConfig, bus: Bus, answerer: Answerer, voice: Voice):
         self.config = config
         self.task = config.task
         self.answerer = answerer
-        self.speaker = speaker
+        self.voice = voice
         self.writer = MessageWriter(bus, publisher=SERVICE)
         self.refusals = RefusalLog(log, SERVICE)
         self.rng = np.random.default_rng(config.seed)
@@ -236,8 +239,9 @@ class DialogueService:
         self._sessions_seen: set[str] = set()  # sessions with a question asked here
         self._learners = LearnerWatch(config.robot)
         self._lines = 0  # lines said, for their WAV files' names
+        # history: questions and lines from before this dialogue started, not asked or said
         self.counts = {"questions": 0, "answers": 0, "feedback": 0, "expired": 0, "errors": 0,
-                       "resent": 0}
+                       "resent": 0, "history": 0}
 
     def subscriptions(self) -> list[str]:
         return [channel_key(self.config.robot, self.config.session or "*", "question")]
@@ -281,17 +285,27 @@ class DialogueService:
             case QuestionAsked():
                 self._on_question(key, message)
             case NoQuestion(line=line) if line:
-                self._say(session, line, "no_question")
+                if self._is_history(message):
+                    self.counts["history"] += 1
+                else:
+                    self._say(session, line, "no_question")
             case QuestionExpired(question_id=qid):
                 self._close(session, qid, "expired")
             case TurnEnded(question_id=qid) if qid:
                 self._on_turn_end(message)
         self._send_answers()
+        self._publish_said()
 
     def tick(self, now_s: float) -> None:
         if self._learners.due(now_s) and self._learner_back(min_age_s=RECHECK_AGE_S):
             self._learners.answered()
         self._send_answers()
+        self._publish_said()
+
+    def finish(self) -> None:
+        """The end (after the worker's last message): the line being said is finished and
+        published, and so is every line still waiting, unspoken."""
+        self._publish(self.voice.stop())
 
     def refuse(self, key: str, reason: str, code: ErrorCode = ErrorCode.MALFORMED) -> None:
         """An input refused before it reached on_message (run_service: too large, ...)."""
@@ -309,6 +323,7 @@ class DialogueService:
             "answerer": self.answerer.source,
             "open_questions": len(self._open),
             **self.counts,
+            "unsaid": self.voice.unsaid,
         }).encode()
 
     # -- handlers ----------------------------------------------------------------------------
@@ -324,6 +339,7 @@ class DialogueService:
                 log.debug("question %s/%s again: ignored", *ref)
             return
         if self._is_history(m):
+            self.counts["history"] += 1
             log.debug("question %s/%s was asked before this dialogue started: not again", *ref)
             return
         try:
@@ -441,8 +457,8 @@ class DialogueService:
                 out.append((session, json.dumps(where["question"]).encode()))
         return out
 
-    def _is_history(self, m: QuestionAsked) -> bool:
-        """Asked before this dialogue started, and not pending then."""
+    def _is_history(self, m: QuestionAsked | NoQuestion) -> bool:
+        """Stamped before this dialogue started (and, a question, not pending then)."""
         before = self._history_before_ns
         return before is not None and m.stamp_ns < before
 
@@ -459,12 +475,21 @@ class DialogueService:
     def _say(self, session: str, text: str, role: str, question_id: str | None = None) -> None:
         text = text if len(text) <= MAX_TEXT else text[: MAX_TEXT - 3] + "..."
         self._lines += 1
-        # published once said: `spoken` tells whether a sound was made (speech.py)
-        spoken = self.speaker.say(text, f"{session}-{self._lines:04d}-{role}")
-        self.writer.send(
-            channel_key(self.config.robot, session, "speech"), Utterance, session,
-            ordered=False, text=text, role=role, question_id=question_id, spoken=spoken,
-        )
+        self.voice.say(Line(session, text, role, question_id,
+                            f"{session}-{self._lines:04d}-{role}"))
+        self._publish_said()
+
+    def _publish_said(self) -> None:
+        self._publish(self.voice.said())
+
+    def _publish(self, said: list[tuple[Line, bool]]) -> None:
+        """Each line once said: `spoken` tells whether a sound was made (speech.py)."""
+        for line, spoken in said:
+            self.writer.send(
+                channel_key(self.config.robot, line.session, "speech"), Utterance,
+                line.session, ordered=False, text=line.text, role=line.role,
+                question_id=line.question_id, spoken=spoken,
+            )
 
     def _report(self, key: str, session: str | None, reason: str, code: ErrorCode) -> None:
         """The one place an input error is handled: one ErrorReported, one log line."""
