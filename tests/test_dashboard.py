@@ -517,9 +517,16 @@ def test_a_session_joined_midway_never_replaces_a_whole_recording(session, tmp_p
         for t, (key, payload) in enumerate(published):
             dashboard.handle(key, payload, 1000 + t)
     assert [p.name for p in (tmp_path / "again").iterdir()] == [f"{SESSION}.rrd"]
-    # unless it was stamped before the dashboard started: a publisher's cache handed it
-    with Viewer(ViewerOptions(mode="save", out=tmp_path / "cached")) as viewer:
-        dashboard = Dashboard(viewer.recording, since_ns=now_ns())
-        for t, (key, payload) in enumerate(published):
-            dashboard.handle(key, payload, 1000 + t)
-    assert [p.name for p in (tmp_path / "cached").iterdir()] == [f"{SESSION}.partial.rrd"]
+    # A session stamped before the dashboard started (a publisher's cache handed it) whose
+    # whole recording is kept already is joined midway beside it; replayed into a folder
+    # without one (`taskpref replay` keeps the recorded stamps), it is the session's own file.
+    for folder, names in (("again", [f"{SESSION}.partial.rrd", f"{SESSION}.rrd"]),
+                          ("replayed", [f"{SESSION}.rrd"])):
+        kept = (tmp_path / folder / f"{SESSION}.rrd").read_bytes() if folder == "again" else None
+        with Viewer(ViewerOptions(mode="save", out=tmp_path / folder)) as viewer:
+            dashboard = Dashboard(viewer.recording, since_ns=now_ns(), kept=viewer.has_whole)
+            for t, (key, payload) in enumerate(published):
+                dashboard.handle(key, payload, 1000 + t)
+        assert sorted(p.name for p in (tmp_path / folder).iterdir()) == names
+        if kept is not None:
+            assert (tmp_path / folder / f"{SESSION}.rrd").read_bytes() == kept

@@ -120,7 +120,7 @@ def run(args: argparse.Namespace) -> int:
              "" if truth is None else f", KL to user file {truth.user}")
     with StopSignal() as stop, open_viewer_or_none(viewer) as view, open_bus(options) as bus:
         dashboard = Dashboard(view.recording, truth, task=args.task, chain=chain,
-                              since_ns=now_ns())  # older messages come from caches
+                              since_ns=now_ns(), kept=view.has_whole)
         service = DashboardService(options.robot, dashboard)
         token = alive_key(options.robot, SERVICE)
         run_service(bus, service, service.subscriptions(), stop.event,

@@ -26,7 +26,7 @@ from pathlib import Path
 import rerun as rr
 from taskpref.schemas.files import default_task_path, load_task, load_user, parse_task
 from taskpref.schemas.keys import channel_key, check_name, parse_channel_key
-from taskpref.schemas.messages import ModelUpdated, SessionConfigured, now_ns
+from taskpref.schemas.messages import Message, ModelUpdated, SessionConfigured, now_ns
 from taskpref.services.boundary import Malformed, decode
 from taskpref.services.learner.core import Task
 from taskpref.services.learner.core.model import TaskModel
@@ -78,17 +78,21 @@ class Dashboard:
     before `since_ns`, so it must not replace a whole one; layout: the blueprint. truth:
     where KL's ground truth comes from, or None. task: the task file of sessions that do not
     publish theirs. chain: the Markov-chain panel's rule.
-    since_ns: the live dashboard's start. What the publishers' caches hand a subscriber that
-    comes late (services/runtime/zenoh_bus.py) is stamped before it: a session first seen
-    that way (an old one, of which a long-lived dialogue may still cache only the answers
-    and lines) is joined midway, never a whole one. None: offline, every message counts.
+    since_ns, kept: the live dashboard's start, and whether a whole recording of a session
+    is kept already (its saved file). What the publishers' caches hand a subscriber that
+    comes late (services/runtime/zenoh_bus.py) is stamped before the start: a session first
+    seen that way whose whole recording is kept (an old one, of which a long-lived dialogue
+    may still cache only the answers and lines) is joined midway beside it. A replay keeps
+    the recorded stamps too, so without a kept recording the stamps say nothing. None:
+    offline, every message counts.
     """
 
     def __init__(self, recordings: RecordingFactory, truth: TruthSource | None = None, *,
                  task: Path | None = None, chain: ChainRule | None = None,
-                 since_ns: int | None = None):
+                 since_ns: int | None = None, kept: Callable[[str], bool] | None = None):
         self._new_recording = recordings
         self.since_ns = since_ns
+        self._kept = kept
         self.truth = truth
         self.chain = chain or ChainRule()
         self._default_task = task
@@ -119,8 +123,8 @@ class Dashboard:
         self.received += 1
         if isinstance(message, SessionConfigured):
             self._task_toml.setdefault(session, message.task_toml)
-        panels = self._panels(session, partial=message.seq != 0 or (
-            self.since_ns is not None and message.stamp_ns < self.since_ns))
+        panels = self._panels(session, partial=message.seq != 0 or self._cached(session,
+                                                                                   message))
         if panels is None:
             return False
         if isinstance(message, ModelUpdated) and session not in self._truth_built:
@@ -139,6 +143,12 @@ class Dashboard:
         if key not in self._bad_keys:
             self._bad_keys.add(key)
             log.warning("%s: skipped a message on %s: %s", SERVICE, key, reason)
+
+    def _cached(self, session: str, message: Message) -> bool:
+        """An old session's message from a cache, its whole recording kept already."""
+        return (self.since_ns is not None and message.stamp_ns < self.since_ns
+                and session not in self.sessions and self._kept is not None
+                and self._kept(session))
 
     def _panels(self, session: str, partial: bool) -> SessionPanels | None:
         if session not in self.sessions:

@@ -145,6 +145,11 @@ class Viewer:
         self._recordings.append(rec)
         return rec
 
+    def has_whole(self, session: str) -> bool:
+        """Whether the save directory holds a whole recording of `session` already."""
+        o = self.options
+        return o.mode == "save" and session_file(o.out, session, False).is_file()
+
     def close(self) -> None:
         """Flush and close every recording (a saved .rrd gets its footer), then stop the
         served viewer."""
