@@ -118,4 +118,8 @@ def test_a_learner_killed_on_one_server_goes_on_at_the_other(netns, request, tmp
             comparison = relearn_session(moved, group_sessions(rec.messages())[moved])
         assert comparison.identical, comparison.first_difference
         assert comparison.recorded > DEMOS
+        if secure:  # the ACL let the learners tell, and ask, each other all they needed
+            refused = [line for proc in d.routers.values()
+                       for line in proc.output().splitlines() if "refused" in line]
+            assert not refused, refused[:5]
     assert not net.left_behind(), "the test's namespaces are left behind"

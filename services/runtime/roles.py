@@ -81,11 +81,12 @@ ROLES: dict[str, Role] = {
                     queries=("session", "recorded")),
     "dialogue": Role(publishes=("answer", "speech", "error"), subscribes=("question",),
                      serves=("status",), queries=("status", "session")),
-    # A learner tells the others its sessions' replicas (services/learner/replicas.py).
+    # A learner tells the others its sessions' replicas, and asks them, as it starts, which
+    # sessions they hold (services/learner/replicas.py, service.py: join).
     "learner": Role(publishes=("question", "model", "config", "error"),
                     subscribes=("demo", "action", "answer"),
                     serves=("model", "explain", "status", "session", "replica"),
-                    queries=("replica",)),
+                    queries=("status", "replica")),
     "recorder": Role(subscribes=(ALL,), serves=("recorded",)),
     "dashboard": Role(subscribes=("model", "question", "config", "action", "demo", "answer",
                                   "speech", "error")),
