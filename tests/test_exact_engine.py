@@ -476,9 +476,30 @@ def test_several_rows_in_one_call_match_one_row_at_a_time(exact):
         for q, one, many in zip(queries, exact.evaluate(alpha, queries), results, strict=True):
             np.testing.assert_array_equal(one.probability, many.probability, err_msg=str(q))
             assert one.mutual_information == many.mutual_information
-            # The fit runs in batches, so only its tolerance is shared, not its last bits.
-            np.testing.assert_allclose(one.posterior, many.posterior, rtol=1e-10, err_msg=str(q))
+            # Each row of the batched fit stops on its own: the same bits alone or together.
+            np.testing.assert_array_equal(one.posterior, many.posterior, err_msg=str(q))
     assert exact.evaluate_rows([]) == []
+
+
+def test_remembered_evaluations_are_the_computed_ones():
+    remembering, plain = ExactEngine(DEFAULT), ExactEngine(DEFAULT, memo_size=0)
+    alpha = np.array([0.7, 3.0, 12.0, 1.0, 2.0])
+    queries = _all_queries(5)
+    first = remembering.evaluate(alpha, queries[::2])
+    again = remembering.evaluate(alpha, queries)  # half remembered, half new
+    assert all(a is b for a, b in zip(first, again[::2], strict=True))
+    assert remembering.evaluate(alpha + 1.0, queries[:1])[0] is not again[0]
+    for q, got, ref in zip(queries, again, plain.evaluate(alpha, queries), strict=True):
+        np.testing.assert_array_equal(got.probability, ref.probability, err_msg=str(q))
+        np.testing.assert_array_equal(got.posterior, ref.posterior, err_msg=str(q))
+        assert got.mutual_information == ref.mutual_information
+    # Handed out again, so nobody may change them.
+    with pytest.raises(ValueError):
+        again[0].posterior[0, 0] = 1.0
+    small = ExactEngine(DEFAULT, memo_size=3)
+    kept = small.evaluate(alpha, queries[:5])
+    assert small.evaluate(alpha, queries[4:5])[0] is kept[4]
+    assert small.evaluate(alpha, queries[:1])[0] is not kept[0]  # forgotten: the oldest go
 
 
 # -- accuracy against a much finer grid ------------------------------------------------------

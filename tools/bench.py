@@ -12,7 +12,8 @@ Engines:
               written: N fresh samples for every question and every answer, one thread;
 - montecarlo: MonteCarloEngine(n_samples=N): one draw of N samples shared by all questions on a
               row, in the engine's default number of threads;
-- exact:      ExactEngine, the default engine (1-D / 2-D quadrature, no samples).
+- exact:      ExactEngine, the default engine (1-D / 2-D quadrature, no samples), without
+              its memo of evaluations (memo_size=0): each call computes the whole pool.
 All three are timed at K = 9; the exact engine (and, with --montecarlo-growth, the Monte-Carlo
 one) also at every K of --ks, to show how selection grows with the task.
 
@@ -287,7 +288,9 @@ def make_engine(name: str, task: Task, config: BenchConfig) -> PosteriorEngine:
     if name == "montecarlo":
         return MonteCarloEngine(task.memberships, n_samples=config.n_samples, rng=rng)
     if name == "exact":
-        return ExactEngine(task.memberships)
+        # Without its memo: every timed call scores the same model, which the memo would
+        # answer from memory; a selection on a new state computes everything.
+        return ExactEngine(task.memberships, memo_size=0)
     raise ValueError(f"unknown engine {name!r}")
 
 

@@ -208,18 +208,27 @@ def fit_expected_log(
         start = np.array(np.broadcast_to(init, target.shape), dtype=float).reshape(-1, k)
     out = np.empty_like(flat_t)
     rows = max(1, _FIT_BLOCK_ELEMENTS // k)
+    # One row's weights by the zeta (an answer's update); a batch's by the series, whatever
+    # its size, so that a row's bits do not depend on the rows fitted with it.
+    zeta = flat_t.shape[0] == 1 and k + 1 < _SMALL_WEIGHT
     for lo in range(0, flat_t.shape[0], rows):
-        out[lo:lo + rows] = _newton(flat_t[lo:lo + rows], start[lo:lo + rows], tol, max_iter)
+        out[lo:lo + rows] = _newton(flat_t[lo:lo + rows], start[lo:lo + rows], tol, max_iter,
+                                    zeta)
     return out.reshape(target.shape)
 
 
-def _newton(t: np.ndarray, a: np.ndarray, tol: float, max_iter: int) -> np.ndarray:
+def _newton(t: np.ndarray, a: np.ndarray, tol: float, max_iter: int, zeta: bool) -> np.ndarray:
     """Newton iterations for one block: t, a (B, K) -> alpha' (B, K).
 
     With w = 1 / psi'(a) the Sherman-Morrison step is a += (g - b) w, where g is the
-    gradient and b = sum(g w) / (sum(w) - 1 / psi'(a0)).
+    gradient and b = sum(g w) / (sum(w) - 1 / psi'(a0)). Each row stops on its own test and
+    leaves the block, so a row's result does not depend on the rows fitted with it (an
+    engine may remember it and hand it out again). zeta: 1 / psi' by the Hurwitz zeta.
     """
-    previous = np.inf
+    single = a.shape[0] == 1
+    out = a if single else np.empty_like(a)
+    rows = np.arange(a.shape[0])  # the active rows' places in out
+    previous = np.full(a.shape[0], np.inf)
     k = a.shape[1]
     # [a, a0] side by side: one digamma and one weight call per step instead of two
     # (elementwise, so the same bits; the calls' overhead dominates at small K).
@@ -230,7 +239,7 @@ def _newton(t: np.ndarray, a: np.ndarray, tol: float, max_iter: int) -> np.ndarr
         psi = special.digamma(both)
         g = t - psi[:, :k]
         g += psi[:, k:]
-        w_both = _newton_weight(both)
+        w_both = _newton_weight(both, zeta)
         w = np.ascontiguousarray(w_both[:, :k])
         b = np.einsum("bk,bk->b", g, w)[:, None] / (w.sum(axis=1, keepdims=True)
                                                    - w_both[:, k:])
@@ -248,12 +257,26 @@ def _newton(t: np.ndarray, a: np.ndarray, tol: float, max_iter: int) -> np.ndarr
             g = new - a
         np.abs(g, out=g)
         g /= new
-        change = float(g.max())
         a = new
+        if single:  # an answer's update: the same test on plain floats, cheaper
+            change, last = float(g.max()), float(previous[0])
+            quadratic = change < 1e-5 and change <= 10.0 * last * last
+            if change < tol or (quadratic and change**3 < tol * last * last):
+                return a
+            previous[0] = change
+            continue
+        change = g.max(axis=1)
         # Quadratic convergence: the next step would be about change^3 / previous^2.
-        quadratic = change < 1e-5 and change <= 10.0 * previous * previous
-        if change < tol or (quadratic and change**3 < tol * previous * previous):
-            return a
+        quadratic = (change < 1e-5) & (change <= 10.0 * previous * previous)
+        done = (change < tol) | (quadratic & (change**3 < tol * previous * previous))
+        if done.all():
+            out[rows] = a
+            return out
+        if done.any():
+            out[rows[done]] = a[done]
+            going = ~done
+            rows, a, t, change = rows[going], a[going], t[going], change[going]
+            both = np.empty((a.shape[0], k + 1))
         previous = change
     raise FitError(f"Dirichlet fit did not converge in {max_iter} Newton steps")
 
@@ -263,7 +286,7 @@ def _newton(t: np.ndarray, a: np.ndarray, tol: float, max_iter: int) -> np.ndarr
 _SMALL_WEIGHT = 64
 
 
-def _newton_weight(x: np.ndarray) -> np.ndarray:
+def _newton_weight(x: np.ndarray, zeta: bool) -> np.ndarray:
     """1 / psi'(x), to a relative 1e-8: the Hessian sets Newton's rate, not its fixed point.
 
     Pairs of recurrence terms share a division, 1/x^2 + 1/(x+1)^2 = (2p + 1) / p^2 with
@@ -272,7 +295,7 @@ def _newton_weight(x: np.ndarray) -> np.ndarray:
     operations outweighs their work, and scipy's Hurwitz zeta, psi'(x) = zeta(2, x), in one
     call is faster.
     """
-    if x.size < _SMALL_WEIGHT:
+    if zeta:
         return np.reciprocal(special.zeta(2.0, x))
     p = x * (x + 1.0)
     acc = (2.0 * p + 1.0) / (p * p)

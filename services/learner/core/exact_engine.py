@@ -14,6 +14,8 @@ The result has no sampling noise: the same inputs give the same bits.
 
 from __future__ import annotations
 
+from collections import OrderedDict
+
 import numpy as np
 from scipy import special
 
@@ -32,7 +34,11 @@ from .engine import (
 from .memberships import Memberships
 from .quadrature import BetaWeights, Grid, beta_weights, default_grid
 
-__all__ = ["ExactEngine"]
+__all__ = ["ExactEngine", "DEFAULT_MEMO_SIZE"]
+
+# Query evaluations an engine remembers: a few review pools' worth (one is up to ~300
+# questions at K = 9), a few hundred kilobytes.
+DEFAULT_MEMO_SIZE = 2048
 
 # Grid weights whose total mass is this far from 1 mean the Beta is too narrow for the grid.
 # The fit amplifies a relative error by about the row's total alpha, so the tolerance
@@ -56,9 +62,17 @@ class ExactEngine:
 
     name = "exact"
 
-    def __init__(self, memberships: Memberships, grid: Grid | None = None):
+    def __init__(self, memberships: Memberships, grid: Grid | None = None, *,
+                 memo_size: int = DEFAULT_MEMO_SIZE):
         self.memberships = memberships
         self.grid = grid or default_grid()
+        # Evaluations by (row alpha, query, fit, information): a learner scores the same
+        # questions on unchanged rows again and again (the other row of a step after an
+        # answer, every row of a demonstration when reviewing it). A query's result does not
+        # depend on the queries or rows evaluated with it, so a remembered one is the same
+        # bits as a new one. 0 remembers nothing (the benchmark of one selection).
+        self._memo: OrderedDict[tuple, QueryEvaluation] = OrderedDict()
+        self._memo_size = int(memo_size)
         # Tabulating the memberships is most of an engine's set-up; engines of equal
         # memberships on one grid share the tables (they are read-only).
         self._tables = _Tables.of(memberships, self.grid)
@@ -88,6 +102,41 @@ class ExactEngine:
         information: bool = True,
     ) -> list[list[QueryEvaluation]]:
         """evaluate() of several rows, [(alpha (K,), queries)], with one batched fit for all."""
+        if not rows:
+            return []
+        if self._memo_size <= 0:
+            return self._evaluate_rows(rows, fit, information)
+        rows = [(np.asarray(alpha, dtype=float), queries) for alpha, queries in rows]
+        keys = [[(alpha.tobytes(), q, fit, information) for q in queries]
+                for alpha, queries in rows]
+        known = [[self._memo.get(key) for key in row_keys] for row_keys in keys]
+        missing = [(alpha, [q for q, hit in zip(queries, hits, strict=True) if hit is None])
+                   for (alpha, queries), hits in zip(rows, known, strict=True)]
+        todo = [n for n, (_, queries) in enumerate(missing) if queries]
+        fresh = iter(self._evaluate_rows([missing[n] for n in todo], fit, information))
+        results = []
+        for n, (row_keys, hits) in enumerate(zip(keys, known, strict=True)):
+            new = iter(next(fresh) if todo and todo[0] == n else ())
+            if todo and todo[0] == n:
+                todo.pop(0)
+            out = []
+            for key, hit in zip(row_keys, hits, strict=True):
+                if hit is None:
+                    hit = next(new)
+                    self._remember(key, hit)
+                else:
+                    self._memo.move_to_end(key)
+                out.append(hit)
+            results.append(out)
+        return results
+
+    def _remember(self, key: tuple, evaluation: QueryEvaluation) -> None:
+        self._memo[key] = evaluation
+        if len(self._memo) > self._memo_size:
+            self._memo.popitem(last=False)
+
+    def _evaluate_rows(self, rows: list[tuple[np.ndarray, list[RowQuery]]], fit: bool,
+                       information: bool) -> list[list[QueryEvaluation]]:
         if not rows:
             return []
         with single_blas_thread():
@@ -480,6 +529,9 @@ def _finish(rows, fit) -> list[list[QueryEvaluation]]:
             start += count
             posteriors.append(post)
     results: list[list[QueryEvaluation | None]] = [[None] * len(q) for _, q, _ in rows]
+    # Read-only: an engine hands the same evaluation to every caller that asks again.
+    for arr in [p[2] for p in packed] + posteriors:
+        arr.setflags(write=False)
     for g, (r, idx, prob, mi, _, _) in enumerate(packed):
         queries = rows[r][1]
         for row, n in enumerate(idx):
