@@ -8,6 +8,8 @@ from __future__ import annotations
 import numpy as np
 from scipy import special
 
+from . import kernels
+
 __all__ = [
     "entropy",
     "mean_risk",
@@ -170,11 +172,6 @@ def _start_and_logsumexp(target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return m, lse
 
 
-# Rows per block of the fit: a block's temporaries stay in the CPU cache, and a block stops
-# iterating when its own rows have converged.
-_FIT_BLOCK_ELEMENTS = 16384
-
-
 def fit_expected_log(
     target: np.ndarray,
     init: np.ndarray | None = None,
@@ -187,125 +184,27 @@ def fit_expected_log(
     Newton's method on the log-likelihood, whose Hessian diag(-psi'(a)) + psi'(a0) 11^T
     is inverted in O(K) by Sherman-Morrison; the fixed-point psi^-1 iteration is slow
     when alpha is large, Newton is not. Steps are halved until alpha stays positive.
-    A block of rows stops when its largest relative step is below tol, or when Newton is
-    plainly quadratic (the step is below 1e-5 and at most 10 times the square of the one
-    before) and the next step, estimated from the last two, would be below tol.
+    Each row stops when its largest relative step is below tol, or when Newton is plainly
+    quadratic (the step is below 1e-5 and at most 10 times the square of the one before)
+    and the next step, estimated from the last two, would be below tol; so a row's result
+    does not depend on the rows fitted with it. Compiled, row by row (kernels.fit_rows).
 
     target: (..., K) expected log-probabilities of a distribution on the simplex.
     init:   (..., K) starting point; default Minka's approximation (initial_guess).
     Returns (..., K).
     """
     target = np.asarray(target, dtype=float)
-    if not np.all(np.isfinite(target)):
-        raise FitError("expected log-probabilities must be finite")
     k = target.shape[-1]
-    flat_t = target.reshape(-1, k)
-    start, lse = _start_and_logsumexp(flat_t)
-    # A feasible target satisfies sum exp(t_k) < 1 (Jensen); at equality the fit is degenerate.
-    if np.any(lse >= 0.0):
-        raise FitError("expected log-probabilities are not those of a proper distribution")
-    if init is not None:
-        start = np.array(np.broadcast_to(init, target.shape), dtype=float).reshape(-1, k)
+    flat_t = np.ascontiguousarray(target.reshape(-1, k))
+    start = flat_t if init is None else np.ascontiguousarray(
+        np.broadcast_to(np.asarray(init, dtype=float), target.shape).reshape(-1, k))
     out = np.empty_like(flat_t)
-    rows = max(1, _FIT_BLOCK_ELEMENTS // k)
-    # One row's weights by the zeta (an answer's update); a batch's by the series, whatever
-    # its size, so that a row's bits do not depend on the rows fitted with it.
-    zeta = flat_t.shape[0] == 1 and k + 1 < _SMALL_WEIGHT
-    for lo in range(0, flat_t.shape[0], rows):
-        out[lo:lo + rows] = _newton(flat_t[lo:lo + rows], start[lo:lo + rows], tol, max_iter,
-                                    zeta)
+    status = np.empty(flat_t.shape[0], dtype=np.int64)
+    kernels.fit_rows(flat_t, start, init is not None, float(tol), int(max_iter), out, status)
+    if status.any():
+        if np.any(status == kernels.FIT_NOT_FINITE):
+            raise FitError("expected log-probabilities must be finite")
+        if np.any(status == kernels.FIT_INFEASIBLE):
+            raise FitError("expected log-probabilities are not those of a proper distribution")
+        raise FitError(f"Dirichlet fit did not converge in {max_iter} Newton steps")
     return out.reshape(target.shape)
-
-
-def _newton(t: np.ndarray, a: np.ndarray, tol: float, max_iter: int, zeta: bool) -> np.ndarray:
-    """Newton iterations for one block: t, a (B, K) -> alpha' (B, K).
-
-    With w = 1 / psi'(a) the Sherman-Morrison step is a += (g - b) w, where g is the
-    gradient and b = sum(g w) / (sum(w) - 1 / psi'(a0)). Each row stops on its own test and
-    leaves the block, so a row's result does not depend on the rows fitted with it (an
-    engine may remember it and hand it out again). zeta: 1 / psi' by the Hurwitz zeta.
-    """
-    single = a.shape[0] == 1
-    out = a if single else np.empty_like(a)
-    rows = np.arange(a.shape[0])  # the active rows' places in out
-    previous = np.full(a.shape[0], np.inf)
-    k = a.shape[1]
-    # [a, a0] side by side: one digamma and one weight call per step instead of two
-    # (elementwise, so the same bits; the calls' overhead dominates at small K).
-    both = np.empty((a.shape[0], k + 1))
-    for _ in range(max_iter):
-        both[:, :k] = a
-        a.sum(axis=1, keepdims=True, out=both[:, k:])
-        psi = special.digamma(both)
-        g = t - psi[:, :k]
-        g += psi[:, k:]
-        w_both = _newton_weight(both, zeta)
-        w = np.ascontiguousarray(w_both[:, :k])
-        b = np.einsum("bk,bk->b", g, w)[:, None] / (w.sum(axis=1, keepdims=True)
-                                                   - w_both[:, k:])
-        g -= b
-        g *= w  # now the step
-        new = a + g
-        if np.any(new <= 0):
-            # Halve the step where it would leave the positive orthant.
-            bad = np.any(new <= 0, axis=1)
-            scale = np.ones((a.shape[0], 1))
-            while bad.any():
-                scale[bad] *= 0.5
-                new = np.where(bad[:, None], a + scale * g, new)
-                bad = np.any(new <= 0, axis=1)
-            g = new - a
-        np.abs(g, out=g)
-        g /= new
-        a = new
-        if single:  # an answer's update: the same test on plain floats, cheaper
-            change, last = float(g.max()), float(previous[0])
-            quadratic = change < 1e-5 and change <= 10.0 * last * last
-            if change < tol or (quadratic and change**3 < tol * last * last):
-                return a
-            previous[0] = change
-            continue
-        change = g.max(axis=1)
-        # Quadratic convergence: the next step would be about change^3 / previous^2.
-        quadratic = (change < 1e-5) & (change <= 10.0 * previous * previous)
-        done = (change < tol) | (quadratic & (change**3 < tol * previous * previous))
-        if done.all():
-            out[rows] = a
-            return out
-        if done.any():
-            out[rows[done]] = a[done]
-            going = ~done
-            rows, a, t, change = rows[going], a[going], t[going], change[going]
-            both = np.empty((a.shape[0], k + 1))
-        previous = change
-    raise FitError(f"Dirichlet fit did not converge in {max_iter} Newton steps")
-
-
-# Below this many elements 1 / psi' is one zeta call (about 0.3 us per element, against a
-# few us per call of each of the series' operations).
-_SMALL_WEIGHT = 64
-
-
-def _newton_weight(x: np.ndarray, zeta: bool) -> np.ndarray:
-    """1 / psi'(x), to a relative 1e-8: the Hessian sets Newton's rate, not its fixed point.
-
-    Pairs of recurrence terms share a division, 1/x^2 + 1/(x+1)^2 = (2p + 1) / p^2 with
-    p = x (x + 1), and the asymptotic series at y = x + 4 stops at y^-7. Below
-    _SMALL_WEIGHT elements (one row: an answer's update) the call overhead of those twenty
-    operations outweighs their work, and scipy's Hurwitz zeta, psi'(x) = zeta(2, x), in one
-    call is faster.
-    """
-    if zeta:
-        return np.reciprocal(special.zeta(2.0, x))
-    p = x * (x + 1.0)
-    acc = (2.0 * p + 1.0) / (p * p)
-    p += 4.0 * x + 6.0  # (x + 2)(x + 3)
-    acc += (2.0 * p + 1.0) / (p * p)
-    iy = 1.0 / (x + 4.0)
-    iy2 = iy * iy
-    series = iy2 * (1.0 / 6 - iy2 * (1.0 / 30 - iy2 * (1.0 / 42)))
-    series += 1.0
-    series += 0.5 * iy
-    series *= iy
-    acc += series
-    return np.reciprocal(acc, out=acc)

@@ -123,14 +123,13 @@ class ExactEngine:
             for key, hit in zip(row_keys, hits, strict=True):
                 if hit is None:
                     hit = next(new)
-                    self._remember(key, hit)
-                else:
-                    self._memo.move_to_end(key)
+                self._remember(key, hit)  # the most recent last (it may have gone meanwhile)
                 out.append(hit)
             results.append(out)
         return results
 
     def _remember(self, key: tuple, evaluation: QueryEvaluation) -> None:
+        self._memo.pop(key, None)
         self._memo[key] = evaluation
         if len(self._memo) > self._memo_size:
             self._memo.popitem(last=False)
@@ -162,9 +161,9 @@ class ExactEngine:
             return _finish(moments, fit)
 
     def _u_products(self, plans: list[_RowPlan], weights: BetaWeights, starts: np.ndarray,
-                    information: bool) -> list[np.ndarray | None]:
-        """Every row's first choices times the tables in one product (I, 3, T, n) per row
-        (None without choice queries): one large product streams the tables once, where a
+                    information: bool) -> list[tuple | None]:
+        """Every row's first choices times the tables in one product (u_products_of_rows;
+        None for a row without choice queries): one large product streams the tables once, where a
         row with a single first choice (a PDQ row) would stream them for six vectors."""
         with_choice = [(p, start) for p, start in zip(plans, starts, strict=False) if p.choice]
         if not with_choice:
@@ -175,7 +174,7 @@ class ExactEngine:
 
     def _moments(self, plan: _RowPlan, marginals: BetaWeights, narrow: np.ndarray,
                  v_w: BetaWeights, v_narrow: np.ndarray, information: bool,
-                 u_products: np.ndarray | None):
+                 u_products: tuple | None):
         groups = []
         queries = plan.queries
         if plan.freq:
@@ -263,17 +262,18 @@ class ExactEngine:
     def _choice(self, alpha: np.ndarray, first_idx: np.ndarray, first: np.ndarray,
                 second: np.ndarray, marginals: BetaWeights, narrow: np.ndarray,
                 v_w: BetaWeights, v_narrow: np.ndarray, information: bool,
-                u_products: np.ndarray):
+                u_products: tuple[np.ndarray, np.ndarray | None]):
         """Moments of choice queries (first, second: (Q,)): z (Q, 4), E[answer entropy] (Q,),
         targets(z). v_w, v_narrow: the queries' v-Betas and those the grid misses;
-        u_products: (I, 3, T, n) the distinct first choices' products, first_idx (Q,) into
-        them."""
+        u_products: the distinct first choices' products (u_products_of_rows), first_idx (Q,)
+        into them."""
         a0 = alpha.sum()
-        # prod[q, v-moment, u-moment, table] = (u-moment of first)^T G_table (v-moment of q).
-        prod = self._tables.choice.contract(u_products, first_idx, v_w.stacked())
-        z, e_u, e_1mu = prod[:, 0, 0, :4], prod[:, 0, 1, :4], prod[:, 0, 2, :4]
-        e_v, e_1mv = prod[:, 1, 0, :4], prod[:, 2, 0, :4]
-        e_h = prod[:, 0, 0, 4] if information else np.zeros(len(first))
+        # prod[q, v-moment, u-moment, answer] = (u-moment of first)^T G_answer (v-moment of q).
+        prod, e_h = self._tables.choice.contract(*u_products, first_idx, v_w.stacked())
+        z, e_u, e_1mu = prod[:, 0, 0], prod[:, 0, 1], prod[:, 0, 2]
+        e_v, e_1mv = prod[:, 1, 0], prod[:, 2, 0]
+        if e_h is None:
+            e_h = np.zeros(len(first))
         bad = narrow[first] | v_narrow
         if bad.any():
             z, e_u, e_1mu, e_v, e_1mv, e_h = (np.array(m) for m in (z, e_u, e_1mu, e_v, e_1mv, e_h))
@@ -326,7 +326,7 @@ class _RowPlan:
 
 
 class _ChoiceTables:
-    """The choice tables G_t(u_k, v_l) (4 answers, then the answer entropy) and their products.
+    """The choice tables G_r(u_k, v_l) (4 answers) and the answer entropy's, and their products.
 
     Every table and every moment vector has one sign (weights >= 0, log-weights <= 0), so
     the products below never cancel: a tiny p(r|q) keeps its relative precision. (A
@@ -334,72 +334,76 @@ class _ChoiceTables:
     and lose exactly that.)
     """
 
-    count = 5  # either, first, second, neither, answer entropy
-
     def answer_factors(self, r: int) -> tuple[np.ndarray, np.ndarray]:
         """Answer r's membership as a u-factor (n,) times a table (n, n) over (u, v)."""
         raise NotImplementedError
 
-    def u_products(self, su: np.ndarray, information: bool) -> np.ndarray:
-        """(I, 3, T, n): each first choice's u-moments su (I, 3, n) times each table.
-
-        Without information the entropy table's slot is 0.
-        """
+    def u_products_of_rows(self, su: list[np.ndarray], information: bool
+                           ) -> list[tuple[np.ndarray, np.ndarray | None]]:
+        """Each row's first choices' u-moments su (I_r, 3, n) times the tables:
+        [(answers (I_r, 3, 4, n), entropy (I_r, n) of the mass row, None without
+        information)]."""
         raise NotImplementedError
 
-    def u_products_of_rows(self, su: list[np.ndarray], information: bool) -> list[np.ndarray]:
-        """u_products() of several rows' first choices, [(I_r, 3, n)] -> [(I_r, 3, T, n)]."""
-        return [self.u_products(x, information) for x in su]
+    @staticmethod
+    def contract(answers: np.ndarray, entropy: np.ndarray | None, first_idx: np.ndarray,
+                 sv: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        """All moment pairs of every query: (Q, 3 v-moments, 3 u-moments, 4 answers), and the
+        expected answer entropy (Q,) (None without the entropy products).
 
-    def contract(self, u_products: np.ndarray, first_idx: np.ndarray, sv: np.ndarray
-                 ) -> np.ndarray:
-        """All moment pairs of every query: (Q, 3 v-moments, 3 u-moments, T).
-
-        u_products: (I, 3, T, n) u_products() of each distinct first choice; first_idx: (Q,)
-        into them; sv: (Q, 3, n) v-moments of each query.
+        answers, entropy: u_products_of_rows() of each distinct first choice; first_idx:
+        (Q,) into them; sv: (Q, 3, n) v-moments of each query.
         """
-        n_first, n = u_products.shape[0], u_products.shape[-1]
-        y = u_products.reshape(n_first, 3 * self.count, n)
-        # Queries grouped by first choice: one (3 Q_i, n) @ (n, 3 T) product per group,
+        n_first, n = answers.shape[0], answers.shape[-1]
+        y = answers.reshape(n_first, 12, n)
+        # Queries grouped by first choice: one (3 Q_i, n) @ (n, 12) product per group,
         # instead of copying a first's products out to each of its queries.
         order = np.argsort(first_idx, kind="stable")
         bounds = np.searchsorted(first_idx[order], np.arange(n_first + 1))
         sv_sorted = sv[order]
-        out = np.empty((first_idx.size, 3, 3 * self.count))
+        out = np.empty((first_idx.size, 3, 12))
+        e_h = None if entropy is None else np.empty(first_idx.size)
         for g in range(n_first):
             lo, hi = bounds[g], bounds[g + 1]
             if lo < hi:
                 np.matmul(sv_sorted[lo:hi], y[g].T, out=out[lo:hi])
+                if e_h is not None:
+                    # einsum: one dot per query, whose rounding does not depend on Q_i (a
+                    # matrix-vector product's would).
+                    np.einsum("qn,n->q", sv_sorted[lo:hi, 0], entropy[g], out=e_h[lo:hi])
         result = np.empty_like(out)
         result[order] = out
-        return result.reshape(first_idx.size, 3, 3, self.count)
+        if e_h is not None:
+            e_h[order] = e_h.copy()
+        return result.reshape(first_idx.size, 3, 3, 4), e_h
 
 
 class _GeneralChoiceTables(_ChoiceTables):
-    """Any choice memberships: the five (n, n) tables side by side, (n, 5 n)."""
+    """Any choice memberships: the four answers' (n, n) tables side by side, (n, 4 n), and
+    the answer entropy's (n, n)."""
 
     def __init__(self, memberships: Memberships, x: np.ndarray):
         u, v = x[:, None], x[None, :]
         m = memberships.choice_matrix(np.broadcast_to(u, (x.size, x.size)), (1.0 - u) * v)
         total = m.sum(axis=-1, keepdims=True)
-        h = entropy_of_probabilities(m / np.where(total > 0, total, 1.0))
-        tables = np.concatenate([np.moveaxis(m, -1, 0), h[None]])  # (5, n, n)
+        self.entropy = entropy_of_probabilities(m / np.where(total > 0, total, 1.0))
         self.n = x.size
-        self.stack = np.ascontiguousarray(tables.transpose(1, 0, 2).reshape(self.n, -1))
-        self.stack.setflags(write=False)
+        # [u, answer * n + v]
+        self.stack = np.ascontiguousarray(m.transpose(0, 2, 1).reshape(self.n, -1))
         self._ones = np.ones(self.n)
-        self._ones.setflags(write=False)
+        for arr in (self.entropy, self.stack, self._ones):
+            arr.setflags(write=False)
 
     def answer_factors(self, r: int) -> tuple[np.ndarray, np.ndarray]:
         return self._ones, self.stack[:, r * self.n:(r + 1) * self.n]
 
-    def u_products(self, su: np.ndarray, information: bool) -> np.ndarray:
-        n_first, n = su.shape[0], self.n
-        n_tables = self.count if information else self.count - 1
-        y = np.zeros((n_first, 3, self.count, n))
-        y[:, :, :n_tables] = (su.reshape(-1, n) @ self.stack[:, : n_tables * n]).reshape(
-            n_first, 3, n_tables, n)
-        return y
+    def u_products_of_rows(self, su, information):
+        out = []
+        for x in su:
+            n_first = x.shape[0]
+            answers = (x.reshape(-1, self.n) @ self.stack).reshape(n_first, 3, 4, self.n)
+            out.append((answers, x[:, 0] @ self.entropy if information else None))
+        return out
 
 
 class _ProductChoiceTables(_ChoiceTables):
@@ -430,30 +434,30 @@ class _ProductChoiceTables(_ChoiceTables):
         table = self.stack[:, :self.n] if r in (0, 2) else self.stack[:, self.n:]
         return u_factor, table
 
-    def u_products(self, su: np.ndarray, information: bool) -> np.ndarray:
-        return self.u_products_of_rows([su], information)[0]
-
-    def u_products_of_rows(self, su: list[np.ndarray], information: bool) -> list[np.ndarray]:
+    def u_products_of_rows(self, su, information):
         # The answer tables' products of every row in one: it streams the tables once for
-        # all rows. The entropy products stay per row: a single first choice's is a
-        # matrix-vector product, whose rounding differs from a matrix product's, and a row's
-        # result should not depend on the rows evaluated with it.
+        # all rows. Rows ordered (first, u-moment, u-factor), columns (table, v): the
+        # product is (first, u-moment, answer, v) in CHOICE_ANSWERS order, as it comes.
+        # The entropy products stay per row: a single first choice's is a matrix-vector
+        # product, whose rounding differs from a matrix product's, and a row's result
+        # should not depend on the rows evaluated with it.
         sizes = [x.shape[0] for x in su]
         n_first, n = sum(sizes), self.n
         every = np.concatenate(su)
-        lhs = np.concatenate([every * self.h_u, every * self.l_u], axis=1)  # (I, 6, n)
-        p = (lhs.reshape(-1, n) @ self.stack).reshape(n_first, 2, 3, 2, n)
-        y = np.empty((n_first, 3, self.count, n))
-        y[:, :, :4] = p.transpose(0, 2, 1, 3, 4).reshape(n_first, 3, 4, n)
-        y[:, :, 4] = 0.0
+        lhs = np.empty((n_first, 3, 2, n))
+        np.multiply(every, self.h_u, out=lhs[:, :, 0])
+        np.multiply(every, self.l_u, out=lhs[:, :, 1])
+        answers = (lhs.reshape(-1, n) @ self.stack).reshape(n_first, 3, 4, n)
         bounds = np.cumsum([0, *sizes])
-        rows = [y[lo:hi] for lo, hi in zip(bounds[:-1], bounds[1:], strict=True)]
-        if information:
-            for x, y_row in zip(su, rows, strict=True):
+        out = []
+        for x, lo, hi in zip(su, bounds[:-1], bounds[1:], strict=True):
+            entropy = None
+            if information:
                 mass = x[:, 0]
-                y_row[:, 0, 4] = mass @ self.hb2
-                y_row[:, 0, 4] += (mass @ self.hb_u)[:, None]
-        return rows
+                entropy = mass @ self.hb2
+                entropy += (mass @ self.hb_u)[:, None]
+            out.append((answers[lo:hi], entropy))
+        return out
 
 
 class _Tables:
