@@ -14,8 +14,6 @@ The result has no sampling noise: the same inputs give the same bits.
 
 from __future__ import annotations
 
-from collections import OrderedDict
-
 import numpy as np
 from scipy import special
 
@@ -71,7 +69,7 @@ class ExactEngine:
         # answer, every row of a demonstration when reviewing it). A query's result does not
         # depend on the queries or rows evaluated with it, so a remembered one is the same
         # bits as a new one. 0 remembers nothing (the benchmark of one selection).
-        self._memo: OrderedDict[tuple, QueryEvaluation] = OrderedDict()
+        self._memo: dict[tuple, QueryEvaluation] = {}
         self._memo_size = int(memo_size)
         # Tabulating the memberships is most of an engine's set-up; engines of equal
         # memberships on one grid share the tables (they are read-only).
@@ -123,16 +121,17 @@ class ExactEngine:
             for key, hit in zip(row_keys, hits, strict=True):
                 if hit is None:
                     hit = next(new)
-                self._remember(key, hit)  # the most recent last (it may have gone meanwhile)
+                    self._remember(key, hit)
                 out.append(hit)
             results.append(out)
         return results
 
     def _remember(self, key: tuple, evaluation: QueryEvaluation) -> None:
-        self._memo.pop(key, None)
+        """Keep an evaluation; the oldest kept goes first (what a learner asks again is what
+        it asked lately)."""
         self._memo[key] = evaluation
         if len(self._memo) > self._memo_size:
-            self._memo.popitem(last=False)
+            del self._memo[next(iter(self._memo))]
 
     def _evaluate_rows(self, rows: list[tuple[np.ndarray, list[RowQuery]]], fit: bool,
                        information: bool) -> list[list[QueryEvaluation]]:

@@ -234,7 +234,9 @@ class Learner:
         self.options = options or LearnerOptions()
         self.rng = rng
         self._s = _Working(TaskModel.from_prior(task))
-        self._repeatable = np.array([a.repeatable for a in task.actions])
+        self._repeatable = [a.repeatable for a in task.actions]
+        self._answered_of: tuple[tuple[int, int], frozenset[Question]] = ((0, -1), frozenset())
+        self._pools: dict[tuple[int | None, int], list[Question]] = {}
 
     # The state's parts, under the names callers have always used.
     model = property(lambda self: self._s.model,
@@ -275,7 +277,7 @@ class Learner:
         st.pending = None
         if self.task.is_end(action):
             self.refine()
-        pool = self._sensible(question_pool(self.task, previous, action))
+        pool = self._sensible(self._pool(previous, action))
         if self.strategy is Strategy.PASSIVE or not pool:
             return Turn(question=None)
         return self._choose(pool)
@@ -291,7 +293,7 @@ class Learner:
         if self.strategy is Strategy.PASSIVE or not st.done:
             return Turn(question=None)
         previous = st.done[-2] if len(st.done) > 1 else None
-        pool = self._sensible(question_pool(self.task, previous, st.done[-1]))
+        pool = self._sensible(self._pool(previous, st.done[-1]))
         if not pool:
             return Turn(question=None)
         return self._choose(pool)
@@ -327,7 +329,7 @@ class Learner:
         steps = len(st.done)
         for t, action in enumerate(st.done):
             previous = st.done[t - 1] if t else None
-            for q in question_pool(self.task, previous, action):
+            for q in self._pool(previous, action):
                 back[q] = steps - 1 - t  # later steps overwrite: the nearest context counts
         pool = self._sensible(list(back), review=True)
         if not pool:
@@ -442,6 +444,7 @@ class Learner:
         for f in state.answers:
             if f.site is not None and np.shape(f.site) != (k,):
                 raise ValueError(f"answer site must have shape ({k},), got {np.shape(f.site)}")
+        self._answered_of = ((0, -1), frozenset())
         self._s = _Working(
             model=TaskModel(start, transitions),
             previous=state.previous,
@@ -471,17 +474,17 @@ class Learner:
         opts, st = self.options, self._s
         if not pool or not (opts.skip_answered or opts.skip_done or opts.plausibility_floor):
             return pool
-        answered = {f.question for f in st.answers} if opts.skip_answered else set()
-        done = np.zeros(self.task.k, bool)
+        answered = self._answered() if opts.skip_answered else frozenset()
+        done = set()
         if opts.skip_done and not review:
-            done[st.done[:-1]] = True  # the current action is what questions are about
-            done &= ~self._repeatable
+            # The current action is what questions are about.
+            done = {a for a in st.done[:-1] if not self._repeatable[a]}
         kept = []
         for q in pool:
             if q in answered:
                 continue
             named = _named_alternatives(q)
-            if done[named].any():
+            if done and any(a in done for a in named):
                 continue
             if opts.plausibility_floor and named:
                 mean = self.model.row(q.row) / self.model.row(q.row).sum()
@@ -489,6 +492,22 @@ class Learner:
                     continue
             kept.append(q)
         return kept
+
+    def _answered(self) -> frozenset[Question]:
+        """The questions answered so far (kept while the answers are: refine() replaces a
+        factor by one of the same question)."""
+        answers = self._s.answers
+        key = (id(answers), len(answers))
+        if self._answered_of[0] != key:
+            self._answered_of = (key, frozenset(f.question for f in answers))
+        return self._answered_of[1]
+
+    def _pool(self, previous: int | None, current: int) -> list[Question]:
+        """question_pool(task, previous, current), built once per context (a copy)."""
+        pool = self._pools.get((previous, current))
+        if pool is None:
+            pool = self._pools[(previous, current)] = question_pool(self.task, previous, current)
+        return list(pool)
 
     def _allowed(self, pool: list[Question]) -> np.ndarray | None:
         if not self.alternate_families or self._last_family is None:
