@@ -17,7 +17,7 @@ from __future__ import annotations
 import numpy as np
 from scipy import special
 
-from . import dirichlet
+from . import dirichlet, kernels
 from .blas import single_blas_thread
 from .engine import (
     ChoiceQuery,
@@ -44,6 +44,8 @@ DEFAULT_MEMO_SIZE = 2048
 _MASS_TOLERANCE = 1e-5
 # Below this, an answer is impossible under the prior; its posterior is left at the prior.
 _TINY = 1e-300
+# The fit's tolerance and step limit (dirichlet.fit_expected_log's defaults).
+_FIT_TOL, _FIT_MAX_ITER = 1e-11, 100
 
 
 def _binary_entropy(m: np.ndarray) -> np.ndarray:
@@ -189,11 +191,12 @@ class ExactEngine:
         """Posterior alpha' (K,) after `answer` to `query` on the row Dir(alpha).
 
         Only the answer given is integrated and fitted: one table instead of every
-        answer's, contracted with the query's v-moments first (3 vectors instead of a
-        first choice's 6 u-rows times every table). The same quadrature as evaluate(), so
+        answer's, the u-moments weighed by the answer's u-factor times the table first,
+        then the query's v-moments; compiled in one call (kernels.choice_update,
+        kernels.frequency_update). The same quadrature as evaluate(), in another order, so
         the two agree to rounding.
         """
-        alpha = np.asarray(alpha, dtype=float)
+        alpha = np.ascontiguousarray(alpha, dtype=float)
         r = answers_of(query).index(answer)
         a0 = alpha.sum()
         if isinstance(query, FrequencyQuery):
@@ -202,31 +205,27 @@ class ExactEngine:
             i, j = query.first, query.second
             a = np.array([alpha[i], alpha[j]])
             b = np.array([a0 - alpha[i], a0 - alpha[i] - alpha[j]])
-        with single_blas_thread():
-            weights = beta_weights(a, b, self.grid)
-            if _needs_local_rule(a, b, weights).any():
-                result = self.evaluate(alpha, [query], information=False)[0]
-                return result.posterior[r]
-            s = weights.stacked()  # (1 or 2, 3, n)
-            if isinstance(query, FrequencyQuery):
-                m = self._tables.freq_w[self._adverbs[query.adverb], r]  # (n,)
-                z, e_log, e_log1m = s[0] @ m
-                if not z > _TINY:
-                    return alpha.copy()
-                comp = np.array([query.component])
-                target = targets_frequency(alpha, comp, np.array([[z]]), np.array([[e_log]]),
-                                           np.array([[e_log1m]]))
-            else:
-                mu, x = self._tables.choice.answer_factors(r)
-                su = s[0] * mu  # (3, n): u-moments weighed by the answer's u-factor
-                y = x @ s[1].T  # (n, 3): the answer's table contracted with the v-moments
-                z, e_v, e_1mv = su[0] @ y
-                e_u, e_1mu = su[1:] @ y[:, 0]
-                if not z > _TINY:
-                    return alpha.copy()
-                moments = (np.array([[m]]) for m in (z, e_u, e_1mu, e_v, e_1mv))
-                target = targets_choice(alpha, np.array([i]), np.array([j]), *moments)
-            return _fit_or_prior(target[0], lambda n: alpha)[0]
+        # The Betas' special functions from scipy (as beta_weights), the rest compiled.
+        g = self.grid
+        betaln, m0, m1 = special.betaln(a, b), special.betainc(a, b, g.eps), special.betainc(
+            b, a, g.eps)
+        out = np.empty_like(alpha)
+        if isinstance(query, FrequencyQuery):
+            weight = self._tables.freq_w[self._adverbs[query.adverb], r]  # (n,)
+            status = kernels.frequency_update(
+                alpha, query.component, weight, betaln[0], m0[0], m1[0], g.log_x, g.log_1mx,
+                g.log_gl_weight, g.eps, _FIT_TOL, _FIT_MAX_ITER, out)
+        else:
+            u_factor, tables, column = self._tables.choice.answer_factors(r)
+            status = kernels.choice_update(
+                alpha, i, j, u_factor, tables, column, betaln, m0, m1, g.log_x, g.log_1mx,
+                g.log_gl_weight, g.eps, _FIT_TOL, _FIT_MAX_ITER, out)
+        if status == kernels.UPDATE_NARROW:
+            return self.evaluate(alpha, [query], information=False)[0].posterior[r].copy()
+        if status != kernels.FIT_OK:
+            # Impossible under the prior, or no Dirichlet matches: nothing is learned.
+            return alpha.copy()
+        return out
 
     # -- frequency queries (1-D) --------------------------------------------------------
 
@@ -333,8 +332,9 @@ class _ChoiceTables:
     and lose exactly that.)
     """
 
-    def answer_factors(self, r: int) -> tuple[np.ndarray, np.ndarray]:
-        """Answer r's membership as a u-factor (n,) times a table (n, n) over (u, v)."""
+    def answer_factors(self, r: int) -> tuple[np.ndarray, np.ndarray, int]:
+        """Answer r's membership as a u-factor (n,) times a table (n, n) over (u, v): the
+        u-factor, the tables side by side (n, m) and the table's first column."""
         raise NotImplementedError
 
     def u_products_of_rows(self, su: list[np.ndarray], information: bool
@@ -393,8 +393,8 @@ class _GeneralChoiceTables(_ChoiceTables):
         for arr in (self.entropy, self.stack, self._ones):
             arr.setflags(write=False)
 
-    def answer_factors(self, r: int) -> tuple[np.ndarray, np.ndarray]:
-        return self._ones, self.stack[:, r * self.n:(r + 1) * self.n]
+    def answer_factors(self, r: int) -> tuple[np.ndarray, np.ndarray, int]:
+        return self._ones, self.stack, r * self.n
 
     def u_products_of_rows(self, su, information):
         out = []
@@ -427,11 +427,10 @@ class _ProductChoiceTables(_ChoiceTables):
         for arr in (self.h_u, self.l_u, self.stack, self.hb_u, self.hb2):
             arr.setflags(write=False)
 
-    def answer_factors(self, r: int) -> tuple[np.ndarray, np.ndarray]:
+    def answer_factors(self, r: int) -> tuple[np.ndarray, np.ndarray, int]:
         # CHOICE_ANSWERS order: either = H H2, first = H L2, second = L H2, neither = L L2.
         u_factor = self.h_u if r in (0, 1) else self.l_u
-        table = self.stack[:, :self.n] if r in (0, 2) else self.stack[:, self.n:]
-        return u_factor, table
+        return u_factor, self.stack, 0 if r in (0, 2) else self.n
 
     def u_products_of_rows(self, su, information):
         # The answer tables' products of every row in one: it streams the tables once for

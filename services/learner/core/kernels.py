@@ -149,3 +149,137 @@ def fit_rows(t: np.ndarray, start: np.ndarray, use_start: bool, tol: float, max_
         if code == FIT_OK:
             code = _newton(t[r], a, g, w, tol, max_iter)
         status[r] = code
+
+
+# -- an answer's update (exact_engine.ExactEngine.update) -----------------------------------
+
+UPDATE_NARROW, UPDATE_IMPOSSIBLE = 10, 11
+# Below this, an answer is impossible under the prior (as exact_engine._TINY).
+_TINY = 1e-300
+# Grid weights this far from a total mass of 1 mean a Beta too narrow for the grid (as
+# exact_engine._MASS_TOLERANCE; the caller then integrates on a local rule).
+_MASS_TOLERANCE = 1e-5
+
+
+@njit(cache=True, nogil=True)
+def _beta_moments(a: float, b: float, betaln: float, m0: float, m1: float, log_x: np.ndarray,
+                  log_1mx: np.ndarray, log_gl: np.ndarray, eps: float, out: np.ndarray) -> bool:
+    """quadrature.beta_weights of one Beta(a, b) into out (3, n): mass, mass log x,
+    mass log(1 - x); m0, m1 the slivers' masses (regularised incomplete betas at eps).
+    Returns whether the grid holds the Beta (its mass sums to 1 within the tolerance)."""
+    n = log_x.size
+    total = m0 + m1
+    for k in range(1, n - 1):
+        m = math.exp((a - 1.0) * log_x[k] + (b - 1.0) * log_1mx[k] + log_gl[k] - betaln)
+        out[0, k] = m
+        out[1, k] = m * log_x[k]
+        out[2, k] = m * log_1mx[k]
+        total += m
+    out[0, 0], out[0, n - 1] = m0, m1
+    # Slivers: the density is a power law there; E[log(1 - x)] over [0, eps] ~ -eps a/(a+1).
+    out[1, 0] = m0 * (math.log(eps) - 1.0 / a)
+    out[2, 0] = -m0 * eps * a / (a + 1.0)
+    out[2, n - 1] = m1 * (math.log(eps) - 1.0 / b)
+    out[1, n - 1] = -m1 * eps * b / (b + 1.0)
+    tolerance = min(1e-6, _MASS_TOLERANCE / (a + b))
+    return not (abs(total - 1.0) > tolerance and a > 1.0 and b > 1.0)
+
+
+@njit(cache=True, nogil=True)
+def _fit_target(t: np.ndarray, out: np.ndarray, tol: float, max_iter: int) -> int:
+    code = _start(t, out)
+    if code != FIT_OK:
+        return code
+    return _newton(t, out, np.empty(t.size), np.empty(t.size), tol, max_iter)
+
+
+@njit(cache=True, nogil=True)
+def frequency_update(alpha: np.ndarray, component: int, weight: np.ndarray, betaln: float,
+                     m0: float, m1: float, log_x: np.ndarray, log_1mx: np.ndarray,
+                     log_gl: np.ndarray, eps: float, tol: float, max_iter: int,
+                     out: np.ndarray) -> int:
+    """The posterior (K,) into out after a frequency answer whose membership on the grid
+    is weight (n,), theta_component ~ Beta(alpha_c, alpha_0 - alpha_c) (method §4).
+
+    betaln, m0, m1: that Beta's log normaliser and slivers' masses. Returns FIT_OK, a
+    fit's FIT_* failure, UPDATE_NARROW (the grid misses the Beta) or UPDATE_IMPOSSIBLE.
+    """
+    k = alpha.size
+    a0 = 0.0
+    for i in range(k):
+        a0 += alpha[i]
+    a, b = alpha[component], a0 - alpha[component]
+    s = np.empty((3, log_x.size))
+    if not _beta_moments(a, b, betaln, m0, m1, log_x, log_1mx, log_gl, eps, s):
+        return UPDATE_NARROW
+    z, e_log, e_log1m = 0.0, 0.0, 0.0
+    for n in range(log_x.size):
+        z += s[0, n] * weight[n]
+        e_log += s[1, n] * weight[n]
+        e_log1m += s[2, n] * weight[n]
+    if not z > _TINY:
+        return UPDATE_IMPOSSIBLE
+    # E_post[log theta]: the component from the 1-D moments, the rest scaled by 1 - x.
+    t = np.empty(k)
+    shift = e_log1m / z - digamma(b)
+    for i in range(k):
+        t[i] = shift + digamma(alpha[i])
+    t[component] = e_log / z
+    return _fit_target(t, out, tol, max_iter)
+
+
+@njit(cache=True, nogil=True)
+def choice_update(alpha: np.ndarray, first: int, second: int, u_factor: np.ndarray,
+                  tables: np.ndarray, column: int, betaln: np.ndarray, m0: np.ndarray,
+                  m1: np.ndarray,
+                  log_x: np.ndarray, log_1mx: np.ndarray, log_gl: np.ndarray, eps: float,
+                  tol: float, max_iter: int, out: np.ndarray) -> int:
+    """The posterior (K,) into out after a choice answer whose membership on the (u, v) grid
+    is u_factor (n,) times the table tables[:, column:column + n] (tables: (n, m), C order),
+    with theta_first = u ~ Beta(alpha_f, alpha_0 -
+    alpha_f), theta_second = (1 - u) v, v ~ Beta(alpha_s, alpha_0 - alpha_f - alpha_s).
+
+    betaln, m0, m1: (2,) those Betas' log normalisers and slivers' masses. The u-moments
+    times the table first, row by row (each row added to three accumulators, which the
+    compiler vectorises), then the v-moments. Returns as frequency_update().
+    """
+    k, n = alpha.size, log_x.size
+    a0 = 0.0
+    for i in range(k):
+        a0 += alpha[i]
+    rest = a0 - alpha[first] - alpha[second]
+    su = np.empty((3, n))
+    sv = np.empty((3, n))
+    if not _beta_moments(alpha[first], a0 - alpha[first], betaln[0], m0[0], m1[0], log_x,
+                         log_1mx, log_gl, eps, su):
+        return UPDATE_NARROW
+    if not _beta_moments(alpha[second], rest, betaln[1], m0[1], m1[1], log_x, log_1mx,
+                         log_gl, eps, sv):
+        return UPDATE_NARROW
+    r0, r1, r2 = np.zeros(n), np.zeros(n), np.zeros(n)
+    for u in range(n):
+        c0 = su[0, u] * u_factor[u]
+        c1 = su[1, u] * u_factor[u]
+        c2 = su[2, u] * u_factor[u]
+        for v in range(n):
+            x = tables[u, column + v]
+            r0[v] += c0 * x
+            r1[v] += c1 * x
+            r2[v] += c2 * x
+    z, e_v, e_1mv, e_u, e_1mu = 0.0, 0.0, 0.0, 0.0, 0.0
+    for v in range(n):
+        z += r0[v] * sv[0, v]
+        e_v += r0[v] * sv[1, v]
+        e_1mv += r0[v] * sv[2, v]
+        e_u += r1[v] * sv[0, v]
+        e_1mu += r2[v] * sv[0, v]
+    if not z > _TINY:
+        return UPDATE_IMPOSSIBLE
+    # E_post[log theta]: first = u, second = (1 - u) v, the rest scaled by (1 - u)(1 - v).
+    t = np.empty(k)
+    shift = (e_1mu + e_1mv) / z - digamma(rest)
+    for i in range(k):
+        t[i] = shift + digamma(alpha[i])
+    t[first] = e_u / z
+    t[second] = (e_1mu + e_v) / z
+    return _fit_target(t, out, tol, max_iter)
