@@ -20,10 +20,12 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
+from contextlib import nullcontext
 from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from . import kernels
 from .engine import PosteriorEngine
 from .exact_engine import ExactEngine
 from .learner import Learner, LearnerOptions, Strategy
@@ -359,31 +361,31 @@ def run_experiment(
             for seed in config.seeds for n, u in enumerate(users) for s in strats
         ]
 
-    sessions = _run_all(jobs_for(first, config.tau), jobs, progress)
-    tau = config.tau
-    if calibrating:
-        tau = calibrate_tau(
-            [x for s in sessions if s.strategy == "A" for x in s.best_scores], config.tau_fraction,
-            config.tau_quantile,
-        )
-        sessions += _run_all(jobs_for(["T"], tau), jobs, progress)
+    # One pool of workers for both rounds, forked after the compiled kernels are loaded: a
+    # worker's start is paid once.
+    if jobs > 1:
+        kernels.warm_up()
+    with ProcessPoolExecutor(max_workers=jobs) if jobs > 1 else nullcontext() as pool:
+        sessions = _run_all(jobs_for(first, config.tau), pool, progress)
+        tau = config.tau
+        if calibrating:
+            tau = calibrate_tau(
+                [x for s in sessions if s.strategy == "A" for x in s.best_scores],
+                config.tau_fraction, config.tau_quantile,
+            )
+            sessions += _run_all(jobs_for(["T"], tau), pool, progress)
     sessions = [s for s in sessions if s.strategy in strategies]
     return ExperimentResult(config=replace(config), tau=tau, sessions=sessions)
 
 
-def _run_all(job_list: list[_Job], jobs: int, progress) -> list[SessionResult]:
+def _run_all(job_list: list[_Job], pool: ProcessPoolExecutor | None, progress
+             ) -> list[SessionResult]:
+    """Every job, in this process without a pool; results in the jobs' order."""
     results: list[SessionResult] = []
-    if jobs <= 1:
-        for job in job_list:
-            results.append(_run_job(job))
-            if progress:
-                progress(results[-1])
-        return results
-    with ProcessPoolExecutor(max_workers=jobs) as pool:
-        for res in pool.map(_run_job, job_list):
-            results.append(res)
-            if progress:
-                progress(res)
+    for res in map(_run_job, job_list) if pool is None else pool.map(_run_job, job_list):
+        results.append(res)
+        if progress:
+            progress(res)
     return results
 
 

@@ -261,8 +261,9 @@ def choice_update(alpha: np.ndarray, first: int, second: int, u_factor: np.ndarr
         c0 = su[0, u] * u_factor[u]
         c1 = su[1, u] * u_factor[u]
         c2 = su[2, u] * u_factor[u]
+        row = tables[u, column:column + n]  # a slice: unit stride, no index wrap-around
         for v in range(n):
-            x = tables[u, column + v]
+            x = row[v]
             r0[v] += c0 * x
             r1[v] += c1 * x
             r2[v] += c2 * x
@@ -283,3 +284,18 @@ def choice_update(alpha: np.ndarray, first: int, second: int, u_factor: np.ndarr
     t[first] = e_u / z
     t[second] = (e_1mu + e_v) / z
     return _fit_target(t, out, tol, max_iter)
+
+
+def warm_up() -> None:
+    """Load every kernel's machine code now (from the cache, or compiled): a process that
+    forks workers does it once for all of them."""
+    n = 5
+    x = np.linspace(0.1, 0.9, n)
+    logs = np.log(x)
+    out = np.empty(3)
+    alpha = np.ones(3)
+    fit_rows(np.full((1, 3), -1.5), np.ones((1, 3)), False, 1e-11, 100, np.empty((1, 3)),
+             np.empty(1, dtype=np.int64))
+    frequency_update(alpha, 0, x, 0.0, 0.0, 0.0, logs, logs, logs, 1e-10, 1e-11, 100, out)
+    choice_update(alpha, 0, 1, x, np.ones((n, n)), 0, np.zeros(2), np.zeros(2), np.zeros(2),
+                  logs, logs, logs, 1e-10, 1e-11, 100, out)
