@@ -16,6 +16,7 @@ __all__ = [
     "mean",
     "expected_log",
     "fit_expected_log",
+    "fit_near",
     "sample",
     "sample_components",
     "sample_log",
@@ -208,3 +209,21 @@ def fit_expected_log(
             raise FitError("expected log-probabilities are not those of a proper distribution")
         raise FitError(f"Dirichlet fit did not converge in {max_iter} Newton steps")
     return out.reshape(target.shape)
+
+
+def fit_near(target: np.ndarray, priors: np.ndarray, prior_row: np.ndarray, *,
+             tol: float = 1e-11, max_iter: int = 100) -> tuple[np.ndarray, np.ndarray]:
+    """fit_expected_log() of posteriors near their priors, started near them
+    (kernels.fit_rows_near); the same fixed point and tolerance.
+
+    target: (B, K); priors: (P, K); prior_row: (B,) each target's prior.
+    Returns alpha' (B, K) and (B,) whether each row was fitted (a row no Dirichlet matches
+    is left undefined: the caller decides what it becomes).
+    """
+    target = np.ascontiguousarray(target, dtype=float)
+    out = np.empty_like(target)
+    status = np.empty(target.shape[0], dtype=np.int64)
+    kernels.fit_rows_near(target, np.ascontiguousarray(priors, dtype=float),
+                          np.ascontiguousarray(prior_row, dtype=np.int64), float(tol),
+                          int(max_iter), out, status)
+    return out, status == kernels.FIT_OK

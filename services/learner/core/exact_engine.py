@@ -424,6 +424,8 @@ class _ProductChoiceTables(_ChoiceTables):
         self.stack = np.ascontiguousarray(np.concatenate([h2, 1.0 - h2], axis=1))  # (n, 2n)
         self.hb_u = _binary_entropy(self.h_u)
         self.hb2 = _binary_entropy(h2)
+        # Nodes up to the last where L(u) > 0 (L is 0 beyond, exactly).
+        self._l_support = int(np.flatnonzero(self.l_u > 0)[-1]) + 1 if np.any(self.l_u > 0) else 1
         for arr in (self.h_u, self.l_u, self.stack, self.hb_u, self.hb2):
             arr.setflags(write=False)
 
@@ -439,13 +441,15 @@ class _ProductChoiceTables(_ChoiceTables):
         # The entropy products stay per row: a single first choice's is a matrix-vector
         # product, whose rounding differs from a matrix product's, and a row's result
         # should not depend on the rows evaluated with it.
+        # L(u) = 1 - H(u) is exactly 0 above some u (H rounds to 1): the L-rows' product
+        # stops there, a third fewer terms, the same sums.
         sizes = [x.shape[0] for x in su]
-        n_first, n = sum(sizes), self.n
+        n_first, n, m = sum(sizes), self.n, self._l_support
         every = np.concatenate(su)
-        lhs = np.empty((n_first, 3, 2, n))
-        np.multiply(every, self.h_u, out=lhs[:, :, 0])
-        np.multiply(every, self.l_u, out=lhs[:, :, 1])
-        answers = (lhs.reshape(-1, n) @ self.stack).reshape(n_first, 3, 4, n)
+        answers = np.empty((n_first, 3, 4, n))
+        flat = answers.reshape(n_first * 3, 4 * n)
+        flat[:, :2 * n] = (every * self.h_u).reshape(-1, n) @ self.stack
+        flat[:, 2 * n:] = (every[..., :m] * self.l_u[:m]).reshape(-1, m) @ self.stack[:m]
         bounds = np.cumsum([0, *sizes])
         out = []
         for x, lo, hi in zip(su, bounds[:-1], bounds[1:], strict=True):
@@ -522,7 +526,10 @@ def _finish(rows, fit) -> list[list[QueryEvaluation]]:
         flat = np.concatenate([t[possible] for _, _, _, _, possible, t in packed])
         prior_row = np.concatenate(
             [np.full(int(possible.sum()), r) for r, _, _, _, possible, _ in packed])
-        fitted = _fit_or_prior(flat, lambda n: rows[prior_row[n]][0])
+        # Each posterior starts near its prior; one that no Dirichlet matches keeps it.
+        priors = np.stack([alpha for alpha, _, _ in rows])
+        fitted, ok = dirichlet.fit_near(flat, priors, prior_row)
+        fitted[~ok] = priors[prior_row[~ok]]
         start = 0
         for r, _, _, _, possible, t in packed:
             post = np.broadcast_to(rows[r][0], t.shape).copy()
@@ -544,21 +551,6 @@ def _finish(rows, fit) -> list[list[QueryEvaluation]]:
                 mutual_information=float(mi[row]),
             )
     return results  # type: ignore[return-value]
-
-
-def _fit_or_prior(targets: np.ndarray, prior_of) -> np.ndarray:
-    """Fit every target (B, K); one that no Dirichlet matches keeps its prior, prior_of(n)
-    (K,) (the caller reports it)."""
-    try:
-        return dirichlet.fit_expected_log(targets)
-    except dirichlet.FitError:
-        out = np.empty_like(targets)
-        for n, t in enumerate(targets):
-            try:
-                out[n] = dirichlet.fit_expected_log(t)
-            except dirichlet.FitError:
-                out[n] = prior_of(n)
-        return out
 
 
 def _needs_local_rule(a: np.ndarray, b: np.ndarray, weights: BetaWeights) -> np.ndarray:

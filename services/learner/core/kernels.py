@@ -16,7 +16,7 @@ import numpy as np
 from numba import njit
 
 __all__ = ["FIT_OK", "FIT_INFEASIBLE", "FIT_NOT_FINITE", "FIT_NO_CONVERGENCE", "fit_rows",
-           "digamma"]
+           "fit_rows_near", "frequency_update", "choice_update", "digamma", "warm_up"]
 
 FIT_OK, FIT_INFEASIBLE, FIT_NOT_FINITE, FIT_NO_CONVERGENCE = 0, 1, 2, 3
 
@@ -123,7 +123,9 @@ def _newton(t: np.ndarray, a: np.ndarray, g: np.ndarray, w: np.ndarray, tol: flo
             new = a[i] + scale * g[i]
             change = max(change, abs(new - a[i]) / new)
             a[i] = new
-        quadratic = change < 1e-5 and change <= 10.0 * previous * previous
+        # Quadratic needs a step before to compare with (a first step, however small,
+        # proves nothing).
+        quadratic = change < 1e-5 and change <= 10.0 * previous * previous < math.inf
         if change < tol or (quadratic and change * change * change < tol * previous * previous):
             return FIT_OK
         previous = change
@@ -147,6 +149,60 @@ def fit_rows(t: np.ndarray, start: np.ndarray, use_start: bool, tol: float, max_
         if code == FIT_OK and use_start:
             a[:] = start[r]
         if code == FIT_OK:
+            code = _newton(t[r], a, g, w, tol, max_iter)
+        status[r] = code
+
+
+
+# A linearised start is taken when it moves no component of the prior by more than this
+# (relative); farther out Minka's start converges as fast.
+_NEAR = 0.1
+
+
+@njit(cache=True, nogil=True)
+def fit_rows_near(t: np.ndarray, priors: np.ndarray, prior_row: np.ndarray, tol: float,
+                  max_iter: int, out: np.ndarray, status: np.ndarray) -> None:
+    """fit_rows() of posteriors near their priors: t (B, K), each the target of a posterior
+    of the prior priors[prior_row[b]] (priors (P, K)).
+
+    An answer moves a row by about one count, so one Newton step from the prior, whose
+    digammas and 1 / psi' are the prior's (computed once per prior), lands close: started
+    there Newton needs one to two steps fewer. A row moved farther starts at Minka's point.
+    The start is a function of the row and its prior only: bits do not depend on the batch.
+    """
+    n_prior, k = priors.shape
+    expected = np.empty((n_prior, k))
+    weight = np.empty((n_prior, k))
+    denominator = np.empty(n_prior)
+    for p in range(n_prior):
+        a0 = 0.0
+        for i in range(k):
+            a0 += priors[p, i]
+        psi0 = digamma(a0)
+        ws = 0.0
+        for i in range(k):
+            expected[p, i] = digamma(priors[p, i]) - psi0
+            weight[p, i] = _inverse_trigamma(priors[p, i])
+            ws += weight[p, i]
+        denominator[p] = ws - _inverse_trigamma(a0)
+    g = np.empty(k)
+    w = np.empty(k)
+    for r in range(t.shape[0]):
+        a = out[r]
+        code = _start(t[r], a)
+        if code == FIT_OK:
+            p = prior_row[r]
+            gw = 0.0
+            for i in range(k):
+                gw += (t[r, i] - expected[p, i]) * weight[p, i]
+            b = gw / denominator[p]
+            near = True
+            for i in range(k):
+                g[i] = priors[p, i] + (t[r, i] - expected[p, i] - b) * weight[p, i]
+                if not (g[i] > 0.0 and abs(g[i] - priors[p, i]) <= _NEAR * priors[p, i]):
+                    near = False
+            if near:
+                a[:] = g
             code = _newton(t[r], a, g, w, tol, max_iter)
         status[r] = code
 
@@ -296,6 +352,8 @@ def warm_up() -> None:
     alpha = np.ones(3)
     fit_rows(np.full((1, 3), -1.5), np.ones((1, 3)), False, 1e-11, 100, np.empty((1, 3)),
              np.empty(1, dtype=np.int64))
+    fit_rows_near(np.full((1, 3), -1.5), np.ones((1, 3)), np.zeros(1, dtype=np.int64), 1e-11,
+                  100, np.empty((1, 3)), np.empty(1, dtype=np.int64))
     frequency_update(alpha, 0, x, 0.0, 0.0, 0.0, logs, logs, logs, 1e-10, 1e-11, 100, out)
     choice_update(alpha, 0, 1, x, np.ones((n, n)), 0, np.zeros(2), np.zeros(2), np.zeros(2),
                   logs, logs, logs, 1e-10, 1e-11, 100, out)

@@ -235,7 +235,7 @@ class Learner:
         self.rng = rng
         self._s = _Working(TaskModel.from_prior(task))
         self._repeatable = [a.repeatable for a in task.actions]
-        self._answered_of: tuple[tuple[int, int], frozenset[Question]] = ((0, -1), frozenset())
+        self._answered_of: tuple[list | None, int, set[Question]] = (None, 0, set())
         self._pools: dict[tuple[int | None, int], list[Question]] = {}
 
     # The state's parts, under the names callers have always used.
@@ -444,7 +444,7 @@ class Learner:
         for f in state.answers:
             if f.site is not None and np.shape(f.site) != (k,):
                 raise ValueError(f"answer site must have shape ({k},), got {np.shape(f.site)}")
-        self._answered_of = ((0, -1), frozenset())
+        self._answered_of = (None, 0, set())
         self._s = _Working(
             model=TaskModel(start, transitions),
             previous=state.previous,
@@ -474,7 +474,7 @@ class Learner:
         opts, st = self.options, self._s
         if not pool or not (opts.skip_answered or opts.skip_done or opts.plausibility_floor):
             return pool
-        answered = self._answered() if opts.skip_answered else frozenset()
+        answered = self._answered() if opts.skip_answered else set()
         done = set()
         if opts.skip_done and not review:
             # The current action is what questions are about.
@@ -493,14 +493,16 @@ class Learner:
             kept.append(q)
         return kept
 
-    def _answered(self) -> frozenset[Question]:
-        """The questions answered so far (kept while the answers are: refine() replaces a
-        factor by one of the same question)."""
+    def _answered(self) -> set[Question]:
+        """The questions answered so far: grown as answers come (refine() replaces a factor
+        by one of the same question), made again when the answers list is another."""
         answers = self._s.answers
-        key = (id(answers), len(answers))
-        if self._answered_of[0] != key:
-            self._answered_of = (key, frozenset(f.question for f in answers))
-        return self._answered_of[1]
+        seen, count, questions = self._answered_of
+        if seen is not answers or count > len(answers):
+            seen, count, questions = answers, 0, set()
+        questions.update(f.question for f in answers[count:])
+        self._answered_of = (answers, len(answers), questions)
+        return questions
 
     def _pool(self, previous: int | None, current: int) -> list[Question]:
         """question_pool(task, previous, current), built once per context (a copy)."""
