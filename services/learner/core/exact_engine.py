@@ -314,7 +314,10 @@ class _RowPlan:
     def __init__(self, alpha: np.ndarray, queries: list[RowQuery]):
         self.alpha, self.queries = alpha, queries
         self.freq = [n for n, q in enumerate(queries) if isinstance(q, FrequencyQuery)]
-        self.choice = [n for n, q in enumerate(queries) if isinstance(q, ChoiceQuery)]
+        # Choice queries grouped by first choice (stable): each group's v-moments lie
+        # together, as the products by first choice take them.
+        self.choice = sorted((n for n, q in enumerate(queries) if isinstance(q, ChoiceQuery)),
+                             key=lambda n: queries[n].first)
         self.first = np.array([queries[n].first for n in self.choice], dtype=int)
         self.second = np.array([queries[n].second for n in self.choice], dtype=int)
         self.firsts, self.first_idx = np.unique(self.first, return_inverse=True)
@@ -357,9 +360,11 @@ class _ChoiceTables:
         y = answers.reshape(n_first, 12, n)
         # Queries grouped by first choice: one (3 Q_i, n) @ (n, 12) product per group,
         # instead of copying a first's products out to each of its queries.
-        order = np.argsort(first_idx, kind="stable")
-        bounds = np.searchsorted(first_idx[order], np.arange(n_first + 1))
-        sv_sorted = sv[order]
+        grouped = bool(np.all(first_idx[1:] >= first_idx[:-1]))  # as a _RowPlan has them
+        order = None if grouped else np.argsort(first_idx, kind="stable")
+        bounds = np.searchsorted(first_idx if grouped else first_idx[order],
+                                 np.arange(n_first + 1))
+        sv_sorted = sv if grouped else sv[order]
         out = np.empty((first_idx.size, 3, 12))
         e_h = None if entropy is None else np.empty(first_idx.size)
         for g in range(n_first):
@@ -370,11 +375,13 @@ class _ChoiceTables:
                     # einsum: one dot per query, whose rounding does not depend on Q_i (a
                     # matrix-vector product's would).
                     np.einsum("qn,n->q", sv_sorted[lo:hi, 0], entropy[g], out=e_h[lo:hi])
-        result = np.empty_like(out)
-        result[order] = out
-        if e_h is not None:
-            e_h[order] = e_h.copy()
-        return result.reshape(first_idx.size, 3, 3, 4), e_h
+        if not grouped:
+            result = np.empty_like(out)
+            result[order] = out
+            out = result
+            if e_h is not None:
+                e_h[order] = e_h.copy()
+        return out.reshape(first_idx.size, 3, 3, 4), e_h
 
 
 class _GeneralChoiceTables(_ChoiceTables):
