@@ -26,11 +26,8 @@ from taskpref.services.bus import GONE
 from taskpref.services.capture.main import wait_for_peers
 from taskpref.services.capture.service import CaptureConfig, CaptureService
 from taskpref.services.dialogue.service import DialogueConfig, DialogueService
-from taskpref.services.dialogue.speech import (
-    add_speech_arguments,
-    make_speaker,
-    speech_from_args,
-)
+from taskpref.services.dialogue.speech import add_speech_arguments, speech_from_args
+from taskpref.services.dialogue.voice import make_voice
 from taskpref.services.worker import Inbox, run_service
 
 from .server import PageServer
@@ -43,6 +40,7 @@ __all__ = ["add_arguments", "add_page_arguments", "run", "UiConfig", "config_fro
 log = logging.getLogger(__name__)
 
 DEFAULT_PORT = 8080
+FAREWELL_S = 3.0  # at the end, how long the open pages are given to show the last state
 DIALOGUE = "dialogue"  # the service this process is besides the capture
 
 
@@ -106,12 +104,12 @@ def config_from_args(args: argparse.Namespace, robot: str) -> UiConfig:
     )
 
 
-def build_teaching(config: UiConfig, bus, speaker, answerer: WebAnswerer) -> Teaching:
+def build_teaching(config: UiConfig, bus, voice, answerer: WebAnswerer) -> Teaching:
     """The capture and the dialogue of the session, fed by the page."""
     actions = WebActions(config.capture.task)
     return Teaching(
         config.capture.task, bus, CaptureService(config.capture, bus, actions), actions,
-        DialogueService(config.dialogue, bus, answerer, speaker), answerer,
+        DialogueService(config.dialogue, bus, answerer, voice), answerer,
     )
 
 
@@ -167,6 +165,17 @@ def another_dialogue(bus, key: str, stop: threading.Event, *, gone_within_s: flo
             " too; stop it (`taskpref up --ui` starts none)")
 
 
+def say_farewell(server: PageServer, state: dict) -> None:
+    """The open pages shown the last state (the session done, or paused) before the page's
+    server goes; logged when one of them did not say it shows it."""
+    shown, pages = server.farewell(state, FAREWELL_S)
+    if shown < pages:
+        log.warning("%s: %d of %d open pages did not show the end within %g s",
+                    SERVICE, pages - shown, pages, FAREWELL_S)
+    else:
+        log.info("%s: the %s state shown on %d open pages", SERVICE, state["phase"], pages)
+
+
 class _Token:
     """Whether a liveliness token is there (None: not heard of yet), fed by the bus."""
 
@@ -195,10 +204,10 @@ def run(args: argparse.Namespace) -> int:
     with (
         StopSignal() as stop,
         open_bus(options) as bus,
-        make_speaker(config.dialogue.speech) as speaker,
+        make_voice(config.dialogue.speech) as voice,
         WebAnswerer() as answerer,
     ):
-        teaching = build_teaching(config, bus, speaker, answerer)
+        teaching = build_teaching(config, bus, voice, answerer)
         with PageServer(config.bind, config.port, teaching.commands.put,
                         teaching.page) as server:
             teaching.show = server.show
@@ -215,5 +224,7 @@ def run(args: argparse.Namespace) -> int:
                 return 0
             teaching.start()
             run_service(bus, teaching, (), stop.event, inbox=inbox)
+            say_farewell(server, teaching.last_state())
+            teaching.dialogue.finish()
     log.info("%s: stopped", SERVICE)
     return 0
