@@ -133,10 +133,10 @@ def sample_components(
 def trigamma(x: np.ndarray) -> np.ndarray:
     """psi'(x) for x > 0, elementwise; relative error below 2e-10.
 
-    Only the Newton Hessian uses it, where its accuracy sets the convergence rate and not
-    the fixed point. scipy's polygamma(1, x) goes through the Hurwitz zeta and dominated
-    the fit's run time; four steps of psi'(x) = psi'(x + 1) + 1/x^2 and the asymptotic
-    series at x + 4 are over ten times faster.
+    For a Newton Hessian, where its accuracy sets the convergence rate and not the fixed
+    point (the compiled fit has its own, kernels._inverse_trigamma). scipy's polygamma(1, x)
+    goes through the Hurwitz zeta; four steps of psi'(x) = psi'(x + 1) + 1/x^2 and the
+    asymptotic series at x + 4 are over ten times faster.
     """
     x = np.asarray(x, dtype=float)
     acc = np.zeros_like(x)

@@ -1,11 +1,13 @@
-"""Compiled loops of the learning core (numba): the Dirichlet fit, row by row.
+"""Compiled loops of the learning core (numba): the Dirichlet fit, row by row, and an
+answer's update.
 
 The fit's work is small per row (K digammas per Newton step) and a learner fits thousands
 of rows, one at a time for an answer and a few hundred at once for a selection; in numpy
 each step is some twenty array operations whose call overhead outweighs their arithmetic.
-Compiled, a row costs its arithmetic. No fast-math: every operation is IEEE as written, so
-the bits are the same on every run and every machine. `cache=True` keeps the machine code
-beside the sources, so only the first start after a change compiles (about a second).
+Compiled, a row costs its arithmetic; an answer's update is one call here too. No
+fast-math: every operation is IEEE as written, so the bits are the same on every run and
+every machine. `cache=True` keeps the machine code beside the sources, so only the first
+start after a change compiles (several seconds; `make` does it at install, warm_up()).
 """
 
 from __future__ import annotations
@@ -23,7 +25,8 @@ FIT_OK, FIT_INFEASIBLE, FIT_NOT_FINITE, FIT_NO_CONVERGENCE = 0, 1, 2, 3
 
 @njit(cache=True, nogil=True)
 def digamma(x: float) -> float:
-    """psi(x) for x > 0, to a few ulp (the algorithm of Cephes' psi, as scipy's).
+    """psi(x) for x > 0, within 2e-15 of scipy's (absolute below 1, relative above; the
+    algorithm of Cephes' psi).
 
     Below 10, psi(x) = psi(x + m) - sum_i 1 / (x + i), the sum kept as one fraction (one
     division instead of m; every term is positive, so nothing cancels); from 10 on the
