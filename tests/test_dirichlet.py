@@ -162,6 +162,31 @@ def test_fit_error_is_a_value_error():
     assert issubclass(FitError, ValueError)
 
 
+def test_fit_near_the_prior_is_the_same_fit_and_flags_what_it_cannot_fit():
+    priors = np.array([[1.0, 2.0, 3.0], [0.3, 7.0, 40.0]])
+    near = priors + np.array([[0.9, 0.0, 0.0], [0.0, 0.2, -1.0]])  # about one count away
+    far = np.array([[30.0, 1.0, 1.0], [0.3, 0.05, 9.0]])  # Minka's start instead
+    target = dirichlet.expected_log(np.concatenate([near, far]))
+    target = np.concatenate([target, np.log([[0.2, 0.3, 0.5]])])  # no Dirichlet matches it
+    prior_row = np.array([0, 1, 0, 1, 0])
+    fitted, ok = dirichlet.fit_near(target, priors, prior_row)
+    assert ok.tolist() == [True, True, True, True, False]
+    np.testing.assert_allclose(fitted[:4], np.concatenate([near, far]), rtol=1e-9)
+    np.testing.assert_allclose(fitted[:4], dirichlet.fit_expected_log(target[:4]), rtol=1e-10)
+    # A row's result is its own: fitted alone, the same bits.
+    alone, _ = dirichlet.fit_near(target[1:2], priors, prior_row[1:2])
+    assert np.array_equal(alone[0], fitted[1])
+
+
+def test_the_compiled_digamma_matches_scipy():
+    from taskpref.services.learner.core.kernels import digamma
+
+    x = np.concatenate([np.geomspace(1e-6, 1e8, 4001), np.linspace(0.01, 50, 4001)])
+    ours = np.array([digamma(v) for v in x])
+    ref = special.digamma(x)
+    np.testing.assert_allclose(ours, ref, rtol=2e-15, atol=2e-15)
+
+
 # -- trigamma -----------------------------------------------------------------------------
 
 
