@@ -17,7 +17,7 @@ from __future__ import annotations
 import numpy as np
 from scipy import special
 
-from . import dirichlet
+from . import dirichlet, kernels
 from .blas import single_blas_thread
 from .engine import (
     ChoiceQuery,
@@ -32,7 +32,11 @@ from .engine import (
 from .memberships import Memberships
 from .quadrature import BetaWeights, Grid, beta_weights, default_grid
 
-__all__ = ["ExactEngine"]
+__all__ = ["ExactEngine", "DEFAULT_MEMO_SIZE"]
+
+# Query evaluations an engine remembers: a few review pools' worth (one is up to ~300
+# questions at K = 9), a few hundred kilobytes.
+DEFAULT_MEMO_SIZE = 2048
 
 # Grid weights whose total mass is this far from 1 mean the Beta is too narrow for the grid.
 # The fit amplifies a relative error by about the row's total alpha, so the tolerance
@@ -40,6 +44,8 @@ __all__ = ["ExactEngine"]
 _MASS_TOLERANCE = 1e-5
 # Below this, an answer is impossible under the prior; its posterior is left at the prior.
 _TINY = 1e-300
+# The fit's tolerance and step limit (dirichlet.fit_expected_log's defaults).
+_FIT_TOL, _FIT_MAX_ITER = 1e-11, 100
 
 
 def _binary_entropy(m: np.ndarray) -> np.ndarray:
@@ -56,9 +62,17 @@ class ExactEngine:
 
     name = "exact"
 
-    def __init__(self, memberships: Memberships, grid: Grid | None = None):
+    def __init__(self, memberships: Memberships, grid: Grid | None = None, *,
+                 memo_size: int = DEFAULT_MEMO_SIZE):
         self.memberships = memberships
         self.grid = grid or default_grid()
+        # Evaluations by (row alpha, query, fit, information): a learner scores the same
+        # questions on unchanged rows again and again (the other row of a step after an
+        # answer, every row of a demonstration when reviewing it). A query's result does not
+        # depend on the queries or rows evaluated with it, so a remembered one is the same
+        # bits as a new one. 0 remembers nothing (the benchmark of one selection).
+        self._memo: dict[tuple, QueryEvaluation] = {}
+        self._memo_size = int(memo_size)
         # Tabulating the memberships is most of an engine's set-up; engines of equal
         # memberships on one grid share the tables (they are read-only).
         self._tables = _Tables.of(memberships, self.grid)
@@ -90,6 +104,41 @@ class ExactEngine:
         """evaluate() of several rows, [(alpha (K,), queries)], with one batched fit for all."""
         if not rows:
             return []
+        if self._memo_size <= 0:
+            return self._evaluate_rows(rows, fit, information)
+        rows = [(np.asarray(alpha, dtype=float), queries) for alpha, queries in rows]
+        keys = [[(alpha.tobytes(), q, fit, information) for q in queries]
+                for alpha, queries in rows]
+        known = [[self._memo.get(key) for key in row_keys] for row_keys in keys]
+        missing = [(alpha, [q for q, hit in zip(queries, hits, strict=True) if hit is None])
+                   for (alpha, queries), hits in zip(rows, known, strict=True)]
+        todo = [n for n, (_, queries) in enumerate(missing) if queries]
+        fresh = iter(self._evaluate_rows([missing[n] for n in todo], fit, information))
+        results = []
+        for n, (row_keys, hits) in enumerate(zip(keys, known, strict=True)):
+            new = iter(next(fresh) if todo and todo[0] == n else ())
+            if todo and todo[0] == n:
+                todo.pop(0)
+            out = []
+            for key, hit in zip(row_keys, hits, strict=True):
+                if hit is None:
+                    hit = next(new)
+                    self._remember(key, hit)
+                out.append(hit)
+            results.append(out)
+        return results
+
+    def _remember(self, key: tuple, evaluation: QueryEvaluation) -> None:
+        """Keep an evaluation; the oldest kept goes first (what a learner asks again is what
+        it asked lately)."""
+        self._memo[key] = evaluation
+        if len(self._memo) > self._memo_size:
+            del self._memo[next(iter(self._memo))]
+
+    def _evaluate_rows(self, rows: list[tuple[np.ndarray, list[RowQuery]]], fit: bool,
+                       information: bool) -> list[list[QueryEvaluation]]:
+        if not rows:
+            return []
         with single_blas_thread():
             plans = [_RowPlan(np.asarray(alpha, dtype=float), queries) for alpha, queries in rows]
             # Every Beta of every row in one call: each row's K marginals
@@ -113,9 +162,9 @@ class ExactEngine:
             return _finish(moments, fit)
 
     def _u_products(self, plans: list[_RowPlan], weights: BetaWeights, starts: np.ndarray,
-                    information: bool) -> list[np.ndarray | None]:
-        """Every row's first choices times the tables in one product (I, 3, T, n) per row
-        (None without choice queries): one large product streams the tables once, where a
+                    information: bool) -> list[tuple | None]:
+        """Every row's first choices times the tables in one product (u_products_of_rows;
+        None for a row without choice queries): one large product streams the tables once, where a
         row with a single first choice (a PDQ row) would stream them for six vectors."""
         with_choice = [(p, start) for p, start in zip(plans, starts, strict=False) if p.choice]
         if not with_choice:
@@ -126,7 +175,7 @@ class ExactEngine:
 
     def _moments(self, plan: _RowPlan, marginals: BetaWeights, narrow: np.ndarray,
                  v_w: BetaWeights, v_narrow: np.ndarray, information: bool,
-                 u_products: np.ndarray | None):
+                 u_products: tuple | None):
         groups = []
         queries = plan.queries
         if plan.freq:
@@ -142,11 +191,12 @@ class ExactEngine:
         """Posterior alpha' (K,) after `answer` to `query` on the row Dir(alpha).
 
         Only the answer given is integrated and fitted: one table instead of every
-        answer's, contracted with the query's v-moments first (3 vectors instead of a
-        first choice's 6 u-rows times every table). The same quadrature as evaluate(), so
+        answer's, the u-moments weighed by the answer's u-factor times the table first,
+        then the query's v-moments; compiled in one call (kernels.choice_update,
+        kernels.frequency_update). The same quadrature as evaluate(), in another order, so
         the two agree to rounding.
         """
-        alpha = np.asarray(alpha, dtype=float)
+        alpha = np.ascontiguousarray(alpha, dtype=float)
         r = answers_of(query).index(answer)
         a0 = alpha.sum()
         if isinstance(query, FrequencyQuery):
@@ -155,31 +205,27 @@ class ExactEngine:
             i, j = query.first, query.second
             a = np.array([alpha[i], alpha[j]])
             b = np.array([a0 - alpha[i], a0 - alpha[i] - alpha[j]])
-        with single_blas_thread():
-            weights = beta_weights(a, b, self.grid)
-            if _needs_local_rule(a, b, weights).any():
-                result = self.evaluate(alpha, [query], information=False)[0]
-                return result.posterior[r]
-            s = weights.stacked()  # (1 or 2, 3, n)
-            if isinstance(query, FrequencyQuery):
-                m = self._tables.freq_w[self._adverbs[query.adverb], r]  # (n,)
-                z, e_log, e_log1m = s[0] @ m
-                if not z > _TINY:
-                    return alpha.copy()
-                comp = np.array([query.component])
-                target = targets_frequency(alpha, comp, np.array([[z]]), np.array([[e_log]]),
-                                           np.array([[e_log1m]]))
-            else:
-                mu, x = self._tables.choice.answer_factors(r)
-                su = s[0] * mu  # (3, n): u-moments weighed by the answer's u-factor
-                y = x @ s[1].T  # (n, 3): the answer's table contracted with the v-moments
-                z, e_v, e_1mv = su[0] @ y
-                e_u, e_1mu = su[1:] @ y[:, 0]
-                if not z > _TINY:
-                    return alpha.copy()
-                moments = (np.array([[m]]) for m in (z, e_u, e_1mu, e_v, e_1mv))
-                target = targets_choice(alpha, np.array([i]), np.array([j]), *moments)
-            return _fit_or_prior(target[0], lambda n: alpha)[0]
+        # The Betas' special functions from scipy (as beta_weights), the rest compiled.
+        g = self.grid
+        betaln, m0, m1 = special.betaln(a, b), special.betainc(a, b, g.eps), special.betainc(
+            b, a, g.eps)
+        out = np.empty_like(alpha)
+        if isinstance(query, FrequencyQuery):
+            weight = self._tables.freq_w[self._adverbs[query.adverb], r]  # (n,)
+            status = kernels.frequency_update(
+                alpha, query.component, weight, betaln[0], m0[0], m1[0], g.log_x, g.log_1mx,
+                g.log_gl_weight, g.eps, _FIT_TOL, _FIT_MAX_ITER, out)
+        else:
+            u_factor, tables, column = self._tables.choice.answer_factors(r)
+            status = kernels.choice_update(
+                alpha, i, j, u_factor, tables, column, betaln, m0, m1, g.log_x, g.log_1mx,
+                g.log_gl_weight, g.eps, _FIT_TOL, _FIT_MAX_ITER, out)
+        if status == kernels.UPDATE_NARROW:
+            return self.evaluate(alpha, [query], information=False)[0].posterior[r].copy()
+        if status != kernels.FIT_OK:
+            # Impossible under the prior, or no Dirichlet matches: nothing is learned.
+            return alpha.copy()
+        return out
 
     # -- frequency queries (1-D) --------------------------------------------------------
 
@@ -214,17 +260,18 @@ class ExactEngine:
     def _choice(self, alpha: np.ndarray, first_idx: np.ndarray, first: np.ndarray,
                 second: np.ndarray, marginals: BetaWeights, narrow: np.ndarray,
                 v_w: BetaWeights, v_narrow: np.ndarray, information: bool,
-                u_products: np.ndarray):
+                u_products: tuple[np.ndarray, np.ndarray | None]):
         """Moments of choice queries (first, second: (Q,)): z (Q, 4), E[answer entropy] (Q,),
         targets(z). v_w, v_narrow: the queries' v-Betas and those the grid misses;
-        u_products: (I, 3, T, n) the distinct first choices' products, first_idx (Q,) into
-        them."""
+        u_products: the distinct first choices' products (u_products_of_rows), first_idx (Q,)
+        into them."""
         a0 = alpha.sum()
-        # prod[q, v-moment, u-moment, table] = (u-moment of first)^T G_table (v-moment of q).
-        prod = self._tables.choice.contract(u_products, first_idx, v_w.stacked())
-        z, e_u, e_1mu = prod[:, 0, 0, :4], prod[:, 0, 1, :4], prod[:, 0, 2, :4]
-        e_v, e_1mv = prod[:, 1, 0, :4], prod[:, 2, 0, :4]
-        e_h = prod[:, 0, 0, 4] if information else np.zeros(len(first))
+        # prod[q, v-moment, u-moment, answer] = (u-moment of first)^T G_answer (v-moment of q).
+        prod, e_h = self._tables.choice.contract(*u_products, first_idx, v_w.stacked())
+        z, e_u, e_1mu = prod[:, 0, 0], prod[:, 0, 1], prod[:, 0, 2]
+        e_v, e_1mv = prod[:, 1, 0], prod[:, 2, 0]
+        if e_h is None:
+            e_h = np.zeros(len(first))
         bad = narrow[first] | v_narrow
         if bad.any():
             z, e_u, e_1mu, e_v, e_1mv, e_h = (np.array(m) for m in (z, e_u, e_1mu, e_v, e_1mv, e_h))
@@ -267,7 +314,10 @@ class _RowPlan:
     def __init__(self, alpha: np.ndarray, queries: list[RowQuery]):
         self.alpha, self.queries = alpha, queries
         self.freq = [n for n, q in enumerate(queries) if isinstance(q, FrequencyQuery)]
-        self.choice = [n for n, q in enumerate(queries) if isinstance(q, ChoiceQuery)]
+        # Choice queries grouped by first choice (stable): each group's v-moments lie
+        # together, as the products by first choice take them.
+        self.choice = sorted((n for n, q in enumerate(queries) if isinstance(q, ChoiceQuery)),
+                             key=lambda n: queries[n].first)
         self.first = np.array([queries[n].first for n in self.choice], dtype=int)
         self.second = np.array([queries[n].second for n in self.choice], dtype=int)
         self.firsts, self.first_idx = np.unique(self.first, return_inverse=True)
@@ -277,7 +327,7 @@ class _RowPlan:
 
 
 class _ChoiceTables:
-    """The choice tables G_t(u_k, v_l) (4 answers, then the answer entropy) and their products.
+    """The choice tables G_r(u_k, v_l) (4 answers) and the answer entropy's, and their products.
 
     Every table and every moment vector has one sign (weights >= 0, log-weights <= 0), so
     the products below never cancel: a tiny p(r|q) keeps its relative precision. (A
@@ -285,72 +335,81 @@ class _ChoiceTables:
     and lose exactly that.)
     """
 
-    count = 5  # either, first, second, neither, answer entropy
-
-    def answer_factors(self, r: int) -> tuple[np.ndarray, np.ndarray]:
-        """Answer r's membership as a u-factor (n,) times a table (n, n) over (u, v)."""
+    def answer_factors(self, r: int) -> tuple[np.ndarray, np.ndarray, int]:
+        """Answer r's membership as a u-factor (n,) times a table (n, n) over (u, v): the
+        u-factor, the tables side by side (n, m) and the table's first column."""
         raise NotImplementedError
 
-    def u_products(self, su: np.ndarray, information: bool) -> np.ndarray:
-        """(I, 3, T, n): each first choice's u-moments su (I, 3, n) times each table.
-
-        Without information the entropy table's slot is 0.
-        """
+    def u_products_of_rows(self, su: list[np.ndarray], information: bool
+                           ) -> list[tuple[np.ndarray, np.ndarray | None]]:
+        """Each row's first choices' u-moments su (I_r, 3, n) times the tables:
+        [(answers (I_r, 3, 4, n), entropy (I_r, n) of the mass row, None without
+        information)]."""
         raise NotImplementedError
 
-    def u_products_of_rows(self, su: list[np.ndarray], information: bool) -> list[np.ndarray]:
-        """u_products() of several rows' first choices, [(I_r, 3, n)] -> [(I_r, 3, T, n)]."""
-        return [self.u_products(x, information) for x in su]
+    @staticmethod
+    def contract(answers: np.ndarray, entropy: np.ndarray | None, first_idx: np.ndarray,
+                 sv: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        """All moment pairs of every query: (Q, 3 v-moments, 3 u-moments, 4 answers), and the
+        expected answer entropy (Q,) (None without the entropy products).
 
-    def contract(self, u_products: np.ndarray, first_idx: np.ndarray, sv: np.ndarray
-                 ) -> np.ndarray:
-        """All moment pairs of every query: (Q, 3 v-moments, 3 u-moments, T).
-
-        u_products: (I, 3, T, n) u_products() of each distinct first choice; first_idx: (Q,)
-        into them; sv: (Q, 3, n) v-moments of each query.
+        answers, entropy: u_products_of_rows() of each distinct first choice; first_idx:
+        (Q,) into them; sv: (Q, 3, n) v-moments of each query.
         """
-        n_first, n = u_products.shape[0], u_products.shape[-1]
-        y = u_products.reshape(n_first, 3 * self.count, n)
-        # Queries grouped by first choice: one (3 Q_i, n) @ (n, 3 T) product per group,
+        n_first, n = answers.shape[0], answers.shape[-1]
+        y = answers.reshape(n_first, 12, n)
+        # Queries grouped by first choice: one (3 Q_i, n) @ (n, 12) product per group,
         # instead of copying a first's products out to each of its queries.
-        order = np.argsort(first_idx, kind="stable")
-        bounds = np.searchsorted(first_idx[order], np.arange(n_first + 1))
-        sv_sorted = sv[order]
-        out = np.empty((first_idx.size, 3, 3 * self.count))
+        grouped = bool(np.all(first_idx[1:] >= first_idx[:-1]))  # as a _RowPlan has them
+        order = None if grouped else np.argsort(first_idx, kind="stable")
+        bounds = np.searchsorted(first_idx if grouped else first_idx[order],
+                                 np.arange(n_first + 1))
+        sv_sorted = sv if grouped else sv[order]
+        out = np.empty((first_idx.size, 3, 12))
+        e_h = None if entropy is None else np.empty(first_idx.size)
         for g in range(n_first):
             lo, hi = bounds[g], bounds[g + 1]
             if lo < hi:
                 np.matmul(sv_sorted[lo:hi], y[g].T, out=out[lo:hi])
-        result = np.empty_like(out)
-        result[order] = out
-        return result.reshape(first_idx.size, 3, 3, self.count)
+                if e_h is not None:
+                    # einsum: one dot per query, whose rounding does not depend on Q_i (a
+                    # matrix-vector product's would).
+                    np.einsum("qn,n->q", sv_sorted[lo:hi, 0], entropy[g], out=e_h[lo:hi])
+        if not grouped:
+            result = np.empty_like(out)
+            result[order] = out
+            out = result
+            if e_h is not None:
+                e_h[order] = e_h.copy()
+        return out.reshape(first_idx.size, 3, 3, 4), e_h
 
 
 class _GeneralChoiceTables(_ChoiceTables):
-    """Any choice memberships: the five (n, n) tables side by side, (n, 5 n)."""
+    """Any choice memberships: the four answers' (n, n) tables side by side, (n, 4 n), and
+    the answer entropy's (n, n)."""
 
     def __init__(self, memberships: Memberships, x: np.ndarray):
         u, v = x[:, None], x[None, :]
         m = memberships.choice_matrix(np.broadcast_to(u, (x.size, x.size)), (1.0 - u) * v)
         total = m.sum(axis=-1, keepdims=True)
-        h = entropy_of_probabilities(m / np.where(total > 0, total, 1.0))
-        tables = np.concatenate([np.moveaxis(m, -1, 0), h[None]])  # (5, n, n)
+        self.entropy = entropy_of_probabilities(m / np.where(total > 0, total, 1.0))
         self.n = x.size
-        self.stack = np.ascontiguousarray(tables.transpose(1, 0, 2).reshape(self.n, -1))
-        self.stack.setflags(write=False)
+        # [u, answer * n + v]
+        self.stack = np.ascontiguousarray(m.transpose(0, 2, 1).reshape(self.n, -1))
         self._ones = np.ones(self.n)
-        self._ones.setflags(write=False)
+        for arr in (self.entropy, self.stack, self._ones):
+            arr.setflags(write=False)
 
-    def answer_factors(self, r: int) -> tuple[np.ndarray, np.ndarray]:
-        return self._ones, self.stack[:, r * self.n:(r + 1) * self.n]
+    def answer_factors(self, r: int) -> tuple[np.ndarray, np.ndarray, int]:
+        return self._ones, self.stack, r * self.n
 
-    def u_products(self, su: np.ndarray, information: bool) -> np.ndarray:
-        n_first, n = su.shape[0], self.n
-        n_tables = self.count if information else self.count - 1
-        y = np.zeros((n_first, 3, self.count, n))
-        y[:, :, :n_tables] = (su.reshape(-1, n) @ self.stack[:, : n_tables * n]).reshape(
-            n_first, 3, n_tables, n)
-        return y
+    def u_products_of_rows(self, su, information):
+        out = []
+        for x in su:
+            n_first = x.shape[0]
+            answers = (x.reshape(-1, self.n) @ self.stack).reshape(n_first, 3, 4, self.n)
+            out.append((answers, x[:, 0] @ self.entropy if information else None))
+        return out
 
 
 class _ProductChoiceTables(_ChoiceTables):
@@ -372,39 +431,42 @@ class _ProductChoiceTables(_ChoiceTables):
         self.stack = np.ascontiguousarray(np.concatenate([h2, 1.0 - h2], axis=1))  # (n, 2n)
         self.hb_u = _binary_entropy(self.h_u)
         self.hb2 = _binary_entropy(h2)
+        # Nodes up to the last where L(u) > 0 (L is 0 beyond, exactly).
+        self._l_support = int(np.flatnonzero(self.l_u > 0)[-1]) + 1 if np.any(self.l_u > 0) else 1
         for arr in (self.h_u, self.l_u, self.stack, self.hb_u, self.hb2):
             arr.setflags(write=False)
 
-    def answer_factors(self, r: int) -> tuple[np.ndarray, np.ndarray]:
+    def answer_factors(self, r: int) -> tuple[np.ndarray, np.ndarray, int]:
         # CHOICE_ANSWERS order: either = H H2, first = H L2, second = L H2, neither = L L2.
         u_factor = self.h_u if r in (0, 1) else self.l_u
-        table = self.stack[:, :self.n] if r in (0, 2) else self.stack[:, self.n:]
-        return u_factor, table
+        return u_factor, self.stack, 0 if r in (0, 2) else self.n
 
-    def u_products(self, su: np.ndarray, information: bool) -> np.ndarray:
-        return self.u_products_of_rows([su], information)[0]
-
-    def u_products_of_rows(self, su: list[np.ndarray], information: bool) -> list[np.ndarray]:
+    def u_products_of_rows(self, su, information):
         # The answer tables' products of every row in one: it streams the tables once for
-        # all rows. The entropy products stay per row: a single first choice's is a
-        # matrix-vector product, whose rounding differs from a matrix product's, and a row's
-        # result should not depend on the rows evaluated with it.
+        # all rows. Rows ordered (first, u-moment, u-factor), columns (table, v): the
+        # product is (first, u-moment, answer, v) in CHOICE_ANSWERS order, as it comes.
+        # The entropy products stay per row: a single first choice's is a matrix-vector
+        # product, whose rounding differs from a matrix product's, and a row's result
+        # should not depend on the rows evaluated with it.
+        # L(u) = 1 - H(u) is exactly 0 above some u (H rounds to 1): the L-rows' product
+        # stops there, a third fewer terms, the same sums.
         sizes = [x.shape[0] for x in su]
-        n_first, n = sum(sizes), self.n
+        n_first, n, m = sum(sizes), self.n, self._l_support
         every = np.concatenate(su)
-        lhs = np.concatenate([every * self.h_u, every * self.l_u], axis=1)  # (I, 6, n)
-        p = (lhs.reshape(-1, n) @ self.stack).reshape(n_first, 2, 3, 2, n)
-        y = np.empty((n_first, 3, self.count, n))
-        y[:, :, :4] = p.transpose(0, 2, 1, 3, 4).reshape(n_first, 3, 4, n)
-        y[:, :, 4] = 0.0
+        answers = np.empty((n_first, 3, 4, n))
+        flat = answers.reshape(n_first * 3, 4 * n)
+        flat[:, :2 * n] = (every * self.h_u).reshape(-1, n) @ self.stack
+        flat[:, 2 * n:] = (every[..., :m] * self.l_u[:m]).reshape(-1, m) @ self.stack[:m]
         bounds = np.cumsum([0, *sizes])
-        rows = [y[lo:hi] for lo, hi in zip(bounds[:-1], bounds[1:], strict=True)]
-        if information:
-            for x, y_row in zip(su, rows, strict=True):
+        out = []
+        for x, lo, hi in zip(su, bounds[:-1], bounds[1:], strict=True):
+            entropy = None
+            if information:
                 mass = x[:, 0]
-                y_row[:, 0, 4] = mass @ self.hb2
-                y_row[:, 0, 4] += (mass @ self.hb_u)[:, None]
-        return rows
+                entropy = mass @ self.hb2
+                entropy += (mass @ self.hb_u)[:, None]
+            out.append((answers[lo:hi], entropy))
+        return out
 
 
 class _Tables:
@@ -471,7 +533,10 @@ def _finish(rows, fit) -> list[list[QueryEvaluation]]:
         flat = np.concatenate([t[possible] for _, _, _, _, possible, t in packed])
         prior_row = np.concatenate(
             [np.full(int(possible.sum()), r) for r, _, _, _, possible, _ in packed])
-        fitted = _fit_or_prior(flat, lambda n: rows[prior_row[n]][0])
+        # Each posterior starts near its prior; one that no Dirichlet matches keeps it.
+        priors = np.stack([alpha for alpha, _, _ in rows])
+        fitted, ok = dirichlet.fit_near(flat, priors, prior_row)
+        fitted[~ok] = priors[prior_row[~ok]]
         start = 0
         for r, _, _, _, possible, t in packed:
             post = np.broadcast_to(rows[r][0], t.shape).copy()
@@ -480,6 +545,9 @@ def _finish(rows, fit) -> list[list[QueryEvaluation]]:
             start += count
             posteriors.append(post)
     results: list[list[QueryEvaluation | None]] = [[None] * len(q) for _, q, _ in rows]
+    # Read-only: an engine hands the same evaluation to every caller that asks again.
+    for arr in [p[2] for p in packed] + posteriors:
+        arr.setflags(write=False)
     for g, (r, idx, prob, mi, _, _) in enumerate(packed):
         queries = rows[r][1]
         for row, n in enumerate(idx):
@@ -490,21 +558,6 @@ def _finish(rows, fit) -> list[list[QueryEvaluation]]:
                 mutual_information=float(mi[row]),
             )
     return results  # type: ignore[return-value]
-
-
-def _fit_or_prior(targets: np.ndarray, prior_of) -> np.ndarray:
-    """Fit every target (B, K); one that no Dirichlet matches keeps its prior, prior_of(n)
-    (K,) (the caller reports it)."""
-    try:
-        return dirichlet.fit_expected_log(targets)
-    except dirichlet.FitError:
-        out = np.empty_like(targets)
-        for n, t in enumerate(targets):
-            try:
-                out[n] = dirichlet.fit_expected_log(t)
-            except dirichlet.FitError:
-                out[n] = prior_of(n)
-        return out
 
 
 def _needs_local_rule(a: np.ndarray, b: np.ndarray, weights: BetaWeights) -> np.ndarray:
