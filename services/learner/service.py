@@ -644,8 +644,8 @@ class LearnerService:
                     versions=self._versions)
 
     def _send(self, s: LearnerSession, out: list[Out]) -> None:
-        """Number and stamp the outputs, write the snapshot with them as its outbox, publish
-        them, then mark them published (see the module doc: crash safety)."""
+        """Number and stamp the outputs, write the snapshot with them as its outbox (and tell
+        it to the other learners), then publish them (see the module doc: crash safety)."""
         if not out:
             self._save(s)  # the session changed all the same (a demonstration ended, ...)
             self._note_finished(s)

@@ -161,9 +161,6 @@ class SharedSnapshots:
                     target = self.folder / sub / f"{session}.json"
                     target.parent.mkdir(parents=True, exist_ok=True)
                     os.replace(source / sub / f"{session}.json", target)
-                    mark = source / sub / f".{session}.published"  # its outbox is out
-                    if mark.exists():
-                        os.replace(mark, target.with_name(mark.name))
                 finally:
                     fcntl.flock(lock, fcntl.LOCK_UN)
         except FileNotFoundError:
