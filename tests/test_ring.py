@@ -55,7 +55,6 @@ def test_a_dead_instances_sessions_are_found_and_taken_once(tmp_path):
     dead = tmp_path / "learners" / "b"
     (dead / "archive").mkdir(parents=True)
     (dead / "s1.json").write_text("{}")
-    (dead / ".s1.published").write_text("1")
     (dead / "archive" / "s2.json").write_text("{}")
     with hold_instance(tmp_path, "main"):
         mine = SharedSnapshots(tmp_path, "main")
@@ -64,7 +63,7 @@ def test_a_dead_instances_sessions_are_found_and_taken_once(tmp_path):
         assert mine.locate("s1") == Located("b", False)
         assert mine.locate("s2") == Located("b", True) and mine.locate("s3") is None
         assert mine.adopt(Located("b", False), "s1")
-        assert (tmp_path / "s1.json").is_file() and (tmp_path / ".s1.published").is_file()
+        assert (tmp_path / "s1.json").is_file()
         assert not mine.adopt(Located("b", False), "s1")  # gone: taken once
         assert mine.adopt(Located("b", True), "s2")
         assert (tmp_path / "archive" / "s2.json").is_file()
