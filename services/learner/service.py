@@ -791,10 +791,7 @@ class LearnerService:
         if snap.finished:
             self._store.archive(name)
             return True
-        self._resume(snap)
-        if self._announced and name in self._restored:
-            self._restored.remove(name)
-            self._announce(name)
+        self._go_on(snap)
         return True
 
     def _take_replica(self, name: str) -> bool:
@@ -831,11 +828,16 @@ class LearnerService:
             elif (s := self._from_snapshot(snap)) is not None:
                 self._sessions[name] = s  # in memory only: kept while there is room
             return True
-        self._resume(snap)
-        if self._announced and name in self._restored:
-            self._restored.remove(name)
-            self._announce(name)
+        self._go_on(snap)
         return True
+
+    def _go_on(self, snap: SessionSnapshot) -> None:
+        """Resume a session taken over, and announce it at once if this learner has
+        announced its own already (else start() does, with the others)."""
+        self._resume(snap)
+        if self._announced and snap.session in self._restored:
+            self._restored.remove(snap.session)
+            self._announce(snap.session)
 
     # -- replicas: the other learners told every session held here (replicas.py) -----------
 
