@@ -574,3 +574,23 @@ def demo_ended(items: Iterable[tuple[str, bytes]], keys: SessionKeys, demo: int)
             if isinstance(message, DemoEnded) and message.demo == demo:
                 return True
     return False
+
+
+class KillAfterActions:
+    """A subscriber callback that SIGKILLs `proc` once the learner has published its model
+    for `actions` actions, at the first message then seen on channel `when` ("model": at
+    once; "answer": as the dialogue's next answer appears). Subscribe it to the session's
+    model key (and to the `when` key); `killed` is set once the signal is sent."""
+
+    def __init__(self, proc: Proc, actions: int, when: str = "model"):
+        self.proc, self.actions, self.when = proc, actions, when
+        self.modelled = 0
+        self.killed = threading.Event()
+
+    def __call__(self, key: str, payload: bytes) -> None:
+        channel = key.rsplit("/", 1)[1]
+        if channel == "model" and decoder_for("model").decode(payload).cause == "action":
+            self.modelled += 1
+        if not self.killed.is_set() and self.modelled >= self.actions and channel == self.when:
+            self.proc.popen.send_signal(signal.SIGKILL)  # at once, on the transport thread
+            self.killed.set()

@@ -17,11 +17,11 @@ from __future__ import annotations
 
 import json
 import signal
-import threading
 
 import pytest
 from system_support import (
     ChannelLog,
+    KillAfterActions,
     Proc,
     System,
     assert_same_model,
@@ -124,20 +124,10 @@ def test_a_killed_learners_sessions_go_on_at_the_other_bit_identical(system, tmp
     s.start_dialogue(SEED)
     moved, stays = names_for({"b": 1, "main": 1}, {"main", "b"}, "kill-")
     spoken = {name: questions_spoken(s, name) for name in (moved, stays)}
-    killed = threading.Event()
-    modelled = []
-
-    def trigger(key: str, payload: bytes) -> None:
-        m = decoder_for("model").decode(payload)
-        if m.cause == "action":
-            modelled.append(m)
-        if not killed.is_set() and len(modelled) >= KILL_AT_ACTION:
-            doomed.popen.send_signal(signal.SIGKILL)  # mid-turn: its question is on the way
-            killed.set()
-
+    trigger = KillAfterActions(doomed, KILL_AT_ACTION)  # mid-turn: its question on the way
     s.bus.subscribe(s.keys(moved).model, trigger)
     captures = [s.start_capture(name, SEED, DEMOS) for name in (moved, stays)]
-    assert killed.wait(SESSION_TIMEOUT_S), f"learner b was not killed\n{s.logs()}"
+    assert trigger.killed.wait(SESSION_TIMEOUT_S), f"learner b was not killed\n{s.logs()}"
     assert doomed.wait(5.0) == -signal.SIGKILL
     finish(s, captures)
 
@@ -189,21 +179,11 @@ def test_a_killed_learners_session_goes_on_at_one_that_shares_no_storage(system,
     s.start_dialogue(SEED)
     moved, stays = names_for({"b": 1, "main": 1}, {"main", "b"}, "alone-")
     spoken = {name: questions_spoken(s, name) for name in (moved, stays)}
-    killed = threading.Event()
-    modelled = []
-
-    def trigger(key: str, payload: bytes) -> None:
-        channel = key.rsplit("/", 1)[1]
-        if channel == "model" and decoder_for("model").decode(payload).cause == "action":
-            modelled.append(payload)
-        if not killed.is_set() and len(modelled) >= KILL_AT_ACTION and channel == when:
-            doomed.popen.send_signal(signal.SIGKILL)  # at once, on the transport thread
-            killed.set()
-
+    trigger = KillAfterActions(doomed, KILL_AT_ACTION, when)
     s.bus.subscribe(s.keys(moved).model, trigger)
     s.bus.subscribe(s.keys(moved).answer, trigger)
     captures = [s.start_capture(name, SEED, DEMOS) for name in (moved, stays)]
-    assert killed.wait(SESSION_TIMEOUT_S), f"learner b was not killed ({when})\n{s.logs()}"
+    assert trigger.killed.wait(SESSION_TIMEOUT_S), f"learner b was not killed ({when})\n{s.logs()}"
     assert doomed.wait(5.0) == -signal.SIGKILL
     finish(s, captures)
 

@@ -20,13 +20,13 @@ from __future__ import annotations
 
 import collections
 import signal
-import threading
 
 import pytest
 from hosts_support import Deployment
 from netns import Network, require_netns
 from system_support import (
     STARTUP_S,
+    KillAfterActions,
     assert_same_model,
     in_process_session,
     robot_name,
@@ -81,20 +81,10 @@ def test_a_learner_killed_on_one_server_goes_on_at_the_other(netns, request, tmp
                 [member_key(robot, i) for i in INSTANCE.values()], STARTUP_S)
         d["robot"].start_dialogue(SEED)
         doomed = learners["server-b"]
-        killed = threading.Event()
-        modelled = []
-
-        def trigger(key: str, payload: bytes) -> None:
-            m = decoder_for("model").decode(payload)
-            if m.cause == "action":
-                modelled.append(m)
-            if not killed.is_set() and len(modelled) >= KILL_AT_ACTION:
-                doomed.popen.send_signal(signal.SIGKILL)  # mid-turn: the question on its way
-                killed.set()
-
+        trigger = KillAfterActions(doomed, KILL_AT_ACTION)  # mid-turn: the question on its way
         d["robot"].bus.subscribe(d["robot"].keys(moved).model, trigger)
         capture = d["robot"].start_capture(moved, SEED, DEMOS)
-        assert killed.wait(SESSION_TIMEOUT_S), f"learner b was not killed\n{d.logs()}"
+        assert trigger.killed.wait(SESSION_TIMEOUT_S), f"learner b was not killed\n{d.logs()}"
         assert doomed.wait(10.0) == -signal.SIGKILL
         code = capture.wait(SESSION_TIMEOUT_S)
         assert code == 0, f"the capture exited with {code}\n{d.logs()}"
