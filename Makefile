@@ -18,7 +18,7 @@ $(STAMP): pyproject.toml constraints.txt
 	$(BIN)/pip install --quiet --upgrade pip
 	$(BIN)/pip install --quiet -c constraints.txt -e '.[test]'
 	# The learning core's compiled kernels, into their cache now rather than at first use.
-	$(BIN)/python -c 'from taskpref.services.learner.core import kernels; kernels.warm_up()'
+	$(BIN)/python -c 'from taskpref.services.core import kernels; kernels.warm_up()'
 	touch $(STAMP)
 
 demo: $(STAMP)

@@ -125,7 +125,7 @@ import msgspec.toml
 import numpy as np
 from msgspec import Meta, Struct
 from taskpref.schemas.shipped import DEPLOY_DIR
-from taskpref.services.learner.core.memberships import (
+from taskpref.services.core.memberships import (
     DEFAULT_ADVERBS,
     Falling,
     FrequencyFn,
@@ -135,8 +135,8 @@ from taskpref.services.learner.core.memberships import (
     Rising,
     Window,
 )
-from taskpref.services.learner.core.task import Action, Task
-from taskpref.services.learner.core.virtual_users import (
+from taskpref.services.core.task import Action, Task
+from taskpref.services.sim.virtual_users import (
     AnyOrder,
     Do,
     Maybe,

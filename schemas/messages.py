@@ -6,7 +6,7 @@ and its place in its publisher's stream: `publisher` (the publishing service), `
 service's start, so a restarted publisher is told from the one before it) and `order` (0, 1,
 2, ... over everything that publisher instance published for the session, across its keys).
 Zenoh keeps each key's order only; `order` lets a consumer restore the publisher's order
-across keys (services/ordering.py). Each Struct is tagged (`"type": "action_observed"`,
+across keys (services/kit/ordering.py). Each Struct is tagged (`"type": "action_observed"`,
 ...) so one key can carry a union of messages and a reader can tell them apart. Messages
 evolve append-only: new fields get defaults, no field is removed or retyped (msgspec's
 schema-evolution rules), so old readers keep decoding new messages and new readers old

@@ -34,7 +34,7 @@ from taskpref.schemas.messages import (
     Utterance,
     encode,
 )
-from taskpref.services.boundary import DEFAULT_MAX_PAYLOAD
+from taskpref.services.kit.boundary import DEFAULT_MAX_PAYLOAD
 
 DEPTH = 100_000
 NESTED = (

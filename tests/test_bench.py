@@ -7,7 +7,7 @@ import json
 import math
 
 import pytest
-from taskpref.services.learner.core import Kind, Task
+from taskpref.services.core import Kind, Task
 from taskpref.tools import bench
 from taskpref.tools.cli import main
 

@@ -1,4 +1,4 @@
-"""The services' boundary (services/boundary.py, services/worker.py), on the in-memory bus.
+"""The services' boundary (services/kit/boundary.py, services/kit/worker.py), on the in-memory bus.
 
 1. decode: anything wrong with the bytes is one Malformed, deep nesting and bad numbers
    included; the size limit names itself; sequence numbers and stamps are bounded so that an
@@ -32,23 +32,23 @@ from taskpref.schemas.messages import (
     ModelUpdated,
     encode,
 )
-from taskpref.services.boundary import (
-    DEFAULT_MAX_PAYLOAD,
-    Malformed,
-    PayloadLimit,
-    RefusalLog,
-    decode,
-)
-from taskpref.services.bus import MemoryBus, MessageWriter
 from taskpref.services.capture.service import CaptureConfig, CaptureService
 from taskpref.services.dashboard.service import Dashboard, DashboardService
 from taskpref.services.dialogue.answerers import VirtualTeacher
 from taskpref.services.dialogue.service import DialogueConfig, DialogueService
 from taskpref.services.dialogue.speech import SpeechConfig
 from taskpref.services.dialogue.voice import AtOnce
+from taskpref.services.kit.boundary import (
+    DEFAULT_MAX_PAYLOAD,
+    Malformed,
+    PayloadLimit,
+    RefusalLog,
+    decode,
+)
+from taskpref.services.kit.bus import MemoryBus, MessageWriter
+from taskpref.services.kit.worker import Inbox, run_service
 from taskpref.services.learner.service import LearnerConfig, LearnerService
 from taskpref.services.recorder.service import RecorderService, RecordingMetadata
-from taskpref.services.worker import Inbox, run_service
 
 ROBOT = "b1"
 SESSION = "s1"

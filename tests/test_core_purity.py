@@ -1,4 +1,5 @@
-"""The learning core is a pure library: no transport, recording or file-format packages."""
+"""The learning core and its simulation are pure libraries: no transport, recording or
+file-format packages (tests/test_layers.py holds the other import rules)."""
 
 import ast
 import subprocess
@@ -6,7 +7,9 @@ import sys
 import textwrap
 from pathlib import Path
 
-CORE = Path(__file__).resolve().parent.parent / "services" / "learner" / "core"
+SERVICES = Path(__file__).resolve().parent.parent / "services"
+CORE = SERVICES / "core"
+SIM = SERVICES / "sim"
 FORBIDDEN = ("zenoh", "msgspec", "mcap", "rerun")
 
 
@@ -40,8 +43,8 @@ def test_importing_the_core_loads_no_forbidden_module():
     code = textwrap.dedent(
         f"""
         import sys
-        import taskpref.services.learner.core
-        import taskpref.services.learner.core.experiment
+        import taskpref.services.core
+        import taskpref.services.sim.experiment
         loaded = sorted(m for m in sys.modules if m.split(".")[0] in {FORBIDDEN!r})
         print(",".join(loaded))
         """
@@ -54,8 +57,8 @@ def test_importing_the_core_loads_no_forbidden_module():
 
 
 def test_core_sources_import_no_forbidden_module():
-    files = sorted(CORE.rglob("*.py"))
-    assert len(files) >= 10 and CORE / "__init__.py" in files
+    files = sorted(CORE.rglob("*.py")) + sorted(SIM.rglob("*.py"))
+    assert len(files) >= 10 and CORE / "__init__.py" in files and SIM / "__init__.py" in files
     problems = [p for f in files for p in forbidden_imports(f.read_text(), str(f))]
     assert problems == [], "\n".join(problems)
 

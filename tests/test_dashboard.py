@@ -33,7 +33,6 @@ from taskpref.schemas.messages import (
     encode,
     now_ns,
 )
-from taskpref.services.bus import MemoryBus
 from taskpref.services.capture.service import CaptureConfig, CaptureService
 from taskpref.services.dashboard import main as dashboard_main
 from taskpref.services.dashboard.offline import write_rrd
@@ -49,8 +48,9 @@ from taskpref.services.dialogue.answerers import VirtualTeacher
 from taskpref.services.dialogue.service import DialogueConfig, DialogueService
 from taskpref.services.dialogue.speech import SpeechConfig
 from taskpref.services.dialogue.voice import AtOnce
+from taskpref.services.kit.bus import MemoryBus
+from taskpref.services.kit.worker import Inbox
 from taskpref.services.learner.service import LearnerConfig, LearnerService
-from taskpref.services.worker import Inbox
 
 ROBOT = "r1"
 SESSION = "s1"

@@ -5,6 +5,7 @@ import argparse
 import numpy as np
 import pytest
 from taskpref.schemas.files import default_task_path, load_task
+from taskpref.services.core import question_pool
 from taskpref.services.dashboard import main as dashboard_main
 from taskpref.services.dashboard.readings import (
     ChainRule,
@@ -13,7 +14,6 @@ from taskpref.services.dashboard.readings import (
     parse_question_key,
     top_questions,
 )
-from taskpref.services.learner.core import question_pool
 from taskpref.services.learner.service import question_key
 
 TASK = load_task(default_task_path())

@@ -41,7 +41,6 @@ from taskpref.schemas.messages import (
     encode,
     now_ns,
 )
-from taskpref.services.bus import MemoryBus, MessageWriter
 from taskpref.services.capture import main as capture_main
 from taskpref.services.capture.service import (
     CaptureConfig,
@@ -50,6 +49,18 @@ from taskpref.services.capture.service import (
     TerminalActions,
     VirtualActions,
     demonstrations,
+)
+from taskpref.services.core import experiment
+from taskpref.services.core.exact_engine import ExactEngine
+from taskpref.services.core.learner import Learner
+from taskpref.services.core.questions import DONT_KNOW, Kind, Question, question_pool
+from taskpref.services.core.wording import (
+    APOLOGY_LINE,
+    EXPECTED_LINES,
+    NO_QUESTION_LINES,
+    SURPRISED_LINES,
+    answer_options,
+    word_question,
 )
 from taskpref.services.dialogue import speech
 from taskpref.services.dialogue.answerers import (
@@ -67,21 +78,10 @@ from taskpref.services.dialogue.service import (
     question_from_message,
 )
 from taskpref.services.dialogue.voice import AtOnce
-from taskpref.services.learner.core import experiment
-from taskpref.services.learner.core.exact_engine import ExactEngine
-from taskpref.services.learner.core.experiment import TeacherConfig, ground_truth
-from taskpref.services.learner.core.learner import Learner
-from taskpref.services.learner.core.questions import DONT_KNOW, Kind, Question, question_pool
-from taskpref.services.learner.core.teachers import DeterministicTeacher
-from taskpref.services.learner.core.wording import (
-    APOLOGY_LINE,
-    EXPECTED_LINES,
-    NO_QUESTION_LINES,
-    SURPRISED_LINES,
-    answer_options,
-    word_question,
-)
-from taskpref.services.worker import Inbox
+from taskpref.services.kit.bus import MemoryBus, MessageWriter
+from taskpref.services.kit.worker import Inbox
+from taskpref.services.sim.experiment import TeacherConfig, ground_truth
+from taskpref.services.sim.teachers import DeterministicTeacher
 
 ROBOT = "r1"
 SESSION = "s1"

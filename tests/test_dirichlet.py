@@ -6,8 +6,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 from scipy import special, stats
-from taskpref.services.learner.core import dirichlet
-from taskpref.services.learner.core.dirichlet import FitError
+from taskpref.services.core import dirichlet
+from taskpref.services.core.dirichlet import FitError
 
 
 @st.composite
@@ -179,7 +179,7 @@ def test_fit_near_the_prior_is_the_same_fit_and_flags_what_it_cannot_fit():
 
 
 def test_the_compiled_digamma_matches_scipy():
-    from taskpref.services.learner.core.kernels import digamma
+    from taskpref.services.core.kernels import digamma
 
     x = np.concatenate([np.geomspace(1e-6, 1e8, 4001), np.linspace(0.01, 50, 4001)])
     ours = np.array([digamma(v) for v in x])

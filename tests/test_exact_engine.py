@@ -6,9 +6,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy import special
-from taskpref.services.learner.core.engine import ChoiceQuery, FrequencyQuery
-from taskpref.services.learner.core.exact_engine import ExactEngine
-from taskpref.services.learner.core.memberships import (
+from taskpref.services.core.engine import ChoiceQuery, FrequencyQuery
+from taskpref.services.core.exact_engine import ExactEngine
+from taskpref.services.core.memberships import (
     CHOICE_ANSWERS,
     DEFAULT_ADVERBS,
     Falling,
@@ -16,8 +16,8 @@ from taskpref.services.learner.core.memberships import (
     PiecewiseLinear,
     Rising,
 )
-from taskpref.services.learner.core.montecarlo_engine import MonteCarloEngine
-from taskpref.services.learner.core.quadrature import beta_weights, default_grid, make_grid
+from taskpref.services.core.montecarlo_engine import MonteCarloEngine
+from taskpref.services.core.quadrature import beta_weights, default_grid, make_grid
 
 DEFAULT = Memberships.default()
 

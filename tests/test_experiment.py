@@ -6,8 +6,10 @@ from dataclasses import replace
 import numpy as np
 import pytest
 from taskpref.schemas.files import default_task_path, default_user_paths, load_task, load_users
-from taskpref.services.learner.core.exact_engine import ExactEngine
-from taskpref.services.learner.core.experiment import (
+from taskpref.services.core.exact_engine import ExactEngine
+from taskpref.services.core.learner import Learner, LearnerOptions
+from taskpref.services.core.population import counts_of, fit_population_prior
+from taskpref.services.sim.experiment import (
     ExperimentConfig,
     TeacherConfig,
     _Job,
@@ -19,10 +21,8 @@ from taskpref.services.learner.core.experiment import (
     run_experiment,
     run_session,
 )
-from taskpref.services.learner.core.learner import Learner, LearnerOptions
-from taskpref.services.learner.core.population import counts_of, fit_population_prior
-from taskpref.services.learner.core.teachers import DeterministicTeacher
-from taskpref.services.learner.core.virtual_users import Do, RecordedUser, VirtualUser
+from taskpref.services.sim.teachers import DeterministicTeacher
+from taskpref.services.sim.virtual_users import Do, RecordedUser, VirtualUser
 
 RECIPE = ("bread", "butter", "ham", "cheese", "serve")
 CONFIG = ExperimentConfig(seeds=(0,), demonstrations=3, strategies=("P", "A", "T"))

@@ -2,8 +2,8 @@
 
 import numpy as np
 from taskpref.schemas.files import default_task_path, load_task
-from taskpref.services.learner.core import TaskModel
-from taskpref.services.learner.explain import (
+from taskpref.services.core import TaskModel
+from taskpref.services.core.explain import (
     NOTHING_YET,
     explain,
     explain_lines,

@@ -14,7 +14,7 @@ from taskpref.schemas.files import (
     load_users,
     parse_task,
 )
-from taskpref.services.learner.core.memberships import (
+from taskpref.services.core.memberships import (
     CHOICE_ANSWERS,
     Falling,
     Memberships,
@@ -23,8 +23,8 @@ from taskpref.services.learner.core.memberships import (
     Rising,
     Window,
 )
-from taskpref.services.learner.core.task import Task
-from taskpref.services.learner.core.virtual_users import AnyOrder, Do, Maybe, OneOf
+from taskpref.services.core.task import Task
+from taskpref.services.sim.virtual_users import AnyOrder, Do, Maybe, OneOf
 
 GRID = np.linspace(0.0, 1.0, 401)
 

@@ -55,8 +55,8 @@ from taskpref.schemas.messages import (
     TurnEnded,
     encode,
 )
-from taskpref.services.boundary import Malformed, decode
-from taskpref.services.bus import MessageWriter
+from taskpref.services.kit.boundary import Malformed, decode
+from taskpref.services.kit.bus import MessageWriter
 
 pytestmark = pytest.mark.slow
 

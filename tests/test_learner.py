@@ -6,19 +6,19 @@ from dataclasses import replace
 import numpy as np
 import pytest
 from taskpref.schemas.files import default_task_path, load_task
-from taskpref.services.learner.core import dirichlet
-from taskpref.services.learner.core.exact_engine import ExactEngine
-from taskpref.services.learner.core.learner import Learner, LearnerOptions
-from taskpref.services.learner.core.model import TaskModel
-from taskpref.services.learner.core.questions import DONT_KNOW, Kind, Question, question_pool
-from taskpref.services.learner.core.selection import Criterion, score_pool
-from taskpref.services.learner.core.teachers import DeterministicTeacher
-from taskpref.services.learner.core.wording import (
+from taskpref.services.core import dirichlet
+from taskpref.services.core.exact_engine import ExactEngine
+from taskpref.services.core.learner import Learner, LearnerOptions
+from taskpref.services.core.model import TaskModel
+from taskpref.services.core.questions import DONT_KNOW, Kind, Question, question_pool
+from taskpref.services.core.selection import Criterion, score_pool
+from taskpref.services.core.wording import (
     APOLOGY_LINE,
     EXPECTED_LINES,
     NO_QUESTION_LINES,
     SURPRISED_LINES,
 )
+from taskpref.services.sim.teachers import DeterministicTeacher
 
 RECIPE = ("bread", "butter", "ham", "cheese", "serve")
 # method §6, word for word (up to the final full stop).

@@ -39,10 +39,7 @@ from taskpref.schemas.messages import (
     TurnEnded,
     encode,
 )
-from taskpref.services.bus import MemoryBus, MessageWriter
-from taskpref.services.learner import main as learner_main
-from taskpref.services.learner.core import (
-    DeterministicTeacher,
+from taskpref.services.core import (
     ExactEngine,
     Learner,
     LearnerOptions,
@@ -50,9 +47,11 @@ from taskpref.services.learner.core import (
     answer_options,
     word_question,
 )
-from taskpref.services.learner.core.experiment import ground_truth, run_session
-from taskpref.services.learner.core.selection import TIE
-from taskpref.services.learner.explain import explain_lines, observed_counts
+from taskpref.services.core.explain import explain_lines, observed_counts
+from taskpref.services.core.selection import TIE
+from taskpref.services.kit.bus import MemoryBus, MessageWriter
+from taskpref.services.kit.worker import Inbox
+from taskpref.services.learner import main as learner_main
 from taskpref.services.learner.service import (
     OUTPUT_CHANNELS,
     LearnerConfig,
@@ -61,7 +60,8 @@ from taskpref.services.learner.service import (
     session_generators,
 )
 from taskpref.services.learner.snapshot import read_snapshot, snapshot_path
-from taskpref.services.worker import Inbox
+from taskpref.services.sim import DeterministicTeacher
+from taskpref.services.sim.experiment import ground_truth, run_session
 
 ROBOT = "nemo"
 TASK = load_task(default_task_path())
@@ -486,7 +486,7 @@ def test_an_internal_failure_rolls_the_session_back_and_is_reported_once(monkeyp
     def broken_selection(*args, **kwargs):
         raise FloatingPointError("the engine broke")
 
-    monkeypatch.setattr("taskpref.services.learner.core.learner.score_pool", broken_selection)
+    monkeypatch.setattr("taskpref.services.core.learner.score_pool", broken_selection)
     out = rig.act("s1", 0, 1, "butter")
     assert [type(m) for m in out] == [ErrorReported] and "the engine broke" in out[0].reason
     assert out[0].session == "s1" and out[0].key == rig.key("s1", "action")

@@ -5,16 +5,16 @@ import re
 
 import numpy as np
 import pytest
-from taskpref.services.learner.core import dirichlet
-from taskpref.services.learner.core.engine import ChoiceQuery, FrequencyQuery, PosteriorError
-from taskpref.services.learner.core.exact_engine import ExactEngine
-from taskpref.services.learner.core.memberships import (
+from taskpref.services.core import dirichlet
+from taskpref.services.core.engine import ChoiceQuery, FrequencyQuery, PosteriorError
+from taskpref.services.core.exact_engine import ExactEngine
+from taskpref.services.core.memberships import (
     CHOICE_ANSWERS,
     DEFAULT_ADVERBS,
     Memberships,
     Rising,
 )
-from taskpref.services.learner.core.montecarlo_engine import MonteCarloEngine
+from taskpref.services.core.montecarlo_engine import MonteCarloEngine
 
 DEFAULT = Memberships.default()
 N = 200_000

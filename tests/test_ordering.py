@@ -1,13 +1,13 @@
-"""services/ordering.py: each publisher's messages of a session back in publish order."""
+"""services/kit/ordering.py: each publisher's messages of a session back in publish order."""
 
 from __future__ import annotations
 
 import logging
 
 from taskpref.schemas.messages import ActionObserved, DemoStarted, encode
-from taskpref.services.bus import MemoryBus, MessageWriter
-from taskpref.services.ordering import StreamOrder
-from taskpref.services.worker import Inbox
+from taskpref.services.kit.bus import MemoryBus, MessageWriter
+from taskpref.services.kit.ordering import StreamOrder
+from taskpref.services.kit.worker import Inbox
 
 
 def _stream(n: int, *, session: str = "s1", publisher: str = "capture", epoch: int = 7):
@@ -85,7 +85,7 @@ def test_a_strangers_far_order_neither_stalls_nor_moves_the_stream():
 
 def test_the_inbox_releases_held_messages_when_their_wait_is_over(monkeypatch):
     now = [100.0]
-    monkeypatch.setattr("taskpref.services.worker.time.monotonic", lambda: now[0])
+    monkeypatch.setattr("taskpref.services.kit.worker.time.monotonic", lambda: now[0])
     inbox = Inbox(StreamOrder(hold_s=2.0))
     a, b, c = _stream(3)
     inbox.put(*a)

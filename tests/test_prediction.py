@@ -4,8 +4,8 @@ import math
 
 import numpy as np
 import pytest
-from taskpref.services.learner.core import Task, TaskModel
-from taskpref.services.learner.core.prediction import running_hit_rate, score_prediction
+from taskpref.services.core import Task, TaskModel
+from taskpref.services.core.prediction import running_hit_rate, score_prediction
 
 TASK = Task.synthetic(4)
 

@@ -6,8 +6,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from taskpref.schemas.files import default_task_path, load_task
-from taskpref.services.learner.core.memberships import Memberships, Rising
-from taskpref.services.learner.core.questions import (
+from taskpref.services.core.memberships import Memberships, Rising
+from taskpref.services.core.questions import (
     CHOICE_KINDS,
     DONT_KNOW,
     FREQUENCY_KINDS,
@@ -15,8 +15,8 @@ from taskpref.services.learner.core.questions import (
     Question,
     question_pool,
 )
-from taskpref.services.learner.core.task import Task
-from taskpref.services.learner.core.wording import answer_options, word_answer, word_question
+from taskpref.services.core.task import Task
+from taskpref.services.core.wording import answer_options, word_answer, word_question
 
 
 @pytest.fixture(scope="module")

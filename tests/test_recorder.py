@@ -54,7 +54,7 @@ from taskpref.schemas.messages import (
     RecordingGap,
     encode,
 )
-from taskpref.services.bus import MemoryBus, MessageWriter
+from taskpref.services.kit.bus import MemoryBus, MessageWriter
 from taskpref.services.recorder.service import (
     METADATA_NAME,
     UNKNOWN_SESSION,

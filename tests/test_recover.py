@@ -216,7 +216,7 @@ def test_recorder_killed_mid_recording(tmp_path):
     disk, a third still in memory; then cut inside the second batch's chunk."""
     from taskpref.schemas.keys import SessionKeys
     from taskpref.schemas.messages import ActionObserved, DemoStarted, NoQuestion
-    from taskpref.services.bus import MemoryBus, MessageWriter
+    from taskpref.services.kit.bus import MemoryBus, MessageWriter
     from taskpref.services.recorder.service import (
         METADATA_NAME,
         RecorderService,

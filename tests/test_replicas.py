@@ -10,13 +10,13 @@ import logging
 
 import numpy as np
 from taskpref.schemas.messages import ModelUpdated, QuestionAsked, encode
-from taskpref.services.bus import MemoryBus, MessageWriter
-from taskpref.services.learner.core import DeterministicTeacher
+from taskpref.services.kit.bus import MemoryBus, MessageWriter
+from taskpref.services.kit.worker import Inbox
 from taskpref.services.learner.replicas import Replicas, parse_replica, replica_selector
 from taskpref.services.learner.ring import Membership, member_key, owner
 from taskpref.services.learner.service import LearnerService, question_from_message
 from taskpref.services.learner.shared import SharedSnapshots, hold_instance, instance_dir
-from taskpref.services.worker import Inbox
+from taskpref.services.sim import DeterministicTeacher
 from test_learner_service import ROBOT, TASK, Rig, decode, of, truth_and_demos
 
 SESSION_OF_B = next(f"r{i}" for i in range(100) if owner(f"r{i}", {"main", "b"}) == "b")

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 from taskpref.schemas.messages import SessionEnded
-from taskpref.services.bus import MemoryBus
+from taskpref.services.kit.bus import MemoryBus
 from taskpref.services.learner.ring import Membership, member_key, owner
 from taskpref.services.learner.shared import Located, SharedSnapshots, hold_instance
 from test_learner_service import FakeClock, Rig, truth_and_demos

@@ -4,6 +4,7 @@ import json
 
 import msgspec
 import pytest
+from taskpref.schemas import jsonschema as export_schemas
 from taskpref.schemas import keys
 from taskpref.schemas.messages import (
     ALL_MESSAGES,
@@ -14,7 +15,6 @@ from taskpref.schemas.messages import (
     encode,
     now_ns,
 )
-from taskpref.tools import export_schemas
 
 
 def _action(**over):

@@ -1,9 +1,9 @@
 """Choosing the question from a scored pool: the lowest score, the first one on ties."""
 
 import numpy as np
-from taskpref.services.learner.core import Criterion, ExactEngine, Task, TaskModel, score_pool
-from taskpref.services.learner.core.questions import question_pool
-from taskpref.services.learner.core.selection import TIE, PoolScores
+from taskpref.services.core import Criterion, ExactEngine, Task, TaskModel, score_pool
+from taskpref.services.core.questions import question_pool
+from taskpref.services.core.selection import TIE, PoolScores
 
 
 def _scores(values):

@@ -33,11 +33,11 @@ from system_support import TASK_PATH, free_port
 from taskpref.schemas.files import load_task
 from taskpref.schemas.keys import decoder_for, parse_channel_key
 from taskpref.schemas.messages import AnswerGiven, AnswerOption, QuestionAsked, Utterance
-from taskpref.services.bus import MessageWriter
+from taskpref.services.core.questions import question_pool
+from taskpref.services.core.wording import answer_options, word_question
 from taskpref.services.dialogue import speech
 from taskpref.services.dialogue.voice import Line, SpeechThread
-from taskpref.services.learner.core.questions import question_pool
-from taskpref.services.learner.core.wording import answer_options, word_question
+from taskpref.services.kit.bus import MessageWriter
 
 LINE = "After taking the bread, do you always spread butter?"
 # sox's play through ALSA: a device that does not exist, and the one that discards the audio

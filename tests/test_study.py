@@ -312,7 +312,7 @@ def test_a_virtual_person_that_does_not_load_costs_the_kl_only(tmp_path, capsys)
         SessionConfigured,
         SessionMeta,
     )
-    from taskpref.services.bus import MemoryBus, MessageWriter
+    from taskpref.services.kit.bus import MemoryBus, MessageWriter
     from taskpref.services.recorder.service import RecorderService, RecordingMetadata
 
     task = load_task(TASK)

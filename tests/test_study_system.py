@@ -39,8 +39,8 @@ from taskpref.schemas.messages import (
     SessionConfigured,
     SessionMeta,
 )
+from taskpref.services.core import TaskModel
 from taskpref.services.dialogue.answerers import VirtualTeacher
-from taskpref.services.learner.core import TaskModel
 from taskpref.tools.counterbalance import balanced_latin_square
 from taskpref.tools.recording import open_recording
 

@@ -58,8 +58,8 @@ from taskpref.schemas.messages import (
     TurnEnded,
     encode,
 )
-from taskpref.services.bus import MessageWriter
 from taskpref.services.capture.service import demonstrations
+from taskpref.services.kit.bus import MessageWriter
 from taskpref.services.runtime import ZenohOptions, open_bus, wait_for_liveliness
 from taskpref.tools.recording import open_recording
 from taskpref.tools.relearn import group_sessions, relearn_session

@@ -6,17 +6,17 @@ from collections import Counter
 import numpy as np
 import pytest
 from taskpref.schemas.files import default_task_path, default_user_paths, load_task, load_users
-from taskpref.services.learner.core.experiment import ground_truth
-from taskpref.services.learner.core.memberships import CHOICE_ANSWERS
-from taskpref.services.learner.core.model import TaskModel
-from taskpref.services.learner.core.questions import DONT_KNOW, Kind, Question, question_pool
-from taskpref.services.learner.core.task import Action, Task
-from taskpref.services.learner.core.teachers import (
+from taskpref.services.core.memberships import CHOICE_ANSWERS
+from taskpref.services.core.model import TaskModel
+from taskpref.services.core.questions import DONT_KNOW, Kind, Question, question_pool
+from taskpref.services.core.task import Action, Task
+from taskpref.services.sim.experiment import ground_truth
+from taskpref.services.sim.teachers import (
     DeterministicTeacher,
     NoisyTeacher,
     answer_weights,
 )
-from taskpref.services.learner.core.virtual_users import AnyOrder, Do, Maybe, OneOf, VirtualUser
+from taskpref.services.sim.virtual_users import AnyOrder, Do, Maybe, OneOf, VirtualUser
 
 N_DRAWS = 4000  # demonstrations per frequency check
 N_ANSWERS = 1500  # teacher answers per frequency check

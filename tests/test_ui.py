@@ -19,12 +19,13 @@ from taskpref.schemas.messages import (
     SessionEnded,
     Utterance,
 )
-from taskpref.services.bus import MemoryBus
 from taskpref.services.capture.service import CaptureConfig, CaptureService, Signal
+from taskpref.services.core.explain import explain_lines
 from taskpref.services.dialogue.service import DialogueConfig, DialogueService
 from taskpref.services.dialogue.speech import SilentSpeaker
 from taskpref.services.dialogue.voice import AtOnce
-from taskpref.services.learner.explain import explain_lines
+from taskpref.services.kit.bus import MemoryBus
+from taskpref.services.kit.worker import Inbox
 from taskpref.services.learner.service import LearnerConfig, LearnerService
 from taskpref.services.ui.commands import (
     Answer,
@@ -37,7 +38,6 @@ from taskpref.services.ui.commands import (
 )
 from taskpref.services.ui.sources import Press, WebActions, WebAnswerer
 from taskpref.services.ui.teaching import Phase, Teaching
-from taskpref.services.worker import Inbox
 
 ROBOT = "r1"
 SESSION = "s1"

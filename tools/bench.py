@@ -59,7 +59,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 
 import numpy as np
-from taskpref.services.learner.core import (
+from taskpref.services.core import (
     Criterion,
     ExactEngine,
     Kind,

@@ -80,10 +80,11 @@ from taskpref.schemas.messages import (
     QuestionAsked,
     QuestionExpired,
 )
-from taskpref.services.bus import Bus, MessageWriter
+from taskpref.services.core import Task
+from taskpref.services.core.questions import DONT_KNOW
 from taskpref.services.dialogue.answerers import seed_streams
-from taskpref.services.learner.core import Task, VirtualUser
-from taskpref.services.learner.core.questions import DONT_KNOW
+from taskpref.services.kit.bus import Bus, MessageWriter
+from taskpref.services.sim import VirtualUser
 from taskpref.tools.output import write_atomically, write_json
 from taskpref.tools.progress import TerminalBar
 from taskpref.tools.supervisor import Supervisor, children_output_to, free_endpoint

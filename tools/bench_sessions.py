@@ -58,10 +58,10 @@ from taskpref.schemas.messages import (
     SessionEnded,
     TurnEnded,
 )
-from taskpref.services.bus import MessageWriter, query_json_all
 from taskpref.services.capture.service import demonstrations
+from taskpref.services.kit.bus import MessageWriter, query_json_all
+from taskpref.services.kit.versions import software_versions
 from taskpref.services.learner.ring import member_key, owner
-from taskpref.services.versions import software_versions
 from taskpref.tools.output import write_atomically, write_json
 from taskpref.tools.progress import TerminalBar
 from taskpref.tools.supervisor import Supervisor, children_output_to, free_endpoint

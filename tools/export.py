@@ -302,7 +302,7 @@ class _KL:
         if meta is None or meta.user_toml is None or configured is None or \
                 configured.task_toml is None:
             return cls()
-        from taskpref.services.learner.core.experiment import virtual_truth
+        from taskpref.services.sim.experiment import virtual_truth
 
         task = parse_task(configured.task_toml, path=f"<task of session {meta.session}>")
         user = parse_user(meta.user_toml, task, path=f"<user of session {meta.session}>")
@@ -311,7 +311,7 @@ class _KL:
     def __call__(self, m: ModelUpdated | None) -> float | None:
         if self.truth is None or m is None or sorted(m.actions) != sorted(self.actions):
             return None
-        from taskpref.services.learner.core import TaskModel
+        from taskpref.services.core import TaskModel
 
         order = [m.actions.index(a) for a in self.actions]
         start = np.asarray(m.start_alpha)[order]

@@ -6,7 +6,7 @@ import json
 from pathlib import Path
 from typing import Any
 
-from taskpref.services.atomic import write_atomically
+from taskpref.services.kit.atomic import write_atomically
 
 __all__ = ["write_atomically", "write_json"]
 

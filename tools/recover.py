@@ -38,7 +38,7 @@ from mcap.records import (
 )
 from mcap.stream_reader import MAGIC_SIZE, breakup_chunk
 from mcap.writer import CompressionType, Writer
-from taskpref.services.atomic import write_atomically
+from taskpref.services.kit.atomic import write_atomically
 
 __all__ = ["Recovery", "recover", "survey", "default_out", "add_arguments", "run", "MAGIC"]
 

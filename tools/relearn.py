@@ -4,7 +4,7 @@ Each session of a recording starts with the learner's SessionConfigured (its con
 and task file). The learner's session machine (services/learner/session.py) with that
 configuration is fed the session's recorded demo, action and answer messages as the live
 learner took them: in the order the recorder received them, put back in each publisher's
-order as the live learner's inbox does (services/ordering.py), with the clock following
+order as the live learner's inbox does (services/kit/ordering.py), with the clock following
 their log times (so question timeouts fall as they did live). Its model updates are compared
 with the recorded ones: the same number, causes, steps and Dirichlet alphas, exactly (with
 the exact engine the learner is deterministic for a seed and a session name; the
@@ -23,10 +23,10 @@ import numpy as np
 from taskpref.schemas import keys
 from taskpref.schemas.files import parse_task
 from taskpref.schemas.messages import ModelUpdated, SessionConfigured
-from taskpref.services.learner.core import Strategy
+from taskpref.services.core import Strategy
+from taskpref.services.kit.ordering import StreamOrder
 from taskpref.services.learner.service import INPUT_CHANNELS, LearnerConfig, new_learner
 from taskpref.services.learner.session import LearnerSession, Out, Refused
-from taskpref.services.ordering import StreamOrder
 
 from .recording import RecordedMessage, RecordingError
 

@@ -40,12 +40,11 @@ from taskpref.schemas.files import (
     load_users,
 )
 from taskpref.schemas.shipped import task_file, user_file
-from taskpref.services.learner.core import (
+from taskpref.services.core import LearnerOptions, Task
+from taskpref.services.sim import (
     ExperimentConfig,
     ExperimentResult,
-    LearnerOptions,
     SessionResult,
-    Task,
     TeacherConfig,
     User,
     run_experiment,

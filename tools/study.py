@@ -40,7 +40,7 @@ from pathlib import Path
 from taskpref.schemas import keys
 from taskpref.schemas.messages import SessionEnded, SessionMeta
 from taskpref.schemas.study import Study, load_study
-from taskpref.services.defaults import DEFAULT_ENDPOINT
+from taskpref.services.kit.defaults import DEFAULT_ENDPOINT
 
 from .study_progress import Progress, Step, default_progress_path, participant_orders
 from .supervisor import Child, Supervisor, children_output_to
@@ -114,7 +114,7 @@ def run(args: argparse.Namespace) -> int:
     if args.action == "status":
         print("\n".join(status_lines(study, progress)))
         return 0
-    from taskpref.services.bootstrap import configure_logging
+    from taskpref.services.kit.bootstrap import configure_logging
     from taskpref.services.runtime import StopSignal
 
     configure_logging()
@@ -370,7 +370,7 @@ def _recordings(recording: Path) -> list[Path]:
 def _follow(study: Study, progress: Progress, step: Step, args: argparse.Namespace,
             up: Child, stop: threading.Event) -> int:
     """Publish the session's SessionMeta, wait for its end and for the recorder to hold it."""
-    from taskpref.services.bus import MessageWriter
+    from taskpref.services.kit.bus import MessageWriter
     from taskpref.services.runtime import open_bus
 
     from .explain import ask
@@ -412,7 +412,7 @@ def _follow(study: Study, progress: Progress, step: Step, args: argparse.Namespa
 
 def _finished(bus, robot: str, session: str) -> bool:
     """Whether the learner has the session as finished (its rpc/session)."""
-    from taskpref.services.bus import query_json
+    from taskpref.services.kit.bus import query_json
 
     reply = query_json(bus, f"{keys.rpc_key(robot, 'session')}?session={session}",
                        service="learner")
@@ -487,7 +487,7 @@ class _SessionWatch:
 def _wait_recorded(bus, robot: str, watch: _SessionWatch, timeout_s: float,
                    stop: threading.Event) -> bool:
     """Until the recorder holds every message the watch has seen of the session."""
-    from taskpref.services.bus import query_json
+    from taskpref.services.kit.bus import query_json
 
     selector = keys.rpc_key(robot, "recorded")
     deadline = time.monotonic() + timeout_s

@@ -40,10 +40,10 @@ from taskpref.schemas.shipped import (
     user_file,
     zenoh_config_file,
 )
-from taskpref.services.bootstrap import configure_logging
-from taskpref.services.bus import Bus
-from taskpref.services.defaults import DEFAULT_ENDPOINT
 from taskpref.services.dialogue.speech import add_speech_arguments, speech_from_args
+from taskpref.services.kit.bootstrap import configure_logging
+from taskpref.services.kit.bus import Bus
+from taskpref.services.kit.defaults import DEFAULT_ENDPOINT
 from taskpref.services.learner.ring import member_key
 
 from .supervisor import Child, Supervisor, free_endpoint

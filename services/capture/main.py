@@ -16,19 +16,19 @@ import logging
 import sys
 import threading
 import time
-from collections.abc import Callable
 
 from taskpref.schemas.files import default_task_path, default_user_paths, load_task, load_user
 from taskpref.schemas.keys import alive_key
 from taskpref.schemas.shipped import task_file, user_file
-from taskpref.services.bootstrap import configure_logging
-from taskpref.services.bus import GONE, Bus
-from taskpref.services.terminal import LineReader
-from taskpref.services.worker import Inbox, run_service
+from taskpref.services.kit.bootstrap import configure_logging
+from taskpref.services.kit.bus import GONE, Bus
+from taskpref.services.kit.liveliness import wait_for_peers
+from taskpref.services.kit.terminal import LineReader
+from taskpref.services.kit.worker import Inbox, run_service
 
 from .service import SERVICE, SOURCES, CaptureConfig, CaptureService, TerminalActions
 
-__all__ = ["add_arguments", "run", "config_from_args", "wait_for_peers", "drive"]
+__all__ = ["add_arguments", "run", "config_from_args", "drive"]
 
 log = logging.getLogger(__name__)
 
@@ -82,7 +82,7 @@ def run(args: argparse.Namespace) -> int:
         bus.alive(alive_key(config.robot, SERVICE))
         not_up = wait_for_peers(
             lambda keys, timeout_s: wait_for_liveliness(bus, keys, timeout_s),
-            peers, stop.event, args.peer_timeout,
+            peers, stop.event, args.peer_timeout, who=SERVICE,
         )
         if stop.event.is_set():
             return 0
@@ -173,39 +173,6 @@ def _actions(config: CaptureConfig) -> TerminalActions | None:
     if config.source == "terminal":
         return TerminalActions(config.task, LineReader(sys.stdin).start(), sys.stdout)
     return None
-
-
-def wait_for_peers(
-    wait: Callable[[list[str], float], None],
-    keys: list[str],
-    stop: threading.Event,
-    timeout_s: float,
-    *,
-    slice_s: float = 0.5,
-) -> str | None:
-    """Wait until every liveliness key is held; None, or why not (the keys missing).
-
-    wait(keys, timeout_s) is the runtime's wait_for_liveliness (TimeoutError naming the keys
-    missing); it is called in slices so that a stop signal is heard within `slice_s`.
-    timeout_s <= 0: no limit (a line in the log every 30 s says who is awaited).
-    """
-    if not keys:
-        return None
-    start = time.monotonic()
-    deadline = start + timeout_s if timeout_s > 0 else float("inf")
-    said = start
-    while True:
-        try:
-            wait(keys, max(0.05, min(slice_s, deadline - time.monotonic())))
-            return None
-        except TimeoutError as exc:
-            if time.monotonic() - said >= 30.0:
-                said = time.monotonic()
-                log.info("%s: still waiting for %s", SERVICE, str(exc).rpartition(" on: ")[2])
-            if stop.is_set() or time.monotonic() >= deadline:
-                _, on, missing = str(exc).rpartition(" on: ")  # the runtime names the keys
-                return f"no liveliness token after {timeout_s:g} s on: {missing}" if on else (
-                    str(exc))
 
 
 def drive(

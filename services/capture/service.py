@@ -58,13 +58,13 @@ from taskpref.schemas.messages import (
     TurnEnded,
     encode,
 )
-from taskpref.services.boundary import Malformed, RefusalLog, decode
-from taskpref.services.bus import Bus, MessageWriter, query_json
-from taskpref.services.learner.core.experiment import seed_streams
-from taskpref.services.learner.core.task import Task
-from taskpref.services.learner.core.virtual_users import VirtualUser
-from taskpref.services.learner_watch import LearnerWatch
-from taskpref.services.terminal import LineReader
+from taskpref.services.core.task import Task
+from taskpref.services.kit.boundary import Malformed, RefusalLog, decode
+from taskpref.services.kit.bus import Bus, MessageWriter, query_json
+from taskpref.services.kit.liveliness import LearnerWatch
+from taskpref.services.kit.terminal import LineReader
+from taskpref.services.sim.experiment import seed_streams
+from taskpref.services.sim.virtual_users import VirtualUser
 
 __all__ = [
     "SERVICE",

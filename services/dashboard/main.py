@@ -22,9 +22,9 @@ from taskpref.schemas.files import default_task_path, load_task, load_user
 from taskpref.schemas.keys import alive_key
 from taskpref.schemas.messages import now_ns
 from taskpref.schemas.shipped import task_file, user_file
-from taskpref.services.bootstrap import configure_logging
-from taskpref.services.defaults import DASHBOARDS_DIR
-from taskpref.services.worker import run_service
+from taskpref.services.kit.bootstrap import configure_logging
+from taskpref.services.kit.defaults import DASHBOARDS_DIR
+from taskpref.services.kit.worker import run_service
 
 from .readings import ChainRule
 from .service import SERVICE, Dashboard, DashboardService, TruthSource

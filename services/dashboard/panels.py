@@ -60,10 +60,10 @@ from taskpref.schemas.messages import (
     SessionConfigured,
     Utterance,
 )
-from taskpref.services.learner.core import Task, word_question
-from taskpref.services.learner.core.model import TaskModel
-from taskpref.services.learner.core.prediction import running_hit_rate
-from taskpref.services.learner.explain import explain_lines
+from taskpref.services.core import Task, word_question
+from taskpref.services.core.explain import explain_lines
+from taskpref.services.core.model import TaskModel
+from taskpref.services.core.prediction import running_hit_rate
 
 from .readings import (
     ChainRule,

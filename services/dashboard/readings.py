@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.special import digamma
-from taskpref.services.learner.core import Kind, Question, Task
+from taskpref.services.core import Kind, Question, Task
 
 __all__ = ["ChainRule", "chain_edges", "expected_kl_bits", "parse_question_key",
            "top_questions"]

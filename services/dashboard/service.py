@@ -27,9 +27,9 @@ import rerun as rr
 from taskpref.schemas.files import default_task_path, load_task, load_user, parse_task
 from taskpref.schemas.keys import channel_key, check_name, parse_channel_key
 from taskpref.schemas.messages import Message, ModelUpdated, SessionConfigured, now_ns
-from taskpref.services.boundary import Malformed, decode
-from taskpref.services.learner.core import Task
-from taskpref.services.learner.core.model import TaskModel
+from taskpref.services.core import Task
+from taskpref.services.core.model import TaskModel
+from taskpref.services.kit.boundary import Malformed, decode
 
 from .layout import blueprint
 from .panels import SessionPanels
@@ -56,7 +56,7 @@ class TruthSource:
     task: Path | None = None
 
     def truth(self, task_toml: str | None) -> tuple[TaskModel, list[str]]:
-        from taskpref.services.learner.core.experiment import virtual_truth
+        from taskpref.services.sim.experiment import virtual_truth
 
         if task_toml is not None:
             task = parse_task(task_toml, path="<the session's task>")

@@ -29,7 +29,7 @@ from urllib.parse import quote, urlsplit
 
 import rerun as rr
 import rerun.blueprint as rrb
-from taskpref.services.defaults import DASHBOARDS_DIR
+from taskpref.services.kit.defaults import DASHBOARDS_DIR
 
 from .layout import blueprint
 

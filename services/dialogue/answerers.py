@@ -17,18 +17,18 @@ from dataclasses import dataclass
 from typing import Protocol, TextIO
 
 import numpy as np
-from taskpref.services.learner.core.experiment import (
+from taskpref.services.core.model import TaskModel
+from taskpref.services.core.questions import Question
+from taskpref.services.core.task import Task
+from taskpref.services.kit.terminal import LineReader
+from taskpref.services.sim.experiment import (
     SeedStreams,
     TeacherConfig,
     seed_streams,
     virtual_truth,
 )
-from taskpref.services.learner.core.model import TaskModel
-from taskpref.services.learner.core.questions import Question
-from taskpref.services.learner.core.task import Task
-from taskpref.services.learner.core.teachers import DeterministicTeacher, NoisyTeacher
-from taskpref.services.learner.core.virtual_users import VirtualUser
-from taskpref.services.terminal import LineReader
+from taskpref.services.sim.teachers import DeterministicTeacher, NoisyTeacher
+from taskpref.services.sim.virtual_users import VirtualUser
 
 from .speech import Closing
 

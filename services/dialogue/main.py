@@ -19,10 +19,10 @@ import threading
 from taskpref.schemas.files import default_task_path, default_user_paths, load_task, load_user
 from taskpref.schemas.keys import alive_key, rpc_key
 from taskpref.schemas.shipped import task_file, user_file
-from taskpref.services.bootstrap import configure_logging
-from taskpref.services.bus import GONE, Bus
-from taskpref.services.learner.core.experiment import TeacherConfig
-from taskpref.services.worker import Inbox, run_service
+from taskpref.services.kit.bootstrap import configure_logging
+from taskpref.services.kit.bus import GONE, Bus
+from taskpref.services.kit.worker import Inbox, run_service
+from taskpref.services.sim.experiment import TeacherConfig
 
 from .answerers import LineReader, TerminalAnswerer, VirtualTeacher
 from .service import ANSWERERS, SERVICE, DialogueConfig, DialogueService

@@ -59,20 +59,20 @@ from taskpref.schemas.messages import (
     Utterance,
     encode,
 )
-from taskpref.services.boundary import Malformed, RefusalLog, decode
-from taskpref.services.bus import Bus, MessageWriter, query_json, query_json_all
-from taskpref.services.learner.core.experiment import TeacherConfig
-from taskpref.services.learner.core.questions import (
+from taskpref.services.core.questions import (
     CHOICE_KINDS,
     DONT_KNOW,
     FREQUENCY_KINDS,
     Kind,
     Question,
 )
-from taskpref.services.learner.core.task import Task
-from taskpref.services.learner.core.virtual_users import VirtualUser
-from taskpref.services.learner.core.wording import APOLOGY_LINE, feedback_line
-from taskpref.services.learner_watch import LearnerWatch
+from taskpref.services.core.task import Task
+from taskpref.services.core.wording import APOLOGY_LINE, feedback_line
+from taskpref.services.kit.boundary import Malformed, RefusalLog, decode
+from taskpref.services.kit.bus import Bus, MessageWriter, query_json, query_json_all
+from taskpref.services.kit.liveliness import LearnerWatch
+from taskpref.services.sim.experiment import TeacherConfig
+from taskpref.services.sim.virtual_users import VirtualUser
 
 from .answerers import Answer, Answerer, Prompt
 from .speech import SpeechConfig

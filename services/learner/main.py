@@ -29,11 +29,11 @@ from pathlib import Path
 from taskpref.schemas import keys
 from taskpref.schemas.files import default_task_path, load_task
 from taskpref.schemas.shipped import task_file
-from taskpref.services.bootstrap import configure_logging
-from taskpref.services.bus import Bus
-from taskpref.services.defaults import SNAPSHOT_DIR
-from taskpref.services.learner.core import PAPER_TAU, Task
-from taskpref.services.worker import run_service
+from taskpref.services.core import PAPER_TAU, Task
+from taskpref.services.kit.bootstrap import configure_logging
+from taskpref.services.kit.bus import Bus
+from taskpref.services.kit.defaults import SNAPSHOT_DIR
+from taskpref.services.kit.worker import run_service
 
 from .ring import Membership, member_key, member_prefix
 from .service import ENGINES, LearnerConfig, LearnerService

@@ -69,10 +69,7 @@ from taskpref.schemas.messages import (
     encode,
     now_ns,
 )
-from taskpref.services.boundary import Malformed, RefusalLog, decode
-from taskpref.services.bus import Bus, MessageWriter, query_json_all
-from taskpref.services.defaults import DEFAULT_ROBOT
-from taskpref.services.learner.core import (
+from taskpref.services.core import (
     PAPER_TAU,
     Criterion,
     ExactEngine,
@@ -84,9 +81,12 @@ from taskpref.services.learner.core import (
     Task,
     TaskModel,
 )
-from taskpref.services.versions import software_versions
+from taskpref.services.core.explain import explain_lines
+from taskpref.services.kit.boundary import Malformed, RefusalLog, decode
+from taskpref.services.kit.bus import Bus, MessageWriter, query_json_all
+from taskpref.services.kit.defaults import DEFAULT_ROBOT
+from taskpref.services.kit.versions import software_versions
 
-from .explain import explain_lines
 from .replicas import Replicas, parse_replica, replica_selector
 from .ring import DEFAULT_INSTANCE, Membership
 from .ring import owner as ring_owner

@@ -52,7 +52,7 @@ from taskpref.schemas.messages import (
     TurnOutcome,
     now_ns,
 )
-from taskpref.services.learner.core import (
+from taskpref.services.core import (
     Learner,
     PoolScores,
     QueryEvaluation,
@@ -64,8 +64,8 @@ from taskpref.services.learner.core import (
     answer_options,
     word_question,
 )
-from taskpref.services.learner.core.prediction import score_prediction
-from taskpref.services.learner.core.questions import DONT_KNOW
+from taskpref.services.core.prediction import score_prediction
+from taskpref.services.core.questions import DONT_KNOW
 
 __all__ = [
     "WINDOW",

@@ -47,9 +47,9 @@ from typing import Annotated, Any, Literal
 import msgspec
 import numpy as np
 from taskpref.schemas.messages import QuestionAsked, TurnEnded
-from taskpref.services.atomic import write_atomically
-from taskpref.services.learner.core import LearnerState, Question, Task, factors_from_plain
-from taskpref.services.learner.core.questions import Kind
+from taskpref.services.core import LearnerState, Question, Task, factors_from_plain
+from taskpref.services.core.questions import Kind
+from taskpref.services.kit.atomic import write_atomically
 
 __all__ = [
     "FORMAT",

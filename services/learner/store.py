@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 from taskpref.schemas import keys
-from taskpref.services.learner.core import (
+from taskpref.services.core import (
     Learner,
     LearnerState,
     QueryEvaluation,

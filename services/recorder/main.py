@@ -24,9 +24,9 @@ from pathlib import Path
 from taskpref.schemas import keys
 from taskpref.schemas.files import default_task_path, load_task
 from taskpref.schemas.shipped import task_file
-from taskpref.services.bootstrap import configure_logging
-from taskpref.services.bus import Bus
-from taskpref.services.defaults import RECORDINGS_DIR
+from taskpref.services.kit.bootstrap import configure_logging
+from taskpref.services.kit.bus import Bus
+from taskpref.services.kit.defaults import RECORDINGS_DIR
 
 from .service import DEFAULT_FLUSH_S, SERVICE, RecorderService, RecordingMetadata
 

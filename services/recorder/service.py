@@ -9,7 +9,7 @@
 The file:
 - one MCAP channel per concrete key (`taskpref/<robot>/<session>/<channel>`), created on its
   first message: topic = the key, message encoding "json", schema = the channel's JSON
-  Schema (tools/export_schemas.channel_schema, encoding "jsonschema"), one schema per
+  Schema (schemas/jsonschema.channel_schema, encoding "jsonschema"), one schema per
   channel type shared by every session's key;
 - each message once (a copy with the same key, seq and bytes is not written again; a key
   whose first message is not seq 0 has its publisher's cache fetched again, see
@@ -56,11 +56,11 @@ from typing import Any
 
 from mcap.writer import CompressionType, Writer
 from taskpref.schemas import keys
+from taskpref.schemas.jsonschema import channel_schema
 from taskpref.schemas.messages import RecordingGap, SessionConfigured, encode
-from taskpref.services.boundary import PayloadLimit, RefusalLog
-from taskpref.services.bus import Bus
-from taskpref.services.versions import software_versions
-from taskpref.tools.export_schemas import channel_schema
+from taskpref.services.kit.boundary import PayloadLimit, RefusalLog
+from taskpref.services.kit.bus import Bus
+from taskpref.services.kit.versions import software_versions
 
 __all__ = ["RecorderService", "RecordingMetadata", "ChannelStats", "METADATA_NAME",
            "UNKNOWN_SESSION", "SERVICE", "software_versions", "session_metadata"]

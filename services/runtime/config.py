@@ -41,8 +41,8 @@ from typing import Literal, get_args
 import zenoh
 from taskpref.schemas.keys import check_name
 from taskpref.schemas.shipped import zenoh_config_file
-from taskpref.services.boundary import DEFAULT_MAX_PAYLOAD, PayloadLimit
-from taskpref.services.defaults import DEFAULT_ROBOT
+from taskpref.services.kit.boundary import DEFAULT_MAX_PAYLOAD, PayloadLimit
+from taskpref.services.kit.defaults import DEFAULT_ROBOT
 
 from .secure import DEFAULT_SECURE_PORT, SecureDir, tls_section
 

@@ -22,7 +22,7 @@ import sys
 from contextlib import nullcontext
 
 from taskpref.schemas.keys import alive_key
-from taskpref.services.bootstrap import configure_logging
+from taskpref.services.kit.bootstrap import configure_logging
 
 from .config import add_zenoh_arguments, build_config, zenoh_options
 from .signals import StopSignal

@@ -1,4 +1,4 @@
-"""`ZenohBus`: the `Bus` of services/bus.py on one Zenoh session.
+"""`ZenohBus`: the `Bus` of services/kit/bus.py on one Zenoh session.
 
     with StopSignal() as stop, open_bus(options) as bus:
         bus.alive(alive_key(options.robot, "learner"))
@@ -36,7 +36,7 @@ What goes over the wire:
 - alive: a liveliness token, held until close.
 
 Callbacks (subscribe, serve, watch_liveliness) run on zenoh's threads: the handlers get raw
-bytes and should only decode and enqueue (services/worker.py). A handler's exception is
+bytes and should only decode and enqueue (services/kit/worker.py). A handler's exception is
 logged there and never reaches zenoh.
 """
 
@@ -51,8 +51,8 @@ from contextlib import contextmanager, suppress
 from typing import Any
 
 import zenoh
-from taskpref.services.boundary import PayloadLimit
-from taskpref.services.bus import Handler, QueryHandler
+from taskpref.services.kit.boundary import PayloadLimit
+from taskpref.services.kit.bus import Handler, QueryHandler
 from zenoh.ext import (
     CacheConfig,
     HistoryConfig,

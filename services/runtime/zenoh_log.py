@@ -6,7 +6,7 @@ transport whose certificate names no role of the ACL at INFO, and each message t
 denies at TRACE, among a line for every message it allows. `refusals_logged` turns zenoh's
 log on with just those targets (the `RUST_LOG` environment variable replaces them), reads it
 from a pipe in place of the process's stdout, and logs each refusal once, rate-limited
-(services/boundary.py's RefusalLog), e.g.
+(services/kit/boundary.py's RefusalLog), e.g.
 
     router: refused Put (ingress) on taskpref/nemo/s1/action: not allowed for role dialogue
         (zid 8a6a...)
@@ -24,7 +24,7 @@ import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
 
-from taskpref.services.boundary import RefusalLog
+from taskpref.services.kit.boundary import RefusalLog
 
 __all__ = ["DIRECTIVES", "refusals_logged", "RefusalParser"]
 

@@ -21,14 +21,18 @@ from dataclasses import dataclass
 from taskpref.schemas.files import default_task_path, load_task
 from taskpref.schemas.keys import alive_key, check_name, rpc_key
 from taskpref.schemas.shipped import task_file
-from taskpref.services.bootstrap import configure_logging
-from taskpref.services.bus import GONE
-from taskpref.services.capture.main import wait_for_peers
-from taskpref.services.capture.service import CaptureConfig, CaptureService
-from taskpref.services.dialogue.service import DialogueConfig, DialogueService
-from taskpref.services.dialogue.speech import add_speech_arguments, speech_from_args
-from taskpref.services.dialogue.voice import make_voice
-from taskpref.services.worker import Inbox, run_service
+from taskpref.services.capture import CaptureConfig, CaptureService
+from taskpref.services.dialogue import (
+    DialogueConfig,
+    DialogueService,
+    add_speech_arguments,
+    make_voice,
+    speech_from_args,
+)
+from taskpref.services.kit.bootstrap import configure_logging
+from taskpref.services.kit.bus import GONE
+from taskpref.services.kit.liveliness import wait_for_peers
+from taskpref.services.kit.worker import Inbox, run_service
 
 from .server import PageServer
 from .sources import WebActions, WebAnswerer
@@ -128,7 +132,7 @@ def join(bus, teaching: Teaching, inbox: Inbox, stop: threading.Event,
     bus.alive(alive_key(robot, DIALOGUE))
     bus.alive(alive_key(robot, SERVICE))
     not_up = wait_for_peers(lambda keys, timeout_s: wait_for_liveliness(bus, keys, timeout_s),
-                            [teaching.learner_alive_key], stop, peer_timeout_s)
+                            [teaching.learner_alive_key], stop, peer_timeout_s, who=SERVICE)
     if not_up or stop.is_set():
         return not_up
     # Declared after the wait, as the capture does (zenoh 1.10.2: see capture/main.py).

@@ -31,7 +31,7 @@ from collections.abc import Callable
 from importlib import resources
 
 from aiohttp import WSMsgType, web
-from taskpref.services.boundary import RefusalLog
+from taskpref.services.kit.boundary import RefusalLog
 
 from .commands import Command, CommandError, Shown, decode_command
 

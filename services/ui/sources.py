@@ -16,10 +16,9 @@ from __future__ import annotations
 from collections import deque
 from dataclasses import dataclass
 
-from taskpref.services.capture.service import PersonActions, Signal
-from taskpref.services.dialogue.answerers import Answer, Prompt
-from taskpref.services.dialogue.speech import Closing
-from taskpref.services.learner.core.task import Task
+from taskpref.services.capture import PersonActions, Signal
+from taskpref.services.core.task import Task
+from taskpref.services.dialogue import Answer, Closing, Prompt
 
 __all__ = ["Press", "WebActions", "WebAnswerer"]
 

@@ -24,10 +24,10 @@ from dataclasses import asdict, dataclass, field
 
 from taskpref.schemas.keys import SessionKeys, alive_key, decoder_for, rpc_key
 from taskpref.schemas.messages import ErrorCode, Utterance
-from taskpref.services.bus import Bus, query_json
-from taskpref.services.capture.service import CaptureService, Signal
-from taskpref.services.dialogue.service import DialogueService
-from taskpref.services.learner.core.task import Task
+from taskpref.services.capture import CaptureService, Signal
+from taskpref.services.core.task import Task
+from taskpref.services.dialogue import DialogueService
+from taskpref.services.kit.bus import Bus, query_json
 
 from .commands import Answer, Command, End, Explain, Perform, Start
 from .sources import Press, WebActions, WebAnswerer

@@ -3,7 +3,7 @@
 Zenoh calls subscribers on its own threads. A service therefore never handles a message
 in the callback: the callback puts (key, payload) on a queue, and `run_service` feeds the
 queue to the service one message at a time, in arrival order (or, with `ordered`, in each
-publisher's order across keys: services/ordering.py), and calls its `tick` between messages
+publisher's order across keys: services/kit/ordering.py), and calls its `tick` between messages
 so that timeouts fire without a message arriving.
 """
 
@@ -148,7 +148,7 @@ def run_service(
 
     on_ready runs once every subscription is in place: the moment for queryables and the
     liveliness token, so whoever waits for the token may publish at once.
-    ordered: hand messages over in each publisher's order across keys (services/ordering.py).
+    ordered: hand messages over in each publisher's order across keys (services/kit/ordering.py).
     """
     inbox = inbox or Inbox(StreamOrder() if ordered else None, limit=bus.payload_limit)
     for key_expr in subscriptions:

@@ -17,7 +17,7 @@ schemas/messages.py), and `StreamOrder` releases a stream's messages in that ord
 - a message far ahead of its stream (more than `max_gap`) goes through without moving it,
   so one stranger's number cannot stall a stream or make it skip its real messages.
 
-Pure logic (no transport, no threads): `services.worker.Inbox` drives it.
+Pure logic (no transport, no threads): `kit.worker.Inbox` drives it.
 """
 
 from __future__ import annotations

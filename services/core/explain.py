@@ -20,7 +20,9 @@ numbers. Without them the counts are read off the model as its evidence beyond t
 from __future__ import annotations
 
 import numpy as np
-from taskpref.services.learner.core import Task, TaskModel
+
+from .model import TaskModel
+from .task import Task
 
 __all__ = ["explain", "explain_lines", "observed_counts", "NOTHING_YET"]
 

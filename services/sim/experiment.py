@@ -24,17 +24,17 @@ from contextlib import nullcontext
 from dataclasses import dataclass, field, replace
 
 import numpy as np
+from taskpref.services.core import kernels
+from taskpref.services.core.engine import PosteriorEngine
+from taskpref.services.core.exact_engine import ExactEngine
+from taskpref.services.core.learner import Learner, LearnerOptions, Strategy
+from taskpref.services.core.model import TaskModel
+from taskpref.services.core.montecarlo_engine import MonteCarloEngine
+from taskpref.services.core.population import fit_population_prior
+from taskpref.services.core.prediction import score_prediction
+from taskpref.services.core.selection import Criterion
+from taskpref.services.core.task import Task
 
-from . import kernels
-from .engine import PosteriorEngine
-from .exact_engine import ExactEngine
-from .learner import Learner, LearnerOptions, Strategy
-from .model import TaskModel
-from .montecarlo_engine import MonteCarloEngine
-from .population import fit_population_prior
-from .prediction import score_prediction
-from .selection import Criterion
-from .task import Task
 from .teachers import DeterministicTeacher, NoisyTeacher
 from .virtual_users import RecordedUser, User, VirtualUser
 

@@ -1,4 +1,5 @@
-"""What the capture and the dialogue (and the page's process) do when learners come and go.
+"""Liveliness in one place: waiting for peers' tokens, and what the capture and the dialogue
+(and the page's process) do when learners come and go.
 
 A learner holds `taskpref/<robot>/alive/learner` and, among several, its member token
 `.../alive/learner/<instance>` (services/learner/ring.py). A token that comes is a learner
@@ -9,11 +10,18 @@ another one takes over in a moment (services/learner/replicas.py, shared.py): as
 
 from __future__ import annotations
 
+import logging
+import threading
+import time
+from collections.abc import Callable
+
 from taskpref.schemas.keys import alive_key
 
 from .bus import GONE
 
-__all__ = ["LearnerWatch"]
+__all__ = ["LearnerWatch", "wait_for_peers"]
+
+log = logging.getLogger("taskpref.liveliness")
 
 
 class LearnerWatch:
@@ -47,3 +55,37 @@ class LearnerWatch:
 
     def answered(self) -> None:
         self._until = 0.0
+
+
+def wait_for_peers(
+    wait: Callable[[list[str], float], None],
+    keys: list[str],
+    stop: threading.Event,
+    timeout_s: float,
+    *,
+    slice_s: float = 0.5,
+    who: str = "service",
+) -> str | None:
+    """Wait until every liveliness key is held; None, or why not (the keys missing).
+
+    wait(keys, timeout_s) is the runtime's wait_for_liveliness (TimeoutError naming the keys
+    missing); it is called in slices so that a stop signal is heard within `slice_s`.
+    timeout_s <= 0: no limit (a line in the log every 30 s says who is awaited).
+    """
+    if not keys:
+        return None
+    start = time.monotonic()
+    deadline = start + timeout_s if timeout_s > 0 else float("inf")
+    said = start
+    while True:
+        try:
+            wait(keys, max(0.05, min(slice_s, deadline - time.monotonic())))
+            return None
+        except TimeoutError as exc:
+            if time.monotonic() - said >= 30.0:
+                said = time.monotonic()
+                log.info("%s: still waiting for %s", who, str(exc).rpartition(" on: ")[2])
+            if stop.is_set() or time.monotonic() >= deadline:
+                _, on, missing = str(exc).rpartition(" on: ")  # the runtime names the keys
+                return f"no liveliness token after {timeout_s:g} s on: {missing}" if on else (
+                    str(exc))

@@ -16,8 +16,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-
-from .task import Task
+from taskpref.services.core.task import Task
 
 __all__ = ["Do", "Maybe", "OneOf", "AnyOrder", "Step", "VirtualUser", "RecordedUser", "User"]
 

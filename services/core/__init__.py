@@ -5,8 +5,11 @@ distribution and on every row of the transition matrix. A learner counts every o
 action (learning from demonstration), and after each action may ask one question in
 context, chosen to reduce its uncertainty most, whose answer it folds back in.
 
+The simulation around it (virtual users and teachers, seeds, experiments) is
+`taskpref.services.sim`, one layer out (docs/development.md, "Layers").
+
     import numpy as np
-    from taskpref.services.learner.core import ExactEngine, Learner, Task
+    from taskpref.services.core import ExactEngine, Learner, Task
 
     task = Task.synthetic(5)                      # or taskpref.schemas.files.load_task(path)
     learner = Learner(task, ExactEngine(task.memberships), strategy="A",
@@ -29,16 +32,7 @@ from .engine import (
     QueryEvaluation,
 )
 from .exact_engine import ExactEngine
-from .experiment import (
-    ExperimentConfig,
-    ExperimentResult,
-    SessionResult,
-    TeacherConfig,
-    calibrate_tau,
-    ground_truth,
-    held_out_log_loss,
-    run_experiment,
-)
+from .explain import explain_lines
 from .learner import (
     PAPER_TAU,
     AnswerFactor,
@@ -66,8 +60,6 @@ from .population import PopulationPrior, fit_population_prior
 from .questions import DONT_KNOW, Kind, Question, question_pool
 from .selection import Criterion, PoolScores, score_pool
 from .task import Action, Task
-from .teachers import DeterministicTeacher, NoisyTeacher
-from .virtual_users import AnyOrder, Do, Maybe, OneOf, RecordedUser, User, VirtualUser
 from .wording import answer_options, word_answer, word_question
 
 __all__ = [
@@ -75,31 +67,20 @@ __all__ = [
     "AnswerFactor",
     "LearnerOptions",
     "PopulationPrior",
-    "RecordedUser",
-    "User",
     "factors_from_plain",
     "factors_to_plain",
     "fit_population_prior",
-    "held_out_log_loss",
-    "AnyOrder",
     "ChoiceQuery",
     "Criterion",
     "DONT_KNOW",
-    "DeterministicTeacher",
-    "Do",
     "ExactEngine",
-    "ExperimentConfig",
-    "ExperimentResult",
     "Falling",
     "FrequencyQuery",
     "Kind",
     "Learner",
     "LearnerState",
-    "Maybe",
     "Memberships",
     "MonteCarloEngine",
-    "NoisyTeacher",
-    "OneOf",
     "PAPER_TAU",
     "PiecewiseLinear",
     "PoolScores",
@@ -111,22 +92,17 @@ __all__ = [
     "Remainder",
     "Reply",
     "Rising",
-    "SessionResult",
     "Strategy",
     "Task",
     "TaskModel",
-    "TeacherConfig",
     "Turn",
-    "VirtualUser",
     "Window",
     "answer_options",
-    "calibrate_tau",
     "entropy",
+    "explain_lines",
     "fit_expected_log",
-    "ground_truth",
     "kl_categorical",
     "question_pool",
-    "run_experiment",
     "score_pool",
     "word_answer",
     "word_question",

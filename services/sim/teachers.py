@@ -3,10 +3,9 @@
 from __future__ import annotations
 
 import numpy as np
-
-from .memberships import CHOICE_ANSWERS, Memberships
-from .model import TaskModel
-from .questions import DONT_KNOW, Question
+from taskpref.services.core.memberships import CHOICE_ANSWERS, Memberships
+from taskpref.services.core.model import TaskModel
+from taskpref.services.core.questions import DONT_KNOW, Question
 
 __all__ = ["DeterministicTeacher", "NoisyTeacher", "answer_weights"]
 

@@ -183,7 +183,7 @@ class MessageWriter:
     The stream: `publisher` names the publishing service, `epoch` this instance of it (the
     wall clock at its start, so a restarted publisher is a newer stream), and `order` counts
     0, 1, 2, ... per session over every key, so that consumers can put a publisher's
-    messages of a session back in publish order across keys (services/ordering.py).
+    messages of a session back in publish order across keys (services/kit/ordering.py).
     """
 
     def __init__(self, bus: Bus, clock: Callable[[], int] = now_ns, *, publisher: str = "",
