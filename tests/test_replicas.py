@@ -350,7 +350,7 @@ def test_a_learner_that_comes_leaves_running_sessions_and_is_told_them():
                 and owner(f"c{i}", {"main", "b", "c"}) == "c")
     _play((a, b), capture, name, demos[:1])
     c = RingRig(shared, "c", peers=("main", "b"))
-    assert c.service._replicas.holder(name) == "b"  # from b's rpc/status, before any state
+    assert c.service._cluster.replicas.holder(name) == "b"  # from b's rpc/status, before any state
     for rig in (a, b):
         rig.ring.changed(member_key(ROBOT, "c"), True)
     capture.send(key_of(name, "demo"), _msg("DemoStarted"), name, demo=1)
@@ -411,12 +411,13 @@ def test_a_session_archived_stays_its_learners(tmp_path):
     a = RingRig(shared, "main", peers=("b",), snapshot_dir=tmp_path / "main")
     b.ring.changed(member_key(ROBOT, "main"), True)
     b.service.tick(1.0)  # main came: b tells it its session
-    assert a.service._replicas.holder(name) == "b" and a.service._replicas.peek(name)
+    replicas = a.service._cluster.replicas
+    assert replicas.holder(name) == "b" and replicas.peek(name)
     capture.send(key_of(name, "demo"), _msg("SessionEnded"), name, demos=1)
     drain(a, b)
     b.clock.now += 60.0
     b.service.tick(b.clock.now)  # past --finished-archive: archived, and told so
-    assert b.service.sessions == [] and a.service._replicas.peek(name) == b""
+    assert b.service.sessions == [] and a.service._cluster.replicas.peek(name) == b""
     _play((a, b), capture, name, demos, first=1)  # the session again, one more demo
     assert b.service.sessions == [name] and a.service.sessions == []
     assert b.service.session(name).demos_ended == 2
@@ -456,7 +457,7 @@ def test_a_replica_that_cannot_be_taken_is_refused_in_one_line_naming_it(caplog)
         " letters, digits, '_', '-' or '.' (it becomes one chunk of a key expression)",
         f"learner: {key}?session=s1;instance=b: replica refused: payload of 1000001 bytes is"
         " over the limit of 1000000 bytes (--max-payload)"], lines
-    assert len(a.service._replicas) == 0
+    assert len(a.service._cluster.replicas) == 0
     # told, but not a snapshot of this task: refused when it would be taken, the session
     # then starts fresh (one error line naming the replica)
     a.service.receive_replica(key, f"session={SESSION_OF_B};instance=b", b'{"format": 1}')

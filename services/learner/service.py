@@ -26,16 +26,9 @@ Sessions: at most `max_live_sessions` are held in memory; beyond that, and after
 comes back when a message or a query names it, so a session may be resumed another day.
 
 Queryables (`serve`): taskpref/<robot>/rpc/model, rpc/explain, rpc/session (all
-`session=<name>`) and rpc/status, answering JSON; an unknown session is a JSON object with an
-"error" field. rpc/session says where a session stands (its demonstration and step, whether
-its turn is open, the pending QuestionAsked, the last TurnEnded, and the last sequence
-number taken from each publisher), so a restarted capture or dialogue continues the session.
-
-Several learners (ring.py): each session is held by one of them; the others drop its input
-and do not answer its queries. Every change of a session is also told to the other live
-learners (rpc/replica, replicas.py), so that when its learner dies the one its name now goes
-to resumes it from that replica (or from the dead learner's folder of a shared snapshot
-root, shared.py) and carries on numbering its outputs.
+`session=<name>`) and rpc/status, answering JSON (queries.py); with other learners,
+rpc/replica too. Several learners share a robot's sessions (cluster.py): each session is held
+by one of them, and goes on at another when its learner dies.
 
 All state is owned by whoever calls `on_message` and `tick` (the worker thread of
 `run_service`); the query handlers, called on transport threads, take the same lock. No
@@ -44,15 +37,10 @@ zenoh here: the service sees only the `Bus` protocol, so it is tested on `Memory
 
 from __future__ import annotations
 
-import hashlib
-import json
 import logging
-import math
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import msgspec
@@ -69,40 +57,29 @@ from taskpref.schemas.messages import (
     encode,
     now_ns,
 )
-from taskpref.services.core import (
-    PAPER_TAU,
-    Criterion,
-    ExactEngine,
-    Learner,
-    LearnerOptions,
-    MonteCarloEngine,
-    Question,
-    Strategy,
-    Task,
-    TaskModel,
-)
-from taskpref.services.core.explain import explain_lines
+from taskpref.services.core import ExactEngine, Learner, Question, Strategy, Task, TaskModel
 from taskpref.services.kit.boundary import Malformed, RefusalLog, decode
-from taskpref.services.kit.bus import Bus, MessageWriter, query_json_all
-from taskpref.services.kit.defaults import DEFAULT_ROBOT
+from taskpref.services.kit.bus import Bus, MessageWriter
 from taskpref.services.kit.versions import software_versions
 
-from .replicas import Replicas, parse_replica, replica_selector
-from .ring import DEFAULT_INSTANCE, Membership
-from .ring import owner as ring_owner
-from .session import LearnerSession, Out, Refused, question_key
-from .shared import Located, SharedSnapshots
-from .snapshot import (
-    PendingState,
-    SessionSnapshot,
-    SnapshotError,
-    decode_snapshot,
-    question_of,
-    task_fingerprint,
+from . import queries
+from .cluster import Cluster
+from .config import (
+    ENGINES,
+    LearnerConfig,
+    new_learner,
+    session_generators,
+    session_seed_sequence,
 )
+from .queries import QueryError
+from .ring import Membership
+from .session import LearnerSession, Out, Refused, question_key
+from .shared import SharedSnapshots
+from .snapshot import PendingState, SessionSnapshot, question_of, task_fingerprint
 from .store import SessionStore, from_snapshot, to_snapshot
 
 __all__ = [
+    "ENGINES",
     "LearnerConfig",
     "LearnerService",
     "INPUT_CHANNELS",
@@ -118,185 +95,7 @@ log = logging.getLogger("taskpref.learner")
 
 INPUT_CHANNELS = ("demo", "action", "answer")
 OUTPUT_CHANNELS = ("config", "question", "model", "error")
-ENGINES = ("exact", "montecarlo")
 UNKNOWN_SESSION = keys.UNKNOWN_SESSION
-
-
-# -- configuration ------------------------------------------------------------------------
-
-# The service asks at most one question per action and none after a demonstration (a turn
-# begins with an action), so its default learner is the core's without the question phases
-# (LearnerOptions.watching(), docs/learning.md); recordings made with "default" relearn as
-# they were made.
-LEARNER_OPTIONS = {"default": LearnerOptions.watching, "paper": LearnerOptions.paper}
-
-
-@dataclass(frozen=True)
-class LearnerConfig:
-    """Everything that defines a learner service, validated once at construction.
-
-    strategy:           P (passive), A (always ask q*), R (random question), T (threshold).
-    criterion:          "entropy" (the paper's Delta H) or "mutual_information".
-    tau:                T's threshold on the score (lower is better; paper -0.29).
-    alternate_families: alternate FQ and DQ questions (the paper's user study).
-    learner_options:    "default" (core LearnerOptions.watching(): the defaults without the
-                        question phases, which the service does not run yet) or "paper"
-                        (LearnerOptions.paper(), the learner of recordings made before the
-                        options existed).
-    engine:             "exact" (quadrature) or "montecarlo" (`samples` draws per row).
-    question_timeout_s: a question unanswered this long expires; 0 (the default) means never.
-    snapshot_dir:       one <session>.json per session, rewritten after every change; None: off.
-    max_live_sessions:  sessions held in memory; the least recently active goes to the archive.
-    idle_archive_s:     a session without input this long goes to the archive (with a snapshot
-                        directory); 0 means never.
-    finished_archive_s: a finished session goes to the archive (and its publishers, with
-                        their caches, are closed) this long after its end; with a snapshot
-                        directory only.
-    seed:               root of every session's random streams (see session_seed_sequence).
-    robot, service:     key chunks: taskpref/<robot>/..., taskpref/<robot>/alive/<service>.
-    instance:           this learner among several (services/learner/ring.py), a key chunk.
-    """
-
-    robot: str = DEFAULT_ROBOT  # the process passes --robot
-    strategy: str = "T"
-    criterion: str = "entropy"
-    tau: float = PAPER_TAU
-    alternate_families: bool = False
-    learner_options: str = "default"
-    engine: str = "exact"
-    samples: int = 100_000
-    question_timeout_s: float = 0.0
-    snapshot_dir: Path | None = None
-    max_live_sessions: int = 1000
-    idle_archive_s: float = 3600.0
-    finished_archive_s: float = 10.0
-    seed: int = 0
-    service: str = "learner"
-    instance: str = DEFAULT_INSTANCE
-
-    def __post_init__(self):
-        keys.check_name("robot", self.robot)
-        keys.check_name("service", self.service)
-        keys.check_name("instance", self.instance)
-        try:
-            strategy = Strategy(self.strategy).value
-        except ValueError:
-            raise ValueError(f"strategy must be P, A, R or T, got {self.strategy!r}") from None
-        try:
-            criterion = Criterion(self.criterion).value
-        except ValueError:
-            raise ValueError(
-                f"criterion must be entropy or mutual_information, got {self.criterion!r}"
-            ) from None
-        if self.learner_options not in LEARNER_OPTIONS:
-            raise ValueError(f"learner_options must be one of {', '.join(LEARNER_OPTIONS)},"
-                             f" got {self.learner_options!r}")
-        if self.engine not in ENGINES:
-            raise ValueError(f"engine must be exact or montecarlo, got {self.engine!r}")
-        if not isinstance(self.tau, int | float) or not math.isfinite(self.tau):
-            raise ValueError(f"tau must be a finite number, got {self.tau!r}")
-        if isinstance(self.samples, bool) or not isinstance(self.samples, int) or self.samples < 2:
-            raise ValueError(f"samples must be an integer >= 2, got {self.samples!r}")
-        timeout = self.question_timeout_s
-        if not isinstance(timeout, int | float) or not math.isfinite(timeout) or timeout < 0:
-            raise ValueError(
-                f"question_timeout_s must be a finite number of seconds >= 0 (0 = never),"
-                f" got {timeout!r}"
-            )
-        limit = self.max_live_sessions
-        if isinstance(limit, bool) or not isinstance(limit, int) or limit < 1:
-            raise ValueError(f"max_live_sessions must be an integer >= 1, got {limit!r}")
-        idle = self.idle_archive_s
-        if not isinstance(idle, int | float) or not math.isfinite(idle) or idle < 0:
-            raise ValueError(f"idle_archive_s must be a finite number of seconds >= 0"
-                             f" (0 = never), got {idle!r}")
-        done = self.finished_archive_s
-        if not isinstance(done, int | float) or not math.isfinite(done) or done < 0:
-            raise ValueError(f"finished_archive_s must be a finite number of seconds >= 0,"
-                             f" got {done!r}")
-        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
-            raise ValueError(f"seed must be an integer >= 0, got {self.seed!r}")
-        object.__setattr__(self, "strategy", strategy)
-        object.__setattr__(self, "criterion", criterion)
-        object.__setattr__(self, "tau", float(self.tau))
-        object.__setattr__(self, "question_timeout_s", float(timeout))
-        object.__setattr__(self, "alternate_families", bool(self.alternate_families))
-        if self.snapshot_dir is not None:
-            object.__setattr__(self, "snapshot_dir", Path(self.snapshot_dir))
-
-    def describe(self) -> dict[str, Any]:
-        """The configuration as JSON values (status replies, snapshots, the start-up log)."""
-        return {
-            "robot": self.robot,
-            "service": self.service,
-            "strategy": self.strategy,
-            "criterion": self.criterion,
-            "tau": self.tau,
-            "alternate_families": self.alternate_families,
-            "learner_options": self.learner_options,
-            "engine": self.engine,
-            "samples": self.samples,
-            "question_timeout_s": self.question_timeout_s,
-            "snapshot_dir": None if self.snapshot_dir is None else str(self.snapshot_dir),
-            "max_live_sessions": self.max_live_sessions,
-            "idle_archive_s": self.idle_archive_s,
-            "finished_archive_s": self.finished_archive_s,
-            "seed": self.seed,
-            "instance": self.instance,
-        }
-
-    def fingerprint(self) -> str:
-        """A short hash of what shapes the learner's behaviour (not where it runs)."""
-        behaviour = {k: v for k, v in self.describe().items()
-                     if k not in ("robot", "service", "snapshot_dir", "question_timeout_s",
-                                  "max_live_sessions", "idle_archive_s", "finished_archive_s",
-                                  "instance")}
-        return hashlib.sha256(json.dumps(behaviour, sort_keys=True).encode()).hexdigest()[:16]
-
-
-# -- per-session randomness and learners -----------------------------------------------------
-
-
-def session_seed_sequence(seed: int, session: str) -> np.random.SeedSequence:
-    """The root of a session's random streams: SeedSequence(seed, spawn_key=session's bytes).
-
-    The same seed and session name always give the same streams, whatever other sessions
-    exist or in which order they started. Names are made of key-chunk characters (byte
-    values 45..122), and only children 0 and 1 are spawned, so no session's root is another
-    session's child.
-    """
-    keys.check_name("session", session)
-    return np.random.SeedSequence(seed, spawn_key=tuple(session.encode("ascii")))
-
-
-def session_generators(seed: int, session: str) -> tuple[np.random.Generator, np.random.Generator]:
-    """(learner rng, engine rng) of a session: the root's children 0 and 1."""
-    learner_seq, engine_seq = session_seed_sequence(seed, session).spawn(2)
-    return np.random.default_rng(learner_seq), np.random.default_rng(engine_seq)
-
-
-def new_learner(
-    task: Task, config: LearnerConfig, session: str, *, engine: ExactEngine | None = None
-) -> Learner:
-    """The core learner a service starts a session with (tests build the same one in-process).
-
-    engine: an ExactEngine to share between sessions (it has no state); built if None.
-    """
-    learner_rng, engine_rng = session_generators(config.seed, session)
-    if config.engine == "exact":
-        posterior = engine or ExactEngine(task.memberships)
-    else:
-        posterior = MonteCarloEngine(task.memberships, n_samples=config.samples, rng=engine_rng)
-    return Learner(
-        task,
-        posterior,
-        strategy=config.strategy,
-        criterion=config.criterion,
-        tau=config.tau,
-        alternate_families=config.alternate_families,
-        options=LEARNER_OPTIONS[config.learner_options](),
-        rng=learner_rng,
-    )
 
 
 def question_from_message(task: Task, asked: QuestionAsked) -> Question:
@@ -358,20 +157,9 @@ class LearnerService:
         self._restored: list[str] = []
         self._outboxes: dict[str, list[tuple[str, bytes]]] = {}  # restored, maybe unpublished
         self._announced = False
-        # Several learners (ring.py, shared.py): None for a learner that owns every session.
-        self._ring = ring
-        self._shared = shared if config.snapshot_dir is not None else None
-        self._elsewhere: dict[str, int] = {}  # session -> ring version it was found another's
-        self._orphans_checked: tuple[int, float] | None = None  # (ring version, clock)
         self._finishing: dict[str, float] = {}  # finished session -> when it is archived
-        # The other learners' sessions as they last wrote them (replicas.py), and who was
-        # last told every session of this one.
-        self._replicas = (None if ring is None else
-                          Replicas(config.instance, limit=8 * config.max_live_sessions))
-        self._told_version: int | None = None  # the ring's when every session was last told
-        self._replicate_at: tuple[int | None, bool] = (None, False)  # ring version, replicate?
-        self._conflicts: set[str] = set()  # held here, and told by another learner too
-        self._conflicts_lock = threading.Lock()  # added to on transport threads
+        # The other learners (cluster.py): a learner alone (no ring) holds every session.
+        self._cluster = Cluster(bus, task, config, self._store, self, ring=ring, shared=shared)
         for snap in self._store.live():
             self._resume(snap)
 
@@ -390,7 +178,7 @@ class LearnerService:
         """Declare the queryables on the bus; returns their keys."""
         handlers = {"model": self.query_model, "explain": self.query_explain,
                     "status": self.query_status, "session": self.query_session}
-        if self._replicas is not None:
+        if self._cluster.replicas is not None:
             handlers["replica"] = self.receive_replica
         served = []
         for name, handler in handlers.items():
@@ -401,30 +189,10 @@ class LearnerService:
 
     def join(self) -> None:
         """Before serving: which sessions the other live learners hold now (their
-        rpc/status). None of them is started here while its replica is on the way; and one
-        resumed here from this learner's own snapshot that another learner went on with
-        meanwhile (it took it over while this one was down) stays there, this snapshot set
-        aside, before anything of it is published again."""
-        if not self._replicating():
-            return
-        statuses = query_json_all(self.bus, keys.rpc_key(self.config.robot, "status"),
-                                  service=self.config.service, timeout_s=5.0)
+        rpc/status; cluster.py, `claim`)."""
+        statuses = self._cluster.statuses()
         with self._lock:
-            for status in statuses:
-                instance = status.get("instance")
-                if not isinstance(instance, str) or instance == self._ring.me:
-                    continue
-                for entry in status.get("sessions", []):
-                    name = entry.get("session") if isinstance(entry, dict) else None
-                    if not _is_session_name(name):
-                        continue
-                    self._replicas.claimed(name, instance)
-                    if name in self._sessions:
-                        log.warning("learner: session %s, resumed from this learner's"
-                                    " snapshot, went on at learner instance %s meanwhile; it"
-                                    " stays there, and this snapshot is set aside", name,
-                                    instance)
-                        self._let_go(name)
+            self._cluster.claim(statuses)
 
     def start(self) -> None:
         """Announce every live session resumed from a snapshot, once (ModelUpdated
@@ -461,7 +229,7 @@ class LearnerService:
         """Handle one message; bad input is reported on the error key and never raised."""
         with self._lock:
             self.start()
-            if not self._mine(_session_of(key), adopt=True):
+            if not self._cluster.mine(_session_of(key), adopt=True):
                 return  # another learner's session: it answers
             session = None
             try:
@@ -486,9 +254,7 @@ class LearnerService:
                     for s in list(self._sessions.values()):
                         if out := s.expire_if_due(now_s, timeout):
                             self._send(s, out)
-                self._adopt_orphans(now_s)
-                self._tell_newcomers()
-                self._settle_conflicts()
+                self._cluster.tick(now_s)
                 if now_s >= self._next_archive_check_s:
                     self._next_archive_check_s = now_s + 1.0
                     self._archive_idle(now_s)
@@ -496,83 +262,61 @@ class LearnerService:
             except Exception:
                 log.exception("learner: internal error in tick")
 
-    # -- queries ------------------------------------------------------------------------
+    # -- queries (queries.py) -----------------------------------------------------------
 
     def query_model(self, key: str, parameters: str, payload: bytes | None = None
                     ) -> bytes | None:
-        """The session's latest ModelUpdated, as published (JSON); for a session read from
-        the archive, its model as a ModelUpdated(cause="restore") that was never published."""
-        with self._lock:
-            s = self._query_session(parameters)
-            if s is None or isinstance(s, bytes):
-                return s
-            if s.last_model is not None:
-                return encode(s.last_model)
-            if s.actions == 0 and s.demos_ended == 0:
-                return self._error_json(f"session {s.name!r} has no model update yet"
-                                        " (no action observed)", s.name)
-            return encode(ModelUpdated(session=s.name, seq=0, stamp_ns=now_ns(),
-                                       publisher=self.config.service,
-                                       **s.model_fields("restore")))
+        return self._answer(queries.model_reply, parameters)
 
     def query_explain(self, key: str, parameters: str, payload: bytes | None = None
-                    ) -> bytes | None:
-        """{"session", "text", "lines"}: what the model says, in plain English."""
-        with self._lock:
-            s = self._query_session(parameters)
-            if s is None or isinstance(s, bytes):
-                return s
-            lines = explain_lines(self.task, s.learner.model, s.counts)
-            return _json({"session": s.name, "text": " ".join(lines), "lines": lines})
+                      ) -> bytes | None:
+        return self._answer(queries.explain_reply, parameters)
 
     def query_session(self, key: str, parameters: str, payload: bytes | None = None
-                    ) -> bytes | None:
-        """Where the session stands (LearnerSession.describe), with its pending QuestionAsked
-        and its last TurnEnded as published (JSON objects, or null)."""
-        with self._lock:
-            s = self._query_session(parameters)
-            if s is None or isinstance(s, bytes):
-                return s
-            question = s.last_question
-            if s.pending is None or question is None or \
-                    question.question_id != s.pending.question_id:
-                question = None
-            return _json({
-                **s.describe(),
-                "instance": self.config.instance,
-                "question": None if question is None else json.loads(encode(question)),
-                "turn_end": None if s.last_turn_end is None
-                else json.loads(encode(s.last_turn_end)),
-            })
+                      ) -> bytes | None:
+        return self._answer(queries.session_reply, parameters)
 
     def query_status(self, key: str, parameters: str, payload: bytes | None = None) -> bytes:
         with self._lock:
             now = self.clock()
-            live = list(self._sessions.values())
-            return _json({
-                "service": self.config.service,
-                "instance": self.config.instance,
-                "robot": self.config.robot,
-                "task": self.task.name,
-                "now_ns": now_ns(),  # this learner's clock, which stamps its messages
-                "uptime_s": round(now - self._started_s, 3),
-                "sessions": [
-                    {"session": s.name, "demo": s.demo, "step": s.step,
-                     "questions_asked": s.learner.questions_asked, "finished": s.finished,
-                     "pending": None if s.pending is None else s.pending.question_id}
-                    for s in live
-                ],
-                "questions_asked": sum(s.learner.questions_asked for s in live),
-                "pending_questions": [
-                    {"session": s.name, "question_id": s.pending.question_id,
-                     "age_s": round(now - s.pending.asked_s, 3)}
-                    for s in live if s.pending is not None
-                ],
-                "rejected_messages": self.rejected,
-                "replicas": 0 if self._replicas is None else len(self._replicas),
-                "snapshot_failures": self.snapshot_failures,
-                "config": self.config.describe(),
-            })
+            return queries.status_reply(
+                self.config, self.task.name, list(self._sessions.values()), now_s=now,
+                uptime_s=now - self._started_s, rejected=self.rejected,
+                replicas=self._cluster.replica_count(),
+                snapshot_failures=self.snapshot_failures)
+
+    def receive_replica(self, key: str, parameters: str, payload: bytes | None = None) -> None:
+        """rpc/replica: another learner's session as it last wrote it (cluster.py)."""
+        return self._cluster.receive_replica(key, parameters, payload)
+
+    def _answer(self, answer: Callable[[LearnerSession, LearnerConfig], bytes],
+                parameters: str) -> bytes | None:
+        """A query about one session: its reply, an error reply, or None if the session is
+        another learner's (that one answers)."""
+        with self._lock:
+            try:
+                s = self._query_session(parameters)
+                return None if s is None else answer(s, self.config)
+            except QueryError as error:
+                return queries.error_reply(error, self.config, list(self._sessions))
+
+    def _query_session(self, parameters: str) -> LearnerSession | None:
+        name = queries.parameters(parameters).get("session")
+        if not name:
+            raise QueryError("give the session as a parameter: session=<name>")
+        try:
+            keys.check_name("session", name)
+        except ValueError as exc:
+            raise QueryError(str(exc)) from None
+        if not self._cluster.mine(name, adopt=False):
+            return None  # another learner's session: it answers
+        s = self._sessions.get(name)
+        if s is None:  # finished or idle: read from the archive, left there
+            snap = self._store.archived(name, revive=False)
+            s = None if snap is None else self._from_snapshot(snap)
+        if s is None:
+            raise QueryError(f"unknown session {name!r}", name)
+        return s
 
     # -- read access (tests, tools) -----------------------------------------------------
 
@@ -688,7 +432,7 @@ class LearnerService:
         except ValueError:
             session = None
         with self._lock:
-            if self._mine(session, adopt=False):
+            if self._cluster.mine(session, adopt=False):
                 self._reject(key, session, code, reason)
 
     def _report(self, key: str, session: str | None, code: ErrorCode, reason: str) -> None:
@@ -705,133 +449,21 @@ class LearnerService:
         except Exception:
             log.exception("learner: could not report the error on %s", key)
 
-    # -- which learner a session belongs to (ring.py, shared.py) -----------------------------
+    # -- what the cluster asks of the sessions held here (cluster.Host) -------------------
 
-    def _mine(self, name: str | None, *, adopt: bool) -> bool:
-        """Whether this learner answers for the session: it holds it (in memory or in its
-        folder), or no live learner holds it and it goes here (rendezvous hashing: over the
-        live learners for a new session, over those sharing the snapshot root for a dead
-        one's). With `adopt`, a dead learner's session that goes here is taken now (its
-        snapshot moved here, resumed and announced); without, it is not this learner's yet.
-        A name that is no session (an unparsable key) goes where "unknown" goes."""
-        name = name or UNKNOWN_SESSION
-        if self._ring is None or name in self._sessions:
-            return True
-        version = self._ring.version
-        if self._elsewhere.get(name) == version:
-            return False
-        where = self._locate(name)
-        holder = None if self._replicas is None else self._replicas.holder(name)
-        if where is None and holder is not None:  # told by its learner (replicas.py)
-            if holder in self._ring.live():
-                mine = False  # sticky: it stays with the learner that has it
-            elif self._ring.owner(name) == self._ring.me:
-                return adopt and self._take_replica(name)  # not yet, without adopt
-            else:
-                mine = False
-        elif where is None:
-            mine = self._ring.owner(name) == self._ring.me
-        elif where.instance == self._ring.me:
-            mine = True
-        elif self._shared.alive(where.instance):
-            mine = False  # sticky: it stays with the learner that has it
-        elif ring_owner(name, self._shared.sharers()) == self._ring.me:
-            return adopt and self._take_over(where, name)  # not yet, without adopt
-        else:
-            mine = False
-        if not mine:
-            if len(self._elsewhere) >= 100_000:
-                self._elsewhere.clear()
-            self._elsewhere[name] = version
-        return mine
+    def holds(self, name: str) -> bool:
+        return name in self._sessions
 
-    def _locate(self, name: str) -> Located | None:
-        """Whose folder holds the session's snapshot: of the shared root, or this learner's
-        own archive (its live ones are in memory)."""
-        if self._shared is not None:
-            return self._shared.locate(name)
-        return Located(self._ring.me, True) if self._store.has_archived(name) else None
+    def held(self) -> list[str]:
+        return list(self._sessions)
 
-    def _adopt_orphans(self, now_s: float) -> None:
-        """After a change of the live learners (and every few seconds), take the live
-        sessions of dead learners that go here, so that they go on before a peer asks:
-        from the shared snapshot root, else from the replicas they told."""
-        if self._ring is None:
-            return
-        checked = self._orphans_checked
-        if checked is not None and checked[0] == self._ring.version and now_s < checked[1] + 5:
-            return
-        self._orphans_checked = (self._ring.version, now_s)
-        orphans = [] if self._shared is None else self._shared.orphans()
-        if orphans:
-            sharers = self._shared.sharers()
-            for instance, name in orphans:
-                if ring_owner(name, sharers) == self._ring.me:
-                    self._take_over(Located(instance, False), name)
-        if self._replicas is not None:
-            live = self._ring.live()
-            for replica in self._replicas.orphans(live):
-                name = replica.session
-                if name not in self._sessions and ring_owner(name, live) == self._ring.me \
-                        and (self._shared is None or self._shared.locate(name) is None):
-                    self._take_replica(name)
+    def snapshot_data(self, name: str) -> bytes:
+        return msgspec.json.encode(self._snapshot_of(self._sessions[name]))
 
-    def _take_over(self, where: Located, name: str) -> bool:
-        """Move a dead learner's snapshot of the session here and go on with it."""
-        if not self._shared.adopt(where, name):
-            return False
-        self._elsewhere.pop(name, None)
-        log.warning("learner: session %s taken over from learner instance %s, which is gone",
-                    name, where.instance)
-        if where.archived:
-            return True  # revived from this learner's archive when a message names it
-        snap = self._store.read_live(name)
-        if snap is None:
-            return True  # unusable (logged): the session starts fresh here
-        if snap.finished:
-            self._store.archive(name)
-            return True
-        self._go_on(snap)
-        return True
+    def next_seq(self, name: str, channel: str) -> int:
+        return self._writer.next_seq(keys.channel_key(self.config.robot, name, channel))
 
-    def _take_replica(self, name: str) -> bool:
-        """Go on with a dead learner's session from the replica it told (replicas.py): as
-        after a restart, its outbox published again, then ModelUpdated(restore)."""
-        replica = self._replicas.take(name)
-        if replica is None:
-            return False
-        self._elsewhere.pop(name, None)
-        if replica.archived:
-            log.warning("learner: session %s was archived by learner instance %s, which is"
-                        " gone; it starts fresh here (its state is in that learner's folder)",
-                        name, replica.instance)
-            return True
-        if not replica.payload:
-            log.error("learner: learner instance %s held session %s and is gone without"
-                      " having told its state; the session starts fresh here",
-                      replica.instance, name)
-            return True
-        told = f"the replica of session {name} told by learner instance {replica.instance}"
-        try:
-            snap = decode_snapshot(replica.payload, self.task, told)
-            if snap.session != name:
-                raise SnapshotError(told, f"holds session {snap.session!r}")
-        except SnapshotError as exc:
-            log.error("learner: %s; the session starts fresh here", exc)
-            return True
-        log.warning("learner: session %s taken over from learner instance %s, which is gone"
-                    " (from the state it told: no shared snapshot)", name, replica.instance)
-        self._store.save(snap)  # this learner's now: a restart here goes on with it
-        if snap.finished:
-            if self._store.enabled:
-                self._store.archive(name)
-            elif (s := self._from_snapshot(snap)) is not None:
-                self._sessions[name] = s  # in memory only: kept while there is room
-            return True
-        self._go_on(snap)
-        return True
-
-    def _go_on(self, snap: SessionSnapshot) -> None:
+    def go_on(self, snap: SessionSnapshot) -> None:
         """Resume a session taken over, and announce it at once if this learner has
         announced its own already (else start() does, with the others)."""
         self._resume(snap)
@@ -839,88 +471,11 @@ class LearnerService:
             self._restored.remove(snap.session)
             self._announce(snap.session)
 
-    # -- replicas: the other learners told every session held here (replicas.py) -----------
+    def keep(self, snap: SessionSnapshot) -> None:
+        if (s := self._from_snapshot(snap)) is not None:
+            self._sessions[s.name] = s
 
-    def receive_replica(self, key: str, parameters: str, payload: bytes | None = None) -> None:
-        """rpc/replica: another learner's session as it last wrote it (no reply). Kept as
-        bytes; decoded only if this learner takes the session over."""
-        try:
-            if payload is not None and (why := self.bus.payload_limit.exceeded_by(len(payload))):
-                raise ValueError(why)
-            session, instance, data = parse_replica(parameters, payload)
-        except ValueError as exc:
-            log.warning("learner: %s?%s: replica refused: %s", key, parameters[:200], exc)
-            return None
-        if self._replicas.told(session, instance, data) and data is not None \
-                and session in self._sessions:
-            with self._conflicts_lock:
-                self._conflicts.add(session)
-        return None
-
-    def _tell(self, name: str, data: bytes | None) -> None:
-        """The session's snapshot (None: let go) to the other learners."""
-        selector = replica_selector(self.config.robot, name, self.config.instance,
-                                    gone=data is None)
-        try:
-            self.bus.tell(selector, data or b"")
-        except Exception as exc:  # a replica missed is a takeover from an older one
-            log.warning("learner: could not tell the other learners session %s: %s", name, exc)
-
-    def _replicating(self) -> bool:
-        """Whether changes are told to the other learners: some live one does not share this
-        one's snapshot root (those that do take a dead one's sessions from its folder).
-        Asked of the locks once per change of the live learners (a learner takes its lock
-        before its member token comes, and loses both as it dies)."""
-        if self._replicas is None:
-            return False
-        version = self._ring.version
-        if self._replicate_at[0] != version:
-            others = self._ring.live() - {self._ring.me}
-            sharing = set() if self._shared is None or not others else set(
-                self._shared.sharers())
-            self._replicate_at = (version, bool(others - sharing))
-        return self._replicate_at[1]
-
-    def _tell_newcomers(self) -> None:
-        """When the live learners change, every one of them is told every session held here
-        (a learner that came, or came back, knows none of them yet)."""
-        if self._replicas is None or self._ring.version == self._told_version:
-            return
-        self._told_version = self._ring.version
-        if not self._replicating():
-            return
-        for s in list(self._sessions.values()):
-            self._tell(s.name, msgspec.json.encode(self._snapshot_of(s)))
-
-    def _settle_conflicts(self) -> None:
-        """A session held here of which another live learner told a replica (a learner back
-        before its sessions were taken, a network split): the one further on in it keeps it
-        (more question messages numbered), a tie goes where the ring gives it; the other
-        sets its snapshot aside and lets the session go."""
-        with self._conflicts_lock:
-            names, self._conflicts = self._conflicts, set()
-        for name in names:
-            s, holder = self._sessions.get(name), self._replicas.holder(name)
-            if s is None or holder is None or holder not in self._ring.live():
-                continue
-            try:
-                theirs = msgspec.json.decode(self._replicas.peek(name), type=_Progress).sent
-            except (msgspec.DecodeError, msgspec.ValidationError, TypeError):
-                continue
-            question = keys.channel_key(self.config.robot, name, "question")
-            mine_at, theirs_at = self._writer.next_seq(question), theirs.get("question", 0)
-            keeps = (self._ring.me if mine_at > theirs_at else holder if theirs_at > mine_at
-                     else ring_owner(name, {self._ring.me, holder}))
-            if keeps == self._ring.me:
-                self._replicas.forget(name)
-                self._tell(name, msgspec.json.encode(self._snapshot_of(s)))
-                continue
-            log.warning("learner: session %s is held by learner instance %s too, further on"
-                        " or where the ring gives it; it goes on there, and this learner's"
-                        " snapshot of it is set aside", name, holder)
-            self._let_go(name)
-
-    def _let_go(self, name: str) -> None:
+    def let_go(self, name: str) -> None:
         """Another learner goes on with a session held here: out of memory, its snapshot
         set aside (<session>.json.superseded), its publishers closed."""
         self._sessions.pop(name, None)
@@ -978,8 +533,8 @@ class LearnerService:
     def _archive(self, s: LearnerSession, why: str) -> None:
         self._save(s)
         self._store.archive(s.name)
-        if self._replicating():
-            self._tell(s.name, None)
+        if self._cluster.replicating():
+            self._cluster.tell(s.name, None)
         del self._sessions[s.name]
         self._finishing.pop(s.name, None)
         # its publishers, caches and heartbeats go with it
@@ -1026,13 +581,13 @@ class LearnerService:
     def _save(self, s: LearnerSession, outbox: list[tuple[str, bytes]] = ()) -> None:
         """Write the session's snapshot (with a snapshot directory), and tell it to the
         other learners (with other learners live: replicas.py)."""
-        replicating = self._replicating()
+        replicating = self._cluster.replicating()
         if not self._store.enabled and not replicating:
             return
         snap = self._snapshot_of(s, outbox)
         self._store.save(snap)
         if replicating:
-            self._tell(s.name, msgspec.json.encode(snap))
+            self._cluster.tell(s.name, msgspec.json.encode(snap))
 
     def _resume(self, snap: SessionSnapshot) -> None:
         s = self._from_snapshot(snap)
@@ -1047,40 +602,12 @@ class LearnerService:
         self._outboxes[s.name] = [(o.key, o.payload.encode()) for o in snap.outbox]
         log.info("learner: session %s resumed from its snapshot", s.name)
 
-    def _query_session(self, parameters: str) -> LearnerSession | bytes | None:
-        name = _parameters(parameters).get("session")
-        if not name:
-            return self._error_json("give the session as a parameter: session=<name>", None)
-        try:
-            keys.check_name("session", name)
-        except ValueError as exc:
-            return self._error_json(str(exc), None)
-        if not self._mine(name, adopt=False):
-            return None  # another learner's session: it answers
-        s = self._sessions.get(name)
-        if s is None:  # finished or idle: read from the archive, left there
-            snap = self._store.archived(name, revive=False)
-            s = None if snap is None else self._from_snapshot(snap)
-        if s is None:
-            return self._error_json(f"unknown session {name!r}", name)
-        return s
-
-    def _error_json(self, reason: str, session: str | None) -> bytes:
-        return _json({"error": reason, "service": self.config.service, "session": session,
-                      "sessions": list(self._sessions)})
-
 
 def _session_of(key: str) -> str | None:
     try:
         return keys.parse_channel_key(key)[1]
     except ValueError:
         return None
-
-
-class _Progress(msgspec.Struct):
-    """How far a replica's session is: the next sequence number of each output channel."""
-
-    sent: dict[str, int] = {}
 
 
 class _RefusedInSession(Refused):
@@ -1099,31 +626,6 @@ def _remember(s: LearnerSession, message: Message) -> None:
         s.last_question = message
     elif isinstance(message, TurnEnded):
         s.last_turn_end = message
-
-
-# -- helpers ---------------------------------------------------------------------------------
-
-
-def _is_session_name(name: Any) -> bool:
-    try:
-        keys.check_name("session", name)
-    except (ValueError, TypeError):
-        return False
-    return True
-
-
-def _parameters(parameters: str) -> dict[str, str]:
-    """Selector parameters "a=1;b=2" (Zenoh) or "a=1&b=2"."""
-    out = {}
-    for part in parameters.replace("&", ";").split(";"):
-        name, _, value = part.partition("=")
-        if name.strip():
-            out[name.strip()] = value.strip()
-    return out
-
-
-def _json(data: dict[str, Any]) -> bytes:
-    return json.dumps(data, allow_nan=False).encode()
 
 
 def _config_change(old: dict[str, Any], new: dict[str, Any]) -> str:
