@@ -15,11 +15,9 @@ routes, numbers and publishes, persists, and answers queries:
                          not announced again
 
 Crash safety: every message's outputs are numbered and written into the session's snapshot
-(its "outbox") before they are published. A learner killed at any point restarts in a state
-that includes whatever a peer may have seen, and publishes its last outbox again (the same
-bytes: a duplicate at worst, which receivers drop by its sequence number): a publication
-handed to the transport is not yet on the wire, and a process killed then loses it.
-Rejections change nothing, so they write no snapshot (a flood of them costs no disk).
+(its "outbox") before they are published, and a restarted learner publishes its last outbox
+again (outbox.py). Rejections change nothing, so they write no snapshot (a flood of them
+costs no disk).
 
 Sessions: at most `max_live_sessions` are held in memory; beyond that, and after
 `idle_archive_s` without input, a session's snapshot moves to the archive (store.py) and
@@ -46,20 +44,10 @@ from typing import Any
 import msgspec
 import numpy as np
 from taskpref.schemas import keys
-from taskpref.schemas.messages import (
-    ErrorCode,
-    ErrorReported,
-    Message,
-    ModelUpdated,
-    QuestionAsked,
-    SessionConfigured,
-    TurnEnded,
-    encode,
-    now_ns,
-)
+from taskpref.schemas.messages import ErrorCode, Message, ModelUpdated, QuestionAsked, now_ns
 from taskpref.services.core import ExactEngine, Learner, Question, Strategy, Task, TaskModel
 from taskpref.services.kit.boundary import Malformed, RefusalLog, decode
-from taskpref.services.kit.bus import Bus, MessageWriter
+from taskpref.services.kit.bus import Bus
 from taskpref.services.kit.versions import software_versions
 
 from . import queries
@@ -71,6 +59,7 @@ from .config import (
     session_generators,
     session_seed_sequence,
 )
+from .outbox import OUTPUT_CHANNELS, Outbox
 from .queries import QueryError
 from .ring import Membership
 from .session import LearnerSession, Out, Refused, question_key
@@ -94,7 +83,6 @@ __all__ = [
 log = logging.getLogger("taskpref.learner")
 
 INPUT_CHANNELS = ("demo", "action", "answer")
-OUTPUT_CHANNELS = ("config", "question", "model", "error")
 UNKNOWN_SESSION = keys.UNKNOWN_SESSION
 
 
@@ -141,16 +129,16 @@ class LearnerService:
         self.config = config
         self.clock = clock
         self.task_toml = task_toml
-        self._versions = software_versions()
         self.rejected = 0
         self.refusals = RefusalLog(log, "learner")
-        self._writer = MessageWriter(bus, publisher=config.service)
         self._store = SessionStore(config.snapshot_dir, task)
         self._lock = threading.RLock()
         self._sessions: dict[str, LearnerSession] = {}  # least recently active first
         self._exact = ExactEngine(task.memberships) if config.engine == "exact" else None
         self._task_fingerprint = task_fingerprint(task)
         self._config_fingerprint = config.fingerprint()
+        self._versions = software_versions()
+        self._outbox = Outbox(bus, config.robot, config.service, self._configured_fields)
         self._tau = config.tau if config.strategy == Strategy.THRESHOLD else None
         self._started_s = clock()
         self._next_archive_check_s = self._started_s
@@ -219,8 +207,7 @@ class LearnerService:
         if outbox:
             log.info("learner: session %s: publishing again the %d message(s) that may"
                      " not have gone out before the restart", name, len(outbox))
-        for key, payload in outbox:
-            self.bus.publish(key, payload)
+        self._outbox.publish(outbox)
         self._send(s, [("model", ModelUpdated, s.model_fields("restore"))])
 
     # -- the two entry points of run_service ----------------------------------------------
@@ -382,6 +369,7 @@ class LearnerService:
     # -- outgoing messages --------------------------------------------------------------
 
     def _configured_fields(self) -> dict[str, Any]:
+        """What SessionConfigured says: how this learner learns (task_toml may be set late)."""
         return dict(service=self.config.service, config=self.config.describe(),
                     config_fingerprint=self._config_fingerprint, task=self.task.name,
                     task_fingerprint=self._task_fingerprint, task_toml=self.task_toml,
@@ -389,30 +377,11 @@ class LearnerService:
 
     def _send(self, s: LearnerSession, out: list[Out]) -> None:
         """Number and stamp the outputs, write the snapshot with them as its outbox (and tell
-        it to the other learners), then publish them (see the module doc: crash safety)."""
-        if not out:
-            self._save(s)  # the session changed all the same (a demonstration ended, ...)
-            self._note_finished(s)
-            return
-        if not s.configured:
-            # A recording of the session then says how to learn it again (replay --relearn).
-            out = [("config", SessionConfigured, self._configured_fields()), *out]
-            s.configured = True
-        outbox: list[tuple[str, bytes]] = []
-        for channel, message_type, fields in out:
-            key = keys.channel_key(self.config.robot, s.name, channel)
-            is_error = message_type is ErrorReported
-            if is_error:
-                about = keys.channel_key(self.config.robot, s.name, fields.pop("about"))
-                fields = dict(fields, service=self.config.service, key=about)
-                log.warning("learner: %s: %s", about, fields["reason"])
-            message = self._writer.stamp(key, message_type, s.name, ordered=not is_error,
-                                         **fields)
-            _remember(s, message)
-            outbox.append((key, encode(message)))
-        self._save(s, outbox)
-        for key, payload in outbox:
-            self.bus.publish(key, payload)
+        it to the other learners), then publish them (outbox.py: crash safety). No outputs:
+        the session changed all the same (a demonstration ended, ...)."""
+        numbered = self._outbox.number(s, out)
+        self._save(s, numbered)
+        self._outbox.publish(numbered)
         self._note_finished(s)
 
     def _note_finished(self, s: LearnerSession) -> None:
@@ -444,8 +413,7 @@ class LearnerService:
             known = session is not None and (session in self._sessions
                                               or self._store.has_archived(session))
             target = session if known else UNKNOWN_SESSION
-            self._writer.error(keys.channel_key(self.config.robot, target, "error"), target,
-                               self.config.service, key, reason, code)
+            self._outbox.error(target, key, reason, code)
         except Exception:
             log.exception("learner: could not report the error on %s", key)
 
@@ -461,7 +429,7 @@ class LearnerService:
         return msgspec.json.encode(self._snapshot_of(self._sessions[name]))
 
     def next_seq(self, name: str, channel: str) -> int:
-        return self._writer.next_seq(keys.channel_key(self.config.robot, name, channel))
+        return self._outbox.next_seq(name, channel)
 
     def go_on(self, snap: SessionSnapshot) -> None:
         """Resume a session taken over, and announce it at once if this learner has
@@ -484,7 +452,7 @@ class LearnerService:
         if name in self._restored:
             self._restored.remove(name)
         self._store.set_aside(name)
-        self.bus.forget([keys.channel_key(self.config.robot, name, c) for c in OUTPUT_CHANNELS])
+        self._outbox.close(name)
 
     # -- sessions and snapshots ---------------------------------------------------------
 
@@ -537,8 +505,7 @@ class LearnerService:
             self._cluster.tell(s.name, None)
         del self._sessions[s.name]
         self._finishing.pop(s.name, None)
-        # its publishers, caches and heartbeats go with it
-        self.bus.forget([keys.channel_key(self.config.robot, s.name, c) for c in OUTPUT_CHANNELS])
+        self._outbox.close(s.name)  # its publishers, caches and heartbeats go with it
         where = "archived" if self._store.enabled else "forgotten (no snapshot directory)"
         log.info("learner: session %s %s: %s", s.name, where, why)
 
@@ -547,11 +514,10 @@ class LearnerService:
 
     def _snapshot_of(self, s: LearnerSession,
                      outbox: list[tuple[str, bytes]] = ()) -> SessionSnapshot:
-        sent = {c: self._writer.next_seq(keys.channel_key(self.config.robot, s.name, c))
-                for c in OUTPUT_CHANNELS}
         return to_snapshot(s, task_fingerprint=self._task_fingerprint,
                            config_fingerprint=self._config_fingerprint,
-                           config=self.config.describe(), sent=sent, saved_ns=now_ns(),
+                           config=self.config.describe(), sent=self._outbox.sent(s.name),
+                           saved_ns=now_ns(),
                            outbox=outbox)
 
     def _from_snapshot(self, snap: SessionSnapshot, asked_s: float | None = None
@@ -566,9 +532,7 @@ class LearnerService:
                       " the session starts fresh", snap.session, exc)
             return None
         s.active_s = self.clock()
-        for channel, next_seq in snap.sent.items():
-            if channel in OUTPUT_CHANNELS:
-                self._writer.resume(keys.channel_key(self.config.robot, s.name, channel), next_seq)
+        self._outbox.resume(s.name, snap.sent)
         return s
 
     def _rollback(self, s: LearnerSession, before: SessionSnapshot, asked_s: float | None) -> None:
@@ -616,16 +580,6 @@ class _RefusedInSession(Refused):
     def __init__(self, session: str, reason: str, code: ErrorCode = ErrorCode.BAD_KEY):
         super().__init__(code, reason)
         self.session = session
-
-
-def _remember(s: LearnerSession, message: Message) -> None:
-    """Keep what queries answer with: the last model, question and turn end, as published."""
-    if isinstance(message, ModelUpdated):
-        s.last_model = message
-    elif isinstance(message, QuestionAsked):
-        s.last_question = message
-    elif isinstance(message, TurnEnded):
-        s.last_turn_end = message
 
 
 def _config_change(old: dict[str, Any], new: dict[str, Any]) -> str:
