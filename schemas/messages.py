@@ -316,6 +316,8 @@ class SessionConfigured(Message, tag="session_configured"):
     task_toml: the task file's text (None when the task was built in code); with `config`
     and the session name it is everything needed to learn the session again offline.
     versions: the learner's software versions (python, taskpref, numpy, ...).
+    machine: what of the learner's machine chose its numeric kernels (cpu, blas, ...; see
+    services/kit/versions.py); empty in recordings made before it was recorded.
     """
 
     service: Name
@@ -325,6 +327,7 @@ class SessionConfigured(Message, tag="session_configured"):
     task_fingerprint: Name
     task_toml: str | None = None
     versions: dict[str, str] = {}
+    machine: dict[str, str] = {}
 
 
 class RecordingGap(Message, tag="recording_gap"):

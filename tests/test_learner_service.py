@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import platform
 import threading
 
 import msgspec
@@ -603,6 +604,9 @@ def test_each_session_first_says_how_it_is_learned(tmp_path):
     assert c1.task == TASK.name and c1.task_toml == text
     assert parse_task(c1.task_toml).ids == TASK.ids
     assert c1.versions["python"] and c1.versions["numpy"] == np.__version__
+    # What chose the numeric kernels, for relearning elsewhere (docs/numerics.md).
+    assert c1.versions["numba"] and {"cpu", "blas", "numpy_simd", "compiled_for"} <= set(
+        c1.machine) and c1.machine["arch"] == platform.machine()
 
 
 def test_duplicates_are_still_detected_after_a_restart(tmp_path, caplog):

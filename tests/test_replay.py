@@ -27,9 +27,15 @@ from system_support import (
 )
 from taskpref.schemas import keys
 from taskpref.schemas.messages import ActionObserved, ModelUpdated, encode
+from taskpref.services.kit.versions import machine, software_versions
 from taskpref.tools.cli import main as cli
 from taskpref.tools.recording import RecordedMessage, RecordingError, open_recording
-from taskpref.tools.relearn import group_sessions, relearn_session
+from taskpref.tools.relearn import (
+    TOLERANCE,
+    cause_of_difference,
+    group_sessions,
+    relearn_session,
+)
 from taskpref.tools.replay import Renaming, replay
 
 ROBOT = "replayer"
@@ -143,6 +149,7 @@ def test_relearn_reproduces_the_recorded_models_exactly(recording, tmp_path, cap
     data = json.loads(report.read_text())
     (session,) = data["sessions"]
     assert data["identical"] and session["identical"] and session["final_max_abs_diff"] == 0
+    assert session["max_abs_diff"] == 0 and session["cause"] is None
     assert session["recorded"] == session["relearned"] > DEMOS
     assert session["config"]["seed"] == SEED and session["config"]["engine"] == "exact"
     # The recorded final model is also the in-process learner's for the same seed.
@@ -153,18 +160,65 @@ def test_relearn_reproduces_the_recorded_models_exactly(recording, tmp_path, cap
     assert np.array_equal(np.array(models[-1].start_alpha), expected["start_alpha"])
 
 
-def test_a_recording_made_before_publisher_streams_still_relearns_exactly(tmp_path):
+def test_a_recording_made_before_publisher_streams_still_relearns(tmp_path, capsys):
     """tests/data/legacy-demo.mcap: `taskpref demo` of the release before messages carried
-    their publisher's stream (no publisher, epoch or order; no TurnEnded)."""
+    their publisher's stream (no publisher, epoch or order; no TurnEnded). It was made on
+    another machine, which it does not name: bit for bit on the kind of CPU that made it,
+    within the tolerance on any other, the reason said (docs/numerics.md)."""
     legacy = Path(__file__).parent / "data" / "legacy-demo.mcap"
     messages = messages_of(legacy)
     assert messages and all(b'"order"' not in m.payload for m in messages)
     (session,) = group_sessions(messages)
     comparison = relearn_session(session, group_sessions(messages)[session])
-    assert comparison.identical and comparison.recorded == comparison.relearned > 0
+    assert comparison.same and comparison.recorded == comparison.relearned > 0
     assert comparison.rejected == 0
+    assert comparison.identical or (
+        0 < comparison.max_rel_diff <= TOLERANCE
+        and "does not name its machine" in comparison.cause), comparison.verdict
+    assert cli(["replay", str(legacy), "--relearn"]) == 0
+    assert comparison.verdict.split(" (")[0] in capsys.readouterr().out
     out = tmp_path / "legacy.rrd"
     assert cli(["replay", str(legacy), "--rrd", str(out)]) == 0 and out.stat().st_size > 0
+
+
+def test_models_a_last_bit_apart_are_within_tolerance(recording, tmp_path, capsys):
+    """Every recorded alpha one unit in the last place up, as another CPU's rounding leaves
+    them: the same models, within the tolerance, exit 0; the machine and versions are this
+    one's, so the cause named is the recording."""
+    def up(alpha: list) -> list:
+        return np.nextafter(np.array(alpha), np.inf).tolist()
+
+    def nudge(topic: str, data: bytes) -> list[bytes]:
+        if not topic.endswith("/model"):
+            return [data]
+        m = msgspec.json.decode(data, type=ModelUpdated)
+        return [encode(msgspec.structs.replace(m, start_alpha=up(m.start_alpha),
+                                               transition_alpha=up(m.transition_alpha)))]
+
+    nudged = tmp_path / "nudged.mcap"
+    copy_mcap(recording, nudged, nudge)
+    report = tmp_path / "report.json"
+    assert cli(["replay", str(nudged), "--relearn", "--report", str(report)]) == 0
+    out = capsys.readouterr().out
+    assert f"session {SESSION}:" in out and "within tolerance" in out, out
+    (session,) = json.loads(report.read_text())["sessions"]
+    assert session["same"] and not session["identical"]
+    assert 0 < session["max_rel_diff"] < 1e-15 and session["max_abs_diff"] > 0
+    assert "the learner's code or the recording changed" in session["cause"]
+
+
+def test_the_cause_of_a_difference_is_named():
+    here_versions, here = software_versions(), machine()
+    older = here_versions | {"numpy": "1.26.4"}
+    other_cpu = here | {"cpu": "Intel(R) Xeon(R) Gold 6248", "blas": "openblas 0.3.27 SkylakeX"}
+    assert cause_of_difference(older, here) == (
+        f"recorded with other library versions: numpy 1.26.4 (here {here_versions['numpy']})")
+    cause = cause_of_difference(here_versions, other_cpu)
+    assert cause.startswith("recorded on another machine: cpu Intel(R) Xeon(R) Gold 6248 (here")
+    assert "blas openblas 0.3.27 SkylakeX (here" in cause and "numpy" not in cause
+    assert "the recording changed" in cause_of_difference(here_versions, here)
+    legacy = cause_of_difference({k: v for k, v in here_versions.items() if k != "numba"}, {})
+    assert "does not name its machine" in legacy and legacy.endswith("not recorded: numba")
 
 
 def test_relearn_finds_a_model_that_differs(recording, tmp_path, capsys):

@@ -6,9 +6,13 @@ configuration is fed the session's recorded demo, action and answer messages as 
 learner took them: in the order the recorder received them, put back in each publisher's
 order as the live learner's inbox does (services/kit/ordering.py), with the clock following
 their log times (so question timeouts fall as they did live). Its model updates are compared
-with the recorded ones: the same number, causes, steps and Dirichlet alphas, exactly (with
+with the recorded ones: the same number, causes, steps, questions and answers, and the same
+Dirichlet alphas. With the same CPU and library versions the alphas are the same bits (with
 the exact engine the learner is deterministic for a seed and a session name; the
-Monte-Carlo engine is too, given its per-session stream).
+Monte-Carlo engine is too, given its per-session stream). On another machine BLAS and SIMD
+kernels round differently: alphas within TOLERANCE (relative) are the same model, and the
+comparison names what differs between the recording's learner and this one
+(docs/numerics.md).
 Updates announcing a restarted learner (cause "restore") are not compared: they change
 nothing; an update the restarted learner published again (the same seq) counts once.
 """
@@ -25,15 +29,22 @@ from taskpref.schemas.files import parse_task
 from taskpref.schemas.messages import ModelUpdated, SessionConfigured
 from taskpref.services.core import Strategy
 from taskpref.services.kit.ordering import StreamOrder
+from taskpref.services.kit.versions import NUMERIC_VERSIONS, machine, software_versions
 from taskpref.services.learner.service import INPUT_CHANNELS, LearnerConfig, new_learner
 from taskpref.services.learner.session import LearnerSession, Out, Refused
 
 from .recording import RecordedMessage, RecordingError
 
-__all__ = ["SessionComparison", "relearn_session", "group_sessions"]
+__all__ = ["SessionComparison", "relearn_session", "group_sessions", "TOLERANCE",
+           "cause_of_difference"]
 
 _MODEL = keys.decoder_for("model")
 _CONFIGURED = keys.decoder_for("config")
+
+# Alphas that agree with the recorded ones to this relative difference are the same model:
+# far above what rounding on another CPU leaves (about 1e-15 after a session), far below
+# the quadrature's own error (1e-8) and anything a count or an answer moves (docs/numerics.md).
+TOLERANCE = 1e-9
 
 
 @dataclass
@@ -46,12 +57,39 @@ class SessionComparison:
     inputs: int  # demo, action and answer messages fed in
     rejected: int  # of those, how many the offline learner refused (duplicates, ...)
     config: dict = field(default_factory=dict)
-    first_difference: str | None = None  # None: every update identical
+    # The first update that is another update (cause, step, question, answer, count) or
+    # whose alphas differ beyond the tolerance; None: the same models.
+    first_difference: str | None = None
+    first_inexact: str | None = None  # the first update whose alphas differ at all
+    max_abs_diff: float = 0.0  # the largest |recorded - relearned| of any alpha compared
+    max_rel_diff: float = 0.0  # the same relative to the larger of the two
     final_max_abs_diff: float = 0.0  # of the last models' alphas
+    tolerance: float = TOLERANCE
+    cause: str | None = None  # when not identical: how the recording's learner differs
 
     @property
     def identical(self) -> bool:
+        """Every update the same, bit for bit."""
+        return self.first_difference is None and self.first_inexact is None
+
+    @property
+    def same(self) -> bool:
+        """Every update the same, the alphas within the tolerance."""
         return self.first_difference is None
+
+    @property
+    def verdict(self) -> str:
+        if self.identical:
+            return "identical"
+        if self.same:
+            return (f"within tolerance (largest difference {self.max_abs_diff:.3g}, relative"
+                    f" {self.max_rel_diff:.3g}; tolerance {self.tolerance:g} relative): "
+                    f"{self.cause}")
+        return f"DIFFERENT: {self.first_difference}; {self.cause}"
+
+    def report(self) -> dict:
+        return vars(self) | {"identical": self.identical, "same": self.same,
+                             "verdict": self.verdict}
 
 
 def group_sessions(messages: Iterable[RecordedMessage]) -> dict[str, list[RecordedMessage]]:
@@ -62,8 +100,13 @@ def group_sessions(messages: Iterable[RecordedMessage]) -> dict[str, list[Record
     return out
 
 
-def relearn_session(session: str, messages: list[RecordedMessage]) -> SessionComparison:
-    """Learn `session` again from its recorded inputs; compare the model updates."""
+def relearn_session(session: str, messages: list[RecordedMessage],
+                    recording_versions: dict[str, str] | None = None) -> SessionComparison:
+    """Learn `session` again from its recorded inputs; compare the model updates.
+
+    recording_versions: the recorder's software versions, taken for the learner's when its
+    SessionConfigured carries none (recordings made before learners recorded them).
+    """
     configured = [m for m in messages if m.channel == "config"]
     if not configured:
         raise RecordingError(
@@ -106,9 +149,12 @@ def relearn_session(session: str, messages: list[RecordedMessage]) -> SessionCom
                  for n, (_, kind, fields) in enumerate(out) if kind is ModelUpdated]
     comparison = SessionComparison(session, len(recorded), len(relearned), len(inputs),
                                    rejected, config=config.describe())
-    comparison.first_difference = _first_difference(recorded, relearned)
+    _compare(recorded, relearned, comparison)
     if recorded and relearned:
-        comparison.final_max_abs_diff = _max_abs_diff(recorded[-1], relearned[-1])
+        comparison.final_max_abs_diff = _differences(recorded[-1], relearned[-1])[0]
+    if not comparison.identical:
+        comparison.cause = cause_of_difference(conf.versions or recording_versions or {},
+                                               conf.machine)
     return comparison
 
 
@@ -140,24 +186,69 @@ def _config(conf: SessionConfigured) -> LearnerConfig:
                              f" not usable here: {exc}") from None
 
 
-def _first_difference(recorded: list[ModelUpdated], relearned: list[ModelUpdated]) -> str | None:
+def _compare(recorded: list[ModelUpdated], relearned: list[ModelUpdated],
+             c: SessionComparison) -> None:
+    """Fill c's differences: update by update up to the first that is another update."""
     for i, (a, b) in enumerate(zip(recorded, relearned, strict=False)):
         where = f"model update {i + 1} (recorded seq {a.seq}, {a.cause} at demo {a.demo}" \
                 f" step {a.step})"
         if (a.cause, a.demo, a.step, a.question_id, a.answer) != \
                 (b.cause, b.demo, b.step, b.question_id, b.answer):
-            return (f"{where}: relearned {b.cause} at demo {b.demo} step {b.step}"
-                    f" (question {b.question_id}, answer {b.answer}) instead of question"
-                    f" {a.question_id}, answer {a.answer}")
-        if a.start_alpha != b.start_alpha or a.transition_alpha != b.transition_alpha:
-            return f"{where}: alphas differ by up to {_max_abs_diff(a, b):.3g}"
-    if len(recorded) != len(relearned):
-        return (f"{len(recorded)} model updates recorded but {len(relearned)} relearned"
-                f" (the first {min(len(recorded), len(relearned))} identical)")
-    return None
+            c.first_difference = (
+                f"{where}: relearned {b.cause} at demo {b.demo} step {b.step}"
+                f" (question {b.question_id}, answer {b.answer}) instead of question"
+                f" {a.question_id}, answer {a.answer}")
+            return
+        if a.start_alpha == b.start_alpha and a.transition_alpha == b.transition_alpha:
+            continue
+        abs_diff, rel_diff = _differences(a, b)
+        c.max_abs_diff, c.max_rel_diff = max(c.max_abs_diff, abs_diff), max(c.max_rel_diff,
+                                                                            rel_diff)
+        c.first_inexact = c.first_inexact or where
+        if not rel_diff <= c.tolerance and c.first_difference is None:
+            c.first_difference = (f"{where}: alphas differ by up to {abs_diff:.3g} (relative"
+                                  f" {rel_diff:.3g}, beyond the tolerance {c.tolerance:g})")
+    if len(recorded) != len(relearned) and c.first_difference is None:
+        c.first_difference = (f"{len(recorded)} model updates recorded but {len(relearned)}"
+                              f" relearned (the first {min(len(recorded), len(relearned))}"
+                              " the same)")
 
 
-def _max_abs_diff(a: ModelUpdated, b: ModelUpdated) -> float:
-    start = np.abs(np.subtract(a.start_alpha, b.start_alpha)).max()
-    trans = np.abs(np.subtract(a.transition_alpha, b.transition_alpha)).max()
-    return float(max(start, trans))
+def _differences(a: ModelUpdated, b: ModelUpdated) -> tuple[float, float]:
+    """The largest absolute and relative (to the larger) difference of two updates' alphas;
+    alphas of different shapes differ infinitely."""
+    x = np.concatenate([np.ravel(a.start_alpha), np.ravel(a.transition_alpha)])
+    y = np.concatenate([np.ravel(b.start_alpha), np.ravel(b.transition_alpha)])
+    if np.shape(a.transition_alpha) != np.shape(b.transition_alpha) or x.shape != y.shape:
+        return np.inf, np.inf
+    diff = np.abs(x - y)
+    scale = np.maximum(np.abs(x), np.abs(y))
+    rel = np.divide(diff, scale, out=np.zeros_like(diff), where=scale > 0)
+    return float(diff.max(initial=0.0)), float(rel.max(initial=0.0))
+
+
+def cause_of_difference(versions: dict[str, str], recorded_machine: dict[str, str]) -> str:
+    """What differs between the learner that made a recording (its software versions and
+    machine) and this one, in words; the versions that may change numbers only."""
+    here_versions, here = software_versions(), machine()
+    changed = [f"{k} {versions[k]} (here {here_versions.get(k, 'unknown')})"
+               for k in NUMERIC_VERSIONS if k in versions and versions[k] != here_versions.get(k)]
+    unrecorded = [k for k in NUMERIC_VERSIONS if k not in versions]
+    parts = []
+    if changed:
+        parts.append("recorded with other library versions: " + ", ".join(changed))
+    if not recorded_machine:
+        parts.append("the recording does not name its machine (made before learners recorded"
+                     " it): most likely another CPU, whose BLAS and SIMD kernels round"
+                     " differently")
+    else:
+        other = [f"{k} {recorded_machine[k]} (here {here[k]})" for k in here
+                 if k in recorded_machine and recorded_machine[k] != here[k]]
+        if other:
+            parts.append("recorded on another machine: " + ", ".join(other))
+    if not parts:
+        parts.append("recorded with the same library versions on the same kind of machine:"
+                     " the learner's code or the recording changed")
+    if unrecorded:
+        parts.append("versions not recorded: " + ", ".join(unrecorded))
+    return "; ".join(parts)

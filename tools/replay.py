@@ -15,7 +15,8 @@ picks channels: a live learner and dialogue want only demo and action (the learn
 own questions and the dialogue answers them); a dashboard wants everything.
 
 --relearn runs the recorded learner configuration over the recorded inputs, offline, and
-exits 0 only if every model update equals the recorded one (see taskpref.tools.relearn).
+exits 0 only if every model update is the recorded one: the same bits, or on another machine
+the same within a tolerance, saying what differs (see taskpref.tools.relearn).
 """
 
 from __future__ import annotations
@@ -244,27 +245,31 @@ def _progress(bar: TerminalBar, say: Callable[[str], None], total: int) -> Calla
 
 
 def _relearn(recording: Recording, report: Path | None, quiet: bool) -> int:
-    from .relearn import group_sessions, relearn_session
+    from .relearn import TOLERANCE, group_sessions, relearn_session
 
     say = _say(quiet)
     sessions = group_sessions(recording.messages())
+    versions = {k.removeprefix("version."): v
+                for k, v in recording.metadata.get("taskpref", {}).items()
+                if k.startswith("version.")}
     comparisons = []
     with TerminalBar("relearn", len(sessions), quiet) as bar:
         for i, (name, messages) in enumerate(sorted(sessions.items()), 1):
-            c = relearn_session(name, messages)
+            c = relearn_session(name, messages, versions)
             comparisons.append(c)
             if bar.bar is not None:
                 bar.bar.update(bar.task, completed=i)
-            verdict = "identical" if c.identical else f"DIFFERENT: {c.first_difference}"
             print(f"session {name}: {c.relearned} model updates relearned from {c.inputs}"
-                  f" inputs ({c.rejected} refused), {c.recorded} recorded: {verdict}")
-    same = all(c.identical for c in comparisons)
-    say(f"relearn: {sum(c.identical for c in comparisons)} of {len(comparisons)} session(s)"
-        " reproduce the recorded model updates exactly")
+                  f" inputs ({c.rejected} refused), {c.recorded} recorded: {c.verdict}")
+    same = all(c.same for c in comparisons)
+    say(f"relearn: {sum(c.same for c in comparisons)} of {len(comparisons)} session(s)"
+        f" reproduce the recorded model updates ({sum(c.identical for c in comparisons)}"
+        f" identical, the others within the tolerance {TOLERANCE:g})")
     if report is not None:
-        write_json(report, {"file": str(recording.path), "identical": same,
-                            "sessions": [vars(c) | {"identical": c.identical}
-                                         for c in comparisons]})
+        write_json(report, {"file": str(recording.path), "same": same,
+                            "identical": all(c.identical for c in comparisons),
+                            "tolerance": TOLERANCE,
+                            "sessions": [c.report() for c in comparisons]})
     return 0 if same else 1
 
 

@@ -85,7 +85,7 @@ from taskpref.services.core.explain import explain_lines
 from taskpref.services.kit.boundary import Malformed, RefusalLog, decode
 from taskpref.services.kit.bus import Bus, MessageWriter, query_json_all
 from taskpref.services.kit.defaults import DEFAULT_ROBOT
-from taskpref.services.kit.versions import software_versions
+from taskpref.services.kit.versions import machine, software_versions
 
 from .replicas import Replicas, parse_replica, replica_selector
 from .ring import DEFAULT_INSTANCE, Membership
@@ -641,7 +641,7 @@ class LearnerService:
         return dict(service=self.config.service, config=self.config.describe(),
                     config_fingerprint=self._config_fingerprint, task=self.task.name,
                     task_fingerprint=self._task_fingerprint, task_toml=self.task_toml,
-                    versions=self._versions)
+                    versions=self._versions, machine=machine())
 
     def _send(self, s: LearnerSession, out: list[Out]) -> None:
         """Number and stamp the outputs, write the snapshot with them as its outbox (and tell

@@ -122,6 +122,7 @@ def session_metadata(configured: SessionConfigured) -> dict[str, str]:
         "task_fingerprint": configured.task_fingerprint,
         "task_toml": configured.task_toml or "",
         "versions": json.dumps(configured.versions, sort_keys=True),
+        "machine": json.dumps(configured.machine, sort_keys=True),
     }
 
 
