@@ -50,7 +50,6 @@ from taskpref.services.capture.service import (
     VirtualActions,
     demonstrations,
 )
-from taskpref.services.core import experiment
 from taskpref.services.core.exact_engine import ExactEngine
 from taskpref.services.core.learner import Learner
 from taskpref.services.core.questions import DONT_KNOW, Kind, Question, question_pool
@@ -80,6 +79,7 @@ from taskpref.services.dialogue.service import (
 from taskpref.services.dialogue.voice import AtOnce
 from taskpref.services.kit.bus import MemoryBus, MessageWriter
 from taskpref.services.kit.worker import Inbox
+from taskpref.services.sim import experiment
 from taskpref.services.sim.experiment import TeacherConfig, ground_truth
 from taskpref.services.sim.teachers import DeterministicTeacher
 
