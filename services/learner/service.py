@@ -48,7 +48,7 @@ from taskpref.schemas.messages import ErrorCode, Message, ModelUpdated, Question
 from taskpref.services.core import ExactEngine, Learner, Question, Strategy, Task, TaskModel
 from taskpref.services.kit.boundary import Malformed, RefusalLog, decode
 from taskpref.services.kit.bus import Bus
-from taskpref.services.kit.versions import software_versions
+from taskpref.services.kit.versions import machine, software_versions
 
 from . import queries
 from .cluster import Cluster
@@ -373,7 +373,7 @@ class LearnerService:
         return dict(service=self.config.service, config=self.config.describe(),
                     config_fingerprint=self._config_fingerprint, task=self.task.name,
                     task_fingerprint=self._task_fingerprint, task_toml=self.task_toml,
-                    versions=self._versions)
+                    versions=self._versions, machine=machine())
 
     def _send(self, s: LearnerSession, out: list[Out]) -> None:
         """Number and stamp the outputs, write the snapshot with them as its outbox (and tell
