@@ -53,6 +53,7 @@ from taskpref.services.core.selection import TIE
 from taskpref.services.kit.bus import MemoryBus, MessageWriter
 from taskpref.services.kit.worker import Inbox
 from taskpref.services.learner import main as learner_main
+from taskpref.services.learner import service as service_module
 from taskpref.services.learner.service import (
     OUTPUT_CHANNELS,
     LearnerConfig,
@@ -988,7 +989,42 @@ def test_a_flood_of_rejections_writes_no_snapshot(tmp_path, monkeypatch):
     rig.act("s1", 0, 0, "bread")
     writes = []
     monkeypatch.setattr("taskpref.services.learner.store.write_snapshot",
-                        lambda path, snap: writes.append(path))
+                        lambda path, data: writes.append(path))
     for _ in range(200):
         rig.raw(rig.key("s1", "action"), b"garbage")
     assert writes == [] and rig.service.rejected == 200
+
+
+def _calls(monkeypatch, name: str) -> list:
+    """What the service's `name` returns from now on, each call's result in order."""
+    real, results = getattr(service_module, name), []
+
+    def recording(*args, **kwargs):
+        results.append(real(*args, **kwargs))
+        return results[-1]
+
+    monkeypatch.setattr(service_module, name, recording)
+    return results
+
+
+@pytest.mark.parametrize("folder", [True, False])
+def test_a_change_makes_one_snapshot_encoded_once_and_a_rejection_none(tmp_path, monkeypatch,
+                                                                       folder):
+    """Each change of a session is snapshotted once: the snapshot is its checkpoint (what a
+    failed message rolls back to) and, with a snapshot directory, encoded once into its file
+    (laid out one field a line); in memory only nothing is encoded."""
+    rig = Rig(strategy="A", snapshot_dir=tmp_path if folder else None)
+    rig.demo("s1", 0)  # the session starts (its first checkpoint) and a demonstration
+    made, encoded = _calls(monkeypatch, "to_snapshot"), _calls(monkeypatch, "encode_snapshot")
+    (asked,) = of(rig.act("s1", 0, 0, "bread"), QuestionAsked)
+    assert len(made) == 1 and len(encoded) == (1 if folder else 0)
+    assert rig.service.session("s1").checkpoint is made[0]
+    path = snapshot_path(tmp_path, "s1")
+    if folder:
+        assert path.read_bytes() == msgspec.json.format(encoded[0], indent=1) + b"\n"
+        assert read_snapshot(path, TASK) == made[0]
+    rig.raw(rig.key("s1", "action"), b"garbage")
+    assert len(made) == 1  # a rejection changes nothing
+    rig.answer("s1", asked.question_id, asked.expected)
+    assert len(made) == 2 and len(encoded) == (2 if folder else 0)
+    assert not folder or path.read_bytes() == msgspec.json.format(encoded[1], indent=1) + b"\n"

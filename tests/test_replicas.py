@@ -8,10 +8,13 @@ from __future__ import annotations
 import json
 import logging
 
+import msgspec
 import numpy as np
 from taskpref.schemas.messages import ModelUpdated, QuestionAsked, encode
 from taskpref.services.kit.bus import MemoryBus, MessageWriter
 from taskpref.services.kit.worker import Inbox
+from taskpref.services.learner import service as service_module
+from taskpref.services.learner import store as store_module
 from taskpref.services.learner.replicas import Replicas, parse_replica, replica_selector
 from taskpref.services.learner.ring import Membership, member_key, owner
 from taskpref.services.learner.service import LearnerService, question_from_message
@@ -298,6 +301,41 @@ def test_a_message_naming_a_dead_learners_session_is_taken_with_its_state(tmp_pa
     _play((a,), capture, name, demos[1:], first=1)
     assert (tmp_path / "main" / f"{name}.json").is_file()
     _assert_same(a, reference(demos, truth), name)
+
+
+def test_a_change_is_encoded_once_for_its_file_and_the_replicas(tmp_path, monkeypatch):
+    """b holds a session, with its own folder and main live: each change of the session is
+    encoded once, and those bytes are what main is told and what b's file holds (laid out
+    one field a line)."""
+    truth, demos = truth_and_demos("deli", 1, seed=8)
+    shared, a, b, capture, dialogue = two_learners(tmp_path)
+    dialogue.teacher = DeterministicTeacher(truth, TASK.memberships)
+    name, path = SESSION_OF_B, tmp_path / "b" / f"{SESSION_OF_B}.json"
+    capture.send(key_of(name, "demo"), _msg("DemoStarted"), name, demo=0)
+    drain(a, b)
+    encoded, told, files = [], [], []
+    real_encode, real_write = service_module.encode_snapshot, store_module.write_snapshot
+
+    def encode_once(snap):
+        encoded.append(real_encode(snap))
+        return encoded[-1]
+
+    def write(target, data, **options):
+        files.append(data)
+        return real_write(target, data, **options)
+
+    monkeypatch.setattr(service_module, "encode_snapshot", encode_once)
+    monkeypatch.setattr(store_module, "write_snapshot", write)
+    real_tell = b.plug.tell
+    b.plug.tell = lambda selector, payload: (told.append(payload), real_tell(selector, payload))
+    for step, action in enumerate(demos[0][:3]):
+        capture.send(key_of(name, "action"), _msg("ActionObserved"), name, demo=0, step=step,
+                     action=TASK.ids[action])
+        drain(a, b)
+        assert len(encoded) >= 2 * (step + 1)  # the action, and the answer to its question
+        assert told == encoded and files == encoded
+        assert path.read_bytes() == msgspec.json.format(encoded[-1], indent=1) + b"\n"
+    assert a.service._cluster.replicas.peek(name) == encoded[-1]
 
 
 def test_a_learner_back_with_an_old_snapshot_lets_the_session_go(tmp_path, caplog):

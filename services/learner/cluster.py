@@ -213,7 +213,7 @@ class Cluster:
             return True
         log.warning("learner: session %s taken over from learner instance %s, which is gone"
                     " (from the state it told: no shared snapshot)", name, replica.instance)
-        self.store.save(snap)  # this learner's now: a restart here goes on with it
+        self.store.save(name, replica.payload)  # this learner's now: a restart goes on with it
         if snap.finished:
             if self.store.enabled:
                 self.store.archive(name)

@@ -41,7 +41,6 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-import msgspec
 import numpy as np
 from taskpref.schemas import keys
 from taskpref.schemas.messages import ErrorCode, Message, ModelUpdated, QuestionAsked, now_ns
@@ -64,7 +63,13 @@ from .queries import QueryError
 from .ring import Membership
 from .session import LearnerSession, Out, Refused, question_key
 from .shared import SharedSnapshots
-from .snapshot import PendingState, SessionSnapshot, question_of, task_fingerprint
+from .snapshot import (
+    PendingState,
+    SessionSnapshot,
+    encode_snapshot,
+    question_of,
+    task_fingerprint,
+)
 from .store import SessionStore, from_snapshot, to_snapshot
 
 __all__ = [
@@ -354,15 +359,14 @@ class LearnerService:
 
     def _take(self, channel: str, message: Message) -> None:
         s = self._session(message.session)
-        now = self.clock()
-        before = self._snapshot_of(s)
         asked_s = None if s.pending is None else s.pending.asked_s
         try:
-            out = s.take(channel, message, now, tau=self._tau, criterion=self.config.criterion)
+            out = s.take(channel, message, self.clock(), tau=self._tau,
+                         criterion=self.config.criterion)
         except Refused:
             raise  # raised before anything changed
         except Exception:
-            self._rollback(s, before, asked_s)
+            self._rollback(s, asked_s)
             raise
         self._send(s, out)
 
@@ -426,7 +430,7 @@ class LearnerService:
         return list(self._sessions)
 
     def snapshot_data(self, name: str) -> bytes:
-        return msgspec.json.encode(self._snapshot_of(self._sessions[name]))
+        return encode_snapshot(self._snapshot_of(self._sessions[name]))
 
     def next_seq(self, name: str, channel: str) -> int:
         return self._outbox.next_seq(name, channel)
@@ -467,6 +471,7 @@ class LearnerService:
                 k = self.task.k
                 s = LearnerSession(name, self._new_learner(name),
                                    counts=TaskModel(np.zeros(k), np.zeros((k, k))))
+                s.checkpoint = self._snapshot_of(s)
                 log.info("learner: session %s started", name)
             self._make_room()
         self._sessions[name] = s  # the most recently active last
@@ -532,26 +537,31 @@ class LearnerService:
                       " the session starts fresh", snap.session, exc)
             return None
         s.active_s = self.clock()
+        s.checkpoint = snap
         self._outbox.resume(s.name, snap.sent)
         return s
 
-    def _rollback(self, s: LearnerSession, before: SessionSnapshot, asked_s: float | None) -> None:
-        """Put a session back as it was before a message whose handling failed."""
-        restored = self._from_snapshot(before, asked_s)
+    def _rollback(self, s: LearnerSession, asked_s: float | None) -> None:
+        """Put a session back as it was before a message whose handling failed: as its last
+        change left it (its checkpoint). Its outputs' numbers stay: none was taken."""
+        restored = self._from_snapshot(s.checkpoint, asked_s)
         restored.last_model, restored.last_question = s.last_model, s.last_question
         restored.last_turn_end, restored.configured = s.last_turn_end, s.configured
         self._sessions[s.name] = restored
 
     def _save(self, s: LearnerSession, outbox: list[tuple[str, bytes]] = ()) -> None:
-        """Write the session's snapshot (with a snapshot directory), and tell it to the
-        other learners (with other learners live: replicas.py)."""
+        """After a change: the session's snapshot, made once. It is the session's checkpoint;
+        with a snapshot directory or other learners live (replicas.py) it is encoded once,
+        and the same bytes are written to its file and told to the other learners."""
         replicating = self._cluster.replicating()
-        if not self._store.enabled and not replicating:
+        kept = self._store.enabled or replicating
+        snap = s.checkpoint = self._snapshot_of(s, outbox if kept else ())
+        if not kept:
             return
-        snap = self._snapshot_of(s, outbox)
-        self._store.save(snap)
+        data = encode_snapshot(snap)
+        self._store.save(s.name, data)
         if replicating:
-            self._cluster.tell(s.name, msgspec.json.encode(snap))
+            self._cluster.tell(s.name, data)
 
     def _resume(self, snap: SessionSnapshot) -> None:
         s = self._from_snapshot(snap)

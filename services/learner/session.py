@@ -29,7 +29,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from taskpref.schemas.messages import (
@@ -66,6 +66,9 @@ from taskpref.services.core import (
 )
 from taskpref.services.core.prediction import score_prediction
 from taskpref.services.core.questions import DONT_KNOW
+
+if TYPE_CHECKING:
+    from .snapshot import SessionSnapshot
 
 __all__ = [
     "WINDOW",
@@ -150,6 +153,9 @@ class LearnerSession:
     configured: bool = False  # SessionConfigured published by this process
     active_s: float = 0.0  # service clock of the last message taken
     counts: TaskModel | None = None  # observed starts and transitions, for rpc/explain
+    # The service's snapshot of the session after its last change (what a message whose
+    # handling failed rolls it back to).
+    checkpoint: SessionSnapshot | None = None
 
     @property
     def task(self) -> Task:

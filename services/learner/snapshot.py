@@ -59,6 +59,7 @@ __all__ = [
     "Outgoing",
     "SessionSnapshot",
     "snapshot_path",
+    "encode_snapshot",
     "write_snapshot",
     "read_snapshot",
     "decode_snapshot",
@@ -159,11 +160,18 @@ def snapshot_path(directory: Path, session: str) -> Path:
     return Path(directory) / f"{session}.json"
 
 
-def write_snapshot(path: Path, snapshot: SessionSnapshot, *, durable: bool = True) -> Path:
-    """Write atomically (services.atomic): a restarted learner never reads half a snapshot.
-    durable=False: without fsync (see write_atomically)."""
-    data = msgspec.json.format(msgspec.json.encode(snapshot), indent=1) + b"\n"
-    return write_atomically(path, lambda f: f.write(data), durable=durable)
+def encode_snapshot(snapshot: SessionSnapshot) -> bytes:
+    """A snapshot's JSON, as told to the other learners (replicas.py) and written to its file:
+    a change's snapshot is encoded once, and these bytes go to both."""
+    return msgspec.json.encode(snapshot)
+
+
+def write_snapshot(path: Path, data: bytes, *, durable: bool = True) -> Path:
+    """Write an encoded snapshot (encode_snapshot) atomically (services/kit/atomic.py): a
+    restarted learner never reads half a snapshot. The file holds one field a line, for a
+    person reading it. durable=False: without fsync (see write_atomically)."""
+    laid_out = msgspec.json.format(data, indent=1) + b"\n"
+    return write_atomically(path, lambda f: f.write(laid_out), durable=durable)
 
 
 def read_snapshot(path: Path, task: Task) -> SessionSnapshot:

@@ -157,13 +157,14 @@ class SessionStore:
     def enabled(self) -> bool:
         return self.directory is not None
 
-    def save(self, snap: SessionSnapshot) -> None:
-        """Write the live file of a session; a failure is logged and counted, not raised."""
+    def save(self, session: str, data: bytes) -> None:
+        """Write the live file of a session (its snapshot, encoded: encode_snapshot); a
+        failure is logged and counted, not raised."""
         if self.directory is None:
             return
-        path = snapshot_path(self.directory, snap.session)
+        path = snapshot_path(self.directory, session)
         try:
-            write_snapshot(path, snap)
+            write_snapshot(path, data)
         except OSError as exc:
             self.failures += 1
             log.error("learner: cannot write snapshot %s: %s", path, exc)
