@@ -10,6 +10,7 @@ from taskpref.services.core import dirichlet
 from taskpref.services.core.exact_engine import ExactEngine
 from taskpref.services.core.learner import Learner, LearnerOptions
 from taskpref.services.core.model import TaskModel
+from taskpref.services.core.prediction import score_prediction
 from taskpref.services.core.questions import DONT_KNOW, Kind, Question, question_pool
 from taskpref.services.core.selection import Criterion, score_pool
 from taskpref.services.core.wording import (
@@ -562,3 +563,35 @@ def test_restored_learner_continues_bit_for_bit(task, engine, recipe):
     assert saved.done == tuple(recipe[:2])
     with pytest.raises(ValueError, match="done"):
         twin.restore(replace(saved, done=(task.k,)))
+
+
+def test_watch_is_observe_with_the_prediction_and_the_summary_bit_for_bit(task, engine, recipe):
+    """Learner.watch, the one call a service makes per action, gives what scoring the
+    prediction, counting, observe, the entropies and predict_next give in that order."""
+    watcher, twin = (make(task, engine, "R", seed=3) for _ in range(2))
+    k = task.k
+    counts, twin_counts = (TaskModel(np.zeros(k), np.zeros((k, k))) for _ in range(2))
+    for demo in range(2):
+        for a in recipe:
+            w = watcher.watch(a, counts)
+            previous = twin.previous
+            foreseen = score_prediction(twin.model, previous, a)
+            twin_counts.observe(previous, a)
+            turn = twin.observe(a)
+            h_start, h_rows = twin.model.entropies()
+            predicted, p = twin.predict_next()
+            assert (w.previous, w.prediction, w.turn.question) == (previous, foreseen,
+                                                                    turn.question)
+            assert w.turn.score == turn.score and w.turn.best_score == turn.best_score
+            assert (w.summary.start_entropy, w.summary.predicted_next,
+                    w.summary.predicted_probability) == (h_start, predicted, p)
+            np.testing.assert_array_equal(w.summary.row_entropy, h_rows)
+            if turn.question is not None:  # answered alike, so that the models go on alike
+                for learner, q in ((watcher, w.turn.question), (twin, turn.question)):
+                    learner.answer(q, q.answers[demo % len(q.answers)])
+        for learner in (watcher, twin):
+            learner.begin_demonstration()
+    np.testing.assert_array_equal(watcher.model.transitions, twin.model.transitions)
+    np.testing.assert_array_equal(watcher.model.start, twin.model.start)
+    np.testing.assert_array_equal(counts.transitions, twin_counts.transitions)
+    assert counts.start[recipe[0]] == 2 and watcher.watch(recipe[0]).previous is None

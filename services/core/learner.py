@@ -5,6 +5,9 @@
     turn = learner.observe(task.index("bread"))     # passive update, then a question or none
     if turn.question is not None:
         reply = learner.answer(turn.question, "yes")  # model updated, robot's feedback line
+
+    watched = learner.watch(task.index("butter"))   # observe, with how the model foresaw it
+    watched.prediction.hit, watched.summary.predicted_next   # ... and what it says after
 """
 
 from __future__ import annotations
@@ -16,6 +19,7 @@ import numpy as np
 
 from .engine import PosteriorEngine, PosteriorError, QueryEvaluation
 from .model import TaskModel
+from .prediction import Prediction, score_prediction
 from .questions import CHOICE_KINDS, DONT_KNOW, Kind, Question, question_pool
 from .selection import Criterion, PoolScores, score_pool
 from .task import Task
@@ -23,7 +27,7 @@ from .wording import APOLOGY_LINE, feedback_line, no_question_line
 
 __all__ = [
     "Strategy", "Learner", "LearnerOptions", "LearnerState", "AnswerFactor", "Turn", "Reply",
-    "PAPER_TAU", "factors_to_plain", "factors_from_plain",
+    "Summary", "Watched", "PAPER_TAU", "factors_to_plain", "factors_from_plain",
 ]
 
 # A factor is fitted again once its cavity holds this much more evidence (relative total
@@ -186,6 +190,37 @@ class Turn:
 
 
 @dataclass(frozen=True)
+class Summary:
+    """What a model says at a glance.
+
+    start_entropy, row_entropy: the Dirichlet entropy of pi, and of each row of T (K,).
+    predicted_next, predicted_probability: the most likely next action after the one just
+                  done (the first action at a demonstration's start), and its probability.
+    """
+
+    start_entropy: float
+    row_entropy: np.ndarray
+    predicted_next: int
+    predicted_probability: float
+
+
+@dataclass(frozen=True)
+class Watched:
+    """One action watched (`Learner.watch`).
+
+    previous:   the action before it (None at a demonstration's start).
+    prediction: how the model before the action foresaw it (docs/dashboard.md, "Prediction").
+    turn:       what the learner does after it (`observe`).
+    summary:    the model after it, and after the turn.
+    """
+
+    previous: int | None
+    prediction: Prediction
+    turn: Turn
+    summary: Summary
+
+
+@dataclass(frozen=True)
 class Reply:
     """The learner's reaction to an answer: whether it expected it, and what it says.
 
@@ -281,6 +316,20 @@ class Learner:
         if self.strategy is Strategy.PASSIVE or not pool:
             return Turn(question=None)
         return self._choose(pool)
+
+    def watch(self, action: int, counts: TaskModel | None = None) -> Watched:
+        """`observe(action)` with what someone watching the model sees: how the model
+        foresaw the action (scored before it is counted), the turn, and the model after.
+
+        counts: raw counts of the starts and transitions seen (no prior) to count the
+                action in too, or None.
+        """
+        previous = self.previous
+        prediction = score_prediction(self.model, previous, action)
+        if counts is not None:
+            counts.observe(previous, action)
+        turn = self.observe(action)
+        return Watched(previous, prediction, turn, self.summary())
 
     def follow_up(self) -> Turn:
         """Another question about the step just seen, after its first was answered.
@@ -408,6 +457,12 @@ class Learner:
     def predict_next(self) -> tuple[int, float]:
         """Most likely next action given what was just done, and its probability."""
         return self.model.predict_next(self.previous)
+
+    def summary(self) -> Summary:
+        """The model's entropies and its prediction of the next action."""
+        h_start, h_rows = self.model.entropies()
+        predicted, p = self.predict_next()
+        return Summary(h_start, h_rows, predicted, p)
 
     @property
     def pending(self) -> Question | None:

@@ -58,13 +58,14 @@ from taskpref.services.core import (
     QueryEvaluation,
     Question,
     Strategy,
+    Summary,
     Task,
     TaskModel,
     Turn,
+    Watched,
     answer_options,
     word_question,
 )
-from taskpref.services.core.prediction import score_prediction
 from taskpref.services.core.questions import DONT_KNOW
 
 if TYPE_CHECKING:
@@ -242,16 +243,16 @@ class LearnerSession:
             out += self._begin(msg.demo)
         if self.pending is not None:
             out += self._expire("new_action")
-        foreseen = self._prediction(action)  # by the model before the action
-        if self.counts is not None:
-            self.counts.observe(self.learner.previous, action)
-        turn = self.learner.observe(action)  # counts the action; drops the core's question
+        # One call of the core: how the model foresaw the action, the action counted (in the
+        # counts too; the core's pending question dropped), the turn after it, the model then.
+        watched = self.learner.watch(action, self.counts)
         self.demo, self.step, self.counted = msg.demo, msg.step, msg.demo
         self.actions += 1
         self.demo_open = True
         self.turn_open = True
-        out.append(("model", ModelUpdated, self.model_fields("action", prediction=foreseen)))
-        out += self._question(msg, action, turn, now_s, tau, criterion)
+        out.append(("model", ModelUpdated, self.model_fields(
+            "action", watched.summary, prediction=self._prediction(watched, action))))
+        out += self._question(msg, action, watched.turn, now_s, tau, criterion)
         return out
 
     def _on_answer(self, msg: AnswerGiven) -> list[Out]:
@@ -369,10 +370,12 @@ class LearnerSession:
             for q, x in zip(scores.questions, scores.scores, strict=True) if math.isfinite(x)
         ]
 
-    def model_fields(self, cause: str, **extra) -> dict[str, Any]:
+    def model_fields(self, cause: str, summary: Summary | None = None, **extra) -> dict[str, Any]:
+        """A ModelUpdated's fields; summary: the core's of the model now (asked if None)."""
         m, ids = self.learner.model, self.task.ids
-        h_start, h_rows = m.entropies()
-        nxt, p = self.learner.predict_next()
+        if summary is None:
+            summary = self.learner.summary()
+        h_start, h_rows = summary.start_entropy, summary.row_entropy
         return dict(
             cause=cause,
             demo=self.demo,
@@ -386,15 +389,14 @@ class LearnerSession:
             row_entropy=h_rows.tolist(),
             total_entropy=float(h_start + h_rows.sum()),
             questions_asked=self.learner.questions_asked,
-            predicted_next=ids[nxt],
-            predicted_probability=_probability(p),
+            predicted_next=ids[summary.predicted_next],
+            predicted_probability=_probability(summary.predicted_probability),
             **extra,
         )
 
-    def _prediction(self, action: int) -> ActionPrediction:
+    def _prediction(self, watched: Watched, action: int) -> ActionPrediction:
         """How the model before `action` foresaw it."""
-        ids, previous = self.task.ids, self.learner.previous
-        p = score_prediction(self.learner.model, previous, action)
+        ids, previous, p = self.task.ids, watched.previous, watched.prediction
         return ActionPrediction(
             previous=None if previous is None else ids[previous],
             observed=ids[action],
