@@ -11,6 +11,10 @@
     taskpref/<robot>/<session>/config     SessionConfigured                    (learner)
     taskpref/<robot>/<session>/gap        RecordingGap          (in recordings only: recorder)
     taskpref/<robot>/<session>/meta       SessionMeta                          (study)
+    taskpref/<robot>/<session>/observed   an action id, bare UTF-8 text        (any perception
+                                          program; `capture --source zenoh` takes it)
+    taskpref/<robot>/<session>/replied    an answer id, bare UTF-8 text        (a robot's
+                                          microphone or GUI; `dialogue --answerer zenoh`)
     taskpref/<robot>/rpc/model            query: the current model of a session (JSON)
     taskpref/<robot>/rpc/explain          query: "what have you learned?" in English
     taskpref/<robot>/rpc/status           query: a service's status
@@ -20,6 +24,8 @@
                                           other learners (services/learner/replicas.py)
     taskpref/<robot>/alive/<service>      liveliness tokens
 
+The two input keys (`INPUTS`) carry no message: another program puts the bare id there, and
+the capture or the dialogue turns it into the session's messages (docs/robots.md).
 Robot and session names are single key chunks: letters, digits, "_", "-" and ".".
 Queries take the session as the selector parameter `session=<name>`.
 """
@@ -55,9 +61,12 @@ __all__ = [
     "CHANNELS",
     "MESSAGES_BY_CHANNEL",
     "UNKNOWN_SESSION",
+    "INPUTS",
     "SessionKeys",
     "channel_key",
     "parse_channel_key",
+    "input_key",
+    "parse_input_key",
     "rpc_key",
     "alive_key",
     "decoder_for",
@@ -82,6 +91,9 @@ CHANNELS = tuple(MESSAGES_BY_CHANNEL)
 # The session chunk of what belongs to no known session (errors about unparsable keys, ...).
 UNKNOWN_SESSION = "unknown"
 RPCS = ("model", "explain", "status", "session", "recorded", "replica")
+# Keys where another program puts a bare id (UTF-8 text, no message): an action observed,
+# an answer heard (docs/robots.md).
+INPUTS = ("observed", "replied")
 
 _NAME = re.compile(r"^[A-Za-z0-9_.\-]{1,100}$")
 
@@ -116,6 +128,25 @@ def parse_channel_key(key: str) -> tuple[str, str, str]:
     return check_name("robot", parts[1]), check_name("session", parts[2]), parts[3]
 
 
+def input_key(robot: str, session: str, name: str) -> str:
+    """taskpref/<robot>/<session>/<input> (INPUTS); `session` may be "*" to subscribe to all."""
+    if name not in INPUTS:
+        raise ValueError(f"unknown input {name!r}; known: {', '.join(INPUTS)}")
+    check_name("robot", robot)
+    if session != "*":
+        check_name("session", session)
+    return f"{ROOT}/{robot}/{session}/{name}"
+
+
+def parse_input_key(key: str) -> tuple[str, str, str]:
+    """(robot, session, input) of a concrete input key; ValueError names what is wrong."""
+    parts = key.split("/")
+    if len(parts) != 4 or parts[0] != ROOT or parts[3] not in INPUTS:
+        raise ValueError(f"{key!r} is not a taskpref input key ({ROOT}/<robot>/<session>/"
+                         f"{'|'.join(INPUTS)})")
+    return check_name("robot", parts[1]), check_name("session", parts[2]), parts[3]
+
+
 def rpc_key(robot: str, name: str) -> str:
     if name not in RPCS:
         raise ValueError(f"unknown query {name!r}; known: {', '.join(RPCS)}")
@@ -131,7 +162,7 @@ def alive_key(robot: str, service: str) -> str:
 
 @dataclass(frozen=True)
 class SessionKeys:
-    """Every channel key of one robot's session."""
+    """Every channel key (and input key) of one robot's session."""
 
     robot: str
     session: str
@@ -143,6 +174,8 @@ class SessionKeys:
     def __getattr__(self, channel: str) -> str:
         if channel in MESSAGES_BY_CHANNEL:
             return channel_key(self.robot, self.session, channel)
+        if channel in INPUTS:
+            return input_key(self.robot, self.session, channel)
         raise AttributeError(channel)
 
 

@@ -35,7 +35,7 @@ from system_support import (
     robot_name,
     start_recorder,
 )
-from taskpref.schemas.keys import CHANNELS, channel_key, rpc_key
+from taskpref.schemas.keys import CHANNELS, INPUTS, channel_key, rpc_key
 from taskpref.schemas.messages import ActionObserved, AnswerGiven, DemoStarted, encode
 from taskpref.services.runtime import ZenohOptions, build_config
 from taskpref.services.runtime.roles import ALL, ASKED, ROLES, Role, access_control, role_names
@@ -172,11 +172,17 @@ def test_roles_publish_only_their_keys():
     publishers = {c: {r for r in ROLES if r != "replay"
                       and _allowed(acl, r, "put", f"taskpref/nemo/s/{c}")} for c in CHANNELS}
     assert publishers == {
-        "demo": {"capture", "ui"}, "action": {"capture", "ui"},
+        "demo": {"capture", "ui", "ros2"}, "action": {"capture", "ui", "ros2"},
         "question": {"learner"}, "model": {"learner"}, "config": {"learner"},
-        "answer": {"dialogue", "ui"}, "speech": {"dialogue", "ui"},
-        "error": {"capture", "dialogue", "learner", "ui"}, "gap": set(), "meta": {"study"},
+        "answer": {"dialogue", "ui", "ros2"}, "speech": {"dialogue", "ui", "ros2"},
+        "error": {"capture", "dialogue", "learner", "ui", "ros2"}, "gap": set(),
+        "meta": {"study"},
     }
+    # The robot's own programs put bare ids on the two input keys, and nothing else.
+    inputs = {i: {r for r in ROLES if r != "replay"
+                  and _allowed(acl, r, "put", f"taskpref/nemo/s/{i}")} for i in INPUTS}
+    assert inputs == {"observed": {"perception"}, "replied": {"perception"}}
+    assert not any(_allowed(acl, "perception", "put", f"taskpref/nemo/s/{c}") for c in CHANNELS)
     for role in ("recorder", "dashboard", "monitor"):
         assert not any(_allowed(acl, role, m, f"taskpref/nemo/s/{c}")
                        for c in CHANNELS for m in ("put", "delete", "declare_queryable"))

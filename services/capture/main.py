@@ -3,6 +3,8 @@
     taskpref capture --robot r1 --session s1              # 3 demonstrations of user "classic"
     taskpref capture --session s2 --user deli --seed 4 --demos 10
     taskpref capture --session s3 --source terminal       # a person types the actions
+    detector | taskpref capture --session s4 --source stdin   # action ids, one per line
+    taskpref capture --session s5 --source zenoh  # ids put on taskpref/<robot>/s5/observed
 
 Starts once the learner and the dialogue are up (--wait-for), continues the session where
 the learner has it (run it again with the same options after a crash), and exits 0 when
@@ -18,7 +20,7 @@ import threading
 import time
 
 from taskpref.schemas.files import default_task_path, default_user_paths, load_task, load_user
-from taskpref.schemas.keys import alive_key
+from taskpref.schemas.keys import SessionKeys, alive_key
 from taskpref.schemas.shipped import task_file, user_file
 from taskpref.services.kit.bootstrap import configure_logging
 from taskpref.services.kit.bus import GONE, Bus
@@ -26,13 +28,16 @@ from taskpref.services.kit.liveliness import wait_for_peers
 from taskpref.services.kit.terminal import LineReader
 from taskpref.services.kit.worker import Inbox, run_service
 
-from .service import SERVICE, SOURCES, CaptureConfig, CaptureService, TerminalActions
+from .given import GivenActions, read_lines
+from .service import SERVICE, CaptureConfig, CaptureService, TerminalActions
 
 __all__ = ["add_arguments", "run", "config_from_args", "drive"]
 
 log = logging.getLogger(__name__)
 
 RECORDER = "recorder"  # whose liveliness token says a recorder listens
+# --source: who demonstrates (the page's and the ROS 2 node's are their own commands)
+COMMAND_SOURCES = ("virtual", "terminal", "stdin", "zenoh")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -44,9 +49,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--session", default="s1", help="session name (one key chunk)")
     g.add_argument("--task", type=task_file, default=default_task_path(),
                    help="task file or shipped task name (default sandwich)")
-    g.add_argument("--source", choices=[s for s in SOURCES if s != "web"], default="virtual",
-                   help="who demonstrates: a virtual user or a person at this terminal (a"
-                   " person on a page: `taskpref ui`)")
+    g.add_argument("--source", choices=COMMAND_SOURCES, default="virtual",
+                   help="who demonstrates: a virtual user, a person at this terminal, action"
+                   " ids one per line on standard input (stdin), or action ids another"
+                   " program puts on taskpref/<robot>/<session>/observed (zenoh; see"
+                   " docs/robots.md); a person on a page: `taskpref ui`, a ROS 2 robot:"
+                   " `taskpref ros2`")
     g.add_argument("--user", type=user_file, default=users[0] if users else None,
                    help="virtual user file or shipped user name (default classic)")
     g.add_argument("--seed", type=int, default=0, help="seed of the virtual user's draws")
@@ -75,7 +83,7 @@ def run(args: argparse.Namespace) -> int:
     peers = [alive_key(config.robot, p.strip()) for p in args.wait_for.split(",") if p.strip()]
     log.info("%s: %s", SERVICE, config.describe())
     with StopSignal() as stop, open_bus(options) as bus:
-        service = CaptureService(config, bus, _actions(config))
+        service = CaptureService(config, bus, _actions(config, bus))
         inbox = Inbox(limit=bus.payload_limit)
         for key_expr in service.subscriptions():
             bus.subscribe(key_expr, inbox.put)
@@ -168,10 +176,23 @@ def config_from_args(args: argparse.Namespace, robot: str) -> CaptureConfig:
     )
 
 
-def _actions(config: CaptureConfig) -> TerminalActions | None:
-    """The terminal's actions, or None: the service draws the virtual user's itself."""
+def _actions(config: CaptureConfig, bus: Bus) -> TerminalActions | GivenActions | None:
+    """The source of `config`, reading already, or None: the service draws the virtual
+    user's itself."""
     if config.source == "terminal":
         return TerminalActions(config.task, LineReader(sys.stdin).start(), sys.stdout)
+    if config.source == "stdin":
+        actions = GivenActions(config.task)
+        # Unbuffered: a daemon thread blocked in a buffered read holds the buffer's lock,
+        # which the interpreter takes at exit (a fatal error).
+        read_lines(open(sys.stdin.fileno(), "rb", buffering=0, closefd=False),  # noqa: SIM115
+                   actions, "stdin")
+        return actions
+    if config.source == "zenoh":
+        actions = GivenActions(config.task)
+        bus.subscribe(SessionKeys(config.robot, config.session).observed,
+                      lambda key, payload: actions.give(payload, key))
+        return actions
     return None
 
 

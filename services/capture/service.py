@@ -24,8 +24,11 @@ what the learner lacks of what it sent since the last turn ended (the learner sa
 sequence number it took from this capture per channel).
 
 Actions come from an `ActionSource`: `VirtualActions` (a virtual user's demonstrations, see
-`demonstrations`), `TerminalActions` (a person types them, one per line) or the page of
-`taskpref ui` (services/ui/sources.py); the last two are `PersonActions`.
+`demonstrations`), `TerminalActions` (a person types them, one per line), the page of
+`taskpref ui` (services/ui/sources.py) or `GivenActions` (bare action ids another program
+gives: on standard input, on the session's `observed` key, on a ROS 2 topic; given.py); all
+but the first are `PersonActions`. What a source refused (`errors()`) the capture reports,
+one ErrorReported each.
 """
 
 from __future__ import annotations
@@ -83,7 +86,9 @@ log = logging.getLogger(__name__)
 
 SERVICE = "capture"
 LEARNER = "learner"  # the service whose turns the capture waits for
-SOURCES = ("virtual", "terminal", "web")  # web: the page of `taskpref ui`
+# web: the page of `taskpref ui`; stdin: bare action ids, one per line; zenoh: on the
+# session's `observed` key; ros2: `taskpref ros2`'s action topic (docs/robots.md)
+SOURCES = ("virtual", "terminal", "web", "stdin", "zenoh", "ros2")
 
 
 def demonstrations(task: Task, user: VirtualUser, seed: int, n: int) -> list[list[int]]:
@@ -118,6 +123,11 @@ class ActionSource(Protocol):
         """The session resumes at action `step` of `demo`: what comes before is done."""
         ...
 
+    def errors(self) -> list:
+        """Inputs refused since the last call (InputError of given.py), for the capture to
+        report; most sources refuse nothing or tell the person themselves."""
+        ...
+
 
 class VirtualActions:
     """Plays given demonstrations: their actions, END after each, then QUIT."""
@@ -143,6 +153,9 @@ class VirtualActions:
 
     def prompt(self, demo: int, step: int) -> None:
         pass
+
+    def errors(self) -> list:
+        return []
 
 
 class PersonActions:
@@ -193,6 +206,9 @@ class PersonActions:
 
     def prompt(self, demo: int, step: int) -> None:
         pass
+
+    def errors(self) -> list:
+        return []
 
     def _take(self) -> int | Signal | None:
         raise NotImplementedError
@@ -273,7 +289,8 @@ class TerminalActions(PersonActions):
 class CaptureConfig:
     """Validated once, at construction.
 
-    source: "virtual" (`user`'s demonstrations drawn from `seed`) or "terminal".
+    source: "virtual" (`user`'s demonstrations drawn from `seed`), "terminal", "web",
+            "stdin", "zenoh" or "ros2" (SOURCES).
     demonstrations: how many demonstrations the session has.
     wait_for_learner: publish the next action only after the learner's turn is over.
     turn_timeout_s: longest a turn may take before the capture reports it and stops; 0 (the
@@ -316,7 +333,10 @@ class CaptureConfig:
 
     def describe(self) -> str:
         """One line for the log."""
-        who = "given on the page" if self.source == "web" else "typed at the terminal"
+        who = {"web": "given on the page", "terminal": "typed at the terminal",
+               "stdin": "given as action ids on standard input",
+               "zenoh": f"given as action ids on {SessionKeys(self.robot, self.session).observed}",
+               "ros2": "given as action ids on a ROS 2 topic"}.get(self.source)
         if self.source == "virtual":
             who = f"of virtual user {self.user.name!r}, seed {self.seed}"
         limit = f"up to {self.turn_timeout_s:g} s" if self.turn_timeout_s else "without a limit"
@@ -444,6 +464,7 @@ class CaptureService:
         self._on_learner(message)
 
     def tick(self, now_s: float) -> None:
+        self._report_refused()
         if not self.started or self.done:
             return
         if self._learners.due(now_s) and self._check_learner(None):
@@ -671,6 +692,11 @@ class CaptureService:
     def refuse(self, key: str, reason: str, code: ErrorCode = ErrorCode.MALFORMED) -> None:
         """An input refused before it reached on_message (run_service: too large, ...)."""
         self._report(key, reason, code)
+
+    def _report_refused(self) -> None:
+        """What the source refused (an unknown action id, ...): one error each."""
+        for e in self.actions.errors():
+            self._report(e.where, e.reason, e.code)
 
     def _report(self, key: str, reason: str, code: ErrorCode) -> None:
         """The one place an error is handled: one ErrorReported, one log line (a summary

@@ -1,9 +1,12 @@
-"""Where the dialogue's answers come from: a virtual teacher, or a person at a terminal.
+"""Where the dialogue's answers come from: a virtual teacher, a person at a terminal, or
+another program (a robot's microphone or GUI) giving bare answer ids.
 
 An answerer is told about each question (`ask`), about questions withdrawn (`withdraw`),
-and is polled by the service's worker for the answers ready now (`poll`). Nothing here
-blocks the worker: the virtual teacher answers at once, and the terminal's lines are read
-by a `LineReader` thread and matched to the question on screen when the worker polls.
+and is polled by the service's worker for the answers ready now (`poll`) and for the inputs
+it refused (`errors`: the service reports each). Nothing here blocks the worker: the virtual
+teacher answers at once, the terminal's lines are read by a `LineReader` thread and matched
+to the question on screen when the worker polls, and `GivenAnswerer.give` (any thread) only
+queues what it is given.
 
 Random streams (`seed_streams`): one seed gives the same named streams as
 `core.experiment.run_experiment` gives its first user, so a session of the services with
@@ -13,13 +16,18 @@ seed s and user u reproduces the experiment's ground truth, demonstrations and t
 from __future__ import annotations
 
 import sys
+import threading
+from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Protocol, TextIO
 
 import numpy as np
+from taskpref.schemas.messages import ErrorCode
 from taskpref.services.core.model import TaskModel
 from taskpref.services.core.questions import Question
 from taskpref.services.core.task import Task
+from taskpref.services.kit.boundary import InputError, Refused, quoted, text_item
 from taskpref.services.kit.terminal import LineReader
 from taskpref.services.sim.experiment import (
     SeedStreams,
@@ -43,6 +51,7 @@ __all__ = [
     "LineReader",
     "TerminalAnswerer",
     "parse_choice",
+    "GivenAnswerer",
 ]
 
 
@@ -72,7 +81,7 @@ class Answer:
 
 
 class Answerer(Protocol):
-    source: str  # AnswerGiven.source: "virtual" | "terminal"
+    source: str  # AnswerGiven.source: "virtual" | "terminal" | "web" | "zenoh" | "ros2"
 
     def ask(self, prompt: Prompt) -> None: ...
 
@@ -80,6 +89,10 @@ class Answerer(Protocol):
 
     def poll(self) -> list[Answer]:
         """Answers ready now, in order; never blocks."""
+        ...
+
+    def errors(self) -> list[InputError]:
+        """Inputs refused since the last call, for the service to report."""
         ...
 
     def close(self) -> None: ...
@@ -134,6 +147,9 @@ class VirtualTeacher(Closing):
     def poll(self) -> list[Answer]:
         ready, self._ready = self._ready, []
         return ready
+
+    def errors(self) -> list[InputError]:
+        return []
 
 
 # -- the terminal ------------------------------------------------------------------------
@@ -206,6 +222,9 @@ class TerminalAnswerer(Closing):
             self._print("(input closed: no more answers from this terminal)")
         return answers
 
+    def errors(self) -> list[InputError]:
+        return []  # the person is told at the terminal
+
     def _show(self, prompt: Prompt) -> None:
         lines = [f"[{prompt.session} {prompt.question_id}] {prompt.text}"]
         lines += [f"  {n}. {label}" for n, (_, label) in enumerate(prompt.options, 1)]
@@ -213,3 +232,94 @@ class TerminalAnswerer(Closing):
 
     def _print(self, text: str, end: str = "\n") -> None:
         print(text, end=end, file=self.out, flush=True)
+
+
+# -- another program ---------------------------------------------------------------------
+
+class GivenAnswerer(Closing):
+    """Bare answer ids another program gives (a robot's microphone or GUI, docs/robots.md).
+
+    `give(session, payload, where)` may be called on any thread: UTF-8 text, surrounding
+    whitespace ignored, one of the open question's answer ids (`yes`, `no`, `either`,
+    `first`, `second`, `neither`, `dont_know`, as its options say), optionally after the
+    question id and a space (`q3 yes`: taken only while q3 is the session's open question, so
+    an answer meant for a closed question is never taken for the next one). A bare id answers
+    the session's latest open question. Anything else (not UTF-8, no question open, an id the
+    question does not offer, another question's id) is refused: one InputError, handed to
+    the service (`errors()`) and to `on_refused` at once; the question stays open.
+
+    source: AnswerGiven.source ("zenoh", "ros2").
+    """
+
+    def __init__(self, source: str, *, on_refused: Callable[[InputError], None] | None = None):
+        self.source = source
+        self.on_refused = on_refused
+        self._open: dict[tuple[str, str], Prompt] = {}  # in the order asked (the worker's)
+        self._given: deque[tuple[str, bytes | str, str]] = deque()  # session, payload, where
+        self._errors: list[InputError] = []
+        self._lock = threading.Lock()
+
+    def current(self, session: str) -> Prompt | None:
+        """The session's latest open question."""
+        return next((p for (s, _), p in reversed(self._open.items()) if s == session), None)
+
+    def give(self, session: str | None, payload: bytes | str, where: str) -> None:
+        """An answer for `session` (None: the key named none; refused when taken)."""
+        with self._lock:
+            self._given.append((session, payload, where))
+
+    def ask(self, prompt: Prompt) -> None:
+        self._open[(prompt.session, prompt.question_id)] = prompt
+
+    def withdraw(self, session: str, question_id: str) -> None:
+        self._open.pop((session, question_id), None)
+
+    def poll(self) -> list[Answer]:
+        with self._lock:
+            given, self._given = self._given, deque()
+        answers = []
+        for session, payload, where in given:
+            try:
+                answer = self._parse(session, payload)
+            except Refused as r:
+                self.refused(InputError(where, r.reason, r.code, session))
+                continue
+            if answer is not None:
+                del self._open[(answer.session, answer.question_id)]
+                answers.append(answer)
+        return answers
+
+    def refused(self, error: InputError) -> None:
+        with self._lock:
+            self._errors.append(error)
+        if self.on_refused is not None:
+            self.on_refused(error)
+
+    def errors(self) -> list[InputError]:
+        with self._lock:
+            errors, self._errors = self._errors, []
+        return errors
+
+    def _parse(self, session: str | None, payload: bytes | str) -> Answer | None:
+        """The answer an item gives; None for a blank one; Refused says why not."""
+        text = text_item(payload)
+        if not text:
+            return None
+        if session is None:
+            raise Refused("an answer for no session", ErrorCode.BAD_KEY)
+        question_id, _, answer = text.rpartition(" ")
+        question_id = question_id.strip()
+        prompt = self.current(session)
+        if prompt is None:
+            raise Refused(f"answer {quoted(text)}: session {session} has no question open",
+                          ErrorCode.UNKNOWN_QUESTION)
+        if question_id and question_id != prompt.question_id:
+            raise Refused(f"answer {quoted(text)}: the open question is"
+                          f" {prompt.question_id}, not {quoted(question_id)}",
+                          ErrorCode.QUESTION_CLOSED)
+        offered = [a for a, _ in prompt.options]
+        if answer not in offered:
+            raise Refused(f"{quoted(answer)} is not an answer to question"
+                          f" {prompt.question_id} ({', '.join(offered)})",
+                          ErrorCode.INVALID_ANSWER)
+        return Answer(session, prompt.question_id, answer)

@@ -3,6 +3,7 @@
     taskpref dialogue --robot r1                          # virtual expert, user "classic", seed 0
     taskpref dialogue --teacher noisy --slip-rate 0.1 --dont-know-rate 0.05 --seed 3
     taskpref dialogue --answerer terminal --speech none   # a person types the answers
+    taskpref dialogue --answerer zenoh --speech none  # ids put on taskpref/<robot>/*/replied
     taskpref dialogue --voice en-us --rate 150 --pitch 40 --speech-out wav/   # WAV files too
 
 Answers every session of the robot. The virtual teacher's ground truth is the one the
@@ -17,19 +18,21 @@ import sys
 import threading
 
 from taskpref.schemas.files import default_task_path, default_user_paths, load_task, load_user
-from taskpref.schemas.keys import alive_key, rpc_key
+from taskpref.schemas.keys import alive_key, input_key, parse_input_key, rpc_key
 from taskpref.schemas.shipped import task_file, user_file
 from taskpref.services.kit.bootstrap import configure_logging
 from taskpref.services.kit.bus import GONE, Bus
 from taskpref.services.kit.worker import Inbox, run_service
 from taskpref.services.sim.experiment import TeacherConfig
 
-from .answerers import LineReader, TerminalAnswerer, VirtualTeacher
-from .service import ANSWERERS, SERVICE, DialogueConfig, DialogueService
+from .answerers import GivenAnswerer, LineReader, TerminalAnswerer, VirtualTeacher
+from .service import SERVICE, DialogueConfig, DialogueService
 from .speech import add_speech_arguments, speech_from_args
 from .voice import make_voice
 
-__all__ = ["add_arguments", "run", "config_from_args", "make_answerer", "serve"]
+__all__ = ["add_arguments", "run", "config_from_args", "make_answerer", "feed_answers", "serve"]
+
+COMMAND_ANSWERERS = ("virtual", "terminal", "zenoh")  # the page's and the ROS 2 node's: theirs
 
 log = logging.getLogger(__name__)
 
@@ -42,9 +45,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     g = parser.add_argument_group("dialogue")
     g.add_argument("--task", type=task_file, default=default_task_path(),
                    help="task file or shipped task name (default sandwich)")
-    g.add_argument("--answerer", choices=[a for a in ANSWERERS if a != "web"], default="virtual",
-                   help="who answers: a virtual teacher or a person at this terminal (a person"
-                   " on a page: `taskpref ui`)")
+    g.add_argument("--answerer", choices=COMMAND_ANSWERERS, default="virtual",
+                   help="who answers: a virtual teacher, a person at this terminal, or another"
+                   " program (a robot's microphone or GUI) putting answer ids on"
+                   " taskpref/<robot>/<session>/replied (zenoh; docs/robots.md); a person on"
+                   " a page: `taskpref ui`, a ROS 2 robot: `taskpref ros2`")
     g.add_argument("--user", type=user_file, default=users[0] if users else None,
                    help="virtual user file or shipped name (default classic): the virtual"
                         " teacher's ground truth")
@@ -73,6 +78,8 @@ def run(args: argparse.Namespace) -> int:
         make_answerer(config) as answerer,
     ):
         service = DialogueService(config, bus, answerer, voice)
+        if isinstance(answerer, GivenAnswerer):
+            feed_answers(bus, config, answerer)
         bus.serve(rpc_key(config.robot, "status"), service.status)
         serve(bus, service, alive_key(config.robot, SERVICE), stop.event)
     log.info("%s: stopped", SERVICE)
@@ -96,13 +103,30 @@ def config_from_args(args: argparse.Namespace, robot: str) -> DialogueConfig:
     )
 
 
-def make_answerer(config: DialogueConfig) -> VirtualTeacher | TerminalAnswerer:
+def make_answerer(config: DialogueConfig
+                  ) -> VirtualTeacher | TerminalAnswerer | GivenAnswerer:
     if config.answerer == "terminal":
         return TerminalAnswerer(LineReader(sys.stdin).start(), sys.stdout)
+    if config.answerer == "zenoh":
+        return GivenAnswerer("zenoh")
     return VirtualTeacher(
         config.task, config.user, config.seed, config.teacher,
         truth_demonstrations=config.truth_demonstrations,
     )
+
+
+def feed_answers(bus: Bus, config: DialogueConfig, answerer: GivenAnswerer) -> None:
+    """The answer ids put on taskpref/<robot>/<session>/replied (every session of the robot,
+    or config.session's) to `answerer`, each for the session its key names."""
+
+    def given(key: str, payload: bytes) -> None:
+        try:
+            session = parse_input_key(key)[1]
+        except ValueError:
+            session = None
+        answerer.give(session, payload, key)
+
+    bus.subscribe(input_key(config.robot, config.session or "*", "replied"), given)
 
 
 def serve(

@@ -46,6 +46,7 @@ from taskpref.schemas.keys import (
     alive_key,
     channel_key,
     check_name,
+    input_key,
     parse_channel_key,
     rpc_key,
 )
@@ -90,7 +91,9 @@ log = logging.getLogger(__name__)
 
 SERVICE = "dialogue"
 LEARNER = "learner"  # the service whose questions it asks
-ANSWERERS = ("virtual", "terminal", "web")  # web: the page of `taskpref ui`
+# web: the page of `taskpref ui`; zenoh: answer ids on taskpref/<robot>/<session>/replied;
+# ros2: `taskpref ros2`'s answer topic (docs/robots.md)
+ANSWERERS = ("virtual", "terminal", "web", "zenoh", "ros2")
 MAX_TEXT = 200  # Utterance.text is at most 200 characters on the wire
 SEEN_QUESTIONS = 4096  # question ids remembered, so a repeated QuestionAsked is not re-answered
 RECHECK_AGE_S = 1.0  # an answer this young may still be on its way: not given again yet
@@ -100,8 +103,9 @@ RECHECK_AGE_S = 1.0  # an answer this young may still be on its way: not given a
 class DialogueConfig:
     """Validated once, at construction.
 
-    answerer: "virtual" (a teacher on the ground truth of `user`, drawn from `seed`) or
-              "terminal" (a person types the answers).
+    answerer: "virtual" (a teacher on the ground truth of `user`, drawn from `seed`),
+              "terminal" (a person types the answers), "web" (the page), "zenoh" (another
+              program puts answer ids on the session's `replied` key) or "ros2" (ANSWERERS).
     teacher:  the virtual teacher: kind "expert" or "noisy", slip and don't-know rates.
     truth_demonstrations: demonstrations of `user` behind the ground truth (method §7: 200).
     speech: the robot's voice (`speech.SpeechConfig`: espeak-ng, text or none).
@@ -145,7 +149,9 @@ class DialogueConfig:
 
     def describe(self) -> str:
         """One line for the log."""
-        who = "a person on the page" if self.answerer == "web" else "a person at the terminal"
+        who = {"web": "a person on the page", "terminal": "a person at the terminal",
+               "zenoh": f"answer ids on {input_key(self.robot, '*', 'replied')}",
+               "ros2": "answer ids on a ROS 2 topic"}.get(self.answerer)
         if self.answerer == "virtual":
             t = self.teacher
             who = f"virtual {t.kind} teacher of user {self.user.name!r}, seed {self.seed}"
@@ -362,6 +368,8 @@ class DialogueService:
     def _send_answers(self) -> None:
         for a in self.answerer.poll():
             self._send_answer(a)
+        for e in self.answerer.errors():  # an answer id the question does not offer, ...
+            self._report(e.where, e.session, e.reason, e.code)
 
     def _send_answer(self, a: Answer) -> None:
         state = self._open.get((a.session, a.question_id))

@@ -8,6 +8,9 @@
 - `RefusalLog`: the log lines of refused inputs, rate-limited: the first few of each second
   in full, then "N more refused in 1 s" once the second is over, so a flood of bad messages
   costs a line a second, not a line a message.
+- `text_item(payload)`: a bare id another program gives (an action seen, an answer heard:
+  docs/robots.md) as text, or `Refused` (not UTF-8, too long); `InputError` is such a
+  refusal as a source hands it to its service, which reports it.
 """
 
 from __future__ import annotations
@@ -19,9 +22,10 @@ from dataclasses import dataclass
 
 import msgspec
 from taskpref.schemas.keys import decoder_for
-from taskpref.schemas.messages import Message
+from taskpref.schemas.messages import ErrorCode, Message
 
-__all__ = ["DEFAULT_MAX_PAYLOAD", "Malformed", "PayloadLimit", "RefusalLog", "decode"]
+__all__ = ["DEFAULT_MAX_PAYLOAD", "MAX_ITEM_BYTES", "Malformed", "PayloadLimit", "RefusalLog",
+           "decode", "Refused", "InputError", "text_item", "quoted"]
 
 DEFAULT_MAX_PAYLOAD = 1_000_000  # bytes; a ModelUpdated of K = 9 is about 3 kB
 
@@ -38,6 +42,48 @@ def decode(channel: str, payload: bytes) -> Message:
         raise Malformed(str(exc)) from None
     except RecursionError:  # msgspec decodes nested objects recursively
         raise Malformed("JSON is nested too deeply") from None
+
+
+MAX_ITEM_BYTES = 1000  # a bare id is at most 200 characters
+
+
+class Refused(ValueError):
+    """An input not taken: why (for people) and its ErrorCode (for programs)."""
+
+    def __init__(self, reason: str, code: ErrorCode = ErrorCode.MALFORMED):
+        super().__init__(reason)
+        self.reason, self.code = reason, code
+
+
+@dataclass(frozen=True)
+class InputError:
+    """An input refused: where it came from (a key, a topic, "stdin line 7"), why, its
+    ErrorCode, and the session it was for (None: not known)."""
+
+    where: str
+    reason: str
+    code: ErrorCode
+    session: str | None = None
+
+
+def text_item(payload: bytes | str) -> str:
+    """A bare item as text without surrounding whitespace; Refused if it is not UTF-8 or
+    over MAX_ITEM_BYTES."""
+    if isinstance(payload, str):
+        return payload.strip()
+    if len(payload) > MAX_ITEM_BYTES:
+        raise Refused(f"{len(payload)} bytes: an item is at most {MAX_ITEM_BYTES}",
+                      ErrorCode.TOO_LARGE)
+    try:
+        return payload.decode("utf-8").strip()
+    except UnicodeDecodeError as exc:
+        raise Refused(f"not UTF-8 text (byte {payload[exc.start]:#04x} at {exc.start})",
+                      ErrorCode.MALFORMED) from None
+
+
+def quoted(text: str, limit: int = 60) -> str:
+    """Text as an error quotes it: repr, cut to `limit` characters."""
+    return repr(text if len(text) <= limit else text[:limit] + "...")
 
 
 @dataclass(frozen=True)

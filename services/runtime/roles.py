@@ -26,7 +26,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from taskpref.schemas.keys import CHANNELS, ROOT, RPCS, check_name
+from taskpref.schemas.keys import CHANNELS, INPUTS, ROOT, RPCS, check_name
 
 __all__ = ["ALL", "ASKED", "ROLES", "ROUTER", "Role", "access_control", "role_names"]
 
@@ -54,8 +54,8 @@ class Role:
     tokens: tuple[str, ...] = ()  # liveliness token names besides the role's own
 
     def __post_init__(self):
-        for what, names, known in (("publishes", self.publishes, CHANNELS),
-                                   ("subscribes", self.subscribes, (*CHANNELS, ALL)),
+        for what, names, known in (("publishes", self.publishes, (*CHANNELS, *INPUTS)),
+                                   ("subscribes", self.subscribes, (*CHANNELS, *INPUTS, ALL)),
                                    ("serves", self.serves, RPCS),
                                    ("queries", self.queries, RPCS)):
             unknown = [n for n in names if n not in known]
@@ -77,9 +77,9 @@ class Role:
 # Read off the services: services/*/service.py and main.py (what each publishes, subscribes
 # to, serves and asks), services/runtime/zenoh_bus.py (how).
 ROLES: dict[str, Role] = {
-    "capture": Role(publishes=("demo", "action", "error"), subscribes=("question",),
+    "capture": Role(publishes=("demo", "action", "error"), subscribes=("question", "observed"),
                     queries=("session", "recorded")),
-    "dialogue": Role(publishes=("answer", "speech", "error"), subscribes=("question",),
+    "dialogue": Role(publishes=("answer", "speech", "error"), subscribes=("question", "replied"),
                      serves=("status",), queries=("status", "session")),
     # A learner tells the others its sessions' replicas, and asks them, as it starts, which
     # sessions they hold (services/learner/replicas.py, service.py: join).
@@ -98,11 +98,18 @@ ROLES: dict[str, Role] = {
                   queries=("session", "explain", "recorded")),
     # `taskpref up`'s own client and an operator's tools: they watch and ask, never publish.
     "monitor": Role(subscribes=(ALL,), queries=ASKED),
+    # A robot's own programs (docs/robots.md): a perception program puts the action ids it
+    # sees on `observed`, a microphone's or a GUI's the answers on `replied`; they may follow
+    # the questions and the robot's lines.
+    "perception": Role(publishes=INPUTS, subscribes=("question", "speech")),
 }
 # The person's page (`taskpref ui`) runs a capture and a dialogue in one process, shows the
 # robot's lines and asks "what have you learned?"; it holds the dialogue's token too.
 ROLES["ui"] = ROLES["capture"] | ROLES["dialogue"] | Role(
     subscribes=("speech",), queries=("explain",), tokens=("dialogue",))
+# The ROS 2 node (`taskpref ros2`, docs/robots.md) runs a capture and a dialogue in one
+# process, fed by the robot's topics; it holds the dialogue's token too.
+ROLES["ros2"] = ROLES["capture"] | ROLES["dialogue"] | Role(tokens=("dialogue",))
 
 
 def role_names() -> tuple[str, ...]:

@@ -124,6 +124,9 @@ class WebAnswerer(Closing):
             answers.append(Answer(prompt.session, prompt.question_id, answer))
         return answers
 
+    def errors(self) -> list:
+        return []  # the person is told on the page (`notices`)
+
 
 def _pressed(task: Task, item: int | Signal) -> str:
     if isinstance(item, int):
