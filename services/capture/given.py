@@ -71,6 +71,7 @@ class GivenActions(PersonActions):
                  limit: int = LIMIT):
         super().__init__(task)
         self.on_refused = on_refused
+        self.wake: Callable[[], None] | None = None  # told when an item is given (Inbox.wake)
         self.limit = limit
         self.given = 0  # items taken in (not refused)
         self._lock = threading.Lock()
@@ -97,17 +98,23 @@ class GivenActions(PersonActions):
             self.refused(InputError(where, f"{self.limit} actions are already waiting for the"
                                            " learner's turns; this one is dropped",
                                     ErrorCode.OUT_OF_WINDOW))
+        elif self.wake is not None:
+            self.wake()
 
     def end_of_input(self) -> None:
         """The stream ended: QUIT once every item given is taken."""
         with self._lock:
             self._ended = True
+        if self.wake is not None:
+            self.wake()
 
     def refused(self, error: InputError) -> None:
         with self._lock:
             self._errors.append(error)
         if self.on_refused is not None:
             self.on_refused(error)
+        if self.wake is not None:
+            self.wake()
 
     def errors(self) -> list[InputError]:
         with self._lock:

@@ -83,8 +83,8 @@ def run(args: argparse.Namespace) -> int:
     peers = [alive_key(config.robot, p.strip()) for p in args.wait_for.split(",") if p.strip()]
     log.info("%s: %s", SERVICE, config.describe())
     with StopSignal() as stop, open_bus(options) as bus:
-        service = CaptureService(config, bus, _actions(config, bus))
         inbox = Inbox(limit=bus.payload_limit)
+        service = CaptureService(config, bus, _actions(config, bus, inbox))
         for key_expr in service.subscriptions():
             bus.subscribe(key_expr, inbox.put)
         bus.alive(alive_key(config.robot, SERVICE))
@@ -176,20 +176,22 @@ def config_from_args(args: argparse.Namespace, robot: str) -> CaptureConfig:
     )
 
 
-def _actions(config: CaptureConfig, bus: Bus) -> TerminalActions | GivenActions | None:
-    """The source of `config`, reading already, or None: the service draws the virtual
-    user's itself."""
+def _actions(config: CaptureConfig, bus: Bus, inbox: Inbox
+             ) -> TerminalActions | GivenActions | None:
+    """The source of `config`, reading already (waking the worker as items come), or None:
+    the service draws the virtual user's itself."""
     if config.source == "terminal":
         return TerminalActions(config.task, LineReader(sys.stdin).start(), sys.stdout)
-    if config.source == "stdin":
+    if config.source in ("stdin", "zenoh"):
         actions = GivenActions(config.task)
+        actions.wake = inbox.wake
+    if config.source == "stdin":
         # Unbuffered: a daemon thread blocked in a buffered read holds the buffer's lock,
         # which the interpreter takes at exit (a fatal error).
         read_lines(open(sys.stdin.fileno(), "rb", buffering=0, closefd=False),  # noqa: SIM115
                    actions, "stdin")
         return actions
     if config.source == "zenoh":
-        actions = GivenActions(config.task)
         bus.subscribe(SessionKeys(config.robot, config.session).observed,
                       lambda key, payload: actions.give(payload, key))
         return actions

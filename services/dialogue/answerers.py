@@ -254,6 +254,7 @@ class GivenAnswerer(Closing):
     def __init__(self, source: str, *, on_refused: Callable[[InputError], None] | None = None):
         self.source = source
         self.on_refused = on_refused
+        self.wake: Callable[[], None] | None = None  # told when an answer is given (Inbox.wake)
         self._open: dict[tuple[str, str], Prompt] = {}  # in the order asked (the worker's)
         self._given: deque[tuple[str, bytes | str, str]] = deque()  # session, payload, where
         self._errors: list[InputError] = []
@@ -267,6 +268,8 @@ class GivenAnswerer(Closing):
         """An answer for `session` (None: the key named none; refused when taken)."""
         with self._lock:
             self._given.append((session, payload, where))
+        if self.wake is not None:
+            self.wake()
 
     def ask(self, prompt: Prompt) -> None:
         self._open[(prompt.session, prompt.question_id)] = prompt

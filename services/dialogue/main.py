@@ -134,8 +134,11 @@ def serve(
 ) -> None:
     """Subscribe, then declare the liveliness token, ask the questions pending now, then
     handle messages until `stop`, then finish the line being said. The learner's token
-    coming up again (a restart) reaches the service as a message on its key."""
+    coming up again (a restart) reaches the service as a message on its key; an answer
+    another program gives wakes the worker."""
     inbox = Inbox(limit=bus.payload_limit)
+    if isinstance(service.answerer, GivenAnswerer):
+        service.answerer.wake = inbox.wake
 
     def ready() -> None:
         watch = getattr(bus, "watch_liveliness", None)

@@ -4,7 +4,9 @@ Zenoh calls subscribers on its own threads. A service therefore never handles a 
 in the callback: the callback puts (key, payload) on a queue, and `run_service` feeds the
 queue to the service one message at a time, in arrival order (or, with `ordered`, in each
 publisher's order across keys: services/kit/ordering.py), and calls its `tick` between messages
-so that timeouts fire without a message arriving.
+so that timeouts fire without a message arriving. Something else that feeds a service on
+another thread (a program's action ids, a ROS 2 topic) calls `Inbox.wake`: the worker then
+ticks at once instead of at its next tick.
 """
 
 from __future__ import annotations
@@ -52,6 +54,9 @@ class _Oversized:
         self.reason = reason
 
 
+_WAKE = ("", b"")  # queued by Inbox.wake: no message, a tick now
+
+
 class Inbox:
     """The queue between transport threads and the worker.
 
@@ -87,12 +92,17 @@ class Inbox:
         except queue.Empty:
             return None
 
+    def wake(self) -> None:
+        """Have the worker tick now (any thread): input it polls has come."""
+        self._queue.put(_WAKE)
+
     def drain(self, service: Service) -> int:
         """Handle everything queued now (tests on the in-memory bus); returns the count."""
         n = 0
         while (item := self.get(0.0)) is not None:
-            _handle(service, *item)
-            n += 1
+            if item is not _WAKE:
+                _handle(service, *item)
+                n += 1
         return n
 
 
@@ -160,7 +170,9 @@ def run_service(
     try:
         while not stop.is_set() and not (until is not None and until()):
             item = inbox.get(timeout_s=tick_s)
-            if item is not None:
+            if item is _WAKE:
+                next_tick = 0.0
+            elif item is not None:
                 _handle(service, *item)
             now = time.monotonic()
             if now >= next_tick:
