@@ -7,7 +7,7 @@ Layers, innermost first; a module may import its own layer and the layers inside
     schemas   schemas/           the wire messages, keys, file formats, JSON Schemas
     kit       services/kit       the Bus protocol, boundary, ordering, worker, liveliness
     runtime   services/runtime   the Zenoh bus: the only room that imports zenoh
-    service   services/<name>    learner, dialogue, capture, recorder, dashboard, ui
+    service   services/<name>    learner, dialogue, capture, recorder, dashboard, ui, ros2
     tools     tools/             the command line, orchestration, experiments, recordings
 
 A service uses another service only through that package's public face (the names its
@@ -25,7 +25,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 TOP = {"services": "taskpref.services", "schemas": "taskpref.schemas", "tools": "taskpref.tools",
        "deploy": "taskpref.deploy"}
-SERVICES = ("learner", "dialogue", "capture", "recorder", "dashboard", "ui")
+SERVICES = ("learner", "dialogue", "capture", "recorder", "dashboard", "ui", "ros2")
 LAYERS = ("core", "sim", "schemas", "kit", "runtime", "service", "tools")
 PURE = {"numpy", "scipy", "numba", "threadpoolctl"}  # what core and sim may import beside stdlib
 

@@ -35,6 +35,9 @@ COMMANDS = {
     "dialogue": ("taskpref.services.dialogue.main", "run the dialogue (robot speech) service"),
     "capture": ("taskpref.services.capture.main", "run the capture (action stream) service"),
     "ui": ("taskpref.services.ui.main", "serve the person's touchscreen page (teach there)"),
+    "ros2": (
+        "taskpref.services.ros2.main", "a ROS 2 node: a robot's topics as capture and dialogue"
+    ),
     "dashboard": (
         "taskpref.services.dashboard.main", "show a robot's sessions live in Rerun (or save .rrd)"
     ),

@@ -1,9 +1,12 @@
 """The capture service: the action stream of the demonstrations.
 
-What another service may use (the page's process runs a capture in-process): the names
-below. Everything else in this package is its own (tests/test_layers.py).
+What another service may use (the page's process and the ROS 2 node run a capture
+in-process): the names below. Everything else in this package is its own (tests/test_layers.py).
 """
 
+from .given import GivenActions
+from .main import PresenceWatch, linger_for_recorder
 from .service import CaptureConfig, CaptureService, PersonActions, Signal
 
-__all__ = ["CaptureConfig", "CaptureService", "PersonActions", "Signal"]
+__all__ = ["CaptureConfig", "CaptureService", "GivenActions", "PersonActions", "PresenceWatch",
+           "Signal", "linger_for_recorder"]

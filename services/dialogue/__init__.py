@@ -1,12 +1,12 @@
 """The dialogue service: words and speaks questions, collects answers.
 
-What another service may use (the page's process runs a dialogue in-process): the names
-below. Everything else in this package is its own (tests/test_layers.py).
+What another service may use (the page's process and the ROS 2 node run a dialogue
+in-process): the names below. Everything else in this package is its own (tests/test_layers.py).
 """
 
-from .answerers import Answer, Prompt
+from .answerers import Answer, GivenAnswerer, Prompt
 from .service import DialogueConfig, DialogueService
-from .speech import Closing, add_speech_arguments, speech_from_args
+from .speech import Closing, SpeechConfig, add_speech_arguments, speech_from_args
 from .voice import make_voice
 
 __all__ = [
@@ -14,7 +14,9 @@ __all__ = [
     "Closing",
     "DialogueConfig",
     "DialogueService",
+    "GivenAnswerer",
     "Prompt",
+    "SpeechConfig",
     "add_speech_arguments",
     "make_voice",
     "speech_from_args",

@@ -1,0 +1,200 @@
+"""A ROS 2 robot takes part: its perception gives the actions, its microphone or GUI the
+answers, its own voice says the robot's lines.
+
+    taskpref ros2 --session study-1                 # topics under /taskpref
+    taskpref ros2 --session study-1 --namespace /nemo/taskpref --robot nemo --demos 5
+    ros2 topic pub --once /taskpref/action std_msgs/msg/String "{data: bread}"
+    ros2 topic echo /taskpref/question
+
+This process is a ROS 2 node (rclpy; `pip install 'taskpref[ros2]'`) and runs the capture of
+the session and the dialogue of the robot, fed by the topics: it takes the place of
+`taskpref capture` and `taskpref dialogue` (run no other dialogue for the robot). Started
+again with the same options after a crash, it continues the session where the learner has
+it. Exits 0 once the session's demonstrations are done, 1 if a turn outlasts
+--turn-timeout. docs/robots.md: the topics, their messages and QoS.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import time
+
+from taskpref.schemas.files import default_task_path, load_task
+from taskpref.schemas.keys import alive_key, check_name, rpc_key
+from taskpref.schemas.shipped import task_file
+from taskpref.services.capture import (
+    CaptureConfig,
+    CaptureService,
+    GivenActions,
+    PresenceWatch,
+    linger_for_recorder,
+)
+from taskpref.services.dialogue import DialogueConfig, DialogueService, GivenAnswerer, SpeechConfig
+from taskpref.services.kit.bootstrap import configure_logging
+from taskpref.services.kit.bus import GONE
+from taskpref.services.kit.liveliness import wait_for_peers
+from taskpref.services.kit.worker import Inbox, run_service
+
+from .bridge import SERVICE, Bridge, RosVoice
+from .topics import DEFAULT_NAMESPACE, RosQos, check_namespace, topic_name, topic_table
+
+__all__ = ["add_arguments", "run", "Ros2Config", "config_from_args", "default_session"]
+
+log = logging.getLogger(__name__)
+
+DIALOGUE = "dialogue"  # the service this process is besides the capture
+RECORDER = "recorder"
+
+
+def default_session() -> str:
+    return time.strftime("ros2-%Y%m%d-%H%M%S")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from taskpref.services.runtime import add_zenoh_arguments
+
+    parser.formatter_class = argparse.RawDescriptionHelpFormatter
+    parser.epilog = ("topics, each std_msgs/msg/String (QoS by default):\n"
+                     + topic_table(DEFAULT_NAMESPACE, RosQos())
+                     + "\nThe JSON lines and the status phases: docs/robots.md.")
+    add_zenoh_arguments(parser, role=SERVICE)
+    g = parser.add_argument_group("session")
+    g.add_argument("--session", default=None,
+                   help="session name (default ros2-<date>-<time>, logged at start; give it"
+                        " again to continue a session)")
+    g.add_argument("--task", type=task_file, default=default_task_path(),
+                   help="task file or shipped task name (default sandwich)")
+    g.add_argument("--demos", type=int, default=3, help="demonstrations in the session")
+    g.add_argument("--turn-timeout", type=float, default=0.0,
+                   help="seconds a learner's turn may take, answer included; 0 (default):"
+                        " as long as it takes")
+    g.add_argument("--peer-timeout", type=float, default=0.0,
+                   help="seconds to wait for the learner; 0 (default): until it comes")
+    g.add_argument("--linger", type=float, default=30.0, metavar="SECONDS",
+                   help="at the end, how long to wait for a recorder that went away to come"
+                        " back for the session's last messages (default 30; 0: do not wait)")
+    d = RosQos()
+    r = parser.add_argument_group("ROS 2 (the domain: ROS_DOMAIN_ID)")
+    r.add_argument("--namespace", default=DEFAULT_NAMESPACE,
+                   help=f"the topics' namespace (default {DEFAULT_NAMESPACE})")
+    r.add_argument("--qos-reliability", choices=("reliable", "best_effort"),
+                   default=d.reliability, help=f"every topic's (default {d.reliability})")
+    r.add_argument("--qos-depth", type=int, default=d.depth,
+                   help=f"history depth of action, answer, say and error (default {d.depth})")
+    r.add_argument("--latched-durability", choices=("transient_local", "volatile"),
+                   default=d.latched_durability,
+                   help="question and status (depth 1): transient_local (default) gives a"
+                        " late joiner the current question and status")
+
+
+class Ros2Config:
+    """The capture's and the dialogue's configs, the namespace and the QoS; validated once
+    (theirs are validated by them)."""
+
+    def __init__(self, capture: CaptureConfig, dialogue: DialogueConfig, namespace: str,
+                 qos: RosQos):
+        self.capture, self.dialogue = capture, dialogue
+        self.namespace, self.qos = check_namespace(namespace), qos
+
+    def describe(self) -> str:
+        return (f"{self.capture.describe()}; topics under {self.namespace}"
+                f" ({self.qos.reliability})")
+
+
+def config_from_args(args: argparse.Namespace, robot: str) -> Ros2Config:
+    task = load_task(args.task)
+    session = args.session or default_session()
+    check_name("session", session)
+    return Ros2Config(
+        capture=CaptureConfig(robot=robot, session=session, task=task, source="ros2",
+                              demonstrations=args.demos, turn_timeout_s=args.turn_timeout),
+        dialogue=DialogueConfig(robot=robot, task=task, answerer="ros2",
+                                speech=SpeechConfig(engine="none"), session=session),
+        namespace=args.namespace,
+        qos=RosQos(args.qos_reliability, args.qos_depth, args.latched_durability),
+    )
+
+
+def build_bridge(config: Ros2Config, bus, ros) -> Bridge:
+    """The capture and the dialogue of the session, fed by the topics."""
+    actions, answerer = GivenActions(config.capture.task), GivenAnswerer("ros2")
+    bridge = Bridge(CaptureService(config.capture, bus, actions), actions,
+                    DialogueService(config.dialogue, bus, answerer, RosVoice(ros)), answerer,
+                    ros, lambda topic: topic_name(config.namespace, topic))
+    actions.on_refused = answerer.on_refused = bridge.refused
+    return bridge
+
+
+def run(args: argparse.Namespace) -> int:
+    from taskpref.services.runtime import StopSignal, open_bus, zenoh_options
+
+    from .node import RosNode, node_name
+
+    configure_logging()
+    options = zenoh_options(args)
+    config = config_from_args(args, options.robot)
+    c = config.capture
+    log.info("%s: %s", SERVICE, config.describe())
+    with (
+        StopSignal() as stop,
+        open_bus(options) as bus,
+        RosNode(node_name(c.robot), config.namespace, config.qos) as ros,
+    ):
+        bridge = build_bridge(config, bus, ros)
+        inbox = Inbox(limit=bus.payload_limit)
+        bridge.actions.wake = bridge.answerer.wake = inbox.wake
+        ros.listen(action=bridge.take_action, answer=bridge.take_answer,
+                   refused=bridge.refused_on_ros)
+        log.info("%s: session %s, node %s, topics:\n%s", SERVICE, c.session, ros.name,
+                 topic_table(config.namespace, config.qos))
+        for key_expr in bridge.subscriptions():
+            bus.subscribe(key_expr, inbox.put)
+        not_up = join(bus, bridge, inbox, stop.event, args.peer_timeout)
+        if stop.event.is_set():
+            return 0
+        if not_up:
+            log.error("%s: not starting: %s", SERVICE, not_up)
+            return 1
+        recorder = PresenceWatch()
+        bus.watch_liveliness(alive_key(c.robot, RECORDER), recorder.changed)
+        bridge.start()
+        run_service(bus, bridge, (), stop.event, inbox=inbox, until=lambda: bridge.done)
+        linger_for_recorder(bridge.capture, recorder, stop.event, args.linger)
+        bridge.finish()
+    return _outcome(bridge)
+
+
+def join(bus, bridge: Bridge, inbox: Inbox, stop, peer_timeout_s: float) -> str | None:
+    """Be the robot's dialogue and this node, then wait for the learner's token (or say why
+    it did not come); the learner's token coming up again (a restart) reaches the worker as
+    a message on its key."""
+    from taskpref.services.runtime import wait_for_liveliness
+
+    robot = bridge.capture.config.robot
+    bus.serve(rpc_key(robot, "status"), bridge.dialogue.status)
+    bus.alive(alive_key(robot, DIALOGUE))
+    bus.alive(alive_key(robot, SERVICE))
+    learner = bridge.dialogue.learner_alive_key
+    not_up = wait_for_peers(lambda keys, timeout_s: wait_for_liveliness(bus, keys, timeout_s),
+                            [learner], stop, peer_timeout_s, who=SERVICE)
+    if not_up or stop.is_set():
+        return not_up
+    # Declared after the wait, as the capture does (zenoh 1.10.2: see capture/main.py).
+    bus.watch_liveliness(f"{learner}/**", lambda key, alive: inbox.put(key, b"" if alive
+                                                                       else GONE),
+                         history=False)
+    return None
+
+
+def _outcome(bridge: Bridge) -> int:
+    c = bridge.capture
+    if c.failed:
+        log.error("%s: %s", SERVICE, c.failed)
+        return 1
+    if c.finished:
+        log.info("%s: session %r done: %d demonstrations", SERVICE, c.config.session, c.demo)
+    else:
+        log.info("%s: stopped after %d of %d demonstrations", SERVICE, c.demo,
+                 c.config.demonstrations)
+    return 0
