@@ -7,7 +7,7 @@ configurations wherever it runs:
     deploy/tasks/*.toml, deploy/tasks/breakfast/*.toml      tasks
     deploy/users/*.toml, deploy/datasets/breakfast/*.toml   virtual and recorded users
     deploy/zenoh/*.json5                                    Zenoh configurations
-    deploy/systemd/                                         systemd units (README)
+    deploy/systemd/                                         systemd units (docs/operations.md)
 
 On a command line a file is either a path or the name of a shipped file:
 

@@ -461,9 +461,9 @@ def test_up_and_study_with_the_page_check_the_pages_certificate_first(tmp_path, 
     check_secure_roles(d.path, "nemo", endpoint, ui=False)  # no process of that uses ui.pem
 
 
-def test_the_readmes_role_table_is_the_role_table():
-    readme = (Path(__file__).resolve().parent.parent / "README.md").read_text()
-    table = readme.split("| role | publishes on", 1)[1].split("\n\n", 1)[0]
+def test_the_documented_role_table_is_the_role_table():
+    page = (Path(__file__).resolve().parent.parent / "docs" / "operations.md").read_text()
+    table = page.split("| role | publishes on", 1)[1].split("\n\n", 1)[0]
     rows = {m[1].split()[0]: [c.strip() for c in m[2].split("|")]
             for m in re.finditer(r"^\| (\w[^|]*) \|(.*)\|$", table, flags=re.M)}
     for name, role in ROLES.items():

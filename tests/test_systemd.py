@@ -22,7 +22,7 @@ SYSTEMD = DEPLOY_DIR / "systemd"
 # unit -> the taskpref command it runs
 SERVICES = {"router": "router", "recorder": "record", "learner": "learner",
             "dialogue": "dialogue", "dashboard": "dashboard"}
-INSTALLED = "/opt/taskpref/bin/taskpref"  # where the README installs it
+INSTALLED = "/opt/taskpref/bin/taskpref"  # where docs/operations.md installs it
 ROBOT = "unit-test"
 
 

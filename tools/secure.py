@@ -7,7 +7,7 @@ naming every --hosts name or address (and localhost, 127.0.0.1: services reach t
 host's router there), a certificate per role of services/runtime/roles.py with the role as
 its common name, DIR/router.json5 (mutual TLS, the ACL by role: deny by default) and
 DIR/<role>.json5 for the services. Copy DIR without ca-key.pem to every host; run each
-process with `--secure DIR` (README, "On several machines").
+process with `--secure DIR` (docs/operations.md, "The secure profile").
 """
 
 from __future__ import annotations
@@ -30,8 +30,8 @@ from taskpref.services.runtime.secure import (
 
 __all__ = ["add_arguments", "run", "init"]
 
-HEADER = ("// Made by `taskpref secure init`; `--secure DIR` uses it (README, \"On several"
-          " machines\").\n")
+HEADER = ("// Made by `taskpref secure init`; `--secure DIR` uses it (docs/operations.md,"
+          " \"The secure profile\").\n")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

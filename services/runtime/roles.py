@@ -1,6 +1,6 @@
 """Who may do what on a robot's keys: the role table, and the routers' access control from it.
 
-Under `--secure DIR` (docs: README, "On several machines") every process shows the router a
+Under `--secure DIR` (docs/operations.md, "The secure profile") every process shows the router a
 certificate whose common name is its role, and each router lets a role do on
 taskpref/<robot>/... exactly what its row below grants; anything else is denied
 (deny by default), and anything of another robot or outside taskpref.

@@ -1,0 +1,79 @@
+"""The README stays one screen, and every relative link of the documentation leads somewhere."""
+
+import re
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+README = ROOT / "README.md"
+PAGES = [README, *sorted((ROOT / "docs").glob("*.md"))]
+MAX_README_LINES = 150
+
+# [text](target) and ![alt](target); the target ends at whitespace or ")"
+LINK = re.compile(r"!?\[[^\]]*\]\(([^)\s]+)[^)]*\)")
+
+
+def links(text: str) -> list[tuple[int, str]]:
+    """(line, target) of every Markdown link outside code blocks and code spans."""
+    found, fenced = [], False
+    for n, line in enumerate(text.splitlines(), 1):
+        if line.lstrip().startswith("```"):
+            fenced = not fenced
+            continue
+        if fenced or line.startswith("    "):
+            continue
+        found += [(n, m[1]) for m in LINK.finditer(re.sub(r"`[^`]*`", "", line))]
+    return found
+
+
+def relative(target: str) -> bool:
+    return not re.match(r"[a-z][a-z0-9+.-]*:", target) and not target.startswith("#")
+
+
+def anchors(text: str) -> set[str]:
+    """GitHub's anchors of a page's headings."""
+    slugs = set()
+    for line in text.splitlines():
+        if m := re.match(r"#{1,6} (.*)", line):
+            slug = re.sub(r"[^\w\- ]", "", m[1].strip().lower().replace("`", ""))
+            slugs.add(slug.replace(" ", "-"))
+    return slugs
+
+
+def broken_links(page: Path, root: Path = ROOT) -> list[str]:
+    text = page.read_text()
+    broken = []
+    for n, target in links(text):
+        path, _, anchor = target.partition("#")
+        if not relative(target) and not (target.startswith("#") and anchor):
+            continue
+        file = (page.parent / path).resolve() if path else page
+        where = f"{page.relative_to(root)}:{n}: {target}"
+        if not file.exists():
+            broken.append(f"{where}: no such file")
+        elif anchor and file.suffix == ".md" and anchor not in anchors(file.read_text()):
+            broken.append(f"{where}: no heading #{anchor} in {file.relative_to(root)}")
+    return broken
+
+
+def test_every_relative_link_names_a_file_that_exists():
+    broken = [b for page in PAGES for b in broken_links(page)]
+    assert broken == [], "\n".join(broken)
+
+
+def test_the_readme_is_one_screen():
+    lines = len(README.read_text().splitlines())
+    assert lines <= MAX_README_LINES, f"README.md has {lines} lines (at most {MAX_README_LINES})"
+
+
+def test_a_broken_link_is_found(tmp_path):
+    (tmp_path / "there.md").write_text("# Here we are\n")
+    page = tmp_path / "page.md"
+    page.write_text("# A page\n[ok](there.md) [ok](there.md#here-we-are) [web](https://x.org/y)"
+                    " [up](#a-page)\n[gone](missing.md) ![gone](img/none.png)"
+                    " [no](there.md#elsewhere) [no](#nowhere)\n"
+                    "`[code](not-a-link.md)`\n\n    [indented](code.md)\n")
+    found = broken_links(page, tmp_path)
+    assert [f.split(": ", 1)[1] for f in found] == [
+        "missing.md: no such file", "img/none.png: no such file",
+        "there.md#elsewhere: no heading #elsewhere in there.md",
+        "#nowhere: no heading #nowhere in page.md"]
