@@ -16,7 +16,8 @@ JS_DEPS := tests/mcap_js/node_modules/.package-lock.json
 $(STAMP): pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
-	$(BIN)/pip install --quiet -c constraints.txt -e '.[test]'
+	# The test group and the ROS 2 node's (rclpy with Fast DDS, as wheels): CI tests both.
+	$(BIN)/pip install --quiet -c constraints.txt -e '.[test,ros2]'
 	# The learning core's compiled kernels, into their cache now rather than at first use.
 	$(BIN)/python -c 'from taskpref.services.core import kernels; kernels.warm_up()'
 	touch $(STAMP)

@@ -28,6 +28,7 @@ TOP = {"services": "taskpref.services", "schemas": "taskpref.schemas", "tools": 
 SERVICES = ("learner", "dialogue", "capture", "recorder", "dashboard", "ui", "ros2")
 LAYERS = ("core", "sim", "schemas", "kit", "runtime", "service", "tools")
 PURE = {"numpy", "scipy", "numba", "threadpoolctl"}  # what core and sim may import beside stdlib
+ROS = {"rclpy", "std_msgs", "rosidl_runtime_py"}  # ROS 2's Python: services/ros2 alone
 
 
 @dataclass(frozen=True)
@@ -97,6 +98,9 @@ def violations(module: str, found: list[Import], public: dict[str, set[str]]) ->
         top = imp.module.split(".")[0]
         if top == "zenoh" and layer != "runtime":
             problems.append(f"{imp.where} imports zenoh: only services/runtime may")
+        if top in ROS and room != "ros2":
+            problems.append(f"{imp.where} imports {top}: only services/ros2 may (rclpy is the"
+                            " optional group ros2)")
         if layer in ("core", "sim") and top != "taskpref" and top not in PURE and (
                 top not in sys.stdlib_module_names):
             problems.append(f"{imp.where} imports {imp.module}: the {layer} layer is pure "
@@ -188,6 +192,12 @@ def test_only_the_runtime_imports_zenoh():
     assert _problems_of("taskpref.services.runtime.zenoh_bus", "import zenoh") == []
     (problem,) = _problems_of("taskpref.services.kit.bus", "import zenoh")
     assert "only services/runtime may" in problem
+
+
+def test_only_the_ros2_node_imports_rclpy():
+    assert _problems_of("taskpref.services.ros2.node", "import rclpy") == []
+    (problem,) = _problems_of("taskpref.tools.export", "from std_msgs.msg import String")
+    assert "only services/ros2 may" in problem
 
 
 def test_a_service_uses_another_only_through_its_public_face():

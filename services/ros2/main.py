@@ -116,10 +116,11 @@ def config_from_args(args: argparse.Namespace, robot: str) -> Ros2Config:
     )
 
 
-def build_bridge(config: Ros2Config, bus, ros) -> Bridge:
-    """The capture and the dialogue of the session, fed by the topics."""
+def build_bridge(config: Ros2Config, bus, ros, *, clock=time.monotonic) -> Bridge:
+    """The capture and the dialogue of the session, fed by the topics (clock: the capture's,
+    monotonic seconds)."""
     actions, answerer = GivenActions(config.capture.task), GivenAnswerer("ros2")
-    bridge = Bridge(CaptureService(config.capture, bus, actions), actions,
+    bridge = Bridge(CaptureService(config.capture, bus, actions, clock=clock), actions,
                     DialogueService(config.dialogue, bus, answerer, RosVoice(ros)), answerer,
                     ros, lambda topic: topic_name(config.namespace, topic))
     actions.on_refused = answerer.on_refused = bridge.refused
@@ -129,7 +130,12 @@ def build_bridge(config: Ros2Config, bus, ros) -> Bridge:
 def run(args: argparse.Namespace) -> int:
     from taskpref.services.runtime import StopSignal, open_bus, zenoh_options
 
-    from .node import RosNode, node_name
+    try:
+        from .node import RosNode, node_name
+    except ImportError as exc:
+        raise ValueError(f"needs rclpy and std_msgs ({exc.name} is missing): pip install"
+                         " 'taskpref[ros2]' (ros-rclpy, ros-std-msgs, ros-rmw-fastrtps-cpp)"
+                         ) from None
 
     configure_logging()
     options = zenoh_options(args)

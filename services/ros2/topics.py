@@ -142,9 +142,10 @@ def topic_table(namespace: str, qos: RosQos) -> str:
     """Every topic, its QoS and what it holds, one line each (the node's --help, its log;
     every one is MESSAGE_TYPE)."""
     rows = []
+    width = max(len(topic_name(namespace, t)) for t in TOPICS)
     for t in TOPICS.values():
         reliability, durability, depth = qos.of(t)
         profile = f"{reliability}, {durability}, depth {depth}"
-        rows.append(f"  {t.direction:<3} {topic_name(namespace, t.name):<20} {profile:<37}"
-                    f" {t.holds}")
+        rows.append(f"  {t.direction:<3} {topic_name(namespace, t.name):<{width}}"
+                    f" {profile:<37} {t.holds}")
     return "\n".join(rows)
