@@ -44,6 +44,7 @@ from taskpref.services.core import (
     ExactEngine,
     Learner,
     LearnerOptions,
+    Strategy,
     Task,
     answer_options,
     word_question,
@@ -754,11 +755,24 @@ def test_the_explain_and_status_queryables_answer():
         ("question_timeout_s", -1.0, "question_timeout_s"),
         ("seed", -3, "seed"),
         ("robot", "two words", "robot name"),
+        ("learner_options", "mine", "learner_options must be one of default, paper, got 'mine'"),
+        ("max_live_sessions", True, "max_live_sessions must be an integer >= 1, got True"),
+        ("idle_archive_s", float("inf"), "idle_archive_s must be a finite number of seconds"),
+        ("finished_archive_s", -1, "finished_archive_s must be a finite number of seconds"),
+        ("instance", "", "instance name"),
     ],
 )
 def test_the_configuration_is_validated_once(field, value, words):
     with pytest.raises(ValueError, match=words):
         LearnerConfig(**{field: value})
+
+
+def test_the_configuration_keeps_its_values_in_their_plain_form(tmp_path):
+    config = LearnerConfig(strategy=Strategy.ACTIVE, tau=-1, question_timeout_s=5,
+                           alternate_families=1, snapshot_dir=str(tmp_path), idle_archive_s=60)
+    assert (config.strategy, config.tau, config.question_timeout_s) == ("A", -1.0, 5.0)
+    assert type(config.tau) is float and config.alternate_families is True
+    assert config.snapshot_dir == tmp_path and config.idle_archive_s == 60
 
 
 def test_command_line_options_become_a_config(tmp_path):

@@ -72,16 +72,18 @@ from .snapshot import (
 )
 from .store import SessionStore, from_snapshot, to_snapshot
 
+# The service, its inputs, and for those who take them from here: the configuration and a
+# session's learner (config.py), the outputs' channels (outbox.py), the questions' names.
 __all__ = [
-    "ENGINES",
-    "LearnerConfig",
     "LearnerService",
     "INPUT_CHANNELS",
-    "OUTPUT_CHANNELS",
+    "question_from_message",
+    "ENGINES",
+    "LearnerConfig",
     "session_seed_sequence",
     "session_generators",
     "new_learner",
-    "question_from_message",
+    "OUTPUT_CHANNELS",
     "question_key",
 ]
 
