@@ -5,10 +5,13 @@
 
 It gives the virtual user's demonstrations (the capture's `demonstrations(task, user, seed,
 n)`) one action at a time on <ns>/action, each when <ns>/status says the capture is ready
-for it (once per capture instance: a restarted node is asked again); it answers every open
-question on <ns>/question with the virtual teacher's answer ("QUESTION_ID ANSWER" on
-<ns>/answer) and takes every line on <ns>/say. --bad-first: first an unknown action id, an
-answer to no question and a String that is not UTF-8, each once.
+for it, pinned there ("DEMO:STEP ACTION"); it answers every open question on <ns>/question
+with the virtual teacher's answer, pinned to it ("QUESTION_ID ANSWER" on <ns>/answer), and
+takes every line on <ns>/say. An action or an answer the node has not taken a second after
+it was given (the status still ready there, the question still open: a restarted node whose
+subscription had not matched yet) is given again; being pinned, it cannot be taken twice.
+--bad-first: first an unknown action id, an answer to no question and a String that is not
+UTF-8, each once.
 
 It prints one JSON object a line, flushed, as things happen (the test reads them live):
 {"event": "ready"} once its subscriptions have matched the node's publishers, then "action",
@@ -24,6 +27,7 @@ import json
 import signal
 import sys
 import threading
+import time
 from pathlib import Path
 
 import rclpy
@@ -64,7 +68,9 @@ class Robot:
         self.teacher = VirtualTeacher(task, user, args.seed)
         self.ns = args.namespace
         self.bad_first = args.bad_first
-        self.sent: set[tuple[int, int, int]] = set()  # (epoch, demo, step)
+        self.sent: dict[tuple[int, int, int], float] = {}  # (epoch, demo, step): when
+        self.answered: dict[str, float] = {}  # question id: when
+        self.question: dict | None = None  # the latest question line
         self.done = threading.Event()
         self.live = False  # every topic matched: actions may go out
         self.status: dict | None = None  # the latest status
@@ -97,10 +103,33 @@ class Robot:
             self.on_status(json.loads(data))
         elif topic == "question":
             q = json.loads(data)
+            with self._lock:
+                self.question = q
             if q["open"]:
-                answer = self.teacher.answer(question_of(self.task, q))
-                self.answer.publish(String(data=f"{q['question_id']} {answer}"))
-                self.emit(event="answer", question_id=q["question_id"], answer=answer)
+                self.give_answer(q, again=False)
+
+    def give_answer(self, q: dict, *, again: bool) -> None:
+        answer = self.teacher.answer(question_of(self.task, q))
+        with self._lock:
+            self.answered[q["question_id"]] = time.monotonic()
+        self.answer.publish(String(data=f"{q['question_id']} {answer}"))
+        self.emit(event="answer", question_id=q["question_id"], answer=answer, again=again)
+
+    def again(self) -> None:
+        """Give again what the node has not taken a second after it was given."""
+        now = time.monotonic()
+        with self._lock:
+            q, status = self.question, self.status
+            if not self.live or status is None:
+                return
+            late_answer = (q is not None and q["open"]
+                           and now - self.answered.get(q["question_id"], now) > 1.0)
+            where = (status["epoch"], status["demo"], status["step"])
+            late_action = status["phase"] == "ready" and now - self.sent.get(where, now) > 1.0
+        if late_answer:
+            self.give_answer(q, again=True)
+        if late_action:
+            self.give_action(status, again=True)
 
     def go(self) -> None:
         """Every topic matched: act on the latest status."""
@@ -119,14 +148,21 @@ class Robot:
             if status["phase"] == "finished":
                 self.done.set()
                 return
-            if (status["phase"] != "ready" or where in self.sent
-                    or status["demo"] >= len(self.demos)):
+            if status["phase"] != "ready" or where in self.sent:
                 return
-            self.sent.add(where)
-        action = self.demos[status["demo"]][status["step"]]
-        self.action.publish(String(data=action))
-        self.emit(event="action", demo=status["demo"], step=status["step"], action=action,
-                  epoch=status["epoch"])
+            self.sent[where] = time.monotonic()  # taken here: given once
+        self.give_action(status, again=False)
+
+    def give_action(self, status: dict, *, again: bool) -> None:
+        demo, step = status["demo"], status["step"]
+        if demo >= len(self.demos):
+            return
+        with self._lock:
+            self.sent[(status["epoch"], demo, step)] = time.monotonic()
+        action = self.demos[demo][step]
+        self.action.publish(String(data=f"{demo}:{step} {action}"))
+        self.emit(event="action", demo=demo, step=step, action=action, epoch=status["epoch"],
+                  again=again)
 
     def give_bad_inputs(self) -> None:
         self.action.publish(String(data="toast"))
@@ -159,8 +195,8 @@ def main() -> int:
         if robot.bad_first:
             robot.give_bad_inputs()
         robot.go()
-        while not robot.done.is_set() and not stop.wait(0.05):
-            pass
+        while not robot.done.is_set() and not stop.wait(0.2):
+            robot.again()
         if robot.done.is_set():
             robot.emit(event="finished")
     finally:

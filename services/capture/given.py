@@ -13,7 +13,12 @@ An item is UTF-8 text, surrounding whitespace ignored, and one of:
 - `end`: the demonstration is over (the task's end action is taken first if it has one, as
   for a person, see PersonActions); performing the end action itself ends it too;
 - `quit`: no more demonstrations (as does the end of a stream).
-An action id wins over the two words. A blank item is ignored. Anything else is refused,
+An action id wins over the two words. An item may be pinned to where the capture stands:
+`DEMO:STEP ITEM` (`0:3 ham`, both counted from 0) is taken only as the action `STEP` of
+demonstration `DEMO`; should it come again (a program that gives an action again because it
+could not tell whether it arrived, the ROS 2 node restarted, ...) or for another place, it
+is refused (`duplicate`, `out_of_window`), never taken for the next action.
+A blank item is ignored. Anything else is refused,
 with one error naming where it came from (`where`: the key, the topic, "stdin line 7") and
 why; the refusals are handed to the capture (`errors()`), which publishes each as an
 ErrorReported, and to `on_refused` at once (the ROS 2 node says it on its own error topic).
@@ -24,6 +29,7 @@ while the learner takes its turn waits (up to `limit` of them; more are refused)
 
 from __future__ import annotations
 
+import re
 import threading
 from collections import deque
 from collections.abc import Callable
@@ -40,6 +46,20 @@ __all__ = ["END_WORD", "QUIT_WORD", "LIMIT", "GivenActions", "parse_item", "read
 END_WORD = "end"
 QUIT_WORD = "quit"
 LIMIT = 1000  # actions waiting for the learner's turns; more are refused
+_PIN = re.compile(r"^(\d{1,9}):(\d{1,9})\s+(\S+)$")
+
+Pin = tuple[int, int]  # (demo, step) an item is given for
+
+
+def parse_pinned(task: Task, payload: bytes | str) -> tuple[int | Signal, Pin | None] | None:
+    """(item, where it is pinned or None), None for a blank item; Refused says why not."""
+    text = text_item(payload)
+    if not text:
+        return None
+    pinned = _PIN.match(text)
+    if pinned is None:
+        return parse_item(task, text), None
+    return parse_item(task, pinned[3]), (int(pinned[1]), int(pinned[2]))
 
 
 def parse_item(task: Task, payload: bytes | str) -> int | Signal | None:
@@ -75,7 +95,8 @@ class GivenActions(PersonActions):
         self.limit = limit
         self.given = 0  # items taken in (not refused)
         self._lock = threading.Lock()
-        self._items: deque[tuple[int | Signal, str]] = deque()
+        self._items: deque[tuple[int | Signal, str, Pin | None]] = deque()
+        self._ready_at: Pin | None = None  # where the capture stands, as it last said
         self._errors: list[InputError] = []
         self._where = ""  # where the item being taken came from
         self._ended = False
@@ -83,16 +104,16 @@ class GivenActions(PersonActions):
     def give(self, payload: bytes | str, where: str) -> None:
         """One item from `where`; any thread."""
         try:
-            item = parse_item(self.task, payload)
+            parsed = parse_pinned(self.task, payload)
         except Refused as r:
             self.refused(InputError(where, r.reason, r.code))
             return
-        if item is None:
+        if parsed is None:
             return
         with self._lock:
             full = len(self._items) >= self.limit
             if not full:
-                self._items.append((item, where))
+                self._items.append((parsed[0], where, parsed[1]))
                 self.given += 1
         if full:
             self.refused(InputError(where, f"{self.limit} actions are already waiting for the"
@@ -126,12 +147,22 @@ class GivenActions(PersonActions):
         with self._lock:
             return len(self._items)
 
+    def prompt(self, demo: int, step: int) -> None:
+        self._ready_at = (demo, step)
+
     def _take(self) -> int | Signal | None:
-        with self._lock:
-            if not self._items:
-                return None
-            item, self._where = self._items.popleft()
-        return item
+        while True:
+            with self._lock:
+                if not self._items:
+                    return None
+                item, self._where, pin = self._items.popleft()
+            if pin is None or pin == self._ready_at:
+                return item
+            at = self._ready_at or (0, 0)
+            self.refused(InputError(
+                self._where, f"given for demonstration {pin[0]} step {pin[1]}; the capture is"
+                f" at demonstration {at[0]} step {at[1]}: not taken",
+                ErrorCode.DUPLICATE if pin < at else ErrorCode.OUT_OF_WINDOW))
 
     def _refuse(self, why: str) -> None:
         self.refused(InputError(self._where, why, ErrorCode.MALFORMED))

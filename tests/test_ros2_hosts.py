@@ -1,0 +1,197 @@
+"""A ROS 2 robot on its own host (tests/netns.py, tests/hosts_support.py): the robot's
+perception and text-to-speech are a separate rclpy process (tests/ros2_robot.py) beside
+`taskpref ros2` on the robot host; the learner is on the server host, the recorder on the
+workstation, over Zenoh between the hosts' routers.
+
+    robot         router, taskpref ros2, the rclpy robot (Fast DDS, a ROS domain of its own)
+    server        router, learner
+    workstation   router, recorder
+
+The robot gives two demonstrations' action ids on /taskpref/action, answers every question
+it sees on /taskpref/question through /taskpref/answer and takes every line on
+/taskpref/say. The node is killed with SIGKILL in the middle of the session and started
+again: the session completes with the in-process learner's model, the recording holds
+every action, answer, question and line, and each bad input the robot gave first is one
+error on /taskpref/error and one ErrorReported. Needs root (network namespaces), skipped
+without, saying why.
+"""
+
+from __future__ import annotations
+
+import collections
+import json
+import signal
+import subprocess
+import sys
+import threading
+from pathlib import Path
+
+import pytest
+from hosts_support import Deployment
+from netns import Network, require_netns
+from ros_domain import ros_domain
+from system_support import (
+    TASK_PATH,
+    USER_PATH,
+    assert_same_model,
+    in_process_session,
+    robot_name,
+    start_recorder,
+    typed_actions,
+    wait_until_recorded,
+)
+from taskpref.schemas.keys import decoder_for, parse_channel_key
+from taskpref.schemas.messages import (
+    ActionObserved,
+    AnswerGiven,
+    ErrorReported,
+    QuestionAsked,
+    Utterance,
+)
+from taskpref.tools.recording import open_recording
+
+pytestmark = pytest.mark.slow
+
+ROBOT_PROGRAM = Path(__file__).resolve().parent / "ros2_robot.py"
+SEED = 2
+DEMOS = 2
+SESSION = "ros1"
+# The node is killed as soon as the robot has given its third action (the node taking it,
+# or the learner's turn after it beginning), or its second answer (the answer on its way).
+KILL_AFTER = {"action": 3, "answer": 2}
+SESSION_TIMEOUT_S = 180.0
+
+
+@pytest.fixture(scope="module")
+def netns():
+    require_netns()
+
+
+class RobotProcess:
+    """tests/ros2_robot.py in a host: its JSON events collected as they come."""
+
+    def __init__(self, prefix: list[str], log: Path, *args: str):
+        self.log = log
+        self.popen = subprocess.Popen(
+            [*prefix, sys.executable, str(ROBOT_PROGRAM), "--task", str(TASK_PATH), "--user",
+             str(USER_PATH), "--seed", str(SEED), "--demos", str(DEMOS), *args],
+            stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=log.open("wb"), text=True)
+        self.events: list[dict] = []
+        self._changed = threading.Condition()
+        threading.Thread(target=self._read, daemon=True).start()
+
+    def _read(self) -> None:
+        with self.log.with_suffix(".jsonl").open("w") as kept:  # for a look afterwards
+            for line in self.popen.stdout:
+                kept.write(line)
+                with self._changed:
+                    self.events.append(json.loads(line))
+                    self._changed.notify_all()
+
+    def of(self, event: str) -> list[dict]:
+        with self._changed:
+            return [e for e in self.events if e["event"] == event]
+
+    def wait_for(self, predicate, timeout_s: float, what: str) -> None:
+        with self._changed:
+            if not self._changed.wait_for(lambda: predicate(self), timeout_s):
+                raise AssertionError(f"{what}: not within {timeout_s:g} s; stderr:\n"
+                                     f"{self.log.read_text()[-3000:]}")
+
+    def stop(self) -> None:
+        if self.popen.poll() is None:
+            self.popen.send_signal(signal.SIGTERM)
+            try:
+                self.popen.wait(10.0)
+            except subprocess.TimeoutExpired:
+                self.popen.kill()
+                self.popen.wait()
+
+
+def _of_session(items, channel: str, kind):
+    out = []
+    for key, payload in items:
+        try:
+            _, session, ch = parse_channel_key(key)
+        except ValueError:
+            continue
+        if session == SESSION and ch == channel:
+            m = decoder_for(channel).decode(payload)
+            if isinstance(m, kind):
+                out.append(m)
+    return out
+
+
+@pytest.mark.parametrize("when", list(KILL_AFTER))
+def test_a_ros2_robot_teaches_a_session_through_the_node_killed_and_restarted(
+        netns, request, tmp_path, monkeypatch, when):
+    robot = robot_name(request, prefix="ros2-")
+    with (ros_domain() as domain, Network(("robot", "server", "workstation"),
+                                          (("robot", "server"), ("server", "workstation")))
+          as net, Deployment(net, robot, tmp_path) as d):
+        monkeypatch.setenv("ROS_DOMAIN_ID", str(domain))
+        d.start_routers()
+        d.observe()
+        recording = tmp_path / "recording.mcap"
+        recorder = start_recorder(d["workstation"], recording, "--flush", "0.2")
+        d["server"].start_learner(tmp_path / "snapshots", SEED)
+        r = d["robot"]
+        node_args = ["ros2", *r.connect_args(), "--session", SESSION, "--task", str(TASK_PATH),
+                     "--demos", str(DEMOS)]
+        node = r.start("ros2", node_args)
+        r.wait_alive("ros2", node)
+        the_robot = RobotProcess(net["robot"].prefix, tmp_path / "robot.log", "--bad-first")
+        try:
+            the_robot.wait_for(lambda rb: len(rb.of(when)) >= KILL_AFTER[when], 60.0,
+                               f"{KILL_AFTER[when]} {when}s given")
+            node.kill()
+            assert node.popen.returncode == -signal.SIGKILL
+            node = r.restart(node)
+            the_robot.wait_for(lambda rb: rb.of("finished"), SESSION_TIMEOUT_S,
+                               f"the session finished\n{d.logs()}")
+            assert node.wait(60.0) == 0, node.tail()
+            assert the_robot.popen.wait(30.0) == 0, the_robot.log.read_text()[-3000:]
+        finally:
+            the_robot.stop()
+
+        model = r.model(SESSION, timeout_s=10.0)
+        expected = in_process_session(SESSION, SEED, DEMOS)
+        assert_same_model(model, expected)
+        assert expected["questions_asked"] > 0
+
+        # Each bad input: one error on the ROS 2 side and one on Zenoh, the same.
+        ros_errors = [json.loads(e["data"]) for e in the_robot.of("error")]
+        bad = [e for e in ros_errors if e["code"] != "duplicate"]
+        assert sorted((e["topic"], e["code"]) for e in bad) == [
+            ("/taskpref/action", "malformed"), ("/taskpref/action", "unknown_action"),
+            ("/taskpref/answer", "unknown_question")], ros_errors
+        seen = d.seen()
+        zenoh_errors = [m for k, p in seen if k.endswith("/error")
+                        for m in [decoder_for("error").decode(p)] if isinstance(m, ErrorReported)
+                        and m.service in ("capture", "dialogue")]
+        assert sorted((m.key, m.code, m.reason) for m in zenoh_errors) == sorted(
+            (e["topic"], e["code"], e["reason"]) for e in ros_errors)
+
+        # The recording holds every exchange.
+        wait_until_recorded(recording, {(k, p) for k, p in seen
+                                        if f"/{SESSION}/" in k}, 30.0)
+        recorder.signal(signal.SIGINT)
+        assert recorder.wait(30.0) == 0, recorder.tail()
+        with open_recording(recording) as rec:
+            items = [(m.key, m.payload) for m in rec.messages()]
+        actions = _of_session(items, "action", ActionObserved)
+        assert [a.action for a in sorted(actions, key=lambda a: (a.demo, a.step))] == \
+            typed_actions(SEED, DEMOS)
+        answers = _of_session(items, "answer", AnswerGiven)
+        asked = {m.question_id: m for m in _of_session(items, "question", QuestionAsked)}
+        assert len(asked) == model.questions_asked
+        given = {e["question_id"]: e["answer"] for e in the_robot.of("answer")}
+        assert {a.question_id: a.answer for a in answers} == given
+        assert set(given) == set(asked) and {a.source for a in answers} == {"ros2"}
+        shown = {json.loads(e["data"])["question_id"] for e in the_robot.of("question")
+                 if json.loads(e["data"])["open"]}
+        assert shown == set(asked)
+        said = collections.Counter(e["data"] for e in the_robot.of("say"))
+        recorded = collections.Counter(u.text for u in _of_session(items, "speech", Utterance))
+        assert said == recorded, (said - recorded, recorded - said)
+    assert not net.left_behind(), "the test's namespaces are left behind"
