@@ -11,10 +11,18 @@ import json
 import re
 
 import pytest
+from ros2_support import read_bag
 from system_support import TASK_PATH, USER_PATH, assert_same_model, in_process_session
 from taskpref.schemas.files import load_task, load_user
 from taskpref.schemas.keys import SessionKeys, decoder_for
-from taskpref.schemas.messages import AnswerGiven, ErrorReported, Utterance
+from taskpref.schemas.messages import (
+    ActionObserved,
+    AnswerGiven,
+    ErrorReported,
+    QuestionAsked,
+    TurnEnded,
+    Utterance,
+)
 from taskpref.services.capture.service import demonstrations
 from taskpref.services.core.questions import Kind, Question
 from taskpref.services.dialogue.answerers import VirtualTeacher
@@ -182,3 +190,45 @@ def test_every_topic_its_qos_and_the_namespace_are_checked():
         with pytest.raises(ValueError, match="--namespace"):
             check_namespace(bad)
     assert check_namespace("/robot_1/taskpref") == "/robot_1/taskpref"
+
+
+def test_export_writes_a_rosbag2_that_rosbags_reads_back(tmp_path, capsys):
+    from taskpref.tools.cli import main
+    from taskpref.tools.recording import open_recording
+
+    recording = TASK_PATH.parents[2] / "docs" / "terminal-session.mcap"
+    assert main(["export", str(recording), "--rosbag2", str(tmp_path / "bags")]) == 0
+    (bag,) = (tmp_path / "bags").iterdir()
+    items = read_bag(bag)
+    with open_recording(recording) as rec:
+        recorded = [(m.log_time_ns, decoder_for(m.channel).decode(m.payload))
+                    for m in rec.messages({"action", "answer", "speech", "question"})]
+    session = bag.name
+    expected = []
+    for t, m in recorded:
+        if m.session != session:
+            continue
+        match m:
+            case ActionObserved():
+                expected.append(("/taskpref/action", t, f"{m.demo}:{m.step} {m.action}"))
+            case AnswerGiven():
+                expected.append(("/taskpref/answer", t, f"{m.question_id} {m.answer}"))
+            case Utterance():
+                expected.append(("/taskpref/say", t, m.text))
+            case QuestionAsked():
+                line = json.loads(next(x for topic, tt, x in items
+                                       if topic == "/taskpref/question" and tt == t))
+                assert (line["question_id"], line["text"], line["open"]) == (
+                    m.question_id, m.text, True)
+                assert [o["answer"] for o in line["options"]] == [o.answer for o in m.options]
+                expected.append(("/taskpref/question", t, json.dumps(line, ensure_ascii=False,
+                                                                     separators=(",", ":"))))
+            case TurnEnded(question_id=qid) if qid:
+                expected.append(("/taskpref/question", t, json.dumps(
+                    {"session": session, "question_id": qid, "open": False},
+                    separators=(",", ":"))))
+    assert sorted(items) == sorted(expected) and len(items) > 20
+    actions = [x for topic, _, x in items if topic == "/taskpref/action"]
+    assert actions[0] == "0:0 bread"
+    assert main(["export", str(recording), "--rosbag2", str(tmp_path / "bags")]) == 2
+    assert "is never overwritten" in capsys.readouterr().err

@@ -29,7 +29,7 @@ from pathlib import Path
 import pytest
 from hosts_support import Deployment
 from netns import Network, require_netns
-from ros_domain import ros_domain
+from ros2_support import read_bag, ros_domain
 from system_support import (
     TASK_PATH,
     USER_PATH,
@@ -48,6 +48,7 @@ from taskpref.schemas.messages import (
     QuestionAsked,
     Utterance,
 )
+from taskpref.tools.cli import main
 from taskpref.tools.recording import open_recording
 
 pytestmark = pytest.mark.slow
@@ -194,4 +195,18 @@ def test_a_ros2_robot_teaches_a_session_through_the_node_killed_and_restarted(
         said = collections.Counter(e["data"] for e in the_robot.of("say"))
         recorded = collections.Counter(u.text for u in _of_session(items, "speech", Utterance))
         assert said == recorded, (said - recorded, recorded - said)
+
+        # The recording as a rosbag2, read back by rosbags: what the robot had on its topics.
+        assert main(["export", str(recording), "--rosbag2", str(tmp_path / "bags")]) == 0
+        bag = read_bag(tmp_path / "bags" / SESSION)
+        on = collections.defaultdict(list)
+        for topic, _, text in bag:
+            on[topic].append(text)
+        assert collections.Counter(on["/taskpref/say"]) == said
+        assert sorted(on["/taskpref/action"]) == sorted(
+            f"{a.demo}:{a.step} {a.action}" for a in actions)
+        assert sorted(on["/taskpref/answer"]) == sorted(f"{q} {a}" for q, a in given.items())
+        live = {e["data"] for e in the_robot.of("question")}
+        opened = [line for line in on["/taskpref/question"] if json.loads(line)["open"]]
+        assert set(opened) <= live and len(set(opened)) == len(asked)
     assert not net.left_behind(), "the test's namespaces are left behind"

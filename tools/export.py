@@ -1,8 +1,10 @@
-"""Export recordings as two tables: one CSV row per turn, one per session.
+"""Export recordings as two tables: one CSV row per turn, one per session; or as rosbag2
+bags for ROS tools.
 
     taskpref export out/studies/paper/recordings/*.mcap --out out/studies/paper/tables
     # -> turns.csv (one row per recorded action and the learner's turn after it)
     #    sessions.csv (one row per session)
+    taskpref export out/recordings/*.mcap --rosbag2 bags/   # bags/<session>/ (tools/rosbag2.py)
 
 Both are plain CSV with a header (`pandas.read_csv` reads them as they are): an empty cell
 is a value that does not apply (no question in that turn, no virtual person to measure the
@@ -27,6 +29,7 @@ import csv
 import io
 import math
 import sys
+from collections import Counter
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -89,6 +92,21 @@ class SessionRecord:
 
     def of(self, *types: type) -> list[tuple[int, Any]]:
         return [(t, m) for t, _, m in self.messages if isinstance(m, types)]
+
+
+def write_bags(directory: Path, sessions: dict[tuple[str, str], SessionRecord]) -> None:
+    """A rosbag2 per session (tools/rosbag2.py), each session's name its directory's."""
+    from .rosbag2 import ros_items, write_bag
+
+    names = Counter(session for _, session in sessions)
+    twice = sorted(n for n, count in names.items() if count > 1)
+    if twice:
+        raise ValueError(f"--rosbag2: sessions of several robots have the name(s)"
+                         f" {', '.join(twice)}: export each robot's recordings apart")
+    for (_, session), record in sorted(sessions.items()):
+        items = ros_items(record.messages)
+        bag = write_bag(directory, session, items)
+        print(f"export: {bag}: {len(items)} messages (rosbag2, MCAP storage)")
 
 
 def collect(paths: Iterable[str | Path]) -> dict[tuple[str, str], SessionRecord]:
@@ -350,15 +368,25 @@ def _cell(value: Any) -> Any:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("recordings", nargs="+", type=Path, metavar="RECORDING.mcap",
                         help="recordings of the recorder (taskpref record, up, demo, study)")
-    parser.add_argument("--out", type=Path, required=True, metavar="DIR",
+    parser.add_argument("--out", type=Path, metavar="DIR",
                         help="where turns.csv and sessions.csv go (created)")
+    parser.add_argument("--rosbag2", type=Path, metavar="DIR",
+                        help="a rosbag2 per session in DIR/<session>/ (MCAP storage,"
+                             " std_msgs/String on the topics of `taskpref ros2`: actions, the"
+                             " robot's lines, questions, answers)")
     parser.add_argument("--plot", action="store_true",
                         help="also DIR/study.png: KL (or entropy) per demonstration, questions"
                              " and log-loss per session, by condition")
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.out is None and args.rosbag2 is None:
+        raise ValueError("give --out DIR (the tables), --rosbag2 DIR (the bags), or both")
     sessions = collect(args.recordings)
+    if args.rosbag2 is not None:
+        write_bags(args.rosbag2, sessions)
+    if args.out is None:
+        return 0
     turns, rows = tables(sessions)
     turns_csv, sessions_csv = write_tables(args.out, turns, rows)
     print(f"export: {len(rows)} sessions, {len(turns)} turns from {len(args.recordings)}"
