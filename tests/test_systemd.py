@@ -4,6 +4,9 @@ for all of them, and the settings file they read.
 1. systemd itself accepts every unit (`systemd-analyze verify`, no warning).
 2. Each unit's command line, with its defaults and with every setting of the example
    taskpref.env, is one taskpref's own parser accepts.
+3. Nothing deployed answers or demonstrates by itself: the dialogue's answers and the
+   capture's actions come from the robot's own programs unless a setting says "virtual";
+   the page and the ROS 2 node take the capture's and the dialogue's place.
 """
 
 from __future__ import annotations
@@ -21,7 +24,9 @@ from taskpref.tools.cli import build_parser
 SYSTEMD = DEPLOY_DIR / "systemd"
 # unit -> the taskpref command it runs
 SERVICES = {"router": "router", "recorder": "record", "learner": "learner",
-            "dialogue": "dialogue", "dashboard": "dashboard"}
+            "dialogue": "dialogue", "dashboard": "dashboard", "capture": "capture", "ui": "ui",
+            "ros2": "ros2"}
+INSTEAD = ("ui", "ros2")  # each in the capture's and the dialogue's place: not in the target
 INSTALLED = "/opt/taskpref/bin/taskpref"  # where docs/operations.md installs it
 ROBOT = "unit-test"
 
@@ -75,7 +80,29 @@ def test_every_service_has_a_unit_and_the_target_wants_them_all():
     units = sorted(p.name for p in SYSTEMD.glob("*@.service"))
     assert units == sorted(f"taskpref-{s}@.service" for s in SERVICES)
     wants = " ".join(unit("taskpref@.target")["Wants"]).split()
-    assert sorted(wants) == sorted(f"taskpref-{s}@%i.service" for s in SERVICES)
+    assert sorted(wants) == sorted(f"taskpref-{s}@%i.service" for s in SERVICES
+                                   if s not in INSTEAD)
+    for service in INSTEAD:
+        conflicts = " ".join(unit(f"taskpref-{service}@.service")["Conflicts"]).split()
+        assert {"taskpref-capture@%i.service", "taskpref-dialogue@%i.service"} <= set(
+            conflicts), (service, conflicts)
+
+
+def test_nothing_deployed_answers_or_demonstrates_by_itself():
+    for env in (defaults("taskpref-dialogue@.service"),
+                defaults("taskpref-dialogue@.service") | example_settings()):
+        argv = command_line("taskpref-dialogue@.service", env)
+        args = build_parser("dialogue").parse_args(argv[1:])
+        assert args.answerer == "zenoh", argv
+    for env in (defaults("taskpref-capture@.service"),
+                defaults("taskpref-capture@.service") | example_settings()):
+        argv = command_line("taskpref-capture@.service", env)
+        args = build_parser("capture").parse_args(argv[1:])
+        assert args.source == "zenoh", argv
+    # Only an explicit setting makes the dialogue a virtual teacher.
+    env = defaults("taskpref-dialogue@.service") | {"TASKPREF_ANSWERER": "virtual"}
+    argv = command_line("taskpref-dialogue@.service", env)
+    assert build_parser("dialogue").parse_args(argv[1:]).answerer == "virtual"
 
 
 @pytest.mark.parametrize("service", SERVICES)
