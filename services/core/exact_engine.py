@@ -17,7 +17,7 @@ from __future__ import annotations
 import numpy as np
 from scipy import special
 
-from . import dirichlet, kernels
+from . import dirichlet, kernels, portable
 from .blas import single_blas_thread
 from .engine import (
     ChoiceQuery,
@@ -248,8 +248,8 @@ class ExactEngine:
             fn = self.memberships.frequency[queries[q].adverb]
             yes = np.clip(fn(x), 0, 1)
             ws = np.stack([yes, 1.0 - yes])
-            moments[q] = ws @ w.stacked()[0].T
-            e_h[q] = w.mass[0] @ _binary_entropy(yes)
+            moments[q] = np.einsum("rn,cn->rc", ws, w.stacked()[0])
+            e_h[q] = np.einsum("n,n->", w.mass[0], _binary_entropy(yes))
         return (
             moments[..., 0], e_h,
             lambda z: targets_frequency(alpha, comp, z, moments[..., 1], moments[..., 2]),
@@ -297,9 +297,12 @@ class ExactEngine:
         h = entropy_of_probabilities(m / np.where(total > 0, total, 1.0))
         su, sv = wu.stacked()[0], wv.stacked()[0]  # (3, nu), (3, nv)
         y = np.einsum("cu,uvr->crv", su, m)  # (3, 4, nv)
+        # numpy's own sums, not BLAS: the same bits on any CPU (an answer's update may come
+        # here, docs/numerics.md).
+        z, e_u, e_1mu = np.einsum("crv,v->cr", y, sv[0])
         return (
-            y[0] @ sv[0], y[1] @ sv[0], y[2] @ sv[0], y[0] @ sv[1], y[0] @ sv[2],
-            su[0] @ h @ sv[0],
+            z, e_u, e_1mu, np.einsum("rv,v->r", y[0], sv[1]), np.einsum("rv,v->r", y[0], sv[2]),
+            np.einsum("u,uv,v->", su[0], h, sv[0]),
         )
 
 
@@ -586,7 +589,7 @@ def _local_rule(a: float, b: float, panels: int = 12, order: int = 10):
     half = (edges[1:] - edges[:-1])[:, None] / 2
     x = (edges[:-1, None] + half * (t + 1)).ravel()
     gl = (half * w).ravel()
-    log_x, log_1mx = np.log(x), np.log1p(-x)
-    mass = gl * np.exp((a - 1) * log_x + (b - 1) * log_1mx - special.betaln(a, b))
+    log_x, log_1mx = portable.log(x), portable.log1p(-x)
+    mass = gl * portable.exp((a - 1) * log_x + (b - 1) * log_1mx - special.betaln(a, b))
     return x, BetaWeights(np.stack([mass, mass * log_x, mass * log_1mx])[None])
 

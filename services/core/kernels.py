@@ -17,6 +17,8 @@ import math
 import numpy as np
 from numba import njit
 
+from . import portable
+
 __all__ = ["FIT_OK", "FIT_INFEASIBLE", "FIT_NOT_FINITE", "FIT_NO_CONVERGENCE", "fit_rows",
            "fit_rows_near", "frequency_update", "choice_update", "digamma", "warm_up"]
 
@@ -348,6 +350,7 @@ def choice_update(alpha: np.ndarray, first: int, second: int, u_factor: np.ndarr
 def warm_up() -> None:
     """Load every kernel's machine code now (from the cache, or compiled): a process that
     forks workers does it once for all of them."""
+    portable.warm_up()
     n = 5
     x = np.linspace(0.1, 0.9, n)
     logs = np.log(x)

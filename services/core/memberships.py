@@ -12,6 +12,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from . import portable
+
 __all__ = [
     "FrequencyFn",
     "ChoiceFn",
@@ -44,8 +46,7 @@ def _logistic_affine(p: np.ndarray, scale: float, offset: float) -> np.ndarray:
     p = np.asarray(p, dtype=float)
     e = np.multiply(p, -scale, out=np.empty_like(p))  # a real array even for 0-d input
     e -= offset
-    with np.errstate(over="ignore"):
-        np.exp(e, out=e)
+    portable.exp(e, out=e)  # the C library's: the same bits on any CPU (docs/numerics.md)
     e += 1.0
     return np.reciprocal(e, out=e)
 

@@ -10,14 +10,20 @@ steepest default membership (width 0.015), and geometrically graded panels towar
 [0, eps] (and [1 - eps, 1]) is a pseudo-node at x = 0 (x = 1) whose mass is the exact
 Beta mass from the regularised incomplete beta and whose log-moment is that of the power
 law x^(a - 1) dominating there: E[log x | x < eps] = log eps - 1/a.
+
+Logs and exponentials are the C library's (portable.py): an answer's update reads the
+grid, so its bits do not depend on numpy's SIMD loops (docs/numerics.md).
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
 from scipy import special
+
+from . import portable
 
 __all__ = ["Grid", "BetaWeights", "beta_weights", "default_grid"]
 
@@ -39,8 +45,7 @@ class Grid:
     log_gl_weight: np.ndarray = field(init=False, repr=False, compare=False)
 
     def __post_init__(self):
-        with np.errstate(divide="ignore"):
-            log_w = np.log(self.gl_weight)
+        log_w = portable.log(self.gl_weight)
         log_w.setflags(write=False)
         object.__setattr__(self, "log_gl_weight", log_w)
 
@@ -74,10 +79,9 @@ def make_grid(
     right_small = left_x[::-1]
     x = np.concatenate([[0.0], left_x, mid_x, 1.0 - right_small, [1.0]])
     w = np.concatenate([[0.0], left_w, mid_w, left_w[::-1], [0.0]])
-    log_x = np.concatenate([[0.0], np.log(left_x), np.log(mid_x), np.log1p(-right_small), [0.0]])
-    log_1mx = np.concatenate(
-        [[0.0], np.log1p(-left_x), np.log1p(-mid_x), np.log(right_small), [0.0]]
-    )
+    log, log1p = portable.log, portable.log1p
+    log_x = np.concatenate([[0.0], log(left_x), log(mid_x), log1p(-right_small), [0.0]])
+    log_1mx = np.concatenate([[0.0], log1p(-left_x), log1p(-mid_x), log(right_small), [0.0]])
     for arr in (x, w, log_x, log_1mx):
         arr.setflags(write=False)
     return Grid(x=x, gl_weight=w, log_x=log_x, log_1mx=log_1mx, eps=eps)
@@ -144,7 +148,7 @@ def beta_weights(a: np.ndarray, b: np.ndarray, grid: Grid) -> BetaWeights:
     log_mass += np.multiply.outer(b - 1.0, grid.log_1mx[inner])
     log_mass += grid.log_gl_weight[inner]
     log_mass -= special.betaln(a, b)[:, None]
-    np.exp(log_mass, out=mass[:, inner])
+    mass[:, inner] = portable.exp(log_mass, out=log_mass)
     eps = grid.eps
     m0 = special.betainc(a, b, eps)
     m1 = special.betainc(b, a, eps)
@@ -153,8 +157,8 @@ def beta_weights(a: np.ndarray, b: np.ndarray, grid: Grid) -> BetaWeights:
     np.multiply(mass, grid.log_x, out=moments[:, 1])
     np.multiply(mass, grid.log_1mx, out=moments[:, 2])
     # Slivers: the density is a power law there; E[log(1 - x)] over [0, eps] is ~ -eps a/(a+1).
-    moments[:, 1, 0] = m0 * (np.log(eps) - 1.0 / a)
+    moments[:, 1, 0] = m0 * (math.log(eps) - 1.0 / a)
     moments[:, 2, 0] = -m0 * eps * a / (a + 1.0)
-    moments[:, 2, -1] = m1 * (np.log(eps) - 1.0 / b)
+    moments[:, 2, -1] = m1 * (math.log(eps) - 1.0 / b)
     moments[:, 1, -1] = -m1 * eps * b / (b + 1.0)
     return BetaWeights(moments)
