@@ -6,7 +6,11 @@ One `taskpref demo` (real processes, recorder included) makes the recording the 
 from __future__ import annotations
 
 import json
+import os
+import platform
 import signal
+import subprocess
+import sys
 import threading
 import time
 from pathlib import Path
@@ -205,6 +209,26 @@ def test_models_a_last_bit_apart_are_within_tolerance(recording, tmp_path, capsy
     assert session["same"] and not session["identical"]
     assert 0 < session["max_rel_diff"] < 1e-15 and session["max_abs_diff"] > 0
     assert "the learner's code or the recording changed" in session["cause"]
+
+
+def test_the_models_do_not_depend_on_blas_kernels_or_numpys_simd_loops(recording, tmp_path):
+    """Relearned with OpenBLAS held to its most generic kernels and numpy to its baseline
+    loops, as on another CPU: the same bits (an answer's update uses neither; questions are
+    chosen with BLAS's products, but a flip needs two scores within a rounding of the tie
+    threshold; docs/numerics.md)."""
+    from numpy._core._multiarray_umath import __cpu_dispatch__
+
+    generic = {"x86_64": "Prescott", "aarch64": "ARMV8"}.get(platform.machine())
+    env = dict(os.environ, NPY_DISABLE_CPU_FEATURES=" ".join(__cpu_dispatch__),
+               **({"OPENBLAS_CORETYPE": generic} if generic else {}))
+    report = tmp_path / "report.json"
+    done = subprocess.run(
+        [sys.executable, "-m", "taskpref.tools.cli", "replay", str(recording), "--relearn",
+         "--quiet", "--report", str(report)], env=env, capture_output=True, text=True,
+        timeout=300)
+    assert done.returncode == 0, done.stdout + done.stderr
+    (session,) = json.loads(report.read_text())["sessions"]
+    assert session["identical"], session["verdict"]
 
 
 def test_the_cause_of_a_difference_is_named():

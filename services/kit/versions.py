@@ -56,17 +56,25 @@ def _cpu_model() -> str:
 
 
 def _blas() -> str:
+    """numpy's BLAS (the core's products are numpy's; scipy may load another)."""
     try:
-        import numpy  # noqa: F401  (loads the BLAS that threadpoolctl then finds)
+        import numpy
         from threadpoolctl import threadpool_info
     except ImportError:
         return "unknown"
+    where = Path(numpy.__file__).parent
     libs = [i for i in threadpool_info() if i.get("user_api") == "blas"]
+    # numpy's own first: in its package or beside it in numpy.libs (wheels).
+    libs.sort(key=lambda i: not _in_numpy(Path(i.get("filepath", "")), where))
     if not libs:
         return "unknown"
     lib = libs[0]
     return " ".join(str(lib.get(k)) for k in ("internal_api", "version", "architecture")
                     if lib.get(k))
+
+
+def _in_numpy(path: Path, numpy_dir: Path) -> bool:
+    return numpy_dir in path.parents or path.parent.name == numpy_dir.name + ".libs"
 
 
 def _numpy_simd() -> str:
