@@ -8,10 +8,13 @@ from __future__ import annotations
 import json
 import logging
 
+import msgspec
 import numpy as np
 from taskpref.schemas.messages import ModelUpdated, QuestionAsked, encode
 from taskpref.services.kit.bus import MemoryBus, MessageWriter
 from taskpref.services.kit.worker import Inbox
+from taskpref.services.learner import service as service_module
+from taskpref.services.learner import store as store_module
 from taskpref.services.learner.replicas import Replicas, parse_replica, replica_selector
 from taskpref.services.learner.ring import Membership, member_key, owner
 from taskpref.services.learner.service import LearnerService, question_from_message
@@ -300,6 +303,41 @@ def test_a_message_naming_a_dead_learners_session_is_taken_with_its_state(tmp_pa
     _assert_same(a, reference(demos, truth), name)
 
 
+def test_a_change_is_encoded_once_for_its_file_and_the_replicas(tmp_path, monkeypatch):
+    """b holds a session, with its own folder and main live: each change of the session is
+    encoded once, and those bytes are what main is told and what b's file holds (laid out
+    one field a line)."""
+    truth, demos = truth_and_demos("deli", 1, seed=8)
+    shared, a, b, capture, dialogue = two_learners(tmp_path)
+    dialogue.teacher = DeterministicTeacher(truth, TASK.memberships)
+    name, path = SESSION_OF_B, tmp_path / "b" / f"{SESSION_OF_B}.json"
+    capture.send(key_of(name, "demo"), _msg("DemoStarted"), name, demo=0)
+    drain(a, b)
+    encoded, told, files = [], [], []
+    real_encode, real_write = service_module.encode_snapshot, store_module.write_snapshot
+
+    def encode_once(snap):
+        encoded.append(real_encode(snap))
+        return encoded[-1]
+
+    def write(target, data, **options):
+        files.append(data)
+        return real_write(target, data, **options)
+
+    monkeypatch.setattr(service_module, "encode_snapshot", encode_once)
+    monkeypatch.setattr(store_module, "write_snapshot", write)
+    real_tell = b.plug.tell
+    b.plug.tell = lambda selector, payload: (told.append(payload), real_tell(selector, payload))
+    for step, action in enumerate(demos[0][:3]):
+        capture.send(key_of(name, "action"), _msg("ActionObserved"), name, demo=0, step=step,
+                     action=TASK.ids[action])
+        drain(a, b)
+        assert len(encoded) >= 2 * (step + 1)  # the action, and the answer to its question
+        assert told == encoded and files == encoded
+        assert path.read_bytes() == msgspec.json.format(encoded[-1], indent=1) + b"\n"
+    assert a.service._cluster.replicas.peek(name) == encoded[-1]
+
+
 def test_a_learner_back_with_an_old_snapshot_lets_the_session_go(tmp_path, caplog):
     """b dies, main takes its session over and goes on; b comes back with its own (older)
     snapshot of it: told main's, it sets its own aside; main keeps the session."""
@@ -350,7 +388,7 @@ def test_a_learner_that_comes_leaves_running_sessions_and_is_told_them():
                 and owner(f"c{i}", {"main", "b", "c"}) == "c")
     _play((a, b), capture, name, demos[:1])
     c = RingRig(shared, "c", peers=("main", "b"))
-    assert c.service._replicas.holder(name) == "b"  # from b's rpc/status, before any state
+    assert c.service._cluster.replicas.holder(name) == "b"  # from b's rpc/status, before any state
     for rig in (a, b):
         rig.ring.changed(member_key(ROBOT, "c"), True)
     capture.send(key_of(name, "demo"), _msg("DemoStarted"), name, demo=1)
@@ -411,12 +449,13 @@ def test_a_session_archived_stays_its_learners(tmp_path):
     a = RingRig(shared, "main", peers=("b",), snapshot_dir=tmp_path / "main")
     b.ring.changed(member_key(ROBOT, "main"), True)
     b.service.tick(1.0)  # main came: b tells it its session
-    assert a.service._replicas.holder(name) == "b" and a.service._replicas.peek(name)
+    replicas = a.service._cluster.replicas
+    assert replicas.holder(name) == "b" and replicas.peek(name)
     capture.send(key_of(name, "demo"), _msg("SessionEnded"), name, demos=1)
     drain(a, b)
     b.clock.now += 60.0
     b.service.tick(b.clock.now)  # past --finished-archive: archived, and told so
-    assert b.service.sessions == [] and a.service._replicas.peek(name) == b""
+    assert b.service.sessions == [] and a.service._cluster.replicas.peek(name) == b""
     _play((a, b), capture, name, demos, first=1)  # the session again, one more demo
     assert b.service.sessions == [name] and a.service.sessions == []
     assert b.service.session(name).demos_ended == 2
@@ -456,7 +495,7 @@ def test_a_replica_that_cannot_be_taken_is_refused_in_one_line_naming_it(caplog)
         " letters, digits, '_', '-' or '.' (it becomes one chunk of a key expression)",
         f"learner: {key}?session=s1;instance=b: replica refused: payload of 1000001 bytes is"
         " over the limit of 1000000 bytes (--max-payload)"], lines
-    assert len(a.service._replicas) == 0
+    assert len(a.service._cluster.replicas) == 0
     # told, but not a snapshot of this task: refused when it would be taken, the session
     # then starts fresh (one error line naming the replica)
     a.service.receive_replica(key, f"session={SESSION_OF_B};instance=b", b'{"format": 1}')
