@@ -1,4 +1,6 @@
-"""The README stays one screen, and every relative link of the documentation leads somewhere."""
+"""The README stays one screen, and the documentation leads somewhere: every relative link to a
+file (and heading) that exists, every path and module of the repository it names to one that
+is there."""
 
 import re
 from pathlib import Path
@@ -55,9 +57,41 @@ def broken_links(page: Path, root: Path = ROOT) -> list[str]:
     return broken
 
 
+# services/learner/ring.py, tests/data/README.md; taskpref.schemas.files, taskpref.tools.cli
+PATH = re.compile(r"(?<![\w./-])((?:services|schemas|tools|tests|deploy)/[\w./-]*[\w/])")
+MODULE = re.compile(r"(?<![\w.])taskpref(?:\.\w+)+")
+
+
+def missing_names(page: Path, root: Path = ROOT) -> list[str]:
+    """The repository paths and `taskpref.` modules a page names that are not there (a name
+    with a placeholder or a wildcard, `<robot>` or `*.toml`, is a pattern, not a path)."""
+    missing = []
+    for n, line in enumerate(page.read_text().splitlines(), 1):
+        for m in PATH.finditer(line):
+            pattern = line[m.end():m.end() + 1] in ("<", "*", "{")
+            if not pattern and not (root / m[1]).exists():
+                missing.append(f"{page.relative_to(root)}:{n}: {m[1]}")
+        for m in MODULE.finditer(line):
+            parts = m[0].split(".")[1:]
+            found = 0
+            for i in range(1, len(parts) + 1):
+                base = root.joinpath(*parts[:i])
+                if base.with_suffix(".py").is_file() or (base / "__init__.py").is_file() or (
+                        i == 1 and base.is_dir()):
+                    found = i
+            if found < len(parts) - 1:  # the last part may be a name in the module
+                missing.append(f"{page.relative_to(root)}:{n}: {m[0]}")
+    return missing
+
+
 def test_every_relative_link_names_a_file_that_exists():
     broken = [b for page in PAGES for b in broken_links(page)]
     assert broken == [], "\n".join(broken)
+
+
+def test_every_path_and_module_named_is_there():
+    missing = [m for page in PAGES for m in missing_names(page)]
+    assert missing == [], "\n".join(missing)
 
 
 def test_the_readme_is_one_screen():
@@ -77,3 +111,15 @@ def test_a_broken_link_is_found(tmp_path):
         "missing.md: no such file", "img/none.png: no such file",
         "there.md#elsewhere: no heading #elsewhere in there.md",
         "#nowhere: no heading #nowhere in page.md"]
+
+
+def test_a_path_or_module_that_moved_is_found(tmp_path):
+    (tmp_path / "services" / "core").mkdir(parents=True)
+    (tmp_path / "services" / "core" / "__init__.py").write_text("")
+    (tmp_path / "services" / "core" / "model.py").write_text("")
+    page = tmp_path / "page.md"
+    page.write_text("`services/core/model.py`, services/core/, `taskpref.services.core.model.X`,"
+                    " services/<name>/main.py, deploy/*.toml\n"
+                    "`taskpref.services.core.model.X.y` and services/learner/core/model.py\n")
+    assert missing_names(page, tmp_path) == [
+        "page.md:2: services/learner/core/model.py", "page.md:2: taskpref.services.core.model.X.y"]
