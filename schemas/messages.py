@@ -125,18 +125,25 @@ class AnswerOption(msgspec.Struct, frozen=True, kw_only=True):
 
 
 class QuestionScore(msgspec.Struct, frozen=True, kw_only=True):
-    """A pool question's score (Delta H or -I; lower is better), for dashboards."""
+    """A pool question's score (Delta H or -I; lower is better), for dashboards.
+
+    question_id: the question's key (taskpref.schemas.questions: "FFQ:ham>cheese:always").
+    text: the question as the robot would ask it (None in recordings made before it was
+    published).
+    """
 
     question_id: Name
     kind: Name
     score: float
+    text: Name | None = None
 
 
 class QuestionAsked(Message, tag="question_asked"):
     """The learner's question after an action.
 
     question_id: unique within the session; an answer names it.
-    kind: PFQ | FFQ | PDQ | FDQ | SFQ | SDQ. pre/post/adverb/choices: method §2.
+    kind: PFQ | FFQ | PDQ | FDQ | SFQ | SDQ. pre/post/adverb/choices: method §2, in action
+    ids (taskpref.schemas.questions is their one codec).
     expected: the answer the learner finds most likely (for "I knew it!" lines).
     score: the question's score under `criterion`; tau: learner T's threshold (None otherwise).
     pool: every pool question's score (empty when the learner did not score the pool).
@@ -231,6 +238,8 @@ class ModelUpdated(Message, tag="model_updated"):
     start_alpha (K), transition_alpha (K x K): hyperparameters of pi and of the rows of T.
     cause: "action" (a counted observation) or "answer" (an answer folded in).
     prediction: for cause "action", how the model before the action foresaw it.
+    summary: "What have you learned?" of this model, in the learner's words (its rpc/explain
+    lines; empty in recordings made before it was published).
     """
 
     cause: Literal["action", "answer", "restore"]
@@ -250,6 +259,7 @@ class ModelUpdated(Message, tag="model_updated"):
     predicted_next: Name | None = None
     predicted_probability: Probability | None = None
     prediction: ActionPrediction | None = None
+    summary: list[str] = []
 
 
 # -- dialogue -----------------------------------------------------------------------------

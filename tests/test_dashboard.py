@@ -28,6 +28,7 @@ from taskpref.schemas.messages import (
     AnswerOption,
     DemoEnded,
     ModelUpdated,
+    NoQuestion,
     QuestionAsked,
     Utterance,
     encode,
@@ -36,6 +37,7 @@ from taskpref.schemas.messages import (
 from taskpref.services.capture.service import CaptureConfig, CaptureService
 from taskpref.services.dashboard import main as dashboard_main
 from taskpref.services.dashboard.offline import write_rrd
+from taskpref.services.dashboard.panels import NO_SUMMARY
 from taskpref.services.dashboard.service import Dashboard, DashboardService, TruthSource
 from taskpref.services.dashboard.viewers import (
     Viewer,
@@ -471,20 +473,55 @@ def test_what_have_you_learned_speaks_as_the_learner_does(session):
     assert bullets[0] == "You started by taking the bread every time so far (2 of 2)."
 
 
-def test_a_recording_without_predictions_still_says_what_was_learned(session, tmp_path):
-    """Older recordings carry no ModelUpdated.prediction: the summary reads the model."""
-    model_key = channel_key(ROBOT, SESSION, "model")
+def _rewritten(session, change) -> list[tuple[str, bytes, int]]:
+    """The session's messages as (key, payload, log time), each changed by change(message)."""
     records = []
     for t, (key, payload) in enumerate(session["bus"].published):
-        if key == model_key:
-            old = msgspec.structs.replace(decoder_for("model").decode(payload), prediction=None)
-            payload = encode(old)
+        try:
+            channel = key.rsplit("/", 1)[1]
+            payload = encode(change(decoder_for(channel).decode(payload)))
+        except KeyError:  # not a channel the dashboard reads
+            pass
         records.append((key, payload, 1000 + t))
+    return records
+
+
+def test_a_recording_without_predictions_still_says_what_was_learned(session, tmp_path):
+    """Recordings made before predictions were published: the summary is the learner's."""
+    def no_prediction(m):
+        return msgspec.structs.replace(m, prediction=None) if isinstance(m, ModelUpdated) else m
+
     out = tmp_path / "old.rrd"
-    write_rrd(records, out)
+    write_rrd(_rewritten(session, no_prediction), out)
     [*_, (_, last)] = columns(out, "/session/learned", "TextDocument:text")
     assert "- You started by taking the bread" in last[0]
     assert columns(out, "/prediction/hit_rate", "Scalars:scalars") == []
+
+
+def test_a_recording_without_the_learners_words_shows_the_keys_and_says_so(session, tmp_path):
+    """Recordings made before summaries and pool questions' words were published: the
+    dashboard rebuilds nothing, it shows the pool's keys (the asked question in its words)."""
+    def unworded(m):
+        if isinstance(m, ModelUpdated):
+            return msgspec.structs.replace(m, summary=[])
+        if isinstance(m, QuestionAsked | NoQuestion):
+            pool = [msgspec.structs.replace(s, text=None) for s in m.pool]
+            return msgspec.structs.replace(m, pool=pool)
+        return m
+
+    out = tmp_path / "unworded.rrd"
+    write_rrd(_rewritten(session, unworded), out)
+    [*_, (_, last)] = columns(out, "/session/learned", "TextDocument:text")
+    assert last[0].endswith(f"- {NO_SUMMARY}")
+    tops = _last_at_each_step(columns(out, "/questions/top", "TextDocument:text"))
+    asked = [m for m in _decoded(session["bus"], "question") if isinstance(m, QuestionAsked)]
+    for m in asked:
+        ranked = [x for x in map(_TOP_LINE.match, tops[_step_of(session, m)][0].splitlines())
+                  if x is not None]
+        [mine] = [x for x in ranked if x.group(5) is not None]
+        assert mine.group(4) == m.text
+        others = {x.group(4) for x in ranked if x.group(5) is None}
+        assert others and others <= {s.question_id for s in m.pool}
 
 
 # -- a recording it did not receive whole ---------------------------------------------------

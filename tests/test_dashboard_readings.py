@@ -4,33 +4,24 @@ import argparse
 
 import numpy as np
 import pytest
-from taskpref.schemas.files import default_task_path, load_task
-from taskpref.services.core import question_pool
+from taskpref.services.core.model import TaskModel
 from taskpref.services.dashboard import main as dashboard_main
 from taskpref.services.dashboard.readings import (
     ChainRule,
     chain_edges,
     expected_kl_bits,
-    parse_question_key,
+    kl_from_truth,
     top_questions,
 )
-from taskpref.services.learner.service import question_key
-
-TASK = load_task(default_task_path())
 
 
-def test_every_pool_question_is_found_again_from_its_key():
-    n = 0
-    for previous in [None, *range(TASK.k)]:
-        for current in range(TASK.k):
-            for q in question_pool(TASK, previous, current):
-                assert parse_question_key(TASK, question_key(TASK, q)) == q
-                n += 1
-    assert n > 500
-    for bad in ("XYZ:bread>ham:always", "FFQ:bread>toast:always", "FFQ:bread>ham:often",
-                "PDQ:bread>ham", "nonsense"):
-        with pytest.raises(ValueError, match=f"question '{bad}' does not fit task 'sandwich'"):
-            parse_question_key(TASK, bad)
+def test_kl_from_truth_is_the_models_kl_on_the_published_means():
+    rng = np.random.default_rng(1)
+    truth = TaskModel(rng.uniform(0.5, 5, 4), rng.uniform(0.5, 5, (4, 4)))
+    model = TaskModel(rng.uniform(0.5, 5, 4), rng.uniform(0.5, 5, (4, 4)))
+    kl = kl_from_truth(truth, model.start_mean, model.transition_mean)
+    assert kl == pytest.approx(model.kl_from(truth), rel=1e-12) and kl > 0
+    assert kl_from_truth(truth, truth.start_mean, truth.transition_mean) == pytest.approx(0.0)
 
 
 def test_expected_kl_is_the_mean_kl_of_draws_from_the_dirichlet():

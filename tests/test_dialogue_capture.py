@@ -41,6 +41,7 @@ from taskpref.schemas.messages import (
     encode,
     now_ns,
 )
+from taskpref.schemas.questions import question_fields, read_question
 from taskpref.services.capture import main as capture_main
 from taskpref.services.capture.service import (
     CaptureConfig,
@@ -75,7 +76,6 @@ from taskpref.services.dialogue.answerers import (
 from taskpref.services.dialogue.service import (
     DialogueConfig,
     DialogueService,
-    question_from_message,
 )
 from taskpref.services.dialogue.voice import AtOnce
 from taskpref.services.kit.bus import MemoryBus, MessageWriter
@@ -144,16 +144,11 @@ def settle(*parts: tuple[Inbox, object], rounds: int = 10_000) -> None:
 
 def asked_message(task, q: Question, qid: str, *, expected=None, session=SESSION, demo=0,
                   step=0) -> QuestionAsked:
-    ids = task.ids
     return QuestionAsked(
         session=session, seq=0, stamp_ns=now_ns(), question_id=qid, demo=demo, step=step,
-        kind=q.kind.value, text=word_question(task, q),
+        text=word_question(task, q),
         options=[AnswerOption(answer=a, text=t) for a, t in answer_options(task, q)],
-        pre=None if q.pre is None else ids[q.pre],
-        post=None if q.post is None else ids[q.post],
-        adverb=q.adverb,
-        choices=[] if q.choices is None else [ids[c] for c in q.choices],
-        expected=expected,
+        **question_fields(task, q), expected=expected,
     )
 
 
@@ -411,13 +406,13 @@ def test_question_with_unknown_action_names_it(task):
     msg = msgspec.structs.replace(asked_message(task, a_question(task), "q1"),
                                   choices=["bread", "pickles"])
     with pytest.raises(ValueError, match="pickles"):
-        question_from_message(task, msg)
+        read_question(task, msg)
 
 
-def test_question_from_message_inverts_the_wording_fields(task):
+def test_a_question_read_from_its_message_is_the_question_asked(task):
     pools = [question_pool(task, None, 0), question_pool(task, 0, 1)]
     for q in (q for pool in pools for q in pool):
-        assert question_from_message(task, asked_message(task, q, "q")) == q
+        assert read_question(task, asked_message(task, q, "q")) == q
 
 
 class ScriptedLines:

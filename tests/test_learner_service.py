@@ -39,6 +39,7 @@ from taskpref.schemas.messages import (
     TurnEnded,
     encode,
 )
+from taskpref.schemas.questions import read_question
 from taskpref.services.core import (
     ExactEngine,
     Learner,
@@ -56,7 +57,6 @@ from taskpref.services.learner.service import (
     OUTPUT_CHANNELS,
     LearnerConfig,
     LearnerService,
-    question_from_message,
     session_generators,
 )
 from taskpref.services.learner.snapshot import read_snapshot, snapshot_path
@@ -160,7 +160,7 @@ class Rig:
         self.bus.subscribe(self.key(session, "question"), on_question)
 
     def reply(self, m: QuestionAsked) -> None:
-        answer = self.teacher.answer(question_from_message(self.task, m))
+        answer = self.teacher.answer(read_question(self.task, m))
         self.dialogue.send(self.key(m.session, "answer"), AnswerGiven, m.session,
                            question_id=m.question_id, answer=answer, source="virtual")
 
@@ -222,7 +222,7 @@ def test_each_action_gives_the_model_then_exactly_one_question_or_none(strategy)
             assert q.best_score > q.tau == -0.28 and q.line and len(q.pool) > 0
         if isinstance(q, QuestionAsked):
             asked_ids.append(q.question_id)
-            core_q = question_from_message(TASK, q)
+            core_q = read_question(TASK, q)
             assert q.text == word_question(TASK, core_q)
             assert [(o.answer, o.text) for o in q.options] == answer_options(TASK, core_q)
             assert q.expected == max(q.probabilities, key=q.probabilities.get)

@@ -1,11 +1,18 @@
-"""The in-context query pool (method §2) and the wording of questions and answers."""
+"""The in-context query pool (method §2), the wording of questions and answers, and the
+questions' codec to and from the wire."""
 
+import re
 from collections import Counter
+from pathlib import Path
 
+import msgspec
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from mcap.reader import make_reader
+from taskpref.schemas import questions as wire
 from taskpref.schemas.files import default_task_path, load_task
+from taskpref.schemas.messages import QuestionAsked
 from taskpref.services.core.memberships import Memberships, Rising
 from taskpref.services.core.questions import (
     CHOICE_KINDS,
@@ -242,3 +249,97 @@ def test_question_is_hashable_value():
     assert a == Question(Kind.FDQ, pre=0, choices=(1, 2))
     assert a != Question(Kind.FDQ, pre=0, choices=(1, 3))
     assert len({a, Question(Kind.FDQ, pre=0, choices=(1, 2))}) == 1
+
+
+# -- the wire's codec (taskpref.schemas.questions) -----------------------------------------
+
+
+ROOT = Path(__file__).resolve().parent.parent
+RECORDINGS = [ROOT / "tests" / "data" / "legacy-demo.mcap", ROOT / "docs" / "terminal-session.mcap"]
+
+
+def test_every_pool_question_goes_to_the_wire_and_back(task):
+    n = 0
+    for previous in [None, *range(task.k)]:
+        for current in range(task.k):
+            for q in question_pool(task, previous, current):
+                w = wire.to_wire(task, q)
+                assert wire.from_wire(task, w) == q
+                assert wire.from_key(wire.key_of(w)) == w
+                assert wire.from_fields(**wire.fields_of(w)) == w
+                assert msgspec.json.decode(msgspec.json.encode(w), type=wire.WireQuestion) == w
+                n += 1
+    assert n > 500
+
+
+def test_the_fields_and_keys_are_the_wires(task):
+    ffq = Question(Kind.FFQ, pre=task.index("ham"), post=task.index("cheese"), adverb="always")
+    sdq = Question(Kind.SDQ, choices=(task.index("bread"), task.index("butter")))
+    assert wire.question_fields(task, ffq) == {"kind": "FFQ", "pre": "ham", "post": "cheese",
+                                               "adverb": "always", "choices": []}
+    assert wire.question_fields(task, sdq) == {"kind": "SDQ", "pre": None, "post": None,
+                                               "adverb": None, "choices": ["bread", "butter"]}
+    assert wire.question_key(task, ffq) == "FFQ:ham>cheese:always"
+    assert wire.question_key(task, sdq) == "SDQ:>bread|butter"
+
+
+@pytest.mark.parametrize("path", RECORDINGS, ids=lambda p: p.name)
+def test_recorded_questions_are_read_and_written_as_recorded(path):
+    """Every question of a recording read with the codec and written back: the JSON values
+    recorded, and every pool key found again."""
+    from taskpref.schemas.keys import decoder_for
+
+    task = load_task(default_task_path())
+    asked = pool = 0
+    with open(path, "rb") as f:
+        for _, channel, message in make_reader(f).iter_messages():
+            if not channel.topic.endswith("/question"):
+                continue
+            m = decoder_for("question").decode(message.data)
+            for s in getattr(m, "pool", []):
+                assert wire.key_of(wire.from_key(s.question_id)) == s.question_id
+                pool += 1
+            if isinstance(m, QuestionAsked):
+                recorded = msgspec.json.decode(message.data)
+                written = wire.question_fields(task, wire.read_question(task, m))
+                assert written == {k: recorded[k] for k in written}
+                asked += 1
+    assert asked > 0 and pool > 0
+
+
+@pytest.mark.parametrize(("key", "says"), [
+    ("XYZ:bread>ham:always", "not KIND:pre>post:adverb"),
+    ("nonsense", "not KIND:pre>post:adverb"),
+    ("PDQ:bread>ham", "PDQ needs choice|choice"),
+    ("FFQ:bread>ham", "FFQ needs post:adverb"),
+    ("SFQ:ham>bread:always", "SFQ takes no pre, got 'ham'"),
+    ("FFQ:>bread:always", "FFQ needs pre"),
+    ("FDQ:bread>ham|ham", "FDQ needs 2 different choices, got 'ham' twice"),
+])
+def test_a_bad_key_is_one_error_naming_it(key, says):
+    with pytest.raises(ValueError, match=re.escape(f"question key {key!r}: {says}")):
+        wire.from_key(key)
+
+
+@pytest.mark.parametrize(("fields", "says"), [
+    (dict(kind="ABC", pre=None, post=None, adverb=None), "unknown question kind 'ABC'"),
+    (dict(kind="SFQ", pre="ham", post="bread", adverb="always"), "SFQ takes no pre"),
+    (dict(kind="FFQ", pre="ham", post=None, adverb="always"), "FFQ needs post"),
+    (dict(kind="FFQ", pre="ham", post="bread", adverb="always", choices=["a", "b"]),
+     "FFQ takes no choices"),
+    (dict(kind="PDQ", pre="ham", post=None, adverb=None, choices=["a"]), "PDQ needs 2 choices"),
+    (dict(kind="PDQ", pre="ham", post="bread", adverb=None, choices=["a", "b"]),
+     "PDQ takes no post"),
+])
+def test_fields_that_do_not_fit_the_kind_are_named(fields, says):
+    with pytest.raises(ValueError, match=re.escape(says)):
+        wire.from_fields(**fields)
+
+
+def test_a_question_that_does_not_fit_the_task_names_the_field_and_the_action(task):
+    with pytest.raises(ValueError, match="post: unknown action 'toast'"):
+        wire.from_wire(task, wire.FFQ(pre="bread", post="toast", adverb="always"))
+    with pytest.raises(ValueError, match=r"choices\[1\]: unknown action 'pickles'"):
+        wire.from_wire(task, wire.PDQ(pre="bread", choices=("ham", "pickles")))
+    with pytest.raises(ValueError, match="adverb 'often' is not one of never, sometimes, always"):
+        wire.from_wire(task, wire.SFQ(post="bread", adverb="often"))

@@ -10,11 +10,12 @@ import logging
 
 import numpy as np
 from taskpref.schemas.messages import ModelUpdated, QuestionAsked, encode
+from taskpref.schemas.questions import read_question
 from taskpref.services.kit.bus import MemoryBus, MessageWriter
 from taskpref.services.kit.worker import Inbox
 from taskpref.services.learner.replicas import Replicas, parse_replica, replica_selector
 from taskpref.services.learner.ring import Membership, member_key, owner
-from taskpref.services.learner.service import LearnerService, question_from_message
+from taskpref.services.learner.service import LearnerService
 from taskpref.services.learner.shared import SharedSnapshots, hold_instance, instance_dir
 from taskpref.services.sim import DeterministicTeacher
 from test_learner_service import ROBOT, TASK, Rig, decode, of, truth_and_demos
@@ -164,7 +165,7 @@ class Dialogue:
             self.reply(m)
 
     def reply(self, m: QuestionAsked) -> None:
-        answer = self.teacher.answer(question_from_message(TASK, m))
+        answer = self.teacher.answer(read_question(TASK, m))
         self.writer.send(key_of(m.session, "answer"), _msg("AnswerGiven"), m.session,
                          question_id=m.question_id, answer=answer, source="virtual")
 

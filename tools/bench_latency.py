@@ -244,11 +244,11 @@ def _demo_stream(task: Task, user: VirtualUser, seed: int) -> Iterator[list[int]
 def _answerer(task: Task, user: VirtualUser, config: LatencyConfig):
     if config.answers == "first":
         return lambda m: m.options[0].answer
+    from taskpref.schemas.questions import read_question
     from taskpref.services.dialogue.answerers import VirtualTeacher
-    from taskpref.services.dialogue.service import question_from_message
 
     teacher = VirtualTeacher(task, user, config.seed)
-    return lambda m: teacher.answer(question_from_message(task, m))
+    return lambda m: teacher.answer(read_question(task, m))
 
 
 class _Client:

@@ -60,18 +60,12 @@ from taskpref.schemas.messages import (
     SessionConfigured,
     Utterance,
 )
-from taskpref.services.core import Task, word_question
-from taskpref.services.core.explain import explain_lines
+from taskpref.schemas.questions import from_fields, key_of
+from taskpref.services.core import Task
 from taskpref.services.core.model import TaskModel
 from taskpref.services.core.prediction import running_hit_rate
 
-from .readings import (
-    ChainRule,
-    chain_edges,
-    expected_kl_bits,
-    parse_question_key,
-    top_questions,
-)
+from .readings import ChainRule, chain_edges, expected_kl_bits, kl_from_truth, top_questions
 
 __all__ = ["STEP", "TIME", "TOP_QUESTIONS", "UNSEEN_MARK", "StepClock", "SessionPanels",
            "heatmap_rgb"]
@@ -80,6 +74,7 @@ STEP = "step"
 TIME = "time"
 TOP_QUESTIONS = 5  # questions named in English beside the scores
 UNSEEN_MARK = "not seen yet"
+NO_SUMMARY = "(the learner published no summary with this model: a recording made before it did)"
 LABELLED = 0.15  # heatmap cells at least this likely have their value printed
 
 _VIRIDIS = colormaps["viridis"]
@@ -131,24 +126,23 @@ class StepClock:
 
 
 class SessionPanels:
-    """One session's panels on one RecordingStream.
+    """One session's panels on one RecordingStream, drawn from what the messages say: the
+    models' numbers, the questions' and summaries' words as the learner published them.
 
-    task: the session's task (for the questions' English and "What have you learned?").
+    task: the session's task (its end action and priors: which rows have evidence).
     truth: the virtual user's ground truth (a TaskModel over `truth_actions`), or None.
     chain: which transitions the Markov-chain panel draws.
-    partial: the session was joined midway, so the actions seen here are not all it had.
     """
 
     def __init__(self, rec: rr.RecordingStream, session: str, *, task: Task | None = None,
                  truth: TaskModel | None = None, truth_actions: Sequence[str] = (),
-                 chain: ChainRule | None = None, partial: bool = False):
+                 chain: ChainRule | None = None):
         self.rec = rec
         self.session = session
         self.task = task
         self.truth = truth
         self.truth_actions = list(truth_actions)
         self.chain = chain or ChainRule()
-        self.partial = partial
         self.clock = StepClock()
         self.actions: list[str] | None = None
         self._styled: set[str] = set()
@@ -158,8 +152,8 @@ class SessionPanels:
         self._early: dict[str, list[tuple[int, str, str]]] = {}
         self._time_ns = 0
         self.logged = 0
-        # Observed starts and transitions, from the models' predictions: (K,) and (K, K).
-        self._counts: TaskModel | None = None
+        # (K,) rows of T an observed action came out of, from the models' predictions
+        self._rows_seen: np.ndarray | None = None
         self._counted: set[tuple[int, int]] = set()  # (demo, step) already counted
         self._hits: dict[int, list[bool]] = {}  # per demonstration
         self._static()
@@ -224,7 +218,7 @@ class SessionPanels:
             return
         self.actions = actions
         k = len(actions)
-        self._counts = TaskModel(np.zeros(k), np.zeros((k, k)))
+        self._rows_seen = np.zeros(k, dtype=bool)
         # row 0 is pi ("start"), row i + 1 is T[i]
         rows = [(-0.9, i + 0.5) for i in range(k + 1)]  # clear of the first column's values
         columns = [(j + 0.5, -0.45 - 0.5 * (j % 2)) for j in range(k)]  # staggered: no overlap
@@ -289,7 +283,7 @@ class SessionPanels:
     def visited_rows(self, alpha: np.ndarray) -> np.ndarray:
         """(K,) bool: rows of T with evidence: an observed action came out of them, or an
         answer changed them (their alphas (K, K) are not the task's prior)."""
-        seen = self._counts.transitions.sum(axis=1) > 0
+        seen = self._rows_seen.copy()
         if self.task is not None and self.task.transition_prior.shape == alpha.shape:
             seen |= np.any(np.abs(alpha - self.task.transition_prior) > 1e-9, axis=1)
         return seen
@@ -327,9 +321,9 @@ class SessionPanels:
             return  # the same action again (a learner that restarted): counted once
         self._counted.add((m.demo, m.step))
         actions = list(m.actions)
-        observed = actions.index(p.observed)
-        previous = None if p.previous is None else actions.index(p.previous)
-        self._counts.observe(previous, observed)
+        actions.index(p.observed)  # ValueError: not one of the model's actions
+        if p.previous is not None:
+            self._rows_seen[actions.index(p.previous)] = True
         hits = self._hits.setdefault(m.demo, [])
         hits.append(p.hit)
         rec = self.rec
@@ -344,18 +338,13 @@ class SessionPanels:
                    f" log-loss {p.log_loss:.2f}", "PREDICTION")
 
     def _learned(self, m: ModelUpdated) -> None:
-        """"What have you learned?": the learner's own summary of this model and the counts."""
-        if self.task is None or list(m.actions) != list(self.task.ids):
-            lines, where = ["(the session's task is not known here)"], ""
-        else:
-            model = TaskModel(np.asarray(m.start_alpha, float),
-                              np.asarray(m.transition_alpha, float))
-            # counts read off the model for a session joined midway (not every action was
-            # seen here) or a recording from before predictions were published
-            counts = self._counts if self._counted and not self.partial else None
-            lines = explain_lines(self.task, model, counts)
+        """"What have you learned?": the learner's own summary of this model."""
+        if m.summary:
+            lines = list(m.summary)
             where = (f"*after demonstration {m.demo + 1}, action {m.step + 1}"
                      f"{', an answer' if m.cause == 'answer' else ''}*\n\n")
+        else:
+            lines, where = [NO_SUMMARY], ""
         text = "### What have you learned?\n\n" + where + "\n".join(f"- {x}" for x in lines)
         self.rec.log("session/learned", rr.TextDocument(text, media_type="text/markdown"))
 
@@ -388,15 +377,15 @@ class SessionPanels:
             raise ValueError(f"the model's actions {m.actions} are not the virtual user's"
                              f" task's {self.truth_actions}")
         order = [m.actions.index(a) for a in self.truth_actions]
-        start = np.asarray(m.start_alpha)[order]
-        transitions = np.asarray(m.transition_alpha)[np.ix_(order, order)]
-        return TaskModel(start, transitions).kl_from(self.truth)
+        start = np.asarray(m.start_mean)[order]
+        transitions = np.asarray(m.transition_mean)[np.ix_(order, order)]
+        return kl_from_truth(self.truth, start, transitions)
 
     def _question(self, m: QuestionAsked) -> None:
         step = self.clock.at(m.demo, m.step)
         self._question_steps[m.question_id] = step
         self._at(step)
-        self._pool(m.pool, m.tau, m.demo, m.step, asked=_pool_id(m))
+        self._pool(m.pool, m.tau, m.demo, m.step, asked=_pool_key(m), asked_text=m.text)
         if m.score is not None:
             self.rec.log("questions/chosen", rr.Scalars(m.score))
         parts = [f"{name} {v:.3f}" for name, v in (("score", m.score), ("tau", m.tau))
@@ -412,10 +401,15 @@ class SessionPanels:
         tau = "" if m.tau is None else f", tau {m.tau:.3f}"
         self._text(f"no question ({m.reason}{best}{tau})", "NO_QUESTION")
 
-    def _pool(self, pool, tau: float | None, demo: int, step: int, asked: str | None) -> None:
+    def _pool(self, pool, tau: float | None, demo: int, step: int, asked: str | None,
+              asked_text: str | None = None) -> None:
         """Every pool score as a point (a question scored once is still seen), tau as a line,
-        and the best few questions in English, the asked one marked."""
+        and the best few questions in the learner's English (their keys in recordings made
+        before it was published), the asked one marked."""
         scored = [(s.question_id, float(s.score)) for s in pool if math.isfinite(s.score)]
+        words = {s.question_id: s.text or s.question_id for s in pool}
+        if asked is not None and asked_text:
+            words[asked] = asked_text
         for qid, score in scored:
             path = ["questions", "pool", qid]
             self._style_once(path, rr.SeriesPoints(names=qid, colors=_POOL_COLOR,
@@ -424,29 +418,20 @@ class SessionPanels:
         if tau is not None:
             self.rec.log("questions/tau", rr.Scalars(tau))
         if scored:
-            self._top(scored, tau, demo, step, asked)
+            self._top(scored, words, tau, demo, step, asked)
 
-    def _top(self, scored, tau, demo: int, step: int, asked: str | None) -> None:
+    def _top(self, scored, words: dict[str, str], tau, demo: int, step: int,
+             asked: str | None) -> None:
         lines = [f"*demonstration {demo + 1}, action {step + 1}: {len(scored)} questions"
                  f" scored{'' if tau is None else f', tau {tau:.3f}'} (lower is better)*", ""]
         for rank, qid, score in top_questions(scored, asked, TOP_QUESTIONS):
-            words = self._words(qid)
-            line = f"{rank}. `{score:+.3f}` {words}"
-            lines.append(f"{rank}. **`{score:+.3f}` {words} — asked**" if qid == asked
+            line = f"{rank}. `{score:+.3f}` {words[qid]}"
+            lines.append(f"{rank}. **`{score:+.3f}` {words[qid]} — asked**" if qid == asked
                          else line)
         if asked is None:
             lines += ["", "*none asked*"]
         self.rec.log("questions/top", rr.TextDocument(
             "\n".join(lines), media_type="text/markdown"))
-
-    def _words(self, question_id: str) -> str:
-        """A pool question in the robot's English (its id if the task is not known)."""
-        if self.task is None:
-            return question_id
-        try:
-            return word_question(self.task, parse_question_key(self.task, question_id))
-        except ValueError:
-            return question_id
 
     def _action(self, m: ActionObserved) -> None:
         self._at(self.clock.at(m.demo, m.step))
@@ -553,13 +538,10 @@ def _worth_a_label(row: np.ndarray, j: int) -> bool:
     return p > row.min() + 1e-9 and (p >= LABELLED or p == row.max())
 
 
-def _pool_id(m: QuestionAsked) -> str | None:
-    """The asked question's name in its pool (the learner's key of it)."""
-    if m.pre is None and m.kind not in ("SFQ", "SDQ"):
+def _pool_key(m: QuestionAsked) -> str | None:
+    """The asked question's key in its pool (taskpref.schemas.questions); None if its fields
+    do not make a question."""
+    try:
+        return key_of(from_fields(m.kind, m.pre, m.post, m.adverb, m.choices))
+    except ValueError:
         return None
-    pre = m.pre or ""
-    if m.adverb is not None and m.post is not None:
-        return f"{m.kind}:{pre}>{m.post}:{m.adverb}"
-    if len(m.choices) == 2:
-        return f"{m.kind}:{pre}>{m.choices[0]}|{m.choices[1]}"
-    return None

@@ -2,7 +2,7 @@
 
     bits = expected_kl_bits(alpha)                    # (K,) uncertainty of each row, in bits
     edges = chain_edges(start, matrix, ChainRule())   # [(row or None, next, p)] to draw
-    q = parse_question_key(task, "FFQ:ham>cheese:always")   # the core Question, to word it
+    kl = kl_from_truth(truth, start_mean, transition_mean)   # KL(truth || model), nats
     top = top_questions(pool, asked_id, 5)            # the best few, the asked one kept
 
 docs/dashboard.md says what each reading means.
@@ -15,10 +15,10 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.special import digamma
-from taskpref.services.core import Kind, Question, Task
+from taskpref.services.core.dirichlet import kl_categorical
+from taskpref.services.core.model import TaskModel
 
-__all__ = ["ChainRule", "chain_edges", "expected_kl_bits", "parse_question_key",
-           "top_questions"]
+__all__ = ["ChainRule", "chain_edges", "expected_kl_bits", "kl_from_truth", "top_questions"]
 
 
 def expected_kl_bits(alpha: np.ndarray) -> np.ndarray:
@@ -80,23 +80,12 @@ def chain_edges(start: np.ndarray, matrix: np.ndarray, rule: ChainRule,
     return edges
 
 
-def parse_question_key(task: Task, key: str) -> Question:
-    """The Question of a pool question's key, "FFQ:ham>cheese:always" or "SDQ:>bread|butter"
-    (the learner service's names); ValueError names what does not fit the task."""
-    try:
-        kind_text, rest = key.split(":", 1)
-        kind = Kind(kind_text)
-        pre_text, rest = rest.split(">", 1)
-        pre = None if pre_text == "" else task.index(pre_text)
-        if kind in (Kind.PFQ, Kind.FFQ, Kind.SFQ):
-            post, adverb = rest.split(":", 1)
-            if adverb not in task.adverbs:
-                raise ValueError(f"unknown adverb {adverb!r}")
-            return Question(kind, pre=pre, post=task.index(post), adverb=adverb)
-        c1, c2 = rest.split("|", 1)
-        return Question(kind, pre=pre, choices=(task.index(c1), task.index(c2)))
-    except (ValueError, KeyError) as exc:
-        raise ValueError(f"question {key!r} does not fit task {task.name!r}: {exc}") from None
+def kl_from_truth(truth: TaskModel, start_mean: np.ndarray, transition_mean: np.ndarray
+                  ) -> float:
+    """KL(truth || model) on posterior means: of pi plus the sum over the rows of T, the
+    model's means (K,) and (K, K) as published, in the truth's action order."""
+    return float(kl_categorical(truth.start_mean, start_mean)
+                 + kl_categorical(truth.transition_mean, transition_mean).sum())
 
 
 def top_questions(pool: Sequence[tuple[str, float]], asked: str | None,

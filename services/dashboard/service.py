@@ -157,8 +157,7 @@ class Dashboard:
                             " first one): its panels start from here", SERVICE, session)
             rec = self._new_recording(session, partial=partial, layout=self.layout)
             self.sessions[session] = (None if rec is None else
-                                      SessionPanels(rec, session, chain=self.chain,
-                                                    partial=partial))
+                                      SessionPanels(rec, session, chain=self.chain))
         return self.sessions[session]
 
     def _default_k(self) -> int | None:
@@ -177,8 +176,8 @@ class Dashboard:
                     load_task(self._default_task or default_task_path()) if task_toml is None
                     else parse_task(task_toml, path="<the session's task>"))
             except ValueError as exc:  # FileFormatError included
-                log.warning("%s: session %s: its questions and summary are not worded: %s",
-                            SERVICE, session, exc)
+                log.warning("%s: session %s: its task is not known here (rows with evidence"
+                            " and the end action are not told apart): %s", SERVICE, session, exc)
                 self._tasks[task_toml] = None
         return self._tasks[task_toml]
 

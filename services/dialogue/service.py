@@ -59,13 +59,8 @@ from taskpref.schemas.messages import (
     Utterance,
     encode,
 )
-from taskpref.services.core.questions import (
-    CHOICE_KINDS,
-    DONT_KNOW,
-    FREQUENCY_KINDS,
-    Kind,
-    Question,
-)
+from taskpref.schemas.questions import read_question
+from taskpref.services.core.questions import DONT_KNOW, Question
 from taskpref.services.core.task import Task
 from taskpref.services.core.wording import APOLOGY_LINE, feedback_line
 from taskpref.services.kit.boundary import Malformed, RefusalLog, decode
@@ -83,7 +78,6 @@ __all__ = [
     "ANSWERERS",
     "DialogueConfig",
     "DialogueService",
-    "question_from_message",
 ]
 
 log = logging.getLogger(__name__)
@@ -153,41 +147,6 @@ class DialogueConfig:
                 who += f", slip {t.slip_rate}, don't know {t.dont_know_rate}"
         return (f"robot {self.robot!r}, task {self.task.name!r}, answers from {who},"
                 f" {self.speech.describe()}")
-
-
-def question_from_message(task: Task, m: QuestionAsked) -> Question:
-    """The core question of a QuestionAsked; ValueError says what does not fit the task."""
-    kind = Kind(m.kind)
-
-    def index(action: str | None, name: str) -> int:
-        if action is None:
-            raise ValueError(f"{kind} needs {name}")
-        try:
-            return task.index(action)
-        except KeyError as exc:
-            raise ValueError(f"{name}: {exc.args[0]}") from None
-
-    def absent(**fields) -> None:
-        for name, value in fields.items():
-            if value:
-                raise ValueError(f"{kind} takes no {name}, got {value!r}")
-
-    pre = None if kind in (Kind.SFQ, Kind.SDQ) else index(m.pre, "pre")
-    if kind in (Kind.SFQ, Kind.SDQ):
-        absent(pre=m.pre)
-    if kind in FREQUENCY_KINDS:
-        absent(choices=m.choices)
-        if m.adverb not in task.adverbs:
-            raise ValueError(f"adverb {m.adverb!r} is not one of {', '.join(task.adverbs)}")
-        return Question(kind, pre=pre, post=index(m.post, "post"), adverb=m.adverb)
-    assert kind in CHOICE_KINDS
-    absent(post=m.post, adverb=m.adverb)
-    if len(m.choices) != 2:
-        raise ValueError(f"{kind} needs 2 choices, got {len(m.choices)}")
-    c1, c2 = (index(c, f"choices[{n}]") for n, c in enumerate(m.choices))
-    if c1 == c2:
-        raise ValueError(f"{kind} needs 2 different choices, got {m.choices[0]!r} twice")
-    return Question(kind, pre=pre, choices=(c1, c2))
 
 
 def _check_options(q: Question, m: QuestionAsked) -> tuple[tuple[str, str], ...]:
@@ -343,7 +302,7 @@ class DialogueService:
             log.debug("question %s/%s was asked before this dialogue started: not again", *ref)
             return
         try:
-            question = question_from_message(self.task, m)
+            question = read_question(self.task, m)
             options = _check_options(question, m)
         except ValueError as exc:
             self._report(key, m.session, f"question {m.question_id!r}: {exc}",

@@ -76,7 +76,6 @@ from taskpref.services.core import (
     Learner,
     LearnerOptions,
     MonteCarloEngine,
-    Question,
     Strategy,
     Task,
     TaskModel,
@@ -90,14 +89,12 @@ from taskpref.services.kit.versions import software_versions
 from .replicas import Replicas, parse_replica, replica_selector
 from .ring import DEFAULT_INSTANCE, Membership
 from .ring import owner as ring_owner
-from .session import LearnerSession, Out, Refused, question_key
+from .session import LearnerSession, Out, Refused
 from .shared import Located, SharedSnapshots
 from .snapshot import (
-    PendingState,
     SessionSnapshot,
     SnapshotError,
     decode_snapshot,
-    question_of,
     task_fingerprint,
 )
 from .store import SessionStore, from_snapshot, to_snapshot
@@ -110,8 +107,6 @@ __all__ = [
     "session_seed_sequence",
     "session_generators",
     "new_learner",
-    "question_from_message",
-    "question_key",
 ]
 
 log = logging.getLogger("taskpref.learner")
@@ -296,21 +291,6 @@ def new_learner(
         alternate_families=config.alternate_families,
         options=LEARNER_OPTIONS[config.learner_options](),
         rng=learner_rng,
-    )
-
-
-def question_from_message(task: Task, asked: QuestionAsked) -> Question:
-    """The core Question a QuestionAsked describes (for virtual teachers on the bus)."""
-    return question_of(
-        task,
-        PendingState(
-            question_id=asked.question_id, kind=asked.kind, pre=asked.pre, post=asked.post,
-            adverb=asked.adverb, choices=list(asked.choices),
-            answers=[o.answer for o in asked.options if o.answer != "dont_know"],
-            probability=[asked.probabilities.get(o.answer, 0.0) for o in asked.options
-                         if o.answer != "dont_know"],
-            demo=asked.demo, step=asked.step, asked_ns=asked.stamp_ns,
-        ),
     )
 
 

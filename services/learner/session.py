@@ -52,6 +52,7 @@ from taskpref.schemas.messages import (
     TurnOutcome,
     now_ns,
 )
+from taskpref.schemas.questions import question_fields, question_key
 from taskpref.services.core import (
     Learner,
     PoolScores,
@@ -64,6 +65,7 @@ from taskpref.services.core import (
     answer_options,
     word_question,
 )
+from taskpref.services.core.explain import explain_lines
 from taskpref.services.core.prediction import score_prediction
 from taskpref.services.core.questions import DONT_KNOW
 
@@ -74,7 +76,6 @@ __all__ = [
     "Pending",
     "Window",
     "LearnerSession",
-    "question_key",
 ]
 
 # How far ahead of a stream's last sequence number a message may be (a publisher's cache
@@ -332,20 +333,15 @@ class LearnerSession:
         q, evaluation = turn.question, turn.evaluation
         qid = f"q{self.learner.questions_asked}"
         self.pending = Pending(qid, q, evaluation, msg.demo, msg.step, now_s, now_ns())
-        ids = task.ids
         probabilities = {a: _probability(p) for a, p in
                          zip(evaluation.answers, evaluation.probability, strict=True)}
         return [("question", QuestionAsked, dict(
             question_id=qid,
             demo=msg.demo,
             step=msg.step,
-            kind=str(q.kind),
             text=word_question(task, q),
             options=[AnswerOption(answer=a, text=t) for a, t in answer_options(task, q)],
-            pre=None if q.pre is None else ids[q.pre],
-            post=None if q.post is None else ids[q.post],
-            adverb=q.adverb,
-            choices=[] if q.choices is None else [ids[c] for c in q.choices],
+            **question_fields(task, q),
             expected=evaluation.answers[int(np.argmax(evaluation.probability))],
             probabilities=probabilities,
             score=_finite(turn.score),
@@ -357,9 +353,10 @@ class LearnerSession:
     def pool(self, scores: PoolScores | None) -> list[QuestionScore]:
         if scores is None:
             return []
+        task = self.task
         return [
-            QuestionScore(question_id=question_key(self.task, q), kind=str(q.kind),
-                          score=float(x))
+            QuestionScore(question_id=question_key(task, q), kind=str(q.kind), score=float(x),
+                          text=word_question(task, q))
             for q, x in zip(scores.questions, scores.scores, strict=True) if math.isfinite(x)
         ]
 
@@ -382,6 +379,7 @@ class LearnerSession:
             questions_asked=self.learner.questions_asked,
             predicted_next=ids[nxt],
             predicted_probability=_probability(p),
+            summary=explain_lines(self.task, m, self.counts),
             **extra,
         )
 
@@ -432,16 +430,6 @@ class LearnerSession:
                                   for publisher, w in streams.items()}
                         for channel, streams in self.windows.items()},
         }
-
-
-def question_key(task: Task, q: Question) -> str:
-    """A pool question's stable name: "FFQ:ham>cheese:always", "SDQ:>bread|butter"."""
-    ids = task.ids
-    pre = "" if q.pre is None else ids[q.pre]
-    if q.is_frequency:
-        return f"{q.kind}:{pre}>{ids[q.post]}:{q.adverb}"
-    c1, c2 = q.choices
-    return f"{q.kind}:{pre}>{ids[c1]}|{ids[c2]}"
 
 
 def _probability(p: float) -> float:

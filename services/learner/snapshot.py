@@ -47,8 +47,8 @@ from typing import Annotated, Any, Literal
 import msgspec
 import numpy as np
 from taskpref.schemas.messages import QuestionAsked, TurnEnded
+from taskpref.schemas.questions import read_question
 from taskpref.services.core import LearnerState, Question, Task, factors_from_plain
-from taskpref.services.core.questions import Kind
 from taskpref.services.kit.atomic import write_atomically
 
 __all__ = [
@@ -224,23 +224,9 @@ def decode_snapshot(data: bytes, task: Task, path: Path | str) -> SessionSnapsho
 
 
 def question_of(task: Task, pending: PendingState) -> Question:
-    """The core Question a pending state describes; ValueError if it does not fit the task."""
-    for name in (pending.pre, pending.post, *pending.choices):
-        if name is not None and name not in task.ids:
-            raise ValueError(f"unknown action {name!r}")
-    index = task.index
-    kind = Kind(pending.kind)
-    pre = None if pending.pre is None else index(pending.pre)
-    if kind in (Kind.PFQ, Kind.FFQ, Kind.SFQ):
-        if pending.post is None or pending.adverb not in task.adverbs:
-            raise ValueError(f"{kind} needs post and one of the adverbs {task.adverbs}")
-        q = Question(kind, pre=pre, post=index(pending.post), adverb=pending.adverb)
-    else:
-        if len(pending.choices) != 2:
-            raise ValueError(f"{kind} needs two choices")
-        q = Question(kind, pre=pre, choices=(index(pending.choices[0]), index(pending.choices[1])))
-    if (pre is None) != (kind in (Kind.SFQ, Kind.SDQ)):
-        raise ValueError(f"{kind} {'takes no' if pre is None else 'needs a'} pre action")
+    """The core Question a pending state describes (taskpref.schemas.questions), with its
+    answers and their probabilities; ValueError if it does not fit the task."""
+    q = read_question(task, pending)
     if tuple(pending.answers) != q.answers[:-1] or len(pending.probability) != len(pending.answers):
         raise ValueError(f"answers must be {list(q.answers[:-1])} with one probability each")
     return q

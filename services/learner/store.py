@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 from taskpref.schemas import keys
+from taskpref.schemas.questions import question_fields
 from taskpref.services.core import (
     Learner,
     LearnerState,
@@ -55,13 +56,9 @@ def to_snapshot(s: LearnerSession, *, task_fingerprint: str, config_fingerprint:
     state = learner.state()
     pending = None
     if s.pending is not None:
-        p, q = s.pending, s.pending.question
+        p = s.pending
         pending = PendingState(
-            question_id=p.question_id, kind=str(q.kind),
-            pre=None if q.pre is None else ids[q.pre],
-            post=None if q.post is None else ids[q.post],
-            adverb=q.adverb,
-            choices=[] if q.choices is None else [ids[c] for c in q.choices],
+            question_id=p.question_id, **question_fields(s.task, p.question),
             answers=list(p.evaluation.answers),
             probability=[float(min(1.0, max(0.0, x))) for x in p.evaluation.probability],
             demo=p.demo, step=p.step, asked_ns=p.asked_ns,
