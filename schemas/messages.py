@@ -32,6 +32,7 @@ __all__ = [
     "ActionObserved",
     "AnswerOption",
     "QuestionScore",
+    "WORDED_POOL",
     "QuestionAsked",
     "NoQuestion",
     "QuestionExpired",
@@ -124,12 +125,17 @@ class AnswerOption(msgspec.Struct, frozen=True, kw_only=True):
     text: Name
 
 
-class QuestionScore(msgspec.Struct, frozen=True, kw_only=True):
+# The best-scored questions of a pool that the learner words (QuestionScore.text).
+WORDED_POOL = 5
+
+
+class QuestionScore(msgspec.Struct, frozen=True, kw_only=True, omit_defaults=True):
     """A pool question's score (Delta H or -I; lower is better), for dashboards.
 
     question_id: the question's key (taskpref.schemas.questions: "FFQ:ham>cheese:always").
-    text: the question as the robot would ask it (None in recordings made before it was
-    published).
+    text: the question as the robot would ask it, on the WORDED_POOL best (lowest) scores of
+    a pool in the order of `sorted` (left out on the others, and in recordings made before it
+    was published).
     """
 
     question_id: Name

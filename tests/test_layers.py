@@ -11,7 +11,9 @@ Layers, innermost first; a module may import its own layer and the layers inside
     tools     tools/             the command line, orchestration, experiments, recordings
 
 A service uses another service only through that package's public face (the names its
-`__init__` exports), never its modules; nothing in services/ or schemas/ imports tools/.
+`__init__` exports), never its modules, and builds no class on another service's classes
+(that service would call back into it: the way between two services goes one way); nothing
+in services/ or schemas/ imports tools/.
 """
 
 from __future__ import annotations
@@ -123,6 +125,26 @@ def violations(module: str, found: list[Import], public: dict[str, set[str]]) ->
     return problems
 
 
+def callbacks(module: str, source: str, where: str) -> list[str]:
+    """A service's classes built on another service's classes: that service would call back
+    into this one through the methods it overrides."""
+    own = layer_of(module)
+    if own is None or own[0] != "service":
+        return []
+    tree = ast.parse(source, where)
+    taken: dict[str, str] = {}  # name -> the service it was taken from
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+            target = layer_of(node.module)
+            if target is not None and target[0] == "service" and target[1] != own[1]:
+                taken.update({a.asname or a.name: target[1] for a in node.names})
+    return [f"{where}:{node.lineno} class {node.name} is built on {taken[base.id]}'s"
+            f" {base.id}: {taken[base.id]} would call back into {own[1]} (hand it what it"
+            " needs instead)"
+            for node in ast.walk(tree) if isinstance(node, ast.ClassDef)
+            for base in node.bases if isinstance(base, ast.Name) and base.id in taken]
+
+
 def public_faces(root: Path = ROOT) -> dict[str, set[str]]:
     """service -> the names its package's __init__ lists in __all__."""
     faces = {}
@@ -146,9 +168,10 @@ def check_tree(root: Path = ROOT) -> list[str]:
             if "dev" in path.relative_to(root).parts[1:2]:
                 continue  # development scripts: not part of the package
             module = module_name(path, root)
-            found = imports_of(path.read_text(), module, path.name == "__init__.py",
-                               str(path.relative_to(root)))
+            source, where = path.read_text(), str(path.relative_to(root))
+            found = imports_of(source, module, path.name == "__init__.py", where)
             problems += violations(module, found, public)
+            problems += callbacks(module, source, where)
     return problems
 
 
@@ -200,3 +223,21 @@ def test_a_service_uses_another_only_through_its_public_face():
                               "from taskpref.services.dialogue import VirtualTeacher")
     assert "not in its __all__" in problem
     assert _problems_of("taskpref.services.ui.main", "from .server import PageServer") == []
+
+
+def test_no_service_builds_on_another_services_classes():
+    """The page's sources were the ui's subclasses of the capture's, so the capture called
+    back into the ui; now the capture and the dialogue own them and the ui feeds them."""
+    source = textwrap.dedent("""
+        from taskpref.services.capture import PersonActions, Signal
+        class WebActions(PersonActions):
+            pass
+        class Local:
+            pass
+    """)
+    (problem,) = callbacks("taskpref.services.ui.sources", source, "ui/sources.py")
+    assert problem.startswith("ui/sources.py:3 class WebActions is built on capture's")
+    assert callbacks("taskpref.services.capture.web", source.replace("taskpref.services.capture",
+                                                                     "taskpref.services.kit"),
+                     "capture/web.py") == []
+    assert callbacks("taskpref.tools.up", source, "tools/up.py") == []  # tools may

@@ -1,7 +1,7 @@
 """The person's page, its logic on the in-memory bus with the real learner service.
 
 `Teaching` holds the real capture and dialogue services fed by the page's presses
-(`WebActions`, `WebAnswerer`); the learner is the real `LearnerService`. The page itself, in
+(their `WebActions`, `WebAnswerer`); the learner is the real `LearnerService`. The page itself, in
 a real browser against real processes, is tests/test_ui_browser.py.
 """
 
@@ -19,9 +19,9 @@ from taskpref.schemas.messages import (
     SessionEnded,
     Utterance,
 )
-from taskpref.services.capture.service import CaptureConfig, CaptureService, Signal
+from taskpref.services.capture import CaptureConfig, CaptureService, Press, Signal, WebActions
 from taskpref.services.core.explain import explain_lines
-from taskpref.services.dialogue.service import DialogueConfig, DialogueService
+from taskpref.services.dialogue import DialogueConfig, DialogueService, WebAnswerer
 from taskpref.services.dialogue.speech import SilentSpeaker
 from taskpref.services.dialogue.voice import AtOnce
 from taskpref.services.kit.bus import MemoryBus
@@ -36,7 +36,6 @@ from taskpref.services.ui.commands import (
     Start,
     decode_command,
 )
-from taskpref.services.ui.sources import Press, WebActions, WebAnswerer
 from taskpref.services.ui.teaching import Phase, Teaching
 
 ROBOT = "r1"

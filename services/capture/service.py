@@ -24,11 +24,11 @@ what the learner lacks of what it sent since the last turn ended (the learner sa
 sequence number it took from this capture per channel).
 
 Actions come from an `ActionSource`: `VirtualActions` (a virtual user's demonstrations, see
-`demonstrations`), `TerminalActions` (a person types them, one per line), the page of
-`taskpref ui` (services/ui/sources.py) or `GivenActions` (bare action ids another program
-gives: on standard input, on the session's `observed` key, on a ROS 2 topic; given.py); all
-but the first are `PersonActions`. What a source refused (`errors()`) the capture reports,
-one ErrorReported each.
+`demonstrations`), `TerminalActions` (a person types them, one per line), `WebActions` (the
+presses of `taskpref ui`'s page, handed in by the page; web.py) or `GivenActions` (bare
+action ids another program gives: on standard input, on the session's `observed` key, on a
+ROS 2 topic; given.py); all but the first are `PersonActions`. What a source refused
+(`errors()`) the capture reports, one ErrorReported each.
 """
 
 from __future__ import annotations

@@ -47,6 +47,7 @@ import numpy as np
 import rerun as rr
 from matplotlib import colormaps
 from taskpref.schemas.messages import (
+    WORDED_POOL,
     ActionObserved,
     AnswerGiven,
     DemoEnded,
@@ -72,7 +73,7 @@ __all__ = ["STEP", "TIME", "TOP_QUESTIONS", "UNSEEN_MARK", "StepClock", "Session
 
 STEP = "step"
 TIME = "time"
-TOP_QUESTIONS = 5  # questions named in English beside the scores
+TOP_QUESTIONS = WORDED_POOL  # questions named in English beside the scores (the learner's)
 UNSEEN_MARK = "not seen yet"
 NO_SUMMARY = "(the learner published no summary with this model: a recording made before it did)"
 LABELLED = 0.15  # heatmap cells at least this likely have their value printed

@@ -1,10 +1,10 @@
 """The dialogue service: words and speaks questions, collects answers.
 
-What another service may use (the page's process runs a dialogue in-process): the names
-below. Everything else in this package is its own (tests/test_layers.py).
+What another service may use (the page's process runs a dialogue in-process, answered on
+the page): the names below. Everything else in this package is its own (tests/test_layers.py).
 """
 
-from .answerers import Answer, Prompt
+from .answerers import Answer, Prompt, WebAnswerer
 from .service import DialogueConfig, DialogueService
 from .speech import Closing, add_speech_arguments, speech_from_args
 from .voice import make_voice
@@ -15,6 +15,7 @@ __all__ = [
     "DialogueConfig",
     "DialogueService",
     "Prompt",
+    "WebAnswerer",
     "add_speech_arguments",
     "make_voice",
     "speech_from_args",

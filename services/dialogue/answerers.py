@@ -1,5 +1,6 @@
-"""Where the dialogue's answers come from: a virtual teacher, a person at a terminal, or
-another program (a robot's microphone or GUI) giving bare answer ids.
+"""Where the dialogue's answers come from: a virtual teacher, a person at a terminal or on
+the page of `taskpref ui`, or another program (a robot's microphone or GUI) giving bare
+answer ids.
 
 An answerer is told about each question (`ask`), about questions withdrawn (`withdraw`),
 and is polled by the service's worker for the answers ready now (`poll`) and for the inputs
@@ -51,6 +52,7 @@ __all__ = [
     "LineReader",
     "TerminalAnswerer",
     "parse_choice",
+    "WebAnswerer",
     "GivenAnswerer",
 ]
 
@@ -232,6 +234,57 @@ class TerminalAnswerer(Closing):
 
     def _print(self, text: str, end: str = "\n") -> None:
         print(text, end=end, file=self.out, flush=True)
+
+
+# -- the page ------------------------------------------------------------------------------
+
+
+class WebAnswerer(Closing):
+    """The questions shown on the page of `taskpref ui`, and the answers pressed there.
+
+    The page's process reads `current` (the question on the page: the latest asked and not
+    withdrawn) and `notices` (what the person should be told), and hands each press in with
+    `give`; the dialogue takes the answers when it polls. Nothing here calls the page.
+    """
+
+    source = "web"
+
+    def __init__(self):
+        self._open: dict[tuple[str, str], Prompt] = {}  # in the order asked
+        self._given: deque[tuple[str, str]] = deque()  # (question_id, answer)
+        self.notices: list[str] = []
+
+    @property
+    def current(self) -> Prompt | None:
+        return next(reversed(self._open.values()), None)
+
+    def give(self, question_id: str, answer: str) -> None:
+        self._given.append((question_id, answer))
+
+    def ask(self, prompt: Prompt) -> None:
+        self._open[(prompt.session, prompt.question_id)] = prompt
+
+    def withdraw(self, session: str, question_id: str) -> None:
+        self._open.pop((session, question_id), None)
+
+    def poll(self) -> list[Answer]:
+        answers = []
+        while self._given:
+            question_id, answer = self._given.popleft()
+            prompt = self.current
+            if prompt is None or prompt.question_id != question_id:
+                self.notices.append("that answer came after its question was closed; not"
+                                    " taken")
+                continue
+            if answer not in (a for a, _ in prompt.options):
+                self.notices.append(f"{answer!r} is not an answer to this question; not taken")
+                continue
+            del self._open[(prompt.session, prompt.question_id)]
+            answers.append(Answer(prompt.session, prompt.question_id, answer))
+        return answers
+
+    def errors(self) -> list[InputError]:
+        return []  # the person is told on the page (`notices`)
 
 
 # -- another program ---------------------------------------------------------------------

@@ -33,6 +33,7 @@ from typing import Any
 
 import numpy as np
 from taskpref.schemas.messages import (
+    WORDED_POOL,
     ActionObserved,
     ActionPrediction,
     AnswerGiven,
@@ -351,14 +352,16 @@ class LearnerSession:
         ))]
 
     def pool(self, scores: PoolScores | None) -> list[QuestionScore]:
+        """The pool's finite scores, the WORDED_POOL best (lowest) of them worded."""
         if scores is None:
             return []
         task = self.task
-        return [
-            QuestionScore(question_id=question_key(task, q), kind=str(q.kind), score=float(x),
-                          text=word_question(task, q))
-            for q, x in zip(scores.questions, scores.scores, strict=True) if math.isfinite(x)
-        ]
+        scored = [(q, float(x)) for q, x in zip(scores.questions, scores.scores, strict=True)
+                  if math.isfinite(x)]
+        best = sorted(range(len(scored)), key=lambda n: scored[n][1])[:WORDED_POOL]
+        return [QuestionScore(question_id=question_key(task, q), kind=str(q.kind), score=x,
+                              text=word_question(task, q) if n in best else None)
+                for n, (q, x) in enumerate(scored)]
 
     def model_fields(self, cause: str, **extra) -> dict[str, Any]:
         m, ids = self.learner.model, self.task.ids

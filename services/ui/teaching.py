@@ -1,9 +1,10 @@
 """One session taught on the page: the capture, the dialogue and what the page shows.
 
 `Teaching` is driven by one worker thread (`run_service`): it holds a `CaptureService` fed
-by `WebActions` and a `DialogueService` fed by `WebAnswerer`, hands each of them the
-messages of its keys, and turns the commands the page sends (`commands.py`, queued by the
-web server's thread) into presses and answers. After every message and tick it works out
+by `WebActions` and a `DialogueService` fed by `WebAnswerer` (theirs: the capture's and the
+dialogue's own sources, which never call the page back), hands each of them the messages
+of its keys, and turns the commands the page sends (`commands.py`, queued by the web
+server's thread) into presses and answers. After every message and tick it works out
 what the page shows (`PageState`) and hands it to `show` when it changed.
 
 What the page shows is derived, never stored on the page: where the capture stands
@@ -24,13 +25,12 @@ from dataclasses import asdict, dataclass, field
 
 from taskpref.schemas.keys import SessionKeys, alive_key, decoder_for, rpc_key
 from taskpref.schemas.messages import ErrorCode, Utterance
-from taskpref.services.capture import CaptureService, Signal
+from taskpref.services.capture import CaptureService, Press, Signal, WebActions
 from taskpref.services.core.task import Task
-from taskpref.services.dialogue import DialogueService
+from taskpref.services.dialogue import DialogueService, WebAnswerer
 from taskpref.services.kit.bus import Bus, query_json
 
 from .commands import Answer, Command, End, Explain, Perform, Start
-from .sources import Press, WebActions, WebAnswerer
 
 __all__ = ["SERVICE", "Phase", "PageState", "Teaching"]
 
