@@ -244,8 +244,8 @@ class ModelUpdated(Message, tag="model_updated"):
     start_alpha (K), transition_alpha (K x K): hyperparameters of pi and of the rows of T.
     cause: "action" (a counted observation) or "answer" (an answer folded in).
     prediction: for cause "action", how the model before the action foresaw it.
-    summary: "What have you learned?" of this model, in the learner's words (its rpc/explain
-    lines; empty in recordings made before it was published).
+    explanation: "What have you learned?" of this model, in the learner's words (its
+    rpc/explain lines; empty in recordings made before it was published).
     """
 
     cause: Literal["action", "answer", "restore"]
@@ -265,7 +265,7 @@ class ModelUpdated(Message, tag="model_updated"):
     predicted_next: Name | None = None
     predicted_probability: Probability | None = None
     prediction: ActionPrediction | None = None
-    summary: list[str] = []
+    explanation: list[str] = []
 
 
 # -- dialogue -----------------------------------------------------------------------------

@@ -37,7 +37,7 @@ from taskpref.schemas.messages import (
 from taskpref.services.capture.service import CaptureConfig, CaptureService
 from taskpref.services.dashboard import main as dashboard_main
 from taskpref.services.dashboard.offline import write_rrd
-from taskpref.services.dashboard.panels import NO_SUMMARY
+from taskpref.services.dashboard.panels import NO_EXPLANATION
 from taskpref.services.dashboard.service import Dashboard, DashboardService, TruthSource
 from taskpref.services.dashboard.viewers import (
     Viewer,
@@ -503,7 +503,7 @@ def test_a_recording_without_the_learners_words_shows_the_keys_and_says_so(sessi
     dashboard rebuilds nothing, it shows the pool's keys (the asked question in its words)."""
     def unworded(m):
         if isinstance(m, ModelUpdated):
-            return msgspec.structs.replace(m, summary=[])
+            return msgspec.structs.replace(m, explanation=[])
         if isinstance(m, QuestionAsked | NoQuestion):
             pool = [msgspec.structs.replace(s, text=None) for s in m.pool]
             return msgspec.structs.replace(m, pool=pool)
@@ -512,7 +512,7 @@ def test_a_recording_without_the_learners_words_shows_the_keys_and_says_so(sessi
     out = tmp_path / "unworded.rrd"
     write_rrd(_rewritten(session, unworded), out)
     [*_, (_, last)] = columns(out, "/session/learned", "TextDocument:text")
-    assert last[0].endswith(f"- {NO_SUMMARY}")
+    assert last[0].endswith(f"- {NO_EXPLANATION}")
     tops = _last_at_each_step(columns(out, "/questions/top", "TextDocument:text"))
     asked = [m for m in _decoded(session["bus"], "question") if isinstance(m, QuestionAsked)]
     for m in asked:

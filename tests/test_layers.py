@@ -7,7 +7,7 @@ Layers, innermost first; a module may import its own layer and the layers inside
     schemas   schemas/           the wire messages, keys, file formats, JSON Schemas
     kit       services/kit       the Bus protocol, boundary, ordering, worker, liveliness
     runtime   services/runtime   the Zenoh bus: the only room that imports zenoh
-    service   services/<name>    learner, dialogue, capture, recorder, dashboard, ui
+    service   services/<name>    learner, dialogue, capture, recorder, dashboard, ui, ros2
     tools     tools/             the command line, orchestration, experiments, recordings
 
 A service uses another service only through that package's public face (the names its
@@ -27,9 +27,10 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 TOP = {"services": "taskpref.services", "schemas": "taskpref.schemas", "tools": "taskpref.tools",
        "deploy": "taskpref.deploy"}
-SERVICES = ("learner", "dialogue", "capture", "recorder", "dashboard", "ui")
+SERVICES = ("learner", "dialogue", "capture", "recorder", "dashboard", "ui", "ros2")
 LAYERS = ("core", "sim", "schemas", "kit", "runtime", "service", "tools")
 PURE = {"numpy", "scipy", "numba", "threadpoolctl"}  # what core and sim may import beside stdlib
+ROS = {"rclpy", "std_msgs", "rosidl_runtime_py"}  # ROS 2's Python: services/ros2 alone
 
 
 @dataclass(frozen=True)
@@ -99,6 +100,9 @@ def violations(module: str, found: list[Import], public: dict[str, set[str]]) ->
         top = imp.module.split(".")[0]
         if top == "zenoh" and layer != "runtime":
             problems.append(f"{imp.where} imports zenoh: only services/runtime may")
+        if top in ROS and room != "ros2":
+            problems.append(f"{imp.where} imports {top}: only services/ros2 may (rclpy is the"
+                            " optional group ros2)")
         if layer in ("core", "sim") and top != "taskpref" and top not in PURE and (
                 top not in sys.stdlib_module_names):
             problems.append(f"{imp.where} imports {imp.module}: the {layer} layer is pure "
@@ -211,6 +215,12 @@ def test_only_the_runtime_imports_zenoh():
     assert _problems_of("taskpref.services.runtime.zenoh_bus", "import zenoh") == []
     (problem,) = _problems_of("taskpref.services.kit.bus", "import zenoh")
     assert "only services/runtime may" in problem
+
+
+def test_only_the_ros2_node_imports_rclpy():
+    assert _problems_of("taskpref.services.ros2.node", "import rclpy") == []
+    (problem,) = _problems_of("taskpref.tools.export", "from std_msgs.msg import String")
+    assert "only services/ros2 may" in problem
 
 
 def test_a_service_uses_another_only_through_its_public_face():

@@ -75,7 +75,8 @@ STEP = "step"
 TIME = "time"
 TOP_QUESTIONS = WORDED_POOL  # questions named in English beside the scores (the learner's)
 UNSEEN_MARK = "not seen yet"
-NO_SUMMARY = "(the learner published no summary with this model: a recording made before it did)"
+NO_EXPLANATION = ("(the learner published no explanation with this model: a recording made"
+                  " before it did)")
 LABELLED = 0.15  # heatmap cells at least this likely have their value printed
 
 _VIRIDIS = colormaps["viridis"]
@@ -339,13 +340,13 @@ class SessionPanels:
                    f" log-loss {p.log_loss:.2f}", "PREDICTION")
 
     def _learned(self, m: ModelUpdated) -> None:
-        """"What have you learned?": the learner's own summary of this model."""
-        if m.summary:
-            lines = list(m.summary)
+        """"What have you learned?": the learner's own explanation of this model."""
+        if m.explanation:
+            lines = list(m.explanation)
             where = (f"*after demonstration {m.demo + 1}, action {m.step + 1}"
                      f"{', an answer' if m.cause == 'answer' else ''}*\n\n")
         else:
-            lines, where = [NO_SUMMARY], ""
+            lines, where = [NO_EXPLANATION], ""
         text = "### What have you learned?\n\n" + where + "\n".join(f"- {x}" for x in lines)
         self.rec.log("session/learned", rr.TextDocument(text, media_type="text/markdown"))
 
