@@ -25,6 +25,7 @@ from dataclasses import dataclass
 from typing import Protocol
 
 from taskpref.schemas.messages import ErrorCode
+from taskpref.schemas.questions import question_fields
 from taskpref.services.capture import CaptureService, GivenActions
 from taskpref.services.dialogue import DialogueService, GivenAnswerer, Prompt
 from taskpref.services.kit.boundary import InputError
@@ -187,11 +188,6 @@ class Bridge:
             self.ros.publish("status", status)
 
     def _question_line(self, prompt: Prompt) -> str:
-        q, ids = prompt.question, self.capture.task.ids
-
-        def action(index: int | None) -> str | None:
-            return None if index is None else ids[index]
-
-        return question_line(self.session, prompt.question_id, prompt.text, str(q.kind),
-                             list(prompt.options), pre=action(q.pre), post=action(q.post),
-                             adverb=q.adverb, choices=[ids[i] for i in q.choices or ()])
+        return question_line(self.session, prompt.question_id, prompt.text,
+                             options=list(prompt.options),
+                             **question_fields(self.capture.task, prompt.question))
