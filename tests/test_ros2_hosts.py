@@ -11,9 +11,11 @@ The robot gives two demonstrations' action ids on /taskpref/action, answers ever
 it sees on /taskpref/question through /taskpref/answer and takes every line on
 /taskpref/say. The node is killed with SIGKILL in the middle of the session and started
 again: the session completes with the in-process learner's model, the recording holds
-every action, answer, question and line, and each bad input the robot gave first is one
-error on /taskpref/error and one ErrorReported. Needs root (network namespaces), skipped
-without, saying why.
+every action, answer, question and line (and, exported as a rosbag2 read back by the
+rosbags library, what the robot had on its topics), and each bad input the robot gave
+first is one error on /taskpref/error and one ErrorReported; so over mutual TLS with the
+routers' ACL by role, the node's role its own (ros2). Needs root (network namespaces),
+skipped without, saying why.
 """
 
 from __future__ import annotations
@@ -123,13 +125,16 @@ def _of_session(items, channel: str, kind):
     return out
 
 
-@pytest.mark.parametrize("when", list(KILL_AFTER))
+@pytest.mark.parametrize(("when", "secure"), [("action", False), ("answer", True)],
+                         ids=["killed-after-an-action", "killed-after-an-answer-mutual-tls"])
 def test_a_ros2_robot_teaches_a_session_through_the_node_killed_and_restarted(
-        netns, request, tmp_path, monkeypatch, when):
+        netns, request, tmp_path, monkeypatch, when, secure):
+    """Over mutual TLS too, the node with its own role's certificate (ros2): the routers'
+    ACL refuses it nothing."""
     robot = robot_name(request, prefix="ros2-")
     with (ros_domain() as domain, Network(("robot", "server", "workstation"),
                                           (("robot", "server"), ("server", "workstation")))
-          as net, Deployment(net, robot, tmp_path) as d):
+          as net, Deployment(net, robot, tmp_path, secure=secure) as d):
         monkeypatch.setenv("ROS_DOMAIN_ID", str(domain))
         d.start_routers()
         d.observe()
@@ -209,4 +214,8 @@ def test_a_ros2_robot_teaches_a_session_through_the_node_killed_and_restarted(
         live = {e["data"] for e in the_robot.of("question")}
         opened = [line for line in on["/taskpref/question"] if json.loads(line)["open"]]
         assert set(opened) <= live and len(set(opened)) == len(asked)
+        if secure:
+            refused = [line for proc in d.routers.values()
+                       for line in proc.output().splitlines() if "refused" in line]
+            assert not refused, refused[:5]
     assert not net.left_behind(), "the test's namespaces are left behind"
