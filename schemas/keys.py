@@ -1,16 +1,16 @@
 """Key expressions: the public contract between taskpref's services and everything else.
 
-    taskpref/<robot>/<session>/demo       DemoStarted | DemoEnded | SessionEnded (capture)
-    taskpref/<robot>/<session>/action     ActionObserved                       (capture)
+    taskpref/<robot>/<session>/demo       DemoStarted | DemoEnded | SessionEnded
+    taskpref/<robot>/<session>/action     ActionObserved
     taskpref/<robot>/<session>/question   QuestionAsked | NoQuestion | QuestionExpired
-                                          | TurnEnded                          (learner)
-    taskpref/<robot>/<session>/answer     AnswerGiven                          (dialogue)
-    taskpref/<robot>/<session>/speech     Utterance                            (dialogue)
-    taskpref/<robot>/<session>/model      ModelUpdated                         (learner)
-    taskpref/<robot>/<session>/error      ErrorReported                        (any service)
-    taskpref/<robot>/<session>/config     SessionConfigured                    (learner)
-    taskpref/<robot>/<session>/gap        RecordingGap          (in recordings only: recorder)
-    taskpref/<robot>/<session>/meta       SessionMeta                          (study)
+                                          | TurnEnded
+    taskpref/<robot>/<session>/answer     AnswerGiven
+    taskpref/<robot>/<session>/speech     Utterance
+    taskpref/<robot>/<session>/model      ModelUpdated
+    taskpref/<robot>/<session>/error      ErrorReported
+    taskpref/<robot>/<session>/config     SessionConfigured
+    taskpref/<robot>/<session>/gap        RecordingGap          (in recordings only)
+    taskpref/<robot>/<session>/meta       SessionMeta
     taskpref/<robot>/rpc/model            query: the current model of a session (JSON)
     taskpref/<robot>/rpc/explain          query: "what have you learned?" in English
     taskpref/<robot>/rpc/status           query: a service's status
@@ -20,6 +20,7 @@
                                           other learners (services/learner/replicas.py)
     taskpref/<robot>/alive/<service>      liveliness tokens
 
+Who publishes, subscribes to, serves and asks which: schemas/topology.py.
 Robot and session names are single key chunks: letters, digits, "_", "-" and ".".
 Queries take the session as the selector parameter `session=<name>`.
 """

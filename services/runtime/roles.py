@@ -1,11 +1,9 @@
-"""Who may do what on a robot's keys: the role table, and the routers' access control from it.
+"""The routers' access control, made from the role table of schemas/topology.py.
 
 Under `--secure DIR` (docs: README, "On several machines") every process shows the router a
 certificate whose common name is its role, and each router lets a role do on
-taskpref/<robot>/... exactly what its row below grants; anything else is denied
+taskpref/<robot>/... exactly what its row of ROLES grants; anything else is denied
 (deny by default), and anything of another robot or outside taskpref.
-
-    ROLES["ui"] = ROLES["capture"] | ROLES["dialogue"]   # a role with both rights: one line
 
 What a grant means on the wire (schemas/keys.py for the keys):
 - publishes C:  put on taskpref/<robot>/*/C; the AdvancedPublisher's heartbeat (a put), its
@@ -24,90 +22,16 @@ can read is what it may subscribe to or query.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
-from taskpref.schemas.keys import CHANNELS, ROOT, RPCS, check_name
+from taskpref.schemas.keys import ROOT, check_name
+from taskpref.schemas.topology import ALL, ASKED, ROLES, ROUTER, Role, role_names
 
 __all__ = ["ALL", "ASKED", "ROLES", "ROUTER", "Role", "access_control", "role_names"]
-
-ALL = "**"  # subscribes: every key of the robot
-# The queries a tool may ask ("every rpc"): rpc/replica tells a learner a session's state,
-# which only learners do.
-ASKED = tuple(q for q in RPCS if q != "replica")
-ROUTER = "router"  # the routers' own role: each other's links carry everything of the robot
 
 _PUBLISH = ("put", "declare_queryable", "reply", "liveliness_token")
 _SUBSCRIBE = ("declare_subscriber", "query", "declare_liveliness_subscriber",
               "liveliness_query")
 _EVERY = ("put", "delete", "declare_subscriber", "query", "reply", "declare_queryable",
           "liveliness_token", "liveliness_query", "declare_liveliness_subscriber")
-
-
-@dataclass(frozen=True)
-class Role:
-    """The keys one kind of process uses (channel and rpc names of schemas/keys.py)."""
-
-    publishes: tuple[str, ...] = ()
-    subscribes: tuple[str, ...] = ()
-    serves: tuple[str, ...] = ()
-    queries: tuple[str, ...] = ()
-    tokens: tuple[str, ...] = ()  # liveliness token names besides the role's own
-
-    def __post_init__(self):
-        for what, names, known in (("publishes", self.publishes, CHANNELS),
-                                   ("subscribes", self.subscribes, (*CHANNELS, ALL)),
-                                   ("serves", self.serves, RPCS),
-                                   ("queries", self.queries, RPCS)):
-            unknown = [n for n in names if n not in known]
-            if unknown:
-                raise ValueError(f"role {what} {unknown}: known: {', '.join(known)}")
-        for name in self.tokens:
-            check_name("service", name)
-
-    def __or__(self, other: Role) -> Role:
-        """Both roles' rights (a process doing both jobs)."""
-        def union(a: tuple[str, ...], b: tuple[str, ...]) -> tuple[str, ...]:
-            return tuple(dict.fromkeys((*a, *b)))
-        return Role(union(self.publishes, other.publishes),
-                    union(self.subscribes, other.subscribes),
-                    union(self.serves, other.serves), union(self.queries, other.queries),
-                    union(self.tokens, other.tokens))
-
-
-# Read off the services: services/*/service.py and main.py (what each publishes, subscribes
-# to, serves and asks), services/runtime/zenoh_bus.py (how).
-ROLES: dict[str, Role] = {
-    "capture": Role(publishes=("demo", "action", "error"), subscribes=("question",),
-                    queries=("session", "recorded")),
-    "dialogue": Role(publishes=("answer", "speech", "error"), subscribes=("question",),
-                     serves=("status",), queries=("status", "session")),
-    # A learner tells the others its sessions' replicas, and asks them, as it starts, which
-    # sessions they hold (services/learner/replicas.py, service.py: join).
-    "learner": Role(publishes=("question", "model", "config", "error"),
-                    subscribes=("demo", "action", "answer"),
-                    serves=("model", "explain", "status", "session", "replica"),
-                    queries=("status", "replica")),
-    "recorder": Role(subscribes=(ALL,), serves=("recorded",)),
-    "dashboard": Role(subscribes=("model", "question", "config", "action", "demo", "answer",
-                                  "speech", "error")),
-    # `taskpref replay`: a recording's messages, of any channel, back on the bus.
-    "replay": Role(publishes=CHANNELS, queries=ASKED),
-    # `taskpref study`: a session's SessionMeta; it follows the session and asks the
-    # recorder what it holds and the learner what it has learned.
-    "study": Role(publishes=("meta",), subscribes=(ALL,),
-                  queries=("session", "explain", "recorded")),
-    # `taskpref up`'s own client and an operator's tools: they watch and ask, never publish.
-    "monitor": Role(subscribes=(ALL,), queries=ASKED),
-}
-# The person's page (`taskpref ui`) runs a capture and a dialogue in one process, shows the
-# robot's lines and asks "what have you learned?"; it holds the dialogue's token too.
-ROLES["ui"] = ROLES["capture"] | ROLES["dialogue"] | Role(
-    subscribes=("speech",), queries=("explain",), tokens=("dialogue",))
-
-
-def role_names() -> tuple[str, ...]:
-    """Every role a certificate may be made for, the routers' first."""
-    return (ROUTER, *ROLES)
 
 
 def access_control(robot: str, roles: dict[str, Role] | None = None) -> dict:

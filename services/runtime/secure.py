@@ -5,7 +5,7 @@
                                  off the hosts
     DIR/router.pem, -key.pem     the routers' certificate (common name "router"; the hosts'
                                  names and addresses, localhost and 127.0.0.1 as its names)
-    DIR/<role>.pem, -key.pem     one per role of services/runtime/roles.py (common name: the
+    DIR/<role>.pem, -key.pem     one per role of schemas/topology.py (common name: the
                                  role)
     DIR/router.json5             a router: mutual TLS on tls/ endpoints, the ACL by role
     DIR/<role>.json5             a client of its host's router (tls/localhost:7447), mutual TLS
