@@ -79,6 +79,7 @@ from taskpref.services.dialogue.service import (
 )
 from taskpref.services.dialogue.voice import AtOnce
 from taskpref.services.kit.bus import MemoryBus, MessageWriter
+from taskpref.services.kit.liveliness import wait_for_peers
 from taskpref.services.kit.worker import Inbox
 from taskpref.services.sim.experiment import TeacherConfig, ground_truth
 from taskpref.services.sim.teachers import DeterministicTeacher
@@ -774,27 +775,32 @@ def test_dialogue_answers_the_status_query(task, user):
 
 
 def test_wait_for_peers_waits_for_every_token_and_hears_the_stop():
-    bus = MemoryBus()
+    class CountingBus(MemoryBus):  # each slice of the wait noted
+        def __init__(self):
+            super().__init__()
+            self.calls = []
+
+        def wait_for_liveliness(self, keys, timeout_s=10.0):
+            self.calls.append(timeout_s)
+            super().wait_for_liveliness(keys, timeout_s)
+
+    bus = CountingBus()
     keys = [alive_key(ROBOT, "learner"), alive_key(ROBOT, "dialogue")]
-    calls = []
-
-    def wait(wanted, timeout_s):  # the runtime's wait_for_liveliness, on the MemoryBus
-        calls.append(timeout_s)
-        missing = [k for k in wanted if k not in bus.tokens]
-        if missing:
-            raise TimeoutError(f"no liveliness token on: {', '.join(missing)}")
-
     stop = threading.Event()
     bus.alive(keys[1])
-    why = capture_main.wait_for_peers(wait, keys, stop, 0.2, slice_s=0.05)
-    assert why is not None and "learner" in why and "dialogue" not in why
-    assert len(calls) >= 1 and all(t <= 0.2 for t in calls)
+    why = wait_for_peers(bus, keys, stop, 0.2, slice_s=0.05)
+    assert why == f"no liveliness token after 0.2 s on: {keys[0]}"
+    assert len(bus.calls) >= 2 and all(t <= 0.2 for t in bus.calls)
     stop.set()
-    calls.clear()
-    assert capture_main.wait_for_peers(wait, keys, stop, 60.0) is not None and len(calls) == 1
+    bus.calls.clear()
+    assert wait_for_peers(bus, keys, stop, 60.0) is not None and len(bus.calls) == 1
     bus.alive(keys[0])
-    assert capture_main.wait_for_peers(wait, keys, threading.Event(), 1.0) is None
-    assert capture_main.wait_for_peers(wait, [], stop, 1.0) is None
+    assert wait_for_peers(bus, keys, threading.Event(), 1.0) is None
+    assert wait_for_peers(bus, [], stop, 1.0) is None
+    # a token that comes while it waits, from another thread, ends the wait at once
+    bus.withdraw(keys[0])
+    threading.Timer(0.1, bus.alive, [keys[0]]).start()
+    assert wait_for_peers(bus, keys, threading.Event(), 5.0, slice_s=5.0) is None
 
 
 def test_mains_build_their_configs_from_arguments(task, user):

@@ -10,7 +10,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import threading
+from contextlib import nullcontext
 
 import msgspec
 import numpy as np
@@ -50,6 +50,8 @@ from taskpref.services.core import (
 from taskpref.services.core.explain import explain_lines, observed_counts
 from taskpref.services.core.selection import TIE
 from taskpref.services.kit.bus import MemoryBus, MessageWriter
+from taskpref.services.kit.process import serve_process
+from taskpref.services.kit.signals import StopSignal
 from taskpref.services.kit.worker import Inbox
 from taskpref.services.learner import main as learner_main
 from taskpref.services.learner.service import (
@@ -793,10 +795,11 @@ class _RecordingBus(MemoryBus):
 
 def test_the_process_announces_itself_only_after_subscribing(tmp_path):
     bus = _RecordingBus()
-    stop = threading.Event()
-    stop.set()  # run_service returns at once, after subscribing
+    stop = StopSignal()
+    stop.set()  # it stops at once, once it has announced itself
     config = LearnerConfig(robot=ROBOT, snapshot_dir=tmp_path)
-    learner_main.run_on_bus(bus, TASK, config, stop)
+    assert serve_process("learner", ROBOT, nullcontext(bus),
+                         lambda bus, s, r: learner_main.plan(bus, TASK, config), stop=stop) == 0
     kinds = [kind for kind, _ in bus.calls]
     assert kinds == ["subscribe"] * 3 + ["serve"] * 4 + ["alive"]
     assert bus.tokens == {"taskpref/nemo/alive/learner"}

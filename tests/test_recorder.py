@@ -370,11 +370,13 @@ def test_signals_arriving_while_the_worker_waits_do_not_stall_it(tmp_path):
 class HistoryBus(MemoryBus):
     """A MemoryBus that takes history subscriptions, noting them (a cache it does not have)."""
 
+    publisher_caches = True
+
     def __init__(self):
         super().__init__()
         self.history_subscriptions: list[str] = []
 
-    def subscribe(self, key_expr, handler, *, history: bool = False):
+    def subscribe(self, key_expr, handler, *, history: bool = False, on_miss=None):
         if history:
             self.history_subscriptions.append(key_expr)
         super().subscribe(key_expr, handler)

@@ -23,6 +23,7 @@ from pathlib import Path
 
 import pytest
 from taskpref.schemas.keys import alive_key
+from taskpref.services.kit.signals import FORCED_EXIT_CODE
 from taskpref.services.runtime import (
     QueryError,
     SessionOpenError,
@@ -34,7 +35,6 @@ from taskpref.services.runtime import (
     wait_for_liveliness,
     zenoh_options,
 )
-from taskpref.services.runtime.signals import FORCED_EXIT_CODE
 from taskpref.tools.cli import COMMANDS
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -20,15 +20,14 @@ import time
 from taskpref.schemas.files import default_task_path, default_user_paths, load_task, load_user
 from taskpref.schemas.keys import alive_key
 from taskpref.schemas.shipped import task_file, user_file
-from taskpref.services.kit.bootstrap import configure_logging
-from taskpref.services.kit.bus import GONE, Bus
-from taskpref.services.kit.liveliness import wait_for_peers
+from taskpref.schemas.topology import ROLES
+from taskpref.services.kit.bus import Bus
+from taskpref.services.kit.process import Plan, Watch, serve_process
 from taskpref.services.kit.terminal import LineReader
-from taskpref.services.kit.worker import Inbox, run_service
 
 from .service import SERVICE, SOURCES, CaptureConfig, CaptureService, TerminalActions
 
-__all__ = ["add_arguments", "run", "config_from_args", "drive"]
+__all__ = ["add_arguments", "run", "config_from_args", "plan"]
 
 log = logging.getLogger(__name__)
 
@@ -56,7 +55,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--turn-timeout", type=float, default=0.0,
                    help="seconds a learner's turn may take, answer included; 0 (default):"
                    " as long as it takes")
-    g.add_argument("--wait-for", default="learner,dialogue",
+    g.add_argument("--wait-for", default=",".join(ROLES[SERVICE].waits_for),
                    help="comma-separated services whose liveliness tokens must be up before"
                    " the first action ('' for none)")
     g.add_argument("--peer-timeout", type=float, default=0.0,
@@ -67,44 +66,37 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from taskpref.services.runtime import StopSignal, open_bus, wait_for_liveliness, zenoh_options
+    from taskpref.services.runtime import open_bus, zenoh_options
 
-    configure_logging()
     options = zenoh_options(args)
     config = config_from_args(args, options.robot)
     peers = [alive_key(config.robot, p.strip()) for p in args.wait_for.split(",") if p.strip()]
-    log.info("%s: %s", SERVICE, config.describe())
-    with StopSignal() as stop, open_bus(options) as bus:
-        service = CaptureService(config, bus, _actions(config))
-        inbox = Inbox(limit=bus.payload_limit)
-        for key_expr in service.subscriptions():
-            bus.subscribe(key_expr, inbox.put)
-        bus.alive(alive_key(config.robot, SERVICE))
-        not_up = wait_for_peers(
-            lambda keys, timeout_s: wait_for_liveliness(bus, keys, timeout_s),
-            peers, stop.event, args.peer_timeout, who=SERVICE,
-        )
-        if stop.event.is_set():
-            return 0
-        if not_up:
-            log.error("%s: not starting: %s", SERVICE, not_up)
-            return 1
-        # The learner's token coming up again (a restart) reaches the worker as a message.
-        # Declared after the wait: in zenoh 1.10.2 a liveliness subscriber with history,
-        # declared and undeclared on the same key in the same session (wait_for_liveliness),
-        # leaves an earlier subscriber deaf to the token's next appearance.
-        # Learners' member tokens (alive/learner/<instance>) too: one going or coming may
-        # move a session to another learner.
-        bus.watch_liveliness(
-            f"{service.learner_alive_key}/**",
-            lambda key, alive: inbox.put(key, b"" if alive else GONE), history=False,
-        )
-        recorder = PresenceWatch()
-        bus.watch_liveliness(alive_key(config.robot, RECORDER), recorder.changed)
-        service.start()
-        drive(bus, inbox, service, stop.event)
-        linger_for_recorder(service, recorder, stop.event, args.linger)
-    return _outcome(service)
+    return serve_process(
+        SERVICE, config.robot, open_bus(options),
+        lambda bus, stop, resources: plan(config, bus, peers=peers,
+                                          peer_timeout_s=args.peer_timeout, linger_s=args.linger),
+        about=config.describe(),
+    )
+
+
+def plan(config: CaptureConfig, bus: Bus, *, peers: list[str], peer_timeout_s: float = 0.0,
+         linger_s: float = 30.0) -> Plan:
+    """The capture on the bus: once `peers` are up it publishes the demonstrations, then
+    lingers for a recorder to hold the last of them. The learners' tokens (alive/learner and
+    their member tokens) reach it as messages: one coming or going may move the session."""
+    service = CaptureService(config, bus, _actions(config))
+    recorder = PresenceWatch()
+
+    def finish(stop: threading.Event) -> int:
+        linger_for_recorder(service, recorder, stop, linger_s)
+        return _outcome(service)
+
+    return Plan(
+        service, service.subscriptions(), peers=peers, peer_timeout_s=peer_timeout_s,
+        watches=[Watch(f"{service.learner_alive_key}/**"),
+                 Watch(alive_key(config.robot, RECORDER), recorder.changed, history=True)],
+        start=service.start, until=lambda: service.done, finish=finish,
+    )
 
 
 class PresenceWatch:
@@ -120,7 +112,6 @@ class PresenceWatch:
             self.present = alive
             self.seen = self.seen or alive
             self._changed.notify_all()
-
 
 
 def linger_for_recorder(service: CaptureService, recorder: PresenceWatch,
@@ -173,14 +164,6 @@ def _actions(config: CaptureConfig) -> TerminalActions | None:
     if config.source == "terminal":
         return TerminalActions(config.task, LineReader(sys.stdin).start(), sys.stdout)
     return None
-
-
-def drive(
-    bus: Bus, inbox: Inbox, service: CaptureService, stop: threading.Event, *, tick_s=0.05
-) -> None:
-    """Feed the inbox (subscribed before the peers were awaited) to the service until it is
-    done or `stop` is set."""
-    run_service(bus, service, (), stop, tick_s=tick_s, inbox=inbox, until=lambda: service.done)
 
 
 def _outcome(service: CaptureService) -> int:

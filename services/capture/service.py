@@ -58,6 +58,7 @@ from taskpref.schemas.messages import (
     TurnEnded,
     encode,
 )
+from taskpref.schemas.topology import ROLES
 from taskpref.services.core.task import Task
 from taskpref.services.kit.boundary import Malformed, RefusalLog, decode
 from taskpref.services.kit.bus import Bus, MessageWriter, query_json
@@ -406,7 +407,8 @@ class CaptureService:
         return self._turn is not None
 
     def subscriptions(self) -> list[str]:
-        return [self.keys.question]
+        """What its role subscribes to (schemas/topology.py), of its session."""
+        return ROLES[SERVICE].subscription_keys(self.config.robot, self.config.session)
 
     # -- the worker's entry points ----------------------------------------------------------
 

@@ -16,15 +16,14 @@ from __future__ import annotations
 
 import argparse
 import logging
+from contextlib import ExitStack
 from pathlib import Path
 
 from taskpref.schemas.files import default_task_path, load_task, load_user
-from taskpref.schemas.keys import alive_key
 from taskpref.schemas.messages import now_ns
 from taskpref.schemas.shipped import task_file, user_file
-from taskpref.services.kit.bootstrap import configure_logging
 from taskpref.services.kit.defaults import DASHBOARDS_DIR
-from taskpref.services.kit.worker import run_service
+from taskpref.services.kit.process import Plan, serve_process
 
 from .readings import ChainRule
 from .service import SERVICE, Dashboard, DashboardService, TruthSource
@@ -39,7 +38,7 @@ from .viewers import (
     open_viewer,
 )
 
-__all__ = ["add_arguments", "run", "viewer_options", "chain_rule", "open_viewer_or_none"]
+__all__ = ["add_arguments", "run", "plan", "viewer_options", "chain_rule", "open_viewer_or_none"]
 
 log = logging.getLogger("taskpref.dashboard")
 
@@ -109,23 +108,32 @@ def open_viewer_or_none(options: ViewerOptions) -> Viewer:
 
 
 def run(args: argparse.Namespace) -> int:
-    from taskpref.services.runtime import StopSignal, open_bus, zenoh_options
+    from taskpref.services.runtime import open_bus, zenoh_options
 
-    configure_logging()
     options = zenoh_options(args)
     viewer = viewer_options(args)
     truth = truth_source(args)
     chain = chain_rule(args)
-    log.info("%s: robot %r, viewer %s%s", SERVICE, options.robot, viewer.mode,
-             "" if truth is None else f", KL to user file {truth.user}")
-    with StopSignal() as stop, open_viewer_or_none(viewer) as view, open_bus(options) as bus:
-        dashboard = Dashboard(view.recording, truth, task=args.task, chain=chain,
-                              since_ns=now_ns(), kept=view.has_whole)
-        service = DashboardService(options.robot, dashboard)
-        token = alive_key(options.robot, SERVICE)
-        run_service(bus, service, service.subscriptions(), stop.event,
-                    on_ready=lambda: bus.alive(token), ordered=True)
-        log.info("%s: stopping after %d messages of %d sessions", SERVICE,
-                 service.dashboard.received, len(service.dashboard.sessions))
-    return 0
+    return serve_process(
+        SERVICE, options.robot, open_bus(options),
+        lambda bus, stop, resources: plan(options.robot, viewer, truth, chain, args.task,
+                                          resources),
+        about=f"robot {options.robot!r}, viewer {viewer.mode}"
+              + ("" if truth is None else f", KL to user file {truth.user}"),
+    )
 
+
+def plan(robot: str, viewer: ViewerOptions, truth: TruthSource | None, chain: ChainRule,
+         task: Path, resources: ExitStack) -> Plan:
+    """The dashboard, its viewer open for as long as it runs (or none, said in one line),
+    fed every publisher's messages in that publisher's order."""
+    view = resources.enter_context(open_viewer_or_none(viewer))
+    dashboard = Dashboard(view.recording, truth, task=task, chain=chain, since_ns=now_ns(),
+                          kept=view.has_whole)
+    service = DashboardService(robot, dashboard)
+
+    def finish(stop) -> None:
+        log.info("%s: stopping after %d messages of %d sessions", SERVICE, dashboard.received,
+                 len(dashboard.sessions))
+
+    return Plan(service, service.subscriptions(), ordered=True, finish=finish)

@@ -25,8 +25,9 @@ from pathlib import Path
 
 import rerun as rr
 from taskpref.schemas.files import default_task_path, load_task, load_user, parse_task
-from taskpref.schemas.keys import channel_key, check_name, parse_channel_key
+from taskpref.schemas.keys import check_name, parse_channel_key
 from taskpref.schemas.messages import Message, ModelUpdated, SessionConfigured, now_ns
+from taskpref.schemas.topology import ROLES
 from taskpref.services.core import Task
 from taskpref.services.core.model import TaskModel
 from taskpref.services.kit.boundary import Malformed, decode
@@ -40,7 +41,7 @@ __all__ = ["SERVICE", "CHANNELS", "TruthSource", "Dashboard", "DashboardService"
 log = logging.getLogger("taskpref.dashboard")
 
 SERVICE = "dashboard"
-CHANNELS = ("model", "question", "config", "action", "demo", "answer", "speech", "error")
+CHANNELS = ROLES[SERVICE].subscribes  # what it shows (schemas/topology.py)
 
 
 @dataclass(frozen=True)
@@ -204,7 +205,7 @@ class DashboardService:
         self.clock = clock
 
     def subscriptions(self) -> list[str]:
-        return [channel_key(self.robot, "*", channel) for channel in CHANNELS]
+        return ROLES[SERVICE].subscription_keys(self.robot)
 
     def on_message(self, key: str, payload: bytes) -> None:
         self.dashboard.handle(key, payload, self.clock())

@@ -14,14 +14,13 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
-import threading
+from contextlib import ExitStack
 
 from taskpref.schemas.files import default_task_path, default_user_paths, load_task, load_user
-from taskpref.schemas.keys import alive_key, rpc_key
+from taskpref.schemas.keys import rpc_key
 from taskpref.schemas.shipped import task_file, user_file
-from taskpref.services.kit.bootstrap import configure_logging
-from taskpref.services.kit.bus import GONE, Bus
-from taskpref.services.kit.worker import Inbox, run_service
+from taskpref.services.kit.bus import Bus
+from taskpref.services.kit.process import Plan, Watch, serve_process
 from taskpref.services.sim.experiment import TeacherConfig
 
 from .answerers import LineReader, TerminalAnswerer, VirtualTeacher
@@ -29,7 +28,7 @@ from .service import ANSWERERS, SERVICE, DialogueConfig, DialogueService
 from .speech import add_speech_arguments, speech_from_args
 from .voice import make_voice
 
-__all__ = ["add_arguments", "run", "config_from_args", "make_answerer", "serve"]
+__all__ = ["add_arguments", "run", "config_from_args", "make_answerer", "plan"]
 
 log = logging.getLogger(__name__)
 
@@ -60,23 +59,29 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from taskpref.services.runtime import StopSignal, open_bus, zenoh_options
+    from taskpref.services.runtime import open_bus, zenoh_options
 
-    configure_logging()
     options = zenoh_options(args)
     config = config_from_args(args, options.robot)
-    log.info("%s: %s", SERVICE, config.describe())
-    with (
-        StopSignal() as stop,
-        open_bus(options) as bus,
-        make_voice(config.speech) as voice,
-        make_answerer(config) as answerer,
-    ):
-        service = DialogueService(config, bus, answerer, voice)
-        bus.serve(rpc_key(config.robot, "status"), service.status)
-        serve(bus, service, alive_key(config.robot, SERVICE), stop.event)
-    log.info("%s: stopped", SERVICE)
-    return 0
+    return serve_process(SERVICE, config.robot, open_bus(options),
+                         lambda bus, stop, resources: plan(config, bus, resources),
+                         about=config.describe())
+
+
+def plan(config: DialogueConfig, bus: Bus, resources: ExitStack) -> Plan:
+    """The dialogue on the bus, its voice and answerer held for as long as it runs: it asks
+    the questions pending as it starts, then each one that comes, and at the end finishes
+    the line being said. The learners' tokens reach it as messages (a learner that restarts
+    is asked again what is pending)."""
+    voice = resources.enter_context(make_voice(config.speech))
+    answerer = resources.enter_context(make_answerer(config))
+    service = DialogueService(config, bus, answerer, voice)
+    return Plan(
+        service, service.subscriptions(),
+        queryables={rpc_key(config.robot, "status"): service.status},
+        watches=[Watch(f"{service.learner_alive_key}/**")],
+        start=service.start, finish=lambda stop: service.finish(),
+    )
 
 
 def config_from_args(args: argparse.Namespace, robot: str) -> DialogueConfig:
@@ -103,25 +108,3 @@ def make_answerer(config: DialogueConfig) -> VirtualTeacher | TerminalAnswerer:
         config.task, config.user, config.seed, config.teacher,
         truth_demonstrations=config.truth_demonstrations,
     )
-
-
-def serve(
-    bus: Bus, service: DialogueService, token: str, stop: threading.Event, *, tick_s: float = 0.05
-) -> None:
-    """Subscribe, then declare the liveliness token, ask the questions pending now, then
-    handle messages until `stop`, then finish the line being said. The learner's token
-    coming up again (a restart) reaches the service as a message on its key."""
-    inbox = Inbox(limit=bus.payload_limit)
-
-    def ready() -> None:
-        watch = getattr(bus, "watch_liveliness", None)
-        if watch is not None:  # Zenoh; the in-memory bus of tests has no liveliness events
-            watch(f"{service.learner_alive_key}/**",  # and the learners' member tokens
-                  lambda key, alive: inbox.put(key, b"" if alive else GONE), history=False)
-        bus.alive(token)
-        service.start()
-
-    run_service(bus, service, service.subscriptions(), stop, tick_s=tick_s, on_ready=ready,
-                inbox=inbox)
-    service.finish()
-

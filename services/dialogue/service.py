@@ -59,6 +59,7 @@ from taskpref.schemas.messages import (
     Utterance,
     encode,
 )
+from taskpref.schemas.topology import ROLES
 from taskpref.services.core.questions import (
     CHOICE_KINDS,
     DONT_KNOW,
@@ -244,7 +245,8 @@ class DialogueService:
                        "resent": 0, "history": 0}
 
     def subscriptions(self) -> list[str]:
-        return [channel_key(self.config.robot, self.config.session or "*", "question")]
+        """What its role subscribes to (schemas/topology.py), of its session or all."""
+        return ROLES[SERVICE].subscription_keys(self.config.robot, self.config.session or "*")
 
     # -- the worker's entry points ----------------------------------------------------------
 

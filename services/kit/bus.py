@@ -22,8 +22,8 @@ from taskpref.schemas.messages import MAX_SEQ, ErrorCode, ErrorReported, Message
 from .boundary import PayloadLimit
 
 __all__ = [
-    "Bus", "Handler", "QueryHandler", "MemoryBus", "MessageWriter", "key_matches", "query_json",
-    "query_json_all", "GONE",
+    "Bus", "Handler", "QueryHandler", "MissHandler", "LivelinessHandler", "MemoryBus",
+    "MessageWriter", "key_matches", "query_json", "query_json_all", "GONE",
 ]
 
 log = logging.getLogger("taskpref.bus")
@@ -36,14 +36,27 @@ Handler = Callable[[str, bytes], None]
 # handler(key, parameters, payload) -> reply payload, or None for no reply (not this
 # service's to answer: another learner's session)
 QueryHandler = Callable[[str, str, bytes | None], bytes | None]
+# on_miss(key_expr of the subscription, number of samples lost, the publisher's id
+# "<zid>:<eid>", the publisher's key or None if none of its samples has arrived yet)
+MissHandler = Callable[[str, int, str, str | None], None]
+# on_change(token key, alive)
+LivelinessHandler = Callable[[str, bool], None]
 
 
 class Bus(Protocol):
     payload_limit: PayloadLimit  # the largest payload its subscribers take (--max-payload)
+    # Whether its publishers keep caches that a subscription with history fetches (Zenoh's
+    # do; in memory there are none: a subscriber gets what is published after it subscribed)
+    publisher_caches: bool
 
     def publish(self, key: str, payload: bytes) -> None: ...
 
-    def subscribe(self, key_expr: str, handler: Handler) -> None: ...
+    def subscribe(self, key_expr: str, handler: Handler, *, history: bool = False,
+                  on_miss: MissHandler | None = None) -> None:
+        """handler(key, payload) for every message on key_expr. history: also what the
+        publishers there now still cache; on_miss: what was lost for good (a bus that
+        loses nothing never calls it)."""
+        ...
 
     def serve(self, key_expr: str, handler: QueryHandler) -> None: ...
 
@@ -58,6 +71,21 @@ class Bus(Protocol):
 
     def alive(self, key: str) -> None:
         """Hold a liveliness token on `key` until the bus closes."""
+        ...
+
+    def watch_liveliness(self, key_expr: str, on_change: LivelinessHandler, *,
+                         history: bool = True) -> None:
+        """on_change(key, alive) as tokens on key_expr come and go (with history: also once
+        for each token there now), on a transport thread."""
+        ...
+
+    def liveliness_tokens(self, key_expr: str, timeout_s: float = 2.0) -> list[str]:
+        """The keys of the tokens on key_expr now, sorted."""
+        ...
+
+    def wait_for_liveliness(self, keys: str | Iterable[str], timeout_s: float = 10.0) -> None:
+        """Block until every key expression in `keys` matches a token; TimeoutError
+        "no liveliness token after T s on: <the keys missing>" otherwise."""
         ...
 
     def forget(self, keys: Iterable[str]) -> None:
@@ -117,14 +145,19 @@ def _match(pattern: list[str], chunks: list[str]) -> bool:
 class MemoryBus:
     """An in-process bus: delivery is synchronous, in publication order, on the caller's thread.
 
-    Several services may share one MemoryBus, as they share a router over Zenoh.
+    Several services may share one MemoryBus, as they share a router over Zenoh. Nothing
+    is cached (a subscription's history brings nothing) and nothing is lost.
     """
+
+    publisher_caches = False
 
     def __init__(self, payload_limit: PayloadLimit | None = None):
         self.payload_limit = payload_limit or PayloadLimit()
         self._lock = threading.RLock()
+        self._tokens_changed = threading.Condition(self._lock)
         self._subscribers: list[tuple[str, Handler]] = []
         self._queryables: list[tuple[str, QueryHandler]] = []
+        self._watchers: list[tuple[str, LivelinessHandler]] = []
         self.tokens: set[str] = set()
         self.published: list[tuple[str, bytes]] = []
         self.closed = False
@@ -136,7 +169,8 @@ class MemoryBus:
         for handler in targets:
             handler(key, payload)
 
-    def subscribe(self, key_expr: str, handler: Handler) -> None:
+    def subscribe(self, key_expr: str, handler: Handler, *, history: bool = False,
+                  on_miss: MissHandler | None = None) -> None:
         with self._lock:
             self._subscribers.append((key_expr, handler))
 
@@ -158,8 +192,48 @@ class MemoryBus:
         self.query(selector, payload)
 
     def alive(self, key: str) -> None:
+        self._token(key, True)
+
+    def withdraw(self, key: str) -> None:
+        """The token on `key` goes (its process ended): for tests of what follows."""
+        self._token(key, False)
+
+    def watch_liveliness(self, key_expr: str, on_change: LivelinessHandler, *,
+                         history: bool = True) -> None:
         with self._lock:
-            self.tokens.add(key)
+            self._watchers.append((key_expr, on_change))
+            present = sorted(k for k in self.tokens if key_matches(key_expr, k))
+        if history:
+            for key in present:
+                on_change(key, True)
+
+    def liveliness_tokens(self, key_expr: str, timeout_s: float = 2.0) -> list[str]:
+        with self._lock:
+            return sorted(k for k in self.tokens if key_matches(key_expr, k))
+
+    def wait_for_liveliness(self, keys: str | Iterable[str], timeout_s: float = 10.0) -> None:
+        wanted = [keys] if isinstance(keys, str) else list(keys)
+
+        def missing() -> list[str]:
+            return [w for w in wanted if not any(key_matches(w, k) for k in self.tokens)]
+
+        with self._tokens_changed:
+            if not self._tokens_changed.wait_for(lambda: not missing(), timeout_s):
+                raise TimeoutError(f"no liveliness token after {timeout_s:g} s on:"
+                                   f" {', '.join(missing())}")
+
+    def _token(self, key: str, alive: bool) -> None:
+        with self._tokens_changed:
+            if (key in self.tokens) == alive:
+                return
+            if alive:
+                self.tokens.add(key)
+            else:
+                self.tokens.discard(key)
+            self._tokens_changed.notify_all()
+            targets = [h for expr, h in self._watchers if key_matches(expr, key)]
+        for handler in targets:
+            handler(key, alive)
 
     def forget(self, keys: Iterable[str]) -> None:
         pass  # no publishers, caches or heartbeats to release in memory

@@ -13,11 +13,11 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Sequence
 
 from taskpref.schemas.keys import alive_key
 
-from .bus import GONE
+from .bus import GONE, Bus
 
 __all__ = ["LearnerWatch", "wait_for_peers"]
 
@@ -58,8 +58,8 @@ class LearnerWatch:
 
 
 def wait_for_peers(
-    wait: Callable[[list[str], float], None],
-    keys: list[str],
+    bus: Bus,
+    keys: Sequence[str],
     stop: threading.Event,
     timeout_s: float,
     *,
@@ -68,8 +68,8 @@ def wait_for_peers(
 ) -> str | None:
     """Wait until every liveliness key is held; None, or why not (the keys missing).
 
-    wait(keys, timeout_s) is the runtime's wait_for_liveliness (TimeoutError naming the keys
-    missing); it is called in slices so that a stop signal is heard within `slice_s`.
+    The bus's wait_for_liveliness (TimeoutError naming the keys missing) is called in slices
+    so that a stop signal is heard within `slice_s`.
     timeout_s <= 0: no limit (a line in the log every 30 s says who is awaited).
     """
     if not keys:
@@ -79,7 +79,7 @@ def wait_for_peers(
     said = start
     while True:
         try:
-            wait(keys, max(0.05, min(slice_s, deadline - time.monotonic())))
+            bus.wait_for_liveliness(keys, max(0.05, min(slice_s, deadline - time.monotonic())))
             return None
         except TimeoutError as exc:
             if time.monotonic() - said >= 30.0:

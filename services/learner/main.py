@@ -22,25 +22,22 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
-import threading
 from contextlib import nullcontext
 from pathlib import Path
 
-from taskpref.schemas import keys
 from taskpref.schemas.files import default_task_path, load_task
 from taskpref.schemas.shipped import task_file
 from taskpref.services.core import PAPER_TAU, Task
-from taskpref.services.kit.bootstrap import configure_logging
 from taskpref.services.kit.bus import Bus
 from taskpref.services.kit.defaults import SNAPSHOT_DIR
-from taskpref.services.kit.worker import run_service
+from taskpref.services.kit.process import Plan, serve_process
 
 from .ring import Membership, member_key, member_prefix
 from .service import ENGINES, LearnerConfig, LearnerService
 from .shared import SharedSnapshots, hold_instance, instance_dir
 
 __all__ = [
-    "add_arguments", "add_learner_arguments", "learner_config", "run", "run_on_bus",
+    "add_arguments", "add_learner_arguments", "learner_config", "run", "plan", "join_ring",
 ]
 
 log = logging.getLogger("taskpref.learner")
@@ -128,21 +125,20 @@ def learner_config(args: argparse.Namespace, robot: str) -> LearnerConfig:
 
 
 def run(args: argparse.Namespace) -> int:
-    from taskpref.services.runtime import StopSignal, open_bus, zenoh_options
+    from taskpref.services.runtime import open_bus, zenoh_options
 
     options = zenoh_options(args)
     config = learner_config(args, options.robot)
     task = load_task(args.task)
-    configure_logging()
-    log.info("learner: task %s (%s), %s; %s", task.name, args.task, options.describe(),
-             config.describe())
-    with StopSignal() as stop, _instance_folder(args), open_bus(options) as bus:
-        ring = join_ring(bus, config)
-        shared = None if args.no_snapshots else SharedSnapshots(args.snapshot_dir, config.instance)
-        run_on_bus(bus, task, config, stop.event, task_toml=args.task.read_text(), ring=ring,
-                   shared=shared)
-    log.info("learner: stopped (%s)", stop.received.name if stop.received else "stop event")
-    return 0
+    task_toml = args.task.read_text()
+    shared = None if args.no_snapshots else SharedSnapshots(args.snapshot_dir, config.instance)
+    with _instance_folder(args):
+        return serve_process(
+            config.service, config.robot, open_bus(options),
+            lambda bus, stop, resources: plan(bus, task, config, task_toml=task_toml,
+                                              ring=join_ring(bus, config), shared=shared),
+            about=f"task {task.name} ({args.task}), {options.describe()}; {config.describe()}",
+        )
 
 
 def _instance_folder(args: argparse.Namespace):
@@ -152,7 +148,7 @@ def _instance_folder(args: argparse.Namespace):
     return hold_instance(args.snapshot_dir, args.instance)
 
 
-def join_ring(bus, config: LearnerConfig) -> Membership:
+def join_ring(bus: Bus, config: LearnerConfig) -> Membership:
     """The live learners of the robot, kept up to date from their member tokens: the ones
     there now (a liveliness get, answered before anything is handled, so that a new session
     goes where every learner sends it), then every change. ValueError if this instance's
@@ -171,30 +167,31 @@ def join_ring(bus, config: LearnerConfig) -> Membership:
     return ring
 
 
-def run_on_bus(
-    bus: Bus, task: Task, config: LearnerConfig, stop: threading.Event,
-    *, task_toml: str | None = None, ring: Membership | None = None,
-    shared: SharedSnapshots | None = None,
-) -> LearnerService:
-    """The process on any Bus: build the service, subscribe, then declare the queryables and
-    the liveliness tokens, announce restored sessions, and handle messages until `stop`.
+def plan(
+    bus: Bus, task: Task, config: LearnerConfig, *, task_toml: str | None = None,
+    ring: Membership | None = None, shared: SharedSnapshots | None = None,
+) -> Plan:
+    """The learner on the bus: subscribed, it asks the other learners which sessions they
+    hold, then serves its queries and holds its tokens (among several, its member token
+    too), announces its restored sessions and handles messages in each publisher's order.
 
     task_toml: the task file's text, published in each session's SessionConfigured.
     ring, shared: the other learners (None: this one owns every session)."""
     service = LearnerService(bus, task, config, task_toml=task_toml, ring=ring, shared=shared)
 
-    def ready() -> None:
+    def prepare() -> None:
         service.join()  # before its own queryables: it asks the other learners
         service.serve()
-        bus.alive(keys.alive_key(config.robot, config.service))
-        if ring is not None:
-            bus.alive(member_key(config.robot, config.instance))
+
+    def start() -> None:
         service.start()
         log.info("learner: listening on %s", ", ".join(service.subscriptions))
 
-    run_service(bus, service, service.subscriptions, stop, on_ready=ready, ordered=True)
-    return service
-
+    return Plan(
+        service, service.subscriptions, prepare=prepare,
+        tokens=[] if ring is None else [member_key(config.robot, config.instance)],
+        start=start, ordered=True,
+    )
 
 
 if __name__ == "__main__":  # pragma: no cover - the command is `taskpref learner`

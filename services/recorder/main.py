@@ -19,18 +19,19 @@ import logging
 import sys
 import threading
 import time
+from contextlib import ExitStack
 from pathlib import Path
 
 from taskpref.schemas import keys
 from taskpref.schemas.files import default_task_path, load_task
 from taskpref.schemas.shipped import task_file
-from taskpref.services.kit.bootstrap import configure_logging
 from taskpref.services.kit.bus import Bus
 from taskpref.services.kit.defaults import RECORDINGS_DIR
+from taskpref.services.kit.process import Plan, serve_process
 
 from .service import DEFAULT_FLUSH_S, SERVICE, RecorderService, RecordingMetadata
 
-__all__ = ["add_arguments", "run", "run_on_bus", "default_out"]
+__all__ = ["add_arguments", "run", "plan", "default_out"]
 
 log = logging.getLogger("taskpref.recorder")
 
@@ -74,38 +75,41 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from taskpref.services.runtime import StopSignal, open_bus, zenoh_options
+    from taskpref.services.runtime import open_bus, zenoh_options
 
     options = zenoh_options(args)
     if args.flush <= 0:
         raise ValueError(f"--flush {args.flush}: must be positive")
     task = load_task(args.task)
     out = claim_new(args.out if args.out is not None else default_out(options.robot))
-    configure_logging()
-    if args.out is not None and out != args.out:
-        log.warning("recorder: %s exists (a recorder before this one?): kept; recording to %s",
-                    args.out, out)
-    log.info("recorder: task %s, %s, to %s", task.name, options.describe(), out)
     metadata = RecordingMetadata.collect(options.robot, task.name)
-    with StopSignal() as stop, open_bus(options) as bus:
-        run_on_bus(bus, out, metadata, stop.event, flush_s=args.flush)
-    log.info("recorder: stopped (%s)", stop.received.name if stop.received else "stop event")
-    return 0
+    return serve_process(
+        SERVICE, options.robot, open_bus(options),
+        lambda bus, stop, resources: plan(bus, out, metadata, resources, flush_s=args.flush,
+                                          asked_for=args.out),
+        about=f"task {task.name}, {options.describe()}, to {out}",
+    )
 
 
-def run_on_bus(bus: Bus, out: Path, metadata: RecordingMetadata, stop: threading.Event,
-               *, flush_s: float = DEFAULT_FLUSH_S) -> RecorderService:
-    """Open the file, subscribe, hold the liveliness token, record until `stop`; the file
-    is finished when this returns (also on an exception)."""
-    with RecorderService(bus, out, metadata, flush_s=flush_s) as recorder:
-        recorder.subscribe()
-        bus.serve(keys.rpc_key(metadata.robot, "recorded"), recorder.query_recorded)
-        bus.alive(keys.alive_key(metadata.robot, SERVICE))
-        log.info("recorder: listening on %s", recorder.key_expr)
+def plan(bus: Bus, out: Path, metadata: RecordingMetadata, resources: ExitStack, *,
+         flush_s: float = DEFAULT_FLUSH_S, asked_for: Path | None = None) -> Plan:
+    """The recording open (finished when the process ends, also on an exception) and
+    subscribed to every key of the robot, with the publishers' caches; it answers
+    rpc/recorded and writes what arrives until the stop event."""
+    if asked_for is not None and out != asked_for:
+        log.warning("recorder: %s exists (a recorder before this one?): kept; recording to %s",
+                    asked_for, out)
+    recorder = resources.enter_context(RecorderService(bus, out, metadata, flush_s=flush_s))
+    recorder.subscribe()  # into its own queue, each message stamped with its arrival
+
+    def record(stop: threading.Event) -> None:
         while not stop.is_set():
             recorder.step(timeout_s=0.05)
-    return recorder
 
+    return Plan(
+        queryables={keys.rpc_key(metadata.robot, "recorded"): recorder.query_recorded},
+        start=lambda: log.info("recorder: listening on %s", recorder.key_expr), run=record,
+    )
 
 
 if __name__ == "__main__":  # the command is `taskpref record` once registered in tools/cli.py

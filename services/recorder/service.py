@@ -41,7 +41,6 @@ written by the thread that calls `step`/`drain`.
 
 from __future__ import annotations
 
-import inspect
 import json
 import logging
 import queue
@@ -52,13 +51,13 @@ from collections.abc import Callable
 from contextlib import ExitStack, suppress
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
 
 from mcap.writer import CompressionType, Writer
 from taskpref.schemas import keys
 from taskpref.schemas.jsonschema import channel_schema
 from taskpref.schemas.messages import RecordingGap, SessionConfigured, encode
-from taskpref.services.kit.boundary import PayloadLimit, RefusalLog
+from taskpref.schemas.topology import ROLES
+from taskpref.services.kit.boundary import RefusalLog
 from taskpref.services.kit.bus import Bus
 from taskpref.services.kit.versions import software_versions
 
@@ -155,7 +154,7 @@ class RecorderService:
         self.clock = clock
         self.flush_s = flush_s
         self.monotonic = monotonic
-        self.key_expr = f"{keys.ROOT}/{metadata.robot}/**"
+        (self.key_expr,) = ROLES[SERVICE].subscription_keys(metadata.robot)  # every key
         self.stats: dict[str, ChannelStats] = defaultdict(ChannelStats)
         self.skipped: Counter[str] = Counter()
         self._refusals = RefusalLog(log, SERVICE)
@@ -171,7 +170,7 @@ class RecorderService:
         self.duplicates = 0  # messages received again (a backfill, a republished outbox)
         # (session, key, publisher, epoch) -> the highest seq written: rpc/recorded
         self._latest: dict[tuple[str, str, str, int], int] = {}
-        self._history = False  # the bus gives publishers' caches (subscribe(history=True))
+        self._history = False  # subscribed with the publishers' caches (history)
         self._stack: ExitStack | None = None
         self._writer: Writer | None = None
         self._pending = 0  # messages written since the last flush
@@ -213,22 +212,16 @@ class RecorderService:
     # -- input -----------------------------------------------------------------------------
 
     def subscribe(self) -> None:
-        """Subscribe to taskpref/<robot>/**, with publishers' caches and loss reports where
-        the bus has them (a MemoryBus has neither: it loses nothing)."""
-        subscribe: Any = self.bus.subscribe
-        parameters = inspect.signature(subscribe).parameters
-        options: dict[str, Any] = {}
-        if "history" in parameters:
-            options["history"] = self._history = True
-        if "on_miss" in parameters:
-            options["on_miss"] = self.missed
-        subscribe(self.key_expr, self.receive, **options)
+        """Subscribe to taskpref/<robot>/**, with the publishers' caches where the bus has
+        them (a MemoryBus has none), and its loss reports."""
+        self._history = self.bus.publisher_caches
+        self.bus.subscribe(self.key_expr, self.receive, history=self._history,
+                           on_miss=self.missed)
 
     def receive(self, key: str, payload: bytes) -> None:
         """The transport callback: stamp the receive time and enqueue (an oversized payload
         as its size only)."""
-        limit = getattr(self.bus, "payload_limit", None) or PayloadLimit()
-        reason = limit.exceeded_by(len(payload))
+        reason = self.bus.payload_limit.exceeded_by(len(payload))
         self._queue.put((self.clock(), key, payload if reason is None else reason))
 
     def missed(self, key_expr: str, missed: int, source: str = "", key: str | None = None
@@ -342,7 +335,7 @@ class RecorderService:
             return
         log.info("recorder: %s starts at seq %d: fetching its publisher's cache again",
                  key, first_seq)
-        self.bus.subscribe(key, self.receive, history=True)  # type: ignore[call-arg]
+        self.bus.subscribe(key, self.receive, history=True)
 
     def on_loss(self, loss: _Loss) -> None:
         """Write the loss as the next RecordingGap, on the gap key of the lost key's session."""

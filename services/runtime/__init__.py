@@ -1,5 +1,7 @@
 """The Zenoh runtime: the one place that imports zenoh."""
 
+from taskpref.services.kit.signals import StopSignal  # a process's, not zenoh's: named here too
+
 from .config import (
     DEFAULT_ROBOT,
     DEFAULT_ROUTER_ENDPOINT,
@@ -9,7 +11,6 @@ from .config import (
     check_endpoint,
     zenoh_options,
 )
-from .signals import StopSignal
 from .zenoh_bus import (
     QueryError,
     SessionOpenError,

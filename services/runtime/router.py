@@ -23,9 +23,9 @@ from contextlib import nullcontext
 
 from taskpref.schemas.keys import alive_key
 from taskpref.services.kit.bootstrap import configure_logging
+from taskpref.services.kit.signals import StopSignal
 
 from .config import add_zenoh_arguments, build_config, zenoh_options
-from .signals import StopSignal
 from .zenoh_bus import open_bus
 from .zenoh_log import refusals_logged
 

@@ -2,7 +2,7 @@
 
     with StopSignal() as stop, open_bus(options) as bus:
         bus.alive(alive_key(options.robot, "learner"))
-        wait_for_liveliness(bus, alive_key(options.robot, "router"), timeout_s=10.0)
+        bus.wait_for_liveliness(alive_key(options.robot, "router"), timeout_s=10.0)
         run_service(bus, service, subscriptions, stop.event)
 
 What goes over the wire:
@@ -33,7 +33,9 @@ What goes over the wire:
   targets every matching queryable with no consolidation, so each replier is heard.
 - tell: a query (to every matching queryable of other sessions) whose replies are dropped
   as they come; it returns at once.
-- alive: a liveliness token, held until close.
+- alive: a liveliness token, held until close; watch_liveliness: a liveliness subscriber;
+  liveliness_tokens: a liveliness get; wait_for_liveliness: liveliness subscribers with
+  history until every key has a token (the module function of that name).
 
 Callbacks (subscribe, serve, watch_liveliness) run on zenoh's threads: the handlers get raw
 bytes and should only decode and enqueue (services/kit/worker.py). A handler's exception is
@@ -52,7 +54,7 @@ from typing import Any
 
 import zenoh
 from taskpref.services.kit.boundary import PayloadLimit
-from taskpref.services.kit.bus import Handler, QueryHandler
+from taskpref.services.kit.bus import Handler, LivelinessHandler, MissHandler, QueryHandler
 from zenoh.ext import (
     CacheConfig,
     HistoryConfig,
@@ -77,12 +79,6 @@ __all__ = [
 
 log = logging.getLogger("taskpref.runtime")
 
-# on_miss(key_expr of the subscription, number of samples lost, the publisher's id
-# "<zid>:<eid>", the publisher's key or None if none of its samples has arrived yet)
-MissHandler = Callable[[str, int, str, str | None], None]
-# on_change(token key, alive)
-LivelinessHandler = Callable[[str, bool], None]
-
 
 class SessionOpenError(ValueError):
     """No session: no router at the endpoints, or endpoints zenoh refuses (a user can fix it,
@@ -104,6 +100,8 @@ class ZenohBus:
 
     Thread-safe: publish, subscribe, serve, query and alive may be called from any thread.
     """
+
+    publisher_caches = True
 
     def __init__(
         self,
@@ -311,8 +309,6 @@ class ZenohBus:
                 log.exception("closing the bus: could not undeclare %r", entity)
         self.session.close()
 
-    # -- beyond the Bus protocol ---------------------------------------------------------
-
     def watch_liveliness(
         self, key_expr: str, on_change: LivelinessHandler, *, history: bool = True
     ) -> None:
@@ -346,6 +342,8 @@ class ZenohBus:
         """See the module function `wait_for_liveliness`."""
         self._check_open()
         wait_for_liveliness(self.session, keys, timeout_s)
+
+    # -- beyond the Bus protocol ---------------------------------------------------------
 
     @property
     def zid(self) -> str:

@@ -16,6 +16,7 @@ import argparse
 import logging
 import threading
 import time
+from contextlib import ExitStack
 from dataclasses import dataclass
 
 from taskpref.schemas.files import default_task_path, load_task
@@ -29,17 +30,15 @@ from taskpref.services.dialogue import (
     make_voice,
     speech_from_args,
 )
-from taskpref.services.kit.bootstrap import configure_logging
-from taskpref.services.kit.bus import GONE
-from taskpref.services.kit.liveliness import wait_for_peers
-from taskpref.services.kit.worker import Inbox, run_service
+from taskpref.services.kit.bus import Bus
+from taskpref.services.kit.process import Plan, Watch, serve_process
 
 from .server import PageServer
 from .sources import WebActions, WebAnswerer
 from .teaching import SERVICE, Teaching
 
 __all__ = ["add_arguments", "add_page_arguments", "run", "UiConfig", "config_from_args",
-           "default_session", "build_teaching", "join", "another_dialogue", "DEFAULT_PORT"]
+           "default_session", "build_teaching", "plan", "another_dialogue", "DEFAULT_PORT"]
 
 log = logging.getLogger(__name__)
 
@@ -108,7 +107,7 @@ def config_from_args(args: argparse.Namespace, robot: str) -> UiConfig:
     )
 
 
-def build_teaching(config: UiConfig, bus, voice, answerer: WebAnswerer) -> Teaching:
+def build_teaching(config: UiConfig, bus: Bus, voice, answerer: WebAnswerer) -> Teaching:
     """The capture and the dialogue of the session, fed by the page."""
     actions = WebActions(config.capture.task)
     return Teaching(
@@ -117,42 +116,14 @@ def build_teaching(config: UiConfig, bus, voice, answerer: WebAnswerer) -> Teach
     )
 
 
-def join(bus, teaching: Teaching, inbox: Inbox, stop: threading.Event,
-         peer_timeout_s: float) -> str | None:
-    """Be the robot's dialogue (unless another one is: why not, returned), then wait for
-    the learner's token (or why it did not come); the learner's token coming up again (a
-    restart) reaches the worker as a message on its key."""
-    from taskpref.services.runtime import wait_for_liveliness
-
-    robot = teaching.robot
-    other = another_dialogue(bus, alive_key(robot, DIALOGUE), stop)
-    if other:
-        return other
-    bus.serve(rpc_key(robot, "status"), teaching.dialogue.status)
-    bus.alive(alive_key(robot, DIALOGUE))
-    bus.alive(alive_key(robot, SERVICE))
-    not_up = wait_for_peers(lambda keys, timeout_s: wait_for_liveliness(bus, keys, timeout_s),
-                            [teaching.learner_alive_key], stop, peer_timeout_s, who=SERVICE)
-    if not_up or stop.is_set():
-        return not_up
-    # Declared after the wait, as the capture does (zenoh 1.10.2: see capture/main.py).
-    # And the learners' member tokens: one going may move the session to another learner.
-    bus.watch_liveliness(f"{teaching.learner_alive_key}/**",
-                         lambda key, alive: inbox.put(key, b"" if alive else GONE),
-                         history=False)
-    return None
-
-
-def another_dialogue(bus, key: str, stop: threading.Event, *, gone_within_s: float = 15.0
-                     ) -> str | None:
+def another_dialogue(bus: Bus, key: str, stop: threading.Event, *,
+                     gone_within_s: float = 15.0) -> str | None:
     """Why this process must not be the robot's dialogue (another one holds its token), or
     None. Two dialogues would both ask every question and answer it twice. A token left by
     a process that was just killed (this one, restarted) goes within the router's lease, so
     a token is waited for to go for `gone_within_s` before it counts."""
-    from taskpref.services.runtime import wait_for_liveliness
-
     try:
-        wait_for_liveliness(bus, key, 1.0)
+        bus.wait_for_liveliness(key, 1.0)
     except TimeoutError:
         return None
     token = _Token()
@@ -198,37 +169,43 @@ class _Token:
 
 
 def run(args: argparse.Namespace) -> int:
-    from taskpref.services.runtime import StopSignal, open_bus, zenoh_options
+    from taskpref.services.runtime import open_bus, zenoh_options
 
-    configure_logging()
     options = zenoh_options(args)
     config = config_from_args(args, options.robot)
+    return serve_process(
+        SERVICE, options.robot, open_bus(options),
+        lambda bus, stop, resources: plan(config, bus, stop, resources,
+                                          peer_timeout_s=args.peer_timeout),
+        about=f"{config.capture.describe()}; {config.dialogue.describe()}",
+    )
+
+
+def plan(config: UiConfig, bus: Bus, stop: threading.Event, resources: ExitStack, *,
+         peer_timeout_s: float = 0.0) -> Plan:
+    """The page's process: its voice, the page's server and the session's teaching (the
+    capture and the dialogue, fed by the page). It is the robot's dialogue unless another
+    one is (then it does not start); it waits for the learner, whose tokens (coming again
+    after a restart, or going) reach it as messages; at the end the open pages are shown
+    the last state and the line being said is finished."""
     c = config.capture
-    log.info("%s: %s; %s", SERVICE, c.describe(), config.dialogue.describe())
-    with (
-        StopSignal() as stop,
-        open_bus(options) as bus,
-        make_voice(config.dialogue.speech) as voice,
-        WebAnswerer() as answerer,
-    ):
-        teaching = build_teaching(config, bus, voice, answerer)
-        with PageServer(config.bind, config.port, teaching.commands.put,
-                        teaching.page) as server:
-            teaching.show = server.show
-            log.info("%s: session %s: the page is at %s (give --session %s to continue it"
-                     " after a restart)", SERVICE, c.session, server.url, c.session)
-            inbox = Inbox(limit=bus.payload_limit)
-            for key_expr in teaching.subscriptions():
-                bus.subscribe(key_expr, inbox.put)
-            refused = join(bus, teaching, inbox, stop.event, args.peer_timeout)
-            if refused:
-                log.error("%s: not starting: %s", SERVICE, refused)
-                return 1
-            if stop.event.is_set():
-                return 0
-            teaching.start()
-            run_service(bus, teaching, (), stop.event, inbox=inbox)
-            say_farewell(server, teaching.last_state())
-            teaching.dialogue.finish()
-    log.info("%s: stopped", SERVICE)
-    return 0
+    voice = resources.enter_context(make_voice(config.dialogue.speech))
+    answerer = resources.enter_context(WebAnswerer())
+    teaching = build_teaching(config, bus, voice, answerer)
+    server = resources.enter_context(
+        PageServer(config.bind, config.port, teaching.commands.put, teaching.page))
+    teaching.show = server.show
+    log.info("%s: session %s: the page is at %s (give --session %s to continue it after a"
+             " restart)", SERVICE, c.session, server.url, c.session)
+
+    def finish(stop: threading.Event) -> None:
+        say_farewell(server, teaching.last_state())
+        teaching.dialogue.finish()
+
+    return Plan(
+        teaching, teaching.subscriptions(),
+        prepare=lambda: another_dialogue(bus, alive_key(c.robot, DIALOGUE), stop),
+        queryables={rpc_key(c.robot, "status"): teaching.dialogue.status},
+        peer_timeout_s=peer_timeout_s, watches=[Watch(f"{teaching.learner_alive_key}/**")],
+        start=teaching.start, finish=finish,
+    )

@@ -24,6 +24,7 @@ from dataclasses import asdict, dataclass, field
 
 from taskpref.schemas.keys import SessionKeys, alive_key, decoder_for, rpc_key
 from taskpref.schemas.messages import ErrorCode, Utterance
+from taskpref.schemas.topology import ROLES
 from taskpref.services.capture import CaptureService, Signal
 from taskpref.services.core.task import Task
 from taskpref.services.dialogue import DialogueService
@@ -109,9 +110,9 @@ class Teaching:
         self._shown: dict | None = None
 
     def subscriptions(self) -> list[str]:
-        """Every key the capture and the dialogue take, and the speech key, once each."""
-        keys = [*self.capture.subscriptions(), *self.dialogue.subscriptions(), self.keys.speech]
-        return list(dict.fromkeys(keys))
+        """What its role subscribes to (schemas/topology.py: the capture's and the
+        dialogue's keys, and the robot's lines), of its session."""
+        return ROLES[SERVICE].subscription_keys(self.robot, self.session)
 
     def start(self) -> None:
         """The dialogue asks what is pending; the capture resumes the session."""
