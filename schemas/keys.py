@@ -11,6 +11,10 @@
     taskpref/<robot>/<session>/config     SessionConfigured
     taskpref/<robot>/<session>/gap        RecordingGap          (in recordings only)
     taskpref/<robot>/<session>/meta       SessionMeta
+    taskpref/<robot>/<session>/observed   an action id, bare UTF-8 text (`capture --source
+                                          zenoh` takes it)
+    taskpref/<robot>/<session>/replied    an answer id, bare UTF-8 text (`dialogue
+                                          --answerer zenoh` takes it)
     taskpref/<robot>/rpc/model            query: the current model of a session (JSON)
     taskpref/<robot>/rpc/explain          query: "what have you learned?" in English
     taskpref/<robot>/rpc/status           query: a service's status
@@ -21,6 +25,8 @@
     taskpref/<robot>/alive/<service>      liveliness tokens
 
 Who publishes, subscribes to, serves and asks which: schemas/topology.py.
+The two input keys (`INPUTS`) carry no message: another program puts the bare id there, and
+the capture or the dialogue turns it into the session's messages (docs/robots.md).
 Robot and session names are single key chunks: letters, digits, "_", "-" and ".".
 Queries take the session as the selector parameter `session=<name>`.
 """
@@ -56,9 +62,12 @@ __all__ = [
     "CHANNELS",
     "MESSAGES_BY_CHANNEL",
     "UNKNOWN_SESSION",
+    "INPUTS",
     "SessionKeys",
     "channel_key",
     "parse_channel_key",
+    "input_key",
+    "parse_input_key",
     "rpc_key",
     "alive_key",
     "decoder_for",
@@ -83,6 +92,9 @@ CHANNELS = tuple(MESSAGES_BY_CHANNEL)
 # The session chunk of what belongs to no known session (errors about unparsable keys, ...).
 UNKNOWN_SESSION = "unknown"
 RPCS = ("model", "explain", "status", "session", "recorded", "replica")
+# Keys where another program puts a bare id (UTF-8 text, no message): an action observed,
+# an answer heard (docs/robots.md).
+INPUTS = ("observed", "replied")
 
 _NAME = re.compile(r"^[A-Za-z0-9_.\-]{1,100}$")
 
@@ -117,6 +129,25 @@ def parse_channel_key(key: str) -> tuple[str, str, str]:
     return check_name("robot", parts[1]), check_name("session", parts[2]), parts[3]
 
 
+def input_key(robot: str, session: str, name: str) -> str:
+    """taskpref/<robot>/<session>/<input> (INPUTS); `session` may be "*" to subscribe to all."""
+    if name not in INPUTS:
+        raise ValueError(f"unknown input {name!r}; known: {', '.join(INPUTS)}")
+    check_name("robot", robot)
+    if session != "*":
+        check_name("session", session)
+    return f"{ROOT}/{robot}/{session}/{name}"
+
+
+def parse_input_key(key: str) -> tuple[str, str, str]:
+    """(robot, session, input) of a concrete input key; ValueError names what is wrong."""
+    parts = key.split("/")
+    if len(parts) != 4 or parts[0] != ROOT or parts[3] not in INPUTS:
+        raise ValueError(f"{key!r} is not a taskpref input key ({ROOT}/<robot>/<session>/"
+                         f"{'|'.join(INPUTS)})")
+    return check_name("robot", parts[1]), check_name("session", parts[2]), parts[3]
+
+
 def rpc_key(robot: str, name: str) -> str:
     if name not in RPCS:
         raise ValueError(f"unknown query {name!r}; known: {', '.join(RPCS)}")
@@ -132,7 +163,7 @@ def alive_key(robot: str, service: str) -> str:
 
 @dataclass(frozen=True)
 class SessionKeys:
-    """Every channel key of one robot's session."""
+    """Every channel key (and input key) of one robot's session."""
 
     robot: str
     session: str
@@ -144,6 +175,8 @@ class SessionKeys:
     def __getattr__(self, channel: str) -> str:
         if channel in MESSAGES_BY_CHANNEL:
             return channel_key(self.robot, self.session, channel)
+        if channel in INPUTS:
+            return input_key(self.robot, self.session, channel)
         raise AttributeError(channel)
 
 

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from .keys import CHANNELS, ROOT, RPCS, channel_key, check_name
+from .keys import CHANNELS, INPUTS, ROOT, RPCS, channel_key, check_name
 
 __all__ = [
     "ALL", "ASKED", "ROUTER", "ROLES", "START_ORDER", "PAGE", "Role", "role_names",
@@ -42,8 +42,8 @@ class Role:
     waits_for: tuple[str, ...] = ()  # whose tokens it waits for before its first message
 
     def __post_init__(self):
-        for what, names, known in (("publishes", self.publishes, CHANNELS),
-                                   ("subscribes", self.subscribes, (*CHANNELS, ALL)),
+        for what, names, known in (("publishes", self.publishes, (*CHANNELS, *INPUTS)),
+                                   ("subscribes", self.subscribes, (*CHANNELS, *INPUTS, ALL)),
                                    ("serves", self.serves, RPCS),
                                    ("queries", self.queries, RPCS)):
             unknown = [n for n in names if n not in known]
@@ -64,15 +64,20 @@ class Role:
                                   if w not in tokens))
 
     def subscription_keys(self, robot: str, session: str = "*") -> list[str]:
-        """The key expressions of what it subscribes to, for one session or ("*") all."""
+        """The key expressions of the channels it subscribes to (ALL: every key of the
+        robot), for one session or ("*") all. The INPUTS it may subscribe to are not among
+        them: they are its sources', when it is given one (docs/robots.md)."""
         return [f"{ROOT}/{check_name('robot', robot)}/**" if c == ALL
-                else channel_key(robot, session, c) for c in self.subscribes]
+                else channel_key(robot, session, c) for c in self.subscribes
+                if c not in INPUTS]
 
 
 ROLES: dict[str, Role] = {
-    "capture": Role(publishes=("demo", "action", "error"), subscribes=("question",),
+    # The capture's and the dialogue's sources may take bare ids from a robot's own programs
+    # (`capture --source zenoh`, `dialogue --answerer zenoh`: docs/robots.md).
+    "capture": Role(publishes=("demo", "action", "error"), subscribes=("question", "observed"),
                     queries=("session", "recorded"), waits_for=("learner", "dialogue")),
-    "dialogue": Role(publishes=("answer", "speech", "error"), subscribes=("question",),
+    "dialogue": Role(publishes=("answer", "speech", "error"), subscribes=("question", "replied"),
                      serves=("status",), queries=("status", "session")),
     # A learner tells the others its sessions' replicas, and asks them, as it starts, which
     # sessions they hold (services/learner/replicas.py, service.py: join). Among several,
@@ -92,12 +97,19 @@ ROLES: dict[str, Role] = {
                   queries=("session", "explain", "recorded")),
     # `taskpref up`'s own client and an operator's tools: they watch and ask, never publish.
     "monitor": Role(subscribes=(ALL,), queries=ASKED),
+    # A robot's own programs (docs/robots.md): a perception program puts the action ids it
+    # sees on `observed`, a microphone's or a GUI's the answers on `replied`; they may follow
+    # the questions and the robot's lines.
+    "perception": Role(publishes=INPUTS, subscribes=("question", "speech")),
 }
 # The person's page (`taskpref ui`) runs a capture and a dialogue in one process, shows the
 # robot's lines and asks "what have you learned?"; it holds the dialogue's token too (so it
 # waits for the learner only).
 ROLES["ui"] = ROLES["capture"] | ROLES["dialogue"] | Role(
     subscribes=("speech",), queries=("explain",), tokens=("dialogue",))
+# The ROS 2 node (`taskpref ros2`, docs/robots.md) runs a capture and a dialogue in one
+# process, fed by the robot's topics; it holds the dialogue's token too.
+ROLES["ros2"] = ROLES["capture"] | ROLES["dialogue"] | Role(tokens=("dialogue",))
 PAGE = "ui"  # the role of the person's page: the session's capture and the dialogue
 
 # `taskpref up` starts these stage by stage, each once the stage before holds its tokens: the

@@ -3,6 +3,7 @@
     taskpref dialogue --robot r1                          # virtual expert, user "classic", seed 0
     taskpref dialogue --teacher noisy --slip-rate 0.1 --dont-know-rate 0.05 --seed 3
     taskpref dialogue --answerer terminal --speech none   # a person types the answers
+    taskpref dialogue --answerer zenoh --speech none  # ids put on taskpref/<robot>/*/replied
     taskpref dialogue --voice en-us --rate 150 --pitch 40 --speech-out wav/   # WAV files too
 
 Answers every session of the robot. The virtual teacher's ground truth is the one the
@@ -17,18 +18,20 @@ import sys
 from contextlib import ExitStack
 
 from taskpref.schemas.files import default_task_path, default_user_paths, load_task, load_user
-from taskpref.schemas.keys import rpc_key
+from taskpref.schemas.keys import input_key, parse_input_key, rpc_key
 from taskpref.schemas.shipped import task_file, user_file
 from taskpref.services.kit.bus import Bus
 from taskpref.services.kit.process import Plan, Watch, serve_process
 from taskpref.services.sim.experiment import TeacherConfig
 
-from .answerers import LineReader, TerminalAnswerer, VirtualTeacher
-from .service import ANSWERERS, SERVICE, DialogueConfig, DialogueService
+from .answerers import GivenAnswerer, LineReader, TerminalAnswerer, VirtualTeacher
+from .service import SERVICE, DialogueConfig, DialogueService
 from .speech import add_speech_arguments, speech_from_args
 from .voice import make_voice
 
-__all__ = ["add_arguments", "run", "config_from_args", "make_answerer", "plan"]
+__all__ = ["add_arguments", "run", "config_from_args", "make_answerer", "feed_answers", "plan"]
+
+COMMAND_ANSWERERS = ("virtual", "terminal", "zenoh")  # the page's and the ROS 2 node's: theirs
 
 log = logging.getLogger(__name__)
 
@@ -41,9 +44,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     g = parser.add_argument_group("dialogue")
     g.add_argument("--task", type=task_file, default=default_task_path(),
                    help="task file or shipped task name (default sandwich)")
-    g.add_argument("--answerer", choices=[a for a in ANSWERERS if a != "web"], default="virtual",
-                   help="who answers: a virtual teacher or a person at this terminal (a person"
-                   " on a page: `taskpref ui`)")
+    g.add_argument("--answerer", choices=COMMAND_ANSWERERS, default="virtual",
+                   help="who answers: a virtual teacher, a person at this terminal, or another"
+                   " program (a robot's microphone or GUI) putting answer ids on"
+                   " taskpref/<robot>/<session>/replied (zenoh; docs/robots.md); a person on"
+                   " a page: `taskpref ui`, a ROS 2 robot: `taskpref ros2`")
     g.add_argument("--user", type=user_file, default=users[0] if users else None,
                    help="virtual user file or shipped name (default classic): the virtual"
                         " teacher's ground truth")
@@ -76,6 +81,8 @@ def plan(config: DialogueConfig, bus: Bus, resources: ExitStack) -> Plan:
     voice = resources.enter_context(make_voice(config.speech))
     answerer = resources.enter_context(make_answerer(config))
     service = DialogueService(config, bus, answerer, voice)
+    if isinstance(answerer, GivenAnswerer):
+        feed_answers(bus, config, answerer)
     return Plan(
         service, service.subscriptions(),
         queryables={rpc_key(config.robot, "status"): service.status},
@@ -101,10 +108,28 @@ def config_from_args(args: argparse.Namespace, robot: str) -> DialogueConfig:
     )
 
 
-def make_answerer(config: DialogueConfig) -> VirtualTeacher | TerminalAnswerer:
+def make_answerer(config: DialogueConfig
+                  ) -> VirtualTeacher | TerminalAnswerer | GivenAnswerer:
     if config.answerer == "terminal":
         return TerminalAnswerer(LineReader(sys.stdin).start(), sys.stdout)
+    if config.answerer == "zenoh":
+        return GivenAnswerer("zenoh")
     return VirtualTeacher(
         config.task, config.user, config.seed, config.teacher,
         truth_demonstrations=config.truth_demonstrations,
     )
+
+
+def feed_answers(bus: Bus, config: DialogueConfig, answerer: GivenAnswerer) -> None:
+    """The answer ids put on taskpref/<robot>/<session>/replied (every session of the robot,
+    or config.session's) to `answerer`, each for the session its key names."""
+
+    def given(key: str, payload: bytes) -> None:
+        try:
+            session = parse_input_key(key)[1]
+        except ValueError:
+            session = None
+        answerer.give(session, payload, key)
+
+    bus.subscribe(input_key(config.robot, config.session or "*", "replied"), given)
+
