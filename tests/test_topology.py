@@ -5,6 +5,7 @@ subscriptions and tokens."""
 from __future__ import annotations
 
 import re
+from contextlib import nullcontext
 from pathlib import Path
 
 import pytest
@@ -20,6 +21,7 @@ from taskpref.schemas.topology import (
     role_names,
     start_order,
 )
+from taskpref.services.kit.bus import MemoryBus
 
 ROOT = Path(__file__).resolve().parent.parent
 HEADER = "| role | publishes"
@@ -53,7 +55,7 @@ def _names(cell: str, every: tuple[str, ...]) -> set[str]:
 
 def test_the_docs_role_table_is_the_declared_one():
     path, rows = docs_table()
-    table = {re.match(r"[a-z]+", row[0])[0]: row for row in rows}
+    table = {re.match(r"[a-z0-9]+", row[0])[0]: row for row in rows}
     assert set(table) == set(role_names()), f"{path}: the table's roles"
     assert table[ROUTER][1].startswith("everything")
     for name, role in ROLES.items():
@@ -106,3 +108,92 @@ def test_the_systemd_units_start_in_the_declared_order():
             if role in units:
                 earlier = {r for s in START_ORDER[:n] for r in s if r in units}
                 assert _after(role) == earlier, role
+
+
+# -- each service's process does what its role says ------------------------------------------
+
+
+class _NotingBus(MemoryBus):
+    """A MemoryBus noting what a process declares, in order."""
+
+    def __init__(self):
+        super().__init__()
+        self.calls: list[tuple[str, str]] = []
+
+    def subscribe(self, key_expr, handler, *, history=False, on_miss=None):
+        self.calls.append(("subscribe", key_expr))
+        super().subscribe(key_expr, handler, history=history, on_miss=on_miss)
+
+    def serve(self, key_expr, handler):
+        self.calls.append(("serve", key_expr))
+        super().serve(key_expr, handler)
+
+    def alive(self, key):
+        self.calls.append(("alive", key))
+        super().alive(key)
+
+
+ROBOT, SESSION = "topo", "s1"
+
+
+def _planners(tmp_path: Path) -> dict[str, tuple[str, object]]:
+    """role -> (the session it is for, or "*"; its planner on a bus), as its main builds them."""
+    from taskpref.schemas.files import default_task_path, default_user_paths, load_task, load_user
+    from taskpref.services.capture import CaptureConfig
+    from taskpref.services.capture import main as capture
+    from taskpref.services.dashboard import main as dashboard
+    from taskpref.services.dashboard.readings import ChainRule
+    from taskpref.services.dashboard.viewers import ViewerOptions
+    from taskpref.services.dialogue import DialogueConfig
+    from taskpref.services.dialogue import main as dialogue
+    from taskpref.services.dialogue.speech import SpeechConfig
+    from taskpref.services.learner import main as learner
+    from taskpref.services.learner.config import LearnerConfig
+    from taskpref.services.recorder import main as recorder
+    from taskpref.services.recorder.service import RecordingMetadata
+    from taskpref.services.ui import main as ui
+
+    task = load_task(default_task_path())
+    user = load_user(default_user_paths()[0], task)
+    quiet = SpeechConfig(engine="none")
+    page = ui.UiConfig(
+        capture=CaptureConfig(robot=ROBOT, session=SESSION, task=task, source="web"),
+        dialogue=DialogueConfig(robot=ROBOT, task=task, answerer="web", speech=quiet,
+                                session=SESSION), port=0)
+    return {
+        "capture": (SESSION, lambda bus, stop, res: capture.plan(
+            CaptureConfig(robot=ROBOT, session=SESSION, task=task, user=user), bus, peers=[])),
+        "dialogue": ("*", lambda bus, stop, res: dialogue.plan(
+            DialogueConfig(robot=ROBOT, task=task, user=user, speech=quiet), bus, res)),
+        "learner": ("*", lambda bus, stop, res: learner.plan(
+            bus, task, LearnerConfig(robot=ROBOT, snapshot_dir=tmp_path / "snapshots"))),
+        "recorder": ("*", lambda bus, stop, res: recorder.plan(
+            bus, tmp_path / "r.mcap", RecordingMetadata.collect(ROBOT, task.name), res)),
+        "dashboard": ("*", lambda bus, stop, res: dashboard.plan(
+            ROBOT, ViewerOptions(mode="none"), None, ChainRule(), default_task_path(), res)),
+        "ui": (SESSION, lambda bus, stop, res: ui.plan(page, bus, stop, res)),
+    }
+
+
+@pytest.mark.parametrize("role", ["capture", "dialogue", "learner", "recorder", "dashboard",
+                                  "ui"])
+def test_a_service_subscribes_serves_and_holds_what_its_role_says(tmp_path, role):
+    from taskpref.schemas.keys import alive_key, rpc_key
+    from taskpref.services.kit.process import serve_process
+    from taskpref.services.kit.signals import StopSignal
+
+    session, planner = _planners(tmp_path)[role]
+    bus = _NotingBus()
+    stop = StopSignal()
+    stop.set()  # it stops as soon as it has announced itself
+    assert serve_process(role, ROBOT, nullcontext(bus), planner, stop=stop) == 0
+    declared = {kind: [k for c, k in bus.calls if c == kind]
+                for kind in ("subscribe", "serve", "alive")}
+    r = ROLES[role]
+    assert declared["subscribe"] == r.subscription_keys(ROBOT, session)
+    served = {rpc_key(ROBOT, q) for q in r.serves if q != "replica"}  # a learner among others
+    assert set(declared["serve"]) == served
+    assert set(declared["alive"]) == {alive_key(ROBOT, t) for t in (role, *r.tokens)}
+    kinds = [c for c, _ in bus.calls]
+    assert kinds == sorted(kinds, key=["subscribe", "serve", "alive"].index), \
+        "subscribed before it serves, serving before it holds its tokens"
