@@ -1,6 +1,6 @@
 """The topology is declared once (schemas/topology.py); what is made from it agrees with it:
-the docs' role table, the start order of `up` and of the systemd units, the services'
-subscriptions and tokens."""
+the start order of `up` and of the systemd units, the services' subscriptions, queryables
+and tokens. (The docs' role table: tests/test_secure.py; the ACL made from it: there too.)"""
 
 from __future__ import annotations
 
@@ -9,61 +9,15 @@ from contextlib import nullcontext
 from pathlib import Path
 
 import pytest
-from taskpref.schemas.keys import CHANNELS, RPCS
 from taskpref.schemas.shipped import DEPLOY_DIR
 from taskpref.schemas.topology import (
-    ALL,
-    ASKED,
     ROLES,
     ROUTER,
     START_ORDER,
     Role,
-    role_names,
     start_order,
 )
 from taskpref.services.kit.bus import MemoryBus
-
-ROOT = Path(__file__).resolve().parent.parent
-HEADER = "| role | publishes"
-
-
-def docs_table() -> tuple[Path, list[list[str]]]:
-    """The role table of the docs (README.md or docs/): its rows, cells stripped."""
-    found = []
-    for path in [ROOT / "README.md", *sorted((ROOT / "docs").rglob("*.md"))]:
-        lines = path.read_text().splitlines()
-        for n, line in enumerate(lines):
-            if line.startswith(HEADER):
-                rows = []
-                for row in lines[n + 2:]:
-                    if not row.startswith("|"):
-                        break
-                    rows.append([c.strip() for c in row.strip().strip("|").split("|")])
-                found.append((path, rows))
-    assert len(found) == 1, f"expected one role table ({HEADER} ...) in the docs, found" \
-        f" {[str(p) for p, _ in found]}"
-    return found[0]
-
-
-def _names(cell: str, every: tuple[str, ...]) -> set[str]:
-    if cell in ("every channel", "every rpc"):
-        return set(every)
-    if cell == "everything":
-        return {ALL}
-    return {name.strip().removeprefix("rpc/") for name in cell.split(",") if name.strip()}
-
-
-def test_the_docs_role_table_is_the_declared_one():
-    path, rows = docs_table()
-    table = {re.match(r"[a-z0-9]+", row[0])[0]: row for row in rows}
-    assert set(table) == set(role_names()), f"{path}: the table's roles"
-    assert table[ROUTER][1].startswith("everything")
-    for name, role in ROLES.items():
-        _, publishes, subscribes, answers, asks = table[name]
-        assert _names(publishes, CHANNELS) == set(role.publishes), f"{path}: {name} publishes"
-        assert _names(subscribes, CHANNELS) == set(role.subscribes), f"{path}: {name} subscribes"
-        assert _names(answers, RPCS) == set(role.serves), f"{path}: {name} answers"
-        assert _names(asks, ASKED) == set(role.queries), f"{path}: {name} asks"
 
 
 def test_a_role_is_checked_and_two_make_one():
@@ -136,6 +90,24 @@ class _NotingBus(MemoryBus):
 ROBOT, SESSION = "topo", "s1"
 
 
+class _QuietNode:
+    """The ROS side of `taskpref ros2`, with no topics (tests/test_ros2.py has the bridge's)."""
+
+    name = "taskpref_topo"
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        pass
+
+    def listen(self, **callbacks):
+        pass
+
+    def publish(self, topic: str, text: str) -> None:
+        pass
+
+
 def _planners(tmp_path: Path) -> dict[str, tuple[str, object]]:
     """role -> (the session it is for, or "*"; its planner on a bus), as its main builds them."""
     from taskpref.schemas.files import default_task_path, default_user_paths, load_task, load_user
@@ -151,6 +123,8 @@ def _planners(tmp_path: Path) -> dict[str, tuple[str, object]]:
     from taskpref.services.learner.config import LearnerConfig
     from taskpref.services.recorder import main as recorder
     from taskpref.services.recorder.service import RecordingMetadata
+    from taskpref.services.ros2 import main as ros2
+    from taskpref.services.ros2.topics import RosQos
     from taskpref.services.ui import main as ui
 
     task = load_task(default_task_path())
@@ -160,6 +134,10 @@ def _planners(tmp_path: Path) -> dict[str, tuple[str, object]]:
         capture=CaptureConfig(robot=ROBOT, session=SESSION, task=task, source="web"),
         dialogue=DialogueConfig(robot=ROBOT, task=task, answerer="web", speech=quiet,
                                 session=SESSION), port=0)
+    node_config = ros2.Ros2Config(
+        CaptureConfig(robot=ROBOT, session=SESSION, task=task, source="ros2"),
+        DialogueConfig(robot=ROBOT, task=task, answerer="ros2", speech=quiet, session=SESSION),
+        "/taskpref", RosQos())
     return {
         "capture": (SESSION, lambda bus, stop, res: capture.plan(
             CaptureConfig(robot=ROBOT, session=SESSION, task=task, user=user), bus, peers=[])),
@@ -172,11 +150,12 @@ def _planners(tmp_path: Path) -> dict[str, tuple[str, object]]:
         "dashboard": ("*", lambda bus, stop, res: dashboard.plan(
             ROBOT, ViewerOptions(mode="none"), None, ChainRule(), default_task_path(), res)),
         "ui": (SESSION, lambda bus, stop, res: ui.plan(page, bus, stop, res)),
+        "ros2": (SESSION, lambda bus, stop, res: ros2.plan(node_config, bus, res, _QuietNode)),
     }
 
 
 @pytest.mark.parametrize("role", ["capture", "dialogue", "learner", "recorder", "dashboard",
-                                  "ui"])
+                                  "ui", "ros2"])
 def test_a_service_subscribes_serves_and_holds_what_its_role_says(tmp_path, role):
     from taskpref.schemas.keys import alive_key, rpc_key
     from taskpref.services.kit.process import serve_process

@@ -26,6 +26,7 @@ from taskpref.schemas.topology import ROLES
 from taskpref.services.kit.bus import Bus
 from taskpref.services.kit.process import Plan, Watch, serve_process
 from taskpref.services.kit.terminal import LineReader
+from taskpref.services.kit.worker import Inbox
 
 from .given import GivenActions, read_lines
 from .service import SERVICE, CaptureConfig, CaptureService, TerminalActions
@@ -91,8 +92,10 @@ def plan(config: CaptureConfig, bus: Bus, *, peers: list[str], peer_timeout_s: f
          linger_s: float = 30.0) -> Plan:
     """The capture on the bus: once `peers` are up it publishes the demonstrations, then
     lingers for a recorder to hold the last of them. The learners' tokens (alive/learner and
-    their member tokens) reach it as messages: one coming or going may move the session."""
-    service = CaptureService(config, bus, _actions(config, bus))
+    their member tokens) reach it as messages: one coming or going may move the session;
+    actions given on another thread (stdin, zenoh) wake it."""
+    inbox = Inbox(limit=bus.payload_limit)
+    service = CaptureService(config, bus, _actions(config, bus, inbox))
     recorder = PresenceWatch()
 
     def finish(stop: threading.Event) -> int:
@@ -103,7 +106,7 @@ def plan(config: CaptureConfig, bus: Bus, *, peers: list[str], peer_timeout_s: f
         service, service.subscriptions(), peers=peers, peer_timeout_s=peer_timeout_s,
         watches=[Watch(f"{service.learner_alive_key}/**"),
                  Watch(alive_key(config.robot, RECORDER), recorder.changed, history=True)],
-        start=service.start, until=lambda: service.done, finish=finish,
+        start=service.start, until=lambda: service.done, finish=finish, inbox=inbox,
     )
 
 
@@ -167,20 +170,22 @@ def config_from_args(args: argparse.Namespace, robot: str) -> CaptureConfig:
     )
 
 
-def _actions(config: CaptureConfig, bus: Bus) -> TerminalActions | GivenActions | None:
-    """The source of `config`, reading already, or None: the service draws the virtual
-    user's itself."""
+def _actions(config: CaptureConfig, bus: Bus, inbox: Inbox
+             ) -> TerminalActions | GivenActions | None:
+    """The source of `config`, reading already (waking the worker as items come), or None:
+    the service draws the virtual user's itself."""
     if config.source == "terminal":
         return TerminalActions(config.task, LineReader(sys.stdin).start(), sys.stdout)
-    if config.source == "stdin":
+    if config.source in ("stdin", "zenoh"):
         actions = GivenActions(config.task)
+        actions.wake = inbox.wake
+    if config.source == "stdin":
         # Unbuffered: a daemon thread blocked in a buffered read holds the buffer's lock,
         # which the interpreter takes at exit (a fatal error).
         read_lines(open(sys.stdin.fileno(), "rb", buffering=0, closefd=False),  # noqa: SIM115
                    actions, "stdin")
         return actions
     if config.source == "zenoh":
-        actions = GivenActions(config.task)
         bus.subscribe(SessionKeys(config.robot, config.session).observed,
                       lambda key, payload: actions.give(payload, key))
         return actions

@@ -22,6 +22,7 @@ from taskpref.schemas.keys import input_key, parse_input_key, rpc_key
 from taskpref.schemas.shipped import task_file, user_file
 from taskpref.services.kit.bus import Bus
 from taskpref.services.kit.process import Plan, Watch, serve_process
+from taskpref.services.kit.worker import Inbox
 from taskpref.services.sim.experiment import TeacherConfig
 
 from .answerers import GivenAnswerer, LineReader, TerminalAnswerer, VirtualTeacher
@@ -81,13 +82,15 @@ def plan(config: DialogueConfig, bus: Bus, resources: ExitStack) -> Plan:
     voice = resources.enter_context(make_voice(config.speech))
     answerer = resources.enter_context(make_answerer(config))
     service = DialogueService(config, bus, answerer, voice)
+    inbox = Inbox(limit=bus.payload_limit)
     if isinstance(answerer, GivenAnswerer):
+        answerer.wake = inbox.wake  # an answer another program gives wakes the worker
         feed_answers(bus, config, answerer)
     return Plan(
         service, service.subscriptions(),
         queryables={rpc_key(config.robot, "status"): service.status},
         watches=[Watch(f"{service.learner_alive_key}/**")],
-        start=service.start, finish=lambda stop: service.finish(),
+        start=service.start, finish=lambda stop: service.finish(), inbox=inbox,
     )
 
 
@@ -132,4 +135,3 @@ def feed_answers(bus: Bus, config: DialogueConfig, answerer: GivenAnswerer) -> N
         answerer.give(session, payload, key)
 
     bus.subscribe(input_key(config.robot, config.session or "*", "replied"), given)
-

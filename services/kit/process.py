@@ -69,6 +69,8 @@ class Plan:
     peers:        liveliness keys it waits for (None: its role's `waits_for`), for up to
                   peer_timeout_s (0: until they come).
     finish(stop): after the run: the exit code (None: 0).
+    inbox:        the worker's, if the plan hands it out before the run (input given on
+                  another thread wakes it: Inbox.wake); None: one of serve_process's.
     """
 
     worker: Service | None = None
@@ -85,10 +87,13 @@ class Plan:
     ordered: bool = False  # messages in each publisher's order across keys (ordering.py)
     tick_s: float = 0.05
     finish: Callable[[threading.Event], int | None] | None = None
+    inbox: Inbox | None = None
 
     def __post_init__(self):
         if (self.worker is None) == (self.run is None):
             raise ValueError("a Plan has a worker or a run of its own, one of the two")
+        if self.inbox is not None and self.ordered:
+            raise ValueError("a Plan's own inbox keeps its own order: give it the StreamOrder")
 
 
 # plan(bus, stop event, resources): the Plan; what must live as long as the process (a voice,
@@ -116,7 +121,8 @@ def serve_process(role: str, robot: str, bus: AbstractContextManager[Bus], plan:
 
 def _serve(role: str, robot: str, bus: Bus, plan: Plan, stop: threading.Event) -> int | None:
     """The plan's steps in order; None if it did not start (said in the log)."""
-    inbox = Inbox(StreamOrder() if plan.ordered else None, limit=bus.payload_limit)
+    inbox = plan.inbox or Inbox(StreamOrder() if plan.ordered else None,
+                                limit=bus.payload_limit)
     for key_expr in plan.subscriptions:
         bus.subscribe(key_expr, inbox.put)
     refused = plan.prepare() if plan.prepare is not None else None

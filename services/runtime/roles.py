@@ -1,6 +1,6 @@
 """The routers' access control, made from the role table of schemas/topology.py.
 
-Under `--secure DIR` (docs: README, "On several machines") every process shows the router a
+Under `--secure DIR` (docs/operations.md, "The secure profile") every process shows the router a
 certificate whose common name is its role, and each router lets a role do on
 taskpref/<robot>/... exactly what its row of ROLES grants; anything else is denied
 (deny by default), and anything of another robot or outside taskpref.
