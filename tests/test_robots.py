@@ -27,8 +27,8 @@ from system_support import (
 )
 from taskpref.schemas.files import load_task, load_user
 from taskpref.schemas.messages import AnswerGiven, ErrorReported, QuestionAsked
+from taskpref.schemas.questions import read_question
 from taskpref.services.dialogue.answerers import VirtualTeacher
-from taskpref.services.dialogue.service import question_from_message
 
 ROOT = Path(__file__).resolve().parent.parent
 DOC = ROOT / "docs" / "robots.md"
@@ -168,7 +168,7 @@ def test_the_docs_perception_and_answers_programs_drive_a_session(system, tmp_pa
                 o.answer for o in asked.options)
             if n == 1:  # not an answer id: refused, the question stays open
                 answering.write(f"{session} maybe")
-            answer = teacher.answer(question_from_message(task, asked))
+            answer = teacher.answer(read_question(task, asked))
             answering.write(f"{session} {qid} {answer}")
             n += 1
         assert capture.wait(SESSION_TIMEOUT_S) == 0, s.logs()

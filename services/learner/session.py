@@ -33,6 +33,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from taskpref.schemas.messages import (
+    WORDED_POOL,
     ActionObserved,
     ActionPrediction,
     AnswerGiven,
@@ -52,6 +53,7 @@ from taskpref.schemas.messages import (
     TurnOutcome,
     now_ns,
 )
+from taskpref.schemas.questions import question_fields, question_key
 from taskpref.services.core import (
     Learner,
     PoolScores,
@@ -66,6 +68,7 @@ from taskpref.services.core import (
     answer_options,
     word_question,
 )
+from taskpref.services.core.explain import explain_lines
 from taskpref.services.core.questions import DONT_KNOW
 
 if TYPE_CHECKING:
@@ -78,7 +81,6 @@ __all__ = [
     "Pending",
     "Window",
     "LearnerSession",
-    "question_key",
 ]
 
 # How far ahead of a stream's last sequence number a message may be (a publisher's cache
@@ -339,20 +341,15 @@ class LearnerSession:
         q, evaluation = turn.question, turn.evaluation
         qid = f"q{self.learner.questions_asked}"
         self.pending = Pending(qid, q, evaluation, msg.demo, msg.step, now_s, now_ns())
-        ids = task.ids
         probabilities = {a: _probability(p) for a, p in
                          zip(evaluation.answers, evaluation.probability, strict=True)}
         return [("question", QuestionAsked, dict(
             question_id=qid,
             demo=msg.demo,
             step=msg.step,
-            kind=str(q.kind),
             text=word_question(task, q),
             options=[AnswerOption(answer=a, text=t) for a, t in answer_options(task, q)],
-            pre=None if q.pre is None else ids[q.pre],
-            post=None if q.post is None else ids[q.post],
-            adverb=q.adverb,
-            choices=[] if q.choices is None else [ids[c] for c in q.choices],
+            **question_fields(task, q),
             expected=evaluation.answers[int(np.argmax(evaluation.probability))],
             probabilities=probabilities,
             score=_finite(turn.score),
@@ -362,13 +359,16 @@ class LearnerSession:
         ))]
 
     def pool(self, scores: PoolScores | None) -> list[QuestionScore]:
+        """The pool's finite scores, the WORDED_POOL best (lowest) of them worded."""
         if scores is None:
             return []
-        return [
-            QuestionScore(question_id=question_key(self.task, q), kind=str(q.kind),
-                          score=float(x))
-            for q, x in zip(scores.questions, scores.scores, strict=True) if math.isfinite(x)
-        ]
+        task = self.task
+        scored = [(q, float(x)) for q, x in zip(scores.questions, scores.scores, strict=True)
+                  if math.isfinite(x)]
+        best = sorted(range(len(scored)), key=lambda n: scored[n][1])[:WORDED_POOL]
+        return [QuestionScore(question_id=question_key(task, q), kind=str(q.kind), score=x,
+                              text=word_question(task, q) if n in best else None)
+                for n, (q, x) in enumerate(scored)]
 
     def model_fields(self, cause: str, summary: Summary | None = None, **extra) -> dict[str, Any]:
         """A ModelUpdated's fields; summary: the core's of the model now (asked if None)."""
@@ -391,6 +391,7 @@ class LearnerSession:
             questions_asked=self.learner.questions_asked,
             predicted_next=ids[summary.predicted_next],
             predicted_probability=_probability(summary.predicted_probability),
+            explanation=explain_lines(self.task, m, self.counts),
             **extra,
         )
 
@@ -440,16 +441,6 @@ class LearnerSession:
                                   for publisher, w in streams.items()}
                         for channel, streams in self.windows.items()},
         }
-
-
-def question_key(task: Task, q: Question) -> str:
-    """A pool question's stable name: "FFQ:ham>cheese:always", "SDQ:>bread|butter"."""
-    ids = task.ids
-    pre = "" if q.pre is None else ids[q.pre]
-    if q.is_frequency:
-        return f"{q.kind}:{pre}>{ids[q.post]}:{q.adverb}"
-    c1, c2 = q.choices
-    return f"{q.kind}:{pre}>{ids[c1]}|{ids[c2]}"
 
 
 def _probability(p: float) -> float:
