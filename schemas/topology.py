@@ -115,7 +115,8 @@ PAGE = "ui"  # the role of the person's page: the session's capture and the dial
 # `taskpref up` starts these stage by stage, each once the stage before holds its tokens: the
 # router; the recorder before anything is published, so that it misses nothing; the
 # dashboard, the learners and the dialogue; a session's capture once the learner and the
-# dialogue are up. systemd's units are ordered the same way (deploy/systemd/).
+# dialogue are up. Each systemd unit (deploy/systemd/) is ordered after the router's and the
+# recorder's, and after those of whom its role waits for.
 START_ORDER: tuple[tuple[str, ...], ...] = (
     (ROUTER,), ("recorder",), ("dashboard", "learner", "dialogue"), ("capture",),
 )

@@ -55,13 +55,17 @@ def _after(unit: str) -> set[str]:
 
 
 def test_the_systemd_units_start_in_the_declared_order():
+    """A unit is ordered after the router's and the recorder's (the first stages of
+    START_ORDER: nothing is published before a recorder listens) and after those of whom
+    its role waits for."""
+    first = [r for stage in START_ORDER[:2] for r in stage]
     units = {p.name.removeprefix("taskpref-").partition("@")[0]
              for p in (DEPLOY_DIR / "systemd").glob("taskpref-*@.service")}
-    for n, stage in enumerate(START_ORDER):
-        for role in stage:
-            if role in units:
-                earlier = {r for s in START_ORDER[:n] for r in s if r in units}
-                assert _after(role) == earlier, role
+    assert set(first) <= units and {"learner", "dialogue", "capture", "ui"} <= units
+    for role in sorted(units):
+        before = first[:first.index(role)] if role in first else first
+        waits_for = ROLES[role].waits_for if role in ROLES else ()  # the router has no row
+        assert _after(role) == {*before, *waits_for}, role
 
 
 # -- each service's process does what its role says ------------------------------------------
