@@ -7,6 +7,8 @@ real processes on the module's router.
    the perception program's action ids to `capture --source zenoh`, the answers program's
    to `dialogue --answerer zenoh` (this test types the virtual teacher's answers to the
    questions it prints): the same model; bad items on either key are one error each.
+3. The sources' own rules, without processes: items taken in order, a pinned one once, bad
+   ones refused with their code; an answer taken only for the open question.
 """
 
 from __future__ import annotations
@@ -189,3 +191,53 @@ def test_the_docs_perception_and_answers_programs_drive_a_session(system, tmp_pa
     ], errors.messages
     assert [(m.service, m.key, m.code) for m in unknown.messages] == [
         ("dialogue", keys.replied, "unknown_question")], unknown.messages
+
+
+# -- the sources' own rules (no processes) -----------------------------------------------------
+
+
+def test_given_actions_are_taken_in_order_pinned_ones_once_and_bad_ones_refused():
+    from taskpref.services.capture.given import GivenActions
+    from taskpref.services.capture.service import Signal
+
+    task = load_task(TASK_PATH)
+    refused = []
+    actions = GivenActions(task, on_refused=refused.append, limit=5)
+    for item in (b"  bread\n", b"", b"0:1 ham", b"0:1 ham", b"9:9 ham", b"cheese"):
+        actions.give(item, "k")
+    actions.give(b"serve", "k")  # a sixth waiting: over the limit
+    assert [e.code for e in refused] == ["out_of_window"]
+    taken = []
+    for demo, step in ((0, 0), (0, 1), (0, 2), (0, 2)):
+        actions.prompt(demo, step)
+        taken.append(actions.next())
+    assert taken == [task.index("bread"), task.index("ham"), task.index("cheese"), None]
+    assert [(e.code, e.where) for e in refused] == [
+        ("out_of_window", "k"), ("duplicate", "k"), ("out_of_window", "k")]
+    assert "given for demonstration 0 step 1; the capture is at demonstration 0 step 2" in \
+        refused[1].reason
+    actions.give("end", "k")  # the task's end action first, then the end
+    assert (actions.next(), actions.next()) == (task.end_index, Signal.END)
+    actions.end_of_input()
+    assert actions.next() is Signal.QUIT
+    assert len(actions.errors()) == 3 and actions.errors() == []
+
+
+def test_given_answers_answer_the_open_question_only():
+    from taskpref.services.core.questions import Kind, Question
+    from taskpref.services.dialogue.answerers import GivenAnswerer, Prompt
+
+    answerer = GivenAnswerer("zenoh")
+    options = (("yes", "Yes"), ("no", "No"), ("dont_know", "I don't know"))
+    q = Question(Kind.SFQ, post=0, adverb="always")
+    answerer.give("s1", b"yes", "k")  # no question yet
+    assert answerer.poll() == []
+    answerer.ask(Prompt("s1", "q1", "Do you always start with bread?", options, q))
+    for item in (b"maybe", b"q0 yes", b"\xff", b"q1 no"):
+        answerer.give("s1", item, "k")
+    (answer,) = answerer.poll()
+    assert (answer.question_id, answer.answer) == ("q1", "no")
+    assert [e.code for e in answerer.errors()] == [
+        "unknown_question", "invalid_answer", "question_closed", "malformed"]
+    answerer.give("s1", b"q1 yes", "k")  # answered already: refused, not taken again
+    assert answerer.poll() == [] and [e.code for e in answerer.errors()] == ["unknown_question"]
