@@ -1,5 +1,6 @@
-# Two entry points on a fresh machine: `make demo` (the main job) and `make test`.
-# Both create ./.venv and install the project into it first (once; again when
+# Two entry points on a fresh machine: `make demo` (the main job) and `make test` (all the
+# tests, the one CI command); `make test-fast` is the developer's loop (docs/development.md,
+# "Test tiers"). They create ./.venv and install the project into it first (once; again when
 # pyproject.toml or constraints.txt changes), at the versions of constraints.txt.
 
 PYTHON ?= python3
@@ -7,7 +8,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test simulate bench lint clean
+.PHONY: demo test test-fast simulate bench lint clean
 .PHONY: js-deps
 
 # The independent MCAP reader of tests/test_mcap_independent.py (Node.js packages, locked).
@@ -34,6 +35,8 @@ lint: $(STAMP)
 	$(BIN)/ruff check .
 
 $(JS_DEPS): tests/mcap_js/package-lock.json
+	@command -v npm >/dev/null || { echo "make test: the tests marked node need Node.js 20+ and" \
+	    "npm (Debian: apt-get install nodejs npm)" >&2; exit 1; }
 	npm ci --no-audit --no-fund --prefix tests/mcap_js
 	touch $(JS_DEPS)
 
@@ -42,6 +45,11 @@ js-deps: $(JS_DEPS)
 test: $(STAMP) $(JS_DEPS)
 	$(BIN)/ruff check .
 	$(BIN)/pytest
+
+# No test that starts processes, a browser, Node.js or network namespaces, and none marked slow.
+test-fast: $(STAMP)
+	$(BIN)/ruff check .
+	$(BIN)/pytest -m "not (processes or slow)"
 
 clean:
 	rm -rf $(VENV) out .pytest_cache .ruff_cache

@@ -1,15 +1,24 @@
-"""Fixtures of the tests that run services as processes on one router."""
+"""The test tiers (tests/tiers.py, docs/development.md "Test tiers") and the fixtures of the
+tests that run services as processes on one router."""
 
 from __future__ import annotations
 
 import pytest
-from system_support import System, free_port, robot_name
+from helpers import free_endpoint, robot_name
+from system_support import System
+from tiers import (  # noqa: F401 (the tiers' hooks and guard, for every test)
+    processes_only_in_tiers,
+    pytest_collection_finish,
+    pytest_collection_modifyitems,
+    pytest_configure,
+    pytest_runtest_makereport,
+)
 
 
 @pytest.fixture(scope="module")
 def router_endpoint(tmp_path_factory):
     """One router for the module, on a free loopback port."""
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    endpoint = free_endpoint()
     with System(endpoint, "router", tmp_path_factory.mktemp("router")) as system:
         system.start_router()
         yield endpoint

@@ -36,10 +36,9 @@ from collections.abc import Callable, Iterable
 from contextlib import suppress
 from pathlib import Path
 
-import pytest
 from taskpref.services.runtime import QueryError
 
-__all__ = ["Host", "Link", "Network", "RemoteBus", "netns_unavailable", "require_netns"]
+__all__ = ["Host", "Link", "Network", "RemoteBus", "netns_unavailable"]
 
 AGENT = Path(__file__).resolve().parent / "netns_agent.py"
 _IP_TIMEOUT_S = 20.0
@@ -60,25 +59,20 @@ def netns_list() -> set[str]:
 
 
 def netns_unavailable() -> str | None:
-    """Why hosts cannot be made here, or None: they need root and a working `ip netns`."""
+    """Why hosts cannot be made here, or None: they need root and a working `ip netns`
+    (checked once at the start of a session that runs tests marked netns: tests/tiers.py)."""
     if os.geteuid() != 0:
         return "network namespaces need root (ip netns add); this test runs as uid" \
                f" {os.geteuid()}"
     if shutil.which("ip") is None:
-        return "network namespaces need the `ip` program (iproute2), which is not on PATH"
+        return "network namespaces need the `ip` program, which is not on PATH (Debian:" \
+               " apt-get install iproute2)"
     probe = f"tpprobe-{os.getpid()}-{secrets.token_hex(3)}"
     added = _ip("netns", "add", probe, check=False)
     if added.returncode != 0:
         return f"`ip netns add` fails here: {added.stderr.strip()}"
     _ip("netns", "del", probe, check=False)
     return None
-
-
-def require_netns() -> None:
-    """pytest.skip, saying why, unless network namespaces can be made."""
-    reason = netns_unavailable()
-    if reason is not None:
-        pytest.skip(reason)
 
 
 class Host:

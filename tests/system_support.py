@@ -10,9 +10,7 @@ after a grace period, whatever the test did. Readiness is always a liveliness to
 from __future__ import annotations
 
 import os
-import re
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -46,19 +44,6 @@ ROOT = Path(__file__).resolve().parent.parent
 TASK_PATH = default_task_path()
 USER_PATH = ROOT / "deploy" / "users" / "deli.toml"
 STARTUP_S = 20.0
-
-
-def robot_name(request, prefix: str = "", suffix: str = "") -> str:
-    """A robot name of the test's own (a key chunk: at most 60 safe characters), so tests
-    running at the same time never share keys."""
-    return re.sub(r"[^A-Za-z0-9_.\-]", "-", f"{prefix}{request.node.name}{suffix}")[:60]
-
-
-def free_port() -> int:
-    """A TCP port nobody listens on now (bound to port 0, then released)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 # -- processes ---------------------------------------------------------------------------------

@@ -24,6 +24,7 @@ def positive(value) -> bool:
     return isinstance(value, float) and math.isfinite(value) and value > 0
 
 
+@pytest.mark.processes  # the benchmark runs a router and the services
 def test_short_run_writes_json_and_plot(tmp_path, capsys):
     code = bench_latency.run(parse(["--actions", "20", "--out", str(tmp_path)]))
     assert code == 0
@@ -70,6 +71,7 @@ def test_bad_option_names_it(tmp_path, argv, option):
     assert not (tmp_path / "children.log").exists()  # refused before anything started
 
 
+@pytest.mark.processes  # the benchmark runs a router and the services
 def test_interrupt_stops_the_children(tmp_path, monkeypatch):
     """Ctrl-C during the first turn: the router and the learner are stopped all the same."""
     seen = []

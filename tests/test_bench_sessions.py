@@ -27,6 +27,7 @@ def positive(x) -> bool:
     return isinstance(x, int | float) and math.isfinite(x) and x > 0
 
 
+@pytest.mark.processes  # the benchmark runs a router and the services
 def test_tiny_run_writes_json_and_plot(tmp_path, capsys):
     code = bench_sessions.run(parse([
         "--sessions", "3", "--full-speed-sessions", "3", "--learners", "1,2",

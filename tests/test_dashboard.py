@@ -19,6 +19,7 @@ import psutil
 import pyarrow as pa
 import pytest
 import rerun as rr
+from helpers import free_port
 from rerun.chunk import RrdReader
 from taskpref.schemas.files import default_task_path, default_user_paths, load_task, load_user
 from taskpref.schemas.keys import channel_key, decoder_for
@@ -215,12 +216,6 @@ def test_a_bad_message_is_skipped_and_the_next_one_shown(tmp_path, caplog):
 # -- modes ----------------------------------------------------------------------------------
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.mark.parametrize("url", ["http://localhost:9876", "rerun+http://host:99999/proxy",
                                  "rerun+http://host:9876/other", "nonsense"])
 def test_a_malformed_viewer_address_is_refused_naming_it(url):
@@ -239,7 +234,7 @@ def test_the_command_refuses_a_malformed_address_in_one_line():
 
 
 def test_an_unreachable_viewer_is_one_clear_line_and_the_dashboard_goes_on(caplog):
-    url = f"rerun+http://127.0.0.1:{_free_port()}/proxy"
+    url = f"rerun+http://127.0.0.1:{free_port()}/proxy"
     with pytest.raises(ViewerUnavailable, match=re.escape(f"no Rerun viewer at {url}: ")):
         open_viewer(ViewerOptions(mode="connect", url=url))
     with caplog.at_level(logging.ERROR, "taskpref.dashboard"):
@@ -259,8 +254,9 @@ def test_spawn_without_a_display_says_so(monkeypatch):
         open_viewer(ViewerOptions(mode="spawn"))
 
 
+@pytest.mark.processes  # the rerun viewer's web server
 def test_serve_web_binds_loopback_by_default_and_takes_a_recording(tmp_path):
-    grpc_port, web_port = _free_port(), _free_port()
+    grpc_port, web_port = free_port(), free_port()
     options = ViewerOptions(mode="serve-web", grpc_port=grpc_port, web_port=web_port)
     assert options.bind == "127.0.0.1"
     with open_viewer(options) as viewer:

@@ -171,6 +171,7 @@ def test_experiment_is_reproducible(task, users, small):
     assert not np.array_equal(other.of("P")[0].kl, small.of("P")[0].kl)
 
 
+@pytest.mark.processes  # a second job is a worker process
 def test_two_jobs_give_the_same_results(task, users, small):
     assert_same(small, run_experiment(task, users[:1], SMALL, jobs=2))
 

@@ -32,14 +32,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import pytest
+from helpers import robot_name
 from hosts_support import HOST_OF, HOSTS, LINKS, Deployment
-from netns import Network, require_netns
+from netns import Network
 from system_support import (
     Proc,
     assert_same_model,
     in_process_session,
     mcap_messages,
-    robot_name,
     typed_actions,
 )
 from taskpref.schemas.keys import decoder_for, parse_channel_key
@@ -54,12 +54,6 @@ RECORDED_WITHIN_S = 20.0
 OUTAGE_S = 30.0
 
 pytestmark = pytest.mark.slow
-
-
-@pytest.fixture(scope="module")
-def netns():
-    """Skips, saying why, unless network namespaces can be made here (root, `ip netns`)."""
-    require_netns()
 
 
 def _robot(request, suffix: str = "") -> str:
@@ -332,12 +326,12 @@ def fault_runs(netns_request, tmp_path: Path, targets: list[str], sig: signal.Si
 # -- (a) a service killed and restarted --------------------------------------------------------
 
 @pytest.mark.parametrize("service", ["learner", "dialogue", "capture", "recorder", "dashboard"])
-def test_a_service_killed_and_restarted_mid_session(netns, request, tmp_path, service):
+def test_a_service_killed_and_restarted_mid_session(request, tmp_path, service):
     fault_runs(request, tmp_path, [service], signal.SIGKILL, f"kill {service}")
 
 
 @pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM], ids=["killed", "stopped"])
-def test_a_router_restarted_mid_session(netns, request, tmp_path, sig):
+def test_a_router_restarted_mid_session(request, tmp_path, sig):
     """Run after run, the router of the robot, the server, then the workstation."""
     fault_runs(request, tmp_path, [f"router@{h}" for h in HOSTS], sig, f"router {sig.name}")
 
@@ -347,7 +341,7 @@ def test_a_router_restarted_mid_session(netns, request, tmp_path, sig):
 
 @pytest.mark.parametrize("link", [("robot", "server"), ("server", "workstation")],
                          ids=["robot-server", "server-workstation"])
-def test_a_30s_outage_between_two_hosts_mid_session(netns, request, tmp_path, link):
+def test_a_30s_outage_between_two_hosts_mid_session(request, tmp_path, link):
     """A person types the demonstrations (a terminal capture); the link goes down in the
     turn of a drawn action, and the person types the rest slowly enough that the session
     goes on after the link is up again."""

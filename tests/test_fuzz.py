@@ -36,13 +36,13 @@ from collections import Counter
 
 import numpy as np
 import pytest
+from helpers import free_endpoint
 from hostile import hostile, valid_examples
 from mcap.reader import make_reader
 from system_support import (
     TASK_PATH,
     System,
     assert_same_model,
-    free_port,
     in_process_session,
     start_recorder,
 )
@@ -155,7 +155,7 @@ def _a_known_session(s: System) -> ModelUpdated:
 
 def test_hostile_input_on_every_key_kills_nothing_and_changes_nothing(tmp_path):
     robot = f"fuzz-{os.getpid()}"
-    with System(f"tcp/127.0.0.1:{free_port()}", robot, tmp_path) as s:
+    with System(free_endpoint(), robot, tmp_path) as s:
         s.start_router()
         recording = tmp_path / "fuzz.mcap"
         recorder = start_recorder(s, recording)

@@ -20,8 +20,8 @@ import zipfile
 from pathlib import Path
 
 import pytest
+from helpers import free_endpoint
 from mcap.reader import make_reader
-from system_support import free_port
 from taskpref.schemas.keys import parse_channel_key
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -90,7 +90,7 @@ def test_the_installed_demo_runs_in_an_empty_directory(tmp_path, venv):
 
     empty = tmp_path / "empty"
     empty.mkdir()
-    done = _run([str(venv / "taskpref"), "demo", "--endpoint", f"tcp/127.0.0.1:{free_port()}",
+    done = _run([str(venv / "taskpref"), "demo", "--endpoint", free_endpoint(),
                  "--robot", "installed", "--session", "wheel", "--user", "deli"], cwd=empty,
                 timeout_s=DEMO_TIMEOUT_S)
     assert done.returncode == 0, done.stdout + done.stderr

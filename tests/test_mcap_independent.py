@@ -19,11 +19,11 @@ from collections import Counter, defaultdict
 from pathlib import Path
 
 import pytest
+from helpers import free_endpoint
 from mcap.writer import CompressionType, Writer
 from system_support import (
     System,
     check_mcap,
-    free_port,
     wait_subscription_routed,
 )
 from taskpref.schemas.keys import parse_channel_key
@@ -46,7 +46,7 @@ class Recording:
 @pytest.fixture(scope="module")
 def recording(tmp_path_factory) -> Recording:
     directory = tmp_path_factory.mktemp("mcap_independent")
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    endpoint = free_endpoint()
     out = directory / "demo.mcap"
     probe_key = f"taskpref/{ROBOT}/probe/routed"
     received: list[tuple[str, bytes]] = []

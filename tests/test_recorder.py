@@ -32,6 +32,7 @@ from collections import Counter
 from contextlib import suppress
 
 import pytest
+from helpers import free_endpoint
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
 from mcap.records import Message as McapMessage
@@ -41,7 +42,6 @@ from system_support import (
     LivelinessWatch,
     System,
     demo_ended,
-    free_port,
     wait_until_recorded,
 )
 from taskpref.schemas.keys import SessionKeys, alive_key, decoder_for
@@ -173,7 +173,7 @@ def _messages_on_disk(path) -> list[bytes]:
 
 
 def test_records_a_session_of_real_processes(tmp_path):
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    endpoint = free_endpoint()
     robot, session = "recorder-test", "rs1"
     out = tmp_path / "session.mcap"
     with System(endpoint, robot, tmp_path) as system:
@@ -285,7 +285,7 @@ def test_a_loss_beyond_the_publishers_cache_is_recovered_in_part_and_recorded_as
     2-11), then started again: with no new message, the publisher's next heartbeat tells the
     recorder what it lacks, which gets 9, 10 and 11 from the cache and one gap record for
     the 7 others; then step 12 comes as it is sent."""
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    endpoint = free_endpoint()
     robot, session = "recorder-gap", "g1"
     key = SessionKeys(robot, session).action
     token = alive_key(robot, "recorder")

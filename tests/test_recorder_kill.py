@@ -20,12 +20,12 @@ from __future__ import annotations
 import signal
 from collections import Counter
 
+from helpers import free_endpoint
 from system_support import (
     ChannelLog,
     LivelinessWatch,
     System,
     demo_ended,
-    free_port,
     mcap_messages,
     start_recorder,
     wait_until_recorded,
@@ -45,7 +45,7 @@ MCAP_MAGIC = b"\x89MCAP0\r\n"  # a finished MCAP file ends with it, after its fo
 def test_a_killed_recorder_recovered_and_a_restarted_one_hold_the_whole_session(tmp_path):
     a, b = tmp_path / "a.mcap", tmp_path / "b.mcap"
     recovered = tmp_path / "a.recovered.mcap"
-    with System(f"tcp/127.0.0.1:{free_port()}", ROBOT, tmp_path) as system:
+    with System(free_endpoint(), ROBOT, tmp_path) as system:
         system.start_router()
         seen = ChannelLog(system)
         first = start_recorder(system, a, "--flush", FLUSH_S)

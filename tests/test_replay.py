@@ -14,6 +14,7 @@ from pathlib import Path
 import msgspec
 import numpy as np
 import pytest
+from helpers import free_endpoint
 from mcap.reader import make_reader
 from mcap.writer import Writer
 from system_support import (
@@ -22,7 +23,6 @@ from system_support import (
     Collector,
     Proc,
     System,
-    free_port,
     in_process_session,
 )
 from taskpref.schemas import keys
@@ -43,7 +43,7 @@ def recording(tmp_path_factory) -> Path:
     """A `taskpref demo` recording: strategy T, exact engine, 3 demonstrations."""
     d = tmp_path_factory.mktemp("demo")
     out = d / "demo.mcap"
-    proc = Proc("demo", ["demo", "--endpoint", f"tcp/127.0.0.1:{free_port()}", "--robot", ROBOT,
+    proc = Proc("demo", ["demo", "--endpoint", free_endpoint(), "--robot", ROBOT,
                          "--session", SESSION, "--demos", str(DEMOS), "--seed", str(SEED),
                          "--record", str(out), "--snapshot-dir", str(d / "snapshots"),
                          "--user", str(USER_PATH), "--dashboard", "none"],
@@ -286,7 +286,7 @@ def test_a_looping_replay_renames_each_pass_and_stops_on_request():
 
 def test_replay_republishes_every_message_on_zenoh_renamed(recording, tmp_path):
     recorded = [m for m in messages_of(recording) if m.channel != "gap"]
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    endpoint = free_endpoint()
     with System(endpoint, "lab", tmp_path) as system:
         system.start_router()
         cond = threading.Condition()
@@ -340,7 +340,7 @@ def test_a_live_dashboard_shows_a_replayed_session(recording, tmp_path):
     models = [msgspec.json.decode(m.payload, type=ModelUpdated)
               for m in messages_of(recording) if m.channel == "model"]
     expected = np.array(models[-1].transition_mean)
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    endpoint = free_endpoint()
     rrd = tmp_path / "dashboards" / "live.rrd"
     with System(endpoint, "lab", tmp_path) as system:
         system.start_router()

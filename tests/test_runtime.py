@@ -13,7 +13,6 @@ import argparse
 import os
 import queue
 import signal
-import socket
 import subprocess
 import sys
 import textwrap
@@ -22,6 +21,7 @@ import time
 from pathlib import Path
 
 import pytest
+from helpers import free_endpoint, free_port
 from taskpref.schemas.keys import alive_key
 from taskpref.services.runtime import (
     QueryError,
@@ -44,12 +44,6 @@ ROUTER_ARGV = (
     ["-m", "taskpref.tools.cli", "router"] if "router" in COMMANDS
     else ["-m", "taskpref.services.runtime.router"]
 )
-
-
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 class Process:
@@ -331,7 +325,7 @@ def test_a_closed_bus_refuses_work_and_closes_once(router):
 
 
 def test_no_router_is_one_clear_error():
-    options = ZenohOptions(connect=(f"tcp/127.0.0.1:{free_port()}",))
+    options = ZenohOptions(connect=(free_endpoint(),))
     with pytest.raises(SessionOpenError, match="taskpref router"), open_bus(options):
         pass
 

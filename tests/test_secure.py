@@ -26,13 +26,12 @@ import pytest
 import zenoh
 from cryptography import x509
 from cryptography.x509.oid import NameOID
+from helpers import free_endpoint, free_port, robot_name
 from system_support import (
     STARTUP_S,
     TASK_PATH,
     System,
-    free_port,
     mcap_messages,
-    robot_name,
     start_recorder,
 )
 from taskpref.schemas.keys import CHANNELS, channel_key, rpc_key
@@ -282,7 +281,7 @@ def test_intruders_are_refused_every_time_and_logged(request, tmp_path):
     robot = _robot(request)
     secure = init(tmp_path / "secure", robot, ["localhost"]).path
     other = init(tmp_path / "other-ca", robot, ["localhost"]).path
-    endpoint = f"tls/127.0.0.1:{free_port()}"
+    endpoint = free_endpoint("tls")
     with System(endpoint, robot, tmp_path, secure=secure) as system:
         sec = Secure(system, tmp_path / "recording.mcap")
         common = dict(seq=0, stamp_ns=1, publisher="capture", epoch=1, order=0)
@@ -379,7 +378,7 @@ def test_demo_runs_whole_over_mutual_tls_and_nothing_is_refused(request, tmp_pat
     robot = _robot(request)
     secure = init(tmp_path / "secure", robot, ["localhost"]).path
     done = _cli(tmp_path, "demo", "--secure", str(secure), "--robot", robot, "--demos", "2",
-                "--endpoint", f"tls/localhost:{free_port()}", "--session", "s")
+                "--endpoint", free_endpoint("tls", "localhost"), "--session", "s")
     out = done.stdout + done.stderr
     assert done.returncode == 0, out[-4000:]
     assert "What I have learned:" in out
@@ -396,7 +395,7 @@ def test_up_secure_refuses_what_it_cannot_use(tmp_path):
     secure = init(tmp_path / "secure", "nemo", ["localhost"]).path
     for args, text in (
         (["--zenoh-config", str(secure / "learner.json5")], "give one"),
-        (["--endpoint", f"tcp/127.0.0.1:{free_port()}"], "--secure takes tls"),
+        (["--endpoint", free_endpoint()], "--secure takes tls"),
         (["--robot", "dory"], "made for robot 'nemo', not 'dory'"),
     ):
         done = _cli(tmp_path, "up", "--secure", str(secure), "--answerer", "virtual", *args,
@@ -448,7 +447,7 @@ def test_up_and_study_with_the_page_check_the_pages_certificate_first(tmp_path, 
                      'id = "active"\nstrategy = "A"\n\n[[participants]]\nid = "p1"\n')
     work = tmp_path / "work"
     work.mkdir()
-    endpoint = f"tls/localhost:{free_port()}"
+    endpoint = free_endpoint("tls", "localhost")
     for command in (["up", "--ui", "--ui-port", str(free_port())],
                     ["study", str(study), "next", "--consent", "--ui"]):
         done = _cli(work, *command, "--secure", str(d.path), "--robot", "nemo", "--endpoint",

@@ -18,13 +18,6 @@ from test_faults import DEMOS, Rig, _robot, outage
 pytestmark = pytest.mark.slow
 
 
-@pytest.fixture(scope="module")
-def netns():
-    from netns import require_netns
-
-    require_netns()
-
-
 def _secure_routers(d: Deployment) -> None:
     """Every router and service really is on tls/ with --secure (not a fallback to tcp)."""
     for host in HOSTS:
@@ -33,7 +26,7 @@ def _secure_routers(d: Deployment) -> None:
             assert not any(a.startswith("tcp/") for a in proc.args), (host, proc.args)
 
 
-def test_a_session_over_mutual_tls(netns, request, tmp_path):
+def test_a_session_over_mutual_tls(request, tmp_path):
     session, demo_seed = "tls", 300
     with (Network(HOSTS, LINKS) as net,
           Deployment(net, _robot(request), tmp_path, secure=True) as d):
@@ -54,7 +47,7 @@ def test_a_session_over_mutual_tls(netns, request, tmp_path):
     assert not net.left_behind(), "the test's namespaces are left behind"
 
 
-def test_a_30s_outage_over_mutual_tls(netns, request, tmp_path):
+def test_a_30s_outage_over_mutual_tls(request, tmp_path):
     """As test_faults' outage, robot <-> server, every link and client over mutual TLS."""
     session, demo_seed = "outage", 200
     link = ("robot", "server")

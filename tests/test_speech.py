@@ -28,8 +28,9 @@ import time
 from pathlib import Path
 
 import pytest
+from helpers import free_endpoint
 from mcap.reader import make_reader
-from system_support import TASK_PATH, free_port
+from system_support import TASK_PATH
 from taskpref.schemas.files import load_task
 from taskpref.schemas.keys import decoder_for, parse_channel_key
 from taskpref.schemas.messages import AnswerGiven, AnswerOption, QuestionAsked, Utterance
@@ -43,6 +44,9 @@ LINE = "After taking the bread, do you always spread butter?"
 # sox's play through ALSA: a device that does not exist, and the one that discards the audio
 NO_DEVICE = {"AUDIODRIVER": "alsa", "AUDIODEV": "taskpref_no_such_device"}
 NULL_DEVICE = {"AUDIODRIVER": "alsa", "AUDIODEV": "null"}
+
+# Every test here runs espeak-ng (and sox) as processes, most through the dialogue's speaker.
+pytestmark = pytest.mark.processes
 
 
 def soxi_seconds(path: Path) -> float:
@@ -139,7 +143,7 @@ def test_a_bad_voice_rate_or_pitch_is_one_line_before_anything_starts(tmp_path, 
                                                                       option, value, words):
     done = subprocess.run(
         [sys.executable, "-m", "taskpref.tools.cli", command, "--speech", "espeak", option,
-         value, "--robot", "bad-voice", *(["--endpoint", f"tcp/127.0.0.1:{free_port()}"]
+         value, "--robot", "bad-voice", *(["--endpoint", free_endpoint()]
                                           if command == "demo" else [])],
         cwd=tmp_path, capture_output=True, text=True, timeout=60, stdin=subprocess.DEVNULL)
     assert done.returncode == 2, done.stderr
@@ -152,7 +156,7 @@ def test_the_demo_writes_each_line_and_none_is_spoken_without_a_device(tmp_path)
     env = dict(os.environ, PYTHONUNBUFFERED="1", **NO_DEVICE)
     done = subprocess.run(
         [sys.executable, "-m", "taskpref.tools.cli", "demo", "--endpoint",
-         f"tcp/127.0.0.1:{free_port()}", "--robot", "speaks", "--session", "voice",
+         free_endpoint(), "--robot", "speaks", "--session", "voice",
          "--demos", "2", "--dashboard", "none", "--speech", "espeak", "--voice", "en-us",
          "--rate", "190", "--pitch", "40", "--speech-out", "wav", "--audio-player", "play -q"],
         cwd=tmp_path, capture_output=True, text=True, timeout=180, env=env,

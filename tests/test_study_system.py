@@ -28,7 +28,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
-from system_support import TASK_PATH, System, free_port, robot_name
+from helpers import free_endpoint, robot_name
+from system_support import TASK_PATH, System
 from taskpref.schemas.files import DEPLOY_DIR, load_task, load_user
 from taskpref.schemas.keys import decoder_for, rpc_key
 from taskpref.schemas.messages import (
@@ -66,10 +67,6 @@ def _study_text() -> str:
     return "\n".join(lines) + "\n"
 
 
-def _robot(request) -> str:
-    return robot_name(request)
-
-
 def _decoded(messages, channel: str):
     """The channel's messages, each once (a message in two files of a session counts once)."""
     unique = {(m.key, m.sequence, m.payload): m for m in messages if m.channel == channel}
@@ -79,12 +76,12 @@ def _decoded(messages, channel: str):
 def test_a_study_of_three_virtual_participants_runs_and_exports(tmp_path, request):
     study = tmp_path / "sys.toml"
     study.write_text(_study_text())
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    endpoint = free_endpoint()
     out = tmp_path / "out"
-    common = ["--virtual", "--robot", _robot(request), "--endpoint", endpoint,
+    common = ["--virtual", "--robot", robot_name(request), "--endpoint", endpoint,
               "--dashboard", "none", "--out", str(out)]
     progress_path = tmp_path / "sys.virtual.progress.json"
-    with System(endpoint, _robot(request), tmp_path) as system:
+    with System(endpoint, robot_name(request), tmp_path) as system:
         # one condition, then the experimenter stops; later, the rest
         first = system.start("study-next", ["study", str(study), "next", *common])
         assert first.wait(STUDY_TIMEOUT_S) == 0, first.tail()
@@ -209,8 +206,8 @@ def truth_actions() -> list[str]:
 
 
 def test_explain_prints_the_learners_summary(tmp_path, request):
-    robot = _robot(request)
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    robot = robot_name(request)
+    endpoint = free_endpoint()
     session = "explained"
     with System(endpoint, robot, tmp_path) as system:
         system.start_router()
@@ -233,8 +230,8 @@ def test_explain_prints_the_learners_summary(tmp_path, request):
 
 
 def test_explain_without_a_learner_says_so(tmp_path, request):
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    with System(endpoint, _robot(request), tmp_path) as system:
+    endpoint = free_endpoint()
+    with System(endpoint, robot_name(request), tmp_path) as system:
         system.start_router()
         explain = system.start("explain", ["explain", "--session", "s1", "--timeout", "1",
                                            *system.connect_args()])
@@ -250,8 +247,8 @@ def test_a_real_participants_consent_and_notes_are_recorded(tmp_path, request):
     study = tmp_path / "solo.toml"
     study.write_text(f'name = "solo"\ntask = "{TASK_PATH}"\ndemos = 1\n\n[[conditions]]\n'
                      'id = "passive"\nstrategy = "P"\n\n[[participants]]\nid = "p9"\n')
-    robot = _robot(request)
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    robot = robot_name(request)
+    endpoint = free_endpoint()
     out = tmp_path / "out"
     with System(endpoint, robot, tmp_path) as system:
         runner = system.start("study", [
@@ -291,12 +288,12 @@ def test_a_study_runs_under_the_secure_profile(tmp_path, request):
     """`--secure DIR`: every process with its role's certificate over mutual TLS and the
     routers' access control by role; the study's own client is the role `study`, allowed to
     publish the meta key and nothing else."""
-    robot = _robot(request)
+    robot = robot_name(request)
     secure = tmp_path / "tp"
     study = tmp_path / "sec.toml"
     study.write_text(f'name = "sec"\ntask = "{TASK_PATH}"\ndemos = 1\n\n[[conditions]]\n'
                      'id = "threshold"\nstrategy = "T"\n\n[[participants]]\nid = "p1"\n')
-    endpoint = f"tls/localhost:{free_port()}"
+    endpoint = free_endpoint("tls", "localhost")
     out = tmp_path / "out"
     with System(endpoint, robot, tmp_path) as system:
         init = system.start("secure", ["secure", "init", str(secure), "--robot", robot,

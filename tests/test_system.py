@@ -31,6 +31,7 @@ from contextlib import suppress
 import msgspec
 import numpy as np
 import pytest
+from helpers import free_endpoint, free_port
 from system_support import (
     TASK_PATH,
     USER_PATH,
@@ -38,7 +39,6 @@ from system_support import (
     Proc,
     System,
     assert_same_model,
-    free_port,
     in_process_session,
     pids_mentioning,
     start_recorder,
@@ -388,7 +388,7 @@ def test_up_stops_cleanly_on_sigint_and_leaves_no_child(tmp_path):
 
 def test_demo_goes_on_without_an_unreachable_dashboard_viewer(tmp_path):
     """The dashboard says once that its viewer is not there; the demo still ends well."""
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    endpoint = free_endpoint()
     viewer = f"rerun+http://127.0.0.1:{free_port()}/proxy"
     demo = Proc("demo", ["demo", "--endpoint", endpoint, "--robot", "dash-test", "--demos", "1",
                          "--no-record", "--snapshot-dir", str(tmp_path / "snapshots"),

@@ -22,14 +22,14 @@ import collections
 import signal
 
 import pytest
+from helpers import robot_name
 from hosts_support import Deployment
-from netns import Network, require_netns
+from netns import Network
 from system_support import (
     STARTUP_S,
     KillAfterActions,
     assert_same_model,
     in_process_session,
-    robot_name,
     start_recorder,
     wait_until_recorded,
 )
@@ -50,11 +50,6 @@ KILL_AT_ACTION = 5
 SESSION_TIMEOUT_S = 180.0
 
 
-@pytest.fixture(scope="module")
-def netns():
-    require_netns()
-
-
 def _session_of(key: str) -> str | None:
     try:
         return parse_channel_key(key)[1]
@@ -63,7 +58,7 @@ def _session_of(key: str) -> str | None:
 
 
 @pytest.mark.parametrize("secure", [False, True], ids=["tcp", "mutual-tls"])
-def test_a_learner_killed_on_one_server_goes_on_at_the_other(netns, request, tmp_path, secure):
+def test_a_learner_killed_on_one_server_goes_on_at_the_other(request, tmp_path, secure):
     """Over mutual TLS too: the routers' ACL lets a learner tell another its replicas."""
     robot = robot_name(request, prefix="takeover-")
     moved = next(f"s{i}" for i in range(100) if owner(f"s{i}", {"a", "b"}) == "b")

@@ -25,8 +25,9 @@ import time
 from pathlib import Path
 
 import numpy as np
+from helpers import free_endpoint, free_port, robot_name, taken_port
 from mcap.reader import make_reader
-from system_support import TASK_PATH, Proc, System, free_port, robot_name
+from system_support import TASK_PATH, Proc, System
 from taskpref.schemas.keys import decoder_for, parse_channel_key, rpc_key
 from taskpref.schemas.messages import (
     ActionObserved,
@@ -62,7 +63,7 @@ def test_two_demonstrations_taught_on_the_page_are_in_the_recording(tmp_path, re
     robot = robot_name(request)
     recording = tmp_path / "page.mcap"
     port = free_port()
-    with System(f"tcp/127.0.0.1:{free_port()}", robot, tmp_path) as s:
+    with System(free_endpoint(), robot, tmp_path) as s:
         s.start_router()
         recorder = s.start("recorder", ["record", *s.connect_args(), "--out", str(recording)])
         s.wait_alive("recorder", recorder)
@@ -175,7 +176,7 @@ def test_up_with_the_page_runs_it_in_place_of_the_dialogue_and_restarts_it(tmp_p
     and the page then says the part is done."""
     port = free_port()
     up = Proc("up", ["up", "--ui", "--ui-port", str(port), "--endpoint",
-                     f"tcp/127.0.0.1:{free_port()}", "--robot", "up-page", "--session",
+                     free_endpoint(), "--robot", "up-page", "--session",
                      "up-page", "--demos", "1", "--no-record", "--dashboard", "none",
                      "--snapshot-dir", str(tmp_path / "snapshots")], tmp_path / "up.log")
     try:
@@ -207,23 +208,17 @@ def test_up_with_the_page_runs_it_in_place_of_the_dialogue_and_restarts_it(tmp_p
 
 def test_the_page_refuses_to_start_on_a_taken_port(tmp_path):
     """A port the page cannot have is one line naming the option, and exit code 2."""
-    import socket
-
-    with socket.socket() as taken:
-        taken.bind(("127.0.0.1", 0))
-        taken.listen()
-        port = taken.getsockname()[1]
-        with System(f"tcp/127.0.0.1:{free_port()}", "ui-taken-port", tmp_path) as s:
-            s.start_router()
-            ui = s.start("ui", ["ui", *s.connect_args(), "--ui-port", str(port)])
-            assert ui.wait(60) == 2, ui.tail()
+    with taken_port() as port, System(free_endpoint(), "ui-taken-port", tmp_path) as s:
+        s.start_router()
+        ui = s.start("ui", ["ui", *s.connect_args(), "--ui-port", str(port)])
+        assert ui.wait(60) == 2, ui.tail()
     assert f"--ui-bind 127.0.0.1 --ui-port {port}: cannot serve the page there" in ui.output()
 
 
 def test_the_page_does_not_start_beside_another_dialogue(tmp_path):
     """Two dialogues would both ask every question: the page's process refuses to be the
     second, in one line, once the other's token has stayed past the router's lease."""
-    with System(f"tcp/127.0.0.1:{free_port()}", "ui-beside-dialogue", tmp_path) as s:
+    with System(free_endpoint(), "ui-beside-dialogue", tmp_path) as s:
         s.start_router()
         s.start_dialogue(0)
         ui = s.start("ui", ["ui", *s.connect_args(), "--ui-port", str(free_port()),
@@ -306,7 +301,7 @@ def test_hostile_messages_on_the_pages_websocket_are_refused_and_change_nothing(
     published, the ui goes on, a frame over 64 KiB closes only its own connection, and a
     person's page works as before."""
     port = free_port()
-    with System(f"tcp/127.0.0.1:{free_port()}", "ui-hostile", tmp_path) as s:
+    with System(free_endpoint(), "ui-hostile", tmp_path) as s:
         s.start_router()
         s.start_learner(tmp_path / "snapshots", 0)
         published = [s.collect("fuzz", channel) for channel in ("demo", "action", "answer")]
@@ -337,14 +332,9 @@ def test_hostile_messages_on_the_pages_websocket_are_refused_and_change_nothing(
 
 def test_up_with_the_page_refuses_a_taken_page_port(tmp_path):
     """Checked before anything starts: one line naming the option, exit code 2."""
-    import socket
-
-    with socket.socket() as taken:
-        taken.bind(("127.0.0.1", 0))
-        taken.listen()
-        port = taken.getsockname()[1]
+    with taken_port() as port:
         for extra, words in ((["--ui-port", str(port)], f"--ui-port {port}: the port is taken"),):
-            up = Proc("up", ["up", "--ui", "--endpoint", f"tcp/127.0.0.1:{free_port()}",
+            up = Proc("up", ["up", "--ui", "--endpoint", free_endpoint(),
                              "--snapshot-dir", str(tmp_path / "snapshots"), *extra],
                       tmp_path / "up.log")
             assert up.wait(60) == 2, up.tail()
@@ -364,7 +354,7 @@ def test_a_study_condition_taught_on_the_page_over_mutual_tls(tmp_path, request)
     study = tmp_path / "page.toml"
     study.write_text(f'name = "page"\ntask = "{TASK_PATH}"\ndemos = 1\n\n[[conditions]]\n'
                      'id = "active"\nstrategy = "A"\n\n[[participants]]\nid = "p1"\n')
-    endpoint, port, out = f"tls/localhost:{free_port()}", free_port(), tmp_path / "out"
+    endpoint, port, out = free_endpoint("tls", "localhost"), free_port(), tmp_path / "out"
     with System(endpoint, robot, tmp_path) as s:
         init = s.start("secure", ["secure", "init", str(tmp_path / "tp"), "--robot", robot,
                                   "--hosts", "localhost"])

@@ -22,7 +22,6 @@ import json
 import os
 import re
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -31,8 +30,8 @@ from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
+from helpers import free_endpoint, taken_port
 from mcap.reader import make_reader
-from system_support import free_port
 from taskpref.schemas.keys import parse_channel_key, rpc_key
 from taskpref.services.runtime import ZenohOptions, open_bus, wait_for_liveliness
 from taskpref.tools import up
@@ -82,10 +81,6 @@ def running(cwd: Path, name: str, *args: str) -> Iterator[Run]:
         run.stop()
 
 
-def _endpoint() -> str:
-    return f"tcp/127.0.0.1:{free_port()}"
-
-
 # -- 1. --version -------------------------------------------------------------------------
 
 
@@ -119,7 +114,7 @@ def test_a_bad_file_or_option_is_one_line_and_starts_nothing(tmp_path, command, 
     else:
         value = "bad.json5" if option == "--zenoh-config" else "bad.toml"
         (tmp_path / value).write_text(text)
-    run = Run(tmp_path, command, command, option, value, "--endpoint", _endpoint(),
+    run = Run(tmp_path, command, command, option, value, "--endpoint", free_endpoint(),
               "--robot", "bad-file")
     code = run.wait(30.0)
     elapsed = time.monotonic() - run.started
@@ -136,18 +131,10 @@ def test_a_bad_file_or_option_is_one_line_and_starts_nothing(tmp_path, command, 
 # -- 3. a taken port -------------------------------------------------------------------------
 
 
-@contextmanager
-def listening() -> Iterator[str]:
-    """A port somebody listens on, as an endpoint."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        s.listen()
-        yield f"tcp/127.0.0.1:{s.getsockname()[1]}"
-
-
 @pytest.mark.parametrize("command", ["up", "demo"])
 def test_a_taken_port_is_a_clear_error(tmp_path, command):
-    with listening() as endpoint:
+    with taken_port() as port:
+        endpoint = f"tcp/127.0.0.1:{port}"
         run = Run(tmp_path, command, command, "--endpoint", endpoint, "--robot", "taken")
         code = run.wait(30.0)
         run.stop()
@@ -161,7 +148,8 @@ def test_a_taken_port_is_a_clear_error(tmp_path, command):
 def test_demo_on_a_taken_default_endpoint_takes_a_free_port(monkeypatch, capsys):
     import argparse
 
-    with listening() as endpoint:
+    with taken_port() as port:
+        endpoint = f"tcp/127.0.0.1:{port}"
         monkeypatch.setattr(up, "DEFAULT_ENDPOINT", endpoint)
         args = argparse.Namespace(endpoint=None, no_router=False)
         up._choose_endpoint(args, demo=True)
@@ -176,7 +164,7 @@ def test_demo_on_a_taken_default_endpoint_takes_a_free_port(monkeypatch, capsys)
 
 
 def test_up_passes_a_studys_options_on(tmp_path):
-    endpoint, robot = _endpoint(), "study"
+    endpoint, robot = free_endpoint(), "study"
     with running(tmp_path, "up", "up", "--endpoint", endpoint, "--robot", robot,
                  "--answerer", "virtual", "--no-record", "--dashboard", "none",
                  "--tau", "-0.25", "--alternate", "--question-timeout", "0",
@@ -230,7 +218,7 @@ def _sessions_in(path: Path) -> set[str]:
 
 
 def test_two_demos_at_once_on_one_host_stay_apart(tmp_path):
-    first, second = _endpoint(), _endpoint()
+    first, second = free_endpoint(), free_endpoint()
     common = ("--demos", "2", "--dashboard", "none")
     with running(tmp_path, "a", "demo", "--endpoint", first, "--session", "a",
                  "--snapshot-dir", "snap-a", *common) as a, \
@@ -242,7 +230,7 @@ def test_two_demos_at_once_on_one_host_stay_apart(tmp_path):
             time.sleep(0.1)
         same_port = Run(tmp_path, "c", "demo", "--endpoint", first, "--session", "c",
                         "--snapshot-dir", "snap-c", *common)
-        same_dir = Run(tmp_path, "d", "demo", "--endpoint", _endpoint(), "--session", "d",
+        same_dir = Run(tmp_path, "d", "demo", "--endpoint", free_endpoint(), "--session", "d",
                        "--snapshot-dir", "snap-a", *common)
         assert same_port.wait(30.0) == 2 and same_dir.wait(30.0) == 2
         same_port.stop()
@@ -270,12 +258,12 @@ def _digests(directory: Path) -> dict[str, str]:
 
 def test_a_second_demo_leaves_the_first_ones_files_byte_identical(tmp_path):
     out = tmp_path / "out"
-    first = Run(tmp_path, "first", "demo", "--endpoint", _endpoint(), "--demos", "1")
+    first = Run(tmp_path, "first", "demo", "--endpoint", free_endpoint(), "--demos", "1")
     assert first.wait(DEMO_TIMEOUT_S) == 0, first.output()
     first.stop()
     before = _digests(out)
     assert len(before) == 2, before  # its .rrd and its MCAP
-    second = Run(tmp_path, "second", "demo", "--endpoint", _endpoint(), "--demos", "1")
+    second = Run(tmp_path, "second", "demo", "--endpoint", free_endpoint(), "--demos", "1")
     assert second.wait(DEMO_TIMEOUT_S) == 0, second.output()
     second.stop()
     after = _digests(out)
@@ -286,7 +274,7 @@ def test_a_second_demo_leaves_the_first_ones_files_byte_identical(tmp_path):
 def test_a_child_that_exits_during_the_start_ends_it_at_once(tmp_path):
     """The recorder cannot create its file: `up` says which child exited and stops the rest,
     instead of waiting for a token that will never come."""
-    run = Run(tmp_path, "up", "up", "--endpoint", _endpoint(), "--robot", "child-exits",
+    run = Run(tmp_path, "up", "up", "--endpoint", free_endpoint(), "--robot", "child-exits",
               "--answerer", "virtual", "--record", "/proc/taskpref.mcap",
               "--snapshot-dir", "snapshots", "--startup-timeout", "60")
     code = run.wait(45.0)
