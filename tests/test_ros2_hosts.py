@@ -27,15 +27,15 @@ import threading
 from pathlib import Path
 
 import pytest
+from helpers import robot_name
 from hosts_support import Deployment
-from netns import Network, require_netns
+from netns import Network
 from ros_domain import ros_domain
 from system_support import (
     TASK_PATH,
     USER_PATH,
     assert_same_model,
     in_process_session,
-    robot_name,
     start_recorder,
     typed_actions,
     wait_until_recorded,
@@ -60,11 +60,6 @@ SESSION = "ros1"
 # or the learner's turn after it beginning), or its second answer (the answer on its way).
 KILL_AFTER = {"action": 3, "answer": 2}
 SESSION_TIMEOUT_S = 180.0
-
-
-@pytest.fixture(scope="module")
-def netns():
-    require_netns()
 
 
 class RobotProcess:
@@ -124,7 +119,7 @@ def _of_session(items, channel: str, kind):
 
 @pytest.mark.parametrize("when", list(KILL_AFTER))
 def test_a_ros2_robot_teaches_a_session_through_the_node_killed_and_restarted(
-        netns, request, tmp_path, monkeypatch, when):
+        request, tmp_path, monkeypatch, when):
     robot = robot_name(request, prefix="ros2-")
     with (ros_domain() as domain, Network(("robot", "server", "workstation"),
                                           (("robot", "server"), ("server", "workstation")))
