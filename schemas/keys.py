@@ -1,20 +1,20 @@
 """Key expressions: the public contract between taskpref's services and everything else.
 
-    taskpref/<robot>/<session>/demo       DemoStarted | DemoEnded | SessionEnded (capture)
-    taskpref/<robot>/<session>/action     ActionObserved                       (capture)
+    taskpref/<robot>/<session>/demo       DemoStarted | DemoEnded | SessionEnded
+    taskpref/<robot>/<session>/action     ActionObserved
     taskpref/<robot>/<session>/question   QuestionAsked | NoQuestion | QuestionExpired
-                                          | TurnEnded                          (learner)
-    taskpref/<robot>/<session>/answer     AnswerGiven                          (dialogue)
-    taskpref/<robot>/<session>/speech     Utterance                            (dialogue)
-    taskpref/<robot>/<session>/model      ModelUpdated                         (learner)
-    taskpref/<robot>/<session>/error      ErrorReported                        (any service)
-    taskpref/<robot>/<session>/config     SessionConfigured                    (learner)
-    taskpref/<robot>/<session>/gap        RecordingGap          (in recordings only: recorder)
-    taskpref/<robot>/<session>/meta       SessionMeta                          (study)
-    taskpref/<robot>/<session>/observed   an action id, bare UTF-8 text        (any perception
-                                          program; `capture --source zenoh` takes it)
-    taskpref/<robot>/<session>/replied    an answer id, bare UTF-8 text        (a robot's
-                                          microphone or GUI; `dialogue --answerer zenoh`)
+                                          | TurnEnded
+    taskpref/<robot>/<session>/answer     AnswerGiven
+    taskpref/<robot>/<session>/speech     Utterance
+    taskpref/<robot>/<session>/model      ModelUpdated
+    taskpref/<robot>/<session>/error      ErrorReported
+    taskpref/<robot>/<session>/config     SessionConfigured
+    taskpref/<robot>/<session>/gap        RecordingGap          (in recordings only)
+    taskpref/<robot>/<session>/meta       SessionMeta
+    taskpref/<robot>/<session>/observed   an action id, bare UTF-8 text (`capture --source
+                                          zenoh` takes it)
+    taskpref/<robot>/<session>/replied    an answer id, bare UTF-8 text (`dialogue
+                                          --answerer zenoh` takes it)
     taskpref/<robot>/rpc/model            query: the current model of a session (JSON)
     taskpref/<robot>/rpc/explain          query: "what have you learned?" in English
     taskpref/<robot>/rpc/status           query: a service's status
@@ -24,6 +24,7 @@
                                           other learners (services/learner/replicas.py)
     taskpref/<robot>/alive/<service>      liveliness tokens
 
+Who publishes, subscribes to, serves and asks which: schemas/topology.py.
 The two input keys (`INPUTS`) carry no message: another program puts the bare id there, and
 the capture or the dialogue turns it into the session's messages (docs/robots.md).
 Robot and session names are single key chunks: letters, digits, "_", "-" and ".".
