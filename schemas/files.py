@@ -26,6 +26,9 @@ Task file
     repeatable = true                # optional, default false: a person may do it more than
                                      # once in a demonstration (the learner asks nothing about
                                      # an action already done unless it is repeatable)
+    again = "take another slice"     # optional: doing it once more ("After taking the bread,
+                                     # do you take another slice?"); default
+                                     # "<imperative> again"
 
     [priors]                         # optional; Dirichlet hyperparameters, finite and > 0
     default = 1.0                    # every hyperparameter not given below
@@ -52,10 +55,19 @@ Task file
     #                          rising at low times falling at high;
     #       shape = "points"  (points = [[p, m], ...], at least 2, p strictly increasing
     #                          in [0, 1], m in [0, 1]): linear interpolation.
+    [memberships.how_often.half]     # the "how often?" answers never, rarely, half (about
+    shape = "window"                 # half the time), usually, always: any shape but
+    low = 0.35                       # "remainder"; each absent one takes its default
+    high = 0.65
+    width_low = 0.03
+    width_high = 0.03
 
 `adverbs` defaults to ["never", "sometimes", "always"]. "never", "sometimes" and "always" take
 the default shapes above (method §3) when `[memberships.frequency.<adverb>]` is absent; any
 other adverb needs its table. A "remainder" adverb is 1 minus all non-remainder adverbs.
+The "how often?" answers default to never below 0.07 (falling, width 0.015), rarely
+0.07-0.35, half 0.35-0.65, usually 0.65-0.85 (windows, widths 0.015, 0.03, 0.03, 0.025 at
+their edges) and always above 0.85 (rising, width 0.025).
 Without `[memberships]` the memberships are exactly `Memberships.default()`.
 
 Virtual-user file
@@ -127,6 +139,7 @@ from msgspec import Meta, Struct
 from taskpref.schemas.shipped import DEPLOY_DIR
 from taskpref.services.core.memberships import (
     DEFAULT_ADVERBS,
+    LEVEL_ANSWERS,
     Falling,
     FrequencyFn,
     Memberships,
@@ -134,6 +147,7 @@ from taskpref.services.core.memberships import (
     Remainder,
     Rising,
     Window,
+    default_levels,
 )
 from taskpref.services.core.task import Action, Task
 from taskpref.services.sim.virtual_users import (
@@ -233,6 +247,7 @@ class ActionSpec(_Spec):
     imperative: Text
     after: Text
     repeatable: bool = False
+    again: Text | None = None
 
 
 class PriorsSpec(_Spec):
@@ -283,6 +298,8 @@ class MembershipsSpec(_Spec):
     present: PresentSpec = msgspec.field(default_factory=PresentSpec)
     # adverb -> ShapeSpec; entries are converted one by one so errors name the adverb.
     frequency: dict[str, Any] = {}
+    # "how often?" answer -> ShapeSpec (not "remainder"); likewise.
+    how_often: dict[str, Any] = {}
 
 
 class TaskFile(_Spec):
@@ -455,7 +472,7 @@ def _recorded_user(spec: RecordedUserFile, task: Task, path: StrPath) -> Recorde
 
 def _action(a: ActionSpec) -> Action:
     return Action(id=a.id, label=a.label, imperative=a.imperative, after=a.after,
-                  repeatable=a.repeatable)
+                  repeatable=a.repeatable, again=a.again)
 
 
 def _check_actions(spec: TaskFile, path: StrPath) -> list[str]:
@@ -563,7 +580,24 @@ def _memberships(spec: MembershipsSpec, path: StrPath) -> Memberships:
         a: fixed[a] if a in fixed else Remainder(others) for a in adverbs
     }
     present = Rising(spec.present.center, spec.present.width)
-    return Memberships.from_shapes(frequency=frequency, present=present)
+    return Memberships.from_shapes(frequency=frequency, present=present,
+                                   levels=_levels(spec.how_often, path))
+
+
+def _levels(given: dict[str, Any], path: StrPath) -> dict[str, FrequencyFn]:
+    """The "how often?" answers' memberships: each given shape, else the default."""
+    levels = default_levels()
+    for level, value in given.items():
+        where = f"$.memberships.how_often{_key(level)}"
+        if level not in levels:
+            raise FileFormatError(path, where, f"unknown \"how often?\" answer {level!r};"
+                                  f" expected one of: {', '.join(LEVEL_ANSWERS)}")
+        shape = _check_shape(_convert(value, ShapeSpec, where, path), where, path)
+        if isinstance(shape, RemainderSpec):
+            raise FileFormatError(path, f"{where}.shape", "expected rising, falling, window or"
+                                  " points (a \"how often?\" answer has no remainder)")
+        levels[level] = _shape_fn(shape)
+    return levels
 
 
 def _check_shape(shape: ShapeSpec, where: str, path: StrPath) -> ShapeSpec:

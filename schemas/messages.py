@@ -148,7 +148,8 @@ class QuestionAsked(Message, tag="question_asked"):
     """The learner's question after an action.
 
     question_id: unique within the session; an answer names it.
-    kind: PFQ | FFQ | PDQ | FDQ | SFQ | SDQ. pre/post/adverb/choices: method §2, in action
+    kind: PFQ | FFQ | PDQ | FDQ | SFQ | SDQ | FHQ | SHQ. pre/post/adverb/choices: method §2 and
+    docs/learning.md ("The vocabulary"), in action
     ids (taskpref.schemas.questions is their one codec).
     expected: the answer the learner finds most likely (for "I knew it!" lines).
     score: the question's score under `criterion`; tau: learner T's threshold (None otherwise).
@@ -158,7 +159,7 @@ class QuestionAsked(Message, tag="question_asked"):
     question_id: Name
     demo: Count
     step: Count
-    kind: Literal["PFQ", "FFQ", "PDQ", "FDQ", "SFQ", "SDQ"]
+    kind: Literal["PFQ", "FFQ", "PDQ", "FDQ", "SFQ", "SDQ", "FHQ", "SHQ"]
     text: Name
     options: list[AnswerOption]
     pre: Name | None = None

@@ -5,11 +5,12 @@ action ids, in two forms:
 
     fields   kind, pre, post, adverb, choices: QuestionAsked's (and the learner's snapshot
              of its pending question); a field the kind does not take is None (choices [])
-    key      "FFQ:ham>cheese:always", "SDQ:>bread|butter": a pool question's name
-             (QuestionScore.question_id), "" for the pre of a start question
+    key      "FFQ:ham>cheese:always", "SDQ:>bread|butter", "FHQ:ham>cheese": a pool
+             question's name (QuestionScore.question_id), "" for the pre of a start question
 
-`WireQuestion` is the tagged union of the six kinds (method §2) in action ids; every reader
-and writer goes through it:
+`WireQuestion` is the tagged union of the kinds in action ids: the paper's six (method §2)
+and the "how often?" questions FHQ and SHQ (docs/learning.md, "The vocabulary"), added
+later: recordings made before them hold none. Every reader and writer goes through it:
 
     w = to_wire(task, q)                  # core Question -> WireQuestion
     fields_of(w), key_of(w)               # -> the message's fields, the pool's key
@@ -38,6 +39,8 @@ __all__ = [
     "PDQ",
     "FDQ",
     "SDQ",
+    "FHQ",
+    "SHQ",
     "KINDS",
     "to_wire",
     "from_wire",
@@ -74,6 +77,12 @@ class _Choice(_Question, frozen=True, kw_only=True):
     choices: tuple[Name, Name]
 
 
+class _Level(_Question, frozen=True, kw_only=True):
+    """'How often do you <post>?': after pre (FHQ) or at the start (SHQ)."""
+
+    post: Name
+
+
 class PFQ(_Frequency, tag="PFQ"):
     pre: Name
 
@@ -98,9 +107,17 @@ class SDQ(_Choice, tag="SDQ"):
     pass
 
 
-WireQuestion = PFQ | FFQ | SFQ | PDQ | FDQ | SDQ
+class FHQ(_Level, tag="FHQ"):
+    pre: Name
+
+
+class SHQ(_Level, tag="SHQ"):
+    pass
+
+
+WireQuestion = PFQ | FFQ | SFQ | PDQ | FDQ | SDQ | FHQ | SHQ
 KINDS: dict[str, type[_Question]] = {c.__struct_config__.tag: c
-                                     for c in (PFQ, FFQ, SFQ, PDQ, FDQ, SDQ)}
+                                     for c in (PFQ, FFQ, SFQ, PDQ, FDQ, SDQ, FHQ, SHQ)}
 _FIELDS = ("pre", "post", "adverb", "choices")
 
 
@@ -114,6 +131,8 @@ def to_wire(task: Task, q: Question) -> WireQuestion:
     given: dict[str, Any] = {} if q.pre is None else {"pre": ids[q.pre]}
     if q.is_frequency:
         return cls(**given, post=ids[q.post], adverb=q.adverb)
+    if q.is_level:
+        return cls(**given, post=ids[q.post])
     return cls(**given, choices=(ids[q.choices[0]], ids[q.choices[1]]))
 
 
@@ -127,7 +146,9 @@ def from_wire(task: Task, w: WireQuestion) -> Question:
             raise ValueError(f"{name}: {exc.args[0]}") from None
 
     kind = Kind(w.kind)
-    pre = None if isinstance(w, SFQ | SDQ) else index("pre", w.pre)
+    pre = None if isinstance(w, SFQ | SDQ | SHQ) else index("pre", w.pre)
+    if isinstance(w, _Level):
+        return Question(kind, pre=pre, post=index("post", w.post))
     if isinstance(w, _Frequency):
         if w.adverb not in task.adverbs:
             raise ValueError(f"adverb {w.adverb!r} is not one of {', '.join(task.adverbs)}")
@@ -174,8 +195,11 @@ def from_fields(kind: str, pre: str | None, post: str | None, adverb: str | None
 
 
 def key_of(w: WireQuestion) -> str:
-    """The pool's name of a question: "FFQ:ham>cheese:always", "SDQ:>bread|butter"."""
+    """The pool's name of a question: "FFQ:ham>cheese:always", "SDQ:>bread|butter",
+    "FHQ:ham>cheese"."""
     pre = getattr(w, "pre", "")
+    if isinstance(w, _Level):
+        return f"{w.kind}:{pre}>{w.post}"
     if isinstance(w, _Frequency):
         return f"{w.kind}:{pre}>{w.post}:{w.adverb}"
     return f"{w.kind}:{pre}>{w.choices[0]}|{w.choices[1]}"
@@ -188,7 +212,11 @@ def from_key(key: str) -> WireQuestion:
     cls = KINDS.get(kind)
     try:
         if cls is None or not arrow:
-            raise ValueError("not KIND:pre>post:adverb or KIND:pre>choice|choice")
+            raise ValueError("not KIND:pre>post:adverb, KIND:pre>choice|choice or KIND:pre>post")
+        if issubclass(cls, _Level):
+            if ":" in rest:
+                raise ValueError(f"{kind} takes no adverb, got {rest!r} after '>'")
+            return from_fields(kind, pre or None, rest or None, None)
         if issubclass(cls, _Frequency):
             post, colon, adverb = rest.partition(":")
             if not colon:

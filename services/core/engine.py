@@ -14,11 +14,12 @@ from typing import Protocol
 import numpy as np
 from scipy import special
 
-from .memberships import CHOICE_ANSWERS
+from .memberships import CHOICE_ANSWERS, LEVEL_ANSWERS
 
 __all__ = [
     "FrequencyQuery",
     "ChoiceQuery",
+    "LevelQuery",
     "RowQuery",
     "QueryEvaluation",
     "PosteriorEngine",
@@ -53,11 +54,20 @@ class ChoiceQuery:
     second: int
 
 
-RowQuery = FrequencyQuery | ChoiceQuery
+@dataclass(frozen=True)
+class LevelQuery:
+    """M_l(theta[component]) for the graded answers l: "how often do you <component>?"."""
+
+    component: int
+
+
+RowQuery = FrequencyQuery | ChoiceQuery | LevelQuery
 
 
 def answers_of(query: RowQuery) -> tuple[str, ...]:
-    return FREQUENCY_ANSWERS if isinstance(query, FrequencyQuery) else CHOICE_ANSWERS
+    if isinstance(query, FrequencyQuery):
+        return FREQUENCY_ANSWERS
+    return LEVEL_ANSWERS if isinstance(query, LevelQuery) else CHOICE_ANSWERS
 
 
 @dataclass(frozen=True)

@@ -22,6 +22,7 @@ from .blas import single_blas_thread
 from .engine import (
     ChoiceQuery,
     FrequencyQuery,
+    LevelQuery,
     QueryEvaluation,
     RowQuery,
     answers_of,
@@ -51,6 +52,12 @@ _FIT_TOL, _FIT_MAX_ITER = 1e-11, 100
 def _binary_entropy(m: np.ndarray) -> np.ndarray:
     m = np.clip(m, 0.0, 1.0)
     return -(special.xlogy(m, m) + special.xlogy(1.0 - m, 1.0 - m))
+
+
+def _level_entropy(levels: np.ndarray) -> np.ndarray:
+    """Entropy of the graded answer at each node: levels (5, n) normalised over axis 0."""
+    total = levels.sum(axis=0)
+    return entropy_of_probabilities((levels / np.where(total > 0, total, 1.0)).T)
 
 
 class ExactEngine:
@@ -181,6 +188,9 @@ class ExactEngine:
         if plan.freq:
             groups.append((plan.freq, *self._frequency(
                 plan.alpha, [queries[n] for n in plan.freq], marginals, narrow)))
+        if plan.level:
+            groups.append((plan.level, *self._levels(
+                plan.alpha, [queries[n] for n in plan.level], marginals, narrow)))
         if plan.choice:
             groups.append((plan.choice, *self._choice(
                 plan.alpha, plan.first_idx, plan.first, plan.second, marginals, narrow, v_w,
@@ -199,7 +209,7 @@ class ExactEngine:
         alpha = np.ascontiguousarray(alpha, dtype=float)
         r = answers_of(query).index(answer)
         a0 = alpha.sum()
-        if isinstance(query, FrequencyQuery):
+        if isinstance(query, FrequencyQuery | LevelQuery):
             a, b = alpha[[query.component]], a0 - alpha[[query.component]]
         else:
             i, j = query.first, query.second
@@ -210,8 +220,9 @@ class ExactEngine:
         betaln, m0, m1 = special.betaln(a, b), special.betainc(a, b, g.eps), special.betainc(
             b, a, g.eps)
         out = np.empty_like(alpha)
-        if isinstance(query, FrequencyQuery):
-            weight = self._tables.freq_w[self._adverbs[query.adverb], r]  # (n,)
+        if isinstance(query, FrequencyQuery | LevelQuery):
+            weight = (self._tables.freq_w[self._adverbs[query.adverb], r]
+                      if isinstance(query, FrequencyQuery) else self._tables.level_w[r])  # (n,)
             status = kernels.frequency_update(
                 alpha, query.component, weight, betaln[0], m0[0], m1[0], g.log_x, g.log_1mx,
                 g.log_gl_weight, g.eps, _FIT_TOL, _FIT_MAX_ITER, out)
@@ -250,6 +261,26 @@ class ExactEngine:
             ws = np.stack([yes, 1.0 - yes])
             moments[q] = np.einsum("rn,cn->rc", ws, w.stacked()[0])
             e_h[q] = np.einsum("n,n->", w.mass[0], _binary_entropy(yes))
+        return (
+            moments[..., 0], e_h,
+            lambda z: targets_frequency(alpha, comp, z, moments[..., 1], moments[..., 2]),
+        )
+
+    def _levels(self, alpha: np.ndarray, queries: list[LevelQuery], marginals: BetaWeights,
+                narrow: np.ndarray):
+        """Moments of "how often?" queries: z (Q, 5), E[answer entropy] (Q,), targets(z);
+        the 1-D integrals of _frequency with the five levels' weights."""
+        comp = np.array([q.component for q in queries])
+        a0 = alpha.sum()
+        weights = marginals.take(comp)
+        s = weights.stacked()  # (Q, 3, n)
+        moments = np.einsum("qcn,rn->qrc", s, self._tables.level_w)  # (Q, 5, 3)
+        e_h = weights.mass @ self._tables.level_h
+        for q in np.flatnonzero(narrow[comp]):
+            x, w = _local_rule(alpha[comp[q]], a0 - alpha[comp[q]])
+            levels = self.memberships.level_vector(x)  # (5, nodes)
+            moments[q] = np.einsum("rn,cn->rc", levels, w.stacked()[0])
+            e_h[q] = np.einsum("n,n->", w.mass[0], _level_entropy(levels))
         return (
             moments[..., 0], e_h,
             lambda z: targets_frequency(alpha, comp, z, moments[..., 1], moments[..., 2]),
@@ -317,6 +348,7 @@ class _RowPlan:
     def __init__(self, alpha: np.ndarray, queries: list[RowQuery]):
         self.alpha, self.queries = alpha, queries
         self.freq = [n for n, q in enumerate(queries) if isinstance(q, FrequencyQuery)]
+        self.level = [n for n, q in enumerate(queries) if isinstance(q, LevelQuery)]
         # Choice queries grouped by first choice (stable): each group's v-moments lie
         # together, as the products by first choice take them.
         self.choice = sorted((n for n, q in enumerate(queries) if isinstance(q, ChoiceQuery)),
@@ -488,11 +520,14 @@ class _Tables:
         m_yes = np.stack([np.clip(memberships.frequency[f](x), 0, 1) for f in self.adverbs])
         self.freq_w = np.stack([m_yes, 1.0 - m_yes], axis=1)
         self.freq_h = _binary_entropy(m_yes)
+        # The "how often?" levels: weights (5, n), the answer's entropy given theta (n,).
+        self.level_w = memberships.level_vector(x)
+        self.level_h = _level_entropy(self.level_w)
         self.choice = (
             _ProductChoiceTables(memberships, x) if memberships.present is not None
             else _GeneralChoiceTables(memberships, x)
         )
-        for arr in (self.freq_w, self.freq_h):
+        for arr in (self.freq_w, self.freq_h, self.level_w, self.level_h):
             arr.setflags(write=False)
 
     @classmethod

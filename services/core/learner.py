@@ -20,7 +20,16 @@ import numpy as np
 from .engine import PosteriorEngine, PosteriorError, QueryEvaluation
 from .model import TaskModel
 from .prediction import Prediction, score_prediction
-from .questions import CHOICE_KINDS, DONT_KNOW, Kind, Question, question_pool
+from .questions import (
+    AGAIN,
+    CHOICE_KINDS,
+    DONT_KNOW,
+    PAPER_VOCABULARY,
+    Kind,
+    Question,
+    Vocabulary,
+    question_pool,
+)
 from .selection import Criterion, PoolScores, score_pool
 from .task import Task
 from .wording import APOLOGY_LINE, feedback_line, no_question_line
@@ -69,6 +78,11 @@ class LearnerOptions:
                         asks the second and later ones); 1 as the paper does.
     answer_weight:      how strongly an answer moves its row: the fraction of the projection's
                         shift that is kept (answer_model "factors"; 1 keeps all of it).
+    adverbs:            the yes / no adverbs asked (None: every adverb of the task; () none).
+    choices:            ask "X or Y?" questions.
+    how_often:          ask "how often?" questions with five graded answers.
+    again:              which actions a question may follow with themselves: "none",
+                        "repeatable" (those the task marks) or "all".
     """
 
     answer_model: str = "factors"
@@ -79,6 +93,10 @@ class LearnerOptions:
     review_questions: int = 6
     step_questions: int = 3
     answer_weight: float = 0.5
+    adverbs: tuple[str, ...] | None = None
+    choices: bool = True
+    how_often: bool = False
+    again: str = "none"
 
     def __post_init__(self):
         if self.answer_model not in ("factors", "project"):
@@ -95,20 +113,39 @@ class LearnerOptions:
             raise ValueError(f"step_questions must be >= 1, got {self.step_questions}")
         if not 0.0 < self.answer_weight <= 1.0:
             raise ValueError(f"answer_weight must be in (0, 1], got {self.answer_weight}")
+        if self.again not in AGAIN:
+            raise ValueError(f"again must be one of {', '.join(AGAIN)}, got {self.again!r}")
+        if self.adverbs is not None:
+            object.__setattr__(self, "adverbs", tuple(self.adverbs))
+        if self.adverbs == () and not (self.choices or self.how_often):
+            raise ValueError("the learner needs some questions: adverbs, choices or how_often")
+
+    @property
+    def vocabulary(self) -> Vocabulary:
+        """The questions the learner's pools hold."""
+        return Vocabulary(adverbs=self.adverbs, choices=self.choices,
+                          how_often=self.how_often, again=self.again)
 
     @classmethod
     def watching(cls) -> LearnerOptions:
         """The defaults without the question phases: one question per action while watching,
         none after, answers kept whole (the defaults before the phases; what the learner
         service runs, since it has no turn without an action yet)."""
-        return cls(review_questions=0, step_questions=1, answer_weight=1.0)
+        return cls(review_questions=0, step_questions=1, answer_weight=1.0,
+                   **_vocabulary_fields(PAPER_VOCABULARY))
 
     @classmethod
     def paper(cls) -> LearnerOptions:
         """The paper's learner: every answer projected once, every in-context question, one
         question per step while watching and none after."""
         return cls(answer_model="project", skip_answered=False, skip_done=False,
-                   review_questions=0, step_questions=1, answer_weight=1.0)
+                   review_questions=0, step_questions=1, answer_weight=1.0,
+                   **_vocabulary_fields(PAPER_VOCABULARY))
+
+
+def _vocabulary_fields(v: Vocabulary) -> dict:
+    return {"adverbs": v.adverbs, "choices": v.choices, "how_often": v.how_often,
+            "again": v.again}
 
 
 @dataclass(frozen=True)
@@ -563,7 +600,8 @@ class Learner:
         """question_pool(task, previous, current), built once per context (a copy)."""
         pool = self._pools.get((previous, current))
         if pool is None:
-            pool = self._pools[(previous, current)] = question_pool(self.task, previous, current)
+            pool = self._pools[(previous, current)] = question_pool(
+                self.task, previous, current, self.options.vocabulary)
         return list(pool)
 
     def _allowed(self, pool: list[Question]) -> np.ndarray | None:
@@ -594,7 +632,7 @@ def _named_alternatives(q: Question) -> list[int]:
     if q.kind in CHOICE_KINDS:
         c1, c2 = q.choices
         return [c2] if q.kind in (Kind.PDQ, Kind.SDQ) else [c1, c2]
-    return [] if q.kind in (Kind.PFQ, Kind.SFQ) else [q.post]
+    return [] if q.kind in (Kind.PFQ, Kind.SFQ, Kind.SHQ) else [q.post]
 
 
 def factors_to_plain(task: Task, state: LearnerState) -> dict:

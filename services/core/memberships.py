@@ -26,6 +26,8 @@ __all__ = [
     "Memberships",
     "CHOICE_ANSWERS",
     "DEFAULT_ADVERBS",
+    "LEVEL_ANSWERS",
+    "default_levels",
 ]
 
 FrequencyFn = Callable[[np.ndarray], np.ndarray]
@@ -34,6 +36,9 @@ ChoiceFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
 # Order of the disambiguation answers everywhere in the code base.
 CHOICE_ANSWERS = ("either", "first", "second", "neither")
 DEFAULT_ADVERBS = ("never", "sometimes", "always")
+# The graded answers of a "how often?" question (docs/learning.md, "The vocabulary"), from
+# the lowest probability to the highest.
+LEVEL_ANSWERS = ("never", "rarely", "half", "usually", "always")
 
 
 def _logistic(z: np.ndarray) -> np.ndarray:
@@ -129,6 +134,22 @@ def _product_choice(present: FrequencyFn) -> dict[str, ChoiceFn]:
     return {r: ProductChoice(present, r) for r in CHOICE_ANSWERS}
 
 
+def default_levels(
+    cuts: tuple[float, float, float, float] = (0.07, 0.35, 0.65, 0.85),
+    widths: tuple[float, float, float, float] = (0.015, 0.03, 0.03, 0.025),
+) -> dict[str, FrequencyFn]:
+    """The "how often?" answers' memberships: never below the first cut, always above the
+    last (the paper's never and always), rarely, about half the time and usually between."""
+    (c1, c2, c3, c4), (w1, w2, w3, w4) = cuts, widths
+    return {
+        "never": Falling(c1, w1),
+        "rarely": Window(c1, c2, w1, w2),
+        "half": Window(c2, c3, w2, w3),
+        "usually": Window(c3, c4, w3, w4),
+        "always": Rising(c4, w4),
+    }
+
+
 @dataclass(frozen=True)
 class Memberships:
     """All membership functions of a task.
@@ -137,11 +158,14 @@ class Memberships:
     choice:    "either" | "first" | "second" | "neither" -> M_r(p1, p2).
     present:   set when `choice` is the product form built from this H(p); engines then
                evaluate H once per component instead of once per pair.
+    levels:    the "how often?" answers (LEVEL_ANSWERS) -> M_l(p), like the choice answers
+               not normalised (the defaults sum to 1 within 1e-3 at every p).
     """
 
     frequency: Mapping[str, FrequencyFn]
     choice: Mapping[str, ChoiceFn]
     present: FrequencyFn | None = field(default=None, compare=False)
+    levels: Mapping[str, FrequencyFn] = field(default_factory=default_levels)
 
     def __post_init__(self):
         if not self.frequency:
@@ -149,6 +173,9 @@ class Memberships:
         missing = set(CHOICE_ANSWERS) - set(self.choice)
         if missing:
             raise ValueError(f"choice memberships lack {sorted(missing)}")
+        if tuple(self.levels) != LEVEL_ANSWERS:
+            raise ValueError(f"levels must be {', '.join(LEVEL_ANSWERS)} in this order, got "
+                             f"{', '.join(self.levels)}")
 
     @property
     def adverbs(self) -> tuple[str, ...]:
@@ -179,10 +206,16 @@ class Memberships:
 
     @classmethod
     def from_shapes(
-        cls, frequency: Mapping[str, FrequencyFn], present: FrequencyFn
+        cls, frequency: Mapping[str, FrequencyFn], present: FrequencyFn,
+        levels: Mapping[str, FrequencyFn] | None = None,
     ) -> Memberships:
         """Frequency adverbs given explicitly; DQ memberships built from `present`."""
-        return cls(frequency=dict(frequency), choice=_product_choice(present), present=present)
+        return cls(frequency=dict(frequency), choice=_product_choice(present), present=present,
+                   levels=default_levels() if levels is None else dict(levels))
+
+    def level_vector(self, p: np.ndarray) -> np.ndarray:
+        """M_l(p) of the five levels, clipped to [0, 1]; shape (...,) -> (5, ...)."""
+        return np.stack([np.clip(self.levels[a](p), 0.0, 1.0) for a in LEVEL_ANSWERS])
 
     def choice_matrix(self, p1: np.ndarray, p2: np.ndarray) -> np.ndarray:
         """All DQ memberships at (p1, p2) in CHOICE_ANSWERS order; shape (...,) -> (..., 4).

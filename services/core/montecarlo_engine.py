@@ -20,6 +20,7 @@ from .blas import single_blas_thread
 from .engine import (
     ChoiceQuery,
     FrequencyQuery,
+    LevelQuery,
     PosteriorError,
     QueryEvaluation,
     RowQuery,
@@ -213,20 +214,25 @@ class _Layout:
         self.queries = queries
         self.freq = [n for n, q in enumerate(queries) if isinstance(q, FrequencyQuery)]
         self.choice = [n for n, q in enumerate(queries) if isinstance(q, ChoiceQuery)]
+        self.level = [n for n, q in enumerate(queries) if isinstance(q, LevelQuery)]
+        self.level_component = np.array([queries[n].component for n in self.level], dtype=int)
         self.component = np.array([queries[n].component for n in self.freq], dtype=int)
         self.components, self.component_slot = np.unique(self.component, return_inverse=True)
         self.adverbs = sorted({queries[n].adverb for n in self.freq})
         self.adverb = np.array([self.adverbs.index(queries[n].adverb) for n in self.freq], int)
         self.first = np.array([queries[n].first for n in self.choice], dtype=int)
         self.second = np.array([queries[n].second for n in self.choice], dtype=int)
-        # Row blocks: [yes | no] for frequency queries, then [either|first|second|neither].
-        nf, nc = len(self.freq), len(self.choice)
-        self.n_rows = 2 * nf + 4 * nc
+        # Row blocks: [yes | no] for frequency queries, then [either|first|second|neither],
+        # then the five levels of "how often?" queries.
+        nf, nc, nl = len(self.freq), len(self.choice), len(self.level)
+        self.n_rows = 2 * nf + 4 * nc + 5 * nl
         self.rows: list[np.ndarray] = [np.empty(0, int)] * len(queries)
         for i, n in enumerate(self.freq):
             self.rows[n] = np.array([i, nf + i])
         for i, n in enumerate(self.choice):
             self.rows[n] = 2 * nf + i + nc * np.arange(4)
+        for i, n in enumerate(self.level):
+            self.rows[n] = 2 * nf + 4 * nc + i + nl * np.arange(5)
 
 
 @dataclass
@@ -301,14 +307,19 @@ class _RawSums:
     fd: np.ndarray  # (4 Qd, K+1)  general form, answer-major
     d2: np.ndarray  # (4 Qd,)
     hd: np.ndarray  # (Qd,)
+    fl: np.ndarray = None  # (5 Ql, K+1)  "how often?" queries, answer-major
+    l2: np.ndarray = None  # (5 Ql,)
+    hl: np.ndarray = None  # (Ql,)
 
     @classmethod
     def zeros(cls, layout: _Layout, k: int, product: bool) -> _RawSums:
         nf, nc = len(layout.freq), len(layout.choice)
         npr, ngen = (nc, 0) if product else (0, nc)
         z = np.zeros
+        nl = len(layout.level)
         return cls(0, z(k + 1), z((nf, k + 1)), z(nf), z(nf), z((npr, k + 1)), z((k, k + 1)),
-                   z(k), z((k, k)), z((k, k)), z(k), z((4 * ngen, k + 1)), z(4 * ngen), z(ngen))
+                   z(k), z((k, k)), z((k, k)), z(k), z((4 * ngen, k + 1)), z(4 * ngen), z(ngen),
+                   z((5 * nl, k + 1)), z(5 * nl), z(nl))
 
     def add(self, memberships, layout, theta_t, lt1, product, information) -> None:
         self.total += lt1.sum(axis=0)
@@ -322,6 +333,13 @@ class _RawSums:
             self.y2 += np.einsum("qc,qc->q", m, m)[pick]
             if information:
                 self.hy += _binary_entropy(m).sum(axis=1)[pick]
+        if layout.level:
+            m = memberships.level_vector(theta_t[layout.level_component])  # (5, Ql, chunk)
+            self.fl += m.reshape(-1, m.shape[-1]) @ lt1
+            self.l2 += np.einsum("rqc,rqc->rq", m, m).ravel()
+            if information:
+                p = m / np.where((t := m.sum(axis=0, keepdims=True)) > 0, t, 1.0)
+                self.hl += -special.xlogy(p, p).sum(axis=(0, 2))
         if not layout.choice:
             return
         if product:
@@ -383,8 +401,11 @@ class _RawSums:
             # Given theta the answer is two independent "present?" judgements.
             answer_h[layout.choice] = self.hh[i] + self.hh[j]
         elif nc:
-            rows[base:], squares[base:] = self.fd, self.d2
+            rows[base:base + 4 * nc], squares[base:base + 4 * nc] = self.fd, self.d2
             answer_h[layout.choice] = self.hd
+        if layout.level:
+            rows[base + 4 * nc:], squares[base + 4 * nc:] = self.fl, self.l2
+            answer_h[layout.level] = self.hl
         k = self.total.size - 1
         return _Moments(self.n, rows[:, k], squares, rows[:, :k], answer_h)
 

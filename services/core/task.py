@@ -21,6 +21,8 @@ class Action:
     after:      gerund after "After" ("adding ham").
     repeatable: whether a person may do it more than once in a demonstration; the learner
                 asks nothing about an action already done unless it is repeatable.
+    again:      verb phrase for doing it once more ("take another one"); None says
+                "<imperative> again".
     """
 
     id: str
@@ -28,6 +30,12 @@ class Action:
     imperative: str
     after: str
     repeatable: bool = False
+    again: str | None = None
+
+    @property
+    def again_phrase(self) -> str:
+        """"take another one", or "add ham again"."""
+        return self.again or f"{self.imperative} again"
 
 
 @dataclass(frozen=True, eq=False)

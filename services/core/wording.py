@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from .memberships import LEVEL_ANSWERS
 from .questions import DONT_KNOW, Kind, Question
 from .task import Task
 
@@ -15,6 +16,7 @@ __all__ = [
     "SURPRISED_LINES",
     "NO_QUESTION_LINES",
     "APOLOGY_LINE",
+    "LEVEL_TEXT",
     "feedback_line",
     "no_question_line",
 ]
@@ -26,6 +28,9 @@ NO_QUESTION_LINES = (
     "This passage is clear, please continue.",
 )
 APOLOGY_LINE = "I'm sorry that my question was not clear."
+# The "how often?" answers' button texts (and what a person says).
+LEVEL_TEXT = dict(zip(LEVEL_ANSWERS, ("Never", "Rarely", "About half the time", "Usually",
+                                      "Always"), strict=True))
 
 
 def word_question(task: Task, q: Question) -> str:
@@ -37,7 +42,8 @@ def word_question(task: Task, q: Question) -> str:
     act = task.actions
     match q.kind:
         case Kind.PFQ | Kind.FFQ:
-            after, post = act[q.pre].after, act[q.post].imperative
+            after = act[q.pre].after
+            post = act[q.post].again_phrase if q.is_again else act[q.post].imperative
             if q.adverb == "never":
                 return f"After {after}, you never {post}, am I right?"
             return f"After {after}, do you {q.adverb} {post}?"
@@ -52,6 +58,13 @@ def word_question(task: Task, q: Question) -> str:
         case Kind.SDQ:
             c1, c2 = (act[c].after for c in q.choices)
             return f"Do you prefer to start by {c1} or by {c2}?"
+        case Kind.FHQ:
+            after = act[q.pre].after
+            if q.is_again:
+                return f"After {after}, how often do you {act[q.post].again_phrase}?"
+            return f"After {after}, how often do you {act[q.post].imperative} next?"
+        case Kind.SHQ:
+            return f"How often do you start by {act[q.post].after}?"
     raise ValueError(f"unknown question kind {q.kind!r}")
 
 
@@ -68,6 +81,8 @@ def word_answer(task: Task, q: Question, answer: str) -> str:
         return "I don't know"
     if q.is_frequency:
         return answer.capitalize()
+    if q.is_level:
+        return LEVEL_TEXT[answer]
     c1, c2 = (task.actions[c].label for c in q.choices)
     return {"either": "Either of these", "first": c1, "second": c2,
             "neither": "Neither of these"}[answer]

@@ -101,7 +101,7 @@ class PendingState(msgspec.Struct, frozen=True, kw_only=True):
     """The question waiting for an answer, by action ids, with p(r|q) for "expected"."""
 
     question_id: str
-    kind: Literal["PFQ", "FFQ", "PDQ", "FDQ", "SFQ", "SDQ"]
+    kind: Literal["PFQ", "FFQ", "PDQ", "FDQ", "SFQ", "SDQ", "FHQ", "SHQ"]
     pre: str | None = None
     post: str | None = None
     adverb: str | None = None

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
-from taskpref.services.core.memberships import CHOICE_ANSWERS, Memberships
+from taskpref.services.core.memberships import Memberships
 from taskpref.services.core.model import TaskModel
 from taskpref.services.core.questions import DONT_KNOW, Question
 
@@ -20,12 +20,15 @@ def answer_weights(question: Question, truth: TaskModel, memberships: Membership
     if question.is_frequency:
         m = float(np.clip(memberships.frequency[question.adverb](row[question.post]), 0, 1))
         return np.array([m, 1.0 - m])
+    if question.is_level:
+        return memberships.level_vector(np.array(row[question.post])).astype(float)
     c1, c2 = question.choices
     return np.asarray(memberships.choice_matrix(np.array(row[c1]), np.array(row[c2])), float)
 
 
 class DeterministicTeacher:
-    """The paper's expert: FQ "yes" iff M_f(p) >= 0.5; DQ the answer of largest membership."""
+    """The paper's expert: FQ "yes" iff M_f(p) >= 0.5; DQ (and "how often?") the answer of
+    largest membership."""
 
     def __init__(self, truth: TaskModel, memberships: Memberships):
         self.truth = truth
@@ -35,7 +38,7 @@ class DeterministicTeacher:
         w = answer_weights(question, self.truth, self.memberships)
         if question.is_frequency:
             return "yes" if w[0] >= 0.5 else "no"
-        return CHOICE_ANSWERS[int(np.argmax(w))]
+        return question.answers[int(np.argmax(w))]
 
 
 class NoisyTeacher:
