@@ -2,10 +2,11 @@
 
 `taskpref up` starts a Zenoh router (unless --no-router), the recorder, then the dashboard
 (--dashboard: an .rrd per session by default; not needed by anything), the learner and the dialogue,
-each its own OS process connected to the router, waits for their liveliness tokens (no
-sleeps), and keeps them running until Ctrl-C or SIGTERM, when it stops them in reverse
-order. `taskpref demo` is `up` plus a capture service with a virtual user: a few
-demonstrations, answered by a virtual teacher, then what the robot learned, in English.
+each its own OS process connected to the router, in the start order of schemas/topology.py,
+waits for their liveliness tokens (no sleeps), and keeps them running until Ctrl-C or
+SIGTERM, when it stops them in reverse order. `taskpref demo` is `up` plus a capture service
+with a virtual user: a few demonstrations, answered by a virtual teacher, then what the robot
+learned, in English.
 
 Everything a child would refuse is checked before any child starts (the task and user
 files, the Zenoh configuration file, the learner's options, the endpoint and whether its
@@ -27,6 +28,7 @@ import threading
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
 
 from taskpref.schemas import keys
@@ -40,6 +42,7 @@ from taskpref.schemas.shipped import (
     user_file,
     zenoh_config_file,
 )
+from taskpref.schemas.topology import PAGE, ROUTER, start_order
 from taskpref.services.dialogue.speech import add_speech_arguments, speech_from_args
 from taskpref.services.kit.bootstrap import configure_logging
 from taskpref.services.kit.bus import Bus
@@ -52,12 +55,15 @@ log = logging.getLogger("taskpref.up")
 
 DASHBOARD_MODES = ("save", "spawn", "serve-web", "connect", "none")
 SECURE_ENDPOINT = "tls/localhost:7447"  # the router's certificate names localhost
-# The roles of what `up` and `demo` start (`secure` checks each has its certificate), and
-# of `up`'s own client, which waits for the others and asks the learner; with --ui the
-# page's process (role ui) is the dialogue and the session's capture.
-SECURE_ROLES = ("router", "recorder", "dashboard", "learner", "dialogue", "capture")
-SECURE_UI_ROLES = ("router", "recorder", "dashboard", "learner", "ui")
+# The role of `up`'s own client, which waits for the others and asks the learner; those of
+# what it starts are the topology's start order (schemas/topology.py).
 SECURE_OWN_ROLE = "monitor"
+# How `up` waits for what a stage started: for every token, a child that exits meanwhile
+# ending the start; but nothing needs the dashboard (it is waited for last, and the start
+# goes on without it, said in one line), and the capture is not waited for (it ends with
+# its session).
+OPTIONAL = ("dashboard",)
+NOT_AWAITED = ("capture",)
 
 
 def add_arguments(parser: argparse.ArgumentParser, *, demo: bool = False) -> None:
@@ -181,7 +187,9 @@ def _validate(args: argparse.Namespace, *, demo: bool = False) -> None:
     from taskpref.services.runtime import ZenohOptions, check_endpoint
 
     keys.check_name("robot", args.robot)
-    if getattr(args, "ui", False):
+    if demo:  # no page; the session's capture is the virtual user's
+        args.ui, args.source = False, "virtual"
+    if args.ui:
         _check_ui(args)
     if demo and args.session is None:
         args.session = time.strftime("demo-%Y%m%d-%H%M%S") + f"-{os.getpid()}"
@@ -229,7 +237,7 @@ def _check_secure(args: argparse.Namespace) -> None:
     if args.zenoh_config is not None:
         raise ValueError(f"--zenoh-config {args.zenoh_config} and --secure {args.secure}:"
                          " give one (--secure makes every process's configuration)")
-    check_secure_roles(args.secure, args.robot, args.endpoint, ui=getattr(args, "ui", False))
+    check_secure_roles(args.secure, args.robot, args.endpoint, ui=args.ui)
 
 
 def check_secure_roles(secure: Path, robot: str, endpoint: str, *, ui: bool) -> None:
@@ -238,10 +246,15 @@ def check_secure_roles(secure: Path, robot: str, endpoint: str, *, ui: bool) -> 
     of another CA or robot (`taskpref study` checks them too, before its router starts)."""
     from taskpref.services.runtime import ZenohOptions
 
-    for role in (*(SECURE_UI_ROLES if ui else SECURE_ROLES), SECURE_OWN_ROLE):
+    for role in (*started_roles(ui=ui), SECURE_OWN_ROLE):
         option = "listen" if role == "router" else "connect"
         ZenohOptions(secure=secure, role=role, robot=robot,
                      mode="router" if role == "router" else None, **{option: (endpoint,)})
+
+
+def started_roles(*, ui: bool) -> tuple[str, ...]:
+    """The roles of the processes `up` starts, in their order (with --ui, the page's)."""
+    return tuple(role for stage in start_order(page=ui) for role in stage)
 
 
 def _uses_user(args: argparse.Namespace, demo: bool) -> bool:
@@ -326,9 +339,6 @@ def _up(args: argparse.Namespace) -> int:
         _start_router(sup, args)
         with _client(args) as bus:
             _start_services(sup, bus, args)
-            if args.session is not None and not args.ui:
-                sup.start("capture", _capture_args(args, args.source),
-                          interactive=args.source == "terminal")
             log.info("up: router, recorder, dashboard, learner and dialogue running for robot"
                      " %r at %s; Ctrl-C stops", args.robot, args.endpoint)
             if args.ui:
@@ -345,8 +355,7 @@ def _demo(args: argparse.Namespace) -> int:
         _start_router(sup, args)
         with _client(args) as bus:
             _follow_session(bus, args.robot, args.session)
-            _start_services(sup, bus, args)
-            capture = sup.start("capture", _capture_args(args, "virtual"))
+            capture = _start_services(sup, bus, args)["capture"].children[0]
             while (capture.running and not stop.event.is_set()
                    and not _died(sup, exclude="capture")):
                 stop.event.wait(0.2)
@@ -413,18 +422,49 @@ def _start_router(sup: Supervisor, args: argparse.Namespace) -> None:
                              *_zenoh_config(args)])
 
 
-def _start_services(sup: Supervisor, bus, args: argparse.Namespace) -> None:
-    """The recorder first (so it misses nothing), then learner and dialogue, once the
-    router's token is up; each waited for by its token."""
-    router = next((c for c in sup.children if c.name == "router"), None)
-    _wait_alive(bus, args, ["router"], [router] if router else [])
+@dataclass(frozen=True)
+class _Started:
+    """The processes one role's start made, and the liveliness keys that say they are up."""
+
+    children: list[Child]
+    tokens: list[str]
+
+
+def _start_services(sup: Supervisor, bus, args: argparse.Namespace) -> dict[str, _Started]:
+    """After the router's token, the stages of the topology's start order (schemas/
+    topology.py: the recorder first, so it misses nothing; then the dashboard, the learners
+    and the dialogue, or with --ui the page's process; then a session's capture): each
+    stage's processes started once the stage before holds its tokens, then theirs waited for.
+    What each role's start made, by role."""
+    router = [c for c in sup.children if c.name == ROUTER]
+    _wait_alive(bus, args, [keys.alive_key(args.robot, ROUTER)], router)
     connect = _connect_args(args)
-    if not args.no_record:
-        record = ["record", *connect, "--task", str(args.task)]
-        recorder = sup.start("recorder", record + ([] if args.record is None
-                                                   else ["--out", str(args.record)]))
-        _wait_alive(bus, args, ["recorder"], [recorder])
-    dashboard = _start_dashboard(sup, args, connect)
+    started: dict[str, _Started] = {}
+    for stage in start_order(page=args.ui)[1:]:
+        now = {role: s for role in stage
+               if (s := _STARTERS[role](sup, args, connect)) is not None}
+        needed = [s for role, s in now.items() if role not in (*OPTIONAL, *NOT_AWAITED)]
+        _wait_alive(bus, args, [t for s in needed for t in s.tokens],
+                    [c for s in needed for c in s.children])
+        for role in OPTIONAL:
+            if role in now:
+                _wait_optional(bus, role, now[role], args)
+        started.update(now)
+    return started
+
+
+def _start_recorder(sup: Supervisor, args: argparse.Namespace, connect: list[str]
+                    ) -> _Started | None:
+    if args.no_record:
+        return None
+    record = ["record", *connect, "--task", str(args.task)]
+    child = sup.start("recorder", record + ([] if args.record is None
+                                            else ["--out", str(args.record)]))
+    return _Started([child], [keys.alive_key(args.robot, "recorder")])
+
+
+def _start_learners(sup: Supervisor, args: argparse.Namespace, connect: list[str]) -> _Started:
+    """--learners N: instance main, then l2, l3, ... (each waited for by its member token)."""
     learner = ["learner", *connect, "--task", str(args.task), "--strategy", args.strategy,
                "--engine", args.engine, "--seed", str(args.seed),
                "--snapshot-dir", str(args.snapshot_dir)]
@@ -434,22 +474,34 @@ def _start_services(sup: Supervisor, bus, args: argparse.Namespace) -> None:
         learner += ["--alternate"]
     if args.question_timeout is not None:
         learner += ["--question-timeout", repr(args.question_timeout)]
-    learner_child = sup.start("learner", learner)
-    more = [sup.start(f"learner-{name}", [*learner, "--instance", name])
-            for name in learner_instances(args.learners)[1:]]
+    more = learner_instances(args.learners)[1:]
+    children = [sup.start("learner", learner),
+                *(sup.start(f"learner-{name}", [*learner, "--instance", name]) for name in more)]
+    return _Started(children, [keys.alive_key(args.robot, "learner"),
+                               *(member_key(args.robot, name) for name in more)])
+
+
+def _start_dialogue(sup: Supervisor, args: argparse.Namespace, connect: list[str]) -> _Started:
     dialogue = ["dialogue", *connect, "--task", str(args.task), "--answerer", args.answerer,
-                "--user", str(args.user), "--seed", str(args.seed)]
-    speech = _speech_args(args)
-    if getattr(args, "ui", False):  # the page's process is the dialogue
-        dialogue_child = sup.start("ui", _ui_args(args, connect))
-    else:
-        dialogue_child = sup.start("dialogue", dialogue + speech,
-                                   interactive=args.answerer == "terminal")
-    _wait_alive(bus, args, ["learner", "dialogue"], [learner_child, dialogue_child])
-    _wait_alive(bus, args, [], more, tokens=[member_key(args.robot, name)
-                                             for name in learner_instances(args.learners)[1:]])
-    if dashboard is not None:
-        _wait_for_dashboard(bus, dashboard, args)
+                "--user", str(args.user), "--seed", str(args.seed), *_speech_args(args)]
+    child = sup.start("dialogue", dialogue, interactive=args.answerer == "terminal")
+    return _Started([child], [keys.alive_key(args.robot, "dialogue")])
+
+
+def _start_page(sup: Supervisor, args: argparse.Namespace, connect: list[str]) -> _Started:
+    """The page's process: the dialogue of the robot and the capture of the session."""
+    child = sup.start(PAGE, _ui_args(args, connect))
+    return _Started([child], [keys.alive_key(args.robot, PAGE)])
+
+
+def _start_capture(sup: Supervisor, args: argparse.Namespace, connect: list[str]
+                   ) -> _Started | None:
+    """A capture of --session (a demo's always, of its virtual user)."""
+    if args.session is None:
+        return None
+    child = sup.start("capture", _capture_args(args, args.source),
+                      interactive=args.source == "terminal")
+    return _Started([child], [keys.alive_key(args.robot, "capture")])
 
 
 def learner_instances(n: int) -> list[str]:
@@ -466,13 +518,10 @@ class ChildExited(RuntimeError):
     """A child exited while `up` waited for its liveliness token."""
 
 
-def _wait_alive(bus, args: argparse.Namespace, services: list[str], children: list[Child],
-                *, slice_s: float = 0.2, tokens: list[str] = ()) -> None:
-    """Wait for the services' tokens (and `tokens`); a child that exits meanwhile ends the
-    wait at once."""
-    from taskpref.services.runtime import wait_for_liveliness
-
-    wanted = [keys.alive_key(args.robot, s) for s in services] + list(tokens)
+def _wait_alive(bus, args: argparse.Namespace, wanted: list[str], children: list[Child],
+                *, slice_s: float = 0.2) -> None:
+    """Wait for the liveliness keys `wanted`; a child that exits meanwhile ends the wait at
+    once."""
     deadline = time.monotonic() + args.startup_timeout
     while True:
         dead = [c for c in children if not c.running]
@@ -481,8 +530,8 @@ def _wait_alive(bus, args: argparse.Namespace, services: list[str], children: li
                                         " before it was up (its error is above)"
                                         for c in dead))
         try:
-            wait_for_liveliness(bus, wanted, max(0.01, min(slice_s,
-                                                           deadline - time.monotonic())))
+            bus.wait_for_liveliness(wanted, max(0.01, min(slice_s,
+                                                          deadline - time.monotonic())))
             return
         except TimeoutError:
             if time.monotonic() >= deadline:
@@ -490,7 +539,8 @@ def _wait_alive(bus, args: argparse.Namespace, services: list[str], children: li
                                    f" on: {', '.join(wanted)}") from None
 
 
-def _start_dashboard(sup: Supervisor, args: argparse.Namespace, connect: list[str]):
+def _start_dashboard(sup: Supervisor, args: argparse.Namespace, connect: list[str]
+                     ) -> _Started | None:
     """The dashboard, started beside the learner and the dialogue (it watches only)."""
     if args.dashboard == "none":
         return None
@@ -499,18 +549,23 @@ def _start_dashboard(sup: Supervisor, args: argparse.Namespace, connect: list[st
                  "--bind", args.dashboard_bind]
     if args.answerer == "virtual":  # the teacher's ground truth: KL divergence to it
         dashboard += ["--user", str(args.user), "--seed", str(args.seed)]
-    return sup.start("dashboard", dashboard)
+    child = sup.start("dashboard", dashboard)
+    return _Started([child], [keys.alive_key(args.robot, "dashboard")])
 
 
-def _wait_for_dashboard(bus, child, args: argparse.Namespace) -> None:
-    """Nothing depends on the dashboard: if it does not come up, the system goes on."""
-    from taskpref.services.runtime import wait_for_liveliness
-
+def _wait_optional(bus, role: str, started: _Started, args: argparse.Namespace) -> None:
+    """Nothing depends on it (the dashboard): if it does not come up, the system goes on."""
     try:
-        wait_for_liveliness(bus, keys.alive_key(args.robot, "dashboard"), args.startup_timeout)
+        bus.wait_for_liveliness(started.tokens, args.startup_timeout)
     except TimeoutError:
-        log.error("up: the dashboard did not come up (exit code %s); going on without it",
-                  child.process.poll())
+        log.error("up: the %s did not come up (exit code %s); going on without it", role,
+                  started.children[0].process.poll())
+
+
+# What starts each role of the start order (None: this run starts none of it).
+_STARTERS = {"recorder": _start_recorder, "dashboard": _start_dashboard,
+             "learner": _start_learners, "dialogue": _start_dialogue, PAGE: _start_page,
+             "capture": _start_capture}
 
 
 def _capture_args(args: argparse.Namespace, source: str) -> list[str]:

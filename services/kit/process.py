@@ -39,7 +39,6 @@ from .worker import Inbox, Service, run_service
 
 __all__ = ["Plan", "Watch", "serve_process"]
 
-log = logging.getLogger("taskpref.process")
 
 
 @dataclass(frozen=True)
@@ -107,19 +106,22 @@ def serve_process(role: str, robot: str, bus: AbstractContextManager[Bus], plan:
     on the bus `bus` opens; the exit code. `about`: its configuration, logged at the start.
     stop: a StopSignal of the caller's (default a new one)."""
     configure_logging()
+    log = logging.getLogger(f"taskpref.{role}")
     if about:
         log.info("%s: %s", role, about)
     stop = stop or StopSignal()
     with stop, ExitStack() as resources:
         opened = resources.enter_context(bus)
-        code = _serve(role, robot, opened, plan(opened, stop.event, resources), stop.event)
+        code = _serve(role, robot, opened, plan(opened, stop.event, resources), stop.event,
+                      log)
     if code is None:
         return 1
     log.info("%s: stopped%s", role, f" ({stop.received.name})" if stop.received else "")
     return code
 
 
-def _serve(role: str, robot: str, bus: Bus, plan: Plan, stop: threading.Event) -> int | None:
+def _serve(role: str, robot: str, bus: Bus, plan: Plan, stop: threading.Event,
+           log: logging.Logger) -> int | None:
     """The plan's steps in order; None if it did not start (said in the log)."""
     inbox = plan.inbox or Inbox(StreamOrder() if plan.ordered else None,
                                 limit=bus.payload_limit)
