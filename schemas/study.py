@@ -13,6 +13,8 @@ Paths in the file are relative to the file::
     name = "paper"                   # letters, digits, "_" and "-": the sessions are named
                                      # <name>-<participant>-<condition>
     description = "..."              # optional
+    title = "Teach the robot"        # optional: the page's title (`--ui`); the page shows no
+                                     # session, condition or participant id
     task = "../tasks/sandwich.toml"  # optional: the conditions' task (default the shipped
                                      # sandwich task)
     demos = 3                        # optional: demonstrations per session (default 3)
@@ -25,6 +27,10 @@ Paths in the file are relative to the file::
     tau = -0.29                      # optional, strategy T only (default the learner's)
     alternate = true                 # optional: alternate FQ and DQ questions (default false)
     task = "../tasks/sandwich.toml"  # optional: this condition's task (default the study's)
+    explain = true                   # optional: the page offers "What have you learned?"
+                                     # (default true)
+    opening = "Show me how you do it."  # optional: the robot's first line on the page
+                                     # (default: it promises questions unless strategy P)
 
     [[participants]]                 # at least one; ids unique
     id = "p01"
@@ -61,6 +67,8 @@ from .keys import check_name
 __all__ = ["StudyFileError", "Condition", "Participant", "Study", "load_study", "parse_study"]
 
 Id = Annotated[str, Meta(pattern=r"^[A-Za-z0-9_-]+$", max_length=40)]
+Words = Annotated[str, Meta(pattern=r"\S", max_length=200)]  # shown to the participant
+DEFAULT_TITLE = "Teach the robot"
 
 
 class StudyFileError(FileFormatError):
@@ -89,6 +97,8 @@ class ConditionSpec(_Spec):
     tau: float | None = None
     alternate: bool = False
     task: str | None = None
+    explain: bool = True
+    opening: Words | None = None
 
 
 class ParticipantSpec(_Spec):
@@ -103,6 +113,7 @@ class StudyFile(_Spec):
     participants: Annotated[list[ParticipantSpec], Meta(min_length=1)]
     counterbalance: Literal["latin_square", "permutations"] = "latin_square"
     description: str = ""
+    title: Words = DEFAULT_TITLE
     task: str | None = None
     demos: Annotated[int, Meta(ge=1, le=1000)] = 3
 
@@ -115,6 +126,8 @@ class Condition:
     alternate: bool
     task_path: Path
     task_name: str
+    explain: bool = True  # the page offers "What have you learned?"
+    opening: str | None = None  # the robot's first line on the page (None: the strategy's)
 
 
 @dataclass(frozen=True)
@@ -136,6 +149,7 @@ class Study:
     counterbalance: str
     conditions: tuple[Condition, ...]
     participants: tuple[Participant, ...]
+    title: str = DEFAULT_TITLE
 
     def condition(self, condition_id: str) -> Condition:
         return next(c for c in self.conditions if c.id == condition_id)
@@ -179,7 +193,7 @@ def parse_study(data: bytes | str, *, path: str | Path = "<string>") -> Study:
                                 f" and this condition's strategy is \"{c.strategy}\"")
         task_path = _file(located, f"{where}.task", c.task, base) if c.task else default_task
         conditions.append(Condition(c.id, c.strategy, c.tau, c.alternate, task_path,
-                                    load_task(task_path).name))
+                                    load_task(task_path).name, c.explain, c.opening))
         for p in spec.participants:
             located.check_session(f"{where}.id", spec.name, p.id, c.id)
     tasks = {c.task_path: load_task(c.task_path) for c in conditions}
@@ -204,7 +218,7 @@ def parse_study(data: bytes | str, *, path: str | Path = "<string>") -> Study:
         participants.append(Participant(p.id, user_path, user_name,
                                         n if p.seed is None else p.seed))
     return Study(Path(path), spec.name, spec.description, spec.demos, spec.counterbalance,
-                 tuple(conditions), tuple(participants))
+                 tuple(conditions), tuple(participants), spec.title)
 
 
 def _with_choices(field: str, reason: str) -> str:

@@ -138,6 +138,17 @@ def test_a_study_file_gives_participants_their_rows_and_defaults(tmp_path):
     assert study.session_name("p2", "threshold") == "lab-p2-threshold"
 
 
+def test_a_study_file_says_what_the_page_says_per_condition(tmp_path):
+    path = tmp_path / "lab.toml"
+    path.write_text(_mutate('demos = 2', 'demos = 2\ntitle = "Help the robot"').replace(
+        'strategy = "A"', 'strategy = "A"\nexplain = false\nopening = "Hello."'))
+    study = load_study(path)
+    assert study.title == "Help the robot"
+    assert [(c.id, c.explain, c.opening) for c in study.conditions] == [
+        ("passive", True, None), ("threshold", True, None), ("active", False, "Hello.")]
+    assert load_study(DEPLOY_DIR / "studies" / "paper.toml").title == "Teach the robot"
+
+
 def _mutate(old: str, new: str, *, count: int = 1) -> str:
     assert old in STUDY
     return STUDY.replace(old, new, count)
@@ -171,6 +182,12 @@ MISTAKES = [
      "would not do"),
     (STUDY.split("[[participants]]")[0], "$.participants", None,
      "missing required field 'participants'"),
+    (_mutate('strategy = "A"', 'strategy = "A"\nopening = "  "'), "$.conditions[2].opening",
+     'opening = "  "', "Expected `str` matching"),
+    (_mutate('strategy = "A"', 'strategy = "A"\nexplain = "no"'), "$.conditions[2].explain",
+     'explain = "no"', "Expected `bool`"),
+    (_mutate('demos = 2', f'demos = 2\ntitle = "{"t" * 201}"'), "$.title", "title = ",
+     "Expected `str` of length <= 200"),
 ]
 
 

@@ -37,6 +37,7 @@ from taskpref.services.ui.commands import (
     decode_command,
 )
 from taskpref.services.ui.teaching import Phase, Teaching
+from taskpref.services.ui.texts import PageTexts
 
 ROBOT = "r1"
 SESSION = "s1"
@@ -52,7 +53,8 @@ class Rig:
     """The learner service and a Teaching on one in-memory bus; `settle` does what the
     workers would until nothing is left to do."""
 
-    def __init__(self, task, bus: MemoryBus | None = None, learner=None, demos: int = 2):
+    def __init__(self, task, bus: MemoryBus | None = None, learner=None, demos: int = 2,
+                 texts: PageTexts | None = None):
         self.task = task
         self.bus = bus or MemoryBus()
         if learner is None:
@@ -74,7 +76,8 @@ class Rig:
                            session=SESSION), self.bus, self.answerer, AtOnce(SilentSpeaker()))
         self.shown: list[dict] = []
         self.teaching = Teaching(task, self.bus, capture, self.actions, dialogue,
-                                 self.answerer, show=self.shown.append)
+                                 self.answerer, texts or PageTexts(),
+                                 show=self.shown.append)
         self.inbox = Inbox()
         for key_expr in self.teaching.subscriptions():
             self.bus.subscribe(key_expr, self.inbox.put)
@@ -303,3 +306,14 @@ def test_the_page_assets_are_package_data_and_fetch_nothing_from_elsewhere():
         assert any(fnmatch.fnmatch(f"static/{name}", p) for p in patterns), name
         text = resources.files("taskpref.services.ui").joinpath("static", name).read_text()
         assert "http://" not in text and "https://" not in text, name  # no CDN, no fonts
+
+
+def test_the_page_names_no_session_and_refuses_an_explain_not_offered(task):
+    rig = Rig(task, texts=PageTexts(title="Help me", opening="Show me.", explain=False))
+    page = rig.settle()
+    assert (page["title"], page["opening"], page["explain"]) == ("Help me", "Show me.", False)
+    assert SESSION not in str(page) and "session" not in page
+    notices = page["notices"]
+    page = rig.press(Explain())
+    assert page["notices"] == notices + 1 and "offers no" in page["notice"]
+    assert page["summaries"] == 0

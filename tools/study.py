@@ -313,10 +313,20 @@ def _up_argv(study: Study, step: Step, args: argparse.Namespace, out: Path, reco
                  "--demos", str(study.demos)]
     elif args.ui:  # the page is the dialogue and the session's capture
         argv += ["--ui", "--session", step.session, "--demos", str(study.demos), "--ui-bind",
-                 args.ui_bind, "--ui-port", str(args.ui_port)]
+                 args.ui_bind, "--ui-port", str(args.ui_port), *_page_words(study, condition)]
     else:
         argv += ["--answerer", "terminal"]
     return argv
+
+
+def _page_words(study: Study, condition) -> list[str]:
+    """What the participant's page says: the study's title, the condition's opening line and
+    whether it offers "What have you learned?"; never an id (services/ui/texts.py)."""
+    from taskpref.services.ui.texts import opening_for
+
+    words = ["--title", study.title,
+             "--opening", condition.opening or opening_for(condition.strategy)]
+    return words if condition.explain else [*words, "--no-explain"]
 
 
 def _capture_command(study: Study, step: Step, args: argparse.Namespace) -> str:

@@ -158,7 +158,9 @@ def _add_ui_arguments(parser: argparse.ArgumentParser) -> None:
 def _check_ui(args: argparse.Namespace) -> None:
     """With --ui the page answers (no dialogue process) and its port must be free."""
     from taskpref.services.ui.main import default_session
+    from taskpref.services.ui.texts import PageTexts, opening_for
 
+    PageTexts(args.title, args.opening or opening_for(args.strategy), args.explain)
     args.answerer = "web"
     if args.session is None:
         args.session = default_session()
@@ -520,8 +522,13 @@ def _capture_args(args: argparse.Namespace, source: str) -> list[str]:
 
 
 def _ui_args(args: argparse.Namespace, connect: list[str]) -> list[str]:
+    from taskpref.services.ui.texts import opening_for
+
     ui = ["ui", *connect, "--task", str(args.task), "--session", args.session,
-          "--demos", str(args.demos), "--ui-bind", args.ui_bind, "--ui-port", str(args.ui_port)]
+          "--demos", str(args.demos), "--ui-bind", args.ui_bind, "--ui-port", str(args.ui_port),
+          "--title", args.title, "--opening", args.opening or opening_for(args.strategy)]
+    if not args.explain:
+        ui.append("--no-explain")
     return ui + _speech_args(args)
 
 

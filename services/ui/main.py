@@ -37,6 +37,7 @@ from taskpref.services.kit.worker import Inbox, run_service
 from .server import PageServer
 from .sources import WebActions, WebAnswerer
 from .teaching import SERVICE, Teaching
+from .texts import ASKING_OPENING, DEFAULT_TITLE, PageTexts
 
 __all__ = ["add_arguments", "add_page_arguments", "run", "UiConfig", "config_from_args",
            "default_session", "build_teaching", "join", "another_dialogue", "DEFAULT_PORT"]
@@ -53,12 +54,20 @@ def default_session() -> str:
 
 
 def add_page_arguments(g: argparse._ArgumentGroup) -> None:
-    """--ui-bind and --ui-port (shared with `taskpref up --ui`)."""
+    """--ui-bind, --ui-port and the page's words (shared with `taskpref up --ui`)."""
     g.add_argument("--ui-bind", default="127.0.0.1",
                    help="address the page is served on (default 127.0.0.1; 0.0.0.0 opens it"
                         " to other hosts, e.g. a tablet)")
     g.add_argument("--ui-port", type=int, default=DEFAULT_PORT,
                    help=f"port of the page (default {DEFAULT_PORT}; 0: a free one, logged)")
+    g.add_argument("--title", default=DEFAULT_TITLE,
+                   help=f"the page's title (default \"{DEFAULT_TITLE}\"); the page shows no"
+                        " session or condition id")
+    g.add_argument("--opening", default=None,
+                   help=f"the robot's opening line (default \"{ASKING_OPENING}\"; `up --ui`"
+                        " with --strategy P: one that promises no questions)")
+    g.add_argument("--no-explain", dest="explain", action="store_false",
+                   help="offer no \"What have you learned?\" on the page")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -84,6 +93,7 @@ class UiConfig:
 
     capture: CaptureConfig
     dialogue: DialogueConfig
+    texts: PageTexts = PageTexts()
     bind: str = "127.0.0.1"
     port: int = DEFAULT_PORT
 
@@ -103,6 +113,8 @@ def config_from_args(args: argparse.Namespace, robot: str) -> UiConfig:
                               demonstrations=args.demos),
         dialogue=DialogueConfig(robot=robot, task=task, answerer="web",
                                 speech=speech_from_args(args), session=session),
+        texts=PageTexts(title=args.title, opening=args.opening or ASKING_OPENING,
+                        explain=args.explain),
         bind=args.ui_bind,
         port=args.ui_port,
     )
@@ -113,7 +125,7 @@ def build_teaching(config: UiConfig, bus, voice, answerer: WebAnswerer) -> Teach
     actions = WebActions(config.capture.task)
     return Teaching(
         config.capture.task, bus, CaptureService(config.capture, bus, actions), actions,
-        DialogueService(config.dialogue, bus, answerer, voice), answerer,
+        DialogueService(config.dialogue, bus, answerer, voice), answerer, config.texts,
     )
 
 

@@ -31,6 +31,7 @@ from taskpref.services.dialogue import DialogueService, WebAnswerer
 from taskpref.services.kit.bus import Bus, query_json
 
 from .commands import Answer, Command, End, Explain, Perform, Start
+from .texts import PageTexts
 
 __all__ = ["SERVICE", "Phase", "PageState", "Teaching"]
 
@@ -39,6 +40,7 @@ log = logging.getLogger(__name__)
 SERVICE = "ui"
 LEARNER = "learner"
 LINES_SHOWN = 8  # the robot's latest lines kept for the page
+DEFAULT_TEXTS = PageTexts()
 
 
 class Phase:
@@ -58,10 +60,12 @@ class Phase:
 
 @dataclass
 class PageState:
-    """Everything the page shows, as JSON values (sent whole on every change)."""
+    """Everything the page shows, as JSON values (sent whole on every change). Nothing in it
+    names the session, its condition or its task: a participant must not learn them."""
 
-    session: str
-    task: str
+    title: str
+    opening: str  # the robot's line before it has said anything
+    explain: bool  # whether "What have you learned?" is offered
     demos: int
     actions: list[dict]  # {"id", "label"} of the actions with a button of their own
     end_action: dict | None  # {"id", "label"}: the button that ends a demonstration
@@ -80,11 +84,13 @@ class PageState:
 class Teaching:
     """The capture and the dialogue of one session, and the page's state.
 
+    texts: the page's title, opening line and whether it offers "What have you learned?".
     show: called with the PageState as a dict whenever it changed (on this thread).
     """
 
     def __init__(self, task: Task, bus: Bus, capture: CaptureService, actions: WebActions,
                  dialogue: DialogueService, answerer: WebAnswerer,
+                 texts: PageTexts = DEFAULT_TEXTS,
                  show: Callable[[dict], None] = lambda state: None):
         self.task = task
         self.bus = bus
@@ -99,7 +105,8 @@ class Teaching:
         self.commands: queue.Queue[Command] = queue.Queue()
         end = task.end_index
         self.state = PageState(
-            session=self.session, task=task.name, demos=capture.config.demonstrations,
+            title=texts.title, opening=texts.opening, explain=texts.explain,
+            demos=capture.config.demonstrations,
             actions=[{"id": a.id, "label": a.label} for n, a in enumerate(task.actions)
                      if n != end],
             end_action=None if end is None else {"id": task.ids[end],
@@ -180,8 +187,10 @@ class Teaching:
                 self.actions.press(Press(index, demo, step))
             case Answer(question_id=qid, answer=answer):
                 self.answerer.give(qid, answer)
-            case Explain():
+            case Explain() if self.state.explain:
                 self._explain()
+            case Explain():
+                self._notice("this session offers no \"What have you learned?\"")
 
     def _explain(self) -> None:
         """The learner's "what have you learned?" (rpc/explain), said by the robot too."""

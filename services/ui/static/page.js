@@ -65,8 +65,10 @@ function render(next) {
   }
   document.body.dataset.phase = state.phase;
   if (LAST_PHASES.includes(state.phase)) send({type: "shown", phase: state.phase});
-  $("task").textContent = `Teach the robot: ${state.task}`;
-  $("session").textContent = state.session;
+  $("title").textContent = state.title;
+  document.title = state.title;
+  $("explain").hidden = !state.explain;
+  $("ask-learned").hidden = !state.explain;
   const shown = Math.min(state.demo + 1, state.demos);
   $("progress").textContent = ["finished", "done"].includes(state.phase)
     ? `${state.demos} of ${state.demos} demonstrations done`
@@ -134,7 +136,7 @@ function renderQuestion() {
 function renderLines() {
   const lines = state.lines;
   const last = lines[lines.length - 1];
-  $("said").textContent = last ? last.text : "Show me how you do it, and I will ask you about it.";
+  $("said").textContent = last ? last.text : state.opening;
   $("said").classList.toggle("quiet", !last);
   $("said").dataset.role = last ? last.role : "";
   $("earlier").replaceChildren(...lines.slice(0, -1).reverse().slice(0, 3).map((line) => {
