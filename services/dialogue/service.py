@@ -61,6 +61,7 @@ from taskpref.schemas.messages import (
     encode,
 )
 from taskpref.schemas.questions import read_question
+from taskpref.schemas.topology import ROLES
 from taskpref.services.core.questions import DONT_KNOW, Question
 from taskpref.services.core.task import Task
 from taskpref.services.core.wording import APOLOGY_LINE, feedback_line
@@ -209,7 +210,8 @@ class DialogueService:
                        "resent": 0, "history": 0}
 
     def subscriptions(self) -> list[str]:
-        return [channel_key(self.config.robot, self.config.session or "*", "question")]
+        """What its role subscribes to (schemas/topology.py), of its session or all."""
+        return ROLES[SERVICE].subscription_keys(self.config.robot, self.config.session or "*")
 
     # -- the worker's entry points ----------------------------------------------------------
 
