@@ -15,7 +15,8 @@ from __future__ import annotations
 
 import re
 
-from system_support import TASK_PATH, System, free_port, robot_name
+from helpers import free_port, robot_name
+from system_support import TASK_PATH, System
 from taskpref.services.ui.texts import ASKING_OPENING, SHOWING_OPENING
 from taskpref.tools.screenshot_ui import PageDriver, browser, first_answer
 
