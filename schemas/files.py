@@ -27,7 +27,8 @@ Task file
                                      # once in a demonstration (the learner asks nothing about
                                      # an action already done unless it is repeatable)
 
-    [priors]                         # optional; Dirichlet hyperparameters, finite and > 0
+    [priors]                         # optional; Dirichlet hyperparameters from 1e-4 to 1000,
+                                     # each row's summing to at most 10000
     default = 1.0                    # every hyperparameter not given below
     start = { bread = 5.0 }          # alpha of pi, by action id
     [priors.transitions.bread]       # alpha of row T[bread], by action id
@@ -135,6 +136,7 @@ from taskpref.services.core.memberships import (
     Rising,
     Window,
 )
+from taskpref.services.core.dirichlet import PRIOR_RANGE, PRIOR_ROW_TOTAL
 from taskpref.services.core.task import Action, Task
 from taskpref.services.sim.virtual_users import (
     AnyOrder,
@@ -480,6 +482,10 @@ def _hyper(value: Any, where: str, path: StrPath) -> float:
     x = _convert(value, Hyper, where, path)
     if not math.isfinite(x):
         raise FileFormatError(path, where, f"expected a finite number > 0, got {x}")
+    low, high = PRIOR_RANGE
+    if not low <= x <= high:
+        raise FileFormatError(path, where, f"expected a prior from {low:g} to {high:g} (where"
+                              f" the learner's Dirichlet fit is exact), got {x:g}")
     return x
 
 
@@ -488,12 +494,9 @@ def _priors(
 ) -> tuple[np.ndarray, np.ndarray]:
     ids = list(index)
     k = len(ids)
-    if not math.isfinite(spec.default):
-        raise FileFormatError(
-            path, "$.priors.default", f"expected a finite number > 0, got {spec.default}"
-        )
-    start = np.full(k, spec.default)
-    trans = np.full((k, k), spec.default)
+    default = _hyper(spec.default, "$.priors.default", path)
+    start = np.full(k, default)
+    trans = np.full((k, k), default)
     for key, value in spec.start.items():
         where = f"$.priors.start{_key(key)}"
         if key not in index:
@@ -509,6 +512,15 @@ def _priors(
             if key not in index:
                 raise FileFormatError(path, at, _unknown_action(key, ids))
             trans[index[row], index[key]] = _hyper(value, at, path)
+    rows = [("$.priors.start", spec.start, start)] + [
+        (f"$.priors.transitions{_key(i)}", spec.transitions.get(i), trans[n])
+        for n, i in enumerate(ids)]
+    for where, given, row in rows:
+        if row.sum() > PRIOR_ROW_TOTAL:
+            raise FileFormatError(
+                path, where if given else "$.priors.default",
+                f"expected a row's priors to sum to at most {PRIOR_ROW_TOTAL:g} (where the"
+                f" learner's Dirichlet fit is exact), {where} sums to {row.sum():g}")
     return start, trans
 
 

@@ -117,6 +117,43 @@ def test_fit_round_trip_at_the_ends_of_the_range(alpha):
                                rtol=1e-8)
 
 
+@pytest.mark.parametrize("prior", [0.05, 0.02, 0.01, 1e-3, 1e-4])
+def test_fit_of_rows_at_small_priors(prior):
+    """Rows a learner with a small prior fits: components at the prior beside a few counts,
+    wiggled as answers move them. Minka's start puts such components near 1e-18 (or 0),
+    where Newton did not arrive in 100 steps or divided by zero (docs/learning.md, "Priors")."""
+    rng = np.random.default_rng(int(-np.log(prior)))
+    alpha = np.full((300, 9), prior)
+    alpha[np.arange(300), rng.integers(9, size=300)] += rng.integers(0, 5, size=300)
+    alpha *= np.exp(rng.normal(0.0, 0.3, alpha.shape))
+    target = dirichlet.expected_log(alpha)
+    np.testing.assert_allclose(dirichlet.fit_expected_log(target), alpha, rtol=1e-8)
+    fitted, ok = dirichlet.fit_near(target, np.full((1, 9), prior), np.zeros(300, dtype=int))
+    assert ok.all()
+    np.testing.assert_allclose(fitted, alpha, rtol=1e-8)
+
+
+def test_fit_of_rows_at_the_largest_priors():
+    low, high = dirichlet.PRIOR_RANGE
+    rng = np.random.default_rng(5)
+    total = dirichlet.PRIOR_ROW_TOTAL
+    alpha = np.full((100, 9), total / 9) * np.exp(rng.normal(0.0, 0.01, (100, 9)))
+    alpha = np.minimum(alpha, high * 1.1)
+    alpha[:, 0] = low  # the smallest beside the largest
+    np.testing.assert_allclose(dirichlet.fit_expected_log(dirichlet.expected_log(alpha)), alpha,
+                               rtol=1e-8)
+
+
+def test_a_row_beyond_the_floating_point_is_a_fit_error_not_a_crash():
+    # Components 1e-12 beside a count of 3 vanish from the Hessian: no fit, said so.
+    alpha = np.array([3.0] + [1e-12] * 8)
+    with pytest.raises(FitError, match="1e8 and more below"):
+        dirichlet.fit_expected_log(dirichlet.expected_log(alpha))
+    fitted, ok = dirichlet.fit_near(dirichlet.expected_log(alpha)[None], alpha[None],
+                                    np.zeros(1, dtype=int))
+    assert not ok[0]
+
+
 def test_fit_is_batched():
     rng = np.random.default_rng(11)
     alpha = np.exp(rng.uniform(np.log(0.05), np.log(500.0), size=(5, 2, 6)))

@@ -250,7 +250,10 @@ def test_exact_engine_is_deterministic(exact):
 
 
 @pytest.mark.parametrize("alpha", [[1.0, 2.0, 0.5, 4.0], [0.2, 50.0, 50.0, 50.0],
-                                   [3000.0, 1000.0, 1000.0, 500.0, 500.0]])
+                                   [3000.0, 1000.0, 1000.0, 500.0, 500.0],
+                                   # small priors beside a count (docs/learning.md, "Priors")
+                                   [1.02, 0.02, 0.02, 0.021, 0.019], [0.05, 2.05, 0.05, 0.05],
+                                   [1e-3, 1e-3, 3.001, 1e-3], [1e-4, 1.0001, 1e-4, 2e-4]])
 def test_update_is_the_evaluated_posterior(exact, identity_engine, alpha):
     # update() integrates only the answer given, in another order of the same sums (and
     # falls back to evaluate() for Betas too narrow for the grid): equal to rounding. The

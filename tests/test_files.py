@@ -381,7 +381,27 @@ BAD_TASKS = [
         'after = "spreading jam"', 'aftr = "spreading jam"'), "$.actions[1].aftr",
      "unknown field"),
     ("priors_typo", TASK + "[priors]\ndefualt = 2.0\n", "$.priors.defualt", "unknown field"),
+    # Beyond where the learner's fit is exact (services/core/dirichlet.PRIOR_RANGE).
+    ("tiny_default", TASK + "[priors]\ndefault = 5e-5\n", "$.priors.default", "from 0.0001"),
+    ("huge_start", TASK + "[priors]\nstart = { jam = 2000.0 }\n", "$.priors.start.jam",
+     "to 1000"),
 ]
+
+
+def test_a_row_of_priors_heavier_than_the_fit_takes_is_refused(tmp_path):
+    """Twelve actions at 900: each row sums to 10800, beyond what the fit is exact at."""
+    actions = "".join(f'[[actions]]\nid = "a{n}"\nlabel = "A{n}"\nimperative = "do a{n}"\n'
+                      f'after = "doing a{n}"\n\n' for n in range(12))
+    text = f'name = "big"\n\n{actions}[priors]\ndefault = 900.0\n'
+    with pytest.raises(FileFormatError) as info:
+        load_task(write(tmp_path, "big.toml", text))
+    assert info.value.field == "$.priors.default" and "sum to at most 10000" in str(info.value)
+    light = text.replace("default = 900.0", "default = 1.0") + "start = { a0 = 999.0 }\n"
+    assert load_task(write(tmp_path, "light.toml", light)).start_prior[0] == 999.0
+    heavy = light.replace("default = 1.0", "default = 850.0")  # the start row first
+    with pytest.raises(FileFormatError) as info:
+        load_task(write(tmp_path, "heavy.toml", heavy))
+    assert info.value.field == "$.priors.start", info.value
 
 
 @pytest.mark.parametrize(

@@ -4,7 +4,7 @@ import json
 import math
 
 import pytest
-from taskpref.schemas.files import default_user_paths
+from taskpref.schemas.files import default_task_path, default_user_paths
 from taskpref.tools.cli import main
 
 TWO_USERS = [str(p) for p in default_user_paths()[:2]]
@@ -109,3 +109,25 @@ def test_paper_and_learner_options_reach_the_learner(tmp_path):
 def test_breakfast_with_task_is_a_usage_error(tmp_path, capsys):
     assert simulate(tmp_path, "--breakfast") == 2
     assert "--breakfast" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("prior", ["0.02", "0.001", "1e-4"])
+def test_a_task_of_small_priors_is_learned(tmp_path, prior):
+    """Every prior the task format takes: the active learner asks and learns at each
+    (0.02 crashed its first question once; docs/learning.md, "Priors")."""
+    text = default_task_path().read_text().replace("default = 1.0", f"default = {prior}", 1)
+    task = tmp_path / "small.toml"
+    task.write_text(text)
+    assert simulate(tmp_path, "--task", str(task), "--learners", "A", users=TWO_USERS[:1]) == 0
+    a = json.loads((tmp_path / "results.json").read_text())["learners"]["A"]
+    assert all(q > 0 for q in a["questions_mean"])
+    assert all(math.isfinite(x) and x > 0 for x in a["kl_mean"])
+
+
+def test_a_prior_the_fit_cannot_take_is_refused_in_one_line(tmp_path, capsys):
+    text = default_task_path().read_text().replace("default = 1.0", "default = 1e-5", 1)
+    task = tmp_path / "tiny.toml"
+    task.write_text(text)
+    assert simulate(tmp_path, "--task", str(task)) == 2
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert str(task) in line and "$.priors.default" in line and "from 0.0001 to 1000" in line

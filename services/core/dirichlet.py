@@ -23,7 +23,16 @@ __all__ = [
     "kl_categorical",
     "trigamma",
     "FitError",
+    "PRIOR_RANGE",
+    "PRIOR_ROW_TOTAL",
 ]
+
+# The priors a task may give (schemas/files.py refuses others): every fit of a learner
+# started there converges to its tolerance. Below, components a factor 1e8 under a row's
+# largest drop out of the fit's Hessian; above, a row's total alpha times the rounding
+# outgrows the fit's tolerance (tests/test_dirichlet.py, docs/learning.md "Priors").
+PRIOR_RANGE = (1e-4, 1e3)
+PRIOR_ROW_TOTAL = 1e4
 
 
 class FitError(ValueError):
@@ -207,6 +216,9 @@ def fit_expected_log(
             raise FitError("expected log-probabilities must be finite")
         if np.any(status == kernels.FIT_INFEASIBLE):
             raise FitError("expected log-probabilities are not those of a proper distribution")
+        if np.any(status == kernels.FIT_DEGENERATE):
+            raise FitError("no Dirichlet fit in floating point: some components are a factor"
+                           " 1e8 and more below the largest")
         raise FitError(f"Dirichlet fit did not converge in {max_iter} Newton steps")
     return out.reshape(target.shape)
 

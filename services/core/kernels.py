@@ -19,10 +19,14 @@ from numba import njit
 
 from . import portable
 
-__all__ = ["FIT_OK", "FIT_INFEASIBLE", "FIT_NOT_FINITE", "FIT_NO_CONVERGENCE", "fit_rows",
+__all__ = ["FIT_OK", "FIT_INFEASIBLE", "FIT_NOT_FINITE", "FIT_NO_CONVERGENCE", "FIT_DEGENERATE",
+           "fit_rows",
            "fit_rows_near", "frequency_update", "choice_update", "digamma", "warm_up"]
 
-FIT_OK, FIT_INFEASIBLE, FIT_NOT_FINITE, FIT_NO_CONVERGENCE = 0, 1, 2, 3
+FIT_OK, FIT_INFEASIBLE, FIT_NOT_FINITE, FIT_NO_CONVERGENCE, FIT_DEGENERATE = 0, 1, 2, 3, 4
+# A start component below this is where Minka's expansion fails (see _start).
+_SMALL_START = 1e-3
+_EULER = 0.5772156649015329  # -psi(1)
 
 
 @njit(cache=True, nogil=True)
@@ -32,8 +36,11 @@ def digamma(x: float) -> float:
 
     Below 10, psi(x) = psi(x + m) - sum_i 1 / (x + i), the sum kept as one fraction (one
     division instead of m; every term is positive, so nothing cancels); from 10 on the
-    asymptotic series to x^-14, whose next term is below 5e-17.
+    asymptotic series to x^-14, whose next term is below 5e-17. psi(0) is taken as -inf
+    (the limit from above).
     """
+    if not x > 0.0:
+        return -math.inf
     num, den = 0.0, 1.0
     while x < 10.0:
         num = num * x + den
@@ -50,8 +57,11 @@ def _inverse_trigamma(x: float) -> float:
     """1 / psi'(x), to a relative 1e-8: the Hessian sets Newton's rate, not its fixed point.
 
     Two pairs of psi'(x) = psi'(x + 1) + 1 / x^2, each pair over one division, then the
-    asymptotic series at y = x + 4 to y^-7.
+    asymptotic series at y = x + 4 to y^-7. Below 1e-8 it is x^2 (psi'(x) = 1 / x^2 +
+    psi'(x + 1): 2e-16 relative apart), where the pairs' x^4 would underflow.
     """
+    if x < 1e-8:
+        return x * x
     p = x * (x + 1.0)
     acc = (2.0 * p + 1.0) / (p * p)
     p += 4.0 * x + 6.0  # (x + 2)(x + 3)
@@ -65,7 +75,14 @@ def _inverse_trigamma(x: float) -> float:
 @njit(cache=True, nogil=True)
 def _start(t: np.ndarray, a: np.ndarray) -> int:
     """Minka's starting point into a (K,): the mean ~ exp(t), the precision s from
-    psi(x) ~ log x - 1/2x, sum_k m_k t_k = sum_k m_k log m_k - (K - 1) / (2 s)."""
+    psi(x) ~ log x - 1/2x, sum_k m_k t_k = sum_k m_k log m_k - (K - 1) / (2 s).
+
+    That expansion holds for large alphas; for small ones psi(x) ~ -1/x, and a component
+    of 0.02 starts some 1e-18 (or 0, exp underflowing), where Newton, doubling it per step,
+    does not arrive in time and the Hessian loses it. When a component starts below
+    _SMALL_START, one sweep of Minka's fixed point, a_k = psi^-1(t_k + psi(a_0)), puts
+    every component near its place (method §4).
+    """
     k = t.size
     top = t[0]
     for i in range(k):
@@ -81,18 +98,42 @@ def _start(t: np.ndarray, a: np.ndarray) -> int:
     if lse >= 0.0:
         return FIT_INFEASIBLE
     s = (k - 1) / (2.0 * max(-lse, 1e-12))
+    low = math.inf
     for i in range(k):
         a[i] = a[i] / total * s
+        low = min(low, a[i])
+    if low < _SMALL_START:
+        a0 = 0.0
+        for i in range(k):
+            a0 += a[i]
+        psi0 = digamma(a0)
+        for i in range(k):
+            a[i] = _inverse_digamma(t[i] + psi0)
     return FIT_OK
+
+
+@njit(cache=True, nogil=True)
+def _inverse_digamma(y: float) -> float:
+    """psi^-1(y) to a few digits (a start): Minka's x = exp(y) + 1/2 above -2.22, else
+    -1 / (y - psi(1)), then three Newton steps, each kept positive."""
+    x = math.exp(y) + 0.5 if y >= -2.22 else -1.0 / (y + _EULER)
+    for _ in range(3):
+        new = x - (digamma(x) - y) * _inverse_trigamma(x)
+        x = new if new > 0.0 else 0.5 * x
+    return x
 
 
 @njit(cache=True, nogil=True)
 def _newton(t: np.ndarray, a: np.ndarray, g: np.ndarray, w: np.ndarray, tol: float,
             max_iter: int) -> int:
-    """Newton's method from a (K,), in place; returns FIT_OK or FIT_NO_CONVERGENCE.
+    """Newton's method from a (K,), in place; returns FIT_OK, FIT_NO_CONVERGENCE or
+    FIT_DEGENERATE.
 
     With w = 1 / psi'(a) the Sherman-Morrison step is (g - b) w, g the gradient and
     b = sum(g w) / (sum(w) - 1 / psi'(a0)); the step is halved until alpha stays positive.
+    The denominator is negative for any alpha (the log-likelihood is concave); it rounds to
+    0 or above only when components a factor 1e8 and more below the largest no longer
+    count in it (their w ~ a^2 vanishes beside its): the row is then FIT_DEGENERATE.
     The row stops when its largest relative step is below tol, or when Newton is plainly
     quadratic (the step below 1e-5 and at most 10 times the square of the one before) and
     the next step, about change^3 / previous^2, would be below tol.
@@ -110,9 +151,14 @@ def _newton(t: np.ndarray, a: np.ndarray, g: np.ndarray, w: np.ndarray, tol: flo
             w[i] = _inverse_trigamma(a[i])
             gw += g[i] * w[i]
             ws += w[i]
-        b = gw / (ws - _inverse_trigamma(a0))
+        den = ws - _inverse_trigamma(a0)
+        if not den < 0.0:
+            return FIT_DEGENERATE
+        b = gw / den
         for i in range(k):
             g[i] = (g[i] - b) * w[i]  # now the step
+            if not math.isfinite(g[i]):
+                return FIT_DEGENERATE
         scale = 1.0
         while True:
             inside = True
@@ -200,8 +246,9 @@ def fit_rows_near(t: np.ndarray, priors: np.ndarray, prior_row: np.ndarray, tol:
             gw = 0.0
             for i in range(k):
                 gw += (t[r, i] - expected[p, i]) * weight[p, i]
-            b = gw / denominator[p]
-            near = True
+            # A degenerate prior (see _newton) has no linearised start.
+            near = denominator[p] < 0.0
+            b = gw / denominator[p] if near else 0.0
             for i in range(k):
                 g[i] = priors[p, i] + (t[r, i] - expected[p, i] - b) * weight[p, i]
                 if not (g[i] > 0.0 and abs(g[i] - priors[p, i]) <= _NEAR * priors[p, i]):
