@@ -11,7 +11,7 @@ import argparse
 import json
 import logging
 import platform
-import threading
+from contextlib import nullcontext
 
 import msgspec
 import numpy as np
@@ -40,10 +40,12 @@ from taskpref.schemas.messages import (
     TurnEnded,
     encode,
 )
+from taskpref.schemas.questions import read_question
 from taskpref.services.core import (
     ExactEngine,
     Learner,
     LearnerOptions,
+    Strategy,
     Task,
     answer_options,
     word_question,
@@ -51,6 +53,8 @@ from taskpref.services.core import (
 from taskpref.services.core.explain import explain_lines, observed_counts
 from taskpref.services.core.selection import TIE
 from taskpref.services.kit.bus import MemoryBus, MessageWriter
+from taskpref.services.kit.process import serve_process
+from taskpref.services.kit.signals import StopSignal
 from taskpref.services.kit.worker import Inbox
 from taskpref.services.learner import main as learner_main
 from taskpref.services.learner import service as service_module
@@ -58,7 +62,6 @@ from taskpref.services.learner.service import (
     OUTPUT_CHANNELS,
     LearnerConfig,
     LearnerService,
-    question_from_message,
     session_generators,
 )
 from taskpref.services.learner.snapshot import read_snapshot, snapshot_path
@@ -162,7 +165,7 @@ class Rig:
         self.bus.subscribe(self.key(session, "question"), on_question)
 
     def reply(self, m: QuestionAsked) -> None:
-        answer = self.teacher.answer(question_from_message(self.task, m))
+        answer = self.teacher.answer(read_question(self.task, m))
         self.dialogue.send(self.key(m.session, "answer"), AnswerGiven, m.session,
                            question_id=m.question_id, answer=answer, source="virtual")
 
@@ -224,7 +227,7 @@ def test_each_action_gives_the_model_then_exactly_one_question_or_none(strategy)
             assert q.best_score > q.tau == -0.28 and q.line and len(q.pool) > 0
         if isinstance(q, QuestionAsked):
             asked_ids.append(q.question_id)
-            core_q = question_from_message(TASK, q)
+            core_q = read_question(TASK, q)
             assert q.text == word_question(TASK, core_q)
             assert [(o.answer, o.text) for o in q.options] == answer_options(TASK, core_q)
             assert q.expected == max(q.probabilities, key=q.probabilities.get)
@@ -754,11 +757,24 @@ def test_the_explain_and_status_queryables_answer():
         ("question_timeout_s", -1.0, "question_timeout_s"),
         ("seed", -3, "seed"),
         ("robot", "two words", "robot name"),
+        ("learner_options", "mine", "learner_options must be one of default, paper, got 'mine'"),
+        ("max_live_sessions", True, "max_live_sessions must be an integer >= 1, got True"),
+        ("idle_archive_s", float("inf"), "idle_archive_s must be a finite number of seconds"),
+        ("finished_archive_s", -1, "finished_archive_s must be a finite number of seconds"),
+        ("instance", "", "instance name"),
     ],
 )
 def test_the_configuration_is_validated_once(field, value, words):
     with pytest.raises(ValueError, match=words):
         LearnerConfig(**{field: value})
+
+
+def test_the_configuration_keeps_its_values_in_their_plain_form(tmp_path):
+    config = LearnerConfig(strategy=Strategy.ACTIVE, tau=-1, question_timeout_s=5,
+                           alternate_families=1, snapshot_dir=str(tmp_path), idle_archive_s=60)
+    assert (config.strategy, config.tau, config.question_timeout_s) == ("A", -1.0, 5.0)
+    assert type(config.tau) is float and config.alternate_families is True
+    assert config.snapshot_dir == tmp_path and config.idle_archive_s == 60
 
 
 def test_command_line_options_become_a_config(tmp_path):
@@ -798,10 +814,11 @@ class _RecordingBus(MemoryBus):
 
 def test_the_process_announces_itself_only_after_subscribing(tmp_path):
     bus = _RecordingBus()
-    stop = threading.Event()
-    stop.set()  # run_service returns at once, after subscribing
+    stop = StopSignal()
+    stop.set()  # it stops at once, once it has announced itself
     config = LearnerConfig(robot=ROBOT, snapshot_dir=tmp_path)
-    learner_main.run_on_bus(bus, TASK, config, stop)
+    assert serve_process("learner", ROBOT, nullcontext(bus),
+                         lambda bus, s, r: learner_main.plan(bus, TASK, config), stop=stop) == 0
     kinds = [kind for kind, _ in bus.calls]
     assert kinds == ["subscribe"] * 3 + ["serve"] * 4 + ["alive"]
     assert bus.tokens == {"taskpref/nemo/alive/learner"}

@@ -1,12 +1,14 @@
 """The capture service: the action stream of the demonstrations.
 
-What another service may use (the page's process and the ROS 2 node run a capture
-in-process): the names below. Everything else in this package is its own (tests/test_layers.py).
+What another service may use (the page's process, fed by the page's presses, and the ROS 2
+node run a capture in-process): the names below. Everything else in this package is its own
+(tests/test_layers.py).
 """
 
 from .given import GivenActions
 from .main import PresenceWatch, linger_for_recorder
 from .service import CaptureConfig, CaptureService, PersonActions, Signal
+from .web import Press, WebActions
 
 __all__ = ["CaptureConfig", "CaptureService", "GivenActions", "PersonActions", "PresenceWatch",
-           "Signal", "linger_for_recorder"]
+           "Press", "Signal", "WebActions", "linger_for_recorder"]

@@ -24,11 +24,11 @@ what the learner lacks of what it sent since the last turn ended (the learner sa
 sequence number it took from this capture per channel).
 
 Actions come from an `ActionSource`: `VirtualActions` (a virtual user's demonstrations, see
-`demonstrations`), `TerminalActions` (a person types them, one per line), the page of
-`taskpref ui` (services/ui/sources.py) or `GivenActions` (bare action ids another program
-gives: on standard input, on the session's `observed` key, on a ROS 2 topic; given.py); all
-but the first are `PersonActions`. What a source refused (`errors()`) the capture reports,
-one ErrorReported each.
+`demonstrations`), `TerminalActions` (a person types them, one per line), `WebActions` (the
+presses of `taskpref ui`'s page, handed in by the page; web.py) or `GivenActions` (bare
+action ids another program gives: on standard input, on the session's `observed` key, on a
+ROS 2 topic; given.py); all but the first are `PersonActions`. What a source refused
+(`errors()`) the capture reports, one ErrorReported each.
 """
 
 from __future__ import annotations
@@ -61,6 +61,7 @@ from taskpref.schemas.messages import (
     TurnEnded,
     encode,
 )
+from taskpref.schemas.topology import ROLES
 from taskpref.services.core.task import Task
 from taskpref.services.kit.boundary import Malformed, RefusalLog, decode
 from taskpref.services.kit.bus import Bus, MessageWriter, query_json
@@ -426,7 +427,8 @@ class CaptureService:
         return self._turn is not None
 
     def subscriptions(self) -> list[str]:
-        return [self.keys.question]
+        """What its role subscribes to (schemas/topology.py), of its session."""
+        return ROLES[SERVICE].subscription_keys(self.config.robot, self.config.session)
 
     # -- the worker's entry points ----------------------------------------------------------
 

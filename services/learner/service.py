@@ -43,8 +43,8 @@ from typing import Any
 
 import numpy as np
 from taskpref.schemas import keys
-from taskpref.schemas.messages import ErrorCode, Message, ModelUpdated, QuestionAsked, now_ns
-from taskpref.services.core import ExactEngine, Learner, Question, Strategy, Task, TaskModel
+from taskpref.schemas.messages import ErrorCode, Message, ModelUpdated, now_ns
+from taskpref.services.core import ExactEngine, Learner, Strategy, Task, TaskModel
 from taskpref.services.kit.boundary import Malformed, RefusalLog, decode
 from taskpref.services.kit.bus import Bus
 from taskpref.services.kit.versions import machine, software_versions
@@ -61,49 +61,28 @@ from .config import (
 from .outbox import OUTPUT_CHANNELS, Outbox
 from .queries import QueryError
 from .ring import Membership
-from .session import LearnerSession, Out, Refused, question_key
+from .session import LearnerSession, Out, Refused
 from .shared import SharedSnapshots
-from .snapshot import (
-    PendingState,
-    SessionSnapshot,
-    encode_snapshot,
-    question_of,
-    task_fingerprint,
-)
+from .snapshot import SessionSnapshot, encode_snapshot, task_fingerprint
 from .store import SessionStore, from_snapshot, to_snapshot
 
+# The service and its inputs, and for those who take them from here: the configuration and
+# a session's learner (config.py), the outputs' channels (outbox.py).
 __all__ = [
-    "ENGINES",
-    "LearnerConfig",
     "LearnerService",
     "INPUT_CHANNELS",
-    "OUTPUT_CHANNELS",
+    "ENGINES",
+    "LearnerConfig",
     "session_seed_sequence",
     "session_generators",
     "new_learner",
-    "question_from_message",
-    "question_key",
+    "OUTPUT_CHANNELS",
 ]
 
 log = logging.getLogger("taskpref.learner")
 
 INPUT_CHANNELS = ("demo", "action", "answer")
 UNKNOWN_SESSION = keys.UNKNOWN_SESSION
-
-
-def question_from_message(task: Task, asked: QuestionAsked) -> Question:
-    """The core Question a QuestionAsked describes (for virtual teachers on the bus)."""
-    return question_of(
-        task,
-        PendingState(
-            question_id=asked.question_id, kind=asked.kind, pre=asked.pre, post=asked.post,
-            adverb=asked.adverb, choices=list(asked.choices),
-            answers=[o.answer for o in asked.options if o.answer != "dont_know"],
-            probability=[asked.probabilities.get(o.answer, 0.0) for o in asked.options
-                         if o.answer != "dont_know"],
-            demo=asked.demo, step=asked.step, asked_ns=asked.stamp_ns,
-        ),
-    )
 
 
 # -- the service ----------------------------------------------------------------------------
