@@ -126,6 +126,7 @@ import msgspec.toml
 import numpy as np
 from msgspec import Meta, Struct
 from taskpref.schemas.shipped import DEPLOY_DIR
+from taskpref.services.core.dirichlet import PRIOR_RANGE, PRIOR_ROW_TOTAL
 from taskpref.services.core.memberships import (
     DEFAULT_ADVERBS,
     Falling,
@@ -136,7 +137,6 @@ from taskpref.services.core.memberships import (
     Rising,
     Window,
 )
-from taskpref.services.core.dirichlet import PRIOR_RANGE, PRIOR_ROW_TOTAL
 from taskpref.services.core.task import Action, Task
 from taskpref.services.sim.virtual_users import (
     AnyOrder,
