@@ -92,7 +92,7 @@ demonstration ends at the end action, which is appended when the recipe does not
 Recorded-user file
 ------------------
 A population of real people instead of a recipe: a demonstration is one person's recorded
-order, drawn at random (deploy/datasets/, written by tools/derive_breakfast.py)::
+order, drawn at random (deploy/datasets/, written by tools/dev/derive_breakfast.py)::
 
     name = "breakfast-tea"           # non-empty
     task = "breakfast-tea"           # optional; when given must equal the task's name

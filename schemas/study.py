@@ -17,7 +17,7 @@ Paths in the file are relative to the file::
                                      # sandwich task)
     demos = 3                        # optional: demonstrations per session (default 3)
     counterbalance = "latin_square"  # or "permutations": participant i takes order i modulo
-                                     # the number of orders (tools/counterbalance.py)
+                                     # the number of orders (tools/study/counterbalance.py)
 
     [[conditions]]                   # at least one; ids unique
     id = "threshold"                 # letters, digits, "_" and "-"

@@ -64,7 +64,7 @@ class Deployment:
         self._stack = ExitStack()
 
     def _secure_dir(self) -> Path:
-        from taskpref.tools.secure import init
+        from taskpref.tools.run.secure import init
 
         addresses = [a for link in self.net.links.values() for a in link.addresses.values()]
         return init(self.dir / "secure", self.robot, addresses).path

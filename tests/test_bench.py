@@ -8,7 +8,7 @@ import math
 
 import pytest
 from taskpref.services.core import Kind, Task
-from taskpref.tools import bench
+from taskpref.tools.bench import selection as bench
 from taskpref.tools.cli import main
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"

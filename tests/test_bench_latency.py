@@ -9,7 +9,7 @@ import json
 import math
 
 import pytest
-from taskpref.tools import bench_latency
+from taskpref.tools.bench import latency as bench_latency
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 

@@ -12,7 +12,7 @@ import math
 
 import pytest
 from taskpref.services.learner.ring import owner
-from taskpref.tools import bench_sessions
+from taskpref.tools.bench import sessions as bench_sessions
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 

@@ -1,10 +1,10 @@
-"""tools/derive_breakfast.py on a small git repository laid out like the Breakfast one."""
+"""tools/dev/derive_breakfast.py on a small git repository laid out like the Breakfast one."""
 
 import subprocess
 
 import pytest
 from taskpref.schemas.files import load_task, load_user
-from taskpref.tools import derive_breakfast
+from taskpref.tools.dev import derive_breakfast
 
 XML = """<MotionLabeling author="x" motionFile="y">
 <Limb name="whole_body">

@@ -1,8 +1,8 @@
 """taskpref installed from its wheel, run outside the repository.
 
-The wheel is built from this clone and installed into a new virtual environment; `taskpref
-demo` then runs in an empty directory: it must find its task, users and configurations in the
-installed package, and write its recording there.
+The wheel is built from this clone (without a warning, and without tools/dev) and installed
+into a new virtual environment; `taskpref demo` then runs in an empty directory: it must find
+its task, users and configurations in the installed package, and write its recording there.
 
 The new environment's dependencies (numpy, scipy, zenoh, rerun, ...) are this environment's,
 through a .pth file: installing them again takes a minute and proves nothing about taskpref.
@@ -12,11 +12,13 @@ taskpref itself comes from the wheel only (checked: where it is imported from).
 from __future__ import annotations
 
 import os
+import re
 import shutil
 import subprocess
 import sys
 import sysconfig
 import zipfile
+from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
@@ -35,19 +37,42 @@ def _run(args: list[str], cwd: Path, timeout_s: float = 300.0) -> subprocess.Com
                           stdin=subprocess.DEVNULL, env=dict(os.environ, PYTHONUNBUFFERED="1"))
 
 
+@dataclass(frozen=True)
+class Built:
+    wheel: Path
+    output: str  # what pip and the build backend printed (pip -v shows the backend's lines)
+
+
 @pytest.fixture(scope="module")
-def wheel(tmp_path_factory) -> Path:
+def built(tmp_path_factory) -> Built:
     """The wheel, built from a copy of the clone: a build leaves build/ behind, whose stale
     files a later build of the clone would ship."""
     source = tmp_path_factory.mktemp("source") / "taskpref"
     shutil.copytree(ROOT, source, ignore=shutil.ignore_patterns(*NOT_SOURCES))
     out = tmp_path_factory.mktemp("wheel")
-    # the build backend is this environment's (the test extra): no isolated build environment
-    done = _run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation",
-                 "--quiet", "-w", str(out), str(source)], cwd=out)
-    assert done.returncode == 0, done.stderr
+    # The build backend is this environment's (the test extra): no isolated build environment.
+    # PYTHONDONTWRITEBYTECODE makes setuptools warn that it compiles nothing (a wheel holds
+    # no bytecode anyway): that says nothing of the package, so the build runs without it.
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}
+    done = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps",
+                           "--no-build-isolation", "--disable-pip-version-check", "-v",
+                           "-w", str(out), str(source)], cwd=out, capture_output=True,
+                          text=True, timeout=300, stdin=subprocess.DEVNULL, env=env)
+    assert done.returncode == 0, done.stdout + done.stderr
     (found,) = out.glob("taskpref-*.whl")
-    return found
+    return Built(found, done.stdout + done.stderr)
+
+
+@pytest.fixture(scope="module")
+def wheel(built) -> Path:
+    return built.wheel
+
+
+def test_the_wheel_builds_without_a_warning(built):
+    assert "Building wheel for taskpref" in built.output, built.output
+    warned = [line for line in built.output.splitlines()
+              if re.search(r"warn|would be ignored", line, re.IGNORECASE)]
+    assert warned == [], "\n".join(warned)
 
 
 @pytest.fixture(scope="module")
@@ -68,9 +93,10 @@ def venv(tmp_path_factory, wheel) -> Path:
 
 
 def test_the_wheel_holds_every_shipped_file_and_the_licence(wheel):
-    tracked = _run(["git", "ls-files", "deploy"], cwd=ROOT).stdout.split()
+    data = ("deploy", "schemas/json", "services/ui/static")
+    tracked = _run(["git", "ls-files", *data], cwd=ROOT).stdout.split()
     shipped = [p for p in tracked if not p.endswith(".md")]
-    assert shipped, "git ls-files deploy found nothing"
+    assert {p.split("/")[0] for p in shipped} == {"deploy", "schemas", "services"}, shipped
     with zipfile.ZipFile(wheel) as z:
         names = set(z.namelist())
         licence = next(n for n in names if n.endswith(".dist-info/licenses/LICENSE"))
@@ -78,6 +104,14 @@ def test_the_wheel_holds_every_shipped_file_and_the_licence(wheel):
     missing = [p for p in shipped if f"taskpref/{p}" not in names]
     assert missing == [], f"not in the wheel: {missing}"
     assert "Apache License" in (ROOT / "LICENSE").read_text()
+
+
+def test_the_development_scripts_are_not_in_the_wheel(wheel):
+    with zipfile.ZipFile(wheel) as z:
+        names = z.namelist()
+    assert "taskpref/tools/cli.py" in names and "taskpref/tools/run/up.py" in names
+    assert [n for n in names if n.startswith("taskpref/tools/dev")] == []
+    assert (ROOT / "tools" / "dev" / "screenshot_ui.py").is_file()
 
 
 def test_the_installed_demo_runs_in_an_empty_directory(tmp_path, venv):

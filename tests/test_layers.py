@@ -172,7 +172,7 @@ def test_an_outward_import_is_refused():
     (problem,) = _problems_of("taskpref.services.core.model",
                               "from taskpref.services.learner.session import LearnerSession")
     assert "core may not import service" in problem and "model.py:1" in problem
-    (problem,) = _problems_of("taskpref.schemas.files", "from taskpref.tools import output")
+    (problem,) = _problems_of("taskpref.schemas.files", "from taskpref.tools.report import output")
     assert "schemas may not import tools" in problem
 
 

@@ -1,4 +1,5 @@
-"""tools/recover.py: an MCAP file cut off anywhere is recovered up to its last whole chunk."""
+"""tools/recordings/recover.py: an MCAP file cut off anywhere is recovered up to its last whole
+chunk."""
 
 from __future__ import annotations
 
@@ -13,7 +14,7 @@ from mcap.reader import make_reader
 from mcap.records import Chunk, Message
 from mcap.stream_reader import breakup_chunk
 from mcap.writer import CompressionType, Writer
-from taskpref.tools import recover as tool
+from taskpref.tools.recordings import recover as tool
 
 TOPICS = ["taskpref/r1/s1/actions", "taskpref/r1/s1/questions", "taskpref/r1/s2/actions"]
 METADATA = {"robot": "r1", "task": "sandwich", "version.mcap": "1.6.0"}

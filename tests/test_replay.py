@@ -28,9 +28,9 @@ from system_support import (
 from taskpref.schemas import keys
 from taskpref.schemas.messages import ActionObserved, ModelUpdated, encode
 from taskpref.tools.cli import main as cli
-from taskpref.tools.recording import RecordedMessage, RecordingError, open_recording
-from taskpref.tools.relearn import group_sessions, relearn_session
-from taskpref.tools.replay import Renaming, replay
+from taskpref.tools.recordings.recording import RecordedMessage, RecordingError, open_recording
+from taskpref.tools.recordings.relearn import group_sessions, relearn_session
+from taskpref.tools.recordings.replay import Renaming, replay
 
 ROBOT = "replayer"
 SESSION = "recorded"

@@ -32,8 +32,8 @@ from system_support import (
 from taskpref.schemas.keys import decoder_for, rpc_key
 from taskpref.schemas.messages import ModelUpdated
 from taskpref.services.learner.ring import member_key, owner
-from taskpref.tools.recording import open_recording
-from taskpref.tools.relearn import group_sessions, relearn_session
+from taskpref.tools.recordings.recording import open_recording
+from taskpref.tools.recordings.relearn import group_sessions, relearn_session
 
 SEED = 2
 DEMOS = 3

@@ -40,8 +40,8 @@ from taskpref.schemas.messages import ActionObserved, AnswerGiven, DemoStarted, 
 from taskpref.services.runtime import ZenohOptions, build_config
 from taskpref.services.runtime.roles import ALL, ASKED, ROLES, Role, access_control, role_names
 from taskpref.services.runtime.zenoh_log import RefusalParser
-from taskpref.tools.secure import init
-from taskpref.tools.up import check_secure_roles
+from taskpref.tools.run.secure import init
+from taskpref.tools.run.up import check_secure_roles
 
 INTRUDER = Path(__file__).resolve().parent / "secure_intruder.py"
 TRIES = 3  # each refused attempt is a new process: refused every time
@@ -355,7 +355,7 @@ def test_intruders_are_refused_every_time_and_logged(request, tmp_path):
 def _certificate_without_role(secure: Path, cert: Path, key: Path) -> None:
     """A certificate the directory's CA signs for the common name "intruder"."""
     from cryptography.hazmat.primitives import serialization
-    from taskpref.tools import secure as tool
+    from taskpref.tools.run import secure as tool
 
     ca_key = serialization.load_pem_private_key((secure / "ca-key.pem").read_bytes(), None)
     ca = x509.load_pem_x509_certificate((secure / "ca.pem").read_bytes())

@@ -25,11 +25,17 @@ from hypothesis import strategies as st
 from taskpref.schemas.files import DEPLOY_DIR
 from taskpref.schemas.study import StudyFileError, load_study, parse_study
 from taskpref.tools import cli
-from taskpref.tools.counterbalance import all_permutations, balanced_latin_square, orders
-from taskpref.tools.export import SESSION_COLUMNS, TURN_COLUMNS, collect, tables, write_tables
-from taskpref.tools.recording import open_recording
-from taskpref.tools.study import status_lines
-from taskpref.tools.study_progress import Progress, participant_orders
+from taskpref.tools.recordings.export import (
+    SESSION_COLUMNS,
+    TURN_COLUMNS,
+    collect,
+    tables,
+    write_tables,
+)
+from taskpref.tools.recordings.recording import open_recording
+from taskpref.tools.study.counterbalance import all_permutations, balanced_latin_square, orders
+from taskpref.tools.study.main import status_lines
+from taskpref.tools.study.progress import Progress, participant_orders
 
 DATA = Path(__file__).parent / "data"
 TASK = DEPLOY_DIR / "tasks" / "sandwich.toml"

@@ -41,8 +41,8 @@ from taskpref.schemas.messages import (
 )
 from taskpref.services.core import TaskModel
 from taskpref.services.dialogue.answerers import VirtualTeacher
-from taskpref.tools.counterbalance import balanced_latin_square
-from taskpref.tools.recording import open_recording
+from taskpref.tools.recordings.recording import open_recording
+from taskpref.tools.study.counterbalance import balanced_latin_square
 
 USERS = DEPLOY_DIR / "users"
 CONDITIONS = [("passive", "P", None, False), ("active", "A", None, True),

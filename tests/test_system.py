@@ -61,8 +61,8 @@ from taskpref.schemas.messages import (
 from taskpref.services.capture.service import demonstrations
 from taskpref.services.kit.bus import MessageWriter
 from taskpref.services.runtime import ZenohOptions, open_bus, wait_for_liveliness
-from taskpref.tools.recording import open_recording
-from taskpref.tools.relearn import group_sessions, relearn_session
+from taskpref.tools.recordings.recording import open_recording
+from taskpref.tools.recordings.relearn import group_sessions, relearn_session
 
 SEED = 2
 DEMOS = 3

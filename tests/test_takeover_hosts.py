@@ -35,8 +35,8 @@ from system_support import (
 )
 from taskpref.schemas.keys import decoder_for, parse_channel_key
 from taskpref.services.learner.ring import member_key, owner
-from taskpref.tools.recording import open_recording
-from taskpref.tools.relearn import group_sessions, relearn_session
+from taskpref.tools.recordings.recording import open_recording
+from taskpref.tools.recordings.relearn import group_sessions, relearn_session
 
 pytestmark = pytest.mark.slow
 

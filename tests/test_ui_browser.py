@@ -9,7 +9,7 @@ command, and the open page must reconnect by itself and show where the session s
 Then every action pressed and every answer given is looked up in the MCAP recording, read
 back with the mcap library, and in the tables `taskpref export` makes of it.
 
-Chromium is Debian's /usr/bin/chromium, driven by Playwright (tools/screenshot_ui.py).
+Chromium is Debian's /usr/bin/chromium, driven by Playwright (tools/dev/screenshot_ui.py).
 """
 
 from __future__ import annotations
@@ -37,7 +37,7 @@ from taskpref.schemas.messages import (
     SessionEnded,
     Utterance,
 )
-from taskpref.tools.screenshot_ui import PageDriver, browser, first_answer
+from taskpref.tools.dev.screenshot_ui import PageDriver, browser, first_answer
 
 SESSION = "page-1"
 DEMOS = [["bread", "butter", "ham", "cheese", "serve"],
@@ -358,7 +358,7 @@ def test_a_study_condition_taught_on_the_page_over_mutual_tls(tmp_path, request)
     """`taskpref study FILE next --ui --secure DIR`: the participant teaches on the page, whose
     process shows the routers its own role's certificate (`ui`); the session is recorded
     with the study's SessionMeta, and the routers refused nothing."""
-    from taskpref.tools.recording import open_recording
+    from taskpref.tools.recordings.recording import open_recording
 
     robot = robot_name(request)
     study = tmp_path / "page.toml"

@@ -35,7 +35,7 @@ from mcap.reader import make_reader
 from system_support import free_port
 from taskpref.schemas.keys import parse_channel_key, rpc_key
 from taskpref.services.runtime import ZenohOptions, open_bus, wait_for_liveliness
-from taskpref.tools import up
+from taskpref.tools.run import up
 
 DEMO_TIMEOUT_S = 90.0
 

@@ -1,6 +1,9 @@
 """The `taskpref` command: one subcommand per tool.
 
-Each tool module exposes `add_arguments(parser)` and `run(args) -> int`; errors a user
+Each command's module exposes `add_arguments(parser)` and `run(args) -> int`. Only the module
+of the command given is imported, and a tool module imports at its top only what its options
+need (the core, numpy, Zenoh, Rerun and the rest are imported when `run` starts), so that
+`taskpref --help` and `taskpref X --help` answer at once (tests/test_cli.py). Errors a user
 can fix (a bad file, a bad option) are reported here once, as one line, with exit code 2.
 """
 
@@ -10,46 +13,46 @@ import argparse
 import importlib
 import sys
 
-from taskpref.schemas.files import FileFormatError
-
 # subcommand -> (module, one-line help)
 COMMANDS = {
-    "demo": ("taskpref.tools.demo", "the whole system with a virtual user, then what it learned"),
-    "up": ("taskpref.tools.up", "start the router and every service; Ctrl-C stops them"),
-    "simulate": ("taskpref.tools.simulate", "run the paper's simulation experiment"),
-    "bench": ("taskpref.tools.bench", "time one question selection per engine"),
-    "bench-latency": (
-        "taskpref.tools.bench_latency", "time an action to the learner's question, across processes"
-    ),
+    "demo": ("taskpref.tools.run.demo",
+             "the whole system with a virtual user, then what it learned"),
+    "up": ("taskpref.tools.run.up", "start the router and every service; Ctrl-C stops them"),
+    "simulate": ("taskpref.tools.experiments.simulate", "run the paper's simulation experiment"),
+    "bench": ("taskpref.tools.bench.selection", "time one question selection per engine"),
+    "bench-latency": ("taskpref.tools.bench.latency",
+                      "time an action to the learner's question, across processes"),
     "bench-sessions": (
-        "taskpref.tools.bench_sessions",
+        "taskpref.tools.bench.sessions",
         "many concurrent sessions on 1 and 2 learner processes: latency, throughput, memory",
     ),
-    "bench-record": (
-        "taskpref.tools.bench_record", "recorder throughput: a replay at full speed, anything lost?"
-    ),
-    "schemas": ("taskpref.tools.export_schemas", "export the messages' JSON Schemas"),
+    "bench-record": ("taskpref.tools.bench.record",
+                     "recorder throughput: a replay at full speed, anything lost?"),
+    "schemas": ("taskpref.tools.recordings.export_schemas", "export the messages' JSON Schemas"),
     "router": ("taskpref.services.runtime.router", "run a Zenoh router"),
-    "secure": ("taskpref.tools.secure", "make the certificates and configs of --secure"),
+    "secure": ("taskpref.tools.run.secure", "make the certificates and configs of --secure"),
     "learner": ("taskpref.services.learner.main", "run the learner/selector service"),
     "dialogue": ("taskpref.services.dialogue.main", "run the dialogue (robot speech) service"),
     "capture": ("taskpref.services.capture.main", "run the capture (action stream) service"),
     "ui": ("taskpref.services.ui.main", "serve the person's touchscreen page (teach there)"),
-    "dashboard": (
-        "taskpref.services.dashboard.main", "show a robot's sessions live in Rerun (or save .rrd)"
-    ),
+    "dashboard": ("taskpref.services.dashboard.main",
+                  "show a robot's sessions live in Rerun (or save .rrd)"),
     "record": ("taskpref.services.recorder.main", "record every message of a robot into MCAP"),
-    "recover": ("taskpref.tools.recover", "recover an MCAP recording cut off before its footer"),
-    "replay": ("taskpref.tools.replay", "replay a recording on Zenoh, or learn it again offline"),
-    "export": ("taskpref.tools.export", "recordings as tables: a CSV row per turn and per session"),
-    "explain": ("taskpref.tools.explain", "ask a running learner what it has learned of a session"),
-    "study": ("taskpref.tools.study", "run a study: participants, conditions, their orders"),
+    "recover": ("taskpref.tools.recordings.recover",
+                "recover an MCAP recording cut off before its footer"),
+    "replay": ("taskpref.tools.recordings.replay",
+               "replay a recording on Zenoh, or learn it again offline"),
+    "export": ("taskpref.tools.recordings.export",
+               "recordings as tables: a CSV row per turn and per session"),
+    "explain": ("taskpref.tools.run.explain",
+                "ask a running learner what it has learned of a session"),
+    "study": ("taskpref.tools.study.main", "run a study: participants, conditions, their orders"),
 }
 
 
 def build_parser(only: str | None = None) -> argparse.ArgumentParser:
-    """The whole command line; with `only`, just that command's module is imported (the
-    others are listed by name), so that a command starts, or refuses a bad file, at once."""
+    """The command line with the options of the command `only` (whose module alone is
+    imported); every other command is listed by its name and help."""
     parser = argparse.ArgumentParser(
         prog="taskpref",
         description="Robots that learn how a person likes a task done, by watching and asking.",
@@ -57,7 +60,7 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"taskpref {_version()}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name, (module, help_text) in COMMANDS.items():
-        if only is not None and name != only:
+        if name != only:
             sub.add_parser(name, help=help_text)
             continue
         tool = importlib.import_module(module)
@@ -79,11 +82,10 @@ def _version() -> str:
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     command = next((a for a in argv if not a.startswith("-")), None)
-    parser = build_parser(command if command in COMMANDS else None)
-    args = parser.parse_args(argv)
+    args = build_parser(command if command in COMMANDS else None).parse_args(argv)
     try:
         return int(args._run(args) or 0)
-    except (FileFormatError, ValueError) as exc:
+    except ValueError as exc:  # a FileFormatError too: `path: field: reason`
         print(f"taskpref {args.command}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -35,12 +35,11 @@ from datetime import UTC, datetime
 from pathlib import Path
 
 from taskpref.schemas import keys
-
-from .output import write_json
-from .progress import TerminalBar
-from .recording import open_recording
-from .replay import Renaming, replay
-from .supervisor import Supervisor, children_output_to, free_endpoint
+from taskpref.tools.recordings.recording import open_recording
+from taskpref.tools.recordings.replay import Renaming, replay
+from taskpref.tools.report.output import write_json
+from taskpref.tools.report.progress import TerminalBar
+from taskpref.tools.run.supervisor import Supervisor, children_output_to, free_endpoint
 
 __all__ = ["add_arguments", "run", "RunResult"]
 
@@ -155,7 +154,7 @@ def _one_run(messages, n: int, work: Path, quiet: bool) -> RunResult:
 
 def _wait_until_recorded(file: Path, n: int, patience_s: float = 10.0) -> None:
     """Until the file being written holds n messages, or no progress for patience_s."""
-    from .recover import survey
+    from taskpref.tools.recordings.recover import survey
 
     last, last_change = -1, time.monotonic()
     while time.monotonic() - last_change < patience_s:

@@ -15,7 +15,7 @@ picks channels: a live learner and dialogue want only demo and action (the learn
 own questions and the dialogue answers them); a dashboard wants everything.
 
 --relearn runs the recorded learner configuration over the recorded inputs, offline, and
-exits 0 only if every model update equals the recorded one (see taskpref.tools.relearn).
+exits 0 only if every model update equals the recorded one (see taskpref.tools.recordings.relearn).
 """
 
 from __future__ import annotations
@@ -32,10 +32,14 @@ import msgspec
 from taskpref.schemas import keys
 from taskpref.schemas.messages import encode
 from taskpref.schemas.shipped import user_file
-
-from .output import write_json
-from .progress import TerminalBar
-from .recording import RecordedMessage, Recording, RecordingError, open_recording
+from taskpref.tools.recordings.recording import (
+    RecordedMessage,
+    Recording,
+    RecordingError,
+    open_recording,
+)
+from taskpref.tools.report.output import write_json
+from taskpref.tools.report.progress import TerminalBar
 
 __all__ = ["add_arguments", "run", "Renaming", "replay"]
 
@@ -244,7 +248,7 @@ def _progress(bar: TerminalBar, say: Callable[[str], None], total: int) -> Calla
 
 
 def _relearn(recording: Recording, report: Path | None, quiet: bool) -> int:
-    from .relearn import group_sessions, relearn_session
+    from taskpref.tools.recordings.relearn import group_sessions, relearn_session
 
     say = _say(quiet)
     sessions = group_sessions(recording.messages())

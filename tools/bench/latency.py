@@ -85,9 +85,9 @@ from taskpref.services.core.questions import DONT_KNOW
 from taskpref.services.dialogue.answerers import seed_streams
 from taskpref.services.kit.bus import Bus, MessageWriter
 from taskpref.services.sim import VirtualUser
-from taskpref.tools.output import write_atomically, write_json
-from taskpref.tools.progress import TerminalBar
-from taskpref.tools.supervisor import Supervisor, children_output_to, free_endpoint
+from taskpref.tools.report.output import write_atomically, write_json
+from taskpref.tools.report.progress import TerminalBar
+from taskpref.tools.run.supervisor import Supervisor, children_output_to, free_endpoint
 
 __all__ = ["add_arguments", "run", "LatencyConfig", "TurnRecord", "config_from_args"]
 

@@ -23,8 +23,7 @@ from mcap.exceptions import McapError
 from mcap.reader import SeekingReader
 from mcap.records import Statistics
 from taskpref.schemas import keys
-
-from .recover import MAGIC
+from taskpref.tools.recordings.recover import MAGIC
 
 __all__ = ["RecordedMessage", "Recording", "RecordingError", "open_recording"]
 

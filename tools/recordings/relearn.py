@@ -27,8 +27,7 @@ from taskpref.services.core import Strategy
 from taskpref.services.kit.ordering import StreamOrder
 from taskpref.services.learner.service import INPUT_CHANNELS, LearnerConfig, new_learner
 from taskpref.services.learner.session import LearnerSession, Out, Refused
-
-from .recording import RecordedMessage, RecordingError
+from taskpref.tools.recordings.recording import RecordedMessage, RecordingError
 
 __all__ = ["SessionComparison", "relearn_session", "group_sessions"]
 

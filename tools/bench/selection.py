@@ -71,8 +71,8 @@ from taskpref.services.core import (
     question_pool,
     score_pool,
 )
-from taskpref.tools.output import write_atomically, write_json
-from taskpref.tools.progress import TerminalBar
+from taskpref.tools.report.output import write_atomically, write_json
+from taskpref.tools.report.progress import TerminalBar
 from threadpoolctl import threadpool_info, threadpool_limits
 
 __all__ = ["add_arguments", "run", "BenchConfig", "Measurement", "run_bench"]

@@ -49,8 +49,8 @@ from taskpref.services.sim import (
     User,
     run_experiment,
 )
-from taskpref.tools.output import write_atomically, write_json
-from taskpref.tools.progress import TerminalBar
+from taskpref.tools.report.output import write_atomically, write_json
+from taskpref.tools.report.progress import TerminalBar
 from threadpoolctl import threadpool_limits
 
 __all__ = ["add_arguments", "run"]

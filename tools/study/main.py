@@ -15,7 +15,7 @@ SessionMeta (participant, condition, its place in the order, consent, notes, the
 person) on taskpref/<robot>/<session>/meta, waits for the session to end and for the
 recorder to hold every message of it, prints what the learner learned, and stops the
 system. The session is named <study>-<participant>-<condition>. `run` does `next` until every
-condition is done. The progress file (tools/study_progress.py) says what is done; a
+condition is done. The progress file (tools/study/progress.py) says what is done; a
 condition stopped midway (Ctrl-C, a crash) is taken up again by the next `next`.
 
 A real participant answers at this terminal; their demonstrations come from a capture in
@@ -41,10 +41,9 @@ from taskpref.schemas import keys
 from taskpref.schemas.messages import SessionEnded, SessionMeta
 from taskpref.schemas.study import Study, load_study
 from taskpref.services.kit.defaults import DEFAULT_ENDPOINT
-
-from .study_progress import Progress, Step, default_progress_path, participant_orders
-from .supervisor import Child, Supervisor, children_output_to
-from .up import DASHBOARD_MODES, SECURE_ENDPOINT, check_secure_roles
+from taskpref.tools.run.supervisor import Child, Supervisor, children_output_to
+from taskpref.tools.run.up import DASHBOARD_MODES, SECURE_ENDPOINT, check_secure_roles
+from taskpref.tools.study.progress import Progress, Step, default_progress_path, participant_orders
 
 __all__ = ["add_arguments", "run", "status_lines", "meta_fields"]
 
@@ -271,7 +270,7 @@ def status_lines(study: Study, progress: Progress) -> list[str]:
 
 
 def _design_size(study: Study) -> int:
-    from .counterbalance import orders
+    from taskpref.tools.study.counterbalance import orders
 
     return len(orders(study.counterbalance, len(study.conditions)))
 
@@ -372,8 +371,7 @@ def _follow(study: Study, progress: Progress, step: Step, args: argparse.Namespa
     """Publish the session's SessionMeta, wait for its end and for the recorder to hold it."""
     from taskpref.services.kit.bus import MessageWriter
     from taskpref.services.runtime import open_bus
-
-    from .explain import ask
+    from taskpref.tools.run.explain import ask
 
     # A bus of this session only: its publisher's cache goes with it, so the next session's
     # recorder (which fetches the caches there are) does not record this SessionMeta again.

@@ -22,9 +22,8 @@ from pathlib import Path
 from typing import Any
 
 from taskpref.schemas.study import Study
-
-from .counterbalance import orders
-from .output import write_json
+from taskpref.tools.report.output import write_json
+from taskpref.tools.study.counterbalance import orders
 
 __all__ = ["Progress", "Step", "default_progress_path", "participant_orders"]
 

@@ -7,7 +7,7 @@ import argparse
 from pathlib import Path
 
 from taskpref.schemas.jsonschema import SCHEMA_DIR, expected_files, stale_files
-from taskpref.tools.output import write_atomically
+from taskpref.tools.report.output import write_atomically
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

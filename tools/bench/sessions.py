@@ -62,10 +62,10 @@ from taskpref.services.capture.service import demonstrations
 from taskpref.services.kit.bus import MessageWriter, query_json_all
 from taskpref.services.kit.versions import software_versions
 from taskpref.services.learner.ring import member_key, owner
-from taskpref.tools.output import write_atomically, write_json
-from taskpref.tools.progress import TerminalBar
-from taskpref.tools.supervisor import Supervisor, children_output_to, free_endpoint
-from taskpref.tools.up import learner_instances
+from taskpref.tools.report.output import write_atomically, write_json
+from taskpref.tools.report.progress import TerminalBar
+from taskpref.tools.run.supervisor import Supervisor, children_output_to, free_endpoint
+from taskpref.tools.run.up import learner_instances
 
 __all__ = ["add_arguments", "run", "SessionsConfig", "run_bench"]
 
@@ -480,7 +480,7 @@ def run_bench(config: SessionsConfig, out: Path, quiet: bool = False) -> list[di
 
 
 class _Progress:
-    """The runs' progress: a bar (tools/progress.py) with the current run's turns and latency
+    """The runs' progress: a bar (tools/report/progress.py) with the current run's turns and latency
     on a terminal, a line per finished run otherwise."""
 
     def __init__(self, plan, config: SessionsConfig, quiet: bool):

@@ -45,8 +45,7 @@ from taskpref.services.kit.bootstrap import configure_logging
 from taskpref.services.kit.bus import Bus
 from taskpref.services.kit.defaults import DEFAULT_ENDPOINT
 from taskpref.services.learner.ring import member_key
-
-from .supervisor import Child, Supervisor, free_endpoint
+from taskpref.tools.run.supervisor import Child, Supervisor, free_endpoint
 
 log = logging.getLogger("taskpref.up")
 

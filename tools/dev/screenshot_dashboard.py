@@ -1,11 +1,11 @@
 """A screenshot of the Rerun dashboard after a demo, from Rerun's headless viewer.
 
-    python -m taskpref.tools.screenshot_dashboard                 # runs `taskpref demo` first
-    python -m taskpref.tools.screenshot_dashboard out/dashboards/demo-x.rrd --out shot.png
+    python tools/dev/screenshot_dashboard.py                 # runs `taskpref demo` first
+    python tools/dev/screenshot_dashboard.py out/dashboards/demo-x.rrd --out shot.png
 
     # a recorded session (e.g. one taught at the terminal): its dashboard, then the shot
     taskpref replay docs/terminal-session.mcap --rrd /tmp/terminal.rrd
-    python -m taskpref.tools.screenshot_dashboard /tmp/terminal.rrd --out terminal.png
+    python tools/dev/screenshot_dashboard.py /tmp/terminal.rrd --out terminal.png
 
 Without an .rrd it runs `taskpref demo --session dashboard-screenshot` (seed 0, three
 demonstrations, the dashboard saving into a temporary directory), then opens the session's
@@ -87,7 +87,7 @@ def _free_port() -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m taskpref.tools.screenshot_dashboard",
+    parser = argparse.ArgumentParser(prog="python tools/dev/screenshot_dashboard.py",
                                      description=__doc__.split("\n\n")[0])
     parser.add_argument("rrd", type=Path, nargs="?", default=None,
                         help="a dashboard recording (default: run `taskpref demo` for one)")

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import argparse
 
-from . import up
+from taskpref.tools.run import up
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -50,9 +50,8 @@ from taskpref.schemas.messages import (
     SessionMeta,
     TurnEnded,
 )
-
-from .output import write_atomically
-from .recording import open_recording
+from taskpref.tools.recordings.recording import open_recording
+from taskpref.tools.report.output import write_atomically
 
 __all__ = ["TURN_COLUMNS", "SESSION_COLUMNS", "SessionRecord", "collect", "tables",
            "write_tables", "add_arguments", "run"]
@@ -364,7 +363,7 @@ def run(args: argparse.Namespace) -> int:
     print(f"export: {len(rows)} sessions, {len(turns)} turns from {len(args.recordings)}"
           f" recording(s): {turns_csv}, {sessions_csv}")
     if args.plot:
-        from .study_plot import plot_study
+        from taskpref.tools.study.plot import plot_study
 
         print(f"export: {plot_study(args.out / 'study.png', turns, rows)}")
     for record in sessions.values():

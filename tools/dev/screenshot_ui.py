@@ -1,7 +1,7 @@
 """Screenshots of the person's page at tablet size, from a real browser on a running system.
 
-    python -m taskpref.tools.screenshot_ui                  # docs/ui-start.png, -question, -summary
-    python -m taskpref.tools.screenshot_ui --out-dir /tmp/shots --width 1280 --height 800
+    python tools/dev/screenshot_ui.py                  # docs/ui-start.png, -question, -summary
+    python tools/dev/screenshot_ui.py --out-dir /tmp/shots --width 1280 --height 800
 
 Runs `taskpref up --ui` (its own free ports, a temporary snapshot directory, no recording,
 no dashboard), opens the page in headless Chromium (Debian's /usr/bin/chromium, driven by
@@ -226,7 +226,7 @@ def screenshots(out_dir: Path, size: tuple[int, int] = TABLET) -> list[Path]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m taskpref.tools.screenshot_ui",
+    parser = argparse.ArgumentParser(prog="python tools/dev/screenshot_ui.py",
                                      description=__doc__.split("\n\n")[0])
     parser.add_argument("--out-dir", type=Path, default=Path("docs"))
     parser.add_argument("--width", type=int, default=TABLET[0])

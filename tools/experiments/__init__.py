@@ -1,0 +1,1 @@
+"""Experiments run offline: the paper's simulation (`taskpref simulate`)."""

@@ -1,0 +1,2 @@
+"""Recordings: reading, recovering, replaying, learning again, exporting tables; the
+messages' JSON Schemas."""

@@ -1,0 +1,1 @@
+"""Running the system: `up` and `demo` (their child processes), `secure`, `explain`."""

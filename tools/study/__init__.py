@@ -1,0 +1,1 @@
+"""Studies: participants, conditions and their counterbalanced orders, progress, plots."""
