@@ -124,7 +124,7 @@ import msgspec
 import msgspec.toml
 import numpy as np
 from msgspec import Meta, Struct
-from taskpref.schemas.shipped import DEPLOY_DIR
+from taskpref.schemas.shipped import DEPLOY_DIR, default_task_path, default_user_paths
 from taskpref.services.core.memberships import (
     DEFAULT_ADVERBS,
     Falling,
@@ -163,16 +163,6 @@ __all__ = [
 ]
 
 StrPath = str | PathLike[str]
-
-
-def default_task_path() -> Path:
-    """The shipped sandwich task."""
-    return DEPLOY_DIR / "tasks" / "sandwich.toml"
-
-
-def default_user_paths() -> list[Path]:
-    """The shipped virtual users, sorted by file name."""
-    return sorted((DEPLOY_DIR / "users").glob("*.toml"))
 
 
 class FileFormatError(ValueError):

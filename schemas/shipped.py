@@ -34,6 +34,8 @@ __all__ = [
     "TASKS",
     "USERS",
     "ZENOH_CONFIGS",
+    "default_task_path",
+    "default_user_paths",
     "missing",
     "resolve",
     "task_file",
@@ -50,6 +52,16 @@ def _deploy_dir() -> Path:
 
 
 DEPLOY_DIR = _deploy_dir()
+
+
+def default_task_path() -> Path:
+    """The shipped sandwich task."""
+    return DEPLOY_DIR / "tasks" / "sandwich.toml"
+
+
+def default_user_paths() -> list[Path]:
+    """The shipped virtual users, sorted by file name."""
+    return sorted((DEPLOY_DIR / "users").glob("*.toml"))
 
 
 @dataclass(frozen=True)

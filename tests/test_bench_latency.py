@@ -77,7 +77,7 @@ def test_interrupt_stops_the_children(tmp_path, monkeypatch):
 
     def ready(self):
         original_ready(self)
-        seen.extend(self.sup.children)
+        seen.extend(self.harness.sup.children)
 
     def interrupted(self, player):
         raise KeyboardInterrupt

@@ -11,7 +11,8 @@ Layers, innermost first; a module may import its own layer and the layers inside
     tools     tools/             the command line, orchestration, experiments, recordings
 
 A service uses another service only through that package's public face (the names its
-`__init__` exports), never its modules; nothing in services/ or schemas/ imports tools/.
+`__init__` exports), never its modules; nothing in services/ or schemas/ imports tools/, and
+nothing installed imports tools/dev/ (development scripts, not in the wheel).
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ TOP = {"services": "taskpref.services", "schemas": "taskpref.schemas", "tools": 
 SERVICES = ("learner", "dialogue", "capture", "recorder", "dashboard", "ui")
 LAYERS = ("core", "sim", "schemas", "kit", "runtime", "service", "tools")
 PURE = {"numpy", "scipy", "numba", "threadpoolctl"}  # what core and sim may import beside stdlib
+DEV = "taskpref.tools.dev"  # development scripts (not a package: out of the wheel)
 
 
 @dataclass(frozen=True)
@@ -108,6 +110,8 @@ def violations(module: str, found: list[Import], public: dict[str, set[str]]) ->
             problems.append(f"{imp.where} imports {imp.module}: not in any layer")
             continue
         their_layer, their_room = target
+        if imp.module.startswith(DEV):
+            problems.append(f"{imp.where} imports {imp.module}: tools/dev is not installed")
         if LAYERS.index(their_layer) > LAYERS.index(layer):
             problems.append(f"{imp.where} imports {imp.module}: {layer} may not import "
                             f"{their_layer} (layers import only inward)")
@@ -174,6 +178,12 @@ def test_an_outward_import_is_refused():
     assert "core may not import service" in problem and "model.py:1" in problem
     (problem,) = _problems_of("taskpref.schemas.files", "from taskpref.tools.report import output")
     assert "schemas may not import tools" in problem
+
+
+def test_nothing_installed_imports_the_development_scripts():
+    (problem,) = _problems_of("taskpref.tools.run.up",
+                              "from taskpref.tools.dev.screenshot_ui import PageDriver")
+    assert "tools/dev is not installed" in problem
 
 
 def test_the_core_and_the_simulation_stay_pure():

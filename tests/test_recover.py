@@ -1,5 +1,5 @@
-"""tools/recordings/recover.py: an MCAP file cut off anywhere is recovered up to its last whole
-chunk."""
+"""`taskpref recover` (tools/recordings/salvage.py): an MCAP file cut off anywhere is recovered
+up to its last whole chunk."""
 
 from __future__ import annotations
 
@@ -15,6 +15,8 @@ from mcap.records import Chunk, Message
 from mcap.stream_reader import breakup_chunk
 from mcap.writer import CompressionType, Writer
 from taskpref.tools.recordings import recover as tool
+from taskpref.tools.recordings import salvage
+from taskpref.tools.recordings.recording import MAGIC
 
 TOPICS = ["taskpref/r1/s1/actions", "taskpref/r1/s1/questions", "taskpref/r1/s2/actions"]
 METADATA = {"robot": "r1", "task": "sandwich", "version.mcap": "1.6.0"}
@@ -113,7 +115,7 @@ def test_truncated_file_keeps_the_complete_chunks(recording, tmp_path, where):
     expected = expected_until(recording, size)
     assert 0 < len(expected) < 90 or where == "end of data"
 
-    result = tool.recover(cut(recording, tmp_path, size))
+    result = salvage.recover(cut(recording, tmp_path, size))
 
     assert result.out == tmp_path / f"cut{size}.recovered.mcap"
     messages, channels, metadata = read_back(result.out)
@@ -135,14 +137,14 @@ def test_truncated_file_keeps_the_complete_chunks(recording, tmp_path, where):
     # every topic the kept chunks carry, with its schema
     assert set(channels) >= {m[0] for m in expected}
     # survey counts the same without writing a file
-    counted = tool.survey(cut(recording, tmp_path, size))
+    counted = salvage.survey(cut(recording, tmp_path, size))
     assert counted.messages == result.messages and counted.kept_bytes == result.kept_bytes
     assert (counted.chunks, counted.complete) == (result.chunks, result.complete)
 
 
 def test_complete_file_is_copied_whole(recording, tmp_path):
     out = tmp_path / "copy.mcap"
-    result = tool.recover(recording, out)
+    result = salvage.recover(recording, out)
     assert result.complete and result.lost_bytes == 0
     messages, channels, metadata = read_back(out)
     original, original_channels, original_metadata = read_back(recording)
@@ -160,7 +162,7 @@ def test_corrupt_chunk_stops_the_recovery(recording, tmp_path):
         raw[i] ^= 0xFF
     path = tmp_path / "corrupt.mcap"
     path.write_bytes(bytes(raw))
-    result = tool.recover(path)
+    result = salvage.recover(path)
     messages, _, _ = read_back(result.out)
     assert messages == [m for _, _, ms in spans[:3] for m in ms]
     assert result.kept_bytes == start and "chunk" in result.broken
@@ -182,7 +184,7 @@ def test_not_mcap_is_refused(tmp_path):
     path = tmp_path / "notes.txt"
     path.write_bytes(b"hello, this is not an MCAP file at all")
     with pytest.raises(ValueError, match="not an MCAP file") as info:
-        tool.recover(path)
+        salvage.recover(path)
     assert str(path) in str(info.value)
     assert not (tmp_path / "notes.txt.recovered.mcap").exists()
 
@@ -191,24 +193,24 @@ def test_empty_and_header_only_files(tmp_path):
     empty = tmp_path / "empty.mcap"
     empty.write_bytes(b"")
     with pytest.raises(ValueError, match="empty"):
-        tool.recover(empty)
+        salvage.recover(empty)
     header_only = tmp_path / "header.mcap"
     with open(header_only, "wb") as f:
         Writer(f).start()
     with pytest.raises(ValueError, match="only the MCAP header"):
-        tool.recover(header_only)
+        salvage.recover(header_only)
     assert not (tmp_path / "header.recovered.mcap").exists()
     magic_only = tmp_path / "magic.mcap"
-    magic_only.write_bytes(tool.MAGIC + b"\x01\x02")
+    magic_only.write_bytes(MAGIC + b"\x01\x02")
     with pytest.raises(ValueError, match="without its header"):
-        tool.recover(magic_only)
+        salvage.recover(magic_only)
 
 
 def test_refuses_to_overwrite_the_source(recording, tmp_path):
     path = cut(recording, tmp_path, 2000)
     before = path.read_bytes()
     with pytest.raises(ValueError, match="overwrite"):
-        tool.recover(path, path)
+        salvage.recover(path, path)
     assert path.read_bytes() == before
 
 
@@ -246,7 +248,7 @@ def test_recorder_killed_mid_recording(tmp_path):
     def session_of(m):
         return m[0].split("/")[2]
 
-    result = tool.recover(killed)
+    result = salvage.recover(killed)
     messages, channels, meta = read_back(result.out)
     assert messages == [m for m in full if session_of(m) in ("s1", "s2")]
     assert len(messages) == 6 and not result.complete
@@ -259,5 +261,5 @@ def test_recorder_killed_mid_recording(tmp_path):
     start, end, _ = chunks(path)[1]
     assert end <= killed.stat().st_size
     shorter = cut(killed, tmp_path, (start + end) // 2)
-    messages, _, _ = read_back(tool.recover(shorter).out)
+    messages, _, _ = read_back(salvage.recover(shorter).out)
     assert messages == [m for m in full if session_of(m) == "s1"]

@@ -320,7 +320,7 @@ def test_the_recorder_benchmark_loses_nothing_at_full_speed(recording, tmp_path,
     (run,) = record["runs"]
     assert run["published"] == 400 and run["recorded"] == 400 and record["lost.total"] == 0
     assert record["recorder_msgs_per_s.median"] > 0 and record["publish_msgs_per_s.median"] > 0
-    assert "lost        0 of 400" in capsys.readouterr().out
+    assert "lost 0 of 400 messages" in capsys.readouterr().out
 
 
 def test_replay_writes_the_dashboard_of_a_recording_offline(recording, tmp_path, capsys):

@@ -1,13 +1,13 @@
 """Time a learner's turn across processes: an action published to its question received.
 
 Set-up: a router and a learner (`taskpref learner --strategy A --engine exact --no-snapshots
---question-timeout 0`) run as child processes (`Supervisor`), on a free loopback port unless
---endpoint says otherwise; their output goes to <out>/children.log. This process holds one
-client session that plays both other services:
+--question-timeout 0`) run as child processes, on a free loopback port unless --endpoint says
+otherwise; their output goes to <out>/children.log. This process holds one client session
+that plays both other services (`LearnerClient`, tools/bench/client.py):
 - capture: one session per shipped virtual user (`bench-<user>`), each playing that user's
   demonstrations (the stream `capture.service.demonstrations` draws for --seed): DemoStarted,
-  the actions one at a time, DemoEnded; the next action only once the previous turn is
-  over, as capture does with wait_for_learner;
+  the actions one at a time, DemoEnded; the next action only once the learner has ended the
+  previous turn (its TurnEnded), as capture does;
 - dialogue: it subscribes to taskpref/<robot>/*/question (and .../model, .../error) and
   answers every QuestionAsked at once, with the virtual expert teacher's answer (the
   DeterministicTeacher on the user's ground truth, as the dialogue's virtual teacher) or,
@@ -18,12 +18,12 @@ of each session's keys on both sides, and take the one-off slow turns of a young
 with 3 warm-up actions a single ~30 ms turn came right after them on every run at seed 0),
 then --actions turns are measured, round-robin over the sessions a demonstration at a time.
 
-Two waits keep the turns in order, outside the timed spans: the learner's demo and action
+One more wait keeps the turns in order, outside the timed spans: the learner's demo and action
 subscribers deliver on threads of their own (zenoh-python runs each subscriber's callback on
 its own thread), so an action sent right behind its DemoStarted can be handled before it,
 which expires the question just asked and counts the action as a transition from the last
-demonstration's end. After each DemoStarted (and after an "I don't know", which brings no
-model update) this tool asks the learner's rpc/status until the learner has handled it.
+demonstration's end. After each DemoStarted this tool asks the learner's rpc/status until
+the learner has handled it.
 
 Measured per turn, all on one machine:
 - action -> question: time.perf_counter_ns() right before bus.publish of the ActionObserved,
@@ -35,7 +35,8 @@ Measured per turn, all on one machine:
   trip back;
 - answer -> model update: perf_counter_ns right before publishing the AnswerGiven, to the
   receipt of the ModelUpdated(cause="answer") for that question.
-Reported: median, p90, p99 (linear interpolation), max and n, in milliseconds.
+Reported: median, p90, p99 (linear interpolation), max and n, in milliseconds
+(tools/report/stats.py).
 
 Written to --out: latency.json (flat keys `action_to_question_ms.median` / `.p90` / `.p99` /
 `.max` / `.min` / `.mean` / `.n` / `.runs`, the same for `learner_side_ms` and
@@ -49,45 +50,35 @@ atomically. The project's aim on its 2-core machine, a median under 15 ms and a 
 from __future__ import annotations
 
 import argparse
-import json
-import os
-import platform
-import queue
-import signal
 import sys
 import tempfile
-import threading
 import time
 from collections import Counter
 from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import numpy as np
 from taskpref.schemas import keys
-from taskpref.schemas.files import default_task_path, default_user_paths, load_task, load_users
 from taskpref.schemas.messages import (
-    ActionObserved,
-    AnswerGiven,
-    DemoEnded,
-    DemoStarted,
     ErrorReported,
     Message,
     ModelUpdated,
-    NoQuestion,
     QuestionAsked,
     QuestionExpired,
+    TurnEnded,
 )
-from taskpref.services.core import Task
-from taskpref.services.core.questions import DONT_KNOW
-from taskpref.services.dialogue.answerers import seed_streams
-from taskpref.services.kit.bus import Bus, MessageWriter
-from taskpref.services.sim import VirtualUser
+from taskpref.schemas.shipped import default_task_path, default_user_paths
+from taskpref.tools.bench.client import BenchError, Harness, LearnerClient, ends_turn, replies_to
 from taskpref.tools.report.output import write_atomically, write_json
 from taskpref.tools.report.progress import TerminalBar
-from taskpref.tools.run.supervisor import Supervisor, children_output_to, free_endpoint
+from taskpref.tools.report.stats import load_average, machine, ms, show, summary, table
+from taskpref.tools.run.supervisor import free_endpoint
+
+if TYPE_CHECKING:
+    from taskpref.services.core import Task
+    from taskpref.services.sim import VirtualUser
 
 __all__ = ["add_arguments", "run", "LatencyConfig", "TurnRecord", "config_from_args"]
 
@@ -103,10 +94,6 @@ MEASURES = {
     "answer_to_model_ms": "answer -> model update",
 }
 _POLL_S = 0.25  # how often a wait looks at the children
-
-
-class BenchError(RuntimeError):
-    """The run cannot go on (a child died, a turn timed out, the learner rejected input)."""
 
 
 # -- configuration ------------------------------------------------------------------------
@@ -191,18 +178,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 # -- the pieces of a run ------------------------------------------------------------------
 
 
-class _TimedBus:
-    """A Bus that notes time.perf_counter_ns() right before each publish goes out."""
-
-    def __init__(self, bus: Bus):
-        self.bus = bus
-        self.last_publish_ns = 0
-
-    def publish(self, key: str, payload: bytes) -> None:
-        self.last_publish_ns = time.perf_counter_ns()
-        self.bus.publish(key, payload)
-
-
 @dataclass(frozen=True)
 class TurnRecord:
     """One turn: the action, the learner's reply, and the latencies (ms)."""
@@ -236,6 +211,9 @@ class _Player:
 def _demo_stream(task: Task, user: VirtualUser, seed: int) -> Iterator[list[int]]:
     """The user's demonstrations without end: its first n are demonstrations(task, user,
     seed, n), the stream capture plays (the same Generator, drawn the same way)."""
+    import numpy as np
+    from taskpref.services.sim.experiment import seed_streams
+
     rng = np.random.default_rng(seed_streams(seed).demos)
     while True:
         yield user.demonstrate(task, rng)
@@ -252,46 +230,20 @@ def _answerer(task: Task, user: VirtualUser, config: LatencyConfig):
 
 
 class _Client:
-    """The bench's own session: publishes as capture and dialogue, times what comes back."""
+    """The bench's sessions, played turn by turn over the learner's client; times them."""
 
-    def __init__(self, bus, task: Task, config: LatencyConfig, sup: Supervisor, log: Path):
-        self.bus = bus
+    def __init__(self, client: LearnerClient, harness: Harness, task: Task,
+                 config: LatencyConfig):
+        self.client = client
+        self.harness = harness
         self.task = task
         self.config = config
-        self.sup = sup
-        self.log = log
-        self.timed = _TimedBus(bus)
-        self.writer = MessageWriter(self.timed)
-        self.inbox: queue.Queue[tuple[int, str, bytes]] = queue.Queue()
-        self.syncs = 0  # status queries made to wait for the learner (outside the timings)
-        for channel in ("question", "model", "error"):
-            bus.subscribe(keys.channel_key(config.robot, "*", channel), self._receive)
-
-    def _receive(self, key: str, payload: bytes) -> None:
-        # The receive time first: everything after it is this process's own overhead.
-        self.inbox.put((time.perf_counter_ns(), key, payload))
-
-    def check_children(self) -> None:
-        dead = self.sup.failed()
-        if dead:
-            raise BenchError(", ".join(f"{c.name} exited with code {c.process.returncode}"
-                                       for c in dead) + _log_tail(self.log))
 
     def wait_ready(self) -> None:
         """Wait for the router's and the learner's liveliness tokens."""
-        from taskpref.services.runtime import wait_for_liveliness
-
-        started = time.monotonic()
         tokens = [keys.alive_key(self.config.robot, s) for s in ("router", "learner")]
-        while True:
-            self.check_children()
-            try:
-                wait_for_liveliness(self.bus, tokens, timeout_s=_POLL_S)
-                return
-            except TimeoutError as exc:
-                if time.monotonic() - started > self.config.startup_timeout_s:
-                    raise BenchError(f"{exc} after {self.config.startup_timeout_s:g} s"
-                                     + _log_tail(self.log)) from None
+        self.harness.wait_alive(self.client.bus, tokens, self.harness.sup.children,
+                                self.config.startup_timeout_s)
 
     def _wait(self, player: _Player, wanted: Callable[[Message], bool], what: str,
               answer_pending: bool = False) -> tuple[int, Message]:
@@ -303,141 +255,95 @@ class _Client:
             remaining = deadline - time.monotonic()
             if remaining <= 0:
                 raise BenchError(f"session {player.name}: no {what} within {timeout:g} s"
-                                 + _log_tail(self.log))
-            try:
-                received_ns, key, payload = self.inbox.get(timeout=min(remaining, _POLL_S))
-            except queue.Empty:
-                self.check_children()
+                                 + self.harness.tail())
+            reply = self.client.receive(min(remaining, _POLL_S))
+            if reply is None:
+                self.harness.check()
                 continue
-            _, session, channel = keys.parse_channel_key(key)
-            if session != player.name:
+            if reply.session != player.name:
                 continue
-            message = keys.decoder_for(channel).decode(payload)
+            message = reply.message
             if isinstance(message, ErrorReported) and message.service != SERVICE:
                 if answer_pending and message.key == player.channels.answer:
-                    return received_ns, message
+                    return reply.received_ns, message
                 raise BenchError(f"{message.service} rejected {message.key}: {message.reason}")
             if isinstance(message, QuestionExpired):
                 raise BenchError(f"session {player.name}: question {message.question_id}"
                                  f" expired ({message.reason})")
             if wanted(message):
-                return received_ns, message
+                return reply.received_ns, message
 
     def _sync(self, player: _Player, done: Callable[[dict], bool], what: str) -> None:
         """Ask the learner's rpc/status until its entry for the session satisfies `done`."""
         timeout = self.config.turn_timeout_s
         deadline = time.monotonic() + timeout
-        selector = keys.rpc_key(self.config.robot, "status")
         while True:
-            self.syncs += 1
-            for _, payload in self.bus.query(selector, timeout_s=timeout):
-                status = json.loads(payload)
-                if status.get("service") != "learner":
-                    continue
-                entry = next((e for e in status["sessions"] if e["session"] == player.name),
-                             None)
-                if entry is not None and done(entry):
-                    return
+            entry = self.client.session_status(player.name, timeout_s=timeout)
+            if entry is not None and done(entry):
+                return
             if time.monotonic() > deadline:
                 raise BenchError(f"session {player.name}: the learner has not handled {what}"
-                                 f" after {timeout:g} s" + _log_tail(self.log))
-            self.check_children()
+                                 f" after {timeout:g} s" + self.harness.tail())
+            self.harness.check()
             time.sleep(0.001)
 
     def turn(self, player: _Player) -> TurnRecord:
-        """Play the player's next action and wait until its turn is over."""
+        """Play the player's next action and wait until the learner has ended its turn."""
+        client = self.client
         if not player.queue:
             player.queue = list(next(player.demos))
             player.demo += 1
             player.step = 0
-            self.writer.send(player.channels.demo, DemoStarted, player.name, demo=player.demo)
+            client.demo_started(player.name, player.demo)
             # Not the action at once: the learner's demo and action subscribers deliver on
             # threads of their own, so an action sent right behind its DemoStarted may be
             # handled first. Wait until the learner says it is in this demonstration.
             demo = player.demo
             self._sync(player, lambda entry: entry["demo"] == demo, f"DemoStarted {demo}")
         demo, step, action = player.demo, player.step, self.task.ids[player.queue.pop(0)]
-        sent = self.writer.send(player.channels.action, ActionObserved, player.name,
-                                demo=demo, step=step, action=action)
-        published_ns = self.timed.last_publish_ns
-        received_ns, reply = self._wait(
-            player,
-            lambda m: isinstance(m, QuestionAsked | NoQuestion) and (m.demo, m.step) == (demo,
-                                                                                     step),
-            f"question for demonstration {demo} step {step}",
-        )
-        answer, to_model = None, None
+        sent = client.action(player.name, demo=demo, step=step, action=action)
+        received_ns, reply = self._wait(player, lambda m: replies_to(m, demo, step),
+                                        f"question for demonstration {demo} step {step}")
+        answer, answered = None, None
         if isinstance(reply, QuestionAsked):
             answer = player.answer(reply)
-            qid = reply.question_id
-            self.writer.send(player.channels.answer, AnswerGiven, player.name,
-                             question_id=qid, answer=answer, source=SERVICE)
-            answered_ns = self.timed.last_publish_ns
-            if answer == DONT_KNOW:  # no update comes: wait until the question is closed
-                self._sync(player, lambda entry: entry["pending"] is None, f"the answer to {qid}")
-            else:
-                model_ns, update = self._wait(
-                    player,
-                    lambda m: isinstance(m, ModelUpdated) and m.cause == "answer"
-                    and m.question_id == qid,
-                    f"model update for the answer to {qid}", answer_pending=True,
-                )
-                if isinstance(update, ModelUpdated):
-                    to_model = (model_ns - answered_ns) / 1e6
+            answered = client.answer(player.name, reply.question_id, answer, SERVICE)
+        to_model = self._end_of_turn(player, demo, step, reply, answered)
         player.step += 1
         if not player.queue:
-            self.writer.send(player.channels.demo, DemoEnded, player.name, demo=demo,
-                             actions=player.step)
+            client.demo_ended(player.name, demo, player.step)
         return TurnRecord(
             session=player.name, demo=demo, step=step, action=action,
             reply="question_asked" if isinstance(reply, QuestionAsked)
             else f"no_question:{reply.reason}",
             kind=reply.kind if isinstance(reply, QuestionAsked) else None,
             answer=answer,
-            action_to_question_ms=(received_ns - published_ns) / 1e6,
-            learner_side_ms=(reply.stamp_ns - sent.stamp_ns) / 1e6,
+            action_to_question_ms=(received_ns - sent.published_ns) / 1e6,
+            learner_side_ms=(reply.stamp_ns - sent.message.stamp_ns) / 1e6,
             answer_to_model_ms=to_model,
         )
 
+    def _end_of_turn(self, player: _Player, demo: int, step: int, reply: Message,
+                     answered) -> float | None:
+        """Wait for the turn's TurnEnded and, when it says the answer was folded in, for the
+        ModelUpdated of the answer (the two come on different keys, in either order); the
+        answer -> model update time in ms, or None."""
+        qid = reply.question_id if isinstance(reply, QuestionAsked) else None
 
-def _log_tail(path: Path, lines: int = 15) -> str:
-    try:
-        text = path.read_text(errors="replace").splitlines()[-lines:]
-    except OSError:
-        return ""
-    return f"\n-- last lines of {path} --\n" + "\n".join(text) if text else ""
+        def wanted(m: Message) -> bool:
+            return ends_turn(m, demo, step) or (isinstance(m, ModelUpdated)
+                                                and m.cause == "answer" and m.question_id == qid)
 
-
-class _Interrupts:
-    """SIGTERM raises KeyboardInterrupt like Ctrl-C; after `shield()`, both are only noted,
-    so that stopping the children is not cut short, and re-raised on exit."""
-
-    def __init__(self):
-        self._previous: dict[int, Any] = {}
-        self.noted: int | None = None
-
-    def __enter__(self) -> _Interrupts:
-        if threading.current_thread() is threading.main_thread():
-            self._previous[signal.SIGTERM] = signal.signal(signal.SIGTERM, self._interrupt)
-            self._previous[signal.SIGINT] = signal.getsignal(signal.SIGINT)
-        return self
-
-    def _interrupt(self, signum, frame) -> None:
-        raise KeyboardInterrupt
-
-    def _note(self, signum, frame) -> None:
-        self.noted = signum
-
-    def shield(self) -> None:
-        if self._previous:
-            for sig in self._previous:
-                signal.signal(sig, self._note)
-
-    def __exit__(self, exc_type, exc, tb) -> None:
-        for sig, previous in self._previous.items():
-            signal.signal(sig, previous)
-        if self.noted is not None and exc_type is None:
-            raise KeyboardInterrupt
+        end, model_ns = None, None
+        while end is None or (end.outcome == "answered" and model_ns is None):
+            what = (f"end of the turn at demonstration {demo} step {step}" if end is None
+                    else f"model update for the answer to {qid}")
+            ns, m = self._wait(player, wanted, what, answer_pending=answered is not None)
+            if isinstance(m, TurnEnded):
+                end = m
+            elif isinstance(m, ModelUpdated):
+                model_ns = ns
+        return None if model_ns is None else (model_ns - answered.published_ns) / 1e6
 
 
 class _Progress(TerminalBar):
@@ -457,10 +363,10 @@ class _Progress(TerminalBar):
     def measured(self, turns: list[TurnRecord]) -> None:
         n = len(turns)
         if self.bar is not None:
-            median = np.median([t.action_to_question_ms for t in turns])
+            median = summary(t.action_to_question_ms for t in turns)["median"]
             self.bar.update(self.task, completed=n, description=f"median {median:.1f} ms")
         elif not self.quiet and (n % self.every == 0 or n == self.total):
-            median = np.median([t.action_to_question_ms for t in turns])
+            median = summary(t.action_to_question_ms for t in turns)["median"]
             print(f"bench-latency: {n}/{self.total} turns, action -> question median"
                   f" {median:.1f} ms so far", file=sys.stderr, flush=True)
 
@@ -496,69 +402,53 @@ def run_latency(config: LatencyConfig, task: Task, users: list[VirtualUser], out
 
     endpoint = config.endpoint or free_endpoint()
     log = out / LOG_NAME
-    log.write_bytes(b"")
-    with (_Interrupts() as interrupts, tempfile.TemporaryDirectory(prefix="bench-latency-")
-          as tmp, Supervisor() as sup):
-        try:
-            snapshot_dir = str(Path(tmp) / "snapshots") if config.snapshots else None
-            learner_args = _learner_args(config, endpoint, snapshot_dir)
-            if not quiet:
-                print(f"bench-latency: starting a router on {endpoint} and a learner"
-                      f" (their output: {log})", file=sys.stderr, flush=True)
-            launched = time.monotonic()
-            with children_output_to(log):
-                sup.start("router", ["router", "--listen", endpoint, "--robot", config.robot])
-                sup.start("learner", learner_args)
-            with _Progress(config.actions, quiet) as progress:
-                options = ZenohOptions(mode="client", connect=(endpoint,), robot=config.robot,
-                                       connect_timeout_s=config.startup_timeout_s)
-                with open_bus(options) as bus:
-                    client = _Client(bus, task, config, sup, log)
-                    client.wait_ready()
-                    startup_s = time.monotonic() - launched
-                    players = [
-                        _Player(f"bench-{u.name}", u, keys.SessionKeys(config.robot,
-                                                                       f"bench-{u.name}"),
-                                _demo_stream(task, u, config.seed), _answerer(task, u, config))
-                        for u in users
-                    ]
-                    progress.note(f"learner up after {startup_s:.1f} s; warm-up:"
-                                  f" {config.warmup} actions in each of {len(players)} sessions")
-                    warm = 0
-                    for player in players:
-                        for _ in range(config.warmup):
-                            client.turn(player)
-                            warm += 1
-                    progress.note(f"measuring {config.actions} turns")
-                    turns: list[TurnRecord] = []
-                    started = time.perf_counter()
+    with (tempfile.TemporaryDirectory(prefix="bench-latency-") as tmp, Harness(log) as harness,
+          _Progress(config.actions, quiet) as progress):
+        snapshot_dir = str(Path(tmp) / "snapshots") if config.snapshots else None
+        learner_args = _learner_args(config, endpoint, snapshot_dir)
+        if not quiet:
+            print(f"bench-latency: starting a router on {endpoint} and a learner"
+                  f" (their output: {log})", file=sys.stderr, flush=True)
+        launched = time.monotonic()
+        harness.start("router", ["router", "--listen", endpoint, "--robot", config.robot])
+        harness.start("learner", learner_args)
+        options = ZenohOptions(mode="client", connect=(endpoint,), robot=config.robot,
+                               connect_timeout_s=config.startup_timeout_s)
+        with open_bus(options) as bus:
+            learner = LearnerClient(bus, config.robot, channels=("question", "model", "error"))
+            client = _Client(learner, harness, task, config)
+            client.wait_ready()
+            startup_s = time.monotonic() - launched
+            players = [
+                _Player(f"bench-{u.name}", u, keys.SessionKeys(config.robot, f"bench-{u.name}"),
+                        _demo_stream(task, u, config.seed), _answerer(task, u, config))
+                for u in users
+            ]
+            progress.note(f"learner up after {startup_s:.1f} s; warm-up:"
+                          f" {config.warmup} actions in each of {len(players)} sessions")
+            warm = 0
+            for player in players:
+                for _ in range(config.warmup):
+                    client.turn(player)
+                    warm += 1
+            progress.note(f"measuring {config.actions} turns")
+            turns: list[TurnRecord] = []
+            started = time.perf_counter()
+            while len(turns) < config.actions:
+                for player in players:  # the rest of its demonstration, or a new one
                     while len(turns) < config.actions:
-                        for player in players:  # the rest of its demonstration, or a new one
-                            while len(turns) < config.actions:
-                                turns.append(client.turn(player))
-                                progress.measured(turns)
-                                if not player.queue:
-                                    break
-                    measure_s = time.perf_counter() - started
-                    load_after = _load()
-                    missed, syncs = bus.missed, client.syncs
-        finally:
-            interrupts.shield()  # Ctrl-C now waits until the children are stopped
+                        turns.append(client.turn(player))
+                        progress.measured(turns)
+                        if not player.queue:
+                            break
+            measure_s = time.perf_counter() - started
+            load_after = load_average()
+            missed, syncs = bus.missed, learner.status_queries
     return _Run(turns, warm, endpoint, learner_args, startup_s, measure_s, missed, syncs,
                 load_after, [u.name for u in users])
 
 
 # -- reporting ----------------------------------------------------------------------------
-
-
-def stats(values: list[float]) -> dict[str, Any]:
-    """n, median, p90, p99, max, min, mean (ms); None for each figure when n = 0."""
-    if not values:
-        return {"n": 0, **dict.fromkeys(("median", "p90", "p99", "max", "min", "mean"))}
-    x = np.asarray(values, float)
-    return {"n": int(x.size), "median": float(np.median(x)),
-            "p90": float(np.percentile(x, 90)), "p99": float(np.percentile(x, 99)),
-            "max": float(x.max()), "min": float(x.min()), "mean": float(x.mean())}
 
 
 def _series(turns: list[TurnRecord]) -> dict[str, list[float]]:
@@ -581,25 +471,20 @@ def latency_record(result: _Run, config: LatencyConfig, task: Task, started: dat
     """The latency.json object: flat measurement keys, the turns, and "meta"."""
     from importlib.metadata import version
 
+    from taskpref.services.core.questions import DONT_KNOW
+
     record: dict[str, Any] = {}
     for name, values in _series(result.turns).items():
-        for figure, value in stats(values).items():
+        for figure, value in summary(values).items():
             record[f"{name}.{figure}"] = value
         record[f"{name}.runs"] = values
     record["turns"] = [asdict(t) for t in result.turns]
-    try:
-        usable_cpus = len(os.sched_getaffinity(0))
-    except AttributeError:
-        usable_cpus = os.cpu_count()
     replies = Counter(t.reply for t in result.turns)
     record["meta"] = {
         "date": started.isoformat(timespec="seconds"),
-        "python": platform.python_version(),
+        **machine(),
         "zenoh": version("eclipse-zenoh"),
-        "numpy": np.__version__,
-        "platform": platform.platform(),
-        "cpu_count": os.cpu_count(),
-        "usable_cpus": usable_cpus,
+        "numpy": version("numpy"),
         "load_average_before": load_before,
         "load_average_after": result.load_after,
         "task": task.name,
@@ -639,33 +524,22 @@ def latency_record(result: _Run, config: LatencyConfig, task: Task, started: dat
     return record
 
 
-def _ms(x: float | None) -> str:
-    return "-" if x is None else f"{x:.0f}" if x >= 100 else f"{x:.1f}" if x >= 10 else f"{x:.2f}"
-
-
 def render_table(record: dict, config: LatencyConfig):
-    from rich import box
-    from rich.table import Table
-
     meta = record["meta"]
-    head = stats(record["action_to_question_ms.runs"])
+    head = summary(record["action_to_question_ms.runs"])
     verdicts = []
     for label, value, target in (("median", head["median"], TARGET_MEDIAN_MS),
                                  ("p99", head["p99"], TARGET_P99_MS)):
         if value is not None:
             met = "within" if value < target else "NOT within"
-            verdicts.append(f"{label} {_ms(value)} ms {met} the {target:g} ms aim")
-    table = Table(
-        title=f"Cross-process latency on loopback, ms (K = {meta['K']}, learner"
+            verdicts.append(f"{label} {ms(value)} ms {met} the {target:g} ms aim")
+    t = table(f"Cross-process latency on loopback, ms (K = {meta['K']}, learner"
               f" {config.strategy}, {config.engine} engine)",
-        caption=f"{'; '.join(verdicts)} (not checked: shared machine).\n"
-                f"{meta['warmup_turns']} warm-up turns not counted; load average"
-                f" {meta['load_average_before']} before, {meta['load_average_after']} after.",
-        box=box.SIMPLE_HEAD,
-    )
-    table.add_column("measure")
-    for name in ("n", "median", "p90", "p99", "max"):
-        table.add_column(name, justify="right")
+              ("measure", "n", "median", "p90", "p99", "max"),
+              caption=f"{'; '.join(verdicts)} (not checked: shared machine).\n"
+                      f"{meta['warmup_turns']} warm-up turns not counted; load average"
+                      f" {meta['load_average_before']} before,"
+                      f" {meta['load_average_after']} after.")
     rows = [
         ("action -> question", "action_to_question_ms", None),
         ("  QuestionAsked", "action_to_question_ms.question_asked", "dim"),
@@ -674,15 +548,16 @@ def render_table(record: dict, config: LatencyConfig):
         ("answer -> model update", "answer_to_model_ms", None),
     ]
     for label, key, style in rows:
-        s = stats(record[f"{key}.runs"])
-        table.add_row(label, str(s["n"]), _ms(s["median"]), _ms(s["p90"]), _ms(s["p99"]),
-                      _ms(s["max"]), style=style)
-    return table
+        s = summary(record[f"{key}.runs"])
+        t.add_row(label, str(s["n"]), ms(s["median"]), ms(s["p90"]), ms(s["p99"]), ms(s["max"]),
+                  style=style)
+    return t
 
 
 def write_plot(path: Path, record: dict, config: LatencyConfig) -> None:
     """Left: the CDF of each measure, with the aims; right: action -> question turn by turn."""
     import matplotlib
+    import numpy as np
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -694,7 +569,7 @@ def write_plot(path: Path, record: dict, config: LatencyConfig) -> None:
             x = np.sort(record[f"{name}.runs"])
             if x.size:
                 cdf.step(x, np.arange(1, x.size + 1) / x.size, where="post", color=f"C{n}",
-                         label=f"{label} (median {_ms(float(np.median(x)))} ms)")
+                         label=f"{label} (median {ms(float(np.median(x)))} ms)")
         cdf.axvline(TARGET_MEDIAN_MS, color="0.4", ls="--", lw=1,
                     label=f"aim: median < {TARGET_MEDIAN_MS:g} ms")
         cdf.axvline(TARGET_P99_MS, color="0.4", ls=":", lw=1,
@@ -732,14 +607,9 @@ def write_plot(path: Path, record: dict, config: LatencyConfig) -> None:
         plt.close(fig)
 
 
-def _load() -> list[float] | None:
-    try:
-        return [round(x, 2) for x in os.getloadavg()]
-    except (AttributeError, OSError):
-        return None
-
-
 def run(args: argparse.Namespace) -> int:
+    from taskpref.schemas.files import load_task, load_users
+
     config = config_from_args(args)
     task = load_task(default_task_path())
     users = load_users(default_user_paths(), task)
@@ -747,7 +617,7 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError("no virtual users found in deploy/users")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    started, load_before = datetime.now(UTC), _load()
+    started, load_before = datetime.now(UTC), load_average()
     try:
         result = run_latency(config, task, users, out, quiet=args.quiet)
     except BenchError as exc:
@@ -755,9 +625,7 @@ def run(args: argparse.Namespace) -> int:
         return 1
     record = latency_record(result, config, task, started, load_before)
     if not args.quiet:
-        from rich.console import Console
-
-        Console().print(render_table(record, config))
+        show(render_table(record, config))
     json_path, plot_path = out / JSON_NAME, out / PLOT_NAME
     write_json(json_path, record)
     write_plot(plot_path, record, config)

@@ -4,7 +4,8 @@
     taskpref bench-record --recording rec.mcap --messages 50000 --runs 5
 
 Set-up: a router and a recorder (`taskpref record`, flushing every second) run as child
-processes on a free loopback port (their output in a temporary children.log). This process
+processes on a free loopback port (their output in a temporary children.log; tools/bench/
+client.py). This process
 replays the source recording (default: a fresh `taskpref demo` recording with strategy A) with
 `taskpref replay`'s code at speed 0, pass after pass (each pass under new session names,
 as `replay --loop` does) until --messages are published, from one Zenoh client session
@@ -16,15 +17,13 @@ compared message by message with what was published.
 Reported per run: publish rate (messages/s over the publishing span), recorder rate
 (messages/s between the first and last receive time in the file), MB/s of payload, and
 lost = published messages missing from the file (0 is the requirement); the median over
-runs, in bench-record.json (flat keys `recorder_msgs_per_s.median`, ...) and a table.
+runs (tools/report/stats.py), in bench-record.json (flat keys `recorder_msgs_per_s.median`,
+...) and a table.
 """
 
 from __future__ import annotations
 
 import argparse
-import os
-import platform
-import statistics
 import subprocess
 import sys
 import tempfile
@@ -35,11 +34,11 @@ from datetime import UTC, datetime
 from pathlib import Path
 
 from taskpref.schemas import keys
-from taskpref.tools.recordings.recording import open_recording
-from taskpref.tools.recordings.replay import Renaming, replay
+from taskpref.tools.bench.client import BenchError, Harness
 from taskpref.tools.report.output import write_json
 from taskpref.tools.report.progress import TerminalBar
-from taskpref.tools.run.supervisor import Supervisor, children_output_to, free_endpoint
+from taskpref.tools.report.stats import load_average, machine, show, summary, table
+from taskpref.tools.run.supervisor import free_endpoint
 
 __all__ = ["add_arguments", "run", "RunResult"]
 
@@ -67,10 +66,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--runs", type=int, default=3, help="runs (default 3)")
     parser.add_argument("--out", type=Path, default=Path("out/bench"),
                         help="directory of bench-record.json (default out/bench)")
-    parser.add_argument("--quiet", action="store_true", help="no progress output")
+    parser.add_argument("--quiet", action="store_true",
+                        help="no progress and no table; only what was lost and the path written")
 
 
 def run(args: argparse.Namespace) -> int:
+    from taskpref.tools.recordings.recording import open_recording
+
     if args.messages < 1 or args.runs < 1:
         raise ValueError("--messages and --runs must be at least 1")
     say = (lambda line: None) if args.quiet else (lambda line: print(line, file=sys.stderr))
@@ -83,14 +85,21 @@ def run(args: argparse.Namespace) -> int:
         say(f"bench-record: {len(messages)} messages per pass from {source}")
         results = []
         for i in range(args.runs):
-            r = _one_run(messages, args.messages, work / f"run{i}", args.quiet)
+            try:
+                r = _one_run(messages, args.messages, work / f"run{i}", args.quiet)
+            except BenchError as exc:
+                print(f"taskpref bench-record: {exc}", file=sys.stderr)
+                return 1
             results.append(r)
             say(f"bench-record: run {i + 1}/{args.runs}: {r.published} published at"
                 f" {r.publish_msgs_per_s:.0f}/s, recorder {r.recorder_msgs_per_s:.0f}/s,"
                 f" lost {r.lost}")
     record = _record(results, source if args.recording else None, len(messages))
-    write_json(args.out / "bench-record.json", record)
-    print(_table(record))
+    json_path = write_json(args.out / "bench-record.json", record)
+    if not args.quiet:
+        show(_table(record))
+    print(f"lost {record['lost.total']} of {sum(r.published for r in results)} messages")
+    print(f"wrote {json_path}")
     return 0 if all(r.lost == 0 for r in results) else 1
 
 
@@ -109,24 +118,22 @@ def _demo_recording(work: Path, say) -> Path:
 
 
 def _one_run(messages, n: int, work: Path, quiet: bool) -> RunResult:
-    from taskpref.services.runtime import ZenohOptions, open_bus, wait_for_liveliness
+    from taskpref.services.runtime import ZenohOptions, open_bus
+    from taskpref.tools.recordings.replay import Renaming, replay
 
     work.mkdir(parents=True)
     endpoint = free_endpoint()
     file = work / "recorded.mcap"
     published: list[tuple[str, bytes]] = []
     stop = threading.Event()
-    log = work.parent / "children.log"
-    with Supervisor() as sup:
-        with children_output_to(log):
-            sup.start("router", ["router", "--listen", endpoint, "--robot", ROBOT])
+    with Harness(work / "children.log") as harness:
+        router = harness.start("router", ["router", "--listen", endpoint, "--robot", ROBOT])
         options = ZenohOptions(connect=(endpoint,), robot=ROBOT, connect_timeout_s=STARTUP_S)
         with open_bus(options) as bus:
-            wait_for_liveliness(bus, keys.alive_key(ROBOT, "router"), STARTUP_S)
-            with children_output_to(log):
-                recorder = sup.start("recorder", ["record", "--connect", endpoint, "--robot",
+            harness.wait_alive(bus, [keys.alive_key(ROBOT, "router")], [router], STARTUP_S)
+            recorder = harness.start("recorder", ["record", "--connect", endpoint, "--robot",
                                                   ROBOT, "--out", str(file)])
-            wait_for_liveliness(bus, keys.alive_key(ROBOT, "recorder"), STARTUP_S)
+            harness.wait_alive(bus, [keys.alive_key(ROBOT, "recorder")], [recorder], STARTUP_S)
 
             def publish(key: str, payload: bytes) -> None:
                 bus.publish(key, payload)
@@ -147,14 +154,14 @@ def _one_run(messages, n: int, work: Path, quiet: bool) -> RunResult:
             drain_started = time.perf_counter()
             _wait_until_recorded(file, len(published))
             drain_s = time.perf_counter() - drain_started
-        if sup.stop(recorder) != 0:  # SIGTERM: the recorder finishes its file
-            raise RuntimeError(f"the recorder failed; its output is in {log}")
+        if harness.stop(recorder) != 0:  # SIGTERM: the recorder finishes its file
+            raise BenchError(f"the recorder failed{harness.tail()}")
     return _compare(file, published, publish_s, drain_s)
 
 
 def _wait_until_recorded(file: Path, n: int, patience_s: float = 10.0) -> None:
     """Until the file being written holds n messages, or no progress for patience_s."""
-    from taskpref.tools.recordings.recover import survey
+    from taskpref.tools.recordings.salvage import survey
 
     last, last_change = -1, time.monotonic()
     while time.monotonic() - last_change < patience_s:
@@ -171,6 +178,8 @@ def _wait_until_recorded(file: Path, n: int, patience_s: float = 10.0) -> None:
 
 def _compare(file: Path, published: list[tuple[str, bytes]], publish_s: float,
              drain_s: float) -> RunResult:
+    from taskpref.tools.recordings.recording import open_recording
+
     with open_recording(file) as rec:
         got = [(m.key, m.payload, m.log_time_ns) for m in rec.messages()]
     recorded = {(k, p) for k, p, _ in got}
@@ -188,25 +197,24 @@ def _record(results: list[RunResult], source: Path | None, per_pass: int) -> dic
     record: dict = {}
     for name in ("publish_msgs_per_s", "recorder_msgs_per_s", "payload_mb_per_s", "drain_s"):
         values = [getattr(r, name) for r in results]
-        record[f"{name}.median"] = statistics.median(values)
+        record[f"{name}.median"] = summary(values)["median"]
         record[f"{name}.runs"] = values
     record["lost.total"] = sum(r.lost for r in results)
     record["runs"] = [asdict(r) for r in results]
-    record["meta"] = {"date": datetime.now(UTC).isoformat(timespec="seconds"),
-                      "python": platform.python_version(), "cpus": os.cpu_count(),
-                      "load_average": list(os.getloadavg()),
+    record["meta"] = {"date": datetime.now(UTC).isoformat(timespec="seconds"), **machine(),
+                      "load_average": load_average(),
                       "source": str(source) if source else "taskpref demo --strategy A",
                       "messages_per_pass": per_pass}
     return record
 
 
-def _table(record: dict) -> str:
+def _table(record: dict):
     runs = record["runs"]
-    lines = [f"recorder throughput, {len(runs)} runs of {runs[0]['published']} messages"
-             " (replay at full speed, one publisher process, loopback):",
-             f"  publish     median {record['publish_msgs_per_s.median']:8.0f} messages/s",
-             f"  recorder    median {record['recorder_msgs_per_s.median']:8.0f} messages/s"
-             f"  ({record['payload_mb_per_s.median']:.2f} MB/s of payload)",
-             f"  drain       median {record['drain_s.median']:8.2f} s after the last publish",
-             f"  lost        {record['lost.total']} of {sum(r['published'] for r in runs)}"]
-    return "\n".join(lines)
+    t = table(f"Recorder throughput: {len(runs)} run(s) of {runs[0]['published']} messages"
+              " (a replay at full speed, one publisher process, loopback)",
+              ("", "median", "unit"), text=("unit",))
+    t.add_row("publish", f"{record['publish_msgs_per_s.median']:.0f}", "messages/s")
+    t.add_row("recorder", f"{record['recorder_msgs_per_s.median']:.0f}",
+              f"messages/s ({record['payload_mb_per_s.median']:.2f} MB/s of payload)")
+    t.add_row("drain", f"{record['drain_s.median']:.2f}", "s after the last publish")
+    return t

@@ -47,8 +47,6 @@ from __future__ import annotations
 
 import argparse
 import gc
-import os
-import platform
 import sys
 import time
 from collections import Counter
@@ -56,28 +54,22 @@ from collections.abc import Callable, Iterator
 from contextlib import contextmanager, nullcontext
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
+from functools import cached_property
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
-import numpy as np
-from taskpref.services.core import (
-    Criterion,
-    ExactEngine,
-    Kind,
-    MonteCarloEngine,
-    PosteriorEngine,
-    Question,
-    Task,
-    TaskModel,
-    question_pool,
-    score_pool,
-)
 from taskpref.tools.report.output import write_atomically, write_json
 from taskpref.tools.report.progress import TerminalBar
-from threadpoolctl import threadpool_info, threadpool_limits
+from taskpref.tools.report.stats import load_average, machine, ms, show, summary, table
+
+if TYPE_CHECKING:
+    import numpy as np
+    from taskpref.services.core import Kind, PosteriorEngine, Question, Task, TaskModel
 
 __all__ = ["add_arguments", "run", "BenchConfig", "Measurement", "run_bench"]
 
 ENGINES = ("literal", "montecarlo", "exact")
+CRITERIA = ("entropy", "mutual_information", "risk")  # the core's Criterion values
 DEFAULT_REPEATS = {"literal": 3, "montecarlo": 11, "exact": 25}
 HEADLINE_K = 9
 HEADLINE_POOL = 62  # 3 PFQ + 24 FFQ + 7 PDQ + 28 FDQ at K = 9 with the default three adverbs
@@ -105,7 +97,7 @@ class BenchConfig:
     engines: tuple[str, ...]
     ks: tuple[int, ...]
     n_samples: int = 100_000
-    criterion: Criterion = Criterion.ENTROPY
+    criterion: str = "entropy"  # one of CRITERIA
     repeats: dict[str, int] = field(default_factory=lambda: dict(DEFAULT_REPEATS))
     seed: int = 0
     montecarlo_growth: bool = False
@@ -175,7 +167,7 @@ def config_from_args(args: argparse.Namespace) -> BenchConfig:
         engines=engines,
         ks=_parse_ks(args.ks),
         n_samples=args.samples,
-        criterion=Criterion(args.criterion),
+        criterion=args.criterion,
         repeats=_repeats(args, engines),
         seed=args.seed,
         montecarlo_growth=args.montecarlo_growth,
@@ -186,8 +178,7 @@ def config_from_args(args: argparse.Namespace) -> BenchConfig:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--samples", type=int, default=100_000, metavar="N",
                         help="Monte-Carlo samples N per row (default: 100000, the paper's)")
-    parser.add_argument("--criterion", choices=[c.value for c in Criterion],
-                        default=Criterion.ENTROPY.value,
+    parser.add_argument("--criterion", choices=CRITERIA, default="entropy",
                         help="selection criterion (default: entropy, the paper's)")
     parser.add_argument("--ks", default="5,9,15,30,50", metavar="K,K,...",
                         help="task sizes for the growth curve (default: 5,9,15,30,50)")
@@ -231,25 +222,32 @@ class Measurement:
     setup_ms: float
     cpu_ms: np.ndarray
 
+    @cached_property
+    def stats(self) -> dict[str, Any]:
+        return summary(self.runs_ms)
+
     @property
     def median(self) -> float:
-        return float(np.median(self.runs_ms))
+        return self.stats["median"]
 
     @property
     def min(self) -> float:
-        return float(np.min(self.runs_ms))
+        return self.stats["min"]
 
     @property
     def p90(self) -> float:
-        return float(np.percentile(self.runs_ms, 90))
+        return self.stats["p90"]
 
     @property
     def cpu_median(self) -> float:
-        return float(np.median(self.cpu_ms))
+        return summary(self.cpu_ms)["median"]
 
 
 def bench_model(k: int, seed: int) -> tuple[Task, TaskModel]:
     """The synthetic task of k actions and its prior plus the seeded sprinkle of counts."""
+    import numpy as np
+    from taskpref.services.core import Task, TaskModel
+
     task = Task.synthetic(k)
     model = TaskModel.from_prior(task)
     rng = np.random.default_rng(seed)
@@ -260,6 +258,8 @@ def bench_model(k: int, seed: int) -> tuple[Task, TaskModel]:
 
 def expected_pool(k: int, n_adverbs: int) -> dict[Kind, int]:
     """Question counts per kind at a step s > 1 away from the end action (method §2)."""
+    from taskpref.services.core import Kind
+
     return {
         Kind.PFQ: n_adverbs,
         Kind.FFQ: (k - 1) * n_adverbs,
@@ -270,6 +270,8 @@ def expected_pool(k: int, n_adverbs: int) -> dict[Kind, int]:
 
 def bench_pool(task: Task) -> list[Question]:
     """The in-context pool at previous action 0, current action 1; its size is checked."""
+    from taskpref.services.core import question_pool
+
     pool = question_pool(task, PREVIOUS, CURRENT)
     expected = expected_pool(task.k, len(task.adverbs))
     got = Counter(q.kind for q in pool)
@@ -281,6 +283,9 @@ def bench_pool(task: Task) -> list[Question]:
 
 
 def make_engine(name: str, task: Task, config: BenchConfig) -> PosteriorEngine:
+    import numpy as np
+    from taskpref.services.core import ExactEngine, MonteCarloEngine
+
     rng = np.random.default_rng([config.seed, 1])
     if name == "literal":
         return MonteCarloEngine(task.memberships, n_samples=config.n_samples, rng=rng,
@@ -312,12 +317,16 @@ def measure(
 
     tick is called after every call, warm-up included (progress).
     """
+    import numpy as np
+    from taskpref.services.core import Criterion, score_pool
+
+    criterion = Criterion(config.criterion)
     task, model = bench_model(k, config.seed)
     pool = bench_pool(task)
     t0 = time.perf_counter()
     engine = make_engine(engine_name, task, config)
     setup_ms = (time.perf_counter() - t0) * 1e3
-    score_pool(model, pool, engine, config.criterion)
+    score_pool(model, pool, engine, criterion)
     tick()
     runs = np.empty(config.repeats[engine_name])
     cpu = np.empty_like(runs)
@@ -325,7 +334,7 @@ def measure(
     for n in range(runs.size):
         with _gc_paused():
             c0, t0 = time.process_time(), time.perf_counter()
-            score_pool(model, pool, engine, config.criterion)
+            score_pool(model, pool, engine, criterion)
             runs[n] = time.perf_counter() - t0
             cpu[n] = time.process_time() - c0
         tick()
@@ -356,6 +365,8 @@ class _Progress(TerminalBar):
 
 def run_bench(config: BenchConfig, quiet: bool = False) -> list[Measurement]:
     """Every measurement of the plan, in plan order."""
+    from threadpoolctl import threadpool_limits
+
     plan = config.plan()
     total = sum(1 + config.repeats[e] for e, _ in plan)
     results = []
@@ -379,10 +390,6 @@ def _headline(results: list[Measurement], engine: str) -> Measurement | None:
     return next((m for m in results if m.engine == engine and m.k == HEADLINE_K), None)
 
 
-def _ms(x: float) -> str:
-    return f"{x:.0f}" if x >= 100 else f"{x:.1f}" if x >= 10 else f"{x:.2f}"
-
-
 def _speedup(reference: Measurement | None, median: float) -> str:
     if reference is None:
         return "-"
@@ -391,54 +398,42 @@ def _speedup(reference: Measurement | None, median: float) -> str:
 
 
 def render_table(results: list[Measurement], config: BenchConfig):
-    """The results as a rich Table: K = 9 rows, the paper's figure, then the growth rows."""
-    from rich import box
-    from rich.table import Table
-
+    """The results as a table: K = 9 rows, the paper's figure, then the growth rows."""
     literal, montecarlo = _headline(results, "literal"), _headline(results, "montecarlo")
-    table = Table(
-        title=f"One question selection, milliseconds ({config.criterion.value};"
-              f" N = {config.n_samples:,})",
+    t = table(
+        f"One question selection, milliseconds ({config.criterion}; N = {config.n_samples:,})",
+        ("engine", "K", "pool", "median", "min", "p90", "cpu", "per q", "x lit", "x mc"),
         caption="cpu: median CPU time of the process (all threads) per selection.\n"
                 "x lit / x mc: speed-up over the K = 9 median of literal / montecarlo.\n"
                 f"paper: Racca & Kyrki's {PAPER_MS / 1e3:.1f} +- {PAPER_SD_MS / 1e3:.1f} s"
                 f" for {PAPER_QUERIES} queries (Matlab, i7 laptop), not measured here.",
-        box=box.SIMPLE_HEAD,
     )
-    table.add_column("engine")
-    for name in ("K", "pool", "median", "min", "p90", "cpu", "per q", "x lit", "x mc"):
-        table.add_column(name, justify="right")
     headline = [m for m in results if m.k == HEADLINE_K]
     growth = sorted((m for m in results if m.k != HEADLINE_K), key=lambda m: (m.engine, m.k))
     for m in headline:
-        table.add_row(
-            m.engine, str(m.k), str(m.pool_size), _ms(m.median), _ms(m.min), _ms(m.p90),
-            _ms(m.cpu_median), _ms(m.median / m.pool_size), _speedup(literal, m.median),
+        t.add_row(
+            m.engine, str(m.k), str(m.pool_size), ms(m.median), ms(m.min), ms(m.p90),
+            ms(m.cpu_median), ms(m.median / m.pool_size), _speedup(literal, m.median),
             _speedup(montecarlo, m.median),
         )
-    table.add_row(
+    t.add_row(
         "paper", str(HEADLINE_K), str(PAPER_QUERIES), f"{PAPER_MS:.0f}+-{PAPER_SD_MS:.0f}", "-",
-        "-", "-", _ms(PAPER_MS / PAPER_QUERIES), _speedup(literal, PAPER_MS),
+        "-", "-", ms(PAPER_MS / PAPER_QUERIES), _speedup(literal, PAPER_MS),
         _speedup(montecarlo, PAPER_MS), style="dim", end_section=bool(growth),
     )
     for m in growth:
-        table.add_row(m.engine, str(m.k), str(m.pool_size), _ms(m.median), _ms(m.min),
-                      _ms(m.p90), _ms(m.cpu_median), _ms(m.median / m.pool_size), "-", "-")
-    return table
-
-
-def _load() -> list[float] | None:
-    try:
-        return [round(x, 2) for x in os.getloadavg()]
-    except (AttributeError, OSError):
-        return None
+        t.add_row(m.engine, str(m.k), str(m.pool_size), ms(m.median), ms(m.min),
+                      ms(m.p90), ms(m.cpu_median), ms(m.median / m.pool_size), "-", "-")
+    return t
 
 
 def bench_record(
     results: list[Measurement], config: BenchConfig, started: datetime, load_before
 ) -> dict:
     """The bench.json object: flat measurement keys plus "meta"."""
-    import scipy
+    from importlib.metadata import version
+
+    from threadpoolctl import threadpool_info
 
     record: dict = {}
     for m in results:
@@ -449,22 +444,15 @@ def bench_record(
         record[f"{key}.runs"] = [float(x) for x in m.runs_ms]
         record[f"{key}.cpu_median"] = m.cpu_median
         record[f"pool_size.{m.k}"] = m.pool_size
-    try:
-        usable_cpus = len(os.sched_getaffinity(0))
-    except AttributeError:
-        usable_cpus = os.cpu_count()
     record["meta"] = {
         "date": started.isoformat(timespec="seconds"),
-        "python": platform.python_version(),
-        "numpy": np.__version__,
-        "scipy": scipy.__version__,
-        "platform": platform.platform(),
-        "cpu_count": os.cpu_count(),
-        "usable_cpus": usable_cpus,
+        **machine(),
+        "numpy": version("numpy"),
+        "scipy": version("scipy"),
         "load_average_before": load_before,
-        "load_average_after": _load(),
+        "load_average_after": load_average(),
         "N": config.n_samples,
-        "criterion": config.criterion.value,
+        "criterion": config.criterion,
         "repeats": dict(config.repeats),
         "warmup_calls": 1,
         "seed": config.seed,
@@ -507,14 +495,14 @@ def write_plot(path: Path, results: list[Measurement], config: BenchConfig) -> N
             grown = sum(r.engine == engine for r in results) > 1
             if m is not None and not grown:
                 ax.plot([m.k], [m.median], styles[engine][0][0], color=styles[engine][1],
-                        markersize=9, label=f"{engine}, K = 9 ({_ms(m.median)} ms)")
+                        markersize=9, label=f"{engine}, K = 9 ({ms(m.median)} ms)")
         ax.errorbar([HEADLINE_K], [PAPER_MS], yerr=[PAPER_SD_MS], fmt="*", color="0.4",
                     markersize=11, capsize=3,
                     label=f"paper, K = 9, {PAPER_QUERIES} queries (Matlab)")
         ax.set_yscale("log")
         ax.set_xlabel("K (actions)")
         ax.set_ylabel("one question selection, median (ms)")
-        ax.set_title(f"Scoring the in-context pool ({config.criterion.value},"
+        ax.set_title(f"Scoring the in-context pool ({config.criterion},"
                      f" N = {config.n_samples:,})")
         ax.set_xticks(sorted({m.k for m in results}))
         ax.grid(True, which="both", alpha=0.3)
@@ -529,12 +517,10 @@ def run(args: argparse.Namespace) -> int:
     config = config_from_args(args)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    started, load_before = datetime.now(UTC), _load()
+    started, load_before = datetime.now(UTC), load_average()
     results = run_bench(config, quiet=args.quiet)
     if not args.quiet:
-        from rich.console import Console
-
-        Console().print(render_table(results, config))
+        show(render_table(results, config))
     json_path, plot_path = out / JSON_NAME, out / PLOT_NAME
     write_json(json_path, bench_record(results, config, started, load_before))
     write_plot(plot_path, results, config)

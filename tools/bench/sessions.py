@@ -5,7 +5,8 @@ shared snapshot directory in a temporary folder, or with --own-folders one each,
 that share no storage, where each learner tells the others every change of its sessions:
 services/learner/replicas.py; strategy T, exact engine) as children on a
 free loopback port; their output goes to <out>/children.log. This process holds one client
-session and plays N virtual users, each a capture and a dialogue at once: DemoStarted, the
+session (`LearnerClient`, tools/bench/client.py) and plays N virtual users, each a capture
+and a dialogue at once: DemoStarted, the
 user's actions one at a time, DemoEnded, and after its demonstrations SessionEnded and a new
 session (a new name, so sessions come and go as they would in use); a QuestionAsked is
 answered at once with its first option. The next action goes out once the learner has
@@ -34,9 +35,6 @@ from __future__ import annotations
 
 import argparse
 import heapq
-import os
-import platform
-import queue
 import sys
 import tempfile
 import time
@@ -45,27 +43,22 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 from taskpref.schemas import keys
-from taskpref.schemas.files import default_task_path, default_user_paths, load_task, load_user
-from taskpref.schemas.messages import (
-    ActionObserved,
-    AnswerGiven,
-    DemoEnded,
-    DemoStarted,
-    NoQuestion,
-    QuestionAsked,
-    SessionEnded,
-    TurnEnded,
+from taskpref.schemas.messages import QuestionAsked
+from taskpref.schemas.shipped import default_task_path, default_user_paths
+from taskpref.tools.bench.client import (
+    BenchError,
+    Harness,
+    LearnerClient,
+    Reply,
+    ends_turn,
+    replies_to,
 )
-from taskpref.services.capture.service import demonstrations
-from taskpref.services.kit.bus import MessageWriter, query_json_all
-from taskpref.services.kit.versions import software_versions
-from taskpref.services.learner.ring import member_key, owner
 from taskpref.tools.report.output import write_atomically, write_json
 from taskpref.tools.report.progress import TerminalBar
-from taskpref.tools.run.supervisor import Supervisor, children_output_to, free_endpoint
-from taskpref.tools.run.up import learner_instances
+from taskpref.tools.report.stats import load_average, machine, ms, show, summary, table
+from taskpref.tools.run.options import learner_instances
+from taskpref.tools.run.supervisor import free_endpoint
 
 __all__ = ["add_arguments", "run", "SessionsConfig", "run_bench"]
 
@@ -74,10 +67,6 @@ PLOT_NAME = "sessions.png"
 LOG_NAME = "children.log"
 AIM_P99_MS = 50.0  # 100 sessions at people's pace on the project's 2-core machine
 MODES = ("people", "full")
-
-
-class BenchError(RuntimeError):
-    """The run cannot go on (a child died, the learners stopped answering)."""
 
 
 @dataclass(frozen=True)
@@ -196,24 +185,19 @@ class _Tally:
 
 
 class _Driver:
-    """Plays the users over one client bus; every message handled on the calling thread."""
+    """Plays the users over the learner's client; every message handled on the calling
+    thread."""
 
-    def __init__(self, bus, inbox: queue.SimpleQueue, config: SessionsConfig, prefix: str,
+    def __init__(self, client: LearnerClient, config: SessionsConfig, prefix: str,
                  users: list[_User], full_speed: bool):
-        self.bus = bus
+        self.client = client
         self.config = config
         self.prefix = prefix
         self.users = users
         self.full_speed = full_speed
-        self.capture = MessageWriter(bus, publisher="capture")
-        self.dialogue = MessageWriter(bus, publisher="dialogue")
-        self.inbox = inbox  # (receive time, payload) of every question-key message
         self.by_session: dict[str, _User] = {}
-        self.decode = keys.decoder_for("question").decode
         self.tally = _Tally()
-        self.keys: set[str] = set()  # published on, closed after the run
         self._due: list[tuple[float, int]] = []  # (when, user index)
-
 
     def run(self, progress) -> None:
         c = self.config
@@ -230,13 +214,12 @@ class _Driver:
                 _, i = heapq.heappop(self._due)
                 self._act(self.users[i])
             wait = min(end, self._due[0][0] if self._due else end) - time.perf_counter()
-            try:
-                received_ns, payload = self.inbox.get(timeout=max(0.0, min(wait, 0.05)))
-            except queue.Empty:
+            reply = self.client.receive(min(wait, 0.05))
+            if reply is None:
                 if time.perf_counter() - last_turn > c.stall_s:
-                    raise BenchError(f"no turn ended for {c.stall_s:g} s") from None
+                    raise BenchError(f"no turn ended for {c.stall_s:g} s")
                 continue
-            if self._handle(received_ns, payload):
+            if self._handle(reply):
                 last_turn = time.perf_counter()
                 progress(self.tally)
         for u in self.users:  # the sessions going on are ended, so the learners archive them
@@ -253,65 +236,52 @@ class _Driver:
         self.by_session[u.session] = u
         self.tally.started += 1
         self.tally.sessions_seen.append(u.session)
-        self._send(u, "demo", DemoStarted, demo=0)
+        self.client.demo_started(u.session, 0)
 
     def _end_session(self, u: _User) -> None:
-        self._send(u, "demo", SessionEnded, demos=u.demo)
+        self.client.session_ended(u.session, u.demo)
         self.by_session.pop(u.session, None)
-
-    def _send(self, u: _User, channel: str, message_type, writer=None, **fields) -> None:
-        key = keys.channel_key(self.config.robot, u.session, channel)
-        self.keys.add(key)
-        (writer or self.capture).send(key, message_type, u.session, **fields)
 
     def _act(self, u: _User) -> None:
         u.answered = False
-        u.sent_ns = time.perf_counter_ns()
-        self._send(u, "action", ActionObserved, demo=u.demo, step=u.step,
-                   action=u.demos[u.demo][u.step])
+        sent = self.client.action(u.session, demo=u.demo, step=u.step,
+                                  action=u.demos[u.demo][u.step])
+        u.sent_ns = sent.published_ns
 
-    def _handle(self, received_ns: int, payload: bytes) -> bool:
+    def _handle(self, reply: Reply) -> bool:
         """Take one message of the learner; True if it ended a turn."""
-        m = self.decode(payload)
-        u = self.by_session.get(m.session)
-        if u is None or getattr(m, "demo", None) != u.demo or getattr(m, "step", None) != u.step:
+        m = reply.message
+        u = self.by_session.get(reply.session)
+        if u is None:
             return False
         measured = u.sent_ns / 1e9 >= self.measure_from
-        if isinstance(m, QuestionAsked | NoQuestion) and not u.answered:
+        if replies_to(m, u.demo, u.step) and not u.answered:
             u.answered = True
             if measured:
-                self.tally.latencies_ms.append((received_ns - u.sent_ns) / 1e6)
+                self.tally.latencies_ms.append((reply.received_ns - u.sent_ns) / 1e6)
             if isinstance(m, QuestionAsked):
                 self.tally.asked += measured
-                self._send(u, "answer", AnswerGiven, self.dialogue, question_id=m.question_id,
-                           answer=m.options[0].answer, source="virtual")
+                self.client.answer(u.session, m.question_id, m.options[0].answer, "virtual")
             return False
-        if not isinstance(m, TurnEnded):
+        if not ends_turn(m, u.demo, u.step):
             return False
         self.tally.turns += measured
         pace_due = u.sent_ns / 1e9 + (0.0 if self.full_speed else self.config.pace_s)
         u.step += 1
         if u.step == len(u.demos[u.demo]):
-            self._send(u, "demo", DemoEnded, demo=u.demo, actions=u.step)
+            self.client.demo_ended(u.session, u.demo, u.step)
             u.demo, u.step = u.demo + 1, 0
             if u.demo == len(u.demos):
                 self.tally.finished += measured
                 self._end_session(u)
                 self._new_session(u)
             else:
-                self._send(u, "demo", DemoStarted, demo=u.demo)
+                self.client.demo_started(u.session, u.demo)
         self._schedule(u, max(time.perf_counter(), pace_due))
         return True
 
 
 # -- runs ---------------------------------------------------------------------------------
-
-
-def _load() -> list[float] | None:
-    try:
-        return [round(x, 2) for x in os.getloadavg()]
-    except (AttributeError, OSError):
-        return None
 
 
 def _rss_mb(pid: int) -> float | None:
@@ -324,73 +294,45 @@ def _rss_mb(pid: int) -> float | None:
     return None
 
 
-def _stats(values: list[float]) -> dict[str, Any]:
-    if not values:
-        return {"n": 0, "median": None, "p90": None, "p99": None, "max": None, "mean": None}
-    x = np.asarray(values, float)
-    return {"n": int(x.size), "median": float(np.median(x)), "p90": float(np.percentile(x, 90)),
-            "p99": float(np.percentile(x, 99)), "max": float(x.max()), "mean": float(x.mean())}
-
-
 class _Learners:
     """L learner processes of one robot on one router, sharing a snapshot directory (or each
-    with its own: config.own_folders)."""
+    with its own: config.own_folders), and the client of their sessions."""
 
-    def __init__(self, sup: Supervisor, bus, config: SessionsConfig, endpoint: str, n: int,
-                 snapshots: Path, log: Path):
-        self.sup, self.bus, self.config = sup, bus, config
+    def __init__(self, harness: Harness, bus, config: SessionsConfig, endpoint: str, n: int,
+                 snapshots: Path):
+        from taskpref.services.learner.ring import member_key
+
+        self.harness, self.config = harness, config
         self.instances = learner_instances(n)
-        self.children = []
         common = ["learner", "--connect", endpoint, "--robot", config.robot,
                   "--connect-timeout", f"{config.startup_timeout_s:g}",
                   "--task", str(default_task_path()), "--strategy", config.strategy,
                   "--seed", str(config.seed),
                   "--finished-archive", f"{config.finished_archive_s:g}"]
-        with children_output_to(log):
-            for name in self.instances:
-                folder = snapshots / name if config.own_folders else snapshots
-                self.children.append(sup.start(f"learner-{name}", [
-                    *common, "--snapshot-dir", str(folder), "--instance", name]))
-        self._wait([member_key(config.robot, name) for name in self.instances])
-        self.inbox: queue.SimpleQueue = queue.SimpleQueue()
-        bus.subscribe(keys.channel_key(config.robot, "*", "question"),
-                      lambda key, payload: self.inbox.put((time.perf_counter_ns(), payload)))
-
-    def _wait(self, tokens: list[str]) -> None:
-        from taskpref.services.runtime import wait_for_liveliness
-
-        deadline = time.monotonic() + self.config.startup_timeout_s
-        while True:
-            self.check()
-            try:
-                wait_for_liveliness(self.bus, tokens, 0.25)
-                return
-            except TimeoutError:
-                if time.monotonic() > deadline:
-                    raise BenchError(f"the learners did not come up within"
-                                     f" {self.config.startup_timeout_s:g} s") from None
+        self.children = [
+            harness.start(f"learner-{name}", [
+                *common, "--snapshot-dir",
+                str(snapshots / name if config.own_folders else snapshots), "--instance", name])
+            for name in self.instances]
+        harness.wait_alive(bus, [member_key(config.robot, name) for name in self.instances],
+                           self.children, config.startup_timeout_s)
+        self.client = LearnerClient(bus, config.robot)
 
     def check(self) -> None:
-        dead = [c for c in self.children if not c.running]
-        if dead:
-            raise BenchError(", ".join(f"{c.name} exited with code {c.process.returncode}"
-                                       for c in dead))
+        self.harness.check(self.children)
 
     def rss_mb(self) -> list[float | None]:
         return [_rss_mb(c.process.pid) for c in self.children]
 
-    def live_sessions(self) -> int:
-        replies = query_json_all(self.bus, keys.rpc_key(self.config.robot, "status"),
-                                 service="learner", timeout_s=5.0)
-        return sum(len(r.get("sessions", [])) for r in replies)
-
     def stop(self) -> None:
         for c in reversed(self.children):
-            self.sup.stop(c)
-            self.sup.children.remove(c)
+            self.harness.stop(c)
 
 
 def _users(config: SessionsConfig, n: int) -> list[_User]:
+    from taskpref.schemas.files import load_task, load_user
+    from taskpref.services.capture.service import demonstrations
+
     task = load_task(default_task_path())
     paths = {p.stem: p for p in default_user_paths()}
     if config.user not in paths:
@@ -401,24 +343,26 @@ def _users(config: SessionsConfig, n: int) -> list[_User]:
             for i in range(n)]
 
 
-def _one_run(bus, learners: _Learners, config: SessionsConfig, mode: str, n: int,
+def _one_run(learners: _Learners, config: SessionsConfig, mode: str, n: int,
              prefix: str, progress) -> dict[str, Any]:
-    load_before, rss_before = _load(), learners.rss_mb()
+    from taskpref.services.learner.ring import owner
+
+    load_before, rss_before = load_average(), learners.rss_mb()
     users = _users(config, n)
-    turns_per_session = float(np.mean([sum(len(d) for d in u.demos) for u in users]))
-    driver = _Driver(bus, learners.inbox, config, prefix, users, full_speed=mode == "full")
+    turns_per_session = summary(sum(len(d) for d in u.demos) for u in users)["mean"]
+    driver = _Driver(learners.client, config, prefix, users, full_speed=mode == "full")
     started = datetime.now(UTC)
     driver.run(progress)
     learners.check()
-    load_after = _load()
+    load_after = load_average()
     measured_s = config.duration_s - config.warmup_s
     # every session archived (its publishers closed), or as many as within 30 s
     deadline = time.monotonic() + config.finished_archive_s + 30.0
     time.sleep(config.finished_archive_s + 1.0)
-    while (live := learners.live_sessions()) and time.monotonic() < deadline:
+    while (live := learners.client.live_sessions()) and time.monotonic() < deadline:
         time.sleep(1.0)
     rss_after = learners.rss_mb()
-    bus.forget(driver.keys)  # this process's publishers of the run: caches and heartbeats
+    learners.client.forget()  # this process's publishers of the run: caches and heartbeats
     t = driver.tally
     owners = [owner(s, learners.instances) for s in t.sessions_seen]
     grown = [b - a for a, b in zip(rss_before, rss_after, strict=True)
@@ -427,7 +371,7 @@ def _one_run(bus, learners: _Learners, config: SessionsConfig, mode: str, n: int
         "mode": mode, "learners": len(learners.instances), "sessions": n,
         "started": started.isoformat(timespec="seconds"),
         "duration_s": config.duration_s, "warmup_s": config.warmup_s,
-        "action_to_question_ms": _stats(t.latencies_ms),
+        "action_to_question_ms": summary(t.latencies_ms),
         "questions_asked": t.asked, "turns": t.turns,
         "turns_per_s": t.turns / measured_s, "sessions_finished": t.finished,
         "sessions_per_s": t.finished / measured_s,
@@ -448,17 +392,14 @@ def run_bench(config: SessionsConfig, out: Path, quiet: bool = False) -> list[di
     from taskpref.services.runtime import ZenohOptions, open_bus
 
     endpoint = config.endpoint or free_endpoint()
-    log = out / LOG_NAME
-    log.write_bytes(b"")
     plan = [(learners, mode, n) for learners in config.learners
             for mode, n in ([("people", n) for n in config.sessions]
                             + ([("full", config.full_speed_sessions)]
                                if config.full_speed_sessions else []))]
     runs = []
-    with (tempfile.TemporaryDirectory(prefix="bench-sessions-") as tmp, Supervisor() as sup,
-          _Progress(plan, config, quiet) as progress):
-        with children_output_to(log):
-            sup.start("router", ["router", "--listen", endpoint, "--robot", config.robot])
+    with (tempfile.TemporaryDirectory(prefix="bench-sessions-") as tmp,
+          Harness(out / LOG_NAME) as harness, _Progress(plan, config, quiet) as progress):
+        harness.start("router", ["router", "--listen", endpoint, "--robot", config.robot])
         options = ZenohOptions(mode="client", connect=(endpoint,), robot=config.robot,
                                connect_timeout_s=config.startup_timeout_s)
         with open_bus(options) as bus:
@@ -466,22 +407,21 @@ def run_bench(config: SessionsConfig, out: Path, quiet: bool = False) -> list[di
                 # A robot of its own: new learners must not be handed the sessions of the
                 # last ones (a subscriber recovers what publishers' caches still hold).
                 phase = replace(config, robot=f"{config.robot}-{n_learners}")
-                learners = _Learners(sup, bus, phase, endpoint, n_learners,
-                                     Path(tmp) / f"learners-{n_learners}", log)
+                learners = _Learners(harness, bus, phase, endpoint, n_learners,
+                                     Path(tmp) / f"learners-{n_learners}")
                 for k, (count, mode, n) in enumerate(plan):
                     if count != n_learners:
                         continue
                     progress.begin(count, mode, n)
-                    runs.append(_one_run(bus, learners, phase, mode, n,
-                                         f"r{k}", progress.update))
+                    runs.append(_one_run(learners, phase, mode, n, f"r{k}", progress.update))
                     progress.done(runs[-1])
                 learners.stop()
     return runs
 
 
 class _Progress:
-    """The runs' progress: a bar (tools/report/progress.py) with the current run's turns and latency
-    on a terminal, a line per finished run otherwise."""
+    """The runs' progress: a bar (tools/report/progress.py) with the current run's turns and
+    latency on a terminal, a line per finished run otherwise."""
 
     def __init__(self, plan, config: SessionsConfig, quiet: bool):
         from rich.progress import TextColumn
@@ -516,13 +456,13 @@ class _Progress:
             return
         self._last = now
         x = tally.latencies_ms[-200:]
-        median = f", recent median {np.median(x):.0f} ms" if x else ""
+        median = f", recent median {summary(x)['median']:.0f} ms" if x else ""
         self.bar.update(self.task, now=f"{tally.turns} turns{median}")
 
     def done(self, run: dict[str, Any]) -> None:
         s = run["action_to_question_ms"]
         line = (f"{self._what}: {run['turns']} turns, {run['turns_per_s']:.1f}/s, p50"
-                f" {_ms(s['median'])}, p99 {_ms(s['p99'])}, load {run['load_after']}")
+                f" {ms(s['median'])} ms, p99 {ms(s['p99'])} ms, load {run['load_after']}")
         if self.bar is not None:
             self.bar.advance(self.task)
             self.bar.console.print(line)
@@ -532,10 +472,6 @@ class _Progress:
 
 def _mode_name(mode: str) -> str:
     return "people's pace" if mode == "people" else "full speed"
-
-
-def _ms(x: float | None) -> str:
-    return "-" if x is None else f"{x:.1f} ms"
 
 
 # -- results --------------------------------------------------------------------------------
@@ -563,9 +499,10 @@ def summarize(runs: list[dict[str, Any]]) -> dict[str, Any]:
 
 def record_of(runs: list[dict[str, Any]], config: SessionsConfig, started: datetime
               ) -> dict[str, Any]:
+    from taskpref.services.kit.versions import software_versions
+
     return {
-        "meta": {"date": started.isoformat(timespec="seconds"), "host": platform.node(),
-                 "cpus": os.cpu_count(), "python": platform.python_version(),
+        "meta": {"date": started.isoformat(timespec="seconds"), **machine(),
                  "versions": software_versions(),
                  "config": {k: (list(v) if isinstance(v, tuple) else v)
                             for k, v in asdict(config).items()}},
@@ -575,26 +512,24 @@ def record_of(runs: list[dict[str, Any]], config: SessionsConfig, started: datet
 
 
 def render_table(record: dict[str, Any]):
-    from rich.table import Table
-
-    table = Table(title="bench-sessions: action -> question, throughput, memory")
-    for col in ("learners", "sessions", "pace", "p50", "p99", "turns/s", "sessions/s",
-                "RSS after (MB)", "kB/session", "live after", "load after"):
-        table.add_column(col, justify="right")
+    t = table("bench-sessions: action -> question (ms), throughput, memory",
+              ("learners", "sessions", "pace", "p50", "p99", "turns/s", "sessions/s",
+               "RSS after (MB)", "kB/session", "live after", "load after"))
     for r in record["runs"]:
         s = r["action_to_question_ms"]
         rss = ", ".join("-" if x is None else f"{x:.0f}" for x in r["rss_mb_after"])
         per = r["rss_kb_per_session"]
-        table.add_row(str(r["learners"]), str(r["sessions"]), _mode_name(r["mode"]),
-                      _ms(s["median"]), _ms(s["p99"]), f"{r['turns_per_s']:.1f}",
-                      f"{r['sessions_per_s_from_turns']:.2f}", rss,
-                      "-" if per is None else f"{per:.0f}",
-                      str(r["live_sessions_after"]), str(r["load_after"]))
-    return table
+        t.add_row(str(r["learners"]), str(r["sessions"]), _mode_name(r["mode"]),
+                  ms(s["median"]), ms(s["p99"]), f"{r['turns_per_s']:.1f}",
+                  f"{r['sessions_per_s_from_turns']:.2f}", rss,
+                  "-" if per is None else f"{per:.0f}",
+                  str(r["live_sessions_after"]), str(r["load_after"]))
+    return t
 
 
 def write_plot(path: Path, record: dict[str, Any]) -> None:
     import matplotlib
+    import numpy as np
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -626,13 +561,13 @@ def write_plot(path: Path, record: dict[str, Any]) -> None:
         for i, r in enumerate(full):
             s = r["action_to_question_ms"]
             ax2.text(i, r["turns_per_s"], f"{r['sessions_per_s_from_turns']:.2f} sessions/s\np50"
-                     f" {_ms(s['median'])}\np99 {_ms(s['p99'])}\nload {r['load_after']}",
+                     f" {ms(s['median'])} ms\np99 {ms(s['p99'])} ms\nload {r['load_after']}",
                      ha="center", va="bottom", fontsize=8)
         ax2.set_xticks(x, [f"{r['learners']} learner(s)" for r in full])
         ax2.set_ylabel("turns per second")
         ax2.set_title(f"full speed, {full[0]['sessions']} concurrent sessions")
         ax2.margins(y=0.35)
-    fig.suptitle(f"bench-sessions on {record['meta']['cpus']} CPUs"
+    fig.suptitle(f"bench-sessions on {record['meta']['cpu_count']} CPUs"
                  f" ({record['meta']['date']})", fontsize=10)
     fig.tight_layout()
 
@@ -656,9 +591,7 @@ def run(args: argparse.Namespace) -> int:
         return 1
     record = record_of(runs, config, started)
     if not args.quiet:
-        from rich.console import Console
-
-        Console().print(render_table(record))
+        show(render_table(record))
     json_path, plot_path = out / JSON_NAME, out / PLOT_NAME
     write_json(json_path, record)
     write_plot(plot_path, record)

@@ -33,9 +33,7 @@ from pathlib import Path
 from typing import Any
 
 import msgspec
-import numpy as np
 from taskpref.schemas import keys
-from taskpref.schemas.files import FileFormatError, parse_task, parse_user
 from taskpref.schemas.messages import (
     ActionObserved,
     AnswerGiven,
@@ -143,6 +141,8 @@ def _first(record: SessionRecord, typ: type) -> Any:
 
 
 def _session_tables(record: SessionRecord) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+    from taskpref.schemas.files import FileFormatError
+
     meta: SessionMeta | None = _first(record, SessionMeta)
     configured: SessionConfigured | None = _first(record, SessionConfigured)
     try:
@@ -285,6 +285,8 @@ def _option_text(question: QuestionAsked | None, answer: str | None) -> str | No
 
 
 def _mean(values: list[float]) -> float | None:
+    import numpy as np
+
     return float(np.mean(values)) if values else None
 
 
@@ -301,6 +303,7 @@ class _KL:
         if meta is None or meta.user_toml is None or configured is None or \
                 configured.task_toml is None:
             return cls()
+        from taskpref.schemas.files import parse_task, parse_user
         from taskpref.services.sim.experiment import virtual_truth
 
         task = parse_task(configured.task_toml, path=f"<task of session {meta.session}>")
@@ -310,6 +313,7 @@ class _KL:
     def __call__(self, m: ModelUpdated | None) -> float | None:
         if self.truth is None or m is None or sorted(m.actions) != sorted(self.actions):
             return None
+        import numpy as np
         from taskpref.services.core import TaskModel
 
         order = [m.actions.index(a) for a in self.actions]

@@ -17,15 +17,17 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import BinaryIO
+from typing import TYPE_CHECKING, BinaryIO
 
-from mcap.exceptions import McapError
-from mcap.reader import SeekingReader
-from mcap.records import Statistics
 from taskpref.schemas import keys
-from taskpref.tools.recordings.recover import MAGIC
 
-__all__ = ["RecordedMessage", "Recording", "RecordingError", "open_recording"]
+if TYPE_CHECKING:
+    from mcap.reader import SeekingReader
+    from mcap.records import Statistics
+
+__all__ = ["MAGIC", "RecordedMessage", "Recording", "RecordingError", "open_recording"]
+
+MAGIC = b"\x89MCAP0\r\n"  # an MCAP file starts and ends with it
 
 
 class RecordingError(ValueError):
@@ -61,6 +63,8 @@ class Recording:
 
     def messages(self, channels: set[str] | None = None) -> Iterator[RecordedMessage]:
         """Every message on a taskpref channel (only `channels` if given), by log time."""
+        from mcap.exceptions import McapError
+
         ids = [i for i, key in self.topics.items()
                if channels is None or keys.parse_channel_key(key)[2] in channels]
         if not ids:
@@ -98,6 +102,9 @@ class Recording:
 @contextmanager
 def open_recording(path: str | os.PathLike) -> Iterator[Recording]:
     """The recording at `path`, checked: RecordingError if it is unusable."""
+    from mcap.exceptions import McapError
+    from mcap.reader import SeekingReader
+
     path = Path(path)
     try:
         stream = open(path, "rb")  # noqa: SIM115 (closed below)
@@ -149,6 +156,8 @@ def _check_magic(path: Path, stream: BinaryIO) -> None:
 
 
 def _metadata(path: Path, reader: SeekingReader) -> dict[str, dict[str, str]]:
+    from mcap.exceptions import McapError
+
     try:
         return {m.name: dict(m.metadata) for m in reader.iter_metadata()}
     except (McapError, OSError, EOFError) as exc:

@@ -18,15 +18,12 @@ import ipaddress
 import json
 import os
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from taskpref.schemas.keys import check_name
-from taskpref.services.runtime.roles import ROUTER, role_names
-from taskpref.services.runtime.secure import (
-    MANIFEST,
-    SecureDir,
-    client_config,
-    router_config,
-)
+
+if TYPE_CHECKING:
+    from taskpref.services.runtime.secure import SecureDir
 
 __all__ = ["add_arguments", "run", "init"]
 
@@ -49,6 +46,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from taskpref.services.runtime.roles import role_names
+
     hosts = [h.strip() for group in args.hosts for h in group.split(",") if h.strip()]
     made = init(args.dir, args.robot, hosts, days=args.days)
     print(f"secure: {made.path}: a CA, certificates for {', '.join(role_names())}, and"
@@ -59,6 +58,9 @@ def run(args: argparse.Namespace) -> int:
 
 def init(directory: Path, robot: str, hosts: list[str], *, days: int = 365) -> SecureDir:
     """Make the directory; ValueError (naming the option) if anything is wrong."""
+    from taskpref.services.runtime.roles import ROUTER, role_names
+    from taskpref.services.runtime.secure import MANIFEST, SecureDir, client_config, router_config
+
     try:
         check_name("robot", robot)
     except ValueError as exc:

@@ -2,7 +2,8 @@
 
 Each service is its own OS process running `python -m taskpref.tools.cli <service> ...`
 (a fresh interpreter: no process that holds a Zenoh session is ever forked). Stopping
-sends SIGTERM, waits, and kills what is still running after the grace period.
+sends SIGTERM, waits, and kills what is still running after the grace period. `wait_alive`
+waits for children's liveliness tokens (`up`, `study` and the benchmarks start the same way).
 """
 
 from __future__ import annotations
@@ -14,12 +15,14 @@ import signal
 import socket
 import subprocess
 import sys
-from collections.abc import Iterator
+import time
+from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
-__all__ = ["Child", "Supervisor", "children_output_to", "free_endpoint"]
+__all__ = ["Child", "ChildExited", "Supervisor", "children_output_to", "free_endpoint",
+           "wait_alive"]
 
 log = logging.getLogger("taskpref.up")
 
@@ -130,3 +133,34 @@ def free_endpoint() -> str:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind(("127.0.0.1", 0))
         return f"tcp/127.0.0.1:{s.getsockname()[1]}"
+
+
+class ChildExited(RuntimeError):
+    """Children exited while they were waited for; `children` are they."""
+
+    def __init__(self, children: list[Child]):
+        self.children = children
+        super().__init__(", ".join(f"{c.name} exited with code {c.process.returncode}"
+                                   " before it was up" for c in children))
+
+
+def wait_alive(bus, tokens: Iterable[str], children: Iterable[Child], timeout_s: float, *,
+               slice_s: float = 0.2) -> None:
+    """Wait until every liveliness token of `tokens` is up. A child of `children` that exits
+    meanwhile ends the wait at once (ChildExited); TimeoutError after timeout_s, naming the
+    tokens."""
+    from taskpref.services.runtime import wait_for_liveliness
+
+    tokens, children = list(tokens), list(children)
+    deadline = time.monotonic() + timeout_s
+    while True:
+        dead = [c for c in children if not c.running]
+        if dead:
+            raise ChildExited(dead)
+        try:
+            wait_for_liveliness(bus, tokens, max(0.01, min(slice_s, deadline - time.monotonic())))
+            return
+        except TimeoutError:
+            if time.monotonic() >= deadline:
+                raise TimeoutError(f"no liveliness token after {timeout_s:g} s on:"
+                                   f" {', '.join(tokens)}") from None

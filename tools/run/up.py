@@ -28,38 +28,38 @@ import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from taskpref.schemas import keys
-from taskpref.schemas.files import default_task_path, default_user_paths, load_task, load_user
 from taskpref.schemas.shipped import (
     TASKS,
     USERS,
     ZENOH_CONFIGS,
+    default_task_path,
+    default_user_paths,
     missing,
     task_file,
     user_file,
     zenoh_config_file,
 )
-from taskpref.services.dialogue.speech import add_speech_arguments, speech_from_args
-from taskpref.services.kit.bootstrap import configure_logging
-from taskpref.services.kit.bus import Bus
 from taskpref.services.kit.defaults import DEFAULT_ENDPOINT
-from taskpref.services.learner.ring import member_key
-from taskpref.tools.run.supervisor import Child, Supervisor, free_endpoint
+from taskpref.tools.run.options import (
+    DASHBOARD_MODES,
+    SECURE_ENDPOINT,
+    SECURE_OWN_ROLE,
+    check_secure_roles,
+    learner_instances,
+)
+from taskpref.tools.run.supervisor import Child, ChildExited, Supervisor, free_endpoint, wait_alive
+
+if TYPE_CHECKING:
+    from taskpref.services.kit.bus import Bus
 
 log = logging.getLogger("taskpref.up")
 
-DASHBOARD_MODES = ("save", "spawn", "serve-web", "connect", "none")
-SECURE_ENDPOINT = "tls/localhost:7447"  # the router's certificate names localhost
-# The roles of what `up` and `demo` start (`secure` checks each has its certificate), and
-# of `up`'s own client, which waits for the others and asks the learner; with --ui the
-# page's process (role ui) is the dialogue and the session's capture.
-SECURE_ROLES = ("router", "recorder", "dashboard", "learner", "dialogue", "capture")
-SECURE_UI_ROLES = ("router", "recorder", "dashboard", "learner", "ui")
-SECURE_OWN_ROLE = "monitor"
-
-
 def add_arguments(parser: argparse.ArgumentParser, *, demo: bool = False) -> None:
+    from taskpref.services.dialogue import add_speech_arguments
+
     g = parser.add_argument_group("system")
     g.add_argument("--robot", default="nemo", help="robot name, a key chunk (default nemo)")
     g.add_argument("--endpoint", default=None,
@@ -176,6 +176,8 @@ def _default_user() -> Path:
 def _validate(args: argparse.Namespace, *, demo: bool = False) -> None:
     """Everything a child would refuse, checked before any child starts; ValueError (a
     FileFormatError for a file: `path: field: reason`) in one line."""
+    from taskpref.schemas.files import load_task, load_user
+    from taskpref.services.dialogue import speech_from_args
     from taskpref.services.learner.service import LearnerConfig
     from taskpref.services.runtime import ZenohOptions, check_endpoint
 
@@ -231,18 +233,6 @@ def _check_secure(args: argparse.Namespace) -> None:
     check_secure_roles(args.secure, args.robot, args.endpoint, ui=getattr(args, "ui", False))
 
 
-def check_secure_roles(secure: Path, robot: str, endpoint: str, *, ui: bool) -> None:
-    """The certificate, key and config in `secure` of each process `up` starts (with --ui
-    or not) and of its own client; ValueError naming the first that is missing, expired,
-    of another CA or robot (`taskpref study` checks them too, before its router starts)."""
-    from taskpref.services.runtime import ZenohOptions
-
-    for role in (*(SECURE_UI_ROLES if ui else SECURE_ROLES), SECURE_OWN_ROLE):
-        option = "listen" if role == "router" else "connect"
-        ZenohOptions(secure=secure, role=role, robot=robot,
-                     mode="router" if role == "router" else None, **{option: (endpoint,)})
-
-
 def _uses_user(args: argparse.Namespace, demo: bool) -> bool:
     """The user file is read by the virtual teacher and by a virtual capture."""
     return demo or args.answerer == "virtual" or (args.session is not None
@@ -296,6 +286,8 @@ def _port_taken(endpoint: str) -> str | None:
 
 def run(args: argparse.Namespace) -> int:
     """taskpref up: the system until Ctrl-C."""
+    from taskpref.services.kit.bootstrap import configure_logging
+
     _validate(args)
     configure_logging()
     return _started(_up, args)
@@ -303,6 +295,8 @@ def run(args: argparse.Namespace) -> int:
 
 def run_demo(args: argparse.Namespace) -> int:
     """taskpref demo: the system plus a virtual user for a few demonstrations."""
+    from taskpref.services.kit.bootstrap import configure_logging
+
     _validate(args, demo=True)
     configure_logging()
     return _started(_demo, args)
@@ -313,7 +307,11 @@ def _started(body, args: argparse.Namespace) -> int:
     line and exit code 1, once every child has been stopped."""
     try:
         return body(args)
-    except (ChildExited, TimeoutError) as exc:
+    except ChildExited as exc:
+        log.error("up: not started: %s (%s above)", exc,
+                  "its error is" if len(exc.children) == 1 else "their errors are")
+        return 1
+    except TimeoutError as exc:
         log.error("up: not started: %s", exc)
         return 1
 
@@ -415,6 +413,8 @@ def _start_router(sup: Supervisor, args: argparse.Namespace) -> None:
 def _start_services(sup: Supervisor, bus, args: argparse.Namespace) -> None:
     """The recorder first (so it misses nothing), then learner and dialogue, once the
     router's token is up; each waited for by its token."""
+    from taskpref.services.learner.ring import member_key
+
     router = next((c for c in sup.children if c.name == "router"), None)
     _wait_alive(bus, args, ["router"], [router] if router else [])
     connect = _connect_args(args)
@@ -451,42 +451,17 @@ def _start_services(sup: Supervisor, bus, args: argparse.Namespace) -> None:
         _wait_for_dashboard(bus, dashboard, args)
 
 
-def learner_instances(n: int) -> list[str]:
-    """The instance names of `--learners n`: main (the single learner's), l2, l3, ..."""
-    return ["main", *(f"l{i}" for i in range(2, n + 1))]
-
-
 def _connect_args(args: argparse.Namespace) -> list[str]:
     return ["--connect", args.endpoint, "--robot", args.robot,
             "--connect-timeout", str(args.startup_timeout), *_zenoh_config(args)]
 
 
-class ChildExited(RuntimeError):
-    """A child exited while `up` waited for its liveliness token."""
-
-
 def _wait_alive(bus, args: argparse.Namespace, services: list[str], children: list[Child],
-                *, slice_s: float = 0.2, tokens: list[str] = ()) -> None:
+                *, tokens: list[str] = ()) -> None:
     """Wait for the services' tokens (and `tokens`); a child that exits meanwhile ends the
     wait at once."""
-    from taskpref.services.runtime import wait_for_liveliness
-
     wanted = [keys.alive_key(args.robot, s) for s in services] + list(tokens)
-    deadline = time.monotonic() + args.startup_timeout
-    while True:
-        dead = [c for c in children if not c.running]
-        if dead:
-            raise ChildExited(", ".join(f"{c.name} exited with code {c.process.returncode}"
-                                        " before it was up (its error is above)"
-                                        for c in dead))
-        try:
-            wait_for_liveliness(bus, wanted, max(0.01, min(slice_s,
-                                                           deadline - time.monotonic())))
-            return
-        except TimeoutError:
-            if time.monotonic() >= deadline:
-                raise TimeoutError(f"no liveliness token after {args.startup_timeout:g} s"
-                                   f" on: {', '.join(wanted)}") from None
+    wait_alive(bus, wanted, children, args.startup_timeout)
 
 
 def _start_dashboard(sup: Supervisor, args: argparse.Namespace, connect: list[str]):

@@ -36,14 +36,23 @@ import sys
 import threading
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from taskpref.schemas import keys
 from taskpref.schemas.messages import SessionEnded, SessionMeta
-from taskpref.schemas.study import Study, load_study
 from taskpref.services.kit.defaults import DEFAULT_ENDPOINT
-from taskpref.tools.run.supervisor import Child, Supervisor, children_output_to
-from taskpref.tools.run.up import DASHBOARD_MODES, SECURE_ENDPOINT, check_secure_roles
+from taskpref.tools.run.options import DASHBOARD_MODES, SECURE_ENDPOINT, check_secure_roles
+from taskpref.tools.run.supervisor import (
+    Child,
+    ChildExited,
+    Supervisor,
+    children_output_to,
+    wait_alive,
+)
 from taskpref.tools.study.progress import Progress, Step, default_progress_path, participant_orders
+
+if TYPE_CHECKING:
+    from taskpref.schemas.study import Study
 
 __all__ = ["add_arguments", "run", "status_lines", "meta_fields"]
 
@@ -106,6 +115,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from taskpref.schemas.study import load_study
+
     study = load_study(args.study_file)
     _check_options(args, study)
     progress = Progress.load(args.progress or default_progress_path(study,
@@ -124,7 +135,10 @@ def run(args: argparse.Namespace) -> int:
     with StopSignal() as stop, Supervisor() as sup:
         try:
             _start_router(sup, args, out)
-        except (ChildExited, TimeoutError) as exc:
+        except ChildExited as exc:
+            log.error("study: not started: %s (is %s taken?)", exc, args.endpoint)
+            return 1
+        except TimeoutError as exc:
             log.error("study: not started: %s", exc)
             return 1
         for step in _steps(progress, args):
@@ -188,26 +202,16 @@ def _check_options(args: argparse.Namespace, study: Study) -> None:
 def _start_router(sup: Supervisor, args: argparse.Namespace, out: Path) -> None:
     """The router of the whole run (unless --no-router: one is there), held across its
     sessions so that nobody takes its port between two of them."""
-    from taskpref.services.runtime import open_bus, wait_for_liveliness
+    from taskpref.services.runtime import open_bus
 
     if args.no_router:
         return
     with _children_output(args, out / "logs" / "router.log"):
         router = sup.start("router", ["router", "--listen", args.endpoint, "--robot",
                                       args.robot, *_zenoh_flags(args)])
-    options = _zenoh_options(args)
-    deadline = time.monotonic() + args.startup_timeout
-    with open_bus(options) as bus:
-        while True:
-            if not router.running:
-                raise ChildExited(f"the router exited with code {router.process.returncode}"
-                                  f" (is {args.endpoint} taken?)")
-            try:
-                wait_for_liveliness(bus, keys.alive_key(args.robot, "router"), 0.5)
-                return
-            except TimeoutError:
-                if time.monotonic() > deadline:
-                    raise
+    with open_bus(_zenoh_options(args)) as bus:
+        wait_alive(bus, [keys.alive_key(args.robot, "router")], [router], args.startup_timeout,
+                   slice_s=0.5)
 
 
 def _zenoh_flags(args: argparse.Namespace) -> list[str]:
@@ -233,10 +237,6 @@ def _children_output(args: argparse.Namespace, path: Path):
         return contextlib.nullcontext()
     path.parent.mkdir(parents=True, exist_ok=True)
     return children_output_to(path)
-
-
-class ChildExited(RuntimeError):
-    """A child of the study exited before it was up."""
 
 
 # -- status --------------------------------------------------------------------------------

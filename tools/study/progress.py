@@ -19,11 +19,13 @@ import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from taskpref.schemas.study import Study
 from taskpref.tools.report.output import write_json
 from taskpref.tools.study.counterbalance import orders
+
+if TYPE_CHECKING:
+    from taskpref.schemas.study import Study
 
 __all__ = ["Progress", "Step", "default_progress_path", "participant_orders"]
 

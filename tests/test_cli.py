@@ -1,0 +1,91 @@
+"""The command line answers at once: `taskpref --help` imports no command's module, and
+`taskpref X --help` of a tool shows X's options without importing numpy, scipy, numba,
+Rerun, Zenoh, Matplotlib, MCAP, rich and the like (a tool imports them when it runs:
+tools/cli.py). Checked in a fresh interpreter, by what is in sys.modules afterwards: the
+guard does not depend on how busy the machine is.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+from taskpref.tools.cli import COMMANDS
+
+HEAVY = ("numpy", "scipy", "numba", "threadpoolctl", "rerun", "zenoh", "matplotlib", "mcap",
+         "zstandard", "aiohttp", "cryptography", "rich", "pandas", "playwright")
+# The services' commands run their own mains (services/*/main.py), not a tool.
+SERVICES = {name for name, (module, _) in COMMANDS.items() if ".services." in module}
+TOOLS = sorted(set(COMMANDS) - SERVICES)
+# Options a tool takes from another room, with what that room's module imports: the Zenoh
+# options of services/runtime (zenoh itself, a few ms); the dialogue's speech options and
+# the page's (their service packages import the learning core).
+BORROWED = {
+    "explain": {"zenoh"},
+    "replay": {"zenoh"},
+    "demo": {"numpy", "scipy", "numba", "threadpoolctl"},
+    "up": {"numpy", "scipy", "numba", "threadpoolctl", "aiohttp"},
+}
+
+HELP = """
+import json, sys
+from taskpref.tools.cli import main
+try:
+    main(sys.argv[2:])
+except SystemExit as exit:
+    code = exit.code
+loaded = sorted({m.split(".")[0] for m in sys.modules} & set(json.loads(sys.argv[1])))
+ours = sorted(m for m in sys.modules if m.startswith("taskpref."))
+print(json.dumps({"code": code, "loaded": loaded, "ours": ours}))
+"""
+
+
+def help_of(*argv: str) -> tuple[str, dict]:
+    """`taskpref ARGV` (a --help) in a new interpreter: its help text, and what it loaded."""
+    done = subprocess.run([sys.executable, "-c", HELP, json.dumps(HEAVY), *argv],
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    text, _, last = done.stdout.rstrip().rpartition("\n")
+    return text, json.loads(last)
+
+
+def test_the_top_level_help_imports_no_command():
+    text, seen = help_of("--help")
+    assert seen["code"] == 0
+    assert all(name in text for name in COMMANDS), text
+    assert seen["loaded"] == []
+    assert seen["ours"] == ["taskpref.tools", "taskpref.tools.cli"]
+
+
+@pytest.mark.parametrize("command", TOOLS)
+def test_a_tool_shows_its_options_without_the_heavy_libraries(command):
+    text, seen = help_of(command, "--help")
+    assert seen["code"] == 0
+    assert text.startswith(f"usage: taskpref {command}"), text
+    own = [line for line in text.splitlines() if line.startswith("  ") and "--help" not in line]
+    assert own, text  # its own options (or actions), not just --help
+    unexpected = set(seen["loaded"]) - BORROWED.get(command, set())
+    assert unexpected == set(), f"taskpref {command} --help imports {sorted(unexpected)}"
+
+
+def test_every_tool_module_is_importable_alone_without_the_heavy_libraries():
+    """Importing a command module (as the help does) loads only what its options need."""
+    modules = [COMMANDS[c][0] for c in TOOLS if c not in BORROWED]
+    code = ("import importlib, json, sys\n"
+            f"for m in {modules!r}: importlib.import_module(m)\n"
+            f"print(json.dumps(sorted({{m.split('.')[0] for m in sys.modules}} & set({HEAVY!r}))))")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert json.loads(done.stdout) == []
+
+
+def test_the_options_spell_the_core_s_criteria():
+    from taskpref.services.core import Criterion
+    from taskpref.tools.bench import selection
+    from taskpref.tools.experiments import simulate
+
+    assert set(selection.CRITERIA) == {c.value for c in Criterion}
+    assert set(simulate.CRITERIA) == {c.value for c in Criterion} | {"both"}

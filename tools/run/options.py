@@ -1,0 +1,46 @@
+"""What `up`, `demo` and `study` share of the system they start: the dashboard's modes, the
+secure profile's endpoint and roles, the learners' instance names.
+
+Options only: importing this module imports nothing of the services (the Zenoh options are
+built when a check runs), so that the commands' --help stays quick.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+__all__ = [
+    "DASHBOARD_MODES",
+    "SECURE_ENDPOINT",
+    "SECURE_OWN_ROLE",
+    "SECURE_ROLES",
+    "SECURE_UI_ROLES",
+    "check_secure_roles",
+    "learner_instances",
+]
+
+DASHBOARD_MODES = ("save", "spawn", "serve-web", "connect", "none")
+SECURE_ENDPOINT = "tls/localhost:7447"  # the router's certificate names localhost
+# The roles of what `up` and `demo` start (`secure` checks each has its certificate), and
+# of `up`'s own client, which waits for the others and asks the learner; with --ui the
+# page's process (role ui) is the dialogue and the session's capture.
+SECURE_ROLES = ("router", "recorder", "dashboard", "learner", "dialogue", "capture")
+SECURE_UI_ROLES = ("router", "recorder", "dashboard", "learner", "ui")
+SECURE_OWN_ROLE = "monitor"
+
+
+def check_secure_roles(secure: Path, robot: str, endpoint: str, *, ui: bool) -> None:
+    """The certificate, key and config in `secure` of each process `up` starts (with --ui
+    or not) and of its own client; ValueError naming the first that is missing, expired,
+    of another CA or robot (`taskpref study` checks them too, before its router starts)."""
+    from taskpref.services.runtime import ZenohOptions
+
+    for role in (*(SECURE_UI_ROLES if ui else SECURE_ROLES), SECURE_OWN_ROLE):
+        option = "listen" if role == "router" else "connect"
+        ZenohOptions(secure=secure, role=role, robot=robot,
+                     mode="router" if role == "router" else None, **{option: (endpoint,)})
+
+
+def learner_instances(n: int) -> list[str]:
+    """The instance names of `--learners n`: main (the single learner's), l2, l3, ..."""
+    return ["main", *(f"l{i}" for i in range(2, n + 1))]
