@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import platform
 import threading
 
 import msgspec
@@ -39,6 +40,7 @@ from taskpref.schemas.messages import (
     TurnEnded,
     encode,
 )
+from taskpref.schemas.questions import read_question
 from taskpref.services.core import (
     ExactEngine,
     Learner,
@@ -52,11 +54,11 @@ from taskpref.services.core.selection import TIE
 from taskpref.services.kit.bus import MemoryBus, MessageWriter
 from taskpref.services.kit.worker import Inbox
 from taskpref.services.learner import main as learner_main
+from taskpref.services.learner import service as service_module
 from taskpref.services.learner.service import (
     OUTPUT_CHANNELS,
     LearnerConfig,
     LearnerService,
-    question_from_message,
     session_generators,
 )
 from taskpref.services.learner.snapshot import read_snapshot, snapshot_path
@@ -160,7 +162,7 @@ class Rig:
         self.bus.subscribe(self.key(session, "question"), on_question)
 
     def reply(self, m: QuestionAsked) -> None:
-        answer = self.teacher.answer(question_from_message(self.task, m))
+        answer = self.teacher.answer(read_question(self.task, m))
         self.dialogue.send(self.key(m.session, "answer"), AnswerGiven, m.session,
                            question_id=m.question_id, answer=answer, source="virtual")
 
@@ -222,7 +224,7 @@ def test_each_action_gives_the_model_then_exactly_one_question_or_none(strategy)
             assert q.best_score > q.tau == -0.28 and q.line and len(q.pool) > 0
         if isinstance(q, QuestionAsked):
             asked_ids.append(q.question_id)
-            core_q = question_from_message(TASK, q)
+            core_q = read_question(TASK, q)
             assert q.text == word_question(TASK, core_q)
             assert [(o.answer, o.text) for o in q.options] == answer_options(TASK, core_q)
             assert q.expected == max(q.probabilities, key=q.probabilities.get)
@@ -603,6 +605,9 @@ def test_each_session_first_says_how_it_is_learned(tmp_path):
     assert c1.task == TASK.name and c1.task_toml == text
     assert parse_task(c1.task_toml).ids == TASK.ids
     assert c1.versions["python"] and c1.versions["numpy"] == np.__version__
+    # What chose the numeric kernels, for relearning elsewhere (docs/numerics.md).
+    assert c1.versions["numba"] and {"cpu", "blas", "numpy_simd", "compiled_for"} <= set(
+        c1.machine) and c1.machine["arch"] == platform.machine()
 
 
 def test_duplicates_are_still_detected_after_a_restart(tmp_path, caplog):
@@ -984,7 +989,42 @@ def test_a_flood_of_rejections_writes_no_snapshot(tmp_path, monkeypatch):
     rig.act("s1", 0, 0, "bread")
     writes = []
     monkeypatch.setattr("taskpref.services.learner.store.write_snapshot",
-                        lambda path, snap: writes.append(path))
+                        lambda path, data: writes.append(path))
     for _ in range(200):
         rig.raw(rig.key("s1", "action"), b"garbage")
     assert writes == [] and rig.service.rejected == 200
+
+
+def _calls(monkeypatch, name: str) -> list:
+    """What the service's `name` returns from now on, each call's result in order."""
+    real, results = getattr(service_module, name), []
+
+    def recording(*args, **kwargs):
+        results.append(real(*args, **kwargs))
+        return results[-1]
+
+    monkeypatch.setattr(service_module, name, recording)
+    return results
+
+
+@pytest.mark.parametrize("folder", [True, False])
+def test_a_change_makes_one_snapshot_encoded_once_and_a_rejection_none(tmp_path, monkeypatch,
+                                                                       folder):
+    """Each change of a session is snapshotted once: the snapshot is its checkpoint (what a
+    failed message rolls back to) and, with a snapshot directory, encoded once into its file
+    (laid out one field a line); in memory only nothing is encoded."""
+    rig = Rig(strategy="A", snapshot_dir=tmp_path if folder else None)
+    rig.demo("s1", 0)  # the session starts (its first checkpoint) and a demonstration
+    made, encoded = _calls(monkeypatch, "to_snapshot"), _calls(monkeypatch, "encode_snapshot")
+    (asked,) = of(rig.act("s1", 0, 0, "bread"), QuestionAsked)
+    assert len(made) == 1 and len(encoded) == (1 if folder else 0)
+    assert rig.service.session("s1").checkpoint is made[0]
+    path = snapshot_path(tmp_path, "s1")
+    if folder:
+        assert path.read_bytes() == msgspec.json.format(encoded[0], indent=1) + b"\n"
+        assert read_snapshot(path, TASK) == made[0]
+    rig.raw(rig.key("s1", "action"), b"garbage")
+    assert len(made) == 1  # a rejection changes nothing
+    rig.answer("s1", asked.question_id, asked.expected)
+    assert len(made) == 2 and len(encoded) == (2 if folder else 0)
+    assert not folder or path.read_bytes() == msgspec.json.format(encoded[1], indent=1) + b"\n"

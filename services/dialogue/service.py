@@ -46,6 +46,7 @@ from taskpref.schemas.keys import (
     alive_key,
     channel_key,
     check_name,
+    input_key,
     parse_channel_key,
     rpc_key,
 )
@@ -59,13 +60,8 @@ from taskpref.schemas.messages import (
     Utterance,
     encode,
 )
-from taskpref.services.core.questions import (
-    CHOICE_KINDS,
-    DONT_KNOW,
-    FREQUENCY_KINDS,
-    Kind,
-    Question,
-)
+from taskpref.schemas.questions import read_question
+from taskpref.services.core.questions import DONT_KNOW, Question
 from taskpref.services.core.task import Task
 from taskpref.services.core.wording import APOLOGY_LINE, feedback_line
 from taskpref.services.kit.boundary import Malformed, RefusalLog, decode
@@ -83,14 +79,15 @@ __all__ = [
     "ANSWERERS",
     "DialogueConfig",
     "DialogueService",
-    "question_from_message",
 ]
 
 log = logging.getLogger(__name__)
 
 SERVICE = "dialogue"
 LEARNER = "learner"  # the service whose questions it asks
-ANSWERERS = ("virtual", "terminal", "web")  # web: the page of `taskpref ui`
+# web: the page of `taskpref ui`; zenoh: answer ids on taskpref/<robot>/<session>/replied;
+# ros2: `taskpref ros2`'s answer topic (docs/robots.md)
+ANSWERERS = ("virtual", "terminal", "web", "zenoh", "ros2")
 MAX_TEXT = 200  # Utterance.text is at most 200 characters on the wire
 SEEN_QUESTIONS = 4096  # question ids remembered, so a repeated QuestionAsked is not re-answered
 RECHECK_AGE_S = 1.0  # an answer this young may still be on its way: not given again yet
@@ -100,8 +97,9 @@ RECHECK_AGE_S = 1.0  # an answer this young may still be on its way: not given a
 class DialogueConfig:
     """Validated once, at construction.
 
-    answerer: "virtual" (a teacher on the ground truth of `user`, drawn from `seed`) or
-              "terminal" (a person types the answers).
+    answerer: "virtual" (a teacher on the ground truth of `user`, drawn from `seed`),
+              "terminal" (a person types the answers), "web" (the page), "zenoh" (another
+              program puts answer ids on the session's `replied` key) or "ros2" (ANSWERERS).
     teacher:  the virtual teacher: kind "expert" or "noisy", slip and don't-know rates.
     truth_demonstrations: demonstrations of `user` behind the ground truth (method §7: 200).
     speech: the robot's voice (`speech.SpeechConfig`: espeak-ng, text or none).
@@ -145,7 +143,9 @@ class DialogueConfig:
 
     def describe(self) -> str:
         """One line for the log."""
-        who = "a person on the page" if self.answerer == "web" else "a person at the terminal"
+        who = {"web": "a person on the page", "terminal": "a person at the terminal",
+               "zenoh": f"answer ids on {input_key(self.robot, '*', 'replied')}",
+               "ros2": "answer ids on a ROS 2 topic"}.get(self.answerer)
         if self.answerer == "virtual":
             t = self.teacher
             who = f"virtual {t.kind} teacher of user {self.user.name!r}, seed {self.seed}"
@@ -153,41 +153,6 @@ class DialogueConfig:
                 who += f", slip {t.slip_rate}, don't know {t.dont_know_rate}"
         return (f"robot {self.robot!r}, task {self.task.name!r}, answers from {who},"
                 f" {self.speech.describe()}")
-
-
-def question_from_message(task: Task, m: QuestionAsked) -> Question:
-    """The core question of a QuestionAsked; ValueError says what does not fit the task."""
-    kind = Kind(m.kind)
-
-    def index(action: str | None, name: str) -> int:
-        if action is None:
-            raise ValueError(f"{kind} needs {name}")
-        try:
-            return task.index(action)
-        except KeyError as exc:
-            raise ValueError(f"{name}: {exc.args[0]}") from None
-
-    def absent(**fields) -> None:
-        for name, value in fields.items():
-            if value:
-                raise ValueError(f"{kind} takes no {name}, got {value!r}")
-
-    pre = None if kind in (Kind.SFQ, Kind.SDQ) else index(m.pre, "pre")
-    if kind in (Kind.SFQ, Kind.SDQ):
-        absent(pre=m.pre)
-    if kind in FREQUENCY_KINDS:
-        absent(choices=m.choices)
-        if m.adverb not in task.adverbs:
-            raise ValueError(f"adverb {m.adverb!r} is not one of {', '.join(task.adverbs)}")
-        return Question(kind, pre=pre, post=index(m.post, "post"), adverb=m.adverb)
-    assert kind in CHOICE_KINDS
-    absent(post=m.post, adverb=m.adverb)
-    if len(m.choices) != 2:
-        raise ValueError(f"{kind} needs 2 choices, got {len(m.choices)}")
-    c1, c2 = (index(c, f"choices[{n}]") for n, c in enumerate(m.choices))
-    if c1 == c2:
-        raise ValueError(f"{kind} needs 2 different choices, got {m.choices[0]!r} twice")
-    return Question(kind, pre=pre, choices=(c1, c2))
 
 
 def _check_options(q: Question, m: QuestionAsked) -> tuple[tuple[str, str], ...]:
@@ -343,7 +308,7 @@ class DialogueService:
             log.debug("question %s/%s was asked before this dialogue started: not again", *ref)
             return
         try:
-            question = question_from_message(self.task, m)
+            question = read_question(self.task, m)
             options = _check_options(question, m)
         except ValueError as exc:
             self._report(key, m.session, f"question {m.question_id!r}: {exc}",
@@ -362,6 +327,8 @@ class DialogueService:
     def _send_answers(self) -> None:
         for a in self.answerer.poll():
             self._send_answer(a)
+        for e in self.answerer.errors():  # an answer id the question does not offer, ...
+            self._report(e.where, e.session, e.reason, e.code)
 
     def _send_answer(self, a: Answer) -> None:
         state = self._open.get((a.session, a.question_id))

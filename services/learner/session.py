@@ -29,10 +29,11 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from taskpref.schemas.messages import (
+    WORDED_POOL,
     ActionObserved,
     ActionPrediction,
     AnswerGiven,
@@ -52,20 +53,26 @@ from taskpref.schemas.messages import (
     TurnOutcome,
     now_ns,
 )
+from taskpref.schemas.questions import question_fields, question_key
 from taskpref.services.core import (
     Learner,
     PoolScores,
     QueryEvaluation,
     Question,
     Strategy,
+    Summary,
     Task,
     TaskModel,
     Turn,
+    Watched,
     answer_options,
     word_question,
 )
-from taskpref.services.core.prediction import score_prediction
+from taskpref.services.core.explain import explain_lines
 from taskpref.services.core.questions import DONT_KNOW
+
+if TYPE_CHECKING:
+    from .snapshot import SessionSnapshot
 
 __all__ = [
     "WINDOW",
@@ -74,7 +81,6 @@ __all__ = [
     "Pending",
     "Window",
     "LearnerSession",
-    "question_key",
 ]
 
 # How far ahead of a stream's last sequence number a message may be (a publisher's cache
@@ -150,6 +156,9 @@ class LearnerSession:
     configured: bool = False  # SessionConfigured published by this process
     active_s: float = 0.0  # service clock of the last message taken
     counts: TaskModel | None = None  # observed starts and transitions, for rpc/explain
+    # The service's snapshot of the session after its last change (what a message whose
+    # handling failed rolls it back to).
+    checkpoint: SessionSnapshot | None = None
 
     @property
     def task(self) -> Task:
@@ -236,16 +245,16 @@ class LearnerSession:
             out += self._begin(msg.demo)
         if self.pending is not None:
             out += self._expire("new_action")
-        foreseen = self._prediction(action)  # by the model before the action
-        if self.counts is not None:
-            self.counts.observe(self.learner.previous, action)
-        turn = self.learner.observe(action)  # counts the action; drops the core's question
+        # One call of the core: how the model foresaw the action, the action counted (in the
+        # counts too; the core's pending question dropped), the turn after it, the model then.
+        watched = self.learner.watch(action, self.counts)
         self.demo, self.step, self.counted = msg.demo, msg.step, msg.demo
         self.actions += 1
         self.demo_open = True
         self.turn_open = True
-        out.append(("model", ModelUpdated, self.model_fields("action", prediction=foreseen)))
-        out += self._question(msg, action, turn, now_s, tau, criterion)
+        out.append(("model", ModelUpdated, self.model_fields(
+            "action", watched.summary, prediction=self._prediction(watched, action))))
+        out += self._question(msg, action, watched.turn, now_s, tau, criterion)
         return out
 
     def _on_answer(self, msg: AnswerGiven) -> list[Out]:
@@ -332,20 +341,15 @@ class LearnerSession:
         q, evaluation = turn.question, turn.evaluation
         qid = f"q{self.learner.questions_asked}"
         self.pending = Pending(qid, q, evaluation, msg.demo, msg.step, now_s, now_ns())
-        ids = task.ids
         probabilities = {a: _probability(p) for a, p in
                          zip(evaluation.answers, evaluation.probability, strict=True)}
         return [("question", QuestionAsked, dict(
             question_id=qid,
             demo=msg.demo,
             step=msg.step,
-            kind=str(q.kind),
             text=word_question(task, q),
             options=[AnswerOption(answer=a, text=t) for a, t in answer_options(task, q)],
-            pre=None if q.pre is None else ids[q.pre],
-            post=None if q.post is None else ids[q.post],
-            adverb=q.adverb,
-            choices=[] if q.choices is None else [ids[c] for c in q.choices],
+            **question_fields(task, q),
             expected=evaluation.answers[int(np.argmax(evaluation.probability))],
             probabilities=probabilities,
             score=_finite(turn.score),
@@ -355,18 +359,23 @@ class LearnerSession:
         ))]
 
     def pool(self, scores: PoolScores | None) -> list[QuestionScore]:
+        """The pool's finite scores, the WORDED_POOL best (lowest) of them worded."""
         if scores is None:
             return []
-        return [
-            QuestionScore(question_id=question_key(self.task, q), kind=str(q.kind),
-                          score=float(x))
-            for q, x in zip(scores.questions, scores.scores, strict=True) if math.isfinite(x)
-        ]
+        task = self.task
+        scored = [(q, float(x)) for q, x in zip(scores.questions, scores.scores, strict=True)
+                  if math.isfinite(x)]
+        best = sorted(range(len(scored)), key=lambda n: scored[n][1])[:WORDED_POOL]
+        return [QuestionScore(question_id=question_key(task, q), kind=str(q.kind), score=x,
+                              text=word_question(task, q) if n in best else None)
+                for n, (q, x) in enumerate(scored)]
 
-    def model_fields(self, cause: str, **extra) -> dict[str, Any]:
+    def model_fields(self, cause: str, summary: Summary | None = None, **extra) -> dict[str, Any]:
+        """A ModelUpdated's fields; summary: the core's of the model now (asked if None)."""
         m, ids = self.learner.model, self.task.ids
-        h_start, h_rows = m.entropies()
-        nxt, p = self.learner.predict_next()
+        if summary is None:
+            summary = self.learner.summary()
+        h_start, h_rows = summary.start_entropy, summary.row_entropy
         return dict(
             cause=cause,
             demo=self.demo,
@@ -380,15 +389,15 @@ class LearnerSession:
             row_entropy=h_rows.tolist(),
             total_entropy=float(h_start + h_rows.sum()),
             questions_asked=self.learner.questions_asked,
-            predicted_next=ids[nxt],
-            predicted_probability=_probability(p),
+            predicted_next=ids[summary.predicted_next],
+            predicted_probability=_probability(summary.predicted_probability),
+            explanation=explain_lines(self.task, m, self.counts),
             **extra,
         )
 
-    def _prediction(self, action: int) -> ActionPrediction:
+    def _prediction(self, watched: Watched, action: int) -> ActionPrediction:
         """How the model before `action` foresaw it."""
-        ids, previous = self.task.ids, self.learner.previous
-        p = score_prediction(self.learner.model, previous, action)
+        ids, previous, p = self.task.ids, watched.previous, watched.prediction
         return ActionPrediction(
             previous=None if previous is None else ids[previous],
             observed=ids[action],
@@ -432,16 +441,6 @@ class LearnerSession:
                                   for publisher, w in streams.items()}
                         for channel, streams in self.windows.items()},
         }
-
-
-def question_key(task: Task, q: Question) -> str:
-    """A pool question's stable name: "FFQ:ham>cheese:always", "SDQ:>bread|butter"."""
-    ids = task.ids
-    pre = "" if q.pre is None else ids[q.pre]
-    if q.is_frequency:
-        return f"{q.kind}:{pre}>{ids[q.post]}:{q.adverb}"
-    c1, c2 = q.choices
-    return f"{q.kind}:{pre}>{ids[c1]}|{ids[c2]}"
 
 
 def _probability(p: float) -> float:

@@ -47,8 +47,8 @@ from typing import Annotated, Any, Literal
 import msgspec
 import numpy as np
 from taskpref.schemas.messages import QuestionAsked, TurnEnded
+from taskpref.schemas.questions import read_question
 from taskpref.services.core import LearnerState, Question, Task, factors_from_plain
-from taskpref.services.core.questions import Kind
 from taskpref.services.kit.atomic import write_atomically
 
 __all__ = [
@@ -59,6 +59,7 @@ __all__ = [
     "Outgoing",
     "SessionSnapshot",
     "snapshot_path",
+    "encode_snapshot",
     "write_snapshot",
     "read_snapshot",
     "decode_snapshot",
@@ -159,11 +160,18 @@ def snapshot_path(directory: Path, session: str) -> Path:
     return Path(directory) / f"{session}.json"
 
 
-def write_snapshot(path: Path, snapshot: SessionSnapshot, *, durable: bool = True) -> Path:
-    """Write atomically (services.atomic): a restarted learner never reads half a snapshot.
-    durable=False: without fsync (see write_atomically)."""
-    data = msgspec.json.format(msgspec.json.encode(snapshot), indent=1) + b"\n"
-    return write_atomically(path, lambda f: f.write(data), durable=durable)
+def encode_snapshot(snapshot: SessionSnapshot) -> bytes:
+    """A snapshot's JSON, as told to the other learners (replicas.py) and written to its file:
+    a change's snapshot is encoded once, and these bytes go to both."""
+    return msgspec.json.encode(snapshot)
+
+
+def write_snapshot(path: Path, data: bytes, *, durable: bool = True) -> Path:
+    """Write an encoded snapshot (encode_snapshot) atomically (services/kit/atomic.py): a
+    restarted learner never reads half a snapshot. The file holds one field a line, for a
+    person reading it. durable=False: without fsync (see write_atomically)."""
+    laid_out = msgspec.json.format(data, indent=1) + b"\n"
+    return write_atomically(path, lambda f: f.write(laid_out), durable=durable)
 
 
 def read_snapshot(path: Path, task: Task) -> SessionSnapshot:
@@ -224,23 +232,9 @@ def decode_snapshot(data: bytes, task: Task, path: Path | str) -> SessionSnapsho
 
 
 def question_of(task: Task, pending: PendingState) -> Question:
-    """The core Question a pending state describes; ValueError if it does not fit the task."""
-    for name in (pending.pre, pending.post, *pending.choices):
-        if name is not None and name not in task.ids:
-            raise ValueError(f"unknown action {name!r}")
-    index = task.index
-    kind = Kind(pending.kind)
-    pre = None if pending.pre is None else index(pending.pre)
-    if kind in (Kind.PFQ, Kind.FFQ, Kind.SFQ):
-        if pending.post is None or pending.adverb not in task.adverbs:
-            raise ValueError(f"{kind} needs post and one of the adverbs {task.adverbs}")
-        q = Question(kind, pre=pre, post=index(pending.post), adverb=pending.adverb)
-    else:
-        if len(pending.choices) != 2:
-            raise ValueError(f"{kind} needs two choices")
-        q = Question(kind, pre=pre, choices=(index(pending.choices[0]), index(pending.choices[1])))
-    if (pre is None) != (kind in (Kind.SFQ, Kind.SDQ)):
-        raise ValueError(f"{kind} {'takes no' if pre is None else 'needs a'} pre action")
+    """The core Question a pending state describes (taskpref.schemas.questions), with its
+    answers and their probabilities; ValueError if it does not fit the task."""
+    q = read_question(task, pending)
     if tuple(pending.answers) != q.answers[:-1] or len(pending.probability) != len(pending.answers):
         raise ValueError(f"answers must be {list(q.answers[:-1])} with one probability each")
     return q
