@@ -41,7 +41,7 @@ from taskpref.services.runtime import ZenohOptions, build_config
 from taskpref.services.runtime.roles import ALL, ASKED, ROLES, Role, access_control, role_names
 from taskpref.services.runtime.zenoh_log import RefusalParser
 from taskpref.tools.run.secure import init
-from taskpref.tools.run.up import check_secure_roles
+from taskpref.tools.run.options import check_secure_roles
 
 INTRUDER = Path(__file__).resolve().parent / "secure_intruder.py"
 TRIES = 3  # each refused attempt is a new process: refused every time
