@@ -18,7 +18,12 @@ from __future__ import annotations
 
 import argparse
 import logging
+import threading
 import time
+from collections.abc import Callable
+from contextlib import ExitStack
+from functools import partial
+from typing import TYPE_CHECKING
 
 from taskpref.schemas.files import default_task_path, load_task
 from taskpref.schemas.keys import alive_key, check_name, rpc_key
@@ -31,19 +36,20 @@ from taskpref.services.capture import (
     linger_for_recorder,
 )
 from taskpref.services.dialogue import DialogueConfig, DialogueService, GivenAnswerer, SpeechConfig
-from taskpref.services.kit.bootstrap import configure_logging
-from taskpref.services.kit.bus import GONE
-from taskpref.services.kit.liveliness import wait_for_peers
-from taskpref.services.kit.worker import Inbox, run_service
+from taskpref.services.kit.bus import Bus
+from taskpref.services.kit.process import Plan, Watch, serve_process
+from taskpref.services.kit.worker import Inbox
 
 from .bridge import SERVICE, Bridge, RosVoice
 from .topics import DEFAULT_NAMESPACE, RosQos, check_namespace, topic_name, topic_table
 
-__all__ = ["add_arguments", "run", "Ros2Config", "config_from_args", "default_session"]
+if TYPE_CHECKING:
+    from .node import RosNode
+
+__all__ = ["add_arguments", "run", "plan", "Ros2Config", "config_from_args", "default_session"]
 
 log = logging.getLogger(__name__)
 
-DIALOGUE = "dialogue"  # the service this process is besides the capture
 RECORDER = "recorder"
 
 
@@ -128,7 +134,7 @@ def build_bridge(config: Ros2Config, bus, ros, *, clock=time.monotonic) -> Bridg
 
 
 def run(args: argparse.Namespace) -> int:
-    from taskpref.services.runtime import StopSignal, open_bus, zenoh_options
+    from taskpref.services.runtime import open_bus, zenoh_options
 
     try:
         from .node import RosNode, node_name
@@ -137,60 +143,47 @@ def run(args: argparse.Namespace) -> int:
                          " 'taskpref[ros2]' (ros-rclpy, ros-std-msgs, ros-rmw-fastrtps-cpp)"
                          ) from None
 
-    configure_logging()
     options = zenoh_options(args)
     config = config_from_args(args, options.robot)
+    node = partial(RosNode, node_name(config.capture.robot), config.namespace, config.qos)
+    return serve_process(
+        SERVICE, options.robot, open_bus(options),
+        lambda bus, stop, resources: plan(config, bus, resources, node,
+                                          peer_timeout_s=args.peer_timeout, linger_s=args.linger),
+        about=config.describe(),
+    )
+
+
+def plan(config: Ros2Config, bus: Bus, resources: ExitStack, node: Callable[[], RosNode], *,
+         peer_timeout_s: float = 0.0, linger_s: float = 30.0) -> Plan:
+    """This node (made by `node`, closed at the end) and the session's capture and the
+    robot's dialogue fed by its topics; input from the topics wakes the worker. It waits for
+    the learner, whose tokens reach it as messages; at the end it lingers for a recorder to
+    hold the session's last messages."""
     c = config.capture
-    log.info("%s: %s", SERVICE, config.describe())
-    with (
-        StopSignal() as stop,
-        open_bus(options) as bus,
-        RosNode(node_name(c.robot), config.namespace, config.qos) as ros,
-    ):
-        bridge = build_bridge(config, bus, ros)
-        inbox = Inbox(limit=bus.payload_limit)
-        bridge.actions.wake = bridge.answerer.wake = inbox.wake
-        ros.listen(action=bridge.take_action, answer=bridge.take_answer,
-                   refused=bridge.refused_on_ros)
-        log.info("%s: session %s, node %s, topics:\n%s", SERVICE, c.session, ros.name,
-                 topic_table(config.namespace, config.qos))
-        for key_expr in bridge.subscriptions():
-            bus.subscribe(key_expr, inbox.put)
-        not_up = join(bus, bridge, inbox, stop.event, args.peer_timeout)
-        if stop.event.is_set():
-            return 0
-        if not_up:
-            log.error("%s: not starting: %s", SERVICE, not_up)
-            return 1
-        recorder = PresenceWatch()
-        bus.watch_liveliness(alive_key(c.robot, RECORDER), recorder.changed)
-        bridge.start()
-        run_service(bus, bridge, (), stop.event, inbox=inbox, until=lambda: bridge.done)
-        linger_for_recorder(bridge.capture, recorder, stop.event, args.linger)
+    ros = resources.enter_context(node())
+    bridge = build_bridge(config, bus, ros)
+    inbox = Inbox(limit=bus.payload_limit)
+    bridge.actions.wake = bridge.answerer.wake = inbox.wake
+    ros.listen(action=bridge.take_action, answer=bridge.take_answer,
+               refused=bridge.refused_on_ros)
+    log.info("%s: session %s, node %s, topics:\n%s", SERVICE, c.session, ros.name,
+             topic_table(config.namespace, config.qos))
+    recorder = PresenceWatch()
+
+    def finish(stop: threading.Event) -> int:
+        linger_for_recorder(bridge.capture, recorder, stop, linger_s)
         bridge.finish()
-    return _outcome(bridge)
+        return _outcome(bridge)
 
-
-def join(bus, bridge: Bridge, inbox: Inbox, stop, peer_timeout_s: float) -> str | None:
-    """Be the robot's dialogue and this node, then wait for the learner's token (or say why
-    it did not come); the learner's token coming up again (a restart) reaches the worker as
-    a message on its key."""
-    from taskpref.services.runtime import wait_for_liveliness
-
-    robot = bridge.capture.config.robot
-    bus.serve(rpc_key(robot, "status"), bridge.dialogue.status)
-    bus.alive(alive_key(robot, DIALOGUE))
-    bus.alive(alive_key(robot, SERVICE))
-    learner = bridge.dialogue.learner_alive_key
-    not_up = wait_for_peers(lambda keys, timeout_s: wait_for_liveliness(bus, keys, timeout_s),
-                            [learner], stop, peer_timeout_s, who=SERVICE)
-    if not_up or stop.is_set():
-        return not_up
-    # Declared after the wait, as the capture does (zenoh 1.10.2: see capture/main.py).
-    bus.watch_liveliness(f"{learner}/**", lambda key, alive: inbox.put(key, b"" if alive
-                                                                       else GONE),
-                         history=False)
-    return None
+    return Plan(
+        bridge, bridge.subscriptions(),
+        queryables={rpc_key(c.robot, "status"): bridge.dialogue.status},
+        peer_timeout_s=peer_timeout_s,
+        watches=[Watch(f"{bridge.dialogue.learner_alive_key}/**"),
+                 Watch(alive_key(c.robot, RECORDER), recorder.changed, history=True)],
+        start=bridge.start, until=lambda: bridge.done, finish=finish, inbox=inbox,
+    )
 
 
 def _outcome(bridge: Bridge) -> int:
