@@ -17,7 +17,7 @@ import re
 
 from system_support import TASK_PATH, System, free_port, robot_name
 from taskpref.services.ui.texts import ASKING_OPENING, SHOWING_OPENING
-from taskpref.tools.screenshot_ui import PageDriver, browser, first_answer
+from taskpref.tools.dev.screenshot_ui import PageDriver, browser, first_answer
 
 TITLE = "Help the kitchen robot"
 DEMO = ["bread", "butter", "ham", "cheese", "serve"]
