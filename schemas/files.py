@@ -93,7 +93,7 @@ demonstration ends at the end action, which is appended when the recipe does not
 Recorded-user file
 ------------------
 A population of real people instead of a recipe: a demonstration is one person's recorded
-order, drawn at random (deploy/datasets/, written by tools/derive_breakfast.py)::
+order, drawn at random (deploy/datasets/, written by tools/dev/derive_breakfast.py)::
 
     name = "breakfast-tea"           # non-empty
     task = "breakfast-tea"           # optional; when given must equal the task's name
@@ -125,7 +125,7 @@ import msgspec
 import msgspec.toml
 import numpy as np
 from msgspec import Meta, Struct
-from taskpref.schemas.shipped import DEPLOY_DIR
+from taskpref.schemas.shipped import DEPLOY_DIR, default_task_path, default_user_paths
 from taskpref.services.core.dirichlet import PRIOR_RANGE, PRIOR_ROW_TOTAL
 from taskpref.services.core.memberships import (
     DEFAULT_ADVERBS,
@@ -165,16 +165,6 @@ __all__ = [
 ]
 
 StrPath = str | PathLike[str]
-
-
-def default_task_path() -> Path:
-    """The shipped sandwich task."""
-    return DEPLOY_DIR / "tasks" / "sandwich.toml"
-
-
-def default_user_paths() -> list[Path]:
-    """The shipped virtual users, sorted by file name."""
-    return sorted((DEPLOY_DIR / "users").glob("*.toml"))
 
 
 class FileFormatError(ValueError):

@@ -13,7 +13,7 @@ from taskpref.services.core import ExactEngine, portable
 from taskpref.services.core.quadrature import Grid, default_grid
 from taskpref.services.dialogue.answerers import VirtualTeacher
 from taskpref.services.learner.service import LearnerConfig, new_learner
-from taskpref.tools.relearn import TOLERANCE
+from taskpref.tools.recordings.relearn import TOLERANCE
 
 SEED, DEMOS = 3, 30
 

@@ -32,8 +32,7 @@ from taskpref.services.kit.ordering import StreamOrder
 from taskpref.services.kit.versions import NUMERIC_VERSIONS, machine, software_versions
 from taskpref.services.learner.service import INPUT_CHANNELS, LearnerConfig, new_learner
 from taskpref.services.learner.session import LearnerSession, Out, Refused
-
-from .recording import RecordedMessage, RecordingError
+from taskpref.tools.recordings.recording import RecordedMessage, RecordingError
 
 __all__ = ["SessionComparison", "relearn_session", "group_sessions", "TOLERANCE",
            "cause_of_difference"]
