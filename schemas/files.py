@@ -27,7 +27,8 @@ Task file
                                      # once in a demonstration (the learner asks nothing about
                                      # an action already done unless it is repeatable)
 
-    [priors]                         # optional; Dirichlet hyperparameters, finite and > 0
+    [priors]                         # optional; Dirichlet hyperparameters from 1e-4 to 1000,
+                                     # each row's summing to at most 10000
     default = 1.0                    # every hyperparameter not given below
     start = { bread = 5.0 }          # alpha of pi, by action id
     [priors.transitions.bread]       # alpha of row T[bread], by action id
@@ -92,7 +93,7 @@ demonstration ends at the end action, which is appended when the recipe does not
 Recorded-user file
 ------------------
 A population of real people instead of a recipe: a demonstration is one person's recorded
-order, drawn at random (deploy/datasets/, written by tools/derive_breakfast.py)::
+order, drawn at random (deploy/datasets/, written by tools/dev/derive_breakfast.py)::
 
     name = "breakfast-tea"           # non-empty
     task = "breakfast-tea"           # optional; when given must equal the task's name
@@ -124,7 +125,8 @@ import msgspec
 import msgspec.toml
 import numpy as np
 from msgspec import Meta, Struct
-from taskpref.schemas.shipped import DEPLOY_DIR
+from taskpref.schemas.shipped import DEPLOY_DIR, default_task_path, default_user_paths
+from taskpref.services.core.dirichlet import PRIOR_RANGE, PRIOR_ROW_TOTAL
 from taskpref.services.core.memberships import (
     DEFAULT_ADVERBS,
     Falling,
@@ -163,16 +165,6 @@ __all__ = [
 ]
 
 StrPath = str | PathLike[str]
-
-
-def default_task_path() -> Path:
-    """The shipped sandwich task."""
-    return DEPLOY_DIR / "tasks" / "sandwich.toml"
-
-
-def default_user_paths() -> list[Path]:
-    """The shipped virtual users, sorted by file name."""
-    return sorted((DEPLOY_DIR / "users").glob("*.toml"))
 
 
 class FileFormatError(ValueError):
@@ -480,6 +472,10 @@ def _hyper(value: Any, where: str, path: StrPath) -> float:
     x = _convert(value, Hyper, where, path)
     if not math.isfinite(x):
         raise FileFormatError(path, where, f"expected a finite number > 0, got {x}")
+    low, high = PRIOR_RANGE
+    if not low <= x <= high:
+        raise FileFormatError(path, where, f"expected a prior from {low:g} to {high:g} (where"
+                              f" the learner's Dirichlet fit is exact), got {x:g}")
     return x
 
 
@@ -488,12 +484,9 @@ def _priors(
 ) -> tuple[np.ndarray, np.ndarray]:
     ids = list(index)
     k = len(ids)
-    if not math.isfinite(spec.default):
-        raise FileFormatError(
-            path, "$.priors.default", f"expected a finite number > 0, got {spec.default}"
-        )
-    start = np.full(k, spec.default)
-    trans = np.full((k, k), spec.default)
+    default = _hyper(spec.default, "$.priors.default", path)
+    start = np.full(k, default)
+    trans = np.full((k, k), default)
     for key, value in spec.start.items():
         where = f"$.priors.start{_key(key)}"
         if key not in index:
@@ -509,6 +502,15 @@ def _priors(
             if key not in index:
                 raise FileFormatError(path, at, _unknown_action(key, ids))
             trans[index[row], index[key]] = _hyper(value, at, path)
+    rows = [("$.priors.start", spec.start, start)] + [
+        (f"$.priors.transitions{_key(i)}", spec.transitions.get(i), trans[n])
+        for n, i in enumerate(ids)]
+    for where, given, row in rows:
+        if row.sum() > PRIOR_ROW_TOTAL:
+            raise FileFormatError(
+                path, where if given else "$.priors.default",
+                f"expected a row's priors to sum to at most {PRIOR_ROW_TOTAL:g} (where the"
+                f" learner's Dirichlet fit is exact), {where} sums to {row.sum():g}")
     return start, trans
 
 

@@ -194,7 +194,7 @@ def test_every_topic_its_qos_and_the_namespace_are_checked():
 
 def test_export_writes_a_rosbag2_that_rosbags_reads_back(tmp_path, capsys):
     from taskpref.tools.cli import main
-    from taskpref.tools.recording import open_recording
+    from taskpref.tools.recordings.recording import open_recording
 
     recording = TASK_PATH.parents[2] / "docs" / "terminal-session.mcap"
     assert main(["export", str(recording), "--rosbag2", str(tmp_path / "bags")]) == 0

@@ -30,34 +30,36 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from taskpref.schemas import keys
-from taskpref.schemas.files import default_task_path, default_user_paths, load_task, load_user
 from taskpref.schemas.shipped import (
     TASKS,
     USERS,
     ZENOH_CONFIGS,
+    default_task_path,
+    default_user_paths,
     missing,
     task_file,
     user_file,
     zenoh_config_file,
 )
 from taskpref.schemas.topology import PAGE, ROUTER, start_order
-from taskpref.services.dialogue.speech import add_speech_arguments, speech_from_args
-from taskpref.services.kit.bootstrap import configure_logging
-from taskpref.services.kit.bus import Bus
 from taskpref.services.kit.defaults import DEFAULT_ENDPOINT
-from taskpref.services.learner.ring import member_key
+from taskpref.tools.run.options import (
+    DASHBOARD_MODES,
+    SECURE_ENDPOINT,
+    SECURE_OWN_ROLE,
+    check_secure_roles,
+    learner_instances,
+)
+from taskpref.tools.run.supervisor import Child, ChildExited, Supervisor, free_endpoint, wait_alive
 
-from .supervisor import Child, Supervisor, free_endpoint
+if TYPE_CHECKING:
+    from taskpref.services.kit.bus import Bus
 
 log = logging.getLogger("taskpref.up")
 
-DASHBOARD_MODES = ("save", "spawn", "serve-web", "connect", "none")
-SECURE_ENDPOINT = "tls/localhost:7447"  # the router's certificate names localhost
-# The role of `up`'s own client, which waits for the others and asks the learner; those of
-# what it starts are the topology's start order (schemas/topology.py).
-SECURE_OWN_ROLE = "monitor"
 # How `up` waits for what a stage started: for every token, a child that exits meanwhile
 # ending the start; but nothing needs the dashboard (it is waited for last, and the start
 # goes on without it, said in one line), and the capture is not waited for (it ends with
@@ -65,8 +67,9 @@ SECURE_OWN_ROLE = "monitor"
 OPTIONAL = ("dashboard",)
 NOT_AWAITED = ("capture",)
 
-
 def add_arguments(parser: argparse.ArgumentParser, *, demo: bool = False) -> None:
+    from taskpref.services.dialogue import add_speech_arguments
+
     g = parser.add_argument_group("system")
     g.add_argument("--robot", default="nemo", help="robot name, a key chunk (default nemo)")
     g.add_argument("--endpoint", default=None,
@@ -185,6 +188,8 @@ def _default_user() -> Path:
 def _validate(args: argparse.Namespace, *, demo: bool = False) -> None:
     """Everything a child would refuse, checked before any child starts; ValueError (a
     FileFormatError for a file: `path: field: reason`) in one line."""
+    from taskpref.schemas.files import load_task, load_user
+    from taskpref.services.dialogue import speech_from_args
     from taskpref.services.learner.service import LearnerConfig
     from taskpref.services.runtime import ZenohOptions, check_endpoint
 
@@ -242,23 +247,6 @@ def _check_secure(args: argparse.Namespace) -> None:
     check_secure_roles(args.secure, args.robot, args.endpoint, ui=args.ui)
 
 
-def check_secure_roles(secure: Path, robot: str, endpoint: str, *, ui: bool) -> None:
-    """The certificate, key and config in `secure` of each process `up` starts (with --ui
-    or not) and of its own client; ValueError naming the first that is missing, expired,
-    of another CA or robot (`taskpref study` checks them too, before its router starts)."""
-    from taskpref.services.runtime import ZenohOptions
-
-    for role in (*started_roles(ui=ui), SECURE_OWN_ROLE):
-        option = "listen" if role == "router" else "connect"
-        ZenohOptions(secure=secure, role=role, robot=robot,
-                     mode="router" if role == "router" else None, **{option: (endpoint,)})
-
-
-def started_roles(*, ui: bool) -> tuple[str, ...]:
-    """The roles of the processes `up` starts, in their order (with --ui, the page's)."""
-    return tuple(role for stage in start_order(page=ui) for role in stage)
-
-
 def _uses_user(args: argparse.Namespace, demo: bool) -> bool:
     """The user file is read by the virtual teacher and by a virtual capture."""
     return demo or args.answerer == "virtual" or (args.session is not None
@@ -312,6 +300,8 @@ def _port_taken(endpoint: str) -> str | None:
 
 def run(args: argparse.Namespace) -> int:
     """taskpref up: the system until Ctrl-C."""
+    from taskpref.services.kit.bootstrap import configure_logging
+
     _validate(args)
     configure_logging()
     return _started(_up, args)
@@ -319,6 +309,8 @@ def run(args: argparse.Namespace) -> int:
 
 def run_demo(args: argparse.Namespace) -> int:
     """taskpref demo: the system plus a virtual user for a few demonstrations."""
+    from taskpref.services.kit.bootstrap import configure_logging
+
     _validate(args, demo=True)
     configure_logging()
     return _started(_demo, args)
@@ -329,7 +321,11 @@ def _started(body, args: argparse.Namespace) -> int:
     line and exit code 1, once every child has been stopped."""
     try:
         return body(args)
-    except (ChildExited, TimeoutError) as exc:
+    except ChildExited as exc:
+        log.error("up: not started: %s (%s above)", exc,
+                  "its error is" if len(exc.children) == 1 else "their errors are")
+        return 1
+    except TimeoutError as exc:
         log.error("up: not started: %s", exc)
         return 1
 
@@ -439,15 +435,15 @@ def _start_services(sup: Supervisor, bus, args: argparse.Namespace) -> dict[str,
     stage's processes started once the stage before holds its tokens, then theirs waited for.
     What each role's start made, by role."""
     router = [c for c in sup.children if c.name == ROUTER]
-    _wait_alive(bus, args, [keys.alive_key(args.robot, ROUTER)], router)
+    wait_alive(bus, [keys.alive_key(args.robot, ROUTER)], router, args.startup_timeout)
     connect = _connect_args(args)
     started: dict[str, _Started] = {}
     for stage in start_order(page=args.ui)[1:]:
         now = {role: s for role in stage
                if (s := _STARTERS[role](sup, args, connect)) is not None}
         needed = [s for role, s in now.items() if role not in (*OPTIONAL, *NOT_AWAITED)]
-        _wait_alive(bus, args, [t for s in needed for t in s.tokens],
-                    [c for s in needed for c in s.children])
+        wait_alive(bus, [t for s in needed for t in s.tokens],
+                   [c for s in needed for c in s.children], args.startup_timeout)
         for role in OPTIONAL:
             if role in now:
                 _wait_optional(bus, role, now[role], args)
@@ -467,6 +463,8 @@ def _start_recorder(sup: Supervisor, args: argparse.Namespace, connect: list[str
 
 def _start_learners(sup: Supervisor, args: argparse.Namespace, connect: list[str]) -> _Started:
     """--learners N: instance main, then l2, l3, ... (each waited for by its member token)."""
+    from taskpref.services.learner.ring import member_key
+
     learner = ["learner", *connect, "--task", str(args.task), "--strategy", args.strategy,
                "--engine", args.engine, "--seed", str(args.seed),
                "--snapshot-dir", str(args.snapshot_dir)]
@@ -506,39 +504,9 @@ def _start_capture(sup: Supervisor, args: argparse.Namespace, connect: list[str]
     return _Started([child], [keys.alive_key(args.robot, "capture")])
 
 
-def learner_instances(n: int) -> list[str]:
-    """The instance names of `--learners n`: main (the single learner's), l2, l3, ..."""
-    return ["main", *(f"l{i}" for i in range(2, n + 1))]
-
-
 def _connect_args(args: argparse.Namespace) -> list[str]:
     return ["--connect", args.endpoint, "--robot", args.robot,
             "--connect-timeout", str(args.startup_timeout), *_zenoh_config(args)]
-
-
-class ChildExited(RuntimeError):
-    """A child exited while `up` waited for its liveliness token."""
-
-
-def _wait_alive(bus, args: argparse.Namespace, wanted: list[str], children: list[Child],
-                *, slice_s: float = 0.2) -> None:
-    """Wait for the liveliness keys `wanted`; a child that exits meanwhile ends the wait at
-    once."""
-    deadline = time.monotonic() + args.startup_timeout
-    while True:
-        dead = [c for c in children if not c.running]
-        if dead:
-            raise ChildExited(", ".join(f"{c.name} exited with code {c.process.returncode}"
-                                        " before it was up (its error is above)"
-                                        for c in dead))
-        try:
-            bus.wait_for_liveliness(wanted, max(0.01, min(slice_s,
-                                                          deadline - time.monotonic())))
-            return
-        except TimeoutError:
-            if time.monotonic() >= deadline:
-                raise TimeoutError(f"no liveliness token after {args.startup_timeout:g} s"
-                                   f" on: {', '.join(wanted)}") from None
 
 
 def _start_dashboard(sup: Supervisor, args: argparse.Namespace, connect: list[str]

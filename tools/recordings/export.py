@@ -4,7 +4,7 @@ bags for ROS tools.
     taskpref export out/studies/paper/recordings/*.mcap --out out/studies/paper/tables
     # -> turns.csv (one row per recorded action and the learner's turn after it)
     #    sessions.csv (one row per session)
-    taskpref export out/recordings/*.mcap --rosbag2 bags/   # bags/<session>/ (tools/rosbag2.py)
+    taskpref export out/recordings/*.mcap --rosbag2 bags/   # bags/<session>/ (rosbag2.py)
 
 Both are plain CSV with a header (`pandas.read_csv` reads them as they are): an empty cell
 is a value that does not apply (no question in that turn, no virtual person to measure the
@@ -36,9 +36,7 @@ from pathlib import Path
 from typing import Any
 
 import msgspec
-import numpy as np
 from taskpref.schemas import keys
-from taskpref.schemas.files import FileFormatError, parse_task, parse_user
 from taskpref.schemas.messages import (
     ActionObserved,
     AnswerGiven,
@@ -53,9 +51,8 @@ from taskpref.schemas.messages import (
     SessionMeta,
     TurnEnded,
 )
-
-from .output import write_atomically
-from .recording import open_recording
+from taskpref.tools.recordings.recording import open_recording
+from taskpref.tools.report.output import write_atomically
 
 __all__ = ["TURN_COLUMNS", "SESSION_COLUMNS", "SessionRecord", "collect", "tables",
            "write_tables", "add_arguments", "run"]
@@ -95,8 +92,8 @@ class SessionRecord:
 
 
 def write_bags(directory: Path, sessions: dict[tuple[str, str], SessionRecord]) -> None:
-    """A rosbag2 per session (tools/rosbag2.py), each session's name its directory's."""
-    from .rosbag2 import ros_items, write_bag
+    """A rosbag2 per session (tools/recordings/rosbag2.py), each session's name its directory's."""
+    from taskpref.tools.recordings.rosbag2 import ros_items, write_bag
 
     names = Counter(session for _, session in sessions)
     twice = sorted(n for n, count in names.items() if count > 1)
@@ -162,6 +159,8 @@ def _first(record: SessionRecord, typ: type) -> Any:
 
 
 def _session_tables(record: SessionRecord) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+    from taskpref.schemas.files import FileFormatError
+
     meta: SessionMeta | None = _first(record, SessionMeta)
     configured: SessionConfigured | None = _first(record, SessionConfigured)
     try:
@@ -304,6 +303,8 @@ def _option_text(question: QuestionAsked | None, answer: str | None) -> str | No
 
 
 def _mean(values: list[float]) -> float | None:
+    import numpy as np
+
     return float(np.mean(values)) if values else None
 
 
@@ -320,6 +321,7 @@ class _KL:
         if meta is None or meta.user_toml is None or configured is None or \
                 configured.task_toml is None:
             return cls()
+        from taskpref.schemas.files import parse_task, parse_user
         from taskpref.services.sim.experiment import virtual_truth
 
         task = parse_task(configured.task_toml, path=f"<task of session {meta.session}>")
@@ -329,6 +331,7 @@ class _KL:
     def __call__(self, m: ModelUpdated | None) -> float | None:
         if self.truth is None or m is None or sorted(m.actions) != sorted(self.actions):
             return None
+        import numpy as np
         from taskpref.services.core import TaskModel
 
         order = [m.actions.index(a) for a in self.actions]
@@ -392,7 +395,7 @@ def run(args: argparse.Namespace) -> int:
     print(f"export: {len(rows)} sessions, {len(turns)} turns from {len(args.recordings)}"
           f" recording(s): {turns_csv}, {sessions_csv}")
     if args.plot:
-        from .study_plot import plot_study
+        from taskpref.tools.study.plot import plot_study
 
         print(f"export: {plot_study(args.out / 'study.png', turns, rows)}")
     for record in sessions.values():
