@@ -94,6 +94,12 @@ def test_every_path_and_module_named_is_there():
     assert missing == [], "\n".join(missing)
 
 
+def test_the_readmes_table_lists_every_page():
+    table = README.read_text().split("| page |", 1)[1].split("\n\n", 1)[0]
+    listed = set(re.findall(r"\]\(docs/([\w-]+\.md)\)", table))
+    assert listed == {p.name for p in PAGES[1:]}
+
+
 def test_the_readme_is_one_screen():
     lines = len(README.read_text().splitlines())
     assert lines <= MAX_README_LINES, f"README.md has {lines} lines (at most {MAX_README_LINES})"
