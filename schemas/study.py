@@ -53,15 +53,8 @@ from typing import Annotated, Literal
 
 from msgspec import Meta
 
-from .files import (
-    FileFormatError,
-    _decode,
-    _Spec,
-    default_task_path,
-    default_user_paths,
-    load_task,
-    load_user,
-)
+from .file_errors import FileFormatError, Spec, decode
+from .files import default_task_path, default_user_paths, load_task, load_user
 from .keys import check_name
 
 __all__ = ["StudyFileError", "Condition", "Participant", "Study", "load_study", "parse_study"]
@@ -91,7 +84,7 @@ def _rebuild(path, field, reason, line, column) -> StudyFileError:
     return StudyFileError(path, field, reason, line=line, column=column)
 
 
-class ConditionSpec(_Spec):
+class ConditionSpec(Spec):
     id: Id
     strategy: Literal["P", "A", "R", "T"]
     tau: float | None = None
@@ -101,13 +94,13 @@ class ConditionSpec(_Spec):
     opening: Words | None = None
 
 
-class ParticipantSpec(_Spec):
+class ParticipantSpec(Spec):
     id: Id
     user: str | None = None
     seed: Annotated[int, Meta(ge=0, le=2**32 - 1)] | None = None
 
 
-class StudyFile(_Spec):
+class StudyFile(Spec):
     name: Id
     conditions: Annotated[list[ConditionSpec], Meta(min_length=1)]
     participants: Annotated[list[ParticipantSpec], Meta(min_length=1)]
@@ -177,7 +170,7 @@ def parse_study(data: bytes | str, *, path: str | Path = "<string>") -> Study:
     text = data.decode(errors="replace") if isinstance(data, bytes) else data
     located = _Locator(path, text)
     try:
-        spec = _decode(data, StudyFile, path)
+        spec = decode(data, StudyFile, path)
     except FileFormatError as exc:
         raise located.error(exc.field, _with_choices(exc.field, exc.reason), line=exc.line,
                             column=exc.column) from None

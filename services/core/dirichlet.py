@@ -27,7 +27,7 @@ __all__ = [
     "PRIOR_ROW_TOTAL",
 ]
 
-# The priors a task may give (schemas/files.py refuses others): every fit of a learner
+# The priors a task may give (schemas/task_file.py refuses others): every fit of a learner
 # started there converges to its tolerance. Below, components a factor 1e8 under a row's
 # largest drop out of the fit's Hessian; above, a row's total alpha times the rounding
 # outgrows the fit's tolerance (tests/test_dirichlet.py, docs/learning.md "Priors").
