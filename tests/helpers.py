@@ -1,5 +1,5 @@
 """Helpers every kind of test uses: free ports and endpoints, robot names of a test's own,
-waiting for a condition, and reading MCAP files with the independent `mcap` reader.
+waiting for a condition, and reading MCAP files with the independent `mcap` package.
 
 (Processes: tests/system_support.py; network namespaces: tests/netns.py.)
 """
@@ -10,8 +10,17 @@ import re
 import socket
 import time
 from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from contextlib import contextmanager, suppress
+from pathlib import Path
 from typing import TypeVar
+
+from mcap.exceptions import McapError
+from mcap.reader import make_reader
+from mcap.records import Channel as McapChannel
+from mcap.records import Message as McapMessage
+from mcap.stream_reader import StreamReader
+from taskpref.schemas.keys import decoder_for, parse_channel_key
+from taskpref.schemas.messages import Message
 
 T = TypeVar("T")
 
@@ -56,3 +65,43 @@ def wait_until(condition: Callable[[], T], timeout_s: float, what: str | Callabl
             raise AssertionError(f"{what if isinstance(what, str) else what()}"
                                  f" (not within {timeout_s:g} s)")
         time.sleep(poll_s)
+
+
+# -- MCAP files, read with the `mcap` package (not the project's own reader) ------------------
+
+
+def mcap_messages(path: Path) -> list[tuple[str, int, bytes]]:
+    """(topic, sequence, data) of every message of an MCAP file in file order, also of a file
+    still being written or cut off by a SIGKILL: reading stops at the first incomplete
+    record."""
+    topics: dict[int, str] = {}
+    out: list[tuple[str, int, bytes]] = []
+    with open(path, "rb") as f, suppress(McapError, EOFError, ValueError):
+        for record in StreamReader(f).records:
+            if isinstance(record, McapChannel):
+                topics[record.id] = record.topic
+            elif isinstance(record, McapMessage):
+                out.append((topics[record.channel_id], record.sequence, record.data))
+    return out
+
+
+def finished_mcap(path: Path) -> list[tuple[str, McapMessage]]:
+    """(topic, message record: sequence, log_time, publish_time, data) of every message of a
+    finished MCAP file, in log-time order; AssertionError if it has no summary (not closed)."""
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        assert reader.get_summary() is not None, f"{path}: no summary: the file is not finished"
+        return [(channel.topic, message) for _, channel, message in reader.iter_messages()]
+
+
+def decoded_messages(path: Path) -> list[tuple[str, Message]]:
+    """(topic, decoded message) of every message on a channel key of a finished MCAP file, in
+    log-time order (other topics are passed over)."""
+    out = []
+    for topic, message in finished_mcap(path):
+        try:
+            kind = parse_channel_key(topic)[2]
+        except ValueError:
+            continue
+        out.append((topic, decoder_for(kind).decode(message.data)))
+    return out

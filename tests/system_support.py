@@ -22,10 +22,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from mcap.exceptions import McapError
-from mcap.records import Channel as McapChannel
-from mcap.records import Message as McapMessage
-from mcap.stream_reader import StreamReader
+from helpers import mcap_messages, wait_until
 from taskpref.schemas.files import default_task_path, load_task, load_user
 from taskpref.schemas.keys import (
     SessionKeys,
@@ -80,6 +77,18 @@ class Proc:
 
     def output(self) -> str:
         return self.log.read_text(errors="replace")
+
+    def wait_for_line(self, text: str, timeout_s: float) -> str:
+        """The first line of its output that contains `text` (its log is a file: polled);
+        AssertionError with its log if it exits before, or none comes within timeout_s."""
+        def line() -> str | None:
+            found = next((ln for ln in self.output().splitlines() if text in ln), None)
+            assert found is not None or self.running, (
+                f"{self.name} (pid {self.pid}) exited with no line with {text!r}:\n{self.tail()}")
+            return found
+
+        return wait_until(line, timeout_s,
+                          lambda: f"{self.name}: no line with {text!r}:\n{self.tail()}")
 
     def wait(self, timeout_s: float) -> int:
         """The exit code; AssertionError with the log if still running after timeout_s."""
@@ -516,21 +525,6 @@ class ChannelLog:
             if not self._changed.wait_for(lambda: predicate(self.items), timeout_s):
                 raise AssertionError(f"{what}: not seen within {timeout_s:g} s")
             return list(self.items)
-
-
-def mcap_messages(path: Path) -> list[tuple[str, int, bytes]]:
-    """(topic, sequence, data) of every message of an MCAP file in file order, also of a file
-    still being written or cut off by a SIGKILL: reading stops at the first incomplete
-    record."""
-    topics: dict[int, str] = {}
-    out: list[tuple[str, int, bytes]] = []
-    with open(path, "rb") as f, suppress(McapError, EOFError, ValueError):
-        for record in StreamReader(f).records:
-            if isinstance(record, McapChannel):
-                topics[record.id] = record.topic
-            elif isinstance(record, McapMessage):
-                out.append((topics[record.channel_id], record.sequence, record.data))
-    return out
 
 
 def wait_until_recorded(path: Path, expected: Iterable[tuple[str, bytes]], timeout_s: float,

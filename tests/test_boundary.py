@@ -20,9 +20,8 @@ from collections import Counter
 
 import numpy as np
 import pytest
+from helpers import finished_mcap
 from hostile import NESTED, hostile, valid_examples
-from mcap.reader import make_reader
-from taskpref.schemas.files import default_task_path, default_user_paths, load_task, load_user
 from taskpref.schemas.keys import SessionKeys, channel_key, decoder_for
 from taskpref.schemas.messages import (
     MAX_SEQ,
@@ -53,16 +52,6 @@ from taskpref.services.recorder.service import RecorderService, RecordingMetadat
 ROBOT = "b1"
 SESSION = "s1"
 PER_KEY = 300  # hostile payloads per key here; tests/test_fuzz.py sends 10,000 to processes
-
-
-@pytest.fixture(scope="module")
-def task():
-    return load_task(default_task_path())
-
-
-@pytest.fixture(scope="module")
-def user(task):
-    return load_user(default_user_paths()[0], task)
 
 
 # -- 1. decode and the bounds -------------------------------------------------------------
@@ -335,11 +324,7 @@ def test_the_recorder_writes_a_valid_file_whatever_arrives(tmp_path):
         bus.publish(keys.action, good)
         recorder.drain()
     assert sum(recorder.skipped.values()) == 100 * len(valid_examples(SESSION))
-    with open(path, "rb") as f:
-        reader = make_reader(f)
-        assert reader.get_summary() is not None
-        messages = [(c.topic, m.sequence, m.publish_time, m.data)
-                    for _, c, m in reader.iter_messages()]
+    messages = [(topic, m.sequence, m.publish_time, m.data) for topic, m in finished_mcap(path)]
     assert messages == [(keys.action, MAX_SEQ, 2**63 - 1, good)]
 
 
@@ -364,10 +349,7 @@ def test_the_recorder_goes_on_when_a_message_cannot_be_written(tmp_path, monkeyp
             writer.send(keys.action, ActionObserved, SESSION, demo=0, step=step, action="bread")
         recorder.drain()
     assert recorder.skipped[keys.action] == 1
-    with open(path, "rb") as f:
-        reader = make_reader(f)
-        assert reader.get_summary() is not None
-        steps = [decode("action", m.data).step for _, _, m in reader.iter_messages()]
+    steps = [decode("action", m.data).step for _, m in finished_mcap(path)]
     assert steps == [0, 2]
 
 

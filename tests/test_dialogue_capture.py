@@ -15,7 +15,7 @@ from pathlib import Path
 import msgspec
 import numpy as np
 import pytest
-from taskpref.schemas.files import default_task_path, default_user_paths, load_task, load_user
+from taskpref.schemas.files import default_task_path, default_user_paths, load_task
 from taskpref.schemas.keys import (
     SessionKeys,
     alive_key,
@@ -89,16 +89,6 @@ KEYS = SessionKeys(ROBOT, SESSION)
 
 
 # -- fixtures and helpers ----------------------------------------------------------------------
-
-
-@pytest.fixture(scope="module")
-def task():
-    return load_task(default_task_path())
-
-
-@pytest.fixture(scope="module")
-def user(task):
-    return load_user(default_user_paths()[0], task)  # "classic"
 
 
 @pytest.fixture(scope="module")

@@ -5,7 +5,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-from taskpref.schemas.files import default_task_path, default_user_paths, load_task, load_users
+from taskpref.schemas.files import default_user_paths, load_users
 from taskpref.services.core.exact_engine import ExactEngine
 from taskpref.services.core.learner import Learner, LearnerOptions
 from taskpref.services.core.population import counts_of, fit_population_prior
@@ -27,11 +27,6 @@ from taskpref.services.sim.virtual_users import Do, RecordedUser, VirtualUser
 RECIPE = ("bread", "butter", "ham", "cheese", "serve")
 CONFIG = ExperimentConfig(seeds=(0,), demonstrations=3, strategies=("P", "A", "T"))
 SMALL = ExperimentConfig(seeds=(3,), demonstrations=1, strategies=("P", "A", "T"))
-
-
-@pytest.fixture(scope="module")
-def task():
-    return load_task(default_task_path())
 
 
 @pytest.fixture(scope="module")

@@ -32,14 +32,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import pytest
-from helpers import robot_name
+from helpers import mcap_messages, robot_name
 from hosts_support import HOST_OF, HOSTS, LINKS, Deployment
 from netns import Network
 from system_support import (
     Proc,
     assert_same_model,
     in_process_session,
-    mcap_messages,
     typed_actions,
 )
 from taskpref.schemas.keys import decoder_for, parse_channel_key

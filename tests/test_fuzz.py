@@ -36,9 +36,8 @@ from collections import Counter
 
 import numpy as np
 import pytest
-from helpers import free_endpoint
+from helpers import finished_mcap, free_endpoint
 from hostile import hostile, valid_examples
-from mcap.reader import make_reader
 from system_support import (
     TASK_PATH,
     System,
@@ -239,10 +238,7 @@ def test_hostile_input_on_every_key_kills_nothing_and_changes_nothing(tmp_path):
 
         assert recorder.stop() == 0, recorder.tail()
         assert person.running and dashboard.running
-    with open(recording, "rb") as f:
-        reader = make_reader(f)
-        assert reader.get_summary() is not None
-        records = [(c.topic, m.data) for _, c, m in reader.iter_messages()]
+    records = [(topic, m.data) for topic, m in finished_mcap(recording)]
     topics = Counter(topic for topic, _ in records)
     assert topics[channel_key(robot, AFTER, "model")] > 0
     # A report about a session a service does not have goes to the unknown session's key.

@@ -5,7 +5,6 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-from taskpref.schemas.files import default_task_path, load_task
 from taskpref.services.core import dirichlet
 from taskpref.services.core.exact_engine import ExactEngine
 from taskpref.services.core.learner import Learner, LearnerOptions
@@ -28,11 +27,6 @@ PAPER_NO_QUESTION = {
     "This passage is clear, please continue",
 }
 PAPER_APOLOGY = "I'm sorry that my question was not clear"
-
-
-@pytest.fixture(scope="module")
-def task():
-    return load_task(default_task_path())
 
 
 @pytest.fixture(scope="module")

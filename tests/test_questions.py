@@ -26,11 +26,6 @@ from taskpref.services.core.task import Task
 from taskpref.services.core.wording import answer_options, word_answer, word_question
 
 
-@pytest.fixture(scope="module")
-def task():
-    return load_task(default_task_path())
-
-
 def kinds(pool):
     return Counter(q.kind for q in pool)
 

@@ -32,11 +32,8 @@ from collections import Counter
 from contextlib import suppress
 
 import pytest
-from helpers import free_endpoint
-from mcap.exceptions import McapError
+from helpers import free_endpoint, mcap_messages
 from mcap.reader import make_reader
-from mcap.records import Message as McapMessage
-from mcap.stream_reader import StreamReader
 from system_support import (
     ChannelLog,
     LivelinessWatch,
@@ -151,25 +148,13 @@ def test_flush_ends_the_chunk_so_an_unfinished_file_keeps_it(tmp_path):
         _publish_session(bus, "s1")
         recorder.drain()
         recorder.tick(now[0] + 0.5)
-        assert _messages_on_disk(path) == []  # still in the chunk in progress
+        assert mcap_messages(path) == []  # still in the chunk in progress
         recorder.tick(now[0] + 1.0)
-        on_disk = _messages_on_disk(path)  # the file has no summary or footer yet
+        # The file has no summary or footer yet.
+        on_disk = [data for _, _, data in mcap_messages(path)]
         assert on_disk == [p for _, p in bus.messages("taskpref/rec1/**")]
     summary, _, _ = _read(path)
     assert len(summary.chunk_indexes) == 1
-
-
-def _messages_on_disk(path) -> list[bytes]:
-    """Messages in the complete records of a file being written (as after a SIGKILL)."""
-    out = []
-    with open(path, "rb") as f:
-        try:
-            for record in StreamReader(f).records:
-                if isinstance(record, McapMessage):
-                    out.append(record.data)
-        except (McapError, EOFError, ValueError):
-            pass
-    return out
 
 
 def test_records_a_session_of_real_processes(tmp_path):

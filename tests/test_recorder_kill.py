@@ -20,13 +20,12 @@ from __future__ import annotations
 import signal
 from collections import Counter
 
-from helpers import free_endpoint
+from helpers import free_endpoint, mcap_messages
 from system_support import (
     ChannelLog,
     LivelinessWatch,
     System,
     demo_ended,
-    mcap_messages,
     start_recorder,
     wait_until_recorded,
 )

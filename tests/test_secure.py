@@ -26,12 +26,11 @@ import pytest
 import zenoh
 from cryptography import x509
 from cryptography.x509.oid import NameOID
-from helpers import free_endpoint, free_port, robot_name
+from helpers import free_endpoint, free_port, mcap_messages, robot_name
 from system_support import (
     STARTUP_S,
     TASK_PATH,
     System,
-    mcap_messages,
     start_recorder,
 )
 from taskpref.schemas.keys import CHANNELS, INPUTS, channel_key, rpc_key

@@ -28,11 +28,9 @@ import time
 from pathlib import Path
 
 import pytest
-from helpers import free_endpoint
-from mcap.reader import make_reader
+from helpers import decoded_messages, free_endpoint
 from system_support import TASK_PATH
 from taskpref.schemas.files import load_task
-from taskpref.schemas.keys import decoder_for, parse_channel_key
 from taskpref.schemas.messages import AnswerGiven, AnswerOption, QuestionAsked, Utterance
 from taskpref.services.core.questions import question_pool
 from taskpref.services.core.wording import answer_options, word_question
@@ -163,11 +161,7 @@ def test_the_demo_writes_each_line_and_none_is_spoken_without_a_device(tmp_path)
         stdin=subprocess.DEVNULL)
     assert done.returncode == 0, done.stdout + done.stderr
     (recording,) = (tmp_path / "out" / "recordings").glob("speaks-*.mcap")
-    utterances = []
-    with open(recording, "rb") as f:
-        for _, channel, message in make_reader(f).iter_messages():
-            if parse_channel_key(channel.topic)[2] == "speech":
-                utterances.append(decoder_for("speech").decode(message.data))
+    utterances = [m for topic, m in decoded_messages(recording) if topic.endswith("/speech")]
     assert utterances and all(isinstance(u, Utterance) for u in utterances)
     assert [u.spoken for u in utterances] == [False] * len(utterances)
     wavs = sorted((tmp_path / "wav").glob("voice-*.wav"))
@@ -294,10 +288,7 @@ def test_the_dialogue_answers_while_a_line_is_still_being_played(system, tmp_pat
     ask(3)
     answered("q4")
     dialogue.signal(signal.SIGTERM)
-    deadline = time.monotonic() + 60
-    while "stopping once the line being said is finished" not in dialogue.output():
-        assert time.monotonic() < deadline and dialogue.running, dialogue.tail()
-        time.sleep(0.05)
+    dialogue.wait_for_line("stopping once the line being said is finished", 60.0)
     player.open(3)
     assert dialogue.wait(60) == 0, dialogue.tail()
     said = utterances.wait_until(lambda ms: len(ms) >= 4, 60, "the last lines published")

@@ -21,7 +21,6 @@
 from __future__ import annotations
 
 import json
-import time
 from collections import Counter
 from pathlib import Path
 
@@ -255,7 +254,7 @@ def test_a_real_participants_consent_and_notes_are_recorded(tmp_path, request):
             "study", str(study), "next", "--consent", "--note", "wears glasses", "--robot",
             robot, "--endpoint", endpoint, "--dashboard", "none", "--out", str(out)],
             typed=True)  # its terminal: the dialogue reads the participant's answers there
-        printed = _wait_for_line(runner, "taskpref capture ")
+        printed = runner.wait_for_line("taskpref capture ", 120.0)
         command = printed.split()
         assert command[command.index("--session") + 1] == "solo-p9-passive"
         assert command[command.index("--source") + 1] == "terminal"
@@ -270,18 +269,6 @@ def test_a_real_participants_consent_and_notes_are_recorded(tmp_path, request):
         (meta,) = _decoded(list(rec.messages({"meta"})), "meta")
     assert (meta.participant, meta.consent, meta.notes, meta.virtual, meta.user_toml) == (
         "p9", "given", "wears glasses", False, None)
-
-
-def _wait_for_line(proc, text: str, timeout_s: float = 120.0) -> str:
-    """The first line of the process's output containing `text` (its log is a file)."""
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        found = [line for line in proc.output().splitlines() if text in line]
-        if found:
-            return found[0]
-        assert proc.running, proc.tail()
-        time.sleep(0.1)  # a log file has no change notification; poll it
-    raise AssertionError(f"{proc.name}: no line with {text!r} within {timeout_s:g} s")
 
 
 def test_a_study_runs_under_the_secure_profile(tmp_path, request):

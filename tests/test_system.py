@@ -31,7 +31,7 @@ from contextlib import suppress
 import msgspec
 import numpy as np
 import pytest
-from helpers import free_endpoint, free_port
+from helpers import finished_mcap, free_endpoint, free_port
 from system_support import (
     TASK_PATH,
     USER_PATH,
@@ -371,10 +371,7 @@ def test_up_stops_cleanly_on_sigint_and_leaves_no_child(tmp_path):
         for name in children:
             assert f"{name} exited with code 0" in up.output(), up.tail()
         # The recorder was started first and finished its file on the way out.
-        from mcap.reader import make_reader
-
-        with open(tmp_path / "up.mcap", "rb") as f:
-            assert make_reader(f).get_summary() is not None
+        finished_mcap(tmp_path / "up.mcap")  # (an AssertionError without a summary)
     finally:
         up.stop()
         for pid in children.values():  # only what this test's `up` started, by pid
@@ -478,17 +475,11 @@ def test_a_dashboard_started_again_never_replaces_a_whole_session_with_cached_me
     answers = s.collect("s1", "answer")
     _finished(s, s.start_capture("s1", SEED, 1))
     assert answers.messages, "the learner asked nothing: no cached answers to test with"
-    deadline = time.monotonic() + SESSION_TIMEOUT_S
-    while "session s1 archived" not in learner.output():  # its publishers closed
-        assert time.monotonic() < deadline, s.logs()
-        time.sleep(0.2)
+    learner.wait_for_line("session s1 archived", SESSION_TIMEOUT_S)  # its publishers closed
     assert first.stop() == 0
     whole = (out / "s1.rrd").read_bytes()
     again = s.start_dashboard(out)
-    deadline = time.monotonic() + SESSION_TIMEOUT_S
-    while "session s1 into" not in again.output():  # the caches come within a heartbeat
-        assert time.monotonic() < deadline, again.tail()
-        time.sleep(0.2)
+    again.wait_for_line("session s1 into", SESSION_TIMEOUT_S)  # the caches: within a heartbeat
     assert again.stop() == 0
     assert "s1 joined midway" in again.output(), again.tail()
     assert (out / "s1.rrd").read_bytes() == whole

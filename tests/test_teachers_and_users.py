@@ -5,7 +5,7 @@ from collections import Counter
 
 import numpy as np
 import pytest
-from taskpref.schemas.files import default_task_path, default_user_paths, load_task, load_users
+from taskpref.schemas.files import default_user_paths, load_users
 from taskpref.services.core.memberships import CHOICE_ANSWERS
 from taskpref.services.core.model import TaskModel
 from taskpref.services.core.questions import DONT_KNOW, Kind, Question, question_pool
@@ -20,11 +20,6 @@ from taskpref.services.sim.virtual_users import AnyOrder, Do, Maybe, OneOf, Virt
 
 N_DRAWS = 4000  # demonstrations per frequency check
 N_ANSWERS = 1500  # teacher answers per frequency check
-
-
-@pytest.fixture(scope="module")
-def task():
-    return load_task(default_task_path())
 
 
 @pytest.fixture(scope="module")

@@ -8,7 +8,6 @@ a real browser against real processes, is tests/test_ui_browser.py.
 from __future__ import annotations
 
 import pytest
-from taskpref.schemas.files import default_task_path, load_task
 from taskpref.schemas.keys import SessionKeys, channel_key, decoder_for
 from taskpref.schemas.messages import (
     ActionObserved,
@@ -41,11 +40,6 @@ from taskpref.services.ui.teaching import Phase, Teaching
 ROBOT = "r1"
 SESSION = "s1"
 KEYS = SessionKeys(ROBOT, SESSION)
-
-
-@pytest.fixture(scope="module")
-def task():
-    return load_task(default_task_path())
 
 
 class Rig:

@@ -21,14 +21,11 @@ import json
 import os
 import re
 import signal
-import time
-from pathlib import Path
 
 import numpy as np
-from helpers import free_endpoint, free_port, robot_name, taken_port
-from mcap.reader import make_reader
+from helpers import decoded_messages, free_endpoint, free_port, robot_name, taken_port, wait_until
 from system_support import TASK_PATH, Proc, System
-from taskpref.schemas.keys import decoder_for, parse_channel_key, rpc_key
+from taskpref.schemas.keys import decoder_for, rpc_key
 from taskpref.schemas.messages import (
     ActionObserved,
     AnswerGiven,
@@ -44,19 +41,6 @@ SESSION = "page-1"
 DEMOS = [["bread", "butter", "ham", "cheese", "serve"],
          ["bread", "mayo", "salami", "lettuce", "serve"]]
 KILL_AFTER = (1, 2)  # the ui process is killed once the page stands at demo 1, step 2
-
-
-def _recorded(path: Path) -> list[tuple[str, object]]:
-    """(topic, decoded message) of every message of a finished MCAP file, in log order."""
-    out = []
-    with open(path, "rb") as f:
-        for _, channel, message in make_reader(f).iter_messages(log_time_order=True):
-            try:
-                kind = parse_channel_key(channel.topic)[2]
-            except ValueError:
-                continue
-            out.append((channel.topic, decoder_for(kind).decode(message.data)))
-    return out
 
 
 def test_two_demonstrations_taught_on_the_page_are_in_the_recording(tmp_path, request):
@@ -125,7 +109,7 @@ def test_two_demonstrations_taught_on_the_page_are_in_the_recording(tmp_path, re
         assert driver.answers[0] == (dont_know_given[0], "dont_know")
         assert ui.running, ui.tail()
         assert recorder.stop() == 0, recorder.tail()  # finishes the file
-        messages = _recorded(recording)
+        messages = decoded_messages(recording)
 
     def of(kind):
         return [m for _, m in messages if isinstance(m, kind) and m.session == SESSION]
@@ -285,15 +269,13 @@ async def _flood(url: str, messages: list[str | bytes], timeout_s: float) -> dic
 def _refusal_lines(ui: Proc, timeout_s: float = 30.0) -> list[str]:
     """The ui's log lines about refused messages, once the flood's summary line is there
     (written when its second is over)."""
-    deadline = time.monotonic() + timeout_s
-    while True:
+    def lines() -> list[str] | None:
         lines = [line for line in ui.output().splitlines()
                  if "ui: refused" in line or "more refused in 1 s" in line]
-        if any("more refused in 1 s" in line for line in lines):
-            return lines
-        if time.monotonic() > deadline:
-            raise AssertionError(f"no summary of the refusals in the ui's log:\n{ui.tail()}")
-        time.sleep(0.1)  # a log file has no change notification; poll it
+        return lines if any("more refused in 1 s" in line for line in lines) else None
+
+    return wait_until(lines, timeout_s,
+                      lambda: f"no summary of the refusals in the ui's log:\n{ui.tail()}")
 
 
 def test_hostile_messages_on_the_pages_websocket_are_refused_and_change_nothing(tmp_path):

@@ -30,7 +30,7 @@ from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
-from helpers import free_endpoint, taken_port
+from helpers import free_endpoint, taken_port, wait_until
 from mcap.reader import make_reader
 from taskpref.schemas.keys import parse_channel_key, rpc_key
 from taskpref.services.runtime import ZenohOptions, open_bus, wait_for_liveliness
@@ -224,10 +224,8 @@ def test_two_demos_at_once_on_one_host_stay_apart(tmp_path):
                  "--snapshot-dir", "snap-a", *common) as a, \
             running(tmp_path, "b", "demo", "--endpoint", second, "--session", "b",
                     "--snapshot-dir", "snap-b", *common) as b:
-        deadline = time.monotonic() + 30.0
-        while not ("started learner" in a.output() and "started learner" in b.output()):
-            assert time.monotonic() < deadline, a.output() + b.output()
-            time.sleep(0.1)
+        wait_until(lambda: "started learner" in a.output() and "started learner" in b.output(),
+                   30.0, lambda: a.output() + b.output())
         same_port = Run(tmp_path, "c", "demo", "--endpoint", first, "--session", "c",
                         "--snapshot-dir", "snap-c", *common)
         same_dir = Run(tmp_path, "d", "demo", "--endpoint", free_endpoint(), "--session", "d",
