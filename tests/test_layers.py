@@ -13,7 +13,8 @@ Layers, innermost first; a module may import its own layer and the layers inside
 A service uses another service only through that package's public face (the names its
 `__init__` exports), never its modules, and builds no class on another service's classes
 (that service would call back into it: the way between two services goes one way); nothing
-in services/ or schemas/ imports tools/.
+in services/ or schemas/ imports tools/, and nothing installed imports tools/dev/
+(development scripts, not in the wheel).
 """
 
 from __future__ import annotations
@@ -31,6 +32,7 @@ SERVICES = ("learner", "dialogue", "capture", "recorder", "dashboard", "ui", "ro
 LAYERS = ("core", "sim", "schemas", "kit", "runtime", "service", "tools")
 PURE = {"numpy", "scipy", "numba", "threadpoolctl"}  # what core and sim may import beside stdlib
 ROS = {"rclpy", "std_msgs", "rosidl_runtime_py"}  # ROS 2's Python: services/ros2 alone
+DEV = "taskpref.tools.dev"  # development scripts (not a package: out of the wheel)
 
 
 @dataclass(frozen=True)
@@ -114,6 +116,8 @@ def violations(module: str, found: list[Import], public: dict[str, set[str]]) ->
             problems.append(f"{imp.where} imports {imp.module}: not in any layer")
             continue
         their_layer, their_room = target
+        if imp.module.startswith(DEV):
+            problems.append(f"{imp.where} imports {imp.module}: tools/dev is not installed")
         if LAYERS.index(their_layer) > LAYERS.index(layer):
             problems.append(f"{imp.where} imports {imp.module}: {layer} may not import "
                             f"{their_layer} (layers import only inward)")
@@ -199,8 +203,14 @@ def test_an_outward_import_is_refused():
     (problem,) = _problems_of("taskpref.services.core.model",
                               "from taskpref.services.learner.session import LearnerSession")
     assert "core may not import service" in problem and "model.py:1" in problem
-    (problem,) = _problems_of("taskpref.schemas.files", "from taskpref.tools import output")
+    (problem,) = _problems_of("taskpref.schemas.files", "from taskpref.tools.report import output")
     assert "schemas may not import tools" in problem
+
+
+def test_nothing_installed_imports_the_development_scripts():
+    (problem,) = _problems_of("taskpref.tools.run.up",
+                              "from taskpref.tools.dev.screenshot_ui import PageDriver")
+    assert "tools/dev is not installed" in problem
 
 
 def test_the_core_and_the_simulation_stay_pure():
@@ -219,7 +229,8 @@ def test_only_the_runtime_imports_zenoh():
 
 def test_only_the_ros2_node_imports_rclpy():
     assert _problems_of("taskpref.services.ros2.node", "import rclpy") == []
-    (problem,) = _problems_of("taskpref.tools.export", "from std_msgs.msg import String")
+    (problem,) = _problems_of("taskpref.tools.recordings.export",
+                              "from std_msgs.msg import String")
     assert "only services/ros2 may" in problem
 
 
@@ -250,4 +261,4 @@ def test_no_service_builds_on_another_services_classes():
     assert callbacks("taskpref.services.capture.web", source.replace("taskpref.services.capture",
                                                                      "taskpref.services.kit"),
                      "capture/web.py") == []
-    assert callbacks("taskpref.tools.up", source, "tools/up.py") == []  # tools may
+    assert callbacks("taskpref.tools.run.up", source, "tools/run/up.py") == []  # tools may

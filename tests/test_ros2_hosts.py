@@ -51,7 +51,7 @@ from taskpref.schemas.messages import (
     Utterance,
 )
 from taskpref.tools.cli import main
-from taskpref.tools.recording import open_recording
+from taskpref.tools.recordings.recording import open_recording
 
 pytestmark = pytest.mark.slow
 

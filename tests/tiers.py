@@ -33,7 +33,7 @@ from pathlib import Path
 import netns
 import pytest
 import system_support
-from taskpref.tools import screenshot_ui
+from taskpref.tools.dev import screenshot_ui
 
 TIERS = ("processes", "browser", "node", "netns")
 

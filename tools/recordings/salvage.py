@@ -1,18 +1,16 @@
-"""Recover an MCAP recording cut off before its footer (a recorder killed with SIGKILL).
+"""An MCAP file read record by record up to its first broken record, and written again whole.
 
-`taskpref recover FILE [--out OUT]` reads FILE record by record and writes OUT (default:
-FILE with the suffix `.recovered.mcap`), a complete MCAP file with zstd chunks, its summary
-and footer. OUT keeps every schema, channel and metadata record of FILE, and every message
-of every complete chunk (and any message outside chunks), with the same topics, encodings,
-schema data, log_time, publish_time, sequence and bytes. Reading stops at the first broken
-record: one cut off by the end of the file, or a chunk that does not decompress or parse;
-that record and everything after it (the lost tail) are dropped. Schema and channel ids
-may be renumbered. A complete file is copied the same way (its summary is rebuilt).
+What `taskpref recover` (tools/recordings/recover.py) does: OUT keeps every schema, channel and
+metadata record of FILE, and every message of every complete chunk (and any message outside
+chunks), with the same topics, encodings, schema data, log_time, publish_time, sequence and
+bytes. Reading stops at the first broken record: one cut off by the end of the file, or a
+chunk that does not decompress or parse; that record and everything after it (the lost tail)
+are dropped. Schema and channel ids may be renumbered. A complete file is copied the same way
+(its summary is rebuilt); `survey` counts what would be kept without writing anything.
 """
 
 from __future__ import annotations
 
-import argparse
 import struct
 import zlib
 from collections import Counter
@@ -39,12 +37,12 @@ from mcap.records import (
 from mcap.stream_reader import MAGIC_SIZE, breakup_chunk
 from mcap.writer import CompressionType, Writer
 from taskpref.services.kit.atomic import write_atomically
+from taskpref.tools.recordings.recording import MAGIC
+from taskpref.tools.recordings.recover import default_out
 
-__all__ = ["Recovery", "recover", "survey", "default_out", "add_arguments", "run", "MAGIC"]
+__all__ = ["Recovery", "recover", "survey"]
 
-MAGIC = b"\x89MCAP0\r\n"
 RECORD_PREFIX = 9  # opcode (1 byte) + record length (8 bytes)
-SUFFIX = ".recovered.mcap"
 CHUNK_SIZE = 1024 * 1024
 # Errors that a cut-off or corrupt record raises while it is parsed or decompressed.
 _PARSE_ERRORS = (McapError, struct.error, UnicodeDecodeError, ValueError, zlib.error,
@@ -89,13 +87,6 @@ class Recovery:
         if self.orphans:
             lines.append(f"  dropped: {self.orphans} messages on channels never defined")
         return "\n".join(lines)
-
-
-def default_out(path: str | Path) -> Path:
-    """r1.mcap -> r1.recovered.mcap (a name without .mcap gets the suffix appended)."""
-    path = Path(path)
-    stem = path.name[: -len(".mcap")] if path.name.endswith(".mcap") else path.name
-    return path.with_name(stem + SUFFIX)
 
 
 def recover(source: str | Path, out: str | Path | None = None) -> Recovery:
@@ -267,17 +258,3 @@ _PARSERS = {
     Opcode.FOOTER: lambda s, n: Footer.read(s),
 }
 _END = (DataEnd, Footer)
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("file", type=Path, help="the MCAP file to recover (left unchanged)")
-    parser.add_argument("--out", type=Path, default=None,
-                        help=f"where to write (default: FILE with the suffix {SUFFIX})")
-
-
-def run(args: argparse.Namespace) -> int:
-    if not args.file.is_file():
-        raise ValueError(f"{args.file}: no such file")
-    result = recover(args.file, args.out)
-    print(result.report())
-    return 0

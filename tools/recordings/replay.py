@@ -16,7 +16,7 @@ own questions and the dialogue answers them); a dashboard wants everything.
 
 --relearn runs the recorded learner configuration over the recorded inputs, offline, and
 exits 0 only if every model update is the recorded one: the same bits, or on another machine
-the same within a tolerance, saying what differs (see taskpref.tools.relearn).
+the same within a tolerance, saying what differs (see taskpref.tools.recordings.relearn).
 """
 
 from __future__ import annotations
@@ -33,10 +33,14 @@ import msgspec
 from taskpref.schemas import keys
 from taskpref.schemas.messages import encode
 from taskpref.schemas.shipped import user_file
-
-from .output import write_json
-from .progress import TerminalBar
-from .recording import RecordedMessage, Recording, RecordingError, open_recording
+from taskpref.tools.recordings.recording import (
+    RecordedMessage,
+    Recording,
+    RecordingError,
+    open_recording,
+)
+from taskpref.tools.report.output import write_json
+from taskpref.tools.report.progress import TerminalBar
 
 __all__ = ["add_arguments", "run", "Renaming", "replay"]
 
@@ -245,7 +249,7 @@ def _progress(bar: TerminalBar, say: Callable[[str], None], total: int) -> Calla
 
 
 def _relearn(recording: Recording, report: Path | None, quiet: bool) -> int:
-    from .relearn import TOLERANCE, group_sessions, relearn_session
+    from taskpref.tools.recordings.relearn import TOLERANCE, group_sessions, relearn_session
 
     say = _say(quiet)
     sessions = group_sessions(recording.messages())
