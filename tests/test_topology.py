@@ -180,3 +180,11 @@ def test_a_service_subscribes_serves_and_holds_what_its_role_says(tmp_path, role
     kinds = [c for c, _ in bus.calls]
     assert kinds == sorted(kinds, key=["subscribe", "serve", "alive"].index), \
         "subscribed before it serves, serving before it holds its tokens"
+
+
+def test_the_learners_channels_are_its_roles():
+    from taskpref.services.learner.outbox import OUTPUT_CHANNELS
+    from taskpref.services.learner.service import INPUT_CHANNELS
+
+    assert ROLES["learner"].subscribes == INPUT_CHANNELS
+    assert set(OUTPUT_CHANNELS) == set(ROLES["learner"].publishes)
