@@ -40,6 +40,7 @@ import msgspec
 
 from .messages import (
     ActionObserved,
+    ActionRetracted,
     AnswerGiven,
     DemoEnded,
     DemoStarted,
@@ -78,7 +79,7 @@ ROOT = "taskpref"
 
 MESSAGES_BY_CHANNEL: dict[str, tuple[type[Message], ...]] = {
     "demo": (DemoStarted, DemoEnded, SessionEnded),
-    "action": (ActionObserved,),
+    "action": (ActionObserved, ActionRetracted),
     "question": (QuestionAsked, NoQuestion, QuestionExpired, TurnEnded),
     "answer": (AnswerGiven,),
     "speech": (Utterance,),

@@ -30,6 +30,7 @@ __all__ = [
     "DemoStarted",
     "DemoEnded",
     "ActionObserved",
+    "ActionRetracted",
     "AnswerOption",
     "QuestionScore",
     "WORDED_POOL",
@@ -115,6 +116,18 @@ class ActionObserved(Message, tag="action_observed"):
     action: Name
 
 
+class ActionRetracted(Message, tag="action_retracted"):
+    """The last action, `action` as step `step` of `demo`, was a mistake: the learner takes
+    it and its turn back as if it had never been observed (docs/architecture.md, "Taking an
+    action back"). `by`: who said so, the person (the page's "That was a mistake") or the
+    experimenter (`taskpref undo`). The capture's next action has that step again."""
+
+    demo: Count
+    step: Count
+    action: Name
+    by: Literal["person", "experimenter"] = "person"
+
+
 # -- learner ------------------------------------------------------------------------------
 
 
@@ -186,10 +199,11 @@ class NoQuestion(Message, tag="no_question"):
 
 
 class QuestionExpired(Message, tag="question_expired"):
-    """A pending question is withdrawn: a new action came, or nobody answered in time."""
+    """A pending question is withdrawn: a new action came, nobody answered in time, or its
+    action was taken back (retracted)."""
 
     question_id: Name
-    reason: Literal["new_action", "timeout", "demo_ended"]
+    reason: Literal["new_action", "timeout", "demo_ended", "retracted"]
 
 
 class TurnOutcome(StrEnum):
@@ -198,6 +212,7 @@ class TurnOutcome(StrEnum):
     NO_QUESTION = "no_question"  # nothing asked (passive, threshold, end action, empty pool)
     EXPIRED = "expired"  # asked, then withdrawn (`reason`: new_action, timeout, demo_ended)
     REFUSED = "refused"  # asked and answered, but the answer could not be folded in
+    RETRACTED = "retracted"  # its action was taken back (ActionRetracted): the turn undone
 
 
 class TurnEnded(Message, tag="turn_ended"):
@@ -207,12 +222,14 @@ class TurnEnded(Message, tag="turn_ended"):
 
     question_id, answer: the question of the turn and the answer taken (None if none).
     expected: whether the answer was the one the learner found most likely.
-    reason: why the question expired or the answer was refused.
+    reason: why the question expired or the answer was refused, or who took the action back.
+    outcome "retracted": the turn of the action `step` of `demo` is undone (its question
+    withdrawn, its answer taken back); it ends the retraction, as the capture waits for.
     """
 
     demo: Count
     step: Count
-    outcome: Literal["answered", "dont_know", "no_question", "expired", "refused"]
+    outcome: Literal["answered", "dont_know", "no_question", "expired", "refused", "retracted"]
     question_id: Name | None = None
     answer: Name | None = None
     expected: bool | None = None
@@ -242,13 +259,15 @@ class ModelUpdated(Message, tag="model_updated"):
 
     actions: the K action ids, the order of every array.
     start_alpha (K), transition_alpha (K x K): hyperparameters of pi and of the rows of T.
-    cause: "action" (a counted observation) or "answer" (an answer folded in).
+    cause: "action" (a counted observation), "answer" (an answer folded in), "retracted"
+    (the last action and its turn taken back: the model from before it), "restore" (a
+    restarted learner's announcement).
     prediction: for cause "action", how the model before the action foresaw it.
     explanation: "What have you learned?" of this model, in the learner's words (its
     rpc/explain lines; empty in recordings made before it was published).
     """
 
-    cause: Literal["action", "answer", "restore"]
+    cause: Literal["action", "answer", "restore", "retracted"]
     demo: Count
     step: Count
     actions: list[Name]
@@ -309,6 +328,7 @@ class ErrorCode(StrEnum):
     INVALID_QUESTION = "invalid_question"  # a question that does not fit the task
     UNANSWERABLE = "unanswerable"  # the answerer gave an answer the question does not offer
     FINISHED = "finished"  # input for a session that has ended
+    NOT_RETRACTABLE = "not_retractable"  # a retraction of what is not the last action
     INTERNAL = "internal"  # a fault of the service itself; the message was dropped
 
 
@@ -394,6 +414,7 @@ ALL_MESSAGES: tuple[type[Message], ...] = (
     DemoStarted,
     DemoEnded,
     ActionObserved,
+    ActionRetracted,
     QuestionAsked,
     NoQuestion,
     QuestionExpired,

@@ -12,10 +12,20 @@ ErrorCode and a reason) before anything changed.
                          | TurnEnded(dont_know) | ErrorReported(not_folded_in), TurnEnded(refused)
     demo started/ended, session ended
                      ->  [QuestionExpired(demo_ended), TurnEnded(expired)]
+    action retracted ->  [QuestionExpired(retracted)]  ModelUpdated(retracted),
+                         TurnEnded(retracted)
     expire(timeout)  ->  QuestionExpired(timeout), TurnEnded(expired)
 
 Every turn (the learner's part after one action) ends with exactly one TurnEnded: a peer
 never infers how a turn ended from other messages.
+
+Taking an action back (ActionRetracted, docs/architecture.md): before each action the
+session keeps what it was (`Before`: the core learner's state, its random streams, the raw
+counts, where the demonstration stood), and a retraction of that action, while its
+demonstration is open, puts all of it back: the model, the questions asked and every later
+turn are then those of a session that never saw the action. Its question, if still pending,
+is withdrawn; an answer already folded in goes with it. One action can be taken back, the
+last one; a second retraction, or one after the demonstration ended, is refused.
 
 Streams: each input channel keeps, per publisher (`publisher`), the epoch of the instance it
 takes messages from and the last sequence number taken. A message of a newer epoch is a
@@ -27,6 +37,7 @@ lock the real publisher out).
 
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
@@ -36,6 +47,7 @@ from taskpref.schemas.messages import (
     WORDED_POOL,
     ActionObserved,
     ActionPrediction,
+    ActionRetracted,
     AnswerGiven,
     AnswerOption,
     DemoEnded,
@@ -56,6 +68,7 @@ from taskpref.schemas.messages import (
 from taskpref.schemas.questions import question_fields, question_key
 from taskpref.services.core import (
     Learner,
+    LearnerState,
     PoolScores,
     QueryEvaluation,
     Question,
@@ -80,6 +93,7 @@ __all__ = [
     "Refused",
     "Pending",
     "Window",
+    "Before",
     "LearnerSession",
 ]
 
@@ -123,6 +137,20 @@ class Window:
 
 
 @dataclass
+class Before:
+    """The session just before the action `step` of `demo` (`action`) was counted: what a
+    retraction of it puts back."""
+
+    demo: int
+    step: int
+    action: str
+    state: LearnerState
+    rngs: tuple[np.random.Generator, np.random.Generator | None]  # the learner's, the engine's
+    counts: TaskModel | None
+    where: tuple[int, int, int | None]  # the session's step, actions, counted
+
+
+@dataclass
 class LearnerSession:
     """A session: its core learner and where the demonstrations and turns stand.
 
@@ -159,6 +187,7 @@ class LearnerSession:
     # The service's snapshot of the session after its last change (what a message whose
     # handling failed rolls it back to).
     checkpoint: SessionSnapshot | None = None
+    before: Before | None = None  # the session before the last action (a retraction's)
 
     @property
     def task(self) -> Task:
@@ -176,6 +205,8 @@ class LearnerSession:
         match message:
             case ActionObserved():
                 out = self._on_action(message, now_s, tau, criterion)
+            case ActionRetracted():
+                out = self._on_retract(message)
             case AnswerGiven():
                 out = self._on_answer(message)
             case DemoStarted():
@@ -245,6 +276,7 @@ class LearnerSession:
             out += self._begin(msg.demo)
         if self.pending is not None:
             out += self._expire("new_action")
+        self.before = self._keep(msg)
         # One call of the core: how the model foresaw the action, the action counted (in the
         # counts too; the core's pending question dropped), the turn after it, the model then.
         watched = self.learner.watch(action, self.counts)
@@ -255,6 +287,46 @@ class LearnerSession:
         out.append(("model", ModelUpdated, self.model_fields(
             "action", watched.summary, prediction=self._prediction(watched, action))))
         out += self._question(msg, action, watched.turn, now_s, tau, criterion)
+        return out
+
+    def _keep(self, msg: ActionObserved) -> Before:
+        learner = self.learner
+        engine_rng = getattr(learner.engine, "rng", None)
+        return Before(msg.demo, msg.step, msg.action, learner.state(),
+                      (copy.deepcopy(learner.rng), copy.deepcopy(engine_rng)),
+                      None if self.counts is None else self.counts.copy(),
+                      (self.step, self.actions, self.counted))
+
+    def _on_retract(self, msg: ActionRetracted) -> list[Out]:
+        b = self.before
+        if b is None or not self.demo_open or (b.demo, b.step, b.action) != (
+                msg.demo, msg.step, msg.action):
+            last = ("nothing can be taken back now (only the last action of a demonstration"
+                    " going on, once)" if b is None or not self.demo_open else
+                    f"the last action is {b.action!r}, step {b.step} of demonstration {b.demo}")
+            raise Refused(ErrorCode.NOT_RETRACTABLE,
+                          f"cannot take back {msg.action!r}, step {msg.step} of demonstration"
+                          f" {msg.demo}: {last}")
+        out: list[Out] = []
+        withdrawn = None
+        if self.pending is not None:
+            withdrawn = self.pending.question_id
+            self.closed[withdrawn] = "was withdrawn: its action was taken back"
+            self.pending = None
+            out.append(("question", QuestionExpired, dict(question_id=withdrawn,
+                                                          reason="retracted")))
+        learner = self.learner
+        learner.restore(b.state)
+        learner.rng = copy.deepcopy(b.rngs[0])
+        if b.rngs[1] is not None:
+            learner.engine.rng = copy.deepcopy(b.rngs[1])
+        self.counts = None if b.counts is None else b.counts.copy()
+        self.step, self.actions, self.counted = b.where
+        self.before = None
+        self.turn_open = False
+        out.append(("model", ModelUpdated, self.model_fields("retracted")))
+        out.append(self._turn_end(TurnOutcome.RETRACTED, demo=msg.demo, step=msg.step,
+                                  question_id=withdrawn, reason=f"taken back by the {msg.by}"))
         return out
 
     def _on_answer(self, msg: AnswerGiven) -> list[Out]:
@@ -299,6 +371,7 @@ class LearnerSession:
         # Both ends restart the chain: an interrupted demonstration must not be continued
         # by the next one's first action (which is a start, counted in pi).
         self.learner.begin_demonstration()
+        self.before = None
         if self.demo_open or msg.demo > self.demo:
             self.demos_ended += 1
         self.demo, self.demo_open = msg.demo, False
@@ -307,6 +380,7 @@ class LearnerSession:
     def _on_session_end(self) -> list[Out]:
         out = self._expire("demo_ended") if self.pending is not None else []
         self.learner.begin_demonstration()
+        self.before = None
         self.demo_open = False
         self.finished = True
         return out
@@ -314,6 +388,7 @@ class LearnerSession:
     def _begin(self, demo: int) -> list[Out]:
         out = self._expire("demo_ended") if self.pending is not None else []
         self.learner.begin_demonstration()
+        self.before = None
         self.demo, self.step, self.actions, self.demo_open = demo, 0, 0, True
         self.finished = False  # a session resumed with more demonstrations
         return out
@@ -339,7 +414,11 @@ class LearnerSession:
                 best_score=_finite(turn.best_score), tau=tau, pool=pool,
             )), self._turn_end(TurnOutcome.NO_QUESTION)]
         q, evaluation = turn.question, turn.evaluation
-        qid = f"q{self.learner.questions_asked}"
+        qid = asked = f"q{self.learner.questions_asked}"
+        again = 1
+        while qid in self.closed:  # a number a retraction gave back: the id stays unique
+            again += 1
+            qid = f"{asked}-{again}"
         self.pending = Pending(qid, q, evaluation, msg.demo, msg.step, now_s, now_ns())
         probabilities = {a: _probability(p) for a, p in
                          zip(evaluation.answers, evaluation.probability, strict=True)}
