@@ -92,7 +92,7 @@ MESSAGES_BY_CHANNEL: dict[str, tuple[type[Message], ...]] = {
 CHANNELS = tuple(MESSAGES_BY_CHANNEL)
 # The session chunk of what belongs to no known session (errors about unparsable keys, ...).
 UNKNOWN_SESSION = "unknown"
-RPCS = ("model", "explain", "status", "session", "recorded", "replica")
+RPCS = ("model", "explain", "status", "session", "recorded", "replica", "undo")
 # Keys where another program puts a bare id (UTF-8 text, no message): an action observed,
 # an answer heard (docs/robots.md).
 INPUTS = ("observed", "replied")

@@ -75,8 +75,10 @@ class Role:
 ROLES: dict[str, Role] = {
     # The capture's and the dialogue's sources may take bare ids from a robot's own programs
     # (`capture --source zenoh`, `dialogue --answerer zenoh`: docs/robots.md).
+    # rpc/undo: the experimenter's `taskpref undo`, the last action of a session taken back.
     "capture": Role(publishes=("demo", "action", "error"), subscribes=("question", "observed"),
-                    queries=("session", "recorded"), waits_for=("learner", "dialogue")),
+                    serves=("undo",), queries=("session", "recorded"),
+                    waits_for=("learner", "dialogue")),
     "dialogue": Role(publishes=("answer", "speech", "error"), subscribes=("question", "replied"),
                      serves=("status",), queries=("status", "session")),
     # A learner tells the others its sessions' replicas, and asks them, as it starts, which

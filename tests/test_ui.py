@@ -7,11 +7,13 @@ a real browser against real processes, is tests/test_ui_browser.py.
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 from taskpref.schemas.files import default_task_path, load_task
 from taskpref.schemas.keys import SessionKeys, channel_key, decoder_for
 from taskpref.schemas.messages import (
     ActionObserved,
+    ActionRetracted,
     AnswerGiven,
     DemoEnded,
     DemoStarted,
@@ -34,6 +36,7 @@ from taskpref.services.ui.commands import (
     Explain,
     Perform,
     Start,
+    Undo,
     decode_command,
 )
 from taskpref.services.ui.teaching import Phase, Teaching
@@ -301,7 +304,9 @@ def test_the_page_assets_are_package_data_and_fetch_nothing_from_elsewhere():
 
     pyproject = Path(__file__).resolve().parent.parent / "pyproject.toml"
     with open(pyproject, "rb") as f:
-        patterns = tomllib.load(f)["tool"]["setuptools"]["package-data"]["taskpref.services.ui"]
+        data = tomllib.load(f)["tool"]["setuptools"]["package-data"]
+    patterns = [f"static/{p}" for p in data.get("taskpref.services.ui.static", [])]
+    patterns += data.get("taskpref.services.ui", [])
     for name in ASSETS:
         assert any(fnmatch.fnmatch(f"static/{name}", p) for p in patterns), name
         text = resources.files("taskpref.services.ui").joinpath("static", name).read_text()
@@ -317,3 +322,48 @@ def test_the_page_names_no_session_and_refuses_an_explain_not_offered(task):
     page = rig.press(Explain())
     assert page["notices"] == notices + 1 and "offers no" in page["notice"]
     assert page["summaries"] == 0
+
+
+def _taught(task, script) -> tuple[Rig, list]:
+    """A demonstration on the page: each item an action (its questions answered with the
+    first answer), ("undo-asked", action) the action then "That was a mistake" while its
+    question is shown, ("undo-answered", action) the same after its answer."""
+    rig = Rig(task, demos=1)
+    rig.teaching.start()
+    rig.settle()
+    rig.press(Start(demo=0, step=0))
+    pages = []
+    for item in script:
+        how, action = item if isinstance(item, tuple) else (None, item)
+        rig.act(action)
+        if how == "undo-asked":
+            assert rig.page["phase"] == Phase.QUESTION and rig.page["can_undo"]
+        else:
+            rig.answer_all(first)
+        if how is not None:
+            p = rig.page
+            pages.append(rig.press(Undo(demo=p["demo"], step=p["step"])))
+    return rig, pages
+
+
+def test_that_was_a_mistake_takes_the_action_back_before_or_after_its_answer(task):
+    clean, _ = _taught(task, ["bread", "butter", "ham", "cheese"])
+    undone, pages = _taught(task, ["bread", ("undo-asked", "ham"), "butter",
+                                   ("undo-answered", "mayo"), "ham", "cheese"])
+    for page, performed in zip(pages, (["bread"], ["bread", "butter"]), strict=True):
+        assert page["phase"] == Phase.DEMONSTRATING and page["question"] is None
+        assert page["performed"] == performed and page["step"] == len(performed)
+        assert not page["can_undo"]  # once: the action before was folded in with it seen
+    a, b = (r.learner.session(SESSION).learner for r in (clean, undone))
+    assert np.array_equal(a.model.start, b.model.start)
+    assert np.array_equal(a.model.transitions, b.model.transitions)
+    assert a.questions_asked == b.questions_asked
+    retracted = [m for m in decoded(undone.bus, "action") if isinstance(m, ActionRetracted)]
+    assert [(m.demo, m.step, m.action, m.by) for m in retracted] == [
+        (0, 1, "ham", "person"), (0, 2, "mayo", "person")]
+    actions = [(m.step, m.action) for m in decoded(undone.bus, "action")
+               if isinstance(m, ActionObserved)]
+    assert actions == [(0, "bread"), (1, "ham"), (1, "butter"), (2, "mayo"), (2, "ham"),
+                       (3, "cheese")]
+    late = undone.press(Undo(demo=0, step=1))  # a press from before the page moved on
+    assert "moved on" in late["notice"] and late["retracted"] == 2

@@ -48,6 +48,8 @@ COMMANDS = {
                "recordings as tables: a CSV row per turn and per session"),
     "explain": ("taskpref.tools.run.explain",
                 "ask a running learner what it has learned of a session"),
+    "undo": ("taskpref.tools.run.undo",
+             "take the last action of a session back (the page's \"That was a mistake\")"),
     "study": ("taskpref.tools.study.main", "run a study: participants, conditions, their orders"),
 }
 

@@ -2,7 +2,7 @@
 
 Produces, for one robot and session:
     taskpref/<robot>/<session>/demo     DemoStarted | DemoEnded | SessionEnded
-    taskpref/<robot>/<session>/action   ActionObserved
+    taskpref/<robot>/<session>/action   ActionObserved | ActionRetracted
     taskpref/<robot>/<session>/error    ErrorReported   (an input it rejected)
 Consumes, to pace the actions by the learner's turns:
     .../question  TurnEnded (and QuestionAsked, for the log)             (learner)
@@ -22,6 +22,11 @@ learner's liveliness token comes up again (a restart) and every `poll_s` seconds
 message): it takes a TurnEnded it missed from the reply, and publishes again, byte for byte,
 what the learner lacks of what it sent since the last turn ended (the learner says the last
 sequence number it took from this capture per channel).
+
+The last action of a demonstration going on may be taken back (`retract`, the page's "That
+was a mistake", `undo` typed at the terminal, `taskpref undo` from the experimenter's):
+ActionRetracted, and the capture waits for the learner's TurnEnded(retracted) of that step;
+the next action has the retracted one's step.
 
 Actions come from an `ActionSource`: `VirtualActions` (a virtual user's demonstrations, see
 `demonstrations`), `TerminalActions` (a person types them, one per line), `WebActions` (the
@@ -52,6 +57,7 @@ from taskpref.schemas.keys import (
 )
 from taskpref.schemas.messages import (
     ActionObserved,
+    ActionRetracted,
     DemoEnded,
     DemoStarted,
     ErrorCode,
@@ -109,6 +115,7 @@ class Signal(StrEnum):
     START = "start"  # a demonstration begins (DemoStarted before its first action)
     END = "end"  # the demonstration is over
     QUIT = "quit"  # no more demonstrations
+    UNDO = "undo"  # the last action was a mistake: take it back
 
 
 class ActionSource(Protocol):
@@ -127,6 +134,10 @@ class ActionSource(Protocol):
     def errors(self) -> list:
         """Inputs refused since the last call (InputError of given.py), for the capture to
         report; most sources refuse nothing or tell the person themselves."""
+        ...
+
+    def retracted(self) -> None:
+        """The last action given was taken back (the capture's `retract`)."""
         ...
 
 
@@ -158,6 +169,9 @@ class VirtualActions:
     def errors(self) -> list:
         return []
 
+    def retracted(self) -> None:
+        self._next -= 1  # given again: a virtual user's demonstration is what it is
+
 
 class PersonActions:
     """A person's actions as they come (typed at a terminal, pressed on a page).
@@ -168,7 +182,8 @@ class PersonActions:
 
     END finishes the demonstration: it performs the task's end action first if it has one,
     so that every demonstration ends with it as a virtual user's do; the end action itself
-    is followed by END. END with nothing demonstrated is refused.
+    is followed by END. END with nothing demonstrated is refused. UNDO (the last action was
+    a mistake) goes to the capture, which takes the action back (`retracted`).
     """
 
     nothing_yet = "nothing demonstrated yet: do an action first"
@@ -204,6 +219,10 @@ class PersonActions:
     def skip_to(self, demo: int, step: int) -> None:
         """A resumed session: the person goes on from there (nothing to skip)."""
         self._performed = step
+
+    def retracted(self) -> None:
+        self._performed = max(0, self._performed - 1)
+        self._end_next = False
 
     def prompt(self, demo: int, step: int) -> None:
         pass
@@ -260,6 +279,8 @@ class TerminalActions(PersonActions):
             return Signal.QUIT
         if text == "end":
             return Signal.END
+        if text == "undo":
+            return Signal.UNDO
         if text.isdigit() and 1 <= int(text) <= self.task.k:
             return int(text) - 1
         for n, a in enumerate(self.task.actions):
@@ -276,7 +297,8 @@ class TerminalActions(PersonActions):
 
     def show_actions(self) -> None:
         rows = [f"  {n}. {a.label} ({a.id})" for n, a in enumerate(self.task.actions, 1)]
-        rows.append("  end: finish the demonstration   quit: stop")
+        rows.append("  end: finish the demonstration   undo: take the last action back"
+                    "   quit: stop")
         self._print(f"actions of {self.task.name}:\n" + "\n".join(rows))
 
     def _print(self, text: str, end: str = "\n") -> None:
@@ -357,6 +379,7 @@ class _Turn:
     step: int
     since_s: float
     question_id: str | None = None
+    retraction: bool = False  # the turn of a retraction: it ends with TurnEnded(retracted)
 
 
 class CaptureService:
@@ -406,6 +429,8 @@ class CaptureService:
         self.learner_alive_key = alive_key(config.robot, LEARNER)
         # What the learner may lack: everything sent since its last TurnEnded.
         self._in_flight: list[tuple[str, str, int, bytes]] = []  # key, channel, seq, payload
+        self._last: str | None = None  # the last action of the demonstration, retractable
+        self.retractions = 0  # actions this capture took back
 
     @property
     def done(self) -> bool:
@@ -420,6 +445,13 @@ class CaptureService:
     def ending(self) -> bool:
         """SessionEnded is published and the learner has not yet confirmed it."""
         return self._ending_since is not None and not self.finished
+
+    @property
+    def can_retract(self) -> bool:
+        """`retract` would take an action back now."""
+        return (not self.done and self._ending_since is None and self._open
+                and self._last is not None
+                and not (self._turn is not None and self._turn.retraction))
 
     @property
     def waiting(self) -> bool:
@@ -508,7 +540,8 @@ class CaptureService:
         match message:
             case QuestionAsked(demo=d, step=s, question_id=qid) if (d, s) == (t.demo, t.step):
                 t.question_id = qid
-            case TurnEnded(demo=d, step=s) if (d, s) == (t.demo, t.step):
+            case TurnEnded(demo=d, step=s, outcome=outcome) if (d, s) == (t.demo, t.step) and (
+                    not t.retraction or outcome == "retracted"):
                 self._turn_over()
                 self._advance()
 
@@ -585,7 +618,8 @@ class CaptureService:
                 self.finished = True  # taken (or the session is unknown: nothing to end)
             return True
         t, end = self._turn, state.get("turn_end") or {}
-        if t is not None and not lacks and (end.get("demo"), end.get("step")) == (t.demo, t.step):
+        if t is not None and not lacks and (end.get("demo"), end.get("step")) == (
+                t.demo, t.step) and (not t.retraction or end.get("outcome") == "retracted"):
             log.warning("%s: the end of the turn after demonstration %d step %d did not arrive;"
                         " taken from the learner's state", SERVICE, t.demo, t.step)
             self._turn_over()
@@ -642,13 +676,40 @@ class CaptureService:
                 if self._open:
                     self._end_demo()
                 self._end_session()
+            elif item is Signal.UNDO:
+                why = self.retract("person")
+                if why:
+                    log.info("%s: %s", SERVICE, why)
             else:
                 self._publish_action(item)
+
+    def retract(self, by: str = "person") -> str | None:
+        """Take the last action of the demonstration going on back, during its turn or
+        after it (ActionRetracted); why it cannot be, or None. One action, the last: then
+        the one before it is not the last one (it was folded in with that one seen)."""
+        if not self.can_retract:
+            return ("nothing to take back: only the last action of a demonstration going on"
+                    " can be, once")
+        action, self._last = self._last, None
+        self.retractions += 1
+        self.step -= 1
+        self._sent("action", self.writer.send(
+            self.keys.action, ActionRetracted, self.config.session, demo=self.demo,
+            step=self.step, action=action, by=by))
+        log.info("%s: action %d of demonstration %d (%s) taken back by the %s", SERVICE,
+                 self.step + 1, self.demo + 1, action, by)
+        self.actions.retracted()
+        self._prompted = False
+        if self.config.wait_for_learner:
+            self._turn = _Turn(self.demo, self.step, self.clock(), retraction=True)
+            self._polled_s = self.clock()
+        return None
 
     def _start_demo(self) -> None:
         if self._open:
             return  # started already (a second press)
         self._open = True
+        self._last = None
         self.step = 0
         self._sent("demo", self.writer.send(self.keys.demo, DemoStarted, self.config.session,
                                             demo=self.demo))
@@ -660,6 +721,7 @@ class CaptureService:
             self.keys.action, ActionObserved, session,
             demo=self.demo, step=self.step, action=self.task.ids[action],
         ))
+        self._last = self.task.ids[action]
         if c.wait_for_learner:
             self._turn = _Turn(self.demo, self.step, self.clock())
             self._polled_s = self.clock()
@@ -674,6 +736,7 @@ class CaptureService:
         log.info("demonstration %d of %d done: %d actions",
                  self.demo + 1, self.config.demonstrations, self.step)
         self._open = False
+        self._last = None
         self.demo += 1
         self.step = 0
         if self.demo >= self.config.demonstrations:

@@ -71,6 +71,11 @@ class WebActions(PersonActions):
             self.performed.append(self.task.ids[item])
         return item
 
+    def retracted(self) -> None:
+        super().retracted()
+        if self.performed:
+            self.performed.pop()
+
     def _take(self) -> int | Signal | None:
         while self._presses:
             p = self._presses.popleft()

@@ -4,6 +4,8 @@
     {"type": "action", "demo": 0, "step": 2, "action": "ham"}     the person added ham
     {"type": "end",    "demo": 0, "step": 5}                      end the demonstration
     {"type": "answer", "question_id": "q3", "answer": "yes"}      an answer to question q3
+    {"type": "undo",   "demo": 0, "step": 3}                      "That was a mistake": the
+                                                                  last action (step 2) back
     {"type": "explain"}                                           "What have you learned?"
     {"type": "shown", "phase": "done"}        the page shows the last state (not a press)
 
@@ -18,8 +20,8 @@ from typing import Annotated
 
 import msgspec
 
-__all__ = ["Start", "End", "Perform", "Answer", "Explain", "Shown", "Command", "CommandError",
-           "decode_command", "MAX_COMMAND_BYTES"]
+__all__ = ["Start", "End", "Perform", "Answer", "Undo", "Explain", "Shown", "Command",
+           "CommandError", "decode_command", "MAX_COMMAND_BYTES"]
 
 MAX_COMMAND_BYTES = 4096  # a press is a few dozen bytes
 
@@ -52,6 +54,15 @@ class Answer(_Command, tag="answer"):
     answer: Text
 
 
+class Undo(_Command, tag="undo"):
+    """Take the last action back; demo and step: where the page stood (the step after it).
+    `by` is "experimenter" for `taskpref undo` (never sent by the page)."""
+
+    demo: Count
+    step: Count
+    by: str = "person"
+
+
 class Explain(_Command, tag="explain"):
     pass
 
@@ -63,7 +74,7 @@ class Shown(_Command, tag="shown"):
     phase: Text
 
 
-Command = Start | End | Perform | Answer | Explain | Shown
+Command = Start | End | Perform | Answer | Undo | Explain | Shown
 
 _decoder = msgspec.json.Decoder(Command)
 

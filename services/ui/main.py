@@ -13,7 +13,9 @@ open page reconnects by itself. Runs until Ctrl-C (the page stays up after the s
 from __future__ import annotations
 
 import argparse
+import json
 import logging
+import re
 import threading
 import time
 from contextlib import ExitStack
@@ -126,6 +128,15 @@ def build_teaching(config: UiConfig, bus: Bus, voice, answerer: WebAnswerer) -> 
         config.capture.task, bus, CaptureService(config.capture, bus, actions), actions,
         DialogueService(config.dialogue, bus, answerer, voice), answerer, config.texts,
     )
+
+
+def undo_reply(session: str, undo, parameters: str) -> bytes | None:
+    """rpc/undo?session=S (`taskpref undo`): the experimenter takes the last action of S
+    back; only S's capture replies."""
+    asked = dict(p.partition("=")[::2] for p in re.split(r"[;&]", parameters) if p)
+    if asked.get("session") != session:
+        return None
+    return json.dumps(undo("experimenter")).encode()
 
 
 def another_dialogue(bus: Bus, key: str, stop: threading.Event, *,

@@ -31,7 +31,7 @@ from taskpref.services.core.task import Task
 from taskpref.services.dialogue import DialogueService, WebAnswerer
 from taskpref.services.kit.bus import Bus, query_json
 
-from .commands import Answer, Command, End, Explain, Perform, Start
+from .commands import Answer, Command, End, Explain, Perform, Start, Undo
 from .texts import PageTexts
 
 __all__ = ["SERVICE", "Phase", "PageState", "Teaching"]
@@ -80,6 +80,8 @@ class PageState:
     summaries: int = 0  # how many times it was answered (the same lines again count)
     notice: str | None = None  # the latest thing the person should be told
     notices: int = 0  # how many notices so far (a new one shows again)
+    can_undo: bool = False  # "That was a mistake" takes the last action back
+    retracted: int = 0  # actions taken back so far
 
 
 class Teaching:
@@ -188,10 +190,28 @@ class Teaching:
                 self.actions.press(Press(index, demo, step))
             case Answer(question_id=qid, answer=answer):
                 self.answerer.give(qid, answer)
+            case Undo(demo=demo, step=step, by=by):
+                self._undo(demo, step, by)
             case Explain() if self.state.explain:
                 self._explain()
             case Explain():
                 self._notice("this session offers no \"What have you learned?\"")
+
+    def _undo(self, demo: int, step: int, by: str) -> None:
+        """"That was a mistake": the last action back, if the page stood where the capture
+        does (a late press is refused, like any other)."""
+        c = self.capture
+        if by == "person" and (demo, step) != (c.demo, c.step):
+            self._notice("that press came after the robot had moved on; not taken")
+            return
+        why = c.retract(by)
+        if why:
+            self._notice(why)
+
+    def undo_from(self, by: str = "experimenter") -> dict:
+        """The experimenter's undo (rpc/undo, any thread): queued for the worker."""
+        self.commands.put(Undo(demo=self.capture.demo, step=self.capture.step, by=by))
+        return {"session": self.session, "asked": True}
 
     def _explain(self) -> None:
         """The learner's "what have you learned?" (rpc/explain), said by the robot too."""
@@ -239,6 +259,8 @@ class Teaching:
             "options": [{"answer": a, "text": t} for a, t in prompt.options],
         }
         s.phase = self._phase()
+        s.can_undo = c.can_retract
+        s.retracted = c.retractions
         if c.failed and s.notice != c.failed:
             self._notice(c.failed)
         state = asdict(s)

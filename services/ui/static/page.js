@@ -74,6 +74,7 @@ function render(next) {
     ? `${state.demos} of ${state.demos} demonstrations done`
     : `Demonstration ${shown} of ${state.demos}` + (state.step ? ` · action ${state.step + 1}` : "");
   $("start").textContent = `Start demonstration ${shown}`;
+  for (const b of document.querySelectorAll("[data-undo]")) b.hidden = !state.can_undo;
   renderActions();
   renderQuestion();
   renderLines();
@@ -172,6 +173,9 @@ $("start").addEventListener("click", () => press(
   {type: "start", demo: state.demo, step: state.step}));
 $("end").addEventListener("click", () => press(
   {type: "end", demo: state.demo, step: state.step}));
+for (const b of document.querySelectorAll("[data-undo]")) {
+  b.addEventListener("click", () => press({type: "undo", demo: state.demo, step: state.step}));
+}
 $("explain").addEventListener("click", () => {
   $("learned").replaceChildren();
   $("asking").textContent = "Asking the robot\u2026";
