@@ -75,10 +75,8 @@ class Role:
 ROLES: dict[str, Role] = {
     # The capture's and the dialogue's sources may take bare ids from a robot's own programs
     # (`capture --source zenoh`, `dialogue --answerer zenoh`: docs/robots.md).
-    # rpc/undo: the experimenter's `taskpref undo`, the last action of a session taken back.
     "capture": Role(publishes=("demo", "action", "error"), subscribes=("question", "observed"),
-                    serves=("undo",), queries=("session", "recorded"),
-                    waits_for=("learner", "dialogue")),
+                    queries=("session", "recorded"), waits_for=("learner", "dialogue")),
     "dialogue": Role(publishes=("answer", "speech", "error"), subscribes=("question", "replied"),
                      serves=("status",), queries=("status", "session")),
     # A learner tells the others its sessions' replicas, and asks them, as it starts, which
@@ -106,9 +104,10 @@ ROLES: dict[str, Role] = {
 }
 # The person's page (`taskpref ui`) runs a capture and a dialogue in one process, shows the
 # robot's lines and asks "what have you learned?"; it holds the dialogue's token too (so it
-# waits for the learner only).
+# waits for the learner only). It serves rpc/undo: the experimenter's `taskpref undo`, the
+# last action of its session taken back.
 ROLES["ui"] = ROLES["capture"] | ROLES["dialogue"] | Role(
-    subscribes=("speech",), queries=("explain",), tokens=("dialogue",))
+    subscribes=("speech",), serves=("undo",), queries=("explain",), tokens=("dialogue",))
 # The ROS 2 node (`taskpref ros2`, docs/robots.md) runs a capture and a dialogue in one
 # process, fed by the robot's topics; it holds the dialogue's token too.
 ROLES["ros2"] = ROLES["capture"] | ROLES["dialogue"] | Role(tokens=("dialogue",))

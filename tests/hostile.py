@@ -17,6 +17,7 @@ import numpy as np
 from taskpref.schemas.messages import (
     MAX_SEQ,
     ActionObserved,
+    ActionRetracted,
     AnswerGiven,
     AnswerOption,
     DemoEnded,
@@ -59,7 +60,8 @@ def valid_examples(session: str) -> dict[str, list[Message]]:
     return {
         "demo": [DemoStarted(**common, demo=0), DemoEnded(**common, demo=0, actions=3),
                  SessionEnded(**common, demos=1)],
-        "action": [ActionObserved(**common, demo=0, step=0, action="bread")],
+        "action": [ActionObserved(**common, demo=0, step=0, action="bread"),
+                   ActionRetracted(**common, demo=0, step=0, action="bread")],
         "answer": [AnswerGiven(**common, question_id="q1", answer="yes")],
         "question": [QuestionAsked(**common, question_id="q1", demo=0, step=0, kind="PFQ",
                                    text="After bread, do you always add butter?",

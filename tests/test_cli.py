@@ -24,6 +24,7 @@ TOOLS = sorted(set(COMMANDS) - SERVICES)
 # the page's (their service packages import the learning core).
 BORROWED = {
     "explain": {"zenoh"},
+    "undo": {"zenoh"},
     "replay": {"zenoh"},
     "demo": {"numpy", "scipy", "numba", "threadpoolctl"},
     "up": {"numpy", "scipy", "numba", "threadpoolctl", "aiohttp"},

@@ -49,6 +49,7 @@ from matplotlib import colormaps
 from taskpref.schemas.messages import (
     WORDED_POOL,
     ActionObserved,
+    ActionRetracted,
     AnswerGiven,
     DemoEnded,
     DemoStarted,
@@ -440,6 +441,14 @@ class SessionPanels:
         self._text(f"person: {m.action} (demonstration {m.demo + 1}, action {m.step + 1})",
                    "ACTION")
 
+    def _retracted(self, m: ActionRetracted) -> None:
+        """An action taken back: the line says so; the learner's ModelUpdated(retracted)
+        that follows puts the model from before it back on the panels."""
+        self._at(self.clock.at(m.demo, m.step))
+        self._text(f"taken back by the {m.by}: {m.action} (demonstration {m.demo + 1}, action"
+                   f" {m.step + 1}) was a mistake; the model is the one from before it",
+                   "RETRACTED")
+
     def _answer(self, m: AnswerGiven) -> None:
         self._about(m.question_id, f"{m.source} answers {m.answer!r} to {m.question_id}",
                     "ANSWER")
@@ -503,6 +512,7 @@ _HANDLERS = {
     NoQuestion: SessionPanels._no_question,
     QuestionExpired: SessionPanels._expired,
     ActionObserved: SessionPanels._action,
+    ActionRetracted: SessionPanels._retracted,
     AnswerGiven: SessionPanels._answer,
     Utterance: SessionPanels._utterance,
     DemoStarted: SessionPanels._demo_started,

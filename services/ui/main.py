@@ -228,7 +228,9 @@ def plan(config: UiConfig, bus: Bus, stop: threading.Event, resources: ExitStack
     return Plan(
         teaching, teaching.subscriptions(),
         prepare=lambda: another_dialogue(bus, alive_key(c.robot, DIALOGUE), stop),
-        queryables={rpc_key(c.robot, "status"): teaching.dialogue.status},
+        queryables={rpc_key(c.robot, "status"): teaching.dialogue.status,
+                    rpc_key(c.robot, "undo"): lambda key, parameters, payload: undo_reply(
+                        c.session, teaching.undo_from, parameters)},
         peer_timeout_s=peer_timeout_s, watches=[Watch(f"{teaching.learner_alive_key}/**")],
         start=teaching.start, finish=finish,
     )

@@ -39,6 +39,7 @@ import msgspec
 from taskpref.schemas import keys
 from taskpref.schemas.messages import (
     ActionObserved,
+    ActionRetracted,
     AnswerGiven,
     DemoEnded,
     Message,
@@ -65,12 +66,13 @@ TURN_COLUMNS = (
     "question_text", "question_score", "tau", "no_question_reason", "answer", "answer_text",
     "answer_expected", "answers_given", "response_time_s", "questions_asked",
     "entropy_after_action", "entropy_after_turn", "kl_after_action", "kl_after_turn",
+    "retracted", "retracted_by",
 )
 SESSION_COLUMNS = (
     "study", "participant", "condition", "position", "order", "robot", "session", "consent",
     "notes", "virtual", "user", "user_seed", "strategy", "tau", "alternate", "criterion",
     "engine", "learner_seed", "task", "demos", "complete", "turns", "questions", "answers",
-    "answered", "dont_know", "expired", "refused", "no_question", "hit_rate",
+    "answered", "dont_know", "expired", "refused", "no_question", "retracted", "hit_rate",
     "mean_log_loss", "final_entropy", "final_kl", "lost_messages", "started_ns",
     "duration_s", "recordings",
 )
@@ -169,14 +171,16 @@ def _session_tables(record: SessionRecord) -> tuple[list[dict[str, Any]], dict[s
         record.problems.append(f"session {record.session}: no KL: {exc}")
         kl = _KL()
     t0 = record.messages[0][0] if record.messages else 0
-    actions = _by_turn(record.of(ActionObserved))
+    by_turn = _Turns(record)
+    actions = by_turn(record.of(ActionObserved))
+    retracted = by_turn(record.of(ActionRetracted))
     models = [(t, m) for t, m in record.of(ModelUpdated) if m.cause != "restore"]
-    after_action = _by_turn([(t, m) for t, m in models if m.cause == "action"])
+    after_action = by_turn([(t, m) for t, m in models if m.cause == "action"])
     after_answer = {m.question_id: m for _, m in models if m.cause == "answer"}
     questions = {m.question_id: (t, m) for t, m in reversed(record.of(QuestionAsked))}
-    asked_in = _by_turn(record.of(QuestionAsked), last=True)
-    none_in = _by_turn(record.of(NoQuestion))
-    ended = _by_turn(record.of(TurnEnded))
+    asked_in = by_turn(record.of(QuestionAsked), last=True)
+    none_in = by_turn(record.of(NoQuestion))
+    ended = by_turn(record.of(TurnEnded))
     answers: dict[str, list[tuple[int, AnswerGiven]]] = {}
     for t, a in record.of(AnswerGiven):
         answers.setdefault(a.question_id, []).append((t, a))
@@ -195,6 +199,7 @@ def _session_tables(record: SessionRecord) -> tuple[list[dict[str, Any]], dict[s
         final = final or model
         prediction = model.prediction if model is not None else None
         no_question = none_in.get(turn, (0, None))[1]
+        retraction = retracted.get(turn, (0, None))[1]
         turns.append({
             **common,
             "demo": action.demo, "step": action.step, "action": action.action,
@@ -224,9 +229,11 @@ def _session_tables(record: SessionRecord) -> tuple[list[dict[str, Any]], dict[s
             "entropy_after_turn": final.total_entropy if final else None,
             "kl_after_action": kl(model),
             "kl_after_turn": kl(final),
+            "retracted": retraction is not None,
+            "retracted_by": retraction.by if retraction is not None else None,
         })
     outcomes = [e.outcome for _, e in record.of(TurnEnded)]
-    predictions = [r for r in turns if r["hit"] is not None]
+    predictions = [r for r in turns if r["hit"] is not None and not r["retracted"]]
     last = models[-1][1] if models else None
     config = configured.config if configured is not None else {}
     strategy = config.get("strategy", meta.strategy if meta else None)
@@ -251,7 +258,7 @@ def _session_tables(record: SessionRecord) -> tuple[list[dict[str, Any]], dict[s
         "questions": len(record.of(QuestionAsked)),
         "answers": len(record.of(AnswerGiven)),
         **{o: outcomes.count(o) for o in ("answered", "dont_know", "expired", "refused",
-                                          "no_question")},
+                                          "no_question", "retracted")},
         "hit_rate": _mean([float(r["hit"]) for r in predictions]),
         "mean_log_loss": _mean([r["log_loss"] for r in predictions]),
         "final_entropy": last.total_entropy if last else None,
@@ -272,13 +279,30 @@ def _identity(meta: SessionMeta | None, record: SessionRecord) -> dict[str, Any]
             "robot": record.robot, "session": record.session}
 
 
-def _by_turn(items: list[tuple[int, Any]], *, last: bool = False) -> dict[tuple[int, int], Any]:
-    """(log time, message) by the message's (demo, step): the first one (or the last)."""
-    out: dict[tuple[int, int], Any] = {}
-    for t, m in items:
-        if last or (m.demo, m.step) not in out:
-            out[(m.demo, m.step)] = (t, m)
-    return out
+class _Turns:
+    """A session's turns: one per recorded action. An action taken back (ActionRetracted)
+    and the one given at its step after it are two turns of the same (demo, step): a
+    message of that step belongs to the last action of it recorded before the message."""
+
+    def __init__(self, record: SessionRecord):
+        self._actions: dict[tuple[int, int], list[int]] = {}  # log times of the actions
+        for t, m in record.of(ActionObserved):
+            self._actions.setdefault((m.demo, m.step), []).append(t)
+
+    def key(self, t: int, m: Any) -> tuple[int, int, int]:
+        times = self._actions.get((m.demo, m.step), [])
+        before = sum(1 for x in times if x <= t)
+        return (m.demo, m.step, max(before - 1, 0))
+
+    def __call__(self, items: list[tuple[int, Any]], *, last: bool = False
+                 ) -> dict[tuple[int, int, int], Any]:
+        """(log time, message) by the message's turn: the first one (or the last)."""
+        out: dict[tuple[int, int, int], Any] = {}
+        for t, m in items:
+            turn = self.key(t, m)
+            if last or turn not in out:
+                out[turn] = (t, m)
+        return out
 
 
 def _answer_taken(end: TurnEnded | None, given: list[tuple[int, AnswerGiven]]
