@@ -133,6 +133,15 @@ class PageDriver:
             s = self.answer(choose)
         return s
 
+    def undo(self) -> dict:
+        """Press "That was a mistake" (shown with a question or between actions); the state
+        once the robot has taken the action back and waits for the next one."""
+        before = self.state()["retracted"]
+        self.page.click("[data-undo]:visible")
+        self.wait_for("window.taskprefState.retracted > arg"
+                      " && window.taskprefState.phase === 'demonstrating'", before)
+        return self.state()
+
     def explain(self) -> list[str]:
         """Press "What have you learned?"; the lines the page shows."""
         before = self.state()["summaries"]
