@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from taskpref.schemas.files import default_task_path, load_task
 from taskpref.schemas.keys import SessionKeys, channel_key, decoder_for
 from taskpref.schemas.messages import (
     ActionObserved,
@@ -45,11 +44,6 @@ from taskpref.services.ui.texts import PageTexts
 ROBOT = "r1"
 SESSION = "s1"
 KEYS = SessionKeys(ROBOT, SESSION)
-
-
-@pytest.fixture(scope="module")
-def task():
-    return load_task(default_task_path())
 
 
 class Rig:

@@ -149,8 +149,6 @@ def wait_alive(bus, tokens: Iterable[str], children: Iterable[Child], timeout_s:
     """Wait until every liveliness token of `tokens` is up. A child of `children` that exits
     meanwhile ends the wait at once (ChildExited); TimeoutError after timeout_s, naming the
     tokens."""
-    from taskpref.services.runtime import wait_for_liveliness
-
     tokens, children = list(tokens), list(children)
     deadline = time.monotonic() + timeout_s
     while True:
@@ -158,7 +156,7 @@ def wait_alive(bus, tokens: Iterable[str], children: Iterable[Child], timeout_s:
         if dead:
             raise ChildExited(dead)
         try:
-            wait_for_liveliness(bus, tokens, max(0.01, min(slice_s, deadline - time.monotonic())))
+            bus.wait_for_liveliness(tokens, max(0.01, min(slice_s, deadline - time.monotonic())))
             return
         except TimeoutError:
             if time.monotonic() >= deadline:
