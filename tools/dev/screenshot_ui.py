@@ -1,12 +1,15 @@
-"""Screenshots of the person's page at tablet size, from a real browser on a running system.
+"""Screenshots of the person's page, from a real browser on a running system.
 
-    python tools/dev/screenshot_ui.py                  # docs/ui-start.png, -question, -summary
+    python tools/dev/screenshot_ui.py             # docs/ui-{start,question,undo,summary}.png
+    python tools/dev/screenshot_ui.py --layouts   # and docs/ui-phone-*.png, ui-portrait-*.png
     python tools/dev/screenshot_ui.py --out-dir /tmp/shots --width 1280 --height 800
 
 Runs `taskpref up --ui` (its own free ports, a temporary snapshot directory, no recording,
 no dashboard), opens the page in headless Chromium (Debian's /usr/bin/chromium, driven by
 Playwright) at 1024 x 768, and saves the page before the first demonstration, at the
-robot's first question, and with "What have you learned?" open after one demonstration.
+robot's first question, after an action with "That was a mistake" offered, and with "What
+have you learned?" open after one demonstration. --layouts: the same on a phone (390 x 844,
+ui-phone-*.png) and a tablet held upright (768 x 1024, ui-portrait-*.png).
 Needs the `playwright` package (the test extras: `pip install -e '.[test]'`) and a
 Chromium; Playwright's own browser download is not used.
 
@@ -34,6 +37,7 @@ CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-
                  "--disable-background-networking", "--disable-component-update",
                  "--disable-sync"]
 TABLET = (1024, 768)
+LAYOUTS = {"": TABLET, "phone-": (390, 844), "portrait-": (768, 1024)}  # file prefix: size
 WAIT_MS = 60_000  # a press to the page showing its result, on a loaded machine
 SESSION = "ui-screenshot"
 DEMO = ["bread", "butter", "ham", "cheese"]  # then the end action
@@ -197,9 +201,10 @@ def _up(directory: Path, port: int) -> subprocess.Popen:
                             stderr=subprocess.DEVNULL, start_new_session=True)
 
 
-def screenshots(out_dir: Path, size: tuple[int, int] = TABLET) -> list[Path]:
+def screenshots(out_dir: Path, size: tuple[int, int] = TABLET, prefix: str = "") -> list[Path]:
     out_dir.mkdir(parents=True, exist_ok=True)
-    shots = {name: out_dir / f"ui-{name}.png" for name in ("start", "question", "summary")}
+    shots = {name: out_dir / f"ui-{prefix}{name}.png"
+             for name in ("start", "question", "undo", "summary")}
     port = _free_port()
     with tempfile.TemporaryDirectory(prefix="taskpref-ui-") as tmp:
         up = _up(Path(tmp), port)
@@ -211,7 +216,7 @@ def screenshots(out_dir: Path, size: tuple[int, int] = TABLET) -> list[Path]:
                 driver.wait_phase("ready")
                 page.screenshot(path=shots["start"])
                 driver.start()
-                asked = False
+                asked = undo_shown = False
                 for action in DEMO:
                     s = driver.act(action)
                     if s["phase"] == "question" and not asked:
@@ -219,6 +224,9 @@ def screenshots(out_dir: Path, size: tuple[int, int] = TABLET) -> list[Path]:
                         page.screenshot(path=shots["question"])
                     while s["phase"] == "question":
                         s = driver.answer(first_answer)
+                    if s["can_undo"] and not undo_shown:
+                        undo_shown = True
+                        page.screenshot(path=shots["undo"])
                 driver.end()
                 driver.explain()
                 page.screenshot(path=shots["summary"])
@@ -240,10 +248,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out-dir", type=Path, default=Path("docs"))
     parser.add_argument("--width", type=int, default=TABLET[0])
     parser.add_argument("--height", type=int, default=TABLET[1])
+    parser.add_argument("--layouts", action="store_true",
+                        help="also a phone's (390 x 844) and an upright tablet's (768 x 1024)")
     args = parser.parse_args(argv)
     started = time.monotonic()
-    for path in screenshots(args.out_dir, (args.width, args.height)):
-        print(path)
+    sizes = dict(LAYOUTS) if args.layouts else {"": (args.width, args.height)}
+    for prefix, size in sizes.items():
+        for path in screenshots(args.out_dir, size, prefix):
+            print(path)
     print(f"({time.monotonic() - started:.0f} s)")
     return 0
 
