@@ -57,6 +57,7 @@ if TYPE_CHECKING:
 
 log = logging.getLogger("taskpref.up")
 
+
 def add_arguments(parser: argparse.ArgumentParser, *, demo: bool = False) -> None:
     from taskpref.services.dialogue import add_speech_arguments
 
@@ -387,8 +388,6 @@ def claim(snapshot_dir: Path) -> Iterator[None]:
             yield
         finally:
             lock.truncate(0)
-
-
 
 
 def _client(args: argparse.Namespace):
