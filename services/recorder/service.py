@@ -24,6 +24,11 @@ The file:
   (the learner configuration and fingerprint as JSON, the task name, fingerprint and file,
   the learner's software versions as JSON), written when that message arrives;
 - CRCs of every chunk, of the data section and of the summary;
+- written through a Spool (spool.py): a disk that refuses a write (full, read-only, failing)
+  is said in one line, the file keeps every whole record before it, and what arrives waits
+  in memory until there is room again, when the recording goes on; with more than the
+  spool's limit waiting the recorder stops, its file readable up to its last complete
+  chunk (`taskpref recover` makes it whole). A file that cannot be created is one line;
 - a `RecordingGap` on `taskpref/<robot>/<session>/gap` for every loss the transport could not
   recover from the publisher's cache (`missed`): the key whose messages are missing (the
   subscription's key expression and session "unknown" if no message of that publisher had
@@ -61,8 +66,11 @@ from taskpref.services.kit.boundary import RefusalLog
 from taskpref.services.kit.bus import Bus
 from taskpref.services.kit.versions import software_versions
 
+from .spool import DEFAULT_LIMIT, Spool
+
 __all__ = ["RecorderService", "RecordingMetadata", "ChannelStats", "METADATA_NAME",
-           "UNKNOWN_SESSION", "SERVICE", "software_versions", "session_metadata"]
+           "UNKNOWN_SESSION", "SERVICE", "software_versions", "session_metadata",
+           "CannotRecord"]
 
 log = logging.getLogger("taskpref.recorder")
 
@@ -111,6 +119,14 @@ class _Loss:
 UNKNOWN_SESSION = keys.UNKNOWN_SESSION
 
 
+class CannotRecord(ValueError):
+    """The recording's file cannot be made: said in one line, nothing started."""
+
+    @classmethod
+    def of(cls, path: Path, exc: OSError) -> CannotRecord:
+        return cls(f"cannot record to {path}: {exc.strerror or exc}")
+
+
 def session_metadata(configured: SessionConfigured) -> dict[str, str]:
     """A session's metadata record: its learner configuration and task (strings only)."""
     return {
@@ -146,6 +162,7 @@ class RecorderService:
         *,
         flush_s: float = DEFAULT_FLUSH_S,
         monotonic: Callable[[], float] = time.monotonic,
+        hold_limit: int = DEFAULT_LIMIT,
     ):
         if flush_s <= 0:
             raise ValueError(f"flush_s {flush_s}: must be positive")
@@ -177,14 +194,23 @@ class RecorderService:
         self._pending = 0  # messages written since the last flush
         self._last_flush = 0.0
         self._lock = threading.Lock()
+        self.hold_limit = hold_limit
+        self._spool: Spool | None = None
+        self.given_up = False  # the disk refused more than hold_limit: nothing more written
+        self.complete = False  # once closed: the file finished, summary and footer on disk
 
     # -- the file --------------------------------------------------------------------------
 
     def __enter__(self) -> RecorderService:
-        self.path.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            spool = Spool(self.path, limit=self.hold_limit, monotonic=self.monotonic)
+        except OSError as exc:
+            raise CannotRecord.of(self.path, exc) from None
         with ExitStack() as stack:
-            stream = stack.enter_context(open(self.path, "wb"))  # noqa: SIM115 (in the stack)
-            writer = Writer(stream, chunk_size=CHUNK_SIZE, compression=CompressionType.ZSTD,
+            stack.callback(spool.close)
+            self._spool = spool
+            writer = Writer(spool, chunk_size=CHUNK_SIZE, compression=CompressionType.ZSTD,
                             enable_data_crcs=True)
             version = self.metadata.versions.get("taskpref", "unknown")
             writer.start(profile="", library=f"taskpref {version} recorder")
@@ -197,18 +223,34 @@ class RecorderService:
         return self
 
     def __exit__(self, *exc) -> None:
+        self.close()
+
+    def close(self) -> bool:
+        """Finish and close the file (once); whether it is complete (summary and footer on
+        disk); when not, why is said in one line."""
         stack, self._stack = self._stack, None
         if stack is not None:
             stack.close()
+        return self.complete
 
     def _finish(self) -> None:
-        """Write what is queued, then the summary and footer (the file is closed after)."""
+        """Write what is queued, then the summary and footer, and close the file."""
         with self._lock:
-            self.drain()
+            if not self.given_up:
+                self.drain()
             writer, self._writer = self._writer, None
-            if writer is not None:
+            if writer is not None and not self.given_up:
                 writer.finish()
+            spool = self._spool
+            spool.close()  # a last try at what the disk refused
+            self.complete = not self.given_up and spool.held == 0
         self.log_summary()
+        if not self.complete:
+            stopped = (f" with {spool.held} bytes waiting in memory (--hold): recording stopped"
+                       if self.given_up else "")
+            log.error("recorder: %s: not finished: %s%s; the file holds its first %d bytes,"
+                      " each chunk written whole (`taskpref recover %s` makes a complete copy)",
+                      self.path, _why(spool), stopped, spool.on_disk, self.path)
 
     # -- input -----------------------------------------------------------------------------
 
@@ -241,11 +283,20 @@ class RecorderService:
         except queue.Empty:
             item = None
         with self._lock:
+            if self.given_up:
+                return
             if item is not None:
                 self._write(item)
                 self.drain()
             self.tick(self.monotonic())
             self._refusals.tick()
+            if self._spool is not None and self._spool.overflowing:
+                self._give_up()
+
+    def _give_up(self) -> None:
+        """More than hold_limit waits for a disk that refuses it: stop writing (said when the
+        file is closed, which the recorder's process does next)."""
+        self.given_up = True
 
     def drain(self) -> int:
         """Write everything queued now; returns how many items were taken."""
@@ -355,10 +406,13 @@ class RecorderService:
                   gap_key)
 
     def tick(self, now_s: float) -> None:
-        """End the current chunk and flush it to the OS if flush_s has passed."""
+        """End the current chunk and flush it to the OS if flush_s has passed; write what
+        the disk refused, if it takes it now."""
         if now_s - self._last_flush >= self.flush_s:
             self.flush()
             self._last_flush = now_s
+        if self._spool is not None:
+            self._spool.retry()
 
     def flush(self) -> None:
         """Mcap's Writer.flush: the chunk in progress is compressed and written, then the
@@ -409,3 +463,7 @@ class RecorderService:
             log.info("recorder:   %s: %d messages, %d bytes", key, s.messages, s.bytes)
         for key in sorted(self.skipped):
             log.info("recorder:   %s: %d skipped", key, self.skipped[key])
+
+
+def _why(spool: Spool) -> str:
+    return (spool.refusal.strerror or str(spool.refusal)) if spool.refusal else "no room"
