@@ -13,7 +13,9 @@ open page reconnects by itself. Runs until Ctrl-C (the page stays up after the s
 from __future__ import annotations
 
 import argparse
+import json
 import logging
+import re
 import threading
 import time
 from contextlib import ExitStack
@@ -128,6 +130,15 @@ def build_teaching(config: UiConfig, bus: Bus, voice, answerer: WebAnswerer) -> 
     )
 
 
+def undo_reply(session: str, undo, parameters: str) -> bytes | None:
+    """rpc/undo?session=S (`taskpref undo`): the experimenter takes the last action of S
+    back; only S's capture replies."""
+    asked = dict(p.partition("=")[::2] for p in re.split(r"[;&]", parameters) if p)
+    if asked.get("session") != session:
+        return None
+    return json.dumps(undo("experimenter")).encode()
+
+
 def another_dialogue(bus: Bus, key: str, stop: threading.Event, *,
                      gone_within_s: float = 15.0) -> str | None:
     """Why this process must not be the robot's dialogue (another one holds its token), or
@@ -217,7 +228,9 @@ def plan(config: UiConfig, bus: Bus, stop: threading.Event, resources: ExitStack
     return Plan(
         teaching, teaching.subscriptions(),
         prepare=lambda: another_dialogue(bus, alive_key(c.robot, DIALOGUE), stop),
-        queryables={rpc_key(c.robot, "status"): teaching.dialogue.status},
+        queryables={rpc_key(c.robot, "status"): teaching.dialogue.status,
+                    rpc_key(c.robot, "undo"): lambda key, parameters, payload: undo_reply(
+                        c.session, teaching.undo_from, parameters)},
         peer_timeout_s=peer_timeout_s, watches=[Watch(f"{teaching.learner_alive_key}/**")],
         start=teaching.start, finish=finish,
     )

@@ -13,20 +13,25 @@ __all__ = [
     "DASHBOARD_MODES",
     "SECURE_ENDPOINT",
     "SECURE_OWN_ROLE",
-    "SECURE_ROLES",
-    "SECURE_UI_ROLES",
     "check_secure_roles",
     "learner_instances",
+    "started_roles",
 ]
 
 DASHBOARD_MODES = ("save", "spawn", "serve-web", "connect", "none")
 SECURE_ENDPOINT = "tls/localhost:7447"  # the router's certificate names localhost
-# The roles of what `up` and `demo` start (`secure` checks each has its certificate), and
-# of `up`'s own client, which waits for the others and asks the learner; with --ui the
-# page's process (role ui) is the dialogue and the session's capture.
-SECURE_ROLES = ("router", "recorder", "dashboard", "learner", "dialogue", "capture")
-SECURE_UI_ROLES = ("router", "recorder", "dashboard", "learner", "ui")
+# The role of `up`'s own client, which waits for the others and asks the learner; those of
+# what it starts: started_roles.
 SECURE_OWN_ROLE = "monitor"
+
+
+def started_roles(*, ui: bool) -> tuple[str, ...]:
+    """The roles of the processes `up` and `demo` start, in the topology's start order
+    (schemas/topology.py); with --ui the page's process (role ui) is the dialogue and the
+    session's capture."""
+    from taskpref.schemas.topology import start_order
+
+    return tuple(role for stage in start_order(page=ui) for role in stage)
 
 
 def check_secure_roles(secure: Path, robot: str, endpoint: str, *, ui: bool) -> None:
@@ -35,7 +40,7 @@ def check_secure_roles(secure: Path, robot: str, endpoint: str, *, ui: bool) -> 
     of another CA or robot (`taskpref study` checks them too, before its router starts)."""
     from taskpref.services.runtime import ZenohOptions
 
-    for role in (*(SECURE_UI_ROLES if ui else SECURE_ROLES), SECURE_OWN_ROLE):
+    for role in (*started_roles(ui=ui), SECURE_OWN_ROLE):
         option = "listen" if role == "router" else "connect"
         ZenohOptions(secure=secure, role=role, robot=robot,
                      mode="router" if role == "router" else None, **{option: (endpoint,)})
