@@ -5,15 +5,19 @@ from __future__ import annotations
 
 import argparse
 import json
+import struct
 from io import BytesIO
 from pathlib import Path
 
 import pytest
-from mcap.data_stream import ReadDataStream
+import zstandard
+from mcap.data_stream import ReadDataStream, RecordBuilder
+from mcap.opcode import Opcode
 from mcap.reader import make_reader
 from mcap.records import Chunk, Message
 from mcap.stream_reader import breakup_chunk
 from mcap.writer import CompressionType, Writer
+from taskpref.tools.cli import main as cli
 from taskpref.tools.recordings import recover as tool
 from taskpref.tools.recordings import salvage
 from taskpref.tools.recordings.recording import MAGIC
@@ -263,3 +267,73 @@ def test_recorder_killed_mid_recording(tmp_path):
     shorter = cut(killed, tmp_path, (start + end) // 2)
     messages, _, _ = read_back(salvage.recover(shorter).out)
     assert messages == [m for m in full if session_of(m) == "s1"]
+
+
+def _first_chunk_end(path: Path) -> int:
+    raw, pos = path.read_bytes(), len(MAGIC)
+    while True:
+        opcode, length = struct.unpack_from("<BQ", raw, pos)
+        pos += 9 + length
+        if opcode == Opcode.CHUNK:
+            return pos
+
+
+def test_a_forged_record_length_is_a_broken_record_never_read(recording, tmp_path):
+    """A length of 2^62 once made recover allocate it (MemoryError); one past the end of the
+    file, or over MAX_RECORD, is where reading stops, and says so."""
+    end = _first_chunk_end(recording)
+    good = recording.read_bytes()[:end]
+    forged = tmp_path / "forged.mcap"
+    forged.write_bytes(good + struct.pack("<BQ", Opcode.CHUNK, 2**62) + b"x" * 100)
+    result = salvage.recover(forged)
+    assert result.chunks == 1 and result.kept_bytes == end
+    assert f"its length says {2**62} bytes, 100 are left" in result.broken
+    assert read_back(result.out)[0] == expected_until(recording, end)
+
+
+def test_a_forged_chunk_size_is_not_decompressed(recording, tmp_path):
+    end = _first_chunk_end(recording)
+    builder = RecordBuilder()
+    Chunk(compression="zstd", data=zstandard.ZstdCompressor(write_content_size=False).compress(
+        b"\0" * 100), message_start_time=0, message_end_time=0, uncompressed_crc=0,
+        uncompressed_size=2**40).write(builder)
+    forged = tmp_path / "forged.mcap"
+    forged.write_bytes(recording.read_bytes()[:end] + builder.end())
+    result = salvage.recover(forged)
+    assert result.chunks == 1 and f"a chunk of {2**40} bytes decompressed" in result.broken
+
+
+def test_never_overwrites_a_file(recording, tmp_path, capsys):
+    """Neither a file given as --out nor one at the default name (an earlier recovery) is
+    replaced: one line, exit code 2, the file as it was."""
+    path = cut(recording, tmp_path, 2000)
+    taken = tmp_path / "taken.mcap"
+    taken.write_bytes(b"a recording of its own")
+    earlier = tool.default_out(path)
+    earlier.write_bytes(b"an earlier recovery")
+    for out, args in ((taken, ["--out", str(taken)]), (earlier, [])):
+        assert cli(["recover", str(path), *args]) == 2
+        (line,) = capsys.readouterr().err.strip().splitlines()
+        assert str(out) in line and "never overwrites" in line, line
+    assert taken.read_bytes() == b"a recording of its own"
+    assert earlier.read_bytes() == b"an earlier recovery"
+
+
+def test_the_copy_is_moved_into_place_only_if_its_name_is_free(recording, tmp_path,
+                                                               monkeypatch):
+    """A file made at OUT while recover works is kept: the copy is not moved over it."""
+    from taskpref.services.kit import atomic
+
+    path = cut(recording, tmp_path, 2000)
+    out = tmp_path / "late.mcap"
+    real = atomic._move_exclusively
+
+    def someone_else_first(tmp, target):
+        target.write_bytes(b"made meanwhile")
+        real(tmp, target)
+
+    monkeypatch.setattr(atomic, "_move_exclusively", someone_else_first)
+    with pytest.raises(ValueError, match="made while recovering"):
+        salvage.recover(path, out)
+    assert out.read_bytes() == b"made meanwhile"
+    assert not list(tmp_path.glob(".late.mcap.*.tmp"))

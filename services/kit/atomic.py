@@ -10,14 +10,17 @@ from typing import BinaryIO
 __all__ = ["write_atomically"]
 
 
-def write_atomically(path: Path, write: Callable[[BinaryIO], None], *, durable: bool = True
-                     ) -> Path:
+def write_atomically(path: Path, write: Callable[[BinaryIO], None], *, durable: bool = True,
+                     exclusive: bool = False) -> Path:
     """write(f) into a temporary file beside `path`, fsync it, move it over `path`, and
     fsync the directory so that the rename itself survives a crash.
 
     durable=False: no fsync. Still atomic for every reader and for a killed process (the
     kernel has the file); after a power loss the earlier version may be what is found, for a
-    write whose earlier version is as good (the learner's snapshot once its outbox is out)."""
+    write whose earlier version is as good (the learner's snapshot once its outbox is out).
+
+    exclusive=True: never replace a file: FileExistsError if `path` exists when the new file
+    is moved there (a hard link, which fails rather than replaces; the temporary is removed)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     # Same directory, so os.replace is atomic; open() (unlike mkstemp) honours the umask.
@@ -28,13 +31,30 @@ def write_atomically(path: Path, write: Callable[[BinaryIO], None], *, durable: 
             f.flush()
             if durable:
                 os.fsync(f.fileno())
-        os.replace(tmp, path)
+        if exclusive:
+            _move_exclusively(tmp, path)
+        else:
+            os.replace(tmp, path)
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
     if durable:
         _fsync_directory(path.parent)
     return path
+
+
+def _move_exclusively(tmp: Path, path: Path) -> None:
+    """tmp to path, FileExistsError if path exists: a hard link where the file system has
+    them, else the name claimed (O_EXCL) and tmp moved over the claim."""
+    try:
+        os.link(tmp, path)
+    except FileExistsError:
+        raise
+    except OSError:  # no hard links here
+        os.close(os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644))
+        os.replace(tmp, path)
+    else:
+        tmp.unlink()
 
 
 def _fsync_directory(directory: Path) -> None:

@@ -7,7 +7,9 @@ of every complete chunk (and any message outside chunks), with the same topics, 
 schema data, log_time, publish_time, sequence and bytes. Reading stops at the first broken
 record: one cut off by the end of the file, or a chunk that does not decompress or parse;
 that record and everything after it (the lost tail) are dropped. Schema and channel ids
-may be renumbered. A complete file is copied the same way (its summary is rebuilt).
+may be renumbered. A complete file is copied the same way (its summary is rebuilt). OUT is
+never a file that exists (one line, exit code 2), and no record is read past the end of
+FILE or over 256 MB (salvage.MAX_RECORD).
 """
 
 from __future__ import annotations

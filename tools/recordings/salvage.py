@@ -7,6 +7,11 @@ bytes. Reading stops at the first broken record: one cut off by the end of the f
 chunk that does not decompress or parse; that record and everything after it (the lost tail)
 are dropped. Schema and channel ids may be renumbered. A complete file is copied the same way
 (its summary is rebuilt); `survey` counts what would be kept without writing anything.
+
+Bounded: a record whose length runs past the end of the file, or that is over MAX_RECORD
+(a chunk's decompressed size too), is a broken record, never read. OUT is never a file that
+exists: one is refused before anything is read, and the finished copy is moved into place
+only if its name is still free.
 """
 
 from __future__ import annotations
@@ -44,6 +49,8 @@ __all__ = ["Recovery", "recover", "survey"]
 
 RECORD_PREFIX = 9  # opcode (1 byte) + record length (8 bytes)
 CHUNK_SIZE = 1024 * 1024
+# The largest record (and decompressed chunk) read: a recorder's chunks are about 1 MB.
+MAX_RECORD = 256 * 1024 * 1024
 # Errors that a cut-off or corrupt record raises while it is parsed or decompressed.
 _PARSE_ERRORS = (McapError, struct.error, UnicodeDecodeError, ValueError, zlib.error,
                  MemoryError, OverflowError, IndexError, KeyError)
@@ -96,6 +103,9 @@ def recover(source: str | Path, out: str | Path | None = None) -> Recovery:
     if out.resolve() == source.resolve():
         raise ValueError(f"{source}: refusing to overwrite the file being recovered; "
                          "choose another --out")
+    if out.exists():
+        raise ValueError(f"{out}: exists; recover never overwrites a file: choose another"
+                         " --out (or remove it)")
     result = Recovery(source=source, out=out, size=source.stat().st_size)
     with open(source, "rb") as stream:
         header = _read_header(stream, source)
@@ -110,7 +120,11 @@ def recover(source: str | Path, out: str | Path | None = None) -> Recovery:
             _copy(stream, writer, result)
             writer.finish()
 
-        write_atomically(out, write)
+        try:
+            write_atomically(out, write, exclusive=True)
+        except FileExistsError:
+            raise ValueError(f"{out}: made while recovering; recover never overwrites a file:"
+                             " choose another --out (or remove it)") from None
     return result
 
 
@@ -134,7 +148,7 @@ def _read_header(stream: BinaryIO, source: Path) -> Header:
     if magic != MAGIC:
         raise ValueError(f"{source}: not an MCAP file (bad magic {magic[:8]!r})")
     try:
-        record = _next_record(stream)
+        record = _next_record(stream, source.stat().st_size)
     except (EOFError, _Broken):
         record = None
     if not isinstance(record, Header):
@@ -147,15 +161,22 @@ class _Broken(Exception):
     """The record at the stream's position is cut off or corrupt."""
 
 
-def _next_record(stream: BinaryIO) -> McapRecord | None:
-    """The next record (None for one of a type that is not parsed), or _Broken; EOFError at
-    the end of the file exactly."""
+def _next_record(stream: BinaryIO, size: int) -> McapRecord | None:
+    """The next record of a file of `size` bytes (None for one of a type that is not
+    parsed), or _Broken; EOFError at the end of the file exactly."""
     prefix = stream.read(RECORD_PREFIX)
     if not prefix:
         raise EOFError
     if len(prefix) < RECORD_PREFIX:
         raise _Broken("a record cut off in its opcode/length")
     opcode, length = struct.unpack("<BQ", prefix)
+    left = size - stream.tell()
+    if length > left:
+        raise _Broken(f"a {_name(opcode)} record cut off (its length says {length} bytes,"
+                      f" {left} are left in the file)")
+    if length > MAX_RECORD:
+        raise _Broken(f"a {_name(opcode)} record of {length} bytes, over the {MAX_RECORD}"
+                      " that recover reads")
     body = stream.read(length)
     if len(body) < length:
         raise _Broken(f"a {_name(opcode)} record cut off ({len(body)} of {length} bytes)")
@@ -178,7 +199,7 @@ def _complete_records(stream: BinaryIO, result: Recovery) -> Iterator[McapRecord
     result.kept_bytes = stream.tell()
     while True:
         try:
-            record = _next_record(stream)
+            record = _next_record(stream, result.size)
             records = _chunk_records(record) if isinstance(record, Chunk) else [record]
         except EOFError:
             result.broken = "the file ends without a data end record or footer"
@@ -229,6 +250,9 @@ def _copy(stream: BinaryIO, writer: Writer | None, result: Recovery) -> None:
 
 def _chunk_records(chunk: Chunk) -> list[McapRecord]:
     """The chunk's schemas, channels and messages, or _Broken."""
+    if chunk.uncompressed_size > MAX_RECORD:
+        raise _Broken(f"a chunk of {chunk.uncompressed_size} bytes decompressed, over the"
+                      f" {MAX_RECORD} that recover reads")
     try:
         if len(chunk.data) == 0 and chunk.uncompressed_size:
             raise ValueError("chunk without data")
