@@ -22,10 +22,11 @@ import os
 import re
 import signal
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
-from helpers import free_endpoint, free_port, robot_name, taken_port
+from helpers import free_endpoint, free_port, robot_name, taken_port, wait_until
 from mcap.reader import make_reader
 from system_support import TASK_PATH, Proc, System
 from taskpref.schemas.keys import decoder_for, parse_channel_key, rpc_key
@@ -204,6 +205,53 @@ def test_up_with_the_page_runs_it_in_place_of_the_dialogue_and_restarts_it(tmp_p
         for _, pid in re.findall(r"started (\w+) \(pid (\d+)\)", up.output()):
             with contextlib.suppress(ProcessLookupError):  # only what this `up` started
                 os.kill(int(pid), signal.SIGKILL)
+
+
+def test_beyond_loopback_the_page_opens_at_the_address_up_prints(tmp_path):
+    """`taskpref up --ui --ui-bind 0.0.0.0`: the page needs the token of the address up
+    prints; without it the browser is told how to open it. The page's process, killed and
+    started again by up, keeps the token, and the open page reconnects by itself."""
+    port = free_port()
+    up = Proc("up", ["up", "--ui", "--ui-bind", "0.0.0.0", "--ui-port", str(port),
+                     "--endpoint", free_endpoint(), "--robot", "up-token", "--session",
+                     "up-token", "--demos", "1", "--no-record", "--dashboard", "none",
+                     "--snapshot-dir", str(tmp_path / "snapshots")], tmp_path / "up.log")
+    try:
+        printed = wait_until(lambda: re.search(rf"the page of session up-token: http://\S+:{port}"
+                                               r"/\?token=(\S+)", up.output()), 60.0,
+                             lambda: f"no address with a token in up's log:\n{up.tail()}")
+        token = printed[1]
+        with browser() as chromium:
+            page = chromium.new_page(viewport={"width": 1024, "height": 768})
+            wait_until(lambda: _answers(page, f"http://127.0.0.1:{port}/"), 60.0,
+                       "the page's server")
+            assert "the page needs its token: open the address" in page.content()
+            driver = PageDriver(page)
+            driver.open(f"http://127.0.0.1:{port}/?token={token}")
+            driver.start()
+            driver.act_and_answer("bread", first_answer)
+            started = re.findall(r"started (\w+) \(pid (\d+)\)", up.output())
+            os.kill(int(dict(started)["ui"]), signal.SIGKILL)
+            driver.wait_for("document.body.dataset.connected === 'false'")
+            driver.wait_for("document.body.dataset.connected === 'true'")  # the same token
+            assert driver.wait_phase("demonstrating")["step"] == 1
+            driver.act_and_answer("butter", first_answer)
+        up.signal(signal.SIGINT)
+        assert up.wait(30) == 0, up.tail()
+    finally:
+        up.stop()
+        for _, pid in re.findall(r"started (\w+) \(pid (\d+)\)", up.output()):
+            with contextlib.suppress(ProcessLookupError):  # only what this `up` started
+                os.kill(int(pid), signal.SIGKILL)
+    assert "ui exited with code -9; starting it again" in up.output()
+
+
+def _answers(page, url: str) -> bool:
+    try:
+        page.goto(url)
+    except Exception:  # not listening yet
+        return False
+    return True
 
 
 def test_the_page_refuses_to_start_on_a_taken_port(tmp_path):
@@ -387,3 +435,99 @@ def test_a_study_condition_taught_on_the_page_over_mutual_tls(tmp_path, request)
     assert [a.action for a in decoded if isinstance(a, ActionObserved)] == DEMOS[0]
     assert [(a.question_id, a.answer, a.source) for a in decoded
             if isinstance(a, AnswerGiven)] == [(q, a, "web") for q, a in driver.answers]
+
+
+EVIL_PAGE = """<!doctype html><title>evil</title><script>
+window.result = new Promise((resolve) => {
+  const ws = new WebSocket("ws://127.0.0.1:PORT/ws");
+  ws.onopen = () => { ws.send(JSON.stringify({type: "action", demo: 0, step: 1,
+                                              action: "ham"})); resolve("opened"); };
+  ws.onerror = () => resolve("refused");
+});
+</script>"""
+
+
+async def _flood_from_outside(port: int, n: int) -> dict[str, int]:
+    """n "what have you learned?" on the page's own origin, n handshakes of another site's
+    page (each trying to press an action), n malformed HTTP requests."""
+    import aiohttp
+
+    url, own = f"http://127.0.0.1:{port}/ws", f"http://127.0.0.1:{port}"
+    counts = {"replies": 0, "refused handshakes": 0, "malformed answered": 0}
+    async with aiohttp.ClientSession() as http:
+        async with http.ws_connect(url, headers={"Origin": own}) as ws:
+            for _ in range(n):
+                await ws.send_str('{"type": "explain"}')
+            with contextlib.suppress(TimeoutError):
+                while True:
+                    await ws.receive_json(timeout=2.0)
+                    counts["replies"] += 1
+        for _ in range(n):
+            try:
+                async with http.ws_connect(url, headers={"Origin": "http://evil.example"}) as ws:
+                    await ws.send_str('{"type": "action", "demo": 0, "step": 1, "action": "ham"}')
+            except aiohttp.WSServerHandshakeError as exc:
+                counts["refused handshakes"] += exc.status == 403
+    for _ in range(n):
+        reader, writer = await asyncio.open_connection("127.0.0.1", port)
+        writer.write(b"GET / HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Length: x\r\n\r\n")
+        await writer.drain()
+        counts["malformed answered"] += b" 400 " in (await reader.read(100))[:20]
+        writer.close()
+    return counts
+
+
+def test_another_site_cannot_drive_the_page_and_a_flood_changes_nothing(tmp_path):
+    """In Chromium, a page of another site (http://evil.example, routed by Playwright) opens
+    the page's WebSocket to press an action: refused. Then 3,000 requests (explanations on
+    the page's own origin, another site's handshakes, malformed HTTP): the session's model
+    is unchanged, the robot says a few summaries (not thousands), the ui's log is a few
+    lines with no traceback, and the person's page goes on as before."""
+    port = free_port()
+    with System(free_endpoint(), "ui-origin", tmp_path) as s:
+        s.start_router()
+        s.start_learner(tmp_path / "snapshots", 0)
+        action, model, speech = (s.collect("flood", c) for c in ("action", "model", "speech"))
+        ui = s.start("ui", ["ui", *s.connect_args(), "--session", "flood", "--demos", "1",
+                            "--no-speech", "--ui-port", str(port)])
+        s.wait_alive("ui", ui)
+        with browser() as chromium:
+            driver = PageDriver(chromium.new_page(viewport={"width": 1024, "height": 768}))
+            driver.open(f"http://127.0.0.1:{port}/")
+            driver.start()
+            driver.act_and_answer("bread", first_answer)
+            model.wait_until(lambda ms: len(ms) >= 1, 20.0, "the model after bread")
+            before = (len(model.messages), model.messages[-1])
+
+            evil = chromium.new_page()
+            evil.route("http://evil.example/", lambda route: route.fulfill(
+                content_type="text/html", body=EVIL_PAGE.replace("PORT", str(port))))
+            evil.goto("http://evil.example/")
+            assert evil.evaluate("window.result") == "refused"
+
+            started = time.monotonic()
+            with ThreadPoolExecutor(1) as pool:  # Playwright's loop runs on this thread
+                counts = pool.submit(asyncio.run, _flood_from_outside(port, 1000)).result()
+            flood_s = time.monotonic() - started
+            assert counts["replies"] >= 990, counts  # each explanation answered or refused
+            assert counts["refused handshakes"] == 1000, counts
+            assert counts["malformed answered"] == 1000, counts
+            time.sleep(2.0)  # what the flood set off has happened
+            assert (len(model.messages), model.messages[-1]) == before
+            assert [a.action for a in action.messages] == ["bread"]
+            summaries = [u for u in speech.messages if u.role == "summary"]
+            explained = json.loads(s.bus.query(f"{rpc_key('ui-origin', 'explain')}?session="
+                                               "flood", timeout_s=5.0)[0][1])["lines"]
+            # EXPLAIN_BURST, then 0.5 a second (services/ui/server.py)
+            assert len(summaries) <= len(explained) * (2 + 0.5 * flood_s), len(summaries)
+            assert len(speech.messages) < 100, len(speech.messages)
+
+            driver.act_and_answer("butter", first_answer)  # the person's page works as before
+        action.wait_until(lambda ms: len(ms) == 2, 20.0, "the action after the flood")
+        assert [a.action for a in action.messages] == ["bread", "butter"]
+        assert ui.running, ui.tail()
+        refused_lines = _refusal_lines(ui)
+    out = ui.output()
+    assert "Traceback" not in out, out[-3000:]
+    assert len(out.splitlines()) < 150, len(out.splitlines())
+    assert len(refused_lines) < 100, len(refused_lines)

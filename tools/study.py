@@ -175,6 +175,10 @@ def _check_options(args: argparse.Namespace, study: Study) -> None:
         raise ValueError("--consent is for a real participant, not with --virtual")
     if args.virtual and args.ui:
         raise ValueError("--ui is a real participant's page, not with --virtual")
+    if args.ui:  # the page's token beyond loopback, the same for every condition
+        from taskpref.services.ui.access import hold_page_token
+
+        args.ui_token = hold_page_token(args.ui_bind)
     if args.zenoh_config is not None and not args.zenoh_config.is_file():
         raise ValueError(f"--zenoh-config {args.zenoh_config}: no such file")
     _zenoh_options(args)  # a secure profile without this role's certificate: said now
@@ -388,8 +392,10 @@ def _follow(study: Study, progress: Progress, step: Step, args: argparse.Namespa
                                          notes=progress.notes(step)))
         watch.published(meta_key, meta)
         if args.ui:
-            print(f"study: the participant teaches on the page, http://{args.ui_bind}:"
-                  f"{args.ui_port}/", flush=True)
+            from taskpref.services.ui.access import page_url
+
+            print("study: the participant teaches on the page,"
+                  f" {page_url(args.ui_bind, args.ui_port, args.ui_token)}", flush=True)
         elif not args.virtual:
             print("study: the participant answers here; their demonstrations, in another"
                   f" terminal:\n  {_capture_command(study, step, args)}", flush=True)

@@ -157,6 +157,7 @@ def _add_ui_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _check_ui(args: argparse.Namespace) -> None:
     """With --ui the page answers (no dialogue process) and its port must be free."""
+    from taskpref.services.ui.access import hold_page_token
     from taskpref.services.ui.main import default_session
 
     args.answerer = "web"
@@ -168,6 +169,7 @@ def _check_ui(args: argparse.Namespace) -> None:
     if taken:
         raise ValueError(f"--ui-port {args.ui_port}: the port is taken on {args.ui_bind}"
                          f" ({taken}); give another --ui-port")
+    args.ui_token = hold_page_token(args.ui_bind)  # beyond loopback: the page's children's
 
 
 def _default_user() -> Path:
@@ -321,6 +323,7 @@ def _started(body, args: argparse.Namespace) -> int:
 
 def _up(args: argparse.Namespace) -> int:
     from taskpref.services.runtime import StopSignal
+    from taskpref.services.ui.access import page_url
 
     with StopSignal() as stop, claim(args.snapshot_dir), Supervisor() as sup:
         _start_router(sup, args)
@@ -333,7 +336,7 @@ def _up(args: argparse.Namespace) -> int:
                      " %r at %s; Ctrl-C stops", args.robot, args.endpoint)
             if args.ui:
                 log.info("up: the page of session %s: %s", args.session,
-                         f"http://{args.ui_bind}:{args.ui_port}/" if args.ui_port
+                         page_url(args.ui_bind, args.ui_port, args.ui_token) if args.ui_port
                          else "on the free port the ui's log line names")
             return _supervise(sup, stop.event)
 

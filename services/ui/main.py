@@ -8,6 +8,10 @@ The page takes the place of `taskpref capture --source terminal` and `taskpref d
 voice included), fed by the page. Run no other dialogue for the robot. Started again with
 the same options after a crash, it continues the session where the learner has it, and an
 open page reconnects by itself. Runs until Ctrl-C (the page stays up after the session).
+
+Beyond loopback the page needs a token (access.py): the one in TASKPREF_UI_TOKEN (kept
+across restarts: `taskpref up --ui` sets it for its page's process), else a new one; the
+log line at start prints the address to open, `http://HOST:PORT/?token=...`.
 """
 
 from __future__ import annotations
@@ -33,6 +37,7 @@ from taskpref.services.dialogue import (
 from taskpref.services.kit.bus import Bus
 from taskpref.services.kit.process import Plan, Watch, serve_process
 
+from .access import PageAccess, page_token, page_url
 from .server import PageServer
 from .sources import WebActions, WebAnswerer
 from .teaching import SERVICE, Teaching
@@ -55,7 +60,8 @@ def add_page_arguments(g: argparse._ArgumentGroup) -> None:
     """--ui-bind and --ui-port (shared with `taskpref up --ui`)."""
     g.add_argument("--ui-bind", default="127.0.0.1",
                    help="address the page is served on (default 127.0.0.1; 0.0.0.0 opens it"
-                        " to other hosts, e.g. a tablet)")
+                        " to other hosts, e.g. a tablet, with a token: the address to open is"
+                        " logged at start, the token from TASKPREF_UI_TOKEN or made then)")
     g.add_argument("--ui-port", type=int, default=DEFAULT_PORT,
                    help=f"port of the page (default {DEFAULT_PORT}; 0: a free one, logged)")
 
@@ -85,12 +91,18 @@ class UiConfig:
     dialogue: DialogueConfig
     bind: str = "127.0.0.1"
     port: int = DEFAULT_PORT
+    token: str | None = None  # needed beyond loopback (access.py)
 
     def __post_init__(self):
         if not 0 <= self.port <= 65535:
             raise ValueError(f"--ui-port {self.port}: must be 0-65535")
         if not self.bind.strip():
             raise ValueError("--ui-bind must not be empty")
+        PageAccess(self.bind, self.token)  # a token where one is needed, long enough
+
+    @property
+    def access(self) -> PageAccess:
+        return PageAccess(self.bind, self.token)
 
 
 def config_from_args(args: argparse.Namespace, robot: str) -> UiConfig:
@@ -104,6 +116,7 @@ def config_from_args(args: argparse.Namespace, robot: str) -> UiConfig:
                                 speech=speech_from_args(args), session=session),
         bind=args.ui_bind,
         port=args.ui_port,
+        token=page_token(args.ui_bind),
     )
 
 
@@ -193,10 +206,12 @@ def plan(config: UiConfig, bus: Bus, stop: threading.Event, resources: ExitStack
     answerer = resources.enter_context(WebAnswerer())
     teaching = build_teaching(config, bus, voice, answerer)
     server = resources.enter_context(
-        PageServer(config.bind, config.port, teaching.commands.put, teaching.page))
+        PageServer(config.bind, config.port, teaching.commands.put, teaching.page,
+                   access=config.access))
     teaching.show = server.show
     log.info("%s: session %s: the page is at %s (give --session %s to continue it after a"
-             " restart)", SERVICE, c.session, server.url, c.session)
+             " restart)", SERVICE, c.session, page_url(config.bind, server.port, config.token),
+             c.session)
 
     def finish(stop: threading.Event) -> None:
         say_farewell(server, teaching.last_state())

@@ -16,6 +16,15 @@ or paused) and waits, a few seconds at most, until each page says it shows it
 (`{"type": "shown", ...}`): a page whose server then goes away keeps showing that state,
 not a lost connection.
 
+Who may open it (access.py): requests from another site (`Origin`) or for another host
+(`Host`) are refused with 403 and their reason, and so is the page and its WebSocket without
+the token when it is served beyond loopback. The work a connection can cause is bounded: at
+most MAX_PAGES open at once, COMMANDS_PER_S frames a second on each, EXPLAIN_PER_S
+"what have you learned?" a second on each and on all of them together; what is over is
+refused with its reason. Each refusal is counted (`refusals.total`) and logged through one
+RefusalLog (a line a second in a flood), aiohttp's own lines about requests it could not
+parse included (no tracebacks: `_QuietRequests`).
+
 The assets (index.html, page.js, page.css) are package data, read with importlib.resources:
 nothing is fetched from elsewhere.
 """
@@ -31,15 +40,23 @@ from collections.abc import Callable
 from importlib import resources
 
 from aiohttp import WSMsgType, web
+from aiohttp.http_exceptions import HttpProcessingError
 from taskpref.services.kit.boundary import RefusalLog
+from taskpref.services.kit.rate import RateLimit
 
-from .commands import Command, CommandError, Shown, decode_command
+from .access import COOKIE, PageAccess
+from .commands import Command, CommandError, Explain, Shown, decode_command
 
 __all__ = ["PageServer", "ASSETS"]
 
 log = logging.getLogger(__name__)
 
 MAX_FRAME_BYTES = 65536
+MAX_PAGES = 16  # open connections at once (a kiosk, a tablet, a reload or two)
+COMMANDS_PER_S, COMMANDS_BURST = 20.0, 40  # frames of one connection (a press is one)
+EXPLAIN_PER_S, EXPLAIN_BURST = 0.5, 2  # "what have you learned?", per connection and in all
+MAX_QUEUED = 1000  # messages waiting to go to one page: more, and it is not reading
+AIOHTTP_LOGGERS = ("aiohttp.server", "aiohttp.web", "aiohttp.websocket", "aiohttp.access")
 ASSETS = {"index.html": "text/html", "page.js": "text/javascript", "page.css": "text/css"}
 
 
@@ -52,19 +69,25 @@ class PageServer:
 
     on_command(command): called on the server's thread; it must only enqueue.
     current: the state to send a page that connects.
+    access: who may open it (default: loopback only, no token; access.py).
     """
 
     def __init__(self, host: str, port: int, on_command: Callable[[Command], None],
-                 current: Callable[[], dict], *, start_timeout_s: float = 10.0):
+                 current: Callable[[], dict], *, access: PageAccess | None = None,
+                 start_timeout_s: float = 10.0):
         self.host = host
         self.port = port
         self.on_command = on_command
         self.current = current
+        self.access = access or PageAccess(host)
         self.start_timeout_s = start_timeout_s
         self._assets = {name: _asset(name) for name in ASSETS}
         self.refusals = RefusalLog(log, "ui")
+        self._explain = RateLimit(EXPLAIN_PER_S, EXPLAIN_BURST)  # of every page together
+        self._quiet = _QuietRequests(self.refusals)
         self._loop: asyncio.AbstractEventLoop | None = None
         self._outboxes: dict[web.WebSocketResponse, asyncio.Queue[str]] = {}
+        self._closing: set[web.WebSocketResponse] = set()  # closed for not reading
         self._last_phase: str | None = None  # the phase of farewell's state
         self._shown_last: set[asyncio.Queue[str]] = set()  # the pages that show it
         self._ready = threading.Event()
@@ -78,6 +101,7 @@ class PageServer:
         return f"http://{host}:{self.port}/"
 
     def __enter__(self) -> PageServer:
+        self._quiet.install()
         self._thread.start()
         if not self._ready.wait(self.start_timeout_s):
             raise TimeoutError(f"the page's server did not start within {self.start_timeout_s:g}"
@@ -91,6 +115,10 @@ class PageServer:
         if self._loop is not None and self._stopped is not None:
             self._loop.call_soon_threadsafe(self._stopped.set)
         self._thread.join(10.0)
+        self._quiet.remove()
+        if self.refusals.total:
+            log.info("ui: the page's server refused %d requests and messages in all",
+                     self.refusals.total)
 
     def show(self, state: dict) -> None:
         """Send `state` to every open page (any thread)."""
@@ -154,13 +182,32 @@ class PageServer:
             await runner.cleanup()
 
     async def _index(self, request: web.Request) -> web.Response:
-        return self._response("index.html")
+        refused = self._refused(request)
+        if refused is not None:
+            return refused
+        response = self._response("index.html")
+        if self.access.token is not None and "token" in request.query:
+            # the address the terminal printed: the browser keeps the token for the socket
+            response.set_cookie(COOKIE, self.access.token, httponly=True, samesite="Lax")
+        return response
+
+    def _refused(self, request: web.Request) -> web.Response | None:
+        """A 403 with its reason for a request from another origin, for another host, or
+        without the token the page needs; None if it is taken."""
+        reason = self.access.refusal(
+            host=request.headers.get("Host"), origin=request.headers.get("Origin"),
+            port=self.port, token=request.query.get("token") or request.cookies.get(COOKIE))
+        if reason is None:
+            return None
+        self.refusals.refused(f"a request for {request.path} from {request.remote}", reason)
+        return web.Response(status=403, text=f"taskpref page: refused: {reason}\n")
 
     async def _static(self, request: web.Request) -> web.Response:
         name = request.match_info["name"]
         if name not in ASSETS:
             raise web.HTTPNotFound()
-        return self._response(name)
+        refused = self._refused(request)
+        return refused if refused is not None else self._response(name)
 
     def _response(self, name: str) -> web.Response:
         return web.Response(body=self._assets[name], content_type=ASSETS[name],
@@ -169,24 +216,33 @@ class PageServer:
     async def _websocket(self, request: web.Request) -> web.WebSocketResponse:
         # A frame past max_msg_size closes the connection (aiohttp); one past a command's
         # size but under it is refused with its reason, like any other non-command.
+        refused = self._refused(request)
+        if refused is not None:
+            return refused
+        if len(self._outboxes) >= MAX_PAGES:
+            self.refusals.refused(f"a page from {request.remote}",
+                                  f"{MAX_PAGES} pages are open, the most at once")
+            return web.Response(status=503, text=f"taskpref page: refused: {MAX_PAGES} pages"
+                                                 " are open, the most at once\n")
         ws = web.WebSocketResponse(heartbeat=10.0, max_msg_size=MAX_FRAME_BYTES)
         await ws.prepare(request)
-        outbox: asyncio.Queue[str] = asyncio.Queue()
+        outbox: asyncio.Queue[str] = asyncio.Queue(MAX_QUEUED)
         self._outboxes[ws] = outbox  # before the state is read: no change falls in between
         outbox.put_nowait(json.dumps({"type": "state", "state": self.current()}))
         sender = asyncio.create_task(self._send(ws, outbox))
-        who = f"the page of {request.remote}"
+        page = _Page(f"the page of {request.remote}", outbox, ws)
         try:
             async for message in ws:
                 if message.type == WSMsgType.TEXT:
-                    self._take(outbox, who, message.data)
+                    self._take(page, message.data)
                 elif message.type == WSMsgType.BINARY:
-                    self._refuse(outbox, who, f"a binary frame of {len(message.data)} bytes;"
-                                              " a command is a JSON text")
-                elif message.type == WSMsgType.ERROR:
-                    log.info("ui: a page's connection failed: %s", ws.exception())
+                    self._refuse(page, f"a binary frame of {len(message.data)} bytes;"
+                                       " a command is a JSON text")
+                elif message.type == WSMsgType.ERROR:  # a frame over MAX_FRAME_BYTES, ...
+                    self.refusals.refused(page.who, f"its connection closed: {ws.exception()}")
         finally:
             del self._outboxes[ws]
+            self._closing.discard(ws)
             sender.cancel()
         return ws
 
@@ -200,24 +256,89 @@ class PageServer:
             except ConnectionError:  # the page went away; its handler ends too
                 return
 
-    def _take(self, outbox: asyncio.Queue[str], who: str, data: str) -> None:
+    def _take(self, page: _Page, data: str) -> None:
+        now = self._loop.time()
+        if not page.commands.take(now):
+            self._refuse(page, f"too many messages: {page.commands.describe()}")
+            return
         try:
             command = decode_command(data)
         except CommandError as exc:
-            self._refuse(outbox, who, str(exc))
+            self._refuse(page, str(exc))
             return
         if isinstance(command, Shown):  # for the server itself: see farewell
             if command.phase == self._last_phase:
-                self._shown_last.add(outbox)
+                self._shown_last.add(page.outbox)
+            return
+        if isinstance(command, Explain) and not (page.explain.take(now)
+                                                 and self._explain.take(now)):
+            self._refuse(page, "asked too often what the robot has learned:"
+                               f" {self._explain.describe()}")
             return
         self.on_command(command)
 
-    def _refuse(self, outbox: asyncio.Queue[str], who: str, reason: str) -> None:
+    def _refuse(self, page: _Page, reason: str) -> None:
         """The one place a page's message is refused: told to that page, and logged (a
         flood of them as one line a second)."""
-        self.refusals.refused(who, reason)
-        outbox.put_nowait(json.dumps({"type": "refused", "reason": reason}))
+        self.refusals.refused(page.who, reason)
+        self._queue(page.outbox, json.dumps({"type": "refused", "reason": reason}))
 
     def _broadcast(self, text: str) -> None:
         for outbox in self._outboxes.values():
+            self._queue(outbox, text)
+
+    def _queue(self, outbox: asyncio.Queue[str], text: str) -> None:
+        """A message for one page; a page that has MAX_QUEUED waiting is not reading them,
+        and is closed (a page that reconnects is sent the whole state)."""
+        try:
             outbox.put_nowait(text)
+        except asyncio.QueueFull:
+            for ws, box in list(self._outboxes.items()):
+                if box is outbox and ws not in self._closing:
+                    self._closing.add(ws)
+                    self.refusals.refused("a page", f"{MAX_QUEUED} messages to it wait to be"
+                                                    " sent: closed")
+                    asyncio.ensure_future(ws.close(code=1008, message=b"not reading"))
+
+
+class _Page:
+    """One open connection: who it is (for the log), what waits to go to it, its rates."""
+
+    def __init__(self, who: str, outbox: asyncio.Queue[str], ws: web.WebSocketResponse):
+        self.who, self.outbox, self.ws = who, outbox, ws
+        self.commands = RateLimit(COMMANDS_PER_S, COMMANDS_BURST)
+        self.explain = RateLimit(EXPLAIN_PER_S, EXPLAIN_BURST)
+
+
+class _QuietRequests(logging.Filter):
+    """aiohttp's lines about a request it could not parse (a traceback each; at DEBUG for
+    bytes that are not HTTP at all), taken as counted refusals instead; every other line of
+    aiohttp goes through as it would have."""
+
+    def __init__(self, refusals: RefusalLog):
+        super().__init__()
+        self.refusals = refusals
+        self._levels: dict[str, int] = {}  # logger -> its level before
+        self._effective: dict[str, int] = {}  # logger -> the level its lines had to reach
+
+    def install(self) -> None:
+        for name in AIOHTTP_LOGGERS:
+            logger = logging.getLogger(name)
+            self._levels[name], self._effective[name] = logger.level, logger.getEffectiveLevel()
+            logger.setLevel(logging.DEBUG)  # the not-HTTP requests too
+            logger.addFilter(self)
+
+    def remove(self) -> None:
+        for name, level in self._levels.items():
+            logging.getLogger(name).removeFilter(self)
+            logging.getLogger(name).setLevel(level)
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        exc = record.exc_info[1] if record.exc_info else None
+        if isinstance(exc, HttpProcessingError | ConnectionError | TimeoutError):
+            text = " ".join(str(getattr(exc, "message", "") or exc).split())
+            peer = record.getMessage().rpartition(" from ")[2] or "a client"
+            self.refusals.refused(f"a malformed request from {peer}",
+                                  text[:200] or type(exc).__name__)
+            return False
+        return record.levelno >= self._effective.get(record.name, logging.DEBUG)
