@@ -9,7 +9,7 @@ import json
 import math
 
 import pytest
-from taskpref.tools import bench_latency
+from taskpref.tools.bench import latency as bench_latency
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
@@ -79,7 +79,7 @@ def test_interrupt_stops_the_children(tmp_path, monkeypatch):
 
     def ready(self):
         original_ready(self)
-        seen.extend(self.sup.children)
+        seen.extend(self.harness.sup.children)
 
     def interrupted(self, player):
         raise KeyboardInterrupt

@@ -66,15 +66,17 @@ from .shared import SharedSnapshots
 from .snapshot import SessionSnapshot, encode_snapshot, task_fingerprint
 from .store import SessionStore, from_snapshot, to_snapshot
 
+# The service and its inputs, and for those who take them from here: the configuration and
+# a session's learner (config.py), the outputs' channels (outbox.py).
 __all__ = [
-    "ENGINES",
-    "LearnerConfig",
     "LearnerService",
     "INPUT_CHANNELS",
-    "OUTPUT_CHANNELS",
+    "ENGINES",
+    "LearnerConfig",
     "session_seed_sequence",
     "session_generators",
     "new_learner",
+    "OUTPUT_CHANNELS",
 ]
 
 log = logging.getLogger("taskpref.learner")

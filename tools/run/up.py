@@ -2,10 +2,11 @@
 
 `taskpref up` starts a Zenoh router (unless --no-router), the recorder, then the dashboard
 (--dashboard: an .rrd per session by default; not needed by anything), the learner and the dialogue,
-each its own OS process connected to the router, waits for their liveliness tokens (no
-sleeps), and keeps them running until Ctrl-C or SIGTERM, when it stops them in reverse
-order. `taskpref demo` is `up` plus a capture service with a virtual user: a few
-demonstrations, answered by a virtual teacher, then what the robot learned, in English.
+each its own OS process connected to the router, in the start order of schemas/topology.py,
+waits for their liveliness tokens (no sleeps), and keeps them running until Ctrl-C or
+SIGTERM, when it stops them in reverse order. `taskpref demo` is `up` plus a capture service
+with a virtual user: a few demonstrations, answered by a virtual teacher, then what the robot
+learned, in English.
 
 Everything a child would refuse is checked before any child starts (the task and user
 files, the Zenoh configuration file, the learner's options, the endpoint and whether its
@@ -27,40 +28,48 @@ import threading
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from taskpref.schemas import keys
-from taskpref.schemas.files import default_task_path, default_user_paths, load_task, load_user
 from taskpref.schemas.shipped import (
     TASKS,
     USERS,
     ZENOH_CONFIGS,
+    default_task_path,
+    default_user_paths,
     missing,
     task_file,
     user_file,
     zenoh_config_file,
 )
-from taskpref.services.dialogue.speech import add_speech_arguments, speech_from_args
-from taskpref.services.kit.bootstrap import configure_logging
-from taskpref.services.kit.bus import Bus
+from taskpref.schemas.topology import PAGE, ROUTER, start_order
 from taskpref.services.kit.defaults import DEFAULT_ENDPOINT
-from taskpref.services.learner.ring import member_key
+from taskpref.tools.run.options import (
+    DASHBOARD_MODES,
+    SECURE_ENDPOINT,
+    SECURE_OWN_ROLE,
+    check_secure_roles,
+    learner_instances,
+)
+from taskpref.tools.run.supervisor import Child, ChildExited, Supervisor, free_endpoint, wait_alive
 
-from .supervisor import Child, Supervisor, free_endpoint
+if TYPE_CHECKING:
+    from taskpref.services.kit.bus import Bus
 
 log = logging.getLogger("taskpref.up")
 
-DASHBOARD_MODES = ("save", "spawn", "serve-web", "connect", "none")
-SECURE_ENDPOINT = "tls/localhost:7447"  # the router's certificate names localhost
-# The roles of what `up` and `demo` start (`secure` checks each has its certificate), and
-# of `up`'s own client, which waits for the others and asks the learner; with --ui the
-# page's process (role ui) is the dialogue and the session's capture.
-SECURE_ROLES = ("router", "recorder", "dashboard", "learner", "dialogue", "capture")
-SECURE_UI_ROLES = ("router", "recorder", "dashboard", "learner", "ui")
-SECURE_OWN_ROLE = "monitor"
-
+# How `up` waits for what a stage started: for every token, a child that exits meanwhile
+# ending the start; but nothing needs the dashboard (it is waited for last, and the start
+# goes on without it, said in one line), and the capture is not waited for (it ends with
+# its session).
+OPTIONAL = ("dashboard",)
+NOT_AWAITED = ("capture",)
 
 def add_arguments(parser: argparse.ArgumentParser, *, demo: bool = False) -> None:
+    from taskpref.services.dialogue import add_speech_arguments
+
     g = parser.add_argument_group("system")
     g.add_argument("--robot", default="nemo", help="robot name, a key chunk (default nemo)")
     g.add_argument("--endpoint", default=None,
@@ -159,7 +168,9 @@ def _check_ui(args: argparse.Namespace) -> None:
     """With --ui the page answers (no dialogue process) and its port must be free."""
     from taskpref.services.ui.access import hold_page_token
     from taskpref.services.ui.main import default_session
+    from taskpref.services.ui.texts import PageTexts, opening_for
 
+    PageTexts(args.title, args.opening or opening_for(args.strategy), args.explain)
     args.answerer = "web"
     if args.session is None:
         args.session = default_session()
@@ -179,11 +190,15 @@ def _default_user() -> Path:
 def _validate(args: argparse.Namespace, *, demo: bool = False) -> None:
     """Everything a child would refuse, checked before any child starts; ValueError (a
     FileFormatError for a file: `path: field: reason`) in one line."""
+    from taskpref.schemas.files import load_task, load_user
+    from taskpref.services.dialogue import speech_from_args
     from taskpref.services.learner.service import LearnerConfig
     from taskpref.services.runtime import ZenohOptions, check_endpoint
 
     keys.check_name("robot", args.robot)
-    if getattr(args, "ui", False):
+    if demo:  # no page; the session's capture is the virtual user's
+        args.ui, args.source = False, "virtual"
+    if args.ui:
         _check_ui(args)
     if demo and args.session is None:
         args.session = time.strftime("demo-%Y%m%d-%H%M%S") + f"-{os.getpid()}"
@@ -231,19 +246,7 @@ def _check_secure(args: argparse.Namespace) -> None:
     if args.zenoh_config is not None:
         raise ValueError(f"--zenoh-config {args.zenoh_config} and --secure {args.secure}:"
                          " give one (--secure makes every process's configuration)")
-    check_secure_roles(args.secure, args.robot, args.endpoint, ui=getattr(args, "ui", False))
-
-
-def check_secure_roles(secure: Path, robot: str, endpoint: str, *, ui: bool) -> None:
-    """The certificate, key and config in `secure` of each process `up` starts (with --ui
-    or not) and of its own client; ValueError naming the first that is missing, expired,
-    of another CA or robot (`taskpref study` checks them too, before its router starts)."""
-    from taskpref.services.runtime import ZenohOptions
-
-    for role in (*(SECURE_UI_ROLES if ui else SECURE_ROLES), SECURE_OWN_ROLE):
-        option = "listen" if role == "router" else "connect"
-        ZenohOptions(secure=secure, role=role, robot=robot,
-                     mode="router" if role == "router" else None, **{option: (endpoint,)})
+    check_secure_roles(args.secure, args.robot, args.endpoint, ui=args.ui)
 
 
 def _uses_user(args: argparse.Namespace, demo: bool) -> bool:
@@ -299,6 +302,8 @@ def _port_taken(endpoint: str) -> str | None:
 
 def run(args: argparse.Namespace) -> int:
     """taskpref up: the system until Ctrl-C."""
+    from taskpref.services.kit.bootstrap import configure_logging
+
     _validate(args)
     configure_logging()
     return _started(_up, args)
@@ -306,6 +311,8 @@ def run(args: argparse.Namespace) -> int:
 
 def run_demo(args: argparse.Namespace) -> int:
     """taskpref demo: the system plus a virtual user for a few demonstrations."""
+    from taskpref.services.kit.bootstrap import configure_logging
+
     _validate(args, demo=True)
     configure_logging()
     return _started(_demo, args)
@@ -316,7 +323,11 @@ def _started(body, args: argparse.Namespace) -> int:
     line and exit code 1, once every child has been stopped."""
     try:
         return body(args)
-    except (ChildExited, TimeoutError) as exc:
+    except ChildExited as exc:
+        log.error("up: not started: %s (%s above)", exc,
+                  "its error is" if len(exc.children) == 1 else "their errors are")
+        return 1
+    except TimeoutError as exc:
         log.error("up: not started: %s", exc)
         return 1
 
@@ -329,9 +340,6 @@ def _up(args: argparse.Namespace) -> int:
         _start_router(sup, args)
         with _client(args) as bus:
             _start_services(sup, bus, args)
-            if args.session is not None and not args.ui:
-                sup.start("capture", _capture_args(args, args.source),
-                          interactive=args.source == "terminal")
             log.info("up: router, recorder, dashboard, learner and dialogue running for robot"
                      " %r at %s; Ctrl-C stops", args.robot, args.endpoint)
             if args.ui:
@@ -348,8 +356,7 @@ def _demo(args: argparse.Namespace) -> int:
         _start_router(sup, args)
         with _client(args) as bus:
             _follow_session(bus, args.robot, args.session)
-            _start_services(sup, bus, args)
-            capture = sup.start("capture", _capture_args(args, "virtual"))
+            capture = _start_services(sup, bus, args)["capture"].children[0]
             while (capture.running and not stop.event.is_set()
                    and not _died(sup, exclude="capture")):
                 stop.event.wait(0.2)
@@ -416,18 +423,51 @@ def _start_router(sup: Supervisor, args: argparse.Namespace) -> None:
                              *_zenoh_config(args)])
 
 
-def _start_services(sup: Supervisor, bus, args: argparse.Namespace) -> None:
-    """The recorder first (so it misses nothing), then learner and dialogue, once the
-    router's token is up; each waited for by its token."""
-    router = next((c for c in sup.children if c.name == "router"), None)
-    _wait_alive(bus, args, ["router"], [router] if router else [])
+@dataclass(frozen=True)
+class _Started:
+    """The processes one role's start made, and the liveliness keys that say they are up."""
+
+    children: list[Child]
+    tokens: list[str]
+
+
+def _start_services(sup: Supervisor, bus, args: argparse.Namespace) -> dict[str, _Started]:
+    """After the router's token, the stages of the topology's start order (schemas/
+    topology.py: the recorder first, so it misses nothing; then the dashboard, the learners
+    and the dialogue, or with --ui the page's process; then a session's capture): each
+    stage's processes started once the stage before holds its tokens, then theirs waited for.
+    What each role's start made, by role."""
+    router = [c for c in sup.children if c.name == ROUTER]
+    wait_alive(bus, [keys.alive_key(args.robot, ROUTER)], router, args.startup_timeout)
     connect = _connect_args(args)
-    if not args.no_record:
-        record = ["record", *connect, "--task", str(args.task)]
-        recorder = sup.start("recorder", record + ([] if args.record is None
-                                                   else ["--out", str(args.record)]))
-        _wait_alive(bus, args, ["recorder"], [recorder])
-    dashboard = _start_dashboard(sup, args, connect)
+    started: dict[str, _Started] = {}
+    for stage in start_order(page=args.ui)[1:]:
+        now = {role: s for role in stage
+               if (s := _STARTERS[role](sup, args, connect)) is not None}
+        needed = [s for role, s in now.items() if role not in (*OPTIONAL, *NOT_AWAITED)]
+        wait_alive(bus, [t for s in needed for t in s.tokens],
+                   [c for s in needed for c in s.children], args.startup_timeout)
+        for role in OPTIONAL:
+            if role in now:
+                _wait_optional(bus, role, now[role], args)
+        started.update(now)
+    return started
+
+
+def _start_recorder(sup: Supervisor, args: argparse.Namespace, connect: list[str]
+                    ) -> _Started | None:
+    if args.no_record:
+        return None
+    record = ["record", *connect, "--task", str(args.task)]
+    child = sup.start("recorder", record + ([] if args.record is None
+                                            else ["--out", str(args.record)]))
+    return _Started([child], [keys.alive_key(args.robot, "recorder")])
+
+
+def _start_learners(sup: Supervisor, args: argparse.Namespace, connect: list[str]) -> _Started:
+    """--learners N: instance main, then l2, l3, ... (each waited for by its member token)."""
+    from taskpref.services.learner.ring import member_key
+
     learner = ["learner", *connect, "--task", str(args.task), "--strategy", args.strategy,
                "--engine", args.engine, "--seed", str(args.seed),
                "--snapshot-dir", str(args.snapshot_dir)]
@@ -437,27 +477,34 @@ def _start_services(sup: Supervisor, bus, args: argparse.Namespace) -> None:
         learner += ["--alternate"]
     if args.question_timeout is not None:
         learner += ["--question-timeout", repr(args.question_timeout)]
-    learner_child = sup.start("learner", learner)
-    more = [sup.start(f"learner-{name}", [*learner, "--instance", name])
-            for name in learner_instances(args.learners)[1:]]
+    more = learner_instances(args.learners)[1:]
+    children = [sup.start("learner", learner),
+                *(sup.start(f"learner-{name}", [*learner, "--instance", name]) for name in more)]
+    return _Started(children, [keys.alive_key(args.robot, "learner"),
+                               *(member_key(args.robot, name) for name in more)])
+
+
+def _start_dialogue(sup: Supervisor, args: argparse.Namespace, connect: list[str]) -> _Started:
     dialogue = ["dialogue", *connect, "--task", str(args.task), "--answerer", args.answerer,
-                "--user", str(args.user), "--seed", str(args.seed)]
-    speech = _speech_args(args)
-    if getattr(args, "ui", False):  # the page's process is the dialogue
-        dialogue_child = sup.start("ui", _ui_args(args, connect))
-    else:
-        dialogue_child = sup.start("dialogue", dialogue + speech,
-                                   interactive=args.answerer == "terminal")
-    _wait_alive(bus, args, ["learner", "dialogue"], [learner_child, dialogue_child])
-    _wait_alive(bus, args, [], more, tokens=[member_key(args.robot, name)
-                                             for name in learner_instances(args.learners)[1:]])
-    if dashboard is not None:
-        _wait_for_dashboard(bus, dashboard, args)
+                "--user", str(args.user), "--seed", str(args.seed), *_speech_args(args)]
+    child = sup.start("dialogue", dialogue, interactive=args.answerer == "terminal")
+    return _Started([child], [keys.alive_key(args.robot, "dialogue")])
 
 
-def learner_instances(n: int) -> list[str]:
-    """The instance names of `--learners n`: main (the single learner's), l2, l3, ..."""
-    return ["main", *(f"l{i}" for i in range(2, n + 1))]
+def _start_page(sup: Supervisor, args: argparse.Namespace, connect: list[str]) -> _Started:
+    """The page's process: the dialogue of the robot and the capture of the session."""
+    child = sup.start(PAGE, _ui_args(args, connect))
+    return _Started([child], [keys.alive_key(args.robot, PAGE)])
+
+
+def _start_capture(sup: Supervisor, args: argparse.Namespace, connect: list[str]
+                   ) -> _Started | None:
+    """A capture of --session (a demo's always, of its virtual user)."""
+    if args.session is None:
+        return None
+    child = sup.start("capture", _capture_args(args, args.source),
+                      interactive=args.source == "terminal")
+    return _Started([child], [keys.alive_key(args.robot, "capture")])
 
 
 def _connect_args(args: argparse.Namespace) -> list[str]:
@@ -465,35 +512,8 @@ def _connect_args(args: argparse.Namespace) -> list[str]:
             "--connect-timeout", str(args.startup_timeout), *_zenoh_config(args)]
 
 
-class ChildExited(RuntimeError):
-    """A child exited while `up` waited for its liveliness token."""
-
-
-def _wait_alive(bus, args: argparse.Namespace, services: list[str], children: list[Child],
-                *, slice_s: float = 0.2, tokens: list[str] = ()) -> None:
-    """Wait for the services' tokens (and `tokens`); a child that exits meanwhile ends the
-    wait at once."""
-    from taskpref.services.runtime import wait_for_liveliness
-
-    wanted = [keys.alive_key(args.robot, s) for s in services] + list(tokens)
-    deadline = time.monotonic() + args.startup_timeout
-    while True:
-        dead = [c for c in children if not c.running]
-        if dead:
-            raise ChildExited(", ".join(f"{c.name} exited with code {c.process.returncode}"
-                                        " before it was up (its error is above)"
-                                        for c in dead))
-        try:
-            wait_for_liveliness(bus, wanted, max(0.01, min(slice_s,
-                                                           deadline - time.monotonic())))
-            return
-        except TimeoutError:
-            if time.monotonic() >= deadline:
-                raise TimeoutError(f"no liveliness token after {args.startup_timeout:g} s"
-                                   f" on: {', '.join(wanted)}") from None
-
-
-def _start_dashboard(sup: Supervisor, args: argparse.Namespace, connect: list[str]):
+def _start_dashboard(sup: Supervisor, args: argparse.Namespace, connect: list[str]
+                     ) -> _Started | None:
     """The dashboard, started beside the learner and the dialogue (it watches only)."""
     if args.dashboard == "none":
         return None
@@ -502,18 +522,23 @@ def _start_dashboard(sup: Supervisor, args: argparse.Namespace, connect: list[st
                  "--bind", args.dashboard_bind]
     if args.answerer == "virtual":  # the teacher's ground truth: KL divergence to it
         dashboard += ["--user", str(args.user), "--seed", str(args.seed)]
-    return sup.start("dashboard", dashboard)
+    child = sup.start("dashboard", dashboard)
+    return _Started([child], [keys.alive_key(args.robot, "dashboard")])
 
 
-def _wait_for_dashboard(bus, child, args: argparse.Namespace) -> None:
-    """Nothing depends on the dashboard: if it does not come up, the system goes on."""
-    from taskpref.services.runtime import wait_for_liveliness
-
+def _wait_optional(bus, role: str, started: _Started, args: argparse.Namespace) -> None:
+    """Nothing depends on it (the dashboard): if it does not come up, the system goes on."""
     try:
-        wait_for_liveliness(bus, keys.alive_key(args.robot, "dashboard"), args.startup_timeout)
+        bus.wait_for_liveliness(started.tokens, args.startup_timeout)
     except TimeoutError:
-        log.error("up: the dashboard did not come up (exit code %s); going on without it",
-                  child.process.poll())
+        log.error("up: the %s did not come up (exit code %s); going on without it", role,
+                  started.children[0].process.poll())
+
+
+# What starts each role of the start order (None: this run starts none of it).
+_STARTERS = {"recorder": _start_recorder, "dashboard": _start_dashboard,
+             "learner": _start_learners, "dialogue": _start_dialogue, PAGE: _start_page,
+             "capture": _start_capture}
 
 
 def _capture_args(args: argparse.Namespace, source: str) -> list[str]:
@@ -523,8 +548,13 @@ def _capture_args(args: argparse.Namespace, source: str) -> list[str]:
 
 
 def _ui_args(args: argparse.Namespace, connect: list[str]) -> list[str]:
+    from taskpref.services.ui.texts import opening_for
+
     ui = ["ui", *connect, "--task", str(args.task), "--session", args.session,
-          "--demos", str(args.demos), "--ui-bind", args.ui_bind, "--ui-port", str(args.ui_port)]
+          "--demos", str(args.demos), "--ui-bind", args.ui_bind, "--ui-port", str(args.ui_port),
+          "--title", args.title, "--opening", args.opening or opening_for(args.strategy)]
+    if not args.explain:
+        ui.append("--no-explain")
     return ui + _speech_args(args)
 
 
