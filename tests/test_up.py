@@ -279,7 +279,8 @@ def test_a_child_that_exits_during_the_start_ends_it_at_once(tmp_path):
     run.stop()
     output = run.output()
     assert code == 1, output
-    assert ("up: not started: recorder exited with code 1 before it was up (its error is"
+    # the recorder refuses a folder it cannot write in as a user's error: exit code 2
+    assert ("up: not started: recorder exited with code 2 before it was up (its error is"
             " above)") in output, output
     assert "started learner" not in output  # nothing after it was started
     assert "router exited with code 0" in output  # and what was started is stopped
