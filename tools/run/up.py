@@ -67,6 +67,7 @@ log = logging.getLogger("taskpref.up")
 OPTIONAL = ("dashboard",)
 NOT_AWAITED = ("capture",)
 
+
 def add_arguments(parser: argparse.ArgumentParser, *, demo: bool = False) -> None:
     from taskpref.services.dialogue import add_speech_arguments
 
@@ -166,6 +167,7 @@ def _add_ui_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _check_ui(args: argparse.Namespace) -> None:
     """With --ui the page answers (no dialogue process) and its port must be free."""
+    from taskpref.services.ui.access import hold_page_token
     from taskpref.services.ui.main import default_session
     from taskpref.services.ui.texts import PageTexts, opening_for
 
@@ -179,6 +181,7 @@ def _check_ui(args: argparse.Namespace) -> None:
     if taken:
         raise ValueError(f"--ui-port {args.ui_port}: the port is taken on {args.ui_bind}"
                          f" ({taken}); give another --ui-port")
+    args.ui_token = hold_page_token(args.ui_bind)  # beyond loopback: the page's children's
 
 
 def _default_user() -> Path:
@@ -332,6 +335,7 @@ def _started(body, args: argparse.Namespace) -> int:
 
 def _up(args: argparse.Namespace) -> int:
     from taskpref.services.runtime import StopSignal
+    from taskpref.services.ui.access import page_url
 
     with StopSignal() as stop, claim(args.snapshot_dir), Supervisor() as sup:
         _start_router(sup, args)
@@ -341,7 +345,7 @@ def _up(args: argparse.Namespace) -> int:
                      " %r at %s; Ctrl-C stops", args.robot, args.endpoint)
             if args.ui:
                 log.info("up: the page of session %s: %s", args.session,
-                         f"http://{args.ui_bind}:{args.ui_port}/" if args.ui_port
+                         page_url(args.ui_bind, args.ui_port, args.ui_token) if args.ui_port
                          else "on the free port the ui's log line names")
             return _supervise(sup, stop.event)
 
@@ -395,8 +399,6 @@ def claim(snapshot_dir: Path) -> Iterator[None]:
             yield
         finally:
             lock.truncate(0)
-
-
 
 
 def _client(args: argparse.Namespace):
