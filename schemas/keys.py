@@ -40,6 +40,7 @@ import msgspec
 
 from .messages import (
     ActionObserved,
+    ActionRetracted,
     AnswerGiven,
     DemoEnded,
     DemoStarted,
@@ -78,7 +79,7 @@ ROOT = "taskpref"
 
 MESSAGES_BY_CHANNEL: dict[str, tuple[type[Message], ...]] = {
     "demo": (DemoStarted, DemoEnded, SessionEnded),
-    "action": (ActionObserved,),
+    "action": (ActionObserved, ActionRetracted),
     "question": (QuestionAsked, NoQuestion, QuestionExpired, TurnEnded),
     "answer": (AnswerGiven,),
     "speech": (Utterance,),
@@ -91,7 +92,7 @@ MESSAGES_BY_CHANNEL: dict[str, tuple[type[Message], ...]] = {
 CHANNELS = tuple(MESSAGES_BY_CHANNEL)
 # The session chunk of what belongs to no known session (errors about unparsable keys, ...).
 UNKNOWN_SESSION = "unknown"
-RPCS = ("model", "explain", "status", "session", "recorded", "replica")
+RPCS = ("model", "explain", "status", "session", "recorded", "replica", "undo")
 # Keys where another program puts a bare id (UTF-8 text, no message): an action observed,
 # an answer heard (docs/robots.md).
 INPUTS = ("observed", "replied")

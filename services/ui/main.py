@@ -8,12 +8,18 @@ The page takes the place of `taskpref capture --source terminal` and `taskpref d
 voice included), fed by the page. Run no other dialogue for the robot. Started again with
 the same options after a crash, it continues the session where the learner has it, and an
 open page reconnects by itself. Runs until Ctrl-C (the page stays up after the session).
+
+Beyond loopback the page needs a token (access.py): the one in TASKPREF_UI_TOKEN (kept
+across restarts: `taskpref up --ui` sets it for its page's process), else a new one; the
+log line at start prints the address to open, `http://HOST:PORT/?token=...`.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import logging
+import re
 import threading
 import time
 from contextlib import ExitStack
@@ -33,6 +39,7 @@ from taskpref.services.dialogue import (
 from taskpref.services.kit.bus import Bus
 from taskpref.services.kit.process import Plan, Watch, serve_process
 
+from .access import PageAccess, page_token, page_url
 from .server import PageServer
 from .sources import WebActions, WebAnswerer
 from .teaching import SERVICE, Teaching
@@ -56,7 +63,8 @@ def add_page_arguments(g: argparse._ArgumentGroup) -> None:
     """--ui-bind, --ui-port and the page's words (shared with `taskpref up --ui`)."""
     g.add_argument("--ui-bind", default="127.0.0.1",
                    help="address the page is served on (default 127.0.0.1; 0.0.0.0 opens it"
-                        " to other hosts, e.g. a tablet)")
+                        " to other hosts, e.g. a tablet, with a token: the address to open is"
+                        " logged at start, the token from TASKPREF_UI_TOKEN or made then)")
     g.add_argument("--ui-port", type=int, default=DEFAULT_PORT,
                    help=f"port of the page (default {DEFAULT_PORT}; 0: a free one, logged)")
     g.add_argument("--title", default=DEFAULT_TITLE,
@@ -95,12 +103,18 @@ class UiConfig:
     texts: PageTexts = PageTexts()
     bind: str = "127.0.0.1"
     port: int = DEFAULT_PORT
+    token: str | None = None  # needed beyond loopback (access.py)
 
     def __post_init__(self):
         if not 0 <= self.port <= 65535:
             raise ValueError(f"--ui-port {self.port}: must be 0-65535")
         if not self.bind.strip():
             raise ValueError("--ui-bind must not be empty")
+        PageAccess(self.bind, self.token)  # a token where one is needed, long enough
+
+    @property
+    def access(self) -> PageAccess:
+        return PageAccess(self.bind, self.token)
 
 
 def config_from_args(args: argparse.Namespace, robot: str) -> UiConfig:
@@ -116,6 +130,7 @@ def config_from_args(args: argparse.Namespace, robot: str) -> UiConfig:
                         explain=args.explain),
         bind=args.ui_bind,
         port=args.ui_port,
+        token=page_token(args.ui_bind),
     )
 
 
@@ -126,6 +141,15 @@ def build_teaching(config: UiConfig, bus: Bus, voice, answerer: WebAnswerer) -> 
         config.capture.task, bus, CaptureService(config.capture, bus, actions), actions,
         DialogueService(config.dialogue, bus, answerer, voice), answerer, config.texts,
     )
+
+
+def undo_reply(session: str, undo, parameters: str) -> bytes | None:
+    """rpc/undo?session=S (`taskpref undo`): the experimenter takes the last action of S
+    back; only S's capture replies."""
+    asked = dict(p.partition("=")[::2] for p in re.split(r"[;&]", parameters) if p)
+    if asked.get("session") != session:
+        return None
+    return json.dumps(undo("experimenter")).encode()
 
 
 def another_dialogue(bus: Bus, key: str, stop: threading.Event, *,
@@ -205,10 +229,12 @@ def plan(config: UiConfig, bus: Bus, stop: threading.Event, resources: ExitStack
     answerer = resources.enter_context(WebAnswerer())
     teaching = build_teaching(config, bus, voice, answerer)
     server = resources.enter_context(
-        PageServer(config.bind, config.port, teaching.commands.put, teaching.page))
+        PageServer(config.bind, config.port, teaching.commands.put, teaching.page,
+                   access=config.access))
     teaching.show = server.show
     log.info("%s: session %s: the page is at %s (give --session %s to continue it after a"
-             " restart)", SERVICE, c.session, server.url, c.session)
+             " restart)", SERVICE, c.session, page_url(config.bind, server.port, config.token),
+             c.session)
 
     def finish(stop: threading.Event) -> None:
         say_farewell(server, teaching.last_state())
@@ -217,7 +243,9 @@ def plan(config: UiConfig, bus: Bus, stop: threading.Event, resources: ExitStack
     return Plan(
         teaching, teaching.subscriptions(),
         prepare=lambda: another_dialogue(bus, alive_key(c.robot, DIALOGUE), stop),
-        queryables={rpc_key(c.robot, "status"): teaching.dialogue.status},
+        queryables={rpc_key(c.robot, "status"): teaching.dialogue.status,
+                    rpc_key(c.robot, "undo"): lambda key, parameters, payload: undo_reply(
+                        c.session, teaching.undo_from, parameters)},
         peer_timeout_s=peer_timeout_s, watches=[Watch(f"{teaching.learner_alive_key}/**")],
         start=teaching.start, finish=finish,
     )
