@@ -7,6 +7,7 @@ configurations wherever it runs:
     deploy/tasks/*.toml, deploy/tasks/breakfast/*.toml      tasks
     deploy/users/*.toml, deploy/datasets/breakfast/*.toml   virtual and recorded users
     deploy/zenoh/*.json5                                    Zenoh configurations
+    deploy/studies/*.toml                                   studies (`taskpref study paper`)
     deploy/systemd/                                         systemd units (docs/operations.md)
 
 On a command line a file is either a path or the name of a shipped file:
@@ -16,6 +17,7 @@ On a command line a file is either a path or the name of a shipped file:
     --user deli                      deploy/users/deli.toml
     --user breakfast/tea             deploy/datasets/breakfast/tea.toml
     --zenoh-config router            deploy/zenoh/router.json5
+    taskpref study paper status      deploy/studies/paper.toml
     --task ./my-task.toml            a file of one's own (an existing file always wins)
 
 A name that is neither an existing file nor a shipped one stays a path: reading it fails with
@@ -33,6 +35,7 @@ __all__ = [
     "Shipped",
     "TASKS",
     "USERS",
+    "STUDIES",
     "ZENOH_CONFIGS",
     "default_task_path",
     "default_user_paths",
@@ -40,7 +43,9 @@ __all__ = [
     "resolve",
     "task_file",
     "user_file",
+    "study_file",
     "zenoh_config_file",
+    "is_shipped",
 ]
 
 
@@ -97,6 +102,7 @@ class Shipped:
 TASKS = Shipped("task", ("tasks",), ".toml")
 USERS = Shipped("user", ("users", "datasets"), ".toml")
 ZENOH_CONFIGS = Shipped("Zenoh configuration", ("zenoh",), ".json5")
+STUDIES = Shipped("study", ("studies",), ".toml")
 
 
 def resolve(kind: Shipped, text: str) -> Path:
@@ -126,3 +132,13 @@ def _argument_type(kind: Shipped):
 task_file = _argument_type(TASKS)
 user_file = _argument_type(USERS)
 zenoh_config_file = _argument_type(ZENOH_CONFIGS)
+study_file = _argument_type(STUDIES)
+
+
+def is_shipped(path: Path) -> bool:
+    """Whether `path` lies inside the installed package's data (never written beside)."""
+    try:
+        Path(path).resolve().relative_to(DEPLOY_DIR.resolve())
+    except ValueError:
+        return False
+    return True

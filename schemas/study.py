@@ -8,7 +8,8 @@ line (when the field is written in the file) and the field, e.g.
 
 Study file
 ----------
-Paths in the file are relative to the file::
+Paths in the file are relative to the file; a task or a user may also be a shipped one's
+name, as on the command line (`task = "sandwich"`, `user = "deli"`, schemas/shipped.py)::
 
     name = "paper"                   # letters, digits, "_" and "-": the sessions are named
                                      # <name>-<participant>-<condition>
@@ -24,7 +25,9 @@ Paths in the file are relative to the file::
     [[conditions]]                   # at least one; ids unique
     id = "threshold"                 # letters, digits, "_" and "-"
     strategy = "T"                   # P | A | R | T (the learner's --strategy)
-    tau = -0.29                      # optional, strategy T only (default the learner's)
+    tau = -0.29                      # optional, strategy T only (default the learner's): a
+                                     # finite number the criterion's scores can reach (at
+                                     # most 0, services/core/selection.py: tau_range)
     alternate = true                 # optional: alternate FQ and DQ questions (default false)
     task = "../tasks/sandwich.toml"  # optional: this condition's task (default the study's)
     explain = true                   # optional: the page offers "What have you learned?"
@@ -52,10 +55,12 @@ from pathlib import Path
 from typing import Annotated, Literal
 
 from msgspec import Meta
+from taskpref.services.core import DEFAULT_CRITERION, check_tau
 
 from .file_errors import FileFormatError, Spec, decode
 from .files import default_task_path, default_user_paths, load_task, load_user
 from .keys import check_name
+from .shipped import TASKS, USERS, Shipped
 
 __all__ = ["StudyFileError", "Condition", "Participant", "Study", "load_study", "parse_study"]
 
@@ -177,14 +182,21 @@ def parse_study(data: bytes | str, *, path: str | Path = "<string>") -> Study:
     base = Path(path).parent
     _unique(located, "conditions", [c.id for c in spec.conditions])
     _unique(located, "participants", [p.id for p in spec.participants])
-    default_task = _file(located, "$.task", spec.task, base) if spec.task else default_task_path()
+    default_task = (_file(located, "$.task", spec.task, base, TASKS) if spec.task
+                    else default_task_path())
     conditions = []
     for n, c in enumerate(spec.conditions):
         where = f"$.conditions[{n}]"
         if c.tau is not None and c.strategy != "T":
             raise located.error(f"{where}.tau", "expected no tau: it is learner T's threshold,"
                                 f" and this condition's strategy is \"{c.strategy}\"")
-        task_path = _file(located, f"{where}.task", c.task, base) if c.task else default_task
+        if c.tau is not None:
+            try:
+                check_tau(c.tau, DEFAULT_CRITERION)
+            except ValueError as exc:
+                raise located.error(f"{where}.tau", str(exc)) from None
+        task_path = (_file(located, f"{where}.task", c.task, base, TASKS) if c.task
+                     else default_task)
         conditions.append(Condition(c.id, c.strategy, c.tau, c.alternate, task_path,
                                     load_task(task_path).name, c.explain, c.opening))
         for p in spec.participants:
@@ -195,7 +207,7 @@ def parse_study(data: bytes | str, *, path: str | Path = "<string>") -> Study:
     for n, p in enumerate(spec.participants):
         where = f"$.participants[{n}]"
         if p.user is not None:
-            user_path = _file(located, f"{where}.user", p.user, base)
+            user_path = _file(located, f"{where}.user", p.user, base, USERS)
         elif shipped:
             user_path = shipped[n % len(shipped)]
         else:  # pragma: no cover (the shipped users are part of the package)
@@ -235,11 +247,16 @@ def _unique(located: _Locator, table: str, ids: list[str]) -> None:
         first[i] = n
 
 
-def _file(located: _Locator, field: str, value: str, base: Path) -> Path:
+def _file(located: _Locator, field: str, value: str, base: Path, kind: Shipped) -> Path:
+    """A file the study names: relative to the study file, else a shipped one's name."""
     path = (Path(value) if Path(value).is_absolute() else base / value).resolve()
-    if not path.is_file():
-        raise located.error(field, f"no such file: {value!r} (looked for {path})")
-    return path
+    if path.is_file():
+        return path
+    shipped = kind.path(value)
+    if shipped is not None:
+        return shipped.resolve()
+    raise located.error(field, f"no such file: {value!r} (looked for {path}), nor a shipped"
+                        f" {kind.what} (shipped: {', '.join(kind.names())})")
 
 
 class _Locator:

@@ -144,6 +144,58 @@ def test_a_study_file_gives_participants_their_rows_and_defaults(tmp_path):
     assert study.session_name("p2", "threshold") == "lab-p2-threshold"
 
 
+def test_a_study_file_names_shipped_tasks_and_users_as_the_command_line_does(tmp_path):
+    path = tmp_path / "lab.toml"
+    path.write_text(_mutate(f'task = "{TASK}"', 'task = "sandwich"').replace(
+        'strategy = "A"', 'strategy = "A"\ntask = "breakfast/tea"').replace(
+        'id = "p3"', 'id = "p3"\nuser = "breakfast/tea"').replace(
+        f'user = "{DEPLOY_DIR / "users" / "garden.toml"}"', 'user = "garden"').replace(
+        'id = "p1"', 'id = "p1"\nuser = "breakfast/tea"'))
+    with pytest.raises(StudyFileError, match="does not fit the task"):
+        load_study(path)  # garden is a sandwich user, not one of tea: every task is checked
+    path.write_text(_mutate(f'task = "{TASK}"', 'task = "sandwich"').replace(
+        f'user = "{DEPLOY_DIR / "users" / "garden.toml"}"', 'user = "garden"'))
+    study = load_study(path)
+    assert {c.task_path for c in study.conditions} == {TASK.resolve()}
+    assert study.participants[1].user_path == (DEPLOY_DIR / "users" / "garden.toml").resolve()
+
+
+def test_a_shipped_study_keeps_its_progress_in_the_output_folder(tmp_path, monkeypatch,
+                                                                  capsys):
+    monkeypatch.chdir(tmp_path)
+    assert cli.main(["study", "paper", "status"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    expected = Path("out/studies/paper/paper.progress.json")
+    assert lines[1].startswith(f"progress {expected}:"), lines[1]
+    assert cli.main(["study", "paper", "status", "--virtual", "--out", str(tmp_path / "o")]) == 0
+    assert f"progress {tmp_path / 'o' / 'paper.virtual.progress.json'}:" in capsys.readouterr().out
+    for option in ("--out", "--progress"):
+        inside = DEPLOY_DIR / "studies" / ("x" if option == "--out" else "x.json")
+        assert cli.main(["study", "paper", "status", option, str(inside)]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and f"{option} {inside}: inside the installed package" in err[0]
+    assert not list((DEPLOY_DIR / "studies").glob("*.json"))
+
+
+def test_a_progress_file_kept_beside_a_study_file_is_still_used(tmp_path, capsys):
+    path = tmp_path / "lab.toml"
+    path.write_text(STUDY)
+    (tmp_path / "lab.progress.json").write_text('{"study": "lab", "participants": {}}')
+    assert cli.main(["study", str(path), "status", "--out", str(tmp_path / "o")]) == 0
+    assert f"progress {tmp_path / 'lab.progress.json'}:" in capsys.readouterr().out
+
+
+def test_learner_t_refuses_a_tau_outside_its_criterions_range():
+    from taskpref.services.learner.config import LearnerConfig
+
+    for tau, criterion, why in [(5.0, "entropy", "at most 0"), (math.nan, "entropy", "finite"),
+                                (-2.0, "mutual_information", "from -1.386 to 0")]:
+        with pytest.raises(ValueError, match=why):
+            LearnerConfig(strategy="T", tau=tau, criterion=criterion)
+    LearnerConfig(strategy="A", tau=5.0)  # only T's threshold
+    LearnerConfig(strategy="T", tau=-1.0, criterion="mutual_information")
+
+
 def test_a_study_file_says_what_the_page_says_per_condition(tmp_path):
     path = tmp_path / "lab.toml"
     path.write_text(_mutate('demos = 2', 'demos = 2\ntitle = "Help the robot"').replace(
@@ -188,6 +240,18 @@ MISTAKES = [
      "would not do"),
     (STUDY.split("[[participants]]")[0], "$.participants", None,
      "missing required field 'participants'"),
+    (_mutate("tau = -0.29", "tau = nan"), "$.conditions[1].tau", "tau = nan",
+     "expected a finite number, got nan"),
+    (_mutate("tau = -0.29", "tau = -inf"), "$.conditions[1].tau", "tau = -inf",
+     "expected a finite number, got -inf"),
+    (_mutate("tau = -0.29", "tau = 5"), "$.conditions[1].tau", "tau = 5",
+     "expected tau at most 0 (the entropy criterion's scores"),
+    (_mutate("tau = -0.29", 'tau = "low"'), "$.conditions[1].tau", 'tau = "low"',
+     "Expected `float | null`"),
+    (_mutate(f'task = "{TASK}"', 'task = "sandwhich"'), "$.task", 'task = "sandwhich"',
+     "nor a shipped task (shipped: breakfast/cereals"),
+    (_mutate('id = "p3"', 'id = "p3"\nuser = "nobody"'), "$.participants[2].user",
+     'user = "nobody"', "nor a shipped user (shipped: "),
     (_mutate('strategy = "A"', 'strategy = "A"\nopening = "  "'), "$.conditions[2].opening",
      'opening = "  "', "Expected `str` matching"),
     (_mutate('strategy = "A"', 'strategy = "A"\nexplain = "no"'), "$.conditions[2].explain",

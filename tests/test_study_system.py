@@ -79,7 +79,7 @@ def test_a_study_of_three_virtual_participants_runs_and_exports(tmp_path, reques
     out = tmp_path / "out"
     common = ["--virtual", "--robot", robot_name(request), "--endpoint", endpoint,
               "--dashboard", "none", "--out", str(out)]
-    progress_path = tmp_path / "sys.virtual.progress.json"
+    progress_path = out / "sys.virtual.progress.json"  # in --out, not beside the study file
     with System(endpoint, robot_name(request), tmp_path) as system:
         # one condition, then the experimenter stops; later, the rest
         first = system.start("study-next", ["study", str(study), "next", *common])
@@ -97,7 +97,8 @@ def test_a_study_of_three_virtual_participants_runs_and_exports(tmp_path, reques
         progress_path.write_text(json.dumps(progress))
         again = system.start("study-again", ["study", str(study), "next", *common])
         assert again.wait(STUDY_TIMEOUT_S) == 0, again.tail()
-        status = system.start("study-status", ["study", str(study), "status", "--virtual"])
+        status = system.start("study-status", ["study", str(study), "status", "--virtual",
+                                                "--out", str(out)])
         assert status.wait(60) == 0
         assert "9 of 9 sessions done" in status.output()
         export = system.start("export", ["export", *sorted(map(str, (out / "recordings")
@@ -262,7 +263,7 @@ def test_a_real_participants_consent_and_notes_are_recorded(tmp_path, request):
                                            "--source", "virtual", "--demos", "1"])
         assert capture.wait(120) == 0, capture.tail()
         assert runner.wait(120) == 0, runner.tail()
-    progress = json.loads((tmp_path / "solo.progress.json").read_text())["participants"]["p9"]
+    progress = json.loads((out / "solo.progress.json").read_text())["participants"]["p9"]
     assert progress["consent"] == "given"
     assert progress["sessions"]["passive"]["notes"] == ["wears glasses"]
     with open_recording(out / "recordings" / "solo-p9-passive.mcap") as rec:

@@ -60,7 +60,14 @@ from .model import TaskModel
 from .montecarlo_engine import MonteCarloEngine
 from .population import PopulationPrior, fit_population_prior
 from .questions import DONT_KNOW, Kind, Question, question_pool
-from .selection import Criterion, PoolScores, score_pool
+from .selection import (
+    DEFAULT_CRITERION,
+    Criterion,
+    PoolScores,
+    check_tau,
+    score_pool,
+    tau_range,
+)
 from .task import Action, Task
 from .wording import answer_options, word_answer, word_question
 
@@ -74,6 +81,9 @@ __all__ = [
     "fit_population_prior",
     "ChoiceQuery",
     "Criterion",
+    "DEFAULT_CRITERION",
+    "check_tau",
+    "tau_range",
     "DONT_KNOW",
     "ExactEngine",
     "Falling",

@@ -21,7 +21,7 @@ from .engine import PosteriorEngine, PosteriorError, QueryEvaluation
 from .model import TaskModel
 from .prediction import Prediction, score_prediction
 from .questions import CHOICE_KINDS, DONT_KNOW, Kind, Question, question_pool
-from .selection import Criterion, PoolScores, score_pool
+from .selection import DEFAULT_CRITERION, Criterion, PoolScores, score_pool
 from .task import Task
 from .wording import APOLOGY_LINE, feedback_line, no_question_line
 
@@ -254,7 +254,7 @@ class Learner:
         engine: PosteriorEngine,
         *,
         strategy: Strategy | str = Strategy.ACTIVE,
-        criterion: Criterion | str = Criterion.ENTROPY,
+        criterion: Criterion | str = DEFAULT_CRITERION,
         tau: float = PAPER_TAU,
         alternate_families: bool = False,
         options: LearnerOptions | None = None,

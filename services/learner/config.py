@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 from taskpref.schemas import keys
 from taskpref.services.core import (
+    DEFAULT_CRITERION,
     PAPER_TAU,
     Criterion,
     ExactEngine,
@@ -30,6 +31,7 @@ from taskpref.services.core import (
     MonteCarloEngine,
     Strategy,
     Task,
+    check_tau,
 )
 from taskpref.services.kit.defaults import DEFAULT_ROBOT
 
@@ -154,7 +156,8 @@ class LearnerConfig:
 
     robot: str = _setting(DEFAULT_ROBOT, _key_chunk)  # the process passes --robot
     strategy: str = _setting("T", _one_of(Strategy, "P, A, R or T"))
-    criterion: str = _setting("entropy", _one_of(Criterion, "entropy or mutual_information"))
+    criterion: str = _setting(DEFAULT_CRITERION.value,
+                              _one_of(Criterion, "entropy or mutual_information"))
     tau: float = _setting(PAPER_TAU, _finite)
     alternate_families: bool = _setting(False, _flag)
     learner_options: str = _setting("default", _among(LEARNER_OPTIONS))
@@ -172,6 +175,11 @@ class LearnerConfig:
     def __post_init__(self):
         for f in fields(self):
             object.__setattr__(self, f.name, f.metadata["rule"](f.name, getattr(self, f.name)))
+        if self.strategy == Strategy.THRESHOLD:
+            try:
+                check_tau(self.tau, self.criterion)
+            except ValueError as exc:
+                raise ValueError(f"tau: {exc}") from None
 
     def describe(self) -> dict[str, Any]:
         """The configuration as JSON values (status replies, snapshots, the start-up log)."""

@@ -40,6 +40,7 @@ from typing import TYPE_CHECKING
 
 from taskpref.schemas import keys
 from taskpref.schemas.messages import SessionEnded, SessionMeta
+from taskpref.schemas.shipped import is_shipped, study_file
 from taskpref.services.kit.defaults import DEFAULT_ENDPOINT
 from taskpref.tools.run.options import DASHBOARD_MODES, SECURE_ENDPOINT, check_secure_roles
 from taskpref.tools.run.supervisor import (
@@ -65,7 +66,8 @@ STUDY_ROLE = "study"  # its certificate under --secure (services/runtime/roles.p
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("study_file", type=Path, metavar="STUDY.toml", help="the study file")
+    parser.add_argument("study_file", type=study_file, metavar="STUDY.toml",
+                        help="the study file, or a shipped study's name (paper)")
     parser.add_argument("action", choices=ACTIONS,
                         help="status: the orders and what is done; next: the next condition;"
                              " run: every condition not done yet")
@@ -88,11 +90,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--ui-port", type=int, default=8080, metavar="PORT",
                    help="with --ui: the page's port (default 8080)")
     g.add_argument("--progress", type=Path, default=None, metavar="FILE.json",
-                   help="the progress file (default <study>.progress.json beside the study"
-                        " file; <study>.virtual.progress.json with --virtual)")
+                   help="the progress file (default <out>/<study>.progress.json;"
+                        " <study>.virtual.progress.json with --virtual; one kept beside the"
+                        " study file before is used while it is there)")
     g.add_argument("--out", type=Path, default=None, metavar="DIR",
-                   help="recordings, dashboards, learner snapshots and logs (default"
-                        " out/studies/<study>, or out/studies/<study>-virtual)")
+                   help="progress, recordings, dashboards, learner snapshots and logs"
+                        " (default out/studies/<study> in the working folder, or"
+                        " out/studies/<study>-virtual)")
     g = parser.add_argument_group("system")
     g.add_argument("--robot", default="nemo", help="robot name (default nemo)")
     g.add_argument("--endpoint", default=None,
@@ -119,7 +123,8 @@ def run(args: argparse.Namespace) -> int:
 
     study = load_study(args.study_file)
     _check_options(args, study)
-    progress = Progress.load(args.progress or default_progress_path(study,
+    out = args.out or Path("out/studies") / (study.name + ("-virtual" if args.virtual else ""))
+    progress = Progress.load(args.progress or default_progress_path(study, out,
                                                                     virtual=args.virtual), study)
     if args.action == "status":
         print("\n".join(status_lines(study, progress)))
@@ -128,7 +133,6 @@ def run(args: argparse.Namespace) -> int:
     from taskpref.services.runtime import StopSignal
 
     configure_logging()
-    out = args.out or Path("out/studies") / (study.name + ("-virtual" if args.virtual else ""))
     steps = _steps(progress, args)
     if next(steps, None) is None:
         return _all_done(study, progress, args)
@@ -173,6 +177,11 @@ def _check_options(args: argparse.Namespace, study: Study) -> None:
     from taskpref.services.runtime import check_endpoint
 
     keys.check_name("robot", args.robot)
+    for option in ("out", "progress"):
+        where = getattr(args, option)
+        if where is not None and is_shipped(where):
+            raise ValueError(f"--{option} {where}: inside the installed package; give a folder"
+                             " of your own (the default is out/studies/<study> here)")
     if args.secure is not None and args.zenoh_config is not None:
         raise ValueError(f"--zenoh-config {args.zenoh_config} and --secure {args.secure}: give"
                          " one (--secure makes every process's configuration)")

@@ -1,5 +1,5 @@
-"""A study's progress: which participant has done which condition, kept in a JSON file next
-to the study file, so the experimenter can stop and go on.
+"""A study's progress: which participant has done which condition, kept in a JSON file in
+the study's output folder (`--out`), so the experimenter can stop and go on.
 
     {"study": "paper",
      "participants": {"p01": {"order": ["passive", "active", "threshold"],
@@ -30,11 +30,18 @@ if TYPE_CHECKING:
 __all__ = ["Progress", "Step", "default_progress_path", "participant_orders"]
 
 
-def default_progress_path(study: Study, *, virtual: bool) -> Path:
-    """<study>.progress.json beside the study file (<study>.virtual.progress.json for a
-    run of virtual people, which must never mark a real participant done)."""
+def default_progress_path(study: Study, out: Path, *, virtual: bool) -> Path:
+    """<out>/<study>.progress.json (<study>.virtual.progress.json for a run of virtual
+    people, which must never mark a real participant done). A progress file beside the
+    study file, where it was kept before, is used as long as it is there; never one beside
+    a study shipped inside the package."""
+    from taskpref.schemas.shipped import is_shipped
+
     suffix = ".virtual.progress.json" if virtual else ".progress.json"
-    return study.path.with_name(study.path.stem + suffix)
+    beside = study.path.with_name(study.path.stem + suffix)
+    if beside.is_file() and not is_shipped(study.path):
+        return beside
+    return out / (study.name + suffix)
 
 
 def participant_orders(study: Study) -> dict[str, list[str]]:
