@@ -80,7 +80,8 @@ def test_active_asks_once_after_every_non_end_action(task, engine, recipe):
 
 
 def test_passive_update_happens_before_the_question(task, engine, recipe):
-    learner = make(task, engine, "A")
+    # The paper's vocabulary, nothing left out of the pool.
+    learner = make(task, engine, "A", options=LearnerOptions.watching())
     bread, butter = recipe[0], recipe[1]
     turn = learner.observe(bread)
     assert learner.model.start[bread] == 2.0
@@ -155,7 +156,8 @@ def test_random_asks_from_the_pool_reproducibly(task, engine, recipe):
         for action in recipe:
             turn = learner.observe(action)
             if not task.is_end(action):
-                assert turn.question in question_pool(task, previous, action)
+                assert turn.question in question_pool(task, previous, action,
+                                                      learner.options.vocabulary)
             asked.append(turn.question)
             previous = action
         assert asked[-1] is None
@@ -331,8 +333,9 @@ def test_predict_next(task, engine, recipe):
 
 
 def test_mutual_information_criterion(task, engine, recipe):
-    learner = make(task, engine, "A", criterion="mutual_information")
-    entropy_learner = make(task, engine, "A")
+    learner = make(task, engine, "A", criterion="mutual_information",
+                   options=LearnerOptions.watching())
+    entropy_learner = make(task, engine, "A", options=LearnerOptions.watching())
     previous = None
     for action in recipe[:2]:
         model = learner.model.copy()

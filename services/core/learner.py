@@ -22,15 +22,16 @@ from .model import TaskModel
 from .prediction import Prediction, score_prediction
 from .questions import (
     AGAIN,
-    CHOICE_KINDS,
     DONT_KNOW,
     PAPER_VOCABULARY,
     Kind,
     Question,
     Vocabulary,
     question_pool,
+    row_pool,
 )
 from .selection import DEFAULT_CRITERION, Criterion, PoolScores, score_pool
+from .sensible import denies, done_before, moves_seen
 from .task import Task
 from .wording import APOLOGY_LINE, feedback_line, no_question_line
 
@@ -46,6 +47,9 @@ REFINE_GROWTH = 0.1
 
 # The paper's threshold, tied to its memberships and its 9-action task.
 PAPER_TAU = -0.29
+
+# What the question phase asks about (LearnerOptions.scope).
+SCOPES = ("context", "rows")
 
 
 class Strategy(StrEnum):
@@ -67,8 +71,9 @@ class LearnerOptions:
                         in the model; asked again it would be counted twice).
     skip_done:          ask nothing about an action already done in this demonstration
                         unless the task marks it repeatable.
-    plausibility_floor: ask only about actions whose predicted probability on the question's
-                        row (summed over the actions a question names) is at least this.
+    plausibility_floor: ask no question whose every offered move (what follows its row) is
+                        predicted below this probability and was not made in this
+                        demonstration (0: no floor).
     context_penalty:    added to a question's score for every step its context lies behind
                         the latest one (the teacher's cost of looking back): questions about
                         the previous step while watching, earlier steps when reviewing.
@@ -83,6 +88,11 @@ class LearnerOptions:
     how_often:          ask "how often?" questions with five graded answers.
     again:              which actions a question may follow with themselves: "none",
                         "repeatable" (those the task marks) or "all".
+    scope:              which rows the question phase after a demonstration asks about:
+                        "context" (those in context at some step of it, as the paper's
+                        questions are) or "rows" (every row, and the start).
+    denial_risk:        ask no question whose answers denying a move of this demonstration
+                        ("never", "neither") are likelier than this (1: no such limit).
     """
 
     answer_model: str = "factors"
@@ -97,6 +107,8 @@ class LearnerOptions:
     choices: bool = True
     how_often: bool = False
     again: str = "none"
+    scope: str = "context"
+    denial_risk: float = 1.0
 
     def __post_init__(self):
         if self.answer_model not in ("factors", "project"):
@@ -115,6 +127,10 @@ class LearnerOptions:
             raise ValueError(f"answer_weight must be in (0, 1], got {self.answer_weight}")
         if self.again not in AGAIN:
             raise ValueError(f"again must be one of {', '.join(AGAIN)}, got {self.again!r}")
+        if not 0.0 <= self.denial_risk <= 1.0:
+            raise ValueError(f"denial_risk must be in [0, 1], got {self.denial_risk}")
+        if self.scope not in SCOPES:
+            raise ValueError(f"scope must be one of {', '.join(SCOPES)}, got {self.scope!r}")
         if self.adverbs is not None:
             object.__setattr__(self, "adverbs", tuple(self.adverbs))
         if self.adverbs == () and not (self.choices or self.how_often):
@@ -128,10 +144,11 @@ class LearnerOptions:
 
     @classmethod
     def watching(cls) -> LearnerOptions:
-        """The defaults without the question phases: one question per action while watching,
-        none after, answers kept whole (the defaults before the phases; what the learner
-        service runs, since it has no turn without an action yet)."""
-        return cls(review_questions=0, step_questions=1, answer_weight=1.0,
+        """The learner of the recordings made before the question phases and the wider
+        vocabulary: one question per action while watching, none after, answers kept whole,
+        the paper's questions (answered ones and done actions skipped)."""
+        return cls(review_questions=0, step_questions=1, answer_weight=1.0, scope="context",
+                   plausibility_floor=0.0, denial_risk=1.0,
                    **_vocabulary_fields(PAPER_VOCABULARY))
 
     @classmethod
@@ -139,7 +156,8 @@ class LearnerOptions:
         """The paper's learner: every answer projected once, every in-context question, one
         question per step while watching and none after."""
         return cls(answer_model="project", skip_answered=False, skip_done=False,
-                   review_questions=0, step_questions=1, answer_weight=1.0,
+                   review_questions=0, step_questions=1, answer_weight=1.0, scope="context",
+                   plausibility_floor=0.0, denial_risk=1.0,
                    **_vocabulary_fields(PAPER_VOCABULARY))
 
 
@@ -307,7 +325,7 @@ class Learner:
         self.rng = rng
         self._s = _Working(TaskModel.from_prior(task))
         self._repeatable = [a.repeatable for a in task.actions]
-        self._answered_of: tuple[list | None, int, set[Question]] = (None, 0, set())
+        self._answered_of: tuple[list | None, int, set[tuple]] = (None, 0, set())
         self._pools: dict[tuple[int | None, int], list[Question]] = {}
 
     # The state's parts, under the names callers have always used.
@@ -391,9 +409,13 @@ class Learner:
             return self._ask_at_random(pool)
         scores = score_pool(self.model, pool, self.engine, self.criterion)
         if self.options.context_penalty:
-            back = np.array([q.kind in (Kind.PFQ, Kind.PDQ) for q in pool])
+            current = self._s.done[-1]
+            back = np.array([q.row is not None and q.row != current for q in pool])
             scores = replace(scores, scores=scores.scores + self.options.context_penalty * back)
-        best = scores.best(self._allowed(pool))
+        allowed = self._allowed(pool, scores)
+        if allowed is not None and not allowed.any():
+            return Turn(None, None, None, scores)
+        best = scores.best(allowed)
         best_score = float(scores.scores[best])
         if self.strategy is Strategy.THRESHOLD and best_score > self.tau:
             return Turn(None, None, best_score, scores, line=no_question_line(self.rng))
@@ -411,12 +433,7 @@ class Learner:
         st.pending = None
         if self.strategy is Strategy.PASSIVE or st.reviewed >= opts.review_questions:
             return Turn(question=None)
-        back: dict[Question, int] = {}
-        steps = len(st.done)
-        for t, action in enumerate(st.done):
-            previous = st.done[t - 1] if t else None
-            for q in self._pool(previous, action):
-                back[q] = steps - 1 - t  # later steps overwrite: the nearest context counts
+        back = self._review_pool()
         pool = self._sensible(list(back), review=True)
         if not pool:
             return Turn(question=None)
@@ -427,12 +444,41 @@ class Learner:
         if opts.context_penalty:
             steps_back = np.array([back[q] for q in pool], float)
             scores = replace(scores, scores=scores.scores + opts.context_penalty * steps_back)
-        best = scores.best(self._allowed(pool))
+        allowed = self._allowed(pool, scores)
+        if allowed is not None and not allowed.any():
+            return Turn(None, None, None, scores)
+        best = scores.best(allowed)
         best_score = float(scores.scores[best])
         if self.strategy is Strategy.THRESHOLD and best_score > self.tau:
             return Turn(None, None, best_score, scores, line=no_question_line(self.rng))
         st.reviewed += 1
         return self._ask(pool[best], scores.evaluations[best], best_score, best_score, scores)
+
+    def _review_pool(self) -> dict[Question, int]:
+        """The question phase's pool, each question with the steps its context lies behind
+        the last: every question in context at a step of the demonstration ("context"), or
+        every question about every row and the start ("rows"; a row the demonstration did
+        not reach lies a whole demonstration back)."""
+        st = self._s
+        back: dict[Question, int] = {}
+        steps = len(st.done)
+        if self.options.scope == "rows":
+            last = {a: t for t, a in enumerate(st.done)}
+            # Rows this person's demonstrations reached (their alpha grew past the prior's).
+            prior = self.task.transition_prior.sum(axis=1)
+            reached = st.model.transitions.sum(axis=1) >= prior + 0.5
+            rows = [None] + [r for r in range(self.task.k)
+                             if not self.task.is_end(r) and (reached[r] or r in last)]
+            for row in rows:
+                behind = steps - 1 if row is None else steps - 1 - last.get(row, -1)
+                for q in self._row_pool(row):
+                    back[q] = behind
+            return back
+        for t, action in enumerate(st.done):
+            previous = st.done[t - 1] if t else None
+            for q in self._pool(previous, action):
+                back[q] = steps - 1 - t  # later steps overwrite: the nearest context counts
+        return back
 
     def answer(self, question: Question, answer: str) -> Reply:
         """Fold an answer to the pending question into the model."""
@@ -559,42 +605,58 @@ class Learner:
         return before + w * (projected - before)
 
     def _sensible(self, pool: list[Question], review: bool = False) -> list[Question]:
-        """The pool without what a person would find odd or was already asked.
+        """The pool without what a person would find odd or was already asked
+        (services/core/sensible.py): answered already (the same question of its row, in
+        whichever words), offering an action done before the step it asks about, or
+        offering only moves below the plausibility floor that this demonstration did not
+        make.
 
-        review: the demonstration is over, so its actions are what questions are about.
+        review: the demonstration is over (a row it did not reach is about no step of it).
         """
         opts, st = self.options, self._s
         if not pool or not (opts.skip_answered or opts.skip_done or opts.plausibility_floor):
             return pool
         answered = self._answered() if opts.skip_answered else set()
-        done = set()
-        if opts.skip_done and not review:
-            # The current action is what questions are about.
-            done = {a for a in st.done[:-1] if not self._repeatable[a]}
+        before: dict[int | None, set[int]] = {}
+        seen = moves_seen(st.done) if opts.plausibility_floor else set()
+        means: dict[int | None, np.ndarray] = {}
         kept = []
         for q in pool:
-            if q in answered:
+            if answered and q.content in answered:
                 continue
-            named = _named_alternatives(q)
-            if done and any(a in done for a in named):
-                continue
-            if opts.plausibility_floor and named:
-                mean = self.model.row(q.row) / self.model.row(q.row).sum()
-                if mean[named].sum() < opts.plausibility_floor:
+            if opts.skip_done:
+                if q.row not in before:
+                    before[q.row] = done_before(self.task, st.done, q.row, review)
+                if any(a in before[q.row] for a in q.named):
+                    continue
+            if opts.plausibility_floor:
+                if q.row not in means:
+                    means[q.row] = self.model.row(q.row) / self.model.row(q.row).sum()
+                mean = means[q.row]
+                if all(mean[a] < opts.plausibility_floor and (q.row, a) not in seen
+                       for a in q.named):
                     continue
             kept.append(q)
         return kept
 
-    def _answered(self) -> set[Question]:
+    def _answered(self) -> set[tuple]:
         """The questions answered so far: grown as answers come (refine() replaces a factor
         by one of the same question), made again when the answers list is another."""
         answers = self._s.answers
         seen, count, questions = self._answered_of
         if seen is not answers or count > len(answers):
             seen, count, questions = answers, 0, set()
-        questions.update(f.question for f in answers[count:])
+        questions.update(f.question.content for f in answers[count:])
         self._answered_of = (answers, len(answers), questions)
         return questions
+
+    def _row_pool(self, row: int | None) -> list[Question]:
+        """row_pool(task, row), built once per row (a copy)."""
+        key = ("row", row)
+        pool = self._pools.get(key)
+        if pool is None:
+            pool = self._pools[key] = row_pool(self.task, row, self.options.vocabulary)
+        return list(pool)
 
     def _pool(self, previous: int | None, current: int) -> list[Question]:
         """question_pool(task, previous, current), built once per context (a copy)."""
@@ -604,11 +666,21 @@ class Learner:
                 self.task, previous, current, self.options.vocabulary)
         return list(pool)
 
-    def _allowed(self, pool: list[Question]) -> np.ndarray | None:
+    def _allowed(self, pool: list[Question], scores: PoolScores) -> np.ndarray | None:
+        """Which scored questions may be asked (None: all): with denial_risk below 1 none
+        whose answers that would deny a move of this demonstration are likelier than it;
+        with alternate_families the other family, if the pool has it."""
+        allowed = None
+        if self.options.denial_risk < 1.0:
+            seen = moves_seen(self._s.done)
+            allowed = np.array([_denial_risk(q, e, seen) <= self.options.denial_risk
+                                for q, e in zip(pool, scores.evaluations, strict=True)])
         if not self.alternate_families or self._last_family is None:
-            return None
-        allowed = np.array([q.family != self._last_family for q in pool])
-        return allowed if allowed.any() else None
+            return allowed
+        family = np.array([q.family != self._last_family for q in pool])
+        if allowed is not None:
+            family &= allowed
+        return family if family.any() else allowed
 
     def _ask_at_random(self, pool: list[Question]) -> Turn:
         """Learner R: a question of the pool drawn at random."""
@@ -627,12 +699,12 @@ class Learner:
                     evaluation=evaluation)
 
 
-def _named_alternatives(q: Question) -> list[int]:
-    """The actions a question asks about besides the one just done (or started with)."""
-    if q.kind in CHOICE_KINDS:
-        c1, c2 = q.choices
-        return [c2] if q.kind in (Kind.PDQ, Kind.SDQ) else [c1, c2]
-    return [] if q.kind in (Kind.PFQ, Kind.SFQ, Kind.SHQ) else [q.post]
+def _denial_risk(q: Question, evaluation: QueryEvaluation, seen: set) -> float:
+    """p(r|q) of the answers that would deny a move of this demonstration."""
+    if not seen or not any((q.row, a) in seen for a in q.named):
+        return 0.0
+    return float(sum(p for r, p in zip(evaluation.answers, evaluation.probability, strict=True)
+                     if denies(q, r, seen)))
 
 
 def factors_to_plain(task: Task, state: LearnerState) -> dict:

@@ -109,6 +109,15 @@ class Question:
         """The actions the question names as what may come (pre aside)."""
         return self.choices if self.kind in CHOICE_KINDS else (self.post,)
 
+    @property
+    def content(self) -> tuple:
+        """What the question asks of which row, whatever its words: "After ham, do you
+        always add cheese?" asked at ham's step (FFQ) or at cheese's (PFQ) is one question;
+        so are both orders of a choice."""
+        if self.kind in CHOICE_KINDS:
+            return (self.row, "choice", frozenset(self.choices))
+        return (self.row, self.row_query())
+
     def row_query(self) -> RowQuery:
         """What the question asks of its row, for the posterior engines."""
         if self.is_frequency:

@@ -35,6 +35,8 @@ from taskpref.services.core.prediction import score_prediction
 from taskpref.services.core.selection import Criterion
 from taskpref.services.core.task import Task
 
+from .odd import SECONDS as TEACHING_SECONDS
+from .odd import Asked, answer_seconds, classify, odd_counts
 from .teachers import DeterministicTeacher, NoisyTeacher
 from .virtual_users import RecordedUser, User, VirtualUser
 
@@ -124,6 +126,10 @@ class SessionResult:
                 its mean log-loss of them (the prediction module), or None.
     held_out_loss: (D,) mean -log p(next action) on the held-out demonstrations, in nats,
                 or None.
+    seconds:    (D,) the person's teaching time up to the end of each demonstration, in
+                seconds (services/sim/odd.py, SECONDS), or None.
+    odd:        the odd-question counts of the session (odd_counts), or None.
+    kinds:      questions asked by kind ("FHQ": n, ...).
     """
 
     user: str
@@ -135,6 +141,9 @@ class SessionResult:
     hit_rate: np.ndarray | None = None
     log_loss: np.ndarray | None = None
     held_out_loss: np.ndarray | None = None
+    seconds: np.ndarray | None = None
+    odd: dict[str, int] | None = None
+    kinds: dict[str, int] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -165,6 +174,8 @@ class ExperimentResult:
             ll = np.stack([s.held_out_loss for s in runs])
             out["held_out_log_loss_mean"] = ll.mean(0)
             out["held_out_log_loss_sd"] = ll.std(0)
+        if all(s.seconds is not None for s in runs):
+            out["seconds_mean"] = np.stack([s.seconds for s in runs]).mean(0)
         return out
 
 
@@ -213,6 +224,8 @@ def run_session(
     predictions: list[tuple[float, float]] | None = None,
     held_out: list[list[int]] | None = None,
     held_out_loss: list[float] | None = None,
+    log: list[Asked] | None = None,
+    seconds: list[float] | None = None,
 ) -> tuple[np.ndarray, np.ndarray, tuple[float, ...]]:
     """Play the demonstrations to the learner; returns (kl (D,), questions (D,), scores).
 
@@ -220,30 +233,43 @@ def run_session(
     prediction of every action before it is counted is appended to it.
     held_out, held_out_loss: if given, the mean log-loss of the held-out demonstrations
     under the model after each demonstration is appended to held_out_loss.
+    log: if a list, every question asked is appended to it (Asked).
+    seconds: if a list, the teaching time up to the end of each demonstration is appended.
     """
     kl, asked, scores = [], [], []
-    for demo in demonstrations:
+    elapsed = 0.0
+
+    def ask(turn, n: int, done: tuple[int, ...], ended: bool) -> None:
+        nonlocal elapsed
+        if turn.score is not None:
+            scores.append(turn.score)
+        answer = teacher.answer(turn.question)
+        learner.answer(turn.question, answer)
+        elapsed += answer_seconds(turn.question)
+        if log is not None:
+            log.append(Asked(n, done, ended, turn.question, answer))
+
+    for n, demo in enumerate(demonstrations):
         learner.begin_demonstration()
         before = learner.questions_asked
         foreseen = []
-        for action in demo:
+        for step, action in enumerate(demo):
             if predictions is not None:
                 foreseen.append(score_prediction(learner.model, learner.previous, action))
             turn = learner.observe(action)
+            elapsed += TEACHING_SECONDS["action"]
             for more in range(learner.options.step_questions):
                 if more:
                     turn = learner.follow_up()
                 if turn.question is None:
                     break
-                if turn.score is not None:
-                    scores.append(turn.score)
-                learner.answer(turn.question, teacher.answer(turn.question))
+                ask(turn, n, tuple(demo[:step + 1]), False)
         while (turn := learner.review()).question is not None:
-            if turn.score is not None:
-                scores.append(turn.score)
-            learner.answer(turn.question, teacher.answer(turn.question))
+            ask(turn, n, tuple(demo), True)
         kl.append(learner.model.kl_from(truth))
         asked.append(learner.questions_asked - before)
+        if seconds is not None:
+            seconds.append(elapsed)
         if predictions is not None and foreseen:
             predictions.append((float(np.mean([p.hit for p in foreseen])),
                                 float(np.mean([p.log_loss for p in foreseen]))))
@@ -331,11 +357,17 @@ def _run_job(job: _Job) -> SessionResult:
         )
     scored: list[tuple[float, float]] = []
     loss: list[float] = []
+    log: list[Asked] = []
+    seconds: list[float] = []
     kl, questions, scores = run_session(task, truth, demos, learner, teacher, scored,
-                                        held_out, loss)
+                                        held_out, loss, log, seconds)
     hit_rate, log_loss = np.array(scored).T
+    kinds: dict[str, int] = {}
+    for a in log:
+        kinds[str(a.question.kind)] = kinds.get(str(a.question.kind), 0) + 1
     return SessionResult(user.name, job.seed, job.strategy, kl, questions, scores,
-                         hit_rate, log_loss, np.array(loss))
+                         hit_rate, log_loss, np.array(loss), np.array(seconds),
+                         odd_counts(classify(task, truth, log)), kinds)
 
 
 def run_experiment(

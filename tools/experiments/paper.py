@@ -14,6 +14,7 @@ import numpy as np
 from rich.console import Console
 from rich.table import Table
 from taskpref.services.sim import ExperimentResult, User
+from taskpref.services.sim.odd import ODD_KINDS
 from taskpref.tools.experiments.simulate import LEARNERS, Options
 from taskpref.tools.report.output import write_atomically
 
@@ -58,9 +59,21 @@ def summarise(results: list[ExperimentResult], users: list[User]) -> dict[str, A
         for label in labels:
             c = _lists(result.curves(label))
             q = np.asarray(c["questions_mean"])
+            runs = result.of(label)
+            seeds = sorted({r.seed for r in runs})
+            per_seed = np.array([np.mean([r.kl for r in runs if r.seed == seed], axis=0)
+                                 for seed in seeds])
+            odd = {k: sum(r.odd[k] for r in runs if r.odd) for k in ("asked", "odd", *ODD_KINDS)}
+            kinds: dict[str, int] = {}
+            for r in runs:
+                for k, n in r.kinds.items():
+                    kinds[k] = kinds.get(k, 0) + n
             summary[label] = {
                 **c,
-                "sessions": len(result.of(label)),
+                "kl_seed_sd": [float(x) for x in per_seed.std(0)],
+                "odd": odd,
+                "kinds": dict(sorted(kinds.items())),
+                "sessions": len(runs),
                 "questions_total_mean": float(q.sum()),
                 "questions_1_10_mean": float(q[:10].sum()),
                 "questions_11_20_mean": float(q[10:20].sum()) if len(q) > 10 else None,
@@ -254,6 +267,7 @@ def print_report(summary, claims, taus, opts: Options, console: Console) -> None
     console.print(table)
     _print_predictions(summary, checkpoints, console)
     print_held_out(summary, demos, console)
+    print_effort(summary, demos, console)
 
     for key in ("tau", "tau_mi"):
         if key in taus:
@@ -299,6 +313,40 @@ def print_held_out(summary, demos: int, console: Console) -> None:
     console.print(table)
 
 
+def print_effort(summary, demos: int, console: Console) -> None:
+    """Teaching time, the learners against P at equal time, the odd questions, the mix."""
+    if not all("seconds_mean" in s for s in summary.values()):
+        return
+    console.print("Teaching time: each action demonstrated and each answer at the seconds of "
+                  "docs/learning.md; 'worse at equal time': demonstrations after which the "
+                  "learner is above P at P's time; odd: share of the questions asked that "
+                  "repeat, name a done action, offer only implausible moves or are answered "
+                  "with a denial", soft_wrap=True)
+    table = Table()
+    for col in ("learner", "Q/demo", f"minutes@{demos}", "KL worse at equal time",
+                "LL worse at equal time", "odd", "repeat / done / implausible / denial"):
+        table.add_column(col, justify="left" if col == "learner" else "right")
+    for label, s in summary.items():
+        vs = s.get("versus_passive", {})
+        cells = []
+        for key in ("kl_mean", "held_out_log_loss_mean"):
+            worse = vs.get(key, {}).get("worse_at_equal_time")
+            cells.append("-" if worse is None else str(len(worse)))
+        odd = s.get("odd", {})
+        table.add_row(label, f"{np.mean(s['questions_mean']):.1f}",
+                      f"{s['seconds_mean'][-1] / 60:.1f}", *cells, _share(odd, "odd"),
+                      " / ".join(_share(odd, k) for k in ODD_KINDS))
+    console.print(table)
+    for label, s in summary.items():
+        if s.get("kinds"):
+            console.print(f"  {label} asked: " + ", ".join(f"{k} {n}" for k, n in
+                                                          s["kinds"].items()), soft_wrap=True)
+
+
+def _share(odd: dict[str, int], kind: str) -> str:
+    return f"{100 * odd[kind] / odd['asked']:.1f}%" if odd.get("asked") else "-"
+
+
 def versus_passive(summary: dict[str, Any]) -> None:
     """Add to every learner where it reaches P's last value and where it is worse than P."""
     if "P" not in summary:
@@ -313,7 +361,19 @@ def versus_passive(summary: dict[str, Any]) -> None:
             s["versus_passive"][key] = {
                 "reaches": int(reached[0]) + 1 if reached.size else None,
                 "worse": [int(d) + 1 for d in np.flatnonzero(mine > passive)],
+                "worse_at_equal_time": _worse_at_equal_time(s, summary["P"], key),
             }
+
+
+def _worse_at_equal_time(s, passive, key: str) -> list[int] | None:
+    """Demonstrations after which the learner's mean is above P's at the same teaching time
+    (P's curve interpolated in time; only where P's 20 demonstrations reach that time)."""
+    if "seconds_mean" not in s or "seconds_mean" not in passive:
+        return None
+    t, tp = np.asarray(s["seconds_mean"]), np.asarray(passive["seconds_mean"])
+    at_time = np.interp(t, tp, np.asarray(passive[key]))
+    worse = (np.asarray(s[key]) > at_time) & (t <= tp[-1])
+    return [int(d) + 1 for d in np.flatnonzero(worse)]
 
 
 def _paper_row(learner: str, checkpoints: Sequence[int], demos: int) -> list[str]:

@@ -102,9 +102,24 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
       help="allow asking a question already answered (the paper does)")
     a("--ask-done", action="store_true",
       help="allow questions about actions already done in this demonstration (the paper does)")
-    a("--plausibility-floor", metavar="P", type=float, default=0.0,
-      help="ask only about actions predicted with at least this probability "
-           "(default: %(default)s)")
+    a("--plausibility-floor", metavar="P", type=float, default=None,
+      help="ask no question offering only moves predicted below this probability that this "
+           "demonstration did not make (default: the learner's, 0 with --paper)")
+    a("--denial-risk", metavar="R", type=float, default=None,
+      help="ask no question whose answers denying a move of this demonstration are likelier "
+           "than R, in [0, 1] (default: the learner's, 1 = no limit with --paper)")
+    a("--adverbs", metavar="A,B|none", default=None,
+      help="the yes/no adverbs asked, or none (default: every adverb of the task)")
+    a("--no-choices", action="store_true", help="ask no \"X or Y?\" questions")
+    a("--how-often", action=argparse.BooleanOptionalAction, default=None,
+      help="ask \"how often?\" questions with five graded answers (default: the learner's, "
+           "off with --paper)")
+    a("--again", metavar="{none,repeatable,all}", default=None,
+      help="which actions a question may follow with themselves (default: the learner's, "
+           "none with --paper)")
+    a("--scope", metavar="{context,rows}", default=None,
+      help="what the question phase after a demonstration asks about: the rows in context at "
+           "its steps, or every row it or earlier ones reached (default: the learner's)")
     a("--context-penalty", metavar="C", type=float, default=0.0,
       help="score penalty of questions about the previous step (default: %(default)s)")
     a("--review-questions", metavar="N", type=int, default=None,
@@ -223,12 +238,27 @@ def parse_options(args: argparse.Namespace) -> Options:
 
 def _learner_options(args: argparse.Namespace) -> LearnerOptions:
     from taskpref.services.core import LearnerOptions
+    from taskpref.services.core.learner import SCOPES
+    from taskpref.services.core.questions import AGAIN
 
     base = LearnerOptions.paper() if args.paper else LearnerOptions()
     if args.answer_model is not None:
         _choice("--answer-model", args.answer_model, ANSWER_MODELS)
-    if not 0.0 <= args.plausibility_floor < 1.0:
+    if args.plausibility_floor is not None and not 0.0 <= args.plausibility_floor < 1.0:
         raise ValueError(f"--plausibility-floor must be in [0, 1), got {args.plausibility_floor}")
+    if args.denial_risk is not None and not 0.0 <= args.denial_risk <= 1.0:
+        raise ValueError(f"--denial-risk must be in [0, 1], got {args.denial_risk}")
+    if args.again is not None:
+        _choice("--again", args.again, AGAIN)
+    if args.scope is not None:
+        _choice("--scope", args.scope, SCOPES)
+    adverbs = base.adverbs
+    if args.adverbs is not None:
+        adverbs = () if args.adverbs.strip() == "none" else tuple(
+            a.strip() for a in args.adverbs.split(",") if a.strip())
+        if not adverbs and args.adverbs.strip() != "none":
+            raise ValueError(f"--adverbs must be a comma list of adverbs or none, got "
+                             f"{args.adverbs!r}")
     if not (math.isfinite(args.context_penalty) and args.context_penalty >= 0.0):
         raise ValueError(f"--context-penalty must be >= 0, got {args.context_penalty}")
     if args.review_questions is not None:
@@ -246,8 +276,15 @@ def _learner_options(args: argparse.Namespace) -> LearnerOptions:
         answer_model=args.answer_model or base.answer_model,
         skip_answered=base.skip_answered and not args.ask_again,
         skip_done=base.skip_done and not args.ask_done,
-        plausibility_floor=args.plausibility_floor,
+        plausibility_floor=(base.plausibility_floor if args.plausibility_floor is None
+                            else args.plausibility_floor),
+        denial_risk=base.denial_risk if args.denial_risk is None else args.denial_risk,
         context_penalty=args.context_penalty,
+        adverbs=adverbs,
+        choices=base.choices and not args.no_choices,
+        how_often=base.how_often if args.how_often is None else args.how_often,
+        again=base.again if args.again is None else args.again,
+        scope=base.scope if args.scope is None else args.scope,
     )
 
 
