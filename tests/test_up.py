@@ -13,6 +13,9 @@ own directory (out/ goes there), free ports, its own robot names.
    refused.
 6. A second demo in the same directory leaves the first one's .rrd and MCAP byte-identical.
 7. A child that exits while `up` waits for it ends the start at once, naming it.
+8. A demo stopped with Ctrl-C never reaches a later run: the next demo's recording, dashboards
+   and export hold only its own session, in a folder of its own or on the same
+   --snapshot-dir (the stopped session set aside); `--session NAME` takes it up again.
 """
 
 from __future__ import annotations
@@ -240,7 +243,7 @@ def test_two_demos_at_once_on_one_host_stay_apart(tmp_path):
         same_dir.output())
     for run in (a, b):
         assert "What I have learned:" in run.output()
-    recordings = sorted((tmp_path / "out" / "recordings").glob("*.mcap"))
+    recordings = sorted((tmp_path / "out" / "demos").glob("*/*.mcap"))
     assert len(recordings) == 2, recordings  # both robots "nemo", started in the same second
     assert sorted(sorted(_sessions_in(p)) for p in recordings) == [["a"], ["b"]]
 
@@ -284,3 +287,80 @@ def test_a_child_that_exits_during_the_start_ends_it_at_once(tmp_path):
             " above)") in output, output
     assert "started learner" not in output  # nothing after it was started
     assert "router exited with code 0" in output  # and what was started is stopped
+
+
+# -- 8. a stopped demo, then another ---------------------------------------------------------
+
+
+def _stopped_demo(cwd: Path, name: str, *args: str) -> str:
+    """A demo of three demonstrations, stopped with Ctrl-C after its first action; its
+    session's name (the folder it made under out/demos/)."""
+    before = set((cwd / "out" / "demos").glob("*"))
+    run = Run(cwd, name, "demo", "--endpoint", free_endpoint(), "--demos", "3", *args)
+    wait_until(lambda: "  person : (" in run.output(), DEMO_TIMEOUT_S, run.output)
+    run.popen.send_signal(signal.SIGINT)
+    assert run.wait(30.0) == 130, run.output()
+    run.stop()
+    assert "What I have learned:" not in run.output()
+    made = set((cwd / "out" / "demos").glob("*")) - before
+    assert len(made) == 1, made
+    return made.pop().name
+
+
+def _finished_demo(cwd: Path, name: str, *args: str) -> Run:
+    run = Run(cwd, name, "demo", "--endpoint", free_endpoint(), "--demos", "1", *args)
+    assert run.wait(DEMO_TIMEOUT_S) == 0, run.output()
+    run.stop()
+    return run
+
+
+def _exported_sessions(cwd: Path, recording: Path) -> tuple[set[str], set[str]]:
+    """The sessions of `taskpref export`'s sessions.csv and turns.csv of one recording."""
+    import csv
+
+    out = cwd / f"tables-{recording.stem}"
+    done = subprocess.run([sys.executable, "-m", "taskpref.tools.cli", "export",
+                           str(recording), "--out", str(out)], cwd=cwd, capture_output=True,
+                          text=True)
+    assert done.returncode == 0, done.stdout + done.stderr
+    with open(out / "sessions.csv") as s, open(out / "turns.csv") as t:
+        return ({r["session"] for r in csv.DictReader(s)},
+                {r["session"] for r in csv.DictReader(t)})
+
+
+def test_a_stopped_demo_never_reaches_a_later_run(tmp_path):
+    demos = tmp_path / "out" / "demos"
+    # each demo in a folder of its own (the default)
+    stopped = _stopped_demo(tmp_path, "stopped")
+    new = _finished_demo(tmp_path, "new")
+    session = re.search(r"Dashboard: out/demos/([\w-]+)/", new.output())[1]
+    assert session != stopped
+    assert f"(view it with: {Path(sys.executable).parent / 'rerun'} out/demos/{session}/" \
+        f"{session}.rrd)" in new.output()
+    assert sorted(p.name for p in (demos / session).glob("*.rrd")) == [f"{session}.rrd"]
+    assert _sessions_in(demos / session / f"{session}.mcap") == {session}
+    assert _exported_sessions(tmp_path, demos / session / f"{session}.mcap") == (
+        {session}, {session})
+
+    # on one --snapshot-dir: the stopped session is set aside, not resumed
+    shared = ("--snapshot-dir", "shared")
+    stopped = _stopped_demo(tmp_path, "stopped-shared", *shared, "--session", "left")
+    assert (tmp_path / "shared" / "left.json").is_file()  # unfinished: a live snapshot
+    new = _finished_demo(tmp_path, "new-shared", *shared)
+    session = re.search(r"Dashboard: out/demos/([\w-]+)/", new.output())[1]
+    assert "set aside 1 session(s) an earlier run left unfinished in shared, not resumed:" \
+        " left" in new.output()
+    assert sorted(p.name for p in (demos / session).glob("*.rrd")) == [f"{session}.rrd"]
+    assert _sessions_in(demos / session / f"{session}.mcap") == {session}
+    assert _exported_sessions(tmp_path, demos / session / f"{session}.mcap") == (
+        {session}, {session})
+    assert (tmp_path / "shared" / "archive" / "left.json").is_file()
+
+    # --session NAME takes it up again, on purpose
+    again = Run(tmp_path, "again", "demo", "--endpoint", free_endpoint(), "--demos", "3",
+                *shared, "--session", "left")
+    assert again.wait(DEMO_TIMEOUT_S) == 0, again.output()
+    again.stop()
+    assert "learner: session left resumed from the archive" in again.output()
+    assert "capture: session left resumes at demonstration 1" in again.output()
+    assert "set aside" not in again.output()

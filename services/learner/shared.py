@@ -21,10 +21,11 @@ sessions over from the replicas it told them instead (replicas.py).
 from __future__ import annotations
 
 import fcntl
+import json
 import logging
 import os
 import time
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -32,9 +33,11 @@ from pathlib import Path
 from taskpref.schemas import keys
 
 from .ring import DEFAULT_INSTANCE
+from .snapshot import snapshot_path
 from .store import ARCHIVE
 
-__all__ = ["LEARNERS", "LOCK", "instance_dir", "Located", "SharedSnapshots", "hold_instance"]
+__all__ = ["LEARNERS", "LOCK", "instance_dir", "Located", "SharedSnapshots", "hold_instance",
+           "set_aside"]
 
 log = logging.getLogger("taskpref.learner")
 
@@ -46,6 +49,41 @@ def instance_dir(root: Path, instance: str) -> Path:
     """The folder of an instance's snapshots under the shared root."""
     keys.check_name("instance", instance)
     return Path(root) if instance == DEFAULT_INSTANCE else Path(root) / LEARNERS / instance
+
+
+def set_aside(directory: Path, keep: Iterable[str] = ()) -> list[str]:
+    """Before learners start on `directory`: every live session an earlier run left there
+    (stopped or crashed before its end), in the folder itself and in each instance's
+    (`learners/<instance>/`), but those in `keep`, goes to that folder's archive, so that
+    the new learners neither resume nor announce it; a capture given its name takes it up
+    again from there (a learner revives an archived session on its first input). The names
+    set aside, sorted, each once (docs/recordings.md, "One run, its own sessions")."""
+    directory = Path(directory)
+    folders = [directory, *sorted(p for p in (directory / LEARNERS).glob("*") if p.is_dir())]
+    kept = set(keep)
+    moved = set()
+    for folder in folders:
+        for path in sorted(folder.glob("*.json")):
+            if path.stem in kept:
+                continue
+            finished = _finished(path)
+            if finished is None:  # not a snapshot: the learner says so and moves it aside
+                continue
+            target = snapshot_path(folder / ARCHIVE, path.stem)
+            target.parent.mkdir(exist_ok=True)
+            path.replace(target)
+            if not finished:  # a finished one's place is the archive anyway
+                moved.add(path.stem)
+    return sorted(moved)
+
+
+def _finished(path: Path) -> bool | None:
+    """Whether a snapshot file's session had ended (None: not a readable snapshot)."""
+    try:
+        data = json.loads(path.read_bytes())
+    except (OSError, ValueError):
+        return None
+    return bool(data.get("finished")) if isinstance(data, dict) else None
 
 
 @contextmanager

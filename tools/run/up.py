@@ -66,6 +66,7 @@ log = logging.getLogger("taskpref.up")
 # its session).
 OPTIONAL = ("dashboard",)
 NOT_AWAITED = ("capture",)
+DEMOS_DIR = Path("out/demos")  # a demo run's folder: <session>/ (learner/, .mcap, .rrd)
 
 
 def add_arguments(parser: argparse.ArgumentParser, *, demo: bool = False) -> None:
@@ -89,7 +90,9 @@ def add_arguments(parser: argparse.ArgumentParser, *, demo: bool = False) -> Non
     g.add_argument("--no-router", action="store_true",
                    help="use a router already running at --endpoint")
     g.add_argument("--record", type=Path, default=None, metavar="FILE.mcap",
-                   help="the recording (default out/recordings/<robot>-<date>-<time>.mcap)")
+                   help="the recording (default "
+                        + ("out/demos/<session>/<session>.mcap" if demo
+                           else "out/recordings/<robot>-<date>-<time>.mcap") + ")")
     g.add_argument("--no-record", action="store_true", help="start no recorder")
     g.add_argument("--startup-timeout", type=float, default=30.0,
                    help="seconds to wait for each service's liveliness token (default 30)")
@@ -108,8 +111,13 @@ def add_arguments(parser: argparse.ArgumentParser, *, demo: bool = False) -> Non
     g.add_argument("--question-timeout", metavar="SECONDS", type=float, default=None,
                    help="an unanswered question expires after this long; 0 = never"
                         " (default the learner's)")
-    g.add_argument("--snapshot-dir", type=Path, default=Path("out/learner/snapshots"),
-                   help="where the learner keeps its model snapshots")
+    g.add_argument("--snapshot-dir", type=Path,
+                   default=None if demo else Path("out/learner/snapshots"),
+                   help="where the learner keeps its model snapshots (default "
+                        + ("out/demos/<session>/learner: a folder of each run's own"
+                           if demo else "out/learner/snapshots") + "); a session an earlier"
+                        " run left unfinished there is set aside, not resumed, unless it is"
+                        " --session")
     g.add_argument("--learners", type=int, default=1, metavar="N",
                    help="learner processes sharing the sessions (default 1): instances main,"
                         " l2, l3, ... with their snapshots in --snapshot-dir")
@@ -127,8 +135,9 @@ def add_arguments(parser: argparse.ArgumentParser, *, demo: bool = False) -> Non
                    help="the Rerun dashboard: save (default: out/dashboards/<session>.rrd),"
                         " spawn (a native viewer), serve-web (a web viewer on"
                         " --dashboard-bind), connect (a viewer at --dashboard-url) or none")
-    g.add_argument("--dashboard-out", type=Path, default=Path("out/dashboards"), metavar="DIR",
-                   help="where --dashboard save writes <session>.rrd (default out/dashboards)")
+    g.add_argument("--dashboard-out", type=Path, default=None if demo else Path("out/dashboards"),
+                   metavar="DIR", help="where --dashboard save writes <session>.rrd (default "
+                   + ("out/demos/<session>" if demo else "out/dashboards") + ")")
     g.add_argument("--dashboard-url", default="rerun+http://127.0.0.1:9876/proxy",
                    help="the viewer --dashboard connect streams to")
     g.add_argument("--dashboard-bind", default="127.0.0.1",
@@ -205,6 +214,12 @@ def _validate(args: argparse.Namespace, *, demo: bool = False) -> None:
         args.session = time.strftime("demo-%Y%m%d-%H%M%S") + f"-{os.getpid()}"
     if args.session is not None:
         keys.check_name("session", args.session)
+    if demo:  # everything of a demo in a folder of its own
+        run_dir = DEMOS_DIR / args.session
+        args.snapshot_dir = args.snapshot_dir or run_dir / "learner"
+        args.dashboard_out = args.dashboard_out or run_dir
+        if args.record is None and not args.no_record:
+            args.record = run_dir / f"{args.session}.mcap"
     if args.demos < 1:
         raise ValueError(f"--demos {args.demos}: must be at least 1")
     if args.learners < 1:
@@ -338,6 +353,7 @@ def _up(args: argparse.Namespace) -> int:
     from taskpref.services.ui.access import page_url
 
     with StopSignal() as stop, claim(args.snapshot_dir), Supervisor() as sup:
+        _set_aside(args)
         _start_router(sup, args)
         with _client(args) as bus:
             _start_services(sup, bus, args)
@@ -354,6 +370,7 @@ def _demo(args: argparse.Namespace) -> int:
     from taskpref.services.runtime import StopSignal
 
     with StopSignal() as stop, claim(args.snapshot_dir), Supervisor() as sup:
+        _set_aside(args)
         _start_router(sup, args)
         with _client(args) as bus:
             _follow_session(bus, args.robot, args.session)
@@ -369,11 +386,31 @@ def _demo(args: argparse.Namespace) -> int:
             print(_explain(bus, args.robot, args.session))
             if args.dashboard == "save":
                 rrd = args.dashboard_out / f"{args.session}.rrd"
-                print(f"Dashboard: {rrd} (view it with: rerun {rrd})")
+                print(f"Dashboard: {rrd} (view it with: {_rerun()} {rrd})")
             return 0
 
 
 # -- the pieces ---------------------------------------------------------------------------
+
+
+def _rerun() -> str:
+    """The Rerun viewer installed beside this Python (rerun-sdk's `rerun`, in the venv),
+    else whichever `rerun` is on PATH."""
+    beside = Path(sys.executable).parent / "rerun"
+    return str(beside) if beside.is_file() else "rerun"
+
+
+def _set_aside(args: argparse.Namespace) -> None:
+    """The sessions an earlier run left unfinished in the snapshot folder go to its archive
+    (but --session's): this run's learner neither resumes nor announces them, so they reach
+    none of this run's recordings, dashboards or tables."""
+    from taskpref.services.learner.shared import set_aside
+
+    aside = set_aside(args.snapshot_dir, keep=[args.session] if args.session else [])
+    if aside:
+        log.info("up: set aside %d session(s) an earlier run left unfinished in %s, not"
+                 " resumed: %s (--session NAME takes one up again)", len(aside),
+                 args.snapshot_dir, ", ".join(aside))
 
 
 @contextmanager
