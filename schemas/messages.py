@@ -320,6 +320,7 @@ class ErrorCode(StrEnum):
     DUPLICATE = "duplicate"  # a sequence number already taken from that publisher
     OUT_OF_WINDOW = "out_of_window"  # a sequence number or epoch far from the stream's
     SUPERSEDED = "superseded"  # from a publisher instance that a newer one replaced
+    NOT_OWNER = "not_owner"  # under a publisher's name, from another component than its own
     UNKNOWN_ACTION = "unknown_action"
     UNKNOWN_QUESTION = "unknown_question"  # an answer to a question never asked (yet)
     QUESTION_CLOSED = "question_closed"  # an answer to a question answered or expired

@@ -89,13 +89,19 @@ def decode(key: str, payload: bytes) -> Message:
 class Rig:
     """A learner service on a MemoryBus, fed through an Inbox; capture and dialogue writers."""
 
-    def __init__(self, *, bus: MemoryBus | None = None, task: Task = TASK, clock=None, **config):
+    def __init__(self, *, bus: MemoryBus | None = None, task: Task = TASK, clock=None,
+                 sources: bool = False, **config):
         self.bus = bus or MemoryBus()
         self.clock = clock or FakeClock()
         self.task = task
         self.config = LearnerConfig(robot=ROBOT, **config)
-        self.capture = MessageWriter(self.bus)
-        self.dialogue = MessageWriter(self.bus)
+        self.sources = sources  # as over Zenoh: each writer a process of its own, named
+        if sources:
+            self.capture = MessageWriter(self.bus.client("capture-1"), publisher="capture")
+            self.dialogue = MessageWriter(self.bus.client("dialogue-1"), publisher="dialogue")
+        else:
+            self.capture = MessageWriter(self.bus)
+            self.dialogue = MessageWriter(self.bus)
         self.teacher: DeterministicTeacher | None = None
         self.configured: list[SessionConfigured] = []  # kept apart from the other outputs
         self.turn_ends: list[TurnEnded] = []  # kept apart too (tested on their own)
@@ -107,7 +113,7 @@ class Rig:
         self.service = LearnerService(self.bus, self.task, self.config, clock=self.clock)
         self.inbox = Inbox()
         for key_expr in self.service.subscriptions:
-            self.bus.subscribe(key_expr, self.inbox.put)
+            self.bus.subscribe(key_expr, self.inbox.put, sources=self.sources)
         self.service.serve()
         self._mark = len(self.bus.published)
         return self.service
@@ -799,9 +805,9 @@ class _RecordingBus(MemoryBus):
         super().__init__()
         self.calls: list[tuple[str, str]] = []
 
-    def subscribe(self, key_expr, handler):
+    def subscribe(self, key_expr, handler, **options):
         self.calls.append(("subscribe", key_expr))
-        super().subscribe(key_expr, handler)
+        super().subscribe(key_expr, handler, **options)
 
     def serve(self, key_expr, handler):
         self.calls.append(("serve", key_expr))
@@ -939,6 +945,64 @@ def test_a_restarted_capture_is_a_new_stream_of_the_same_session():
     out = rig.act("s1", 0, 1, "butter")
     assert [type(m) for m in out] == [ModelUpdated, NoQuestion]
     assert rig.service.session("s1").actions == 2
+
+
+def _intruder(rig: Rig, source: str, epoch: int) -> MessageWriter:
+    """Another component posing as the capture: its name, the epoch given, and the next
+    sequence numbers of the real one's keys (all it can see on the bus)."""
+    forger = MessageWriter(rig.bus.client(source), publisher="capture", epoch=epoch)
+    for channel in ("demo", "action"):
+        forger.resume(rig.key("s1", channel), rig.capture.next_seq(rig.key("s1", channel)))
+    return forger
+
+
+def test_a_stranger_under_the_captures_name_and_epoch_is_refused_and_moves_nothing():
+    """Without it the real capture's next message would be a duplicate (the session stalls)."""
+    rig, reference = Rig(strategy="P", sources=True), Rig(strategy="P", sources=True)
+    for r in (rig, reference):
+        r.demo("s1", 0)
+        r.act("s1", 0, 0, "bread")
+    forger = _intruder(rig, "intruder", rig.capture.epoch)
+    forger.send(rig.key("s1", "action"), ActionObserved, "s1", demo=0, step=1, action="ham")
+    (error,) = rig.drain()
+    assert error.code == "not_owner" and "Zenoh session intruder" in error.reason
+    assert "Zenoh session capture-1" in error.reason
+    for r in (rig, reference):
+        assert [type(m) for m in r.act("s1", 0, 1, "butter")] == [ModelUpdated, NoQuestion]
+    assert [a.tolist() for a in rig.alphas("s1")] == [a.tolist() for a in reference.alphas("s1")]
+
+
+def test_a_newer_capture_from_another_component_is_refused_while_the_capture_is_there():
+    rig = Rig(strategy="P", sources=True)
+    rig.demo("s1", 0)
+    rig.act("s1", 0, 0, "bread")
+    forger = _intruder(rig, "intruder", rig.capture.epoch + 1)
+    forger.send(rig.key("s1", "action"), ActionObserved, "s1", demo=0, step=1, action="ham")
+    forger.send(rig.key("s1", "demo"), SessionEnded, "s1", demos=1)  # it cannot end it
+    errors = rig.drain()
+    assert [e.code for e in errors] == ["not_owner", "not_owner"], errors
+    assert "is still there" in errors[0].reason
+    assert [type(m) for m in rig.act("s1", 0, 1, "butter")] == [ModelUpdated, NoQuestion]
+    assert not rig.service.session("s1").finished
+    # The capture restarted: its process (and Zenoh session) gone, a new one goes on.
+    rig.capture.bus.close()
+    rig.capture = MessageWriter(rig.bus.client("capture-2"), publisher="capture",
+                                epoch=rig.capture.epoch + 2)
+    assert [type(m) for m in rig.act("s1", 0, 2, "ham")] == [ModelUpdated, NoQuestion]
+    assert rig.service.session("s1").owners["capture"].source == "capture-2"
+    forger.send(rig.key("s1", "action"), ActionObserved, "s1", demo=0, step=3, action="mayo")
+    assert [e.code for e in rig.drain()] == ["superseded"]  # an older epoch than the new one
+
+
+def test_whose_stream_it_is_survives_a_restart_of_the_learner(tmp_path):
+    rig = Rig(strategy="P", sources=True, snapshot_dir=tmp_path)
+    rig.demo("s1", 0)
+    rig.act("s1", 0, 0, "bread")
+    rig.start_service()
+    forger = _intruder(rig, "intruder", rig.capture.epoch)
+    forger.send(rig.key("s1", "action"), ActionObserved, "s1", demo=0, step=1, action="ham")
+    assert [m.code for m in of(rig.drain(), ErrorReported)] == ["not_owner"]
+    assert ModelUpdated in [type(m) for m in rig.act("s1", 0, 1, "butter")]
 
 
 def test_rpc_session_says_where_the_session_stands():

@@ -22,7 +22,8 @@ from taskpref.schemas.messages import MAX_SEQ, ErrorCode, ErrorReported, Message
 from .boundary import PayloadLimit
 
 __all__ = [
-    "Bus", "Handler", "QueryHandler", "MissHandler", "LivelinessHandler", "MemoryBus",
+    "Bus", "Handler", "SourcedHandler", "QueryHandler", "MissHandler", "LivelinessHandler",
+    "MemoryBus",
     "MessageWriter", "key_matches", "query_json", "query_json_all", "GONE",
 ]
 
@@ -33,6 +34,10 @@ GONE = b"gone"
 
 # handler(key, payload): called on a transport thread; keep it to decode-and-enqueue.
 Handler = Callable[[str, bytes], None]
+# handler(key, payload, source) of a subscription with sources=True: `source` is who
+# published it, the publishing Zenoh session's id (the sample's source info), None when the
+# sample names none (a plain put of another program)
+SourcedHandler = Callable[[str, bytes, str | None], None]
 # handler(key, parameters, payload) -> reply payload, or None for no reply (not this
 # service's to answer: another learner's session)
 QueryHandler = Callable[[str, str, bytes | None], bytes | None]
@@ -51,11 +56,18 @@ class Bus(Protocol):
 
     def publish(self, key: str, payload: bytes) -> None: ...
 
-    def subscribe(self, key_expr: str, handler: Handler, *, history: bool = False,
-                  on_miss: MissHandler | None = None) -> None:
+    def subscribe(self, key_expr: str, handler: Handler | SourcedHandler, *,
+                  history: bool = False, on_miss: MissHandler | None = None,
+                  sources: bool = False) -> None:
         """handler(key, payload) for every message on key_expr. history: also what the
         publishers there now still cache; on_miss: what was lost for good (a bus that
-        loses nothing never calls it)."""
+        loses nothing never calls it); sources: handler(key, payload, source), who
+        published it (SourcedHandler)."""
+        ...
+
+    def source_alive(self, source: str, keys: Iterable[str], timeout_s: float = 2.0) -> bool:
+        """Whether the publisher `source` (a SourcedHandler's) still publishes on any of
+        `keys`: its process and its link are there."""
         ...
 
     def serve(self, key_expr: str, handler: QueryHandler) -> None: ...
@@ -146,7 +158,9 @@ class MemoryBus:
     """An in-process bus: delivery is synchronous, in publication order, on the caller's thread.
 
     Several services may share one MemoryBus, as they share a router over Zenoh. Nothing
-    is cached (a subscription's history brings nothing) and nothing is lost.
+    is cached (a subscription's history brings nothing) and nothing is lost. What the bus
+    publishes names no source; `client(source)` is a view of it whose messages name
+    `source`, as another process's would, until the view is closed.
     """
 
     publisher_caches = False
@@ -155,24 +169,48 @@ class MemoryBus:
         self.payload_limit = payload_limit or PayloadLimit()
         self._lock = threading.RLock()
         self._tokens_changed = threading.Condition(self._lock)
-        self._subscribers: list[tuple[str, Handler]] = []
+        self._subscribers: list[tuple[str, Handler | SourcedHandler, bool]] = []
+        self._sources: dict[str, set[str]] = {}  # an open client's source -> its keys
         self._queryables: list[tuple[str, QueryHandler]] = []
         self._watchers: list[tuple[str, LivelinessHandler]] = []
         self.tokens: set[str] = set()
         self.published: list[tuple[str, bytes]] = []
         self.closed = False
 
-    def publish(self, key: str, payload: bytes) -> None:
+    def publish(self, key: str, payload: bytes, *, source: str | None = None) -> None:
         with self._lock:
             self.published.append((key, payload))
-            targets = [h for expr, h in self._subscribers if key_matches(expr, key)]
-        for handler in targets:
-            handler(key, payload)
+            if source is not None:
+                self._sources.setdefault(source, set()).add(key)
+            targets = [(h, sourced) for expr, h, sourced in self._subscribers
+                       if key_matches(expr, key)]
+        for handler, sourced in targets:
+            if sourced:
+                handler(key, payload, source)
+            else:
+                handler(key, payload)
 
-    def subscribe(self, key_expr: str, handler: Handler, *, history: bool = False,
-                  on_miss: MissHandler | None = None) -> None:
+    def subscribe(self, key_expr: str, handler: Handler | SourcedHandler, *,
+                  history: bool = False, on_miss: MissHandler | None = None,
+                  sources: bool = False) -> None:
         with self._lock:
-            self._subscribers.append((key_expr, handler))
+            self._subscribers.append((key_expr, handler, sources))
+
+    def client(self, source: str) -> _Client:
+        """This bus as another process on it sees it: what it publishes names `source`."""
+        with self._lock:
+            self._sources.setdefault(source, set())
+        return _Client(self, source)
+
+    def source_alive(self, source: str, keys: Iterable[str], timeout_s: float = 2.0) -> bool:
+        with self._lock:
+            published = self._sources.get(source)
+            return published is not None and any(key_matches(k, p) for k in keys
+                                                  for p in published)
+
+    def _source_gone(self, source: str) -> None:
+        with self._lock:
+            self._sources.pop(source, None)
 
     def serve(self, key_expr: str, handler: QueryHandler) -> None:
         with self._lock:
@@ -245,6 +283,23 @@ class MemoryBus:
         """Everything published on keys matching key_expr, in order (for tests)."""
         with self._lock:
             return [(k, p) for k, p in self.published if key_matches(key_expr, k)]
+
+
+class _Client:
+    """A MemoryBus as one process of its own uses it (MemoryBus.client): its publications
+    name its source; closed, the source is gone (source_alive)."""
+
+    def __init__(self, bus: MemoryBus, source: str):
+        self._bus, self.source = bus, source
+
+    def publish(self, key: str, payload: bytes) -> None:
+        self._bus.publish(key, payload, source=self.source)
+
+    def close(self) -> None:
+        self._bus._source_gone(self.source)
+
+    def __getattr__(self, name: str):
+        return getattr(self._bus, name)
 
 
 class MessageWriter:

@@ -15,7 +15,10 @@ schemas/messages.py), and `StreamOrder` releases a stream's messages in that ord
   wait for what it will never get); messages without a stream (order None: recordings
   made before streams, other programs) and payloads that do not decode go straight through;
 - a message far ahead of its stream (more than `max_gap`) goes through without moving it,
-  so one stranger's number cannot stall a stream or make it skip its real messages.
+  so one stranger's number cannot stall a stream or make it skip its real messages;
+- a stream is also its source's (who published it, when the transport says: the Zenoh
+  session, services/kit/bus.py's SourcedHandler), so a stranger's messages under a real
+  publisher's name and epoch are a stream of their own and never move the real one.
 
 Pure logic (no transport, no threads): `kit.worker.Inbox` drives it.
 """
@@ -32,7 +35,7 @@ __all__ = ["StreamOrder"]
 
 log = logging.getLogger("taskpref.ordering")
 
-Item = tuple[str, bytes]
+Item = tuple[str, bytes, str | None]  # key, payload, source
 
 
 class _Envelope(msgspec.Struct):
@@ -45,6 +48,9 @@ class _Envelope(msgspec.Struct):
 
 
 _DECODER = msgspec.json.Decoder(_Envelope)
+
+
+_Name = tuple[str, str, int, str | None]  # session, publisher, epoch, source
 
 
 @dataclass
@@ -70,34 +76,36 @@ class StreamOrder:
         self.max_gap = max_gap
         self.max_streams = max_streams
         self.skipped = 0  # messages given up on
-        self._streams: OrderedDict[tuple[str, str, int], _Stream] = OrderedDict()
-        self._waiting: set[tuple[str, str, int]] = set()  # streams holding messages
+        self._streams: OrderedDict[_Name, _Stream] = OrderedDict()
+        self._waiting: set[_Name] = set()  # streams holding messages
         self._evicted: list[Item] = []  # held by a stream forgotten for want of room
 
-    def put(self, key: str, payload: bytes, now_s: float) -> list[Item]:
+    def put(self, key: str, payload: bytes, now_s: float, source: str | None = None
+            ) -> list[Item]:
+        item = (key, payload, source)
         try:
             envelope = _DECODER.decode(payload)
         except (msgspec.DecodeError, msgspec.ValidationError, RecursionError):
-            return [(key, payload)]
+            return [item]
         order = envelope.order
         if order is None or not isinstance(order, int) or order < 0:
-            return [(key, payload)]
-        name = (envelope.session, envelope.publisher, envelope.epoch)
+            return [item]
+        name = (envelope.session, envelope.publisher, envelope.epoch, source)
         stream = self._streams.get(name)
         if stream is None:
             self._remember(name, _Stream(next=order + 1))
-            return [(key, payload), *self._take_evicted()]
+            return [item, *self._take_evicted()]
         self._streams.move_to_end(name)
         if order < stream.next or order > stream.next + self.max_gap:
-            return [(key, payload)]
+            return [item]
         if order > stream.next:
             if len(stream.held) >= self.max_gap:
-                return [(key, payload)]
-            stream.held.setdefault(order, ((key, payload), now_s))
+                return [item]
+            stream.held.setdefault(order, (item, now_s))
             self._waiting.add(name)
             return []
         stream.next = order + 1
-        return [(key, payload), *self._release_following(name, stream)]
+        return [item, *self._release_following(name, stream)]
 
     def due(self, now_s: float) -> list[Item]:
         """What has waited hold_s or longer, with everything that follows it in order."""
@@ -119,7 +127,7 @@ class StreamOrder:
     def held(self) -> int:
         return sum(len(s.held) for s in self._streams.values())
 
-    def _release_following(self, name: tuple[str, str, int], stream: _Stream) -> list[Item]:
+    def _release_following(self, name: _Name, stream: _Stream) -> list[Item]:
         out = []
         while stream.next in stream.held:
             item, _ = stream.held.pop(stream.next)
@@ -129,7 +137,7 @@ class StreamOrder:
             self._waiting.discard(name)
         return out
 
-    def _remember(self, name: tuple[str, str, int], stream: _Stream) -> None:
+    def _remember(self, name: _Name, stream: _Stream) -> None:
         self._streams[name] = stream
         while len(self._streams) > self.max_streams:
             old_name, old = self._streams.popitem(last=False)

@@ -24,7 +24,7 @@ from .boundary import PayloadLimit, RefusalLog
 from .bus import Bus
 from .ordering import StreamOrder
 
-__all__ = ["Service", "Inbox", "run_service", "refuse"]
+__all__ = ["Service", "Inbox", "run_service", "refuse", "takes_sources"]
 
 log = logging.getLogger("taskpref.worker")
 
@@ -42,7 +42,9 @@ class Service(Protocol):
 
     # Optional: `refuse(key, reason, code)` reports a refused input (one ErrorReported where the
     # service reports, one line in its log) and `refusals`, its RefusalLog. A service
-    # without them has its refusals logged by run_service.
+    # without them has its refusals logged by run_service. `takes_sources = True`: its
+    # subscriptions name who published each message, handed over as
+    # on_message(key, payload, source) (services/kit/bus.py, SourcedHandler).
 
 
 class _Oversized:
@@ -54,7 +56,7 @@ class _Oversized:
         self.reason = reason
 
 
-_WAKE = ("", b"")  # queued by Inbox.wake: no message, a tick now
+_WAKE = ("", b"", None)  # queued by Inbox.wake: no message, a tick now
 
 
 class Inbox:
@@ -66,23 +68,24 @@ class Inbox:
 
     def __init__(self, order: StreamOrder | None = None, *, limit: PayloadLimit | None = None):
         self.limit = limit or PayloadLimit()
-        self._queue: queue.Queue[tuple[str, bytes | _Oversized]] = queue.Queue()
+        self._queue: queue.Queue[tuple[str, bytes | _Oversized, str | None]] = queue.Queue()
         self._order = order
         self._order_lock = threading.Lock()
 
-    def put(self, key: str, payload: bytes) -> None:
+    def put(self, key: str, payload: bytes, source: str | None = None) -> None:
+        """A Handler, and a SourcedHandler (source: who published it)."""
         reason = self.limit.exceeded_by(len(payload))
         if reason is not None:  # not even its stream is decoded
-            self._queue.put((key, _Oversized(reason)))
+            self._queue.put((key, _Oversized(reason), source))
             return
         if self._order is None:
-            self._queue.put((key, payload))
+            self._queue.put((key, payload, source))
             return
         with self._order_lock:
-            for item in self._order.put(key, payload, time.monotonic()):
+            for item in self._order.put(key, payload, time.monotonic(), source):
                 self._queue.put(item)
 
-    def get(self, timeout_s: float) -> tuple[str, bytes | _Oversized] | None:
+    def get(self, timeout_s: float) -> tuple[str, bytes | _Oversized, str | None] | None:
         if self._order is not None:
             with self._order_lock:
                 for item in self._order.due(time.monotonic()):
@@ -118,12 +121,21 @@ def refuse(service: Service, key: str, reason: str, code: ErrorCode) -> None:
     _refusals(service).refused(key, reason)
 
 
-def _handle(service: Service, key: str, payload: bytes | _Oversized) -> None:
+def takes_sources(service: Service) -> bool:
+    """Whether its subscriptions name who published each message (on_message's source)."""
+    return bool(getattr(service, "takes_sources", False))
+
+
+def _handle(service: Service, key: str, payload: bytes | _Oversized,
+            source: str | None = None) -> None:
     if isinstance(payload, _Oversized):
         refuse(service, key, payload.reason, ErrorCode.TOO_LARGE)
         return
     try:
-        service.on_message(key, payload)
+        if takes_sources(service):
+            service.on_message(key, payload, source)
+        else:
+            service.on_message(key, payload)
     except Exception as exc:  # RecursionError and MemoryError included: never fatal
         failure = (type(service).__name__, type(exc).__name__)
         if failure not in _TRACED:  # a bug's traceback once, not once per message of a flood
@@ -162,7 +174,8 @@ def run_service(
     """
     inbox = inbox or Inbox(StreamOrder() if ordered else None, limit=bus.payload_limit)
     for key_expr in subscriptions:
-        bus.subscribe(key_expr, inbox.put)
+        bus.subscribe(key_expr, inbox.put, **({"sources": True} if takes_sources(service)
+                                              else {}))
     if on_ready is not None:
         on_ready()
     refusals = _refusals(service)

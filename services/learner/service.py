@@ -82,6 +82,8 @@ __all__ = [
 log = logging.getLogger("taskpref.learner")
 
 INPUT_CHANNELS = ("demo", "action", "answer")
+ALIVE_CHECK_S = 1.0  # how long whether a stream's owner is still there is taken as known
+MAX_ALIVE_KNOWN = 1000
 UNKNOWN_SESSION = keys.UNKNOWN_SESSION
 
 
@@ -127,6 +129,8 @@ class LearnerService:
         self._started_s = clock()
         self._next_archive_check_s = self._started_s
         self._restored: list[str] = []
+        # (session, owner, claimant) -> (the owner still there, when asked): _source_alive
+        self._alive: dict[tuple[str, str, str | None], tuple[bool, float]] = {}
         self._outboxes: dict[str, list[tuple[str, bytes]]] = {}  # restored, maybe unpublished
         self._announced = False
         self._finishing: dict[str, float] = {}  # finished session -> when it is archived
@@ -196,8 +200,12 @@ class LearnerService:
 
     # -- the two entry points of run_service ----------------------------------------------
 
-    def on_message(self, key: str, payload: bytes) -> None:
-        """Handle one message; bad input is reported on the error key and never raised."""
+    takes_sources = True  # on_message is told who published each message (kit/worker.py)
+
+    def on_message(self, key: str, payload: bytes, source: str | None = None) -> None:
+        """Handle one message; bad input is reported on the error key and never raised.
+        source: who published it (the Zenoh session; None: not known): a publisher's
+        stream is only its owner's (session.py, "Owners")."""
         with self._lock:
             self.start()
             if not self._cluster.mine(_session_of(key), adopt=True):
@@ -206,7 +214,7 @@ class LearnerService:
             try:
                 channel, message = self._decode(key, payload)
                 session = message.session
-                self._take(channel, message)
+                self._take(channel, message, source)
             except Refused as refused:
                 session = getattr(refused, "session", session)
                 self._reject(key, session, refused.code, refused.reason)
@@ -336,18 +344,40 @@ class LearnerService:
                                ErrorCode.SESSION_MISMATCH)
         return channel, message
 
-    def _take(self, channel: str, message: Message) -> None:
+    def _take(self, channel: str, message: Message, source: str | None = None) -> None:
         s = self._session(message.session)
         asked_s = None if s.pending is None else s.pending.asked_s
         try:
             out = s.take(channel, message, self.clock(), tau=self._tau,
-                         criterion=self.config.criterion)
+                         criterion=self.config.criterion, source=source,
+                         alive=lambda owner, publisher, claimant: self._source_alive(
+                             s, owner, publisher, claimant))
         except Refused:
             raise  # raised before anything changed
         except Exception:
             self._rollback(s, asked_s)
             raise
         self._send(s, out)
+
+    def _source_alive(self, s: LearnerSession, owner: str, publisher: str,
+                      claimant: str | None) -> bool:
+        """Whether `owner`, holding `publisher`'s stream of session s, still publishes on one
+        of the session's keys it published on, asked of the bus because `claimant` claims a
+        newer epoch: at most once a second for the same claimant (a flood of newer epochs is
+        not a flood of liveliness queries; a restarted publisher is a new claimant)."""
+        now = self.clock()
+        asked = (s.name, owner, claimant)
+        known = self._alive.get(asked)
+        if known is not None and now - known[1] < ALIVE_CHECK_S:
+            return known[0]
+        channels = [c for c, streams in s.windows.items() if publisher in streams]
+        alive = self.bus.source_alive(
+            owner, [keys.channel_key(self.config.robot, s.name, c)
+                    for c in channels or INPUT_CHANNELS], timeout_s=ALIVE_CHECK_S)
+        self._alive[asked] = (alive, now)
+        while len(self._alive) > MAX_ALIVE_KNOWN:
+            self._alive.pop(next(iter(self._alive)))
+        return alive
 
     # -- outgoing messages --------------------------------------------------------------
 

@@ -33,12 +33,24 @@ restarted publisher and starts its window again; one of an older epoch is refuse
 (superseded); within an epoch a sequence number at or below the last is a duplicate, and one
 more than `WINDOW` ahead is refused without moving the window (a stranger's 10^18 cannot
 lock the real publisher out).
+
+Owners: a publisher's stream of the session belongs to the component that opened it, the
+`source` of its first message (the Zenoh session that published it: services/kit/bus.py's
+SourcedHandler). A message under that publisher's name from another source is refused
+(not_owner) before any window moves: with the stream's epoch (it would make the real
+publisher's next message a duplicate), or with a newer one while the owner is still there
+(`alive`: it would supersede it). A newer epoch from another source once the owner is gone is
+the publisher restarted (a new process is a new Zenoh session): it owns the stream from then
+on. A stream opened by a message that names no source (a plain put, a recording) has no
+owner to check, and a nameless publisher (`publisher` "") no owner at all.
+docs/architecture.md, "Whose stream".
 """
 
 from __future__ import annotations
 
 import copy
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
@@ -93,6 +105,8 @@ __all__ = [
     "Refused",
     "Pending",
     "Window",
+    "Owner",
+    "SourceAlive",
     "Before",
     "LearnerSession",
 ]
@@ -150,6 +164,24 @@ class Before:
     where: tuple[int, int, int | None]  # the session's step, actions, counted
 
 
+@dataclass(frozen=True)
+class Owner:
+    """Whose a publisher's stream of the session is: the epoch of the instance that holds it
+    and the source it came from (None: its messages name none)."""
+
+    epoch: int
+    source: str | None
+
+
+# alive(owner, publisher, source): whether `owner`, the source holding that publisher's
+# stream, is still there (asked because `source` claims a newer epoch of it)
+SourceAlive = Callable[[str, str, str | None], bool]
+
+
+def _who(source: str | None) -> str:
+    return "a publisher that names no source" if source is None else f"Zenoh session {source}"
+
+
 @dataclass
 class LearnerSession:
     """A session: its core learner and where the demonstrations and turns stand.
@@ -161,6 +193,7 @@ class LearnerSession:
     demos_ended:  demonstrations ended so far.
     finished:     the capture said the session is over (SessionEnded).
     windows:      input channel -> publisher -> Window.
+    owners:       publisher -> Owner: whose its stream is, over every channel.
     closed:       question id -> how it ended (for the error an answer to it gets).
     """
 
@@ -176,6 +209,7 @@ class LearnerSession:
     pending: Pending | None = None
     closed: dict[str, str] = field(default_factory=dict)
     windows: dict[str, dict[str, Window]] = field(default_factory=dict)
+    owners: dict[str, Owner] = field(default_factory=dict)
     counted: int | None = None  # the demonstration of the last action counted
     # Published messages kept for queries (set by the service once they are numbered):
     last_model: ModelUpdated | None = None
@@ -196,12 +230,16 @@ class LearnerSession:
     # -- input ------------------------------------------------------------------------------
 
     def take(self, channel: str, message: Message, now_s: float, *, tau: float | None,
-             criterion: str) -> list[Out]:
+             criterion: str, source: str | None = None,
+             alive: SourceAlive | None = None) -> list[Out]:
         """Take one input message; Refused (nothing changed) if it cannot be taken.
 
         tau: learner T's threshold, stated in questions (None for other learners).
+        source: who published it (None: not known); alive: whether the source holding a
+        stream is still there (asked only of a newer epoch from another source; None: it
+        is taken to be).
         """
-        accept = self._check_stream(channel, message)
+        accept = self._check_stream(channel, message, source, alive)
         match message:
             case ActionObserved():
                 out = self._on_action(message, now_s, tau, criterion)
@@ -230,8 +268,28 @@ class LearnerSession:
 
     # -- streams ------------------------------------------------------------------------------
 
-    def _check_stream(self, channel: str, m: Message):
-        """Refused if m is not the next of its publisher's stream; else how to accept it."""
+    def _check_stream(self, channel: str, m: Message, source: str | None,
+                      alive: SourceAlive | None):
+        """Refused if m is not the next of its publisher's stream, or not from the component
+        whose stream it is; else how to accept it."""
+        owner = self.owners.get(m.publisher) if m.publisher else None  # a nameless one: none
+        if owner is not None:
+            if m.epoch < owner.epoch:
+                raise Refused(ErrorCode.SUPERSEDED,
+                              f"from an earlier instance of {m.publisher or 'its publisher'}"
+                              f" (epoch {m.epoch}), which epoch {owner.epoch} replaced")
+            if owner.source is not None and source != owner.source:
+                name = m.publisher or "its publisher"
+                if m.epoch == owner.epoch:
+                    raise Refused(ErrorCode.NOT_OWNER,
+                                  f"under {name}'s name and epoch {m.epoch} from another"
+                                  f" component ({_who(source)}) than the one whose stream it"
+                                  f" is ({_who(owner.source)})")
+                if alive is None or alive(owner.source, m.publisher, source):
+                    raise Refused(ErrorCode.NOT_OWNER,
+                                  f"a newer instance of {name} (epoch {m.epoch}) from another"
+                                  f" component ({_who(source)}) while the one whose stream it"
+                                  f" is ({_who(owner.source)}) is still there")
         streams = self.windows.setdefault(channel, {})
         w = streams.get(m.publisher)
         if w is not None and m.epoch < w.epoch:
@@ -258,6 +316,8 @@ class LearnerSession:
 
         def accept() -> None:
             streams[m.publisher] = Window(m.epoch, m.seq)
+            if m.publisher and (owner is None or m.epoch > owner.epoch):
+                self.owners[m.publisher] = Owner(m.epoch, source)
 
         return accept
 

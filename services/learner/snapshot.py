@@ -16,6 +16,9 @@ needs to carry on exactly where it stopped:
                                     re-delivered after the restart is a duplicate (files
                                     written before publishers had streams hold `seen`
                                     instead: the last sequence number per channel)
+    owners                          per publisher: the epoch and the source (Zenoh session)
+                                    whose stream it is (session.py, "Owners"); none in
+                                    files written before streams had owners
     demo_open, actions, turn_open, demos_ended, finished
                                     where the demonstrations and the turn stand
     sent                            the next sequence number per output channel, so the
@@ -140,6 +143,7 @@ class SessionSnapshot(msgspec.Struct, frozen=True, kw_only=True):
     closed: dict[str, str] = {}
     seen: dict[str, int] = {}
     windows: dict[str, dict[str, tuple[Count, int]]] = {}
+    owners: dict[str, tuple[Count, str | None]] = {}
     demo_open: bool = False
     actions: Count = 0
     turn_open: bool = False

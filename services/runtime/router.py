@@ -5,7 +5,8 @@ unless told otherwise (--listen tcp/0.0.0.0:7447 opens it to other hosts; --conn
 tcp/<other-host>:7447 joins another host's router), holds the liveliness token
 taskpref/<robot>/alive/router, logs one line with its endpoints and zenoh id, and runs until
 SIGINT or SIGTERM, then closes its session and exits 0. Under access control (--secure, or
-a config file's), what zenoh refuses (a link, a message) is in its log (zenoh_log.py).
+a config file's), what zenoh refuses (a link, a message) is in its log (zenoh_log.py),
+counted: the last line says how many in all.
 
     taskpref router
     taskpref router --zenoh-config router   # deploy/zenoh/router.json5
@@ -48,7 +49,7 @@ def run(args: argparse.Namespace) -> int:
     listen = _endpoints(config.get_json("listen/endpoints"))
     connect = _endpoints(config.get_json("connect/endpoints"))
     token = alive_key(options.robot, SERVICE)
-    with StopSignal() as stop, _zenoh_log(config), open_bus(config) as bus:
+    with StopSignal() as stop, _zenoh_log(config) as refusals, open_bus(config) as bus:
         bus.alive(token)
         log.info(
             "router %s listening on %s%s; robot %s, token %s",
@@ -57,7 +58,9 @@ def run(args: argparse.Namespace) -> int:
             options.robot, token,
         )
         stop.wait()
-        log.info("router %s: %s received, closing", bus.zid, stop.received.name)
+        log.info("router %s: %s received, closing%s", bus.zid, stop.received.name,
+                 "" if refusals is None else
+                 f" ({refusals.total} refused by the access control in all)")
     return 0
 
 

@@ -54,7 +54,13 @@ from typing import Any
 
 import zenoh
 from taskpref.services.kit.boundary import PayloadLimit
-from taskpref.services.kit.bus import Handler, LivelinessHandler, MissHandler, QueryHandler
+from taskpref.services.kit.bus import (
+    Handler,
+    LivelinessHandler,
+    MissHandler,
+    QueryHandler,
+    SourcedHandler,
+)
 from zenoh.ext import (
     CacheConfig,
     HistoryConfig,
@@ -147,20 +153,28 @@ class ZenohBus:
                 self._publishers.move_to_end(key)
         publisher.put(payload)
 
-    def subscribe(self, key_expr: str, handler: Handler, *, history: bool = False,
-                  on_miss: MissHandler | None = None) -> None:
+    def subscribe(self, key_expr: str, handler: Handler | SourcedHandler, *,
+                  history: bool = False, on_miss: MissHandler | None = None,
+                  sources: bool = False) -> None:
         """handler(key, payload) for every sample on key_expr, on a zenoh thread; on_miss
-        (besides the bus's) for every loss that recovery could not fill."""
+        (besides the bus's) for every loss that recovery could not fill; sources:
+        handler(key, payload, source), the publishing session's zenoh id (the sample's
+        source info: every AdvancedPublisher's sample has it; None for a plain put)."""
         keys_of_sources: dict[str, str] = {}  # publisher id -> its key, to name a miss's key
 
         def on_sample(sample: zenoh.Sample) -> None:
             if sample.kind != zenoh.SampleKind.PUT:
                 return
             key = str(sample.key_expr)
-            if sample.source_info is not None:
-                keys_of_sources[_source_id(sample.source_info.source_id)] = key
+            info = sample.source_info
+            if info is not None:
+                keys_of_sources[_source_id(info.source_id)] = key
             try:
-                handler(key, sample.payload.to_bytes())
+                if sources:
+                    handler(key, sample.payload.to_bytes(),
+                            None if info is None else str(info.source_id.zid))
+                else:
+                    handler(key, sample.payload.to_bytes())
             except Exception:
                 log.exception("subscriber %s: the handler failed on a sample of %s", key_expr, key)
 
@@ -189,6 +203,13 @@ class ZenohBus:
             )
             self._declared.append(subscriber)
             self._declared.append(subscriber.sample_miss_listener(on_sample_miss))
+
+    def source_alive(self, source: str, keys: Iterable[str], timeout_s: float = 2.0) -> bool:
+        """Whether the session `source` still has a publisher on one of `keys`: every
+        AdvancedPublisher holds a liveliness token <key>/@adv/pub/<zid>/<eid>/... (publisher
+        detection), which goes when its process or its link does."""
+        return any(self.liveliness_tokens(f"{key}/@adv/pub/{source}/**", timeout_s)
+                   for key in keys)
 
     def serve(self, key_expr: str, handler: QueryHandler) -> None:
         """A queryable: replies handler(key, parameters, payload); an exception, an error reply.
