@@ -126,13 +126,14 @@ def relearn_session(session: str, messages: list[RecordedMessage],
     out: list[Out] = []
     rejected = 0
 
-    def take(key: str, payload: bytes, now: float) -> None:
+    def take(key: str, payload: bytes, source: str | None, now: float) -> None:
         nonlocal rejected
         out.extend(machine.expire_if_due(now, config.question_timeout_s))
         try:
             channel = keys.parse_channel_key(key)[2]
             message = keys.decoder_for(channel).decode(payload)
-            out.extend(machine.take(channel, message, now, tau=tau, criterion=config.criterion))
+            out.extend(machine.take(channel, message, now, tau=tau, criterion=config.criterion,
+                                    source=source))
         except (Refused, ValueError, msgspec.DecodeError, msgspec.ValidationError):
             rejected += 1  # as live: refused, the session unchanged
 
