@@ -30,7 +30,7 @@ from system_support import (
     in_process_session,
 )
 from taskpref.schemas import keys
-from taskpref.schemas.messages import ActionObserved, ModelUpdated, encode
+from taskpref.schemas.messages import ActionObserved, ModelUpdated, QuestionAsked, encode
 from taskpref.services.kit.versions import machine, software_versions
 from taskpref.tools.cli import main as cli
 from taskpref.tools.recordings.recording import RecordedMessage, RecordingError, open_recording
@@ -42,6 +42,7 @@ from taskpref.tools.recordings.relearn import (
 )
 from taskpref.tools.recordings.replay import Renaming, replay
 
+ROOT = Path(__file__).resolve().parents[1]
 ROBOT = "replayer"
 SESSION = "recorded"
 SEED = 6
@@ -263,6 +264,40 @@ def test_relearn_finds_a_model_that_differs(recording, tmp_path, capsys):
     out = capsys.readouterr().out
     assert "DIFFERENT" in out and f"seq {last_model_seq}" in out and "alphas differ by up to 1" \
         in out
+
+
+def test_a_session_whose_learner_chose_among_near_equal_questions_relearns_the_same(capsys):
+    """docs/terminal-session.mcap, made on another CPU: its fifth question was one of three
+    that score alike (after the bread: salami or lettuce, ham or salami, ...), apart by the
+    fits' residuals that rounding reorders. Relearned here, the learner follows the recorded
+    choice and the models are the recorded ones, within the tolerance (or identical)."""
+    assert cli(["replay", str(ROOT / "docs" / "terminal-session.mcap"), "--relearn"]) == 0
+    out = "".join(capsys.readouterr())
+    assert "DIFFERENT" not in out and "1 of 1 session(s) reproduce" in out, out
+
+
+def test_a_relearned_question_that_is_not_the_recorded_one_is_a_difference(recording, tmp_path,
+                                                                           capsys):
+    """The first recorded question replaced by one about another step (so out of the pool
+    the learner chooses from): the relearned question is named as the difference, exit 1."""
+    done = {"first": False}
+
+    def tamper(topic: str, data: bytes) -> list[bytes]:
+        if topic.endswith("/question") and not done["first"]:
+            m = msgspec.json.decode(data, type=QuestionAsked)
+            done["first"] = True
+            return [encode(msgspec.structs.replace(
+                m, kind="FFQ", pre="serve", post="ham", adverb="always", choices=[],
+                text="a question not asked"))]
+        return [data]
+
+    tampered = tmp_path / "tampered.mcap"
+    copy_mcap(recording, tampered, tamper)
+    assert done["first"]
+    assert cli(["replay", str(tampered), "--relearn"]) == 1
+    out = capsys.readouterr().out
+    assert "DIFFERENT" in out and "instead of 'a question not asked'" in out, out
+    assert "too far apart for rounding" in out
 
 
 def test_relearn_counts_a_republished_update_once(recording, tmp_path):

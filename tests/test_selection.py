@@ -3,7 +3,7 @@
 import numpy as np
 from taskpref.services.core import Criterion, ExactEngine, Task, TaskModel, score_pool
 from taskpref.services.core.questions import question_pool
-from taskpref.services.core.selection import TIE, PoolScores
+from taskpref.services.core.selection import AS_GOOD, TIE, PoolScores
 
 
 def _scores(values):
@@ -49,3 +49,21 @@ def test_an_empty_pool_scores_nothing():
     scores = score_pool(TaskModel.from_prior(task), [], ExactEngine(task.memberships),
                         Criterion.ENTROPY)
     assert scores.scores.shape == (0,) and scores.evaluations == []
+
+
+def test_a_preferred_question_is_taken_only_when_it_scores_as_well_as_the_best():
+    """What relearning uses to follow a recording's choice among near-equal questions: the
+    preferred question within AS_GOOD of the best is chosen; beyond it, or not allowed, or
+    not in the pool, the best is."""
+    task = Task.synthetic(4)
+    pool = question_pool(task, 0, 1)[:3]
+    low = -0.5
+
+    def scored(values):
+        return PoolScores(questions=pool, scores=np.array(values), evaluations=[])
+
+    assert scored([low, low + 0.4 * AS_GOOD, 0.0]).best(prefer=pool[1]) == 1
+    assert scored([low, low + 3 * AS_GOOD, 0.0]).best(prefer=pool[1]) == 0
+    assert scored([low, low, 0.0]).best(np.array([True, False, True]), prefer=pool[1]) == 0
+    elsewhere = next(q for q in question_pool(task, 1, 2) if q not in pool)
+    assert scored([low, low, 0.0]).best(prefer=elsewhere) == 0

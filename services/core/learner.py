@@ -272,6 +272,9 @@ class Learner:
         self._repeatable = [a.repeatable for a in task.actions]
         self._answered_of: tuple[list | None, int, set[Question]] = (None, 0, set())
         self._pools: dict[tuple[int | None, int], list[Question]] = {}
+        # A question to ask rather than the best when the two score alike (PoolScores.best):
+        # relearning sets it to the recorded one (docs/numerics.md, "Near ties").
+        self.follow: Question | None = None
 
     # The state's parts, under the names callers have always used.
     model = property(lambda self: self._s.model,
@@ -356,7 +359,7 @@ class Learner:
         if self.options.context_penalty:
             back = np.array([q.kind in (Kind.PFQ, Kind.PDQ) for q in pool])
             scores = replace(scores, scores=scores.scores + self.options.context_penalty * back)
-        best = scores.best(self._allowed(pool))
+        best = scores.best(self._allowed(pool), prefer=self.follow)
         best_score = float(scores.scores[best])
         if self.strategy is Strategy.THRESHOLD and best_score > self.tau:
             return Turn(None, None, best_score, scores, line=no_question_line(self.rng))
@@ -390,7 +393,7 @@ class Learner:
         if opts.context_penalty:
             steps_back = np.array([back[q] for q in pool], float)
             scores = replace(scores, scores=scores.scores + opts.context_penalty * steps_back)
-        best = scores.best(self._allowed(pool))
+        best = scores.best(self._allowed(pool), prefer=self.follow)
         best_score = float(scores.scores[best])
         if self.strategy is Strategy.THRESHOLD and best_score > self.tau:
             return Turn(None, None, best_score, scores, line=no_question_line(self.rng))

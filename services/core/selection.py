@@ -23,11 +23,15 @@ from .model import TaskModel
 from .questions import Question
 
 __all__ = ["Criterion", "DEFAULT_CRITERION", "PoolScores", "score_pool", "tau_range",
-           "check_tau", "TIE"]
+           "check_tau", "TIE", "AS_GOOD"]
 
 # Relative width of a tie between scores: far above rounding (~1e-14 here), far below the
 # exact engine's accuracy (~1e-8).
 TIE = 1e-12
+# Relative distance from the best score within which a question is as good as the best: the
+# exact engine's accuracy. Symmetric questions score apart by the posterior fits' residuals
+# (up to ~1e-11), which another CPU's rounding reorders (docs/numerics.md, "Near ties").
+AS_GOOD = 1e-8
 
 
 class Criterion(StrEnum):
@@ -71,17 +75,23 @@ class PoolScores:
     scores: np.ndarray
     evaluations: list[QueryEvaluation]
 
-    def best(self, allowed: np.ndarray | None = None) -> int:
+    def best(self, allowed: np.ndarray | None = None, prefer: Question | None = None) -> int:
         """Index of the lowest score (first one on ties), among `allowed` (Q,) if given.
 
         Scores within TIE of the lowest are ties: questions that are symmetric under the
         model score the same up to rounding, and which one rounding favours should not
-        decide what is asked.
+        decide what is asked. prefer: a question of the pool taken instead when it is
+        allowed and scores within AS_GOOD of the lowest (relearning follows the recorded
+        choice among questions the engine cannot tell apart).
         """
         scores = self.scores if allowed is None else np.where(allowed, self.scores, np.inf)
         low = float(np.min(scores))
         if not np.isfinite(low):
             return int(np.argmin(scores))
+        if prefer is not None and prefer in self.questions:
+            n = self.questions.index(prefer)
+            if scores[n] <= low + AS_GOOD * max(1.0, abs(low)):
+                return n
         return int(np.argmax(scores <= low + TIE * max(1.0, abs(low))))
 
 

@@ -13,6 +13,10 @@ Monte-Carlo engine is too, given its per-session stream). On another machine BLA
 kernels round differently: alphas within TOLERANCE (relative) are the same model, and the
 comparison names what differs between the recording's learner and this one
 (docs/numerics.md).
+Where the recording's learner chose among questions that score alike (symmetric ones, apart
+by the fits' residuals only), the relearning learner asks the recorded question, the answer
+is folded into the question it answered; a recorded question that scores worse than that,
+or a relearned question that is another, is a difference (docs/numerics.md, "Near ties").
 Updates announcing a restarted learner (cause "restore") are not compared: they change
 nothing; an update the restarted learner published again (the same seq) counts once.
 """
@@ -26,7 +30,8 @@ import msgspec
 import numpy as np
 from taskpref.schemas import keys
 from taskpref.schemas.files import parse_task
-from taskpref.schemas.messages import ModelUpdated, SessionConfigured
+from taskpref.schemas.messages import ModelUpdated, QuestionAsked, SessionConfigured
+from taskpref.schemas.questions import from_fields, key_of, read_question
 from taskpref.services.core import Strategy
 from taskpref.services.kit.ordering import StreamOrder
 from taskpref.services.kit.versions import NUMERIC_VERSIONS, machine, software_versions
@@ -39,11 +44,14 @@ __all__ = ["SessionComparison", "relearn_session", "group_sessions", "TOLERANCE"
 
 _MODEL = keys.decoder_for("model")
 _CONFIGURED = keys.decoder_for("config")
+_QUESTION = keys.decoder_for("question")
 
 # Alphas that agree with the recorded ones to this relative difference are the same model:
 # far above what rounding on another CPU leaves (about 1e-15 after a session), far below
 # the quadrature's own error (1e-8) and anything a count or an answer moves (docs/numerics.md).
 TOLERANCE = 1e-9
+# A relative difference beyond this is no rounding: another learner (code or options).
+ROUNDING = 1e-6
 
 
 @dataclass
@@ -126,8 +134,13 @@ def relearn_session(session: str, messages: list[RecordedMessage],
     out: list[Out] = []
     rejected = 0
 
+    asked = _recorded_questions(messages)
+    other_question: list[str] = []
+
     def take(key: str, payload: bytes, now: float) -> None:
         nonlocal rejected
+        start = len(out)
+        machine.learner.follow = read_question(task, asked[0]) if asked else None
         out.extend(machine.expire_if_due(now, config.question_timeout_s))
         try:
             channel = keys.parse_channel_key(key)[2]
@@ -135,6 +148,9 @@ def relearn_session(session: str, messages: list[RecordedMessage],
             out.extend(machine.take(channel, message, now, tau=tau, criterion=config.criterion))
         except (Refused, ValueError, msgspec.DecodeError, msgspec.ValidationError):
             rejected += 1  # as live: refused, the session unchanged
+        for _, kind, fields in out[start:]:
+            if kind is QuestionAsked:
+                _check_question(fields, asked.pop(0) if asked else None, other_question)
 
     now = 0.0
     for m in inputs:
@@ -149,12 +165,41 @@ def relearn_session(session: str, messages: list[RecordedMessage],
     comparison = SessionComparison(session, len(recorded), len(relearned), len(inputs),
                                    rejected, config=config.describe())
     _compare(recorded, relearned, comparison)
+    if other_question and comparison.first_difference is None:
+        comparison.first_difference = other_question[0]
     if recorded and relearned:
         comparison.final_max_abs_diff = _differences(recorded[-1], relearned[-1])[0]
     if not comparison.identical:
         comparison.cause = cause_of_difference(conf.versions or recording_versions or {},
                                                conf.machine)
+        if other_question or comparison.max_rel_diff > ROUNDING:
+            comparison.cause = ("too far apart for rounding (which moves alphas by less than"
+                                f" {ROUNDING:g}, relative): the learner's code or options are"
+                                " not the recording's; " + comparison.cause)
     return comparison
+
+
+def _recorded_questions(messages: list[RecordedMessage]) -> list[QuestionAsked]:
+    """The session's recorded questions in the order asked, each once (a restarted learner
+    publishes its last question again)."""
+    out: dict[str, QuestionAsked] = {}
+    for m in messages:
+        if m.channel == "question":
+            q = _QUESTION.decode(m.payload)
+            if isinstance(q, QuestionAsked):
+                out.setdefault(q.question_id, q)
+    return list(out.values())
+
+
+def _check_question(fields: dict, recorded: QuestionAsked | None, found: list[str]) -> None:
+    """Note in `found` a relearned question that is not the recorded one in its place."""
+    relearned, expected = (None if q is None else key_of(from_fields(
+        q["kind"], q.get("pre"), q.get("post"), q.get("adverb"), q.get("choices") or []))
+        for q in (fields, None if recorded is None else msgspec.structs.asdict(recorded)))
+    if relearned != expected and not found:
+        where = f"question {fields['question_id']} (demo {fields['demo']} step {fields['step']})"
+        found.append(f"{where}: relearned {fields['text']!r} instead of "
+                     + ("no question" if recorded is None else repr(recorded.text)))
 
 
 def _unique_updates(models: Iterable[RecordedMessage]) -> list[ModelUpdated]:
