@@ -178,7 +178,7 @@ def _check_session(name, pid, cid, position, order, seed, user_name, truth, mess
             assert texts[qid] == (text, kind)
     assert (strategy == "P") == (len(questions) == 0)
     assert (rows[["participant", "condition", "position"]].drop_duplicates().values.tolist()
-            == [[pid, cid, position]])
+            == [[pid, cid, position + 1]])  # the tables count positions from 1
     # each row's prediction is the one its action's model update published
     by_turn = {(m.demo, m.step): m for m in models if m.cause == "action"}
     for demo, step, hit, loss in zip(rows["demo"], rows["step"], rows["hit"],
@@ -186,7 +186,7 @@ def _check_session(name, pid, cid, position, order, seed, user_name, truth, mess
         prediction = by_turn[(demo, step)].prediction
         assert (bool(hit), float(loss)) == (prediction.hit, prediction.log_loss)
     # the session's row
-    assert (row["participant"], row["condition"], row["position"]) == (pid, cid, position)
+    assert (row["participant"], row["condition"], row["position"]) == (pid, cid, position + 1)
     assert row["order"] == " ".join(order)
     assert (row["turns"], row["questions"], row["answers"]) == (
         len(actions), len(questions), len(answers))

@@ -4,14 +4,17 @@ bags for ROS tools.
     taskpref export out/studies/paper/recordings/*.mcap --out out/studies/paper/tables
     # -> turns.csv (one row per recorded action and the learner's turn after it)
     #    sessions.csv (one row per session)
+    #    codebook.csv (every column of both: meaning, unit, when empty; columns.py)
     taskpref export out/recordings/*.mcap --rosbag2 bags/   # bags/<session>/ (rosbag2.py)
 
 Both are plain CSV with a header (`pandas.read_csv` reads them as they are): an empty cell
 is a value that does not apply (no question in that turn, no virtual person to measure the
-KL divergence against). A session of a study (`taskpref study`) carries its participant and
-condition in its `SessionMeta` (`taskpref/<robot>/<session>/meta`); other sessions have
-those columns empty. A session recorded in several files (a recorder restarted, a study
-condition taken up again) is one session: a message in two files counts once.
+KL divergence against); the codebook beside them says, per column, what it means, its unit
+and when it is empty (tools/recordings/columns.py, the one place of the columns). A session
+of a study (`taskpref study`) carries its participant and condition in its `SessionMeta`
+(`taskpref/<robot>/<session>/meta`); other sessions have those columns empty. A session
+recorded in several files (a recorder restarted, a study condition taken up again) is one
+session: a message in two files counts once.
 
 Per turn: the action and how the model before it foresaw it (ModelUpdated.prediction:
 predicted, hit, log-loss); the question (text, kind, score, tau) or why there was none; the
@@ -32,6 +35,7 @@ import sys
 from collections import Counter
 from collections.abc import Iterable
 from dataclasses import dataclass, field
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
@@ -52,31 +56,12 @@ from taskpref.schemas.messages import (
     SessionMeta,
     TurnEnded,
 )
+from taskpref.tools.recordings.columns import SESSION_COLUMNS, TURN_COLUMNS, write_codebook
 from taskpref.tools.recordings.recording import open_recording
 from taskpref.tools.report.output import write_atomically
 
 __all__ = ["TURN_COLUMNS", "SESSION_COLUMNS", "SessionRecord", "collect", "tables",
            "write_tables", "add_arguments", "run"]
-
-# The columns, in order; every row has every one of them.
-TURN_COLUMNS = (
-    "study", "participant", "condition", "position", "robot", "session", "demo", "step",
-    "action", "time_s", "previous", "predicted", "predicted_probability",
-    "observed_probability", "hit", "log_loss", "outcome", "question_id", "question_kind",
-    "question_text", "question_score", "tau", "no_question_reason", "answer", "answer_text",
-    "answer_expected", "answers_given", "response_time_s", "questions_asked",
-    "entropy_after_action", "entropy_after_turn", "kl_after_action", "kl_after_turn",
-    "retracted", "retracted_by",
-)
-SESSION_COLUMNS = (
-    "study", "participant", "condition", "position", "order", "robot", "session", "consent",
-    "notes", "virtual", "user", "user_seed", "strategy", "tau", "alternate", "criterion",
-    "engine", "learner_seed", "task", "demos", "complete", "turns", "questions", "answers",
-    "answered", "dont_know", "expired", "refused", "no_question", "retracted", "hit_rate",
-    "mean_log_loss", "final_entropy", "final_kl", "lost_messages", "started_ns",
-    "duration_s", "recordings",
-)
-
 
 @dataclass
 class SessionRecord:
@@ -185,6 +170,7 @@ def _session_tables(record: SessionRecord) -> tuple[list[dict[str, Any]], dict[s
     for t, a in record.of(AnswerGiven):
         answers.setdefault(a.question_id, []).append((t, a))
     common = _identity(meta, record)
+    before = _ModelBefore(record, configured)
     turns = []
     for turn in sorted(actions):
         t_action, action = actions[turn]
@@ -206,6 +192,7 @@ def _session_tables(record: SessionRecord) -> tuple[list[dict[str, Any]], dict[s
             "time_s": (t_action - t0) / 1e9,
             "previous": prediction.previous if prediction else None,
             "predicted": prediction.predicted if prediction else None,
+            "predicted_ties": before.ties(t_action, prediction) if prediction else None,
             "predicted_probability": prediction.predicted_probability if prediction else None,
             "observed_probability": prediction.observed_probability if prediction else None,
             "hit": prediction.hit if prediction else None,
@@ -265,6 +252,7 @@ def _session_tables(record: SessionRecord) -> tuple[list[dict[str, Any]], dict[s
         "final_kl": kl(last),
         "lost_messages": sum(g.missed for _, g in record.of(RecordingGap)),
         "started_ns": t0 if record.messages else None,
+        "started_utc": _utc(t0) if record.messages else None,
         "duration_s": (record.messages[-1][0] - t0) / 1e9 if record.messages else None,
         "recordings": " ".join(record.files),
     }
@@ -275,7 +263,7 @@ def _identity(meta: SessionMeta | None, record: SessionRecord) -> dict[str, Any]
     return {"study": meta.study if meta else None,
             "participant": meta.participant if meta else None,
             "condition": meta.condition if meta else None,
-            "position": meta.position if meta else None,
+            "position": meta.position + 1 if meta else None,  # from 1, as `study status`
             "robot": record.robot, "session": record.session}
 
 
@@ -303,6 +291,51 @@ class _Turns:
             if last or turn not in out:
                 out[turn] = (t, m)
         return out
+
+
+class _ModelBefore:
+    """The model a session's learner held before an action: the last model recorded before
+    it, or, before the first one, the task's prior (from the task file SessionConfigured
+    carries)."""
+
+    def __init__(self, record: SessionRecord, configured: SessionConfigured | None):
+        self._models = [(t, m) for t, m in record.of(ModelUpdated)]
+        self._prior = None
+        if configured is not None and configured.task_toml is not None:
+            from taskpref.schemas.files import FileFormatError, parse_task
+
+            try:
+                task = parse_task(configured.task_toml, path=f"<task of {record.session}>")
+            except FileFormatError:  # said by _KL.of for the same file
+                return
+            self._prior = (list(task.ids), task.start_prior, task.transition_prior)
+
+    def ties(self, t_action: int, prediction) -> int | None:
+        """How many other actions that model found exactly as likely as the predicted one
+        (services/core/prediction.py scores on the same posterior means)."""
+        import numpy as np
+        from taskpref.services.core import dirichlet
+
+        earlier = [m for t, m in self._models if t < t_action]
+        if earlier:
+            m = earlier[-1]
+            actions, start, transitions = m.actions, m.start_alpha, m.transition_alpha
+        elif self._prior is not None:
+            actions, start, transitions = self._prior
+        else:
+            return None
+        if prediction.predicted not in actions or (
+                prediction.previous is not None and prediction.previous not in actions):
+            return None
+        row = start if prediction.previous is None else \
+            transitions[actions.index(prediction.previous)]
+        p = dirichlet.mean(np.asarray(row, float))
+        return int(np.count_nonzero(p == p[actions.index(prediction.predicted)])) - 1
+
+
+def _utc(ns: int) -> str:
+    """An ISO 8601 time in UTC, to the microsecond."""
+    return datetime.fromtimestamp(ns / 1e9, UTC).isoformat(timespec="microseconds")
 
 
 def _answer_taken(end: TurnEnded | None, given: list[tuple[int, AnswerGiven]]
@@ -368,10 +401,11 @@ class _KL:
 
 
 def write_tables(out: Path, turns: list[dict[str, Any]], sessions: list[dict[str, Any]]
-                 ) -> tuple[Path, Path]:
-    """turns.csv and sessions.csv in `out`, each written atomically."""
+                 ) -> tuple[Path, Path, Path]:
+    """turns.csv, sessions.csv and their codebook.csv in `out`, each written atomically."""
     return (_write_csv(out / "turns.csv", TURN_COLUMNS, turns),
-            _write_csv(out / "sessions.csv", SESSION_COLUMNS, sessions))
+            _write_csv(out / "sessions.csv", SESSION_COLUMNS, sessions),
+            write_codebook(out / "codebook.csv"))
 
 
 def _write_csv(path: Path, columns: tuple[str, ...], rows: list[dict[str, Any]]) -> Path:
@@ -396,7 +430,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("recordings", nargs="+", type=Path, metavar="RECORDING.mcap",
                         help="recordings of the recorder (taskpref record, up, demo, study)")
     parser.add_argument("--out", type=Path, metavar="DIR",
-                        help="where turns.csv and sessions.csv go (created)")
+                        help="where turns.csv, sessions.csv and codebook.csv go (created)")
     parser.add_argument("--rosbag2", type=Path, metavar="DIR",
                         help="a rosbag2 per session in DIR/<session>/ (MCAP storage,"
                              " std_msgs/String on the topics of `taskpref ros2`: actions, the"
@@ -415,9 +449,9 @@ def run(args: argparse.Namespace) -> int:
     if args.out is None:
         return 0
     turns, rows = tables(sessions)
-    turns_csv, sessions_csv = write_tables(args.out, turns, rows)
+    turns_csv, sessions_csv, codebook = write_tables(args.out, turns, rows)
     print(f"export: {len(rows)} sessions, {len(turns)} turns from {len(args.recordings)}"
-          f" recording(s): {turns_csv}, {sessions_csv}")
+          f" recording(s): {turns_csv}, {sessions_csv} (their columns: {codebook})")
     if args.plot:
         from taskpref.tools.study.plot import plot_study
 
