@@ -327,6 +327,9 @@ class Learner:
         self._repeatable = [a.repeatable for a in task.actions]
         self._answered_of: tuple[list | None, int, set[tuple]] = (None, 0, set())
         self._pools: dict[tuple[int | None, int], list[Question]] = {}
+        # A question to ask rather than the best when the two score alike (PoolScores.best):
+        # relearning sets it to the recorded one (docs/numerics.md, "Near ties").
+        self.follow: Question | None = None
 
     # The state's parts, under the names callers have always used.
     model = property(lambda self: self._s.model,
@@ -415,7 +418,7 @@ class Learner:
         allowed = self._allowed(pool, scores)
         if allowed is not None and not allowed.any():
             return Turn(None, None, None, scores)
-        best = scores.best(allowed)
+        best = scores.best(allowed, prefer=self.follow)
         best_score = float(scores.scores[best])
         if self.strategy is Strategy.THRESHOLD and best_score > self.tau:
             return Turn(None, None, best_score, scores, line=no_question_line(self.rng))
@@ -447,7 +450,7 @@ class Learner:
         allowed = self._allowed(pool, scores)
         if allowed is not None and not allowed.any():
             return Turn(None, None, None, scores)
-        best = scores.best(allowed)
+        best = scores.best(allowed, prefer=self.follow)
         best_score = float(scores.scores[best])
         if self.strategy is Strategy.THRESHOLD and best_score > self.tau:
             return Turn(None, None, best_score, scores, line=no_question_line(self.rng))
