@@ -15,7 +15,9 @@ own directory (out/ goes there), free ports, its own robot names.
 7. A child that exits while `up` waits for it ends the start at once, naming it.
 8. A demo stopped with Ctrl-C never reaches a later run: the next demo's recording, dashboards
    and export hold only its own session, in a folder of its own or on the same
-   --snapshot-dir (the stopped session set aside); `--session NAME` takes it up again.
+   --snapshot-dir (the stopped session set aside); `--session NAME` takes it up again. A
+   finished demo's transcript is causal (each turn's lines in order), its log has no warning
+   or error, it lists what it started and prints the venv's `rerun`.
 """
 
 from __future__ import annotations
@@ -311,7 +313,24 @@ def _finished_demo(cwd: Path, name: str, *args: str) -> Run:
     run = Run(cwd, name, "demo", "--endpoint", free_endpoint(), "--demos", "1", *args)
     assert run.wait(DEMO_TIMEOUT_S) == 0, run.output()
     run.stop()
+    _causal(run.output())
     return run
+
+
+def _causal(output: str) -> None:
+    """The transcript's lines, whole and in each turn's order: an action, the question's
+    line, its answer, the feedback (or the line of no question), then the next action."""
+    lines = [line for line in output.splitlines()
+             if line.startswith(("  person : (", "  robot  : ", "  teacher: "))]
+    assert lines and lines[0].startswith("  person : "), lines
+    for before, line in zip(lines, lines[1:], strict=False):
+        if line.startswith("  teacher: "):  # an answer: right after its question
+            assert before.startswith("  robot  : ") and before.endswith("?"), (before, line)
+        elif line.startswith("  robot  : ") and line.endswith("?"):  # a question: its action's
+            assert before.startswith("  person : "), (before, line)
+        elif line.startswith("  robot  : "):  # feedback, or the line of no question
+            assert before.startswith(("  teacher: ", "  person : ")), (before, line)
+    assert "What I have learned:" in output.split(lines[-1], 1)[1]
 
 
 def _exported_sessions(cwd: Path, recording: Path) -> tuple[set[str], set[str]]:
@@ -335,6 +354,11 @@ def test_a_stopped_demo_never_reaches_a_later_run(tmp_path):
     new = _finished_demo(tmp_path, "new")
     session = re.search(r"Dashboard: out/demos/([\w-]+)/", new.output())[1]
     assert session != stopped
+    assert not re.findall(r".* (?:WARNING|ERROR) .*", new.output())  # a normal run
+    assert re.search(r"demo: running for robot 'nemo' at \S+: router \(pid \d+\), recorder"
+                     r" \(pid \d+\), dashboard \(pid \d+\), learner \(pid \d+\), dialogue"
+                     r" \(pid \d+\), capture \(pid \d+\); the session in out/demos/"
+                     + session, new.output())
     assert f"(view it with: {Path(sys.executable).parent / 'rerun'} out/demos/{session}/" \
         f"{session}.rrd)" in new.output()
     assert sorted(p.name for p in (demos / session).glob("*.rrd")) == [f"{session}.rrd"]

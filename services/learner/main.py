@@ -131,6 +131,9 @@ def run(args: argparse.Namespace) -> int:
     config = learner_config(args, options.robot)
     task = load_task(args.task)
     task_toml = args.task.read_text()
+    from taskpref.services.core import kernels
+
+    kernels.warm_up()  # compiled (or loaded) before its token: no turn waits for a compile
     shared = None if args.no_snapshots else SharedSnapshots(args.snapshot_dir, config.instance)
     with _instance_folder(args):
         return serve_process(

@@ -57,6 +57,7 @@ from taskpref.tools.run.supervisor import Child, ChildExited, Supervisor, free_e
 
 if TYPE_CHECKING:
     from taskpref.services.kit.bus import Bus
+    from taskpref.tools.run.transcript import Transcript
 
 log = logging.getLogger("taskpref.up")
 
@@ -354,11 +355,11 @@ def _up(args: argparse.Namespace) -> int:
 
     with StopSignal() as stop, claim(args.snapshot_dir), Supervisor() as sup:
         _set_aside(args)
+        args.kernels = _warm_kernels()
         _start_router(sup, args)
         with _client(args) as bus:
             _start_services(sup, bus, args)
-            log.info("up: router, recorder, dashboard, learner and dialogue running for robot"
-                     " %r at %s; Ctrl-C stops", args.robot, args.endpoint)
+            log.info("up: %s; Ctrl-C stops", _running(sup, args))
             if args.ui:
                 log.info("up: the page of session %s: %s", args.session,
                          page_url(args.ui_bind, args.ui_port, args.ui_token) if args.ui_port
@@ -371,18 +372,23 @@ def _demo(args: argparse.Namespace) -> int:
 
     with StopSignal() as stop, claim(args.snapshot_dir), Supervisor() as sup:
         _set_aside(args)
+        args.kernels = _warm_kernels()
         _start_router(sup, args)
         with _client(args) as bus:
-            _follow_session(bus, args.robot, args.session)
+            transcript = _follow_session(bus, args.robot, args.session)
             capture = _start_services(sup, bus, args)["capture"].children[0]
+            log.info("demo: %s; the session in %s", _running(sup, args),
+                     DEMOS_DIR / args.session)
             while (capture.running and not stop.event.is_set()
                    and not _died(sup, exclude="capture")):
                 stop.event.wait(0.2)
+                transcript.tick()
             if stop.event.is_set():
                 return 130
             if capture.process.returncode != 0:
                 log.error("demo: capture exited with code %s", capture.process.returncode)
                 return 1
+            transcript.close()
             print(_explain(bus, args.robot, args.session))
             if args.dashboard == "save":
                 rrd = args.dashboard_out / f"{args.session}.rrd"
@@ -398,6 +404,46 @@ def _rerun() -> str:
     else whichever `rerun` is on PATH."""
     beside = Path(sys.executable).parent / "rerun"
     return str(beside) if beside.is_file() else "rerun"
+
+
+def _running(sup: Supervisor, args: argparse.Namespace) -> str:
+    """What this run started, each with its process id, in start order."""
+    running = ", ".join(f"{c.name} (pid {c.process.pid})" for c in sup.children if c.running)
+    return f"running for robot {args.robot!r} at {args.endpoint}: {running}"
+
+
+KERNELS_NOTE_S = 3.0  # a warm-up still going after this long is compiling: said so
+
+
+def _warm_kernels() -> threading.Thread:
+    """The learning core's compiled kernels loaded into their cache (services/core/kernels.py)
+    while the router, the recorder and the dashboard start: the first run after an install
+    compiles them here (up to a minute on a slow machine, said in one line) rather than in
+    the learner's start or first turn, and the learner then loads them in a moment. Joined
+    before the learners start (_start_learners)."""
+
+    def warm() -> None:
+        from taskpref.services.core import kernels
+
+        kernels.warm_up()
+
+    thread = threading.Thread(target=warm, name="kernels", daemon=True)
+    thread.start()
+    return thread
+
+
+def _kernels_ready(args: argparse.Namespace) -> None:
+    thread: threading.Thread | None = getattr(args, "kernels", None)
+    if thread is None:
+        return
+    thread.join(KERNELS_NOTE_S)
+    if thread.is_alive():
+        log.info("up: compiling the learning core's kernels (once after an install or an"
+                 " upgrade; up to a minute on a slow machine); the learner starts after")
+        started = time.monotonic()
+        thread.join()
+        log.info("up: kernels compiled in %.0f s, cached for the next runs",
+                 time.monotonic() - started + KERNELS_NOTE_S)
 
 
 def _set_aside(args: argparse.Namespace) -> None:
@@ -514,6 +560,7 @@ def _start_learners(sup: Supervisor, args: argparse.Namespace, connect: list[str
     if args.question_timeout is not None:
         learner += ["--question-timeout", repr(args.question_timeout)]
     more = learner_instances(args.learners)[1:]
+    _kernels_ready(args)
     children = [sup.start("learner", learner),
                 *(sup.start(f"learner-{name}", [*learner, "--instance", name]) for name in more)]
     return _Started(children, [keys.alive_key(args.robot, "learner"),
@@ -642,31 +689,24 @@ def _died(sup: Supervisor, exclude: str | None = None) -> bool:
     return bool(dead)
 
 
-def _follow_session(bus: Bus, robot: str, session: str) -> None:
-    """Print the session as it happens: actions, the robot's words, the answers."""
-    from taskpref.schemas.messages import ActionObserved, AnswerGiven, Utterance
+def _follow_session(bus: Bus, robot: str, session: str) -> Transcript:
+    """Print the session as it happens, in causal order (tools/run/transcript.py): the
+    actions, the robot's words, the answers."""
+    from taskpref.tools.run.transcript import CHANNELS, Transcript
 
-    lock = threading.Lock()  # each channel's callback runs on its own thread: whole lines
+    transcript = Transcript()
 
-    def show(key: str, payload: bytes) -> None:
+    def take(key: str, payload: bytes) -> None:
         channel = key.rsplit("/", 1)[-1]
         try:
             m = keys.decoder_for(channel).decode(payload)
         except Exception:  # a bad message is the services' to report, not the transcript's
             return
-        if isinstance(m, ActionObserved):
-            line = f"  person : ({m.action})"
-        elif isinstance(m, Utterance):
-            line = f"  robot  : {m.text}"
-        elif isinstance(m, AnswerGiven):
-            line = f"  teacher: {m.answer}"
-        else:
-            return
-        with lock:
-            print(line, flush=True)
+        transcript.on(m)
 
-    for channel in ("action", "speech", "answer"):
-        bus.subscribe(keys.channel_key(robot, session, channel), show)
+    for channel in CHANNELS:
+        bus.subscribe(keys.channel_key(robot, session, channel), take)
+    return transcript
 
 
 def _explain(bus: Bus, robot: str, session: str) -> str:
