@@ -98,17 +98,17 @@ class LearnerOptions:
     answer_model: str = "factors"
     skip_answered: bool = True
     skip_done: bool = True
-    plausibility_floor: float = 0.0
+    plausibility_floor: float = 0.1
     context_penalty: float = 0.0
     review_questions: int = 6
-    step_questions: int = 3
-    answer_weight: float = 0.5
+    step_questions: int = 1
+    answer_weight: float = 1.0
     adverbs: tuple[str, ...] | None = None
     choices: bool = True
-    how_often: bool = False
-    again: str = "none"
+    how_often: bool = True
+    again: str = "repeatable"
     scope: str = "context"
-    denial_risk: float = 1.0
+    denial_risk: float = 0.05
 
     def __post_init__(self):
         if self.answer_model not in ("factors", "project"):
