@@ -49,11 +49,21 @@ __all__ = [
     "SessionMeta",
     "ALL_MESSAGES",
     "MAX_SEQ",
+    "MAX_TEXT",
+    "clip",
     "now_ns",
     "encode",
 ]
 
 Name = Annotated[str, msgspec.Meta(min_length=1, max_length=200)]
+# What a message may carry is bounded here, field by field, not only by a service's payload
+# limit: what a consumer keeps of a message (a session's state, a dashboard's panels) is
+# then bounded whatever the messages' sizes (docs/architecture.md, "Bad input").
+Label = Annotated[str, msgspec.Meta(max_length=200)]  # a name that may be empty
+MAX_TEXT = 4000
+Text = Annotated[str, msgspec.Meta(max_length=MAX_TEXT)]  # a reason, a line, a key
+MAX_ACTIONS = 1000  # of a task: every per-action array
+MAX_FILE = 200_000  # a task's or a user's file text
 # 32 bits, as an MCAP message's sequence field: a recording holds every seq as it came.
 MAX_SEQ = 2**32 - 1
 Seq = Annotated[int, msgspec.Meta(ge=0, le=MAX_SEQ)]
@@ -65,6 +75,11 @@ Positive = Annotated[float, msgspec.Meta(gt=0.0)]
 Probability = Annotated[float, msgspec.Meta(ge=0.0, le=1.0)]
 Epoch = Annotated[int, msgspec.Meta(ge=0, le=2**63 - 1, description="the publisher's start, ns")]
 Order = Annotated[int, msgspec.Meta(ge=0, lt=2**32)]
+
+
+def clip(text: str, limit: int = MAX_TEXT) -> str:
+    """text cut to at most `limit` characters (a reason quoting a long input), said so."""
+    return text if len(text) <= limit else text[:limit - 15] + " ... (clipped)"
 
 
 def now_ns() -> int:
@@ -82,7 +97,7 @@ class Message(msgspec.Struct, frozen=True, kw_only=True, tag_field="type"):
     session: Name
     seq: Seq
     stamp_ns: Stamp
-    publisher: str = ""
+    publisher: Label = ""
     epoch: Epoch = 0
     order: Order | None = None
 
@@ -173,17 +188,17 @@ class QuestionAsked(Message, tag="question_asked"):
     step: Count
     kind: Literal["PFQ", "FFQ", "PDQ", "FDQ", "SFQ", "SDQ"]
     text: Name
-    options: list[AnswerOption]
+    options: Annotated[list[AnswerOption], msgspec.Meta(max_length=64)]
     pre: Name | None = None
     post: Name | None = None
     adverb: Name | None = None
-    choices: list[Name] = []
+    choices: Annotated[list[Name], msgspec.Meta(max_length=64)] = []
     expected: Name | None = None
-    probabilities: dict[str, Probability] = {}
+    probabilities: Annotated[dict[Name, Probability], msgspec.Meta(max_length=64)] = {}
     score: float | None = None
     tau: float | None = None
     criterion: Name = "entropy"
-    pool: list[QuestionScore] = []
+    pool: Annotated[list[QuestionScore], msgspec.Meta(max_length=20_000)] = []
 
 
 class NoQuestion(Message, tag="no_question"):
@@ -192,10 +207,10 @@ class NoQuestion(Message, tag="no_question"):
     demo: Count
     step: Count
     reason: Literal["passive", "threshold", "end", "empty_pool"]
-    line: str | None = None
+    line: Text | None = None
     best_score: float | None = None
     tau: float | None = None
-    pool: list[QuestionScore] = []
+    pool: Annotated[list[QuestionScore], msgspec.Meta(max_length=20_000)] = []
 
 
 class QuestionExpired(Message, tag="question_expired"):
@@ -233,7 +248,7 @@ class TurnEnded(Message, tag="turn_ended"):
     question_id: Name | None = None
     answer: Name | None = None
     expected: bool | None = None
-    reason: str | None = None
+    reason: Text | None = None
 
 
 class ActionPrediction(msgspec.Struct, frozen=True, kw_only=True):
@@ -270,13 +285,15 @@ class ModelUpdated(Message, tag="model_updated"):
     cause: Literal["action", "answer", "restore", "retracted"]
     demo: Count
     step: Count
-    actions: list[Name]
-    start_alpha: list[Positive]
-    transition_alpha: list[list[Positive]]
-    start_mean: list[Probability]
-    transition_mean: list[list[Probability]]
+    actions: Annotated[list[Name], msgspec.Meta(max_length=MAX_ACTIONS)]
+    start_alpha: Annotated[list[Positive], msgspec.Meta(max_length=MAX_ACTIONS)]
+    transition_alpha: Annotated[list[Annotated[list[Positive], msgspec.Meta(
+        max_length=MAX_ACTIONS)]], msgspec.Meta(max_length=MAX_ACTIONS)]
+    start_mean: Annotated[list[Probability], msgspec.Meta(max_length=MAX_ACTIONS)]
+    transition_mean: Annotated[list[Annotated[list[Probability], msgspec.Meta(
+        max_length=MAX_ACTIONS)]], msgspec.Meta(max_length=MAX_ACTIONS)]
     start_entropy: float
-    row_entropy: list[float]
+    row_entropy: Annotated[list[float], msgspec.Meta(max_length=MAX_ACTIONS)]
     total_entropy: float
     questions_asked: Count
     question_id: Name | None = None
@@ -284,7 +301,7 @@ class ModelUpdated(Message, tag="model_updated"):
     predicted_next: Name | None = None
     predicted_probability: Probability | None = None
     prediction: ActionPrediction | None = None
-    explanation: list[str] = []
+    explanation: Annotated[list[Text], msgspec.Meta(max_length=100)] = []
 
 
 # -- dialogue -----------------------------------------------------------------------------
@@ -321,6 +338,7 @@ class ErrorCode(StrEnum):
     OUT_OF_WINDOW = "out_of_window"  # a sequence number or epoch far from the stream's
     SUPERSEDED = "superseded"  # from a publisher instance that a newer one replaced
     NOT_OWNER = "not_owner"  # under a publisher's name, from another component than its own
+    TOO_MANY_SESSIONS = "too_many_sessions"  # a new session over the rate new ones open at
     UNKNOWN_ACTION = "unknown_action"
     UNKNOWN_QUESTION = "unknown_question"  # an answer to a question never asked (yet)
     QUESTION_CLOSED = "question_closed"  # an answer to a question answered or expired
@@ -338,9 +356,9 @@ class ErrorReported(Message, tag="error_reported"):
     a code (`code`, an ErrorCode value). Nothing was changed."""
 
     service: Name
-    key: str
-    reason: str
-    code: str = ErrorCode.MALFORMED.value
+    key: Text
+    reason: Text
+    code: Label = ErrorCode.MALFORMED.value
 
 
 # -- self-description of a recording --------------------------------------------------------
@@ -358,13 +376,13 @@ class SessionConfigured(Message, tag="session_configured"):
     """
 
     service: Name
-    config: dict[str, Any]
+    config: Annotated[dict[Name, Any], msgspec.Meta(max_length=100)]
     config_fingerprint: Name
     task: Name
     task_fingerprint: Name
-    task_toml: str | None = None
-    versions: dict[str, str] = {}
-    machine: dict[str, str] = {}
+    task_toml: Annotated[str, msgspec.Meta(max_length=MAX_FILE)] | None = None
+    versions: Annotated[dict[Name, Text], msgspec.Meta(max_length=100)] = {}
+    machine: Annotated[dict[Name, Text], msgspec.Meta(max_length=100)] = {}
 
 
 class RecordingGap(Message, tag="recording_gap"):
@@ -375,9 +393,9 @@ class RecordingGap(Message, tag="recording_gap"):
     publisher's key is not known. source: the publisher's Zenoh entity id.
     """
 
-    key: str
+    key: Text
     missed: Count
-    source: str = ""
+    source: Label = ""
 
 
 class SessionMeta(Message, tag="session_meta"):
@@ -397,17 +415,17 @@ class SessionMeta(Message, tag="session_meta"):
     participant: Name
     condition: Name
     position: Count
-    condition_order: list[Name]
+    condition_order: Annotated[list[Name], msgspec.Meta(max_length=100)]
     strategy: Literal["P", "A", "R", "T"]
     task: Name
     demos: Count
     consent: Literal["given", "virtual"]
     tau: float | None = None
     alternate: bool = False
-    notes: str = ""
+    notes: Text = ""
     virtual: bool = False
     user: Name | None = None
-    user_toml: str | None = None
+    user_toml: Annotated[str, msgspec.Meta(max_length=MAX_FILE)] | None = None
     seed: int | None = None
 
 

@@ -378,3 +378,23 @@ def test_a_strangers_far_window_seq_does_not_block_a_session(task):
     assert last.transition_alpha[butter][cheese] > last.transition_alpha[butter][ham]
     errors = _errors(bus, "learner")
     assert len(errors) == 2 and all(e.key == key for e in errors), errors
+
+
+def test_an_inbox_holds_bounded_bytes_in_all_and_of_one_source(caplog):
+    """Messages coming faster than the worker takes them: what does not fit is dropped,
+    counted and said in one line; another source still gets through."""
+    inbox = Inbox(max_bytes=10_000, max_source_bytes=4_000)
+    big = b"x" * 900
+    with caplog.at_level(logging.WARNING, logger="taskpref.worker"):
+        for _ in range(10):
+            inbox.put("taskpref/r/s/action", big, "flooder")
+        for _ in range(10):
+            inbox.put("taskpref/r/s/action", big, None)
+        for _ in range(10):
+            inbox.put("taskpref/r/s/action", big, "third")
+    assert inbox.queued == 4 + 4 + 2 and inbox.dropped == 6 + 6 + 8
+    assert "dropped: the queue holds" in caplog.text
+    while inbox.get(0.0) is not None:
+        pass
+    inbox.put("taskpref/r/s/action", big, "flooder")  # room again
+    assert inbox.queued == 1 and inbox.dropped == 20

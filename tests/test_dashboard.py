@@ -563,3 +563,29 @@ def test_a_session_joined_midway_never_replaces_a_whole_recording(session, tmp_p
         assert sorted(p.name for p in (tmp_path / folder).iterdir()) == names
         if kept is not None:
             assert (tmp_path / folder / f"{SESSION}.rrd").read_bytes() == kept
+
+
+def test_a_flood_of_new_session_names_makes_a_bounded_number_of_recordings(caplog):
+    """At most NEW_BURST new sessions at once (then NEW_PER_S a second, by log time); the
+    rest is counted as dropped and said in one line, and a shown session goes on."""
+    from taskpref.schemas.messages import DemoStarted
+    from taskpref.services.dashboard import service as dashboard_service
+
+    made = []
+    dashboard = Dashboard(lambda session, **_: made.append(session))  # counted, not shown
+    first = encode(DemoStarted(session="real", seq=0, stamp_ns=1, demo=0))
+    dashboard.handle(channel_key(ROBOT, "real", "demo"), first, 0)
+    with caplog.at_level(logging.WARNING, "taskpref.dashboard"):
+        for i in range(1000):
+            name = f"flood-{i}"
+            dashboard.handle(channel_key(ROBOT, name, "demo"),
+                             encode(DemoStarted(session=name, seq=0, stamp_ns=1, demo=0)), 0)
+    assert len(made) == dashboard_service.NEW_BURST
+    assert dashboard.dropped == 1000 - (dashboard_service.NEW_BURST - 1)
+    assert len([r for r in caplog.records if "not shown" in r.getMessage()]) == 1
+    again = encode(DemoStarted(session="real", seq=1, stamp_ns=2, demo=1))
+    dashboard.handle(channel_key(ROBOT, "real", "demo"), again, 0)
+    assert dashboard.dropped == 1000 - (dashboard_service.NEW_BURST - 1)
+    dashboard.handle(channel_key(ROBOT, "late", "demo"), first.replace(b"real", b"late"),
+                     2 * 10**9)  # two seconds on: room for 40 more
+    assert made[-1] == "late"

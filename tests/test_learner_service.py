@@ -1109,3 +1109,54 @@ def test_a_change_makes_one_snapshot_encoded_once_and_a_rejection_none(tmp_path,
     rig.answer("s1", asked.question_id, asked.expected)
     assert len(made) == 2 and len(encoded) == (2 if folder else 0)
     assert not folder or path.read_bytes() == msgspec.json.format(encoded[1], indent=1) + b"\n"
+
+
+def test_new_sessions_open_at_a_bounded_rate_per_publisher_and_in_all(tmp_path):
+    """A flood of new session names from one publisher: its burst opens, the rest is refused
+    (too_many_sessions, counted) and leaves no session or snapshot; another publisher still
+    opens one; a session that runs goes on."""
+    clock = FakeClock(0.0)
+    rig = Rig(strategy="P", sources=True, snapshot_dir=tmp_path, new_sessions_per_s=2.0,
+              clock=clock)
+    rig.demo("real", 0)
+    flooder = MessageWriter(rig.bus.client("flooder"), publisher="capture")
+    for i in range(40):
+        flooder.send(rig.key(f"junk-{i}", "demo"), DemoStarted, f"junk-{i}", demo=0)
+    errors = of(rig.drain(), ErrorReported)
+    assert len(errors) == 40 - 8 and {e.code for e in errors} == {"too_many_sessions"}
+    assert "at most 2 new sessions a second from one publisher" in errors[0].reason
+    assert len(rig.service.sessions) == 1 + 8  # "real" and the flooder's burst of 4 s
+    assert len(list(tmp_path.glob("*.json"))) == 1 + 8
+    status = json.loads(rig.service.query_status("k", ""))
+    assert status["new_sessions"]["refused"] == 32 and status["new_sessions"]["admitted"] == 9
+    assert ModelUpdated in [type(m) for m in rig.act("real", 0, 0, "bread")]
+    other = MessageWriter(rig.bus.client("other"), publisher="capture")
+    other.send(rig.key("fresh", "demo"), DemoStarted, "fresh", demo=0)
+    assert of(rig.drain(), ErrorReported) == [] and "fresh" in rig.service.sessions
+    clock.now += 1.0  # two more a second from the flooder
+    for i in range(40, 43):
+        flooder.send(rig.key(f"junk-{i}", "demo"), DemoStarted, f"junk-{i}", demo=0)
+    assert len(of(rig.drain(), ErrorReported)) == 1
+
+
+def test_a_new_session_whose_first_message_is_refused_is_not_kept(tmp_path):
+    rig = Rig(strategy="P", snapshot_dir=tmp_path)
+    (error,) = of(rig.answer("nothing", "q-1", "yes"), ErrorReported)  # asked nothing
+    assert error.code == "unknown_question" and error.session == "unknown"
+    assert rig.service.sessions == [] and list(tmp_path.glob("*.json")) == []
+
+
+def test_a_live_sessions_messages_go_ahead_of_a_flood_of_new_names():
+    rig = Rig(strategy="P", sources=True)
+    rig.demo("real", 0)
+    lanes_inbox = Inbox(lanes=rig.service.lanes)
+    flooder = MessageWriter(rig.bus.client("flooder"), publisher="capture")
+    for key_expr in rig.service.subscriptions:
+        rig.bus.subscribe(key_expr, lanes_inbox.put, sources=True)
+    for i in range(50):
+        flooder.send(rig.key(f"junk-{i}", "demo"), DemoStarted, f"junk-{i}", demo=0)
+    rig.capture.send(rig.key("real", "action"), ActionObserved, "real", demo=0, step=0,
+                     action="bread")
+    key, payload, source = lanes_inbox.get(0.0)
+    assert key == rig.key("real", "action") and source == "capture-1"
+    assert all(lanes_inbox.get(0.0)[0] != rig.key("real", "action") for _ in range(50))

@@ -387,3 +387,26 @@ def test_a_key_that_starts_late_is_fetched_again_and_repeats_are_written_once(tm
     _, messages, _ = _read(path)
     assert sorted(m.sequence for _, _, m in messages) == [0, 5]
 
+
+
+def test_a_flood_of_new_keys_makes_at_most_max_channels_channels(tmp_path, caplog):
+    """A session's keys go on being recorded once the file has its channels; the keys of a
+    flood beyond them are counted (over_channels), one summary line, nothing else kept."""
+    bus = MemoryBus()
+    path = tmp_path / "flood.mcap"
+    with caplog.at_level(logging.INFO, logger="taskpref.recorder"), RecorderService(
+            bus, path, _metadata(), max_channels=6) as recorder:
+        recorder.subscribe()
+        _publish_session(bus, "s1")  # 4 channels
+        flood = MessageWriter(bus)
+        for i in range(50):
+            flood.send(SessionKeys(ROBOT, f"junk-{i}").demo, DemoStarted, f"junk-{i}", demo=0)
+        writer = MessageWriter(bus, publisher="capture")
+        writer.send(SessionKeys(ROBOT, "s1").action, ActionObserved, "s1", demo=0, step=2,
+                    action="ham")
+        recorder.drain()
+        assert recorder.over_channels == 48 and len(recorder.stats) == 6
+        assert len(recorder.skipped) == 0
+    summary, messages, _ = _read(path)
+    assert len(summary.channels) == 6 and len(messages) == 6 + 2 + 1
+    assert "48 message(s) on keys beyond the file's 6 channels not recorded" in caplog.text

@@ -270,7 +270,9 @@ def test_malformed_input_is_one_error_each_and_changes_nothing(system, tmp_path)
         (k.answer, _seq(answer("q900"), -1), "learner", "$.seq"),
         (k.answer, answer("q900"), "learner", "unknown question 'q900'"),
         (k.answer, answer(answered), "learner", f"'{answered}' was already answered"),
-        (k.answer, last_answer, "learner", "duplicate"),
+        # The dialogue's own last answer again, from the test's Zenoh session: not its
+        # stream (docs/architecture.md, "Whose stream").
+        (k.answer, last_answer, "learner", "from another component"),
         # The dialogue takes a repeated question silently (a restarted learner may publish
         # one again): no error, no second answer, no second feedback. It comes before an
         # erroring message on its key, which the dialogue then handles after it: when that

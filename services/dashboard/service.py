@@ -11,9 +11,13 @@ Consumes, for every session of one robot (nothing is published):
     taskpref/<robot>/*/error      ErrorReported                                 (any service)
 
 Each session gets its own Rerun recording (recording id = the session name), made by a
-`Viewer` on its first message; `Dashboard.handle` is shared by the live service and the
-offline writer. A message the dashboard cannot decode is logged once per key and skipped:
-the dashboard only watches, so it reports nothing on the bus.
+`Viewer` on its first message: at most `NEW_PER_S` new sessions a second (bursts of
+`NEW_BURST`, by the messages' log time) and `MAX_SESSIONS` in all, so that a flood of new
+session names costs bounded memory and files; a message of a session not shown for that is
+counted (`dropped`) and said in one line a second (docs/operations.md, "Floods").
+`Dashboard.handle` is shared by the live service and the offline writer. A message the
+dashboard cannot decode is logged once per key and skipped: the dashboard only watches, so
+it reports nothing on the bus.
 """
 
 from __future__ import annotations
@@ -30,7 +34,8 @@ from taskpref.schemas.messages import Message, ModelUpdated, SessionConfigured, 
 from taskpref.schemas.topology import ROLES
 from taskpref.services.core import Task
 from taskpref.services.core.model import TaskModel
-from taskpref.services.kit.boundary import Malformed, decode
+from taskpref.services.kit.boundary import Malformed, RefusalLog, decode
+from taskpref.services.kit.rate import RateLimit
 
 from .layout import blueprint
 from .panels import SessionPanels
@@ -69,6 +74,12 @@ class TruthSource:
 
 RecordingFactory = Callable[..., "rr.RecordingStream | None"]
 
+NEW_PER_S = 20.0  # new sessions shown a second, in bursts of NEW_BURST
+NEW_BURST = 200
+MAX_SESSIONS = 1000  # sessions shown by one dashboard
+MAX_TASKS = 16  # task texts kept parsed (sessions of one task share them)
+MAX_BAD_KEYS = 10_000  # keys whose skipped messages were said (each once)
+
 
 class Dashboard:
     """Sessions by name, each with its panels on its own recording.
@@ -103,6 +114,9 @@ class Dashboard:
         self._truths: dict[str | None, tuple[TaskModel, list[str]]] = {}  # by task file text
         self._tasks: dict[str | None, Task | None] = {}  # by task file text
         self._bad_keys: set[str] = set()
+        self._new = RateLimit(NEW_PER_S, NEW_BURST)
+        self._drops = RefusalLog(log, SERVICE, burst=1)
+        self.dropped = 0  # messages of sessions not shown (the flood's)
         self.received = 0
         framed = self._default_k()
         self.layout = blueprint(kl=truth is not None, chain=self.chain.describe(), k=framed)
@@ -122,12 +136,14 @@ class Dashboard:
             self._skip(key, str(exc))
             return False
         self.received += 1
-        if isinstance(message, SessionConfigured):
-            self._task_toml.setdefault(session, message.task_toml)
+        if session not in self.sessions and not self._admit(key, log_time_ns):
+            return False
         panels = self._panels(session, partial=message.seq != 0 or self._cached(session,
                                                                                    message))
         if panels is None:
             return False
+        if isinstance(message, SessionConfigured):
+            self._task_toml.setdefault(session, message.task_toml)
         if isinstance(message, ModelUpdated) and session not in self._truth_built:
             # at the first model: the learner's SessionConfigured (with the task) came first
             self._truth_built.add(session)
@@ -139,9 +155,22 @@ class Dashboard:
             self._skip(key, f"{type(message).__name__} does not fit its panels: {exc}")
             return False
 
+    def _admit(self, key: str, log_time_ns: int) -> bool:
+        """Whether a new session is shown (its first message here, at log_time_ns)."""
+        if len(self.sessions) < MAX_SESSIONS and self._new.take(log_time_ns / 1e9):
+            return True
+        self.dropped += 1
+        self._drops.refused(key, f"not shown: a new session over the dashboard's"
+                            f" {NEW_PER_S:g} a second (bursts of {NEW_BURST}) or its"
+                            f" {MAX_SESSIONS} sessions ({self.dropped} messages so far)")
+        return False
+
+    def tick(self) -> None:
+        self._drops.tick()
+
     def _skip(self, key: str, reason: str) -> None:
         """One warning per key: the dashboard only watches, it reports nothing on the bus."""
-        if key not in self._bad_keys:
+        if key not in self._bad_keys and len(self._bad_keys) < MAX_BAD_KEYS:
             self._bad_keys.add(key)
             log.warning("%s: skipped a message on %s: %s", SERVICE, key, reason)
 
@@ -172,6 +201,7 @@ class Dashboard:
         """The session's task: its SessionConfigured's text, else the dashboard's task file."""
         task_toml = self._task_toml.get(session)
         if task_toml not in self._tasks:
+            _make_room(self._tasks)
             try:
                 self._tasks[task_toml] = (
                     load_task(self._default_task or default_task_path()) if task_toml is None
@@ -187,12 +217,18 @@ class Dashboard:
             return None, []
         task_toml = self._task_toml.get(session)
         if task_toml not in self._truths:  # sessions of one task share it: built once
+            _make_room(self._truths)
             try:
                 self._truths[task_toml] = self.truth.truth(task_toml)
             except ValueError as exc:  # FileFormatError included: a user of another task
                 log.warning("%s: session %s: no KL divergence: %s", SERVICE, session, exc)
                 return None, []
         return self._truths[task_toml]
+
+
+def _make_room(kept: dict) -> None:
+    while len(kept) >= MAX_TASKS:
+        del kept[next(iter(kept))]
 
 
 class DashboardService:
@@ -210,7 +246,7 @@ class DashboardService:
         self.dashboard.handle(key, payload, self.clock())
 
     def tick(self, now_s: float) -> None:
-        pass
+        self.dashboard.tick()
 
     def refuse(self, key: str, reason: str, code: str = "") -> None:
         """An input refused before it was handled (run_service: too large, a failure)."""

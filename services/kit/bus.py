@@ -17,7 +17,15 @@ from collections import defaultdict
 from collections.abc import Callable, Iterable
 from typing import Protocol
 
-from taskpref.schemas.messages import MAX_SEQ, ErrorCode, ErrorReported, Message, encode, now_ns
+from taskpref.schemas.messages import (
+    MAX_SEQ,
+    ErrorCode,
+    ErrorReported,
+    Message,
+    clip,
+    encode,
+    now_ns,
+)
 
 from .boundary import PayloadLimit
 
@@ -356,7 +364,7 @@ class MessageWriter:
               code: str = ErrorCode.MALFORMED) -> Message:
         """Publish ErrorReported on the error key `key` about the input key `about`."""
         return self.send(key, ErrorReported, session, ordered=False, service=service,
-                         key=about, reason=reason, code=str(code))
+                         key=clip(about), reason=clip(reason), code=str(code))
 
     def next_seq(self, key: str) -> int:
         with self._lock:

@@ -35,7 +35,7 @@ from .bus import GONE, Bus, LivelinessHandler, QueryHandler
 from .liveliness import wait_for_peers
 from .ordering import StreamOrder
 from .signals import StopSignal
-from .worker import Inbox, Service, run_service, takes_sources
+from .worker import Inbox, Service, lanes_of, run_service, takes_sources
 
 __all__ = ["Plan", "Watch", "serve_process"]
 
@@ -124,7 +124,7 @@ def _serve(role: str, robot: str, bus: Bus, plan: Plan, stop: threading.Event,
            log: logging.Logger) -> int | None:
     """The plan's steps in order; None if it did not start (said in the log)."""
     inbox = plan.inbox or Inbox(StreamOrder() if plan.ordered else None,
-                                limit=bus.payload_limit)
+                                limit=bus.payload_limit, lanes=lanes_of(plan.worker))
     sourced = {"sources": True} if takes_sources(plan.worker) else {}
     for key_expr in plan.subscriptions:
         bus.subscribe(key_expr, inbox.put, **sourced)

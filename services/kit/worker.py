@@ -12,10 +12,11 @@ ticks at once instead of at its next tick.
 from __future__ import annotations
 
 import logging
-import queue
 import threading
 import time
+from collections import deque
 from collections.abc import Callable, Iterable
+from dataclasses import dataclass
 from typing import Protocol
 
 from taskpref.schemas.messages import ErrorCode
@@ -24,7 +25,8 @@ from .boundary import PayloadLimit, RefusalLog
 from .bus import Bus
 from .ordering import StreamOrder
 
-__all__ = ["Service", "Inbox", "run_service", "refuse", "takes_sources"]
+__all__ = ["Service", "Inbox", "Lanes", "run_service", "refuse", "takes_sources",
+           "lanes_of"]
 
 log = logging.getLogger("taskpref.worker")
 
@@ -44,7 +46,8 @@ class Service(Protocol):
     # service reports, one line in its log) and `refusals`, its RefusalLog. A service
     # without them has its refusals logged by run_service. `takes_sources = True`: its
     # subscriptions name who published each message, handed over as
-    # on_message(key, payload, source) (services/kit/bus.py, SourcedHandler).
+    # on_message(key, payload, source) (services/kit/bus.py, SourcedHandler). `lanes`, a
+    # Lanes: what it has now (a live session) is handed over before the rest.
 
 
 class _Oversized:
@@ -59,16 +62,83 @@ class _Oversized:
 _WAKE = ("", b"", None)  # queued by Inbox.wake: no message, a tick now
 
 
+@dataclass(frozen=True)
+class Lanes:
+    """How an Inbox ranks what comes: `group(key)` (a session's name, None: no group) and
+    `known(group)` (whether the service has it now: a live session). A known group's
+    messages are handed over before the others', so a flood of new names (sessions that do
+    not exist) waits behind the sessions that run; a group keeps its messages' order (one
+    that becomes known while some of its messages wait with the others stays there until
+    they are handed over)."""
+
+    group: Callable[[str], str | None]
+    known: Callable[[str | None], bool]
+
+
+class _Lane:
+    """A queue with its bytes counted, in all and per source."""
+
+    def __init__(self):
+        self.items: deque[tuple[str, bytes | _Oversized, str | None]] = deque()
+        self.bytes = 0
+        self.of_source: dict[str | None, int] = {}
+        self.groups: dict[str | None, int] = {}  # group -> its messages here
+
+    def push(self, item, size: int, group: str | None) -> None:
+        self.items.append(item)
+        self.bytes += size
+        self.of_source[item[2]] = self.of_source.get(item[2], 0) + size
+        self.groups[group] = self.groups.get(group, 0) + 1
+
+    def pop(self, lanes: Lanes | None):
+        item = self.items.popleft()
+        size = _size(item)
+        self.bytes -= size
+        left = self.of_source[item[2]] - size
+        if left:
+            self.of_source[item[2]] = left
+        else:
+            del self.of_source[item[2]]
+        group = lanes.group(item[0]) if lanes is not None and item[0] else None
+        if self.groups.get(group, 0) > 1:
+            self.groups[group] -= 1
+        else:
+            self.groups.pop(group, None)
+        return item
+
+
+def _size(item) -> int:
+    payload = item[1]
+    return len(item[0]) + (len(payload) if isinstance(payload, bytes) else 64)
+
+
+# What an inbox holds at most (docs/operations.md, "Floods"): in all, and of one source (a
+# Zenoh session), so that messages coming faster than the service takes them cost bounded
+# memory whatever their sizes; what does not fit is dropped and counted.
+MAX_QUEUED_BYTES = 64_000_000
+MAX_SOURCE_BYTES = 16_000_000
+
+
 class Inbox:
     """The queue between transport threads and the worker.
 
     order: put messages back in their publishers' order (held ones are released by `get`).
     limit: a payload over it is queued as its refusal, before anything decodes it.
+    lanes: a known group's messages first (Lanes); max_bytes, max_source_bytes: what it
+    holds at most, in all and of one source; beyond, a message is dropped (`dropped`,
+    one log line a second).
     """
 
-    def __init__(self, order: StreamOrder | None = None, *, limit: PayloadLimit | None = None):
+    def __init__(self, order: StreamOrder | None = None, *, limit: PayloadLimit | None = None,
+                 lanes: Lanes | None = None, max_bytes: int = MAX_QUEUED_BYTES,
+                 max_source_bytes: int = MAX_SOURCE_BYTES):
         self.limit = limit or PayloadLimit()
-        self._queue: queue.Queue[tuple[str, bytes | _Oversized, str | None]] = queue.Queue()
+        self.lanes = lanes
+        self.max_bytes, self.max_source_bytes = max_bytes, max_source_bytes
+        self.dropped = 0  # messages that did not fit
+        self._drops = RefusalLog(log, "inbox", burst=1)
+        self._ready = threading.Condition(threading.Lock())
+        self._known, self._others = _Lane(), _Lane()
         self._order = order
         self._order_lock = threading.Lock()
 
@@ -76,28 +146,60 @@ class Inbox:
         """A Handler, and a SourcedHandler (source: who published it)."""
         reason = self.limit.exceeded_by(len(payload))
         if reason is not None:  # not even its stream is decoded
-            self._queue.put((key, _Oversized(reason), source))
+            self._enqueue((key, _Oversized(reason), source))
             return
         if self._order is None:
-            self._queue.put((key, payload, source))
+            self._enqueue((key, payload, source))
             return
         with self._order_lock:
             for item in self._order.put(key, payload, time.monotonic(), source):
-                self._queue.put(item)
+                self._enqueue(item)
+
+    def _enqueue(self, item) -> None:
+        size = _size(item)
+        group = None
+        if self.lanes is not None and item[0]:
+            group = self.lanes.group(item[0])
+        with self._ready:
+            lane = self._others
+            if self.lanes is None or (self.lanes.known(group)
+                                      and group not in self._others.groups):
+                lane = self._known
+            queued = self._known.bytes + self._others.bytes
+            of_source = (self._known.of_source.get(item[2], 0)
+                         + self._others.of_source.get(item[2], 0))
+            if item is not _WAKE and (queued + size > self.max_bytes
+                                      or of_source + size > self.max_source_bytes):
+                self.dropped += 1
+                self._drops.refused(item[0], f"dropped: the queue holds {queued} bytes"
+                                    f" ({of_source} of its source), at most {self.max_bytes}"
+                                    f" ({self.max_source_bytes} of one source)")
+                return
+            lane.push(item, size, group)
+            self._ready.notify()
 
     def get(self, timeout_s: float) -> tuple[str, bytes | _Oversized, str | None] | None:
         if self._order is not None:
             with self._order_lock:
                 for item in self._order.due(time.monotonic()):
-                    self._queue.put(item)
-        try:
-            return self._queue.get(timeout=timeout_s)
-        except queue.Empty:
-            return None
+                    self._enqueue(item)
+        with self._ready:
+            if not (self._known.items or self._others.items):
+                self._ready.wait(timeout_s)
+            self._drops.tick()
+            for lane in (self._known, self._others):
+                if lane.items:
+                    return lane.pop(self.lanes)
+        return None
+
+    @property
+    def queued(self) -> int:
+        with self._ready:
+            return len(self._known.items) + len(self._others.items)
 
     def wake(self) -> None:
         """Have the worker tick now (any thread): input it polls has come."""
-        self._queue.put(_WAKE)
+        self._enqueue(_WAKE)
 
     def drain(self, service: Service) -> int:
         """Handle everything queued now (tests on the in-memory bus); returns the count."""
@@ -119,6 +221,11 @@ def refuse(service: Service, key: str, reason: str, code: ErrorCode) -> None:
     except Exception:
         log.exception("could not report a refused input on %s", key)
     _refusals(service).refused(key, reason)
+
+
+def lanes_of(service: Service) -> Lanes | None:
+    """The service's Lanes (its `lanes` attribute), None if it has none."""
+    return getattr(service, "lanes", None)
 
 
 def takes_sources(service: Service) -> bool:
@@ -172,7 +279,8 @@ def run_service(
     liveliness token, so whoever waits for the token may publish at once.
     ordered: hand messages over in each publisher's order across keys (services/kit/ordering.py).
     """
-    inbox = inbox or Inbox(StreamOrder() if ordered else None, limit=bus.payload_limit)
+    inbox = inbox or Inbox(StreamOrder() if ordered else None, limit=bus.payload_limit,
+                           lanes=lanes_of(service))
     for key_expr in subscriptions:
         bus.subscribe(key_expr, inbox.put, **({"sources": True} if takes_sources(service)
                                               else {}))

@@ -56,7 +56,7 @@ LEARNER_OPTIONS = {"default": LearnerOptions.watching, "paper": LearnerOptions.p
 
 # What shapes a learner's behaviour is its config less these (where and how long it runs).
 _NOT_BEHAVIOUR = ("robot", "service", "snapshot_dir", "question_timeout_s", "max_live_sessions",
-                  "idle_archive_s", "finished_archive_s", "instance")
+                  "new_sessions_per_s", "idle_archive_s", "finished_archive_s", "instance")
 
 # -- the rules: each takes (field name, value) and gives the value kept, or raises ---------------
 
@@ -91,6 +91,13 @@ def _among(choices: Any) -> Rule:
 def _finite(name: str, value: Any) -> float:
     if not isinstance(value, int | float) or not math.isfinite(value):
         raise ValueError(f"{name} must be a finite number, got {value!r}")
+    return float(value)
+
+
+def _rate(name: str, value: Any) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float) or not (
+            math.isfinite(value) and value > 0):
+        raise ValueError(f"{name} must be a finite number > 0 (a second), got {value!r}")
     return float(value)
 
 
@@ -144,6 +151,8 @@ class LearnerConfig:
     question_timeout_s: a question unanswered this long expires; 0 (the default) means never.
     snapshot_dir:       one <session>.json per session, rewritten after every change; None: off.
     max_live_sessions:  sessions held in memory; the least recently active goes to the archive.
+    new_sessions_per_s: new sessions opened at most this often from one publisher, in bursts
+                        of 4 s of it (admission.py).
     idle_archive_s:     a session without input this long goes to the archive (with a snapshot
                         directory); 0 means never.
     finished_archive_s: a finished session goes to the archive (and its publishers, with
@@ -166,6 +175,7 @@ class LearnerConfig:
     question_timeout_s: float = _setting(0.0, _seconds(never=True, as_float=True))
     snapshot_dir: Path | None = _setting(None, _folder)
     max_live_sessions: int = _setting(1000, _integer(1))
+    new_sessions_per_s: float = _setting(5.0, _rate)
     idle_archive_s: float = _setting(3600.0, _seconds(never=True))
     finished_archive_s: float = _setting(10.0, _seconds(never=False))
     seed: int = _setting(0, _integer(0))
@@ -196,6 +206,7 @@ class LearnerConfig:
             "question_timeout_s": self.question_timeout_s,
             "snapshot_dir": None if self.snapshot_dir is None else str(self.snapshot_dir),
             "max_live_sessions": self.max_live_sessions,
+            "new_sessions_per_s": self.new_sessions_per_s,
             "idle_archive_s": self.idle_archive_s,
             "finished_archive_s": self.finished_archive_s,
             "seed": self.seed,

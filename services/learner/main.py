@@ -84,6 +84,12 @@ def add_learner_arguments(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--max-live-sessions", type=int, default=defaults.max_live_sessions,
                        help="sessions held in memory; beyond, the least recently active is"
                        f" archived (default {defaults.max_live_sessions})")
+    group.add_argument("--new-sessions", metavar="PER_S", type=float,
+                       default=defaults.new_sessions_per_s,
+                       help="new sessions opened at most this often a second from one"
+                       " publisher (bursts of 4 s of it; 4 times that from all together);"
+                       f" beyond, refused as too_many_sessions (default"
+                       f" {defaults.new_sessions_per_s:g})")
     group.add_argument("--idle-archive", metavar="SECONDS", type=float,
                        default=defaults.idle_archive_s,
                        help="archive a session without input for this long; 0 = never"
@@ -115,6 +121,7 @@ def learner_config(args: argparse.Namespace, robot: str) -> LearnerConfig:
             snapshot_dir=None if args.no_snapshots else instance_dir(args.snapshot_dir,
                                                                      args.instance),
             max_live_sessions=args.max_live_sessions,
+            new_sessions_per_s=args.new_sessions,
             idle_archive_s=args.idle_archive,
             finished_archive_s=args.finished_archive,
             seed=args.seed,

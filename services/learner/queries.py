@@ -97,7 +97,7 @@ SESSION_QUERIES: dict[str, Callable[[LearnerSession, LearnerConfig], bytes]] = {
 
 def status_reply(config: LearnerConfig, task_name: str, live: list[LearnerSession], *,
                  now_s: float, uptime_s: float, rejected: int, replicas: int,
-                 snapshot_failures: int) -> bytes:
+                 snapshot_failures: int, admission: dict[str, Any] | None = None) -> bytes:
     """The learner and its live sessions; now_s: the service clock (question ages)."""
     return reply({
         "service": config.service,
@@ -119,6 +119,7 @@ def status_reply(config: LearnerConfig, task_name: str, live: list[LearnerSessio
             for s in live if s.pending is not None
         ],
         "rejected_messages": rejected,
+        "new_sessions": admission or {},
         "replicas": replicas,
         "snapshot_failures": snapshot_failures,
         "config": config.describe(),

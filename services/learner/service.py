@@ -48,8 +48,10 @@ from taskpref.services.core import ExactEngine, Learner, Strategy, Task, TaskMod
 from taskpref.services.kit.boundary import Malformed, RefusalLog, decode
 from taskpref.services.kit.bus import Bus
 from taskpref.services.kit.versions import machine, software_versions
+from taskpref.services.kit.worker import Lanes
 
 from . import queries
+from .admission import Admission, OwnersAlive
 from .cluster import Cluster
 from .config import (
     ENGINES,
@@ -82,8 +84,6 @@ __all__ = [
 log = logging.getLogger("taskpref.learner")
 
 INPUT_CHANNELS = ("demo", "action", "answer")
-ALIVE_CHECK_S = 1.0  # how long whether a stream's owner is still there is taken as known
-MAX_ALIVE_KNOWN = 1000
 UNKNOWN_SESSION = keys.UNKNOWN_SESSION
 
 
@@ -120,6 +120,9 @@ class LearnerService:
         self._store = SessionStore(config.snapshot_dir, task)
         self._lock = threading.RLock()
         self._sessions: dict[str, LearnerSession] = {}  # least recently active first
+        self.admission = Admission(config.new_sessions_per_s, 4 * config.new_sessions_per_s)
+        # a live session's messages before the others' (a flood of new names waits)
+        self.lanes = Lanes(group=_session_of, known=self._sessions.__contains__)
         self._exact = ExactEngine(task.memberships) if config.engine == "exact" else None
         self._task_fingerprint = task_fingerprint(task)
         self._config_fingerprint = config.fingerprint()
@@ -129,8 +132,7 @@ class LearnerService:
         self._started_s = clock()
         self._next_archive_check_s = self._started_s
         self._restored: list[str] = []
-        # (session, owner, claimant) -> (the owner still there, when asked): _source_alive
-        self._alive: dict[tuple[str, str, str | None], tuple[bool, float]] = {}
+        self._owners = OwnersAlive(bus, config.robot, INPUT_CHANNELS)
         self._outboxes: dict[str, list[tuple[str, bytes]]] = {}  # restored, maybe unpublished
         self._announced = False
         self._finishing: dict[str, float] = {}  # finished session -> when it is archived
@@ -261,6 +263,7 @@ class LearnerService:
             return queries.status_reply(
                 self.config, self.task.name, list(self._sessions.values()), now_s=now,
                 uptime_s=now - self._started_s, rejected=self.rejected,
+                admission=self.admission.describe(),
                 replicas=self._cluster.replica_count(),
                 snapshot_failures=self.snapshot_failures)
 
@@ -345,39 +348,25 @@ class LearnerService:
         return channel, message
 
     def _take(self, channel: str, message: Message, source: str | None = None) -> None:
+        new = message.session not in self._sessions and not self._store.has_archived(
+            message.session)
+        if new and (why := self.admission.admit(source, self.clock())) is not None:
+            raise Refused(ErrorCode.TOO_MANY_SESSIONS, why)
         s = self._session(message.session)
         asked_s = None if s.pending is None else s.pending.asked_s
         try:
             out = s.take(channel, message, self.clock(), tau=self._tau,
                          criterion=self.config.criterion, source=source,
-                         alive=lambda owner, publisher, claimant: self._source_alive(
-                             s, owner, publisher, claimant))
+                         alive=lambda owner, publisher, claimant: self._owners.alive(
+                             s, owner, publisher, claimant, self.clock()))
         except Refused:
+            if new:  # a session its first message did not open is not kept
+                self._sessions.pop(s.name, None)
             raise  # raised before anything changed
         except Exception:
             self._rollback(s, asked_s)
             raise
         self._send(s, out)
-
-    def _source_alive(self, s: LearnerSession, owner: str, publisher: str,
-                      claimant: str | None) -> bool:
-        """Whether `owner`, holding `publisher`'s stream of session s, still publishes on one
-        of the session's keys it published on, asked of the bus because `claimant` claims a
-        newer epoch: at most once a second for the same claimant (a flood of newer epochs is
-        not a flood of liveliness queries; a restarted publisher is a new claimant)."""
-        now = self.clock()
-        asked = (s.name, owner, claimant)
-        known = self._alive.get(asked)
-        if known is not None and now - known[1] < ALIVE_CHECK_S:
-            return known[0]
-        channels = [c for c, streams in s.windows.items() if publisher in streams]
-        alive = self.bus.source_alive(
-            owner, [keys.channel_key(self.config.robot, s.name, c)
-                    for c in channels or INPUT_CHANNELS], timeout_s=ALIVE_CHECK_S)
-        self._alive[asked] = (alive, now)
-        while len(self._alive) > MAX_ALIVE_KNOWN:
-            self._alive.pop(next(iter(self._alive)))
-        return alive
 
     # -- outgoing messages --------------------------------------------------------------
 

@@ -34,7 +34,14 @@ from taskpref.services.kit.bus import Bus
 from taskpref.services.kit.defaults import RECORDINGS_DIR
 from taskpref.services.kit.process import Plan, serve_process
 
-from .service import DEFAULT_FLUSH_S, SERVICE, CannotRecord, RecorderService, RecordingMetadata
+from .service import (
+    DEFAULT_FLUSH_S,
+    MAX_CHANNELS,
+    SERVICE,
+    CannotRecord,
+    RecorderService,
+    RecordingMetadata,
+)
 from .spool import DEFAULT_LIMIT
 
 __all__ = ["add_arguments", "run", "plan", "default_out"]
@@ -86,6 +93,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--hold", type=float, default=DEFAULT_HOLD_MB, metavar="MB",
                    help="while the disk refuses to write (full, read-only), hold up to this"
                    f" much of the recording in memory, then stop (default {DEFAULT_HOLD_MB:g})")
+    g.add_argument("--max-channels", type=int, default=MAX_CHANNELS, metavar="N",
+                   help="channels (keys) the file holds at most; messages on more keys are"
+                   f" counted and not recorded (default {MAX_CHANNELS})")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -94,6 +104,8 @@ def run(args: argparse.Namespace) -> int:
     options = zenoh_options(args)
     if args.flush <= 0:
         raise ValueError(f"--flush {args.flush}: must be positive")
+    if args.max_channels < 1:
+        raise ValueError(f"--max-channels {args.max_channels}: must be at least 1")
     if not args.hold > 0:
         raise ValueError(f"--hold {args.hold}: must be positive")
     task = load_task(args.task)
@@ -103,14 +115,15 @@ def run(args: argparse.Namespace) -> int:
         SERVICE, options.robot, open_bus(options),
         lambda bus, stop, resources: plan(bus, out, metadata, resources, flush_s=args.flush,
                                           asked_for=args.out,
-                                          hold_bytes=int(args.hold * 2**20)),
+                                          hold_bytes=int(args.hold * 2**20),
+                                          max_channels=args.max_channels),
         about=f"task {task.name}, {options.describe()}, to {out}",
     )
 
 
 def plan(bus: Bus, out: Path, metadata: RecordingMetadata, resources: ExitStack, *,
          flush_s: float = DEFAULT_FLUSH_S, asked_for: Path | None = None,
-         hold_bytes: int = DEFAULT_LIMIT) -> Plan:
+         hold_bytes: int = DEFAULT_LIMIT, max_channels: int = MAX_CHANNELS) -> Plan:
     """The recording open (finished when the process ends, also on an exception) and
     subscribed to every key of the robot, with the publishers' caches; it answers
     rpc/recorded and writes what arrives until the stop event."""
@@ -118,7 +131,8 @@ def plan(bus: Bus, out: Path, metadata: RecordingMetadata, resources: ExitStack,
         log.warning("recorder: %s exists (a recorder before this one?): kept; recording to %s",
                     asked_for, out)
     recorder = resources.enter_context(RecorderService(bus, out, metadata, flush_s=flush_s,
-                                                       hold_limit=hold_bytes))
+                                                       hold_limit=hold_bytes,
+                                                       max_channels=max_channels))
     recorder.subscribe()  # into its own queue, each message stamped with its arrival
 
     def record(stop: threading.Event) -> None:

@@ -79,6 +79,9 @@ METADATA_NAME = "taskpref"
 MESSAGE_ENCODING = "json"
 SCHEMA_ENCODING = "jsonschema"
 DEFAULT_FLUSH_S = 1.0
+# Channels a file holds at most: a session has a few, so this is thousands of sessions, and
+# a flood of made-up session names stops making channels here (docs/operations.md, "Floods").
+MAX_CHANNELS = 10_000
 # Chunks end at this size as well as every flush_s; a recording at our rates rarely fills one.
 CHUNK_SIZE = 1024 * 1024
 
@@ -163,6 +166,7 @@ class RecorderService:
         flush_s: float = DEFAULT_FLUSH_S,
         monotonic: Callable[[], float] = time.monotonic,
         hold_limit: int = DEFAULT_LIMIT,
+        max_channels: int = MAX_CHANNELS,
     ):
         if flush_s <= 0:
             raise ValueError(f"flush_s {flush_s}: must be positive")
@@ -183,6 +187,10 @@ class RecorderService:
         self._queue: queue.Queue[tuple[int, str, bytes | str] | _Loss] = queue.Queue()
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
+        if max_channels < 1:
+            raise ValueError(f"max_channels {max_channels}: must be at least 1")
+        self.max_channels = max_channels
+        self.over_channels = 0  # messages on new keys once the file had max_channels
         self._described: set[str] = set()  # sessions with their metadata record
         self._written: set[tuple[str, int, int]] = set()  # (key, seq, hash of the bytes)
         self.duplicates = 0  # messages received again (a backfill, a republished outbox)
@@ -337,6 +345,11 @@ class RecorderService:
         except Exception as exc:  # msgspec.DecodeError / ValidationError
             self._skip(key, f"does not decode as a {channel} message: {exc}")
             return
+        if key not in self._channels and len(self._channels) >= self.max_channels:
+            self.over_channels += 1  # a flood of names must not make a channel each
+            self._refusals.refused(key, f"not recorded: the file has its {self.max_channels}"
+                                   " channels (--max-channels)")
+            return
         seen = (key, message.seq, hash(payload))
         if seen in self._written:
             self.duplicates += 1
@@ -458,6 +471,9 @@ class RecorderService:
         if self.duplicates:
             log.info("recorder: %s: %d message(s) received twice, written once", self.path,
                      self.duplicates)
+        if self.over_channels:
+            log.warning("recorder: %s: %d message(s) on keys beyond the file's %d channels"
+                        " not recorded", self.path, self.over_channels, self.max_channels)
         for key in sorted(self.stats):
             s = self.stats[key]
             log.info("recorder:   %s: %d messages, %d bytes", key, s.messages, s.bytes)

@@ -126,7 +126,7 @@ def relearn_session(session: str, messages: list[RecordedMessage],
     out: list[Out] = []
     rejected = 0
 
-    def take(key: str, payload: bytes, now: float) -> None:
+    def take(key: str, payload: bytes, _source: str | None, now: float) -> None:
         nonlocal rejected
         out.extend(machine.expire_if_due(now, config.question_timeout_s))
         try:
