@@ -1160,3 +1160,33 @@ def test_a_live_sessions_messages_go_ahead_of_a_flood_of_new_names():
     key, payload, source = lanes_inbox.get(0.0)
     assert key == rig.key("real", "action") and source == "capture-1"
     assert all(lanes_inbox.get(0.0)[0] != rig.key("real", "action") for _ in range(50))
+
+
+def test_a_malformed_query_is_one_counted_line_and_an_unknown_session_none(caplog):
+    rig = Rig(strategy="P")
+    with caplog.at_level(logging.WARNING, logger=LOGGER):
+        no_session = json.loads(rig.service.query_model("k", "sessio=x"))
+        unknown = json.loads(rig.service.query_model("k", "session=nobody"))
+    assert "session=<name>" in no_session["error"] and "unknown session" in unknown["error"]
+    assert len(warnings_of(caplog)) == 1 and "sessio=x" in warnings_of(caplog)[0].getMessage()
+    assert json.loads(rig.service.query_status("k", ""))["malformed_queries"] == 1
+
+
+def test_a_restarted_learner_takes_what_the_publishers_cached_as_such(tmp_path, caplog):
+    """The capture's cache handed to a restarted learner: duplicates, not reported (counted,
+    one line); a duplicate once REDELIVERY_S is over is reported again."""
+    clock = FakeClock(0.0)
+    rig = Rig(strategy="P", sources=True, snapshot_dir=tmp_path, clock=clock)
+    rig.demo("s1", 0)
+    rig.act("s1", 0, 0, "bread")
+    cached = [(k, p) for k, p in rig.bus.published if k.endswith(("/demo", "/action"))]
+    rig.start_service()
+    with caplog.at_level(logging.INFO, logger=LOGGER):
+        for key, payload in cached:
+            rig.inbox.put(key, payload, "capture-1")
+        assert of(rig.drain(), ErrorReported) == []
+    assert json.loads(rig.service.query_status("k", ""))["redelivered_after_restart"] == 2
+    assert sum("taken as such" in r.getMessage() for r in caplog.records) == 1
+    clock.now += service_module.REDELIVERY_S + 1
+    rig.inbox.put(*cached[-1], "capture-1")
+    assert [e.code for e in of(rig.drain(), ErrorReported)] == ["duplicate"]

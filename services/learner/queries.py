@@ -97,7 +97,8 @@ SESSION_QUERIES: dict[str, Callable[[LearnerSession, LearnerConfig], bytes]] = {
 
 def status_reply(config: LearnerConfig, task_name: str, live: list[LearnerSession], *,
                  now_s: float, uptime_s: float, rejected: int, replicas: int,
-                 snapshot_failures: int, admission: dict[str, Any] | None = None) -> bytes:
+                 snapshot_failures: int, admission: dict[str, Any] | None = None,
+                 malformed_queries: int = 0, redelivered: int = 0) -> bytes:
     """The learner and its live sessions; now_s: the service clock (question ages)."""
     return reply({
         "service": config.service,
@@ -120,6 +121,8 @@ def status_reply(config: LearnerConfig, task_name: str, live: list[LearnerSessio
         ],
         "rejected_messages": rejected,
         "new_sessions": admission or {},
+        "malformed_queries": malformed_queries,
+        "redelivered_after_restart": redelivered,
         "replicas": replicas,
         "snapshot_failures": snapshot_failures,
         "config": config.describe(),

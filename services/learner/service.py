@@ -1,4 +1,5 @@
 """The learner service: one `LearnerSession` per session, driven by messages on a Bus.
+(Over 600 lines: every part of it holds the one lock over the sessions, below.)
 
 Inputs (`subscriptions`): taskpref/<robot>/*/demo, .../action, .../answer, handed over in
 each publisher's order (run_service(ordered=True)). What each input gives, and that every
@@ -85,6 +86,10 @@ log = logging.getLogger("taskpref.learner")
 
 INPUT_CHANNELS = ("demo", "action", "answer")
 UNKNOWN_SESSION = keys.UNKNOWN_SESSION
+# A restarted learner's subscribers are handed what the publishers cache within a heartbeat
+# or two (services/runtime/zenoh_bus.py): duplicates this soon after a session's
+# resumption are that, not faults.
+REDELIVERY_S = 10.0
 
 
 # -- the service ----------------------------------------------------------------------------
@@ -116,6 +121,10 @@ class LearnerService:
         self.clock = clock
         self.task_toml = task_toml
         self.rejected = 0
+        self.malformed_queries = 0  # each a warning line (RefusalLog)
+        self.redelivered = 0  # the publishers' caches handed to a restarted learner
+        self._resumed_s: dict[str, float] = {}  # session resumed at start -> when
+        self._redelivered_to: set[str] = set()
         self.refusals = RefusalLog(log, "learner")
         self._store = SessionStore(config.snapshot_dir, task)
         self._lock = threading.RLock()
@@ -219,11 +228,26 @@ class LearnerService:
                 self._take(channel, message, source)
             except Refused as refused:
                 session = getattr(refused, "session", session)
-                self._reject(key, session, refused.code, refused.reason)
+                if not self._redelivered(session, refused.code):
+                    self._reject(key, session, refused.code, refused.reason)
             except Exception as exc:  # a bug must not stop the service; state was rolled back
                 log.exception("learner: internal error on %s", key)
                 self._report(key, session, ErrorCode.INTERNAL,
                              f"internal error, message dropped: {exc!r}")
+
+    def _redelivered(self, session: str | None, code: ErrorCode) -> bool:
+        """A duplicate within REDELIVERY_S of the session's resumption at start: what its
+        publishers' caches hand the new subscriber (services/runtime/zenoh_bus.py), taken
+        before the restart. Counted, one line per session, not reported as an error."""
+        resumed = self._resumed_s.get(session) if code == ErrorCode.DUPLICATE else None
+        if resumed is None or self.clock() - resumed > REDELIVERY_S:
+            return False
+        if session not in self._redelivered_to:
+            self._redelivered_to.add(session)
+            log.info("learner: session %s: what its publishers cached, taken before the"
+                     " restart, is taken as such (not reported)", session)
+        self.redelivered += 1
+        return True
 
     def tick(self, now_s: float) -> None:
         """Expire questions pending longer than question_timeout_s; archive idle sessions."""
@@ -263,7 +287,8 @@ class LearnerService:
             return queries.status_reply(
                 self.config, self.task.name, list(self._sessions.values()), now_s=now,
                 uptime_s=now - self._started_s, rejected=self.rejected,
-                admission=self.admission.describe(),
+                admission=self.admission.describe(), malformed_queries=self.malformed_queries,
+                redelivered=self.redelivered,
                 replicas=self._cluster.replica_count(),
                 snapshot_failures=self.snapshot_failures)
 
@@ -280,6 +305,9 @@ class LearnerService:
                 s = self._query_session(parameters)
                 return None if s is None else answer(s, self.config)
             except QueryError as error:
+                if error.session is None:  # malformed (an unknown session is no fault)
+                    self.malformed_queries += 1
+                    self.refusals.refused(f"rpc?{parameters[:200]}", error.reason)
                 return queries.error_reply(error, self.config, list(self._sessions))
 
     def _query_session(self, parameters: str) -> LearnerSession | None:
@@ -571,6 +599,7 @@ class LearnerService:
                         _config_change(snap.config, self.config.describe()))
         self._sessions[s.name] = s
         self._restored.append(s.name)
+        self._resumed_s[s.name] = self.clock()
         self._outboxes[s.name] = [(o.key, o.payload.encode()) for o in snap.outbox]
         log.info("learner: session %s resumed from its snapshot", s.name)
 
