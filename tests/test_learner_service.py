@@ -627,11 +627,15 @@ def test_duplicates_are_still_detected_after_a_restart(tmp_path, caplog):
     before = rig.alphas("s1")
     rig.start_service()
     out = rig.raw(*bread)
-    # the last outbox again (bread's model and question), restore, then the refusal
-    assert [type(m) for m in out] == [ModelUpdated, QuestionAsked, ModelUpdated, ErrorReported]
+    # the last outbox again (bread's model and question), restore; the duplicate is what a
+    # publisher's cache hands a restarted learner: counted, not taken, not reported
+    assert [type(m) for m in out] == [ModelUpdated, QuestionAsked, ModelUpdated]
     assert [m.cause for m in of(out, ModelUpdated)] == ["action", "restore"]
-    assert "duplicate" in out[3].reason and out[3].key == bread[0]
+    assert rig.service.redelivered == 1
     assert np.array_equal(rig.alphas("s1")[0], before[0])
+    rig.clock.now += service_module.REDELIVERY_S + 1  # later, a duplicate is a fault
+    (error,) = rig.raw(*bread)
+    assert "duplicate" in error.reason and error.key == bread[0]
 
 
 def test_a_snapshot_holds_the_session_and_is_written_atomically(tmp_path):
