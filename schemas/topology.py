@@ -99,8 +99,13 @@ ROLES: dict[str, Role] = {
     "monitor": Role(subscribes=(ALL,), queries=ASKED),
     # A robot's own programs (docs/robots.md): a perception program puts the action ids it
     # sees on `observed`, a microphone's or a GUI's the answers on `replied`; they may follow
-    # the questions and the robot's lines.
-    "perception": Role(publishes=INPUTS, subscribes=("question", "speech")),
+    # the session (its demonstrations, actions, questions, answers, the robot's lines, the
+    # errors) and
+    # ask the learner where it stands. `taskpref ros2 --beside` is one: it reports the input
+    # it cannot even relay (a message that is not a String) on `error`.
+    "perception": Role(publishes=(*INPUTS, "error"),
+                       subscribes=("demo", "action", "question", "answer", "speech", "error"),
+                       queries=("session",)),
 }
 # The person's page (`taskpref ui`) runs a capture and a dialogue in one process, shows the
 # robot's lines and asks "what have you learned?"; it holds the dialogue's token too (so it

@@ -23,19 +23,14 @@ from __future__ import annotations
 import collections
 import json
 import signal
-import subprocess
-import sys
-import threading
-from pathlib import Path
 
 import pytest
 from helpers import robot_name
 from hosts_support import Deployment
 from netns import Network
-from ros2_support import read_bag, ros_domain
+from ros2_support import RobotProcess, read_bag, ros_domain
 from system_support import (
     TASK_PATH,
-    USER_PATH,
     assert_same_model,
     in_process_session,
     start_recorder,
@@ -55,7 +50,6 @@ from taskpref.tools.recordings.recording import open_recording
 
 pytestmark = pytest.mark.slow
 
-ROBOT_PROGRAM = Path(__file__).resolve().parent / "ros2_robot.py"
 SEED = 2
 DEMOS = 2
 SESSION = "ros1"
@@ -63,47 +57,6 @@ SESSION = "ros1"
 # or the learner's turn after it beginning), or its second answer (the answer on its way).
 KILL_AFTER = {"action": 3, "answer": 2}
 SESSION_TIMEOUT_S = 180.0
-
-
-class RobotProcess:
-    """tests/ros2_robot.py in a host: its JSON events collected as they come."""
-
-    def __init__(self, prefix: list[str], log: Path, *args: str):
-        self.log = log
-        self.popen = subprocess.Popen(
-            [*prefix, sys.executable, str(ROBOT_PROGRAM), "--task", str(TASK_PATH), "--user",
-             str(USER_PATH), "--seed", str(SEED), "--demos", str(DEMOS), *args],
-            stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=log.open("wb"), text=True)
-        self.events: list[dict] = []
-        self._changed = threading.Condition()
-        threading.Thread(target=self._read, daemon=True).start()
-
-    def _read(self) -> None:
-        with self.log.with_suffix(".jsonl").open("w") as kept:  # for a look afterwards
-            for line in self.popen.stdout:
-                kept.write(line)
-                with self._changed:
-                    self.events.append(json.loads(line))
-                    self._changed.notify_all()
-
-    def of(self, event: str) -> list[dict]:
-        with self._changed:
-            return [e for e in self.events if e["event"] == event]
-
-    def wait_for(self, predicate, timeout_s: float, what: str) -> None:
-        with self._changed:
-            if not self._changed.wait_for(lambda: predicate(self), timeout_s):
-                raise AssertionError(f"{what}: not within {timeout_s:g} s; stderr:\n"
-                                     f"{self.log.read_text()[-3000:]}")
-
-    def stop(self) -> None:
-        if self.popen.poll() is None:
-            self.popen.send_signal(signal.SIGTERM)
-            try:
-                self.popen.wait(10.0)
-            except subprocess.TimeoutExpired:
-                self.popen.kill()
-                self.popen.wait()
 
 
 def _of_session(items, channel: str, kind):
@@ -141,7 +94,8 @@ def test_a_ros2_robot_teaches_a_session_through_the_node_killed_and_restarted(
                      "--demos", str(DEMOS)]
         node = r.start("ros2", node_args)
         r.wait_alive("ros2", node)
-        the_robot = RobotProcess(net["robot"].prefix, tmp_path / "robot.log", "--bad-first")
+        the_robot = RobotProcess(net["robot"].prefix, tmp_path / "robot.log", SEED, DEMOS,
+                                 "--bad-first")
         try:
             the_robot.wait_for(lambda rb: len(rb.of(when)) >= KILL_AFTER[when], 60.0,
                                f"{KILL_AFTER[when]} {when}s given")

@@ -3,12 +3,16 @@ answers, its own voice says the robot's lines.
 
     taskpref ros2 --session study-1                 # topics under /taskpref
     taskpref ros2 --session study-1 --namespace /nemo/taskpref --robot nemo --demos 5
+    taskpref ros2 --session study-1 --beside        # beside a capture and a dialogue
     ros2 topic pub --once /taskpref/action std_msgs/msg/String "{data: bread}"
     ros2 topic echo /taskpref/question
 
 This process is a ROS 2 node (rclpy; `pip install 'taskpref[ros2]'`) and runs the capture of
 the session and the dialogue of the robot, fed by the topics: it takes the place of
-`taskpref capture` and `taskpref dialogue` (run no other dialogue for the robot). Started
+`taskpref capture` and `taskpref dialogue` (run no other dialogue for the robot); with
+--beside it sits beside them (`capture --source zenoh`, `dialogue --answerer zenoh`):
+it shows their session on the topics and puts what the topics give on their input keys
+(beside.py), counting nothing itself. Started
 again with the same options after a crash, it continues the session where the learner has
 it. Exits 0 once the session's demonstrations are done, 1 if a turn outlasts
 --turn-timeout. docs/robots.md: the topics, their messages and QoS.
@@ -37,16 +41,20 @@ from taskpref.services.capture import (
 )
 from taskpref.services.dialogue import DialogueConfig, DialogueService, GivenAnswerer, SpeechConfig
 from taskpref.services.kit.bus import Bus
+from taskpref.services.kit.ordering import StreamOrder
 from taskpref.services.kit.process import Plan, Watch, serve_process
 from taskpref.services.kit.worker import Inbox
 
+from .beside import ROLE as BESIDE_ROLE
+from .beside import Beside, BesideConfig
 from .bridge import SERVICE, Bridge, RosVoice
 from .topics import DEFAULT_NAMESPACE, RosQos, check_namespace, topic_name, topic_table
 
 if TYPE_CHECKING:
     from .node import RosNode
 
-__all__ = ["add_arguments", "run", "plan", "Ros2Config", "config_from_args", "default_session"]
+__all__ = ["add_arguments", "run", "plan", "plan_beside", "Ros2Config", "config_from_args",
+           "default_session"]
 
 log = logging.getLogger(__name__)
 
@@ -82,6 +90,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         " back for the session's last messages (default 30; 0: do not wait)")
     d = RosQos()
     r = parser.add_argument_group("ROS 2 (the domain: ROS_DOMAIN_ID)")
+    r.add_argument("--beside", action="store_true",
+                   help="sit beside the session's capture (--source zenoh) and the robot's"
+                        " dialogue (--answerer zenoh) instead of taking their place: their"
+                        " lines, question and status on the topics, the topics' actions and"
+                        " answers on their observed and replied keys; the perception role")
     r.add_argument("--namespace", default=DEFAULT_NAMESPACE,
                    help=f"the topics' namespace (default {DEFAULT_NAMESPACE})")
     r.add_argument("--qos-reliability", choices=("reliable", "best_effort"),
@@ -143,9 +156,18 @@ def run(args: argparse.Namespace) -> int:
                          " 'taskpref[ros2]' (ros-rclpy, ros-std-msgs, ros-rmw-fastrtps-cpp)"
                          ) from None
 
+    if args.beside and args.role == SERVICE:  # the default: a robot's own program's
+        args.role = BESIDE_ROLE
     options = zenoh_options(args)
     config = config_from_args(args, options.robot)
     node = partial(RosNode, node_name(config.capture.robot), config.namespace, config.qos)
+    if args.beside:
+        beside = BesideConfig(options.robot, config.capture.session, config.capture.task,
+                              config.capture.demonstrations)
+        return serve_process(
+            BESIDE_ROLE, options.robot, open_bus(options),
+            lambda bus, stop, resources: plan_beside(beside, config, bus, resources, node),
+            about=f"{beside.describe()}; topics under {config.namespace}")
     return serve_process(
         SERVICE, options.robot, open_bus(options),
         lambda bus, stop, resources: plan(config, bus, resources, node,
@@ -184,6 +206,32 @@ def plan(config: Ros2Config, bus: Bus, resources: ExitStack, node: Callable[[], 
                  Watch(alive_key(c.robot, RECORDER), recorder.changed, history=True)],
         start=bridge.start, until=lambda: bridge.done, finish=finish, inbox=inbox,
     )
+
+
+def plan_beside(beside: BesideConfig, config: Ros2Config, bus: Bus, resources: ExitStack,
+                node: Callable[[], RosNode], *, grace_s: float = 1.0) -> Plan:
+    """This node beside the session's capture and the robot's dialogue (beside.py): their
+    messages in their publishers' order, their tokens as messages. At the end, `grace_s`
+    for the topics' last messages to reach the robot."""
+    ros = resources.enter_context(node())
+    worker = Beside(beside, bus, ros, lambda topic: topic_name(config.namespace, topic))
+    inbox = Inbox(StreamOrder(), limit=bus.payload_limit)
+    worker.wake = inbox.wake
+    ros.listen(action=worker.take_action, answer=worker.take_answer,
+               refused=worker.refused_on_ros)
+    log.info("%s: %s, node %s, topics:\n%s", SERVICE, beside.describe(), ros.name,
+             topic_table(config.namespace, config.qos))
+
+    def finish(stop: threading.Event) -> int:
+        worker.finish()
+        stop.wait(grace_s)
+        log.info("%s: session %r %s", SERVICE, beside.session,
+                 "done" if worker.finished else "not done: stopped")
+        return 0
+
+    return Plan(worker, worker.subscriptions(),
+                watches=[Watch(key, history=True) for key in worker.watched()],
+                start=worker.start, until=lambda: worker.done, finish=finish, inbox=inbox)
 
 
 def _outcome(bridge: Bridge) -> int:
