@@ -11,16 +11,24 @@ the zenoh answerer). Each bad input is one error on /taskpref/error and one Erro
 the capture's or the dialogue's. The recording holds every action, answer, question and
 line; the robot was shown every question and said every line. Killed with SIGKILL after the
 robot's third action and started again, the node continues: the same model (the lines said
-while it was down are the robot's only loss, and the recording holds them).
+while it was down are the robot's only loss, and the recording holds them). Over mutual TLS,
+every process with its own role's certificate, the node the perception role's: the same,
+and the router refuses nothing; the perception role may not publish a capture's message.
 """
 
 from __future__ import annotations
 
+import base64
 import collections
 import json
+import re
 import signal
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
+from helpers import free_endpoint, robot_name, wait_until
 from ros2_support import RobotProcess, ros_domain
 from system_support import (
     TASK_PATH,
@@ -32,15 +40,17 @@ from system_support import (
     typed_actions,
     wait_until_recorded,
 )
-from taskpref.schemas.keys import decoder_for, parse_channel_key
+from taskpref.schemas.keys import channel_key, decoder_for, input_key, parse_channel_key
 from taskpref.schemas.messages import (
     ActionObserved,
     AnswerGiven,
     ErrorReported,
     QuestionAsked,
     Utterance,
+    encode,
 )
 from taskpref.tools.recordings.recording import open_recording
+from taskpref.tools.run.secure import init
 
 pytestmark = pytest.mark.slow
 
@@ -49,6 +59,7 @@ DEMOS = 2
 SESSION = "bs1"
 KILL_AFTER_ACTIONS = 3
 SESSION_TIMEOUT_S = 180.0
+INTRUDER = Path(__file__).resolve().parent / "secure_intruder.py"
 TOPIC_OF = {"observed": "/taskpref/action", "replied": "/taskpref/answer"}
 
 
@@ -66,12 +77,32 @@ def _of_session(items, channel: str, kind) -> list:
     return out
 
 
-@pytest.mark.parametrize("kill", [False, True], ids=["beside", "beside-killed-and-restarted"])
+def _intrude(s: System, role: str, key: str, payload: bytes) -> None:
+    """tests/secure_intruder.py: `payload` put on `key` with `role`'s certificate."""
+    done = subprocess.run(
+        [sys.executable, str(INTRUDER), "--connect", s.endpoint, "--robot", s.robot,
+         "--secure", str(s.secure), "--role", role, "--key", key, "--payload-b64",
+         base64.b64encode(payload).decode(), "--count", "1", "--plain"],
+        stdin=subprocess.DEVNULL, capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0 and json.loads(done.stdout.splitlines()[-1])["opened"], (
+        done.stdout + done.stderr)
+
+
+@pytest.mark.parametrize(("kill", "secure"), [(False, False), (True, False), (False, True)],
+                         ids=["beside", "beside-killed-and-restarted", "beside-mutual-tls"])
 def test_the_node_beside_a_capture_and_a_dialogue_adds_the_robots_eyes_and_ears(
-        system, tmp_path, monkeypatch, kill):
-    s: System = system
-    with ros_domain() as domain:
+        request, tmp_path, monkeypatch, kill, secure):
+    """Over mutual TLS too: each process with its own role's certificate (the node: the
+    perception role's), the router's ACL refusing them nothing; a zenoh program with the
+    perception role's certificate may put an action id on observed, and may not publish an
+    ActionObserved (the capture's): the router refuses it."""
+    robot = robot_name(request, prefix="beside-")
+    directory = init(tmp_path / "secure", robot, ["localhost"]).path if secure else None
+    with (ros_domain() as domain,
+          System(free_endpoint("tls" if secure else "tcp"), robot, tmp_path,
+                 secure=directory) as s):
         monkeypatch.setenv("ROS_DOMAIN_ID", str(domain))
+        router = s.start_router()
         seen = ChannelLog(s)
         recording = tmp_path / "recording.mcap"
         recorder = start_recorder(s, recording, "--flush", "0.2")
@@ -158,3 +189,20 @@ def test_the_node_beside_a_capture_and_a_dialogue_adds_the_robots_eyes_and_ears(
             assert not said - spoken and said, (said - spoken)
         else:
             assert said == spoken, (said - spoken, spoken - said)
+        if not secure:
+            return
+        log = router.output()
+        assert not re.search(r"router: refused", log), log[-3000:]
+        # The perception role: an id on observed gets through, a capture's message does not.
+        forged = encode(ActionObserved(session="forged", seq=0, stamp_ns=1, publisher="capture",
+                                       epoch=1, order=0, demo=0, step=0, action="bread"))
+        free: list[bytes] = []
+        s.bus.subscribe(input_key(robot, "free", "observed"), lambda k, p: free.append(p))
+        _intrude(s, "perception", channel_key(robot, "forged", "action"), forged)
+        _intrude(s, "perception", input_key(robot, "free", "observed"), b"bread")
+        wait_until(lambda: free == [b"bread"], 20.0, "the put on observed")
+        assert not [k for k, _ in seen.snapshot() if "/forged/" in k]
+        wait_until(lambda: re.search(
+            rf"router: refused Put \(ingress\) on {channel_key(robot, 'forged', 'action')}:"
+            r" not allowed for role perception", router.output()), 20.0,
+            "the router's refusal in its log")

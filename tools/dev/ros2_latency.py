@@ -2,6 +2,7 @@
 question on /taskpref/question, as a ROS 2 robot sees it (docs/robots.md).
 
     .venv/bin/python tools/dev/ros2_latency.py --actions 300 --out out/ros2-latency.json
+    .venv/bin/python tools/dev/ros2_latency.py --actions 300 --beside   # beside mode
 
 A development script (not part of the package), the ROS 2 counterpart of `taskpref
 bench-latency`: the same learner (`--strategy A --engine exact --no-snapshots
@@ -15,6 +16,11 @@ to the entry of the callback that receives the question's line (the end action's
 nothing and are not timed, so compare with bench-latency's "of which QuestionAsked" row).
 The first --warmup questions are not counted. Prints, and writes to --out, the median, p90,
 p99, max and n in milliseconds, with the load average before and after.
+
+--beside: `taskpref ros2 --beside` beside a capture (`--source zenoh`) and a dialogue
+(`--answerer zenoh --speech none`) as processes of their own (docs/robots.md, "Beside a
+capture and a dialogue"): the action goes node -> capture -> learner -> dialogue (it says
+the question) -> node, two Zenoh hops more than the node that takes their place.
 """
 
 from __future__ import annotations
@@ -167,6 +173,8 @@ def main() -> int:
     parser.add_argument("--actions", type=int, default=300, help="timed questions")
     parser.add_argument("--warmup", type=int, default=10, help="questions not timed first")
     parser.add_argument("--out", type=Path, default=None)
+    parser.add_argument("--beside", action="store_true",
+                        help="the node beside a capture and a dialogue (docs/robots.md)")
     args = parser.parse_args()
     from rclpy.executors import SingleThreadedExecutor
 
@@ -188,8 +196,18 @@ def main() -> int:
             executor = SingleThreadedExecutor(context=robot.context)
             executor.add_node(robot.node)
             threading.Thread(target=executor.spin, daemon=True).start()
-            procs.append(start(["ros2", "--connect", endpoint, "--robot", ROBOT, "--session",
-                                SESSION, "--demos", "200", "--linger", "0"], log, env))
+            connect = ["--connect", endpoint, "--robot", ROBOT]
+            if args.beside:
+                procs.append(start(["dialogue", *connect, "--answerer", "zenoh", "--speech",
+                                    "none"], log, env))
+                wait_token(endpoint, "dialogue")
+                procs.append(start(["capture", *connect, "--session", SESSION, "--source",
+                                    "zenoh", "--demos", "200", "--linger", "0"], log, env))
+                procs.append(start(["ros2", *connect, "--session", SESSION, "--demos", "200",
+                                    "--beside"], log, env))
+            else:
+                procs.append(start(["ros2", *connect, "--session", SESSION, "--demos", "200",
+                                    "--linger", "0"], log, env))
             deadline = time.monotonic() + 600.0
             while not robot.done.wait(0.5) and time.monotonic() < deadline:
                 robot.again()
@@ -209,6 +227,7 @@ def main() -> int:
               "meta": {"date": time.strftime("%Y-%m-%d"), "cpus": os.cpu_count(),
                        "load_before": load_before, "load_after": os.getloadavg(),
                        "warmup": args.warmup, "ros_domain": domain,
+                       "mode": "beside" if args.beside else "replace",
                        "learner": "strategy A, exact engine, seed 0, no snapshots",
                        "user": "deli, seed 0"}}
     print(json.dumps(record, indent=2))
