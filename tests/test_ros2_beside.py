@@ -117,21 +117,21 @@ def test_the_node_beside_a_capture_and_a_dialogue_adds_the_robots_eyes_and_ears(
         node = s.start("ros2", ["ros2", *s.connect_args(), "--session", SESSION, "--task",
                                 str(TASK_PATH), "--demos", str(DEMOS), "--beside"])
         s.wait_alive("perception", node)
-        robot = RobotProcess([], tmp_path / "robot.log", SEED, DEMOS, "--bad-first")
+        the_robot = RobotProcess([], tmp_path / "the_robot.log", SEED, DEMOS, "--bad-first")
         try:
             if kill:
-                robot.wait_for(lambda rb: len(rb.of("action")) >= KILL_AFTER_ACTIONS, 60.0,
+                the_robot.wait_for(lambda rb: len(rb.of("action")) >= KILL_AFTER_ACTIONS, 60.0,
                                f"{KILL_AFTER_ACTIONS} actions given\n{s.logs()}")
                 node.kill()
                 assert node.popen.returncode == -signal.SIGKILL
                 node = s.restart(node)
-            robot.wait_for(lambda rb: rb.of("finished"), SESSION_TIMEOUT_S,
+            the_robot.wait_for(lambda rb: rb.of("finished"), SESSION_TIMEOUT_S,
                            f"the session finished\n{s.logs()}")
             assert capture.wait(60.0) == 0, capture.tail()
             assert node.wait(30.0) == 0, node.tail()
-            assert robot.popen.wait(30.0) == 0, robot.log.read_text()[-3000:]
+            assert the_robot.popen.wait(30.0) == 0, the_robot.log.read_text()[-3000:]
         finally:
-            robot.stop()
+            the_robot.stop()
 
         model = s.model(SESSION, timeout_s=10.0)
         expected = in_process_session(SESSION, SEED, DEMOS)
@@ -141,7 +141,7 @@ def test_the_node_beside_a_capture_and_a_dialogue_adds_the_robots_eyes_and_ears(
 
         # Each bad input: one error on the ROS 2 side and one on Zenoh, the same.
         items = seen.snapshot()
-        ros_errors = [json.loads(e["data"]) for e in robot.of("error")]
+        ros_errors = [json.loads(e["data"]) for e in the_robot.of("error")]
         bad = [e for e in ros_errors if e["code"] not in ("duplicate", "out_of_window")]
         assert sorted((e["topic"], e["code"]) for e in bad) == [
             ("/taskpref/action", "malformed"), ("/taskpref/action", "unknown_action"),
@@ -173,17 +173,17 @@ def test_the_node_beside_a_capture_and_a_dialogue_adds_the_robots_eyes_and_ears(
         answers = _of_session(recorded, "answer", AnswerGiven)
         asked = {m.question_id: m for m in _of_session(recorded, "question", QuestionAsked)}
         assert len(asked) == model.questions_asked == len(answers)
-        given = {e["question_id"]: e["answer"] for e in robot.of("answer")}
+        given = {e["question_id"]: e["answer"] for e in the_robot.of("answer")}
         assert {a.question_id: a.answer for a in answers} == given
         assert {a.source for a in answers} == {"zenoh"}
-        lines = [json.loads(e["data"]) for e in robot.of("question")]
+        lines = [json.loads(e["data"]) for e in the_robot.of("question")]
         assert {q["question_id"] for q in lines if q["open"]} == set(asked)
         for q in lines:
             if q["open"]:
                 m = asked[q["question_id"]]
                 assert (q["text"], [o["answer"] for o in q["options"]]) == (
                     m.text, [o.answer for o in m.options])
-        said = collections.Counter(e["data"] for e in robot.of("say"))
+        said = collections.Counter(e["data"] for e in the_robot.of("say"))
         spoken = collections.Counter(u.text for u in _of_session(recorded, "speech", Utterance))
         if kill:
             assert not said - spoken and said, (said - spoken)
