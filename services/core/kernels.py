@@ -407,6 +407,14 @@ def warm_up() -> None:
              np.empty(1, dtype=np.int64))
     fit_rows_near(np.full((1, 3), -1.5), np.ones((1, 3)), np.zeros(1, dtype=np.int64), 1e-11,
                   100, np.empty((1, 3)), np.empty(1, dtype=np.int64))
-    frequency_update(alpha, 0, x, 0.0, 0.0, 0.0, logs, logs, logs, 1e-10, 1e-11, 100, out)
-    choice_update(alpha, 0, 1, x, np.ones((n, n)), 0, np.zeros(2), np.zeros(2), np.zeros(2),
-                  logs, logs, logs, 1e-10, 1e-11, 100, out)
+    grid = np.ones((n, n))
+    # The learner passes the quadrature's nodes, weights and logs read-only (quadrature.py):
+    # each kernel takes both kinds of array, and numba compiles a version for each, so both
+    # are loaded (or compiled) here, not in a session's first turn.
+    frozen = [a.copy() for a in (x, logs, grid)]
+    for a in frozen:
+        a.flags.writeable = False
+    for xs, ls, g in ((x, logs, grid), tuple(frozen)):
+        frequency_update(alpha, 0, xs, 0.0, 0.0, 0.0, ls, ls, ls, 1e-10, 1e-11, 100, out)
+        choice_update(alpha, 0, 1, xs, g, 0, np.zeros(2), np.zeros(2), np.zeros(2),
+                      ls, ls, ls, 1e-10, 1e-11, 100, out)

@@ -68,5 +68,8 @@ def log1p(x: np.ndarray | float, out: np.ndarray | None = None) -> np.ndarray:
 
 def warm_up() -> None:
     x = np.ones(2)
+    frozen = x.copy()
+    frozen.flags.writeable = False  # read-only arrays are a version of their own (kernels.py)
     for f in (exp, log, log1p):
         f(x)
+        f(frozen)
