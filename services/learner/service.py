@@ -1,4 +1,5 @@
 """The learner service: one `LearnerSession` per session, driven by messages on a Bus.
+(Over 600 lines: every part of it holds the one lock over the sessions, below.)
 
 Inputs (`subscriptions`): taskpref/<robot>/*/demo, .../action, .../answer, handed over in
 each publisher's order (run_service(ordered=True)). What each input gives, and that every
@@ -48,8 +49,10 @@ from taskpref.services.core import ExactEngine, Learner, Strategy, Task, TaskMod
 from taskpref.services.kit.boundary import Malformed, RefusalLog, decode
 from taskpref.services.kit.bus import Bus
 from taskpref.services.kit.versions import machine, software_versions
+from taskpref.services.kit.worker import Lanes
 
 from . import queries
+from .admission import Admission, OwnersAlive
 from .cluster import Cluster
 from .config import (
     ENGINES,
@@ -82,9 +85,11 @@ __all__ = [
 log = logging.getLogger("taskpref.learner")
 
 INPUT_CHANNELS = ("demo", "action", "answer")
-ALIVE_CHECK_S = 1.0  # how long whether a stream's owner is still there is taken as known
-MAX_ALIVE_KNOWN = 1000
 UNKNOWN_SESSION = keys.UNKNOWN_SESSION
+# A restarted learner's subscribers are handed what the publishers cache within a heartbeat
+# or two (services/runtime/zenoh_bus.py): duplicates this soon after a session's
+# resumption are that, not faults.
+REDELIVERY_S = 10.0
 
 
 # -- the service ----------------------------------------------------------------------------
@@ -116,10 +121,17 @@ class LearnerService:
         self.clock = clock
         self.task_toml = task_toml
         self.rejected = 0
+        self.malformed_queries = 0  # each a warning line (RefusalLog)
+        self.redelivered = 0  # the publishers' caches handed to a restarted learner
+        self._resumed_s: dict[str, float] = {}  # session resumed at start -> when
+        self._redelivered_to: set[str] = set()
         self.refusals = RefusalLog(log, "learner")
         self._store = SessionStore(config.snapshot_dir, task)
         self._lock = threading.RLock()
         self._sessions: dict[str, LearnerSession] = {}  # least recently active first
+        self.admission = Admission(config.new_sessions_per_s, 4 * config.new_sessions_per_s)
+        # a live session's messages before the others' (a flood of new names waits)
+        self.lanes = Lanes(group=_session_of, known=self._sessions.__contains__)
         self._exact = ExactEngine(task.memberships) if config.engine == "exact" else None
         self._task_fingerprint = task_fingerprint(task)
         self._config_fingerprint = config.fingerprint()
@@ -129,8 +141,7 @@ class LearnerService:
         self._started_s = clock()
         self._next_archive_check_s = self._started_s
         self._restored: list[str] = []
-        # (session, owner, claimant) -> (the owner still there, when asked): _source_alive
-        self._alive: dict[tuple[str, str, str | None], tuple[bool, float]] = {}
+        self._owners = OwnersAlive(bus, config.robot, INPUT_CHANNELS)
         self._outboxes: dict[str, list[tuple[str, bytes]]] = {}  # restored, maybe unpublished
         self._announced = False
         self._finishing: dict[str, float] = {}  # finished session -> when it is archived
@@ -217,11 +228,26 @@ class LearnerService:
                 self._take(channel, message, source)
             except Refused as refused:
                 session = getattr(refused, "session", session)
-                self._reject(key, session, refused.code, refused.reason)
+                if not self._redelivered(session, refused.code):
+                    self._reject(key, session, refused.code, refused.reason)
             except Exception as exc:  # a bug must not stop the service; state was rolled back
                 log.exception("learner: internal error on %s", key)
                 self._report(key, session, ErrorCode.INTERNAL,
                              f"internal error, message dropped: {exc!r}")
+
+    def _redelivered(self, session: str | None, code: ErrorCode) -> bool:
+        """A duplicate within REDELIVERY_S of the session's resumption at start: what its
+        publishers' caches hand the new subscriber (services/runtime/zenoh_bus.py), taken
+        before the restart. Counted, one line per session, not reported as an error."""
+        resumed = self._resumed_s.get(session) if code == ErrorCode.DUPLICATE else None
+        if resumed is None or self.clock() - resumed > REDELIVERY_S:
+            return False
+        if session not in self._redelivered_to:
+            self._redelivered_to.add(session)
+            log.info("learner: session %s: what its publishers cached, taken before the"
+                     " restart, is taken as such (not reported)", session)
+        self.redelivered += 1
+        return True
 
     def tick(self, now_s: float) -> None:
         """Expire questions pending longer than question_timeout_s; archive idle sessions."""
@@ -261,6 +287,8 @@ class LearnerService:
             return queries.status_reply(
                 self.config, self.task.name, list(self._sessions.values()), now_s=now,
                 uptime_s=now - self._started_s, rejected=self.rejected,
+                admission=self.admission.describe(), malformed_queries=self.malformed_queries,
+                redelivered=self.redelivered,
                 replicas=self._cluster.replica_count(),
                 snapshot_failures=self.snapshot_failures)
 
@@ -277,6 +305,9 @@ class LearnerService:
                 s = self._query_session(parameters)
                 return None if s is None else answer(s, self.config)
             except QueryError as error:
+                if error.session is None:  # malformed (an unknown session is no fault)
+                    self.malformed_queries += 1
+                    self.refusals.refused(f"rpc?{parameters[:200]}", error.reason)
                 return queries.error_reply(error, self.config, list(self._sessions))
 
     def _query_session(self, parameters: str) -> LearnerSession | None:
@@ -345,39 +376,25 @@ class LearnerService:
         return channel, message
 
     def _take(self, channel: str, message: Message, source: str | None = None) -> None:
+        new = message.session not in self._sessions and not self._store.has_archived(
+            message.session)
+        if new and (why := self.admission.admit(source, self.clock())) is not None:
+            raise Refused(ErrorCode.TOO_MANY_SESSIONS, why)
         s = self._session(message.session)
         asked_s = None if s.pending is None else s.pending.asked_s
         try:
             out = s.take(channel, message, self.clock(), tau=self._tau,
                          criterion=self.config.criterion, source=source,
-                         alive=lambda owner, publisher, claimant: self._source_alive(
-                             s, owner, publisher, claimant))
+                         alive=lambda owner, publisher, claimant: self._owners.alive(
+                             s, owner, publisher, claimant, self.clock()))
         except Refused:
+            if new:  # a session its first message did not open is not kept
+                self._sessions.pop(s.name, None)
             raise  # raised before anything changed
         except Exception:
             self._rollback(s, asked_s)
             raise
         self._send(s, out)
-
-    def _source_alive(self, s: LearnerSession, owner: str, publisher: str,
-                      claimant: str | None) -> bool:
-        """Whether `owner`, holding `publisher`'s stream of session s, still publishes on one
-        of the session's keys it published on, asked of the bus because `claimant` claims a
-        newer epoch: at most once a second for the same claimant (a flood of newer epochs is
-        not a flood of liveliness queries; a restarted publisher is a new claimant)."""
-        now = self.clock()
-        asked = (s.name, owner, claimant)
-        known = self._alive.get(asked)
-        if known is not None and now - known[1] < ALIVE_CHECK_S:
-            return known[0]
-        channels = [c for c, streams in s.windows.items() if publisher in streams]
-        alive = self.bus.source_alive(
-            owner, [keys.channel_key(self.config.robot, s.name, c)
-                    for c in channels or INPUT_CHANNELS], timeout_s=ALIVE_CHECK_S)
-        self._alive[asked] = (alive, now)
-        while len(self._alive) > MAX_ALIVE_KNOWN:
-            self._alive.pop(next(iter(self._alive)))
-        return alive
 
     # -- outgoing messages --------------------------------------------------------------
 
@@ -582,6 +599,7 @@ class LearnerService:
                         _config_change(snap.config, self.config.describe()))
         self._sessions[s.name] = s
         self._restored.append(s.name)
+        self._resumed_s[s.name] = self.clock()
         self._outboxes[s.name] = [(o.key, o.payload.encode()) for o in snap.outbox]
         log.info("learner: session %s resumed from its snapshot", s.name)
 

@@ -137,7 +137,7 @@ def relearn_session(session: str, messages: list[RecordedMessage],
     asked = _recorded_questions(messages)
     other_question: list[str] = []
 
-    def take(key: str, payload: bytes, now: float) -> None:
+    def take(key: str, payload: bytes, source: str | None, now: float) -> None:
         nonlocal rejected
         start = len(out)
         machine.learner.follow = read_question(task, asked[0]) if asked else None
@@ -145,7 +145,8 @@ def relearn_session(session: str, messages: list[RecordedMessage],
         try:
             channel = keys.parse_channel_key(key)[2]
             message = keys.decoder_for(channel).decode(payload)
-            out.extend(machine.take(channel, message, now, tau=tau, criterion=config.criterion))
+            out.extend(machine.take(channel, message, now, tau=tau, criterion=config.criterion,
+                                    source=source))
         except (Refused, ValueError, msgspec.DecodeError, msgspec.ValidationError):
             rejected += 1  # as live: refused, the session unchanged
         for _, kind, fields in out[start:]:
