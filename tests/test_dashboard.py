@@ -38,7 +38,12 @@ from taskpref.schemas.messages import (
 from taskpref.services.capture.service import CaptureConfig, CaptureService
 from taskpref.services.dashboard import main as dashboard_main
 from taskpref.services.dashboard.offline import write_rrd
-from taskpref.services.dashboard.panels import NO_EXPLANATION
+from taskpref.services.dashboard.panels import (
+    NO_EXPLANATION,
+    labelled,
+    likeliest_path,
+    untangled,
+)
 from taskpref.services.dashboard.service import Dashboard, DashboardService, TruthSource
 from taskpref.services.dashboard.viewers import (
     Viewer,
@@ -158,6 +163,8 @@ def test_the_recording_holds_every_panel(session):
         "/prediction/log_loss/observed", "/prediction/log_loss/uniform",
         *(f"/model/start/{a}" for a in actions),
         *(f"/uncertainty/rows/{a}" for a in actions if a != TASK.end_action),
+        "/entropy/start", "/entropy/total",
+        *(f"/entropy/rows/{a}" for a in actions if a != TASK.end_action),
     }
     assert expected <= entities, sorted(expected - entities)
     assert any(e.startswith("/questions/pool/") for e in entities)
@@ -181,6 +188,53 @@ def test_the_steps_count_the_sessions_actions_and_kl_falls(session):
     assert max(steps) == len(actions) - 1 and steps == sorted(steps)
     kl = [v[0] for _, v in rows]
     assert kl[-1] < kl[0]
+
+
+def test_the_entropy_panel_is_what_the_selector_sees_per_row_and_in_total(session):
+    """The learner's own entropies, as published (ModelUpdated): per row, pi's and the
+    total, at each model's step; once rows are learned they are below 0 (differential
+    entropies), which the panel's title says."""
+    models = session["models"]
+    total = [v[0] for _, v in columns(session["rrd"], "/entropy/total", "Scalars:scalars")]
+    assert total == [m.total_entropy for m in models]
+    start = [v[0] for _, v in columns(session["rrd"], "/entropy/start", "Scalars:scalars")]
+    assert start == [m.start_entropy for m in models]
+    bread = TASK.index("bread")
+    rows = [v[0] for _, v in columns(session["rrd"], "/entropy/rows/bread", "Scalars:scalars")]
+    assert rows == [m.row_entropy[bread] for m in models]
+    assert min(total) < 0 and total[-1] < total[0]
+    from taskpref.services.dashboard.layout import blueprint
+
+    def names(part) -> list[str]:
+        below = [n for c in getattr(part, "contents", []) for n in names(c)]
+        return [*([part.name] if getattr(part, "name", None) else []), *below]
+
+    views = names(blueprint(k=TASK.k).root_container)
+    assert "entropy per row, as the question selector sees it: nats, below 0 once sure" in views
+    assert views.index("uncertainty and entropy") + 1 == views.index(
+        "uncertainty: expected KL of each row from its mean, bits (0 = learned)")
+
+
+def test_a_heatmap_row_prints_at_most_two_values_never_side_by_side():
+    """However many cells of a row qualify, its top value and at most one more."""
+    tangled = np.array([0.16, 0.17, 0.15, 0.18, 0.16, 0.18, 0.0, 0.0])
+    assert labelled(tangled) == [3, 5]  # the two 0.18s, two apart; six cells qualified
+    assert labelled(np.array([0.2, 0.3, 0.25, 0.25])) == [1, 3]
+    assert labelled(np.array([0.1, 0.8, 0.1])) == [1]
+    assert labelled(np.full(5, 0.2)) == []  # a uniform row: nothing learned, nothing printed
+
+
+def test_the_chain_puts_its_likeliest_path_round_the_circle():
+    actions = ["a", "b", "c", "d"]
+    start = np.array([0.1, 0.1, 0.7, 0.1])
+    matrix = np.array([[0.1, 0.1, 0.1, 0.7], [0.7, 0.1, 0.1, 0.1], [0.1, 0.6, 0.2, 0.1],
+                       [0.25, 0.25, 0.25, 0.25]])
+    assert likeliest_path(actions, start, matrix) == ["c", "b", "a", "d"]
+    assert likeliest_path(actions, start, matrix, end_rows=[1]) == ["c", "b", "a", "d"]
+    clear = [(None, 2, 0.7), (0, 3, 0.7), (1, 0, 0.7), (2, 1, 0.6), (2, 2, 0.2)]
+    assert untangled(clear, 4) == clear  # K + 1 edges at most: all drawn
+    tangled = [(r, j, p) for r in (None, 0, 1, 2) for j, p in ((0, 0.3), (1, 0.25))]
+    assert untangled(tangled, 4) == [(r, 0, 0.3) for r in (None, 0, 1, 2)]
 
 
 def test_offline_writes_the_same_matrix_from_recorded_messages(session, tmp_path):

@@ -6,7 +6,9 @@
     |                         |                      |  questions, answers)    |
     +-------------------------+----------------------+-------------------------+
     | prediction: hit rate    | uncertainty of each  | question scores, tau    |
-    | log-loss                | row, in bits         | the best questions now  |
+    | log-loss                | row, in bits; its    | the best questions now  |
+    |                         | entropy, per row and |                         |
+    |                         | in total (nats)      |                         |
     +-------------------------+----------------------+-------------------------+
     | what have you learned?  | start probabilities  | demonstrations          |
     |                         | pi                   | questions asked; KL     |
@@ -39,7 +41,8 @@ def blueprint(*, kl: bool = True, chain: str = "likely transitions",
         name="transition matrix",
     )
     graph = rrb.GraphView(  # the nodes sit on a circle of radius 200 (panels._circle)
-        name=f"Markov chain: {chain}", origin="markov/chain",
+        name=f"Markov chain: {chain}; tangled: 1 per row",
+        origin="markov/chain",
         visual_bounds=rrb.VisualBounds2D(x_range=[-290, 290], y_range=[-250, 250]),
     )
     text = rrb.TextLogView(
@@ -62,11 +65,21 @@ def blueprint(*, kl: bool = True, chain: str = "likely transitions",
             plot_legend=rrb.PlotLegend(visible=False)),
         name="prediction",
     )
-    uncertainty = rrb.TimeSeriesView(
-        name="uncertainty of each row: expected KL of its truth from its mean, bits (0: learned)",
-        origin="uncertainty",
-        # every row starts at its prior's value and falls: the lower left stays empty
-        plot_legend=rrb.PlotLegend(corner=rrb.Corner2D.LeftBottom),
+    uncertainty = rrb.Vertical(
+        rrb.TimeSeriesView(
+            name="uncertainty: expected KL of each row from its mean, bits (0 = learned)",
+            origin="uncertainty",
+            # every row starts at its prior's value and falls: the lower left stays empty
+            plot_legend=rrb.PlotLegend(corner=rrb.Corner2D.LeftBottom)),
+        rrb.TimeSeriesView(
+            name="entropy per row, as the question selector sees it: nats, below 0 once sure",
+            origin="entropy", contents=["+ entropy/rows/**", "+ entropy/start"],
+            plot_legend=rrb.PlotLegend(visible=False)),
+        rrb.TimeSeriesView(
+            name="total entropy (pi and every row), nats: differential, so it goes negative",
+            origin="entropy/total", plot_legend=rrb.PlotLegend(visible=False)),
+        row_shares=[1.4, 1, 0.8],
+        name="uncertainty and entropy",
     )
     scores = rrb.Vertical(
         rrb.TimeSeriesView(

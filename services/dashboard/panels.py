@@ -7,17 +7,26 @@ Entities (every action-indexed array in the order of ModelUpdated.actions):
 
     model/transition/matrix       Tensor (K x K, dims "after" x "next"): the posterior mean of T
     model/transition/heatmap      Image + Points2D: pi (top row, "start") and the same matrix
-                                  as coloured cells, the values that matter printed (on dark
-                                  label boxes), the action names along both axes,
+                                  as coloured cells, each row's top value (and a second
+                                  one at least LABELLED, not beside it) printed on dark
+                                  label boxes, the action names along both axes,
                                   a colour scale, rows without evidence greyed out and marked
                                   "not seen yet"
     model/start/<action>          Scalars: the posterior mean of pi, one named series each
-    markov/chain                  GraphNodes + GraphEdges: actions (and "start") as nodes, the
+    markov/chain                  GraphNodes + GraphEdges: actions (and "start") as nodes on
+                                  a circle in the order of the likeliest path, the
                                   transitions the ChainRule picks as edges through a small
-                                  node that carries the probability
+                                  node (a tangled chain: each row's likeliest only, untangled);
+                                  each row's likeliest edge carries its probability
     uncertainty/rows/<action>, uncertainty/start
                                   Scalars: each row's (and pi's) expected KL from its mean,
                                   in bits (readings.expected_kl_bits)
+    entropy/rows/<action>, entropy/start, entropy/total
+                                  Scalars: the differential entropy of each row's (and pi's)
+                                  Dirichlet and their sum, in nats, as the learner publishes
+                                  them (ModelUpdated.row_entropy, start_entropy,
+                                  total_entropy): what the question selector's Delta H
+                                  changes; negative once a row is concentrated
     prediction/hit_rate           Scalars: running share of actions the model foresaw, per
                                   demonstration; prediction/hits, prediction/misses: 1 or 0
     prediction/log_loss/observed  Scalars: -ln p(observed action) before it was counted;
@@ -70,7 +79,7 @@ from taskpref.services.core.prediction import running_hit_rate
 from .readings import ChainRule, chain_edges, expected_kl_bits, kl_from_truth, top_questions
 
 __all__ = ["STEP", "TIME", "TOP_QUESTIONS", "UNSEEN_MARK", "StepClock", "SessionPanels",
-           "heatmap_rgb"]
+           "heatmap_rgb", "labelled", "likeliest_path", "untangled"]
 
 STEP = "step"
 TIME = "time"
@@ -192,6 +201,10 @@ class SessionPanels:
         rec.log("uncertainty/start", rr.SeriesLines(names="start (pi)", colors=[255, 255, 255],
                                                     widths=2.5), static=True)
         rec.log("kl/truth", rr.SeriesLines(names="KL(truth || model)"), static=True)
+        rec.log("entropy/start", rr.SeriesLines(names="start (pi)", colors=[255, 255, 255],
+                                                widths=2.5), static=True)
+        rec.log("entropy/total", rr.SeriesLines(names="total (pi and every row)",
+                                                colors=_CHOSEN_COLOR, widths=2.5), static=True)
         rec.log("prediction/hit_rate", rr.SeriesLines(names="hit rate in this demonstration",
                                                       colors=_CHOSEN_COLOR, widths=2.5),
                 static=True)
@@ -232,11 +245,11 @@ class SessionPanels:
                      rr.Points2D(columns, radii=0.01, labels=actions, show_labels=True,
                                  colors=[255, 255, 255]), static=True)
         self._colour_scale(k + 1, k)
-        self._nodes = _circle(actions)
         for n, a in enumerate(actions):
             color = (np.array(_VIRIDIS(n / max(k - 1, 1))[:3]) * 255).astype(np.uint8)
             self._style_once(["model", "start", a], rr.SeriesLines(names=a, colors=color))
             self._style_once(["uncertainty", "rows", a], rr.SeriesLines(names=a, colors=color))
+            self._style_once(["entropy", "rows", a], rr.SeriesLines(names=a, colors=color))
 
     def _colour_scale(self, height: int, k: int) -> None:
         """A vertical viridis bar right of the cells: 1 at the top, 0 at the bottom."""
@@ -270,6 +283,11 @@ class SessionPanels:
             if i not in self._end_rows(m.actions):
                 rec.log(["uncertainty", "rows", m.actions[i]], rr.Scalars(bits[i]))
         rec.log("uncertainty/start", rr.Scalars(expected_kl_bits(np.asarray(m.start_alpha))))
+        for i, h in enumerate(m.row_entropy):
+            if i not in self._end_rows(m.actions):
+                rec.log(["entropy", "rows", m.actions[i]], rr.Scalars(h))
+        rec.log("entropy/start", rr.Scalars(m.start_entropy))
+        rec.log("entropy/total", rr.Scalars(m.total_entropy))
         rec.log("questions/asked", rr.Scalars(m.questions_asked))
         self._graph(list(m.actions), start, matrix)
         if self.truth is not None:
@@ -304,8 +322,7 @@ class SessionPanels:
         unseen = [i for i in range(k) if not visited[i]]
         rgb[[i + 1 for i in unseen]] = _UNSEEN_COLOR
         self.rec.log("model/transition/heatmap/cells", rr.Image(rgb))
-        shown = [(r, j) for r in range(k + 1) if shown_rows[r] for j in range(k)
-                 if _worth_a_label(cells[r], j)]
+        shown = [(r, j) for r in range(k + 1) if shown_rows[r] for j in labelled(cells[r])]
         values = np.array([cells[r, j] for r, j in shown])
         self.rec.log("model/transition/heatmap/values",
                      rr.Points2D([(j + 0.5, r + 0.5) for r, j in shown], radii=0.01,
@@ -352,21 +369,29 @@ class SessionPanels:
         self.rec.log("session/learned", rr.TextDocument(text, media_type="text/markdown"))
 
     def _graph(self, actions: list[str], start: np.ndarray, matrix: np.ndarray) -> None:
+        """The chain's nodes on a circle in the order of its likeliest path (so that path
+        runs round the circle, not across it, however tangled the rest), each drawn edge
+        through a small node; only each row's likeliest edge carries its probability."""
         ids, labels, positions, radii, colors = [], [], [], [], []
+        nodes = _circle(likeliest_path(actions, start, matrix, self._end_rows(actions)))
         for a in [_START_NODE, *actions]:
             ids.append(a)
             labels.append(a)
-            positions.append(self._nodes[a])
+            positions.append(nodes[a])
             radii.append(18.0)
             colors.append([38, 139, 210] if a != _START_NODE else [88, 110, 117])
         edges = []
-        drawn = chain_edges(start, matrix, self.chain, skip_rows=self._end_rows(actions))
+        drawn = untangled(chain_edges(start, matrix, self.chain,
+                                      skip_rows=self._end_rows(actions)), len(actions))
+        best: dict[int | None, float] = {}
+        for row, _, p in drawn:
+            best[row] = max(best.get(row, 0.0), p)
         for row, j, p in drawn:
             a, b = _START_NODE if row is None else actions[row], actions[j]
             via = f"{a}->{b}"
             ids.append(via)
-            labels.append(f"{p:.2f}")
-            positions.append(_between(self._nodes[a], self._nodes[b]))
+            labels.append(f"{p:.2f}" if p == best[row] else "")
+            positions.append(_between(nodes[a], nodes[b]))
             radii.append(2.0)
             colors.append([200, 200, 200])
             edges += [(a, via), (via, b)]
@@ -522,6 +547,35 @@ _HANDLERS = {
 }
 
 
+def untangled(edges: list[tuple[int | None, int, float]], k: int
+              ) -> list[tuple[int | None, int, float]]:
+    """A tangled chain (more edges than K + 1, one per row and pi's, would be: rows nearly
+    alike, each with several near its best) keeps only each row's likeliest edge, which
+    the panel's title says; a clear chain keeps all its rule drew."""
+    if len(edges) <= k + 1:
+        return edges
+    best: dict[int | None, tuple[int | None, int, float]] = {}
+    for edge in edges:
+        if edge[0] not in best or edge[2] > best[edge[0]][2]:
+            best[edge[0]] = edge
+    return [e for e in edges if best[e[0]] is e]
+
+
+def likeliest_path(actions: list[str], start: np.ndarray, matrix: np.ndarray,
+                   end_rows: Sequence[int] = ()) -> list[str]:
+    """The actions in the order of the chain's likeliest path: from pi's likeliest, each
+    next the likeliest not yet taken (the end action's row leads nowhere), then the rest in
+    the task's order."""
+    k = len(actions)
+    path = [int(np.argmax(start))]
+    while len(path) < k and path[-1] not in end_rows:
+        row = matrix[path[-1]].copy()
+        row[path] = -1.0
+        path.append(int(np.argmax(row)))
+    path += [i for i in range(k) if i not in path]
+    return [actions[i] for i in path]
+
+
 def _circle(actions: list[str], radius: float = 200.0) -> dict[str, tuple[float, float]]:
     """Actions on a circle (the first at the top, clockwise), "start" at the centre."""
     k = len(actions)
@@ -543,11 +597,21 @@ def _between(a: tuple[float, float], b: tuple[float, float]) -> tuple[float, flo
     return (a[0] + dx * 0.45 - dy * side, a[1] + dy * 0.45 + dx * side)
 
 
-def _worth_a_label(row: np.ndarray, j: int) -> bool:
-    """A cell's value is printed if it is its row's largest (above the row's floor) or at
-    least LABELLED: the rest is near the prior and the colour says it."""
-    p = row[j]
-    return p > row.min() + 1e-9 and (p >= LABELLED or p == row.max())
+def labelled(row: np.ndarray) -> list[int]:
+    """The cells of a heatmap row whose value is printed: the row's largest (if above the
+    row's floor, what nobody has shown yet), and the second largest if at least LABELLED
+    and not next to it (a label is wider than its cell: two side by side would overlap).
+    However many cells qualify, a row prints at most two, so every value stays legible; the
+    colour says the rest."""
+    order = [int(j) for j in np.argsort(-row, kind="stable") if row[j] > row.min() + 1e-9]
+    if not order:
+        return []
+    shown = order[:1]
+    for j in order[1:]:
+        if row[j] >= LABELLED and abs(j - shown[0]) > 1:
+            shown.append(j)
+            break
+    return sorted(shown)
 
 
 def _pool_key(m: QuestionAsked) -> str | None:

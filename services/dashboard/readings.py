@@ -57,8 +57,7 @@ class ChainRule:
     def describe(self) -> str:
         if self.threshold is not None:
             return f"transitions >= {self.threshold:g}"
-        return (f"each row's {self.top} likeliest next actions"
-                f" (at least {self.relative:g} x its best)")
+        return f"each row's {self.top} likeliest (>= {self.relative:g} x its best)"
 
 
 def chain_edges(start: np.ndarray, matrix: np.ndarray, rule: ChainRule,

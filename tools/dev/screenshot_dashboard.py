@@ -1,6 +1,7 @@
 """A screenshot of the Rerun dashboard after a demo, from Rerun's headless viewer.
 
     python tools/dev/screenshot_dashboard.py                 # runs `taskpref demo` first
+    python tools/dev/screenshot_dashboard.py --page          # a session taught on the page
     python tools/dev/screenshot_dashboard.py out/dashboards/demo-x.rrd --out shot.png
 
     # a recorded session (e.g. one taught at the terminal): its dashboard, then the shot
@@ -11,6 +12,11 @@ Without an .rrd it runs `taskpref demo --session dashboard-screenshot` (seed 0, 
 demonstrations, the dashboard saving into a temporary directory), then opens the session's
 .rrd in `rerun --headless` and saves what the viewer paints (1920 x 1080, the dashboard's
 blueprint, the time cursor at the last step) as a 256-colour PNG (default docs/dashboard.png).
+
+--page teaches a session on the person's page instead (`taskpref up --ui`, the dashboard
+saving; headless Chromium pressing the page's buttons through tools/dev/screenshot_ui.py's
+PageDriver: three demonstrations in PAGE_DEMOS' orders, each question answered with its
+first option), default docs/dashboard-page.png.
 
 Needs a graphics adapter for the headless viewer: a GPU, or Mesa's software Vulkan driver
 (Debian/Ubuntu: `apt-get install mesa-vulkan-drivers`).
@@ -30,6 +36,10 @@ __all__ = ["main", "screenshot", "demo_rrd"]
 
 SESSION = "dashboard-screenshot"
 DEFAULT_OUT = Path("docs/dashboard.png")
+PAGE_OUT = Path("docs/dashboard-page.png")
+PAGE_SESSION = "page-taught"
+PAGE_DEMOS = (["bread", "butter", "ham", "cheese"], ["bread", "mayo", "salami", "lettuce"],
+              ["bread", "butter", "cheese", "tomato"])  # each then the end action
 LOAD_TIMEOUT_S = 60.0
 
 
@@ -42,6 +52,43 @@ def demo_rrd(directory: Path) -> Path:
     rrd = directory / f"{SESSION}.rrd"
     if done.returncode != 0 or not rrd.is_file():
         raise RuntimeError(f"taskpref demo exited with code {done.returncode} and no {rrd}")
+    return rrd
+
+
+def page_rrd(directory: Path) -> Path:
+    """Teach PAGE_DEMOS on the page of `taskpref up --ui`, the dashboard saving into
+    `directory`; the session's .rrd once up has stopped."""
+    import signal
+
+    from taskpref.tools.dev.screenshot_ui import PageDriver, browser, first_answer
+
+    port = _free_port()
+    argv = [sys.executable, "-m", "taskpref.tools.cli", "up", "--ui", "--ui-port", str(port),
+            "--endpoint", f"tcp/127.0.0.1:{_free_port()}", "--robot", "dashboard-page",
+            "--session", PAGE_SESSION, "--demos", str(len(PAGE_DEMOS)), "--no-record",
+            "--dashboard", "save", "--dashboard-out", str(directory),
+            "--snapshot-dir", str(directory / "snapshots"), "--seed", "0"]
+    up = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL)
+    try:
+        with browser() as chromium:
+            driver = PageDriver(chromium.new_page(viewport={"width": 1024, "height": 768}))
+            driver.open(f"http://127.0.0.1:{port}/")
+            for demo in PAGE_DEMOS:
+                driver.start()
+                for action in demo:
+                    driver.act_and_answer(action, first_answer)
+                driver.end()
+            driver.wait_phase("finished")
+    finally:
+        up.send_signal(signal.SIGINT)
+        try:
+            up.wait(30)
+        except subprocess.TimeoutExpired:
+            up.kill()
+            up.wait()
+    rrd = directory / f"{PAGE_SESSION}.rrd"
+    if not rrd.is_file():
+        raise RuntimeError(f"taskpref up --ui exited with code {up.returncode} and no {rrd}")
     return rrd
 
 
@@ -91,12 +138,16 @@ def main(argv: list[str] | None = None) -> int:
                                      description=__doc__.split("\n\n")[0])
     parser.add_argument("rrd", type=Path, nargs="?", default=None,
                         help="a dashboard recording (default: run `taskpref demo` for one)")
-    parser.add_argument("--out", type=Path, default=DEFAULT_OUT,
+    parser.add_argument("--page", action="store_true",
+                        help="a session taught on the page (default --out " f"{PAGE_OUT})")
+    parser.add_argument("--out", type=Path, default=None,
                         help=f"the PNG (default {DEFAULT_OUT})")
     args = parser.parse_args(argv)
+    args.out = args.out or (PAGE_OUT if args.page else DEFAULT_OUT)
     try:
         with tempfile.TemporaryDirectory(prefix="taskpref-dashboard-") as tmp:
-            rrd = args.rrd if args.rrd is not None else demo_rrd(Path(tmp))
+            make = page_rrd if args.page else demo_rrd
+            rrd = args.rrd if args.rrd is not None else make(Path(tmp))
             screenshot(rrd, args.out)
     except (RuntimeError, ValueError) as exc:
         print(f"screenshot_dashboard: error: {exc}", file=sys.stderr)
