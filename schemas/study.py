@@ -29,6 +29,8 @@ name, as on the command line (`task = "sandwich"`, `user = "deli"`, schemas/ship
                                      # finite number the criterion's scores can reach (at
                                      # most 0, services/core/selection.py: tau_range)
     alternate = true                 # optional: alternate FQ and DQ questions (default false)
+    learner_options = "vocabulary"   # optional: default | paper | vocabulary (the learner's
+                                     # --learner-options; default "default")
     task = "../tasks/sandwich.toml"  # optional: this condition's task (default the study's)
     explain = true                   # optional: the page offers "What have you learned?"
                                      # (default true)
@@ -97,6 +99,7 @@ class ConditionSpec(Spec):
     task: str | None = None
     explain: bool = True
     opening: Words | None = None
+    learner_options: Literal["default", "paper", "vocabulary"] = "default"
 
 
 class ParticipantSpec(Spec):
@@ -126,6 +129,7 @@ class Condition:
     task_name: str
     explain: bool = True  # the page offers "What have you learned?"
     opening: str | None = None  # the robot's first line on the page (None: the strategy's)
+    learner_options: str = "default"  # the learner's --learner-options
 
 
 @dataclass(frozen=True)
@@ -198,7 +202,8 @@ def parse_study(data: bytes | str, *, path: str | Path = "<string>") -> Study:
         task_path = (_file(located, f"{where}.task", c.task, base, TASKS) if c.task
                      else default_task)
         conditions.append(Condition(c.id, c.strategy, c.tau, c.alternate, task_path,
-                                    load_task(task_path).name, c.explain, c.opening))
+                                    load_task(task_path).name, c.explain, c.opening,
+                                    c.learner_options))
         for p in spec.participants:
             located.check_session(f"{where}.id", spec.name, p.id, c.id)
     tasks = {c.task_path: load_task(c.task_path) for c in conditions}

@@ -58,6 +58,7 @@ from taskpref.services.kit.signals import StopSignal
 from taskpref.services.kit.worker import Inbox
 from taskpref.services.learner import main as learner_main
 from taskpref.services.learner import service as service_module
+from taskpref.services.learner.config import new_learner
 from taskpref.services.learner.service import (
     OUTPUT_CHANNELS,
     LearnerConfig,
@@ -800,6 +801,17 @@ def test_command_line_options_become_a_config(tmp_path):
     assert (config.engine, config.samples) == ("montecarlo", 5000)
     off = learner_main.learner_config(parser.parse_args(["--no-snapshots"]), "robo")
     assert off.snapshot_dir is None and off.strategy == "T"
+    assert off.learner_options == "default"
+    wide = learner_main.learner_config(parser.parse_args(["--learner-options", "vocabulary"]),
+                                       "robo")
+    assert wide.describe()["learner_options"] == "vocabulary"
+    options = new_learner(load_task(default_task_path()), wide, "s").options
+    assert (options.how_often, options.again, options.review_questions) == (
+        True, "repeatable", 0)
+    assert options.plausibility_floor > 0 and options.denial_risk < 1
+    assert not new_learner(load_task(default_task_path()), off, "s").options.how_often
+    with pytest.raises(SystemExit):
+        parser.parse_args(["--learner-options", "wide"])
     with pytest.raises(ValueError, match="learner options: samples"):
         learner_main.learner_config(parser.parse_args(["--samples", "1"]), "robo")
 

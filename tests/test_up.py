@@ -173,6 +173,7 @@ def test_up_passes_a_studys_options_on(tmp_path):
     with running(tmp_path, "up", "up", "--endpoint", endpoint, "--robot", robot,
                  "--answerer", "virtual", "--no-record", "--dashboard", "none",
                  "--tau", "-0.25", "--alternate", "--question-timeout", "0",
+                 "--learner-options", "vocabulary",
                  "--voice", "en-us", "--session", "p01", "--source", "virtual",
                  "--demos", "1") as run:
         options = ZenohOptions(connect=(endpoint,), robot=robot, connect_timeout_s=30.0)
@@ -183,6 +184,7 @@ def test_up_passes_a_studys_options_on(tmp_path):
         config = status["config"]
         assert (config["tau"], config["alternate_families"], config["question_timeout_s"]) == (
             -0.25, True, 0.0)
+        assert config["learner_options"] == "vocabulary"
         capture = int(re.search(r"started capture \(pid (\d+)\)", run.output())[1])
         deadline = time.monotonic() + DEMO_TIMEOUT_S
         while Path(f"/proc/{capture}").exists() and "Z" not in _state(capture):

@@ -152,6 +152,13 @@ class LearnerOptions:
                    **_vocabulary_fields(PAPER_VOCABULARY))
 
     @classmethod
+    def live(cls) -> LearnerOptions:
+        """The defaults without the question phase after a demonstration: the wider
+        vocabulary and the rules of sensible questions, one question per action (what a
+        learner service can run while its turns begin with an action)."""
+        return cls(review_questions=0, step_questions=1)
+
+    @classmethod
     def paper(cls) -> LearnerOptions:
         """The paper's learner: every answer projected once, every in-context question, one
         question per step while watching and none after."""

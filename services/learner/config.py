@@ -52,7 +52,10 @@ ENGINES = ("exact", "montecarlo")
 # begins with an action), so its default learner is the core's without the question phases
 # (LearnerOptions.watching(), docs/learning.md); recordings made with "default" relearn as
 # they were made.
-LEARNER_OPTIONS = {"default": LearnerOptions.watching, "paper": LearnerOptions.paper}
+# "vocabulary" is LearnerOptions.live(): the "how often?" question and the rules of sensible
+# questions, one question per action. A session records the name in its SessionConfigured.
+LEARNER_OPTIONS = {"default": LearnerOptions.watching, "paper": LearnerOptions.paper,
+                   "vocabulary": LearnerOptions.live}
 
 # What shapes a learner's behaviour is its config less these (where and how long it runs).
 _NOT_BEHAVIOUR = ("robot", "service", "snapshot_dir", "question_timeout_s", "max_live_sessions",
@@ -146,7 +149,8 @@ class LearnerConfig:
     learner_options:    "default" (core LearnerOptions.watching(): the defaults without the
                         question phases, which the service does not run yet) or "paper"
                         (LearnerOptions.paper(), the learner of recordings made before the
-                        options existed).
+                        options existed) or "vocabulary" (LearnerOptions.live(): the "how
+                        often?" question and the rules of sensible questions, docs/learning.md).
     engine:             "exact" (quadrature) or "montecarlo" (`samples` draws per row).
     question_timeout_s: a question unanswered this long expires; 0 (the default) means never.
     snapshot_dir:       one <session>.json per session, rewritten after every change; None: off.

@@ -32,6 +32,7 @@ from taskpref.services.kit.bus import Bus
 from taskpref.services.kit.defaults import SNAPSHOT_DIR
 from taskpref.services.kit.process import Plan, serve_process
 
+from .config import LEARNER_OPTIONS
 from .ring import Membership, member_key, member_prefix
 from .service import ENGINES, LearnerConfig, LearnerService
 from .shared import SharedSnapshots, hold_instance, instance_dir
@@ -68,6 +69,12 @@ def add_learner_arguments(parser: argparse.ArgumentParser) -> None:
                        help=f"learner T's threshold on the score (default the paper's {PAPER_TAU})")
     group.add_argument("--alternate", action="store_true",
                        help="alternate frequency and disambiguation questions (the user study)")
+    group.add_argument("--learner-options", choices=tuple(LEARNER_OPTIONS),
+                       default=defaults.learner_options,
+                       help="the learner's questions and rules: default (the paper's questions,"
+                       " answered and done ones skipped), paper (the paper's learner) or"
+                       " vocabulary (\"how often?\" too, no implausible or denying questions);"
+                       f" recorded with each session (default {defaults.learner_options})")
     group.add_argument("--engine", choices=ENGINES, default=defaults.engine,
                        help=f"posterior engine (default {defaults.engine})")
     group.add_argument("--samples", type=int, default=defaults.samples,
@@ -115,6 +122,7 @@ def learner_config(args: argparse.Namespace, robot: str) -> LearnerConfig:
             criterion=args.criterion,
             tau=args.tau,
             alternate_families=args.alternate,
+            learner_options=args.learner_options,
             engine=args.engine,
             samples=args.samples,
             question_timeout_s=args.question_timeout,

@@ -107,6 +107,9 @@ def add_arguments(parser: argparse.ArgumentParser, *, demo: bool = False) -> Non
                    " user and teacher in a demo)")
     g.add_argument("--tau", type=float, default=None,
                    help="learner T's threshold on the question score (default the learner's)")
+    g.add_argument("--learner-options", choices=("default", "paper", "vocabulary"),
+                   default="default", help="the learner's questions and rules (`taskpref"
+                   " learner --help`; default: default)")
     g.add_argument("--alternate", action="store_true",
                    help="alternate frequency and disambiguation questions (the user study)")
     g.add_argument("--question-timeout", metavar="SECONDS", type=float, default=None,
@@ -245,6 +248,7 @@ def _validate(args: argparse.Namespace, *, demo: bool = False) -> None:
     try:
         LearnerConfig(robot=args.robot, strategy=args.strategy, engine=args.engine,
                       seed=args.seed, alternate_families=args.alternate,
+                      learner_options=args.learner_options,
                       **{k: v for k, v in learner.items() if v is not None})
     except ValueError as exc:
         raise ValueError(f"learner options: {exc}") from None
@@ -557,6 +561,8 @@ def _start_learners(sup: Supervisor, args: argparse.Namespace, connect: list[str
         learner += ["--tau", repr(args.tau)]
     if args.alternate:
         learner += ["--alternate"]
+    if args.learner_options != "default":
+        learner += ["--learner-options", args.learner_options]
     if args.question_timeout is not None:
         learner += ["--question-timeout", repr(args.question_timeout)]
     more = learner_instances(args.learners)[1:]
