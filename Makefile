@@ -21,6 +21,8 @@ $(STAMP): pyproject.toml constraints.txt
 	$(BIN)/pip install --quiet -c constraints.txt -e '.[test,ros2]'
 	# The learning core's compiled kernels, into their cache now rather than at first use.
 	$(BIN)/python -c 'from taskpref.services.core import kernels; kernels.warm_up()'
+	# matplotlib's font cache, built once now rather than in the first plot.
+	$(BIN)/python -c 'import matplotlib.font_manager'
 	touch $(STAMP)
 
 demo: $(STAMP)

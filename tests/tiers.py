@@ -171,16 +171,24 @@ CHOKE_POINTS = (
 )
 
 
+# Programs a library runs for itself, once, not a service a test starts: matplotlib asks
+# fontconfig for the fonts when it builds its font cache (the first plot on a machine).
+LIBRARY_HELPERS = {"fc-list"}
+
+
 def forbid_processes(monkeypatch: pytest.MonkeyPatch, test: str) -> list[str]:
     """Make every way of starting a process raise UnmarkedProcess, naming the test and the
     marker to add, until monkeypatch is undone. Returns the list of the attempts, which
     the caller fails the test on as well (code under test may catch the exception)."""
     attempts: list[str] = []
+    popen_init = subprocess.Popen.__init__
 
     def refuse(what: str) -> Callable:
         def refused(*args, **kwargs):
             if what == "subprocess.Popen":  # (self, args, ...)
                 argv = args[1] if len(args) > 1 else kwargs.get("args")
+                if isinstance(argv, list | tuple) and argv and argv[0] in LIBRARY_HELPERS:
+                    return popen_init(*args, **kwargs)
                 what_ = f"subprocess.Popen({argv!r})"
             else:
                 what_ = f"{what}({', '.join(map(repr, args))})"
