@@ -6,7 +6,7 @@ Derived from it (nowhere else is it written):
 - each service's subscriptions and channel constants (services/*/service.py);
 - the tokens a service's process holds and the peers it waits for (services/kit/process.py);
 - the routers' access control under --secure (services/runtime/roles.py);
-- `taskpref up`'s start order and the roles it checks certificates of (tools/up.py);
+- `taskpref up`'s start order and the roles it checks certificates of (tools/run/up.py);
 - the role table of the docs (tests/test_topology.py compares them).
 
     ROLES["ui"] = ROLES["capture"] | ROLES["dialogue"]   # a role with both rights: one line
@@ -19,8 +19,8 @@ from dataclasses import dataclass
 from .keys import CHANNELS, INPUTS, ROOT, RPCS, channel_key, check_name
 
 __all__ = [
-    "ALL", "ASKED", "ROUTER", "ROLES", "START_ORDER", "PAGE", "Role", "role_names",
-    "start_order",
+    "ALL", "ASKED", "CAPTURE", "DASHBOARD", "DIALOGUE", "LEARNER", "PAGE", "RECORDER", "ROLES",
+    "ROS2", "ROUTER", "START_ORDER", "Role", "role_names", "start_order",
 ]
 
 ALL = "**"  # subscribes: every key of the robot
@@ -28,6 +28,12 @@ ALL = "**"  # subscribes: every key of the robot
 # which only learners do.
 ASKED = tuple(q for q in RPCS if q != "replica")
 ROUTER = "router"  # the routers' own role: each other's links carry everything of the robot
+# The services' roles (each is also its liveliness token's name, alive/<role>, and the
+# service's own name in its package: SERVICE).
+CAPTURE, DIALOGUE, LEARNER, RECORDER, DASHBOARD = (
+    "capture", "dialogue", "learner", "recorder", "dashboard")
+PAGE = "ui"  # the role of the person's page: the session's capture and the dialogue
+ROS2 = "ros2"  # the ROS 2 node: a capture and a dialogue fed by a robot's topics
 
 
 @dataclass(frozen=True)
@@ -75,19 +81,19 @@ class Role:
 ROLES: dict[str, Role] = {
     # The capture's and the dialogue's sources may take bare ids from a robot's own programs
     # (`capture --source zenoh`, `dialogue --answerer zenoh`: docs/robots.md).
-    "capture": Role(publishes=("demo", "action", "error"), subscribes=("question", "observed"),
-                    queries=("session", "recorded"), waits_for=("learner", "dialogue")),
-    "dialogue": Role(publishes=("answer", "speech", "error"), subscribes=("question", "replied"),
+    CAPTURE: Role(publishes=("demo", "action", "error"), subscribes=("question", "observed"),
+                  queries=("session", "recorded"), waits_for=(LEARNER, DIALOGUE)),
+    DIALOGUE: Role(publishes=("answer", "speech", "error"), subscribes=("question", "replied"),
                      serves=("status",), queries=("status", "session")),
     # A learner tells the others its sessions' replicas, and asks them, as it starts, which
     # sessions they hold (services/learner/replicas.py, service.py: join). Among several,
     # each also holds its member token alive/learner/<instance> (services/learner/ring.py).
-    "learner": Role(publishes=("question", "model", "config", "error"),
+    LEARNER: Role(publishes=("question", "model", "config", "error"),
                     subscribes=("demo", "action", "answer"),
                     serves=("model", "explain", "status", "session", "replica"),
                     queries=("status", "replica")),
-    "recorder": Role(subscribes=(ALL,), serves=("recorded",)),
-    "dashboard": Role(subscribes=("model", "question", "config", "action", "demo", "answer",
+    RECORDER: Role(subscribes=(ALL,), serves=("recorded",)),
+    DASHBOARD: Role(subscribes=("model", "question", "config", "action", "demo", "answer",
                                   "speech", "error")),
     # `taskpref replay`: a recording's messages, of any channel, back on the bus.
     "replay": Role(publishes=CHANNELS, queries=ASKED),
@@ -106,12 +112,11 @@ ROLES: dict[str, Role] = {
 # robot's lines and asks "what have you learned?"; it holds the dialogue's token too (so it
 # waits for the learner only). It serves rpc/undo: the experimenter's `taskpref undo`, the
 # last action of its session taken back.
-ROLES["ui"] = ROLES["capture"] | ROLES["dialogue"] | Role(
-    subscribes=("speech",), serves=("undo",), queries=("explain",), tokens=("dialogue",))
+ROLES[PAGE] = ROLES[CAPTURE] | ROLES[DIALOGUE] | Role(
+    subscribes=("speech",), serves=("undo",), queries=("explain",), tokens=(DIALOGUE,))
 # The ROS 2 node (`taskpref ros2`, docs/robots.md) runs a capture and a dialogue in one
 # process, fed by the robot's topics; it holds the dialogue's token too.
-ROLES["ros2"] = ROLES["capture"] | ROLES["dialogue"] | Role(tokens=("dialogue",))
-PAGE = "ui"  # the role of the person's page: the session's capture and the dialogue
+ROLES[ROS2] = ROLES[CAPTURE] | ROLES[DIALOGUE] | Role(tokens=(DIALOGUE,))
 
 # `taskpref up` starts these stage by stage, each once the stage before holds its tokens: the
 # router; the recorder before anything is published, so that it misses nothing; the
@@ -119,7 +124,7 @@ PAGE = "ui"  # the role of the person's page: the session's capture and the dial
 # dialogue are up. Each systemd unit (deploy/systemd/) is ordered after the router's and the
 # recorder's, and after those of whom its role waits for.
 START_ORDER: tuple[tuple[str, ...], ...] = (
-    (ROUTER,), ("recorder",), ("dashboard", "learner", "dialogue"), ("capture",),
+    (ROUTER,), (RECORDER,), (DASHBOARD, LEARNER, DIALOGUE), (CAPTURE,),
 )
 
 
@@ -130,7 +135,7 @@ def start_order(*, page: bool = False) -> tuple[tuple[str, ...], ...]:
         return START_ORDER
     stages = []
     for stage in START_ORDER:
-        roles = tuple(PAGE if r == "dialogue" else r for r in stage if r != "capture")
+        roles = tuple(PAGE if r == DIALOGUE else r for r in stage if r != CAPTURE)
         if roles:
             stages.append(roles)
     return tuple(stages)

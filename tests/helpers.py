@@ -8,11 +8,12 @@ from __future__ import annotations
 
 import re
 import socket
+import sys
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager, suppress
 from pathlib import Path
-from typing import TypeVar
+from typing import TYPE_CHECKING, TypeVar
 
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
@@ -21,15 +22,26 @@ from mcap.records import Message as McapMessage
 from mcap.stream_reader import StreamReader
 from taskpref.schemas.keys import decoder_for, parse_channel_key
 from taskpref.schemas.messages import Message
+from taskpref.services.kit.bus import MemoryBus
+
+if TYPE_CHECKING:
+    from netns import Host
 
 T = TypeVar("T")
 
 
-def free_port() -> int:
-    """A TCP port nobody listens on now (bound to port 0, then released)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+def free_port(host: Host | None = None) -> int:
+    """A TCP port nobody listens on now (bound to port 0, then released): on loopback here,
+    or on every address of `host`, a network namespace of tests/netns.py (asked there)."""
+    if host is None:
+        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+            s.bind(("127.0.0.1", 0))
+            return s.getsockname()[1]
+    done = host.run([sys.executable, "-c", "import socket; s = socket.socket();"
+                     " s.bind(('0.0.0.0', 0)); print(s.getsockname()[1])"])
+    if done.returncode != 0:
+        raise RuntimeError(f"{host.name}: no free port: {done.stderr.strip()}")
+    return int(done.stdout)
 
 
 def free_endpoint(scheme: str = "tcp", host: str = "127.0.0.1") -> str:
@@ -65,6 +77,27 @@ def wait_until(condition: Callable[[], T], timeout_s: float, what: str | Callabl
             raise AssertionError(f"{what if isinstance(what, str) else what()}"
                                  f" (not within {timeout_s:g} s)")
         time.sleep(poll_s)
+
+
+class NotingBus(MemoryBus):
+    """A MemoryBus noting what a process declares, in order: ("subscribe" | "serve" |
+    "alive", key)."""
+
+    def __init__(self):
+        super().__init__()
+        self.calls: list[tuple[str, str]] = []
+
+    def subscribe(self, key_expr, handler, *, history=False, on_miss=None):
+        self.calls.append(("subscribe", key_expr))
+        super().subscribe(key_expr, handler, history=history, on_miss=on_miss)
+
+    def serve(self, key_expr, handler):
+        self.calls.append(("serve", key_expr))
+        super().serve(key_expr, handler)
+
+    def alive(self, key):
+        self.calls.append(("alive", key))
+        super().alive(key)
 
 
 # -- MCAP files, read with the `mcap` package (not the project's own reader) ------------------

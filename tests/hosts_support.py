@@ -29,6 +29,7 @@ from collections.abc import Iterable
 from contextlib import ExitStack
 from pathlib import Path
 
+from helpers import free_port
 from netns import Network, RemoteBus
 from system_support import STARTUP_S, ChannelLog, Proc, System, start_recorder
 from taskpref.schemas.keys import alive_key
@@ -52,7 +53,7 @@ class Deployment:
         self.dir = directory
         self.proto = "tls" if secure else "tcp"
         self.secure = self._secure_dir() if secure else None
-        self.ports = {host: net[host].free_port() for host in self.hosts}
+        self.ports = {host: free_port(net[host]) for host in self.hosts}
         self.systems: dict[str, System] = {}
         for host in self.hosts:
             endpoint = f"{self.proto}/127.0.0.1:{self.ports[host]}"

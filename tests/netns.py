@@ -1,7 +1,7 @@
 """Hosts for tests: Linux network namespaces joined by veth pairs.
 
     with Network(["robot", "server"], [("robot", "server")]) as net:
-        port = net["server"].free_port()
+        port = free_port(net["server"])   # tests/helpers.py
         proc = Proc("router", [...], log, prefix=net["server"].prefix)
         net.link("robot", "server").cut(30.0)   # down for 30 s, then up again
 
@@ -92,14 +92,6 @@ class Host:
     def run(self, argv: list[str], timeout_s: float = 30.0) -> subprocess.CompletedProcess:
         return subprocess.run([*self.prefix, *argv], stdin=subprocess.DEVNULL,
                               capture_output=True, text=True, timeout=timeout_s)
-
-    def free_port(self) -> int:
-        """A TCP port nobody listens on in this host now (bound to 0 there, then released)."""
-        done = self.run([sys.executable, "-c", "import socket; s = socket.socket();"
-                         " s.bind(('0.0.0.0', 0)); print(s.getsockname()[1])"])
-        if done.returncode != 0:
-            raise RuntimeError(f"{self.name}: no free port: {done.stderr.strip()}")
-        return int(done.stdout)
 
     def address(self, peer: str) -> str:
         """This host's address on its link to `peer`."""

@@ -15,6 +15,7 @@ PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 SMALL = ["--samples", "2000", "--repeats", "2", "--repeats-literal", "1", "--quiet"]
 
 
+@pytest.mark.slow
 def test_small_run_writes_json_and_plot(tmp_path, capsys):
     code = main(["bench", "--ks", "5,9", "--out", str(tmp_path), *SMALL])
     assert code == 0

@@ -1,8 +1,9 @@
 """The command line answers at once: `taskpref --help` imports no command's module, and
-`taskpref X --help` of a tool shows X's options without importing numpy, scipy, numba,
-Rerun, Zenoh, Matplotlib, MCAP, rich and the like (a tool imports them when it runs:
-tools/cli.py). Checked in a fresh interpreter, by what is in sys.modules afterwards: the
-guard does not depend on how busy the machine is.
+`taskpref X --help` of every command, a tool's or a service's, shows X's options without
+importing numpy, scipy, numba, Rerun, Zenoh, Matplotlib, MCAP, rich and the like (a command
+imports them when it runs: tools/cli.py; a package's face imports its modules when a name is
+first used: services/core/lazy.py). Checked in a fresh interpreter, by what is in sys.modules
+afterwards: the guard does not depend on how busy the machine is.
 """
 
 from __future__ import annotations
@@ -15,20 +16,7 @@ import pytest
 from taskpref.tools.cli import COMMANDS
 
 HEAVY = ("numpy", "scipy", "numba", "threadpoolctl", "rerun", "zenoh", "matplotlib", "mcap",
-         "zstandard", "aiohttp", "cryptography", "rich", "pandas", "playwright")
-# The services' commands run their own mains (services/*/main.py), not a tool.
-SERVICES = {name for name, (module, _) in COMMANDS.items() if ".services." in module}
-TOOLS = sorted(set(COMMANDS) - SERVICES)
-# Options a tool takes from another room, with what that room's module imports: the Zenoh
-# options of services/runtime (zenoh itself, a few ms); the dialogue's speech options and
-# the page's (their service packages import the learning core).
-BORROWED = {
-    "explain": {"zenoh"},
-    "undo": {"zenoh"},
-    "replay": {"zenoh"},
-    "demo": {"numpy", "scipy", "numba", "threadpoolctl"},
-    "up": {"numpy", "scipy", "numba", "threadpoolctl", "aiohttp"},
-}
+         "zstandard", "aiohttp", "cryptography", "rich", "pandas", "playwright", "rclpy")
 
 HELP = """
 import json, sys
@@ -60,20 +48,19 @@ def test_the_top_level_help_imports_no_command():
     assert seen["ours"] == ["taskpref.tools", "taskpref.tools.cli"]
 
 
-@pytest.mark.parametrize("command", TOOLS)
-def test_a_tool_shows_its_options_without_the_heavy_libraries(command):
+@pytest.mark.parametrize("command", sorted(COMMANDS))
+def test_a_command_shows_its_options_without_the_heavy_libraries(command):
     text, seen = help_of(command, "--help")
     assert seen["code"] == 0
     assert text.startswith(f"usage: taskpref {command}"), text
     own = [line for line in text.splitlines() if line.startswith("  ") and "--help" not in line]
     assert own, text  # its own options (or actions), not just --help
-    unexpected = set(seen["loaded"]) - BORROWED.get(command, set())
-    assert unexpected == set(), f"taskpref {command} --help imports {sorted(unexpected)}"
+    assert seen["loaded"] == [], f"taskpref {command} --help imports {seen['loaded']}"
 
 
-def test_every_tool_module_is_importable_alone_without_the_heavy_libraries():
+def test_every_command_module_is_importable_alone_without_the_heavy_libraries():
     """Importing a command module (as the help does) loads only what its options need."""
-    modules = [COMMANDS[c][0] for c in TOOLS if c not in BORROWED]
+    modules = [module for module, _ in COMMANDS.values()]
     code = ("import importlib, json, sys\n"
             f"for m in {modules!r}: importlib.import_module(m)\n"
             f"print(json.dumps(sorted({{m.split('.')[0] for m in sys.modules}} & set({HEAVY!r}))))")

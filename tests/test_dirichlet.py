@@ -78,6 +78,7 @@ def test_fit_recovers_alpha_from_its_expected_logs(alpha):
     np.testing.assert_allclose(fitted, alpha, rtol=1e-8)
 
 
+@pytest.mark.slow
 @NUMERIC
 @given(alphas(), st.data())
 def test_fit_recovers_alpha_from_an_explicit_start(alpha, data):
@@ -334,6 +335,7 @@ def test_kl_of_a_distribution_with_itself_is_zero(alpha):
     assert float(dirichlet.kl_categorical(p, p)) == pytest.approx(0.0, abs=1e-12)
 
 
+@pytest.mark.slow
 @settings(max_examples=100, deadline=None)
 @given(alphas(low=0.05, high=50.0, k_min=2, k_max=8), st.data())
 def test_kl_is_positive_between_different_distributions(alpha, data):

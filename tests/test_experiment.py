@@ -23,6 +23,7 @@ from taskpref.services.sim.experiment import (
 )
 from taskpref.services.sim.teachers import DeterministicTeacher
 from taskpref.services.sim.virtual_users import Do, RecordedUser, VirtualUser
+from tiers import slow
 
 RECIPE = ("bread", "butter", "ham", "cheese", "serve")
 CONFIG = ExperimentConfig(seeds=(0,), demonstrations=3, strategies=("P", "A", "T"))
@@ -36,6 +37,7 @@ def users(task):
 
 
 @pytest.fixture(scope="module")
+@slow  # a whole experiment, every strategy on two users
 def result(task, users):
     return run_experiment(task, users, CONFIG)
 
@@ -260,6 +262,7 @@ def test_recorded_user_experiment_reports_log_loss(task):
     assert np.all(result.curves("P")["held_out_log_loss_mean"] > 0)
 
 
+@pytest.mark.slow
 def test_held_out_log_loss_of_a_sure_model_is_near_zero_and_uniform_is_log_k(task):
     recipe = [task.index(a) for a in RECIPE]
     uniform = ground_truth(task, VirtualUser("none", (Do("serve"),)), 0, np.random.default_rng(0))

@@ -16,6 +16,7 @@ from contextlib import nullcontext
 import msgspec
 import numpy as np
 import pytest
+from helpers import NotingBus
 from taskpref.schemas import keys
 from taskpref.schemas.files import (
     default_task_path,
@@ -794,26 +795,8 @@ def test_command_line_options_become_a_config(tmp_path):
         learner_main.learner_config(parser.parse_args(["--samples", "1"]), "robo")
 
 
-class _RecordingBus(MemoryBus):
-    def __init__(self):
-        super().__init__()
-        self.calls: list[tuple[str, str]] = []
-
-    def subscribe(self, key_expr, handler):
-        self.calls.append(("subscribe", key_expr))
-        super().subscribe(key_expr, handler)
-
-    def serve(self, key_expr, handler):
-        self.calls.append(("serve", key_expr))
-        super().serve(key_expr, handler)
-
-    def alive(self, key):
-        self.calls.append(("alive", key))
-        super().alive(key)
-
-
 def test_the_process_announces_itself_only_after_subscribing(tmp_path):
-    bus = _RecordingBus()
+    bus = NotingBus()
     stop = StopSignal()
     stop.set()  # it stops at once, once it has announced itself
     config = LearnerConfig(robot=ROBOT, snapshot_dir=tmp_path)

@@ -6,6 +6,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 from system_support import TASK_PATH, USER_PATH
 from taskpref.schemas.files import load_task, load_user
 from taskpref.services.capture.service import demonstrations
@@ -47,6 +48,7 @@ def _session(grid: Grid) -> tuple[np.ndarray, list[str]]:
     return alphas, asked
 
 
+@pytest.mark.slow
 def test_another_cpus_rounding_moves_a_long_session_far_less_than_the_tolerance():
     grid = default_grid()
     rng = np.random.default_rng(1)

@@ -6,6 +6,7 @@ import math
 import pytest
 from taskpref.schemas.files import default_task_path, default_user_paths
 from taskpref.tools.cli import main
+from tiers import slow
 
 TWO_USERS = [str(p) for p in default_user_paths()[:2]]
 TINY = ["--demos", "3", "--seeds", "1", "--quiet", "--jobs", "1"]
@@ -16,6 +17,7 @@ def simulate(out, *extra, users=TWO_USERS) -> int:
 
 
 @pytest.fixture(scope="module")
+@slow  # a whole (tiny) simulation run
 def tiny_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("simulate")
     code = simulate(out)
@@ -55,6 +57,7 @@ def test_plot_is_a_png(tiny_run):
     assert png.stat().st_size > 10_000
 
 
+@pytest.mark.slow
 def test_criterion_both_adds_mutual_information_learners(tmp_path):
     assert simulate(tmp_path, "--criterion", "both", "--learners", "A,T") == 0
     data = json.loads((tmp_path / "results.json").read_text())
@@ -77,6 +80,7 @@ def test_bad_user_file_is_named(tmp_path, capsys):
     assert str(bad) in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_breakfast_runs_every_activity_with_held_out_log_loss(tmp_path, capsys):
     assert main(["simulate", *TINY, "--breakfast", "--learners", "P,A,T", "--out",
                  str(tmp_path)]) == 0
@@ -93,6 +97,7 @@ def test_breakfast_runs_every_activity_with_held_out_log_loss(tmp_path, capsys):
     assert "LL@1" in out and "reaches P@3" in out
 
 
+@pytest.mark.slow
 def test_paper_and_learner_options_reach_the_learner(tmp_path):
     assert simulate(tmp_path / "paper", "--paper", "--learners", "A") == 0
     paper = json.loads((tmp_path / "paper" / "results.json").read_text())

@@ -9,6 +9,7 @@ from contextlib import nullcontext
 from pathlib import Path
 
 import pytest
+from helpers import NotingBus
 from taskpref.schemas.shipped import DEPLOY_DIR
 from taskpref.schemas.topology import (
     ROLES,
@@ -17,7 +18,6 @@ from taskpref.schemas.topology import (
     Role,
     start_order,
 )
-from taskpref.services.kit.bus import MemoryBus
 
 
 def test_a_role_is_checked_and_two_make_one():
@@ -69,26 +69,6 @@ def test_the_systemd_units_start_in_the_declared_order():
 
 
 # -- each service's process does what its role says ------------------------------------------
-
-
-class _NotingBus(MemoryBus):
-    """A MemoryBus noting what a process declares, in order."""
-
-    def __init__(self):
-        super().__init__()
-        self.calls: list[tuple[str, str]] = []
-
-    def subscribe(self, key_expr, handler, *, history=False, on_miss=None):
-        self.calls.append(("subscribe", key_expr))
-        super().subscribe(key_expr, handler, history=history, on_miss=on_miss)
-
-    def serve(self, key_expr, handler):
-        self.calls.append(("serve", key_expr))
-        super().serve(key_expr, handler)
-
-    def alive(self, key):
-        self.calls.append(("alive", key))
-        super().alive(key)
 
 
 ROBOT, SESSION = "topo", "s1"
@@ -166,7 +146,7 @@ def test_a_service_subscribes_serves_and_holds_what_its_role_says(tmp_path, role
     from taskpref.services.kit.signals import StopSignal
 
     session, planner = _planners(tmp_path)[role]
-    bus = _NotingBus()
+    bus = NotingBus()
     stop = StopSignal()
     stop.set()  # it stops as soon as it has announced itself
     assert serve_process(role, ROBOT, nullcontext(bus), planner, stop=stop) == 0

@@ -11,6 +11,10 @@ with a tier marker carries `processes` too, so `-m "not processes"` leaves them 
 
 The guard (`forbid_processes`) makes the reading safe: a test without a tier marker that
 starts a process anyway fails, saying which marker it needs.
+
+`slow` is given by hand, to a test or to a fixture: a test that uses a fixture made `@slow`
+(a whole simulation run for its module, say), itself or through another fixture, is marked
+slow when it is collected.
 """
 
 from __future__ import annotations
@@ -59,6 +63,20 @@ STARTERS: dict[object, str] = {
     netns.Network: "netns",
 }
 _STARTERS = {id(starter): marker for starter, marker in STARTERS.items()}
+
+
+def slow(fixture_function: Callable) -> Callable:
+    """A fixture whose setup alone runs for more than a few seconds (put it under
+    `@pytest.fixture`): every test that uses it is marked slow."""
+    fixture_function.slow_fixture = True
+    return fixture_function
+
+
+def uses_a_slow_fixture(item: pytest.Item) -> bool:
+    fixtures = getattr(item, "_fixtureinfo", None)
+    return fixtures is not None and any(
+        getattr(d.func, "slow_fixture", False)
+        for name in item.fixturenames for d in fixtures.name2fixturedefs.get(name, ()))
 
 
 # -- reading the tests ---------------------------------------------------------------------
@@ -264,6 +282,8 @@ def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
         for marker in sorted(markers_of(item, test_dirs) | ({"processes"} if have else set())
                              - have):
             item.add_marker(marker)
+        if uses_a_slow_fixture(item) and item.get_closest_marker("slow") is None:
+            item.add_marker("slow")
 
 
 def pytest_collection_finish(session: pytest.Session) -> None:

@@ -61,7 +61,7 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
         prog="taskpref",
         description="Robots that learn how a person likes a task done, by watching and asking.",
     )
-    parser.add_argument("--version", action="version", version=f"taskpref {_version()}")
+    parser.add_argument("--version", action=_Version)
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name, (module, help_text) in COMMANDS.items():
         if name != only:
@@ -72,6 +72,19 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
         tool.add_arguments(p)
         p.set_defaults(_run=tool.run)
     return parser
+
+
+class _Version(argparse.Action):
+    """--version: the installed distribution's, looked up only when asked for (importing
+    importlib.metadata and reading the installation take as long as the rest of a help)."""
+
+    def __init__(self, option_strings, dest=argparse.SUPPRESS, default=argparse.SUPPRESS,
+                 help="show program's version number and exit"):
+        super().__init__(option_strings, dest=dest, default=default, nargs=0, help=help)
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        print(f"taskpref {_version()}")
+        parser.exit()
 
 
 def _version() -> str:

@@ -39,7 +39,7 @@ from taskpref.schemas.messages import ErrorCode
 from taskpref.services.core.task import Task
 from taskpref.services.kit.boundary import InputError, Refused, quoted, text_item
 
-from .service import PersonActions, Signal
+from .sources import PersonActions, Signal
 
 __all__ = ["END_WORD", "QUIT_WORD", "LIMIT", "GivenActions", "parse_item", "read_lines"]
 

@@ -18,24 +18,26 @@ import logging
 import sys
 import threading
 import time
+from typing import TYPE_CHECKING
 
-from taskpref.schemas.files import default_task_path, default_user_paths, load_task, load_user
 from taskpref.schemas.keys import SessionKeys, alive_key
-from taskpref.schemas.shipped import task_file, user_file
-from taskpref.schemas.topology import ROLES
-from taskpref.services.kit.bus import Bus
-from taskpref.services.kit.process import Plan, Watch, serve_process
-from taskpref.services.kit.terminal import LineReader
-from taskpref.services.kit.worker import Inbox
+from taskpref.schemas.shipped import default_task_path, default_user_paths, task_file, user_file
+from taskpref.schemas.topology import CAPTURE as SERVICE
+from taskpref.schemas.topology import RECORDER, ROLES
 
-from .given import GivenActions, read_lines
-from .service import SERVICE, CaptureConfig, CaptureService, TerminalActions
+if TYPE_CHECKING:  # the service and the bus are imported when the capture runs
+    from taskpref.services.kit.bus import Bus
+    from taskpref.services.kit.process import Plan
+    from taskpref.services.kit.worker import Inbox
+
+    from .given import GivenActions
+    from .service import CaptureConfig, CaptureService
+    from .sources import TerminalActions
 
 __all__ = ["add_arguments", "run", "config_from_args", "plan"]
 
 log = logging.getLogger(__name__)
 
-RECORDER = "recorder"  # whose liveliness token says a recorder listens
 # --source: who demonstrates (the page's and the ROS 2 node's are their own commands)
 COMMAND_SOURCES = ("virtual", "terminal", "stdin", "zenoh")
 
@@ -75,6 +77,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from taskpref.services.kit.process import serve_process
     from taskpref.services.runtime import open_bus, zenoh_options
 
     options = zenoh_options(args)
@@ -94,6 +97,11 @@ def plan(config: CaptureConfig, bus: Bus, *, peers: list[str], peer_timeout_s: f
     lingers for a recorder to hold the last of them. The learners' tokens (alive/learner and
     their member tokens) reach it as messages: one coming or going may move the session;
     actions given on another thread (stdin, zenoh) wake it."""
+    from taskpref.services.kit.process import Plan, Watch
+    from taskpref.services.kit.worker import Inbox
+
+    from .service import CaptureService
+
     inbox = Inbox(limit=bus.payload_limit)
     service = CaptureService(config, bus, _actions(config, bus, inbox))
     recorder = PresenceWatch()
@@ -153,6 +161,10 @@ def linger_for_recorder(service: CaptureService, recorder: PresenceWatch,
 
 
 def config_from_args(args: argparse.Namespace, robot: str) -> CaptureConfig:
+    from taskpref.schemas.files import load_task, load_user
+
+    from .service import CaptureConfig
+
     task = load_task(args.task)
     virtual = args.source == "virtual"
     if virtual and args.user is None:
@@ -174,6 +186,11 @@ def _actions(config: CaptureConfig, bus: Bus, inbox: Inbox
              ) -> TerminalActions | GivenActions | None:
     """The source of `config`, reading already (waking the worker as items come), or None:
     the service draws the virtual user's itself."""
+    from taskpref.services.kit.terminal import LineReader
+
+    from .given import GivenActions, read_lines
+    from .sources import TerminalActions
+
     if config.source == "terminal":
         return TerminalActions(config.task, LineReader(sys.stdin).start(), sys.stdout)
     if config.source in ("stdin", "zenoh"):

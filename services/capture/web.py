@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 from taskpref.services.core.task import Task
 
-from .service import PersonActions, Signal
+from .sources import PersonActions, Signal
 
 __all__ = ["Press", "WebActions"]
 

@@ -23,53 +23,56 @@ Only numpy and scipy (and threadpoolctl) are used here: no transport, no file fo
 Randomness always comes from an explicit numpy Generator.
 """
 
-from .dirichlet import entropy, fit_expected_log, kl_categorical
-from .engine import (
-    ChoiceQuery,
-    FrequencyQuery,
-    PosteriorEngine,
-    PosteriorError,
-    QueryEvaluation,
-)
-from .exact_engine import ExactEngine
-from .explain import explain_lines
-from .learner import (
-    PAPER_TAU,
-    AnswerFactor,
-    Learner,
-    LearnerOptions,
-    LearnerState,
-    Reply,
-    Strategy,
-    Summary,
-    Turn,
-    Watched,
-    factors_from_plain,
-    factors_to_plain,
-)
-from .memberships import (
-    Falling,
-    Memberships,
-    PiecewiseLinear,
-    ProductChoice,
-    Remainder,
-    Rising,
-    Window,
-)
-from .model import TaskModel
-from .montecarlo_engine import MonteCarloEngine
-from .population import PopulationPrior, fit_population_prior
-from .questions import DONT_KNOW, Kind, Question, question_pool
-from .selection import (
-    DEFAULT_CRITERION,
-    Criterion,
-    PoolScores,
-    check_tau,
-    score_pool,
-    tau_range,
-)
-from .task import Action, Task
-from .wording import answer_options, word_answer, word_question
+from typing import TYPE_CHECKING
+
+from taskpref.services.core.lazy import lazy_face
+
+if TYPE_CHECKING:  # imported when first used (services/core/lazy.py)
+    from .dirichlet import entropy, fit_expected_log, kl_categorical
+    from .engine import (
+        ChoiceQuery,
+        FrequencyQuery,
+        PosteriorEngine,
+        PosteriorError,
+        QueryEvaluation,
+    )
+    from .exact_engine import ExactEngine
+    from .explain import explain_lines
+    from .factors import factors_from_plain, factors_to_plain
+    from .learner import (
+        AnswerFactor,
+        Learner,
+        LearnerOptions,
+        LearnerState,
+        Reply,
+        Summary,
+        Turn,
+        Watched,
+    )
+    from .memberships import (
+        Falling,
+        Memberships,
+        PiecewiseLinear,
+        ProductChoice,
+        Remainder,
+        Rising,
+        Window,
+    )
+    from .model import TaskModel
+    from .montecarlo_engine import MonteCarloEngine
+    from .population import PopulationPrior, fit_population_prior
+    from .questions import DONT_KNOW, Kind, Question, question_pool
+    from .selection import PoolScores, score_pool
+    from .strategies import (
+        DEFAULT_CRITERION,
+        PAPER_TAU,
+        Criterion,
+        Strategy,
+        check_tau,
+        tau_range,
+    )
+    from .task import Action, Task
+    from .wording import answer_options, word_answer, word_question
 
 __all__ = [
     "Action",
@@ -121,3 +124,4 @@ __all__ = [
     "word_answer",
     "word_question",
 ]
+__getattr__, __dir__ = lazy_face(__name__, __file__, __all__)

@@ -9,18 +9,16 @@ Both criteria are "lower is better" scores, so the threshold learner compares on
 
 from __future__ import annotations
 
-import math
 from collections import defaultdict
 from dataclasses import dataclass
-from enum import StrEnum
 
 import numpy as np
 
 from . import dirichlet
 from .engine import PosteriorEngine, QueryEvaluation
-from .memberships import CHOICE_ANSWERS
 from .model import TaskModel
 from .questions import Question
+from .strategies import DEFAULT_CRITERION, Criterion, check_tau, tau_range
 
 __all__ = ["Criterion", "DEFAULT_CRITERION", "PoolScores", "score_pool", "tau_range",
            "check_tau", "TIE"]
@@ -28,39 +26,6 @@ __all__ = ["Criterion", "DEFAULT_CRITERION", "PoolScores", "score_pool", "tau_ra
 # Relative width of a tie between scores: far above rounding (~1e-14 here), far below the
 # exact engine's accuracy (~1e-8).
 TIE = 1e-12
-
-
-class Criterion(StrEnum):
-    ENTROPY = "entropy"
-    MUTUAL_INFORMATION = "mutual_information"
-    RISK = "risk"
-
-
-DEFAULT_CRITERION = Criterion.ENTROPY  # the paper's, the learner's unless told otherwise
-
-
-def tau_range(criterion: Criterion | str) -> tuple[float, float]:
-    """(lowest, highest) threshold learner T can act on under `criterion`. Every score is an
-    expected change that is below 0 when the answer is expected to help, so a tau above 0
-    would ask questions expected to teach nothing; -I(theta; r) is at least -ln(the most
-    answers a question has, "I don't know" aside); Delta H and the risk's change have no
-    floor."""
-    if Criterion(criterion) is Criterion.MUTUAL_INFORMATION:
-        return (-math.log(len(CHOICE_ANSWERS)), 0.0)
-    return (-math.inf, 0.0)
-
-
-def check_tau(tau: float, criterion: Criterion | str) -> float:
-    """`tau` as a float; ValueError saying the range when it is not a finite number in
-    tau_range(criterion)."""
-    low, high = tau_range(criterion)
-    if isinstance(tau, bool) or not isinstance(tau, int | float) or not math.isfinite(tau):
-        raise ValueError(f"expected a finite number, got {tau!r}")
-    if not low <= tau <= high:
-        where = f"at most {high:g}" if low == -math.inf else f"from {low:.4g} to {high:g}"
-        raise ValueError(f"expected tau {where} (the {Criterion(criterion)} criterion's scores"
-                         f" a question is asked on; lower is better), got {tau!r}")
-    return float(tau)
 
 
 @dataclass(frozen=True)

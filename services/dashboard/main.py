@@ -18,15 +18,12 @@ import argparse
 import logging
 from contextlib import ExitStack
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-from taskpref.schemas.files import default_task_path, load_task, load_user
-from taskpref.schemas.messages import now_ns
-from taskpref.schemas.shipped import task_file, user_file
+from taskpref.schemas.shipped import default_task_path, task_file, user_file
+from taskpref.schemas.topology import DASHBOARD as SERVICE
 from taskpref.services.kit.defaults import DASHBOARDS_DIR
-from taskpref.services.kit.process import Plan, serve_process
 
-from .readings import ChainRule
-from .service import SERVICE, Dashboard, DashboardService, TruthSource
 from .viewers import (
     DEFAULT_BIND,
     DEFAULT_GRPC_PORT,
@@ -37,6 +34,12 @@ from .viewers import (
     ViewerUnavailable,
     open_viewer,
 )
+
+if TYPE_CHECKING:  # Rerun, the core and the bus are imported when the dashboard runs
+    from taskpref.services.kit.process import Plan
+
+    from .readings import ChainRule
+    from .service import TruthSource
 
 __all__ = ["add_arguments", "run", "plan", "viewer_options", "chain_rule", "open_viewer_or_none"]
 
@@ -88,6 +91,10 @@ def truth_source(args: argparse.Namespace) -> TruthSource | None:
     """The KL's ground truth, its files checked now (a bad file is an error at start)."""
     if args.user is None:
         return None
+    from taskpref.schemas.files import load_task, load_user
+
+    from .service import TruthSource
+
     load_user(args.user, load_task(args.task))
     if args.truth_demos < 1:
         raise ValueError(f"--truth-demos {args.truth_demos}: must be at least 1")
@@ -95,6 +102,8 @@ def truth_source(args: argparse.Namespace) -> TruthSource | None:
 
 
 def chain_rule(args: argparse.Namespace) -> ChainRule:
+    from .readings import ChainRule
+
     return ChainRule(top=args.chain_edges, threshold=args.chain_threshold)
 
 
@@ -108,6 +117,7 @@ def open_viewer_or_none(options: ViewerOptions) -> Viewer:
 
 
 def run(args: argparse.Namespace) -> int:
+    from taskpref.services.kit.process import serve_process
     from taskpref.services.runtime import open_bus, zenoh_options
 
     options = zenoh_options(args)
@@ -127,6 +137,11 @@ def plan(robot: str, viewer: ViewerOptions, truth: TruthSource | None, chain: Ch
          task: Path, resources: ExitStack) -> Plan:
     """The dashboard, its viewer open for as long as it runs (or none, said in one line),
     fed every publisher's messages in that publisher's order."""
+    from taskpref.schemas.messages import now_ns
+    from taskpref.services.kit.process import Plan
+
+    from .service import Dashboard, DashboardService
+
     view = resources.enter_context(open_viewer_or_none(viewer))
     dashboard = Dashboard(view.recording, truth, task=task, chain=chain, since_ns=now_ns(),
                           kept=view.has_whole)

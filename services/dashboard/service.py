@@ -27,7 +27,7 @@ import rerun as rr
 from taskpref.schemas.files import default_task_path, load_task, load_user, parse_task
 from taskpref.schemas.keys import check_name, parse_channel_key
 from taskpref.schemas.messages import Message, ModelUpdated, SessionConfigured, now_ns
-from taskpref.schemas.topology import ROLES
+from taskpref.schemas.topology import DASHBOARD, ROLES
 from taskpref.services.core import Task
 from taskpref.services.core.model import TaskModel
 from taskpref.services.kit.boundary import Malformed, decode
@@ -40,7 +40,7 @@ __all__ = ["SERVICE", "CHANNELS", "TruthSource", "Dashboard", "DashboardService"
 
 log = logging.getLogger("taskpref.dashboard")
 
-SERVICE = "dashboard"
+SERVICE = DASHBOARD
 CHANNELS = ROLES[SERVICE].subscribes  # what it shows (schemas/topology.py)
 
 

@@ -25,13 +25,14 @@ import tempfile
 from dataclasses import dataclass
 from importlib.resources import files
 from pathlib import Path
+from typing import TYPE_CHECKING
 from urllib.parse import quote, urlsplit
 
-import rerun as rr
-import rerun.blueprint as rrb
 from taskpref.services.kit.defaults import DASHBOARDS_DIR
 
-from .layout import blueprint
+if TYPE_CHECKING:  # Rerun is imported when a recording is made: the options come first
+    import rerun as rr
+    import rerun.blueprint as rrb
 
 __all__ = [
     "MODES",
@@ -124,6 +125,10 @@ class Viewer:
         sent, streaming to the viewer (or into `out`, or the save directory's file of the
         session); None in mode "none". partial: the session was not received from its
         start, so its file is a new `<session>.partial[.n].rrd` that replaces nothing."""
+        import rerun as rr
+
+        from .layout import blueprint
+
         o = self.options
         if o.mode == "none" and out is None:
             return None
@@ -224,6 +229,8 @@ def _spawn(options: ViewerOptions) -> str:
     if _reachable("127.0.0.1", options.grpc_port) is None:
         log.info("dashboard: a Rerun viewer is already listening at %s", url)
         return url
+    import rerun as rr
+
     # rr.spawn ignores the call without an enabled recording to go with it (there is no
     # global one here): this one streams nothing (connect=False) and is dropped at once.
     starter = rr.RecordingStream(options.application_id, send_properties=False)

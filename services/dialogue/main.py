@@ -16,19 +16,20 @@ import argparse
 import logging
 import sys
 from contextlib import ExitStack
+from typing import TYPE_CHECKING
 
-from taskpref.schemas.files import default_task_path, default_user_paths, load_task, load_user
 from taskpref.schemas.keys import input_key, parse_input_key, rpc_key
-from taskpref.schemas.shipped import task_file, user_file
-from taskpref.services.kit.bus import Bus
-from taskpref.services.kit.process import Plan, Watch, serve_process
-from taskpref.services.kit.worker import Inbox
-from taskpref.services.sim.experiment import TeacherConfig
+from taskpref.schemas.shipped import default_task_path, default_user_paths, task_file, user_file
+from taskpref.schemas.topology import DIALOGUE as SERVICE
 
-from .answerers import GivenAnswerer, LineReader, TerminalAnswerer, VirtualTeacher
-from .service import SERVICE, DialogueConfig, DialogueService
 from .speech import add_speech_arguments, speech_from_args
-from .voice import make_voice
+
+if TYPE_CHECKING:  # the service, the core and the bus are imported when the dialogue runs
+    from taskpref.services.kit.bus import Bus
+    from taskpref.services.kit.process import Plan
+
+    from .answerers import GivenAnswerer, TerminalAnswerer, VirtualTeacher
+    from .service import DialogueConfig
 
 __all__ = ["add_arguments", "run", "config_from_args", "make_answerer", "feed_answers", "plan"]
 
@@ -65,6 +66,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from taskpref.services.kit.process import serve_process
     from taskpref.services.runtime import open_bus, zenoh_options
 
     options = zenoh_options(args)
@@ -79,6 +81,13 @@ def plan(config: DialogueConfig, bus: Bus, resources: ExitStack) -> Plan:
     the questions pending as it starts, then each one that comes, and at the end finishes
     the line being said. The learners' tokens reach it as messages (a learner that restarts
     is asked again what is pending)."""
+    from taskpref.services.kit.process import Plan, Watch
+    from taskpref.services.kit.worker import Inbox
+
+    from .answerers import GivenAnswerer
+    from .service import DialogueService
+    from .voice import make_voice
+
     voice = resources.enter_context(make_voice(config.speech))
     answerer = resources.enter_context(make_answerer(config))
     service = DialogueService(config, bus, answerer, voice)
@@ -95,6 +104,11 @@ def plan(config: DialogueConfig, bus: Bus, resources: ExitStack) -> Plan:
 
 
 def config_from_args(args: argparse.Namespace, robot: str) -> DialogueConfig:
+    from taskpref.schemas.files import load_task, load_user
+    from taskpref.services.sim.experiment import TeacherConfig
+
+    from .service import DialogueConfig
+
     task = load_task(args.task)
     virtual = args.answerer == "virtual"
     if virtual and args.user is None:
@@ -113,6 +127,8 @@ def config_from_args(args: argparse.Namespace, robot: str) -> DialogueConfig:
 
 def make_answerer(config: DialogueConfig
                   ) -> VirtualTeacher | TerminalAnswerer | GivenAnswerer:
+    from .answerers import GivenAnswerer, LineReader, TerminalAnswerer, VirtualTeacher
+
     if config.answerer == "terminal":
         return TerminalAnswerer(LineReader(sys.stdin).start(), sys.stdout)
     if config.answerer == "zenoh":

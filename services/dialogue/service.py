@@ -61,7 +61,7 @@ from taskpref.schemas.messages import (
     encode,
 )
 from taskpref.schemas.questions import read_question
-from taskpref.schemas.topology import ROLES
+from taskpref.schemas.topology import DIALOGUE, LEARNER, ROLES
 from taskpref.services.core.questions import DONT_KNOW, Question
 from taskpref.services.core.task import Task
 from taskpref.services.core.wording import APOLOGY_LINE, feedback_line
@@ -84,8 +84,7 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-SERVICE = "dialogue"
-LEARNER = "learner"  # the service whose questions it asks
+SERVICE = DIALOGUE  # LEARNER: the service whose questions it asks
 # web: the page of `taskpref ui`; zenoh: answer ids on taskpref/<robot>/<session>/replied;
 # ros2: `taskpref ros2`'s answer topic (docs/robots.md)
 ANSWERERS = ("virtual", "terminal", "web", "zenoh", "ros2")

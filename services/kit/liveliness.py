@@ -16,6 +16,7 @@ import time
 from collections.abc import Sequence
 
 from taskpref.schemas.keys import alive_key
+from taskpref.schemas.topology import LEARNER
 
 from .bus import GONE, Bus
 
@@ -28,7 +29,7 @@ class LearnerWatch:
     """Which keys are learners' tokens, and when to ask the learners again."""
 
     def __init__(self, robot: str, *, for_s: float = 10.0, every_s: float = 0.25):
-        self.key = alive_key(robot, "learner")
+        self.key = alive_key(robot, LEARNER)
         self.for_s = for_s
         self.every_s = every_s
         self._until = 0.0

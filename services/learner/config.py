@@ -17,25 +17,18 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass, field, fields
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import numpy as np
 from taskpref.schemas import keys
-from taskpref.services.core import (
-    DEFAULT_CRITERION,
-    PAPER_TAU,
-    Criterion,
-    ExactEngine,
-    Learner,
-    LearnerOptions,
-    MonteCarloEngine,
-    Strategy,
-    Task,
-    check_tau,
-)
+from taskpref.schemas.topology import LEARNER
+from taskpref.services.core import DEFAULT_CRITERION, PAPER_TAU, Criterion, Strategy, check_tau
 from taskpref.services.kit.defaults import DEFAULT_ROBOT
 
 from .ring import DEFAULT_INSTANCE
+
+if TYPE_CHECKING:
+    import numpy as np
+    from taskpref.services.core import ExactEngine, Learner, Task
 
 __all__ = [
     "ENGINES",
@@ -52,7 +45,8 @@ ENGINES = ("exact", "montecarlo")
 # begins with an action), so its default learner is the core's without the question phases
 # (LearnerOptions.watching(), docs/learning.md); recordings made with "default" relearn as
 # they were made.
-LEARNER_OPTIONS = {"default": LearnerOptions.watching, "paper": LearnerOptions.paper}
+# (the names of core LearnerOptions' constructors: the core is imported when a learner is made)
+LEARNER_OPTIONS = {"default": "watching", "paper": "paper"}
 
 # What shapes a learner's behaviour is its config less these (where and how long it runs).
 _NOT_BEHAVIOUR = ("robot", "service", "snapshot_dir", "question_timeout_s", "max_live_sessions",
@@ -169,7 +163,7 @@ class LearnerConfig:
     idle_archive_s: float = _setting(3600.0, _seconds(never=True))
     finished_archive_s: float = _setting(10.0, _seconds(never=False))
     seed: int = _setting(0, _integer(0))
-    service: str = _setting("learner", _key_chunk)
+    service: str = _setting(LEARNER, _key_chunk)
     instance: str = _setting(DEFAULT_INSTANCE, _key_chunk)
 
     def __post_init__(self):
@@ -219,12 +213,16 @@ def session_seed_sequence(seed: int, session: str) -> np.random.SeedSequence:
     values 45..122), and only children 0 and 1 are spawned, so no session's root is another
     session's child.
     """
+    import numpy as np
+
     keys.check_name("session", session)
     return np.random.SeedSequence(seed, spawn_key=tuple(session.encode("ascii")))
 
 
 def session_generators(seed: int, session: str) -> tuple[np.random.Generator, np.random.Generator]:
     """(learner rng, engine rng) of a session: the root's children 0 and 1."""
+    import numpy as np
+
     learner_seq, engine_seq = session_seed_sequence(seed, session).spawn(2)
     return np.random.default_rng(learner_seq), np.random.default_rng(engine_seq)
 
@@ -236,6 +234,8 @@ def new_learner(
 
     engine: an ExactEngine to share between sessions (it has no state); built if None.
     """
+    from taskpref.services.core import ExactEngine, Learner, LearnerOptions, MonteCarloEngine
+
     learner_rng, engine_rng = session_generators(config.seed, session)
     if config.engine == "exact":
         posterior = engine or ExactEngine(task.memberships)
@@ -248,6 +248,6 @@ def new_learner(
         criterion=config.criterion,
         tau=config.tau,
         alternate_families=config.alternate_families,
-        options=LEARNER_OPTIONS[config.learner_options](),
+        options=getattr(LearnerOptions, LEARNER_OPTIONS[config.learner_options])(),
         rng=learner_rng,
     )

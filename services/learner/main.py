@@ -24,17 +24,20 @@ import logging
 import sys
 from contextlib import nullcontext
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-from taskpref.schemas.files import default_task_path, load_task
-from taskpref.schemas.shipped import task_file
-from taskpref.services.core import PAPER_TAU, Task
-from taskpref.services.kit.bus import Bus
+from taskpref.schemas.shipped import default_task_path, task_file
+from taskpref.services.core import PAPER_TAU
 from taskpref.services.kit.defaults import SNAPSHOT_DIR
-from taskpref.services.kit.process import Plan, serve_process
 
+from .config import ENGINES, LearnerConfig
 from .ring import Membership, member_key, member_prefix
-from .service import ENGINES, LearnerConfig, LearnerService
 from .shared import SharedSnapshots, hold_instance, instance_dir
+
+if TYPE_CHECKING:  # the service, the core and the bus are imported when the learner runs
+    from taskpref.services.core import Task
+    from taskpref.services.kit.bus import Bus
+    from taskpref.services.kit.process import Plan
 
 __all__ = [
     "add_arguments", "add_learner_arguments", "learner_config", "run", "plan", "join_ring",
@@ -125,6 +128,8 @@ def learner_config(args: argparse.Namespace, robot: str) -> LearnerConfig:
 
 
 def run(args: argparse.Namespace) -> int:
+    from taskpref.schemas.files import load_task
+    from taskpref.services.kit.process import serve_process
     from taskpref.services.runtime import open_bus, zenoh_options
 
     options = zenoh_options(args)
@@ -177,6 +182,10 @@ def plan(
 
     task_toml: the task file's text, published in each session's SessionConfigured.
     ring, shared: the other learners (None: this one owns every session)."""
+    from taskpref.services.kit.process import Plan
+
+    from .service import LearnerService
+
     service = LearnerService(bus, task, config, task_toml=task_toml, ring=ring, shared=shared)
 
     def prepare() -> None:

@@ -22,6 +22,7 @@ import threading
 from collections.abc import Iterable
 
 from taskpref.schemas import keys
+from taskpref.schemas.topology import LEARNER
 
 __all__ = ["DEFAULT_INSTANCE", "member_key", "member_prefix", "weight", "owner", "Membership"]
 
@@ -30,7 +31,7 @@ DEFAULT_INSTANCE = "main"
 
 def member_prefix(robot: str) -> str:
     """taskpref/<robot>/alive/learner: the member tokens are one chunk below."""
-    return keys.alive_key(robot, "learner")
+    return keys.alive_key(robot, LEARNER)
 
 
 def member_key(robot: str, instance: str) -> str:

@@ -32,12 +32,13 @@ from pathlib import Path
 from taskpref.schemas import keys
 
 from .ring import DEFAULT_INSTANCE
-from .store import ARCHIVE
 
-__all__ = ["LEARNERS", "LOCK", "instance_dir", "Located", "SharedSnapshots", "hold_instance"]
+__all__ = ["ARCHIVE", "LEARNERS", "LOCK", "instance_dir", "Located", "SharedSnapshots",
+           "hold_instance"]
 
 log = logging.getLogger("taskpref.learner")
 
+ARCHIVE = "archive"  # an instance's archived sessions (store.py), in its folder
 LEARNERS = "learners"
 LOCK = ".learner.lock"
 

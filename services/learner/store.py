@@ -29,6 +29,7 @@ from taskpref.services.core import (
 )
 
 from .session import LearnerSession, Pending, Window
+from .shared import ARCHIVE
 from .snapshot import (
     Outgoing,
     PendingState,
@@ -45,8 +46,6 @@ from .snapshot import (
 __all__ = ["SessionStore", "to_snapshot", "from_snapshot"]
 
 log = logging.getLogger("taskpref.learner")
-
-ARCHIVE = "archive"
 
 
 def to_snapshot(s: LearnerSession, *, task_fingerprint: str, config_fingerprint: str,

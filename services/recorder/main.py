@@ -26,13 +26,15 @@ import threading
 import time
 from contextlib import ExitStack
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from taskpref.schemas import keys
-from taskpref.schemas.files import default_task_path, load_task
-from taskpref.schemas.shipped import task_file
-from taskpref.services.kit.bus import Bus
+from taskpref.schemas.shipped import default_task_path, task_file
 from taskpref.services.kit.defaults import RECORDINGS_DIR
-from taskpref.services.kit.process import Plan, serve_process
+
+if TYPE_CHECKING:  # MCAP and the bus are imported when the recorder runs
+    from taskpref.services.kit.bus import Bus
+    from taskpref.services.kit.process import Plan
 
 from .service import DEFAULT_FLUSH_S, SERVICE, CannotRecord, RecorderService, RecordingMetadata
 from .spool import DEFAULT_LIMIT
@@ -96,6 +98,9 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--flush {args.flush}: must be positive")
     if not args.hold > 0:
         raise ValueError(f"--hold {args.hold}: must be positive")
+    from taskpref.schemas.files import load_task
+    from taskpref.services.kit.process import serve_process
+
     task = load_task(args.task)
     out = claim_new(args.out if args.out is not None else default_out(options.robot))
     metadata = RecordingMetadata.collect(options.robot, task.name)
@@ -114,6 +119,8 @@ def plan(bus: Bus, out: Path, metadata: RecordingMetadata, resources: ExitStack,
     """The recording open (finished when the process ends, also on an exception) and
     subscribed to every key of the robot, with the publishers' caches; it answers
     rpc/recorded and writes what arrives until the stop event."""
+    from taskpref.services.kit.process import Plan
+
     if asked_for is not None and out != asked_for:
         log.warning("recorder: %s exists (a recorder before this one?): kept; recording to %s",
                     asked_for, out)

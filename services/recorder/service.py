@@ -56,17 +56,20 @@ from collections.abc import Callable
 from contextlib import ExitStack, suppress
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-from mcap.writer import CompressionType, Writer
 from taskpref.schemas import keys
 from taskpref.schemas.jsonschema import channel_schema
 from taskpref.schemas.messages import RecordingGap, SessionConfigured, encode
-from taskpref.schemas.topology import ROLES
+from taskpref.schemas.topology import RECORDER, ROLES
 from taskpref.services.kit.boundary import RefusalLog
 from taskpref.services.kit.bus import Bus
 from taskpref.services.kit.versions import software_versions
 
 from .spool import DEFAULT_LIMIT, Spool
+
+if TYPE_CHECKING:
+    from mcap.writer import Writer
 
 __all__ = ["RecorderService", "RecordingMetadata", "ChannelStats", "METADATA_NAME",
            "UNKNOWN_SESSION", "SERVICE", "software_versions", "session_metadata",
@@ -74,7 +77,7 @@ __all__ = ["RecorderService", "RecordingMetadata", "ChannelStats", "METADATA_NAM
 
 log = logging.getLogger("taskpref.recorder")
 
-SERVICE = "recorder"
+SERVICE = RECORDER
 METADATA_NAME = "taskpref"
 MESSAGE_ENCODING = "json"
 SCHEMA_ENCODING = "jsonschema"
@@ -207,6 +210,8 @@ class RecorderService:
             spool = Spool(self.path, limit=self.hold_limit, monotonic=self.monotonic)
         except OSError as exc:
             raise CannotRecord.of(self.path, exc) from None
+        from mcap.writer import CompressionType, Writer  # here: `taskpref record --help` is quick
+
         with ExitStack() as stack:
             stack.callback(spool.close)
             self._spool = spool

@@ -26,6 +26,7 @@ from typing import Protocol
 
 from taskpref.schemas.messages import ErrorCode
 from taskpref.schemas.questions import question_fields
+from taskpref.schemas.topology import ROS2
 from taskpref.services.capture import CaptureService, GivenActions
 from taskpref.services.dialogue import DialogueService, GivenAnswerer, Prompt
 from taskpref.services.kit.boundary import InputError
@@ -36,7 +37,7 @@ __all__ = ["SERVICE", "Phase", "RosSide", "RosVoice", "Bridge"]
 
 log = logging.getLogger(__name__)
 
-SERVICE = "ros2"
+SERVICE = ROS2
 
 
 class Phase:

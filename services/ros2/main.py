@@ -25,32 +25,25 @@ from contextlib import ExitStack
 from functools import partial
 from typing import TYPE_CHECKING
 
-from taskpref.schemas.files import default_task_path, load_task
 from taskpref.schemas.keys import alive_key, check_name, rpc_key
-from taskpref.schemas.shipped import task_file
-from taskpref.services.capture import (
-    CaptureConfig,
-    CaptureService,
-    GivenActions,
-    PresenceWatch,
-    linger_for_recorder,
-)
-from taskpref.services.dialogue import DialogueConfig, DialogueService, GivenAnswerer, SpeechConfig
-from taskpref.services.kit.bus import Bus
-from taskpref.services.kit.process import Plan, Watch, serve_process
-from taskpref.services.kit.worker import Inbox
+from taskpref.schemas.shipped import default_task_path, task_file
+from taskpref.schemas.topology import RECORDER
+from taskpref.schemas.topology import ROS2 as SERVICE
 
-from .bridge import SERVICE, Bridge, RosVoice
 from .topics import DEFAULT_NAMESPACE, RosQos, check_namespace, topic_name, topic_table
 
-if TYPE_CHECKING:
+if TYPE_CHECKING:  # the capture, the dialogue, rclpy and the bus: when the node runs
+    from taskpref.services.capture import CaptureConfig
+    from taskpref.services.dialogue import DialogueConfig
+    from taskpref.services.kit.bus import Bus
+    from taskpref.services.kit.process import Plan
+
+    from .bridge import Bridge
     from .node import RosNode
 
 __all__ = ["add_arguments", "run", "plan", "Ros2Config", "config_from_args", "default_session"]
 
 log = logging.getLogger(__name__)
-
-RECORDER = "recorder"
 
 
 def default_session() -> str:
@@ -109,6 +102,10 @@ class Ros2Config:
 
 
 def config_from_args(args: argparse.Namespace, robot: str) -> Ros2Config:
+    from taskpref.schemas.files import load_task
+    from taskpref.services.capture import CaptureConfig
+    from taskpref.services.dialogue import DialogueConfig, SpeechConfig
+
     task = load_task(args.task)
     session = args.session or default_session()
     check_name("session", session)
@@ -125,6 +122,11 @@ def config_from_args(args: argparse.Namespace, robot: str) -> Ros2Config:
 def build_bridge(config: Ros2Config, bus, ros, *, clock=time.monotonic) -> Bridge:
     """The capture and the dialogue of the session, fed by the topics (clock: the capture's,
     monotonic seconds)."""
+    from taskpref.services.capture import CaptureService, GivenActions
+    from taskpref.services.dialogue import DialogueService, GivenAnswerer
+
+    from .bridge import Bridge, RosVoice
+
     actions, answerer = GivenActions(config.capture.task), GivenAnswerer("ros2")
     bridge = Bridge(CaptureService(config.capture, bus, actions, clock=clock), actions,
                     DialogueService(config.dialogue, bus, answerer, RosVoice(ros)), answerer,
@@ -134,6 +136,7 @@ def build_bridge(config: Ros2Config, bus, ros, *, clock=time.monotonic) -> Bridg
 
 
 def run(args: argparse.Namespace) -> int:
+    from taskpref.services.kit.process import serve_process
     from taskpref.services.runtime import open_bus, zenoh_options
 
     try:
@@ -160,6 +163,10 @@ def plan(config: Ros2Config, bus: Bus, resources: ExitStack, node: Callable[[], 
     robot's dialogue fed by its topics; input from the topics wakes the worker. It waits for
     the learner, whose tokens reach it as messages; at the end it lingers for a recorder to
     hold the session's last messages."""
+    from taskpref.services.capture import PresenceWatch, linger_for_recorder
+    from taskpref.services.kit.process import Plan, Watch
+    from taskpref.services.kit.worker import Inbox
+
     c = config.capture
     ros = resources.enter_context(node())
     bridge = build_bridge(config, bus, ros)

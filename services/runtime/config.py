@@ -36,15 +36,17 @@ import re
 from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal, get_args
+from typing import TYPE_CHECKING, Literal, get_args
 
-import zenoh
 from taskpref.schemas.keys import check_name
 from taskpref.schemas.shipped import zenoh_config_file
 from taskpref.services.kit.boundary import DEFAULT_MAX_PAYLOAD, PayloadLimit
 from taskpref.services.kit.defaults import DEFAULT_ROBOT
 
 from .secure import DEFAULT_SECURE_PORT, SecureDir, tls_section
+
+if TYPE_CHECKING:  # zenoh itself is imported when a config is built: the options come first
+    import zenoh
 
 __all__ = [
     "DEFAULT_ROUTER_ENDPOINT",
@@ -256,6 +258,8 @@ def zenoh_options(args: argparse.Namespace) -> ZenohOptions:
 
 def build_config(options: ZenohOptions) -> zenoh.Config:
     """The zenoh.Config of `options`: the file (or defaults), the flags on top, safe defaults."""
+    import zenoh
+
     if options.secure is not None:
         config = _secure_config(SecureDir(options.secure), options.role)
     elif options.config_path is not None:
@@ -310,6 +314,8 @@ def _secure_config(d: SecureDir, role: str) -> zenoh.Config:
 
 
 def _load(path: Path) -> zenoh.Config:
+    import zenoh
+
     try:
         return zenoh.Config.from_file(str(path))
     except zenoh.ZError as exc:

@@ -22,16 +22,15 @@ import sys
 from contextlib import nullcontext
 
 from taskpref.schemas.keys import alive_key
+from taskpref.schemas.topology import ROUTER as SERVICE
 from taskpref.services.kit.bootstrap import configure_logging
 from taskpref.services.kit.signals import StopSignal
 
 from .config import add_zenoh_arguments, build_config, zenoh_options
-from .zenoh_bus import open_bus
 from .zenoh_log import refusals_logged
 
 __all__ = ["add_arguments", "run", "SERVICE"]
 
-SERVICE = "router"
 log = logging.getLogger("taskpref.router")
 
 
@@ -40,6 +39,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from .zenoh_bus import open_bus
+
     options = zenoh_options(args)
     if options.mode != "router":
         raise ValueError(f"--mode {options.mode}: `taskpref router` runs a router (--mode router)")

@@ -6,18 +6,23 @@ that demonstrate and the teachers that answer from a truth. Pure like the core: 
 scipy only, randomness from explicit numpy Generators.
 """
 
-from .experiment import (
-    ExperimentConfig,
-    ExperimentResult,
-    SessionResult,
-    TeacherConfig,
-    calibrate_tau,
-    ground_truth,
-    held_out_log_loss,
-    run_experiment,
-)
-from .teachers import DeterministicTeacher, NoisyTeacher
-from .virtual_users import AnyOrder, Do, Maybe, OneOf, RecordedUser, User, VirtualUser
+from typing import TYPE_CHECKING
+
+from taskpref.services.core.lazy import lazy_face
+
+if TYPE_CHECKING:  # imported when first used (services/core/lazy.py)
+    from .experiment import (
+        ExperimentConfig,
+        ExperimentResult,
+        SessionResult,
+        TeacherConfig,
+        calibrate_tau,
+        ground_truth,
+        held_out_log_loss,
+        run_experiment,
+    )
+    from .teachers import DeterministicTeacher, NoisyTeacher
+    from .virtual_users import AnyOrder, Do, Maybe, OneOf, RecordedUser, User, VirtualUser
 
 __all__ = [
     "AnyOrder",
@@ -38,3 +43,4 @@ __all__ = [
     "held_out_log_loss",
     "run_experiment",
 ]
+__getattr__, __dir__ = lazy_face(__name__, __file__, __all__)

@@ -24,26 +24,26 @@ import threading
 import time
 from contextlib import ExitStack
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
-from taskpref.schemas.files import default_task_path, load_task
 from taskpref.schemas.keys import alive_key, check_name, rpc_key
-from taskpref.schemas.shipped import task_file
-from taskpref.services.capture import CaptureConfig, CaptureService
-from taskpref.services.dialogue import (
-    DialogueConfig,
-    DialogueService,
-    add_speech_arguments,
-    make_voice,
-    speech_from_args,
-)
-from taskpref.services.kit.bus import Bus
-from taskpref.services.kit.process import Plan, Watch, serve_process
+from taskpref.schemas.shipped import default_task_path, task_file
+from taskpref.schemas.topology import DIALOGUE
+from taskpref.schemas.topology import PAGE as SERVICE
+from taskpref.services.dialogue import add_speech_arguments
 
 from .access import PageAccess, page_token, page_url
-from .server import PageServer
-from .sources import WebActions, WebAnswerer
-from .teaching import SERVICE, Teaching
 from .texts import ASKING_OPENING, DEFAULT_TITLE, PageTexts
+
+if TYPE_CHECKING:  # the capture, the dialogue, the page's server and the bus: when it runs
+    from taskpref.services.capture import CaptureConfig
+    from taskpref.services.dialogue import DialogueConfig
+    from taskpref.services.kit.bus import Bus
+    from taskpref.services.kit.process import Plan
+
+    from .server import PageServer
+    from .sources import WebAnswerer
+    from .teaching import Teaching
 
 __all__ = ["add_arguments", "add_page_arguments", "run", "UiConfig", "config_from_args",
            "default_session", "build_teaching", "plan", "another_dialogue", "DEFAULT_PORT"]
@@ -52,7 +52,6 @@ log = logging.getLogger(__name__)
 
 DEFAULT_PORT = 8080
 FAREWELL_S = 3.0  # at the end, how long the open pages are given to show the last state
-DIALOGUE = "dialogue"  # the service this process is besides the capture
 
 
 def default_session() -> str:
@@ -118,6 +117,10 @@ class UiConfig:
 
 
 def config_from_args(args: argparse.Namespace, robot: str) -> UiConfig:
+    from taskpref.schemas.files import load_task
+    from taskpref.services.capture import CaptureConfig
+    from taskpref.services.dialogue import DialogueConfig, speech_from_args
+
     task = load_task(args.task)
     session = args.session or default_session()
     check_name("session", session)
@@ -136,6 +139,12 @@ def config_from_args(args: argparse.Namespace, robot: str) -> UiConfig:
 
 def build_teaching(config: UiConfig, bus: Bus, voice, answerer: WebAnswerer) -> Teaching:
     """The capture and the dialogue of the session, fed by the page."""
+    from taskpref.services.capture import CaptureService
+    from taskpref.services.dialogue import DialogueService
+
+    from .sources import WebActions
+    from .teaching import Teaching
+
     actions = WebActions(config.capture.task)
     return Teaching(
         config.capture.task, bus, CaptureService(config.capture, bus, actions), actions,
@@ -205,6 +214,7 @@ class _Token:
 
 
 def run(args: argparse.Namespace) -> int:
+    from taskpref.services.kit.process import serve_process
     from taskpref.services.runtime import open_bus, zenoh_options
 
     options = zenoh_options(args)
@@ -224,6 +234,12 @@ def plan(config: UiConfig, bus: Bus, stop: threading.Event, resources: ExitStack
     one is (then it does not start); it waits for the learner, whose tokens (coming again
     after a restart, or going) reach it as messages; at the end the open pages are shown
     the last state and the line being said is finished."""
+    from taskpref.services.dialogue import make_voice
+    from taskpref.services.kit.process import Plan, Watch
+
+    from .server import PageServer
+    from .sources import WebAnswerer
+
     c = config.capture
     voice = resources.enter_context(make_voice(config.dialogue.speech))
     answerer = resources.enter_context(WebAnswerer())

@@ -25,7 +25,7 @@ from dataclasses import asdict, dataclass, field
 
 from taskpref.schemas.keys import SessionKeys, alive_key, decoder_for, rpc_key
 from taskpref.schemas.messages import ErrorCode, Utterance
-from taskpref.schemas.topology import ROLES
+from taskpref.schemas.topology import LEARNER, PAGE, ROLES
 from taskpref.services.capture import CaptureService, Press, Signal, WebActions
 from taskpref.services.core.task import Task
 from taskpref.services.dialogue import DialogueService, WebAnswerer
@@ -38,8 +38,7 @@ __all__ = ["SERVICE", "Phase", "PageState", "Teaching"]
 
 log = logging.getLogger(__name__)
 
-SERVICE = "ui"
-LEARNER = "learner"
+SERVICE = PAGE
 LINES_SHOWN = 8  # the robot's latest lines kept for the page
 DEFAULT_TEXTS = PageTexts()
 

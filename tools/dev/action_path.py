@@ -27,7 +27,6 @@ import argparse
 import asyncio
 import json
 import os
-import socket
 import subprocess
 import sys
 import tempfile
@@ -36,6 +35,8 @@ import time
 from contextlib import ExitStack
 from importlib import metadata
 from pathlib import Path
+
+from taskpref.tools.run.supervisor import free_port
 
 ROOT = Path(__file__).resolve().parents[2]
 PROJECT = tuple(str(ROOT / d) + os.sep for d in ("services", "schemas", "tools", "deploy"))
@@ -142,12 +143,6 @@ def run_cli(argv: list[str]) -> int:
 
 
 # -- the driver ----------------------------------------------------------------------------
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 class Processes:

@@ -5,8 +5,9 @@
 
 Each command's help is run --runs times by each executable in turn (a, b, a, b, ...), so
 that a change in the machine's load falls on both; the median wall time of each is printed
-(seconds, from starting the process to its exit), with the load average before and after.
-An empty name in --commands is `taskpref --help` itself.
+(seconds, from starting the process to its exit) as a Markdown table, with the ratio a / b
+and the load average before and after. An empty name in --commands is `taskpref --help`
+itself; by default every command of tools/cli.py.
 """
 
 from __future__ import annotations
@@ -18,7 +19,9 @@ import subprocess
 import sys
 import time
 
-COMMANDS = ",simulate,bench,bench-latency,replay,export,recover,study,demo,up,learner,dashboard"
+from taskpref.tools.cli import COMMANDS as CLI  # names and modules: it imports no command
+
+COMMANDS = ",".join(["", *CLI])
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -30,8 +33,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--commands", default=COMMANDS,
                         help=f"comma-separated commands ('' is the top level; default {COMMANDS})")
     args = parser.parse_args(argv)
-    print(f"load average before: {os.getloadavg()}")
-    print(f"{'command':16s} {'a':>8s} {'b':>8s}   (median of {args.runs}, seconds)")
+    print(f"load average before: {os.getloadavg()}\n")
+    print(f"| command | a: median of {args.runs}, s | b: median of {args.runs}, s | a / b |")
+    print("|---|---:|---:|---:|")
     for command in args.commands.split(","):
         argv_help = [command, "--help"] if command else ["--help"]
         times: dict[str, list[float]] = {args.a: [], args.b: []}
@@ -44,9 +48,10 @@ def main(argv: list[str] | None = None) -> int:
                     print(f"{exe} {' '.join(argv_help)}: exit {done.returncode}\n"
                           f"{done.stderr.decode(errors='replace')}", file=sys.stderr)
                     return 1
-        print(f"{command or '(--help)':16s} {statistics.median(times[args.a]):8.3f}"
-              f" {statistics.median(times[args.b]):8.3f}", flush=True)
-    print(f"load average after: {os.getloadavg()}")
+        a, b = statistics.median(times[args.a]), statistics.median(times[args.b])
+        name = f"`taskpref {command} --help`" if command else "`taskpref --help`"
+        print(f"| {name} | {a:.2f} | {b:.2f} | {a / b:.1f} |", flush=True)
+    print(f"\nload average after: {os.getloadavg()}")
     return 0
 
 

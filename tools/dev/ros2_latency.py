@@ -23,7 +23,6 @@ import argparse
 import fcntl
 import json
 import os
-import socket
 import subprocess
 import sys
 import tempfile
@@ -32,16 +31,11 @@ import time
 from pathlib import Path
 
 import numpy as np
+from taskpref.tools.run.supervisor import free_port
 
 ROOT = Path(__file__).resolve().parents[2]
 ROBOT = "bench-ros2"
 SESSION = "bench-ros2"
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def claim_domain() -> tuple[int, int]:

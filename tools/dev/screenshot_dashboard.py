@@ -19,12 +19,13 @@ Needs a graphics adapter for the headless viewer: a GPU, or Mesa's software Vulk
 from __future__ import annotations
 
 import argparse
-import socket
 import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
+
+from taskpref.tools.run.supervisor import free_port
 
 __all__ = ["main", "screenshot", "demo_rrd"]
 
@@ -54,7 +55,7 @@ def screenshot(rrd: Path, out: Path) -> None:
     if not rrd.is_file():
         raise ValueError(f"{rrd}: no such file")
     out.parent.mkdir(parents=True, exist_ok=True)
-    with ViewerClient.spawn(headless=True, port=_free_port(), hide_welcome_screen=True,
+    with ViewerClient.spawn(headless=True, port=free_port(), hide_welcome_screen=True,
                             executable_path=rerun_program()) as viewer:
         viewer.open(str(rrd.resolve()))
         deadline = time.monotonic() + LOAD_TIMEOUT_S
@@ -78,12 +79,6 @@ def _compact(painted: Path, out: Path) -> None:
 
     with Image.open(painted) as image:
         image.convert("RGB").quantize(256).save(out, optimize=True)
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -29,6 +29,8 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
+from taskpref.tools.run.supervisor import free_port
+
 __all__ = ["CHROMIUM", "CHROMIUM_ARGS", "browser", "PageDriver", "main"]
 
 CHROMIUM = "/usr/bin/chromium"
@@ -184,17 +186,9 @@ def first_answer(question: dict) -> str:
     return next(o["answer"] for o in question["options"] if o["answer"] != "dont_know")
 
 
-def _free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def _up(directory: Path, port: int) -> subprocess.Popen:
     argv = [sys.executable, "-m", "taskpref.tools.cli", "up", "--ui", "--ui-port", str(port),
-            "--endpoint", f"tcp/127.0.0.1:{_free_port()}", "--robot", "screenshot",
+            "--endpoint", f"tcp/127.0.0.1:{free_port()}", "--robot", "screenshot",
             "--session", SESSION, "--demos", "2", "--no-record", "--dashboard", "none",
             "--snapshot-dir", str(directory / "snapshots"), "--seed", "0"]
     return subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
@@ -205,7 +199,7 @@ def screenshots(out_dir: Path, size: tuple[int, int] = TABLET, prefix: str = "")
     out_dir.mkdir(parents=True, exist_ok=True)
     shots = {name: out_dir / f"ui-{prefix}{name}.png"
              for name in ("start", "question", "undo", "summary")}
-    port = _free_port()
+    port = free_port()
     with tempfile.TemporaryDirectory(prefix="taskpref-ui-") as tmp:
         up = _up(Path(tmp), port)
         try:

@@ -1,13 +1,16 @@
 """What `up`, `demo` and `study` share of the system they start: the dashboard's modes, the
 secure profile's endpoint and roles, the learners' instance names.
 
-Options only: importing this module imports nothing of the services (the Zenoh options are
-built when a check runs), so that the commands' --help stays quick.
+Options only: importing this module imports none of the services' machinery (the dashboard's
+modes are its viewers' own, a module of options; the Zenoh options are built when a check
+runs), so that the commands' --help stays quick.
 """
 
 from __future__ import annotations
 
 from pathlib import Path
+
+from taskpref.services.dashboard.viewers import MODES as DASHBOARD_MODES
 
 __all__ = [
     "DASHBOARD_MODES",
@@ -18,7 +21,6 @@ __all__ = [
     "started_roles",
 ]
 
-DASHBOARD_MODES = ("save", "spawn", "serve-web", "connect", "none")
 SECURE_ENDPOINT = "tls/localhost:7447"  # the router's certificate names localhost
 # The role of `up`'s own client, which waits for the others and asks the learner; those of
 # what it starts: started_roles.

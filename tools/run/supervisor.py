@@ -21,7 +21,7 @@ from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
-__all__ = ["Child", "ChildExited", "Supervisor", "children_output_to", "free_endpoint",
+__all__ = ["Child", "ChildExited", "Supervisor", "children_output_to", "free_endpoint", "free_port",
            "wait_alive"]
 
 log = logging.getLogger("taskpref.up")
@@ -128,11 +128,16 @@ def children_output_to(path: Path) -> Iterator[None]:
             os.close(saved[1])
 
 
-def free_endpoint() -> str:
-    """tcp/127.0.0.1:<port> on a port the kernel just handed out (bound to 0, then closed)."""
+def free_port() -> int:
+    """A loopback TCP port the kernel just handed out (bound to 0, then closed)."""
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
+        return s.getsockname()[1]
+
+
+def free_endpoint() -> str:
+    """tcp/127.0.0.1:<port> on a free port (free_port)."""
+    return f"tcp/127.0.0.1:{free_port()}"
 
 
 class ChildExited(RuntimeError):

@@ -44,7 +44,16 @@ from taskpref.schemas.shipped import (
     user_file,
     zenoh_config_file,
 )
-from taskpref.schemas.topology import PAGE, ROUTER, start_order
+from taskpref.schemas.topology import (
+    CAPTURE,
+    DASHBOARD,
+    DIALOGUE,
+    LEARNER,
+    PAGE,
+    RECORDER,
+    ROUTER,
+    start_order,
+)
 from taskpref.services.kit.defaults import DEFAULT_ENDPOINT
 from taskpref.tools.run.options import (
     DASHBOARD_MODES,
@@ -64,8 +73,8 @@ log = logging.getLogger("taskpref.up")
 # ending the start; but nothing needs the dashboard (it is waited for last, and the start
 # goes on without it, said in one line), and the capture is not waited for (it ends with
 # its session).
-OPTIONAL = ("dashboard",)
-NOT_AWAITED = ("capture",)
+OPTIONAL = (DASHBOARD,)
+NOT_AWAITED = (CAPTURE,)
 
 
 def add_arguments(parser: argparse.ArgumentParser, *, demo: bool = False) -> None:
@@ -357,9 +366,9 @@ def _demo(args: argparse.Namespace) -> int:
         _start_router(sup, args)
         with _client(args) as bus:
             _follow_session(bus, args.robot, args.session)
-            capture = _start_services(sup, bus, args)["capture"].children[0]
+            capture = _start_services(sup, bus, args)[CAPTURE].children[0]
             while (capture.running and not stop.event.is_set()
-                   and not _died(sup, exclude="capture")):
+                   and not _died(sup, exclude=CAPTURE)):
                 stop.event.wait(0.2)
             if stop.event.is_set():
                 return 130
@@ -458,9 +467,9 @@ def _start_recorder(sup: Supervisor, args: argparse.Namespace, connect: list[str
     if args.no_record:
         return None
     record = ["record", *connect, "--task", str(args.task)]
-    child = sup.start("recorder", record + ([] if args.record is None
+    child = sup.start(RECORDER, record + ([] if args.record is None
                                             else ["--out", str(args.record)]))
-    return _Started([child], [keys.alive_key(args.robot, "recorder")])
+    return _Started([child], [keys.alive_key(args.robot, RECORDER)])
 
 
 def _start_learners(sup: Supervisor, args: argparse.Namespace, connect: list[str]) -> _Started:
@@ -477,17 +486,17 @@ def _start_learners(sup: Supervisor, args: argparse.Namespace, connect: list[str
     if args.question_timeout is not None:
         learner += ["--question-timeout", repr(args.question_timeout)]
     more = learner_instances(args.learners)[1:]
-    children = [sup.start("learner", learner),
-                *(sup.start(f"learner-{name}", [*learner, "--instance", name]) for name in more)]
-    return _Started(children, [keys.alive_key(args.robot, "learner"),
+    children = [sup.start(LEARNER, learner),
+                *(sup.start(f"{LEARNER}-{name}", [*learner, "--instance", name]) for name in more)]
+    return _Started(children, [keys.alive_key(args.robot, LEARNER),
                                *(member_key(args.robot, name) for name in more)])
 
 
 def _start_dialogue(sup: Supervisor, args: argparse.Namespace, connect: list[str]) -> _Started:
     dialogue = ["dialogue", *connect, "--task", str(args.task), "--answerer", args.answerer,
                 "--user", str(args.user), "--seed", str(args.seed), *_speech_args(args)]
-    child = sup.start("dialogue", dialogue, interactive=args.answerer == "terminal")
-    return _Started([child], [keys.alive_key(args.robot, "dialogue")])
+    child = sup.start(DIALOGUE, dialogue, interactive=args.answerer == "terminal")
+    return _Started([child], [keys.alive_key(args.robot, DIALOGUE)])
 
 
 def _start_page(sup: Supervisor, args: argparse.Namespace, connect: list[str]) -> _Started:
@@ -501,9 +510,9 @@ def _start_capture(sup: Supervisor, args: argparse.Namespace, connect: list[str]
     """A capture of --session (a demo's always, of its virtual user)."""
     if args.session is None:
         return None
-    child = sup.start("capture", _capture_args(args, args.source),
+    child = sup.start(CAPTURE, _capture_args(args, args.source),
                       interactive=args.source == "terminal")
-    return _Started([child], [keys.alive_key(args.robot, "capture")])
+    return _Started([child], [keys.alive_key(args.robot, CAPTURE)])
 
 
 def _connect_args(args: argparse.Namespace) -> list[str]:
@@ -521,8 +530,8 @@ def _start_dashboard(sup: Supervisor, args: argparse.Namespace, connect: list[st
                  "--bind", args.dashboard_bind]
     if args.answerer == "virtual":  # the teacher's ground truth: KL divergence to it
         dashboard += ["--user", str(args.user), "--seed", str(args.seed)]
-    child = sup.start("dashboard", dashboard)
-    return _Started([child], [keys.alive_key(args.robot, "dashboard")])
+    child = sup.start(DASHBOARD, dashboard)
+    return _Started([child], [keys.alive_key(args.robot, DASHBOARD)])
 
 
 def _wait_optional(bus, role: str, started: _Started, args: argparse.Namespace) -> None:
@@ -535,9 +544,8 @@ def _wait_optional(bus, role: str, started: _Started, args: argparse.Namespace) 
 
 
 # What starts each role of the start order (None: this run starts none of it).
-_STARTERS = {"recorder": _start_recorder, "dashboard": _start_dashboard,
-             "learner": _start_learners, "dialogue": _start_dialogue, PAGE: _start_page,
-             "capture": _start_capture}
+_STARTERS = {RECORDER: _start_recorder, DASHBOARD: _start_dashboard, LEARNER: _start_learners,
+             DIALOGUE: _start_dialogue, PAGE: _start_page, CAPTURE: _start_capture}
 
 
 def _capture_args(args: argparse.Namespace, source: str) -> list[str]:
@@ -575,7 +583,7 @@ def _restart_ui(sup: Supervisor, restarts: list[int]) -> None:
     """The page's process, killed or crashed, is started again with the same command: it
     continues the session and the open page reconnects by itself."""
     for child in sup.failed():
-        if child.name == "ui" and len(restarts) < UI_RESTARTS:
+        if child.name == PAGE and len(restarts) < UI_RESTARTS:
             restarts.append(child.process.returncode)
             log.error("up: ui exited with code %s; starting it again (%d of at most %d; the"
                       " session goes on)", child.process.returncode, len(restarts),
@@ -598,8 +606,8 @@ def _supervise(sup: Supervisor, stop: threading.Event) -> int:
 def _died(sup: Supervisor, exclude: str | None = None) -> bool:
     """A service exited on its own (the dashboard does not count: nothing needs it; nor
     does a capture whose session is done)."""
-    dead = [c for c in sup.failed() if c.name not in (exclude, "dashboard")
-            and not (c.name == "capture" and c.process.returncode == 0)]
+    dead = [c for c in sup.failed() if c.name not in (exclude, DASHBOARD)
+            and not (c.name == CAPTURE and c.process.returncode == 0)]
     for c in dead:
         log.error("up: %s exited on its own with code %s", c.name, c.process.returncode)
     return bool(dead)
