@@ -50,6 +50,7 @@ def test_small_run_writes_json_and_plot(tmp_path, capsys):
     assert str(tmp_path / "bench.json") in out and str(tmp_path / "selection_growth.png") in out
 
 
+@pytest.mark.slow
 def test_table_and_engine_subset(tmp_path, capsys):
     """Without the literal engine there is no speed-up against it, and nothing breaks."""
     argv = ["bench", "--engines", "exact,montecarlo", "--ks", "5", "--montecarlo-growth",

@@ -523,6 +523,7 @@ def test_a_recording_without_the_learners_words_shows_the_keys_and_says_so(sessi
 # -- a recording it did not receive whole ---------------------------------------------------
 
 
+@pytest.mark.slow  # two dashboards' recordings of a whole session, one joined midway
 def test_a_session_joined_midway_never_replaces_a_whole_recording(session, tmp_path):
     whole = tmp_path / f"{SESSION}.rrd"
     whole.write_bytes(session["rrd"].read_bytes())

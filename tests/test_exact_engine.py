@@ -313,6 +313,7 @@ def test_a_very_improbable_answer_still_gets_a_valid_posterior(exact):
 NARROW = {"3000_1000_1000": [3000.0, 1000.0, 1000.0], "steep_parts": [1500.0, 700.0, 8500.0]}
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", NARROW)
 def test_very_concentrated_prior_uses_the_fallback_and_matches_monte_carlo(exact, name):
     alpha = np.array(NARROW[name])

@@ -251,6 +251,7 @@ def test_held_out_people_are_left_out_of_demonstrations_and_truth(task):
     np.testing.assert_array_equal(truth.transitions, 1 + counts[1:])
 
 
+@pytest.mark.slow
 def test_recorded_user_experiment_reports_log_loss(task):
     config = ExperimentConfig(seeds=(0, 1), demonstrations=4, strategies=("P", "A"))
     result = run_experiment(task, [orders_of_people(task, 20)], config)

@@ -116,6 +116,7 @@ def test_breakfast_with_task_is_a_usage_error(tmp_path, capsys):
     assert "--breakfast" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("prior", ["0.02", "0.001", "1e-4"])
 def test_a_task_of_small_priors_is_learned(tmp_path, prior):
     """Every prior the task format takes: the active learner asks and learns at each

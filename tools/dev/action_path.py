@@ -335,8 +335,18 @@ def report(result: dict) -> str:
         lines.append(f"\n{name}: {len(press)} files")
         lines += [f"  {f}{'  (idle too)' if f in idle else ''}" for f in press]
     lines.append(f"\n{len(union)} distinct project files in {len(result['processes'])}"
-                 " processes")
+                 " processes; by room:")
+    rooms: dict[str, list[str]] = {}
+    for f in sorted(union):
+        rooms.setdefault(_room(f), []).append(f)
+    lines += [f"  {room}: {len(files)}" for room, files in sorted(rooms.items())]
     return "\n".join(lines)
+
+
+def _room(path: str) -> str:
+    """services/<room>, schemas or tools/<room> of a project file's path."""
+    parts = Path(path).parts
+    return parts[0] if parts[0] == "schemas" or len(parts) < 3 else f"{parts[0]}/{parts[1]}"
 
 
 def main(argv: list[str] | None = None) -> int:
