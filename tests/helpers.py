@@ -87,9 +87,9 @@ class NotingBus(MemoryBus):
         super().__init__()
         self.calls: list[tuple[str, str]] = []
 
-    def subscribe(self, key_expr, handler, *, history=False, on_miss=None):
+    def subscribe(self, key_expr, handler, **options):
         self.calls.append(("subscribe", key_expr))
-        super().subscribe(key_expr, handler, history=history, on_miss=on_miss)
+        super().subscribe(key_expr, handler, **options)
 
     def serve(self, key_expr, handler):
         self.calls.append(("serve", key_expr))

@@ -16,6 +16,9 @@ needs to carry on exactly where it stopped:
                                     re-delivered after the restart is a duplicate (files
                                     written before publishers had streams hold `seen`
                                     instead: the last sequence number per channel)
+    owners                          per publisher: the epoch and the source (Zenoh session)
+                                    whose stream it is (session.py, "Owners"); none in
+                                    files written before streams had owners
     demo_open, actions, turn_open, demos_ended, finished
                                     where the demonstrations and the turn stand
     sent                            the next sequence number per output channel, so the
@@ -101,7 +104,7 @@ class PendingState(msgspec.Struct, frozen=True, kw_only=True):
     """The question waiting for an answer, by action ids, with p(r|q) for "expected"."""
 
     question_id: str
-    kind: Literal["PFQ", "FFQ", "PDQ", "FDQ", "SFQ", "SDQ"]
+    kind: Literal["PFQ", "FFQ", "PDQ", "FDQ", "SFQ", "SDQ", "FHQ", "SHQ"]
     pre: str | None = None
     post: str | None = None
     adverb: str | None = None
@@ -140,6 +143,7 @@ class SessionSnapshot(msgspec.Struct, frozen=True, kw_only=True):
     closed: dict[str, str] = {}
     seen: dict[str, int] = {}
     windows: dict[str, dict[str, tuple[Count, int]]] = {}
+    owners: dict[str, tuple[Count, str | None]] = {}
     demo_open: bool = False
     actions: Count = 0
     turn_open: bool = False

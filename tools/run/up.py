@@ -66,6 +66,7 @@ from taskpref.tools.run.supervisor import Child, ChildExited, Supervisor, free_e
 
 if TYPE_CHECKING:
     from taskpref.services.kit.bus import Bus
+    from taskpref.tools.run.transcript import Transcript
 
 log = logging.getLogger("taskpref.up")
 
@@ -75,6 +76,7 @@ log = logging.getLogger("taskpref.up")
 # its session).
 OPTIONAL = (DASHBOARD,)
 NOT_AWAITED = (CAPTURE,)
+DEMOS_DIR = Path("out/demos")  # a demo run's folder: <session>/ (learner/, .mcap, .rrd)
 
 
 def add_arguments(parser: argparse.ArgumentParser, *, demo: bool = False) -> None:
@@ -98,7 +100,9 @@ def add_arguments(parser: argparse.ArgumentParser, *, demo: bool = False) -> Non
     g.add_argument("--no-router", action="store_true",
                    help="use a router already running at --endpoint")
     g.add_argument("--record", type=Path, default=None, metavar="FILE.mcap",
-                   help="the recording (default out/recordings/<robot>-<date>-<time>.mcap)")
+                   help="the recording (default "
+                        + ("out/demos/<session>/<session>.mcap" if demo
+                           else "out/recordings/<robot>-<date>-<time>.mcap") + ")")
     g.add_argument("--no-record", action="store_true", help="start no recorder")
     g.add_argument("--startup-timeout", type=float, default=30.0,
                    help="seconds to wait for each service's liveliness token (default 30)")
@@ -117,8 +121,13 @@ def add_arguments(parser: argparse.ArgumentParser, *, demo: bool = False) -> Non
     g.add_argument("--question-timeout", metavar="SECONDS", type=float, default=None,
                    help="an unanswered question expires after this long; 0 = never"
                         " (default the learner's)")
-    g.add_argument("--snapshot-dir", type=Path, default=Path("out/learner/snapshots"),
-                   help="where the learner keeps its model snapshots")
+    g.add_argument("--snapshot-dir", type=Path,
+                   default=None if demo else Path("out/learner/snapshots"),
+                   help="where the learner keeps its model snapshots (default "
+                        + ("out/demos/<session>/learner: a folder of each run's own"
+                           if demo else "out/learner/snapshots") + "); a session an earlier"
+                        " run left unfinished there is set aside, not resumed, unless it is"
+                        " --session")
     g.add_argument("--learners", type=int, default=1, metavar="N",
                    help="learner processes sharing the sessions (default 1): instances main,"
                         " l2, l3, ... with their snapshots in --snapshot-dir")
@@ -136,8 +145,9 @@ def add_arguments(parser: argparse.ArgumentParser, *, demo: bool = False) -> Non
                    help="the Rerun dashboard: save (default: out/dashboards/<session>.rrd),"
                         " spawn (a native viewer), serve-web (a web viewer on"
                         " --dashboard-bind), connect (a viewer at --dashboard-url) or none")
-    g.add_argument("--dashboard-out", type=Path, default=Path("out/dashboards"), metavar="DIR",
-                   help="where --dashboard save writes <session>.rrd (default out/dashboards)")
+    g.add_argument("--dashboard-out", type=Path, default=None if demo else Path("out/dashboards"),
+                   metavar="DIR", help="where --dashboard save writes <session>.rrd (default "
+                   + ("out/demos/<session>" if demo else "out/dashboards") + ")")
     g.add_argument("--dashboard-url", default="rerun+http://127.0.0.1:9876/proxy",
                    help="the viewer --dashboard connect streams to")
     g.add_argument("--dashboard-bind", default="127.0.0.1",
@@ -214,6 +224,12 @@ def _validate(args: argparse.Namespace, *, demo: bool = False) -> None:
         args.session = time.strftime("demo-%Y%m%d-%H%M%S") + f"-{os.getpid()}"
     if args.session is not None:
         keys.check_name("session", args.session)
+    if demo:  # everything of a demo in a folder of its own
+        run_dir = DEMOS_DIR / args.session
+        args.snapshot_dir = args.snapshot_dir or run_dir / "learner"
+        args.dashboard_out = args.dashboard_out or run_dir
+        if args.record is None and not args.no_record:
+            args.record = run_dir / f"{args.session}.mcap"
     if args.demos < 1:
         raise ValueError(f"--demos {args.demos}: must be at least 1")
     if args.learners < 1:
@@ -347,11 +363,12 @@ def _up(args: argparse.Namespace) -> int:
     from taskpref.services.ui.access import page_url
 
     with StopSignal() as stop, claim(args.snapshot_dir), Supervisor() as sup:
+        _set_aside(args)
+        args.kernels = _warm_kernels()
         _start_router(sup, args)
         with _client(args) as bus:
             _start_services(sup, bus, args)
-            log.info("up: router, recorder, dashboard, learner and dialogue running for robot"
-                     " %r at %s; Ctrl-C stops", args.robot, args.endpoint)
+            log.info("up: %s; Ctrl-C stops", _running(sup, args))
             if args.ui:
                 log.info("up: the page of session %s: %s", args.session,
                          page_url(args.ui_bind, args.ui_port, args.ui_token) if args.ui_port
@@ -363,26 +380,92 @@ def _demo(args: argparse.Namespace) -> int:
     from taskpref.services.runtime import StopSignal
 
     with StopSignal() as stop, claim(args.snapshot_dir), Supervisor() as sup:
+        _set_aside(args)
+        args.kernels = _warm_kernels()
         _start_router(sup, args)
         with _client(args) as bus:
-            _follow_session(bus, args.robot, args.session)
+            transcript = _follow_session(bus, args.robot, args.session)
             capture = _start_services(sup, bus, args)[CAPTURE].children[0]
+            log.info("demo: %s; the session in %s", _running(sup, args),
+                     DEMOS_DIR / args.session)
             while (capture.running and not stop.event.is_set()
                    and not _died(sup, exclude=CAPTURE)):
                 stop.event.wait(0.2)
+                transcript.tick()
             if stop.event.is_set():
                 return 130
             if capture.process.returncode != 0:
                 log.error("demo: capture exited with code %s", capture.process.returncode)
                 return 1
+            transcript.close()
             print(_explain(bus, args.robot, args.session))
             if args.dashboard == "save":
                 rrd = args.dashboard_out / f"{args.session}.rrd"
-                print(f"Dashboard: {rrd} (view it with: rerun {rrd})")
+                print(f"Dashboard: {rrd} (view it with: {_rerun()} {rrd})")
             return 0
 
 
 # -- the pieces ---------------------------------------------------------------------------
+
+
+def _rerun() -> str:
+    """The Rerun viewer installed beside this Python (rerun-sdk's `rerun`, in the venv),
+    else whichever `rerun` is on PATH."""
+    beside = Path(sys.executable).parent / "rerun"
+    return str(beside) if beside.is_file() else "rerun"
+
+
+def _running(sup: Supervisor, args: argparse.Namespace) -> str:
+    """What this run started, each with its process id, in start order."""
+    running = ", ".join(f"{c.name} (pid {c.process.pid})" for c in sup.children if c.running)
+    return f"running for robot {args.robot!r} at {args.endpoint}: {running}"
+
+
+KERNELS_NOTE_S = 3.0  # a warm-up still going after this long is compiling: said so
+
+
+def _warm_kernels() -> threading.Thread:
+    """The learning core's compiled kernels loaded into their cache (services/core/kernels.py)
+    while the router, the recorder and the dashboard start: the first run after an install
+    compiles them here (up to a minute on a slow machine, said in one line) rather than in
+    the learner's start or first turn, and the learner then loads them in a moment. Joined
+    before the learners start (_start_learners)."""
+
+    def warm() -> None:
+        from taskpref.services.core import kernels
+
+        kernels.warm_up()
+
+    thread = threading.Thread(target=warm, name="kernels", daemon=True)
+    thread.start()
+    return thread
+
+
+def _kernels_ready(args: argparse.Namespace) -> None:
+    thread: threading.Thread | None = getattr(args, "kernels", None)
+    if thread is None:
+        return
+    thread.join(KERNELS_NOTE_S)
+    if thread.is_alive():
+        log.info("up: compiling the learning core's kernels (once after an install or an"
+                 " upgrade; up to a minute on a slow machine); the learner starts after")
+        started = time.monotonic()
+        thread.join()
+        log.info("up: kernels compiled in %.0f s, cached for the next runs",
+                 time.monotonic() - started + KERNELS_NOTE_S)
+
+
+def _set_aside(args: argparse.Namespace) -> None:
+    """The sessions an earlier run left unfinished in the snapshot folder go to its archive
+    (but --session's): this run's learner neither resumes nor announces them, so they reach
+    none of this run's recordings, dashboards or tables."""
+    from taskpref.services.learner.shared import set_aside
+
+    aside = set_aside(args.snapshot_dir, keep=[args.session] if args.session else [])
+    if aside:
+        log.info("up: set aside %d session(s) an earlier run left unfinished in %s, not"
+                 " resumed: %s (--session NAME takes one up again)", len(aside),
+                 args.snapshot_dir, ", ".join(aside))
 
 
 @contextmanager
@@ -486,6 +569,7 @@ def _start_learners(sup: Supervisor, args: argparse.Namespace, connect: list[str
     if args.question_timeout is not None:
         learner += ["--question-timeout", repr(args.question_timeout)]
     more = learner_instances(args.learners)[1:]
+    _kernels_ready(args)
     children = [sup.start(LEARNER, learner),
                 *(sup.start(f"{LEARNER}-{name}", [*learner, "--instance", name]) for name in more)]
     return _Started(children, [keys.alive_key(args.robot, LEARNER),
@@ -613,31 +697,24 @@ def _died(sup: Supervisor, exclude: str | None = None) -> bool:
     return bool(dead)
 
 
-def _follow_session(bus: Bus, robot: str, session: str) -> None:
-    """Print the session as it happens: actions, the robot's words, the answers."""
-    from taskpref.schemas.messages import ActionObserved, AnswerGiven, Utterance
+def _follow_session(bus: Bus, robot: str, session: str) -> Transcript:
+    """Print the session as it happens, in causal order (tools/run/transcript.py): the
+    actions, the robot's words, the answers."""
+    from taskpref.tools.run.transcript import CHANNELS, Transcript
 
-    lock = threading.Lock()  # each channel's callback runs on its own thread: whole lines
+    transcript = Transcript()
 
-    def show(key: str, payload: bytes) -> None:
+    def take(key: str, payload: bytes) -> None:
         channel = key.rsplit("/", 1)[-1]
         try:
             m = keys.decoder_for(channel).decode(payload)
         except Exception:  # a bad message is the services' to report, not the transcript's
             return
-        if isinstance(m, ActionObserved):
-            line = f"  person : ({m.action})"
-        elif isinstance(m, Utterance):
-            line = f"  robot  : {m.text}"
-        elif isinstance(m, AnswerGiven):
-            line = f"  teacher: {m.answer}"
-        else:
-            return
-        with lock:
-            print(line, flush=True)
+        transcript.on(m)
 
-    for channel in ("action", "speech", "answer"):
-        bus.subscribe(keys.channel_key(robot, session, channel), show)
+    for channel in CHANNELS:
+        bus.subscribe(keys.channel_key(robot, session, channel), take)
+    return transcript
 
 
 def _explain(bus: Bus, robot: str, session: str) -> str:
