@@ -42,7 +42,6 @@ if TYPE_CHECKING:  # imported when first used (services/core/lazy.py)
     from .learner import (
         AnswerFactor,
         Learner,
-        LearnerOptions,
         LearnerState,
         Reply,
         Summary,
@@ -60,6 +59,7 @@ if TYPE_CHECKING:  # imported when first used (services/core/lazy.py)
     )
     from .model import TaskModel
     from .montecarlo_engine import MonteCarloEngine
+    from .options import LearnerOptions
     from .population import PopulationPrior, fit_population_prior
     from .questions import DONT_KNOW, Kind, Question, question_pool
     from .selection import PoolScores, score_pool

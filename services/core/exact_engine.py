@@ -10,6 +10,11 @@ product per distinct first choice: E[w g(u) h(v)] = (m_u g)^T G_r (m_v h).
 Betas too concentrated for the grid (its weights no longer sum to 1) fall back to a
 Gauss-Legendre rule placed on mean +- 14 sd, with the memberships evaluated directly.
 The result has no sampling noise: the same inputs give the same bits.
+
+Over 600 lines, as one piece: the engine and the tables it tabulates once per memberships
+(`_Tables`, the choice tables of each membership kind, the row plans and the local rule) are
+used by nothing else and each other only; apart, their private parts would be shared across
+modules.
 """
 
 from __future__ import annotations

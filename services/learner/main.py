@@ -32,12 +32,13 @@ from taskpref.services.kit.defaults import SNAPSHOT_DIR
 
 from .config import ENGINES, LearnerConfig
 from .ring import Membership, member_key, member_prefix
-from .shared import SharedSnapshots, hold_instance, instance_dir
 
 if TYPE_CHECKING:  # the service, the core and the bus are imported when the learner runs
     from taskpref.services.core import Task
     from taskpref.services.kit.bus import Bus
     from taskpref.services.kit.process import Plan
+
+    from .shared import SharedSnapshots
 
 __all__ = [
     "add_arguments", "add_learner_arguments", "learner_config", "run", "plan", "join_ring",
@@ -105,6 +106,8 @@ def add_learner_arguments(parser: argparse.ArgumentParser) -> None:
 
 def learner_config(args: argparse.Namespace, robot: str) -> LearnerConfig:
     """The validated configuration of parsed arguments; ValueError names the bad option."""
+    from .shared import instance_dir
+
     try:
         return LearnerConfig(
             robot=robot,
@@ -132,6 +135,8 @@ def run(args: argparse.Namespace) -> int:
     from taskpref.services.kit.process import serve_process
     from taskpref.services.runtime import open_bus, zenoh_options
 
+    from .shared import SharedSnapshots
+
     options = zenoh_options(args)
     config = learner_config(args, options.robot)
     task = load_task(args.task)
@@ -153,6 +158,8 @@ def _instance_folder(args: argparse.Namespace):
     """This instance's snapshot folder, held (its lock) for as long as the process runs."""
     if args.no_snapshots:
         return nullcontext()
+    from .shared import hold_instance
+
     return hold_instance(args.snapshot_dir, args.instance)
 
 

@@ -238,7 +238,7 @@ def parse_options(args: argparse.Namespace) -> Options:
 
 def _learner_options(args: argparse.Namespace) -> LearnerOptions:
     from taskpref.services.core import LearnerOptions
-    from taskpref.services.core.learner import SCOPES
+    from taskpref.services.core.options import SCOPES
     from taskpref.services.core.questions import AGAIN
 
     base = LearnerOptions.paper() if args.paper else LearnerOptions()
