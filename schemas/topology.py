@@ -19,8 +19,9 @@ from dataclasses import dataclass
 from .keys import CHANNELS, INPUTS, ROOT, RPCS, channel_key, check_name
 
 __all__ = [
-    "ALL", "ASKED", "CAPTURE", "DASHBOARD", "DIALOGUE", "LEARNER", "PAGE", "RECORDER", "ROLES",
-    "ROS2", "ROUTER", "START_ORDER", "Role", "role_names", "start_order",
+    "ALL", "ASKED", "CAPTURE", "DASHBOARD", "DIALOGUE", "LEARNER", "MONITOR", "PAGE", "PERCEPTION",
+    "RECORDER", "REPLAY", "ROLES", "ROS2", "ROUTER", "STUDY", "START_ORDER", "Role",
+    "role_names", "start_order",
 ]
 
 ALL = "**"  # subscribes: every key of the robot
@@ -34,6 +35,8 @@ CAPTURE, DIALOGUE, LEARNER, RECORDER, DASHBOARD = (
     "capture", "dialogue", "learner", "recorder", "dashboard")
 PAGE = "ui"  # the role of the person's page: the session's capture and the dialogue
 ROS2 = "ros2"  # the ROS 2 node: a capture and a dialogue fed by a robot's topics
+# The tools' roles and a robot's own programs'.
+REPLAY, STUDY, MONITOR, PERCEPTION = "replay", "study", "monitor", "perception"
 
 
 @dataclass(frozen=True)
@@ -96,20 +99,20 @@ ROLES: dict[str, Role] = {
     DASHBOARD: Role(subscribes=("model", "question", "config", "action", "demo", "answer",
                                   "speech", "error")),
     # `taskpref replay`: a recording's messages, of any channel, back on the bus.
-    "replay": Role(publishes=CHANNELS, queries=ASKED),
+    REPLAY: Role(publishes=CHANNELS, queries=ASKED),
     # `taskpref study`: a session's SessionMeta; it follows the session and asks the
     # recorder what it holds and the learner what it has learned.
-    "study": Role(publishes=("meta",), subscribes=(ALL,),
+    STUDY: Role(publishes=("meta",), subscribes=(ALL,),
                   queries=("session", "explain", "recorded")),
     # `taskpref up`'s own client and an operator's tools: they watch and ask, never publish.
-    "monitor": Role(subscribes=(ALL,), queries=ASKED),
+    MONITOR: Role(subscribes=(ALL,), queries=ASKED),
     # A robot's own programs (docs/robots.md): a perception program puts the action ids it
     # sees on `observed`, a microphone's or a GUI's the answers on `replied`; they may follow
     # the session (its demonstrations, actions, questions, answers, the robot's lines, the
     # errors) and
     # ask the learner where it stands. `taskpref ros2 --beside` is one: it reports the input
     # it cannot even relay (a message that is not a String) on `error`.
-    "perception": Role(publishes=(*INPUTS, "error"),
+    PERCEPTION: Role(publishes=(*INPUTS, "error"),
                        subscribes=("demo", "action", "question", "answer", "speech", "error"),
                        queries=("session",)),
 }

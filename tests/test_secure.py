@@ -173,14 +173,16 @@ def test_roles_publish_only_their_keys():
         "demo": {"capture", "ui", "ros2"}, "action": {"capture", "ui", "ros2"},
         "question": {"learner"}, "model": {"learner"}, "config": {"learner"},
         "answer": {"dialogue", "ui", "ros2"}, "speech": {"dialogue", "ui", "ros2"},
-        "error": {"capture", "dialogue", "learner", "ui", "ros2"}, "gap": set(),
+        "error": {"capture", "dialogue", "learner", "ui", "ros2", "perception"}, "gap": set(),
         "meta": {"study"},
     }
     # The robot's own programs put bare ids on the two input keys, and nothing else.
     inputs = {i: {r for r in ROLES if r != "replay"
                   and _allowed(acl, r, "put", f"taskpref/nemo/s/{i}")} for i in INPUTS}
     assert inputs == {"observed": {"perception"}, "replied": {"perception"}}
-    assert not any(_allowed(acl, "perception", "put", f"taskpref/nemo/s/{c}") for c in CHANNELS)
+    # ... and of the channels only `error`: what it refused (`taskpref ros2 --beside`).
+    assert {c for c in CHANNELS if _allowed(acl, "perception", "put", f"taskpref/nemo/s/{c}")
+            } == {"error"}
     for role in ("recorder", "dashboard", "monitor"):
         assert not any(_allowed(acl, role, m, f"taskpref/nemo/s/{c}")
                        for c in CHANNELS for m in ("put", "delete", "declare_queryable"))

@@ -61,6 +61,7 @@ from taskpref.schemas.messages import (
     now_ns,
 )
 from taskpref.schemas.questions import question_fields, read_question
+from taskpref.schemas.topology import PERCEPTION
 from taskpref.services.core.task import Task
 from taskpref.services.kit.boundary import Malformed, RefusalLog, decode
 from taskpref.services.kit.bus import GONE, Bus, MessageWriter, query_json
@@ -72,7 +73,7 @@ __all__ = ["BesideConfig", "Beside", "ROLE", "QUEUE_LIMIT"]
 
 log = logging.getLogger(__name__)
 
-ROLE = "perception"  # the role it runs as: a robot's own program (schemas/topology.py)
+ROLE = PERCEPTION  # the role it runs as: a robot's own program (schemas/topology.py)
 CAPTURE, DIALOGUE, LEARNER = "capture", "dialogue", "learner"
 QUEUE_LIMIT = 1000  # items waiting for a capture or a dialogue, as the capture's own limit
 FOLLOWED = ("demo", "action", "question", "answer", "speech", "error")

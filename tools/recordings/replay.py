@@ -33,6 +33,7 @@ import msgspec
 from taskpref.schemas import keys
 from taskpref.schemas.messages import encode
 from taskpref.schemas.shipped import user_file
+from taskpref.schemas.topology import REPLAY
 from taskpref.tools.recordings.recording import (
     RecordedMessage,
     Recording,
@@ -82,7 +83,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help="with --user: the virtual user's seed (default: the recorded"
                    " learner's, as `taskpref demo` uses one seed for both)")
     # The robot option of the Zenoh group renames the robot (default: the recorded one).
-    add_zenoh_arguments(parser, role="replay")
+    add_zenoh_arguments(parser, role=REPLAY)
     parser.set_defaults(robot=None)
 
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from taskpref.schemas.topology import MONITOR
 from taskpref.services.dashboard.viewers import MODES as DASHBOARD_MODES
 
 __all__ = [
@@ -24,7 +25,7 @@ __all__ = [
 SECURE_ENDPOINT = "tls/localhost:7447"  # the router's certificate names localhost
 # The role of `up`'s own client, which waits for the others and asks the learner; those of
 # what it starts: started_roles.
-SECURE_OWN_ROLE = "monitor"
+SECURE_OWN_ROLE = MONITOR
 
 
 def started_roles(*, ui: bool) -> tuple[str, ...]:

@@ -41,6 +41,7 @@ from typing import TYPE_CHECKING
 from taskpref.schemas import keys
 from taskpref.schemas.messages import SessionEnded, SessionMeta
 from taskpref.schemas.shipped import is_shipped, study_file
+from taskpref.schemas.topology import STUDY
 from taskpref.services.kit.defaults import DEFAULT_ENDPOINT
 from taskpref.tools.run.options import DASHBOARD_MODES, SECURE_ENDPOINT, check_secure_roles
 from taskpref.tools.run.supervisor import (
@@ -62,7 +63,7 @@ log = logging.getLogger("taskpref.study")
 ACTIONS = ("status", "next", "run")
 UP_GRACE_S = 60.0
 FINISHED_POLL_S = 2.0
-STUDY_ROLE = "study"  # its certificate under --secure (services/runtime/roles.py)
+STUDY_ROLE = STUDY  # its certificate under --secure (services/runtime/roles.py)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
