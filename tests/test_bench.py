@@ -15,6 +15,7 @@ PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 SMALL = ["--samples", "2000", "--repeats", "2", "--repeats-literal", "1", "--quiet"]
 
 
+@pytest.mark.slow
 def test_small_run_writes_json_and_plot(tmp_path, capsys):
     code = main(["bench", "--ks", "5,9", "--out", str(tmp_path), *SMALL])
     assert code == 0
@@ -49,6 +50,7 @@ def test_small_run_writes_json_and_plot(tmp_path, capsys):
     assert str(tmp_path / "bench.json") in out and str(tmp_path / "selection_growth.png") in out
 
 
+@pytest.mark.slow
 def test_table_and_engine_subset(tmp_path, capsys):
     """Without the literal engine there is no speed-up against it, and nothing breaks."""
     argv = ["bench", "--engines", "exact,montecarlo", "--ks", "5", "--montecarlo-growth",

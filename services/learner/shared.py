@@ -34,13 +34,13 @@ from taskpref.schemas import keys
 
 from .ring import DEFAULT_INSTANCE
 from .snapshot import snapshot_path
-from .store import ARCHIVE
 
-__all__ = ["LEARNERS", "LOCK", "instance_dir", "Located", "SharedSnapshots", "hold_instance",
-           "set_aside"]
+__all__ = ["ARCHIVE", "LEARNERS", "LOCK", "instance_dir", "Located", "SharedSnapshots",
+           "hold_instance", "set_aside"]
 
 log = logging.getLogger("taskpref.learner")
 
+ARCHIVE = "archive"  # an instance's archived sessions (store.py), in its folder
 LEARNERS = "learners"
 LOCK = ".learner.lock"
 
