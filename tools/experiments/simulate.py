@@ -52,6 +52,9 @@ TEACHERS = ("expert", "noisy")
 ANSWER_MODELS = ("factors", "project")
 BREAKFAST = ("sandwich", "coffee", "tea", "cereals", "milk")
 BLAS_ENV = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+# T's threshold without --paper: the 0.35-quantile of A's scores (docs/results.md, "The
+# vocabulary and sensible questions": within 10% of A's KL with some 60% fewer questions).
+DEFAULT_TAU_QUANTILE = 0.35
 
 
 # -- options --------------------------------------------------------------------------------
@@ -82,12 +85,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     a("--tau", metavar="calibrate|FLOAT", default="calibrate",
       help="T's threshold: 'calibrate' = --tau-fraction x the best score of A's questions "
            "(as the paper did), or a fixed number (default: %(default)s)")
-    a("--tau-fraction", metavar="F", type=float, default=0.5,
-      help="fraction of A's best score used when calibrating tau, in (0, 1] "
-           "(default: %(default)s)")
+    a("--tau-fraction", metavar="F", type=float, default=None,
+      help="calibrate tau as this fraction of A's best score, in (0, 1], as the paper did "
+           "(default: 0.5 with --paper; without, --tau-quantile's default)")
     a("--tau-quantile", metavar="Q", type=float, default=None,
-      help="calibrate tau as the Q-quantile of A's question scores instead, in (0, 1): T "
-           "asks about as often as A's best Q of questions (default: the paper's fraction)")
+      help="calibrate tau as the Q-quantile of A's question scores, in (0, 1): T asks about "
+           f"as often as A's best Q of questions (default: {DEFAULT_TAU_QUANTILE}, or the "
+           "paper's fraction with --paper or --tau-fraction)")
     a("--alternate", action="store_true", help="alternate FQ and DQ questions (the user study)")
     a("--paper", action="store_true",
       help="the paper's learner: every answer projected once, every in-context question "
@@ -195,10 +199,13 @@ def parse_options(args: argparse.Namespace) -> Options:
     _at_least("--samples", args.samples, 1)
     _at_least("--jobs", args.jobs, 1)
     tau = _tau(args.tau)
-    if not 0.0 < args.tau_fraction <= 1.0:
+    if args.tau_fraction is not None and not 0.0 < args.tau_fraction <= 1.0:
         raise ValueError(f"--tau-fraction must be in (0, 1], got {args.tau_fraction}")
     if args.tau_quantile is not None and not 0.0 < args.tau_quantile < 1.0:
         raise ValueError(f"--tau-quantile must be in (0, 1), got {args.tau_quantile}")
+    tau_quantile = args.tau_quantile
+    if tau_quantile is None and args.tau_fraction is None and not args.paper:
+        tau_quantile = DEFAULT_TAU_QUANTILE
     for name, rate in (("--slip-rate", args.slip_rate), ("--dont-know-rate", args.dont_know_rate)):
         if not 0.0 <= rate < 1.0:
             raise ValueError(f"{name} must be in [0, 1), got {rate}")
@@ -216,8 +223,8 @@ def parse_options(args: argparse.Namespace) -> Options:
         n_samples=args.samples,
         criterion="entropy" if args.criterion == "both" else args.criterion,
         tau=tau,
-        tau_fraction=args.tau_fraction,
-        tau_quantile=args.tau_quantile,
+        tau_fraction=0.5 if args.tau_fraction is None else args.tau_fraction,
+        tau_quantile=tau_quantile,
         alternate_families=args.alternate,
         teacher=TeacherConfig(args.teacher, args.slip_rate, args.dont_know_rate),
         options=options,
