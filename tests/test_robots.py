@@ -17,6 +17,7 @@ import re
 import subprocess
 import sys
 import threading
+import time
 from pathlib import Path
 
 from system_support import (
@@ -154,7 +155,9 @@ def test_the_docs_perception_and_answers_programs_drive_a_session(system, tmp_pa
             perceiving.write(action)
         perceiving.close_input()
         n = 1
+        deadline = time.monotonic() + SESSION_TIMEOUT_S
         while capture.popen.poll() is None:
+            assert time.monotonic() < deadline, f"the session not over\n{s.logs()}"
             try:
                 line = answering.wait_line(n, 1.0)
             except AssertionError:

@@ -118,6 +118,7 @@ class Beside:
         self._question: tuple[str, bool] | None = None  # (question id, open) shown
         self._asked: dict[str, QuestionAsked] = {}  # the learner's questions not closed
         self._voiced: set[str] = set()  # the ones the dialogue has said (asked)
+        self._closed: set[str] = set()  # answered, ended or expired
         self._status: str | None = None
         self._said: set[tuple[str, int, int]] = set()  # (publisher, epoch, seq) of lines
         self._asked_s = -1.0
@@ -220,6 +221,8 @@ class Beside:
                 pass  # its first action follows at once, and says where the capture is
             case ActionObserved(demo=d, step=s, action=action):
                 self._at(m, d, s + 1)
+                if d < self.demo:
+                    return  # its DemoEnded came first: the turn is over
                 if (d, s) not in self._ended:
                     self._turn = (d, s)
                 task = self.config.task
@@ -230,7 +233,9 @@ class Beside:
                 self._turn = (d, s)
             case DemoEnded(demo=d):
                 self._at(m, d + 1, 0)
-                self._turn, self._after_end = None, False
+                if self._turn is not None and self._turn[0] <= d:
+                    self._turn = None
+                self._after_end = False
             case SessionEnded():
                 self.finished = True
             case QuestionAsked(question_id=qid):
@@ -245,8 +250,8 @@ class Beside:
                 self._close(qid)  # answered: the dialogue takes no other answer to it
 
     def _at(self, m, demo: int, step: int, *, back: bool = False) -> None:
-        """The capture is at `step` of `demo` (its messages come in its order: the inbox's
-        StreamOrder); only a retraction moves it back."""
+        """The capture is at `step` of `demo`, or further on (its demo and action keys'
+        messages may come in either order); only a retraction moves it back."""
         if m.publisher == CAPTURE:
             self.epoch = m.epoch or self.epoch
         self.known = True
@@ -257,8 +262,8 @@ class Beside:
         """The question on the topic once the learner has asked it and the dialogue has
         said it (then it takes answers to it: one given sooner would be refused)."""
         m = self._asked.get(question_id)
-        if m is None or question_id not in self._voiced or self._question == (question_id,
-                                                                              True):
+        if (m is None or question_id not in self._voiced or question_id in self._closed
+                or self._question == (question_id, True)):
             return
         self._question = (question_id, True)
         fields = question_fields(self.config.task, read_question(self.config.task, m))
@@ -267,9 +272,12 @@ class Beside:
             options=[(o.answer, o.text) for o in m.options], **fields))
 
     def _close(self, question_id: str | None) -> None:
+        if question_id is None:
+            return
+        self._closed.add(question_id)  # a question or line of it that comes late: not shown
         self._asked.pop(question_id, None)
         self._voiced.discard(question_id)
-        if question_id is not None and self._question == (question_id, True):
+        if self._question == (question_id, True):
             self._question = (question_id, False)
             self.ros.publish("question", closed_line(self.session, question_id))
 

@@ -41,7 +41,6 @@ from taskpref.services.capture import (
 )
 from taskpref.services.dialogue import DialogueConfig, DialogueService, GivenAnswerer, SpeechConfig
 from taskpref.services.kit.bus import Bus
-from taskpref.services.kit.ordering import StreamOrder
 from taskpref.services.kit.process import Plan, Watch, serve_process
 from taskpref.services.kit.worker import Inbox
 
@@ -211,11 +210,12 @@ def plan(config: Ros2Config, bus: Bus, resources: ExitStack, node: Callable[[], 
 def plan_beside(beside: BesideConfig, config: Ros2Config, bus: Bus, resources: ExitStack,
                 node: Callable[[], RosNode], *, grace_s: float = 1.0) -> Plan:
     """This node beside the session's capture and the robot's dialogue (beside.py): their
-    messages in their publishers' order, their tokens as messages. At the end, `grace_s`
+    messages as they arrive (it follows a few of the learner's keys only: a stream order
+    across keys would wait for the rest), their tokens as messages. At the end, `grace_s`
     for the topics' last messages to reach the robot."""
     ros = resources.enter_context(node())
     worker = Beside(beside, bus, ros, lambda topic: topic_name(config.namespace, topic))
-    inbox = Inbox(StreamOrder(), limit=bus.payload_limit)
+    inbox = Inbox(limit=bus.payload_limit)
     worker.wake = inbox.wake
     ros.listen(action=worker.take_action, answer=worker.take_answer,
                refused=worker.refused_on_ros)
