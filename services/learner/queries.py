@@ -97,7 +97,8 @@ SESSION_QUERIES: dict[str, Callable[[LearnerSession, LearnerConfig], bytes]] = {
 
 def status_reply(config: LearnerConfig, task_name: str, live: list[LearnerSession], *,
                  now_s: float, uptime_s: float, rejected: int, replicas: int,
-                 snapshot_failures: int) -> bytes:
+                 snapshot_failures: int, admission: dict[str, Any] | None = None,
+                 malformed_queries: int = 0, redelivered: int = 0) -> bytes:
     """The learner and its live sessions; now_s: the service clock (question ages)."""
     return reply({
         "service": config.service,
@@ -119,6 +120,9 @@ def status_reply(config: LearnerConfig, task_name: str, live: list[LearnerSessio
             for s in live if s.pending is not None
         ],
         "rejected_messages": rejected,
+        "new_sessions": admission or {},
+        "malformed_queries": malformed_queries,
+        "redelivered_after_restart": redelivered,
         "replicas": replicas,
         "snapshot_failures": snapshot_failures,
         "config": config.describe(),
