@@ -398,3 +398,16 @@ def test_an_inbox_holds_bounded_bytes_in_all_and_of_one_source(caplog):
         pass
     inbox.put("taskpref/r/s/action", big, "flooder")  # room again
     assert inbox.queued == 1 and inbox.dropped == 20
+
+
+def test_wakes_queued_together_are_each_taken():
+    """Input given on other threads (Inbox.wake) twice before the worker takes either, with
+    a message between and after: each comes out, in order, nothing raises."""
+    inbox = Inbox()
+    inbox.wake()
+    inbox.wake()
+    inbox.put("taskpref/r/s/action", b"x", None)
+    inbox.wake()
+    taken = [inbox.get(0.0) for _ in range(4)]
+    assert [t[0] for t in taken] == ["", "", "taskpref/r/s/action", ""]
+    assert inbox.get(0.0) is None and inbox.queued == 0

@@ -94,11 +94,11 @@ class _Lane:
         item = self.items.popleft()
         size = _size(item)
         self.bytes -= size
-        left = self.of_source[item[2]] - size
-        if left:
+        left = self.of_source.get(item[2], 0) - size
+        if left > 0:
             self.of_source[item[2]] = left
-        else:
-            del self.of_source[item[2]]
+        else:  # a wake weighs nothing: two queued at once are one entry of 0 bytes
+            self.of_source.pop(item[2], None)
         group = lanes.group(item[0]) if lanes is not None and item[0] else None
         if self.groups.get(group, 0) > 1:
             self.groups[group] -= 1
