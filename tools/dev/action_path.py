@@ -27,7 +27,6 @@ import argparse
 import asyncio
 import json
 import os
-import socket
 import subprocess
 import sys
 import tempfile
@@ -36,6 +35,8 @@ import time
 from contextlib import ExitStack
 from importlib import metadata
 from pathlib import Path
+
+from taskpref.tools.run.supervisor import free_port
 
 ROOT = Path(__file__).resolve().parents[2]
 PROJECT = tuple(str(ROOT / d) + os.sep for d in ("services", "schemas", "tools", "deploy"))
@@ -142,12 +143,6 @@ def run_cli(argv: list[str]) -> int:
 
 
 # -- the driver ----------------------------------------------------------------------------
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 class Processes:
@@ -340,8 +335,18 @@ def report(result: dict) -> str:
         lines.append(f"\n{name}: {len(press)} files")
         lines += [f"  {f}{'  (idle too)' if f in idle else ''}" for f in press]
     lines.append(f"\n{len(union)} distinct project files in {len(result['processes'])}"
-                 " processes")
+                 " processes; by room:")
+    rooms: dict[str, list[str]] = {}
+    for f in sorted(union):
+        rooms.setdefault(_room(f), []).append(f)
+    lines += [f"  {room}: {len(files)}" for room, files in sorted(rooms.items())]
     return "\n".join(lines)
+
+
+def _room(path: str) -> str:
+    """services/<room>, schemas or tools/<room> of a project file's path."""
+    parts = Path(path).parts
+    return parts[0] if parts[0] == "schemas" or len(parts) < 3 else f"{parts[0]}/{parts[1]}"
 
 
 def main(argv: list[str] | None = None) -> int:
