@@ -86,6 +86,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         " dialogue (--answerer zenoh) instead of taking their place: their"
                         " lines, question and status on the topics, the topics' actions and"
                         " answers on their observed and replied keys; the perception role")
+    r.add_argument("--listener-wait", type=float, default=5.0, metavar="SECONDS",
+                   help="at start, how long to wait for the robot's text-to-speech to"
+                        " subscribe to say before the first line (default 5; lines said"
+                        " before it subscribes are not heard)")
     r.add_argument("--namespace", default=DEFAULT_NAMESPACE,
                    help=f"the topics' namespace (default {DEFAULT_NAMESPACE})")
     r.add_argument("--qos-reliability", choices=("reliable", "best_effort"),
@@ -103,9 +107,12 @@ class Ros2Config:
     (theirs are validated by them)."""
 
     def __init__(self, capture: CaptureConfig, dialogue: DialogueConfig, namespace: str,
-                 qos: RosQos):
+                 qos: RosQos, listener_wait_s: float = 5.0):
         self.capture, self.dialogue = capture, dialogue
         self.namespace, self.qos = check_namespace(namespace), qos
+        if not 0 <= listener_wait_s < float("inf"):
+            raise ValueError(f"--listener-wait: expected seconds >= 0, got {listener_wait_s!r}")
+        self.listener_wait_s = listener_wait_s
 
     def describe(self) -> str:
         return (f"{self.capture.describe()}; topics under {self.namespace}"
@@ -127,6 +134,7 @@ def config_from_args(args: argparse.Namespace, robot: str) -> Ros2Config:
                                 speech=SpeechConfig(engine="none"), session=session),
         namespace=args.namespace,
         qos=RosQos(args.qos_reliability, args.qos_depth, args.latched_durability),
+        listener_wait_s=args.listener_wait,
     )
 
 
@@ -197,6 +205,7 @@ def plan(config: Ros2Config, bus: Bus, resources: ExitStack, node: Callable[[], 
     bridge.actions.wake = bridge.answerer.wake = inbox.wake
     ros.listen(action=bridge.take_action, answer=bridge.take_answer,
                refused=bridge.refused_on_ros)
+    _wait_for_listener(ros, config)
     log.info("%s: session %s, node %s, topics:\n%s", SERVICE, c.session, ros.name,
              topic_table(config.namespace, config.qos))
     recorder = PresenceWatch()
@@ -233,6 +242,7 @@ def plan_beside(beside: BesideConfig, config: Ros2Config, bus: Bus, resources: E
     worker.wake = inbox.wake
     ros.listen(action=worker.take_action, answer=worker.take_answer,
                refused=worker.refused_on_ros)
+    _wait_for_listener(ros, config)
     log.info("%s: %s, node %s, topics:\n%s", SERVICE, beside.describe(), ros.name,
              topic_table(config.namespace, config.qos))
 
@@ -246,6 +256,15 @@ def plan_beside(beside: BesideConfig, config: Ros2Config, bus: Bus, resources: E
     return Plan(worker, worker.subscriptions(),
                 watches=[Watch(key, history=True) for key in worker.watched()],
                 start=worker.start, until=lambda: worker.done, finish=finish, inbox=inbox)
+
+
+def _wait_for_listener(ros: RosNode, config: Ros2Config) -> None:
+    """The robot's voice hears the first line too (a restarted node says the open question
+    again at once): wait until the say topic has a subscriber, or say that it has none."""
+    if not ros.wait_for_listener("say", config.listener_wait_s):
+        log.warning("%s: nothing subscribes to %s after %g s (--listener-wait): lines are said"
+                    " to nobody until the robot's text-to-speech does", SERVICE,
+                    topic_name(config.namespace, "say"), config.listener_wait_s)
 
 
 def _outcome(bridge: Bridge) -> int:

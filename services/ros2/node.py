@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import logging
 import threading
+import time
 from collections.abc import Callable
 
 import rclpy
@@ -89,6 +90,18 @@ class RosNode:
 
     def subscribers(self, topic: str) -> int:
         return self._node.count_subscribers(topic_name(self.namespace, topic))
+
+    def wait_for_listener(self, topic: str, timeout_s: float) -> bool:
+        """Wait up to timeout_s for a subscription matched to the "out" topic's publisher
+        (discovery takes about a second); whether one is. A line published before it is
+        matched is lost to a volatile subscriber: a restarted node would say its first lines
+        to nobody."""
+        publisher, deadline = self._publishers[topic], time.monotonic() + timeout_s
+        while publisher.get_subscription_count() == 0:
+            if time.monotonic() >= deadline:
+                return False
+            time.sleep(0.05)
+        return True
 
     def close(self) -> None:
         with self._lock:
