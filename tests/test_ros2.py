@@ -65,7 +65,8 @@ class Rig:
             self.bus.subscribe(key_expr, self.learner_inbox.put)
         args = argparse.Namespace(task=TASK_PATH, session=SESSION, demos=DEMOS, turn_timeout=0.0,
                                   namespace="/taskpref", qos_reliability="reliable",
-                                  qos_depth=10, latched_durability="transient_local")
+                                  qos_depth=10, latched_durability="transient_local",
+                                  listener_wait=5.0)
         self.config: Ros2Config = config_from_args(args, ROBOT)
         self.ros = FakeRos()
         self.bridge = build_bridge(self.config, self.bus, self.ros, clock=lambda: self.now)
