@@ -327,7 +327,11 @@ def test_intruders_are_refused_every_time_and_logged(request, tmp_path):
         assert sec.intrude("capture", channel_key(robot, "ok", "demo"), demo, "--count", "1")[
             "opened"]
         sec.wait_seen(channel_key(robot, "ok", "demo"))
-        assert sec.intrude("capture", channel_key(robot, "ok", "action"), action("ok"),
+        # From another process, so another Zenoh session: the capture's stream goes on under
+        # a newer epoch, as a restarted capture's (docs/architecture.md, Whose stream).
+        restarted = encode(ActionObserved(session="ok", **{**common, "epoch": 2}, demo=0,
+                                          step=0, action="bread"))
+        assert sec.intrude("capture", channel_key(robot, "ok", "action"), restarted,
                            "--count", "1")["opened"]
         sec.wait_seen(channel_key(robot, "ok", "model"))  # the learner took it
         assert sec.session_known("ok")
