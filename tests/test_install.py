@@ -129,14 +129,14 @@ def test_the_installed_demo_runs_in_an_empty_directory(tmp_path, venv):
                 timeout_s=DEMO_TIMEOUT_S)
     assert done.returncode == 0, done.stdout + done.stderr
     assert "What I have learned:" in done.stdout, done.stdout + done.stderr
-    (recording,) = (empty / "out" / "recordings").glob("installed-*.mcap")
+    (recording,) = (empty / "out" / "demos" / "wheel").glob("*.mcap")  # the run's own folder
     with open(recording, "rb") as f:
         summary = make_reader(f).get_summary()
     assert summary is not None and summary.statistics.message_count > 0
     channels = {parse_channel_key(c.topic)[2] for c in summary.channels.values()
                 if c.topic.startswith("taskpref/installed/wheel/")}
     assert {"action", "question", "answer", "model"} <= channels, channels
-    assert (empty / "out" / "dashboards" / "wheel.rrd").is_file()
+    assert (empty / "out" / "demos" / "wheel" / "wheel.rrd").is_file()
 
 
 def test_the_installed_services_refuse_a_missing_file_in_one_line(tmp_path, venv):

@@ -160,7 +160,7 @@ def test_the_demo_writes_each_line_and_none_is_spoken_without_a_device(tmp_path)
         cwd=tmp_path, capture_output=True, text=True, timeout=180, env=env,
         stdin=subprocess.DEVNULL)
     assert done.returncode == 0, done.stdout + done.stderr
-    (recording,) = (tmp_path / "out" / "recordings").glob("speaks-*.mcap")
+    (recording,) = (tmp_path / "out" / "demos" / "voice").glob("*.mcap")
     utterances = [m for topic, m in decoded_messages(recording) if topic.endswith("/speech")]
     assert utterances and all(isinstance(u, Utterance) for u in utterances)
     assert [u.spoken for u in utterances] == [False] * len(utterances)
