@@ -173,14 +173,16 @@ def test_roles_publish_only_their_keys():
         "demo": {"capture", "ui", "ros2"}, "action": {"capture", "ui", "ros2"},
         "question": {"learner"}, "model": {"learner"}, "config": {"learner"},
         "answer": {"dialogue", "ui", "ros2"}, "speech": {"dialogue", "ui", "ros2"},
-        "error": {"capture", "dialogue", "learner", "ui", "ros2"}, "gap": set(),
+        "error": {"capture", "dialogue", "learner", "ui", "ros2", "perception"},
+        "gap": set(),
         "meta": {"study"},
     }
     # The robot's own programs put bare ids on the two input keys, and nothing else.
     inputs = {i: {r for r in ROLES if r != "replay"
                   and _allowed(acl, r, "put", f"taskpref/nemo/s/{i}")} for i in INPUTS}
     assert inputs == {"observed": {"perception"}, "replied": {"perception"}}
-    assert not any(_allowed(acl, "perception", "put", f"taskpref/nemo/s/{c}") for c in CHANNELS)
+    assert not any(_allowed(acl, "perception", "put", f"taskpref/nemo/s/{c}")
+                   for c in CHANNELS if c != "error")  # it reports its refusals
     for role in ("recorder", "dashboard", "monitor"):
         assert not any(_allowed(acl, role, m, f"taskpref/nemo/s/{c}")
                        for c in CHANNELS for m in ("put", "delete", "declare_queryable"))
@@ -188,6 +190,12 @@ def test_roles_publish_only_their_keys():
     assert answering == {"learner"}
     assert {r for r in ROLES if _allowed(acl, r, "reply", "taskpref/nemo/rpc/recorded")} \
         == {"recorder"}
+    # A channel's grant is no query's: `*/model` also matches rpc/model.
+    for role in ("recorder", "study", "monitor", "dashboard", "replay"):
+        assert not _allowed(acl, role, "query", "taskpref/nemo/rpc/replica"), role
+    assert not _allowed(acl, "dashboard", "query", "taskpref/nemo/rpc/model")
+    assert not any(_allowed(acl, r, "declare_queryable", "taskpref/nemo/rpc/model")
+                   for r in ROLES if r != "learner")
     assert not _allowed(acl, "dialogue", "liveliness_token", "taskpref/nemo/alive/learner")
     assert not _allowed(acl, "capture", "put", "taskpref/dory/s/action")  # another robot
     assert acl["default_permission"] == "deny"

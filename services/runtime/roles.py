@@ -12,6 +12,9 @@ What a grant means on the wire (schemas/keys.py for the keys):
 - subscribes C: a subscriber on taskpref/<robot>/*/C, the AdvancedSubscriber's heartbeat
                 subscriber, history and recovery queries and publisher watch under .../@adv/**;
                 ALL is every key of the robot (taskpref/<robot>/**).
+A channel's grant holds no queryable and no query on the channel's key itself, only under
+its @adv/**: `*` also matches the `rpc` chunk (taskpref/<robot>/rpc/model is a key of
+taskpref/<robot>/*/model), and a query or a queryable there is `serves`' and `queries`' only.
 - serves Q:     a queryable on taskpref/<robot>/rpc/Q and its replies.
 - queries Q:    queries on taskpref/<robot>/rpc/Q.
 - tokens:       the liveliness token taskpref/<robot>/alive/<name> (and below it) for each
@@ -27,9 +30,11 @@ from taskpref.schemas.topology import ALL, ASKED, ROLES, ROUTER, Role, role_name
 
 __all__ = ["ALL", "ASKED", "ROLES", "ROUTER", "Role", "access_control", "role_names"]
 
-_PUBLISH = ("put", "declare_queryable", "reply", "liveliness_token")
+_PUBLISH = ("put", "declare_queryable", "reply", "liveliness_token")  # under @adv/**
+_PUBLISH_KEY = ("put", "reply")  # on the channel's key itself
 _SUBSCRIBE = ("declare_subscriber", "query", "declare_liveliness_subscriber",
-              "liveliness_query")
+              "liveliness_query")  # under @adv/**
+_SUBSCRIBE_KEY = ("declare_subscriber",)
 _EVERY = ("put", "delete", "declare_subscriber", "query", "reply", "declare_queryable",
           "liveliness_token", "liveliness_query", "declare_liveliness_subscriber")
 
@@ -60,17 +65,16 @@ def access_control(robot: str, roles: dict[str, Role] | None = None) -> dict:
 
 
 def _grants(base: str, name: str, role: Role) -> list[dict]:
-    def channel_keys(channels: tuple[str, ...]) -> list[str]:
-        keys = []
-        for c in channels:
-            key = f"{base}/**" if c == ALL else f"{base}/*/{c}"
-            keys += [key, f"{key}/@adv/**"]
-        return keys
+    def channel_keys(channels: tuple[str, ...], adv: bool) -> list[str]:
+        keys = [f"{base}/**" if c == ALL else f"{base}/*/{c}" for c in channels]
+        return [f"{k}/@adv/**" for k in keys] if adv else keys
 
     tokens = [name, *role.tokens]
     return [
-        _rule("publish", "ingress", _PUBLISH, channel_keys(role.publishes)),
-        _rule("subscribe", "ingress", _SUBSCRIBE, channel_keys(role.subscribes)),
+        _rule("publish", "ingress", _PUBLISH_KEY, channel_keys(role.publishes, False)),
+        _rule("publish-adv", "ingress", _PUBLISH, channel_keys(role.publishes, True)),
+        _rule("subscribe", "ingress", _SUBSCRIBE_KEY, channel_keys(role.subscribes, False)),
+        _rule("subscribe-adv", "ingress", _SUBSCRIBE, channel_keys(role.subscribes, True)),
         _rule("serve", "ingress", ("declare_queryable", "reply"),
               [f"{base}/rpc/{q}" for q in role.serves]),
         _rule("query", "ingress", ("query",), [f"{base}/rpc/{q}" for q in role.queries]),
