@@ -362,6 +362,10 @@ def test_intruders_are_refused_every_time_and_logged(request, tmp_path):
                               r" names no role", log)) >= TRIES, log[-3000:]
         for service in (sec.learner, sec.recorder):  # nothing of it came to refuse
             assert not re.search(r"(learner|recorder): refused ", service.output())
+        assert sec.router.stop() == 0, sec.router.tail()  # its last line counts them all
+        counted = re.search(r"\((\d+) refused by the access control in all\)",
+                            sec.router.output())
+        assert counted and int(counted.group(1)) >= 4 * TRIES, sec.router.tail()
 
 
 def _certificate_without_role(secure: Path, cert: Path, key: Path) -> None:
