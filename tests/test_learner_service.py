@@ -16,6 +16,7 @@ from contextlib import nullcontext
 import msgspec
 import numpy as np
 import pytest
+from helpers import NotingBus
 from taskpref.schemas import keys
 from taskpref.schemas.files import (
     default_task_path,
@@ -58,6 +59,7 @@ from taskpref.services.kit.signals import StopSignal
 from taskpref.services.kit.worker import Inbox
 from taskpref.services.learner import main as learner_main
 from taskpref.services.learner import service as service_module
+from taskpref.services.learner.config import new_learner
 from taskpref.services.learner.service import (
     OUTPUT_CHANNELS,
     LearnerConfig,
@@ -767,7 +769,8 @@ def test_the_explain_and_status_queryables_answer():
         ("question_timeout_s", -1.0, "question_timeout_s"),
         ("seed", -3, "seed"),
         ("robot", "two words", "robot name"),
-        ("learner_options", "mine", "learner_options must be one of default, paper, got 'mine'"),
+        ("learner_options", "mine",
+         "learner_options must be one of default, paper, vocabulary, got 'mine'"),
         ("max_live_sessions", True, "max_live_sessions must be an integer >= 1, got True"),
         ("idle_archive_s", float("inf"), "idle_archive_s must be a finite number of seconds"),
         ("finished_archive_s", -1, "finished_archive_s must be a finite number of seconds"),
@@ -800,30 +803,23 @@ def test_command_line_options_become_a_config(tmp_path):
     assert (config.engine, config.samples) == ("montecarlo", 5000)
     off = learner_main.learner_config(parser.parse_args(["--no-snapshots"]), "robo")
     assert off.snapshot_dir is None and off.strategy == "T"
+    assert off.learner_options == "default"
+    wide = learner_main.learner_config(parser.parse_args(["--learner-options", "vocabulary"]),
+                                       "robo")
+    assert wide.describe()["learner_options"] == "vocabulary"
+    options = new_learner(load_task(default_task_path()), wide, "s").options
+    assert (options.how_often, options.again, options.review_questions) == (
+        True, "repeatable", 0)
+    assert options.plausibility_floor > 0 and options.denial_risk < 1
+    assert not new_learner(load_task(default_task_path()), off, "s").options.how_often
+    with pytest.raises(SystemExit):
+        parser.parse_args(["--learner-options", "wide"])
     with pytest.raises(ValueError, match="learner options: samples"):
         learner_main.learner_config(parser.parse_args(["--samples", "1"]), "robo")
 
 
-class _RecordingBus(MemoryBus):
-    def __init__(self):
-        super().__init__()
-        self.calls: list[tuple[str, str]] = []
-
-    def subscribe(self, key_expr, handler, **options):
-        self.calls.append(("subscribe", key_expr))
-        super().subscribe(key_expr, handler, **options)
-
-    def serve(self, key_expr, handler):
-        self.calls.append(("serve", key_expr))
-        super().serve(key_expr, handler)
-
-    def alive(self, key):
-        self.calls.append(("alive", key))
-        super().alive(key)
-
-
 def test_the_process_announces_itself_only_after_subscribing(tmp_path):
-    bus = _RecordingBus()
+    bus = NotingBus()
     stop = StopSignal()
     stop.set()  # it stops at once, once it has announced itself
     config = LearnerConfig(robot=ROBOT, snapshot_dir=tmp_path)
