@@ -299,9 +299,10 @@ def test_intruders_are_refused_every_time_and_logged(request, tmp_path):
         sec = Secure(system, tmp_path / "recording.mcap")
         common = dict(seq=0, stamp_ns=1, publisher="capture", epoch=1, order=0)
 
-        def action(session: str) -> bytes:  # after its DemoStarted (order 0) in the stream
-            return encode(ActionObserved(session=session, **{**common, "order": 1}, demo=0,
-                                         step=0, action="bread"))
+        def action(session: str, epoch: int = 1) -> bytes:  # after its DemoStarted (order 0)
+            return encode(ActionObserved(session=session, **{**common, "order": 1,
+                                                             "epoch": epoch},
+                                         demo=0, step=0, action="bread"))
 
         answer = encode(AnswerGiven(session="ans", **common, question_id="q0", answer="yes"))
         attempts = {  # what, role, key, payload, extra intruder options
@@ -333,7 +334,9 @@ def test_intruders_are_refused_every_time_and_logged(request, tmp_path):
         assert sec.intrude("capture", channel_key(robot, "ok", "demo"), demo, "--count", "1")[
             "opened"]
         sec.wait_seen(channel_key(robot, "ok", "demo"))
-        assert sec.intrude("capture", channel_key(robot, "ok", "action"), action("ok"),
+        # Another process (Zenoh session) than the DemoStarted's: a capture started again,
+        # a newer epoch (docs/architecture.md, "Whose stream").
+        assert sec.intrude("capture", channel_key(robot, "ok", "action"), action("ok", 2),
                            "--count", "1")["opened"]
         sec.wait_seen(channel_key(robot, "ok", "model"))  # the learner took it
         assert sec.session_known("ok")
