@@ -404,11 +404,11 @@ def test_demo_runs_whole_over_mutual_tls_and_nothing_is_refused(request, tmp_pat
     assert "What I have learned:" in out
     assert "secure " in out and " as learner" in out  # each service said its role
     assert not re.search(r"router: refused|zenoh: .*(WARN|ERROR)", out), out[-4000:]
-    (recording,) = (tmp_path / "out" / "recordings").glob("*.mcap")
+    recording = tmp_path / "out" / "demos" / "s" / "s.mcap"  # demo's own folder
     topics = {topic for topic, _, _ in mcap_messages(recording)}
     assert {channel_key(robot, "s", c) for c in ("demo", "action", "question", "answer",
                                                   "model", "config", "speech")} <= topics
-    assert (tmp_path / "out" / "dashboards" / "s.rrd").stat().st_size > 0
+    assert (tmp_path / "out" / "demos" / "s" / "s.rrd").stat().st_size > 0
 
 
 def test_up_secure_refuses_what_it_cannot_use(tmp_path):
