@@ -190,6 +190,12 @@ def test_roles_publish_only_their_keys():
     assert answering == {"learner"}
     assert {r for r in ROLES if _allowed(acl, r, "reply", "taskpref/nemo/rpc/recorded")} \
         == {"recorder"}
+    # A channel's grant is no query's: `*/model` also matches rpc/model.
+    for role in ("recorder", "study", "monitor", "dashboard", "replay"):
+        assert not _allowed(acl, role, "query", "taskpref/nemo/rpc/replica"), role
+    assert not _allowed(acl, "dashboard", "query", "taskpref/nemo/rpc/model")
+    assert not any(_allowed(acl, r, "declare_queryable", "taskpref/nemo/rpc/model")
+                   for r in ROLES if r != "learner")
     assert not _allowed(acl, "dialogue", "liveliness_token", "taskpref/nemo/alive/learner")
     assert not _allowed(acl, "capture", "put", "taskpref/dory/s/action")  # another robot
     assert acl["default_permission"] == "deny"
@@ -293,9 +299,10 @@ def test_intruders_are_refused_every_time_and_logged(request, tmp_path):
         sec = Secure(system, tmp_path / "recording.mcap")
         common = dict(seq=0, stamp_ns=1, publisher="capture", epoch=1, order=0)
 
-        def action(session: str) -> bytes:  # after its DemoStarted (order 0) in the stream
-            return encode(ActionObserved(session=session, **{**common, "order": 1}, demo=0,
-                                         step=0, action="bread"))
+        def action(session: str, epoch: int = 1) -> bytes:  # after its DemoStarted (order 0)
+            return encode(ActionObserved(session=session, **{**common, "order": 1,
+                                                             "epoch": epoch},
+                                         demo=0, step=0, action="bread"))
 
         answer = encode(AnswerGiven(session="ans", **common, question_id="q0", answer="yes"))
         attempts = {  # what, role, key, payload, extra intruder options
@@ -360,6 +367,10 @@ def test_intruders_are_refused_every_time_and_logged(request, tmp_path):
                               r" names no role", log)) >= TRIES, log[-3000:]
         for service in (sec.learner, sec.recorder):  # nothing of it came to refuse
             assert not re.search(r"(learner|recorder): refused ", service.output())
+        assert sec.router.stop() == 0, sec.router.tail()  # its last line counts them all
+        counted = re.search(r"\((\d+) refused by the access control in all\)",
+                            sec.router.output())
+        assert counted and int(counted.group(1)) >= 4 * TRIES, sec.router.tail()
 
 
 def _certificate_without_role(secure: Path, cert: Path, key: Path) -> None:
