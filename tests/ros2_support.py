@@ -94,6 +94,15 @@ class RobotProcess:
         with self._changed:
             return [e for e in self.events if e["event"] == event]
 
+    def refusals(self, expected_again: tuple[str, ...] = ("duplicate",)) -> list[dict]:
+        """The errors the robot got on its error topic, less those its own giving again
+        explains: codes in expected_again, and a refused answer it gave again (its question
+        still open a second later: the answer may race the question's close; docs/robots.md)."""
+        again = [f"'{e['question_id']} " for e in self.of("answer") if e["again"]]
+        return [e for e in (json.loads(e["data"]) for e in self.of("error"))
+                if e["code"] not in expected_again and not (
+                    e["topic"].endswith("/answer") and any(q in e["reason"] for q in again))]
+
     def wait_for(self, predicate, timeout_s: float, what: str) -> None:
         with self._changed:
             if not self._changed.wait_for(lambda: predicate(self), timeout_s):

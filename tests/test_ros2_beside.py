@@ -142,7 +142,7 @@ def test_the_node_beside_a_capture_and_a_dialogue_adds_the_robots_eyes_and_ears(
         # Each bad input: one error on the ROS 2 side and one on Zenoh, the same.
         items = seen.snapshot()
         ros_errors = [json.loads(e["data"]) for e in the_robot.of("error")]
-        bad = [e for e in ros_errors if e["code"] not in ("duplicate", "out_of_window")]
+        bad = the_robot.refusals(("duplicate", "out_of_window"))
         assert sorted((e["topic"], e["code"]) for e in bad) == [
             ("/taskpref/action", "malformed"), ("/taskpref/action", "unknown_action"),
             ("/taskpref/answer", "unknown_question")], ros_errors
@@ -156,7 +156,8 @@ def test_the_node_beside_a_capture_and_a_dialogue_adds_the_robots_eyes_and_ears(
             assert not collections.Counter(shown) - collections.Counter(about_inputs)
             assert sorted(x for x in about_inputs if x[1] not in (
                 "duplicate", "out_of_window")) == sorted(
-                (e["topic"], e["code"], e["reason"]) for e in bad)
+                (e["topic"], e["code"], e["reason"]) for e in ros_errors
+                if e["code"] not in ("duplicate", "out_of_window"))
         else:
             assert shown == sorted(about_inputs)
 

@@ -115,12 +115,8 @@ def test_a_ros2_robot_teaches_a_session_through_the_node_killed_and_restarted(
         assert expected["questions_asked"] > 0
 
         # Each bad input: one error on the ROS 2 side and one on Zenoh, the same.
-        # An answer the robot gave again (its question still open a second later, docs/
-        # robots.md) may race the question's close and be refused: given again by design.
         ros_errors = [json.loads(e["data"]) for e in the_robot.of("error")]
-        again = [f"'{e['question_id']} " for e in the_robot.of("answer") if e["again"]]
-        bad = [e for e in ros_errors if e["code"] != "duplicate" and not (
-            e["topic"] == "/taskpref/answer" and any(q in e["reason"] for q in again))]
+        bad = the_robot.refusals()
         assert sorted((e["topic"], e["code"]) for e in bad) == [
             ("/taskpref/action", "malformed"), ("/taskpref/action", "unknown_action"),
             ("/taskpref/answer", "unknown_question")], ros_errors
