@@ -37,12 +37,11 @@ from taskpref.schemas.messages import (
 )
 from taskpref.services.capture.service import CaptureConfig, CaptureService
 from taskpref.services.dashboard import main as dashboard_main
+from taskpref.services.dashboard.chain import likeliest_path, untangled
 from taskpref.services.dashboard.offline import write_rrd
 from taskpref.services.dashboard.panels import (
     NO_EXPLANATION,
     labelled,
-    likeliest_path,
-    untangled,
 )
 from taskpref.services.dashboard.service import Dashboard, DashboardService, TruthSource
 from taskpref.services.dashboard.viewers import (

@@ -76,10 +76,11 @@ from taskpref.services.core import Task
 from taskpref.services.core.model import TaskModel
 from taskpref.services.core.prediction import running_hit_rate
 
+from .chain import START_NODE, between, circle, likeliest_path, untangled
 from .readings import ChainRule, chain_edges, expected_kl_bits, kl_from_truth, top_questions
 
 __all__ = ["STEP", "TIME", "TOP_QUESTIONS", "UNSEEN_MARK", "StepClock", "SessionPanels",
-           "heatmap_rgb", "labelled", "likeliest_path", "untangled"]
+           "heatmap_rgb", "labelled"]
 
 STEP = "step"
 TIME = "time"
@@ -95,7 +96,6 @@ _POOL_COLOR = [150, 150, 150]
 _CHOSEN_COLOR = [38, 139, 210]
 _HIT_COLOR = [133, 153, 0]
 _UNSEEN_COLOR = [70, 70, 70]
-_START_NODE = "start"
 
 
 def heatmap_rgb(matrix: np.ndarray) -> np.ndarray:
@@ -239,7 +239,7 @@ class SessionPanels:
         rows = [(-0.9, i + 0.5) for i in range(k + 1)]  # clear of the first column's values
         columns = [(j + 0.5, -0.45 - 0.5 * (j % 2)) for j in range(k)]  # staggered: no overlap
         self.rec.log("model/transition/heatmap/rows",
-                     rr.Points2D(rows, radii=0.01, labels=[_START_NODE, *actions],
+                     rr.Points2D(rows, radii=0.01, labels=[START_NODE, *actions],
                                  show_labels=True, colors=[255, 255, 255]), static=True)
         self.rec.log("model/transition/heatmap/columns",
                      rr.Points2D(columns, radii=0.01, labels=actions, show_labels=True,
@@ -373,13 +373,13 @@ class SessionPanels:
         runs round the circle, not across it, however tangled the rest), each drawn edge
         through a small node; only each row's likeliest edge carries its probability."""
         ids, labels, positions, radii, colors = [], [], [], [], []
-        nodes = _circle(likeliest_path(actions, start, matrix, self._end_rows(actions)))
-        for a in [_START_NODE, *actions]:
+        nodes = circle(likeliest_path(actions, start, matrix, self._end_rows(actions)))
+        for a in [START_NODE, *actions]:
             ids.append(a)
             labels.append(a)
             positions.append(nodes[a])
             radii.append(18.0)
-            colors.append([38, 139, 210] if a != _START_NODE else [88, 110, 117])
+            colors.append([38, 139, 210] if a != START_NODE else [88, 110, 117])
         edges = []
         drawn = untangled(chain_edges(start, matrix, self.chain,
                                       skip_rows=self._end_rows(actions)), len(actions))
@@ -387,11 +387,11 @@ class SessionPanels:
         for row, _, p in drawn:
             best[row] = max(best.get(row, 0.0), p)
         for row, j, p in drawn:
-            a, b = _START_NODE if row is None else actions[row], actions[j]
+            a, b = START_NODE if row is None else actions[row], actions[j]
             via = f"{a}->{b}"
             ids.append(via)
             labels.append(f"{p:.2f}" if p == best[row] else "")
-            positions.append(_between(nodes[a], nodes[b]))
+            positions.append(between(nodes[a], nodes[b]))
             radii.append(2.0)
             colors.append([200, 200, 200])
             edges += [(a, via), (via, b)]
@@ -545,56 +545,6 @@ _HANDLERS = {
     ErrorReported: SessionPanels._error,
     SessionConfigured: SessionPanels._configured,
 }
-
-
-def untangled(edges: list[tuple[int | None, int, float]], k: int
-              ) -> list[tuple[int | None, int, float]]:
-    """A tangled chain (more edges than K + 1, one per row and pi's, would be: rows nearly
-    alike, each with several near its best) keeps only each row's likeliest edge, which
-    the panel's title says; a clear chain keeps all its rule drew."""
-    if len(edges) <= k + 1:
-        return edges
-    best: dict[int | None, tuple[int | None, int, float]] = {}
-    for edge in edges:
-        if edge[0] not in best or edge[2] > best[edge[0]][2]:
-            best[edge[0]] = edge
-    return [e for e in edges if best[e[0]] is e]
-
-
-def likeliest_path(actions: list[str], start: np.ndarray, matrix: np.ndarray,
-                   end_rows: Sequence[int] = ()) -> list[str]:
-    """The actions in the order of the chain's likeliest path: from pi's likeliest, each
-    next the likeliest not yet taken (the end action's row leads nowhere), then the rest in
-    the task's order."""
-    k = len(actions)
-    path = [int(np.argmax(start))]
-    while len(path) < k and path[-1] not in end_rows:
-        row = matrix[path[-1]].copy()
-        row[path] = -1.0
-        path.append(int(np.argmax(row)))
-    path += [i for i in range(k) if i not in path]
-    return [actions[i] for i in path]
-
-
-def _circle(actions: list[str], radius: float = 200.0) -> dict[str, tuple[float, float]]:
-    """Actions on a circle (the first at the top, clockwise), "start" at the centre."""
-    k = len(actions)
-    nodes = {_START_NODE: (0.0, 0.0)}
-    for n, a in enumerate(actions):
-        angle = 2 * math.pi * n / k - math.pi / 2
-        nodes[a] = (radius * math.cos(angle), radius * math.sin(angle))
-    return nodes
-
-
-def _between(a: tuple[float, float], b: tuple[float, float]) -> tuple[float, float]:
-    """Where an edge's probability sits: a third of the way from a to b, off to the side
-    (so a -> b and b -> a do not share a point); outside the circle for a self-loop."""
-    if a == b:
-        return (a[0] * 1.25, a[1] * 1.25)
-    dx, dy = b[0] - a[0], b[1] - a[1]
-    length = math.hypot(dx, dy)
-    side = 12.0 / length
-    return (a[0] + dx * 0.45 - dy * side, a[1] + dy * 0.45 + dx * side)
 
 
 def labelled(row: np.ndarray) -> list[int]:
