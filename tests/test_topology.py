@@ -91,6 +91,9 @@ class _QuietNode:
     def publish(self, topic: str, text: str) -> None:
         pass
 
+    def wait_for_listener(self, topic: str, timeout_s: float) -> bool:
+        return True  # the robot's voice is there at once
+
 
 def _planners(tmp_path: Path) -> dict[str, tuple[str, object]]:
     """role -> (the session it is for, or "*"; its planner on a bus), as its main builds them."""
