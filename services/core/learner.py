@@ -12,6 +12,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -287,18 +288,9 @@ class Learner:
         if self.strategy is Strategy.RANDOM:
             return self._ask_at_random(pool)
         scores = score_pool(self.model, pool, self.engine, self.criterion)
-        if self.options.context_penalty:
-            current = self._s.done[-1]
-            back = np.array([q.row is not None and q.row != current for q in pool])
-            scores = replace(scores, scores=scores.scores + self.options.context_penalty * back)
-        allowed = self._allowed(pool, scores)
-        if allowed is not None and not allowed.any():
-            return Turn(None, None, None, scores)
-        best = scores.best(allowed, prefer=self.follow)
-        best_score = float(scores.scores[best])
-        if self.strategy is Strategy.THRESHOLD and best_score > self.tau:
-            return Turn(None, None, best_score, scores, line=no_question_line(self.rng))
-        return self._ask(pool[best], scores.evaluations[best], best_score, best_score, scores)
+        current = self._s.done[-1]
+        return self._best_of(pool, scores, lambda: np.array(
+            [q.row is not None and q.row != current for q in pool]))
 
     def review(self) -> Turn:
         """After a demonstration: the best question about any of its steps, or none.
@@ -320,9 +312,19 @@ class Learner:
             st.reviewed += 1
             return self._ask_at_random(pool)
         scores = score_pool(self.model, pool, self.engine, self.criterion)
-        if opts.context_penalty:
-            steps_back = np.array([back[q] for q in pool], float)
-            scores = replace(scores, scores=scores.scores + opts.context_penalty * steps_back)
+        turn = self._best_of(pool, scores, lambda: np.array([back[q] for q in pool], float))
+        if turn.question is not None:
+            st.reviewed += 1
+        return turn
+
+    def _best_of(self, pool: list[Question], scores: PoolScores,
+                 steps_back: Callable[[], np.ndarray]) -> Turn:
+        """A's or T's turn on a scored pool: each score raised by context_penalty per step
+        back from the step in context (steps_back(): (Q,)), the best allowed question asked,
+        T's only below tau."""
+        if self.options.context_penalty:
+            scores = replace(scores, scores=scores.scores
+                             + self.options.context_penalty * steps_back())
         allowed = self._allowed(pool, scores)
         if allowed is not None and not allowed.any():
             return Turn(None, None, None, scores)
@@ -330,7 +332,6 @@ class Learner:
         best_score = float(scores.scores[best])
         if self.strategy is Strategy.THRESHOLD and best_score > self.tau:
             return Turn(None, None, best_score, scores, line=no_question_line(self.rng))
-        st.reviewed += 1
         return self._ask(pool[best], scores.evaluations[best], best_score, best_score, scores)
 
     def _review_pool(self) -> dict[Question, int]:
