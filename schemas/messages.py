@@ -73,6 +73,8 @@ Stamp = Annotated[int, msgspec.Meta(ge=0, le=2**63 - 1,
 Count = Annotated[int, msgspec.Meta(ge=0)]
 Positive = Annotated[float, msgspec.Meta(gt=0.0)]
 Probability = Annotated[float, msgspec.Meta(ge=0.0, le=1.0)]
+# A turn's part of the session: after an action, or the question phase after a demonstration.
+Phase = Literal["watching", "review"]
 Epoch = Annotated[int, msgspec.Meta(ge=0, le=2**63 - 1, description="the publisher's start, ns")]
 Order = Annotated[int, msgspec.Meta(ge=0, lt=2**32)]
 
@@ -182,6 +184,9 @@ class QuestionAsked(Message, tag="question_asked"):
     expected: the answer the learner finds most likely (for "I knew it!" lines).
     score: the question's score under `criterion`; tau: learner T's threshold (None otherwise).
     pool: every pool question's score (empty when the learner did not score the pool).
+    phase: "watching" (after the action `step`) or "review" (the question phase after
+    demonstration `demo`: its turns are numbered on from the demonstration's actions,
+    docs/architecture.md, "The question phase").
     """
 
     question_id: Name
@@ -200,18 +205,22 @@ class QuestionAsked(Message, tag="question_asked"):
     tau: float | None = None
     criterion: Name = "entropy"
     pool: Annotated[list[QuestionScore], msgspec.Meta(max_length=20_000)] = []
+    phase: Phase = "watching"
 
 
 class NoQuestion(Message, tag="no_question"):
-    """No question after this action: `reason` is passive, threshold, end or empty_pool."""
+    """No question in this turn: `reason` is passive, threshold, end, empty_pool or (in the
+    question phase) enough: the phase has asked what the learner's options allow (none when
+    they allow none). In the question phase it ends the phase."""
 
     demo: Count
     step: Count
-    reason: Literal["passive", "threshold", "end", "empty_pool"]
+    reason: Literal["passive", "threshold", "end", "empty_pool", "enough"]
     line: Text | None = None
     best_score: float | None = None
     tau: float | None = None
     pool: Annotated[list[QuestionScore], msgspec.Meta(max_length=20_000)] = []
+    phase: Phase = "watching"
 
 
 class QuestionExpired(Message, tag="question_expired"):
@@ -241,6 +250,8 @@ class TurnEnded(Message, tag="turn_ended"):
     reason: why the question expired or the answer was refused, or who took the action back.
     outcome "retracted": the turn of the action `step` of `demo` is undone (its question
     withdrawn, its answer taken back); it ends the retraction, as the capture waits for.
+    phase "review": a turn of the question phase after demonstration `demo`; one that is
+    "no_question" or "expired" ends the phase (docs/architecture.md, "The question phase").
     """
 
     demo: Count
@@ -250,6 +261,7 @@ class TurnEnded(Message, tag="turn_ended"):
     answer: Name | None = None
     expected: bool | None = None
     reason: Text | None = None
+    phase: Phase = "watching"
 
 
 class ActionPrediction(msgspec.Struct, frozen=True, kw_only=True):

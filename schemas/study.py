@@ -29,8 +29,8 @@ name, as on the command line (`task = "sandwich"`, `user = "deli"`, schemas/ship
                                      # finite number the criterion's scores can reach (at
                                      # most 0, services/core/selection.py: tau_range)
     alternate = true                 # optional: alternate FQ and DQ questions (default false)
-    learner_options = "vocabulary"   # optional: default | paper | vocabulary (the learner's
-                                     # --learner-options; default "default")
+    learner_options = "review"       # optional: default | paper | vocabulary | review (the
+                                     # learner's --learner-options; default "default")
     task = "../tasks/sandwich.toml"  # optional: this condition's task (default the study's)
     explain = true                   # optional: the page offers "What have you learned?"
                                      # (default true)
@@ -99,7 +99,7 @@ class ConditionSpec(Spec):
     task: str | None = None
     explain: bool = True
     opening: Words | None = None
-    learner_options: Literal["default", "paper", "vocabulary"] = "default"
+    learner_options: Literal["default", "paper", "vocabulary", "review"] = "default"
 
 
 class ParticipantSpec(Spec):

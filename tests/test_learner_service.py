@@ -322,9 +322,10 @@ def test_the_end_of_a_demonstration_expires_the_pending_question():
     rig.act("s1", 0, 0, "bread")
     rig.act("s1", 0, 1, "butter")
     out = rig.demo("s1", 0, ends=True)
-    assert [(type(m), m.question_id, m.reason) for m in out] == [
-        (QuestionExpired, "q2", "demo_ended")
-    ]
+    assert [(type(m), getattr(m, "question_id", None), m.reason) for m in out] == [
+        (QuestionExpired, "q2", "demo_ended"), (NoQuestion, None, "enough")
+    ]  # the question phase, which this learner's options leave empty
+    assert out[1].phase == "review" and (out[1].demo, out[1].step) == (0, 2)
     assert rig.service.pending_question("s1") is None
     # The interrupted demonstration is not continued: the next action is a start again.
     start_before = rig.alphas("s1")[0].copy()
@@ -486,7 +487,8 @@ def test_bad_input_is_reported_once_changes_nothing_and_the_session_goes_on(case
     out += rig.demo("s1", 0, ends=True)
     assert of(out, ErrorReported) == [] and warnings_of(caplog) == []
     assert [m.cause for m in of(out, ModelUpdated)][:1] == ["answer"]
-    assert isinstance(out[-1], NoQuestion) and out[-1].reason == "end"
+    ends = [(m.reason, m.phase) for m in of(out, NoQuestion)]
+    assert ends[-2:] == [("end", "watching"), ("enough", "review")]
 
 
 def test_an_internal_failure_rolls_the_session_back_and_is_reported_once(monkeypatch, caplog):
@@ -770,7 +772,7 @@ def test_the_explain_and_status_queryables_answer():
         ("seed", -3, "seed"),
         ("robot", "two words", "robot name"),
         ("learner_options", "mine",
-         "learner_options must be one of default, paper, vocabulary, got 'mine'"),
+         "learner_options must be one of default, paper, vocabulary, review, got 'mine'"),
         ("max_live_sessions", True, "max_live_sessions must be an integer >= 1, got True"),
         ("idle_archive_s", float("inf"), "idle_archive_s must be a finite number of seconds"),
         ("finished_archive_s", -1, "finished_archive_s must be a finite number of seconds"),
@@ -866,8 +868,11 @@ def test_every_turn_ends_with_one_turn_end_saying_how(strategy):
     rig.play("s1", demos)
     rig.drain()
     turns = _turns(rig.all_outputs)
-    actions = [(d, s) for d, demo in enumerate(demos) for s in range(len(demo))]
-    assert [(t[-1].demo, t[-1].step) for t in turns] == actions  # one per action, in order
+    # one per action, in order, and one to end each demonstration's question phase
+    actions = [(d, s) for d, demo in enumerate(demos) for s in range(len(demo) + 1)]
+    assert [(t[-1].demo, t[-1].step) for t in turns] == actions
+    assert [t[-1].phase for t in turns] == [
+        "review" if s == len(demo) else "watching" for demo in demos for s in range(len(demo) + 1)]
     for turn in turns:
         end = turn[-1]
         asked = of(turn, QuestionAsked)

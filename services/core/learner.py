@@ -217,6 +217,8 @@ class Learner:
                                lambda self, n: setattr(self._s, "questions_asked", n))
     _last_family = property(lambda self: self._s.last_family,
                             lambda self, f: setattr(self._s, "last_family", f))
+    # questions asked in review() since the last demonstration ended
+    reviewed = property(lambda self: self._s.reviewed)
     _pending = property(lambda self: self._s.pending,
                         lambda self, p: setattr(self._s, "pending", p))
 

@@ -110,9 +110,15 @@ class LearnerOptions:
     @classmethod
     def live(cls) -> LearnerOptions:
         """The defaults without the question phase after a demonstration: the wider
-        vocabulary and the rules of sensible questions, one question per action (what a
-        learner service can run while its turns begin with an action)."""
+        vocabulary and the rules of sensible questions, one question per action."""
         return cls(review_questions=0, step_questions=1)
+
+    @classmethod
+    def reviewing(cls) -> LearnerOptions:
+        """The defaults as a learner service runs them: the wider vocabulary, the rules of
+        sensible questions, one question per action while watching and the question phase
+        after each demonstration."""
+        return cls(step_questions=1)
 
     @classmethod
     def paper(cls) -> LearnerOptions:

@@ -48,7 +48,8 @@ ENGINES = ("exact", "montecarlo")
 # (the names of core LearnerOptions' constructors: the core is imported when a learner is made)
 # "vocabulary" is LearnerOptions.live(): the "how often?" question and the rules of sensible
 # questions, one question per action. A session records the name in its SessionConfigured.
-LEARNER_OPTIONS = {"default": "watching", "paper": "paper", "vocabulary": "live"}
+LEARNER_OPTIONS = {"default": "watching", "paper": "paper", "vocabulary": "live",
+                   "review": "reviewing"}
 
 # What shapes a learner's behaviour is its config less these (where and how long it runs).
 _NOT_BEHAVIOUR = ("robot", "service", "snapshot_dir", "question_timeout_s", "max_live_sessions",
@@ -139,11 +140,13 @@ class LearnerConfig:
     criterion:          "entropy" (the paper's Delta H) or "mutual_information".
     tau:                T's threshold on the score (lower is better; paper -0.29).
     alternate_families: alternate FQ and DQ questions (the paper's user study).
-    learner_options:    "default" (core LearnerOptions.watching(): the defaults without the
-                        question phases, which the service does not run yet) or "paper"
+    learner_options:    "default" (core LearnerOptions.watching(): the paper's questions, one
+                        per action, none after a demonstration) or "paper"
                         (LearnerOptions.paper(), the learner of recordings made before the
                         options existed) or "vocabulary" (LearnerOptions.live(): the "how
-                        often?" question and the rules of sensible questions, docs/learning.md).
+                        often?" question and the rules of sensible questions, docs/learning.md)
+                        or "review" (LearnerOptions.reviewing(): "vocabulary" and the question
+                        phase after each demonstration, docs/architecture.md).
     engine:             "exact" (quadrature) or "montecarlo" (`samples` draws per row).
     question_timeout_s: a question unanswered this long expires; 0 (the default) means never.
     snapshot_dir:       one <session>.json per session, rewritten after every change; None: off.

@@ -10,14 +10,29 @@ ErrorCode and a reason) before anything changed.
                          QuestionAsked | NoQuestion, TurnEnded(no_question)
     answer given     ->  ModelUpdated(answer), TurnEnded(answered)
                          | TurnEnded(dont_know) | ErrorReported(not_folded_in), TurnEnded(refused)
-    demo started/ended, session ended
+    demo started, session ended
                      ->  [QuestionExpired(demo_ended), TurnEnded(expired)]
+    demo ended       ->  [QuestionExpired(demo_ended), TurnEnded(expired)]
+                         QuestionAsked(review) | NoQuestion(review), TurnEnded(no_question)
+    answer given in the question phase
+                     ->  ModelUpdated(answer), TurnEnded(answered, review),
+                         QuestionAsked(review) | NoQuestion(review), TurnEnded(no_question)
     action retracted ->  [QuestionExpired(retracted)]  ModelUpdated(retracted),
                          TurnEnded(retracted)
     expire(timeout)  ->  QuestionExpired(timeout), TurnEnded(expired)
 
 Every turn (the learner's part after one action) ends with exactly one TurnEnded: a peer
 never infers how a turn ended from other messages.
+
+The question phase (docs/architecture.md, "The question phase"): after a demonstration ends
+the learner asks about any of its steps (`Learner.review()`, up to the options'
+review_questions), one question per turn, without an action. The turns of the phase after
+demonstration d with n actions are (d, n), (d, n + 1), ...: each asks one question
+(QuestionAsked, phase "review") and ends when it is answered; the phase ends with the turn
+that asks nothing (NoQuestion, TurnEnded(no_question)) or whose question expires. A learner
+whose options ask nothing after a demonstration still ends the phase at once, so the capture
+always waits for it before the next demonstration. The core learner begins the next
+demonstration when the phase ends (as `simulate` does).
 
 Taking an action back (ActionRetracted, docs/architecture.md): before each action the
 session keeps what it was (`Before`: the core learner's state, its random streams, the raw
@@ -52,7 +67,7 @@ import copy
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 from taskpref.schemas.messages import (
@@ -140,6 +155,7 @@ class Pending:
     step: int
     asked_s: float  # the service clock
     asked_ns: int  # wall clock, for the snapshot
+    review: bool = False  # asked in the question phase after demonstration `demo`
 
 
 @dataclass
@@ -176,6 +192,15 @@ class Owner:
 # alive(owner, publisher, source): whether `owner`, the source holding that publisher's
 # stream, is still there (asked because `source` claims a newer epoch of it)
 SourceAlive = Callable[[str, str, str | None], bool]
+
+
+class Asking(NamedTuple):
+    """How the session asks now: the service clock, T's threshold (None for other
+    learners) and the criterion, stated in its questions."""
+
+    now_s: float
+    tau: float | None
+    criterion: str
 
 
 def _who(source: str | None) -> str:
@@ -246,11 +271,11 @@ class LearnerSession:
             case ActionRetracted():
                 out = self._on_retract(message)
             case AnswerGiven():
-                out = self._on_answer(message)
+                out = self._on_answer(message, Asking(now_s, tau, criterion))
             case DemoStarted():
                 out = self._on_demo(message, begins=True)
             case DemoEnded():
-                out = self._on_demo(message, begins=False)
+                out = self._on_demo(message, begins=False, asking=Asking(now_s, tau, criterion))
             case SessionEnded():
                 out = self._on_session_end()
             case _:
@@ -264,7 +289,11 @@ class LearnerSession:
         """The pending question withdrawn if unanswered for timeout_s (0: never)."""
         if self.pending is None or timeout_s <= 0 or now_s - self.pending.asked_s < timeout_s:
             return []
-        return self._expire("timeout")
+        review = self.pending.review
+        out = self._expire("timeout")
+        if review:  # the phase is over: nobody is answering
+            self.learner.begin_demonstration()
+        return out
 
     # -- streams ------------------------------------------------------------------------------
 
@@ -389,7 +418,7 @@ class LearnerSession:
                                   question_id=withdrawn, reason=f"taken back by the {msg.by}"))
         return out
 
-    def _on_answer(self, msg: AnswerGiven) -> list[Out]:
+    def _on_answer(self, msg: AnswerGiven, asking: Asking) -> list[Out]:
         pending, qid = self.pending, msg.question_id
         if pending is None or pending.question_id != qid:
             now = ("no question is pending" if pending is None
@@ -406,21 +435,27 @@ class LearnerSession:
         reply = self.learner.answer(q, msg.answer)
         self.pending = None
         self.closed[qid] = "was already answered"
-        ends = dict(question_id=qid, answer=msg.answer, expected=reply.expected)
+        ends = dict(question_id=qid, answer=msg.answer, expected=reply.expected,
+                    demo=pending.demo, step=pending.step, phase=_phase(pending.review))
         if msg.answer == DONT_KNOW:
-            return [self._turn_end(TurnOutcome.DONT_KNOW, **ends)]
-        if reply.error is not None:
+            out = [self._turn_end(TurnOutcome.DONT_KNOW, **ends)]
+        elif reply.error is not None:
             # A valid answer the engine could not fold in: the model is unchanged, and
             # losing the answer is an error worth one report.
             reason = f"answer {msg.answer!r} to {qid!r} was not folded in: {reply.error}"
-            return [("error", ErrorReported, dict(about="answer", reason=reason,
-                                                  code=ErrorCode.NOT_FOLDED_IN.value)),
-                    self._turn_end(TurnOutcome.REFUSED, reason=reason, **ends)]
-        return [("model", ModelUpdated, self.model_fields("answer", question_id=qid,
-                                                          answer=msg.answer)),
-                self._turn_end(TurnOutcome.ANSWERED, **ends)]
+            out = [("error", ErrorReported, dict(about="answer", reason=reason,
+                                                 code=ErrorCode.NOT_FOLDED_IN.value)),
+                   self._turn_end(TurnOutcome.REFUSED, reason=reason, **ends)]
+        else:
+            out = [("model", ModelUpdated, self.model_fields("answer", question_id=qid,
+                                                             answer=msg.answer)),
+                   self._turn_end(TurnOutcome.ANSWERED, **ends)]
+        if pending.review:  # the phase's next turn
+            out += self._review(pending.demo, pending.step + 1, asking, reviewing=True)
+        return out
 
-    def _on_demo(self, msg: DemoStarted | DemoEnded, *, begins: bool) -> list[Out]:
+    def _on_demo(self, msg: DemoStarted | DemoEnded, *, begins: bool,
+                 asking: Asking | None = None) -> list[Out]:
         if msg.demo < self.demo or (begins and self.counted == msg.demo):
             # Overtaken by an action of a later demonstration (or of this one): the chain
             # was restarted by that action, and cutting it now would cut it in the middle.
@@ -428,14 +463,17 @@ class LearnerSession:
         if begins:
             return self._begin(msg.demo)
         out = self._expire("demo_ended") if self.pending is not None else []
-        # Both ends restart the chain: an interrupted demonstration must not be continued
-        # by the next one's first action (which is a start, counted in pi).
-        self.learner.begin_demonstration()
         self.before = None
+        ended = self.demo_open and msg.demo == self.demo
         if self.demo_open or msg.demo > self.demo:
             self.demos_ended += 1
         self.demo, self.demo_open = msg.demo, False
-        return out
+        # The question phase about the demonstration just ended (none about one this
+        # session did not see); both ends restart the chain when it is over: an interrupted
+        # demonstration must not be continued by the next one's first action (a start,
+        # counted in pi).
+        step = self.actions if ended else msg.actions  # the turn after its last action
+        return out + self._review(msg.demo, step, asking, reviewing=ended)
 
     def _on_session_end(self) -> list[Out]:
         out = self._expire("demo_ended") if self.pending is not None else []
@@ -453,14 +491,38 @@ class LearnerSession:
         self.finished = False  # a session resumed with more demonstrations
         return out
 
+    def _review(self, demo: int, step: int, asking: Asking, *, reviewing: bool) -> list[Out]:
+        """The turn (demo, step) of the question phase after demonstration `demo`: its
+        question, or (none, or not `reviewing`) the end of the phase."""
+        learner = self.learner
+        enough = learner.reviewed >= learner.options.review_questions
+        turn = learner.review() if reviewing else Turn(question=None)
+        if turn.question is None:
+            learner.begin_demonstration()
+            if learner.strategy is Strategy.PASSIVE:
+                reason = "passive"
+            elif turn.best_score is not None:
+                reason = "threshold"
+            elif enough or not reviewing:
+                reason = "enough"
+            else:
+                reason = "empty_pool"
+            return [("question", NoQuestion, dict(
+                demo=demo, step=step, reason=reason, phase="review",
+                line=turn.line if reason == "threshold" else None,
+                best_score=_finite(turn.best_score), tau=asking.tau,
+                pool=self.pool(turn.scores),
+            )), self._turn_end(TurnOutcome.NO_QUESTION, demo=demo, step=step, phase="review")]
+        self.turn_open = True
+        return [self._ask(turn, demo, step, asking.now_s, asking.tau, asking.criterion,
+                          review=True)]
+
     # -- outgoing ---------------------------------------------------------------------------
 
     def _question(self, msg: ActionObserved, action: int, turn: Turn, now_s: float,
                   tau: float | None, criterion: str) -> list[Out]:
-        task = self.task
-        pool = self.pool(turn.scores)
         if turn.question is None:
-            if task.is_end(action):
+            if self.task.is_end(action):
                 reason = "end"
             elif self.learner.strategy is Strategy.PASSIVE:
                 reason = "passive"
@@ -471,21 +533,27 @@ class LearnerSession:
             return [("question", NoQuestion, dict(
                 demo=msg.demo, step=msg.step, reason=reason,
                 line=turn.line if reason == "threshold" else None,
-                best_score=_finite(turn.best_score), tau=tau, pool=pool,
+                best_score=_finite(turn.best_score), tau=tau, pool=self.pool(turn.scores),
             )), self._turn_end(TurnOutcome.NO_QUESTION)]
+        return [self._ask(turn, msg.demo, msg.step, now_s, tau, criterion)]
+
+    def _ask(self, turn: Turn, demo: int, step: int, now_s: float, tau: float | None,
+             criterion: str, *, review: bool = False) -> Out:
+        """The turn's question, pending from now on."""
+        task = self.task
         q, evaluation = turn.question, turn.evaluation
         qid = asked = f"q{self.learner.questions_asked}"
         again = 1
         while qid in self.closed:  # a number a retraction gave back: the id stays unique
             again += 1
             qid = f"{asked}-{again}"
-        self.pending = Pending(qid, q, evaluation, msg.demo, msg.step, now_s, now_ns())
+        self.pending = Pending(qid, q, evaluation, demo, step, now_s, now_ns(), review)
         probabilities = {a: _probability(p) for a, p in
                          zip(evaluation.answers, evaluation.probability, strict=True)}
-        return [("question", QuestionAsked, dict(
+        return ("question", QuestionAsked, dict(
             question_id=qid,
-            demo=msg.demo,
-            step=msg.step,
+            demo=demo,
+            step=step,
             text=word_question(task, q),
             options=[AnswerOption(answer=a, text=t) for a, t in answer_options(task, q)],
             **question_fields(task, q),
@@ -494,8 +562,9 @@ class LearnerSession:
             score=_finite(turn.score),
             tau=tau,
             criterion=criterion,
-            pool=pool,
-        ))]
+            pool=self.pool(turn.scores),
+            phase=_phase(review),
+        ))
 
     def pool(self, scores: PoolScores | None) -> list[QuestionScore]:
         """The pool's finite scores, the WORDED_POOL best (lowest) of them worded."""
@@ -552,7 +621,7 @@ class LearnerSession:
         self.closed[p.question_id] = f"has expired ({reason})"
         return [("question", QuestionExpired, dict(question_id=p.question_id, reason=reason)),
                 self._turn_end(TurnOutcome.EXPIRED, question_id=p.question_id, reason=reason,
-                               demo=p.demo, step=p.step)]
+                               demo=p.demo, step=p.step, phase=_phase(p.review))]
 
     def _turn_end(self, outcome: TurnOutcome, *, demo: int | None = None,
                   step: int | None = None, **fields) -> Out:
@@ -575,11 +644,18 @@ class LearnerSession:
             "finished": self.finished,
             "turn_open": self.turn_open,
             "pending": None if self.pending is None else self.pending.question_id,
+            # the turn of the question phase going on (its step), or None
+            "review": (self.pending.step if self.pending is not None and self.pending.review
+                       else None),
             "questions_asked": self.learner.questions_asked,
             "streams": {channel: {publisher: {"epoch": w.epoch, "seq": w.last}
                                   for publisher, w in streams.items()}
                         for channel, streams in self.windows.items()},
         }
+
+
+def _phase(review: bool) -> str:
+    return "review" if review else "watching"
 
 
 def _probability(p: float) -> float:

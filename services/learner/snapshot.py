@@ -114,6 +114,7 @@ class PendingState(msgspec.Struct, frozen=True, kw_only=True):
     demo: Count
     step: Count
     asked_ns: Count
+    review: bool = False  # asked in the question phase after demonstration `demo`
 
 
 class Outgoing(msgspec.Struct, frozen=True, kw_only=True):

@@ -60,7 +60,7 @@ def to_snapshot(s: LearnerSession, *, task_fingerprint: str, config_fingerprint:
             question_id=p.question_id, **question_fields(s.task, p.question),
             answers=list(p.evaluation.answers),
             probability=[float(min(1.0, max(0.0, x))) for x in p.evaluation.probability],
-            demo=p.demo, step=p.step, asked_ns=p.asked_ns,
+            demo=p.demo, step=p.step, asked_ns=p.asked_ns, review=p.review,
         )
     engine_rng = getattr(learner.engine, "rng", None)
     return SessionSnapshot(
@@ -109,7 +109,8 @@ def from_snapshot(snap: SessionSnapshot, learner: Learner, asked_s: float) -> Le
         q = question_of(task, ps)
         evaluation = QueryEvaluation(tuple(ps.answers), np.array(ps.probability, float), None,
                                      0.0)
-        pending = Pending(ps.question_id, q, evaluation, ps.demo, ps.step, asked_s, ps.asked_ns)
+        pending = Pending(ps.question_id, q, evaluation, ps.demo, ps.step, asked_s, ps.asked_ns,
+                          ps.review)
     learner.restore(factors_from_plain(task, LearnerState(
         start_alpha=np.array(snap.start_alpha, float),
         transition_alpha=np.array(snap.transition_alpha, float),

@@ -55,6 +55,7 @@ from taskpref.schemas.topology import (
     start_order,
 )
 from taskpref.services.kit.defaults import DEFAULT_ENDPOINT
+from taskpref.services.learner.config import LEARNER_OPTIONS
 from taskpref.tools.run.options import (
     DASHBOARD_MODES,
     SECURE_ENDPOINT,
@@ -116,7 +117,7 @@ def add_arguments(parser: argparse.ArgumentParser, *, demo: bool = False) -> Non
                    " user and teacher in a demo)")
     g.add_argument("--tau", type=float, default=None,
                    help="learner T's threshold on the question score (default the learner's)")
-    g.add_argument("--learner-options", choices=("default", "paper", "vocabulary"),
+    g.add_argument("--learner-options", choices=tuple(LEARNER_OPTIONS),
                    default="default", help="the learner's questions and rules (`taskpref"
                    " learner --help`; default: default)")
     g.add_argument("--alternate", action="store_true",
