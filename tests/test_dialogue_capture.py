@@ -156,9 +156,10 @@ def model_fields(task, learner: Learner) -> dict:
 class FakeLearner:
     """The learner service's publications, from the real core Learner; asks when `ask` says."""
 
-    def __init__(self, bus: MemoryBus, task, *, ask=lambda demo, step: True):
+    def __init__(self, bus: MemoryBus, task, *, ask=lambda demo, step: True, review: int = 0):
         self.task = task
         self.ask = ask
+        self.review = review  # questions asked in each question phase
         self.learner = Learner(task, ExactEngine(task.memberships), strategy="A",
                                rng=np.random.default_rng(1))
         self.writer = MessageWriter(bus)
@@ -166,14 +167,44 @@ class FakeLearner:
         self.replies = []
         self.actions: list[str] = []
         self.turn = (0, 0)
+        self.phase: tuple[int, int, int] | None = None  # demo, step, questions asked
+        self.events: list[tuple] = []  # ("phase", demo, step) per turn of a phase
 
     def subscriptions(self):
         return [KEYS.demo, KEYS.action, KEYS.answer]
 
     def end_turn(self, outcome, **fields):
         d, s = self.turn
+        if self.phase is not None:
+            fields["phase"] = "review"
         self.writer.send(KEYS.question, TurnEnded, SESSION, demo=d, step=s, outcome=outcome,
                          **fields)
+
+    def phase_turn(self):
+        """The next turn of the question phase: a question, or the end of the phase."""
+        d, s, asked = self.phase
+        self.turn = (d, s)
+        self.events.append(("phase", d, s))
+        if asked < self.review:
+            self.phase = (d, s + 1, asked + 1)
+            self.send_question(self.learner.review().question, d, s, phase="review")
+            return
+        self.writer.send(KEYS.question, NoQuestion, SESSION, demo=d, step=s, reason="enough",
+                         phase="review")
+        self.end_turn("no_question")
+        self.phase = None
+        self.learner.begin_demonstration()
+
+    def send_question(self, q, d, s, **extra):
+        qid = f"q{len(self.questions)}"
+        self.questions[qid] = q
+        e = self.learner.engine.evaluate(self.learner.model.row(q.row).copy(),
+                                         [q.row_query()], fit=False, information=False)
+        expected = e[0].answers[int(np.argmax(e[0].probability))]
+        msg = asked_message(self.task, q, qid, expected=expected, demo=d, step=s)
+        fields = {f: getattr(msg, f) for f in msg.__struct_fields__
+                  if f not in ("session", "seq", "stamp_ns", "publisher", "epoch", "order")}
+        self.writer.send(KEYS.question, QuestionAsked, SESSION, **(fields | extra))
 
     def tick(self, now_s):
         pass
@@ -184,6 +215,9 @@ class FakeLearner:
         match m:
             case DemoStarted():
                 self.learner.begin_demonstration()
+            case DemoEnded(demo=d, actions=n):
+                self.phase = (d, n, 0)
+                self.phase_turn()
             case ActionObserved(demo=d, step=s, action=a):
                 self.actions.append(a)
                 self.turn = (d, s)
@@ -198,27 +232,20 @@ class FakeLearner:
                                      reason=reason, line=line)
                     self.end_turn("no_question")
                     return
-                qid = f"q{len(self.questions)}"
-                self.questions[qid] = q
-                e = self.learner.engine.evaluate(self.learner.model.row(q.row).copy(),
-                                                 [q.row_query()], fit=False, information=False)
-                expected = e[0].answers[int(np.argmax(e[0].probability))]
-                msg = asked_message(self.task, q, qid, expected=expected, demo=d, step=s)
-                self.writer.send(KEYS.question, QuestionAsked, SESSION,
-                                 **{f: getattr(msg, f) for f in msg.__struct_fields__
-                                    if f not in ("session", "seq", "stamp_ns", "publisher",
-                                                 "epoch", "order")})
+                self.send_question(q, d, s)
             case AnswerGiven(question_id=qid, answer=answer):
                 reply = self.learner.answer(self.questions[qid], answer)
                 self.replies.append((qid, reply))
                 if answer == DONT_KNOW:
                     self.end_turn("dont_know", question_id=qid, answer=answer)
-                    return
-                self.writer.send(KEYS.model, ModelUpdated, SESSION, cause="answer", demo=0,
-                                 step=0, question_id=qid, answer=answer,
-                                 **model_fields(self.task, self.learner))
-                self.end_turn("answered", question_id=qid, answer=answer,
-                              expected=reply.expected)
+                else:
+                    self.writer.send(KEYS.model, ModelUpdated, SESSION, cause="answer",
+                                     demo=0, step=0, question_id=qid, answer=answer,
+                                     **model_fields(self.task, self.learner))
+                    self.end_turn("answered", question_id=qid, answer=answer,
+                                  expected=reply.expected)
+                if self.phase is not None:
+                    self.phase_turn()
 
 
 def dialogue_for(task, user, bus, *, answerer=None, speaker=None, **config):
@@ -587,6 +614,35 @@ def test_capture_dialogue_and_learner_play_the_demonstrations_in_order(task, use
         assert line.question_id == qid
         assert line.text in (EXPECTED_LINES if reply.expected else SURPRISED_LINES)
     assert decoded(bus, "error") == []
+
+
+def test_the_capture_waits_for_the_question_phase_before_the_next_demonstration(task, user):
+    bus = MemoryBus()
+    capture, cap_inbox = capture_for(task, user, bus, demonstrations=2, seed=2)
+    dialogue, dia_inbox = dialogue_for(task, user, bus, seed=2)
+    learner = FakeLearner(bus, task, ask=lambda demo, step: False, review=2)
+    parts = [(cap_inbox, capture), (attach(bus, learner), learner), (dia_inbox, dialogue)]
+    order: list[tuple] = []
+    bus.subscribe(KEYS.demo, lambda key, payload: order.append(
+        (type(m := decoder_for("demo").decode(payload)).__name__,
+         m.demos if isinstance(m, SessionEnded) else m.demo)))
+    bus.subscribe(KEYS.question, lambda key, payload: order.append(
+        ("phase", m.demo, m.step, m.outcome) if isinstance(
+            m := decoder_for("question").decode(payload), TurnEnded) and m.phase == "review"
+        else ()))
+
+    capture.start()
+    settle(*parts)
+
+    demos = demonstrations(task, user, 2, 2)
+    assert capture.finished and not capture.failed
+    phase = lambda d: [("phase", d, len(demos[d]) + n, o) for n, o in  # noqa: E731
+                       enumerate(("answered", "answered", "no_question"))]
+    assert [e for e in order if e] == [("DemoStarted", 0), ("DemoEnded", 0), *phase(0),
+                                       ("DemoStarted", 1), ("DemoEnded", 1), *phase(1),
+                                       ("SessionEnded", 2)]
+    asked = [m for m in decoded(bus, "question") if isinstance(m, QuestionAsked)]
+    assert [m.phase for m in asked] == ["review"] * 4 and len(decoded(bus, "answer")) == 4
 
 
 def test_capture_turn_ends_on_its_turn_end_and_nothing_else(task, user):

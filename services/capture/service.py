@@ -8,7 +8,11 @@ Consumes, to pace the actions by the learner's turns:
     .../question  TurnEnded (and QuestionAsked, for the log)             (learner)
 
 After each action the learner takes its turn, and ends it with TurnEnded for that demo and
-step; with `wait_for_learner` the next action goes out only then. Waiting has no time limit
+step; with `wait_for_learner` the next action goes out only then. After each demonstration
+the learner's question phase (docs/architecture.md, "The question phase"): turns numbered
+on from the demonstration's actions, each ending with TurnEnded(phase "review"); one that
+asked nothing or whose question expired ends the phase, and only then does the next
+demonstration (or the end of the session) go out. Waiting has no time limit
 by default (a person may think as long as they like; `turn_timeout_s` sets one). When every
 demonstration is published the capture says SessionEnded and waits, a few seconds at most,
 for the learner to have taken it; then `finished` is set.
@@ -175,6 +179,11 @@ class _Turn:
     since_s: float
     question_id: str | None = None
     retraction: bool = False  # the turn of a retraction: it ends with TurnEnded(retracted)
+    review: bool = False  # a turn of the question phase after demonstration `demo`
+
+
+# How a turn of the question phase ended, when the phase goes on with its next turn.
+PHASE_GOES_ON = ("answered", "dont_know", "refused")
 
 
 class CaptureService:
@@ -225,6 +234,7 @@ class CaptureService:
         # What the learner may lack: everything sent since its last TurnEnded.
         self._in_flight: list[tuple[str, str, int, bytes]] = []  # key, channel, seq, payload
         self._last: str | None = None  # the last action of the demonstration, retractable
+        self._quit = False  # the person quit: the session ends once the phase is over
         self.retractions = 0  # actions this capture took back
 
     @property
@@ -337,13 +347,18 @@ class CaptureService:
                 t.question_id = qid
             case TurnEnded(demo=d, step=s, outcome=outcome) if (d, s) == (t.demo, t.step) and (
                     not t.retraction or outcome == "retracted"):
-                self._turn_over()
+                self._turn_over(outcome)
                 self._advance()
 
-    def _turn_over(self) -> None:
+    def _turn_over(self, outcome: str, step: int | None = None) -> None:
+        """The turn (or, in the question phase, the turn `step`) ended with `outcome`."""
+        t = self._turn
         self._turn = None
         self._in_flight.clear()
         self._missing.clear()
+        if t is not None and t.review and outcome in PHASE_GOES_ON:
+            self._turn = _Turn(t.demo, (t.step if step is None else step) + 1, self.clock(),
+                               review=True)
 
     def _sent(self, channel: str, message: Message) -> None:
         self._in_flight.append((getattr(self.keys, channel), channel, message.seq,
@@ -368,6 +383,11 @@ class CaptureService:
         else:
             return  # known, but nothing demonstrated yet
         self.demo, self.step, self._open = demo, step, bool(state.get("demo_open"))
+        if state.get("review") is not None:  # the question phase after demo - 1 goes on
+            self._turn = _Turn(demo - 1, int(state["review"]), self.clock(), review=True)
+            log.info("%s: session %s resumes in the question phase after demonstration %d",
+                     SERVICE, c.session, demo)
+            return
         if demo >= c.demonstrations and not self._open:
             log.info("%s: session %s already has its %d demonstrations; nothing to do",
                      SERVICE, c.session, demo)
@@ -413,11 +433,12 @@ class CaptureService:
                 self.finished = True  # taken (or the session is unknown: nothing to end)
             return True
         t, end = self._turn, state.get("turn_end") or {}
-        if t is not None and not lacks and (end.get("demo"), end.get("step")) == (
-                t.demo, t.step) and (not t.retraction or end.get("outcome") == "retracted"):
+        if t is not None and not lacks and _ended(t, end):
             log.warning("%s: the end of the turn after demonstration %d step %d did not arrive;"
                         " taken from the learner's state", SERVICE, t.demo, t.step)
-            self._turn_over()
+            self._turn_over(end.get("outcome", ""), int(end["step"]))
+            if self._turn is not None and state.get("review") is None:
+                self._turn = None  # the learner's phase is over: its last end was lost too
             self._advance()
         return True
 
@@ -456,6 +477,9 @@ class CaptureService:
     def _advance(self) -> None:
         """Publish what the source has until a turn must be waited for, or nothing is left."""
         while self._turn is None and not self.done and self._ending_since is None:
+            if not self._open and (self._quit or self.demo >= self.config.demonstrations):
+                self._end_session()
+                return
             if not self._prompted:
                 self._prompted = True
                 self.actions.prompt(self.demo, self.step)
@@ -468,9 +492,8 @@ class CaptureService:
             elif item is Signal.END:
                 self._end_demo()
             elif item is Signal.QUIT:
-                if self._open:
-                    self._end_demo()
-                self._end_session()
+                self._quit = True
+                self._end_demo()
             elif item is Signal.UNDO:
                 why = self.retract("person")
                 if why:
@@ -530,12 +553,13 @@ class CaptureService:
         ))
         log.info("demonstration %d of %d done: %d actions",
                  self.demo + 1, self.config.demonstrations, self.step)
+        if self.config.wait_for_learner:  # the question phase after it
+            self._turn = _Turn(self.demo, self.step, self.clock(), review=True)
+            self._polled_s = self.clock()
         self._open = False
         self._last = None
         self.demo += 1
         self.step = 0
-        if self.demo >= self.config.demonstrations:
-            self._end_session()
 
     def _end_session(self) -> None:
         if self._ending_since is not None or self.finished:
@@ -563,3 +587,13 @@ class CaptureService:
         line under a flood)."""
         self.refusals.refused(key, reason)
         self.writer.error(self.keys.error, self.config.session, SERVICE, key, reason, code)
+
+
+def _ended(t: _Turn, end: dict) -> bool:
+    """Whether the learner's last TurnEnded (rpc/session's turn_end) ends the turn t (in
+    the question phase: t or a later turn of the same phase)."""
+    if t.review:
+        return (end.get("phase") == "review" and end.get("demo") == t.demo
+                and int(end.get("step", -1)) >= t.step)
+    return ((end.get("demo"), end.get("step")) == (t.demo, t.step)
+            and (not t.retraction or end.get("outcome") == "retracted"))
