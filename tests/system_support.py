@@ -341,29 +341,40 @@ class Collector:
 
 
 def in_process_session(session: str, seed: int, demos: int,
-                       demo_seed: int | None = None) -> ModelUpdated | dict:
+                       demo_seed: int | None = None, learner_options: str = "default",
+                       ) -> ModelUpdated | dict:
     """What the learner service should end a session with: the same core learner
-    (`new_learner`, strategy T, exact engine, the learner's --seed), the same demonstrations
-    (the capture's --seed: `demo_seed`, if it is not `seed`) and the virtual teacher's
-    answers (the dialogue's --seed, `seed`), played as core.experiment.run_session plays them.
+    (`new_learner`, strategy T, exact engine, the learner's --seed and --learner-options),
+    the same demonstrations (the capture's --seed: `demo_seed`, if it is not `seed`) and the
+    virtual teacher's answers (the dialogue's --seed, `seed`), played as simulate plays them
+    (the question phase after each demonstration included).
 
-    Returns {"start_alpha", "transition_alpha" (float64 arrays), "questions_asked"}.
+    Returns {"start_alpha", "transition_alpha" (float64 arrays), "questions_asked",
+    "reviewed" (questions asked in the question phases)}.
     """
     task = load_task(TASK_PATH)
     user = load_user(USER_PATH, task)
-    learner = new_learner(task, LearnerConfig(strategy="T", engine="exact", seed=seed), session)
+    config = LearnerConfig(strategy="T", engine="exact", seed=seed,
+                           learner_options=learner_options)
+    learner = new_learner(task, config, session)
     teacher = VirtualTeacher(task, user, seed).teacher  # DeterministicTeacher on seed's truth
     demo_seed = seed if demo_seed is None else demo_seed
+    reviewed = 0
     for demo in demonstrations(task, user, demo_seed, demos):
         learner.begin_demonstration()
         for action in demo:
             turn = learner.observe(action)
             if turn.question is not None:
                 learner.answer(turn.question, teacher.answer(turn.question))
+        while (turn := learner.review()).question is not None:
+            learner.answer(turn.question, teacher.answer(turn.question))
+            reviewed += 1
+    learner.begin_demonstration()
     return {
         "start_alpha": np.array(learner.model.start, dtype=np.float64),
         "transition_alpha": np.array(learner.model.transitions, dtype=np.float64),
         "questions_asked": learner.questions_asked,
+        "reviewed": reviewed,
     }
 
 

@@ -165,6 +165,56 @@ def test_a_learner_killed_mid_session_and_restarted_ends_with_the_same_model(
     assert len(written) == len(set(written))
 
 
+def test_the_question_phase_runs_live_survives_a_restart_and_relearns_exactly(system, tmp_path):
+    """The learner with the question phase after each demonstration (`--learner-options
+    review`), killed the moment it asks its first phase question and started again: the
+    session ends with the in-process model, every phase question is in the recording, and
+    the recording relearns exactly."""
+    s = system
+    session = "it2-phase"
+    snapshots = tmp_path / "snapshots"
+    heard = ChannelLog(s)
+    recording = tmp_path / "session.mcap"
+    recorder = start_recorder(s, recording)
+    options = ("--learner-options", "review")
+    learner = s.start_learner(snapshots, SEED, *options)
+    s.start_dialogue(SEED)
+    killed = threading.Event()
+
+    def trigger(key: str, payload: bytes) -> None:
+        m = decoder_for("question").decode(payload)
+        if not killed.is_set() and isinstance(m, QuestionAsked) and m.phase == "review":
+            learner.popen.send_signal(signal.SIGKILL)  # at once, on the transport thread
+            killed.set()
+
+    s.bus.subscribe(s.keys(session).question, trigger)
+    capture = s.start_capture(session, SEED, DEMOS, "--turn-timeout", "40")
+    assert killed.wait(SESSION_TIMEOUT_S), f"no question phase\n{s.logs()}"
+    assert learner.wait(5.0) == -signal.SIGKILL
+    s.start_learner(snapshots, SEED, *options)
+    _finished(s, capture)
+
+    expected = in_process_session(session, SEED, DEMOS, learner_options="review")
+    assert expected["reviewed"] > 0
+    assert_same_model(s.model(session), expected)
+    wait_until_recorded(recording, set(heard.items), 20.0)
+    recorder.signal(signal.SIGINT)
+    assert recorder.wait(20.0) == 0, recorder.tail()
+    with open_recording(recording) as rec:
+        messages = group_sessions(rec.messages())[session]
+        comparison = relearn_session(session, messages)
+    assert comparison.identical, comparison.first_difference
+    phase = [m for m in (decoder_for("question").decode(r.payload) for r in messages
+                         if r.channel == "question") if getattr(m, "phase", "") == "review"]
+    asked = {m.question_id for m in phase if isinstance(m, QuestionAsked)}
+    answered = {m.question_id for m in phase
+                if isinstance(m, TurnEnded) and m.outcome == "answered"}
+    assert asked == answered and len(asked) == expected["reviewed"]
+    # one phase per demonstration, each ended by a turn that asked nothing
+    ends = [m.demo for m in phase if isinstance(m, TurnEnded) and m.outcome == "no_question"]
+    assert sorted(set(ends)) == list(range(DEMOS))
+
+
 # -- 3. malformed input on every input key ----------------------------------------------------
 
 
