@@ -38,6 +38,8 @@ from taskpref.schemas.messages import (
     Utterance,
 )
 from taskpref.tools.dev.screenshot_ui import PageDriver, browser, first_answer
+from taskpref.tools.recordings.recording import open_recording
+from taskpref.tools.recordings.relearn import group_sessions, relearn_session
 
 SESSION = "page-1"
 DEMOS = [["bread", "butter", "ham", "cheese", "serve"],
@@ -145,6 +147,56 @@ def test_two_demonstrations_taught_on_the_page_are_in_the_recording(tmp_path, re
     assert [(int(r["demo"]), int(r["step"]), r["action"]) for r in turns] == pressed
     assert [(r["question_id"], r["answer"]) for r in turns if r["question_id"]] == (
         driver.answers)
+
+
+def test_the_question_phase_on_the_page_is_recorded_and_relearns_exactly(tmp_path, request):
+    """The learner asks about each demonstration after it ends (`--learner-options review`):
+    the page shows those questions with no action to press, says which demonstration they
+    are about, and starts the next demonstration only after them; every phase question and
+    its answer from the page is in the recording, which relearns exactly."""
+    robot = robot_name(request)
+    recording = tmp_path / "page.mcap"
+    port = free_port()
+    with System(free_endpoint(), robot, tmp_path) as s:
+        s.start_router()
+        recorder = s.start("recorder", ["record", *s.connect_args(), "--out", str(recording)])
+        s.wait_alive("recorder", recorder)
+        s.start_learner(tmp_path / "snapshots", 0, "--learner-options", "review")
+        ui = s.start("ui", ["ui", *s.connect_args(), "--task", str(TASK_PATH), "--session",
+                            SESSION, "--demos", str(len(DEMOS)), "--no-speech", "--ui-port",
+                            str(port)])
+        s.wait_alive("ui", ui)
+        with browser() as chromium:
+            page = chromium.new_page(viewport={"width": 1024, "height": 768})
+            driver = PageDriver(page)
+            driver.open(f"http://127.0.0.1:{port}/")
+            in_phase: list[tuple[int, str]] = []
+            for demo, actions in enumerate(DEMOS):
+                driver.start()
+                for action in actions[:-1]:
+                    driver.act_and_answer(action, first_answer)
+                state = driver.act(actions[-1])  # the end action: the phase follows
+                while state["phase"] == "question":
+                    assert state["reviewing"] and state["performed"] == []
+                    in_phase.append((demo, page.inner_text("#progress")))
+                    state = driver.answer(first_answer)
+                assert driver.wait_phase("ready", "finished")["demo"] == demo + 1
+        assert in_phase, "the learner asked nothing after a demonstration"
+        assert all(text.startswith(f"Demonstration {demo + 1} of {len(DEMOS)} done")
+                   for demo, text in in_phase)
+        assert recorder.stop() == 0, recorder.tail()
+        messages = decoded_messages(recording)
+
+    asked = [m for _, m in messages if isinstance(m, QuestionAsked) and m.phase == "review"]
+    given = {m.question_id: m.answer for _, m in messages if isinstance(m, AnswerGiven)}
+    assert len(asked) == len(in_phase)
+    assert all(given.get(q.question_id) for q in asked)
+    # each phase is about its demonstration, its turns numbered on from its actions
+    for q in asked:
+        assert q.step >= len(DEMOS[q.demo])
+    with open_recording(recording) as rec:
+        comparison = relearn_session(SESSION, group_sessions(rec.messages())[SESSION])
+    assert comparison.identical, comparison.first_difference
 
 
 def assert_the_page_says_the_part_is_done(driver: PageDriver) -> None:

@@ -263,6 +263,11 @@ class CaptureService:
         """Waiting for the learner's turn to end."""
         return self._turn is not None
 
+    @property
+    def reviewing(self) -> bool:
+        """Waiting for the learner's question phase after the demonstration `demo - 1`."""
+        return self._turn is not None and self._turn.review
+
     def subscriptions(self) -> list[str]:
         """What its role subscribes to (schemas/topology.py), of its session."""
         return ROLES[SERVICE].subscription_keys(self.config.robot, self.config.session)

@@ -80,6 +80,7 @@ class PageState:
     notice: str | None = None  # the latest thing the person should be told
     notices: int = 0  # how many notices so far (a new one shows again)
     can_undo: bool = False  # "That was a mistake" takes the last action back
+    reviewing: bool = False  # the robot's questions about the demonstration just ended
     retracted: int = 0  # actions taken back so far
 
 
@@ -259,6 +260,7 @@ class Teaching:
         }
         s.phase = self._phase()
         s.can_undo = c.can_retract
+        s.reviewing = c.reviewing
         s.retracted = c.retractions
         if c.failed and s.notice != c.failed:
             self._notice(c.failed)

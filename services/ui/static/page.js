@@ -72,6 +72,7 @@ function render(next) {
   const shown = Math.min(state.demo + 1, state.demos);
   $("progress").textContent = ["finished", "done"].includes(state.phase)
     ? `${state.demos} of ${state.demos} demonstrations done`
+    : state.reviewing ? `Demonstration ${state.demo} of ${state.demos} done · questions about it`
     : `Demonstration ${shown} of ${state.demos}` + (state.step ? ` · action ${state.step + 1}` : "");
   $("start").textContent = `Start demonstration ${shown}`;
   for (const b of document.querySelectorAll("[data-undo]")) b.hidden = !state.can_undo;
