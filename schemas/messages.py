@@ -240,6 +240,11 @@ class TurnOutcome(StrEnum):
     RETRACTED = "retracted"  # its action was taken back (ActionRetracted): the turn undone
 
 
+# How a turn of the question phase ends when the phase goes on with its next turn (any
+# other outcome ends the phase).
+PHASE_GOES_ON = ("answered", "dont_know", "refused")
+
+
 class TurnEnded(Message, tag="turn_ended"):
     """The learner's turn after the action `step` of `demo` is over; the last message of
     every turn. The capture waits for it before the next action; the dialogue says its

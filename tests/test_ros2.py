@@ -52,13 +52,14 @@ class FakeRos:
 
 
 class Rig:
-    def __init__(self):
+    def __init__(self, learner_options: str = "default"):
         import argparse
 
         self.task = load_task(TASK_PATH)
         self.bus = MemoryBus()
         self.learner = LearnerService(self.bus, self.task, LearnerConfig(
-            robot=ROBOT, strategy="T", engine="exact", seed=SEED))
+            robot=ROBOT, strategy="T", engine="exact", seed=SEED,
+            learner_options=learner_options))
         self.learner.serve()
         self.learner_inbox = Inbox()
         for key_expr in self.learner.subscriptions:
@@ -101,8 +102,11 @@ def question_of(task, q: dict) -> Question:
                     choices=tuple(index(c) for c in q["choices"]) or None)
 
 
-def test_the_robots_topics_drive_a_session_to_the_model_of_the_core():
-    rig = Rig()
+@pytest.mark.parametrize("options", ["default", "review"])
+def test_the_robots_topics_drive_a_session_to_the_model_of_the_core(options):
+    """With "review", the learner asks about each demonstration after it ends: the robot
+    answers those with no action pending, and the next demonstration waits for them."""
+    rig = Rig(options)
     task = rig.task
     user = load_user(USER_PATH, task)
     teacher = VirtualTeacher(task, user, SEED)
@@ -128,7 +132,7 @@ def test_the_robots_topics_drive_a_session_to_the_model_of_the_core():
     assert rig.status()["phase"] == "ready"
 
     answered = set()
-    for _ in range(200):
+    for _ in range(400):
         status = rig.status()
         question = json.loads(rig.ros.on("question")[-1]) if rig.ros.on("question") else None
         if status["phase"] == "finished":
@@ -142,8 +146,11 @@ def test_the_robots_topics_drive_a_session_to_the_model_of_the_core():
             rig.bridge.take_action(demos[status["demo"]][status["step"]].encode())
         rig.settle()
     assert rig.status()["phase"] == "finished", rig.status()
-    expected = in_process_session(SESSION, SEED, DEMOS)
+    expected = in_process_session(SESSION, SEED, DEMOS, learner_options=options)
     assert_same_model(_model(rig), expected)
+    phase = [m for m in rig.decoded("question") if isinstance(m, QuestionAsked)
+             and m.phase == "review"]
+    assert len(phase) == expected["reviewed"] and (options == "default") == (not phase)
     said = [m.text for m in rig.decoded("speech") if isinstance(m, Utterance)]
     assert rig.ros.on("say") == said and said  # every line, in the order said
     given = [m for m in rig.decoded("answer") if isinstance(m, AnswerGiven)]

@@ -88,14 +88,19 @@ def _intrude(s: System, role: str, key: str, payload: bytes) -> None:
         done.stdout + done.stderr)
 
 
-@pytest.mark.parametrize(("kill", "secure"), [(False, False), (True, False), (False, True)],
-                         ids=["beside", "beside-killed-and-restarted", "beside-mutual-tls"])
+@pytest.mark.parametrize(("kill", "secure", "options"),
+                         [(False, False, "default"), (True, False, "default"),
+                          (False, True, "default"), (False, False, "review")],
+                         ids=["beside", "beside-killed-and-restarted", "beside-mutual-tls",
+                              "beside-question-phase"])
 def test_the_node_beside_a_capture_and_a_dialogue_adds_the_robots_eyes_and_ears(
-        request, tmp_path, monkeypatch, kill, secure):
+        request, tmp_path, monkeypatch, kill, secure, options):
     """Over mutual TLS too: each process with its own role's certificate (the node: the
     perception role's), the router's ACL refusing them nothing; a zenoh program with the
     perception role's certificate may put an action id on observed, and may not publish an
-    ActionObserved (the capture's): the router refuses it."""
+    ActionObserved (the capture's): the router refuses it. With the question phase after
+    each demonstration ("review"), the robot answers those questions with no action
+    pending, and gives the next demonstration's first action only after them."""
     robot = robot_name(request, prefix="beside-")
     directory = init(tmp_path / "secure", robot, ["localhost"]).path if secure else None
     with (ros_domain() as domain,
@@ -106,7 +111,7 @@ def test_the_node_beside_a_capture_and_a_dialogue_adds_the_robots_eyes_and_ears(
         seen = ChannelLog(s)
         recording = tmp_path / "recording.mcap"
         recorder = start_recorder(s, recording, "--flush", "0.2")
-        s.start_learner(tmp_path / "snapshots", SEED)
+        s.start_learner(tmp_path / "snapshots", SEED, "--learner-options", options)
         dialogue = s.start("dialogue", ["dialogue", *s.connect_args(), "--task", str(TASK_PATH),
                                         "--answerer", "zenoh", "--speech", "none"])
         s.wait_alive("dialogue", dialogue)
@@ -134,9 +139,10 @@ def test_the_node_beside_a_capture_and_a_dialogue_adds_the_robots_eyes_and_ears(
             the_robot.stop()
 
         model = s.model(SESSION, timeout_s=10.0)
-        expected = in_process_session(SESSION, SEED, DEMOS)
+        expected = in_process_session(SESSION, SEED, DEMOS, learner_options=options)
         assert_same_model(model, expected)
         assert expected["questions_asked"] > 0
+        assert (expected["reviewed"] > 0) == (options == "review")
         assert "Traceback" not in node.output()
 
         # Each bad input: one error on the ROS 2 side and one on Zenoh, the same.

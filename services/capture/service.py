@@ -56,6 +56,7 @@ from taskpref.schemas.keys import (
     rpc_key,
 )
 from taskpref.schemas.messages import (
+    PHASE_GOES_ON,
     ActionObserved,
     ActionRetracted,
     DemoEnded,
@@ -180,10 +181,6 @@ class _Turn:
     question_id: str | None = None
     retraction: bool = False  # the turn of a retraction: it ends with TurnEnded(retracted)
     review: bool = False  # a turn of the question phase after demonstration `demo`
-
-
-# How a turn of the question phase ended, when the phase goes on with its next turn.
-PHASE_GOES_ON = ("answered", "dont_know", "refused")
 
 
 class CaptureService:

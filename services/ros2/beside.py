@@ -46,6 +46,7 @@ from taskpref.schemas.keys import (
     rpc_key,
 )
 from taskpref.schemas.messages import (
+    PHASE_GOES_ON,
     ActionObserved,
     ActionRetracted,
     AnswerGiven,
@@ -114,7 +115,8 @@ class Beside:
         self.demo = self.step = 0
         self.epoch = 0  # the capture's stream's (0 until one of its messages is seen)
         self._turn: tuple[int, int] | None = None  # the action whose turn is open
-        self._ended: set[tuple[int, int]] = set()  # turns ended (a TurnEnded came first)
+        # turns ended (a TurnEnded may come first): whether the question phase goes on
+        self._ended: dict[tuple[int, int], bool] = {}
         self._after_end = False  # the open turn is the task's end action's: DemoEnded next
         self._question: tuple[str, bool] | None = None  # (question id, open) shown
         self._asked: dict[str, QuestionAsked] = {}  # the learner's questions not closed
@@ -230,25 +232,38 @@ class Beside:
                 self._after_end = action in task.ids and task.is_end(task.index(action))
             case ActionRetracted(demo=d, step=s):
                 self._at(m, d, s, back=True)
-                self._ended.discard((d, s))
+                self._ended.pop((d, s), None)
                 self._turn = (d, s)
-            case DemoEnded(demo=d):
+            case DemoEnded(demo=d, actions=n):
                 self._at(m, d + 1, 0)
                 if self._turn is not None and self._turn[0] <= d:
                     self._turn = None
                 self._after_end = False
+                self._phase_turn(d, n)
             case SessionEnded():
                 self.finished = True
             case QuestionAsked(question_id=qid):
                 self._asked[qid] = m
                 self._show(qid)
             case TurnEnded(demo=d, step=s, question_id=qid):
-                self._ended.add((d, s))
+                goes_on = m.phase == "review" and m.outcome in PHASE_GOES_ON
+                self._ended[(d, s)] = goes_on
                 if self._turn == (d, s):
                     self._turn = None
+                    if goes_on:
+                        self._phase_turn(d, s + 1)
                 self._close(qid)
             case QuestionExpired(question_id=qid) | AnswerGiven(question_id=qid):
                 self._close(qid)  # answered: the dialogue takes no other answer to it
+
+    def _phase_turn(self, demo: int, step: int) -> None:
+        """The learner's question phase after `demo` is at its turn `step`, or (where that
+        turn's end came first) further on, or over."""
+        while (demo, step) in self._ended:
+            if not self._ended[(demo, step)]:
+                return  # the phase is over
+            step += 1
+        self._turn = (demo, step)
 
     def _at(self, m, demo: int, step: int, *, back: bool = False) -> None:
         """The capture is at `step` of `demo`, or further on (its demo and action keys'
@@ -303,7 +318,9 @@ class Beside:
             self.demo, self.step = int(state["demo"]), int(state["actions"])
         elif int(state.get("demos_ended", 0)) > 0:
             self.demo, self.step = int(state["demo"]) + 1, 0
-        if state.get("turn_open"):
+        if state.get("review") is not None:  # the question phase after demo - 1
+            self._turn = (int(state["demo"]), int(state["review"]))
+        elif state.get("turn_open"):
             turn = (self.demo, int(state["step"]))
             end = state.get("turn_end") or {}
             if (end.get("demo"), end.get("step")) != turn:
