@@ -260,7 +260,7 @@ MISTAKES = [
      'explain = "no"', "Expected `bool`"),
     (_mutate('learner_options = "vocabulary"', 'learner_options = "wide"'),
      "$.conditions[2].learner_options", 'learner_options = "wide"',
-     'expected learner_options = "default" | "paper" | "vocabulary", got \'wide\''),
+     'expected learner_options = "default" | "paper" | "vocabulary" | "review", got \'wide\''),
     (_mutate('demos = 2', f'demos = 2\ntitle = "{"t" * 201}"'), "$.title", "title = ",
      "Expected `str` of length <= 200"),
 ]

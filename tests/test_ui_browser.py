@@ -197,6 +197,19 @@ def test_the_question_phase_on_the_page_is_recorded_and_relearns_exactly(tmp_pat
     with open_recording(recording) as rec:
         comparison = relearn_session(SESSION, group_sessions(rec.messages())[SESSION])
     assert comparison.identical, comparison.first_difference
+    # `taskpref export`: a row per action and one per phase question, with its answer
+    tables = tmp_path / "tables"
+    export = Proc("export", ["export", str(recording), "--out", str(tables)],
+                  tmp_path / "export.log")
+    assert export.wait(120) == 0, export.tail()
+    with open(tables / "turns.csv", newline="") as f:
+        rows = [row for row in csv.DictReader(f) if row["session"] == SESSION]
+    assert [r["action"] for r in rows if r["phase"] == "watching"] == [
+        a for demo in DEMOS for a in demo]
+    review = [r for r in rows if r["phase"] == "review"]
+    assert [(r["question_id"], r["answer"]) for r in review] == [
+        (q.question_id, given[q.question_id]) for q in asked]
+    assert all(r["action"] == "" and r["outcome"] == "answered" for r in review)
 
 
 def assert_the_page_says_the_part_is_done(driver: PageDriver) -> None:

@@ -122,6 +122,14 @@ class StepClock:
         self.current = self._offsets[demo] + step
         return self.current
 
+    def after(self, demo: int) -> int:
+        """The step the question phase after `demo` is shown at: its last action's (where
+        the models of the phase's answers are too)."""
+        if demo not in self._offsets:
+            return self.at(demo, 0)
+        self.current = self._offsets[demo] + max(self._length[demo] - 1, 0)
+        return self.current
+
     def end_of(self, demo: int, actions: int) -> int:
         """The step after the last of `actions` actions of `demo`."""
         offset = self.next_demo_start(demo)
@@ -409,11 +417,17 @@ class SessionPanels:
         transitions = np.asarray(m.transition_mean)[np.ix_(order, order)]
         return kl_from_truth(self.truth, start, transitions)
 
+    def _turn(self, m: QuestionAsked | NoQuestion) -> tuple[int, str]:
+        """The step a turn's question is shown at, and where it is in words."""
+        if m.phase == "review":
+            return self.clock.after(m.demo), f"after demonstration {m.demo + 1}"
+        return self.clock.at(m.demo, m.step), f"demonstration {m.demo + 1}, action {m.step + 1}"
+
     def _question(self, m: QuestionAsked) -> None:
-        step = self.clock.at(m.demo, m.step)
+        step, where = self._turn(m)
         self._question_steps[m.question_id] = step
         self._at(step)
-        self._pool(m.pool, m.tau, m.demo, m.step, asked=_pool_key(m), asked_text=m.text)
+        self._pool(m.pool, m.tau, where, asked=_pool_key(m), asked_text=m.text)
         if m.score is not None:
             self.rec.log("questions/chosen", rr.Scalars(m.score))
         parts = [f"{name} {v:.3f}" for name, v in (("score", m.score), ("tau", m.tau))
@@ -423,13 +437,14 @@ class SessionPanels:
         self._flush_early(m.question_id)
 
     def _no_question(self, m: NoQuestion) -> None:
-        self._at(self.clock.at(m.demo, m.step))
-        self._pool(m.pool, m.tau, m.demo, m.step, asked=None)
+        step, where = self._turn(m)
+        self._at(step)
+        self._pool(m.pool, m.tau, where, asked=None)
         best = "" if m.best_score is None else f", best score {m.best_score:.3f}"
         tau = "" if m.tau is None else f", tau {m.tau:.3f}"
         self._text(f"no question ({m.reason}{best}{tau})", "NO_QUESTION")
 
-    def _pool(self, pool, tau: float | None, demo: int, step: int, asked: str | None,
+    def _pool(self, pool, tau: float | None, where: str, asked: str | None,
               asked_text: str | None = None) -> None:
         """Every pool score as a point (a question scored once is still seen), tau as a line,
         and the best few questions in the learner's English (their keys in recordings made
@@ -446,11 +461,10 @@ class SessionPanels:
         if tau is not None:
             self.rec.log("questions/tau", rr.Scalars(tau))
         if scored:
-            self._top(scored, words, tau, demo, step, asked)
+            self._top(scored, words, tau, where, asked)
 
-    def _top(self, scored, words: dict[str, str], tau, demo: int, step: int,
-             asked: str | None) -> None:
-        lines = [f"*demonstration {demo + 1}, action {step + 1}: {len(scored)} questions"
+    def _top(self, scored, words: dict[str, str], tau, where: str, asked: str | None) -> None:
+        lines = [f"*{where}: {len(scored)} questions"
                  f" scored{'' if tau is None else f', tau {tau:.3f}'} (lower is better)*", ""]
         for rank, qid, score in top_questions(scored, asked, TOP_QUESTIONS):
             line = f"{rank}. `{score:+.3f}` {words[qid]}"

@@ -61,10 +61,15 @@ TURNS = (
     Column("demo", "the demonstration's index, counted from 0 as in the recorded messages",
            "index (0 = first)"),
     Column("step", "the action's index in its demonstration, counted from 0; an action taken"
-           " back and the one given after it have the same step", "index (0 = first)"),
-    Column("action", "the action's id as recorded (ActionObserved.action)"),
-    Column("time_s", "when the action was recorded, after the session's first recorded"
-           " message (the recorder's clock)", "s"),
+           " back and the one given after it have the same step; in the question phase the"
+           " turn's, numbered on from the demonstration's actions", "index (0 = first)"),
+    Column("phase", "watching: an action and the learner's turn after it; review: a question"
+           " the learner asked after the demonstration ended (the question phase,"
+           " docs/architecture.md), with no action"),
+    Column("action", "the action's id as recorded (ActionObserved.action)",
+           empty="a question of the phase after the demonstration"),
+    Column("time_s", "when the action (in the question phase, the question) was recorded,"
+           " after the session's first recorded message (the recorder's clock)", "s"),
     Column("previous", "the action before it in the demonstration, which the prediction was"
            " made from", empty="the action starts its demonstration (the prediction is pi's),"
            " or " + NO_PREDICTION),
@@ -148,7 +153,8 @@ SESSIONS = (
     Column("task", "the task's name", empty="no SessionConfigured and no SessionMeta recorded"),
     Column("demos", "demonstrations ended (DemoEnded)", "demonstrations"),
     Column("complete", "True when the session's end (SessionEnded) is recorded", "True/False"),
-    Column("turns", "rows of turns.csv for the session (taken-back actions included)",
+    Column("turns", "rows of turns.csv for the session (taken-back actions and the question"
+           " phases' questions included)",
            "turns"),
     Column("questions", "questions asked (QuestionAsked)", "questions"),
     Column("answers", "answers recorded (AnswerGiven), late ones included", "answers"),

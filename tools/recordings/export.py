@@ -171,9 +171,14 @@ def _session_tables(record: SessionRecord) -> tuple[list[dict[str, Any]], dict[s
         answers.setdefault(a.question_id, []).append((t, a))
     common = _identity(meta, record)
     before = _ModelBefore(record, configured)
+    # The question phases' turns that asked (their steps follow their demonstration's actions)
+    phase = {by_turn.key(t, m): (t, m) for t, m in record.of(QuestionAsked)
+             if m.phase == "review"}
     turns = []
-    for turn in sorted(actions):
-        t_action, action = actions[turn]
+    for turn in sorted(set(actions) | set(phase)):
+        t_action, action = actions.get(turn, phase.get(turn))
+        if isinstance(action, QuestionAsked):
+            action = None  # a turn of the question phase: no action
         end: TurnEnded | None = ended.get(turn, (0, None))[1]
         qid = end.question_id if end is not None and end.question_id else None
         if qid is None and turn in asked_in:
@@ -188,7 +193,8 @@ def _session_tables(record: SessionRecord) -> tuple[list[dict[str, Any]], dict[s
         retraction = retracted.get(turn, (0, None))[1]
         turns.append({
             **common,
-            "demo": action.demo, "step": action.step, "action": action.action,
+            "demo": turn[0], "step": turn[1], "phase": "watching" if action else "review",
+            "action": action.action if action else None,
             "time_s": (t_action - t0) / 1e9,
             "previous": prediction.previous if prediction else None,
             "predicted": prediction.predicted if prediction else None,
