@@ -23,7 +23,7 @@ import msgspec.toml
 from msgspec import Struct
 
 __all__ = ["FileFormatError", "Spec", "StrPath", "read", "decode", "convert", "key_segment",
-           "toml_key", "choices"]
+           "toml_key", "choices", "line_of"]
 
 StrPath = str | PathLike[str]
 
@@ -34,7 +34,8 @@ class FileFormatError(ValueError):
     path:   the file as it was given.
     field:  JSON-path-like location ("$.actions[2].imperative"); "$" for the whole file.
     reason: what was expected (and what was found).
-    line, column: for TOML syntax errors, as tomllib reports them; otherwise None.
+    line, column: for TOML syntax errors, as tomllib reports them; a line alone is the line
+                  the field is written on (`path:line: field: reason`); otherwise None.
     """
 
     def __init__(
@@ -51,7 +52,8 @@ class FileFormatError(ValueError):
         self.reason = reason
         self.line = line
         self.column = column
-        super().__init__(f"{self.path}: {field}: {reason}")
+        where = self.path if line is None or column is not None else f"{self.path}:{line}"
+        super().__init__(f"{where}: {field}: {reason}")
 
     def __reduce__(self):  # keep pickling (multiprocessing) working with keyword attributes
         return (_rebuild_error, (self.path, self.field, self.reason, self.line, self.column))
@@ -234,6 +236,42 @@ def _field_names(typ: Any) -> list[str]:
     names = [f.encode_name for f in msgspec.structs.fields(typ)]
     tag_field = typ.__struct_config__.tag_field
     return ([tag_field] if tag_field else []) + names
+
+
+_HEADER = re.compile(r"\s*\[\s*([^\[\]]+?)\s*\]\s*(#.*)?")
+_ASSIGNMENT = re.compile(r"\s*([A-Za-z0-9_\-.\" ]+?)\s*=")
+
+
+def line_of(text: str, field: str) -> int | None:
+    """The line (from 1) where a TOML document writes `field` ("$.a.b.c"): the `key = ...`
+    line of its deepest key found, within its `[table]` (a key of an inline table, on its
+    line, counts); None when not found. Array tables (`[[x]]`) are not looked into."""
+    want = [s for s in _segments(field[1:]) if isinstance(s, str)]
+    best, best_depth = None, 0
+    table: list[str] = []
+    for n, line in enumerate(text.splitlines(), 1):
+        if line.lstrip().startswith("[["):
+            table = ["[["]  # matches no field
+            continue
+        if m := _HEADER.fullmatch(line):
+            table = _dotted(m.group(1))
+            path = table
+        elif m := _ASSIGNMENT.match(line):
+            path = table + _dotted(m.group(1))
+            rest = line[m.end():]
+            while len(path) < len(want) and path == want[:len(path)] and re.search(
+                    rf"[{{,]\s*{re.escape(toml_key(want[len(path)]))}\s*=", rest):
+                path = [*path, want[len(path)]]
+        else:
+            continue
+        depth = len(path) if path == want[:len(path)] else 0
+        if depth > best_depth:
+            best, best_depth = n, depth
+    return best
+
+
+def _dotted(key: str) -> list[str]:
+    return [part.strip().strip('"') for part in key.split(".")]
 
 
 def key_segment(key: str) -> str:

@@ -30,6 +30,23 @@ Task file
     [priors.transitions.bread]       # alpha of row T[bread], by action id
     butter = 2.0
 
+    [population]                     # optional: a prior fitted to earlier people by
+                                     # `taskpref prior fit` (docs/learning.md); the alpha
+                                     # of a row is its [priors] plus strength x frequencies
+    fitted_from = ["deploy/datasets/breakfast/tea.toml"]   # datasets or recordings
+    fitted_at = 2026-12-22T12:00:00Z # a TOML date-time with its offset
+    people = 40                      # at least 2
+    demonstrations = 40              # at least `people`
+    held_out_log_likelihood = -180.5 # of every person's demonstrations given the others'
+    plain_log_likelihood = -260.1    # the same under [priors] alone
+    strengths = [0.0, 0.5, 1.0]      # the grid each row's strength was chosen from
+    [population.start]               # pi's row; any row may be absent (adds nothing)
+    strength = 8.0                   # >= 0 (0: the row keeps its [priors])
+    frequencies = { take_cup = 0.75, add_teabag = 0.25 }   # in [0, 1], summing to 1
+    [population.transitions.take_cup]   # T[take_cup]'s row, likewise
+    strength = 4.0
+    frequencies = { add_teabag = 1.0 }
+
     [memberships]                    # optional; defaults are method §3
     adverbs = ["never", "sometimes", "always"]   # the set F, in the order offered
     [memberships.present]            # H(p) of the disambiguation questions
@@ -67,6 +84,7 @@ Without `[memberships]` the memberships are exactly `Memberships.default()`.
 
 import math
 from collections.abc import Sequence
+from datetime import datetime
 from typing import Annotated, Any
 
 import msgspec
@@ -95,6 +113,7 @@ from .file_errors import (
     convert,
     decode,
     key_segment,
+    line_of,
     read,
     toml_key,
 )
@@ -124,6 +143,25 @@ class PriorsSpec(Spec):
     # action id -> Hyper; entries are converted one by one so errors name the key.
     start: dict[str, Any] = {}
     # action id -> {action id -> Hyper}; likewise.
+    transitions: dict[str, Any] = {}
+
+
+class PopulationRowSpec(Spec):
+    strength: Weight
+    # action id -> Probability; converted one by one so errors name the key.
+    frequencies: dict[str, Any] = {}
+
+
+class PopulationSpec(Spec):
+    fitted_from: Annotated[list[Text], Meta(min_length=1)]
+    fitted_at: datetime
+    people: Annotated[int, Meta(ge=2)]
+    demonstrations: Annotated[int, Meta(ge=2)]
+    held_out_log_likelihood: Annotated[float, Meta(le=0.0)]
+    plain_log_likelihood: Annotated[float, Meta(le=0.0)]
+    strengths: Annotated[list[Weight], Meta(min_length=1)]
+    start: PopulationRowSpec | None = None
+    # action id -> PopulationRowSpec; likewise.
     transitions: dict[str, Any] = {}
 
 
@@ -177,25 +215,39 @@ class TaskFile(Spec):
     description: str = ""
     end_action: ActionId | None = None
     priors: PriorsSpec = msgspec.field(default_factory=PriorsSpec)
+    population: PopulationSpec | None = None
     memberships: MembershipsSpec = msgspec.field(default_factory=MembershipsSpec)
 
 
 
 
-def load_task(path: StrPath) -> Task:
+def load_task(path: StrPath, *, population: bool = True) -> Task:
     """Read, validate and convert a task file; FileFormatError on any problem in it (a file
-    that cannot be read included)."""
-    return parse_task(read(path), path=path)
+    that cannot be read included). `population`: as parse_task's."""
+    return parse_task(read(path), path=path, population=population)
 
 
-def parse_task(data: bytes | str, *, path: StrPath = "<string>") -> Task:
-    """A task from TOML text; `path` is only used in error messages."""
-    spec = decode(data, TaskFile, path)
+def parse_task(data: bytes | str, *, path: StrPath = "<string>",
+               population: bool = True) -> Task:
+    """A task from TOML text; `path` is only used in error messages. Its priors include a
+    [population] section unless `population` is False (the task's plain prior, as a fit
+    starts from); the section is checked either way."""
+    try:
+        spec = decode(data, TaskFile, path)
+    except FileFormatError as exc:
+        raise _located(exc, data) from None
     ids = _check_actions(spec, path)
     index = {a: i for i, a in enumerate(ids)}
     if spec.end_action is not None and spec.end_action not in index:
         raise FileFormatError(path, "$.end_action", unknown_action(spec.end_action, ids))
     start, trans = _priors(spec.priors, index, path)
+    if spec.population is not None:
+        try:
+            fitted = _population(spec.population, index, start, trans, path)
+        except FileFormatError as exc:
+            raise _located(exc, data) from None
+        if population:
+            start, trans = fitted
     memberships = _memberships(spec.memberships, path)
     try:
         return Task(
@@ -209,6 +261,15 @@ def parse_task(data: bytes | str, *, path: StrPath = "<string>") -> Task:
         )
     except ValueError as exc:  # last line of defence: the checks above should catch it all
         raise FileFormatError(path, "$", str(exc)) from exc
+
+
+def _located(exc: FileFormatError, data: bytes | str) -> FileFormatError:
+    """A [population] error with the line its field is written on (a fitted section is
+    long, written by a program, and read by people when something is wrong with it)."""
+    if exc.line is not None or not exc.field.startswith("$.population"):
+        return exc
+    text = data.decode("utf-8", "replace") if isinstance(data, bytes) else data
+    return FileFormatError(exc.path, exc.field, exc.reason, line=line_of(text, exc.field))
 
 
 def _action(a: ActionSpec) -> Action:
@@ -277,6 +338,61 @@ def _priors(
                 path, where if given else "$.priors.default",
                 f"expected a row's priors to sum to at most {PRIOR_ROW_TOTAL:g} (where the"
                 f" learner's Dirichlet fit is exact), {where} sums to {row.sum():g}")
+    return start, trans
+
+
+# Frequencies written by `taskpref prior fit` sum to 1 within rounding (1e-16 per entry).
+_FREQUENCY_SUM = 1e-6
+
+
+def _population(
+    spec: PopulationSpec, index: dict[str, int], start: np.ndarray, trans: np.ndarray,
+    path: StrPath,
+) -> tuple[np.ndarray, np.ndarray]:
+    """[priors] plus each row's strength times its frequencies (docs/learning.md)."""
+    ids = list(index)
+    where = "$.population"
+    if spec.demonstrations < spec.people:
+        raise FileFormatError(path, f"{where}.demonstrations", f"expected at least people"
+                              f" ({spec.people}) demonstrations, got {spec.demonstrations}")
+    for name in ("held_out_log_likelihood", "plain_log_likelihood"):
+        if not math.isfinite(getattr(spec, name)):
+            raise FileFormatError(path, f"{where}.{name}", "expected a finite number <= 0,"
+                                  f" got {getattr(spec, name)}")
+    for n, s in enumerate(spec.strengths):
+        if not math.isfinite(s):
+            raise FileFormatError(path, f"{where}.strengths[{n}]",
+                                  f"expected a finite number >= 0, got {s}")
+    start, trans = start.copy(), trans.copy()
+    rows: list[tuple[str, Any, np.ndarray]] = []
+    if spec.start is not None:
+        rows.append((f"{where}.start", spec.start, start))
+    for row, value in spec.transitions.items():
+        at = f"{where}.transitions{key_segment(row)}"
+        if row not in index:
+            raise FileFormatError(path, at, unknown_action(row, ids))
+        rows.append((at, convert(value, PopulationRowSpec, at, path), trans[index[row]]))
+    low, high = PRIOR_RANGE
+    for at, row_spec, alpha in rows:
+        s = row_spec.strength
+        if not math.isfinite(s) or s > high:
+            raise FileFormatError(path, f"{at}.strength",
+                                  f"expected a strength from 0 to {high:g}, got {s:g}")
+        freq = np.zeros(len(ids))
+        for key, value in row_spec.frequencies.items():
+            f_at = f"{at}.frequencies{key_segment(key)}"
+            if key not in index:
+                raise FileFormatError(path, f_at, unknown_action(key, ids))
+            freq[index[key]] = convert(value, Probability, f_at, path)
+        if row_spec.frequencies and abs(freq.sum() - 1.0) > _FREQUENCY_SUM:
+            raise FileFormatError(path, f"{at}.frequencies",
+                                  f"expected frequencies summing to 1, got {freq.sum():.9g}")
+        alpha += s * freq
+        if alpha.max() > high or alpha.sum() > PRIOR_ROW_TOTAL:
+            raise FileFormatError(
+                path, f"{at}.strength", f"expected a row's priors (with [priors]) to be at"
+                f" most {high:g} and to sum to at most {PRIOR_ROW_TOTAL:g} (where the"
+                f" learner's Dirichlet fit is exact), got {alpha.max():g} and {alpha.sum():g}")
     return start, trans
 
 

@@ -19,6 +19,8 @@ COMMANDS = {
              "the whole system with a virtual user, then what it learned"),
     "up": ("taskpref.tools.run.up", "start the router and every service; Ctrl-C stops them"),
     "simulate": ("taskpref.tools.experiments.simulate", "run the paper's simulation experiment"),
+    "prior": ("taskpref.tools.experiments.prior",
+              "fit a population prior to recorded people into a task file (`prior fit`)"),
     "bench": ("taskpref.tools.bench.selection", "time one question selection per engine"),
     "bench-latency": ("taskpref.tools.bench.latency",
                       "time an action to the learner's question, across processes"),
