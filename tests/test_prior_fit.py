@@ -211,3 +211,21 @@ def test_the_live_learner_starts_from_the_fitted_prior_and_relearns_it_exactly(
     assert cli(["replay", str(out), "--relearn"]) == 0
     stdout = capsys.readouterr().out
     assert "session fitted:" in stdout and "identical" in stdout
+
+
+def test_a_folder_gives_its_files_of_the_task_and_a_named_file_of_another_is_an_error(
+        recorded, tmp_path, capsys):
+    folder = tmp_path / "people"
+    folder.mkdir()
+    (folder / "three.mcap").write_bytes(recorded.read_bytes())
+    (folder / "tea.toml").write_bytes(USERS.path("breakfast/tea").read_bytes())
+    out = tmp_path / "out.toml"
+    assert cli(["prior", "fit", str(folder), "-o", str(out), "--task", "sandwich",
+                "--quiet"]) == 0
+    captured = capsys.readouterr()
+    assert "3 people, 6 demonstrations" in captured.out
+    assert f"{folder / 'tea.toml'}: a dataset of another task" in captured.err
+    assert cli(["prior", "fit", str(recorded), "-o", str(out), "--force", "--task",
+                "breakfast/tea"]) == 2
+    (err,) = capsys.readouterr().err.strip().splitlines()
+    assert f"{recorded}: session p1: a session of task 'sandwich', expected 'breakfast-tea'" in err

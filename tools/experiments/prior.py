@@ -144,7 +144,7 @@ def read_people(inputs: list[str], task: Task, progress=None) -> People:
     ended: dict[tuple[str, str], set[int]] = {}
     for path, explicit in _expand(inputs):
         if _is_recording(path):
-            _read_recording(path, task, sessions, ended)
+            _read_recording(path, task, explicit, sessions, ended, people.skipped)
             people.sources.append(_source(path))
         else:
             if not explicit and _dataset_task_name(path) != task.name:
@@ -173,7 +173,10 @@ def read_people(inputs: list[str], task: Task, progress=None) -> People:
     return people
 
 
-def _read_recording(path: Path, task: Task, sessions: dict, ended: dict) -> None:
+def _read_recording(path: Path, task: Task, explicit: bool, sessions: dict, ended: dict,
+                    skipped: list[str]) -> None:
+    """Add the recording's sessions of `task`: a session of another task (its learner's
+    SessionConfigured says so) is an error in a file named, skipped in a folder."""
     from taskpref.schemas import keys
     from taskpref.schemas.messages import (
         ActionObserved,
@@ -184,26 +187,40 @@ def _read_recording(path: Path, task: Task, sessions: dict, ended: dict) -> None
     from taskpref.schemas.task_file import unknown_action
     from taskpref.tools.recordings.recording import open_recording
 
+    own: dict[tuple[str, str], dict[int, dict[int, str]]] = {}
+    own_ended: dict[tuple[str, str], set[int]] = {}
+    other: dict[tuple[str, str], str] = {}
     with open_recording(path) as rec:
         for m in rec.messages({"config", "demo", "action"}):
             message = keys.decoder_for(m.channel).decode(m.payload)
             who = (m.robot, m.session)
             if isinstance(message, SessionConfigured) and message.task != task.name:
-                raise ValueError(f"{path}: session {m.session}: a session of task"
-                                 f" {message.task!r}, expected {task.name!r}")
-            if isinstance(message, DemoEnded):
-                ended.setdefault(who, set()).add(message.demo)
+                other.setdefault(who, message.task)
+            elif isinstance(message, DemoEnded):
+                own_ended.setdefault(who, set()).add(message.demo)
             elif isinstance(message, ActionObserved):
-                if message.action not in task.ids:
-                    raise ValueError(f"{path}: session {m.session}, demonstration"
-                                     f" {message.demo}, step {message.step}: "
-                                     + unknown_action(message.action, task.ids))
-                steps = sessions.setdefault(who, {}).setdefault(message.demo, {})
+                steps = own.setdefault(who, {}).setdefault(message.demo, {})
                 steps[message.step] = message.action
             elif isinstance(message, ActionRetracted):
-                steps = sessions.get(who, {}).get(message.demo, {})
+                steps = own.get(who, {}).get(message.demo, {})
                 if steps.get(message.step) == message.action:
                     del steps[message.step]
+    for (robot, session), name in other.items():
+        if explicit:
+            raise ValueError(f"{path}: session {session}: a session of task {name!r},"
+                             f" expected {task.name!r}")
+        skipped.append(f"{path}: session {session}: a session of task {name!r}")
+        own.pop((robot, session), None)
+    for who, demos in own.items():
+        for demo, steps in demos.items():
+            for step, action in steps.items():
+                if action not in task.ids:
+                    raise ValueError(f"{path}: session {who[1]}, demonstration {demo}, step"
+                                     f" {step}: " + unknown_action(action, task.ids))
+        merged = sessions.setdefault(who, {})
+        for demo, steps in demos.items():
+            merged.setdefault(demo, {}).update(steps)
+        ended.setdefault(who, set()).update(own_ended.get(who, set()))
 
 
 def _recordings_task(inputs: list[str]) -> tuple[str, str] | None:
