@@ -341,7 +341,7 @@ class Collector:
 
 
 def in_process_session(session: str, seed: int, demos: int,
-                       demo_seed: int | None = None, learner_options: str = "default",
+                       demo_seed: int | None = None, learner_options: str | None = None,
                        ) -> ModelUpdated | dict:
     """What the learner service should end a session with: the same core learner
     (`new_learner`, strategy T, exact engine, the learner's --seed and --learner-options),
@@ -355,7 +355,8 @@ def in_process_session(session: str, seed: int, demos: int,
     task = load_task(TASK_PATH)
     user = load_user(USER_PATH, task)
     config = LearnerConfig(strategy="T", engine="exact", seed=seed,
-                           learner_options=learner_options)
+                           **({} if learner_options is None else
+                              {"learner_options": learner_options}))
     learner = new_learner(task, config, session)
     teacher = VirtualTeacher(task, user, seed).teacher  # DeterministicTeacher on seed's truth
     demo_seed = seed if demo_seed is None else demo_seed

@@ -41,15 +41,17 @@ __all__ = [
 
 ENGINES = ("exact", "montecarlo")
 
-# The service asks at most one question per action and none after a demonstration (a turn
-# begins with an action), so its default learner is the core's without the question phases
-# (LearnerOptions.watching(), docs/learning.md); recordings made with "default" relearn as
-# they were made.
-# (the names of core LearnerOptions' constructors: the core is imported when a learner is made)
-# "vocabulary" is LearnerOptions.live(): the "how often?" question and the rules of sensible
-# questions, one question per action. A session records the name in its SessionConfigured.
-LEARNER_OPTIONS = {"default": "watching", "paper": "paper", "vocabulary": "live",
-                   "review": "reviewing"}
+# The learners a service runs, by name (docs/learning.md, "What the learner service runs"):
+# the names of core LearnerOptions' constructors (the core is imported when a learner is
+# made). "review" (the default) is the core's defaults with the question phase after each
+# demonstration; "watching" the paper's questions, one per action; "vocabulary" the "how
+# often?" question and the rules of sensible questions, one question per action. A session
+# records the name in its SessionConfigured.
+LEARNER_OPTIONS = {"review": "reviewing", "watching": "watching", "vocabulary": "live",
+                   "paper": "paper"}
+DEFAULT_LEARNER_OPTIONS = "review"
+# Names recordings and study files made before give the learners: "default" was watching's.
+LEARNER_OPTION_ALIASES = {"default": "watching"}
 
 # What shapes a learner's behaviour is its config less these (where and how long it runs).
 _NOT_BEHAVIOUR = ("robot", "service", "snapshot_dir", "question_timeout_s", "max_live_sessions",
@@ -76,8 +78,12 @@ def _one_of(kind: type, words: str) -> Rule:
     return rule
 
 
-def _among(choices: Any) -> Rule:
+def _among(choices: Any, aliases: dict[str, str] | None = None) -> Rule:
+    """One of `choices`; an alias is taken as the choice it names."""
+    aliases = aliases or {}
+
     def rule(name: str, value: Any) -> str:
+        value = aliases.get(value, value) if isinstance(value, str) else value
         if value not in choices:
             raise ValueError(f"{name} must be one of {', '.join(choices)}, got {value!r}")
         return value
@@ -140,13 +146,13 @@ class LearnerConfig:
     criterion:          "entropy" (the paper's Delta H) or "mutual_information".
     tau:                T's threshold on the score (lower is better; paper -0.29).
     alternate_families: alternate FQ and DQ questions (the paper's user study).
-    learner_options:    "default" (core LearnerOptions.watching(): the paper's questions, one
-                        per action, none after a demonstration) or "paper"
-                        (LearnerOptions.paper(), the learner of recordings made before the
-                        options existed) or "vocabulary" (LearnerOptions.live(): the "how
-                        often?" question and the rules of sensible questions, docs/learning.md)
-                        or "review" (LearnerOptions.reviewing(): "vocabulary" and the question
-                        phase after each demonstration, docs/architecture.md).
+    learner_options:    "review" (core LearnerOptions.reviewing(): the "how often?" question,
+                        the rules of sensible questions and the question phase after each
+                        demonstration, docs/architecture.md), "watching" (LearnerOptions.
+                        watching(): the paper's questions, one per action, none after; called
+                        "default" in recordings made before), "vocabulary" (LearnerOptions.
+                        live(): "review" without the question phase) or "paper" (LearnerOptions.
+                        paper(), the learner of recordings made before the options existed).
     engine:             "exact" (quadrature) or "montecarlo" (`samples` draws per row).
     question_timeout_s: a question unanswered this long expires; 0 (the default) means never.
     snapshot_dir:       one <session>.json per session, rewritten after every change; None: off.
@@ -169,7 +175,8 @@ class LearnerConfig:
                               _one_of(Criterion, "entropy or mutual_information"))
     tau: float = _setting(PAPER_TAU, _finite)
     alternate_families: bool = _setting(False, _flag)
-    learner_options: str = _setting("default", _among(LEARNER_OPTIONS))
+    learner_options: str = _setting(DEFAULT_LEARNER_OPTIONS,
+                                    _among(LEARNER_OPTIONS, LEARNER_OPTION_ALIASES))
     engine: str = _setting("exact", _among(ENGINES))
     samples: int = _setting(100_000, _integer(2))
     question_timeout_s: float = _setting(0.0, _seconds(never=True, as_float=True))

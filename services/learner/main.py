@@ -74,10 +74,12 @@ def add_learner_arguments(parser: argparse.ArgumentParser) -> None:
                        help="alternate frequency and disambiguation questions (the user study)")
     group.add_argument("--learner-options", choices=tuple(LEARNER_OPTIONS),
                        default=defaults.learner_options,
-                       help="the learner's questions and rules: default (the paper's questions,"
-                       " answered and done ones skipped), paper (the paper's learner) or"
-                       " vocabulary (\"how often?\" too, no implausible or denying questions);"
-                       f" recorded with each session (default {defaults.learner_options})")
+                       help="the learner's questions and rules: review (\"how often?\" too, no"
+                       " implausible or denying questions, and questions after each"
+                       " demonstration), watching (the paper's questions, one per action),"
+                       " vocabulary (review's, one per action and none after) or paper (the"
+                       " paper's learner); recorded with each session (default"
+                       f" {defaults.learner_options})")
     group.add_argument("--engine", choices=ENGINES, default=defaults.engine,
                        help=f"posterior engine (default {defaults.engine})")
     group.add_argument("--samples", type=int, default=defaults.samples,

@@ -55,7 +55,7 @@ from taskpref.schemas.topology import (
     start_order,
 )
 from taskpref.services.kit.defaults import DEFAULT_ENDPOINT
-from taskpref.services.learner.config import LEARNER_OPTIONS
+from taskpref.services.learner.config import DEFAULT_LEARNER_OPTIONS, LEARNER_OPTIONS
 from taskpref.tools.run.options import (
     DASHBOARD_MODES,
     SECURE_ENDPOINT,
@@ -118,8 +118,8 @@ def add_arguments(parser: argparse.ArgumentParser, *, demo: bool = False) -> Non
     g.add_argument("--tau", type=float, default=None,
                    help="learner T's threshold on the question score (default the learner's)")
     g.add_argument("--learner-options", choices=tuple(LEARNER_OPTIONS),
-                   default="default", help="the learner's questions and rules (`taskpref"
-                   " learner --help`; default: default)")
+                   default=DEFAULT_LEARNER_OPTIONS, help="the learner's questions and rules"
+                   f" (`taskpref learner --help`; default {DEFAULT_LEARNER_OPTIONS})")
     g.add_argument("--alternate", action="store_true",
                    help="alternate frequency and disambiguation questions (the user study)")
     g.add_argument("--question-timeout", metavar="SECONDS", type=float, default=None,
@@ -571,8 +571,7 @@ def _start_learners(sup: Supervisor, args: argparse.Namespace, connect: list[str
         learner += ["--tau", repr(args.tau)]
     if args.alternate:
         learner += ["--alternate"]
-    if args.learner_options != "default":
-        learner += ["--learner-options", args.learner_options]
+    learner += ["--learner-options", args.learner_options]
     if args.question_timeout is not None:
         learner += ["--question-timeout", repr(args.question_timeout)]
     more = learner_instances(args.learners)[1:]

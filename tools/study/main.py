@@ -321,8 +321,7 @@ def _up_argv(study: Study, step: Step, args: argparse.Namespace, out: Path, reco
         argv += ["--tau", repr(condition.tau)]
     if condition.alternate:
         argv.append("--alternate")
-    if condition.learner_options != "default":
-        argv += ["--learner-options", condition.learner_options]
+    argv += ["--learner-options", condition.learner_options]
     if args.virtual:
         argv += ["--answerer", "virtual", "--session", step.session, "--source", "virtual",
                  "--demos", str(study.demos)]
