@@ -478,8 +478,14 @@ _TOP_LINE = re.compile(r"^(\d+)\. (\*\*)?`([-+]\d+\.\d{3})` (.*?)( — asked\*\*
 
 def test_the_best_questions_are_named_in_english_with_their_recorded_scores(session):
     tops = _last_at_each_step(columns(session["rrd"], "/questions/top", "TextDocument:text"))
-    asked = [m for m in _decoded(session["bus"], "question") if isinstance(m, QuestionAsked)]
-    assert asked
+    every = [m for m in _decoded(session["bus"], "question") if isinstance(m, QuestionAsked)]
+    # a question phase's questions share their demonstration's last step: the panel there
+    # shows the last of them; each is in the session's log
+    asked = [m for m in every if m.phase == "watching"]
+    assert asked and len(asked) < len(every)
+    log = " ".join(text for _, (text, *_) in columns(session["rrd"], "/session/log",
+                                                      "TextLog:text"))
+    assert all(m.text in log for m in every if m.phase == "review")
     for m in asked:
         text = tops[_step_of(session, m)][0]
         ranked = [x for x in map(_TOP_LINE.match, text.splitlines()) if x is not None]
@@ -519,7 +525,7 @@ def test_what_have_you_learned_speaks_as_the_learner_does(session):
     said = msgspec.json.decode(learner.query_explain(
         f"taskpref/{ROBOT}/rpc/explain", f"session={SESSION}"))
     assert bullets == said["lines"]
-    assert bullets[0] == "You started by taking the bread every time so far (2 of 2)."
+    assert bullets[0].startswith("You started by taking the bread every time so far (2 of 2)")
 
 
 def _rewritten(session, change) -> list[tuple[str, bytes, int]]:
@@ -563,7 +569,8 @@ def test_a_recording_without_the_learners_words_shows_the_keys_and_says_so(sessi
     [*_, (_, last)] = columns(out, "/session/learned", "TextDocument:text")
     assert last[0].endswith(f"- {NO_EXPLANATION}")
     tops = _last_at_each_step(columns(out, "/questions/top", "TextDocument:text"))
-    asked = [m for m in _decoded(session["bus"], "question") if isinstance(m, QuestionAsked)]
+    asked = [m for m in _decoded(session["bus"], "question") if isinstance(m, QuestionAsked)
+             and m.phase == "watching"]  # the phase's share a step (see above)
     for m in asked:
         ranked = [x for x in map(_TOP_LINE.match, tops[_step_of(session, m)][0].splitlines())
                   if x is not None]

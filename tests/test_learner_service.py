@@ -59,7 +59,7 @@ from taskpref.services.kit.signals import StopSignal
 from taskpref.services.kit.worker import Inbox
 from taskpref.services.learner import main as learner_main
 from taskpref.services.learner import service as service_module
-from taskpref.services.learner.config import new_learner
+from taskpref.services.learner.config import LEARNER_OPTIONS, new_learner
 from taskpref.services.learner.service import (
     OUTPUT_CHANNELS,
     LearnerConfig,
@@ -89,14 +89,17 @@ def decode(key: str, payload: bytes) -> Message:
 
 
 class Rig:
-    """A learner service on a MemoryBus, fed through an Inbox; capture and dialogue writers."""
+    """A learner service on a MemoryBus, fed through an Inbox; capture and dialogue writers.
+    Its learner asks one question per action and none after a demonstration ("watching")
+    unless the test says otherwise: the question phase has tests of its own
+    (test_question_phase.py, and below)."""
 
     def __init__(self, *, bus: MemoryBus | None = None, task: Task = TASK, clock=None,
                  sources: bool = False, **config):
         self.bus = bus or MemoryBus()
         self.clock = clock or FakeClock()
         self.task = task
-        self.config = LearnerConfig(robot=ROBOT, **config)
+        self.config = LearnerConfig(robot=ROBOT, **({"learner_options": "watching"} | config))
         self.sources = sources  # as over Zenoh: each writer a process of its own, named
         if sources:
             self.capture = MessageWriter(self.bus.client("capture-1"), publisher="capture")
@@ -256,19 +259,24 @@ def test_each_action_gives_the_model_then_exactly_one_question_or_none(strategy)
 
 
 @pytest.mark.parametrize(
-    ("strategy", "user", "alternate"),
-    [("A", "classic", False), ("R", "deli", False), ("T", "garden", True), ("A", "stacked", True)],
+    ("strategy", "user", "alternate", "options"),
+    [("A", "classic", False, "review"), ("R", "deli", False, "watching"),
+     ("T", "garden", True, "review"), ("A", "stacked", True, "watching"),
+     ("R", "classic", False, "review")],
 )
-def test_a_session_over_the_bus_equals_run_session(strategy, user, alternate):
+def test_a_session_over_the_bus_equals_run_session(strategy, user, alternate, options):
+    """simulate's run_session (with its question phases after each demonstration, when the
+    learner has them) and the service over the bus: the same questions, the same model."""
     truth, demos = truth_and_demos(user, 3)
     seed, session = 11, "equal-1"
     learner_rng, _ = session_generators(seed, session)
+    core = getattr(LearnerOptions, LEARNER_OPTIONS[options])()
     reference = Learner(TASK, ExactEngine(TASK.memberships), strategy=strategy, tau=-0.28,
-                        alternate_families=alternate, options=LearnerOptions.watching(),
-                        rng=learner_rng)
+                        alternate_families=alternate, options=core, rng=learner_rng)
     run_session(TASK, truth, demos, reference, DeterministicTeacher(truth, TASK.memberships))
 
-    rig = Rig(strategy=strategy, tau=-0.28, alternate_families=alternate, seed=seed)
+    rig = Rig(strategy=strategy, tau=-0.28, alternate_families=alternate, seed=seed,
+              learner_options=options)
     rig.teach(session, DeterministicTeacher(truth, TASK.memberships))
     out = rig.play(session, demos)
 
@@ -772,7 +780,7 @@ def test_the_explain_and_status_queryables_answer():
         ("seed", -3, "seed"),
         ("robot", "two words", "robot name"),
         ("learner_options", "mine",
-         "learner_options must be one of default, paper, vocabulary, review, got 'mine'"),
+         "learner_options must be one of review, watching, vocabulary, paper, got 'mine'"),
         ("max_live_sessions", True, "max_live_sessions must be an integer >= 1, got True"),
         ("idle_archive_s", float("inf"), "idle_archive_s must be a finite number of seconds"),
         ("finished_archive_s", -1, "finished_archive_s must be a finite number of seconds"),
@@ -805,7 +813,7 @@ def test_command_line_options_become_a_config(tmp_path):
     assert (config.engine, config.samples) == ("montecarlo", 5000)
     off = learner_main.learner_config(parser.parse_args(["--no-snapshots"]), "robo")
     assert off.snapshot_dir is None and off.strategy == "T"
-    assert off.learner_options == "default"
+    assert off.learner_options == "review"
     wide = learner_main.learner_config(parser.parse_args(["--learner-options", "vocabulary"]),
                                        "robo")
     assert wide.describe()["learner_options"] == "vocabulary"
@@ -813,7 +821,11 @@ def test_command_line_options_become_a_config(tmp_path):
     assert (options.how_often, options.again, options.review_questions) == (
         True, "repeatable", 0)
     assert options.plausibility_floor > 0 and options.denial_risk < 1
-    assert not new_learner(load_task(default_task_path()), off, "s").options.how_often
+    default = new_learner(load_task(default_task_path()), off, "s").options
+    assert default.how_often and default.review_questions > 0  # the question phase
+    watching = LearnerConfig(learner_options="default")  # the name older recordings give it
+    assert watching.learner_options == "watching"
+    assert not new_learner(load_task(default_task_path()), watching, "s").options.how_often
     with pytest.raises(SystemExit):
         parser.parse_args(["--learner-options", "wide"])
     with pytest.raises(ValueError, match="learner options: samples"):

@@ -35,6 +35,7 @@ from typing import Any
 
 from taskpref.schemas import keys
 from taskpref.schemas.messages import (
+    PHASE_GOES_ON,
     ActionObserved,
     AnswerGiven,
     DemoEnded,
@@ -54,7 +55,7 @@ from taskpref.tools.run.supervisor import (
 )
 
 __all__ = ["BenchError", "Harness", "LearnerClient", "Reply", "Sent", "ends_turn",
-           "replies_to"]
+           "replies_to", "asks_after", "ends_phase"]
 
 
 class BenchError(RuntimeError):
@@ -179,6 +180,18 @@ class Reply:
 def replies_to(m: Message, demo: int, step: int) -> bool:
     """The learner's reply to the action `step` of `demo`: a question, or none."""
     return isinstance(m, QuestionAsked | NoQuestion) and (m.demo, m.step) == (demo, step)
+
+
+def asks_after(m: Message, demo: int) -> bool:
+    """Whether m is a question of the learner's question phase after demonstration demo."""
+    return isinstance(m, QuestionAsked) and m.phase == "review" and m.demo == demo
+
+
+def ends_phase(m: Message, demo: int) -> bool:
+    """Whether m ends the learner's question phase after demonstration demo
+    (docs/architecture.md, "The question phase")."""
+    return (isinstance(m, TurnEnded) and m.phase == "review" and m.demo == demo
+            and m.outcome not in PHASE_GOES_ON)
 
 
 def ends_turn(m: Message, demo: int, step: int) -> bool:

@@ -70,7 +70,15 @@ from taskpref.schemas.messages import (
     TurnEnded,
 )
 from taskpref.schemas.shipped import default_task_path, default_user_paths
-from taskpref.tools.bench.client import BenchError, Harness, LearnerClient, ends_turn, replies_to
+from taskpref.tools.bench.client import (
+    BenchError,
+    Harness,
+    LearnerClient,
+    asks_after,
+    ends_phase,
+    ends_turn,
+    replies_to,
+)
 from taskpref.tools.report.output import write_atomically, write_json
 from taskpref.tools.report.progress import TerminalBar
 from taskpref.tools.report.stats import load_average, machine, ms, show, summary, table
@@ -312,6 +320,7 @@ class _Client:
         player.step += 1
         if not player.queue:
             client.demo_ended(player.name, demo, player.step)
+            self._question_phase(player, demo)
         return TurnRecord(
             session=player.name, demo=demo, step=step, action=action,
             reply="question_asked" if isinstance(reply, QuestionAsked)
@@ -322,6 +331,16 @@ class _Client:
             learner_side_ms=(reply.stamp_ns - sent.message.stamp_ns) / 1e6,
             answer_to_model_ms=to_model,
         )
+
+    def _question_phase(self, player: _Player, demo: int) -> None:
+        """The learner's questions after the demonstration (not timed: no action asks
+        them), each answered, until the phase ends."""
+        while True:
+            _, m = self._wait(player, lambda m: asks_after(m, demo) or ends_phase(m, demo),
+                              f"the question phase after demonstration {demo}")
+            if ends_phase(m, demo):
+                return
+            self.client.answer(player.name, m.question_id, player.answer(m), SERVICE)
 
     def _end_of_turn(self, player: _Player, demo: int, step: int, reply: Message,
                      answered) -> float | None:

@@ -51,6 +51,8 @@ from taskpref.tools.bench.client import (
     Harness,
     LearnerClient,
     Reply,
+    asks_after,
+    ends_phase,
     ends_turn,
     replies_to,
 )
@@ -171,6 +173,7 @@ class _User:
     step: int = 0
     sent_ns: int = 0  # the last action's publish time (perf_counter_ns)
     answered: bool = False  # the last action's question or no-question arrived
+    reviewing: bool = False  # in the learner's question phase after demonstration demo - 1
     next_s: float = 0.0  # when its next action is due (perf_counter)
 
 
@@ -255,6 +258,14 @@ class _Driver:
         if u is None:
             return False
         measured = u.sent_ns / 1e9 >= self.measure_from
+        if u.reviewing:  # answered, not timed: no action asks them
+            if asks_after(m, u.demo - 1):
+                self.client.answer(u.session, m.question_id, m.options[0].answer, "virtual")
+            elif ends_phase(m, u.demo - 1):
+                u.reviewing = False
+                self._next_demo(u)
+                self._schedule(u, time.perf_counter())
+            return False
         if replies_to(m, u.demo, u.step) and not u.answered:
             u.answered = True
             if measured:
@@ -271,14 +282,19 @@ class _Driver:
         if u.step == len(u.demos[u.demo]):
             self.client.demo_ended(u.session, u.demo, u.step)
             u.demo, u.step = u.demo + 1, 0
-            if u.demo == len(u.demos):
-                self.tally.finished += measured
-                self._end_session(u)
-                self._new_session(u)
-            else:
-                self.client.demo_started(u.session, u.demo)
+            u.reviewing = True  # the next demonstration after the learner's questions
+            self.tally.finished += measured and u.demo == len(u.demos)
+            return True
         self._schedule(u, max(time.perf_counter(), pace_due))
         return True
+
+    def _next_demo(self, u: _User) -> None:
+        """After the question phase: the next demonstration, or a new session."""
+        if u.demo == len(u.demos):
+            self._end_session(u)
+            self._new_session(u)
+        else:
+            self.client.demo_started(u.session, u.demo)
 
 
 # -- runs ---------------------------------------------------------------------------------
