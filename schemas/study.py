@@ -29,8 +29,8 @@ name, as on the command line (`task = "sandwich"`, `user = "deli"`, schemas/ship
                                      # finite number the criterion's scores can reach (at
                                      # most 0, services/core/selection.py: tau_range)
     alternate = true                 # optional: alternate FQ and DQ questions (default false)
-    learner_options = "watching"     # optional: review | watching | vocabulary | paper (the
-                                     # learner's --learner-options; default "review")
+    learner_options = "review"       # optional: watching | review | vocabulary | paper (the
+                                     # learner's --learner-options; default "watching")
     task = "../tasks/sandwich.toml"  # optional: this condition's task (default the study's)
     explain = true                   # optional: the page offers "What have you learned?"
                                      # (default true)
@@ -100,7 +100,7 @@ class ConditionSpec(Spec):
     explain: bool = True
     opening: Words | None = None
     # "default": the name files written before gave "watching"
-    learner_options: Literal["review", "watching", "vocabulary", "paper", "default"] = "review"
+    learner_options: Literal["watching", "review", "vocabulary", "paper", "default"] = "watching"
 
 
 class ParticipantSpec(Spec):
@@ -130,7 +130,7 @@ class Condition:
     task_name: str
     explain: bool = True  # the page offers "What have you learned?"
     opening: str | None = None  # the robot's first line on the page (None: the strategy's)
-    learner_options: str = "review"  # the learner's --learner-options
+    learner_options: str = "watching"  # the learner's --learner-options
 
 
 @dataclass(frozen=True)

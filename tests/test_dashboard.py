@@ -93,7 +93,9 @@ def session(tmp_path_factory):
     """Two demonstrations of learner A through every service; the dashboard saves them."""
     out = tmp_path_factory.mktemp("dashboards")
     bus = MemoryBus()
-    learner = LearnerService(bus, TASK, LearnerConfig(robot=ROBOT, strategy="A"))
+    # with the question phase: its questions are shown too
+    learner = LearnerService(bus, TASK, LearnerConfig(robot=ROBOT, strategy="A",
+                                                      learner_options="review"))
     capture = CaptureService(CaptureConfig(robot=ROBOT, session=SESSION, task=TASK, user=USER,
                                            demonstrations=2, seed=0), bus, clock=lambda: 0.0)
     dialogue_config = DialogueConfig(robot=ROBOT, task=TASK, user=USER, speech=SpeechConfig("none"))

@@ -780,7 +780,7 @@ def test_the_explain_and_status_queryables_answer():
         ("seed", -3, "seed"),
         ("robot", "two words", "robot name"),
         ("learner_options", "mine",
-         "learner_options must be one of review, watching, vocabulary, paper, got 'mine'"),
+         "learner_options must be one of watching, review, vocabulary, paper, got 'mine'"),
         ("max_live_sessions", True, "max_live_sessions must be an integer >= 1, got True"),
         ("idle_archive_s", float("inf"), "idle_archive_s must be a finite number of seconds"),
         ("finished_archive_s", -1, "finished_archive_s must be a finite number of seconds"),
@@ -813,7 +813,7 @@ def test_command_line_options_become_a_config(tmp_path):
     assert (config.engine, config.samples) == ("montecarlo", 5000)
     off = learner_main.learner_config(parser.parse_args(["--no-snapshots"]), "robo")
     assert off.snapshot_dir is None and off.strategy == "T"
-    assert off.learner_options == "review"
+    assert off.learner_options == "watching"
     wide = learner_main.learner_config(parser.parse_args(["--learner-options", "vocabulary"]),
                                        "robo")
     assert wide.describe()["learner_options"] == "vocabulary"
@@ -821,11 +821,13 @@ def test_command_line_options_become_a_config(tmp_path):
     assert (options.how_often, options.again, options.review_questions) == (
         True, "repeatable", 0)
     assert options.plausibility_floor > 0 and options.denial_risk < 1
-    default = new_learner(load_task(default_task_path()), off, "s").options
-    assert default.how_often and default.review_questions > 0  # the question phase
+    assert not new_learner(load_task(default_task_path()), off, "s").options.how_often
     watching = LearnerConfig(learner_options="default")  # the name older recordings give it
     assert watching.learner_options == "watching"
-    assert not new_learner(load_task(default_task_path()), watching, "s").options.how_often
+    review = learner_main.learner_config(parser.parse_args(["--learner-options", "review"]),
+                                         "robo")
+    options = new_learner(load_task(default_task_path()), review, "s").options
+    assert options.how_often and options.review_questions > 0  # the question phase
     with pytest.raises(SystemExit):
         parser.parse_args(["--learner-options", "wide"])
     with pytest.raises(ValueError, match="learner options: samples"):

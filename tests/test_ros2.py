@@ -102,7 +102,7 @@ def question_of(task, q: dict) -> Question:
                     choices=tuple(index(c) for c in q["choices"]) or None)
 
 
-@pytest.mark.parametrize("options", ["default", "review"])
+@pytest.mark.parametrize("options", ["watching", "review"])
 def test_the_robots_topics_drive_a_session_to_the_model_of_the_core(options):
     """With "review", the learner asks about each demonstration after it ends: the robot
     answers those with no action pending, and the next demonstration waits for them."""
@@ -150,7 +150,7 @@ def test_the_robots_topics_drive_a_session_to_the_model_of_the_core(options):
     assert_same_model(_model(rig), expected)
     phase = [m for m in rig.decoded("question") if isinstance(m, QuestionAsked)
              and m.phase == "review"]
-    assert len(phase) == expected["reviewed"] and (options == "default") == (not phase)
+    assert len(phase) == expected["reviewed"] and (options == "watching") == (not phase)
     said = [m.text for m in rig.decoded("speech") if isinstance(m, Utterance)]
     assert rig.ros.on("say") == said and said  # every line, in the order said
     given = [m for m in rig.decoded("answer") if isinstance(m, AnswerGiven)]

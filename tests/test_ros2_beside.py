@@ -89,8 +89,8 @@ def _intrude(s: System, role: str, key: str, payload: bytes) -> None:
 
 
 @pytest.mark.parametrize(("kill", "secure", "options"),
-                         [(False, False, "default"), (True, False, "default"),
-                          (False, True, "default"), (False, False, "review")],
+                         [(False, False, "watching"), (True, False, "watching"),
+                          (False, True, "watching"), (False, False, "review")],
                          ids=["beside", "beside-killed-and-restarted", "beside-mutual-tls",
                               "beside-question-phase"])
 def test_the_node_beside_a_capture_and_a_dialogue_adds_the_robots_eyes_and_ears(

@@ -143,7 +143,7 @@ def test_a_study_file_gives_participants_their_rows_and_defaults(tmp_path):
     assert (p1.seed, p2.seed, p2.user_name) == (0, 7, "garden")
     assert p1.user_path.name == sorted((DEPLOY_DIR / "users").glob("*.toml"))[0].name
     assert study.session_name("p2", "threshold") == "lab-p2-threshold"
-    assert [c.learner_options for c in study.conditions] == ["default", "default", "vocabulary"]
+    assert [c.learner_options for c in study.conditions] == ["watching", "watching", "vocabulary"]
 
 
 def test_a_study_file_names_shipped_tasks_and_users_as_the_command_line_does(tmp_path):
@@ -260,7 +260,8 @@ MISTAKES = [
      'explain = "no"', "Expected `bool`"),
     (_mutate('learner_options = "vocabulary"', 'learner_options = "wide"'),
      "$.conditions[2].learner_options", 'learner_options = "wide"',
-     'expected learner_options = "default" | "paper" | "vocabulary" | "review", got \'wide\''),
+     'expected learner_options = "watching" | "review" | "vocabulary" | "paper" | "default",'
+     ' got \'wide\''),
     (_mutate('demos = 2', f'demos = 2\ntitle = "{"t" * 201}"'), "$.title", "title = ",
      "Expected `str` of length <= 200"),
 ]

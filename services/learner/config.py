@@ -43,13 +43,14 @@ ENGINES = ("exact", "montecarlo")
 
 # The learners a service runs, by name (docs/learning.md, "What the learner service runs"):
 # the names of core LearnerOptions' constructors (the core is imported when a learner is
-# made). "review" (the default) is the core's defaults with the question phase after each
-# demonstration; "watching" the paper's questions, one per action; "vocabulary" the "how
-# often?" question and the rules of sensible questions, one question per action. A session
-# records the name in its SessionConfigured.
-LEARNER_OPTIONS = {"review": "reviewing", "watching": "watching", "vocabulary": "live",
+# made). "watching" (the default: the numerics of every recording made before the other
+# learners) asks the paper's questions, one per action; "review" the core's defaults with
+# the question phase after each demonstration; "vocabulary" the "how often?" question and
+# the rules of sensible questions, one question per action. A session records the name in
+# its SessionConfigured.
+LEARNER_OPTIONS = {"watching": "watching", "review": "reviewing", "vocabulary": "live",
                    "paper": "paper"}
-DEFAULT_LEARNER_OPTIONS = "review"
+DEFAULT_LEARNER_OPTIONS = "watching"
 # Names recordings and study files made before give the learners: "default" was watching's.
 LEARNER_OPTION_ALIASES = {"default": "watching"}
 
@@ -146,11 +147,11 @@ class LearnerConfig:
     criterion:          "entropy" (the paper's Delta H) or "mutual_information".
     tau:                T's threshold on the score (lower is better; paper -0.29).
     alternate_families: alternate FQ and DQ questions (the paper's user study).
-    learner_options:    "review" (core LearnerOptions.reviewing(): the "how often?" question,
-                        the rules of sensible questions and the question phase after each
-                        demonstration, docs/architecture.md), "watching" (LearnerOptions.
-                        watching(): the paper's questions, one per action, none after; called
-                        "default" in recordings made before), "vocabulary" (LearnerOptions.
+    learner_options:    "watching" (core LearnerOptions.watching(): the paper's questions, one
+                        per action, none after; called "default" in recordings made before),
+                        "review" (LearnerOptions.reviewing(): the "how often?" question, the
+                        rules of sensible questions and the question phase after each
+                        demonstration, docs/architecture.md), "vocabulary" (LearnerOptions.
                         live(): "review" without the question phase) or "paper" (LearnerOptions.
                         paper(), the learner of recordings made before the options existed).
     engine:             "exact" (quadrature) or "montecarlo" (`samples` draws per row).

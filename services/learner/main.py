@@ -74,11 +74,11 @@ def add_learner_arguments(parser: argparse.ArgumentParser) -> None:
                        help="alternate frequency and disambiguation questions (the user study)")
     group.add_argument("--learner-options", choices=tuple(LEARNER_OPTIONS),
                        default=defaults.learner_options,
-                       help="the learner's questions and rules: review (\"how often?\" too, no"
+                       help="the learner's questions and rules: watching (the paper's"
+                       " questions, one per action), review (\"how often?\" too, no"
                        " implausible or denying questions, and questions after each"
-                       " demonstration), watching (the paper's questions, one per action),"
-                       " vocabulary (review's, one per action and none after) or paper (the"
-                       " paper's learner); recorded with each session (default"
+                       " demonstration), vocabulary (review's, one per action and none after)"
+                       " or paper (the paper's learner); recorded with each session (default"
                        f" {defaults.learner_options})")
     group.add_argument("--engine", choices=ENGINES, default=defaults.engine,
                        help=f"posterior engine (default {defaults.engine})")
