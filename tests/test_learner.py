@@ -503,6 +503,20 @@ def test_follow_up_asks_more_about_the_step_just_seen(task, engine, recipe):
     assert end.follow_up().question is None  # nothing is asked after the end action
 
 
+def test_min_gain_leaves_out_questions_worth_less(task, engine, recipe):
+    """A asks at a step only a question whose score is at most -min_gain; turned off it asks
+    the best one whatever its score."""
+    plain = make(task, engine, "A")
+    turn = plain.observe(recipe[0])
+    assert turn.question is not None and turn.score < 0
+    below = make(task, engine, "A", options=LearnerOptions(min_gain=-turn.score * 0.5))
+    assert below.observe(recipe[0]).question == turn.question
+    above = make(task, engine, "A", options=LearnerOptions(min_gain=-turn.score * 2))
+    skipped = above.observe(recipe[0])
+    assert skipped.question is None and skipped.best_score == pytest.approx(turn.score)
+    assert above.questions_asked == 0
+
+
 def test_answer_weight_keeps_a_share_of_the_shift(task, engine, recipe):
     full, half = (make(task, engine, "A", options=LearnerOptions(answer_weight=w))
                   for w in (1.0, 0.5))
@@ -530,7 +544,7 @@ def test_risk_criterion_scores_the_expected_kl_to_the_mean(task, engine, recipe)
 def test_learner_options_are_checked():
     for bad in ({"answer_model": "twice"}, {"plausibility_floor": 1.0},
                 {"context_penalty": -1.0}, {"review_questions": -1}, {"step_questions": 0},
-                {"answer_weight": 0.0}, {"answer_weight": 1.5}):
+                {"answer_weight": 0.0}, {"answer_weight": 1.5}, {"min_gain": -0.1}):
         with pytest.raises(ValueError):
             LearnerOptions(**bad)
 

@@ -105,7 +105,8 @@ def test_paper_and_learner_options_reach_the_learner(tmp_path):
         "answer_model": "project", "skip_answered": False, "skip_done": False,
         "plausibility_floor": 0.0, "context_penalty": 0.0, "review_questions": 0,
         "step_questions": 1, "answer_weight": 1.0, "adverbs": None, "choices": True,
-        "how_often": False, "again": "none", "scope": "context", "denial_risk": 1.0}
+        "how_often": False, "again": "none", "scope": "context", "denial_risk": 1.0,
+        "min_gain": 0.0}
     assert simulate(tmp_path / "ours", "--learners", "A") == 0
     ours = json.loads((tmp_path / "ours" / "results.json").read_text())
     assert ours["config"]["learner_options"]["answer_model"] == "factors"

@@ -321,7 +321,7 @@ class Learner:
                  steps_back: Callable[[], np.ndarray]) -> Turn:
         """A's or T's turn on a scored pool: each score raised by context_penalty per step
         back from the step in context (steps_back(): (Q,)), the best allowed question asked,
-        T's only below tau."""
+        T's only below tau, and neither's unless it scores at most -min_gain."""
         if self.options.context_penalty:
             scores = replace(scores, scores=scores.scores
                              + self.options.context_penalty * steps_back())
@@ -330,7 +330,8 @@ class Learner:
             return Turn(None, None, None, scores)
         best = scores.best(allowed, prefer=self.follow)
         best_score = float(scores.scores[best])
-        if self.strategy is Strategy.THRESHOLD and best_score > self.tau:
+        if (self.strategy is Strategy.THRESHOLD and best_score > self.tau
+                or self.options.min_gain and best_score > -self.options.min_gain):
             return Turn(None, None, best_score, scores, line=no_question_line(self.rng))
         return self._ask(pool[best], scores.evaluations[best], best_score, best_score, scores)
 

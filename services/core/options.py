@@ -36,7 +36,7 @@ class LearnerOptions:
     review_questions:   questions the learner may ask after a demonstration about any of its
                         steps (review()); 0 asks only while watching, as the paper does.
     step_questions:     questions the learner may ask at one step while watching (follow_up()
-                        asks the second and later ones); 1 as the paper does.
+                        asks the second and later ones); the paper asks 1.
     answer_weight:      how strongly an answer moves its row: the fraction of the projection's
                         shift that is kept (answer_model "factors"; 1 keeps all of it).
     adverbs:            the yes / no adverbs asked (None: every adverb of the task; () none).
@@ -49,6 +49,9 @@ class LearnerOptions:
                         questions are) or "rows" (every row, and the start).
     denial_risk:        ask no question whose answers denying a move of this demonstration
                         ("never", "neither") are likelier than this (1: no such limit).
+    min_gain:           ask (learners A and T) only a question whose score is at most
+                        -min_gain: the least expected entropy drop worth a person's answer
+                        (0: A always asks when a sensible question is left).
     """
 
     answer_model: str = "factors"
@@ -57,7 +60,7 @@ class LearnerOptions:
     plausibility_floor: float = 0.1
     context_penalty: float = 0.0
     review_questions: int = 6
-    step_questions: int = 1
+    step_questions: int = 2
     answer_weight: float = 1.0
     adverbs: tuple[str, ...] | None = None
     choices: bool = True
@@ -65,6 +68,7 @@ class LearnerOptions:
     again: str = "repeatable"
     scope: str = "context"
     denial_risk: float = 0.05
+    min_gain: float = 0.0
 
     def __post_init__(self):
         if self.answer_model not in ("factors", "project"):
@@ -85,6 +89,8 @@ class LearnerOptions:
             raise ValueError(f"again must be one of {', '.join(AGAIN)}, got {self.again!r}")
         if not 0.0 <= self.denial_risk <= 1.0:
             raise ValueError(f"denial_risk must be in [0, 1], got {self.denial_risk}")
+        if not 0.0 <= self.min_gain < float("inf"):
+            raise ValueError(f"min_gain must be a number >= 0, got {self.min_gain}")
         if self.scope not in SCOPES:
             raise ValueError(f"scope must be one of {', '.join(SCOPES)}, got {self.scope!r}")
         if self.adverbs is not None:

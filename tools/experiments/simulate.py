@@ -52,9 +52,9 @@ TEACHERS = ("expert", "noisy")
 ANSWER_MODELS = ("factors", "project")
 BREAKFAST = ("sandwich", "coffee", "tea", "cereals", "milk")
 BLAS_ENV = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
-# T's threshold without --paper: the 0.35-quantile of A's scores (docs/results.md, "The
-# vocabulary and sensible questions": within 10% of A's KL with some 60% fewer questions).
-DEFAULT_TAU_QUANTILE = 0.35
+# T's threshold without --paper: the 0.36-quantile of A's scores (docs/results.md, "Two
+# questions a step": within 10% of A's KL with some 60% fewer questions).
+DEFAULT_TAU_QUANTILE = 0.36
 
 
 # -- options --------------------------------------------------------------------------------
@@ -126,6 +126,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
            "its steps, or every row it or earlier ones reached (default: the learner's)")
     a("--context-penalty", metavar="C", type=float, default=0.0,
       help="score penalty of questions about the previous step (default: %(default)s)")
+    a("--min-gain", metavar="G", type=float, default=None,
+      help="ask only questions whose score is at most -G, the least expected entropy drop "
+           "worth an answer (default: the learner's)")
     a("--review-questions", metavar="N", type=int, default=None,
       help="questions the learner may ask after each demonstration about any of its steps "
            "(default: the learner's, 0 with --paper)")
@@ -268,6 +271,9 @@ def _learner_options(args: argparse.Namespace) -> LearnerOptions:
                              f"{args.adverbs!r}")
     if not (math.isfinite(args.context_penalty) and args.context_penalty >= 0.0):
         raise ValueError(f"--context-penalty must be >= 0, got {args.context_penalty}")
+    if args.min_gain is not None and not (math.isfinite(args.min_gain)
+                                          and args.min_gain >= 0.0):
+        raise ValueError(f"--min-gain must be >= 0, got {args.min_gain}")
     if args.review_questions is not None:
         _at_least("--review-questions", args.review_questions, 0)
     if args.step_questions is not None:
@@ -292,6 +298,7 @@ def _learner_options(args: argparse.Namespace) -> LearnerOptions:
         how_often=base.how_often if args.how_often is None else args.how_often,
         again=base.again if args.again is None else args.again,
         scope=base.scope if args.scope is None else args.scope,
+        min_gain=base.min_gain if args.min_gain is None else args.min_gain,
     )
 
 
