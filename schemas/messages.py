@@ -25,6 +25,7 @@ import msgspec
 
 __all__ = [
     "Message",
+    "Proof",
     "ErrorCode",
     "TurnOutcome",
     "DemoStarted",
@@ -86,12 +87,26 @@ def now_ns() -> int:
     return time.time_ns()
 
 
+MAX_CERTIFICATE = 4096  # a DER certificate's bytes (ours are about 500)
+MAX_SIGNATURE = 256  # an ECDSA P-256 signature's DER bytes are at most 72
+
+
+class Proof(msgspec.Struct, frozen=True, kw_only=True):
+    """Under the secure profile, whose stream a message is: the publisher's certificate
+    (DER) and its signature of (session, publisher, epoch) made with that certificate's key
+    (services/runtime/signed.py; docs/architecture.md, "Whose stream")."""
+
+    certificate: Annotated[bytes, msgspec.Meta(max_length=MAX_CERTIFICATE)]
+    signature: Annotated[bytes, msgspec.Meta(max_length=MAX_SIGNATURE)]
+
+
 class Message(msgspec.Struct, frozen=True, kw_only=True, tag_field="type"):
     """Fields every message has; unknown fields (from newer writers) are ignored.
 
     publisher, epoch, order: the publisher's stream (see the module doc). Messages written
     before streams existed have publisher "", epoch 0 and order None: their consumers take
-    them in arrival order.
+    them in arrival order. proof: the stream's signed epoch under the secure profile, left
+    out of the encoding when there is none (so messages without one are as before).
     """
 
     session: Name
@@ -100,6 +115,7 @@ class Message(msgspec.Struct, frozen=True, kw_only=True, tag_field="type"):
     publisher: Label = ""
     epoch: Epoch = 0
     order: Order | None = None
+    proof: Proof | msgspec.UnsetType = msgspec.UNSET
 
 
 # -- capture ------------------------------------------------------------------------------

@@ -172,6 +172,10 @@ class MemoryBus:
     """
 
     publisher_caches = False
+    # What signs the epochs of the messages written on it and what checks them (the secure
+    # profile's, services/runtime/signed.py): none unless a test sets them.
+    signer = None
+    verifier = None
 
     def __init__(self, payload_limit: PayloadLimit | None = None):
         self.payload_limit = payload_limit or PayloadLimit()
@@ -329,6 +333,8 @@ class MessageWriter:
         self.clock = clock
         self.publisher = publisher
         self.epoch = now_ns() if epoch is None else epoch
+        # under the secure profile, each message carries its session's signed epoch
+        self.signer = getattr(bus, "signer", None)
         self._seq: dict[str, int] = defaultdict(int)
         self._order: dict[str, int] = defaultdict(int)
         self._lock = threading.Lock()
@@ -350,6 +356,8 @@ class MessageWriter:
             if ordered:
                 order = self._order[session]
                 self._order[session] = order + 1
+        if self.signer is not None:
+            fields["proof"] = self.signer.proof(session, self.publisher, self.epoch)
         return message_type(session=session, seq=seq, stamp_ns=self.clock(),
                             publisher=self.publisher, epoch=self.epoch, order=order, **fields)
 

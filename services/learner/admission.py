@@ -6,10 +6,12 @@ flood of made-up names (20 000 of them, each a session of its own) must not cost
 a snapshot file and a publisher each, nor the turns of the sessions that run, so new sessions
 are admitted at most `per_s` a second from one publisher (its `source`, the Zenoh session
 that published it: services/kit/bus.py's SourcedHandler; those naming no source share one
-allowance), with bursts of `burst`, and at most `ALL` times that from all publishers
-together (a flood from many Zenoh sessions, or from one certificate's many processes under
-the secure profile, is bounded as well). What is not admitted is refused (too_many_sessions,
-counted in `refused`); a session whose first message is refused is not kept either
+allowance; under the secure profile its certificate, the identity that signed its epoch:
+services/runtime/signed.py, so a certificate's many processes share one allowance), with
+bursts of `burst`, and at most `ALL` times that from all publishers together (a flood from
+many Zenoh sessions or certificates is bounded as well). What is not admitted is refused
+(too_many_sessions, counted in `refused`, and per certificate in `refused_by_certificate`,
+the MAX_NAMED most refused); a session whose first message is refused is not kept either
 (service.py). docs/operations.md, "Floods".
 """
 
@@ -32,6 +34,7 @@ MAX_ALIVE_KNOWN = 1000
 
 ALL = 4  # all publishers together: this many times one publisher's allowance
 NO_SOURCE = "\0"  # the allowance of the messages that name no source
+MAX_NAMED = 20  # certificates whose refusals rpc/status names
 
 
 class Admission:
@@ -41,24 +44,39 @@ class Admission:
         self._all = RateLimit(ALL * per_s, ALL * burst)
         self.admitted = 0
         self.refused = 0
+        self.by_certificate: dict[str, int] = {}  # certificate identity -> refused
 
-    def admit(self, source: str | None, now_s: float) -> str | None:
-        """None if a new session from `source` may open now; else why not."""
-        if not self._each.take(NO_SOURCE if source is None else source, now_s):
-            self.refused += 1
-            return (f"a new session refused: at most {self.per_s:g} new sessions a second"
-                    f" from one publisher (bursts of {self.burst:g})")
+    def admit(self, source: str | None, now_s: float, identity: str | None = None) -> str | None:
+        """None if a new session from `source` (signed by certificate `identity`, under the
+        secure profile) may open now; else why not."""
+        if identity is not None:
+            if not self._each.take("cert:" + identity, now_s):
+                return self._refuse(identity, f"at most {self.per_s:g} new sessions a second"
+                                              f" from one certificate (bursts of"
+                                              f" {self.burst:g}; this one names {identity})")
+        elif not self._each.take(NO_SOURCE if source is None else source, now_s):
+            return self._refuse(None, f"at most {self.per_s:g} new sessions a second"
+                                      f" from one publisher (bursts of {self.burst:g})")
         if not self._all.take(now_s):
-            self.refused += 1
-            return (f"a new session refused: at most {ALL * self.per_s:g} new sessions a"
-                    f" second in all (bursts of {ALL * self.burst:g})")
+            return self._refuse(identity, f"at most {ALL * self.per_s:g} new sessions a"
+                                          f" second in all (bursts of {ALL * self.burst:g})")
         self.admitted += 1
         return None
 
-    def describe(self) -> dict[str, float | int]:
+    def _refuse(self, identity: str | None, why: str) -> str:
+        self.refused += 1
+        if identity is not None:
+            self.by_certificate[identity] = self.by_certificate.get(identity, 0) + 1
+            if len(self.by_certificate) > 10 * MAX_NAMED:  # keep the most refused
+                most = sorted(self.by_certificate.items(), key=lambda kv: -kv[1])
+                self.by_certificate = dict(most[:MAX_NAMED])
+        return f"a new session refused: {why}"
+
+    def describe(self) -> dict[str, object]:
+        most = sorted(self.by_certificate.items(), key=lambda kv: -kv[1])[:MAX_NAMED]
         return {"per_publisher_per_s": self.per_s, "burst": self.burst,
                 "all_per_s": ALL * self.per_s, "admitted": self.admitted,
-                "refused": self.refused}
+                "refused": self.refused, "refused_by_certificate": dict(most)}
 
 
 class OwnersAlive:

@@ -130,6 +130,8 @@ class LearnerService:
         self._lock = threading.RLock()
         self._sessions: dict[str, LearnerSession] = {}  # least recently active first
         self.admission = Admission(config.new_sessions_per_s, 4 * config.new_sessions_per_s)
+        # the secure profile's check of signed epochs (services/runtime/signed.py), or None
+        self._verifier = getattr(bus, "verifier", None)
         # a live session's messages before the others' (a flood of new names waits)
         self.lanes = Lanes(group=_session_of, known=self._sessions.__contains__)
         self._exact = ExactEngine(task.memberships) if config.engine == "exact" else None
@@ -376,9 +378,15 @@ class LearnerService:
         return channel, message
 
     def _take(self, channel: str, message: Message, source: str | None = None) -> None:
+        identity = None
+        if self._verifier is not None:  # the secure profile: the stream is a certificate's
+            try:
+                identity = self._verifier.identity(message)
+            except ValueError as exc:
+                raise Refused(ErrorCode.NOT_OWNER, str(exc)) from None
         new = message.session not in self._sessions and not self._store.has_archived(
             message.session)
-        if new and (why := self.admission.admit(source, self.clock())) is not None:
+        if new and (why := self.admission.admit(source, self.clock(), identity)) is not None:
             raise Refused(ErrorCode.TOO_MANY_SESSIONS, why)
         s = self._session(message.session)
         asked_s = None if s.pending is None else s.pending.asked_s
@@ -386,7 +394,7 @@ class LearnerService:
             out = s.take(channel, message, self.clock(), tau=self._tau,
                          criterion=self.config.criterion, source=source,
                          alive=lambda owner, publisher, claimant: self._owners.alive(
-                             s, owner, publisher, claimant, self.clock()))
+                             s, owner, publisher, claimant, self.clock()), identity=identity)
         except Refused:
             if new:  # a session its first message did not open is not kept
                 self._sessions.pop(s.name, None)

@@ -42,7 +42,10 @@ publisher's next message a duplicate), or with a newer one while the owner is st
 (`alive`: it would supersede it). A newer epoch from another source once the owner is gone is
 the publisher restarted (a new process is a new Zenoh session): it owns the stream from then
 on. A stream opened by a message that names no source (a plain put, a recording) has no
-owner to check, and a nameless publisher (`publisher` "") no owner at all.
+owner to check, and a nameless publisher (`publisher` "") no owner at all. Under the secure
+profile a stream also belongs to the certificate that signed its epoch (`identity`,
+services/runtime/signed.py): a message signed by another is refused (not_owner) whatever its
+epoch, and a newer epoch signed by the same one is that component restarted, there or not.
 docs/architecture.md, "Whose stream".
 """
 
@@ -166,11 +169,13 @@ class Before:
 
 @dataclass(frozen=True)
 class Owner:
-    """Whose a publisher's stream of the session is: the epoch of the instance that holds it
-    and the source it came from (None: its messages name none)."""
+    """Whose a publisher's stream of the session is: the epoch of the instance that holds it,
+    the source it came from (None: its messages name none) and the certificate identity
+    that signed that epoch (None: not under the secure profile)."""
 
     epoch: int
     source: str | None
+    identity: str | None = None
 
 
 # alive(owner, publisher, source): whether `owner`, the source holding that publisher's
@@ -231,15 +236,15 @@ class LearnerSession:
 
     def take(self, channel: str, message: Message, now_s: float, *, tau: float | None,
              criterion: str, source: str | None = None,
-             alive: SourceAlive | None = None) -> list[Out]:
+             alive: SourceAlive | None = None, identity: str | None = None) -> list[Out]:
         """Take one input message; Refused (nothing changed) if it cannot be taken.
 
         tau: learner T's threshold, stated in questions (None for other learners).
         source: who published it (None: not known); alive: whether the source holding a
         stream is still there (asked only of a newer epoch from another source; None: it
-        is taken to be).
+        is taken to be); identity: the certificate that signed its epoch (secure profile).
         """
-        accept = self._check_stream(channel, message, source, alive)
+        accept = self._check_stream(channel, message, source, alive, identity)
         match message:
             case ActionObserved():
                 out = self._on_action(message, now_s, tau, criterion)
@@ -269,7 +274,7 @@ class LearnerSession:
     # -- streams ------------------------------------------------------------------------------
 
     def _check_stream(self, channel: str, m: Message, source: str | None,
-                      alive: SourceAlive | None):
+                      alive: SourceAlive | None, identity: str | None = None):
         """Refused if m is not the next of its publisher's stream, or not from the component
         whose stream it is; else how to accept it."""
         owner = self.owners.get(m.publisher) if m.publisher else None  # a nameless one: none
@@ -278,8 +283,14 @@ class LearnerSession:
                 raise Refused(ErrorCode.SUPERSEDED,
                               f"from an earlier instance of {m.publisher or 'its publisher'}"
                               f" (epoch {m.epoch}), which epoch {owner.epoch} replaced")
-            if owner.source is not None and source != owner.source:
-                name = m.publisher or "its publisher"
+            name = m.publisher or "its publisher"
+            if owner.identity is not None and identity != owner.identity:
+                raise Refused(ErrorCode.NOT_OWNER,
+                              f"under {name}'s name (epoch {m.epoch}) signed by certificate"
+                              f" {identity or '(none)'}, not by {owner.identity}, whose"
+                              " stream it is")
+            restarted = identity is not None and m.epoch > owner.epoch  # signed by the owner
+            if owner.source is not None and source != owner.source and not restarted:
                 if m.epoch == owner.epoch:
                     raise Refused(ErrorCode.NOT_OWNER,
                                   f"under {name}'s name and epoch {m.epoch} from another"
@@ -317,7 +328,7 @@ class LearnerSession:
         def accept() -> None:
             streams[m.publisher] = Window(m.epoch, m.seq)
             if m.publisher and (owner is None or m.epoch > owner.epoch):
-                self.owners[m.publisher] = Owner(m.epoch, source)
+                self.owners[m.publisher] = Owner(m.epoch, source, identity)
 
         return accept
 

@@ -19,6 +19,8 @@ needs to carry on exactly where it stopped:
     owners                          per publisher: the epoch and the source (Zenoh session)
                                     whose stream it is (session.py, "Owners"); none in
                                     files written before streams had owners
+    identities                      per publisher: the certificate identity that signed
+                                    its owner's epoch, under the secure profile (none before)
     demo_open, actions, turn_open, demos_ended, finished
                                     where the demonstrations and the turn stand
     sent                            the next sequence number per output channel, so the
@@ -144,6 +146,7 @@ class SessionSnapshot(msgspec.Struct, frozen=True, kw_only=True):
     seen: dict[str, int] = {}
     windows: dict[str, dict[str, tuple[Count, int]]] = {}
     owners: dict[str, tuple[Count, str | None]] = {}
+    identities: dict[str, str] = {}
     demo_open: bool = False
     actions: Count = 0
     turn_open: bool = False

@@ -83,6 +83,8 @@ def to_snapshot(s: LearnerSession, *, task_fingerprint: str, config_fingerprint:
         windows={channel: {source: (w.epoch, w.last) for source, w in streams.items()}
                  for channel, streams in s.windows.items()},
         owners={publisher: (o.epoch, o.source) for publisher, o in s.owners.items()},
+        identities={publisher: o.identity for publisher, o in s.owners.items()
+                    if o.identity is not None},
         demo_open=s.demo_open,
         actions=s.actions,
         turn_open=s.turn_open,
@@ -132,7 +134,7 @@ def from_snapshot(snap: SessionSnapshot, learner: Learner, asked_s: float) -> Le
         actions=snap.actions, turn_open=snap.turn_open or pending is not None,
         demos_ended=snap.demos_ended, finished=snap.finished, pending=pending,
         closed=dict(snap.closed), windows=windows,
-        owners={publisher: Owner(epoch, source)
+        owners={publisher: Owner(epoch, source, snap.identities.get(publisher))
                 for publisher, (epoch, source) in snap.owners.items()},
         counted=snap.demo if started else None,
         last_question=snap.last_question, last_turn_end=snap.last_turn_end,

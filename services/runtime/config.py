@@ -14,6 +14,9 @@ Every service takes the same flags:
                                 with the certificate of --role, tls/ endpoints only
     --role NAME                 the role whose certificate to show (services/runtime/roles.py;
                                 default: the service's own)
+    --certificate NAME          under --secure, the component's own certificate
+                                (DIR/<role>@NAME.pem, `taskpref secure issue`) in place of
+                                its role's: whose streams it signs (signed.py)
 
 `build_config` starts from the file (or zenoh's defaults; under --secure, DIR/<role>.json5
 with its TLS files found in DIR), then applies the flags on top:
@@ -115,6 +118,7 @@ class ZenohOptions:
     max_payload: int = DEFAULT_MAX_PAYLOAD
     secure: Path | None = None  # a `taskpref secure init` directory
     role: str | None = None  # whose certificate under `secure`
+    certificate: str | None = None  # under `secure`, the component's own (DIR/<role>@<it>.pem)
 
     def __post_init__(self):
         if self.config_path is not None:
@@ -141,13 +145,18 @@ class ZenohOptions:
                              " give one (--secure makes the whole configuration)")
         if self.role is None:
             raise ValueError(f"--secure {self.secure}: give --role")
+        if self.certificate is not None:
+            try:
+                check_name("certificate", self.certificate)
+            except ValueError as exc:
+                raise ValueError(f"--certificate: {exc}") from None
         object.__setattr__(self, "secure", Path(self.secure))
         for option, endpoints in (("--connect", self.connect), ("--listen", self.listen)):
             for e in endpoints:
                 if e.split("/", 1)[0] not in _SECURE:
                     raise ValueError(f"{option} {e}: --secure takes {' or '.join(_SECURE)}/"
                                      f" endpoints only (e.g. tls/localhost:{DEFAULT_SECURE_PORT})")
-        SecureDir(self.secure).check_role(self.role, self.robot)
+        SecureDir(self.secure).check_role(self.role, self.robot, self.certificate)
 
     @property
     def payload_limit(self) -> PayloadLimit:
@@ -159,7 +168,8 @@ class ZenohOptions:
         if self.config_path is not None:
             parts.append(f"config {self.config_path}")
         if self.secure is not None:
-            parts.append(f"secure {self.secure} as {self.role}")
+            parts.append(f"secure {self.secure} as {self.role}"
+                         + ("" if self.certificate is None else f"/{self.certificate}"))
         if self.connect:
             parts.append("connect " + ",".join(self.connect))
         if self.listen:
@@ -230,6 +240,12 @@ def add_zenoh_arguments(
         help="under --secure, the role whose certificate to show"
         + (f" (default {role})" if role else ""),
     )
+    group.add_argument(
+        "--certificate", metavar="NAME", default=None,
+        help="under --secure, this component's own certificate DIR/<role>@NAME.pem (`taskpref"
+        " secure issue DIR --role ROLE --name NAME`): its streams are its own, not the"
+        " role's (docs/architecture.md, \"Whose stream\")",
+    )
     parser.set_defaults(_zenoh_default_mode=default_mode)
     return parser
 
@@ -253,6 +269,7 @@ def zenoh_options(args: argparse.Namespace) -> ZenohOptions:
         max_payload=getattr(args, "max_payload", DEFAULT_MAX_PAYLOAD),
         secure=getattr(args, "secure", None),
         role=getattr(args, "role", None),
+        certificate=getattr(args, "certificate", None),
     )
 
 
@@ -261,7 +278,7 @@ def build_config(options: ZenohOptions) -> zenoh.Config:
     import zenoh
 
     if options.secure is not None:
-        config = _secure_config(SecureDir(options.secure), options.role)
+        config = _secure_config(SecureDir(options.secure), options.role, options.certificate)
     elif options.config_path is not None:
         config = _load(options.config_path)
     else:
@@ -305,10 +322,11 @@ def build_config(options: ZenohOptions) -> zenoh.Config:
     return config
 
 
-def _secure_config(d: SecureDir, role: str) -> zenoh.Config:
-    """DIR/<role>.json5, its TLS files those in DIR now (the directory may have moved)."""
+def _secure_config(d: SecureDir, role: str, certificate: str | None = None) -> zenoh.Config:
+    """DIR/<role>.json5, its TLS files those in DIR now (the directory may have moved); the file's
+    other TLS settings stay."""
     config = _load(d.config(role))
-    for key, value in tls_section(d, role).items():  # the file's other TLS settings stay
+    for key, value in tls_section(d, role, certificate).items():
         config.insert_json5(f"transport/link/tls/{key}", json.dumps(value))
     return config
 

@@ -71,6 +71,8 @@ from zenoh.ext import (
 )
 
 from .config import ZenohOptions, build_config
+from .secure import SecureDir
+from .signed import Signer, Verifier
 
 __all__ = [
     "ZenohBus",
@@ -108,6 +110,10 @@ class ZenohBus:
     """
 
     publisher_caches = True
+    # Under the secure profile (open_bus with --secure): what signs this process's epochs
+    # and what checks the others' (signed.py); None without it.
+    signer: Signer | None = None
+    verifier: Verifier | None = None
 
     def __init__(
         self,
@@ -485,6 +491,11 @@ def open_bus(options: ZenohOptions | zenoh.Config, **bus_options) -> Iterator[Ze
         bus_options.setdefault("payload_limit", options.payload_limit)
     with open_session(options) as session:
         bus = ZenohBus(session, **bus_options)
+        if isinstance(options, ZenohOptions) and options.secure is not None:
+            d = SecureDir(options.secure)
+            bus.signer = Signer(d.cert(options.role, options.certificate),
+                                d.key(options.role, options.certificate))
+            bus.verifier = Verifier(d.ca)
         try:
             yield bus
         finally:

@@ -8,6 +8,14 @@ host's router there), a certificate per role of services/runtime/roles.py with t
 its common name, DIR/router.json5 (mutual TLS, the ACL by role: deny by default) and
 DIR/<role>.json5 for the services. Copy DIR without ca-key.pem to every host; run each
 process with `--secure DIR` (docs/operations.md, "The secure profile").
+
+    taskpref secure issue DIR --role capture --name kitchen-1
+
+adds a component's own certificate, DIR/capture@kitchen-1.pem and its key (DIR's CA signs
+it: run it where ca-key.pem is): common name the role (what the ACL allows it), SAN URI
+taskpref:capture/kitchen-1 (whose streams it signs). Run that component with `--secure DIR
+--certificate kitchen-1`: no other capture, even with the role's certificate, can take its
+streams over (docs/architecture.md, "Whose stream").
 """
 
 from __future__ import annotations
@@ -21,11 +29,12 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from taskpref.schemas.keys import check_name
+from taskpref.services.runtime.signed import URI_PREFIX
 
 if TYPE_CHECKING:
     from taskpref.services.runtime.secure import SecureDir
 
-__all__ = ["add_arguments", "run", "init"]
+__all__ = ["add_arguments", "run", "init", "issue"]
 
 HEADER = ("// Made by `taskpref secure init`; `--secure DIR` uses it (docs/operations.md,"
           " \"The secure profile\").\n")
@@ -43,10 +52,25 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--days", type=int, default=365,
                    help="how long the certificates are valid (default 365; the CA ten times"
                         " that)")
+    p = sub.add_parser("issue", help="add a component's own certificate (one capture, ...)",
+                       description="Add DIR/<role>@<name>.pem and its key, signed by DIR's CA:"
+                                   " the component's streams are then its own.")
+    p.add_argument("dir", type=Path, metavar="DIR", help="a `taskpref secure init` directory"
+                                                         " with its ca-key.pem")
+    p.add_argument("--role", required=True, help="the component's role (its ACL row)")
+    p.add_argument("--name", required=True, help="the component (e.g. kitchen-1): run it with"
+                                                 " --certificate NAME")
+    p.add_argument("--days", type=int, default=365, help="how long it is valid (default 365)")
 
 
 def run(args: argparse.Namespace) -> int:
     from taskpref.services.runtime.roles import role_names
+
+    if args.action == "issue":
+        cert = issue(args.dir, args.role, args.name, days=args.days)
+        print(f"secure: {cert}: {args.role}/{args.name}'s certificate; run it with --secure"
+              f" {args.dir} --role {args.role} --certificate {args.name}")
+        return 0
 
     hosts = [h.strip() for group in args.hosts for h in group.split(",") if h.strip()]
     made = init(args.dir, args.robot, hosts, days=args.days)
@@ -89,6 +113,35 @@ def init(directory: Path, robot: str, hosts: list[str], *, days: int = 365) -> S
     return d
 
 
+def issue(directory: Path, role: str, name: str, *, days: int = 365) -> Path:
+    """DIR/<role>@<name>.pem and its key, signed by DIR's CA; ValueError naming the option."""
+    from cryptography.hazmat.primitives import serialization
+    from taskpref.services.runtime.roles import ROUTER, role_names
+    from taskpref.services.runtime.secure import SecureDir, _load_cert
+
+    d = SecureDir(directory)
+    if role not in role_names() or role == ROUTER:
+        raise ValueError(f"--role {role!r}: no such component role; known:"
+                         f" {', '.join(r for r in role_names() if r != ROUTER)}")
+    try:
+        check_name("component", name)
+    except ValueError as exc:
+        raise ValueError(f"--name: {exc}") from None
+    if days < 1:
+        raise ValueError(f"--days {days}: must be at least 1")
+    if not d.ca_key.is_file():
+        raise ValueError(f"{d.path}: {d.ca_key.name} is missing: issue certificates where"
+                         " `taskpref secure init` made the directory")
+    if d.cert(role, name).exists():
+        raise ValueError(f"{d.cert(role, name)}: exists; {role}/{name} has a certificate")
+    ca = _load_cert(d.ca)
+    ca_key = serialization.load_pem_private_key(d.ca_key.read_bytes(), password=None)
+    key, cert = _make_leaf(role, ca_key, ca, days, [], uri=f"{URI_PREFIX}{role}/{name}")
+    _write_key(d.key(role, name), key)
+    _write(d.cert(role, name), _pem(cert))
+    return d.cert(role, name)
+
+
 # -- certificates (cryptography) -------------------------------------------------------------
 
 
@@ -119,8 +172,9 @@ def _make_ca(robot: str, days: int):
     return key, cert
 
 
-def _make_leaf(role: str, ca_key, ca, days: int, names: list[str]):
-    """A certificate for `role` (its common name); `names`: a router's DNS names and IPs.
+def _make_leaf(role: str, ca_key, ca, days: int, names: list[str], uri: str | None = None):
+    """A certificate for `role` (its common name); `names`: a router's DNS names and IPs;
+    `uri`: a component's own name (services/runtime/signed.py).
 
     Every certificate may both accept and open TLS links (routers do both; a client's
     certificate is its identity towards the router)."""
@@ -132,6 +186,8 @@ def _make_leaf(role: str, ca_key, ca, days: int, names: list[str]):
     key = ec.generate_private_key(ec.SECP256R1())
     now = dt.datetime.now(dt.UTC)
     alt = [_general_name(n) for n in dict.fromkeys(names or [role])]
+    if uri is not None:
+        alt.append(x509.UniformResourceIdentifier(uri))
     cert = (
         x509.CertificateBuilder()
         .subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, role)]))
