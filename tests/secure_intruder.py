@@ -8,9 +8,11 @@ With --secure DIR --role NAME it shows that role's certificate of DIR, as a serv
 (the bus of services/runtime, AdvancedPublishers); --no-certificate shows none; --trust
 CA.pem checks the router against another CA than DIR's (DIR made by another CA: the
 router's certificate is then still trusted, its own is not); --cert/--key show another
-certificate than the role's. It publishes the payload --count times (--plain: with plain
-puts, no publisher declared), lets its heartbeats go out for a second, and prints one JSON
-line: whether a session opened, and the error if not. Exit 0 either way.
+certificate than the role's; --sign signs the message's epoch with the certificate shown,
+as a service's writer does (services/runtime/signed.py). It publishes the payload --count
+times (--plain: with plain puts, no publisher declared), lets its heartbeats go out for a
+second, and prints one JSON line: whether a session opened, and the error if not. Exit 0
+either way.
 """
 
 from __future__ import annotations
@@ -38,6 +40,7 @@ def main() -> int:
     p.add_argument("--cert", default=None)
     p.add_argument("--key-file", default=None)
     p.add_argument("--plain", action="store_true")
+    p.add_argument("--sign", action="store_true")
     args = p.parse_args()
     import zenoh
 
@@ -61,6 +64,8 @@ def main() -> int:
         return 0
     with ZenohBus(session) as bus:
         payload = base64.b64decode(args.payload_b64)
+        if args.sign:
+            payload = _signed(payload, args)
         for _ in range(args.count):
             if args.plain:
                 session.put(args.key, payload)
@@ -70,6 +75,20 @@ def main() -> int:
         time.sleep(1.0)
     print(json.dumps({"opened": True}))
     return 0
+
+
+def _signed(payload: bytes, args) -> bytes:
+    from typing import Union
+
+    import msgspec
+    from taskpref.schemas.messages import ALL_MESSAGES, encode
+    from taskpref.services.runtime.secure import SecureDir
+    from taskpref.services.runtime.signed import Signer
+
+    d = SecureDir(args.secure)
+    signer = Signer(args.cert or d.cert(args.role), args.key_file or d.key(args.role))
+    m = msgspec.json.decode(payload, type=Union[ALL_MESSAGES])  # noqa: UP007
+    return encode(msgspec.structs.replace(m, proof=signer.proof(m.session, m.publisher, m.epoch)))
 
 
 if __name__ == "__main__":

@@ -245,6 +245,17 @@ def test_refusals_are_read_from_zenohs_log():
 # -- on real processes -----------------------------------------------------------------------
 
 
+def intrude(s: System, role: str, key: str, payload: bytes, *extra: str) -> dict:
+    """tests/secure_intruder.py run once against the system's router; its JSON line."""
+    done = subprocess.run(
+        [sys.executable, str(INTRUDER), "--connect", s.endpoint, "--robot", s.robot,
+         "--secure", str(s.secure), "--role", role, "--key", key,
+         "--payload-b64", base64.b64encode(payload).decode(), *extra],
+        stdin=subprocess.DEVNULL, capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stderr
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
 class Secure:
     """A router, the learner and the recorder on loopback with --secure; the test's bus is
     a monitor subscribed to every key of the robot."""
@@ -265,13 +276,7 @@ class Secure:
             self.changed.notify_all()
 
     def intrude(self, role: str, key: str, payload: bytes, *extra: str) -> dict:
-        done = subprocess.run(
-            [sys.executable, str(INTRUDER), "--connect", self.s.endpoint, "--robot",
-             self.s.robot, "--secure", str(self.s.secure), "--role", role, "--key", key,
-             "--payload-b64", base64.b64encode(payload).decode(), *extra],
-            stdin=subprocess.DEVNULL, capture_output=True, text=True, timeout=60)
-        assert done.returncode == 0, done.stderr
-        return json.loads(done.stdout.strip().splitlines()[-1])
+        return intrude(self.s, role, key, payload, *extra)
 
     def wait_seen(self, key: str, timeout_s: float = STARTUP_S) -> None:
         with self.changed:
@@ -331,15 +336,15 @@ def test_intruders_are_refused_every_time_and_logged(request, tmp_path):
                     assert result["opened"], f"{what}: {result}"
         # The control: the capture's certificate publishing the same action gets through.
         demo = encode(DemoStarted(session="ok", **common, demo=0))
-        assert sec.intrude("capture", channel_key(robot, "ok", "demo"), demo, "--count", "1")[
-            "opened"]
+        assert sec.intrude("capture", channel_key(robot, "ok", "demo"), demo, "--count", "1",
+                           "--sign")["opened"]
         sec.wait_seen(channel_key(robot, "ok", "demo"))
         # From another process, so another Zenoh session: the capture's stream goes on under
         # a newer epoch, as a restarted capture's (docs/architecture.md, Whose stream).
         restarted = encode(ActionObserved(session="ok", **{**common, "epoch": 2}, demo=0,
                                           step=0, action="bread"))
         assert sec.intrude("capture", channel_key(robot, "ok", "action"), restarted,
-                           "--count", "1")["opened"]
+                           "--count", "1", "--sign")["opened"]
         sec.wait_seen(channel_key(robot, "ok", "model"))  # the learner took it
         assert sec.session_known("ok")
 
@@ -371,6 +376,39 @@ def test_intruders_are_refused_every_time_and_logged(request, tmp_path):
         counted = re.search(r"\((\d+) refused by the access control in all\)",
                             sec.router.output())
         assert counted and int(counted.group(1)) >= 4 * TRIES, sec.router.tail()
+
+
+@pytest.mark.parametrize("rust_log", [None, "info"])
+def test_the_routers_log_counts_refusals_with_and_without_rust_log(request, tmp_path,
+                                                                   monkeypatch, rust_log):
+    """A real router at zenoh's default level (no RUST_LOG) and under an operator's
+    RUST_LOG=info: a link without a certificate and the dialogue's Put on an action key are
+    each a line of the router's log, and its last line counts them; under RUST_LOG=info
+    zenoh's own INFO lines go through as well."""
+    robot = _robot(request)
+    secure = init(tmp_path / "secure", robot, ["localhost"]).path
+    with System(free_endpoint("tls"), robot, tmp_path, secure=secure) as system:
+        if rust_log is None:
+            monkeypatch.delenv("RUST_LOG", raising=False)
+        else:
+            monkeypatch.setenv("RUST_LOG", rust_log)
+        router = system.start_router()
+        monkeypatch.delenv("RUST_LOG", raising=False)  # the intruders' own: zenoh's default
+        key = channel_key(robot, "dia", "action")
+        payload = encode(ActionObserved(session="dia", seq=0, stamp_ns=1, publisher="capture",
+                                        epoch=1, demo=0, step=0, action="bread"))
+        assert not intrude(system, "capture", key, payload, "--no-certificate")["opened"]
+        assert intrude(system, "dialogue", key, payload)["opened"]
+        router.signal(signal.SIGINT)
+        assert router.wait(20.0) == 0, router.tail()
+        log = router.output()
+    assert re.search(r"router: refused a TLS link: peer sent no certificates", log), log[-3000:]
+    assert re.search(rf"router: refused Put \(ingress\) on {key}: not allowed for role"
+                     r" dialogue", log), log[-3000:]
+    counted = re.search(r"\((\d+) refused by the access control in all\)", log)
+    assert counted and int(counted.group(1)) >= 2, log[-3000:]
+    zenoh_info = re.findall(r"INFO zenoh: .* INFO ", log)
+    assert bool(zenoh_info) == (rust_log == "info"), log[-3000:]
 
 
 def _certificate_without_role(secure: Path, cert: Path, key: Path) -> None:

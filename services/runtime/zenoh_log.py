@@ -4,15 +4,25 @@ Zenoh decides about links and messages in Rust and says so only in its own log: 
 it would not accept (no certificate, a certificate of another CA) at WARN or DEBUG, a
 transport whose certificate names no role of the ACL at INFO, and each message the ACL
 denies at TRACE, among a line for every message it allows. `refusals_logged` turns zenoh's
-log on with just those targets (the `RUST_LOG` environment variable replaces them), reads it
-from a pipe in place of the process's stdout, and logs each refusal once, rate-limited
+log on with just those targets (zenoh's own at WARN, its default), reads it from a pipe in
+place of the process's stdout, and logs each refusal once, rate-limited
 (services/kit/boundary.py's RefusalLog), e.g.
 
     router: refused Put (ingress) on taskpref/nemo/s1/action: not allowed for role dialogue
         (zid 8a6a...)
     router: refused a TLS link: invalid peer certificate: UnknownIssuer
 
-Zenoh's own warnings and errors go through as they are.
+Zenoh's own warnings and errors go through as they are. A `RUST_LOG` the operator sets
+comes after those targets (`RUST_LOG=info`: zenoh's lines at INFO and up, the refusals still
+read and counted; a directive of its own for one of the targets, e.g.
+`zenoh::net::routing::interceptor::access_control=off`, turns that one down, and its
+refusals are then neither logged nor counted), and every line it asks for goes through
+(the targets' own DEBUG and TRACE lines only if it names them).
+
+What is counted is what zenoh logs: a link refused, and a kind of message on a key refused
+to a transport; zenoh decides that once per transport and key and then drops the same kind
+of message there without a word, so the count is of refusals, not of messages dropped
+(docs/operations.md, "The secure profile").
 """
 
 from __future__ import annotations
@@ -26,14 +36,14 @@ from contextlib import contextmanager
 
 from taskpref.services.kit.boundary import RefusalLog
 
-__all__ = ["DIRECTIVES", "refusals_logged", "RefusalParser"]
+__all__ = ["DIRECTIVES", "TARGETS", "directives", "refusals_logged", "RefusalParser"]
 
-DIRECTIVES = ",".join((
-    "warn",
-    "zenoh::net::routing::interceptor::access_control=trace",
-    "zenoh_link_tls=debug",
-    "zenoh_link_quic=debug",
-))
+TARGETS = {  # what refusals are read from, and at which level
+    "zenoh::net::routing::interceptor::access_control": "trace",
+    "zenoh_link_tls": "debug",
+    "zenoh_link_quic": "debug",
+}
+DIRECTIVES = ",".join(("warn", *(f"{t}={level}" for t, level in TARGETS.items())))
 
 BURST = 20  # refusals logged in full per second (a refused publisher's heartbeat is one)
 _ANSI = re.compile(r"\x1b\[[0-9;]*m")
@@ -96,6 +106,29 @@ class RefusalParser:
         return f"{what} on {key}", f"not allowed for role {role} (zid {zid})"
 
 
+def directives(rust_log: str | None) -> str:
+    """zenoh's log directives: DIRECTIVES, then the operator's RUST_LOG (the later wins)."""
+    if not rust_log or not rust_log.strip():
+        return DIRECTIVES
+    return ",".join((*(f"{t}={level}" for t, level in TARGETS.items()), rust_log.strip()))
+
+
+def _passes(rust_log: str | None):
+    """Whether a zenoh line that is no refusal goes to the log: WARN and ERROR, or, under
+    the operator's RUST_LOG, every line except the targets' own below WARN it did not ask
+    for."""
+    asked = {t for t in TARGETS if rust_log and t in rust_log}
+
+    def passes(level: str, target: str) -> bool:
+        if level in ("WARN", "ERROR"):
+            return True
+        if not rust_log or not rust_log.strip():
+            return False
+        return not any(target.startswith(t) for t in TARGETS if t not in asked)
+
+    return passes
+
+
 @contextmanager
 def refusals_logged(logger: logging.Logger, service: str = "router") -> Iterator[RefusalLog]:
     """Zenoh's log on (DIRECTIVES) into a pipe in place of stdout, its refusals logged by
@@ -107,11 +140,19 @@ def refusals_logged(logger: logging.Logger, service: str = "router") -> Iterator
     saved = os.dup(1)
     os.dup2(write_fd, 1)
     os.close(write_fd)
-    relay = threading.Thread(target=_relay, args=(read_fd, refusals, logger),
+    rust_log = os.environ.get("RUST_LOG")
+    relay = threading.Thread(target=_relay, args=(read_fd, refusals, logger, _passes(rust_log)),
                              name="zenoh log", daemon=True)
     relay.start()
     try:
-        zenoh.init_log_from_env_or(DIRECTIVES)
+        os.environ["RUST_LOG"] = directives(rust_log)  # zenoh reads it (theirs after ours)
+        try:
+            zenoh.init_log_from_env_or(DIRECTIVES)
+        finally:
+            if rust_log is None:
+                del os.environ["RUST_LOG"]
+            else:
+                os.environ["RUST_LOG"] = rust_log
         yield refusals
     finally:
         os.dup2(saved, 1)  # the pipe's last writer gone: the relay reads to its end
@@ -120,16 +161,25 @@ def refusals_logged(logger: logging.Logger, service: str = "router") -> Iterator
         refusals.flush()
 
 
-def _relay(read_fd: int, refusals: RefusalLog, logger: logging.Logger) -> None:
+_LEVELS = {"ERROR": logging.ERROR, "WARN": logging.WARNING}
+
+
+def _relay(read_fd: int, refusals: RefusalLog, logger: logging.Logger, passes) -> None:
     parser = RefusalParser()
     with open(read_fd, encoding="utf-8", errors="replace") as lines:
         for line in lines:
             try:
                 refusal = parser.feed(line)
+                plain = _ANSI.sub("", line).strip()
+                m = _LINE.match(plain)
                 if refusal is not None:
                     refusals.refused(*refusal)
-                elif re.search(r"\b(WARN|ERROR)\b", line[:60]):
-                    logger.warning("zenoh: %s", _ANSI.sub("", line).strip())
+                elif m is not None and passes(m["level"], m["target"]):
+                    logger.log(_LEVELS.get(m["level"], logging.INFO), "zenoh: %s", plain)
+                elif m is None and re.search(r"\b(WARN|ERROR)\b", plain[:60]):
+                    logger.warning("zenoh: %s", plain)
+                elif m is None and plain and passes("INFO", ""):
+                    logger.info("zenoh: %s", plain)  # a line zenoh broke over two
                 refusals.tick()
             except Exception:  # a line we cannot read must not stop the relay
                 logger.exception("zenoh log: could not read %r", line[:200])
