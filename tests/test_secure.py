@@ -397,8 +397,9 @@ def test_the_routers_log_counts_refusals_with_and_without_rust_log(request, tmp_
         key = channel_key(robot, "dia", "action")
         payload = encode(ActionObserved(session="dia", seq=0, stamp_ns=1, publisher="capture",
                                         epoch=1, demo=0, step=0, action="bread"))
-        assert not intrude(system, "capture", key, payload, "--no-certificate")["opened"]
-        assert intrude(system, "dialogue", key, payload)["opened"]
+        for _ in range(TRIES):  # zenoh logs a kind of message on a key once per transport
+            assert not intrude(system, "capture", key, payload, "--no-certificate")["opened"]
+            assert intrude(system, "dialogue", key, payload)["opened"]
         router.signal(signal.SIGINT)
         assert router.wait(20.0) == 0, router.tail()
         log = router.output()
@@ -406,7 +407,7 @@ def test_the_routers_log_counts_refusals_with_and_without_rust_log(request, tmp_
     assert re.search(rf"router: refused Put \(ingress\) on {key}: not allowed for role"
                      r" dialogue", log), log[-3000:]
     counted = re.search(r"\((\d+) refused by the access control in all\)", log)
-    assert counted and int(counted.group(1)) >= 2, log[-3000:]
+    assert counted and int(counted.group(1)) >= 2 * TRIES, log[-3000:]
     zenoh_info = re.findall(r"INFO zenoh: .* INFO ", log)
     assert bool(zenoh_info) == (rust_log == "info"), log[-3000:]
 
