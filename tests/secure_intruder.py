@@ -9,10 +9,11 @@ With --secure DIR --role NAME it shows that role's certificate of DIR, as a serv
 CA.pem checks the router against another CA than DIR's (DIR made by another CA: the
 router's certificate is then still trusted, its own is not); --cert/--key show another
 certificate than the role's; --sign signs the message's epoch with the certificate shown,
-as a service's writer does (services/runtime/signed.py). It publishes the payload --count
-times (--plain: with plain puts, no publisher declared), lets its heartbeats go out for a
-second, and prints one JSON line: whether a session opened, and the error if not. Exit 0
-either way.
+as a service's writer does (services/runtime/signed.py); --sessions N publishes it once for
+each of N new sessions (<session>-0, ..., each on its own key), at once. It publishes the
+payload --count times (--plain: with plain puts, no publisher declared), lets its heartbeats
+go out for a second, and prints one JSON line: whether a session opened, and the error if
+not. Exit 0 either way.
 """
 
 from __future__ import annotations
@@ -41,6 +42,7 @@ def main() -> int:
     p.add_argument("--key-file", default=None)
     p.add_argument("--plain", action="store_true")
     p.add_argument("--sign", action="store_true")
+    p.add_argument("--sessions", type=int, default=0)
     args = p.parse_args()
     import zenoh
 
@@ -64,6 +66,13 @@ def main() -> int:
         return 0
     with ZenohBus(session) as bus:
         payload = base64.b64decode(args.payload_b64)
+        if args.sessions:
+            for i in range(args.sessions):
+                key, message = _renamed(args.key, payload, i)
+                bus.publish(key, _signed(message, args) if args.sign else message)
+            time.sleep(1.0)
+            print(json.dumps({"opened": True}))
+            return 0
         if args.sign:
             payload = _signed(payload, args)
         for _ in range(args.count):
@@ -77,17 +86,36 @@ def main() -> int:
     return 0
 
 
-def _signed(payload: bytes, args) -> bytes:
+def _renamed(key: str, payload: bytes, i: int) -> tuple[str, bytes]:
+    """The key and message of session <its session>-<i>."""
+    import msgspec
+    from taskpref.schemas.messages import encode
+
+    m = _decode(payload)
+    session = f"{m.session}-{i}"
+    parts = key.split("/")
+    parts[2] = session
+    return "/".join(parts), encode(msgspec.structs.replace(m, session=session))
+
+
+def _decode(payload: bytes):
     from typing import Union
 
     import msgspec
-    from taskpref.schemas.messages import ALL_MESSAGES, encode
+    from taskpref.schemas.messages import ALL_MESSAGES
+
+    return msgspec.json.decode(payload, type=Union[ALL_MESSAGES])  # noqa: UP007
+
+
+def _signed(payload: bytes, args) -> bytes:
+    import msgspec
+    from taskpref.schemas.messages import encode
     from taskpref.services.runtime.secure import SecureDir
     from taskpref.services.runtime.signed import Signer
 
     d = SecureDir(args.secure)
     signer = Signer(args.cert or d.cert(args.role), args.key_file or d.key(args.role))
-    m = msgspec.json.decode(payload, type=Union[ALL_MESSAGES])  # noqa: UP007
+    m = _decode(payload)
     return encode(msgspec.structs.replace(m, proof=signer.proof(m.session, m.publisher, m.epoch)))
 
 

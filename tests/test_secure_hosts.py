@@ -7,7 +7,9 @@ certificate (`taskpref secure issue`, a capture of its own) signing a newer epoc
 capture's epoch and next numbers, under the session's capture is refused (not_owner, naming
 both certificates) while the capture runs, and after it died; the capture started again with
 its certificate goes on and the session ends with the undisturbed model; the dialogue's
-certificate publishing an action is the router's refusal, counted in its log. Needs root
+certificate publishing an action is the router's refusal, counted in its log; that other
+certificate's flood of new sessions is admitted at its allowance, its refusals counted per
+certificate in rpc/status. Needs root
 (network namespaces), skipped without, saying why.
 """
 
@@ -26,12 +28,13 @@ from hosts_support import HOSTS, LINKS, Deployment
 from netns import Network
 from system_support import STARTUP_S, typed_actions
 from taskpref.schemas.keys import rpc_key
-from taskpref.schemas.messages import ActionObserved, encode, now_ns
+from taskpref.schemas.messages import ActionObserved, DemoStarted, encode, now_ns
 from taskpref.tools.run.secure import issue
 from test_faults import DEMOS, SEED, Rig, _robot, outage
 
 INTRUDER = Path(__file__).resolve().parent / "secure_intruder.py"
 TURN_S = 60.0
+FLOOD = 60  # new sessions at once from one certificate
 
 pytestmark = pytest.mark.slow
 
@@ -87,14 +90,17 @@ def test_a_30s_outage_over_mutual_tls(request, tmp_path):
     assert not net.left_behind(), "the test's namespaces are left behind"
 
 
-def _forge(d: Deployment, host: str, role: str, cert: str | None, message) -> dict:
+def _forge(d: Deployment, host: str, role: str, cert: str | None, message, *more: str,
+           channel: str = "action") -> dict:
     """tests/secure_intruder.py in `host`, on its router, signing `message`'s epoch with
     DIR/<cert>.pem (a certificate of the CA, shown to the router too)."""
     extra = [] if cert is None else ["--cert", str(d.secure / f"{cert}.pem"),
                                      "--key-file", str(d.secure / f"{cert}-key.pem")]
+    extra += more
     done = d.net[host].run([
         sys.executable, str(INTRUDER), "--connect", d[host].endpoint, "--robot", d.robot,
-        "--secure", str(d.secure), "--role", role, "--key", d[host].keys(message.session).action,
+        "--secure", str(d.secure), "--role", role, "--key",
+        getattr(d[host].keys(message.session), channel),
         "--payload-b64", base64.b64encode(encode(message)).decode(), "--count", "1", "--sign",
         *extra], timeout_s=60.0)
     assert done.returncode == 0, done.stderr
@@ -146,6 +152,11 @@ def test_another_sessions_capture_certificate_cannot_take_the_capture_over(reque
             assert _forge(d, "robot", "capture", other, forged(now_ns(), 0, 0))["opened"]
             # the dialogue's certificate may not publish actions at all: the router's refusal
             assert _forge(d, "robot", "dialogue", None, forged(now_ns(), 0, 0))["opened"]
+            # the other certificate opening FLOOD new sessions at once: its allowance, no more
+            flood = DemoStarted(session="flood", seq=0, stamp_ns=now_ns(), publisher="capture",
+                                epoch=now_ns(), order=0, demo=0)
+            assert _forge(d, "robot", "capture", other, flood, "--sessions", str(FLOOD),
+                          channel="demo")["opened"]
             refused = errors.wait_until(lambda ms: len(ms) >= 3, TURN_S, "the refusals")
             assert [e.code for e in refused] == ["not_owner"] * 3, refused
             assert all("capture/kitchen-2, not by capture/kitchen-1" in e.reason
@@ -160,6 +171,11 @@ def test_another_sessions_capture_certificate_cannot_take_the_capture_over(reque
                                                         timeout_s=5.0)
                          if (r := json.loads(p)).get("service") == "learner"]
             assert status["rejected_messages"] >= 3, status
+            admission = status["new_sessions"]
+            by = admission["refused_by_certificate"]
+            assert set(by) == {"capture/kitchen-2"} and by["capture/kitchen-2"] >= FLOOD // 2, (
+                admission)  # 5 a second in bursts of 20 from one certificate
+            assert admission["refused"] == by["capture/kitchen-2"], admission
             router = d.routers["robot"]
             router.signal(signal.SIGINT)
             assert router.wait(20.0) == 0, router.tail()

@@ -191,6 +191,7 @@ class _TimedBus:
 
     def __init__(self, bus):
         self.bus = bus
+        self.signer = getattr(bus, "signer", None)  # the secure profile's (MessageWriter)
         self.last_publish_ns = 0
 
     def publish(self, key: str, payload: bytes) -> None:
