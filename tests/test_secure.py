@@ -33,10 +33,11 @@ from system_support import (
     System,
     start_recorder,
 )
-from taskpref.schemas.keys import CHANNELS, INPUTS, channel_key, rpc_key
+from taskpref.schemas.keys import CHANNELS, INPUTS, channel_key, decoder_for, rpc_key
 from taskpref.schemas.messages import ActionObserved, AnswerGiven, DemoStarted, encode
 from taskpref.services.runtime import ZenohOptions, build_config
 from taskpref.services.runtime.roles import ALL, ASKED, ROLES, Role, access_control, role_names
+from taskpref.services.runtime.signed import Verifier
 from taskpref.services.runtime.zenoh_log import RefusalParser
 from taskpref.tools.run.options import check_secure_roles
 from taskpref.tools.run.secure import init
@@ -450,6 +451,15 @@ def test_demo_runs_whole_over_mutual_tls_and_nothing_is_refused(request, tmp_pat
     assert {channel_key(robot, "s", c) for c in ("demo", "action", "question", "answer",
                                                   "model", "config", "speech")} <= topics
     assert (tmp_path / "out" / "demos" / "s" / "s.rrd").stat().st_size > 0
+    # every input carries its writer's signed epoch (the learner took them: signed.py) ...
+    inputs = [decoder_for(topic.rsplit("/", 1)[1]).decode(data)
+              for topic, _, data in mcap_messages(recording)
+              if topic.rsplit("/", 1)[1] in ("demo", "action", "answer")]
+    verifier = Verifier(secure / "ca.pem")
+    assert inputs and {verifier.identity(m) for m in inputs} == {"capture", "dialogue"}
+    # ... and the recording relearns as any other
+    relearned = _cli(tmp_path, "replay", str(recording), "--relearn")
+    assert relearned.returncode == 0, (relearned.stdout + relearned.stderr)[-3000:]
 
 
 def test_up_secure_refuses_what_it_cannot_use(tmp_path):
