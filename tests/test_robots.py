@@ -243,4 +243,14 @@ def test_given_answers_answer_the_open_question_only():
     assert [e.code for e in answerer.errors()] == [
         "unknown_question", "invalid_answer", "question_closed", "malformed"]
     answerer.give("s1", b"q1 yes", "k")  # answered already: refused, not taken again
-    assert answerer.poll() == [] and [e.code for e in answerer.errors()] == ["unknown_question"]
+    assert answerer.poll() == [] and [e.code for e in answerer.errors()] == ["question_closed"]
+    # the same answer given again (a robot whose answer raced the question's close), with the
+    # next question open: a duplicate, and the open question is not taken by it
+    answerer.ask(Prompt("s1", "q2", "Do you always end with serve?", options, q))
+    answerer.give("s1", b"q1 no", "k")
+    assert answerer.poll() == []
+    (error,) = answerer.errors()
+    assert error.code == "duplicate" and "q1" in error.reason
+    answerer.withdraw("s1", "q2")
+    answerer.give("s1", b"q2 yes", "k")
+    assert answerer.poll() == [] and [e.code for e in answerer.errors()] == ["question_closed"]

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import sys
 import threading
-from collections import deque
+from collections import OrderedDict, deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Protocol, TextIO
@@ -289,6 +289,10 @@ class WebAnswerer(Closing):
 
 # -- another program ---------------------------------------------------------------------
 
+# Closed questions a GivenAnswerer remembers (what an answer given again may name).
+CLOSED_KEPT = 256
+
+
 class GivenAnswerer(Closing):
     """Bare answer ids another program gives (a robot's microphone or GUI, docs/robots.md).
 
@@ -299,7 +303,11 @@ class GivenAnswerer(Closing):
     an answer meant for a closed question is never taken for the next one). A bare id answers
     the session's latest open question. Anything else (not UTF-8, no question open, an id the
     question does not offer, another question's id) is refused: one InputError, handed to
-    the service (`errors()`) and to `on_refused` at once; the question stays open.
+    the service (`errors()`) and to `on_refused` at once; the question stays open. An answer
+    pinned to a question this answerer has closed says so: `duplicate` when it is the answer
+    already taken (a robot giving it again: its answer raced the question's close),
+    `question_closed` otherwise (another answer to an answered question, or one withdrawn);
+    the last CLOSED_KEPT closed questions are remembered.
 
     source: AnswerGiven.source ("zenoh", "ros2").
     """
@@ -309,6 +317,8 @@ class GivenAnswerer(Closing):
         self.on_refused = on_refused
         self.wake: Callable[[], None] | None = None  # told when an answer is given (Inbox.wake)
         self._open: dict[tuple[str, str], Prompt] = {}  # in the order asked (the worker's)
+        # (session, question id) -> the answer taken, or None: withdrawn; oldest first
+        self._closed: OrderedDict[tuple[str, str], str | None] = OrderedDict()
         self._given: deque[tuple[str, bytes | str, str]] = deque()  # session, payload, where
         self._errors: list[InputError] = []
         self._lock = threading.Lock()
@@ -328,7 +338,13 @@ class GivenAnswerer(Closing):
         self._open[(prompt.session, prompt.question_id)] = prompt
 
     def withdraw(self, session: str, question_id: str) -> None:
-        self._open.pop((session, question_id), None)
+        if self._open.pop((session, question_id), None) is not None:
+            self._close(session, question_id, None)
+
+    def _close(self, session: str, question_id: str, answer: str | None) -> None:
+        self._closed[(session, question_id)] = answer
+        while len(self._closed) > CLOSED_KEPT:
+            self._closed.popitem(last=False)
 
     def poll(self) -> list[Answer]:
         with self._lock:
@@ -342,6 +358,7 @@ class GivenAnswerer(Closing):
                 continue
             if answer is not None:
                 del self._open[(answer.session, answer.question_id)]
+                self._close(answer.session, answer.question_id, answer.answer)
                 answers.append(answer)
         return answers
 
@@ -365,6 +382,16 @@ class GivenAnswerer(Closing):
             raise Refused("an answer for no session", ErrorCode.BAD_KEY)
         question_id, _, answer = text.rpartition(" ")
         question_id = question_id.strip()
+        if (session, question_id) in self._closed:
+            taken = self._closed[(session, question_id)]
+            if taken is None:
+                raise Refused(f"answer {quoted(text)}: question {question_id} was withdrawn",
+                              ErrorCode.QUESTION_CLOSED)
+            if taken == answer:
+                raise Refused(f"answer {quoted(text)}: already taken for question"
+                              f" {question_id}", ErrorCode.DUPLICATE)
+            raise Refused(f"answer {quoted(text)}: question {question_id} was already"
+                          f" answered ({quoted(taken)})", ErrorCode.QUESTION_CLOSED)
         prompt = self.current(session)
         if prompt is None:
             raise Refused(f"answer {quoted(text)}: session {session} has no question open",
