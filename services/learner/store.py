@@ -28,7 +28,7 @@ from taskpref.services.core import (
     factors_to_plain,
 )
 
-from .session import LearnerSession, Owner, Pending, Window
+from .session import LearnerSession, Pending
 from .shared import ARCHIVE
 from .snapshot import (
     Outgoing,
@@ -42,6 +42,7 @@ from .snapshot import (
     snapshot_path,
     write_snapshot,
 )
+from .streams import Owner, Window
 
 __all__ = ["SessionStore", "to_snapshot", "from_snapshot"]
 
