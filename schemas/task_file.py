@@ -66,19 +66,19 @@ Task file
     #                          rising at low times falling at high;
     #       shape = "points"  (points = [[p, m], ...], at least 2, p strictly increasing
     #                          in [0, 1], m in [0, 1]): linear interpolation.
-    [memberships.how_often.half]     # the "how often?" answers never, rarely, half (about
-    shape = "window"                 # half the time), usually, always: any shape but
-    low = 0.35                       # "remainder"; each absent one takes its default
-    high = 0.65
-    width_low = 0.03
-    width_high = 0.03
+    [memberships.how_often.5in10]    # the "how often?" answers never, 1in10 ... 9in10
+    shape = "window"                 # (about k times in 10), always: any shape but
+    low = 0.45                       # "remainder"; each absent one takes its default
+    high = 0.55
+    width_low = 0.02
+    width_high = 0.02
 
 `adverbs` defaults to ["never", "sometimes", "always"]. "never", "sometimes" and "always" take
 the default shapes above (method §3) when `[memberships.frequency.<adverb>]` is absent; any
 other adverb needs its table. A "remainder" adverb is 1 minus all non-remainder adverbs.
-The "how often?" answers default to never below 0.07 (falling, width 0.015), rarely
-0.07-0.35, half 0.35-0.65, usually 0.65-0.85 (windows, widths 0.015, 0.03, 0.03, 0.025 at
-their edges) and always above 0.85 (rising, width 0.025).
+The "how often?" answers default to never below 0.05 (falling), "about k in 10" between
+(k - 0.5) / 10 and (k + 0.5) / 10 (windows) and always above 0.95 (rising), every edge 0.02
+wide.
 Without `[memberships]` the memberships are exactly `Memberships.default()`.
 """
 

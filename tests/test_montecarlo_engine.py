@@ -282,3 +282,22 @@ def test_monte_carlo_agrees_with_exact_on_default_memberships_at_moderate_n():
             if m.effective_samples[r] >= 2e4:
                 rel = np.max(np.abs(m.posterior[r] / e.posterior[r] - 1))
                 assert rel <= 6 / np.sqrt(m.effective_samples[r]), f"{q} {answer}: {rel:.4f}"
+
+
+def test_a_how_often_query_has_every_graded_answer_as_the_exact_engine_gives_them():
+    """The "how often?" answers (LEVEL_ANSWERS, eleven of them) in both engines: the same
+    answers in the same order, probabilities within the sampling error."""
+    from taskpref.services.core.engine import LevelQuery
+    from taskpref.services.core.memberships import LEVEL_ANSWERS
+
+    memberships = Memberships.default()
+    alpha = np.array([0.5, 3.0, 0.5, 1.0])
+    query = LevelQuery(component=1)
+    exact = ExactEngine(memberships).evaluate(alpha.copy(), [query], fit=False,
+                                              information=False)[0]
+    sampled = MonteCarloEngine(memberships, n_samples=200_000,
+                               rng=np.random.default_rng(0)).evaluate(
+        alpha.copy(), [query], fit=False, information=False)[0]
+    assert exact.answers == sampled.answers == LEVEL_ANSWERS and len(LEVEL_ANSWERS) == 11
+    np.testing.assert_allclose(sampled.probability, exact.probability, atol=0.005)
+    assert abs(exact.probability.sum() - 1.0) < 1e-3

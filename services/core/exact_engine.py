@@ -60,7 +60,7 @@ def _binary_entropy(m: np.ndarray) -> np.ndarray:
 
 
 def _level_entropy(levels: np.ndarray) -> np.ndarray:
-    """Entropy of the graded answer at each node: levels (5, n) normalised over axis 0."""
+    """Entropy of the graded answer at each node: levels (L, n) normalised over axis 0."""
     total = levels.sum(axis=0)
     return entropy_of_probabilities((levels / np.where(total > 0, total, 1.0)).T)
 
@@ -273,17 +273,17 @@ class ExactEngine:
 
     def _levels(self, alpha: np.ndarray, queries: list[LevelQuery], marginals: BetaWeights,
                 narrow: np.ndarray):
-        """Moments of "how often?" queries: z (Q, 5), E[answer entropy] (Q,), targets(z);
-        the 1-D integrals of _frequency with the five levels' weights."""
+        """Moments of "how often?" queries: z (Q, L), E[answer entropy] (Q,), targets(z);
+        the 1-D integrals of _frequency with the L levels' weights."""
         comp = np.array([q.component for q in queries])
         a0 = alpha.sum()
         weights = marginals.take(comp)
         s = weights.stacked()  # (Q, 3, n)
-        moments = np.einsum("qcn,rn->qrc", s, self._tables.level_w)  # (Q, 5, 3)
+        moments = np.einsum("qcn,rn->qrc", s, self._tables.level_w)  # (Q, L, 3)
         e_h = weights.mass @ self._tables.level_h
         for q in np.flatnonzero(narrow[comp]):
             x, w = _local_rule(alpha[comp[q]], a0 - alpha[comp[q]])
-            levels = self.memberships.level_vector(x)  # (5, nodes)
+            levels = self.memberships.level_vector(x)  # (L, nodes)
             moments[q] = np.einsum("rn,cn->rc", levels, w.stacked()[0])
             e_h[q] = np.einsum("n,n->", w.mass[0], _level_entropy(levels))
         return (
@@ -525,7 +525,7 @@ class _Tables:
         m_yes = np.stack([np.clip(memberships.frequency[f](x), 0, 1) for f in self.adverbs])
         self.freq_w = np.stack([m_yes, 1.0 - m_yes], axis=1)
         self.freq_h = _binary_entropy(m_yes)
-        # The "how often?" levels: weights (5, n), the answer's entropy given theta (n,).
+        # The "how often?" levels: weights (L, n), the answer's entropy given theta (n,).
         self.level_w = memberships.level_vector(x)
         self.level_h = _level_entropy(self.level_w)
         self.choice = (

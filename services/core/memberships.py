@@ -37,8 +37,8 @@ ChoiceFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
 CHOICE_ANSWERS = ("either", "first", "second", "neither")
 DEFAULT_ADVERBS = ("never", "sometimes", "always")
 # The graded answers of a "how often?" question (docs/learning.md, "The vocabulary"), from
-# the lowest probability to the highest.
-LEVEL_ANSWERS = ("never", "rarely", "half", "usually", "always")
+# the lowest probability to the highest: never, about k times in 10 (k = 1..9), always.
+LEVEL_ANSWERS = ("never", *(f"{k}in10" for k in range(1, 10)), "always")
 
 
 def _logistic(z: np.ndarray) -> np.ndarray:
@@ -134,20 +134,19 @@ def _product_choice(present: FrequencyFn) -> dict[str, ChoiceFn]:
     return {r: ProductChoice(present, r) for r in CHOICE_ANSWERS}
 
 
-def default_levels(
-    cuts: tuple[float, float, float, float] = (0.07, 0.35, 0.65, 0.85),
-    widths: tuple[float, float, float, float] = (0.015, 0.03, 0.03, 0.025),
-) -> dict[str, FrequencyFn]:
-    """The "how often?" answers' memberships: never below the first cut, always above the
-    last (the paper's never and always), rarely, about half the time and usually between."""
-    (c1, c2, c3, c4), (w1, w2, w3, w4) = cuts, widths
-    return {
-        "never": Falling(c1, w1),
-        "rarely": Window(c1, c2, w1, w2),
-        "half": Window(c2, c3, w2, w3),
-        "usually": Window(c3, c4, w3, w4),
-        "always": Rising(c4, w4),
-    }
+# The "how often?" answers' default edges: "about k in 10" between (k - 0.5) / 10 and
+# (k + 0.5) / 10, never below 0.05 and always above 0.95; each edge a sigmoid this wide.
+LEVEL_EDGES = tuple((k + 0.5) / 10 for k in range(10))
+LEVEL_WIDTH = 0.02
+
+
+def default_levels(edges: tuple[float, ...] = LEVEL_EDGES,
+                   width: float = LEVEL_WIDTH) -> dict[str, FrequencyFn]:
+    """The "how often?" answers' memberships: never below the first edge, always above the
+    last, and "about k times in 10" between edges k - 1 and k (docs/learning.md, "The
+    vocabulary": ten grades placed a probability far closer than the five words did)."""
+    inner = {f"{k}in10": Window(edges[k - 1], edges[k], width, width) for k in range(1, 10)}
+    return {"never": Falling(edges[0], width), **inner, "always": Rising(edges[-1], width)}
 
 
 @dataclass(frozen=True)
@@ -214,7 +213,7 @@ class Memberships:
                    levels=default_levels() if levels is None else dict(levels))
 
     def level_vector(self, p: np.ndarray) -> np.ndarray:
-        """M_l(p) of the five levels, clipped to [0, 1]; shape (...,) -> (5, ...)."""
+        """M_l(p) of the levels, clipped to [0, 1]; shape (...,) -> (L, ...)."""
         return np.stack([np.clip(self.levels[a](p), 0.0, 1.0) for a in LEVEL_ANSWERS])
 
     def choice_matrix(self, p1: np.ndarray, p2: np.ndarray) -> np.ndarray:

@@ -27,7 +27,9 @@ from .engine import (
     answers_of,
     entropy_of_probabilities,
 )
-from .memberships import Falling, Memberships, Remainder, Rising
+from .memberships import LEVEL_ANSWERS, Falling, Memberships, Remainder, Rising
+
+LEVELS = len(LEVEL_ANSWERS)  # the answers of a "how often?" query
 
 __all__ = ["MonteCarloEngine"]
 
@@ -223,16 +225,16 @@ class _Layout:
         self.first = np.array([queries[n].first for n in self.choice], dtype=int)
         self.second = np.array([queries[n].second for n in self.choice], dtype=int)
         # Row blocks: [yes | no] for frequency queries, then [either|first|second|neither],
-        # then the five levels of "how often?" queries.
+        # then the levels of "how often?" queries (LEVEL_ANSWERS).
         nf, nc, nl = len(self.freq), len(self.choice), len(self.level)
-        self.n_rows = 2 * nf + 4 * nc + 5 * nl
+        self.n_rows = 2 * nf + 4 * nc + LEVELS * nl
         self.rows: list[np.ndarray] = [np.empty(0, int)] * len(queries)
         for i, n in enumerate(self.freq):
             self.rows[n] = np.array([i, nf + i])
         for i, n in enumerate(self.choice):
             self.rows[n] = 2 * nf + i + nc * np.arange(4)
         for i, n in enumerate(self.level):
-            self.rows[n] = 2 * nf + 4 * nc + i + nl * np.arange(5)
+            self.rows[n] = 2 * nf + 4 * nc + i + nl * np.arange(LEVELS)
 
 
 @dataclass
@@ -307,7 +309,7 @@ class _RawSums:
     fd: np.ndarray  # (4 Qd, K+1)  general form, answer-major
     d2: np.ndarray  # (4 Qd,)
     hd: np.ndarray  # (Qd,)
-    fl: np.ndarray = None  # (5 Ql, K+1)  "how often?" queries, answer-major
+    fl: np.ndarray = None  # (L Ql, K+1)  "how often?" queries, answer-major (L levels)
     l2: np.ndarray = None  # (5 Ql,)
     hl: np.ndarray = None  # (Ql,)
 
@@ -319,7 +321,7 @@ class _RawSums:
         nl = len(layout.level)
         return cls(0, z(k + 1), z((nf, k + 1)), z(nf), z(nf), z((npr, k + 1)), z((k, k + 1)),
                    z(k), z((k, k)), z((k, k)), z(k), z((4 * ngen, k + 1)), z(4 * ngen), z(ngen),
-                   z((5 * nl, k + 1)), z(5 * nl), z(nl))
+                   z((LEVELS * nl, k + 1)), z(LEVELS * nl), z(nl))
 
     def add(self, memberships, layout, theta_t, lt1, product, information) -> None:
         self.total += lt1.sum(axis=0)

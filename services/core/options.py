@@ -41,7 +41,7 @@ class LearnerOptions:
                         shift that is kept (answer_model "factors"; 1 keeps all of it).
     adverbs:            the yes / no adverbs asked (None: every adverb of the task; () none).
     choices:            ask "X or Y?" questions.
-    how_often:          ask "how often?" questions with five graded answers.
+    how_often:          ask "how often?" questions with graded answers (never, k in 10, always).
     again:              which actions a question may follow with themselves: "none",
                         "repeatable" (those the task marks) or "all".
     scope:              which rows the question phase after a demonstration asks about:

@@ -12,8 +12,8 @@ At step s with current action a_s and previous action a_{s-1} (None at s = 1):
 
 and beyond the paper, when the vocabulary asks for them:
 
-    FHQ  "After a_pre, how often do you a_post?"   row T[a_pre]     five graded answers
-    SHQ  "How often do you start by a_post?"       row pi           five graded answers
+    FHQ  "After a_pre, how often do you a_post?"   row T[a_pre]     eleven graded answers
+    SHQ  "How often do you start by a_post?"       row pi           eleven graded answers
     FFQ / FHQ with a_post = a_pre: "After a_s, do you f a_s again?" (the self-transition)
 
 The paper's pool repeats no action (a_pre = a_post, or c1 = c2 = a_pre), asks nothing after
@@ -133,7 +133,7 @@ class Vocabulary:
 
     adverbs:   the yes / no adverbs asked, in the task's order (None: all of the task's).
     choices:   "X or Y?" questions.
-    how_often: "how often?" questions with five graded answers (FHQ, SHQ).
+    how_often: "how often?" questions with graded answers (FHQ, SHQ; LEVEL_ANSWERS).
     again:     which actions a question may follow with themselves: "none" (the paper),
                "repeatable" (those the task marks repeatable) or "all".
 

@@ -29,7 +29,7 @@ NO_QUESTION_LINES = (
 )
 APOLOGY_LINE = "I'm sorry that my question was not clear."
 # The "how often?" answers' button texts (and what a person says).
-LEVEL_TEXT = dict(zip(LEVEL_ANSWERS, ("Never", "Rarely", "About half the time", "Usually",
+LEVEL_TEXT = dict(zip(LEVEL_ANSWERS, ("Never", *(f"{k} in 10" for k in range(1, 10)),
                                       "Always"), strict=True))
 
 
@@ -61,10 +61,12 @@ def word_question(task: Task, q: Question) -> str:
         case Kind.FHQ:
             after = act[q.pre].after
             if q.is_again:
-                return f"After {after}, how often do you {act[q.post].again_phrase}?"
-            return f"After {after}, how often do you {act[q.post].imperative} next?"
+                return (f"After {after}, about how many times in 10 do you"
+                        f" {act[q.post].again_phrase}?")
+            return (f"After {after}, about how many times in 10 do you"
+                    f" {act[q.post].imperative} next?")
         case Kind.SHQ:
-            return f"How often do you start by {act[q.post].after}?"
+            return f"About how many times in 10 do you start by {act[q.post].after}?"
     raise ValueError(f"unknown question kind {q.kind!r}")
 
 

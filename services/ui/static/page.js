@@ -123,6 +123,7 @@ function renderQuestion() {
   }
   if (answers.dataset.question === q.id) return;
   answers.dataset.question = q.id;
+  answers.classList.toggle("many", q.options.length > 6);  // a graded scale: a grid of them
   answers.replaceChildren(...q.options.map((o) => {
     const b = document.createElement("button");
     b.type = "button";
