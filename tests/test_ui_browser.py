@@ -178,6 +178,7 @@ def test_the_question_phase_on_the_page_is_recorded_and_relearns_exactly(tmp_pat
                 state = driver.act(actions[-1])  # the end action: the phase follows
                 while state["phase"] == "question":
                     assert state["reviewing"] and state["performed"] == []
+                    assert driver.too_small_to_touch() == []  # eleven grades too
                     in_phase.append((demo, page.inner_text("#progress")))
                     state = driver.answer(first_answer)
                 assert driver.wait_phase("ready", "finished")["demo"] == demo + 1
