@@ -92,6 +92,10 @@ class BesideConfig:
                 f" {self.robot} ({self.demonstrations} demonstrations of {self.task.name})")
 
 
+# How long the node goes on after the session ends (Beside.done).
+LINGER_S = 1.0
+
+
 class Beside:
     """The worker of `taskpref ros2 --beside` (run_service's on_message and tick)."""
 
@@ -112,6 +116,8 @@ class Beside:
                         alive_key(config.robot, DIALOGUE): DIALOGUE}
         self.known = False  # where the session stands (the learner said, or the capture)
         self.finished = False
+        self._now = 0.0  # the worker's clock at the last tick
+        self._finished_s: float | None = None  # when the end was first seen there
         self.demo = self.step = 0
         self.epoch = 0  # the capture's stream's (0 until one of its messages is seen)
         self._turn: tuple[int, int] | None = None  # the action whose turn is open
@@ -169,13 +175,20 @@ class Beside:
 
     @property
     def done(self) -> bool:
-        return self.finished
+        """The session is over, and LINGER_S has passed since: the dialogue's lines about
+        its last turn (the feedback on the last answer of a question phase comes just as
+        the capture ends the session) still reach the robot."""
+        return (self.finished and self._finished_s is not None
+                and self._now - self._finished_s >= LINGER_S)
 
     def start(self) -> None:
         self._ask_learner()
         self._update()
 
     def tick(self, now_s: float) -> None:
+        self._now = now_s
+        if self.finished and self._finished_s is None:
+            self._finished_s = now_s
         self._relay()
         if not self.known and now_s - self._asked_s >= 1.0:
             self._asked_s = now_s
