@@ -31,6 +31,7 @@ from taskpref.services.learner.config import LearnerConfig, new_learner
 from taskpref.services.learner.session import LearnerSession
 from taskpref.services.learner.snapshot import SessionSnapshot
 from taskpref.services.learner.store import from_snapshot, to_snapshot
+from taskpref.services.sim.experiment import run_session
 
 SESSION = "phase"
 
@@ -83,18 +84,11 @@ class Person:
 
 
 def _simulated(task, user, config: dict, demos: list[list[int]], seed: int = 3):
-    """The core learner driven as `simulate` drives it, answered by the same teacher."""
-    cfg = LearnerConfig(robot="r", **config)
-    learner = new_learner(task, cfg, SESSION)
+    """The core learner driven as `simulate` drives it (run_session), answered by the same
+    teacher; the next demonstration begun, as the session does when a phase ends."""
+    learner = new_learner(task, LearnerConfig(robot="r", **config), SESSION)
     teacher = VirtualTeacher(task, user, seed)
-    for demo in demos:
-        learner.begin_demonstration()
-        for a in demo:
-            turn = learner.observe(a)
-            if turn.question is not None:
-                learner.answer(turn.question, teacher.answer(turn.question))
-        while (turn := learner.review()).question is not None:
-            learner.answer(turn.question, teacher.answer(turn.question))
+    run_session(task, teacher.truth, demos, learner, teacher)
     learner.begin_demonstration()
     return learner
 
