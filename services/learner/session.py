@@ -203,7 +203,7 @@ class LearnerSession:
         accept = self._check_stream(channel, message, source, alive, identity)
         match message:
             case ActionObserved():
-                out = self._on_action(message, now_s, tau, criterion)
+                out = self._on_action(message, Asking(now_s, tau, criterion))
             case ActionRetracted():
                 out = self._on_retract(message)
             case AnswerGiven():
@@ -241,8 +241,7 @@ class LearnerSession:
 
     # -- handlers -------------------------------------------------------------------------------
 
-    def _on_action(self, msg: ActionObserved, now_s: float, tau: float | None,
-                   criterion: str) -> list[Out]:
+    def _on_action(self, msg: ActionObserved, asking: Asking) -> list[Out]:
         try:
             action = self.task.index(msg.action)
         except KeyError as exc:
@@ -264,7 +263,7 @@ class LearnerSession:
         self.turn_open = True
         out.append(("model", ModelUpdated, self.model_fields(
             "action", watched.summary, prediction=self._prediction(watched, action))))
-        out += self._question(msg, action, watched.turn, now_s, tau, criterion)
+        out += self._question(msg, action, watched.turn, asking)
         return out
 
     def _keep(self, msg: ActionObserved) -> Before:
@@ -388,46 +387,41 @@ class LearnerSession:
         turn = learner.review() if reviewing else Turn(question=None)
         if turn.question is None:
             learner.begin_demonstration()
-            if learner.strategy is Strategy.PASSIVE:
-                reason = "passive"
-            elif turn.best_score is not None:
-                reason = "threshold"
-            elif enough or not reviewing:
-                reason = "enough"
-            else:
-                reason = "empty_pool"
-            return [("question", NoQuestion, dict(
-                demo=demo, step=step, reason=reason, phase="review",
-                line=turn.line if reason == "threshold" else None,
-                best_score=_finite(turn.best_score), tau=asking.tau,
-                pool=self.pool(turn.scores),
-            )), self._turn_end(TurnOutcome.NO_QUESTION, demo=demo, step=step, phase="review")]
+            return self._nothing_asked(turn, demo, step, asking, "enough" if enough or not
+                                       reviewing else "empty_pool", review=True)
         self.turn_open = True
-        return [self._ask(turn, demo, step, asking.now_s, asking.tau, asking.criterion,
-                          review=True)]
+        return [self._ask(turn, demo, step, asking, review=True)]
 
     # -- outgoing ---------------------------------------------------------------------------
 
-    def _question(self, msg: ActionObserved, action: int, turn: Turn, now_s: float,
-                  tau: float | None, criterion: str) -> list[Out]:
+    def _question(self, msg: ActionObserved, action: int, turn: Turn,
+                  asking: Asking) -> list[Out]:
         if turn.question is None:
-            if self.task.is_end(action):
-                reason = "end"
-            elif self.learner.strategy is Strategy.PASSIVE:
-                reason = "passive"
-            elif turn.best_score is not None:
-                reason = "threshold"
-            else:
-                reason = "empty_pool"
-            return [("question", NoQuestion, dict(
-                demo=msg.demo, step=msg.step, reason=reason,
-                line=turn.line if reason == "threshold" else None,
-                best_score=_finite(turn.best_score), tau=tau, pool=self.pool(turn.scores),
-            )), self._turn_end(TurnOutcome.NO_QUESTION)]
-        return [self._ask(turn, msg.demo, msg.step, now_s, tau, criterion)]
+            return self._nothing_asked(turn, msg.demo, msg.step, asking,
+                                       "end" if self.task.is_end(action) else "empty_pool")
+        return [self._ask(turn, msg.demo, msg.step, asking)]
 
-    def _ask(self, turn: Turn, demo: int, step: int, now_s: float, tau: float | None,
-             criterion: str, *, review: bool = False) -> Out:
+    def _nothing_asked(self, turn: Turn, demo: int, step: int, asking: Asking, otherwise: str,
+                       *, review: bool = False) -> list[Out]:
+        """NoQuestion and the end of the turn (demo, step): passive, threshold (the best
+        score was not worth asking), else `otherwise`; the reason why the pool was empty."""
+        if otherwise == "end":
+            reason = otherwise
+        elif self.learner.strategy is Strategy.PASSIVE:
+            reason = "passive"
+        elif turn.best_score is not None:
+            reason = "threshold"
+        else:
+            reason = otherwise
+        phase = _phase(review)
+        return [("question", NoQuestion, dict(
+            demo=demo, step=step, reason=reason, phase=phase,
+            line=turn.line if reason == "threshold" else None,
+            best_score=_finite(turn.best_score), tau=asking.tau, pool=self.pool(turn.scores),
+        )), self._turn_end(TurnOutcome.NO_QUESTION, demo=demo, step=step, phase=phase)]
+
+    def _ask(self, turn: Turn, demo: int, step: int, asking: Asking, *,
+             review: bool = False) -> Out:
         """The turn's question, pending from now on."""
         task = self.task
         q, evaluation = turn.question, turn.evaluation
@@ -436,7 +430,8 @@ class LearnerSession:
         while qid in self.closed:  # a number a retraction gave back: the id stays unique
             again += 1
             qid = f"{asked}-{again}"
-        self.pending = Pending(qid, q, evaluation, demo, step, now_s, now_ns(), review)
+        self.pending = Pending(qid, q, evaluation, demo, step, asking.now_s, now_ns(),
+                               review)
         probabilities = {a: _probability(p) for a, p in
                          zip(evaluation.answers, evaluation.probability, strict=True)}
         return ("question", QuestionAsked, dict(
@@ -449,8 +444,8 @@ class LearnerSession:
             expected=evaluation.answers[int(np.argmax(evaluation.probability))],
             probabilities=probabilities,
             score=_finite(turn.score),
-            tau=tau,
-            criterion=criterion,
+            tau=asking.tau,
+            criterion=asking.criterion,
             pool=self.pool(turn.scores),
             phase=_phase(review),
         ))
